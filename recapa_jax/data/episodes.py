@@ -1,0 +1,53 @@
+"""The dataset contract between the environments and the model.
+
+An :class:`Episodes` pytree holds E expert (or agent) episodes padded to T steps.
+Everything downstream (windows, hard negatives, the train step, evaluation) reads
+this structure and nothing environment-specific.
+
+Shapes (E episodes, T max steps, O observation size, S max subgoals,
+Lp prompt length, Ls subgoal-text length):
+
+- ``obs``            [E, T, O] float32  observation *before* the step's action
+- ``actions``        [E, T]    int32    discrete action taken at the step
+- ``valid``          [E, T]    bool     step exists (t < length)
+- ``lengths``        [E]       int32    number of valid steps
+- ``subgoal_index``  [E, T]    int32    subgoal the step works on (0..S-1)
+- ``num_subgoals``   [E]       int32    subgoals in the episode's task (<= S)
+- ``subgoal_tokens`` [E, S, Ls] int32   token ids of each subgoal's text, 0 = pad
+- ``prompt_tokens``  [E, Lp]   int32    token ids of the prompt, 0 = pad
+- ``family``         [E, S]    int32    task family of each subgoal (-1 = none)
+- ``horizon``        [E]       int32    number of subgoals requested
+- ``error_action``   [E, T]    bool     oracle label: wrong action or failed precondition
+- ``error_subgoal``  [E, T]    bool     oracle label: out-of-order subgoal work or undo
+- ``success``        [E]       bool     task completed at the end of the episode
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class Episodes:
+    obs: jnp.ndarray
+    actions: jnp.ndarray
+    valid: jnp.ndarray
+    lengths: jnp.ndarray
+    subgoal_index: jnp.ndarray
+    num_subgoals: jnp.ndarray
+    subgoal_tokens: jnp.ndarray
+    prompt_tokens: jnp.ndarray
+    family: jnp.ndarray
+    horizon: jnp.ndarray
+    error_action: jnp.ndarray
+    error_subgoal: jnp.ndarray
+    success: jnp.ndarray
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.actions.shape[0])
+
+    @property
+    def max_steps(self) -> int:
+        return int(self.actions.shape[1])
