@@ -1,0 +1,359 @@
+"""Sliding-window segment collections T^l built from :class:`Episodes`.
+
+A training batch is B sampled anchors (episode e, step t). For each anchor:
+
+- **action level** ``Batch.action`` [B, Wa]: steps t-Wa+1 .. t (``Wa =
+  ModelConfig.action_window_len``). Entry k holds ``obs[e, s_k]`` and ``actions[e, s_k]``
+  (the action taken *at* that observation), so the last entry holds o_t and a_t.
+  The action-level encoder interleaves ``[o, a]`` tokens causally and the action head
+  reads the token of o_t, which has seen ``o_{t-Wa+1}, a_{t-Wa+1}, ..., a_{t-1}, o_t`` but
+  **not** a_t: the behaviour-cloning label ``Batch.label = actions[e, t]`` is predicted
+  from the window that ends with a_{t-1}'s step plus the current observation o_t.
+  z^a is read at the a_t token (the whole state-action segment).
+- **subgoal level** ``Batch.subgoal`` [B, Ns]: steps t - j*stride for j = Ns-1 .. 0
+  (``Ns = subgoal_window // subgoal_stride``), state-action pairs including a_t.
+- **trajectory level** ``Batch.trajectory`` [B, Tc]: the whole prefix 0..t, capped to
+  the last ``Tc = trajectory_window`` steps, state-action pairs including a_t.
+
+All windows are right-aligned: the last entry is step t, entries before the episode
+start have ``valid = False``, ``obs = 0`` and ``action = ModelConfig.unknown_action``.
+
+Hard negatives: ``neg_fn(key, actions [B, Wa], valid [B, Wa], num_neg) -> (neg_actions
+[B, N, Wa], neg_kind [B, N])`` corrupts the action-level segment (the lead's
+``recapa_jax.data.negatives.make_hard_negatives`` has this signature; the synthetic
+pipeline uses :func:`recapa_jax.data.synthetic.simple_hard_negatives`). The same
+corrupted actions are spliced into the subgoal and trajectory windows at the same
+steps, giving ``Batch.negatives[level]`` [B, N, L_level] and ``Batch.neg_valid[level]``
+[B, N] (False when the negative equals the expert window at that level).
+
+Stage 1 also needs a positive view: a second anchor t' of the same episode working on
+the same subgoal (t' != t when possible), ``Batch.positive`` (:class:`Views`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from recapa_jax.data.episodes import Episodes
+from recapa_jax.models.config import ModelConfig
+
+NegativeFn = Callable[[jax.Array, jnp.ndarray, jnp.ndarray, int], tuple[jnp.ndarray, jnp.ndarray]]
+
+
+@struct.dataclass
+class Window:
+    """A right-aligned step window. obs [..., L, O] float32, actions [..., L] int32,
+    valid [..., L] bool (last entry = the anchor step)."""
+
+    obs: jnp.ndarray
+    actions: jnp.ndarray
+    valid: jnp.ndarray
+
+
+@struct.dataclass
+class Views:
+    """The three level windows of one anchor (subgoal / trajectory None when off)."""
+
+    action: Window
+    subgoal: Window | None
+    trajectory: Window | None
+
+
+@struct.dataclass
+class Batch:
+    """One training batch of B anchors (see the module docstring for alignment).
+
+    - action [B, Wa], subgoal [B, Ns] | None, trajectory [B, Tc] | None : Window
+    - negatives      {level: [B, N, L_level] int32} hard-negative action sequences
+    - neg_valid      {level: [B, N] bool}
+    - neg_kind       [B, N] int32 error type from the generator
+    - label          [B] int32   a_t (behaviour-cloning target)
+    - subgoal_index  [B] int32   subgoal of step t (index into the episode's subgoals)
+    - num_subgoals   [B] int32
+    - subgoal_tokens [B, S, Ls] int32  the episode's subgoal texts (0 = pad)
+    - prompt_tokens  [B, Lp] int32
+    - episode, step  [B] int32   anchor ids
+    - positive       Views | None  second anchor of the same episode and subgoal (stage 1)
+    """
+
+    action: Window
+    subgoal: Window | None
+    trajectory: Window | None
+    negatives: dict
+    neg_valid: dict
+    neg_kind: jnp.ndarray
+    label: jnp.ndarray
+    subgoal_index: jnp.ndarray
+    num_subgoals: jnp.ndarray
+    subgoal_tokens: jnp.ndarray
+    prompt_tokens: jnp.ndarray
+    episode: jnp.ndarray
+    step: jnp.ndarray
+    positive: Views | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.label.shape[0])
+
+
+# ---- host-side checks --------------------------------------------------------------
+def validate_episodes(episodes: Episodes, config: ModelConfig) -> None:
+    """Loud host-side check that the data fits the model config (run once, not in jit)."""
+    e, t = episodes.actions.shape
+    checks = {
+        "obs": (episodes.obs.shape[:2] == (e, t) and episodes.obs.ndim == 3),
+        "valid": episodes.valid.shape == (e, t),
+        "subgoal_index": episodes.subgoal_index.shape == (e, t),
+        "subgoal_tokens": episodes.subgoal_tokens.ndim == 3
+        and episodes.subgoal_tokens.shape[0] == e,
+        "prompt_tokens": episodes.prompt_tokens.ndim == 2 and episodes.prompt_tokens.shape[0] == e,
+    }
+    bad = [k for k, ok in checks.items() if not ok]
+    if bad:
+        raise ValueError(f"Episodes fields with inconsistent shapes: {bad} (E={e}, T={t})")
+    if episodes.obs.shape[-1] != config.obs_dim:
+        raise ValueError(
+            f"Episodes.obs has {episodes.obs.shape[-1]} features; ModelConfig.obs_dim="
+            f"{config.obs_dim}"
+        )
+    valid = np.asarray(episodes.valid)
+    actions = np.asarray(episodes.actions)
+    if not valid.any():
+        raise ValueError("Episodes has no valid step")
+    lengths = np.asarray(episodes.lengths)
+    if not np.array_equal(valid, np.arange(t)[None, :] < lengths[:, None]):
+        raise ValueError("Episodes.valid must be the prefix mask t < lengths[e]")
+    va = actions[valid]
+    if va.min() < 0 or va.max() >= config.num_actions:
+        raise ValueError(
+            f"Episodes.actions in [{va.min()}, {va.max()}] outside [0, "
+            f"ModelConfig.num_actions={config.num_actions})"
+        )
+    for name in ("subgoal_tokens", "prompt_tokens"):
+        tok = np.asarray(getattr(episodes, name))
+        if tok.min() < 0 or tok.max() >= config.vocab_size:
+            raise ValueError(
+                f"Episodes.{name} ids in [{tok.min()}, {tok.max()}] outside [0, "
+                f"ModelConfig.vocab_size={config.vocab_size})"
+            )
+        if tok.shape[-1] > config.max_text_len:
+            raise ValueError(
+                f"Episodes.{name} length {tok.shape[-1]} > ModelConfig.max_text_len="
+                f"{config.max_text_len}"
+            )
+    sg = np.asarray(episodes.subgoal_index)
+    ns = np.asarray(episodes.num_subgoals)
+    if (sg[valid] < 0).any() or (sg >= ns[:, None])[valid].any():
+        raise ValueError("Episodes.subgoal_index must lie in [0, num_subgoals) on valid steps")
+
+
+# ---- window gathering ----------------------------------------------------------------
+def window_steps(t: jnp.ndarray, length: int, stride: int = 1) -> jnp.ndarray:
+    """Absolute step indices of a right-aligned window: t [B] -> [B, L] (may be < 0)."""
+    offsets = stride * (length - 1 - jnp.arange(length))
+    return t[..., None] - offsets
+
+
+def gather_window(episodes: Episodes, ep: jnp.ndarray, t: jnp.ndarray, length: int,
+                  stride: int, unknown_action: int) -> tuple[Window, jnp.ndarray]:
+    """Window of ``length`` steps ending at t. ep, t [B] -> (Window [B, L], steps [B, L])."""
+    steps = window_steps(t, length, stride)
+    safe = jnp.clip(steps, 0, episodes.actions.shape[1] - 1)
+    e = ep[:, None]
+    valid = (steps >= 0) & episodes.valid[e, safe]
+    obs = jnp.where(valid[..., None], episodes.obs[e, safe], 0.0).astype(jnp.float32)
+    actions = jnp.where(valid, episodes.actions[e, safe], unknown_action).astype(jnp.int32)
+    return Window(obs=obs, actions=actions, valid=valid), steps
+
+
+def splice_negatives(window: Window, steps: jnp.ndarray, t: jnp.ndarray,
+                     neg_actions: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Put the action-level hard negatives into another level's window.
+
+    window [B, L], steps [B, L] (absolute steps of the window), t [B],
+    neg_actions [B, N, Wa] (covering steps t-Wa+1..t) ->
+    (actions [B, N, L], differs [B, N] bool: the negative changes this window).
+    """
+    wa = neg_actions.shape[-1]
+    off = steps - (t[:, None] - wa + 1)  # [B, L]
+    inside = (off >= 0) & window.valid
+    picked = jnp.take_along_axis(
+        neg_actions, jnp.broadcast_to(jnp.clip(off, 0, wa - 1)[:, None, :],
+                                      (*neg_actions.shape[:2], steps.shape[-1])), axis=-1
+    )
+    actions = jnp.where(inside[:, None, :], picked, window.actions[:, None, :])
+    differs = jnp.any(actions != window.actions[:, None, :], axis=-1)
+    return actions.astype(jnp.int32), differs
+
+
+def views_at(episodes: Episodes, ep, t, config: ModelConfig) -> tuple[Views, dict]:
+    """The level windows of anchors (ep, t) and their absolute steps {level: [B, L]}."""
+    ua = config.unknown_action
+    act, s_a = gather_window(episodes, ep, t, config.action_window_len, 1, ua)
+    steps = {"action": s_a}
+    sub = traj = None
+    if config.use_subgoal_level:
+        sub, steps["subgoal"] = gather_window(
+            episodes, ep, t, config.subgoal_window_len, config.subgoal_stride, ua
+        )
+    if config.use_trajectory_level:
+        traj, steps["trajectory"] = gather_window(episodes, ep, t, config.trajectory_window, 1, ua)
+    return Views(action=act, subgoal=sub, trajectory=traj), steps
+
+
+# ---- sampling --------------------------------------------------------------------------
+def sample_anchors(key: jax.Array, valid: jnp.ndarray, batch_size: int):
+    """Uniform anchors over valid steps. valid [E, T] -> (ep [B], t [B]) int32."""
+    e, t = valid.shape
+    flat = valid.reshape(-1).astype(jnp.float32)
+    idx = jax.random.choice(key, e * t, (batch_size,), replace=True, p=flat / jnp.sum(flat))
+    return (idx // t).astype(jnp.int32), (idx % t).astype(jnp.int32)
+
+
+def sample_positive_steps(key: jax.Array, episodes: Episodes, ep, t):
+    """A second step of the same episode on the same subgoal (t itself if alone). -> [B]."""
+    n_steps = episodes.actions.shape[1]
+    sg = episodes.subgoal_index[ep]  # [B, T]
+    same = episodes.valid[ep] & (sg == sg[jnp.arange(ep.shape[0]), t][:, None])
+    same = same & (jnp.arange(n_steps)[None, :] != t[:, None])
+    logits = jnp.where(same, 0.0, -jnp.inf)
+    draw = jax.random.categorical(key, jnp.where(same.any(-1, keepdims=True), logits, 0.0))
+    return jnp.where(same.any(-1), draw, t).astype(jnp.int32)
+
+
+def batch_from_anchors(key: jax.Array, episodes: Episodes, ep: jnp.ndarray, t: jnp.ndarray,
+                       config: ModelConfig, num_negatives: int, neg_fn: NegativeFn | None,
+                       with_positive: bool = False) -> Batch:
+    """Build the :class:`Batch` of anchors (ep [B], t [B]). Jittable (config, counts and
+    neg_fn static). With ``neg_fn=None`` or ``num_negatives=0`` the negative tensors
+    have N = 0."""
+    k_neg, k_pos = jax.random.split(key)
+    views, steps = views_at(episodes, ep, t, config)
+    b = ep.shape[0]
+    wa = config.action_window_len
+    if neg_fn is None or num_negatives == 0:
+        neg = jnp.zeros((b, 0, wa), jnp.int32)
+        kind = jnp.zeros((b, 0), jnp.int32)
+    else:
+        neg, kind = neg_fn(k_neg, views.action.actions, views.action.valid, num_negatives)
+        if neg.shape != (b, num_negatives, wa):
+            raise ValueError(
+                f"neg_fn returned neg_actions {neg.shape}, expected {(b, num_negatives, wa)}"
+            )
+        neg = jnp.where(views.action.valid[:, None, :], neg, views.action.actions[:, None, :])
+        neg = neg.astype(jnp.int32)
+        kind = kind.astype(jnp.int32)
+    negatives = {}
+    neg_valid = {}
+    for level in ("action", "subgoal", "trajectory"):
+        w = getattr(views, level)
+        if w is None:
+            continue
+        negatives[level], neg_valid[level] = splice_negatives(w, steps[level], t, neg)
+    positive = None
+    if with_positive:
+        t2 = sample_positive_steps(k_pos, episodes, ep, t)
+        positive, _ = views_at(episodes, ep, t2, config)
+    return Batch(
+        action=views.action,
+        subgoal=views.subgoal,
+        trajectory=views.trajectory,
+        negatives=negatives,
+        neg_valid=neg_valid,
+        neg_kind=kind,
+        label=episodes.actions[ep, t].astype(jnp.int32),
+        subgoal_index=episodes.subgoal_index[ep, t].astype(jnp.int32),
+        num_subgoals=episodes.num_subgoals[ep].astype(jnp.int32),
+        subgoal_tokens=episodes.subgoal_tokens[ep].astype(jnp.int32),
+        prompt_tokens=episodes.prompt_tokens[ep].astype(jnp.int32),
+        episode=ep.astype(jnp.int32),
+        step=t.astype(jnp.int32),
+        positive=positive,
+    )
+
+
+def make_batch(key: jax.Array, episodes: Episodes, config: ModelConfig, batch_size: int,
+               num_negatives: int, neg_fn: NegativeFn | None,
+               with_positive: bool = False) -> Batch:
+    """Sample B anchors uniformly over valid steps and build their :class:`Batch`."""
+    k_anchor, k_rest = jax.random.split(key)
+    ep, t = sample_anchors(k_anchor, episodes.valid, batch_size)
+    return batch_from_anchors(k_rest, episodes, ep, t, config, num_negatives, neg_fn,
+                              with_positive)
+
+
+def all_anchors(episodes: Episodes) -> tuple[np.ndarray, np.ndarray]:
+    """Every valid (episode, step) pair, host-side: -> (ep [M], t [M]) int32."""
+    ep, t = np.nonzero(np.asarray(episodes.valid))
+    return ep.astype(np.int32), t.astype(np.int32)
+
+
+def zero_batch(config: ModelConfig, batch_size: int = 1, num_negatives: int = 1,
+               num_subgoals: int = 2, subgoal_len: int = 4, prompt_len: int = 8,
+               with_positive: bool = False) -> Batch:
+    """An all-zero (all-valid) :class:`Batch` with the shapes a config implies."""
+    b, n = batch_size, num_negatives
+
+    def win(length):
+        return Window(
+            obs=jnp.zeros((b, length, config.obs_dim), jnp.float32),
+            actions=jnp.zeros((b, length), jnp.int32),
+            valid=jnp.ones((b, length), bool),
+        )
+
+    lens = {"action": config.action_window_len}
+    if config.use_subgoal_level:
+        lens["subgoal"] = config.subgoal_window_len
+    if config.use_trajectory_level:
+        lens["trajectory"] = config.trajectory_window
+    views = Views(*(win(lens[lv]) if lv in lens else None
+                    for lv in ("action", "subgoal", "trajectory")))
+    return Batch(
+        action=views.action,
+        subgoal=views.subgoal,
+        trajectory=views.trajectory,
+        negatives={lv: jnp.zeros((b, n, ln), jnp.int32) for lv, ln in lens.items()},
+        neg_valid={lv: jnp.ones((b, n), bool) for lv in lens},
+        neg_kind=jnp.zeros((b, n), jnp.int32),
+        label=jnp.zeros((b,), jnp.int32),
+        subgoal_index=jnp.zeros((b,), jnp.int32),
+        num_subgoals=jnp.full((b,), num_subgoals, jnp.int32),
+        subgoal_tokens=jnp.ones((b, num_subgoals, subgoal_len), jnp.int32),
+        prompt_tokens=jnp.ones((b, prompt_len), jnp.int32),
+        episode=jnp.zeros((b,), jnp.int32),
+        step=jnp.zeros((b,), jnp.int32),
+        positive=views if with_positive else None,
+    )
+
+
+# ---- rollout helpers (inference buffers) ---------------------------------------------
+def append_step(window: Window, obs: jnp.ndarray, action: jnp.ndarray) -> Window:
+    """Shift a right-aligned window left by one step and write a new last step.
+
+    window [..., L]; obs [..., O]; action [...] int32 -> Window [..., L] whose last
+    entry is (obs, action, valid=True). Use ``action = unknown_action`` for a step
+    whose action is not chosen yet (the action-level window for :func:`action_logits`).
+    """
+    return Window(
+        obs=jnp.concatenate([window.obs[..., 1:, :], obs[..., None, :]], axis=-2),
+        actions=jnp.concatenate(
+            [window.actions[..., 1:], jnp.asarray(action, jnp.int32)[..., None]], axis=-1
+        ),
+        valid=jnp.concatenate(
+            [window.valid[..., 1:], jnp.ones((*window.valid.shape[:-1], 1), bool)], axis=-1
+        ),
+    )
+
+
+def empty_window(length: int, obs_dim: int, unknown_action: int, batch_shape=()) -> Window:
+    """An all-invalid window [*batch_shape, L] (the buffer before the first step)."""
+    return Window(
+        obs=jnp.zeros((*batch_shape, length, obs_dim), jnp.float32),
+        actions=jnp.full((*batch_shape, length), unknown_action, jnp.int32),
+        valid=jnp.zeros((*batch_shape, length), bool),
+    )

@@ -1,0 +1,235 @@
+"""L_total composition (paper Section 3.4) and LossConfig.
+
+Stage 2 (joint fine-tuning)::
+
+    L_total = sum_{(l, l+1)} lambda_pred * L_pred^l            InfoNCE, targets detached
+            + sum_{l in action, subgoal} lambda_score * L_score^l   denoising score matching
+            + lambda_sinkhorn * L_align(mu = trajectory tokens, nu = prompt tokens)
+            + lambda_bc * L_bc                                 action head, cross-entropy
+            + lambda_subgoal * (L_subgoal(z^s) + L_subgoal(z_hat^s))   subgoal-text alignment
+
+with the paper's defaults lambda_pred 0.5, lambda_score 0.2, lambda_sinkhorn 0.1
+(lambda_bc and lambda_subgoal are ours, 1.0). Stage 1 (contrastive pre-training of the
+window encoders) is, for every encoder level, an InfoNCE between the anchor window and a
+window of the same episode on the same subgoal (positive), against the hard-negative
+windows at that level and the in-batch windows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from recapa_jax.data.windows import Batch
+from recapa_jax.losses.behaviour_cloning import behaviour_cloning
+from recapa_jax.losses.infonce import distinct_anchor_mask, info_nce
+from recapa_jax.losses.score_matching import REDUCTIONS, WEIGHTINGS, dsm_loss
+from recapa_jax.losses.subgoal_alignment import subgoal_alignment_loss
+from recapa_jax.models.recapa import Recapa, as_model
+from recapa_jax.models.transformer import l2_normalize
+
+ALIGNMENTS = ("sinkhorn", "kl", "none")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Loss weights, temperatures, noise levels and the loss ablation switches."""
+
+    lambda_pred: float = 0.5
+    lambda_score: float = 0.2
+    lambda_sinkhorn: float = 0.1
+    lambda_bc: float = 1.0
+    lambda_subgoal: float = 1.0
+    temperature: float = 0.1
+    subgoal_temperature: float = 0.1
+    in_batch_negatives: bool = True
+    hard_negatives: bool = True
+    sigmas: tuple[float, ...] = (0.1,)
+    score_weighting: str = "sigma2"
+    score_reduction: str = "mean"
+    alignment: str = "sinkhorn"
+    sinkhorn_epsilon: float = 0.05
+    sinkhorn_iters: int = 30
+    use_prediction: bool = True
+    use_score: bool = True
+    use_bc: bool = True
+    use_subgoal_alignment: bool = True
+    align_predicted_subgoal: bool = True
+
+    def __post_init__(self):
+        object.__setattr__(self, "sigmas", tuple(float(s) for s in self.sigmas))
+        if not self.sigmas or min(self.sigmas) <= 0:
+            raise ValueError(f"LossConfig.sigmas must be positive, got {self.sigmas}")
+        for name in ("temperature", "subgoal_temperature", "sinkhorn_epsilon"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"LossConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("lambda_pred", "lambda_score", "lambda_sinkhorn", "lambda_bc",
+                     "lambda_subgoal"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"LossConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.alignment not in ALIGNMENTS:
+            raise ValueError(f"LossConfig.alignment={self.alignment!r}; expected {ALIGNMENTS}")
+        if self.score_weighting not in WEIGHTINGS:
+            raise ValueError(f"LossConfig.score_weighting={self.score_weighting!r}")
+        if self.score_reduction not in REDUCTIONS:
+            raise ValueError(f"LossConfig.score_reduction={self.score_reduction!r}")
+        if self.sinkhorn_iters <= 0:
+            raise ValueError(f"LossConfig.sinkhorn_iters must be > 0, got {self.sinkhorn_iters}")
+
+    def replace(self, **changes) -> LossConfig:
+        return dataclasses.replace(self, **changes)
+
+
+# ---- prompt-trajectory alignment (the other helper's divergences) ---------------------
+def alignment_divergence(kind: str, x, y, a=None, b=None, *, epsilon: float, num_iters: int):
+    """Debiased Sinkhorn divergence ("sinkhorn") or its KL alternative ("kl").
+
+    x [..., n, d], y [..., m, d], a [..., n], b [..., m] weights (0 = padding) -> [...].
+    Imported lazily from ``recapa_jax.losses.sinkhorn`` / ``kl_alignment``.
+    """
+    if kind == "sinkhorn":
+        try:
+            from recapa_jax.losses.sinkhorn import sinkhorn_divergence as fn
+        except ImportError as err:
+            raise ImportError(
+                "alignment='sinkhorn' needs recapa_jax.losses.sinkhorn.sinkhorn_divergence"
+            ) from err
+    elif kind == "kl":
+        try:
+            from recapa_jax.losses import kl_alignment as mod
+        except ImportError as err:
+            raise ImportError("alignment='kl' needs recapa_jax.losses.kl_alignment") from err
+        fn = None
+        for name in ("kl_alignment", "kl_divergence", "kl_alignment_loss"):
+            fn = getattr(mod, name, None)
+            if callable(fn):
+                break
+        if not callable(fn):
+            raise ImportError("recapa_jax.losses.kl_alignment exposes no kl_alignment function")
+    else:
+        raise ValueError(f"unknown alignment {kind!r}; expected one of {ALIGNMENTS}")
+    return fn(x, y, a, b, epsilon=epsilon, num_iters=num_iters)
+
+
+# ---- the loss terms ---------------------------------------------------------------------
+def _deterministic(model: Recapa) -> bool:
+    return model.config.dropout_rate == 0.0
+
+
+def stage2_terms(params, model, loss_cfg: LossConfig, batch: Batch,
+                 key: jax.Array) -> tuple[dict, dict]:
+    """Unweighted stage-2 loss terms and metrics.
+
+    Returns ({term: scalar}, {metric: scalar}); terms switched off are absent. Terms:
+    ``bc``, ``pred_<level>`` (InfoNCE from <level> to the next enabled level),
+    ``score_<level>``, ``align`` (Sinkhorn / KL), ``subgoal``, ``subgoal_pred``.
+    """
+    m = as_model(model)
+    cfg = m.config
+    k_noise, k_drop = jax.random.split(key)
+    with_score = loss_cfg.use_score and loss_cfg.lambda_score > 0
+    hard = loss_cfg.use_prediction and loss_cfg.hard_negatives
+    out = m.apply(
+        params, batch, loss_cfg.sigmas, hard, with_score, _deterministic(m),
+        method=Recapa.train_forward, rngs={"noise": k_noise, "dropout": k_drop},
+    )
+    terms, metrics = {}, {}
+    if loss_cfg.use_bc:
+        terms["bc"], bc_m = behaviour_cloning(out["logits"], batch.label)
+        metrics["bc_acc"] = bc_m["acc"]
+    if loss_cfg.use_prediction:
+        mask = distinct_anchor_mask(batch.episode, batch.step)
+        for src, dst in cfg.prediction_pairs:
+            loss, pm = info_nce(
+                out["z_hat"][src], out["z"][dst],
+                out["z_neg"].get(dst), batch.neg_valid.get(dst) if hard else None,
+                temperature=loss_cfg.temperature, in_batch=loss_cfg.in_batch_negatives,
+                in_batch_mask=mask, stop_gradient_targets=True,
+            )
+            terms[f"pred_{src}"] = loss
+            metrics[f"pred_{src}_acc"] = pm["acc"]
+    if with_score:
+        for lv, (pred, xi, sigma) in out["score"].items():
+            terms[f"score_{lv}"] = dsm_loss(pred, xi, sigma, weighting=loss_cfg.score_weighting,
+                                            reduction=loss_cfg.score_reduction)
+    if loss_cfg.alignment != "none" and loss_cfg.lambda_sinkhorn > 0:
+        if "traj_tokens" not in out:
+            raise ValueError(
+                f"LossConfig.alignment={loss_cfg.alignment!r} needs the trajectory level "
+                "(ModelConfig.use_trajectory_level=True); use alignment='none'"
+            )
+        div = alignment_divergence(
+            loss_cfg.alignment,
+            l2_normalize(out["traj_tokens"]), l2_normalize(out["prompt_tokens"]),
+            out["traj_mask"].astype(jnp.float32), out["prompt_mask"].astype(jnp.float32),
+            epsilon=loss_cfg.sinkhorn_epsilon, num_iters=loss_cfg.sinkhorn_iters,
+        )
+        terms["align"] = jnp.mean(div)
+    if loss_cfg.use_subgoal_alignment and "subgoal" in cfg.hpcc_levels:
+        reps = {"subgoal": out["z"]["subgoal"]}
+        if loss_cfg.align_predicted_subgoal and ("action", "subgoal") in cfg.prediction_pairs:
+            reps["subgoal_pred"] = out["z_hat"]["action"]
+        for name, z in reps.items():
+            loss, am = subgoal_alignment_loss(
+                z, out["subgoal_text"], batch.subgoal_tokens, batch.num_subgoals,
+                batch.subgoal_index, temperature=loss_cfg.subgoal_temperature,
+                in_batch=loss_cfg.in_batch_negatives,
+            )
+            terms[name] = loss
+            metrics[f"{name}_acc"] = am["acc"]
+    return terms, metrics
+
+
+def stage2_weights(loss_cfg: LossConfig) -> dict:
+    """Weight of each stage-2 term by its name prefix."""
+    return {
+        "bc": loss_cfg.lambda_bc,
+        "pred": loss_cfg.lambda_pred,
+        "score": loss_cfg.lambda_score,
+        "align": loss_cfg.lambda_sinkhorn,
+        "subgoal": loss_cfg.lambda_subgoal,
+    }
+
+
+def weighted_total(terms: dict, weights: dict) -> jnp.ndarray:
+    total = jnp.zeros((), jnp.float32)
+    for name, value in terms.items():
+        total = total + weights[name.split("_")[0]] * value
+    return total
+
+
+def stage1_terms(params, model, loss_cfg: LossConfig, batch: Batch,
+                 key: jax.Array) -> tuple[dict, dict]:
+    """Stage-1 contrastive terms ``contrast_<level>`` for every encoder level."""
+    m = as_model(model)
+    out = m.apply(params, batch, _deterministic(m), method=Recapa.pretrain_forward,
+                  rngs={"dropout": key})
+    mask = batch.episode[:, None] != batch.episode[None, :]  # other episodes only
+    terms, metrics = {}, {}
+    for lv, (anchor, positive, negatives) in out.items():
+        loss, cm = info_nce(
+            anchor, positive, negatives if loss_cfg.hard_negatives else None,
+            batch.neg_valid[lv] if loss_cfg.hard_negatives else None,
+            temperature=loss_cfg.temperature, in_batch=loss_cfg.in_batch_negatives,
+            in_batch_mask=mask, stop_gradient_targets=False,
+        )
+        terms[f"contrast_{lv}"] = loss
+        metrics[f"contrast_{lv}_acc"] = cm["acc"]
+    return terms, metrics
+
+
+def total_loss(params, model, loss_cfg: LossConfig, batch: Batch, key: jax.Array,
+               stage: int = 2) -> tuple[jnp.ndarray, dict]:
+    """(L_total scalar, metrics with every unweighted term and ``loss``) for stage 1 or 2."""
+    if stage == 1:
+        terms, metrics = stage1_terms(params, model, loss_cfg, batch, key)
+        total = weighted_total(terms, {"contrast": 1.0})
+    elif stage == 2:
+        terms, metrics = stage2_terms(params, model, loss_cfg, batch, key)
+        total = weighted_total(terms, stage2_weights(loss_cfg))
+    else:
+        raise ValueError(f"stage must be 1 or 2, got {stage}")
+    return total, {"loss": total, **terms, **metrics}

@@ -1,0 +1,45 @@
+"""Flax modules of ReCAPA and the pure functions training and inference call."""
+
+from recapa_jax.models.config import (
+    LEVELS,
+    MODULE_NAMES,
+    PARAM_GROUPS,
+    ModelConfig,
+    default_model_config,
+    paper_model_config,
+)
+from recapa_jax.models.recapa import (
+    Recapa,
+    action_logits,
+    as_model,
+    candidate_subgoal_similarity,
+    init_params,
+    predict_subgoal,
+    prompt_embedding,
+    prompt_tokens,
+    subgoal_representation,
+    subgoal_similarity,
+    subgoal_text_embeddings,
+    trajectory_tokens,
+)
+
+__all__ = [
+    "LEVELS",
+    "MODULE_NAMES",
+    "PARAM_GROUPS",
+    "ModelConfig",
+    "Recapa",
+    "action_logits",
+    "as_model",
+    "candidate_subgoal_similarity",
+    "default_model_config",
+    "init_params",
+    "paper_model_config",
+    "predict_subgoal",
+    "prompt_embedding",
+    "prompt_tokens",
+    "subgoal_representation",
+    "subgoal_similarity",
+    "subgoal_text_embeddings",
+    "trajectory_tokens",
+]

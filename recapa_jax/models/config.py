@@ -1,0 +1,231 @@
+"""ModelConfig: every architectural choice of ReCAPA, including the ablation switches.
+
+All fields are static (they change the compiled program). Data-dependent sizes
+(``obs_dim``, ``num_actions``, ``vocab_size``) default to the synthetic data set;
+the main job replaces them from its environment with ``dataclasses.replace``.
+
+Ablations (paper Sections 4.1, Appendix B/C) are configuration, not forks:
+
+- ``use_subgoal_level=False``   "w/o Subgoal-Level" / HPCC-AT: the action level predicts the
+  trajectory level directly.
+- ``use_trajectory_level=False`` "w/o Trajectory-Level" / HPCC-AS.
+- ``use_action_level=False``    HPCC-ST: the action encoder still feeds the action head, but
+  takes no part in the hierarchy (no z^a -> z^s prediction, no action-level score field).
+- ``flat_head=True``            FlatHead: one causal decoder over the whole prefix
+  (``trajectory_window`` steps), no levels above it.
+- ``stop_gradient_between_levels=True`` coupling "separate": predictors read
+  ``stop_gradient(z^l)``, so no gradient crosses levels.
+- loss switches (``use_prediction``, ``use_score``, ``alignment``) live in ``LossConfig``;
+  frozen parameter groups live in ``TrainConfig``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+LEVELS = ("action", "subgoal", "trajectory")
+
+# Top-level module names of the composed model (params["params"][name]).
+MODULE_NAMES = (
+    "text_encoder",
+    "action_encoder",
+    "action_head",
+    "action_predictor",
+    "score_action",
+    "subgoal_encoder",
+    "subgoal_predictor",
+    "score_subgoal",
+    "trajectory_encoder",
+)
+
+# Parameter groups by level, for "Frozen Traj-Level" and the Separate-* stage orders.
+PARAM_GROUPS = {
+    "text": ("text_encoder",),
+    "action": ("action_encoder", "action_head", "action_predictor", "score_action"),
+    "subgoal": ("subgoal_encoder", "subgoal_predictor", "score_subgoal"),
+    "trajectory": ("trajectory_encoder",),
+}
+
+TEXT_ENCODERS = ("transformer", "bag")
+DTYPES = ("float32", "bfloat16")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of ReCAPA. Shapes below: B batch, d = ``d_model``.
+
+    Windows are right-aligned step sequences (the last entry is the anchor step t):
+    the action level sees ``action_window`` steps (``trajectory_window`` under
+    ``flat_head``), the subgoal level ``subgoal_window // subgoal_stride`` steps spaced
+    ``subgoal_stride`` apart spanning the last ``subgoal_window`` steps, the trajectory
+    level the last ``trajectory_window`` steps of the prefix (the whole prefix when the
+    episode is shorter).
+    """
+
+    # data-dependent sizes
+    obs_dim: int = 16
+    num_actions: int = 8
+    vocab_size: int = 32
+    max_text_len: int = 16
+    # widths
+    d_model: int = 64
+    num_heads: int = 4
+    mlp_ratio: int = 2
+    head_hidden: int = 128
+    score_hidden: int = 128
+    score_layers: int = 2
+    dropout_rate: float = 0.0
+    # depth per module
+    text_layers: int = 1
+    action_layers: int = 1
+    subgoal_layers: int = 1
+    trajectory_layers: int = 1
+    predictor_layers: int = 1
+    # windows (in environment steps)
+    action_window: int = 4
+    subgoal_window: int = 12
+    subgoal_stride: int = 1
+    trajectory_window: int = 32
+    # pluggable text encoder: "transformer" (token embedding + Transformer) or "bag"
+    text_encoder: str = "transformer"
+    # ablation switches
+    use_action_level: bool = True
+    use_subgoal_level: bool = True
+    use_trajectory_level: bool = True
+    flat_head: bool = False
+    stop_gradient_between_levels: bool = False
+    # compute dtype of activations (params stay float32)
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        positive = (
+            "obs_dim", "num_actions", "vocab_size", "max_text_len", "d_model", "num_heads",
+            "mlp_ratio", "head_hidden", "score_hidden", "score_layers", "text_layers",
+            "action_layers", "subgoal_layers", "trajectory_layers", "predictor_layers",
+            "action_window", "subgoal_window", "subgoal_stride", "trajectory_window",
+        )
+        for name in positive:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"ModelConfig.{name} must be a positive int, got {value!r}")
+        if self.d_model % self.num_heads:
+            raise ValueError(
+                f"ModelConfig.d_model={self.d_model} must be divisible by "
+                f"num_heads={self.num_heads}"
+            )
+        if self.subgoal_window % self.subgoal_stride:
+            raise ValueError(
+                f"ModelConfig.subgoal_window={self.subgoal_window} must be a multiple of "
+                f"subgoal_stride={self.subgoal_stride}"
+            )
+        if self.use_subgoal_level and self.subgoal_window <= self.action_window:
+            raise ValueError(
+                f"ModelConfig.subgoal_window={self.subgoal_window} must exceed "
+                f"action_window={self.action_window} (W_s > W_a)"
+            )
+        if self.trajectory_window < self.action_window:
+            raise ValueError(
+                f"ModelConfig.trajectory_window={self.trajectory_window} must be >= "
+                f"action_window={self.action_window}"
+            )
+        if self.text_encoder not in TEXT_ENCODERS:
+            raise ValueError(
+                f"ModelConfig.text_encoder={self.text_encoder!r}; expected one of {TEXT_ENCODERS}"
+            )
+        if self.dtype not in DTYPES:
+            raise ValueError(f"ModelConfig.dtype={self.dtype!r}; expected one of {DTYPES}")
+        if not 0.0 <= self.dropout_rate < 1.0:
+            raise ValueError(f"ModelConfig.dropout_rate={self.dropout_rate} not in [0, 1)")
+        if self.flat_head and (self.use_subgoal_level or self.use_trajectory_level):
+            raise ValueError(
+                "ModelConfig.flat_head=True collapses the hierarchy into one decoder: it needs "
+                "use_subgoal_level=False and use_trajectory_level=False "
+                "(use recapa_jax.train.config.variant(cfg, 'flat_head'))"
+            )
+
+    # ---- derived sizes -------------------------------------------------------------
+    @property
+    def unknown_action(self) -> int:
+        """Action id meaning "no action" (before the episode start / not chosen yet)."""
+        return self.num_actions
+
+    @property
+    def action_window_len(self) -> int:
+        """Steps in the action-level window (the whole capped prefix under ``flat_head``)."""
+        return self.trajectory_window if self.flat_head else self.action_window
+
+    @property
+    def subgoal_window_len(self) -> int:
+        """Tokens (steps) in the subgoal-level window."""
+        return self.subgoal_window // self.subgoal_stride
+
+    @property
+    def hpcc_levels(self) -> tuple[str, ...]:
+        """Enabled levels of the hierarchy, bottom-up."""
+        on = {
+            "action": self.use_action_level,
+            "subgoal": self.use_subgoal_level,
+            "trajectory": self.use_trajectory_level,
+        }
+        return tuple(level for level in LEVELS if on[level])
+
+    @property
+    def encoder_levels(self) -> tuple[str, ...]:
+        """Levels with an encoder (the action encoder always exists: it feeds the head)."""
+        return tuple(lv for lv in LEVELS if lv == "action" or lv in self.hpcc_levels)
+
+    @property
+    def prediction_pairs(self) -> tuple[tuple[str, str], ...]:
+        """(l, l+1) pairs of consecutive enabled levels: level l predicts level l+1."""
+        lv = self.hpcc_levels
+        return tuple(zip(lv[:-1], lv[1:], strict=True))
+
+    @property
+    def score_levels(self) -> tuple[str, ...]:
+        """Levels with a score field (paper: action and subgoal)."""
+        return tuple(lv for lv in ("action", "subgoal") if lv in self.hpcc_levels)
+
+    def module_names(self) -> tuple[str, ...]:
+        """Top-level modules this configuration creates."""
+        names = ["text_encoder", "action_encoder", "action_head"]
+        for src, _ in self.prediction_pairs:
+            names.append(f"{src}_predictor")
+        for lv in self.score_levels:
+            names.append(f"score_{lv}")
+        for lv in ("subgoal", "trajectory"):
+            if lv in self.hpcc_levels:
+                names.append(f"{lv}_encoder")
+        return tuple(n for n in MODULE_NAMES if n in names)
+
+    def replace(self, **changes) -> ModelConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def default_model_config(**overrides) -> ModelConfig:
+    """Small CPU preset (d_model 64, one layer per module)."""
+    return ModelConfig(**overrides)
+
+
+def paper_model_config(**overrides) -> ModelConfig:
+    """Bigger model for the paper preset (GPU)."""
+    base = dict(
+        d_model=256,
+        num_heads=8,
+        mlp_ratio=4,
+        head_hidden=512,
+        score_hidden=512,
+        score_layers=3,
+        text_layers=2,
+        action_layers=2,
+        subgoal_layers=2,
+        trajectory_layers=2,
+        predictor_layers=2,
+        action_window=8,
+        subgoal_window=32,
+        subgoal_stride=2,
+        trajectory_window=128,
+        max_text_len=64,
+    )
+    base.update(overrides)
+    return ModelConfig(**base)

@@ -1,0 +1,57 @@
+"""Per-step embeddings: an MLP over the MJX state observation (standing in for the
+paper's visual embeddings) and an action embedding.
+
+The action vocabulary has ``num_actions + 1`` entries: id ``num_actions``
+(``ModelConfig.unknown_action``) means "no action" (before the episode start, or the
+action not chosen yet).
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from recapa_jax.models.config import ModelConfig
+from recapa_jax.models.transformer import MLP
+
+
+class ObsEncoder(nn.Module):
+    """obs [..., O] float -> [..., d]."""
+
+    config: ModelConfig
+
+    @nn.compact
+    def __call__(self, obs):
+        cfg = self.config
+        if obs.shape[-1] != cfg.obs_dim:
+            raise ValueError(
+                f"observation size {obs.shape[-1]} != ModelConfig.obs_dim={cfg.obs_dim}"
+            )
+        x = nn.LayerNorm(name="in_norm")(obs.astype(jnp.float32))
+        return MLP(cfg.d_model * cfg.mlp_ratio, cfg.d_model, 2, jnp.dtype(cfg.dtype), name="mlp")(
+            x.astype(jnp.dtype(cfg.dtype))
+        )
+
+
+class StepEmbedding(nn.Module):
+    """Observation and action embeddings of each step.
+
+    obs [..., L, O], actions [..., L] int32 -> (obs_emb [..., L, d], act_emb [..., L, d]).
+    ``concat(obs, actions)`` gives the concatenated per-step token.
+    """
+
+    config: ModelConfig
+
+    def setup(self):
+        cfg = self.config
+        self.obs_encoder = ObsEncoder(cfg)
+        self.action_embed = nn.Embed(cfg.num_actions + 1, cfg.d_model)
+
+    def __call__(self, obs, actions):
+        act = self.action_embed(actions).astype(jnp.dtype(self.config.dtype))
+        return self.obs_encoder(obs), act
+
+    def concat(self, obs, actions):
+        """Concatenated step tokens: [..., L, d] = Dense([obs_emb, act_emb])."""
+        o, a = self(obs, actions)
+        return jnp.concatenate([o, a], axis=-1)

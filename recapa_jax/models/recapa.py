@@ -1,0 +1,362 @@
+"""The composed ReCAPA model and the pure functions the training and inference call.
+
+Module tree (top-level names are the parameter groups that can be frozen)::
+
+    text_encoder        prompt and subgoal tokens -> per-token embeddings (nu) + pooled (p)
+    action_encoder      causal decoder over the action-level window -> z^a, policy feature
+    action_head         MLP, policy feature -> action logits
+    subgoal_encoder     subgoal-level window -> z^s                     (use_subgoal_level)
+    trajectory_encoder  whole (capped) prefix -> z^t, trajectory tokens (use_trajectory_level)
+    action_predictor    z^a hidden states -> z_hat of the next enabled level
+    subgoal_predictor   z^s hidden states -> z_hat^t
+    score_action, score_subgoal   score fields s_psi(z^l, p)
+
+Windows are :class:`recapa_jax.data.windows.Window` pytrees (right-aligned, last
+entry = the current step t); see that module for the exact alignment. Every public
+function accepts any number of leading batch dims (``...``), including none, so it can
+be vmapped over environments inside a jitted rollout.
+
+Pure functions (``model`` is a :class:`ModelConfig`, or a :class:`Recapa` instance when a
+custom text encoder is plugged in):
+
+- :func:`init_params`              key -> params
+- :func:`action_logits`            action window [..., Wa] -> logits [..., A]
+- :func:`predict_subgoal`          action window + K candidate actions for step t ->
+                                   z_hat^s [..., K, d] (unit norm)
+- :func:`subgoal_text_embeddings`  subgoal tokens [..., S, Ls] -> [..., S, d] (unit norm)
+- :func:`subgoal_representation`   subgoal window [..., Ns] -> z^s [..., d] (unit norm)
+- :func:`subgoal_similarity`       cos(z^s(window), text(subgoal_tokens)) -> [..., S]
+- :func:`candidate_subgoal_similarity`  cos(z_hat^s(candidate), text) -> [..., K, S]
+- :func:`trajectory_tokens`        trajectory window [..., Tc] -> mu tokens [..., Tc, d], weights
+- :func:`prompt_tokens`            prompt tokens [..., Lp] -> nu tokens [..., Lp, d], weights
+- :func:`prompt_embedding`         prompt tokens [..., Lp] -> p [..., d]
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from recapa_jax.data.windows import Batch, Window
+from recapa_jax.models.action_head import ActionHead
+from recapa_jax.models.config import ModelConfig
+from recapa_jax.models.level_encoders import ActionLevelEncoder, LevelOutput, WindowEncoder
+from recapa_jax.models.predictors import CrossLevelPredictor
+from recapa_jax.models.score_field import ScoreField, perturb
+from recapa_jax.models.text_encoder import TextOutput, make_text_encoder
+from recapa_jax.models.transformer import l2_normalize
+
+
+class Recapa(nn.Module):
+    """ReCAPA's networks. Use through :func:`init_params` and the pure functions below.
+
+    ``text_factory(config) -> nn.Module`` replaces the text encoder (e.g. a frozen
+    pretrained one); it must follow :mod:`recapa_jax.models.text_encoder`'s interface.
+    """
+
+    config: ModelConfig
+    text_factory: Callable[[ModelConfig], nn.Module] | None = None
+
+    def setup(self):
+        cfg = self.config
+        if self.text_factory is None:
+            self.text_encoder = make_text_encoder(cfg, name=None)
+        else:
+            self.text_encoder = self.text_factory(cfg)
+        self.action_encoder = ActionLevelEncoder(cfg)
+        self.action_head = ActionHead(cfg)
+        levels = cfg.hpcc_levels
+        if "subgoal" in levels:
+            self.subgoal_encoder = WindowEncoder(cfg, cfg.subgoal_window_len, cfg.subgoal_layers)
+        if "trajectory" in levels:
+            self.trajectory_encoder = WindowEncoder(
+                cfg, cfg.trajectory_window, cfg.trajectory_layers, with_tokens=True
+            )
+        srcs = [src for src, _ in cfg.prediction_pairs]
+        if "action" in srcs:
+            self.action_predictor = CrossLevelPredictor(cfg)
+        if "subgoal" in srcs:
+            self.subgoal_predictor = CrossLevelPredictor(cfg)
+        if "action" in cfg.score_levels:
+            self.score_action = ScoreField(cfg)
+        if "subgoal" in cfg.score_levels:
+            self.score_subgoal = ScoreField(cfg)
+
+    # ---- building blocks ------------------------------------------------------------
+    def encode_text(self, tokens, deterministic: bool = True) -> TextOutput:
+        """tokens [..., L] int32 (0 = pad) -> TextOutput([..., L, d], [..., L], [..., d])."""
+        return self.text_encoder(tokens, deterministic=deterministic)
+
+    def encode(self, level: str, window: Window, deterministic: bool = True) -> LevelOutput:
+        """Encode a window at ``level`` ("action", "subgoal", "trajectory")."""
+        if level == "action":
+            enc = self.action_encoder
+        elif level == "subgoal" and "subgoal" in self.config.hpcc_levels:
+            enc = self.subgoal_encoder
+        elif level == "trajectory" and "trajectory" in self.config.hpcc_levels:
+            enc = self.trajectory_encoder
+        else:
+            raise ValueError(
+                f"level {level!r} has no encoder in this configuration "
+                f"(enabled levels: {self.config.hpcc_levels})"
+            )
+        return enc(window.obs, window.actions, window.valid, deterministic)
+
+    def logits(self, policy_feature):
+        """policy_feature [..., d] -> action logits [..., A]."""
+        return self.action_head(policy_feature)
+
+    def predict(self, src: str, hidden, mask, deterministic: bool = True):
+        """Level-``src`` hidden states [..., N, d], mask [..., N] -> z_hat^{l+1} [..., d]."""
+        if self.config.stop_gradient_between_levels:
+            hidden = jax.lax.stop_gradient(hidden)
+        if src == "action" and src in [s for s, _ in self.config.prediction_pairs]:
+            return self.action_predictor(hidden, mask, deterministic)
+        if src == "subgoal" and src in [s for s, _ in self.config.prediction_pairs]:
+            return self.subgoal_predictor(hidden, mask, deterministic)
+        raise ValueError(
+            f"no predictor from level {src!r} (prediction pairs: {self.config.prediction_pairs})"
+        )
+
+    def score(self, level: str, z, p, sigma):
+        """s_psi(z, p; sigma): z [..., d], p [..., d], sigma [...] -> [..., d]."""
+        if level == "action" and "action" in self.config.score_levels:
+            return self.score_action(z, p, sigma)
+        if level == "subgoal" and "subgoal" in self.config.score_levels:
+            return self.score_subgoal(z, p, sigma)
+        raise ValueError(f"no score field at level {level!r} (levels {self.config.score_levels})")
+
+    # ---- whole forward passes --------------------------------------------------------
+    def init_all(self, batch: Batch):
+        """Touches every submodule once (used by :func:`init_params`)."""
+        cfg = self.config
+        text = self.encode_text(batch.prompt_tokens)
+        out = {"text": text.pooled, "action": self.encode("action", batch.action)}
+        _ = self.logits(out["action"].policy)
+        for lv in ("subgoal", "trajectory"):
+            if lv in cfg.hpcc_levels:
+                out[lv] = self.encode(lv, getattr(batch, lv))
+        for src, _ in cfg.prediction_pairs:
+            self.predict(src, out[src].hidden, out[src].mask)
+        sigma = jnp.ones(text.pooled.shape[:-1])
+        for lv in cfg.score_levels:
+            self.score(lv, out[lv].z, text.pooled, sigma)
+        return text.pooled
+
+    def train_forward(
+        self,
+        batch: Batch,
+        sigmas: tuple[float, ...] = (0.1,),
+        hard_negatives: bool = True,
+        with_score: bool = True,
+        deterministic: bool = True,
+    ) -> dict:
+        """Stage-2 forward pass over a :class:`Batch` of B anchors.
+
+        Uses the ``noise`` rng (score-field perturbations) and ``dropout`` when not
+        deterministic. Returns a dict (absent keys: the level or term is switched off):
+
+        - ``logits``        [B, A]   action logits for a_t (from the window without a_t)
+        - ``z``             {level: [B, d]}      z^l of each encoder level (raw, unnormalised)
+        - ``z_hat``         {src: [B, d]}        prediction of the next enabled level from src
+        - ``z_neg``         {level: [B, N, d]}   stop_gradient encodings of the hard-negative
+                                                 windows at each prediction-target level
+        - ``score``         {level: (pred [B, d], noise [B, d], sigma [B])}
+        - ``traj_tokens``   [B, Tc, d], ``traj_mask`` [B, Tc]   (trajectory level)
+        - ``prompt_tokens`` [B, Lp, d], ``prompt_mask`` [B, Lp], ``p`` [B, d]
+        - ``subgoal_text``  [B, S, d]  pooled embeddings of the episode's subgoal texts
+        """
+        cfg = self.config
+        det = deterministic
+        out: dict = {"z": {}, "z_hat": {}, "z_neg": {}, "score": {}}
+        prompt = self.encode_text(batch.prompt_tokens, det)
+        out.update(prompt_tokens=prompt.tokens, prompt_mask=prompt.mask, p=prompt.pooled)
+        out["subgoal_text"] = self.encode_text(batch.subgoal_tokens, det).pooled
+        enc = {"action": self.encode("action", batch.action, det)}
+        out["logits"] = self.logits(enc["action"].policy)
+        for lv in ("subgoal", "trajectory"):
+            if lv in cfg.hpcc_levels:
+                enc[lv] = self.encode(lv, getattr(batch, lv), det)
+        for lv, o in enc.items():
+            out["z"][lv] = o.z
+        if "trajectory" in enc:
+            out["traj_tokens"] = enc["trajectory"].tokens
+            out["traj_mask"] = enc["trajectory"].mask
+        for src, dst in cfg.prediction_pairs:
+            out["z_hat"][src] = self.predict(src, enc[src].hidden, enc[src].mask, det)
+            if hard_negatives:
+                neg_window = negative_window(getattr(batch, dst), batch.negatives[dst])
+                out["z_neg"][dst] = jax.lax.stop_gradient(self.encode(dst, neg_window, det).z)
+        if with_score and cfg.score_levels:
+            sig = jnp.asarray(sigmas, jnp.float32)
+            p = l2_normalize(prompt.pooled)
+            for lv in cfg.score_levels:
+                z_noisy, xi, sigma = perturb(self.make_rng("noise"), l2_normalize(enc[lv].z), sig)
+                out["score"][lv] = (self.score(lv, z_noisy, p, sigma), xi, sigma)
+        return out
+
+    def pretrain_forward(self, batch: Batch, deterministic: bool = True) -> dict:
+        """Stage-1 forward pass: window encoders on anchor, positive and hard negatives.
+
+        Returns {level: (z_anchor [B, d], z_positive [B, d], z_negatives [B, N, d])} for
+        every encoder level (all with gradient: same-level contrastive pre-training).
+        """
+        if batch.positive is None:
+            raise ValueError("stage-1 batches need positives: build with with_positive=True")
+        out = {}
+        for lv in self.config.encoder_levels:
+            anchor = self.encode(lv, getattr(batch, lv), deterministic).z
+            positive = self.encode(lv, getattr(batch.positive, lv), deterministic).z
+            neg_w = negative_window(getattr(batch, lv), batch.negatives[lv])
+            negatives = self.encode(lv, neg_w, deterministic).z
+            out[lv] = (anchor, positive, negatives)
+        return out
+
+
+def negative_window(window: Window, neg_actions: jnp.ndarray) -> Window:
+    """The window with each hard-negative action sequence in place of its actions.
+
+    window [B, L], neg_actions [B, N, L] -> Window [B, N, L] (obs and valid broadcast).
+    """
+    n = neg_actions.shape[-2]
+    obs, valid = window.obs, window.valid
+    return Window(
+        obs=jnp.broadcast_to(obs[..., None, :, :], (*obs.shape[:-2], n, *obs.shape[-2:])),
+        actions=neg_actions,
+        valid=jnp.broadcast_to(valid[..., None, :], (*valid.shape[:-1], n, valid.shape[-1])),
+    )
+
+
+# ---- pure functions ----------------------------------------------------------------
+def as_model(model: ModelConfig | Recapa) -> Recapa:
+    """A :class:`Recapa` module from a config (or the module itself)."""
+    if isinstance(model, Recapa):
+        return model
+    if isinstance(model, ModelConfig):
+        return Recapa(model)
+    raise TypeError(f"expected a ModelConfig or a Recapa module, got {type(model).__name__}")
+
+
+def dummy_batch(config: ModelConfig, batch_size: int = 1, num_negatives: int = 1,
+                num_subgoals: int = 2, subgoal_len: int = 4, prompt_len: int = 8) -> Batch:
+    """A zero :class:`Batch` with the right shapes (for init and shape checks)."""
+    from recapa_jax.data.windows import zero_batch
+
+    return zero_batch(config, batch_size, num_negatives, num_subgoals, subgoal_len, prompt_len)
+
+
+def init_params(key: jax.Array, model: ModelConfig | Recapa) -> dict:
+    """Fresh parameters ``{"params": {module_name: ...}}``."""
+    m = as_model(model)
+    return m.init({"params": key}, dummy_batch(m.config), method=Recapa.init_all)
+
+
+def _apply(params, model, method, *args, **kwargs):
+    m = as_model(model)
+    return m.apply(params, *args, method=method, **kwargs)
+
+
+def action_logits(params, model, window: Window) -> jnp.ndarray:
+    """Action logits for the current step t.
+
+    window: action-level Window [..., Wa] ending at t; its last action entry (a_t) is
+    ignored (the policy token of step t sees o_t and every earlier step, not a_t).
+    Returns [..., A].
+    """
+
+    def f(m, w):
+        return m.logits(m.encode("action", w).policy)
+
+    return _apply(params, model, f, window)
+
+
+def predict_subgoal(params, model, window: Window, candidates: jnp.ndarray) -> jnp.ndarray:
+    """Predicted subgoal representation z_hat^s for candidate actions at step t.
+
+    window: action-level Window [..., Wa] ending at t (last action entry is replaced);
+    candidates [..., K] int32. Returns unit-norm z_hat^s [..., K, d], comparable with
+    :func:`subgoal_text_embeddings` by a dot product.
+    """
+    m = as_model(model)
+    if ("action", "subgoal") not in m.config.prediction_pairs:
+        raise ValueError(
+            "predict_subgoal needs the action -> subgoal predictor (use_action_level and "
+            f"use_subgoal_level on); prediction pairs are {m.config.prediction_pairs}"
+        )
+    k = candidates.shape[-1]
+    w = Window(
+        obs=jnp.broadcast_to(window.obs[..., None, :, :], (*window.obs.shape[:-2], k,
+                                                           *window.obs.shape[-2:])),
+        actions=jnp.concatenate(
+            [jnp.broadcast_to(window.actions[..., None, :-1],
+                              (*window.actions.shape[:-1], k, window.actions.shape[-1] - 1)),
+             candidates[..., None].astype(jnp.int32)], axis=-1),
+        valid=jnp.broadcast_to(window.valid[..., None, :], (*window.valid.shape[:-1], k,
+                                                            window.valid.shape[-1])),
+    )
+
+    def f(mod, w):
+        o = mod.encode("action", w)
+        return l2_normalize(mod.predict("action", o.hidden, o.mask))
+
+    return m.apply(params, w, method=f)
+
+
+def subgoal_text_embeddings(params, model, subgoal_tokens: jnp.ndarray) -> jnp.ndarray:
+    """subgoal_tokens [..., S, Ls] int32 (0 = pad) -> unit-norm embeddings [..., S, d]."""
+    return l2_normalize(_apply(params, model, lambda m, t: m.encode_text(t).pooled,
+                               subgoal_tokens))
+
+
+def subgoal_representation(params, model, window: Window) -> jnp.ndarray:
+    """Subgoal-level Window [..., Ns] (state-action pairs ending at t) -> unit-norm z^s [..., d]."""
+    return l2_normalize(_apply(params, model, lambda m, w: m.encode("subgoal", w).z, window))
+
+
+def subgoal_similarity(params, model, window: Window, subgoal_tokens: jnp.ndarray) -> jnp.ndarray:
+    """Cosine similarity of the subgoal-level window with each subgoal text.
+
+    window: subgoal-level Window [..., Ns]; subgoal_tokens [..., S, Ls]. Returns [..., S]
+    in [-1, 1] (this is what the alignment loss trains: argmax = the current subgoal).
+    """
+    z = subgoal_representation(params, model, window)
+    text = subgoal_text_embeddings(params, model, subgoal_tokens)
+    return jnp.einsum("...d,...sd->...s", z, text)
+
+
+def candidate_subgoal_similarity(params, model, window: Window, candidates: jnp.ndarray,
+                                 subgoal_tokens: jnp.ndarray) -> jnp.ndarray:
+    """cos(z_hat^s(window with candidate a_t), subgoal text).
+
+    window [..., Wa], candidates [..., K], subgoal_tokens [..., S, Ls] -> [..., K, S].
+    """
+    z_hat = predict_subgoal(params, model, window, candidates)
+    text = subgoal_text_embeddings(params, model, subgoal_tokens)
+    return jnp.einsum("...kd,...sd->...ks", z_hat, text)
+
+
+def trajectory_tokens(params, model, window: Window) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Per-step trajectory tokens, the distribution mu of the Sinkhorn alignment.
+
+    window: trajectory Window [..., Tc] (the prefix up to t, right-aligned).
+    Returns (unit-norm tokens [..., Tc, d], weights [..., Tc] float32, 0 = padding).
+    """
+    tok = _apply(params, model, lambda m, w: m.encode("trajectory", w).tokens, window)
+    return l2_normalize(tok), window.valid.astype(jnp.float32)
+
+
+def prompt_tokens(params, model, tokens: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Prompt token embeddings, the distribution nu of the Sinkhorn alignment.
+
+    tokens [..., Lp] int32 (0 = pad) -> (unit-norm [..., Lp, d], weights [..., Lp] float32).
+    """
+    tok = _apply(params, model, lambda m, t: m.encode_text(t).tokens, tokens)
+    return l2_normalize(tok), (tokens > 0).astype(jnp.float32)
+
+
+def prompt_embedding(params, model, tokens: jnp.ndarray) -> jnp.ndarray:
+    """Pooled prompt embedding p: tokens [..., Lp] -> unit-norm [..., d]."""
+    return l2_normalize(_apply(params, model, lambda m, t: m.encode_text(t).pooled, tokens))
