@@ -1,0 +1,93 @@
+"""Vectorised, seeded bootstrap over episodes.
+
+A resample draws ``E`` episode indices with replacement; it is represented by
+its weight vector ``w [E]`` (how often each episode was drawn). Every estimator
+in this package is a function of weighted sums of per-episode sufficient
+statistics, so a block of ``r`` resamples is one ``[r, E] @ [E, C]`` product
+(BLAS) instead of ``r`` passes over the data.
+
+The weights depend only on ``(seed, n_episodes, n_resamples)``; the block size
+is a fixed function of ``n_episodes``, so results never depend on memory or
+timing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+
+__all__ = ["bootstrap_weights", "percentile_ci"]
+
+# Target size of one [r, E] float32 weight block (elements).
+_BLOCK_ELEMENTS = 4_000_000
+
+
+def block_size(n_episodes: int) -> int:
+    """Resamples per block for ``n_episodes`` episodes (a pure function of it)."""
+    return int(max(1, min(256, _BLOCK_ELEMENTS // max(1, n_episodes))))
+
+
+def bootstrap_weights(
+    n_episodes: int, n_resamples: int, seed: int = 0, dtype=np.float32
+) -> Iterator[np.ndarray]:
+    """Yield bootstrap weight blocks.
+
+    Args:
+      n_episodes: ``E``.
+      n_resamples: ``R`` (total over all blocks).
+      seed: seed of ``numpy.random.default_rng``.
+      dtype: dtype of the blocks (counts are exact in float32 up to 2**24).
+
+    Yields:
+      ``w [r, E]``: row ``b`` counts how often each episode was drawn in that
+      resample (rows sum to ``E``); the ``r`` sum to ``R`` over the blocks.
+    """
+    if n_episodes < 0 or n_resamples < 0:
+        raise ValueError(f"n_episodes={n_episodes} and n_resamples={n_resamples} must be >= 0")
+    rng = np.random.default_rng(seed)
+    r_max = block_size(n_episodes)
+    done = 0
+    while done < n_resamples:
+        r = min(r_max, n_resamples - done)
+        idx = rng.integers(0, max(n_episodes, 1), size=(r, n_episodes), dtype=np.int64)
+        w = np.empty((r, n_episodes), dtype=dtype)
+        for b in range(r):  # row-wise bincount: cache friendly, faster than one flat call
+            w[b] = np.bincount(idx[b], minlength=n_episodes)
+        done += r
+        yield w
+
+
+def percentile_ci(
+    replicates: np.ndarray, confidence: float = 0.95, min_finite: float = 0.5
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Percentile bootstrap interval along axis 0.
+
+    Args:
+      replicates: ``[R, ...]`` bootstrap replicates (NaN = undefined in that resample).
+      confidence: nominal coverage, e.g. 0.95.
+      min_finite: below this fraction of finite replicates the interval is NaN.
+
+    Returns:
+      ``(lo [...], hi [...], finite_fraction [...])``.
+    """
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1); got {confidence}")
+    rep = np.asarray(replicates, dtype=np.float64)
+    shape = rep.shape[1:]
+    if rep.shape[0] == 0:
+        nan = np.full(shape, np.nan)
+        return nan, nan.copy(), np.zeros(shape)
+    finite = np.isfinite(rep)
+    frac = finite.mean(axis=0)
+    alpha = (1.0 - confidence) / 2.0
+    safe = np.where(finite, rep, np.nan)
+    lo = np.full(shape, np.nan)
+    hi = np.full(shape, np.nan)
+    ok = frac >= min_finite
+    if np.any(ok):
+        flat = safe.reshape(rep.shape[0], -1)[:, ok.reshape(-1)]
+        q = np.nanquantile(flat, [alpha, 1.0 - alpha], axis=0)
+        lo.reshape(-1)[ok.reshape(-1)] = q[0]
+        hi.reshape(-1)[ok.reshape(-1)] = q[1]
+    return lo, hi, frac

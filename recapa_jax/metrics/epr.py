@@ -1,0 +1,555 @@
+"""EPR estimators as weighted sums of per-episode sufficient statistics.
+
+Definitions (0-based steps; see :mod:`recapa_jax.metrics.indicators`):
+
+*Cases.* Every episode ``i`` with an error has one case ``(i, t0_i)`` at its
+first error. Lag ``k`` is observed iff ``t0_i + k < L_i``; the case outcome is
+``e_i[t0_i + k]``. The case probability is
+
+    q(k) = P(e_{t0+k} = 1 | e_{t0} = 1),
+
+estimated over the cases observed at lag ``k``.
+
+*Inverse-probability-of-censoring weighting (IPCW).* A case whose episode ends
+before ``t0 + k`` is censored at lag ``k``. With IPCW on, cases are split into
+strata ``s`` (quantile bins of ``t0`` plus, by default, the category and horizon
+context at ``t0``); the probability of being observed at lag ``k`` in stratum
+``s`` is estimated by ``M_s(k) / N_s`` (observed / all cases of the stratum) and
+each observed case is weighted by its inverse (the Hajek form):
+
+    q_ipcw(k) = sum_s N_s * Y_s(k) / M_s(k)  /  sum_{s: M_s(k) > 0} N_s.
+
+This is unbiased when censoring is independent of the outcome within strata.
+A stratum with no observed case at lag ``k`` (positivity) hands its cases to the
+covered ``t0`` bins of the same context (its *coarse* stratum, the keys other
+than ``t0``); a coarse stratum with no observed case at all drops out, and its
+share of the cases is reported as ``1 - ipcw_coverage``. With IPCW off,
+``q(k)`` is the plain fraction over observed cases (complete-case analysis).
+
+*Simple estimator (main text).* Controls are all *error-free prefix* steps
+``(j, t~)`` of all episodes: ``e_j[0..t~] = 0`` (so ``t~ < t0_j``, or any step of
+an episode without errors) with ``t~ + k < L_j``. The control probability is
+the pooled fraction ``p(k) = #{controls with e_j[t~+k] = 1} / #controls`` and
+``EPR_k = q(k) - p(k)``. Conditioning on an error-free history (not only on
+``e_{t~} = 0``) makes the reference time the same kind of moment as a first
+error: for a Markov error chain with ``P(1->1) = a`` and ``P(0->1) = b``,
+``q(k) = P^k(1, 1)`` and ``p(k) = P^k(0, 1)``, so ``EPR_k = (a - b)^k`` exactly.
+
+*Matched case-control estimator (Appendix E).* Each case is compared with
+controls that also satisfy ``e_{t~} = 0`` with no prior error and ``t~ + k <= L_j
+- 1`` and share its context ``phi``: exact matching on the chosen keys of
+``subgoal`` (id at ``t0`` vs at ``t~``), ``horizon`` (or its bin), ``category``,
+``time`` (step bin), plus optionally ``latent`` (nearest neighbours in a
+latent-state vector, within the exact cell). Then
+
+    EPR_k = sum_i w_i (e_i[t0_i+k] - r_i(k)) / sum_i w_i
+
+over the cases observed at lag ``k`` that have at least one control, where
+``w_i`` is the IPCW weight (1 without IPCW) and ``r_i(k)`` the error rate of
+case ``i``'s controls at lag ``k``:
+
+- exact keys only (default): ``r_i`` is the pooled rate of *all* eligible
+  controls of the cell (variable-ratio exact matching). The case's own
+  error-free prefix counts among them (it is one episode among many in a cell),
+  which keeps the estimator a weighted sum, so the bootstrap resamples cases
+  *and* controls. ``exclude_own_episode=True`` drops the case's own episode
+  (the paper's "from another trajectory j").
+- ``latent`` in ``match_on``: ``r_i`` is the mean outcome of the
+  ``n_neighbors`` nearest eligible controls from other episodes.
+
+With ``exclude_own_episode`` or latent matching, each case's control set is
+fixed once and the bootstrap resamples cases with their control rates held
+fixed (it ignores control sampling noise, small when controls outnumber cases).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["CONTEXT_KEYS", "MATCH_KEYS", "STRATA_KEYS", "PreparedLevel", "prepare_level"]
+
+CONTEXT_KEYS = ("subgoal", "horizon", "category")
+MATCH_KEYS = ("subgoal", "horizon", "category", "time", "latent")
+STRATA_KEYS = ("t0", "subgoal", "horizon", "category")
+
+# Dense (episode, cell) compaction is used below this many keys, np.unique above.
+_DENSE_KEYS = 1 << 24
+
+
+@dataclass
+class PreparedLevel:
+    """Sufficient statistics of one error level (internal; built by :func:`prepare_level`).
+
+    Shapes: ``n_c`` cases, ``G`` case groups (stratum x cell), ``S`` strata,
+    ``n_r`` control rows, ``n_cells`` matching cells, ``K`` lags ``1..K``.
+    """
+
+    mode: str  # "simple" | "pooled" | "fixed"
+    K: int
+    n_episodes: int
+    n_cases: int
+    case_episode: np.ndarray  # [n_c] episode index, sorted by group
+    case_cols: np.ndarray  # [n_c, C]: 1, obs(K), y(K) [, obs*m(K), y*m(K), obs*m*r(K)]
+    group_bounds: np.ndarray  # [G + 1]
+    group_stratum: np.ndarray  # [G] (groups sorted by stratum)
+    stratum_starts: np.ndarray  # [S] first group of each stratum
+    stratum_coarse: np.ndarray  # [S] coarse stratum (strata keys without t0) of each stratum
+    group_cell: np.ndarray  # [G] matching cell of each group ("pooled" mode), else 0
+    ctrl_episode: np.ndarray  # [n_r], sorted by cell
+    ctrl_cols: np.ndarray  # [n_r, 2K]: eligible controls(K), control errors(K)
+    ctrl_bounds: np.ndarray  # [n_cells + 1]
+    info: dict = field(default_factory=dict)
+    _cast: dict = field(default_factory=dict, repr=False)
+
+    def cols(self, which: str, dtype) -> np.ndarray:
+        key = (which, np.dtype(dtype).str)
+        if key not in self._cast:
+            src = self.case_cols if which == "case" else self.ctrl_cols
+            self._cast[key] = np.ascontiguousarray(src, dtype=dtype)
+        return self._cast[key]
+
+
+def _combine_codes(code_list: list[np.ndarray], valid: np.ndarray) -> tuple[np.ndarray, int]:
+    """Combine per-step integer codes ([E, T], -1 on padding) into one compact code."""
+    E, T = valid.shape
+    if not code_list:
+        out = np.where(valid, 0, -1).astype(np.int64)
+        return out, 1
+    combined = np.zeros((E, T), dtype=np.int64)
+    radix = 1
+    for c in code_list:
+        n = int(c.max()) + 1 if c.size else 1
+        n = max(n, 1)
+        if radix * n > np.iinfo(np.int64).max // 4:
+            combined, radix = _compact(combined, valid)
+        combined = combined * n + np.maximum(c, 0)
+        radix *= n
+    return _compact(combined, valid)
+
+
+def _compact(codes: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, int]:
+    vals = codes[valid]
+    out = np.full(codes.shape, -1, dtype=np.int64)
+    if vals.size == 0:
+        return out, 1
+    if vals.max() < _DENSE_KEYS:
+        present = np.zeros(int(vals.max()) + 1, dtype=bool)
+        present[vals] = True
+        rank = np.cumsum(present, dtype=np.int64) - 1
+        out[valid] = rank[vals]
+        return out, int(present.sum())
+    uniq, inv = np.unique(vals, return_inverse=True)
+    out[valid] = inv.reshape(-1)
+    return out, int(uniq.size)
+
+
+def _case_basic(e, L, t0_c, case_idx, K):
+    """Per-case observed mask and outcome at lags 1..K: ``obs, y [n_c, K]`` bool."""
+    T = e.shape[1]
+    lags = np.arange(1, K + 1)
+    tk = t0_c[:, None] + lags[None, :]
+    obs = tk < L[case_idx][:, None]
+    y = e[case_idx[:, None], np.minimum(tk, T - 1)] & obs
+    return obs, y
+
+
+def _simple_controls(e, L, f, K):
+    """Per-episode control counts ``c(k)`` and control errors ``y(k)``, ``[E, 2K]``."""
+    E, T = e.shape
+    S = np.zeros((E, T + 1), dtype=np.int32)
+    np.cumsum(e, axis=1, dtype=np.int32, out=S[:, 1:])
+    cols = np.zeros((E, 2 * K), dtype=np.float64)
+    rows = np.arange(E)
+    for k in range(1, K + 1):
+        c = np.clip(np.minimum(f, L - k), 0, None)
+        hi = np.minimum(f + k, L)
+        y = np.where(c > 0, S[rows, np.clip(hi, 0, T)] - S[rows, min(k, T)], 0)
+        cols[:, k - 1] = c
+        cols[:, K + k - 1] = y
+    return cols
+
+
+def _pooled_control_rows(e, L, f, cell, n_cells, K):
+    """Control rows per (episode, cell): counts and errors at lags 1..K.
+
+    Returns ``(row_episode [n_r], row_cell [n_r], cols [n_r, 2K])`` sorted by (episode, cell).
+    """
+    E, T = e.shape
+    tt = np.arange(T)
+    clean = tt[None, :] < f[:, None]
+    pj = np.nonzero(clean)[0]
+    pc = cell[clean]
+    key = pj.astype(np.int64) * n_cells + pc
+    if E * n_cells <= _DENSE_KEYS:
+        present = np.zeros(E * n_cells, dtype=bool)
+        present[key] = True
+        uniq = np.flatnonzero(present)
+        inv = (np.cumsum(present, dtype=np.int64) - 1)[key]
+    else:
+        uniq, inv = np.unique(key, return_inverse=True)
+        inv = inv.reshape(-1)
+    n_rows = uniq.size
+    cols = np.zeros((n_rows, 2 * K), dtype=np.float64)
+    horizon_ok = tt[None, :] < L[:, None]
+    for k in range(1, K + 1):
+        if k >= T:
+            break
+        elig = np.zeros((E, T), dtype=bool)
+        elig[:, : T - k] = clean[:, : T - k] & horizon_ok[:, k:]
+        out = np.zeros((E, T), dtype=bool)
+        out[:, : T - k] = elig[:, : T - k] & e[:, k:]
+        cols[:, k - 1] = np.bincount(inv, weights=elig[clean], minlength=n_rows)
+        cols[:, K + k - 1] = np.bincount(inv, weights=out[clean], minlength=n_rows)
+    return uniq // n_cells, uniq % n_cells, cols, uniq
+
+
+def _latent_rates(
+    e, L, f, cell, latent, case_idx, t0_c, case_cell, K, n_neighbors, metric, max_pairs
+):
+    """Nearest-neighbour control rates within exact cells: ``r, has [n_c, K]``."""
+    E, T = e.shape
+    tt = np.arange(T)
+    clean = tt[None, :] < f[:, None]
+    pj, pt = np.nonzero(clean)
+    pc = cell[pj, pt]
+    z = latent
+    n_c = case_idx.size
+    rates = np.zeros((n_c, K))
+    has = np.zeros((n_c, K), dtype=bool)
+    order = np.argsort(pc, kind="stable")
+    pj, pt, pc = pj[order], pt[order], pc[order]
+    starts = np.searchsorted(pc, np.arange(cell.max() + 2))
+    for g in np.unique(case_cell):
+        ci = np.flatnonzero(case_cell == g)
+        a, b = starts[g], starts[g + 1]
+        if b == a:
+            continue
+        cj, ct = pj[a:b], pt[a:b]
+        if ci.size * (b - a) > max_pairs:
+            raise ValueError(
+                f"latent matching would compare {ci.size} cases with {b - a} control steps in one "
+                f"cell ({ci.size * (b - a)} pairs > max_latent_pairs={max_pairs}); add exact keys "
+                "to match_on or raise max_latent_pairs"
+            )
+        zc = z[cj, ct].astype(np.float64)
+        zq = z[case_idx[ci], t0_c[ci]].astype(np.float64)
+        if metric == "cosine":
+            zc = zc / np.maximum(np.linalg.norm(zc, axis=1, keepdims=True), 1e-12)
+            zq = zq / np.maximum(np.linalg.norm(zq, axis=1, keepdims=True), 1e-12)
+            d = 1.0 - zq @ zc.T
+        else:
+            d = (
+                (zq**2).sum(1)[:, None]
+                + (zc**2).sum(1)[None, :]
+                - 2.0 * zq @ zc.T
+            )
+            d = np.maximum(d, 0.0)
+        d[case_idx[ci][:, None] == cj[None, :]] = np.inf  # controls come from other episodes
+        for k in range(1, K + 1):
+            elig = ct + k < L[cj]
+            outc = e[cj, np.minimum(ct + k, T - 1)] & elig
+            dk = np.where(elig[None, :], d, np.inf)
+            m = min(n_neighbors, dk.shape[1])
+            nn = np.argpartition(dk, m - 1, axis=1)[:, :m] if m < dk.shape[1] else np.broadcast_to(
+                np.arange(dk.shape[1]), dk.shape
+            )
+            dn = np.take_along_axis(dk, nn, axis=1)
+            ok = np.isfinite(dn)
+            cnt = ok.sum(1)
+            s = (outc[nn] & ok).sum(1)
+            has[ci, k - 1] = cnt > 0
+            rates[ci, k - 1] = np.where(cnt > 0, s / np.maximum(cnt, 1), 0.0)
+    return rates, has
+
+
+def _combine_case_keys(parts: list, n: int) -> np.ndarray:
+    code = np.zeros(n, dtype=np.int64)
+    for p in parts:
+        _, pinv = np.unique(p, return_inverse=True)
+        code = code * (int(pinv.max()) + 1 if n else 1) + pinv.reshape(-1)
+    _, code = np.unique(code, return_inverse=True)
+    return code.reshape(-1).astype(np.int64)
+
+
+def _t0_bins(t0_c: np.ndarray, n_bins: int) -> np.ndarray:
+    if n_bins <= 1 or t0_c.size == 0:
+        return np.zeros(t0_c.size, dtype=np.int64)
+    qs = np.quantile(t0_c, np.linspace(0, 1, n_bins + 1)[1:-1])
+    edges = np.unique(qs)
+    return np.searchsorted(edges, t0_c, side="right").astype(np.int64)
+
+
+def prepare_level(
+    e: np.ndarray,
+    L: np.ndarray,
+    t0: np.ndarray,
+    K: int,
+    *,
+    estimator: str,
+    contexts: dict,
+    latent: np.ndarray | None,
+    match_on: tuple,
+    ipcw: bool,
+    ipcw_strata: tuple,
+    t0_bins: int,
+    time_bin_width: int,
+    exclude_own_episode: bool,
+    n_neighbors: int,
+    metric: str,
+    max_latent_pairs: int,
+    first_error: np.ndarray | None = None,
+) -> PreparedLevel:
+    """Build the sufficient statistics of one level.
+
+    Args:
+      e: ``[E, T]`` bool errors (False on padding); L: ``[E]`` lengths;
+      t0: ``[E]`` case times (``-1`` = no case; ``e[i, t0_i]`` must be 1).
+      K: largest lag computed (lags ``1..K``).
+      estimator: ``"simple"`` or ``"matched"``.
+      contexts: name -> ``[E, T]`` int codes (-1 on padding) for keys in
+        :data:`CONTEXT_KEYS` that were given.
+      latent: ``[E, T, D]`` or None.
+      match_on: keys of :data:`MATCH_KEYS` (matched estimator).
+      ipcw: IPCW on the case side; ipcw_strata: keys of :data:`STRATA_KEYS`.
+      t0_bins: quantile bins of ``t0`` for the ``"t0"`` stratum key.
+      time_bin_width: steps per bin of the ``"time"`` matching key.
+      exclude_own_episode, n_neighbors, metric, max_latent_pairs: matched estimator options.
+      first_error: ``[E]`` first-error times defining the error-free prefixes of the
+        controls (default: ``t0``; differs when cases are given, e.g. injected errors).
+
+    Returns:
+      a :class:`PreparedLevel`.
+    """
+    E, T = e.shape
+    tt = np.arange(T)
+    valid = tt[None, :] < L[:, None]
+    case_idx = np.flatnonzero(t0 >= 0)
+    t0_c = t0[case_idx]
+    n_c = case_idx.size
+    first = t0 if first_error is None else first_error
+    f = np.where(first >= 0, first, L)  # error-free prefix length
+    obs, y = _case_basic(e, L, t0_c, case_idx, K)
+    info: dict = {"n_control_steps": int(np.minimum(f, L).sum())}
+
+    # --- IPCW strata (evaluated at t0) ---
+    # Fine strata use every key; coarse strata drop "t0". A fine stratum without
+    # an observed case at lag k hands its weight to the covered fine strata of its
+    # coarse stratum (collapsing t0 bins), so positivity gaps in t0 do not shift
+    # weight between categories.
+    if ipcw and n_c:
+        coarse = _combine_case_keys(
+            [contexts[key][case_idx, t0_c] for key in ipcw_strata if key != "t0"], n_c
+        )
+        t0b = _t0_bins(t0_c, t0_bins) if "t0" in ipcw_strata else np.zeros(n_c, np.int64)
+        stratum = _combine_case_keys([coarse, t0b], n_c)
+    else:
+        coarse = stratum = np.zeros(n_c, dtype=np.int64)
+    n_strata = int(stratum.max()) + 1 if n_c else 0
+    stratum_coarse = np.zeros(n_strata, dtype=np.int64)
+    stratum_coarse[stratum] = coarse
+    info["n_strata"] = n_strata
+
+    # --- matching cells ---
+    mode = "simple"
+    case_cell = np.zeros(n_c, dtype=np.int64)
+    extra = None
+    if estimator == "matched":
+        codes = [contexts[k] for k in match_on if k in CONTEXT_KEYS]
+        if "time" in match_on:
+            codes.append(np.where(valid, tt[None, :] // time_bin_width, -1))
+        cell, n_cells = _combine_codes(codes, valid)
+        info["n_cells"] = int(n_cells)
+        case_cell = cell[case_idx, t0_c] if n_c else case_cell
+        if "latent" in match_on:
+            mode = "fixed"
+            r, has = _latent_rates(
+                e, L, f, cell, latent, case_idx, t0_c, case_cell, K, n_neighbors, metric,
+                max_latent_pairs,
+            )
+            ctrl_episode = np.zeros(0, dtype=np.int64)
+            ctrl_cols = np.zeros((0, 2 * K))
+            ctrl_bounds = np.zeros(1, dtype=np.int64)
+        else:
+            row_ep, row_cell, rcols, uniq = _pooled_control_rows(e, L, f, cell, n_cells, K)
+            if exclude_own_episode:
+                mode = "fixed"
+                tot = np.zeros((n_cells, 2 * K))
+                np.add.at(tot, row_cell, rcols)
+                own = np.zeros((n_c, 2 * K))
+                ckey = case_idx.astype(np.int64) * n_cells + case_cell
+                pos = np.searchsorted(uniq, ckey)
+                hit = (pos < uniq.size) & (uniq[np.minimum(pos, uniq.size - 1)] == ckey)
+                own[hit] = rcols[pos[hit]]
+                cnt = tot[case_cell, :K] - own[:, :K]
+                err = tot[case_cell, K:] - own[:, K:]
+                has = cnt > 0
+                r = np.where(has, err / np.maximum(cnt, 1), 0.0)
+                ctrl_episode = np.zeros(0, dtype=np.int64)
+                ctrl_cols = np.zeros((0, 2 * K))
+                ctrl_bounds = np.zeros(1, dtype=np.int64)
+            else:
+                mode = "pooled"
+                order = np.argsort(row_cell, kind="stable")
+                ctrl_episode = row_ep[order]
+                ctrl_cols = rcols[order]
+                ctrl_bounds = np.searchsorted(row_cell[order], np.arange(n_cells + 1))
+        if mode == "fixed":
+            extra = (obs & has, y & has, np.where(obs & has, r, 0.0))
+    else:
+        ctrl_episode = np.arange(E)
+        ctrl_cols = _simple_controls(e, L, f, K)
+        ctrl_bounds = np.array([0, E])
+        keep = ctrl_cols[:, :K].any(axis=1)
+        ctrl_episode = ctrl_episode[keep]
+        ctrl_cols = ctrl_cols[keep]
+        ctrl_bounds = np.array([0, ctrl_episode.size])
+
+    # --- case groups: (stratum, cell) sorted by stratum then cell ---
+    gcell = case_cell if mode == "pooled" else np.zeros(n_c, np.int64)
+    gkey = stratum * (int(gcell.max()) + 1 if n_c else 1) + gcell
+    order = np.lexsort((gcell, stratum))
+    gsorted = gkey[order]
+    if n_c:
+        gstart = np.r_[0, np.flatnonzero(np.diff(gsorted)) + 1]
+    else:
+        gstart = np.zeros(0, dtype=np.int64)
+    group_bounds = np.r_[gstart, n_c].astype(np.int64)
+    group_stratum = stratum[order][gstart] if n_c else np.zeros(0, np.int64)
+    group_cell = (case_cell[order][gstart] if mode == "pooled" else np.zeros(gstart.size, np.int64))
+    stratum_starts = (
+        np.r_[0, np.flatnonzero(np.diff(group_stratum)) + 1] if n_c else np.zeros(0, np.int64)
+    )
+    cols = [np.ones((n_c, 1)), obs, y]
+    if extra is not None:
+        cols.extend(extra)
+    case_cols = np.concatenate([np.asarray(c, dtype=np.float64) for c in cols], axis=1)[order]
+    info["n_case_groups"] = int(gstart.size)
+    return PreparedLevel(
+        mode=mode,
+        K=K,
+        n_episodes=E,
+        n_cases=n_c,
+        case_episode=case_idx[order],
+        case_cols=case_cols,
+        group_bounds=group_bounds,
+        group_stratum=group_stratum,
+        stratum_starts=stratum_starts,
+        stratum_coarse=stratum_coarse,
+        group_cell=group_cell,
+        ctrl_episode=ctrl_episode,
+        ctrl_cols=ctrl_cols,
+        ctrl_bounds=ctrl_bounds,
+        info=info,
+    )
+
+
+def _grouped_sums(W: np.ndarray, episode: np.ndarray, bounds: np.ndarray, cols: np.ndarray):
+    """``out[r, g] = sum_{rows in group g} W[r, episode[row]] * cols[row]``: ``[r, G, C]``."""
+    r = W.shape[0]
+    G = bounds.size - 1
+    out = np.zeros((r, G, cols.shape[1]), dtype=np.float64)
+    if episode.size == 0:
+        return out
+    Wsel = W[:, episode]
+    for g in range(G):
+        a, b = int(bounds[g]), int(bounds[g + 1])
+        if b > a:
+            out[:, g, :] = Wsel[:, a:b] @ cols[a:b]
+    return out
+
+
+def _div(num, den):
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+
+
+def evaluate(prep: PreparedLevel, W: np.ndarray) -> dict:
+    """Estimates for a block of weight rows.
+
+    Args:
+      prep: sufficient statistics of a level.
+      W: ``[r, E]`` episode weights (ones for the point estimate, bootstrap counts otherwise).
+
+    Returns:
+      dict of ``[r, K]`` arrays: ``q`` (case probability, IPCW if on), ``p_ctrl``
+      (control probability), ``epr``, ``q_matched`` (case probability over the
+      cases in the EPR comparison: ``epr = q_matched - p_ctrl``), ``n_case``
+      (cases observed at the lag),
+      ``n_epr`` (cases in the EPR comparison), ``n_ctrl`` (control steps or
+      matched-control weight), ``ipcw_coverage`` (share of cases in strata that
+      can be reweighted).
+    """
+    K = prep.K
+    dtype = W.dtype
+    r = W.shape[0]
+    case = _grouped_sums(W, prep.case_episode, prep.group_bounds, prep.cols("case", dtype))
+    N_G = case[:, :, 0]
+    M_G = case[:, :, 1 : 1 + K]
+    Y_G = case[:, :, 1 + K : 1 + 2 * K]
+    if case.shape[1]:
+        N_s = np.add.reduceat(N_G, prep.stratum_starts, axis=1)
+        M_s = np.add.reduceat(M_G, prep.stratum_starts, axis=1)
+        Y_s = np.add.reduceat(Y_G, prep.stratum_starts, axis=1)
+    else:
+        N_s = np.zeros((r, 0))
+        M_s = Y_s = np.zeros((r, 0, K))
+    ok_s = M_s > 0
+    # collapse uncovered fine strata into their coarse stratum
+    n_coarse = int(prep.stratum_coarse.max()) + 1 if prep.stratum_coarse.size else 0
+    onehot = np.zeros((prep.stratum_coarse.size, n_coarse))
+    onehot[np.arange(prep.stratum_coarse.size), prep.stratum_coarse] = 1.0
+    N_cov = np.einsum("rsk,sc->rck", N_s[:, :, None] * ok_s, onehot)  # [r, C, K]
+    N_c = N_s @ onehot  # [r, C]
+    scale = _div(np.broadcast_to(N_c[:, :, None], N_cov.shape), N_cov)
+    scale_s = np.nan_to_num(scale)[:, prep.stratum_coarse, :]
+    omega_s = np.where(ok_s, N_s[:, :, None] / np.where(ok_s, M_s, 1.0), 0.0) * scale_s
+    den = (omega_s * M_s).sum(1)
+    q = _div((omega_s * Y_s).sum(1), den)
+    n_tot = N_s.sum(1)[:, None]
+    coverage = _div((N_c[:, :, None] * (N_cov > 0)).sum(1), np.broadcast_to(n_tot, (r, K)))
+    n_case = M_s.sum(1)
+    omega_G = omega_s[:, prep.group_stratum, :]  # [r, G, K]
+    if prep.mode == "simple":
+        ctrl = _grouped_sums(W, prep.ctrl_episode, prep.ctrl_bounds, prep.cols("ctrl", dtype))
+        C = ctrl[:, 0, :K] if ctrl.shape[1] else np.zeros((r, K))
+        Yc = ctrl[:, 0, K:] if ctrl.shape[1] else np.zeros((r, K))
+        p = _div(Yc, C)
+        epr = q - p
+        case_m = q
+        n_epr = n_case
+        n_ctrl = C
+    elif prep.mode == "pooled":
+        ctrl = _grouped_sums(W, prep.ctrl_episode, prep.ctrl_bounds, prep.cols("ctrl", dtype))
+        C_cell = ctrl[:, :, :K]
+        R_cell = _div(ctrl[:, :, K:], C_cell)  # [r, n_cells, K]
+        R_G = R_cell[:, prep.group_cell, :]
+        defined = np.isfinite(R_G) & (omega_G > 0)
+        wM = np.where(defined, omega_G * M_G, 0.0)
+        den_m = wM.sum(1)
+        case_m = _div(np.where(defined, omega_G * Y_G, 0.0).sum(1), den_m)
+        p = _div(np.where(defined, wM * np.nan_to_num(R_G), 0.0).sum(1), den_m)
+        epr = case_m - p
+        n_epr = np.where(defined, M_G, 0.0).sum(1)
+        n_ctrl = np.where(defined, C_cell[:, prep.group_cell, :], 0.0).sum(1)
+    else:  # fixed control rates
+        A_G = case[:, :, 1 + 2 * K : 1 + 3 * K]
+        B_G = case[:, :, 1 + 3 * K : 1 + 4 * K]
+        D_G = case[:, :, 1 + 4 * K : 1 + 5 * K]
+        den_m = (omega_G * A_G).sum(1)
+        case_m = _div((omega_G * B_G).sum(1), den_m)
+        p = _div((omega_G * D_G).sum(1), den_m)
+        epr = case_m - p
+        n_epr = A_G.sum(1)
+        n_ctrl = n_epr
+    return {
+        "q": q,
+        "p_ctrl": p,
+        "epr": epr,
+        "q_matched": case_m,
+        "n_case": n_case,
+        "n_epr": n_epr,
+        "n_ctrl": n_ctrl,
+        "ipcw_coverage": coverage,
+    }

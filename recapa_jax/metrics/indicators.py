@@ -1,0 +1,315 @@
+"""Step-level error indicators: validation, first-error times, censoring guard.
+
+Conventions used throughout :mod:`recapa_jax.metrics`:
+
+- ``E`` episodes, padded to ``T`` steps. Step indices are 0-based; episode ``i``
+  has valid steps ``0 .. L_i - 1`` where ``L_i = lengths[i]``.
+- ``errors[i, t]`` is the indicator ``e_t`` of episode ``i`` (``1`` = the step is
+  an error). Positions ``t >= L_i`` are padding and are never read.
+- The *first-error time* ``t0_i`` is the earliest ``t < L_i`` with ``e_t = 1``
+  (``-1`` when the episode has no error; such episodes are no *case*).
+- Lag ``k`` after ``t0`` is *observed* iff ``t0 + k < L_i`` (the paper's
+  ``t0 + k <= T`` with 1-based steps). The *remaining horizon* of a case is
+  ``L_i - 1 - t0_i``: the largest lag it can show.
+
+NumPy only (no JAX), so the metrics run on anyone's logs.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "CensoringReport",
+    "CensoringWarning",
+    "as_error_matrix",
+    "censoring_guard",
+    "encode_context",
+    "first_error_times",
+    "pad_ragged",
+    "remaining_horizon",
+]
+
+
+class CensoringWarning(UserWarning):
+    """A requested lag or window is not below the 25th percentile of the remaining
+    horizon ``T - t0`` (the paper's guard against heavy censoring bias)."""
+
+
+def pad_ragged(sequences: Sequence[Sequence], fill=0) -> tuple[np.ndarray, np.ndarray]:
+    """Pad a list of per-episode 1-D sequences to a rectangle.
+
+    Args:
+      sequences: ``E`` sequences, sequence ``i`` of length ``L_i``.
+      fill: value written into the padding.
+
+    Returns:
+      ``(padded [E, T], lengths [E] int64)`` with ``T = max L_i`` (0 if ``E == 0``).
+    """
+    rows = [np.asarray(s) for s in sequences]
+    for i, r in enumerate(rows):
+        if r.ndim != 1:
+            raise ValueError(
+                f"pad_ragged: sequence {i} has shape {r.shape}; expected a 1-D sequence of steps"
+            )
+    lengths = np.array([r.shape[0] for r in rows], dtype=np.int64)
+    T = int(lengths.max()) if len(rows) else 0
+    dtype = np.result_type(*[r.dtype for r in rows]) if rows else np.float64
+    out = np.full((len(rows), T), fill, dtype=dtype)
+    for i, r in enumerate(rows):
+        out[i, : r.shape[0]] = r
+    return out, lengths
+
+
+def _as_2d(errors, name: str) -> np.ndarray:
+    if isinstance(errors, (list, tuple)):
+        try:
+            arr = np.asarray(errors)
+        except ValueError as exc:  # inhomogeneous lengths
+            raise ValueError(
+                f"{name} is ragged (episodes of different lengths) and no lengths were given: "
+                "pass a padded [E, T] array with lengths= or mask=, or use pad_ragged(sequences)"
+            ) from exc
+    else:
+        arr = np.asarray(errors)
+    if arr.dtype == object:
+        raise ValueError(
+            f"{name} has dtype object (ragged or mixed values); expected a padded [E, T] array of "
+            "0/1 with lengths= or mask= (see pad_ragged for lists of episodes)"
+        )
+    if arr.ndim != 2:
+        raise ValueError(
+            f"{name} has shape {arr.shape}; expected [E, T] (episodes x steps); "
+            "for a single episode pass errors[None]"
+        )
+    return arr
+
+
+def as_error_matrix(
+    errors, lengths=None, mask=None, *, name: str = "errors"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Validate step-level error indicators and return them in canonical form.
+
+    Args:
+      errors: ``[E, T]`` array-like of 0/1 (bool, int or float). Entries at padded
+        positions (``t >= lengths[i]``) are ignored and may hold anything (NaN too).
+      lengths: ``[E]`` ints in ``[0, T]``: valid steps per episode. ``None`` with
+        ``mask=None`` means every episode has ``T`` steps.
+      mask: ``[E, T]`` bool, True on valid steps; every row must be a prefix
+        (True then False). Give at most one of ``lengths`` and ``mask``.
+      name: how to call the array in error messages.
+
+    Returns:
+      ``(e [E, T] bool, lengths [E] int64)``; ``e`` is False on padding.
+
+    Raises:
+      ValueError: ragged input, wrong shapes, lengths out of range, a mask with
+        holes, or a non-binary value at a valid step (its episode, step and value
+        are named).
+    """
+    arr = _as_2d(errors, name)
+    E, T = arr.shape
+    if lengths is not None and mask is not None:
+        raise ValueError("give lengths= or mask=, not both")
+    if mask is not None:
+        m = np.asarray(mask)
+        if m.shape != (E, T):
+            raise ValueError(f"mask has shape {m.shape}; expected {(E, T)} like {name}")
+        if m.dtype != bool:
+            if not np.isin(m, (0, 1)).all():
+                raise ValueError("mask must be boolean (or 0/1)")
+            m = m.astype(bool)
+        L = m.sum(axis=1).astype(np.int64)
+        prefix = np.arange(T)[None, :] < L[:, None]
+        bad = np.flatnonzero((prefix != m).any(axis=1))
+        if bad.size:
+            i = int(bad[0])
+            raise ValueError(
+                f"mask row {i} is not a prefix (valid steps must be 0..L-1 with no holes): "
+                f"{m[i].astype(int).tolist()[:20]}"
+            )
+    elif lengths is not None:
+        L = np.asarray(lengths)
+        if L.shape != (E,):
+            raise ValueError(f"lengths has shape {L.shape}; expected ({E},), one per episode")
+        if not np.issubdtype(L.dtype, np.integer):
+            if np.issubdtype(L.dtype, np.floating) and np.all(np.isfinite(L)) and np.all(
+                L == np.round(L)
+            ):
+                L = L.astype(np.int64)
+            else:
+                raise ValueError(f"lengths must be integers; got dtype {L.dtype}")
+        L = L.astype(np.int64)
+        if L.size and (L.min() < 0 or L.max() > T):
+            i = int(np.flatnonzero((L < 0) | (L > T))[0])
+            raise ValueError(
+                f"lengths[{i}] = {int(L[i])} is outside [0, {T}] (T = errors.shape[1])"
+            )
+    else:
+        L = np.full(E, T, dtype=np.int64)
+    valid = np.arange(T)[None, :] < L[:, None]
+    if arr.dtype == bool:
+        e = arr & valid
+    else:
+        if not (np.issubdtype(arr.dtype, np.number)):
+            raise ValueError(f"{name} must be numeric or boolean 0/1; got dtype {arr.dtype}")
+        vals = np.where(valid, arr, 0)
+        bad = valid & ~((vals == 0) | (vals == 1))
+        if bad.any():
+            i, t = (int(v[0]) for v in np.nonzero(bad))
+            raise ValueError(
+                f"{name}[{i}, {t}] = {arr[i, t]!r} is not binary; error indicators must be 0 or 1"
+            )
+        e = vals.astype(bool)
+    return e, L
+
+
+def first_error_times(errors, lengths=None, mask=None) -> np.ndarray:
+    """First-error time per episode.
+
+    Args:
+      errors: ``[E, T]`` 0/1 (see :func:`as_error_matrix`).
+      lengths / mask: as in :func:`as_error_matrix`.
+
+    Returns:
+      ``t0 [E] int64``: earliest step with an error, ``-1`` for episodes without one.
+    """
+    e, _ = as_error_matrix(errors, lengths, mask)
+    return _first_error_times(e)
+
+
+def _first_error_times(e: np.ndarray) -> np.ndarray:
+    has = e.any(axis=1)
+    return np.where(has, e.argmax(axis=1), -1).astype(np.int64)
+
+
+def remaining_horizon(t0, lengths) -> np.ndarray:
+    """Largest observable lag after the first error: ``L - 1 - t0``.
+
+    Args:
+      t0: ``[E]`` first-error times (``-1`` = no case).
+      lengths: ``[E]`` episode lengths.
+
+    Returns:
+      ``[E] int64``, ``-1`` where ``t0 == -1``.
+    """
+    t0 = np.asarray(t0, dtype=np.int64)
+    L = np.asarray(lengths, dtype=np.int64)
+    return np.where(t0 >= 0, L - 1 - t0, -1)
+
+
+@dataclass(frozen=True)
+class CensoringReport:
+    """The censoring guard of Appendix E ("restrict W below the 25th percentile of
+    the remaining horizon T - t0").
+
+    Attributes:
+      quantile: the quantile used (0.25 in the paper).
+      remaining_horizon_q: that quantile of ``L - 1 - t0`` over cases (NaN: no case).
+      max_safe_lag: the largest integer lag strictly below it (0 if none).
+      flagged: requested lags / windows that are not strictly below it.
+    """
+
+    quantile: float
+    remaining_horizon_q: float
+    max_safe_lag: int
+    flagged: tuple[int, ...]
+
+    def to_dict(self) -> dict:
+        q = self.remaining_horizon_q
+        return {
+            "quantile": self.quantile,
+            "remaining_horizon_quantile": None if not np.isfinite(q) else float(q),
+            "max_safe_lag": int(self.max_safe_lag),
+            "flagged": [int(k) for k in self.flagged],
+        }
+
+
+def censoring_guard(
+    t0,
+    lengths,
+    lags: Sequence[int],
+    *,
+    quantile: float = 0.25,
+    warn: bool = True,
+    label: str = "",
+) -> CensoringReport:
+    """Check requested lags / windows against the remaining-horizon quantile.
+
+    Args:
+      t0: ``[E]`` first-error times (``-1`` = no case).
+      lengths: ``[E]`` episode lengths.
+      lags: lags ``k`` and windows ``W`` to check.
+      quantile: 0.25 as in the paper.
+      warn: emit a :class:`CensoringWarning` naming the flagged lags.
+      label: prefix for the warning (e.g. the error level).
+
+    Returns:
+      a :class:`CensoringReport`.
+    """
+    r = remaining_horizon(t0, lengths)
+    r = r[np.asarray(t0) >= 0]
+    if r.size == 0:
+        return CensoringReport(quantile, float("nan"), 0, ())
+    q = float(np.quantile(r, quantile))
+    max_safe = int(np.ceil(q) - 1) if q > 0 else 0
+    flagged = tuple(sorted({int(k) for k in lags if k >= q}))
+    if flagged and warn:
+        prefix = f"[{label}] " if label else ""
+        warnings.warn(
+            f"{prefix}lags/windows {list(flagged)} are not below the {quantile:.0%} quantile of "
+            f"the remaining horizon T - t0 ({q:g} steps over {r.size} cases): heavy censoring; "
+            f"lags up to {max_safe} are safe",
+            CensoringWarning,
+            stacklevel=3,
+        )
+    return CensoringReport(quantile, q, max_safe, flagged)
+
+
+def encode_context(values, lengths, T: int, *, name: str, bins=None) -> np.ndarray:
+    """Encode a per-episode or per-step context column as integer codes.
+
+    Args:
+      values: ``[E]`` (constant over an episode) or ``[E, T]`` (per step) labels:
+        ints, strings or numbers. Padded positions are ignored.
+      lengths: ``[E]`` episode lengths.
+      T: padded length.
+      name: column name for error messages.
+      bins: optional increasing bin edges; numeric values are replaced by
+        ``np.digitize(values, bins)`` before encoding (a horizon bin, say).
+
+    Returns:
+      ``codes [E, T] int64`` in ``0 .. n_values - 1`` on valid steps, ``-1`` on padding.
+    """
+    L = np.asarray(lengths, dtype=np.int64)
+    E = L.shape[0]
+    v = np.asarray(values)
+    if v.dtype == object:
+        try:
+            v = v.astype(str)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"context '{name}' has values that are not labels") from exc
+    if v.shape == (E,):
+        v = np.broadcast_to(v[:, None], (E, T))
+    elif v.shape != (E, T):
+        raise ValueError(f"context '{name}' has shape {v.shape}; expected ({E},) or ({E}, {T})")
+    valid = np.arange(T)[None, :] < L[:, None]
+    vals = v[valid]
+    if bins is not None:
+        if not np.issubdtype(vals.dtype, np.number):
+            raise ValueError(f"context '{name}' must be numeric to be binned; got {vals.dtype}")
+        edges = np.asarray(bins, dtype=np.float64)
+        if edges.ndim != 1 or np.any(np.diff(edges) <= 0):
+            raise ValueError(f"bins for '{name}' must be strictly increasing; got {bins!r}")
+        vals = np.digitize(vals, edges)
+    if np.issubdtype(vals.dtype, np.floating) and not np.all(np.isfinite(vals)):
+        raise ValueError(f"context '{name}' has NaN/inf at a valid step")
+    codes = np.full((E, T), -1, dtype=np.int64)
+    if vals.size:
+        _, inv = np.unique(vals, return_inverse=True)
+        codes[valid] = inv.reshape(-1)
+    return codes

@@ -1,0 +1,253 @@
+"""Typed results: they print as tables and convert to the stable JSON layout.
+
+JSON layout (``MetricsResult.to_dict()``; format ``recapa-jax.metrics/1``)::
+
+    {
+      "action":  LEVEL,
+      "subgoal": LEVEL
+    }
+
+    LEVEL = {
+      "epr":          {"1": EST, "2": EST, ...},   # EPR_k, keyed by k as a string
+      "pac_ratio":    {"1": EST, ...},             # PAC_k = q(k) / q(1)
+      "auc_epr":      {"3": EST, "5": EST},        # keyed by W: sum_{k<=W} EPR_k
+      "auc_pac":      {"3": EST, "5": EST},        # mean_{k<=W} PAC_k
+      "pac_slope":    EST,                         # -slope of ln q(D) on D
+      "epr_slope":    EST,                         # slope of EPR_k on k
+      "case_rate":    {"1": EST, ...},             # q(k) = P(e_{t0+k}=1 | e_{t0}=1)
+      "control_rate": {"1": EST, ...},             # P(e_{t~+k}=1 | e_{t~}=0, no prior error)
+      "n_episodes": int, "n_cases": int,
+      "settings":   {...estimator settings used...},
+      "censoring":  {"quantile", "remaining_horizon_quantile", "max_safe_lag", "flagged"},
+      "diagnostics": {"ipcw_coverage": {"k": x}, "n_controls": {"k": x}, ...},
+      "notes": [str, ...],       # regularisation, positivity, censoring warnings
+      "format": "recapa-jax.metrics/1", "level": "action"
+    }
+
+    EST = {"value": x, "ci": [lo, hi], "n": count}      # plus "reason": str when undefined
+
+Undefined numbers are ``null`` (NaN in Python) and come with a ``"reason"``.
+``n`` is the number of cases behind the number (observed at lag ``k`` for
+per-lag values; all cases for summaries).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .indicators import CensoringReport
+
+__all__ = ["FORMAT", "Estimate", "LevelResult", "MetricsResult"]
+
+FORMAT = "recapa-jax.metrics/1"
+
+
+def _num(x) -> float | None:
+    x = float(x)
+    return None if not math.isfinite(x) else x
+
+
+def _fmt(x: float, width: int = 7) -> str:
+    return f"{x:{width}.3f}" if math.isfinite(x) else f"{'nan':>{width}}"
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A number with its bootstrap confidence interval.
+
+    Attributes:
+      value: point estimate (NaN = undefined, see ``reason``).
+      ci: ``(lo, hi)`` percentile bootstrap interval (NaN if unavailable).
+      n: cases behind the number.
+      reason: why ``value`` (or the CI) is undefined, else None.
+    """
+
+    value: float
+    ci: tuple[float, float]
+    n: int
+    reason: str | None = None
+
+    @property
+    def defined(self) -> bool:
+        return math.isfinite(self.value)
+
+    def to_dict(self) -> dict:
+        d = {
+            "value": _num(self.value),
+            "ci": [_num(self.ci[0]), _num(self.ci[1])],
+            "n": int(self.n),
+        }
+        if self.reason:
+            d["reason"] = self.reason
+        return d
+
+    def __str__(self) -> str:
+        if not self.defined:
+            return "undefined"
+        if math.isfinite(self.ci[0]):
+            return f"{self.value:.3f} [{self.ci[0]:.3f}, {self.ci[1]:.3f}]"
+        return f"{self.value:.3f} [ci n/a]"
+
+
+def _keyed(d: dict) -> dict:
+    return {str(k): v.to_dict() for k, v in d.items()}
+
+
+@dataclass
+class LevelResult:
+    """EPR / PAC of one error level (``"action"`` or ``"subgoal"``).
+
+    Attributes:
+      level: level name.
+      n_episodes / n_cases: episodes given / episodes with a case (a first error).
+      epr, pac_ratio, case_rate, control_rate: ``{k: Estimate}`` for the requested lags.
+      auc_epr, auc_pac: ``{W: Estimate}``.
+      pac_slope, epr_slope: :class:`Estimate`.
+      settings: estimator settings used (JSON-able).
+      censoring: the censoring guard.
+      diagnostics: ``{"ipcw_coverage": {k: x}, "n_controls": {k: x}, ...}``.
+      notes: human-readable notes (regularisation, positivity, censoring, bootstrap).
+      replicates: name -> ``[R, ...]`` bootstrap replicates (for comparisons; not in the JSON).
+    """
+
+    level: str
+    n_episodes: int
+    n_cases: int
+    epr: dict
+    pac_ratio: dict
+    case_rate: dict
+    control_rate: dict
+    auc_epr: dict
+    auc_pac: dict
+    pac_slope: Estimate
+    epr_slope: Estimate
+    settings: dict
+    censoring: CensoringReport
+    diagnostics: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
+    replicates: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def lags(self) -> list[int]:
+        return sorted(self.epr)
+
+    def to_dict(self) -> dict:
+        return {
+            "format": FORMAT,
+            "level": self.level,
+            "n_episodes": int(self.n_episodes),
+            "n_cases": int(self.n_cases),
+            "epr": _keyed(self.epr),
+            "pac_ratio": _keyed(self.pac_ratio),
+            "auc_epr": _keyed(self.auc_epr),
+            "auc_pac": _keyed(self.auc_pac),
+            "pac_slope": self.pac_slope.to_dict(),
+            "epr_slope": self.epr_slope.to_dict(),
+            "case_rate": _keyed(self.case_rate),
+            "control_rate": _keyed(self.control_rate),
+            "settings": self.settings,
+            "censoring": self.censoring.to_dict(),
+            "diagnostics": {
+                name: {str(k): _num(v) for k, v in vals.items()}
+                for name, vals in self.diagnostics.items()
+            },
+            "notes": list(self.notes),
+        }
+
+    def __str__(self) -> str:
+        s = self.settings
+        conf = int(round(100 * s.get("confidence", 0.95)))
+        head = (
+            f"level '{self.level}': {self.n_episodes} episodes, {self.n_cases} cases | "
+            f"estimator={s.get('estimator')}"
+            + (f" match_on={','.join(s.get('match_on') or []) or 'none'}"
+               if s.get("estimator") == "matched" else "")
+            + f" ipcw={'on' if s.get('ipcw') else 'off'} | "
+            f"{s.get('n_resamples')} resamples, {conf}% CI"
+        )
+        lines = [head]
+        lines.append(
+            f"{'k':>4}  {'EPR_k':>7} {'CI':>17}  {'n':>7}  {'q(k)':>7} {'p_ctrl':>7}  "
+            f"{'PAC_k':>7} {'CI':>17}"
+        )
+        for k in self.lags:
+            e, p = self.epr[k], self.pac_ratio[k]
+            flag = "  *censoring" if k in self.censoring.flagged else ""
+            lines.append(
+                f"{k:>4}  {_fmt(e.value)} [{_fmt(e.ci[0])},{_fmt(e.ci[1])}]  {e.n:>7}  "
+                f"{_fmt(self.case_rate[k].value)} {_fmt(self.control_rate[k].value)}  "
+                f"{_fmt(p.value)} [{_fmt(p.ci[0])},{_fmt(p.ci[1])}]{flag}"
+            )
+        for w in sorted(self.auc_epr):
+            lines.append(
+                f"  AUC-EPR_{w:<3} {self.auc_epr[w]!s:<28} AUC-PAC_{w:<3} {self.auc_pac[w]!s}"
+            )
+        lo, hi = s.get("pac_range", (None, None))
+        lines.append(f"  PAC (-slope ln q, D={lo}..{hi}) {self.pac_slope}")
+        lines.append(f"  EPR slope over k        {self.epr_slope}")
+        reasons = []
+        for name, d in (("EPR", self.epr), ("PAC", self.pac_ratio)):
+            for k, est in d.items():
+                if est.reason:
+                    reasons.append(f"{name}_{k}: {est.reason}")
+        for name, est in (("PAC slope", self.pac_slope), ("EPR slope", self.epr_slope)):
+            if est.reason:
+                reasons.append(f"{name}: {est.reason}")
+        for w, est in self.auc_epr.items():
+            if est.reason:
+                reasons.append(f"AUC-EPR_{w}: {est.reason}")
+        for w, est in self.auc_pac.items():
+            if est.reason:
+                reasons.append(f"AUC-PAC_{w}: {est.reason}")
+        if reasons:
+            lines.append("  undefined:")
+            lines.extend(f"    - {r}" for r in dict.fromkeys(reasons))
+        if self.notes:
+            lines.append("  notes:")
+            lines.extend(f"    - {n}" for n in self.notes)
+        return "\n".join(lines)
+
+
+@dataclass
+class MetricsResult:
+    """EPR / PAC for one model, one :class:`LevelResult` per level.
+
+    ``result["action"]`` gives a level; ``to_dict()`` gives the JSON layout of
+    this module's docstring; ``str(result)`` a table.
+    """
+
+    levels: dict
+    label: str = "model"
+
+    def __getitem__(self, level: str) -> LevelResult:
+        try:
+            return self.levels[level]
+        except KeyError:
+            raise KeyError(f"no level '{level}' in this result; have {list(self.levels)}") from None
+
+    def to_dict(self) -> dict:
+        return {name: lvl.to_dict() for name, lvl in self.levels.items()}
+
+    def to_json(self, path=None, **kwargs) -> str:
+        """Serialise :meth:`to_dict` (NaN as null); write it to ``path`` if given."""
+        text = json.dumps(self.to_dict(), indent=kwargs.pop("indent", 2), allow_nan=False, **kwargs)
+        if path is not None:
+            with open(path, "w", encoding="utf-8") as fh:
+                fh.write(text + "\n")
+        return text
+
+    def __str__(self) -> str:
+        parts = [f"== {self.label} =="]
+        parts.extend(str(lvl) for lvl in self.levels.values())
+        return "\n\n".join(parts)
+
+
+def replicate_array(result: LevelResult, name: str) -> np.ndarray:
+    """Bootstrap replicates of a named quantity (``"epr"``, ``"pac_ratio"``, ...)."""
+    if name not in result.replicates:
+        raise KeyError(f"no replicates for '{name}'; have {sorted(result.replicates)}")
+    return result.replicates[name]
