@@ -1,0 +1,560 @@
+"""Fused batched debiased Sinkhorn divergence: a Pallas (Triton) GPU kernel + custom VJP.
+
+Regime: many small problems (B pairs of clouds with n, m <= 128 points). A general
+solver re-reads each cost matrix from memory at every iteration and launches
+several small kernels per iteration; here one Triton program handles one pair
+(x_b, y_b) and keeps everything on-chip:
+
+1. **Costs, once.** The three scaled cost tiles ``K = C * log2(e) / eps`` of the
+   (x, y), (x, x) and (y, y) problems (``[n, m]``, ``[n, n]``, ``[m, m]``) are
+   accumulated in registers from ``block_d``-wide slices of x and y with
+   tensor-core dots (3xTF32 for float32 inputs: float32-accurate; bf16 inputs use
+   bf16 products with float32 accumulation), ``C = |x|^2 + |y|^2 - 2 x.y``.
+2. **All iterations in one loop inside the kernel**, computing exactly the
+   iterates of :mod:`recapa_jax.losses.sinkhorn_reference` (alternating updates
+   for (x, y), the averaged symmetric update for (x, x) and (y, y)). Two
+   variants, both base-2:
+
+   * ``"log"``: every sweep is a log-sum-exp over each tile (a max pass, an
+     ``exp2`` per entry). Robust for any epsilon; bound by the special-function
+     unit (one ``exp2`` per tile entry per iteration).
+   * ``"scaling"`` (default): the first sweep runs in the log domain; its
+     potentials are then *absorbed* into Gibbs kernels
+     ``Kt_ij = 2^(alpha_i + beta_j - K_ij)`` and the sweeps continue as
+     matrix-vector products on scalings (``v = 1 / (Kt^T (a u))``,
+     ``u = 1 / (Kt (b v))``, ``w = sqrt(w / (Kt_xx (a w)))``), re-absorbing the
+     scalings into the potentials every ``absorb_every`` sweeps
+     (stabilised scaling iterations, Schmitzer 2019). Same iterates in exact
+     arithmetic; each sweep costs fused multiply-adds instead of ``exp2``s, so
+     about 1/8 of the issue slots of the log variant. Just after a log sweep
+     the scalings are bounded by the weight ratios, and re-absorption keeps them
+     bounded, which is what makes this safe for small epsilon as well
+     (tested down to eps = 0.01 on costs in [0, 4]).
+3. **Outputs**: the four potentials ``f, g, p_x, p_y`` (``[B, n]``, ``[B, m]``,
+   ``[B, n]``, ``[B, m]``); the divergence ``<a, f - p_x> + <b, g - p_y>`` is
+   formed from them outside the kernel.
+
+Gradient (custom VJP): the envelope (Danskin) gradient at the fixed point.
+With the plans ``P = a b^T exp((f + g - C)/eps)`` (and the symmetric ``P_xx``,
+``P_yy``) held fixed, ``dS/dC_xy = P``, ``dS/dC_xx = -P_xx / 2``,
+``dS/dC_yy = -P_yy / 2``, which for the squared Euclidean cost gives::
+
+    dS/dx_i = 2 [ x_i (r_i - rxx_i) - (P y)_i + (P_xx x)_i ]
+    dS/dy_j = 2 [ y_j (c_j - ryy_j) - (P^T x)_j + (P_yy y)_j ]
+
+(``r, c``: row / column sums of P; ``rxx, ryy``: row sums of the symmetric
+plans) and ``dS/da_i = f_i - p_x,i``, ``dS/db_j = g_j - p_y,j`` (the constants
+of the dual objective cancel between the three terms, and the normalisation of
+the weights is differentiated outside). A second kernel recomputes the cost
+tiles and the plans from the saved potentials (one ``exp2`` per entry, no
+iterations) and writes the gradients slice by slice. This is the exact gradient
+of OT_eps at convergence; at a finite ``num_iters`` it is the gradient with the
+potentials frozen, like OTT-JAX's default (``use_danskin``). It is not valid for
+second derivatives.
+
+Masks: a zero weight marks a padded point; its log-weight is a large negative
+sentinel, so it has no weight in any sum (value exact), its row / column of
+every plan is exactly 0 (zero position gradient, no NaN), and its potential is
+the finite extrapolated one (finite weight gradient). The wrapper also pads n
+and m to powers of two >= 16 and d to a multiple of ``block_d`` with such
+masked zero points, which is how arbitrary sizes map onto Triton's power-of-two
+tiles.
+
+Range: padded n, m <= 128 (the three tiles live in registers), float32 or
+bfloat16 inputs. Outside that :func:`fused_supported` is False and the public
+entry point falls back to OTT-JAX. On CPU the kernels run in Pallas interpret
+mode (``interpret=True``), which the tests use.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+
+from recapa_jax.losses.sinkhorn_reference import (
+    check_epsilon,
+    check_num_iters,
+    prepare_inputs,
+)
+
+try:  # the Triton backend of Pallas (present in jaxlib builds for GPU and CPU)
+    from jax.experimental.pallas import triton as _pl_triton
+except ImportError:  # pragma: no cover - depends on the installed jax
+    _pl_triton = None
+
+__all__ = [
+    "FusedConfig",
+    "MAX_POINTS",
+    "fused_supported",
+    "sinkhorn_divergence_fused",
+    "sinkhorn_potentials_fused",
+]
+
+LOG2E = 1.4426950408889634
+_NEG = -1.0e30  # log2-weight of a padded point: 2^(_NEG + anything finite) == 0
+_MAX_EXPONENT = 100.0  # clamp of Gibbs-kernel exponents (only padded entries can get near it)
+MAX_POINTS = 128  # largest padded n or m the register-resident tiles support
+_SUPPORTED_DTYPES = (jnp.dtype(jnp.float32), jnp.dtype(jnp.bfloat16))
+
+
+@dataclasses.dataclass(frozen=True)
+class FusedConfig:
+    """Static knobs of the fused kernels (all change the compiled code).
+
+    Attributes:
+      variant: ``"scaling"`` (stabilised scaling sweeps, default) or ``"log"``.
+      absorb_every: sweeps between re-absorptions in the scaling variant (>= 1).
+      block_d: width of the feature slices streamed through the dots (power of 2, >= 16).
+      num_warps: Triton warps per program; None picks from the tile size.
+      dot_precision: ``"tf32x3"`` (float32-accurate on tensor cores) or ``"ieee"``
+        (plain float32 FMA) for float32 inputs; bf16 inputs always use bf16 dots.
+      interpret: run the kernels in Pallas interpret mode (CPU testing).
+    """
+
+    variant: str = "scaling"
+    absorb_every: int = 10
+    block_d: int = 32
+    num_warps: int | None = None
+    dot_precision: str = "tf32x3"
+    interpret: bool = False
+
+    def __post_init__(self):
+        if self.variant not in ("scaling", "log"):
+            raise ValueError(f"variant must be 'scaling' or 'log', got {self.variant!r}")
+        if self.absorb_every < 1:
+            raise ValueError(f"absorb_every must be >= 1, got {self.absorb_every}")
+        if self.block_d < 16 or self.block_d & (self.block_d - 1):
+            raise ValueError(f"block_d must be a power of two >= 16, got {self.block_d}")
+        if self.dot_precision not in ("tf32x3", "ieee"):
+            raise ValueError(
+                f"dot_precision must be 'tf32x3' or 'ieee', got {self.dot_precision!r}"
+            )
+        if self.num_warps is not None and self.num_warps not in (1, 2, 4, 8, 16):
+            raise ValueError(f"num_warps must be one of 1, 2, 4, 8, 16, got {self.num_warps}")
+
+
+def _pad_points(k: int) -> int:
+    return max(16, 1 << (k - 1).bit_length())
+
+
+def fused_supported(n: int, m: int, d: int, dtype) -> bool:
+    """Whether clouds of ``n`` and ``m`` points in ``d`` dims of ``dtype`` fit the kernel."""
+    return (
+        _pl_triton is not None
+        and _pad_points(n) <= MAX_POINTS
+        and _pad_points(m) <= MAX_POINTS
+        and 1 <= d <= 16384
+        and jnp.dtype(dtype) in _SUPPORTED_DTYPES
+    )
+
+
+# --------------------------------------------------------------------------- kernel bodies
+
+
+def _dot(a, b, *, trans_a=False, trans_b=False, precision):
+    return pl.dot(a, b, trans_a=trans_a, trans_b=trans_b, precision=precision)
+
+
+def _dot_precision(cfg: FusedConfig, dtype):
+    if jnp.dtype(dtype) != jnp.float32:
+        return None  # bf16 operands, float32 accumulation
+    if cfg.interpret:
+        return jax.lax.Precision.HIGHEST  # CPU: plain float32
+    if cfg.dot_precision == "tf32x3":
+        return jax.lax.DotAlgorithmPreset.TF32_TF32_F32_X3
+    return jax.lax.Precision.HIGHEST
+
+
+def _scaled_costs(x_ref, y_ref, *, scale, block_d, precision):
+    """Cost tiles in bits, ``K = C * log2(e) / eps``: ``[n, m], [n, n], [m, m]``."""
+    n, d = x_ref.shape
+    m = y_ref.shape[0]
+    f32 = jnp.float32
+
+    def body(k, carry):
+        kxy, kxx, kyy, nx, ny = carry
+        sl = pl.ds(pl.multiple_of(k * block_d, block_d), block_d)
+        xc = x_ref[:, sl]
+        yc = y_ref[:, sl]
+        kxy = kxy + _dot(xc, yc, trans_b=True, precision=precision)
+        kxx = kxx + _dot(xc, xc, trans_b=True, precision=precision)
+        kyy = kyy + _dot(yc, yc, trans_b=True, precision=precision)
+        xf = xc.astype(f32)
+        yf = yc.astype(f32)
+        nx = nx + jnp.sum(xf * xf, axis=1)
+        ny = ny + jnp.sum(yf * yf, axis=1)
+        return kxy, kxx, kyy, nx, ny
+
+    init = (
+        jnp.zeros((n, m), f32),
+        jnp.zeros((n, n), f32),
+        jnp.zeros((m, m), f32),
+        jnp.zeros((n,), f32),
+        jnp.zeros((m,), f32),
+    )
+    kxy, kxx, kyy, nx, ny = jax.lax.fori_loop(0, d // block_d, body, init)
+    kxy = jnp.maximum(nx[:, None] + ny[None, :] - 2.0 * kxy, 0.0) * scale
+    kxx = jnp.maximum(nx[:, None] + nx[None, :] - 2.0 * kxx, 0.0) * scale
+    kyy = jnp.maximum(ny[:, None] + ny[None, :] - 2.0 * kyy, 0.0) * scale
+    return kxy, kxx, kyy
+
+
+def _log2_weights(w):
+    return jnp.where(w > 0, jnp.log2(jnp.where(w > 0, w, 1.0)), _NEG)
+
+
+def _neg_lse2(v, axis):
+    """``-log2 sum_axis 2^v`` with a max shift."""
+    mx = jnp.max(v, axis=axis)
+    e = jnp.exp2(v - jnp.expand_dims(mx, axis))
+    return -(mx + jnp.log2(jnp.sum(e, axis=axis)))
+
+
+def _sym_update(p, t, lw):
+    # Averaged symmetric update for weighted points; a zero-weight point takes the
+    # plain c-transform (it influences nothing, and stays next to its fixed point).
+    return jnp.where(lw > _NEG, 0.5 * (p + t), t)
+
+
+def _log_sweep(kxy, kxx, kyy, la, lb, f, g, px, py):
+    """One log-domain sweep of the three problems (potentials in bits)."""
+    g = _neg_lse2(la[:, None] + f[:, None] - kxy, axis=0)
+    f = _neg_lse2(lb[None, :] + g[None, :] - kxy, axis=1)
+    px = _sym_update(px, _neg_lse2(la[None, :] + px[None, :] - kxx, axis=1), la)
+    py = _sym_update(py, _neg_lse2(lb[None, :] + py[None, :] - kyy, axis=1), lb)
+    return f, g, px, py
+
+
+def _solve_log(kxy, kxx, kyy, a, b, num_iters):
+    la, lb = _log2_weights(a), _log2_weights(b)
+    n, m = kxy.shape
+    z_n = jnp.zeros((n,), jnp.float32)
+    z_m = jnp.zeros((m,), jnp.float32)
+
+    def body(_, state):
+        return _log_sweep(kxy, kxx, kyy, la, lb, *state)
+
+    return jax.lax.fori_loop(0, num_iters, body, (z_n, z_m, z_n, z_m))
+
+
+def _gibbs(kxy, kxx, kyy, f, g, px, py):
+    kt_xy = jnp.exp2(jnp.minimum(f[:, None] + g[None, :] - kxy, _MAX_EXPONENT))
+    kt_xx = jnp.exp2(jnp.minimum(px[:, None] + px[None, :] - kxx, _MAX_EXPONENT))
+    kt_yy = jnp.exp2(jnp.minimum(py[:, None] + py[None, :] - kyy, _MAX_EXPONENT))
+    return kt_xy, kt_xx, kt_yy
+
+
+def _scaling_sweep(kts, a, b, u, v, w, z):
+    kt_xy, kt_xx, kt_yy = kts
+    v = 1.0 / jnp.sum(kt_xy * (a * u)[:, None], axis=0)
+    u = 1.0 / jnp.sum(kt_xy * (b * v)[None, :], axis=1)
+    sw = 1.0 / jnp.sum(kt_xx * (a * w)[None, :], axis=1)
+    sz = 1.0 / jnp.sum(kt_yy * (b * z)[None, :], axis=1)
+    w = jnp.where(a > 0, jnp.sqrt(w * sw), sw)
+    z = jnp.where(b > 0, jnp.sqrt(z * sz), sz)
+    return u, v, w, z
+
+
+def _solve_scaling(kxy, kxx, kyy, a, b, num_iters, absorb_every):
+    la, lb = _log2_weights(a), _log2_weights(b)
+    n, m = kxy.shape
+    z_n = jnp.zeros((n,), jnp.float32)
+    z_m = jnp.zeros((m,), jnp.float32)
+    pots = _log_sweep(kxy, kxx, kyy, la, lb, z_n, z_m, z_n, z_m)  # sweep 1, exact
+    rest = num_iters - 1
+    if rest == 0:
+        return pots
+    one_n = jnp.ones((n,), jnp.float32)
+    one_m = jnp.ones((m,), jnp.float32)
+
+    def sweeps(count, pots):
+        kts = _gibbs(kxy, kxx, kyy, *pots)
+
+        def body(_, s):
+            return _scaling_sweep(kts, a, b, *s)
+
+        u, v, w, z = jax.lax.fori_loop(0, count, body, (one_n, one_m, one_n, one_m))
+        f, g, px, py = pots
+        return f + jnp.log2(u), g + jnp.log2(v), px + jnp.log2(w), py + jnp.log2(z)
+
+    full, last = divmod(rest, absorb_every)
+    if last == 0:
+        full, last = full - 1, absorb_every
+    if full > 0:
+        pots = jax.lax.fori_loop(0, full, lambda _, p: sweeps(absorb_every, p), pots)
+    return sweeps(last, pots)
+
+
+def _fwd_kernel(
+    x_ref, y_ref, a_ref, b_ref, f_ref, g_ref, px_ref, py_ref, *, scale, num_iters, cfg, precision
+):
+    kxy, kxx, kyy = _scaled_costs(
+        x_ref, y_ref, scale=scale, block_d=cfg.block_d, precision=precision
+    )
+    a = a_ref[...]
+    b = b_ref[...]
+    if cfg.variant == "log":
+        f, g, px, py = _solve_log(kxy, kxx, kyy, a, b, num_iters)
+    else:
+        f, g, px, py = _solve_scaling(kxy, kxx, kyy, a, b, num_iters, cfg.absorb_every)
+    f_ref[...] = f
+    g_ref[...] = g
+    px_ref[...] = px
+    py_ref[...] = py
+
+
+def _bwd_kernel(
+    x_ref,
+    y_ref,
+    a_ref,
+    b_ref,
+    f_ref,
+    g_ref,
+    px_ref,
+    py_ref,
+    ct_ref,
+    gx_ref,
+    gy_ref,
+    *,
+    scale,
+    cfg,
+    precision,
+):
+    # precision: of the cost dots (input dtype); the gradient dots are float32.
+    kxy, kxx, kyy = _scaled_costs(
+        x_ref, y_ref, scale=scale, block_d=cfg.block_d, precision=precision
+    )
+    la = _log2_weights(a_ref[...])
+    lb = _log2_weights(b_ref[...])
+    f, g, px, py = f_ref[...], g_ref[...], px_ref[...], py_ref[...]
+    hf, hg = la + f, lb + g
+    hx, hy = la + px, lb + py
+    p_xy = jnp.exp2(hf[:, None] + hg[None, :] - kxy)  # plans, entries in [0, 1]
+    p_xx = jnp.exp2(hx[:, None] + hx[None, :] - kxx)
+    p_yy = jnp.exp2(hy[:, None] + hy[None, :] - kyy)
+    coef = 2.0 * ct_ref[...]  # [1]
+    rx = (jnp.sum(p_xy, axis=1) - jnp.sum(p_xx, axis=1))[:, None] * coef[None, :]
+    ry = (jnp.sum(p_xy, axis=0) - jnp.sum(p_yy, axis=1))[:, None] * coef[None, :]
+    p_xy = p_xy * coef[None, :]
+    p_xx = p_xx * coef[None, :]
+    p_yy = p_yy * coef[None, :]
+    d = x_ref.shape[1]
+    block_d = cfg.block_d
+    f32 = jnp.float32
+    # The gradient products are float32 x float32 whatever the input dtype.
+    bprec = _dot_precision(cfg, jnp.float32)
+
+    def body(k, carry):
+        sl = pl.ds(pl.multiple_of(k * block_d, block_d), block_d)
+        xc = x_ref[:, sl].astype(f32)
+        yc = y_ref[:, sl].astype(f32)
+        gx = xc * rx - _dot(p_xy, yc, precision=bprec) + _dot(p_xx, xc, precision=bprec)
+        gy = (
+            yc * ry
+            - _dot(p_xy, xc, trans_a=True, precision=bprec)
+            + _dot(p_yy, yc, precision=bprec)
+        )
+        gx_ref[:, sl] = gx.astype(gx_ref.dtype)
+        gy_ref[:, sl] = gy.astype(gy_ref.dtype)
+        return carry
+
+    jax.lax.fori_loop(0, d // block_d, body, 0)
+
+
+# --------------------------------------------------------------------------- pallas calls
+
+
+def _compiler_params(cfg: FusedConfig, n: int, m: int):
+    if cfg.interpret or _pl_triton is None:
+        return None
+    warps = cfg.num_warps
+    if warps is None:
+        tile = n * m + n * n + m * m
+        tile *= 2 if cfg.variant == "scaling" else 1
+        warps = 4 if tile <= 16384 else 8
+    return _pl_triton.CompilerParams(num_warps=warps, num_stages=1)
+
+
+def _call_fwd(x, y, a, b, scale, num_iters, cfg):
+    bsz, n, d = x.shape
+    m = y.shape[1]
+    kernel = functools.partial(
+        _fwd_kernel,
+        scale=scale,
+        num_iters=num_iters,
+        cfg=cfg,
+        precision=_dot_precision(cfg, x.dtype),
+    )
+    vec = lambda k: pl.BlockSpec((None, k), lambda i: (i, 0))
+    out_shape = [
+        jax.ShapeDtypeStruct((bsz, n), jnp.float32),
+        jax.ShapeDtypeStruct((bsz, m), jnp.float32),
+        jax.ShapeDtypeStruct((bsz, n), jnp.float32),
+        jax.ShapeDtypeStruct((bsz, m), jnp.float32),
+    ]
+    return pl.pallas_call(
+        kernel,
+        out_shape=out_shape,
+        grid=(bsz,),
+        in_specs=[
+            pl.BlockSpec((None, n, d), lambda i: (i, 0, 0)),
+            pl.BlockSpec((None, m, d), lambda i: (i, 0, 0)),
+            vec(n),
+            vec(m),
+        ],
+        out_specs=[vec(n), vec(m), vec(n), vec(m)],
+        compiler_params=_compiler_params(cfg, n, m),
+        interpret=cfg.interpret,
+        name="sinkhorn_fused_fwd",
+    )(x, y, a, b)
+
+
+def _call_bwd(x, y, a, b, pots, ct, scale, cfg):
+    bsz, n, d = x.shape
+    m = y.shape[1]
+    kernel = functools.partial(
+        _bwd_kernel, scale=scale, cfg=cfg, precision=_dot_precision(cfg, x.dtype)
+    )
+    vec = lambda k: pl.BlockSpec((None, k), lambda i: (i, 0))
+    return pl.pallas_call(
+        kernel,
+        out_shape=[
+            jax.ShapeDtypeStruct((bsz, n, d), x.dtype),
+            jax.ShapeDtypeStruct((bsz, m, d), y.dtype),
+        ],
+        grid=(bsz,),
+        in_specs=[
+            pl.BlockSpec((None, n, d), lambda i: (i, 0, 0)),
+            pl.BlockSpec((None, m, d), lambda i: (i, 0, 0)),
+            vec(n),
+            vec(m),
+            vec(n),
+            vec(m),
+            vec(n),
+            vec(m),
+            vec(1),
+        ],
+        out_specs=[
+            pl.BlockSpec((None, n, d), lambda i: (i, 0, 0)),
+            pl.BlockSpec((None, m, d), lambda i: (i, 0, 0)),
+        ],
+        compiler_params=_compiler_params(cfg, n, m),
+        interpret=cfg.interpret,
+        name="sinkhorn_fused_bwd",
+    )(x, y, a, b, *pots, ct[:, None].astype(jnp.float32))
+
+
+def _value(a, b, pots, scale):
+    f, g, px, py = pots
+    return (jnp.sum(a * (f - px), -1) + jnp.sum(b * (g - py), -1)) / scale
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))
+def _fused_core(x, y, a, b, scale, num_iters, cfg):
+    pots = _call_fwd(x, y, a, b, scale, num_iters, cfg)
+    return _value(a, b, pots, scale)
+
+
+def _fused_core_fwd(x, y, a, b, scale, num_iters, cfg):
+    pots = _call_fwd(x, y, a, b, scale, num_iters, cfg)
+    return _value(a, b, pots, scale), (x, y, a, b, pots)
+
+
+def _fused_core_bwd(scale, num_iters, cfg, res, ct):
+    del num_iters
+    x, y, a, b, pots = res
+    gx, gy = _call_bwd(x, y, a, b, pots, ct, scale, cfg)
+    f, g, px, py = pots
+    ga = ct[:, None] * (f - px) / scale
+    gb = ct[:, None] * (g - py) / scale
+    return gx, gy, ga.astype(a.dtype), gb.astype(b.dtype)
+
+
+_fused_core.defvjp(_fused_core_fwd, _fused_core_bwd)
+
+
+def _pad_to(arr, axis, size):
+    extra = size - arr.shape[axis]
+    if extra == 0:
+        return arr
+    widths = [(0, 0)] * arr.ndim
+    widths[axis] = (0, extra)
+    return jnp.pad(arr, widths)
+
+
+def _flatten_and_pad(x, y, a, b, cfg):
+    p = prepare_inputs(x, y, a, b)
+    n, d = p.x.shape[-2:]
+    m = p.y.shape[-2]
+    if not fused_supported(n, m, d, p.x.dtype):
+        raise ValueError(
+            f"shape or dtype out of the fused kernel's range: n={n}, m={m} (padded to "
+            f"{_pad_points(n)}, {_pad_points(m)}; at most {MAX_POINTS}), d={d}, dtype "
+            f"{p.x.dtype} (float32 or bfloat16)"
+        )
+    bsz = math.prod(p.batch_shape)
+    n_p, m_p = _pad_points(n), _pad_points(m)
+    d_p = -(-d // cfg.block_d) * cfg.block_d
+    xf = _pad_to(_pad_to(p.x.reshape(bsz, n, d), 1, n_p), 2, d_p)
+    yf = _pad_to(_pad_to(p.y.reshape(bsz, m, d), 1, m_p), 2, d_p)
+    af = _pad_to(p.a.reshape(bsz, n).astype(jnp.float32), 1, n_p)
+    bf = _pad_to(p.b.reshape(bsz, m).astype(jnp.float32), 1, m_p)
+    return p, xf, yf, af, bf
+
+
+def sinkhorn_divergence_fused(
+    x, y, a=None, b=None, *, epsilon, num_iters, config: FusedConfig | None = None
+):
+    """Debiased Sinkhorn divergence through the fused Pallas kernels.
+
+    Args:
+      x: ``[..., n, d]`` first cloud; y: ``[..., m, d]`` second cloud (leading
+        dimensions broadcast), float32 or bfloat16, padded n, m <= 128.
+      a: optional ``[..., n]`` non-negative weights (0 = padded point);
+      b: optional ``[..., m]``. Normalised to sum 1 per problem.
+      epsilon: entropic regularisation (> 0, static), in units of the cost.
+      num_iters: Sinkhorn sweeps (>= 1, static).
+      config: :class:`FusedConfig` (variant, tiling, interpret mode).
+
+    Returns:
+      ``[...]`` float32 divergences, differentiable w.r.t. x, y, a, b through
+      the envelope-gradient custom VJP (see the module docstring).
+
+    Raises:
+      ValueError: bad shapes / arguments, or a shape outside the kernel's range.
+    """
+    cfg = FusedConfig() if config is None else config
+    eps = check_epsilon(epsilon)
+    iters = check_num_iters(num_iters)
+    p, xf, yf, af, bf = _flatten_and_pad(x, y, a, b, cfg)
+    out = _fused_core(xf, yf, af, bf, LOG2E / eps, iters, cfg)
+    return out.reshape(p.batch_shape)
+
+
+def sinkhorn_potentials_fused(
+    x, y, a=None, b=None, *, epsilon, num_iters, config: FusedConfig | None = None
+):
+    """Potentials ``(f, g, p_x, p_y)`` from the fused forward kernel (testing aid).
+
+    Shapes ``[..., n], [..., m], [..., n], [..., m]``, in units of the cost (the
+    kernel's base-2 potentials divided by ``log2(e) / eps``).
+    """
+    cfg = FusedConfig() if config is None else config
+    eps = check_epsilon(epsilon)
+    iters = check_num_iters(num_iters)
+    p, xf, yf, af, bf = _flatten_and_pad(x, y, a, b, cfg)
+    n, m = p.x.shape[-2], p.y.shape[-2]
+    scale = LOG2E / eps
+    f, g, px, py = _call_fwd(xf, yf, af, bf, scale, iters, cfg)
+    bs = p.batch_shape
+    return (
+        (f[:, :n] / scale).reshape(*bs, n),
+        (g[:, :m] / scale).reshape(*bs, m),
+        (px[:, :n] / scale).reshape(*bs, n),
+        (py[:, :m] / scale).reshape(*bs, m),
+    )
