@@ -167,14 +167,15 @@ def _level_result(level, prep, pt, rep, settings, censor, ks, windows, pac_lags,
     def derived(d):
         q, epr = d["q"], d["epr"]
         pr = pac_ratio(q, eps)
+        zero = np.zeros(q.shape[0])
         ki = np.asarray(ks) - 1
         out = {
             "q": q,
             "p_ctrl": d["p_ctrl"],
             "epr": epr,
             "pac_ratio": pr,
-            "auc_epr": np.stack([auc_epr(epr, w) for w in windows], axis=-1),
-            "auc_pac": np.stack([auc_pac(pr, w) for w in windows], axis=-1),
+            "auc_epr": np.stack([auc_epr(epr, w) for w in windows] + [zero], axis=-1)[..., :-1],
+            "auc_pac": np.stack([auc_pac(pr, w) for w in windows] + [zero], axis=-1)[..., :-1],
             "pac_slope": pac_slope(q, pac_lags, eps),
             "epr_slope": (
                 least_squares_slope(np.asarray(ks), epr[:, ki])
@@ -448,7 +449,7 @@ def metrics_from_arrays(
     ks = parse_lags(k)
     windows = _positive_ints(list(windows), "windows") if windows else ()
     if pac_range is None:
-        pac_range = (1, max(ks))
+        pac_range = (1, max(2, max(ks)))
     lo, hi = (int(x) for x in pac_range)
     if lo < 1 or hi <= lo:
         raise ValueError(f"pac_range must be (lo, hi) with 1 <= lo < hi; got {pac_range}")

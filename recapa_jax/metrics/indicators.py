@@ -162,7 +162,8 @@ def as_error_matrix(
         if bad.any():
             i, t = (int(v[0]) for v in np.nonzero(bad))
             raise ValueError(
-                f"{name}[{i}, {t}] = {arr[i, t]!r} is not binary; error indicators must be 0 or 1"
+                f"{name}[{i}, {t}] = {arr[i, t].item()!r} is not binary; "
+                "error indicators must be 0 or 1"
             )
         e = vals.astype(bool)
     return e, L

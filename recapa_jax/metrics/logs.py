@@ -101,6 +101,11 @@ class EpisodeTable:
         )
 
 
+def _py(x):
+    """A NumPy scalar as a plain Python value (for readable messages)."""
+    return x.item() if hasattr(x, "item") else x
+
+
 def _resolve_columns(columns: Mapping | None) -> dict:
     cols = dict(DEFAULT_COLUMNS)
     if columns:
@@ -122,7 +127,7 @@ def _parse_flag(values, name: str, rows) -> np.ndarray:
         if not ok.all():
             j = int(np.flatnonzero(~ok)[0])
             raise ValueError(
-                f"column '{name}' {rows(j)} has value {arr[j]!r}; expected 0/1 or true/false"
+                f"column '{name}' {rows(j)} has value {_py(arr[j])!r}; expected 0/1 or true/false"
             )
         return arr.astype(bool)
     out = np.empty(arr.shape[0], dtype=bool)
@@ -259,7 +264,7 @@ def steps_to_episodes(
         j = order[starts[bad[0]]]
         eid = episode_ids[c_s[starts[bad[0]]]]
         raise ValueError(
-            f"{source}: episode {eid!r} starts at step {int(steps[j])} ({rows_of(j)}); every "
+            f"{source}: episode {_py(eid)!r} starts at step {int(steps[j])} ({rows_of(j)}); every "
             f"episode must start at step {base}. If its id changed mid-episode, the steps of one "
             "episode were split across ids; if rows were lost, steps are missing"
         )
@@ -280,7 +285,7 @@ def steps_to_episodes(
             )
         else:
             what = f"steps {sp} -> {sc} ({rows_of(j_prev)} -> {rows_of(j)}): missing steps"
-        raise ValueError(f"{source}: episode {eid!r}: {what}")
+        raise ValueError(f"{source}: episode {_py(eid)!r}: {what}")
     lengths = np.bincount(code, minlength=E).astype(np.int64)
     T = int(lengths.max())
     pos = steps - base
@@ -313,7 +318,7 @@ def steps_to_episodes(
                 i = int(np.flatnonzero(~const)[0])
                 raise ValueError(
                     f"{source}: column '{name}' (horizon) changes within episode "
-                    f"{episode_ids[i]!r}; the horizon is a property of the episode"
+                    f"{_py(episode_ids[i])!r}; the horizon is a property of the episode"
                 )
             context[key] = grid
     injected = None
