@@ -187,6 +187,7 @@ def steps_to_episodes(
     step_base: int | None = None,
     source: str = "table",
     row_numbers: np.ndarray | None = None,
+    available: Sequence[str] | None = None,
 ) -> EpisodeTable:
     """Turn per-step columns into padded episode arrays.
 
@@ -198,6 +199,7 @@ def steps_to_episodes(
       step_base: first step of every episode (default: the smallest step in the log).
       source: name used in messages.
       row_numbers: ``[N]`` row labels used in messages (file line numbers).
+      available: every column name of the source (for messages; default ``rows`` keys).
 
     Returns:
       :class:`EpisodeTable` with ``E`` episodes padded to ``T = max length``.
@@ -209,7 +211,7 @@ def steps_to_episodes(
         (horizon) that changes within an episode.
     """
     cols = _resolve_columns(columns)
-    have = list(rows.keys())
+    have = list(available) if available is not None else list(rows.keys())
     need = {"episode": cols["episode"], "step": cols["step"]}
     for lvl in levels:
         if lvl not in LEVEL_COLUMNS:
@@ -226,7 +228,7 @@ def steps_to_episodes(
                 f"{source}: column '{actual}' ({logical}) not found; columns are {have}{hint}"
             )
     n = len(rows[cols["episode"]])
-    for name in have:
+    for name in rows:
         if len(rows[name]) != n:
             raise ValueError(
                 f"{source}: column '{name}' has {len(rows[name])} values, "
@@ -270,7 +272,9 @@ def steps_to_episodes(
         )
     same = c_s[1:] == c_s[:-1]
     d = np.diff(s_s)
-    viol = np.flatnonzero(same & (d != 1))
+    viol = np.flatnonzero(same & (d <= 0))  # repeats and reversals first, then gaps
+    if not viol.size:
+        viol = np.flatnonzero(same & (d != 1))
     if viol.size:
         v = int(viol[0])
         j_prev, j = order[v], order[v + 1]
@@ -338,8 +342,9 @@ def steps_to_episodes(
     )
 
 
-def _read_jsonl(path: str, wanted: set) -> tuple[dict, np.ndarray]:
+def _read_jsonl(path: str, wanted: set) -> tuple[dict, np.ndarray, list]:
     cols: dict = {}
+    names: list = []
     lines = []
     n = 0
     with open(path, encoding="utf-8") as fh:
@@ -353,6 +358,8 @@ def _read_jsonl(path: str, wanted: set) -> tuple[dict, np.ndarray]:
                 raise ValueError(f"{path}: line {lineno} is not valid JSON ({exc.msg})") from None
             if not isinstance(obj, dict):
                 raise ValueError(f"{path}: line {lineno} is not a JSON object (one step per line)")
+            if not n:
+                names = list(obj)
             for key in obj:
                 if key in wanted and key not in cols:
                     if n:
@@ -377,10 +384,10 @@ def _read_jsonl(path: str, wanted: set) -> tuple[dict, np.ndarray]:
             arr = np.empty(len(vals), dtype=object)
             arr[:] = vals
         out[key] = arr
-    return out, np.asarray(lines, dtype=np.int64)
+    return out, np.asarray(lines, dtype=np.int64), names
 
 
-def _read_csv(path: str, wanted: set, delimiter: str) -> tuple[dict, np.ndarray]:
+def _read_csv(path: str, wanted: set, delimiter: str) -> tuple[dict, np.ndarray, list]:
     with open(path, newline="", encoding="utf-8") as fh:
         reader = csv.reader(fh, delimiter=delimiter)
         try:
@@ -402,7 +409,7 @@ def _read_csv(path: str, wanted: set, delimiter: str) -> tuple[dict, np.ndarray]
                 cols[h].append(rec[i].strip())
             lines.append(lineno)
     out = {h: np.asarray(v) for h, v in cols.items()}
-    return out, np.asarray(lines, dtype=np.int64)
+    return out, np.asarray(lines, dtype=np.int64), header
 
 
 def read_log(
@@ -446,13 +453,14 @@ def read_log(
     cols = _resolve_columns(columns)
     wanted = {v for v in cols.values() if v is not None}
     if fmt == "jsonl":
-        data, lines = _read_jsonl(path, wanted)
+        data, lines, names = _read_jsonl(path, wanted)
     elif fmt in ("csv", "tsv"):
-        data, lines = _read_csv(path, wanted, "," if fmt == "csv" else "\t")
+        data, lines, names = _read_csv(path, wanted, "," if fmt == "csv" else "\t")
     else:
         raise ValueError(f"unknown log format {fmt!r}; expected 'jsonl', 'csv' or 'tsv'")
     if lines.size == 0:
         raise ValueError(f"{path}: the log has no rows (no steps)")
     return steps_to_episodes(
-        data, columns=columns, levels=levels, step_base=step_base, source=path, row_numbers=lines
+        data, columns=columns, levels=levels, step_base=step_base, source=path,
+        row_numbers=lines, available=names,
     )
