@@ -14,8 +14,13 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 
 from .bootstrap import bootstrap_weights, percentile_ci
-from .epr import CONTEXT_KEYS, MATCH_KEYS, STRATA_KEYS, evaluate, prepare_level
-from .indicators import _first_error_times, as_error_matrix, censoring_guard, encode_context
+from .epr import CONTEXT_KEYS, MATCH_KEYS, STRATA_KEYS, evaluate, matching_cells, prepare_level
+from .indicators import (
+    _first_error_times,
+    as_error_matrix,
+    censoring_guard,
+    encode_context_compact,
+)
 from .pac import auc_epr, auc_pac, least_squares_slope, pac_ratio, pac_slope
 from .results import Estimate, LevelResult, MetricsResult
 
@@ -480,7 +485,7 @@ def metrics_from_arrays(
     contexts = {}
     for key, val in (("subgoal", subgoal), ("horizon", horizon), ("category", category)):
         if val is not None:
-            contexts[key] = encode_context(
+            contexts[key] = encode_context_compact(
                 val, L, T, name=key, bins=horizon_bins if key == "horizon" else None
             )
     if latent is not None:
@@ -517,6 +522,9 @@ def metrics_from_arrays(
         ),
     }
 
+    cells = None
+    if estimator_r == "matched":
+        cells = matching_cells(contexts, match_r, E, T, time_bin_width)
     preps = {}
     t0s = {}
     censors = {}
@@ -535,7 +543,7 @@ def metrics_from_arrays(
             ipcw=ipcw, ipcw_strata=strata_r, t0_bins=ipcw_t0_bins,
             time_bin_width=time_bin_width, exclude_own_episode=exclude_own_episode,
             n_neighbors=n_neighbors, metric=metric, max_latent_pairs=max_latent_pairs,
-            first_error=first,
+            first_error=first, cells=cells,
         )
         censors[name] = censoring_guard(
             t0, L, list(ks) + list(windows), quantile=censoring_quantile, warn=warn, label=name
@@ -544,7 +552,7 @@ def metrics_from_arrays(
 
     point = {name: evaluate(p, np.ones((1, E), dtype=np.float64)) for name, p in preps.items()}
     blocks: dict = {name: [] for name in preps}
-    for W in bootstrap_weights(E, n_resamples, seed):
+    for W in bootstrap_weights(E, n_resamples, seed, dtype=np.uint8):
         for name, p in preps.items():
             blocks[name].append(evaluate(p, W))
     out = {}

@@ -37,7 +37,9 @@ def bootstrap_weights(
       n_episodes: ``E``.
       n_resamples: ``R`` (total over all blocks).
       seed: seed of ``numpy.random.default_rng``.
-      dtype: dtype of the blocks (counts are exact in float32 up to 2**24).
+      dtype: dtype of the blocks: float (exact up to 2**24 in float32) or an
+        unsigned integer type (uint8: a quarter of the memory traffic; a count that
+        does not fit raises, which for uint8 needs an episode drawn 256 times).
 
     Yields:
       ``w [r, E]``: row ``b`` counts how often each episode was drawn in that
@@ -52,8 +54,13 @@ def bootstrap_weights(
         r = min(r_max, n_resamples - done)
         idx = rng.integers(0, max(n_episodes, 1), size=(r, n_episodes), dtype=np.int64)
         w = np.empty((r, n_episodes), dtype=dtype)
+        top = 0
         for b in range(r):  # row-wise bincount: cache friendly, faster than one flat call
-            w[b] = np.bincount(idx[b], minlength=n_episodes)
+            c = np.bincount(idx[b], minlength=n_episodes)
+            top = max(top, int(c.max(initial=0)))
+            w[b] = c
+        if np.issubdtype(np.dtype(dtype), np.integer) and top > np.iinfo(dtype).max:
+            raise ValueError(f"a bootstrap count of {top} does not fit {np.dtype(dtype)}")
         done += r
         yield w
 

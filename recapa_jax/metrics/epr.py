@@ -68,14 +68,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["CONTEXT_KEYS", "MATCH_KEYS", "STRATA_KEYS", "PreparedLevel", "prepare_level"]
+from .indicators import factorize
+
+__all__ = [
+    "CONTEXT_KEYS",
+    "MATCH_KEYS",
+    "STRATA_KEYS",
+    "PreparedLevel",
+    "evaluate",
+    "matching_cells",
+    "prepare_level",
+]
 
 CONTEXT_KEYS = ("subgoal", "horizon", "category")
 MATCH_KEYS = ("subgoal", "horizon", "category", "time", "latent")
 STRATA_KEYS = ("t0", "subgoal", "horizon", "category")
-
-# Dense (episode, cell) compaction is used below this many keys, np.unique above.
-_DENSE_KEYS = 1 << 24
 
 
 @dataclass
@@ -97,7 +104,7 @@ class PreparedLevel:
     stratum_starts: np.ndarray  # [S] first group of each stratum
     stratum_coarse: np.ndarray  # [S] coarse stratum (strata keys without t0) of each stratum
     group_cell: np.ndarray  # [G] matching cell of each group ("pooled" mode), else 0
-    ctrl_episode: np.ndarray  # [n_r], sorted by cell
+    ctrl_episode: np.ndarray | None  # [n_r], sorted by cell (None: row i = episode i)
     ctrl_cols: np.ndarray  # [n_r, 2K]: eligible controls(K), control errors(K)
     ctrl_bounds: np.ndarray  # [n_cells + 1]
     info: dict = field(default_factory=dict)
@@ -111,38 +118,49 @@ class PreparedLevel:
         return self._cast[key]
 
 
-def _combine_codes(code_list: list[np.ndarray], valid: np.ndarray) -> tuple[np.ndarray, int]:
-    """Combine per-step integer codes ([E, T], -1 on padding) into one compact code."""
-    E, T = valid.shape
-    if not code_list:
-        out = np.where(valid, 0, -1).astype(np.int64)
-        return out, 1
-    combined = np.zeros((E, T), dtype=np.int64)
-    radix = 1
-    for c in code_list:
-        n = int(c.max()) + 1 if c.size else 1
-        n = max(n, 1)
-        if radix * n > np.iinfo(np.int64).max // 4:
-            combined, radix = _compact(combined, valid)
-        combined = combined * n + np.maximum(c, 0)
+def _at(code: np.ndarray, i: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Value of a per-episode ``[E]`` or per-step ``[E, T]`` code at steps ``(i, t)``."""
+    return code[i] if code.ndim == 1 else code[i, t]
+
+
+def _combine_codes(code_list: list[np.ndarray], E: int, T: int) -> np.ndarray:
+    """Mixed-radix combination of ``[E]`` / ``[E, T]`` codes (>= 0 on valid steps).
+
+    Returns an ``[E, T]`` int64 array (a broadcast view when every part is
+    per-episode); the values are *not* compact and are read on valid steps only.
+    """
+    ep = np.zeros(E, dtype=np.int64)
+    for c in (c for c in code_list if c.ndim == 1):
+        ep = ep * (int(c.max(initial=0)) + 1) + c
+    if ep.size:
+        ep = factorize(ep)
+    steps = [c for c in code_list if c.ndim == 2]
+    if not steps:
+        return np.broadcast_to(ep[:, None], (E, T))
+    radix = int(ep.max(initial=0)) + 1
+    sizes = [int(c.max(initial=0)) + 1 for c in steps]
+    total = radix * int(np.prod(sizes, dtype=np.float64))
+    dtype = np.int32 if total < (1 << 31) else np.int64
+    grid = ep.astype(dtype)[:, None]
+    for c, n in zip(steps, sizes, strict=True):
+        if radix * n >= (1 << 62):
+            grid = factorize(np.maximum(grid, 0).reshape(-1)).reshape(E, T)
+            radix = int(grid.max(initial=0)) + 1
+        grid = grid * dtype(n) + np.maximum(c, 0).astype(dtype, copy=False)
         radix *= n
-    return _compact(combined, valid)
+    return np.broadcast_to(grid, (E, T))
 
 
-def _compact(codes: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, int]:
-    vals = codes[valid]
-    out = np.full(codes.shape, -1, dtype=np.int64)
-    if vals.size == 0:
-        return out, 1
-    if vals.max() < _DENSE_KEYS:
-        present = np.zeros(int(vals.max()) + 1, dtype=bool)
-        present[vals] = True
-        rank = np.cumsum(present, dtype=np.int64) - 1
-        out[valid] = rank[vals]
-        return out, int(present.sum())
-    uniq, inv = np.unique(vals, return_inverse=True)
-    out[valid] = inv.reshape(-1)
-    return out, int(uniq.size)
+def matching_cells(contexts: dict, match_on, E: int, T: int, time_bin_width: int) -> np.ndarray:
+    """Raw matching cell of every step, ``[E, T]`` int (shared by the error levels).
+
+    Two steps are in the same cell iff they agree on every exact key of
+    ``match_on`` (``latent`` is not an exact key). Values are not compact.
+    """
+    codes = [contexts[k] for k in match_on if k in CONTEXT_KEYS]
+    if "time" in match_on:
+        codes.append(np.broadcast_to(np.arange(T)[None, :] // time_bin_width, (E, T)))
+    return _combine_codes(codes, E, T)
 
 
 def _case_basic(e, L, t0_c, case_idx, K):
@@ -158,8 +176,7 @@ def _case_basic(e, L, t0_c, case_idx, K):
 def _simple_controls(e, L, f, K):
     """Per-episode control counts ``c(k)`` and control errors ``y(k)``, ``[E, 2K]``."""
     E, T = e.shape
-    S = np.zeros((E, T + 1), dtype=np.int32)
-    np.cumsum(e, axis=1, dtype=np.int32, out=S[:, 1:])
+    S = _prefix_sums(e)
     cols = np.zeros((E, 2 * K), dtype=np.float64)
     rows = np.arange(E)
     for k in range(1, K + 1):
@@ -171,38 +188,64 @@ def _simple_controls(e, L, f, K):
     return cols
 
 
-def _pooled_control_rows(e, L, f, cell, n_cells, K):
-    """Control rows per (episode, cell): counts and errors at lags 1..K.
+def _prefix_sums(e: np.ndarray) -> np.ndarray:
+    E, T = e.shape
+    S = np.zeros((E, T + 1), dtype=np.int32)
+    np.cumsum(e, axis=1, dtype=np.int32, out=S[:, 1:])
+    return S
 
-    Returns ``(row_episode [n_r], row_cell [n_r], cols [n_r, 2K])`` sorted by (episode, cell).
+
+def _pooled_control_rows(e, L, f, cell, case_cell_raw, K):
+    """Control counts and errors per (episode, cell), lags 1..K.
+
+    The error-free prefix of each episode is cut into runs of constant cell;
+    a run ``[s, r)`` of episode ``j`` holds ``c(k) = max(0, min(r, L_j - k) - s)``
+    eligible controls whose outcomes sum to ``S_j[min(r, L_j-k) + k] - S_j[s + k]``
+    (``S`` = prefix sums of ``e``), so the cost is per run, not per step.
+
+    Args:
+      e, L, f: errors ``[E, T]``, lengths ``[E]``, error-free prefix lengths ``[E]``.
+      cell: ``[E, T]`` raw cell values; case_cell_raw: ``[n_c]`` raw cells of the cases.
+
+    Returns:
+      ``(row_episode [n_r], row_cell [n_r], cols [n_r, 2K], case_cell [n_c], n_cells, keys)``
+      with compact cells shared by rows and cases, rows sorted by (episode, cell),
+      ``keys = row_episode * n_cells + row_cell``.
     """
     E, T = e.shape
     tt = np.arange(T)
     clean = tt[None, :] < f[:, None]
-    pj = np.nonzero(clean)[0]
-    pc = cell[clean]
-    key = pj.astype(np.int64) * n_cells + pc
-    if E * n_cells <= _DENSE_KEYS:
-        present = np.zeros(E * n_cells, dtype=bool)
-        present[key] = True
-        uniq = np.flatnonzero(present)
-        inv = (np.cumsum(present, dtype=np.int64) - 1)[key]
+    start = clean.copy()
+    if T > 1:
+        start[:, 1:] &= cell[:, 1:] != cell[:, :-1]
+    rj, rs = np.nonzero(start)
+    same_next = np.r_[rj[1:] == rj[:-1], False]
+    re = np.where(same_next, np.r_[rs[1:], 0], f[rj])
+    rc_raw = cell[rj, rs]
+    codes = factorize(np.r_[rc_raw, case_cell_raw])
+    rc, case_cell = codes[: rc_raw.size], codes[rc_raw.size :]
+    n_cells = int(codes.max()) + 1 if codes.size else 1
+    S = _prefix_sums(e)
+    Lr = L[rj]
+    run_cols = np.zeros((rj.size, 2 * K))
+    for k in range(1, K + 1):
+        hi = np.minimum(re, Lr - k)
+        c = np.maximum(hi - rs, 0)
+        y = np.where(
+            c > 0, S[rj, np.clip(hi + k, 0, T)] - S[rj, np.minimum(rs + k, T)], 0
+        )
+        run_cols[:, k - 1] = c
+        run_cols[:, K + k - 1] = y
+    key = rj.astype(np.int64) * n_cells + rc
+    if key.size and np.all(key[1:] > key[:-1]):
+        uniq, inv = key, np.arange(key.size)
     else:
         uniq, inv = np.unique(key, return_inverse=True)
         inv = inv.reshape(-1)
-    n_rows = uniq.size
-    cols = np.zeros((n_rows, 2 * K), dtype=np.float64)
-    horizon_ok = tt[None, :] < L[:, None]
-    for k in range(1, K + 1):
-        if k >= T:
-            break
-        elig = np.zeros((E, T), dtype=bool)
-        elig[:, : T - k] = clean[:, : T - k] & horizon_ok[:, k:]
-        out = np.zeros((E, T), dtype=bool)
-        out[:, : T - k] = elig[:, : T - k] & e[:, k:]
-        cols[:, k - 1] = np.bincount(inv, weights=elig[clean], minlength=n_rows)
-        cols[:, K + k - 1] = np.bincount(inv, weights=out[clean], minlength=n_rows)
-    return uniq // n_cells, uniq % n_cells, cols, uniq
+    cols = np.zeros((uniq.size, 2 * K))
+    for j in range(2 * K):
+        cols[:, j] = np.bincount(inv, weights=run_cols[:, j], minlength=uniq.size)
+    return uniq // n_cells, uniq % n_cells, cols, case_cell, n_cells, uniq
 
 
 def _latent_rates(
@@ -220,10 +263,9 @@ def _latent_rates(
     has = np.zeros((n_c, K), dtype=bool)
     order = np.argsort(pc, kind="stable")
     pj, pt, pc = pj[order], pt[order], pc[order]
-    starts = np.searchsorted(pc, np.arange(cell.max() + 2))
     for g in np.unique(case_cell):
         ci = np.flatnonzero(case_cell == g)
-        a, b = starts[g], starts[g + 1]
+        a, b = np.searchsorted(pc, g, side="left"), np.searchsorted(pc, g, side="right")
         if b == a:
             continue
         cj, ct = pj[a:b], pt[a:b]
@@ -300,6 +342,7 @@ def prepare_level(
     metric: str,
     max_latent_pairs: int,
     first_error: np.ndarray | None = None,
+    cells: np.ndarray | None = None,
 ) -> PreparedLevel:
     """Build the sufficient statistics of one level.
 
@@ -318,13 +361,12 @@ def prepare_level(
       exclude_own_episode, n_neighbors, metric, max_latent_pairs: matched estimator options.
       first_error: ``[E]`` first-error times defining the error-free prefixes of the
         controls (default: ``t0``; differs when cases are given, e.g. injected errors).
+      cells: precomputed :func:`matching_cells` (levels share them).
 
     Returns:
       a :class:`PreparedLevel`.
     """
     E, T = e.shape
-    tt = np.arange(T)
-    valid = tt[None, :] < L[:, None]
     case_idx = np.flatnonzero(t0 >= 0)
     t0_c = t0[case_idx]
     n_c = case_idx.size
@@ -340,7 +382,7 @@ def prepare_level(
     # weight between categories.
     if ipcw and n_c:
         coarse = _combine_case_keys(
-            [contexts[key][case_idx, t0_c] for key in ipcw_strata if key != "t0"], n_c
+            [_at(contexts[key], case_idx, t0_c) for key in ipcw_strata if key != "t0"], n_c
         )
         t0b = _t0_bins(t0_c, t0_bins) if "t0" in ipcw_strata else np.zeros(n_c, np.int64)
         stratum = _combine_case_keys([coarse, t0b], n_c)
@@ -356,14 +398,12 @@ def prepare_level(
     case_cell = np.zeros(n_c, dtype=np.int64)
     extra = None
     if estimator == "matched":
-        codes = [contexts[k] for k in match_on if k in CONTEXT_KEYS]
-        if "time" in match_on:
-            codes.append(np.where(valid, tt[None, :] // time_bin_width, -1))
-        cell, n_cells = _combine_codes(codes, valid)
-        info["n_cells"] = int(n_cells)
+        cell = cells if cells is not None else matching_cells(contexts, match_on, E, T,
+                                                              time_bin_width)
         case_cell = cell[case_idx, t0_c] if n_c else case_cell
         if "latent" in match_on:
             mode = "fixed"
+            info["n_cells"] = int(np.unique(case_cell).size)
             r, has = _latent_rates(
                 e, L, f, cell, latent, case_idx, t0_c, case_cell, K, n_neighbors, metric,
                 max_latent_pairs,
@@ -372,11 +412,15 @@ def prepare_level(
             ctrl_cols = np.zeros((0, 2 * K))
             ctrl_bounds = np.zeros(1, dtype=np.int64)
         else:
-            row_ep, row_cell, rcols, uniq = _pooled_control_rows(e, L, f, cell, n_cells, K)
+            row_ep, row_cell, rcols, case_cell, n_cells, uniq = _pooled_control_rows(
+                e, L, f, cell, case_cell, K
+            )
+            info["n_cells"] = int(n_cells)
             if exclude_own_episode:
                 mode = "fixed"
                 tot = np.zeros((n_cells, 2 * K))
-                np.add.at(tot, row_cell, rcols)
+                for j in range(2 * K):
+                    tot[:, j] = np.bincount(row_cell, weights=rcols[:, j], minlength=n_cells)
                 own = np.zeros((n_c, 2 * K))
                 ckey = case_idx.astype(np.int64) * n_cells + case_cell
                 pos = np.searchsorted(uniq, ckey)
@@ -398,13 +442,9 @@ def prepare_level(
         if mode == "fixed":
             extra = (obs & has, y & has, np.where(obs & has, r, 0.0))
     else:
-        ctrl_episode = np.arange(E)
+        ctrl_episode = None  # one row per episode, in order
         ctrl_cols = _simple_controls(e, L, f, K)
         ctrl_bounds = np.array([0, E])
-        keep = ctrl_cols[:, :K].any(axis=1)
-        ctrl_episode = ctrl_episode[keep]
-        ctrl_cols = ctrl_cols[keep]
-        ctrl_bounds = np.array([0, ctrl_episode.size])
 
     # --- case groups: (stratum, cell) sorted by stratum then cell ---
     gcell = case_cell if mode == "pooled" else np.zeros(n_c, np.int64)
@@ -445,18 +485,38 @@ def prepare_level(
     )
 
 
-def _grouped_sums(W: np.ndarray, episode: np.ndarray, bounds: np.ndarray, cols: np.ndarray):
-    """``out[r, g] = sum_{rows in group g} W[r, episode[row]] * cols[row]``: ``[r, G, C]``."""
+# OpenBLAS runs a GEMM on one thread when m*n*k is below about 2**18; the grouped
+# sums are cut into products that small. Many small multi-threaded products are
+# 10-50x slower on a busy CPU (threads wait for each other), and one large product
+# per group buys nothing here: the work is memory-bound.
+_SINGLE_THREAD_MNK = 200_000
+
+
+def _grouped_sums(W: np.ndarray, episode, bounds: np.ndarray, cols: np.ndarray):
+    """``out[r, g] = sum_{rows in group g} W[r, episode[row]] * cols[row]``: ``[r, G, C]``.
+
+    ``episode=None`` means row ``i`` is episode ``i`` (no gather).
+    """
     r = W.shape[0]
     G = bounds.size - 1
-    out = np.zeros((r, G, cols.shape[1]), dtype=np.float64)
-    if episode.size == 0:
+    C = cols.shape[1]
+    out = np.zeros((r, G, C), dtype=np.float64)
+    if cols.shape[0] == 0:
         return out
-    Wsel = W[:, episode]
+    # integer weights (uint8 counts) are gathered small and converted chunk by chunk
+    Wsel = W if episode is None else W[:, episode]
+    fdt = cols.dtype
+    conv = Wsel.dtype != fdt
+    step = max(16, _SINGLE_THREAD_MNK // max(1, r * C))
+    acc = np.empty((r, C), dtype=fdt)
     for g in range(G):
         a, b = int(bounds[g]), int(bounds[g + 1])
-        if b > a:
-            out[:, g, :] = Wsel[:, a:b] @ cols[a:b]
+        acc[:] = 0
+        for s in range(a, b, step):
+            e = min(s + step, b)
+            A = Wsel[:, s:e]
+            acc += (A.astype(fdt) if conv else A) @ cols[s:e]
+        out[:, g, :] = acc
     return out
 
 
@@ -470,7 +530,8 @@ def evaluate(prep: PreparedLevel, W: np.ndarray) -> dict:
 
     Args:
       prep: sufficient statistics of a level.
-      W: ``[r, E]`` episode weights (ones for the point estimate, bootstrap counts otherwise).
+      W: ``[r, E]`` episode weights: float64 ones for the point estimate, bootstrap
+        counts otherwise (float32, or uint8 counts: summed in float32).
 
     Returns:
       dict of ``[r, K]`` arrays: ``q`` (case probability, IPCW if on), ``p_ctrl``
@@ -482,7 +543,7 @@ def evaluate(prep: PreparedLevel, W: np.ndarray) -> dict:
       can be reweighted).
     """
     K = prep.K
-    dtype = W.dtype
+    dtype = np.float64 if W.dtype == np.float64 else np.float32
     r = W.shape[0]
     case = _grouped_sums(W, prep.case_episode, prep.group_bounds, prep.cols("case", dtype))
     N_G = case[:, :, 0]

@@ -35,6 +35,27 @@ __all__ = [
 ]
 
 
+# Integer codes spanning fewer values than this are factorised without sorting.
+_DENSE_KEYS = 1 << 24
+
+
+def factorize(values: np.ndarray) -> np.ndarray:
+    """Codes ``0 .. n-1`` of a 1-D array in sorted order of the values (like
+    ``np.unique(..., return_inverse=True)``, with a sort-free path for small ints)."""
+    v = np.asarray(values)
+    if v.dtype == bool:
+        v = v.astype(np.int64)
+    if v.size and np.issubdtype(v.dtype, np.integer):
+        lo, hi = int(v.min()), int(v.max())
+        if hi - lo < _DENSE_KEYS:
+            present = np.zeros(hi - lo + 1, dtype=bool)
+            present[v - lo] = True
+            rank = np.cumsum(present, dtype=np.int64) - 1
+            return rank[v - lo]
+    _, inv = np.unique(v, return_inverse=True)
+    return inv.reshape(-1).astype(np.int64)
+
+
 class CensoringWarning(UserWarning):
     """A requested lag or window is not below the 25th percentile of the remaining
     horizon ``T - t0`` (the paper's guard against heavy censoring bias)."""
@@ -286,6 +307,21 @@ def encode_context(values, lengths, T: int, *, name: str, bins=None) -> np.ndarr
     Returns:
       ``codes [E, T] int64`` in ``0 .. n_values - 1`` on valid steps, ``-1`` on padding.
     """
+    codes = encode_context_compact(values, lengths, T, name=name, bins=bins)
+    L = np.asarray(lengths, dtype=np.int64)
+    valid = np.arange(T)[None, :] < L[:, None]
+    grid = codes[:, None] if codes.ndim == 1 else codes
+    return np.where(valid, grid, -1).astype(np.int64)
+
+
+def encode_context_compact(values, lengths, T: int, *, name: str, bins=None) -> np.ndarray:
+    """Like :func:`encode_context` but keeps per-episode input per episode.
+
+    Returns:
+      ``[E]`` codes for ``[E]`` input (every episode counts, even an empty one),
+      ``[E, T]`` codes for ``[E, T]`` input: ``>= 0`` on valid steps (``-1`` or an
+      unused code on padding).
+    """
     L = np.asarray(lengths, dtype=np.int64)
     E = L.shape[0]
     v = np.asarray(values)
@@ -295,11 +331,20 @@ def encode_context(values, lengths, T: int, *, name: str, bins=None) -> np.ndarr
         except (TypeError, ValueError) as exc:
             raise ValueError(f"context '{name}' has values that are not labels") from exc
     if v.shape == (E,):
-        v = np.broadcast_to(v[:, None], (E, T))
-    elif v.shape != (E, T):
+        vals = v
+        valid = None
+    elif v.shape == (E, T) and bins is None and np.issubdtype(v.dtype, np.integer) and v.size and (
+        int(v.max()) - int(v.min()) < _DENSE_KEYS
+    ):
+        # fast path for small integer ids: shifted to start at 0, not compacted (unused
+        # codes are harmless: codes are only compared for equality on valid steps)
+        lo = int(v.min())
+        return v if lo == 0 else v - lo
+    elif v.shape == (E, T):
+        valid = np.arange(T)[None, :] < L[:, None]
+        vals = v[valid]
+    else:
         raise ValueError(f"context '{name}' has shape {v.shape}; expected ({E},) or ({E}, {T})")
-    valid = np.arange(T)[None, :] < L[:, None]
-    vals = v[valid]
     if bins is not None:
         if not np.issubdtype(vals.dtype, np.number):
             raise ValueError(f"context '{name}' must be numeric to be binned; got {vals.dtype}")
@@ -309,8 +354,9 @@ def encode_context(values, lengths, T: int, *, name: str, bins=None) -> np.ndarr
         vals = np.digitize(vals, edges)
     if np.issubdtype(vals.dtype, np.floating) and not np.all(np.isfinite(vals)):
         raise ValueError(f"context '{name}' has NaN/inf at a valid step")
+    inv = factorize(vals.reshape(-1)) if vals.size else np.zeros(0, dtype=np.int64)
+    if valid is None:
+        return inv
     codes = np.full((E, T), -1, dtype=np.int64)
-    if vals.size:
-        _, inv = np.unique(vals, return_inverse=True)
-        codes[valid] = inv.reshape(-1)
+    codes[valid] = inv
     return codes
