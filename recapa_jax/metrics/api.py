@@ -28,6 +28,7 @@ __all__ = ["DEFAULT_WINDOWS", "error_propagation", "metrics_from_arrays", "parse
 
 DEFAULT_WINDOWS = (3, 5)
 ESTIMATORS = ("auto", "simple", "matched")
+_ALIASES = {"family": "category", "subgoal_id": "subgoal"}
 
 
 def parse_lags(k) -> tuple[int, ...]:
@@ -95,7 +96,7 @@ def _resolve(
     if match_on is not None:
         if isinstance(match_on, str):
             match_on = tuple(x for x in match_on.replace("+", ",").split(",") if x.strip())
-        match_on = tuple(str(m).strip() for m in match_on)
+        match_on = tuple(_ALIASES.get(str(m).strip(), str(m).strip()) for m in match_on)
         for m in match_on:
             if m not in MATCH_KEYS:
                 raise ValueError(f"unknown matching key {m!r}; expected some of {MATCH_KEYS}")
@@ -123,7 +124,7 @@ def _resolve(
     else:
         if isinstance(ipcw_strata, str):
             ipcw_strata = tuple(x for x in ipcw_strata.replace("+", ",").split(",") if x.strip())
-        ipcw_strata = tuple(ipcw_strata)
+        ipcw_strata = tuple(_ALIASES.get(str(k).strip(), str(k).strip()) for k in ipcw_strata)
         for key in ipcw_strata:
             if key not in STRATA_KEYS:
                 raise ValueError(
@@ -353,7 +354,7 @@ def _level_result(level, prep, pt, rep, settings, censor, ks, windows, pac_lags,
         "n_cases_observed": {k: float(n_case_k[k - 1]) for k in ks},
     }
     s = dict(settings)
-    s.update({f"n_{k}": v for k, v in prep.info.items() if k.startswith("n_")})
+    s.update({k: v for k, v in prep.info.items() if k.startswith("n_")})
     return LevelResult(
         level=level,
         n_episodes=prep.n_episodes,
@@ -554,7 +555,7 @@ def metrics_from_arrays(
     blocks: dict = {name: [] for name in preps}
     for W in bootstrap_weights(E, n_resamples, seed, dtype=np.uint8):
         for name, p in preps.items():
-            blocks[name].append(evaluate(p, W))
+            blocks[name].append(evaluate(p, W, counts=False))
     out = {}
     for name, p in preps.items():
         if blocks[name]:

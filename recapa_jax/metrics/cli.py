@@ -8,7 +8,7 @@ import os
 import sys
 import warnings
 
-from .analysis import compare, group_metrics
+from .analysis import compare, group_metrics, matching_robustness
 from .api import parse_lags
 from .logs import DEFAULT_COLUMNS, read_log
 from .plotting import plot_curves
@@ -154,6 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="log format (default: from the extension)")
     p.add_argument("--step-base", type=int, help="first step of each episode (default: the "
                                                  "smallest step in the log)")
+    p.add_argument("--robustness", action="store_true",
+                   help="also run the matched estimator under several matching choices (none, "
+                        "each key, all keys, + time, other episodes only) and report the spread")
     p.add_argument("--quiet", action="store_true", help="do not print the tables")
     return p
 
@@ -195,6 +198,22 @@ def _labels(paths, given) -> list[str]:
     return out
 
 
+def _robustness(table, levels, args, opts) -> dict:
+    if args.no_context or not table.context:
+        raise ValueError("--robustness needs context columns (subgoal_id, horizon, family)")
+    keep = ("k", "windows", "ipcw", "pac_range", "pac_eps", "n_resamples", "confidence",
+            "time_bin_width", "horizon_bins")
+    kw = {k: opts[k] for k in keep}
+    if "ipcw_strata" in opts:
+        kw["ipcw_strata"] = opts["ipcw_strata"]
+    ctx = {k: table.context[k] for k in ("subgoal", "horizon", "category") if k in table.context}
+    return {
+        lvl: matching_robustness(table.errors[lvl], table.lengths, level=lvl, seed=args.seed,
+                                 warn=False, **ctx, **kw)
+        for lvl in levels
+    }
+
+
 def run(args) -> int:
     levels = ("action", "subgoal") if args.level == "both" else (args.level,)
     columns = dict(args.column)
@@ -227,18 +246,23 @@ def run(args) -> int:
                 for i, (t, lab) in enumerate(zip(tables, labels, strict=True))
             ]
             comps = [compare(results[0], r) for r in results[1:]]
+            robust = {}
+            if args.robustness:
+                robust = _robustness(tables[0], levels, args, opts)
             if not args.quiet:
                 print("\n\n".join(str(r) for r in results))
                 for c in comps:
                     print()
                     print(c)
+                for lvl, rep in robust.items():
+                    print(f"\nlevel '{lvl}' ({labels[0]}): {rep}")
+            models = {r.label: r.to_dict() for r in results}
+            for lvl, rep in robust.items():
+                models[results[0].label][lvl]["robustness"] = rep.to_dict()
             if comps:
-                out_json = {
-                    "models": {r.label: r.to_dict() for r in results},
-                    "comparisons": [c.to_dict() for c in comps],
-                }
+                out_json = {"models": models, "comparisons": [c.to_dict() for c in comps]}
             else:
-                out_json = results[0].to_dict()
+                out_json = models[results[0].label]
     for w in caught:
         print(f"warning: {w.message}", file=sys.stderr)
     if args.json:

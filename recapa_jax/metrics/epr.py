@@ -525,13 +525,14 @@ def _div(num, den):
         return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
 
 
-def evaluate(prep: PreparedLevel, W: np.ndarray) -> dict:
+def evaluate(prep: PreparedLevel, W: np.ndarray, counts: bool = True) -> dict:
     """Estimates for a block of weight rows.
 
     Args:
       prep: sufficient statistics of a level.
       W: ``[r, E]`` episode weights: float64 ones for the point estimate, bootstrap
         counts otherwise (float32, or uint8 counts: summed in float32).
+      counts: compute ``n_ctrl`` exactly (the bootstrap skips it: NaN).
 
     Returns:
       dict of ``[r, K]`` arrays: ``q`` (case probability, IPCW if on), ``p_ctrl``
@@ -593,7 +594,12 @@ def evaluate(prep: PreparedLevel, W: np.ndarray) -> dict:
         p = _div(np.where(defined, wM * np.nan_to_num(R_G), 0.0).sum(1), den_m)
         epr = case_m - p
         n_epr = np.where(defined, M_G, 0.0).sum(1)
-        n_ctrl = np.where(defined, C_cell[:, prep.group_cell, :], 0.0).sum(1)
+        if counts:  # control steps of the cells that serve at least one case, each once
+            used = np.zeros(C_cell.shape)
+            np.add.at(used, (slice(None), prep.group_cell), defined.astype(np.float64))
+            n_ctrl = (C_cell * (used > 0)).sum(1)
+        else:
+            n_ctrl = np.full((r, K), np.nan)
     else:  # fixed control rates
         A_G = case[:, :, 1 + 2 * K : 1 + 3 * K]
         B_G = case[:, :, 1 + 3 * K : 1 + 4 * K]

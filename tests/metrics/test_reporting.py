@@ -190,6 +190,13 @@ def test_cli_end_to_end(tmp_path, capsys):
     assert d["comparisons"][0]["other"] == "ours"
     assert list(d["models"]["base"]) == ["action"]
 
+    rc = main([str(tmp_path / "ours.jsonl"), "--k", "2", "--resamples", "20", "--robustness",
+               "--match-on", "family,subgoal", "--json", str(tmp_path / "rb.json"), "--quiet"])
+    assert rc == 0
+    d = json.loads((tmp_path / "rb.json").read_text())
+    assert d["action"]["settings"]["match_on"] == ["category", "subgoal"]
+    assert d["subgoal"]["robustness"]["reference"] == "subgoal+category"
+
     rc = main([str(tmp_path / "ours.jsonl"), "--group-by", "family", "--k", "3",
                "--resamples", "20", "--json", str(tmp_path / "g.json"), "--quiet"])
     assert rc == 0
