@@ -1,0 +1,358 @@
+"""The MJX household-rearrangement environment.
+
+Unbatched and pure: ``reset(key) -> State`` and ``step(state, action) -> State``
+with brax's ``State`` (``pipeline_state, obs, reward, done, metrics, info``), so
+``brax.envs.wrappers.training`` (vmap, episode, auto-reset) and brax's trainers
+run on it unchanged. ``pipeline_state`` is a :class:`world.WorldState` holding
+the MJX data *and* the task, so auto-reset restores a whole episode.
+
+Actions are discrete ids (see ``skills``); a float vector of size
+``action_size`` (verb scores then argument scores, as a continuous-action RL
+agent emits) is decoded by argmax, so brax PPO can drive the same environment.
+An out-of-range id is a labelled no-op, never an error inside jit.
+
+Per-step labels in ``state.info`` (the oracle's verdict on the action just taken):
+``error_action``, ``error_subgoal``, ``action_ok``, ``oracle_action``,
+``subgoal`` (the subgoal the oracle was working on), ``invalid``, ``undone``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from brax.envs.base import Env, State
+from mujoco import mjx
+
+from recapa_jax.envs import oracle as oracle_lib
+from recapa_jax.envs import progress, scene, skills, taxonomy, tasks, world
+from recapa_jax.envs.config import EnvConfig
+from recapa_jax.envs.task_sampling import sample_task
+
+_KIND_FIXTURE = np.array([-1, scene.SINK, scene.STOVE, scene.FRIDGE, scene.LAMP], np.int32)
+
+
+class HouseholdEnv(Env):
+    """Household rearrangement tasks in MJX. See the module docstring."""
+
+    def __init__(self, config: EnvConfig | None = None):
+        self.config = config or EnvConfig()
+        self._mj_model = mujoco.MjModel.from_xml_string(scene.build_mjcf(self.config.scene))
+        self._mjx_model = mjx.put_model(self._mj_model)
+        self.layout = world.Layout.from_model(self._mj_model, self.config.num_slots)
+
+    # ------------------------------------------------------------ properties --
+    @property
+    def mj_model(self) -> mujoco.MjModel:
+        return self._mj_model
+
+    @property
+    def mjx_model(self) -> mjx.Model:
+        return self._mjx_model
+
+    @property
+    def num_actions(self) -> int:
+        return skills.NUM_ACTIONS
+
+    @property
+    def action_size(self) -> int:
+        """Size of the continuous encoding: verb scores (incl. done) + argument scores."""
+        return skills.NUM_VERBS + 1 + skills.NUM_ARGS
+
+    @property
+    def observation_size(self) -> int:
+        return int(jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape[-1])
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    @property
+    def max_steps(self) -> int:
+        return self.config.max_steps
+
+    # ----------------------------------------------------------------- reset --
+    def reset(self, rng: jax.Array) -> State:
+        cfg = self.config
+        lay = self.layout
+        n = cfg.num_slots
+        k_lay, k_jit, k_types, k_rec, k_pos, k_task = jax.random.split(rng, 6)
+        perm = jax.random.permutation(k_lay, 6)
+        fix_xy = jnp.asarray(scene.LAYOUT_SLOTS)[perm] + jax.random.uniform(
+            k_jit, (6, 2), minval=-0.02, maxval=0.02
+        )
+        types = jax.random.permutation(k_types, tasks.NUM_OBJECT_TYPES)[:n]
+        present = jnp.arange(n) < cfg.num_objects
+        obj_type = jnp.where(present, types, -1).astype(jnp.int32)
+        rec_choices = jnp.asarray(scene.RECEPTACLES, jnp.int32)
+        init_rec = rec_choices[jax.random.randint(k_rec, (n,), 0, len(scene.RECEPTACLES))]
+        k_r, k_a = jax.random.split(k_pos)
+        radius = 0.05 * jnp.sqrt(jax.random.uniform(k_r, (n,)))
+        ang = jax.random.uniform(k_a, (n,), maxval=2 * jnp.pi)
+        tops = jnp.asarray([scene.SUPPORT_TOP.get(f, 0.0) for f in range(6)])
+        pos = jnp.concatenate(
+            [
+                fix_xy[init_rec] + jnp.stack([radius * jnp.cos(ang), radius * jnp.sin(ang)], -1),
+                (tops[init_rec] + scene.OBJECT_RADIUS + 0.003)[:, None],
+            ],
+            -1,
+        )
+        obj_q = jnp.where(present[:, None], pos - jnp.asarray(lay.obj_park), 0.0)
+        g0 = jnp.array([0.0, 0.0, scene.SAFE_Z])
+        data = mjx.make_data(self._mjx_model)
+        qpos = data.qpos.at[lay.gripper_qpos].set(g0).at[lay.obj_qpos.reshape(-1)].set(obj_q.reshape(-1))
+        ctrl = jnp.zeros(self._mj_model.nu).at[:3].set(g0)
+        fixture_pos = jnp.concatenate([fix_xy, jnp.zeros((6, 1))], -1)
+        data = data.replace(qpos=qpos, ctrl=ctrl)
+        data = mjx.forward(skills.episode_model(lay, self._mjx_model, fixture_pos), data)
+        task = sample_task(k_task, cfg, obj_type, jnp.where(present, init_rec, -1))
+        S = cfg.max_horizon
+        ws = world.WorldState(
+            data=data,
+            fixture_pos=fixture_pos,
+            obj_type=obj_type,
+            props=jnp.zeros((n, world.NUM_PROPS), bool),
+            holding=jnp.int32(-1),
+            task=task,
+            sg_done=jnp.zeros(S, bool),
+            t=jnp.int32(0),
+            ended=jnp.bool_(False),
+            success=jnp.bool_(False),
+            flags=jnp.zeros(4, bool),
+            flag_step=-jnp.ones(4, jnp.int32),
+            last_action=jnp.int32(-1),
+            repeat=jnp.int32(0),
+        )
+        info = self._empty_info()
+        return State(
+            pipeline_state=ws,
+            obs=self.observation(ws),
+            reward=jnp.float32(0.0),
+            done=jnp.float32(0.0),
+            metrics={"success": jnp.float32(0.0), "subgoals_done": jnp.float32(0.0)},
+            info=info,
+        )
+
+    def _empty_info(self):
+        return {
+            "error_action": jnp.bool_(False),
+            "error_subgoal": jnp.bool_(False),
+            "action_ok": jnp.bool_(False),
+            "oracle_action": jnp.int32(0),
+            "subgoal": jnp.int32(0),
+            "invalid": jnp.bool_(False),
+            "undone": jnp.bool_(False),
+            "executed_action": jnp.int32(0),
+        }
+
+    # ------------------------------------------------------------------ step --
+    def as_discrete(self, action) -> jax.Array:
+        """A discrete id [] from an id or from a float vector [action_size]."""
+        action = jnp.asarray(action)
+        if action.ndim == 0:
+            return action.astype(jnp.int32)
+        if action.shape[-1] != self.action_size:
+            raise ValueError(
+                f"continuous action must have size {self.action_size}, got shape {action.shape}"
+            )
+        v = jnp.argmax(action[: skills.NUM_VERBS + 1])
+        a = jnp.argmax(action[skills.NUM_VERBS + 1 :])
+        return jnp.where(v == skills.NUM_VERBS, skills.DONE, v * skills.NUM_ARGS + a).astype(jnp.int32)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        ws = state.pipeline_state
+        new_ws, labels, reward = self._transition(ws, self.as_discrete(action))
+        ended = new_ws.ended
+        metrics = {
+            "success": new_ws.success.astype(jnp.float32),
+            "subgoals_done": new_ws.sg_done.sum().astype(jnp.float32),
+        }
+        info = dict(state.info)
+        info.update(labels)
+        return state.replace(
+            pipeline_state=new_ws,
+            obs=self.observation(new_ws),
+            reward=reward,
+            done=ended.astype(jnp.float32),
+            metrics=metrics,
+            info=info,
+        )
+
+    def _transition(self, ws: world.WorldState, action):
+        cfg = self.config
+        lay = self.layout
+        verb, arg, is_done, valid = skills.decode(action)
+        o_action, acceptable, cur_sg = oracle_lib.oracle(lay, ws)
+        plan = skills.plan(lay, ws, verb, arg)
+        cond_before = progress.conditions(lay, ws)
+        data, grasped = skills.execute(lay, self._mjx_model, ws, plan, cfg.substeps)
+        released = plan["attempt"] & (plan["event"] == 2)
+        holding = jnp.where(grasped, plan["slot"], jnp.where(released, -1, ws.holding)).astype(jnp.int32)
+        ws1 = ws.replace(data=data, holding=holding)
+        present = ws.obj_type >= 0
+        props = progress.latch_properties(ws.props, cond_before, progress.conditions(lay, ws1), present)
+        ws1 = ws1.replace(props=props)
+        sg_done, undone = progress.update(lay, ws1, ws.sg_done)
+        valid_sg = ws.task.kind >= 0
+        success = jnp.all(sg_done | ~valid_sg)
+
+        # ---- did the action do what it names? (read off the new state) -------
+        fix = jnp.maximum(plan["fixture"], 0)
+        g_after = world.gripper_pos(lay, data)
+        loc_after = world.location(lay, data, holding)
+        on_before = world.is_on(lay, ws.data)[fix]
+        on_after = world.is_on(lay, data)[fix]
+        outcome = jnp.select(
+            [
+                verb == skills.GOTO,
+                verb == skills.PICK,
+                verb == skills.PLACE,
+                verb == skills.OPEN,
+                verb == skills.CLOSE,
+                verb == skills.TOGGLE,
+            ],
+            [
+                jnp.linalg.norm(g_after[:2] - plan["goal"][:2]) < 0.05,
+                grasped,
+                loc_after[jnp.maximum(ws.holding, 0)] == plan["fixture"],
+                world.is_open(lay, data)[fix] & ~world.is_open(lay, ws.data)[fix],
+                world.is_closed(lay, data)[fix] & ~world.is_closed(lay, ws.data)[fix],
+                on_after != on_before,
+            ],
+            False,
+        )
+        action_ok = valid & ~is_done & plan["attempt"] & outcome
+        premature = is_done & ~success
+        error_action = ~valid | is_done | ~action_ok | ~acceptable[jnp.clip(action, 0, skills.NUM_ACTIONS - 1)]
+
+        # ---- subgoal-level label ---------------------------------------------
+        task = ws.task
+        todo = valid_sg & ~ws.sg_done
+        obj_slot = jnp.select(
+            [(verb == skills.GOTO) | (verb == skills.PICK), verb == skills.PLACE],
+            [plan["grounded_slot"], ws.holding],
+            -1,
+        )
+        about_obj = todo & (task.obj == obj_slot) & (obj_slot >= 0)
+        kind_fix = jnp.asarray(_KIND_FIXTURE)[jnp.maximum(task.kind, 0)]
+        about_fix = todo & (plan["fixture"] >= 0) & (obj_slot < 0) & (
+            (task.rec == plan["fixture"]) | (kind_fix == plan["fixture"])
+        )
+        about = about_obj | about_fix
+        worked = jnp.where(about.any(), jnp.argmax(about), -1)
+        deps_incomplete = (task.deps[jnp.maximum(worked, 0)] & ~ws.sg_done).any()
+        acc = acceptable[jnp.clip(action, 0, skills.NUM_ACTIONS - 1)] & valid
+        out_of_order = (worked >= 0) & deps_incomplete & ~acc
+        error_subgoal = out_of_order | undone.any() | premature
+
+        # ---- taxonomy ----------------------------------------------------------
+        obj_arg = (arg >= 0) & (arg < tasks.NUM_OBJECT_TYPES)
+        names_missing = obj_arg & (plan["grounded_slot"] < 0)
+        off_task = (
+            ((verb == skills.PICK) | (verb == skills.GOTO))
+            & obj_arg
+            & (plan["grounded_slot"] >= 0)
+            & ~(todo & (task.obj == plan["grounded_slot"])).any()
+        )
+        t_next = ws.t + 1
+        limit = cfg.extra_steps + cfg.steps_per_subgoal * task.num_subgoals
+        progress_made = (sg_done & ~ws.sg_done).any()
+        repeat = jnp.where((action == ws.last_action) & ~progress_made, ws.repeat + 1, 0)
+        timeout = (t_next >= limit) & ~success
+        looping = (repeat >= taxonomy.LOOP_REPEATS - 1) | timeout
+        new_flags = jnp.stack([out_of_order, names_missing | off_task, premature, looping])
+        flag_step = jnp.where(new_flags & (ws.flag_step < 0), ws.t, ws.flag_step)
+        ended = success | premature | (t_next >= limit)
+
+        new_ws = ws.replace(
+            data=data,
+            holding=holding,
+            props=props,
+            sg_done=sg_done,
+            t=t_next,
+            ended=ended,
+            success=success,
+            flags=ws.flags | new_flags,
+            flag_step=flag_step,
+            last_action=action.astype(jnp.int32),
+            repeat=repeat.astype(jnp.int32),
+        )
+        newly = (sg_done & ~ws.sg_done).sum()
+        reward = (success & ~ws.success).astype(jnp.float32)
+        if cfg.shaped_reward:
+            reward = reward + 0.2 * newly - 0.2 * undone.sum() - 0.02 * error_action
+        labels = {
+            "error_action": error_action,
+            "error_subgoal": error_subgoal,
+            "action_ok": action_ok,
+            "oracle_action": o_action,
+            "subgoal": jnp.minimum(cur_sg, cfg.max_horizon - 1).astype(jnp.int32),
+            "invalid": ~valid,
+            "undone": undone.any(),
+            "executed_action": action.astype(jnp.int32),
+        }
+        # A finished episode is frozen: stepping it changes nothing.
+        frozen = ws.ended
+        new_ws = jax.tree.map(lambda a, b: jnp.where(frozen, a, b), ws, new_ws)
+        labels = jax.tree.map(lambda v: jnp.where(frozen, jnp.zeros_like(v), v), labels)
+        reward = jnp.where(frozen, 0.0, reward).astype(jnp.float32)
+        return new_ws, labels, reward
+
+    # ----------------------------------------------------------- observation --
+    def observation(self, ws: world.WorldState) -> jax.Array:
+        """[O] float32 observation of the physical state (and optionally the task)."""
+        lay = self.layout
+        d = ws.data
+        n = self.config.num_slots
+        g = world.gripper_pos(lay, d)
+        held = jax.nn.one_hot(ws.holding + 1, n + 1)
+        present = (ws.obj_type >= 0).astype(jnp.float32)
+        type_oh = jax.nn.one_hot(ws.obj_type, tasks.NUM_OBJECT_TYPES)  # -1 -> zeros
+        p = world.object_pos(lay, d) * present[:, None]
+        loc = world.location(lay, d, ws.holding)
+        loc_oh = jax.nn.one_hot(loc, 6)
+        per_obj = jnp.concatenate(
+            [present[:, None], type_oh, p, ws.props.astype(jnp.float32), held[1:, None], loc_oh], -1
+        )
+        q = world.fixture_joint(lay, d)
+        fstate = jnp.stack(
+            [
+                q[scene.FRIDGE] / -scene.LID_OPEN_ANGLE,
+                q[scene.DRAWER] / scene.COVER_TRAVEL,
+                q[scene.SINK] / scene.TOGGLE_ON_ANGLE,
+                q[scene.STOVE] / scene.TOGGLE_ON_ANGLE,
+                q[scene.LAMP] / scene.TOGGLE_ON_ANGLE,
+            ]
+        )
+        parts = [
+            g,
+            held,
+            per_obj.reshape(-1),
+            world.fixture_xy(lay, d).reshape(-1),
+            fstate,
+            world.near_fixture(lay, d).astype(jnp.float32),
+            (world.near_object(lay, d) & (ws.obj_type >= 0)).astype(jnp.float32),
+        ]
+        if self.config.task_in_obs:
+            task = ws.task
+            cur = progress.current_subgoal(task, ws.sg_done)
+            sg = jnp.concatenate(
+                [
+                    jax.nn.one_hot(task.kind, 5),
+                    jax.nn.one_hot(jnp.where(task.kind >= 0, ws.obj_type[task.obj], -1), tasks.NUM_OBJECT_TYPES),
+                    jax.nn.one_hot(task.rec, 6),
+                    ws.sg_done[:, None].astype(jnp.float32),
+                    (jnp.arange(task.kind.shape[0]) == cur)[:, None].astype(jnp.float32),
+                ],
+                -1,
+            )
+            parts.append(sg.reshape(-1))
+        return jnp.concatenate(parts).astype(jnp.float32)
+
+
+@functools.lru_cache(maxsize=16)
+def _cached(config: EnvConfig) -> HouseholdEnv:
+    return HouseholdEnv(config)

@@ -1,0 +1,214 @@
+"""The world state of one environment and the physical queries on it.
+
+Every predicate here reads the simulated MJX state (body positions, joint
+angles, the active weld): whether an object is "in the fridge" is where its
+body is, whether the fridge is "closed" is the lid's hinge angle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from recapa_jax.envs import scene
+from recapa_jax.envs.task_sampling import Task
+
+# Object properties latched by physical events (see skills.latch_properties).
+CLEAN_P, HOT_P, COLD_P, EXAMINED_P = range(4)
+NUM_PROPS = 4
+
+
+@struct.dataclass
+class WorldState:
+    """Everything that changes during an episode (brax's ``pipeline_state``).
+
+    Keeping the task and the latches here (not in ``info``) means brax's
+    auto-reset wrapper, which restores ``pipeline_state`` and ``obs``, resets
+    the whole episode correctly. Shapes: N object slots, S subgoals.
+
+    - ``data``      mjx.Data
+    - ``fixture_pos`` [6, 3] float32 body position of each fixture base (the layout)
+    - ``obj_type``  [N] int32 object type per slot (-1 empty)
+    - ``props``     [N, 4] bool clean / hot / cold / examined
+    - ``holding``   [] int32 slot held by the gripper (-1 none)
+    - ``task``      Task
+    - ``sg_done``   [S] bool latched subgoal completion
+    - ``t``         [] int32 steps taken
+    - ``ended``     [] bool episode over (success, premature done, or time limit)
+    - ``success``   [] bool
+    - ``flags``     [4] bool failure-taxonomy events seen (see taxonomy.py)
+    - ``flag_step`` [4] int32 first step each flag was raised (-1 never)
+    - ``last_action``, ``repeat`` [] int32 for loop detection
+    """
+
+    data: mjx.Data
+    fixture_pos: jax.Array
+    obj_type: jax.Array
+    props: jax.Array
+    holding: jax.Array
+    task: Task
+    sg_done: jax.Array
+    t: jax.Array
+    ended: jax.Array
+    success: jax.Array
+    flags: jax.Array
+    flag_step: jax.Array
+    last_action: jax.Array
+    repeat: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Static indices into the compiled model (numpy ints, resolved by name)."""
+
+    gripper_qpos: np.ndarray  # [3]
+    fixture_qpos: np.ndarray  # [6] qpos index of each fixture's joint (-1: none)
+    obj_qpos: np.ndarray  # [N, 3]
+    obj_body: np.ndarray  # [N]
+    obj_park: np.ndarray  # [N, 3] body position at qpos 0 (parking spot)
+    gripper_body: int
+    fixture_ctrl: np.ndarray  # [6] actuator index per fixture (-1: none)
+    fixture_body: np.ndarray  # [6] body id of each fixture base
+
+    @staticmethod
+    def from_model(m: mujoco.MjModel, num_slots: int) -> Layout:
+        def jq(name):
+            return int(m.jnt_qposadr[m.joint(name).id])
+
+        joints = {
+            scene.FRIDGE: "fridge_hinge",
+            scene.DRAWER: "drawer_slide",
+            scene.SINK: "sink_faucet_hinge",
+            scene.STOVE: "stove_knob_hinge",
+            scene.LAMP: "lamp_switch_hinge",
+        }
+        acts = {
+            scene.FRIDGE: "act_fridge",
+            scene.DRAWER: "act_drawer",
+            scene.SINK: "act_sink",
+            scene.STOVE: "act_stove",
+            scene.LAMP: "act_lamp",
+        }
+        fq = np.array([jq(joints[f]) if f in joints else -1 for f in range(6)], dtype=np.int32)
+        fc = np.array([m.actuator(acts[f]).id if f in acts else -1 for f in range(6)], dtype=np.int32)
+        oq = np.array(
+            [[jq(f"obj{i}_{a}") for a in "xyz"] for i in range(num_slots)], dtype=np.int32
+        )
+        ob = np.array([m.body(f"obj{i}").id for i in range(num_slots)], dtype=np.int32)
+        park = np.array([m.body_pos[b] for b in ob], dtype=np.float32)
+        return Layout(
+            gripper_qpos=np.array([jq("grip_x"), jq("grip_y"), jq("grip_z")], dtype=np.int32),
+            fixture_qpos=fq,
+            obj_qpos=oq,
+            obj_body=ob,
+            obj_park=park,
+            gripper_body=int(m.body("gripper").id),
+            fixture_ctrl=fc,
+            fixture_body=np.array([m.body(f).id for f in scene.FIXTURES], dtype=np.int32),
+        )
+
+
+# ------------------------------------------------------------------ queries --
+def gripper_pos(lay: Layout, data: mjx.Data) -> jax.Array:
+    """[3] gripper centre (the gripper body sits at the world origin at qpos 0)."""
+    return data.qpos[lay.gripper_qpos]
+
+
+def object_pos(lay: Layout, data: mjx.Data) -> jax.Array:
+    """[N, 3] object centres."""
+    return jnp.asarray(lay.obj_park) + data.qpos[lay.obj_qpos]
+
+
+def fixture_xy(lay: Layout, data: mjx.Data) -> jax.Array:
+    """[6, 2] fixture base positions (per-episode body positions, set at reset)."""
+    return data.xpos[lay.fixture_body, :2]
+
+
+def fixture_joint(lay: Layout, data: mjx.Data) -> jax.Array:
+    """[6] joint value of each fixture (0 for the table, which has none)."""
+    q = data.qpos[jnp.maximum(jnp.asarray(lay.fixture_qpos), 0)]
+    return jnp.where(jnp.asarray(lay.fixture_qpos) >= 0, q, 0.0)
+
+
+def is_open(lay: Layout, data: mjx.Data) -> jax.Array:
+    """[6] bool: fridge lid / drawer cover open far enough to pass an object."""
+    q = fixture_joint(lay, data)
+    return jnp.zeros(6, bool).at[scene.FRIDGE].set(q[scene.FRIDGE] < -1.2).at[scene.DRAWER].set(
+        q[scene.DRAWER] > 0.2
+    )
+
+
+def is_closed(lay: Layout, data: mjx.Data) -> jax.Array:
+    """[6] bool: lid / cover shut (True for fixtures that do not open)."""
+    q = fixture_joint(lay, data)
+    closed = jnp.ones(6, bool)
+    return closed.at[scene.FRIDGE].set(q[scene.FRIDGE] > -0.12).at[scene.DRAWER].set(
+        q[scene.DRAWER] < 0.04
+    )
+
+
+def is_on(lay: Layout, data: mjx.Data) -> jax.Array:
+    """[6] bool: faucet / knob / lamp switched on (False for the others)."""
+    q = fixture_joint(lay, data)
+    on = q > 0.6
+    mask = np.zeros(6, bool)
+    mask[list(scene.TOGGLEABLE)] = True
+    return on & jnp.asarray(mask)
+
+
+def support_top(data: mjx.Data) -> jax.Array:
+    """[6] world height of each receptacle's resting surface (lamp: 0)."""
+    tops = np.zeros(6, np.float32)
+    for f, z in scene.SUPPORT_TOP.items():
+        tops[f] = z
+    return jnp.asarray(tops) + 0.0 * data.time
+
+
+def in_receptacle(lay: Layout, data: mjx.Data, holding) -> jax.Array:
+    """[N, 6] bool: object n rests inside / on receptacle f (and is not held)."""
+    p = object_pos(lay, data)
+    xy = fixture_xy(lay, data)
+    d = jnp.linalg.norm(p[:, None, :2] - xy[None, :, :2], axis=-1)
+    top = support_top(data)
+    z_rel = p[:, None, 2] - top[None, :] - scene.OBJECT_RADIUS
+    inside = (d < scene.SUPPORT_RADIUS + 0.01) & (z_rel > -0.03) & (z_rel < 0.04)
+    mask = np.zeros(6, bool)
+    mask[list(scene.RECEPTACLES)] = True
+    held = jnp.arange(p.shape[0]) == holding
+    return inside & jnp.asarray(mask)[None, :] & ~held[:, None]
+
+
+def location(lay: Layout, data: mjx.Data, holding) -> jax.Array:
+    """[N] int32 receptacle each object rests in; -1 none / held / floor."""
+    inr = in_receptacle(lay, data, holding)
+    return jnp.where(inr.any(-1), jnp.argmax(inr, -1), -1).astype(jnp.int32)
+
+
+def handle_site(lay: Layout, data: mjx.Data) -> jax.Array:
+    """[6, 3] world position of each fixture's interaction site (table: centre)."""
+    local = np.zeros((6, 3), np.float32)
+    for f, s in scene.HANDLE_SITE.items():
+        local[f] = s
+    local[scene.TABLE] = (0.0, 0.0, scene.SUPPORT_TOP[scene.TABLE])
+    return jnp.concatenate([fixture_xy(lay, data), jnp.zeros((6, 1))], -1) + jnp.asarray(local)
+
+
+REACH = 0.30  # m, horizontal reach of the pick / place / open / toggle skills
+
+
+def near_fixture(lay: Layout, data: mjx.Data) -> jax.Array:
+    """[6] bool: gripper within reach of the fixture (horizontal distance to its base)."""
+    g = gripper_pos(lay, data)
+    return jnp.linalg.norm(fixture_xy(lay, data) - g[None, :2], axis=-1) < REACH
+
+
+def near_object(lay: Layout, data: mjx.Data) -> jax.Array:
+    """[N] bool: gripper within reach of the object."""
+    g = gripper_pos(lay, data)
+    return jnp.linalg.norm(object_pos(lay, data)[:, :2] - g[None, :2], axis=-1) < REACH
