@@ -483,6 +483,8 @@ def metrics_from_arrays(
             )
         levels[name] = e
     E, T = shape
+    if E == 0 or T == 0:
+        raise ValueError(f"errors has shape {shape}: no episodes or no steps to measure")
     contexts = {}
     for key, val in (("subgoal", subgoal), ("horizon", horizon), ("category", category)):
         if val is not None:

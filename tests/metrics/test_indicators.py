@@ -54,6 +54,13 @@ def test_bad_error_arrays(errors, kwargs, match):
         as_error_matrix(errors, **kwargs)
 
 
+def test_empty_arrays_are_rejected():
+    with pytest.raises(ValueError, match="no episodes or no steps"):
+        error_propagation(np.zeros((0, 5)), n_resamples=0)
+    with pytest.raises(ValueError, match="no episodes or no steps"):
+        error_propagation(np.zeros((3, 0)), n_resamples=0)
+
+
 def test_padding_is_ignored():
     e = np.array([[0, 1, 7.0], [1, np.nan, np.nan]])
     m, L = as_error_matrix(e, lengths=[2, 1])
