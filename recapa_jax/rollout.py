@@ -1,0 +1,178 @@
+"""Vectorised episodes: one jitted ``lax.scan`` over steps of a ``vmap`` over envs.
+
+A *policy* is a pair of pure functions::
+
+    init(key, env_state) -> carry                      # per environment
+    act(carry, env_state, key) -> (action, carry, extras)
+
+``extras`` is a dict of per-step arrays the policy wants logged (the inference
+correction logs its decisions there). :func:`run_episodes` runs N environments
+for ``num_steps`` steps and returns a :class:`StepLogs` with a leading [N, T].
+
+Controlled error injection (for studying recovery): with probability
+``inject_prob`` per step, and/or at step ``inject_step``, the executed action is
+replaced by a uniformly drawn action the oracle does *not* accept there, and the
+step is marked ``injected``. Per-step keys come from ``fold_in(key, t)``, so the
+same seeds and the same policy give the same logs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from recapa_jax.envs import oracle as oracle_lib
+from recapa_jax.envs import skills, taxonomy
+
+
+@struct.dataclass
+class StepLogs:
+    """Per-step and per-episode logs. Shapes: N envs, T steps, O obs, S subgoals.
+
+    Per step [N, T]: ``obs`` [N, T, O] (before the action), ``action`` (the policy's
+    choice), ``executed`` (after injection), ``injected``, ``valid`` (the step
+    happened: the episode had not ended), ``error_action``, ``error_subgoal``,
+    ``action_ok``, ``oracle_action``, ``subgoal``, ``extras`` (dict of [N, T, ...]).
+    Per episode [N]: ``success``, ``length``, ``num_subgoals``, ``failure_tag``,
+    ``flags`` [N, 4], ``prompt_tokens`` [N, Lp], ``subgoal_tokens`` [N, S, Ls],
+    ``family`` [N, S], ``subgoal_done`` [N, S], ``template`` [N, S].
+    """
+
+    obs: jax.Array
+    action: jax.Array
+    executed: jax.Array
+    injected: jax.Array
+    valid: jax.Array
+    error_action: jax.Array
+    error_subgoal: jax.Array
+    action_ok: jax.Array
+    oracle_action: jax.Array
+    subgoal: jax.Array
+    extras: dict
+    success: jax.Array
+    length: jax.Array
+    num_subgoals: jax.Array
+    failure_tag: jax.Array
+    flags: jax.Array
+    prompt_tokens: jax.Array
+    subgoal_tokens: jax.Array
+    family: jax.Array
+    subgoal_done: jax.Array
+    template: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Injection:
+    """Error injection settings (static). prob in [0, 1]; step -1 = never."""
+
+    prob: float = 0.0
+    step: int = -1
+
+    def __post_init__(self):
+        if not 0.0 <= self.prob <= 1.0:
+            raise ValueError(f"injection prob must be in [0, 1], got {self.prob}")
+
+
+def oracle_policy(env):
+    """The expert as a policy (for demonstrations)."""
+
+    def init(key, state):
+        del key, state
+        return ()
+
+    def act(carry, state, key):
+        del key
+        a, _, _ = oracle_lib.oracle(env.layout, state.pipeline_state)
+        return a, carry, {}
+
+    return init, act
+
+
+def random_policy(env):
+    """Uniform random actions (for calibration of the task difficulty)."""
+
+    def init(key, state):
+        del key, state
+        return ()
+
+    def act(carry, state, key):
+        del state
+        return jax.random.randint(key, (), 0, env.num_actions), carry, {}
+
+    return init, act
+
+
+def _wrong_action(env, state, key):
+    _, acceptable, _ = oracle_lib.oracle(env.layout, state.pipeline_state)
+    p = (~acceptable).astype(jnp.float32)
+    return jax.random.choice(key, env.num_actions, p=p / p.sum()).astype(jnp.int32)
+
+
+def make_runner(env, policy: tuple[Callable, Callable], num_steps: int, injection: Injection = Injection()):
+    """A jitted ``run(keys [N, 2]) -> StepLogs`` for this env and policy."""
+    init, act = policy
+
+    def one_episode(key):
+        k_reset, k_init, k_steps = jax.random.split(key, 3)
+        state = env.reset(k_reset)
+        carry = init(k_init, state)
+
+        def body(c, t):
+            state, carry = c
+            k = jax.random.fold_in(k_steps, t)
+            k_act, k_inj, k_wrong = jax.random.split(k, 3)
+            action, carry, extras = act(carry, state, k_act)
+            action = jnp.asarray(action, jnp.int32)
+            inject = jax.random.uniform(k_inj) < injection.prob
+            inject = inject | (t == injection.step)
+            inject = inject & (state.done < 0.5)
+            executed = jnp.where(inject, _wrong_action(env, state, k_wrong), action)
+            new_state = env.step(state, executed)
+            valid = state.done < 0.5
+            info = new_state.info
+            log = dict(
+                obs=state.obs,
+                action=action,
+                executed=executed,
+                injected=inject,
+                valid=valid,
+                error_action=info["error_action"] & valid,
+                error_subgoal=info["error_subgoal"] & valid,
+                action_ok=info["action_ok"] & valid,
+                oracle_action=info["oracle_action"],
+                subgoal=info["subgoal"],
+                extras=extras,
+            )
+            return (new_state, carry), log
+
+        (final, _), logs = jax.lax.scan(body, (state, carry), jnp.arange(num_steps))
+        ws = final.pipeline_state
+        task = ws.task
+        episode = dict(
+            success=ws.success,
+            length=ws.t,
+            num_subgoals=task.num_subgoals,
+            failure_tag=taxonomy.primary_tag(ws.success, ws.flags, ws.flag_step),
+            flags=ws.flags,
+            prompt_tokens=task.prompt_tokens,
+            subgoal_tokens=task.subgoal_tokens,
+            family=task.family,
+            subgoal_done=ws.sg_done,
+            template=task.template,
+        )
+        return StepLogs(**logs, **episode)
+
+    return jax.jit(jax.vmap(one_episode))
+
+
+def run_episodes(env, policy, keys, num_steps: int | None = None, injection: Injection = Injection()):
+    """Run ``len(keys)`` episodes. -> StepLogs with leading [N, T]."""
+    runner = make_runner(env, policy, num_steps or env.max_steps, injection)
+    return runner(keys)
+
+
+__all__ = ["Injection", "StepLogs", "make_runner", "oracle_policy", "random_policy", "run_episodes", "skills"]
