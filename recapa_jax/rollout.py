@@ -1,9 +1,11 @@
 """Vectorised episodes: one jitted ``lax.scan`` over steps of a ``vmap`` over envs.
 
-A *policy* is a pair of pure functions::
+A *policy* is a pair (or triple) of pure functions::
 
     init(key, env_state) -> carry                      # per environment
     act(carry, env_state, key) -> (action, carry, extras)
+    observe(carry, env_state, executed) -> carry       # optional: sees the executed
+                                                       # action (after injection)
 
 ``extras`` is a dict of per-step arrays the policy wants logged (the inference
 correction logs its decisions there). :func:`run_episodes` runs N environments
@@ -114,7 +116,8 @@ def _wrong_action(env, state, key):
 
 def make_runner(env, policy: tuple[Callable, Callable], num_steps: int, injection: Injection = Injection()):
     """A jitted ``run(keys [N, 2]) -> StepLogs`` for this env and policy."""
-    init, act = policy
+    init, act = policy[0], policy[1]
+    observe = policy[2] if len(policy) > 2 else (lambda c, s, a: c)
 
     def one_episode(key):
         k_reset, k_init, k_steps = jax.random.split(key, 3)
@@ -132,6 +135,7 @@ def make_runner(env, policy: tuple[Callable, Callable], num_steps: int, injectio
             inject = inject & (state.done < 0.5)
             executed = jnp.where(inject, _wrong_action(env, state, k_wrong), action)
             new_state = env.step(state, executed)
+            carry = observe(carry, state, executed)
             valid = state.done < 0.5
             info = new_state.info
             log = dict(

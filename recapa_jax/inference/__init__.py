@@ -1,0 +1,19 @@
+"""Three-tier inference correction (paper Section 3.4) and the ReCAPA rollout policy."""
+
+from recapa_jax.inference.correction import (
+    TIER_NAMES,
+    CorrectionConfig,
+    action_tier,
+    subgoal_switch,
+    trajectory_tier,
+)
+from recapa_jax.inference.policy import make_policy
+
+__all__ = [
+    "TIER_NAMES",
+    "CorrectionConfig",
+    "action_tier",
+    "make_policy",
+    "subgoal_switch",
+    "trajectory_tier",
+]
