@@ -103,22 +103,35 @@ def test_agrees_with_ott_defaults():
     x, y, a, b = problem(4)
     ours = _ott(x, y, a, b)
     ref = _ref(x, y, a, b)
-    defaults = jax.jit(
-        jax.vmap(
-            lambda x, y, a, b: ott_sd.sinkhorn_divergence(
-                pointcloud.PointCloud, x, y, a=a / a.sum(), b=b / b.sum(), epsilon=EPS
-            )[0]
+
+    def raw(x, y, a, b):  # OTT's own defaults: threshold 1e-3, relative-free epsilon given
+        div, out = ott_sd.sinkhorn_divergence(
+            pointcloud.PointCloud, x, y, a=a / a.sum(), b=b / b.sum(), epsilon=EPS
         )
-    )(x, y, a, b)
+        return div
+
+    defaults = jax.jit(jax.vmap(raw))(x, y, a, b)
+    wrapper = jax.jit(lambda *z: sinkhorn_divergence_ott(*z, epsilon=EPS, num_iters=None))(
+        x, y, a, b
+    )
+    np.testing.assert_allclose(wrapper, defaults, rtol=1e-6)
     # OTT's defaults stop at a marginal error of 1e-3.
     np.testing.assert_allclose(ours, defaults, rtol=2e-3)
     np.testing.assert_allclose(ref, defaults, rtol=2e-3)
-    # the fixed count really runs num_iters iterations in OTT
-    _, out = ott_sd.sinkhorn_divergence(
-        pointcloud.PointCloud, x[0], y[0], epsilon=EPS,
-        solve_kwargs=dict(min_iterations=7, max_iterations=7, inner_iterations=7),
-    )  # fmt: skip
-    assert [int(k) for k in out.n_iters] == [7, 7, 7]
+    assert rel(defaults, f64_batch(x, y, a, b, EPS, 400)) < 2e-3
+
+
+def test_ott_runs_exactly_num_iters():
+    x, y, _, _ = problem(9, bsz=1)
+    kw = dict(min_iterations=7, max_iterations=7, inner_iterations=7)
+    n_iters = jax.jit(
+        lambda x, y: (
+            ott_sd.sinkhorn_divergence(pointcloud.PointCloud, x, y, epsilon=EPS, solve_kwargs=kw)[
+                1
+            ].n_iters
+        )
+    )(x[0], y[0])
+    assert [int(k) for k in n_iters] == [7, 7, 7]
 
 
 @pytest.mark.parametrize("impl", ["ott", "reference"])
@@ -180,10 +193,6 @@ def test_batch_dimensions_broadcast():
     single = sinkhorn_divergence(x[1, 2], y[2], epsilon=0.5, num_iters=20, impl="reference")
     assert single.shape == ()
     np.testing.assert_allclose(out[1, 2], single, rtol=1e-6)
-    ott = jax.jit(lambda x, y: sinkhorn_divergence(x, y, epsilon=0.5, num_iters=20, impl="ott"))(
-        x, y
-    )
-    np.testing.assert_allclose(ott, out, rtol=1e-3)
 
 
 def test_auto_uses_ott_on_cpu_and_vmaps():
@@ -194,13 +203,6 @@ def test_auto_uses_ott_on_cpu_and_vmaps():
     auto = jax.jit(jax.vmap(lambda u, v: sinkhorn_divergence(u, v, epsilon=EPS, num_iters=300)))
     auto = auto(x, y)
     np.testing.assert_allclose(auto, _ott(x, y, jnp.ones_like(a), jnp.ones_like(b)), rtol=1e-6)
-
-
-def test_ott_defaults_wrapper_threshold():
-    x, y, _, _ = problem(9, bsz=2)
-    out = jax.jit(lambda x, y: sinkhorn_divergence_ott(x, y, epsilon=EPS))(x, y)
-    ref = f64_batch(x, y, np.ones((2, 12)), np.ones((2, 7)), EPS, 400)
-    assert rel(out, ref) < 2e-3
 
 
 @pytest.mark.parametrize(

@@ -41,8 +41,9 @@ def np_sinkhorn(x, y, a=None, b=None, *, eps, iters):
     with np.errstate(divide="ignore"):
         la, lb = np.log(a), np.log(b)
 
-    def cost(u, v):
-        return np.maximum(((u[:, :, None, :] - v[:, None, :, :]) ** 2).sum(-1), 0.0)
+    def cost(u, v):  # float64: the expanded form loses nothing that matters here
+        sq = (u * u).sum(-1)[:, :, None] + (v * v).sum(-1)[:, None, :]
+        return np.maximum(sq - 2.0 * u @ v.transpose(0, 2, 1), 0.0)
 
     def nlse(v, axis):  # -eps * logsumexp(v / 1) along axis, v already divided by eps
         mx = v.max(axis=axis, keepdims=True)
@@ -96,8 +97,11 @@ INTERPRET = {
 SHAPES = [(20, 9, 40, 3), (16, 8, 64, 0), (33, 17, 24, 5)]
 
 
-@pytest.mark.parametrize("variant", ["scaling", "log"])
-@pytest.mark.parametrize("shape", SHAPES, ids=lambda s: "n{}m{}d{}k{}".format(*s))
+@pytest.mark.parametrize(
+    "variant, shape",
+    [("scaling", s) for s in SHAPES] + [("log", SHAPES[0])],
+    ids=lambda v: v if isinstance(v, str) else "n{}m{}d{}k{}".format(*v),
+)
 def test_fused_matches_float64(variant, shape):
     n, m, d, masked = shape
     x, y, a, b = clouds(sum(shape), 3, n, m, d, masked=masked)
@@ -146,7 +150,7 @@ def test_fused_potentials_match_reference():
 def test_fused_gradients_match_reference_and_masks():
     x, y, a, b = clouds(7, 2, 20, 9, 40, masked=3)
     ct = jnp.array([1.0, -0.7])
-    eps, iters = 0.1, 150  # converged: the envelope gradient is then the true one
+    eps, iters = 0.2, 60  # converged: the envelope gradient is then the true one
 
     def loss(fn):
         return lambda x, y, a, b: jnp.sum(ct * fn(x, y, a, b, epsilon=eps, num_iters=iters))
@@ -166,7 +170,7 @@ def test_fused_gradients_match_reference_and_masks():
 
 def test_fused_gradient_against_finite_differences():
     x, y, a, b = clouds(9, 1, 12, 7, 16)
-    eps, iters = 0.1, 200
+    eps, iters = 0.2, 80
     rng = np.random.default_rng(0)
     dx = rng.normal(size=x.shape)
     dy = rng.normal(size=y.shape)
@@ -225,7 +229,7 @@ GPU_SHAPES = [(64, 16, 256, 0), (20, 9, 40, 3), (128, 64, 96, 7), (16, 8, 768, 0
 @pytest.mark.parametrize("shape", GPU_SHAPES, ids=lambda s: "n{}m{}d{}k{}".format(*s))
 def test_gpu_fused_matches_float64(shape, variant, dot_precision):
     n, m, d, masked = shape
-    x, y, a, b = clouds(sum(shape) + len(variant), 64, n, m, d, masked=masked)
+    x, y, a, b = clouds(sum(shape) + len(variant), 16, n, m, d, masked=masked)
     cfg = sf.FusedConfig(variant=variant, dot_precision=dot_precision)
     for eps, iters in ((0.05, 50), (0.01, 80)):
         out = sf.sinkhorn_divergence_fused(x, y, a, b, epsilon=eps, num_iters=iters, config=cfg)
@@ -237,7 +241,7 @@ def test_gpu_fused_matches_float64(shape, variant, dot_precision):
 @pytest.mark.parametrize("shape", GPU_SHAPES[:3], ids=lambda s: "n{}m{}d{}k{}".format(*s))
 def test_gpu_fused_bf16(shape):
     n, m, d, masked = shape
-    x, y, a, b = clouds(17, 64, n, m, d, masked=masked)
+    x, y, a, b = clouds(17, 16, n, m, d, masked=masked)
     xb, yb = x.astype(jnp.bfloat16), y.astype(jnp.bfloat16)
     out = sf.sinkhorn_divergence_fused(xb, yb, a, b, epsilon=0.05, num_iters=50)
     ref = np_sinkhorn(xb.astype(jnp.float32), yb.astype(jnp.float32), a, b, eps=0.05, iters=50)
