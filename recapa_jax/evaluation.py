@@ -1,0 +1,81 @@
+"""From rollout logs to the numbers the paper reports.
+
+- :func:`step_table`: StepLogs [N, T] -> flat per-step columns (the metrics
+  package's log format: ``episode, step, error_action, error_subgoal,
+  subgoal_id, horizon, family, injected``), valid steps only.
+- :func:`success_summary`: success rate overall, by task family (of the first
+  clause), by horizon, by prompt-template split (seen / held-out), with 95%
+  bootstrap CIs over episodes; failure-taxonomy counts; correction decisions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from recapa_jax.envs import tasks, taxonomy
+from recapa_jax.inference.correction import TIER_NAMES
+
+
+def step_table(logs) -> dict:
+    """Per-step columns [M] for the metrics package (valid steps only)."""
+    valid = np.asarray(logs.valid)
+    n, t = valid.shape
+    ep = np.broadcast_to(np.arange(n)[:, None], (n, t))
+    st = np.broadcast_to(np.arange(t)[None, :], (n, t))
+    horizon = np.broadcast_to(np.asarray(logs.num_subgoals)[:, None], (n, t))
+    fam0 = np.asarray(logs.family)[:, 0]
+    family = np.broadcast_to(fam0[:, None], (n, t))
+    cols = {
+        "episode": ep[valid],
+        "step": st[valid],
+        "error_action": np.asarray(logs.error_action)[valid].astype(np.int64),
+        "error_subgoal": np.asarray(logs.error_subgoal)[valid].astype(np.int64),
+        "subgoal_id": np.asarray(logs.subgoal)[valid],
+        "horizon": horizon[valid],
+        "family": family[valid],
+        "injected": np.asarray(logs.injected)[valid],
+        "action": np.asarray(logs.executed)[valid],
+    }
+    return cols
+
+
+def _rate_ci(x: np.ndarray, rng: np.random.Generator, n_boot: int = 1000):
+    x = np.asarray(x, np.float64)
+    if x.size == 0:
+        return {"value": None, "ci": [None, None], "n": 0}
+    idx = rng.integers(0, x.size, size=(n_boot, x.size))
+    boots = x[idx].mean(1)
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return {"value": float(x.mean()), "ci": [float(lo), float(hi)], "n": int(x.size)}
+
+
+def success_summary(logs, seed: int = 0) -> dict:
+    """Success rates with CIs, taxonomy counts and correction-decision counts."""
+    rng = np.random.default_rng(seed)
+    succ = np.asarray(logs.success)
+    horizon = np.asarray(logs.num_subgoals)
+    fam0 = np.asarray(logs.family)[:, 0]
+    held_out = (np.asarray(logs.template) >= tasks.NUM_TRAIN_TEMPLATES).any(-1)
+    out = {"overall": _rate_ci(succ, rng)}
+    out["by_family"] = {
+        tasks.FAMILIES[f]: _rate_ci(succ[fam0 == f], rng) for f in np.unique(fam0) if f >= 0
+    }
+    out["by_horizon"] = {str(int(h)): _rate_ci(succ[horizon == h], rng) for h in np.unique(horizon)}
+    out["by_template"] = {
+        "seen": _rate_ci(succ[~held_out], rng),
+        "held_out": _rate_ci(succ[held_out], rng),
+    }
+    tags = np.asarray(logs.failure_tag)
+    out["failure_taxonomy"] = {name: int((tags == i).sum()) for i, name in enumerate(taxonomy.TAGS)}
+    out["failure_taxonomy"]["untagged_failures"] = int(((tags < 0) & ~succ).sum())
+    valid = np.asarray(logs.valid)
+    out["steps"] = int(valid.sum())
+    out["error_rate_action"] = float(np.asarray(logs.error_action)[valid].mean())
+    out["error_rate_subgoal"] = float(np.asarray(logs.error_subgoal)[valid].mean())
+    if "tier" in logs.extras:
+        tier = np.asarray(logs.extras["tier"])[valid]
+        out["decisions"] = {name: int((tier == i).sum()) for i, name in enumerate(TIER_NAMES)}
+        out["decisions"]["subgoal_switches"] = int(np.asarray(logs.extras["switched"])[valid].sum())
+        out["decisions"]["mean_retries"] = float(np.asarray(logs.extras["retries"])[valid].mean())
+        out["decisions"]["non_top1"] = int((np.asarray(logs.extras["rank"])[valid] > 0).sum())
+    return out
