@@ -437,8 +437,8 @@ def main(argv=None) -> int:
     print(f"device: {info['platform']} {kind} {smi.get('name', '')} (jax {info['jax_version']})")
     print(
         f"peaks: bandwidth {peaks['bandwidth_Bps'] / 1e9:.0f} GB/s, fp32 "
-        f"{peaks['fp32_flops'] / 1e12:.1f} TFLOP/s, matmul {peaks['mm_flops'] / 1e12:.1f} "
-        f"TFLOP/s ({peaks['source']})"
+        f"{peaks['fp32_flops'] / 1e9:.0f} GFLOP/s, matmul {peaks['mm_flops'] / 1e9:.0f} "
+        f"GFLOP/s ({peaks['source']})"
     )
     print(f"floor: {result['floor_definition']}")
     print(format_table(result["rows"]))

@@ -61,6 +61,10 @@ __all__ = [
 ]
 
 
+# Traced values (under jit / vmap / grad) cannot be checked for their contents.
+_TRACER = getattr(jax.core, "Tracer", ())
+
+
 class PreparedInputs(NamedTuple):
     """Validated, broadcast inputs of one Sinkhorn-divergence call.
 
@@ -82,7 +86,7 @@ class PreparedInputs(NamedTuple):
 
 def check_epsilon(epsilon) -> float:
     """Return ``epsilon`` as a Python float; ValueError unless it is a concrete value > 0."""
-    if isinstance(epsilon, jax.core.Tracer):
+    if isinstance(epsilon, _TRACER):
         raise ValueError(
             "epsilon must be a concrete positive number (it is static: the kernels are "
             f"compiled for it), got a traced value {epsilon!r}"
@@ -118,7 +122,7 @@ def _weights(w, batch_shape: Sequence[int], size: int, name: str, dtype) -> jax.
             f"{name} with shape {w.shape} does not broadcast to the batch shape "
             f"{tuple(batch_shape)} + ({size},)"
         ) from err
-    if not isinstance(w, jax.core.Tracer):
+    if not isinstance(w, _TRACER):
         wn = np.asarray(w)
         if np.any(wn < 0) or not np.all(np.isfinite(wn)):
             raise ValueError(f"{name} must be finite and non-negative, got min {wn.min()}")
