@@ -1,0 +1,63 @@
+"""The main job end to end on the tiny preset: every output, numbers recomputable."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from experiments import train_mjx
+from recapa_jax import metrics as M
+
+EXPECTED = [
+    "config.json", "demos.npz", "metrics.json", "results.md", "success_vs_horizon.png",
+    "epr_pac_vs_k.png", "pac_vs_length.png", "correction_trace.png",
+    "logs_correction_on.npz", "logs_correction_off.npz",
+    "steps_correction_on.jsonl", "steps_correction_off.jsonl",
+]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("train_mjx"))
+    rc = train_mjx.main(["--preset", "tiny", "--out", out, "--quiet", "--resamples", "100"])
+    assert rc == 0
+    return out
+
+
+@pytest.mark.slow
+def test_every_output_is_written(run_dir):
+    for name in EXPECTED:
+        path = os.path.join(run_dir, name)
+        assert os.path.exists(path) and os.path.getsize(path) > 0, name
+    assert os.path.isdir(os.path.join(run_dir, "checkpoints"))
+
+
+@pytest.mark.slow
+def test_reported_numbers_recompute_from_saved_logs(run_dir):
+    with open(os.path.join(run_dir, "metrics.json")) as f:
+        rep = json.load(f)
+    for name in ("correction_on", "correction_off"):
+        logs = np.load(os.path.join(run_dir, f"logs_{name}.npz"))
+        sr = float(logs["success"].mean())
+        assert rep["success"][name]["overall"]["value"] == pytest.approx(sr)
+        seed = 0 if name == "correction_on" else 1
+        res = M.metrics_from_log(os.path.join(run_dir, f"steps_{name}.jsonl"),
+                                 n_resamples=100, seed=seed, warn=False)
+        d = res.to_dict()
+        for level in ("action", "subgoal"):
+            for k, v in rep["metrics"][name][level]["epr"].items():
+                got = d[level]["epr"][k]["value"]
+                if v["value"] is None:
+                    assert got is None
+                else:
+                    assert got == pytest.approx(v["value"], abs=1e-9)
+
+
+def test_bad_option_fails_before_any_work(capsys):
+    with pytest.raises(SystemExit):
+        train_mjx.main(["--preset", "nope"])
+    with pytest.raises(SystemExit):
+        train_mjx.main(["--preset", "tiny", "--correction", "top_k=0"])
+    with pytest.raises(SystemExit):
+        train_mjx.main(["--preset", "tiny", "--eval-episodes", "1"])
