@@ -208,7 +208,9 @@ def main(argv=None) -> int:
     try:
         from recapa_jax.data.negatives import make_hard_negatives
     except ImportError:  # TEMPORARY while the generator lands
-        from recapa_jax.data.synthetic import simple_hard_negatives as make_hard_negatives
+        from recapa_jax.data.synthetic import simple_hard_negatives
+
+        make_hard_negatives = simple_hard_negatives(run["cfg"].model.num_actions)
     from recapa_jax.envs import HouseholdEnv
     from recapa_jax.inference import make_policy
     from recapa_jax.train.evaluate import evaluate
@@ -251,7 +253,8 @@ def main(argv=None) -> int:
           flush=True)
     result = train(cfg, train_eps, neg_fn=make_hard_negatives, workdir=out)
     params = result.params
-    offline = evaluate(params, result.model, held_eps, max_anchors=2048)
+    offline = evaluate(params, result.model, jax.tree.map(jax.numpy.asarray, held_eps),
+                       max_anchors=2048)
     offline = {k: float(v) for k, v in offline.items() if np.ndim(v) == 0}
     print("      held-out expert steps: " + ", ".join(f"{k}={v:.3f}" for k, v in offline.items()),
           flush=True)
