@@ -69,6 +69,16 @@ class SyntheticConfig:
         return 1 + 2 * self.max_subgoals
 
 
+def model_config_for(cfg: SyntheticConfig, base=None, **overrides):
+    """A ModelConfig (default preset unless ``base``) with this data set's sizes."""
+    from recapa_jax.models.config import ModelConfig
+
+    base = ModelConfig() if base is None else base
+    return base.replace(obs_dim=cfg.obs_dim, num_actions=cfg.num_actions,
+                        vocab_size=max(base.vocab_size, cfg.vocab_size),
+                        max_text_len=max(base.max_text_len, cfg.prompt_len), **overrides)
+
+
 def task_structure(cfg: SyntheticConfig, seed: int = 0):
     """The fixed per-kind structure: (texts [K, 2], skill_len [K], pattern [K, Lmax],
     kind_means [K, kind_dim]). Fixed by ``seed`` so train and held-out data share it."""

@@ -33,6 +33,7 @@ the same subgoal (t' != t when possible), ``Batch.positive`` (:class:`Views`).
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +41,9 @@ import numpy as np
 from flax import struct
 
 from recapa_jax.data.episodes import Episodes
-from recapa_jax.models.config import ModelConfig
+
+if TYPE_CHECKING:  # models import this module; keep the import one-way at runtime
+    from recapa_jax.models.config import ModelConfig
 
 NegativeFn = Callable[[jax.Array, jnp.ndarray, jnp.ndarray, int], tuple[jnp.ndarray, jnp.ndarray]]
 
@@ -123,6 +126,11 @@ def validate_episodes(episodes: Episodes, config: ModelConfig) -> None:
         )
     valid = np.asarray(episodes.valid)
     actions = np.asarray(episodes.actions)
+    obs = np.asarray(episodes.obs)
+    if not np.isfinite(obs[valid]).all():
+        bad = np.argwhere(~np.isfinite(obs) & valid[..., None])[0]
+        raise ValueError(f"Episodes.obs has a non-finite value at (episode, step, feature) "
+                         f"{tuple(int(i) for i in bad)}")
     if not valid.any():
         raise ValueError("Episodes has no valid step")
     lengths = np.asarray(episodes.lengths)

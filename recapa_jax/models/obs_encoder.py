@@ -27,9 +27,10 @@ class ObsEncoder(nn.Module):
             raise ValueError(
                 f"observation size {obs.shape[-1]} != ModelConfig.obs_dim={cfg.obs_dim}"
             )
-        x = nn.LayerNorm(name="in_norm")(obs.astype(jnp.float32))
+        # No input normalisation: observations are expected at unit scale (the environment
+        # side normalises them); a per-sample LayerNorm would erase common offsets.
         return MLP(cfg.d_model * cfg.mlp_ratio, cfg.d_model, 2, jnp.dtype(cfg.dtype), name="mlp")(
-            x.astype(jnp.dtype(cfg.dtype))
+            obs.astype(jnp.dtype(cfg.dtype))
         )
 
 

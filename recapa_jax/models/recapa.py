@@ -208,11 +208,16 @@ class Recapa(nn.Module):
             raise ValueError("stage-1 batches need positives: build with with_positive=True")
         out = {}
         for lv in self.config.encoder_levels:
-            anchor = self.encode(lv, getattr(batch, lv), deterministic).z
-            positive = self.encode(lv, getattr(batch.positive, lv), deterministic).z
-            neg_w = negative_window(getattr(batch, lv), batch.negatives[lv])
-            negatives = self.encode(lv, neg_w, deterministic).z
-            out[lv] = (anchor, positive, negatives)
+            anchor, positive = getattr(batch, lv), getattr(batch.positive, lv)
+            neg_w = negative_window(anchor, batch.negatives[lv])
+            b, n = neg_w.actions.shape[:2]
+            # One encoder call over [anchor; positive; negatives] (a smaller program).
+            joint = jax.tree.map(
+                lambda a, p, q, bn=b * n: jnp.concatenate([a, p, q.reshape(bn, *q.shape[2:])]),
+                anchor, positive, neg_w,
+            )
+            z = self.encode(lv, joint, deterministic).z
+            out[lv] = (z[:b], z[b : 2 * b], z[2 * b :].reshape(b, n, -1))
         return out
 
 

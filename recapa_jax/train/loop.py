@@ -1,0 +1,204 @@
+"""The training loop: stage 1 (contrastive pre-training of the window encoders), then
+stage 2 (joint fine-tuning under L_total), optionally split into phases with different
+frozen groups (the Separate-* stage orders).
+
+Steps are numbered globally from 0 across stages; step s draws its batch from
+``fold_in(data_key, s)`` and its loss noise from ``fold_in(train_key, s)``, so a run that
+is killed and resumed from a checkpoint repeats exactly the losses of an uninterrupted
+run. Each phase starts a fresh optimiser state (its own warm-up + cosine schedule); a
+checkpoint taken after step s holds the optimiser state of the phase of step s - 1.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass
+
+import jax
+import numpy as np
+
+from recapa_jax.data.episodes import Episodes
+from recapa_jax.data.windows import NegativeFn, validate_episodes
+from recapa_jax.models.recapa import Recapa, init_params
+from recapa_jax.train.checkpoint import Checkpointer
+from recapa_jax.train.config import ExperimentConfig, TrainConfig
+from recapa_jax.train.logging import MetricLogger
+from recapa_jax.train.optim import lr_schedule, make_optimizer, stage_frozen
+from recapa_jax.train.sharding import check_divisible, make_mesh, replicate, replicated
+from recapa_jax.train.state import TrainState, run_keys
+from recapa_jax.train.step import make_sample_fn, make_train_step
+
+
+@dataclass(frozen=True)
+class Phase:
+    index: int
+    stage: int
+    start: int
+    steps: int
+    frozen: tuple[str, ...]
+
+    @property
+    def end(self) -> int:
+        return self.start + self.steps
+
+
+def build_phases(cfg: TrainConfig) -> list[Phase]:
+    """Stage 1 (if any steps) then the stage-2 phase(s)."""
+    phases, start = [], 0
+    if cfg.stage1_steps:
+        phases.append(Phase(0, 1, 0, cfg.stage1_steps, ()))
+        start = cfg.stage1_steps
+    stage2 = cfg.stage2_phases or (((cfg.stage2_steps, cfg.frozen),) if cfg.stage2_steps else ())
+    for n, frozen in stage2:
+        phases.append(Phase(len(phases), 2, start, n, tuple(frozen)))
+        start += n
+    return phases
+
+
+def phase_of(phases: list[Phase], step: int) -> Phase:
+    for ph in phases:
+        if ph.start <= step < ph.end:
+            return ph
+    raise ValueError(f"step {step} outside the run's {phases[-1].end} steps")
+
+
+@dataclass
+class TrainResult:
+    state: TrainState
+    history: list  # [(step, {metric: float})]
+    model: Recapa
+    config: ExperimentConfig
+    stopped_early: bool
+    trace_counts: dict  # {"phase i train/sample": traces}
+
+    @property
+    def params(self):
+        return self.state.params
+
+    def losses(self, name: str = "loss") -> np.ndarray:
+        return np.array([m[name] for _, m in self.history])
+
+
+def train(cfg: ExperimentConfig, episodes: Episodes, *, neg_fn: NegativeFn | None = None,
+          workdir: str | None = None, mesh=None, stop_after: int | None = None,
+          model: Recapa | None = None) -> TrainResult:
+    """Train ReCAPA on ``episodes``.
+
+    Args:
+      cfg: the experiment config (model, loss, train).
+      episodes: demonstrations (every process passes the same ones).
+      neg_fn: hard-negative generator ``(key, actions [B, W], valid [B, W], N) ->
+        (neg [B, N, W], kind [B, N])``; None = no hard negatives (in-batch only).
+      workdir: checkpoints go to ``workdir/checkpoints``, TensorBoard events to
+        ``workdir/tb``; an existing checkpoint there is resumed (after checking it).
+      mesh: a 1-D ``data`` mesh (default: every device).
+      stop_after: stop (as if killed, no final checkpoint) before running this step.
+      model: a :class:`Recapa` with a custom text encoder (default ``Recapa(cfg.model)``).
+    """
+    tc = cfg.train
+    validate_episodes(episodes, cfg.model)
+    mesh = make_mesh() if mesh is None else mesh
+    check_divisible(tc.batch_size, mesh)
+    model = Recapa(cfg.model) if model is None else model
+    if model.config != cfg.model:
+        raise ValueError("the model's config differs from cfg.model")
+    keys = run_keys(tc.seed)
+    phases = build_phases(tc)
+    rep = replicated(mesh)
+    params = jax.jit(lambda: init_params(keys["init"], model), out_shardings=rep)()
+    episodes_dev = replicate(episodes, mesh)
+
+    ckpt = None
+    start, state = 0, None
+    if workdir is not None:
+        ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), cfg.to_dict(),
+                            tc.checkpoint_every, tc.keep)
+        latest = ckpt.latest_step()
+        if latest is not None and latest > 0:
+            ph = phase_of(phases, latest - 1)
+            opt = make_optimizer(tc, ph.steps, stage_frozen(ph.stage, ph.frozen, params), params)
+            target = _fresh_state(params, opt, keys["train"], 0, mesh)
+            state, _ = ckpt.restore(latest, target)
+            start = latest
+    log_dir = os.path.join(workdir, "tb") if workdir is not None else None
+    logger = MetricLogger(log_dir, phases[-1].end, start, tc.progress)
+    trace_counts, stopped, last_saved = {}, False, start
+    with warnings.catch_warnings():
+        # CPU cannot always reuse donated buffers; that is harmless.
+        warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
+        for ph in phases:
+            if ph.end <= start:
+                continue
+            frozen = stage_frozen(ph.stage, ph.frozen, params)
+            opt = make_optimizer(tc, ph.steps, frozen, params)
+            if state is None or start <= ph.start:
+                base = params if state is None else state.params
+                state = _fresh_state(base, opt, keys["train"], ph.start, mesh)
+            train_fn = make_train_step(model, cfg.loss, opt, ph.stage, mesh)
+            sample_fn = make_sample_fn(cfg.model, tc.batch_size, tc.num_negatives, neg_fn,
+                                       keys["data"], ph.stage == 1, mesh)
+            schedule = lr_schedule(tc, ph.steps)
+            for s in range(max(start, ph.start), ph.end):
+                if stop_after is not None and s >= stop_after:
+                    stopped = True
+                    break
+                batch = sample_fn(episodes_dev, state.step)
+                state, metrics = train_fn(state, batch)
+                logger.record(s, metrics)
+                done = s + 1
+                if done % tc.log_every == 0:
+                    logger.flush({"train/lr": float(schedule(s - ph.start)),
+                                  "train/stage": ph.stage})
+                if ckpt is not None and ckpt.should_save(done):
+                    logger.flush()
+                    ckpt.save(done, state, {"phase": ph.index})
+                    last_saved = done
+            trace_counts[f"phase {ph.index} train"] = train_fn.trace_count()
+            trace_counts[f"phase {ph.index} sample"] = sample_fn.trace_count()
+            if stopped:
+                break
+    logger.flush()
+    if ckpt is not None:
+        final = int(np.asarray(jax.device_get(state.step.addressable_data(0))))
+        if not stopped and final != last_saved:
+            ckpt.save(final, state, {"phase": phases[-1].index})
+        ckpt.close()
+    logger.close()
+    return TrainResult(state, logger.history, model, cfg, stopped, trace_counts)
+
+
+def _fresh_state(params, opt, train_key, step: int, mesh) -> TrainState:
+    rep = replicated(mesh)
+    opt_state = jax.jit(opt.init, out_shardings=rep)(params)
+    return TrainState(
+        step=replicate(np.int32(step), mesh),
+        params=params,
+        opt_state=opt_state,
+        key=replicate(np.asarray(train_key), mesh),
+    )
+
+
+def load_checkpoint(cfg: ExperimentConfig, workdir: str, step: int | None = None, mesh=None,
+                    model: Recapa | None = None) -> TrainState:
+    """Restore the TrainState saved under ``workdir/checkpoints`` (latest when ``step`` is
+    None), checking config, tree, shapes and fingerprint. Raises CheckpointError."""
+    from recapa_jax.train.checkpoint import CheckpointError
+
+    mesh = make_mesh() if mesh is None else mesh
+    model = Recapa(cfg.model) if model is None else model
+    tc = cfg.train
+    ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), cfg.to_dict(), 0, tc.keep)
+    try:
+        step = ckpt.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"no checkpoint under {ckpt.directory}")
+        keys = run_keys(tc.seed)
+        params = jax.jit(lambda: init_params(keys["init"], model), out_shardings=replicated(mesh))()
+        phases = build_phases(tc)
+        ph = phase_of(phases, step - 1) if step > 0 else phases[0]
+        opt = make_optimizer(tc, ph.steps, stage_frozen(ph.stage, ph.frozen, params), params)
+        state, _ = ckpt.restore(step, _fresh_state(params, opt, keys["train"], 0, mesh))
+    finally:
+        ckpt.close()
+    return state

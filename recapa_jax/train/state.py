@@ -1,0 +1,34 @@
+"""TrainState: everything a train step reads and writes, as one pytree."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class TrainState:
+    """step [] int32 (completed steps, global across stages), params, opt_state,
+    key [2] uint32 (the run's training key; step s uses ``fold_in(key, s)``)."""
+
+    step: jnp.ndarray
+    params: Any
+    opt_state: Any
+    key: jnp.ndarray
+
+    def as_dict(self) -> dict:
+        return {"step": self.step, "params": self.params, "opt_state": self.opt_state,
+                "key": self.key}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainState:
+        return cls(step=d["step"], params=d["params"], opt_state=d["opt_state"], key=d["key"])
+
+
+def run_keys(seed: int) -> dict:
+    """The run's independent key streams: init, train (per-step loss noise), data."""
+    root = jax.random.PRNGKey(seed)
+    return {name: jax.random.fold_in(root, i) for i, name in enumerate(("init", "train", "data"))}

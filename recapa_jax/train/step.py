@@ -1,0 +1,107 @@
+"""The jitted train step (state donated, data-parallel over the ``data`` mesh axis) and
+the jitted batch sampler. Both count their traces: a second trace (a recompile within a
+run, e.g. from a shape or dtype change) raises :class:`RetraceError`."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import optax
+
+from recapa_jax.data.episodes import Episodes
+from recapa_jax.data.windows import NegativeFn, make_batch
+from recapa_jax.losses.total import LossConfig, total_loss
+from recapa_jax.models.config import ModelConfig
+from recapa_jax.train.sharding import data_sharded, replicated
+from recapa_jax.train.state import TrainState
+
+
+class RetraceError(AssertionError):
+    """A jitted function of the training loop was traced more often than allowed."""
+
+
+def count_traces(fn, limit: int, name: str):
+    """Wrap ``fn`` (before jit) so that tracing it more than ``limit`` times raises.
+    ``wrapped.trace_count()`` reports the count."""
+    count = [0]
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        count[0] += 1
+        if count[0] > limit:
+            raise RetraceError(
+                f"{name} traced {count[0]} times (limit {limit}): its argument shapes, "
+                "dtypes or shardings changed between calls"
+            )
+        return fn(*args, **kwargs)
+
+    wrapped.trace_count = lambda: count[0]
+    return wrapped
+
+
+def train_step(state: TrainState, batch, *, model, loss_cfg: LossConfig,
+               optimizer: optax.GradientTransformation, stage: int):
+    """One optimisation step (pure). Loss noise uses ``fold_in(state.key, state.step)``.
+
+    Returns (new state, metrics {name: scalar}: ``loss``, every unweighted term,
+    accuracies, ``grad_norm``).
+    """
+    key = jax.random.fold_in(state.key, state.step)
+    grad_fn = jax.value_and_grad(total_loss, has_aux=True)
+    (_, metrics), grads = grad_fn(state.params, model, loss_cfg, batch, key, stage)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics = dict(metrics, grad_norm=optax.global_norm(grads))
+    return TrainState(step=state.step + 1, params=params, opt_state=opt_state,
+                      key=state.key), metrics
+
+
+def make_train_step(model, loss_cfg: LossConfig, optimizer: optax.GradientTransformation,
+                    stage: int, mesh=None, *, donate: bool = True, max_traces: int = 1,
+                    chex_max_traces: int | None = None):
+    """``jit(train_step)`` with the state donated. With a mesh: state replicated, batch
+    split over ``data``, metrics replicated. ``fn(state, batch) -> (state, metrics)``.
+
+    ``chex_max_traces`` additionally wraps the step in ``chex.assert_max_traces`` (whose
+    counter is global per call site: clear it with ``chex.clear_trace_counter()``)."""
+    def fn(state, batch):
+        return train_step(state, batch, model=model, loss_cfg=loss_cfg, optimizer=optimizer,
+                          stage=stage)
+
+    if chex_max_traces is not None:
+        import chex
+
+        fn = chex.assert_max_traces(fn, n=chex_max_traces)
+    fn = count_traces(fn, max_traces, f"train_step(stage {stage})")
+    donate_argnums = (0,) if donate else ()
+    if mesh is None:
+        jitted = jax.jit(fn, donate_argnums=donate_argnums)
+    else:
+        rep = replicated(mesh)
+        jitted = jax.jit(fn, in_shardings=(rep, data_sharded(mesh)), out_shardings=(rep, rep),
+                         donate_argnums=donate_argnums)
+    jitted.trace_count = fn.trace_count
+    return jitted
+
+
+def make_sample_fn(model_cfg: ModelConfig, batch_size: int, num_negatives: int,
+                   neg_fn: NegativeFn | None, data_key: jax.Array, with_positive: bool,
+                   mesh=None, *, max_traces: int = 1):
+    """``jit(sample)``: ``fn(episodes, step) -> Batch`` with anchors, hard negatives and
+    positives drawn from ``fold_in(data_key, step)``; the batch comes out split over the
+    ``data`` axis when a mesh is given (episodes and step replicated)."""
+
+    def sample(episodes: Episodes, step):
+        key = jax.random.fold_in(data_key, step)
+        return make_batch(key, episodes, model_cfg, batch_size, num_negatives, neg_fn,
+                          with_positive)
+
+    fn = count_traces(sample, max_traces, "sample_batch")
+    if mesh is None:
+        jitted = jax.jit(fn)
+    else:
+        rep = replicated(mesh)
+        jitted = jax.jit(fn, in_shardings=(rep, rep), out_shardings=data_sharded(mesh))
+    jitted.trace_count = fn.trace_count
+    return jitted
