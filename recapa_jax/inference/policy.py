@@ -20,11 +20,11 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from recapa_jax.models import recapa as rm  # noqa: I001  (before data.windows: import cycle)
 from recapa_jax.data.windows import Window, append_step, empty_window
 from recapa_jax.envs import progress
 from recapa_jax.inference import correction as corr
 from recapa_jax.losses.sinkhorn import sinkhorn_divergence
-from recapa_jax.models import recapa as rm
 
 
 @struct.dataclass
