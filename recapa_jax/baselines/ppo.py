@@ -1,0 +1,168 @@
+"""A flat PPO baseline: brax's PPO trainer on the MJX household environment.
+
+The environment is used unchanged: brax's own training wrappers (vmap, episode
+limit, auto-reset) wrap it inside ``brax.training.agents.ppo.train``. PPO's
+policy is a tanh-Gaussian over ``env.action_size`` = 7 verb scores (six verbs and
+``done``) followed by 14 argument scores (object types, then fixtures); the
+environment decodes that vector by argmax (``HouseholdEnv.as_discrete``). The
+default environment is the ``household_rl`` preset: shaped reward (progress
+terms) and the planner's subgoal list in the observation, since a flat policy has
+no prompt encoder.
+
+    make_policy, params, metrics = train_ppo("household_rl", num_timesteps=200_000, seed=0)
+    logs = evaluate_ppo("household_rl", make_policy, params, num_episodes=256, seed=1)
+    logs.success.mean()
+
+brax 0.14.2 calls ``jax.device_put_replicated`` (removed in JAX 0.10), so training
+runs inside :func:`recapa_jax.baselines.brax_compat.replicated_device_put`.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from recapa_jax import envs, rollout
+from recapa_jax.baselines import brax_compat
+from recapa_jax.envs.config import EnvConfig
+
+__all__ = ["DEFAULT_PPO", "evaluate_ppo", "ppo_policy", "resolve_env", "train_ppo"]
+
+# Defaults sized for the CPU (tens of envs); override any brax ppo.train argument.
+DEFAULT_PPO: dict[str, Any] = dict(
+    num_envs=32,
+    batch_size=32,
+    num_minibatches=4,
+    unroll_length=10,
+    num_updates_per_batch=2,
+    learning_rate=3e-4,
+    entropy_cost=1e-2,
+    discounting=0.97,
+    gae_lambda=0.95,
+    normalize_observations=True,
+    reward_scaling=1.0,
+    num_evals=5,
+    num_eval_envs=32,
+    deterministic_eval=True,
+)
+
+
+def resolve_env(env_config: EnvConfig | str | None = None) -> envs.HouseholdEnv:
+    """An environment from a config, a registered name, or None (``household_rl``)."""
+    if env_config is None:
+        env_config = "household_rl"
+    if isinstance(env_config, str):
+        return envs.make(env_config)
+    if isinstance(env_config, EnvConfig):
+        return envs.HouseholdEnv(env_config)
+    raise TypeError(
+        f"env_config must be an EnvConfig, a registered name or None, got {type(env_config)!r}"
+    )
+
+
+def train_ppo(
+    env_config: EnvConfig | str | None = None,
+    num_timesteps: int = 100_000,
+    seed: int = 0,
+    **ppo_kwargs,
+) -> tuple[Callable, Any, dict[str, float]]:
+    """Train brax PPO on the household environment.
+
+    Args:
+      env_config: an :class:`EnvConfig`, a registered name, or None for the
+        ``household_rl`` preset (shaped reward, task in the observation).
+      num_timesteps: environment steps to train for (brax rounds up to whole
+        training steps of ``batch_size * unroll_length * num_minibatches``).
+      seed: training seed.
+      **ppo_kwargs: any argument of ``brax.training.agents.ppo.train``; missing
+        ones come from :data:`DEFAULT_PPO`, and ``episode_length`` defaults to
+        the environment's time limit ``env.max_steps``.
+    Returns:
+      ``(make_policy, params, metrics)`` as brax returns them: ``make_policy(params,
+      deterministic)`` gives ``policy(obs [..., O], key) -> (action [..., A], extras)``;
+      ``params`` = (normaliser, policy, value) parameters; ``metrics`` the last
+      evaluation's metrics (``eval/episode_reward``, ``eval/episode_success``, ...).
+    """
+    from brax.training.agents.ppo import train as ppo_train
+
+    if num_timesteps < 1:
+        raise ValueError(f"num_timesteps must be >= 1, got {num_timesteps}")
+    env = resolve_env(env_config)
+    kwargs = {**DEFAULT_PPO, "episode_length": env.max_steps, **ppo_kwargs}
+    n, bs, mb = kwargs["num_envs"], kwargs["batch_size"], kwargs["num_minibatches"]
+    if (bs * mb) % n:
+        raise ValueError(
+            f"batch_size * num_minibatches ({bs} * {mb}) must be a multiple of num_envs ({n})"
+        )
+    with brax_compat.replicated_device_put():
+        make_policy, params, metrics = ppo_train.train(
+            environment=env, num_timesteps=int(num_timesteps), seed=int(seed), **kwargs
+        )
+    metrics = {k: float(np.asarray(v)) for k, v in metrics.items()}
+    return make_policy, params, metrics
+
+
+def ppo_policy(env: envs.HouseholdEnv, make_policy: Callable, params, deterministic: bool = True):
+    """A :mod:`recapa_jax.rollout` policy ``(init, act)`` from a trained PPO policy.
+
+    ``act`` feeds the observation [O] to brax's policy, decodes its continuous
+    action [action_size] to a discrete id with ``env.as_discrete`` and logs the raw
+    action under ``extras["ppo_action"]``.
+    """
+    policy = make_policy(params, deterministic=deterministic)
+
+    def init(key, state):
+        del key, state
+        return ()
+
+    def act(carry, state, key):
+        raw, _ = policy(state.obs, key)
+        return env.as_discrete(raw), carry, {"ppo_action": raw}
+
+    return init, act
+
+
+def evaluate_ppo(
+    env_config: EnvConfig | str | None,
+    make_policy: Callable,
+    params,
+    num_episodes: int = 64,
+    seed: int = 0,
+    deterministic: bool = True,
+    chunk: int = 64,
+    num_steps: int | None = None,
+) -> rollout.StepLogs:
+    """Run a trained PPO policy with :func:`recapa_jax.rollout.make_runner`.
+
+    Args:
+      env_config: as in :func:`train_ppo` (use the config it was trained on).
+      make_policy, params: what :func:`train_ppo` returned.
+      num_episodes: E fresh resets (episode i uses ``fold_in(PRNGKey(seed), i)``).
+      deterministic: use the policy's mode instead of sampling.
+      chunk: environments simulated at once (one compiled runner for all chunks).
+      num_steps: steps per episode (default ``env.max_steps``, the time limit).
+    Returns:
+      :class:`~recapa_jax.rollout.StepLogs` with leading [E, T] (episode fields
+      [E]), with the same labels as the oracle's logs (``success``,
+      ``error_action``, ``failure_tag``, ...).
+    """
+    if num_episodes < 1 or chunk < 1:
+        raise ValueError(f"num_episodes and chunk must be >= 1, got {num_episodes} and {chunk}")
+    env = resolve_env(env_config)
+    chunk = min(chunk, num_episodes)
+    runner = rollout.make_runner(
+        env, ppo_policy(env, make_policy, params, deterministic), num_steps or env.max_steps
+    )
+    base = jax.random.PRNGKey(seed)
+    parts = []
+    for c in range(math.ceil(num_episodes / chunk)):
+        idx = jnp.arange(c * chunk, (c + 1) * chunk)
+        keys = jax.vmap(functools.partial(jax.random.fold_in, base))(idx)
+        parts.append(jax.tree.map(np.asarray, runner(keys)))
+    return jax.tree.map(lambda *xs: np.concatenate(xs)[:num_episodes], *parts)
