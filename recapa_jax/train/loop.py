@@ -116,6 +116,7 @@ def train(cfg: ExperimentConfig, episodes: Episodes, *, neg_fn: NegativeFn | Non
                             tc.checkpoint_every, tc.keep)
         latest = ckpt.latest_step()
         if latest is not None and latest > 0:
+            ckpt.check_config(ckpt.read_meta(latest), latest)  # before building anything
             ph = phase_of(phases, latest - 1)
             opt = make_optimizer(tc, ph.steps, stage_frozen(ph.stage, ph.frozen, params), params)
             target = _fresh_state(params, opt, keys["train"], 0, mesh)
@@ -193,6 +194,7 @@ def load_checkpoint(cfg: ExperimentConfig, workdir: str, step: int | None = None
         step = ckpt.latest_step() if step is None else step
         if step is None:
             raise CheckpointError(f"no checkpoint under {ckpt.directory}")
+        ckpt.check_config(ckpt.read_meta(step), step)  # before building anything
         keys = run_keys(tc.seed)
         params = jax.jit(lambda: init_params(keys["init"], model), out_shardings=replicated(mesh))()
         phases = build_phases(tc)

@@ -52,7 +52,7 @@ def train_step(state: TrainState, batch, *, model, loss_cfg: LossConfig,
     (_, metrics), grads = grad_fn(state.params, model, loss_cfg, batch, key, stage)
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    metrics = dict(metrics, grad_norm=optax.global_norm(grads))
+    metrics = dict(metrics, grad_norm=optax.tree.norm(grads))
     return TrainState(step=state.step + 1, params=params, opt_state=opt_state,
                       key=state.key), metrics
 
@@ -69,11 +69,11 @@ def make_train_step(model, loss_cfg: LossConfig, optimizer: optax.GradientTransf
         return train_step(state, batch, model=model, loss_cfg=loss_cfg, optimizer=optimizer,
                           stage=stage)
 
+    fn = counted = count_traces(fn, max_traces, f"train_step(stage {stage})")
     if chex_max_traces is not None:
         import chex
 
         fn = chex.assert_max_traces(fn, n=chex_max_traces)
-    fn = count_traces(fn, max_traces, f"train_step(stage {stage})")
     donate_argnums = (0,) if donate else ()
     if mesh is None:
         jitted = jax.jit(fn, donate_argnums=donate_argnums)
@@ -81,7 +81,7 @@ def make_train_step(model, loss_cfg: LossConfig, optimizer: optax.GradientTransf
         rep = replicated(mesh)
         jitted = jax.jit(fn, in_shardings=(rep, data_sharded(mesh)), out_shardings=(rep, rep),
                          donate_argnums=donate_argnums)
-    jitted.trace_count = fn.trace_count
+    jitted.trace_count = counted.trace_count
     return jitted
 
 

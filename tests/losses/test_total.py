@@ -33,9 +33,10 @@ def setup():
     sc = SyntheticConfig()
     cfg = model_config_for(sc, TINY)
     episodes = make_synthetic_episodes(16, sc, seed=3)
-    batch = make_batch(jax.random.PRNGKey(1), episodes, cfg, 8, 2,
-                       simple_hard_negatives(sc.num_actions), with_positive=True)
-    params = init_params(jax.random.PRNGKey(0), cfg)
+    batch = jax.jit(lambda e: make_batch(jax.random.PRNGKey(1), e, cfg, 8, 2,
+                                         simple_hard_negatives(sc.num_actions),
+                                         with_positive=True))(episodes)
+    params = jax.jit(lambda: init_params(jax.random.PRNGKey(0), cfg))()
     return cfg, params, batch
 
 
