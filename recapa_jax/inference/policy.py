@@ -34,6 +34,8 @@ class PolicyCarry:
     traj_win: Window | None
     nu: jax.Array  # [Lp, d] prompt token embeddings
     nu_w: jax.Array  # [Lp]
+    prompt: jax.Array  # [Lp] prompt token ids
+    sub_tokens: jax.Array  # [S, Ls] subgoal token ids
     sub_text: jax.Array  # [S, d]
     num_subgoals: jax.Array
     believed: jax.Array  # [] int32
@@ -64,6 +66,8 @@ def make_policy(params, model, cc: corr.CorrectionConfig):
             traj_win=empty_window(cfg.trajectory_window, cfg.obs_dim, unknown) if has_traj else None,
             nu=nu,
             nu_w=nu_w,
+            prompt=task.prompt_tokens,
+            sub_tokens=task.subgoal_tokens,
             sub_text=sub_text,
             num_subgoals=task.num_subgoals,
             believed=jnp.int32(0),
@@ -73,25 +77,29 @@ def make_policy(params, model, cc: corr.CorrectionConfig):
         del key
         obs = state.obs
         win = append_step(c.action_win, obs, unknown)
-        logits = rm.action_logits(params, m, win)
-        top_logits, cands = jax.lax.top_k(logits, k)
 
-        # --- subgoal tier: where are we in the plan? ----------------------------
-        believed = c.believed
-        switched = jnp.bool_(False)
-        by_planner = jnp.bool_(False)
+        # --- where are we in the plan? ------------------------------------------
+        # The planner's completion markers (the paper's LLM markers) always advance
+        # the believed subgoal; the subgoal tier adds the learned alignment switch.
+        ws = state.pipeline_state
+        planner_cur = jnp.minimum(progress.current_subgoal(ws.task, ws.sg_done), c.num_subgoals - 1)
+        by_planner = planner_cur > c.believed
+        believed = jnp.maximum(c.believed, planner_cur).astype(jnp.int32)
+        switched = by_planner
         align_sub = jnp.float32(0.0)
         if has_sub:
             z_s = rm.subgoal_representation(params, m, c.subgoal_win)
             sims = c.sub_text @ z_s
             sims = jnp.where(c.subgoal_win.valid.any(), sims, 0.0)
             if use_sub:
-                ws = state.pipeline_state
-                planner_done = ws.sg_done[believed] | (progress.current_subgoal(ws.task, ws.sg_done) > believed)
-                believed, switched, by_planner = corr.subgoal_switch(
-                    believed, c.num_subgoals, sims, planner_done, cc.switch_threshold, cc.switch_margin
+                believed, by_sim, _ = corr.subgoal_switch(
+                    believed, c.num_subgoals, sims, jnp.bool_(False), cc.switch_threshold,
+                    cc.switch_margin,
                 )
+                switched = switched | by_sim
             align_sub = sims[believed]
+        logits = rm.action_logits(params, m, win, c.prompt, c.sub_tokens[believed])
+        top_logits, cands = jax.lax.top_k(logits, k)
 
         # --- action tier --------------------------------------------------------
         if can_predict:

@@ -89,6 +89,11 @@ class ModelConfig:
     trajectory_window: int = 32
     # pluggable text encoder: "transformer" (token embedding + Transformer) or "bag"
     text_encoder: str = "transformer"
+    # the action head reads the task: the pooled prompt and current-subgoal text
+    # embeddings are concatenated to the policy feature (the paper's generator takes
+    # the prompt embedding as input; without it the head cannot know which object
+    # the task names)
+    condition_on_task: bool = True
     # ablation switches
     use_action_level: bool = True
     use_subgoal_level: bool = True

@@ -105,9 +105,15 @@ class Recapa(nn.Module):
             )
         return enc(window.obs, window.actions, window.valid, deterministic)
 
-    def logits(self, policy_feature):
-        """policy_feature [..., d] -> action logits [..., A]."""
-        return self.action_head(policy_feature)
+    def logits(self, policy_feature, task=None):
+        """policy_feature [..., d], task [..., 2d] | None -> action logits [..., A]."""
+        if self.config.condition_on_task and task is None:
+            raise ValueError("condition_on_task=True: the action head needs the task feature")
+        return self.action_head(policy_feature, task if self.config.condition_on_task else None)
+
+    def task_feature(self, prompt_pooled, subgoal_pooled):
+        """[..., d], [..., d] -> [..., 2d]: unit-norm prompt and current-subgoal embeddings."""
+        return jnp.concatenate([l2_normalize(prompt_pooled), l2_normalize(subgoal_pooled)], -1)
 
     def predict(self, src: str, hidden, mask, deterministic: bool = True):
         """Level-``src`` hidden states [..., N, d], mask [..., N] -> z_hat^{l+1} [..., d]."""
@@ -135,7 +141,7 @@ class Recapa(nn.Module):
         cfg = self.config
         text = self.encode_text(batch.prompt_tokens)
         out = {"text": text.pooled, "action": self.encode("action", batch.action)}
-        _ = self.logits(out["action"].policy)
+        _ = self.logits(out["action"].policy, self.task_feature(text.pooled, text.pooled))
         for lv in ("subgoal", "trajectory"):
             if lv in cfg.hpcc_levels:
                 out[lv] = self.encode(lv, getattr(batch, lv))
@@ -176,7 +182,10 @@ class Recapa(nn.Module):
         out.update(prompt_tokens=prompt.tokens, prompt_mask=prompt.mask, p=prompt.pooled)
         out["subgoal_text"] = self.encode_text(batch.subgoal_tokens, det).pooled
         enc = {"action": self.encode("action", batch.action, det)}
-        out["logits"] = self.logits(enc["action"].policy)
+        current = jnp.take_along_axis(
+            out["subgoal_text"], batch.subgoal_index[:, None, None], axis=1
+        )[:, 0]
+        out["logits"] = self.logits(enc["action"].policy, self.task_feature(prompt.pooled, current))
         for lv in ("subgoal", "trajectory"):
             if lv in cfg.hpcc_levels:
                 enc[lv] = self.encode(lv, getattr(batch, lv), det)
@@ -264,18 +273,27 @@ def _apply(params, model, method, *args, **kwargs):
     return m.apply(params, *args, method=method, **kwargs)
 
 
-def action_logits(params, model, window: Window) -> jnp.ndarray:
+def action_logits(params, model, window: Window, prompt_tokens=None,
+                  subgoal_tokens=None) -> jnp.ndarray:
     """Action logits for the current step t.
 
     window: action-level Window [..., Wa] ending at t; its last action entry (a_t) is
     ignored (the policy token of step t sees o_t and every earlier step, not a_t).
-    Returns [..., A].
+    prompt_tokens [..., Lp], subgoal_tokens [..., Ls] (the current subgoal's text):
+    required when ``condition_on_task`` (the default). Returns [..., A].
     """
 
-    def f(m, w):
-        return m.logits(m.encode("action", w).policy)
+    def f(m, w, pt, st):
+        task = None
+        if m.config.condition_on_task:
+            task = m.task_feature(m.encode_text(pt).pooled, m.encode_text(st).pooled)
+        return m.logits(m.encode("action", w).policy, task)
 
-    return _apply(params, model, f, window)
+    m = as_model(model)
+    if m.config.condition_on_task and (prompt_tokens is None or subgoal_tokens is None):
+        raise ValueError("condition_on_task=True: action_logits needs prompt_tokens and "
+                         "subgoal_tokens (the current subgoal's text)")
+    return _apply(params, model, f, window, prompt_tokens, subgoal_tokens)
 
 
 def predict_subgoal(params, model, window: Window, candidates: jnp.ndarray) -> jnp.ndarray:

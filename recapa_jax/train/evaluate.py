@@ -51,11 +51,12 @@ def evaluate(params, model, episodes: Episodes, *, chunk: int = 256,
     has_pred = ("action", "subgoal") in cfg.prediction_pairs
 
     @jax.jit
-    def run(ep_c, t_c):
+    def run(params, episodes, texts, ep_c, t_c):
         b = batch_from_anchors(jax.random.PRNGKey(0), episodes, ep_c, t_c, cfg, 0, None)
-        out = {"bc": jnp.argmax(action_logits(params, m, b.action), -1) == b.label}
         rows = jnp.arange(ep_c.shape[0])
         tgt_tok = b.subgoal_tokens[rows, b.subgoal_index]
+        logits = action_logits(params, m, b.action, b.prompt_tokens, tgt_tok)
+        out = {"bc": jnp.argmax(logits, -1) == b.label}
         exists = jnp.arange(b.subgoal_tokens.shape[1])[None] < b.num_subgoals[:, None]
         ep_text = subgoal_text_embeddings(params, m, b.subgoal_tokens)  # [B, S, d]
         all_text = subgoal_text_embeddings(params, m, texts)  # [U, d]
@@ -77,7 +78,8 @@ def evaluate(params, model, episodes: Episodes, *, chunk: int = 256,
     for i in range(0, n, chunk):
         e_c, t_c = ep[i : i + chunk], t[i : i + chunk]
         pad = chunk - len(e_c)
-        res = run(jnp.asarray(np.pad(e_c, (0, pad))), jnp.asarray(np.pad(t_c, (0, pad))))
+        res = run(params, episodes, texts, jnp.asarray(np.pad(e_c, (0, pad))),
+                  jnp.asarray(np.pad(t_c, (0, pad))))
         for k, v in res.items():
             sums[k] = sums.get(k, 0) + int(np.asarray(v)[: len(e_c)].sum())
     return {f"{k}_acc": v / n for k, v in sums.items()} | {"num_windows": n}

@@ -76,7 +76,7 @@ def routing(routing_and_values):
 
 
 REACHES = {  # term -> modules it must reach (every other module: exactly zero gradient)
-    "bc": {"action_encoder", "action_head"},
+    "bc": {"action_encoder", "action_head", "text_encoder"},  # the head reads the task
     "pred_action": {"action_encoder", "action_predictor"},
     "pred_subgoal": {"subgoal_encoder", "subgoal_predictor"},
     "score_action": {"action_encoder", "score_action", "text_encoder"},
@@ -167,7 +167,7 @@ def test_stage1_requires_positives(setup):
 def test_alignment_needs_the_trajectory_level(setup):
     cfg, params, batch = setup
     no_traj = cfg.replace(use_trajectory_level=False)
-    p = init_params(jax.random.PRNGKey(0), no_traj)
+    p = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), no_traj))
     b = batch.replace(trajectory=None, negatives={k: v for k, v in batch.negatives.items()
                                                   if k != "trajectory"})
     with pytest.raises(ValueError, match="use_trajectory_level"):

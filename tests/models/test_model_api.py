@@ -59,6 +59,12 @@ def probe(setup):
     params, batch = setup
     a, s, t = batch.action, batch.subgoal, batch.trajectory
     cand = jnp.array([[0, 1, 2]] * batch.batch_size, jnp.int32)
+    pt = batch.prompt_tokens
+    st = batch.subgoal_tokens[jnp.arange(batch.batch_size), batch.subgoal_index]
+    st_other = batch.subgoal_tokens[jnp.arange(batch.batch_size), 0].at[:, 0].add(1)
+
+    def logits_of(params, w, p=pt, g=st):
+        return action_logits(params, CFG, w, p, g)
 
     @jax.jit
     def run(params):
@@ -68,13 +74,14 @@ def probe(setup):
         key = jax.random.PRNGKey(5)
         one = jax.tree.map(lambda x: x[0], a)
         return {
-            "logits": action_logits(params, CFG, a),
-            "logits_last": action_logits(params, CFG, other_last),
-            "logits_prev": action_logits(params, CFG, other_prev),
-            "logits_obs": action_logits(params, CFG, other_obs),
-            "logits_pad": action_logits(params, CFG, _garbage(a, key)),
-            "logits_one": action_logits(params, CFG, one),
-            "logits_vmap": jax.vmap(lambda w: action_logits(params, CFG, w))(a),
+            "logits": logits_of(params, a),
+            "logits_last": logits_of(params, other_last),
+            "logits_prev": logits_of(params, other_prev),
+            "logits_obs": logits_of(params, other_obs),
+            "logits_task": logits_of(params, a, g=st_other),
+            "logits_pad": logits_of(params, _garbage(a, key)),
+            "logits_one": logits_of(params, one, pt[0], st[0]),
+            "logits_vmap": jax.vmap(lambda w, p, g: action_logits(params, CFG, w, p, g))(a, pt, st),
             "z_hat": predict_subgoal(params, CFG, a, cand),
             "z_hat_one": predict_subgoal(params, CFG, one, cand[0]),
             "cand_sim": candidate_subgoal_similarity(params, CFG, a, cand, batch.subgoal_tokens),
@@ -96,6 +103,7 @@ def test_action_head_does_not_see_the_action_it_predicts(probe):
     np.testing.assert_array_equal(out["logits"], out["logits_last"])
     assert np.abs(out["logits"] - out["logits_prev"]).max() > 1e-4  # earlier actions matter
     assert np.abs(out["logits"] - out["logits_obs"]).max() > 1e-4  # the current obs matters
+    assert np.abs(out["logits"] - out["logits_task"]).max() > 1e-4  # so does the subgoal text
 
 
 def test_padding_is_masked(probe):
@@ -203,4 +211,11 @@ def test_wrong_window_length_raises(setup):
     params, batch = setup
     short = jax.tree.map(lambda x: x[:, 1:], batch.action)
     with pytest.raises(ValueError, match="action-level window must have 3 steps"):
-        jax.eval_shape(lambda p: action_logits(p, CFG, short), params)
+        jax.eval_shape(lambda p: action_logits(p, CFG, short, batch.prompt_tokens,
+                                               batch.subgoal_tokens[:, 0]), params)
+
+
+def test_missing_task_for_the_head_raises(setup):
+    params, batch = setup
+    with pytest.raises(ValueError, match="needs prompt_tokens"):
+        action_logits(params, CFG, batch.action)
