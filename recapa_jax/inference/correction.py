@@ -54,6 +54,9 @@ class CorrectionConfig:
     trajectory_threshold: float = -1.5
     sinkhorn_epsilon: float = 0.05
     sinkhorn_iters: int = 30
+    # > 0: open-loop subgoal schedule (the HIRO baseline): the believed subgoal
+    # advances every ``fixed_subgoal_interval`` steps, ignoring completion markers
+    fixed_subgoal_interval: int = 0
 
     def __post_init__(self):
         if self.top_k < 1:
@@ -62,6 +65,8 @@ class CorrectionConfig:
             raise ValueError(f"retries and relax_step must be >= 0, got {self.retries}, {self.relax_step}")
         if self.switch_margin < 0:
             raise ValueError(f"switch_margin must be >= 0, got {self.switch_margin}")
+        if self.fixed_subgoal_interval < 0:
+            raise ValueError(f"fixed_subgoal_interval must be >= 0, got {self.fixed_subgoal_interval}")
         if self.sinkhorn_epsilon <= 0 or self.sinkhorn_iters < 1:
             raise ValueError("sinkhorn_epsilon must be > 0 and sinkhorn_iters >= 1")
 

@@ -82,7 +82,11 @@ def make_policy(params, model, cc: corr.CorrectionConfig):
         # The planner's completion markers (the paper's LLM markers) always advance
         # the believed subgoal; the subgoal tier adds the learned alignment switch.
         ws = state.pipeline_state
-        planner_cur = jnp.minimum(progress.current_subgoal(ws.task, ws.sg_done), c.num_subgoals - 1)
+        if cc.fixed_subgoal_interval > 0:  # open loop: a new subgoal every N steps
+            planner_cur = jnp.minimum(ws.t // cc.fixed_subgoal_interval, c.num_subgoals - 1)
+        else:
+            planner_cur = progress.current_subgoal(ws.task, ws.sg_done)
+        planner_cur = jnp.minimum(planner_cur, c.num_subgoals - 1)
         by_planner = planner_cur > c.believed
         believed = jnp.maximum(c.believed, planner_cur).astype(jnp.int32)
         switched = by_planner
