@@ -344,7 +344,7 @@ def write_tables(path, groups: dict, summary: dict, notes: list[str]) -> str:
     from recapa_jax import variants as V
 
     lines = ["# ReCAPA ablations on the MJX household suite", ""]
-    lines += notes + [""]
+    lines += [f"- {n}" for n in notes] + [""]
     for g, names in groups.items():
         lines += [f"## {V.GROUP_TITLES.get(g, g)}", ""]
         lines.append("| Method | seeds | " + " | ".join(c for c, _ in COLUMNS) + " |")
@@ -383,6 +383,9 @@ def plot_group(out, group, names, summary) -> list[str]:
         by_h = summary[n]["sr_by_horizon"]
         hs = sorted(by_h, key=int)
         _band(ax, [int(h) for h in hs], [by_h[h] for h in hs], V.SPECS[n].label)
+    hs_all = sorted({int(h) for n in names for h in summary[n]["sr_by_horizon"]})
+    if hs_all:
+        ax.set_xticks(hs_all)
     ax.set_xlabel("horizon (subgoals)")
     ax.set_ylabel("success rate")
     ax.set_ylim(-0.02, 1.02)
@@ -400,6 +403,7 @@ def plot_group(out, group, names, summary) -> list[str]:
             e = summary[n][f"epr_{lv}"]
             _band(ax, list(EPR_KS), [e[str(k)] for k in EPR_KS], V.SPECS[n].label)
         ax.set_title(f"{lv} level", fontsize=9)
+        ax.set_xticks(list(EPR_KS))
         ax.set_xlabel("k (steps after the first error)")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("EPR_k")

@@ -180,3 +180,29 @@ def test_tiny_run_writes_reports_and_resumes(tmp_path, capsys):
     assert "2 already done, 0 to run" in capsys.readouterr().out
     for n, t in stamps.items():
         assert os.path.getmtime(os.path.join(out, "runs", f"{n}_seed0.json")) == t
+
+
+def _fake_run(seed, sr):
+    ci = {"value": sr, "ci": [sr - 0.1, sr + 0.1]}
+    lv = {"epr": {str(k): {"value": 0.1 * k * sr} for k in range(1, 11)},
+          "auc_pac": {"5": {"value": 0.5 + sr}}}
+    return {"seed": seed, "success": {"overall": ci, "by_horizon": {"1": ci, "2": ci}},
+            "metrics": {"action": lv, "subgoal": lv}}
+
+
+def test_aggregate_tables_and_plots_over_seeds(tmp_path):
+    summary = {
+        "hpcc_full": ablations.aggregate([_fake_run(0, 0.6), _fake_run(1, 0.8)]),
+        "flat_head": ablations.aggregate([_fake_run(0, 0.2), _fake_run(1, 0.3)]),
+    }
+    a = summary["hpcc_full"]
+    assert a["success_rate"]["mean"] == pytest.approx(0.7) and a["success_rate"]["n"] == 2
+    assert a["epr_action"]["10"]["mean"] == pytest.approx(0.7)
+    assert a["auc_pac5_subgoal"]["ci"][0] < 1.2 < a["auc_pac5_subgoal"]["ci"][1]
+    groups = {"levels": ["flat_head", "hpcc_full"]}
+    text = ablations.write_tables(str(tmp_path / "t.md"), groups, summary, ["note"])
+    rows = [ln for ln in text.splitlines() if ln.startswith(("| FlatHead", "| HPCC"))]
+    assert [r.split(" | ")[0] for r in rows] == ["| FlatHead", "| HPCC-Full"]
+    assert "0.700 [" in rows[1]
+    for p in ablations.plot_group(str(tmp_path), "levels", groups["levels"], summary):
+        assert os.path.getsize(p) > 0
