@@ -73,6 +73,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--inject-prob", type=float, default=0.0,
                    help="per-step probability of an injected wrong action during evaluation")
     p.add_argument("--resamples", type=int, default=1000, help="bootstrap resamples for CIs")
+    p.add_argument("--per-tier", action="store_true",
+                   help="also evaluate each correction tier alone (diagnosis of the correction)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p.parse_args(argv)
 
@@ -265,6 +267,10 @@ def main(argv=None) -> int:
         np.arange(run["n_eval"])
     )
     runs = {"correction_on": run["correction"], "correction_off": run["correction"].off()}
+    if args.per_tier:
+        off = run["correction"].off()
+        for tier in ("action", "subgoal", "trajectory"):
+            runs[f"only_{tier}_tier"] = dataclasses.replace(off, **{f"use_{tier}_tier": True})
     logs, summaries, metric_results = {}, {}, {}
     inj = rollout.Injection(prob=args.inject_prob)
     for name, cc in runs.items():
@@ -280,7 +286,7 @@ def main(argv=None) -> int:
         summaries[name] = evaluation.success_summary(lg, seed=args.seed)
         metric_results[name] = M.metrics_from_steps(
             table, label=name, n_resamples=args.resamples,
-            seed=args.seed + (0 if name == "correction_on" else 1), warn=False,
+            seed=args.seed + list(runs).index(name), warn=False,
         )
         print(f"      {name}: success {summaries[name]['overall']['value']:.3f} "
               f"({time.time() - t0:.0f} s)", flush=True)
