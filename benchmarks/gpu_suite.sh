@@ -26,7 +26,7 @@ part ${T_SINK:-170} sinkhorn_headline python3 -m benchmarks.sinkhorn_throughput 
 part ${T_ENV:-90} env_throughput python3 -m benchmarks.env_throughput --envs 256,1024,4096,16384 \
   --steps 4 --repeats 3 --policy random --json "$OUT/env_throughput.json"
 part ${T_ROLL:-190} rollout_throughput python3 -m benchmarks.rollout_throughput --envs 4096 \
-  --steps 8 --variants off,action,subgoal,trajectory,all --repeats 2 --json "$OUT/rollout_throughput.json"
+  --steps 8 --variants ${ROLL_VARIANTS:-off,action,subgoal,trajectory,all} --repeats 2 --json "$OUT/rollout_throughput.json"
 if [ -f benchmarks/train_step.py ]; then
   part ${T_TRAIN:-90} train_step python3 -m benchmarks.train_step --json "$OUT/train_step.json"
 fi
