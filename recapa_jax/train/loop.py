@@ -25,7 +25,13 @@ from recapa_jax.train.checkpoint import Checkpointer
 from recapa_jax.train.config import ExperimentConfig, TrainConfig
 from recapa_jax.train.logging import MetricLogger
 from recapa_jax.train.optim import lr_schedule, make_optimizer, stage_frozen
-from recapa_jax.train.sharding import check_divisible, make_mesh, replicate, replicated
+from recapa_jax.train.sharding import (
+    barrier,
+    check_divisible,
+    make_mesh,
+    replicate,
+    replicated,
+)
 from recapa_jax.train.state import TrainState, run_keys
 from recapa_jax.train.step import make_sample_fn, make_train_step
 
@@ -140,12 +146,18 @@ def train(cfg: ExperimentConfig, episodes: Episodes, *, neg_fn: NegativeFn | Non
             sample_fn = make_sample_fn(cfg.model, tc.batch_size, tc.num_negatives, neg_fn,
                                        keys["data"], ph.stage == 1, mesh)
             schedule = lr_schedule(tc, ph.steps)
+            # Compile ahead (one trace each), then line the processes up before the first
+            # step: the first cross-process collective must not wait on a slower compile.
+            sample_low = sample_fn.lower(episodes_dev, state.step)
+            sample_c = sample_low.compile()
+            train_c = train_fn.lower(state, sample_low.out_info).compile()
+            barrier(f"recapa_train_phase_{ph.index}_compiled_{start}")
             for s in range(max(start, ph.start), ph.end):
                 if stop_after is not None and s >= stop_after:
                     stopped = True
                     break
-                batch = sample_fn(episodes_dev, state.step)
-                state, metrics = train_fn(state, batch)
+                batch = sample_c(episodes_dev, state.step)
+                state, metrics = train_c(state, batch)
                 logger.record(s, metrics)
                 done = s + 1
                 if done % tc.log_every == 0:

@@ -50,6 +50,24 @@ def initialize_distributed(coordinator_address: str | None = None,
     return True
 
 
+def barrier(name: str, timeout_s: float = 1800.0) -> None:
+    """Wait until every process reaches ``name`` (no-op with one process).
+
+    Uses the coordination service's barrier: JAX has no public one, and a barrier built
+    from a collective (``multihost_utils.sync_global_devices``) would itself be subject to
+    the gloo context's 30 s start-up timeout that this call exists to avoid (processes
+    that finish compiling at different times). ``name`` must be unique per call.
+    """
+    if jax.process_count() == 1:
+        return
+    from jax._src import distributed  # private: see above
+
+    client = distributed.global_state.client
+    if client is None:
+        raise RuntimeError("barrier() needs jax.distributed to be initialised")
+    client.wait_at_barrier(name, int(timeout_s * 1000))
+
+
 def make_mesh(devices=None) -> Mesh:
     """A 1-D mesh with axis ``data`` over ``devices`` (default: all global devices)."""
     devs = np.asarray(jax.devices() if devices is None else devices)

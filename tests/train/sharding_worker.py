@@ -48,5 +48,30 @@ if sys.argv[1] == "devices":
 else:
     out = {"num_devices": len(jax.devices()), "processes": jax.process_count(),
            "multi": run(make_mesh())}
+    # A host-side pipeline: every process holds its rows of the global batch and they are
+    # assembled with jax.make_array_from_process_local_data.
+    import jax.numpy as jnp  # noqa: E402
+    import numpy as np  # noqa: E402
+
+    from recapa_jax.data.windows import make_batch  # noqa: E402
+    from recapa_jax.train.sharding import (  # noqa: E402
+        host_local_to_global,
+        process_rows,
+        replicated,
+    )
+
+    episodes = make_synthetic_episodes(16, SC, seed=3)
+    local_dev = jax.local_devices()[0]
+    sample = jax.jit(lambda e: make_batch(jax.random.PRNGKey(9), e, CFG.model, 8, 2,
+                                          simple_hard_negatives(SC.num_actions)))
+    host = jax.device_get(sample(jax.device_put(episodes, local_dev)))  # the same everywhere
+    rows = process_rows(8)
+    mesh = make_mesh()
+    glob = host_local_to_global(jax.tree.map(lambda x: x[rows], host), mesh, 8)
+    sums = jax.jit(lambda b: (jnp.sum(b.action.obs), jnp.sum(b.label * (1 + jnp.arange(8)))),
+                   out_shardings=replicated(mesh))(glob)
+    want = (float(np.sum(host.action.obs)), float(np.sum(host.label * (1 + np.arange(8)))))
+    out["host_batch"] = [float(np.asarray(x.addressable_data(0))) for x in sums]
+    out["host_batch_expected"] = want
 if jax.process_index() == 0:
     print("RESULT " + json.dumps(out), flush=True)

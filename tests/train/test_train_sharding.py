@@ -80,3 +80,4 @@ def test_two_processes_match_one(devices_run):
     res = _result(outs[0][0])
     assert res["processes"] == 2 and res["num_devices"] == 2
     _same(devices_run["one"], res["multi"])
+    np.testing.assert_allclose(res["host_batch"], res["host_batch_expected"], rtol=1e-5)
