@@ -1,0 +1,418 @@
+"""Hard negatives of the paper's four error types, generated from expert trajectories.
+
+The paper asks GPT-4o-mini (Appendix "Hard Negative Generation") to corrupt a
+successful trajectory with exactly one error of a requested type. Here the same
+four types are produced by rules over the household skill semantics
+(``recapa_jax.envs.skills``), vectorised and jit-compatible, at two levels:
+
+- :func:`make_hard_negatives` corrupts action-level windows of expert actions
+  (the ``neg_fn`` of ``recapa_jax.data.windows``);
+- :func:`make_subgoal_negatives` corrupts subgoal sequences with their
+  dependency DAG (``Task.deps``).
+
+Action-level definitions
+------------------------
+An action is ``verb * NUM_ARGS + arg`` (verbs goto, pick, place, open, close,
+toggle; arguments the 8 object types then the 6 fixtures). Only *real* steps
+take part: ``valid`` and ``0 <= a < DONE`` (padding, ``done`` and the
+"unknown" id are never moved or used). A *pair* is two adjacent real steps
+``(a_i, a_{i+1})`` with different ids.
+
+In this environment an action's preconditions are: being within reach of its
+target (a goto establishes that; the expert only issues ``goto X`` when X is
+out of reach and acts at X right after), an empty hand (pick) or a held object
+(place), an open container (pick from / place into the fridge or drawer), and a
+state to change (open needs it not open, close not closed). From these:
+
+``a`` *enables* ``b`` (a establishes a precondition of b) when
+  ``goto L`` -> any non-goto action (b acts where the goto went);
+  ``open F`` -> ``pick o`` (the object the expert fetches from F), ``place F``, ``close F``;
+  ``close F`` -> ``open F``; ``pick o`` -> ``place F``; ``place F`` -> ``pick o``
+  (hand empty again); and ``pick o`` -> the next place in the window when no
+  other pick or place comes between (the goto in "pick, goto, place").
+``b`` *threatens* ``a`` (b destroys a precondition of a) when
+  ``b`` is a goto and ``a`` is not (a must act before leaving), or
+  ``a = place F``, ``b = close F``.
+A pair is *dependent* when the first enables the second or the second
+threatens the first: executing them in the other order makes one of them fail.
+
+The four kinds (exactly one change per negative):
+
+- ``ACTION_ERROR`` (0): one non-goto action's argument replaced by a plausible
+  wrong one of the same class, verb kept: an object by another object type
+  (``pick apple -> pick egg``), a fixture by another fixture that accepts the
+  verb (``place fridge -> place drawer``, ``open fridge -> open drawer``,
+  ``toggle sink -> toggle stove``). Only when the window has no non-goto action,
+  a goto's target is replaced in the same way (``goto egg -> goto cup``).
+- ``TIMING_ERROR`` (1): an adjacent *independent* pair swapped. In the expert
+  data every adjacent pair is dependent except two patterns at the processing
+  fixtures F in {sink, stove}, and these are the definition:
+  (a) ``place F, toggle F`` (put the object in, then switch on) ->
+  ``toggle F, place F`` (switch on, then put the object under the running
+  faucet / on the lit burner: the property still latches, progress.py);
+  (b) ``toggle F, pick o`` (switch off, then take the processed object) ->
+  ``pick o, toggle F`` (take it out of the running sink, then switch off).
+  Neither action enables or threatens the other and the task still completes,
+  but the order is the unnatural one (water / burner left running), which is the
+  paper's "order subtly matters for efficiency or naturalness". This relies on
+  expert data, where sink and stove start off and every switch-on is followed by
+  the switch-off before anything else happens at F, so the toggle after a place
+  is the switch-on and the toggle before a pick is the switch-off.
+  (The subgoal-level generator swaps independent *subgoals*, e.g. pick_two's two PUTs.)
+- ``LOGIC_ERROR`` (2): a precondition-establishing action removed: an ``a_i``
+  that enables a later action of the window (the goto before a pick, the open
+  before a place or pick, the pick before a place, ...) is deleted; the later
+  actions shift one step earlier and the last real action is repeated at the
+  end, so the window keeps its length and still ends at the anchor step. When
+  replayed, the action that needed ``a_i`` fails (at or after position i).
+- ``SEQUENCE_ERROR`` (3): an adjacent *dependent* pair reversed
+  (``goto X, pick X -> pick X, goto X``; ``open F, place F -> place F, open F``;
+  ``pick o, goto F -> goto F, pick o``): a precondition fails when replayed.
+
+Which kind a negative gets: negative n of a window requests kind
+``(k0 + n) % 4`` (k0 drawn per window), so several negatives of one window cover
+the kinds evenly. A requested kind with no candidate in the window (timing is
+the rare one) falls back to a uniformly drawn available kind, and ``neg_kind``
+reports what was *generated*. A window with no candidate at all (no real
+action) returns the expert window unchanged with kind ``NO_ERROR`` (-1);
+``windows.splice_negatives`` marks such negatives invalid. The position of the
+change is drawn uniformly among the kind's candidates.
+
+Subgoal-level definitions (:func:`make_subgoal_negatives`)
+----------------------------------------------------------
+On a sequence of S subgoals (ids ``[S]`` or token rows ``[S, L]``) with
+``deps[j, i]`` = subgoal j needs subgoal i first:
+
+- ``ACTION_ERROR``: one subgoal replaced by a plausible wrong one. Token rows:
+  its object word replaced by another object type, or (in a "put" row) its
+  receptacle by another receptacle (``put the apple in the fridge -> put the
+  apple in the drawer``); ids, or rows without such words: replaced by another
+  (different) subgoal of the same sequence.
+- ``TIMING_ERROR``: two adjacent independent subgoals swapped
+  (``~deps[i+1, i]``): the order is still a topological order of the DAG.
+- ``LOGIC_ERROR``: a subgoal another valid subgoal depends on is dropped; the
+  rest shift left and the freed last slot becomes padding (``neg_valid`` False).
+- ``SEQUENCE_ERROR``: two adjacent dependent subgoals swapped (``deps[i+1, i]``).
+Pairs with identical content are never swapped.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from recapa_jax.envs import scene, skills, tasks
+
+ACTION_ERROR, TIMING_ERROR, LOGIC_ERROR, SEQUENCE_ERROR = range(4)
+KINDS = ("action_error", "timing_error", "logic_error", "sequence_error")
+NUM_KINDS = len(KINDS)
+NO_ERROR = -1  # no corruption possible (the window is returned unchanged)
+
+_GOTO, _PICK, _PLACE, _OPEN, _CLOSE, _TOGGLE = (
+    skills.GOTO, skills.PICK, skills.PLACE, skills.OPEN, skills.CLOSE, skills.TOGGLE)
+_NO = tasks.NUM_OBJECT_TYPES
+
+
+def _accepts() -> np.ndarray:
+    """[NUM_VERBS, NUM_ARGS] bool: the verb can name this argument."""
+    acc = np.zeros((skills.NUM_VERBS, skills.NUM_ARGS), bool)
+    acc[_GOTO, :] = True
+    acc[_PICK, :_NO] = True
+    acc[_PLACE, [_NO + f for f in scene.RECEPTACLES]] = True
+    acc[_OPEN, [_NO + f for f in scene.OPENABLE]] = True
+    acc[_CLOSE, [_NO + f for f in scene.OPENABLE]] = True
+    acc[_TOGGLE, [_NO + f for f in scene.TOGGLEABLE]] = True
+    return acc
+
+
+def _alternatives() -> np.ndarray:
+    """[NUM_VERBS, NUM_ARGS, NUM_ARGS] bool: plausible wrong arguments for (verb, arg):
+    same class (object / fixture), accepted by the verb, not the argument itself."""
+    acc = _accepts()
+    is_obj = np.arange(skills.NUM_ARGS) < _NO
+    same_class = is_obj[:, None] == is_obj[None, :]
+    alt = acc[:, None, :] & same_class[None] & ~np.eye(skills.NUM_ARGS, dtype=bool)[None]
+    return alt & acc[:, :, None]
+
+
+ALTERNATIVES = _alternatives()
+_PROCESS_ARGS = np.array([_NO + scene.SINK, _NO + scene.STOVE], np.int32)
+
+
+# ---------------------------------------------------------------- action level --
+def _decode(actions, valid):
+    a = jnp.asarray(actions, jnp.int32)
+    real = jnp.asarray(valid, bool) & (a >= 0) & (a < skills.DONE)
+    verb = jnp.where(real, a // skills.NUM_ARGS, -1)
+    arg = jnp.where(real, a % skills.NUM_ARGS, -1)
+    return a, real, verb, arg
+
+
+def _shift_left(x, fill):
+    return jnp.concatenate([x[..., 1:], jnp.full_like(x[..., :1], fill)], axis=-1)
+
+
+def candidates(actions, valid):
+    """Where each error kind can be applied in windows of expert actions.
+
+    Args:
+      actions: [..., W] int32 action ids; valid: [..., W] bool.
+    Returns:
+      [..., 4, W] bool, indexed by kind: ACTION_ERROR at the action whose argument
+      changes (non-goto actions, or gotos when the window has no other), TIMING_ERROR
+      and SEQUENCE_ERROR at the first action of the pair (i, i+1), LOGIC_ERROR at the
+      removed action. See the module docstring for the definitions.
+    """
+    a, real, verb, arg = _decode(actions, valid)
+    vb, xb, ab = _shift_left(verb, -1), _shift_left(arg, -1), _shift_left(a, -1)
+    real_b = _shift_left(real, False)
+    pair = real & real_b & (a != ab)
+    same = arg == xb
+    enables = pair & (
+        ((verb == _GOTO) & (vb != _GOTO))
+        | ((verb == _OPEN) & ((vb == _PICK) | (((vb == _PLACE) | (vb == _CLOSE)) & same)))
+        | ((verb == _CLOSE) & (vb == _OPEN) & same)
+        | ((verb == _PICK) & (vb == _PLACE))
+        | ((verb == _PLACE) & (vb == _PICK))
+    )
+    threatens = pair & (
+        ((vb == _GOTO) & (verb != _GOTO)) | ((verb == _PLACE) & (vb == _CLOSE) & same)
+    )
+    dependent = enables | threatens
+    at_process = (arg[..., None] == jnp.asarray(_PROCESS_ARGS)).any(-1)
+    independent = pair & ~dependent & at_process & (
+        ((verb == _PLACE) & (vb == _TOGGLE) & same) | ((verb == _TOGGLE) & (vb == _PICK))
+    )
+    # pick -> the next place of the window, when no other pick / place comes between
+    w = a.shape[-1]
+    idx = jnp.arange(w)
+    manip = real & ((verb == _PICK) | (verb == _PLACE))
+    nxt = jax.lax.cummin(jnp.where(manip, idx, w), axis=manip.ndim - 1, reverse=True)
+    nxt = _shift_left(nxt, w)  # first manipulation strictly after i
+    nxt_verb = jnp.take_along_axis(jnp.concatenate([verb, jnp.full_like(verb[..., :1], -1)], -1),
+                                   nxt, axis=-1)
+    enables_later = real & (verb == _PICK) & (nxt_verb == _PLACE)
+    logic = enables | enables_later
+    has_alt = jnp.asarray(ALTERNATIVES)[jnp.maximum(verb, 0), jnp.maximum(arg, 0)].any(-1) & real
+    act_main = has_alt & (verb != _GOTO)
+    act_goto = has_alt & (verb == _GOTO)
+    action = jnp.where(act_main.any(-1, keepdims=True), act_main, act_goto)
+    return jnp.stack([action, independent, logic, dependent & pair], axis=-2)
+
+
+def _masked_choice(key, mask):
+    """Uniform index among True entries of mask [W] (0 if none)."""
+    logits = jnp.where(mask, 0.0, -jnp.inf)
+    return jnp.where(mask.any(), jax.random.categorical(key, jnp.where(mask.any(), logits, 0.0)), 0)
+
+
+def _swap(x, i):
+    w = x.shape[-1]
+    idx = jnp.arange(w)
+    src = jnp.where(idx == i, i + 1, jnp.where(idx == i + 1, i, idx))
+    return x[jnp.clip(src, 0, w - 1)]
+
+
+def _delete(x, i, last):
+    """Remove x[i], shift x[i+1..last] left, repeat x[last] at ``last``."""
+    idx = jnp.arange(x.shape[-1])
+    src = jnp.where((idx >= i) & (idx < last), idx + 1, idx)
+    return x[src]
+
+
+def _one_window(key, actions, valid, num_neg: int):
+    a, real, verb, arg = _decode(actions, valid)
+    cand = candidates(actions, valid)  # [4, W]
+    avail = cand.any(-1)
+    w = a.shape[-1]
+    last = jnp.max(jnp.where(real, jnp.arange(w), -1))
+    k0_key, key = jax.random.split(key)
+    k0 = jax.random.randint(k0_key, (), 0, NUM_KINDS)
+
+    def one(k, n):
+        k_fb, k_pos, k_arg = jax.random.split(k, 3)
+        want = (k0 + n) % NUM_KINDS
+        fallback = _masked_choice(k_fb, avail)
+        kind = jnp.where(avail[want], want, fallback)
+        kind = jnp.where(avail.any(), kind, NO_ERROR)
+        pos = _masked_choice(k_pos, cand[jnp.maximum(kind, 0)])
+        v, x = jnp.maximum(verb[pos], 0), jnp.maximum(arg[pos], 0)
+        new_arg = _masked_choice(k_arg, jnp.asarray(ALTERNATIVES)[v, x])
+        replaced = a.at[pos].set(v * skills.NUM_ARGS + new_arg)
+        swapped = _swap(a, pos)
+        deleted = _delete(a, pos, last)
+        out = jnp.select(
+            [kind == ACTION_ERROR, (kind == TIMING_ERROR) | (kind == SEQUENCE_ERROR),
+             kind == LOGIC_ERROR],
+            [replaced, swapped, deleted],
+            a,
+        )
+        return out.astype(jnp.int32), kind.astype(jnp.int32)
+
+    keys = jax.random.split(key, num_neg)
+    return jax.vmap(one)(keys, jnp.arange(num_neg))
+
+
+def _check_shapes(actions, valid, num_neg):
+    if not isinstance(num_neg, (int, np.integer)) or isinstance(num_neg, bool) or num_neg < 0:
+        raise ValueError(f"num_neg must be a non-negative int (static), got {num_neg!r}")
+    if actions.ndim < 1:
+        raise ValueError(f"actions must have shape [..., W], got {actions.shape}")
+    if actions.shape != valid.shape:
+        raise ValueError(
+            f"actions {actions.shape} and valid {valid.shape} must have the same shape")
+
+
+def make_hard_negatives(key, actions, valid, num_neg: int):
+    """Hard negatives of action-level windows of expert actions (the four error kinds).
+
+    Args:
+      key: PRNG key (the same key gives the same negatives).
+      actions: [..., W] int32 expert action ids (``skills`` encoding).
+      valid: [..., W] bool real steps (padding before the episode start is invalid).
+      num_neg: N negatives per window (static).
+    Returns:
+      neg_actions [..., N, W] int32 (invalid positions keep the input's value),
+      neg_kind [..., N] int32 in {ACTION_ERROR, TIMING_ERROR, LOGIC_ERROR,
+      SEQUENCE_ERROR}, or NO_ERROR (-1) for a window with no real action (unchanged).
+    Jittable and vmappable; see the module docstring for the definitions.
+    """
+    actions = jnp.asarray(actions)
+    valid = jnp.asarray(valid, bool)
+    _check_shapes(actions, valid, num_neg)
+    lead, w = actions.shape[:-1], actions.shape[-1]
+    flat_a = actions.reshape(-1, w).astype(jnp.int32)
+    flat_v = valid.reshape(-1, w)
+    b = flat_a.shape[0]
+    if num_neg == 0 or b == 0:
+        return (jnp.zeros((*lead, num_neg, w), jnp.int32), jnp.zeros((*lead, num_neg), jnp.int32))
+    keys = jax.random.split(key, b)
+    neg, kind = jax.vmap(lambda k, x, m: _one_window(k, x, m, num_neg))(keys, flat_a, flat_v)
+    return neg.reshape(*lead, num_neg, w), kind.reshape(*lead, num_neg)
+
+
+# --------------------------------------------------------------- subgoal level --
+_OBJ_TOKENS = np.asarray(tasks.OBJ_TOKEN, np.int32)
+_PUT_REC_TOKENS = np.asarray(tasks.REC_TOKEN, np.int32)[list(scene.RECEPTACLES)]
+_PUT_WORD = tasks.WORD_ID["put"]
+
+
+def _sub_one(key, seq, deps, valid, num_neg: int, pad_value):
+    """One sequence: seq [S] or [S, L], deps [S, S], valid [S]."""
+    rows = seq.ndim == 2
+    s = valid.shape[0]
+    idx = jnp.arange(s)
+    flat = seq.reshape(s, -1)
+    nxt = jnp.concatenate([flat[1:], flat[:1]], axis=0)
+    differs_next = jnp.any(flat != nxt, axis=-1) & (idx < s - 1)
+    valid_next = jnp.concatenate([valid[1:], jnp.zeros(1, bool)])
+    pair = valid & valid_next & differs_next
+    dep_next = deps[jnp.minimum(idx + 1, s - 1), idx] & (idx < s - 1)
+    timing = pair & ~dep_next
+    sequence = pair & dep_next
+    logic = valid & (deps & valid[:, None]).any(0)
+    other = valid[None, :] & valid[:, None] & jnp.any(flat[:, None, :] != flat[None, :, :], -1)
+    if rows:
+        is_obj = (seq[..., None] == jnp.asarray(_OBJ_TOKENS)).any(-1)
+        is_rec = (seq[..., None] == jnp.asarray(_PUT_REC_TOKENS)).any(-1)
+        is_rec = is_rec & (seq == _PUT_WORD).any(-1, keepdims=True)
+        tok_cand = (is_obj | is_rec) & valid[:, None]  # [S, L]
+        action = tok_cand.any(-1) | other.any(-1)
+    else:
+        tok_cand = None
+        action = other.any(-1)
+    cand = jnp.stack([action, timing, logic, sequence])
+    avail = cand.any(-1)
+    last = jnp.max(jnp.where(valid, idx, -1))
+    k0_key, key = jax.random.split(key)
+    k0 = jax.random.randint(k0_key, (), 0, NUM_KINDS)
+
+    def one(k, n):
+        k_fb, k_pos, k_src, k_tok, k_new = jax.random.split(k, 5)
+        want = (k0 + n) % NUM_KINDS
+        kind = jnp.where(avail[want], want, _masked_choice(k_fb, avail))
+        kind = jnp.where(avail.any(), kind, NO_ERROR)
+        pos = _masked_choice(k_pos, cand[jnp.maximum(kind, 0)])
+        # action error: copy another subgoal, or (rows) substitute one word
+        src = _masked_choice(k_src, other[pos])
+        replaced = seq.at[pos].set(seq[src])
+        if rows:
+            col = _masked_choice(k_tok, tok_cand[pos])
+            tok = seq[pos, col]
+            obj_word = (tok == jnp.asarray(_OBJ_TOKENS)).any()
+            width = max(len(_OBJ_TOKENS), len(_PUT_REC_TOKENS))
+            objs = jnp.pad(jnp.asarray(_OBJ_TOKENS), (0, width - len(_OBJ_TOKENS)),
+                           constant_values=-1)
+            recs = jnp.pad(jnp.asarray(_PUT_REC_TOKENS), (0, width - len(_PUT_REC_TOKENS)),
+                           constant_values=-1)
+            pool = jnp.where(obj_word, objs, recs)
+            new_tok = pool[_masked_choice(k_new, (pool >= 0) & (pool != tok))]
+            by_word = seq.at[pos, col].set(new_tok)
+            replaced = jnp.where(tok_cand[pos].any(), by_word, replaced)
+        order = jnp.where(idx == pos, pos + 1, jnp.where(idx == pos + 1, pos, idx))
+        swapped = seq[jnp.clip(order, 0, s - 1)]
+        src_del = jnp.where((idx >= pos) & (idx < last), idx + 1, idx)
+        deleted = seq[src_del]
+        drop_last = idx == last
+        pad = jnp.asarray(pad_value, seq.dtype)
+        deleted = jnp.where(drop_last.reshape((s,) + (1,) * (seq.ndim - 1)), pad, deleted)
+        out = jnp.select(
+            [kind == ACTION_ERROR, (kind == TIMING_ERROR) | (kind == SEQUENCE_ERROR),
+             kind == LOGIC_ERROR],
+            [replaced, swapped, deleted],
+            seq,
+        )
+        out_valid = jnp.where(kind == LOGIC_ERROR, valid & ~drop_last, valid)
+        return out, out_valid, kind.astype(jnp.int32)
+
+    keys = jax.random.split(key, num_neg)
+    return jax.vmap(one)(keys, jnp.arange(num_neg))
+
+
+def make_subgoal_negatives(key, subgoal_seq, deps, valid, num_neg: int, pad_value: int = 0):
+    """Hard negatives of subgoal sequences (the four error kinds at the subgoal level).
+
+    Args:
+      key: PRNG key.
+      subgoal_seq: [..., S] int subgoal ids, or [..., S, L] int token rows
+        (``Task.subgoal_tokens``: words of the project vocabulary).
+      deps: [..., S, S] bool, ``deps[j, i]`` = subgoal j needs subgoal i first.
+      valid: [..., S] bool real subgoals.
+      num_neg: N negatives per sequence (static).
+      pad_value: content of the slot a logic error frees.
+    Returns:
+      neg_seq [..., N, S(, L)] (input dtype), neg_valid [..., N, S] bool,
+      neg_kind [..., N] int32 (NO_ERROR where nothing applies: the input unchanged).
+    """
+    seq = jnp.asarray(subgoal_seq)
+    deps = jnp.asarray(deps, bool)
+    valid = jnp.asarray(valid, bool)
+    if not isinstance(num_neg, (int, np.integer)) or isinstance(num_neg, bool) or num_neg < 0:
+        raise ValueError(f"num_neg must be a non-negative int (static), got {num_neg!r}")
+    if valid.ndim < 1 or deps.shape != (*valid.shape, valid.shape[-1]):
+        raise ValueError(f"deps {deps.shape} must be [..., S, S] for valid {valid.shape}")
+    if seq.shape[: valid.ndim] != valid.shape or seq.ndim not in (valid.ndim, valid.ndim + 1):
+        raise ValueError(
+            f"subgoal_seq {seq.shape} must be [..., S] or [..., S, L] for valid {valid.shape}")
+    lead, s = valid.shape[:-1], valid.shape[-1]
+    tail = seq.shape[valid.ndim:]
+    f_seq = seq.reshape(-1, s, *tail)
+    f_deps = deps.reshape(-1, s, s)
+    f_valid = valid.reshape(-1, s)
+    b = f_valid.shape[0]
+    if num_neg == 0 or b == 0:
+        return (jnp.zeros((*lead, num_neg, s, *tail), seq.dtype),
+                jnp.zeros((*lead, num_neg, s), bool), jnp.zeros((*lead, num_neg), jnp.int32))
+    keys = jax.random.split(key, b)
+    out, out_valid, kind = jax.vmap(lambda k, x, d, m: _sub_one(k, x, d, m, num_neg, pad_value))(
+        keys, f_seq, f_deps, f_valid)
+    return (out.reshape(*lead, num_neg, s, *tail), out_valid.reshape(*lead, num_neg, s),
+            kind.reshape(*lead, num_neg))
+
+
+__all__ = [
+    "ACTION_ERROR", "ALTERNATIVES", "KINDS", "LOGIC_ERROR", "NO_ERROR", "NUM_KINDS",
+    "SEQUENCE_ERROR", "TIMING_ERROR", "candidates", "make_hard_negatives",
+    "make_subgoal_negatives",
+]
