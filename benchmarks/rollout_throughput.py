@@ -18,7 +18,6 @@ import dataclasses
 import os
 
 import jax
-import numpy as np
 from tqdm.auto import tqdm
 
 from benchmarks._timing import device_info, time_fn, write_json
@@ -33,8 +32,12 @@ VARIANTS = {
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.rollout_throughput", description=__doc__.split("\n\n")[0])
-    p.add_argument("--envs", default=None, help="comma-separated N (default 256,1024,4096; --quick 8,32)")
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks.rollout_throughput", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument(
+        "--envs", default=None, help="comma-separated N (default 256,1024,4096; --quick 8,32)"
+    )
     p.add_argument("--steps", type=int, default=None, help="rollout length (default 16; --quick 4)")
     p.add_argument("--variants", default=",".join(VARIANTS), help=f"subset of {list(VARIANTS)}")
     p.add_argument("--quick", action="store_true", help="small CPU configuration")
@@ -70,15 +73,29 @@ def main(argv=None) -> int:
         runner = rollout.make_runner(env, make_policy(params, mc, cc), steps)
         keys = [jax.random.split(jax.random.PRNGKey(s), n) for s in range(2)]
         t = time_fn(runner, [(k,) for k in keys], warmup=1, repeats=args.repeats)
-        rows.append(dict(envs=n, variant=v, steps=steps, median_s=t["median_s"], compile_s=t["compile_s"],
-                         env_steps_per_s=n * steps / t["median_s"]))
+        rows.append(
+            dict(
+                envs=n,
+                variant=v,
+                steps=steps,
+                median_s=t["median_s"],
+                compile_s=t["compile_s"],
+                env_steps_per_s=n * steps / t["median_s"],
+            )
+        )
     base = {r["envs"]: r["median_s"] for r in rows if r["variant"] == "off"}
     print(f"{'N':>6} {'variant':>11} {'env steps/s':>12} {'time/off':>9} {'compile s':>9}")
     for r in rows:
         r["time_vs_off"] = r["median_s"] / base[r["envs"]] if r["envs"] in base else None
         rel = f"{r['time_vs_off']:.2f}x" if r["time_vs_off"] else "-"
-        print(f"{r['envs']:>6} {r['variant']:>11} {r['env_steps_per_s']:>12.1f} {rel:>9} {r['compile_s']:>9.1f}")
-    write_json(args.json, {"device": device_info(), "rows": rows, "command": "benchmarks.rollout_throughput"})
+        print(
+            f"{r['envs']:>6} {r['variant']:>11} {r['env_steps_per_s']:>12.1f} {rel:>9} "
+            f"{r['compile_s']:>9.1f}"
+        )
+    write_json(
+        args.json,
+        {"device": device_info(), "rows": rows, "command": "benchmarks.rollout_throughput"},
+    )
     print(f"wrote {args.json}")
     return 0
 

@@ -226,12 +226,7 @@ class _SeedContext:
 
         from recapa_jax import rollout
         from recapa_jax import variants as V
-        try:
-            from recapa_jax.data.negatives import make_hard_negatives
-        except ImportError:  # as in experiments.train_mjx, while the generator lands
-            from recapa_jax.data.synthetic import simple_hard_negatives
-
-            make_hard_negatives = simple_hard_negatives(self.run["cfg"].model.num_actions)
+        from recapa_jax.data.negatives import make_hard_negatives
         from recapa_jax.inference import make_policy
         from recapa_jax.train.loop import train
 

@@ -54,8 +54,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         description="Train ReCAPA on MJX household demonstrations and evaluate it with the "
         "three-tier inference correction on and off.",
     )
-    p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="configuration preset")
-    p.add_argument("--out", default=None, help="results folder (default results/train_mjx_<preset>)")
+    p.add_argument(
+        "--preset", default="default", choices=sorted(PRESETS), help="configuration preset"
+    )
+    p.add_argument(
+        "--out", default=None, help="results folder (default results/train_mjx_<preset>)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of demos, training and evaluation")
     p.add_argument("--demos", type=int, default=None, help="number of expert episodes")
     p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per run")
@@ -63,18 +67,31 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--max-horizon", type=int, default=None)
     p.add_argument("--num-objects", type=int, default=None)
     p.add_argument(
-        "--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
         help="override a model/loss/train field, e.g. --set train.stage2_steps=300 (repeatable)",
     )
     p.add_argument(
-        "--correction", action="append", default=[], metavar="FIELD=VALUE",
+        "--correction",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
         help="override a CorrectionConfig field, e.g. --correction top_k=3",
     )
-    p.add_argument("--inject-prob", type=float, default=0.0,
-                   help="per-step probability of an injected wrong action during evaluation")
+    p.add_argument(
+        "--inject-prob",
+        type=float,
+        default=0.0,
+        help="per-step probability of an injected wrong action during evaluation",
+    )
     p.add_argument("--resamples", type=int, default=1000, help="bootstrap resamples for CIs")
-    p.add_argument("--per-tier", action="store_true",
-                   help="also evaluate each correction tier alone (diagnosis of the correction)")
+    p.add_argument(
+        "--per-tier",
+        action="store_true",
+        help="also evaluate each correction tier alone (diagnosis of the correction)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p.parse_args(argv)
 
@@ -116,8 +133,12 @@ def build_run(args):
     overrides = list(args.set)
     if args.preset == "tiny":
         overrides = [
-            "train.stage1_steps=4", "train.stage2_steps=8", "train.batch_size=8",
-            "train.log_every=4", "train.num_negatives=2", *overrides,
+            "train.stage1_steps=4",
+            "train.stage2_steps=8",
+            "train.batch_size=8",
+            "train.log_every=4",
+            "train.num_negatives=2",
+            *overrides,
         ]
     cfg = get_config(train_preset, overrides)
     probe = envs.HouseholdEnv(train_env)
@@ -138,15 +159,24 @@ def build_run(args):
             raise SystemExit(f"error: --correction expects FIELD=VALUE, got {item!r}")
         k, v = item.split("=", 1)
         if k not in fields:
-            raise SystemExit(f"error: unknown correction field {k!r}; expected one of {sorted(fields)}")
+            raise SystemExit(
+                f"error: unknown correction field {k!r}; expected one of {sorted(fields)}"
+            )
         try:
             cc = dataclasses.replace(cc, **{k: _parse_scalar(v, getattr(cc, k))})
         except ValueError as e:
             raise SystemExit(f"error: --correction {item}: {e}") from None
     out = args.out or os.path.join("results", f"train_mjx_{args.preset}")
     return dict(
-        train_env=train_env, eval_env=eval_env, demos=demos, n_eval=n_eval, cfg=cfg,
-        correction=cc, out=out, demo_chunk=preset["demo_chunk"], probe=probe,
+        train_env=train_env,
+        eval_env=eval_env,
+        demos=demos,
+        n_eval=n_eval,
+        cfg=cfg,
+        correction=cc,
+        out=out,
+        demo_chunk=preset["demo_chunk"],
+        probe=probe,
     )
 
 
@@ -159,34 +189,60 @@ def _fmt(d):
 
 def write_markdown(path, summaries, metric_dicts, offline, wall):
     lines = ["# ReCAPA on the MJX household suite", ""]
-    lines.append(f"Wall time: {wall:.0f} s. Offline accuracies on held-out expert steps: "
-                 + ", ".join(f"{k} {v:.3f}" for k, v in offline.items() if isinstance(v, float)))
+    lines.append(
+        f"Wall time: {wall:.0f} s. Offline accuracies on held-out expert steps: "
+        + ", ".join(f"{k} {v:.3f}" for k, v in offline.items() if isinstance(v, float))
+    )
     lines.append("")
     runs = list(summaries)
     lines.append("| | " + " | ".join(runs) + " |")
     lines.append("|---|" + "---|" * len(runs))
-    lines.append("| success rate | " + " | ".join(_fmt(summaries[r]["overall"]) for r in runs) + " |")
+    lines.append(
+        "| success rate | " + " | ".join(_fmt(summaries[r]["overall"]) for r in runs) + " |"
+    )
     for split in ("seen", "held_out"):
-        lines.append(f"| SR, {split} templates | "
-                     + " | ".join(_fmt(summaries[r]["by_template"][split]) for r in runs) + " |")
+        lines.append(
+            f"| SR, {split} templates | "
+            + " | ".join(_fmt(summaries[r]["by_template"][split]) for r in runs)
+            + " |"
+        )
     fams = sorted({f for r in runs for f in summaries[r]["by_family"]})
     for f in fams:
-        lines.append(f"| SR, {f} | " + " | ".join(_fmt(summaries[r]["by_family"].get(f)) for r in runs) + " |")
+        lines.append(
+            f"| SR, {f} | "
+            + " | ".join(_fmt(summaries[r]["by_family"].get(f)) for r in runs)
+            + " |"
+        )
     hs = sorted({h for r in runs for h in summaries[r]["by_horizon"]}, key=int)
     for h in hs:
-        lines.append(f"| SR, horizon {h} | "
-                     + " | ".join(_fmt(summaries[r]["by_horizon"].get(h)) for r in runs) + " |")
+        lines.append(
+            f"| SR, horizon {h} | "
+            + " | ".join(_fmt(summaries[r]["by_horizon"].get(h)) for r in runs)
+            + " |"
+        )
     for level in ("action", "subgoal"):
         for k in ("1", "3", "5", "10"):
-            lines.append(f"| EPR_{k} ({level}) | "
-                         + " | ".join(_fmt(metric_dicts[r][level]["epr"].get(k)) for r in runs) + " |")
-        lines.append(f"| PAC slope ({level}) | "
-                     + " | ".join(_fmt(metric_dicts[r][level]["pac_slope"]) for r in runs) + " |")
-        lines.append(f"| AUC-PAC_5 ({level}) | "
-                     + " | ".join(_fmt(metric_dicts[r][level]["auc_pac"].get("5")) for r in runs) + " |")
+            lines.append(
+                f"| EPR_{k} ({level}) | "
+                + " | ".join(_fmt(metric_dicts[r][level]["epr"].get(k)) for r in runs)
+                + " |"
+            )
+        lines.append(
+            f"| PAC slope ({level}) | "
+            + " | ".join(_fmt(metric_dicts[r][level]["pac_slope"]) for r in runs)
+            + " |"
+        )
+        lines.append(
+            f"| AUC-PAC_5 ({level}) | "
+            + " | ".join(_fmt(metric_dicts[r][level]["auc_pac"].get("5")) for r in runs)
+            + " |"
+        )
     for tag in summaries[runs[0]]["failure_taxonomy"]:
-        lines.append(f"| failures: {tag} | "
-                     + " | ".join(str(summaries[r]["failure_taxonomy"][tag]) for r in runs) + " |")
+        lines.append(
+            f"| failures: {tag} | "
+            + " | ".join(str(summaries[r]["failure_taxonomy"][tag]) for r in runs)
+            + " |"
+        )
     text = "\n".join(lines) + "\n"
     with open(path, "w") as f:
         f.write(text)
@@ -207,12 +263,7 @@ def main(argv=None) -> int:
     from recapa_jax import evaluation, plots, rollout
     from recapa_jax import metrics as M
     from recapa_jax.data import demos as demos_lib
-    try:
-        from recapa_jax.data.negatives import make_hard_negatives
-    except ImportError:  # TEMPORARY while the generator lands
-        from recapa_jax.data.synthetic import simple_hard_negatives
-
-        make_hard_negatives = simple_hard_negatives(run["cfg"].model.num_actions)
+    from recapa_jax.data.negatives import make_hard_negatives
     from recapa_jax.envs import HouseholdEnv
     from recapa_jax.inference import make_policy
     from recapa_jax.train.evaluate import evaluate
@@ -242,24 +293,34 @@ def main(argv=None) -> int:
     # 1. demonstrations (held-out tenth for the offline accuracies)
     print(f"[1/4] expert demonstrations: {run['demos']} episodes", flush=True)
     env = run["probe"]
-    eps = demos_lib.generate_demos(env, run["demos"], seed=args.seed, chunk=run["demo_chunk"],
-                                   progress=progress)
+    eps = demos_lib.generate_demos(
+        env, run["demos"], seed=args.seed, chunk=run["demo_chunk"], progress=progress
+    )
     demos_lib.save_demos(os.path.join(out, "demos.npz"), eps, run["train_env"], args.seed)
     n_hold = max(2, run["demos"] // 10)
     train_eps = jax.tree.map(lambda x: x[:-n_hold], eps)
     held_eps = jax.tree.map(lambda x: x[-n_hold:], eps)
-    print(f"      oracle success {float(np.mean(eps.success)):.3f}, mean length "
-          f"{float(np.mean(eps.lengths)):.1f} steps", flush=True)
+    print(
+        f"      oracle success {float(np.mean(eps.success)):.3f}, mean length "
+        f"{float(np.mean(eps.lengths)):.1f} steps",
+        flush=True,
+    )
     # 2. training (stage 1 + stage 2)
-    print(f"[2/4] training: stage 1 {cfg.train.stage1_steps} + stage 2 {cfg.train.stage2_total} steps",
-          flush=True)
+    print(
+        f"[2/4] training: stage 1 {cfg.train.stage1_steps} + stage 2 "
+        f"{cfg.train.stage2_total} steps",
+        flush=True,
+    )
     result = train(cfg, train_eps, neg_fn=make_hard_negatives, workdir=out)
     params = result.params
-    offline = evaluate(params, result.model, jax.tree.map(jax.numpy.asarray, held_eps),
-                       max_anchors=2048)
+    offline = evaluate(
+        params, result.model, jax.tree.map(jax.numpy.asarray, held_eps), max_anchors=2048
+    )
     offline = {k: float(v) for k, v in offline.items() if np.ndim(v) == 0}
-    print("      held-out expert steps: " + ", ".join(f"{k}={v:.3f}" for k, v in offline.items()),
-          flush=True)
+    print(
+        "      held-out expert steps: " + ", ".join(f"{k}={v:.3f}" for k, v in offline.items()),
+        flush=True,
+    )
     # 3. evaluation rollouts, correction on and off, same tasks and seeds
     print(f"[3/4] evaluation: {run['n_eval']} held-out tasks x 2 runs", flush=True)
     eval_env = HouseholdEnv(run["eval_env"])
@@ -275,21 +336,29 @@ def main(argv=None) -> int:
     inj = rollout.Injection(prob=args.inject_prob)
     for name, cc in runs.items():
         t0 = time.time()
-        runner = rollout.make_runner(eval_env, make_policy(params, result.model, cc),
-                                     eval_env.max_steps, inj)
+        runner = rollout.make_runner(
+            eval_env, make_policy(params, result.model, cc), eval_env.max_steps, inj
+        )
         lg = jax.tree.map(np.asarray, runner(keys))
         logs[name] = lg
-        np.savez_compressed(os.path.join(out, f"logs_{name}.npz"),
-                            **{k: v for k, v in _flatten(lg).items()})
+        np.savez_compressed(
+            os.path.join(out, f"logs_{name}.npz"), **{k: v for k, v in _flatten(lg).items()}
+        )
         table = evaluation.step_table(lg)
         _write_jsonl(os.path.join(out, f"steps_{name}.jsonl"), table)
         summaries[name] = evaluation.success_summary(lg, seed=args.seed)
         metric_results[name] = M.metrics_from_steps(
-            table, label=name, n_resamples=args.resamples,
-            seed=args.seed + list(runs).index(name), warn=False,
+            table,
+            label=name,
+            n_resamples=args.resamples,
+            seed=args.seed + list(runs).index(name),
+            warn=False,
         )
-        print(f"      {name}: success {summaries[name]['overall']['value']:.3f} "
-              f"({time.time() - t0:.0f} s)", flush=True)
+        print(
+            f"      {name}: success {summaries[name]['overall']['value']:.3f} "
+            f"({time.time() - t0:.0f} s)",
+            flush=True,
+        )
     # 4. reports
     print("[4/4] writing results", flush=True)
     metric_dicts = {k: v.to_dict() for k, v in metric_results.items()}
@@ -317,11 +386,16 @@ def main(argv=None) -> int:
     with open(os.path.join(out, "metrics.json"), "w") as f:
         json.dump(payload, f, indent=2, default=_json_default)
     plots.plot_success_vs_horizon(summaries, os.path.join(out, "success_vs_horizon.png"))
-    M.plot_curves([metric_results[r] for r in runs], os.path.join(out, "epr_pac_vs_k.png"),
-                  labels=list(runs))
+    M.plot_curves(
+        [metric_results[r] for r in runs], os.path.join(out, "epr_pac_vs_k.png"), labels=list(runs)
+    )
     plots.plot_pac_vs_length(grouped, os.path.join(out, "pac_vs_length.png"))
     on = logs["correction_on"]
-    ep = int(np.argmax(np.asarray(on.error_action).sum(-1) > 0)) if np.asarray(on.error_action).any() else 0
+    ep = (
+        int(np.argmax(np.asarray(on.error_action).sum(-1) > 0))
+        if np.asarray(on.error_action).any()
+        else 0
+    )
     plots.plot_correction_trace(on, ep, os.path.join(out, "correction_trace.png"))
     text = write_markdown(os.path.join(out, "results.md"), summaries, metric_dicts, offline, wall)
     print(text)

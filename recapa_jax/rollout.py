@@ -114,7 +114,9 @@ def _wrong_action(env, state, key):
     return jax.random.choice(key, env.num_actions, p=p / p.sum()).astype(jnp.int32)
 
 
-def make_runner(env, policy: tuple[Callable, Callable], num_steps: int, injection: Injection = Injection()):
+def make_runner(
+    env, policy: tuple[Callable, Callable], num_steps: int, injection: Injection = Injection()
+):
     """A jitted ``run(keys [N, 2]) -> StepLogs`` for this env and policy."""
     init, act = policy[0], policy[1]
     observe = policy[2] if len(policy) > 2 else (lambda c, s, a: c)
@@ -173,10 +175,20 @@ def make_runner(env, policy: tuple[Callable, Callable], num_steps: int, injectio
     return jax.jit(jax.vmap(one_episode))
 
 
-def run_episodes(env, policy, keys, num_steps: int | None = None, injection: Injection = Injection()):
+def run_episodes(
+    env, policy, keys, num_steps: int | None = None, injection: Injection = Injection()
+):
     """Run ``len(keys)`` episodes. -> StepLogs with leading [N, T]."""
     runner = make_runner(env, policy, num_steps or env.max_steps, injection)
     return runner(keys)
 
 
-__all__ = ["Injection", "StepLogs", "make_runner", "oracle_policy", "random_policy", "run_episodes", "skills"]
+__all__ = [
+    "Injection",
+    "StepLogs",
+    "make_runner",
+    "oracle_policy",
+    "random_policy",
+    "run_episodes",
+    "skills",
+]

@@ -36,7 +36,9 @@ def make_config(name: str = "household", **overrides) -> EnvConfig:
         kwargs.update(min_horizon=h, max_horizon=h)
     bad = sorted(set(overrides) - fields)
     if bad:
-        raise ValueError(f"unknown environment option(s) {bad}; expected some of {sorted(fields)} or 'horizon'")
+        raise ValueError(
+            f"unknown environment option(s) {bad}; expected some of {sorted(fields)} or 'horizon'"
+        )
     kwargs.update(overrides)
     if "families" in kwargs:
         kwargs["families"] = tuple(kwargs["families"])

@@ -44,7 +44,9 @@ class EnvConfig:
 
     def __post_init__(self):
         if self.min_horizon < 1:
-            raise ValueError(f"min_horizon must be >= 1 (number of subgoals), got {self.min_horizon}")
+            raise ValueError(
+                f"min_horizon must be >= 1 (number of subgoals), got {self.min_horizon}"
+            )
         if self.max_horizon < self.min_horizon:
             raise ValueError(
                 f"max_horizon ({self.max_horizon}) must be >= min_horizon ({self.min_horizon})"
@@ -62,13 +64,21 @@ class EnvConfig:
             )
         unknown = [f for f in self.families if f not in tasks.FAMILIES]
         if unknown or not self.families:
-            raise ValueError(f"unknown task families {unknown}; expected a non-empty subset of {tasks.FAMILIES}")
-        if self.min_horizon == 1 and not (set(self.families) & {"pick_place", "examine"}) and self.max_horizon == 1:
+            raise ValueError(
+                f"unknown task families {unknown}; expected a non-empty subset of {tasks.FAMILIES}"
+            )
+        if (
+            self.min_horizon == 1
+            and not (set(self.families) & {"pick_place", "examine"})
+            and self.max_horizon == 1
+        ):
             raise ValueError("horizon 1 needs a one-subgoal family (pick_place or examine)")
         if self.templates not in ("train", "eval", "all"):
             raise ValueError(f"templates must be 'train', 'eval' or 'all', got {self.templates!r}")
         if self.substeps < 8:
-            raise ValueError(f"substeps must be >= 8 for the skill controllers, got {self.substeps}")
+            raise ValueError(
+                f"substeps must be >= 8 for the skill controllers, got {self.substeps}"
+            )
         if self.timestep <= 0:
             raise ValueError(f"timestep must be > 0, got {self.timestep}")
         if self.steps_per_subgoal < 1 or self.extra_steps < 0:

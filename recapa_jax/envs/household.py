@@ -28,7 +28,7 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 
 from recapa_jax.envs import oracle as oracle_lib
-from recapa_jax.envs import progress, scene, skills, taxonomy, tasks, world
+from recapa_jax.envs import progress, scene, skills, tasks, taxonomy, world
 from recapa_jax.envs.config import EnvConfig
 from recapa_jax.envs.task_sampling import sample_task
 
@@ -103,7 +103,12 @@ class HouseholdEnv(Env):
         obj_q = jnp.where(present[:, None], pos - jnp.asarray(lay.obj_park), 0.0)
         g0 = jnp.array([0.0, 0.0, scene.SAFE_Z])
         data = mjx.make_data(self._mjx_model)
-        qpos = data.qpos.at[lay.gripper_qpos].set(g0).at[lay.obj_qpos.reshape(-1)].set(obj_q.reshape(-1))
+        qpos = (
+            data.qpos.at[lay.gripper_qpos]
+            .set(g0)
+            .at[lay.obj_qpos.reshape(-1)]
+            .set(obj_q.reshape(-1))
+        )
         ctrl = jnp.zeros(self._mj_model.nu).at[:3].set(g0)
         fixture_pos = jnp.concatenate([fix_xy, jnp.zeros((6, 1))], -1)
         data = data.replace(qpos=qpos, ctrl=ctrl)
@@ -160,13 +165,16 @@ class HouseholdEnv(Env):
             )
         v = jnp.argmax(action[: skills.NUM_VERBS + 1])
         a = jnp.argmax(action[skills.NUM_VERBS + 1 :])
-        return jnp.where(v == skills.NUM_VERBS, skills.DONE, v * skills.NUM_ARGS + a).astype(jnp.int32)
+        return jnp.where(v == skills.NUM_VERBS, skills.DONE, v * skills.NUM_ARGS + a).astype(
+            jnp.int32
+        )
 
     def step(self, state: State, action: jax.Array) -> State:
         ws = state.pipeline_state
         new_ws, labels, reward = self._transition(ws, self.as_discrete(action))
         ended = new_ws.ended
         metrics = {
+            **state.metrics,  # keep keys wrappers add (brax EvalWrapper adds "reward")
             "success": new_ws.success.astype(jnp.float32),
             "subgoals_done": new_ws.sg_done.sum().astype(jnp.float32),
         }
@@ -190,10 +198,14 @@ class HouseholdEnv(Env):
         cond_before = progress.conditions(lay, ws)
         data, grasped = skills.execute(lay, self._mjx_model, ws, plan, cfg.substeps)
         released = plan["attempt"] & (plan["event"] == 2)
-        holding = jnp.where(grasped, plan["slot"], jnp.where(released, -1, ws.holding)).astype(jnp.int32)
+        holding = jnp.where(grasped, plan["slot"], jnp.where(released, -1, ws.holding)).astype(
+            jnp.int32
+        )
         ws1 = ws.replace(data=data, holding=holding)
         present = ws.obj_type >= 0
-        props = progress.latch_properties(ws.props, cond_before, progress.conditions(lay, ws1), present)
+        props = progress.latch_properties(
+            ws.props, cond_before, progress.conditions(lay, ws1), present
+        )
         ws1 = ws1.replace(props=props)
         sg_done, undone = progress.update(lay, ws1, ws.sg_done)
         valid_sg = ws.task.kind >= 0
@@ -226,7 +238,9 @@ class HouseholdEnv(Env):
         )
         action_ok = valid & ~is_done & plan["attempt"] & outcome
         premature = is_done & ~success
-        error_action = ~valid | is_done | ~action_ok | ~acceptable[jnp.clip(action, 0, skills.NUM_ACTIONS - 1)]
+        error_action = (
+            ~valid | is_done | ~action_ok | ~acceptable[jnp.clip(action, 0, skills.NUM_ACTIONS - 1)]
+        )
 
         # ---- subgoal-level label ---------------------------------------------
         task = ws.task
@@ -238,8 +252,11 @@ class HouseholdEnv(Env):
         )
         about_obj = todo & (task.obj == obj_slot) & (obj_slot >= 0)
         kind_fix = jnp.asarray(_KIND_FIXTURE)[jnp.maximum(task.kind, 0)]
-        about_fix = todo & (plan["fixture"] >= 0) & (obj_slot < 0) & (
-            (task.rec == plan["fixture"]) | (kind_fix == plan["fixture"])
+        about_fix = (
+            todo
+            & (plan["fixture"] >= 0)
+            & (obj_slot < 0)
+            & ((task.rec == plan["fixture"]) | (kind_fix == plan["fixture"]))
         )
         about = about_obj | about_fix
         worked = jnp.where(about.any(), jnp.argmax(about), -1)
@@ -342,7 +359,9 @@ class HouseholdEnv(Env):
             sg = jnp.concatenate(
                 [
                     jax.nn.one_hot(task.kind, 5),
-                    jax.nn.one_hot(jnp.where(task.kind >= 0, ws.obj_type[task.obj], -1), tasks.NUM_OBJECT_TYPES),
+                    jax.nn.one_hot(
+                        jnp.where(task.kind >= 0, ws.obj_type[task.obj], -1), tasks.NUM_OBJECT_TYPES
+                    ),
                     jax.nn.one_hot(task.rec, 6),
                     ws.sg_done[:, None].astype(jnp.float32),
                     (jnp.arange(task.kind.shape[0]) == cur)[:, None].astype(jnp.float32),

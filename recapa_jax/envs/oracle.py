@@ -48,7 +48,9 @@ def oracle(lay: world.Layout, ws: world.WorldState):
     openable = jnp.zeros(6, bool).at[np.array(scene.OPENABLE)].set(True)
 
     def go_or(fixture, verb):
-        return jnp.where(near_f[fixture], _fix_action(verb, fixture), _fix_action(skills.GOTO, fixture))
+        return jnp.where(
+            near_f[fixture], _fix_action(verb, fixture), _fix_action(skills.GOTO, fixture)
+        )
 
     # --- getting x into the gripper -------------------------------------------
     container = jnp.where((loc[x] >= 0) & openable[jnp.maximum(loc[x], 0)], loc[x], -1)
@@ -64,9 +66,7 @@ def oracle(lay: world.Layout, ws: world.WorldState):
     # --- bringing x (held) to a receptacle f and leaving it there ----------------
     def deliver(f):
         need_open = openable[f] & ~opened[f]
-        return jnp.where(
-            need_open, go_or(f, skills.OPEN), go_or(f, skills.PLACE)
-        )
+        return jnp.where(need_open, go_or(f, skills.OPEN), go_or(f, skills.PLACE))
 
     # PUT(x, r)
     x_in_r = loc[x] == r
@@ -96,8 +96,11 @@ def oracle(lay: world.Layout, ws: world.WorldState):
     x_in_fridge = loc[x] == scene.FRIDGE
     cool = jnp.where(
         x_in_fridge,
-        jnp.where(opened[scene.FRIDGE] | ~closed[scene.FRIDGE], go_or(scene.FRIDGE, skills.CLOSE),
-                  go_or(scene.FRIDGE, skills.OPEN)),
+        jnp.where(
+            opened[scene.FRIDGE] | ~closed[scene.FRIDGE],
+            go_or(scene.FRIDGE, skills.CLOSE),
+            go_or(scene.FRIDGE, skills.OPEN),
+        ),
         jnp.where(holding_x, deliver(scene.FRIDGE), fetch),
     )
     # EXAMINE: hold x at the lamp, switch on, then off
@@ -108,7 +111,13 @@ def oracle(lay: world.Layout, ws: world.WorldState):
     )
     # lamp already on while we arrive with x: switch it off first, then on again
     action = jnp.select(
-        [kind == tasks.PUT, kind == tasks.CLEAN, kind == tasks.HEAT, kind == tasks.COOL, kind == tasks.EXAMINE],
+        [
+            kind == tasks.PUT,
+            kind == tasks.CLEAN,
+            kind == tasks.HEAT,
+            kind == tasks.COOL,
+            kind == tasks.EXAMINE,
+        ],
         [put, clean, heat, cool, examine],
         skills.DONE,
     )

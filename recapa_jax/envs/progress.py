@@ -72,12 +72,24 @@ def achieved_and_kept(lay: world.Layout, ws: world.WorldState):
     exam = p[:, EXAMINED_P]
     kind = task.kind
     ach = jnp.select(
-        [kind == tasks.PUT, kind == tasks.CLEAN, kind == tasks.HEAT, kind == tasks.COOL, kind == tasks.EXAMINE],
+        [
+            kind == tasks.PUT,
+            kind == tasks.CLEAN,
+            kind == tasks.HEAT,
+            kind == tasks.COOL,
+            kind == tasks.EXAMINE,
+        ],
         [put_ach, clean & ~on[scene.SINK], hot & ~on[scene.STOVE], cold, exam & ~on[scene.LAMP]],
         False,
     )
     keep = jnp.select(
-        [kind == tasks.PUT, kind == tasks.CLEAN, kind == tasks.HEAT, kind == tasks.COOL, kind == tasks.EXAMINE],
+        [
+            kind == tasks.PUT,
+            kind == tasks.CLEAN,
+            kind == tasks.HEAT,
+            kind == tasks.COOL,
+            kind == tasks.EXAMINE,
+        ],
         [put_keep, clean, hot, cold, exam],
         False,
     )
@@ -89,7 +101,9 @@ def superseded(task):
     valid = task.kind >= 0
     S = task.kind.shape[0]
     i = jnp.arange(S)
-    later_same = (task.obj[None, :] == task.obj[:, None]) & (i[None, :] > i[:, None]) & valid[None, :]
+    later_same = (
+        (task.obj[None, :] == task.obj[:, None]) & (i[None, :] > i[:, None]) & valid[None, :]
+    )
     return later_same.any(-1)
 
 

@@ -113,54 +113,88 @@ def _fixture_xml(fid: int, spec: SceneSpec) -> str:
     out = [f'<body name="{name}" pos="{LAYOUT_SLOTS[fid][0]} {LAYOUT_SLOTS[fid][1]} 0">']
     if fid == FRIDGE:
         top = SUPPORT_TOP[FRIDGE]
-        out.append(_support("fridge_floor", (0, 0, top - SLAB_HALF_THICKNESS), r, spec, ".9 .9 1 1"))
-        out.append(_visual_box("fridge_body", (0, 0, top / 2 - 0.02), (r, r, top / 2 - 0.02), ".8 .8 .9 .4"))
+        out.append(
+            _support("fridge_floor", (0, 0, top - SLAB_HALF_THICKNESS), r, spec, ".9 .9 1 1")
+        )
+        out.append(
+            _visual_box(
+                "fridge_body", (0, 0, top / 2 - 0.02), (r, r, top / 2 - 0.02), ".8 .8 .9 .4"
+            )
+        )
         # Lid hinged on its back edge; closed at 0, open at -LID_OPEN_ANGLE (swings up).
         out.append(f'<body name="fridge_lid" pos="0 {r + 0.01} {LID_Z}">')
         out.append(
             '<joint name="fridge_hinge" type="hinge" axis="1 0 0" range="-1.9 0.05" '
             'damping="2" armature="0.01"/>'
         )
-        out.append(_support("fridge_lid_geom", (0, -(r + 0.01), 0), r + 0.01, spec, ".7 .7 .95 1")
-                   .replace("/>", ' mass="0.3"/>'))
+        out.append(
+            _support("fridge_lid_geom", (0, -(r + 0.01), 0), r + 0.01, spec, ".7 .7 .95 1").replace(
+                "/>", ' mass="0.3"/>'
+            )
+        )
         out.append("</body>")
     elif fid == DRAWER:
         top = SUPPORT_TOP[DRAWER]
-        out.append(_support("drawer_floor", (0, 0, top - SLAB_HALF_THICKNESS), r, spec, ".6 .4 .2 1"))
+        out.append(
+            _support("drawer_floor", (0, 0, top - SLAB_HALF_THICKNESS), r, spec, ".6 .4 .2 1")
+        )
         out.append('<body name="drawer_cover" pos="0 0 0">')
         out.append(
             f'<joint name="drawer_slide" type="slide" axis="0 1 0" range="-0.01 {COVER_TRAVEL + 0.02}" '
             'damping="5" armature="0.01"/>'
         )
-        out.append(_support("drawer_cover_geom", (0, 0, COVER_Z), r + 0.01, spec, ".5 .3 .15 1")
-                   .replace("/>", ' mass="0.3"/>'))
+        out.append(
+            _support("drawer_cover_geom", (0, 0, COVER_Z), r + 0.01, spec, ".5 .3 .15 1").replace(
+                "/>", ' mass="0.3"/>'
+            )
+        )
         out.append("</body>")
     elif fid == SINK:
         top = SUPPORT_TOP[SINK]
         out.append(_support("sink_basin", (0, 0, top - SLAB_HALF_THICKNESS), r, spec, ".7 .8 .9 1"))
         hx, hy, hz = HANDLE_SITE[SINK]
         out.append(f'<body name="sink_faucet" pos="{hx} {hy} {hz}">')
-        out.append('<joint name="sink_faucet_hinge" type="hinge" axis="0 0 1" range="-0.1 1.4" damping="0.4" armature="0.005"/>')
-        out.append('<geom type="capsule" size="0.01 0.04" euler="0 1.5708 0" contype="0" conaffinity="0" mass="0.05" rgba=".6 .6 .6 1"/>')
+        out.append(
+            '<joint name="sink_faucet_hinge" type="hinge" axis="0 0 1" range="-0.1 1.4" damping="0.4" armature="0.005"/>'
+        )
+        out.append(
+            '<geom type="capsule" size="0.01 0.04" euler="0 1.5708 0" contype="0" conaffinity="0" mass="0.05" rgba=".6 .6 .6 1"/>'
+        )
         out.append("</body>")
     elif fid == STOVE:
         top = SUPPORT_TOP[STOVE]
-        out.append(_support("stove_burner", (0, 0, top - SLAB_HALF_THICKNESS), r, spec, ".2 .2 .2 1"))
+        out.append(
+            _support("stove_burner", (0, 0, top - SLAB_HALF_THICKNESS), r, spec, ".2 .2 .2 1")
+        )
         hx, hy, hz = HANDLE_SITE[STOVE]
         out.append(f'<body name="stove_knob" pos="{hx} {hy} {hz}">')
-        out.append('<joint name="stove_knob_hinge" type="hinge" axis="0 1 0" range="-0.1 1.4" damping="0.4" armature="0.005"/>')
-        out.append('<geom type="cylinder" size="0.02 0.01" contype="0" conaffinity="0" mass="0.05" rgba=".9 .1 .1 1"/>')
+        out.append(
+            '<joint name="stove_knob_hinge" type="hinge" axis="0 1 0" range="-0.1 1.4" damping="0.4" armature="0.005"/>'
+        )
+        out.append(
+            '<geom type="cylinder" size="0.02 0.01" contype="0" conaffinity="0" mass="0.05" rgba=".9 .1 .1 1"/>'
+        )
         out.append("</body>")
     elif fid == TABLE:
         top = SUPPORT_TOP[TABLE]
-        out.append(_support("table_top", (0, 0, top - SLAB_HALF_THICKNESS), r + 0.03, spec, ".55 .35 .2 1"))
-        out.append(_visual_box("table_leg", (0, 0, (top - 0.04) / 2), (0.02, 0.02, (top - 0.04) / 2), ".4 .25 .1 1"))
+        out.append(
+            _support("table_top", (0, 0, top - SLAB_HALF_THICKNESS), r + 0.03, spec, ".55 .35 .2 1")
+        )
+        out.append(
+            _visual_box(
+                "table_leg", (0, 0, (top - 0.04) / 2), (0.02, 0.02, (top - 0.04) / 2), ".4 .25 .1 1"
+            )
+        )
     elif fid == LAMP:
         out.append(_visual_box("lamp_post", (0, 0.08, 0.25), (0.015, 0.015, 0.25), ".3 .3 .3 1"))
         hx, hy, hz = HANDLE_SITE[LAMP]
         out.append(f'<body name="lamp_switch" pos="{hx} {hy + 0.08} {hz + 0.07}">')
-        out.append('<joint name="lamp_switch_hinge" type="hinge" axis="1 0 0" range="-0.1 1.4" damping="0.4" armature="0.005"/>')
-        out.append('<geom type="box" size="0.02 0.01 0.02" contype="0" conaffinity="0" mass="0.05" rgba="1 1 .3 1"/>')
+        out.append(
+            '<joint name="lamp_switch_hinge" type="hinge" axis="1 0 0" range="-0.1 1.4" damping="0.4" armature="0.005"/>'
+        )
+        out.append(
+            '<geom type="box" size="0.02 0.01 0.02" contype="0" conaffinity="0" mass="0.05" rgba="1 1 .3 1"/>'
+        )
         out.append("</body>")
     out.append("</body>")
     return "\n".join(out)
@@ -221,13 +255,13 @@ def build_mjcf(spec: SceneSpec) -> str:
     <geom name="floor" type="plane" size="2 2 0.1" contype="0" conaffinity="3" rgba=".85 .85 .8 1"/>
     {grip}
     {fixtures}
-    {''.join(objects)}
+    {"".join(objects)}
   </worldbody>
   <equality>
-    {''.join(welds)}
+    {"".join(welds)}
   </equality>
   <actuator>
-    {''.join(actuators)}
+    {"".join(actuators)}
   </actuator>
 </mujoco>
 """

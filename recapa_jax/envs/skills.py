@@ -124,9 +124,7 @@ def plan(lay: world.Layout, ws: world.WorldState, verb, arg):
 
     safe = scene.SAFE_Z
     up = g.at[2].set(jnp.maximum(g[2], safe))
-    wp_goto = jnp.stack(
-        [g, up, goto_goal.at[2].set(safe), goto_goal, goto_goal]
-    )
+    wp_goto = jnp.stack([g, up, goto_goal.at[2].set(safe), goto_goal, goto_goal])
     over_obj = jnp.stack([target_obj[0], target_obj[1], g[2]])
     at_obj = jnp.stack([target_obj[0], target_obj[1], grasp_z])
     lift = at_obj.at[2].set(target_obj[2] + HOVER)
@@ -138,7 +136,13 @@ def plan(lay: world.Layout, ws: world.WorldState, verb, arg):
     wp_stay = jnp.stack([g] * 5)
 
     attempt = jnp.select(
-        [verb == GOTO, verb == PICK, verb == PLACE, (verb == OPEN) | (verb == CLOSE), verb == TOGGLE],
+        [
+            verb == GOTO,
+            verb == PICK,
+            verb == PLACE,
+            (verb == OPEN) | (verb == CLOSE),
+            verb == TOGGLE,
+        ],
         [goto_ok, pick_ok, place_ok, open_ok, toggle_ok],
         False,
     )
@@ -151,10 +155,10 @@ def plan(lay: world.Layout, ws: world.WorldState, verb, arg):
     lid_open = -scene.LID_OPEN_ANGLE
     open_set = jnp.where(fix == scene.FRIDGE, lid_open, scene.COVER_TRAVEL)
     toggle_set = jnp.where(on[fix_c], 0.0, scene.TOGGLE_ON_ANGLE)
-    setpoint = jnp.select([verb == OPEN, verb == CLOSE, verb == TOGGLE], [open_set, 0.0, toggle_set], 0.0)
-    event = jnp.select(
-        [verb == PICK, verb == PLACE, verb >= OPEN], [1, 2, 3], 0
+    setpoint = jnp.select(
+        [verb == OPEN, verb == CLOSE, verb == TOGGLE], [open_set, 0.0, toggle_set], 0.0
     )
+    event = jnp.select([verb == PICK, verb == PLACE, verb >= OPEN], [1, 2, 3], 0)
     event = jnp.where(attempt, event, 0)
     del op, cl
     return dict(
@@ -202,9 +206,12 @@ def execute(lay: world.Layout, mx: mjx.Model, ws: world.WorldState, p, substeps:
         # grasp: weld on only if the gripper has physically reached the object
         g = world.gripper_pos(lay, data)
         o = world.object_pos(lay, data)[slot]
-        reached = jnp.linalg.norm(
-            g - o - jnp.array([0.0, 0.0, scene.GRIPPER_RADIUS + scene.OBJECT_RADIUS + 0.005])
-        ) < 0.03
+        reached = (
+            jnp.linalg.norm(
+                g - o - jnp.array([0.0, 0.0, scene.GRIPPER_RADIUS + scene.OBJECT_RADIUS + 0.005])
+            )
+            < 0.03
+        )
         do_grasp = at_event & (p["event"] == 1) & reached
         do_release = at_event & (p["event"] == 2)
         onehot = jnp.arange(n_slots) == slot

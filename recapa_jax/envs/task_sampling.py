@@ -100,13 +100,13 @@ def sample_task(key, config: EnvConfig, obj_type, initial_rec) -> Task:
         r_ok = jnp.where(r_ok.any(), r_ok, put_mask[fam] | (fam == tasks.EXAMINE_F))
         r = jax.random.choice(kr, len(scene.FIXTURES), p=r_ok / r_ok.sum())
         template = jax.random.randint(kt, (), t_lo, t_hi)
-        first_kind = jnp.array([tasks.PUT, tasks.EXAMINE, tasks.CLEAN, tasks.HEAT, tasks.COOL, tasks.PUT])[fam]
+        first_kind = jnp.array(
+            [tasks.PUT, tasks.EXAMINE, tasks.CLEAN, tasks.HEAT, tasks.COOL, tasks.PUT]
+        )[fam]
         two = fam_size[fam] == 2
         kinds2 = jnp.stack([first_kind, jnp.where(two, tasks.PUT, -1)])
         objs2 = jnp.stack([x, jnp.where(fam == tasks.PICK_TWO, y, x)])
-        recs2 = jnp.stack(
-            [jnp.where(first_kind == tasks.PUT, r, -1), jnp.where(two, r, -1)]
-        )
+        recs2 = jnp.stack([jnp.where(first_kind == tasks.PUT, r, -1), jnp.where(two, r, -1)])
         kind_arr, obj_arr, rec_arr, fam_arr, clause_arr, n_clauses = sg
         idx = used + jnp.arange(2)
         write = active & (jnp.arange(2) < fam_size[fam])

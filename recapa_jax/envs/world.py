@@ -96,7 +96,9 @@ class Layout:
             scene.LAMP: "act_lamp",
         }
         fq = np.array([jq(joints[f]) if f in joints else -1 for f in range(6)], dtype=np.int32)
-        fc = np.array([m.actuator(acts[f]).id if f in acts else -1 for f in range(6)], dtype=np.int32)
+        fc = np.array(
+            [m.actuator(acts[f]).id if f in acts else -1 for f in range(6)], dtype=np.int32
+        )
         oq = np.array(
             [[jq(f"obj{i}_{a}") for a in "xyz"] for i in range(num_slots)], dtype=np.int32
         )
@@ -139,8 +141,12 @@ def fixture_joint(lay: Layout, data: mjx.Data) -> jax.Array:
 def is_open(lay: Layout, data: mjx.Data) -> jax.Array:
     """[6] bool: fridge lid / drawer cover open far enough to pass an object."""
     q = fixture_joint(lay, data)
-    return jnp.zeros(6, bool).at[scene.FRIDGE].set(q[scene.FRIDGE] < -1.2).at[scene.DRAWER].set(
-        q[scene.DRAWER] > 0.2
+    return (
+        jnp.zeros(6, bool)
+        .at[scene.FRIDGE]
+        .set(q[scene.FRIDGE] < -1.2)
+        .at[scene.DRAWER]
+        .set(q[scene.DRAWER] > 0.2)
     )
 
 
@@ -148,8 +154,11 @@ def is_closed(lay: Layout, data: mjx.Data) -> jax.Array:
     """[6] bool: lid / cover shut (True for fixtures that do not open)."""
     q = fixture_joint(lay, data)
     closed = jnp.ones(6, bool)
-    return closed.at[scene.FRIDGE].set(q[scene.FRIDGE] > -0.12).at[scene.DRAWER].set(
-        q[scene.DRAWER] < 0.04
+    return (
+        closed.at[scene.FRIDGE]
+        .set(q[scene.FRIDGE] > -0.12)
+        .at[scene.DRAWER]
+        .set(q[scene.DRAWER] < 0.04)
     )
 
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 
 TIER_PLAIN, TIER_ACTION, TIER_ACTION_FALLBACK, TIER_TRAJECTORY, TIER_TRAJECTORY_FALLBACK = range(5)
@@ -62,11 +61,15 @@ class CorrectionConfig:
         if self.top_k < 1:
             raise ValueError(f"top_k must be >= 1, got {self.top_k}")
         if self.retries < 0 or self.relax_step < 0:
-            raise ValueError(f"retries and relax_step must be >= 0, got {self.retries}, {self.relax_step}")
+            raise ValueError(
+                f"retries and relax_step must be >= 0, got {self.retries}, {self.relax_step}"
+            )
         if self.switch_margin < 0:
             raise ValueError(f"switch_margin must be >= 0, got {self.switch_margin}")
         if self.fixed_subgoal_interval < 0:
-            raise ValueError(f"fixed_subgoal_interval must be >= 0, got {self.fixed_subgoal_interval}")
+            raise ValueError(
+                f"fixed_subgoal_interval must be >= 0, got {self.fixed_subgoal_interval}"
+            )
         if self.sinkhorn_epsilon <= 0 or self.sinkhorn_iters < 1:
             raise ValueError("sinkhorn_epsilon must be > 0 and sinkhorn_iters >= 1")
 

@@ -20,11 +20,11 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from recapa_jax.models import recapa as rm  # noqa: I001  (before data.windows: import cycle)
 from recapa_jax.data.windows import Window, append_step, empty_window
 from recapa_jax.envs import progress
 from recapa_jax.inference import correction as corr
 from recapa_jax.losses.sinkhorn import sinkhorn_divergence
+from recapa_jax.models import recapa as rm  # noqa: I001  (before data.windows: import cycle)
 
 
 @struct.dataclass
@@ -62,8 +62,12 @@ def make_policy(params, model, cc: corr.CorrectionConfig):
         sub_text = rm.subgoal_text_embeddings(params, m, task.subgoal_tokens)
         return PolicyCarry(
             action_win=empty_window(cfg.action_window_len, cfg.obs_dim, unknown),
-            subgoal_win=empty_window(cfg.subgoal_window_len, cfg.obs_dim, unknown) if has_sub else None,
-            traj_win=empty_window(cfg.trajectory_window, cfg.obs_dim, unknown) if has_traj else None,
+            subgoal_win=empty_window(cfg.subgoal_window_len, cfg.obs_dim, unknown)
+            if has_sub
+            else None,
+            traj_win=empty_window(cfg.trajectory_window, cfg.obs_dim, unknown)
+            if has_traj
+            else None,
             nu=nu,
             nu_w=nu_w,
             prompt=task.prompt_tokens,
@@ -97,7 +101,11 @@ def make_policy(params, model, cc: corr.CorrectionConfig):
             sims = jnp.where(c.subgoal_win.valid.any(), sims, 0.0)
             if use_sub:
                 believed, by_sim, _ = corr.subgoal_switch(
-                    believed, c.num_subgoals, sims, jnp.bool_(False), cc.switch_threshold,
+                    believed,
+                    c.num_subgoals,
+                    sims,
+                    jnp.bool_(False),
+                    cc.switch_threshold,
                     cc.switch_margin,
                 )
                 switched = switched | by_sim
@@ -124,6 +132,7 @@ def make_policy(params, model, cc: corr.CorrectionConfig):
         # --- trajectory tier ----------------------------------------------------
         scores = jnp.zeros(k)
         if has_traj:
+
             def score(a):
                 tw = append_step(c.traj_win, obs, a)
                 mu, mu_w = rm.trajectory_tokens(params, m, tw)
@@ -133,7 +142,9 @@ def make_policy(params, model, cc: corr.CorrectionConfig):
 
             if use_traj:
                 scores = jax.vmap(score)(cands)
-                t_idx, fell_back = corr.trajectory_tier(scores, final_pass, top_logits, sim_k, cc.trajectory_threshold)
+                t_idx, fell_back = corr.trajectory_tier(
+                    scores, final_pass, top_logits, sim_k, cc.trajectory_threshold
+                )
                 a_idx = t_idx
                 tier = jnp.where(fell_back, corr.TIER_TRAJECTORY_FALLBACK, corr.TIER_TRAJECTORY)
         action = cands[a_idx]
