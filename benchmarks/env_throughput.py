@@ -75,7 +75,7 @@ def bench_one(env, num_envs: int, num_steps: int, policy: str, repeats: int) -> 
     ]
     reset_s = time.perf_counter() - t0
     args = [(st, jax.random.PRNGKey(10 + i)) for i, st in enumerate(states)]
-    res = time_fn(run, args, warmup=2, repeats=repeats)
+    res = time_fn(run, args, warmup=1, repeats=repeats)
     per_call = res["median_s"]
     env_sps = num_envs * num_steps / per_call
     _, n_done = run(*args[0])
