@@ -215,10 +215,21 @@ def views_at(episodes: Episodes, ep, t, config: ModelConfig) -> tuple[Views, dic
 
 
 # ---- sampling --------------------------------------------------------------------------
-def sample_anchors(key: jax.Array, valid: jnp.ndarray, batch_size: int):
-    """Uniform anchors over valid steps. valid [E, T] -> (ep [B], t [B]) int32."""
+def subgoal_boundaries(episodes: Episodes) -> jnp.ndarray:
+    """Valid steps that start a subgoal (the first step of each subgoal): -> [E, T] bool."""
+    sg = episodes.subgoal_index
+    changed = jnp.concatenate([jnp.ones_like(sg[:, :1], bool), sg[:, 1:] != sg[:, :-1]], axis=1)
+    return changed & episodes.valid
+
+
+def sample_anchors(key: jax.Array, valid: jnp.ndarray, batch_size: int,
+                   weight: jnp.ndarray | None = None):
+    """Anchors over valid steps, uniform or proportional to ``weight`` [E, T].
+    valid [E, T] -> (ep [B], t [B]) int32."""
     e, t = valid.shape
     flat = valid.reshape(-1).astype(jnp.float32)
+    if weight is not None:
+        flat = flat * weight.reshape(-1).astype(jnp.float32)
     idx = jax.random.choice(key, e * t, (batch_size,), replace=True, p=flat / jnp.sum(flat))
     return (idx // t).astype(jnp.int32), (idx % t).astype(jnp.int32)
 
@@ -287,10 +298,19 @@ def batch_from_anchors(key: jax.Array, episodes: Episodes, ep: jnp.ndarray, t: j
 
 def make_batch(key: jax.Array, episodes: Episodes, config: ModelConfig, batch_size: int,
                num_negatives: int, neg_fn: NegativeFn | None,
-               with_positive: bool = False) -> Batch:
-    """Sample B anchors uniformly over valid steps and build their :class:`Batch`."""
+               with_positive: bool = False, boundary_weight: float = 0.0) -> Batch:
+    """Sample B anchors over valid steps and build their :class:`Batch`.
+
+    Anchors are uniform over valid steps; with ``boundary_weight`` w > 0 the first step
+    of each subgoal is drawn (1 + w) times as often. Those steps are where a window
+    still shows the previous subgoal and the policy must switch on the text alone, and
+    they are a small fraction of all steps (about one in five at horizon 1-3).
+    """
     k_anchor, k_rest = jax.random.split(key)
-    ep, t = sample_anchors(k_anchor, episodes.valid, batch_size)
+    weight = None
+    if boundary_weight:
+        weight = 1.0 + boundary_weight * subgoal_boundaries(episodes).astype(jnp.float32)
+    ep, t = sample_anchors(k_anchor, episodes.valid, batch_size, weight)
     return batch_from_anchors(k_rest, episodes, ep, t, config, num_negatives, neg_fn,
                               with_positive)
 

@@ -48,6 +48,7 @@ PARAM_GROUPS = {
 }
 
 TEXT_ENCODERS = ("transformer", "bag")
+WINDOW_POOLS = ("mean", "last")
 DTYPES = ("float32", "bfloat16")
 
 
@@ -87,6 +88,9 @@ class ModelConfig:
     subgoal_window: int = 12
     subgoal_stride: int = 1
     trajectory_window: int = 32
+    # how the subgoal / trajectory windows pool their steps into z^l: "mean" over the
+    # valid steps, or "last" (the anchor step's hidden state, which attends to all)
+    window_pool: str = "mean"
     # pluggable text encoder: "transformer" (token embedding + Transformer) or "bag"
     text_encoder: str = "transformer"
     # the action head reads the task: the pooled prompt and current-subgoal text
@@ -133,6 +137,10 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.trajectory_window={self.trajectory_window} must be >= "
                 f"action_window={self.action_window}"
+            )
+        if self.window_pool not in WINDOW_POOLS:
+            raise ValueError(
+                f"ModelConfig.window_pool={self.window_pool!r}; expected one of {WINDOW_POOLS}"
             )
         if self.text_encoder not in TEXT_ENCODERS:
             raise ValueError(

@@ -13,7 +13,8 @@ at that step's observation.
   and a candidate action for step t only changes the last token.
 - :class:`WindowEncoder` (subgoal and trajectory levels) encodes one token per step
   (observation and action embeddings concatenated) with bidirectional attention over
-  the valid steps, and pools them into z^l. The trajectory level also projects every
+  the valid steps, and pools them into z^l (masked mean, or the anchor step's hidden
+  state under ``window_pool="last"``). The trajectory level also projects every
   step to a trajectory token (the distribution mu of the Sinkhorn alignment).
 """
 
@@ -82,7 +83,7 @@ class ActionLevelEncoder(nn.Module):
 
 
 class WindowEncoder(nn.Module):
-    """Bidirectional encoder over per-step tokens, masked-mean pooled.
+    """Bidirectional encoder over per-step tokens, masked-mean (or last-step) pooled.
 
     obs [..., L, O], actions [..., L] int32, valid [..., L] bool ->
     LevelOutput(hidden [..., L, d], mask [..., L], z [..., d], tokens [..., L, d] | None).
@@ -105,7 +106,10 @@ class WindowEncoder(nn.Module):
             self.num_layers, cfg.num_heads, cfg.mlp_ratio * cfg.d_model, cfg.dropout_rate,
             dtype, name="stack",
         )(x, key_mask(valid), deterministic)
-        z = nn.Dense(cfg.d_model, dtype=dtype, name="z_proj")(masked_mean(h, valid))
+        # "last": the anchor step (entry L-1, always valid) has attended to the window;
+        # a mean would weigh a subgoal's first step like the previous subgoal's steps
+        pooled = h[..., -1, :] if cfg.window_pool == "last" else masked_mean(h, valid)
+        z = nn.Dense(cfg.d_model, dtype=dtype, name="z_proj")(pooled)
         tokens = None
         if self.with_tokens:
             tokens = nn.Dense(cfg.d_model, dtype=dtype, name="token_proj")(h).astype(jnp.float32)

@@ -46,6 +46,8 @@ class TrainConfig:
     grad_clip: float = 1.0  # global-norm clip; 0 = off
     stage1_steps: int = 100
     stage2_steps: int = 400
+    # subgoal-start steps are drawn (1 + boundary_weight) times as often (make_batch)
+    boundary_weight: float = 0.0
     frozen: tuple[str, ...] = ()
     stage2_phases: tuple[tuple[int, tuple[str, ...]], ...] = ()
     checkpoint_every: int = 0  # 0 = only at the end (when a workdir is given)
@@ -66,6 +68,8 @@ class TrainConfig:
                      "checkpoint_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.boundary_weight < 0:
+            raise ValueError(f"TrainConfig.boundary_weight must be >= 0, got {self.boundary_weight}")
         if self.learning_rate <= 0 or self.weight_decay < 0 or self.grad_clip < 0:
             raise ValueError(
                 f"bad optimiser settings: learning_rate={self.learning_rate}, "

@@ -144,7 +144,8 @@ def train(cfg: ExperimentConfig, episodes: Episodes, *, neg_fn: NegativeFn | Non
                 state = _fresh_state(base, opt, keys["train"], ph.start, mesh)
             train_fn = make_train_step(model, cfg.loss, opt, ph.stage, mesh)
             sample_fn = make_sample_fn(cfg.model, tc.batch_size, tc.num_negatives, neg_fn,
-                                       keys["data"], ph.stage == 1, mesh)
+                                       keys["data"], ph.stage == 1, mesh,
+                                       boundary_weight=tc.boundary_weight)
             schedule = lr_schedule(tc, ph.steps)
             # Compile ahead (one trace each), then line the processes up before the first
             # step: the first cross-process collective must not wait on a slower compile.

@@ -87,7 +87,7 @@ def make_train_step(model, loss_cfg: LossConfig, optimizer: optax.GradientTransf
 
 def make_sample_fn(model_cfg: ModelConfig, batch_size: int, num_negatives: int,
                    neg_fn: NegativeFn | None, data_key: jax.Array, with_positive: bool,
-                   mesh=None, *, max_traces: int = 1):
+                   mesh=None, *, max_traces: int = 1, boundary_weight: float = 0.0):
     """``jit(sample)``: ``fn(episodes, step) -> Batch`` with anchors, hard negatives and
     positives drawn from ``fold_in(data_key, step)``; the batch comes out split over the
     ``data`` axis when a mesh is given (episodes and step replicated)."""
@@ -95,7 +95,7 @@ def make_sample_fn(model_cfg: ModelConfig, batch_size: int, num_negatives: int,
     def sample(episodes: Episodes, step):
         key = jax.random.fold_in(data_key, step)
         return make_batch(key, episodes, model_cfg, batch_size, num_negatives, neg_fn,
-                          with_positive)
+                          with_positive, boundary_weight)
 
     fn = count_traces(sample, max_traces, "sample_batch")
     if mesh is None:

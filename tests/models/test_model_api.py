@@ -199,6 +199,7 @@ def test_pluggable_text_encoder():
         (dict(subgoal_window=3, subgoal_stride=1, action_window=4), "W_s > W_a"),
         (dict(flat_head=True), "flat_head"),
         (dict(text_encoder="bert"), "text_encoder"),
+        (dict(window_pool="max"), "window_pool"),
         (dict(num_actions=0), "positive"),
     ],
 )
@@ -219,3 +220,20 @@ def test_missing_task_for_the_head_raises(setup):
     params, batch = setup
     with pytest.raises(ValueError, match="needs prompt_tokens"):
         action_logits(params, CFG, batch.action)
+
+
+def test_window_pool_last_reads_the_anchor_step(setup):
+    """Same weights: with one valid step (the anchor) the masked mean and the anchor's
+    hidden state coincide; over a full window they differ."""
+    params, batch = setup
+    last = CFG.replace(window_pool="last")
+    s = batch.subgoal
+    only_anchor = s.replace(valid=jnp.zeros_like(s.valid).at[:, -1].set(True))
+    z = jax.jit(lambda p, w: (subgoal_representation(p, CFG, w),
+                              subgoal_representation(p, last, w)))
+    mean_one, last_one = z(params, only_anchor)
+    np.testing.assert_allclose(mean_one, last_one, rtol=1e-5, atol=1e-6)
+    mean_full, last_full = z(params, s)
+    full = np.asarray(s.valid).sum(-1) > 1
+    assert full.any()
+    assert np.abs(np.asarray(mean_full - last_full))[full].max() > 1e-3

@@ -20,6 +20,8 @@ from recapa_jax.data.windows import (
     batch_from_anchors,
     empty_window,
     make_batch,
+    sample_anchors,
+    subgoal_boundaries,
     validate_episodes,
 )
 from recapa_jax.models import ModelConfig
@@ -169,3 +171,32 @@ def test_simple_negatives_keep_padding():
     np.testing.assert_array_equal(neg[0, :, :2], 5)
     assert set(np.unique(kind)) == {0, 1, 2}
     assert (np.asarray(neg[0]) != np.asarray(actions)).any(-1).mean() > 0.6
+
+
+def test_subgoal_boundaries_mark_each_subgoal_start(episodes):
+    got = np.asarray(subgoal_boundaries(episodes))
+    sg, valid = np.asarray(episodes.subgoal_index), np.asarray(episodes.valid)
+    for e in range(sg.shape[0]):
+        steps = np.nonzero(valid[e])[0]
+        want = [t for t in steps if t == 0 or sg[e, t] != sg[e, t - 1]]
+        assert list(np.nonzero(got[e])[0]) == want
+        assert len(want) == len(np.unique(sg[e, steps]))  # one start per subgoal
+
+
+def test_boundary_weight_oversamples_subgoal_starts(episodes):
+    """Anchor frequencies match valid * (1 + w * boundary) / sum, by counting 40k draws."""
+    w = 3.0
+    weight = 1.0 + w * subgoal_boundaries(episodes).astype(jnp.float32)
+    ep, t = jax.jit(lambda k: sample_anchors(k, episodes.valid, 40_000, weight))(
+        jax.random.PRNGKey(2))
+    bnd = np.asarray(subgoal_boundaries(episodes))
+    valid = np.asarray(episodes.valid)
+    frac = bnd[np.asarray(ep), np.asarray(t)].mean()
+    want = (1 + w) * bnd.sum() / (valid.sum() + w * bnd.sum())
+    assert abs(frac - want) < 0.01, (frac, want)
+    assert valid[np.asarray(ep), np.asarray(t)].all()
+    # and make_batch forwards the weight
+    b = jax.jit(lambda k: make_batch(k, episodes, CFG, 4096, 0, None, boundary_weight=w))(
+        jax.random.PRNGKey(3))
+    frac_b = bnd[np.asarray(b.episode), np.asarray(b.step)].mean()
+    assert abs(frac_b - want) < 0.03, (frac_b, want)
