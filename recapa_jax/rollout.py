@@ -16,6 +16,13 @@ Controlled error injection (for studying recovery): with probability
 replaced by a uniformly drawn action the oracle does *not* accept there, and the
 step is marked ``injected``. Per-step keys come from ``fold_in(key, t)``, so the
 same seeds and the same policy give the same logs.
+
+Data parallelism: with a 1-D device ``mesh`` (``recapa_jax.train.sharding.make_mesh``),
+:func:`make_runner` splits the env axis N of the keys and of every log leaf over the
+mesh's devices; whatever the policy closes over (its parameters) is replicated. Episodes
+are independent, so no collective runs: each device's block of logs is bitwise what the
+one-device runner gives for that block of keys. Against one unsplit batch, discrete logs
+are equal and a few floats may differ by an ulp (XLA's CPU code depends on the batch size).
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from recapa_jax.envs import oracle as oracle_lib
 from recapa_jax.envs import skills, taxonomy
@@ -115,9 +123,18 @@ def _wrong_action(env, state, key):
 
 
 def make_runner(
-    env, policy: tuple[Callable, Callable], num_steps: int, injection: Injection = Injection()
+    env,
+    policy: tuple[Callable, Callable],
+    num_steps: int,
+    injection: Injection = Injection(),
+    mesh: Mesh | None = None,
 ):
-    """A jitted ``run(keys [N, 2]) -> StepLogs`` for this env and policy."""
+    """A jitted ``run(keys [N, 2]) -> StepLogs`` (leaves [N, ...]) for this env and policy.
+
+    With ``mesh`` (1-D, e.g. the ``data`` mesh of ``make_mesh``) the keys and every leaf
+    of the logs are split along N over its devices; N must then be a multiple of the
+    device count (``run`` raises ValueError otherwise).
+    """
     init, act = policy[0], policy[1]
     observe = policy[2] if len(policy) > 2 else (lambda c, s, a: c)
 
@@ -172,14 +189,46 @@ def make_runner(
         )
         return StepLogs(**logs, **episode)
 
-    return jax.jit(jax.vmap(one_episode))
+    batched = jax.vmap(one_episode)
+    if mesh is None:
+        return jax.jit(batched)
+    return _sharded(batched, mesh)
+
+
+def _sharded(batched: Callable, mesh: Mesh) -> Callable:
+    """``batched`` jitted with its input and every output leaf split along axis 0."""
+    if len(mesh.axis_names) != 1:
+        raise ValueError(f"rollout needs a 1-D mesh, got axes {mesh.axis_names}")
+    # every StepLogs leaf leads with N (per-step [N, T, ...], per-episode [N, ...]),
+    # so one sharding serves as a prefix for the whole pytree
+    sharding = NamedSharding(mesh, PartitionSpec(mesh.axis_names[0]))
+    jitted = jax.jit(batched, in_shardings=sharding, out_shardings=sharding)
+    n_dev = mesh.devices.size
+
+    def run(keys):
+        n = keys.shape[0]
+        if n % n_dev:
+            raise ValueError(
+                f"{n} environments cannot be split evenly over the {n_dev} devices of the "
+                f"'{mesh.axis_names[0]}' mesh axis (N must be a multiple of {n_dev})"
+            )
+        # committed keys elsewhere (another device, other sharding) are moved, not refused
+        return jitted(jax.device_put(keys, sharding))
+
+    run.jitted = jitted  # for .lower(...) / cost analysis
+    return run
 
 
 def run_episodes(
-    env, policy, keys, num_steps: int | None = None, injection: Injection = Injection()
+    env,
+    policy,
+    keys,
+    num_steps: int | None = None,
+    injection: Injection = Injection(),
+    mesh: Mesh | None = None,
 ):
-    """Run ``len(keys)`` episodes. -> StepLogs with leading [N, T]."""
-    runner = make_runner(env, policy, num_steps or env.max_steps, injection)
+    """Run ``len(keys)`` episodes (split over ``mesh`` if given). -> StepLogs, [N, T] lead."""
+    runner = make_runner(env, policy, num_steps or env.max_steps, injection, mesh)
     return runner(keys)
 
 
