@@ -1,0 +1,75 @@
+"""``python -m benchmarks.scaling --quick`` on 2 forced CPU devices: rows for 1 and 2
+devices, weak and strong, train and rollout, with positive throughputs and efficiencies
+(a subprocess: XLA_FLAGS must be set before JAX starts)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _env(devices: int) -> dict:
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env["JAX_PLATFORMS"] = "cpu"
+    env["JAX_COMPILATION_CACHE_DIR"] = os.path.join(ROOT, ".cache", "jax")
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
+    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def test_help():
+    r = subprocess.run(
+        [sys.executable, "-m", "benchmarks.scaling", "--help"],
+        cwd=ROOT,
+        env=_env(1),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0 and "--per-device-batch" in r.stdout, r.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_quick_run_on_two_devices(tmp_path):
+    out, plot = tmp_path / "scaling.json", tmp_path / "scaling.png"
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "benchmarks.scaling",
+            "--quick",
+            "--json",
+            str(out),
+            "--plot",
+            str(plot),
+        ],
+        cwd=ROOT,
+        env=_env(2),
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert r.returncode == 0, r.stderr[-5000:]
+    res = json.loads(out.read_text())
+    assert res["device"]["device_count"] == 2
+    rows = res["rows"]
+    got = {(x["bench"], x["scaling"], x["devices"]) for x in rows}
+    want = {(b, s, k) for b in ("train", "rollout") for s in ("weak", "strong") for k in (1, 2)}
+    assert got == want
+    for x in rows:
+        assert x["throughput"] > 0 and x["efficiency"] > 0, x
+        if x["devices"] == 1:
+            assert x["efficiency"] == pytest.approx(1.0)
+        if x["bench"] == "train":
+            assert x["steps_per_s"] > 0 and x["samples_per_s"] == x["throughput"]
+    for bench in ("train", "rollout"):
+        size = {(x["scaling"], x["devices"]): x["global_size"] for x in rows if x["bench"] == bench}
+        assert size["weak", 2] == 2 * size["weak", 1]
+        assert size["strong", 1] == size["strong", 2]
+    assert plot.stat().st_size > 0
+    assert "speedup" in r.stdout, r.stdout[-2000:]  # the table was printed
