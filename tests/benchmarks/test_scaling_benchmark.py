@@ -43,6 +43,11 @@ def test_quick_run_on_two_devices(tmp_path):
             "-m",
             "benchmarks.scaling",
             "--quick",
+            # the cheapest programs (compile time dominates): stage 1, plain policy
+            "--stage",
+            "1",
+            "--variant",
+            "off",
             "--json",
             str(out),
             "--plot",
