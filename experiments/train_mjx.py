@@ -28,9 +28,17 @@ PRESETS = {
     # env: training tasks; eval uses the same horizons with every prompt template
     "default": dict(
         env=dict(min_horizon=1, max_horizon=3, num_objects=4),
-        demos=192,
+        demos=1280,
         eval_episodes=64,
         demo_chunk=64,
+        # on top of the library's default config: enough steps for 1,280 demos, the
+        # subgoal-start steps (where most held-out errors were) drawn 4x as often, and a
+        # subgoal window about one subgoal long (see README, "Main job")
+        overrides=(
+            "train.stage2_steps=1200",
+            "train.boundary_weight=3",
+            "model.subgoal_window=6",
+        ),
     ),
     "paper": dict(
         env=dict(min_horizon=1, max_horizon=12, num_objects=6),
@@ -44,6 +52,13 @@ PRESETS = {
         demos=16,
         eval_episodes=8,
         demo_chunk=16,
+        overrides=(
+            "train.stage1_steps=4",
+            "train.stage2_steps=8",
+            "train.batch_size=8",
+            "train.log_every=4",
+            "train.num_negatives=2",
+        ),
     ),
 }
 
@@ -130,16 +145,8 @@ def build_run(args):
     if not 0.0 <= args.inject_prob <= 1.0:
         raise SystemExit(f"error: --inject-prob must be in [0, 1], got {args.inject_prob}")
     train_preset = "paper" if args.preset == "paper" else "default"
-    overrides = list(args.set)
-    if args.preset == "tiny":
-        overrides = [
-            "train.stage1_steps=4",
-            "train.stage2_steps=8",
-            "train.batch_size=8",
-            "train.log_every=4",
-            "train.num_negatives=2",
-            *overrides,
-        ]
+    # the preset's own overrides first, so that --set wins
+    overrides = [*preset.get("overrides", ()), *args.set]
     cfg = get_config(train_preset, overrides)
     probe = envs.HouseholdEnv(train_env)
     cfg = cfg.replace(
@@ -268,6 +275,7 @@ def main(argv=None) -> int:
     from recapa_jax.inference import make_policy
     from recapa_jax.train.evaluate import evaluate
     from recapa_jax.train.loop import train
+    from recapa_jax.train.sharding import make_mesh
 
     out = run["out"]
     os.makedirs(out, exist_ok=True)
@@ -334,10 +342,19 @@ def main(argv=None) -> int:
             runs[f"only_{tier}_tier"] = dataclasses.replace(off, **{f"use_{tier}_tier": True})
     logs, summaries, metric_results = {}, {}, {}
     inj = rollout.Injection(prob=args.inject_prob)
+    # several local devices: split the evaluation episodes over them (data parallel)
+    n_dev = jax.local_device_count()
+    mesh = make_mesh(jax.local_devices()) if n_dev > 1 and run["n_eval"] % n_dev == 0 else None
+    if n_dev > 1 and mesh is None:
+        print(
+            f"      note: {run['n_eval']} episodes do not split over {n_dev} devices; "
+            "the rollout runs on one",
+            flush=True,
+        )
     for name, cc in runs.items():
         t0 = time.time()
         runner = rollout.make_runner(
-            eval_env, make_policy(params, result.model, cc), eval_env.max_steps, inj
+            eval_env, make_policy(params, result.model, cc), eval_env.max_steps, inj, mesh
         )
         lg = jax.tree.map(np.asarray, runner(keys))
         logs[name] = lg

@@ -69,7 +69,9 @@ class TrainConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.boundary_weight < 0:
-            raise ValueError(f"TrainConfig.boundary_weight must be >= 0, got {self.boundary_weight}")
+            raise ValueError(
+                f"TrainConfig.boundary_weight must be >= 0, got {self.boundary_weight}"
+            )
         if self.learning_rate <= 0 or self.weight_decay < 0 or self.grad_clip < 0:
             raise ValueError(
                 f"bad optimiser settings: learning_rate={self.learning_rate}, "
