@@ -4,7 +4,8 @@ overrides and the paper's ablation variants as configuration.
 Presets:
 
 - ``default``: small enough to train on a 2-core CPU in a few minutes and still learn
-  (d_model 64, one layer per module, 150 + 600 steps, AdamW lr 2e-3).
+  (d_model 64, one layer per module, 100 + 400 steps, AdamW lr 2e-3; the main job's
+  default preset adds more steps and data on top, see experiments/train_mjx.py).
 - ``paper``: Appendix A: AdamW lr 1e-4, weight decay 0.01, batch 32, cosine schedule
   with 1,000 linear warm-up steps, 200k steps in total (20k stage 1 + 180k stage 2),
   a bigger model (d_model 256, two layers per module).
