@@ -184,8 +184,7 @@ class _SeedContext:
             run = self.run
             eps = demos_lib.generate_demos(run["probe"], run["demos"], seed=self.seed,
                                            chunk=run["demo_chunk"], progress=False)
-            n_hold = max(2, run["demos"] // 10)
-            train_eps = jax.tree.map(lambda x: x[:-n_hold], eps)
+            train_eps, _ = train_mjx.held_out_split(eps, run["demos"])
             lengths = np.asarray(train_eps.lengths)
             subgoals = np.asarray(train_eps.num_subgoals)
             base = jax.random.PRNGKey(10_000 + self.seed)  # as experiments.train_mjx

@@ -131,6 +131,7 @@ def main(argv=None) -> int:
 
     import jax
 
+    from experiments.train_mjx import held_out_split
     from recapa_jax.data import demos as demos_lib
     from recapa_jax.data.negatives import make_hard_negatives
     from recapa_jax.inference import CorrectionConfig
@@ -143,9 +144,8 @@ def main(argv=None) -> int:
     cfg = cfg.replace(train=dataclasses.replace(cfg.train, progress=False))
     cc = CorrectionConfig(**saved["correction"])
     eps, _ = demos_lib.load_demos(os.path.join(args.run, "demos.npz"))
-    n_hold = max(2, int(saved["demos"]) // 10)  # the main job's held-out split
-    train_eps = jax.tree.map(lambda x: x[:-n_hold], eps)
-    held = jax.tree.map(lambda x: jax.numpy.asarray(x[-n_hold:]), eps)
+    train_eps, held = held_out_split(eps, int(saved["demos"]))
+    held = jax.tree.map(jax.numpy.asarray, held)
     result = train(cfg, train_eps, neg_fn=make_hard_negatives, workdir=args.run)
     out = probe(result.params, result.model, held, cc, args.anchors, seed=int(saved["seed"]))
     text = json.dumps(out, indent=2)

@@ -111,6 +111,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def held_out_split(episodes, num_demos: int):
+    """The main job's split: the last tenth (at least 2) of the demonstrations is held
+    out for the offline accuracies. -> (train episodes, held-out episodes)."""
+    import jax
+
+    n_hold = max(2, num_demos // 10)
+    return (
+        jax.tree.map(lambda x: x[:-n_hold], episodes),
+        jax.tree.map(lambda x: x[-n_hold:], episodes),
+    )
+
+
 def _parse_scalar(text: str, current):
     if isinstance(current, bool):
         if text.lower() in ("1", "true", "yes", "on"):
@@ -305,9 +317,7 @@ def main(argv=None) -> int:
         env, run["demos"], seed=args.seed, chunk=run["demo_chunk"], progress=progress
     )
     demos_lib.save_demos(os.path.join(out, "demos.npz"), eps, run["train_env"], args.seed)
-    n_hold = max(2, run["demos"] // 10)
-    train_eps = jax.tree.map(lambda x: x[:-n_hold], eps)
-    held_eps = jax.tree.map(lambda x: x[-n_hold:], eps)
+    train_eps, held_eps = held_out_split(eps, run["demos"])
     print(
         f"      oracle success {float(np.mean(eps.success)):.3f}, mean length "
         f"{float(np.mean(eps.lengths)):.1f} steps",

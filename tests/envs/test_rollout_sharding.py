@@ -12,6 +12,8 @@ import subprocess
 import sys
 import textwrap
 
+from subprocess_env import forced_cpu_env
+
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 # A tiny env (2 subgoals, 8 physics substeps) and a cheap stochastic policy with a carry
@@ -73,12 +75,7 @@ WORKER = textwrap.dedent(
 
 
 def test_sharded_rollout_matches_one_device():
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
-    env["JAX_PLATFORMS"] = "cpu"
-    env["JAX_COMPILATION_CACHE_DIR"] = os.path.join(ROOT, ".cache", "jax")
-    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
-    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    env = forced_cpu_env(4)
     r = subprocess.run(
         [sys.executable, "-c", WORKER],
         capture_output=True,
