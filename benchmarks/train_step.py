@@ -47,8 +47,13 @@ def synthetic_for(model_cfg) -> SyntheticConfig:
     if t <= 32:
         return SyntheticConfig()
     skill = max(3, t // 8)
-    return SyntheticConfig(max_subgoals=8, min_subgoals=6, min_skill_len=skill // 2,
-                           max_skill_len=skill, max_steps=8 * skill)
+    return SyntheticConfig(
+        max_subgoals=8,
+        min_subgoals=6,
+        min_skill_len=skill // 2,
+        max_skill_len=skill,
+        max_steps=8 * skill,
+    )
 
 
 def peak_flops(dtype: str) -> tuple[float | None, str]:
@@ -82,9 +87,15 @@ def bench(preset: str, stage: int, steps: int, batch_size: int | None, dtype: st
     opt = make_optimizer(tc, phase.steps, stage_frozen(stage, phase.frozen, params), params)
     state = _fresh_state(params, opt, keys["train"], phase.start, mesh)
     step_fn = make_train_step(model, cfg.loss, opt, stage, mesh)
-    sample_fn = make_sample_fn(cfg.model, tc.batch_size, tc.num_negatives,
-                               simple_hard_negatives(sc.num_actions), keys["data"], stage == 1,
-                               mesh)
+    sample_fn = make_sample_fn(
+        cfg.model,
+        tc.batch_size,
+        tc.num_negatives,
+        simple_hard_negatives(sc.num_actions),
+        keys["data"],
+        stage == 1,
+        mesh,
+    )
     t0 = time.perf_counter()
     batch = jax.block_until_ready(sample_fn(episodes, state.step))
     compiled = step_fn.lower(state, batch).compile()
@@ -137,22 +148,29 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default="", help="write results here")
     args = ap.parse_args(argv)
     info = device_info()
-    print(f"device: {info['platform']} {info['device_kind']} x{info['device_count']}, "
-          f"jax {info['jax_version']}, host cpus {info['host_cpus']}")
+    print(
+        f"device: {info['platform']} {info['device_kind']} x{info['device_count']}, "
+        f"jax {info['jax_version']}, host cpus {info['host_cpus']}"
+    )
     rows = []
-    header = (f"{'preset':8} {'stage':>5} {'params':>9} {'batch':>5} {'compile_s':>9} "
-              f"{'steps/s':>8} {'samples/s':>10} {'step-only/s':>11} {'GFLOP/step':>10} "
-              f"{'TFLOP/s':>8} {'MFU':>6}")
+    header = (
+        f"{'preset':8} {'stage':>5} {'params':>9} {'batch':>5} {'compile_s':>9} "
+        f"{'steps/s':>8} {'samples/s':>10} {'step-only/s':>11} {'GFLOP/step':>10} "
+        f"{'TFLOP/s':>8} {'MFU':>6}"
+    )
     print(header)
     for preset in args.presets.split(","):
         for stage in (int(s) for s in args.stages.split(",")):
             r = bench(preset, stage, args.steps, args.batch_size or None, args.dtype)
             rows.append(r)
             mfu = f"{100 * r['mfu']:.1f}%" if r["mfu"] is not None else "n/a"
-            print(f"{preset:8} {stage:>5} {r['params']:>9,} {r['batch_size']:>5} "
-                  f"{r['compile_s']:>9.1f} {r['steps_per_s']:>8.2f} {r['samples_per_s']:>10.1f} "
-                  f"{r['step_only_steps_per_s']:>11.2f} {r['flops_per_step'] / 1e9:>10.2f} "
-                  f"{r['achieved_flops'] / 1e12:>8.3f} {mfu:>6}", flush=True)
+            print(
+                f"{preset:8} {stage:>5} {r['params']:>9,} {r['batch_size']:>5} "
+                f"{r['compile_s']:>9.1f} {r['steps_per_s']:>8.2f} {r['samples_per_s']:>10.1f} "
+                f"{r['step_only_steps_per_s']:>11.2f} {r['flops_per_step'] / 1e9:>10.2f} "
+                f"{r['achieved_flops'] / 1e12:>8.3f} {mfu:>6}",
+                flush=True,
+            )
     if rows and rows[0]["peak_source"]:
         print(f"peak: {rows[0]['peak_source']}")
     if args.json:

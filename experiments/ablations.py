@@ -58,29 +58,62 @@ def parse_args(argv=None) -> argparse.Namespace:
         description="Train and evaluate the paper's ablation variants and baselines on the "
         "same demonstrations and evaluation tasks over several seeds; writes one table "
         "per group (markdown + JSON) and SR-vs-horizon / EPR-vs-k plots.",
-        epilog="variants: " + ", ".join(V.SPECS) + ". groups: "
+        epilog="variants: "
+        + ", ".join(V.SPECS)
+        + ". groups: "
         + "; ".join(f"{g} = {','.join(n)}" for g, n in V.GROUPS.items()),
     )
-    p.add_argument("--variants", default="all",
-                   help="'all', a group name, or a comma list of variant/group names (default all)")
+    p.add_argument(
+        "--variants",
+        default="all",
+        help="'all', a group name, or a comma list of variant/group names (default all)",
+    )
     p.add_argument("--seeds", type=int, default=3, help="number of seeds 0..N-1 (default 3)")
-    p.add_argument("--preset", default="default", choices=sorted(train_mjx.PRESETS),
-                   help="experiments.train_mjx preset")
-    p.add_argument("--out", default=None,
-                   help="results folder (default results/ablations_<preset>)")
+    p.add_argument(
+        "--preset",
+        default="default",
+        choices=sorted(train_mjx.PRESETS),
+        help="experiments.train_mjx preset",
+    )
+    p.add_argument(
+        "--out", default=None, help="results folder (default results/ablations_<preset>)"
+    )
     p.add_argument("--demos", type=int, default=None, help="expert episodes per seed")
     p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per run")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="override a model/loss/train field of every variant (repeatable)")
-    p.add_argument("--correction", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a CorrectionConfig field of the base correction (repeatable)")
-    p.add_argument("--hiro-interval", type=int, default=0,
-                   help="HIRO's open-loop subgoal interval in steps (default: the mean expert "
-                   "steps per subgoal in the seed's demonstrations)")
-    p.add_argument("--ppo-set", action="append", default=[], metavar="ARG=VALUE",
-                   help="override a brax ppo.train argument (int/float/bool), e.g. num_envs=64")
-    p.add_argument("--resamples", type=int, default=1000,
-                   help="bootstrap resamples of the per-run EPR/PAC estimates")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override a model/loss/train field of every variant (repeatable)",
+    )
+    p.add_argument(
+        "--correction",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a CorrectionConfig field of the base correction (repeatable)",
+    )
+    p.add_argument(
+        "--hiro-interval",
+        type=int,
+        default=0,
+        help="HIRO's open-loop subgoal interval in steps (default: the mean expert "
+        "steps per subgoal in the seed's demonstrations)",
+    )
+    p.add_argument(
+        "--ppo-set",
+        action="append",
+        default=[],
+        metavar="ARG=VALUE",
+        help="override a brax ppo.train argument (int/float/bool), e.g. num_envs=64",
+    )
+    p.add_argument(
+        "--resamples",
+        type=int,
+        default=1000,
+        help="bootstrap resamples of the per-run EPR/PAC estimates",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     try:
@@ -113,7 +146,8 @@ def _ppo_overrides(items) -> dict:
                     out[k] = float(v)
                 except ValueError:
                     raise SystemExit(
-                        f"error: --ppo-set {item}: expected a number or bool") from None
+                        f"error: --ppo-set {item}: expected a number or bool"
+                    ) from None
     return out
 
 
@@ -159,9 +193,21 @@ def _evaluate_logs(logs, label, seed, resamples):
     summ = evaluation.success_summary(logs, seed=seed)
     res = M.metrics_from_steps(table, label=label, n_resamples=resamples, seed=seed, warn=False)
     md = res.to_dict()
-    keep = {k: summ[k] for k in ("overall", "by_horizon", "by_family", "by_template",
-                                 "failure_taxonomy", "steps", "error_rate_action",
-                                 "error_rate_subgoal", "decisions") if k in summ}
+    keep = {
+        k: summ[k]
+        for k in (
+            "overall",
+            "by_horizon",
+            "by_family",
+            "by_template",
+            "failure_taxonomy",
+            "steps",
+            "error_rate_action",
+            "error_rate_subgoal",
+            "decisions",
+        )
+        if k in summ
+    }
     return {"success": keep, "metrics": {lv: md[lv] for lv in LEVELS if lv in md}}
 
 
@@ -182,8 +228,9 @@ class _SeedContext:
             from recapa_jax.envs import HouseholdEnv
 
             run = self.run
-            eps = demos_lib.generate_demos(run["probe"], run["demos"], seed=self.seed,
-                                           chunk=run["demo_chunk"], progress=False)
+            eps = demos_lib.generate_demos(
+                run["probe"], run["demos"], seed=self.seed, chunk=run["demo_chunk"], progress=False
+            )
             train_eps, _ = train_mjx.held_out_split(eps, run["demos"])
             lengths = np.asarray(train_eps.lengths)
             subgoals = np.asarray(train_eps.num_subgoals)
@@ -240,14 +287,22 @@ class _SeedContext:
         params, model, tinfo = self.trained[tkey]
         t_train = time.time() - t0
         eval_env = d["eval_env"]
-        runner = rollout.make_runner(eval_env, make_policy(params, model, cc), eval_env.max_steps,
-                                     rollout.Injection(prob=0.0))
+        runner = rollout.make_runner(
+            eval_env,
+            make_policy(params, model, cc),
+            eval_env.max_steps,
+            rollout.Injection(prob=0.0),
+        )
         logs = jax.tree.map(np.asarray, runner(d["keys"]))
         out = _evaluate_logs(logs, spec.name, self.seed, self.args.resamples)
         out.update(
-            variant=spec.name, train_variant=spec.train_variant, trained_as=tinfo["variant"],
-            experiment=cfg.to_dict(), correction=dataclasses.asdict(cc),
-            train_seconds=t_train, eval_seconds=time.time() - t0 - t_train,
+            variant=spec.name,
+            train_variant=spec.train_variant,
+            trained_as=tinfo["variant"],
+            experiment=cfg.to_dict(),
+            correction=dataclasses.asdict(cc),
+            train_seconds=t_train,
+            eval_seconds=time.time() - t0 - t_train,
         )
         return out
 
@@ -261,23 +316,30 @@ class _SeedContext:
         train_env = dataclasses.replace(self.run["train_env"], shaped_reward=True, task_in_obs=True)
         eval_cfg = dataclasses.replace(self.run["eval_env"], shaped_reward=True, task_in_obs=True)
         kw = {"num_evals": 1, **self.ppo_kw}
-        per_step = (kw.get("batch_size", P.DEFAULT_PPO["batch_size"])
-                    * kw.get("unroll_length", P.DEFAULT_PPO["unroll_length"])
-                    * kw.get("num_minibatches", P.DEFAULT_PPO["num_minibatches"]))
+        per_step = (
+            kw.get("batch_size", P.DEFAULT_PPO["batch_size"])
+            * kw.get("unroll_length", P.DEFAULT_PPO["unroll_length"])
+            * kw.get("num_minibatches", P.DEFAULT_PPO["num_minibatches"])
+        )
         budget = d["demo_env_steps"]
         t0 = time.time()
-        make_pol, params, ppo_metrics = P.train_ppo(train_env, num_timesteps=budget,
-                                                    seed=self.seed, **kw)
+        make_pol, params, ppo_metrics = P.train_ppo(
+            train_env, num_timesteps=budget, seed=self.seed, **kw
+        )
         t_train = time.time() - t0
         env = P.resolve_env(eval_cfg)
         runner = rollout.make_runner(env, P.ppo_policy(env, make_pol, params), env.max_steps)
         logs = jax.tree.map(np.asarray, runner(d["keys"]))
         out = _evaluate_logs(logs, spec.name, self.seed, self.args.resamples)
         out.update(
-            variant=spec.name, train_variant=None, ppo_step_budget=budget,
+            variant=spec.name,
+            train_variant=None,
+            ppo_step_budget=budget,
             ppo_env_steps_trained=int(math.ceil(budget / per_step) * per_step),
-            ppo_kwargs={**P.DEFAULT_PPO, **kw}, ppo_train_metrics=ppo_metrics,
-            train_seconds=t_train, eval_seconds=time.time() - t0 - t_train,
+            ppo_kwargs={**P.DEFAULT_PPO, **kw},
+            ppo_train_metrics=ppo_metrics,
+            train_seconds=t_train,
+            eval_seconds=time.time() - t0 - t_train,
         )
         return out
 
@@ -312,8 +374,9 @@ def aggregate(per_seed: list[dict]) -> dict:
     }
     for lv in LEVELS:
         agg[f"epr_{lv}"] = {
-            str(k): t_interval([_val(r["metrics"].get(lv, {}).get("epr", {}).get(str(k)))
-                                for r in per_seed])
+            str(k): t_interval(
+                [_val(r["metrics"].get(lv, {}).get("epr", {}).get(str(k))) for r in per_seed]
+            )
             for k in EPR_KS
         }
         agg[f"auc_pac5_{lv}"] = t_interval(
@@ -350,8 +413,11 @@ def write_tables(path, groups: dict, summary: dict, notes: list[str]) -> str:
         lines.append("|---|---|" + "---|" * len(COLUMNS))
         for n in names:
             a = summary[n]
-            lines.append(f"| {V.SPECS[n].label} | {len(a['seeds'])} | "
-                         + " | ".join(_cell(fn(a)) for _, fn in COLUMNS) + " |")
+            lines.append(
+                f"| {V.SPECS[n].label} | {len(a['seeds'])} | "
+                + " | ".join(_cell(fn(a)) for _, fn in COLUMNS)
+                + " |"
+            )
         lines.append("")
     text = "\n".join(lines)
     with open(path, "w") as f:
@@ -425,17 +491,28 @@ def main(argv=None) -> int:
 
     pairs = [(s, seed) for seed in range(args.seeds) for s in specs]
     todo = [(s, seed) for s, seed in pairs if not os.path.exists(_run_path(out, s.name, seed))]
-    print(f"{len(pairs)} variant x seed pairs, {len(pairs) - len(todo)} already done, "
-          f"{len(todo)} to run -> {out}", flush=True)
+    print(
+        f"{len(pairs)} variant x seed pairs, {len(pairs) - len(todo)} already done, "
+        f"{len(todo)} to run -> {out}",
+        flush=True,
+    )
     with open(os.path.join(out, "config.json"), "w") as f:
-        json.dump({"argv": list(sys.argv[1:] if argv is None else argv), "variants": args.names,
-                   "seeds": args.seeds, "preset": args.preset,
-                   "base_experiment": runs[0]["cfg"].to_dict(),
-                   "base_correction": dataclasses.asdict(runs[0]["correction"]),
-                   "train_env": dataclasses.asdict(runs[0]["train_env"]),
-                   "eval_env": dataclasses.asdict(runs[0]["eval_env"]),
-                   "demos": runs[0]["demos"], "eval_episodes": runs[0]["n_eval"]},
-                  f, indent=1)
+        json.dump(
+            {
+                "argv": list(sys.argv[1:] if argv is None else argv),
+                "variants": args.names,
+                "seeds": args.seeds,
+                "preset": args.preset,
+                "base_experiment": runs[0]["cfg"].to_dict(),
+                "base_correction": dataclasses.asdict(runs[0]["correction"]),
+                "train_env": dataclasses.asdict(runs[0]["train_env"]),
+                "eval_env": dataclasses.asdict(runs[0]["eval_env"]),
+                "demos": runs[0]["demos"],
+                "eval_episodes": runs[0]["n_eval"],
+            },
+            f,
+            indent=1,
+        )
     contexts = {}
     bar = tqdm(todo, desc="variant x seed", disable=args.quiet, dynamic_ncols=True)
     for spec, seed in bar:
@@ -446,13 +523,23 @@ def main(argv=None) -> int:
         t0 = time.time()
         res = ctx.result(spec)
         d = ctx.data()
-        payload = {**res, "variant": spec.name, "label": spec.label, "group": spec.group,
-                   "kind": spec.kind, "seed": seed, "demo_env_steps": d["demo_env_steps"],
-                   "oracle_demo_success": d["oracle_success"], "wall_seconds": time.time() - t0}
+        payload = {
+            **res,
+            "variant": spec.name,
+            "label": spec.label,
+            "group": spec.group,
+            "kind": spec.kind,
+            "seed": seed,
+            "demo_env_steps": d["demo_env_steps"],
+            "oracle_demo_success": d["oracle_success"],
+            "wall_seconds": time.time() - t0,
+        }
         _write_json(_run_path(out, spec.name, seed), payload)
         if args.quiet:
-            print(f"  {spec.name} seed {seed}: success "
-                  f"{payload['success']['overall']['value']:.3f}", flush=True)
+            print(
+                f"  {spec.name} seed {seed}: success {payload['success']['overall']['value']:.3f}",
+                flush=True,
+            )
     bar.close()
     # ---- report over every finished pair of the selection --------------------------------
     per_variant = {}
@@ -472,27 +559,39 @@ def main(argv=None) -> int:
         "EPR_10 and AUC-PAC_5 from recapa_jax.metrics on each run's step logs.",
     ]
     if ppo_runs:
-        notes.append("PPO step budget = env steps in the training demonstrations: "
-                     + ", ".join(f"seed {r['seed']}: {r['ppo_step_budget']} "
-                                 f"(brax trained {r['ppo_env_steps_trained']})" for r in ppo_runs)
-                     + "; shaped reward, task in the observation.")
+        notes.append(
+            "PPO step budget = env steps in the training demonstrations: "
+            + ", ".join(
+                f"seed {r['seed']}: {r['ppo_step_budget']} "
+                f"(brax trained {r['ppo_env_steps_trained']})"
+                for r in ppo_runs
+            )
+            + "; shaped reward, task in the observation."
+        )
     hiro = per_variant.get("hiro", [])
     if hiro:
-        notes.append("HIRO open-loop subgoal interval: "
-                     + ", ".join(f"seed {r['seed']}: {r['correction']['fixed_subgoal_interval']}"
-                                 for r in hiro) + " steps.")
+        notes.append(
+            "HIRO open-loop subgoal interval: "
+            + ", ".join(
+                f"seed {r['seed']}: {r['correction']['fixed_subgoal_interval']}" for r in hiro
+            )
+            + " steps."
+        )
     table_text = write_tables(os.path.join(out, "tables.md"), groups, summary, notes)
     plots = []
     for g, names in groups.items():
         plots += plot_group(out, g, names, summary)
-    _write_json(os.path.join(out, "summary.json"), {
-        "ci": "95% Student-t interval over seeds",
-        "groups": groups,
-        "labels": {n: v.label for n, v in ((s.name, s) for s in specs)},
-        "variants": summary,
-        "notes": notes,
-        "plots": [os.path.basename(p) for p in plots],
-    })
+    _write_json(
+        os.path.join(out, "summary.json"),
+        {
+            "ci": "95% Student-t interval over seeds",
+            "groups": groups,
+            "labels": {n: v.label for n, v in ((s.name, s) for s in specs)},
+            "variants": summary,
+            "notes": notes,
+            "plots": [os.path.basename(p) for p in plots],
+        },
+    )
     print(table_text)
     print(f"results in {out}/ ({time.time() - t_start:.0f} s)")
     return 0

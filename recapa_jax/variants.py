@@ -75,7 +75,8 @@ class VariantSpec:
     def __post_init__(self):
         if self.kind not in ("recapa", "ppo"):
             raise ValueError(
-                f"VariantSpec {self.name!r}: kind must be 'recapa' or 'ppo', got {self.kind!r}")
+                f"VariantSpec {self.name!r}: kind must be 'recapa' or 'ppo', got {self.kind!r}"
+            )
         if self.kind == "recapa" and self.train_variant not in train_config.VARIANTS:
             raise ValueError(
                 f"VariantSpec {self.name!r}: train_variant {self.train_variant!r} is not in "
@@ -84,8 +85,9 @@ class VariantSpec:
         if self.kind == "ppo" and self.train_variant is not None:
             raise ValueError(f"VariantSpec {self.name!r}: a PPO spec has train_variant=None")
 
-    def experiment_config(self, base: train_config.ExperimentConfig
-                          ) -> train_config.ExperimentConfig:
+    def experiment_config(
+        self, base: train_config.ExperimentConfig
+    ) -> train_config.ExperimentConfig:
         """The training configuration: ``base`` (the full run) with this spec's change."""
         if self.kind != "recapa":
             raise ValueError(f"{self.name!r} is a {self.kind} baseline; it has no ReCAPA config")
@@ -120,8 +122,13 @@ def _specs() -> dict[str, VariantSpec]:
         S("frozen_traj_level", "Frozen Traj-Level", "coupling", "frozen_traj_level"),
         S("joint", "ReCAPA (joint)", "coupling", "full"),
         # Appendix C prediction and reflection (Table 9)
-        S("wo_pred_and_refl", "w/o pred and refl", "prediction", "wo_pred_and_refl",
-          correction_off),
+        S(
+            "wo_pred_and_refl",
+            "w/o pred and refl",
+            "prediction",
+            "wo_pred_and_refl",
+            correction_off,
+        ),
         S("only_pred", "Only Prediction (no refl)", "prediction", "only_pred", correction_off),
         S("only_refl", "Only Reflection (no pred)", "prediction", "only_refl"),
         S("full_hpcc", "Full HPCC (pred + refl)", "prediction", "full"),
@@ -149,8 +156,10 @@ GROUP_TITLES = {
 
 def get(name: str) -> VariantSpec:
     if name not in SPECS:
-        raise ValueError(f"unknown variant {name!r}; expected one of {sorted(SPECS)} "
-                         f"or a group ({', '.join(GROUPS)}) or 'all'")
+        raise ValueError(
+            f"unknown variant {name!r}; expected one of {sorted(SPECS)} "
+            f"or a group ({', '.join(GROUPS)}) or 'all'"
+        )
     return SPECS[name]
 
 
@@ -204,15 +213,21 @@ def correction_diff(spec: VariantSpec, base: CorrectionConfig | None = None) -> 
     return {k: (a[k], b[k]) for k in a if a[k] != b[k]}
 
 
-def equivalence_key(spec: VariantSpec, base: train_config.ExperimentConfig,
-                    correction: CorrectionConfig) -> str:
+def equivalence_key(
+    spec: VariantSpec, base: train_config.ExperimentConfig, correction: CorrectionConfig
+) -> str:
     """Equal for specs whose training and evaluation are identical (JSON text)."""
     if spec.kind == "ppo":
         return json.dumps({"kind": "ppo"})
     cfg = spec.experiment_config(base).replace(variant="")
-    return json.dumps({"kind": spec.kind, "train": cfg.to_dict(),
-                       "correction": dataclasses.asdict(spec.correction(correction))},
-                      sort_keys=True)
+    return json.dumps(
+        {
+            "kind": spec.kind,
+            "train": cfg.to_dict(),
+            "correction": dataclasses.asdict(spec.correction(correction)),
+        },
+        sort_keys=True,
+    )
 
 
 def training_key(spec: VariantSpec, base: train_config.ExperimentConfig) -> str:

@@ -110,7 +110,13 @@ NUM_KINDS = len(KINDS)
 NO_ERROR = -1  # no corruption possible (the window is returned unchanged)
 
 _GOTO, _PICK, _PLACE, _OPEN, _CLOSE, _TOGGLE = (
-    skills.GOTO, skills.PICK, skills.PLACE, skills.OPEN, skills.CLOSE, skills.TOGGLE)
+    skills.GOTO,
+    skills.PICK,
+    skills.PLACE,
+    skills.OPEN,
+    skills.CLOSE,
+    skills.TOGGLE,
+)
 _NO = tasks.NUM_OBJECT_TYPES
 
 
@@ -181,8 +187,11 @@ def candidates(actions, valid):
     )
     dependent = enables | threatens
     at_process = (arg[..., None] == jnp.asarray(_PROCESS_ARGS)).any(-1)
-    independent = pair & ~dependent & at_process & (
-        ((verb == _PLACE) & (vb == _TOGGLE) & same) | ((verb == _TOGGLE) & (vb == _PICK))
+    independent = (
+        pair
+        & ~dependent
+        & at_process
+        & (((verb == _PLACE) & (vb == _TOGGLE) & same) | ((verb == _TOGGLE) & (vb == _PICK)))
     )
     # pick -> the next place of the window, when no other pick / place comes between
     w = a.shape[-1]
@@ -190,8 +199,9 @@ def candidates(actions, valid):
     manip = real & ((verb == _PICK) | (verb == _PLACE))
     nxt = jax.lax.cummin(jnp.where(manip, idx, w), axis=manip.ndim - 1, reverse=True)
     nxt = _shift_left(nxt, w)  # first manipulation strictly after i
-    nxt_verb = jnp.take_along_axis(jnp.concatenate([verb, jnp.full_like(verb[..., :1], -1)], -1),
-                                   nxt, axis=-1)
+    nxt_verb = jnp.take_along_axis(
+        jnp.concatenate([verb, jnp.full_like(verb[..., :1], -1)], -1), nxt, axis=-1
+    )
     enables_later = real & (verb == _PICK) & (nxt_verb == _PLACE)
     logic = enables | enables_later
     has_alt = jnp.asarray(ALTERNATIVES)[jnp.maximum(verb, 0), jnp.maximum(arg, 0)].any(-1) & real
@@ -243,8 +253,11 @@ def _one_window(key, actions, valid, num_neg: int):
         swapped = _swap(a, pos)
         deleted = _delete(a, pos, last)
         out = jnp.select(
-            [kind == ACTION_ERROR, (kind == TIMING_ERROR) | (kind == SEQUENCE_ERROR),
-             kind == LOGIC_ERROR],
+            [
+                kind == ACTION_ERROR,
+                (kind == TIMING_ERROR) | (kind == SEQUENCE_ERROR),
+                kind == LOGIC_ERROR,
+            ],
             [replaced, swapped, deleted],
             a,
         )
@@ -261,7 +274,8 @@ def _check_shapes(actions, valid, num_neg):
         raise ValueError(f"actions must have shape [..., W], got {actions.shape}")
     if actions.shape != valid.shape:
         raise ValueError(
-            f"actions {actions.shape} and valid {valid.shape} must have the same shape")
+            f"actions {actions.shape} and valid {valid.shape} must have the same shape"
+        )
 
 
 def make_hard_negatives(key, actions, valid, num_neg: int):
@@ -342,10 +356,12 @@ def _sub_one(key, seq, deps, valid, num_neg: int, pad_value):
             tok = seq[pos, col]
             obj_word = (tok == jnp.asarray(_OBJ_TOKENS)).any()
             width = max(len(_OBJ_TOKENS), len(_PUT_REC_TOKENS))
-            objs = jnp.pad(jnp.asarray(_OBJ_TOKENS), (0, width - len(_OBJ_TOKENS)),
-                           constant_values=-1)
-            recs = jnp.pad(jnp.asarray(_PUT_REC_TOKENS), (0, width - len(_PUT_REC_TOKENS)),
-                           constant_values=-1)
+            objs = jnp.pad(
+                jnp.asarray(_OBJ_TOKENS), (0, width - len(_OBJ_TOKENS)), constant_values=-1
+            )
+            recs = jnp.pad(
+                jnp.asarray(_PUT_REC_TOKENS), (0, width - len(_PUT_REC_TOKENS)), constant_values=-1
+            )
             pool = jnp.where(obj_word, objs, recs)
             new_tok = pool[_masked_choice(k_new, (pool >= 0) & (pool != tok))]
             by_word = seq.at[pos, col].set(new_tok)
@@ -358,8 +374,11 @@ def _sub_one(key, seq, deps, valid, num_neg: int, pad_value):
         pad = jnp.asarray(pad_value, seq.dtype)
         deleted = jnp.where(drop_last.reshape((s,) + (1,) * (seq.ndim - 1)), pad, deleted)
         out = jnp.select(
-            [kind == ACTION_ERROR, (kind == TIMING_ERROR) | (kind == SEQUENCE_ERROR),
-             kind == LOGIC_ERROR],
+            [
+                kind == ACTION_ERROR,
+                (kind == TIMING_ERROR) | (kind == SEQUENCE_ERROR),
+                kind == LOGIC_ERROR,
+            ],
             [replaced, swapped, deleted],
             seq,
         )
@@ -394,25 +413,41 @@ def make_subgoal_negatives(key, subgoal_seq, deps, valid, num_neg: int, pad_valu
         raise ValueError(f"deps {deps.shape} must be [..., S, S] for valid {valid.shape}")
     if seq.shape[: valid.ndim] != valid.shape or seq.ndim not in (valid.ndim, valid.ndim + 1):
         raise ValueError(
-            f"subgoal_seq {seq.shape} must be [..., S] or [..., S, L] for valid {valid.shape}")
+            f"subgoal_seq {seq.shape} must be [..., S] or [..., S, L] for valid {valid.shape}"
+        )
     lead, s = valid.shape[:-1], valid.shape[-1]
-    tail = seq.shape[valid.ndim:]
+    tail = seq.shape[valid.ndim :]
     f_seq = seq.reshape(-1, s, *tail)
     f_deps = deps.reshape(-1, s, s)
     f_valid = valid.reshape(-1, s)
     b = f_valid.shape[0]
     if num_neg == 0 or b == 0:
-        return (jnp.zeros((*lead, num_neg, s, *tail), seq.dtype),
-                jnp.zeros((*lead, num_neg, s), bool), jnp.zeros((*lead, num_neg), jnp.int32))
+        return (
+            jnp.zeros((*lead, num_neg, s, *tail), seq.dtype),
+            jnp.zeros((*lead, num_neg, s), bool),
+            jnp.zeros((*lead, num_neg), jnp.int32),
+        )
     keys = jax.random.split(key, b)
     out, out_valid, kind = jax.vmap(lambda k, x, d, m: _sub_one(k, x, d, m, num_neg, pad_value))(
-        keys, f_seq, f_deps, f_valid)
-    return (out.reshape(*lead, num_neg, s, *tail), out_valid.reshape(*lead, num_neg, s),
-            kind.reshape(*lead, num_neg))
+        keys, f_seq, f_deps, f_valid
+    )
+    return (
+        out.reshape(*lead, num_neg, s, *tail),
+        out_valid.reshape(*lead, num_neg, s),
+        kind.reshape(*lead, num_neg),
+    )
 
 
 __all__ = [
-    "ACTION_ERROR", "ALTERNATIVES", "KINDS", "LOGIC_ERROR", "NO_ERROR", "NUM_KINDS",
-    "SEQUENCE_ERROR", "TIMING_ERROR", "candidates", "make_hard_negatives",
+    "ACTION_ERROR",
+    "ALTERNATIVES",
+    "KINDS",
+    "LOGIC_ERROR",
+    "NO_ERROR",
+    "NUM_KINDS",
+    "SEQUENCE_ERROR",
+    "TIMING_ERROR",
+    "candidates",
+    "make_hard_negatives",
     "make_subgoal_negatives",
 ]

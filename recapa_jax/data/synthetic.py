@@ -74,9 +74,13 @@ def model_config_for(cfg: SyntheticConfig, base=None, **overrides):
     from recapa_jax.models.config import ModelConfig
 
     base = ModelConfig() if base is None else base
-    return base.replace(obs_dim=cfg.obs_dim, num_actions=cfg.num_actions,
-                        vocab_size=max(base.vocab_size, cfg.vocab_size),
-                        max_text_len=max(base.max_text_len, cfg.prompt_len), **overrides)
+    return base.replace(
+        obs_dim=cfg.obs_dim,
+        num_actions=cfg.num_actions,
+        vocab_size=max(base.vocab_size, cfg.vocab_size),
+        max_text_len=max(base.max_text_len, cfg.prompt_len),
+        **overrides,
+    )
 
 
 def task_structure(cfg: SyntheticConfig, seed: int = 0):
@@ -94,8 +98,12 @@ def task_structure(cfg: SyntheticConfig, seed: int = 0):
     return texts, skill_len.astype(np.int32), pattern.astype(np.int32), means.astype(np.float32)
 
 
-def make_synthetic_episodes(num_episodes: int, cfg: SyntheticConfig = SyntheticConfig(),
-                            seed: int = 0, structure_seed: int = 0) -> Episodes:
+def make_synthetic_episodes(
+    num_episodes: int,
+    cfg: SyntheticConfig = SyntheticConfig(),
+    seed: int = 0,
+    structure_seed: int = 0,
+) -> Episodes:
     """Generate ``num_episodes`` expert episodes (NumPy, deterministic in ``seed``).
 
     Returns :class:`Episodes` with obs [E, T, O], T = ``cfg.max_steps``, S =
@@ -189,8 +197,9 @@ def simple_hard_negatives(num_actions: int):
         # 2: shift right by one inside the valid segment (repeat the first valid action)
         shifted = jnp.concatenate([a[..., :1], a[..., :-1]], axis=-1)
         shifted = jnp.where(idx == first[..., None], a, shifted)
-        neg = jnp.where((kind == 0)[..., None], repl,
-                        jnp.where((kind == 1)[..., None], swap, shifted))
+        neg = jnp.where(
+            (kind == 0)[..., None], repl, jnp.where((kind == 1)[..., None], swap, shifted)
+        )
         neg = jnp.where(valid[..., None, :], neg, a)
         return neg.astype(jnp.int32), kind.astype(jnp.int32)
 

@@ -129,8 +129,10 @@ def validate_episodes(episodes: Episodes, config: ModelConfig) -> None:
     obs = np.asarray(episodes.obs)
     if not np.isfinite(obs[valid]).all():
         bad = np.argwhere(~np.isfinite(obs) & valid[..., None])[0]
-        raise ValueError(f"Episodes.obs has a non-finite value at (episode, step, feature) "
-                         f"{tuple(int(i) for i in bad)}")
+        raise ValueError(
+            f"Episodes.obs has a non-finite value at (episode, step, feature) "
+            f"{tuple(int(i) for i in bad)}"
+        )
     if not valid.any():
         raise ValueError("Episodes has no valid step")
     lengths = np.asarray(episodes.lengths)
@@ -167,8 +169,14 @@ def window_steps(t: jnp.ndarray, length: int, stride: int = 1) -> jnp.ndarray:
     return t[..., None] - offsets
 
 
-def gather_window(episodes: Episodes, ep: jnp.ndarray, t: jnp.ndarray, length: int,
-                  stride: int, unknown_action: int) -> tuple[Window, jnp.ndarray]:
+def gather_window(
+    episodes: Episodes,
+    ep: jnp.ndarray,
+    t: jnp.ndarray,
+    length: int,
+    stride: int,
+    unknown_action: int,
+) -> tuple[Window, jnp.ndarray]:
     """Window of ``length`` steps ending at t. ep, t [B] -> (Window [B, L], steps [B, L])."""
     steps = window_steps(t, length, stride)
     safe = jnp.clip(steps, 0, episodes.actions.shape[1] - 1)
@@ -179,8 +187,9 @@ def gather_window(episodes: Episodes, ep: jnp.ndarray, t: jnp.ndarray, length: i
     return Window(obs=obs, actions=actions, valid=valid), steps
 
 
-def splice_negatives(window: Window, steps: jnp.ndarray, t: jnp.ndarray,
-                     neg_actions: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+def splice_negatives(
+    window: Window, steps: jnp.ndarray, t: jnp.ndarray, neg_actions: jnp.ndarray
+) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Put the action-level hard negatives into another level's window.
 
     window [B, L], steps [B, L] (absolute steps of the window), t [B],
@@ -191,8 +200,11 @@ def splice_negatives(window: Window, steps: jnp.ndarray, t: jnp.ndarray,
     off = steps - (t[:, None] - wa + 1)  # [B, L]
     inside = (off >= 0) & window.valid
     picked = jnp.take_along_axis(
-        neg_actions, jnp.broadcast_to(jnp.clip(off, 0, wa - 1)[:, None, :],
-                                      (*neg_actions.shape[:2], steps.shape[-1])), axis=-1
+        neg_actions,
+        jnp.broadcast_to(
+            jnp.clip(off, 0, wa - 1)[:, None, :], (*neg_actions.shape[:2], steps.shape[-1])
+        ),
+        axis=-1,
     )
     actions = jnp.where(inside[:, None, :], picked, window.actions[:, None, :])
     differs = jnp.any(actions != window.actions[:, None, :], axis=-1)
@@ -222,8 +234,9 @@ def subgoal_boundaries(episodes: Episodes) -> jnp.ndarray:
     return changed & episodes.valid
 
 
-def sample_anchors(key: jax.Array, valid: jnp.ndarray, batch_size: int,
-                   weight: jnp.ndarray | None = None):
+def sample_anchors(
+    key: jax.Array, valid: jnp.ndarray, batch_size: int, weight: jnp.ndarray | None = None
+):
     """Anchors over valid steps, uniform or proportional to ``weight`` [E, T].
     valid [E, T] -> (ep [B], t [B]) int32."""
     e, t = valid.shape
@@ -245,9 +258,16 @@ def sample_positive_steps(key: jax.Array, episodes: Episodes, ep, t):
     return jnp.where(same.any(-1), draw, t).astype(jnp.int32)
 
 
-def batch_from_anchors(key: jax.Array, episodes: Episodes, ep: jnp.ndarray, t: jnp.ndarray,
-                       config: ModelConfig, num_negatives: int, neg_fn: NegativeFn | None,
-                       with_positive: bool = False) -> Batch:
+def batch_from_anchors(
+    key: jax.Array,
+    episodes: Episodes,
+    ep: jnp.ndarray,
+    t: jnp.ndarray,
+    config: ModelConfig,
+    num_negatives: int,
+    neg_fn: NegativeFn | None,
+    with_positive: bool = False,
+) -> Batch:
     """Build the :class:`Batch` of anchors (ep [B], t [B]). Jittable (config, counts and
     neg_fn static). With ``neg_fn=None`` or ``num_negatives=0`` the negative tensors
     have N = 0."""
@@ -296,9 +316,16 @@ def batch_from_anchors(key: jax.Array, episodes: Episodes, ep: jnp.ndarray, t: j
     )
 
 
-def make_batch(key: jax.Array, episodes: Episodes, config: ModelConfig, batch_size: int,
-               num_negatives: int, neg_fn: NegativeFn | None,
-               with_positive: bool = False, boundary_weight: float = 0.0) -> Batch:
+def make_batch(
+    key: jax.Array,
+    episodes: Episodes,
+    config: ModelConfig,
+    batch_size: int,
+    num_negatives: int,
+    neg_fn: NegativeFn | None,
+    with_positive: bool = False,
+    boundary_weight: float = 0.0,
+) -> Batch:
     """Sample B anchors over valid steps and build their :class:`Batch`.
 
     Anchors are uniform over valid steps; with ``boundary_weight`` w > 0 the first step
@@ -311,8 +338,7 @@ def make_batch(key: jax.Array, episodes: Episodes, config: ModelConfig, batch_si
     if boundary_weight:
         weight = 1.0 + boundary_weight * subgoal_boundaries(episodes).astype(jnp.float32)
     ep, t = sample_anchors(k_anchor, episodes.valid, batch_size, weight)
-    return batch_from_anchors(k_rest, episodes, ep, t, config, num_negatives, neg_fn,
-                              with_positive)
+    return batch_from_anchors(k_rest, episodes, ep, t, config, num_negatives, neg_fn, with_positive)
 
 
 def all_anchors(episodes: Episodes) -> tuple[np.ndarray, np.ndarray]:
@@ -321,9 +347,15 @@ def all_anchors(episodes: Episodes) -> tuple[np.ndarray, np.ndarray]:
     return ep.astype(np.int32), t.astype(np.int32)
 
 
-def zero_batch(config: ModelConfig, batch_size: int = 1, num_negatives: int = 1,
-               num_subgoals: int = 2, subgoal_len: int = 4, prompt_len: int = 8,
-               with_positive: bool = False) -> Batch:
+def zero_batch(
+    config: ModelConfig,
+    batch_size: int = 1,
+    num_negatives: int = 1,
+    num_subgoals: int = 2,
+    subgoal_len: int = 4,
+    prompt_len: int = 8,
+    with_positive: bool = False,
+) -> Batch:
     """An all-zero (all-valid) :class:`Batch` with the shapes a config implies."""
     b, n = batch_size, num_negatives
 
@@ -339,8 +371,9 @@ def zero_batch(config: ModelConfig, batch_size: int = 1, num_negatives: int = 1,
         lens["subgoal"] = config.subgoal_window_len
     if config.use_trajectory_level:
         lens["trajectory"] = config.trajectory_window
-    views = Views(*(win(lens[lv]) if lv in lens else None
-                    for lv in ("action", "subgoal", "trajectory")))
+    views = Views(
+        *(win(lens[lv]) if lv in lens else None for lv in ("action", "subgoal", "trajectory"))
+    )
     return Batch(
         action=views.action,
         subgoal=views.subgoal,

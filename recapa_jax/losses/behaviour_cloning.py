@@ -6,8 +6,9 @@ import jax
 import jax.numpy as jnp
 
 
-def behaviour_cloning(logits: jnp.ndarray, labels: jnp.ndarray,
-                      weights: jnp.ndarray | None = None) -> tuple[jnp.ndarray, dict]:
+def behaviour_cloning(
+    logits: jnp.ndarray, labels: jnp.ndarray, weights: jnp.ndarray | None = None
+) -> tuple[jnp.ndarray, dict]:
     """logits [B, A], labels [B] int32, weights [B] or None -> (mean CE, {"acc"})."""
     if logits.ndim != 2 or labels.shape != logits.shape[:1]:
         raise ValueError(f"logits {logits.shape} must be [B, A] and labels {labels.shape} [B]")

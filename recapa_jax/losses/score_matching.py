@@ -23,8 +23,14 @@ WEIGHTINGS = ("none", "sigma2")
 REDUCTIONS = ("sum", "mean")
 
 
-def dsm_loss(score: jnp.ndarray, noise: jnp.ndarray, sigma: jnp.ndarray, *,
-             weighting: str = "sigma2", reduction: str = "mean") -> jnp.ndarray:
+def dsm_loss(
+    score: jnp.ndarray,
+    noise: jnp.ndarray,
+    sigma: jnp.ndarray,
+    *,
+    weighting: str = "sigma2",
+    reduction: str = "mean",
+) -> jnp.ndarray:
     """score [B, d] = s_psi(z + xi, p), noise [B, d] = xi, sigma [B] -> scalar loss."""
     if weighting not in WEIGHTINGS:
         raise ValueError(f"weighting={weighting!r}; expected one of {WEIGHTINGS}")
@@ -40,9 +46,18 @@ def dsm_loss(score: jnp.ndarray, noise: jnp.ndarray, sigma: jnp.ndarray, *,
     return jnp.mean(per)
 
 
-def denoising_score_matching(score_fn, key: jax.Array, z: jnp.ndarray, p: jnp.ndarray, sigmas, *,
-                             weighting: str = "sigma2", reduction: str = "mean") -> jnp.ndarray:
+def denoising_score_matching(
+    score_fn,
+    key: jax.Array,
+    z: jnp.ndarray,
+    p: jnp.ndarray,
+    sigmas,
+    *,
+    weighting: str = "sigma2",
+    reduction: str = "mean",
+) -> jnp.ndarray:
     """Convenience: perturb z [B, d], call ``score_fn(z_noisy, p, sigma)``, return the loss."""
     z_noisy, xi, sigma = perturb(key, z, sigmas)
-    return dsm_loss(score_fn(z_noisy, p, sigma), xi, sigma, weighting=weighting,
-                    reduction=reduction)
+    return dsm_loss(
+        score_fn(z_noisy, p, sigma), xi, sigma, weighting=weighting, reduction=reduction
+    )

@@ -66,8 +66,13 @@ class LossConfig:
         for name in ("temperature", "subgoal_temperature", "sinkhorn_epsilon"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"LossConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("lambda_pred", "lambda_score", "lambda_sinkhorn", "lambda_bc",
-                     "lambda_subgoal"):
+        for name in (
+            "lambda_pred",
+            "lambda_score",
+            "lambda_sinkhorn",
+            "lambda_bc",
+            "lambda_subgoal",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"LossConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.alignment not in ALIGNMENTS:
@@ -119,8 +124,9 @@ def _deterministic(model: Recapa) -> bool:
     return model.config.dropout_rate == 0.0
 
 
-def stage2_terms(params, model, loss_cfg: LossConfig, batch: Batch,
-                 key: jax.Array) -> tuple[dict, dict]:
+def stage2_terms(
+    params, model, loss_cfg: LossConfig, batch: Batch, key: jax.Array
+) -> tuple[dict, dict]:
     """Unweighted stage-2 loss terms and metrics.
 
     Returns ({term: scalar}, {metric: scalar}); terms switched off are absent. Terms:
@@ -133,8 +139,14 @@ def stage2_terms(params, model, loss_cfg: LossConfig, batch: Batch,
     with_score = loss_cfg.use_score and loss_cfg.lambda_score > 0
     hard = loss_cfg.use_prediction and loss_cfg.hard_negatives
     out = m.apply(
-        params, batch, loss_cfg.sigmas, hard, with_score, _deterministic(m),
-        method=Recapa.train_forward, rngs={"noise": k_noise, "dropout": k_drop},
+        params,
+        batch,
+        loss_cfg.sigmas,
+        hard,
+        with_score,
+        _deterministic(m),
+        method=Recapa.train_forward,
+        rngs={"noise": k_noise, "dropout": k_drop},
     )
     terms, metrics = {}, {}
     if loss_cfg.use_bc:
@@ -144,17 +156,26 @@ def stage2_terms(params, model, loss_cfg: LossConfig, batch: Batch,
         mask = distinct_anchor_mask(batch.episode, batch.step)
         for src, dst in cfg.prediction_pairs:
             loss, pm = info_nce(
-                out["z_hat"][src], out["z"][dst],
-                out["z_neg"].get(dst), batch.neg_valid.get(dst) if hard else None,
-                temperature=loss_cfg.temperature, in_batch=loss_cfg.in_batch_negatives,
-                in_batch_mask=mask, stop_gradient_targets=True,
+                out["z_hat"][src],
+                out["z"][dst],
+                out["z_neg"].get(dst),
+                batch.neg_valid.get(dst) if hard else None,
+                temperature=loss_cfg.temperature,
+                in_batch=loss_cfg.in_batch_negatives,
+                in_batch_mask=mask,
+                stop_gradient_targets=True,
             )
             terms[f"pred_{src}"] = loss
             metrics[f"pred_{src}_acc"] = pm["acc"]
     if with_score:
         for lv, (pred, xi, sigma) in out["score"].items():
-            terms[f"score_{lv}"] = dsm_loss(pred, xi, sigma, weighting=loss_cfg.score_weighting,
-                                            reduction=loss_cfg.score_reduction)
+            terms[f"score_{lv}"] = dsm_loss(
+                pred,
+                xi,
+                sigma,
+                weighting=loss_cfg.score_weighting,
+                reduction=loss_cfg.score_reduction,
+            )
     if loss_cfg.alignment != "none" and loss_cfg.lambda_sinkhorn > 0:
         if "traj_tokens" not in out:
             raise ValueError(
@@ -163,9 +184,12 @@ def stage2_terms(params, model, loss_cfg: LossConfig, batch: Batch,
             )
         div = alignment_divergence(
             loss_cfg.alignment,
-            l2_normalize(out["traj_tokens"]), l2_normalize(out["prompt_tokens"]),
-            out["traj_mask"].astype(jnp.float32), out["prompt_mask"].astype(jnp.float32),
-            epsilon=loss_cfg.sinkhorn_epsilon, num_iters=loss_cfg.sinkhorn_iters,
+            l2_normalize(out["traj_tokens"]),
+            l2_normalize(out["prompt_tokens"]),
+            out["traj_mask"].astype(jnp.float32),
+            out["prompt_mask"].astype(jnp.float32),
+            epsilon=loss_cfg.sinkhorn_epsilon,
+            num_iters=loss_cfg.sinkhorn_iters,
         )
         terms["align"] = jnp.mean(div)
     if loss_cfg.use_subgoal_alignment and "subgoal" in cfg.hpcc_levels:
@@ -174,8 +198,12 @@ def stage2_terms(params, model, loss_cfg: LossConfig, batch: Batch,
             reps["subgoal_pred"] = out["z_hat"]["action"]
         for name, z in reps.items():
             loss, am = subgoal_alignment_loss(
-                z, out["subgoal_text"], batch.subgoal_tokens, batch.num_subgoals,
-                batch.subgoal_index, temperature=loss_cfg.subgoal_temperature,
+                z,
+                out["subgoal_text"],
+                batch.subgoal_tokens,
+                batch.num_subgoals,
+                batch.subgoal_index,
+                temperature=loss_cfg.subgoal_temperature,
                 in_batch=loss_cfg.in_batch_negatives,
             )
             terms[name] = loss
@@ -201,28 +229,35 @@ def weighted_total(terms: dict, weights: dict) -> jnp.ndarray:
     return total
 
 
-def stage1_terms(params, model, loss_cfg: LossConfig, batch: Batch,
-                 key: jax.Array) -> tuple[dict, dict]:
+def stage1_terms(
+    params, model, loss_cfg: LossConfig, batch: Batch, key: jax.Array
+) -> tuple[dict, dict]:
     """Stage-1 contrastive terms ``contrast_<level>`` for every encoder level."""
     m = as_model(model)
-    out = m.apply(params, batch, _deterministic(m), method=Recapa.pretrain_forward,
-                  rngs={"dropout": key})
+    out = m.apply(
+        params, batch, _deterministic(m), method=Recapa.pretrain_forward, rngs={"dropout": key}
+    )
     mask = batch.episode[:, None] != batch.episode[None, :]  # other episodes only
     terms, metrics = {}, {}
     for lv, (anchor, positive, negatives) in out.items():
         loss, cm = info_nce(
-            anchor, positive, negatives if loss_cfg.hard_negatives else None,
+            anchor,
+            positive,
+            negatives if loss_cfg.hard_negatives else None,
             batch.neg_valid[lv] if loss_cfg.hard_negatives else None,
-            temperature=loss_cfg.temperature, in_batch=loss_cfg.in_batch_negatives,
-            in_batch_mask=mask, stop_gradient_targets=False,
+            temperature=loss_cfg.temperature,
+            in_batch=loss_cfg.in_batch_negatives,
+            in_batch_mask=mask,
+            stop_gradient_targets=False,
         )
         terms[f"contrast_{lv}"] = loss
         metrics[f"contrast_{lv}_acc"] = cm["acc"]
     return terms, metrics
 
 
-def total_loss(params, model, loss_cfg: LossConfig, batch: Batch, key: jax.Array,
-               stage: int = 2) -> tuple[jnp.ndarray, dict]:
+def total_loss(
+    params, model, loss_cfg: LossConfig, batch: Batch, key: jax.Array, stage: int = 2
+) -> tuple[jnp.ndarray, dict]:
     """(L_total scalar, metrics with every unweighted term and ``loss``) for stage 1 or 2."""
     if stage == 1:
         terms, metrics = stage1_terms(params, model, loss_cfg, batch, key)

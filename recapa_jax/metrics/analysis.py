@@ -163,12 +163,16 @@ def compare(
                 "reference": est_a,
                 "other": est_b,
                 "difference": Estimate(
-                    d, (float(lo[0]), float(hi[0])) if math.isfinite(d) else (math.nan,) * 2,
-                    n, reason_d,
+                    d,
+                    (float(lo[0]), float(hi[0])) if math.isfinite(d) else (math.nan,) * 2,
+                    n,
+                    reason_d,
                 ),
                 "relative_reduction": Estimate(
-                    rel, (float(lo2[0]), float(hi2[0])) if math.isfinite(rel) else (math.nan,) * 2,
-                    n, reason_r,
+                    rel,
+                    (float(lo2[0]), float(hi2[0])) if math.isfinite(rel) else (math.nan,) * 2,
+                    n,
+                    reason_r,
                 ),
             }
         rows[lvl] = out
@@ -339,10 +343,13 @@ class RobustnessReport:
         for name, r in self.results.items():
             vals = _numbers(r)
             out.append(f"  {name:<34}" + "".join(f" {_f(vals[n]):>9}" for n in names))
-        out.append(f"  {'spread (max - min)':<34}" + "".join(
-            f" {_f(self.spread[n]):>9}" for n in names))
-        out.append(f"  {'inside reference CI':<34}" + "".join(
-            f" {'yes' if self.stable[n] else 'NO':>9}" for n in names))
+        out.append(
+            f"  {'spread (max - min)':<34}" + "".join(f" {_f(self.spread[n]):>9}" for n in names)
+        )
+        out.append(
+            f"  {'inside reference CI':<34}"
+            + "".join(f" {'yes' if self.stable[n] else 'NO':>9}" for n in names)
+        )
         return "\n".join(out)
 
 
@@ -415,13 +422,22 @@ def matching_robustness(
             raise ValueError(f"unknown keys in a matching choice: {sorted(ch)}")
         name = _choice_name(mo, excl, metric)
         res = metrics_from_arrays(
-            {level: errors}, lengths, estimator="matched", match_on=mo,
-            exclude_own_episode=excl, metric=metric, latent=latent if "latent" in mo else None,
-            **{k: v for k, v in ctx.items() if v is not None}, **options,
+            {level: errors},
+            lengths,
+            estimator="matched",
+            match_on=mo,
+            exclude_own_episode=excl,
+            metric=metric,
+            latent=latent if "latent" in mo else None,
+            **{k: v for k, v in ctx.items() if v is not None},
+            **options,
         )
         results[name] = res[level]
-        if (mo == tuple(ref_choice.get("match_on", ())) and
-                excl == bool(ref_choice.get("exclude_own_episode", False)) and ref_name is None):
+        if (
+            mo == tuple(ref_choice.get("match_on", ()))
+            and excl == bool(ref_choice.get("exclude_own_episode", False))
+            and ref_name is None
+        ):
             ref_name = name
     ref_name = ref_name or next(iter(results))
     ref = results[ref_name]
@@ -435,7 +451,5 @@ def matching_robustness(
         fin = vals[np.isfinite(vals)]
         spread[key] = float(fin.max() - fin.min()) if fin.size else math.nan
         lo, hi = ref_ci[key]
-        stable[key] = bool(
-            fin.size and math.isfinite(lo) and np.all((fin >= lo) & (fin <= hi))
-        )
+        stable[key] = bool(fin.size and math.isfinite(lo) and np.all((fin >= lo) & (fin <= hi)))
     return RobustnessReport(reference=ref_name, results=results, spread=spread, stable=stable)

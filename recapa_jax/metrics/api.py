@@ -229,8 +229,8 @@ def _level_result(level, prep, pt, rep, settings, censor, ks, windows, pac_lags,
         )
 
     def epr_reason(k):
-        return q_reason(k) or p_reason(k) or (
-            None if math.isfinite(P["epr"][k - 1]) else "undefined"
+        return (
+            q_reason(k) or p_reason(k) or (None if math.isfinite(P["epr"][k - 1]) else "undefined")
         )
 
     def pac_reason(k):
@@ -253,29 +253,59 @@ def _level_result(level, prep, pt, rep, settings, censor, ks, windows, pac_lags,
     ki = [k - 1 for k in ks]
     sel = lambda arr: arr[..., ki]  # noqa: E731
     epr_est = _estimates(
-        sel(P["epr"]), sel(R["epr"]), n_epr_k[ki], [epr_reason(k) for k in ks], conf, ci_notes,
+        sel(P["epr"]),
+        sel(R["epr"]),
+        n_epr_k[ki],
+        [epr_reason(k) for k in ks],
+        conf,
+        ci_notes,
         [f"EPR_{k}" for k in ks],
     )
     pac_est = _estimates(
-        sel(P["pac_ratio"]), sel(R["pac_ratio"]), n_case_k[ki], [pac_reason(k) for k in ks], conf,
-        ci_notes, [f"PAC_{k}" for k in ks],
+        sel(P["pac_ratio"]),
+        sel(R["pac_ratio"]),
+        n_case_k[ki],
+        [pac_reason(k) for k in ks],
+        conf,
+        ci_notes,
+        [f"PAC_{k}" for k in ks],
     )
     q_est = _estimates(
-        sel(P["q"]), sel(R["q"]), n_case_k[ki], [q_reason(k) for k in ks], conf, ci_notes,
+        sel(P["q"]),
+        sel(R["q"]),
+        n_case_k[ki],
+        [q_reason(k) for k in ks],
+        conf,
+        ci_notes,
         [f"q({k})" for k in ks],
     )
     p_est = _estimates(
-        sel(P["p_ctrl"]), sel(R["p_ctrl"]), n_ctrl_k[ki], [p_reason(k) for k in ks], conf,
-        ci_notes, [f"p_ctrl({k})" for k in ks],
+        sel(P["p_ctrl"]),
+        sel(R["p_ctrl"]),
+        n_ctrl_k[ki],
+        [p_reason(k) for k in ks],
+        conf,
+        ci_notes,
+        [f"p_ctrl({k})" for k in ks],
     )
     nW = np.full(len(windows), n_cases)
     auc_e = _estimates(
-        P["auc_epr"], R["auc_epr"], nW, [window_reason(epr_reason, "EPR", w) for w in windows],
-        conf, ci_notes, [f"AUC-EPR_{w}" for w in windows],
+        P["auc_epr"],
+        R["auc_epr"],
+        nW,
+        [window_reason(epr_reason, "EPR", w) for w in windows],
+        conf,
+        ci_notes,
+        [f"AUC-EPR_{w}" for w in windows],
     )
     auc_p = _estimates(
-        P["auc_pac"], R["auc_pac"], nW, [window_reason(pac_reason, "PAC", w) for w in windows],
-        conf, ci_notes, [f"AUC-PAC_{w}" for w in windows],
+        P["auc_pac"],
+        R["auc_pac"],
+        nW,
+        [window_reason(pac_reason, "PAC", w) for w in windows],
+        conf,
+        ci_notes,
+        [f"AUC-PAC_{w}" for w in windows],
     )
     slope_reason = None
     bad = [int(d) for d in pac_lags if q_reason(int(d))]
@@ -284,7 +314,12 @@ def _level_result(level, prep, pt, rep, settings, censor, ks, windows, pac_lags,
     elif not math.isfinite(P["pac_slope"]):
         slope_reason = "ln q(D) undefined (q(D) = 0 with pac_eps = 0)"
     (pac_s,) = _estimates(
-        P["pac_slope"][None], R["pac_slope"][:, None], [n_cases], [slope_reason], conf, ci_notes,
+        P["pac_slope"][None],
+        R["pac_slope"][:, None],
+        [n_cases],
+        [slope_reason],
+        conf,
+        ci_notes,
         ["PAC slope"],
     )
     er = None
@@ -295,7 +330,12 @@ def _level_result(level, prep, pt, rep, settings, censor, ks, windows, pac_lags,
         if badk:
             er = f"EPR_k undefined for k={badk}: {epr_reason(badk[0])}"
     (epr_s,) = _estimates(
-        P["epr_slope"][None], R["epr_slope"][:, None], [n_cases], [er], conf, ci_notes,
+        P["epr_slope"][None],
+        R["epr_slope"][:, None],
+        [n_cases],
+        [er],
+        conf,
+        ci_notes,
         ["EPR slope"],
     )
 
@@ -325,10 +365,7 @@ def _level_result(level, prep, pt, rep, settings, censor, ks, windows, pac_lags,
             f"safe up to {censor.max_safe_lag}"
         )
     if settings["estimator"] == "matched":
-        unmatched = [
-            k for k in ks
-            if n_case_k[k - 1] > 0 and n_epr_k[k - 1] < n_case_k[k - 1]
-        ]
+        unmatched = [k for k in ks if n_case_k[k - 1] > 0 and n_epr_k[k - 1] < n_case_k[k - 1]]
         if unmatched:
             k = unmatched[0]
             notes.append(
@@ -478,9 +515,7 @@ def metrics_from_arrays(
         if shape is None:
             shape, L = e.shape, L_i
         elif e.shape != shape:
-            raise ValueError(
-                f"errors['{name}'] has shape {e.shape}; other levels have {shape}"
-            )
+            raise ValueError(f"errors['{name}'] has shape {e.shape}; other levels have {shape}")
         levels[name] = e
     E, T = shape
     if E == 0 or T == 0:
@@ -541,12 +576,24 @@ def metrics_from_arrays(
             s["cases"] = "given"
         t0s[name] = t0
         preps[name] = prepare_level(
-            e, L, t0, K,
-            estimator=estimator_r, contexts=contexts, latent=latent, match_on=match_r,
-            ipcw=ipcw, ipcw_strata=strata_r, t0_bins=ipcw_t0_bins,
-            time_bin_width=time_bin_width, exclude_own_episode=exclude_own_episode,
-            n_neighbors=n_neighbors, metric=metric, max_latent_pairs=max_latent_pairs,
-            first_error=first, cells=cells,
+            e,
+            L,
+            t0,
+            K,
+            estimator=estimator_r,
+            contexts=contexts,
+            latent=latent,
+            match_on=match_r,
+            ipcw=ipcw,
+            ipcw_strata=strata_r,
+            t0_bins=ipcw_t0_bins,
+            time_bin_width=time_bin_width,
+            exclude_own_episode=exclude_own_episode,
+            n_neighbors=n_neighbors,
+            metric=metric,
+            max_latent_pairs=max_latent_pairs,
+            first_error=first,
+            cells=cells,
         )
         censors[name] = censoring_guard(
             t0, L, list(ks) + list(windows), quantile=censoring_quantile, warn=warn, label=name
@@ -565,8 +612,17 @@ def metrics_from_arrays(
         else:
             rep = {key: np.zeros((0,) + v.shape[1:]) for key, v in point[name].items()}
         out[name] = _level_result(
-            name, p, point[name], rep, level_settings[name], censors[name], ks, windows,
-            pac_lags, L, t0s[name],
+            name,
+            p,
+            point[name],
+            rep,
+            level_settings[name],
+            censors[name],
+            ks,
+            windows,
+            pac_lags,
+            L,
+            t0s[name],
         )
     return MetricsResult(levels=out, label=label)
 

@@ -99,64 +99,144 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("log", metavar="LOG", help="step log (.jsonl or .csv)")
-    p.add_argument("--level", choices=("action", "subgoal", "both"), default="both",
-                   help="error level(s) to report (default: both)")
-    p.add_argument("--k", type=_lags, default=parse_lags(10), metavar="LAGS",
-                   help="lags: N (1..N), A..B or a comma list (default 1..10)")
-    p.add_argument("--windows", type=_lags, default=(3, 5), metavar="W",
-                   help="AUC windows, comma list (default 3,5)")
+    p.add_argument(
+        "--level",
+        choices=("action", "subgoal", "both"),
+        default="both",
+        help="error level(s) to report (default: both)",
+    )
+    p.add_argument(
+        "--k",
+        type=_lags,
+        default=parse_lags(10),
+        metavar="LAGS",
+        help="lags: N (1..N), A..B or a comma list (default 1..10)",
+    )
+    p.add_argument(
+        "--windows",
+        type=_lags,
+        default=(3, 5),
+        metavar="W",
+        help="AUC windows, comma list (default 3,5)",
+    )
     p.add_argument("--json", metavar="OUT", help="write the results as JSON")
     p.add_argument("--plot", metavar="OUT.png", help="draw EPR-vs-k and PAC-vs-k with CI bands")
-    p.add_argument("--compare", metavar="OTHER_LOG", action="append", default=[],
-                   help="another model's log (repeatable): overlaid in the plot and compared "
-                        "with LOG (difference and relative reduction with CIs)")
-    p.add_argument("--label", action="append", default=[],
-                   help="model names, in order LOG, OTHER_LOG... (default: file names)")
-    p.add_argument("--estimator", choices=("auto", "simple", "matched"), default="auto",
-                   help="simple (main text) or matched case-control (Appendix E); auto = matched "
-                        "when the log has subgoal/horizon/family columns")
-    p.add_argument("--match-on", metavar="KEYS",
-                   help="matching keys, comma list of subgoal,horizon,category,time "
-                        "(default: every context column present); 'none' = no matching")
-    p.add_argument("--exclude-own-episode", action="store_true",
-                   help="matched controls from other episodes only")
-    p.add_argument("--time-bin", type=int, default=10, metavar="STEPS",
-                   help="bin width of the 'time' matching key (default 10)")
-    p.add_argument("--horizon-bins", type=_floats, metavar="EDGES",
-                   help="bin edges for the horizon context, comma list")
-    p.add_argument("--no-ipcw", action="store_true",
-                   help="complete-case analysis instead of inverse-probability-of-censoring "
-                        "weighting")
-    p.add_argument("--ipcw-strata", metavar="KEYS",
-                   help="IPCW strata, comma list of t0,subgoal,horizon,category (default: t0 "
-                        "plus category and horizon when present)")
-    p.add_argument("--pac-range", type=_pair, metavar="A..B",
-                   help="lags of the PAC slope fit (default 1..max k)")
-    p.add_argument("--pac-eps", type=float, default=1e-3,
-                   help="epsilon regularising q(1) and ln q (default 1e-3; 0 = off)")
-    p.add_argument("--resamples", type=_nonneg_int, default=1000,
-                   help="bootstrap resamples (default 1000)")
+    p.add_argument(
+        "--compare",
+        metavar="OTHER_LOG",
+        action="append",
+        default=[],
+        help="another model's log (repeatable): overlaid in the plot and compared "
+        "with LOG (difference and relative reduction with CIs)",
+    )
+    p.add_argument(
+        "--label",
+        action="append",
+        default=[],
+        help="model names, in order LOG, OTHER_LOG... (default: file names)",
+    )
+    p.add_argument(
+        "--estimator",
+        choices=("auto", "simple", "matched"),
+        default="auto",
+        help="simple (main text) or matched case-control (Appendix E); auto = matched "
+        "when the log has subgoal/horizon/family columns",
+    )
+    p.add_argument(
+        "--match-on",
+        metavar="KEYS",
+        help="matching keys, comma list of subgoal,horizon,category,time "
+        "(default: every context column present); 'none' = no matching",
+    )
+    p.add_argument(
+        "--exclude-own-episode",
+        action="store_true",
+        help="matched controls from other episodes only",
+    )
+    p.add_argument(
+        "--time-bin",
+        type=int,
+        default=10,
+        metavar="STEPS",
+        help="bin width of the 'time' matching key (default 10)",
+    )
+    p.add_argument(
+        "--horizon-bins",
+        type=_floats,
+        metavar="EDGES",
+        help="bin edges for the horizon context, comma list",
+    )
+    p.add_argument(
+        "--no-ipcw",
+        action="store_true",
+        help="complete-case analysis instead of inverse-probability-of-censoring weighting",
+    )
+    p.add_argument(
+        "--ipcw-strata",
+        metavar="KEYS",
+        help="IPCW strata, comma list of t0,subgoal,horizon,category (default: t0 "
+        "plus category and horizon when present)",
+    )
+    p.add_argument(
+        "--pac-range",
+        type=_pair,
+        metavar="A..B",
+        help="lags of the PAC slope fit (default 1..max k)",
+    )
+    p.add_argument(
+        "--pac-eps",
+        type=float,
+        default=1e-3,
+        help="epsilon regularising q(1) and ln q (default 1e-3; 0 = off)",
+    )
+    p.add_argument(
+        "--resamples", type=_nonneg_int, default=1000, help="bootstrap resamples (default 1000)"
+    )
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
     p.add_argument("--confidence", type=_prob, default=0.95, help="CI level (default 0.95)")
-    p.add_argument("--cases", choices=("first_error", "injected"), default="first_error",
-                   help="case times: first error (default) or first injected error")
-    p.add_argument("--no-context", action="store_true",
-                   help="ignore subgoal/horizon/family columns")
-    p.add_argument("--group-by", choices=("family", "category", "horizon", "length"),
-                   help="report per task family, horizon or task length (Table 6)")
-    p.add_argument("--bins", type=_floats, metavar="EDGES",
-                   help="bin edges for --group-by horizon/length, comma list")
-    p.add_argument("--column", type=_column, action="append", default=[],
-                   metavar="LOGICAL=NAME",
-                   help="column names: " + ", ".join(f"{k} (default '{v}')"
-                                                   for k, v in DEFAULT_COLUMNS.items()))
-    p.add_argument("--format", choices=("jsonl", "csv", "tsv"),
-                   help="log format (default: from the extension)")
-    p.add_argument("--step-base", type=int, help="first step of each episode (default: the "
-                                                 "smallest step in the log)")
-    p.add_argument("--robustness", action="store_true",
-                   help="also run the matched estimator under several matching choices (none, "
-                        "each key, all keys, + time, other episodes only) and report the spread")
+    p.add_argument(
+        "--cases",
+        choices=("first_error", "injected"),
+        default="first_error",
+        help="case times: first error (default) or first injected error",
+    )
+    p.add_argument(
+        "--no-context", action="store_true", help="ignore subgoal/horizon/family columns"
+    )
+    p.add_argument(
+        "--group-by",
+        choices=("family", "category", "horizon", "length"),
+        help="report per task family, horizon or task length (Table 6)",
+    )
+    p.add_argument(
+        "--bins",
+        type=_floats,
+        metavar="EDGES",
+        help="bin edges for --group-by horizon/length, comma list",
+    )
+    p.add_argument(
+        "--column",
+        type=_column,
+        action="append",
+        default=[],
+        metavar="LOGICAL=NAME",
+        help="column names: "
+        + ", ".join(f"{k} (default '{v}')" for k, v in DEFAULT_COLUMNS.items()),
+    )
+    p.add_argument(
+        "--format", choices=("jsonl", "csv", "tsv"), help="log format (default: from the extension)"
+    )
+    p.add_argument(
+        "--step-base",
+        type=int,
+        help="first step of each episode (default: the smallest step in the log)",
+    )
+    p.add_argument(
+        "--robustness",
+        action="store_true",
+        help="also run the matched estimator under several matching choices (none, "
+        "each key, all keys, + time, other episodes only) and report the spread",
+    )
     p.add_argument("--quiet", action="store_true", help="do not print the tables")
     return p
 
@@ -201,15 +281,25 @@ def _labels(paths, given) -> list[str]:
 def _robustness(table, levels, args, opts) -> dict:
     if args.no_context or not table.context:
         raise ValueError("--robustness needs context columns (subgoal_id, horizon, family)")
-    keep = ("k", "windows", "ipcw", "pac_range", "pac_eps", "n_resamples", "confidence",
-            "time_bin_width", "horizon_bins")
+    keep = (
+        "k",
+        "windows",
+        "ipcw",
+        "pac_range",
+        "pac_eps",
+        "n_resamples",
+        "confidence",
+        "time_bin_width",
+        "horizon_bins",
+    )
     kw = {k: opts[k] for k in keep}
     if "ipcw_strata" in opts:
         kw["ipcw_strata"] = opts["ipcw_strata"]
     ctx = {k: table.context[k] for k in ("subgoal", "horizon", "category") if k in table.context}
     return {
-        lvl: matching_robustness(table.errors[lvl], table.lengths, level=lvl, seed=args.seed,
-                                 warn=False, **ctx, **kw)
+        lvl: matching_robustness(
+            table.errors[lvl], table.lengths, level=lvl, seed=args.seed, warn=False, **ctx, **kw
+        )
         for lvl in levels
     }
 
@@ -224,16 +314,18 @@ def run(args) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         tables = [
-            read_log(p, columns=columns, levels=levels, format=args.format,
-                     step_base=args.step_base)
+            read_log(
+                p, columns=columns, levels=levels, format=args.format, step_base=args.step_base
+            )
             for p in paths
         ]
         if args.group_by:
             if args.compare:
                 raise ValueError("--group-by works on one log; drop --compare")
             by = "category" if args.group_by == "family" else args.group_by
-            g = group_metrics(tables[0], by=by, bins=args.bins, levels=levels, seed=args.seed,
-                              **opts)
+            g = group_metrics(
+                tables[0], by=by, bins=args.bins, levels=levels, seed=args.seed, **opts
+            )
             if not args.quiet:
                 print(g)
             out_json = g.to_dict()

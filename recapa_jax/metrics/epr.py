@@ -231,9 +231,7 @@ def _pooled_control_rows(e, L, f, cell, case_cell_raw, K):
     for k in range(1, K + 1):
         hi = np.minimum(re, Lr - k)
         c = np.maximum(hi - rs, 0)
-        y = np.where(
-            c > 0, S[rj, np.clip(hi + k, 0, T)] - S[rj, np.minimum(rs + k, T)], 0
-        )
+        y = np.where(c > 0, S[rj, np.clip(hi + k, 0, T)] - S[rj, np.minimum(rs + k, T)], 0)
         run_cols[:, k - 1] = c
         run_cols[:, K + k - 1] = y
     key = rj.astype(np.int64) * n_cells + rc
@@ -282,11 +280,7 @@ def _latent_rates(
             zq = zq / np.maximum(np.linalg.norm(zq, axis=1, keepdims=True), 1e-12)
             d = 1.0 - zq @ zc.T
         else:
-            d = (
-                (zq**2).sum(1)[:, None]
-                + (zc**2).sum(1)[None, :]
-                - 2.0 * zq @ zc.T
-            )
+            d = (zq**2).sum(1)[:, None] + (zc**2).sum(1)[None, :] - 2.0 * zq @ zc.T
             d = np.maximum(d, 0.0)
         d[case_idx[ci][:, None] == cj[None, :]] = np.inf  # controls come from other episodes
         for k in range(1, K + 1):
@@ -294,8 +288,10 @@ def _latent_rates(
             outc = e[cj, np.minimum(ct + k, T - 1)] & elig
             dk = np.where(elig[None, :], d, np.inf)
             m = min(n_neighbors, dk.shape[1])
-            nn = np.argpartition(dk, m - 1, axis=1)[:, :m] if m < dk.shape[1] else np.broadcast_to(
-                np.arange(dk.shape[1]), dk.shape
+            nn = (
+                np.argpartition(dk, m - 1, axis=1)[:, :m]
+                if m < dk.shape[1]
+                else np.broadcast_to(np.arange(dk.shape[1]), dk.shape)
             )
             dn = np.take_along_axis(dk, nn, axis=1)
             ok = np.isfinite(dn)
@@ -398,14 +394,25 @@ def prepare_level(
     case_cell = np.zeros(n_c, dtype=np.int64)
     extra = None
     if estimator == "matched":
-        cell = cells if cells is not None else matching_cells(contexts, match_on, E, T,
-                                                              time_bin_width)
+        cell = (
+            cells if cells is not None else matching_cells(contexts, match_on, E, T, time_bin_width)
+        )
         case_cell = cell[case_idx, t0_c] if n_c else case_cell
         if "latent" in match_on:
             mode = "fixed"
             info["n_cells"] = int(np.unique(case_cell).size)
             r, has = _latent_rates(
-                e, L, f, cell, latent, case_idx, t0_c, case_cell, K, n_neighbors, metric,
+                e,
+                L,
+                f,
+                cell,
+                latent,
+                case_idx,
+                t0_c,
+                case_cell,
+                K,
+                n_neighbors,
+                metric,
                 max_latent_pairs,
             )
             ctrl_episode = np.zeros(0, dtype=np.int64)
@@ -457,7 +464,7 @@ def prepare_level(
         gstart = np.zeros(0, dtype=np.int64)
     group_bounds = np.r_[gstart, n_c].astype(np.int64)
     group_stratum = stratum[order][gstart] if n_c else np.zeros(0, np.int64)
-    group_cell = (case_cell[order][gstart] if mode == "pooled" else np.zeros(gstart.size, np.int64))
+    group_cell = case_cell[order][gstart] if mode == "pooled" else np.zeros(gstart.size, np.int64)
     stratum_starts = (
         np.r_[0, np.flatnonzero(np.diff(group_stratum)) + 1] if n_c else np.zeros(0, np.int64)
     )

@@ -158,8 +158,10 @@ def as_error_matrix(
         if L.shape != (E,):
             raise ValueError(f"lengths has shape {L.shape}; expected ({E},), one per episode")
         if not np.issubdtype(L.dtype, np.integer):
-            if np.issubdtype(L.dtype, np.floating) and np.all(np.isfinite(L)) and np.all(
-                L == np.round(L)
+            if (
+                np.issubdtype(L.dtype, np.floating)
+                and np.all(np.isfinite(L))
+                and np.all(L == np.round(L))
             ):
                 L = L.astype(np.int64)
             else:
@@ -333,8 +335,12 @@ def encode_context_compact(values, lengths, T: int, *, name: str, bins=None) -> 
     if v.shape == (E,):
         vals = v
         valid = None
-    elif v.shape == (E, T) and bins is None and np.issubdtype(v.dtype, np.integer) and v.size and (
-        int(v.max()) - int(v.min()) < _DENSE_KEYS
+    elif (
+        v.shape == (E, T)
+        and bins is None
+        and np.issubdtype(v.dtype, np.integer)
+        and v.size
+        and (int(v.max()) - int(v.min()) < _DENSE_KEYS)
     ):
         # fast path for small integer ids: shifted to start at 0, not compacted (unused
         # codes are harmless: codes are only compared for equality on valid steps)

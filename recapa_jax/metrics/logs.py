@@ -284,8 +284,7 @@ def steps_to_episodes(
             what = f"step {sc} is duplicated ({rows_of(j_prev)} and {rows_of(j)})"
         elif sc < sp:
             what = (
-                f"step {sc} ({rows_of(j)}) comes after step {sp} ({rows_of(j_prev)}): "
-                "out of order"
+                f"step {sc} ({rows_of(j)}) comes after step {sp} ({rows_of(j_prev)}): out of order"
             )
         else:
             what = f"steps {sp} -> {sc} ({rows_of(j_prev)} -> {rows_of(j)}): missing steps"
@@ -443,8 +442,13 @@ def read_log(
     fmt = format
     if fmt is None:
         ext = os.path.splitext(path)[1].lower()
-        fmt = {".jsonl": "jsonl", ".ndjson": "jsonl", ".json": "jsonl", ".csv": "csv",
-               ".tsv": "tsv"}.get(ext)
+        fmt = {
+            ".jsonl": "jsonl",
+            ".ndjson": "jsonl",
+            ".json": "jsonl",
+            ".csv": "csv",
+            ".tsv": "tsv",
+        }.get(ext)
         if fmt is None:
             raise ValueError(
                 f"{path}: cannot tell the format from extension '{ext}'; use .jsonl or .csv "
@@ -461,6 +465,11 @@ def read_log(
     if lines.size == 0:
         raise ValueError(f"{path}: the log has no rows (no steps)")
     return steps_to_episodes(
-        data, columns=columns, levels=levels, step_base=step_base, source=path,
-        row_numbers=lines, available=names,
+        data,
+        columns=columns,
+        levels=levels,
+        step_base=step_base,
+        source=path,
+        row_numbers=lines,
+        available=names,
     )

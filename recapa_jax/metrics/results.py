@@ -164,8 +164,11 @@ class LevelResult:
         head = (
             f"level '{self.level}': {self.n_episodes} episodes, {self.n_cases} cases | "
             f"estimator={s.get('estimator')}"
-            + (f" match_on={','.join(s.get('match_on') or []) or 'none'}"
-               if s.get("estimator") == "matched" else "")
+            + (
+                f" match_on={','.join(s.get('match_on') or []) or 'none'}"
+                if s.get("estimator") == "matched"
+                else ""
+            )
             + f" ipcw={'on' if s.get('ipcw') else 'off'} | "
             f"{s.get('n_resamples')} resamples, {conf}% CI"
         )

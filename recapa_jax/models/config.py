@@ -109,10 +109,25 @@ class ModelConfig:
 
     def __post_init__(self):
         positive = (
-            "obs_dim", "num_actions", "vocab_size", "max_text_len", "d_model", "num_heads",
-            "mlp_ratio", "head_hidden", "score_hidden", "score_layers", "text_layers",
-            "action_layers", "subgoal_layers", "trajectory_layers", "predictor_layers",
-            "action_window", "subgoal_window", "subgoal_stride", "trajectory_window",
+            "obs_dim",
+            "num_actions",
+            "vocab_size",
+            "max_text_len",
+            "d_model",
+            "num_heads",
+            "mlp_ratio",
+            "head_hidden",
+            "score_hidden",
+            "score_layers",
+            "text_layers",
+            "action_layers",
+            "subgoal_layers",
+            "trajectory_layers",
+            "predictor_layers",
+            "action_window",
+            "subgoal_window",
+            "subgoal_stride",
+            "trajectory_window",
         )
         for name in positive:
             value = getattr(self, name)

@@ -75,8 +75,12 @@ class ActionLevelEncoder(nn.Module):
         mask = jnp.repeat(valid, 2, axis=-1)
         x = PositionEmbedding(2 * length, name="pos")(x)
         h = TransformerStack(
-            cfg.action_layers, cfg.num_heads, cfg.mlp_ratio * cfg.d_model, cfg.dropout_rate,
-            dtype, name="stack",
+            cfg.action_layers,
+            cfg.num_heads,
+            cfg.mlp_ratio * cfg.d_model,
+            cfg.dropout_rate,
+            dtype,
+            name="stack",
         )(x, causal_key_mask(mask), deterministic)
         z = nn.Dense(cfg.d_model, dtype=dtype, name="z_proj")(h[..., -1, :])
         return LevelOutput(h, mask, z.astype(jnp.float32), policy=h[..., -2, :])
@@ -103,8 +107,12 @@ class WindowEncoder(nn.Module):
         x = nn.Dense(cfg.d_model, dtype=dtype, name="in_proj")(x)
         x = PositionEmbedding(self.length, name="pos")(x)
         h = TransformerStack(
-            self.num_layers, cfg.num_heads, cfg.mlp_ratio * cfg.d_model, cfg.dropout_rate,
-            dtype, name="stack",
+            self.num_layers,
+            cfg.num_heads,
+            cfg.mlp_ratio * cfg.d_model,
+            cfg.dropout_rate,
+            dtype,
+            name="stack",
         )(x, key_mask(valid), deterministic)
         # "last": the anchor step (entry L-1, always valid) has attended to the window;
         # a mean would weigh a subgoal's first step like the previous subgoal's steps

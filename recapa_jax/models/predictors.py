@@ -29,9 +29,11 @@ class CrossLevelPredictor(nn.Module):
         x = jnp.concatenate([query, x], axis=-2)
         full_mask = jnp.concatenate([jnp.ones((*mask.shape[:-1], 1), bool), mask], axis=-1)
         h = TransformerStack(
-            cfg.predictor_layers, cfg.num_heads, cfg.mlp_ratio * cfg.d_model, cfg.dropout_rate,
-            dtype, name="stack",
+            cfg.predictor_layers,
+            cfg.num_heads,
+            cfg.mlp_ratio * cfg.d_model,
+            cfg.dropout_rate,
+            dtype,
+            name="stack",
         )(x, key_mask(full_mask), deterministic)
-        return nn.Dense(cfg.d_model, dtype=dtype, name="out_proj")(h[..., 0, :]).astype(
-            jnp.float32
-        )
+        return nn.Dense(cfg.d_model, dtype=dtype, name="out_proj")(h[..., 0, :]).astype(jnp.float32)

@@ -223,7 +223,9 @@ class Recapa(nn.Module):
             # One encoder call over [anchor; positive; negatives] (a smaller program).
             joint = jax.tree.map(
                 lambda a, p, q, bn=b * n: jnp.concatenate([a, p, q.reshape(bn, *q.shape[2:])]),
-                anchor, positive, neg_w,
+                anchor,
+                positive,
+                neg_w,
             )
             z = self.encode(lv, joint, deterministic).z
             out[lv] = (z[:b], z[b : 2 * b], z[2 * b :].reshape(b, n, -1))
@@ -254,8 +256,14 @@ def as_model(model: ModelConfig | Recapa) -> Recapa:
     raise TypeError(f"expected a ModelConfig or a Recapa module, got {type(model).__name__}")
 
 
-def dummy_batch(config: ModelConfig, batch_size: int = 1, num_negatives: int = 1,
-                num_subgoals: int = 2, subgoal_len: int = 4, prompt_len: int = 8) -> Batch:
+def dummy_batch(
+    config: ModelConfig,
+    batch_size: int = 1,
+    num_negatives: int = 1,
+    num_subgoals: int = 2,
+    subgoal_len: int = 4,
+    prompt_len: int = 8,
+) -> Batch:
     """A zero :class:`Batch` with the right shapes (for init and shape checks)."""
     from recapa_jax.data.windows import zero_batch
 
@@ -273,8 +281,9 @@ def _apply(params, model, method, *args, **kwargs):
     return m.apply(params, *args, method=method, **kwargs)
 
 
-def action_logits(params, model, window: Window, prompt_tokens=None,
-                  subgoal_tokens=None) -> jnp.ndarray:
+def action_logits(
+    params, model, window: Window, prompt_tokens=None, subgoal_tokens=None
+) -> jnp.ndarray:
     """Action logits for the current step t.
 
     window: action-level Window [..., Wa] ending at t; its last action entry (a_t) is
@@ -291,8 +300,10 @@ def action_logits(params, model, window: Window, prompt_tokens=None,
 
     m = as_model(model)
     if m.config.condition_on_task and (prompt_tokens is None or subgoal_tokens is None):
-        raise ValueError("condition_on_task=True: action_logits needs prompt_tokens and "
-                         "subgoal_tokens (the current subgoal's text)")
+        raise ValueError(
+            "condition_on_task=True: action_logits needs prompt_tokens and "
+            "subgoal_tokens (the current subgoal's text)"
+        )
     return _apply(params, model, f, window, prompt_tokens, subgoal_tokens)
 
 
@@ -311,14 +322,22 @@ def predict_subgoal(params, model, window: Window, candidates: jnp.ndarray) -> j
         )
     k = candidates.shape[-1]
     w = Window(
-        obs=jnp.broadcast_to(window.obs[..., None, :, :], (*window.obs.shape[:-2], k,
-                                                           *window.obs.shape[-2:])),
+        obs=jnp.broadcast_to(
+            window.obs[..., None, :, :], (*window.obs.shape[:-2], k, *window.obs.shape[-2:])
+        ),
         actions=jnp.concatenate(
-            [jnp.broadcast_to(window.actions[..., None, :-1],
-                              (*window.actions.shape[:-1], k, window.actions.shape[-1] - 1)),
-             candidates[..., None].astype(jnp.int32)], axis=-1),
-        valid=jnp.broadcast_to(window.valid[..., None, :], (*window.valid.shape[:-1], k,
-                                                            window.valid.shape[-1])),
+            [
+                jnp.broadcast_to(
+                    window.actions[..., None, :-1],
+                    (*window.actions.shape[:-1], k, window.actions.shape[-1] - 1),
+                ),
+                candidates[..., None].astype(jnp.int32),
+            ],
+            axis=-1,
+        ),
+        valid=jnp.broadcast_to(
+            window.valid[..., None, :], (*window.valid.shape[:-1], k, window.valid.shape[-1])
+        ),
     )
 
     def f(mod, w):
@@ -330,8 +349,7 @@ def predict_subgoal(params, model, window: Window, candidates: jnp.ndarray) -> j
 
 def subgoal_text_embeddings(params, model, subgoal_tokens: jnp.ndarray) -> jnp.ndarray:
     """subgoal_tokens [..., S, Ls] int32 (0 = pad) -> unit-norm embeddings [..., S, d]."""
-    return l2_normalize(_apply(params, model, lambda m, t: m.encode_text(t).pooled,
-                               subgoal_tokens))
+    return l2_normalize(_apply(params, model, lambda m, t: m.encode_text(t).pooled, subgoal_tokens))
 
 
 def subgoal_representation(params, model, window: Window) -> jnp.ndarray:
@@ -350,8 +368,9 @@ def subgoal_similarity(params, model, window: Window, subgoal_tokens: jnp.ndarra
     return jnp.einsum("...d,...sd->...s", z, text)
 
 
-def candidate_subgoal_similarity(params, model, window: Window, candidates: jnp.ndarray,
-                                 subgoal_tokens: jnp.ndarray) -> jnp.ndarray:
+def candidate_subgoal_similarity(
+    params, model, window: Window, candidates: jnp.ndarray, subgoal_tokens: jnp.ndarray
+) -> jnp.ndarray:
     """cos(z_hat^s(window with candidate a_t), subgoal text).
 
     window [..., Wa], candidates [..., K], subgoal_tokens [..., S, Ls] -> [..., K, S].

@@ -73,8 +73,9 @@ class Checkpointer:
         self.config_dict = config_dict
         self.every = every
         options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
-        self.manager = ocp.CheckpointManager(self.directory, options=options,
-                                             item_names=("state", "meta"))
+        self.manager = ocp.CheckpointManager(
+            self.directory, options=options, item_names=("state", "meta")
+        )
 
     # -- saving ---------------------------------------------------------------------
     def should_save(self, step: int) -> bool:
@@ -91,8 +92,9 @@ class Checkpointer:
         }
         self.manager.save(
             step,
-            args=ocp.args.Composite(state=ocp.args.StandardSave(tree),
-                                    meta=ocp.args.JsonSave(meta)),
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)
+            ),
             force=True,
         )
 

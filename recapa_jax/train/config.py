@@ -59,14 +59,20 @@ class TrainConfig:
     def __post_init__(self):
         object.__setattr__(self, "frozen", tuple(self.frozen))
         object.__setattr__(
-            self, "stage2_phases",
+            self,
+            "stage2_phases",
             tuple((int(n), tuple(fr)) for n, fr in self.stage2_phases),
         )
         for name in ("batch_size", "log_every", "keep"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("num_negatives", "warmup_steps", "stage1_steps", "stage2_steps",
-                     "checkpoint_every"):
+        for name in (
+            "num_negatives",
+            "warmup_steps",
+            "stage1_steps",
+            "stage2_steps",
+            "checkpoint_every",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.boundary_weight < 0:
@@ -150,8 +156,9 @@ def paper_config() -> ExperimentConfig:
 PRESETS = {"default": default_config, "paper": paper_config}
 
 
-def get_config(preset: str = "default", overrides: typing.Sequence[str] = (),
-               variant_name: str = "full") -> ExperimentConfig:
+def get_config(
+    preset: str = "default", overrides: typing.Sequence[str] = (), variant_name: str = "full"
+) -> ExperimentConfig:
     """A preset, then an ablation variant, then ``section.field=value`` overrides."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")

@@ -37,8 +37,15 @@ def distinct_subgoal_texts(episodes: Episodes) -> np.ndarray:
     return np.unique(np.concatenate(rows, axis=0), axis=0)
 
 
-def evaluate(params, model, episodes: Episodes, *, chunk: int = 256,
-             max_anchors: int | None = None, seed: int = 0) -> dict:
+def evaluate(
+    params,
+    model,
+    episodes: Episodes,
+    *,
+    chunk: int = 256,
+    max_anchors: int | None = None,
+    seed: int = 0,
+) -> dict:
     """Accuracies over every valid step of ``episodes`` (or ``max_anchors`` of them)."""
     m: Recapa = as_model(model)
     cfg = m.config
@@ -78,8 +85,13 @@ def evaluate(params, model, episodes: Episodes, *, chunk: int = 256,
     for i in range(0, n, chunk):
         e_c, t_c = ep[i : i + chunk], t[i : i + chunk]
         pad = chunk - len(e_c)
-        res = run(params, episodes, texts, jnp.asarray(np.pad(e_c, (0, pad))),
-                  jnp.asarray(np.pad(t_c, (0, pad))))
+        res = run(
+            params,
+            episodes,
+            texts,
+            jnp.asarray(np.pad(e_c, (0, pad))),
+            jnp.asarray(np.pad(t_c, (0, pad))),
+        )
         for k, v in res.items():
             sums[k] = sums.get(k, 0) + int(np.asarray(v)[: len(e_c)].sum())
     return {f"{k}_acc": v / n for k, v in sums.items()} | {"num_windows": n}

@@ -38,8 +38,14 @@ class MetricLogger:
     is the index of the step (0-based, global across stages).
     """
 
-    def __init__(self, log_dir: str | None, total_steps: int, start_step: int = 0,
-                 progress: bool = True, desc: str = "train"):
+    def __init__(
+        self,
+        log_dir: str | None,
+        total_steps: int,
+        start_step: int = 0,
+        progress: bool = True,
+        desc: str = "train",
+    ):
         self.history: list[tuple[int, dict]] = []
         self._pending: list[tuple[int, dict]] = []
         self.is_main = jax.process_index() == 0
@@ -52,8 +58,14 @@ class MetricLogger:
         if progress and self.is_main:
             from tqdm.auto import tqdm
 
-            self.bar = tqdm(total=total_steps, initial=start_step, desc=desc, unit="step",
-                            dynamic_ncols=True, file=sys.stderr)
+            self.bar = tqdm(
+                total=total_steps,
+                initial=start_step,
+                desc=desc,
+                unit="step",
+                dynamic_ncols=True,
+                file=sys.stderr,
+            )
 
     def record(self, step: int, metrics: dict) -> None:
         self._pending.append((step, metrics))

@@ -86,9 +86,16 @@ class TrainResult:
         return np.array([m[name] for _, m in self.history])
 
 
-def train(cfg: ExperimentConfig, episodes: Episodes, *, neg_fn: NegativeFn | None = None,
-          workdir: str | None = None, mesh=None, stop_after: int | None = None,
-          model: Recapa | None = None) -> TrainResult:
+def train(
+    cfg: ExperimentConfig,
+    episodes: Episodes,
+    *,
+    neg_fn: NegativeFn | None = None,
+    workdir: str | None = None,
+    mesh=None,
+    stop_after: int | None = None,
+    model: Recapa | None = None,
+) -> TrainResult:
     """Train ReCAPA on ``episodes``.
 
     Args:
@@ -118,8 +125,9 @@ def train(cfg: ExperimentConfig, episodes: Episodes, *, neg_fn: NegativeFn | Non
     ckpt = None
     start, state = 0, None
     if workdir is not None:
-        ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), cfg.to_dict(),
-                            tc.checkpoint_every, tc.keep)
+        ckpt = Checkpointer(
+            os.path.join(workdir, "checkpoints"), cfg.to_dict(), tc.checkpoint_every, tc.keep
+        )
         latest = ckpt.latest_step()
         if latest is not None and latest > 0:
             ckpt.check_config(ckpt.read_meta(latest), latest)  # before building anything
@@ -143,9 +151,16 @@ def train(cfg: ExperimentConfig, episodes: Episodes, *, neg_fn: NegativeFn | Non
                 base = params if state is None else state.params
                 state = _fresh_state(base, opt, keys["train"], ph.start, mesh)
             train_fn = make_train_step(model, cfg.loss, opt, ph.stage, mesh)
-            sample_fn = make_sample_fn(cfg.model, tc.batch_size, tc.num_negatives, neg_fn,
-                                       keys["data"], ph.stage == 1, mesh,
-                                       boundary_weight=tc.boundary_weight)
+            sample_fn = make_sample_fn(
+                cfg.model,
+                tc.batch_size,
+                tc.num_negatives,
+                neg_fn,
+                keys["data"],
+                ph.stage == 1,
+                mesh,
+                boundary_weight=tc.boundary_weight,
+            )
             schedule = lr_schedule(tc, ph.steps)
             # Compile ahead (one trace each), then line the processes up before the first
             # step: the first cross-process collective must not wait on a slower compile.
@@ -162,8 +177,9 @@ def train(cfg: ExperimentConfig, episodes: Episodes, *, neg_fn: NegativeFn | Non
                 logger.record(s, metrics)
                 done = s + 1
                 if done % tc.log_every == 0:
-                    logger.flush({"train/lr": float(schedule(s - ph.start)),
-                                  "train/stage": ph.stage})
+                    logger.flush(
+                        {"train/lr": float(schedule(s - ph.start)), "train/stage": ph.stage}
+                    )
                 if ckpt is not None and ckpt.should_save(done):
                     logger.flush()
                     ckpt.save(done, state, {"phase": ph.index})
@@ -193,8 +209,13 @@ def _fresh_state(params, opt, train_key, step: int, mesh) -> TrainState:
     )
 
 
-def load_checkpoint(cfg: ExperimentConfig, workdir: str, step: int | None = None, mesh=None,
-                    model: Recapa | None = None) -> TrainState:
+def load_checkpoint(
+    cfg: ExperimentConfig,
+    workdir: str,
+    step: int | None = None,
+    mesh=None,
+    model: Recapa | None = None,
+) -> TrainState:
     """Restore the TrainState saved under ``workdir/checkpoints`` (latest when ``step`` is
     None), checking config, tree, shapes and fingerprint. Raises CheckpointError."""
     from recapa_jax.train.checkpoint import CheckpointError

@@ -36,20 +36,27 @@ def lr_schedule(cfg: TrainConfig, num_steps: int) -> optax.Schedule:
     ``num_steps``."""
     warmup = min(cfg.warmup_steps, max(num_steps - 1, 0))
     return optax.warmup_cosine_decay_schedule(
-        init_value=0.0, peak_value=cfg.learning_rate, warmup_steps=warmup,
-        decay_steps=max(num_steps, warmup + 1), end_value=0.0,
+        init_value=0.0,
+        peak_value=cfg.learning_rate,
+        warmup_steps=warmup,
+        decay_steps=max(num_steps, warmup + 1),
+        end_value=0.0,
     )
 
 
-def make_optimizer(cfg: TrainConfig, num_steps: int, frozen: tuple[str, ...],
-                   params: dict) -> optax.GradientTransformation:
+def make_optimizer(
+    cfg: TrainConfig, num_steps: int, frozen: tuple[str, ...], params: dict
+) -> optax.GradientTransformation:
     """AdamW (+ clipping) on trainable modules, ``set_to_zero`` on ``frozen`` modules.
 
     ``frozen`` are top-level module names (see :func:`resolve_frozen`).
     """
     inner = [optax.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
-    inner.append(optax.adamw(lr_schedule(cfg, num_steps), b1=cfg.b1, b2=cfg.b2,
-                             weight_decay=cfg.weight_decay))
+    inner.append(
+        optax.adamw(
+            lr_schedule(cfg, num_steps), b1=cfg.b1, b2=cfg.b2, weight_decay=cfg.weight_decay
+        )
+    )
     # One flat vector for the update: far fewer ops to compile than one update per leaf.
     adamw = optax.flatten(optax.chain(*inner))
     if not frozen:

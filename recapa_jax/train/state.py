@@ -20,8 +20,12 @@ class TrainState:
     key: jnp.ndarray
 
     def as_dict(self) -> dict:
-        return {"step": self.step, "params": self.params, "opt_state": self.opt_state,
-                "key": self.key}
+        return {
+            "step": self.step,
+            "params": self.params,
+            "opt_state": self.opt_state,
+            "key": self.key,
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> TrainState:

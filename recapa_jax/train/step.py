@@ -40,8 +40,15 @@ def count_traces(fn, limit: int, name: str):
     return wrapped
 
 
-def train_step(state: TrainState, batch, *, model, loss_cfg: LossConfig,
-               optimizer: optax.GradientTransformation, stage: int):
+def train_step(
+    state: TrainState,
+    batch,
+    *,
+    model,
+    loss_cfg: LossConfig,
+    optimizer: optax.GradientTransformation,
+    stage: int,
+):
     """One optimisation step (pure). Loss noise uses ``fold_in(state.key, state.step)``.
 
     Returns (new state, metrics {name: scalar}: ``loss``, every unweighted term,
@@ -53,21 +60,32 @@ def train_step(state: TrainState, batch, *, model, loss_cfg: LossConfig,
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     metrics = dict(metrics, grad_norm=optax.tree.norm(grads))
-    return TrainState(step=state.step + 1, params=params, opt_state=opt_state,
-                      key=state.key), metrics
+    return TrainState(
+        step=state.step + 1, params=params, opt_state=opt_state, key=state.key
+    ), metrics
 
 
-def make_train_step(model, loss_cfg: LossConfig, optimizer: optax.GradientTransformation,
-                    stage: int, mesh=None, *, donate: bool = True, max_traces: int = 1,
-                    chex_max_traces: int | None = None):
+def make_train_step(
+    model,
+    loss_cfg: LossConfig,
+    optimizer: optax.GradientTransformation,
+    stage: int,
+    mesh=None,
+    *,
+    donate: bool = True,
+    max_traces: int = 1,
+    chex_max_traces: int | None = None,
+):
     """``jit(train_step)`` with the state donated. With a mesh: state replicated, batch
     split over ``data``, metrics replicated. ``fn(state, batch) -> (state, metrics)``.
 
     ``chex_max_traces`` additionally wraps the step in ``chex.assert_max_traces`` (whose
     counter is global per call site: clear it with ``chex.clear_trace_counter()``)."""
+
     def fn(state, batch):
-        return train_step(state, batch, model=model, loss_cfg=loss_cfg, optimizer=optimizer,
-                          stage=stage)
+        return train_step(
+            state, batch, model=model, loss_cfg=loss_cfg, optimizer=optimizer, stage=stage
+        )
 
     fn = counted = count_traces(fn, max_traces, f"train_step(stage {stage})")
     if chex_max_traces is not None:
@@ -79,23 +97,44 @@ def make_train_step(model, loss_cfg: LossConfig, optimizer: optax.GradientTransf
         jitted = jax.jit(fn, donate_argnums=donate_argnums)
     else:
         rep = replicated(mesh)
-        jitted = jax.jit(fn, in_shardings=(rep, data_sharded(mesh)), out_shardings=(rep, rep),
-                         donate_argnums=donate_argnums)
+        jitted = jax.jit(
+            fn,
+            in_shardings=(rep, data_sharded(mesh)),
+            out_shardings=(rep, rep),
+            donate_argnums=donate_argnums,
+        )
     jitted.trace_count = counted.trace_count
     return jitted
 
 
-def make_sample_fn(model_cfg: ModelConfig, batch_size: int, num_negatives: int,
-                   neg_fn: NegativeFn | None, data_key: jax.Array, with_positive: bool,
-                   mesh=None, *, max_traces: int = 1, boundary_weight: float = 0.0):
+def make_sample_fn(
+    model_cfg: ModelConfig,
+    batch_size: int,
+    num_negatives: int,
+    neg_fn: NegativeFn | None,
+    data_key: jax.Array,
+    with_positive: bool,
+    mesh=None,
+    *,
+    max_traces: int = 1,
+    boundary_weight: float = 0.0,
+):
     """``jit(sample)``: ``fn(episodes, step) -> Batch`` with anchors, hard negatives and
     positives drawn from ``fold_in(data_key, step)``; the batch comes out split over the
     ``data`` axis when a mesh is given (episodes and step replicated)."""
 
     def sample(episodes: Episodes, step):
         key = jax.random.fold_in(data_key, step)
-        return make_batch(key, episodes, model_cfg, batch_size, num_negatives, neg_fn,
-                          with_positive, boundary_weight)
+        return make_batch(
+            key,
+            episodes,
+            model_cfg,
+            batch_size,
+            num_negatives,
+            neg_fn,
+            with_positive,
+            boundary_weight,
+        )
 
     fn = count_traces(sample, max_traces, "sample_batch")
     if mesh is None:

@@ -25,13 +25,21 @@ UNKNOWN = skills.NUM_ACTIONS
 
 # clean the milk (it starts in the sink), then put it on the table
 CLEAN_MILK = [
-    A(skills.GOTO, FIX["sink"]), A(skills.TOGGLE, FIX["sink"]), A(skills.TOGGLE, FIX["sink"]),
-    A(skills.PICK, OBJ["milk"]), A(skills.GOTO, FIX["table"]), A(skills.PLACE, FIX["table"]),
+    A(skills.GOTO, FIX["sink"]),
+    A(skills.TOGGLE, FIX["sink"]),
+    A(skills.TOGGLE, FIX["sink"]),
+    A(skills.PICK, OBJ["milk"]),
+    A(skills.GOTO, FIX["table"]),
+    A(skills.PLACE, FIX["table"]),
 ]
 # put the egg in the fridge
 EGG_FRIDGE = [
-    A(skills.GOTO, OBJ["egg"]), A(skills.PICK, OBJ["egg"]), A(skills.GOTO, FIX["fridge"]),
-    A(skills.OPEN, FIX["fridge"]), A(skills.PLACE, FIX["fridge"]), A(skills.CLOSE, FIX["fridge"]),
+    A(skills.GOTO, OBJ["egg"]),
+    A(skills.PICK, OBJ["egg"]),
+    A(skills.GOTO, FIX["fridge"]),
+    A(skills.OPEN, FIX["fridge"]),
+    A(skills.PLACE, FIX["fridge"]),
+    A(skills.CLOSE, FIX["fridge"]),
 ]
 
 
@@ -108,8 +116,10 @@ def test_definitions_on_handwritten_windows():
             new = tuple(names(x) for x, ok in zip(out[b, n], v[b], strict=True) if ok)
             {0: action, 1: timing, 2: logic, 3: seqs}[kind[b, n]].add((pos, new))
     # timing: only the two independent patterns at the sink (switch-off <-> pick)
-    assert (("goto sink", "toggle sink", "toggle sink", "pick milk"),
-            ("goto sink", "toggle sink", "pick milk", "toggle sink")) in timing
+    assert (
+        ("goto sink", "toggle sink", "toggle sink", "pick milk"),
+        ("goto sink", "toggle sink", "pick milk", "toggle sink"),
+    ) in timing
     for pos, new in timing:
         d = [i for i in range(len(pos)) if pos[i] != new[i]]
         assert len(d) == 2 and d[1] == d[0] + 1
@@ -121,8 +131,10 @@ def test_definitions_on_handwritten_windows():
         assert len(d) == 2 and d[1] == d[0] + 1 and pos[d[0]] == new[d[1]]
         assert (pos[d[0]], pos[d[1]]) != ("toggle sink", "pick milk")
     # logic: the goto before the pick removed, later actions shifted, the last repeated
-    assert (("toggle sink", "pick milk", "goto table", "place table"),
-            ("toggle sink", "pick milk", "place table", "place table")) in logic
+    assert (
+        ("toggle sink", "pick milk", "goto table", "place table"),
+        ("toggle sink", "pick milk", "place table", "place table"),
+    ) in logic
     # action: one non-goto argument changed within its class, verb kept
     for pos, new in action:
         d = [i for i in range(len(pos)) if pos[i] != new[i]]
@@ -134,8 +146,17 @@ def test_definitions_on_handwritten_windows():
     placed = {n[3] for p, n in action if p == last and n[3] != p[3]}
     assert placed and placed <= {"place fridge", "place drawer", "place sink", "place stove"}
     # place, switch on at the stove: timing; put-in-fridge has no timing candidate
-    stove = np.array([[A(skills.GOTO, FIX["stove"]), A(skills.PLACE, FIX["stove"]),
-                       A(skills.TOGGLE, FIX["stove"]), A(skills.TOGGLE, FIX["stove"])]], np.int32)
+    stove = np.array(
+        [
+            [
+                A(skills.GOTO, FIX["stove"]),
+                A(skills.PLACE, FIX["stove"]),
+                A(skills.TOGGLE, FIX["stove"]),
+                A(skills.TOGGLE, FIX["stove"]),
+            ]
+        ],
+        np.int32,
+    )
     c = np.asarray(cands(stove, np.ones_like(stove, bool)))
     np.testing.assert_array_equal(c[0, neg.TIMING_ERROR], [False, True, False, False])
     e, ev = windows_of(EGG_FRIDGE, 6)
@@ -200,7 +221,8 @@ def test_subgoal_negatives_against_deps(sampled_tasks):
 def test_subgoal_negatives_token_rows(sampled_tasks):
     t = sampled_tasks
     out, out_valid, kind = sub_gen(
-        jax.random.PRNGKey(1), t.subgoal_tokens, t.deps, t.kind >= 0, 4, 0)
+        jax.random.PRNGKey(1), t.subgoal_tokens, t.deps, t.kind >= 0, 4, 0
+    )
     assert out.shape == (64, 4, *t.subgoal_tokens.shape[1:]) and out.dtype == t.subgoal_tokens.dtype
     out, kind, tok = np.asarray(out), np.asarray(kind), np.asarray(t.subgoal_tokens)
     obj, rec = set(tasks.OBJ_TOKEN.tolist()), set(tasks.REC_TOKEN.tolist())
@@ -281,10 +303,13 @@ def replays():
         order = [g[i] for i in range(max(map(len, shuffled))) for g in shuffled if i < len(g)]
         chosen += [(k, *c) for c in order[:per_kind]]
     chosen += [chosen[-1]] * (EPISODES - len(chosen))
-    logs = replay(keys[np.array([c[1] for c in chosen])],
-                  jnp.asarray(np.stack([c[4] for c in chosen]), jnp.int32))
-    return dict(expert=jax.tree.map(np.asarray, expert), chosen=chosen,
-                logs=jax.tree.map(np.asarray, logs))
+    logs = replay(
+        keys[np.array([c[1] for c in chosen])],
+        jnp.asarray(np.stack([c[4] for c in chosen]), jnp.int32),
+    )
+    return dict(
+        expert=jax.tree.map(np.asarray, expert), chosen=chosen, logs=jax.tree.map(np.asarray, logs)
+    )
 
 
 def _cases(replays, kind):

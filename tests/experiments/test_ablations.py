@@ -21,37 +21,53 @@ from recapa_jax.train.config import get_config
 
 # every name of the issue -> (group, paper row label)
 ISSUE = {
-    "wo_hpcc": ("levels", "w/o-HPCC"), "hpcc_as": ("levels", "HPCC-AS"),
-    "hpcc_at": ("levels", "HPCC-AT"), "hpcc_st": ("levels", "HPCC-ST"),
-    "hpcc_full": ("levels", "HPCC-Full"), "wo_subgoal_level": ("levels", "w/o Subgoal-Level"),
-    "wo_trajectory_level": ("levels", "w/o Trajectory-Level"), "flat_head": ("levels", "FlatHead"),
-    "wo_alignment": ("alignment", "w/o-Alignment"), "sinkhorn_only": ("alignment", "Sinkhorn"),
+    "wo_hpcc": ("levels", "w/o-HPCC"),
+    "hpcc_as": ("levels", "HPCC-AS"),
+    "hpcc_at": ("levels", "HPCC-AT"),
+    "hpcc_st": ("levels", "HPCC-ST"),
+    "hpcc_full": ("levels", "HPCC-Full"),
+    "wo_subgoal_level": ("levels", "w/o Subgoal-Level"),
+    "wo_trajectory_level": ("levels", "w/o Trajectory-Level"),
+    "flat_head": ("levels", "FlatHead"),
+    "wo_alignment": ("alignment", "w/o-Alignment"),
+    "sinkhorn_only": ("alignment", "Sinkhorn"),
     "score_field_only": ("alignment", "Score-field"),
     "kl_score_field": ("alignment", "KL + score-field"),
     "alignment_full": ("alignment", "Alignment-Full"),
     "separate_bottomup": ("coupling", "Separate-BottomUp"),
     "separate_topdown": ("coupling", "Separate-TopDown"),
     "separate_parallel": ("coupling", "Separate-Parallel"),
-    "frozen_traj_level": ("coupling", "Frozen Traj-Level"), "joint": ("coupling", "ReCAPA (joint)"),
+    "frozen_traj_level": ("coupling", "Frozen Traj-Level"),
+    "joint": ("coupling", "ReCAPA (joint)"),
     "wo_pred_and_refl": ("prediction", "w/o pred and refl"),
     "only_pred": ("prediction", "Only Prediction (no refl)"),
     "only_refl": ("prediction", "Only Reflection (no pred)"),
     "full_hpcc": ("prediction", "Full HPCC (pred + refl)"),
-    "ppo": ("baselines", "PPO"), "hiro": ("baselines", "HIRO"),
+    "ppo": ("baselines", "PPO"),
+    "hiro": ("baselines", "HIRO"),
 }
 
 # what each name says it changes: training fields, and correction fields
 TIERS = {"use_action_tier", "use_subgoal_tier", "use_trajectory_tier"}
 TRAIN_DIFF = {
-    "wo_hpcc": {"model.use_subgoal_level", "model.use_trajectory_level", "loss.alignment",
-                "loss.use_prediction"},
+    "wo_hpcc": {
+        "model.use_subgoal_level",
+        "model.use_trajectory_level",
+        "loss.alignment",
+        "loss.use_prediction",
+    },
     "hpcc_as": {"model.use_trajectory_level", "loss.alignment"},
     "wo_trajectory_level": {"model.use_trajectory_level", "loss.alignment"},
     "hpcc_at": {"model.use_subgoal_level"},
     "wo_subgoal_level": {"model.use_subgoal_level"},
     "hpcc_st": {"model.use_action_level"},
-    "flat_head": {"model.flat_head", "model.use_subgoal_level", "model.use_trajectory_level",
-                  "loss.alignment", "loss.use_prediction"},
+    "flat_head": {
+        "model.flat_head",
+        "model.use_subgoal_level",
+        "model.use_trajectory_level",
+        "loss.alignment",
+        "loss.use_prediction",
+    },
     "wo_alignment": {"loss.alignment", "loss.use_score"},
     "sinkhorn_only": {"loss.use_score"},
     "score_field_only": {"loss.alignment"},
@@ -151,19 +167,41 @@ def test_t_interval():
 @pytest.mark.slow
 def test_tiny_run_writes_reports_and_resumes(tmp_path, capsys):
     out = str(tmp_path / "abl")
-    argv = ["--variants", "hpcc_full,only_pred", "--seeds", "1", "--preset", "tiny",
-            "--out", out, "--quiet", "--resamples", "20", "--eval-episodes", "4"]
+    argv = [
+        "--variants",
+        "hpcc_full,only_pred",
+        "--seeds",
+        "1",
+        "--preset",
+        "tiny",
+        "--out",
+        out,
+        "--quiet",
+        "--resamples",
+        "20",
+        "--eval-episodes",
+        "4",
+    ]
     assert ablations.main(argv) == 0
-    for f in ("config.json", "summary.json", "tables.md", "sr_vs_horizon_levels.png",
-              "epr_vs_k_levels.png", "sr_vs_horizon_prediction.png", "epr_vs_k_prediction.png",
-              "runs/hpcc_full_seed0.json", "runs/only_pred_seed0.json"):
+    for f in (
+        "config.json",
+        "summary.json",
+        "tables.md",
+        "sr_vs_horizon_levels.png",
+        "epr_vs_k_levels.png",
+        "sr_vs_horizon_prediction.png",
+        "epr_vs_k_prediction.png",
+        "runs/hpcc_full_seed0.json",
+        "runs/only_pred_seed0.json",
+    ):
         assert os.path.getsize(os.path.join(out, f)) > 0, f
     with open(os.path.join(out, "runs", "only_pred_seed0.json")) as f:
         op = json.load(f)
     with open(os.path.join(out, "runs", "hpcc_full_seed0.json")) as f:
         full = json.load(f)
-    assert not any(op["correction"][t] for t in ("use_action_tier", "use_subgoal_tier",
-                                                  "use_trajectory_tier"))
+    assert not any(
+        op["correction"][t] for t in ("use_action_tier", "use_subgoal_tier", "use_trajectory_tier")
+    )
     assert full["correction"]["use_action_tier"] and op["trained_as"] == full["trained_as"]
     with open(os.path.join(out, "summary.json")) as f:
         summ = json.load(f)
@@ -173,8 +211,10 @@ def test_tiny_run_writes_reports_and_resumes(tmp_path, capsys):
     text = open(os.path.join(out, "tables.md")).read()
     assert "HPCC-Full" in text and "Only Prediction (no refl)" in text and "AUC-PAC_5" in text
     # resumable: a second invocation recomputes nothing
-    stamps = {n: os.path.getmtime(os.path.join(out, "runs", f"{n}_seed0.json"))
-              for n in ("hpcc_full", "only_pred")}
+    stamps = {
+        n: os.path.getmtime(os.path.join(out, "runs", f"{n}_seed0.json"))
+        for n in ("hpcc_full", "only_pred")
+    }
     capsys.readouterr()
     assert ablations.main(argv) == 0
     assert "2 already done, 0 to run" in capsys.readouterr().out
@@ -184,10 +224,15 @@ def test_tiny_run_writes_reports_and_resumes(tmp_path, capsys):
 
 def _fake_run(seed, sr):
     ci = {"value": sr, "ci": [sr - 0.1, sr + 0.1]}
-    lv = {"epr": {str(k): {"value": 0.1 * k * sr} for k in range(1, 11)},
-          "auc_pac": {"5": {"value": 0.5 + sr}}}
-    return {"seed": seed, "success": {"overall": ci, "by_horizon": {"1": ci, "2": ci}},
-            "metrics": {"action": lv, "subgoal": lv}}
+    lv = {
+        "epr": {str(k): {"value": 0.1 * k * sr} for k in range(1, 11)},
+        "auc_pac": {"5": {"value": 0.5 + sr}},
+    }
+    return {
+        "seed": seed,
+        "success": {"overall": ci, "by_horizon": {"1": ci, "2": ci}},
+        "metrics": {"action": lv, "subgoal": lv},
+    }
 
 
 def test_aggregate_tables_and_plots_over_seeds(tmp_path):

@@ -10,10 +10,18 @@ from experiments import train_mjx
 from recapa_jax import metrics as M
 
 EXPECTED = [
-    "config.json", "demos.npz", "metrics.json", "results.md", "success_vs_horizon.png",
-    "epr_pac_vs_k.png", "pac_vs_length.png", "correction_trace.png",
-    "logs_correction_on.npz", "logs_correction_off.npz",
-    "steps_correction_on.jsonl", "steps_correction_off.jsonl",
+    "config.json",
+    "demos.npz",
+    "metrics.json",
+    "results.md",
+    "success_vs_horizon.png",
+    "epr_pac_vs_k.png",
+    "pac_vs_length.png",
+    "correction_trace.png",
+    "logs_correction_on.npz",
+    "logs_correction_off.npz",
+    "steps_correction_on.jsonl",
+    "steps_correction_off.jsonl",
 ]
 
 
@@ -42,8 +50,9 @@ def test_reported_numbers_recompute_from_saved_logs(run_dir):
         sr = float(logs["success"].mean())
         assert rep["success"][name]["overall"]["value"] == pytest.approx(sr)
         seed = 0 if name == "correction_on" else 1
-        res = M.metrics_from_log(os.path.join(run_dir, f"steps_{name}.jsonl"),
-                                 n_resamples=100, seed=seed, warn=False)
+        res = M.metrics_from_log(
+            os.path.join(run_dir, f"steps_{name}.jsonl"), n_resamples=100, seed=seed, warn=False
+        )
         d = res.to_dict()
         for level in ("action", "subgoal"):
             for k, v in rep["metrics"][name][level]["epr"].items():

@@ -48,8 +48,9 @@ def test_subgoal_switch_threshold_and_margin(sims, planner, expect):
 
 
 def test_subgoal_switch_never_passes_the_last_subgoal():
-    cur, switched, _ = corr.subgoal_switch(jnp.int32(1), jnp.int32(2), jnp.array([0.0, 0.0, 0.9]),
-                                           jnp.bool_(True), 0.4, 0.1)
+    cur, switched, _ = corr.subgoal_switch(
+        jnp.int32(1), jnp.int32(2), jnp.array([0.0, 0.0, 0.9]), jnp.bool_(True), 0.4, 0.1
+    )
     assert int(cur) == 1 and not bool(switched)
 
 

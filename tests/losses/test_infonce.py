@@ -52,10 +52,13 @@ def test_matches_numpy_reference(data, tau, in_batch, use_hard):
     ibm = np.asarray(distinct_anchor_mask(jnp.asarray(ep), jnp.asarray(st)))
     assert not ibm[0, 1] and ibm[0, 2]  # anchors 0 and 1 are the same (episode, step)
     loss, m = info_nce(
-        jnp.asarray(q, jnp.float32), jnp.asarray(k, jnp.float32),
+        jnp.asarray(q, jnp.float32),
+        jnp.asarray(k, jnp.float32),
         jnp.asarray(neg, jnp.float32) if use_hard else None,
         jnp.asarray(neg_mask) if use_hard else None,
-        temperature=tau, in_batch=in_batch, in_batch_mask=jnp.asarray(ibm),
+        temperature=tau,
+        in_batch=in_batch,
+        in_batch_mask=jnp.asarray(ibm),
     )
     ref, acc = _np_info_nce(q, k, neg if use_hard else None, neg_mask, ibm, tau, in_batch)
     np.testing.assert_allclose(float(loss), ref, rtol=2e-5, atol=2e-5)
@@ -67,8 +70,9 @@ def test_targets_detached(data):
     args = [jnp.asarray(x, jnp.float32) for x in (q, k, neg)]
 
     def f(q, k, n, stop):
-        return info_nce(q, k, n, jnp.asarray(neg_mask), temperature=0.1,
-                        stop_gradient_targets=stop)[0]
+        return info_nce(
+            q, k, n, jnp.asarray(neg_mask), temperature=0.1, stop_gradient_targets=stop
+        )[0]
 
     gq, gk, gn = jax.grad(f, argnums=(0, 1, 2))(*args, True)
     assert float(jnp.abs(gq).sum()) > 0

@@ -25,8 +25,13 @@ def test_matches_numpy_reference(weighting, reduction):
     sigma = rng.choice([0.05, 0.1, 0.5], size=b)
     xi = sigma[:, None] * rng.normal(size=(b, d))
     score = rng.normal(size=(b, d)) * 10
-    got = dsm_loss(jnp.asarray(score, jnp.float32), jnp.asarray(xi, jnp.float32),
-                   jnp.asarray(sigma, jnp.float32), weighting=weighting, reduction=reduction)
+    got = dsm_loss(
+        jnp.asarray(score, jnp.float32),
+        jnp.asarray(xi, jnp.float32),
+        jnp.asarray(sigma, jnp.float32),
+        weighting=weighting,
+        reduction=reduction,
+    )
     ref = _np_dsm(score, xi, sigma, weighting, reduction)
     np.testing.assert_allclose(float(got), ref, rtol=1e-5)
 
@@ -39,8 +44,9 @@ def test_exact_score_gives_zero_and_eq3_unweighted():
     # eq. 3 literally: || s + xi / sigma^2 ||^2 averaged over the batch
     s = jnp.zeros_like(xi)
     want = float(jnp.mean(jnp.sum((xi / sigma[:, None] ** 2) ** 2, -1)))
-    np.testing.assert_allclose(float(dsm_loss(s, xi, sigma, weighting="none", reduction="sum")),
-                               want, rtol=1e-6)
+    np.testing.assert_allclose(
+        float(dsm_loss(s, xi, sigma, weighting="none", reduction="sum")), want, rtol=1e-6
+    )
 
 
 def test_perturb_statistics():
@@ -62,12 +68,20 @@ def test_optimal_linear_score_of_a_gaussian():
     sig = 0.5
 
     def loss(scale):
-        return denoising_score_matching(lambda x, p, s: -scale * x, jax.random.PRNGKey(4), z,
-                                        None, (sig,), weighting="none", reduction="sum")
+        return denoising_score_matching(
+            lambda x, p, s: -scale * x,
+            jax.random.PRNGKey(4),
+            z,
+            None,
+            (sig,),
+            weighting="none",
+            reduction="sum",
+        )
 
     best = 1.0 / (1.0 + sig**2)
     assert float(loss(best)) < float(loss(best * 1.2)) and float(loss(best)) < float(
-        loss(best * 0.8))
+        loss(best * 0.8)
+    )
 
 
 def test_bad_options_raise():

@@ -23,8 +23,16 @@ from recapa_jax.losses import (
 )
 from recapa_jax.models import ModelConfig, init_params
 
-TINY = ModelConfig(d_model=16, num_heads=2, head_hidden=32, score_hidden=32, action_window=3,
-                   subgoal_window=6, subgoal_stride=2, trajectory_window=12)
+TINY = ModelConfig(
+    d_model=16,
+    num_heads=2,
+    head_hidden=32,
+    score_hidden=32,
+    action_window=3,
+    subgoal_window=6,
+    subgoal_stride=2,
+    trajectory_window=12,
+)
 KEY = jax.random.PRNGKey(7)
 
 
@@ -33,9 +41,17 @@ def setup():
     sc = SyntheticConfig()
     cfg = model_config_for(sc, TINY)
     episodes = make_synthetic_episodes(16, sc, seed=3)
-    batch = jax.jit(lambda e: make_batch(jax.random.PRNGKey(1), e, cfg, 8, 2,
-                                         simple_hard_negatives(sc.num_actions),
-                                         with_positive=True))(episodes)
+    batch = jax.jit(
+        lambda e: make_batch(
+            jax.random.PRNGKey(1),
+            e,
+            cfg,
+            8,
+            2,
+            simple_hard_negatives(sc.num_actions),
+            with_positive=True,
+        )
+    )(episodes)
     params = jax.jit(lambda: init_params(jax.random.PRNGKey(0), cfg))()
     return cfg, params, batch
 
@@ -43,8 +59,7 @@ def setup():
 def _routing(params, cfg, loss_cfg, batch):
     """({term: {module: sum |d term / d module params|}}, {term: value}) from one jacrev
     program; "total" is L_total."""
-    names = sorted(jax.eval_shape(lambda p: stage2_terms(p, cfg, loss_cfg, batch, KEY)[0],
-                                  params))
+    names = sorted(jax.eval_shape(lambda p: stage2_terms(p, cfg, loss_cfg, batch, KEY)[0], params))
 
     def vec(p):
         total, metrics = total_loss(p, cfg, loss_cfg, batch, KEY)
@@ -54,8 +69,10 @@ def _routing(params, cfg, loss_cfg, batch):
     @jax.jit
     def jac(p):
         j, values = jax.jacrev(vec, has_aux=True)(p)
-        norms = {m: sum(jnp.abs(x).reshape(x.shape[0], -1).sum(1) for x in jax.tree.leaves(t))
-                 for m, t in j["params"].items()}
+        norms = {
+            m: sum(jnp.abs(x).reshape(x.shape[0], -1).sum(1) for x in jax.tree.leaves(t))
+            for m, t in j["params"].items()
+        }
         return norms, values
 
     per_module, values = jax.device_get(jac(params))
@@ -118,9 +135,14 @@ def test_total_is_the_weighted_sum_with_paper_defaults(routing_and_values):
     lc = LossConfig()
     assert (lc.lambda_pred, lc.lambda_score, lc.lambda_sinkhorn) == (0.5, 0.2, 0.1)
     t = routing_and_values[1]
-    want = (t["bc"] + t["subgoal"] + t["subgoal_pred"]
-            + 0.5 * (t["pred_action"] + t["pred_subgoal"])
-            + 0.2 * (t["score_action"] + t["score_subgoal"]) + 0.1 * t["align"])
+    want = (
+        t["bc"]
+        + t["subgoal"]
+        + t["subgoal_pred"]
+        + 0.5 * (t["pred_action"] + t["pred_subgoal"])
+        + 0.2 * (t["score_action"] + t["score_subgoal"])
+        + 0.1 * t["align"]
+    )
     np.testing.assert_allclose(t["total"], want, rtol=1e-5)
     assert all(np.isfinite(v) for v in t.values()) and t["align"] >= -1e-4
 
@@ -168,8 +190,9 @@ def test_alignment_needs_the_trajectory_level(setup):
     cfg, params, batch = setup
     no_traj = cfg.replace(use_trajectory_level=False)
     p = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), no_traj))
-    b = batch.replace(trajectory=None, negatives={k: v for k, v in batch.negatives.items()
-                                                  if k != "trajectory"})
+    b = batch.replace(
+        trajectory=None, negatives={k: v for k, v in batch.negatives.items() if k != "trajectory"}
+    )
     with pytest.raises(ValueError, match="use_trajectory_level"):
         jax.eval_shape(lambda p: stage2_terms(p, no_traj, LossConfig(), b, KEY), p)
 
@@ -180,8 +203,7 @@ def test_behaviour_cloning_matches_numpy():
     labels = np.array([0, 3, 1, 1, 2])
     loss, m = behaviour_cloning(jnp.asarray(logits, jnp.float32), jnp.asarray(labels))
     lse = np.log(np.exp(logits).sum(1))
-    np.testing.assert_allclose(float(loss), np.mean(lse - logits[np.arange(5), labels]),
-                               rtol=1e-5)
+    np.testing.assert_allclose(float(loss), np.mean(lse - logits[np.arange(5), labels]), rtol=1e-5)
     np.testing.assert_allclose(float(m["acc"]), np.mean(logits.argmax(1) == labels))
 
 
@@ -190,16 +212,25 @@ def test_subgoal_alignment_matches_numpy():
     b, s, d = 4, 3, 6
     z = rng.normal(size=(b, d))
     text = rng.normal(size=(b, s, d))
-    tokens = np.array([[[2, 5], [3, 6], [2, 5]],  # subgoals 0 and 2 share a text
-                       [[4, 7], [3, 6], [0, 0]],
-                       [[2, 5], [4, 6], [0, 0]],
-                       [[3, 7], [2, 6], [4, 5]]])
+    tokens = np.array(
+        [
+            [[2, 5], [3, 6], [2, 5]],  # subgoals 0 and 2 share a text
+            [[4, 7], [3, 6], [0, 0]],
+            [[2, 5], [4, 6], [0, 0]],
+            [[3, 7], [2, 6], [4, 5]],
+        ]
+    )
     num = np.array([3, 2, 2, 3])
     target = np.array([0, 1, 0, 2])
     tau = 0.2
-    loss, m = subgoal_alignment_loss(jnp.asarray(z, jnp.float32), jnp.asarray(text, jnp.float32),
-                                     jnp.asarray(tokens), jnp.asarray(num), jnp.asarray(target),
-                                     temperature=tau)
+    loss, m = subgoal_alignment_loss(
+        jnp.asarray(z, jnp.float32),
+        jnp.asarray(text, jnp.float32),
+        jnp.asarray(tokens),
+        jnp.asarray(num),
+        jnp.asarray(target),
+        temperature=tau,
+    )
 
     def unit(x):
         return x / np.linalg.norm(x, axis=-1, keepdims=True)

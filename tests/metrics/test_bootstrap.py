@@ -46,8 +46,9 @@ def _random_data(seed=0, E=40, T=12):
     return e, L, sub, cat
 
 
-@pytest.mark.parametrize("estimator, ipcw", [("simple", False), ("simple", True),
-                                             ("matched", False), ("matched", True)])
+@pytest.mark.parametrize(
+    "estimator, ipcw", [("simple", False), ("simple", True), ("matched", False), ("matched", True)]
+)
 def test_weighted_sums_equal_explicit_resample(estimator, ipcw):
     e, L, sub, cat = _random_data()
     E, T = e.shape
@@ -60,9 +61,21 @@ def test_weighted_sums_equal_explicit_resample(estimator, ipcw):
         }
         t0 = _first_error_times(e_)
         return prepare_level(
-            e_, L_, t0, K, estimator=estimator, contexts=ctx, latent=None,
-            match_on=("subgoal", "category"), ipcw=ipcw, ipcw_strata=("category",), t0_bins=1,
-            time_bin_width=10, exclude_own_episode=False, n_neighbors=1, metric="euclidean",
+            e_,
+            L_,
+            t0,
+            K,
+            estimator=estimator,
+            contexts=ctx,
+            latent=None,
+            match_on=("subgoal", "category"),
+            ipcw=ipcw,
+            ipcw_strata=("category",),
+            t0_bins=1,
+            time_bin_width=10,
+            exclude_own_episode=False,
+            n_neighbors=1,
+            metric="euclidean",
             max_latent_pairs=10**6,
         )
 
@@ -73,8 +86,9 @@ def test_weighted_sums_equal_explicit_resample(estimator, ipcw):
         idx = np.repeat(np.arange(E), W[b].astype(int))
         ref = evaluate(prep(e[idx], L[idx], sub[idx], cat[idx]), np.ones((1, idx.size)))
         for key in ("q", "p_ctrl", "epr", "n_case"):
-            np.testing.assert_allclose(got[key][b], ref[key][0], rtol=1e-12, atol=1e-12,
-                                       equal_nan=True, err_msg=key)
+            np.testing.assert_allclose(
+                got[key][b], ref[key][0], rtol=1e-12, atol=1e-12, equal_nan=True, err_msg=key
+            )
 
 
 def test_same_seed_same_cis_other_seed_differs():

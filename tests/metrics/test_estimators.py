@@ -79,7 +79,13 @@ def test_ipcw_by_hand():
     cat = np.array(["A", "A", "B", "B"])
     cc = error_propagation(e, L, k=2, estimator="simple", ipcw=False, category=cat, **NO_BOOT)
     iw = error_propagation(
-        e, L, k=2, estimator="simple", ipcw=True, ipcw_strata=("category",), category=cat,
+        e,
+        L,
+        k=2,
+        estimator="simple",
+        ipcw=True,
+        ipcw_strata=("category",),
+        category=cat,
         **NO_BOOT,
     )
     # complete case q(2) = (1 + 0 + 0) / 3; IPCW: A rate 1/1 weighted by N_A = 2,
@@ -95,14 +101,26 @@ def test_ipcw_t0_bins_collapse_within_category():
     # to the early bin of the same category (not to category B).
     # A: early cases [1,1,1,0,0] (t0=0, k=2: 1) x2; late case t0=3, L=5 (k=2 censored)
     # B: [1,0,0,0,0] x2 (k=2: 0)
-    e = np.array([
-        [1, 1, 1, 0, 0], [1, 1, 1, 0, 0], [0, 0, 0, 1, 1], [1, 0, 0, 0, 0], [1, 0, 0, 0, 0],
-    ])
+    e = np.array(
+        [
+            [1, 1, 1, 0, 0],
+            [1, 1, 1, 0, 0],
+            [0, 0, 0, 1, 1],
+            [1, 0, 0, 0, 0],
+            [1, 0, 0, 0, 0],
+        ]
+    )
     L = np.full(5, 5)
     cat = np.array([0, 0, 0, 1, 1])
     r = error_propagation(
-        e, L, k=2, estimator="simple", category=cat, ipcw_strata=("t0", "category"),
-        ipcw_t0_bins=2, **NO_BOOT,
+        e,
+        L,
+        k=2,
+        estimator="simple",
+        category=cat,
+        ipcw_strata=("t0", "category"),
+        ipcw_t0_bins=2,
+        **NO_BOOT,
     )
     # A carries 3 of 5 cases with rate 1, B 2 of 5 with rate 0
     assert r.case_rate[2].value == pytest.approx(3 / 5)
@@ -124,8 +142,9 @@ def test_matched_exact_by_hand():
     # k=1 controls (t~+1 < L, error-free prefix): (ep,t~)->outcome, cell
     # (0,0)->1 sub0; (1,0)->0 sub0; (1,1)->0 sub1; (2,0)->0 sub1; (2,1)->1 sub0
     # cell sub0 rate = 2/3; both cases in sub0: EPR = ((0 - 2/3) + (1 - 2/3)) / 2 = -1/6
-    r = error_propagation(e, L, k=2, windows=(), estimator="matched", subgoal=sub, ipcw=False,
-                          **NO_BOOT)
+    r = error_propagation(
+        e, L, k=2, windows=(), estimator="matched", subgoal=sub, ipcw=False, **NO_BOOT
+    )
     assert r.settings["match_on"] == ["subgoal"]
     assert r.epr[1].value == pytest.approx(-1 / 6)
     assert r.control_rate[1].value == pytest.approx(2 / 3)
@@ -136,8 +155,9 @@ def test_matched_exact_by_hand():
     s = error_propagation(e, L, k=2, windows=(), estimator="simple", ipcw=False, **NO_BOOT)
     assert s.epr[1].value == pytest.approx(0.1)
     # no matching keys = one cell of every control = the simple estimator here
-    n = error_propagation(e, L, k=2, windows=(), estimator="matched", match_on=(), ipcw=False,
-                          subgoal=sub, **NO_BOOT)
+    n = error_propagation(
+        e, L, k=2, windows=(), estimator="matched", match_on=(), ipcw=False, subgoal=sub, **NO_BOOT
+    )
     assert n.epr[1].value == pytest.approx(0.1)
 
 
@@ -145,8 +165,17 @@ def test_matched_exclude_own_by_hand():
     e, L, sub = toy_matched()
     # case ep0: sub0 controls of other episodes (1,0)->0, (2,1)->1: 1/2
     # case ep2: (0,0)->1, (1,0)->0: 1/2 -> EPR = ((0 - .5) + (1 - .5)) / 2 = 0
-    r = error_propagation(e, L, k=1, windows=(), estimator="matched", subgoal=sub, ipcw=False,
-                          exclude_own_episode=True, **NO_BOOT)
+    r = error_propagation(
+        e,
+        L,
+        k=1,
+        windows=(),
+        estimator="matched",
+        subgoal=sub,
+        ipcw=False,
+        exclude_own_episode=True,
+        **NO_BOOT,
+    )
     assert r.epr[1].value == pytest.approx(0.0)
     assert r.control_rate[1].value == pytest.approx(0.5)
 
@@ -155,8 +184,9 @@ def test_matched_unmatched_case_flagged():
     e, L, sub = toy_matched()
     sub2 = sub.copy()
     sub2[2, 2] = 7  # ep2's case now sits in a cell with no control
-    r = error_propagation(e, L, k=1, windows=(), estimator="matched", subgoal=sub2, ipcw=False,
-                          **NO_BOOT)
+    r = error_propagation(
+        e, L, k=1, windows=(), estimator="matched", subgoal=sub2, ipcw=False, **NO_BOOT
+    )
     # only ep0 is matched: 0 - 2/3 with sub0 controls (0,0)->1, (1,0)->0, (2,1)->1
     assert r.epr[1].value == pytest.approx(-2 / 3)
     assert r.epr[1].n == 1
@@ -197,9 +227,14 @@ def test_pac_functions_by_hand():
 
 def test_pac_through_the_estimator():
     # q(k) for three lags from 4 cases all observed: q = [1, .5, .25]
-    e = np.array([
-        [1, 1, 1, 1], [1, 1, 1, 0], [1, 1, 0, 0], [1, 1, 0, 0],
-    ])
+    e = np.array(
+        [
+            [1, 1, 1, 1],
+            [1, 1, 1, 0],
+            [1, 1, 0, 0],
+            [1, 1, 0, 0],
+        ]
+    )
     r = error_propagation(e, k=3, windows=(3,), estimator="simple", **NO_BOOT)
     assert [r.case_rate[k].value for k in (1, 2, 3)] == pytest.approx([1.0, 0.5, 0.25])
     assert r.pac_ratio[3].value == pytest.approx(0.25)
@@ -266,8 +301,15 @@ def test_censoring_guard_quantile():
 
 def test_case_times_override():
     e = np.array([[0, 1, 1, 0], [0, 0, 1, 0], [0, 0, 0, 0]], dtype=bool)
-    r = error_propagation(e, k=1, windows=(), estimator="simple", ipcw=False,
-                          case_times=np.array([1, -1, -1]), **NO_BOOT)
+    r = error_propagation(
+        e,
+        k=1,
+        windows=(),
+        estimator="simple",
+        ipcw=False,
+        case_times=np.array([1, -1, -1]),
+        **NO_BOOT,
+    )
     assert r.n_cases == 1 and r.case_rate[1].value == 1.0
     with pytest.raises(ValueError, match="not an error step"):
         error_propagation(e, case_times=np.array([0, -1, -1]), **NO_BOOT)
@@ -277,8 +319,9 @@ def test_case_times_override():
 
 def test_both_levels_share_resamples_and_json_keys():
     e, L = toy_simple()
-    res = metrics_from_arrays({"action": e, "subgoal": e}, L, k=3, estimator="simple",
-                              n_resamples=40, warn=False)
+    res = metrics_from_arrays(
+        {"action": e, "subgoal": e}, L, k=3, estimator="simple", n_resamples=40, warn=False
+    )
     a, s = res["action"], res["subgoal"]
     np.testing.assert_array_equal(a.replicates["epr"], s.replicates["epr"])
     d = res.to_dict()

@@ -20,8 +20,12 @@ def rows_from_episodes(ea, es, L, *, family=None, horizon=None, subgoal=None, in
     out = []
     for i in range(ea.shape[0]):
         for t in range(L[i]):
-            r = {"episode": f"ep{i}", "step": t, "error_action": int(ea[i, t]),
-                 "error_subgoal": bool(es[i, t])}
+            r = {
+                "episode": f"ep{i}",
+                "step": t,
+                "error_action": int(ea[i, t]),
+                "error_subgoal": bool(es[i, t]),
+            }
             if family is not None:
                 r["family"] = family[i]
             if horizon is not None:
@@ -90,15 +94,19 @@ def test_dict_of_arrays_interleaved_rows():
     ea, es, _, _, _, _ = episodes(1, E=4, T=5)
     L = np.full(4, 5)
     ep, st = np.meshgrid(np.arange(4), np.arange(5))  # step-major order
-    table = {"episode": ep.ravel(), "step": st.ravel(),
-             "error_action": ea[ep.ravel(), st.ravel()],
-             "error_subgoal": es[ep.ravel(), st.ravel()]}
+    table = {
+        "episode": ep.ravel(),
+        "step": st.ravel(),
+        "error_action": ea[ep.ravel(), st.ravel()],
+        "error_subgoal": es[ep.ravel(), st.ravel()],
+    }
     t = steps_to_episodes(table)
     np.testing.assert_array_equal(t.errors["action"], ea)
     r = metrics_from_steps(table, k=2, n_resamples=0, warn=False)
     ref = error_propagation(ea, L, k=2, n_resamples=0, warn=False)
     assert r["action"].epr[1].value == ref.epr[1].value or (
-        np.isnan(ref.epr[1].value) and np.isnan(r["action"].epr[1].value))
+        np.isnan(ref.epr[1].value) and np.isnan(r["action"].epr[1].value)
+    )
 
 
 def test_column_mapping_and_step_base(tmp_path):
@@ -130,8 +138,7 @@ def test_column_mapping_and_step_base(tmp_path):
 )
 def test_bad_step_sequences(steps, episodes_, match):
     n = len(steps)
-    table = {"episode": episodes_, "step": steps, "error_action": [0] * n,
-             "error_subgoal": [0] * n}
+    table = {"episode": episodes_, "step": steps, "error_action": [0] * n, "error_subgoal": [0] * n}
     if match is None:
         t = steps_to_episodes(table)
         np.testing.assert_array_equal(t.lengths, [3, 1])
@@ -141,8 +148,10 @@ def test_bad_step_sequences(steps, episodes_, match):
 
 
 def test_bad_values_name_the_line(tmp_path):
-    rows = [{"episode": 0, "step": 0, "error_action": 0, "error_subgoal": 0},
-            {"episode": 0, "step": 1, "error_action": 2, "error_subgoal": 0}]
+    rows = [
+        {"episode": 0, "step": 0, "error_action": 0, "error_subgoal": 0},
+        {"episode": 0, "step": 1, "error_action": 2, "error_subgoal": 0},
+    ]
     write_jsonl(tmp_path / "v.jsonl", rows)
     with pytest.raises(ValueError, match="'error_action' at line 2 has value 2"):
         read_log(tmp_path / "v.jsonl")
@@ -187,15 +196,24 @@ def test_malformed_files(tmp_path):
 
 
 def test_horizon_must_be_constant_within_episode():
-    table = {"episode": [0, 0], "step": [0, 1], "error_action": [0, 1], "error_subgoal": [0, 0],
-             "horizon": [2, 3]}
+    table = {
+        "episode": [0, 0],
+        "step": [0, 1],
+        "error_action": [0, 1],
+        "error_subgoal": [0, 0],
+        "horizon": [2, 3],
+    }
     with pytest.raises(ValueError, match="horizon\\) changes within episode 0"):
         steps_to_episodes(table)
 
 
 def test_log_without_errors_is_flagged():
-    table = {"episode": [0, 0, 1], "step": [0, 1, 0], "error_action": [0, 0, 0],
-             "error_subgoal": [0, 0, 0]}
+    table = {
+        "episode": [0, 0, 1],
+        "step": [0, 1, 0],
+        "error_action": [0, 0, 0],
+        "error_subgoal": [0, 0, 0],
+    }
     r = metrics_from_steps(table, k=2, n_resamples=10, warn=False)
     for lvl in ("action", "subgoal"):
         d = r[lvl].to_dict()
@@ -222,8 +240,9 @@ def test_injected_cases():
     assert a.settings["cases"] == "injected"
     assert any("not cases" in n for n in a.notes)
     with pytest.raises(ValueError, match="needs an 'injected' column"):
-        injected_case_times(steps_to_episodes({k: v for k, v in table.items()
-                                               if k != "injected"}), "action")
+        injected_case_times(
+            steps_to_episodes({k: v for k, v in table.items() if k != "injected"}), "action"
+        )
 
 
 def test_metrics_from_episodes_duck_typed():
@@ -239,7 +258,14 @@ def test_metrics_from_episodes_duck_typed():
 
     r = metrics_from_episodes(Eps(), k=2, n_resamples=0, warn=False)
     assert r["action"].settings["match_on"] == ["subgoal", "horizon", "category"]
-    ref = error_propagation(ea, L, k=2, subgoal=sub, horizon=hor,
-                            category=np.take_along_axis(Eps.family, sub, 1), n_resamples=0,
-                            warn=False)
+    ref = error_propagation(
+        ea,
+        L,
+        k=2,
+        subgoal=sub,
+        horizon=hor,
+        category=np.take_along_axis(Eps.family, sub, 1),
+        n_resamples=0,
+        warn=False,
+    )
     assert r["action"].to_dict()["epr"] == ref.to_dict()["epr"]

@@ -41,8 +41,7 @@ def test_estimates_inside_ci_around_analytic(estimator):
     if estimator == "matched":
         rng = np.random.default_rng(5)
         kw = dict(subgoal=rng.integers(0, 3, size=e.shape), category=rng.integers(0, 2, 20_000))
-    r = error_propagation(e, L, k=5, estimator=estimator, n_resamples=300, seed=1, warn=False,
-                          **kw)
+    r = error_propagation(e, L, k=5, estimator=estimator, n_resamples=300, seed=1, warn=False, **kw)
     lags = np.arange(1, 6)
     truth = markov_epr(A, B, lags)
     qt = markov_case_rate(A, B, lags)
@@ -76,8 +75,17 @@ def test_ci_coverage_at_nominal_rate(estimator):
         kw = {}
         if estimator == "matched":
             kw = dict(subgoal=np.random.default_rng(rep).integers(0, 3, size=e.shape))
-        r = error_propagation(e, L, k=3, windows=(3,), estimator=estimator, n_resamples=200,
-                              seed=rep, warn=False, **kw)
+        r = error_propagation(
+            e,
+            L,
+            k=3,
+            windows=(3,),
+            estimator=estimator,
+            n_resamples=200,
+            seed=rep,
+            warn=False,
+            **kw,
+        )
         for j, k in enumerate(lags):
             lo, hi = r.epr[k].ci
             cover[j] += lo <= truth[j] <= hi
@@ -115,8 +123,9 @@ def test_ipcw_removes_censoring_bias():
     # truth over the cases (episodes with an observed first error), had they continued
     q_true = np.mean([markov_case_rate(a[i], b[i], lags) for i in np.flatnonzero(has)], axis=0)
     epr_true = np.mean([markov_epr(a[i], b[i], lags) for i in np.flatnonzero(has)], axis=0)
-    kw = dict(k=8, windows=(), category=cat, estimator="matched", n_resamples=200, seed=0,
-              warn=False)
+    kw = dict(
+        k=8, windows=(), category=cat, estimator="matched", n_resamples=200, seed=0, warn=False
+    )
     cc = error_propagation(e, L, ipcw=False, **kw)
     iw = error_propagation(e, L, ipcw=True, **kw)
     assert iw.settings["ipcw_strata"] == ["t0", "category"]

@@ -27,8 +27,14 @@ def markov_table(E, a, b, seed, T=30):
     rng = np.random.default_rng(seed)
     L = rng.integers(15, T + 1, E)
     fam = np.array(["pick", "heat"])[np.arange(E) % 2]
-    rows = {"episode": [], "step": [], "error_action": [], "error_subgoal": [], "family": [],
-            "subgoal_id": []}
+    rows = {
+        "episode": [],
+        "step": [],
+        "error_action": [],
+        "error_subgoal": [],
+        "family": [],
+        "subgoal_id": [],
+    }
     for i in range(E):
         for t in range(L[i]):
             rows["episode"].append(i)
@@ -63,11 +69,26 @@ def test_json_layout_is_stable():
     for key in ("pac_slope", "epr_slope"):
         assert set(lvl[key]) >= {"value", "ci", "n"}
     s = lvl["settings"]
-    for key in ("estimator", "ipcw", "ipcw_strata", "match_on", "lags", "windows",
-                "pac_range", "pac_eps", "n_resamples", "seed", "confidence"):
+    for key in (
+        "estimator",
+        "ipcw",
+        "ipcw_strata",
+        "match_on",
+        "lags",
+        "windows",
+        "pac_range",
+        "pac_eps",
+        "n_resamples",
+        "seed",
+        "confidence",
+    ):
         assert key in s
-    assert set(lvl["censoring"]) == {"quantile", "remaining_horizon_quantile", "max_safe_lag",
-                                     "flagged"}
+    assert set(lvl["censoring"]) == {
+        "quantile",
+        "remaining_horizon_quantile",
+        "max_safe_lag",
+        "flagged",
+    }
     assert "ipcw_coverage" in lvl["diagnostics"]
 
 
@@ -78,7 +99,9 @@ def test_nan_becomes_null_with_reason(tmp_path):
     assert "NaN" not in text
     d = json.loads((tmp_path / "r.json").read_text())
     assert d["action"]["epr"]["1"] == {
-        "value": None, "ci": [None, None], "n": 0,
+        "value": None,
+        "ci": [None, None],
+        "n": 0,
         "reason": "no episode has an error at level 'action' (no cases)",
     }
 
@@ -94,14 +117,17 @@ def test_tables_print():
 def test_compare_difference_and_relative_reduction():
     ea, La = simulate_markov_errors(3000, 30, 0.7, 0.1, seed=1)  # EPR_1 = 0.6
     eb, Lb = simulate_markov_errors(3000, 30, 0.4, 0.1, seed=2)  # EPR_1 = 0.3
-    ra = metrics_from_arrays({"action": ea}, La, k=3, n_resamples=200, seed=0, label="base",
-                             warn=False)
-    rb = metrics_from_arrays({"action": eb}, Lb, k=3, n_resamples=200, seed=1, label="ours",
-                             warn=False)
+    ra = metrics_from_arrays(
+        {"action": ea}, La, k=3, n_resamples=200, seed=0, label="base", warn=False
+    )
+    rb = metrics_from_arrays(
+        {"action": eb}, Lb, k=3, n_resamples=200, seed=1, label="ours", warn=False
+    )
     c = compare(ra, rb)
     row = c.rows["action"]["EPR_1"]
     assert row["difference"].value == pytest.approx(
-        rb["action"].epr[1].value - ra["action"].epr[1].value)
+        rb["action"].epr[1].value - ra["action"].epr[1].value
+    )
     lo, hi = row["difference"].ci
     assert lo <= -0.3 <= hi
     rel = row["relative_reduction"]
@@ -111,8 +137,9 @@ def test_compare_difference_and_relative_reduction():
     assert "EPR_1" in d["levels"]["action"] and "AUC-PAC_5" in d["levels"]["action"]
     assert "rel. reduction" in str(c)
     with pytest.raises(ValueError, match="not independent"):
-        compare(ra, metrics_from_arrays({"action": eb}, Lb, k=3, n_resamples=200, seed=0,
-                                        warn=False))
+        compare(
+            ra, metrics_from_arrays({"action": eb}, Lb, k=3, n_resamples=200, seed=0, warn=False)
+        )
 
 
 def test_group_by_family_and_length():
@@ -139,8 +166,17 @@ def test_matching_robustness_report():
     sub = rng.integers(0, 3, e.shape)
     cat = rng.integers(0, 2, 1500)
     lat = rng.normal(size=e.shape + (2,))
-    rep = matching_robustness(e, L, subgoal=sub, category=cat, latent=lat, k=3, n_resamples=50,
-                              warn=False, max_latent_pairs=10**8)
+    rep = matching_robustness(
+        e,
+        L,
+        subgoal=sub,
+        category=cat,
+        latent=lat,
+        k=3,
+        n_resamples=50,
+        warn=False,
+        max_latent_pairs=10**8,
+    )
     assert rep.reference == "subgoal+category"
     assert "none (all controls)" in rep.results
     assert "subgoal+category [other episodes]" in rep.results
@@ -154,10 +190,12 @@ def test_matching_robustness_report():
 
 def test_plot_curves(tmp_path):
     e, L = simulate_markov_errors(300, 20, 0.6, 0.1, seed=0)
-    a = metrics_from_arrays({"action": e, "subgoal": e}, L, k=5, n_resamples=20, label="a",
-                            warn=False)
-    b = metrics_from_arrays({"action": e, "subgoal": e}, L, k=5, n_resamples=20, seed=1,
-                            label="b", warn=False)
+    a = metrics_from_arrays(
+        {"action": e, "subgoal": e}, L, k=5, n_resamples=20, label="a", warn=False
+    )
+    b = metrics_from_arrays(
+        {"action": e, "subgoal": e}, L, k=5, n_resamples=20, seed=1, label="b", warn=False
+    )
     out = plot_curves([a, b], tmp_path / "sub" / "curves.png", title="t")
     assert (tmp_path / "sub" / "curves.png").stat().st_size > 1000
     assert out.endswith("curves.png")
@@ -169,8 +207,19 @@ def test_plot_curves(tmp_path):
 def test_cli_end_to_end(tmp_path, capsys):
     write_jsonl(tmp_path / "ours.jsonl", markov_table(150, 0.4, 0.1, seed=5))
     write_jsonl(tmp_path / "base.jsonl", markov_table(150, 0.7, 0.1, seed=6))
-    rc = main([str(tmp_path / "ours.jsonl"), "--k", "1..4", "--resamples", "50",
-               "--json", str(tmp_path / "out.json"), "--plot", str(tmp_path / "p.png")])
+    rc = main(
+        [
+            str(tmp_path / "ours.jsonl"),
+            "--k",
+            "1..4",
+            "--resamples",
+            "50",
+            "--json",
+            str(tmp_path / "out.json"),
+            "--plot",
+            str(tmp_path / "p.png"),
+        ]
+    )
     assert rc == 0
     out = capsys.readouterr().out
     assert "level 'action'" in out and "level 'subgoal'" in out
@@ -180,25 +229,67 @@ def test_cli_end_to_end(tmp_path, capsys):
     assert d["action"]["settings"]["estimator"] == "matched"  # family + subgoal_id present
     assert (tmp_path / "p.png").exists()
 
-    rc = main([str(tmp_path / "base.jsonl"), "--compare", str(tmp_path / "ours.jsonl"),
-               "--level", "action", "--k", "3", "--resamples", "50", "--estimator", "simple",
-               "--no-context", "--json", str(tmp_path / "cmp.json"), "--plot",
-               str(tmp_path / "cmp.png"), "--quiet"])
+    rc = main(
+        [
+            str(tmp_path / "base.jsonl"),
+            "--compare",
+            str(tmp_path / "ours.jsonl"),
+            "--level",
+            "action",
+            "--k",
+            "3",
+            "--resamples",
+            "50",
+            "--estimator",
+            "simple",
+            "--no-context",
+            "--json",
+            str(tmp_path / "cmp.json"),
+            "--plot",
+            str(tmp_path / "cmp.png"),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     d = json.loads((tmp_path / "cmp.json").read_text())
     assert list(d["models"]) == ["base", "ours"]
     assert d["comparisons"][0]["other"] == "ours"
     assert list(d["models"]["base"]) == ["action"]
 
-    rc = main([str(tmp_path / "ours.jsonl"), "--k", "2", "--resamples", "20", "--robustness",
-               "--match-on", "family,subgoal", "--json", str(tmp_path / "rb.json"), "--quiet"])
+    rc = main(
+        [
+            str(tmp_path / "ours.jsonl"),
+            "--k",
+            "2",
+            "--resamples",
+            "20",
+            "--robustness",
+            "--match-on",
+            "family,subgoal",
+            "--json",
+            str(tmp_path / "rb.json"),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     d = json.loads((tmp_path / "rb.json").read_text())
     assert d["action"]["settings"]["match_on"] == ["category", "subgoal"]
     assert d["subgoal"]["robustness"]["reference"] == "subgoal+category"
 
-    rc = main([str(tmp_path / "ours.jsonl"), "--group-by", "family", "--k", "3",
-               "--resamples", "20", "--json", str(tmp_path / "g.json"), "--quiet"])
+    rc = main(
+        [
+            str(tmp_path / "ours.jsonl"),
+            "--group-by",
+            "family",
+            "--k",
+            "3",
+            "--resamples",
+            "20",
+            "--json",
+            str(tmp_path / "g.json"),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     assert set(json.loads((tmp_path / "g.json").read_text())["groups"]) == {"heat", "pick"}
 
@@ -222,8 +313,12 @@ def test_cli_errors(tmp_path, capsys):
 
 
 def test_cli_help_as_module():
-    p = subprocess.run([sys.executable, "-m", "recapa_jax.metrics", "--help"],
-                       capture_output=True, text=True, check=True)
+    p = subprocess.run(
+        [sys.executable, "-m", "recapa_jax.metrics", "--help"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert "--compare" in p.stdout and "--json" in p.stdout and "EPR" in p.stdout
 
 

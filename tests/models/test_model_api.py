@@ -30,8 +30,16 @@ from recapa_jax.models import (
 from recapa_jax.models.text_encoder import BagTextEncoder
 from recapa_jax.train.config import ExperimentConfig, variant
 
-TINY = ModelConfig(d_model=16, num_heads=2, head_hidden=32, score_hidden=32, action_window=3,
-                   subgoal_window=6, subgoal_stride=2, trajectory_window=12)
+TINY = ModelConfig(
+    d_model=16,
+    num_heads=2,
+    head_hidden=32,
+    score_hidden=32,
+    action_window=3,
+    subgoal_window=6,
+    subgoal_stride=2,
+    trajectory_window=12,
+)
 SC = SyntheticConfig()
 CFG = model_config_for(SC, TINY)
 
@@ -39,8 +47,11 @@ CFG = model_config_for(SC, TINY)
 @pytest.fixture(scope="module")
 def setup():
     episodes = make_synthetic_episodes(16, SC, seed=3)
-    batch = jax.jit(lambda e: make_batch(jax.random.PRNGKey(1), e, CFG, 8, 2,
-                                         simple_hard_negatives(SC.num_actions)))(episodes)
+    batch = jax.jit(
+        lambda e: make_batch(
+            jax.random.PRNGKey(1), e, CFG, 8, 2, simple_hard_negatives(SC.num_actions)
+        )
+    )(episodes)
     params = jax.jit(lambda: init_params(jax.random.PRNGKey(0), CFG))()
     return params, batch
 
@@ -132,12 +143,14 @@ def test_inference_function_shapes(probe):
     np.testing.assert_allclose(np.linalg.norm(out["z_hat"], axis=-1), 1.0, rtol=1e-4)
     assert np.abs(out["z_hat"][:, 0] - out["z_hat"][:, 1]).max() > 1e-5  # candidate matters
     assert out["cand_sim"].shape == (b, 3, s)
-    np.testing.assert_allclose(out["cand_sim"],
-                               np.einsum("bkd,bsd->bks", out["z_hat"], out["text"]), atol=1e-5)
+    np.testing.assert_allclose(
+        out["cand_sim"], np.einsum("bkd,bsd->bks", out["z_hat"], out["text"]), atol=1e-5
+    )
     assert out["text"].shape == (b, s, d) and out["z_s"].shape == (b, d)
     assert out["sim"].shape == (b, s) and np.abs(out["sim"]).max() <= 1 + 1e-5
-    np.testing.assert_allclose(out["sim"], np.einsum("bd,bsd->bs", out["z_s"], out["text"]),
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        out["sim"], np.einsum("bd,bsd->bs", out["z_s"], out["text"]), atol=1e-5
+    )
     tok, w = out["traj"]
     assert tok.shape == (b, CFG.trajectory_window, d) and w.shape == (b, CFG.trajectory_window)
     np.testing.assert_array_equal(w, np.asarray(batch.trajectory.valid, np.float32))
@@ -150,16 +163,55 @@ def test_inference_function_shapes(probe):
 @pytest.mark.parametrize(
     "name, modules",
     [
-        ("full", {"text_encoder", "action_encoder", "action_head", "action_predictor",
-                  "score_action", "subgoal_encoder", "subgoal_predictor", "score_subgoal",
-                  "trajectory_encoder"}),
-        ("wo_subgoal_level", {"text_encoder", "action_encoder", "action_head",
-                              "action_predictor", "score_action", "trajectory_encoder"}),
-        ("wo_trajectory_level", {"text_encoder", "action_encoder", "action_head",
-                                 "action_predictor", "score_action", "subgoal_encoder",
-                                 "score_subgoal"}),
-        ("hpcc_st", {"text_encoder", "action_encoder", "action_head", "subgoal_encoder",
-                     "subgoal_predictor", "score_subgoal", "trajectory_encoder"}),
+        (
+            "full",
+            {
+                "text_encoder",
+                "action_encoder",
+                "action_head",
+                "action_predictor",
+                "score_action",
+                "subgoal_encoder",
+                "subgoal_predictor",
+                "score_subgoal",
+                "trajectory_encoder",
+            },
+        ),
+        (
+            "wo_subgoal_level",
+            {
+                "text_encoder",
+                "action_encoder",
+                "action_head",
+                "action_predictor",
+                "score_action",
+                "trajectory_encoder",
+            },
+        ),
+        (
+            "wo_trajectory_level",
+            {
+                "text_encoder",
+                "action_encoder",
+                "action_head",
+                "action_predictor",
+                "score_action",
+                "subgoal_encoder",
+                "score_subgoal",
+            },
+        ),
+        (
+            "hpcc_st",
+            {
+                "text_encoder",
+                "action_encoder",
+                "action_head",
+                "subgoal_encoder",
+                "subgoal_predictor",
+                "score_subgoal",
+                "trajectory_encoder",
+            },
+        ),
         ("flat_head", {"text_encoder", "action_encoder", "action_head", "score_action"}),
     ],
 )
@@ -185,9 +237,9 @@ def test_pluggable_text_encoder():
     model = Recapa(CFG, text_factory=BagTextEncoder)
     shapes = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), model))
     assert "embed" in shapes["params"]["text_encoder"]
-    out = jax.eval_shape(lambda p: subgoal_text_embeddings(p, model, jnp.ones((2, 3, 4),
-                                                                               jnp.int32)),
-                         shapes)
+    out = jax.eval_shape(
+        lambda p: subgoal_text_embeddings(p, model, jnp.ones((2, 3, 4), jnp.int32)), shapes
+    )
     assert out.shape == (2, 3, CFG.d_model)
 
 
@@ -212,8 +264,10 @@ def test_wrong_window_length_raises(setup):
     params, batch = setup
     short = jax.tree.map(lambda x: x[:, 1:], batch.action)
     with pytest.raises(ValueError, match="action-level window must have 3 steps"):
-        jax.eval_shape(lambda p: action_logits(p, CFG, short, batch.prompt_tokens,
-                                               batch.subgoal_tokens[:, 0]), params)
+        jax.eval_shape(
+            lambda p: action_logits(p, CFG, short, batch.prompt_tokens, batch.subgoal_tokens[:, 0]),
+            params,
+        )
 
 
 def test_missing_task_for_the_head_raises(setup):
@@ -229,8 +283,9 @@ def test_window_pool_last_reads_the_anchor_step(setup):
     last = CFG.replace(window_pool="last")
     s = batch.subgoal
     only_anchor = s.replace(valid=jnp.zeros_like(s.valid).at[:, -1].set(True))
-    z = jax.jit(lambda p, w: (subgoal_representation(p, CFG, w),
-                              subgoal_representation(p, last, w)))
+    z = jax.jit(
+        lambda p, w: (subgoal_representation(p, CFG, w), subgoal_representation(p, last, w))
+    )
     mean_one, last_one = z(params, only_anchor)
     np.testing.assert_allclose(mean_one, last_one, rtol=1e-5, atol=1e-6)
     mean_full, last_full = z(params, s)

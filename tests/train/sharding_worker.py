@@ -27,12 +27,27 @@ from recapa_jax.models import ModelConfig  # noqa: E402
 from recapa_jax.train import ExperimentConfig, TrainConfig, make_mesh, train  # noqa: E402
 
 SC = SyntheticConfig()
-TINY = ModelConfig(d_model=16, num_heads=2, head_hidden=32, score_hidden=32, action_window=3,
-                   subgoal_window=6, subgoal_stride=2, trajectory_window=12)
+TINY = ModelConfig(
+    d_model=16,
+    num_heads=2,
+    head_hidden=32,
+    score_hidden=32,
+    action_window=3,
+    subgoal_window=6,
+    subgoal_stride=2,
+    trajectory_window=12,
+)
 CFG = ExperimentConfig(
     model=model_config_for(SC, TINY),
-    train=TrainConfig(batch_size=8, num_negatives=2, stage1_steps=0, stage2_steps=3,
-                      warmup_steps=1, log_every=1, progress=False),
+    train=TrainConfig(
+        batch_size=8,
+        num_negatives=2,
+        stage1_steps=0,
+        stage2_steps=3,
+        warmup_steps=1,
+        log_every=1,
+        progress=False,
+    ),
 )
 
 
@@ -43,11 +58,17 @@ def run(mesh):
 
 
 if sys.argv[1] == "devices":
-    out = {"num_devices": len(jax.devices()), "one": run(make_mesh(jax.devices()[:1])),
-           "all": run(make_mesh())}
+    out = {
+        "num_devices": len(jax.devices()),
+        "one": run(make_mesh(jax.devices()[:1])),
+        "all": run(make_mesh()),
+    }
 else:
-    out = {"num_devices": len(jax.devices()), "processes": jax.process_count(),
-           "multi": run(make_mesh())}
+    out = {
+        "num_devices": len(jax.devices()),
+        "processes": jax.process_count(),
+        "multi": run(make_mesh()),
+    }
     # A host-side pipeline: every process holds its rows of the global batch and they are
     # assembled with jax.make_array_from_process_local_data.
     import jax.numpy as jnp  # noqa: E402
@@ -62,14 +83,19 @@ else:
 
     episodes = make_synthetic_episodes(16, SC, seed=3)
     local_dev = jax.local_devices()[0]
-    sample = jax.jit(lambda e: make_batch(jax.random.PRNGKey(9), e, CFG.model, 8, 2,
-                                          simple_hard_negatives(SC.num_actions)))
+    sample = jax.jit(
+        lambda e: make_batch(
+            jax.random.PRNGKey(9), e, CFG.model, 8, 2, simple_hard_negatives(SC.num_actions)
+        )
+    )
     host = jax.device_get(sample(jax.device_put(episodes, local_dev)))  # the same everywhere
     rows = process_rows(8)
     mesh = make_mesh()
     glob = host_local_to_global(jax.tree.map(lambda x: x[rows], host), mesh, 8)
-    sums = jax.jit(lambda b: (jnp.sum(b.action.obs), jnp.sum(b.label * (1 + jnp.arange(8)))),
-                   out_shardings=replicated(mesh))(glob)
+    sums = jax.jit(
+        lambda b: (jnp.sum(b.action.obs), jnp.sum(b.label * (1 + jnp.arange(8)))),
+        out_shardings=replicated(mesh),
+    )(glob)
     want = (float(np.sum(host.action.obs)), float(np.sum(host.label * (1 + np.arange(8)))))
     out["host_batch"] = [float(np.asarray(x.addressable_data(0))) for x in sums]
     out["host_batch_expected"] = want

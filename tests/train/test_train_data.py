@@ -27,8 +27,9 @@ from recapa_jax.data.windows import (
 from recapa_jax.models import ModelConfig
 
 SC = SyntheticConfig()
-CFG = model_config_for(SC, ModelConfig(action_window=3, subgoal_window=6, subgoal_stride=2,
-                                       trajectory_window=12))
+CFG = model_config_for(
+    SC, ModelConfig(action_window=3, subgoal_window=6, subgoal_stride=2, trajectory_window=12)
+)
 
 
 @pytest.fixture(scope="module")
@@ -38,8 +39,11 @@ def episodes():
 
 @pytest.fixture(scope="module")
 def batch(episodes):
-    fn = jax.jit(lambda e, k: make_batch(k, e, CFG, 16, 3, simple_hard_negatives(SC.num_actions),
-                                         with_positive=True))
+    fn = jax.jit(
+        lambda e, k: make_batch(
+            k, e, CFG, 16, 3, simple_hard_negatives(SC.num_actions), with_positive=True
+        )
+    )
     return jax.device_get(fn(episodes, jax.random.PRNGKey(0)))
 
 
@@ -78,21 +82,24 @@ def test_hard_negatives_spliced_at_every_level(batch):
     orig = batch.action.actions
     # invalid positions untouched; valid negatives differ from the expert segment
     expert = np.broadcast_to(orig[:, None], neg.shape)
-    np.testing.assert_array_equal(np.where(valid[:, None], 0, neg),
-                                  np.where(valid[:, None], 0, expert))
+    np.testing.assert_array_equal(
+        np.where(valid[:, None], 0, neg), np.where(valid[:, None], 0, expert)
+    )
     differs = (neg != orig[:, None]).any(-1)
     np.testing.assert_array_equal(differs, batch.neg_valid["action"])
     assert differs.mean() > 0.5
     # trajectory window: the last 3 steps carry the negative, the rest the expert actions
     tn = batch.negatives["trajectory"]
     np.testing.assert_array_equal(tn[..., -3:], neg)
-    np.testing.assert_array_equal(tn[..., :-3], np.broadcast_to(
-        batch.trajectory.actions[:, None, :-3], tn[..., :-3].shape))
+    np.testing.assert_array_equal(
+        tn[..., :-3], np.broadcast_to(batch.trajectory.actions[:, None, :-3], tn[..., :-3].shape)
+    )
     # subgoal window (stride 2): its entries at steps t and t-2 are window positions 2, 0
     sn = batch.negatives["subgoal"]
     np.testing.assert_array_equal(sn[..., -1], neg[..., 2])
-    prev = np.where(batch.subgoal.valid[:, None, -2], neg[..., 0],
-                    batch.subgoal.actions[:, None, -2])
+    prev = np.where(
+        batch.subgoal.valid[:, None, -2], neg[..., 0], batch.subgoal.actions[:, None, -2]
+    )
     np.testing.assert_array_equal(sn[..., -2], prev)
 
 
@@ -110,8 +117,9 @@ def test_positive_is_same_episode_same_subgoal(batch, episodes):
 
 
 def test_no_negatives_and_fixed_anchors(episodes):
-    b = batch_from_anchors(jax.random.PRNGKey(0), episodes, jnp.array([0, 1]), jnp.array([0, 2]),
-                           CFG, 0, None)
+    b = batch_from_anchors(
+        jax.random.PRNGKey(0), episodes, jnp.array([0, 1]), jnp.array([0, 2]), CFG, 0, None
+    )
     assert b.negatives["action"].shape == (2, 0, 3) and b.positive is None
     assert not bool(b.action.valid[0, 0]) and bool(b.action.valid[1, 0])
 
@@ -120,8 +128,9 @@ def test_append_step_builds_rollout_buffers(episodes):
     w = empty_window(3, SC.obs_dim, CFG.unknown_action)
     for s in range(4):
         w = append_step(w, episodes.obs[0, s], episodes.actions[0, s])
-    ref = batch_from_anchors(jax.random.PRNGKey(0), episodes, jnp.array([0]), jnp.array([3]),
-                             CFG, 0, None).action
+    ref = batch_from_anchors(
+        jax.random.PRNGKey(0), episodes, jnp.array([0]), jnp.array([3]), CFG, 0, None
+    ).action
     for a, b in zip(jax.tree.leaves(w), jax.tree.leaves(ref), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[0])
 
@@ -188,7 +197,8 @@ def test_boundary_weight_oversamples_subgoal_starts(episodes):
     w = 3.0
     weight = 1.0 + w * subgoal_boundaries(episodes).astype(jnp.float32)
     ep, t = jax.jit(lambda k: sample_anchors(k, episodes.valid, 40_000, weight))(
-        jax.random.PRNGKey(2))
+        jax.random.PRNGKey(2)
+    )
     bnd = np.asarray(subgoal_boundaries(episodes))
     valid = np.asarray(episodes.valid)
     frac = bnd[np.asarray(ep), np.asarray(t)].mean()
@@ -197,6 +207,7 @@ def test_boundary_weight_oversamples_subgoal_starts(episodes):
     assert valid[np.asarray(ep), np.asarray(t)].all()
     # and make_batch forwards the weight
     b = jax.jit(lambda k: make_batch(k, episodes, CFG, 4096, 0, None, boundary_weight=w))(
-        jax.random.PRNGKey(3))
+        jax.random.PRNGKey(3)
+    )
     frac_b = bnd[np.asarray(b.episode), np.asarray(b.step)].mean()
     assert abs(frac_b - want) < 0.03, (frac_b, want)

@@ -24,8 +24,12 @@ def test_default_preset_learns(default_run, synthetic):
 @pytest.mark.slow
 def test_compiles_once_per_phase(default_run):
     result, _ = default_run
-    assert result.trace_counts == {"phase 0 train": 1, "phase 0 sample": 1,
-                                   "phase 1 train": 1, "phase 1 sample": 1}
+    assert result.trace_counts == {
+        "phase 0 train": 1,
+        "phase 0 sample": 1,
+        "phase 1 train": 1,
+        "phase 1 sample": 1,
+    }
 
 
 @pytest.mark.slow
@@ -35,8 +39,18 @@ def test_history_logs_and_checkpoints(default_run):
     assert [s for s, _ in result.history] == list(range(total))
     first, last = result.history[0][1], result.history[-1][1]
     assert "contrast_action" in first and "bc" not in first  # stage 1
-    assert {"bc", "pred_action", "pred_subgoal", "score_action", "score_subgoal", "align",
-            "subgoal", "subgoal_pred", "loss", "grad_norm"} <= set(last)  # stage 2
+    assert {
+        "bc",
+        "pred_action",
+        "pred_subgoal",
+        "score_action",
+        "score_subgoal",
+        "align",
+        "subgoal",
+        "subgoal_pred",
+        "loss",
+        "grad_norm",
+    } <= set(last)  # stage 2
     assert all(np.isfinite(v) for _, m in result.history for v in m.values())
     assert glob.glob(os.path.join(workdir, "tb", "events.out.tfevents.*"))
     steps = sorted(int(p) for p in os.listdir(os.path.join(workdir, "checkpoints")) if p.isdigit())

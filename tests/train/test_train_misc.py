@@ -39,8 +39,9 @@ def test_logger_names_step_and_term():
     log = MetricLogger(None, 10, progress=False)
     for s in range(5):
         bad = float("nan") if s == 3 else 1.0
-        log.record(s, {"loss": jnp.float32(bad), "score_action": jnp.float32(bad),
-                       "bc": jnp.float32(1.0)})
+        log.record(
+            s, {"loss": jnp.float32(bad), "score_action": jnp.float32(bad), "bc": jnp.float32(1.0)}
+        )
     with pytest.raises(NonFiniteLossError, match="step 3: term 'score_action' = nan") as err:
         log.flush()
     assert err.value.step == 3 and err.value.term == "score_action"
@@ -75,8 +76,15 @@ def test_train_step_compiles_once_chex(default_run, synthetic):
     opt = make_optimizer(cfg.train, phase.steps, stage_frozen(2, phase.frozen, params), params)
     chex.clear_trace_counter()
     step = make_train_step(Recapa(cfg.model), cfg.loss, opt, 2, mesh, chex_max_traces=1)
-    sample = make_sample_fn(cfg.model, cfg.train.batch_size, cfg.train.num_negatives,
-                            synthetic["neg_fn"], run_keys(cfg.train.seed)["data"], False, mesh)
+    sample = make_sample_fn(
+        cfg.model,
+        cfg.train.batch_size,
+        cfg.train.num_negatives,
+        synthetic["neg_fn"],
+        run_keys(cfg.train.seed)["data"],
+        False,
+        mesh,
+    )
     episodes = jax.device_put(synthetic["train"], rep)
     for _ in range(3):
         batch = sample(episodes, state.step)
@@ -94,30 +102,42 @@ def test_train_step_compiles_once_chex(default_run, synthetic):
 def test_paper_preset():
     cfg = get_config("paper")
     t = cfg.train
-    assert (t.learning_rate, t.weight_decay, t.batch_size, t.warmup_steps) == (1e-4, 0.01, 32,
-                                                                             1000)
+    assert (t.learning_rate, t.weight_decay, t.batch_size, t.warmup_steps) == (1e-4, 0.01, 32, 1000)
     assert t.total_steps == 200_000
     assert cfg.model.d_model > get_config("default").model.d_model
-    assert (cfg.loss.lambda_pred, cfg.loss.lambda_score, cfg.loss.lambda_sinkhorn) == (0.5, 0.2,
-                                                                                     0.1)
+    assert (cfg.loss.lambda_pred, cfg.loss.lambda_score, cfg.loss.lambda_sinkhorn) == (
+        0.5,
+        0.2,
+        0.1,
+    )
     sched = lr_schedule(t, t.stage2_steps)
     assert float(sched(0)) == 0.0 and math.isclose(float(sched(1000)), 1e-4, rel_tol=1e-6)
     assert float(sched(t.stage2_steps)) < 1e-9
 
 
 def test_overrides():
-    cfg = apply_overrides(get_config(), [
-        "model.d_model=128", "loss.sigmas=0.05,0.1", "loss.use_score=false",
-        "train.frozen=trajectory,text", 'train.stage2_phases=[[10, ["action"]], [5, []]]',
-        "loss.alignment=kl",
-    ])
+    cfg = apply_overrides(
+        get_config(),
+        [
+            "model.d_model=128",
+            "loss.sigmas=0.05,0.1",
+            "loss.use_score=false",
+            "train.frozen=trajectory,text",
+            'train.stage2_phases=[[10, ["action"]], [5, []]]',
+            "loss.alignment=kl",
+        ],
+    )
     assert cfg.model.d_model == 128 and cfg.loss.sigmas == (0.05, 0.1)
     assert cfg.loss.use_score is False and cfg.loss.alignment == "kl"
     assert cfg.train.frozen == ("trajectory", "text")
     assert cfg.train.stage2_phases == ((10, ("action",)), (5, ()))
     assert ExperimentConfig.from_dict(cfg.to_dict()) == cfg
-    for bad, match in [("model.width=3", "no field 'width'"), ("d_model=3", "section.field"),
-                       ("optim.lr=1", "unknown section"), ("loss.use_score=maybe", "boolean")]:
+    for bad, match in [
+        ("model.width=3", "no field 'width'"),
+        ("d_model=3", "section.field"),
+        ("optim.lr=1", "unknown section"),
+        ("loss.use_score=maybe", "boolean"),
+    ]:
         with pytest.raises(ValueError, match=match):
             apply_overrides(get_config(), [bad])
     with pytest.raises(ValueError, match="unknown preset"):

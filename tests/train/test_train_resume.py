@@ -30,8 +30,12 @@ def test_killed_and_resumed_run_repeats_the_losses(default_run, synthetic, tmp_p
     second = train(cfg, synthetic["train"], stop_after=160, **kwargs)
     assert [s for s, _ in second.history] == list(range(100, 160))
     # resumed mid-phase from 150, with the stage-2 optimiser state restored
-    third = train(cfg.replace(train=cfg.train.replace(log_every=7)), synthetic["train"],
-                  stop_after=170, **kwargs)
+    third = train(
+        cfg.replace(train=cfg.train.replace(log_every=7)),
+        synthetic["train"],
+        stop_after=170,
+        **kwargs,
+    )
     assert [s for s, _ in third.history] == list(range(150, 170))
     for run in (first, second, third):
         for step, metrics in run.history:
@@ -51,9 +55,11 @@ def test_checkpoint_restores_the_final_params(default_run, checkpoint_copy):
     state = load_checkpoint(default_cfg(), checkpoint_copy)
     assert int(state.step) == default_cfg().train.total_steps
     final = default_run[0].state.params
-    for a, b in zip(np.asarray(state.params["params"]["action_head"]["mlp"]["Dense_0"]["kernel"]),
-                    np.asarray(final["params"]["action_head"]["mlp"]["Dense_0"]["kernel"]),
-                    strict=True):
+    for a, b in zip(
+        np.asarray(state.params["params"]["action_head"]["mlp"]["Dense_0"]["kernel"]),
+        np.asarray(final["params"]["action_head"]["mlp"]["Dense_0"]["kernel"]),
+        strict=True,
+    ):
         np.testing.assert_array_equal(a, b)
 
 

@@ -24,7 +24,7 @@ def _env(devices: int) -> dict:
 def _result(stdout: str) -> dict:
     lines = [ln for ln in stdout.splitlines() if ln.startswith("RESULT ")]
     assert lines, stdout[-3000:]
-    return json.loads(lines[-1][len("RESULT "):])
+    return json.loads(lines[-1][len("RESULT ") :])
 
 
 def _same(a: list, b: list):
@@ -32,14 +32,21 @@ def _same(a: list, b: list):
     for step, (x, y) in enumerate(zip(a, b, strict=True)):
         assert set(x) == set(y)
         for k in x:
-            np.testing.assert_allclose(x[k], y[k], rtol=2e-4, atol=2e-5,
-                                       err_msg=f"step {step} metric {k}")
+            np.testing.assert_allclose(
+                x[k], y[k], rtol=2e-4, atol=2e-5, err_msg=f"step {step} metric {k}"
+            )
 
 
 @pytest.fixture(scope="module")
 def devices_run():
-    proc = subprocess.run([sys.executable, WORKER, "devices"], env=_env(4), cwd=ROOT,
-                          capture_output=True, text=True, timeout=900)
+    proc = subprocess.run(
+        [sys.executable, WORKER, "devices"],
+        env=_env(4),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr[-5000:]
     return _result(proc.stdout)
 
@@ -59,9 +66,17 @@ def _free_port() -> int:
 @pytest.mark.slow
 def test_two_processes_match_one(devices_run):
     addr = f"127.0.0.1:{_free_port()}"
-    procs = [subprocess.Popen([sys.executable, WORKER, "multiprocess", addr, "2", str(i)],
-                              env=_env(1), cwd=ROOT, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, WORKER, "multiprocess", addr, "2", str(i)],
+            env=_env(1),
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
     outs = []
     try:
         for p in procs:

@@ -8,6 +8,5 @@ SC = SyntheticConfig()
 
 def default_cfg(*overrides: str):
     """The default preset on the synthetic data (checkpoints every 50 steps, no bar)."""
-    cfg = get_config("default", ["train.progress=false", "train.checkpoint_every=50",
-                                 *overrides])
+    cfg = get_config("default", ["train.progress=false", "train.checkpoint_every=50", *overrides])
     return cfg.replace(model=model_config_for(SC, cfg.model))
