@@ -14,21 +14,13 @@ initialised: throughput does not depend on the weights.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 
 import jax
 from tqdm.auto import tqdm
 
 from benchmarks._timing import device_info, time_fn, write_json
-
-VARIANTS = {
-    "off": dict(use_action_tier=False, use_subgoal_tier=False, use_trajectory_tier=False),
-    "action": dict(use_action_tier=True, use_subgoal_tier=False, use_trajectory_tier=False),
-    "subgoal": dict(use_action_tier=False, use_subgoal_tier=True, use_trajectory_tier=False),
-    "trajectory": dict(use_action_tier=False, use_subgoal_tier=False, use_trajectory_tier=True),
-    "all": dict(use_action_tier=True, use_subgoal_tier=True, use_trajectory_tier=True),
-}
+from recapa_jax.inference.correction import TIER_SETTINGS as VARIANTS
 
 
 def main(argv=None) -> int:
@@ -52,27 +44,20 @@ def main(argv=None) -> int:
         raise SystemExit(f"error: bad --variants {bad} / --envs {envs_n} / --steps {steps}")
 
     from recapa_jax import envs, rollout
-    from recapa_jax.envs import tasks
+    from recapa_jax.config import build_config
     from recapa_jax.inference import CorrectionConfig, make_policy
     from recapa_jax.models import recapa as rm
-    from recapa_jax.train.config import get_config
 
     env = envs.make("household", max_horizon=3)
-    mc = dataclasses.replace(
-        get_config("default").model,
-        obs_dim=env.observation_size,
-        num_actions=env.num_actions,
-        vocab_size=tasks.VOCAB_SIZE,
-        max_text_len=env.config.prompt_len,
-    )
+    mc = build_config("default", ["env.max_horizon=3"]).model
     params = rm.init_params(jax.random.PRNGKey(0), mc)
     rows = []
     grid = [(n, v) for n in envs_n for v in variants]
     for n, v in tqdm(grid, desc="rollout grid"):
-        cc = dataclasses.replace(CorrectionConfig(), **VARIANTS[v])
-        runner = rollout.make_runner(env, make_policy(params, mc, cc), steps)
+        cc = CorrectionConfig().tiers(v)
+        runner = rollout.make_runner(env, make_policy(mc, cc), steps)
         keys = [jax.random.split(jax.random.PRNGKey(s), n) for s in range(2)]
-        t = time_fn(runner, [(k,) for k in keys], warmup=1, repeats=args.repeats)
+        t = time_fn(runner, [(k, params) for k in keys], warmup=1, repeats=args.repeats)
         rows.append(
             dict(
                 envs=n,

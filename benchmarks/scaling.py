@@ -1,4 +1,4 @@
-"""Multi-device scaling of the ReCAPA train step and evaluation rollout (issue 9).
+"""Multi-device scaling of the ReCAPA train step and evaluation rollout.
 
     python -m benchmarks.scaling --quick                 # CPU: 1, 2 devices, tiny sizes
     python -m benchmarks.scaling --devices 1,2,4,8 [--per-device-batch 32]
@@ -50,7 +50,7 @@ import numpy as np  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 from benchmarks._timing import device_info, time_fn, write_json  # noqa: E402
-from benchmarks.rollout_throughput import VARIANTS  # noqa: E402
+from recapa_jax.inference.correction import TIER_SETTINGS as VARIANTS  # noqa: E402
 
 # --quick: a small model (compile time dominates on the CPU) and a small env.
 QUICK_MODEL = (
@@ -68,11 +68,11 @@ QUICK_ENV = dict(max_horizon=2, substeps=8)
 
 def train_config(args, batch_size: int, sc):
     """The preset with ``--quick``'s model, this batch size and the synthetic data's sizes."""
+    from recapa_jax.config import training_preset
     from recapa_jax.data.synthetic import model_config_for
-    from recapa_jax.train.config import get_config
 
     overrides = [*args.model_overrides, f"train.batch_size={batch_size}", "train.progress=false"]
-    cfg = get_config(args.preset, overrides)
+    cfg = training_preset(args.preset, overrides)
     return cfg.replace(model=model_config_for(sc, cfg.model))
 
 
@@ -136,15 +136,15 @@ def rollout_point(mesh, num_envs: int, args, env, params, mc) -> dict:
     from recapa_jax.inference import CorrectionConfig, make_policy
     from recapa_jax.train.sharding import data_sharded, replicate
 
-    cc = dataclasses.replace(CorrectionConfig(), **VARIANTS[args.variant])
-    policy = make_policy(replicate(params, mesh), mc, cc)
-    runner = rollout.make_runner(env, policy, args.steps, mesh=mesh)
+    cc = CorrectionConfig().tiers(args.variant)
+    params = replicate(params, mesh)
+    runner = rollout.make_runner(env, make_policy(mc, cc), args.steps, mesh=mesh)
     # keys placed beforehand, so that the timed call is the rollout alone
     keys = [
         jax.device_put(jax.random.split(jax.random.PRNGKey(s), num_envs), data_sharded(mesh))
         for s in range(2)
     ]
-    t = time_fn(runner, [(k,) for k in keys], warmup=1, repeats=args.repeats)
+    t = time_fn(runner, [(k, params) for k in keys], warmup=1, repeats=args.repeats)
     return {
         "median_s": t["median_s"],
         "compile_s": t["compile_s"],
@@ -291,13 +291,12 @@ def main(argv=None) -> int:
     rows = plan(counts, args)
     ctx: dict = {}
     if "train" in args.benches:
-        from benchmarks.train_step import synthetic_for
-        from recapa_jax.data.synthetic import make_synthetic_episodes
+        from recapa_jax.config import training_preset
+        from recapa_jax.data.synthetic import make_synthetic_episodes, synthetic_for
         from recapa_jax.models.recapa import Recapa, init_params
-        from recapa_jax.train.config import get_config
         from recapa_jax.train.state import run_keys
 
-        sc = synthetic_for(get_config(args.preset, list(args.model_overrides)).model)
+        sc = synthetic_for(training_preset(args.preset, list(args.model_overrides)).model)
         n_eps = max(64, args.global_batch, args.per_device_batch * kmax)
         host = jax.tree.map(np.asarray, make_synthetic_episodes(n_eps, sc, seed=0))
         cfg = train_config(args, args.per_device_batch, sc)
@@ -307,12 +306,12 @@ def main(argv=None) -> int:
         ctx["train"] = (host, sc, host_params)
     if "rollout" in args.benches:
         from recapa_jax import envs
+        from recapa_jax.config import training_preset
         from recapa_jax.envs import tasks
         from recapa_jax.models import recapa as rm
-        from recapa_jax.train.config import get_config
 
         env = envs.make("household", **args.env_overrides)
-        base = get_config("default", list(args.model_overrides)).model
+        base = training_preset("default", list(args.model_overrides)).model
         mc = dataclasses.replace(
             base,
             obs_dim=env.observation_size,

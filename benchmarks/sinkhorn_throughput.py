@@ -12,7 +12,7 @@ Implementations, side by side on one device in one run:
 * ``ott_fixed``: OTT-JAX with ``min_iterations == max_iterations == iters``;
 * ``reference``: the straightforward log-domain JAX implementation (autodiff
   through the unrolled iterations for the backward pass);
-* ``fast``: ``recapa_jax.losses.sinkhorn.sinkhorn_divergence`` with
+* ``fast``: ``recapa_jax.ot.sinkhorn.sinkhorn_divergence`` with
   ``impl="auto"`` (the fused Pallas kernel on a GPU in range, OTT otherwise; the
   ``path`` column says which ran);
 * ``fused_log``, ``fused_scaling``: the fused kernel forced to a variant (GPU).
@@ -51,13 +51,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks._timing import device_info, device_peaks, time_fn, write_json
-from recapa_jax.losses.sinkhorn import (
+from recapa_jax.ot.fused import FusedConfig, fused_supported
+from recapa_jax.ot.reference import sinkhorn_divergence_reference
+from recapa_jax.ot.sinkhorn import (
     resolve_impl,
     sinkhorn_divergence,
     sinkhorn_divergence_ott,
 )
-from recapa_jax.losses.sinkhorn_fused import FusedConfig, fused_supported
-from recapa_jax.losses.sinkhorn_reference import sinkhorn_divergence_reference
 
 ALL_IMPLS = ("ott_default", "ott_fixed", "reference", "fast", "fused_log", "fused_scaling")
 DEFAULT_IMPLS = ("ott_default", "ott_fixed", "reference", "fast")

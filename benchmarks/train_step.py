@@ -21,14 +21,14 @@ import jax
 import numpy as np
 
 from benchmarks._timing import device_info, write_json
+from recapa_jax.config import training_preset
 from recapa_jax.data.synthetic import (
-    SyntheticConfig,
     make_synthetic_episodes,
     model_config_for,
     simple_hard_negatives,
+    synthetic_for,
 )
 from recapa_jax.models.recapa import Recapa, init_params
-from recapa_jax.train.config import get_config
 from recapa_jax.train.loop import _fresh_state, build_phases
 from recapa_jax.train.optim import make_optimizer, stage_frozen
 from recapa_jax.train.sharding import check_divisible, make_mesh, replicate, replicated
@@ -39,21 +39,6 @@ try:  # datasheet dense rates of known GPUs (FLOP/s)
     from benchmarks._timing import _GPU_PEAKS as GPU_PEAKS
 except ImportError:  # pragma: no cover
     GPU_PEAKS = {}
-
-
-def synthetic_for(model_cfg) -> SyntheticConfig:
-    """Synthetic data whose episodes fill the preset's trajectory window."""
-    t = model_cfg.trajectory_window
-    if t <= 32:
-        return SyntheticConfig()
-    skill = max(3, t // 8)
-    return SyntheticConfig(
-        max_subgoals=8,
-        min_subgoals=6,
-        min_skill_len=skill // 2,
-        max_skill_len=skill,
-        max_steps=8 * skill,
-    )
 
 
 def peak_flops(dtype: str) -> tuple[float | None, str]:
@@ -72,7 +57,7 @@ def bench(preset: str, stage: int, steps: int, batch_size: int | None, dtype: st
     overrides = [f"model.dtype={dtype}", "train.progress=false"]
     if batch_size:
         overrides.append(f"train.batch_size={batch_size}")
-    cfg = get_config(preset, overrides)
+    cfg = training_preset(preset, overrides)
     sc = synthetic_for(cfg.model)
     cfg = cfg.replace(model=model_config_for(sc, cfg.model))
     tc = cfg.train

@@ -1,28 +1,22 @@
-"""The paper's ablation variants and baselines as named, selectable specs.
+"""The paper's ablation variants and baselines: the one registry.
 
-A :class:`VariantSpec` names one row of one of the paper's ablation tables (Table 5:
-HPCC levels and alignment; Appendix C: layer ablation, coupling strategy, prediction
-and reflection) and says how to obtain it from the full ReCAPA run:
+A :class:`Variant` names one row of one of the paper's ablation tables (Table 5: HPCC
+levels, alignment and baselines; Appendix C: layer ablation, coupling strategy,
+prediction and reflection) and is a function ``ExperimentConfig -> ExperimentConfig``
+(:meth:`Variant.apply`) that changes only what its name says: model, loss or train
+fields for the training side, correction fields for the inference side. ``kind`` says
+how the pipeline runs it: ``"recapa"`` (trained by :func:`recapa_jax.train.loop.train`,
+evaluated with the ReCAPA policy) or ``"ppo"`` (brax PPO, :mod:`recapa_jax.baselines.ppo`).
 
-- ``train_variant``: the training-side change, a name in
-  :data:`recapa_jax.train.config.VARIANTS` (model / loss / train configuration), or
-  ``None`` for the PPO baseline;
-- ``correction``: the inference-side change, a function ``CorrectionConfig ->
-  CorrectionConfig`` applied to the run's correction settings;
-- ``kind``: ``"recapa"`` (trained with :func:`recapa_jax.train.loop.train`, evaluated
-  with :func:`recapa_jax.inference.make_policy`) or ``"ppo"`` (brax PPO through
-  :mod:`recapa_jax.baselines.ppo`).
+:func:`recapa_jax.config.build_config` applies a variant after the preset and the
+user's overrides and before the overrides again, so a user override always wins.
 
-:data:`GROUPS` lists the variants of each table in the paper's row order;
-:func:`resolve` turns a command-line selection (``all``, a group name, or a comma list
-of names) into names, failing loudly on unknown ones. :func:`config_diff` and
-:func:`correction_diff` say which fields a spec changes relative to the full run (the
-tests check each changes only what its name says).
-
-Several rows are the full model under another table's name (HPCC-Full,
-Alignment-Full, joint coupling, Full HPCC, ReCAPA): they are separate specs with the
-same training and correction, so :func:`equivalence_key` is equal and a runner can
-compute them once.
+:data:`GROUPS` lists the variants of each table in the paper's row order; :func:`resolve`
+turns a command-line selection (``all``, a group name, or a comma list of names) into
+names, failing loudly on unknown ones; :func:`config_diff` says which fields a variant
+changes. Several rows are the full model under another table's name (HPCC-Full,
+Alignment-Full, joint coupling, Full HPCC, ReCAPA): they have equal configs, so
+:func:`evaluation_key` is equal and a runner computes them once.
 """
 
 from __future__ import annotations
@@ -30,121 +24,178 @@ from __future__ import annotations
 import dataclasses
 import json
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-from recapa_jax.inference.correction import CorrectionConfig
-from recapa_jax.train import config as train_config
+if TYPE_CHECKING:
+    from recapa_jax.config import ExperimentConfig
 
-# Open-loop subgoal interval of the HIRO baseline when the runner does not derive one
-# from the demonstrations (experiments.ablations uses the mean expert steps per subgoal).
-HIRO_INTERVAL = 4
-
-
-def keep(cc: CorrectionConfig) -> CorrectionConfig:
-    """The run's correction unchanged (all three tiers as configured)."""
-    return cc
-
-
-def correction_off(cc: CorrectionConfig) -> CorrectionConfig:
-    """No inference correction: the plain greedy policy (no reflection)."""
-    return cc.off()
-
-
-def hiro_correction(cc: CorrectionConfig, interval: int = HIRO_INTERVAL) -> CorrectionConfig:
-    """HIRO: subgoals advance every ``interval`` steps, open loop.
-
-    The action and trajectory tiers are off, and so is the subgoal tier's learned
-    switch (a closed-loop subgoal change would not be open loop); the planner's
-    completion markers are ignored (``fixed_subgoal_interval`` in the policy).
-    """
-    if interval < 1:
-        raise ValueError(f"HIRO interval must be >= 1, got {interval}")
-    return dataclasses.replace(cc.off(), fixed_subgoal_interval=int(interval))
+# correction.fixed_subgoal_interval for HIRO: derived from the run's demonstrations (the
+# mean expert steps per subgoal), resolved by the pipeline.
+HIRO_FROM_DATA = -1
 
 
 @dataclasses.dataclass(frozen=True)
-class VariantSpec:
-    """One ablation row. See the module docstring."""
+class Variant:
+    """One ablation row (see the module docstring)."""
 
     name: str
     label: str
-    group: str
-    train_variant: str | None
-    correction: Callable[[CorrectionConfig], CorrectionConfig] = keep
+    group: str | None
+    change: Callable[[ExperimentConfig], ExperimentConfig]
     kind: str = "recapa"
+    paper: bool = True  # False: beyond the paper (flagged as such in the tables)
 
     def __post_init__(self):
         if self.kind not in ("recapa", "ppo"):
-            raise ValueError(
-                f"VariantSpec {self.name!r}: kind must be 'recapa' or 'ppo', got {self.kind!r}"
-            )
-        if self.kind == "recapa" and self.train_variant not in train_config.VARIANTS:
-            raise ValueError(
-                f"VariantSpec {self.name!r}: train_variant {self.train_variant!r} is not in "
-                f"recapa_jax.train.config.VARIANTS ({sorted(train_config.VARIANTS)})"
-            )
-        if self.kind == "ppo" and self.train_variant is not None:
-            raise ValueError(f"VariantSpec {self.name!r}: a PPO spec has train_variant=None")
+            raise ValueError(f"variant {self.name!r}: kind must be 'recapa' or 'ppo'")
 
-    def experiment_config(
-        self, base: train_config.ExperimentConfig
-    ) -> train_config.ExperimentConfig:
-        """The training configuration: ``base`` (the full run) with this spec's change."""
-        if self.kind != "recapa":
-            raise ValueError(f"{self.name!r} is a {self.kind} baseline; it has no ReCAPA config")
-        return train_config.variant(base, self.train_variant)
-
-    def correction_config(self, base: CorrectionConfig) -> CorrectionConfig:
-        return self.correction(base)
+    def apply(self, cfg: ExperimentConfig) -> ExperimentConfig:
+        return dataclasses.replace(self.change(cfg), variant=self.name)
 
 
-def _specs() -> dict[str, VariantSpec]:
-    S = VariantSpec
+# ---- building blocks: each changes one section ------------------------------------------
+def _model(**kw):
+    return lambda c: c.replace(model=dataclasses.replace(c.model, **kw))
+
+
+def _loss(**kw):
+    return lambda c: c.replace(loss=dataclasses.replace(c.loss, **kw))
+
+
+def _both(*fns):
+    def f(c):
+        for fn in fns:
+            c = fn(c)
+        return c
+
+    return f
+
+
+def _keep(c):
+    return c
+
+
+def _correction_off(c):
+    """No inference correction: the plain greedy policy (no reflection)."""
+    return c.replace(correction=c.correction.off())
+
+
+def _hiro(c):
+    """HIRO: subgoals advance every N steps, open loop; the action and trajectory tiers
+    and the subgoal tier's learned switch are off, completion markers are ignored."""
+    return c.replace(
+        correction=dataclasses.replace(c.correction.off(), fixed_subgoal_interval=HIRO_FROM_DATA)
+    )
+
+
+def _frozen_trajectory(c):
+    frozen = tuple(sorted(set(c.train.frozen) | {"trajectory"}))
+    return c.replace(train=dataclasses.replace(c.train, frozen=frozen))
+
+
+def _thirds(n: int) -> tuple[int, int, int]:
+    a = max(n // 3, 1)
+    return a, a, max(n - 2 * a, 1)
+
+
+def _separate(order: tuple[str, str, str]):
+    """Stage 2 in three phases, each training one level (the others frozen)."""
+
+    def f(c):
+        steps = _thirds(c.train.stage2_total)
+        phases = tuple(
+            (n, tuple(g for g in order if g != lv)) for n, lv in zip(steps, order, strict=True)
+        )
+        return c.replace(train=dataclasses.replace(c.train, stage2_phases=phases))
+
+    return f
+
+
+_NO_SUBGOAL = _model(use_subgoal_level=False)
+_NO_TRAJ = _both(_model(use_trajectory_level=False), _loss(alignment="none"))
+_NO_PRED = _loss(use_prediction=False)
+
+
+def _variants() -> dict[str, Variant]:
+    V = Variant
     rows = [
+        V("full", "ReCAPA (full)", None, _keep),
         # Table 5 (top) + Appendix C layer ablation (Table 7)
-        S("wo_hpcc", "w/o-HPCC", "levels", "wo_hpcc"),
-        S("hpcc_as", "HPCC-AS", "levels", "hpcc_as"),
-        S("hpcc_at", "HPCC-AT", "levels", "hpcc_at"),
-        S("hpcc_st", "HPCC-ST", "levels", "hpcc_st"),
-        S("wo_subgoal_level", "w/o Subgoal-Level", "levels", "wo_subgoal_level"),
-        S("wo_trajectory_level", "w/o Trajectory-Level", "levels", "wo_trajectory_level"),
-        S("flat_head", "FlatHead", "levels", "flat_head"),
-        S("hpcc_full", "HPCC-Full", "levels", "full"),
+        V(
+            "wo_hpcc",
+            "w/o-HPCC",
+            "levels",
+            _both(
+                _model(use_subgoal_level=False, use_trajectory_level=False),
+                _loss(alignment="none", use_prediction=False),
+            ),
+        ),
+        V("hpcc_as", "HPCC-AS", "levels", _NO_TRAJ),
+        V("hpcc_at", "HPCC-AT", "levels", _NO_SUBGOAL),
+        V("hpcc_st", "HPCC-ST", "levels", _model(use_action_level=False)),
+        V("wo_subgoal_level", "w/o Subgoal-Level", "levels", _NO_SUBGOAL),
+        V("wo_trajectory_level", "w/o Trajectory-Level", "levels", _NO_TRAJ),
+        V(
+            "flat_head",
+            "FlatHead",
+            "levels",
+            _both(
+                _model(flat_head=True, use_subgoal_level=False, use_trajectory_level=False),
+                _loss(alignment="none", use_prediction=False),
+            ),
+        ),
+        V("hpcc_full", "HPCC-Full", "levels", _keep),
         # Table 5 (bottom)
-        S("wo_alignment", "w/o-Alignment", "alignment", "wo_alignment"),
-        S("sinkhorn_only", "Sinkhorn", "alignment", "sinkhorn_only"),
-        S("score_field_only", "Score-field", "alignment", "score_field_only"),
-        S("kl_score_field", "KL + score-field", "alignment", "kl_score_field"),
-        S("alignment_full", "Alignment-Full", "alignment", "full"),
+        V("wo_alignment", "w/o-Alignment", "alignment", _loss(alignment="none", use_score=False)),
+        V("sinkhorn_only", "Sinkhorn", "alignment", _loss(use_score=False)),
+        V("score_field_only", "Score-field", "alignment", _loss(alignment="none")),
+        V("kl_score_field", "KL + score-field", "alignment", _loss(alignment="kl")),
+        V("alignment_full", "Alignment-Full", "alignment", _keep),
         # Appendix C coupling strategy (Table 8)
-        S("separate_bottomup", "Separate-BottomUp", "coupling", "separate_bottomup"),
-        S("separate_parallel", "Separate-Parallel", "coupling", "separate_parallel"),
-        S("separate_topdown", "Separate-TopDown", "coupling", "separate_topdown"),
-        S("frozen_traj_level", "Frozen Traj-Level", "coupling", "frozen_traj_level"),
-        S("joint", "ReCAPA (joint)", "coupling", "full"),
+        V(
+            "separate_bottomup",
+            "Separate-BottomUp",
+            "coupling",
+            _separate(("action", "subgoal", "trajectory")),
+        ),
+        V(
+            "separate_parallel",
+            "Separate-Parallel",
+            "coupling",
+            _model(stop_gradient_between_levels=True),
+        ),
+        V(
+            "separate_topdown",
+            "Separate-TopDown",
+            "coupling",
+            _separate(("trajectory", "subgoal", "action")),
+        ),
+        V("frozen_traj_level", "Frozen Traj-Level", "coupling", _frozen_trajectory),
+        V("joint", "ReCAPA (joint)", "coupling", _keep),
         # Appendix C prediction and reflection (Table 9)
-        S(
+        V(
             "wo_pred_and_refl",
             "w/o pred and refl",
             "prediction",
-            "wo_pred_and_refl",
-            correction_off,
+            _both(_NO_PRED, _correction_off),
         ),
-        S("only_pred", "Only Prediction (no refl)", "prediction", "only_pred", correction_off),
-        S("only_refl", "Only Reflection (no pred)", "prediction", "only_refl"),
-        S("full_hpcc", "Full HPCC (pred + refl)", "prediction", "full"),
+        V("only_pred", "Only Prediction (no refl)", "prediction", _correction_off),
+        V("only_refl", "Only Reflection (no pred)", "prediction", _NO_PRED),
+        V("full_hpcc", "Full HPCC (pred + refl)", "prediction", _keep),
         # Table 5 baselines, with ReCAPA as the reference row
-        S("ppo", "PPO", "baselines", None, keep, "ppo"),
-        S("hiro", "HIRO", "baselines", "full", hiro_correction),
-        S("recapa", "ReCAPA", "baselines", "full"),
+        V("ppo", "PPO", "baselines", _keep, kind="ppo"),
+        V("hiro", "HIRO", "baselines", _hiro),
+        V("recapa", "ReCAPA", "baselines", _keep),
     ]
-    return {s.name: s for s in rows}
+    return {v.name: v for v in rows}
 
 
-SPECS: dict[str, VariantSpec] = _specs()
+VARIANTS: dict[str, Variant] = _variants()
 GROUPS: dict[str, list[str]] = {}
-for _s in SPECS.values():
-    GROUPS.setdefault(_s.group, []).append(_s.name)
-del _s
+for _v in VARIANTS.values():
+    if _v.group is not None:
+        GROUPS.setdefault(_v.group, []).append(_v.name)
+del _v
 GROUP_TITLES = {
     "levels": "HPCC levels (Table 5 top, Table 7)",
     "alignment": "Alignment (Table 5 bottom)",
@@ -154,13 +205,23 @@ GROUP_TITLES = {
 }
 
 
-def get(name: str) -> VariantSpec:
-    if name not in SPECS:
+def register(variant: Variant) -> Variant:
+    """Add a variant (a new ablation or baseline) to the registry; names are unique."""
+    if variant.name in VARIANTS:
+        raise ValueError(f"variant {variant.name!r} is already registered")
+    VARIANTS[variant.name] = variant
+    if variant.group is not None:
+        GROUPS.setdefault(variant.group, []).append(variant.name)
+    return variant
+
+
+def get(name: str) -> Variant:
+    if name not in VARIANTS:
         raise ValueError(
-            f"unknown variant {name!r}; expected one of {sorted(SPECS)} "
-            f"or a group ({', '.join(GROUPS)}) or 'all'"
+            f"unknown variant {name!r}; expected one of {', '.join(VARIANTS)}, a group "
+            f"({', '.join(GROUPS)}) or 'all'"
         )
-    return SPECS[name]
+    return VARIANTS[name]
 
 
 def resolve(selection: str | list[str]) -> list[str]:
@@ -173,63 +234,71 @@ def resolve(selection: str | list[str]) -> list[str]:
     chosen, unknown = set(), []
     for it in items:
         if it == "all":
-            chosen |= set(SPECS)
+            chosen |= {n for n, v in VARIANTS.items() if v.group is not None}
         elif it in GROUPS:
             chosen |= set(GROUPS[it])
-        elif it in SPECS:
+        elif it in VARIANTS:
             chosen.add(it)
         else:
             unknown.append(it)
     if unknown:
         raise ValueError(
-            f"unknown variant(s) {unknown}; known variants: {', '.join(SPECS)}; "
+            f"unknown variant(s) {unknown}; known variants: {', '.join(VARIANTS)}; "
             f"groups: {', '.join(GROUPS)}; or 'all'"
         )
-    return [n for n in SPECS if n in chosen]
+    return [n for n in VARIANTS if n in chosen]
+
+
+# ---- what a variant changes; when two runs are the same ----------------------------------
+_LABELS = ("preset", "variant")
 
 
 def _flat(cfg) -> dict:
     out = {}
-    for section in ("model", "loss", "train"):
-        for k, v in dataclasses.asdict(getattr(cfg, section)).items():
-            out[f"{section}.{k}"] = v
+    for section, value in cfg.to_dict().items():
+        if isinstance(value, dict):
+            for k, v in value.items():
+                out[f"{section}.{k}"] = v
+        elif section not in _LABELS:
+            out[section] = value
     return out
 
 
-def config_diff(spec: VariantSpec, base: train_config.ExperimentConfig) -> dict:
-    """``{"section.field": (full value, spec value)}`` for every training field the spec
-    changes relative to the full run built from ``base`` (``variant`` name excluded)."""
-    if spec.kind != "recapa":
-        return {}
-    full = _flat(train_config.variant(base, "full"))
-    mine = _flat(spec.experiment_config(base))
+def config_diff(variant: Variant, base: ExperimentConfig) -> dict:
+    """``{"section.field": (full value, variant value)}`` for every field the variant
+    changes relative to the full run built from ``base``."""
+    full, mine = _flat(get("full").apply(base)), _flat(variant.apply(base))
     return {k: (full[k], mine[k]) for k in full if full[k] != mine[k]}
 
 
-def correction_diff(spec: VariantSpec, base: CorrectionConfig | None = None) -> dict:
-    """``{field: (base value, spec value)}`` for every CorrectionConfig field changed."""
-    base = base or CorrectionConfig()
-    a, b = dataclasses.asdict(base), dataclasses.asdict(spec.correction(base))
-    return {k: (a[k], b[k]) for k in a if a[k] != b[k]}
+def training_key(cfg: ExperimentConfig) -> str:
+    """Equal for runs whose trained parameters are identical: the training sections plus
+    what determines the demonstrations (suite, env, data, seed). JSON text."""
+    d = cfg.to_dict()
+    keep = ("model", "loss", "train", "env", "data", "suite", "seed")
+    return json.dumps({k: d[k] for k in keep}, sort_keys=True)
 
 
-def equivalence_key(
-    spec: VariantSpec, base: train_config.ExperimentConfig, correction: CorrectionConfig
-) -> str:
-    """Equal for specs whose training and evaluation are identical (JSON text)."""
-    if spec.kind == "ppo":
-        return json.dumps({"kind": "ppo"})
-    cfg = spec.experiment_config(base).replace(variant="")
-    return json.dumps(
-        {
-            "kind": spec.kind,
-            "train": cfg.to_dict(),
-            "correction": dataclasses.asdict(spec.correction(correction)),
-        },
-        sort_keys=True,
-    )
+def evaluation_key(cfg: ExperimentConfig, kind: str = "recapa") -> str:
+    """Equal for runs whose training and evaluation are identical. JSON text."""
+    d = {k: v for k, v in cfg.to_dict().items() if k not in _LABELS}
+    if kind == "ppo":
+        d = {k: d[k] for k in ("ppo", "env", "data", "eval", "suite", "seed")}
+    else:
+        d.pop("ppo")
+    return json.dumps({"kind": kind, **d}, sort_keys=True)
 
 
-def training_key(spec: VariantSpec, base: train_config.ExperimentConfig) -> str:
-    """Equal for specs whose trained parameters are identical (JSON text)."""
-    return json.dumps(spec.experiment_config(base).replace(variant="").to_dict(), sort_keys=True)
+__all__ = [
+    "GROUPS",
+    "GROUP_TITLES",
+    "HIRO_FROM_DATA",
+    "VARIANTS",
+    "Variant",
+    "config_diff",
+    "evaluation_key",
+    "get",
+    "register",
+    "resolve",
+    "training_key",
+]

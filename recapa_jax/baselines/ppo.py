@@ -19,6 +19,7 @@ runs inside :func:`recapa_jax.baselines.brax_compat.replicated_device_put`.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Callable
@@ -32,25 +33,67 @@ from recapa_jax import envs, rollout
 from recapa_jax.baselines import brax_compat
 from recapa_jax.envs.config import EnvConfig
 
-__all__ = ["DEFAULT_PPO", "evaluate_ppo", "ppo_policy", "resolve_env", "train_ppo"]
+__all__ = ["DEFAULT_PPO", "PPOConfig", "evaluate_ppo", "ppo_policy", "resolve_env", "train_ppo"]
 
-# Defaults sized for the CPU (tens of envs); override any brax ppo.train argument.
-DEFAULT_PPO: dict[str, Any] = dict(
-    num_envs=32,
-    batch_size=32,
-    num_minibatches=4,
-    unroll_length=10,
-    num_updates_per_batch=2,
-    learning_rate=3e-4,
-    entropy_cost=1e-2,
-    discounting=0.97,
-    gae_lambda=0.95,
-    normalize_observations=True,
-    reward_scaling=1.0,
-    num_evals=5,
-    num_eval_envs=32,
-    deterministic_eval=True,
-)
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """brax ``ppo.train`` arguments of the PPO baseline, sized for the CPU (tens of envs).
+
+    ``num_evals`` counts brax's own progress evaluations (1 = only at the end); the
+    experiments evaluate the trained policy themselves on their evaluation tasks.
+    ``episode_length`` 0 = the environment's time limit.
+    """
+
+    num_envs: int = 32
+    batch_size: int = 32
+    num_minibatches: int = 4
+    unroll_length: int = 10
+    num_updates_per_batch: int = 2
+    learning_rate: float = 3e-4
+    entropy_cost: float = 1e-2
+    discounting: float = 0.97
+    gae_lambda: float = 0.95
+    normalize_observations: bool = True
+    reward_scaling: float = 1.0
+    num_evals: int = 1
+    num_eval_envs: int = 32
+    deterministic_eval: bool = True
+    episode_length: int = 0
+
+    def __post_init__(self):
+        for name in (
+            "num_envs",
+            "batch_size",
+            "num_minibatches",
+            "unroll_length",
+            "num_updates_per_batch",
+            "num_evals",
+            "num_eval_envs",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"ppo.{name} must be >= 1, got {getattr(self, name)}")
+        if (self.batch_size * self.num_minibatches) % self.num_envs:
+            raise ValueError(
+                f"ppo.batch_size * ppo.num_minibatches ({self.batch_size} * "
+                f"{self.num_minibatches}) must be a multiple of ppo.num_envs ({self.num_envs})"
+            )
+        if self.learning_rate <= 0 or self.episode_length < 0:
+            raise ValueError("ppo.learning_rate must be > 0 and ppo.episode_length >= 0")
+
+    @property
+    def env_steps_per_training_step(self) -> int:
+        return self.batch_size * self.unroll_length * self.num_minibatches
+
+    def kwargs(self) -> dict[str, Any]:
+        """The brax ``ppo.train`` keyword arguments (``episode_length`` 0 omitted)."""
+        kw = dataclasses.asdict(self)
+        if not kw["episode_length"]:
+            del kw["episode_length"]
+        return kw
+
+
+DEFAULT_PPO: dict[str, Any] = PPOConfig().kwargs()
 
 
 def resolve_env(env_config: EnvConfig | str | None = None) -> envs.HouseholdEnv:

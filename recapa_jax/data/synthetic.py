@@ -204,3 +204,19 @@ def simple_hard_negatives(num_actions: int):
         return neg.astype(jnp.int32), kind.astype(jnp.int32)
 
     return fn
+
+
+def synthetic_for(model_cfg) -> SyntheticConfig:
+    """Synthetic data whose episodes fill a model config's trajectory window (for
+    benchmarks of the train step at the paper preset's sizes)."""
+    t = model_cfg.trajectory_window
+    if t <= 32:
+        return SyntheticConfig()
+    skill = max(3, t // 8)
+    return SyntheticConfig(
+        max_subgoals=8,
+        min_subgoals=6,
+        min_skill_len=skill // 2,
+        max_skill_len=skill,
+        max_steps=8 * skill,
+    )

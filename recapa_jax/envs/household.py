@@ -18,8 +18,6 @@ Per-step labels in ``state.info`` (the oracle's verdict on the action just taken
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -370,8 +368,3 @@ class HouseholdEnv(Env):
             )
             parts.append(sg.reshape(-1))
         return jnp.concatenate(parts).astype(jnp.float32)
-
-
-@functools.lru_cache(maxsize=16)
-def _cached(config: EnvConfig) -> HouseholdEnv:
-    return HouseholdEnv(config)

@@ -96,17 +96,6 @@ def achieved_and_kept(lay: world.Layout, ws: world.WorldState):
     return ach, keep
 
 
-def superseded(task):
-    """[S] bool: a later subgoal is about the same object (it may move / change it)."""
-    valid = task.kind >= 0
-    S = task.kind.shape[0]
-    i = jnp.arange(S)
-    later_same = (
-        (task.obj[None, :] == task.obj[:, None]) & (i[None, :] > i[:, None]) & valid[None, :]
-    )
-    return later_same.any(-1)
-
-
 def update(lay: world.Layout, ws: world.WorldState, sg_done):
     """Latch completions and detect undos. -> (new sg_done [S], undone [S] bool)."""
     ach, keep = achieved_and_kept(lay, ws)

@@ -201,3 +201,12 @@ def decode(tokens) -> str:
 def prompt_length(max_subgoals: int) -> int:
     """Static prompt length for a task of at most ``max_subgoals`` subgoals."""
     return max_subgoals * (CLAUSE_LEN + 1)
+
+
+def episode_family(family):
+    """The task family of an episode: the family of its first clause.
+
+    family [..., S] int (per subgoal, -1 = none) -> [...]. The one definition used by the
+    success summaries, the metrics' ``category`` context and the episode tables.
+    """
+    return family[..., 0]

@@ -7,12 +7,13 @@ from recapa_jax.inference.correction import (
     subgoal_switch,
     trajectory_tier,
 )
-from recapa_jax.inference.policy import make_policy
+from recapa_jax.inference.policy import candidate_trajectory_scores, make_policy
 
 __all__ = [
     "TIER_NAMES",
     "CorrectionConfig",
     "action_tier",
+    "candidate_trajectory_scores",
     "make_policy",
     "subgoal_switch",
     "trajectory_tier",

@@ -1,7 +1,8 @@
 """The three-tier inference correction of ReCAPA (paper Section 3.4).
 
-Each tier is a pure function on arrays, tested on constructed inputs; the
-:func:`correct` step composes them for one environment at one step.
+Each tier is a pure function on arrays, tested on constructed inputs;
+:func:`recapa_jax.inference.policy.make_policy` composes them for one environment at one
+step.
 
 - **Action tier** (:func:`action_tier`): the top-K actions by logit; candidate k is
   accepted if the predicted subgoal representation after appending it is
@@ -32,6 +33,7 @@ import jax.numpy as jnp
 
 TIER_PLAIN, TIER_ACTION, TIER_ACTION_FALLBACK, TIER_TRAJECTORY, TIER_TRAJECTORY_FALLBACK = range(5)
 TIER_NAMES = ("plain", "action", "action_fallback", "trajectory", "trajectory_fallback")
+TIER_SETTINGS = ("off", "action", "subgoal", "trajectory", "all")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,7 +56,9 @@ class CorrectionConfig:
     sinkhorn_epsilon: float = 0.05
     sinkhorn_iters: int = 30
     # > 0: open-loop subgoal schedule (the HIRO baseline): the believed subgoal
-    # advances every ``fixed_subgoal_interval`` steps, ignoring completion markers
+    # advances every ``fixed_subgoal_interval`` steps, ignoring completion markers;
+    # -1: the same with the interval derived from the run's demonstrations (the mean
+    # expert steps per subgoal), resolved by the pipeline before evaluation
     fixed_subgoal_interval: int = 0
 
     def __post_init__(self):
@@ -66,9 +70,10 @@ class CorrectionConfig:
             )
         if self.switch_margin < 0:
             raise ValueError(f"switch_margin must be >= 0, got {self.switch_margin}")
-        if self.fixed_subgoal_interval < 0:
+        if self.fixed_subgoal_interval < -1:
             raise ValueError(
-                f"fixed_subgoal_interval must be >= 0, got {self.fixed_subgoal_interval}"
+                "fixed_subgoal_interval must be >= 0 (steps) or -1 (from the "
+                f"demonstrations), got {self.fixed_subgoal_interval}"
             )
         if self.sinkhorn_epsilon <= 0 or self.sinkhorn_iters < 1:
             raise ValueError("sinkhorn_epsilon must be > 0 and sinkhorn_iters >= 1")
@@ -80,6 +85,19 @@ class CorrectionConfig:
     def off(self) -> CorrectionConfig:
         return dataclasses.replace(
             self, use_action_tier=False, use_subgoal_tier=False, use_trajectory_tier=False
+        )
+
+    def tiers(self, which: str) -> CorrectionConfig:
+        """This config with the tiers named by ``which`` on and the others off: one of
+        :data:`TIER_SETTINGS` ("off", "action", "subgoal", "trajectory", "all")."""
+        if which not in TIER_SETTINGS:
+            raise ValueError(f"unknown tier setting {which!r}; expected one of {TIER_SETTINGS}")
+        on = {"action", "subgoal", "trajectory"} if which == "all" else {which}
+        return dataclasses.replace(
+            self,
+            use_action_tier="action" in on,
+            use_subgoal_tier="subgoal" in on,
+            use_trajectory_tier="trajectory" in on,
         )
 
 

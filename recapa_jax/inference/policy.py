@@ -1,10 +1,13 @@
 """ReCAPA as a rollout policy, with the three-tier correction inside.
 
-``make_policy(params, model, correction, env)`` returns ``(init, act, observe)``
-for :func:`recapa_jax.rollout.make_runner`. Per environment the carry holds the
+``make_policy(model, correction)`` returns a :class:`recapa_jax.rollout.Policy` whose
+functions take the model parameters as their first argument, so one compiled runner
+serves every parameter set of one model shape. Per environment the carry holds the
 action-, subgoal- and trajectory-level buffers (right-aligned windows of past
-state-action steps), the precomputed prompt tokens (nu) and subgoal text
-embeddings, and the subgoal the agent believes it is on.
+state-action steps), the precomputed prompt tokens (nu) and subgoal text embeddings,
+and the subgoal the agent believes it is on. The policy reads only the step's
+:class:`recapa_jax.rollout.AgentView` (observation, step index, prompt, subgoal texts,
+the planner's completion markers).
 
 Logged per step (``extras``): ``tier`` (decision code, see correction.TIER_*),
 ``rank`` (logit rank of the executed candidate), ``retries``, ``switched``,
@@ -20,11 +23,11 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from recapa_jax.data.windows import Window, append_step, empty_window
-from recapa_jax.envs import progress
 from recapa_jax.inference import correction as corr
-from recapa_jax.losses.sinkhorn import sinkhorn_divergence
-from recapa_jax.models import recapa as rm  # noqa: I001  (before data.windows: import cycle)
+from recapa_jax.models import recapa as rm
+from recapa_jax.models.types import Window, append_step, empty_window
+from recapa_jax.ot import sinkhorn_divergence
+from recapa_jax.rollout import Policy
 
 
 @struct.dataclass
@@ -34,15 +37,30 @@ class PolicyCarry:
     traj_win: Window | None
     nu: jax.Array  # [Lp, d] prompt token embeddings
     nu_w: jax.Array  # [Lp]
-    prompt: jax.Array  # [Lp] prompt token ids
-    sub_tokens: jax.Array  # [S, Ls] subgoal token ids
     sub_text: jax.Array  # [S, d]
-    num_subgoals: jax.Array
     believed: jax.Array  # [] int32
 
 
-def make_policy(params, model, cc: corr.CorrectionConfig):
-    """-> (init, act, observe) closures over ``params`` (see module docstring)."""
+def candidate_trajectory_scores(
+    params, model, window: Window, candidates, nu, nu_w, *, epsilon: float, num_iters: int
+):
+    """The trajectory tier's score of each candidate action at step t.
+
+    window: trajectory Window [Tc] whose last entry is step t (its action is replaced by
+    each candidate); candidates [K] int32; nu [Lp, d], nu_w [Lp] the prompt tokens.
+    Returns [K]: ``-SinkhornDivergence(mu(window with a_t = candidate), nu)``.
+    """
+
+    def one(a):
+        w = window.replace(actions=window.actions.at[-1].set(a))
+        mu, mu_w = rm.trajectory_tokens(params, model, w)
+        return -sinkhorn_divergence(mu, nu, mu_w, nu_w, epsilon=epsilon, num_iters=num_iters)
+
+    return jax.vmap(one)(candidates)
+
+
+def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
+    """-> :class:`~recapa_jax.rollout.Policy` of functions of the parameters."""
     m = rm.as_model(model)
     cfg = m.config
     has_sub = "subgoal" in cfg.hpcc_levels
@@ -53,13 +71,16 @@ def make_policy(params, model, cc: corr.CorrectionConfig):
     use_traj = cc.use_trajectory_tier and has_traj
     unknown = cfg.unknown_action
     k = min(cc.top_k, cfg.num_actions)
+    if cc.fixed_subgoal_interval < 0:
+        raise ValueError(
+            "correction.fixed_subgoal_interval=-1 (from the demonstrations) must be resolved "
+            "to a step count before building the policy"
+        )
 
-    def init(key, state):
+    def init(params, key, view):
         del key
-        ws = state.pipeline_state
-        task = ws.task
-        nu, nu_w = rm.prompt_tokens(params, m, task.prompt_tokens)
-        sub_text = rm.subgoal_text_embeddings(params, m, task.subgoal_tokens)
+        nu, nu_w = rm.prompt_tokens(params, m, view.prompt_tokens)
+        sub_text = rm.subgoal_text_embeddings(params, m, view.subgoal_tokens)
         return PolicyCarry(
             action_win=empty_window(cfg.action_window_len, cfg.obs_dim, unknown),
             subgoal_win=empty_window(cfg.subgoal_window_len, cfg.obs_dim, unknown)
@@ -70,27 +91,24 @@ def make_policy(params, model, cc: corr.CorrectionConfig):
             else None,
             nu=nu,
             nu_w=nu_w,
-            prompt=task.prompt_tokens,
-            sub_tokens=task.subgoal_tokens,
             sub_text=sub_text,
-            num_subgoals=task.num_subgoals,
             believed=jnp.int32(0),
         )
 
-    def act(c: PolicyCarry, state, key):
+    def act(params, c: PolicyCarry, view, key):
         del key
-        obs = state.obs
+        obs = view.obs
+        last = view.num_subgoals - 1
         win = append_step(c.action_win, obs, unknown)
 
         # --- where are we in the plan? ------------------------------------------
         # The planner's completion markers (the paper's LLM markers) always advance
         # the believed subgoal; the subgoal tier adds the learned alignment switch.
-        ws = state.pipeline_state
         if cc.fixed_subgoal_interval > 0:  # open loop: a new subgoal every N steps
-            planner_cur = jnp.minimum(ws.t // cc.fixed_subgoal_interval, c.num_subgoals - 1)
+            planner_cur = view.t // cc.fixed_subgoal_interval
         else:
-            planner_cur = progress.current_subgoal(ws.task, ws.sg_done)
-        planner_cur = jnp.minimum(planner_cur, c.num_subgoals - 1)
+            planner_cur = view.marker_subgoal
+        planner_cur = jnp.minimum(planner_cur, last)
         by_planner = planner_cur > c.believed
         believed = jnp.maximum(c.believed, planner_cur).astype(jnp.int32)
         switched = by_planner
@@ -102,7 +120,7 @@ def make_policy(params, model, cc: corr.CorrectionConfig):
             if use_sub:
                 believed, by_sim, _ = corr.subgoal_switch(
                     believed,
-                    c.num_subgoals,
+                    view.num_subgoals,
                     sims,
                     jnp.bool_(False),
                     cc.switch_threshold,
@@ -110,7 +128,8 @@ def make_policy(params, model, cc: corr.CorrectionConfig):
                 )
                 switched = switched | by_sim
             align_sub = sims[believed]
-        logits = rm.action_logits(params, m, win, c.prompt, c.sub_tokens[believed])
+        goal_tokens = view.subgoal_tokens[believed]
+        logits = rm.action_logits(params, m, win, view.prompt_tokens, goal_tokens)
         top_logits, cands = jax.lax.top_k(logits, k)
 
         # --- action tier --------------------------------------------------------
@@ -131,22 +150,22 @@ def make_policy(params, model, cc: corr.CorrectionConfig):
 
         # --- trajectory tier ----------------------------------------------------
         scores = jnp.zeros(k)
-        if has_traj:
-
-            def score(a):
-                tw = append_step(c.traj_win, obs, a)
-                mu, mu_w = rm.trajectory_tokens(params, m, tw)
-                return -sinkhorn_divergence(
-                    mu, c.nu, mu_w, c.nu_w, epsilon=cc.sinkhorn_epsilon, num_iters=cc.sinkhorn_iters
-                )
-
-            if use_traj:
-                scores = jax.vmap(score)(cands)
-                t_idx, fell_back = corr.trajectory_tier(
-                    scores, final_pass, top_logits, sim_k, cc.trajectory_threshold
-                )
-                a_idx = t_idx
-                tier = jnp.where(fell_back, corr.TIER_TRAJECTORY_FALLBACK, corr.TIER_TRAJECTORY)
+        if use_traj:
+            scores = candidate_trajectory_scores(
+                params,
+                m,
+                append_step(c.traj_win, obs, unknown),
+                cands,
+                c.nu,
+                c.nu_w,
+                epsilon=cc.sinkhorn_epsilon,
+                num_iters=cc.sinkhorn_iters,
+            )
+            t_idx, fell_back = corr.trajectory_tier(
+                scores, final_pass, top_logits, sim_k, cc.trajectory_threshold
+            )
+            a_idx = t_idx
+            tier = jnp.where(fell_back, corr.TIER_TRAJECTORY_FALLBACK, corr.TIER_TRAJECTORY)
         action = cands[a_idx]
         align_traj = scores[a_idx] if use_traj else jnp.float32(0.0)
         extras = {
@@ -162,13 +181,14 @@ def make_policy(params, model, cc: corr.CorrectionConfig):
         }
         return action, c.replace(believed=believed), extras
 
-    def observe(c: PolicyCarry, state, executed):
+    def observe(params, c: PolicyCarry, view, executed):
         """Record the executed step (after any injection) in every buffer."""
-        obs = state.obs
+        del params
+        obs = view.obs
         return c.replace(
             action_win=append_step(c.action_win, obs, executed),
             subgoal_win=append_step(c.subgoal_win, obs, executed) if has_sub else None,
             traj_win=append_step(c.traj_win, obs, executed) if has_traj else None,
         )
 
-    return init, act, observe
+    return Policy(init, act, observe)

@@ -23,15 +23,14 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from recapa_jax.data.windows import Batch
 from recapa_jax.losses.behaviour_cloning import behaviour_cloning
 from recapa_jax.losses.infonce import distinct_anchor_mask, info_nce
 from recapa_jax.losses.score_matching import REDUCTIONS, WEIGHTINGS, dsm_loss
 from recapa_jax.losses.subgoal_alignment import subgoal_alignment_loss
 from recapa_jax.models.recapa import Recapa, as_model
 from recapa_jax.models.transformer import l2_normalize
-
-ALIGNMENTS = ("sinkhorn", "kl", "none")
+from recapa_jax.models.types import Batch
+from recapa_jax.ot import ALIGNMENTS, alignment_divergence
 
 
 @dataclass(frozen=True)
@@ -86,37 +85,6 @@ class LossConfig:
 
     def replace(self, **changes) -> LossConfig:
         return dataclasses.replace(self, **changes)
-
-
-# ---- prompt-trajectory alignment (the other helper's divergences) ---------------------
-def alignment_divergence(kind: str, x, y, a=None, b=None, *, epsilon: float, num_iters: int):
-    """Debiased Sinkhorn divergence ("sinkhorn") or its KL alternative ("kl").
-
-    x [..., n, d], y [..., m, d], a [..., n], b [..., m] weights (0 = padding) -> [...].
-    Imported lazily from ``recapa_jax.losses.sinkhorn`` / ``kl_alignment``.
-    """
-    if kind == "sinkhorn":
-        try:
-            from recapa_jax.losses.sinkhorn import sinkhorn_divergence as fn
-        except ImportError as err:
-            raise ImportError(
-                "alignment='sinkhorn' needs recapa_jax.losses.sinkhorn.sinkhorn_divergence"
-            ) from err
-    elif kind == "kl":
-        try:
-            from recapa_jax.losses import kl_alignment as mod
-        except ImportError as err:
-            raise ImportError("alignment='kl' needs recapa_jax.losses.kl_alignment") from err
-        fn = None
-        for name in ("kl_alignment", "kl_divergence", "kl_alignment_loss"):
-            fn = getattr(mod, name, None)
-            if callable(fn):
-                break
-        if not callable(fn):
-            raise ImportError("recapa_jax.losses.kl_alignment exposes no kl_alignment function")
-    else:
-        raise ValueError(f"unknown alignment {kind!r}; expected one of {ALIGNMENTS}")
-    return fn(x, y, a, b, epsilon=epsilon, num_iters=num_iters)
 
 
 # ---- the loss terms ---------------------------------------------------------------------

@@ -22,9 +22,16 @@ from recapa_jax.models.recapa import (
     subgoal_text_embeddings,
     trajectory_tokens,
 )
+from recapa_jax.models.types import Batch, Views, Window, append_step, empty_window, zero_batch
 
 __all__ = [
     "LEVELS",
+    "Batch",
+    "Views",
+    "Window",
+    "append_step",
+    "empty_window",
+    "zero_batch",
     "MODULE_NAMES",
     "PARAM_GROUPS",
     "ModelConfig",

@@ -11,7 +11,7 @@ Module tree (top-level names are the parameter groups that can be frozen)::
     subgoal_predictor   z^s hidden states -> z_hat^t
     score_action, score_subgoal   score fields s_psi(z^l, p)
 
-Windows are :class:`recapa_jax.data.windows.Window` pytrees (right-aligned, last
+Windows are :class:`recapa_jax.models.types.Window` pytrees (right-aligned, last
 entry = the current step t); see that module for the exact alignment. Every public
 function accepts any number of leading batch dims (``...``), including none, so it can
 be vmapped over environments inside a jitted rollout.
@@ -40,7 +40,6 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from recapa_jax.data.windows import Batch, Window
 from recapa_jax.models.action_head import ActionHead
 from recapa_jax.models.config import ModelConfig
 from recapa_jax.models.level_encoders import ActionLevelEncoder, LevelOutput, WindowEncoder
@@ -48,6 +47,7 @@ from recapa_jax.models.predictors import CrossLevelPredictor
 from recapa_jax.models.score_field import ScoreField, perturb
 from recapa_jax.models.text_encoder import TextOutput, make_text_encoder
 from recapa_jax.models.transformer import l2_normalize
+from recapa_jax.models.types import Batch, Window, zero_batch
 
 
 class Recapa(nn.Module):
@@ -265,8 +265,6 @@ def dummy_batch(
     prompt_len: int = 8,
 ) -> Batch:
     """A zero :class:`Batch` with the right shapes (for init and shape checks)."""
-    from recapa_jax.data.windows import zero_batch
-
     return zero_batch(config, batch_size, num_negatives, num_subgoals, subgoal_len, prompt_len)
 
 

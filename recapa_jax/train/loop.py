@@ -22,7 +22,7 @@ from recapa_jax.data.episodes import Episodes
 from recapa_jax.data.windows import NegativeFn, validate_episodes
 from recapa_jax.models.recapa import Recapa, init_params
 from recapa_jax.train.checkpoint import Checkpointer
-from recapa_jax.train.config import ExperimentConfig, TrainConfig
+from recapa_jax.train.config import TrainConfig, TrainingConfig
 from recapa_jax.train.logging import MetricLogger
 from recapa_jax.train.optim import lr_schedule, make_optimizer, stage_frozen
 from recapa_jax.train.sharding import (
@@ -74,7 +74,7 @@ class TrainResult:
     state: TrainState
     history: list  # [(step, {metric: float})]
     model: Recapa
-    config: ExperimentConfig
+    config: TrainingConfig
     stopped_early: bool
     trace_counts: dict  # {"phase i train/sample": traces}
 
@@ -86,8 +86,17 @@ class TrainResult:
         return np.array([m[name] for _, m in self.history])
 
 
+def as_training_config(cfg) -> TrainingConfig:
+    """A :class:`TrainingConfig` from itself or from an experiment config's sections."""
+    if isinstance(cfg, TrainingConfig):
+        return cfg
+    if hasattr(cfg, "training"):
+        return cfg.training()
+    raise TypeError(f"expected a TrainingConfig or an ExperimentConfig, got {type(cfg).__name__}")
+
+
 def train(
-    cfg: ExperimentConfig,
+    cfg: TrainingConfig,
     episodes: Episodes,
     *,
     neg_fn: NegativeFn | None = None,
@@ -99,7 +108,8 @@ def train(
     """Train ReCAPA on ``episodes``.
 
     Args:
-      cfg: the experiment config (model, loss, train).
+      cfg: the training config (model, loss, train sections); an
+        :class:`~recapa_jax.config.ExperimentConfig` passes ``cfg.training()``.
       episodes: demonstrations (every process passes the same ones).
       neg_fn: hard-negative generator ``(key, actions [B, W], valid [B, W], N) ->
         (neg [B, N, W], kind [B, N])``; None = no hard negatives (in-batch only).
@@ -109,6 +119,7 @@ def train(
       stop_after: stop (as if killed, no final checkpoint) before running this step.
       model: a :class:`Recapa` with a custom text encoder (default ``Recapa(cfg.model)``).
     """
+    cfg = as_training_config(cfg)
     tc = cfg.train
     validate_episodes(episodes, cfg.model)
     mesh = make_mesh() if mesh is None else mesh
@@ -210,7 +221,7 @@ def _fresh_state(params, opt, train_key, step: int, mesh) -> TrainState:
 
 
 def load_checkpoint(
-    cfg: ExperimentConfig,
+    cfg: TrainingConfig,
     workdir: str,
     step: int | None = None,
     mesh=None,
@@ -220,6 +231,7 @@ def load_checkpoint(
     None), checking config, tree, shapes and fingerprint. Raises CheckpointError."""
     from recapa_jax.train.checkpoint import CheckpointError
 
+    cfg = as_training_config(cfg)
     mesh = make_mesh() if mesh is None else mesh
     model = Recapa(cfg.model) if model is None else model
     tc = cfg.train

@@ -4,8 +4,6 @@ run, e.g. from a shape or dtype change) raises :class:`RetraceError`."""
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import optax
 
@@ -13,31 +11,9 @@ from recapa_jax.data.episodes import Episodes
 from recapa_jax.data.windows import NegativeFn, make_batch
 from recapa_jax.losses.total import LossConfig, total_loss
 from recapa_jax.models.config import ModelConfig
+from recapa_jax.tracing import count_traces
 from recapa_jax.train.sharding import data_sharded, replicated
 from recapa_jax.train.state import TrainState
-
-
-class RetraceError(AssertionError):
-    """A jitted function of the training loop was traced more often than allowed."""
-
-
-def count_traces(fn, limit: int, name: str):
-    """Wrap ``fn`` (before jit) so that tracing it more than ``limit`` times raises.
-    ``wrapped.trace_count()`` reports the count."""
-    count = [0]
-
-    @functools.wraps(fn)
-    def wrapped(*args, **kwargs):
-        count[0] += 1
-        if count[0] > limit:
-            raise RetraceError(
-                f"{name} traced {count[0]} times (limit {limit}): its argument shapes, "
-                "dtypes or shardings changed between calls"
-            )
-        return fn(*args, **kwargs)
-
-    wrapped.trace_count = lambda: count[0]
-    return wrapped
 
 
 def train_step(

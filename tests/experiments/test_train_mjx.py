@@ -1,4 +1,6 @@
-"""The main job end to end on the tiny preset: every output, numbers recomputable."""
+"""The main job end to end on the tiny preset: every output, numbers recomputable, the
+key numbers pinned (they must not change under refactoring), the evaluation runner
+compiled once for every parameter set, the probe reading the run's checkpoint."""
 
 import json
 import os
@@ -39,6 +41,42 @@ def test_every_output_is_written(run_dir):
         path = os.path.join(run_dir, name)
         assert os.path.exists(path) and os.path.getsize(path) > 0, name
     assert os.path.isdir(os.path.join(run_dir, "checkpoints"))
+
+
+@pytest.mark.slow
+def test_key_numbers_are_pinned(run_dir):
+    # Measured with the code before the pipeline refactor (same seed, same preset). The
+    # tiny preset trains 12 steps, so its policy is poor; what matters is that refactors
+    # leave the numbers alone.
+    with open(os.path.join(run_dir, "metrics.json")) as f:
+        rep = json.load(f)
+    off, on = rep["success"]["correction_off"], rep["success"]["correction_on"]
+    assert rep["oracle_demo_success"] == 1.0
+    assert rep["offline"]["num_windows"] == 21
+    assert rep["offline"]["subgoal_acc"] == pytest.approx(13 / 21, abs=2 / 21)
+    assert rep["offline"]["bc_acc"] <= 2 / 21
+    for s in (off, on):
+        assert s["overall"]["value"] == 0.0 and s["steps"] == 184
+    assert off["decisions"]["plain"] == 184 and off["decisions"]["non_top1"] == 0
+    assert on["decisions"]["trajectory"] == 184 and on["decisions"]["mean_retries"] == 3.0
+    assert abs(on["decisions"]["non_top1"] - 171) <= 8
+
+
+@pytest.mark.slow
+def test_evaluation_compiles_once_for_every_parameter_set(run_dir):
+    import jax
+
+    from recapa_jax import pipeline, suites
+
+    run = pipeline.load_run(run_dir)
+    cfg = run.config
+    suite = suites.get(cfg.suite)
+    other = jax.tree.map(lambda x: x * 0.5, run.params)
+    a = pipeline.evaluate(cfg, run.model, run.params, cfg.correction.off())
+    b = pipeline.evaluate(cfg, run.model, other, cfg.correction.off())
+    assert suite.evaluator(cfg, run.model, cfg.correction.off()).trace_count() == 1
+    assert a.executed.shape == b.executed.shape
+    assert (a.extras["align_subgoal"] != b.extras["align_subgoal"]).any()
 
 
 @pytest.mark.slow

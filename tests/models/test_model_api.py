@@ -6,13 +6,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from recapa_jax import variants
+from recapa_jax.config import ExperimentConfig
 from recapa_jax.data.synthetic import (
     SyntheticConfig,
     make_synthetic_episodes,
     model_config_for,
     simple_hard_negatives,
 )
-from recapa_jax.data.windows import Window, make_batch
+from recapa_jax.data.windows import make_batch
 from recapa_jax.models import (
     ModelConfig,
     Recapa,
@@ -28,7 +30,7 @@ from recapa_jax.models import (
     trajectory_tokens,
 )
 from recapa_jax.models.text_encoder import BagTextEncoder
-from recapa_jax.train.config import ExperimentConfig, variant
+from recapa_jax.models.types import Window
 
 TINY = ModelConfig(
     d_model=16,
@@ -216,7 +218,7 @@ def test_inference_function_shapes(probe):
     ],
 )
 def test_variants_are_configuration(name, modules):
-    cfg = variant(ExperimentConfig(model=CFG), name).model
+    cfg = variants.get(name).apply(ExperimentConfig(model=CFG)).model
     shapes = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), cfg))
     assert set(shapes["params"]) == modules == set(cfg.module_names())
     if name == "flat_head":  # one decoder over the whole capped prefix

@@ -24,7 +24,7 @@ from recapa_jax.data.synthetic import (  # noqa: E402
     simple_hard_negatives,
 )
 from recapa_jax.models import ModelConfig  # noqa: E402
-from recapa_jax.train import ExperimentConfig, TrainConfig, make_mesh, train  # noqa: E402
+from recapa_jax.train import TrainConfig, TrainingConfig, make_mesh, train  # noqa: E402
 
 SC = SyntheticConfig()
 TINY = ModelConfig(
@@ -37,7 +37,7 @@ TINY = ModelConfig(
     subgoal_stride=2,
     trajectory_window=12,
 )
-CFG = ExperimentConfig(
+CFG = TrainingConfig(
     model=model_config_for(SC, TINY),
     train=TrainConfig(
         batch_size=8,

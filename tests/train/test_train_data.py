@@ -16,15 +16,14 @@ from recapa_jax.data.synthetic import (
     task_structure,
 )
 from recapa_jax.data.windows import (
-    append_step,
     batch_from_anchors,
-    empty_window,
     make_batch,
     sample_anchors,
     subgoal_boundaries,
     validate_episodes,
 )
 from recapa_jax.models import ModelConfig
+from recapa_jax.models.types import append_step, empty_window
 
 SC = SyntheticConfig()
 CFG = model_config_for(

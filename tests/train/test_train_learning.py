@@ -1,6 +1,6 @@
-"""The default preset trains on this CPU, compiles once per phase, writes its logs, and
-learns the synthetic task: subgoals identified from window representations and the
-expert imitated on held-out data."""
+"""The library's default training config trains on this CPU, compiles once per phase,
+writes its logs, and learns the synthetic task: subgoals identified from window
+representations and the expert imitated on held-out data."""
 
 import glob
 import os
@@ -8,13 +8,13 @@ import os
 import numpy as np
 import pytest
 
-from recapa_jax.train import evaluate
+from recapa_jax.train import offline_accuracies
 
 
 @pytest.mark.slow
 def test_default_preset_learns(default_run, synthetic):
     result, _ = default_run
-    scores = evaluate(result.params, result.config.model, synthetic["heldout"])
+    scores = offline_accuracies(result.params, result.config.model, synthetic["heldout"])
     assert scores["num_windows"] > 500
     assert scores["subgoal_acc"] >= 0.9, scores  # nearest subgoal text of the episode
     assert scores["subgoal_global_acc"] >= 0.9, scores  # nearest among every subgoal text

@@ -1,5 +1,6 @@
-"""NaN/Inf guard, compile-once (chex), configs and presets, variants, the optimiser's
-frozen groups and schedule, phases."""
+"""NaN/Inf guard, compile-once (chex), the paper's train config, the optimiser's frozen
+groups and schedule, phases. (Experiment configs, overrides and variants:
+tests/test_config.py.)"""
 
 import dataclasses
 import math
@@ -12,21 +13,17 @@ import optax
 import pytest
 from train_helpers import default_cfg
 
-from recapa_jax.models import Recapa
+from recapa_jax.config import paper_preset
+from recapa_jax.models import ModelConfig, Recapa
 from recapa_jax.train import (
-    VARIANTS,
-    ExperimentConfig,
     MetricLogger,
     NonFiniteLossError,
     TrainConfig,
-    apply_overrides,
     build_phases,
-    get_config,
     make_optimizer,
     make_sample_fn,
     make_train_step,
     train,
-    variant,
 )
 from recapa_jax.train.optim import lr_schedule, resolve_frozen, stage_frozen
 from recapa_jax.train.sharding import check_divisible, make_mesh, replicated
@@ -100,11 +97,11 @@ def test_train_step_compiles_once_chex(default_run, synthetic):
 
 
 def test_paper_preset():
-    cfg = get_config("paper")
+    cfg = paper_preset()
     t = cfg.train
     assert (t.learning_rate, t.weight_decay, t.batch_size, t.warmup_steps) == (1e-4, 0.01, 32, 1000)
     assert t.total_steps == 200_000
-    assert cfg.model.d_model > get_config("default").model.d_model
+    assert cfg.model.d_model == 256 and cfg.model.d_model > ModelConfig().d_model
     assert (cfg.loss.lambda_pred, cfg.loss.lambda_score, cfg.loss.lambda_sinkhorn) == (
         0.5,
         0.2,
@@ -113,61 +110,6 @@ def test_paper_preset():
     sched = lr_schedule(t, t.stage2_steps)
     assert float(sched(0)) == 0.0 and math.isclose(float(sched(1000)), 1e-4, rel_tol=1e-6)
     assert float(sched(t.stage2_steps)) < 1e-9
-
-
-def test_overrides():
-    cfg = apply_overrides(
-        get_config(),
-        [
-            "model.d_model=128",
-            "loss.sigmas=0.05,0.1",
-            "loss.use_score=false",
-            "train.frozen=trajectory,text",
-            'train.stage2_phases=[[10, ["action"]], [5, []]]',
-            "loss.alignment=kl",
-        ],
-    )
-    assert cfg.model.d_model == 128 and cfg.loss.sigmas == (0.05, 0.1)
-    assert cfg.loss.use_score is False and cfg.loss.alignment == "kl"
-    assert cfg.train.frozen == ("trajectory", "text")
-    assert cfg.train.stage2_phases == ((10, ("action",)), (5, ()))
-    assert ExperimentConfig.from_dict(cfg.to_dict()) == cfg
-    for bad, match in [
-        ("model.width=3", "no field 'width'"),
-        ("d_model=3", "section.field"),
-        ("optim.lr=1", "unknown section"),
-        ("loss.use_score=maybe", "boolean"),
-    ]:
-        with pytest.raises(ValueError, match=match):
-            apply_overrides(get_config(), [bad])
-    with pytest.raises(ValueError, match="unknown preset"):
-        get_config("huge")
-
-
-@pytest.mark.parametrize("name", sorted(VARIANTS))
-def test_every_variant_is_a_valid_config(name):
-    cfg = variant(get_config(), name)
-    assert cfg.variant == name
-    m, lo, tr = cfg.model, cfg.loss, cfg.train
-    if lo.alignment != "none":
-        assert m.use_trajectory_level
-    if name == "flat_head":
-        assert m.flat_head and m.action_window_len == m.trajectory_window
-    if name == "separate_parallel":
-        assert m.stop_gradient_between_levels
-    if name == "frozen_traj_level":
-        assert "trajectory" in tr.frozen
-    if name == "kl_score_field":
-        assert lo.alignment == "kl" and lo.use_score
-    if name in ("wo_pred", "only_refl", "wo_pred_and_refl"):
-        assert not lo.use_prediction
-    if name.startswith("separate_") and name != "separate_parallel":
-        phases = build_phases(tr)
-        assert [p.stage for p in phases] == [1, 2, 2, 2]
-        trained = [({"action", "subgoal", "trajectory"} - set(p.frozen)) for p in phases[1:]]
-        order = [{"action"}, {"subgoal"}, {"trajectory"}]
-        assert trained == (order if name == "separate_bottomup" else order[::-1])
-        assert sum(p.steps for p in phases[1:]) == get_config().train.stage2_steps
 
 
 def test_train_config_validation():

@@ -17,12 +17,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from recapa_jax.losses import sinkhorn_fused as sf
-from recapa_jax.losses.sinkhorn import resolve_impl, sinkhorn_divergence
-from recapa_jax.losses.sinkhorn_reference import (
+from recapa_jax.ot import fused as sf
+from recapa_jax.ot.reference import (
     sinkhorn_divergence_reference,
     sinkhorn_potentials_reference,
 )
+from recapa_jax.ot.sinkhorn import resolve_impl, sinkhorn_divergence
 
 ON_GPU = jax.default_backend() == "gpu"
 gpu_only = pytest.mark.skipif(not ON_GPU, reason="needs a GPU backend")

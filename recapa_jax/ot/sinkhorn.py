@@ -41,14 +41,14 @@ Choices (the same for every implementation behind the entry point):
 Implementations (``impl=``):
 
 * ``"auto"`` (default): ``"fused"`` on a GPU backend when the shapes and dtype
-  are in the kernel's range (:func:`~recapa_jax.losses.sinkhorn_fused.fused_supported`),
+  are in the kernel's range (:func:`~recapa_jax.ot.fused.fused_supported`),
   otherwise ``"ott"``.
 * ``"ott"``: OTT-JAX ``ott.tools.sinkhorn_divergence`` on a ``PointCloud``
   geometry, ``min_iterations == max_iterations == inner_iterations == num_iters``,
   vmapped over the batch.
 * ``"reference"``: the plain log-domain JAX implementation
-  (:mod:`recapa_jax.losses.sinkhorn_reference`).
-* ``"fused"``: the Pallas kernel (:mod:`recapa_jax.losses.sinkhorn_fused`); on a
+  (:mod:`recapa_jax.ot.reference`).
+* ``"fused"``: the Pallas kernel (:mod:`recapa_jax.ot.fused`); on a
   CPU backend it runs in Pallas interpret mode (slow; for tests).
 """
 
@@ -62,9 +62,9 @@ import jax.numpy as jnp
 from ott.geometry import costs, pointcloud
 from ott.tools import sinkhorn_divergence as ott_sinkhorn_divergence
 
-from recapa_jax.losses import sinkhorn_fused
-from recapa_jax.losses.sinkhorn_fused import FusedConfig, fused_supported
-from recapa_jax.losses.sinkhorn_reference import (
+from recapa_jax.ot import fused as sinkhorn_fused
+from recapa_jax.ot.fused import FusedConfig, fused_supported
+from recapa_jax.ot.reference import (
     check_epsilon,
     check_num_iters,
     prepare_inputs,
@@ -178,7 +178,7 @@ def sinkhorn_divergence(
         Euclidean cost (> 0, a concrete number: it is compiled in).
       num_iters: fixed number of Sinkhorn iterations (>= 1).
       impl: ``"auto"`` | ``"ott"`` | ``"reference"`` | ``"fused"`` (module docstring).
-      fused_config: optional :class:`~recapa_jax.losses.sinkhorn_fused.FusedConfig`
+      fused_config: optional :class:`~recapa_jax.ot.fused.FusedConfig`
         for the fused path.
 
     Returns:

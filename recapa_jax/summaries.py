@@ -1,11 +1,14 @@
-"""From rollout logs to the numbers the paper reports.
+"""Summaries of rollout logs (household suite): success rates and decision counts.
 
-- :func:`step_table`: StepLogs [N, T] -> flat per-step columns (the metrics
-  package's log format: ``episode, step, error_action, error_subgoal,
-  subgoal_id, horizon, family, injected``), valid steps only.
-- :func:`success_summary`: success rate overall, by task family (of the first
-  clause), by horizon, by prompt-template split (seen / held-out), with 95%
-  bootstrap CIs over episodes; failure-taxonomy counts; correction decisions.
+- :func:`success_summary`: success rate overall, by task family (the episode's family,
+  :func:`recapa_jax.envs.tasks.episode_family`), by horizon, by prompt-template split
+  (seen / held-out), with 95% bootstrap CIs over episodes; failure-taxonomy counts;
+  correction decisions.
+- :func:`step_table`: StepLogs [N, T] -> flat per-step columns (the metrics package's
+  log format: ``episode, step, error_action, error_subgoal, subgoal_id, horizon, family,
+  injected``), valid steps only: what the main job writes as ``steps_<run>.jsonl`` for
+  ``python -m recapa_jax.metrics``. The main job's own metrics take the padded arrays
+  (:func:`recapa_jax.pipeline.episode_metrics`).
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ def step_table(logs) -> dict:
     ep = np.broadcast_to(np.arange(n)[:, None], (n, t))
     st = np.broadcast_to(np.arange(t)[None, :], (n, t))
     horizon = np.broadcast_to(np.asarray(logs.num_subgoals)[:, None], (n, t))
-    fam0 = np.asarray(logs.family)[:, 0]
+    fam0 = tasks.episode_family(np.asarray(logs.family))
     family = np.broadcast_to(fam0[:, None], (n, t))
     cols = {
         "episode": ep[valid],
@@ -54,7 +57,7 @@ def success_summary(logs, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     succ = np.asarray(logs.success)
     horizon = np.asarray(logs.num_subgoals)
-    fam0 = np.asarray(logs.family)[:, 0]
+    fam0 = tasks.episode_family(np.asarray(logs.family))
     held_out = (np.asarray(logs.template) >= tasks.NUM_TRAIN_TEMPLATES).any(-1)
     out = {"overall": _rate_ci(succ, rng)}
     out["by_family"] = {

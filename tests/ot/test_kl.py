@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from recapa_jax.losses.kl_alignment import kl_alignment
+from recapa_jax.ot.kl import kl_alignment
 
 
 def np_kl(x, y, a, b, var_floor=1e-4, symmetric=False, reduction="mean"):

@@ -14,14 +14,14 @@ import pytest
 from ott.geometry import pointcloud
 from ott.tools import sinkhorn_divergence as ott_sd
 
-from recapa_jax.losses.sinkhorn import (
+from recapa_jax.ot.reference import (
+    prepare_inputs,
+    sinkhorn_divergence_reference,
+)
+from recapa_jax.ot.sinkhorn import (
     resolve_impl,
     sinkhorn_divergence,
     sinkhorn_divergence_ott,
-)
-from recapa_jax.losses.sinkhorn_reference import (
-    prepare_inputs,
-    sinkhorn_divergence_reference,
 )
 
 EPS = 0.05

@@ -1,4 +1,4 @@
-"""Held-out evaluation of a trained model on expert windows.
+"""Offline accuracies of a trained model on held-out expert windows.
 
 - ``bc_acc``: the action head's argmax equals the expert action a_t (from the window
   without a_t).
@@ -37,7 +37,7 @@ def distinct_subgoal_texts(episodes: Episodes) -> np.ndarray:
     return np.unique(np.concatenate(rows, axis=0), axis=0)
 
 
-def evaluate(
+def offline_accuracies(
     params,
     model,
     episodes: Episodes,

@@ -4,7 +4,7 @@ This module holds two things used by every Sinkhorn path of the project:
 
 * ``prepare_inputs``: the argument checks, batch broadcasting and weight
   normalisation shared by the public entry point
-  (:func:`recapa_jax.losses.sinkhorn.sinkhorn_divergence`), the OTT path and the
+  (:func:`recapa_jax.ot.sinkhorn.sinkhorn_divergence`), the OTT path and the
   fused GPU kernel, so that all of them accept and reject the same inputs.
 * ``sinkhorn_divergence_reference``: a direct log-domain implementation of the
   debiased Sinkhorn divergence of the paper (Section 3.3, eq. 2)::

@@ -11,7 +11,7 @@ several small kernels per iteration; here one Triton program handles one pair
    tensor-core dots (3xTF32 for float32 inputs: float32-accurate; bf16 inputs use
    bf16 products with float32 accumulation), ``C = |x|^2 + |y|^2 - 2 x.y``.
 2. **All iterations in one loop inside the kernel**, computing exactly the
-   iterates of :mod:`recapa_jax.losses.sinkhorn_reference` (alternating updates
+   iterates of :mod:`recapa_jax.ot.reference` (alternating updates
    for (x, y), the averaged symmetric update for (x, x) and (y, y)). Two
    variants, both base-2:
 
@@ -76,7 +76,7 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
-from recapa_jax.losses.sinkhorn_reference import (
+from recapa_jax.ot.reference import (
     check_epsilon,
     check_num_iters,
     prepare_inputs,

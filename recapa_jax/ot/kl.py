@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from recapa_jax.losses.sinkhorn_reference import prepare_inputs
+from recapa_jax.ot.reference import prepare_inputs
 
 __all__ = ["gaussian_moments", "kl_alignment"]
 
@@ -85,7 +85,7 @@ def kl_alignment(
       a: optional ``[..., n]`` non-negative weights (0 = padded point);
         b: optional ``[..., m]``. Normalised to sum 1 per problem.
       epsilon, num_iters: accepted for call compatibility with
-        :func:`recapa_jax.losses.sinkhorn.sinkhorn_divergence` and ignored.
+        :func:`recapa_jax.ot.sinkhorn.sinkhorn_divergence` and ignored.
       var_floor: added to every per-feature variance (> 0).
       symmetric: if True, ``KL(mu||nu) + KL(nu||mu)`` (Jeffreys) instead of ``KL(mu||nu)``.
       reduction: ``"mean"`` over the d features (default) or ``"sum"``.

@@ -1,0 +1,411 @@
+"""The experiment configuration: one frozen tree, the presets, one override syntax.
+
+An :class:`ExperimentConfig` holds everything that determines a run, in sections:
+
+- ``model``       :class:`~recapa_jax.models.config.ModelConfig` (architecture)
+- ``loss``        :class:`~recapa_jax.losses.total.LossConfig` (weights, switches)
+- ``train``       :class:`~recapa_jax.train.config.TrainConfig` (optimiser, steps)
+- ``env``         the task suite's config (:class:`~recapa_jax.envs.config.EnvConfig`
+                  for the MJX household suite): the *training* tasks
+- ``data``        :class:`DataConfig` (demonstrations and their held-out split)
+- ``correction``  :class:`~recapa_jax.inference.correction.CorrectionConfig`
+- ``eval``        :class:`EvalConfig` (evaluation tasks, injection, bootstrap)
+- ``ppo``         :class:`~recapa_jax.baselines.ppo.PPOConfig` (the PPO baseline)
+
+plus ``suite`` (which task suite), ``preset``, ``variant`` (names, for the record) and
+``seed`` (demonstrations and evaluation tasks; ``--seed`` also sets ``train.seed``).
+
+How a run's config is built (:func:`build_config`), in this order:
+
+1. the preset (:data:`PRESETS`: ``default`` for the CPU, ``paper`` for a GPU, ``tiny``
+   for the end-to-end test), defined here and nowhere else;
+2. the user's ``section.field=value`` overrides (:func:`apply_overrides`), so that an
+   ablation variant sees them (Separate-* splits the user's stage-2 steps);
+3. the ablation variant (:mod:`recapa_jax.variants`, a function config -> config);
+4. the user's overrides again, so that a user override always wins;
+5. the suite's data-dependent sizes (``model.obs_dim``, ``num_actions``,
+   ``vocab_size``, ``max_text_len``), which are derived, never set.
+
+Every value is validated by its section's ``__post_init__`` before any work starts; a bad
+override is a :class:`ConfigError` naming the override and what was expected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from recapa_jax.baselines.ppo import PPOConfig
+from recapa_jax.envs.config import EnvConfig
+from recapa_jax.inference.correction import CorrectionConfig
+from recapa_jax.losses.total import LossConfig
+from recapa_jax.models.config import ModelConfig, paper_model_config
+from recapa_jax.train.config import TrainConfig, TrainingConfig, paper_train_config
+
+SUITES = ("household",)
+# Fields the suite derives from its environment (step 5 above); an override is an error.
+DERIVED_FIELDS = ("model.obs_dim", "model.num_actions", "model.vocab_size", "model.max_text_len")
+
+
+class ConfigError(ValueError):
+    """A bad preset, override, variant or field value (raised before any work starts)."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Expert demonstrations: how many, generated how many at once, and the held-out
+    split (the last ``max(min_held_out, demos // held_out_every)`` episodes are held out
+    for the offline accuracies; the rest train)."""
+
+    demos: int = 1280
+    chunk: int = 64
+    held_out_every: int = 10
+    min_held_out: int = 2
+
+    def __post_init__(self):
+        if self.demos < 4:
+            raise ValueError(f"data.demos must be >= 4, got {self.demos}")
+        if self.chunk < 1:
+            raise ValueError(f"data.chunk must be >= 1, got {self.chunk}")
+        if self.held_out_every < 2 or self.min_held_out < 1:
+            raise ValueError(
+                f"data.held_out_every must be >= 2 and data.min_held_out >= 1, got "
+                f"{self.held_out_every} and {self.min_held_out}"
+            )
+        if self.num_held_out >= self.demos:
+            raise ValueError(
+                f"data.demos={self.demos} leaves no training episode after holding out "
+                f"{self.num_held_out}"
+            )
+
+    @property
+    def num_held_out(self) -> int:
+        return max(self.min_held_out, self.demos // self.held_out_every)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation rollouts: ``episodes`` tasks per run (episode i resets with
+    ``fold_in(PRNGKey(key_base + seed), i)``, the same tasks for every run and variant),
+    drawn with every prompt template (``templates``), optional error injection, the
+    bootstrap resamples of the metrics' CIs, and whether each correction tier is also
+    evaluated alone (``per_tier``)."""
+
+    episodes: int = 64
+    templates: str = "all"
+    inject_prob: float = 0.0
+    inject_step: int = -1
+    resamples: int = 1000
+    per_tier: bool = False
+    key_base: int = 10_000
+
+    def __post_init__(self):
+        if self.episodes < 2:
+            raise ValueError(f"eval.episodes must be >= 2, got {self.episodes}")
+        if self.templates not in ("train", "eval", "all"):
+            raise ValueError(
+                f"eval.templates must be 'train', 'eval' or 'all', got {self.templates!r}"
+            )
+        if not 0.0 <= self.inject_prob <= 1.0:
+            raise ValueError(f"eval.inject_prob must be in [0, 1], got {self.inject_prob}")
+        if self.inject_step < -1:
+            raise ValueError(f"eval.inject_step must be >= -1 (-1 = never), got {self.inject_step}")
+        if self.resamples < 0:
+            raise ValueError(f"eval.resamples must be >= 0 (0 = no CIs), got {self.resamples}")
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything that determines a run (see the module docstring for the sections)."""
+
+    model: ModelConfig = ModelConfig()
+    loss: LossConfig = LossConfig()
+    train: TrainConfig = TrainConfig()
+    env: EnvConfig = EnvConfig()
+    data: DataConfig = DataConfig()
+    correction: CorrectionConfig = CorrectionConfig()
+    eval: EvalConfig = EvalConfig()
+    ppo: PPOConfig = PPOConfig()
+    suite: str = "household"
+    preset: str = "default"
+    variant: str = "full"
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.suite not in SUITES:
+            raise ValueError(f"unknown suite {self.suite!r}; expected one of {SUITES}")
+
+    def replace(self, **changes) -> ExperimentConfig:
+        return dataclasses.replace(self, **changes)
+
+    def training(self) -> TrainingConfig:
+        """The sections that determine the trained parameters (model, loss, train)."""
+        return TrainingConfig(model=self.model, loss=self.loss, train=self.train)
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ExperimentConfig:
+        """Inverse of :meth:`to_dict` (tuples restored from JSON lists)."""
+        kw = {}
+        for f in dataclasses.fields(cls):
+            if f.name not in d:
+                continue
+            typ = _section_types()[f.name]
+            kw[f.name] = _from_json(typ, d[f.name]) if typ is not None else d[f.name]
+        return cls(**kw)
+
+
+# ---- presets ------------------------------------------------------------------------------
+def default_preset() -> ExperimentConfig:
+    """The CPU preset (about 10 minutes on 2 cores): horizons 1-3, four objects, 1,280
+    demonstrations, the library's small model with a 6-step subgoal window, 100 + 1,200
+    train steps with subgoal-start anchors drawn 4x as often, 64 evaluation tasks."""
+    return ExperimentConfig(
+        model=ModelConfig(subgoal_window=6),
+        train=TrainConfig(stage2_steps=1200, boundary_weight=3.0),
+        env=EnvConfig(min_horizon=1, max_horizon=3, num_objects=4),
+        data=DataConfig(demos=1280, chunk=64),
+        eval=EvalConfig(episodes=64),
+        preset="default",
+    )
+
+
+def paper_preset() -> ExperimentConfig:
+    """The paper's optimiser and a bigger model (meant for a GPU): horizons 1-12, six
+    objects, 20k demonstrations, 200k train steps, 4,096 evaluation tasks."""
+    return ExperimentConfig(
+        model=paper_model_config(),
+        train=paper_train_config(),
+        env=EnvConfig(min_horizon=1, max_horizon=12, num_objects=6),
+        data=DataConfig(demos=20_000, chunk=2048),
+        eval=EvalConfig(episodes=4096),
+        preset="paper",
+    )
+
+
+def tiny_preset() -> ExperimentConfig:
+    """The end-to-end test's configuration (seconds of compute after compilation)."""
+    return ExperimentConfig(
+        train=TrainConfig(
+            stage1_steps=4, stage2_steps=8, batch_size=8, log_every=4, num_negatives=2
+        ),
+        env=EnvConfig(min_horizon=1, max_horizon=2, num_objects=3),
+        data=DataConfig(demos=16, chunk=16),
+        eval=EvalConfig(episodes=8),
+        preset="tiny",
+    )
+
+
+PRESETS: dict[str, Callable[[], ExperimentConfig]] = {
+    "default": default_preset,
+    "paper": paper_preset,
+    "tiny": tiny_preset,
+}
+
+
+def preset(name: str) -> ExperimentConfig:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}")
+    return PRESETS[name]()
+
+
+# ---- overrides ----------------------------------------------------------------------------
+_TRUE = ("1", "true", "yes", "on")
+_FALSE = ("0", "false", "no", "off")
+
+
+def _section_types() -> dict:
+    hints = typing.get_type_hints(ExperimentConfig)
+    return {
+        name: (t if dataclasses.is_dataclass(t) else None)
+        for name, t in hints.items()
+        if not name.startswith("_")
+    }
+
+
+def _parse(text: str, typ, what: str):
+    """Parse ``text`` as a value of type ``typ`` (int, float, bool, str, tuples)."""
+    origin = typing.get_origin(typ)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(typ) if a is not type(None)]
+        if text.lower() in ("none", "null") and len(args) < len(typing.get_args(typ)):
+            return None
+        return _parse(text, args[0], what)
+    if origin is tuple:
+        args = typing.get_args(typ)
+        inner = args[0]
+        if typing.get_origin(inner) is tuple:  # nested tuples (stage2_phases): JSON
+            try:
+                value = json.loads(text)
+            except json.JSONDecodeError as err:
+                raise ConfigError(f'{what}: expected a JSON list, e.g. [[100, ["text"]]]') from err
+            return _from_json(typ, value)
+        items = [t.strip() for t in text.split(",") if t.strip() != ""]
+        return tuple(_parse(t, inner, what) for t in items)
+    if typ is bool:
+        low = text.lower()
+        if low in _TRUE:
+            return True
+        if low in _FALSE:
+            return False
+        raise ConfigError(f"{what}: expected a boolean (true/false), got {text!r}")
+    if typ is int:
+        try:
+            return int(text)
+        except ValueError:
+            raise ConfigError(f"{what}: expected an integer, got {text!r}") from None
+    if typ is float:
+        try:
+            return float(text)
+        except ValueError:
+            raise ConfigError(f"{what}: expected a number, got {text!r}") from None
+    if typ is str:
+        return text
+    raise ConfigError(f"{what}: fields of type {typ} cannot be overridden from text")
+
+
+def _from_json(typ, value):
+    """A JSON value -> ``typ`` (dataclasses by field, tuples from lists)."""
+    if dataclasses.is_dataclass(typ):
+        hints = typing.get_type_hints(typ)
+        names = {f.name for f in dataclasses.fields(typ) if f.init}
+        return typ(**{k: _from_json(hints[k], v) for k, v in value.items() if k in names})
+    origin = typing.get_origin(typ)
+    if origin in (typing.Union, types.UnionType):
+        if value is None:
+            return None
+        args = [a for a in typing.get_args(typ) if a is not type(None)]
+        return _from_json(args[0], value)
+    if origin is tuple:
+        args = typing.get_args(typ)
+        inner = args[0] if len(args) == 2 and args[1] is Ellipsis else None
+        if inner is None:
+            return tuple(_from_json(a, v) for a, v in zip(args, value, strict=True))
+        return tuple(_from_json(inner, v) for v in value)
+    return value
+
+
+def parse_override(item: str) -> tuple[str, str, str]:
+    """``"section.field=value"`` -> (section, field, value text). Raises ConfigError."""
+    if "=" not in item or "." not in item.split("=", 1)[0]:
+        raise ConfigError(f"override {item!r} must look like section.field=value")
+    key, text = item.split("=", 1)
+    section, field = key.split(".", 1)
+    return section.strip(), field.strip(), text.strip()
+
+
+def apply_overrides(cfg, overrides: Sequence[str], *, allow_derived: bool = False):
+    """Apply ``["model.d_model=128", "correction.top_k=3", ...]`` to a dataclass of
+    dataclass sections (an :class:`ExperimentConfig` or a
+    :class:`~recapa_jax.train.config.TrainingConfig`); later items win.
+
+    Raises :class:`ConfigError` naming the override for an unknown section or field, a
+    value of the wrong type, a value its section rejects, or a derived field.
+    """
+    hints = typing.get_type_hints(type(cfg))
+    sections = {
+        f.name: getattr(cfg, f.name)
+        for f in dataclasses.fields(cfg)
+        if dataclasses.is_dataclass(hints.get(f.name))
+    }
+    for item in overrides:
+        section, field, text = parse_override(item)
+        if section not in sections:
+            raise ConfigError(
+                f"override {item!r}: unknown section {section!r}; expected one of "
+                f"{', '.join(sections)}"
+            )
+        obj = sections[section]
+        fields = {f.name: f for f in dataclasses.fields(obj) if f.init}
+        if field not in fields:
+            raise ConfigError(
+                f"override {item!r}: {type(obj).__name__} has no field {field!r}; "
+                f"fields: {', '.join(sorted(fields))}"
+            )
+        if not allow_derived and f"{section}.{field}" in DERIVED_FIELDS:
+            raise ConfigError(
+                f"override {item!r}: {section}.{field} is derived from the task suite "
+                "and cannot be set"
+            )
+        ftype = typing.get_type_hints(type(obj))[field]
+        value = _parse(text, ftype, f"override {item!r}")
+        try:
+            sections[section] = dataclasses.replace(obj, **{field: value})
+        except (ValueError, TypeError) as err:
+            raise ConfigError(f"override {item!r}: {err}") from None
+    try:
+        return dataclasses.replace(cfg, **sections)
+    except (ValueError, TypeError) as err:
+        raise ConfigError(f"overrides {list(overrides)}: {err}") from None
+
+
+def override_fields(cfg) -> list[str]:
+    """Every ``section.field`` an override may name (for help texts and errors)."""
+    hints = typing.get_type_hints(type(cfg))
+    out = []
+    for f in dataclasses.fields(cfg):
+        if dataclasses.is_dataclass(hints.get(f.name)):
+            sec = getattr(cfg, f.name)
+            out += [f"{f.name}.{g.name}" for g in dataclasses.fields(sec) if g.init]
+    return [x for x in out if x not in DERIVED_FIELDS]
+
+
+# ---- putting it together ------------------------------------------------------------------
+def with_seed(cfg: ExperimentConfig, seed: int) -> ExperimentConfig:
+    """The run's seed: demonstrations, evaluation tasks and (as ``train.seed``) training."""
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    return cfg.replace(seed=seed, train=dataclasses.replace(cfg.train, seed=seed))
+
+
+def training_preset(preset_name: str, overrides: Sequence[str] = ()) -> TrainingConfig:
+    """The model, loss and train sections of a preset with overrides (the model's
+    data-dependent sizes may be overridden here: for synthetic data and benchmarks)."""
+    return apply_overrides(preset(preset_name), list(overrides), allow_derived=True).training()
+
+
+def build_config(
+    preset_name: str = "default",
+    overrides: Sequence[str] = (),
+    variant: str = "full",
+    seed: int = 0,
+) -> ExperimentConfig:
+    """A run's config: preset, user overrides, variant, user overrides again, derived
+    sizes (see the module docstring). Raises :class:`ConfigError` before any work."""
+    from recapa_jax import suites, variants
+
+    cfg = with_seed(preset(preset_name), seed)
+    cfg = apply_overrides(cfg, overrides)
+    try:
+        cfg = variants.get(variant).apply(cfg)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    cfg = apply_overrides(cfg, overrides)
+    return suites.get(cfg.suite).resolve(cfg)
+
+
+__all__ = [
+    "DERIVED_FIELDS",
+    "PRESETS",
+    "SUITES",
+    "ConfigError",
+    "DataConfig",
+    "EvalConfig",
+    "ExperimentConfig",
+    "apply_overrides",
+    "build_config",
+    "default_preset",
+    "override_fields",
+    "paper_preset",
+    "parse_override",
+    "preset",
+    "tiny_preset",
+    "training_preset",
+    "with_seed",
+]

@@ -1,0 +1,82 @@
+"""The ablation report: per-group tables over seeds, SR-vs-horizon and EPR-vs-k plots,
+``summary.json``; from the finished run payloads of :func:`recapa_jax.sweep.run_pairs`."""
+
+from __future__ import annotations
+
+import os
+
+from recapa_jax import variants as V
+from recapa_jax.reporting import files, plots
+from recapa_jax.reporting.seeds import COLUMNS, EPR_KS, aggregate
+from recapa_jax.reporting.tables import ablation_markdown
+
+CI_NOTE = "95% Student-t interval over seeds"
+
+
+def notes_for(per_variant: dict, first_cfg, n_seeds: int) -> list[str]:
+    notes = [
+        f"Preset `{first_cfg.preset}`, seeds {list(range(n_seeds))}; "
+        f"{first_cfg.data.demos} demonstrations and {first_cfg.eval.episodes} evaluation tasks "
+        "per seed, the same for every variant.",
+        f"Cells: mean [{CI_NOTE}] (no CI with one seed). EPR_10 and AUC-PAC_5 from "
+        "recapa_jax.metrics on each run's step logs.",
+    ]
+    ppo_runs = per_variant.get("ppo", [])
+    if ppo_runs:
+        notes.append(
+            "PPO step budget = env steps in the training demonstrations: "
+            + ", ".join(
+                f"seed {r['seed']}: {r['ppo_step_budget']} "
+                f"(brax trained {r['ppo_env_steps_trained']})"
+                for r in ppo_runs
+            )
+            + "; shaped reward, task in the observation."
+        )
+    hiro = per_variant.get("hiro", [])
+    if hiro:
+        notes.append(
+            "HIRO open-loop subgoal interval: "
+            + ", ".join(
+                f"seed {r['seed']}: {r['correction']['fixed_subgoal_interval']}" for r in hiro
+            )
+            + " steps."
+        )
+    return notes
+
+
+def write_report(out: str, per_variant: dict, names, first_cfg, n_seeds: int) -> str:
+    """Write ``tables.md``, the plots and ``summary.json`` under ``out``; -> the tables."""
+    summary = {n: aggregate(rs) for n, rs in per_variant.items()}
+    groups: dict[str, list[str]] = {}
+    for n in names:
+        groups.setdefault(V.get(n).group or "other", []).append(n)
+    labels = {n: V.get(n).label for n in names}
+    notes = notes_for(per_variant, first_cfg, n_seeds)
+    text = ablation_markdown(groups, summary, labels, V.GROUP_TITLES, COLUMNS, notes)
+    files.write_text(os.path.join(out, "tables.md"), text)
+    written = []
+    for g, members in groups.items():
+        title = f"{V.GROUP_TITLES.get(g, g)}: mean, {CI_NOTE}"
+        written.append(
+            plots.plot_sr_vs_horizon_over_seeds(
+                summary, members, labels, title, os.path.join(out, f"sr_vs_horizon_{g}.png")
+            )
+        )
+        written.append(
+            plots.plot_epr_over_seeds(
+                summary, members, labels, EPR_KS, title, os.path.join(out, f"epr_vs_k_{g}.png")
+            )
+        )
+    files.write_json(
+        os.path.join(out, "summary.json"),
+        {
+            "ci": CI_NOTE,
+            "groups": groups,
+            "labels": labels,
+            "variants": summary,
+            "notes": notes,
+            "plots": [os.path.basename(p) for p in written],
+        },
+        indent=1,
+    )
+    return text

@@ -1,0 +1,152 @@
+"""Result plots (matplotlib, Agg backend), one convention for all of them: a line per
+run or variant with markers, its confidence interval as a shaded band of the same
+colour (:func:`band`), a light grid, the legend inside, PNG at 120 dpi written atomically.
+
+Main job (one seed):
+
+- :func:`plot_success_vs_horizon`  success rate against horizon, one line per run
+- :func:`plot_pac_vs_length`       PAC (slope) against task length (paper Table 6 analogue)
+- :func:`plot_correction_trace`    one episode's three alignment scores over time with
+  the correction's decisions marked (paper Figure 8 analogue)
+
+Over seeds (ablations): :func:`plot_sr_vs_horizon_over_seeds`, :func:`plot_epr_over_seeds`.
+EPR-vs-k and PAC-vs-k curves of one seed come from :func:`recapa_jax.metrics.plot_curves`.
+"""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from recapa_jax.inference.correction import TIER_NAMES  # noqa: E402
+from recapa_jax.reporting.files import save_figure  # noqa: E402
+
+
+def _nan(x):
+    return np.nan if x is None else x
+
+
+def band(ax, x, value, lo=None, hi=None, label=None):
+    """A line with markers and, where given, its CI as a shaded band of the same colour."""
+    (line,) = ax.plot(x, np.asarray([_nan(v) for v in value], float), marker="o", label=label)
+    if lo is not None and hi is not None:
+        lo = np.asarray([_nan(v) for v in lo], float)
+        hi = np.asarray([_nan(v) for v in hi], float)
+        if np.isfinite(lo).any():
+            ax.fill_between(x, lo, hi, alpha=0.2, color=line.get_color())
+    return line
+
+
+def _finish(ax, xlabel, ylabel, legend=True):
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    if legend:
+        ax.legend(fontsize=7)
+
+
+def plot_success_vs_horizon(summaries: dict, path: str) -> str:
+    """summaries: {run name: success summary}. Writes a PNG, returns its path."""
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for name, s in summaries.items():
+        hs = sorted(s["by_horizon"], key=int)
+        cells = [s["by_horizon"][h] for h in hs]
+        band(
+            ax,
+            [int(h) for h in hs],
+            [c["value"] for c in cells],
+            [c["ci"][0] for c in cells],
+            [c["ci"][1] for c in cells],
+            label=name,
+        )
+    ax.set_ylim(-0.02, 1.02)
+    _finish(ax, "horizon (subgoals)", "success rate")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def plot_pac_vs_length(grouped: dict, path: str) -> str:
+    """grouped: {run name: {horizon: {level: pac_slope dict}}}. Writes a PNG."""
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3.2), sharey=True)
+    for ax, level in zip(axes, ("action", "subgoal"), strict=True):
+        for name, by_h in grouped.items():
+            hs = sorted(by_h, key=int)
+            band(ax, [int(h) for h in hs], [by_h[h][level]["value"] for h in hs], label=name)
+        ax.set_title(f"{level} level")
+        _finish(ax, "task length (subgoals)", "PAC (-slope of ln q)", legend=level == "action")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def plot_correction_trace(logs, episode: int, path: str) -> str:
+    """The three alignment scores of one episode over time, decisions marked."""
+    valid = np.asarray(logs.valid[episode])
+    t = np.arange(valid.sum())
+    ex = {k: np.asarray(v[episode])[valid] for k, v in logs.extras.items()}
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    ax.plot(t, ex["align_action"], label="action: sim(z_hat^s, subgoal)")
+    ax.plot(t, ex["align_subgoal"], label="subgoal: sim(window, subgoal)")
+    ax2 = ax.twinx()
+    ax2.plot(t, ex["align_trajectory"], color="tab:green", label="trajectory: -Sinkhorn")
+    ax2.set_ylabel("trajectory score")
+    err = np.asarray(logs.error_action[episode])[valid]
+    for i in t[err.astype(bool)]:
+        ax.axvspan(i - 0.4, i + 0.4, color="red", alpha=0.12)
+    for i in t[ex["switched"].astype(bool)]:
+        ax.axvline(i, color="k", ls=":", lw=1)
+    markers = {1: "o", 2: "x", 3: "s", 4: "^"}
+    for code, mk in markers.items():
+        sel = ex["tier"] == code
+        if sel.any():
+            ax.scatter(t[sel], ex["align_action"][sel], marker=mk, s=30, label=TIER_NAMES[code])
+    ax.set_title(f"correction trace, episode {episode} (success={bool(logs.success[episode])})")
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="lower left")
+    _finish(ax, "step (red: labelled error, dotted: subgoal switch)", "similarity", legend=False)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def _cells(ds):
+    return (
+        [d["mean"] for d in ds],
+        [d["ci"][0] for d in ds],
+        [d["ci"][1] for d in ds],
+    )
+
+
+def plot_sr_vs_horizon_over_seeds(summary: dict, names, labels: dict, title: str, path: str):
+    """summary: {variant: aggregate over seeds with ``sr_by_horizon``}. Writes a PNG."""
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    hs_all = set()
+    for n in names:
+        by_h = summary[n]["sr_by_horizon"]
+        hs = sorted(by_h, key=int)
+        hs_all |= {int(h) for h in hs}
+        band(ax, [int(h) for h in hs], *_cells([by_h[h] for h in hs]), label=labels[n])
+    if hs_all:
+        ax.set_xticks(sorted(hs_all))
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title, fontsize=8)
+    _finish(ax, "horizon (subgoals)", "success rate")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def plot_epr_over_seeds(summary: dict, names, labels: dict, ks, title: str, path: str):
+    """summary: {variant: aggregate with ``epr_<level>`` {k: cell}}. Writes a PNG."""
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), sharey=True)
+    for ax, lv in zip(axes, ("action", "subgoal"), strict=True):
+        for n in names:
+            e = summary[n][f"epr_{lv}"]
+            band(ax, list(ks), *_cells([e[str(k)] for k in ks]), label=labels[n])
+        ax.set_title(f"{lv} level", fontsize=9)
+        ax.set_xticks(list(ks))
+        _finish(ax, "k (steps after the first error)", "EPR_k", legend=lv == "action")
+    fig.suptitle(title, fontsize=8)
+    fig.tight_layout()
+    return save_figure(fig, path)

@@ -1,0 +1,27 @@
+"""Task suites as the pipeline sees them: one adapter per benchmark.
+
+A suite turns an :class:`~recapa_jax.config.ExperimentConfig` into what the pipeline
+needs, whatever the benchmark: the model's data-dependent sizes (:meth:`resolve`), expert
+demonstrations as :class:`~recapa_jax.data.episodes.Episodes`, the hard-negative
+generator, the evaluation tasks, a compiled evaluator ``(params, tasks) -> StepLogs`` for
+a model and a correction, and the success summary of its logs. The pipeline and the
+reporting are written against this interface only.
+
+- ``household``: the MJX household-rearrangement suite (:mod:`.household`).
+"""
+
+from __future__ import annotations
+
+from importlib import import_module
+
+_MODULES = {"household": "recapa_jax.suites.household"}
+
+
+def get(name: str):
+    """The suite module registered as ``name``."""
+    if name not in _MODULES:
+        raise ValueError(f"unknown suite {name!r}; expected one of {sorted(_MODULES)}")
+    return import_module(_MODULES[name])
+
+
+__all__ = ["get"]

@@ -1,0 +1,115 @@
+"""The MJX household suite as the pipeline sees it (see :mod:`recapa_jax.suites`).
+
+Evaluation tasks are reset keys: task i of a run with seed s resets with
+``fold_in(PRNGKey(eval.key_base + s), i)``, the same tasks for every run, variant and
+correction of that seed. Evaluation runs with every prompt template
+(``eval.templates``), the training demonstrations with the training templates
+(``env.templates``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import numpy as np
+
+from recapa_jax import envs, rollout
+from recapa_jax.data import demos as demos_lib
+from recapa_jax.data.negatives import make_hard_negatives
+from recapa_jax.envs import tasks
+from recapa_jax.inference import make_policy
+from recapa_jax.summaries import success_summary
+
+NAME = "household"
+neg_fn = make_hard_negatives
+summarize_success = success_summary
+
+
+@functools.lru_cache(maxsize=32)
+def model_sizes(env_config) -> dict:
+    """The model's data-dependent sizes for an environment config (cached: building the
+    MJX model takes seconds)."""
+    probe = envs.HouseholdEnv(env_config)
+    return dict(
+        obs_dim=probe.observation_size,
+        num_actions=probe.num_actions,
+        vocab_size=tasks.VOCAB_SIZE,
+        max_text_len=max(env_config.prompt_len, tasks.SUBGOAL_TEXT_LEN),
+    )
+
+
+def resolve(cfg):
+    """Fill the model's data-dependent sizes from the environment."""
+    return cfg.replace(model=dataclasses.replace(cfg.model, **model_sizes(cfg.env)))
+
+
+def train_env(cfg) -> envs.HouseholdEnv:
+    return envs.HouseholdEnv(cfg.env)
+
+
+def eval_env_config(cfg):
+    return dataclasses.replace(cfg.env, templates=cfg.eval.templates)
+
+
+def demonstrations(cfg, progress: bool = True):
+    """``cfg.data.demos`` oracle episodes (seed ``cfg.seed``) -> Episodes (NumPy)."""
+    return demos_lib.generate_demos(
+        train_env(cfg), cfg.data.demos, seed=cfg.seed, chunk=cfg.data.chunk, progress=progress
+    )
+
+
+def save_demonstrations(path: str, episodes, cfg) -> None:
+    demos_lib.save_demos(path, episodes, cfg.env, cfg.seed)
+
+
+def eval_tasks(cfg) -> np.ndarray:
+    """The evaluation tasks of a run: reset keys [N, 2]."""
+    base = jax.random.PRNGKey(cfg.eval.key_base + cfg.seed)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(np.arange(cfg.eval.episodes))
+    return np.asarray(keys)
+
+
+@functools.lru_cache(maxsize=64)
+def _runner(env_config, model, correction, injection, mesh):
+    env = envs.HouseholdEnv(env_config)
+    return rollout.make_runner(
+        env, make_policy(model, correction), env.max_steps, injection, mesh=mesh
+    )
+
+
+def evaluator(cfg, model, correction, mesh=None):
+    """A compiled ``run(params, tasks) -> StepLogs`` (NumPy leaves, [N, ...]).
+
+    One compilation per (environment, model shape, correction, injection, mesh): calls
+    with other parameters (checkpoints, seeds, variants of one shape) reuse it.
+    """
+    inj = rollout.Injection(prob=cfg.eval.inject_prob, step=cfg.eval.inject_step)
+    runner = _runner(eval_env_config(cfg), model, correction, inj, mesh)
+
+    def run(params, keys):
+        return jax.tree.map(np.asarray, runner(keys, params))
+
+    run.trace_count = runner.trace_count
+    return run
+
+
+def ppo_envs(cfg):
+    """(train env config, eval env config) of the PPO baseline: shaped reward and the
+    task in the observation (a flat policy has no prompt encoder)."""
+    extra = dict(shaped_reward=True, task_in_obs=True)
+    return (
+        dataclasses.replace(cfg.env, **extra),
+        dataclasses.replace(eval_env_config(cfg), **extra),
+    )
+
+
+def ppo_evaluator(cfg, make_ppo_policy, params):
+    """Run a trained brax PPO policy on the evaluation tasks -> StepLogs (NumPy)."""
+    from recapa_jax.baselines import ppo as P
+
+    _, eval_cfg = ppo_envs(cfg)
+    env = P.resolve_env(eval_cfg)
+    runner = rollout.make_runner(env, P.ppo_policy(env, make_ppo_policy, params), env.max_steps)
+    return jax.tree.map(np.asarray, runner(eval_tasks(cfg)))

@@ -1,0 +1,179 @@
+"""Variants x seeds: the paper's ablation tables as one resumable sweep.
+
+Per seed, the expert demonstrations are generated once and shared by every variant, and
+the evaluation tasks are the main job's (:func:`recapa_jax.suites.household.eval_tasks`)
+for every variant. Variants with identical training (equal
+:func:`~recapa_jax.variants.training_key`: HPCC-Full, Alignment-Full, joint, Only
+Prediction, ...) train once per seed and process; variants with identical training and
+evaluation (equal :func:`~recapa_jax.variants.evaluation_key`) evaluate once. The
+evaluation runner is compiled once per model shape and correction and takes the
+parameters as an argument, so seeds reuse it.
+
+Resumable: ``<out>/runs/<variant>_seed<seed>.json`` marks a finished pair and is never
+recomputed (training checkpoints go to ``<out>/train/``).
+
+PPO (``ppo``) trains brax PPO on the same environment with the shaped reward and the task
+in the observation, with a step budget equal to the environment steps in the training
+demonstrations (brax rounds it up to whole training steps; both numbers are in the run's
+JSON), and is evaluated on the same evaluation tasks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from recapa_jax import pipeline, suites
+from recapa_jax import variants as V
+from recapa_jax.config import ExperimentConfig
+from recapa_jax.reporting import files
+
+
+def run_path(out: str, name: str, seed: int) -> str:
+    return os.path.join(out, "runs", f"{name}_seed{seed}.json")
+
+
+class SeedContext:
+    """Demonstrations, evaluation tasks and caches of one seed (built lazily).
+
+    ``configs`` maps each variant name to its resolved config for this seed.
+    """
+
+    def __init__(self, seed: int, configs: dict[str, ExperimentConfig], out: str):
+        self.seed, self.configs, self.out = seed, configs, out
+        self._data = None
+        self.trained = {}  # training_key -> (params, model, info)
+        self.evaluated = {}  # evaluation_key -> result payload
+
+    def data(self) -> dict:
+        if self._data is None:
+            cfg = next(iter(self.configs.values()))
+            suite = suites.get(cfg.suite)
+            eps = suite.demonstrations(cfg, progress=False)
+            train_eps, _ = pipeline.held_out_split(eps, cfg.data)
+            self._data = dict(
+                train_eps=train_eps,
+                tasks=suite.eval_tasks(cfg),
+                demo_env_steps=int(np.asarray(train_eps.lengths).sum()),
+                oracle_success=float(np.mean(np.asarray(eps.success))),
+            )
+        return self._data
+
+    def result(self, name: str) -> dict:
+        variant, cfg = V.get(name), self.configs[name]
+        key = V.evaluation_key(cfg, variant.kind)
+        if key in self.evaluated:
+            return {**self.evaluated[key], "shared_with": self.evaluated[key]["variant"]}
+        res = self._ppo(cfg) if variant.kind == "ppo" else self._recapa(name, cfg)
+        self.evaluated[key] = res
+        return res
+
+    def _recapa(self, name: str, cfg: ExperimentConfig) -> dict:
+        d = self.data()
+        tkey = V.training_key(cfg)
+        t0 = time.time()
+        if tkey not in self.trained:
+            workdir = os.path.join(self.out, "train", f"{cfg.variant}_seed{self.seed}")
+            r = pipeline.train_model(cfg, d["train_eps"], workdir)
+            self.trained[tkey] = (r.params, r.model, {"variant": cfg.variant, "workdir": workdir})
+        params, model, tinfo = self.trained[tkey]
+        t_train = time.time() - t0
+        cc = pipeline.resolve_correction(cfg.correction, d["train_eps"])
+        logs = pipeline.evaluate(cfg, model, params, cc, d["tasks"])
+        out = pipeline.run_summary(cfg, logs, name, self.seed)
+        out.update(
+            variant=name,
+            trained_as=tinfo["variant"],
+            experiment=cfg.to_dict(),
+            correction=dataclasses.asdict(cc),
+            train_seconds=t_train,
+            eval_seconds=time.time() - t0 - t_train,
+        )
+        return out
+
+    def _ppo(self, cfg: ExperimentConfig) -> dict:
+        from recapa_jax.baselines import ppo as P
+
+        suite = suites.get(cfg.suite)
+        d = self.data()
+        train_env, _ = suite.ppo_envs(cfg)
+        budget = d["demo_env_steps"]
+        per_step = cfg.ppo.env_steps_per_training_step
+        t0 = time.time()
+        make_pol, params, ppo_metrics = P.train_ppo(
+            train_env, num_timesteps=budget, seed=self.seed, **cfg.ppo.kwargs()
+        )
+        t_train = time.time() - t0
+        logs = suite.ppo_evaluator(cfg, make_pol, params)
+        out = pipeline.run_summary(cfg, logs, "ppo", self.seed)
+        out.update(
+            variant="ppo",
+            ppo_step_budget=budget,
+            ppo_env_steps_trained=int(math.ceil(budget / per_step) * per_step),
+            ppo_kwargs=cfg.ppo.kwargs(),
+            ppo_train_metrics=ppo_metrics,
+            train_seconds=t_train,
+            eval_seconds=time.time() - t0 - t_train,
+        )
+        return out
+
+
+def run_pairs(
+    configs: dict[int, dict[str, ExperimentConfig]],
+    out: str,
+    progress: bool = True,
+    echo: Callable[[str], None] = print,
+) -> list[tuple[str, int]]:
+    """Run every (variant, seed) pair of ``configs`` ({seed: {variant: config}}) that has
+    no finished marker under ``out/runs/``. -> every pair of the selection."""
+    from tqdm.auto import tqdm
+
+    pairs = [(name, seed) for seed, by_name in configs.items() for name in by_name]
+    todo = [(n, s) for n, s in pairs if not os.path.exists(run_path(out, n, s))]
+    echo(
+        f"{len(pairs)} variant x seed pairs, {len(pairs) - len(todo)} already done, "
+        f"{len(todo)} to run -> {out}"
+    )
+    contexts: dict[int, SeedContext] = {}
+    bar = tqdm(todo, desc="variant x seed", disable=not progress, dynamic_ncols=True)
+    for name, seed in bar:
+        bar.set_postfix_str(f"{name} seed {seed}")
+        ctx = contexts.get(seed)
+        if ctx is None:
+            ctx = contexts[seed] = SeedContext(seed, configs[seed], out)
+        t0 = time.time()
+        res = ctx.result(name)
+        d = ctx.data()
+        v = V.get(name)
+        payload = {
+            **res,
+            "variant": name,
+            "label": v.label,
+            "group": v.group,
+            "kind": v.kind,
+            "seed": seed,
+            "demo_env_steps": d["demo_env_steps"],
+            "oracle_demo_success": d["oracle_success"],
+            "wall_seconds": time.time() - t0,
+        }
+        files.write_json(run_path(out, name, seed), payload, indent=1)
+        if not progress:
+            echo(f"  {name} seed {seed}: success {payload['success']['overall']['value']:.3f}")
+    bar.close()
+    return pairs
+
+
+def load_runs(out: str, pairs: Sequence[tuple[str, int]]) -> dict[str, list[dict]]:
+    """The finished payloads of ``pairs``: {variant: [payload per seed]}."""
+    import json
+
+    per_variant: dict[str, list[dict]] = {}
+    for name, seed in pairs:
+        with open(run_path(out, name, seed)) as f:
+            per_variant.setdefault(name, []).append(json.load(f))
+    return per_variant

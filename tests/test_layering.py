@@ -1,0 +1,105 @@
+"""Imports run one way: every package of recapa_jax imports only packages ranked below it
+(or itself), so there are no cycles between packages; no script under experiments/ or
+benchmarks/ imports another script; the metrics package imports no other package (it runs
+on anyone's logs, with NumPy alone). Imports under ``if TYPE_CHECKING:`` are exempt."""
+
+import ast
+import os
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# bottom -> top; a module may import its own package and packages with a smaller rank
+RANK = {
+    "tracing": 0,
+    "compile_cache": 0,
+    "ot": 0,
+    "metrics": 0,
+    "envs": 0,
+    "models": 1,
+    "rollout": 2,
+    "losses": 3,
+    "baselines": 3,
+    "inference": 4,
+    "data": 5,
+    "summaries": 5,
+    "train": 6,
+    "probes": 7,
+    "variants": 7,
+    "suites": 8,
+    "reporting": 9,
+    "config": 10,
+    "pipeline": 11,
+    "sweep": 12,
+    "cli": 12,
+}
+
+
+def _modules(folder):
+    for dirpath, _, names in os.walk(os.path.join(ROOT, folder)):
+        for n in names:
+            if n.endswith(".py"):
+                yield os.path.join(dirpath, n)
+
+
+def _imports(path):
+    """Imported module names, skipping ``if TYPE_CHECKING:`` blocks."""
+    tree = ast.parse(open(path).read(), path)
+    skip = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            skip |= {id(n) for b in node.body for n in ast.walk(b)}
+    out = []
+    for node in ast.walk(tree):
+        if id(node) in skip:
+            continue
+        if isinstance(node, ast.Import):
+            out += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.append(node.module)
+            out += [f"{node.module}.{a.name}" for a in node.names]
+    return out
+
+
+def _package(path):
+    rel = os.path.relpath(path, os.path.join(ROOT, "recapa_jax"))
+    return rel.split(os.sep)[0].removesuffix(".py")
+
+
+def test_every_package_has_a_rank():
+    pkgs = {_package(p) for p in _modules("recapa_jax")} - {"__init__"}
+    assert pkgs <= set(RANK), sorted(pkgs - set(RANK))
+
+
+@pytest.mark.parametrize("path", sorted(_modules("recapa_jax")), ids=lambda p: p[len(ROOT) + 1 :])
+def test_imports_run_one_way(path):
+    mine = _package(path)
+    if mine == "__init__":
+        return
+    bad = []
+    for name in _imports(path):
+        parts = name.split(".")
+        if parts[0] != "recapa_jax" or len(parts) < 2 or parts[1] not in RANK:
+            continue
+        other = parts[1]
+        if other != mine and RANK[other] >= RANK[mine]:
+            bad.append(f"{name} (rank {RANK[other]} >= {mine} {RANK[mine]})")
+    assert not bad, bad
+
+
+def test_metrics_imports_no_other_package_and_no_jax():
+    for path in _modules(os.path.join("recapa_jax", "metrics")):
+        for name in _imports(path):
+            assert not name.startswith("jax"), (path, name)
+            if name.startswith("recapa_jax."):
+                assert name.startswith("recapa_jax.metrics"), (path, name)
+
+
+def test_no_script_imports_another_script():
+    for folder in ("experiments", "benchmarks"):
+        for path in _modules(folder):
+            for name in _imports(path):
+                parts = name.split(".")
+                if parts[0] == folder and len(parts) > 1 and not parts[1].startswith("_"):
+                    raise AssertionError(f"{path} imports {name}")
