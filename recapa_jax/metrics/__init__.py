@@ -3,35 +3,33 @@
 Standalone: nothing here imports JAX, so the metrics run on anyone's
 step-level error logs (an LLM agent's ALFWorld logs, say).
 
-- Arrays: :func:`metrics_from_arrays` (every level at once, shared bootstrap)
-  and :func:`error_propagation` (one level) over ``errors [E, T]`` with
-  ``lengths [E]`` (or a mask) and optional context (``subgoal``, ``horizon``,
-  ``category``, ``latent``).
+Entry points:
+
+- Arrays: :func:`metrics_from_arrays` (every level at once, shared bootstrap) and
+  :func:`error_propagation` (one level) over ``errors [E, T]`` with ``lengths [E]``
+  and optional context (``subgoal``, ``horizon``, ``category``, ``latent``); the
+  settings are a :class:`MetricsOptions`. :func:`injected_case_times_from_arrays`
+  gives case times at injected errors.
 - Step tables and logs: :func:`metrics_from_steps` (dict of per-step columns),
   :func:`metrics_from_log` (JSONL / CSV), :func:`read_log`,
   :func:`metrics_from_episodes` (an ``Episodes``-like object).
-- Analyses: :func:`compare` (difference and relative reduction between models),
+- Reporting: :func:`compare` (difference and relative reduction between models),
   :func:`group_metrics` (per family / horizon / task length),
-  :func:`matching_robustness` (across matching choices), :func:`plot_curves`.
+  :func:`matching_robustness` (across matching choices), :func:`plot_curves`, and
+  aggregation over training seeds: :func:`rate_over_seeds`,
+  :func:`paired_difference`, :func:`metrics_over_seeds`.
 - CLI: ``python -m recapa_jax.metrics LOG [--level ...] [--k 1..10] [--json OUT]
-  [--plot OUT.png] [--compare OTHER_LOG]``.
+  [--plot OUT.png] [--compare OTHER_LOG]`` (``--help`` lists every option).
 
-Definitions: :mod:`.epr` (cases, controls, IPCW, matching), :mod:`.pac`
-(both PAC definitions), :mod:`.indicators` (first errors, censoring guard),
-:mod:`.bootstrap`; JSON layout: :mod:`.results`.
+Layers: :mod:`.estimators` (indicators, EPR, PAC, bootstrap, simulation),
+:mod:`.io` (log readers, step tables, CLI), :mod:`.reporting` (result objects and
+JSON, comparisons, groups, robustness, seeds, plots); :mod:`.options` holds the
+settings and :mod:`.arrays` the array entry point.
 """
 
-from .analysis import (
-    Comparison,
-    GroupedResult,
-    RobustnessReport,
-    compare,
-    group_metrics,
-    matching_robustness,
-)
-from .api import DEFAULT_WINDOWS, error_propagation, metrics_from_arrays, parse_lags
-from .bootstrap import bootstrap_weights, percentile_ci
-from .indicators import (
+from .arrays import error_propagation, injected_case_times_from_arrays, metrics_from_arrays
+from .estimators.bootstrap import bootstrap_weights, percentile_ci
+from .estimators.indicators import (
     CensoringReport,
     CensoringWarning,
     as_error_matrix,
@@ -41,27 +39,49 @@ from .indicators import (
     pad_ragged,
     remaining_horizon,
 )
-from .logs import DEFAULT_COLUMNS, EpisodeTable, read_log, steps_to_episodes
-from .pac import auc_epr, auc_pac, least_squares_slope, pac_ratio, pac_slope
-from .plotting import plot_curves
-from .results import FORMAT, Estimate, LevelResult, MetricsResult
-from .simulate import (
+from .estimators.pac import (
+    PAC_MIN_CASES,
+    PAC_MIN_ERRORS,
+    auc_epr,
+    auc_pac,
+    least_squares_slope,
+    pac_ratio,
+    pac_slope,
+    pac_support,
+)
+from .estimators.simulate import (
     markov_case_rate,
     markov_control_rate,
     markov_epr,
     simulate_markov_errors,
 )
-from .tables import (
+from .io.episodes import DEFAULT_COLUMNS, EpisodeTable, read_log, steps_to_episodes
+from .io.readers import LogFormatError
+from .io.tables import (
     injected_case_times,
     metrics_from_episodes,
     metrics_from_log,
     metrics_from_steps,
+)
+from .options import DEFAULT_WINDOWS, MetricsOptions, OptionError, parse_lags
+from .reporting.compare import Comparison, compare
+from .reporting.estimates import FORMAT, Estimate, LevelResult, MetricsResult
+from .reporting.groups import GroupedResult, group_metrics
+from .reporting.plotting import plot_curves
+from .reporting.robustness import RobustnessReport, matching_robustness
+from .reporting.seeds import (
+    SeedAggregate,
+    metrics_over_seeds,
+    paired_difference,
+    rate_over_seeds,
 )
 
 __all__ = [
     "DEFAULT_COLUMNS",
     "DEFAULT_WINDOWS",
     "FORMAT",
+    "PAC_MIN_CASES",
+    "PAC_MIN_ERRORS",
     "CensoringReport",
     "CensoringWarning",
     "Comparison",
@@ -69,8 +89,12 @@ __all__ = [
     "Estimate",
     "GroupedResult",
     "LevelResult",
+    "LogFormatError",
+    "MetricsOptions",
     "MetricsResult",
+    "OptionError",
     "RobustnessReport",
+    "SeedAggregate",
     "as_error_matrix",
     "auc_epr",
     "auc_pac",
@@ -82,6 +106,7 @@ __all__ = [
     "first_error_times",
     "group_metrics",
     "injected_case_times",
+    "injected_case_times_from_arrays",
     "least_squares_slope",
     "markov_case_rate",
     "markov_control_rate",
@@ -91,12 +116,16 @@ __all__ = [
     "metrics_from_episodes",
     "metrics_from_log",
     "metrics_from_steps",
+    "metrics_over_seeds",
     "pac_ratio",
     "pac_slope",
+    "pac_support",
     "pad_ragged",
+    "paired_difference",
     "parse_lags",
     "percentile_ci",
     "plot_curves",
+    "rate_over_seeds",
     "read_log",
     "remaining_horizon",
     "simulate_markov_errors",

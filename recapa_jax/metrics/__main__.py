@@ -1,8 +1,8 @@
-"""``python -m recapa_jax.metrics``: see :mod:`recapa_jax.metrics.cli`."""
+"""``python -m recapa_jax.metrics``: see :mod:`recapa_jax.metrics.io.cli`."""
 
 import sys
 
-from .cli import main
+from .io.cli import main
 
 if __name__ == "__main__":
     sys.exit(main())

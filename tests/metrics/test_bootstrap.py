@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from recapa_jax.metrics import bootstrap_weights, error_propagation, percentile_ci
-from recapa_jax.metrics.bootstrap import block_size
-from recapa_jax.metrics.epr import evaluate, prepare_level
-from recapa_jax.metrics.indicators import _first_error_times, encode_context
+from recapa_jax.metrics.estimators.bootstrap import block_size
+from recapa_jax.metrics.estimators.epr import estimate_rates, prepare_level
+from recapa_jax.metrics.estimators.indicators import _first_error_times, encode_context
 
 
 def test_weights_are_resample_counts_and_seeded():
@@ -81,10 +81,10 @@ def test_weighted_sums_equal_explicit_resample(estimator, ipcw):
 
     p = prep(e, L, sub, cat)
     W = next(bootstrap_weights(E, 5, seed=9, dtype=np.float64))
-    got = evaluate(p, W)
+    got = estimate_rates(p, W)
     for b in range(W.shape[0]):
         idx = np.repeat(np.arange(E), W[b].astype(int))
-        ref = evaluate(prep(e[idx], L[idx], sub[idx], cat[idx]), np.ones((1, idx.size)))
+        ref = estimate_rates(prep(e[idx], L[idx], sub[idx], cat[idx]), np.ones((1, idx.size)))
         for key in ("q", "p_ctrl", "epr", "n_case"):
             np.testing.assert_allclose(
                 got[key][b], ref[key][0], rtol=1e-12, atol=1e-12, equal_nan=True, err_msg=key

@@ -8,6 +8,7 @@ import pytest
 
 from recapa_jax.metrics import (
     CensoringWarning,
+    MetricsOptions,
     auc_epr,
     auc_pac,
     error_propagation,
@@ -17,6 +18,8 @@ from recapa_jax.metrics import (
 )
 
 NO_BOOT = dict(n_resamples=0, warn=False)
+# hand-computed toy cases have a handful of cases: switch the PAC support rule off
+TOY_PAC = dict(pac_min_cases=0, pac_min_errors=0)
 
 
 def toy_simple():
@@ -34,7 +37,9 @@ def toy_simple():
 
 def test_simple_estimator_by_hand():
     e, L = toy_simple()
-    r = error_propagation(e, L, k=4, windows=(3,), estimator="simple", ipcw=False, **NO_BOOT)
+    r = error_propagation(
+        e, L, k=4, windows=(3,), estimator="simple", ipcw=False, **TOY_PAC, **NO_BOOT
+    )
     # q(1) = (1 + 0)/2, q(2) = (0 + 1)/2, q(3) = 0/1, q(4): no observed case
     assert r.case_rate[1].value == 0.5 and r.case_rate[1].n == 2
     assert r.case_rate[2].value == 0.5
@@ -235,7 +240,7 @@ def test_pac_through_the_estimator():
             [1, 1, 0, 0],
         ]
     )
-    r = error_propagation(e, k=3, windows=(3,), estimator="simple", **NO_BOOT)
+    r = error_propagation(e, k=3, windows=(3,), estimator="simple", **TOY_PAC, **NO_BOOT)
     assert [r.case_rate[k].value for k in (1, 2, 3)] == pytest.approx([1.0, 0.5, 0.25])
     assert r.pac_ratio[3].value == pytest.approx(0.25)
     assert r.auc_pac[3].value == pytest.approx((1 + 0.5 + 0.25) / 3)
@@ -243,14 +248,28 @@ def test_pac_through_the_estimator():
     assert r.settings["pac_range"] == [1, 3]
 
 
+def _pac_without_rule(e, pac_eps):
+    off = dict(pac_min_cases=0, pac_min_errors=0)
+    return error_propagation(
+        e, k=3, windows=(3,), estimator="simple", pac_eps=pac_eps, **off, **NO_BOOT
+    )
+
+
 def test_pac_eps_note():
     # no error right after any first error: q(1) = 0
     e = np.array([[1, 0, 1, 0], [1, 0, 0, 1], [0, 0, 0, 0]])
-    r = error_propagation(e, k=3, windows=(3,), estimator="simple", pac_eps=0.01, **NO_BOOT)
+    # q(1) = 0 has no support under the PAC rule: undefined, with the reason
+    r = error_propagation(
+        e, k=3, windows=(3,), estimator="simple", pac_eps=0.01, pac_min_cases=1, **NO_BOOT
+    )
+    assert math.isnan(r.pac_ratio[2].value) and "pac_min_errors=5" in r.pac_ratio[2].reason
+    assert any("not reported" in n for n in r.notes)
+    # the eps regularisation itself, with the rule switched off (thresholds 0)
+    r = _pac_without_rule(e, pac_eps=0.01)
     assert r.case_rate[1].value == 0.0
     assert r.pac_ratio[2].value == pytest.approx(0.5 / 0.01)
     assert any("regularised" in n for n in r.notes)
-    r0 = error_propagation(e, k=3, windows=(3,), estimator="simple", pac_eps=0.0, **NO_BOOT)
+    r0 = _pac_without_rule(e, pac_eps=0.0)
     assert math.isnan(r0.pac_ratio[2].value)
     assert "pac_eps = 0" in r0.pac_ratio[2].reason
     assert math.isnan(r0.pac_slope.value) and r0.pac_slope.reason
@@ -320,7 +339,9 @@ def test_case_times_override():
 def test_both_levels_share_resamples_and_json_keys():
     e, L = toy_simple()
     res = metrics_from_arrays(
-        {"action": e, "subgoal": e}, L, k=3, estimator="simple", n_resamples=40, warn=False
+        {"action": e, "subgoal": e},
+        L,
+        options=MetricsOptions(k=3, estimator="simple", n_resamples=40, warn=False),
     )
     a, s = res["action"], res["subgoal"]
     np.testing.assert_array_equal(a.replicates["epr"], s.replicates["epr"])
@@ -340,7 +361,8 @@ def test_both_levels_share_resamples_and_json_keys():
         (dict(k=0), "lag"),
         (dict(k=[1, -2]), "positive"),
         (dict(estimator="fancy"), "estimator"),
-        (dict(estimator="simple", match_on=("subgoal",)), "no 'subgoal' context"),
+        (dict(estimator="matched", match_on=("subgoal",)), "no 'subgoal' context"),
+        (dict(estimator="simple", match_on=("subgoal",)), "estimator='matched' only"),
         (dict(match_on=("colour",)), "unknown matching key"),
         (dict(ipcw_strata=("subgoal",)), "no 'subgoal' context"),
         (dict(pac_range=(3, 2)), "pac_range"),

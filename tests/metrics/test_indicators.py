@@ -92,7 +92,7 @@ def test_context_shape_mismatch_is_named():
 
 def test_package_imports_no_jax():
     code = (
-        "import sys; import recapa_jax.metrics as m; import recapa_jax.metrics.cli; "
+        "import sys; import recapa_jax.metrics as m; import recapa_jax.metrics.io.cli; "
         "assert 'jax' not in sys.modules, 'jax imported'; "
         "assert 'matplotlib' not in sys.modules, 'matplotlib imported eagerly'"
     )

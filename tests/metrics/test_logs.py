@@ -13,7 +13,7 @@ from recapa_jax.metrics import (
     read_log,
     steps_to_episodes,
 )
-from recapa_jax.metrics.tables import injected_case_times
+from recapa_jax.metrics.io.tables import injected_case_times
 
 
 def rows_from_episodes(ea, es, L, *, family=None, horizon=None, subgoal=None, injected=None):
@@ -191,7 +191,7 @@ def test_malformed_files(tmp_path):
     (tmp_path / "log.txt").write_text("x")
     with pytest.raises(ValueError, match="cannot tell the format"):
         read_log(tmp_path / "log.txt")
-    with pytest.raises(ValueError, match="not found"):
+    with pytest.raises(FileNotFoundError):
         read_log(tmp_path / "missing.jsonl")
 
 
@@ -248,7 +248,7 @@ def test_injected_cases():
 def test_metrics_from_episodes_duck_typed():
     ea, es, L, _, hor, sub = episodes(2)
 
-    class Eps:  # stands in for recapa_jax.data.episodes.Episodes (no jax needed)
+    class Eps:  # stands in for recapa_jax.episodes.Episodes (no jax needed)
         error_action = ea
         error_subgoal = es
         lengths = L
@@ -258,13 +258,14 @@ def test_metrics_from_episodes_duck_typed():
 
     r = metrics_from_episodes(Eps(), k=2, n_resamples=0, warn=False)
     assert r["action"].settings["match_on"] == ["subgoal", "horizon", "category"]
+    # the category of an episode is the family of its first clause, family[:, 0]
     ref = error_propagation(
         ea,
         L,
         k=2,
         subgoal=sub,
         horizon=hor,
-        category=np.take_along_axis(Eps.family, sub, 1),
+        category=Eps.family[:, 0],
         n_resamples=0,
         warn=False,
     )

@@ -14,7 +14,7 @@ from recapa_jax.metrics import (
     markov_epr,
     simulate_markov_errors,
 )
-from recapa_jax.metrics.simulate import _check_ab
+from recapa_jax.metrics.estimators.simulate import _check_ab
 
 A, B = 0.6, 0.1  # lambda = a - b = 0.5
 

@@ -1,6 +1,7 @@
 """Result objects, JSON layout, comparisons, grouping, robustness, plots and the CLI."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -9,6 +10,7 @@ import pytest
 
 from recapa_jax.metrics import (
     FORMAT,
+    MetricsOptions,
     compare,
     error_propagation,
     group_metrics,
@@ -18,7 +20,7 @@ from recapa_jax.metrics import (
     simulate_markov_errors,
     steps_to_episodes,
 )
-from recapa_jax.metrics.cli import main
+from recapa_jax.metrics.io.cli import main
 
 
 def markov_table(E, a, b, seed, T=30):
@@ -55,7 +57,9 @@ def write_jsonl(path, rows):
 
 def test_json_layout_is_stable():
     e, L = simulate_markov_errors(300, 20, 0.6, 0.1, seed=0)
-    res = metrics_from_arrays({"action": e, "subgoal": e}, L, k=4, n_resamples=30, warn=False)
+    res = metrics_from_arrays(
+        {"action": e, "subgoal": e}, L, options=MetricsOptions(k=4, n_resamples=30, warn=False)
+    )
     d = json.loads(res.to_json())
     assert list(d) == ["action", "subgoal"]
     lvl = d["action"]
@@ -94,7 +98,7 @@ def test_json_layout_is_stable():
 
 def test_nan_becomes_null_with_reason(tmp_path):
     e = np.zeros((4, 5), dtype=bool)
-    res = metrics_from_arrays({"action": e}, k=2, n_resamples=5, warn=False)
+    res = metrics_from_arrays({"action": e}, options=MetricsOptions(k=2, n_resamples=5, warn=False))
     text = res.to_json(tmp_path / "r.json")
     assert "NaN" not in text
     d = json.loads((tmp_path / "r.json").read_text())
@@ -117,12 +121,9 @@ def test_tables_print():
 def test_compare_difference_and_relative_reduction():
     ea, La = simulate_markov_errors(3000, 30, 0.7, 0.1, seed=1)  # EPR_1 = 0.6
     eb, Lb = simulate_markov_errors(3000, 30, 0.4, 0.1, seed=2)  # EPR_1 = 0.3
-    ra = metrics_from_arrays(
-        {"action": ea}, La, k=3, n_resamples=200, seed=0, label="base", warn=False
-    )
-    rb = metrics_from_arrays(
-        {"action": eb}, Lb, k=3, n_resamples=200, seed=1, label="ours", warn=False
-    )
+    opts = MetricsOptions(k=3, n_resamples=200, warn=False)
+    ra = metrics_from_arrays({"action": ea}, La, options=opts, label="base")
+    rb = metrics_from_arrays({"action": eb}, Lb, options=opts.replace(seed=1), label="ours")
     c = compare(ra, rb)
     row = c.rows["action"]["EPR_1"]
     assert row["difference"].value == pytest.approx(
@@ -137,9 +138,7 @@ def test_compare_difference_and_relative_reduction():
     assert "EPR_1" in d["levels"]["action"] and "AUC-PAC_5" in d["levels"]["action"]
     assert "rel. reduction" in str(c)
     with pytest.raises(ValueError, match="not independent"):
-        compare(
-            ra, metrics_from_arrays({"action": eb}, Lb, k=3, n_resamples=200, seed=0, warn=False)
-        )
+        compare(ra, metrics_from_arrays({"action": eb}, Lb, options=opts))
 
 
 def test_group_by_family_and_length():
@@ -190,12 +189,9 @@ def test_matching_robustness_report():
 
 def test_plot_curves(tmp_path):
     e, L = simulate_markov_errors(300, 20, 0.6, 0.1, seed=0)
-    a = metrics_from_arrays(
-        {"action": e, "subgoal": e}, L, k=5, n_resamples=20, label="a", warn=False
-    )
-    b = metrics_from_arrays(
-        {"action": e, "subgoal": e}, L, k=5, n_resamples=20, seed=1, label="b", warn=False
-    )
+    opts = MetricsOptions(k=5, n_resamples=20, warn=False)
+    a = metrics_from_arrays({"action": e, "subgoal": e}, L, options=opts, label="a")
+    b = metrics_from_arrays({"action": e, "subgoal": e}, L, options=opts.replace(seed=1), label="b")
     out = plot_curves([a, b], tmp_path / "sub" / "curves.png", title="t")
     assert (tmp_path / "sub" / "curves.png").stat().st_size > 1000
     assert out.endswith("curves.png")
@@ -228,6 +224,7 @@ def test_cli_end_to_end(tmp_path, capsys):
     assert list(d["action"]["epr"]) == ["1", "2", "3", "4"]
     assert d["action"]["settings"]["estimator"] == "matched"  # family + subgoal_id present
     assert (tmp_path / "p.png").exists()
+    assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]  # atomic writes, no leftovers
 
     rc = main(
         [
@@ -296,20 +293,59 @@ def test_cli_end_to_end(tmp_path, capsys):
 
 def test_cli_errors(tmp_path, capsys):
     write_jsonl(tmp_path / "log.jsonl", markov_table(20, 0.4, 0.1, seed=5))
-    with pytest.raises(SystemExit) as ex:
-        main([str(tmp_path / "log.jsonl"), "--level", "trajectory"])
-    assert ex.value.code == 2
-    assert "invalid choice" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main([str(tmp_path / "log.jsonl"), "--k", "three"])
-    assert "cannot read lags" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main([str(tmp_path / "log.jsonl"), "--column", "colour=x"])
-    assert "unknown logical column" in capsys.readouterr().err
-    assert main([str(tmp_path / "missing.jsonl")]) == 2
-    assert "log file not found" in capsys.readouterr().err
-    assert main([str(tmp_path / "log.jsonl"), "--match-on", "colour"]) == 2
-    assert "unknown matching key" in capsys.readouterr().err
+    log = str(tmp_path / "log.jsonl")
+    # usage errors: exit 2, one line "error: ..."
+    for argv, needle in [
+        ([log, "--level", "trajectory"], "invalid choice"),
+        ([log, "--k", "three"], "cannot read lags"),
+        ([log, "--column", "colour=x"], "unknown logical column"),
+        ([log, "--match-on", "colour"], "unknown matching key"),
+        ([log, "--resamples", "10000000"], "<= 100000"),
+        ([log, "--windows", "0"], "window sizes"),
+        ([log, "--bins", "1,2"], "--bins needs --group-by"),
+        ([log, "--estimator", "simple", "--match-on", "subgoal"], "estimator='matched' only"),
+        ([log, "--no-context", "--match-on", "subgoal"], "no 'subgoal' context"),
+        ([], "required: LOG"),
+        ([log, "--group-by", "horizon"], "cannot group by 'horizon'"),
+        ([log, "--cases", "injected"], "needs an 'injected' column"),
+    ]:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and needle in err, (argv, err)
+        assert err.count("\n") == 1 and "Traceback" not in err, err
+    # runtime faults: exit 1
+    assert main([str(tmp_path / "missing.jsonl")]) == 1
+    err = capsys.readouterr().err
+    assert err == f"error: {tmp_path / 'missing.jsonl'}: No such file or directory\n"
+    assert main([str(tmp_path)]) == 1  # a folder: no format from the extension
+    assert capsys.readouterr().err.startswith("error: ")
+    (tmp_path / "bad.jsonl").write_text('{"episode": 0, "step": 0}\n{oops\n')
+    assert main([str(tmp_path / "bad.jsonl")]) == 1
+    assert "line 2 is not valid JSON" in capsys.readouterr().err
+    (tmp_path / "flag.csv").write_text("episode,step,error_action,error_subgoal\n0,0,2,0\n")
+    assert main([str(tmp_path / "flag.csv")]) == 1
+    assert "'error_action' at line 2 has value 2" in capsys.readouterr().err
+    (tmp_path / "ro").mkdir()
+    (tmp_path / "ro").chmod(0o500)
+    try:
+        rc = main([log, "--json", str(tmp_path / "ro" / "out.json"), "--quiet"])
+        err = capsys.readouterr().err
+        if os.access(tmp_path / "ro", os.W_OK):  # running as a user that ignores modes
+            assert rc == 0
+        else:
+            assert rc == 1 and "Permission denied" in err, err
+    finally:
+        (tmp_path / "ro").chmod(0o700)
+    assert main([log, "--json", str(tmp_path), "--quiet"]) == 1  # a folder as output
+    assert "Is a directory" in capsys.readouterr().err
+
+
+def test_cli_debug_shows_the_traceback(tmp_path, monkeypatch):
+    with pytest.raises(FileNotFoundError):
+        main([str(tmp_path / "missing.jsonl"), "--debug"])
+    monkeypatch.setenv("RECAPA_DEBUG", "1")
+    with pytest.raises(FileNotFoundError):
+        main([str(tmp_path / "missing.jsonl")])
 
 
 def test_cli_help_as_module():

@@ -29,7 +29,7 @@ def block_size(n_episodes: int) -> int:
 
 
 def bootstrap_weights(
-    n_episodes: int, n_resamples: int, seed: int = 0, dtype=np.float32
+    n_episodes: int, n_resamples: int, seed: int = 0, dtype=np.float32, strata=None
 ) -> Iterator[np.ndarray]:
     """Yield bootstrap weight blocks.
 
@@ -40,19 +40,37 @@ def bootstrap_weights(
       dtype: dtype of the blocks: float (exact up to 2**24 in float32) or an
         unsigned integer type (uint8: a quarter of the memory traffic; a count that
         does not fit raises, which for uint8 needs an episode drawn 256 times).
+      strata: optional ``[E]`` labels (e.g. the seed of each episode): a resample
+        then draws ``n_s`` episodes with replacement from each stratum of ``n_s``
+        episodes, so every stratum keeps its size (a stratified bootstrap).
 
     Yields:
       ``w [r, E]``: row ``b`` counts how often each episode was drawn in that
-      resample (rows sum to ``E``); the ``r`` sum to ``R`` over the blocks.
+      resample (rows sum to ``E``, and to ``n_s`` within each stratum); the ``r``
+      sum to ``R`` over the blocks.
     """
     if n_episodes < 0 or n_resamples < 0:
         raise ValueError(f"n_episodes={n_episodes} and n_resamples={n_resamples} must be >= 0")
     rng = np.random.default_rng(seed)
     r_max = block_size(n_episodes)
+    slot_lo = slot_n = members = None
+    if strata is not None:
+        labels = np.asarray(strata)
+        if labels.shape != (n_episodes,):
+            raise ValueError(f"strata has shape {labels.shape}; expected ({n_episodes},)")
+        _, code = np.unique(labels, return_inverse=True)
+        members = np.argsort(code.reshape(-1), kind="stable")
+        counts = np.bincount(code.reshape(-1))
+        starts = np.r_[0, np.cumsum(counts)[:-1]]
+        slot_stratum = np.repeat(np.arange(counts.size), counts)
+        slot_lo, slot_n = starts[slot_stratum], counts[slot_stratum]
     done = 0
     while done < n_resamples:
         r = min(r_max, n_resamples - done)
-        idx = rng.integers(0, max(n_episodes, 1), size=(r, n_episodes), dtype=np.int64)
+        if members is None:
+            idx = rng.integers(0, max(n_episodes, 1), size=(r, n_episodes), dtype=np.int64)
+        else:
+            idx = members[slot_lo + rng.integers(0, slot_n, size=(r, n_episodes), dtype=np.int64)]
         w = np.empty((r, n_episodes), dtype=dtype)
         top = 0
         for b in range(r):  # row-wise bincount: cache friendly, faster than one flat call

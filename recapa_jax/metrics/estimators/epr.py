@@ -1,6 +1,6 @@
 """EPR estimators as weighted sums of per-episode sufficient statistics.
 
-Definitions (0-based steps; see :mod:`recapa_jax.metrics.indicators`):
+Definitions (0-based steps; see :mod:`recapa_jax.metrics.estimators.indicators`):
 
 *Cases.* Every episode ``i`` with an error has one case ``(i, t0_i)`` at its
 first error. Lag ``k`` is observed iff ``t0_i + k < L_i``; the case outcome is
@@ -75,7 +75,7 @@ __all__ = [
     "MATCH_KEYS",
     "STRATA_KEYS",
     "PreparedLevel",
-    "evaluate",
+    "estimate_rates",
     "matching_cells",
     "prepare_level",
 ]
@@ -532,8 +532,8 @@ def _div(num, den):
         return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
 
 
-def evaluate(prep: PreparedLevel, W: np.ndarray, counts: bool = True) -> dict:
-    """Estimates for a block of weight rows.
+def estimate_rates(prep: PreparedLevel, W: np.ndarray, counts: bool = True) -> dict:
+    """Case and control rates and EPR for a block of episode-weight rows.
 
     Args:
       prep: sufficient statistics of a level.
@@ -545,7 +545,8 @@ def evaluate(prep: PreparedLevel, W: np.ndarray, counts: bool = True) -> dict:
       dict of ``[r, K]`` arrays: ``q`` (case probability, IPCW if on), ``p_ctrl``
       (control probability), ``epr``, ``q_matched`` (case probability over the
       cases in the EPR comparison: ``epr = q_matched - p_ctrl``), ``n_case``
-      (cases observed at the lag),
+      (cases observed at the lag), ``n_case_errors`` (those with an error there,
+      unweighted),
       ``n_epr`` (cases in the EPR comparison), ``n_ctrl`` (control steps or
       matched-control weight), ``ipcw_coverage`` (share of cases in strata that
       can be reweighted).
@@ -579,6 +580,7 @@ def evaluate(prep: PreparedLevel, W: np.ndarray, counts: bool = True) -> dict:
     n_tot = N_s.sum(1)[:, None]
     coverage = _div((N_c[:, :, None] * (N_cov > 0)).sum(1), np.broadcast_to(n_tot, (r, K)))
     n_case = M_s.sum(1)
+    n_case_errors = Y_s.sum(1)
     omega_G = omega_s[:, prep.group_stratum, :]  # [r, G, K]
     if prep.mode == "simple":
         ctrl = _grouped_sums(W, prep.ctrl_episode, prep.ctrl_bounds, prep.cols("ctrl", dtype))
@@ -623,6 +625,7 @@ def evaluate(prep: PreparedLevel, W: np.ndarray, counts: bool = True) -> dict:
         "epr": epr,
         "q_matched": case_m,
         "n_case": n_case,
+        "n_case_errors": n_case_errors,
         "n_epr": n_epr,
         "n_ctrl": n_ctrl,
         "ipcw_coverage": coverage,

@@ -285,13 +285,25 @@ def censoring_guard(
     if flagged and warn:
         prefix = f"[{label}] " if label else ""
         warnings.warn(
-            f"{prefix}lags/windows {list(flagged)} are not below the {quantile:.0%} quantile of "
-            f"the remaining horizon T - t0 ({q:g} steps over {r.size} cases): heavy censoring; "
+            f"{prefix}lags/windows {lag_list(flagged)} are not below the {quantile:.0%} quantile "
+            f"of the remaining horizon T - t0 ({q:g} steps over {r.size} cases): heavy censoring; "
             f"lags up to {max_safe} are safe",
             CensoringWarning,
             stacklevel=3,
         )
     return CensoringReport(quantile, q, max_safe, flagged)
+
+
+def lag_list(lags) -> str:
+    """``[1, 2, 3, 7, 9, 10]`` -> ``"[1-3, 7, 9-10]"`` (short messages for many lags)."""
+    lags = sorted(int(k) for k in lags)
+    runs: list[list[int]] = []
+    for k in lags:
+        if runs and k == runs[-1][1] + 1:
+            runs[-1][1] = k
+        else:
+            runs.append([k, k])
+    return "[" + ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs) + "]"
 
 
 def encode_context(values, lengths, T: int, *, name: str, bins=None) -> np.ndarray:
@@ -345,7 +357,7 @@ def encode_context_compact(values, lengths, T: int, *, name: str, bins=None) -> 
         # fast path for small integer ids: shifted to start at 0, not compacted (unused
         # codes are harmless: codes are only compared for equality on valid steps)
         lo = int(v.min())
-        return v if lo == 0 else v - lo
+        return v if lo == 0 else np.subtract(v, lo, dtype=np.promote_types(v.dtype, np.int32))
     elif v.shape == (E, T):
         valid = np.arange(T)[None, :] < L[:, None]
         vals = v[valid]

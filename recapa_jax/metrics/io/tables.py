@@ -1,4 +1,4 @@
-"""Metrics straight from step tables, log files and episode pytrees (both levels)."""
+"""Metrics straight from step tables, log files and episode pytrees (every level)."""
 
 from __future__ import annotations
 
@@ -6,37 +6,30 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from .api import metrics_from_arrays
-from .logs import EpisodeTable, read_log, steps_to_episodes
-from .results import MetricsResult
+from ..arrays import injected_case_times_from_arrays, metrics_from_arrays
+from ..options import MetricsOptions, OptionError
+from ..reporting.estimates import MetricsResult
+from .episodes import EpisodeTable, read_log, steps_to_episodes
 
 __all__ = ["injected_case_times", "metrics_from_episodes", "metrics_from_log", "metrics_from_steps"]
 
+CASES = ("first_error", "injected")
+
 
 def injected_case_times(table: EpisodeTable, level: str) -> tuple[np.ndarray, int]:
-    """Case times at injected errors.
-
-    A case is the first step with ``injected`` set whose error flag at ``level``
-    is 1 and that has no earlier error at that level.
+    """Case times at injected errors of an :class:`EpisodeTable` (see
+    :func:`~recapa_jax.metrics.injected_case_times_from_arrays`).
 
     Args:
       table: an :class:`EpisodeTable` with an ``injected`` column.
       level: error level.
 
     Returns:
-      ``(t0 [E] int64 with -1 = no case, n_excluded)`` where ``n_excluded``
-      counts episodes with an injection that could not be a case.
+      ``(t0 [E] int64 with -1 = no case, n_excluded)``.
     """
     if table.injected is None:
-        raise ValueError("cases='injected' needs an 'injected' column in the log")
-    e = table.errors[level]
-    inj = table.injected & e
-    has_inj = table.injected.any(axis=1)
-    t_inj = np.where(inj.any(axis=1), inj.argmax(axis=1), -1)
-    first = np.where(e.any(axis=1), e.argmax(axis=1), -1)
-    ok = (t_inj >= 0) & (first == t_inj)
-    t0 = np.where(ok, t_inj, -1).astype(np.int64)
-    return t0, int((has_inj & ~ok).sum())
+        raise OptionError("cases='injected' needs an 'injected' column in the log")
+    return injected_case_times_from_arrays(table.errors[level], table.injected, table.lengths)
 
 
 def _context_kwargs(table: EpisodeTable, use_context) -> dict:
@@ -49,9 +42,9 @@ def _context_kwargs(table: EpisodeTable, use_context) -> dict:
         use = tuple(use_context)
         for k in use:
             if k not in keys:
-                raise ValueError(f"use_context keys must be some of {keys}; got {k!r}")
+                raise OptionError(f"use_context keys must be some of {keys}; got {k!r}")
             if k not in table.context:
-                raise ValueError(f"use_context includes {k!r} but the log has no such column")
+                raise OptionError(f"use_context includes {k!r} but the log has no such column")
     return {k: table.context[k] for k in use if k in table.context}
 
 
@@ -63,9 +56,15 @@ def metrics_from_steps(
     cases: str = "first_error",
     use_context=True,
     label: str | None = None,
-    **options,
+    options: MetricsOptions | None = None,
+    **option_kwargs,
 ) -> MetricsResult:
-    """EPR / PAC for both levels from a step table.
+    """EPR / PAC for every level from a step table.
+
+    With a rollout's padded arrays, this gives the same numbers as
+    :func:`~recapa_jax.metrics.metrics_from_arrays` on those arrays (same options
+    and seed), when the table lists the valid steps of every episode in episode
+    order and the category is per episode.
 
     Args:
       table: an :class:`EpisodeTable` or a dict of per-step columns
@@ -79,18 +78,21 @@ def metrics_from_steps(
       use_context: True (all of subgoal / horizon / category present), False, or
         a list of keys: the context used for matching and IPCW strata.
       label: model name (default: the source file name).
-      **options: everything :func:`metrics_from_arrays` takes.
+      options: estimation settings (default :class:`MetricsOptions`).
+      **option_kwargs: single :class:`MetricsOptions` fields overriding ``options``
+        (``k=5``, ``n_resamples=200``, ...).
 
     Returns:
       :class:`MetricsResult`.
     """
+    opts = MetricsOptions.from_kwargs(options, **option_kwargs)
+    if cases not in CASES:
+        raise OptionError(f"cases must be 'first_error' or 'injected'; got {cases!r}")
     if not isinstance(table, EpisodeTable):
         table = steps_to_episodes(table, columns=columns, levels=levels)
     missing = [lvl for lvl in levels if lvl not in table.errors]
     if missing:
         raise ValueError(f"levels {missing} were not read from {table.source}")
-    if cases not in ("first_error", "injected"):
-        raise ValueError(f"cases must be 'first_error' or 'injected'; got {cases!r}")
     ctx = _context_kwargs(table, use_context)
     case_times = None
     excluded = {}
@@ -102,9 +104,9 @@ def metrics_from_steps(
         {lvl: table.errors[lvl] for lvl in levels},
         table.lengths,
         case_times=case_times,
+        options=opts,
         label=label or table.source,
         **ctx,
-        **options,
     )
     for lvl in levels:
         r = res[lvl]
@@ -128,44 +130,63 @@ def metrics_from_log(
     levels: Sequence[str] = ("action", "subgoal"),
     format: str | None = None,
     step_base: int | None = None,
-    **options,
+    cases: str = "first_error",
+    use_context=True,
+    label: str | None = None,
+    options: MetricsOptions | None = None,
+    **option_kwargs,
 ) -> MetricsResult:
-    """:func:`read_log` then :func:`metrics_from_steps` (same options)."""
+    """:func:`read_log` then :func:`metrics_from_steps` (the same arguments).
+
+    The settings are validated before the file is read.
+    """
+    opts = MetricsOptions.from_kwargs(options, **option_kwargs)
+    if cases not in CASES:
+        raise OptionError(f"cases must be 'first_error' or 'injected'; got {cases!r}")
     table = read_log(path, columns=columns, levels=levels, format=format, step_base=step_base)
-    return metrics_from_steps(table, levels=levels, **options)
+    return metrics_from_steps(
+        table, levels=levels, cases=cases, use_context=use_context, label=label, options=opts
+    )
 
 
-def metrics_from_episodes(episodes, *, levels=("action", "subgoal"), **options) -> MetricsResult:
-    """EPR / PAC from an ``Episodes``-like object (``recapa_jax.data.episodes``).
+def metrics_from_episodes(
+    episodes, *, levels=("action", "subgoal"), options: MetricsOptions | None = None, **kwargs
+) -> MetricsResult:
+    """EPR / PAC from an ``Episodes``-like object (``recapa_jax.episodes``).
 
     Duck-typed (no JAX import): reads ``error_action [E, T]``, ``error_subgoal
-    [E, T]``, ``lengths [E]``, and when present ``subgoal_index [E, T]``,
-    ``horizon [E]`` and ``family [E, S]`` (the family of each subgoal, taken at
-    each step's subgoal as the category).
+    [E, T]``, ``lengths [E]``, and when present ``subgoal_index [E, T]`` (subgoal
+    context), ``horizon [E]`` and ``family [E, S]``. The category of an episode is
+    the family of its first clause, ``family[:, 0]`` (the one definition of an
+    episode's task family: ``recapa_jax.envs.tasks.episode_family``, used by the
+    success summaries and by the main job's step tables).
 
     Args:
       episodes: the object.
       levels: levels to compute.
-      **options: everything :func:`metrics_from_arrays` takes.
+      options: estimation settings.
+      **kwargs: context arrays overriding the object's (``subgoal``, ``horizon``,
+        ``category``, ``latent``), ``case_times``, ``label``, or single
+        :class:`MetricsOptions` fields.
 
     Returns:
       :class:`MetricsResult`.
     """
     errs = {lvl: np.asarray(getattr(episodes, f"error_{lvl}")) for lvl in levels}
     L = np.asarray(episodes.lengths)
-    kw = {}
+    data = {}
     sub = getattr(episodes, "subgoal_index", None)
     if sub is not None:
-        kw["subgoal"] = np.asarray(sub)
+        data["subgoal"] = np.asarray(sub)
     hor = getattr(episodes, "horizon", None)
     if hor is not None:
-        kw["horizon"] = np.asarray(hor)
+        data["horizon"] = np.asarray(hor)
     fam = getattr(episodes, "family", None)
-    if fam is not None and sub is not None:
+    if fam is not None:
         fam = np.asarray(fam)
-        s = np.clip(np.asarray(sub), 0, fam.shape[1] - 1)
-        kw["category"] = np.take_along_axis(fam, s, axis=1)
-    for k in list(kw):
-        if k in options:
-            kw.pop(k)
-    return metrics_from_arrays(errs, L, **kw, **options)
+        data["category"] = fam[:, 0] if fam.ndim == 2 else fam
+    for key in ("subgoal", "horizon", "category", "latent", "case_times", "label", "strata"):
+        if key in kwargs:
+            data[key] = kwargs.pop(key)
+    opts = MetricsOptions.from_kwargs(options, **kwargs)
+    return metrics_from_arrays(errs, L, options=opts, **data)

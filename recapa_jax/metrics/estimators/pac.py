@@ -12,6 +12,20 @@ Two PAC definitions are in the paper; both are computed:
 epsilon"): the ratio uses ``max(q(1), eps)`` as denominator and the log fit uses
 ``ln max(q(D), eps)``; with ``eps = 0`` a zero gives NaN instead.
 
+*When PAC is reported* (:func:`pac_support`): ``PAC_k = q(k) / q(1)`` divides by
+the error rate right after the first error. With few first-error cases, or few
+errors at ``t0 + 1``, ``q(1)`` is near 0 or barely estimated and the ratio explodes
+(one case more or less moves it by an order of magnitude). PAC_k, AUC-PAC_W and the
+PAC slope are therefore reported only when at least ``min_cases`` first-error cases
+are observed at lag 1 and at least ``min_errors`` of them have an error at
+``t0 + 1``; otherwise they are undefined, with the reason. Defaults 20 and 5: with
+5 events the relative standard error of ``q(1)`` is at most about
+``1 / sqrt(5) = 0.45`` (Poisson), the usual "at least 5 events" rule for a ratio's
+denominator, and a percentile bootstrap over fewer than about 20 cases has too few
+distinct resamples to give an interval. Where PAC is reported, its CI is the
+percentile interval of ``q*(k) / q*(1)`` over the same bootstrap resamples as the
+rates themselves.
+
 All functions take ``[..., K]`` arrays whose last axis is lag ``k = 1..K``.
 """
 
@@ -19,7 +33,48 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["auc_epr", "auc_pac", "least_squares_slope", "pac_ratio", "pac_slope"]
+__all__ = [
+    "PAC_MIN_CASES",
+    "PAC_MIN_ERRORS",
+    "auc_epr",
+    "auc_pac",
+    "least_squares_slope",
+    "pac_ratio",
+    "pac_slope",
+    "pac_support",
+]
+
+PAC_MIN_CASES = 20
+PAC_MIN_ERRORS = 5
+
+
+def pac_support(
+    n_lag1: int,
+    n_lag1_errors: int,
+    min_cases: int = PAC_MIN_CASES,
+    min_errors: int = PAC_MIN_ERRORS,
+) -> str | None:
+    """Whether PAC can be reported, by the rule in the module docstring.
+
+    Args:
+      n_lag1: first-error cases observed at lag 1 (``t0 + 1`` inside the episode).
+      n_lag1_errors: those with an error at ``t0 + 1`` (the count behind ``q(1)``).
+      min_cases, min_errors: the thresholds.
+
+    Returns:
+      None when PAC is defined, else the reason it is not.
+    """
+    if n_lag1 < min_cases:
+        return (
+            f"too few first-error cases for PAC: {int(n_lag1)} observed at lag 1 "
+            f"(< pac_min_cases={min_cases})"
+        )
+    if n_lag1_errors < min_errors:
+        return (
+            f"q(1) has too little support for PAC = q(k) / q(1): {int(n_lag1_errors)} of "
+            f"{int(n_lag1)} cases have an error at t0+1 (< pac_min_errors={min_errors})"
+        )
+    return None
 
 
 def pac_ratio(q: np.ndarray, eps: float = 1e-3) -> np.ndarray:

@@ -10,7 +10,8 @@ import math
 import os
 from collections.abc import Sequence
 
-from .results import LevelResult, MetricsResult
+from ..io.files import atomic_target
+from .estimates import LevelResult, MetricsResult
 
 __all__ = ["plot_curves"]
 
@@ -53,7 +54,7 @@ def plot_curves(
       dpi: resolution of raster output.
 
     Returns:
-      ``path``.
+      ``path`` (written atomically: a temporary file, then renamed).
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -92,8 +93,6 @@ def plot_curves(
                 ax.legend(fontsize=8)
     if title:
         fig.suptitle(title)
-    d = os.path.dirname(os.fspath(path))
-    if d:
-        os.makedirs(d, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp, dpi=dpi)
     return os.fspath(path)

@@ -17,6 +17,8 @@ injected        ``injected``        optional: the step carries an injected error
 
 Map other names with ``columns={"episode": "traj_id", ...}`` (CLI:
 ``--column episode=traj_id``); map an optional column to ``None`` to ignore it.
+Episode ids keep their type: in a JSON log ``1`` and ``"1"`` are two episodes
+(a note says so when a column mixes numbers and strings); CSV fields are text.
 Rows of different episodes may interleave (vectorised rollouts log step-major);
 within an episode, steps must run ``base, base+1, ...`` without gaps or
 repeats, where ``base`` is the smallest step in the log (0 or 1 usually) -- an
@@ -25,14 +27,15 @@ episode starting elsewhere is reported as an id that changed mid-episode.
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from ..estimators.indicators import factorize
+from .readers import read_columns
 
 __all__ = [
     "DEFAULT_COLUMNS",
@@ -53,9 +56,10 @@ DEFAULT_COLUMNS = {
     "injected": "injected",
 }
 LEVEL_COLUMNS = {"action": "error_action", "subgoal": "error_subgoal"}
-_OPTIONAL = ("subgoal", "horizon", "category", "injected")
 _TRUE = {"1", "true", "t", "yes", "y", "1.0"}
 _FALSE = {"0", "false", "f", "no", "n", "0.0"}
+_TRUE_TOKENS = ["1", "true", "True", "TRUE", "1.0", "t", "T", "yes", "y"]
+_FALSE_TOKENS = ["0", "false", "False", "FALSE", "0.0", "f", "F", "no", "n"]
 
 
 @dataclass
@@ -103,7 +107,8 @@ class EpisodeTable:
 
 def _py(x):
     """A NumPy scalar as a plain Python value (for readable messages)."""
-    return x.item() if hasattr(x, "item") else x
+    x = x.item() if hasattr(x, "item") else x
+    return x.decode("utf-8", "replace") if isinstance(x, bytes) else x
 
 
 def _resolve_columns(columns: Mapping | None) -> dict:
@@ -118,8 +123,90 @@ def _resolve_columns(columns: Mapping | None) -> dict:
     return cols
 
 
-def _parse_flag(values, name: str, rows) -> np.ndarray:
+def _as_column(values) -> np.ndarray:
+    """A 1-D array of one column; a list mixing strings and other values stays typed."""
+    if isinstance(values, np.ndarray):
+        return values
     arr = np.asarray(values)
+    if arr.dtype.kind in "US" and isinstance(values, (list, tuple)):
+        if not all(isinstance(v, str) for v in values):
+            arr = np.empty(len(values), dtype=object)
+            arr[:] = list(values)
+    elif arr.ndim != 1 and isinstance(values, (list, tuple)):
+        arr = np.empty(len(values), dtype=object)
+        arr[:] = list(values)
+    return arr
+
+
+def _text(arr: np.ndarray) -> np.ndarray:
+    """``S`` (UTF-8) text as ``str``; anything else unchanged."""
+    if arr.dtype.kind == "S":
+        return np.char.decode(arr, "utf-8")
+    return arr
+
+
+def _typed_key(v):
+    """Hashable key that keeps a JSON value's type: ``1`` and ``"1"`` differ, ``1 == 1.0``."""
+    if isinstance(v, bool):
+        return ("bool", v)
+    if isinstance(v, (int, float)):
+        return ("number", v)
+    if isinstance(v, str):
+        return ("string", v)
+    if v is None:
+        return ("null", None)
+    try:
+        hash(v)
+    except TypeError:
+        return ("other", repr(v))
+    return ("other", v)
+
+
+def _object_codes(arr: np.ndarray) -> np.ndarray:
+    """Codes of an object array's values by typed key, numbered by first appearance."""
+    table: dict = {}
+    return np.array(
+        [table.setdefault(_typed_key(v), len(table)) for v in arr.tolist()], dtype=np.int64
+    )
+
+
+def _codes(arr: np.ndarray) -> np.ndarray:
+    return _object_codes(arr) if arr.dtype == object else factorize(arr)
+
+
+def _episode_codes(ep: np.ndarray):
+    """Episode index of each row, numbered by first appearance.
+
+    Returns:
+      ``(code [N] int32/int64, first_row [E], order)`` where ``order`` sorts rows by
+      episode (stably) and is None when the rows already come grouped by episode.
+    """
+    n = ep.shape[0]
+    if ep.dtype == object:
+        change = np.ones(n, dtype=bool)
+        keys = [_typed_key(v) for v in ep.tolist()]
+        change[1:] = [a != b for a, b in zip(keys[1:], keys[:-1], strict=True)]
+    else:
+        change = np.r_[True, ep[1:] != ep[:-1]]
+    run_start = np.flatnonzero(change)
+    run_len = np.diff(np.r_[run_start, n])
+    rc = _codes(ep[run_start])
+    n_ids = int(rc.max()) + 1 if rc.size else 0
+    itype = np.int32 if n < (1 << 31) else np.int64
+    if n_ids == run_start.size:  # one contiguous run per episode
+        code = np.repeat(np.arange(n_ids, dtype=itype), run_len)
+        return code, run_start, None
+    first_run = np.full(n_ids, run_start.size, dtype=np.int64)
+    np.minimum.at(first_run, rc, np.arange(run_start.size))
+    by_first = np.argsort(first_run, kind="stable")
+    rank = np.empty(n_ids, dtype=itype)
+    rank[by_first] = np.arange(n_ids, dtype=itype)
+    code = np.repeat(rank[rc], run_len)
+    return code, run_start[first_run[by_first]], np.argsort(code, kind="stable")
+
+
+def _parse_flag(values, name: str, rows) -> np.ndarray:
+    arr = _as_column(values)
     if arr.dtype == bool:
         return arr
     if np.issubdtype(arr.dtype, np.number):
@@ -130,6 +217,27 @@ def _parse_flag(values, name: str, rows) -> np.ndarray:
                 f"column '{name}' {rows(j)} has value {_py(arr[j])!r}; expected 0/1 or true/false"
             )
         return arr.astype(bool)
+    if arr.dtype.kind in "SU":
+        enc = (lambda t: t.encode()) if arr.dtype.kind == "S" else (lambda t: t)
+        true = np.zeros(arr.shape[0], dtype=bool)
+        false = np.zeros(arr.shape[0], dtype=bool)
+        for tok_true, tok_false in zip(_TRUE_TOKENS, _FALSE_TOKENS, strict=True):
+            true |= arr == enc(tok_true)
+            false |= arr == enc(tok_false)
+            if (true | false).all():
+                break
+        rest = np.flatnonzero(~(true | false))
+        if rest.size:  # other spellings (spaces, mixed case): one by one
+            for j in rest.tolist():
+                s = str(_py(arr[j])).strip().lower()
+                if s in _TRUE:
+                    true[j] = True
+                elif s not in _FALSE:
+                    raise ValueError(
+                        f"column '{name}' {rows(j)} has value {_py(arr[j])!r}; "
+                        "expected 0/1 or true/false"
+                    )
+        return true
     out = np.empty(arr.shape[0], dtype=bool)
     for j, v in enumerate(arr.tolist()):
         if isinstance(v, bool):
@@ -150,33 +258,75 @@ def _parse_flag(values, name: str, rows) -> np.ndarray:
     return out
 
 
+def _step_error(name, rows, j, v):
+    return ValueError(f"column '{name}' {rows(j)} has value {v!r}; expected an integer step")
+
+
 def _parse_steps(values, name: str, rows) -> np.ndarray:
-    arr = np.asarray(values)
+    arr = _as_column(values)
     if np.issubdtype(arr.dtype, np.integer):
         return arr.astype(np.int64)
+    if arr.dtype.kind == "f":
+        ok = np.isfinite(arr) & (arr == np.round(arr))
+        if not ok.all():
+            j = int(np.flatnonzero(~ok)[0])
+            raise _step_error(name, rows, j, _py(arr[j]))
+        return arr.astype(np.int64)
+    if arr.dtype.kind in "SU":
+        try:
+            f = arr.astype(np.float64)
+        except ValueError:
+            f = None
+        if f is not None:
+            return _parse_steps(f, name, rows)
     out = np.empty(arr.shape[0], dtype=np.int64)
     for j, v in enumerate(arr.tolist()):
+        v = _py(v)
         try:
             f = float(v)
         except (TypeError, ValueError):
             f = math.nan
         if isinstance(v, bool) or not math.isfinite(f) or f != int(f):
-            raise ValueError(f"column '{name}' {rows(j)} has value {v!r}; expected an integer step")
+            raise _step_error(name, rows, j, v)
         out[j] = int(f)
     return out
 
 
 def _maybe_numeric(values) -> np.ndarray:
-    arr = np.asarray(values)
-    if arr.dtype != object and not np.issubdtype(arr.dtype, np.str_):
+    """Numbers stay numbers; text that is all numeric becomes numbers (ints when
+    integral); other text stays text; mixed JSON values stay objects."""
+    arr = _as_column(values)
+    if arr.dtype.kind in "biuf":
         return arr
+    if arr.dtype.kind in "SU":
+        try:
+            f = arr.astype(np.float64)
+        except ValueError:
+            return arr  # labels (decoded to str once reduced to episodes)
+        if np.all(np.isfinite(f)) and np.all(f == np.round(f)):
+            return f.astype(np.int64)
+        return f
     try:
         f = np.array([float(v) for v in arr.tolist()], dtype=np.float64)
     except (TypeError, ValueError):
-        return np.array([str(v) for v in arr.tolist()])
+        return arr
+    if any(isinstance(v, (str, bool)) or v is None for v in arr.tolist()):
+        return arr
     if np.all(np.isfinite(f)) and np.all(f == np.round(f)):
         return f.astype(np.int64)
     return f
+
+
+def _mixed_note(arr: np.ndarray, name: str) -> str | None:
+    if arr.dtype != object:
+        return None
+    kinds = {_typed_key(v)[0] for v in arr.tolist()}
+    if "string" in kinds and len(kinds) > 1:
+        return (
+            f"column '{name}' mixes strings and other JSON values ({', '.join(sorted(kinds))}); "
+            'they are distinct labels (1 and "1" are two different ids)'
+        )
+    return None
 
 
 def steps_to_episodes(
@@ -202,7 +352,8 @@ def steps_to_episodes(
       available: every column name of the source (for messages; default ``rows`` keys).
 
     Returns:
-      :class:`EpisodeTable` with ``E`` episodes padded to ``T = max length``.
+      :class:`EpisodeTable` with ``E`` episodes (in order of first appearance)
+      padded to ``T = max length``.
 
     Raises:
       ValueError: empty table, missing column, ragged columns, non-binary flags,
@@ -236,35 +387,32 @@ def steps_to_episodes(
             )
     if n == 0:
         raise ValueError(f"{source}: the log has no rows (no steps)")
-    rn = np.arange(n) if row_numbers is None else np.asarray(row_numbers)
+    rn = None if row_numbers is None else np.asarray(row_numbers)
     label = "line" if row_numbers is not None else "row"
 
     def rows_of(j):
-        return f"at {label} {int(rn[j])}"
+        return f"at {label} {int(j if rn is None else rn[j])}"
 
-    ep_raw = np.asarray(rows[cols["episode"]])
-    if ep_raw.dtype == object:
-        ep_raw = np.array([str(v) for v in ep_raw.tolist()])
+    ep_raw = _as_column(rows[cols["episode"]])
     if ep_raw.ndim != 1:
         raise ValueError(f"{source}: column '{cols['episode']}' must be 1-D")
+    notes = [x for x in [_mixed_note(ep_raw, cols["episode"])] if x]
     steps = _parse_steps(rows[cols["step"]], cols["step"], rows_of)
-    uniq, first_idx, inv = np.unique(ep_raw, return_index=True, return_inverse=True)
-    inv = inv.reshape(-1)
-    rank = np.empty(uniq.size, dtype=np.int64)
-    rank[np.argsort(first_idx, kind="stable")] = np.arange(uniq.size)
-    code = rank[inv]
-    episode_ids = uniq[np.argsort(first_idx, kind="stable")]
-    E = episode_ids.size
-    order = np.argsort(code, kind="stable")
-    c_s, s_s = code[order], steps[order]
-    starts = np.r_[0, np.flatnonzero(np.diff(c_s)) + 1]
+    code, first_row, order = _episode_codes(ep_raw)
+    episode_ids = _text(ep_raw[first_row])
+    if episode_ids.dtype.kind in "iu":
+        episode_ids = episode_ids.astype(np.int64)
+    E = episode_ids.shape[0]
     base = int(steps.min()) if step_base is None else int(step_base)
+    c_s, s_s = (code, steps) if order is None else (code[order], steps[order])
+    row_of = (lambda i: i) if order is None else (lambda i: int(order[i]))  # noqa: E731
+    starts = np.r_[0, np.flatnonzero(np.diff(c_s)) + 1]
 
     first_steps = s_s[starts]
     bad = np.flatnonzero(first_steps != base)
     if bad.size:
-        j = order[starts[bad[0]]]
-        eid = episode_ids[c_s[starts[bad[0]]]]
+        j = row_of(int(starts[bad[0]]))
+        eid = episode_ids[int(c_s[starts[bad[0]]])]
         raise ValueError(
             f"{source}: episode {_py(eid)!r} starts at step {int(steps[j])} ({rows_of(j)}); every "
             f"episode must start at step {base}. If its id changed mid-episode, the steps of one "
@@ -275,10 +423,11 @@ def steps_to_episodes(
     viol = np.flatnonzero(same & (d <= 0))  # repeats and reversals first, then gaps
     if not viol.size:
         viol = np.flatnonzero(same & (d != 1))
+    del same, d
     if viol.size:
         v = int(viol[0])
-        j_prev, j = order[v], order[v + 1]
-        eid = episode_ids[c_s[v]]
+        j_prev, j = row_of(v), row_of(v + 1)
+        eid = episode_ids[int(c_s[v])]
         sp, sc = int(s_s[v]), int(s_s[v + 1])
         if sc == sp:
             what = f"step {sc} is duplicated ({rows_of(j_prev)} and {rows_of(j)})"
@@ -289,9 +438,12 @@ def steps_to_episodes(
         else:
             what = f"steps {sp} -> {sc} ({rows_of(j_prev)} -> {rows_of(j)}): missing steps"
         raise ValueError(f"{source}: episode {_py(eid)!r}: {what}")
+    del c_s, s_s
     lengths = np.bincount(code, minlength=E).astype(np.int64)
     T = int(lengths.max())
     pos = steps - base
+    del steps
+    pos = pos.astype(np.int32) if T < (1 << 31) else pos
 
     errors = {}
     for lvl in levels:
@@ -302,28 +454,40 @@ def steps_to_episodes(
         errors[lvl] = m
 
     context = {}
-    notes = []
     for key in ("subgoal", "horizon", "category"):
         name = cols[key]
         if name is None or name not in rows:
             continue
-        vals = _maybe_numeric(rows[name])
-        fill = -1 if np.issubdtype(vals.dtype, np.number) else ""
-        grid = np.full((E, T), fill, dtype=vals.dtype)
-        grid[code, pos] = vals
-        firsts = grid[:, 0]
-        valid = np.arange(T)[None, :] < lengths[:, None]
-        const = np.all((grid == firsts[:, None]) | ~valid, axis=1)
-        if const.all():
-            context[key] = firsts
+        raw = _as_column(rows[name])
+        note = _mixed_note(raw, name)
+        if note:
+            notes.append(note)
+        vals = _maybe_numeric(raw)
+        firsts = vals[first_row]
+        if vals.dtype == object:
+            fk = [_typed_key(v) for v in firsts.tolist()]
+            differs = np.array(
+                [_typed_key(v) != fk[c] for v, c in zip(vals.tolist(), code.tolist(), strict=True)]
+            )
         else:
-            if key == "horizon":
-                i = int(np.flatnonzero(~const)[0])
-                raise ValueError(
-                    f"{source}: column '{name}' (horizon) changes within episode "
-                    f"{_py(episode_ids[i])!r}; the horizon is a property of the episode"
-                )
-            context[key] = grid
+            differs = vals != firsts[code]
+        if not differs.any():
+            context[key] = _text(firsts)
+            continue
+        if key == "horizon":
+            i = int(code[np.flatnonzero(differs)[0]])
+            raise ValueError(
+                f"{source}: column '{name}' (horizon) changes within episode "
+                f"{_py(episode_ids[i])!r}; the horizon is a property of the episode"
+            )
+        if vals.dtype == object:
+            grid = np.full((E, T), None, dtype=object)
+        elif vals.dtype.kind in "SU":
+            grid = np.zeros((E, T), dtype=vals.dtype)
+        else:
+            grid = np.full((E, T), -1, dtype=np.result_type(vals.dtype, np.int32))
+        grid[code, pos] = vals
+        context[key] = _text(grid)
     injected = None
     name = cols["injected"]
     if name is not None and name in rows:
@@ -341,76 +505,6 @@ def steps_to_episodes(
     )
 
 
-def _read_jsonl(path: str, wanted: set) -> tuple[dict, np.ndarray, list]:
-    cols: dict = {}
-    names: list = []
-    lines = []
-    n = 0
-    with open(path, encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, start=1):
-            text = line.strip()
-            if not text:
-                continue
-            try:
-                obj = json.loads(text)
-            except json.JSONDecodeError as exc:
-                raise ValueError(f"{path}: line {lineno} is not valid JSON ({exc.msg})") from None
-            if not isinstance(obj, dict):
-                raise ValueError(f"{path}: line {lineno} is not a JSON object (one step per line)")
-            if not n:
-                names = list(obj)
-            for key in obj:
-                if key in wanted and key not in cols:
-                    if n:
-                        raise ValueError(
-                            f"{path}: line {lineno} has column '{key}' that earlier lines lack"
-                        )
-                    cols[key] = []
-            for key, vals in cols.items():
-                if key not in obj:
-                    raise ValueError(f"{path}: line {lineno} lacks column '{key}'")
-                vals.append(obj[key])
-            lines.append(lineno)
-            n += 1
-    out = {}
-    for key, vals in cols.items():
-        try:
-            arr = np.asarray(vals)
-        except ValueError:
-            arr = np.empty(len(vals), dtype=object)
-            arr[:] = vals
-        if arr.ndim != 1:
-            arr = np.empty(len(vals), dtype=object)
-            arr[:] = vals
-        out[key] = arr
-    return out, np.asarray(lines, dtype=np.int64), names
-
-
-def _read_csv(path: str, wanted: set, delimiter: str) -> tuple[dict, np.ndarray, list]:
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.reader(fh, delimiter=delimiter)
-        try:
-            header = next(reader)
-        except StopIteration:
-            raise ValueError(f"{path}: the log is empty (no header, no rows)") from None
-        header = [h.strip() for h in header]
-        idx = {h: i for i, h in enumerate(header) if h in wanted}
-        cols = {h: [] for h in idx}
-        lines = []
-        for lineno, rec in enumerate(reader, start=2):
-            if not rec or all(not c.strip() for c in rec):
-                continue
-            if len(rec) != len(header):
-                raise ValueError(
-                    f"{path}: line {lineno} has {len(rec)} fields; the header has {len(header)}"
-                )
-            for h, i in idx.items():
-                cols[h].append(rec[i].strip())
-            lines.append(lineno)
-    out = {h: np.asarray(v) for h, v in cols.items()}
-    return out, np.asarray(lines, dtype=np.int64), header
-
-
 def read_log(
     path,
     *,
@@ -419,11 +513,11 @@ def read_log(
     format: str | None = None,
     step_base: int | None = None,
 ) -> EpisodeTable:
-    """Read a JSONL or CSV step log.
+    """Read a JSONL or CSV step log (see :mod:`recapa_jax.metrics.io.readers`).
 
     Args:
       path: ``.jsonl`` / ``.ndjson`` / ``.json`` (one JSON object per line) or
-        ``.csv`` / ``.tsv`` (header row).
+        ``.csv`` / ``.tsv`` (header row; a UTF-8 byte-order mark is accepted).
       columns: logical -> actual column names (see the module table).
       levels: error levels to read.
       format: ``"jsonl"``, ``"csv"`` or ``"tsv"`` to override the extension.
@@ -433,43 +527,24 @@ def read_log(
       :class:`EpisodeTable`.
 
     Raises:
-      ValueError: unreadable or empty log, malformed rows, and everything
-        :func:`steps_to_episodes` rejects.
+      OSError: the file cannot be read (``FileNotFoundError``, ``PermissionError``,
+        ``IsADirectoryError``, ...).
+      ValueError: empty log, malformed rows, and everything :func:`steps_to_episodes`
+        rejects (:class:`~recapa_jax.metrics.io.readers.LogFormatError` for the
+        file's syntax).
     """
     path = os.fspath(path)
-    if not os.path.exists(path):
-        raise ValueError(f"log file not found: {path}")
-    fmt = format
-    if fmt is None:
-        ext = os.path.splitext(path)[1].lower()
-        fmt = {
-            ".jsonl": "jsonl",
-            ".ndjson": "jsonl",
-            ".json": "jsonl",
-            ".csv": "csv",
-            ".tsv": "tsv",
-        }.get(ext)
-        if fmt is None:
-            raise ValueError(
-                f"{path}: cannot tell the format from extension '{ext}'; use .jsonl or .csv "
-                "(or pass format=)"
-            )
     cols = _resolve_columns(columns)
     wanted = {v for v in cols.values() if v is not None}
-    if fmt == "jsonl":
-        data, lines, names = _read_jsonl(path, wanted)
-    elif fmt in ("csv", "tsv"):
-        data, lines, names = _read_csv(path, wanted, "," if fmt == "csv" else "\t")
-    else:
-        raise ValueError(f"unknown log format {fmt!r}; expected 'jsonl', 'csv' or 'tsv'")
-    if lines.size == 0:
+    log = read_columns(path, wanted, format)
+    if log.lines.size == 0:
         raise ValueError(f"{path}: the log has no rows (no steps)")
     return steps_to_episodes(
-        data,
+        log.columns,
         columns=columns,
         levels=levels,
         step_base=step_base,
         source=path,
-        row_numbers=lines,
-        available=names,
+        row_numbers=log.lines,
+        available=log.names,
     )

@@ -20,13 +20,16 @@ JSON layout (``MetricsResult.to_dict()``; format ``recapa-jax.metrics/1``)::
       "settings":   {...estimator settings used...},
       "censoring":  {"quantile", "remaining_horizon_quantile", "max_safe_lag", "flagged"},
       "diagnostics": {"ipcw_coverage": {"k": x}, "n_controls": {"k": x}, ...},
-      "notes": [str, ...],       # regularisation, positivity, censoring warnings
+      "notes": [str, ...],       # PAC support, regularisation, positivity, censoring
       "format": "recapa-jax.metrics/1", "level": "action"
     }
 
     EST = {"value": x, "ci": [lo, hi], "n": count}      # plus "reason": str when undefined
 
-Undefined numbers are ``null`` (NaN in Python) and come with a ``"reason"``.
+Undefined numbers are ``null`` (NaN in Python) and come with a ``"reason"``: no
+case, censoring, no matching control, or too little support for PAC (fewer than
+``pac_min_cases`` first-error cases observed at lag 1, or fewer than
+``pac_min_errors`` errors at ``t0 + 1``; see :func:`recapa_jax.metrics.pac_support`).
 ``n`` is the number of cases behind the number (observed at lag ``k`` for
 per-lag values; all cases for summaries).
 """
@@ -37,9 +40,8 @@ import json
 import math
 from dataclasses import dataclass, field
 
-import numpy as np
-
-from .indicators import CensoringReport
+from ..estimators.indicators import CensoringReport
+from ..io.files import atomic_write_text
 
 __all__ = ["FORMAT", "Estimate", "LevelResult", "MetricsResult"]
 
@@ -111,7 +113,10 @@ class LevelResult:
       censoring: the censoring guard.
       diagnostics: ``{"ipcw_coverage": {k: x}, "n_controls": {k: x}, ...}``.
       notes: human-readable notes (regularisation, positivity, censoring, bootstrap).
-      replicates: name -> ``[R, ...]`` bootstrap replicates (for comparisons; not in the JSON).
+      replicates: name -> ``[R, ...]`` bootstrap replicates (for comparisons; not in the
+        JSON): per-lag arrays have one column per requested lag that some episode is
+        long enough to show (lags beyond every episode have none); the columns of
+        undefined numbers are NaN.
     """
 
     level: str
@@ -236,21 +241,13 @@ class MetricsResult:
         return {name: lvl.to_dict() for name, lvl in self.levels.items()}
 
     def to_json(self, path=None, **kwargs) -> str:
-        """Serialise :meth:`to_dict` (NaN as null); write it to ``path`` if given."""
+        """Serialise :meth:`to_dict` (NaN as null); write it to ``path`` if given (atomically)."""
         text = json.dumps(self.to_dict(), indent=kwargs.pop("indent", 2), allow_nan=False, **kwargs)
         if path is not None:
-            with open(path, "w", encoding="utf-8") as fh:
-                fh.write(text + "\n")
+            atomic_write_text(path, text + "\n")
         return text
 
     def __str__(self) -> str:
         parts = [f"== {self.label} =="]
         parts.extend(str(lvl) for lvl in self.levels.values())
         return "\n\n".join(parts)
-
-
-def replicate_array(result: LevelResult, name: str) -> np.ndarray:
-    """Bootstrap replicates of a named quantity (``"epr"``, ``"pac_ratio"``, ...)."""
-    if name not in result.replicates:
-        raise KeyError(f"no replicates for '{name}'; have {sorted(result.replicates)}")
-    return result.replicates[name]

@@ -1,0 +1,319 @@
+"""The array entry point: EPR, PAC and their summaries with bootstrap CIs.
+
+:func:`metrics_from_arrays` computes every error level at once from padded
+episode arrays (the bootstrap resamples are shared between levels, so level
+differences are paired); :func:`error_propagation` is the one-level form.
+:func:`injected_case_times_from_arrays` turns injected errors into case times.
+The estimators are in :mod:`recapa_jax.metrics.estimators`, the settings in
+:class:`~recapa_jax.metrics.MetricsOptions`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from .estimators.bootstrap import bootstrap_weights
+from .estimators.epr import estimate_rates, matching_cells, prepare_level
+from .estimators.indicators import (
+    _first_error_times,
+    as_error_matrix,
+    censoring_guard,
+    encode_context_compact,
+)
+from .options import MetricsOptions
+from .reporting.assemble import level_result
+from .reporting.estimates import LevelResult, MetricsResult
+
+__all__ = [
+    "error_propagation",
+    "injected_case_times_from_arrays",
+    "metrics_from_arrays",
+]
+
+_CONTEXT_ARGS = ("subgoal", "horizon", "category", "latent", "strata")
+
+
+def _per_episode_if_constant(codes: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """``[E, T]`` codes constant over each episode's valid steps -> ``[E]``.
+
+    A log reader sees such a column as one value per episode, so the array and
+    the step-table paths give the same matching cells (in the same order).
+    """
+    if codes.ndim != 2 or codes.shape[1] == 0:
+        return codes
+    valid = np.arange(codes.shape[1])[None, :] < L[:, None]
+    if np.all((codes == codes[:, :1]) | ~valid):
+        return codes[:, 0].copy()
+    return codes
+
+
+def metrics_from_arrays(
+    errors: Mapping,
+    lengths=None,
+    *,
+    mask=None,
+    subgoal=None,
+    horizon=None,
+    category=None,
+    latent=None,
+    case_times: Mapping | None = None,
+    strata=None,
+    options: MetricsOptions = MetricsOptions(),
+    label: str = "model",
+) -> MetricsResult:
+    """EPR, PAC and summaries with bootstrap CIs for several error levels at once.
+
+    Shapes: ``E`` episodes padded to ``T`` steps, ``D`` latent size.
+
+    Args:
+      errors: level name -> ``[E, T]`` 0/1 error indicators (e.g.
+        ``{"action": ea, "subgoal": es}``); all levels share lengths and context.
+        Values on padding (``t >= lengths[i]``) are ignored.
+      lengths: ``[E]`` valid steps per episode (or ``mask [E, T]``, a prefix per row;
+        neither = every episode has ``T`` steps).
+      subgoal: ``[E, T]`` (or ``[E]``) subgoal id per step (matching / strata key).
+      horizon: ``[E]`` (or ``[E, T]``) task horizon; binned by ``options.horizon_bins``.
+      category: ``[E]`` (or ``[E, T]``) scene / task category, e.g. the task family
+        of the episode's first clause.
+      latent: ``[E, T, D]`` latent state per step (nearest-neighbour matching).
+      case_times: level -> ``[E]`` case times replacing the first error (e.g. from
+        :func:`injected_case_times_from_arrays`; ``-1`` = no case). Each must be an
+        error step with no earlier error at that level.
+      strata: ``[E]`` labels; the bootstrap then resamples episodes within each
+        label (e.g. the training seed of each episode when runs are pooled).
+      options: estimation settings (:class:`MetricsOptions`).
+      label: model name used in tables, plots and comparisons.
+
+    Returns:
+      :class:`MetricsResult` with one :class:`LevelResult` per level.
+
+    Raises:
+      ValueError: malformed arrays (non-binary values, bad shapes, ragged input),
+        context that the options need but that was not given, bad case times.
+    """
+    if not isinstance(options, MetricsOptions):
+        raise ValueError(f"options must be a MetricsOptions; got {type(options).__name__}")
+    if not isinstance(errors, Mapping) or not errors:
+        raise ValueError("errors must be a non-empty mapping level -> [E, T] array")
+    ks = options.lags
+    windows = options.windows
+    lo, hi = options.slope_range
+    pac_lags = np.arange(lo, hi + 1)
+
+    levels = {}
+    shape = None
+    L = None
+    for name, arr in errors.items():
+        e, L_i = as_error_matrix(arr, lengths, mask, name=f"errors['{name}']")
+        if shape is None:
+            shape, L = e.shape, L_i
+        elif e.shape != shape:
+            raise ValueError(f"errors['{name}'] has shape {e.shape}; other levels have {shape}")
+        levels[name] = e
+    E, T = shape
+    if E == 0 or T == 0:
+        raise ValueError(f"errors has shape {shape}: no episodes or no steps to measure")
+    # lags beyond the longest episode are never observed: compute up to there only
+    K = max(1, min(options.max_lag, int(L.max()) - 1))
+    contexts = {}
+    for key, val in (("subgoal", subgoal), ("horizon", horizon), ("category", category)):
+        if val is not None:
+            bins = options.horizon_bins if key == "horizon" else None
+            codes = encode_context_compact(val, L, T, name=key, bins=bins)
+            contexts[key] = _per_episode_if_constant(codes, L)
+    if latent is not None:
+        latent = np.asarray(latent)
+        if latent.ndim != 3 or latent.shape[:2] != (E, T):
+            raise ValueError(f"latent has shape {latent.shape}; expected ({E}, {T}, D)")
+        if not np.all(np.isfinite(latent[np.arange(T)[None, :] < L[:, None]])):
+            raise ValueError("latent has NaN/inf at a valid step")
+    if strata is not None:
+        strata = np.asarray(strata)
+        if strata.shape != (E,):
+            raise ValueError(f"strata has shape {strata.shape}; expected ({E},), one per episode")
+    estimator, match_on, ipcw_strata = options.resolve(set(contexts), latent is not None)
+    settings = options.to_dict()
+    settings.update(
+        {
+            "estimator": estimator,
+            "match_on": list(match_on),
+            "ipcw_strata": list(ipcw_strata) if options.ipcw else [],
+            "lags": list(ks),
+            "windows": list(windows),
+            "pac_range": [lo, hi],
+            "horizon_bins": None if options.horizon_bins is None else list(options.horizon_bins),
+            "bootstrap": "episodes" if strata is None else "episodes within strata",
+            "cases": "first_error",
+            "control_definition": (
+                "error-free prefix steps (e = 0 up to and including t~) with t~+k inside "
+                "the episode"
+            ),
+        }
+    )
+    del settings["k"]
+
+    cells = None
+    if estimator == "matched":
+        cells = matching_cells(contexts, match_on, E, T, options.time_bin_width)
+    preps, t0s, censors, level_settings = {}, {}, {}, {}
+    for name, e in levels.items():
+        first = _first_error_times(e)
+        t0 = first
+        s = dict(settings)
+        if case_times is not None and name in case_times:
+            t0 = _check_case_times(case_times[name], e, L, first, name)
+            s["cases"] = "given"
+        t0s[name] = t0
+        preps[name] = prepare_level(
+            e,
+            L,
+            t0,
+            K,
+            estimator=estimator,
+            contexts=contexts,
+            latent=latent,
+            match_on=match_on,
+            ipcw=options.ipcw,
+            ipcw_strata=ipcw_strata,
+            t0_bins=options.ipcw_t0_bins,
+            time_bin_width=options.time_bin_width,
+            exclude_own_episode=options.exclude_own_episode,
+            n_neighbors=options.n_neighbors,
+            metric=options.metric,
+            max_latent_pairs=options.max_latent_pairs,
+            first_error=first,
+            cells=cells,
+        )
+        censors[name] = censoring_guard(
+            t0,
+            L,
+            list(ks) + list(windows),
+            quantile=options.censoring_quantile,
+            warn=options.warn,
+            label=name,
+        )
+        level_settings[name] = s
+
+    ones = np.ones((1, E), dtype=np.float64)
+    point = {name: estimate_rates(p, ones) for name, p in preps.items()}
+    blocks: dict = {name: [] for name in preps}
+    weights = bootstrap_weights(E, options.n_resamples, options.seed, dtype=np.uint8, strata=strata)
+    for W in weights:
+        for name, p in preps.items():
+            blocks[name].append(estimate_rates(p, W, counts=False))
+    out = {}
+    for name, p in preps.items():
+        if blocks[name]:
+            rep = {key: np.concatenate([b[key] for b in blocks[name]]) for key in point[name]}
+        else:
+            rep = {key: np.zeros((0,) + v.shape[1:]) for key, v in point[name].items()}
+        del blocks[name]
+        out[name] = level_result(
+            name,
+            p,
+            point[name],
+            rep,
+            level_settings[name],
+            censors[name],
+            options,
+            pac_lags,
+            L,
+            t0s[name],
+        )
+    return MetricsResult(levels=out, label=label)
+
+
+def _check_case_times(ct, e, L, first, name) -> np.ndarray:
+    ct = np.asarray(ct)
+    E = e.shape[0]
+    if ct.shape != (E,) or not np.issubdtype(ct.dtype, np.integer):
+        raise ValueError(f"case_times['{name}'] must be [E]={E} integers (-1 = no case)")
+    ct = ct.astype(np.int64)
+    has = ct >= 0
+    if np.any(ct[has] >= L[has]) or np.any(ct < -1):
+        i = int(np.flatnonzero((has & (ct >= L)) | (ct < -1))[0])
+        raise ValueError(f"case_times['{name}'][{i}] = {ct[i]} is not a step of episode {i}")
+    idx = np.flatnonzero(has)
+    not_err = idx[~e[idx, ct[idx]]]
+    if not_err.size:
+        i = int(not_err[0])
+        raise ValueError(f"case_times['{name}'][{i}] = {ct[i]} is not an error step (e = 0 there)")
+    prior = idx[first[idx] < ct[idx]]
+    if prior.size:
+        i = int(prior[0])
+        raise ValueError(
+            f"case_times['{name}'][{i}] = {ct[i]} but episode {i} has an earlier error at step "
+            f"{first[i]}; a case must be a first error ({prior.size} such episodes)"
+        )
+    return ct
+
+
+def injected_case_times_from_arrays(
+    errors, injected, lengths=None, *, mask=None
+) -> tuple[np.ndarray, int]:
+    """Case times at injected errors, for ``case_times=`` of :func:`metrics_from_arrays`.
+
+    Episode ``i``'s case is its first step that carries an injection *and* an error
+    at this level, provided no error at this level comes before it (a case must be
+    a first error). Episodes with an injection that fails this (an earlier natural
+    error, or no error flag on any injected step) are no case and are counted.
+
+    Args:
+      errors: ``[E, T]`` 0/1 error indicators of one level.
+      injected: ``[E, T]`` bool, True where an error was injected.
+      lengths: ``[E]`` valid steps per episode (or ``mask [E, T]``); padding is ignored.
+
+    Returns:
+      ``(t0 [E] int64 with -1 = no case, n_excluded)`` where ``n_excluded`` counts
+      the episodes with an injection that could not be a case.
+
+    Raises:
+      ValueError: shapes that disagree or non-binary values.
+    """
+    e, L = as_error_matrix(errors, lengths, mask, name="errors")
+    inj, _ = as_error_matrix(injected, L, name="injected")
+    inj_err = inj & e
+    has_inj = inj.any(axis=1)
+    t_inj = np.where(inj_err.any(axis=1), inj_err.argmax(axis=1), -1)
+    first = _first_error_times(e)
+    ok = (t_inj >= 0) & (first == t_inj)
+    t0 = np.where(ok, t_inj, -1).astype(np.int64)
+    return t0, int((has_inj & ~ok).sum())
+
+
+def error_propagation(
+    errors,
+    lengths=None,
+    *,
+    mask=None,
+    level: str = "action",
+    case_times=None,
+    options: MetricsOptions | None = None,
+    **kwargs,
+) -> LevelResult:
+    """EPR, PAC and summaries with bootstrap CIs for one error level.
+
+    Args:
+      errors: ``[E, T]`` 0/1 error indicators.
+      lengths: ``[E]`` valid steps per episode (or ``mask [E, T]``).
+      level: name of the level in the result.
+      case_times: ``[E]`` case times replacing the first error (``-1`` = no case).
+      options: estimation settings (default :class:`MetricsOptions`).
+      **kwargs: context arrays and ``label`` as in :func:`metrics_from_arrays`
+        (``subgoal``, ``horizon``, ``category``, ``latent``, ``strata``), and any
+        :class:`MetricsOptions` field (``k=5``, ``n_resamples=200``, ...), which
+        overrides ``options``.
+
+    Returns:
+      :class:`LevelResult`.
+    """
+    data = {key: kwargs.pop(key) for key in _CONTEXT_ARGS if key in kwargs}
+    label = kwargs.pop("label", "model")
+    opts = MetricsOptions.from_kwargs(options, **kwargs)
+    ct = None if case_times is None else {level: case_times}
+    res = metrics_from_arrays(
+        {level: errors}, lengths, mask=mask, case_times=ct, options=opts, label=label, **data
+    )
+    return res[level]

@@ -1,0 +1,172 @@
+"""The matched estimator under several matching choices (Appendix E: "verify
+results are stable to the choice of phi and distance metric")."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..arrays import metrics_from_arrays
+from ..estimators.epr import CONTEXT_KEYS
+from ..options import MetricsOptions
+from .estimates import LevelResult, _num
+
+__all__ = ["RobustnessReport", "matching_robustness"]
+
+
+def _f(x):
+    return f"{x:.3f}" if math.isfinite(x) else "nan"
+
+
+@dataclass
+class RobustnessReport:
+    """The matched estimator under several matching choices (Appendix E,
+    "verify results are stable to the choice of phi and distance metric").
+
+    ``results[name]`` is a :class:`LevelResult`; ``spread[number]`` the max - min
+    over choices; ``stable[number]`` whether every choice lies inside the
+    reference choice's CI.
+    """
+
+    reference: str
+    results: dict
+    spread: dict
+    stable: dict
+
+    def to_dict(self) -> dict:
+        def pick(r: LevelResult):
+            d = {f"EPR_{k}": e.to_dict() for k, e in r.epr.items()}
+            d.update({f"AUC-EPR_{w}": e.to_dict() for w, e in r.auc_epr.items()})
+            keys = ("match_on", "exclude_own_episode", "metric")
+            d["settings"] = {k: r.settings[k] for k in keys}
+            return d
+
+        return {
+            "reference": self.reference,
+            "choices": {name: pick(r) for name, r in self.results.items()},
+            "spread": {k: _num(v) for k, v in self.spread.items()},
+            "stable": dict(self.stable),
+        }
+
+    def __str__(self) -> str:
+        names = list(self.spread)
+        out = [f"matching robustness (reference: {self.reference})"]
+        out.append(f"  {'choice':<34}" + "".join(f" {n:>9}" for n in names))
+        for name, r in self.results.items():
+            vals = _numbers(r)
+            out.append(f"  {name:<34}" + "".join(f" {_f(vals[n]):>9}" for n in names))
+        out.append(
+            f"  {'spread (max - min)':<34}" + "".join(f" {_f(self.spread[n]):>9}" for n in names)
+        )
+        out.append(
+            f"  {'inside reference CI':<34}"
+            + "".join(f" {'yes' if self.stable[n] else 'NO':>9}" for n in names)
+        )
+        return "\n".join(out)
+
+
+def _numbers(r: LevelResult) -> dict:
+    d = {f"EPR_{k}": e.value for k, e in r.epr.items()}
+    d.update({f"AUC-EPR_{w}": e.value for w, e in r.auc_epr.items()})
+    return d
+
+
+def _choice_name(match_on, exclude_own, metric) -> str:
+    name = "+".join(match_on) if match_on else "none (all controls)"
+    if exclude_own:
+        name += " [other episodes]"
+    if "latent" in match_on:
+        name += f" [{metric}]"
+    return name
+
+
+def matching_robustness(
+    errors,
+    lengths=None,
+    *,
+    subgoal=None,
+    horizon=None,
+    category=None,
+    latent=None,
+    choices: Sequence[Mapping] | None = None,
+    level: str = "action",
+    options: MetricsOptions | None = None,
+    **kwargs,
+) -> RobustnessReport:
+    """Run the matched estimator under several matching choices.
+
+    Args:
+      errors: ``[E, T]`` 0/1 errors; lengths: ``[E]``; context as in
+        :func:`metrics_from_arrays`.
+      choices: list of dicts with ``match_on`` (and optionally
+        ``exclude_own_episode``, ``metric``). Default: no matching, each key
+        alone, all keys (the reference), all keys + time, all keys from other
+        episodes only, and all keys + latent (euclidean and cosine) when latent is given.
+      level: level name in the results.
+      options: estimation settings (``estimator``, ``match_on``,
+        ``exclude_own_episode`` and ``metric`` are set by each choice).
+      **kwargs: :class:`MetricsOptions` fields overriding ``options`` (``k=3``, ...).
+
+    Returns:
+      :class:`RobustnessReport`.
+    """
+    ctx = {"subgoal": subgoal, "horizon": horizon, "category": category}
+    given = tuple(k for k in CONTEXT_KEYS if ctx[k] is not None)
+    if choices is None:
+        choices = [{"match_on": ()}]
+        choices += [{"match_on": (k,)} for k in given]
+        if len(given) > 1:
+            choices.append({"match_on": given})
+        choices.append({"match_on": given + ("time",)})
+        choices.append({"match_on": given, "exclude_own_episode": True})
+        if latent is not None:
+            choices.append({"match_on": given + ("latent",), "metric": "euclidean"})
+            choices.append({"match_on": given + ("latent",), "metric": "cosine"})
+        ref_choice = {"match_on": given}
+    else:
+        ref_choice = dict(choices[0])
+    base = MetricsOptions.from_kwargs(options, **kwargs)
+    results = {}
+    ref_name = None
+    for ch in choices:
+        ch = dict(ch)
+        mo = tuple(ch.pop("match_on", ()))
+        excl = bool(ch.pop("exclude_own_episode", False))
+        metric = ch.pop("metric", "euclidean")
+        if ch:
+            raise ValueError(f"unknown keys in a matching choice: {sorted(ch)}")
+        name = _choice_name(mo, excl, metric)
+        opts = base.replace(
+            estimator="matched", match_on=mo, exclude_own_episode=excl, metric=metric
+        )
+        res = metrics_from_arrays(
+            {level: errors},
+            lengths,
+            latent=latent if "latent" in mo else None,
+            **{k: v for k, v in ctx.items() if v is not None},
+            options=opts,
+        )
+        results[name] = res[level]
+        if (
+            mo == tuple(ref_choice.get("match_on", ()))
+            and excl == bool(ref_choice.get("exclude_own_episode", False))
+            and ref_name is None
+        ):
+            ref_name = name
+    ref_name = ref_name or next(iter(results))
+    ref = results[ref_name]
+    nums = {name: _numbers(r) for name, r in results.items()}
+    keys = list(nums[ref_name])
+    spread, stable = {}, {}
+    ref_ci = {f"EPR_{k}": e.ci for k, e in ref.epr.items()}
+    ref_ci.update({f"AUC-EPR_{w}": e.ci for w, e in ref.auc_epr.items()})
+    for key in keys:
+        vals = np.array([nums[n][key] for n in nums], dtype=np.float64)
+        fin = vals[np.isfinite(vals)]
+        spread[key] = float(fin.max() - fin.min()) if fin.size else math.nan
+        lo, hi = ref_ci[key]
+        stable[key] = bool(fin.size and math.isfinite(lo) and np.all((fin >= lo) & (fin <= hi)))
+    return RobustnessReport(reference=ref_name, results=results, spread=spread, stable=stable)
