@@ -22,19 +22,62 @@ def json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+_MODE = None
+
+
+def _file_mode() -> int:
+    """The mode a new file gets under the process umask (``mkstemp`` creates 0600)."""
+    global _MODE
+    if _MODE is None:
+        mask = os.umask(0o022)
+        os.umask(mask)
+        _MODE = 0o666 & ~mask
+    return _MODE
+
+
+def _names_temp(filename, folder: str, path: str) -> bool:
+    """Whether an OSError's ``filename`` is None or one of ``path``'s temp files."""
+    if filename is None:
+        return True
+    name = os.fsdecode(filename) if isinstance(filename, bytes) else str(filename)
+    return os.path.dirname(os.path.abspath(name)) == folder and os.path.basename(name).startswith(
+        f".{os.path.basename(path)}."
+    )
+
+
 @contextlib.contextmanager
 def atomic_path(path: str):
-    """Yield a temp path beside ``path``; on success it replaces ``path``."""
+    """Yield a temp path beside ``path``; on success it replaces ``path``.
+
+    On any failure (the body raising, a full disk while writing, closing or syncing) the
+    temp file is removed and ``path`` keeps its old content. An ``OSError`` propagates
+    naming ``path`` (not the temp file) and what was done: ``no space left on device
+    while writing <path>`` once :func:`recapa_jax.errors.run_cli` prints it.
+    """
+    from recapa_jax.errors import with_path
+
     folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
-    os.close(fd)
+    tmp = None
     try:
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
+        os.close(fd)
+        os.chmod(tmp, _file_mode())
         yield tmp
+        fd = os.open(tmp, os.O_RDONLY)  # flush to disk before the rename: a full disk
+        try:  # or a lost write shows here, not as an empty file after a crash
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
+    except OSError as err:
+        if err.errno is None or not _names_temp(err.filename, folder, path):
+            raise
+        raise with_path(OSError(err.errno, err.strerror), path, "writing") from err
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        if tmp is not None and os.path.exists(tmp):
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
 
 
 def write_text(path: str, text: str) -> str:

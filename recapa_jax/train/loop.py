@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
-from recapa_jax.data.episodes import Episodes
 from recapa_jax.data.windows import NegativeFn, validate_episodes
+from recapa_jax.episodes import Episodes
 from recapa_jax.models.recapa import Recapa, init_params
 from recapa_jax.train.checkpoint import Checkpointer
 from recapa_jax.train.config import TrainConfig, TrainingConfig
@@ -114,7 +114,9 @@ def train(
       neg_fn: hard-negative generator ``(key, actions [B, W], valid [B, W], N) ->
         (neg [B, N, W], kind [B, N])``; None = no hard negatives (in-batch only).
       workdir: checkpoints go to ``workdir/checkpoints``, TensorBoard events to
-        ``workdir/tb``; an existing checkpoint there is resumed (after checking it).
+        ``workdir/tb``; the newest intact checkpoint there is resumed (after checking its
+        config: a mismatch raises CheckpointMismatchError); corrupt newer ones are skipped
+        with a warning line and moved aside (see :mod:`recapa_jax.train.checkpoint`).
       mesh: a 1-D ``data`` mesh (default: every device).
       stop_after: stop (as if killed, no final checkpoint) before running this step.
       model: a :class:`Recapa` with a custom text encoder (default ``Recapa(cfg.model)``).
@@ -139,14 +141,21 @@ def train(
         ckpt = Checkpointer(
             os.path.join(workdir, "checkpoints"), cfg.to_dict(), tc.checkpoint_every, tc.keep
         )
-        latest = ckpt.latest_step()
-        if latest is not None and latest > 0:
-            ckpt.check_config(ckpt.read_meta(latest), latest)  # before building anything
-            ph = phase_of(phases, latest - 1)
-            opt = make_optimizer(tc, ph.steps, stage_frozen(ph.stage, ph.frozen, params), params)
-            target = _fresh_state(params, opt, keys["train"], 0, mesh)
-            state, _ = ckpt.restore(latest, target)
-            start = latest
+        # the newest intact checkpoint (a corrupt newer one is skipped with a warning and
+        # moved aside: this run saves that step again); a config mismatch raises
+        single = jax.process_count() == 1
+        found = ckpt.restore_latest(
+            lambda step: _target_state(tc, phases, params, keys, step, mesh),
+            move_aside_corrupt=single,
+        )
+        if found is not None:
+            start, state = found.step, found.state
+            if found.skipped and not single:
+                barrier(f"recapa_checkpoint_restored_{start}")
+                if jax.process_index() == 0:
+                    ckpt.move_aside(found.skipped)
+                barrier(f"recapa_checkpoint_moved_{start}")
+                ckpt.manager.reload()
     log_dir = os.path.join(workdir, "tb") if workdir is not None else None
     logger = MetricLogger(log_dir, phases[-1].end, start, tc.progress)
     trace_counts, stopped, last_saved = {}, False, start
@@ -220,6 +229,14 @@ def _fresh_state(params, opt, train_key, step: int, mesh) -> TrainState:
     )
 
 
+def _target_state(tc, phases, params, keys, step: int, mesh) -> TrainState:
+    """A state of the structure a checkpoint taken after ``step`` steps holds (the
+    optimiser of the phase of step - 1)."""
+    ph = phase_of(phases, step - 1) if step > 0 else phases[0]
+    opt = make_optimizer(tc, ph.steps, stage_frozen(ph.stage, ph.frozen, params), params)
+    return _fresh_state(params, opt, keys["train"], 0, mesh)
+
+
 def load_checkpoint(
     cfg: TrainingConfig,
     workdir: str,
@@ -227,26 +244,42 @@ def load_checkpoint(
     mesh=None,
     model: Recapa | None = None,
 ) -> TrainState:
-    """Restore the TrainState saved under ``workdir/checkpoints`` (latest when ``step`` is
-    None), checking config, tree, shapes and fingerprint. Raises CheckpointError."""
+    """Restore the TrainState saved under ``workdir/checkpoints``, checking config, tree,
+    shapes and fingerprint: the newest intact step when ``step`` is None (a corrupt newer
+    one is skipped with a warning line), else exactly ``step``. Raises CheckpointError
+    (CheckpointMismatchError / CheckpointCorruptError). Writes nothing."""
     from recapa_jax.train.checkpoint import CheckpointError
 
     cfg = as_training_config(cfg)
     mesh = make_mesh() if mesh is None else mesh
     model = Recapa(cfg.model) if model is None else model
     tc = cfg.train
-    ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), cfg.to_dict(), 0, tc.keep)
+    directory = os.path.join(workdir, "checkpoints")
+    if not os.path.isdir(directory):
+        raise CheckpointError(f"no checkpoint under {os.path.abspath(directory)}")
+    ckpt = Checkpointer(directory, cfg.to_dict(), 0, tc.keep, create=False)
+    cache = {}
+
+    def make_target(s: int) -> TrainState:  # params built only once a config matched
+        if "params" not in cache:
+            keys = run_keys(tc.seed)
+            init = jax.jit(lambda: init_params(keys["init"], model), out_shardings=replicated(mesh))
+            cache["params"], cache["keys"] = init(), keys
+        return _target_state(tc, build_phases(tc), cache["params"], cache["keys"], s, mesh)
+
     try:
-        step = ckpt.latest_step() if step is None else step
         if step is None:
-            raise CheckpointError(f"no checkpoint under {ckpt.directory}")
+            found = ckpt.restore_latest(make_target, min_step=0)
+            if found is None:
+                raise CheckpointError(f"no checkpoint under {ckpt.directory}")
+            return found.state
+        if step not in ckpt.all_steps():
+            have = ", ".join(map(str, ckpt.all_steps())) or "none"
+            raise CheckpointError(
+                f"no checkpoint step {step} under {ckpt.directory} (steps: {have})"
+            )
         ckpt.check_config(ckpt.read_meta(step), step)  # before building anything
-        keys = run_keys(tc.seed)
-        params = jax.jit(lambda: init_params(keys["init"], model), out_shardings=replicated(mesh))()
-        phases = build_phases(tc)
-        ph = phase_of(phases, step - 1) if step > 0 else phases[0]
-        opt = make_optimizer(tc, ph.steps, stage_frozen(ph.stage, ph.frozen, params), params)
-        state, _ = ckpt.restore(step, _fresh_state(params, opt, keys["train"], 0, mesh))
+        state, _ = ckpt.restore(step, make_target(step))
     finally:
         ckpt.close()
     return state

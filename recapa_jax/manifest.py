@@ -1,0 +1,411 @@
+"""A results folder's identity: ``<out>/manifest.json`` holds everything that determines
+the folder's results, and a rerun into the folder resumes it or refuses, never mixes.
+
+The manifest (:func:`build_manifest`) is a JSON document of
+
+- ``manifest_version`` (this schema's version),
+- ``entry_point`` (``"experiments.train_mjx"``),
+- ``config``: the full experiment config (``ExperimentConfig.to_dict()``: every section,
+  the demonstration count, the seed, env options, evaluation settings),
+- ``packages``: the versions of the packages the results depend on (:data:`PACKAGES`;
+  ``null`` where one is not installed),
+- ``extra``: anything else the entry point declares part of the identity,
+- ``volatile_fields``: config fields that do not change a result (:data:`VOLATILE_FIELDS`:
+  logging and checkpoint cadence), kept in ``config`` but out of the identity,
+- ``identity``: the SHA-256 of the canonical JSON (sorted keys, no spaces) of the five
+  fields above (the config without its volatile fields), and
+- ``info``: provenance that is NOT part of the identity (when the manifest was written,
+  Python version, platform, git commit of the checkout, if any).
+
+Decisions:
+
+- **Package versions are identity.** Another jax, jaxlib, flax, optax, ott-jax, orbax,
+  mujoco/mjx, brax, numpy, minigrid, gymnasium or recapa-jax version may change the
+  numbers (other kernels, other defaults, other checkpoint formats), so an upgrade makes
+  a folder mismatch like a changed config field: resume it with the old versions, or
+  start it elsewhere / over. Python's version, the platform, the git commit and the
+  time are recorded in ``info`` only: a local code edit does not bump ``recapa-jax``'s
+  version, and making every commit a new identity would refuse every folder after any
+  change; put such a field in ``extra`` to make it identity.
+- **The device platform is not recorded** (no JAX call here: :func:`build_manifest`
+  must run before ``jax.distributed.initialize``); an entry point that wants CPU/GPU in
+  the identity passes it in ``extra``.
+- **``overwrite=True`` never deletes**: the folder's old contents move, by ``os.rename``
+  inside the folder (cheap, atomic per entry, never outside ``out``), to
+  ``<out>/.replaced-<UTC time>/``; delete that when you no longer need it. The manifest
+  moves first, so a replacement interrupted half-way leaves a folder without a
+  manifest, which the next run refuses rather than resumes. ``--overwrite`` starts
+  over even when the manifest is identical (it is the way out of a folder whose
+  checkpoints are all corrupt).
+- **A non-empty folder without a manifest is refused** (results of a run that predates
+  manifests, or files that are not ours): its results cannot be checked.
+- Nothing is written before the decision. For a run that goes ahead (fresh, resume or
+  replace) the folder is created if needed and a temp file is created and removed in
+  it to prove it is writable (this works as root too, where ``os.access`` says yes to
+  a ``chmod 555`` folder).
+
+Use (see also :func:`recapa_jax.errors.run_cli`)::
+
+    manifest = build_manifest("experiments.train_mjx", cfg.to_dict())
+    folder = check_folder(args.out, manifest, overwrite=args.overwrite)
+    write_manifest(args.out, manifest)
+    echo(folder.describe())
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import importlib.metadata
+import json
+import os
+import platform
+import subprocess
+import tempfile
+from dataclasses import dataclass, field
+
+from recapa_jax.errors import (
+    WAYS_ON,
+    ManifestMismatchError,
+    RunFolderError,
+    describe_os_error,
+    diff_fields,
+    format_diffs,
+)
+
+MANIFEST_NAME = "manifest.json"
+MANIFEST_VERSION = 1
+# distribution names whose versions are part of a folder's identity
+PACKAGES = (
+    "jax",
+    "jaxlib",
+    "flax",
+    "optax",
+    "ott-jax",
+    "orbax-checkpoint",
+    "mujoco",
+    "mujoco-mjx",
+    "brax",
+    "numpy",
+    "minigrid",
+    "gymnasium",
+    "recapa-jax",
+)
+IDENTITY_KEYS = ("manifest_version", "entry_point", "config", "packages", "extra")
+# config fields (dotted, as in --set) that do not change a result: the training's
+# logging and checkpoint cadence (a resumed run repeats the same steps whatever they
+# are; the checkpoint module lets them change on resume too). Recorded in ``config``,
+# left out of the identity and of the comparison.
+VOLATILE_FIELDS = ("train.log_every", "train.progress", "train.checkpoint_every", "train.keep")
+REPLACED_PREFIX = ".replaced-"
+# names a run leaves that are not results: earlier replacements, temp files of atomic
+# writes (recapa_jax.reporting.files) and of the writability probe
+_PROBE_PREFIX = ".write-test-"
+# files and folders an earlier run of an entry point may have written (to word the
+# refusal of a folder without a manifest)
+RESULT_NAMES = ("config.json", "metrics.json", "results.md", "demos.npz", "checkpoints", "tb")
+
+FRESH, RESUME, REPLACED = "fresh", "resume", "replaced"
+
+
+# ---- the document ---------------------------------------------------------------------
+def package_versions(names=PACKAGES) -> dict:
+    """{distribution: version or None when not installed}."""
+    out = {}
+    for name in names:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def canonical_json(obj) -> str:
+    """Sorted keys, no whitespace, ASCII: the bytes the identity hash is taken over."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+
+
+def _plain(obj):
+    """JSON round trip (tuples -> lists, NumPy scalars -> numbers) of ``obj``."""
+    from recapa_jax.reporting.files import json_default
+
+    return json.loads(json.dumps(obj, default=json_default))
+
+
+def _without(config, paths) -> dict:
+    """``config`` without the dotted ``paths`` (a copy; missing paths are ignored)."""
+    out = json.loads(json.dumps(config))
+    for path in paths:
+        *parents, leaf = path.split(".")
+        node = out
+        for p in parents:
+            node = node.get(p) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(leaf, None)
+    return out
+
+
+def _identity_fields(manifest: dict, volatile=None) -> dict:
+    volatile = manifest.get("volatile_fields", ()) if volatile is None else volatile
+    core = {k: manifest.get(k) for k in IDENTITY_KEYS}
+    core["config"] = _without(core["config"] or {}, volatile)
+    return core
+
+
+def identity_of(manifest: dict) -> str:
+    """SHA-256 (hex) of the canonical JSON of the manifest's identity fields (the config
+    without its ``volatile_fields``)."""
+    return hashlib.sha256(canonical_json(_identity_fields(manifest)).encode()).hexdigest()
+
+
+def _git_commit() -> str | None:
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        out = subprocess.run(
+            ["git", "-C", here, "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (out.stdout.strip() or None) if out.returncode == 0 else None
+
+
+def build_manifest(
+    entry_point: str,
+    config: dict,
+    extra: dict | None = None,
+    volatile: tuple[str, ...] = VOLATILE_FIELDS,
+) -> dict:
+    """The manifest of a run of ``entry_point`` on ``config`` (``ExperimentConfig.to_dict()``);
+    ``extra``: more identity fields (JSON-serialisable); ``volatile``: dotted config fields
+    kept out of the identity (:data:`VOLATILE_FIELDS`). Pure apart from reading the
+    installed package versions and the git commit (for ``info``)."""
+    if not isinstance(config, dict):
+        raise TypeError(f"config must be a dict (ExperimentConfig.to_dict()), got {config!r:.80}")
+    doc = {
+        "manifest_version": MANIFEST_VERSION,
+        "entry_point": str(entry_point),
+        "config": _plain(config),
+        "packages": package_versions(),
+        "extra": _plain(extra or {}),
+        "volatile_fields": list(volatile),
+    }
+    doc["identity"] = identity_of(doc)
+    doc["info"] = {
+        "written_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "git_commit": _git_commit(),
+    }
+    return doc
+
+
+def manifest_diffs(old: dict, new: dict) -> list[tuple[str, object, object]]:
+    """[(field, old, new)] over the identity fields (``new``'s volatile fields left out);
+    config fields are named as in ``--set`` (``data.demos``), the others with their
+    section (``packages.jax``)."""
+    volatile = new.get("volatile_fields", ())
+    diffs = diff_fields(_identity_fields(old, volatile), _identity_fields(new, volatile))
+    return [(p[len("config.") :] if p.startswith("config.") else p, a, b) for p, a, b in diffs]
+
+
+def read_manifest(out: str) -> dict | None:
+    """``out/manifest.json``, or None when there is none. Raises RunFolderError when it is
+    not a readable JSON object."""
+    path = os.path.join(out, MANIFEST_NAME)
+    if not os.path.exists(path):
+        return None
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+    except (OSError, ValueError) as err:
+        cause = describe_os_error(err) if isinstance(err, OSError) else f"not JSON ({err})"
+        raise RunFolderError(
+            f"{path} cannot be read ({cause}), so the results in {out} cannot be checked: {WAYS_ON}"
+        ) from err
+    if not isinstance(doc, dict) or "config" not in doc:
+        raise RunFolderError(f"{path} is not a manifest of this project: {WAYS_ON}")
+    return doc
+
+
+def write_manifest(out: str, manifest: dict) -> str:
+    """Write ``out/manifest.json`` atomically (temp file + ``os.replace``) -> its path."""
+    from recapa_jax.reporting.files import write_json
+
+    return write_json(os.path.join(out, MANIFEST_NAME), manifest)
+
+
+# ---- the folder -----------------------------------------------------------------------
+@dataclass(frozen=True)
+class FolderState:
+    """What :func:`check_folder` found and decided.
+
+    ``state``: ``"fresh"`` (nothing there), ``"resume"`` (same manifest: continue what is
+    there), ``"replaced"`` (``overwrite``: the old contents moved to ``replaced_to``;
+    start like fresh). ``existing``: the entries already in the folder (resume).
+    ``checkpoints``: {checkpoints folder relative to ``path``: newest step that looks
+    complete, None if none} for ``checkpoints/`` and ``*/checkpoints/`` (resume).
+    """
+
+    path: str
+    state: str
+    existing: tuple[str, ...] = ()
+    checkpoints: dict = field(default_factory=dict)
+    replaced_to: str | None = None
+
+    @property
+    def resume(self) -> bool:
+        return self.state == RESUME
+
+    @property
+    def checkpoint_step(self) -> int | None:
+        """The newest complete step under ``<out>/checkpoints`` (None: none)."""
+        return self.checkpoints.get("checkpoints")
+
+    def describe(self) -> str:
+        """One line for the run's log."""
+        if self.state == RESUME:
+            step = self.checkpoint_step
+            where = f"from checkpoint step {step}" if step is not None else "(no checkpoint yet)"
+            return f"resuming the results in {self.path} {where}"
+        if self.state == REPLACED:
+            return (
+                f"starting over in {self.path}; its earlier contents moved to "
+                f"{self.replaced_to} (delete it when no longer needed)"
+            )
+        return f"writing a new results folder {self.path}"
+
+
+def _ignored(name: str) -> bool:
+    return (
+        name.startswith(REPLACED_PREFIX)
+        or name.startswith(_PROBE_PREFIX)
+        or (name.startswith(".") and name.endswith(".tmp"))
+    )
+
+
+def _fail(out: str, cause: str, err: BaseException | None = None):
+    raise RunFolderError(f"cannot use {out} as the results folder: {cause}") from err
+
+
+def validate_out(out: str) -> str:
+    """Checks that need no write: ``out`` is not empty, not a file, not under a file.
+    Returns its absolute path. Raises RunFolderError (one line)."""
+    if not isinstance(out, str | os.PathLike) or not str(out).strip():
+        raise RunFolderError("the results folder (--out) is empty")
+    out = os.fspath(out)
+    p = os.path.abspath(out)
+    if os.path.lexists(p) and not os.path.exists(p):
+        _fail(out, "it is a broken symbolic link")
+    if os.path.exists(p) and not os.path.isdir(p):
+        _fail(out, "it is a file" if os.path.isfile(p) else "it is not a folder")
+    anc = p
+    while not os.path.lexists(anc):
+        parent = os.path.dirname(anc)
+        if parent == anc:
+            break
+        anc = parent
+    if anc != p and not os.path.isdir(anc):
+        _fail(out, f"{anc} is a file, so no folder can be made under it")
+    return p
+
+
+def _probe_writable(out: str, p: str) -> None:
+    """Create ``p`` if needed, then a temp file in it (removed): raise RunFolderError
+    naming the cause (permission denied, read-only file system, ...) if either fails."""
+    try:
+        os.makedirs(p, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=_PROBE_PREFIX, dir=p)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as err:
+        meaning = os.strerror(err.errno).lower() if err.errno else str(err)
+        _fail(out, f"it is not writable ({meaning})", err)
+
+
+def _entries(p: str) -> list[str]:
+    if not os.path.isdir(p):
+        return []
+    return sorted(n for n in os.listdir(p) if not _ignored(n))
+
+
+def _move_aside(p: str, names: list[str]) -> str:
+    """Move ``names`` (manifest first) of folder ``p`` into ``p/.replaced-<time>/``."""
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    dest, i = os.path.join(p, REPLACED_PREFIX + stamp), 1
+    while os.path.lexists(dest):
+        i += 1
+        dest = os.path.join(p, f"{REPLACED_PREFIX}{stamp}-{i}")
+    os.mkdir(dest)
+    for name in sorted(names, key=lambda n: n != MANIFEST_NAME):
+        os.rename(os.path.join(p, name), os.path.join(dest, name))
+    return dest
+
+
+def _checkpoint_folders(p: str) -> dict:
+    from recapa_jax.train.checkpoint import inspect_checkpoints
+
+    found = {}
+    candidates = ["checkpoints"] + [
+        os.path.join(n, "checkpoints") for n in _entries(p) if os.path.isdir(os.path.join(p, n))
+    ]
+    for rel in candidates:
+        if os.path.isdir(os.path.join(p, rel)):
+            found[rel] = inspect_checkpoints(os.path.join(p, rel)).latest_step
+    return found
+
+
+def check_folder(out: str, manifest: dict, overwrite: bool = False) -> FolderState:
+    """Decide, before anything is written, what a run with ``manifest`` does with the
+    results folder ``out``.
+
+    - ``out`` a file, under a file, or not writable -> :class:`RunFolderError`;
+    - ``out/manifest.json`` differs from ``manifest`` -> :class:`ManifestMismatchError`
+      (one line: the differing fields with their old and new values, and the two ways
+      on: ``--out`` elsewhere or ``--overwrite``); the folder is left untouched;
+    - identical -> ``"resume"``, with the newest checkpoint step(s) already there;
+    - results (any entry) but no manifest -> :class:`RunFolderError` (same ways on);
+    - empty or missing -> ``"fresh"`` (the folder is created);
+    - ``overwrite=True``: a folder with contents is moved aside to
+      ``out/.replaced-<time>/`` -> ``"replaced"``.
+
+    Raises only RunFolderError / ManifestMismatchError (OSError of the move aside aside).
+    """
+    p = validate_out(out)
+    names = _entries(p)
+    old = None
+    if MANIFEST_NAME in names:
+        try:
+            old = read_manifest(p)
+        except RunFolderError:
+            if not overwrite:
+                raise
+    if old is not None and not overwrite:
+        diffs = manifest_diffs(old, manifest)
+        if diffs:
+            n = len(diffs)
+            raise ManifestMismatchError(
+                f"{out} holds results of another configuration ({n} field"
+                f"{'s differ' if n > 1 else ' differs'}, folder -> this run: "
+                f"{format_diffs(diffs)}): {WAYS_ON}",
+                path=p,
+                diffs=diffs,
+            )
+        _probe_writable(out, p)
+        return FolderState(p, RESUME, tuple(names), _checkpoint_folders(p))
+    if names and old is None and not overwrite:
+        ours = [n for n in names if n in RESULT_NAMES]
+        what = (
+            f"holds results of an earlier run ({', '.join(ours[:4])}) but no {MANIFEST_NAME}"
+            if ours
+            else f"is not empty ({', '.join(names[:3])}{', ...' if len(names) > 3 else ''}) "
+            f"and holds no {MANIFEST_NAME}"
+        )
+        raise RunFolderError(f"{out} {what}, so its results cannot be checked: {WAYS_ON}")
+    _probe_writable(out, p)
+    if names:  # overwrite
+        return FolderState(p, REPLACED, replaced_to=_move_aside(p, names))
+    return FolderState(p, FRESH)
