@@ -1,0 +1,474 @@
+"""One BabyAI episode with the planner's markers, the oracle's step labels and the
+failure taxonomy. The demonstration generator and the vectorised environment both
+run episodes through :class:`EpisodeRunner`, so their labels agree by construction.
+
+Time: ``t`` counts executed steps (0 after reset). The action taken at time t is
+step t; its labels describe that action; its effects show in the view at t + 1.
+
+Subgoals. The *true* current subgoal is the first (plan order) clause whose
+verifier predicate has not fired yet. A clause's completion fires at the view time
+``c_k`` (the step after the completing action). The *planner's* current subgoal
+reads the completion *markers* instead: with ``marker_drop_prob`` a completion is
+never reported, with ``marker_delay_prob`` it is reported ``marker_delay_steps``
+later (at ``c_k + d``), otherwise at ``c_k``; one uniform draw per completion from
+``numpy.random.default_rng([marker_seed, episode_seed])``, in completion order
+(ties in index order), so a degraded run is reproducible and independent of how
+episodes are spread over workers. ``planner_subgoal`` at time tau is the first
+clause (plan order, which respects the dependencies) not reported by tau, capped at
+``num_subgoals - 1``. Without degradation it equals the true current subgoal.
+
+Step labels (the oracle: :mod:`recapa_jax.envs.babyai.oracle`), for action a:
+
+- ``error_action``: a is not acceptable to the bot in the state it was taken in.
+- ``error_subgoal`` (only for non-acceptable actions, as in the MJX suite):
+  *out of order*: a works on a pending clause whose dependencies are incomplete
+  (picks up / drops the object of a pickup or putnext clause, opens the door of an
+  open clause, or arrives facing an object of a goto clause); *undo / abandon*:
+  a drops the object of the workable putnext clause without completing it, picks up
+  again the object a completed putnext clause placed, closes the door of a completed
+  open clause, or destroys (opens) a box a remaining clause is about;
+  *premature*: ``done`` before success when ``done_ends_episode``.
+- ``action_ok``: a changed something (position, direction, carried object, or the
+  cell in front); ``done`` never does.
+
+Failure taxonomy (the tags of ``recapa_jax.envs.taxonomy``, same names and ids): a
+flag is raised at the first step showing the pattern, and a failed episode's
+primary tag is the earliest flag (ties in tag order), ``NONE`` (-1) when no flag
+was raised ("untagged") or the episode succeeded:
+
+- ``subgoal_ordering``: an out-of-order step (above);
+- ``entity_grounding``: a non-acceptable pickup of an object no remaining clause is
+  about, or a non-acceptable toggle that opens (destroys) a box;
+- ``premature_termination``: ``done`` while clauses remain (``done_ends_episode``);
+- ``looping``: the same action three times in a row with no effect, four turns
+  the same way in a row (a full spin in place), or the step limit reached.
+
+``done`` (action 6) is a no-op in BabyAI (its verifier ignores it unless
+``BABYAI_DONE_ACTIONS`` is set): by default it stays one, labelled as a
+non-acceptable action. ``done_ends_episode=True`` makes it end the episode as a
+failure (the MJX suite's semantics, and the only way to premature termination).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from recapa_jax.envs.babyai import levels, vocab
+from recapa_jax.envs.babyai.obs import (
+    DONE,
+    DROP,
+    LEFT,
+    NUM_ACTIONS,
+    PICKUP,
+    RIGHT,
+    TOGGLE,
+    encode_obs,
+    obs_size,
+)
+from recapa_jax.envs.babyai.oracle import BotOracle
+from recapa_jax.envs.babyai.planner import GOTO, OPEN, PUTNEXT, Plan, mission_text, plan_instrs
+from recapa_jax.envs.babyai.planner import PICKUP as PICKUP_KIND
+
+# The failure taxonomy of recapa_jax.envs.taxonomy (tested to be identical; not imported
+# here because that module imports JAX, and this one runs in light worker processes).
+SUBGOAL_ORDERING, ENTITY_GROUNDING, PREMATURE_TERMINATION, LOOPING = range(4)
+TAGS = ("subgoal_ordering", "entity_grounding", "premature_termination", "looping")
+NONE = -1
+LOOP_REPEATS = 3
+SPIN_TURNS = 4
+NEVER = np.iinfo(np.int64).max
+
+
+def tag_name(tag: int) -> str:
+    """Tag id -> name (``"untagged"`` for ``NONE``)."""
+    return TAGS[int(tag)] if int(tag) >= 0 else "untagged"
+
+
+def primary_tag(success: bool, flag_step: np.ndarray) -> int:
+    """Earliest raised flag (ties in tag order), NONE for success or no flag.
+    ``flag_step`` [4] int, -1 = not raised."""
+    if success or (flag_step < 0).all():
+        return NONE
+    when = np.where(flag_step >= 0, flag_step, NEVER)
+    return int(np.argmin(when))
+
+
+class MarkerConfig:
+    """Completion-marker degradation (see the module docstring)."""
+
+    def __init__(self, drop_prob=0.0, delay_prob=0.0, delay_steps=0, seed=0):
+        drop_prob, delay_prob = float(drop_prob), float(delay_prob)
+        if not (0.0 <= drop_prob <= 1.0 and 0.0 <= delay_prob <= 1.0):
+            raise ValueError(
+                f"marker_drop_prob={drop_prob} and marker_delay_prob={delay_prob} must be in [0, 1]"
+            )
+        if drop_prob + delay_prob > 1.0 + 1e-12:
+            raise ValueError(
+                f"marker_drop_prob + marker_delay_prob = {drop_prob + delay_prob} > 1 "
+                f"(each completion is dropped, delayed or reported on time)"
+            )
+        if not isinstance(delay_steps, (int, np.integer)) or delay_steps < 0:
+            raise ValueError(f"marker_delay_steps must be an int >= 0, got {delay_steps!r}")
+        if delay_prob > 0 and delay_steps == 0:
+            raise ValueError("marker_delay_prob > 0 needs marker_delay_steps >= 1")
+        self.drop_prob, self.delay_prob = drop_prob, delay_prob
+        self.delay_steps, self.seed = int(delay_steps), int(seed)
+
+
+class EpisodeRunner:
+    """One environment running one episode at a time (no auto-reset).
+
+    Args:
+      level_id: a registered BabyAI level id.
+      max_steps: step limit (``min`` with the level's own ``max_steps``); None: the level's.
+      prompt_len, subgoal_len, max_subgoals: padded sizes Lp, Ls, S (errors if exceeded).
+      markers: :class:`MarkerConfig`.
+      ties: the oracle's navigation-tie analysis (needed for labels of non-bot agents;
+        demonstrations driven by the bot skip it).
+      done_ends_episode: see the module docstring.
+    """
+
+    def __init__(
+        self,
+        level_id: str,
+        *,
+        max_steps: int | None = None,
+        prompt_len: int = vocab.MAX_PROMPT_LEN,
+        subgoal_len: int = vocab.MAX_SUBGOAL_LEN,
+        max_subgoals: int = vocab.MAX_SUBGOALS,
+        markers: MarkerConfig | None = None,
+        ties: bool = True,
+        done_ends_episode: bool = False,
+    ):
+        if max_steps is not None and (
+            not isinstance(max_steps, (int, np.integer)) or max_steps < 1
+        ):
+            raise ValueError(f"max_steps must be a positive int or None, got {max_steps!r}")
+        self.level_id = levels.check_level(level_id)
+        self.env = levels.make_env(level_id)
+        self.max_steps = max_steps
+        self.prompt_len, self.subgoal_len, self.max_subgoals = prompt_len, subgoal_len, max_subgoals
+        self.markers = markers or MarkerConfig()
+        self.ties = ties
+        self.done_ends_episode = done_ends_episode
+        self.seed: int | None = None
+
+    # ------------------------------------------------------------------ reset --
+    def reset(self, seed: int, mission=None) -> None:
+        """Start the episode of level seed ``seed``.
+
+        ``mission``: optional callable ``env -> instruction tree`` replacing the level's
+        mission after the reset (a hand-written mission in a real level's layout: the
+        verifier is reset on it and ``env.mission`` set to its surface text).
+        """
+        env = self.env
+        self.seed = int(seed)
+        raw = levels.quiet_reset(env, seed)
+        if mission is not None:
+            instrs = mission(env)
+            instrs.reset_verifier(env)
+            env.instrs = instrs
+            env.mission = env.surface = mission_text(instrs)
+            raw = env.gen_obs()
+        self.plan: Plan = plan_instrs(env.instrs)
+        s = self.plan.num_subgoals
+        if s > self.max_subgoals:
+            raise ValueError(
+                f"{self.level_id} seed {seed}: the mission {env.mission!r} has {s} clauses, "
+                f"more than max_subgoals={self.max_subgoals}"
+            )
+        self.obs_dim = obs_size(env.agent_view_size)
+        self.obs = encode_obs(raw, env)
+        self.prompt_tokens = vocab.tokenize(env.mission, self.prompt_len)
+        self.subgoal_tokens = vocab.tokenize_many(
+            self.plan.texts, self.max_subgoals, self.subgoal_len
+        )
+        self.family = np.full(self.max_subgoals, -1, np.int32)
+        self.family[:s] = self.plan.kinds
+        self.deps = np.zeros((self.max_subgoals, self.max_subgoals), bool)
+        self.deps[:s, :s] = self.plan.deps
+        self.limit = int(
+            env.max_steps if self.max_steps is None else min(self.max_steps, env.max_steps)
+        )
+        self.level_max_steps = int(env.max_steps)
+        self.t = 0
+        self.ended = False
+        self.success = False
+        self.done = np.zeros(s, bool)
+        self.completed_at = np.full(s, -1, np.int64)
+        self.reported_at = np.full(s, NEVER, np.int64)
+        self.flag_step = np.full(4, -1, np.int64)
+        self.failure_tag = NONE
+        self._rng = np.random.default_rng([self.markers.seed, self.seed])
+        self._last_action = -1
+        self._noop_repeats = 0
+        self._turn_streak = 0
+        self.oracle = BotOracle(env, self.plan, ties=self.ties)
+
+    # --------------------------------------------------------------- queries --
+    def true_subgoal(self) -> int:
+        return min(self.plan.current(self.done), self.plan.num_subgoals - 1)
+
+    def planner_subgoal(self) -> int:
+        reported = self.reported_at <= self.t
+        return min(self.plan.current(reported), self.plan.num_subgoals - 1)
+
+    def static_view(self) -> dict:
+        """The fields of :meth:`view` fixed for the episode (set at reset)."""
+        return {
+            "prompt_tokens": self.prompt_tokens,
+            "subgoal_tokens": self.subgoal_tokens,
+            "num_subgoals": np.int32(self.plan.num_subgoals),
+            "family": self.family,
+            "deps": self.deps,
+            "seed": np.int64(self.seed),
+        }
+
+    def dynamic_view(self) -> dict:
+        """The fields of :meth:`view` that change with the steps."""
+        return {
+            "obs": self.obs,
+            "t": np.int32(self.t),
+            "planner_subgoal": np.int32(self.planner_subgoal()),
+            "true_subgoal": np.int32(self.true_subgoal()),
+            "done": np.bool_(self.ended),
+            "success": np.bool_(self.success),
+            "oracle_action": np.int32(self.oracle.action if not self.ended else -1),
+            "acceptable": (
+                self.oracle.acceptable() if not self.ended else np.zeros(NUM_ACTIONS, bool)
+            ),
+            "subgoal_done": self._padded_done(),
+            "flags": self.flag_step >= 0,
+            "failure_tag": np.int32(self.failure_tag),
+        }
+
+    def _padded_done(self) -> np.ndarray:
+        out = np.zeros(self.max_subgoals, bool)
+        out[: self.done.size] = self.done
+        return out
+
+    def view(self) -> dict:
+        """Per-episode arrays of the current state (see ``BabyAIVecEnv`` for the fields)."""
+        return {**self.dynamic_view(), **self.static_view()}
+
+    @staticmethod
+    def empty_info() -> dict:
+        """Labels of a step that did not happen (the episode had ended)."""
+        return {
+            "valid": np.bool_(False),
+            "executed_action": np.int32(-1),
+            "error_action": np.bool_(False),
+            "error_subgoal": np.bool_(False),
+            "action_ok": np.bool_(False),
+            "oracle_action": np.int32(-1),
+            "acceptable": np.zeros(NUM_ACTIONS, bool),
+            "subgoal": np.int32(-1),
+            "ended": np.bool_(False),
+            "success": np.bool_(False),
+            "failure_tag": np.int32(NONE),
+        }
+
+    # ------------------------------------------------------------------ step --
+    def step(self, action) -> dict:
+        """Execute ``action`` (int in [0, 7)); a no-op with ``valid=False`` once ended."""
+        if self.ended:
+            return self.empty_info()
+        a = int(action)
+        if not 0 <= a < NUM_ACTIONS:
+            raise ValueError(f"action {action!r} out of range [0, {NUM_ACTIONS})")
+        env, plan = self.env, self.plan
+        acc = self.oracle.acceptable()
+        acceptable = bool(acc[a])
+        oracle_action = self.oracle.action
+        subgoal = self.true_subgoal()
+        done_before = self.done.copy()
+        # ---- the state before ------------------------------------------------
+        pos0, dir0, carry0 = tuple(env.agent_pos), int(env.agent_dir), env.carrying
+        front_pos0 = tuple(env.front_pos)
+        front0 = env.grid.get(*front_pos0)
+        front_state0 = _cell_state(front0)
+
+        raw, reward, terminated, truncated, _ = env.step(a)
+        t_pre = self.t
+        self.t += 1
+        mission_success = bool(terminated and reward > 0)
+        now = plan.done(mission_success) | self.done
+        newly = np.flatnonzero(now & ~self.done)
+        self.done = now
+        self.completed_at[newly] = self.t
+        m = self.markers
+        for k in newly:
+            u = self._rng.random()
+            if u < m.drop_prob:
+                self.reported_at[k] = NEVER
+            elif u < m.drop_prob + m.delay_prob:
+                self.reported_at[k] = self.t + m.delay_steps
+            else:
+                self.reported_at[k] = self.t
+
+        # ---- what the action did ---------------------------------------------
+        carry1 = env.carrying
+        front_pos1 = tuple(env.front_pos)
+        front1 = env.grid.get(*front_pos1)
+        moved = tuple(env.agent_pos) != pos0 or int(env.agent_dir) != dir0
+        front_changed = front_pos1 == front_pos0 and (
+            front1 is not front0 or _cell_state(front1) != front_state0
+        )
+        action_ok = a != DONE and (moved or carry1 is not carry0 or front_changed)
+        picked = carry1 if (a == PICKUP and carry0 is None and carry1 is not None) else None
+        dropped = carry0 if (a == DROP and carry0 is not None and carry1 is None) else None
+        door0 = front0 is not None and front0.type == "door"
+        opened = (
+            front0 if (a == TOGGLE and door0 and front0.is_open and not front_state0[1]) else None
+        )
+        closed = (
+            front0 if (a == TOGGLE and door0 and not front0.is_open and front_state0[1]) else None
+        )
+        box_opened = (
+            front0
+            if (
+                a == TOGGLE and front0 is not None and front0.type == "box" and front1 is not front0
+            )
+            else None
+        )
+        arrived = (
+            front1
+            if (front1 is not None and (front1 is not front0 or front_pos1 != front_pos0))
+            else None
+        )
+
+        # ---- subgoal-level label and taxonomy -----------------------------------
+        out_of_order = undo = grounding = False
+        if not acceptable:
+            out_of_order, undo = self._subgoal_errors(
+                done_before, newly, picked, dropped, opened, closed, box_opened, arrived
+            )
+            if picked is not None and not self._relevant(picked, done_before):
+                grounding = True
+            if box_opened is not None:
+                grounding = True
+        premature = a == DONE and self.done_ends_episode and not mission_success
+        error_subgoal = out_of_order or undo or premature
+
+        noop = not action_ok
+        self._noop_repeats = (
+            self._noop_repeats + 1
+            if (noop and a == self._last_action and self._noop_repeats > 0)
+            else int(noop)
+        )
+        turn = a in (LEFT, RIGHT)
+        self._turn_streak = (
+            self._turn_streak + 1 if (turn and a == self._last_action) else int(turn)
+        )
+        self._last_action = a
+        limit_hit = (self.t >= self.limit or truncated) and not mission_success
+        looping = self._noop_repeats >= LOOP_REPEATS or self._turn_streak >= SPIN_TURNS or limit_hit
+        for tag, raised in (
+            (SUBGOAL_ORDERING, out_of_order),
+            (ENTITY_GROUNDING, grounding),
+            (PREMATURE_TERMINATION, premature),
+            (LOOPING, looping),
+        ):
+            if raised and self.flag_step[tag] < 0:
+                self.flag_step[tag] = t_pre
+
+        self.success = mission_success
+        self.ended = bool(terminated or truncated or premature or self.t >= self.limit)
+        if self.ended:
+            self.failure_tag = primary_tag(self.success, self.flag_step)
+        else:
+            self.oracle.advance(a, self.done)
+        self.obs = encode_obs(raw, env)
+        return {
+            "valid": np.bool_(True),
+            "executed_action": np.int32(a),
+            "error_action": np.bool_(not acceptable),
+            "error_subgoal": np.bool_(error_subgoal),
+            "action_ok": np.bool_(action_ok),
+            "oracle_action": np.int32(oracle_action),
+            "acceptable": acc,
+            "subgoal": np.int32(subgoal),
+            "ended": np.bool_(self.ended),
+            "success": np.bool_(self.success and self.ended),
+            "failure_tag": np.int32(self.failure_tag if self.ended else NONE),
+        }
+
+    # ------------------------------------------------------------- helpers --
+    def _relevant(self, obj, done_before) -> bool:
+        """Whether a remaining pickup / putnext clause is about ``obj`` (to be carried)."""
+        for k, sg in enumerate(self.plan.subgoals):
+            if done_before[k]:
+                continue
+            if sg.kind == PICKUP_KIND and _in(obj, sg.instr.desc):
+                return True
+            if sg.kind == PUTNEXT and _in(obj, sg.instr.desc_move):
+                return True
+        return False
+
+    def _subgoal_errors(self, done_before, newly, picked, dropped, opened, closed, box, arrived):
+        plan = self.plan
+        workable = ~(plan.deps & ~done_before[None, :]).any(-1)
+        out_of_order = undo = False
+        for k, sg in enumerate(plan.subgoals):
+            ins = sg.instr
+            if done_before[k]:
+                if sg.kind == OPEN and closed is not None and _in(closed, ins.desc):
+                    undo = True
+                if sg.kind == PUTNEXT and picked is not None and _in(picked, ins.desc_move):
+                    undo = True
+                continue
+            if sg.kind == GOTO:
+                about = arrived is not None and _in(arrived, ins.desc)
+            elif sg.kind == PICKUP_KIND:
+                about = picked is not None and _in(picked, ins.desc)
+            elif sg.kind == OPEN:
+                about = opened is not None and _in(opened, ins.desc)
+            else:
+                about = any(o is not None and _in(o, ins.desc_move) for o in (picked, dropped))
+            if about and not workable[k]:
+                out_of_order = True
+            if (
+                sg.kind == PUTNEXT
+                and workable[k]
+                and k not in newly
+                and dropped is not None
+                and _in(dropped, ins.desc_move)
+            ):
+                undo = True
+            if box is not None:
+                descs = [
+                    getattr(ins, n) for n in ("desc", "desc_move", "desc_fixed") if hasattr(ins, n)
+                ]
+                if any(_in(box, d) for d in descs):
+                    undo = True
+        return out_of_order, undo
+
+
+def _in(obj, desc) -> bool:
+    return any(obj is o for o in desc.obj_set)
+
+
+def _cell_state(cell) -> tuple:
+    if cell is None:
+        return (None, False, False)
+    return (
+        cell.type,
+        bool(getattr(cell, "is_open", False)),
+        bool(getattr(cell, "is_locked", False)),
+    )
+
+
+__all__ = [
+    "ENTITY_GROUNDING",
+    "LOOPING",
+    "LOOP_REPEATS",
+    "NONE",
+    "PREMATURE_TERMINATION",
+    "SPIN_TURNS",
+    "SUBGOAL_ORDERING",
+    "TAGS",
+    "EpisodeRunner",
+    "MarkerConfig",
+    "primary_tag",
+    "tag_name",
+]

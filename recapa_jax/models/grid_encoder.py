@@ -1,0 +1,94 @@
+"""Observation encoder for BabyAI's symbolic grid (``obs_encoder="babyai_grid"``).
+
+Reads the flat BabyAI observation of ``recapa_jax.envs.babyai.obs`` (integer ids
+stored as float32; O = V*V*3 + 3 = 150 for the 7x7 view): per cell the object,
+colour and state ids, then direction, carried object id and carried colour id.
+
+Architecture (small: ~0.1M parameters at d_model 64, cheap on the CPU):
+per cell, the sum of an object, a colour and a state embedding (``cell_dim``);
+one 3x3 convolution (``conv_features``, GELU) over the V x V view; flatten; a Dense
+to ``d_model``, plus embeddings of the direction and of the carried object's id and
+colour; GELU and a final Dense. Embedding ids is a one-hot followed by a linear map,
+so the integer layout loses nothing; ids outside their tables are clipped.
+
+The call signature is that of ``recapa_jax.models.obs_encoder.ObsEncoder``:
+``GridObsEncoder(config)(obs [..., O]) -> [..., d_model]`` with ``config.obs_dim == O``.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from recapa_jax.models.config import ModelConfig
+
+# Table sizes of minigrid's OBJECT_TO_IDX, COLOR_TO_IDX, STATE_TO_IDX and directions
+# (``recapa_jax.envs.babyai.obs``; tested equal there, not imported so that the model
+# code does not pull in minigrid).
+NUM_OBJECT_IDS = 11
+NUM_COLOR_IDS = 6
+NUM_STATE_IDS = 3
+NUM_DIRECTIONS = 4
+VIEW_SIZE = 7
+
+
+def grid_obs_dim(view_size: int = VIEW_SIZE) -> int:
+    """O of a BabyAI observation for a ``view_size`` x ``view_size`` view (150 for 7)."""
+    return view_size * view_size * 3 + 3
+
+
+class GridObsEncoder(nn.Module):
+    """BabyAI obs [..., O] float -> [..., d_model] (see the module docstring)."""
+
+    config: ModelConfig
+    view_size: int = VIEW_SIZE
+    cell_dim: int = 16
+    conv_features: int = 32
+
+    @nn.compact
+    def __call__(self, obs):
+        cfg = self.config
+        v = self.view_size
+        n = v * v * 3
+        if obs.shape[-1] != cfg.obs_dim:
+            raise ValueError(
+                f"observation size {obs.shape[-1]} != ModelConfig.obs_dim={cfg.obs_dim}"
+            )
+        if cfg.obs_dim != n + 3:
+            raise ValueError(
+                f"GridObsEncoder(view_size={v}) expects BabyAI observations of size "
+                f"{n + 3}, but ModelConfig.obs_dim={cfg.obs_dim}"
+            )
+        dtype = jnp.dtype(cfg.dtype)
+        lead = obs.shape[:-1]
+        ids = jnp.round(obs).astype(jnp.int32).reshape(-1, n + 3)
+        img = ids[:, :n].reshape(-1, v, v, 3)
+
+        def ids_of(x, size):
+            return jnp.clip(x, 0, size - 1)
+
+        e = self.cell_dim
+        cells = (
+            nn.Embed(NUM_OBJECT_IDS, e, name="object_embed")(ids_of(img[..., 0], NUM_OBJECT_IDS))
+            + nn.Embed(NUM_COLOR_IDS, e, name="colour_embed")(ids_of(img[..., 1], NUM_COLOR_IDS))
+            + nn.Embed(NUM_STATE_IDS, e, name="state_embed")(ids_of(img[..., 2], NUM_STATE_IDS))
+        ).astype(dtype)
+        x = nn.gelu(
+            nn.Conv(self.conv_features, (3, 3), padding="SAME", dtype=dtype, name="conv")(cells)
+        )
+        x = nn.Dense(cfg.d_model, dtype=dtype, name="grid_proj")(x.reshape(x.shape[0], -1))
+        d = cfg.d_model
+        x = x + nn.Embed(NUM_DIRECTIONS, d, name="direction_embed")(
+            ids_of(ids[:, n], NUM_DIRECTIONS)
+        ).astype(dtype)
+        x = x + nn.Embed(NUM_OBJECT_IDS, d, name="carried_embed")(
+            ids_of(ids[:, n + 1], NUM_OBJECT_IDS)
+        ).astype(dtype)
+        x = x + nn.Embed(NUM_COLOR_IDS, d, name="carried_colour_embed")(
+            ids_of(ids[:, n + 2], NUM_COLOR_IDS)
+        ).astype(dtype)
+        x = nn.Dense(d, dtype=dtype, name="out")(nn.gelu(x))
+        return x.reshape(*lead, d)
+
+
+__all__ = ["GridObsEncoder", "grid_obs_dim"]
