@@ -20,7 +20,7 @@ part() {  # part SECONDS NAME COMMAND...
   echo "== $n rc=$? ${SECONDS}s"
   grep -v -i "warp" "$OUT/$n.log" | tail -n 25
 }
-part ${T_SINK_TEST:-80} sinkhorn_tests python3 -m pytest tests/losses/test_sinkhorn_fused.py -q -k gpu -p no:cacheprovider --tb=line -x
+part ${T_SINK_TEST:-80} sinkhorn_tests python3 -m pytest tests/ot/test_fused.py -q -k gpu -p no:cacheprovider --tb=line -x
 part ${T_SINK:-170} sinkhorn_headline python3 -m benchmarks.sinkhorn_throughput --headline \
   --impls ott_default,ott_fixed,reference,fast --json "$OUT/sinkhorn_headline.json"
 part ${T_ENV:-90} env_throughput python3 -m benchmarks.env_throughput --envs 256,1024,4096,16384 \

@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     rows = []
     grid = [(n, v) for n in envs_n for v in variants]
     for n, v in tqdm(grid, desc="rollout grid"):
-        cc = CorrectionConfig().tiers(v)
+        cc = CorrectionConfig(traced_tiers=False).tiers(v)  # time each tier alone
         runner = rollout.make_runner(env, make_policy(mc, cc), steps)
         keys = [jax.random.split(jax.random.PRNGKey(s), n) for s in range(2)]
         t = time_fn(runner, [(k, params) for k in keys], warmup=1, repeats=args.repeats)

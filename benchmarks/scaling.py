@@ -136,7 +136,7 @@ def rollout_point(mesh, num_envs: int, args, env, params, mc) -> dict:
     from recapa_jax.inference import CorrectionConfig, make_policy
     from recapa_jax.train.sharding import data_sharded, replicate
 
-    cc = CorrectionConfig().tiers(args.variant)
+    cc = CorrectionConfig(traced_tiers=False).tiers(args.variant)
     params = replicate(params, mesh)
     runner = rollout.make_runner(env, make_policy(mc, cc), args.steps, mesh=mesh)
     # keys placed beforehand, so that the timed call is the rollout alone

@@ -1,16 +1,20 @@
-"""Does the trajectory tier's score rank candidate actions? A probe of a finished
+"""Do the correction tiers' scores rank what they are asked to rank? A probe of a finished
 ``experiments.train_mjx`` run (its checkpoint is loaded, nothing is trained).
 
-    python -m experiments.probe_trajectory_tier                      # results/train_mjx_default
-    python -m experiments.probe_trajectory_tier --run DIR --anchors 512 --json OUT.json
+    python -m experiments.probe_tiers                      # results/train_mjx_default
+    python -m experiments.probe_tiers --run DIR --json OUT.json
 
-On held-out expert steps of the run (the main job's held-out split), see
-:func:`recapa_jax.probes.trajectory_tier_probe` for what is measured.
+On the run's held-out expert episodes, with the run's correction numbers as configured
+(``--calibrated`` uses the fitted ones from its config.json): the prompt tokens' spread,
+own vs mismatched prompt, each tier's agreement with the expert, the paper rules'
+overrides; see :func:`recapa_jax.probes.tier_probe` and
+:func:`recapa_jax.probes.trajectory_tier_probe`.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -18,20 +22,23 @@ import sys
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
-        prog="python -m experiments.probe_trajectory_tier",
-        description="Measure whether the trajectory tier's Sinkhorn score ranks the "
-        "candidate actions of held-out expert steps (a finished train_mjx run).",
+        prog="python -m experiments.probe_tiers",
+        description="Measure each correction tier's score on the held-out expert steps of a "
+        "finished train_mjx run.",
     )
     p.add_argument(
         "--run",
         default=os.path.join("results", "train_mjx_default"),
         help="results folder of experiments.train_mjx (with checkpoints/)",
     )
-    p.add_argument("--anchors", type=int, default=512, help="held-out steps to probe")
+    p.add_argument("--anchors", type=int, default=512, help="held-out steps for the ranking probe")
     p.add_argument(
-        "--json",
-        default=None,
-        help="write the result here (default RUN/probe_trajectory_tier.json)",
+        "--calibrated",
+        action="store_true",
+        help="use the run's calibrated correction numbers (default: as configured)",
+    )
+    p.add_argument(
+        "--json", default=None, help="write the result here (default RUN/probe_tiers.json)"
     )
     return p.parse_args(argv)
 
@@ -41,29 +48,37 @@ def main(argv=None) -> int:
     if args.anchors < 1:
         print(f"error: --anchors must be >= 1, got {args.anchors}", file=sys.stderr)
         return 2
-    if not os.path.exists(os.path.join(args.run, "config.json")):
+    cfg_path = os.path.join(args.run, "config.json")
+    if not os.path.exists(cfg_path):
         print(
-            f"error: {os.path.join(args.run, 'config.json')} not found: run "
-            "python -m experiments.train_mjx first",
+            f"error: {cfg_path} not found: run python -m experiments.train_mjx first",
             file=sys.stderr,
         )
         return 2
+    from recapa_jax.inference import CorrectionConfig
     from recapa_jax.pipeline import load_run
-    from recapa_jax.probes import trajectory_tier_probe
+    from recapa_jax.probes import tier_probe, trajectory_tier_probe
     from recapa_jax.reporting import files
 
     run = load_run(args.run)
-    out = trajectory_tier_probe(
-        run.params,
-        run.model,
-        run.held_out_episodes,
-        run.config.correction,
-        args.anchors,
-        seed=run.config.seed,
-    )
+    cc = run.config.correction
+    if args.calibrated:
+        with open(cfg_path) as f:
+            fitted = json.load(f).get("calibrated_correction", {}).get("main")
+        if fitted is None:
+            print(f"error: {cfg_path} holds no calibrated correction", file=sys.stderr)
+            return 2
+        names = {f.name for f in dataclasses.fields(CorrectionConfig)}
+        cc = CorrectionConfig(**{k: v for k, v in fitted.items() if k in names})
+    out = {
+        "tiers": tier_probe(run.params, run.model, run.held_out_episodes, cc, run.config.seed),
+        "trajectory_ranking": trajectory_tier_probe(
+            run.params, run.model, run.held_out_episodes, cc, args.anchors, run.config.seed
+        ),
+    }
     text = json.dumps(out, indent=2)
     print(text)
-    files.write_text(args.json or os.path.join(args.run, "probe_trajectory_tier.json"), text + "\n")
+    files.write_text(args.json or os.path.join(args.run, "probe_tiers.json"), text + "\n")
     return 0
 
 

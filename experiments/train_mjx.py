@@ -33,28 +33,46 @@ def parse_args(argv=None) -> argparse.Namespace:
         action="store_true",
         help="also evaluate each correction tier alone (= --set eval.per_tier=true)",
     )
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        help="run seeds 0..N-1 into OUT/seed<s>/ and aggregate over seeds and tasks "
+        "(OUT/results.md); default 1 = the single seed --seed into OUT",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.seeds < 1:
+        p.error(f"--seeds must be >= 1, got {args.seeds}")
+    return args
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.per_tier:
         args.set = ["eval.per_tier=true", *args.set]
+    seeds = [args.seed] if args.seeds == 1 else list(range(args.seeds))
     try:
-        cfg = cli.config_from_args(args)
+        configs = {s: cli.config_from_args(args, seed=s) for s in seeds}
     except ValueError as e:
         cli.fail(str(e))
     if args.quiet:
-        cfg = cfg.replace(train=cfg.train.replace(progress=False))
+        configs = {s: c.replace(train=c.train.replace(progress=False)) for s, c in configs.items()}
     out = args.out or os.path.join("results", f"train_mjx_{args.preset}")
     compile_cache.enable()
 
-    from recapa_jax.pipeline import run_main_job
+    from recapa_jax import pipeline
 
-    result = run_main_job(cfg, out, progress=not args.quiet, echo=lambda s: print(s, flush=True))
-    print(result.markdown)
-    print(f"results in {out}/ ({result.wall_seconds:.0f} s)")
+    echo = lambda s: print(s, flush=True)  # noqa: E731
+    if args.seeds == 1:
+        result = pipeline.run_main_job(configs[seeds[0]], out, progress=not args.quiet, echo=echo)
+        print(result.markdown)
+        print(f"results in {out}/ ({result.wall_seconds:.0f} s)")
+    else:
+        pipeline.run_seeds(configs, out, progress=not args.quiet, echo=echo)
+        with open(os.path.join(out, "results.md")) as f:
+            print(f.read())
+        print(f"results in {out}/")
     return 0
 
 

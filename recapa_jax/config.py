@@ -40,13 +40,16 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from recapa_jax.baselines.ppo import PPOConfig
+from recapa_jax.envs.babyai.config import BabyAIConfig
 from recapa_jax.envs.config import EnvConfig
 from recapa_jax.inference.correction import CorrectionConfig
 from recapa_jax.losses.total import LossConfig
 from recapa_jax.models.config import ModelConfig, paper_model_config
 from recapa_jax.train.config import TrainConfig, TrainingConfig, paper_train_config
 
-SUITES = ("household",)
+SUITES = ("household", "babyai")
+# the env section's type per suite
+ENV_CONFIGS = {"household": EnvConfig, "babyai": BabyAIConfig}
 # Fields the suite derives from its environment (step 5 above); an override is an error.
 DERIVED_FIELDS = ("model.obs_dim", "model.num_actions", "model.vocab_size", "model.max_text_len")
 
@@ -65,6 +68,11 @@ class DataConfig:
     chunk: int = 64
     held_out_every: int = 10
     min_held_out: int = 2
+    # expert episodes for fitting the correction's numbers: separate draws (reset keys
+    # fold_in(PRNGKey(calibration_key_base + seed), i)), disjoint from training and
+    # evaluation tasks
+    calibration: int = 128
+    calibration_key_base: int = 20_000
 
     def __post_init__(self):
         if self.demos < 4:
@@ -76,6 +84,8 @@ class DataConfig:
                 f"data.held_out_every must be >= 2 and data.min_held_out >= 1, got "
                 f"{self.held_out_every} and {self.min_held_out}"
             )
+        if self.calibration < 0:
+            raise ValueError(f"data.calibration must be >= 0, got {self.calibration}")
         if self.num_held_out >= self.demos:
             raise ValueError(
                 f"data.demos={self.demos} leaves no training episode after holding out "
@@ -87,13 +97,29 @@ class DataConfig:
         return max(self.min_held_out, self.demos // self.held_out_every)
 
 
+REGIMES = ("clean", "injection", "markers", "low_data")
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     """Evaluation rollouts: ``episodes`` tasks per run (episode i resets with
     ``fold_in(PRNGKey(key_base + seed), i)``, the same tasks for every run and variant),
-    drawn with every prompt template (``templates``), optional error injection, the
-    bootstrap resamples of the metrics' CIs, and whether each correction tier is also
-    evaluated alone (``per_tier``)."""
+    drawn with every prompt template (``templates``), the bootstrap resamples of the
+    metrics' CIs, and whether each correction tier is also evaluated alone
+    (``per_tier``).
+
+    ``regimes`` are the conditions every run is evaluated under, on the same tasks:
+
+    - ``clean``: the suite as it is (plus the base perturbation ``inject_prob`` /
+      ``inject_step`` of every regime, off by default);
+    - ``injection``: a wrong action injected with probability ``injection_prob`` per
+      step (the oracle labels it; what follows shows whether errors cascade);
+    - ``markers``: degraded completion markers (the paper's premise, an imperfect
+      planner): each marker dropped with probability ``markers_drop`` or delayed by
+      ``markers_delay_steps`` steps with probability ``markers_delay``;
+    - ``low_data``: a model trained on ``low_data_fraction`` of the training
+      demonstrations (and calibrated on the same calibration split), evaluated clean.
+    """
 
     episodes: int = 64
     templates: str = "all"
@@ -102,8 +128,29 @@ class EvalConfig:
     resamples: int = 1000
     per_tier: bool = False
     key_base: int = 10_000
+    regimes: tuple[str, ...] = ("clean",)
+    injection_prob: float = 0.1
+    markers_drop: float = 0.25
+    markers_delay: float = 0.25
+    markers_delay_steps: int = 4
+    low_data_fraction: float = 0.1
 
     def __post_init__(self):
+        object.__setattr__(self, "regimes", tuple(self.regimes))
+        bad = [r for r in self.regimes if r not in REGIMES]
+        if bad or not self.regimes or len(set(self.regimes)) != len(self.regimes):
+            raise ValueError(
+                f"eval.regimes must be distinct names from {REGIMES}, got {self.regimes}"
+            )
+        for name in ("injection_prob", "markers_drop", "markers_delay"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"eval.{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.markers_drop + self.markers_delay > 1.0:
+            raise ValueError("eval.markers_drop + eval.markers_delay must be <= 1")
+        if not 0.0 < self.low_data_fraction < 1.0:
+            raise ValueError(
+                f"eval.low_data_fraction must be in (0, 1), got {self.low_data_fraction}"
+            )
         if self.episodes < 2:
             raise ValueError(f"eval.episodes must be >= 2, got {self.episodes}")
         if self.templates not in ("train", "eval", "all"):
@@ -114,6 +161,10 @@ class EvalConfig:
             raise ValueError(f"eval.inject_prob must be in [0, 1], got {self.inject_prob}")
         if self.inject_step < -1:
             raise ValueError(f"eval.inject_step must be >= -1 (-1 = never), got {self.inject_step}")
+        if self.markers_delay_steps < 0:
+            raise ValueError(
+                f"eval.markers_delay_steps must be >= 0, got {self.markers_delay_steps}"
+            )
         if self.resamples < 0:
             raise ValueError(f"eval.resamples must be >= 0 (0 = no CIs), got {self.resamples}")
 
@@ -125,7 +176,7 @@ class ExperimentConfig:
     model: ModelConfig = ModelConfig()
     loss: LossConfig = LossConfig()
     train: TrainConfig = TrainConfig()
-    env: EnvConfig = EnvConfig()
+    env: EnvConfig | BabyAIConfig = EnvConfig()
     data: DataConfig = DataConfig()
     correction: CorrectionConfig = CorrectionConfig()
     eval: EvalConfig = EvalConfig()
@@ -138,6 +189,11 @@ class ExperimentConfig:
     def __post_init__(self):
         if self.suite not in SUITES:
             raise ValueError(f"unknown suite {self.suite!r}; expected one of {SUITES}")
+        if not isinstance(self.env, ENV_CONFIGS[self.suite]):
+            raise ValueError(
+                f"suite {self.suite!r} needs an env section of type "
+                f"{ENV_CONFIGS[self.suite].__name__}, got {type(self.env).__name__}"
+            )
 
     def replace(self, **changes) -> ExperimentConfig:
         return dataclasses.replace(self, **changes)
@@ -153,10 +209,12 @@ class ExperimentConfig:
     def from_dict(cls, d: dict) -> ExperimentConfig:
         """Inverse of :meth:`to_dict` (tuples restored from JSON lists)."""
         kw = {}
+        types_ = _section_types()
+        types_["env"] = ENV_CONFIGS[d.get("suite", "household")]
         for f in dataclasses.fields(cls):
             if f.name not in d:
                 continue
-            typ = _section_types()[f.name]
+            typ = types_[f.name]
             kw[f.name] = _from_json(typ, d[f.name]) if typ is not None else d[f.name]
         return cls(**kw)
 
@@ -202,10 +260,52 @@ def tiny_preset() -> ExperimentConfig:
     )
 
 
+def babyai_preset() -> ExperimentConfig:
+    """BabyAI on the CPU (the 20-minute preset of ``experiments.train_babyai``): bot
+    demonstrations of the level, the grid observation encoder, the main job's schedule."""
+    return ExperimentConfig(
+        model=ModelConfig(obs_encoder="babyai_grid", subgoal_window=12),
+        train=TrainConfig(stage2_steps=1200, boundary_weight=3.0),
+        env=BabyAIConfig(max_steps=128),
+        data=DataConfig(demos=1000, chunk=64),
+        eval=EvalConfig(episodes=256),
+        suite="babyai",
+        preset="babyai",
+    )
+
+
+def babyai_gpu_preset() -> ExperimentConfig:
+    """BabyAI at 10x the CPU preset's demonstrations (meant for a GPU)."""
+    base = babyai_preset()
+    return base.replace(
+        data=dataclasses.replace(base.data, demos=10 * base.data.demos, chunk=512),
+        train=dataclasses.replace(base.train, stage2_steps=12_000),
+        preset="babyai_gpu",
+    )
+
+
+def babyai_tiny_preset() -> ExperimentConfig:
+    """BabyAI's end-to-end test configuration."""
+    return ExperimentConfig(
+        model=ModelConfig(obs_encoder="babyai_grid"),
+        train=TrainConfig(
+            stage1_steps=4, stage2_steps=8, batch_size=8, log_every=4, num_negatives=2
+        ),
+        env=BabyAIConfig(level="BabyAI-GoToSeq-v0", max_steps=64),
+        data=DataConfig(demos=16, chunk=16, calibration=16),
+        eval=EvalConfig(episodes=8),
+        suite="babyai",
+        preset="babyai_tiny",
+    )
+
+
 PRESETS: dict[str, Callable[[], ExperimentConfig]] = {
     "default": default_preset,
     "paper": paper_preset,
     "tiny": tiny_preset,
+    "babyai": babyai_preset,
+    "babyai_gpu": babyai_gpu_preset,
+    "babyai_tiny": babyai_tiny_preset,
 }
 
 
@@ -308,11 +408,10 @@ def apply_overrides(cfg, overrides: Sequence[str], *, allow_derived: bool = Fals
     Raises :class:`ConfigError` naming the override for an unknown section or field, a
     value of the wrong type, a value its section rejects, or a derived field.
     """
-    hints = typing.get_type_hints(type(cfg))
     sections = {
         f.name: getattr(cfg, f.name)
         for f in dataclasses.fields(cfg)
-        if dataclasses.is_dataclass(hints.get(f.name))
+        if dataclasses.is_dataclass(getattr(cfg, f.name))
     }
     for item in overrides:
         section, field, text = parse_override(item)
@@ -347,11 +446,10 @@ def apply_overrides(cfg, overrides: Sequence[str], *, allow_derived: bool = Fals
 
 def override_fields(cfg) -> list[str]:
     """Every ``section.field`` an override may name (for help texts and errors)."""
-    hints = typing.get_type_hints(type(cfg))
     out = []
     for f in dataclasses.fields(cfg):
-        if dataclasses.is_dataclass(hints.get(f.name)):
-            sec = getattr(cfg, f.name)
+        sec = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(sec):
             out += [f"{f.name}.{g.name}" for g in dataclasses.fields(sec) if g.init]
     return [x for x in out if x not in DERIVED_FIELDS]
 
@@ -398,6 +496,7 @@ __all__ = [
     "DataConfig",
     "EvalConfig",
     "ExperimentConfig",
+    "REGIMES",
     "apply_overrides",
     "build_config",
     "default_preset",

@@ -20,6 +20,9 @@ Lp prompt length, Ls subgoal-text length):
 - ``error_action``   [E, T]    bool     oracle label: wrong action or failed precondition
 - ``error_subgoal``  [E, T]    bool     oracle label: out-of-order subgoal work or undo
 - ``success``        [E]       bool     task completed at the end of the episode
+- ``labels``         [E, T]    int32    optional: the action a policy should have taken at
+                                        the step (the oracle's), when it differs from the
+                                        action taken (on-policy data); ``None`` = ``actions``
 """
 
 from __future__ import annotations
@@ -43,6 +46,12 @@ class Episodes:
     error_action: jnp.ndarray
     error_subgoal: jnp.ndarray
     success: jnp.ndarray
+    labels: jnp.ndarray | None = None
+
+    @property
+    def targets(self) -> jnp.ndarray:
+        """[E, T] the action to imitate at each step: ``labels`` if given, else ``actions``."""
+        return self.actions if self.labels is None else self.labels
 
     @property
     def num_episodes(self) -> int:

@@ -61,15 +61,29 @@ def resolve_correction(cc: CorrectionConfig, train_episodes) -> CorrectionConfig
     return cc
 
 
-def evaluation_runs(cfg: ExperimentConfig) -> dict[str, CorrectionConfig]:
+def evaluation_runs(cfg: ExperimentConfig, cc: CorrectionConfig | None = None):
     """``correction_on`` (the configured correction), ``correction_off`` (the plain
-    policy) and, with ``eval.per_tier``, ``only_<tier>_tier`` for each tier alone."""
-    cc = cfg.correction
+    policy) and, with ``eval.per_tier``, ``only_<tier>_tier`` for each tier alone.
+    -> {run name: CorrectionConfig}."""
+    cc = cfg.correction if cc is None else cc
     runs = {"correction_on": cc, "correction_off": cc.off()}
     if cfg.eval.per_tier:
         for tier in TIERS:
-            runs[f"only_{tier}_tier"] = dataclasses.replace(cc.off(), **{f"use_{tier}_tier": True})
+            runs[f"only_{tier}_tier"] = cc.tiers(tier)
     return runs
+
+
+def fit_correction(cfg: ExperimentConfig, model, params, calibration_episodes):
+    """The run's correction with its numbers fitted on the calibration split
+    (:func:`recapa_jax.calibration.calibrate`), or as configured when
+    ``correction.calibrate`` is off or no tier runs. -> (CorrectionConfig, report)."""
+    from recapa_jax.calibration import calibrate
+
+    cc = cfg.correction
+    if not cc.calibrate or not cc.any_tier or calibration_episodes is None:
+        return cc, {"calibrated": False}
+    fitted, report = calibrate(params, model, calibration_episodes, cc)
+    return fitted, {"calibrated": True, **report}
 
 
 def train_model(cfg: ExperimentConfig, train_episodes, workdir: str | None) -> TrainResult:
@@ -105,12 +119,21 @@ def evaluate(
 
 
 def episode_metrics(logs, label: str, seed: int, resamples: int):
-    """EPR / PAC (both levels, bootstrap CIs) of a run's rollout logs."""
+    """EPR / PAC (both levels, bootstrap CIs over episodes) of a run's rollout logs,
+    from the padded episode arrays: context = the step's subgoal, the task's horizon
+    and the episode's task family."""
     from recapa_jax import metrics as M
-    from recapa_jax.summaries import step_table
+    from recapa_jax.envs.tasks import episode_family
 
-    return M.metrics_from_steps(
-        step_table(logs), label=label, n_resamples=resamples, seed=seed, warn=False
+    valid = np.asarray(logs.valid)
+    return M.metrics_from_arrays(
+        {"action": np.asarray(logs.error_action), "subgoal": np.asarray(logs.error_subgoal)},
+        valid.sum(1),
+        subgoal=np.asarray(logs.subgoal),
+        horizon=np.asarray(logs.num_subgoals),
+        category=episode_family(np.asarray(logs.family)),
+        options=M.MetricsOptions(n_resamples=resamples, seed=seed, warn=False),
+        label=label,
     )
 
 
@@ -140,17 +163,71 @@ def run_summary(cfg: ExperimentConfig, logs, label: str, metrics_seed: int) -> d
 
 
 @dataclass
+class TrainedModel:
+    """One trained model of a run and its fitted correction."""
+
+    name: str
+    result: TrainResult
+    correction: CorrectionConfig
+    calibration: dict
+    offline: dict
+
+    @property
+    def params(self):
+        return self.result.params
+
+    @property
+    def model(self):
+        return self.result.model
+
+
+@dataclass
 class MainJobResult:
     """What :func:`run_main_job` computed (and wrote under ``out``)."""
 
     config: ExperimentConfig
-    offline: dict
-    summaries: dict  # {run: success summary}
-    metrics: dict  # {run: MetricsResult}
-    logs: dict  # {run: StepLogs}
+    models: dict  # {"main" | "low_data": TrainedModel}
+    summaries: dict  # {regime: {run: success summary}}
+    metrics: dict  # {regime: {run: MetricsResult}}
+    ledgers: dict  # {regime: {run: override ledger}}
+    logs: dict  # {regime: {run: StepLogs}}
     payload: dict  # metrics.json
     markdown: str  # results.md
     wall_seconds: float
+
+    @property
+    def offline(self) -> dict:
+        return self.models["main"].offline
+
+
+def _log_name(regime: str, run: str) -> str:
+    return run if regime == "clean" else f"{regime}__{run}"
+
+
+def prepare_model(cfg, name, train_eps, held_eps, cal_eps, workdir, echo) -> TrainedModel:
+    """Train (or resume), measure the offline accuracies, fit the correction."""
+    result = train_model(cfg, train_eps, workdir=workdir)
+    offline = offline_accuracies(
+        result.params, result.model, jax.tree.map(jax.numpy.asarray, held_eps), max_anchors=2048
+    )
+    offline = {k: float(v) for k, v in offline.items() if np.ndim(v) == 0}
+    echo(
+        f"      {name}: held-out expert steps: "
+        + ", ".join(f"{k}={v:.3f}" for k, v in offline.items())
+    )
+    cc, report = fit_correction(cfg, result.model, result.params, cal_eps)
+    cc = resolve_correction(cc, train_eps)
+    if report.get("calibrated"):
+        echo(
+            f"      {name}: correction calibrated on {report['steps']} steps "
+            f"(target {report['target']:.3f}): "
+            + ", ".join(
+                f"{t} fixes {report[t]['fixes']} breaks {report[t]['breaks']}"
+                for t in ("action", "trajectory")
+                if t in report
+            )
+        )
+    return TrainedModel(name, result, cc, report, offline)
 
 
 def run_main_job(
@@ -161,71 +238,108 @@ def run_main_job(
 ) -> MainJobResult:
     """The main job on a resolved config, writing its results folder ``out``.
 
-    Outputs: ``config.json``, ``demos.npz``, ``checkpoints/`` and ``tb/`` (training),
-    ``logs_<run>.npz`` (rollout logs), ``steps_<run>.jsonl`` (per-step error log, readable
-    by ``python -m recapa_jax.metrics``), ``metrics.json``, ``results.md`` and plots
+    Outputs: ``config.json`` (the config, with the calibrated correction), ``demos.npz``,
+    ``checkpoints/`` and ``tb/`` (training; ``low_data/`` for the low-data model),
+    ``logs_<run>.npz`` and ``steps_<run>.jsonl`` per evaluation (``<regime>__<run>`` for
+    the regimes other than clean; the step logs are readable by ``python -m
+    recapa_jax.metrics``), ``metrics.json``, ``results.md`` and plots
     (``success_vs_horizon.png``, ``epr_pac_vs_k.png``, ``pac_vs_length.png``,
-    ``correction_trace.png``).
+    ``correction_trace.png``, ``success_by_regime.png``).
     """
     from recapa_jax import metrics as M
     from recapa_jax.reporting import files, plots
     from recapa_jax.reporting.tables import main_job_markdown
-    from recapa_jax.summaries import step_table
+    from recapa_jax.summaries import override_ledger, step_table
 
     t_start = time.time()
     suite = suites.get(cfg.suite)
     os.makedirs(out, exist_ok=True)
-    files.write_json(
-        os.path.join(out, "config.json"),
-        {**cfg.to_dict(), "devices": [str(d) for d in jax.devices()]},
-    )
-    # 1. demonstrations (held-out tenth for the offline accuracies)
+    config_path = os.path.join(out, "config.json")
+    config_doc = {**cfg.to_dict(), "devices": [str(d) for d in jax.devices()]}
+    files.write_json(config_path, config_doc)
+    # 1. demonstrations (held-out tenth for the offline accuracies) and calibration split
     echo(f"[1/4] expert demonstrations: {cfg.data.demos} episodes")
     eps = suite.demonstrations(cfg, progress=progress)
     suite.save_demonstrations(os.path.join(out, "demos.npz"), eps, cfg)
     train_eps, held_eps = held_out_split(eps, cfg.data)
+    cal_eps = None
+    if cfg.correction.calibrate and cfg.correction.any_tier and cfg.data.calibration:
+        cal_eps = suite.calibration_demonstrations(cfg, progress=progress)
     echo(
         f"      oracle success {float(np.mean(eps.success)):.3f}, mean length "
         f"{float(np.mean(eps.lengths)):.1f} steps"
+        + (f"; {cfg.data.calibration} calibration episodes" if cal_eps is not None else "")
     )
-    # 2. training (stage 1 + stage 2)
+    # 2. training (stage 1 + stage 2), offline accuracies, calibration
     echo(
         f"[2/4] training: stage 1 {cfg.train.stage1_steps} + stage 2 {cfg.train.stage2_total} steps"
     )
-    result = train_model(cfg, train_eps, workdir=out)
-    params, model = result.params, result.model
-    offline = offline_accuracies(
-        params, model, jax.tree.map(jax.numpy.asarray, held_eps), max_anchors=2048
-    )
-    offline = {k: float(v) for k, v in offline.items() if np.ndim(v) == 0}
-    echo("      held-out expert steps: " + ", ".join(f"{k}={v:.3f}" for k, v in offline.items()))
-    # 3. evaluation rollouts, correction on and off, same tasks and seeds
-    runs = evaluation_runs(cfg)
-    echo(f"[3/4] evaluation: {cfg.eval.episodes} held-out tasks x {len(runs)} runs")
+    models = {"main": prepare_model(cfg, "main", train_eps, held_eps, cal_eps, out, echo)}
+    if "low_data" in cfg.eval.regimes:
+        n_low = max(4, int(round(cfg.eval.low_data_fraction * train_eps.lengths.shape[0])))
+        low_eps = jax.tree.map(lambda x: x[:n_low], train_eps)
+        echo(f"      low_data: {n_low} training demonstrations")
+        models["low_data"] = prepare_model(
+            cfg, "low_data", low_eps, held_eps, cal_eps, os.path.join(out, "low_data"), echo
+        )
+    config_doc["calibrated_correction"] = {
+        name: dataclasses.asdict(m.correction) for name, m in models.items()
+    }
+    files.write_json(config_path, config_doc)
+    # 3. evaluation rollouts: every regime x run on the same tasks
     tasks = suite.eval_tasks(cfg)
     mesh = local_mesh(cfg.eval.episodes, echo)
-    logs, summaries, metric_results = {}, {}, {}
-    for i, (name, cc) in enumerate(runs.items()):
-        t0 = time.time()
-        cc = resolve_correction(cc, train_eps)
-        lg = evaluate(cfg, model, params, cc, tasks, mesh)
-        logs[name] = lg
-        files.write_npz(os.path.join(out, f"logs_{name}.npz"), files.flatten_logs(lg))
-        files.write_jsonl(os.path.join(out, f"steps_{name}.jsonl"), step_table(lg))
-        summaries[name] = suite.summarize_success(lg, seed=cfg.seed)
-        metric_results[name] = episode_metrics(lg, name, cfg.seed + i, cfg.eval.resamples)
-        echo(
-            f"      {name}: success {summaries[name]['overall']['value']:.3f} "
-            f"({time.time() - t0:.0f} s)"
-        )
+    n_runs = len(evaluation_runs(cfg))
+    echo(
+        f"[3/4] evaluation: {cfg.eval.episodes} held-out tasks x {n_runs} runs x "
+        f"{len(cfg.eval.regimes)} regimes ({', '.join(cfg.eval.regimes)})"
+    )
+    logs, summaries, metric_results, ledgers = {}, {}, {}, {}
+    for regime in cfg.eval.regimes:
+        tm = models["low_data" if regime == "low_data" else "main"]
+        pert = suite.perturbation_of(cfg, "clean" if regime == "low_data" else regime)
+        logs[regime], summaries[regime], metric_results[regime], ledgers[regime] = {}, {}, {}, {}
+        for i, (name, cc) in enumerate(evaluation_runs(cfg, tm.correction).items()):
+            t0 = time.time()
+            run = suite.evaluator(cfg, tm.model, cc, mesh)
+            lg = run(tm.params, tasks, pert)
+            logs[regime][name] = lg
+            stem = _log_name(regime, name)
+            files.write_npz(os.path.join(out, f"logs_{stem}.npz"), files.flatten_logs(lg))
+            files.write_jsonl(os.path.join(out, f"steps_{stem}.jsonl"), step_table(lg))
+            summaries[regime][name] = suite.summarize_success(lg, seed=cfg.seed)
+            metric_results[regime][name] = episode_metrics(
+                lg, name, cfg.seed + i, cfg.eval.resamples
+            )
+            ledgers[regime][name] = override_ledger(lg)
+            echo(
+                f"      {regime:>9} {name}: success "
+                f"{summaries[regime][name]['overall']['value']:.3f} ({time.time() - t0:.0f} s)"
+            )
     # 4. reports
     echo("[4/4] writing results")
-    metric_dicts = {k: v.to_dict() for k, v in metric_results.items()}
-    comparison = M.compare(metric_results["correction_off"], metric_results["correction_on"])
+    clean = cfg.eval.regimes[0]
+    metric_dicts = {
+        r: {k: v.to_dict() for k, v in by_run.items()} for r, by_run in metric_results.items()
+    }
+    comparison = {
+        r: M.compare(by_run["correction_off"], by_run["correction_on"]).to_dict()
+        for r, by_run in metric_results.items()
+    }
+    paired = {
+        r: {
+            name: paired_success_difference(
+                lg_r["correction_off"], lg, cfg.seed, cfg.eval.resamples
+            )
+            for name, lg in lg_r.items()
+            if name != "correction_off"
+        }
+        for r, lg_r in logs.items()
+    }
     grouped = {}
-    for name in runs:
+    for name, lg in logs[clean].items():
         g = M.group_metrics(
-            step_table(logs[name]), by="horizon", n_resamples=200, seed=cfg.seed, warn=False
+            step_table(lg), by="horizon", n_resamples=200, seed=cfg.seed, warn=False
         )
         gd = g.to_dict()
         grouped[name] = {
@@ -234,37 +348,62 @@ def run_main_job(
         }
     wall = time.time() - t_start
     payload = {
+        "regimes": list(cfg.eval.regimes),
         "success": summaries,
         "metrics": metric_dicts,
-        "comparison_off_to_on": comparison.to_dict(),
+        "paired_vs_off": paired,
+        "ledger": ledgers,
+        "comparison_off_to_on": comparison,
         "pac_by_task_length": grouped,
-        "offline": offline,
+        "offline": {name: m.offline for name, m in models.items()},
+        "calibration": {name: m.calibration for name, m in models.items()},
         "oracle_demo_success": float(np.mean(eps.success)),
         "wall_seconds": wall,
-        "train_trace_counts": result.trace_counts,
+        "train_trace_counts": {name: m.result.trace_counts for name, m in models.items()},
     }
     files.write_json(os.path.join(out, "metrics.json"), payload)
-    plots.plot_success_vs_horizon(summaries, os.path.join(out, "success_vs_horizon.png"))
+    plots.plot_success_vs_horizon(summaries[clean], os.path.join(out, "success_vs_horizon.png"))
     M.plot_curves(
-        [metric_results[r] for r in runs], os.path.join(out, "epr_pac_vs_k.png"), labels=list(runs)
+        list(metric_results[clean].values()),
+        os.path.join(out, "epr_pac_vs_k.png"),
+        labels=list(metric_results[clean]),
     )
     plots.plot_pac_vs_length(grouped, os.path.join(out, "pac_vs_length.png"))
-    on = logs["correction_on"]
+    plots.plot_success_by_regime(summaries, os.path.join(out, "success_by_regime.png"))
+    on = logs[clean]["correction_on"]
     ea = np.asarray(on.error_action)
     ep = int(np.argmax(ea.sum(-1) > 0)) if ea.any() else 0
     plots.plot_correction_trace(on, ep, os.path.join(out, "correction_trace.png"))
-    text = main_job_markdown(summaries, metric_dicts, offline, wall)
+    text = main_job_markdown(summaries, metric_dicts, paired, ledgers, models, wall)
     files.write_text(os.path.join(out, "results.md"), text)
     return MainJobResult(
         config=cfg,
-        offline=offline,
+        models=models,
         summaries=summaries,
         metrics=metric_results,
+        ledgers=ledgers,
         logs=logs,
         payload=payload,
         markdown=text,
         wall_seconds=wall,
     )
+
+
+def paired_success_difference(base_logs, logs, seed: int, resamples: int) -> dict:
+    """Success of ``logs`` minus ``base_logs`` on the same tasks, with a paired bootstrap
+    CI over tasks. -> {"value", "ci", "n", "p_above_zero"}."""
+    a = np.asarray(base_logs.success, float)
+    b = np.asarray(logs.success, float)
+    d = b - a
+    out = {"value": float(d.mean()), "n": int(d.size), "ci": [None, None]}
+    if resamples and d.size > 1:
+        rng = np.random.default_rng(seed)
+        idx = rng.integers(0, d.size, size=(resamples, d.size))
+        boots = d[idx].mean(1)
+        lo, hi = np.percentile(boots, [2.5, 97.5])
+        out["ci"] = [float(lo), float(hi)]
+        out["p_above_zero"] = float((boots > 0).mean())
+    return out
 
 
 @dataclass
@@ -298,3 +437,68 @@ def load_run(out: str) -> LoadedRun:
     train_eps, held = held_out_split(eps, cfg.data)
     state = load_checkpoint(cfg.training(), out)
     return LoadedRun(cfg, state.params, Recapa(cfg.model), train_eps, held)
+
+
+def run_seeds(
+    configs: dict[int, ExperimentConfig],
+    out: str,
+    progress: bool = True,
+    echo: Callable[[str], None] = print,
+) -> dict:
+    """The main job once per seed (``out/seed<s>/``, each a complete results folder),
+    then the aggregate over seeds and tasks (``out/results.md``, ``out/summary.json``,
+    ``out/success_by_regime.png``): success rates by a two-level bootstrap, the paired
+    difference of every run to the plain policy on the same tasks and seeds, EPR / PAC
+    over the pooled episodes, and the override ledgers summed. A seed whose folder
+    already holds ``metrics.json`` is not rerun. -> the summary."""
+    from recapa_jax.reporting import files
+    from recapa_jax.reporting.seeds import seeds_report
+
+    arrays: dict = {}
+    ledgers: dict = {}
+    for seed, cfg in configs.items():
+        folder = os.path.join(out, f"seed{seed}")
+        done = os.path.exists(os.path.join(folder, "metrics.json"))
+        if done and os.path.exists(os.path.join(folder, "arrays.npz")):
+            echo(f"== seed {seed}: finished in {folder}/, not rerun")
+        else:
+            echo(f"== seed {seed} -> {folder}/")
+            res = run_main_job(cfg, folder, progress=progress, echo=echo)
+            flat = {}
+            for regime, by_run in res.logs.items():
+                for name, lg in by_run.items():
+                    for k, v in _arrays_of(lg).items():
+                        flat[f"{regime}/{name}/{k}"] = v
+            files.write_npz(os.path.join(folder, "arrays.npz"), flat)
+        with np.load(os.path.join(folder, "arrays.npz")) as z:
+            for key in z.files:
+                regime, name, field = key.split("/")
+                arrays.setdefault(regime, {}).setdefault(name, {}).setdefault(seed, {})[field] = z[
+                    key
+                ]
+        import json
+
+        with open(os.path.join(folder, "metrics.json")) as f:
+            m = json.load(f)
+        for regime, by_run in m["ledger"].items():
+            for name, led in by_run.items():
+                ledgers.setdefault(regime, {}).setdefault(name, {})[seed] = led
+    summary, text = seeds_report(arrays, ledgers, list(configs), next(iter(configs.values())))
+    files.write_json(os.path.join(out, "summary.json"), summary)
+    files.write_text(os.path.join(out, "results.md"), text)
+    from recapa_jax.reporting import plots
+
+    plots.plot_success_by_regime(
+        {
+            r: {n: {"overall": c["success_rate"]} for n, c in by.items()}
+            for r, by in summary["regimes"].items()
+        },
+        os.path.join(out, "success_by_regime.png"),
+    )
+    return summary
+
+
+def _arrays_of(logs):
+    from recapa_jax.reporting.seeds import run_arrays
+
+    return run_arrays(logs)

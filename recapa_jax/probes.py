@@ -76,3 +76,183 @@ def trajectory_tier_probe(params, model, episodes, correction, anchors: int, see
         "std_of_step_mean_score": float(sc.mean(-1).std()),
         "mean_candidate_spread": float(spread.mean()),
     }
+
+
+def tier_probe(params, model, episodes, correction, seed: int = 0, max_prompts: int = 256):
+    """Every correction tier's score on held-out expert steps, with the paper's rules.
+
+    Measures what the first build's per-tier study found (each line is a finding the
+    fixes must move):
+
+    - prompt tokens nu: mean cosine of token embeddings within a prompt and across
+      prompts (pooled per prompt), and of trajectory tokens mu with nu (collapse: all
+      near 1);
+    - trajectory tier: how often an episode's own prompt scores better than another
+      episode's prompt on the same expert trajectory (>= 90% wanted), and the argmax's
+      agreement with the expert among the top-K candidates;
+    - action tier: how often its similarity ranks the expert first when the expert is a
+      candidate; how many correct top-1 actions the paper's thresholds reject; overrides,
+      helpful and harmful, of the paper's rule;
+    - subgoal tier: nearest-subgoal accuracy of the window in the scored mode, and the
+      paper's switch rule simulated along each episode with exact markers: steps the
+      belief runs ahead of the true subgoal (premature).
+    """
+    from recapa_jax.calibration import action_choice, ledger, simulate_beliefs, step_scores
+
+    m = rm.as_model(model)
+    eps_j = jax.tree.map(jnp.asarray, episodes)
+    s = step_scores(params, m, episodes, correction)
+    out = {"steps": int(len(s["expert"]))}
+    k = s["cands"].shape[1]
+    inside = (s["cands"] == s["expert"][:, None]).any(-1)
+    e_idx = np.argmax(s["cands"] == s["expert"][:, None], -1)
+    out["top1_is_expert"] = float((s["cands"][:, 0] == s["expert"]).mean())
+    out["expert_in_top_k"] = float(inside.mean())
+    # action tier
+    sim = s["sim"]
+    out["action_sim_argmax_is_expert"] = float((sim.argmax(-1) == e_idx)[inside].mean())
+    top_ok = s["cands"][:, 0] == s["expert"]
+    out["paper_threshold_rejects_correct_top1"] = float(
+        (sim[:, 0] <= correction.action_threshold)[top_ok].mean()
+    )
+    choice = action_choice(
+        sim,
+        s["p_top1"],
+        [[correction.action_threshold]],
+        [[correction.relax_step]],
+        correction.retries,
+        [[np.inf]],
+        [[-np.inf]],
+    )
+    led = ledger(choice, s["cands"], s["expert"])
+    out["paper_action_rule"] = {
+        "overrides_rate": float(led["overrides"][0] / out["steps"]),
+        "breaks_rate": float(led["breaks"][0] / out["steps"]),
+        "fixes_rate": float(led["fixes"][0] / out["steps"]),
+    }
+    # trajectory tier
+    traj = s["traj"]
+    out["trajectory_argmax_is_expert"] = float((traj.argmax(-1) == e_idx)[inside].mean())
+    out["trajectory_chance"] = 1.0 / k
+    out["trajectory_candidate_spread"] = float((traj.max(-1) - traj.min(-1)).mean())
+    out["trajectory_spread_across_steps"] = float(traj.mean(-1).std())
+    cfg = m.config
+    if "trajectory" in cfg.hpcc_levels:
+        out.update(_prompt_probe(params, m, eps_j, correction, seed, max_prompts))
+    # subgoal tier
+    if "subgoal" in cfg.hpcc_levels:
+        sub = s["sub_sims"]
+        valid_s = np.arange(sub.shape[1])[None] < s["num_subgoals"][:, None]
+        pred = np.where(valid_s, sub, -np.inf).argmax(-1)
+        out["subgoal_window_acc"] = float((pred == s["subgoal"]).mean())
+        belief = simulate_beliefs(
+            sub,
+            s["episode"],
+            s["num_subgoals"],
+            [correction.switch_threshold],
+            [correction.switch_margin],
+            [1],
+            reversible=False,
+        )[0]
+        # exact markers are a floor: the belief is at least the true subgoal
+        belief = np.maximum(belief, s["subgoal"])
+        ahead = belief > s["subgoal"]
+        out["paper_switch_premature_steps"] = float(ahead.mean())
+        ep_ahead = np.zeros(int(s["episode"].max()) + 1, bool)
+        np.logical_or.at(ep_ahead, s["episode"], ahead)
+        out["paper_switch_premature_episodes"] = float(ep_ahead.mean())
+    return out
+
+
+def _prompt_probe(params, m, episodes, correction, seed, max_prompts):
+    """nu spread and own-vs-mismatched prompt on expert trajectories."""
+    cfg = m.config
+    n = min(int(episodes.prompt_tokens.shape[0]), max_prompts)
+    prompts = episodes.prompt_tokens[:n]
+    nu, nu_w = rm.prompt_tokens(params, m, prompts)  # [n, Lp, d]
+    w = nu_w / nu_w.sum(-1, keepdims=True)
+    within = jnp.einsum("nld,nmd->nlm", nu, nu)
+    pair_w = nu_w[:, :, None] * nu_w[:, None, :] * (1 - jnp.eye(nu.shape[1]))[None]
+    cos_within = float((within * pair_w).sum() / pair_w.sum())
+    pooled = jnp.einsum("nl,nld->nd", w, nu)
+    pooled = pooled / (jnp.linalg.norm(pooled, axis=-1, keepdims=True) + 1e-9)
+    across = pooled @ pooled.T
+    off = 1 - jnp.eye(n)
+    cos_across = float((across * off).sum() / off.sum())
+    # full-episode trajectory windows (the last step of each episode)
+    last = np.asarray(episodes.lengths[:n]) - 1
+    b = batch_from_anchors(
+        jax.random.PRNGKey(0), episodes, jnp.arange(n), jnp.asarray(last), cfg, 0, None
+    )
+    mu, mu_w = rm.trajectory_tokens(params, m, b.trajectory)
+    mw = mu_w / mu_w.sum(-1, keepdims=True)
+    mu_pool = jnp.einsum("nl,nld->nd", mw, mu)
+    mu_pool = mu_pool / (jnp.linalg.norm(mu_pool, axis=-1, keepdims=True) + 1e-9)
+    cos_mu_nu = float(jnp.mean(jnp.sum(mu_pool * pooled, -1)))
+    perm = np.random.default_rng(seed).permutation(n)
+    # another episode whose prompt differs
+    other = np.where(
+        (np.asarray(prompts)[perm] != np.asarray(prompts)).any(-1), perm, np.roll(perm, 1)
+    )
+    div = _divergence(correction)
+    own = -div(mu, nu, mu_w, nu_w)
+    mis = -div(mu, nu[other], mu_w, nu_w[other])
+    differs = (np.asarray(prompts)[other] != np.asarray(prompts)).any(-1)
+    return {
+        "nu_cosine_within_prompt": cos_within,
+        "nu_cosine_across_prompts": cos_across,
+        "mu_nu_cosine": cos_mu_nu,
+        "own_prompt_beats_mismatched": float((np.asarray(own) > np.asarray(mis))[differs].mean()),
+        "own_minus_mismatched_score": float(np.asarray(own - mis)[differs].mean()),
+    }
+
+
+def _divergence(correction):
+    from recapa_jax.ot import sinkhorn_divergence
+
+    def div(x, y, a, b):
+        return sinkhorn_divergence(
+            x, y, a, b, epsilon=correction.sinkhorn_epsilon, num_iters=correction.sinkhorn_iters
+        )
+
+    return jax.jit(div)
+
+
+def family_breakdown(params, model, episodes, logs=None) -> dict:
+    """Per task family (the episode's first clause): offline accuracies on the held-out
+    expert ``episodes`` and, given rollout ``logs``, the success rate, the step of the
+    first action error and the subgoal it happens in (where a family's blind spot is)."""
+    from recapa_jax.envs import tasks
+    from recapa_jax.train.offline import offline_accuracies
+
+    fam = tasks.episode_family(np.asarray(episodes.family))
+    out = {}
+    for f in np.unique(fam):
+        if f < 0:
+            continue
+        sel = np.flatnonzero(fam == f)
+        sub = jax.tree.map(lambda x, s=sel: jnp.asarray(np.asarray(x)[s]), episodes)
+        acc = offline_accuracies(params, model, sub)
+        out[tasks.FAMILIES[int(f)]] = {
+            "held_out_episodes": int(len(sel)),
+            **{k: float(v) for k, v in acc.items()},
+        }
+    if logs is not None:
+        lf = tasks.episode_family(np.asarray(logs.family))
+        ea = np.asarray(logs.error_action) & np.asarray(logs.valid)
+        first = np.where(ea.any(1), ea.argmax(1), -1)
+        sg = np.asarray(logs.subgoal)
+        for f in np.unique(lf):
+            if f < 0:
+                continue
+            sel = lf == f
+            name = tasks.FAMILIES[int(f)]
+            d = out.setdefault(name, {})
+            d["eval_tasks"] = int(sel.sum())
+            d["success_rate"] = float(np.asarray(logs.success)[sel].mean())
+            err = sel & (first >= 0)
+            d["first_error_step_mean"] = float(first[err].mean()) if err.any() else None
+            d["first_error_subgoal_counts"] = np.bincount(
+                sg[np.flatnonzero(err), first[err]], minlength=3
+            ).tolist()
+    return out

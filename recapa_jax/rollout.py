@@ -21,11 +21,12 @@ of one model shape. ``extras`` is a dict of per-step arrays the policy wants log
 environments for ``num_steps`` steps and returns a :class:`StepLogs` with a leading
 [N, T].
 
-Controlled error injection (for studying recovery): with probability
-``inject_prob`` per step, and/or at step ``inject_step``, the executed action is
-replaced by a uniformly drawn action the oracle does *not* accept there, and the
-step is marked ``injected``. Per-step keys come from ``fold_in(key, t)``, so the
-same seeds and the same policy give the same logs.
+Perturbations (:class:`Perturbation`, for studying recovery): controlled error injection
+(with probability ``inject_prob`` per step, and/or at step ``inject_step``, the executed
+action is replaced by a uniformly drawn action the oracle does *not* accept there, and
+the step is marked ``injected``) and degraded completion markers (dropped or delayed).
+Per-step keys come from ``fold_in(key, t)``, so the same seeds and the same policy give
+the same logs.
 
 Data parallelism: with a 1-D device ``mesh`` (``recapa_jax.train.sharding.make_mesh``),
 :func:`make_runner` splits the env axis N of the keys and of every log leaf over the
@@ -37,9 +38,8 @@ are equal and a few floats may differ by an ulp (XLA's CPU code depends on the b
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -72,17 +72,19 @@ class AgentView:
     marker_subgoal: jax.Array
 
 
-def household_view(state) -> AgentView:
-    """The :class:`AgentView` of a household-suite state (exact completion markers)."""
+def household_view(state, reported=None) -> AgentView:
+    """The :class:`AgentView` of a household-suite state; ``reported`` [S] are the
+    completion markers shown (default: exact, the state's true completions)."""
     ws = state.pipeline_state
     task = ws.task
+    markers = ws.sg_done if reported is None else reported
     return AgentView(
         obs=state.obs,
         t=jnp.asarray(ws.t, jnp.int32),
         prompt_tokens=task.prompt_tokens,
         subgoal_tokens=task.subgoal_tokens,
         num_subgoals=jnp.asarray(task.num_subgoals, jnp.int32),
-        marker_subgoal=progress.current_subgoal(task, ws.sg_done),
+        marker_subgoal=progress.current_subgoal(task, markers),
     )
 
 
@@ -117,7 +119,9 @@ class StepLogs:
     Per step [N, T]: ``obs`` [N, T, O] (before the action), ``action`` (the policy's
     choice), ``executed`` (after injection), ``injected``, ``valid`` (the step
     happened: the episode had not ended), ``error_action``, ``error_subgoal``,
-    ``action_ok``, ``oracle_action``, ``subgoal``, ``extras`` (dict of [N, T, ...]).
+    ``action_ok``, ``oracle_action``, ``subgoal`` (the true current subgoal),
+    ``marker_subgoal`` (the subgoal the planner's markers showed the agent), ``extras``
+    (dict of [N, T, ...]).
     Per episode [N]: ``success``, ``length``, ``num_subgoals``, ``failure_tag``,
     ``flags`` [N, 4], ``prompt_tokens`` [N, Lp], ``subgoal_tokens`` [N, S, Ls],
     ``family`` [N, S], ``subgoal_done`` [N, S], ``template`` [N, S].
@@ -133,6 +137,7 @@ class StepLogs:
     action_ok: jax.Array
     oracle_action: jax.Array
     subgoal: jax.Array
+    marker_subgoal: jax.Array
     extras: dict
     success: jax.Array
     length: jax.Array
@@ -146,16 +151,69 @@ class StepLogs:
     template: jax.Array
 
 
-@dataclasses.dataclass(frozen=True)
-class Injection:
-    """Error injection settings (static). prob in [0, 1]; step -1 = never."""
+@struct.dataclass
+class Perturbation:
+    """How an evaluation is perturbed: traced numbers, so one compiled runner serves
+    every regime (clean, error injection, degraded completion markers).
 
-    prob: float = 0.0
-    step: int = -1
+    - ``inject_prob``: per-step probability of replacing the executed action by a
+      uniformly drawn action the oracle does not accept there (marked ``injected``);
+      ``inject_step`` >= 0 forces one such error at that step (-1 = never).
+    - ``marker_drop``, ``marker_delay``: each time a subgoal completes, the planner's
+      completion marker (what the agent sees as ``AgentView.marker_subgoal``) is, with
+      these probabilities, never reported or reported ``marker_delay_steps`` steps late;
+      otherwise at once. (The paper's premise: an imperfect LLM planner.) A subgoal that
+      is undone clears its marker.
+    """
 
-    def __post_init__(self):
-        if not 0.0 <= self.prob <= 1.0:
-            raise ValueError(f"injection prob must be in [0, 1], got {self.prob}")
+    inject_prob: float = 0.0
+    inject_step: int = -1
+    marker_drop: float = 0.0
+    marker_delay: float = 0.0
+    marker_delay_steps: int = 0
+
+    def validate(self) -> Perturbation:
+        """Raise ValueError on a value out of range (host-side, concrete values)."""
+        p = {k: float(getattr(self, k)) for k in ("inject_prob", "marker_drop", "marker_delay")}
+        for k, v in p.items():
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"{k} must be in [0, 1], got {v}")
+        if p["marker_drop"] + p["marker_delay"] > 1.0:
+            raise ValueError("marker_drop + marker_delay must be <= 1")
+        if int(self.inject_step) < -1 or int(self.marker_delay_steps) < 0:
+            raise ValueError("inject_step must be >= -1 and marker_delay_steps >= 0")
+        return self
+
+    def as_arrays(self) -> Perturbation:
+        return Perturbation(
+            inject_prob=jnp.float32(self.inject_prob),
+            inject_step=jnp.int32(self.inject_step),
+            marker_drop=jnp.float32(self.marker_drop),
+            marker_delay=jnp.float32(self.marker_delay),
+            marker_delay_steps=jnp.int32(self.marker_delay_steps),
+        )
+
+
+_NO_REPORT, _DROPPED = -1, -2
+
+
+def update_markers(reported, due, done, t, key, pert: Perturbation):
+    """The planner's completion markers after step t.
+
+    reported [S] bool (markers shown so far), due [S] int32 (step a delayed marker lands;
+    -1 none pending, -2 dropped), done [S] bool (true completions after the step).
+    Returns (reported, due).
+    """
+    fresh = done & ~reported & (due == _NO_REPORT)
+    u = jax.random.uniform(key, done.shape)
+    drop = fresh & (u < pert.marker_drop)
+    delay = fresh & ~drop & (u < pert.marker_drop + pert.marker_delay)
+    now = fresh & ~drop & ~delay
+    due = jnp.where(drop, _DROPPED, jnp.where(delay, t + 1 + pert.marker_delay_steps, due))
+    landed = (due >= 0) & (due <= t + 1)
+    reported = (reported | now | landed) & done
+    due = jnp.where(~done, _NO_REPORT, jnp.where(landed, _NO_REPORT, due))
+    return reported, due.astype(jnp.int32)
 
 
 def oracle_policy(env) -> Policy:
@@ -187,8 +245,7 @@ def random_policy(env) -> Policy:
     return Policy(init, act)
 
 
-def _wrong_action(env, state, key):
-    _, acceptable, _ = oracle_lib.oracle(env.layout, state.pipeline_state)
+def _wrong_action(env, acceptable, key):
     p = (~acceptable).astype(jnp.float32)
     return jax.random.choice(key, env.num_actions, p=p / p.sum()).astype(jnp.int32)
 
@@ -197,46 +254,61 @@ def make_runner(
     env,
     policy,
     num_steps: int,
-    injection: Injection = Injection(),
+    perturbation: Perturbation = Perturbation(),
     mesh: Mesh | None = None,
-    view_fn: Callable[[Any], AgentView] = household_view,
+    view_fn: Callable[..., AgentView] = household_view,
     max_traces: int = 1,
 ):
-    """A jitted ``run(keys [N, 2], params=None) -> StepLogs`` (leaves [N, ...]).
+    """A jitted ``run(keys [N, 2], params=None, perturbation=None) -> StepLogs``.
 
-    ``params`` is an argument of the compiled program (any pytree of the same shapes:
-    checkpoints, seeds and variants of one model shape share one compilation); a runner
-    traced more than ``max_traces`` times raises :class:`~recapa_jax.tracing.RetraceError`
-    and ``run.trace_count()`` reports the count. ``view_fn`` builds the policy's
-    :class:`AgentView` from the environment state. With ``mesh`` (1-D, e.g. the ``data``
-    mesh of ``make_mesh``) the keys and every leaf of the logs are split along N over its
-    devices and the parameters are replicated; N must then be a multiple of the device
-    count (``run`` raises ValueError otherwise).
+    ``params`` and ``perturbation`` (default: the one given here) are arguments of the
+    compiled program: checkpoints, seeds, variants of one model shape and every
+    perturbation regime share one compilation; a runner traced more than ``max_traces``
+    times raises :class:`~recapa_jax.tracing.RetraceError` and ``run.trace_count()``
+    reports the count. ``view_fn(state, reported)`` builds the policy's
+    :class:`AgentView`. If the policy's ``extras`` hold ``decision_actions`` [P] (its
+    intermediate choices), the logs get ``extras["decision_ok"]`` [P]: whether the oracle
+    accepts each (the override ledger). With ``mesh`` (1-D, e.g. the ``data`` mesh of
+    ``make_mesh``) the keys and every leaf of the logs are split along N over its devices
+    and the parameters are replicated; N must then be a multiple of the device count
+    (``run`` raises ValueError otherwise).
     """
     pol = as_policy(policy)
     observe = pol.observe or (lambda p, c, v, a: c)
-    see = (lambda s: s) if pol.privileged else view_fn
+    default_pert = perturbation.validate().as_arrays()
 
-    def one_episode(params, key):
+    def see(state, reported):
+        return state if pol.privileged else view_fn(state, reported)
+
+    def one_episode(params, pert, key):
         k_reset, k_init, k_steps = jax.random.split(key, 3)
         state = env.reset(k_reset)
-        carry = pol.init(params, k_init, see(state))
+        reported = state.pipeline_state.sg_done
+        due = jnp.full(reported.shape, _NO_REPORT, jnp.int32)
+        carry = pol.init(params, k_init, see(state, reported))
 
         def body(c, t):
-            state, carry = c
+            state, carry, reported, due = c
             k = jax.random.fold_in(k_steps, t)
             k_act, k_inj, k_wrong = jax.random.split(k, 3)
-            view = see(state)
+            view = see(state, reported)
+            marker = view_fn(state, reported).marker_subgoal
+            _, acceptable, _ = oracle_lib.oracle(env.layout, state.pipeline_state)
             action, carry, extras = pol.act(params, carry, view, k_act)
             action = jnp.asarray(action, jnp.int32)
-            inject = jax.random.uniform(k_inj) < injection.prob
-            inject = inject | (t == injection.step)
+            inject = jax.random.uniform(k_inj) < pert.inject_prob
+            inject = inject | (t == pert.inject_step)
             inject = inject & (state.done < 0.5)
-            executed = jnp.where(inject, _wrong_action(env, state, k_wrong), action)
+            executed = jnp.where(inject, _wrong_action(env, acceptable, k_wrong), action)
             new_state = env.step(state, executed)
             carry = observe(params, carry, view, executed)
+            reported, due = update_markers(
+                reported, due, new_state.pipeline_state.sg_done, t, jax.random.fold_in(k, 7), pert
+            )
             valid = state.done < 0.5
             info = new_state.info
+            if isinstance(extras, dict) and "decision_actions" in extras:
+                extras = {**extras, "decision_ok": acceptable[extras["decision_actions"]]}
             log = dict(
                 obs=state.obs,
                 action=action,
@@ -248,11 +320,13 @@ def make_runner(
                 action_ok=info["action_ok"] & valid,
                 oracle_action=info["oracle_action"],
                 subgoal=info["subgoal"],
+                marker_subgoal=marker,
                 extras=extras,
             )
-            return (new_state, carry), log
+            return (new_state, carry, reported, due), log
 
-        (final, _), logs = jax.lax.scan(body, (state, carry), jnp.arange(num_steps))
+        init = (state, carry, reported, due)
+        (final, _, _, _), logs = jax.lax.scan(body, init, jnp.arange(num_steps))
         ws = final.pipeline_state
         task = ws.task
         episode = dict(
@@ -269,42 +343,47 @@ def make_runner(
         )
         return StepLogs(**logs, **episode)
 
-    batched = count_traces(jax.vmap(one_episode, in_axes=(None, 0)), max_traces, "rollout")
+    batched = count_traces(jax.vmap(one_episode, in_axes=(None, None, 0)), max_traces, "rollout")
     if mesh is None:
         jitted = jax.jit(batched)
 
-        def run(keys, params=None):
-            return jitted(params, keys)
+        def run(keys, params=None, perturbation=None):
+            pert = default_pert if perturbation is None else perturbation.validate().as_arrays()
+            return jitted(params, pert, keys)
 
         run.jitted = jitted
     else:
-        run = _sharded(batched, mesh)
+        run = _sharded(batched, mesh, default_pert)
     run.trace_count = batched.trace_count
     return run
 
 
-def _sharded(batched: Callable, mesh: Mesh) -> Callable:
-    """``batched(params, keys)`` jitted with the keys and every output leaf split along
-    axis 0 and the parameters replicated."""
+def _sharded(batched: Callable, mesh: Mesh, default_pert: Perturbation) -> Callable:
+    """``batched(params, perturbation, keys)`` jitted with the keys and every output leaf
+    split along axis 0 and the parameters and perturbation replicated."""
     if len(mesh.axis_names) != 1:
         raise ValueError(f"rollout needs a 1-D mesh, got axes {mesh.axis_names}")
     # every StepLogs leaf leads with N (per-step [N, T, ...], per-episode [N, ...]),
     # so one sharding serves as a prefix for the whole pytree
     sharding = NamedSharding(mesh, PartitionSpec(mesh.axis_names[0]))
     replicated = NamedSharding(mesh, PartitionSpec())
-    jitted = jax.jit(batched, in_shardings=(replicated, sharding), out_shardings=sharding)
+    jitted = jax.jit(
+        batched, in_shardings=(replicated, replicated, sharding), out_shardings=sharding
+    )
     n_dev = mesh.devices.size
 
-    def run(keys, params=None):
+    def run(keys, params=None, perturbation=None):
         n = keys.shape[0]
         if n % n_dev:
             raise ValueError(
                 f"{n} environments cannot be split evenly over the {n_dev} devices of the "
                 f"'{mesh.axis_names[0]}' mesh axis (N must be a multiple of {n_dev})"
             )
+        pert = default_pert if perturbation is None else perturbation.validate().as_arrays()
         # committed arrays elsewhere (another device, other sharding) are moved, not refused
         params = jax.device_put(params, replicated)
-        return jitted(params, jax.device_put(keys, sharding))
+        pert = jax.device_put(pert, replicated)
+        return jitted(params, pert, jax.device_put(keys, sharding))
 
     run.jitted = jitted  # for .lower(...) / cost analysis
     return run
@@ -316,17 +395,17 @@ def run_episodes(
     keys,
     params=None,
     num_steps: int | None = None,
-    injection: Injection = Injection(),
+    perturbation: Perturbation = Perturbation(),
     mesh: Mesh | None = None,
 ):
     """Run ``len(keys)`` episodes (split over ``mesh`` if given). -> StepLogs, [N, T] lead."""
-    runner = make_runner(env, policy, num_steps or env.max_steps, injection, mesh)
+    runner = make_runner(env, policy, num_steps or env.max_steps, perturbation, mesh)
     return runner(keys, params)
 
 
 __all__ = [
     "AgentView",
-    "Injection",
+    "Perturbation",
     "Policy",
     "as_policy",
     "household_view",

@@ -82,3 +82,47 @@ def success_summary(logs, seed: int = 0) -> dict:
         out["decisions"]["mean_retries"] = float(np.asarray(logs.extras["retries"])[valid].mean())
         out["decisions"]["non_top1"] = int((np.asarray(logs.extras["rank"])[valid] > 0).sum())
     return out
+
+
+def override_ledger(logs) -> dict:
+    """What each correction tier changed, labelled by the oracle (valid steps only).
+
+    Needs ``extras["decision_actions"]`` [N, T, 3] (top-1, action tier's choice, final)
+    and ``extras["decision_ok"]`` [N, T, 3] (the oracle accepts it). Per tier: steps it
+    changed the action it was given (``overrides``), of which the given action was wrong
+    and the new one right (``fixes``), right and wrong (``breaks``), or both wrong
+    (``neutral``); all as counts and ``*_rate`` per step. The subgoal tier: forward
+    switches by similarity, how many ran ahead of the true subgoal (``premature``) and
+    how many were undone (``reverted``). Empty when the policy logged no decisions.
+    """
+    ex = logs.extras
+    if "decision_actions" not in ex or "decision_ok" not in ex:
+        return {}
+    valid = np.asarray(logs.valid)
+    acts = np.asarray(ex["decision_actions"])[valid]  # [M, 3]
+    ok = np.asarray(ex["decision_ok"])[valid]
+    steps = int(valid.sum())
+    out = {"steps": steps}
+    for name, a, b in (("action", 0, 1), ("trajectory", 1, 2), ("all_tiers", 0, 2)):
+        over = acts[:, a] != acts[:, b]
+        d = {
+            "overrides": int(over.sum()),
+            "fixes": int((over & ~ok[:, a] & ok[:, b]).sum()),
+            "breaks": int((over & ok[:, a] & ~ok[:, b]).sum()),
+            "neutral": int((over & ~ok[:, a] & ~ok[:, b]).sum()),
+        }
+        for k in list(d):
+            d[f"{k}_rate"] = d[k] / max(steps, 1)
+        out[name] = d
+    if "switch_by_similarity" in ex:
+        by_sim = np.asarray(ex["switch_by_similarity"])[valid]
+        believed = np.asarray(ex["believed_subgoal"])[valid]
+        true = np.asarray(logs.subgoal)[valid]
+        out["subgoal"] = {
+            "similarity_switches": int(by_sim.sum()),
+            "premature": int((by_sim & (believed > true)).sum()),
+            "reverted": int(np.asarray(ex["switch_reverted"])[valid].sum()),
+            "steps_ahead_of_true_subgoal": int((believed > true).sum()),
+            "steps_behind_true_subgoal": int((believed < true).sum()),
+        }
+    return out

@@ -32,10 +32,17 @@ from recapa_jax import pipeline, suites
 from recapa_jax import variants as V
 from recapa_jax.config import ExperimentConfig
 from recapa_jax.reporting import files
+from recapa_jax.reporting.seeds import run_arrays
 
 
 def run_path(out: str, name: str, seed: int) -> str:
+    """The finished marker and payload of a (variant, seed) pair."""
     return os.path.join(out, "runs", f"{name}_seed{seed}.json")
+
+
+def arrays_path(out: str, name: str, seed: int) -> str:
+    """The pair's per-task arrays (:func:`recapa_jax.reporting.seeds.run_arrays`)."""
+    return os.path.join(out, "runs", f"{name}_seed{seed}.npz")
 
 
 class SeedContext:
@@ -48,6 +55,7 @@ class SeedContext:
         self.seed, self.configs, self.out = seed, configs, out
         self._data = None
         self.trained = {}  # training_key -> (params, model, info)
+        self.fitted = {}  # (training_key, correction) -> (fitted correction, report)
         self.evaluated = {}  # evaluation_key -> result payload
 
     def data(self) -> dict:
@@ -56,8 +64,15 @@ class SeedContext:
             suite = suites.get(cfg.suite)
             eps = suite.demonstrations(cfg, progress=False)
             train_eps, _ = pipeline.held_out_split(eps, cfg.data)
+            need_cal = any(
+                c.correction.calibrate and c.correction.any_tier and c.data.calibration
+                for c in self.configs.values()
+            )
             self._data = dict(
                 train_eps=train_eps,
+                calibration_eps=(
+                    suite.calibration_demonstrations(cfg, progress=False) if need_cal else None
+                ),
                 tasks=suite.eval_tasks(cfg),
                 demo_env_steps=int(np.asarray(train_eps.lengths).sum()),
                 oracle_success=float(np.mean(np.asarray(eps.success))),
@@ -83,9 +98,15 @@ class SeedContext:
             self.trained[tkey] = (r.params, r.model, {"variant": cfg.variant, "workdir": workdir})
         params, model, tinfo = self.trained[tkey]
         t_train = time.time() - t0
-        cc = pipeline.resolve_correction(cfg.correction, d["train_eps"])
+        ckey = (tkey, cfg.correction)
+        if ckey not in self.fitted:
+            self.fitted[ckey] = pipeline.fit_correction(cfg, model, params, d["calibration_eps"])
+        cc, calibration = self.fitted[ckey]
+        cc = pipeline.resolve_correction(cc, d["train_eps"])
         logs = pipeline.evaluate(cfg, model, params, cc, d["tasks"])
         out = pipeline.run_summary(cfg, logs, name, self.seed)
+        out["calibration"] = calibration
+        out["arrays"] = run_arrays(logs)
         out.update(
             variant=name,
             trained_as=tinfo["variant"],
@@ -111,6 +132,7 @@ class SeedContext:
         t_train = time.time() - t0
         logs = suite.ppo_evaluator(cfg, make_pol, params)
         out = pipeline.run_summary(cfg, logs, "ppo", self.seed)
+        out["arrays"] = run_arrays(logs)
         out.update(
             variant="ppo",
             ppo_step_budget=budget,
@@ -147,7 +169,8 @@ def run_pairs(
         if ctx is None:
             ctx = contexts[seed] = SeedContext(seed, configs[seed], out)
         t0 = time.time()
-        res = ctx.result(name)
+        res = dict(ctx.result(name))
+        arrays = res.pop("arrays")
         d = ctx.data()
         v = V.get(name)
         payload = {
@@ -161,7 +184,8 @@ def run_pairs(
             "oracle_demo_success": d["oracle_success"],
             "wall_seconds": time.time() - t0,
         }
-        files.write_json(run_path(out, name, seed), payload, indent=1)
+        files.write_npz(arrays_path(out, name, seed), arrays)
+        files.write_json(run_path(out, name, seed), payload, indent=1)  # the marker: last
         if not progress:
             echo(f"  {name} seed {seed}: success {payload['success']['overall']['value']:.3f}")
     bar.close()
@@ -169,11 +193,15 @@ def run_pairs(
 
 
 def load_runs(out: str, pairs: Sequence[tuple[str, int]]) -> dict[str, list[dict]]:
-    """The finished payloads of ``pairs``: {variant: [payload per seed]}."""
+    """The finished payloads of ``pairs``: {variant: [payload per seed]}, each with its
+    per-task arrays under ``"arrays"``."""
     import json
 
     per_variant: dict[str, list[dict]] = {}
     for name, seed in pairs:
         with open(run_path(out, name, seed)) as f:
-            per_variant.setdefault(name, []).append(json.load(f))
+            payload = json.load(f)
+        with np.load(arrays_path(out, name, seed)) as z:
+            payload["arrays"] = {k: z[k] for k in z.files}
+        per_variant.setdefault(name, []).append(payload)
     return per_variant

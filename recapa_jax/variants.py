@@ -196,6 +196,14 @@ for _v in VARIANTS.values():
     if _v.group is not None:
         GROUPS.setdefault(_v.group, []).append(_v.name)
 del _v
+# the full model's row of each table: what a variant's paired difference is against
+GROUP_REFERENCE = {
+    "levels": "hpcc_full",
+    "alignment": "alignment_full",
+    "coupling": "joint",
+    "prediction": "full_hpcc",
+    "baselines": "recapa",
+}
 GROUP_TITLES = {
     "levels": "HPCC levels (Table 5 top, Table 7)",
     "alignment": "Alignment (Table 5 bottom)",
@@ -291,6 +299,7 @@ def evaluation_key(cfg: ExperimentConfig, kind: str = "recapa") -> str:
 
 __all__ = [
     "GROUPS",
+    "GROUP_REFERENCE",
     "GROUP_TITLES",
     "HIRO_FROM_DATA",
     "VARIANTS",

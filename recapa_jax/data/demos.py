@@ -2,7 +2,7 @@
 
 ``generate_demos(env, num_episodes, seed)`` runs the oracle in chunks of
 ``chunk`` environments (one compiled runner reused for every chunk) with a
-progress bar, and returns :class:`~recapa_jax.data.episodes.Episodes`. The same
+progress bar, and returns :class:`~recapa_jax.episodes.Episodes`. The same
 seed gives the same dataset. ``save_demos`` / ``load_demos`` write one ``.npz``
 with the arrays and the metadata (environment config, seed, package version).
 """
@@ -20,8 +20,8 @@ from tqdm.auto import tqdm
 
 import recapa_jax
 from recapa_jax import rollout
-from recapa_jax.data.episodes import Episodes
 from recapa_jax.envs.config import EnvConfig
+from recapa_jax.episodes import Episodes
 
 
 def logs_to_episodes(logs: rollout.StepLogs) -> Episodes:
@@ -69,7 +69,10 @@ def generate_demos(
         raise ValueError(f"chunk must be >= 1, got {chunk}")
     chunk = min(chunk, num_episodes)
     runner = rollout.make_runner(
-        env, rollout.oracle_policy(env), env.max_steps, rollout.Injection(prob=inject_prob)
+        env,
+        rollout.oracle_policy(env),
+        env.max_steps,
+        rollout.Perturbation(inject_prob=inject_prob),
     )
     base = jax.random.PRNGKey(seed)
     parts = []
@@ -88,7 +91,11 @@ def generate_demos(
 def save_demos(path: str, episodes: Episodes, env_config: EnvConfig, seed: int, **meta) -> None:
     """Write episodes and their metadata to ``path`` (.npz)."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fields = {f.name: np.asarray(getattr(episodes, f.name)) for f in dataclasses.fields(Episodes)}
+    fields = {
+        f.name: np.asarray(getattr(episodes, f.name))
+        for f in dataclasses.fields(Episodes)
+        if getattr(episodes, f.name) is not None
+    }
     metadata = {
         "env_config": dataclasses.asdict(env_config),
         "seed": seed,
@@ -105,8 +112,9 @@ def load_demos(path: str) -> tuple[Episodes, dict]:
             raise ValueError(f"{path} is not a recapa-jax demonstrations file (no metadata)")
         meta = json.loads(str(f["__metadata__"]))
         names = [fl.name for fl in dataclasses.fields(Episodes)]
-        missing = [n for n in names if n not in f]
+        optional = {"labels"}
+        missing = [n for n in names if n not in f and n not in optional]
         if missing:
             raise ValueError(f"{path} lacks fields {missing}")
-        eps = Episodes(**{n: f[n] for n in names})
+        eps = Episodes(**{n: f[n] for n in names if n in f})
     return eps, meta

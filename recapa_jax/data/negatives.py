@@ -103,11 +103,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from recapa_jax.envs import scene, skills, tasks
-
-ACTION_ERROR, TIMING_ERROR, LOGIC_ERROR, SEQUENCE_ERROR = range(4)
-KINDS = ("action_error", "timing_error", "logic_error", "sequence_error")
-NUM_KINDS = len(KINDS)
-NO_ERROR = -1  # no corruption possible (the window is returned unchanged)
+from recapa_jax.envs.error_types import (
+    ACTION_ERROR,
+    KINDS,
+    LOGIC_ERROR,
+    NO_ERROR,
+    NUM_KINDS,
+    SEQUENCE_ERROR,
+    TIMING_ERROR,
+)
 
 _GOTO, _PICK, _PLACE, _OPEN, _CLOSE, _TOGGLE = (
     skills.GOTO,

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from recapa_jax.data.episodes import Episodes
+from recapa_jax.episodes import Episodes
 
 
 @dataclass(frozen=True)

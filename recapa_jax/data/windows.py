@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from recapa_jax.data.episodes import Episodes
+from recapa_jax.episodes import Episodes
 from recapa_jax.models.types import Batch, Views, Window
 
 if TYPE_CHECKING:
@@ -83,6 +83,12 @@ def validate_episodes(episodes: Episodes, config: ModelConfig) -> None:
     if not np.array_equal(valid, np.arange(t)[None, :] < lengths[:, None]):
         raise ValueError("Episodes.valid must be the prefix mask t < lengths[e]")
     va = actions[valid]
+    if episodes.labels is not None:
+        if episodes.labels.shape != (e, t):
+            raise ValueError(
+                f"Episodes.labels has shape {episodes.labels.shape}, expected {(e, t)}"
+            )
+        va = np.concatenate([va, np.asarray(episodes.labels)[valid]])
     if va.min() < 0 or va.max() >= config.num_actions:
         raise ValueError(
             f"Episodes.actions in [{va.min()}, {va.max()}] outside [0, "
@@ -249,7 +255,7 @@ def batch_from_anchors(
         negatives=negatives,
         neg_valid=neg_valid,
         neg_kind=kind,
-        label=episodes.actions[ep, t].astype(jnp.int32),
+        label=episodes.targets[ep, t].astype(jnp.int32),
         subgoal_index=episodes.subgoal_index[ep, t].astype(jnp.int32),
         num_subgoals=episodes.num_subgoals[ep].astype(jnp.int32),
         subgoal_tokens=episodes.subgoal_tokens[ep].astype(jnp.int32),

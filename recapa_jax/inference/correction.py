@@ -1,26 +1,43 @@
-"""The three-tier inference correction of ReCAPA (paper Section 3.4).
+"""The three-tier inference correction of ReCAPA (paper Section 3.4), with calibrated,
+gated overrides.
 
 Each tier is a pure function on arrays, tested on constructed inputs;
 :func:`recapa_jax.inference.policy.make_policy` composes them for one environment at one
-step.
+step. Every rule keeps the paper's shape; its numbers (:class:`CorrectionKnobs`) are
+traced values, fitted per run on a calibration split
+(:mod:`recapa_jax.calibration`), and two safeguards the paper does not have are
+part of every rule (with defaults that switch them off, so the paper's rule is the
+special case ``gate = inf, margin = -inf, confirm = 1``):
+
+- **a gate on the policy's own uncertainty**: a tier may replace the policy's top-1
+  only when the top-1's probability is below ``gate``;
+- **scores relative to the top-1**: a candidate must beat the top-1's own score by
+  ``margin``, not just pass an absolute threshold.
+
+The tiers:
 
 - **Action tier** (:func:`action_tier`): the top-K actions by logit; candidate k is
-  accepted if the predicted subgoal representation after appending it is
-  similar enough to the current subgoal's text embedding (``sim_k > threshold``).
-  If none passes, the threshold is relaxed by ``relax_step`` and retried, up to
-  ``retries`` times; after the last retry the highest-logit action is taken.
-  The first accepted candidate in logit order wins.
-- **Subgoal tier** (:func:`subgoal_switch`): the current subgoal advances when the
-  planner's completion criterion says it is done, or when the window's
-  alignment with it falls below ``switch_threshold`` while alignment with the
-  next one exceeds it by ``switch_margin``.
-- **Trajectory tier** (:func:`trajectory_tier`): each candidate (those the action
-  tier accepted at its final threshold, all K if none) is appended to the
-  trajectory buffer and scored by prompt-trajectory consistency
-  ``score = -SinkhornDivergence(mu_traj, nu_prompt)``; the best-scoring
-  candidate is chosen (an argmax, not the first above a threshold). If the best
-  score is below ``trajectory_threshold``, fall back to the action-level choice
-  by combined score ``logit_z + similarity`` (logits standardised over the K).
+  accepted if the predicted subgoal representation after appending it is similar enough
+  to the current subgoal's text embedding (``sim_k > threshold``; for k > 0 also
+  ``sim_k - sim_0 > margin`` and ``p_top1 < gate``). If none passes, the threshold is
+  relaxed by ``relax_step`` and retried, up to ``retries`` times; after the last retry
+  the highest-logit action is taken. The first accepted candidate in logit order wins.
+- **Subgoal tier** (:func:`subgoal_switch`): the believed subgoal advances to the next
+  one when the window's alignment with the current subgoal is below ``switch_threshold``
+  and alignment with the next exceeds it by ``switch_margin``, for ``switch_confirm``
+  consecutive steps. The planner's completion markers are a floor the belief never goes
+  below (an exact marker is never fought); with ``reversible``, a similarity switch that
+  ran ahead of the markers is undone when the previous subgoal aligns better again by
+  the margin (again for ``switch_confirm`` steps).
+- **Trajectory tier** (:func:`trajectory_tier`): each candidate (those the action tier
+  accepted at its final threshold, all K if none) is appended to the trajectory buffer
+  and scored by prompt-trajectory consistency ``score = -SinkhornDivergence(mu_traj,
+  nu_prompt)``; the best-scoring candidate is chosen (an argmax, not the first above a
+  threshold) when its score is at least ``trajectory_threshold``, beats the action
+  tier's choice by ``trajectory_margin`` and ``p_top1 < trajectory_gate``. Otherwise it
+  falls back to the action-level choice: the paper's combined score ``logit_z +
+  similarity`` (logits standardised over the K), or the action tier's own pick
+  (``trajectory_fallback="action_tier"``).
 
 Decision codes logged per step (``TIER_*``): which rule picked the action.
 """
@@ -28,33 +45,94 @@ Decision codes logged per step (``TIER_*``): which rule picked the action.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax.numpy as jnp
+from flax import struct
 
 TIER_PLAIN, TIER_ACTION, TIER_ACTION_FALLBACK, TIER_TRAJECTORY, TIER_TRAJECTORY_FALLBACK = range(5)
 TIER_NAMES = ("plain", "action", "action_fallback", "trajectory", "trajectory_fallback")
 TIER_SETTINGS = ("off", "action", "subgoal", "trajectory", "all")
+FALLBACKS = ("combined", "action_tier")
+# the numeric fields that are traced (CorrectionKnobs); the rest shape the program
+KNOB_FIELDS = (
+    "use_action_tier",
+    "use_subgoal_tier",
+    "use_trajectory_tier",
+    "action_threshold",
+    "relax_step",
+    "action_gate",
+    "action_margin",
+    "switch_threshold",
+    "switch_margin",
+    "switch_confirm",
+    "trajectory_threshold",
+    "trajectory_gate",
+    "trajectory_margin",
+)
+
+
+@struct.dataclass
+class CorrectionKnobs:
+    """The correction's numbers as traced scalars (one compiled rollout serves every
+    calibrated value; with ``traced_tiers`` also which tiers run). Field meanings:
+    :class:`CorrectionConfig`."""
+
+    use_action_tier: bool
+    use_subgoal_tier: bool
+    use_trajectory_tier: bool
+    action_threshold: float
+    relax_step: float
+    action_gate: float
+    action_margin: float
+    switch_threshold: float
+    switch_margin: float
+    switch_confirm: int
+    trajectory_threshold: float
+    trajectory_gate: float
+    trajectory_margin: float
 
 
 @dataclasses.dataclass(frozen=True)
 class CorrectionConfig:
-    """Thresholds, K, retries and margins of the correction (static).
+    """Which tiers run, their static sizes, and their numbers (see the module docstring).
 
-    ``use_*`` switch each tier; all off = the plain greedy policy.
+    ``use_*`` switch each tier; all off = the plain greedy policy. The defaults of the
+    numbers are the paper's hand-set values with the gates and margins off; the main job
+    replaces them by calibrated ones (``calibrate``, see
+    :func:`recapa_jax.calibration.calibrate`) and records the fitted values in
+    the run's config.
     """
 
     use_action_tier: bool = True
     use_subgoal_tier: bool = True
     use_trajectory_tier: bool = True
+    # the tier switches are traced too: one compiled rollout serves the plain policy,
+    # each tier alone and all tiers (every tier is computed, its result selected); False
+    # compiles only the tiers that are on (what the throughput benchmarks time)
+    traced_tiers: bool = True
     top_k: int = 5
+    retries: int = 3
+    # action tier
     action_threshold: float = 0.6
     relax_step: float = 0.15
-    retries: int = 3
+    action_gate: float = math.inf
+    action_margin: float = -math.inf
+    # subgoal tier
     switch_threshold: float = 0.4
     switch_margin: float = 0.1
+    switch_confirm: int = 1
+    reversible: bool = True
+    # trajectory tier
     trajectory_threshold: float = -1.5
+    trajectory_gate: float = math.inf
+    trajectory_margin: float = -math.inf
+    trajectory_fallback: str = "combined"
     sinkhorn_epsilon: float = 0.05
     sinkhorn_iters: int = 30
+    # fit the numbers on the calibration split before evaluation (the main job)
+    calibrate: bool = True
+    calibration_target: float = 0.01
     # > 0: open-loop subgoal schedule (the HIRO baseline): the believed subgoal
     # advances every ``fixed_subgoal_interval`` steps, ignoring completion markers;
     # -1: the same with the interval derived from the run's demonstrations (the mean
@@ -70,6 +148,19 @@ class CorrectionConfig:
             )
         if self.switch_margin < 0:
             raise ValueError(f"switch_margin must be >= 0, got {self.switch_margin}")
+        if self.switch_confirm < 1:
+            raise ValueError(f"switch_confirm must be >= 1, got {self.switch_confirm}")
+        if self.action_gate < 0 or self.trajectory_gate < 0:
+            raise ValueError(
+                f"action_gate and trajectory_gate must be >= 0 (inf = no gate, 0 = the tier "
+                f"never overrides), got {self.action_gate}, {self.trajectory_gate}"
+            )
+        if self.trajectory_fallback not in FALLBACKS:
+            raise ValueError(
+                f"trajectory_fallback must be one of {FALLBACKS}, got {self.trajectory_fallback!r}"
+            )
+        if not 0 < self.calibration_target < 1:
+            raise ValueError(f"calibration_target must be in (0, 1), got {self.calibration_target}")
         if self.fixed_subgoal_interval < -1:
             raise ValueError(
                 "fixed_subgoal_interval must be >= 0 (steps) or -1 (from the "
@@ -100,20 +191,52 @@ class CorrectionConfig:
             use_trajectory_tier="trajectory" in on,
         )
 
+    def knobs(self) -> CorrectionKnobs:
+        """The numbers (and tier switches) as traced scalars."""
 
-def action_tier(logits_k, sim_k, threshold: float, relax_step: float, retries: int):
+        def arr(f, v):
+            if f.startswith("use_"):
+                return jnp.asarray(v, bool)
+            return jnp.asarray(v, jnp.int32 if f == "switch_confirm" else jnp.float32)
+
+        return CorrectionKnobs(**{f: arr(f, getattr(self, f)) for f in KNOB_FIELDS})
+
+    def structure(self) -> CorrectionConfig:
+        """This config with every traced value at its default (tier switches on when they
+        are traced): equal for configs that compile to the same program (the rollout
+        cache key)."""
+        base = CorrectionConfig()
+        fields = [f for f in KNOB_FIELDS if self.traced_tiers or not f.startswith("use_")]
+        return dataclasses.replace(self, **{f: getattr(base, f) for f in fields})
+
+
+def action_tier(
+    sim_k,
+    threshold,
+    relax_step,
+    retries: int,
+    p_top1=0.0,
+    gate=jnp.inf,
+    margin=-jnp.inf,
+):
     """Threshold relaxation over candidates sorted by logit (descending).
 
     Args:
-      logits_k: [K] candidate logits, sorted descending (index 0 = top-1).
-      sim_k: [K] similarity of each candidate's predicted subgoal to the current one.
+      sim_k: [K] similarity of each candidate's predicted subgoal to the current one
+        (index 0 = the policy's top-1).
+      threshold, relax_step: the first level and its decrement per retry ([] each).
+      retries: static number of relaxations.
+      p_top1, gate, margin: candidates k > 0 also need ``p_top1 < gate`` and
+        ``sim_k - sim_0 > margin`` (the paper's rule: gate inf, margin -inf).
     Returns:
       (index [] int32 into K, accepted [] bool, retries_used [] int32,
        final_pass [K] bool: candidates above the last threshold tried)
     """
-    del logits_k
+    k = sim_k.shape[0]
     levels = threshold - relax_step * jnp.arange(retries + 1)  # [R+1]
-    passes = sim_k[None, :] > levels[:, None]  # [R+1, K]
+    may_override = (p_top1 < gate) & (sim_k - sim_k[0] > margin)
+    allowed = jnp.where(jnp.arange(k) == 0, True, may_override)  # [K]
+    passes = (sim_k[None, :] > levels[:, None]) & allowed[None, :]  # [R+1, K]
     any_pass = passes.any(-1)
     first_level = jnp.argmax(any_pass)  # first retry level with a pass
     accepted = any_pass.any()
@@ -123,32 +246,78 @@ def action_tier(logits_k, sim_k, threshold: float, relax_step: float, retries: i
     return idx, accepted, retries_used, final_pass
 
 
-def subgoal_switch(current, num_subgoals, sims, planner_done, threshold: float, margin: float):
-    """Advance the current subgoal. sims [S] window-subgoal similarities.
+def subgoal_switch(
+    current,
+    floor,
+    num_subgoals,
+    sims,
+    count,
+    threshold,
+    margin,
+    confirm=1,
+    reversible: bool = False,
+):
+    """One step of the believed subgoal.
 
-    Returns (new_current [] int32, switched [] bool, by_planner [] bool).
+    Args:
+      current: [] int32 believed subgoal before this step.
+      floor: [] int32 the planner's markers (the first subgoal not reported complete,
+        capped at the last): the belief never goes below it.
+      num_subgoals: [] int32; sims: [S] window-subgoal similarities.
+      count: [] int32 consecutive steps the pending switch condition held (signed:
+        > 0 forward, < 0 backward).
+      threshold, margin, confirm: the switch rule (see the module docstring).
+      reversible: static; allow undoing a similarity switch that ran ahead of the floor.
+    Returns:
+      (new current [] int32, new count [] int32, by_similarity [] bool: a forward
+       switch by similarity this step, reverted [] bool: a backward switch this step)
     """
-    nxt = jnp.minimum(current + 1, num_subgoals - 1)
-    has_next = current + 1 < num_subgoals
-    s_cur = sims[current]
-    s_next = sims[nxt]
-    by_sim = has_next & (s_cur < threshold) & (s_next > s_cur + margin)
-    by_planner = has_next & planner_done
-    switched = by_sim | by_planner
-    return jnp.where(switched, nxt, current).astype(jnp.int32), switched, by_planner & ~by_sim
+    last = num_subgoals - 1
+    cur = jnp.maximum(current, floor)
+    nxt = jnp.minimum(cur + 1, last)
+    prv = jnp.maximum(cur - 1, 0)
+    fwd = (cur < last) & (sims[cur] < threshold) & (sims[nxt] > sims[cur] + margin)
+    back = jnp.bool_(False)
+    if reversible:
+        back = (cur > floor) & (sims[prv] > sims[cur] + margin)
+    count = jnp.where(fwd, jnp.maximum(count, 0) + 1, jnp.where(back, jnp.minimum(count, 0) - 1, 0))
+    go_fwd = fwd & (count >= confirm)
+    go_back = back & (-count >= confirm)
+    new = jnp.where(go_fwd, nxt, jnp.where(go_back, prv, cur))
+    count = jnp.where(go_fwd | go_back, 0, count)
+    return new.astype(jnp.int32), count.astype(jnp.int32), go_fwd, go_back
 
 
-def trajectory_tier(scores_k, eligible_k, logits_k, sim_k, threshold: float):
+def trajectory_tier(
+    scores_k,
+    eligible_k,
+    logits_k,
+    sim_k,
+    threshold,
+    ref=0,
+    p_top1=0.0,
+    gate=jnp.inf,
+    margin=-jnp.inf,
+    fallback: str = "combined",
+):
     """Argmax of the Sinkhorn consistency score over eligible candidates.
 
-    Args: scores_k, logits_k, sim_k: [K]; eligible_k: [K] bool (all False = all eligible).
+    Args: scores_k, logits_k, sim_k: [K]; eligible_k: [K] bool (all False = all
+      eligible); threshold: the paper's absolute fallback threshold; ref: [] int32 the
+      action tier's choice; p_top1, gate, margin: the override also needs ``p_top1 <
+      gate`` and ``score_best - score_ref > margin``; fallback (static): "combined" (the
+      paper's logit_z + similarity argmax) or "action_tier" (``ref``).
     Returns (index [] int32, fell_back [] bool).
     """
     elig = jnp.where(eligible_k.any(), eligible_k, jnp.ones_like(eligible_k))
     masked = jnp.where(elig, scores_k, -jnp.inf)
     best = jnp.argmax(masked).astype(jnp.int32)
-    fell_back = masked[best] < threshold
-    z = (logits_k - logits_k.mean()) / (logits_k.std() + 1e-6)
-    combined = jnp.where(elig, z + sim_k, -jnp.inf)
-    fallback = jnp.argmax(combined).astype(jnp.int32)
-    return jnp.where(fell_back, fallback, best), fell_back
+    take = (masked[best] >= threshold) & (p_top1 < gate)
+    take = take & (scores_k[best] - scores_k[ref] > margin)
+    if fallback == "combined":
+        z = (logits_k - logits_k.mean()) / (logits_k.std() + 1e-6)
+        combined = jnp.where(elig, z + sim_k, -jnp.inf)
+        other = jnp.argmax(combined).astype(jnp.int32)
+    else:
+        other = jnp.asarray(ref, jnp.int32)
+    return jnp.where(take, best, other), ~take

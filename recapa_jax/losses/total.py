@@ -7,9 +7,17 @@ Stage 2 (joint fine-tuning)::
             + lambda_sinkhorn * L_align(mu = trajectory tokens, nu = prompt tokens)
             + lambda_bc * L_bc                                 action head, cross-entropy
             + lambda_subgoal * (L_subgoal(z^s) + L_subgoal(z_hat^s))   subgoal-text alignment
+            + lambda_rank_action * L_rank(sim(z_hat^s(candidate), subgoal text))
+            + lambda_rank_trajectory * L_rank(-S_eps(mu(candidate), nu))
 
 with the paper's defaults lambda_pred 0.5, lambda_score 0.2, lambda_sinkhorn 0.1
-(lambda_bc and lambda_subgoal are ours, 1.0). Stage 1 (contrastive pre-training of the
+(lambda_bc and lambda_subgoal are ours, 1.0). The two ranking terms
+(:mod:`recapa_jax.losses.ranking`) are beyond the paper: they train the action tier's
+similarity and the trajectory tier's score on what they rank at inference, the expert's
+action against the policy's own top-K alternatives and the four hard-negative types
+(``lambda_rank_* = 0`` is the paper's loss, the ``paper_losses`` variant). The subgoal
+alignment reads z^s of the window with a_t unknown when the subgoal tier scores it that
+way (``ModelConfig.subgoal_window_mode``). Stage 1 (contrastive pre-training of the
 window encoders) is, for every encoder level, an InfoNCE between the anchor window and a
 window of the same episode on the same subgoal (positive), against the hard-negative
 windows at that level and the in-batch windows.
@@ -25,6 +33,7 @@ import jax.numpy as jnp
 
 from recapa_jax.losses.behaviour_cloning import behaviour_cloning
 from recapa_jax.losses.infonce import distinct_anchor_mask, info_nce
+from recapa_jax.losses.ranking import candidate_ranking_loss
 from recapa_jax.losses.score_matching import REDUCTIONS, WEIGHTINGS, dsm_loss
 from recapa_jax.losses.subgoal_alignment import subgoal_alignment_loss
 from recapa_jax.models.recapa import Recapa, as_model
@@ -57,12 +66,24 @@ class LossConfig:
     use_bc: bool = True
     use_subgoal_alignment: bool = True
     align_predicted_subgoal: bool = True
+    # ranking losses (beyond the paper; 0 = off)
+    lambda_rank_action: float = 0.5
+    lambda_rank_trajectory: float = 0.5
+    rank_candidates: int = 4
+    rank_temperature: float = 0.1
+    rank_trajectory_temperature: float = 0.05
 
     def __post_init__(self):
         object.__setattr__(self, "sigmas", tuple(float(s) for s in self.sigmas))
         if not self.sigmas or min(self.sigmas) <= 0:
             raise ValueError(f"LossConfig.sigmas must be positive, got {self.sigmas}")
-        for name in ("temperature", "subgoal_temperature", "sinkhorn_epsilon"):
+        for name in (
+            "temperature",
+            "subgoal_temperature",
+            "sinkhorn_epsilon",
+            "rank_temperature",
+            "rank_trajectory_temperature",
+        ):
             if getattr(self, name) <= 0:
                 raise ValueError(f"LossConfig.{name} must be > 0, got {getattr(self, name)}")
         for name in (
@@ -71,6 +92,8 @@ class LossConfig:
             "lambda_sinkhorn",
             "lambda_bc",
             "lambda_subgoal",
+            "lambda_rank_action",
+            "lambda_rank_trajectory",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"LossConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -82,6 +105,18 @@ class LossConfig:
             raise ValueError(f"LossConfig.score_reduction={self.score_reduction!r}")
         if self.sinkhorn_iters <= 0:
             raise ValueError(f"LossConfig.sinkhorn_iters must be > 0, got {self.sinkhorn_iters}")
+        if self.rank_candidates < 1:
+            raise ValueError(f"LossConfig.rank_candidates must be >= 1, got {self.rank_candidates}")
+
+    @property
+    def rank_levels(self) -> tuple[str, ...]:
+        """Levels whose correction score gets a ranking loss (lambda > 0)."""
+        out = []
+        if self.lambda_rank_action > 0:
+            out.append("action")
+        if self.lambda_rank_trajectory > 0:
+            out.append("trajectory")
+        return tuple(out)
 
     def replace(self, **changes) -> LossConfig:
         return dataclasses.replace(self, **changes)
@@ -99,13 +134,20 @@ def stage2_terms(
 
     Returns ({term: scalar}, {metric: scalar}); terms switched off are absent. Terms:
     ``bc``, ``pred_<level>`` (InfoNCE from <level> to the next enabled level),
-    ``score_<level>``, ``align`` (Sinkhorn / KL), ``subgoal``, ``subgoal_pred``.
+    ``score_<level>``, ``align`` (Sinkhorn / KL), ``subgoal``, ``subgoal_pred``,
+    ``rank_action``, ``rank_trajectory``.
     """
     m = as_model(model)
     cfg = m.config
     k_noise, k_drop = jax.random.split(key)
     with_score = loss_cfg.use_score and loss_cfg.lambda_score > 0
     hard = loss_cfg.use_prediction and loss_cfg.hard_negatives
+    rank_levels = tuple(
+        lv
+        for lv in loss_cfg.rank_levels
+        if (lv == "action" and ("action", "subgoal") in cfg.prediction_pairs)
+        or (lv == "trajectory" and "trajectory" in cfg.hpcc_levels)
+    )
     out = m.apply(
         params,
         batch,
@@ -113,6 +155,8 @@ def stage2_terms(
         hard,
         with_score,
         _deterministic(m),
+        loss_cfg.rank_candidates if rank_levels else 0,
+        rank_levels,
         method=Recapa.train_forward,
         rngs={"noise": k_noise, "dropout": k_drop},
     )
@@ -161,7 +205,7 @@ def stage2_terms(
         )
         terms["align"] = jnp.mean(div)
     if loss_cfg.use_subgoal_alignment and "subgoal" in cfg.hpcc_levels:
-        reps = {"subgoal": out["z"]["subgoal"]}
+        reps = {"subgoal": out["z_align"]["subgoal"]}
         if loss_cfg.align_predicted_subgoal and ("action", "subgoal") in cfg.prediction_pairs:
             reps["subgoal_pred"] = out["z_hat"]["action"]
         for name, z in reps.items():
@@ -176,6 +220,36 @@ def stage2_terms(
             )
             terms[name] = loss
             metrics[f"{name}_acc"] = am["acc"]
+    if "rank_action_z" in out:
+        goal = jnp.take_along_axis(
+            out["subgoal_text"], batch.subgoal_index[:, None, None], axis=1
+        )  # [B, 1, d]
+        sims = jnp.einsum(
+            "bcd,bd->bc", l2_normalize(out["rank_action_z"]), l2_normalize(goal[:, 0])
+        )
+        loss, rm_ = candidate_ranking_loss(
+            sims, out["rank_valid_action"], loss_cfg.rank_temperature
+        )
+        terms["rank_action"] = loss
+        metrics["rank_action_acc"] = rm_["acc"]
+    if "rank_traj_tokens" in out:
+        tok = l2_normalize(out["rank_traj_tokens"])  # [B, C, Tc, d]
+        nu = l2_normalize(out["prompt_tokens"])[:, None]  # [B, 1, Lp, d]
+        nu_w = out["prompt_mask"].astype(jnp.float32)[:, None]
+        div = alignment_divergence(
+            "sinkhorn",
+            tok,
+            jnp.broadcast_to(nu, (*tok.shape[:2], *nu.shape[2:])),
+            out["rank_traj_mask"].astype(jnp.float32),
+            jnp.broadcast_to(nu_w, (*tok.shape[:2], nu_w.shape[-1])),
+            epsilon=loss_cfg.sinkhorn_epsilon,
+            num_iters=loss_cfg.sinkhorn_iters,
+        )  # [B, C]
+        loss, rm_ = candidate_ranking_loss(
+            -div, out["rank_valid_trajectory"], loss_cfg.rank_trajectory_temperature
+        )
+        terms["rank_trajectory"] = loss
+        metrics["rank_trajectory_acc"] = rm_["acc"]
     return terms, metrics
 
 
@@ -187,13 +261,16 @@ def stage2_weights(loss_cfg: LossConfig) -> dict:
         "score": loss_cfg.lambda_score,
         "align": loss_cfg.lambda_sinkhorn,
         "subgoal": loss_cfg.lambda_subgoal,
+        "rank_action": loss_cfg.lambda_rank_action,
+        "rank_trajectory": loss_cfg.lambda_rank_trajectory,
     }
 
 
 def weighted_total(terms: dict, weights: dict) -> jnp.ndarray:
     total = jnp.zeros((), jnp.float32)
     for name, value in terms.items():
-        total = total + weights[name.split("_")[0]] * value
+        w = weights[name] if name in weights else weights[name.split("_")[0]]
+        total = total + w * value
     return total
 
 

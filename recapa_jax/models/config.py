@@ -29,6 +29,7 @@ LEVELS = ("action", "subgoal", "trajectory")
 # Top-level module names of the composed model (params["params"][name]).
 MODULE_NAMES = (
     "text_encoder",
+    "prompt_token_encoder",
     "action_encoder",
     "action_head",
     "action_predictor",
@@ -41,13 +42,27 @@ MODULE_NAMES = (
 
 # Parameter groups by level, for "Frozen Traj-Level" and the Separate-* stage orders.
 PARAM_GROUPS = {
-    "text": ("text_encoder",),
+    "text": ("text_encoder", "prompt_token_encoder"),
     "action": ("action_encoder", "action_head", "action_predictor", "score_action"),
     "subgoal": ("subgoal_encoder", "subgoal_predictor", "score_subgoal"),
     "trajectory": ("trajectory_encoder",),
 }
 
+# Modules never trained (stage_frozen adds them to every stage's frozen set).
+ALWAYS_FROZEN = ("prompt_token_encoder",)
+
 TEXT_ENCODERS = ("transformer", "bag")
+OBS_ENCODERS = ("mlp", "babyai_grid")
+# How the prompt tokens nu of the trajectory tier are produced: "trainable" (the text
+# encoder's token head, trained by every loss, alignment included: the first build, whose
+# nu collapsed), "stop_gradient" (the text encoder's token head, but the alignment and
+# ranking terms do not train it), "frozen" (a separate text encoder that is never
+# trained, standing in for the paper's frozen Nomic encoder).
+PROMPT_TOKEN_MODES = ("trainable", "stop_gradient", "frozen")
+# Which subgoal-level window the subgoal tier scores at step t: "current" (ending at t,
+# o_t seen, a_t unknown: what the subgoal alignment loss trains) or "previous" (ending at
+# t-1: the first build's inference mode, which trained on windows ending at t with a_t).
+SUBGOAL_WINDOW_MODES = ("current", "previous")
 WINDOW_POOLS = ("mean", "last")
 DTYPES = ("float32", "bfloat16")
 
@@ -93,6 +108,11 @@ class ModelConfig:
     window_pool: str = "mean"
     # pluggable text encoder: "transformer" (token embedding + Transformer) or "bag"
     text_encoder: str = "transformer"
+    # observation encoder: "mlp" (MJX state vector) or "babyai_grid" (BabyAI's 7x7 grid)
+    obs_encoder: str = "mlp"
+    # the prompt tokens nu (see PROMPT_TOKEN_MODES) and the subgoal tier's window
+    prompt_tokens: str = "stop_gradient"
+    subgoal_window_mode: str = "current"
     # the action head reads the task: the pooled prompt and current-subgoal text
     # embeddings are concatenated to the policy feature (the paper's generator takes
     # the prompt embedding as input; without it the head cannot know which object
@@ -157,6 +177,20 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.window_pool={self.window_pool!r}; expected one of {WINDOW_POOLS}"
             )
+        if self.prompt_tokens not in PROMPT_TOKEN_MODES:
+            raise ValueError(
+                f"ModelConfig.prompt_tokens={self.prompt_tokens!r}; expected one of "
+                f"{PROMPT_TOKEN_MODES}"
+            )
+        if self.subgoal_window_mode not in SUBGOAL_WINDOW_MODES:
+            raise ValueError(
+                f"ModelConfig.subgoal_window_mode={self.subgoal_window_mode!r}; expected one of "
+                f"{SUBGOAL_WINDOW_MODES}"
+            )
+        if self.obs_encoder not in OBS_ENCODERS:
+            raise ValueError(
+                f"ModelConfig.obs_encoder={self.obs_encoder!r}; expected one of {OBS_ENCODERS}"
+            )
         if self.text_encoder not in TEXT_ENCODERS:
             raise ValueError(
                 f"ModelConfig.text_encoder={self.text_encoder!r}; expected one of {TEXT_ENCODERS}"
@@ -217,6 +251,8 @@ class ModelConfig:
     def module_names(self) -> tuple[str, ...]:
         """Top-level modules this configuration creates."""
         names = ["text_encoder", "action_encoder", "action_head"]
+        if self.prompt_tokens == "frozen" and "trajectory" in self.hpcc_levels:
+            names.append("prompt_token_encoder")
         for src, _ in self.prediction_pairs:
             names.append(f"{src}_predictor")
         for lv in self.score_levels:

@@ -1,5 +1,6 @@
-"""Per-step embeddings: an MLP over the MJX state observation (standing in for the
-paper's visual embeddings) and an action embedding.
+"""Per-step embeddings: an observation encoder (``ModelConfig.obs_encoder``: an MLP over
+the MJX state observation, standing in for the paper's visual embeddings, or the BabyAI
+grid encoder of :mod:`recapa_jax.models.grid_encoder`) and an action embedding.
 
 The action vocabulary has ``num_actions + 1`` entries: id ``num_actions``
 (``ModelConfig.unknown_action``) means "no action" (before the episode start, or the
@@ -12,6 +13,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from recapa_jax.models.config import ModelConfig
+from recapa_jax.models.grid_encoder import GridObsEncoder
 from recapa_jax.models.transformer import MLP
 
 
@@ -45,7 +47,10 @@ class StepEmbedding(nn.Module):
 
     def setup(self):
         cfg = self.config
-        self.obs_encoder = ObsEncoder(cfg)
+        if cfg.obs_encoder == "babyai_grid":
+            self.obs_encoder = GridObsEncoder(cfg)
+        else:
+            self.obs_encoder = ObsEncoder(cfg)
         self.action_embed = nn.Embed(cfg.num_actions + 1, cfg.d_model)
 
     def __call__(self, obs, actions):

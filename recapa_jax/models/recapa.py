@@ -66,6 +66,8 @@ class Recapa(nn.Module):
             self.text_encoder = make_text_encoder(cfg, name=None)
         else:
             self.text_encoder = self.text_factory(cfg)
+        if cfg.prompt_tokens == "frozen" and "trajectory" in cfg.hpcc_levels:
+            self.prompt_token_encoder = make_text_encoder(cfg, name=None)
         self.action_encoder = ActionLevelEncoder(cfg)
         self.action_head = ActionHead(cfg)
         levels = cfg.hpcc_levels
@@ -89,6 +91,22 @@ class Recapa(nn.Module):
     def encode_text(self, tokens, deterministic: bool = True) -> TextOutput:
         """tokens [..., L] int32 (0 = pad) -> TextOutput([..., L, d], [..., L], [..., d])."""
         return self.text_encoder(tokens, deterministic=deterministic)
+
+    def prompt_nu(self, tokens, deterministic: bool = True):
+        """The trajectory tier's prompt tokens nu: tokens [..., Lp] -> ([..., Lp, d], mask).
+
+        By ``ModelConfig.prompt_tokens``: the text encoder's token head ("trainable"),
+        the same without gradient ("stop_gradient"), or a separate, never-trained text
+        encoder ("frozen"). Only "trainable" lets the alignment pull nu towards mu, which
+        collapses both onto one point."""
+        mode = self.config.prompt_tokens
+        if mode == "frozen" and "trajectory" in self.config.hpcc_levels:
+            out = self.prompt_token_encoder(tokens, deterministic=True)
+            return jax.lax.stop_gradient(out.tokens), out.mask
+        out = self.encode_text(tokens, deterministic)
+        if mode == "trainable":
+            return out.tokens, out.mask
+        return jax.lax.stop_gradient(out.tokens), out.mask
 
     def encode(self, level: str, window: Window, deterministic: bool = True) -> LevelOutput:
         """Encode a window at ``level`` ("action", "subgoal", "trajectory")."""
@@ -140,6 +158,7 @@ class Recapa(nn.Module):
         """Touches every submodule once (used by :func:`init_params`)."""
         cfg = self.config
         text = self.encode_text(batch.prompt_tokens)
+        self.prompt_nu(batch.prompt_tokens)
         out = {"text": text.pooled, "action": self.encode("action", batch.action)}
         _ = self.logits(out["action"].policy, self.task_feature(text.pooled, text.pooled))
         for lv in ("subgoal", "trajectory"):
@@ -159,6 +178,8 @@ class Recapa(nn.Module):
         hard_negatives: bool = True,
         with_score: bool = True,
         deterministic: bool = True,
+        rank_k: int = 0,
+        rank_levels: tuple[str, ...] = (),
     ) -> dict:
         """Stage-2 forward pass over a :class:`Batch` of B anchors.
 
@@ -173,13 +194,24 @@ class Recapa(nn.Module):
         - ``score``         {level: (pred [B, d], noise [B, d], sigma [B])}
         - ``traj_tokens``   [B, Tc, d], ``traj_mask`` [B, Tc]   (trajectory level)
         - ``prompt_tokens`` [B, Lp, d], ``prompt_mask`` [B, Lp], ``p`` [B, d]
+          (``prompt_tokens`` is nu, see :meth:`prompt_nu`)
         - ``subgoal_text``  [B, S, d]  pooled embeddings of the episode's subgoal texts
+        - ``z_align``       {"subgoal": [B, d]} z^s of the window in the subgoal tier's
+                            inference mode (a_t unknown, ``subgoal_window_mode="current"``)
+        - ``rank``          (``rank_k`` > 0) candidates for the ranking losses: column 0
+                            the expert a_t, then the policy's top-``rank_k`` other actions
+                            (stop-gradient logits), then the hard negatives:
+                            ``rank_valid`` [B, C], ``rank_action_z`` [B, C, d] (z_hat^s of
+                            each candidate window, "action" in ``rank_levels``) and
+                            ``rank_traj_tokens`` [B, C, Tc, d], ``rank_traj_mask``
+                            [B, C, Tc] ("trajectory" in ``rank_levels``)
         """
         cfg = self.config
         det = deterministic
-        out: dict = {"z": {}, "z_hat": {}, "z_neg": {}, "score": {}}
+        out: dict = {"z": {}, "z_hat": {}, "z_neg": {}, "score": {}, "z_align": {}}
         prompt = self.encode_text(batch.prompt_tokens, det)
-        out.update(prompt_tokens=prompt.tokens, prompt_mask=prompt.mask, p=prompt.pooled)
+        nu, nu_mask = self.prompt_nu(batch.prompt_tokens, det)
+        out.update(prompt_tokens=nu, prompt_mask=nu_mask, p=prompt.pooled)
         out["subgoal_text"] = self.encode_text(batch.subgoal_tokens, det).pooled
         enc = {"action": self.encode("action", batch.action, det)}
         current = jnp.take_along_axis(
@@ -191,6 +223,12 @@ class Recapa(nn.Module):
                 enc[lv] = self.encode(lv, getattr(batch, lv), det)
         for lv, o in enc.items():
             out["z"][lv] = o.z
+        if "subgoal" in enc:
+            if cfg.subgoal_window_mode == "current":
+                masked = mask_last_action(batch.subgoal, cfg.unknown_action)
+                out["z_align"]["subgoal"] = self.encode("subgoal", masked, det).z
+            else:
+                out["z_align"]["subgoal"] = enc["subgoal"].z
         if "trajectory" in enc:
             out["traj_tokens"] = enc["trajectory"].tokens
             out["traj_mask"] = enc["trajectory"].mask
@@ -199,12 +237,49 @@ class Recapa(nn.Module):
             if hard_negatives:
                 neg_window = negative_window(getattr(batch, dst), batch.negatives[dst])
                 out["z_neg"][dst] = jax.lax.stop_gradient(self.encode(dst, neg_window, det).z)
+        if rank_k > 0 and rank_levels:
+            out.update(self._rank_candidates(batch, out["logits"], rank_k, rank_levels, det))
         if with_score and cfg.score_levels:
             sig = jnp.asarray(sigmas, jnp.float32)
             p = l2_normalize(prompt.pooled)
             for lv in cfg.score_levels:
                 z_noisy, xi, sigma = perturb(self.make_rng("noise"), l2_normalize(enc[lv].z), sig)
                 out["score"][lv] = (self.score(lv, z_noisy, p, sigma), xi, sigma)
+        return out
+
+    def _rank_candidates(self, batch: Batch, logits, rank_k: int, levels, det: bool) -> dict:
+        """Candidate windows of the ranking losses (see :meth:`train_forward`)."""
+        cfg = self.config
+        b = batch.label.shape[0]
+        top = jax.lax.top_k(jax.lax.stop_gradient(logits), rank_k)[1]  # [B, k]
+        actions = jnp.concatenate([batch.label[:, None], top], axis=1)  # [B, 1 + k]
+        valid = jnp.concatenate([jnp.ones((b, 1), bool), top != batch.label[:, None]], axis=1)
+        out = {}
+        if "action" in levels:
+            neg = batch.negatives.get("action")
+            w = candidate_windows(batch.action, actions)
+            nv = batch.neg_valid.get("action")
+            if neg is not None and neg.shape[1]:
+                w = _concat_windows(w, negative_window(batch.action, neg))
+            o = self.encode("action", _flat_windows(w), det)
+            z = self.predict("action", o.hidden, o.mask, det)
+            out["rank_action_z"] = z.reshape(b, -1, z.shape[-1])
+            out["rank_valid_action"] = (
+                valid if neg is None or not neg.shape[1] else jnp.concatenate([valid, nv], 1)
+            )
+        if "trajectory" in levels and "trajectory" in cfg.hpcc_levels:
+            neg = batch.negatives.get("trajectory")
+            w = candidate_windows(batch.trajectory, actions)
+            nv = batch.neg_valid.get("trajectory")
+            if neg is not None and neg.shape[1]:
+                w = _concat_windows(w, negative_window(batch.trajectory, neg))
+            o = self.encode("trajectory", _flat_windows(w), det)
+            c = w.actions.shape[1]
+            out["rank_traj_tokens"] = o.tokens.reshape(b, c, *o.tokens.shape[1:])
+            out["rank_traj_mask"] = w.valid
+            out["rank_valid_trajectory"] = (
+                valid if neg is None or not neg.shape[1] else jnp.concatenate([valid, nv], 1)
+            )
         return out
 
     def pretrain_forward(self, batch: Batch, deterministic: bool = True) -> dict:
@@ -244,6 +319,32 @@ def negative_window(window: Window, neg_actions: jnp.ndarray) -> Window:
         actions=neg_actions,
         valid=jnp.broadcast_to(valid[..., None, :], (*valid.shape[:-1], n, valid.shape[-1])),
     )
+
+
+def mask_last_action(window: Window, unknown_action: int) -> Window:
+    """The window with its last action (a_t) replaced by ``unknown_action``: the mode in
+    which the subgoal tier sees the window at step t, before a_t is chosen."""
+    return window.replace(actions=window.actions.at[..., -1].set(unknown_action))
+
+
+def candidate_windows(window: Window, candidates: jnp.ndarray) -> Window:
+    """The window once per candidate a_t: window [B, L], candidates [B, C] -> [B, C, L]."""
+    c = candidates.shape[-1]
+
+    def tile(x):
+        return jnp.broadcast_to(x[:, None], (x.shape[0], c, *x.shape[1:]))
+
+    actions = tile(window.actions).at[..., -1].set(candidates.astype(jnp.int32))
+    return Window(obs=tile(window.obs), actions=actions, valid=tile(window.valid))
+
+
+def _concat_windows(a: Window, b: Window) -> Window:
+    return jax.tree.map(lambda x, y: jnp.concatenate([x, y], axis=1), a, b)
+
+
+def _flat_windows(w: Window) -> Window:
+    """[B, C, L, ...] -> [B * C, L, ...]."""
+    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), w)
 
 
 # ---- pure functions ----------------------------------------------------------------
@@ -393,7 +494,7 @@ def prompt_tokens(params, model, tokens: jnp.ndarray) -> tuple[jnp.ndarray, jnp.
 
     tokens [..., Lp] int32 (0 = pad) -> (unit-norm [..., Lp, d], weights [..., Lp] float32).
     """
-    tok = _apply(params, model, lambda m, t: m.encode_text(t).tokens, tokens)
+    tok = _apply(params, model, lambda m, t: m.prompt_nu(t)[0], tokens)
     return l2_normalize(tok), (tokens > 0).astype(jnp.float32)
 
 

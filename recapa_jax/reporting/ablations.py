@@ -7,10 +7,8 @@ import os
 
 from recapa_jax import variants as V
 from recapa_jax.reporting import files, plots
-from recapa_jax.reporting.seeds import COLUMNS, EPR_KS, aggregate
+from recapa_jax.reporting.seeds import CI_NOTE, COLUMNS, EPR_KS, aggregate
 from recapa_jax.reporting.tables import ablation_markdown
-
-CI_NOTE = "95% Student-t interval over seeds"
 
 
 def notes_for(per_variant: dict, first_cfg, n_seeds: int) -> list[str]:
@@ -18,8 +16,10 @@ def notes_for(per_variant: dict, first_cfg, n_seeds: int) -> list[str]:
         f"Preset `{first_cfg.preset}`, seeds {list(range(n_seeds))}; "
         f"{first_cfg.data.demos} demonstrations and {first_cfg.eval.episodes} evaluation tasks "
         "per seed, the same for every variant.",
-        f"Cells: mean [{CI_NOTE}] (no CI with one seed). EPR_10 and AUC-PAC_5 from "
-        "recapa_jax.metrics on each run's step logs.",
+        f"Cells: estimate [{CI_NOTE}]. 'SR minus reference' is the paired difference to "
+        "the full model's row of the same table (HPCC-Full, Alignment-Full, joint, Full "
+        "HPCC, ReCAPA) on the same tasks and seeds. n/a: undefined (censoring, or PAC "
+        "below its support rule: see summary.json for the reason).",
     ]
     ppo_runs = per_variant.get("ppo", [])
     if ppo_runs:
@@ -45,8 +45,18 @@ def notes_for(per_variant: dict, first_cfg, n_seeds: int) -> list[str]:
 
 
 def write_report(out: str, per_variant: dict, names, first_cfg, n_seeds: int) -> str:
-    """Write ``tables.md``, the plots and ``summary.json`` under ``out``; -> the tables."""
-    summary = {n: aggregate(rs) for n, rs in per_variant.items()}
+    """Write ``tables.md``, the plots and ``summary.json`` under ``out``; -> the tables.
+
+    ``per_variant``: {variant: [payload per seed, each with its per-task ``arrays``]}."""
+    summary = {}
+    for n, rs in per_variant.items():
+        ref_name = V.GROUP_REFERENCE.get(V.get(n).group or "")
+        ref = None
+        if ref_name in per_variant and ref_name != n:
+            by_seed = {r["seed"]: r["arrays"] for r in per_variant[ref_name]}
+            if all(r["seed"] in by_seed for r in rs):
+                ref = [by_seed[r["seed"]] for r in rs]
+        summary[n] = aggregate([r["arrays"] for r in rs], [r["seed"] for r in rs], ref)
     groups: dict[str, list[str]] = {}
     for n in names:
         groups.setdefault(V.get(n).group or "other", []).append(n)

@@ -5,6 +5,7 @@ colour (:func:`band`), a light grid, the legend inside, PNG at 120 dpi written a
 Main job (one seed):
 
 - :func:`plot_success_vs_horizon`  success rate against horizon, one line per run
+- :func:`plot_success_by_regime`   success rate per evaluation regime and run (bars + CIs)
 - :func:`plot_pac_vs_length`       PAC (slope) against task length (paper Table 6 analogue)
 - :func:`plot_correction_trace`    one episode's three alignment scores over time with
   the correction's decisions marked (paper Figure 8 analogue)
@@ -107,6 +108,29 @@ def plot_correction_trace(logs, episode: int, path: str) -> str:
     h2, l2 = ax2.get_legend_handles_labels()
     ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="lower left")
     _finish(ax, "step (red: labelled error, dotted: subgoal switch)", "similarity", legend=False)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def plot_success_by_regime(summaries: dict, path: str) -> str:
+    """summaries: {regime: {run: success summary}}: grouped bars (runs within regimes)
+    with their 95% CIs."""
+    regimes = list(summaries)
+    runs = list(next(iter(summaries.values())))
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.6 * len(regimes) + 2), 3.6))
+    width = 0.8 / max(len(runs), 1)
+    x = np.arange(len(regimes))
+    for j, run in enumerate(runs):
+        cells = [summaries[r][run]["overall"] for r in regimes]
+        v = np.array([_nan(c["value"]) for c in cells], float)
+        lo = np.array([_nan(c["ci"][0]) for c in cells], float)
+        hi = np.array([_nan(c["ci"][1]) for c in cells], float)
+        err = np.vstack([np.clip(v - lo, 0, None), np.clip(hi - v, 0, None)])
+        ax.bar(x + (j - (len(runs) - 1) / 2) * width, v, width, yerr=err, capsize=2, label=run)
+    ax.set_xticks(x)
+    ax.set_xticklabels(regimes)
+    ax.set_ylim(0, 1.02)
+    _finish(ax, "regime", "success rate")
     fig.tight_layout()
     return save_figure(fig, path)
 

@@ -1,60 +1,202 @@
-"""Aggregating per-seed run payloads of one variant into means and intervals over seeds."""
+"""Aggregating runs over seeds and tasks, with intervals that respect their range.
+
+A run's per-task arrays (:func:`run_arrays`: success, horizon, and the episodes' error
+indicators) are what every aggregate is computed from, never per-seed summary numbers:
+
+- success rates (overall, by horizon): :func:`recapa_jax.metrics.rate_over_seeds`, a
+  two-level bootstrap over seeds and the tasks within them (the interval stays in [0, 1]);
+- paired differences (correction on vs off, a variant vs the full model, on the same
+  tasks and seeds): :func:`recapa_jax.metrics.paired_difference`;
+- EPR_k and AUC-PAC: :func:`recapa_jax.metrics.metrics_over_seeds`, every seed's
+  episodes pooled into one estimate with the bootstrap resampling episodes within seeds
+  (PAC undefined below its support rule, with the reason).
+"""
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+
+from recapa_jax import metrics as M
+from recapa_jax.envs.tasks import episode_family
 
 EPR_KS = tuple(range(1, 11))
 PAC_WINDOW = "5"
 LEVELS = ("action", "subgoal")
+CI_NOTE = (
+    "95% intervals: success rates by a two-level bootstrap over seeds and tasks; paired "
+    "differences by a paired two-level bootstrap over the same tasks and seeds; EPR / "
+    "AUC-PAC over the pooled episodes of all seeds (bootstrap within seeds)"
+)
 
 
-def t_interval(values, confidence: float = 0.95) -> dict:
-    """Mean and Student-t CI over seeds; values may hold None (skipped)."""
-    from scipy import stats
-
-    x = np.asarray([v for v in values if v is not None and math.isfinite(v)], float)
-    n = int(x.size)
-    if n == 0:
-        return {"mean": None, "ci": [None, None], "n": 0}
-    m = float(x.mean())
-    if n == 1:
-        return {"mean": m, "ci": [None, None], "n": 1}
-    h = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * x.std(ddof=1) / math.sqrt(n))
-    return {"mean": m, "ci": [m - h, m + h], "n": n}
-
-
-def _val(d):
-    return None if d is None else d.get("value")
-
-
-def aggregate(per_seed: list[dict]) -> dict:
-    """Per-seed run payloads of one variant -> means and CIs over seeds."""
-    agg = {"seeds": [r["seed"] for r in per_seed]}
-    agg["success_rate"] = t_interval([_val(r["success"]["overall"]) for r in per_seed])
-    hs = sorted({h for r in per_seed for h in r["success"]["by_horizon"]}, key=int)
-    agg["sr_by_horizon"] = {
-        h: t_interval([_val(r["success"]["by_horizon"].get(h)) for r in per_seed]) for h in hs
+def run_arrays(logs) -> dict:
+    """What aggregates need from one run's StepLogs: per task ``success [N]``,
+    ``horizon [N]``, ``family [N]``, ``lengths [N]``; per step ``error_action`` and
+    ``error_subgoal`` [N, T] (uint8) and ``subgoal`` [N, T]."""
+    valid = np.asarray(logs.valid)
+    return {
+        "success": np.asarray(logs.success).astype(np.uint8),
+        "horizon": np.asarray(logs.num_subgoals).astype(np.int32),
+        "family": episode_family(np.asarray(logs.family)).astype(np.int32),
+        "lengths": valid.sum(1).astype(np.int32),
+        "error_action": np.asarray(logs.error_action).astype(np.uint8),
+        "error_subgoal": np.asarray(logs.error_subgoal).astype(np.uint8),
+        "subgoal": np.asarray(logs.subgoal).astype(np.int32),
     }
-    for lv in LEVELS:
-        agg[f"epr_{lv}"] = {
-            str(k): t_interval(
-                [_val(r["metrics"].get(lv, {}).get("epr", {}).get(str(k))) for r in per_seed]
-            )
-            for k in EPR_KS
+
+
+def _cell(agg) -> dict:
+    d = agg.to_dict()
+    return {"mean": d["value"], "ci": d["ci"], "n": d["n_tasks"], **d}
+
+
+def _metric_runs(per_seed: list[dict]) -> list[dict]:
+    return [
+        {
+            "errors": {"action": a["error_action"], "subgoal": a["error_subgoal"]},
+            "lengths": a["lengths"],
+            "subgoal": a["subgoal"],
+            "horizon": a["horizon"],
+            "category": a["family"],
         }
-        agg[f"auc_pac5_{lv}"] = t_interval(
-            [_val(r["metrics"].get(lv, {}).get("auc_pac", {}).get(PAC_WINDOW)) for r in per_seed]
+        for a in per_seed
+    ]
+
+
+def aggregate(
+    per_seed: list[dict],
+    seeds: list[int],
+    reference: list[dict] | None = None,
+    resamples: int = 2000,
+    seed: int = 0,
+) -> dict:
+    """Aggregates of one variant over seeds from its per-seed :func:`run_arrays`;
+    ``reference`` (the same seeds' arrays of the model it is compared with, same tasks)
+    adds the paired success difference ``sr_minus_reference``."""
+    agg: dict = {"seeds": list(seeds)}
+    agg["success_rate"] = _cell(
+        M.rate_over_seeds([a["success"] for a in per_seed], n_resamples=resamples, seed=seed)
+    )
+    hs = sorted({int(h) for a in per_seed for h in np.unique(a["horizon"])})
+    agg["sr_by_horizon"] = {}
+    for h in hs:
+        parts = [a["success"][a["horizon"] == h] for a in per_seed]
+        parts = [p for p in parts if p.size]
+        agg["sr_by_horizon"][str(h)] = _cell(
+            M.rate_over_seeds(parts, n_resamples=resamples, seed=seed)
         )
+    if reference is not None:
+        agg["sr_minus_reference"] = _cell(
+            M.paired_difference(
+                [r["success"] for r in reference],
+                [a["success"] for a in per_seed],
+                n_resamples=resamples,
+                seed=seed,
+            )
+        )
+    res = M.metrics_over_seeds(
+        _metric_runs(per_seed),
+        options=M.MetricsOptions(n_resamples=min(resamples, 1000), seed=seed, warn=False),
+    ).to_dict()
+    for lv in LEVELS:
+        d = res[lv]
+        agg[f"epr_{lv}"] = {str(k): _est(d["epr"].get(str(k))) for k in EPR_KS}
+        agg[f"auc_pac5_{lv}"] = _est(d["auc_pac"].get(PAC_WINDOW))
     return agg
+
+
+def _est(d) -> dict:
+    """A metrics Estimate dict -> a table cell {"mean", "ci", ...}."""
+    if d is None:
+        return {"mean": None, "ci": [None, None]}
+    return {"mean": d.get("value"), "ci": d.get("ci", [None, None]), **d}
 
 
 COLUMNS = (
     ("SR", lambda a: a["success_rate"]),
+    ("SR minus reference (paired)", lambda a: a.get("sr_minus_reference")),
     ("EPR_10 (action)", lambda a: a["epr_action"]["10"]),
     ("EPR_10 (subgoal)", lambda a: a["epr_subgoal"]["10"]),
     ("AUC-PAC_5 (action)", lambda a: a["auc_pac5_action"]),
     ("AUC-PAC_5 (subgoal)", lambda a: a["auc_pac5_subgoal"]),
 )
+
+
+def _sum_ledgers(per_seed: dict) -> dict:
+    """Override ledgers of one run summed over seeds (rates recomputed per step)."""
+    out: dict = {}
+    steps = sum(int(led.get("steps", 0)) for led in per_seed.values())
+    out["steps"] = steps
+    for tier in ("action", "trajectory", "all_tiers", "subgoal"):
+        parts = [led[tier] for led in per_seed.values() if tier in led]
+        if not parts:
+            continue
+        keys = [k for k in parts[0] if not k.endswith("_rate")]
+        d = {k: int(sum(p[k] for p in parts)) for k in keys}
+        if tier != "subgoal":
+            for k in keys:
+                d[f"{k}_rate"] = d[k] / max(steps, 1)
+        out[tier] = d
+    return out
+
+
+def seeds_report(arrays: dict, ledgers: dict, seeds: list, cfg, resamples: int = 2000):
+    """The main job over seeds. arrays: {regime: {run: {seed: run_arrays}}}; ledgers:
+    {regime: {run: {seed: ledger}}}. -> (summary dict, markdown)."""
+    from recapa_jax.reporting.tables import fmt
+
+    summary: dict = {"seeds": list(seeds), "ci": CI_NOTE, "regimes": {}}
+    lines = [
+        "# ReCAPA on the MJX household suite, over seeds",
+        "",
+        f"Seeds {list(seeds)}, preset `{cfg.preset}`, {cfg.eval.episodes} evaluation tasks per "
+        f"seed (the same tasks for every run of a seed). {CI_NOTE}.",
+        "",
+    ]
+    for regime, by_run in arrays.items():
+        ref = by_run.get("correction_off")
+        reg: dict = {}
+        for name, per_seed in by_run.items():
+            ss = [s for s in seeds if s in per_seed]
+            reference = None
+            if ref is not None and name != "correction_off":
+                reference = [ref[s] for s in ss]
+            reg[name] = aggregate([per_seed[s] for s in ss], ss, reference, resamples)
+            reg[name]["ledger"] = _sum_ledgers(ledgers.get(regime, {}).get(name, {}))
+        summary["regimes"][regime] = reg
+        runs = list(reg)
+        lines += [f"## Regime: {regime}", ""]
+        lines.append("| | " + " | ".join(runs) + " |")
+        lines.append("|---|" + "---|" * len(runs))
+
+        def row(label, cells, lines=lines):
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+
+        row("success rate", [fmt(reg[r]["success_rate"]) for r in runs])
+        row(
+            "SR minus correction_off (paired)",
+            [fmt(reg[r].get("sr_minus_reference")) if r != "correction_off" else "-" for r in runs],
+        )
+        hs = sorted({h for r in runs for h in reg[r]["sr_by_horizon"]}, key=int)
+        for h in hs:
+            row(f"SR, horizon {h}", [fmt(reg[r]["sr_by_horizon"].get(h)) for r in runs])
+        for lv, ks in (("action", ("1", "3", "10")), ("subgoal", ("1", "3"))):
+            for k in ks:
+                row(f"EPR_{k} ({lv})", [fmt(reg[r][f"epr_{lv}"][k]) for r in runs])
+            row(f"AUC-PAC_5 ({lv})", [fmt(reg[r][f"auc_pac5_{lv}"]) for r in runs])
+        cells = []
+        for r in runs:
+            d = reg[r]["ledger"].get("all_tiers")
+            if not d or not d["overrides"]:
+                cells.append("-")
+            else:
+                pct = 100 * d["breaks_rate"]
+                cells.append(f"{d['overrides']} / {d['fixes']} / {d['breaks']} ({pct:.2f}%)")
+        row("overrides / fixes / breaks (harmful % of steps)", cells)
+        cells = []
+        for r in runs:
+            d = reg[r]["ledger"].get("subgoal")
+            cells.append("-" if not d else f"{d['similarity_switches']} / {d['premature']}")
+        row("similarity switches / premature", cells)
+        lines.append("")
+    return summary, "\n".join(lines)

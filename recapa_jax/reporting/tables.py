@@ -22,41 +22,101 @@ def _row(label: str, cells) -> str:
     return f"| {label} | " + " | ".join(cells) + " |"
 
 
-def main_job_markdown(summaries: dict, metric_dicts: dict, offline: dict, wall: float) -> str:
-    """The main job's table: runs as columns; success rates by template split, family and
-    horizon; EPR_k, PAC slope and AUC-PAC_5 at both levels; failure taxonomy counts."""
-    lines = ["# ReCAPA on the MJX household suite", ""]
+def _run_table(summ: dict, mets: dict, paired: dict, ledger: dict) -> list[str]:
+    """One regime's table: runs as columns."""
+    runs = list(summ)
+    lines = ["| | " + " | ".join(runs) + " |", "|---|" + "---|" * len(runs)]
+    lines.append(_row("success rate", (fmt(summ[r]["overall"]) for r in runs)))
     lines.append(
-        f"Wall time: {wall:.0f} s. Offline accuracies on held-out expert steps: "
-        + ", ".join(f"{k} {v:.3f}" for k, v in offline.items() if isinstance(v, float))
+        _row(
+            "SR minus correction_off (paired)",
+            ("-" if r == "correction_off" else fmt(paired.get(r)) for r in runs),
+        )
     )
-    lines.append("")
-    runs = list(summaries)
-    lines.append("| | " + " | ".join(runs) + " |")
-    lines.append("|---|" + "---|" * len(runs))
-    lines.append(_row("success rate", (fmt(summaries[r]["overall"]) for r in runs)))
     for split in ("seen", "held_out"):
-        cells = (fmt(summaries[r]["by_template"][split]) for r in runs)
-        lines.append(_row(f"SR, {split} templates", cells))
-    fams = sorted({f for r in runs for f in summaries[r]["by_family"]})
+        lines.append(
+            _row(f"SR, {split} templates", (fmt(summ[r]["by_template"][split]) for r in runs))
+        )
+    fams = sorted({f for r in runs for f in summ[r]["by_family"]})
     for f in fams:
-        lines.append(_row(f"SR, {f}", (fmt(summaries[r]["by_family"].get(f)) for r in runs)))
-    hs = sorted({h for r in runs for h in summaries[r]["by_horizon"]}, key=int)
+        lines.append(_row(f"SR, {f}", (fmt(summ[r]["by_family"].get(f)) for r in runs)))
+    hs = sorted({h for r in runs for h in summ[r]["by_horizon"]}, key=int)
     for h in hs:
-        cells = (fmt(summaries[r]["by_horizon"].get(h)) for r in runs)
-        lines.append(_row(f"SR, horizon {h}", cells))
+        lines.append(_row(f"SR, horizon {h}", (fmt(summ[r]["by_horizon"].get(h)) for r in runs)))
     for level in ("action", "subgoal"):
         for k in ("1", "3", "5", "10"):
-            cells = (fmt(metric_dicts[r][level]["epr"].get(k)) for r in runs)
+            cells = (fmt(mets[r][level]["epr"].get(k)) for r in runs)
             lines.append(_row(f"EPR_{k} ({level})", cells))
-        cells = (fmt(metric_dicts[r][level]["pac_slope"]) for r in runs)
-        lines.append(_row(f"PAC slope ({level})", cells))
-        cells = (fmt(metric_dicts[r][level]["auc_pac"].get("5")) for r in runs)
+        lines.append(_row(f"PAC slope ({level})", (fmt(mets[r][level]["pac_slope"]) for r in runs)))
+        cells = (fmt(mets[r][level]["auc_pac"].get("5")) for r in runs)
         lines.append(_row(f"AUC-PAC_5 ({level})", cells))
-    for tag in summaries[runs[0]]["failure_taxonomy"]:
-        cells = (str(summaries[r]["failure_taxonomy"][tag]) for r in runs)
-        lines.append(_row(f"failures: {tag}", cells))
-    return "\n".join(lines) + "\n"
+    for tier in ("all_tiers", "action", "trajectory"):
+        cells = []
+        for r in runs:
+            d = ledger.get(r, {}).get(tier)
+            cells.append(
+                "-"
+                if not d or not d["overrides"]
+                else f"{d['overrides']} / {d['fixes']} / {d['breaks']}"
+            )
+        lines.append(_row(f"overrides / fixes / breaks ({tier})", cells))
+    cells = []
+    for r in runs:
+        d = ledger.get(r, {}).get("subgoal")
+        cells.append("-" if not d else f"{d['similarity_switches']} / {d['premature']}")
+    lines.append(_row("similarity switches / premature", cells))
+    for tag in summ[runs[0]]["failure_taxonomy"]:
+        lines.append(
+            _row(f"failures: {tag}", (str(summ[r]["failure_taxonomy"][tag]) for r in runs))
+        )
+    return lines
+
+
+def main_job_markdown(summaries, metric_dicts, paired, ledgers, models, wall: float) -> str:
+    """The main job's results: per model its offline accuracies and calibration; per
+    regime a table with runs as columns (success rates by template split, family and
+    horizon, the paired difference to the plain policy, EPR_k, PAC, the override ledger,
+    failure taxonomy)."""
+    lines = ["# ReCAPA on the MJX household suite", "", f"Wall time: {wall:.0f} s.", ""]
+    for name, m in models.items():
+        acc = ", ".join(f"{k} {v:.3f}" for k, v in m.offline.items() if isinstance(v, float))
+        lines.append(f"- Model `{name}`: offline accuracies on held-out expert steps: {acc}.")
+        cal = m.calibration
+        if cal.get("calibrated"):
+            parts = []
+            for t in ("action", "trajectory"):
+                if t in cal:
+                    parts.append(
+                        f"{t} tier {cal[t]['fixes']} fixes / {cal[t]['breaks']} breaks of "
+                        f"{cal[t]['correct_top1']} correct top-1"
+                    )
+            if "subgoal" in cal:
+                parts.append(
+                    f"subgoal tier lag {cal['subgoal']['lag']:.3f} (never switching: "
+                    f"{cal['subgoal']['lag_without_switching']:.3f}), premature "
+                    f"{cal['subgoal']['premature']:.3f}"
+                )
+            lines.append(
+                f"  Correction calibrated on {cal['steps']} calibration steps to target "
+                f"{cal['target']:.3f}: " + "; ".join(parts) + "."
+            )
+        else:
+            lines.append("  Correction as configured (not calibrated).")
+    lines.append("")
+    lines.append(
+        "Cells: estimate [95% CI]; success rates with a bootstrap over tasks, the paired "
+        "difference with a paired bootstrap over the same tasks. Ledger cells: steps a "
+        "tier changed the action, of which the oracle says it fixed a wrong one / broke "
+        "a right one."
+    )
+    lines.append("")
+    for regime in summaries:
+        lines += [f"## Regime: {regime}", ""]
+        lines += _run_table(
+            summaries[regime], metric_dicts[regime], paired.get(regime, {}), ledgers[regime]
+        )
+        lines.append("")
+    return "\n".join(lines)
 
 
 def ablation_markdown(groups: dict, summary: dict, labels: dict, titles: dict, columns, notes):

@@ -2,7 +2,7 @@
 
 A suite turns an :class:`~recapa_jax.config.ExperimentConfig` into what the pipeline
 needs, whatever the benchmark: the model's data-dependent sizes (:meth:`resolve`), expert
-demonstrations as :class:`~recapa_jax.data.episodes.Episodes`, the hard-negative
+demonstrations as :class:`~recapa_jax.episodes.Episodes`, the hard-negative
 generator, the evaluation tasks, a compiled evaluator ``(params, tasks) -> StepLogs`` for
 a model and a correction, and the success summary of its logs. The pipeline and the
 reporting are written against this interface only.
@@ -14,7 +14,10 @@ from __future__ import annotations
 
 from importlib import import_module
 
-_MODULES = {"household": "recapa_jax.suites.household"}
+_MODULES = {
+    "household": "recapa_jax.suites.household",
+    "babyai": "recapa_jax.suites.babyai",
+}
 
 
 def get(name: str):

@@ -20,6 +20,7 @@ from recapa_jax.data import demos as demos_lib
 from recapa_jax.data.negatives import make_hard_negatives
 from recapa_jax.envs import tasks
 from recapa_jax.inference import make_policy
+from recapa_jax.inference.policy import policy_params
 from recapa_jax.summaries import success_summary
 
 NAME = "household"
@@ -72,27 +73,60 @@ def eval_tasks(cfg) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=64)
-def _runner(env_config, model, correction, injection, mesh):
+def _runner(env_config, model, structure, mesh):
     env = envs.HouseholdEnv(env_config)
-    return rollout.make_runner(
-        env, make_policy(model, correction), env.max_steps, injection, mesh=mesh
-    )
+    return rollout.make_runner(env, make_policy(model, structure), env.max_steps, mesh=mesh)
 
 
 def evaluator(cfg, model, correction, mesh=None):
-    """A compiled ``run(params, tasks) -> StepLogs`` (NumPy leaves, [N, ...]).
+    """A compiled ``run(params, tasks, perturbation=None) -> StepLogs`` (NumPy leaves,
+    [N, ...]); the perturbation defaults to the clean regime's.
 
-    One compilation per (environment, model shape, correction, injection, mesh): calls
-    with other parameters (checkpoints, seeds, variants of one shape) reuse it.
+    One compilation per (environment, model shape, correction structure, mesh): the model
+    parameters, the correction's numbers (calibrated per run) and the perturbation are
+    arguments, so checkpoints, seeds, variants of one shape and every regime reuse it.
     """
-    inj = rollout.Injection(prob=cfg.eval.inject_prob, step=cfg.eval.inject_step)
-    runner = _runner(eval_env_config(cfg), model, correction, inj, mesh)
+    runner = _runner(eval_env_config(cfg), model, correction.structure(), mesh)
+    default = perturbation_of(cfg, "clean")
 
-    def run(params, keys):
-        return jax.tree.map(np.asarray, runner(keys, params))
+    def run(params, keys, perturbation=None):
+        pp = policy_params(params, correction)
+        pert = default if perturbation is None else perturbation
+        return jax.tree.map(np.asarray, runner(keys, pp, pert))
 
     run.trace_count = runner.trace_count
     return run
+
+
+def perturbation_of(cfg, regime: str) -> rollout.Perturbation:
+    """The perturbation of an evaluation regime (see :class:`recapa_jax.config.EvalConfig`):
+    the base ``eval.inject_prob`` / ``inject_step``, plus the regime's own."""
+    e = cfg.eval
+    inject = e.inject_prob
+    drop = delay = 0.0
+    if regime == "injection":
+        inject = 1.0 - (1.0 - inject) * (1.0 - e.injection_prob)
+    elif regime == "markers":
+        drop, delay = e.markers_drop, e.markers_delay
+    return rollout.Perturbation(
+        inject_prob=inject,
+        inject_step=e.inject_step,
+        marker_drop=drop,
+        marker_delay=delay,
+        marker_delay_steps=e.markers_delay_steps,
+    )
+
+
+def calibration_demonstrations(cfg, progress: bool = True):
+    """``cfg.data.calibration`` oracle episodes drawn apart from the training
+    demonstrations and the evaluation tasks (their own reset keys)."""
+    return demos_lib.generate_demos(
+        train_env(cfg),
+        cfg.data.calibration,
+        seed=cfg.data.calibration_key_base + cfg.seed,
+        chunk=cfg.data.chunk,
+        progress=progress,
+    )
 
 
 def ppo_envs(cfg):

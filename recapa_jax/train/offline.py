@@ -2,7 +2,8 @@
 
 - ``bc_acc``: the action head's argmax equals the expert action a_t (from the window
   without a_t).
-- ``subgoal_acc``: the subgoal-level window ending at t is nearest (cosine) to the text
+- ``subgoal_acc``: the subgoal-level window ending at t (a_t unknown when the subgoal tier
+  scores it so, ``ModelConfig.subgoal_window_mode``) is nearest (cosine) to the text
   embedding of its own subgoal among the episode's subgoals (what the inference-time
   subgoal switch compares).
 - ``subgoal_global_acc``: the same among every distinct subgoal text of the data set.
@@ -17,12 +18,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from recapa_jax.data.episodes import Episodes
 from recapa_jax.data.windows import all_anchors, batch_from_anchors
+from recapa_jax.episodes import Episodes
 from recapa_jax.models.recapa import (
     Recapa,
     action_logits,
     as_model,
+    mask_last_action,
     predict_subgoal,
     subgoal_representation,
     subgoal_text_embeddings,
@@ -69,7 +71,10 @@ def offline_accuracies(
         all_text = subgoal_text_embeddings(params, m, texts)  # [U, d]
         reps = {}
         if has_sub:
-            reps["subgoal"] = subgoal_representation(params, m, b.subgoal)
+            sub = b.subgoal
+            if cfg.subgoal_window_mode == "current":  # as the subgoal tier sees it
+                sub = mask_last_action(sub, cfg.unknown_action)
+            reps["subgoal"] = subgoal_representation(params, m, sub)
         if has_pred:
             reps["subgoal_pred"] = predict_subgoal(params, m, b.action, b.label[:, None])[:, 0]
         for name, z in reps.items():

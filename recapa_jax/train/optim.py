@@ -7,7 +7,7 @@ from collections.abc import Iterable
 
 import optax
 
-from recapa_jax.models.config import MODULE_NAMES, PARAM_GROUPS
+from recapa_jax.models.config import ALWAYS_FROZEN, MODULE_NAMES, PARAM_GROUPS
 from recapa_jax.train.config import TrainConfig
 
 # Stage 1 (contrastive pre-training) updates only the window encoders.
@@ -80,7 +80,8 @@ def _label_tree(tree, label: str):
 
 
 def stage_frozen(stage: int, frozen_names: tuple[str, ...], params: dict) -> tuple[str, ...]:
-    """Modules frozen in a stage: stage 1 freezes everything but the window encoders."""
+    """Modules frozen in a stage: stage 1 freezes everything but the window encoders; every
+    stage freezes the modules that are never trained (``ALWAYS_FROZEN``)."""
     if stage == 1:
         return tuple(sorted(n for n in params["params"] if n not in STAGE1_TRAINABLE))
-    return resolve_frozen(frozen_names, params)
+    return resolve_frozen((*frozen_names, *ALWAYS_FROZEN), params)

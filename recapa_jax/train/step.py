@@ -7,8 +7,8 @@ from __future__ import annotations
 import jax
 import optax
 
-from recapa_jax.data.episodes import Episodes
 from recapa_jax.data.windows import NegativeFn, make_batch
+from recapa_jax.episodes import Episodes
 from recapa_jax.losses.total import LossConfig, total_loss
 from recapa_jax.models.config import ModelConfig
 from recapa_jax.tracing import count_traces

@@ -9,7 +9,7 @@ import pytest
 
 from recapa_jax import envs
 from recapa_jax.data import demos
-from recapa_jax.data.episodes import Episodes
+from recapa_jax.episodes import Episodes
 
 N = 8
 

@@ -147,7 +147,7 @@ def injected_logs(pool):
     idx = pool.where(pool.horizon == INJECT_H, INJECT_N)
     limit = env.config.extra_steps + env.config.steps_per_subgoal * INJECT_H
     run = rollout.make_runner(
-        env, rollout.oracle_policy(env), limit, rollout.Injection(step=INJECT_STEP)
+        env, rollout.oracle_policy(env), limit, rollout.Perturbation(inject_step=INJECT_STEP)
     )
     return jax.tree.map(np.asarray, run(pool.keys[idx]))
 

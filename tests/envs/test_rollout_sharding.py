@@ -37,7 +37,7 @@ WORKER = textwrap.dedent(
 
     policy = (init, act)
     keys = jax.random.split(jax.random.PRNGKey(7), 8)
-    inj = rollout.Injection(prob=0.3)
+    inj = rollout.Perturbation(inject_prob=0.3)
     one = rollout.make_runner(env, policy, 6, inj)(keys)
     mesh = make_mesh()
     run4 = rollout.make_runner(env, policy, 6, inj, mesh=mesh)

@@ -5,12 +5,13 @@ aggregation over seeds and the report. The registry itself: tests/test_variants.
 import json
 import os
 
+import numpy as np
 import pytest
 
 from experiments import ablations
 from recapa_jax.config import tiny_preset
 from recapa_jax.reporting import ablations as report
-from recapa_jax.reporting.seeds import aggregate, t_interval
+from recapa_jax.reporting.seeds import aggregate
 
 
 def test_cli_rejects_unknown_names_before_any_work(tmp_path, capsys):
@@ -26,15 +27,6 @@ def test_cli_rejects_unknown_names_before_any_work(tmp_path, capsys):
         ablations.main(["--help"])
     assert e.value.code == 0
     assert "levels" in capsys.readouterr().out
-
-
-def test_t_interval():
-    d = t_interval([0.5, 0.7, None, 0.6])
-    assert d["n"] == 3 and d["mean"] == pytest.approx(0.6)
-    # t_{0.975, 2} = 4.303, s = 0.1
-    assert d["ci"][1] - d["mean"] == pytest.approx(4.3027 * 0.1 / 3**0.5, rel=1e-3)
-    assert t_interval([0.4])["ci"] == [None, None]
-    assert t_interval([None])["mean"] is None
 
 
 @pytest.mark.slow
@@ -95,37 +87,39 @@ def test_tiny_run_writes_reports_and_resumes(tmp_path, capsys):
         assert os.path.getmtime(os.path.join(out, "runs", f"{n}_seed0.json")) == t
 
 
-def _fake_run(seed, sr):
-    ci = {"value": sr, "ci": [sr - 0.1, sr + 0.1]}
-    lv = {
-        "epr": {str(k): {"value": 0.1 * k * sr} for k in range(1, 11)},
-        "auc_pac": {"5": {"value": 0.5 + sr}},
-    }
+def _fake_arrays(seed, rate, n=40, t=12):
+    rng = np.random.default_rng(seed)
+    lengths = rng.integers(4, t, n)
+    valid = np.arange(t)[None] < lengths[:, None]
     return {
-        "seed": seed,
-        "success": {"overall": ci, "by_horizon": {"1": ci, "2": ci}},
-        "metrics": {"action": lv, "subgoal": lv},
+        "success": (rng.uniform(size=n) < rate).astype(np.uint8),
+        "horizon": rng.integers(1, 3, n).astype(np.int32),
+        "family": rng.integers(0, 6, n).astype(np.int32),
+        "lengths": lengths.astype(np.int32),
+        "error_action": ((rng.uniform(size=(n, t)) < 0.3) & valid).astype(np.uint8),
+        "error_subgoal": ((rng.uniform(size=(n, t)) < 0.1) & valid).astype(np.uint8),
+        "subgoal": np.zeros((n, t), np.int32),
     }
 
 
 def test_aggregate_tables_and_plots_over_seeds(tmp_path):
-    summary = {
-        "hpcc_full": aggregate([_fake_run(0, 0.6), _fake_run(1, 0.8)]),
-        "flat_head": aggregate([_fake_run(0, 0.2), _fake_run(1, 0.3)]),
-    }
-    a = summary["hpcc_full"]
-    assert a["success_rate"]["mean"] == pytest.approx(0.7) and a["success_rate"]["n"] == 2
-    assert a["epr_action"]["10"]["mean"] == pytest.approx(0.7)
-    assert a["auc_pac5_subgoal"]["ci"][0] < 1.2 < a["auc_pac5_subgoal"]["ci"][1]
     per_variant = {
-        "hpcc_full": [_fake_run(0, 0.6), _fake_run(1, 0.8)],
-        "flat_head": [_fake_run(0, 0.2), _fake_run(1, 0.3)],
+        "hpcc_full": [{"seed": s, "arrays": _fake_arrays(s, 0.7)} for s in (0, 1)],
+        "flat_head": [{"seed": s, "arrays": _fake_arrays(10 + s, 0.25)} for s in (0, 1)],
     }
+    full = aggregate([r["arrays"] for r in per_variant["hpcc_full"]], [0, 1])
+    sr = full["success_rate"]
+    assert 0.0 <= sr["ci"][0] <= sr["mean"] <= sr["ci"][1] <= 1.0
+    assert sr["method"] == "two_level_bootstrap" and sr["n_tasks"] == 80
     text = report.write_report(
         str(tmp_path), per_variant, ["flat_head", "hpcc_full"], tiny_preset(), 2
     )
     rows = [ln for ln in text.splitlines() if ln.startswith(("| FlatHead", "| HPCC"))]
     assert [r.split(" | ")[0] for r in rows] == ["| FlatHead", "| HPCC-Full"]
-    assert "0.700 [" in rows[1]
+    with open(os.path.join(tmp_path, "summary.json")) as f:
+        summ = json.load(f)
+    diff = summ["variants"]["flat_head"]["sr_minus_reference"]
+    assert diff["mean"] < 0 and diff["ci"][0] <= diff["mean"] <= diff["ci"][1]
+    assert "sr_minus_reference" not in summ["variants"]["hpcc_full"]
     for name in ("tables.md", "summary.json", "sr_vs_horizon_levels.png", "epr_vs_k_levels.png"):
         assert os.path.getsize(os.path.join(tmp_path, name)) > 0

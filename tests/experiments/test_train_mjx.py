@@ -111,16 +111,27 @@ def test_bad_option_fails_before_any_work(capsys):
 
 
 @pytest.mark.slow
-def test_trajectory_tier_probe_reads_the_run(run_dir):
-    from experiments import probe_trajectory_tier
+def test_tier_probe_reads_the_run(run_dir):
+    from experiments import probe_tiers
 
     out = os.path.join(run_dir, "probe.json")
-    assert probe_trajectory_tier.main(["--run", run_dir, "--anchors", "16", "--json", out]) == 0
+    assert probe_tiers.main(["--run", run_dir, "--anchors", "16", "--json", out]) == 0
     with open(out) as f:
-        res = json.load(f)
+        both = json.load(f)
+    tiers, res = both["tiers"], both["trajectory_ranking"]
+    for key in (
+        "top1_is_expert",
+        "action_sim_argmax_is_expert",
+        "trajectory_argmax_is_expert",
+        "own_prompt_beats_mismatched",
+        "subgoal_window_acc",
+        "paper_switch_premature_steps",
+    ):
+        assert 0.0 <= tiers[key] <= 1.0, key
+    assert -1.0 <= tiers["nu_cosine_across_prompts"] <= 1.0
     assert 1 <= res["anchors"] <= 16 and res["top_k"] == 5 and res["chance"] == 0.2
     for key in ("expert_in_top_k", "top1_is_expert", "argmax_is_top1"):
         assert 0.0 <= res[key] <= 1.0, key
     assert 0.0 <= res["expert_mean_rank_0_based"] <= 4.0
     assert res["mean_candidate_spread"] >= 0.0
-    assert probe_trajectory_tier.main(["--run", os.path.join(run_dir, "nope")]) == 2
+    assert probe_tiers.main(["--run", os.path.join(run_dir, "nope")]) == 2

@@ -92,3 +92,16 @@ def test_bad_inputs_raise():
         info_nce(jnp.ones((2, 3)), jnp.ones((2, 3)), temperature=0.0)
     with pytest.raises(ValueError, match=r"\[B, d\]"):
         info_nce(jnp.ones((2, 3)), jnp.ones((2, 4)), temperature=0.1)
+
+
+def test_candidate_ranking_loss_matches_a_hand_computation():
+    from recapa_jax.losses.ranking import candidate_ranking_loss
+
+    scores = jnp.array([[1.0, 0.5, 2.0, 9.0], [0.3, 0.1, -1.0, 0.0]])
+    valid = jnp.array([[True, True, True, False], [True, False, True, True]])
+    loss, m = candidate_ranking_loss(scores, valid, 0.5)
+    row0 = np.log(np.exp(2.0) + np.exp(1.0) + np.exp(4.0)) - 2.0
+    row1 = np.log(np.exp(0.6) + np.exp(-2.0) + np.exp(0.0)) - 0.6
+    np.testing.assert_allclose(float(loss), (row0 + row1) / 2, rtol=1e-6)
+    assert float(m["acc"]) == 0.5  # row 0: 2.0 > 1.0 loses; row 1 wins (9.0 is invalid)
+    np.testing.assert_allclose(float(m["margin"]), ((1.0 - 2.0) + (0.3 - 0.0)) / 2, rtol=1e-6)

@@ -98,9 +98,14 @@ REACHES = {  # term -> modules it must reach (every other module: exactly zero g
     "pred_subgoal": {"subgoal_encoder", "subgoal_predictor"},
     "score_action": {"action_encoder", "score_action", "text_encoder"},
     "score_subgoal": {"subgoal_encoder", "score_subgoal", "text_encoder"},
-    "align": {"trajectory_encoder", "text_encoder"},
+    # nu is stop-gradient (ModelConfig.prompt_tokens): the alignment cannot move the
+    # prompt tokens towards the trajectory tokens (that collapsed both onto one point)
+    "align": {"trajectory_encoder"},
     "subgoal": {"subgoal_encoder", "text_encoder"},
     "subgoal_pred": {"action_encoder", "action_predictor", "text_encoder"},
+    # the ranking losses train the tiers' scores on the candidates they rank
+    "rank_action": {"action_encoder", "action_predictor", "text_encoder"},
+    "rank_trajectory": {"trajectory_encoder"},
 }
 
 
@@ -142,15 +147,37 @@ def test_total_is_the_weighted_sum_with_paper_defaults(routing_and_values):
         + 0.5 * (t["pred_action"] + t["pred_subgoal"])
         + 0.2 * (t["score_action"] + t["score_subgoal"])
         + 0.1 * t["align"]
+        + 0.5 * (t["rank_action"] + t["rank_trajectory"])
     )
     np.testing.assert_allclose(t["total"], want, rtol=1e-5)
     assert all(np.isfinite(v) for v in t.values()) and t["align"] >= -1e-4
 
 
-def test_switched_off_losses_give_zero_gradient(setup):
-    # Score field and prediction off, KL in place of Sinkhorn (the KL+Score-field path).
+def test_prompt_token_modes(setup):
+    # "trainable" (the first build): the alignment reaches the text encoder, which let it
+    # collapse nu onto mu; "frozen": a separate prompt-token encoder that nothing trains
     cfg, params, batch = setup
-    off = LossConfig(use_score=False, use_prediction=False, alignment="kl")
+    lc = LossConfig(lambda_rank_action=0.0, lambda_rank_trajectory=0.0)
+    grads, _ = _routing(params, cfg.replace(prompt_tokens="trainable"), lc, batch)
+    assert grads["align"]["text_encoder"] > 0
+    frozen = cfg.replace(prompt_tokens="frozen")
+    p_frozen = jax.jit(lambda: init_params(jax.random.PRNGKey(0), frozen))()
+    assert "prompt_token_encoder" in p_frozen["params"]
+    grads, _ = _routing(p_frozen, frozen, lc, batch)
+    assert grads["total"]["prompt_token_encoder"] == 0.0
+    assert grads["align"]["text_encoder"] == 0.0 and grads["align"]["trajectory_encoder"] > 0
+
+
+def test_switched_off_losses_give_zero_gradient(setup):
+    # Score field, prediction and ranking off, KL in place of Sinkhorn (KL+Score-field).
+    cfg, params, batch = setup
+    off = LossConfig(
+        use_score=False,
+        use_prediction=False,
+        alignment="kl",
+        lambda_rank_action=0.0,
+        lambda_rank_trajectory=0.0,
+    )
     grads, values = _routing(params, cfg, off, batch)
     assert set(grads) == {"bc", "align", "subgoal", "subgoal_pred", "total"}
     for module in ("score_action", "score_subgoal", "subgoal_predictor"):
@@ -163,7 +190,14 @@ def test_separate_coupling_and_no_alignment(setup):
     # trajectory encoder (trained only by the alignment in stage 2) gets nothing.
     cfg, params, batch = setup
     sep = cfg.replace(stop_gradient_between_levels=True)
-    lc = LossConfig(use_score=False, alignment="none", use_bc=False, use_subgoal_alignment=False)
+    lc = LossConfig(
+        use_score=False,
+        alignment="none",
+        use_bc=False,
+        use_subgoal_alignment=False,
+        lambda_rank_action=0.0,
+        lambda_rank_trajectory=0.0,
+    )
     grads, _ = _routing(params, sep, lc, batch)
     assert set(grads) == {"pred_action", "pred_subgoal", "total"}
     assert grads["pred_action"]["action_encoder"] == 0.0

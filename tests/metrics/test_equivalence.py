@@ -47,7 +47,7 @@ def rollout(seed=0, N=300, T=48, constant_subgoal=False):
 
 
 def step_table(r):
-    """Valid steps, episode-major, as ``recapa_jax.evaluation.step_table`` writes them."""
+    """Valid steps, episode-major, as ``recapa_jax.summaries.step_table`` writes them."""
     valid = r["valid"]
     N, T = valid.shape
     ep = np.broadcast_to(np.arange(N)[:, None], (N, T))

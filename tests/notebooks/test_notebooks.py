@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from recapa_jax import compile_cache
+
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
@@ -66,7 +68,7 @@ def notebook_env(tmp_path_factory):
         "IPYTHONDIR": str(base / "ipython"),
         "MPLBACKEND": "module://matplotlib_inline.backend_inline",
         "PYDEVD_DISABLE_FILE_VALIDATION": "1",
-        "JAX_COMPILATION_CACHE_DIR": str(ROOT / ".cache" / "jax"),
+        "JAX_COMPILATION_CACHE_DIR": compile_cache.cache_dir() or "",
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1",
     }
     with pytest.MonkeyPatch.context() as mp:

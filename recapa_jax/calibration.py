@@ -1,0 +1,353 @@
+"""Fitting the correction's numbers on a calibration split, to an explicit target.
+
+Nothing about the correction is hand-set: :func:`calibrate` takes a trained model and
+expert episodes disjoint from training and evaluation, scores every step the way each
+tier scores it at inference (:func:`step_scores`), and fits each tier's numbers by an
+exhaustive search over a grid built from the scores' own quantiles:
+
+- **action tier** (threshold, relaxation step, gate, margin): maximise the net number of
+  corrected steps (the policy's top-1 is not the expert's action and the tier's choice
+  is) minus broken ones (the top-1 was the expert's and the choice is not), subject to
+  *broken <= target x (steps whose top-1 is the expert's)*;
+- **trajectory tier** (gate, margin; the paper's absolute threshold is kept at -inf,
+  the relative margin replaces it): the same objective and constraint, relative to the
+  top-1 (the tier's choice when it runs alone);
+- **subgoal tier** (threshold, margin, confirmation steps): the believed subgoal is
+  simulated along each calibration episode with *no* completion markers (the worst case
+  the tier must handle); minimise the fraction of steps whose belief lags the true
+  subgoal subject to *premature steps (belief ahead of the true subgoal) <= target x
+  steps*.
+
+A setting counts as better than leaving the policy alone only if its net gain is
+significant on the calibration steps, ``fixes - breaks >= 2 sqrt(fixes + breaks)`` (a
+one-sided sign test at about 2 standard errors), so that a grid search over noise does
+not turn a tier on. When no setting qualifies within the target, the tier's setting is
+the one that never overrides (gate 0 for the action and trajectory
+tiers, threshold -inf for the subgoal tier), so a calibrated tier can only help on the
+calibration data. The report says, per tier, what was fitted, the grid size, and the
+fixes / breaks / overrides (or lag / premature rates) on the calibration steps.
+
+The rules evaluated here are NumPy re-implementations of the jitted tiers in
+:mod:`recapa_jax.inference.correction`; the tests check that both agree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from recapa_jax.data.windows import all_anchors, batch_from_anchors
+from recapa_jax.inference.correction import CorrectionConfig
+from recapa_jax.inference.policy import candidate_trajectory_scores
+from recapa_jax.models import recapa as rm
+
+NEVER = 0.0  # a gate that never opens (p_top1 < 0 is false)
+
+
+# ---- per-step scores on expert episodes -------------------------------------------------
+def step_scores(params, model, episodes, cc: CorrectionConfig, chunk: int = 256) -> dict:
+    """Every calibration step scored as the tiers score it at inference.
+
+    The windows are the expert's, the subgoal the true one (exact markers). Returns NumPy
+    arrays over the M valid steps: ``cands [M, K]`` (top-K by logit), ``p_top1 [M]``,
+    ``sim [M, K]`` (action tier), ``traj [M, K]`` (trajectory tier; zeros without the
+    level), ``expert [M]``, ``sub_sims [M, S]`` (subgoal tier, the window ending at t with
+    a_t unknown in the model's ``subgoal_window_mode``), ``subgoal [M]``, ``num_subgoals
+    [M]``, ``episode [M]``, ``step [M]``.
+    """
+    m = rm.as_model(model)
+    cfg = m.config
+    k = min(cc.top_k, cfg.num_actions)
+    has_sub = "subgoal" in cfg.hpcc_levels
+    has_traj = "trajectory" in cfg.hpcc_levels
+    can_predict = ("action", "subgoal") in cfg.prediction_pairs
+    eps = jax.tree.map(jnp.asarray, episodes)
+    ep_all, t_all = all_anchors(eps)
+
+    @jax.jit
+    def run(params, eps, ep, t):
+        b = batch_from_anchors(jax.random.PRNGKey(0), eps, ep, t, cfg, 0, None)
+        rows = jnp.arange(ep.shape[0])
+        goal = b.subgoal_tokens[rows, b.subgoal_index]
+        logits = rm.action_logits(params, m, b.action, b.prompt_tokens, goal)
+        top_l, cands = jax.lax.top_k(logits, k)
+        p_top1 = jax.nn.softmax(logits, -1)[rows, cands[:, 0]]
+        text = rm.subgoal_text_embeddings(params, m, b.subgoal_tokens)  # [B, S, d]
+        out = {"cands": cands, "p_top1": p_top1, "expert": b.label}
+        if can_predict:
+            z_hat = rm.predict_subgoal(params, m, b.action, cands)  # [B, K, d]
+            out["sim"] = jnp.einsum("bkd,bd->bk", z_hat, text[rows, b.subgoal_index])
+        else:
+            out["sim"] = jnp.zeros((ep.shape[0], k))
+        if has_traj:
+            nu, nu_w = rm.prompt_tokens(params, m, b.prompt_tokens)
+
+            def one(w, c, n, nw):
+                return candidate_trajectory_scores(
+                    params,
+                    m,
+                    w,
+                    c,
+                    n,
+                    nw,
+                    epsilon=cc.sinkhorn_epsilon,
+                    num_iters=cc.sinkhorn_iters,
+                )
+
+            out["traj"] = jax.vmap(one)(b.trajectory, cands, nu, nu_w)
+        else:
+            out["traj"] = jnp.zeros((ep.shape[0], k))
+        if has_sub:
+            sub = b.subgoal
+            if cfg.subgoal_window_mode == "current":
+                sub = rm.mask_last_action(sub, cfg.unknown_action)
+            z_s = rm.subgoal_representation(params, m, sub)
+            out["sub_sims"] = jnp.einsum("bd,bsd->bs", z_s, text)
+        return out
+
+    parts = []
+    for i in range(0, len(ep_all), chunk):
+        e_c, t_c = ep_all[i : i + chunk], t_all[i : i + chunk]
+        pad = chunk - len(e_c)
+        res = run(
+            params, eps, jnp.asarray(np.pad(e_c, (0, pad))), jnp.asarray(np.pad(t_c, (0, pad)))
+        )
+        parts.append({key: np.asarray(v)[: len(e_c)] for key, v in res.items()})
+    out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    out["episode"], out["step"] = ep_all, t_all
+    out["subgoal"] = np.asarray(episodes.subgoal_index)[ep_all, t_all]
+    out["num_subgoals"] = np.asarray(episodes.num_subgoals)[ep_all]
+    if "sub_sims" not in out:
+        out["sub_sims"] = np.zeros((len(ep_all), np.asarray(episodes.subgoal_tokens).shape[1]))
+    return out
+
+
+# ---- the rules in NumPy (vectorised over settings) ----------------------------------------
+def action_choice(sim, p_top1, threshold, relax, retries: int, gate, margin) -> np.ndarray:
+    """The action tier's choice index [G, M] for G settings over M steps.
+
+    sim [M, K], p_top1 [M]; threshold, relax, gate, margin [G, 1] each.
+    """
+    sim = np.asarray(sim, float)[None]  # [1, M, K]
+    thr, rel, g, mg = (np.asarray(x, float)[..., None] for x in (threshold, relax, gate, margin))
+    allowed = (np.asarray(p_top1)[None, :, None] < g) & (sim - sim[..., :1] > mg)  # [G, M, K]
+    allowed[..., 0] = True
+    choice = np.zeros(allowed.shape[:2], int)
+    decided = np.zeros(allowed.shape[:2], bool)
+    for r in range(retries + 1):
+        passes = (sim > thr - rel * r) & allowed  # [G, M, K]
+        hit = passes.any(-1) & ~decided
+        choice = np.where(hit, passes.argmax(-1), choice)
+        decided |= hit
+    return choice
+
+
+def trajectory_choice(traj, p_top1, ref, gate, margin, threshold=-math.inf) -> np.ndarray:
+    """The trajectory tier's choice index [G, M] (fallback = ``ref``), all candidates
+    eligible. traj [M, K], p_top1 [M], ref [M] int; gate, margin [G, 1]."""
+    traj = np.asarray(traj, float)
+    ref = np.asarray(ref, int)
+    rows = np.arange(traj.shape[0])
+    best = traj.argmax(-1)  # [M]
+    s_best, s_ref = traj[rows, best], traj[rows, ref]
+    take = (
+        (s_best >= threshold)
+        & (np.asarray(p_top1)[None] < np.asarray(gate, float))
+        & (s_best - s_ref > np.asarray(margin, float))
+    )
+    return np.where(take, best[None], ref[None])
+
+
+def ledger(choice, cands, expert) -> dict:
+    """Counts of one rule over calibration steps: choice [..., M] indices into cands [M, K]."""
+    cands, expert = np.asarray(cands), np.asarray(expert)
+    choice = np.asarray(choice)
+    top_ok = cands[:, 0] == expert
+    chosen = cands[np.arange(cands.shape[0])[None], choice]  # [G, M]
+    ok = chosen == expert
+    over = choice != 0
+    return {
+        "overrides": (over).sum(-1),
+        "fixes": (over & ~top_ok & ok).sum(-1),
+        "breaks": (over & top_ok & ~ok).sum(-1),
+        "correct_top1": int(top_ok.sum()),
+        "steps": int(len(expert)),
+    }
+
+
+def simulate_beliefs(sub_sims, episode, num_subgoals, threshold, margin, confirm, reversible):
+    """The subgoal tier's belief along each episode with no completion markers.
+
+    sub_sims [M, S] (steps of an episode contiguous and in order), episode [M],
+    num_subgoals [M]; threshold, margin, confirm [G]. Returns belief [G, M].
+    """
+    thr = np.asarray(threshold, float)[:, None]
+    mg = np.asarray(margin, float)[:, None]
+    cf = np.asarray(confirm, int)[:, None]
+    g = thr.shape[0]
+    episode = np.asarray(episode)
+    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+    lengths = np.diff(np.r_[starts, len(episode)])
+    out = np.zeros((g, len(episode)), int)
+    n_ep = len(starts)
+    cur = np.zeros((g, n_ep), int)
+    count = np.zeros((g, n_ep), int)
+    last = np.asarray(num_subgoals)[starts][None, :] - 1
+    cols = np.arange(n_ep)
+    for t in range(int(lengths.max())):
+        alive = t < lengths
+        idx = np.where(alive, starts + t, starts)
+        sims = np.asarray(sub_sims)[idx]  # [E, S]
+        s_cur = sims[cols[None, :], cur]
+        nxt = np.minimum(cur + 1, last)
+        prv = np.maximum(cur - 1, 0)
+        s_nxt = sims[cols[None, :], nxt]
+        s_prv = sims[cols[None, :], prv]
+        fwd = (cur < last) & (s_cur < thr) & (s_nxt > s_cur + mg)
+        back = (cur > 0) & (s_prv > s_cur + mg) if reversible else np.zeros_like(fwd)
+        count = np.where(fwd, np.maximum(count, 0) + 1, np.where(back, np.minimum(count, 0) - 1, 0))
+        go_f = fwd & (count >= cf)
+        go_b = back & (-count >= cf)
+        cur = np.where(alive[None], np.where(go_f, nxt, np.where(go_b, prv, cur)), cur)
+        count = np.where(go_f | go_b, 0, count)
+        out[:, idx[alive]] = cur[:, alive]
+    return out
+
+
+# ---- fitting ----------------------------------------------------------------------------
+def _quantiles(x, qs):
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    return [float(np.quantile(x, q)) for q in qs] if x.size else [0.0]
+
+
+def significant(fixes, breaks, z: float = 2.0):
+    """Net gain at least ``z`` standard errors of a sign test: fixes - breaks >= z sqrt(n)."""
+    fixes, breaks = np.asarray(fixes, float), np.asarray(breaks, float)
+    return (fixes - breaks > 0) & (fixes - breaks >= z * np.sqrt(fixes + breaks))
+
+
+def _best(fixes, breaks, budget, overrides):
+    """Index of the best feasible, significant setting (max net, then fewest overrides),
+    or None."""
+    ok = (breaks <= budget) & significant(fixes, breaks)
+    if not ok.any():
+        return None
+    key = np.where(ok, (fixes - breaks) * 1_000_000 - overrides, -np.inf)
+    return int(np.argmax(key))
+
+
+def fit_action_tier(s: dict, cc: CorrectionConfig, target: float) -> tuple[dict, dict]:
+    sim, p = s["sim"], s["p_top1"]
+    std = float(np.std(sim)) or 1.0
+    thr = sorted(set(_quantiles(sim[:, 0], [0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5])))
+    relax = [0.0, 0.25 * std, 0.5 * std, 1.0 * std]
+    gains = (sim[:, 1:] - sim[:, :1]).ravel()
+    margins = [-math.inf, 0.0, *_quantiles(gains[gains > 0], [0.5, 0.75, 0.9])]
+    gates = [0.3, 0.5, 0.7, 0.9, math.inf]
+    grid = np.array(list(itertools.product(thr, relax, gates, margins)), float)  # [G, 4]
+    choice = action_choice(
+        sim, p, grid[:, :1], grid[:, 1:2], cc.retries, grid[:, 2:3], grid[:, 3:4]
+    )
+    led = ledger(choice, s["cands"], s["expert"])
+    budget = target * led["correct_top1"]
+    i = _best(led["fixes"], led["breaks"], budget, led["overrides"])
+    if i is None:
+        fitted = dict(action_gate=NEVER)
+        report = dict(overrides=0, fixes=0, breaks=0)
+    else:
+        t_, r_, g_, m_ = grid[i]
+        fitted = dict(action_threshold=t_, relax_step=r_, action_gate=g_, action_margin=m_)
+        report = {k: int(led[k][i]) for k in ("overrides", "fixes", "breaks")}
+    report.update(
+        grid=len(grid), correct_top1=led["correct_top1"], steps=led["steps"], budget=budget
+    )
+    return fitted, report
+
+
+def fit_trajectory_tier(s: dict, target: float) -> tuple[dict, dict]:
+    traj, p = s["traj"], s["p_top1"]
+    gains = traj.max(-1) - traj[:, 0]
+    margins = [0.0, *_quantiles(gains[gains > 0], [0.25, 0.5, 0.75, 0.9, 0.95, 0.99])]
+    gates = [0.3, 0.5, 0.7, 0.9, math.inf]
+    grid = np.array(list(itertools.product(gates, margins)), float)  # [G, 2]
+    ref = np.zeros(len(p), int)
+    choice = trajectory_choice(traj, p, ref, grid[:, :1], grid[:, 1:2])
+    led = ledger(choice, s["cands"], s["expert"])
+    budget = target * led["correct_top1"]
+    i = _best(led["fixes"], led["breaks"], budget, led["overrides"])
+    # the relative rule: when the tier does not override, the action tier's choice stands
+    if i is None:
+        fitted = dict(trajectory_gate=NEVER, trajectory_fallback="action_tier")
+        report = dict(overrides=0, fixes=0, breaks=0)
+    else:
+        g_, m_ = grid[i]
+        fitted = dict(
+            trajectory_gate=g_,
+            trajectory_margin=m_,
+            trajectory_threshold=-math.inf,
+            trajectory_fallback="action_tier",
+        )
+        report = {k: int(led[k][i]) for k in ("overrides", "fixes", "breaks")}
+    report.update(grid=len(grid), correct_top1=led["correct_top1"], steps=led["steps"])
+    return fitted, report
+
+
+def fit_subgoal_tier(s: dict, cc: CorrectionConfig, target: float) -> tuple[dict, dict]:
+    sims, true = s["sub_sims"], s["subgoal"]
+    thresholds = [0.2, 0.4, 0.6, 0.8, math.inf]
+    margins = [0.0, 0.05, 0.1, 0.2, 0.3, 0.5]
+    confirms = [1, 2, 3]
+    grid = np.array(list(itertools.product(thresholds, margins, confirms)), float)
+    belief = simulate_beliefs(
+        sims, s["episode"], s["num_subgoals"], grid[:, 0], grid[:, 1], grid[:, 2], cc.reversible
+    )
+    premature = (belief > true[None]).mean(-1)
+    lag = (belief < true[None]).mean(-1)
+    never_lag = float((true > 0).mean())  # lag when the belief never moves
+    feasible = premature <= target
+    if feasible.any():
+        key = np.where(feasible, -lag, -np.inf)
+        i = int(np.argmax(key))
+    else:
+        i = None
+    if i is None or lag[i] >= never_lag:
+        fitted = dict(switch_threshold=-math.inf)
+        report = dict(lag=never_lag, premature=0.0)
+    else:
+        t_, m_, c_ = grid[i]
+        fitted = dict(switch_threshold=t_, switch_margin=m_, switch_confirm=int(c_))
+        report = dict(lag=float(lag[i]), premature=float(premature[i]))
+    report.update(grid=len(grid), steps=int(len(true)), lag_without_switching=never_lag)
+    return fitted, report
+
+
+def calibrate(
+    params, model, episodes, cc: CorrectionConfig, target: float | None = None
+) -> tuple[CorrectionConfig, dict]:
+    """Fit every tier's numbers on calibration ``episodes`` (see the module docstring).
+
+    Returns (``cc`` with the fitted numbers, report {tier: fitted values and counts}).
+    """
+    target = cc.calibration_target if target is None else target
+    s = step_scores(params, model, episodes, cc)
+    fitted, report = {}, {"target": target, "steps": int(len(s["expert"]))}
+    cfg = rm.as_model(model).config
+    if ("action", "subgoal") in cfg.prediction_pairs:
+        f, r = fit_action_tier(s, cc, target)
+        fitted.update(f)
+        report["action"] = {**f, **r}
+    if "trajectory" in cfg.hpcc_levels:
+        f, r = fit_trajectory_tier(s, target)
+        fitted.update(f)
+        report["trajectory"] = {**f, **r}
+    if "subgoal" in cfg.hpcc_levels:
+        f, r = fit_subgoal_tier(s, cc, target)
+        fitted.update(f)
+        report["subgoal"] = {**f, **r}
+    return dataclasses.replace(cc, **fitted), report
