@@ -21,6 +21,7 @@ import sys
 import time
 
 from recapa_jax import cli, compile_cache
+from recapa_jax.errors import DEBUG_HELP, run_cli
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -37,7 +38,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         + "; ".join(f"{g} = {','.join(n)}" for g, n in V.GROUPS.items())
         + ". HIRO's open-loop subgoal interval defaults to the mean expert steps per "
         "subgoal of each seed's demonstrations; set it with --set "
-        "correction.fixed_subgoal_interval=N. PPO's brax arguments: --set ppo.FIELD=VALUE.",
+        "correction.fixed_subgoal_interval=N. PPO's brax arguments: --set ppo.FIELD=VALUE. "
+        + DEBUG_HELP,
     )
     p.add_argument(
         "--variants",
@@ -50,6 +52,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--out", default=None, help="results folder (default results/ablations_<preset>)"
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a results folder of another configuration (moved to OUT/.replaced-<time>/)",
+    )
     args = p.parse_args(argv)
     try:
         args.names = V.resolve(args.variants)
@@ -62,20 +69,26 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def build(args) -> dict[int, dict]:
     """Every selected variant's config for every seed, validated before any work."""
-    try:
-        return {
-            seed: {name: cli.config_from_args(args, variant=name, seed=seed) for name in args.names}
-            for seed in range(args.seeds)
-        }
-    except ValueError as e:
-        cli.fail(str(e))
+    return {
+        seed: {name: cli.config_from_args(args, variant=name, seed=seed) for name in args.names}
+        for seed in range(args.seeds)
+    }
 
 
 def main(argv=None) -> int:
+    return run_cli(_main, argv)
+
+
+def _main(argv) -> int:
     args = parse_args(argv)
     configs = build(args)
-    compile_cache.enable()
     out = args.out or os.path.join("results", f"ablations_{args.preset}")
+    # the folder's identity: the base (full-model) config; variants and seeds are additive
+    # (each pair has its own finished marker under runs/)
+    base = cli.config_from_args(args, variant="full", seed=0)
+    base = base.replace(seed=-1, train=base.train.replace(seed=-1))
+    cli.claim_folder("experiments.ablations", {"base": base}, out, args.overwrite, print)
+    compile_cache.enable()
 
     from recapa_jax import sweep
     from recapa_jax.reporting import ablations as report

@@ -7,6 +7,12 @@ three-tier correction -> results folder and summary table.
 
 The run is :func:`recapa_jax.pipeline.run_main_job`; this script only parses arguments.
 Outputs in ``--out`` (default ``results/train_mjx_<preset>``) are listed there.
+
+The folder's identity is its ``manifest.json`` (every config section of every seed and
+the package versions, :mod:`recapa_jax.manifest`): a rerun with an identical manifest
+resumes (training from its latest intact checkpoint), a rerun with any other setting is
+refused before anything is written (``--out`` elsewhere, or ``--overwrite``). Errors are
+one line (exit 2 for a bad option, 1 for a runtime fault; ``--debug`` for the traceback).
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import os
 import sys
 
 from recapa_jax import cli, compile_cache
+from recapa_jax.errors import DEBUG_HELP, run_cli
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -23,6 +30,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         prog="python -m experiments.train_mjx",
         description="Train ReCAPA on MJX household demonstrations and evaluate it with the "
         "three-tier inference correction on and off.",
+        epilog=DEBUG_HELP,
     )
     cli.add_experiment_arguments(p)
     p.add_argument(
@@ -41,6 +49,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         "(OUT/results.md); default 1 = the single seed --seed into OUT",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a results folder of another configuration (its contents are moved "
+        "to OUT/.replaced-<time>/)",
+    )
     args = p.parse_args(argv)
     if args.seeds < 1:
         p.error(f"--seeds must be >= 1, got {args.seeds}")
@@ -48,22 +62,24 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None) -> int:
+    return run_cli(_main, argv)
+
+
+def _main(argv) -> int:
     args = parse_args(argv)
     if args.per_tier:
         args.set = ["eval.per_tier=true", *args.set]
     seeds = [args.seed] if args.seeds == 1 else list(range(args.seeds))
-    try:
-        configs = {s: cli.config_from_args(args, seed=s) for s in seeds}
-    except ValueError as e:
-        cli.fail(str(e))
+    configs = {s: cli.config_from_args(args, seed=s) for s in seeds}
     if args.quiet:
         configs = {s: c.replace(train=c.train.replace(progress=False)) for s, c in configs.items()}
     out = args.out or os.path.join("results", f"train_mjx_{args.preset}")
+    echo = lambda s: print(s, flush=True)  # noqa: E731
+    cli.claim_folder("experiments.train_mjx", configs, out, args.overwrite, echo)
     compile_cache.enable()
 
     from recapa_jax import pipeline
 
-    echo = lambda s: print(s, flush=True)  # noqa: E731
     if args.seeds == 1:
         result = pipeline.run_main_job(configs[seeds[0]], out, progress=not args.quiet, echo=echo)
         print(result.markdown)

@@ -16,7 +16,8 @@ exhaustive search over a grid built from the scores' own quantiles:
   simulated along each calibration episode with *no* completion markers (the worst case
   the tier must handle); minimise the fraction of steps whose belief lags the true
   subgoal subject to *premature steps (belief ahead of the true subgoal) <= target x
-  steps*.
+  steps*, with the steps it catches up against the premature ones as its fixes and
+  breaks in the significance rule below.
 
 A setting counts as better than leaving the policy alone only if its net gain is
 significant on the calibration steps, ``fixes - breaks >= 2 sqrt(fixes + breaks)`` (a
@@ -310,7 +311,10 @@ def fit_subgoal_tier(s: dict, cc: CorrectionConfig, target: float) -> tuple[dict
     premature = (belief > true[None]).mean(-1)
     lag = (belief < true[None]).mean(-1)
     never_lag = float((true > 0).mean())  # lag when the belief never moves
-    feasible = premature <= target
+    # steps a setting puts right (no longer lagging) against steps it puts early
+    caught_up = (never_lag - lag) * len(true)
+    early = premature * len(true)
+    feasible = (premature <= target) & significant(caught_up, early)
     if feasible.any():
         key = np.where(feasible, -lag, -np.inf)
         i = int(np.argmax(key))

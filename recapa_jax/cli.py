@@ -84,6 +84,21 @@ def config_from_args(args: argparse.Namespace, variant: str = "full", seed: int 
     )
 
 
+def claim_folder(entry_point: str, configs: dict, out: str, overwrite: bool, echo=print):
+    """Check ``out`` against the run's manifest before any work and write the manifest:
+    a fresh folder starts, an identical one resumes (said so), another configuration's is
+    refused (:class:`~recapa_jax.errors.ManifestMismatchError`, one line with the two ways
+    on) unless ``overwrite``. ``configs``: {seed: ExperimentConfig}. -> the FolderState."""
+    from recapa_jax.manifest import build_manifest, check_folder, write_manifest
+
+    doc = {str(s): c.to_dict() for s, c in configs.items()}
+    manifest = build_manifest(entry_point, doc)
+    state = check_folder(out, manifest, overwrite=overwrite)
+    write_manifest(out, manifest)
+    echo(state.describe())
+    return state
+
+
 def fail(message: str, code: int = 2):
     """Print ``error: message`` on stderr and exit (2 = usage error, 1 = runtime fault)."""
     print(f"error: {message}", file=sys.stderr)

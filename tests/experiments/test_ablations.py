@@ -16,16 +16,16 @@ from recapa_jax.reporting.seeds import aggregate
 
 def test_cli_rejects_unknown_names_before_any_work(tmp_path, capsys):
     out = tmp_path / "never"
-    with pytest.raises(SystemExit) as e:
-        ablations.main(["--variants", "hpcc_full,bogus", "--out", str(out)])
-    assert e.value.code == 2
+    assert ablations.main(["--variants", "hpcc_full,bogus", "--out", str(out)]) == 2
     assert "bogus" in capsys.readouterr().err
     assert not out.exists()
-    with pytest.raises(SystemExit):
-        ablations.main(["--seeds", "0", "--out", str(out)])
-    with pytest.raises(SystemExit) as e:
-        ablations.main(["--help"])
-    assert e.value.code == 0
+    assert ablations.main(["--seeds", "0", "--out", str(out)]) == 2
+    assert (
+        ablations.main(["--preset", "tiny", "--set", "eval.resamples=-5", "--out", str(out)]) == 2
+    )
+    assert "eval.resamples=-5" in capsys.readouterr().err
+    assert not out.exists()
+    assert ablations.main(["--help"]) == 0
     assert "levels" in capsys.readouterr().out
 
 

@@ -45,21 +45,25 @@ def test_every_output_is_written(run_dir):
 
 @pytest.mark.slow
 def test_key_numbers_are_pinned(run_dir):
-    # Measured with the code before the pipeline refactor (same seed, same preset). The
-    # tiny preset trains 12 steps, so its policy is poor; what matters is that refactors
-    # leave the numbers alone.
+    # Measured on this preset with the calibrated correction (issue 14). The tiny preset
+    # trains 12 steps, so its policy is poor and calibration switches the action and
+    # trajectory tiers off; what matters is that refactors leave these numbers alone.
     with open(os.path.join(run_dir, "metrics.json")) as f:
         rep = json.load(f)
-    off, on = rep["success"]["correction_off"], rep["success"]["correction_on"]
+    clean = rep["success"]["clean"]
+    off, on = clean["correction_off"], clean["correction_on"]
+    offline = rep["offline"]["main"]
     assert rep["oracle_demo_success"] == 1.0
-    assert rep["offline"]["num_windows"] == 21
-    assert rep["offline"]["subgoal_acc"] == pytest.approx(13 / 21, abs=2 / 21)
-    assert rep["offline"]["bc_acc"] <= 2 / 21
+    assert offline["num_windows"] == 21
+    assert offline["subgoal_acc"] == pytest.approx(12 / 21, abs=2 / 21)
+    assert offline["bc_acc"] <= 2 / 21
     for s in (off, on):
         assert s["overall"]["value"] == 0.0 and s["steps"] == 184
     assert off["decisions"]["plain"] == 184 and off["decisions"]["non_top1"] == 0
-    assert on["decisions"]["trajectory"] == 184 and on["decisions"]["mean_retries"] == 3.0
-    assert abs(on["decisions"]["non_top1"] - 171) <= 8
+    cal = rep["calibration"]["main"]
+    assert cal["calibrated"] and cal["steps"] == 982
+    assert cal["action"]["breaks"] <= cal["action"]["budget"]
+    assert on["decisions"]["non_top1"] <= 8
 
 
 @pytest.mark.slow
@@ -86,14 +90,14 @@ def test_reported_numbers_recompute_from_saved_logs(run_dir):
     for name in ("correction_on", "correction_off"):
         logs = np.load(os.path.join(run_dir, f"logs_{name}.npz"))
         sr = float(logs["success"].mean())
-        assert rep["success"][name]["overall"]["value"] == pytest.approx(sr)
+        assert rep["success"]["clean"][name]["overall"]["value"] == pytest.approx(sr)
         seed = 0 if name == "correction_on" else 1
         res = M.metrics_from_log(
             os.path.join(run_dir, f"steps_{name}.jsonl"), n_resamples=100, seed=seed, warn=False
         )
         d = res.to_dict()
         for level in ("action", "subgoal"):
-            for k, v in rep["metrics"][name][level]["epr"].items():
+            for k, v in rep["metrics"]["clean"][name][level]["epr"].items():
                 got = d[level]["epr"][k]["value"]
                 if v["value"] is None:
                     assert got is None
@@ -101,13 +105,82 @@ def test_reported_numbers_recompute_from_saved_logs(run_dir):
                     assert got == pytest.approx(v["value"], abs=1e-9)
 
 
-def test_bad_option_fails_before_any_work(capsys):
-    with pytest.raises(SystemExit):
-        train_mjx.main(["--preset", "nope"])
-    with pytest.raises(SystemExit):
-        train_mjx.main(["--preset", "tiny", "--correction", "top_k=0"])
-    with pytest.raises(SystemExit):
-        train_mjx.main(["--preset", "tiny", "--eval-episodes", "1"])
+def test_bad_option_fails_before_any_work(tmp_path, capsys):
+    out = tmp_path / "never"
+    for argv in (
+        ["--preset", "nope"],
+        ["--preset", "tiny", "--correction", "top_k=0"],
+        ["--preset", "tiny", "--eval-episodes", "1"],
+        ["--preset", "tiny", "--resamples", "-5"],
+        ["--preset", "tiny", "--set", "train.stage2_steps=abc"],
+    ):
+        assert train_mjx.main([*argv, "--out", str(out)]) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err and err[-1].startswith(("error:", "usage:")) or "error:" in err[-1], err
+        assert not out.exists(), argv
+    # the override is named in the one-line message
+    train_mjx.main(["--preset", "tiny", "--set", "train.stage2_steps=abc", "--out", str(out)])
+    assert "train.stage2_steps=abc" in capsys.readouterr().err
+
+
+def _hashes(folder):
+    import hashlib
+
+    out = {}
+    for root, _, names in os.walk(folder):
+        for n in names:
+            p = os.path.join(root, n)
+            with open(p, "rb") as f:
+                out[os.path.relpath(p, folder)] = hashlib.sha256(f.read()).hexdigest()
+    return out
+
+
+@pytest.mark.slow
+def test_rerun_with_another_setting_is_refused_and_leaves_the_folder_untouched(run_dir, capsys):
+    before = _hashes(run_dir)
+    for extra in (["--demos", "32"], ["--seed", "1"], ["--set", "train.stage2_steps=9"]):
+        rc = train_mjx.main(["--preset", "tiny", "--out", run_dir, "--quiet", *extra])
+        assert rc == 1, extra
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--overwrite" in err[0] and "--out" in err[0], err
+    assert _hashes(run_dir) == before
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_and_matches_the_uninterrupted_one(run_dir, tmp_path):
+    """kill -9 after training (a checkpoint exists), rerun: it resumes (no retraining) and
+    its numbers equal the uninterrupted run's."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = str(tmp_path / "killed")
+    argv = ["--preset", "tiny", "--out", out, "--quiet", "--resamples", "100"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "experiments.train_mjx", *argv],
+        cwd=os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    ckpt = os.path.join(out, "checkpoints")
+    deadline = time.time() + 1800
+    while time.time() < deadline and proc.poll() is None:
+        if os.path.isdir(ckpt) and any(d.isdigit() for d in os.listdir(ckpt)):
+            break
+        time.sleep(1)
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert train_mjx.main(argv) == 0
+    with open(os.path.join(out, "metrics.json")) as f:
+        resumed = json.load(f)
+    with open(os.path.join(run_dir, "metrics.json")) as f:
+        reference = json.load(f)
+    for d in (resumed, reference):
+        d.pop("wall_seconds")
+        d.pop("train_trace_counts")
+    assert resumed == reference
 
 
 @pytest.mark.slow
