@@ -204,9 +204,69 @@ def _log_name(regime: str, run: str) -> str:
     return run if regime == "clean" else f"{regime}__{run}"
 
 
+# what the on-policy fine-tuning trains: the correction's scores, not the policy
+ON_POLICY_FROZEN = ("text_encoder", "action_encoder", "action_head")
+
+
+def _with_labels(eps):
+    return eps if eps.labels is not None else eps.replace(labels=np.asarray(eps.actions))
+
+
+def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> TrainResult:
+    """Beyond the paper: ``train.on_policy_rounds`` rounds of rolling the plain policy out
+    on fresh training tasks and fine-tuning the correction's scores (the action tier's
+    predictor, the subgoal and trajectory encoders) on those states, labelled by the
+    oracle, mixed with the expert demonstrations; the policy (text and action encoders,
+    action head) stays frozen. Losses: the ranking terms and the subgoal alignment."""
+    suite = suites.get(cfg.suite)
+    tc = cfg.train
+    ft = cfg.training()
+    ft = ft.replace(
+        train=dataclasses.replace(
+            tc,
+            stage1_steps=0,
+            stage2_steps=tc.on_policy_steps,
+            stage2_phases=(),
+            frozen=tuple(sorted(set(tc.frozen) | set(ON_POLICY_FROZEN))),
+            warmup_steps=min(tc.warmup_steps, tc.on_policy_steps // 5),
+            on_policy_rounds=0,
+        ),
+        loss=dataclasses.replace(
+            cfg.loss, use_bc=False, use_prediction=False, use_score=False, alignment="none"
+        ),
+    )
+    for r in range(tc.on_policy_rounds):
+        visited = suite.on_policy_episodes(
+            cfg, result.model, result.params, cfg.correction.off(), tc.on_policy_episodes, r
+        )
+        mixed = jax.tree.map(
+            lambda a, b: np.concatenate([np.asarray(a), np.asarray(b)]),
+            _with_labels(train_eps),
+            visited,
+        )
+        errors = float(np.asarray(visited.error_action)[np.asarray(visited.valid)].mean())
+        echo(
+            f"      on-policy round {r + 1}: {tc.on_policy_episodes} episodes of the policy "
+            f"(action error rate {errors:.3f}), fine-tuning the scores {tc.on_policy_steps} steps"
+        )
+        rt = ft.replace(train=dataclasses.replace(ft.train, seed=tc.seed + 1000 * (r + 1)))
+        result = train(
+            rt,
+            mixed,
+            neg_fn=suite.neg_fn,
+            workdir=None if workdir is None else os.path.join(workdir, f"on_policy_{r + 1}"),
+            model=result.model,
+            initial_params=result.params,
+        )
+    return result
+
+
 def prepare_model(cfg, name, train_eps, held_eps, cal_eps, workdir, echo) -> TrainedModel:
-    """Train (or resume), measure the offline accuracies, fit the correction."""
+    """Train (or resume), fine-tune on-policy if configured, measure the offline
+    accuracies, fit the correction."""
     result = train_model(cfg, train_eps, workdir=workdir)
+    if cfg.train.on_policy_rounds:
+        result = on_policy_finetune(cfg, result, train_eps, workdir, echo)
     offline = offline_accuracies(
         result.params, result.model, jax.tree.map(jax.numpy.asarray, held_eps), max_anchors=2048
     )

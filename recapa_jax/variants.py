@@ -111,6 +111,21 @@ def _separate(order: tuple[str, str, str]):
     return f
 
 
+def _correction(**kw):
+    return lambda c: c.replace(correction=dataclasses.replace(c.correction, **kw))
+
+
+def _train(**kw):
+    return lambda c: c.replace(train=dataclasses.replace(c.train, **kw))
+
+
+_NO_RANKING = _loss(lambda_rank_action=0.0, lambda_rank_trajectory=0.0)
+_PAPER_CORRECTION = _both(
+    _model(prompt_tokens="trainable", subgoal_window_mode="previous"),
+    _NO_RANKING,
+    _correction(calibrate=False, switch_confirm=1, reversible=False),
+)
+
 _NO_SUBGOAL = _model(use_subgoal_level=False)
 _NO_TRAJ = _both(_model(use_trajectory_level=False), _loss(alignment="none"))
 _NO_PRED = _loss(use_prediction=False)
@@ -186,6 +201,34 @@ def _variants() -> dict[str, Variant]:
         V("ppo", "PPO", "baselines", _keep, kind="ppo"),
         V("hiro", "HIRO", "baselines", _hiro),
         V("recapa", "ReCAPA", "baselines", _keep),
+        # the correction's fixes (issue 14): each one undone, and one step beyond
+        V(
+            "paper_correction",
+            "As the first build: trainable nu, off-by-one subgoal window, no ranking, hand-set",
+            "correction",
+            _PAPER_CORRECTION,
+        ),
+        V(
+            "nu_frozen",
+            "nu from a frozen text encoder (vs stop-gradient)",
+            "correction",
+            _model(prompt_tokens="frozen"),
+        ),
+        V("paper_losses", "No ranking losses (the paper's loss)", "correction", _NO_RANKING),
+        V(
+            "uncalibrated",
+            "Hand-set thresholds, no gates (the paper's numbers)",
+            "correction",
+            _correction(calibrate=False),
+        ),
+        V(
+            "on_policy_scores",
+            "Scores fine-tuned on the policy's own states (beyond paper)",
+            "correction",
+            _train(on_policy_rounds=1),
+            paper=False,
+        ),
+        V("correction_full", "ReCAPA with every fix", "correction", _keep),
     ]
     return {v.name: v for v in rows}
 
@@ -203,6 +246,7 @@ GROUP_REFERENCE = {
     "coupling": "joint",
     "prediction": "full_hpcc",
     "baselines": "recapa",
+    "correction": "correction_full",
 }
 GROUP_TITLES = {
     "levels": "HPCC levels (Table 5 top, Table 7)",
@@ -210,6 +254,7 @@ GROUP_TITLES = {
     "coupling": "Coupling strategy (Table 8)",
     "prediction": "Prediction and reflection (Table 9)",
     "baselines": "Baselines (Table 5)",
+    "correction": "The correction's fixes (not in the paper's tables)",
 }
 
 

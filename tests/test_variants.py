@@ -80,6 +80,23 @@ CORRECTION_DIFF = {
     "hiro": TIERS | {"fixed_subgoal_interval"},
 }
 CORRECTION_DIFF = {k: {f"correction.{f}" for f in v} for k, v in CORRECTION_DIFF.items()}
+# the correction group (issue 14): each fix undone, and the on-policy scores
+TRAIN_DIFF.update(
+    {
+        "paper_correction": {
+            "model.prompt_tokens",
+            "model.subgoal_window_mode",
+            "loss.lambda_rank_action",
+            "loss.lambda_rank_trajectory",
+            "correction.reversible",
+            "correction.calibrate",
+        },
+        "nu_frozen": {"model.prompt_tokens"},
+        "paper_losses": {"loss.lambda_rank_action", "loss.lambda_rank_trajectory"},
+        "uncalibrated": {"correction.calibrate"},
+        "on_policy_scores": {"train.on_policy_rounds"},
+    }
+)
 
 
 def test_registry_is_complete_and_grouped():
@@ -87,7 +104,14 @@ def test_registry_is_complete_and_grouped():
         v = V.get(name)
         assert (v.group, v.label) == (group, label), name
         assert name in V.GROUPS[group]
-    assert set(V.GROUPS) == {"levels", "alignment", "coupling", "prediction", "baselines"}
+    assert set(V.GROUPS) == {
+        "levels",
+        "alignment",
+        "coupling",
+        "prediction",
+        "baselines",
+        "correction",
+    }
     listed = [n for names in V.GROUPS.values() for n in names]
     grouped = [n for n, v in V.VARIANTS.items() if v.group is not None]
     assert sorted(listed) == sorted(grouped) and len(listed) == len(set(listed))
@@ -103,6 +127,7 @@ def test_each_variant_changes_only_what_its_name_says(name):
     cc = v.apply(cfg).correction
     if name in CORRECTION_DIFF:  # the inference side: correction off / open loop
         assert not cc.any_tier
+    assert v.paper == (name != "on_policy_scores")
     assert (cc.fixed_subgoal_interval != 0) == (name == "hiro")
     assert v.apply(cfg).variant == name
 

@@ -147,3 +147,19 @@ def ppo_evaluator(cfg, make_ppo_policy, params):
     env = P.resolve_env(eval_cfg)
     runner = rollout.make_runner(env, P.ppo_policy(env, make_ppo_policy, params), env.max_steps)
     return jax.tree.map(np.asarray, runner(eval_tasks(cfg)))
+
+
+def on_policy_episodes(cfg, model, params, correction, num: int, round_: int = 0):
+    """Episodes the policy itself produces on fresh training tasks (training templates,
+    reset keys ``fold_in(PRNGKey(30_000 + seed), round * 1_000_000 + i)``), as Episodes
+    whose ``actions`` are what it did and ``labels`` what the oracle would have done."""
+    from recapa_jax.data.demos import logs_to_episodes
+
+    runner = _runner(cfg.env, model, correction.structure(), None)
+    base = jax.random.PRNGKey(30_000 + cfg.seed)
+    idx = np.arange(num) + round_ * 1_000_000
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(idx)
+    logs = jax.tree.map(np.asarray, runner(keys, policy_params(params, correction)))
+    eps = logs_to_episodes(logs)
+    labels = np.where(logs.valid, logs.oracle_action, logs.executed).astype(np.int32)
+    return eps.replace(labels=labels)

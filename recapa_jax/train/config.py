@@ -44,6 +44,11 @@ class TrainConfig:
     boundary_weight: float = 0.0
     frozen: tuple[str, ...] = ()
     stage2_phases: tuple[tuple[int, tuple[str, ...]], ...] = ()
+    # beyond the paper: fine-tune the correction's scores on states the policy itself
+    # visits, labelled by the oracle (rounds of: roll out, fine-tune on_policy_steps)
+    on_policy_rounds: int = 0
+    on_policy_episodes: int = 256
+    on_policy_steps: int = 300
     checkpoint_every: int = 0  # 0 = only at the end (when a workdir is given)
     keep: int = 3
     log_every: int = 50
@@ -65,6 +70,9 @@ class TrainConfig:
             "stage1_steps",
             "stage2_steps",
             "checkpoint_every",
+            "on_policy_rounds",
+            "on_policy_episodes",
+            "on_policy_steps",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")

@@ -104,6 +104,7 @@ def train(
     mesh=None,
     stop_after: int | None = None,
     model: Recapa | None = None,
+    initial_params: dict | None = None,
 ) -> TrainResult:
     """Train ReCAPA on ``episodes``.
 
@@ -120,6 +121,8 @@ def train(
       mesh: a 1-D ``data`` mesh (default: every device).
       stop_after: stop (as if killed, no final checkpoint) before running this step.
       model: a :class:`Recapa` with a custom text encoder (default ``Recapa(cfg.model)``).
+      initial_params: start from these parameters instead of a fresh initialisation
+        (fine-tuning a trained model, e.g. on its own on-policy data).
     """
     cfg = as_training_config(cfg)
     tc = cfg.train
@@ -132,7 +135,10 @@ def train(
     keys = run_keys(tc.seed)
     phases = build_phases(tc)
     rep = replicated(mesh)
-    params = jax.jit(lambda: init_params(keys["init"], model), out_shardings=rep)()
+    if initial_params is None:
+        params = jax.jit(lambda: init_params(keys["init"], model), out_shardings=rep)()
+    else:
+        params = replicate(initial_params, mesh)
     episodes_dev = replicate(episodes, mesh)
 
     ckpt = None

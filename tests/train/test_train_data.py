@@ -210,3 +210,17 @@ def test_boundary_weight_oversamples_subgoal_starts(episodes):
     )
     frac_b = bnd[np.asarray(b.episode), np.asarray(b.step)].mean()
     assert abs(frac_b - want) < 0.03, (frac_b, want)
+
+
+def test_labels_replace_the_imitation_target_but_not_the_history(episodes):
+    # on-policy data: the window shows what the agent did, the label what the oracle would
+    labels = (np.asarray(episodes.actions) + 1) % SC.num_actions
+    eps = episodes.replace(labels=jnp.asarray(labels, jnp.int32))
+    validate_episodes(eps, CFG)
+    ep, t = jnp.array([0, 1, 2]), jnp.array([2, 3, 1])
+    b = batch_from_anchors(jax.random.PRNGKey(0), eps, ep, t, CFG, 0, None)
+    np.testing.assert_array_equal(np.asarray(b.label), labels[np.asarray(ep), np.asarray(t)])
+    acts = np.asarray(episodes.actions)[np.asarray(ep), np.asarray(t)]
+    np.testing.assert_array_equal(np.asarray(b.action.actions[:, -1]), acts)
+    with pytest.raises(ValueError, match="labels"):
+        validate_episodes(eps.replace(labels=eps.labels[:, :2]), CFG)
