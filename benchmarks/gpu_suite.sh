@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # One device call for every GPU figure in benchmarks/RESULTS.md. Run from the repo
 # root on the GPU machine with the wheels of ../shared/tools/device-wheels.sh in .whl/
-# (the device image lacks ott-jax, brax, mujoco, mujoco-mjx). Writes JSON and logs
+# (the device image lacks ott-jax, brax, mujoco, mujoco-mjx; pass also minigrid==3.3.0
+# gymnasium==1.4.0 farama-notifications cloudpickle pygame-ce to device-wheels.sh for the
+# BabyAI suite, which recapa_jax.config imports). Writes JSON and logs
 # under ${OUT:-results/gpu}. Each part has its own time limit so one slow part
 # cannot take the others down.
 set -u

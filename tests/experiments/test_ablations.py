@@ -13,6 +13,9 @@ from recapa_jax.config import tiny_preset
 from recapa_jax.reporting import ablations as report
 from recapa_jax.reporting.seeds import aggregate
 
+# one worker runs every test that compiles the tiny main job (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("main_job")
+
 
 def test_cli_rejects_unknown_names_before_any_work(tmp_path, capsys):
     out = tmp_path / "never"

@@ -11,6 +11,9 @@ import pytest
 from experiments import train_mjx
 from recapa_jax import metrics as M
 
+# one worker runs every test that compiles the tiny main job (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("main_job")
+
 EXPECTED = [
     "config.json",
     "demos.npz",

@@ -15,6 +15,9 @@ import pytest
 
 from recapa_jax import compile_cache
 
+# one worker runs every test that compiles the tiny main job (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("main_job")
+
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
