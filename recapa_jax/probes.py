@@ -81,7 +81,7 @@ def trajectory_tier_probe(params, model, episodes, correction, anchors: int, see
 def tier_probe(params, model, episodes, correction, seed: int = 0, max_prompts: int = 256):
     """Every correction tier's score on held-out expert steps, with the paper's rules.
 
-    Measures what the first build's per-tier study found (each line is a finding the
+    Measures each way a tier's score can fail to rank (each line is a failure the
     fixes must move):
 
     - prompt tokens nu: mean cosine of token embeddings within a prompt and across

@@ -201,10 +201,10 @@ def _variants() -> dict[str, Variant]:
         V("ppo", "PPO", "baselines", _keep, kind="ppo"),
         V("hiro", "HIRO", "baselines", _hiro),
         V("recapa", "ReCAPA", "baselines", _keep),
-        # the correction's fixes (issue 14): each one undone, and one step beyond
+        # the correction's fixes: each one undone, and one step beyond the paper
         V(
             "paper_correction",
-            "As the first build: trainable nu, off-by-one subgoal window, no ranking, hand-set",
+            "Paper correction: trainable nu, window off by one step, no ranking, hand-set",
             "correction",
             _PAPER_CORRECTION,
         ),

@@ -16,7 +16,7 @@ thresholds of every seed reuse one compiled rollout too.
 The subgoal tier scores the subgoal-level window in the mode it was trained in
 (``ModelConfig.subgoal_window_mode``): ``"current"`` = the window ending at step t with
 o_t and a_t unknown (what the subgoal alignment loss trains), ``"previous"`` = the window
-ending at t-1 (the first build's mode, kept to measure what the mismatch cost).
+ending at t-1 (trained ending at t: a mismatch, kept as a variant to measure its cost).
 
 Logged per step (``extras``): ``tier`` (decision code, see correction.TIER_*), ``rank``
 (logit rank of the executed candidate), ``retries``, ``switched``, ``switch_by_planner``,

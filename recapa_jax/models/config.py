@@ -54,14 +54,14 @@ ALWAYS_FROZEN = ("prompt_token_encoder",)
 TEXT_ENCODERS = ("transformer", "bag")
 OBS_ENCODERS = ("mlp", "babyai_grid")
 # How the prompt tokens nu of the trajectory tier are produced: "trainable" (the text
-# encoder's token head, trained by every loss, alignment included: the first build, whose
-# nu collapsed), "stop_gradient" (the text encoder's token head, but the alignment and
+# encoder's token head, trained by every loss, the alignment included, which collapses nu
+# onto mu), "stop_gradient" (the text encoder's token head, but the alignment and
 # ranking terms do not train it), "frozen" (a separate text encoder that is never
 # trained, standing in for the paper's frozen Nomic encoder).
 PROMPT_TOKEN_MODES = ("trainable", "stop_gradient", "frozen")
 # Which subgoal-level window the subgoal tier scores at step t: "current" (ending at t,
 # o_t seen, a_t unknown: what the subgoal alignment loss trains) or "previous" (ending at
-# t-1: the first build's inference mode, which trained on windows ending at t with a_t).
+# t-1, while training aligns windows ending at t with a_t: a mismatch kept as a variant).
 SUBGOAL_WINDOW_MODES = ("current", "previous")
 WINDOW_POOLS = ("mean", "last")
 DTYPES = ("float32", "bfloat16")
