@@ -261,13 +261,19 @@ def tiny_preset() -> ExperimentConfig:
 
 
 def babyai_preset() -> ExperimentConfig:
-    """BabyAI on the CPU (the 20-minute preset of ``experiments.train_babyai``): bot
-    demonstrations of the level, the grid observation encoder, the main job's schedule."""
+    """BabyAI on the CPU (``experiments.train_babyai``, <= 20 minutes on 2 cores with the
+    demonstrations): 1,000 bot demonstrations of the level within a 128-step cap (the
+    bot needs more on 15% of GoToSeq's seeds: those are dropped), the grid observation
+    encoder with an 8-step subgoal and a 16-step trajectory window and top-3 candidates
+    (the rollout re-encodes every window each step: 40 MFLOP per episode-step, against 75
+    with the library's 12 / 32 / top-5), batch 16, 100 + 600 train steps, 256 evaluation
+    tasks. Sized from measurements (``recapa_jax/envs/babyai/README.md``)."""
     return ExperimentConfig(
-        model=ModelConfig(obs_encoder="babyai_grid", subgoal_window=12),
-        train=TrainConfig(stage2_steps=1200, boundary_weight=3.0),
+        model=ModelConfig(obs_encoder="babyai_grid", subgoal_window=8, trajectory_window=16),
+        train=TrainConfig(batch_size=16, stage1_steps=100, stage2_steps=600, boundary_weight=3.0),
         env=BabyAIConfig(max_steps=128),
         data=DataConfig(demos=1000, chunk=64),
+        correction=CorrectionConfig(top_k=3),
         eval=EvalConfig(episodes=256),
         suite="babyai",
         preset="babyai",
@@ -275,26 +281,32 @@ def babyai_preset() -> ExperimentConfig:
 
 
 def babyai_gpu_preset() -> ExperimentConfig:
-    """BabyAI at 10x the CPU preset's demonstrations (meant for a GPU)."""
+    """BabyAI at 10x the CPU preset's demonstrations and the library's windows (12 / 32
+    steps, top-5, batch 32; meant for a GPU host, 8 environment workers), 1,024
+    evaluation tasks within a 256-step cap. Not measured yet."""
     base = babyai_preset()
     return base.replace(
+        model=dataclasses.replace(base.model, subgoal_window=12, trajectory_window=32),
         data=dataclasses.replace(base.data, demos=10 * base.data.demos, chunk=512),
-        train=dataclasses.replace(base.train, stage2_steps=12_000),
+        train=dataclasses.replace(base.train, batch_size=32, stage2_steps=12_000),
+        env=dataclasses.replace(base.env, max_steps=256, num_workers=8),
+        correction=dataclasses.replace(base.correction, top_k=5),
+        eval=dataclasses.replace(base.eval, episodes=1024),
         preset="babyai_gpu",
     )
 
 
 def babyai_tiny_preset() -> ExperimentConfig:
-    """BabyAI's end-to-end test configuration."""
-    return ExperimentConfig(
-        model=ModelConfig(obs_encoder="babyai_grid"),
+    """BabyAI's end-to-end test configuration (the CPU preset's model, seconds of compute
+    after compilation)."""
+    base = babyai_preset()
+    return base.replace(
         train=TrainConfig(
             stage1_steps=4, stage2_steps=8, batch_size=8, log_every=4, num_negatives=2
         ),
         env=BabyAIConfig(level="BabyAI-GoToSeq-v0", max_steps=64),
         data=DataConfig(demos=16, chunk=16, calibration=16),
         eval=EvalConfig(episodes=8),
-        suite="babyai",
         preset="babyai_tiny",
     )
 

@@ -70,6 +70,9 @@ class LossConfig:
     lambda_rank_action: float = 0.5
     lambda_rank_trajectory: float = 0.5
     rank_candidates: int = 4
+    # the trajectory ranking also puts the expert trajectory's own prompt above this many
+    # other prompts of the batch (0 = candidate actions and hard negatives only)
+    rank_prompts: int = 0
     rank_temperature: float = 0.1
     rank_trajectory_temperature: float = 0.05
 
@@ -107,6 +110,8 @@ class LossConfig:
             raise ValueError(f"LossConfig.sinkhorn_iters must be > 0, got {self.sinkhorn_iters}")
         if self.rank_candidates < 1:
             raise ValueError(f"LossConfig.rank_candidates must be >= 1, got {self.rank_candidates}")
+        if self.rank_prompts < 0:
+            raise ValueError(f"LossConfig.rank_prompts must be >= 0, got {self.rank_prompts}")
 
     @property
     def rank_levels(self) -> tuple[str, ...]:
@@ -245,9 +250,31 @@ def stage2_terms(
             epsilon=loss_cfg.sinkhorn_epsilon,
             num_iters=loss_cfg.sinkhorn_iters,
         )  # [B, C]
-        loss, rm_ = candidate_ranking_loss(
-            -div, out["rank_valid_trajectory"], loss_cfg.rank_trajectory_temperature
-        )
+        scores, valid = -div, out["rank_valid_trajectory"]
+        if loss_cfg.rank_prompts > 0:
+            # the expert trajectory against other anchors' prompts: its own must win
+            b = tok.shape[0]
+            shifts = jnp.arange(1, loss_cfg.rank_prompts + 1)
+            others = (jnp.arange(b)[:, None] + shifts[None, :]) % b  # [B, M]
+            nu_o = l2_normalize(out["prompt_tokens"])[others]  # [B, M, Lp, d]
+            w_o = out["prompt_mask"].astype(jnp.float32)[others]
+            mu0 = jnp.broadcast_to(tok[:, :1], (b, others.shape[1], *tok.shape[2:]))
+            m0 = jnp.broadcast_to(
+                out["rank_traj_mask"][:, :1].astype(jnp.float32), (b, others.shape[1], tok.shape[2])
+            )
+            div_o = alignment_divergence(
+                "sinkhorn",
+                mu0,
+                nu_o,
+                m0,
+                w_o,
+                epsilon=loss_cfg.sinkhorn_epsilon,
+                num_iters=loss_cfg.sinkhorn_iters,
+            )  # [B, M]
+            differs = jnp.any(batch.prompt_tokens[others] != batch.prompt_tokens[:, None], -1)
+            scores = jnp.concatenate([scores, -div_o], axis=1)
+            valid = jnp.concatenate([valid, differs], axis=1)
+        loss, rm_ = candidate_ranking_loss(scores, valid, loss_cfg.rank_trajectory_temperature)
         terms["rank_trajectory"] = loss
         metrics["rank_trajectory_acc"] = rm_["acc"]
     return terms, metrics

@@ -295,3 +295,18 @@ def test_loss_config_validation():
         LossConfig(sigmas=(0.0,))
     with pytest.raises(ValueError, match="temperature"):
         LossConfig(temperature=-1.0)
+
+
+def test_prompt_ranking_extends_the_trajectory_ranking(setup):
+    # rank_prompts > 0 adds the expert trajectory scored against other anchors' prompts as
+    # candidates its own prompt must beat; only the trajectory encoder is trained by it
+    cfg, params, batch = setup
+    lc = LossConfig(lambda_rank_action=0.0)
+    base = jax.jit(lambda p: stage2_terms(p, cfg, lc, batch, KEY)[0])(params)
+    more = jax.jit(lambda p: stage2_terms(p, cfg, lc.replace(rank_prompts=2), batch, KEY)[0])(
+        params
+    )
+    assert np.isfinite(float(more["rank_trajectory"]))
+    assert float(more["rank_trajectory"]) > float(base["rank_trajectory"])  # more negatives
+    for name in set(base) - {"rank_trajectory"}:
+        np.testing.assert_allclose(float(more[name]), float(base[name]), rtol=1e-6)
