@@ -45,7 +45,7 @@ def main(argv=None) -> int:
 
     from recapa_jax import envs, rollout
     from recapa_jax.config import build_config
-    from recapa_jax.inference import CorrectionConfig, make_policy
+    from recapa_jax.inference import CorrectionConfig, make_policy, policy_params
     from recapa_jax.models import recapa as rm
 
     env = envs.make("household", max_horizon=3)
@@ -57,7 +57,8 @@ def main(argv=None) -> int:
         cc = CorrectionConfig(traced_tiers=False).tiers(v)  # time each tier alone
         runner = rollout.make_runner(env, make_policy(mc, cc), steps)
         keys = [jax.random.split(jax.random.PRNGKey(s), n) for s in range(2)]
-        t = time_fn(runner, [(k, params) for k in keys], warmup=1, repeats=args.repeats)
+        pp = policy_params(params, cc)
+        t = time_fn(runner, [(k, pp) for k in keys], warmup=1, repeats=args.repeats)
         rows.append(
             dict(
                 envs=n,

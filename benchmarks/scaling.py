@@ -133,11 +133,11 @@ def train_point(mesh, batch_size: int, args, host_episodes, sc, host_params) -> 
 def rollout_point(mesh, num_envs: int, args, env, params, mc) -> dict:
     """Env steps/s of the rollout of ``num_envs`` envs split over ``mesh``."""
     from recapa_jax import rollout
-    from recapa_jax.inference import CorrectionConfig, make_policy
+    from recapa_jax.inference import CorrectionConfig, make_policy, policy_params
     from recapa_jax.train.sharding import data_sharded, replicate
 
     cc = CorrectionConfig(traced_tiers=False).tiers(args.variant)
-    params = replicate(params, mesh)
+    params = replicate(policy_params(params, cc), mesh)
     runner = rollout.make_runner(env, make_policy(mc, cc), args.steps, mesh=mesh)
     # keys placed beforehand, so that the timed call is the rollout alone
     keys = [

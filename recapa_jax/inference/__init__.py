@@ -7,14 +7,21 @@ from recapa_jax.inference.correction import (
     subgoal_switch,
     trajectory_tier,
 )
-from recapa_jax.inference.policy import candidate_trajectory_scores, make_policy
+from recapa_jax.inference.policy import (
+    PolicyParams,
+    candidate_trajectory_scores,
+    make_policy,
+    policy_params,
+)
 
 __all__ = [
     "TIER_NAMES",
     "CorrectionConfig",
+    "PolicyParams",
     "action_tier",
     "candidate_trajectory_scores",
     "make_policy",
+    "policy_params",
     "subgoal_switch",
     "trajectory_tier",
 ]

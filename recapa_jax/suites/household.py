@@ -73,7 +73,9 @@ def eval_tasks(cfg) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=64)
-def _runner(env_config, model, structure, mesh):
+def _runner(env_config, model, structure, mesh, num_envs):
+    # one runner (and one trace budget) per N: another task count is another program
+    del num_envs
     env = envs.HouseholdEnv(env_config)
     return rollout.make_runner(env, make_policy(model, structure), env.max_steps, mesh=mesh)
 
@@ -82,19 +84,25 @@ def evaluator(cfg, model, correction, mesh=None):
     """A compiled ``run(params, tasks, perturbation=None) -> StepLogs`` (NumPy leaves,
     [N, ...]); the perturbation defaults to the clean regime's.
 
-    One compilation per (environment, model shape, correction structure, mesh): the model
-    parameters, the correction's numbers (calibrated per run) and the perturbation are
-    arguments, so checkpoints, seeds, variants of one shape and every regime reuse it.
+    One compilation per (environment, model shape, correction structure, mesh, number of
+    tasks): the model parameters, the correction's numbers (calibrated per run) and the
+    perturbation are arguments, so checkpoints, seeds, variants of one shape and every
+    regime reuse it.
     """
-    runner = _runner(eval_env_config(cfg), model, correction.structure(), mesh)
+    env_config, structure = eval_env_config(cfg), correction.structure()
     default = perturbation_of(cfg, "clean")
+    used = []
 
     def run(params, keys, perturbation=None):
+        runner = _runner(env_config, model, structure, mesh, int(np.shape(keys)[0]))
+        if runner not in used:
+            used.append(runner)
         pp = policy_params(params, correction)
         pert = default if perturbation is None else perturbation
         return jax.tree.map(np.asarray, runner(keys, pp, pert))
 
-    run.trace_count = runner.trace_count
+    # traces of the runners this evaluator has called (one per task count)
+    run.trace_count = lambda: sum(r.trace_count() for r in used)
     return run
 
 

@@ -79,9 +79,14 @@ def test_evaluation_compiles_once_for_every_parameter_set(run_dir):
     cfg = run.config
     suite = suites.get(cfg.suite)
     other = jax.tree.map(lambda x: x * 0.5, run.params)
-    a = pipeline.evaluate(cfg, run.model, run.params, cfg.correction.off())
-    b = pipeline.evaluate(cfg, run.model, other, cfg.correction.off())
-    assert suite.evaluator(cfg, run.model, cfg.correction.off()).trace_count() == 1
+    evaluator = suite.evaluator(cfg, run.model, cfg.correction.off())
+    a = evaluator(run.params, suite.eval_tasks(cfg))
+    b = evaluator(other, suite.eval_tasks(cfg))
+    # the main job already ran this program on these tasks: no new trace
+    assert evaluator.trace_count() == 1
+    c = pipeline.evaluate(cfg, run.model, other, cfg.correction.off())
+    assert evaluator.trace_count() == 1
+    np.testing.assert_array_equal(b.executed, c.executed)
     assert a.executed.shape == b.executed.shape
     assert (a.extras["align_subgoal"] != b.extras["align_subgoal"]).any()
 
