@@ -1,0 +1,309 @@
+"""Rollouts of environments that step on the host (worker processes), policy in JAX.
+
+The MJX runner (:func:`recapa_jax.rollout.make_runner`) is one jitted ``lax.scan``; an
+environment that steps outside JAX (BabyAI's minigrid in worker processes) cannot be
+scanned. Here the same :class:`~recapa_jax.rollout.Policy` runs batched as one jitted
+``vmap`` per step, and a Python loop over steps alternates it with the host vector
+environment until every episode is done (or ``max_steps``)::
+
+    runner = make_host_runner(make_venv, policy, max_steps)
+    logs = runner(tasks, params, perturbation)      # StepLogs, NumPy leaves [N, T]
+
+``make_venv(tasks, perturbation) -> venv`` builds the host vector environment of the N
+tasks; the venv has ``reset() -> view``, ``step(actions [N]) -> (view, info)`` and
+``close()`` (:class:`recapa_jax.envs.babyai.BabyAIVecEnv` is one). The perturbation's
+degraded completion markers are the venv's business (``make_venv`` passes them on);
+error injection happens here. NumPy fields the runner reads:
+
+- ``view``: ``obs [N, O]``, ``t [N]``, ``prompt_tokens [N, Lp]``, ``subgoal_tokens
+  [N, S, Ls]``, ``num_subgoals [N]``, ``planner_subgoal [N]`` (the completion markers'
+  current subgoal, shown to the agent as ``AgentView.marker_subgoal``),
+  ``true_subgoal [N]``, ``done [N]``, ``success [N]``, ``acceptable [N, A]`` (actions
+  the oracle accepts), ``family [N, S]``, ``subgoal_done [N, S]``, ``flags [N, 4]``,
+  ``failure_tag [N]`` (the last four final once ``done``), optionally ``template
+  [N, S]`` (zeros when absent);
+- ``info`` (labels of the executed action): ``valid``, ``error_action``,
+  ``error_subgoal``, ``action_ok``, ``oracle_action`` (all [N]).
+
+Per step, inside the jitted function and per episode: ``act`` with key
+``split(fold_in(k_steps, t), 3)[0]``; error injection (with probability
+``perturbation.inject_prob``, and at step ``inject_step``, the executed action is
+replaced by a uniform draw among the actions the oracle does *not* accept there, marked
+``injected``; never when every action is acceptable); ``observe`` of the executed
+action; ``extras["decision_ok"] = acceptable[extras["decision_actions"]]`` when the
+policy logs ``decision_actions`` (the override ledger). Episode keys are
+``fold_in(key, task)`` for integer tasks [N] (``fold_in(key, i)`` otherwise), so an
+episode's draws do not depend on which other tasks run with it.
+
+A privileged policy (``Policy.privileged``: an oracle, a scripted test policy) sees the
+whole view (a dict of the numeric fields above, ``oracle_action`` included) instead of
+the :class:`~recapa_jax.rollout.AgentView`.
+
+Compilation: :func:`compile_policy` jits ``init`` and the step once per policy
+structure (count checked by :func:`recapa_jax.tracing.count_traces`); the parameters
+and the perturbation are arguments, so one compile serves every checkpoint, seed,
+correction calibration and regime of one shape and one N. Pass a :class:`HostPolicy`
+to :func:`make_host_runner` to share it between runners.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from recapa_jax.rollout import AgentView, Perturbation, Policy, StepLogs, as_policy
+from recapa_jax.tracing import count_traces
+
+# view fields a privileged policy gets (numeric, fixed shapes)
+PRIVILEGED_FIELDS = (
+    "obs",
+    "t",
+    "prompt_tokens",
+    "subgoal_tokens",
+    "num_subgoals",
+    "planner_subgoal",
+    "true_subgoal",
+    "done",
+    "success",
+    "oracle_action",
+    "acceptable",
+    "family",
+)
+
+
+def agent_view(view: dict) -> AgentView:
+    """A host view (dict of [N, ...] arrays) -> the batched :class:`AgentView`."""
+    return AgentView(
+        obs=jnp.asarray(view["obs"], jnp.float32),
+        t=jnp.asarray(view["t"], jnp.int32),
+        prompt_tokens=jnp.asarray(view["prompt_tokens"], jnp.int32),
+        subgoal_tokens=jnp.asarray(view["subgoal_tokens"], jnp.int32),
+        num_subgoals=jnp.asarray(view["num_subgoals"], jnp.int32),
+        marker_subgoal=jnp.asarray(view["planner_subgoal"], jnp.int32),
+    )
+
+
+def privileged_view(view: dict) -> dict:
+    """A host view -> the dict of [N, ...] arrays a privileged policy sees."""
+    out = {}
+    for k in PRIVILEGED_FIELDS:
+        if k in view:
+            v = np.asarray(view[k])
+            out[k] = jnp.asarray(v.astype(np.int32) if v.dtype == np.int64 else v)
+    return out
+
+
+def _wrong_action(acceptable, can, key):
+    """A uniform draw among the actions with ``acceptable`` False (any when none is)."""
+    p = jnp.where(can, (~acceptable).astype(jnp.float32), 1.0)
+    return jax.random.choice(key, acceptable.shape[-1], p=p / p.sum()).astype(jnp.int32)
+
+
+@dataclass(frozen=True)
+class HostPolicy:
+    """A policy's jitted batched functions (see :func:`compile_policy`).
+
+    - ``init(params, keys [N, 2], view) -> carry`` (leading [N]);
+    - ``step(params, perturbation, carry, view, acceptable [N, A], done [N], keys [N, 2],
+      t []) -> (action [N], executed [N], injected [N], carry, extras)``.
+    """
+
+    policy: Policy
+    init: Callable
+    step: Callable
+    trace_count: Callable[[], int]
+
+
+def compile_policy(policy, max_traces: int = 1) -> HostPolicy:
+    """Jit a :class:`~recapa_jax.rollout.Policy` for :func:`make_host_runner`: the
+    vmapped ``init`` and step, each traced at most ``max_traces`` times (a
+    :class:`~recapa_jax.tracing.RetraceError` beyond)."""
+    if isinstance(policy, HostPolicy):
+        return policy
+    pol = as_policy(policy)
+    observe = pol.observe or (lambda p, c, v, a: c)
+
+    def init_one(params, key, view):
+        return pol.init(params, jax.random.split(key)[0], view)
+
+    def step_one(params, pert, carry, view, acceptable, done, key, t):
+        k = jax.random.fold_in(jax.random.split(key)[1], t)
+        k_act, k_inj, k_wrong = jax.random.split(k, 3)
+        action, carry, extras = pol.act(params, carry, view, k_act)
+        action = jnp.asarray(action, jnp.int32)
+        can = (~acceptable).any() & acceptable.any()
+        inject = (jax.random.uniform(k_inj) < pert.inject_prob) | (t == pert.inject_step)
+        inject = inject & can & ~done
+        executed = jnp.where(inject, _wrong_action(acceptable, can, k_wrong), action)
+        carry = observe(params, carry, view, executed)
+        if isinstance(extras, dict) and "decision_actions" in extras:
+            extras = {**extras, "decision_ok": acceptable[extras["decision_actions"]]}
+        return action, executed, inject, carry, extras
+
+    init_b = count_traces(jax.vmap(init_one, in_axes=(None, 0, 0)), max_traces, "host rollout init")
+    step_b = count_traces(
+        jax.vmap(step_one, in_axes=(None, None, 0, 0, 0, 0, 0, None)),
+        max_traces,
+        "host rollout step",
+    )
+    return HostPolicy(
+        policy=pol,
+        init=jax.jit(init_b),
+        step=jax.jit(step_b),
+        trace_count=lambda: max(init_b.trace_count(), step_b.trace_count()),
+    )
+
+
+def episode_keys(key, tasks) -> jax.Array:
+    """[N, 2] episode keys: ``fold_in(key, task)`` for integer tasks [N] (taken mod
+    2^32), else ``fold_in(key, i)``."""
+    tasks = np.asarray(tasks)
+    if tasks.ndim == 1 and np.issubdtype(tasks.dtype, np.integer):
+        data = (tasks.astype(np.int64) % (1 << 32)).astype(np.uint32)
+    else:
+        data = np.arange(tasks.shape[0], dtype=np.uint32)
+    return jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, jnp.asarray(data))
+
+
+def make_host_runner(
+    make_venv: Callable,
+    policy,
+    max_steps: int,
+    *,
+    perturbation: Perturbation = Perturbation(),
+    key=None,
+    progress: bool = False,
+    desc: str = "rollout",
+    max_traces: int = 1,
+) -> Callable:
+    """``run(tasks [N], params=None, perturbation=None, key=None) -> StepLogs``.
+
+    Runs the N episodes of ``make_venv(tasks, perturbation)`` for at most ``max_steps``
+    steps (stopping when every one is done) with ``policy`` (a
+    :class:`~recapa_jax.rollout.Policy` or a :class:`HostPolicy` from
+    :func:`compile_policy`, to share its compilation). ``perturbation`` and ``key``
+    (default ``PRNGKey(0)``) are the defaults of ``run``. The logs are NumPy, per step
+    [N, T] with T the steps run, per episode [N] (see :class:`~recapa_jax.rollout.StepLogs`):
+    ``flags`` / ``subgoal_done`` / ``failure_tag`` / ``success`` / ``length`` from the
+    final view, ``subgoal`` and ``marker_subgoal`` the true and the marker subgoal of the
+    view each step was chosen in. ``run.trace_count()``: the most traces of either jitted
+    function; ``run.last_timing``: seconds of the last run in the policy (jitted step and
+    transfers), in the environment, in all (worker start included), and its steps. A
+    ``tqdm`` bar over steps with ``progress``.
+    """
+    if not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
+    hp = compile_policy(policy, max_traces)
+    privileged = hp.policy.privileged
+    default_pert = perturbation.validate()
+    default_key = jax.random.PRNGKey(0) if key is None else key
+
+    def see(view):
+        return privileged_view(view) if privileged else agent_view(view)
+
+    def run(tasks, params=None, perturbation=None, key=None):
+        pert = default_pert if perturbation is None else perturbation.validate()
+        pert_arrays = pert.as_arrays()
+        keys = episode_keys(default_key if key is None else key, tasks)
+        timing = {"policy_s": 0.0, "env_s": 0.0, "total_s": 0.0}
+        start = time.perf_counter()
+        with make_venv(tasks, pert) as venv:
+            view = venv.reset()
+            n = int(np.asarray(view["obs"]).shape[0])
+            if keys.shape[0] != n:
+                raise ValueError(f"{keys.shape[0]} tasks but the environment has {n} episodes")
+            carry = hp.init(params, keys, see(view))
+            steps = []
+            bar = tqdm(total=int(max_steps), desc=desc, unit="step", disable=not progress)
+            try:
+                for t in range(int(max_steps)):
+                    done = np.asarray(view["done"], bool)
+                    if done.all():
+                        break
+                    t0 = time.perf_counter()
+                    out = hp.step(
+                        params,
+                        pert_arrays,
+                        carry,
+                        see(view),
+                        jnp.asarray(view["acceptable"], bool),
+                        jnp.asarray(done),
+                        keys,
+                        jnp.int32(t),
+                    )
+                    action, executed, injected, carry, extras = out
+                    action, executed, injected, extras = jax.device_get(
+                        (action, executed, injected, extras)
+                    )
+                    t1 = time.perf_counter()
+                    new_view, info = venv.step(np.asarray(executed, np.int32))
+                    t2 = time.perf_counter()
+                    timing["policy_s"] += t1 - t0
+                    timing["env_s"] += t2 - t1
+                    valid = np.asarray(info["valid"], bool)
+                    steps.append(
+                        dict(
+                            obs=np.asarray(view["obs"], np.float32),
+                            action=np.asarray(action, np.int32),
+                            executed=np.asarray(executed, np.int32),
+                            injected=np.asarray(injected, bool) & valid,
+                            valid=valid,
+                            error_action=np.asarray(info["error_action"], bool) & valid,
+                            error_subgoal=np.asarray(info["error_subgoal"], bool) & valid,
+                            action_ok=np.asarray(info["action_ok"], bool) & valid,
+                            oracle_action=np.asarray(info["oracle_action"], np.int32),
+                            subgoal=np.asarray(view["true_subgoal"], np.int32),
+                            marker_subgoal=np.asarray(view["planner_subgoal"], np.int32),
+                            extras=extras,
+                        )
+                    )
+                    view = new_view
+                    bar.update(1)
+                    bar.set_postfix(running=int((~np.asarray(view["done"], bool)).sum()))
+            finally:
+                bar.close()
+        timing["total_s"] = time.perf_counter() - start
+        run.last_timing = {**timing, "steps": len(steps)}
+        return _assemble(steps, view, n)
+
+    run.trace_count = hp.trace_count
+    run.last_timing = None
+    run.policy = hp
+    return run
+
+
+def _assemble(steps: list[dict], final: dict, n: int) -> StepLogs:
+    if not steps:
+        raise ValueError("no step ran: every episode was done at reset")
+    per_step = jax.tree.map(lambda *xs: np.stack(xs, axis=1), *steps)
+    s = np.asarray(final["subgoal_tokens"]).shape[1]
+    template = final.get("template")
+    return StepLogs(
+        **per_step,
+        success=np.asarray(final["success"], bool),
+        length=np.asarray(final["t"], np.int32),
+        num_subgoals=np.asarray(final["num_subgoals"], np.int32),
+        failure_tag=np.asarray(final["failure_tag"], np.int32),
+        flags=np.asarray(final["flags"], bool),
+        prompt_tokens=np.asarray(final["prompt_tokens"], np.int32),
+        subgoal_tokens=np.asarray(final["subgoal_tokens"], np.int32),
+        family=np.asarray(final["family"], np.int32),
+        subgoal_done=np.asarray(final["subgoal_done"], bool),
+        template=np.zeros((n, s), np.int32) if template is None else np.asarray(template),
+    )
+
+
+__all__ = [
+    "HostPolicy",
+    "agent_view",
+    "compile_policy",
+    "episode_keys",
+    "make_host_runner",
+    "privileged_view",
+]

@@ -1,0 +1,247 @@
+"""The BabyAI suite as the pipeline sees it (see :mod:`recapa_jax.suites`).
+
+Any registered ``BabyAI-*`` level (``cfg.env.level``) through ``minigrid``: the level's
+bot is the teacher (demonstrations) and the oracle (per-step labels, the acceptable
+actions for error injection and the override ledger), its verifier says when a clause is
+complete (:mod:`recapa_jax.envs.babyai`). Episodes step in worker processes, so the
+evaluator is the host runner of :mod:`recapa_jax.host_rollout`, not an MJX scan.
+
+Tasks are level seeds, in disjoint blocks of :func:`~recapa_jax.envs.babyai.episode_seeds`
+per run seed ``s`` and role: training demonstrations block ``3 s``, evaluation tasks
+``3 s + 1``, calibration demonstrations ``3 s + 2`` (:data:`ROLES`); so no level seed is
+shared between roles, nor between the run seeds of a study. Demonstrations are the bot's
+successful episodes within the step cap ``env.max_steps`` (failures and cap-truncated
+episodes are dropped), cached on disk by :func:`~recapa_jax.envs.babyai.generate_demos`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import numpy as np
+
+from recapa_jax import host_rollout, rollout
+from recapa_jax.data import demos as demos_lib
+from recapa_jax.envs import babyai
+from recapa_jax.envs.babyai.levels import quiet_reset
+from recapa_jax.envs.babyai.planner import KIND_NAMES
+from recapa_jax.inference import make_policy
+from recapa_jax.inference.policy import policy_params
+from recapa_jax.summaries import success_summary
+
+NAME = "babyai"
+neg_fn = babyai.make_hard_negatives
+ROLES = {"train": 0, "eval": 1, "calibration": 2}
+
+
+def seed_block(cfg, role: str) -> int:
+    """The :func:`~recapa_jax.envs.babyai.episode_seeds` block of a role of this run."""
+    return len(ROLES) * int(cfg.seed) + ROLES[role]
+
+
+def resolve(cfg):
+    """Check the level and fill the model's data-dependent sizes (O = 150, 7 actions,
+    the BabyAI vocabulary, the longer of the prompt and clause lengths)."""
+    babyai.check_level(cfg.env.level)
+    sizes = dict(
+        obs_dim=babyai.OBS_SIZE,
+        num_actions=babyai.NUM_ACTIONS,
+        vocab_size=babyai.VOCAB_SIZE,
+        max_text_len=max(cfg.env.prompt_len, cfg.env.subgoal_len),
+    )
+    return cfg.replace(model=dataclasses.replace(cfg.model, **sizes))
+
+
+@functools.lru_cache(maxsize=64)
+def level_limit(level: str) -> int:
+    """The level's own step limit (``env.max_steps`` after a reset)."""
+    env = babyai.make_env(level)
+    quiet_reset(env, 0)
+    return int(env.unwrapped.max_steps)
+
+
+def step_cap(env_cfg) -> int:
+    """The episodes' step limit: ``env.max_steps``, or the level's own when 0."""
+    return int(env_cfg.max_steps) if env_cfg.max_steps else level_limit(env_cfg.level)
+
+
+def _generate(cfg, count: int, role: str, progress: bool):
+    e = cfg.env
+    d = babyai.generate_demos(
+        e.level,
+        count,
+        seed=seed_block(cfg, role),
+        max_steps=e.max_steps or None,
+        num_workers=e.num_workers,
+        progress=progress,
+        prompt_len=e.prompt_len,
+        subgoal_len=e.subgoal_len,
+        max_subgoals=e.max_subgoals,
+    )
+    ok = np.asarray(d.episodes.success, bool)
+    if ok.sum() < 2:
+        raise ValueError(
+            f"only {int(ok.sum())} of {count} bot episodes of {e.level} succeeded within "
+            f"env.max_steps={e.max_steps}: raise the cap"
+        )
+    return jax.tree.map(lambda x: np.asarray(x)[ok], d.episodes)
+
+
+def demonstrations(cfg, progress: bool = True):
+    """The bot's successful episodes among ``cfg.data.demos`` level seeds of the training
+    block -> Episodes (NumPy; fewer than ``data.demos`` when the bot fails or the cap
+    cuts an episode)."""
+    eps = _generate(cfg, cfg.data.demos, "train", progress)
+    if eps.lengths.shape[0] <= cfg.data.num_held_out:
+        raise ValueError(
+            f"{eps.lengths.shape[0]} successful demonstrations leave none to train on after "
+            f"holding out {cfg.data.num_held_out}"
+        )
+    return eps
+
+
+def calibration_demonstrations(cfg, progress: bool = True):
+    """The bot's successful episodes among ``cfg.data.calibration`` level seeds of the
+    calibration block (disjoint from training and evaluation)."""
+    return _generate(cfg, cfg.data.calibration, "calibration", progress)
+
+
+def save_demonstrations(path: str, episodes, cfg) -> None:
+    """``demos.npz``, readable by :func:`recapa_jax.data.demos.load_demos` (its metadata
+    says suite, level and seed block)."""
+    demos_lib.save_demos(
+        path,
+        episodes,
+        cfg.env,
+        cfg.seed,
+        suite=NAME,
+        level=cfg.env.level,
+        seed_block=seed_block(cfg, "train"),
+    )
+
+
+def eval_tasks(cfg) -> np.ndarray:
+    """The evaluation tasks of a run: level seeds [N] int64 of the evaluation block."""
+    return babyai.episode_seeds(cfg.eval.episodes, seed_block(cfg, "eval"))
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled(model, structure, num_envs):
+    # one compile (and one trace budget) per N: another task count is another program
+    del num_envs
+    return host_rollout.compile_policy(make_policy(model, structure))
+
+
+def venv_factory(env_cfg, marker_seed: int):
+    """``make_venv(tasks, perturbation) -> BabyAIVecEnv`` for the host runner: the level,
+    the cap and the perturbation's degraded completion markers."""
+
+    def make_venv(tasks, pert: rollout.Perturbation):
+        return babyai.BabyAIVecEnv(
+            env_cfg.level,
+            np.asarray(tasks, np.int64),
+            max_steps=env_cfg.max_steps or None,
+            num_workers=env_cfg.num_workers,
+            marker_drop_prob=float(pert.marker_drop),
+            marker_delay_prob=float(pert.marker_delay),
+            marker_delay_steps=int(pert.marker_delay_steps),
+            marker_seed=marker_seed,
+            prompt_len=env_cfg.prompt_len,
+            subgoal_len=env_cfg.subgoal_len,
+            max_subgoals=env_cfg.max_subgoals,
+            done_ends_episode=env_cfg.done_ends_episode,
+            ties=env_cfg.ties,
+        )
+
+    return make_venv
+
+
+def evaluator(cfg, model, correction, mesh=None):
+    """``run(params, tasks, perturbation=None) -> StepLogs`` (NumPy, [N, T] with T the
+    steps run); the perturbation defaults to the clean regime's.
+
+    The policy's jitted functions are compiled once per (model shape, correction
+    structure) and N: the model parameters, the correction's numbers and the
+    perturbation are arguments. ``mesh`` is ignored (the environments step on the host;
+    one device runs the policy). A progress bar over steps when ``cfg.train.progress``.
+    """
+    del mesh
+    structure = correction.structure()
+    default = perturbation_of(cfg, "clean")
+    runners = {}
+
+    def runner_for(n: int):
+        if n not in runners:
+            runners[n] = host_rollout.make_host_runner(
+                venv_factory(cfg.env, cfg.seed),
+                _compiled(model, structure, n),
+                step_cap(cfg.env),
+                perturbation=default,
+                key=jax.random.PRNGKey(cfg.eval.key_base + cfg.seed),
+                progress=cfg.train.progress,
+                desc=f"{cfg.env.level} eval",
+            )
+        return runners[n]
+
+    last = {}
+
+    def run(params, tasks, perturbation=None):
+        r = runner_for(int(np.shape(tasks)[0]))
+        last["runner"] = r
+        return r(tasks, policy_params(params, correction), perturbation)
+
+    # traces of the compiled policies this evaluator has used (one per task count)
+    run.trace_count = lambda: sum(r.trace_count() for r in runners.values())
+    # policy / environment seconds of the last run
+    run.timing = lambda: last["runner"].last_timing if last else None
+    return run
+
+
+def perturbation_of(cfg, regime: str) -> rollout.Perturbation:
+    """The perturbation of an evaluation regime (as the household suite's): the base
+    ``eval.inject_prob`` / ``inject_step``, plus the regime's own."""
+    e = cfg.eval
+    inject = e.inject_prob
+    drop = delay = 0.0
+    if regime == "injection":
+        inject = 1.0 - (1.0 - inject) * (1.0 - e.injection_prob)
+    elif regime == "markers":
+        drop, delay = e.markers_drop, e.markers_delay
+    elif regime not in ("clean", "low_data"):
+        raise ValueError(f"unknown regime {regime!r}")
+    return rollout.Perturbation(
+        inject_prob=inject,
+        inject_step=e.inject_step,
+        marker_drop=drop,
+        marker_delay=delay,
+        marker_delay_steps=e.markers_delay_steps,
+    )
+
+
+def summarize_success(logs, seed: int = 0) -> dict:
+    """:func:`recapa_jax.summaries.success_summary` with BabyAI's families (the first
+    clause's kind: goto, pickup, open, putnext) and the level as the one template split
+    (``by_template``: ``seen`` = overall, ``held_out`` undefined)."""
+    out = success_summary(logs, seed=seed)
+    rng = np.random.default_rng([seed, 1])
+    succ = np.asarray(logs.success, bool)
+    fam0 = np.asarray(logs.family)[:, 0]
+    out["by_family"] = {
+        KIND_NAMES[f]: _rate(succ[fam0 == f], rng) for f in np.unique(fam0) if 0 <= f
+    }
+    out["by_template"] = {
+        "seen": out["overall"],
+        "held_out": {"value": None, "ci": [None, None], "n": 0},
+    }
+    return out
+
+
+def _rate(x: np.ndarray, rng: np.random.Generator, n_boot: int = 1000) -> dict:
+    x = np.asarray(x, np.float64)
+    if x.size == 0:
+        return {"value": None, "ci": [None, None], "n": 0}
+    boots = x[rng.integers(0, x.size, size=(n_boot, x.size))].mean(1)
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return {"value": float(x.mean()), "ci": [float(lo), float(hi)], "n": int(x.size)}
