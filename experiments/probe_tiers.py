@@ -8,7 +8,10 @@ On the run's held-out expert episodes, with the run's correction numbers as conf
 (``--calibrated`` uses the fitted ones from its config.json): the prompt tokens' spread,
 own vs mismatched prompt, each tier's agreement with the expert, the paper rules'
 overrides; see :func:`recapa_jax.probes.tier_probe` and
-:func:`recapa_jax.probes.trajectory_tier_probe`.
+:func:`recapa_jax.probes.trajectory_tier_probe`. Per task family
+(:func:`recapa_jax.probes.family_breakdown`): the offline accuracies on the held-out
+episodes and, from the run's clean ``logs_correction_off.npz``, the success rate and
+where the first action error happens (a family's blind spot).
 """
 
 from __future__ import annotations
@@ -55,9 +58,10 @@ def main(argv=None) -> int:
             file=sys.stderr,
         )
         return 2
+    from recapa_jax import suites
     from recapa_jax.inference import CorrectionConfig
     from recapa_jax.pipeline import load_run
-    from recapa_jax.probes import tier_probe, trajectory_tier_probe
+    from recapa_jax.probes import family_breakdown, tier_probe, trajectory_tier_probe
     from recapa_jax.reporting import files
 
     run = load_run(args.run)
@@ -76,10 +80,32 @@ def main(argv=None) -> int:
             run.params, run.model, run.held_out_episodes, cc, args.anchors, run.config.seed
         ),
     }
+    suite = suites.get(run.config.suite)
+    out["families"] = family_breakdown(
+        run.params,
+        run.model,
+        run.held_out_episodes,
+        _clean_logs(args.run),
+        episode_family=suite.episode_family,
+        names=suite.FAMILY_NAMES,
+    )
     text = json.dumps(out, indent=2)
     print(text)
     files.write_text(args.json or os.path.join(args.run, "probe_tiers.json"), text + "\n")
     return 0
+
+
+def _clean_logs(run_dir: str):
+    """The run's clean correction-off rollout logs (the fields the family breakdown
+    reads), or None when the run has none."""
+    path = os.path.join(run_dir, "logs_correction_off.npz")
+    if not os.path.exists(path):
+        return None
+    import numpy as np
+
+    with np.load(path) as z:
+        fields = ("family", "success", "error_action", "valid", "subgoal")
+        return argparse.Namespace(**{k: z[k] for k in fields})
 
 
 if __name__ == "__main__":

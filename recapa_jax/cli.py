@@ -99,6 +99,69 @@ def claim_folder(entry_point: str, configs: dict, out: str, overwrite: bool, ech
     return state
 
 
+def add_main_job_arguments(p: argparse.ArgumentParser, default_out: str) -> None:
+    """The main jobs' own options: ``--out``, ``--per-tier``, ``--seeds``, ``--quiet``,
+    ``--overwrite`` (check them with :func:`check_main_job_arguments`)."""
+    p.add_argument("--out", default=None, help=f"results folder (default {default_out})")
+    p.add_argument(
+        "--per-tier",
+        action="store_true",
+        help="also evaluate each correction tier alone (= --set eval.per_tier=true)",
+    )
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        help="run seeds 0..N-1 into OUT/seed<s>/ and aggregate over seeds and tasks "
+        "(OUT/results.md); default 1 = the single seed --seed into OUT",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a results folder of another configuration (its contents are moved "
+        "to OUT/.replaced-<time>/)",
+    )
+
+
+def check_main_job_arguments(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    if args.seeds < 1:
+        p.error(f"--seeds must be >= 1, got {args.seeds}")
+
+
+def run_main_jobs(entry_point: str, args: argparse.Namespace, out_of, front=()) -> int:
+    """Build every seed's config (``front`` overrides first, then the user's), claim the
+    results folder ``out_of(first config)`` (or ``--out``), then run the main job for one
+    seed or :func:`recapa_jax.pipeline.run_seeds` for ``--seeds N``; print the table."""
+    import os
+
+    from recapa_jax import compile_cache
+
+    front = list(front) + (["eval.per_tier=true"] if args.per_tier else [])
+    args.set = [*front, *args.set]
+    seeds = [args.seed] if args.seeds == 1 else list(range(args.seeds))
+    configs = {s: config_from_args(args, seed=s) for s in seeds}
+    if args.quiet:
+        configs = {s: c.replace(train=c.train.replace(progress=False)) for s, c in configs.items()}
+    out = args.out or out_of(configs[seeds[0]])
+    echo = lambda s: print(s, flush=True)  # noqa: E731
+    claim_folder(entry_point, configs, out, args.overwrite, echo)
+    compile_cache.enable()
+
+    from recapa_jax import pipeline
+
+    if args.seeds == 1:
+        result = pipeline.run_main_job(configs[seeds[0]], out, progress=not args.quiet, echo=echo)
+        print(result.markdown)
+        print(f"results in {out}/ ({result.wall_seconds:.0f} s)")
+    else:
+        pipeline.run_seeds(configs, out, progress=not args.quiet, echo=echo)
+        with open(os.path.join(out, "results.md")) as f:
+            print(f.read())
+        print(f"results in {out}/")
+    return 0
+
+
 def fail(message: str, code: int = 2):
     """Print ``error: message`` on stderr and exit (2 = usage error, 1 = runtime fault)."""
     print(f"error: {message}", file=sys.stderr)

@@ -45,6 +45,7 @@ from recapa_jax.envs.config import EnvConfig
 from recapa_jax.inference.correction import CorrectionConfig
 from recapa_jax.losses.total import LossConfig
 from recapa_jax.models.config import ModelConfig, paper_model_config
+from recapa_jax.suites.regimes import REGIMES
 from recapa_jax.train.config import TrainConfig, TrainingConfig, paper_train_config
 
 SUITES = ("household", "babyai")
@@ -95,9 +96,6 @@ class DataConfig:
     @property
     def num_held_out(self) -> int:
         return max(self.min_held_out, self.demos // self.held_out_every)
-
-
-REGIMES = ("clean", "injection", "markers", "low_data")
 
 
 @dataclass(frozen=True)

@@ -434,7 +434,9 @@ def run_main_job(
     ea = np.asarray(on.error_action)
     ep = int(np.argmax(ea.sum(-1) > 0)) if ea.any() else 0
     plots.plot_correction_trace(on, ep, os.path.join(out, "correction_trace.png"))
-    text = main_job_markdown(summaries, metric_dicts, paired, ledgers, models, wall)
+    text = main_job_markdown(
+        summaries, metric_dicts, paired, ledgers, models, wall, title=suite.title(cfg)
+    )
     files.write_text(os.path.join(out, "results.md"), text)
     return MainJobResult(
         config=cfg,

@@ -218,14 +218,19 @@ def _divergence(correction):
     return jax.jit(div)
 
 
-def family_breakdown(params, model, episodes, logs=None) -> dict:
+def family_breakdown(params, model, episodes, logs=None, episode_family=None, names=None) -> dict:
     """Per task family (the episode's first clause): offline accuracies on the held-out
     expert ``episodes`` and, given rollout ``logs``, the success rate, the step of the
-    first action error and the subgoal it happens in (where a family's blind spot is)."""
+    first action error and the subgoal it happens in (where a family's blind spot is).
+
+    ``episode_family(family [E, S]) -> [E]`` ids and ``names`` (id -> name) are the
+    suite's (:func:`recapa_jax.suites.household.episode_family`, the default)."""
     from recapa_jax.envs import tasks
     from recapa_jax.train.offline import offline_accuracies
 
-    fam = tasks.episode_family(np.asarray(episodes.family))
+    episode_family = episode_family or tasks.episode_family
+    names = tasks.FAMILIES if names is None else names
+    fam = episode_family(np.asarray(episodes.family))
     out = {}
     for f in np.unique(fam):
         if f < 0:
@@ -233,12 +238,12 @@ def family_breakdown(params, model, episodes, logs=None) -> dict:
         sel = np.flatnonzero(fam == f)
         sub = jax.tree.map(lambda x, s=sel: jnp.asarray(np.asarray(x)[s]), episodes)
         acc = offline_accuracies(params, model, sub)
-        out[tasks.FAMILIES[int(f)]] = {
+        out[names[int(f)]] = {
             "held_out_episodes": int(len(sel)),
             **{k: float(v) for k, v in acc.items()},
         }
     if logs is not None:
-        lf = tasks.episode_family(np.asarray(logs.family))
+        lf = episode_family(np.asarray(logs.family))
         ea = np.asarray(logs.error_action) & np.asarray(logs.valid)
         first = np.where(ea.any(1), ea.argmax(1), -1)
         sg = np.asarray(logs.subgoal)
@@ -246,13 +251,13 @@ def family_breakdown(params, model, episodes, logs=None) -> dict:
             if f < 0:
                 continue
             sel = lf == f
-            name = tasks.FAMILIES[int(f)]
+            name = names[int(f)]
             d = out.setdefault(name, {})
             d["eval_tasks"] = int(sel.sum())
             d["success_rate"] = float(np.asarray(logs.success)[sel].mean())
             err = sel & (first >= 0)
             d["first_error_step_mean"] = float(first[err].mean()) if err.any() else None
             d["first_error_subgoal_counts"] = np.bincount(
-                sg[np.flatnonzero(err), first[err]], minlength=3
+                sg[np.flatnonzero(err), first[err]], minlength=int(sg.max()) + 1
             ).tolist()
     return out

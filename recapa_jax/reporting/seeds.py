@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from recapa_jax import metrics as M
+from recapa_jax import suites
 from recapa_jax.envs.tasks import episode_family
 
 EPR_KS = tuple(range(1, 11))
@@ -147,7 +148,7 @@ def seeds_report(arrays: dict, ledgers: dict, seeds: list, cfg, resamples: int =
 
     summary: dict = {"seeds": list(seeds), "ci": CI_NOTE, "regimes": {}}
     lines = [
-        "# ReCAPA on the MJX household suite, over seeds",
+        f"# {suites.get(cfg.suite).title(cfg)}, over seeds",
         "",
         f"Seeds {list(seeds)}, preset `{cfg.preset}`, {cfg.eval.episodes} evaluation tasks per "
         f"seed (the same tasks for every run of a seed). {CI_NOTE}.",

@@ -72,12 +72,20 @@ def _run_table(summ: dict, mets: dict, paired: dict, ledger: dict) -> list[str]:
     return lines
 
 
-def main_job_markdown(summaries, metric_dicts, paired, ledgers, models, wall: float) -> str:
+def main_job_markdown(
+    summaries,
+    metric_dicts,
+    paired,
+    ledgers,
+    models,
+    wall: float,
+    title: str = "ReCAPA on the MJX household suite",
+) -> str:
     """The main job's results: per model its offline accuracies and calibration; per
     regime a table with runs as columns (success rates by template split, family and
     horizon, the paired difference to the plain policy, EPR_k, PAC, the override ledger,
     failure taxonomy)."""
-    lines = ["# ReCAPA on the MJX household suite", "", f"Wall time: {wall:.0f} s.", ""]
+    lines = [f"# {title}", "", f"Wall time: {wall:.0f} s.", ""]
     for name, m in models.items():
         acc = ", ".join(f"{k} {v:.3f}" for k, v in m.offline.items() if isinstance(v, float))
         lines.append(f"- Model `{name}`: offline accuracies on held-out expert steps: {acc}.")

@@ -29,6 +29,7 @@ from recapa_jax.envs.babyai.levels import quiet_reset
 from recapa_jax.envs.babyai.planner import KIND_NAMES
 from recapa_jax.inference import make_policy
 from recapa_jax.inference.policy import policy_params
+from recapa_jax.suites import regimes
 from recapa_jax.summaries import success_summary
 
 NAME = "babyai"
@@ -122,6 +123,19 @@ def save_demonstrations(path: str, episodes, cfg) -> None:
     )
 
 
+FAMILY_NAMES = KIND_NAMES
+
+
+def episode_family(family: np.ndarray) -> np.ndarray:
+    """The family of an episode: its first clause's kind (goto, pickup, open, putnext)."""
+    return np.asarray(family)[..., 0]
+
+
+def title(cfg) -> str:
+    """The results tables' heading."""
+    return f"ReCAPA on BabyAI, {cfg.env.level}"
+
+
 def eval_tasks(cfg) -> np.ndarray:
     """The evaluation tasks of a run: level seeds [N] int64 of the evaluation block."""
     return babyai.episode_seeds(cfg.eval.episodes, seed_block(cfg, "eval"))
@@ -199,25 +213,8 @@ def evaluator(cfg, model, correction, mesh=None):
     return run
 
 
-def perturbation_of(cfg, regime: str) -> rollout.Perturbation:
-    """The perturbation of an evaluation regime (as the household suite's): the base
-    ``eval.inject_prob`` / ``inject_step``, plus the regime's own."""
-    e = cfg.eval
-    inject = e.inject_prob
-    drop = delay = 0.0
-    if regime == "injection":
-        inject = 1.0 - (1.0 - inject) * (1.0 - e.injection_prob)
-    elif regime == "markers":
-        drop, delay = e.markers_drop, e.markers_delay
-    elif regime not in ("clean", "low_data"):
-        raise ValueError(f"unknown regime {regime!r}")
-    return rollout.Perturbation(
-        inject_prob=inject,
-        inject_step=e.inject_step,
-        marker_drop=drop,
-        marker_delay=delay,
-        marker_delay_steps=e.markers_delay_steps,
-    )
+# every suite perturbs its rollouts the same way per regime
+perturbation_of = regimes.perturbation_of
 
 
 def summarize_success(logs, seed: int = 0) -> dict:
@@ -227,7 +224,7 @@ def summarize_success(logs, seed: int = 0) -> dict:
     out = success_summary(logs, seed=seed)
     rng = np.random.default_rng([seed, 1])
     succ = np.asarray(logs.success, bool)
-    fam0 = np.asarray(logs.family)[:, 0]
+    fam0 = episode_family(logs.family)
     out["by_family"] = {
         KIND_NAMES[f]: _rate(succ[fam0 == f], rng) for f in np.unique(fam0) if 0 <= f
     }

@@ -21,6 +21,7 @@ from recapa_jax.data.negatives import make_hard_negatives
 from recapa_jax.envs import tasks
 from recapa_jax.inference import make_policy
 from recapa_jax.inference.policy import policy_params
+from recapa_jax.suites import regimes
 from recapa_jax.summaries import success_summary
 
 NAME = "household"
@@ -65,6 +66,16 @@ def save_demonstrations(path: str, episodes, cfg) -> None:
     demos_lib.save_demos(path, episodes, cfg.env, cfg.seed)
 
 
+# the task family of an episode (its first clause's) and the families' names
+episode_family = tasks.episode_family
+FAMILY_NAMES = tasks.FAMILIES
+
+
+def title(cfg) -> str:
+    """The results tables' heading."""
+    return "ReCAPA on the MJX household suite"
+
+
 def eval_tasks(cfg) -> np.ndarray:
     """The evaluation tasks of a run: reset keys [N, 2]."""
     base = jax.random.PRNGKey(cfg.eval.key_base + cfg.seed)
@@ -106,23 +117,8 @@ def evaluator(cfg, model, correction, mesh=None):
     return run
 
 
-def perturbation_of(cfg, regime: str) -> rollout.Perturbation:
-    """The perturbation of an evaluation regime (see :class:`recapa_jax.config.EvalConfig`):
-    the base ``eval.inject_prob`` / ``inject_step``, plus the regime's own."""
-    e = cfg.eval
-    inject = e.inject_prob
-    drop = delay = 0.0
-    if regime == "injection":
-        inject = 1.0 - (1.0 - inject) * (1.0 - e.injection_prob)
-    elif regime == "markers":
-        drop, delay = e.markers_drop, e.markers_delay
-    return rollout.Perturbation(
-        inject_prob=inject,
-        inject_step=e.inject_step,
-        marker_drop=drop,
-        marker_delay=delay,
-        marker_delay_steps=e.markers_delay_steps,
-    )
+# every suite perturbs its rollouts the same way per regime
+perturbation_of = regimes.perturbation_of
 
 
 def calibration_demonstrations(cfg, progress: bool = True):

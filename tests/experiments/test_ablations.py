@@ -47,8 +47,9 @@ def test_tiny_run_writes_reports_and_resumes(tmp_path, capsys):
         "--quiet",
         "--resamples",
         "20",
+        # the main job's 8 tasks: its compiled rollouts are reused (one worker runs both)
         "--eval-episodes",
-        "4",
+        "8",
     ]
     assert ablations.main(argv) == 0
     for f in (

@@ -215,4 +215,10 @@ def test_tier_probe_reads_the_run(run_dir):
         assert 0.0 <= res[key] <= 1.0, key
     assert 0.0 <= res["expert_mean_rank_0_based"] <= 4.0
     assert res["mean_candidate_spread"] >= 0.0
+    fams = both["families"]
+    logs = np.load(os.path.join(run_dir, "logs_correction_off.npz"))
+    assert sum(d.get("eval_tasks", 0) for d in fams.values()) == logs["success"].shape[0]
+    for d in fams.values():
+        if "held_out_episodes" in d:
+            assert 0.0 <= d["bc_acc"] <= 1.0
     assert probe_tiers.main(["--run", os.path.join(run_dir, "nope")]) == 2
