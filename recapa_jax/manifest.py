@@ -148,7 +148,11 @@ def _without(config, paths) -> dict:
 def _identity_fields(manifest: dict, volatile=None) -> dict:
     volatile = manifest.get("volatile_fields", ()) if volatile is None else volatile
     core = {k: manifest.get(k) for k in IDENTITY_KEYS}
-    core["config"] = _without(core["config"] or {}, volatile)
+    config = core["config"] or {}
+    if config and all(str(k).isdigit() for k in config):  # {seed: config} of --seeds N
+        core["config"] = {k: _without(c, volatile) for k, c in config.items()}
+    else:
+        core["config"] = _without(config, volatile)
     return core
 
 
@@ -269,7 +273,15 @@ class FolderState:
         """One line for the run's log."""
         if self.state == RESUME:
             step = self.checkpoint_step
-            where = f"from checkpoint step {step}" if step is not None else "(no checkpoint yet)"
+            others = {k: v for k, v in self.checkpoints.items() if k != "checkpoints" and v}
+            if step is not None:
+                where = f"from checkpoint step {step}"
+            elif others:  # a multi-seed folder: each seed<s>/ has its own checkpoints
+                where = "from the checkpoints of " + ", ".join(
+                    f"{os.path.dirname(k)} (step {v})" for k, v in sorted(others.items())
+                )
+            else:
+                where = "(no checkpoint yet)"
             return f"resuming the results in {self.path} {where}"
         if self.state == REPLACED:
             return (

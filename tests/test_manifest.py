@@ -262,3 +262,30 @@ def test_refusal_through_run_cli_is_one_line_exit_1(tmp_path, capsys):
     assert E.run_cli(main, ["640"]) == 1
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: {out} holds results of another")
+
+
+def test_resume_line_names_the_seed_folders_checkpoints():
+    from recapa_jax.manifest import FolderState
+
+    one = FolderState(path="out", state="resume", checkpoints={"checkpoints": 450})
+    assert one.describe() == "resuming the results in out from checkpoint step 450"
+    seeds = FolderState(
+        path="out",
+        state="resume",
+        checkpoints={"checkpoints": None, "seed0/checkpoints": 1300, "seed1/checkpoints": None},
+    )
+    assert (
+        seeds.describe() == "resuming the results in out from the checkpoints of seed0 (step 1300)"
+    )
+    none = FolderState(path="out", state="resume", checkpoints={"checkpoints": None})
+    assert none.describe().endswith("(no checkpoint yet)")
+
+
+def test_volatile_fields_are_left_out_of_every_seeds_config():
+    def doc(progress):
+        return {str(s): {"train": {"progress": progress, "lr": 1e-4}} for s in (0, 1)}
+
+    quiet, loud = M.build_manifest("x", doc(False)), M.build_manifest("x", doc(True))
+    assert M.identity_of(quiet) == M.identity_of(loud)
+    other = {**doc(True), "1": {"train": {"progress": True, "lr": 2e-4}}}
+    assert M.identity_of(M.build_manifest("x", other)) != M.identity_of(loud)

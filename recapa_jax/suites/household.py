@@ -91,26 +91,46 @@ def _runner(env_config, model, structure, mesh, num_envs):
     return rollout.make_runner(env, make_policy(model, structure), env.max_steps, mesh=mesh)
 
 
+# On the CPU backend the rollout of the default model never returned for 128 tasks at
+# once (all XLA threads idle, the result never ready; 32 tasks: 11 s, 64: fine), so CPU
+# evaluations run in chunks of at most this many tasks. Episodes are independent (one
+# key per task), so the logs are the same as one call's. Divisible by any power-of-two
+# device count up to 64, so chunks still split evenly over a mesh.
+CPU_CHUNK = 64
+
+
+def _chunks(n: int) -> list[slice]:
+    if jax.default_backend() != "cpu" or n <= CPU_CHUNK:
+        return [slice(0, n)]
+    return [slice(i, min(i + CPU_CHUNK, n)) for i in range(0, n, CPU_CHUNK)]
+
+
 def evaluator(cfg, model, correction, mesh=None):
     """A compiled ``run(params, tasks, perturbation=None) -> StepLogs`` (NumPy leaves,
     [N, ...]); the perturbation defaults to the clean regime's.
 
     One compilation per (environment, model shape, correction structure, mesh, number of
-    tasks): the model parameters, the correction's numbers (calibrated per run) and the
-    perturbation are arguments, so checkpoints, seeds, variants of one shape and every
-    regime reuse it.
+    tasks per call): the model parameters, the correction's numbers (calibrated per run)
+    and the perturbation are arguments, so checkpoints, seeds, variants of one shape and
+    every regime reuse it. On the CPU, more than :data:`CPU_CHUNK` tasks run in chunks.
     """
     env_config, structure = eval_env_config(cfg), correction.structure()
     default = perturbation_of(cfg, "clean")
     used = []
 
     def run(params, keys, perturbation=None):
-        runner = _runner(env_config, model, structure, mesh, int(np.shape(keys)[0]))
-        if runner not in used:
-            used.append(runner)
         pp = policy_params(params, correction)
         pert = default if perturbation is None else perturbation
-        return jax.tree.map(np.asarray, runner(keys, pp, pert))
+        parts = []
+        for sl in _chunks(int(np.shape(keys)[0])):
+            chunk = keys[sl]
+            runner = _runner(env_config, model, structure, mesh, int(np.shape(chunk)[0]))
+            if runner not in used:
+                used.append(runner)
+            parts.append(jax.tree.map(np.asarray, runner(chunk, pp, pert)))
+        if len(parts) == 1:
+            return parts[0]
+        return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *parts)
 
     # traces of the runners this evaluator has called (one per task count)
     run.trace_count = lambda: sum(r.trace_count() for r in used)

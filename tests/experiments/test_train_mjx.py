@@ -92,6 +92,20 @@ def test_evaluation_compiles_once_for_every_parameter_set(run_dir):
 
 
 @pytest.mark.slow
+def test_chunked_evaluation_equals_one_call(run_dir, monkeypatch):
+    from recapa_jax import pipeline
+    from recapa_jax.suites import household
+
+    run = pipeline.load_run(run_dir)
+    cfg, cc = run.config, run.config.correction.off()
+    whole = pipeline.evaluate(cfg, run.model, run.params, cc)
+    monkeypatch.setattr(household, "CPU_CHUNK", 4)  # 8 tasks -> two calls of 4
+    chunked = pipeline.evaluate(cfg, run.model, run.params, cc)
+    for name in ("executed", "valid", "success", "error_action", "subgoal"):
+        np.testing.assert_array_equal(getattr(chunked, name), getattr(whole, name), name)
+
+
+@pytest.mark.slow
 def test_reported_numbers_recompute_from_saved_logs(run_dir):
     with open(os.path.join(run_dir, "metrics.json")) as f:
         rep = json.load(f)

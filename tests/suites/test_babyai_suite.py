@@ -16,7 +16,7 @@ from recapa_jax.envs.babyai.config import BabyAIConfig
 from recapa_jax.models.recapa import Recapa, init_params
 
 N, CAP = 4, 10
-S, LP, LS = 4, 40, 17
+S, LP, LS = 4, 72, 17
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,8 @@ class BabyAIConfig:
     Attributes:
       level: a registered gymnasium id (``BabyAI-SynthSeq-v0``, any ``BabyAI-*``).
       max_steps: step cap of an episode (0 = the level's own time limit).
-      prompt_len, subgoal_len, max_subgoals: padded token / subgoal sizes.
+      prompt_len, subgoal_len, max_subgoals: padded token / subgoal sizes (72 / 17 / 4:
+        the grammar's bounds, so no level's mission overflows; SynthSeq reaches 41 words).
       num_workers: worker processes for demonstrations and evaluation.
       done_ends_episode: ``done`` ends the episode (BabyAI: a no-op by default).
       ties: the oracle accepts equally short navigation alternatives.
@@ -20,7 +21,7 @@ class BabyAIConfig:
 
     level: str = "BabyAI-SynthSeq-v0"
     max_steps: int = 0
-    prompt_len: int = 40
+    prompt_len: int = 72
     subgoal_len: int = 17
     max_subgoals: int = 4
     num_workers: int = 2
