@@ -523,6 +523,8 @@ def run_seeds(
         done = os.path.exists(os.path.join(folder, "metrics.json"))
         if done and os.path.exists(os.path.join(folder, "arrays.npz")):
             echo(f"== seed {seed}: finished in {folder}/, not rerun")
+        elif done and _rebuild_arrays(folder):
+            echo(f"== seed {seed}: finished in {folder}/, arrays rebuilt from its logs, not rerun")
         else:
             echo(f"== seed {seed} -> {folder}/")
             res = run_main_job(cfg, folder, progress=progress, echo=echo)
@@ -558,6 +560,34 @@ def run_seeds(
         os.path.join(out, "success_by_regime.png"),
     )
     return summary
+
+
+def _rebuild_arrays(folder: str) -> bool:
+    """A finished seed folder without ``arrays.npz`` (a single-seed run, or one written
+    before arrays were saved): rebuild it from the ``logs_<run>.npz`` of every run its
+    ``metrics.json`` lists. -> False (nothing written) when any of those logs is missing."""
+    import json
+    import types
+
+    with open(os.path.join(folder, "metrics.json")) as f:
+        runs = {r: list(by) for r, by in json.load(f)["ledger"].items()}
+    paths = {
+        (r, n): os.path.join(folder, f"logs_{_log_name(r, n)}.npz")
+        for r, names in runs.items()
+        for n in names
+    }
+    if not paths or not all(os.path.exists(p) for p in paths.values()):
+        return False
+    flat = {}
+    for (regime, name), path in paths.items():
+        with np.load(path) as z:
+            logs = types.SimpleNamespace(**{k: z[k] for k in z.files})
+        for k, v in _arrays_of(logs).items():
+            flat[f"{regime}/{name}/{k}"] = v
+    from recapa_jax.reporting import files
+
+    files.write_npz(os.path.join(folder, "arrays.npz"), flat)
+    return True
 
 
 def _arrays_of(logs):

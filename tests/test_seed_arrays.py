@@ -1,0 +1,62 @@
+"""A finished seed folder without arrays.npz is adopted by a multi-seed run: its arrays are
+rebuilt from the saved per-run logs, equal to what the run would have written."""
+
+import json
+import os
+import types
+
+import numpy as np
+
+from recapa_jax import pipeline
+from recapa_jax.reporting import files
+from recapa_jax.reporting.seeds import run_arrays
+
+
+def _logs(rng, n=6, t=9, s=3):
+    valid = np.arange(t)[None, :] < rng.integers(1, t + 1, size=(n, 1))
+    return types.SimpleNamespace(
+        valid=valid,
+        success=rng.random(n) < 0.5,
+        num_subgoals=rng.integers(1, s + 1, size=n),
+        family=rng.integers(-1, 4, size=(n, s)),
+        error_action=(rng.random((n, t)) < 0.2) & valid,
+        error_subgoal=(rng.random((n, t)) < 0.1) & valid,
+        subgoal=rng.integers(0, s, size=(n, t)),
+        extras={"score": rng.random((n, t))},
+    )
+
+
+def _finished_folder(path, runs):
+    rng = np.random.default_rng(0)
+    logs = {}
+    for regime, names in runs.items():
+        for name in names:
+            lg = _logs(rng)
+            logs[regime, name] = lg
+            flat = {f: getattr(lg, f) for f in vars(lg) if f != "extras"}
+            flat.update({f"extras.{k}": v for k, v in lg.extras.items()})
+            stem = name if regime == "clean" else f"{regime}__{name}"
+            files.write_npz(os.path.join(path, f"logs_{stem}.npz"), flat)
+    ledger = {r: {n: {"overrides": 0} for n in names} for r, names in runs.items()}
+    with open(os.path.join(path, "metrics.json"), "w") as f:
+        json.dump({"ledger": ledger}, f)
+    return logs
+
+
+def test_arrays_rebuilt_from_the_saved_logs(tmp_path):
+    runs = {"clean": ["correction_off", "correction_on"], "injection": ["correction_on"]}
+    logs = _finished_folder(str(tmp_path), runs)
+    assert pipeline._rebuild_arrays(str(tmp_path))
+    with np.load(tmp_path / "arrays.npz") as z:
+        assert len(z.files) == 3 * 7
+        for (regime, name), lg in logs.items():
+            for k, v in run_arrays(lg).items():
+                got = z[f"{regime}/{name}/{k}"]
+                assert got.dtype == v.dtype and np.array_equal(got, v), (regime, name, k)
+
+
+def test_a_missing_log_rebuilds_nothing(tmp_path):
+    _finished_folder(str(tmp_path), {"clean": ["correction_off", "correction_on"]})
+    os.remove(tmp_path / "logs_correction_on.npz")
+    assert not pipeline._rebuild_arrays(str(tmp_path))
+    assert not (tmp_path / "arrays.npz").exists()
