@@ -11,7 +11,11 @@ overrides; see :func:`recapa_jax.probes.tier_probe` and
 :func:`recapa_jax.probes.trajectory_tier_probe`. Per task family
 (:func:`recapa_jax.probes.family_breakdown`): the offline accuracies on the held-out
 episodes and, from the run's clean ``logs_correction_off.npz``, the success rate and
-where the first action error happens (a family's blind spot).
+where the first action error happens (a family's blind spot). By position in the
+episode and in the subgoal (:func:`recapa_jax.probes.position_breakdown`): the policy's
+and each score's agreement with the expert at the first step vs later steps; from the
+same logs, the step of the failed episodes' first wrong action
+(:func:`recapa_jax.probes.first_error_steps`).
 """
 
 from __future__ import annotations
@@ -61,7 +65,12 @@ def main(argv=None) -> int:
     from recapa_jax import suites
     from recapa_jax.inference import CorrectionConfig
     from recapa_jax.pipeline import load_run
-    from recapa_jax.probes import family_breakdown, tier_probe, trajectory_tier_probe
+    from recapa_jax.probes import (
+        family_breakdown,
+        first_error_steps,
+        tier_probe,
+        trajectory_tier_probe,
+    )
     from recapa_jax.reporting import files
 
     run = load_run(args.run)
@@ -81,11 +90,14 @@ def main(argv=None) -> int:
         ),
     }
     suite = suites.get(run.config.suite)
+    logs = _clean_logs(args.run)
+    if logs is not None and "decision_ok" in logs.extras:
+        out["rollout_first_errors"] = first_error_steps(logs)
     out["families"] = family_breakdown(
         run.params,
         run.model,
         run.held_out_episodes,
-        _clean_logs(args.run),
+        logs,
         episode_family=suite.episode_family,
         names=suite.FAMILY_NAMES,
     )
@@ -104,8 +116,9 @@ def _clean_logs(run_dir: str):
     import numpy as np
 
     with np.load(path) as z:
-        fields = ("family", "success", "error_action", "valid", "subgoal")
-        return argparse.Namespace(**{k: z[k] for k in fields})
+        fields = ("family", "success", "error_action", "valid", "subgoal", "injected")
+        extras = {k[len("extras.") :]: z[k] for k in z.files if k.startswith("extras.")}
+        return argparse.Namespace(**{k: z[k] for k in fields}, extras=extras)
 
 
 if __name__ == "__main__":

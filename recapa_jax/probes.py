@@ -161,6 +161,7 @@ def tier_probe(params, model, episodes, correction, seed: int = 0, max_prompts: 
         ep_ahead = np.zeros(int(s["episode"].max()) + 1, bool)
         np.logical_or.at(ep_ahead, s["episode"], ahead)
         out["paper_switch_premature_episodes"] = float(ep_ahead.mean())
+    out["by_position"] = position_breakdown(s)
     return out
 
 
@@ -216,6 +217,74 @@ def _divergence(correction):
         )
 
     return jax.jit(div)
+
+
+def position_breakdown(scores: dict) -> dict:
+    """Where in an episode the policy and the tiers' scores rank the expert first.
+
+    ``scores``: :func:`recapa_jax.calibration.step_scores` of held-out expert steps. For
+    the episode's first step, every later step, the first step of each subgoal and the
+    steps that continue a subgoal: ``steps``, ``top1_is_expert`` (the policy),
+    ``expert_in_top_k`` and, among the steps where the expert is a candidate, how often
+    the policy's top-1, the action similarity's argmax and the trajectory score's argmax
+    are the expert. A step where all three agree on the same rate is one no tier can fix:
+    its score knows no more than the policy."""
+    cands, expert = np.asarray(scores["cands"]), np.asarray(scores["expert"])
+    step, episode = np.asarray(scores["step"]), np.asarray(scores["episode"])
+    subgoal = np.asarray(scores["subgoal"])
+    is_exp = cands == expert[:, None]
+    inside = is_exp.any(-1)
+    e_idx = np.argmax(is_exp, -1)
+    top1 = cands[:, 0] == expert
+    same_ep = np.r_[False, episode[1:] == episode[:-1]]
+    starts = ~(same_ep & np.r_[False, subgoal[1:] == subgoal[:-1]])
+
+    sim_right = np.asarray(scores["sim"]).argmax(-1) == e_idx
+    traj_right = np.asarray(scores["traj"]).argmax(-1) == e_idx
+
+    def rates(sel) -> dict:
+        i = sel & inside
+        d = {"steps": int(sel.sum())}
+        if not sel.any():
+            return d
+        d["top1_is_expert"] = float(top1[sel].mean())
+        d["expert_in_top_k"] = float(inside[sel].mean())
+        if i.any():
+            d["when_expert_in_top_k"] = {
+                "top1_is_expert": float(top1[i].mean()),
+                "action_sim_argmax_is_expert": float(sim_right[i].mean()),
+                "trajectory_argmax_is_expert": float(traj_right[i].mean()),
+            }
+        return d
+
+    return {
+        "first_step": rates(step == 0),
+        "later_steps": rates(step > 0),
+        "subgoal_first_step": rates(starts),
+        "subgoal_continuing_steps": rates(~starts),
+    }
+
+
+def first_error_steps(logs) -> dict:
+    """Rollout logs -> where the failed episodes' first wrong action is: counts of the
+    first action the oracle does not accept (``extras["decision_ok"][..., 0]``, the
+    policy's own top-1; an injected step is not the policy's) at step 0, 1, 2 and later,
+    and in none."""
+    ok = np.asarray(logs.extras["decision_ok"])[..., 0].astype(bool)
+    own = np.asarray(logs.valid).astype(bool) & ~np.asarray(logs.injected).astype(bool)
+    wrong = own & ~ok
+    failed = ~np.asarray(logs.success).astype(bool)
+    first = np.where(wrong.any(1), wrong.argmax(1), -1)[failed]
+    return {
+        "failed_episodes": int(failed.sum()),
+        "first_wrong_at_step": {
+            "0": int((first == 0).sum()),
+            "1": int((first == 1).sum()),
+            "2": int((first == 2).sum()),
+            "3+": int((first >= 3).sum()),
+            "none": int((first < 0).sum()),
+        },
+    }
 
 
 def family_breakdown(params, model, episodes, logs=None, episode_family=None, names=None) -> dict:

@@ -235,4 +235,10 @@ def test_tier_probe_reads_the_run(run_dir):
     for d in fams.values():
         if "held_out_episodes" in d:
             assert 0.0 <= d["bc_acc"] <= 1.0
+    pos = tiers["by_position"]
+    assert pos["first_step"]["steps"] + pos["later_steps"]["steps"] == tiers["steps"]
+    assert 0 < pos["first_step"]["steps"] <= pos["subgoal_first_step"]["steps"]
+    first = both["rollout_first_errors"]
+    assert first["failed_episodes"] == int((~logs["success"].astype(bool)).sum())
+    assert sum(first["first_wrong_at_step"].values()) == first["failed_episodes"]
     assert probe_tiers.main(["--run", os.path.join(run_dir, "nope")]) == 2

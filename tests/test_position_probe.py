@@ -1,0 +1,63 @@
+"""The position probe and the first-error counter on hand-built inputs."""
+
+import types
+
+import numpy as np
+import pytest
+
+from recapa_jax.probes import first_error_steps, position_breakdown
+
+
+def test_position_breakdown_hand_computed():
+    # two episodes: ep 0 steps 0,1,2 (subgoals 0,0,1), ep 1 steps 0,1 (subgoals 0,0)
+    s = {
+        "episode": np.array([0, 0, 0, 1, 1]),
+        "step": np.array([0, 1, 2, 0, 1]),
+        "subgoal": np.array([0, 0, 1, 0, 0]),
+        "expert": np.array([3, 4, 5, 6, 7]),
+        # top-2 candidates; the expert is absent at the last step
+        "cands": np.array([[1, 3], [4, 0], [5, 2], [6, 1], [1, 2]]),
+        "sim": np.array([[0.0, 1.0], [1.0, 0.0], [0.0, 1.0], [0.0, 1.0], [1.0, 0.0]]),
+        "traj": np.array([[1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]),
+    }
+    out = position_breakdown(s)
+    first = out["first_step"]  # rows 0 and 3
+    assert first["steps"] == 2 and first["top1_is_expert"] == 0.5
+    assert first["expert_in_top_k"] == 1.0
+    w = first["when_expert_in_top_k"]
+    assert w["action_sim_argmax_is_expert"] == 0.5  # row 0 right (index 1), row 3 wrong
+    assert w["trajectory_argmax_is_expert"] == 0.5  # row 0 wrong, row 3 right
+    later = out["later_steps"]  # rows 1, 2, 4
+    assert later["steps"] == 3 and later["top1_is_expert"] == pytest.approx(2 / 3)
+    assert later["expert_in_top_k"] == pytest.approx(2 / 3)
+    assert later["when_expert_in_top_k"]["action_sim_argmax_is_expert"] == 0.5
+    # subgoal starts: rows 0, 2 (subgoal changes), 3 (new episode)
+    assert out["subgoal_first_step"]["steps"] == 3
+    assert out["subgoal_continuing_steps"]["steps"] == 2
+    assert out["subgoal_continuing_steps"]["top1_is_expert"] == 0.5
+
+
+def test_first_error_steps_skip_injected_steps():
+    ok = np.array(
+        [
+            [1, 1, 1, 1],  # success
+            [0, 1, 1, 1],  # fails, first wrong at 0
+            [1, 0, 0, 1],  # wrong at 1 but injected there -> first own wrong at 2
+            [1, 1, 1, 1],  # fails with no wrong action
+            [1, 1, 1, 0],  # wrong at 3, but the step is not valid
+        ],
+        bool,
+    )
+    injected = np.zeros_like(ok)
+    injected[2, 1] = True
+    valid = np.ones_like(ok)
+    valid[4, 3] = False
+    logs = types.SimpleNamespace(
+        extras={"decision_ok": np.stack([ok, ok, ok], -1)},
+        valid=valid,
+        injected=injected,
+        success=np.array([True, False, False, False, False]),
+    )
+    out = first_error_steps(logs)
+    assert out["failed_episodes"] == 4
+    assert out["first_wrong_at_step"] == {"0": 1, "1": 0, "2": 1, "3+": 0, "none": 2}
