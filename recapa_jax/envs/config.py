@@ -27,6 +27,12 @@ class EnvConfig:
         (for RL baselines).
       task_in_obs: append the planner's subgoal list and completion markers to
         the observation (flat RL baselines need it; ReCAPA reads the prompt).
+      object_view: append the scene indexed by object type, the names the prompts
+        and the actions use: per type, how many objects of it are present, in each
+        receptacle and held ([NUM_OBJECT_TYPES, 8], flattened). The per-slot block
+        holds the same facts; this view saves the policy from binding a prompt's
+        word to a slot (the default policy's first action fails on exactly that:
+        docs/correction.md, "Where the failures start").
     """
 
     min_horizon: int = 1
@@ -41,6 +47,7 @@ class EnvConfig:
     extra_steps: int = 8
     shaped_reward: bool = False
     task_in_obs: bool = False
+    object_view: bool = False
 
     def __post_init__(self):
         if self.min_horizon < 1:

@@ -351,6 +351,8 @@ class HouseholdEnv(Env):
             world.near_fixture(lay, d).astype(jnp.float32),
             (world.near_object(lay, d) & (ws.obj_type >= 0)).astype(jnp.float32),
         ]
+        if self.config.object_view:
+            parts.append(object_view(type_oh, loc_oh, held[1:], present).reshape(-1))
         if self.config.task_in_obs:
             task = ws.task
             cur = progress.current_subgoal(task, ws.sg_done)
@@ -368,3 +370,11 @@ class HouseholdEnv(Env):
             )
             parts.append(sg.reshape(-1))
         return jnp.concatenate(parts).astype(jnp.float32)
+
+
+def object_view(type_oh, loc_oh, held, present) -> jax.Array:
+    """The scene by object type: [T, 8] = per type (rows), the count of its objects
+    present, in each of the 6 receptacles, and held. Inputs per slot: ``type_oh`` [N, T]
+    (zeros for an empty slot), ``loc_oh`` [N, 6], ``held`` [N], ``present`` [N]."""
+    per_slot = jnp.concatenate([present[:, None], loc_oh, held[:, None]], -1)  # [N, 8]
+    return type_oh.T @ per_slot

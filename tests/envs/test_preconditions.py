@@ -338,3 +338,32 @@ def test_time_limit_is_looping(pool, script):
     t_end = int(s.ws.t)
     s.do(fix(skills.GOTO, TABLE))
     assert int(s.ws.t) == t_end and float(s.state.reward) == 0.0
+
+
+def test_object_view_counts_each_type_where_it_is(pool):
+    """``object_view``: the same observation plus, per object type, its count present,
+    in each receptacle and held, checked against the per-slot state by counting."""
+    from recapa_jax import envs
+
+    env = envs.make("household", min_horizon=1, max_horizon=12, num_objects=6, object_view=True)
+    idx = np.arange(16)
+    ws = pool.take(idx).pipeline_state
+    obs = np.asarray(jax.jit(jax.vmap(env.observation))(ws))
+    base = np.asarray(pool.states.obs)[idx]
+    n_types = tasks.NUM_OBJECT_TYPES
+    assert obs.shape == (16, base.shape[1] + n_types * 8)
+    np.testing.assert_array_equal(obs[:, : base.shape[1]], base)
+    view = obs[:, base.shape[1] :].reshape(16, n_types, 8)
+    loc = np.asarray(jax.vmap(world.location, (None, 0, 0))(env.layout, ws.data, ws.holding))
+    types, holding = np.asarray(ws.obj_type), np.asarray(ws.holding)
+    for i in range(16):
+        want = np.zeros((n_types, 8))
+        for slot, t in enumerate(types[i]):
+            if t < 0:
+                continue
+            want[t, 0] += 1
+            if loc[i, slot] >= 0:
+                want[t, 1 + loc[i, slot]] += 1
+            want[t, 7] += slot == holding[i]
+        np.testing.assert_array_equal(view[i], want)
+    assert view[..., 1:7].sum() > 0  # some objects rest in a receptacle
