@@ -8,7 +8,8 @@ suite (:mod:`recapa_jax.suites`) supplies what is benchmark-specific. The pieces
 - :func:`held_out_split`          the last tenth of the demonstrations is held out
 - :func:`resolve_correction`      fill a correction's data-derived values (HIRO interval)
 - :func:`evaluation_runs`         the named corrections a run evaluates
-- :func:`train_model`             stage 1 + stage 2 (resumes from ``workdir``)
+- :func:`train_model`             stage 1 + stage 2 (resumes from ``workdir``), then the
+                                  on-policy fine-tuning if configured
 - :func:`evaluate`                one compiled runner per model shape and correction,
                                   with the parameters as an argument
 - :func:`episode_metrics`         EPR / PAC from the padded rollout arrays
@@ -86,11 +87,21 @@ def fit_correction(cfg: ExperimentConfig, model, params, calibration_episodes):
     return fitted, {"calibrated": True, **report}
 
 
-def train_model(cfg: ExperimentConfig, train_episodes, workdir: str | None) -> TrainResult:
-    """Stage 1 + stage 2 on ``train_episodes`` with the suite's hard negatives; an
-    existing checkpoint under ``workdir`` is resumed (after checking its config)."""
+def train_model(
+    cfg: ExperimentConfig,
+    train_episodes,
+    workdir: str | None,
+    echo: Callable[[str], None] = lambda s: None,
+) -> TrainResult:
+    """Stage 1 + stage 2 on ``train_episodes`` with the suite's hard negatives, then the
+    on-policy fine-tuning of the scores when ``train.on_policy_rounds`` > 0 (every
+    caller, the main job and the ablation sweep alike, gets the same model for a config);
+    an existing checkpoint under ``workdir`` is resumed (after checking its config)."""
     suite = suites.get(cfg.suite)
-    return train(cfg.training(), train_episodes, neg_fn=suite.neg_fn, workdir=workdir)
+    result = train(cfg.training(), train_episodes, neg_fn=suite.neg_fn, workdir=workdir)
+    if cfg.train.on_policy_rounds:
+        result = on_policy_finetune(cfg, result, train_episodes, workdir, echo)
+    return result
 
 
 def local_mesh(num_tasks: int, echo: Callable[[str], None] | None = None):
@@ -219,6 +230,13 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
     oracle, mixed with the expert demonstrations; the policy (text and action encoders,
     action head) stays frozen. Losses: the ranking terms and the subgoal alignment."""
     suite = suites.get(cfg.suite)
+    if not hasattr(suite, "on_policy_episodes"):
+        from recapa_jax.errors import UsageError
+
+        raise UsageError(
+            f"train.on_policy_rounds={cfg.train.on_policy_rounds}: the {cfg.suite} suite "
+            "cannot roll the policy out for on-policy labels yet (set it to 0)"
+        )
     tc = cfg.train
     ft = cfg.training()
     ft = ft.replace(
@@ -264,9 +282,7 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
 def prepare_model(cfg, name, train_eps, held_eps, cal_eps, workdir, echo) -> TrainedModel:
     """Train (or resume), fine-tune on-policy if configured, measure the offline
     accuracies, fit the correction."""
-    result = train_model(cfg, train_eps, workdir=workdir)
-    if cfg.train.on_policy_rounds:
-        result = on_policy_finetune(cfg, result, train_eps, workdir, echo)
+    result = train_model(cfg, train_eps, workdir=workdir, echo=echo)
     offline = offline_accuracies(
         result.params, result.model, jax.tree.map(jax.numpy.asarray, held_eps), max_anchors=2048
     )

@@ -60,3 +60,20 @@ def test_a_missing_log_rebuilds_nothing(tmp_path):
     os.remove(tmp_path / "logs_correction_on.npz")
     assert not pipeline._rebuild_arrays(str(tmp_path))
     assert not (tmp_path / "arrays.npz").exists()
+
+
+def test_train_model_fine_tunes_on_policy_when_configured(monkeypatch):
+    """Every caller of train_model (the main job and the ablation sweep) gets the
+    on-policy fine-tuning of ``train.on_policy_rounds``: the sweep once trained the
+    on-policy variant without it, so its table row equalled the full model's."""
+    from recapa_jax.config import ExperimentConfig
+
+    calls = []
+    monkeypatch.setattr(pipeline, "train", lambda *a, **k: "trained")
+    monkeypatch.setattr(
+        pipeline, "on_policy_finetune", lambda cfg, r, eps, wd, echo: calls.append(r) or "tuned"
+    )
+    cfg = ExperimentConfig()
+    assert pipeline.train_model(cfg, None, None) == "trained" and calls == []
+    tuned = cfg.replace(train=cfg.train.replace(on_policy_rounds=1))
+    assert pipeline.train_model(tuned, None, None) == "tuned" and calls == ["trained"]

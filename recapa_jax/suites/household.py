@@ -179,11 +179,15 @@ def on_policy_episodes(cfg, model, params, correction, num: int, round_: int = 0
     whose ``actions`` are what it did and ``labels`` what the oracle would have done."""
     from recapa_jax.data.demos import logs_to_episodes
 
-    runner = _runner(cfg.env, model, correction.structure(), None)
     base = jax.random.PRNGKey(30_000 + cfg.seed)
     idx = np.arange(num) + round_ * 1_000_000
-    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(idx)
-    logs = jax.tree.map(np.asarray, runner(keys, policy_params(params, correction)))
+    keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(base, i))(idx))
+    pp = policy_params(params, correction)
+    parts = []
+    for sl in _chunks(num):  # as in evaluator: on the CPU, at most CPU_CHUNK per call
+        runner = _runner(cfg.env, model, correction.structure(), None, sl.stop - sl.start)
+        parts.append(jax.tree.map(np.asarray, runner(keys[sl], pp)))
+    logs = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *parts)
     eps = logs_to_episodes(logs)
     labels = np.where(logs.valid, logs.oracle_action, logs.executed).astype(np.int32)
     return eps.replace(labels=labels)

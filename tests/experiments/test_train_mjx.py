@@ -242,3 +242,32 @@ def test_tier_probe_reads_the_run(run_dir):
     assert first["failed_episodes"] == int((~logs["success"].astype(bool)).sum())
     assert sum(first["first_wrong_at_step"].values()) == first["failed_episodes"]
     assert probe_tiers.main(["--run", os.path.join(run_dir, "nope")]) == 2
+
+
+@pytest.mark.slow
+def test_on_policy_finetune_trains_the_scores_and_freezes_the_policy(run_dir):
+    """The on-policy variant's fine-tuning (beyond the paper) on the tiny run: the
+    policy's own episodes, labelled by the oracle, move the scores' parameters and leave
+    the policy's (text and action encoders, action head) as they were."""
+    import types
+
+    import jax
+
+    from recapa_jax import pipeline
+
+    run = pipeline.load_run(run_dir)
+    cfg = run.config.replace(
+        train=run.config.train.replace(on_policy_rounds=1, on_policy_episodes=4, on_policy_steps=3)
+    )
+    before = types.SimpleNamespace(model=run.model, params=run.params)
+    after = pipeline.on_policy_finetune(cfg, before, run.train_episodes, None, lambda s: None)
+    old, new = run.params["params"], after.params["params"]
+
+    def unchanged(name):
+        same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), old[name], new[name])
+        return all(jax.tree.leaves(same))
+
+    for name in pipeline.ON_POLICY_FROZEN:
+        assert unchanged(name), name
+    moved = [n for n in old if n not in pipeline.ON_POLICY_FROZEN and not unchanged(n)]
+    assert moved, "no score parameter moved"
