@@ -207,13 +207,31 @@ def build_manifest(
     return doc
 
 
+# Config fields added after results folders already existed, with the value that
+# reproduces what the code did before them: a folder whose manifest lacks such a field
+# resumes when the run sets it to this value (any other value is a difference).
+ADDED_FIELDS: dict[str, object] = {"env.object_view": False}
+
+
+def _added_later(path: str, old, new) -> bool:
+    parts = path.split(".")
+    return old == "<missing>" and any(
+        ".".join(parts[-len(k.split(".")) :]) == k and new == v for k, v in ADDED_FIELDS.items()
+    )
+
+
 def manifest_diffs(old: dict, new: dict) -> list[tuple[str, object, object]]:
-    """[(field, old, new)] over the identity fields (``new``'s volatile fields left out);
-    config fields are named as in ``--set`` (``data.demos``), the others with their
-    section (``packages.jax``)."""
+    """[(field, old, new)] over the identity fields (``new``'s volatile fields left out,
+    and a field of :data:`ADDED_FIELDS` that ``old`` lacks and ``new`` sets to its
+    backward-compatible value); config fields are named as in ``--set``
+    (``data.demos``), the others with their section (``packages.jax``)."""
     volatile = new.get("volatile_fields", ())
     diffs = diff_fields(_identity_fields(old, volatile), _identity_fields(new, volatile))
-    return [(p[len("config.") :] if p.startswith("config.") else p, a, b) for p, a, b in diffs]
+    return [
+        (p[len("config.") :] if p.startswith("config.") else p, a, b)
+        for p, a, b in diffs
+        if not _added_later(p, a, b)
+    ]
 
 
 def read_manifest(out: str) -> dict | None:
