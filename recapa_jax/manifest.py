@@ -65,6 +65,7 @@ import tempfile
 from dataclasses import dataclass, field
 
 from recapa_jax.errors import (
+    _MISSING,
     WAYS_ON,
     ManifestMismatchError,
     RunFolderError,
@@ -215,7 +216,7 @@ ADDED_FIELDS: dict[str, object] = {"env.object_view": False}
 
 def _added_later(path: str, old, new) -> bool:
     parts = path.split(".")
-    return old == "<missing>" and any(
+    return old == _MISSING and any(
         ".".join(parts[-len(k.split(".")) :]) == k and new == v for k, v in ADDED_FIELDS.items()
     )
 

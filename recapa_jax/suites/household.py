@@ -105,6 +105,21 @@ def _chunks(n: int) -> list[slice]:
     return [slice(i, min(i + CPU_CHUNK, n)) for i in range(0, n, CPU_CHUNK)]
 
 
+def _rollout_in_chunks(env_config, model, structure, mesh, keys, *args, used=None):
+    """keys [N, 2] -> StepLogs (NumPy, [N, ...]) through the cached runner of each chunk's
+    task count (:func:`_chunks`); ``used`` collects the runners called (trace counts)."""
+    parts = []
+    for sl in _chunks(int(np.shape(keys)[0])):
+        chunk = keys[sl]
+        runner = _runner(env_config, model, structure, mesh, int(np.shape(chunk)[0]))
+        if used is not None and runner not in used:
+            used.append(runner)
+        parts.append(jax.tree.map(np.asarray, runner(chunk, *args)))
+    if len(parts) == 1:
+        return parts[0]
+    return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *parts)
+
+
 def evaluator(cfg, model, correction, mesh=None):
     """A compiled ``run(params, tasks, perturbation=None) -> StepLogs`` (NumPy leaves,
     [N, ...]); the perturbation defaults to the clean regime's.
@@ -121,16 +136,7 @@ def evaluator(cfg, model, correction, mesh=None):
     def run(params, keys, perturbation=None):
         pp = policy_params(params, correction)
         pert = default if perturbation is None else perturbation
-        parts = []
-        for sl in _chunks(int(np.shape(keys)[0])):
-            chunk = keys[sl]
-            runner = _runner(env_config, model, structure, mesh, int(np.shape(chunk)[0]))
-            if runner not in used:
-                used.append(runner)
-            parts.append(jax.tree.map(np.asarray, runner(chunk, pp, pert)))
-        if len(parts) == 1:
-            return parts[0]
-        return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *parts)
+        return _rollout_in_chunks(env_config, model, structure, mesh, keys, pp, pert, used=used)
 
     # traces of the runners this evaluator has called (one per task count)
     run.trace_count = lambda: sum(r.trace_count() for r in used)
@@ -183,11 +189,7 @@ def on_policy_episodes(cfg, model, params, correction, num: int, round_: int = 0
     idx = np.arange(num) + round_ * 1_000_000
     keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(base, i))(idx))
     pp = policy_params(params, correction)
-    parts = []
-    for sl in _chunks(num):  # as in evaluator: on the CPU, at most CPU_CHUNK per call
-        runner = _runner(cfg.env, model, correction.structure(), None, sl.stop - sl.start)
-        parts.append(jax.tree.map(np.asarray, runner(keys[sl], pp)))
-    logs = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *parts)
+    logs = _rollout_in_chunks(cfg.env, model, correction.structure(), None, keys, pp)
     eps = logs_to_episodes(logs)
     labels = np.where(logs.valid, logs.oracle_action, logs.executed).astype(np.int32)
     return eps.replace(labels=labels)
