@@ -19,6 +19,16 @@ exhaustive search over a grid built from the scores' own quantiles:
   steps*, with the steps it catches up against the premature ones as its fixes and
   breaks in the significance rule below.
 
+The subgoal tier gets a second pass on the policy's own behaviour
+(:func:`fit_switch_on_rollouts`): expert windows with no markers are not what the tier
+meets at inference, where the policy's states drift and the planner's markers (exact or
+degraded, per regime) already move the belief. The pipeline rolls the policy out with the
+fitted switch on the calibration tasks under each regime's perturbation and keeps it only
+if its similarity switches catch a lagging belief up significantly more often than they
+run ahead of the true subgoal, with the premature ones within the target per step; else
+the regime's switch is off. (Under exact markers every similarity switch is premature by
+construction, so there the check turns it off.)
+
 A setting counts as better than leaving the policy alone only if its net gain is
 significant on the calibration steps, ``fixes - breaks >= 2 sqrt(fixes + breaks)`` (a
 one-sided sign test at about 2 standard errors), so that a grid search over noise does
@@ -329,6 +339,31 @@ def fit_subgoal_tier(s: dict, cc: CorrectionConfig, target: float) -> tuple[dict
         report = dict(lag=float(lag[i]), premature=float(premature[i]))
     report.update(grid=len(grid), steps=int(len(true)), lag_without_switching=never_lag)
     return fitted, report
+
+
+def fit_switch_on_rollouts(subgoal_ledger: dict, steps: int, target: float) -> tuple[bool, dict]:
+    """Keep the fitted similarity switch on the policy's own calibration rollouts?
+
+    ``subgoal_ledger``: the ``"subgoal"`` entry of
+    :func:`recapa_jax.summaries.override_ledger` of rollouts with the subgoal tier alone
+    (``similarity_switches``, ``caught_up``, ``premature``); ``steps``: their valid steps.
+    Keep it when its switches catch up significantly more often than they run ahead
+    (:func:`significant`) and premature switches are at most ``target x steps``.
+    -> (keep, report with the counts, the budget and the verdict).
+    """
+    fixes = int(subgoal_ledger.get("caught_up", 0))
+    breaks = int(subgoal_ledger.get("premature", 0))
+    budget = target * steps
+    keep = bool(breaks <= budget and significant(fixes, breaks))
+    report = dict(
+        switches=int(subgoal_ledger.get("similarity_switches", 0)),
+        caught_up=fixes,
+        premature=breaks,
+        steps=int(steps),
+        budget=budget,
+        kept=keep,
+    )
+    return keep, report
 
 
 def calibrate(

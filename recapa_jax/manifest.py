@@ -211,7 +211,10 @@ def build_manifest(
 # Config fields added after results folders already existed, with the value that
 # reproduces what the code did before them: a folder whose manifest lacks such a field
 # resumes when the run sets it to this value (any other value is a difference).
-ADDED_FIELDS: dict[str, object] = {"env.object_view": False}
+ADDED_FIELDS: dict[str, object] = {
+    "env.object_view": False,
+    "correction.switch_rollout_check": False,
+}
 
 
 def _added_later(path: str, old, new) -> bool:

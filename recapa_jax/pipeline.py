@@ -8,6 +8,8 @@ suite (:mod:`recapa_jax.suites`) supplies what is benchmark-specific. The pieces
 - :func:`held_out_split`          the last tenth of the demonstrations is held out
 - :func:`resolve_correction`      fill a correction's data-derived values (HIRO interval)
 - :func:`evaluation_runs`         the named corrections a run evaluates
+- :func:`check_switch_on_rollouts` the fitted subgoal switch kept or turned off per
+                                  regime by the policy's own calibration rollouts
 - :func:`train_model`             stage 1 + stage 2 (resumes from ``workdir``), then the
                                   on-policy fine-tuning if configured
 - :func:`evaluate`                one compiled runner per model shape and correction,
@@ -20,6 +22,7 @@ suite (:mod:`recapa_jax.suites`) supplies what is benchmark-specific. The pieces
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import time
 from collections.abc import Callable
@@ -85,6 +88,38 @@ def fit_correction(cfg: ExperimentConfig, model, params, calibration_episodes):
         return cc, {"calibrated": False}
     fitted, report = calibrate(params, model, calibration_episodes, cc)
     return fitted, {"calibrated": True, **report}
+
+
+def check_switch_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
+    """The fitted subgoal switch kept or turned off for ``regime`` by the policy's own
+    rollouts of the calibration tasks under that regime's perturbation (the subgoal tier
+    alone; :func:`recapa_jax.calibration.fit_switch_on_rollouts`). Skipped (``cc`` as
+    given) when the correction is not calibrated, the check is off, the tier is off or
+    already never switches, or the schedule is open-loop. -> (CorrectionConfig, report).
+    """
+    from recapa_jax.calibration import fit_switch_on_rollouts
+    from recapa_jax.summaries import override_ledger
+
+    if not (
+        cc.calibrate
+        and cc.switch_rollout_check
+        and cc.use_subgoal_tier
+        and cfg.data.calibration
+        and cc.switch_threshold != -math.inf
+        and cc.fixed_subgoal_interval == 0
+    ):
+        return cc, {"checked": False}
+    suite = suites.get(cfg.suite)
+    tasks = suite.calibration_tasks(cfg)
+    pert = suite.perturbation_of(cfg, "clean" if regime == "low_data" else regime)
+    run = suite.evaluator(cfg, model, cc.tiers("subgoal"), local_mesh(len(tasks)))
+    logs = run(params, tasks, pert)
+    ledger = override_ledger(logs).get("subgoal", {})
+    keep, report = fit_switch_on_rollouts(
+        ledger, int(np.asarray(logs.valid).sum()), cc.calibration_target
+    )
+    report = {"checked": True, "regime": regime, "tasks": int(len(tasks)), **report}
+    return (cc if keep else dataclasses.replace(cc, switch_threshold=-math.inf)), report
 
 
 def train_model(
@@ -361,6 +396,23 @@ def run_main_job(
     config_doc["calibrated_correction"] = {
         name: dataclasses.asdict(m.correction) for name, m in models.items()
     }
+    # the subgoal switch, per regime, on the policy's own calibration rollouts
+    corrections, switch_checks = {}, {}
+    for regime in cfg.eval.regimes:
+        tm = models["low_data" if regime == "low_data" else "main"]
+        corrections[regime], switch_checks[regime] = check_switch_on_rollouts(
+            cfg, tm.model, tm.params, tm.correction, regime
+        )
+        chk = switch_checks[regime]
+        if chk["checked"]:
+            echo(
+                f"      {regime}: subgoal switch on {chk['tasks']} calibration rollouts: "
+                f"{chk['switches']} switches, {chk['caught_up']} caught up, "
+                f"{chk['premature']} premature -> {'kept' if chk['kept'] else 'off'}"
+            )
+    config_doc["correction_by_regime"] = {
+        r: dataclasses.asdict(c) for r, c in corrections.items()
+    }
     files.write_json(config_path, config_doc)
     # 3. evaluation rollouts: every regime x run on the same tasks
     tasks = suite.eval_tasks(cfg)
@@ -375,7 +427,7 @@ def run_main_job(
         tm = models["low_data" if regime == "low_data" else "main"]
         pert = suite.perturbation_of(cfg, "clean" if regime == "low_data" else regime)
         logs[regime], summaries[regime], metric_results[regime], ledgers[regime] = {}, {}, {}, {}
-        for i, (name, cc) in enumerate(evaluation_runs(cfg, tm.correction).items()):
+        for i, (name, cc) in enumerate(evaluation_runs(cfg, corrections[regime]).items()):
             t0 = time.time()
             run = suite.evaluator(cfg, tm.model, cc, mesh)
             lg = run(tm.params, tasks, pert)
@@ -433,6 +485,7 @@ def run_main_job(
         "pac_by_task_length": grouped,
         "offline": {name: m.offline for name, m in models.items()},
         "calibration": {name: m.calibration for name, m in models.items()},
+        "switch_check": switch_checks,
         "oracle_demo_success": float(np.mean(eps.success)),
         "wall_seconds": wall,
         "train_trace_counts": {name: m.result.trace_counts for name, m in models.items()},
@@ -451,7 +504,14 @@ def run_main_job(
     ep = int(np.argmax(ea.sum(-1) > 0)) if ea.any() else 0
     plots.plot_correction_trace(on, ep, os.path.join(out, "correction_trace.png"))
     text = main_job_markdown(
-        summaries, metric_dicts, paired, ledgers, models, wall, title=suite.title(cfg)
+        summaries,
+        metric_dicts,
+        paired,
+        ledgers,
+        models,
+        wall,
+        title=suite.title(cfg),
+        switch_checks=switch_checks,
     )
     files.write_text(os.path.join(out, "results.md"), text)
     return MainJobResult(

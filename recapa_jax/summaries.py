@@ -92,7 +92,8 @@ def override_ledger(logs) -> dict:
     changed the action it was given (``overrides``), of which the given action was wrong
     and the new one right (``fixes``), right and wrong (``breaks``), or both wrong
     (``neutral``); all as counts and ``*_rate`` per step. The subgoal tier: forward
-    switches by similarity, how many ran ahead of the true subgoal (``premature``) and
+    switches by similarity, how many ran ahead of the true subgoal (``premature``), how
+    many moved a lagging belief no further than the true subgoal (``caught_up``) and
     how many were undone (``reverted``). Empty when the policy logged no decisions.
     """
     ex = logs.extras
@@ -121,6 +122,7 @@ def override_ledger(logs) -> dict:
         out["subgoal"] = {
             "similarity_switches": int(by_sim.sum()),
             "premature": int((by_sim & (believed > true)).sum()),
+            "caught_up": int((by_sim & (believed <= true)).sum()),
             "reverted": int(np.asarray(ex["switch_reverted"])[valid].sum()),
             "steps_ahead_of_true_subgoal": int((believed > true).sum()),
             "steps_behind_true_subgoal": int((believed < true).sum()),

@@ -100,7 +100,10 @@ class SeedContext:
         t_train = time.time() - t0
         ckey = (tkey, cfg.correction)
         if ckey not in self.fitted:
-            self.fitted[ckey] = pipeline.fit_correction(cfg, model, params, d["calibration_eps"])
+            cc, calibration = pipeline.fit_correction(cfg, model, params, d["calibration_eps"])
+            # the sweep evaluates the clean regime: the switch is checked under it
+            cc, check = pipeline.check_switch_on_rollouts(cfg, model, params, cc, "clean")
+            self.fitted[ckey] = (cc, {**calibration, "switch_check": check})
         cc, calibration = self.fitted[ckey]
         cc = pipeline.resolve_correction(cc, d["train_eps"])
         logs = pipeline.evaluate(cfg, model, params, cc, d["tasks"])

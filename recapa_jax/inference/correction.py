@@ -133,6 +133,10 @@ class CorrectionConfig:
     # fit the numbers on the calibration split before evaluation (the main job)
     calibrate: bool = True
     calibration_target: float = 0.01
+    # then keep a fitted similarity switch only if it helps on the policy's own rollouts
+    # of the calibration tasks under each regime's markers (see
+    # :func:`recapa_jax.calibration.fit_switch_on_rollouts`)
+    switch_rollout_check: bool = True
     # > 0: open-loop subgoal schedule (the HIRO baseline): the believed subgoal
     # advances every ``fixed_subgoal_interval`` steps, ignoring completion markers;
     # -1: the same with the interval derived from the run's demonstrations (the mean

@@ -80,8 +80,10 @@ def main_job_markdown(
     models,
     wall: float,
     title: str = "ReCAPA on the MJX household suite",
+    switch_checks: dict | None = None,
 ) -> str:
-    """The main job's results: per model its offline accuracies and calibration; per
+    """The main job's results: per model its offline accuracies and calibration (and
+    per regime the subgoal switch's rollout check, ``switch_checks``); per
     regime a table with runs as columns (success rates by template split, family and
     horizon, the paired difference to the plain policy, EPR_k, PAC, the override ledger,
     failure taxonomy)."""
@@ -110,6 +112,14 @@ def main_job_markdown(
             )
         else:
             lines.append("  Correction as configured (not calibrated).")
+    for regime, chk in (switch_checks or {}).items():
+        if chk.get("checked"):
+            lines.append(
+                f"- Subgoal switch, regime `{regime}`, on the policy's own rollouts of "
+                f"{chk['tasks']} calibration tasks: {chk['switches']} similarity switches, "
+                f"{chk['caught_up']} caught up, {chk['premature']} premature (budget "
+                f"{chk['budget']:.1f}) -> {'kept' if chk['kept'] else 'turned off'}."
+            )
     lines.append("")
     lines.append(
         "Cells: estimate [95% CI]; success rates with a bootstrap over tasks, the paired "

@@ -141,6 +141,12 @@ def eval_tasks(cfg) -> np.ndarray:
     return babyai.episode_seeds(cfg.eval.episodes, seed_block(cfg, "eval"))
 
 
+def calibration_tasks(cfg) -> np.ndarray:
+    """The calibration block's level seeds [``cfg.data.calibration``], for rollouts of the
+    policy itself (the bot's demonstrations keep only its successful ones of these)."""
+    return babyai.episode_seeds(cfg.data.calibration, seed_block(cfg, "calibration"))
+
+
 @functools.lru_cache(maxsize=64)
 def _compiled(model, structure, num_envs):
     # one compile (and one trace budget) per N: another task count is another program

@@ -83,6 +83,14 @@ def eval_tasks(cfg) -> np.ndarray:
     return np.asarray(keys)
 
 
+def calibration_tasks(cfg) -> np.ndarray:
+    """The calibration split's tasks as reset keys [``cfg.data.calibration``, 2]: the
+    tasks of :func:`calibration_demonstrations`, for rollouts of the policy itself."""
+    base = jax.random.PRNGKey(cfg.data.calibration_key_base + cfg.seed)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(np.arange(cfg.data.calibration))
+    return np.asarray(keys)
+
+
 @functools.lru_cache(maxsize=64)
 def _runner(env_config, model, structure, mesh, num_envs):
     # one runner (and one trace budget) per N: another task count is another program

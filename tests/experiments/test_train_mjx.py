@@ -271,3 +271,34 @@ def test_on_policy_finetune_trains_the_scores_and_freezes_the_policy(run_dir):
         assert unchanged(name), name
     moved = [n for n in old if n not in pipeline.ON_POLICY_FROZEN and not unchanged(n)]
     assert moved, "no score parameter moved"
+
+
+@pytest.mark.slow
+def test_switch_check_turns_a_switch_off_that_only_runs_ahead_of_exact_markers(run_dir):
+    """Under exact markers a similarity switch can only run ahead of the true subgoal: on
+    the policy's own calibration rollouts the check counts every switch premature, none
+    caught up, and turns the switch off (8 calibration tasks: the evaluation's program)."""
+    import dataclasses
+    import math
+
+    from recapa_jax import pipeline
+
+    run = pipeline.load_run(run_dir)
+    cfg = run.config.replace(data=dataclasses.replace(run.config.data, calibration=8))
+    eager = dataclasses.replace(
+        cfg.correction, switch_threshold=math.inf, switch_margin=0.0, switch_confirm=1
+    )
+    checked, rep = pipeline.check_switch_on_rollouts(cfg, run.model, run.params, eager, "clean")
+    assert rep["checked"] and rep["regime"] == "clean" and rep["tasks"] == 8
+    assert rep["switches"] > 0 and rep["caught_up"] == 0 and rep["premature"] == rep["switches"]
+    assert not rep["kept"] and checked.switch_threshold == -math.inf
+    assert dataclasses.replace(checked, switch_threshold=math.inf) == eager
+    # nothing to check: not calibrated, or a switch that never fires
+    for cc in (
+        dataclasses.replace(eager, calibrate=False),
+        dataclasses.replace(eager, switch_threshold=-math.inf),
+    ):
+        same, rep = pipeline.check_switch_on_rollouts(cfg, run.model, run.params, cc, "clean")
+        assert same == cc and rep == {"checked": False}
+    with open(os.path.join(run_dir, "metrics.json")) as f:
+        assert set(json.load(f)["switch_check"]) == {"clean"}

@@ -150,3 +150,29 @@ def test_subgoal_tier_fits_a_switch_that_is_rarely_early():
     s["sub_sims"] = RNG.normal(0.3, 0.2, sims.shape)
     fitted, rep = cal.fit_subgoal_tier(s, corr.CorrectionConfig(), target=0.01)
     assert fitted["switch_threshold"] == -math.inf or rep["premature"] <= 0.01
+
+
+def test_the_rollout_check_keeps_a_switch_only_when_it_catches_up():
+    # exact markers: every similarity switch runs ahead of the true subgoal
+    keep, rep = cal.fit_switch_on_rollouts(
+        {"similarity_switches": 55, "caught_up": 0, "premature": 55}, steps=6000, target=0.01
+    )
+    assert not keep and rep["premature"] == 55 and rep["budget"] == 60.0
+    # dropped markers: switches catch a lagging belief up far more often than not
+    keep, rep = cal.fit_switch_on_rollouts(
+        {"similarity_switches": 60, "caught_up": 50, "premature": 10}, steps=6000, target=0.01
+    )
+    assert keep and rep["kept"] and rep["caught_up"] == 50
+    # the same counts but premature over the budget (10 > 0.01 x 500)
+    keep, _ = cal.fit_switch_on_rollouts(
+        {"similarity_switches": 60, "caught_up": 50, "premature": 10}, steps=500, target=0.01
+    )
+    assert not keep
+    # a net gain within noise: 7 - 3 < 2 sqrt(10)
+    keep, _ = cal.fit_switch_on_rollouts(
+        {"similarity_switches": 10, "caught_up": 7, "premature": 3}, steps=6000, target=0.01
+    )
+    assert not keep
+    # no switches at all (the tier never fired): nothing to keep
+    keep, rep = cal.fit_switch_on_rollouts({}, steps=100, target=0.01)
+    assert not keep and rep["switches"] == 0

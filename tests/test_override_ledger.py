@@ -1,0 +1,39 @@
+"""The override ledger on hand-built logs: every count by hand."""
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from recapa_jax.summaries import override_ledger
+
+
+def test_subgoal_switches_are_split_into_caught_up_and_premature():
+    # one episode of 6 steps (the last padding); true subgoal 0 0 1 1 2 -
+    valid = np.array([[1, 1, 1, 1, 1, 0]], bool)
+    true = np.array([[0, 0, 1, 1, 2, 2]])
+    believed = np.array([[0, 1, 1, 2, 2, 2]])
+    # switches by similarity at steps 1 (0 -> 1, ahead), 3 (1 -> 2, ahead), 4 (none) and
+    # a switch at the padding step (ignored); step 2: the marker moved the truth up
+    by_sim = np.array([[0, 1, 0, 1, 0, 1]], bool)
+    reverted = np.zeros_like(by_sim)
+    acts = np.zeros((1, 6, 3), int)
+    ok = np.ones((1, 6, 3), bool)
+    logs = SimpleNamespace(
+        valid=valid,
+        subgoal=true,
+        extras=dict(
+            decision_actions=acts,
+            decision_ok=ok,
+            switch_by_similarity=by_sim,
+            believed_subgoal=believed,
+            switch_reverted=reverted,
+        ),
+    )
+    sub = override_ledger(logs)["subgoal"]
+    assert sub["similarity_switches"] == 2 and sub["premature"] == 2 and sub["caught_up"] == 0
+    # a lagging belief (a dropped marker): the switch at step 4 lands on the true subgoal
+    logs.extras["believed_subgoal"] = np.array([[0, 0, 0, 1, 2, 2]])
+    logs.extras["switch_by_similarity"] = np.array([[0, 0, 0, 1, 1, 0]], bool)
+    sub = override_ledger(logs)["subgoal"]
+    assert sub["similarity_switches"] == 2 and sub["caught_up"] == 2 and sub["premature"] == 0
+    assert sub["steps_behind_true_subgoal"] == 2 and sub["steps_ahead_of_true_subgoal"] == 0
