@@ -69,6 +69,14 @@ def test_results_are_consistent_and_readable_back(run_dir):
     assert run.train_episodes.obs.shape[-1] == 150
     text = open(os.path.join(run_dir, "results.md")).read()
     assert "correction_on" in text and "SR, goto" in text
+    # the subgoal switch tried on the policy's own calibration rollouts: under the
+    # verifier's exact markers a similarity switch can only run ahead, so it goes off
+    chk = rep["switch_check"]["clean"]
+    if chk["checked"]:
+        assert chk["tasks"] == 16 and chk["caught_up"] == 0 and not chk["kept"]
+        assert chk["premature"] == chk["switches"]
+        assert conf["correction_by_regime"]["clean"]["switch_threshold"] == float("-inf")
+        assert "Subgoal switch, regime `clean`" in text
 
 
 def test_refuses_a_household_preset_and_a_bad_level(capsys, tmp_path):
