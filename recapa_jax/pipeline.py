@@ -410,9 +410,7 @@ def run_main_job(
                 f"{chk['switches']} switches, {chk['caught_up']} caught up, "
                 f"{chk['premature']} premature -> {'kept' if chk['kept'] else 'off'}"
             )
-    config_doc["correction_by_regime"] = {
-        r: dataclasses.asdict(c) for r, c in corrections.items()
-    }
+    config_doc["correction_by_regime"] = {r: dataclasses.asdict(c) for r, c in corrections.items()}
     files.write_json(config_path, config_doc)
     # 3. evaluation rollouts: every regime x run on the same tasks
     tasks = suite.eval_tasks(cfg)
