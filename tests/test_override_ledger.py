@@ -36,4 +36,4 @@ def test_subgoal_switches_are_split_into_caught_up_and_premature():
     logs.extras["switch_by_similarity"] = np.array([[0, 0, 0, 1, 1, 0]], bool)
     sub = override_ledger(logs)["subgoal"]
     assert sub["similarity_switches"] == 2 and sub["caught_up"] == 2 and sub["premature"] == 0
-    assert sub["steps_behind_true_subgoal"] == 2 and sub["steps_ahead_of_true_subgoal"] == 0
+    assert sub["steps_behind_true_subgoal"] == 1 and sub["steps_ahead_of_true_subgoal"] == 0
