@@ -111,7 +111,7 @@ def check_switch_on_rollouts(cfg: ExperimentConfig, model, params, cc: Correctio
         return cc, {"checked": False}
     suite = suites.get(cfg.suite)
     tasks = suite.calibration_tasks(cfg)
-    pert = suite.perturbation_of(cfg, "clean" if regime == "low_data" else regime)
+    pert = suite.perturbation_of(cfg, regime)
     run = suite.evaluator(cfg, model, cc.tiers("subgoal"), local_mesh(len(tasks)))
     logs = run(params, tasks, pert)
     ledger = override_ledger(logs).get("subgoal", {})
@@ -397,9 +397,9 @@ def run_main_job(
         name: dataclasses.asdict(m.correction) for name, m in models.items()
     }
     # the subgoal switch, per regime, on the policy's own calibration rollouts
+    model_of = {r: models["low_data" if r == "low_data" else "main"] for r in cfg.eval.regimes}
     corrections, switch_checks = {}, {}
-    for regime in cfg.eval.regimes:
-        tm = models["low_data" if regime == "low_data" else "main"]
+    for regime, tm in model_of.items():
         corrections[regime], switch_checks[regime] = check_switch_on_rollouts(
             cfg, tm.model, tm.params, tm.correction, regime
         )
@@ -421,9 +421,8 @@ def run_main_job(
         f"{len(cfg.eval.regimes)} regimes ({', '.join(cfg.eval.regimes)})"
     )
     logs, summaries, metric_results, ledgers = {}, {}, {}, {}
-    for regime in cfg.eval.regimes:
-        tm = models["low_data" if regime == "low_data" else "main"]
-        pert = suite.perturbation_of(cfg, "clean" if regime == "low_data" else regime)
+    for regime, tm in model_of.items():
+        pert = suite.perturbation_of(cfg, regime)  # low_data: the clean perturbation
         logs[regime], summaries[regime], metric_results[regime], ledgers[regime] = {}, {}, {}, {}
         for i, (name, cc) in enumerate(evaluation_runs(cfg, corrections[regime]).items()):
             t0 = time.time()

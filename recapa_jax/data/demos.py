@@ -43,6 +43,13 @@ def logs_to_episodes(logs: rollout.StepLogs) -> Episodes:
     )
 
 
+def reset_keys(seed: int, idx) -> jax.Array:
+    """The reset keys of episodes ``idx`` [N] of dataset ``seed``: ``fold_in(PRNGKey(seed),
+    i)`` -> [N, 2]. Every task set (demonstrations, calibration, evaluation) is keyed so."""
+    base = jax.random.PRNGKey(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(idx))
+
+
 def generate_demos(
     env,
     num_episodes: int,
@@ -74,13 +81,11 @@ def generate_demos(
         env.max_steps,
         rollout.Perturbation(inject_prob=inject_prob),
     )
-    base = jax.random.PRNGKey(seed)
     parts = []
     bar = tqdm(total=num_episodes, desc="demonstrations", unit="ep", disable=not progress)
     for start in range(0, num_episodes, chunk):
         idx = np.arange(start, start + chunk)
-        keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(idx))
-        logs = runner(keys)
+        logs = runner(reset_keys(seed, idx))
         parts.append(jax.tree.map(np.asarray, logs_to_episodes(logs)))
         bar.update(min(chunk, num_episodes - start))
     bar.close()

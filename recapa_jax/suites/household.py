@@ -78,17 +78,16 @@ def title(cfg) -> str:
 
 def eval_tasks(cfg) -> np.ndarray:
     """The evaluation tasks of a run: reset keys [N, 2]."""
-    base = jax.random.PRNGKey(cfg.eval.key_base + cfg.seed)
-    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(np.arange(cfg.eval.episodes))
-    return np.asarray(keys)
+    return np.asarray(
+        demos_lib.reset_keys(cfg.eval.key_base + cfg.seed, np.arange(cfg.eval.episodes))
+    )
 
 
 def calibration_tasks(cfg) -> np.ndarray:
     """The calibration split's tasks as reset keys [``cfg.data.calibration``, 2]: the
     tasks of :func:`calibration_demonstrations`, for rollouts of the policy itself."""
-    base = jax.random.PRNGKey(cfg.data.calibration_key_base + cfg.seed)
-    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(np.arange(cfg.data.calibration))
-    return np.asarray(keys)
+    seed = cfg.data.calibration_key_base + cfg.seed  # as calibration_demonstrations
+    return np.asarray(demos_lib.reset_keys(seed, np.arange(cfg.data.calibration)))
 
 
 @functools.lru_cache(maxsize=64)
@@ -191,13 +190,10 @@ def on_policy_episodes(cfg, model, params, correction, num: int, round_: int = 0
     """Episodes the policy itself produces on fresh training tasks (training templates,
     reset keys ``fold_in(PRNGKey(30_000 + seed), round * 1_000_000 + i)``), as Episodes
     whose ``actions`` are what it did and ``labels`` what the oracle would have done."""
-    from recapa_jax.data.demos import logs_to_episodes
-
-    base = jax.random.PRNGKey(30_000 + cfg.seed)
     idx = np.arange(num) + round_ * 1_000_000
-    keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(base, i))(idx))
+    keys = np.asarray(demos_lib.reset_keys(30_000 + cfg.seed, idx))
     pp = policy_params(params, correction)
     logs = _rollout_in_chunks(cfg.env, model, correction.structure(), None, keys, pp)
-    eps = logs_to_episodes(logs)
+    eps = demos_lib.logs_to_episodes(logs)
     labels = np.where(logs.valid, logs.oracle_action, logs.executed).astype(np.int32)
     return eps.replace(labels=labels)
