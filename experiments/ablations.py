@@ -8,9 +8,11 @@ evaluation tasks, over several seeds (:mod:`recapa_jax.sweep`).
 
 Outputs in ``--out`` (default ``results/ablations_<preset>``): ``config.json``,
 ``runs/*.json`` (one per variant x seed, resumable), ``summary.json``, ``tables.md`` (one
-table per group in the paper's row order: success rate, EPR_10 and AUC-PAC_5 at the
-action and the subgoal level, mean and 95% CI over seeds), ``sr_vs_horizon_<group>.png``
-and ``epr_vs_k_<group>.png`` (all variants of a group, shaded CIs across seeds).
+table per group in the paper's row order: success rate with a two-level bootstrap
+interval over seeds and tasks, its paired difference to the group's full model on the
+same tasks and seeds, EPR_10 and AUC-PAC_5 at the action and the subgoal level over the
+pooled episodes, undefined below their support rules), ``sr_vs_horizon_<group>.png`` and
+``epr_vs_k_<group>.png`` (all variants of a group, shaded CIs).
 """
 
 from __future__ import annotations

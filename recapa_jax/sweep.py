@@ -51,8 +51,10 @@ class SeedContext:
     ``configs`` maps each variant name to its resolved config for this seed.
     """
 
-    def __init__(self, seed: int, configs: dict[str, ExperimentConfig], out: str):
-        self.seed, self.configs, self.out = seed, configs, out
+    def __init__(
+        self, seed: int, configs: dict[str, ExperimentConfig], out: str, progress: bool = True
+    ):
+        self.seed, self.configs, self.out, self.progress = seed, configs, out, progress
         self._data = None
         self.trained = {}  # training_key -> (params, model, info)
         self.fitted = {}  # (training_key, correction) -> (fitted correction, report)
@@ -94,7 +96,10 @@ class SeedContext:
         t0 = time.time()
         if tkey not in self.trained:
             workdir = os.path.join(self.out, "train", f"{cfg.variant}_seed{self.seed}")
-            r = pipeline.train_model(cfg, d["train_eps"], workdir)
+            # the training bar only when the sweep shows its own (--quiet silences both);
+            # train.progress is resume-safe, so this does not change the checkpoint's config
+            tcfg = cfg.replace(train=dataclasses.replace(cfg.train, progress=self.progress))
+            r = pipeline.train_model(tcfg, d["train_eps"], workdir)
             self.trained[tkey] = (r.params, r.model, {"variant": cfg.variant, "workdir": workdir})
         params, model, tinfo = self.trained[tkey]
         t_train = time.time() - t0
@@ -170,7 +175,7 @@ def run_pairs(
         bar.set_postfix_str(f"{name} seed {seed}")
         ctx = contexts.get(seed)
         if ctx is None:
-            ctx = contexts[seed] = SeedContext(seed, configs[seed], out)
+            ctx = contexts[seed] = SeedContext(seed, configs[seed], out, progress)
         t0 = time.time()
         res = dict(ctx.result(name))
         arrays = res.pop("arrays")

@@ -66,7 +66,8 @@ def write_report(out: str, per_variant: dict, names, first_cfg, n_seeds: int) ->
     files.write_text(os.path.join(out, "tables.md"), text)
     written = []
     for g, members in groups.items():
-        title = f"{V.GROUP_TITLES.get(g, g)}: mean, {CI_NOTE}"
+        # the full interval note is the tables' (too long for a plot title)
+        title = f"{V.GROUP_TITLES.get(g, g)}: shaded, 95% bootstrap intervals (tables.md)"
         written.append(
             plots.plot_sr_vs_horizon_over_seeds(
                 summary, members, labels, title, os.path.join(out, f"sr_vs_horizon_{g}.png")

@@ -52,6 +52,8 @@ def test_tiny_run_writes_reports_and_resumes(tmp_path, capsys):
         "8",
     ]
     assert ablations.main(argv) == 0
+    # --quiet silences the training bar as well as the sweep's (the bar's rate: "step/s")
+    assert "step/s" not in capsys.readouterr().err
     for f in (
         "config.json",
         "summary.json",
