@@ -98,7 +98,7 @@ class SeedContext:
             workdir = os.path.join(self.out, "train", f"{cfg.variant}_seed{self.seed}")
             # the training bar only when the sweep shows its own (--quiet silences both);
             # train.progress is resume-safe, so this does not change the checkpoint's config
-            tcfg = cfg.replace(train=dataclasses.replace(cfg.train, progress=self.progress))
+            tcfg = cfg.replace(train=cfg.train.replace(progress=self.progress))
             r = pipeline.train_model(tcfg, d["train_eps"], workdir)
             self.trained[tkey] = (r.params, r.model, {"variant": cfg.variant, "workdir": workdir})
         params, model, tinfo = self.trained[tkey]

@@ -72,11 +72,11 @@ def test_results_are_consistent_and_readable_back(run_dir):
     # the subgoal switch tried on the policy's own calibration rollouts: under the
     # verifier's exact markers a similarity switch can only run ahead, so it goes off
     chk = rep["switch_check"]["clean"]
-    if chk["checked"]:
-        assert chk["tasks"] == 16 and chk["caught_up"] == 0 and not chk["kept"]
-        assert chk["premature"] == chk["switches"]
-        assert conf["correction_by_regime"]["clean"]["switch_threshold"] == float("-inf")
-        assert "Subgoal switch, regime `clean`" in text
+    assert chk["checked"]  # the tiny run's calibration keeps a switch to check
+    assert chk["tasks"] == 16 and chk["caught_up"] == 0 and not chk["kept"]
+    assert chk["premature"] == chk["switches"]
+    assert conf["correction_by_regime"]["clean"]["switch_threshold"] == float("-inf")
+    assert "Subgoal switch, regime `clean`" in text
 
 
 def test_refuses_a_household_preset_and_a_bad_level(capsys, tmp_path):
