@@ -1,13 +1,16 @@
-"""Train-step throughput of ReCAPA for the default and paper presets.
+"""Train-step throughput of ReCAPA for the default, paper and BabyAI presets.
 
-    python -m benchmarks.train_step [--presets default,paper] [--stages 1,2] [--steps 20]
-        [--batch-size B] [--dtype float32|bfloat16] [--json OUT.json]
+    python -m benchmarks.train_step [--presets default,paper,babyai] [--stages 1,2]
+        [--steps 20] [--batch-size B] [--dtype float32|bfloat16] [--set k=v] [--json OUT]
 
 For each preset and stage: the jitted, data-parallel train step (state donated, batch
-split over every device) on synthetic episodes sized to the preset's windows. Reported:
+split over every device) on synthetic episodes sized to the preset's windows (under the
+BabyAI preset, with random BabyAI grid observations for its grid encoder). Reported:
 compile time, steps/s and samples/s of the loop's unit of work (on-device batch
 sampling + train step) and of the train step alone, the XLA-counted FLOPs of one train
-step (forward + backward + optimiser, from ``compiled.cost_analysis()``), the achieved
+step (forward + backward + optimiser, from ``compiled.cost_analysis()``; XLA counts a
+loop body once, so the Sinkhorn iterations inside the losses count once) and per
+sample, the achieved
 FLOP/s and, on a known GPU, the model FLOPs utilisation against the datasheet's dense
 tensor-core rate (TF32 for float32 compute, bf16 for bfloat16).
 """
@@ -28,6 +31,7 @@ from recapa_jax.data.synthetic import (
     simple_hard_negatives,
     synthetic_for,
 )
+from recapa_jax.models import grid_encoder
 from recapa_jax.models.recapa import Recapa, init_params
 from recapa_jax.train.loop import _fresh_state, build_phases
 from recapa_jax.train.optim import make_optimizer, stage_frozen
@@ -53,17 +57,42 @@ def peak_flops(dtype: str) -> tuple[float | None, str]:
     return table[key] * jax.device_count(), f"{kind} datasheet dense {key} x {jax.device_count()}"
 
 
-def bench(preset: str, stage: int, steps: int, batch_size: int | None, dtype: str) -> dict:
-    overrides = [f"model.dtype={dtype}", "train.progress=false"]
+def grid_observations(episodes, seed: int = 0):
+    """The episodes with random BabyAI grid observations (ids within the grid encoder's
+    tables: object, colour, state per cell, then direction and the carried object)."""
+    rng = np.random.default_rng(seed)
+    e, t = episodes.actions.shape
+    cells = (grid_encoder.VIEW_SIZE**2, 3)
+    g = grid_encoder
+    hi = np.array([g.NUM_OBJECT_IDS, g.NUM_COLOR_IDS, g.NUM_STATE_IDS])
+    grid = rng.integers(0, hi, (e, t, *cells)).reshape(e, t, -1)
+    extra = rng.integers(0, [g.NUM_DIRECTIONS, hi[0], hi[1]], (e, t, 3))
+    return episodes.replace(obs=np.concatenate([grid, extra], -1).astype(np.float32))
+
+
+def synthetic_episodes(cfg, count: int):
+    """(config with the data's sizes, episodes) for a preset's model."""
+    sc = synthetic_for(cfg.model)
+    grid = cfg.model.obs_encoder == "babyai_grid"
+    sizes = {"obs_dim": grid_encoder.grid_obs_dim()} if grid else {}
+    cfg = cfg.replace(model=model_config_for(sc, cfg.model).replace(**sizes))
+    episodes = make_synthetic_episodes(count, sc, seed=0)
+    return cfg, grid_observations(episodes) if grid else episodes
+
+
+def bench(
+    preset: str, stage: int, steps: int, batch_size: int | None, dtype: str, extra=()
+) -> dict:
+    overrides = [f"model.dtype={dtype}", "train.progress=false", *extra]
     if batch_size:
         overrides.append(f"train.batch_size={batch_size}")
     cfg = training_preset(preset, overrides)
-    sc = synthetic_for(cfg.model)
-    cfg = cfg.replace(model=model_config_for(sc, cfg.model))
     tc = cfg.train
+    cfg, episodes = synthetic_episodes(cfg, max(64, tc.batch_size))
+    sc = synthetic_for(cfg.model)
     mesh = make_mesh()
     check_divisible(tc.batch_size, mesh)
-    episodes = replicate(make_synthetic_episodes(max(64, tc.batch_size), sc, seed=0), mesh)
+    episodes = replicate(episodes, mesh)
     model = Recapa(cfg.model)
     keys = run_keys(tc.seed)
     params = jax.jit(lambda: init_params(keys["init"], model), out_shardings=replicated(mesh))()
@@ -115,6 +144,7 @@ def bench(preset: str, stage: int, steps: int, batch_size: int | None, dtype: st
         "samples_per_s": tc.batch_size / loop_s,
         "step_only_steps_per_s": 1.0 / step_s,
         "flops_per_step": flops,
+        "flops_per_sample": flops / tc.batch_size,
         "achieved_flops": flops / step_s,
         "mfu": (flops / step_s / peak) if peak else None,
         "peak_flops": peak,
@@ -130,6 +160,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=20, help="timed steps per point")
     ap.add_argument("--batch-size", type=int, default=0, help="override the preset's batch")
     ap.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    ap.add_argument("--set", action="append", default=[], help="config override (repeatable)")
     ap.add_argument("--json", default="", help="write results here")
     args = ap.parse_args(argv)
     info = device_info()
@@ -141,25 +172,26 @@ def main(argv=None) -> int:
     header = (
         f"{'preset':8} {'stage':>5} {'params':>9} {'batch':>5} {'compile_s':>9} "
         f"{'steps/s':>8} {'samples/s':>10} {'step-only/s':>11} {'GFLOP/step':>10} "
-        f"{'TFLOP/s':>8} {'MFU':>6}"
+        f"{'MFLOP/sample':>12} {'TFLOP/s':>8} {'MFU':>6}"
     )
     print(header)
     for preset in args.presets.split(","):
         for stage in (int(s) for s in args.stages.split(",")):
-            r = bench(preset, stage, args.steps, args.batch_size or None, args.dtype)
+            r = bench(preset, stage, args.steps, args.batch_size or None, args.dtype, args.set)
             rows.append(r)
             mfu = f"{100 * r['mfu']:.1f}%" if r["mfu"] is not None else "n/a"
             print(
                 f"{preset:8} {stage:>5} {r['params']:>9,} {r['batch_size']:>5} "
                 f"{r['compile_s']:>9.1f} {r['steps_per_s']:>8.2f} {r['samples_per_s']:>10.1f} "
                 f"{r['step_only_steps_per_s']:>11.2f} {r['flops_per_step'] / 1e9:>10.2f} "
-                f"{r['achieved_flops'] / 1e12:>8.3f} {mfu:>6}",
+                f"{r['flops_per_sample'] / 1e6:>12.1f} {r['achieved_flops'] / 1e12:>8.3f} "
+                f"{mfu:>6}",
                 flush=True,
             )
     if rows and rows[0]["peak_source"]:
         print(f"peak: {rows[0]['peak_source']}")
     if args.json:
-        write_json(args.json, {"device": info, "results": rows})
+        write_json(args.json, {"device": info, "results": rows, "overrides": args.set})
     return 0
 
 
