@@ -98,19 +98,15 @@ def step_scores(params, model, episodes, cc: CorrectionConfig, chunk: int = 256)
         if has_traj:
             nu, nu_w = rm.prompt_tokens(params, m, b.prompt_tokens)
 
-            def one(w, c, n, nw):
+            traj = rm.embed_window(params, m, "trajectory", b.trajectory)
+            tok, tok_w = rm.candidate_trajectory_tokens(params, m, traj, cands)
+
+            def one(tk, tw, n, nw):
                 return candidate_trajectory_scores(
-                    params,
-                    m,
-                    w,
-                    c,
-                    n,
-                    nw,
-                    epsilon=cc.sinkhorn_epsilon,
-                    num_iters=cc.sinkhorn_iters,
+                    tk, tw, n, nw, epsilon=cc.sinkhorn_epsilon, num_iters=cc.sinkhorn_iters
                 )
 
-            out["traj"] = jax.vmap(one)(b.trajectory, cands, nu, nu_w)
+            out["traj"] = jax.vmap(one)(tok, tok_w, nu, nu_w)
         else:
             out["traj"] = jnp.zeros((ep.shape[0], k))
         if has_sub:

@@ -38,19 +38,20 @@ def trajectory_tier_probe(params, model, episodes, correction, anchors: int, see
         top = jnp.argsort(-logits, -1)[:, :k]  # [B, K] the policy's candidates
         nu, nu_w = rm.prompt_tokens(params, m, b.prompt_tokens)
 
-        def scores(window, cands, nu, nu_w):
+        traj = rm.embed_window(params, m, "trajectory", b.trajectory)
+        tok, tok_w = rm.candidate_trajectory_tokens(params, m, traj, top)
+
+        def scores(tk, tw, nu, nu_w):
             return candidate_trajectory_scores(
-                params,
-                m,
-                window,
-                cands,
+                tk,
+                tw,
                 nu,
                 nu_w,
                 epsilon=correction.sinkhorn_epsilon,
                 num_iters=correction.sinkhorn_iters,
             )
 
-        return jax.vmap(scores)(b.trajectory, top, nu, nu_w), top, b.label
+        return jax.vmap(scores)(tok, tok_w, nu, nu_w), top, b.label
 
     sc, top, label = (np.asarray(x) for x in run(params, episodes, ep, t))
     inside = (top == label[:, None]).any(-1)

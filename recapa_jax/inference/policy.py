@@ -3,11 +3,13 @@
 ``make_policy(model, correction)`` returns a :class:`recapa_jax.rollout.Policy` whose
 functions take the model parameters as their first argument, so one compiled runner
 serves every parameter set of one model shape. Per environment the carry holds the
-action-, subgoal- and trajectory-level buffers (right-aligned windows of past
-state-action steps), the precomputed prompt tokens (nu) and subgoal text embeddings,
-and the subgoal the agent believes it is on. The policy reads only the step's
-:class:`recapa_jax.rollout.AgentView` (observation, step index, prompt, subgoal texts,
-the planner's completion markers).
+action-, subgoal- and trajectory-level buffers (right-aligned windows of past steps
+holding each level's observation embedding, computed once per step, and the executed
+action), the prompt tokens (nu) and the pooled prompt and subgoal text embeddings
+(computed once per episode), and the subgoal the agent believes it is on. ``act``
+appends the step with its action unknown; ``observe`` writes the executed action. The
+policy reads only the step's :class:`recapa_jax.rollout.AgentView` (observation, step
+index, prompt, subgoal texts, the planner's completion markers).
 
 The parameters are a :class:`PolicyParams` (the model's parameters and the correction's
 traced numbers, :class:`~recapa_jax.inference.correction.CorrectionKnobs`), so calibrated
@@ -37,6 +39,7 @@ from flax import struct
 from recapa_jax.inference import correction as corr
 from recapa_jax.inference.correction import CorrectionKnobs
 from recapa_jax.models import recapa as rm
+from recapa_jax.models.transformer import l2_normalize
 from recapa_jax.models.types import Window, append_step, empty_window
 from recapa_jax.ot import sinkhorn_divergence
 from recapa_jax.rollout import Policy
@@ -56,32 +59,38 @@ def policy_params(model_params, cc: corr.CorrectionConfig) -> PolicyParams:
 
 @struct.dataclass
 class PolicyCarry:
+    """Windows hold embeddings: ``obs`` [L, d] is the level's observation embeddings."""
+
     action_win: Window
-    subgoal_win: Window | None
+    subgoal_win: Window | None  # the last subgoal_window steps (strided view at use)
     traj_win: Window | None
     nu: jax.Array  # [Lp, d] prompt token embeddings
     nu_w: jax.Array  # [Lp]
-    sub_text: jax.Array  # [S, d]
+    sub_text: jax.Array  # [S, d] unit-norm subgoal text embeddings
+    prompt_pooled: jax.Array  # [d] the action head's task feature, with sub_pooled
+    sub_pooled: jax.Array  # [S, d]
     believed: jax.Array  # [] int32
     switch_count: jax.Array  # [] int32 (subgoal tier confirmation, see subgoal_switch)
 
 
-def candidate_trajectory_scores(
-    params, model, window: Window, candidates, nu, nu_w, *, epsilon: float, num_iters: int
-):
+def candidate_trajectory_scores(tokens, weights, nu, nu_w, *, epsilon: float, num_iters: int):
     """The trajectory tier's score of each candidate action at step t.
 
-    window: trajectory Window [Tc] whose last entry is step t (its action is replaced by
-    each candidate); candidates [K] int32; nu [Lp, d], nu_w [Lp] the prompt tokens.
-    Returns [K]: ``-SinkhornDivergence(mu(window with a_t = candidate), nu)``.
+    tokens [K, Tc, d], weights [K, Tc] (:func:`recapa_jax.models.recapa.
+    candidate_trajectory_tokens`: the window once per candidate a_t); nu [Lp, d], nu_w
+    [Lp] the prompt tokens. Returns [K]: ``-SinkhornDivergence(mu(candidate), nu)``.
     """
 
-    def one(a):
-        w = window.replace(actions=window.actions.at[-1].set(a))
-        mu, mu_w = rm.trajectory_tokens(params, model, w)
+    def one(mu, mu_w):
         return -sinkhorn_divergence(mu, nu, mu_w, nu_w, epsilon=epsilon, num_iters=num_iters)
 
-    return jax.vmap(one)(candidates)
+    return jax.vmap(one)(tokens, weights)
+
+
+def strided_view(window: Window, stride: int) -> Window:
+    """The subgoal level's window from a buffer of its last ``subgoal_window`` steps:
+    entries t - j * stride, right-aligned. [L * stride] -> [L]."""
+    return jax.tree.map(lambda x: x[stride - 1 :: stride], window) if stride > 1 else window
 
 
 def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
@@ -112,22 +121,22 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
 
     prev_mode = cfg.subgoal_window_mode == "previous"
 
+    d, stride = cfg.d_model, cfg.subgoal_stride
+
     def init(pp: PolicyParams, key, view):
         del key
         params = pp.model
         nu, nu_w = rm.prompt_tokens(params, m, view.prompt_tokens)
-        sub_text = rm.subgoal_text_embeddings(params, m, view.subgoal_tokens)
+        sub_pooled = rm.text_pooled(params, m, view.subgoal_tokens)
         return PolicyCarry(
-            action_win=empty_window(cfg.action_window_len, cfg.obs_dim, unknown),
-            subgoal_win=empty_window(cfg.subgoal_window_len, cfg.obs_dim, unknown)
-            if has_sub
-            else None,
-            traj_win=empty_window(cfg.trajectory_window, cfg.obs_dim, unknown)
-            if has_traj
-            else None,
+            action_win=empty_window(cfg.action_window_len, d, unknown),
+            subgoal_win=empty_window(cfg.subgoal_window, d, unknown) if has_sub else None,
+            traj_win=empty_window(cfg.trajectory_window, d, unknown) if has_traj else None,
             nu=nu,
             nu_w=nu_w,
-            sub_text=sub_text,
+            sub_text=l2_normalize(sub_pooled),
+            prompt_pooled=rm.text_pooled(params, m, view.prompt_tokens),
+            sub_pooled=sub_pooled,
             believed=jnp.int32(0),
             switch_count=jnp.int32(0),
         )
@@ -135,9 +144,11 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
     def act(pp: PolicyParams, c: PolicyCarry, view, key):
         del key
         params, kn = pp.model, pp.knobs
-        obs = view.obs
         last = view.num_subgoals - 1
-        win = append_step(c.action_win, obs, unknown)
+        emb = rm.step_embeddings(params, m, view.obs)  # once per step and level
+        win = append_step(c.action_win, emb["action"], unknown)
+        sub_win = append_step(c.subgoal_win, emb["subgoal"], unknown) if has_sub else None
+        traj_win = append_step(c.traj_win, emb["trajectory"], unknown) if has_traj else None
 
         # --- where are we in the plan? ------------------------------------------
         # The planner's completion markers (the paper's LLM markers) always advance
@@ -153,8 +164,8 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
         by_sim = reverted = jnp.bool_(False)
         align_sub = jnp.float32(0.0)
         if has_sub:
-            sw = c.subgoal_win if prev_mode else append_step(c.subgoal_win, obs, unknown)
-            z_s = rm.subgoal_representation(params, m, sw)
+            sw = strided_view(c.subgoal_win if prev_mode else sub_win, stride)
+            z_s = rm.subgoal_representation_emb(params, m, sw)
             sims = c.sub_text @ z_s
             sims = jnp.where(sw.valid.any(), sims, 0.0)
             if use_sub:
@@ -175,14 +186,13 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
                 by_sim, reverted = f_sw & sub_on, r_sw & sub_on
             align_sub = sims[believed]
         switched = (believed != c.believed) | by_planner
-        goal_tokens = view.subgoal_tokens[believed]
-        logits = rm.action_logits(params, m, win, view.prompt_tokens, goal_tokens)
+        logits = rm.policy_logits(params, m, win, c.prompt_pooled, c.sub_pooled[believed])
         top_logits, cands = jax.lax.top_k(logits, k)
         p_top1 = jax.nn.softmax(logits)[cands[0]]
 
         # --- action tier --------------------------------------------------------
         if can_predict:
-            z_hat = rm.predict_subgoal(params, m, win, cands)  # [K, d]
+            z_hat = rm.candidate_subgoal_predictions(params, m, win, cands)  # [K, d]
             sim_k = z_hat @ c.sub_text[believed]
         else:
             sim_k = jnp.zeros(k)
@@ -211,11 +221,10 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
         # --- trajectory tier ----------------------------------------------------
         scores = jnp.zeros(k)
         if use_traj:
+            tok, tok_w = rm.candidate_trajectory_tokens(params, m, traj_win, cands)
             scores = candidate_trajectory_scores(
-                params,
-                m,
-                append_step(c.traj_win, obs, unknown),
-                cands,
+                tok,
+                tok_w,
                 c.nu,
                 c.nu_w,
                 epsilon=cc.sinkhorn_epsilon,
@@ -255,16 +264,27 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
             "align_trajectory": align_traj,
             "decision_actions": jnp.stack([cands[0], action_choice, action]).astype(jnp.int32),
         }
-        return action, c.replace(believed=believed, switch_count=count), extras
+        carry = c.replace(
+            action_win=win,
+            subgoal_win=sub_win,
+            traj_win=traj_win,
+            believed=believed,
+            switch_count=count,
+        )
+        return action, carry, extras
 
     def observe(pp: PolicyParams, c: PolicyCarry, view, executed):
-        """Record the executed step (after any injection) in every buffer."""
-        del pp
-        obs = view.obs
+        """Record the executed action (after any injection) as the step's action in
+        every buffer (``act`` appended the step with its action unknown)."""
+        del pp, view
+
+        def done(w):
+            return None if w is None else w.replace(actions=w.actions.at[-1].set(executed))
+
         return c.replace(
-            action_win=append_step(c.action_win, obs, executed),
-            subgoal_win=append_step(c.subgoal_win, obs, executed) if has_sub else None,
-            traj_win=append_step(c.traj_win, obs, executed) if has_traj else None,
+            action_win=done(c.action_win),
+            subgoal_win=done(c.subgoal_win),
+            traj_win=done(c.traj_win),
         )
 
     return Policy(init, act, observe)

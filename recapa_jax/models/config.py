@@ -64,6 +64,10 @@ PROMPT_TOKEN_MODES = ("trainable", "stop_gradient", "frozen")
 # t-1, while training aligns windows ending at t with a_t: a mismatch kept as a variant).
 SUBGOAL_WINDOW_MODES = ("current", "previous")
 WINDOW_POOLS = ("mean", "last")
+# Attention inside the subgoal / trajectory windows: "bidirectional" (every step sees the
+# whole window) or "causal" (a step sees the steps before it: the window's copies with
+# another last action, negatives and candidates, then reuse its earlier steps' work).
+WINDOW_ATTENTIONS = ("bidirectional", "causal")
 DTYPES = ("float32", "bfloat16")
 
 
@@ -106,6 +110,7 @@ class ModelConfig:
     # how the subgoal / trajectory windows pool their steps into z^l: "mean" over the
     # valid steps, or "last" (the anchor step's hidden state, which attends to all)
     window_pool: str = "mean"
+    window_attention: str = "bidirectional"
     # pluggable text encoder: "transformer" (token embedding + Transformer) or "bag"
     text_encoder: str = "transformer"
     # observation encoder: "mlp" (MJX state vector) or "babyai_grid" (BabyAI's 7x7 grid)
@@ -172,6 +177,11 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.trajectory_window={self.trajectory_window} must be >= "
                 f"action_window={self.action_window}"
+            )
+        if self.window_attention not in WINDOW_ATTENTIONS:
+            raise ValueError(
+                f"ModelConfig.window_attention={self.window_attention!r}; expected one of "
+                f"{WINDOW_ATTENTIONS}"
             )
         if self.window_pool not in WINDOW_POOLS:
             raise ValueError(

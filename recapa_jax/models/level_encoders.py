@@ -13,9 +13,20 @@ at that step's observation.
   and a candidate action for step t only changes the last token.
 - :class:`WindowEncoder` (subgoal and trajectory levels) encodes one token per step
   (observation and action embeddings concatenated) with bidirectional attention over
-  the valid steps, and pools them into z^l (masked mean, or the anchor step's hidden
-  state under ``window_pool="last"``). The trajectory level also projects every
-  step to a trajectory token (the distribution mu of the Sinkhorn alignment).
+  the valid steps (``ModelConfig.window_attention="causal"``: causal), and pools them
+  into z^l (masked mean, or the anchor step's hidden state under ``window_pool="last"``).
+  The trajectory level also projects every step to a trajectory token (the
+  distribution mu of the Sinkhorn alignment).
+
+Work once per step: every encoder splits a step's encoding into the observation
+embedding (:meth:`embed_obs`, the costly part for a grid observation; the rollout
+carries it, and all windows of one anchor share it) and the Transformer over the
+window. :meth:`variants` encodes a window together with V copies whose last ``suffix``
+steps carry other actions (hard negatives, candidate actions): under causal attention
+the copies reuse the window's earlier hidden states exactly (one packed pass, see
+:func:`~recapa_jax.models.transformer.packed_variant_mask`), so a candidate costs its
+changed tokens, not a window; under bidirectional attention each copy is re-encoded
+(sharing only the observation embeddings).
 """
 
 from __future__ import annotations
@@ -33,6 +44,7 @@ from recapa_jax.models.transformer import (
     causal_key_mask,
     key_mask,
     masked_mean,
+    packed_variant_mask,
 )
 
 
@@ -52,7 +64,70 @@ def _check_window(obs, actions, valid, length, what):
         )
 
 
-class ActionLevelEncoder(nn.Module):
+def _check_variants(actions, variant_actions, suffix: int, length: int):
+    if variant_actions.shape[-1] != length or variant_actions.shape[:-2] != actions.shape[:-1]:
+        raise ValueError(
+            f"variant actions {variant_actions.shape} must be [..., V, {length}] with the "
+            f"window's batch dims {actions.shape[:-1]}"
+        )
+    if not 1 <= suffix <= length:
+        raise ValueError(f"variants' suffix must be in [1, {length}], got {suffix}")
+
+
+def _expand(x, num: int, axis_from_end: int):
+    """Insert a variant axis of size ``num`` before the last ``axis_from_end`` axes."""
+    x = jnp.expand_dims(x, x.ndim - axis_from_end)
+    shape = list(x.shape)
+    shape[x.ndim - axis_from_end - 1] = num
+    return jnp.broadcast_to(x, shape)
+
+
+class _LevelEncoder(nn.Module):
+    """What both encoders share: a window with V copies that differ in their last steps.
+
+    Subclasses define ``_tokens(obs_emb, actions)``, ``_token_valid(valid)``,
+    ``_output(h, token_valid, tokens=None)``, ``_attend(x, token_valid, det)``, the
+    window ``_length``, ``_per_step`` (tokens per step) and ``causal``."""
+
+    def variants(self, obs_emb, actions, valid, variant_actions, suffix: int, deterministic=True):
+        """The window and V copies of it with other actions in its last ``suffix`` steps.
+
+        obs_emb [..., L, d] (from :meth:`embed_obs`), actions [..., L], valid [..., L],
+        variant_actions [..., V, L] (entries before the suffix are the window's: ignored)
+        -> (LevelOutput of the window, LevelOutput [..., V, ...] of the copies).
+        """
+        length, k = self._length, self._per_step
+        _check_variants(actions, variant_actions, suffix, length)
+        v = variant_actions.shape[-2]
+        tv = self._token_valid(valid)
+        tv_v = _expand(tv, v, 1)
+        if not self.causal or suffix == length:  # re-encode every copy, sharing obs_emb
+            full = jnp.concatenate(
+                [_expand(actions[..., : length - suffix], v, 1), variant_actions[..., -suffix:]], -1
+            )
+            base = self._output(self._attend(self._tokens(obs_emb, actions), tv, deterministic), tv)
+            x = self._tokens(_expand(obs_emb, v, 2), full)
+            return base, self._output(self._attend(x, tv_v, deterministic), tv_v)
+        x_base = self._tokens(obs_emb, actions)
+        x_var = self._tokens(
+            _expand(obs_emb[..., -suffix:, :], v, 2), variant_actions[..., -suffix:]
+        )
+        n, s = x_base.shape[-2], k * suffix
+        x = jnp.concatenate([x_base, x_var.reshape(*x_var.shape[:-3], v * s, x_var.shape[-1])], -2)
+        mask, pos = packed_variant_mask(tv, v, s)
+        h = self.stack(self.pos(x, pos), mask, deterministic)
+        h_base = h[..., :n, :]
+        h_suffix = h[..., n:, :].reshape(*h.shape[:-2], v, s, h.shape[-1])
+        h_var = jnp.concatenate([_expand(h_base[..., : n - s, :], v, 2), h_suffix], -2)
+        base = self._output(h_base, tv)
+        tokens = None
+        if base.tokens is not None:  # the copies' earlier tokens are the window's
+            prefix = _expand(base.tokens[..., : n - s, :], v, 2)
+            tokens = jnp.concatenate([prefix, self._token_head(h_suffix)], axis=-2)
+        return base, self._output(h_var, tv_v, tokens)
+
+
+class ActionLevelEncoder(_LevelEncoder):
     """Causal decoder over interleaved observation / action tokens.
 
     obs [..., W, O], actions [..., W] int32, valid [..., W] bool ->
@@ -61,33 +136,63 @@ class ActionLevelEncoder(nn.Module):
 
     config: ModelConfig
 
-    @nn.compact
-    def __call__(self, obs, actions, valid, deterministic: bool = True) -> LevelOutput:
+    def setup(self):
         cfg = self.config
-        length = cfg.action_window_len
-        _check_window(obs, actions, valid, length, "action-level")
         dtype = jnp.dtype(cfg.dtype)
-        o, a = StepEmbedding(cfg, name="step")(obs, actions)
-        type_emb = self.param("type", nn.initializers.normal(0.02), (2, cfg.d_model), jnp.float32)
-        o = o + type_emb[0].astype(dtype)
-        a = a + type_emb[1].astype(dtype)
-        x = jnp.stack([o, a], axis=-2).reshape(*o.shape[:-2], 2 * length, cfg.d_model)
-        mask = jnp.repeat(valid, 2, axis=-1)
-        x = PositionEmbedding(2 * length, name="pos")(x)
-        h = TransformerStack(
+        self.step = StepEmbedding(cfg)
+        self.type = self.param("type", nn.initializers.normal(0.02), (2, cfg.d_model), jnp.float32)
+        self.pos = PositionEmbedding(2 * cfg.action_window_len)
+        self.stack = TransformerStack(
             cfg.action_layers,
             cfg.num_heads,
             cfg.mlp_ratio * cfg.d_model,
             cfg.dropout_rate,
             dtype,
-            name="stack",
-        )(x, causal_key_mask(mask), deterministic)
-        z = nn.Dense(cfg.d_model, dtype=dtype, name="z_proj")(h[..., -1, :])
+        )
+        self.z_proj = nn.Dense(cfg.d_model, dtype=dtype)
+
+    def embed_obs(self, obs):
+        """obs [..., O] -> the observation embeddings [..., d] this encoder reads."""
+        return self.step.embed_obs(obs)
+
+    def _tokens(self, obs_emb, actions):
+        """obs_emb [..., n, d], actions [..., n] -> interleaved tokens [..., 2n, d]."""
+        dtype = jnp.dtype(self.config.dtype)
+        o = obs_emb + self.type[0].astype(dtype)
+        a = self.step.embed_actions(actions) + self.type[1].astype(dtype)
+        return jnp.stack([o, a], axis=-2).reshape(*o.shape[:-2], 2 * o.shape[-2], o.shape[-1])
+
+    def _output(self, h, mask, tokens=None) -> LevelOutput:
+        del tokens
+        z = self.z_proj(h[..., -1, :])
         return LevelOutput(h, mask, z.astype(jnp.float32), policy=h[..., -2, :])
 
+    def __call__(self, obs, actions, valid, deterministic: bool = True, obs_emb=None):
+        """``obs_emb`` [..., W, d] (from :meth:`embed_obs`) replaces ``obs`` when given."""
+        x = obs if obs_emb is None else obs_emb
+        _check_window(x, actions, valid, self._length, "action-level")
+        if obs_emb is None:
+            obs_emb = self.embed_obs(obs)
+        tv = self._token_valid(valid)
+        return self._output(self._attend(self._tokens(obs_emb, actions), tv, deterministic), tv)
 
-class WindowEncoder(nn.Module):
-    """Bidirectional encoder over per-step tokens, masked-mean (or last-step) pooled.
+    _per_step = 2
+    causal = True
+
+    @property
+    def _length(self) -> int:
+        return self.config.action_window_len
+
+    def _token_valid(self, valid):
+        return jnp.repeat(valid, 2, axis=-1)
+
+    def _attend(self, x, token_valid, deterministic):
+        return self.stack(self.pos(x), causal_key_mask(token_valid), deterministic)
+
+
+class WindowEncoder(_LevelEncoder):
+    """Per-step tokens under bidirectional (or causal) attention, masked-mean (or
+    last-step) pooled.
 
     obs [..., L, O], actions [..., L] int32, valid [..., L] bool ->
     LevelOutput(hidden [..., L, d], mask [..., L], z [..., d], tokens [..., L, d] | None).
@@ -98,27 +203,67 @@ class WindowEncoder(nn.Module):
     num_layers: int
     with_tokens: bool = False
 
-    @nn.compact
-    def __call__(self, obs, actions, valid, deterministic: bool = True) -> LevelOutput:
+    def setup(self):
         cfg = self.config
-        _check_window(obs, actions, valid, self.length, self.name or "window")
         dtype = jnp.dtype(cfg.dtype)
-        x = StepEmbedding(cfg, name="step").concat(obs, actions)
-        x = nn.Dense(cfg.d_model, dtype=dtype, name="in_proj")(x)
-        x = PositionEmbedding(self.length, name="pos")(x)
-        h = TransformerStack(
+        self.step = StepEmbedding(cfg)
+        self.in_proj = nn.Dense(cfg.d_model, dtype=dtype)
+        self.pos = PositionEmbedding(self.length)
+        self.stack = TransformerStack(
             self.num_layers,
             cfg.num_heads,
             cfg.mlp_ratio * cfg.d_model,
             cfg.dropout_rate,
             dtype,
-            name="stack",
-        )(x, key_mask(valid), deterministic)
+        )
+        self.z_proj = nn.Dense(cfg.d_model, dtype=dtype)
+        if self.with_tokens:
+            self.token_proj = nn.Dense(cfg.d_model, dtype=dtype)
+
+    _per_step = 1
+
+    @property
+    def causal(self) -> bool:
+        return self.config.window_attention == "causal"
+
+    @property
+    def _length(self) -> int:
+        return self.length
+
+    def _token_valid(self, valid):
+        return valid
+
+    def _token_head(self, h):
+        return self.token_proj(h).astype(jnp.float32)
+
+    def embed_obs(self, obs):
+        """obs [..., O] -> the observation embeddings [..., d] this encoder reads."""
+        return self.step.embed_obs(obs)
+
+    def _tokens(self, obs_emb, actions):
+        """obs_emb [..., n, d], actions [..., n] -> step tokens [..., n, d]."""
+        emb = jnp.concatenate([obs_emb, self.step.embed_actions(actions)], axis=-1)
+        return self.in_proj(emb)
+
+    def _output(self, h, valid, tokens=None) -> LevelOutput:
         # "last": the anchor step (entry L-1, always valid) has attended to the window;
         # a mean would weigh a subgoal's first step like the previous subgoal's steps
-        pooled = h[..., -1, :] if cfg.window_pool == "last" else masked_mean(h, valid)
-        z = nn.Dense(cfg.d_model, dtype=dtype, name="z_proj")(pooled)
-        tokens = None
-        if self.with_tokens:
-            tokens = nn.Dense(cfg.d_model, dtype=dtype, name="token_proj")(h).astype(jnp.float32)
-        return LevelOutput(h, valid, z.astype(jnp.float32), tokens=tokens)
+        pooled = h[..., -1, :] if self.config.window_pool == "last" else masked_mean(h, valid)
+        z = self.z_proj(pooled).astype(jnp.float32)
+        if self.with_tokens and tokens is None:
+            tokens = self._token_head(h)
+        return LevelOutput(h, valid, z, tokens=tokens)
+
+    def _attend(self, x, valid, deterministic):
+        mask = causal_key_mask(valid) if self.causal else key_mask(valid)
+        return self.stack(self.pos(x), mask, deterministic)
+
+    def __call__(self, obs, actions, valid, deterministic: bool = True, obs_emb=None):
+        """``obs_emb`` [..., L, d] (from :meth:`embed_obs`) replaces ``obs`` when given."""
+        x = obs if obs_emb is None else obs_emb
+        _check_window(x, actions, valid, self.length, self.name or "window")
+        if obs_emb is None:
+            obs_emb = self.embed_obs(obs)
+        return self._output(
+            self._attend(self._tokens(obs_emb, actions), valid, deterministic), valid
+        )

@@ -40,7 +40,6 @@ class StepEmbedding(nn.Module):
     """Observation and action embeddings of each step.
 
     obs [..., L, O], actions [..., L] int32 -> (obs_emb [..., L, d], act_emb [..., L, d]).
-    ``concat(obs, actions)`` gives the concatenated per-step token.
     """
 
     config: ModelConfig
@@ -54,10 +53,12 @@ class StepEmbedding(nn.Module):
         self.action_embed = nn.Embed(cfg.num_actions + 1, cfg.d_model)
 
     def __call__(self, obs, actions):
-        act = self.action_embed(actions).astype(jnp.dtype(self.config.dtype))
-        return self.obs_encoder(obs), act
+        return self.embed_obs(obs), self.embed_actions(actions)
 
-    def concat(self, obs, actions):
-        """Concatenated step tokens: [..., L, d] = Dense([obs_emb, act_emb])."""
-        o, a = self(obs, actions)
-        return jnp.concatenate([o, a], axis=-1)
+    def embed_obs(self, obs):
+        """obs [..., O] -> [..., d]: the part of a step's encoding worth computing once."""
+        return self.obs_encoder(obs)
+
+    def embed_actions(self, actions):
+        """actions [...] int32 -> [..., d]."""
+        return self.action_embed(actions).astype(jnp.dtype(self.config.dtype))

@@ -108,20 +108,72 @@ class Recapa(nn.Module):
             return out.tokens, out.mask
         return jax.lax.stop_gradient(out.tokens), out.mask
 
-    def encode(self, level: str, window: Window, deterministic: bool = True) -> LevelOutput:
-        """Encode a window at ``level`` ("action", "subgoal", "trajectory")."""
+    def encoder(self, level: str):
+        """The window encoder of ``level`` ("action", "subgoal", "trajectory")."""
         if level == "action":
-            enc = self.action_encoder
-        elif level == "subgoal" and "subgoal" in self.config.hpcc_levels:
-            enc = self.subgoal_encoder
-        elif level == "trajectory" and "trajectory" in self.config.hpcc_levels:
-            enc = self.trajectory_encoder
-        else:
-            raise ValueError(
-                f"level {level!r} has no encoder in this configuration "
-                f"(enabled levels: {self.config.hpcc_levels})"
+            return self.action_encoder
+        if level == "subgoal" and "subgoal" in self.config.hpcc_levels:
+            return self.subgoal_encoder
+        if level == "trajectory" and "trajectory" in self.config.hpcc_levels:
+            return self.trajectory_encoder
+        raise ValueError(
+            f"level {level!r} has no encoder in this configuration "
+            f"(enabled levels: {self.config.hpcc_levels})"
+        )
+
+    def embed_obs(self, level: str, obs):
+        """obs [..., O] -> level ``level``'s observation embeddings [..., d]."""
+        return self.encoder(level).embed_obs(obs)
+
+    def encode(
+        self, level: str, window: Window, deterministic: bool = True, obs_emb=None
+    ) -> LevelOutput:
+        """Encode a window at ``level``; ``obs_emb`` [..., L, d] (:meth:`embed_obs` of
+        the window's observations) replaces ``window.obs`` when given."""
+        return self.encoder(level)(
+            window.obs, window.actions, window.valid, deterministic, obs_emb=obs_emb
+        )
+
+    def encode_variants(
+        self, level: str, window: Window, groups: dict, deterministic: bool = True, obs_emb=None
+    ) -> tuple[LevelOutput, dict]:
+        """The window and named groups of copies of it with other actions.
+
+        window [B..., L]; groups {name: (actions [B..., n, L], suffix)}: each copy differs
+        from the window in its last ``suffix`` steps at most. One encoder pass (see
+        :meth:`~recapa_jax.models.level_encoders.WindowEncoder.variants`) ->
+        (LevelOutput of the window, {name: LevelOutput [B..., n, ...]}).
+        """
+        enc = self.encoder(level)
+        if obs_emb is None:
+            obs_emb = enc.embed_obs(window.obs)
+        if not groups:
+            return self.encode(level, window, deterministic, obs_emb), {}
+        acts = jnp.concatenate([a for a, _ in groups.values()], axis=-2)
+        suffix = max(sfx for _, sfx in groups.values())
+        base, copies = enc.variants(
+            obs_emb, window.actions, window.valid, acts, suffix, deterministic
+        )
+        out, start, axis = {}, 0, window.actions.ndim - 1  # the copy axis
+        for name, (a, _) in groups.items():
+            n = a.shape[-2]
+            out[name] = jax.tree.map(
+                lambda x, i=start, j=start + n: jax.lax.slice_in_dim(x, i, j, axis=axis), copies
             )
-        return enc(window.obs, window.actions, window.valid, deterministic)
+            start += n
+        return base, out
+
+    def negative_suffix(self, level: str) -> int:
+        """Trailing steps of a ``level`` window that a hard negative may change: the
+        negatives corrupt the action-level window and are spliced in at its steps."""
+        cfg = self.config
+        length = {
+            "action": cfg.action_window_len,
+            "subgoal": cfg.subgoal_window_len,
+            "trajectory": cfg.trajectory_window,
+        }[level]
+        stride = cfg.subgoal_stride if level == "subgoal" else 1
+        return min(length, -(-cfg.action_window_len // stride))
 
     def logits(self, policy_feature, task=None):
         """policy_feature [..., d], task [..., 2d] | None -> action logits [..., A]."""
@@ -213,73 +265,90 @@ class Recapa(nn.Module):
         nu, nu_mask = self.prompt_nu(batch.prompt_tokens, det)
         out.update(prompt_tokens=nu, prompt_mask=nu_mask, p=prompt.pooled)
         out["subgoal_text"] = self.encode_text(batch.subgoal_tokens, det).pooled
-        enc = {"action": self.encode("action", batch.action, det)}
+        emb = {lv: self.embed_obs(lv, getattr(batch, lv).obs) for lv in cfg.encoder_levels}
+        enc = {"action": self.encode("action", batch.action, det, emb["action"])}
         current = jnp.take_along_axis(
             out["subgoal_text"], batch.subgoal_index[:, None, None], axis=1
         )[:, 0]
         out["logits"] = self.logits(enc["action"].policy, self.task_feature(prompt.pooled, current))
+        rank = rank_k > 0 and bool(rank_levels)
+        if rank:
+            out.update(self._rank_candidates(batch, out["logits"], rank_k, rank_levels, emb, det))
+        targets = {dst for _, dst in cfg.prediction_pairs} if hard_negatives else set()
         for lv in ("subgoal", "trajectory"):
-            if lv in cfg.hpcc_levels:
-                enc[lv] = self.encode(lv, getattr(batch, lv), det)
+            if lv not in cfg.hpcc_levels:
+                continue
+            window, groups = getattr(batch, lv), {}
+            n_neg = batch.negatives[lv].shape[1] if lv in targets else 0
+            if n_neg:
+                groups["neg"] = (batch.negatives[lv], self.negative_suffix(lv))
+            if lv == "subgoal" and cfg.subgoal_window_mode == "current":
+                masked = mask_last_action(window, cfg.unknown_action)
+                groups["align"] = (masked.actions[:, None], 1)
+            if lv == "trajectory" and rank and "trajectory" in rank_levels:
+                groups["rank"] = self._rank_actions(batch, lv, out["rank_actions"])
+            shared = "rank" in groups and n_neg > 0  # the ranking copies end with them
+            if shared:
+                del groups["neg"]
+            enc[lv], copies = self.encode_variants(lv, window, groups, det, emb[lv])
+            if lv in targets:
+                if shared:
+                    z_neg = copies["rank"].z[:, -n_neg:]
+                elif n_neg:
+                    z_neg = copies["neg"].z
+                else:  # no hard negatives in this batch
+                    z_neg = jnp.zeros((window.actions.shape[0], 0, cfg.d_model))
+                out["z_neg"][lv] = jax.lax.stop_gradient(z_neg)
+            if lv == "subgoal":
+                align = copies["align"].z[:, 0] if "align" in copies else enc[lv].z
+                out["z_align"]["subgoal"] = align
+            if "rank" in copies:
+                out["rank_traj_tokens"] = copies["rank"].tokens
+                out["rank_traj_mask"] = copies["rank"].mask
         for lv, o in enc.items():
             out["z"][lv] = o.z
-        if "subgoal" in enc:
-            if cfg.subgoal_window_mode == "current":
-                masked = mask_last_action(batch.subgoal, cfg.unknown_action)
-                out["z_align"]["subgoal"] = self.encode("subgoal", masked, det).z
-            else:
-                out["z_align"]["subgoal"] = enc["subgoal"].z
         if "trajectory" in enc:
             out["traj_tokens"] = enc["trajectory"].tokens
             out["traj_mask"] = enc["trajectory"].mask
-        for src, dst in cfg.prediction_pairs:
+        for src, _ in cfg.prediction_pairs:
             out["z_hat"][src] = self.predict(src, enc[src].hidden, enc[src].mask, det)
-            if hard_negatives:
-                neg_window = negative_window(getattr(batch, dst), batch.negatives[dst])
-                out["z_neg"][dst] = jax.lax.stop_gradient(self.encode(dst, neg_window, det).z)
-        if rank_k > 0 and rank_levels:
-            out.update(self._rank_candidates(batch, out["logits"], rank_k, rank_levels, det))
         if with_score and cfg.score_levels:
             sig = jnp.asarray(sigmas, jnp.float32)
             p = l2_normalize(prompt.pooled)
             for lv in cfg.score_levels:
                 z_noisy, xi, sigma = perturb(self.make_rng("noise"), l2_normalize(enc[lv].z), sig)
                 out["score"][lv] = (self.score(lv, z_noisy, p, sigma), xi, sigma)
+        out.pop("rank_actions", None)
         return out
 
-    def _rank_candidates(self, batch: Batch, logits, rank_k: int, levels, det: bool) -> dict:
-        """Candidate windows of the ranking losses (see :meth:`train_forward`)."""
-        cfg = self.config
+    def _rank_actions(self, batch: Batch, level: str, actions) -> tuple[jnp.ndarray, int]:
+        """The ranking candidates of ``level`` as copies of its window: candidate a_t
+        (``actions`` [B, 1 + k]) in the last step, then the level's hard negatives.
+        -> (actions [B, C, L], suffix)."""
+        window = getattr(batch, level)
+        acts = candidate_actions(window.actions, actions)
+        neg = batch.negatives.get(level)
+        if neg is None or not neg.shape[1]:
+            return acts, 1
+        return jnp.concatenate([acts, neg], axis=1), self.negative_suffix(level)
+
+    def _rank_candidates(self, batch: Batch, logits, rank_k: int, levels, emb, det: bool) -> dict:
+        """Candidates of the ranking losses (see :meth:`train_forward`): the action
+        level's predicted subgoals here, the trajectory tokens with that level's pass."""
         b = batch.label.shape[0]
         top = jax.lax.top_k(jax.lax.stop_gradient(logits), rank_k)[1]  # [B, k]
         actions = jnp.concatenate([batch.label[:, None], top], axis=1)  # [B, 1 + k]
         valid = jnp.concatenate([jnp.ones((b, 1), bool), top != batch.label[:, None]], axis=1)
-        out = {}
+        out = {"rank_actions": actions}
+        for lv in levels:
+            nv = batch.neg_valid.get(lv)
+            has_neg = nv is not None and nv.shape[1] > 0
+            out[f"rank_valid_{lv}"] = jnp.concatenate([valid, nv], 1) if has_neg else valid
         if "action" in levels:
-            neg = batch.negatives.get("action")
-            w = candidate_windows(batch.action, actions)
-            nv = batch.neg_valid.get("action")
-            if neg is not None and neg.shape[1]:
-                w = _concat_windows(w, negative_window(batch.action, neg))
-            o = self.encode("action", _flat_windows(w), det)
-            z = self.predict("action", o.hidden, o.mask, det)
-            out["rank_action_z"] = z.reshape(b, -1, z.shape[-1])
-            out["rank_valid_action"] = (
-                valid if neg is None or not neg.shape[1] else jnp.concatenate([valid, nv], 1)
-            )
-        if "trajectory" in levels and "trajectory" in cfg.hpcc_levels:
-            neg = batch.negatives.get("trajectory")
-            w = candidate_windows(batch.trajectory, actions)
-            nv = batch.neg_valid.get("trajectory")
-            if neg is not None and neg.shape[1]:
-                w = _concat_windows(w, negative_window(batch.trajectory, neg))
-            o = self.encode("trajectory", _flat_windows(w), det)
-            c = w.actions.shape[1]
-            out["rank_traj_tokens"] = o.tokens.reshape(b, c, *o.tokens.shape[1:])
-            out["rank_traj_mask"] = w.valid
-            out["rank_valid_trajectory"] = (
-                valid if neg is None or not neg.shape[1] else jnp.concatenate([valid, nv], 1)
-            )
+            groups = {"rank": self._rank_actions(batch, "action", actions)}
+            _, copies = self.encode_variants("action", batch.action, groups, det, emb["action"])
+            o = copies["rank"]
+            out["rank_action_z"] = self.predict("action", o.hidden, o.mask, det)
         return out
 
     def pretrain_forward(self, batch: Batch, deterministic: bool = True) -> dict:
@@ -293,58 +362,17 @@ class Recapa(nn.Module):
         out = {}
         for lv in self.config.encoder_levels:
             anchor, positive = getattr(batch, lv), getattr(batch.positive, lv)
-            neg_w = negative_window(anchor, batch.negatives[lv])
-            b, n = neg_w.actions.shape[:2]
-            # One encoder call over [anchor; positive; negatives] (a smaller program).
-            joint = jax.tree.map(
-                lambda a, p, q, bn=b * n: jnp.concatenate([a, p, q.reshape(bn, *q.shape[2:])]),
-                anchor,
-                positive,
-                neg_w,
-            )
-            z = self.encode(lv, joint, deterministic).z
-            out[lv] = (z[:b], z[b : 2 * b], z[2 * b :].reshape(b, n, -1))
+            groups = {"neg": (batch.negatives[lv], self.negative_suffix(lv))}
+            base, copies = self.encode_variants(lv, anchor, groups, deterministic)
+            z_pos = self.encode(lv, positive, deterministic).z
+            out[lv] = (base.z, z_pos, copies["neg"].z)
         return out
-
-
-def negative_window(window: Window, neg_actions: jnp.ndarray) -> Window:
-    """The window with each hard-negative action sequence in place of its actions.
-
-    window [B, L], neg_actions [B, N, L] -> Window [B, N, L] (obs and valid broadcast).
-    """
-    n = neg_actions.shape[-2]
-    obs, valid = window.obs, window.valid
-    return Window(
-        obs=jnp.broadcast_to(obs[..., None, :, :], (*obs.shape[:-2], n, *obs.shape[-2:])),
-        actions=neg_actions,
-        valid=jnp.broadcast_to(valid[..., None, :], (*valid.shape[:-1], n, valid.shape[-1])),
-    )
 
 
 def mask_last_action(window: Window, unknown_action: int) -> Window:
     """The window with its last action (a_t) replaced by ``unknown_action``: the mode in
     which the subgoal tier sees the window at step t, before a_t is chosen."""
     return window.replace(actions=window.actions.at[..., -1].set(unknown_action))
-
-
-def candidate_windows(window: Window, candidates: jnp.ndarray) -> Window:
-    """The window once per candidate a_t: window [B, L], candidates [B, C] -> [B, C, L]."""
-    c = candidates.shape[-1]
-
-    def tile(x):
-        return jnp.broadcast_to(x[:, None], (x.shape[0], c, *x.shape[1:]))
-
-    actions = tile(window.actions).at[..., -1].set(candidates.astype(jnp.int32))
-    return Window(obs=tile(window.obs), actions=actions, valid=tile(window.valid))
-
-
-def _concat_windows(a: Window, b: Window) -> Window:
-    return jax.tree.map(lambda x, y: jnp.concatenate([x, y], axis=1), a, b)
-
-
-def _flat_windows(w: Window) -> Window:
-    """[B, C, L, ...] -> [B * C, L, ...]."""
-    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), w)
 
 
 # ---- pure functions ----------------------------------------------------------------
@@ -357,27 +385,22 @@ def as_model(model: ModelConfig | Recapa) -> Recapa:
     raise TypeError(f"expected a ModelConfig or a Recapa module, got {type(model).__name__}")
 
 
-def dummy_batch(
-    config: ModelConfig,
-    batch_size: int = 1,
-    num_negatives: int = 1,
-    num_subgoals: int = 2,
-    subgoal_len: int = 4,
-    prompt_len: int = 8,
-) -> Batch:
-    """A zero :class:`Batch` with the right shapes (for init and shape checks)."""
-    return zero_batch(config, batch_size, num_negatives, num_subgoals, subgoal_len, prompt_len)
-
-
 def init_params(key: jax.Array, model: ModelConfig | Recapa) -> dict:
     """Fresh parameters ``{"params": {module_name: ...}}``."""
     m = as_model(model)
-    return m.init({"params": key}, dummy_batch(m.config), method=Recapa.init_all)
+    return m.init({"params": key}, zero_batch(m.config), method=Recapa.init_all)
 
 
 def _apply(params, model, method, *args, **kwargs):
     m = as_model(model)
     return m.apply(params, *args, method=method, **kwargs)
+
+
+def embed_window(params, model, level: str, window: Window) -> Window:
+    """The window with its observations [..., L, O] replaced by level ``level``'s
+    observation embeddings [..., L, d] (what the per-step functions below read)."""
+    emb = _apply(params, model, lambda m, o: m.embed_obs(level, o), window.obs)
+    return window.replace(obs=emb)
 
 
 def action_logits(
@@ -390,20 +413,16 @@ def action_logits(
     prompt_tokens [..., Lp], subgoal_tokens [..., Ls] (the current subgoal's text):
     required when ``condition_on_task`` (the default). Returns [..., A].
     """
-
-    def f(m, w, pt, st):
-        task = None
-        if m.config.condition_on_task:
-            task = m.task_feature(m.encode_text(pt).pooled, m.encode_text(st).pooled)
-        return m.logits(m.encode("action", w).policy, task)
-
     m = as_model(model)
-    if m.config.condition_on_task and (prompt_tokens is None or subgoal_tokens is None):
-        raise ValueError(
-            "condition_on_task=True: action_logits needs prompt_tokens and "
-            "subgoal_tokens (the current subgoal's text)"
-        )
-    return _apply(params, model, f, window, prompt_tokens, subgoal_tokens)
+    p = g = None
+    if m.config.condition_on_task:
+        if prompt_tokens is None or subgoal_tokens is None:
+            raise ValueError(
+                "condition_on_task=True: action_logits needs prompt_tokens and "
+                "subgoal_tokens (the current subgoal's text)"
+            )
+        p, g = text_pooled(params, m, prompt_tokens), text_pooled(params, m, subgoal_tokens)
+    return policy_logits(params, m, embed_window(params, m, "action", window), p, g)
 
 
 def predict_subgoal(params, model, window: Window, candidates: jnp.ndarray) -> jnp.ndarray:
@@ -419,31 +438,8 @@ def predict_subgoal(params, model, window: Window, candidates: jnp.ndarray) -> j
             "predict_subgoal needs the action -> subgoal predictor (use_action_level and "
             f"use_subgoal_level on); prediction pairs are {m.config.prediction_pairs}"
         )
-    k = candidates.shape[-1]
-    w = Window(
-        obs=jnp.broadcast_to(
-            window.obs[..., None, :, :], (*window.obs.shape[:-2], k, *window.obs.shape[-2:])
-        ),
-        actions=jnp.concatenate(
-            [
-                jnp.broadcast_to(
-                    window.actions[..., None, :-1],
-                    (*window.actions.shape[:-1], k, window.actions.shape[-1] - 1),
-                ),
-                candidates[..., None].astype(jnp.int32),
-            ],
-            axis=-1,
-        ),
-        valid=jnp.broadcast_to(
-            window.valid[..., None, :], (*window.valid.shape[:-1], k, window.valid.shape[-1])
-        ),
-    )
-
-    def f(mod, w):
-        o = mod.encode("action", w)
-        return l2_normalize(mod.predict("action", o.hidden, o.mask))
-
-    return m.apply(params, w, method=f)
+    emb = embed_window(params, m, "action", window)
+    return candidate_subgoal_predictions(params, m, emb, candidates)
 
 
 def subgoal_text_embeddings(params, model, subgoal_tokens: jnp.ndarray) -> jnp.ndarray:
@@ -453,7 +449,7 @@ def subgoal_text_embeddings(params, model, subgoal_tokens: jnp.ndarray) -> jnp.n
 
 def subgoal_representation(params, model, window: Window) -> jnp.ndarray:
     """Subgoal-level Window [..., Ns] (state-action pairs ending at t) -> unit-norm z^s [..., d]."""
-    return l2_normalize(_apply(params, model, lambda m, w: m.encode("subgoal", w).z, window))
+    return subgoal_representation_emb(params, model, embed_window(params, model, "subgoal", window))
 
 
 def subgoal_similarity(params, model, window: Window, subgoal_tokens: jnp.ndarray) -> jnp.ndarray:
@@ -501,3 +497,77 @@ def prompt_tokens(params, model, tokens: jnp.ndarray) -> tuple[jnp.ndarray, jnp.
 def prompt_embedding(params, model, tokens: jnp.ndarray) -> jnp.ndarray:
     """Pooled prompt embedding p: tokens [..., Lp] -> unit-norm [..., d]."""
     return l2_normalize(_apply(params, model, lambda m, t: m.encode_text(t).pooled, tokens))
+
+
+# ---- the rollout's per-step functions: encodings carried, windows as views -----------
+def step_embeddings(params, model, obs: jnp.ndarray) -> dict:
+    """One step's observation embedding at every encoder level: obs [..., O] ->
+    {level: [..., d]}. The rollout carries windows of these (``Window.obs`` = the
+    embeddings) instead of re-encoding each observation once per window and step."""
+    m = as_model(model)
+    return _apply(
+        params, m, lambda mod, o: {lv: mod.embed_obs(lv, o) for lv in m.config.encoder_levels}, obs
+    )
+
+
+def text_pooled(params, model, tokens: jnp.ndarray) -> jnp.ndarray:
+    """tokens [..., L] int32 -> the text encoder's pooled embedding [..., d] (raw: the
+    action head's task feature normalises it; compute once per episode)."""
+    return _apply(params, model, lambda m, t: m.encode_text(t).pooled, tokens)
+
+
+def policy_logits(
+    params, model, action_emb: Window, prompt_pooled=None, goal_pooled=None
+) -> jnp.ndarray:
+    """:func:`action_logits` from carried encodings: action_emb the action-level window
+    [..., Wa] whose ``obs`` are that level's embeddings [..., Wa, d]; prompt_pooled and
+    goal_pooled [..., d] from :func:`text_pooled`. -> logits [..., A]."""
+
+    def f(m, w, p, g):
+        task = m.task_feature(p, g) if m.config.condition_on_task else None
+        return m.logits(m.encode("action", w, obs_emb=w.obs).policy, task)
+
+    return _apply(params, model, f, action_emb, prompt_pooled, goal_pooled)
+
+
+def candidate_subgoal_predictions(params, model, action_emb: Window, candidates) -> jnp.ndarray:
+    """:func:`predict_subgoal` from carried encodings, the K candidates sharing the
+    window's earlier steps (each costs its own last step): action_emb [..., Wa] (``obs``
+    = embeddings), candidates [..., K] int32 -> unit-norm z_hat^s [..., K, d]."""
+
+    def f(m, w, c):
+        acts = candidate_actions(w.actions, c)
+        _, copies = m.encode_variants("action", w, {"c": (acts, 1)}, obs_emb=w.obs)
+        o = copies["c"]
+        return l2_normalize(m.predict("action", o.hidden, o.mask))
+
+    return _apply(params, model, f, action_emb, candidates.astype(jnp.int32))
+
+
+def subgoal_representation_emb(params, model, subgoal_emb: Window) -> jnp.ndarray:
+    """:func:`subgoal_representation` from carried encodings (``obs`` = embeddings)."""
+    return l2_normalize(
+        _apply(params, model, lambda m, w: m.encode("subgoal", w, obs_emb=w.obs).z, subgoal_emb)
+    )
+
+
+def candidate_trajectory_tokens(params, model, traj_emb: Window, candidates):
+    """The trajectory tokens mu of the window once per candidate a_t, from carried
+    encodings: traj_emb [..., Tc] (``obs`` = embeddings), candidates [..., K] ->
+    (unit-norm tokens [..., K, Tc, d], weights [..., K, Tc] float32). Under causal
+    window attention the candidates share the window's earlier tokens exactly."""
+
+    def f(m, w, c):
+        acts = candidate_actions(w.actions, c)
+        _, copies = m.encode_variants("trajectory", w, {"c": (acts, 1)}, obs_emb=w.obs)
+        return copies["c"].tokens, copies["c"].mask
+
+    tok, mask = _apply(params, model, f, traj_emb, candidates.astype(jnp.int32))
+    return l2_normalize(tok), mask.astype(jnp.float32)
+
+
+def candidate_actions(actions: jnp.ndarray, candidates: jnp.ndarray) -> jnp.ndarray:
+    """actions [..., L], candidates [..., K] -> [..., K, L] with the last step replaced."""
+    k = candidates.shape[-1]
+    tiled = jnp.broadcast_to(actions[..., None, :], (*actions.shape[:-1], k, actions.shape[-1]))
+    return tiled.at[..., -1].set(candidates)

@@ -100,18 +100,48 @@ class TransformerStack(nn.Module):
 
 
 class PositionEmbedding(nn.Module):
-    """Learned absolute positions. x [..., L, d] -> x + pos[:L] (L <= max_len)."""
+    """Learned absolute positions. x [..., L, d] -> x + pos[:L] (L <= max_len), or
+    x + pos[positions] with explicit ``positions`` [L] int (a packed sequence)."""
 
     max_len: int
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, positions=None):
         length = x.shape[-2]
-        if length > self.max_len:
+        if positions is None and length > self.max_len:
             raise ValueError(
                 f"sequence length {length} exceeds the position table size {self.max_len}"
             )
         table = self.param(
             "pos", nn.initializers.normal(0.02), (self.max_len, x.shape[-1]), jnp.float32
         )
-        return x + table[:length].astype(x.dtype)
+        rows = table[:length] if positions is None else table[positions]
+        return x + rows.astype(x.dtype)
+
+
+def packed_variant_mask(valid, num_variants: int, suffix: int):
+    """Attention mask of a base window packed with ``num_variants`` suffixes.
+
+    The packed sequence is ``[base (L tokens); variant 1's last `suffix` tokens; ...]``:
+    variant v is the base window with its last ``suffix`` tokens replaced. A variant's
+    token attends to the base tokens before the suffix and to its own suffix, so under a
+    causal mask each variant's hidden states equal those of encoding its whole window
+    (the prefix states do not depend on the suffix), at ``suffix`` tokens' work each.
+    Only exact for causal attention (a bidirectional prefix would see the suffix).
+
+    valid [..., L] bool (per token) -> (mask [..., 1, N, N], positions [N] int32) with
+    N = L + num_variants * suffix.
+    """
+    length = valid.shape[-1]
+    pos = jnp.concatenate(
+        [jnp.arange(length), jnp.tile(jnp.arange(length - suffix, length), num_variants)]
+    )
+    group = jnp.concatenate(
+        [jnp.zeros(length, jnp.int32), jnp.repeat(jnp.arange(num_variants) + 1, suffix)]
+    )
+    order = pos[None, :] <= pos[:, None]
+    same = group[:, None] == group[None, :]
+    shared_prefix = (group[None, :] == 0) & (pos[None, :] < length - suffix)
+    allowed = order & (same | shared_prefix)
+    key_valid = valid[..., pos]
+    return jnp.logical_and(allowed, key_valid[..., None, None, :]), pos
