@@ -137,7 +137,8 @@ class MetricsOptions:
       ipcw_strata: keys of ``t0, subgoal, horizon, category``; ``"auto"`` = ``t0``
         plus category and horizon when given.
       ipcw_t0_bins: quantile bins of ``t0`` for the ``t0`` stratum.
-      pac_range: ``(lo, hi)`` lags of the PAC slope fit (default ``(1, max(2, max k))``).
+      pac_range: ``(lo, hi)`` lags of the PAC slope fit (default ``(1, max(2, max k))``);
+        a string ``"A..B"`` is read with :func:`parse_lags`.
       pac_eps: floor of ``q(1)`` in ``PAC_k = q(k) / max(q(1), eps)`` and of ``q(D)`` in
         ``ln q(D)`` (0 = none: a zero gives an undefined value).
       pac_min_cases: PAC_k, AUC-PAC and the PAC slope are reported as undefined
@@ -168,7 +169,7 @@ class MetricsOptions:
     ipcw: bool = True
     ipcw_strata: tuple[str, ...] | str = "auto"
     ipcw_t0_bins: int = 4
-    pac_range: tuple[int, int] | None = None
+    pac_range: tuple[int, int] | str | None = None
     pac_eps: float = 1e-3
     pac_min_cases: int = 20
     pac_min_errors: int = 5
@@ -234,6 +235,14 @@ class MetricsOptions:
             if not all(math.isfinite(b) for b in edges):
                 raise OptionError(f"horizon_bins must be finite; got {list(edges)}")
             put("horizon_bins", edges)
+        if isinstance(self.pac_range, str):  # "A..B" (the command line)
+            try:
+                lags = parse_lags(self.pac_range)
+            except OptionError:
+                lags = ()
+            if len(lags) < 2:
+                raise OptionError(f"pac_range must be (lo, hi) or 'A..B'; got {self.pac_range!r}")
+            put("pac_range", (lags[0], lags[-1]))
         if self.pac_range is not None:
             try:
                 lo, hi = (int(x) for x in self.pac_range)

@@ -316,7 +316,7 @@ def test_cli_errors(tmp_path, capsys):
     # runtime faults: exit 1
     assert main([str(tmp_path / "missing.jsonl")]) == 1
     err = capsys.readouterr().err
-    assert err == f"error: {tmp_path / 'missing.jsonl'}: No such file or directory\n"
+    assert err == f"error: no such file or directory: {tmp_path / 'missing.jsonl'}\n"
     assert main([str(tmp_path)]) == 1  # a folder: no format from the extension
     assert capsys.readouterr().err.startswith("error: ")
     (tmp_path / "bad.jsonl").write_text('{"episode": 0, "step": 0}\n{oops\n')
@@ -333,19 +333,21 @@ def test_cli_errors(tmp_path, capsys):
         if os.access(tmp_path / "ro", os.W_OK):  # running as a user that ignores modes
             assert rc == 0
         else:
-            assert rc == 1 and "Permission denied" in err, err
+            assert rc == 1 and "permission denied" in err, err
     finally:
         (tmp_path / "ro").chmod(0o700)
     assert main([log, "--json", str(tmp_path), "--quiet"]) == 1  # a folder as output
-    assert "Is a directory" in capsys.readouterr().err
+    assert "is a directory" in capsys.readouterr().err
 
 
-def test_cli_debug_shows_the_traceback(tmp_path, monkeypatch):
-    with pytest.raises(FileNotFoundError):
-        main([str(tmp_path / "missing.jsonl"), "--debug"])
+def test_cli_debug_shows_the_traceback(tmp_path, monkeypatch, capsys):
+    assert main([str(tmp_path / "missing.jsonl"), "--debug"]) == 1
+    assert "Traceback" in capsys.readouterr().err
+    assert main([str(tmp_path / "missing.jsonl")]) == 1
+    assert "Traceback" not in capsys.readouterr().err
     monkeypatch.setenv("RECAPA_DEBUG", "1")
-    with pytest.raises(FileNotFoundError):
-        main([str(tmp_path / "missing.jsonl")])
+    assert main([str(tmp_path / "missing.jsonl")]) == 1
+    assert "FileNotFoundError" in capsys.readouterr().err
 
 
 def test_cli_help_as_module():

@@ -1,23 +1,27 @@
 """``python -m recapa_jax.metrics LOG [options]``: EPR / PAC tables, JSON and plots.
 
-Errors are one line ``error: ...`` on stderr; the exit status is 2 for bad usage
-(an unknown option, a bad value, options that contradict each other, or an option
-that needs a column the log lacks) and 1 for a log or output path that cannot be
-used (unreadable, malformed, without its required columns, not writable).
-``--debug`` (or ``RECAPA_DEBUG=1``) shows the traceback instead. Output files are
-written (atomically) before anything is printed, so ``... --json out.json | head``
-keeps ``out.json``; a closed stdout ends the program quietly (exit status 141).
+Runs under :func:`recapa_jax.errors.run_cli`: errors are one line ``error: ...`` on
+stderr; the exit status is 2 for bad usage (an unknown option, a bad value, options
+that contradict each other, or an option that needs a column the log lacks) and 1 for
+a log or output path that cannot be used (unreadable, malformed, without its required
+columns, not writable). ``--debug`` (or ``RECAPA_DEBUG=1``) shows the traceback too.
+Output files are written (atomically) before anything is printed, so ``... --json
+out.json | head`` keeps ``out.json``; a closed stdout ends the program quietly (exit
+status 141). The estimation flags are :class:`~recapa_jax.metrics.MetricsOptions`
+fields (:data:`OPTION_FLAGS`): their defaults and validation are the dataclass's.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
 import warnings
 
-from ..options import MetricsOptions, OptionError, parse_lags
+from ...errors import RunError, UsageError, run_cli
+from ..options import ESTIMATORS, MetricsOptions, OptionError
 from ..reporting.compare import compare
 from ..reporting.groups import group_metrics
 from ..reporting.robustness import matching_robustness
@@ -25,12 +29,9 @@ from .episodes import DEFAULT_COLUMNS, read_log
 from .files import atomic_write_text, check_writable
 from .tables import metrics_from_steps
 
-__all__ = ["build_parser", "main"]
+__all__ = ["OPTION_FLAGS", "build_parser", "main"]
 
 MAX_RESAMPLES = 100_000
-EXIT_USAGE = 2
-EXIT_FAULT = 1
-EXIT_PIPE = 141  # 128 + SIGPIPE, what a shell reports for a tool killed by a closed pipe
 
 _EPILOG = """\
 examples:
@@ -65,57 +66,18 @@ needs a column the log lacks: --match-on, --ipcw-strata, --group-by, --cases inj
 """
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (``error: ...``, exit status 2)."""
-
-    def error(self, message):
-        raise _Usage(message)
-
-
-class _Usage(Exception):
-    """A command-line usage error (exit status 2)."""
-
-
 def _column(text: str) -> tuple[str, str]:
     if "=" not in text:
         raise argparse.ArgumentTypeError(f"expected LOGICAL=NAME, got {text!r}")
-    k, v = text.split("=", 1)
-    k = k.strip()
+    k, v = (x.strip() for x in text.split("=", 1))
     if k not in DEFAULT_COLUMNS:
         raise argparse.ArgumentTypeError(
             f"unknown logical column {k!r}; expected one of {', '.join(DEFAULT_COLUMNS)}"
         )
-    v = v.strip()
     return k, (None if v.lower() in ("", "none", "-") else v)
 
 
-def _lags(text: str):
-    try:
-        return parse_lags(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def _windows(text: str):
-    try:
-        vals = [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected a comma list of window sizes W (e.g. 3,5), got {text!r}"
-        ) from None
-    if not vals or min(vals) < 1:
-        raise argparse.ArgumentTypeError(f"window sizes must be integers >= 1, got {text!r}")
-    return tuple(sorted(set(vals)))
-
-
-def _pair(text: str):
-    lags = _lags(text)
-    if len(lags) < 2:
-        raise argparse.ArgumentTypeError(f"need a range of at least two lags, got {text!r}")
-    return (lags[0], lags[-1])
-
-
-def _floats(text: str):
+def _floats(text: str) -> list[float]:
     try:
         return [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
@@ -124,14 +86,16 @@ def _floats(text: str):
         ) from None
 
 
-def _prob(text: str) -> float:
+def _windows(text: str) -> tuple[int, ...]:
     try:
-        v = float(text)
+        vals = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0 < v < 1:
-        raise argparse.ArgumentTypeError(f"expected a value in (0, 1), got {v}")
-    return v
+        vals = []
+    if not vals or min(vals) < 1:
+        raise argparse.ArgumentTypeError(
+            f"expected a comma list of window sizes W >= 1 (e.g. 3,5), got {text!r}"
+        )
+    return tuple(sorted(set(vals)))
 
 
 def _int_at_least(lo: int, hi: int | None = None):
@@ -140,23 +104,113 @@ def _int_at_least(lo: int, hi: int | None = None):
             v = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {v}")
-        if hi is not None and v > hi:
-            raise argparse.ArgumentTypeError(f"expected an integer <= {hi}, got {v}")
+        if v < lo or (hi is not None and v > hi):
+            bound = f">= {lo}" if v < lo else f"<= {hi}"
+            raise argparse.ArgumentTypeError(f"expected an integer {bound}, got {v}")
         return v
 
     return parse
 
 
-def _nonneg_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v >= 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
-    return v
+def _match_on(text: str):
+    return () if text.strip().lower() in ("none", "") else text
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``error: ...``, exit status 2, via run_cli)."""
+
+    def error(self, message):
+        raise UsageError(message)
+
+
+def _flag(flag: str, help: str, **kwargs) -> tuple[str, dict]:
+    return flag, {"help": help, **kwargs}
+
+
+# MetricsOptions field -> its flag; the default and the validation are the dataclass's
+# (a flag's type only parses text the dataclass does not take as it is)
+OPTION_FLAGS = {
+    "k": _flag(
+        "--k",
+        "lags: N (lags 1..N), A..B, or a comma list such as 1,2,5 (default 1..10)",
+        metavar="LAGS",
+    ),
+    "windows": _flag(
+        "--windows",
+        "windows W of AUC-EPR_W and AUC-PAC_W, a comma list: 3,5 (the default) "
+        "reports W=3 and W=5, and 5 reports W=5 only",
+        type=_windows,
+        metavar="W[,W...]",
+    ),
+    "estimator": _flag(
+        "--estimator",
+        "simple (main text) or matched case-control (Appendix E); auto = "
+        "matched when the log has subgoal/horizon/family columns",
+        choices=ESTIMATORS,
+    ),
+    "match_on": _flag(
+        "--match-on",
+        "matching keys, comma list of subgoal,horizon,category,time (default: "
+        "every context column present); 'none' = no matching",
+        type=_match_on,
+        metavar="KEYS",
+    ),
+    "exclude_own_episode": _flag(
+        "--exclude-own-episode",
+        "matched controls from other episodes only",
+        action="store_true",
+    ),
+    "time_bin_width": _flag(
+        "--time-bin",
+        "bin width of the 'time' matching key (default 10)",
+        type=_int_at_least(1),
+        metavar="STEPS",
+    ),
+    "horizon_bins": _flag(
+        "--horizon-bins",
+        "bin edges for the horizon context, comma list",
+        type=_floats,
+        metavar="EDGES",
+    ),
+    "ipcw": _flag(
+        "--no-ipcw",
+        "complete-case analysis instead of inverse-probability-of-censoring weighting",
+        action="store_false",
+    ),
+    "ipcw_strata": _flag(
+        "--ipcw-strata",
+        "IPCW strata, comma list of t0,subgoal,horizon,category (default: t0 "
+        "plus category and horizon when present)",
+        metavar="KEYS",
+    ),
+    "pac_range": _flag(
+        "--pac-range", "lags of the PAC slope fit (default 1..max k)", metavar="A..B"
+    ),
+    "pac_eps": _flag(
+        "--pac-eps", "epsilon regularising q(1) and ln q (default 1e-3; 0 = off)", type=float
+    ),
+    "pac_min_cases": _flag(
+        "--pac-min-cases",
+        "PAC needs at least N first-error cases observed at lag 1 (default "
+        "20; 0 with --pac-min-errors 0 = no rule)",
+        type=_int_at_least(0),
+        metavar="N",
+    ),
+    "pac_min_errors": _flag(
+        "--pac-min-errors",
+        "PAC needs at least N of them with an error at t0+1 (default 5)",
+        type=_int_at_least(0),
+        metavar="N",
+    ),
+    "n_resamples": _flag(
+        "--resamples",
+        f"bootstrap resamples (default 1000, at most {MAX_RESAMPLES:,})",
+        type=_int_at_least(0, MAX_RESAMPLES),
+        metavar="RESAMPLES",
+    ),
+    "seed": _flag("--seed", "bootstrap seed (default 0)", type=_int_at_least(0)),
+    "confidence": _flag("--confidence", "CI level (default 0.95)", type=float),
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -169,142 +223,54 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("log", metavar="LOG", help="step log (.jsonl or .csv)")
-    p.add_argument(
+    add = p.add_argument
+    add("log", metavar="LOG", help="step log (.jsonl or .csv)")
+    add(
         "--level",
         choices=("action", "subgoal", "both"),
         default="both",
         help="error level(s) to report (default: both)",
     )
-    p.add_argument(
-        "--k",
-        type=_lags,
-        default=parse_lags(10),
-        metavar="LAGS",
-        help="lags: N (lags 1..N), A..B, or a comma list such as 1,2,5 (default 1..10)",
-    )
-    p.add_argument(
-        "--windows",
-        type=_windows,
-        default=(3, 5),
-        metavar="W[,W...]",
-        help="windows W of AUC-EPR_W and AUC-PAC_W, a comma list: 3,5 (the default) "
-        "reports W=3 and W=5, and 5 reports W=5 only",
-    )
-    p.add_argument("--json", metavar="OUT", help="write the results as JSON")
-    p.add_argument("--plot", metavar="OUT.png", help="draw EPR-vs-k and PAC-vs-k with CI bands")
-    p.add_argument(
+    add("--json", metavar="OUT", help="write the results as JSON")
+    add("--plot", metavar="OUT.png", help="draw EPR-vs-k and PAC-vs-k with CI bands")
+    add(
         "--compare",
         metavar="OTHER_LOG",
         action="append",
         default=[],
-        help="another model's log (repeatable): overlaid in the plot and compared "
-        "with LOG (difference and relative reduction with CIs)",
+        help="another model's "
+        "log (repeatable): overlaid in the plot and compared with LOG (difference and "
+        "relative reduction with CIs)",
     )
-    p.add_argument(
+    add(
         "--label",
         action="append",
         default=[],
         help="model names, in order LOG, OTHER_LOG... (default: file names)",
     )
-    p.add_argument(
-        "--estimator",
-        choices=("auto", "simple", "matched"),
-        default="auto",
-        help="simple (main text) or matched case-control (Appendix E); auto = matched "
-        "when the log has subgoal/horizon/family columns",
-    )
-    p.add_argument(
-        "--match-on",
-        metavar="KEYS",
-        help="matching keys, comma list of subgoal,horizon,category,time "
-        "(default: every context column present); 'none' = no matching",
-    )
-    p.add_argument(
-        "--exclude-own-episode",
-        action="store_true",
-        help="matched controls from other episodes only",
-    )
-    p.add_argument(
-        "--time-bin",
-        type=_int_at_least(1),
-        default=10,
-        metavar="STEPS",
-        help="bin width of the 'time' matching key (default 10)",
-    )
-    p.add_argument(
-        "--horizon-bins",
-        type=_floats,
-        metavar="EDGES",
-        help="bin edges for the horizon context, comma list",
-    )
-    p.add_argument(
-        "--no-ipcw",
-        action="store_true",
-        help="complete-case analysis instead of inverse-probability-of-censoring weighting",
-    )
-    p.add_argument(
-        "--ipcw-strata",
-        metavar="KEYS",
-        help="IPCW strata, comma list of t0,subgoal,horizon,category (default: t0 "
-        "plus category and horizon when present)",
-    )
-    p.add_argument(
-        "--pac-range",
-        type=_pair,
-        metavar="A..B",
-        help="lags of the PAC slope fit (default 1..max k)",
-    )
-    p.add_argument(
-        "--pac-eps",
-        type=_nonneg_float,
-        default=1e-3,
-        help="epsilon regularising q(1) and ln q (default 1e-3; 0 = off)",
-    )
-    p.add_argument(
-        "--pac-min-cases",
-        type=_int_at_least(0),
-        default=20,
-        metavar="N",
-        help="PAC needs at least N first-error cases observed at lag 1 (default 20; "
-        "0 with --pac-min-errors 0 = no rule)",
-    )
-    p.add_argument(
-        "--pac-min-errors",
-        type=_int_at_least(0),
-        default=5,
-        metavar="N",
-        help="PAC needs at least N of them with an error at t0+1 (default 5)",
-    )
-    p.add_argument(
-        "--resamples",
-        type=_int_at_least(0, MAX_RESAMPLES),
-        default=1000,
-        help=f"bootstrap resamples (default 1000, at most {MAX_RESAMPLES:,})",
-    )
-    p.add_argument("--seed", type=_int_at_least(0), default=0, help="bootstrap seed (default 0)")
-    p.add_argument("--confidence", type=_prob, default=0.95, help="CI level (default 0.95)")
-    p.add_argument(
+    for f in dataclasses.fields(MetricsOptions):
+        if f.name in OPTION_FLAGS:
+            flag, kwargs = OPTION_FLAGS[f.name]
+            add(flag, dest=f.name, default=f.default, **kwargs)
+    add(
         "--cases",
         choices=("first_error", "injected"),
         default="first_error",
         help="case times: first error (default) or first injected error",
     )
-    p.add_argument(
-        "--no-context", action="store_true", help="ignore subgoal/horizon/family columns"
-    )
-    p.add_argument(
+    add("--no-context", action="store_true", help="ignore subgoal/horizon/family columns")
+    add(
         "--group-by",
         choices=("family", "category", "horizon", "length"),
         help="report per task family, horizon or task length (Table 6)",
     )
-    p.add_argument(
+    add(
         "--bins",
         type=_floats,
         metavar="EDGES",
         help="bin edges for --group-by horizon/length, comma list",
     )
-    p.add_argument(
+    add(
         "--column",
         type=_column,
         action="append",
@@ -313,51 +279,30 @@ def build_parser() -> argparse.ArgumentParser:
         help="column names: "
         + ", ".join(f"{k} (default '{v}')" for k, v in DEFAULT_COLUMNS.items()),
     )
-    p.add_argument(
+    add(
         "--format", choices=("jsonl", "csv", "tsv"), help="log format (default: from the extension)"
     )
-    p.add_argument(
+    add(
         "--step-base",
         type=int,
         help="first step of each episode (default: the smallest step in the log)",
     )
-    p.add_argument(
+    add(
         "--robustness",
         action="store_true",
-        help="also run the matched estimator under several matching choices (none, "
-        "each key, all keys, + time, other episodes only) and report the spread",
+        help="also run the matched estimator under "
+        "several matching choices (none, each key, all keys, + time, other episodes only) "
+        "and report the spread",
     )
-    p.add_argument("--quiet", action="store_true", help="do not print the tables")
-    p.add_argument(
-        "--debug",
-        action="store_true",
-        help="show the traceback of an error (also: environment RECAPA_DEBUG=1)",
+    add("--quiet", action="store_true", help="do not print the tables")
+    add(
+        "--debug", action="store_true", help="show the traceback of an error (also: RECAPA_DEBUG=1)"
     )
     return p
 
 
 def _options(args) -> MetricsOptions:
-    match_on = None
-    if args.match_on is not None:
-        match_on = () if args.match_on.strip().lower() in ("none", "") else args.match_on
-    return MetricsOptions(
-        k=args.k,
-        windows=args.windows,
-        estimator=args.estimator,
-        match_on=match_on,
-        exclude_own_episode=args.exclude_own_episode,
-        time_bin_width=args.time_bin,
-        horizon_bins=args.horizon_bins,
-        ipcw=not args.no_ipcw,
-        ipcw_strata=args.ipcw_strata or "auto",
-        pac_range=args.pac_range,
-        pac_eps=args.pac_eps,
-        pac_min_cases=args.pac_min_cases,
-        pac_min_errors=args.pac_min_errors,
-        n_resamples=args.resamples,
-        seed=args.seed,
-        confidence=args.confidence,
-    )
+    return MetricsOptions(**{name: getattr(args, name) for name in OPTION_FLAGS})
 
 
 def _labels(paths, given) -> list[str]:
@@ -480,7 +425,23 @@ def _compute(args, opts, out: list) -> tuple:
 
 
 def run(args) -> int:
-    """Run the CLI on parsed arguments (exceptions propagate; :func:`main` reports them)."""
+    """Run the CLI on parsed arguments (exceptions propagate to run_cli).
+
+    A log that cannot be used (``ValueError`` other than :class:`OptionError`), too
+    little memory or a missing plotting library is a :class:`~recapa_jax.errors.RunError`
+    (exit status 1); bad options stay usage errors (2).
+    """
+    try:
+        return _run(args)
+    except OptionError:
+        raise
+    except MemoryError as exc:
+        raise RunError(f"out of memory: {exc}") from exc
+    except (ValueError, ImportError) as exc:
+        raise RunError(str(exc) or type(exc).__name__) from exc
+
+
+def _run(args) -> int:
     opts = _options(args)
     for path in (args.json, args.plot):
         if path:
@@ -500,61 +461,9 @@ def run(args) -> int:
         printed.append(f"wrote {args.plot}")
     if not args.quiet:
         print("\n".join(printed))
-    sys.stdout.flush()
     return 0
-
-
-def _one_line(exc: BaseException) -> str:
-    if isinstance(exc, OSError) and exc.filename is not None:
-        what = exc.strerror or exc.__class__.__name__
-        text = f"{exc.filename}: {what}"
-    else:
-        text = str(exc) or exc.__class__.__name__
-    return " ".join(text.split())
 
 
 def main(argv=None) -> int:
     """Entry point; returns the exit status (0, 1 = fault, 2 = usage, 141 = closed stdout)."""
-    debug = os.environ.get("RECAPA_DEBUG", "").strip() not in ("", "0")
-    argv = list(sys.argv[1:] if argv is None else argv)
-    debug = debug or "--debug" in argv
-    try:
-        try:
-            args = build_parser().parse_args(argv)
-        except SystemExit as exc:  # --help / --version
-            return int(exc.code or 0)
-        return run(args)
-    except BrokenPipeError:
-        _silence_stdout()
-        return EXIT_PIPE
-    except (_Usage, OptionError) as exc:
-        if debug:
-            raise
-        _report(f"error: {_one_line(exc)}")
-        return EXIT_USAGE
-    except (OSError, ValueError, MemoryError, ImportError) as exc:
-        if debug:
-            raise
-        prefix = "out of memory: " if isinstance(exc, MemoryError) else ""
-        _report(f"error: {prefix}{_one_line(exc)}")
-        return EXIT_FAULT
-    except KeyboardInterrupt:
-        _report("error: interrupted")
-        return 130
-
-
-def _report(line: str) -> None:
-    try:
-        print(line, file=sys.stderr)
-    except (BrokenPipeError, OSError):
-        pass
-
-
-def _silence_stdout() -> None:
-    """Point stdout at /dev/null so the interpreter's final flush does not fail
-    (the recipe of the Python documentation on SIGPIPE)."""
-    try:
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-    except (OSError, ValueError, AttributeError):
-        pass
+    return run_cli(lambda a: run(build_parser().parse_args(a)), argv)
