@@ -2,7 +2,8 @@
 
 - :func:`success_summary`: success rate overall, by task family (the episode's family,
   :func:`recapa_jax.envs.tasks.episode_family`), by horizon, by prompt-template split
-  (seen / held-out), with 95% bootstrap CIs over episodes; failure-taxonomy counts;
+  (seen / held-out), with 95% bootstrap CIs over episodes
+  (:func:`recapa_jax.metrics.estimators.bootstrap.rate_ci`); failure-taxonomy counts;
   correction decisions.
 - :func:`step_table`: StepLogs [N, T] -> flat per-step columns (the metrics package's
   log format: ``episode, step, error_action, error_subgoal, subgoal_id, horizon, family,
@@ -17,6 +18,7 @@ import numpy as np
 
 from recapa_jax.envs import tasks, taxonomy
 from recapa_jax.inference.correction import TIER_NAMES
+from recapa_jax.metrics.estimators.bootstrap import rate_ci
 
 
 def step_table(logs) -> dict:
@@ -42,16 +44,6 @@ def step_table(logs) -> dict:
     return cols
 
 
-def _rate_ci(x: np.ndarray, rng: np.random.Generator, n_boot: int = 1000):
-    x = np.asarray(x, np.float64)
-    if x.size == 0:
-        return {"value": None, "ci": [None, None], "n": 0}
-    idx = rng.integers(0, x.size, size=(n_boot, x.size))
-    boots = x[idx].mean(1)
-    lo, hi = np.percentile(boots, [2.5, 97.5])
-    return {"value": float(x.mean()), "ci": [float(lo), float(hi)], "n": int(x.size)}
-
-
 def success_summary(logs, seed: int = 0) -> dict:
     """Success rates with CIs, taxonomy counts and correction-decision counts."""
     rng = np.random.default_rng(seed)
@@ -59,14 +51,14 @@ def success_summary(logs, seed: int = 0) -> dict:
     horizon = np.asarray(logs.num_subgoals)
     fam0 = tasks.episode_family(np.asarray(logs.family))
     held_out = (np.asarray(logs.template) >= tasks.NUM_TRAIN_TEMPLATES).any(-1)
-    out = {"overall": _rate_ci(succ, rng)}
+    out = {"overall": rate_ci(succ, rng)}
     out["by_family"] = {
-        tasks.FAMILIES[f]: _rate_ci(succ[fam0 == f], rng) for f in np.unique(fam0) if f >= 0
+        tasks.FAMILIES[f]: rate_ci(succ[fam0 == f], rng) for f in np.unique(fam0) if f >= 0
     }
-    out["by_horizon"] = {str(int(h)): _rate_ci(succ[horizon == h], rng) for h in np.unique(horizon)}
+    out["by_horizon"] = {str(int(h)): rate_ci(succ[horizon == h], rng) for h in np.unique(horizon)}
     out["by_template"] = {
-        "seen": _rate_ci(succ[~held_out], rng),
-        "held_out": _rate_ci(succ[held_out], rng),
+        "seen": rate_ci(succ[~held_out], rng),
+        "held_out": rate_ci(succ[held_out], rng),
     }
     tags = np.asarray(logs.failure_tag)
     out["failure_taxonomy"] = {name: int((tags == i).sum()) for i, name in enumerate(taxonomy.TAGS)}

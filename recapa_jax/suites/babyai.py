@@ -29,6 +29,7 @@ from recapa_jax.envs.babyai.levels import quiet_reset
 from recapa_jax.envs.babyai.planner import KIND_NAMES
 from recapa_jax.inference import make_policy
 from recapa_jax.inference.policy import policy_params
+from recapa_jax.metrics.estimators.bootstrap import rate_ci
 from recapa_jax.suites import regimes
 from recapa_jax.summaries import success_summary
 
@@ -232,19 +233,10 @@ def summarize_success(logs, seed: int = 0) -> dict:
     succ = np.asarray(logs.success, bool)
     fam0 = episode_family(logs.family)
     out["by_family"] = {
-        KIND_NAMES[f]: _rate(succ[fam0 == f], rng) for f in np.unique(fam0) if 0 <= f
+        KIND_NAMES[f]: rate_ci(succ[fam0 == f], rng) for f in np.unique(fam0) if 0 <= f
     }
     out["by_template"] = {
         "seen": out["overall"],
         "held_out": {"value": None, "ci": [None, None], "n": 0},
     }
     return out
-
-
-def _rate(x: np.ndarray, rng: np.random.Generator, n_boot: int = 1000) -> dict:
-    x = np.asarray(x, np.float64)
-    if x.size == 0:
-        return {"value": None, "ci": [None, None], "n": 0}
-    boots = x[rng.integers(0, x.size, size=(n_boot, x.size))].mean(1)
-    lo, hi = np.percentile(boots, [2.5, 97.5])
-    return {"value": float(x.mean()), "ci": [float(lo), float(hi)], "n": int(x.size)}

@@ -17,7 +17,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-__all__ = ["bootstrap_weights", "percentile_ci"]
+__all__ = ["bootstrap_weights", "percentile_ci", "rate_ci"]
 
 # Target size of one [r, E] float32 weight block (elements).
 _BLOCK_ELEMENTS = 4_000_000
@@ -116,3 +116,19 @@ def percentile_ci(
         lo.reshape(-1)[ok.reshape(-1)] = q[0]
         hi.reshape(-1)[ok.reshape(-1)] = q[1]
     return lo, hi, frac
+
+
+def rate_ci(x, rng: np.random.Generator, n_resamples: int = 1000) -> dict:
+    """A rate (the mean of ``x [n]``, e.g. 0/1 successes) with its 95% percentile
+    bootstrap interval: ``n_resamples`` resamples of ``n`` draws with replacement from
+    ``rng`` (which advances, so successive calls draw independent resamples).
+
+    Returns:
+      ``{"value", "ci": [lo, hi], "n"}`` (JSON-able); ``None`` values when ``x`` is empty.
+    """
+    x = np.asarray(x, np.float64)
+    if x.size == 0:
+        return {"value": None, "ci": [None, None], "n": 0}
+    boots = x[rng.integers(0, x.size, size=(n_resamples, x.size))].mean(1)
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return {"value": float(x.mean()), "ci": [float(lo), float(hi)], "n": int(x.size)}
