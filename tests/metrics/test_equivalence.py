@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 
 from recapa_jax.metrics import (
+    EpisodeTable,
     MetricsOptions,
+    group_metrics,
     injected_case_times_from_arrays,
     metrics_from_arrays,
     metrics_from_log,
@@ -151,3 +153,22 @@ def test_padding_and_lags_beyond_the_longest_episode():
     lvl = a["action"]
     assert not lvl.epr[500].defined and "ends before t0+500" in lvl.epr[500].reason
     assert lvl.replicates["epr"].shape == (150, 3)  # no column for a lag nobody can show
+
+
+@pytest.mark.parametrize("by", ["horizon", "length"])
+def test_groups_of_padded_arrays_equal_groups_of_the_step_table(by):
+    r = rollout(seed=3, constant_subgoal=by == "length")
+    table = EpisodeTable.from_arrays(
+        {"action": r["ea"], "subgoal": r["es"]},
+        r["L"],
+        injected=r["injected"],
+        subgoal=r["subgoal"],
+        horizon=r["horizon"],
+        category=r["family"][:, 0],
+    )
+    assert not table.errors["action"][~r["valid"]].any()  # padding masked
+    grouped = {}
+    for name, src in (("arrays", table), ("steps", step_table(r))):
+        g = group_metrics(src, by=by, cases="injected", options=OPTS)
+        grouped[name] = json.dumps(g.to_dict(), sort_keys=True)
+    assert grouped["arrays"] == grouped["steps"]

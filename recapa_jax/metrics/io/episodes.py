@@ -89,6 +89,31 @@ class EpisodeTable:
     def n_episodes(self) -> int:
         return int(self.lengths.shape[0])
 
+    @classmethod
+    def from_arrays(
+        cls, errors: Mapping, lengths, *, injected=None, source: str = "table", **context
+    ) -> EpisodeTable:
+        """The table of padded episode arrays as they are (no step table in between).
+
+        Args:
+          errors: level -> ``[E, T]`` flags (masked to False past each length).
+          lengths: ``[E]`` valid steps per episode.
+          injected: optional ``[E, T]`` flags.
+          source: name used in messages.
+          **context: ``subgoal [E, T]``, ``horizon [E]``, ``category [E]`` (None = absent).
+        """
+        lengths = np.asarray(lengths, dtype=np.int64)
+        first = np.asarray(next(iter(errors.values())))
+        inside = np.arange(first.shape[1])[None, :] < lengths[:, None]
+        return cls(
+            episode_ids=np.arange(lengths.shape[0]),
+            lengths=lengths,
+            errors={lvl: np.asarray(e, dtype=bool) & inside for lvl, e in errors.items()},
+            context={k: np.asarray(v) for k, v in context.items() if v is not None},
+            injected=None if injected is None else np.asarray(injected, dtype=bool) & inside,
+            source=source,
+        )
+
     def subset(self, idx) -> EpisodeTable:
         """Episodes ``idx`` (indices or a boolean ``[E]`` mask), same padding."""
         idx = np.asarray(idx)
