@@ -65,16 +65,16 @@ from .io.tables import (
 )
 from .options import DEFAULT_WINDOWS, MetricsOptions, OptionError, parse_lags
 from .reporting.compare import Comparison, compare
+from .reporting.curves import plot_curves
 from .reporting.estimates import FORMAT, Estimate, LevelResult, MetricsResult
 from .reporting.groups import GroupedResult, group_metrics
-from .reporting.plotting import plot_curves
-from .reporting.robustness import RobustnessReport, matching_robustness
-from .reporting.seeds import (
+from .reporting.over_seeds import (
     SeedAggregate,
     metrics_over_seeds,
     paired_difference,
     rate_over_seeds,
 )
+from .reporting.robustness import RobustnessReport, matching_robustness
 
 __all__ = [
     "DEFAULT_COLUMNS",

@@ -1,6 +1,9 @@
 """Writing results files atomically: a temp file in the same folder, then ``os.replace``,
 so a killed or failed run never leaves a half-written ``config.json``, ``metrics.json``,
-``results.md`` or log file behind (readers see the old file or the new one)."""
+``results.md`` or log file behind (readers see the old file or the new one).
+
+The project's one atomic writer (the metrics CLI's JSON and plots too). A leaf module:
+NumPy only at import (errors and matplotlib load when used)."""
 
 from __future__ import annotations
 
@@ -47,7 +50,8 @@ def _names_temp(filename, folder: str, path: str) -> bool:
 
 @contextlib.contextmanager
 def atomic_path(path: str):
-    """Yield a temp path beside ``path``; on success it replaces ``path``.
+    """Yield a temp path beside ``path`` (its folder created if missing); on success it
+    replaces ``path``.
 
     On any failure (the body raising, a full disk while writing, closing or syncing) the
     temp file is removed and ``path`` keeps its old content. An ``OSError`` propagates
@@ -56,6 +60,7 @@ def atomic_path(path: str):
     """
     from recapa_jax.errors import with_path
 
+    path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     tmp = None
     try:
@@ -78,6 +83,22 @@ def atomic_path(path: str):
         if tmp is not None and os.path.exists(tmp):
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
+
+
+def check_writable(path) -> None:
+    """Fail early when ``path`` cannot be written (before any long computation).
+
+    Raises:
+      IsADirectoryError: ``path`` is a folder.
+      PermissionError / OSError: its folder cannot be created or written.
+    """
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        raise IsADirectoryError(21, "Is a directory", path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise PermissionError(13, "Permission denied", folder)
 
 
 def write_text(path: str, text: str) -> str:

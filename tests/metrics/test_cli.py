@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from recapa_jax.metrics.io.cli import build_parser, main
-from recapa_jax.metrics.io.files import atomic_target, atomic_write_text
+from recapa_jax.reporting.files import atomic_path, write_text
 
 
 def write_csv(path, E=30, T=12, seed=0):
@@ -74,14 +74,14 @@ def test_closed_stdout_keeps_the_json_and_exits_quietly(tmp_path):
 
 def test_outputs_are_replaced_atomically(tmp_path):
     target = tmp_path / "sub" / "r.json"
-    atomic_write_text(target, "old\n")
-    with pytest.raises(RuntimeError), atomic_target(target) as tmp:
+    write_text(target, "old\n")
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
         with open(tmp, "w") as fh:
             fh.write("half")
         raise RuntimeError("interrupted")
     assert target.read_text() == "old\n"  # the previous file survives
     assert os.listdir(tmp_path / "sub") == ["r.json"]  # no temporary file left
-    atomic_write_text(target, "new\n")
+    write_text(target, "new\n")
     assert target.read_text() == "new\n" and os.listdir(tmp_path / "sub") == ["r.json"]
 
 

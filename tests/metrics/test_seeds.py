@@ -14,7 +14,7 @@ from recapa_jax.metrics import (
     rate_over_seeds,
     simulate_markov_errors,
 )
-from recapa_jax.metrics.reporting.seeds import _binary_replicates
+from recapa_jax.metrics.reporting.over_seeds import _binary_replicates
 
 SEEDS, TASKS = 3, 64
 

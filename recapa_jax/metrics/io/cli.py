@@ -21,12 +21,12 @@ import sys
 import warnings
 
 from ...errors import RunError, UsageError, run_cli
+from ...reporting.files import check_writable, write_text
 from ..options import ESTIMATORS, MetricsOptions, OptionError
 from ..reporting.compare import compare
 from ..reporting.groups import group_metrics
 from ..reporting.robustness import matching_robustness
 from .episodes import DEFAULT_COLUMNS, read_log
-from .files import atomic_write_text, check_writable
 from .tables import metrics_from_steps
 
 __all__ = ["OPTION_FLAGS", "build_parser", "main"]
@@ -452,10 +452,10 @@ def _run(args) -> int:
         print(f"warning: {m}", file=sys.stderr)
     if args.json:
         text = json.dumps(payload, indent=2, allow_nan=False) + "\n"
-        atomic_write_text(args.json, text)
+        write_text(args.json, text)
         printed.append(f"wrote {args.json}")
     if args.plot:
-        from ..reporting.plotting import plot_curves
+        from ..reporting.curves import plot_curves
 
         plot_curves(results, args.plot, levels=levels)
         printed.append(f"wrote {args.plot}")

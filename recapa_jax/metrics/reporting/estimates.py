@@ -40,8 +40,8 @@ import json
 import math
 from dataclasses import dataclass, field
 
+from ...reporting.files import write_text
 from ..estimators.indicators import CensoringReport
-from ..io.files import atomic_write_text
 
 __all__ = ["FORMAT", "Estimate", "LevelResult", "MetricsResult"]
 
@@ -244,7 +244,7 @@ class MetricsResult:
         """Serialise :meth:`to_dict` (NaN as null); write it to ``path`` if given (atomically)."""
         text = json.dumps(self.to_dict(), indent=kwargs.pop("indent", 2), allow_nan=False, **kwargs)
         if path is not None:
-            atomic_write_text(path, text + "\n")
+            write_text(path, text + "\n")
         return text
 
     def __str__(self) -> str:

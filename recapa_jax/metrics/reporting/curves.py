@@ -10,7 +10,7 @@ import math
 import os
 from collections.abc import Sequence
 
-from ..io.files import atomic_target
+from ...reporting.files import atomic_path
 from .estimates import LevelResult, MetricsResult
 
 __all__ = ["plot_curves"]
@@ -93,6 +93,7 @@ def plot_curves(
                 ax.legend(fontsize=8)
     if title:
         fig.suptitle(title)
-    with atomic_target(path) as tmp:
-        fig.savefig(tmp, dpi=dpi)
+    ext = os.path.splitext(os.fspath(path))[1].lstrip(".") or "png"
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format=ext)
     return os.fspath(path)
