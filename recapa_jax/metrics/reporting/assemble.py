@@ -13,6 +13,7 @@ no case, censoring, no matching control, or too little support for PAC
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -90,6 +91,213 @@ def _derived(d: dict, ks_in, windows, pac_lags, eps: float, K: int) -> dict:
     }
 
 
+class _Counts(NamedTuple):
+    """Per-lag counts ``[K]`` of the point estimate: observed cases, cases with a matched
+    control (EPR), controls."""
+
+    case: np.ndarray
+    epr: np.ndarray
+    ctrl: np.ndarray
+
+
+def _count(arr: np.ndarray, k: int, K: int) -> float:
+    return float(arr[k - 1]) if k <= K else 0.0
+
+
+class _Reasons:
+    """Why each number of a level is undefined (``None``: it is defined)."""
+
+    def __init__(self, level, K, n_cases, point, counts, settings, pac_rule, max_rem):
+        self.K, self.n_cases, self.point, self.counts = K, n_cases, point, counts
+        self.settings, self.pac_rule, self.max_rem = settings, pac_rule, max_rem
+        self.no_cases = f"no episode has an error at level '{level}' (no cases)"
+
+    def q(self, k: int):
+        if self.n_cases == 0:
+            return self.no_cases
+        if k > self.K or not math.isfinite(self.point["q"][k - 1]):
+            if _count(self.counts.case, k, self.K) == 0:
+                return (
+                    f"no case observed at lag {k}: every episode with an error ends before "
+                    f"t0+{k} (largest remaining horizon {self.max_rem})"
+                )
+            return f"q({k}) undefined: IPCW strata with observed cases carry no weight"
+        return None
+
+    def p(self, k: int):
+        if k <= self.K and math.isfinite(self.point["p_ctrl"][k - 1]):
+            return None
+        if self.settings["estimator"] == "simple":
+            return (
+                f"no control step at lag {k} (an error-free prefix step t~ with t~+{k} inside "
+                "its episode)"
+            )
+        return (
+            f"no case observed at lag {k} has a matching control "
+            f"(match_on={list(self.settings['match_on'])})"
+        )
+
+    def epr(self, k: int):
+        reason = self.q(k) or self.p(k)  # None only for k <= K
+        if reason or math.isfinite(self.point["epr"][k - 1]):
+            return reason
+        return "undefined"
+
+    def pac(self, k: int):
+        r = self.q(k)
+        if r:
+            return r
+        r1 = self.q(1)
+        if r1:
+            return f"q(1) undefined: {r1}"
+        if self.pac_rule:
+            return self.pac_rule
+        if not math.isfinite(self.point["pac_ratio"][k - 1]):
+            return "q(1) = 0 (no error right after any first error) and pac_eps = 0"
+        return None
+
+    @staticmethod
+    def window(fn, name: str, w: int):
+        bad = [k for k in range(1, w + 1) if fn(k)]
+        return f"{name}_k undefined for k={bad}: {fn(bad[0])}" if bad else None
+
+    def pac_slope(self, pac_lags: np.ndarray):
+        bad = [int(d) for d in pac_lags if self.q(int(d))]
+        if bad:
+            return f"q(D) undefined for D={bad}: {self.q(bad[0])}"
+        if self.pac_rule:
+            return self.pac_rule
+        if not math.isfinite(self.point["pac_slope"]):
+            return "ln q(D) undefined (q(D) = 0 with pac_eps = 0)"
+        return None
+
+    def epr_slope(self, ks: list):
+        if len(ks) < 2:
+            return "the EPR slope needs at least two lags"
+        bad = [k for k in ks if self.epr(k)]
+        return f"EPR_k undefined for k={bad}: {self.epr(bad[0])}" if bad else None
+
+
+class _Derived(NamedTuple):
+    """A level's derived numbers: ``point[key]`` and ``resampled[key]`` (``[R, ...]``),
+    for the requested lags ``ks`` of which ``1..K`` were computed. Building estimates
+    collects CI remarks in ``ci_notes``."""
+
+    point: dict
+    resampled: dict
+    ks: list
+    K: int
+    confidence: float
+    ci_notes: list
+
+    @property
+    def lag_index(self) -> list[int]:
+        return [k - 1 for k in self.ks if k <= self.K]
+
+    def estimates(self, key, n, reasons, names, cols=slice(None)) -> list[Estimate]:
+        point, reps = np.atleast_1d(self.point[key])[cols], self.resampled[key]
+        reps = (reps[:, None] if reps.ndim == 1 else reps)[:, cols]
+        return _estimates(point, reps, n, reasons, self.confidence, self.ci_notes, names)
+
+    def per_lag(self, key: str, counts: np.ndarray, reason, name: str) -> list[Estimate]:
+        """One estimate per requested lag (``name`` formats the lag); lags beyond ``K``
+        are undefined."""
+        n = [_count(counts, k, self.K) for k in self.ks]
+        reasons = [reason(k) for k in self.ks]
+        names = [name.format(k) for k in self.ks]
+        ki = self.lag_index
+        m = len(ki)
+        out = self.estimates(key, n[:m], reasons[:m], names, ki)
+        nan = (math.nan, math.nan)
+        return out + [
+            Estimate(math.nan, nan, int(n[j]), reasons[j] or "undefined")
+            for j in range(m, len(self.ks))
+        ]
+
+
+def _notes(d: _Derived, counts, pac_rule, n_cases, options, censor, settings, pt, pac_lags):
+    """Remarks on a level's numbers: PAC's support and regularisation, IPCW positivity,
+    the censoring guard, unmatched cases, then the CI remarks."""
+    notes = []
+    eps, q, ks_in = options.pac_eps, d.point["q"], [i + 1 for i in d.lag_index]
+    if pac_rule and n_cases:
+        notes.append(f"PAC_k, AUC-PAC and the PAC slope are not reported: {pac_rule}")
+    if not pac_rule and eps > 0 and math.isfinite(q[0]) and q[0] < eps:
+        notes.append(
+            f"q(1) = {q[0]:.3g} < pac_eps = {eps:g}: PAC_k = q(k) / max(q(1), eps) is regularised"
+        )
+    if not pac_rule and eps > 0 and pac_lags.size and int(pac_lags.max()) <= d.K:
+        qd = q[pac_lags - 1]
+        clamped = [
+            int(D) for D, v in zip(pac_lags, qd, strict=True) if math.isfinite(v) and v < eps
+        ]
+        if clamped:
+            notes.append(f"PAC slope: ln q(D) floored at ln(pac_eps={eps:g}) for D={clamped}")
+    if options.ipcw:
+        cov = pt["ipcw_coverage"][0]
+        low = [k for k in ks_in if math.isfinite(cov[k - 1]) and cov[k - 1] < 1]
+        if low:
+            notes.append(
+                f"IPCW positivity: at lags {low} some strata have no observed case "
+                f"(lowest coverage {min(cov[k - 1] for k in low):.1%} of cases); the estimate "
+                "covers the rest"
+            )
+    if censor.flagged:
+        notes.append(
+            f"censoring guard: lags/windows {lag_list(censor.flagged)} are not below the "
+            f"{censor.quantile:.0%} quantile of T - t0 ({censor.remaining_horizon_q:g}); "
+            f"safe up to {censor.max_safe_lag}"
+        )
+    if settings["estimator"] == "matched":
+        case, epr = counts.case, counts.epr
+        unmatched = [k for k in ks_in if case[k - 1] > 0 and epr[k - 1] < case[k - 1]]
+        if unmatched:
+            k = unmatched[0]
+            notes.append(
+                f"matching: at lags {unmatched} some observed cases have no control "
+                f"(k={k}: {int(epr[k - 1])} of {int(case[k - 1])} matched)"
+            )
+    return notes + list(dict.fromkeys(d.ci_notes))
+
+
+def _masked(reps, ests) -> np.ndarray:
+    """Replicates ``[R, J]`` with the columns of undefined numbers set to NaN."""
+    out = np.array(reps, dtype=np.float64, copy=True)
+    for j, est in enumerate(ests[: out.shape[1]]):
+        if not est.defined:
+            out[:, j] = np.nan
+    return out
+
+
+def _replicates(d: _Derived, epr, pac, q, p, auc_e, auc_p, pac_s, epr_s) -> dict:
+    """The resampled numbers ``[R, ...]`` kept in the result, NaN where undefined."""
+    R, ki = d.resampled, d.lag_index
+    return {
+        "epr": _masked(R["epr"][:, ki], epr),
+        "pac_ratio": _masked(R["pac_ratio"][:, ki], pac),
+        "case_rate": _masked(R["q"][:, ki], q),
+        "control_rate": _masked(R["p_ctrl"][:, ki], p),
+        "auc_epr": _masked(R["auc_epr"], auc_e),
+        "auc_pac": _masked(R["auc_pac"], auc_p),
+        "pac_slope": _masked(np.reshape(R["pac_slope"], (-1, 1)), [pac_s])[:, 0],
+        "epr_slope": _masked(np.reshape(R["epr_slope"], (-1, 1)), [epr_s])[:, 0],
+    }
+
+
+def _diagnostics(pt: dict, counts: _Counts, ks: list, K: int) -> dict:
+    """Per requested lag: IPCW coverage, matched case rate, controls, observed cases."""
+    return {
+        "ipcw_coverage": {
+            k: _count(pt["ipcw_coverage"][0], k, K) if k <= K else math.nan for k in ks
+        },
+        "matched_case_rate": {
+            k: _count(pt["q_matched"][0], k, K) if k <= K else math.nan for k in ks
+        },
+        "n_controls": {k: _count(counts.ctrl, k, K) for k in ks},
+        "n_cases_observed": {k: _count(counts.case, k, K) for k in ks},
+    }
+
+
 def level_result(
     level: str,
     prep: PreparedLevel,
@@ -120,219 +328,44 @@ def level_result(
       :class:`LevelResult`; requested lags beyond ``prep.K`` (longer than every
       episode) are undefined.
     """
-    K = prep.K
-    ks = list(options.lags)
+    K, ks, windows, n_cases = prep.K, list(options.lags), list(options.windows), prep.n_cases
     ks_in = [k for k in ks if k <= K]
-    windows = list(options.windows)
-    eps = options.pac_eps
-    conf = options.confidence
-    n_cases = prep.n_cases
-    notes: list[str] = []
-    ci_notes: list[str] = []
-
-    P = {key: v[0] for key, v in _derived(pt, ks_in, windows, pac_lags, eps, K).items()}
-    R = _derived(rep, ks_in, windows, pac_lags, eps, K)
-
-    rem = (L - 1 - t0)[t0 >= 0]
-    max_rem = int(rem.max()) if rem.size else -1
-    n_case_k = pt["n_case"][0]
-    n_epr_k = pt["n_epr"][0]
-    n_ctrl_k = pt["n_ctrl"][0]
-    no_cases = f"no episode has an error at level '{level}' (no cases)"
+    derive = (ks_in, windows, pac_lags, options.pac_eps, K)
+    point = {key: v[0] for key, v in _derived(pt, *derive).items()}
+    d = _Derived(point, _derived(rep, *derive), ks, K, options.confidence, [])
+    counts = _Counts(pt["n_case"][0], pt["n_epr"][0], pt["n_ctrl"][0])
     pac_rule = pac_support(
-        int(n_case_k[0]),
+        int(counts.case[0]),
         int(round(pt["n_case_errors"][0][0])),
         options.pac_min_cases,
         options.pac_min_errors,
     )
+    rem = (L - 1 - t0)[t0 >= 0]
+    why = _Reasons(level, K, n_cases, point, counts, settings, pac_rule, int(rem.max(initial=-1)))
 
-    def count(arr, k):
-        return float(arr[k - 1]) if k <= K else 0.0
-
-    def q_reason(k):
-        if n_cases == 0:
-            return no_cases
-        if k > K or not math.isfinite(P["q"][k - 1]):
-            if count(n_case_k, k) == 0:
-                return (
-                    f"no case observed at lag {k}: every episode with an error ends before "
-                    f"t0+{k} (largest remaining horizon {max_rem})"
-                )
-            return f"q({k}) undefined: IPCW strata with observed cases carry no weight"
-        return None
-
-    def p_reason(k):
-        if k <= K and math.isfinite(P["p_ctrl"][k - 1]):
-            return None
-        if settings["estimator"] == "simple":
-            return (
-                f"no control step at lag {k} (an error-free prefix step t~ with t~+{k} inside "
-                "its episode)"
-            )
-        return (
-            f"no case observed at lag {k} has a matching control "
-            f"(match_on={list(settings['match_on'])})"
-        )
-
-    def epr_reason(k):
-        return (
-            q_reason(k) or p_reason(k) or (None if math.isfinite(P["epr"][k - 1]) else "undefined")
-        )
-
-    def pac_reason(k):
-        r = q_reason(k)
-        if r:
-            return r
-        r1 = q_reason(1)
-        if r1:
-            return f"q(1) undefined: {r1}"
-        if pac_rule:
-            return pac_rule
-        if not math.isfinite(P["pac_ratio"][k - 1]):
-            return "q(1) = 0 (no error right after any first error) and pac_eps = 0"
-        return None
-
-    def window_reason(fn, name, w):
-        bad = [k for k in range(1, w + 1) if fn(k)]
-        if bad:
-            return f"{name}_k undefined for k={bad}: {fn(bad[0])}"
-        return None
-
-    ki = [k - 1 for k in ks_in]
-
-    def per_lag(key, counts, reason, names):
-        n = [count(counts, k) for k in ks]
-        reasons = [reason(k) for k in ks]
-        m = len(ks_in)
-        out = _estimates(P[key][ki], R[key][:, ki], n[:m], reasons[:m], conf, ci_notes, names)
-        nan = (math.nan, math.nan)
-        out += [
-            Estimate(math.nan, nan, int(n[j]), reasons[j] or "undefined") for j in range(m, len(ks))
-        ]
-        return out
-
-    epr_est = per_lag("epr", n_epr_k, epr_reason, [f"EPR_{k}" for k in ks])
-    pac_est = per_lag("pac_ratio", n_case_k, pac_reason, [f"PAC_{k}" for k in ks])
-    q_est = per_lag("q", n_case_k, q_reason, [f"q({k})" for k in ks])
-    p_est = per_lag("p_ctrl", n_ctrl_k, p_reason, [f"p_ctrl({k})" for k in ks])
+    epr_est = d.per_lag("epr", counts.epr, why.epr, "EPR_{}")
+    pac_est = d.per_lag("pac_ratio", counts.case, why.pac, "PAC_{}")
+    q_est = d.per_lag("q", counts.case, why.q, "q({})")
+    p_est = d.per_lag("p_ctrl", counts.ctrl, why.p, "p_ctrl({})")
     nW = np.full(len(windows), n_cases)
-    auc_e = _estimates(
-        P["auc_epr"],
-        R["auc_epr"],
+    auc_e = d.estimates(
+        "auc_epr",
         nW,
-        [window_reason(epr_reason, "EPR", w) for w in windows],
-        conf,
-        ci_notes,
+        [why.window(why.epr, "EPR", w) for w in windows],
         [f"AUC-EPR_{w}" for w in windows],
     )
-    auc_p = _estimates(
-        P["auc_pac"],
-        R["auc_pac"],
+    auc_p = d.estimates(
+        "auc_pac",
         nW,
-        [window_reason(pac_reason, "PAC", w) for w in windows],
-        conf,
-        ci_notes,
+        [why.window(why.pac, "PAC", w) for w in windows],
         [f"AUC-PAC_{w}" for w in windows],
     )
-    slope_reason = None
-    bad = [int(d) for d in pac_lags if q_reason(int(d))]
-    if bad:
-        slope_reason = f"q(D) undefined for D={bad}: {q_reason(bad[0])}"
-    elif pac_rule:
-        slope_reason = pac_rule
-    elif not math.isfinite(P["pac_slope"]):
-        slope_reason = "ln q(D) undefined (q(D) = 0 with pac_eps = 0)"
-    (pac_s,) = _estimates(
-        np.atleast_1d(P["pac_slope"]),
-        np.reshape(R["pac_slope"], (-1, 1)),
-        [n_cases],
-        [slope_reason],
-        conf,
-        ci_notes,
-        ["PAC slope"],
-    )
-    er = None
-    if len(ks) < 2:
-        er = "the EPR slope needs at least two lags"
-    else:
-        badk = [k for k in ks if epr_reason(k)]
-        if badk:
-            er = f"EPR_k undefined for k={badk}: {epr_reason(badk[0])}"
-    (epr_s,) = _estimates(
-        np.atleast_1d(P["epr_slope"]),
-        np.reshape(R["epr_slope"], (-1, 1)),
-        [n_cases],
-        [er],
-        conf,
-        ci_notes,
-        ["EPR slope"],
-    )
+    (pac_s,) = d.estimates("pac_slope", [n_cases], [why.pac_slope(pac_lags)], ["PAC slope"])
+    (epr_s,) = d.estimates("epr_slope", [n_cases], [why.epr_slope(ks)], ["EPR slope"])
+    notes = _notes(d, counts, pac_rule, n_cases, options, censor, settings, pt, pac_lags)
 
-    if pac_rule and n_cases:
-        notes.append(f"PAC_k, AUC-PAC and the PAC slope are not reported: {pac_rule}")
-    q1 = P["q"][0]
-    if not pac_rule and eps > 0 and math.isfinite(q1) and q1 < eps:
-        notes.append(
-            f"q(1) = {q1:.3g} < pac_eps = {eps:g}: PAC_k = q(k) / max(q(1), eps) is regularised"
-        )
-    if not pac_rule and eps > 0 and pac_lags.size and int(pac_lags.max()) <= K:
-        qd = P["q"][pac_lags - 1]
-        clamped = [
-            int(d) for d, v in zip(pac_lags, qd, strict=True) if math.isfinite(v) and v < eps
-        ]
-        if clamped:
-            notes.append(f"PAC slope: ln q(D) floored at ln(pac_eps={eps:g}) for D={clamped}")
-    if options.ipcw:
-        cov = pt["ipcw_coverage"][0]
-        low = [k for k in ks_in if math.isfinite(cov[k - 1]) and cov[k - 1] < 1]
-        if low:
-            worst = min(cov[k - 1] for k in low)
-            notes.append(
-                f"IPCW positivity: at lags {low} some strata have no observed case "
-                f"(lowest coverage {worst:.1%} of cases); the estimate covers the rest"
-            )
-    if censor.flagged:
-        notes.append(
-            f"censoring guard: lags/windows {lag_list(censor.flagged)} are not below the "
-            f"{censor.quantile:.0%} quantile of T - t0 ({censor.remaining_horizon_q:g}); "
-            f"safe up to {censor.max_safe_lag}"
-        )
-    if settings["estimator"] == "matched":
-        unmatched = [k for k in ks_in if n_case_k[k - 1] > 0 and n_epr_k[k - 1] < n_case_k[k - 1]]
-        if unmatched:
-            k = unmatched[0]
-            notes.append(
-                f"matching: at lags {unmatched} some observed cases have no control "
-                f"(k={k}: {int(n_epr_k[k - 1])} of {int(n_case_k[k - 1])} matched)"
-            )
-    notes.extend(dict.fromkeys(ci_notes))
-
-    def masked(reps, ests):
-        """Replicates with the columns of undefined numbers set to NaN."""
-        out = np.array(reps, dtype=np.float64, copy=True)
-        for j, est in enumerate(ests[: out.shape[1]]):
-            if not est.defined:
-                out[:, j] = np.nan
-        return out
-
-    replicates = {
-        "epr": masked(R["epr"][:, ki], epr_est),
-        "pac_ratio": masked(R["pac_ratio"][:, ki], pac_est),
-        "case_rate": masked(R["q"][:, ki], q_est),
-        "control_rate": masked(R["p_ctrl"][:, ki], p_est),
-        "auc_epr": masked(R["auc_epr"], auc_e),
-        "auc_pac": masked(R["auc_pac"], auc_p),
-        "pac_slope": masked(np.reshape(R["pac_slope"], (-1, 1)), [pac_s])[:, 0],
-        "epr_slope": masked(np.reshape(R["epr_slope"], (-1, 1)), [epr_s])[:, 0],
-    }
-    diagnostics = {
-        "ipcw_coverage": {k: count(pt["ipcw_coverage"][0], k) if k <= K else math.nan for k in ks},
-        "matched_case_rate": {k: count(pt["q_matched"][0], k) if k <= K else math.nan for k in ks},
-        "n_controls": {k: count(n_ctrl_k, k) for k in ks},
-        "n_cases_observed": {k: count(n_case_k, k) for k in ks},
-    }
-    s = dict(settings)
-    s.update({k: v for k, v in prep.info.items() if k.startswith("n_")})
+    replicates = _replicates(d, epr_est, pac_est, q_est, p_est, auc_e, auc_p, pac_s, epr_s)
+    diagnostics = _diagnostics(pt, counts, ks, K)
     return LevelResult(
         level=level,
         n_episodes=prep.n_episodes,
@@ -345,7 +378,7 @@ def level_result(
         auc_pac=dict(zip(windows, auc_p, strict=True)),
         pac_slope=pac_s,
         epr_slope=epr_s,
-        settings=s,
+        settings={**settings, **{k: v for k, v in prep.info.items() if k.startswith("n_")}},
         censoring=censor,
         diagnostics=diagnostics,
         notes=notes,
