@@ -11,12 +11,14 @@ The estimators are in :mod:`recapa_jax.metrics.estimators`, the settings in
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import NamedTuple
 
 import numpy as np
 
 from .estimators.bootstrap import bootstrap_weights
-from .estimators.epr import estimate_rates, matching_cells, prepare_level
+from .estimators.epr import PreparedLevel, estimate_rates, matching_cells, prepare_level
 from .estimators.indicators import (
+    CensoringReport,
     _first_error_times,
     as_error_matrix,
     censoring_guard,
@@ -95,16 +97,61 @@ def metrics_from_arrays(
     """
     if not isinstance(options, MetricsOptions):
         raise ValueError(f"options must be a MetricsOptions; got {type(options).__name__}")
+    levels, L = _error_levels(errors, lengths, mask)
+    E, T = next(iter(levels.values())).shape
+    # lags beyond the longest episode are never observed: compute up to there only
+    K = max(1, min(options.max_lag, int(L.max()) - 1))
+    contexts = _contexts(dict(subgoal=subgoal, horizon=horizon, category=category), L, T, options)
+    latent, strata = _latent_and_strata(latent, strata, L, E, T)
+    estimator, match_on, ipcw_strata = options.resolve(set(contexts), latent is not None)
+    settings = _settings(options, estimator, match_on, ipcw_strata, strata)
+    cells = None
+    if estimator == "matched":
+        cells = matching_cells(contexts, match_on, E, T, options.time_bin_width)
+    prepare = dict(
+        estimator=estimator,
+        contexts=contexts,
+        latent=latent,
+        match_on=match_on,
+        ipcw=options.ipcw,
+        ipcw_strata=ipcw_strata,
+        t0_bins=options.ipcw_t0_bins,
+        time_bin_width=options.time_bin_width,
+        exclude_own_episode=options.exclude_own_episode,
+        n_neighbors=options.n_neighbors,
+        metric=options.metric,
+        max_latent_pairs=options.max_latent_pairs,
+        cells=cells,
+    )
+    prepared = {
+        name: _prepare(name, e, L, K, case_times, settings, options, prepare)
+        for name, e in levels.items()
+    }
+    point, replicates = _rates({n: lv.prep for n, lv in prepared.items()}, E, options, strata)
+    lo, hi = options.slope_range
+    out = {
+        name: level_result(
+            name,
+            lv.prep,
+            point[name],
+            replicates.pop(name),
+            lv.settings,
+            lv.censor,
+            options,
+            np.arange(lo, hi + 1),
+            L,
+            lv.t0,
+        )
+        for name, lv in prepared.items()
+    }
+    return MetricsResult(levels=out, label=label)
+
+
+def _error_levels(errors, lengths, mask) -> tuple[dict, np.ndarray]:
+    """``errors`` as ``{level: [E, T] bool}`` of one shape, and the lengths ``[E]``."""
     if not isinstance(errors, Mapping) or not errors:
         raise ValueError("errors must be a non-empty mapping level -> [E, T] array")
-    ks = options.lags
-    windows = options.windows
-    lo, hi = options.slope_range
-    pac_lags = np.arange(lo, hi + 1)
-
-    levels = {}
-    shape = None
-    L = None
+    levels, shape, L = {}, None, None
     for name, arr in errors.items():
         e, L_i = as_error_matrix(arr, lengths, mask, name=f"errors['{name}']")
         if shape is None:
@@ -112,17 +159,24 @@ def metrics_from_arrays(
         elif e.shape != shape:
             raise ValueError(f"errors['{name}'] has shape {e.shape}; other levels have {shape}")
         levels[name] = e
-    E, T = shape
-    if E == 0 or T == 0:
+    if shape[0] == 0 or shape[1] == 0:
         raise ValueError(f"errors has shape {shape}: no episodes or no steps to measure")
-    # lags beyond the longest episode are never observed: compute up to there only
-    K = max(1, min(options.max_lag, int(L.max()) - 1))
+    return levels, L
+
+
+def _contexts(given: dict, L: np.ndarray, T: int, options: MetricsOptions) -> dict:
+    """Context codes, ``[E]`` when constant over each episode, else ``[E, T]``."""
     contexts = {}
-    for key, val in (("subgoal", subgoal), ("horizon", horizon), ("category", category)):
+    for key, val in given.items():
         if val is not None:
             bins = options.horizon_bins if key == "horizon" else None
             codes = encode_context_compact(val, L, T, name=key, bins=bins)
             contexts[key] = _per_episode_if_constant(codes, L)
+    return contexts
+
+
+def _latent_and_strata(latent, strata, L: np.ndarray, E: int, T: int) -> tuple:
+    """``latent [E, T, D]`` (finite at valid steps) and ``strata [E]`` as arrays (or None)."""
     if latent is not None:
         latent = np.asarray(latent)
         if latent.ndim != 3 or latent.shape[:2] != (E, T):
@@ -133,16 +187,20 @@ def metrics_from_arrays(
         strata = np.asarray(strata)
         if strata.shape != (E,):
             raise ValueError(f"strata has shape {strata.shape}; expected ({E},), one per episode")
-    estimator, match_on, ipcw_strata = options.resolve(set(contexts), latent is not None)
+    return latent, strata
+
+
+def _settings(options: MetricsOptions, estimator, match_on, ipcw_strata, strata) -> dict:
+    """The JSON-able settings stored in every level's result."""
     settings = options.to_dict()
     settings.update(
         {
             "estimator": estimator,
             "match_on": list(match_on),
             "ipcw_strata": list(ipcw_strata) if options.ipcw else [],
-            "lags": list(ks),
-            "windows": list(windows),
-            "pac_range": [lo, hi],
+            "lags": list(options.lags),
+            "windows": list(options.windows),
+            "pac_range": list(options.slope_range),
             "horizon_bins": None if options.horizon_bins is None else list(options.horizon_bins),
             "bootstrap": "episodes" if strata is None else "episodes within strata",
             "cases": "first_error",
@@ -153,76 +211,57 @@ def metrics_from_arrays(
         }
     )
     del settings["k"]
+    return settings
 
-    cells = None
-    if estimator == "matched":
-        cells = matching_cells(contexts, match_on, E, T, options.time_bin_width)
-    preps, t0s, censors, level_settings = {}, {}, {}, {}
-    for name, e in levels.items():
-        first = _first_error_times(e)
-        t0 = first
-        s = dict(settings)
-        if case_times is not None and name in case_times:
-            t0 = _check_case_times(case_times[name], e, L, first, name)
-            s["cases"] = "given"
-        t0s[name] = t0
-        preps[name] = prepare_level(
-            e,
-            L,
-            t0,
-            K,
-            estimator=estimator,
-            contexts=contexts,
-            latent=latent,
-            match_on=match_on,
-            ipcw=options.ipcw,
-            ipcw_strata=ipcw_strata,
-            t0_bins=options.ipcw_t0_bins,
-            time_bin_width=options.time_bin_width,
-            exclude_own_episode=options.exclude_own_episode,
-            n_neighbors=options.n_neighbors,
-            metric=options.metric,
-            max_latent_pairs=options.max_latent_pairs,
-            first_error=first,
-            cells=cells,
-        )
-        censors[name] = censoring_guard(
-            t0,
-            L,
-            list(ks) + list(windows),
-            quantile=options.censoring_quantile,
-            warn=options.warn,
-            label=name,
-        )
-        level_settings[name] = s
 
-    ones = np.ones((1, E), dtype=np.float64)
-    point = {name: estimate_rates(p, ones) for name, p in preps.items()}
+class _Level(NamedTuple):
+    """One level ready for estimation: statistics, case times ``[E]``, censoring report
+    and settings."""
+
+    prep: PreparedLevel
+    t0: np.ndarray
+    censor: CensoringReport
+    settings: dict
+
+
+def _prepare(name, e, L, K, case_times, settings, options, prepare: dict) -> _Level:
+    first = _first_error_times(e)
+    t0, s = first, dict(settings)
+    if case_times is not None and name in case_times:
+        t0 = _check_case_times(case_times[name], e, L, first, name)
+        s["cases"] = "given"
+    prep = prepare_level(e, L, t0, K, first_error=first, **prepare)
+    censor = censoring_guard(
+        t0,
+        L,
+        list(options.lags) + list(options.windows),
+        quantile=options.censoring_quantile,
+        warn=options.warn,
+        label=name,
+    )
+    return _Level(prep, t0, censor, s)
+
+
+def _rates(preps: dict, E: int, options: MetricsOptions, strata) -> tuple[dict, dict]:
+    """Point rates ``[1, K]`` and bootstrap replicates ``[R, K]`` of every level; the
+    levels share each resample (their differences are paired)."""
+    point = {
+        name: estimate_rates(p, np.ones((1, E), dtype=np.float64)) for name, p in preps.items()
+    }
     blocks: dict = {name: [] for name in preps}
     weights = bootstrap_weights(E, options.n_resamples, options.seed, dtype=np.uint8, strata=strata)
     for W in weights:
         for name, p in preps.items():
             blocks[name].append(estimate_rates(p, W, counts=False))
-    out = {}
-    for name, p in preps.items():
+    replicates = {}
+    for name in preps:
         if blocks[name]:
             rep = {key: np.concatenate([b[key] for b in blocks[name]]) for key in point[name]}
         else:
             rep = {key: np.zeros((0,) + v.shape[1:]) for key, v in point[name].items()}
         del blocks[name]
-        out[name] = level_result(
-            name,
-            p,
-            point[name],
-            rep,
-            level_settings[name],
-            censors[name],
-            options,
-            pac_lags,
-            L,
-            t0s[name],
-        )
-    return MetricsResult(levels=out, label=label)
+        replicates[name] = rep
+    return point, replicates
 
 
 def _check_case_times(ct, e, L, first, name) -> np.ndarray:
