@@ -65,6 +65,7 @@ fixed (it ignores control sampling noise, small when controls outnumber cases).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -370,90 +371,140 @@ def prepare_level(
     f = np.where(first >= 0, first, L)  # error-free prefix length
     obs, y = _case_basic(e, L, t0_c, case_idx, K)
     info: dict = {"n_control_steps": int(np.minimum(f, L).sum())}
-
-    # --- IPCW strata (evaluated at t0) ---
-    # Fine strata use every key; coarse strata drop "t0". A fine stratum without
-    # an observed case at lag k hands its weight to the covered fine strata of its
-    # coarse stratum (collapsing t0 bins), so positivity gaps in t0 do not shift
-    # weight between categories.
-    if ipcw and n_c:
-        coarse = _combine_case_keys(
-            [_at(contexts[key], case_idx, t0_c) for key in ipcw_strata if key != "t0"], n_c
-        )
-        t0b = _t0_bins(t0_c, t0_bins) if "t0" in ipcw_strata else np.zeros(n_c, np.int64)
-        stratum = _combine_case_keys([coarse, t0b], n_c)
-    else:
-        coarse = stratum = np.zeros(n_c, dtype=np.int64)
-    n_strata = int(stratum.max()) + 1 if n_c else 0
-    stratum_coarse = np.zeros(n_strata, dtype=np.int64)
-    stratum_coarse[stratum] = coarse
-    info["n_strata"] = n_strata
-
-    # --- matching cells ---
-    mode = "simple"
-    case_cell = np.zeros(n_c, dtype=np.int64)
-    extra = None
+    stratum, stratum_coarse = _ipcw_strata(
+        contexts, ipcw_strata if ipcw else None, case_idx, t0_c, t0_bins
+    )
+    info["n_strata"] = stratum_coarse.size
     if estimator == "matched":
         cell = (
             cells if cells is not None else matching_cells(contexts, match_on, E, T, time_bin_width)
         )
-        case_cell = cell[case_idx, t0_c] if n_c else case_cell
+        case_cell = cell[case_idx, t0_c] if n_c else np.zeros(n_c, dtype=np.int64)
         if "latent" in match_on:
-            mode = "fixed"
             info["n_cells"] = int(np.unique(case_cell).size)
-            r, has = _latent_rates(
-                e,
-                L,
-                f,
-                cell,
-                latent,
-                case_idx,
-                t0_c,
-                case_cell,
-                K,
-                n_neighbors,
-                metric,
-                max_latent_pairs,
-            )
-            ctrl_episode = np.zeros(0, dtype=np.int64)
-            ctrl_cols = np.zeros((0, 2 * K))
-            ctrl_bounds = np.zeros(1, dtype=np.int64)
+            latent_args = (latent, case_idx, t0_c, case_cell, K, n_neighbors, metric)
+            r, has = _latent_rates(e, L, f, cell, *latent_args, max_latent_pairs)
+            ctrl = _fixed_controls(case_cell, obs, y, has, r, K)
         else:
-            row_ep, row_cell, rcols, case_cell, n_cells, uniq = _pooled_control_rows(
-                e, L, f, cell, case_cell, K
+            ctrl = _matched_controls(
+                e, L, f, cell, case_idx, case_cell, obs, y, K, exclude_own_episode
             )
-            info["n_cells"] = int(n_cells)
-            if exclude_own_episode:
-                mode = "fixed"
-                tot = np.zeros((n_cells, 2 * K))
-                for j in range(2 * K):
-                    tot[:, j] = np.bincount(row_cell, weights=rcols[:, j], minlength=n_cells)
-                own = np.zeros((n_c, 2 * K))
-                ckey = case_idx.astype(np.int64) * n_cells + case_cell
-                pos = np.searchsorted(uniq, ckey)
-                hit = (pos < uniq.size) & (uniq[np.minimum(pos, uniq.size - 1)] == ckey)
-                own[hit] = rcols[pos[hit]]
-                cnt = tot[case_cell, :K] - own[:, :K]
-                err = tot[case_cell, K:] - own[:, K:]
-                has = cnt > 0
-                r = np.where(has, err / np.maximum(cnt, 1), 0.0)
-                ctrl_episode = np.zeros(0, dtype=np.int64)
-                ctrl_cols = np.zeros((0, 2 * K))
-                ctrl_bounds = np.zeros(1, dtype=np.int64)
-            else:
-                mode = "pooled"
-                order = np.argsort(row_cell, kind="stable")
-                ctrl_episode = row_ep[order]
-                ctrl_cols = rcols[order]
-                ctrl_bounds = np.searchsorted(row_cell[order], np.arange(n_cells + 1))
-        if mode == "fixed":
-            extra = (obs & has, y & has, np.where(obs & has, r, 0.0))
-    else:
-        ctrl_episode = None  # one row per episode, in order
-        ctrl_cols = _simple_controls(e, L, f, K)
-        ctrl_bounds = np.array([0, E])
+            info["n_cells"] = ctrl.n_cells
+    else:  # one row per episode, in order
+        rows = _simple_controls(e, L, f, K)
+        ctrl = _Controls("simple", np.zeros(n_c, np.int64), None, None, rows, np.array([0, E]))
+    groups = _case_groups(stratum, ctrl.case_cell, ctrl.mode)
+    cols = [np.ones((n_c, 1)), obs, y, *(ctrl.extra or ())]
+    case_cols = np.concatenate([np.asarray(c, dtype=np.float64) for c in cols], axis=1)
+    info["n_case_groups"] = groups.stratum.size
+    return PreparedLevel(
+        mode=ctrl.mode,
+        K=K,
+        n_episodes=E,
+        n_cases=n_c,
+        case_episode=case_idx[groups.order],
+        case_cols=case_cols[groups.order],
+        group_bounds=groups.bounds,
+        group_stratum=groups.stratum,
+        stratum_starts=groups.stratum_starts,
+        stratum_coarse=stratum_coarse,
+        group_cell=groups.cell,
+        ctrl_episode=ctrl.episode,
+        ctrl_cols=ctrl.cols,
+        ctrl_bounds=ctrl.bounds,
+        info=info,
+    )
 
-    # --- case groups: (stratum, cell) sorted by stratum then cell ---
+
+def _ipcw_strata(contexts, keys, case_idx, t0_c, t0_bins) -> tuple[np.ndarray, np.ndarray]:
+    """IPCW stratum of each case ``[n_c]`` (evaluated at t0) and the coarse stratum of
+    each stratum ``[S]``; ``keys`` None = IPCW off (one stratum).
+
+    Fine strata use every key; coarse strata drop "t0". A fine stratum without an
+    observed case at lag k hands its weight to the covered fine strata of its coarse
+    stratum (collapsing t0 bins), so positivity gaps in t0 do not shift weight between
+    categories.
+    """
+    n_c = case_idx.size
+    if keys is not None and n_c:
+        coarse = _combine_case_keys(
+            [_at(contexts[key], case_idx, t0_c) for key in keys if key != "t0"], n_c
+        )
+        t0b = _t0_bins(t0_c, t0_bins) if "t0" in keys else np.zeros(n_c, np.int64)
+        stratum = _combine_case_keys([coarse, t0b], n_c)
+    else:
+        coarse = stratum = np.zeros(n_c, dtype=np.int64)
+    stratum_coarse = np.zeros(int(stratum.max()) + 1 if n_c else 0, dtype=np.int64)
+    stratum_coarse[stratum] = coarse
+    return stratum, stratum_coarse
+
+
+class _Controls(NamedTuple):
+    """The control side of a level: ``mode`` (``"simple"`` one row per episode,
+    ``"pooled"`` rows grouped by cell, ``"fixed"`` per-case rates fixed before the
+    bootstrap), the matching cell of each case ``[n_c]``, the fixed-mode case columns
+    (``obs * m, y * m, obs * m * r``, each ``[n_c, K]``) and the control rows
+    (``episode [n_r]`` or None, ``cols [n_r, 2K]``, ``bounds [n_cells + 1]``)."""
+
+    mode: str
+    case_cell: np.ndarray
+    extra: tuple | None
+    episode: np.ndarray | None
+    cols: np.ndarray
+    bounds: np.ndarray
+    n_cells: int = 0
+
+
+def _fixed_controls(case_cell, obs, y, has, r, K, n_cells: int = 0) -> _Controls:
+    """Controls reduced to a rate ``r [n_c, K]`` per case (``has``: it has controls)."""
+    extra = (obs & has, y & has, np.where(obs & has, r, 0.0))
+    empty = np.zeros(0, dtype=np.int64)
+    return _Controls(
+        "fixed", case_cell, extra, empty, np.zeros((0, 2 * K)), np.zeros(1, np.int64), n_cells
+    )
+
+
+def _matched_controls(e, L, f, cell, case_idx, case_cell, obs, y, K, exclude_own) -> _Controls:
+    """Matched controls pooled per cell; with ``exclude_own``, each case's rate from
+    its cell's controls outside its own episode (fixed mode)."""
+    row_ep, row_cell, rcols, case_cell, n_cells, uniq = _pooled_control_rows(
+        e, L, f, cell, case_cell, K
+    )
+    if not exclude_own:
+        order = np.argsort(row_cell, kind="stable")
+        bounds = np.searchsorted(row_cell[order], np.arange(n_cells + 1))
+        return _Controls(
+            "pooled", case_cell, None, row_ep[order], rcols[order], bounds, int(n_cells)
+        )
+    tot = np.zeros((n_cells, 2 * K))
+    for j in range(2 * K):
+        tot[:, j] = np.bincount(row_cell, weights=rcols[:, j], minlength=n_cells)
+    own = np.zeros((case_idx.size, 2 * K))
+    ckey = case_idx.astype(np.int64) * n_cells + case_cell
+    pos = np.searchsorted(uniq, ckey)
+    hit = (pos < uniq.size) & (uniq[np.minimum(pos, uniq.size - 1)] == ckey)
+    own[hit] = rcols[pos[hit]]
+    cnt = tot[case_cell, :K] - own[:, :K]
+    err = tot[case_cell, K:] - own[:, K:]
+    has = cnt > 0
+    r = np.where(has, err / np.maximum(cnt, 1), 0.0)
+    return _fixed_controls(case_cell, obs, y, has, r, K, int(n_cells))
+
+
+class _CaseGroups(NamedTuple):
+    """Cases grouped by (stratum, cell), sorted by stratum then cell: ``order [n_c]``
+    sorts the cases, ``bounds [G + 1]``, ``stratum [G]``, ``cell [G]``,
+    ``stratum_starts [S]`` (first group of each stratum)."""
+
+    order: np.ndarray
+    bounds: np.ndarray
+    stratum: np.ndarray
+    cell: np.ndarray
+    stratum_starts: np.ndarray
+
+
+def _case_groups(stratum: np.ndarray, case_cell: np.ndarray, mode: str) -> _CaseGroups:
+    n_c = stratum.size
     gcell = case_cell if mode == "pooled" else np.zeros(n_c, np.int64)
     gkey = stratum * (int(gcell.max()) + 1 if n_c else 1) + gcell
     order = np.lexsort((gcell, stratum))
@@ -462,34 +513,13 @@ def prepare_level(
         gstart = np.r_[0, np.flatnonzero(np.diff(gsorted)) + 1]
     else:
         gstart = np.zeros(0, dtype=np.int64)
-    group_bounds = np.r_[gstart, n_c].astype(np.int64)
     group_stratum = stratum[order][gstart] if n_c else np.zeros(0, np.int64)
     group_cell = case_cell[order][gstart] if mode == "pooled" else np.zeros(gstart.size, np.int64)
     stratum_starts = (
         np.r_[0, np.flatnonzero(np.diff(group_stratum)) + 1] if n_c else np.zeros(0, np.int64)
     )
-    cols = [np.ones((n_c, 1)), obs, y]
-    if extra is not None:
-        cols.extend(extra)
-    case_cols = np.concatenate([np.asarray(c, dtype=np.float64) for c in cols], axis=1)[order]
-    info["n_case_groups"] = int(gstart.size)
-    return PreparedLevel(
-        mode=mode,
-        K=K,
-        n_episodes=E,
-        n_cases=n_c,
-        case_episode=case_idx[order],
-        case_cols=case_cols,
-        group_bounds=group_bounds,
-        group_stratum=group_stratum,
-        stratum_starts=stratum_starts,
-        stratum_coarse=stratum_coarse,
-        group_cell=group_cell,
-        ctrl_episode=ctrl_episode,
-        ctrl_cols=ctrl_cols,
-        ctrl_bounds=ctrl_bounds,
-        info=info,
-    )
+    bounds = np.r_[gstart, n_c].astype(np.int64)
+    return _CaseGroups(order, bounds, group_stratum, group_cell, stratum_starts)
 
 
 # OpenBLAS runs a GEMM on one thread when m*n*k is below about 2**18; the grouped
