@@ -387,6 +387,55 @@ def steps_to_episodes(
         (horizon) that changes within an episode.
     """
     cols = _resolve_columns(columns)
+    _check_columns(rows, cols, levels, source, available)
+    rn = None if row_numbers is None else np.asarray(row_numbers)
+    label = "line" if row_numbers is not None else "row"
+
+    def rows_of(j):
+        return f"at {label} {int(j if rn is None else rn[j])}"
+
+    ep_raw = _as_column(rows[cols["episode"]])
+    if ep_raw.ndim != 1:
+        raise ValueError(f"{source}: column '{cols['episode']}' must be 1-D")
+    notes = [x for x in [_mixed_note(ep_raw, cols["episode"])] if x]
+    steps = _parse_steps(rows[cols["step"]], cols["step"], rows_of)
+    code, first_row, order = _episode_codes(ep_raw)
+    episode_ids = _text(ep_raw[first_row])
+    if episode_ids.dtype.kind in "iu":
+        episode_ids = episode_ids.astype(np.int64)
+    base = int(steps.min()) if step_base is None else int(step_base)
+    _check_steps(code, steps, order, base, episode_ids, source, rows_of)
+    lengths = np.bincount(code, minlength=episode_ids.shape[0]).astype(np.int64)
+    T = int(lengths.max())
+    pos = steps - base
+    del steps
+    cells = (code, pos.astype(np.int32) if T < (1 << 31) else pos, lengths.shape[0], T)
+
+    def flags(name):
+        return _grid(_parse_flag(rows[name], name, rows_of), *cells, fill=False)
+
+    errors = {lvl: flags(cols[LEVEL_COLUMNS[lvl]]) for lvl in levels}
+    context = {}
+    for key in ("subgoal", "horizon", "category"):
+        name = cols[key]
+        if name is not None and name in rows:
+            context[key] = _context(
+                rows[name], name, key, first_row, cells, episode_ids, source, notes
+            )
+    name = cols["injected"]
+    return EpisodeTable(
+        episode_ids=episode_ids,
+        lengths=lengths,
+        errors=errors,
+        context=context,
+        injected=flags(name) if name is not None and name in rows else None,
+        source=source,
+        notes=notes,
+    )
+
+
+def _check_columns(rows: Mapping, cols: dict, levels, source: str, available) -> None:
+    """Every needed column is there, with one value per step."""
     have = list(available) if available is not None else list(rows.keys())
     need = {"episode": cols["episode"], "step": cols["step"]}
     for lvl in levels:
@@ -412,29 +461,14 @@ def steps_to_episodes(
             )
     if n == 0:
         raise ValueError(f"{source}: the log has no rows (no steps)")
-    rn = None if row_numbers is None else np.asarray(row_numbers)
-    label = "line" if row_numbers is not None else "row"
 
-    def rows_of(j):
-        return f"at {label} {int(j if rn is None else rn[j])}"
 
-    ep_raw = _as_column(rows[cols["episode"]])
-    if ep_raw.ndim != 1:
-        raise ValueError(f"{source}: column '{cols['episode']}' must be 1-D")
-    notes = [x for x in [_mixed_note(ep_raw, cols["episode"])] if x]
-    steps = _parse_steps(rows[cols["step"]], cols["step"], rows_of)
-    code, first_row, order = _episode_codes(ep_raw)
-    episode_ids = _text(ep_raw[first_row])
-    if episode_ids.dtype.kind in "iu":
-        episode_ids = episode_ids.astype(np.int64)
-    E = episode_ids.shape[0]
-    base = int(steps.min()) if step_base is None else int(step_base)
+def _check_steps(code, steps, order, base: int, episode_ids, source: str, rows_of) -> None:
+    """Every episode runs ``base, base+1, ...`` without gaps or repeats."""
     c_s, s_s = (code, steps) if order is None else (code[order], steps[order])
     row_of = (lambda i: i) if order is None else (lambda i: int(order[i]))  # noqa: E731
     starts = np.r_[0, np.flatnonzero(np.diff(c_s)) + 1]
-
-    first_steps = s_s[starts]
-    bad = np.flatnonzero(first_steps != base)
+    bad = np.flatnonzero(s_s[starts] != base)
     if bad.size:
         j = row_of(int(starts[bad[0]]))
         eid = episode_ids[int(c_s[starts[bad[0]]])]
@@ -448,7 +482,6 @@ def steps_to_episodes(
     viol = np.flatnonzero(same & (d <= 0))  # repeats and reversals first, then gaps
     if not viol.size:
         viol = np.flatnonzero(same & (d != 1))
-    del same, d
     if viol.size:
         v = int(viol[0])
         j_prev, j = row_of(v), row_of(v + 1)
@@ -463,71 +496,48 @@ def steps_to_episodes(
         else:
             what = f"steps {sp} -> {sc} ({rows_of(j_prev)} -> {rows_of(j)}): missing steps"
         raise ValueError(f"{source}: episode {_py(eid)!r}: {what}")
-    del c_s, s_s
-    lengths = np.bincount(code, minlength=E).astype(np.int64)
-    T = int(lengths.max())
-    pos = steps - base
-    del steps
-    pos = pos.astype(np.int32) if T < (1 << 31) else pos
 
-    errors = {}
-    for lvl in levels:
-        name = cols[LEVEL_COLUMNS[lvl]]
-        flag = _parse_flag(rows[name], name, rows_of)
-        m = np.zeros((E, T), dtype=bool)
-        m[code, pos] = flag
-        errors[lvl] = m
 
-    context = {}
-    for key in ("subgoal", "horizon", "category"):
-        name = cols[key]
-        if name is None or name not in rows:
-            continue
-        raw = _as_column(rows[name])
-        note = _mixed_note(raw, name)
-        if note:
-            notes.append(note)
-        vals = _maybe_numeric(raw)
-        firsts = vals[first_row]
-        if vals.dtype == object:
-            fk = [_typed_key(v) for v in firsts.tolist()]
-            differs = np.array(
-                [_typed_key(v) != fk[c] for v, c in zip(vals.tolist(), code.tolist(), strict=True)]
-            )
-        else:
-            differs = vals != firsts[code]
-        if not differs.any():
-            context[key] = _text(firsts)
-            continue
-        if key == "horizon":
-            i = int(code[np.flatnonzero(differs)[0]])
-            raise ValueError(
-                f"{source}: column '{name}' (horizon) changes within episode "
-                f"{_py(episode_ids[i])!r}; the horizon is a property of the episode"
-            )
-        if vals.dtype == object:
-            grid = np.full((E, T), None, dtype=object)
-        elif vals.dtype.kind in "SU":
-            grid = np.zeros((E, T), dtype=vals.dtype)
-        else:
-            grid = np.full((E, T), -1, dtype=np.result_type(vals.dtype, np.int32))
-        grid[code, pos] = vals
-        context[key] = _text(grid)
-    injected = None
-    name = cols["injected"]
-    if name is not None and name in rows:
-        flag = _parse_flag(rows[name], name, rows_of)
-        injected = np.zeros((E, T), dtype=bool)
-        injected[code, pos] = flag
-    return EpisodeTable(
-        episode_ids=episode_ids,
-        lengths=lengths,
-        errors=errors,
-        context=context,
-        injected=injected,
-        source=source,
-        notes=notes,
-    )
+def _grid(values: np.ndarray, code, pos, E: int, T: int, fill) -> np.ndarray:
+    """Per-step values ``[N]`` placed at ``(episode code, step)`` in an ``[E, T]`` grid."""
+    if values.dtype == object:
+        grid = np.full((E, T), None, dtype=object)
+    elif values.dtype.kind in "SU":
+        grid = np.zeros((E, T), dtype=values.dtype)
+    elif fill is False:
+        grid = np.zeros((E, T), dtype=values.dtype)
+    else:
+        grid = np.full((E, T), fill, dtype=np.result_type(values.dtype, np.int32))
+    grid[code, pos] = values
+    return grid
+
+
+def _context(raw, name, key, first_row, cells, episode_ids, source, notes) -> np.ndarray:
+    """A context column: ``[E]`` when constant within every episode, else ``[E, T]``
+    (-1 / empty / None on padding); the horizon must be constant."""
+    code = cells[0]
+    raw = _as_column(raw)
+    note = _mixed_note(raw, name)
+    if note:
+        notes.append(note)
+    vals = _maybe_numeric(raw)
+    firsts = vals[first_row]
+    if vals.dtype == object:
+        fk = [_typed_key(v) for v in firsts.tolist()]
+        differs = np.array(
+            [_typed_key(v) != fk[c] for v, c in zip(vals.tolist(), code.tolist(), strict=True)]
+        )
+    else:
+        differs = vals != firsts[code]
+    if not differs.any():
+        return _text(firsts)
+    if key == "horizon":
+        i = int(code[np.flatnonzero(differs)[0]])
+        raise ValueError(
+            f"{source}: column '{name}' (horizon) changes within episode "
+            f"{_py(episode_ids[i])!r}; the horizon is a property of the episode"
+        )
+    return _text(_grid(vals, *cells, fill=-1))
 
 
 def read_log(
