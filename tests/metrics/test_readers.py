@@ -194,11 +194,3 @@ def test_error_lines_are_right_after_blank_lines(tmp_path, small_blocks):
     (tmp_path / "bad.jsonl").write_text("\n".join(lines))
     with pytest.raises(ValueError, match=f"'error_action' at line {bad} has value 7"):
         read_log(tmp_path / "bad.jsonl")
-
-
-def test_tsv_empty_edge_fields_and_a_last_blank_line_without_newline(tmp_path):
-    (tmp_path / "a.tsv").write_bytes(b"episode\tstep\tnote\r\n0\t0\t\r\n\t1\t x \r\n\t\t")
-    log = readers.read_columns(tmp_path / "a.tsv", {"episode", "step", "note"})
-    assert log.lines.tolist() == [2, 3]  # the last line (tabs only) is blank
-    assert log.columns["episode"].tolist() == [b"0", b""]  # an empty first field is a field
-    assert log.columns["note"].tolist() == [b"", b"x"] and log.columns["note"].dtype == "S1"

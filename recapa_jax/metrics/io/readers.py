@@ -298,12 +298,10 @@ def _csv_plain(path, block, first_line, idx, ncol, delim, cols, lines) -> None:
     if spaced or b"\n\n" in block or b"\n" + delim in block or block.startswith((b"\n", delim)):
         stripped = map(bytes.strip, rows, repeat(delim + _BLANK))
         keep = np.fromiter(map(bool, stripped), bool, len(rows))
-        rows = list(map(bytes.strip, compress(rows, keep), repeat(_BLANK.replace(delim, b""))))
+        rows = list(map(bytes.strip, compress(rows, keep), repeat(_BLANK)))
         lineno = first_line + np.flatnonzero(keep)
     else:  # the usual case: no blank line, no blank to strip
         lineno = first_line + np.arange(len(rows))
-    if not rows:
-        return
     nfields = np.fromiter(map(bytes.count, rows, repeat(delim)), np.int64, len(rows)) + 1
     bad = np.flatnonzero(nfields != ncol)
     if bad.size:
@@ -314,10 +312,7 @@ def _csv_plain(path, block, first_line, idx, ncol, delim, cols, lines) -> None:
     fields = delim.join(rows).split(delim)
     for h, c in idx.items():
         arr = _text_array(fields[c::ncol])
-        if spaced:  # strip, at the width of the longest stripped field
-            arr = np.char.strip(arr, _BLANK)
-            arr = arr.astype(f"S{max(1, int(np.char.str_len(arr).max(initial=0)))}")
-        cols[h].add(_text_or_ints(arr))
+        cols[h].add(_text_or_ints(np.char.strip(arr, _BLANK) if spaced else arr))
     lines.append(lineno)
 
 
