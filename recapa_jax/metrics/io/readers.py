@@ -64,14 +64,17 @@ class LogColumns:
 class _Blocks:
     """Blocks of a binary file, each ending at a newline (or at the end of the file).
 
-    Iterating yields ``(block, n_lines_before)``; ``offset`` is the file position of
-    the block last yielded (to read on from there line by line).
+    Iterating yields ``(block, n_lines_before)``. ``pending()`` returns the bytes read
+    ahead but not yet yielded (for a switch to a line-by-line reader).
     """
 
     def __init__(self, fh, size: int, skip_bom: bool):
         self.fh, self.size, self.skip_bom = fh, size, skip_bom
         self.rest = b""
-        self.offset = fh.tell()
+
+    def pending(self) -> bytes:
+        out, self.rest = self.rest, b""
+        return out
 
     def __iter__(self) -> Iterator[tuple[bytes, int]]:
         lines_before = 0
@@ -83,7 +86,7 @@ class _Blocks:
             first = False
             if not data:
                 if self.rest:
-                    yield self.rest, lines_before
+                    yield self.pending(), lines_before
                 return
             data = self.rest + data
             cut = data.rfind(b"\n")
@@ -93,7 +96,6 @@ class _Blocks:
             block, self.rest = data[: cut + 1], data[cut + 1 :]
             yield block, lines_before
             lines_before += block.count(b"\n")
-            self.offset += len(block)
 
 
 def _check_utf8(block: bytes, path: str, lines_before: int) -> None:
@@ -284,8 +286,8 @@ def _read_csv(path: str, wanted: set, delimiter: str) -> LogColumns:
             first_line = before + 2  # the header is line 1
             _check_utf8(block, path, first_line - 1)
             if b'"' in block:  # quoting: the csv module from here on (fields may span lines)
-                fh.seek(blocks.offset)
-                _csv_slow(path, fh, first_line, idx, len(header), delimiter, cols, lines)
+                head = block + blocks.pending()
+                _csv_slow(path, head, fh, first_line, idx, len(header), delimiter, cols, lines)
                 break
             _csv_plain(path, block, first_line, idx, len(header), delimiter.encode(), cols, lines)
     return LogColumns({h: c.finish() for h, c in cols.items()}, _concat_lines(lines), list(header))
@@ -316,10 +318,35 @@ def _csv_plain(path, block, first_line, idx, ncol, delim, cols, lines) -> None:
     lines.append(lineno)
 
 
-def _csv_slow(path, fh, first_line, idx, ncol, delimiter, cols, lines) -> None:
-    """The rest of the binary file ``fh`` through the csv module."""
-    text = io.TextIOWrapper(fh, encoding="utf-8", newline="")
-    reader = csv.reader(text, delimiter=delimiter)
+def _text_stream(block: bytes, fh) -> Iterator[str]:
+    """Decoded lines of ``block`` and then of the rest of the binary file ``fh``."""
+    wrapper = io.TextIOWrapper(io.BufferedReader(_Prepend(block, fh)), encoding="utf-8", newline="")
+    yield from wrapper
+
+
+class _Prepend(io.RawIOBase):
+    """A raw stream reading ``head`` and then ``fh``."""
+
+    def __init__(self, head: bytes, fh):
+        self._head = memoryview(head)
+        self._fh = fh
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        if self._head.nbytes:
+            n = min(len(b), self._head.nbytes)
+            b[:n] = self._head[:n]
+            self._head = self._head[n:]
+            return n
+        data = self._fh.read(len(b))
+        b[: len(data)] = data
+        return len(data)
+
+
+def _csv_slow(path, block, fh, first_line, idx, ncol, delimiter, cols, lines) -> None:
+    reader = csv.reader(_text_stream(block, fh), delimiter=delimiter)
     batch: dict = {h: [] for h in idx}
     nums: list[int] = []
     try:
