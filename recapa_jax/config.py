@@ -423,6 +423,8 @@ def apply_overrides(cfg, overrides: Sequence[str], *, allow_derived: bool = Fals
         for f in dataclasses.fields(cfg)
         if dataclasses.is_dataclass(getattr(cfg, f.name))
     }
+    changes: dict[str, dict] = {}  # section -> {field: value}, later items win
+    items: dict[str, list[str]] = {}  # section -> its overrides (for the error)
     for item in overrides:
         section, field, text = parse_override(item)
         if section not in sections:
@@ -443,11 +445,15 @@ def apply_overrides(cfg, overrides: Sequence[str], *, allow_derived: bool = Fals
                 "and cannot be set"
             )
         ftype = typing.get_type_hints(type(obj))[field]
-        value = _parse(text, ftype, f"override {item!r}")
+        changes.setdefault(section, {})[field] = _parse(text, ftype, f"override {item!r}")
+        items.setdefault(section, []).append(item)
+    # validated once, after every override is applied (a section's checks see all of them)
+    for section, change in changes.items():
         try:
-            sections[section] = dataclasses.replace(obj, **{field: value})
+            sections[section] = dataclasses.replace(sections[section], **change)
         except (ValueError, TypeError) as err:
-            raise ConfigError(f"override {item!r}: {err}") from None
+            named = ", ".join(map(repr, items[section]))
+            raise ConfigError(f"override{'s' * (len(items[section]) > 1)} {named}: {err}") from None
     try:
         return dataclasses.replace(cfg, **sections)
     except (ValueError, TypeError) as err:

@@ -77,6 +77,17 @@ def test_bad_overrides_name_the_override(bad, match):
         apply_overrides(default_preset(), [bad])
 
 
+def test_overrides_are_validated_together_in_either_order():
+    windows = ["model.action_window=12", "model.subgoal_window=16", "model.trajectory_window=24"]
+    for order in (windows, windows[::-1]):
+        cfg = build_config("default", order)
+        assert (cfg.model.action_window, cfg.model.subgoal_window) == (12, 16)
+        assert cfg.model.trajectory_window == 24
+    # the checks still run on the values after every override: one line naming them
+    with pytest.raises(ConfigError, match=r"'model.action_window=12', 'model.subgoal_window=8'"):
+        apply_overrides(default_preset(), ["model.action_window=12", "model.subgoal_window=8"])
+
+
 def test_order_preset_overrides_variant_overrides():
     # the variant sees the user's stage-2 steps (Separate-* splits them) ...
     cfg = build_config("tiny", ["train.stage2_steps=9"], variant="separate_bottomup")
