@@ -194,6 +194,21 @@ def test_broken_stdout_pipe_exits_quietly_after_writing_results(tmp_path):
     assert (tmp_path / "metrics.json").read_text() == '{\n  "ok": 1\n}\n'
 
 
+def test_entry_point_help_prints_no_warp_import_noise():
+    """mujoco-mjx prints ``Failed to import warp`` when warp-lang is absent; not here."""
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.train_mjx", "--help"],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=300,
+    )
+    assert proc.returncode == 0 and "--preset" in proc.stdout, proc.stderr
+    assert "Failed to import" not in proc.stderr and "Failed to import" not in proc.stdout
+
+
 class _FullDisk:
     """A file whose writes stop with ENOSPC after ``room`` bytes (what a full disk does)."""
 
