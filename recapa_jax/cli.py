@@ -12,9 +12,11 @@ explicit ``--set`` wins. :func:`config_from_args` builds and validates the run's
 from __future__ import annotations
 
 import argparse
-import sys
+import os
 
+from recapa_jax import compile_cache, pipeline
 from recapa_jax.config import PRESETS, ConfigError, build_config
+from recapa_jax.manifest import build_manifest, check_folder, write_manifest
 
 # option dest -> (override key, help)
 SHORTHANDS = {
@@ -89,8 +91,6 @@ def claim_folder(entry_point: str, configs: dict, out: str, overwrite: bool, ech
     a fresh folder starts, an identical one resumes (said so), another configuration's is
     refused (:class:`~recapa_jax.errors.ManifestMismatchError`, one line with the two ways
     on) unless ``overwrite``. ``configs``: {seed: ExperimentConfig}. -> the FolderState."""
-    from recapa_jax.manifest import build_manifest, check_folder, write_manifest
-
     doc = {str(s): c.to_dict() for s, c in configs.items()}
     manifest = build_manifest(entry_point, doc)
     state = check_folder(out, manifest, overwrite=overwrite)
@@ -133,10 +133,6 @@ def run_main_jobs(entry_point: str, args: argparse.Namespace, out_of, front=()) 
     """Build every seed's config (``front`` overrides first, then the user's), claim the
     results folder ``out_of(first config)`` (or ``--out``), then run the main job for one
     seed or :func:`recapa_jax.pipeline.run_seeds` for ``--seeds N``; print the table."""
-    import os
-
-    from recapa_jax import compile_cache
-
     front = list(front) + (["eval.per_tier=true"] if args.per_tier else [])
     args.set = [*front, *args.set]
     seeds = [args.seed] if args.seeds == 1 else list(range(args.seeds))
@@ -148,8 +144,6 @@ def run_main_jobs(entry_point: str, args: argparse.Namespace, out_of, front=()) 
     claim_folder(entry_point, configs, out, args.overwrite, echo)
     compile_cache.enable()
 
-    from recapa_jax import pipeline
-
     if args.seeds == 1:
         result = pipeline.run_main_job(configs[seeds[0]], out, progress=not args.quiet, echo=echo)
         print(result.markdown)
@@ -160,9 +154,3 @@ def run_main_jobs(entry_point: str, args: argparse.Namespace, out_of, front=()) 
             print(f.read())
         print(f"results in {out}/")
     return 0
-
-
-def fail(message: str, code: int = 2):
-    """Print ``error: message`` on stderr and exit (2 = usage error, 1 = runtime fault)."""
-    print(f"error: {message}", file=sys.stderr)
-    raise SystemExit(code)

@@ -460,16 +460,6 @@ def apply_overrides(cfg, overrides: Sequence[str], *, allow_derived: bool = Fals
         raise ConfigError(f"overrides {list(overrides)}: {err}") from None
 
 
-def override_fields(cfg) -> list[str]:
-    """Every ``section.field`` an override may name (for help texts and errors)."""
-    out = []
-    for f in dataclasses.fields(cfg):
-        sec = getattr(cfg, f.name)
-        if dataclasses.is_dataclass(sec):
-            out += [f"{f.name}.{g.name}" for g in dataclasses.fields(sec) if g.init]
-    return [x for x in out if x not in DERIVED_FIELDS]
-
-
 # ---- putting it together ------------------------------------------------------------------
 def with_seed(cfg: ExperimentConfig, seed: int) -> ExperimentConfig:
     """The run's seed: demonstrations, evaluation tasks and (as ``train.seed``) training."""
@@ -516,7 +506,6 @@ __all__ = [
     "apply_overrides",
     "build_config",
     "default_preset",
-    "override_fields",
     "paper_preset",
     "parse_override",
     "preset",

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import contextlib
 import errno as errno_lib
-import functools
 import os
 import re
 import sys
@@ -338,14 +337,3 @@ def _report(exc: BaseException, debug: bool) -> int:
     if line is not None:
         _print_err(f"error: {line}")
     return code
-
-
-def cli_entry(main: Callable[[list[str]], int | None]) -> Callable[..., int]:
-    """Decorator form: ``@cli_entry def main(argv): ...``; ``main(argv=None) -> exit
-    code`` runs under :func:`run_cli`. The undecorated function is ``main.__wrapped__``."""
-
-    @functools.wraps(main)
-    def entry(argv: Sequence[str] | None = None) -> int:
-        return run_cli(main, argv)
-
-    return entry

@@ -73,6 +73,9 @@ from recapa_jax.errors import (
     diff_fields,
     format_diffs,
 )
+from recapa_jax.reporting.files import json_default, write_json
+from recapa_jax.train.checkpoint import inspect_checkpoints
+from recapa_jax.train.config import RESUME_SAFE_FIELDS
 
 MANIFEST_NAME = "manifest.json"
 MANIFEST_VERSION = 1
@@ -94,10 +97,9 @@ PACKAGES = (
 )
 IDENTITY_KEYS = ("manifest_version", "entry_point", "config", "packages", "extra")
 # config fields (dotted, as in --set) that do not change a result: the training's
-# logging and checkpoint cadence (a resumed run repeats the same steps whatever they
-# are; the checkpoint module lets them change on resume too). Recorded in ``config``,
-# left out of the identity and of the comparison.
-VOLATILE_FIELDS = ("train.log_every", "train.progress", "train.checkpoint_every", "train.keep")
+# logging and checkpoint cadence (the ones a checkpoint may resume under). Recorded in
+# ``config``, left out of the identity and of the comparison.
+VOLATILE_FIELDS = tuple(f"train.{f}" for f in RESUME_SAFE_FIELDS)
 REPLACED_PREFIX = ".replaced-"
 # names a run leaves that are not results: earlier replacements, temp files of atomic
 # writes (recapa_jax.reporting.files) and of the writability probe
@@ -128,8 +130,6 @@ def canonical_json(obj) -> str:
 
 def _plain(obj):
     """JSON round trip (tuples -> lists, NumPy scalars -> numbers) of ``obj``."""
-    from recapa_jax.reporting.files import json_default
-
     return json.loads(json.dumps(obj, default=json_default))
 
 
@@ -259,8 +259,6 @@ def read_manifest(out: str) -> dict | None:
 
 def write_manifest(out: str, manifest: dict) -> str:
     """Write ``out/manifest.json`` atomically (temp file + ``os.replace``) -> its path."""
-    from recapa_jax.reporting.files import write_json
-
     return write_json(os.path.join(out, MANIFEST_NAME), manifest)
 
 
@@ -380,8 +378,6 @@ def _move_aside(p: str, names: list[str]) -> str:
 
 
 def _checkpoint_folders(p: str) -> dict:
-    from recapa_jax.train.checkpoint import inspect_checkpoints
-
     found = {}
     candidates = ["checkpoints"] + [
         os.path.join(n, "checkpoints") for n in _entries(p) if os.path.isdir(os.path.join(p, n))

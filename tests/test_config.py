@@ -15,7 +15,6 @@ from recapa_jax.config import (
     apply_overrides,
     build_config,
     default_preset,
-    override_fields,
     preset,
 )
 
@@ -53,9 +52,6 @@ def test_overrides_reach_every_section():
     assert (cfg.env.num_objects, cfg.data.demos, cfg.correction.top_k) == (5, 100, 3)
     assert (cfg.eval.inject_prob, cfg.ppo.num_envs) == (0.1, 16)
     assert ExperimentConfig.from_dict(cfg.to_dict()) == cfg
-    assert "correction.top_k" in override_fields(cfg) and "model.obs_dim" not in override_fields(
-        cfg
-    )
 
 
 @pytest.mark.parametrize(

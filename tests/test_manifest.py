@@ -126,9 +126,6 @@ def test_differing_field_refuses_in_one_line_and_touches_nothing(tmp_path):
 
 
 def test_logging_and_checkpoint_cadence_are_not_identity(tmp_path):
-    from recapa_jax.train.checkpoint import RESUME_SAFE_FIELDS
-
-    assert M.VOLATILE_FIELDS == tuple(f"train.{f}" for f in RESUME_SAFE_FIELDS)
     out = _finished_run(tmp_path / "run", _manifest())
     state = M.check_folder(str(out), _manifest(train__progress=False, train__log_every=7))
     assert state.resume

@@ -61,11 +61,10 @@ from recapa_jax.errors import (
     one_line,
     warn,
 )
+from recapa_jax.train.config import RESUME_SAFE_FIELDS
 from recapa_jax.train.sharding import to_host
 from recapa_jax.train.state import TrainState
 
-# Train fields that may change between a run and its resumption.
-RESUME_SAFE_FIELDS = ("log_every", "progress", "checkpoint_every", "keep")
 FORMAT_VERSION = 1
 ITEMS = ("state", "meta")
 FINALIZED_MARKER = "_CHECKPOINT_METADATA"  # orbax writes it into a finished step folder

@@ -17,6 +17,11 @@ from dataclasses import dataclass
 from recapa_jax.losses.total import LossConfig
 from recapa_jax.models.config import ModelConfig
 
+# TrainConfig fields that may change between a run and its resumption (logging and
+# checkpoint cadence: a resumed run repeats the same steps whatever they are). The
+# checkpoint's config check and the results manifest's identity both leave them out.
+RESUME_SAFE_FIELDS = ("log_every", "progress", "checkpoint_every", "keep")
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -119,14 +124,6 @@ class TrainingConfig:
 
     def to_dict(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
-
-    @classmethod
-    def from_dict(cls, d: dict) -> TrainingConfig:
-        return cls(
-            model=ModelConfig(**d["model"]),
-            loss=LossConfig(**{**d["loss"], "sigmas": tuple(d["loss"]["sigmas"])}),
-            train=TrainConfig(**d["train"]),
-        )
 
 
 def paper_train_config() -> TrainConfig:
