@@ -16,6 +16,9 @@ never used for another program; deleting the folder is always safe.
 from __future__ import annotations
 
 import os
+import warnings
+
+import jax
 
 _OFF = ("off", "0", "false", "no", "none")
 
@@ -36,16 +39,12 @@ def enable(path: str | None = None, min_compile_seconds: float = 1.0) -> str | N
 
     A folder that cannot be created leaves the cache off (a warning, not an error: the
     run still works, only slower)."""
-    import jax
-
     path = path or cache_dir()
     if path is None:
         return None
     try:
         os.makedirs(path, exist_ok=True)
     except OSError as err:
-        import warnings
-
         warnings.warn(
             f"compilation cache {path!r} unavailable ({err}); compiling without it",
             stacklevel=2,

@@ -39,6 +39,7 @@ import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+from recapa_jax import suites, variants
 from recapa_jax.baselines.ppo import PPOConfig
 from recapa_jax.envs.babyai.config import BabyAIConfig
 from recapa_jax.envs.config import EnvConfig
@@ -482,8 +483,6 @@ def build_config(
 ) -> ExperimentConfig:
     """A run's config: preset, user overrides, variant, user overrides again, derived
     sizes (see the module docstring). Raises :class:`ConfigError` before any work."""
-    from recapa_jax import suites, variants
-
     cfg = with_seed(preset(preset_name), seed)
     cfg = apply_overrides(cfg, overrides)
     try:

@@ -34,6 +34,7 @@ import contextlib
 import errno as errno_lib
 import os
 import re
+import select
 import sys
 import traceback
 import warnings
@@ -264,8 +265,6 @@ def _print_err(text: str) -> None:
 def _stdout_broken() -> bool:
     """Whether stdout is a pipe whose reader has gone (poll reports POLLERR)."""
     try:
-        import select
-
         fd = sys.stdout.fileno()
         p = select.poll()
         p.register(fd, select.POLLOUT)

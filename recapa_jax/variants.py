@@ -24,10 +24,11 @@ from __future__ import annotations
 import dataclasses
 import json
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import Any
 
-if TYPE_CHECKING:
-    from recapa_jax.config import ExperimentConfig
+# recapa_jax.config.ExperimentConfig: config builds on this module, so it is not imported
+# here (not even for type checking: that would be an import circle)
+ExperimentConfig = Any
 
 # correction.fixed_subgoal_interval for HIRO: derived from the run's demonstrations (the
 # mean expert steps per subgoal), resolved by the pipeline.

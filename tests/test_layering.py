@@ -1,7 +1,8 @@
 """Imports run one way: every package of recapa_jax imports only packages ranked below it
 (or itself), so there are no cycles between packages; no script under experiments/ or
 benchmarks/ imports another script; the metrics package imports no other package (it runs
-on anyone's logs, with NumPy alone). Imports under ``if TYPE_CHECKING:`` are exempt."""
+on anyone's logs, with NumPy alone). Imports under ``if TYPE_CHECKING:`` count too (a
+type-only import of a module above is still a circle: config -> variants -> config)."""
 
 import ast
 import os
@@ -49,16 +50,10 @@ def _modules(folder):
 
 
 def _imports(path):
-    """Imported module names, skipping ``if TYPE_CHECKING:`` blocks."""
+    """Imported module names (anywhere in the file, ``if TYPE_CHECKING:`` blocks included)."""
     tree = ast.parse(open(path).read(), path)
-    skip = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
-            skip |= {id(n) for b in node.body for n in ast.walk(b)}
     out = []
     for node in ast.walk(tree):
-        if id(node) in skip:
-            continue
         if isinstance(node, ast.Import):
             out += [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
@@ -108,3 +103,31 @@ def test_no_script_imports_another_script():
                 parts = name.split(".")
                 if parts[0] == folder and len(parts) > 1 and not parts[1].startswith("_"):
                     raise AssertionError(f"{path} imports {name}")
+
+
+# modules whose imports all sit at the top (none inside a function); the others still have
+# lazy imports to move (issue 28)
+TOP_IMPORTS = (
+    "config.py",
+    "variants.py",
+    "cli.py",
+    "manifest.py",
+    "errors.py",
+    "compile_cache.py",
+    "train/checkpoint.py",
+    "train/config.py",
+)
+
+
+@pytest.mark.parametrize("rel", TOP_IMPORTS)
+def test_imports_sit_at_the_module_top(rel):
+    path = os.path.join(ROOT, "recapa_jax", rel)
+    tree = ast.parse(open(path).read(), path)
+    inner = [
+        n.lineno
+        for f in ast.walk(tree)
+        if isinstance(f, ast.FunctionDef | ast.AsyncFunctionDef)
+        for n in ast.walk(f)
+        if isinstance(n, ast.Import | ast.ImportFrom)
+    ]
+    assert not inner, f"recapa_jax/{rel}: imports inside functions at lines {inner}"
