@@ -18,9 +18,14 @@ plus ``suite`` (which task suite), ``preset``, ``variant`` (names, for the recor
 How a run's config is built (:func:`build_config`), in this order:
 
 1. the preset (:data:`PRESETS`: ``default`` for the CPU, ``paper`` for a GPU, ``tiny``
-   for the end-to-end test), defined here and nowhere else;
-2. the user's ``section.field=value`` overrides (:func:`apply_overrides`), so that an
-   ablation variant sees them (Separate-* splits the user's stage-2 steps);
+   for the end-to-end test, and the BabyAI ones): each preset function here changes the
+   sections' dataclass defaults (the library's small CPU model and optimiser); the
+   ``paper`` preset takes its model and optimiser (Appendix A) from
+   :func:`~recapa_jax.models.config.paper_model_config` and
+   :func:`~recapa_jax.train.config.paper_train_config`;
+2. the user's ``section.field=value`` overrides (:func:`apply_overrides`, validated once
+   all are applied), so that an ablation variant sees them (Separate-* splits the user's
+   stage-2 steps);
 3. the ablation variant (:mod:`recapa_jax.variants`, a function config -> config);
 4. the user's overrides again, so that a user override always wins;
 5. the suite's data-dependent sizes (``model.obs_dim``, ``num_actions``,
