@@ -57,8 +57,9 @@ def _finished_run(folder, manifest):
         step_dir = folder / "checkpoints" / str(step)
         (step_dir / "state").mkdir(parents=True)
         (step_dir / "meta").mkdir()
-        (step_dir / "_CHECKPOINT_METADATA").write_text("{}")
-        (step_dir / "meta" / "metadata").write_text(json.dumps({"format": 1, "step": step}))
+        (step_dir / "commit_success.txt").write_text("done")
+        meta = {"format": 1, "step": step, "content_fingerprint": "0" * 64}
+        (step_dir / "meta" / "metadata").write_text(json.dumps(meta))
     (folder / "checkpoints" / "9999").mkdir()  # stray: not an orbax checkpoint
     return folder
 

@@ -24,11 +24,6 @@ from recapa_jax.train import (
 )
 from recapa_jax.train.checkpoint import inspect_checkpoints
 
-# After a failed TensorStore read, the reads still in flight end on orbax's closed event
-# loop ("Event loop is closed", unraisable); the checkpoint module silences them in a run,
-# but pytest swaps its own unraisable hook in for every test.
-pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
-
 LAST, OLDER, OLDEST = 500, 450, 400  # the default run keeps 3 checkpoints, every 50 steps
 
 
@@ -71,12 +66,9 @@ def test_corrupt_latest_checkpoint_falls_back_to_the_newest_intact_one(run_copy)
     cfg = default_cfg()
     _truncate_arrays(run_copy, LAST)
     ckpt = Checkpointer(os.path.join(run_copy, "checkpoints"), cfg.to_dict(), create=False)
-    assert ckpt.latest_step() == LAST and ckpt.latest_intact_step() == OLDER
+    assert ckpt.latest_step() == LAST  # finalised: only reading its arrays finds the fault
     ckpt.close()
-    scan = inspect_checkpoints(os.path.join(run_copy, "checkpoints"), verify=True)
-    assert scan.latest_step == OLDER and list(scan.corrupt) == [LAST]
-    assert "cannot be read" in scan.corrupt[LAST]
-    # no verify: the structure of step 500 is complete, so it is what a folder check reports
+    # the structure of step 500 is complete, so it is what a folder check reports
     assert inspect_checkpoints(os.path.join(run_copy, "checkpoints")).latest_step == LAST
     with pytest.warns(E.RunWarning) as record:
         state = load_checkpoint(cfg, run_copy)
@@ -140,7 +132,7 @@ def test_stray_entries_under_checkpoints_are_ignored(run_copy):
     (w,) = [r for r in record if issubclass(r.category, E.RunWarning)]
     msg = _one_line(str(w.message))
     assert "123 (not a folder)" in msg and "notes (not a step number)" in msg
-    assert "9999 (a numeric folder without orbax's _CHECKPOINT_METADATA)" in msg
+    assert "9999 (a numeric folder without orbax's commit_success.txt)" in msg
     assert "orbax-checkpoint-tmp" not in msg
     assert ckpt.latest_step() == LAST and ckpt.all_steps() == [OLDEST, OLDER, LAST]
     ckpt.close()
@@ -161,7 +153,7 @@ def test_saving_over_a_stray_folder_and_onto_a_full_disk(run_copy, monkeypatch, 
     with pytest.warns(E.RunWarning, match="moved .*550 .not a checkpoint"):
         ckpt.save(550, state)
     ckpt.wait()
-    assert ckpt.latest_step() == 550 and ckpt.latest_intact_step() == 550
+    assert ckpt.latest_step() == 550 and ckpt.restore(550, state)[1]["step"] == 550  # intact
     assert [n for n in os.listdir(ckpt_dir) if n.startswith(".stray-550-")]
 
     def full_disk(*a, **k):  # TensorStore's way of saying it: an errno inside a message
@@ -199,4 +191,4 @@ def test_mismatched_config_is_one_line_with_the_ways_on(run_copy):
     assert "train.batch_size (" in msg
     assert "--out" in msg and "--overwrite" in msg
     meta = json.load(open(os.path.join(_step_dir(run_copy, LAST), "meta", "metadata")))
-    assert meta["leaf_digests"] and meta["content_fingerprint"]
+    assert len(meta["content_fingerprint"]) == 64
