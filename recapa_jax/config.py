@@ -18,9 +18,14 @@ plus ``suite`` (which task suite), ``preset``, ``variant`` (names, for the recor
 How a run's config is built (:func:`build_config`), in this order:
 
 1. the preset (:data:`PRESETS`: ``default`` for the CPU, ``paper`` for a GPU, ``tiny``
-   for the end-to-end test), defined here and nowhere else;
-2. the user's ``section.field=value`` overrides (:func:`apply_overrides`), so that an
-   ablation variant sees them (Separate-* splits the user's stage-2 steps);
+   for the end-to-end test, and the BabyAI ones): each preset function here changes the
+   sections' dataclass defaults (the library's small CPU model and optimiser); the
+   ``paper`` preset takes its model and optimiser (Appendix A) from
+   :func:`~recapa_jax.models.config.paper_model_config` and
+   :func:`~recapa_jax.train.config.paper_train_config`;
+2. the user's ``section.field=value`` overrides (:func:`apply_overrides`, validated once
+   all are applied), so that an ablation variant sees them (Separate-* splits the user's
+   stage-2 steps);
 3. the ablation variant (:mod:`recapa_jax.variants`, a function config -> config);
 4. the user's overrides again, so that a user override always wins;
 5. the suite's data-dependent sizes (``model.obs_dim``, ``num_actions``,
@@ -39,6 +44,7 @@ import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+from recapa_jax import suites, variants
 from recapa_jax.baselines.ppo import PPOConfig
 from recapa_jax.envs.babyai.config import BabyAIConfig
 from recapa_jax.envs.config import EnvConfig
@@ -423,6 +429,8 @@ def apply_overrides(cfg, overrides: Sequence[str], *, allow_derived: bool = Fals
         for f in dataclasses.fields(cfg)
         if dataclasses.is_dataclass(getattr(cfg, f.name))
     }
+    changes: dict[str, dict] = {}  # section -> {field: value}, later items win
+    items: dict[str, list[str]] = {}  # section -> its overrides (for the error)
     for item in overrides:
         section, field, text = parse_override(item)
         if section not in sections:
@@ -443,25 +451,19 @@ def apply_overrides(cfg, overrides: Sequence[str], *, allow_derived: bool = Fals
                 "and cannot be set"
             )
         ftype = typing.get_type_hints(type(obj))[field]
-        value = _parse(text, ftype, f"override {item!r}")
+        changes.setdefault(section, {})[field] = _parse(text, ftype, f"override {item!r}")
+        items.setdefault(section, []).append(item)
+    # validated once, after every override is applied (a section's checks see all of them)
+    for section, change in changes.items():
         try:
-            sections[section] = dataclasses.replace(obj, **{field: value})
+            sections[section] = dataclasses.replace(sections[section], **change)
         except (ValueError, TypeError) as err:
-            raise ConfigError(f"override {item!r}: {err}") from None
+            named = ", ".join(map(repr, items[section]))
+            raise ConfigError(f"override{'s' * (len(items[section]) > 1)} {named}: {err}") from None
     try:
         return dataclasses.replace(cfg, **sections)
     except (ValueError, TypeError) as err:
         raise ConfigError(f"overrides {list(overrides)}: {err}") from None
-
-
-def override_fields(cfg) -> list[str]:
-    """Every ``section.field`` an override may name (for help texts and errors)."""
-    out = []
-    for f in dataclasses.fields(cfg):
-        sec = getattr(cfg, f.name)
-        if dataclasses.is_dataclass(sec):
-            out += [f"{f.name}.{g.name}" for g in dataclasses.fields(sec) if g.init]
-    return [x for x in out if x not in DERIVED_FIELDS]
 
 
 # ---- putting it together ------------------------------------------------------------------
@@ -486,8 +488,6 @@ def build_config(
 ) -> ExperimentConfig:
     """A run's config: preset, user overrides, variant, user overrides again, derived
     sizes (see the module docstring). Raises :class:`ConfigError` before any work."""
-    from recapa_jax import suites, variants
-
     cfg = with_seed(preset(preset_name), seed)
     cfg = apply_overrides(cfg, overrides)
     try:
@@ -510,7 +510,6 @@ __all__ = [
     "apply_overrides",
     "build_config",
     "default_preset",
-    "override_fields",
     "paper_preset",
     "parse_override",
     "preset",

@@ -15,7 +15,6 @@ from recapa_jax.config import (
     apply_overrides,
     build_config,
     default_preset,
-    override_fields,
     preset,
 )
 
@@ -53,9 +52,6 @@ def test_overrides_reach_every_section():
     assert (cfg.env.num_objects, cfg.data.demos, cfg.correction.top_k) == (5, 100, 3)
     assert (cfg.eval.inject_prob, cfg.ppo.num_envs) == (0.1, 16)
     assert ExperimentConfig.from_dict(cfg.to_dict()) == cfg
-    assert "correction.top_k" in override_fields(cfg) and "model.obs_dim" not in override_fields(
-        cfg
-    )
 
 
 @pytest.mark.parametrize(
@@ -75,6 +71,17 @@ def test_overrides_reach_every_section():
 def test_bad_overrides_name_the_override(bad, match):
     with pytest.raises(ConfigError, match=match):
         apply_overrides(default_preset(), [bad])
+
+
+def test_overrides_are_validated_together_in_either_order():
+    windows = ["model.action_window=12", "model.subgoal_window=16", "model.trajectory_window=24"]
+    for order in (windows, windows[::-1]):
+        cfg = build_config("default", order)
+        assert (cfg.model.action_window, cfg.model.subgoal_window) == (12, 16)
+        assert cfg.model.trajectory_window == 24
+    # the checks still run on the values after every override: one line naming them
+    with pytest.raises(ConfigError, match=r"'model.action_window=12', 'model.subgoal_window=8'"):
+        apply_overrides(default_preset(), ["model.action_window=12", "model.subgoal_window=8"])
 
 
 def test_order_preset_overrides_variant_overrides():

@@ -57,8 +57,9 @@ def _finished_run(folder, manifest):
         step_dir = folder / "checkpoints" / str(step)
         (step_dir / "state").mkdir(parents=True)
         (step_dir / "meta").mkdir()
-        (step_dir / "_CHECKPOINT_METADATA").write_text("{}")
-        (step_dir / "meta" / "metadata").write_text(json.dumps({"format": 1, "step": step}))
+        (step_dir / "commit_success.txt").write_text("done")
+        meta = {"format": 1, "step": step, "content_fingerprint": "0" * 64}
+        (step_dir / "meta" / "metadata").write_text(json.dumps(meta))
     (folder / "checkpoints" / "9999").mkdir()  # stray: not an orbax checkpoint
     return folder
 
@@ -126,9 +127,6 @@ def test_differing_field_refuses_in_one_line_and_touches_nothing(tmp_path):
 
 
 def test_logging_and_checkpoint_cadence_are_not_identity(tmp_path):
-    from recapa_jax.train.checkpoint import RESUME_SAFE_FIELDS
-
-    assert M.VOLATILE_FIELDS == tuple(f"train.{f}" for f in RESUME_SAFE_FIELDS)
     out = _finished_run(tmp_path / "run", _manifest())
     state = M.check_folder(str(out), _manifest(train__progress=False, train__log_every=7))
     assert state.resume
