@@ -32,6 +32,8 @@ choice (the rollout labels each with the oracle: the override ledger).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -93,35 +95,172 @@ def strided_view(window: Window, stride: int) -> Window:
     return jax.tree.map(lambda x: x[stride - 1 :: stride], window) if stride > 1 else window
 
 
-def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
-    """-> :class:`~recapa_jax.rollout.Policy` of functions of :class:`PolicyParams` (only
-    the static part of ``cc`` is used here; its numbers come with the parameters)."""
+class _Static(NamedTuple):
+    """What the policy's functions know statically (they change the compiled program)."""
+
+    m: rm.Recapa
+    cc: corr.CorrectionConfig
+    k: int  # candidates
+    has_sub: bool
+    has_traj: bool
+    can_predict: bool
+    use_action: bool  # the tier is compiled in (traced switches: selected per call)
+    use_sub: bool
+    use_traj: bool
+
+    def on(self, flag, static_flag):
+        """A tier's switch: traced (a knob) or static."""
+        return flag if self.cc.traced_tiers else jnp.bool_(static_flag)
+
+
+def _static(model, cc: corr.CorrectionConfig) -> _Static:
     m = rm.as_model(model)
     cfg = m.config
-    has_sub = "subgoal" in cfg.hpcc_levels
-    has_traj = "trajectory" in cfg.hpcc_levels
+    has_sub, has_traj = "subgoal" in cfg.hpcc_levels, "trajectory" in cfg.hpcc_levels
     can_predict = ("action", "subgoal") in cfg.prediction_pairs
-    # which tiers are compiled in; with traced switches each is selected per call
     traced = cc.traced_tiers
-    use_action = (traced or cc.use_action_tier) and can_predict
-    use_sub = (traced or cc.use_subgoal_tier) and has_sub
-    use_traj = (traced or cc.use_trajectory_tier) and has_traj
-
-    def on(flag, static_flag):
-        """A tier's switch: traced (a knob) or static."""
-        return flag if traced else jnp.bool_(static_flag)
-
-    unknown = cfg.unknown_action
-    k = min(cc.top_k, cfg.num_actions)
     if cc.fixed_subgoal_interval < 0:
         raise ValueError(
             "correction.fixed_subgoal_interval=-1 (from the demonstrations) must be resolved "
             "to a step count before building the policy"
         )
+    return _Static(
+        m=m,
+        cc=cc,
+        k=min(cc.top_k, cfg.num_actions),
+        has_sub=has_sub,
+        has_traj=has_traj,
+        can_predict=can_predict,
+        use_action=(traced or cc.use_action_tier) and can_predict,
+        use_sub=(traced or cc.use_subgoal_tier) and has_sub,
+        use_traj=(traced or cc.use_trajectory_tier) and has_traj,
+    )
 
+
+class _Plan(NamedTuple):
+    believed: jax.Array  # [] the subgoal the agent now believes it is on
+    count: jax.Array  # [] the switch's confirmation count
+    by_planner: jax.Array
+    by_sim: jax.Array
+    reverted: jax.Array
+    align_sub: jax.Array  # [] window-subgoal similarity of the believed subgoal
+
+
+def _plan_position(st: _Static, params, kn, c: PolicyCarry, view, sub_win) -> _Plan:
+    """Where are we in the plan? The planner's completion markers (the paper's LLM
+    markers) always advance the believed subgoal; the subgoal tier adds the learned
+    alignment switch on the subgoal window (``sub_win``: ending at t, a_t unknown)."""
+    cc, cfg = st.cc, st.m.config
+    if cc.fixed_subgoal_interval > 0:  # open loop: a new subgoal every N steps
+        planner_cur = view.t // cc.fixed_subgoal_interval
+    else:
+        planner_cur = view.marker_subgoal
+    planner_cur = jnp.minimum(planner_cur, view.num_subgoals - 1)
+    by_planner = planner_cur > c.believed
+    believed = jnp.maximum(c.believed, planner_cur).astype(jnp.int32)
+    count = c.switch_count
+    by_sim = reverted = jnp.bool_(False)
+    if not st.has_sub:
+        return _Plan(believed, count, by_planner, by_sim, reverted, jnp.float32(0.0))
     prev_mode = cfg.subgoal_window_mode == "previous"
+    sw = strided_view(c.subgoal_win if prev_mode else sub_win, cfg.subgoal_stride)
+    sims = c.sub_text @ rm.subgoal_representation_emb(params, st.m, sw)
+    sims = jnp.where(sw.valid.any(), sims, 0.0)
+    if st.use_sub:
+        b_sw, c_sw, f_sw, r_sw = corr.subgoal_switch(
+            believed,
+            planner_cur,
+            view.num_subgoals,
+            sims,
+            count,
+            kn.switch_threshold,
+            kn.switch_margin,
+            kn.switch_confirm,
+            cc.reversible,
+        )
+        sub_on = st.on(kn.use_subgoal_tier, cc.use_subgoal_tier)
+        believed = jnp.where(sub_on, b_sw, believed)
+        count = jnp.where(sub_on, c_sw, count)
+        by_sim, reverted = f_sw & sub_on, r_sw & sub_on
+    return _Plan(believed, count, by_planner, by_sim, reverted, sims[believed])
 
-    d, stride = cfg.d_model, cfg.subgoal_stride
+
+class _Choice(NamedTuple):
+    index: jax.Array  # [] index of the chosen candidate
+    tier: jax.Array  # [] decision code (correction.TIER_*)
+    retries: jax.Array
+    final_pass: jax.Array  # [K] candidates that passed the action tier's last threshold
+    sim_k: jax.Array  # [K] predicted-subgoal similarity of each candidate
+    scores: jax.Array  # [K] the trajectory tier's scores (0 when it is off)
+
+
+def _action_tier(st: _Static, params, kn, c, win, cands, p_top1, believed) -> _Choice:
+    """The action tier: the first top-K candidate whose predicted subgoal is close enough
+    to the believed one (threshold relaxing per retry), else the top-1."""
+    cc, k = st.cc, st.k
+    sim_k = jnp.zeros(k)
+    if st.can_predict:
+        z_hat = rm.candidate_subgoal_predictions(params, st.m, win, cands)  # [K, d]
+        sim_k = z_hat @ c.sub_text[believed]
+    if not st.use_action:
+        zero = jnp.int32(0)
+        plain = jnp.int32(corr.TIER_PLAIN)
+        return _Choice(zero, plain, zero, jnp.zeros(k, bool), sim_k, jnp.zeros(k))
+    a_idx, accepted, retries, final_pass = corr.action_tier(
+        sim_k,
+        kn.action_threshold,
+        kn.relax_step,
+        cc.retries,
+        p_top1,
+        kn.action_gate,
+        kn.action_margin,
+    )
+    tier = jnp.where(accepted, corr.TIER_ACTION, corr.TIER_ACTION_FALLBACK)
+    act_on = st.on(kn.use_action_tier, cc.use_action_tier)
+    return _Choice(
+        index=jnp.where(act_on, a_idx, 0).astype(jnp.int32),
+        tier=jnp.where(act_on, tier, corr.TIER_PLAIN),
+        retries=jnp.where(act_on, retries, 0),
+        final_pass=final_pass & act_on,
+        sim_k=sim_k,
+        scores=jnp.zeros(k),
+    )
+
+
+def _trajectory_tier(st: _Static, params, kn, c, traj_win, cands, top_logits, p_top1, ch):
+    """The trajectory tier re-scores the candidates by -S_eps(mu(candidate), nu)."""
+    cc = st.cc
+    tok, tok_w = rm.candidate_trajectory_tokens(params, st.m, traj_win, cands)
+    scores = candidate_trajectory_scores(
+        tok, tok_w, c.nu, c.nu_w, epsilon=cc.sinkhorn_epsilon, num_iters=cc.sinkhorn_iters
+    )
+    t_idx, fell_back = corr.trajectory_tier(
+        scores,
+        ch.final_pass,
+        top_logits,
+        ch.sim_k,
+        kn.trajectory_threshold,
+        ch.index,
+        p_top1,
+        kn.trajectory_gate,
+        kn.trajectory_margin,
+        cc.trajectory_fallback,
+    )
+    traj_on = st.on(kn.use_trajectory_tier, cc.use_trajectory_tier)
+    t_tier = jnp.where(fell_back, corr.TIER_TRAJECTORY_FALLBACK, corr.TIER_TRAJECTORY)
+    return ch._replace(
+        index=jnp.where(traj_on, t_idx, ch.index).astype(jnp.int32),
+        tier=jnp.where(traj_on, t_tier, ch.tier),
+        scores=jnp.where(traj_on, scores, 0.0),
+    )
+
+
+def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
+    """-> :class:`~recapa_jax.rollout.Policy` of functions of :class:`PolicyParams` (only
+    the static part of ``cc`` is used here; its numbers come with the parameters)."""
+    st = _static(model, cc)
+    m, cfg = st.m, st.m.config
+    unknown, d = cfg.unknown_action, cfg.d_model
 
     def init(pp: PolicyParams, key, view):
         del key
@@ -130,8 +269,8 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
         sub_pooled = rm.text_pooled(params, m, view.subgoal_tokens)
         return PolicyCarry(
             action_win=empty_window(cfg.action_window_len, d, unknown),
-            subgoal_win=empty_window(cfg.subgoal_window, d, unknown) if has_sub else None,
-            traj_win=empty_window(cfg.trajectory_window, d, unknown) if has_traj else None,
+            subgoal_win=empty_window(cfg.subgoal_window, d, unknown) if st.has_sub else None,
+            traj_win=empty_window(cfg.trajectory_window, d, unknown) if st.has_traj else None,
             nu=nu,
             nu_w=nu_w,
             sub_text=l2_normalize(sub_pooled),
@@ -144,132 +283,40 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
     def act(pp: PolicyParams, c: PolicyCarry, view, key):
         del key
         params, kn = pp.model, pp.knobs
-        last = view.num_subgoals - 1
         emb = rm.step_embeddings(params, m, view.obs)  # once per step and level
         win = append_step(c.action_win, emb["action"], unknown)
-        sub_win = append_step(c.subgoal_win, emb["subgoal"], unknown) if has_sub else None
-        traj_win = append_step(c.traj_win, emb["trajectory"], unknown) if has_traj else None
-
-        # --- where are we in the plan? ------------------------------------------
-        # The planner's completion markers (the paper's LLM markers) always advance
-        # the believed subgoal; the subgoal tier adds the learned alignment switch.
-        if cc.fixed_subgoal_interval > 0:  # open loop: a new subgoal every N steps
-            planner_cur = view.t // cc.fixed_subgoal_interval
-        else:
-            planner_cur = view.marker_subgoal
-        planner_cur = jnp.minimum(planner_cur, last)
-        by_planner = planner_cur > c.believed
-        believed = jnp.maximum(c.believed, planner_cur).astype(jnp.int32)
-        count = c.switch_count
-        by_sim = reverted = jnp.bool_(False)
-        align_sub = jnp.float32(0.0)
-        if has_sub:
-            sw = strided_view(c.subgoal_win if prev_mode else sub_win, stride)
-            z_s = rm.subgoal_representation_emb(params, m, sw)
-            sims = c.sub_text @ z_s
-            sims = jnp.where(sw.valid.any(), sims, 0.0)
-            if use_sub:
-                b_sw, c_sw, f_sw, r_sw = corr.subgoal_switch(
-                    believed,
-                    planner_cur,
-                    view.num_subgoals,
-                    sims,
-                    count,
-                    kn.switch_threshold,
-                    kn.switch_margin,
-                    kn.switch_confirm,
-                    cc.reversible,
-                )
-                sub_on = on(kn.use_subgoal_tier, cc.use_subgoal_tier)
-                believed = jnp.where(sub_on, b_sw, believed)
-                count = jnp.where(sub_on, c_sw, count)
-                by_sim, reverted = f_sw & sub_on, r_sw & sub_on
-            align_sub = sims[believed]
-        switched = (believed != c.believed) | by_planner
-        logits = rm.policy_logits(params, m, win, c.prompt_pooled, c.sub_pooled[believed])
-        top_logits, cands = jax.lax.top_k(logits, k)
+        sub_win = append_step(c.subgoal_win, emb["subgoal"], unknown) if st.has_sub else None
+        traj_win = append_step(c.traj_win, emb["trajectory"], unknown) if st.has_traj else None
+        plan = _plan_position(st, params, kn, c, view, sub_win)
+        logits = rm.policy_logits(params, m, win, c.prompt_pooled, c.sub_pooled[plan.believed])
+        top_logits, cands = jax.lax.top_k(logits, st.k)
         p_top1 = jax.nn.softmax(logits)[cands[0]]
-
-        # --- action tier --------------------------------------------------------
-        if can_predict:
-            z_hat = rm.candidate_subgoal_predictions(params, m, win, cands)  # [K, d]
-            sim_k = z_hat @ c.sub_text[believed]
-        else:
-            sim_k = jnp.zeros(k)
-        if use_action:
-            a_idx, accepted, retries, final_pass = corr.action_tier(
-                sim_k,
-                kn.action_threshold,
-                kn.relax_step,
-                cc.retries,
-                p_top1,
-                kn.action_gate,
-                kn.action_margin,
-            )
-            tier = jnp.where(accepted, corr.TIER_ACTION, corr.TIER_ACTION_FALLBACK)
-            act_on = on(kn.use_action_tier, cc.use_action_tier)
-            a_idx = jnp.where(act_on, a_idx, 0).astype(jnp.int32)
-            retries = jnp.where(act_on, retries, 0)
-            final_pass = final_pass & act_on
-            tier = jnp.where(act_on, tier, corr.TIER_PLAIN)
-        else:
-            a_idx, retries = jnp.int32(0), jnp.int32(0)
-            final_pass = jnp.zeros(k, bool)
-            tier = jnp.int32(corr.TIER_PLAIN)
-        action_choice = cands[a_idx]
-
-        # --- trajectory tier ----------------------------------------------------
-        scores = jnp.zeros(k)
-        if use_traj:
-            tok, tok_w = rm.candidate_trajectory_tokens(params, m, traj_win, cands)
-            scores = candidate_trajectory_scores(
-                tok,
-                tok_w,
-                c.nu,
-                c.nu_w,
-                epsilon=cc.sinkhorn_epsilon,
-                num_iters=cc.sinkhorn_iters,
-            )
-            t_idx, fell_back = corr.trajectory_tier(
-                scores,
-                final_pass,
-                top_logits,
-                sim_k,
-                kn.trajectory_threshold,
-                a_idx,
-                p_top1,
-                kn.trajectory_gate,
-                kn.trajectory_margin,
-                cc.trajectory_fallback,
-            )
-            traj_on = on(kn.use_trajectory_tier, cc.use_trajectory_tier)
-            t_tier = jnp.where(fell_back, corr.TIER_TRAJECTORY_FALLBACK, corr.TIER_TRAJECTORY)
-            a_idx = jnp.where(traj_on, t_idx, a_idx).astype(jnp.int32)
-            tier = jnp.where(traj_on, t_tier, tier)
-            scores = jnp.where(traj_on, scores, 0.0)
-        action = cands[a_idx]
-        align_traj = scores[a_idx] if use_traj else jnp.float32(0.0)
+        ch = _action_tier(st, params, kn, c, win, cands, p_top1, plan.believed)
+        action_choice = cands[ch.index]
+        if st.use_traj:
+            ch = _trajectory_tier(st, params, kn, c, traj_win, cands, top_logits, p_top1, ch)
+        action = cands[ch.index]
         extras = {
-            "tier": jnp.asarray(tier, jnp.int32),
-            "rank": a_idx.astype(jnp.int32),
-            "retries": jnp.asarray(retries, jnp.int32),
-            "switched": switched,
-            "switch_by_planner": by_planner,
-            "switch_by_similarity": by_sim,
-            "switch_reverted": reverted,
-            "believed_subgoal": believed,
+            "tier": jnp.asarray(ch.tier, jnp.int32),
+            "rank": ch.index.astype(jnp.int32),
+            "retries": jnp.asarray(ch.retries, jnp.int32),
+            "switched": (plan.believed != c.believed) | plan.by_planner,
+            "switch_by_planner": plan.by_planner,
+            "switch_by_similarity": plan.by_sim,
+            "switch_reverted": plan.reverted,
+            "believed_subgoal": plan.believed,
             "p_top1": p_top1,
-            "align_action": sim_k[a_idx],
-            "align_subgoal": align_sub,
-            "align_trajectory": align_traj,
+            "align_action": ch.sim_k[ch.index],
+            "align_subgoal": plan.align_sub,
+            "align_trajectory": ch.scores[ch.index] if st.use_traj else jnp.float32(0.0),
             "decision_actions": jnp.stack([cands[0], action_choice, action]).astype(jnp.int32),
         }
         carry = c.replace(
             action_win=win,
             subgoal_win=sub_win,
             traj_win=traj_win,
-            believed=believed,
-            switch_count=count,
+            believed=plan.believed,
+            switch_count=plan.count,
         )
         return action, carry, extras
 
