@@ -31,7 +31,7 @@ from benchmarks._timing import device_info, time_fn, write_json
 from recapa_jax.inference.correction import TIER_SETTINGS as VARIANTS
 
 
-def policy_step_flops(preset: str, variant: str, num_envs: int = 8) -> float:
+def policy_step_flops(preset: str, variant: str, overrides=(), num_envs: int = 8) -> float:
     """XLA-counted FLOPs of one policy step (act + observe) per environment."""
     import jax.numpy as jnp
 
@@ -40,7 +40,7 @@ def policy_step_flops(preset: str, variant: str, num_envs: int = 8) -> float:
     from recapa_jax.models import recapa as rm
     from recapa_jax.rollout import AgentView
 
-    cfg = build_config(preset)
+    cfg = build_config(preset, list(overrides))
     mc = cfg.model
     cc = dataclasses.replace(cfg.correction, traced_tiers=False).tiers(variant)
     policy = make_policy(mc, cc)
@@ -66,9 +66,9 @@ def policy_step_flops(preset: str, variant: str, num_envs: int = 8) -> float:
     return float(cost["flops"]) / n
 
 
-def flops_table(presets, variants) -> list[dict]:
+def flops_table(presets, variants, overrides=()) -> list[dict]:
     rows = [
-        dict(preset=p, variant=v, mflop_per_episode_step=policy_step_flops(p, v) / 1e6)
+        dict(preset=p, variant=v, mflop_per_episode_step=policy_step_flops(p, v, overrides) / 1e6)
         for p in presets
         for v in variants
     ]
@@ -90,6 +90,7 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="small CPU configuration")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--flops", default="", help="presets whose policy FLOPs to report")
+    p.add_argument("--set", action="append", default=[], help="config override for --flops")
     p.add_argument("--json", default=os.path.join("results", "rollout_throughput.json"))
     args = p.parse_args(argv)
     envs_n = [int(x) for x in (args.envs or ("8,32" if args.quick else "256,1024,4096")).split(",")]
@@ -99,7 +100,7 @@ def main(argv=None) -> int:
     bad = [v for v in variants if v not in VARIANTS]
     if bad or any(n < 1 for n in envs_n) or steps < 1:
         raise SystemExit(f"error: bad --variants {bad} / --envs {envs_n} / --steps {steps}")
-    flops = flops_table(args.flops.split(","), variants) if args.flops else []
+    flops = flops_table(args.flops.split(","), variants, args.set) if args.flops else []
 
     from recapa_jax import envs, rollout
     from recapa_jax.config import build_config
@@ -143,6 +144,7 @@ def main(argv=None) -> int:
             "device": device_info(),
             "rows": rows,
             "flops": flops,
+            "overrides": args.set,
             "command": "benchmarks.rollout_throughput",
         },
     )
