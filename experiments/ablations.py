@@ -22,7 +22,7 @@ import os
 import sys
 import time
 
-from recapa_jax import cli, compile_cache
+from recapa_jax import cli, compile_cache, run_lock
 from recapa_jax.errors import DEBUG_HELP, run_cli
 
 
@@ -89,6 +89,11 @@ def _main(argv) -> int:
     # (each pair has its own finished marker under runs/)
     base = cli.config_from_args(args, variant="full", seed=0)
     base = base.replace(seed=-1, train=base.train.replace(seed=-1))
+    with run_lock.hold(out):
+        return _run(args, argv, configs, base, out)
+
+
+def _run(args, argv, configs, base, out) -> int:
     cli.claim_folder("experiments.ablations", {"base": base}, out, args.overwrite, print)
     compile_cache.enable()
 

@@ -17,7 +17,7 @@ import argparse
 import os
 import sys
 
-from recapa_jax import cli
+from recapa_jax import cli, run_lock
 from recapa_jax.config import PRESETS
 from recapa_jax.errors import DEBUG_HELP, UsageError, run_cli
 
@@ -57,12 +57,12 @@ def _main(argv) -> int:
             f"--preset {args.preset}: not a BabyAI preset; expected one of "
             f"{', '.join(p for p in BABYAI_PRESETS if p in PRESETS)}"
         )
-    return cli.run_main_jobs(
-        "experiments.train_babyai",
-        args,
-        out_of=lambda cfg: os.path.join("results", f"train_babyai_{cfg.env.level}_{args.preset}"),
-        front=[f"env.level={args.level}"] if args.level is not None else [],
-    )
+    if args.level is not None:
+        args.set = [f"env.level={args.level}", *args.set]
+    cfg = cli.config_from_args(args)  # a bad value fails before the lock creates the folder
+    out = args.out or os.path.join("results", f"train_babyai_{cfg.env.level}_{args.preset}")
+    with run_lock.hold(out, echo=lambda s: print(s, flush=True)):
+        return cli.run_main_jobs("experiments.train_babyai", args, out_of=lambda c: out)
 
 
 if __name__ == "__main__":

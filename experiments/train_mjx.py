@@ -11,7 +11,8 @@ Outputs in ``--out`` (default ``results/train_mjx_<preset>``) are listed there.
 The folder's identity is its ``manifest.json`` (every config section of every seed and
 the package versions, :mod:`recapa_jax.manifest`): a rerun with an identical manifest
 resumes (training from its latest intact checkpoint), a rerun with any other setting is
-refused before anything is written (``--out`` elsewhere, or ``--overwrite``). Errors are
+refused before anything is written (``--out`` elsewhere, or ``--overwrite``). A folder
+another run is writing is refused (:mod:`recapa_jax.run_lock`). Errors are
 one line (exit 2 for a bad option, 1 for a runtime fault; ``--debug`` for the traceback).
 """
 
@@ -21,7 +22,7 @@ import argparse
 import os
 import sys
 
-from recapa_jax import cli
+from recapa_jax import cli, run_lock
 from recapa_jax.errors import DEBUG_HELP, run_cli
 
 
@@ -45,11 +46,10 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
     args = parse_args(argv)
-    return cli.run_main_jobs(
-        "experiments.train_mjx",
-        args,
-        out_of=lambda cfg: os.path.join("results", f"train_mjx_{args.preset}"),
-    )
+    cli.config_from_args(args)  # a bad value fails before the lock creates the folder
+    out = args.out or os.path.join("results", f"train_mjx_{args.preset}")
+    with run_lock.hold(out, echo=lambda s: print(s, flush=True)):
+        return cli.run_main_jobs("experiments.train_mjx", args, out_of=lambda cfg: out)
 
 
 if __name__ == "__main__":

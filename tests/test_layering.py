@@ -34,6 +34,7 @@ RANK = {
     "suites": 8,
     "reporting": 9,
     "manifest": 9.5,
+    "run_lock": 9.6,
     "config": 10,
     "pipeline": 11,
     "sweep": 12,
