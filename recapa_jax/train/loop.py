@@ -7,11 +7,19 @@ Steps are numbered globally from 0 across stages; step s draws its batch from
 is killed and resumed from a checkpoint repeats exactly the losses of an uninterrupted
 run. Each phase starts a fresh optimiser state (its own warm-up + cosine schedule); a
 checkpoint taken after step s holds the optimiser state of the phase of step s - 1.
+
+Preemption: a SIGTERM or SIGINT during the steps finishes the current step, saves a
+checkpoint, prints one line (where it stopped, how to resume) and raises
+:class:`Preempted` (exit code 128 + the signal: 143 / 130); the rerun resumes there.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import sys
+import threading
 import warnings
 from dataclasses import dataclass
 
@@ -67,6 +75,50 @@ def phase_of(phases: list[Phase], step: int) -> Phase:
         if ph.start <= step < ph.end:
             return ph
     raise ValueError(f"step {step} outside the run's {phases[-1].end} steps")
+
+
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+
+class Preempted(SystemExit):
+    """Training stopped by a signal after saving a checkpoint; ``code`` 128 + signal."""
+
+
+@contextlib.contextmanager
+def _catch_stop_signals():
+    """While active, SIGTERM / SIGINT append their number to the yielded list instead of
+    ending the process; the first restores the previous handlers, so a second acts as
+    usual. Outside the main thread (no handlers can be installed) nothing is caught."""
+    caught: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield caught
+        return
+    previous = {s: signal.getsignal(s) or signal.SIG_DFL for s in STOP_SIGNALS}
+
+    def handler(signum, frame):
+        caught.append(signum)
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+    for s in STOP_SIGNALS:
+        signal.signal(s, handler)
+    try:
+        yield caught
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def _stop_requested(caught: list, step: int, every: int) -> bool:
+    """Whether a stop signal reached this process (with several processes: any of them,
+    asked every ``every`` steps so that all stop after the same step)."""
+    if jax.process_count() == 1:
+        return bool(caught)
+    if step % every:
+        return False
+    from jax.experimental import multihost_utils
+
+    return bool(np.any(multihost_utils.process_allgather(np.int32(bool(caught)))))
 
 
 @dataclass
@@ -164,8 +216,8 @@ def train(
                 ckpt.manager.reload()
     log_dir = os.path.join(workdir, "tb") if workdir is not None else None
     logger = MetricLogger(log_dir, phases[-1].end, start, tc.progress)
-    trace_counts, stopped, last_saved = {}, False, start
-    with warnings.catch_warnings():
+    trace_counts, stopped, last_saved, done, preempted = {}, False, start, start, False
+    with warnings.catch_warnings(), _catch_stop_signals() as caught:
         # CPU cannot always reuse donated buffers; that is harmless.
         warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
         for ph in phases:
@@ -206,21 +258,38 @@ def train(
                     logger.flush(
                         {"train/lr": float(schedule(s - ph.start)), "train/stage": ph.stage}
                     )
-                if ckpt is not None and ckpt.should_save(done):
+                preempted = _stop_requested(caught, done, tc.log_every)
+                if ckpt is not None and (preempted or ckpt.should_save(done)):
                     logger.flush()
                     ckpt.save(done, state, {"phase": ph.index})
                     last_saved = done
+                if preempted:
+                    break
             trace_counts[f"phase {ph.index} train"] = train_fn.trace_count()
             trace_counts[f"phase {ph.index} sample"] = sample_fn.trace_count()
-            if stopped:
+            if stopped or preempted:
                 break
     logger.flush()
+    preempted = preempted or _stop_requested(caught, 0, 1)  # caught after the last step
     if ckpt is not None:
         final = int(np.asarray(jax.device_get(state.step.addressable_data(0))))
         if not stopped and final != last_saved:
             ckpt.save(final, state, {"phase": phases[-1].index})
         ckpt.close()
     logger.close()
+    if preempted:
+        sig = caught[0] if caught else signal.SIGTERM
+        where = "no checkpoint (no workdir): the steps are lost"
+        if ckpt is not None:
+            where = f"checkpoint in {ckpt.directory}; rerun the same command to resume"
+        if jax.process_index() == 0:
+            print(
+                f"stopped by {signal.Signals(sig).name} after step {done} of "
+                f"{phases[-1].end}: {where}",
+                file=sys.stderr,
+                flush=True,
+            )
+        raise Preempted(128 + sig)
     return TrainResult(state, logger.history, model, cfg, stopped, trace_counts)
 
 
