@@ -14,6 +14,12 @@ resumes (training from its latest intact checkpoint), a rerun with any other set
 refused before anything is written (``--out`` elsewhere, or ``--overwrite``). A folder
 another run is writing is refused (:mod:`recapa_jax.run_lock`). Errors are
 one line (exit 2 for a bad option, 1 for a runtime fault; ``--debug`` for the traceback).
+
+Several processes (hosts): set ``RECAPA_COORDINATOR=host:port``,
+``RECAPA_NUM_PROCESSES`` and ``RECAPA_PROCESS_ID`` (or run under SLURM's ``srun``) and
+start the same command in every process; training and the evaluation rollouts use
+every process's devices and process 0 alone writes ``--out`` (README, "Several GPUs
+and several hosts").
 """
 
 from __future__ import annotations
@@ -22,8 +28,11 @@ import argparse
 import os
 import sys
 
+import jax
+
 from recapa_jax import cli, run_lock
-from recapa_jax.errors import DEBUG_HELP, run_cli
+from recapa_jax.errors import DEBUG_HELP, UsageError, run_cli
+from recapa_jax.train.sharding import initialize_distributed
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -46,10 +55,29 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
     args = parse_args(argv)
+    initialize_distributed()  # before any JAX call: RECAPA_COORDINATOR/... or SLURM's
+    primary = jax.process_index() == 0
+    if jax.process_count() > 1 and args.seeds != 1:
+        raise UsageError(f"--seeds {args.seeds}: a multi-process run takes one seed")
     cli.config_from_args(args)  # a bad value fails before the lock creates the folder
     out = args.out or os.path.join("results", f"train_mjx_{args.preset}")
+    if not primary:
+        return _follow(args, out)
     with run_lock.hold(out, echo=lambda s: print(s, flush=True)):
         return cli.run_main_jobs("experiments.train_mjx", args, out_of=lambda cfg: out)
+
+
+def _follow(args, out) -> int:
+    """Process k > 0 of a multi-process run: the same main job, writing and printing
+    nothing (process 0 holds the lock, claims the folder and writes it)."""
+    from recapa_jax import compile_cache, pipeline
+
+    args.set = (["eval.per_tier=true"] if args.per_tier else []) + args.set
+    cfg = cli.config_from_args(args)
+    compile_cache.enable()
+    cfg = cfg.replace(train=cfg.train.replace(progress=False))
+    pipeline.run_main_job(cfg, out, progress=False, echo=lambda s: None)
+    return 0
 
 
 if __name__ == "__main__":

@@ -22,23 +22,40 @@ suite (:mod:`recapa_jax.suites`) supplies what is benchmark-specific. The pieces
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import time
+import types
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 
+from recapa_jax import metrics as M
 from recapa_jax import suites
-from recapa_jax import variants as variants_lib
+from recapa_jax.calibration import calibrate, fit_switch_on_rollouts
 from recapa_jax.config import ExperimentConfig
+from recapa_jax.data import demos as demos_lib
+from recapa_jax.envs.tasks import episode_family
+from recapa_jax.errors import UsageError
 from recapa_jax.inference.correction import CorrectionConfig
-from recapa_jax.train.loop import TrainResult, train
+from recapa_jax.metrics.estimators.bootstrap import bootstrap_weights
+from recapa_jax.models.recapa import Recapa
+from recapa_jax.reporting import files, plots
+from recapa_jax.reporting.seeds import run_arrays, seeds_report
+from recapa_jax.reporting.tables import main_job_markdown
+from recapa_jax.summaries import override_ledger, step_table
+from recapa_jax.train.loop import TrainResult, load_checkpoint, train
 from recapa_jax.train.offline import offline_accuracies
+from recapa_jax.train.sharding import barrier, make_mesh, process_rows, to_host
 
 TIERS = ("action", "subgoal", "trajectory")
+# correction.fixed_subgoal_interval's "HIRO's interval, from the data" (the value
+# recapa_jax.variants.HIRO_FROM_DATA sets; not imported: the pipeline needs no registry)
+HIRO_FROM_DATA = -1
 
 
 def held_out_split(episodes, data_cfg):
@@ -60,7 +77,7 @@ def hiro_interval(train_episodes) -> int:
 
 def resolve_correction(cc: CorrectionConfig, train_episodes) -> CorrectionConfig:
     """A correction with its data-derived values filled in (HIRO's interval, -1)."""
-    if cc.fixed_subgoal_interval == variants_lib.HIRO_FROM_DATA:
+    if cc.fixed_subgoal_interval == HIRO_FROM_DATA:
         return dataclasses.replace(cc, fixed_subgoal_interval=hiro_interval(train_episodes))
     return cc
 
@@ -81,8 +98,6 @@ def fit_correction(cfg: ExperimentConfig, model, params, calibration_episodes):
     """The run's correction with its numbers fitted on the calibration split
     (:func:`recapa_jax.calibration.calibrate`), or as configured when
     ``correction.calibrate`` is off or no tier runs. -> (CorrectionConfig, report)."""
-    from recapa_jax.calibration import calibrate
-
     cc = cfg.correction
     if not cc.calibrate or not cc.any_tier or calibration_episodes is None:
         return cc, {"calibrated": False}
@@ -97,9 +112,6 @@ def check_switch_on_rollouts(cfg: ExperimentConfig, model, params, cc: Correctio
     given) when the correction is not calibrated, the check is off, the tier is off or
     already never switches, or the schedule is open-loop. -> (CorrectionConfig, report).
     """
-    from recapa_jax.calibration import fit_switch_on_rollouts
-    from recapa_jax.summaries import override_ledger
-
     if not (
         cc.calibrate
         and cc.switch_rollout_check
@@ -136,13 +148,13 @@ def train_model(
     result = train(cfg.training(), train_episodes, neg_fn=suite.neg_fn, workdir=workdir)
     if cfg.train.on_policy_rounds:
         result = on_policy_finetune(cfg, result, train_episodes, workdir, echo)
+    if jax.process_count() > 1:  # sharded over every process: this process's own copy
+        result.state = result.state.replace(params=to_host(result.params))
     return result
 
 
 def local_mesh(num_tasks: int, echo: Callable[[str], None] | None = None):
     """A mesh over the local devices when the tasks split evenly over them, else None."""
-    from recapa_jax.train.sharding import make_mesh
-
     n_dev = jax.local_device_count()
     if n_dev > 1 and num_tasks % n_dev == 0:
         return make_mesh(jax.local_devices())
@@ -168,9 +180,6 @@ def episode_metrics(logs, label: str, seed: int, resamples: int):
     """EPR / PAC (both levels, bootstrap CIs over episodes) of a run's rollout logs,
     from the padded episode arrays: context = the step's subgoal, the task's horizon
     and the episode's task family."""
-    from recapa_jax import metrics as M
-    from recapa_jax.envs.tasks import episode_family
-
     valid = np.asarray(logs.valid)
     return M.metrics_from_arrays(
         {"action": np.asarray(logs.error_action), "subgoal": np.asarray(logs.error_subgoal)},
@@ -266,8 +275,6 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
     action head) stays frozen. Losses: the ranking terms and the subgoal alignment."""
     suite = suites.get(cfg.suite)
     if not hasattr(suite, "on_policy_episodes"):
-        from recapa_jax.errors import UsageError
-
         raise UsageError(
             f"train.on_policy_rounds={cfg.train.on_policy_rounds}: the {cfg.suite} suite "
             "cannot roll the policy out for on-policy labels yet (set it to 0)"
@@ -356,22 +363,24 @@ def run_main_job(
     recapa_jax.metrics``), ``metrics.json``, ``results.md`` and plots
     (``success_vs_horizon.png``, ``epr_pac_vs_k.png``, ``pac_vs_length.png``,
     ``correction_trace.png``, ``success_by_regime.png``).
-    """
-    from recapa_jax import metrics as M
-    from recapa_jax.reporting import files, plots
-    from recapa_jax.reporting.tables import main_job_markdown
-    from recapa_jax.summaries import override_ledger, step_table
 
+    With several processes (``jax.distributed``) every process runs the job: training
+    is sharded over every process's devices, each process rolls out its block of the
+    evaluation tasks on its own devices (the logs are gathered), and process 0 alone
+    echoes and writes ``out``.
+    """
     t_start = time.time()
+    writer = jax.process_index() == 0
+    echo = echo if writer else (lambda s: None)
+    barrier("recapa_main_job")  # process 0 has claimed the folder
+    rows = process_rows(cfg.eval.episodes)  # this process's evaluation tasks
     suite = suites.get(cfg.suite)
-    os.makedirs(out, exist_ok=True)
-    config_path = os.path.join(out, "config.json")
-    config_doc = {**cfg.to_dict(), "devices": [str(d) for d in jax.devices()]}
-    files.write_json(config_path, config_doc)
     # 1. demonstrations (held-out tenth for the offline accuracies) and calibration split
     echo(f"[1/4] expert demonstrations: {cfg.data.demos} episodes")
     eps = suite.demonstrations(cfg, progress=progress)
-    suite.save_demonstrations(os.path.join(out, "demos.npz"), eps, cfg)
+    if writer:
+        os.makedirs(out, exist_ok=True)
+        suite.save_demonstrations(os.path.join(out, "demos.npz"), eps, cfg)
     train_eps, held_eps = held_out_split(eps, cfg.data)
     cal_eps = None
     if cfg.correction.calibrate and cfg.correction.any_tier and cfg.data.calibration:
@@ -393,9 +402,6 @@ def run_main_job(
         models["low_data"] = prepare_model(
             cfg, "low_data", low_eps, held_eps, cal_eps, os.path.join(out, "low_data"), echo
         )
-    config_doc["calibrated_correction"] = {
-        name: dataclasses.asdict(m.correction) for name, m in models.items()
-    }
     # the subgoal switch, per regime, on the policy's own calibration rollouts
     model_of = {r: models["low_data" if r == "low_data" else "main"] for r in cfg.eval.regimes}
     corrections, switch_checks = {}, {}
@@ -410,11 +416,15 @@ def run_main_job(
                 f"{chk['switches']} switches, {chk['caught_up']} caught up, "
                 f"{chk['premature']} premature -> {'kept' if chk['kept'] else 'off'}"
             )
-    config_doc["correction_by_regime"] = {r: dataclasses.asdict(c) for r, c in corrections.items()}
-    files.write_json(config_path, config_doc)
+    config_doc = {
+        **cfg.to_dict(),
+        "devices": [str(d) for d in jax.devices()],
+        "calibrated_correction": {n: dataclasses.asdict(m.correction) for n, m in models.items()},
+        "correction_by_regime": {r: dataclasses.asdict(c) for r, c in corrections.items()},
+    }
     # 3. evaluation rollouts: every regime x run on the same tasks
-    tasks = suite.eval_tasks(cfg)
-    mesh = local_mesh(cfg.eval.episodes, echo)
+    tasks = suite.eval_tasks(cfg)[rows]
+    mesh = local_mesh(len(tasks), echo)
     n_runs = len(evaluation_runs(cfg))
     echo(
         f"[3/4] evaluation: {cfg.eval.episodes} held-out tasks x {n_runs} runs x "
@@ -427,11 +437,7 @@ def run_main_job(
         for i, (name, cc) in enumerate(evaluation_runs(cfg, corrections[regime]).items()):
             t0 = time.time()
             run = suite.evaluator(cfg, tm.model, cc, mesh)
-            lg = run(tm.params, tasks, pert)
-            logs[regime][name] = lg
-            stem = _log_name(regime, name)
-            files.write_npz(os.path.join(out, f"logs_{stem}.npz"), files.flatten_logs(lg))
-            files.write_jsonl(os.path.join(out, f"steps_{stem}.jsonl"), step_table(lg))
+            lg = logs[regime][name] = _gathered(run(tm.params, tasks, pert))
             summaries[regime][name] = suite.summarize_success(lg, seed=cfg.seed)
             metric_results[regime][name] = episode_metrics(
                 lg, name, cfg.seed + i, cfg.eval.resamples
@@ -487,19 +493,6 @@ def run_main_job(
         "wall_seconds": wall,
         "train_trace_counts": {name: m.result.trace_counts for name, m in models.items()},
     }
-    files.write_json(os.path.join(out, "metrics.json"), payload)
-    plots.plot_success_vs_horizon(summaries[clean], os.path.join(out, "success_vs_horizon.png"))
-    M.plot_curves(
-        list(metric_results[clean].values()),
-        os.path.join(out, "epr_pac_vs_k.png"),
-        labels=list(metric_results[clean]),
-    )
-    plots.plot_pac_vs_length(grouped, os.path.join(out, "pac_vs_length.png"))
-    plots.plot_success_by_regime(summaries, os.path.join(out, "success_by_regime.png"))
-    on = logs[clean]["correction_on"]
-    ea = np.asarray(on.error_action)
-    ep = int(np.argmax(ea.sum(-1) > 0)) if ea.any() else 0
-    plots.plot_correction_trace(on, ep, os.path.join(out, "correction_trace.png"))
     text = main_job_markdown(
         summaries,
         metric_dicts,
@@ -510,8 +503,7 @@ def run_main_job(
         title=suite.title(cfg),
         switch_checks=switch_checks,
     )
-    files.write_text(os.path.join(out, "results.md"), text)
-    return MainJobResult(
+    result = MainJobResult(
         config=cfg,
         models=models,
         summaries=summaries,
@@ -522,6 +514,48 @@ def run_main_job(
         markdown=text,
         wall_seconds=wall,
     )
+    if writer:
+        write_main_job(out, result, config_doc)
+    return result
+
+
+def _gathered(logs):
+    """This process's block of rollout logs -> every process's, concatenated along N."""
+    if jax.process_count() == 1:
+        return logs
+    barrier("recapa_gather_logs")  # the processes may finish their blocks far apart
+    return jax.tree.map(
+        lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), logs
+    )
+
+
+def write_main_job(out: str, result: MainJobResult, config_doc: dict) -> None:
+    """The main job's files (see :func:`run_main_job`) from its results."""
+    files.write_json(os.path.join(out, "config.json"), config_doc)
+    for regime, by_run in result.logs.items():
+        for name, lg in by_run.items():
+            stem = _log_name(regime, name)
+            files.write_npz(os.path.join(out, f"logs_{stem}.npz"), files.flatten_logs(lg))
+            files.write_jsonl(os.path.join(out, f"steps_{stem}.jsonl"), step_table(lg))
+    files.write_json(os.path.join(out, "metrics.json"), result.payload)
+    clean = result.config.eval.regimes[0]
+    plots.plot_success_vs_horizon(
+        result.summaries[clean], os.path.join(out, "success_vs_horizon.png")
+    )
+    M.plot_curves(
+        list(result.metrics[clean].values()),
+        os.path.join(out, "epr_pac_vs_k.png"),
+        labels=list(result.metrics[clean]),
+    )
+    plots.plot_pac_vs_length(
+        result.payload["pac_by_task_length"], os.path.join(out, "pac_vs_length.png")
+    )
+    plots.plot_success_by_regime(result.summaries, os.path.join(out, "success_by_regime.png"))
+    on = result.logs[clean]["correction_on"]
+    ea = np.asarray(on.error_action)
+    ep = int(np.argmax(ea.sum(-1) > 0)) if ea.any() else 0
+    plots.plot_correction_trace(on, ep, os.path.join(out, "correction_trace.png"))
+    files.write_text(os.path.join(out, "results.md"), result.markdown)
 
 
 def paired_success_difference(base_logs, logs, seed: int, resamples: int) -> dict:
@@ -532,10 +566,9 @@ def paired_success_difference(base_logs, logs, seed: int, resamples: int) -> dic
     d = b - a
     out = {"value": float(d.mean()), "n": int(d.size), "ci": [None, None]}
     if resamples and d.size > 1:
-        rng = np.random.default_rng(seed)
-        idx = rng.integers(0, d.size, size=(resamples, d.size))
-        boots = d[idx].mean(1)
-        lo, hi = np.percentile(boots, [2.5, 97.5])
+        weights = bootstrap_weights(d.size, resamples, seed, dtype=np.float64)
+        boots = np.concatenate([w @ d for w in weights]) / d.size
+        lo, hi = np.percentile(boots, [2.5, 97.5])  # percentile_ci differs in the last bit
         out["ci"] = [float(lo), float(hi)]
         out["p_above_zero"] = float((boots > 0).mean())
     return out
@@ -555,12 +588,6 @@ class LoadedRun:
 def load_run(out: str) -> LoadedRun:
     """Read a main-job results folder (``config.json``, ``demos.npz``, the latest
     checkpoint) without training. Raises FileNotFoundError or CheckpointError."""
-    import json
-
-    from recapa_jax.data import demos as demos_lib
-    from recapa_jax.models.recapa import Recapa
-    from recapa_jax.train.loop import load_checkpoint
-
     path = os.path.join(out, "config.json")
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path} not found: run python -m experiments.train_mjx first")
@@ -586,9 +613,6 @@ def run_seeds(
     difference of every run to the plain policy on the same tasks and seeds, EPR / PAC
     over the pooled episodes, and the override ledgers summed. A seed whose folder
     already holds ``metrics.json`` is not rerun. -> the summary."""
-    from recapa_jax.reporting import files
-    from recapa_jax.reporting.seeds import seeds_report
-
     arrays: dict = {}
     ledgers: dict = {}
     for seed, cfg in configs.items():
@@ -604,7 +628,7 @@ def run_seeds(
             flat = {}
             for regime, by_run in res.logs.items():
                 for name, lg in by_run.items():
-                    for k, v in _arrays_of(lg).items():
+                    for k, v in run_arrays(lg).items():
                         flat[f"{regime}/{name}/{k}"] = v
             files.write_npz(os.path.join(folder, "arrays.npz"), flat)
         with np.load(os.path.join(folder, "arrays.npz")) as z:
@@ -613,8 +637,6 @@ def run_seeds(
                 arrays.setdefault(regime, {}).setdefault(name, {}).setdefault(seed, {})[field] = z[
                     key
                 ]
-        import json
-
         with open(os.path.join(folder, "metrics.json")) as f:
             m = json.load(f)
         for regime, by_run in m["ledger"].items():
@@ -623,8 +645,6 @@ def run_seeds(
     summary, text = seeds_report(arrays, ledgers, list(configs), next(iter(configs.values())))
     files.write_json(os.path.join(out, "summary.json"), summary)
     files.write_text(os.path.join(out, "results.md"), text)
-    from recapa_jax.reporting import plots
-
     plots.plot_success_by_regime(
         {
             r: {n: {"overall": c["success_rate"]} for n, c in by.items()}
@@ -639,9 +659,6 @@ def _rebuild_arrays(folder: str) -> bool:
     """A finished seed folder without ``arrays.npz`` (a single-seed run, or one written
     before arrays were saved): rebuild it from the ``logs_<run>.npz`` of every run its
     ``metrics.json`` lists. -> False (nothing written) when any of those logs is missing."""
-    import json
-    import types
-
     with open(os.path.join(folder, "metrics.json")) as f:
         runs = {r: list(by) for r, by in json.load(f)["ledger"].items()}
     paths = {
@@ -655,15 +672,7 @@ def _rebuild_arrays(folder: str) -> bool:
     for (regime, name), path in paths.items():
         with np.load(path) as z:
             logs = types.SimpleNamespace(**{k: z[k] for k in z.files})
-        for k, v in _arrays_of(logs).items():
+        for k, v in run_arrays(logs).items():
             flat[f"{regime}/{name}/{k}"] = v
-    from recapa_jax.reporting import files
-
     files.write_npz(os.path.join(folder, "arrays.npz"), flat)
     return True
-
-
-def _arrays_of(logs):
-    from recapa_jax.reporting.seeds import run_arrays
-
-    return run_arrays(logs)

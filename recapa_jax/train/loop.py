@@ -196,6 +196,7 @@ def train(
     ckpt = None
     start, state = 0, None
     if workdir is not None:
+        barrier("recapa_checkpointer")  # orbax's first collective: every process present
         ckpt = Checkpointer(
             os.path.join(workdir, "checkpoints"), cfg.to_dict(), tc.checkpoint_every, tc.keep
         )
@@ -214,7 +215,8 @@ def train(
                     ckpt.move_aside(found.skipped)
                 barrier(f"recapa_checkpoint_moved_{start}")
                 ckpt.manager.reload()
-    log_dir = os.path.join(workdir, "tb") if workdir is not None else None
+    # TensorBoard events from process 0 only (the others write nothing of their own)
+    log_dir = os.path.join(workdir, "tb") if workdir and jax.process_index() == 0 else None
     logger = MetricLogger(log_dir, phases[-1].end, start, tc.progress)
     trace_counts, stopped, last_saved, done, preempted = {}, False, start, start, False
     with warnings.catch_warnings(), _catch_stop_signals() as caught:

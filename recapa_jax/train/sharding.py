@@ -12,6 +12,7 @@ instead gives each process its rows of the global batch and assembles them with
 
 from __future__ import annotations
 
+import itertools
 import os
 
 import jax
@@ -19,6 +20,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 DATA_AXIS = "data"
+_BARRIER_CALLS = itertools.count()
 
 
 def initialize_distributed(
@@ -29,24 +31,28 @@ def initialize_distributed(
     """Start ``jax.distributed`` from arguments or the environment.
 
     Environment: ``RECAPA_COORDINATOR`` (host:port), ``RECAPA_NUM_PROCESSES``,
-    ``RECAPA_PROCESS_ID``. With none of them set, and no arguments, this is a
-    single-process run and nothing happens. Returns whether it initialised. On CPU the
-    cross-process collectives use gloo.
+    ``RECAPA_PROCESS_ID``; without them, a SLURM job step of several tasks
+    (``SLURM_NTASKS`` > 1: JAX reads SLURM's variables). With neither, and no arguments,
+    this is a single-process run and nothing happens. Returns whether it initialised.
+    On CPU the cross-process collectives use gloo.
     """
     coordinator_address = coordinator_address or os.environ.get("RECAPA_COORDINATOR")
     if num_processes is None and "RECAPA_NUM_PROCESSES" in os.environ:
         num_processes = int(os.environ["RECAPA_NUM_PROCESSES"])
     if process_id is None and "RECAPA_PROCESS_ID" in os.environ:
         process_id = int(os.environ["RECAPA_PROCESS_ID"])
-    if coordinator_address is None and num_processes is None:
+    slurm = int(os.environ.get("SLURM_NTASKS", "1")) > 1
+    if coordinator_address is None and num_processes is None and not slurm:
         return False
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU backend only
+    if coordinator_address is None and num_processes is None:
+        jax.distributed.initialize()  # SLURM's variables
+        return True
     if coordinator_address is None or num_processes is None or process_id is None:
         raise ValueError(
             "multi-process run needs coordinator_address, num_processes and process_id "
             f"(got {coordinator_address!r}, {num_processes!r}, {process_id!r})"
         )
-    # Only affects the CPU backend (cross-process collectives of CPU devices).
-    jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(
         coordinator_address=coordinator_address, num_processes=num_processes, process_id=process_id
     )
@@ -59,7 +65,7 @@ def barrier(name: str, timeout_s: float = 1800.0) -> None:
     Uses the coordination service's barrier: JAX has no public one, and a barrier built
     from a collective (``multihost_utils.sync_global_devices``) would itself be subject to
     the gloo context's 30 s start-up timeout that this call exists to avoid (processes
-    that finish compiling at different times). ``name`` must be unique per call.
+    that finish compiling at different times).
     """
     if jax.process_count() == 1:
         return
@@ -68,7 +74,8 @@ def barrier(name: str, timeout_s: float = 1800.0) -> None:
     client = distributed.global_state.client
     if client is None:
         raise RuntimeError("barrier() needs jax.distributed to be initialised")
-    client.wait_at_barrier(name, int(timeout_s * 1000))
+    # every process calls the same barriers in the same order: the count makes names unique
+    client.wait_at_barrier(f"{name}_{next(_BARRIER_CALLS)}", int(timeout_s * 1000))
 
 
 def make_mesh(devices=None) -> Mesh:

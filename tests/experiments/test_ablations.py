@@ -129,3 +129,17 @@ def test_aggregate_tables_and_plots_over_seeds(tmp_path):
     assert "sr_minus_reference" not in summ["variants"]["hpcc_full"]
     for name in ("tables.md", "summary.json", "sr_vs_horizon_levels.png", "epr_vs_k_levels.png"):
         assert os.path.getsize(os.path.join(tmp_path, name)) > 0
+
+
+def test_hiro_interval_from_the_data_is_resolved_for_the_registrys_value():
+    import dataclasses
+    import types
+
+    import numpy as np
+
+    from recapa_jax import pipeline
+    from recapa_jax import variants as V
+
+    eps = types.SimpleNamespace(lengths=np.array([10, 14]), num_subgoals=np.array([2, 2]))
+    cc = dataclasses.replace(tiny_preset().correction, fixed_subgoal_interval=V.HIRO_FROM_DATA)
+    assert pipeline.resolve_correction(cc, eps).fixed_subgoal_interval == 6  # 24 / 4

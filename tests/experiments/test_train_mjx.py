@@ -302,3 +302,58 @@ def test_switch_check_turns_a_switch_off_that_only_runs_ahead_of_exact_markers(r
         assert same == cc and rep == {"checked": False}
     with open(os.path.join(run_dir, "metrics.json")) as f:
         assert set(json.load(f)["switch_check"]) == {"clean"}
+
+
+@pytest.mark.slow
+def test_two_processes_write_the_one_process_figures(run_dir, tmp_path):
+    """The main job over two CPU processes on localhost (jax.distributed, gloo): training
+    and the evaluation rollouts use both processes' devices, process 0 alone writes the
+    folder and prints, and the figures equal the one-process run's."""
+    import socket
+    import subprocess
+    import sys
+
+    from subprocess_env import ROOT
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = str(tmp_path / "two")
+    env = {
+        **os.environ,
+        "JAX_PLATFORMS": "cpu",
+        "PYTHONPATH": ROOT,
+        "RECAPA_COORDINATOR": f"127.0.0.1:{port}",
+        "RECAPA_NUM_PROCESSES": "2",
+    }
+    # python -m experiments.train_mjx ARGS, with the MJX model on each process's device
+    worker = os.path.join(os.path.dirname(os.path.abspath(__file__)), "multiprocess_worker.py")
+    argv = ["--preset", "tiny", "--out", out, "--quiet", "--resamples", "100"]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, worker, *argv],
+            cwd=ROOT,
+            env={**env, "RECAPA_PROCESS_ID": str(i)},
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=1800) for p in procs]
+    for p, (_, err) in zip(procs, outs, strict=True):
+        assert p.returncode == 0, err[-3000:]
+    assert f"results in {out}/" in outs[0][0]
+    assert "[1/4]" not in outs[1][0] and "results in" not in outs[1][0]  # process 1: silent
+    assert set(EXPECTED) <= set(os.listdir(out)) <= set(os.listdir(run_dir))
+    assert len(os.listdir(os.path.join(out, "tb"))) == 1  # process 0's events only
+    with open(os.path.join(out, "metrics.json")) as f:
+        two = json.load(f)
+    with open(os.path.join(run_dir, "metrics.json")) as f:
+        one = json.load(f)
+    assert two["success"] == one["success"] and two["ledger"] == one["ledger"]
+    assert two["calibration"]["main"]["steps"] == one["calibration"]["main"]["steps"]
+    for k, v in one["offline"]["main"].items():
+        assert two["offline"]["main"][k] == pytest.approx(v, abs=1e-6), k
+    with open(os.path.join(out, "config.json")) as f:
+        assert len(json.load(f)["devices"]) == 2
