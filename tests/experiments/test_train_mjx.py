@@ -351,7 +351,8 @@ def test_two_processes_write_the_one_process_figures(run_dir, tmp_path):
         two = json.load(f)
     with open(os.path.join(run_dir, "metrics.json")) as f:
         one = json.load(f)
-    assert two["success"] == one["success"] and two["ledger"] == one["ledger"]
+    for key in ("success", "metrics", "paired_vs_off", "ledger", "comparison_off_to_on"):
+        assert two[key] == one[key], key
     assert two["calibration"]["main"]["steps"] == one["calibration"]["main"]["steps"]
     for k, v in one["offline"]["main"].items():
         assert two["offline"]["main"][k] == pytest.approx(v, abs=1e-6), k
