@@ -1,27 +1,39 @@
-"""Expert demonstrations: generate (vmapped, one jitted scan), save, load.
+"""Expert demonstrations: generate (the oracle on a pool of vmapped environments),
+cache, save, load.
 
-``generate_demos(env, num_episodes, seed)`` runs the oracle in chunks of
-``chunk`` environments (one compiled runner reused for every chunk) with a
-progress bar, and returns :class:`~recapa_jax.episodes.Episodes`. The same
-seed gives the same dataset. ``save_demos`` / ``load_demos`` write one ``.npz``
+``generate_demos(env, num_episodes, seed)`` runs the oracle on a pool of ``chunk``
+environments in one jitted while loop; a slot whose episode has ended takes the next
+episode, so only the episodes' own steps are simulated. It returns
+:class:`~recapa_jax.episodes.Episodes`; the same seed gives the same dataset. With
+``cache_dir`` the set is kept in one ``.npz`` per :func:`cache_key` (the BabyAI
+cache's files and atomic writes). ``save_demos`` / ``load_demos`` write one ``.npz``
 with the arrays and the metadata (environment config, seed, package version).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import glob
+import hashlib
 import json
 import os
+from importlib import metadata
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
 import recapa_jax
-from recapa_jax import rollout
+from recapa_jax import compile_cache, envs, rollout
+from recapa_jax.envs import oracle as oracle_lib
+from recapa_jax.envs.babyai import demos as babyai_demos
 from recapa_jax.envs.config import EnvConfig
+from recapa_jax.envs.household import HouseholdEnv
 from recapa_jax.episodes import Episodes
+from recapa_jax.tracing import count_traces
+
+FORMAT_VERSION = 1
 
 
 def logs_to_episodes(logs: rollout.StepLogs) -> Episodes:
@@ -50,13 +62,153 @@ def reset_keys(seed: int, idx) -> jax.Array:
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(idx))
 
 
+# Per-step fields (written at each simulated step; the steps after an episode's end
+# repeat its final state: obs and the oracle's action there, the rest 0 / False, as the
+# frozen steps of rollout.make_runner) and per-episode fields, both as the Episodes names.
+_STEP = ("obs", "actions", "subgoal_index", "error_action", "error_subgoal")
+_EPISODE = ("num_subgoals", "subgoal_tokens", "prompt_tokens", "family", "success")
+
+
+@functools.lru_cache(maxsize=8)
+def _pool_runner(env_config: EnvConfig, num_slots: int, num_episodes: int):
+    """-> jitted ``run(keys [E, 2]) -> dict``: the oracle's episodes of ``keys`` on a
+    pool of B = ``num_slots`` vmapped environments, in one ``lax.while_loop`` (one call:
+    XLA's CPU thread pool has wedged on a host loop of hundreds of small calls).
+
+    At each step the slots whose episode ended restart with the next episodes (reset
+    with ``split(key, 3)[0]``, as :func:`rollout.make_runner`), then every slot takes
+    the oracle's action; so only the episodes' own steps are simulated (plus the pool's
+    last, emptying ones), not E x T. Returns the ``_STEP`` fields [E, T, ...] (0 after
+    an episode's end), the ``_EPISODE`` fields [E, ...], ``lengths`` [E], and per
+    episode its final observation ``final_obs`` [E, O] and the oracle's action there
+    ``final_action`` [E] (what the frozen steps after its end log).
+    """
+    env = HouseholdEnv(env_config)
+    e_total, t_max, b = num_episodes, env.max_steps, num_slots
+
+    def oracle(state):
+        return oracle_lib.oracle(env.layout, state.pipeline_state)[0]
+
+    def one(state, action, key, fresh):
+        s0 = env.reset(jax.random.split(key, 3)[0])
+        state, action = jax.tree.map(
+            lambda a, c: jnp.where(fresh, a, c), (s0, oracle(s0)), (state, action)
+        )
+        new = env.step(state, action)
+        task, info = new.pipeline_state.task, new.info
+        log = dict(
+            obs=state.obs,
+            actions=action,
+            subgoal_index=info["subgoal"],
+            error_action=info["error_action"],
+            error_subgoal=info["error_subgoal"],
+            final_obs=new.obs,
+            num_subgoals=task.num_subgoals,
+            subgoal_tokens=task.subgoal_tokens,
+            prompt_tokens=task.prompt_tokens,
+            family=task.family,
+            success=new.pipeline_state.success,
+        )
+        return new, oracle(new), new.done > 0.5, log
+
+    step = jax.vmap(one)
+
+    def run(keys):
+        state = jax.vmap(env.reset)(keys[:b])  # placeholders: every slot starts fresh
+        shapes = jax.eval_shape(step, state, jnp.zeros(b, jnp.int32), keys[:b], jnp.ones(b, bool))
+        log0 = shapes[3]
+        step_bufs = {
+            n: jnp.zeros((e_total, t_max, *log0[n].shape[1:]), log0[n].dtype) for n in _STEP
+        }
+        ep_names = (*_EPISODE, "final_obs", "final_action", "lengths")
+        ep_shapes = {
+            **log0,
+            "final_action": shapes[1],
+            "lengths": jax.ShapeDtypeStruct((b,), jnp.int32),
+        }
+        ep_bufs = {
+            n: jnp.zeros((e_total, *ep_shapes[n].shape[1:]), ep_shapes[n].dtype) for n in ep_names
+        }
+        slots = (jnp.arange(b), jnp.zeros(b, jnp.int32), jnp.ones(b, bool), jnp.int32(b))
+        carry = (state, jnp.zeros(b, jnp.int32), slots, step_bufs, ep_bufs)
+
+        def body(c):
+            state, action, (slot_ep, slot_t, fresh, next_ep), step_bufs, ep_bufs = c
+            state, action, done, log = step(state, action, keys[jnp.maximum(slot_ep, 0)], fresh)
+            live = slot_ep >= 0
+            e = jnp.where(live, slot_ep, e_total)  # out of range: dropped
+            step_bufs = {n: v.at[e, slot_t].set(log[n], mode="drop") for n, v in step_bufs.items()}
+            slot_t = slot_t + live
+            ended = live & (done | (slot_t >= t_max))
+            vals = {**log, "final_action": action, "lengths": slot_t}
+            e_end = jnp.where(ended, slot_ep, e_total)
+            ep_bufs = {n: v.at[e_end].set(vals[n], mode="drop") for n, v in ep_bufs.items()}
+            nxt = next_ep + jnp.cumsum(ended) - 1  # ended slots take episodes in slot order
+            fresh = ended & (nxt < e_total)
+            slot_ep = jnp.where(ended, jnp.where(fresh, nxt, -1), slot_ep)
+            slot_t = jnp.where(ended, 0, slot_t)
+            next_ep = next_ep + ended.sum().astype(jnp.int32)
+            return state, action, (slot_ep, slot_t, fresh, next_ep), step_bufs, ep_bufs
+
+        c = jax.lax.while_loop(lambda c: (c[2][0] >= 0).any(), body, carry)
+        return {**c[3], **c[4]}
+
+    return jax.jit(count_traces(run, 1, "demonstrations"))
+
+
+def _simulate(env_config: EnvConfig, keys: np.ndarray, chunk: int) -> dict:
+    """Oracle episodes of ``keys`` [E, 2] (:func:`_pool_runner` with B = ``chunk``).
+    -> the Episodes fields as NumPy arrays [E, T, ...] / [E, ...]."""
+    e_total = len(keys)
+    out = jax.device_get(_pool_runner(env_config, min(chunk, e_total), e_total)(keys))
+    lengths = out.pop("lengths")
+    valid = np.arange(out["obs"].shape[1]) < lengths[:, None]
+    # the frozen steps after an episode's end repeat its final state (rollout.make_runner)
+    out["obs"] = np.where(valid[..., None], out["obs"], out.pop("final_obs")[:, None])
+    out["actions"] = np.where(valid, out["actions"], out.pop("final_action")[:, None])
+    return dict(out, valid=valid, lengths=lengths, horizon=out["num_subgoals"].copy())
+
+
+def cache_dir() -> str | None:
+    """The demonstrations' cache folder: ``RECAPA_DEMO_CACHE`` if set (``off`` or ``0``
+    disables it), else ``$XDG_CACHE_HOME/recapa_jax/demos`` (``~/.cache/...``)."""
+    env = os.environ.get("RECAPA_DEMO_CACHE")
+    if env is not None:
+        return None if env.strip().lower() in compile_cache._OFF else os.path.expanduser(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "recapa_jax", "demos")
+
+
+def cache_key(env_config: EnvConfig, num_episodes: int, seed: int, chunk: int) -> dict:
+    """Everything that determines a demonstration set, JSON-normalised: the environment
+    config, E, the seed, the pool size B (it changes the floats' last bits), the backend,
+    the jax / jaxlib / mujoco / mujoco-mjx versions and a digest of the code that
+    simulates them (``recapa_jax/envs/*.py`` and this module)."""
+    code = hashlib.sha256()
+    for f in sorted(glob.glob(os.path.join(os.path.dirname(envs.__file__), "*.py"))) + [__file__]:
+        with open(f, "rb") as fh:
+            code.update(fh.read())
+    key = {
+        "format": FORMAT_VERSION,
+        "level_id": "household",  # babyai.demos.cache_path names files by it
+        "count": int(num_episodes),
+        "seed": int(seed),
+        "chunk": min(int(chunk), int(num_episodes)),
+        "env_config": dataclasses.asdict(env_config),
+        "backend": jax.default_backend(),
+        **{p: metadata.version(p) for p in ("jax", "jaxlib", "mujoco", "mujoco-mjx")},
+        "code_sha256": code.hexdigest(),
+    }
+    return json.loads(json.dumps(key))
+
+
 def generate_demos(
     env,
     num_episodes: int,
     seed: int = 0,
     chunk: int = 64,
-    inject_prob: float = 0.0,
     progress: bool = True,
+    cache_dir: str | None = None,
 ) -> Episodes:
     """Oracle episodes for ``num_episodes`` fresh resets.
 
@@ -65,32 +217,33 @@ def generate_demos(
       num_episodes: E.
       seed: dataset seed (episode i uses ``fold_in(PRNGKey(seed), i)``).
       chunk: environments simulated at once.
-      inject_prob: per-step probability of a perturbing wrong action (the oracle
-        then recovers; 0 gives clean expert data).
+      progress: print the cache-hit line.
+      cache_dir: folder of the ``.npz`` cache keyed by :func:`cache_key` (None: no
+        cache; :func:`cache_dir` is the default folder). Written atomically; an entry
+        that does not load (partial, corrupt) is regenerated with one line.
     Returns:
-      Episodes with leading [E, T], T = env.max_steps.
+      Episodes with leading [E, T], T = env.max_steps (NumPy), equal to the logs of
+      ``rollout.make_runner(env, rollout.oracle_policy(env), T)`` on the same keys.
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
-    chunk = min(chunk, num_episodes)
-    runner = rollout.make_runner(
-        env,
-        rollout.oracle_policy(env),
-        env.max_steps,
-        rollout.Perturbation(inject_prob=inject_prob),
-    )
-    parts = []
-    bar = tqdm(total=num_episodes, desc="demonstrations", unit="ep", disable=not progress)
-    for start in range(0, num_episodes, chunk):
-        idx = np.arange(start, start + chunk)
-        logs = runner(reset_keys(seed, idx))
-        parts.append(jax.tree.map(np.asarray, logs_to_episodes(logs)))
-        bar.update(min(chunk, num_episodes - start))
-    bar.close()
-    eps = jax.tree.map(lambda *xs: np.concatenate(xs)[:num_episodes], *parts)
-    return eps
+    path = None
+    if cache_dir is not None:
+        key = cache_key(env.config, num_episodes, seed, chunk)
+        path = babyai_demos.cache_path(cache_dir, key, f"seed{int(seed)}")
+        arrays = babyai_demos._load(path, key)
+        if arrays is not None:
+            if progress:
+                print(f"demonstrations: {num_episodes} episodes loaded from the cache {path}")
+            return Episodes(**arrays)
+        if os.path.exists(path):
+            print(f"demonstrations: cache entry {path} does not load; regenerating it")
+    arrays = _simulate(env.config, np.asarray(reset_keys(seed, np.arange(num_episodes))), chunk)
+    if path is not None:
+        babyai_demos._save(path, arrays, key)
+    return Episodes(**arrays)
 
 
 def save_demos(path: str, episodes: Episodes, env_config: EnvConfig, seed: int, **meta) -> None:

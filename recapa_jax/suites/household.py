@@ -56,9 +56,15 @@ def eval_env_config(cfg):
 
 
 def demonstrations(cfg, progress: bool = True):
-    """``cfg.data.demos`` oracle episodes (seed ``cfg.seed``) -> Episodes (NumPy)."""
+    """``cfg.data.demos`` oracle episodes (seed ``cfg.seed``) -> Episodes (NumPy), cached
+    in :func:`~recapa_jax.data.demos.cache_dir`."""
     return demos_lib.generate_demos(
-        train_env(cfg), cfg.data.demos, seed=cfg.seed, chunk=cfg.data.chunk, progress=progress
+        train_env(cfg),
+        cfg.data.demos,
+        seed=cfg.seed,
+        chunk=cfg.data.chunk,
+        progress=progress,
+        cache_dir=demos_lib.cache_dir(),
     )
 
 
@@ -163,6 +169,7 @@ def calibration_demonstrations(cfg, progress: bool = True):
         seed=cfg.data.calibration_key_base + cfg.seed,
         chunk=cfg.data.chunk,
         progress=progress,
+        cache_dir=demos_lib.cache_dir(),
     )
 
 

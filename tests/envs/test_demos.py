@@ -1,17 +1,21 @@
-"""Expert demonstrations are deterministic in their seed and survive a save/load round trip."""
+"""Expert demonstrations are deterministic in their seed, equal the rollout runner's oracle
+episodes, survive a save/load round trip and are cached by their configuration."""
 
 from __future__ import annotations
 
 import dataclasses
 
+import jax
 import numpy as np
 import pytest
 
-from recapa_jax import envs
+from recapa_jax import envs, rollout
 from recapa_jax.data import demos
+from recapa_jax.envs.babyai import demos as babyai_demos
 from recapa_jax.episodes import Episodes
 
 N = 8
+CHUNK = 4  # fewer slots than episodes: slots take new episodes as theirs end
 
 
 @pytest.fixture(scope="module")
@@ -21,8 +25,8 @@ def demo_env():
 
 @pytest.fixture(scope="module")
 def two_runs(demo_env):
-    a = demos.generate_demos(demo_env, N, seed=5, chunk=N, progress=False)
-    b = demos.generate_demos(demo_env, N, seed=5, chunk=N, progress=False)
+    a = demos.generate_demos(demo_env, N, seed=5, chunk=CHUNK, progress=False)
+    b = demos.generate_demos(demo_env, N, seed=5, chunk=CHUNK, progress=False)
     return a, b
 
 
@@ -35,6 +39,87 @@ def test_same_seed_same_demos(two_runs):
     fa, fb = _fields(a), _fields(b)
     for name in fa:
         np.testing.assert_array_equal(fa[name], fb[name], err_msg=name)
+
+
+def _assert_same(a, b):
+    fa, fb = _fields(a), _fields(b)
+    for name in fa:
+        assert fa[name].dtype == fb[name].dtype, name
+        np.testing.assert_array_equal(fa[name], fb[name], err_msg=name)
+
+
+def test_demos_equal_the_runners_oracle_episodes(two_runs, demo_env):
+    """The pool simulates only the episodes' own steps; its episodes are the scan runner's
+    (every step of T, frozen after the end), bit for bit at the same batch size."""
+    runner = rollout.make_runner(demo_env, rollout.oracle_policy(demo_env), demo_env.max_steps)
+    keys = np.asarray(demos.reset_keys(5, np.arange(N)))
+    parts = [runner(keys[i : i + CHUNK]) for i in range(0, N, CHUNK)]
+    logs = jax.tree.map(lambda *x: np.concatenate([np.asarray(v) for v in x]), *parts)
+    _assert_same(demos.logs_to_episodes(logs), two_runs[0])
+
+
+def test_cache_hit_equals_fresh_generation(two_runs, demo_env, tmp_path, capsys):
+    gen = lambda: demos.generate_demos(demo_env, N, seed=5, chunk=CHUNK, cache_dir=str(tmp_path))
+    _assert_same(gen(), two_runs[0])  # miss: generated and written
+    (path,) = tmp_path.glob("*.npz")
+    capsys.readouterr()
+    _assert_same(gen(), two_runs[0])  # hit
+    assert f"loaded from the cache {path}" in capsys.readouterr().out
+    # another seed is another entry
+    other = demos.generate_demos(
+        demo_env, N, seed=6, chunk=CHUNK, progress=False, cache_dir=str(tmp_path)
+    )
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+    assert not np.array_equal(other.prompt_tokens, two_runs[0].prompt_tokens)
+
+
+def test_cache_key_covers_every_field(demo_env):
+    """Any environment field, E, the seed or the pool size gives another key and file."""
+    cfg = demo_env.config
+    base = demos.cache_key(cfg, N, 5, CHUNK)
+    changed = [
+        demos.cache_key(cfg, N + 1, 5, CHUNK),
+        demos.cache_key(cfg, N, 6, CHUNK),
+        demos.cache_key(cfg, N, 5, CHUNK + 1),
+    ]
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if isinstance(v, bool):
+            alts = [not v]
+        elif isinstance(v, str):
+            alts = ["eval" if v != "eval" else "all"]
+        elif isinstance(v, tuple):
+            alts = [v[:-1]]
+        else:
+            alts = [v + 1, v - 1]  # the first valid one
+        for new in alts:
+            try:
+                other = dataclasses.replace(cfg, **{f.name: new})
+            except ValueError:
+                continue
+            changed.append(demos.cache_key(other, N, 5, CHUNK))
+            break
+        else:
+            raise AssertionError(f"no valid change of {f.name}")
+    paths = {babyai_demos.cache_path("/c", k, "s") for k in [base, *changed]}
+    assert len(paths) == len(changed) + 1
+    assert {"jax", "jaxlib", "mujoco", "mujoco-mjx", "code_sha256"} <= set(base)
+
+
+def test_corrupt_cache_entry_is_regenerated(two_runs, demo_env, tmp_path, capsys):
+    gen = lambda: demos.generate_demos(
+        demo_env, N, seed=5, chunk=CHUNK, progress=False, cache_dir=str(tmp_path)
+    )
+    gen()
+    (path,) = tmp_path.glob("*.npz")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])  # a half-written entry
+    capsys.readouterr()
+    _assert_same(gen(), two_runs[0])
+    assert f"cache entry {path} does not load; regenerating it" in capsys.readouterr().out
+    key = demos.cache_key(demo_env.config, N, 5, CHUNK)
+    assert babyai_demos._load(str(path), key) is not None  # rewritten whole
+    assert not list(tmp_path.glob(".tmp-*"))
 
 
 def test_episodes_differ_within_a_dataset(two_runs):
