@@ -3,6 +3,7 @@
     python -m benchmarks.env_throughput [--envs 64,256,1024] [--steps N]
         [--policy random|oracle|both] [--env household] [--repeats R]
         [--quick] [--json OUT.json]
+    python -m benchmarks.env_throughput --demos PRESET [--json OUT.json]
 
 For each batch size B: B environments under brax's training wrappers (vmap,
 episode limit ``env.max_steps``, auto-reset, so every simulated step belongs to a
@@ -15,6 +16,10 @@ is the median over ``--repeats`` timed calls, rotating over two initial batches.
 Reported: environment steps/s (actions/s, summed over the batch), physics
 steps/s (= environment steps/s x ``substeps``, the MJX steps run per action),
 milliseconds per batched step, and the compile (first-call) time.
+
+With ``--demos PRESET``: instead, the wall time of the preset's expert demonstrations
+(its training and calibration sets, as the main job draws them, the demonstration
+cache off) and the XLA compilations they ran (count and seconds).
 
 Defaults: on a GPU B in 256 .. 16384; on the CPU (and with ``--quick``) B in
 16, 64, 256 with fewer steps.
@@ -29,12 +34,14 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from benchmarks._timing import device_info, time_fn, write_json
 from recapa_jax import envs
 from recapa_jax.envs import oracle as oracle_lib
 
 DEFAULT_JSON = "results/env_throughput.json"
+DEMOS_JSON = "results/demos_throughput.json"
 GPU_ENVS = (256, 1024, 4096, 16384)
 CPU_ENVS = (16, 64, 256)
 
@@ -95,6 +102,41 @@ def bench_one(env, num_envs: int, num_steps: int, policy: str, repeats: int) -> 
     }
 
 
+def bench_demos(preset: str) -> dict:
+    """Time ``suite.demonstrations`` + ``suite.calibration_demonstrations`` of a preset."""
+    import os
+
+    from recapa_jax import config, suites
+
+    os.environ["RECAPA_DEMO_CACHE"] = "off"
+    compiles = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda ev, secs, **kw: (
+            compiles.append(secs) if ev.endswith("backend_compile_duration") else None
+        )
+    )
+    cfg = config.preset(preset)
+    suite = suites.get(cfg.suite)
+    cfg = suite.resolve(cfg)
+    t0 = time.perf_counter()
+    eps = suite.demonstrations(cfg, progress=False)
+    t1 = time.perf_counter()
+    cal = suite.calibration_demonstrations(cfg, progress=False) if cfg.data.calibration else None
+    t2 = time.perf_counter()
+    n = int(eps.lengths.shape[0]) + (0 if cal is None else int(cal.lengths.shape[0]))
+    return {
+        "preset": preset,
+        "episodes": n,
+        "demos_s": t1 - t0,
+        "calibration_s": t2 - t1,
+        "episodes_per_s": n / (t2 - t0),
+        "compiles": len(compiles),
+        "compile_s": sum(compiles),
+        "success": float(np.mean(eps.success)),
+        "mean_length": float(np.mean(eps.lengths)),
+    }
+
+
 def _parse_envs(text: str) -> list[int]:
     try:
         vals = [int(v) for v in text.split(",") if v.strip()]
@@ -124,7 +166,22 @@ def main(argv=None) -> int:
     p.add_argument(
         "--json", default=DEFAULT_JSON, help=f"output JSON (default {DEFAULT_JSON}; '' for none)"
     )
+    p.add_argument("--demos", metavar="PRESET", help="time a preset's demonstrations instead")
     args = p.parse_args(argv)
+    if args.demos:
+        r = bench_demos(args.demos)
+        print(
+            f"{r['preset']} demonstrations: {r['episodes']} episodes in "
+            f"{r['demos_s'] + r['calibration_s']:.1f} s ({r['episodes_per_s']:.2f} episodes/s; "
+            f"training set {r['demos_s']:.1f} s, calibration {r['calibration_s']:.1f} s), "
+            f"{r['compiles']} compilations ({r['compile_s']:.1f} s), oracle success "
+            f"{r['success']:.3f}, mean length {r['mean_length']:.2f}"
+        )
+        if args.json:
+            path = DEMOS_JSON if args.json == DEFAULT_JSON else args.json
+            write_json(path, {"benchmark": "demos", "device": device_info(), **r})
+            print(f"wrote {path}")
+        return 0
 
     on_gpu = jax.devices()[0].platform == "gpu"
     if args.quick:
