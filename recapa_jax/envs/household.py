@@ -39,7 +39,8 @@ class HouseholdEnv(Env):
     def __init__(self, config: EnvConfig | None = None):
         self.config = config or EnvConfig()
         self._mj_model = mujoco.MjModel.from_xml_string(scene.build_mjcf(self.config.scene))
-        self._mjx_model = mjx.put_model(self._mj_model)
+        # this process's own device: jax.devices()[0] is process 0's in a multi-process run
+        self._mjx_model = mjx.put_model(self._mj_model, device=jax.local_devices()[0])
         self.layout = world.Layout.from_model(self._mj_model, self.config.num_slots)
 
     # ------------------------------------------------------------ properties --

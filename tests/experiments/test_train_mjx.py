@@ -326,12 +326,10 @@ def test_two_processes_write_the_one_process_figures(run_dir, tmp_path):
         "RECAPA_COORDINATOR": f"127.0.0.1:{port}",
         "RECAPA_NUM_PROCESSES": "2",
     }
-    # python -m experiments.train_mjx ARGS, with the MJX model on each process's device
-    worker = os.path.join(os.path.dirname(os.path.abspath(__file__)), "multiprocess_worker.py")
     argv = ["--preset", "tiny", "--out", out, "--quiet", "--resamples", "100"]
     procs = [
         subprocess.Popen(
-            [sys.executable, worker, *argv],
+            [sys.executable, "-m", "experiments.train_mjx", *argv],
             cwd=ROOT,
             env={**env, "RECAPA_PROCESS_ID": str(i)},
             stdout=subprocess.PIPE,
