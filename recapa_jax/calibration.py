@@ -54,7 +54,7 @@ import numpy as np
 
 from recapa_jax.data.windows import all_anchors, batch_from_anchors
 from recapa_jax.inference.correction import CorrectionConfig
-from recapa_jax.inference.policy import candidate_trajectory_scores
+from recapa_jax.inference.policy import window_trajectory_scores
 from recapa_jax.models import recapa as rm
 
 NEVER = 0.0  # a gate that never opens (p_top1 < 0 is false)
@@ -98,15 +98,7 @@ def step_scores(params, model, episodes, cc: CorrectionConfig, chunk: int = 256)
         if has_traj:
             nu, nu_w = rm.prompt_tokens(params, m, b.prompt_tokens)
 
-            traj = rm.embed_window(params, m, "trajectory", b.trajectory)
-            tok, tok_w = rm.candidate_trajectory_tokens(params, m, traj, cands)
-
-            def one(tk, tw, n, nw):
-                return candidate_trajectory_scores(
-                    tk, tw, n, nw, epsilon=cc.sinkhorn_epsilon, num_iters=cc.sinkhorn_iters
-                )
-
-            out["traj"] = jax.vmap(one)(tok, tok_w, nu, nu_w)
+            out["traj"] = window_trajectory_scores(params, m, b.trajectory, cands, nu, nu_w, cc)
         else:
             out["traj"] = jnp.zeros((ep.shape[0], k))
         if has_sub:

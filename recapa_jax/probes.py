@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from recapa_jax.data.windows import all_anchors, batch_from_anchors
-from recapa_jax.inference.policy import candidate_trajectory_scores
+from recapa_jax.inference.policy import window_trajectory_scores
 from recapa_jax.models import recapa as rm
 
 
@@ -38,20 +38,8 @@ def trajectory_tier_probe(params, model, episodes, correction, anchors: int, see
         top = jnp.argsort(-logits, -1)[:, :k]  # [B, K] the policy's candidates
         nu, nu_w = rm.prompt_tokens(params, m, b.prompt_tokens)
 
-        traj = rm.embed_window(params, m, "trajectory", b.trajectory)
-        tok, tok_w = rm.candidate_trajectory_tokens(params, m, traj, top)
-
-        def scores(tk, tw, nu, nu_w):
-            return candidate_trajectory_scores(
-                tk,
-                tw,
-                nu,
-                nu_w,
-                epsilon=correction.sinkhorn_epsilon,
-                num_iters=correction.sinkhorn_iters,
-            )
-
-        return jax.vmap(scores)(tok, tok_w, nu, nu_w), top, b.label
+        sc = window_trajectory_scores(params, m, b.trajectory, top, nu, nu_w, correction)
+        return sc, top, b.label
 
     sc, top, label = (np.asarray(x) for x in run(params, episodes, ep, t))
     inside = (top == label[:, None]).any(-1)

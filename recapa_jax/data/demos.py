@@ -233,7 +233,7 @@ def generate_demos(
     if cache_dir is not None:
         key = cache_key(env.config, num_episodes, seed, chunk)
         path = babyai_demos.cache_path(cache_dir, key, f"seed{int(seed)}")
-        arrays = babyai_demos._load(path, key)
+        arrays = babyai_demos.load_cached(path, key)
         if arrays is not None:
             if progress:
                 print(f"demonstrations: {num_episodes} episodes loaded from the cache {path}")
@@ -242,7 +242,7 @@ def generate_demos(
             print(f"demonstrations: cache entry {path} does not load; regenerating it")
     arrays = _simulate(env.config, np.asarray(reset_keys(seed, np.arange(num_episodes))), chunk)
     if path is not None:
-        babyai_demos._save(path, arrays, key)
+        babyai_demos.save_cached(path, arrays, key)
     return Episodes(**arrays)
 
 

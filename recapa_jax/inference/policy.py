@@ -89,6 +89,20 @@ def candidate_trajectory_scores(tokens, weights, nu, nu_w, *, epsilon: float, nu
     return jax.vmap(one)(tokens, weights)
 
 
+def window_trajectory_scores(params, model, windows: Window, candidates, nu, nu_w, cc):
+    """:func:`candidate_trajectory_scores` of raw trajectory windows [B, Tc] (calibration,
+    probes): candidates [B, K], nu [B, Lp, d], nu_w [B, Lp] -> [B, K]."""
+    emb = rm.embed_window(params, model, "trajectory", windows)
+    tok, tok_w = rm.candidate_trajectory_tokens(params, model, emb, candidates)
+
+    def one(tk, tw, n, nw):
+        return candidate_trajectory_scores(
+            tk, tw, n, nw, epsilon=cc.sinkhorn_epsilon, num_iters=cc.sinkhorn_iters
+        )
+
+    return jax.vmap(one)(tok, tok_w, nu, nu_w)
+
+
 def strided_view(window: Window, stride: int) -> Window:
     """The subgoal level's window from a buffer of its last ``subgoal_window`` steps:
     entries t - j * stride, right-aligned. [L * stride] -> [L]."""

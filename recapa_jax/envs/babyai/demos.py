@@ -228,7 +228,7 @@ def _from_arrays(arrays: dict, key: dict, from_cache: bool, seconds: float) -> B
     )
 
 
-def _load(path: str, key: dict) -> dict | None:
+def load_cached(path: str, key: dict) -> dict | None:
     """The arrays of a cache file whose stored key equals ``key``, else None (missing,
     partial, corrupt or another configuration's file: the caller regenerates)."""
     try:
@@ -243,7 +243,7 @@ def _load(path: str, key: dict) -> dict | None:
         return None
 
 
-def _save(path: str, arrays: dict, key: dict) -> None:
+def save_cached(path: str, arrays: dict, key: dict) -> None:
     folder = os.path.dirname(path)
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".npz")
@@ -361,7 +361,7 @@ def generate_demos(
     key = cache_key(level_id, seeds_arr, max_steps, prompt_len, subgoal_len, max_subgoals)
     path = cache_path(cache_dir, key, seed_label) if cache_dir is not None else None
     if path is not None:
-        arrays = _load(path, key)
+        arrays = load_cached(path, key)
         if arrays is not None:
             return _from_arrays(arrays, key, from_cache=True, seconds=0.0)
     runner_kwargs = {
@@ -378,7 +378,7 @@ def generate_demos(
     seconds = time.perf_counter() - t0
     arrays = _assemble(records, max_steps)
     if path is not None:
-        _save(path, arrays, key)
+        save_cached(path, arrays, key)
     return _from_arrays(arrays, key, from_cache=False, seconds=seconds)
 
 
@@ -411,6 +411,8 @@ __all__ = [
     "BabyAIDemos",
     "cache_key",
     "cache_path",
+    "load_cached",
+    "save_cached",
     "check_disjoint",
     "demo_stats",
     "episode_seeds",

@@ -120,7 +120,7 @@ def test_a_foreign_key_never_hits(tmp_path):
     with np.load(path) as f:
         content = {k: f[k] for k in f.files if k != "__key__"}
     stale = dict(d.key, minigrid="0.0.0")
-    demos_lib._save(path, content, stale)
+    demos_lib.save_cached(path, content, stale)
     again = generate_demos(LEVEL, 2, **kw)
     assert not again.from_cache
     assert generate_demos(LEVEL, 2, **kw).from_cache  # rewritten with the right key
