@@ -10,8 +10,9 @@ Tasks are level seeds, in disjoint blocks of :func:`~recapa_jax.envs.babyai.epis
 per run seed ``s`` and role: training demonstrations block ``3 s``, evaluation tasks
 ``3 s + 1``, calibration demonstrations ``3 s + 2`` (:data:`ROLES`); so no level seed is
 shared between roles, nor between the run seeds of a study. Demonstrations are the bot's
-successful episodes within the step cap ``env.max_steps`` (failures and cap-truncated
-episodes are dropped), cached on disk by :func:`~recapa_jax.envs.babyai.generate_demos`.
+successful episodes within the step cap ``env.max_steps`` (0: each episode's own level
+limit, so only the bot's failures are dropped; a cap also drops the episodes it cuts),
+cached on disk by :func:`~recapa_jax.envs.babyai.generate_demos`.
 """
 
 from __future__ import annotations
@@ -25,7 +26,6 @@ import numpy as np
 from recapa_jax import host_rollout, rollout
 from recapa_jax.data import demos as demos_lib
 from recapa_jax.envs import babyai
-from recapa_jax.envs.babyai.levels import quiet_reset
 from recapa_jax.envs.babyai.planner import KIND_NAMES
 from recapa_jax.inference import make_policy
 from recapa_jax.inference.policy import policy_params
@@ -57,16 +57,23 @@ def resolve(cfg):
 
 
 @functools.lru_cache(maxsize=64)
-def level_limit(level: str) -> int:
-    """The level's own step limit (``env.max_steps`` after a reset)."""
-    env = babyai.make_env(level)
-    quiet_reset(env, 0)
-    return int(env.unwrapped.max_steps)
+def level_limit(level: str, max_subgoals: int) -> int:
+    """The longest own step limit an episode of ``level`` can get. minigrid sets it per
+    mission at reset: navigations x room_size^2 x rooms, one navigation per clause (two
+    for putnext), so at most ``2 * max_subgoals`` (longer missions are refused); a level
+    built with a fixed limit keeps that one."""
+    env = babyai.make_env(level)  # the sizes are set at construction
+    if env.fixed_max_steps:
+        return int(env.max_steps)
+    return 2 * max_subgoals * env.room_size**2 * env.num_rows * env.num_cols
 
 
 def step_cap(env_cfg) -> int:
-    """The episodes' step limit: ``env.max_steps``, or the level's own when 0."""
-    return int(env_cfg.max_steps) if env_cfg.max_steps else level_limit(env_cfg.level)
+    """The host runner's step bound: ``env.max_steps``, or when 0 a bound on every
+    episode's own limit (each episode ends at its own; the runner stops once all did)."""
+    if env_cfg.max_steps:
+        return int(env_cfg.max_steps)
+    return level_limit(env_cfg.level, env_cfg.max_subgoals)
 
 
 def _generate(cfg, count: int, role: str, progress: bool):
@@ -86,7 +93,7 @@ def _generate(cfg, count: int, role: str, progress: bool):
     if ok.sum() < 2:
         raise ValueError(
             f"only {int(ok.sum())} of {count} bot episodes of {e.level} succeeded within "
-            f"env.max_steps={e.max_steps}: raise the cap"
+            f"env.max_steps={e.max_steps}" + (": raise the cap" if e.max_steps else "")
         )
     return jax.tree.map(lambda x: np.asarray(x)[ok], d.episodes)
 
@@ -94,7 +101,7 @@ def _generate(cfg, count: int, role: str, progress: bool):
 def demonstrations(cfg, progress: bool = True):
     """The bot's successful episodes among ``cfg.data.demos`` level seeds of the training
     block -> Episodes (NumPy; fewer than ``data.demos`` when the bot fails or the cap
-    cuts an episode)."""
+    cuts an episode; T = the longest generated one when ``env.max_steps`` is 0)."""
     eps = _generate(cfg, cfg.data.demos, "train", progress)
     if eps.lengths.shape[0] <= cfg.data.num_held_out:
         raise ValueError(

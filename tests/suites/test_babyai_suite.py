@@ -241,3 +241,50 @@ def test_draws_depend_on_the_task_not_on_the_batch(bot_logs):
         assert (pair.executed[i, :n] == inj.executed[j, :n]).all()
     with pytest.raises(ValueError, match="max_steps"):
         host_rollout.make_host_runner(None, bot_policy(), 0)
+
+
+# ---- env.max_steps = 0: each episode runs under the level's own limit ------------------
+OWN_LEVEL, OWN_LIMIT = "BabyAI-GoToObj-v0", 64  # one 8 x 8 room, one clause
+
+
+def spin_policy():
+    def act(params, carry, view, key):
+        return jnp.int32(babyai.obs.LEFT), carry, {}
+
+    return rollout.Policy(lambda params, key, view: jnp.int32(0), act, privileged=True)
+
+
+def test_own_limit_demos_keep_every_bot_success(suite, monkeypatch, tmp_path):
+    c = config.build_config(
+        "babyai_tiny",
+        [f"env.level={OWN_LEVEL}", "env.max_steps=0", "env.num_workers=1", "data.demos=6"],
+    )
+    gen = babyai.generate_demos
+    monkeypatch.setattr(babyai, "generate_demos", lambda *a, **k: gen(*a, **k, cache_dir=None))
+    eps = suite.demonstrations(c, progress=False)
+    assert eps.lengths.shape == (6,)  # the bot solves every GoToObj seed: none dropped
+    assert eps.valid.shape[1] == eps.lengths.max()  # T = the longest episode
+    # a level whose limit varies per mission (576 per navigation): the bound covers all
+    cap = suites.babyai.step_cap(BabyAIConfig(level="BabyAI-GoToSeq-v0", max_steps=0))
+    env = babyai.make_env("BabyAI-GoToSeq-v0")
+    for seed in range(20):
+        babyai.levels.quiet_reset(env, seed)
+        assert env.max_steps <= cap
+    assert suites.babyai.step_cap(c.env) >= OWN_LIMIT
+
+
+def test_own_limit_evaluation_runs_to_the_level_limit(suite, model_and_params):
+    env = BabyAIConfig(level=OWN_LEVEL, max_steps=0, num_workers=1)
+    make_venv = suites.babyai.venv_factory(env, marker_seed=0)
+    run = host_rollout.make_host_runner(make_venv, spin_policy(), suites.babyai.step_cap(env))
+    lg = run(np.arange(3, dtype=np.int64))
+    assert (lg.length == OWN_LIMIT).all() and lg.valid.shape[1] == OWN_LIMIT
+    assert not lg.success.any()
+    # the ReCAPA policy through the suite's evaluator: every episode succeeds or runs out
+    c = config.build_config(
+        "babyai_tiny",
+        [f"env.level={OWN_LEVEL}", "env.max_steps=0", f"eval.episodes={N}", "train.progress=false"],
+    )
+    model, params = model_and_params
+    lg = suite.evaluator(c, model, c.correction)(params, suite.eval_tasks(c))
+    assert (lg.success | (lg.length == OWN_LIMIT)).all()
