@@ -125,8 +125,8 @@ class HouseholdEnv(Env):
             t=jnp.int32(0),
             ended=jnp.bool_(False),
             success=jnp.bool_(False),
-            flags=jnp.zeros(4, bool),
-            flag_step=-jnp.ones(4, jnp.int32),
+            flags=jnp.zeros(taxonomy.NUM_TAGS, bool),
+            flag_step=-jnp.ones(taxonomy.NUM_TAGS, jnp.int32),
             last_action=jnp.int32(-1),
             repeat=jnp.int32(0),
         )
@@ -278,8 +278,8 @@ class HouseholdEnv(Env):
         progress_made = (sg_done & ~ws.sg_done).any()
         repeat = jnp.where((action == ws.last_action) & ~progress_made, ws.repeat + 1, 0)
         timeout = (t_next >= limit) & ~success
-        looping = (repeat >= taxonomy.LOOP_REPEATS - 1) | timeout
-        new_flags = jnp.stack([out_of_order, names_missing | off_task, premature, looping])
+        looping = repeat >= taxonomy.LOOP_REPEATS - 1
+        new_flags = jnp.stack([out_of_order, names_missing | off_task, premature, looping, timeout])
         flag_step = jnp.where(new_flags & (ws.flag_step < 0), ws.t, ws.flag_step)
         ended = success | premature | (t_next >= limit)
 

@@ -8,19 +8,25 @@ An episode raises a flag at the first step that shows the pattern:
 - ``ENTITY_GROUNDING``   picking up an object no remaining subgoal is about, or
                          naming an object that is not in the scene;
 - ``PREMATURE_TERMINATION``  ``done`` while subgoals remain;
-- ``LOOPING``            the same action three times in a row without progress,
-                         or the time limit reached.
+- ``LOOPING``            repeating itself without progress: the household suite's
+                         the same action three times in a row with no subgoal
+                         completed; BabyAI's a revisited configuration (see
+                         ``recapa_jax.envs.babyai.episode``);
+- ``TIMEOUT``            the time limit reached (kept apart from looping: an agent
+                         still exploring new states when time runs out is not looping).
 
 A failed episode's primary tag is the flag raised earliest (ties broken in the
-order above); successful episodes get ``NONE``.
+order above); successful episodes get ``NONE``. ``TIMEOUT`` comes last so the older
+ids keep their numbers.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
 
-SUBGOAL_ORDERING, ENTITY_GROUNDING, PREMATURE_TERMINATION, LOOPING = range(4)
-TAGS = ("subgoal_ordering", "entity_grounding", "premature_termination", "looping")
+SUBGOAL_ORDERING, ENTITY_GROUNDING, PREMATURE_TERMINATION, LOOPING, TIMEOUT = range(5)
+TAGS = ("subgoal_ordering", "entity_grounding", "premature_termination", "looping", "timeout")
+NUM_TAGS = len(TAGS)
 NONE = -1
 LOOP_REPEATS = 3
 
@@ -29,7 +35,7 @@ def primary_tag(success, flags, flag_step):
     """[..] int32 primary failure tag (-1 for success or untagged failure).
 
     Args:
-      success: [...] bool; flags: [..., 4] bool; flag_step: [..., 4] int32.
+      success: [...] bool; flags: [..., NUM_TAGS] bool; flag_step: [..., NUM_TAGS] int32.
     """
     big = jnp.iinfo(jnp.int32).max
     when = jnp.where(flags, flag_step, big)

@@ -130,7 +130,7 @@ def test_random_policy_solves_almost_none(random_logs):
     logs = random_logs
     assert (logs.num_subgoals == RANDOM_H).all(), "rollout's reset key derivation changed"
     assert logs.success.mean() <= 0.05, logs.success.mean()
-    # every failed episode is explained by a taxonomy tag (time limit = looping)
+    # every failed episode is explained by a taxonomy tag (the time limit: timeout)
     failed = ~logs.success
     assert (logs.failure_tag[failed] >= 0).all()
     # and the random agent's steps are labelled as errors, almost all of them

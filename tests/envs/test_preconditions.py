@@ -246,7 +246,8 @@ def test_done_early_is_premature(script):
 
 # ------------------------------------------------------------- taxonomy --
 def _tagged_episodes(pool, scene_info, script):
-    """One scripted failing episode per taxonomy tag -> {tag: Script}."""
+    """One scripted failing episode per taxonomy tag but timeout (its own test below)
+    -> {tag: Script}."""
     ws = pool.states.pipeline_state
     task = ws.task
     ot = ws.obj_type
@@ -287,7 +288,7 @@ def _tagged_episodes(pool, scene_info, script):
 
 def test_every_taxonomy_tag_is_produced(pool, scene_info, script):
     eps = _tagged_episodes(pool, scene_info, script)
-    assert sorted(eps) == list(range(len(taxonomy.TAGS)))
+    assert sorted(eps) == list(range(taxonomy.TIMEOUT))  # timeout: the last tag
     for tag, s in eps.items():
         assert bool(s.ws.ended) and not bool(s.ws.success)
         assert s.tag() == tag, (
@@ -318,8 +319,8 @@ def test_grounding_off_task_object(pool, scene_info, script):
     assert bool(s.ws.flags[taxonomy.ENTITY_GROUNDING])
 
 
-def test_time_limit_is_looping(pool, script):
-    """Useless, non-repeating actions until the time limit: tagged looping (timeout)."""
+def test_time_limit_is_timeout(pool, script):
+    """Useless, non-repeating actions until the time limit: tagged timeout, not looping."""
     task = pool.states.pipeline_state.task
     one_put = (pool.horizon == 1) & (task.kind[:, 0] == tasks.PUT) & (task.rec[:, 0] != TABLE)
     i = int(np.nonzero(one_put)[0][1])
@@ -331,9 +332,9 @@ def test_time_limit_is_looping(pool, script):
         s.do(useless[t % 2])
     assert bool(s.ws.ended) and not bool(s.ws.success)
     flags = np.asarray(s.ws.flags)
-    assert flags[taxonomy.LOOPING] and flags.sum() == 1, flags
-    assert int(s.ws.flag_step[taxonomy.LOOPING]) == limit - 1
-    assert s.tag() == taxonomy.LOOPING
+    assert flags[taxonomy.TIMEOUT] and flags.sum() == 1, flags
+    assert int(s.ws.flag_step[taxonomy.TIMEOUT]) == limit - 1
+    assert s.tag() == taxonomy.TIMEOUT
     # a finished episode is frozen
     t_end = int(s.ws.t)
     s.do(fix(skills.GOTO, TABLE))

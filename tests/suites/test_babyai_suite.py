@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from recapa_jax import config, host_rollout, pipeline, rollout, suites
-from recapa_jax.envs import babyai
+from recapa_jax.envs import babyai, taxonomy
 from recapa_jax.envs.babyai.config import BabyAIConfig
 from recapa_jax.models.recapa import Recapa, init_params
 
@@ -89,7 +89,7 @@ def test_step_logs_fields_and_shapes(runs):
         ("length", (N,)),
         ("num_subgoals", (N,)),
         ("failure_tag", (N,)),
-        ("flags", (N, 4)),
+        ("flags", (N, 5)),
         ("prompt_tokens", (N, LP)),
         ("subgoal_tokens", (N, S, LS)),
         ("family", (N, S)),
@@ -279,7 +279,8 @@ def test_own_limit_evaluation_runs_to_the_level_limit(suite, model_and_params):
     run = host_rollout.make_host_runner(make_venv, spin_policy(), suites.babyai.step_cap(env))
     lg = run(np.arange(3, dtype=np.int64))
     assert (lg.length == OWN_LIMIT).all() and lg.valid.shape[1] == OWN_LIMIT
-    assert not lg.success.any()
+    assert not lg.success.any() and lg.flags[:, taxonomy.TIMEOUT].all()
+    assert (lg.failure_tag == taxonomy.LOOPING).all()  # the second spin, before the limit
     # the ReCAPA policy through the suite's evaluator: every episode succeeds or runs out
     c = config.build_config(
         "babyai_tiny",

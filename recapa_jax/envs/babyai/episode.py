@@ -40,8 +40,16 @@ was raised ("untagged") or the episode succeeded:
 - ``entity_grounding``: a non-acceptable pickup of an object no remaining clause is
   about, or a non-acceptable toggle that opens (destroys) a box;
 - ``premature_termination``: ``done`` while clauses remain (``done_ends_episode``);
-- ``looping``: the same action three times in a row with no effect, four turns
-  the same way in a row (a full spin in place), or the step limit reached.
+- ``looping``: the step brings the agent into a configuration for the third time
+  (``LOOP_REPEATS``) since the last clause completed. The configuration: the agent's
+  cell and direction, the carried object, every door's open / locked state and what
+  lies in every cell (the grid by object identity, so a moved or destroyed object makes
+  a new one). Not the second time: the bot itself, which sees only its 7x7 view, turns
+  to look and back or spins once in about half its episodes (a third visit: 3 of 120
+  bot episodes of GoToSeq / BossLevel, nearly every random-agent one). Also the same
+  no-effect action three times in a row: a stall never leaves its configuration, so
+  it makes no visits;
+- ``timeout``: the step limit reached without success.
 
 ``done`` (action 6) is a no-op in BabyAI (its verifier ignores it unless
 ``BABYAI_DONE_ACTIONS`` is set): by default it stays one, labelled as a
@@ -51,16 +59,16 @@ failure (the MJX suite's semantics, and the only way to premature termination).
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 
 from recapa_jax.envs.babyai import levels, vocab
 from recapa_jax.envs.babyai.obs import (
     DONE,
     DROP,
-    LEFT,
     NUM_ACTIONS,
     PICKUP,
-    RIGHT,
     TOGGLE,
     encode_obs,
     obs_size,
@@ -71,11 +79,11 @@ from recapa_jax.envs.babyai.planner import PICKUP as PICKUP_KIND
 
 # The failure taxonomy of recapa_jax.envs.taxonomy (tested to be identical; not imported
 # here because that module imports JAX, and this one runs in light worker processes).
-SUBGOAL_ORDERING, ENTITY_GROUNDING, PREMATURE_TERMINATION, LOOPING = range(4)
-TAGS = ("subgoal_ordering", "entity_grounding", "premature_termination", "looping")
+SUBGOAL_ORDERING, ENTITY_GROUNDING, PREMATURE_TERMINATION, LOOPING, TIMEOUT = range(5)
+TAGS = ("subgoal_ordering", "entity_grounding", "premature_termination", "looping", "timeout")
+NUM_TAGS = len(TAGS)
 NONE = -1
 LOOP_REPEATS = 3
-SPIN_TURNS = 4
 NEVER = np.iinfo(np.int64).max
 
 
@@ -86,7 +94,7 @@ def tag_name(tag: int) -> str:
 
 def primary_tag(success: bool, flag_step: np.ndarray) -> int:
     """Earliest raised flag (ties in tag order), NONE for success or no flag.
-    ``flag_step`` [4] int, -1 = not raised."""
+    ``flag_step`` [NUM_TAGS] int, -1 = not raised."""
     if success or (flag_step < 0).all():
         return NONE
     when = np.where(flag_step >= 0, flag_step, NEVER)
@@ -197,12 +205,14 @@ class EpisodeRunner:
         self.done = np.zeros(s, bool)
         self.completed_at = np.full(s, -1, np.int64)
         self.reported_at = np.full(s, NEVER, np.int64)
-        self.flag_step = np.full(4, -1, np.int64)
+        self.flag_step = np.full(NUM_TAGS, -1, np.int64)
         self.failure_tag = NONE
         self._rng = np.random.default_rng([self.markers.seed, self.seed])
         self._last_action = -1
         self._noop_repeats = 0
-        self._turn_streak = 0
+        self._doors = [c for c in env.grid.grid if c is not None and c.type == "door"]
+        self._config = self._configuration()
+        self._visits = Counter({self._config: 1})  # arrivals since the last completion
         self.oracle = BotOracle(env, self.plan, ties=self.ties)
 
     # --------------------------------------------------------------- queries --
@@ -356,18 +366,22 @@ class EpisodeRunner:
             if (noop and a == self._last_action and self._noop_repeats > 0)
             else int(noop)
         )
-        turn = a in (LEFT, RIGHT)
-        self._turn_streak = (
-            self._turn_streak + 1 if (turn and a == self._last_action) else int(turn)
-        )
         self._last_action = a
+        if newly.size:  # progress: the visits before it are no loop
+            self._visits.clear()
+        config = self._configuration()
+        arrived = config != self._config or newly.size > 0
+        self._config = config
+        self._visits[config] += arrived
+        revisit = arrived and self._visits[config] >= LOOP_REPEATS
+        looping = self._noop_repeats >= LOOP_REPEATS or revisit
         limit_hit = (self.t >= self.limit or truncated) and not mission_success
-        looping = self._noop_repeats >= LOOP_REPEATS or self._turn_streak >= SPIN_TURNS or limit_hit
         for tag, raised in (
             (SUBGOAL_ORDERING, out_of_order),
             (ENTITY_GROUNDING, grounding),
             (PREMATURE_TERMINATION, premature),
             (LOOPING, looping),
+            (TIMEOUT, limit_hit),
         ):
             if raised and self.flag_step[tag] < 0:
                 self.flag_step[tag] = t_pre
@@ -394,6 +408,14 @@ class EpisodeRunner:
         }
 
     # ------------------------------------------------------------- helpers --
+    def _configuration(self) -> int:
+        """Hash of the configuration a loop returns to (module docstring); the grid's
+        cells by identity: a dropped, picked-up or destroyed object changes them."""
+        env = self.env
+        doors = tuple((d.is_open, d.is_locked) for d in self._doors)
+        cells = tuple(map(id, env.grid.grid))
+        return hash((tuple(env.agent_pos), int(env.agent_dir), id(env.carrying), doors, cells))
+
     def _relevant(self, obj, done_before) -> bool:
         """Whether a remaining pickup / putnext clause is about ``obj`` (to be carried)."""
         for k, sg in enumerate(self.plan.subgoals):
@@ -463,10 +485,11 @@ __all__ = [
     "LOOPING",
     "LOOP_REPEATS",
     "NONE",
+    "NUM_TAGS",
     "PREMATURE_TERMINATION",
-    "SPIN_TURNS",
     "SUBGOAL_ORDERING",
     "TAGS",
+    "TIMEOUT",
     "EpisodeRunner",
     "MarkerConfig",
     "primary_tag",

@@ -22,7 +22,7 @@ episodes in this process.
   with ``acceptable`` False (:func:`inject_wrong_actions`),
 - ``seed`` [N] int64,
 - ``subgoal_done`` [N, S] bool (the verifier's completions so far, true, not the
-  markers), ``flags`` [N, 4] bool (failure-taxonomy flags raised so far),
+  markers), ``flags`` [N, 5] bool (failure-taxonomy flags raised so far),
   ``failure_tag`` [N] int32 (the primary tag once the episode ended, else -1): the
   episode's record, final once ``done``.
 

@@ -21,6 +21,7 @@ from recapa_jax.envs.babyai.episode import (
     LOOPING,
     PREMATURE_TERMINATION,
     SUBGOAL_ORDERING,
+    TIMEOUT,
     EpisodeRunner,
 )
 from recapa_jax.envs.babyai.oracle import BotOracle, make_bot, navigation_ties
@@ -202,6 +203,41 @@ def test_wrong_object_is_entity_grounding_then_noops_loop():
     while not runner.ended:
         runner.step(obs.DONE)
     assert runner.failure_tag == ENTITY_GROUNDING
+
+
+def _pickup_mission(env):
+    """A mission that turning and walking never complete (it needs a pickup)."""
+    return PickupInstr(_objects(env)[0][1])
+
+
+def test_a_third_visit_without_progress_is_looping():
+    """Spinning in place: back at the start after 4 turns (the bot looks around so too),
+    a loop at the 8th (the third visit); the limit adds timeout, the loop stays the tag."""
+    runner = EpisodeRunner(LEVEL, max_steps=12)
+    runner.reset(SEED, mission=_pickup_mission)
+    for _ in range(4):
+        runner.step(obs.LEFT)
+    assert (runner.flag_step < 0).all()
+    for _ in range(4):
+        runner.step(obs.LEFT)
+    assert runner.flag_step[LOOPING] == 7
+    while not runner.ended:
+        runner.step(obs.LEFT)
+    assert runner.flag_step[TIMEOUT] == 11 and runner.failure_tag == LOOPING
+
+
+def test_running_out_of_steps_while_exploring_is_timeout():
+    """Wall-following (forward when the cell ahead is free, else left) visits new
+    configurations until the limit: timeout, no other flag."""
+    runner = EpisodeRunner(LEVEL, max_steps=20)
+    runner.reset(SEED, mission=_pickup_mission)
+    while not runner.ended:
+        env = runner.env
+        runner.step(obs.FORWARD if env.grid.get(*env.front_pos) is None else obs.LEFT)
+    assert not runner.success and runner.t == 20
+    assert runner.flag_step[TIMEOUT] == 19 and (runner.flag_step[:TIMEOUT] < 0).all()
+    assert runner.failure_tag == TIMEOUT
+    assert runner.view()["flags"].tolist() == [False] * TIMEOUT + [True]
 
 
 def test_dropping_the_putnext_object_abandons_the_subgoal():

@@ -30,7 +30,7 @@ VIEW_KEYS = {
     "acceptable": ((7,), np.bool_),
     "seed": ((), np.int64),
     "subgoal_done": ((4,), np.bool_),
-    "flags": ((4,), np.bool_),
+    "flags": ((5,), np.bool_),
     "failure_tag": ((), np.int32),
 }
 INFO_KEYS = {

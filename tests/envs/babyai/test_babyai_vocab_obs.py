@@ -147,13 +147,16 @@ def test_shared_constants_match_the_rest_of_the_project():
         taxonomy.LOOPING,
         taxonomy.NONE,
     )
+    assert (episode.TIMEOUT, episode.NUM_TAGS) == (taxonomy.TIMEOUT, taxonomy.NUM_TAGS) == (4, 5)
     assert episode.LOOP_REPEATS == taxonomy.LOOP_REPEATS
-    flags = np.array([5, -1, 5, 2])
+    flags = np.array([5, -1, 5, 2, 9])
     assert episode.primary_tag(False, flags) == episode.LOOPING
-    assert episode.primary_tag(False, np.array([3, -1, 3, -1])) == episode.SUBGOAL_ORDERING
+    assert episode.primary_tag(False, np.array([3, -1, 3, -1, 3])) == episode.SUBGOAL_ORDERING
+    assert episode.primary_tag(False, np.array([-1, -1, -1, -1, 9])) == episode.TIMEOUT
     assert episode.primary_tag(True, flags) == episode.NONE
-    assert episode.primary_tag(False, np.full(4, -1)) == episode.NONE
+    assert episode.primary_tag(False, np.full(5, -1)) == episode.NONE
     assert episode.tag_name(-1) == "untagged" and episode.tag_name(3) == "looping"
+    assert episode.tag_name(4) == "timeout"
     # the grid encoder's table sizes
     assert grid_encoder.NUM_OBJECT_IDS == obs.NUM_OBJECT_IDS
     assert grid_encoder.NUM_COLOR_IDS == obs.NUM_COLOR_IDS
