@@ -22,7 +22,7 @@ last valid value.
 T is ``max_steps`` when given (also the step limit: an episode still running then
 is cut, ``success`` False), else the longest generated episode (each episode then
 runs under its level's own limit, recorded in ``level_max_steps``; padding every
-episode to that limit, up to 2,304 steps on BossLevel, would be almost all padding).
+episode to that limit, up to 3,456 steps on BossLevel, would be almost all padding).
 An episode whose bot fails (a few bonus levels, e.g. KeyInBox, defeat it) stops where
 it failed with ``success`` False and ``bot_failed`` True; it is kept, so the seed
 list stays the one asked for: filter on ``success`` for clean demonstrations.
