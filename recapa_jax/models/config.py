@@ -38,12 +38,21 @@ MODULE_NAMES = (
     "subgoal_predictor",
     "score_subgoal",
     "trajectory_encoder",
+    "step_features",
+    "memory",
 )
 
 # Parameter groups by level, for "Frozen Traj-Level" and the Separate-* stage orders.
 PARAM_GROUPS = {
     "text": ("text_encoder", "prompt_token_encoder"),
-    "action": ("action_encoder", "action_head", "action_predictor", "score_action"),
+    "action": (
+        "action_encoder",
+        "action_head",
+        "action_predictor",
+        "score_action",
+        "step_features",
+        "memory",
+    ),
     "subgoal": ("subgoal_encoder", "subgoal_predictor", "score_subgoal"),
     "trajectory": ("trajectory_encoder",),
 }
@@ -53,6 +62,16 @@ ALWAYS_FROZEN = ("prompt_token_encoder",)
 
 TEXT_ENCODERS = ("transformer", "bag")
 OBS_ENCODERS = ("mlp", "babyai_grid")
+# BabyAI grid encoder: "conv" (one convolution, the mission unseen) or "film" (residual
+# FiLM blocks conditioned on the pooled mission embedding, pooled at the end: BabyAI 1.1)
+GRID_ENCODERS = ("conv", "film")
+# Who computes a step's observation features: every level its own encoder ("per_level")
+# or one encoder all levels read ("shared": computed once per step for the whole model)
+STEP_FEATURES = ("per_level", "shared")
+# The policy's memory: "none" (the action head reads the action-level window) or "lstm"
+# (an LSTM over the whole episode's step features and previous actions feeds the head;
+# training then clones behaviour on every step of sampled episodes, see data/sequences)
+MEMORIES = ("none", "lstm")
 # How the prompt tokens nu of the trajectory tier are produced: "trainable" (the text
 # encoder's token head, trained by every loss, the alignment included, which collapses nu
 # onto mu), "stop_gradient" (the text encoder's token head, but the alignment and
@@ -115,6 +134,10 @@ class ModelConfig:
     text_encoder: str = "transformer"
     # observation encoder: "mlp" (MJX state vector) or "babyai_grid" (BabyAI's 7x7 grid)
     obs_encoder: str = "mlp"
+    grid_encoder: str = "conv"
+    grid_channels: int = 32
+    step_features: str = "per_level"
+    memory: str = "none"
     # the prompt tokens nu (see PROMPT_TOKEN_MODES) and the subgoal tier's window
     prompt_tokens: str = "stop_gradient"
     subgoal_window_mode: str = "current"
@@ -153,6 +176,7 @@ class ModelConfig:
             "subgoal_window",
             "subgoal_stride",
             "trajectory_window",
+            "grid_channels",
         )
         for name in positive:
             value = getattr(self, name)
@@ -201,6 +225,15 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.obs_encoder={self.obs_encoder!r}; expected one of {OBS_ENCODERS}"
             )
+        for name, allowed in (
+            ("grid_encoder", GRID_ENCODERS),
+            ("step_features", STEP_FEATURES),
+            ("memory", MEMORIES),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"ModelConfig.{name}={getattr(self, name)!r}; expected one of {allowed}"
+                )
         if self.text_encoder not in TEXT_ENCODERS:
             raise ValueError(
                 f"ModelConfig.text_encoder={self.text_encoder!r}; expected one of {TEXT_ENCODERS}"
@@ -261,6 +294,10 @@ class ModelConfig:
     def module_names(self) -> tuple[str, ...]:
         """Top-level modules this configuration creates."""
         names = ["text_encoder", "action_encoder", "action_head"]
+        if self.step_features == "shared":
+            names.append("step_features")
+        if self.memory != "none":
+            names.append("memory")
         if self.prompt_tokens == "frozen" and "trajectory" in self.hpcc_levels:
             names.append("prompt_token_encoder")
         for src, _ in self.prediction_pairs:

@@ -11,8 +11,16 @@ to ``d_model``, plus embeddings of the direction and of the carried object's id 
 colour; GELU and a final Dense. Embedding ids is a one-hot followed by a linear map,
 so the integer layout loses nothing; ids outside their tables are clipped.
 
+``ModelConfig.grid_encoder="film"`` (BabyAI 1.1's design, Hui et al. 2020): the same
+bag-of-words cell embedding (``grid_channels`` wide), a 3x3 convolution, then two
+residual FiLM blocks (conv, GELU, conv, then a per-channel scale and shift computed
+from the mission embedding ``cond`` [..., d], GELU, plus the block's input), and a max
+pool over the view only at the end. The grid then "sees" the mission: which cells
+matter depends on the words.
+
 The call signature is that of ``recapa_jax.models.obs_encoder.ObsEncoder``:
-``GridObsEncoder(config)(obs [..., O]) -> [..., d_model]`` with ``config.obs_dim == O``.
+``GridObsEncoder(config)(obs [..., O], cond [..., d] | None) -> [..., d_model]`` with
+``config.obs_dim == O`` (``cond``, the pooled mission embedding, is required by "film").
 """
 
 from __future__ import annotations
@@ -46,7 +54,7 @@ class GridObsEncoder(nn.Module):
     conv_features: int = 32
 
     @nn.compact
-    def __call__(self, obs):
+    def __call__(self, obs, cond=None):
         cfg = self.config
         v = self.view_size
         n = v * v * 3
@@ -67,16 +75,23 @@ class GridObsEncoder(nn.Module):
         def ids_of(x, size):
             return jnp.clip(x, 0, size - 1)
 
-        e = self.cell_dim
+        film = cfg.grid_encoder == "film"
+        e = cfg.grid_channels if film else self.cell_dim
         cells = (
             nn.Embed(NUM_OBJECT_IDS, e, name="object_embed")(ids_of(img[..., 0], NUM_OBJECT_IDS))
             + nn.Embed(NUM_COLOR_IDS, e, name="colour_embed")(ids_of(img[..., 1], NUM_COLOR_IDS))
             + nn.Embed(NUM_STATE_IDS, e, name="state_embed")(ids_of(img[..., 2], NUM_STATE_IDS))
         ).astype(dtype)
-        x = nn.gelu(
-            nn.Conv(self.conv_features, (3, 3), padding="SAME", dtype=dtype, name="conv")(cells)
-        )
-        x = nn.Dense(cfg.d_model, dtype=dtype, name="grid_proj")(x.reshape(x.shape[0], -1))
+        if film:
+            if cond is None:
+                raise ValueError('grid_encoder="film" needs the mission embedding (cond)')
+            cond = jnp.broadcast_to(cond, (*lead, cond.shape[-1])).reshape(-1, cond.shape[-1])
+            x = self._film_blocks(cells, cond.astype(dtype), dtype)
+        else:
+            x = nn.gelu(
+                nn.Conv(self.conv_features, (3, 3), padding="SAME", dtype=dtype, name="conv")(cells)
+            )
+            x = nn.Dense(cfg.d_model, dtype=dtype, name="grid_proj")(x.reshape(x.shape[0], -1))
         d = cfg.d_model
         x = x + nn.Embed(NUM_DIRECTIONS, d, name="direction_embed")(
             ids_of(ids[:, n], NUM_DIRECTIONS)
@@ -89,6 +104,23 @@ class GridObsEncoder(nn.Module):
         ).astype(dtype)
         x = nn.Dense(d, dtype=dtype, name="out")(nn.gelu(x))
         return x.reshape(*lead, d)
+
+    def _film_blocks(self, cells, cond, dtype, num_blocks: int = 2):
+        """cells [N, V, V, C], cond [N, d] -> [N, d_model] (see the module docstring)."""
+        c = cells.shape[-1]
+        # a learned embedding per cell of the egocentric view: the pool at the end keeps
+        # "what" and this keeps "where" (ahead, left, ...)
+        cells = cells + self.param("cell_pos", nn.initializers.normal(0.02), cells.shape[1:])
+        x = nn.gelu(nn.Conv(c, (3, 3), padding="SAME", dtype=dtype, name="stem")(cells))
+        for i in range(num_blocks):
+            h = nn.gelu(nn.Conv(c, (3, 3), padding="SAME", dtype=dtype, name=f"film{i}_a")(x))
+            h = nn.Conv(c, (3, 3), padding="SAME", dtype=dtype, name=f"film{i}_b")(h)
+            gamma, beta = jnp.split(nn.Dense(2 * c, dtype=dtype, name=f"film{i}_cond")(cond), 2, -1)
+            # (1 + gamma): an untrained block starts as a plain residual conv block
+            h = h * (1.0 + gamma[:, None, None, :]) + beta[:, None, None, :]
+            x = x + nn.gelu(h)
+        pooled = jnp.max(x, axis=(1, 2))  # pooling only at the end, as in BabyAI 1.1
+        return nn.Dense(self.config.d_model, dtype=dtype, name="grid_proj")(pooled)
 
 
 __all__ = ["GridObsEncoder", "grid_obs_dim"]

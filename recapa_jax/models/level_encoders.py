@@ -151,9 +151,10 @@ class ActionLevelEncoder(_LevelEncoder):
         )
         self.z_proj = nn.Dense(cfg.d_model, dtype=dtype)
 
-    def embed_obs(self, obs):
-        """obs [..., O] -> the observation embeddings [..., d] this encoder reads."""
-        return self.step.embed_obs(obs)
+    def embed_obs(self, obs, cond=None):
+        """obs [..., O], cond [..., d] | None -> the observation embeddings [..., d] this
+        encoder reads."""
+        return self.step.embed_obs(obs, cond)
 
     def _tokens(self, obs_emb, actions):
         """obs_emb [..., n, d], actions [..., n] -> interleaved tokens [..., 2n, d]."""
@@ -236,9 +237,10 @@ class WindowEncoder(_LevelEncoder):
     def _token_head(self, h):
         return self.token_proj(h).astype(jnp.float32)
 
-    def embed_obs(self, obs):
-        """obs [..., O] -> the observation embeddings [..., d] this encoder reads."""
-        return self.step.embed_obs(obs)
+    def embed_obs(self, obs, cond=None):
+        """obs [..., O], cond [..., d] | None -> the observation embeddings [..., d] this
+        encoder reads."""
+        return self.step.embed_obs(obs, cond)
 
     def _tokens(self, obs_emb, actions):
         """obs_emb [..., n, d], actions [..., n] -> step tokens [..., n, d]."""

@@ -23,7 +23,8 @@ class ObsEncoder(nn.Module):
     config: ModelConfig
 
     @nn.compact
-    def __call__(self, obs):
+    def __call__(self, obs, cond=None):
+        del cond  # the state vector is encoded without the task
         cfg = self.config
         if obs.shape[-1] != cfg.obs_dim:
             raise ValueError(
@@ -36,6 +37,12 @@ class ObsEncoder(nn.Module):
         )
 
 
+def make_obs_encoder(cfg: ModelConfig, name: str | None = None) -> nn.Module:
+    """The observation encoder ``ModelConfig.obs_encoder`` names: obs [..., O] -> [..., d]."""
+    cls = GridObsEncoder if cfg.obs_encoder == "babyai_grid" else ObsEncoder
+    return cls(cfg, name=name)
+
+
 class StepEmbedding(nn.Module):
     """Observation and action embeddings of each step.
 
@@ -46,18 +53,16 @@ class StepEmbedding(nn.Module):
 
     def setup(self):
         cfg = self.config
-        if cfg.obs_encoder == "babyai_grid":
-            self.obs_encoder = GridObsEncoder(cfg)
-        else:
-            self.obs_encoder = ObsEncoder(cfg)
+        self.obs_encoder = make_obs_encoder(cfg)
         self.action_embed = nn.Embed(cfg.num_actions + 1, cfg.d_model)
 
     def __call__(self, obs, actions):
         return self.embed_obs(obs), self.embed_actions(actions)
 
-    def embed_obs(self, obs):
-        """obs [..., O] -> [..., d]: the part of a step's encoding worth computing once."""
-        return self.obs_encoder(obs)
+    def embed_obs(self, obs, cond=None):
+        """obs [..., O], cond [..., d] | None (the pooled prompt embedding, which the FiLM
+        grid encoder reads) -> [..., d]: the part of a step's encoding worth computing once."""
+        return self.obs_encoder(obs, cond)
 
     def embed_actions(self, actions):
         """actions [...] int32 -> [..., d]."""

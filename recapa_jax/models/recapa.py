@@ -34,6 +34,7 @@ custom text encoder is plugged in):
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import flax.linen as nn
@@ -43,6 +44,8 @@ import jax.numpy as jnp
 from recapa_jax.models.action_head import ActionHead
 from recapa_jax.models.config import ModelConfig
 from recapa_jax.models.level_encoders import ActionLevelEncoder, LevelOutput, WindowEncoder
+from recapa_jax.models.memory import EpisodeMemory
+from recapa_jax.models.obs_encoder import make_obs_encoder
 from recapa_jax.models.predictors import CrossLevelPredictor
 from recapa_jax.models.score_field import ScoreField, perturb
 from recapa_jax.models.text_encoder import TextOutput, make_text_encoder
@@ -70,6 +73,10 @@ class Recapa(nn.Module):
             self.prompt_token_encoder = make_text_encoder(cfg, name=None)
         self.action_encoder = ActionLevelEncoder(cfg)
         self.action_head = ActionHead(cfg)
+        if cfg.step_features == "shared":
+            self.step_features = make_obs_encoder(cfg)
+        if cfg.memory != "none":
+            self.memory = EpisodeMemory(cfg)
         levels = cfg.hpcc_levels
         if "subgoal" in levels:
             self.subgoal_encoder = WindowEncoder(cfg, cfg.subgoal_window_len, cfg.subgoal_layers)
@@ -121,21 +128,34 @@ class Recapa(nn.Module):
             f"(enabled levels: {self.config.hpcc_levels})"
         )
 
-    def embed_obs(self, level: str, obs):
-        """obs [..., O] -> level ``level``'s observation embeddings [..., d]."""
-        return self.encoder(level).embed_obs(obs)
+    def embed_obs(self, level: str, obs, cond=None):
+        """obs [..., O] -> level ``level``'s observation embeddings [..., d] (the shared
+        ones under ``step_features="shared"``); cond [..., d] the pooled prompt
+        embedding (read by the FiLM grid encoder; broadcast over the obs' leading dims)."""
+        if self.config.step_features == "shared":
+            return self.step_features(obs, cond)
+        return self.encoder(level).embed_obs(obs, cond)
 
     def encode(
-        self, level: str, window: Window, deterministic: bool = True, obs_emb=None
+        self, level: str, window: Window, deterministic: bool = True, obs_emb=None, cond=None
     ) -> LevelOutput:
         """Encode a window at ``level``; ``obs_emb`` [..., L, d] (:meth:`embed_obs` of
-        the window's observations) replaces ``window.obs`` when given."""
+        the window's observations) replaces ``window.obs`` when given; else they are
+        embedded with ``cond`` [..., 1, d] (the pooled prompt)."""
+        if obs_emb is None:
+            obs_emb = self.embed_obs(level, window.obs, cond)
         return self.encoder(level)(
             window.obs, window.actions, window.valid, deterministic, obs_emb=obs_emb
         )
 
     def encode_variants(
-        self, level: str, window: Window, groups: dict, deterministic: bool = True, obs_emb=None
+        self,
+        level: str,
+        window: Window,
+        groups: dict,
+        deterministic: bool = True,
+        obs_emb=None,
+        cond=None,
     ) -> tuple[LevelOutput, dict]:
         """The window and named groups of copies of it with other actions.
 
@@ -146,7 +166,7 @@ class Recapa(nn.Module):
         """
         enc = self.encoder(level)
         if obs_emb is None:
-            obs_emb = enc.embed_obs(window.obs)
+            obs_emb = self.embed_obs(level, window.obs, cond)
         if not groups:
             return self.encode(level, window, deterministic, obs_emb), {}
         acts = jnp.concatenate([a for a, _ in groups.values()], axis=-2)
@@ -181,6 +201,16 @@ class Recapa(nn.Module):
             raise ValueError("condition_on_task=True: the action head needs the task feature")
         return self.action_head(policy_feature, task if self.config.condition_on_task else None)
 
+    def sequence_logits(self, seq, deterministic: bool = True):
+        """Logits at every step of packed episode rows (``ModelConfig.memory``):
+        :class:`~recapa_jax.data.sequences.SequenceBatch` [Br, R] -> [Br, R, A]."""
+        det = deterministic
+        rows = jnp.arange(seq.slot.shape[0])[:, None]
+        p = self.encode_text(seq.prompt_tokens, det).pooled[rows, seq.slot]  # [Br, R, d]
+        g = self.encode_text(seq.subgoal_tokens, det).pooled[rows, seq.slot, seq.subgoal_index]
+        h = self.memory.sequence(self.embed_obs("action", seq.obs, p), seq.prev_actions, seq.start)
+        return self.logits(h, self.task_feature(p, g))
+
     def task_feature(self, prompt_pooled, subgoal_pooled):
         """[..., d], [..., d] -> [..., 2d]: unit-norm prompt and current-subgoal embeddings."""
         return jnp.concatenate([l2_normalize(prompt_pooled), l2_normalize(subgoal_pooled)], -1)
@@ -211,11 +241,17 @@ class Recapa(nn.Module):
         cfg = self.config
         text = self.encode_text(batch.prompt_tokens)
         self.prompt_nu(batch.prompt_tokens)
-        out = {"text": text.pooled, "action": self.encode("action", batch.action)}
+        cond = text.pooled[..., None, :]
+        out = {"text": text.pooled, "action": self.encode("action", batch.action, cond=cond)}
+        if cfg.memory != "none":
+            b = batch.label.shape[0]
+            self.memory.sequence(
+                jnp.zeros((b, 1, cfg.d_model)), batch.label[:, None], jnp.ones((b, 1), bool)
+            )
         _ = self.logits(out["action"].policy, self.task_feature(text.pooled, text.pooled))
         for lv in ("subgoal", "trajectory"):
             if lv in cfg.hpcc_levels:
-                out[lv] = self.encode(lv, getattr(batch, lv))
+                out[lv] = self.encode(lv, getattr(batch, lv), cond=cond)
         for src, _ in cfg.prediction_pairs:
             self.predict(src, out[src].hidden, out[src].mask)
         sigma = jnp.ones(text.pooled.shape[:-1])
@@ -265,12 +301,21 @@ class Recapa(nn.Module):
         nu, nu_mask = self.prompt_nu(batch.prompt_tokens, det)
         out.update(prompt_tokens=nu, prompt_mask=nu_mask, p=prompt.pooled)
         out["subgoal_text"] = self.encode_text(batch.subgoal_tokens, det).pooled
-        emb = {lv: self.embed_obs(lv, getattr(batch, lv).obs) for lv in cfg.encoder_levels}
+        cond = prompt.pooled[:, None, :]
+        emb = {lv: self.embed_obs(lv, getattr(batch, lv).obs, cond) for lv in cfg.encoder_levels}
         enc = {"action": self.encode("action", batch.action, det, emb["action"])}
-        current = jnp.take_along_axis(
-            out["subgoal_text"], batch.subgoal_index[:, None, None], axis=1
-        )[:, 0]
-        out["logits"] = self.logits(enc["action"].policy, self.task_feature(prompt.pooled, current))
+        if cfg.memory != "none":  # behaviour cloning on every step of the rows
+            if batch.sequence is None:
+                raise ValueError("ModelConfig.memory needs batches with sequences (sequence rows)")
+            out["seq_logits"] = self.sequence_logits(batch.sequence, det)
+            flat = out["seq_logits"].reshape(-1, out["seq_logits"].shape[-1])
+            out["logits"] = flat[batch.seq_pos]
+        else:
+            current = jnp.take_along_axis(
+                out["subgoal_text"], batch.subgoal_index[:, None, None], axis=1
+            )[:, 0]
+            task = self.task_feature(prompt.pooled, current)
+            out["logits"] = self.logits(enc["action"].policy, task)
         rank = rank_k > 0 and bool(rank_levels)
         if rank:
             out.update(self._rank_candidates(batch, out["logits"], rank_k, rank_levels, emb, det))
@@ -360,11 +405,12 @@ class Recapa(nn.Module):
         if batch.positive is None:
             raise ValueError("stage-1 batches need positives: build with with_positive=True")
         out = {}
+        cond = self.encode_text(batch.prompt_tokens, deterministic).pooled[:, None, :]
         for lv in self.config.encoder_levels:
             anchor, positive = getattr(batch, lv), getattr(batch.positive, lv)
             groups = {"neg": (batch.negatives[lv], self.negative_suffix(lv))}
-            base, copies = self.encode_variants(lv, anchor, groups, deterministic)
-            z_pos = self.encode(lv, positive, deterministic).z
+            base, copies = self.encode_variants(lv, anchor, groups, deterministic, cond=cond)
+            z_pos = self.encode(lv, positive, deterministic, cond=cond).z
             out[lv] = (base.z, z_pos, copies["neg"].z)
         return out
 
@@ -396,24 +442,36 @@ def _apply(params, model, method, *args, **kwargs):
     return m.apply(params, *args, method=method, **kwargs)
 
 
-def embed_window(params, model, level: str, window: Window) -> Window:
+def embed_window(params, model, level: str, window: Window, prompt_tokens=None) -> Window:
     """The window with its observations [..., L, O] replaced by level ``level``'s
-    observation embeddings [..., L, d] (what the per-step functions below read)."""
-    emb = _apply(params, model, lambda m, o: m.embed_obs(level, o), window.obs)
-    return window.replace(obs=emb)
+    observation embeddings [..., L, d] (what the per-step functions below read).
+    prompt_tokens [..., Lp]: the task, which the FiLM grid encoder reads (required there)."""
+
+    def f(m, o, tok):
+        cond = None if tok is None else m.encode_text(tok).pooled[..., None, :]
+        return m.embed_obs(level, o, cond)
+
+    return window.replace(obs=_apply(params, model, f, window.obs, prompt_tokens))
 
 
 def action_logits(
-    params, model, window: Window, prompt_tokens=None, subgoal_tokens=None
+    params, model, window: Window, prompt_tokens=None, subgoal_tokens=None, memory=None
 ) -> jnp.ndarray:
     """Action logits for the current step t.
 
     window: action-level Window [..., Wa] ending at t; its last action entry (a_t) is
     ignored (the policy token of step t sees o_t and every earlier step, not a_t).
     prompt_tokens [..., Lp], subgoal_tokens [..., Ls] (the current subgoal's text):
-    required when ``condition_on_task`` (the default). Returns [..., A].
+    required when ``condition_on_task`` (the default). memory [..., d]: the episode
+    memory after step t (:func:`episode_memory`), required under ``ModelConfig.memory``
+    (then the window is not read). Returns [..., A].
     """
     m = as_model(model)
+    if m.config.memory != "none":
+        if memory is None:
+            raise ValueError("ModelConfig.memory: action_logits needs the episode memory")
+        p, g = text_pooled(params, m, prompt_tokens), text_pooled(params, m, subgoal_tokens)
+        return memory_logits(params, m, memory, p, g)
     p = g = None
     if m.config.condition_on_task:
         if prompt_tokens is None or subgoal_tokens is None:
@@ -422,10 +480,13 @@ def action_logits(
                 "subgoal_tokens (the current subgoal's text)"
             )
         p, g = text_pooled(params, m, prompt_tokens), text_pooled(params, m, subgoal_tokens)
-    return policy_logits(params, m, embed_window(params, m, "action", window), p, g)
+    emb = embed_window(params, m, "action", window, prompt_tokens)
+    return policy_logits(params, m, emb, p, g)
 
 
-def predict_subgoal(params, model, window: Window, candidates: jnp.ndarray) -> jnp.ndarray:
+def predict_subgoal(
+    params, model, window: Window, candidates: jnp.ndarray, prompt_tokens=None
+) -> jnp.ndarray:
     """Predicted subgoal representation z_hat^s for candidate actions at step t.
 
     window: action-level Window [..., Wa] ending at t (last action entry is replaced);
@@ -438,7 +499,7 @@ def predict_subgoal(params, model, window: Window, candidates: jnp.ndarray) -> j
             "predict_subgoal needs the action -> subgoal predictor (use_action_level and "
             f"use_subgoal_level on); prediction pairs are {m.config.prediction_pairs}"
         )
-    emb = embed_window(params, m, "action", window)
+    emb = embed_window(params, m, "action", window, prompt_tokens)
     return candidate_subgoal_predictions(params, m, emb, candidates)
 
 
@@ -447,41 +508,47 @@ def subgoal_text_embeddings(params, model, subgoal_tokens: jnp.ndarray) -> jnp.n
     return l2_normalize(_apply(params, model, lambda m, t: m.encode_text(t).pooled, subgoal_tokens))
 
 
-def subgoal_representation(params, model, window: Window) -> jnp.ndarray:
+def subgoal_representation(params, model, window: Window, prompt_tokens=None) -> jnp.ndarray:
     """Subgoal-level Window [..., Ns] (state-action pairs ending at t) -> unit-norm z^s [..., d]."""
-    return subgoal_representation_emb(params, model, embed_window(params, model, "subgoal", window))
+    emb = embed_window(params, model, "subgoal", window, prompt_tokens)
+    return subgoal_representation_emb(params, model, emb)
 
 
-def subgoal_similarity(params, model, window: Window, subgoal_tokens: jnp.ndarray) -> jnp.ndarray:
+def subgoal_similarity(
+    params, model, window: Window, subgoal_tokens: jnp.ndarray, prompt_tokens=None
+) -> jnp.ndarray:
     """Cosine similarity of the subgoal-level window with each subgoal text.
 
     window: subgoal-level Window [..., Ns]; subgoal_tokens [..., S, Ls]. Returns [..., S]
     in [-1, 1] (this is what the alignment loss trains: argmax = the current subgoal).
     """
-    z = subgoal_representation(params, model, window)
+    z = subgoal_representation(params, model, window, prompt_tokens)
     text = subgoal_text_embeddings(params, model, subgoal_tokens)
     return jnp.einsum("...d,...sd->...s", z, text)
 
 
 def candidate_subgoal_similarity(
-    params, model, window: Window, candidates: jnp.ndarray, subgoal_tokens: jnp.ndarray
+    params, model, window: Window, candidates, subgoal_tokens, prompt_tokens=None
 ) -> jnp.ndarray:
     """cos(z_hat^s(window with candidate a_t), subgoal text).
 
     window [..., Wa], candidates [..., K], subgoal_tokens [..., S, Ls] -> [..., K, S].
     """
-    z_hat = predict_subgoal(params, model, window, candidates)
+    z_hat = predict_subgoal(params, model, window, candidates, prompt_tokens)
     text = subgoal_text_embeddings(params, model, subgoal_tokens)
     return jnp.einsum("...kd,...sd->...ks", z_hat, text)
 
 
-def trajectory_tokens(params, model, window: Window) -> tuple[jnp.ndarray, jnp.ndarray]:
+def trajectory_tokens(
+    params, model, window: Window, prompt_tokens=None
+) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Per-step trajectory tokens, the distribution mu of the Sinkhorn alignment.
 
     window: trajectory Window [..., Tc] (the prefix up to t, right-aligned).
     Returns (unit-norm tokens [..., Tc, d], weights [..., Tc] float32, 0 = padding).
     """
-    tok = _apply(params, model, lambda m, w: m.encode("trajectory", w).tokens, window)
+    emb = embed_window(params, model, "trajectory", window, prompt_tokens)
+    tok = _apply(params, model, lambda m, w: m.encode("trajectory", w, obs_emb=w.obs).tokens, emb)
     return l2_normalize(tok), window.valid.astype(jnp.float32)
 
 
@@ -500,14 +567,20 @@ def prompt_embedding(params, model, tokens: jnp.ndarray) -> jnp.ndarray:
 
 
 # ---- the rollout's per-step functions: encodings carried, windows as views -----------
-def step_embeddings(params, model, obs: jnp.ndarray) -> dict:
-    """One step's observation embedding at every encoder level: obs [..., O] ->
-    {level: [..., d]}. The rollout carries windows of these (``Window.obs`` = the
-    embeddings) instead of re-encoding each observation once per window and step."""
+def step_embeddings(params, model, obs: jnp.ndarray, cond=None) -> dict:
+    """One step's observation embedding at every encoder level: obs [..., O], cond
+    [..., d] (the pooled prompt, :func:`text_pooled`) -> {level: [..., d]}. The rollout
+    carries windows of these (``Window.obs`` = the embeddings) instead of re-encoding each
+    observation once per window and step; shared step features are computed once."""
     m = as_model(model)
-    return _apply(
-        params, m, lambda mod, o: {lv: mod.embed_obs(lv, o) for lv in m.config.encoder_levels}, obs
-    )
+    levels = m.config.encoder_levels
+
+    def f(mod, o, c):
+        if m.config.step_features == "shared":
+            return dict.fromkeys(levels, mod.embed_obs("action", o, c))
+        return {lv: mod.embed_obs(lv, o, c) for lv in levels}
+
+    return _apply(params, m, f, obs, cond)
 
 
 def text_pooled(params, model, tokens: jnp.ndarray) -> jnp.ndarray:
@@ -571,3 +644,66 @@ def candidate_actions(actions: jnp.ndarray, candidates: jnp.ndarray) -> jnp.ndar
     k = candidates.shape[-1]
     tiled = jnp.broadcast_to(actions[..., None, :], (*actions.shape[:-1], k, actions.shape[-1]))
     return tiled.at[..., -1].set(candidates)
+
+
+# ---- the episode memory (ModelConfig.memory) ------------------------------------------
+def memory_initial(model, batch_shape: tuple = ()):
+    """The memory state before an episode's first step: (c, h) zeros [*batch_shape, d]."""
+    d = as_model(model).config.d_model
+    z = jnp.zeros((*batch_shape, d), jnp.float32)
+    return z, z
+
+
+def memory_step(params, model, state, obs_emb, prev_action):
+    """One memory step (the rollout): state (c, h) [..., d], obs_emb [..., d] (the action
+    level's step embedding), prev_action [...] (a_{t-1}; unknown at t = 0) ->
+    (new state, memory h_t [..., d])."""
+    return _apply(
+        params, model, lambda m, s, o, a: m.memory.step(s, o, a), state, obs_emb, prev_action
+    )
+
+
+def memory_logits(params, model, memory, prompt_pooled=None, goal_pooled=None) -> jnp.ndarray:
+    """The action head on the episode memory: memory [..., d], prompt_pooled and
+    goal_pooled [..., d] (:func:`text_pooled`) -> logits [..., A]."""
+
+    def f(m, h, p, g):
+        return m.logits(h, m.task_feature(p, g) if m.config.condition_on_task else None)
+
+    return _apply(params, model, f, memory, prompt_pooled, goal_pooled)
+
+
+@functools.lru_cache(maxsize=16)
+def _memory_runner(m: Recapa):
+    """One jitted sequence pass per model (the validations of a run reuse it)."""
+    ua = m.config.unknown_action
+
+    @jax.jit
+    def run(params, obs, actions, valid, prompt):
+        prev = jnp.concatenate([jnp.full_like(actions[:, :1], ua), actions[:, :-1]], axis=1)
+        start = jnp.zeros_like(valid).at[:, 0].set(True)
+
+        def f(mod, o, a, s, tok):
+            emb = mod.embed_obs("action", o, mod.encode_text(tok).pooled[:, None, :])
+            return mod.memory.sequence(emb, a, s)
+
+        h = _apply(params, m, f, obs.astype(jnp.float32), jnp.where(valid, prev, ua), start, prompt)
+        return jnp.where(valid[..., None], h, 0.0)
+
+    return run
+
+
+def episode_memory(params, model, episodes, chunk: int = 32) -> jnp.ndarray:
+    """The memory after every step of every episode (for the offline evaluations, the
+    calibration and the probes): :class:`~recapa_jax.episodes.Episodes` [E, T] ->
+    h [E, T, d] (zeros where not valid). Each episode is one row of the sequence pass."""
+    run = _memory_runner(as_model(model))
+    fields = (episodes.obs, episodes.actions, episodes.valid, episodes.prompt_tokens)
+    out, e = [], episodes.actions.shape[0]
+    for i in range(0, e, chunk):
+        sl = [jnp.asarray(x[i : i + chunk]) for x in fields]
+        n = sl[0].shape[0]
+        if n < chunk:  # pad the last chunk: one compiled shape
+            sl = [jnp.concatenate([x, jnp.zeros((chunk - n, *x.shape[1:]), x.dtype)]) for x in sl]
+        out.append(run(params, sl[0], sl[1].astype(jnp.int32), sl[2], sl[3])[:n])
+    return jnp.concatenate(out, axis=0)

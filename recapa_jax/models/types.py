@@ -58,6 +58,9 @@ class Batch:
     - prompt_tokens  [B, Lp] int32
     - episode, step  [B] int32   anchor ids
     - positive       Views | None  second anchor of the same episode and subgoal (stage 1)
+    - sequence       SequenceBatch | None  whole packed episodes (``ModelConfig.memory``:
+                     behaviour cloning on every step, see :mod:`recapa_jax.data.sequences`)
+    - seq_pos        [B] int32 | None  each anchor's cell in the flattened sequence rows
     """
 
     action: Window
@@ -74,6 +77,8 @@ class Batch:
     episode: jnp.ndarray
     step: jnp.ndarray
     positive: Views | None = None
+    sequence: object | None = None
+    seq_pos: jnp.ndarray | None = None
 
     @property
     def batch_size(self) -> int:
