@@ -167,7 +167,13 @@ def stage2_terms(
     )
     terms, metrics = {}, {}
     if loss_cfg.use_bc:
-        terms["bc"], bc_m = behaviour_cloning(out["logits"], batch.label)
+        if "seq_logits" in out:  # every step of the sequence rows (episode memory)
+            seq, a = batch.sequence, out["seq_logits"].shape[-1]
+            terms["bc"], bc_m = behaviour_cloning(
+                out["seq_logits"].reshape(-1, a), seq.targets.reshape(-1), seq.valid.reshape(-1)
+            )
+        else:
+            terms["bc"], bc_m = behaviour_cloning(out["logits"], batch.label)
         metrics["bc_acc"] = bc_m["acc"]
     if loss_cfg.use_prediction:
         mask = distinct_anchor_mask(batch.episode, batch.step)

@@ -47,6 +47,9 @@ class TrainConfig:
     stage2_steps: int = 400
     # subgoal-start steps are drawn (1 + boundary_weight) times as often (make_batch)
     boundary_weight: float = 0.0
+    # ModelConfig.memory: rows of packed whole episodes per stage-2 step (behaviour
+    # cloning on all their steps; the window losses on batch_size anchors among them)
+    sequence_rows: int = 8
     frozen: tuple[str, ...] = ()
     stage2_phases: tuple[tuple[int, tuple[str, ...]], ...] = ()
     # beyond the paper: fine-tune the correction's scores on states the policy itself

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
+from recapa_jax.data.sequences import packing_for
 from recapa_jax.data.windows import NegativeFn, validate_episodes
 from recapa_jax.episodes import Episodes
 from recapa_jax.models.recapa import Recapa, init_params
@@ -192,6 +193,7 @@ def train(
     else:
         params = replicate(initial_params, mesh)
     episodes_dev = replicate(episodes, mesh)
+    packing = None if cfg.model.memory == "none" else packing_for(episodes, tc.seed)
 
     ckpt = None
     start, state = 0, None
@@ -240,6 +242,8 @@ def train(
                 ph.stage == 1,
                 mesh,
                 boundary_weight=tc.boundary_weight,
+                packing=packing if ph.stage == 2 else None,
+                sequence_rows=tc.sequence_rows,
             )
             schedule = lr_schedule(tc, ph.steps)
             # Compile ahead (one trace each), then line the processes up before the first

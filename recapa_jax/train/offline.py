@@ -24,6 +24,7 @@ from recapa_jax.models.recapa import (
     Recapa,
     action_logits,
     as_model,
+    episode_memory,
     mask_last_action,
     predict_subgoal,
     subgoal_representation,
@@ -59,12 +60,15 @@ def offline_accuracies(
     has_sub = "subgoal" in cfg.hpcc_levels
     has_pred = ("action", "subgoal") in cfg.prediction_pairs
 
+    mem = None if cfg.memory == "none" else episode_memory(params, m, episodes)
+
     @jax.jit
-    def run(params, episodes, texts, ep_c, t_c):
+    def run(params, episodes, texts, ep_c, t_c, mem):
         b = batch_from_anchors(jax.random.PRNGKey(0), episodes, ep_c, t_c, cfg, 0, None)
         rows = jnp.arange(ep_c.shape[0])
         tgt_tok = b.subgoal_tokens[rows, b.subgoal_index]
-        logits = action_logits(params, m, b.action, b.prompt_tokens, tgt_tok)
+        h = None if mem is None else mem[ep_c, t_c]
+        logits = action_logits(params, m, b.action, b.prompt_tokens, tgt_tok, h)
         out = {"bc": jnp.argmax(logits, -1) == b.label}
         exists = jnp.arange(b.subgoal_tokens.shape[1])[None] < b.num_subgoals[:, None]
         ep_text = subgoal_text_embeddings(params, m, b.subgoal_tokens)  # [B, S, d]
@@ -74,9 +78,10 @@ def offline_accuracies(
             sub = b.subgoal
             if cfg.subgoal_window_mode == "current":  # as the subgoal tier sees it
                 sub = mask_last_action(sub, cfg.unknown_action)
-            reps["subgoal"] = subgoal_representation(params, m, sub)
+            reps["subgoal"] = subgoal_representation(params, m, sub, b.prompt_tokens)
         if has_pred:
-            reps["subgoal_pred"] = predict_subgoal(params, m, b.action, b.label[:, None])[:, 0]
+            cand = b.label[:, None]
+            reps["subgoal_pred"] = predict_subgoal(params, m, b.action, cand, b.prompt_tokens)[:, 0]
         for name, z in reps.items():
             sim = jnp.where(exists, jnp.einsum("bd,bsd->bs", z, ep_text), -jnp.inf)
             pred = b.subgoal_tokens[rows, jnp.argmax(sim, -1)]
@@ -96,6 +101,7 @@ def offline_accuracies(
             texts,
             jnp.asarray(np.pad(e_c, (0, pad))),
             jnp.asarray(np.pad(t_c, (0, pad))),
+            mem,
         )
         for k, v in res.items():
             sums[k] = sums.get(k, 0) + int(np.asarray(v)[: len(e_c)].sum())

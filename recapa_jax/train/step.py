@@ -7,7 +7,8 @@ from __future__ import annotations
 import jax
 import optax
 
-from recapa_jax.data.windows import NegativeFn, make_batch
+from recapa_jax.data.sequences import row_schedule, sample_row_anchors, sequence_batch
+from recapa_jax.data.windows import NegativeFn, batch_from_anchors, make_batch
 from recapa_jax.episodes import Episodes
 from recapa_jax.losses.total import LossConfig, total_loss
 from recapa_jax.models.config import ModelConfig
@@ -94,13 +95,33 @@ def make_sample_fn(
     *,
     max_traces: int = 1,
     boundary_weight: float = 0.0,
+    packing=None,
+    sequence_rows: int = 0,
 ):
     """``jit(sample)``: ``fn(episodes, step) -> Batch`` with anchors, hard negatives and
     positives drawn from ``fold_in(data_key, step)``; the batch comes out split over the
-    ``data`` axis when a mesh is given (episodes and step replicated)."""
+    ``data`` axis when a mesh is given (episodes and step replicated). With a ``packing``
+    (:func:`recapa_jax.data.sequences.pack_episodes`) the batch also holds
+    ``sequence_rows`` rows of whole episodes (an epoch = every row once) and the anchors
+    are drawn among their steps."""
+
+    row_key = jax.random.fold_in(data_key, 0x7FFFFFFF)  # the epochs' row orders
+    if packing is not None:  # a data set smaller than one step's rows: all of them
+        sequence_rows = min(sequence_rows, packing.ep.shape[0])
 
     def sample(episodes: Episodes, step):
         key = jax.random.fold_in(data_key, step)
+        if packing is not None:  # episode memory: anchors among whole packed episodes
+            k_anchor, k_rest = jax.random.split(key)
+            rows = row_schedule(row_key, step, packing.ep.shape[0], sequence_rows)
+            seq = sequence_batch(episodes, packing, rows, model_cfg.unknown_action)
+            ep, t, pos = sample_row_anchors(
+                k_anchor, seq, packing, rows, batch_size, boundary_weight
+            )
+            b = batch_from_anchors(
+                k_rest, episodes, ep, t, model_cfg, num_negatives, neg_fn, with_positive
+            )
+            return b.replace(sequence=seq, seq_pos=pos)
         return make_batch(
             key,
             episodes,
