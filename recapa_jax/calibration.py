@@ -80,32 +80,37 @@ def step_scores(params, model, episodes, cc: CorrectionConfig, chunk: int = 256)
     eps = jax.tree.map(jnp.asarray, episodes)
     ep_all, t_all = all_anchors(eps)
 
+    mem = None if cfg.memory == "none" else rm.episode_memory(params, m, eps)
+
     @jax.jit
-    def run(params, eps, ep, t):
+    def run(params, eps, ep, t, mem):
         b = batch_from_anchors(jax.random.PRNGKey(0), eps, ep, t, cfg, 0, None)
         rows = jnp.arange(ep.shape[0])
         goal = b.subgoal_tokens[rows, b.subgoal_index]
-        logits = rm.action_logits(params, m, b.action, b.prompt_tokens, goal)
+        h = None if mem is None else mem[ep, t]
+        logits = rm.action_logits(params, m, b.action, b.prompt_tokens, goal, h)
         top_l, cands = jax.lax.top_k(logits, k)
         p_top1 = jax.nn.softmax(logits, -1)[rows, cands[:, 0]]
         text = rm.subgoal_text_embeddings(params, m, b.subgoal_tokens)  # [B, S, d]
         out = {"cands": cands, "p_top1": p_top1, "expert": b.label}
         if can_predict:
-            z_hat = rm.predict_subgoal(params, m, b.action, cands)  # [B, K, d]
+            z_hat = rm.predict_subgoal(params, m, b.action, cands, b.prompt_tokens)  # [B, K, d]
             out["sim"] = jnp.einsum("bkd,bd->bk", z_hat, text[rows, b.subgoal_index])
         else:
             out["sim"] = jnp.zeros((ep.shape[0], k))
         if has_traj:
             nu, nu_w = rm.prompt_tokens(params, m, b.prompt_tokens)
 
-            out["traj"] = window_trajectory_scores(params, m, b.trajectory, cands, nu, nu_w, cc)
+            out["traj"] = window_trajectory_scores(
+                params, m, b.trajectory, cands, nu, nu_w, cc, b.prompt_tokens
+            )
         else:
             out["traj"] = jnp.zeros((ep.shape[0], k))
         if has_sub:
             sub = b.subgoal
             if cfg.subgoal_window_mode == "current":
                 sub = rm.mask_last_action(sub, cfg.unknown_action)
-            z_s = rm.subgoal_representation(params, m, sub)
+            z_s = rm.subgoal_representation(params, m, sub, b.prompt_tokens)
             out["sub_sims"] = jnp.einsum("bd,bsd->bs", z_s, text)
         return out
 
@@ -113,9 +118,8 @@ def step_scores(params, model, episodes, cc: CorrectionConfig, chunk: int = 256)
     for i in range(0, len(ep_all), chunk):
         e_c, t_c = ep_all[i : i + chunk], t_all[i : i + chunk]
         pad = chunk - len(e_c)
-        res = run(
-            params, eps, jnp.asarray(np.pad(e_c, (0, pad))), jnp.asarray(np.pad(t_c, (0, pad)))
-        )
+        e_c, t_c = (jnp.asarray(np.pad(x, (0, pad))) for x in (e_c, t_c))
+        res = run(params, eps, e_c, t_c, mem)
         parts.append({key: np.asarray(v)[: len(e_c)] for key, v in res.items()})
     out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     out["episode"], out["step"] = ep_all, t_all

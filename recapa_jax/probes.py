@@ -29,19 +29,24 @@ def trajectory_tier_probe(params, model, episodes, correction, anchors: int, see
     pick = np.random.default_rng(seed).choice(len(ep), min(anchors, len(ep)), replace=False)
     ep, t = jnp.asarray(ep[pick]), jnp.asarray(t[pick])
 
+    mem = None if m.config.memory == "none" else rm.episode_memory(params, m, episodes)
+
     @jax.jit
-    def run(params, episodes, ep, t):
+    def run(params, episodes, ep, t, mem):
         b = batch_from_anchors(jax.random.PRNGKey(0), episodes, ep, t, m.config, 0, None)
         rows = jnp.arange(ep.shape[0])
         goal = b.subgoal_tokens[rows, b.subgoal_index]
-        logits = rm.action_logits(params, m, b.action, b.prompt_tokens, goal)
+        h = None if mem is None else mem[ep, t]
+        logits = rm.action_logits(params, m, b.action, b.prompt_tokens, goal, h)
         top = jnp.argsort(-logits, -1)[:, :k]  # [B, K] the policy's candidates
         nu, nu_w = rm.prompt_tokens(params, m, b.prompt_tokens)
 
-        sc = window_trajectory_scores(params, m, b.trajectory, top, nu, nu_w, correction)
+        sc = window_trajectory_scores(
+            params, m, b.trajectory, top, nu, nu_w, correction, b.prompt_tokens
+        )
         return sc, top, b.label
 
-    sc, top, label = (np.asarray(x) for x in run(params, episodes, ep, t))
+    sc, top, label = (np.asarray(x) for x in run(params, episodes, ep, t, mem))
     inside = (top == label[:, None]).any(-1)
     expert = np.argmax(top == label[:, None], -1)
     best = sc.argmax(-1)
@@ -174,7 +179,7 @@ def _prompt_probe(params, m, episodes, correction, seed, max_prompts):
     b = batch_from_anchors(
         jax.random.PRNGKey(0), episodes, jnp.arange(n), jnp.asarray(last), cfg, 0, None
     )
-    mu, mu_w = rm.trajectory_tokens(params, m, b.trajectory)
+    mu, mu_w = rm.trajectory_tokens(params, m, b.trajectory, b.prompt_tokens)
     mw = mu_w / mu_w.sum(-1, keepdims=True)
     mu_pool = jnp.einsum("nl,nld->nd", mw, mu)
     mu_pool = mu_pool / (jnp.linalg.norm(mu_pool, axis=-1, keepdims=True) + 1e-9)

@@ -73,6 +73,8 @@ class PolicyCarry:
     sub_pooled: jax.Array  # [S, d]
     believed: jax.Array  # [] int32
     switch_count: jax.Array  # [] int32 (subgoal tier confirmation, see subgoal_switch)
+    memory: tuple | None = None  # (c, h) [d] each: the episode memory (ModelConfig.memory)
+    prev_action: jax.Array | None = None  # [] int32 a_{t-1}, the memory's next input
 
 
 def candidate_trajectory_scores(tokens, weights, nu, nu_w, *, epsilon: float, num_iters: int):
@@ -89,10 +91,13 @@ def candidate_trajectory_scores(tokens, weights, nu, nu_w, *, epsilon: float, nu
     return jax.vmap(one)(tokens, weights)
 
 
-def window_trajectory_scores(params, model, windows: Window, candidates, nu, nu_w, cc):
+def window_trajectory_scores(
+    params, model, windows: Window, candidates, nu, nu_w, cc, prompt_tokens=None
+):
     """:func:`candidate_trajectory_scores` of raw trajectory windows [B, Tc] (calibration,
-    probes): candidates [B, K], nu [B, Lp, d], nu_w [B, Lp] -> [B, K]."""
-    emb = rm.embed_window(params, model, "trajectory", windows)
+    probes): candidates [B, K], nu [B, Lp, d], nu_w [B, Lp], prompt_tokens [B, Lp] (read
+    by the FiLM grid encoder) -> [B, K]."""
+    emb = rm.embed_window(params, model, "trajectory", windows, prompt_tokens)
     tok, tok_w = rm.candidate_trajectory_tokens(params, model, emb, candidates)
 
     def one(tk, tw, n, nw):
@@ -281,6 +286,7 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
         params = pp.model
         nu, nu_w = rm.prompt_tokens(params, m, view.prompt_tokens)
         sub_pooled = rm.text_pooled(params, m, view.subgoal_tokens)
+        with_memory = cfg.memory != "none"
         return PolicyCarry(
             action_win=empty_window(cfg.action_window_len, d, unknown),
             subgoal_win=empty_window(cfg.subgoal_window, d, unknown) if st.has_sub else None,
@@ -292,17 +298,25 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
             sub_pooled=sub_pooled,
             believed=jnp.int32(0),
             switch_count=jnp.int32(0),
+            memory=rm.memory_initial(m) if with_memory else None,
+            prev_action=jnp.int32(unknown) if with_memory else None,
         )
 
     def act(pp: PolicyParams, c: PolicyCarry, view, key):
         del key
         params, kn = pp.model, pp.knobs
-        emb = rm.step_embeddings(params, m, view.obs)  # once per step and level
+        emb = rm.step_embeddings(params, m, view.obs, c.prompt_pooled)  # once per step
         win = append_step(c.action_win, emb["action"], unknown)
         sub_win = append_step(c.subgoal_win, emb["subgoal"], unknown) if st.has_sub else None
         traj_win = append_step(c.traj_win, emb["trajectory"], unknown) if st.has_traj else None
         plan = _plan_position(st, params, kn, c, view, sub_win)
-        logits = rm.policy_logits(params, m, win, c.prompt_pooled, c.sub_pooled[plan.believed])
+        goal = c.sub_pooled[plan.believed]
+        memory = c.memory
+        if memory is not None:  # the candidates a_t all share the memory after step t
+            memory, h = rm.memory_step(params, m, memory, emb["action"], c.prev_action)
+            logits = rm.memory_logits(params, m, h, c.prompt_pooled, goal)
+        else:
+            logits = rm.policy_logits(params, m, win, c.prompt_pooled, goal)
         top_logits, cands = jax.lax.top_k(logits, st.k)
         p_top1 = jax.nn.softmax(logits)[cands[0]]
         ch = _action_tier(st, params, kn, c, win, cands, p_top1, plan.believed)
@@ -331,6 +345,7 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
             traj_win=traj_win,
             believed=plan.believed,
             switch_count=plan.count,
+            memory=memory,
         )
         return action, carry, extras
 
@@ -346,6 +361,7 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
             action_win=done(c.action_win),
             subgoal_win=done(c.subgoal_win),
             traj_win=done(c.traj_win),
+            prev_action=None if c.prev_action is None else jnp.asarray(executed, jnp.int32),
         )
 
     return Policy(init, act, observe)
