@@ -268,10 +268,9 @@ def babyai_preset() -> ExperimentConfig:
     """BabyAI on the CPU (``experiments.train_babyai``, <= 20 minutes on 2 cores with the
     demonstrations): 1,000 bot demonstrations of the level within a 128-step cap (the
     bot needs more on 15% of GoToSeq's seeds: those are dropped), the grid observation
-    encoder with an 8-step subgoal and a 16-step trajectory window and top-3 candidates
-    (the rollout re-encodes every window each step: 40 MFLOP per episode-step, against 75
-    with the library's 12 / 32 / top-5), batch 16, 100 + 600 train steps, 256 evaluation
-    tasks. Sized from measurements (``recapa_jax/envs/babyai/README.md``)."""
+    encoder with an 8-step subgoal and a 16-step trajectory window and top-3 candidates,
+    batch 16, 100 + 600 train steps, 256 evaluation tasks. Sized from measurements
+    (``recapa_jax/envs/babyai/README.md``); the figures of docs/babyai.md are this."""
     return ExperimentConfig(
         model=ModelConfig(obs_encoder="babyai_grid", subgoal_window=8, trajectory_window=16),
         train=TrainConfig(batch_size=16, stage1_steps=100, stage2_steps=600, boundary_weight=3.0),
@@ -281,6 +280,41 @@ def babyai_preset() -> ExperimentConfig:
         eval=EvalConfig(episodes=256),
         suite="babyai",
         preset="babyai",
+    )
+
+
+def babyai_memory_preset() -> ExperimentConfig:
+    """The BabyAI baselines' kind of agent on the CPU (exploratory, see docs/babyai.md:
+    it does not beat ``babyai`` yet): the level's own step limit (no demonstration
+    dropped for being long), BabyAI 1.1's encoder (bag-of-words cells, residual FiLM
+    blocks on the mission, pooled at the end; 16 channels) read by every level, an LSTM
+    over the whole episode feeding the action head, behaviour cloning on every step of
+    8 rows of packed episodes per step (the window losses on 16 anchors among them: 20
+    epochs of GoToSeq's 1,000 demonstrations in 660 steps), causal windows."""
+    base = babyai_preset()
+    return base.replace(
+        model=dataclasses.replace(
+            base.model,
+            grid_encoder="film",
+            grid_channels=16,
+            step_features="shared",
+            memory="lstm",
+            window_attention="causal",
+        ),
+        train=dataclasses.replace(base.train, sequence_rows=8, stage2_steps=660),
+        env=dataclasses.replace(base.env, max_steps=0),
+        preset="babyai_memory",
+    )
+
+
+def babyai_10k_preset() -> ExperimentConfig:
+    """``babyai_memory`` at 10,000 demonstrations (about 12 min of bot time on 2 cores,
+    cached on disk); stage 2 at the same 20 epochs."""
+    base = babyai_memory_preset()
+    return base.replace(
+        data=dataclasses.replace(base.data, demos=10_000, chunk=512),
+        train=dataclasses.replace(base.train, stage2_steps=6_600),
+        preset="babyai_10k",
     )
 
 
@@ -320,6 +354,8 @@ PRESETS: dict[str, Callable[[], ExperimentConfig]] = {
     "paper": paper_preset,
     "tiny": tiny_preset,
     "babyai": babyai_preset,
+    "babyai_memory": babyai_memory_preset,
+    "babyai_10k": babyai_10k_preset,
     "babyai_gpu": babyai_gpu_preset,
     "babyai_tiny": babyai_tiny_preset,
 }

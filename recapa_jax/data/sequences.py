@@ -41,7 +41,6 @@ class SequenceBatch:
     """Rows of packed episodes. Br rows of R steps, K episodes per row at most."""
 
     obs: jnp.ndarray  # [Br, R, O]
-    prev_actions: jnp.ndarray  # [Br, R] the action executed at the step before (unknown at a start)
     targets: jnp.ndarray  # [Br, R] the expert's action (the behaviour-cloning label)
     valid: jnp.ndarray  # [Br, R] bool
     start: jnp.ndarray  # [Br, R] bool: an episode's first step (the memory resets)
@@ -98,16 +97,14 @@ def row_schedule(key: jax.Array, step, num_rows: int, rows: int) -> jnp.ndarray:
     return jax.lax.dynamic_slice_in_dim(perm, i * rows, rows).astype(jnp.int32)
 
 
-def sequence_batch(episodes: Episodes, packing: Packing, row_ids, unknown_action: int):
+def sequence_batch(episodes: Episodes, packing: Packing, row_ids):
     """The :class:`SequenceBatch` of rows ``row_ids`` [Br]. Jittable."""
     ep, t = packing.ep[row_ids], packing.t[row_ids]  # [Br, R]
     valid = ep >= 0
     e, s = jnp.maximum(ep, 0), jnp.maximum(t, 0)
-    prev = jnp.where(s > 0, episodes.actions[e, jnp.maximum(s - 1, 0)], unknown_action)
     slot_ep = packing.slot_ep[row_ids]  # [Br, K]
     return SequenceBatch(
         obs=jnp.where(valid[..., None], episodes.obs[e, s], 0.0).astype(jnp.float32),
-        prev_actions=jnp.where(valid, prev, unknown_action).astype(jnp.int32),
         targets=episodes.targets[e, s].astype(jnp.int32),
         valid=valid,
         start=valid & (s == 0),

@@ -74,7 +74,6 @@ class PolicyCarry:
     believed: jax.Array  # [] int32
     switch_count: jax.Array  # [] int32 (subgoal tier confirmation, see subgoal_switch)
     memory: tuple | None = None  # (c, h) [d] each: the episode memory (ModelConfig.memory)
-    prev_action: jax.Array | None = None  # [] int32 a_{t-1}, the memory's next input
 
 
 def candidate_trajectory_scores(tokens, weights, nu, nu_w, *, epsilon: float, num_iters: int):
@@ -286,7 +285,6 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
         params = pp.model
         nu, nu_w = rm.prompt_tokens(params, m, view.prompt_tokens)
         sub_pooled = rm.text_pooled(params, m, view.subgoal_tokens)
-        with_memory = cfg.memory != "none"
         return PolicyCarry(
             action_win=empty_window(cfg.action_window_len, d, unknown),
             subgoal_win=empty_window(cfg.subgoal_window, d, unknown) if st.has_sub else None,
@@ -298,8 +296,7 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
             sub_pooled=sub_pooled,
             believed=jnp.int32(0),
             switch_count=jnp.int32(0),
-            memory=rm.memory_initial(m) if with_memory else None,
-            prev_action=jnp.int32(unknown) if with_memory else None,
+            memory=rm.memory_initial(m) if cfg.memory != "none" else None,
         )
 
     def act(pp: PolicyParams, c: PolicyCarry, view, key):
@@ -313,7 +310,7 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
         goal = c.sub_pooled[plan.believed]
         memory = c.memory
         if memory is not None:  # the candidates a_t all share the memory after step t
-            memory, h = rm.memory_step(params, m, memory, emb["action"], c.prev_action)
+            memory, h = rm.memory_step(params, m, memory, emb["action"])
             logits = rm.memory_logits(params, m, h, c.prompt_pooled, goal)
         else:
             logits = rm.policy_logits(params, m, win, c.prompt_pooled, goal)
@@ -361,7 +358,6 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
             action_win=done(c.action_win),
             subgoal_win=done(c.subgoal_win),
             traj_win=done(c.traj_win),
-            prev_action=None if c.prev_action is None else jnp.asarray(executed, jnp.int32),
         )
 
     return Policy(init, act, observe)

@@ -135,6 +135,8 @@ class ModelConfig:
     # observation encoder: "mlp" (MJX state vector) or "babyai_grid" (BabyAI's 7x7 grid)
     obs_encoder: str = "mlp"
     grid_encoder: str = "conv"
+    # the MLP observation encoder FiLM-conditioned on the pooled prompt embedding
+    obs_film: bool = False
     grid_channels: int = 32
     step_features: str = "per_level"
     memory: str = "none"

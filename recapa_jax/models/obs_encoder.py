@@ -24,17 +24,27 @@ class ObsEncoder(nn.Module):
 
     @nn.compact
     def __call__(self, obs, cond=None):
-        del cond  # the state vector is encoded without the task
         cfg = self.config
         if obs.shape[-1] != cfg.obs_dim:
             raise ValueError(
                 f"observation size {obs.shape[-1]} != ModelConfig.obs_dim={cfg.obs_dim}"
             )
+        dtype = jnp.dtype(cfg.dtype)
         # No input normalisation: observations are expected at unit scale (the environment
         # side normalises them); a per-sample LayerNorm would erase common offsets.
-        return MLP(cfg.d_model * cfg.mlp_ratio, cfg.d_model, 2, jnp.dtype(cfg.dtype), name="mlp")(
-            obs.astype(jnp.dtype(cfg.dtype))
-        )
+        if not cfg.obs_film:
+            return MLP(cfg.d_model * cfg.mlp_ratio, cfg.d_model, 2, dtype, name="mlp")(
+                obs.astype(dtype)
+            )
+        if cond is None:
+            raise ValueError("ModelConfig.obs_film needs the prompt embedding (cond)")
+        # FiLM on the hidden layer: which of the scene's slots matters depends on the
+        # words of the prompt (the first step must bind the named object to its slot)
+        hidden = cfg.d_model * cfg.mlp_ratio
+        h = nn.Dense(hidden, dtype=dtype, name="film_in")(obs.astype(dtype))
+        gamma, beta = jnp.split(nn.Dense(2 * hidden, dtype=dtype, name="film_cond")(cond), 2, -1)
+        h = nn.gelu(h * (1.0 + gamma) + beta)
+        return nn.Dense(cfg.d_model, dtype=dtype, name="film_out")(h)
 
 
 def make_obs_encoder(cfg: ModelConfig, name: str | None = None) -> nn.Module:

@@ -208,7 +208,7 @@ class Recapa(nn.Module):
         rows = jnp.arange(seq.slot.shape[0])[:, None]
         p = self.encode_text(seq.prompt_tokens, det).pooled[rows, seq.slot]  # [Br, R, d]
         g = self.encode_text(seq.subgoal_tokens, det).pooled[rows, seq.slot, seq.subgoal_index]
-        h = self.memory.sequence(self.embed_obs("action", seq.obs, p), seq.prev_actions, seq.start)
+        h = self.memory.sequence(self.embed_obs("action", seq.obs, p), seq.start)
         return self.logits(h, self.task_feature(p, g))
 
     def task_feature(self, prompt_pooled, subgoal_pooled):
@@ -245,9 +245,7 @@ class Recapa(nn.Module):
         out = {"text": text.pooled, "action": self.encode("action", batch.action, cond=cond)}
         if cfg.memory != "none":
             b = batch.label.shape[0]
-            self.memory.sequence(
-                jnp.zeros((b, 1, cfg.d_model)), batch.label[:, None], jnp.ones((b, 1), bool)
-            )
+            self.memory.sequence(jnp.zeros((b, 1, cfg.d_model)), jnp.ones((b, 1), bool))
         _ = self.logits(out["action"].policy, self.task_feature(text.pooled, text.pooled))
         for lv in ("subgoal", "trajectory"):
             if lv in cfg.hpcc_levels:
@@ -654,13 +652,10 @@ def memory_initial(model, batch_shape: tuple = ()):
     return z, z
 
 
-def memory_step(params, model, state, obs_emb, prev_action):
+def memory_step(params, model, state, obs_emb):
     """One memory step (the rollout): state (c, h) [..., d], obs_emb [..., d] (the action
-    level's step embedding), prev_action [...] (a_{t-1}; unknown at t = 0) ->
-    (new state, memory h_t [..., d])."""
-    return _apply(
-        params, model, lambda m, s, o, a: m.memory.step(s, o, a), state, obs_emb, prev_action
-    )
+    level's step embedding) -> (new state, memory h_t [..., d])."""
+    return _apply(params, model, lambda m, s, o: m.memory.step(s, o), state, obs_emb)
 
 
 def memory_logits(params, model, memory, prompt_pooled=None, goal_pooled=None) -> jnp.ndarray:
@@ -676,18 +671,16 @@ def memory_logits(params, model, memory, prompt_pooled=None, goal_pooled=None) -
 @functools.lru_cache(maxsize=16)
 def _memory_runner(m: Recapa):
     """One jitted sequence pass per model (the validations of a run reuse it)."""
-    ua = m.config.unknown_action
 
     @jax.jit
-    def run(params, obs, actions, valid, prompt):
-        prev = jnp.concatenate([jnp.full_like(actions[:, :1], ua), actions[:, :-1]], axis=1)
+    def run(params, obs, valid, prompt):
         start = jnp.zeros_like(valid).at[:, 0].set(True)
 
-        def f(mod, o, a, s, tok):
+        def f(mod, o, s, tok):
             emb = mod.embed_obs("action", o, mod.encode_text(tok).pooled[:, None, :])
-            return mod.memory.sequence(emb, a, s)
+            return mod.memory.sequence(emb, s)
 
-        h = _apply(params, m, f, obs.astype(jnp.float32), jnp.where(valid, prev, ua), start, prompt)
+        h = _apply(params, m, f, obs.astype(jnp.float32), start, prompt)
         return jnp.where(valid[..., None], h, 0.0)
 
     return run
@@ -698,12 +691,12 @@ def episode_memory(params, model, episodes, chunk: int = 32) -> jnp.ndarray:
     calibration and the probes): :class:`~recapa_jax.episodes.Episodes` [E, T] ->
     h [E, T, d] (zeros where not valid). Each episode is one row of the sequence pass."""
     run = _memory_runner(as_model(model))
-    fields = (episodes.obs, episodes.actions, episodes.valid, episodes.prompt_tokens)
+    fields = (episodes.obs, episodes.valid, episodes.prompt_tokens)
     out, e = [], episodes.actions.shape[0]
     for i in range(0, e, chunk):
         sl = [jnp.asarray(x[i : i + chunk]) for x in fields]
         n = sl[0].shape[0]
         if n < chunk:  # pad the last chunk: one compiled shape
             sl = [jnp.concatenate([x, jnp.zeros((chunk - n, *x.shape[1:]), x.dtype)]) for x in sl]
-        out.append(run(params, sl[0], sl[1].astype(jnp.int32), sl[2], sl[3])[:n])
+        out.append(run(params, *sl)[:n])
     return jnp.concatenate(out, axis=0)

@@ -114,7 +114,7 @@ def make_sample_fn(
         if packing is not None:  # episode memory: anchors among whole packed episodes
             k_anchor, k_rest = jax.random.split(key)
             rows = row_schedule(row_key, step, packing.ep.shape[0], sequence_rows)
-            seq = sequence_batch(episodes, packing, rows, model_cfg.unknown_action)
+            seq = sequence_batch(episodes, packing, rows)
             ep, t, pos = sample_row_anchors(
                 k_anchor, seq, packing, rows, batch_size, boundary_weight
             )

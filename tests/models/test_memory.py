@@ -6,7 +6,7 @@ packed-episode training rows.
   own, and the rollout's one-step recurrence equals the sequence pass;
 - the logits training clones at its anchors equal the offline ``action_logits`` with
   ``episode_memory``, and the rollout policy's (so the three read one function);
-- the FiLM grid encoder reads the mission (another prompt, other features) and refuses
+- the FiLM grid and MLP encoders read the task (another prompt, other features) and refuse
   to run without it.
 """
 
@@ -79,12 +79,12 @@ def test_memory_resets_and_steps_equal_separate_episodes(setup):
     m = Recapa(cfg)
     pk = packing_for(eps)
     rows = jnp.arange(pk.ep.shape[0])
-    seq = sequence_batch(eps, pk, rows, cfg.unknown_action)
+    seq = sequence_batch(eps, pk, rows)
     per_episode = rm.episode_memory(params, cfg, eps, chunk=4)  # [E, T, d]
 
     def packed(mod, s):
         p = mod.encode_text(s.prompt_tokens).pooled[rows[:, None], s.slot]
-        return mod.memory.sequence(mod.embed_obs("action", s.obs, p), s.prev_actions, s.start)
+        return mod.memory.sequence(mod.embed_obs("action", s.obs, p), s.start)
 
     h = jax.jit(lambda p, s: m.apply(p, s, method=packed))(params, seq)
     e, t = np.asarray(pk.ep), np.asarray(pk.t)
@@ -93,17 +93,16 @@ def test_memory_resets_and_steps_equal_separate_episodes(setup):
     # the rollout's recurrence, one step at a time, on episode 0
     ep0 = jax.tree.map(lambda x: x[0], eps)
     p = rm.text_pooled(params, cfg, ep0.prompt_tokens)
-    state, prev = rm.memory_initial(cfg), jnp.int32(cfg.unknown_action)
+    state = rm.memory_initial(cfg)
 
     @jax.jit
-    def one(state, obs, prev):
+    def one(state, obs):
         emb = rm.step_embeddings(params, cfg, obs, p)["action"]
-        return rm.memory_step(params, cfg, state, emb, prev)
+        return rm.memory_step(params, cfg, state, emb)
 
     for step in range(int(ep0.valid.sum())):
-        state, h_t = one(state, ep0.obs[step], prev)
+        state, h_t = one(state, ep0.obs[step])
         np.testing.assert_allclose(h_t, per_episode[0, step], **TOL)
-        prev = ep0.actions[step]
 
 
 def test_training_logits_equal_offline_and_rollout_logits(setup):
@@ -167,3 +166,44 @@ def test_film_grid_encoder_reads_the_mission(setup):
     assert float(jnp.abs(fa - fb).max()) > 1e-4
     with pytest.raises(ValueError, match="mission"):
         rm.step_embeddings(params, cfg, obs)
+
+
+def test_mlp_film_encoder_reads_the_prompt():
+    cfg = model_config_for(SC, ModelConfig(d_model=16, num_heads=2, obs_film=True))
+    params = jax.jit(lambda: init_params(jax.random.PRNGKey(0), cfg))()
+    obs = jnp.ones((3, cfg.obs_dim))
+    a, b = jnp.zeros(cfg.d_model), jnp.ones(cfg.d_model)
+    fa, fb = (rm.step_embeddings(params, cfg, obs, c)["action"] for c in (a, b))
+    assert float(jnp.abs(fa - fb).max()) > 1e-4
+    with pytest.raises(ValueError, match="prompt"):
+        rm.step_embeddings(params, cfg, obs)
+
+
+def test_train_loop_with_memory_runs_epochs_of_packed_rows():
+    """train() packs the episodes, clones behaviour on every step of the rows and learns
+    (the loss falls) on the synthetic data."""
+    from recapa_jax.config import apply_overrides
+    from recapa_jax.train import TrainingConfig
+    from recapa_jax.train.loop import train
+
+    cfg = apply_overrides(
+        TrainingConfig(),
+        [
+            "train.progress=false",
+            "train.stage1_steps=0",
+            "train.stage2_steps=12",
+            "train.batch_size=4",
+            "train.sequence_rows=2",
+            "train.log_every=4",
+            "model.memory=lstm",
+            "model.d_model=16",
+            "model.num_heads=2",
+            "model.use_subgoal_level=false",  # one level: a smaller program to compile
+            "model.use_trajectory_level=false",
+        ],
+        allow_derived=True,
+    )
+    cfg = cfg.replace(model=model_config_for(SC, cfg.model))
+    res = train(cfg, make_synthetic_episodes(12, SC, seed=1))
+    bc = res.losses("bc")
+    assert np.isfinite(bc).all() and bc[-1] < bc[0]
