@@ -31,7 +31,14 @@ class TrainConfig:
     top-level module names whose parameters stay fixed during stage 2 (stage 1 trains
     only the window encoders). ``stage2_phases`` replaces stage 2 by a sequence of
     ``(steps, frozen)`` phases (the Separate-* stage orders); each phase starts a fresh
-    optimiser state and schedule.
+    optimiser state and schedule. ``stage2_epochs`` > 0 sets the (single) stage 2's length
+    in epochs instead (:func:`recapa_jax.train.loop.steps_per_epoch` steps each).
+
+    Validation (stage 2 only; on when ``val_fraction`` > 0): that fraction of the training
+    demonstrations' episodes is kept out of training (the pipeline's split) and their
+    expert-step accuracy measured every ``val_every`` stage-2 steps and at its end; the
+    run returns the best parameters and stops after ``patience`` validations without
+    improvement (0 = never).
     """
 
     seed: int = 0
@@ -49,6 +56,10 @@ class TrainConfig:
     boundary_weight: float = 0.0
     frozen: tuple[str, ...] = ()
     stage2_phases: tuple[tuple[int, tuple[str, ...]], ...] = ()
+    stage2_epochs: float = 0.0  # 0 = stage2_steps
+    val_fraction: float = 0.0  # 0 = no validation split, no early stopping
+    val_every: int = 50
+    patience: int = 5
     # beyond the paper: fine-tune the correction's scores on states the policy itself
     # visits, labelled by the oracle (rounds of: roll out, fine-tune on_policy_steps)
     on_policy_rounds: int = 0
@@ -66,7 +77,7 @@ class TrainConfig:
             "stage2_phases",
             tuple((int(n), tuple(fr)) for n, fr in self.stage2_phases),
         )
-        for name in ("batch_size", "log_every", "keep"):
+        for name in ("batch_size", "log_every", "keep", "val_every"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
         for name in (
@@ -78,6 +89,7 @@ class TrainConfig:
             "on_policy_rounds",
             "on_policy_episodes",
             "on_policy_steps",
+            "patience",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -93,7 +105,17 @@ class TrainConfig:
         for n, _ in self.stage2_phases:
             if n <= 0:
                 raise ValueError(f"TrainConfig.stage2_phases steps must be > 0, got {n}")
-        if self.total_steps == 0:
+        if not 0 <= self.val_fraction < 1 or self.stage2_epochs < 0:
+            raise ValueError(
+                f"TrainConfig.val_fraction must be in [0, 1) and stage2_epochs >= 0, got "
+                f"{self.val_fraction} and {self.stage2_epochs}"
+            )
+        if self.stage2_epochs and self.stage2_phases:
+            raise ValueError(
+                "TrainConfig: stage2_epochs gives one stage-2 phase's length, "
+                "stage2_phases their own: set one of them"
+            )
+        if self.total_steps == 0 and not self.stage2_epochs:
             raise ValueError("TrainConfig: stage1_steps + stage-2 steps must be > 0")
 
     @property

@@ -48,6 +48,7 @@ class MetricLogger:
     ):
         self.history: list[tuple[int, dict]] = []
         self._pending: list[tuple[int, dict]] = []
+        self._shown: dict[str, float] = {}  # the bar's values
         self.is_main = jax.process_index() == 0
         self.writer = None
         if log_dir is not None and self.is_main:
@@ -91,8 +92,18 @@ class MetricLogger:
             self.writer.flush()
         if self.bar is not None:
             self.bar.update(pending[-1][0] + 1 - self.bar.n)
-            self.bar.set_postfix({k: f"{last[k]:.3f}" for k in ("loss", "bc_acc") if k in last})
+            self._show({k: last[k] for k in ("loss", "bc_acc") if k in last})
         return last
+
+    def validation(self, step: int, value: float) -> None:
+        """A validation's value (``step``: steps done): TensorBoard ``val/bc_acc``, the bar."""
+        self.scalar("val/bc_acc", value, step)
+        if self.bar is not None:
+            self._show({"val": value})
+
+    def _show(self, values: dict) -> None:
+        self._shown.update(values)
+        self.bar.set_postfix({k: f"{v:.3f}" for k, v in self._shown.items()})
 
     def scalar(self, name: str, value: float, step: int) -> None:
         if self.writer is not None:

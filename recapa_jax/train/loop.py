@@ -8,6 +8,13 @@ is killed and resumed from a checkpoint repeats exactly the losses of an uninter
 run. Each phase starts a fresh optimiser state (its own warm-up + cosine schedule); a
 checkpoint taken after step s holds the optimiser state of the phase of step s - 1.
 
+Validation (``val_fn`` given; stage 2 only): every ``val_every`` stage-2 steps and at
+the end of stage 2 the held-out accuracy ``val_fn(params)`` is measured; the best
+parameters are kept (a copy on device; with a workdir also saved, with every checkpoint,
+under ``workdir/best_checkpoints`` at the checkpoint's step, and the validation curve goes
+into the checkpoint's metadata) and returned; ``patience`` validations without a better
+value stop the run. A resumed run validates, stops and returns as an uninterrupted one.
+
 Preemption: a SIGTERM or SIGINT during the steps finishes the current step, saves a
 checkpoint, prints one line (where it stopped, how to resume) and raises
 :class:`Preempted` (exit code 128 + the signal: 143 / 130); the rerun resumes there.
@@ -16,14 +23,18 @@ checkpoint, prints one line (where it stopped, how to resume) and raises
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import math
 import os
 import signal
 import sys
 import threading
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from recapa_jax.data.windows import NegativeFn, validate_episodes
@@ -55,6 +66,24 @@ class Phase:
     @property
     def end(self) -> int:
         return self.start + self.steps
+
+
+def steps_per_epoch(episodes: Episodes, tc: TrainConfig) -> int:
+    """Train steps that see the training set once: ceil(valid steps / batch_size) (a
+    batch holds ``batch_size`` windows, each anchored at one valid step)."""
+    return max(1, math.ceil(int(np.asarray(episodes.valid).sum()) / tc.batch_size))
+
+
+def resolve_epochs(cfg: TrainingConfig, episodes: Episodes) -> TrainingConfig:
+    """``cfg`` with ``train.stage2_epochs`` (when > 0) turned into ``train.stage2_steps``
+    on these episodes: what :func:`train` runs and checks checkpoints against (pass the
+    result to :func:`load_checkpoint`)."""
+    cfg = as_training_config(cfg)
+    tc = cfg.train
+    if not tc.stage2_epochs:
+        return cfg
+    steps = math.ceil(tc.stage2_epochs * steps_per_epoch(episodes, tc))
+    return cfg.replace(train=tc.replace(stage2_steps=steps))
 
 
 def build_phases(cfg: TrainConfig) -> list[Phase]:
@@ -121,14 +150,42 @@ def _stop_requested(caught: list, step: int, every: int) -> bool:
     return bool(np.any(multihost_utils.process_allgather(np.int32(bool(caught)))))
 
 
+@dataclass(frozen=True)
+class TrainProgress:
+    """How far a run trained: ``steps`` done (global, both stages), ``epochs`` of stage 2
+    done (its steps / ``steps_per_epoch``), the validation curve ``[(step, value)]``
+    (``step``: steps done when measured), the step of the best value (None: no
+    validation) and its epoch, and whether ``patience`` stopped the run."""
+
+    steps: int
+    epochs: float
+    steps_per_epoch: int
+    val_curve: tuple = ()
+    best_step: int | None = None
+    best_epoch: float | None = None
+    stopped_by_patience: bool = False
+
+    @property
+    def flattened_at(self) -> int | None:
+        """Where the validation curve flattened: the step of its best value."""
+        return self.best_step
+
+    def to_dict(self) -> dict:
+        return {**dataclasses.asdict(self), "val_curve": [list(p) for p in self.val_curve]}
+
+
 @dataclass
 class TrainResult:
+    """``state``: the last step's, except that its params are the best validated ones
+    when validating."""
+
     state: TrainState
     history: list  # [(step, {metric: float})]
     model: Recapa
     config: TrainingConfig
-    stopped_early: bool
+    stopped_early: bool  # by stop_after
     trace_counts: dict  # {"phase i train/sample": traces}
+    progress: TrainProgress | None = None
 
     @property
     def params(self):
@@ -157,6 +214,7 @@ def train(
     stop_after: int | None = None,
     model: Recapa | None = None,
     initial_params: dict | None = None,
+    val_fn: Callable[[dict], float] | None = None,
 ) -> TrainResult:
     """Train ReCAPA on ``episodes``.
 
@@ -175,9 +233,14 @@ def train(
       model: a :class:`Recapa` with a custom text encoder (default ``Recapa(cfg.model)``).
       initial_params: start from these parameters instead of a fresh initialisation
         (fine-tuning a trained model, e.g. on its own on-policy data).
+      val_fn: ``params -> float``, higher is better: the accuracy on validation episodes
+        kept out of ``episodes`` (see the module docstring); given exactly when
+        ``train.val_fraction`` > 0, so that the checkpoint's config says the run validates.
     """
-    cfg = as_training_config(cfg)
+    cfg = resolve_epochs(cfg, episodes)
     tc = cfg.train
+    if (val_fn is None) != (tc.val_fraction == 0):
+        raise ValueError(f"train.val_fraction={tc.val_fraction} needs a val_fn exactly when > 0")
     validate_episodes(episodes, cfg.model)
     mesh = make_mesh() if mesh is None else mesh
     check_divisible(tc.batch_size, mesh)
@@ -193,8 +256,9 @@ def train(
         params = replicate(initial_params, mesh)
     episodes_dev = replicate(episodes, mesh)
 
-    ckpt = None
+    ckpt = best_ckpt = None
     start, state = 0, None
+    curve, best = [], None  # [(steps done, value)], the best value's params
     if workdir is not None:
         barrier("recapa_checkpointer")  # orbax's first collective: every process present
         ckpt = Checkpointer(
@@ -215,14 +279,38 @@ def train(
                     ckpt.move_aside(found.skipped)
                 barrier(f"recapa_checkpoint_moved_{start}")
                 ckpt.manager.reload()
+            curve = [(int(a), float(v)) for a, v in found.meta["extra"].get("val_curve", [])]
+        if val_fn is not None:
+            best_dir = os.path.join(workdir, BEST_DIR)
+            best_ckpt = Checkpointer(best_dir, cfg.to_dict(), 0, tc.keep + 1)
+            for s in best_ckpt.all_steps():  # from after the resumed step: redone, saved again
+                if s > start:
+                    best_ckpt.manager.delete(s)
+            if curve:
+                best = best_ckpt.restore(start, _best_state(params, 0, mesh))[0].params
     # TensorBoard events from process 0 only (the others write nothing of their own)
     log_dir = os.path.join(workdir, "tb") if workdir and jax.process_index() == 0 else None
     logger = MetricLogger(log_dir, phases[-1].end, start, tc.progress)
     trace_counts, stopped, last_saved, done, preempted = {}, False, start, start, False
+    converged = _patience_ran_out(curve, tc.patience)
+    copy = jax.jit(lambda p: jax.tree.map(jnp.copy, p), out_shardings=rep)  # not donated
+
+    def save(step: int, phase: int) -> None:
+        logger.flush()
+        extra = {"phase": phase}
+        if val_fn is not None:
+            extra["val_curve"] = curve
+            if best is not None:  # committed first: a checkpoint always has its best
+                best_ckpt.save(step, _best_state(best, curve[_best_index(curve)][0], mesh))
+                best_ckpt.wait()
+        ckpt.save(step, state, extra)
+
     with warnings.catch_warnings(), _catch_stop_signals() as caught:
         # CPU cannot always reuse donated buffers; that is harmless.
         warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
         for ph in phases:
+            if converged:  # resumed after patience ran out
+                break
             if ph.end <= start:
                 continue
             frozen = stage_frozen(ph.stage, ph.frozen, params)
@@ -260,24 +348,32 @@ def train(
                     logger.flush(
                         {"train/lr": float(schedule(s - ph.start)), "train/stage": ph.stage}
                     )
+                due = (done - tc.stage1_steps) % tc.val_every == 0 or done == phases[-1].end
+                if val_fn is not None and ph.stage == 2 and due:
+                    curve.append((done, float(val_fn(state.params))))
+                    logger.validation(*curve[-1])
+                    if _best_index(curve) == len(curve) - 1:
+                        best = copy(state.params)
+                    converged = _patience_ran_out(curve, tc.patience)
                 preempted = _stop_requested(caught, done, tc.log_every)
-                if ckpt is not None and (preempted or ckpt.should_save(done)):
-                    logger.flush()
-                    ckpt.save(done, state, {"phase": ph.index})
+                if ckpt is not None and (preempted or converged or ckpt.should_save(done)):
+                    save(done, ph.index)
                     last_saved = done
-                if preempted:
+                if preempted or converged:
                     break
             trace_counts[f"phase {ph.index} train"] = train_fn.trace_count()
             trace_counts[f"phase {ph.index} sample"] = sample_fn.trace_count()
-            if stopped or preempted:
+            if stopped or preempted or converged:
                 break
     logger.flush()
     preempted = preempted or _stop_requested(caught, 0, 1)  # caught after the last step
+    final = int(np.asarray(jax.device_get(state.step.addressable_data(0))))
     if ckpt is not None:
-        final = int(np.asarray(jax.device_get(state.step.addressable_data(0))))
         if not stopped and final != last_saved:
-            ckpt.save(final, state, {"phase": phases[-1].index})
+            save(final, phases[-1].index)
         ckpt.close()
+        if best_ckpt is not None:
+            best_ckpt.close()
     logger.close()
     if preempted:
         sig = caught[0] if caught else signal.SIGTERM
@@ -292,7 +388,40 @@ def train(
                 flush=True,
             )
         raise Preempted(128 + sig)
-    return TrainResult(state, logger.history, model, cfg, stopped, trace_counts)
+    spe = steps_per_epoch(episodes, tc)
+    best_step = curve[_best_index(curve)][0] if curve else None
+    progress = TrainProgress(
+        steps=final,
+        epochs=max(final - tc.stage1_steps, 0) / spe,
+        steps_per_epoch=spe,
+        val_curve=tuple(curve),
+        best_step=best_step,
+        best_epoch=None if best_step is None else (best_step - tc.stage1_steps) / spe,
+        stopped_by_patience=converged,
+    )
+    if best is not None:
+        state = state.replace(params=best)
+    return TrainResult(state, logger.history, model, cfg, stopped, trace_counts, progress)
+
+
+def _best_index(curve) -> int:
+    """The first best value's index (a tie is no improvement)."""
+    return int(np.argmax([v for _, v in curve]))
+
+
+def _patience_ran_out(curve, patience: int) -> bool:
+    return bool(patience and curve and len(curve) - 1 - _best_index(curve) >= patience)
+
+
+BEST_DIR = "best_checkpoints"
+
+
+def _best_state(params, step: int, mesh) -> TrainState:
+    """Best validated params as a TrainState (what ``BEST_DIR`` holds): ``step`` the
+    validation's; placeholders for the optimiser state and key (a resumed run takes them
+    from the main checkpoint: this one is a third of its size)."""
+    put = lambda x: replicate(np.int32(x), mesh)
+    return TrainState(step=put(step), params=params, opt_state=put(0), key=put(0))
 
 
 def _fresh_state(params, opt, train_key, step: int, mesh) -> TrainState:
@@ -320,11 +449,14 @@ def load_checkpoint(
     step: int | None = None,
     mesh=None,
     model: Recapa | None = None,
+    best: bool = False,
 ) -> TrainState:
     """Restore the TrainState saved under ``workdir/checkpoints``, checking config, tree,
     shapes and fingerprint: the newest intact step when ``step`` is None (a corrupt newer
-    one is skipped with a warning line), else exactly ``step``. Raises CheckpointError
-    (CheckpointMismatchError / CheckpointCorruptError). Writes nothing."""
+    one is skipped with a warning line), else exactly ``step``; with ``best``, its params
+    are the best validated ones saved with that step (what :func:`train` returned). A
+    ``train.stage2_epochs`` config must come resolved (:func:`resolve_epochs`). Raises
+    CheckpointError (CheckpointMismatchError / CheckpointCorruptError). Writes nothing."""
     from recapa_jax.train.checkpoint import CheckpointError
 
     cfg = as_training_config(cfg)
@@ -349,14 +481,26 @@ def load_checkpoint(
             found = ckpt.restore_latest(make_target, min_step=0)
             if found is None:
                 raise CheckpointError(f"no checkpoint under {ckpt.directory}")
-            return found.state
-        if step not in ckpt.all_steps():
+            state = found.state
+        elif step not in ckpt.all_steps():
             have = ", ".join(map(str, ckpt.all_steps())) or "none"
             raise CheckpointError(
                 f"no checkpoint step {step} under {ckpt.directory} (steps: {have})"
             )
-        ckpt.check_config(ckpt.read_meta(step), step)  # before building anything
-        state, _ = ckpt.restore(step, make_target(step))
+        else:
+            ckpt.check_config(ckpt.read_meta(step), step)  # before building anything
+            state, _ = ckpt.restore(step, make_target(step))
     finally:
         ckpt.close()
+    if best:
+        step = int(np.asarray(jax.device_get(state.step.addressable_data(0))))
+        best_dir = os.path.abspath(os.path.join(workdir, BEST_DIR))
+        if not os.path.isdir(best_dir) or str(step) not in os.listdir(best_dir):
+            raise CheckpointError(f"no best validated params of step {step} under {best_dir}")
+        best_ckpt = Checkpointer(best_dir, cfg.to_dict(), 0, create=False)
+        try:
+            kept, _ = best_ckpt.restore(step, _best_state(cache["params"], 0, mesh))
+        finally:
+            best_ckpt.close()
+        state = state.replace(params=kept.params)
     return state
