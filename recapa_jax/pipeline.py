@@ -6,6 +6,8 @@ Entry points (``experiments/``) only parse arguments and call these functions; t
 suite (:mod:`recapa_jax.suites`) supplies what is benchmark-specific. The pieces:
 
 - :func:`held_out_split`          the last tenth of the demonstrations is held out
+- :func:`validation_split`        a seeded ``train.val_fraction`` of the rest validates
+                                  stage 2 (early stopping), never trained on
 - :func:`resolve_correction`      fill a correction's data-derived values (HIRO interval)
 - :func:`evaluation_runs`         the named corrections a run evaluates
 - :func:`check_switch_on_rollouts` the fitted subgoal switch kept or turned off per
@@ -48,7 +50,7 @@ from recapa_jax.reporting import files, plots
 from recapa_jax.reporting.seeds import run_arrays, seeds_report
 from recapa_jax.reporting.tables import main_job_markdown
 from recapa_jax.summaries import override_ledger, step_table
-from recapa_jax.train.loop import TrainResult, load_checkpoint, train
+from recapa_jax.train.loop import TrainResult, load_checkpoint, resolve_epochs, train
 from recapa_jax.train.offline import offline_accuracies
 from recapa_jax.train.sharding import barrier, make_mesh, process_rows, to_host
 
@@ -66,6 +68,39 @@ def held_out_split(episodes, data_cfg):
         jax.tree.map(lambda x: x[:-n_hold], episodes),
         jax.tree.map(lambda x: x[-n_hold:], episodes),
     )
+
+
+def validation_split(episodes, train_cfg):
+    """Training demonstrations -> (fit episodes, validation episodes or None): a
+    ``train_cfg.seed`` permutation picks ``round(val_fraction * E)`` (>= 1) episodes that
+    stage 2 validates on (:func:`validation_fn`) and never trains on; both keep the
+    demonstrations' order. ``(episodes, None)`` when ``val_fraction`` is 0."""
+    if not train_cfg.val_fraction:
+        return episodes, None
+    n = int(np.asarray(episodes.lengths).shape[0])
+    n_val = max(1, round(train_cfg.val_fraction * n))
+    if n_val >= n:
+        raise UsageError(
+            f"train.val_fraction={train_cfg.val_fraction} of {n} demonstrations "
+            "leaves none to train on"
+        )
+    perm = np.random.default_rng(train_cfg.seed).permutation(n)
+    take = lambda rows: jax.tree.map(lambda x: np.asarray(x)[np.sort(rows)], episodes)
+    return take(perm[n_val:]), take(perm[:n_val])
+
+
+def validation_fn(model, val_episodes, max_anchors: int = 2048):
+    """``params -> held-out expert-step accuracy`` (``bc_acc`` of
+    :func:`~recapa_jax.train.offline.offline_accuracies`) on ``val_episodes``: train()'s
+    ``val_fn``. The same anchors every call (its seed is fixed)."""
+    val = jax.tree.map(jax.numpy.asarray, val_episodes)
+
+    def val_fn(params) -> float:
+        if jax.process_count() > 1:  # sharded over every process: this process's own copy
+            params = to_host(params)
+        return float(offline_accuracies(params, model, val, max_anchors=max_anchors)["bc_acc"])
+
+    return val_fn
 
 
 def hiro_interval(train_episodes) -> int:
@@ -140,14 +175,19 @@ def train_model(
     workdir: str | None,
     echo: Callable[[str], None] = lambda s: None,
 ) -> TrainResult:
-    """Stage 1 + stage 2 on ``train_episodes`` with the suite's hard negatives, then the
-    on-policy fine-tuning of the scores when ``train.on_policy_rounds`` > 0 (every
-    caller, the main job and the ablation sweep alike, gets the same model for a config);
-    an existing checkpoint under ``workdir`` is resumed (after checking its config)."""
+    """Stage 1 + stage 2 on ``train_episodes`` (less the validation episodes of
+    :func:`validation_split`, when ``train.val_fraction`` > 0: stage 2 then stops early
+    and returns its best parameters) with the suite's hard negatives, then the on-policy
+    fine-tuning of the scores when ``train.on_policy_rounds`` > 0 (every caller, the main
+    job and the ablation sweep alike, gets the same model for a config); an existing
+    checkpoint under ``workdir`` is resumed (after checking its config). The result's
+    ``progress`` is stage 2's (steps, epochs, validation curve)."""
     suite = suites.get(cfg.suite)
-    result = train(cfg.training(), train_episodes, neg_fn=suite.neg_fn, workdir=workdir)
+    fit_eps, val_eps = validation_split(train_episodes, cfg.train)
+    val_fn = None if val_eps is None else validation_fn(Recapa(cfg.model), val_eps)
+    result = train(cfg.training(), fit_eps, neg_fn=suite.neg_fn, workdir=workdir, val_fn=val_fn)
     if cfg.train.on_policy_rounds:
-        result = on_policy_finetune(cfg, result, train_episodes, workdir, echo)
+        result = on_policy_finetune(cfg, result, fit_eps, workdir, echo)
     if jax.process_count() > 1:  # sharded over every process: this process's own copy
         result.state = result.state.replace(params=to_host(result.params))
     return result
@@ -272,14 +312,15 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
     on fresh training tasks and fine-tuning the correction's scores (the action tier's
     predictor, the subgoal and trajectory encoders) on those states, labelled by the
     oracle, mixed with the expert demonstrations; the policy (text and action encoders,
-    action head) stays frozen. Losses: the ranking terms and the subgoal alignment."""
+    action head) stays frozen. Losses: the ranking terms and the subgoal alignment. The
+    result keeps ``result.progress`` (stage 2's; the fine-tuning validates nothing)."""
     suite = suites.get(cfg.suite)
     if not hasattr(suite, "on_policy_episodes"):
         raise UsageError(
             f"train.on_policy_rounds={cfg.train.on_policy_rounds}: the {cfg.suite} suite "
             "cannot roll the policy out for on-policy labels yet (set it to 0)"
         )
-    tc = cfg.train
+    tc, progress = cfg.train, result.progress
     ft = cfg.training()
     ft = ft.replace(
         train=dataclasses.replace(
@@ -287,6 +328,8 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
             stage1_steps=0,
             stage2_steps=tc.on_policy_steps,
             stage2_phases=(),
+            stage2_epochs=0.0,
+            val_fraction=0.0,  # the scores' fine-tuning has no bc_acc to validate
             frozen=tuple(sorted(set(tc.frozen) | set(ON_POLICY_FROZEN))),
             warmup_steps=min(tc.warmup_steps, tc.on_policy_steps // 5),
             on_policy_rounds=0,
@@ -318,7 +361,7 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
             model=result.model,
             initial_params=result.params,
         )
-    return result
+    return dataclasses.replace(result, progress=progress)
 
 
 def prepare_model(cfg, name, train_eps, held_eps, cal_eps, workdir, echo) -> TrainedModel:
@@ -333,6 +376,14 @@ def prepare_model(cfg, name, train_eps, held_eps, cal_eps, workdir, echo) -> Tra
         f"      {name}: held-out expert steps: "
         + ", ".join(f"{k}={v:.3f}" for k, v in offline.items())
     )
+    pr = result.progress
+    if pr.best_step is not None:
+        echo(
+            f"      {name}: {pr.steps} steps, {pr.epochs:.2f} stage-2 epochs; validation "
+            f"flattened at step {pr.flattened_at} (epoch {pr.best_epoch:.2f}, "
+            f"{max(v for _, v in pr.val_curve):.3f})"
+            + (", stopped by patience" if pr.stopped_by_patience else "")
+        )
     cc, report = fit_correction(cfg, result.model, result.params, cal_eps)
     cc = resolve_correction(cc, train_eps)
     if report.get("calibrated"):
@@ -391,9 +442,9 @@ def run_main_job(
         + (f"; {cfg.data.calibration} calibration episodes" if cal_eps is not None else "")
     )
     # 2. training (stage 1 + stage 2), offline accuracies, calibration
-    echo(
-        f"[2/4] training: stage 1 {cfg.train.stage1_steps} + stage 2 {cfg.train.stage2_total} steps"
-    )
+    stage2 = cfg.train.stage2_epochs
+    stage2 = f"{stage2:g} epochs" if stage2 else f"{cfg.train.stage2_total} steps"
+    echo(f"[2/4] training: stage 1 {cfg.train.stage1_steps} steps + stage 2 {stage2}")
     models = {"main": prepare_model(cfg, "main", train_eps, held_eps, cal_eps, out, echo)}
     if "low_data" in cfg.eval.regimes:
         n_low = max(4, int(round(cfg.eval.low_data_fraction * train_eps.lengths.shape[0])))
@@ -492,6 +543,7 @@ def run_main_job(
         "oracle_demo_success": float(np.mean(eps.success)),
         "wall_seconds": wall,
         "train_trace_counts": {name: m.result.trace_counts for name, m in models.items()},
+        "training": {name: m.result.progress.to_dict() for name, m in models.items()},
     }
     text = main_job_markdown(
         summaries,
@@ -597,8 +649,15 @@ def load_run(out: str) -> LoadedRun:
     cfg = ExperimentConfig.from_dict(saved)
     eps, _ = demos_lib.load_demos(os.path.join(out, "demos.npz"))
     train_eps, held = held_out_split(eps, cfg.data)
-    state = load_checkpoint(cfg.training(), out)
-    return LoadedRun(cfg, state.params, Recapa(cfg.model), train_eps, held)
+    return LoadedRun(cfg, trained_params(cfg, train_eps, out), Recapa(cfg.model), train_eps, held)
+
+
+def trained_params(cfg: ExperimentConfig, train_episodes, workdir: str):
+    """The parameters :func:`train_model` returned (before any on-policy fine-tuning),
+    from ``workdir``'s checkpoints: the best validated ones when the run validated."""
+    fit_eps, _ = validation_split(train_episodes, cfg.train)
+    tc = resolve_epochs(cfg.training(), fit_eps)
+    return load_checkpoint(tc, workdir, best=bool(cfg.train.val_fraction)).params
 
 
 def run_seeds(

@@ -1,16 +1,20 @@
 """Validation in stage 2: epochs arithmetic, early stopping on a scripted validation
-curve (the best params are returned), and a killed + resumed validating run equal to an
-uninterrupted one (the tiny one-phase run of preempt_worker.py: its compiled programs)."""
+curve (the best params are returned), a killed + resumed validating run equal to an
+uninterrupted one, the pipeline's validation split and train_model end to end (the tiny
+one-phase run of preempt_worker.py: its compiled programs)."""
 
 import math
+from types import SimpleNamespace
 
 import jax
 import numpy as np
 import pytest
 from preempt_worker import CFG, SC
 
+from recapa_jax import pipeline
+from recapa_jax.config import ExperimentConfig
 from recapa_jax.data.synthetic import make_synthetic_episodes, simple_hard_negatives
-from recapa_jax.train import TrainConfig, load_checkpoint, loop, train
+from recapa_jax.train import TrainConfig, load_checkpoint, loop, offline_accuracies, train
 
 # stops after the 4th validation (2 without improvement), the best is the 2nd
 VALUES = [0.1, 0.3, 0.2, 0.2]
@@ -90,3 +94,42 @@ def test_killed_and_resumed_validating_run_equals_the_uninterrupted_one(uninterr
     jax.tree.map(np.testing.assert_array_equal, best.params, ref_fn.seen[1])
     last = load_checkpoint(VCFG, workdir).params
     jax.tree.map(np.testing.assert_array_equal, last, ref_fn.seen[3])
+
+
+# ---- the pipeline: the validation split, train_model end to end -------------------------
+
+
+def test_validation_split_is_by_episode_disjoint_and_seeded():
+    eps = make_synthetic_episodes(16, SC, seed=3)
+    eps = eps.replace(horizon=np.arange(16))  # the episode's id
+    tc = TrainConfig(val_fraction=0.25)
+    fit, val = pipeline.validation_split(eps, tc)
+    ids = lambda e: list(np.asarray(e.horizon))
+    assert len(ids(val)) == 4 and sorted(ids(fit) + ids(val)) == list(range(16))
+    assert ids(fit) == sorted(ids(fit)) and ids(val) == sorted(ids(val))  # demo order kept
+    np.testing.assert_array_equal(fit.obs, np.asarray(eps.obs)[ids(fit)])
+    assert ids(pipeline.validation_split(eps, tc)[1]) == ids(val)
+    assert ids(pipeline.validation_split(eps, tc.replace(seed=1))[1]) != ids(val)
+    off = pipeline.validation_split(eps, TrainConfig())  # val_fraction 0
+    assert off[0] is eps and off[1] is None
+
+
+@pytest.mark.slow
+def test_train_model_validates_on_held_out_episodes_and_loads_the_best(tmp_path, monkeypatch):
+    monkeypatch.setattr(
+        pipeline.suites,
+        "get",
+        lambda name: SimpleNamespace(neg_fn=simple_hard_negatives(SC.num_actions)),
+    )
+    tc = VCFG.train.replace(val_every=4, patience=0, checkpoint_every=4)
+    cfg = ExperimentConfig(model=VCFG.model, train=tc)
+    eps = make_synthetic_episodes(16, SC, seed=3)
+    fit, val = pipeline.validation_split(eps, tc)
+    result = pipeline.train_model(cfg, eps, str(tmp_path))
+    pr = result.progress
+    assert pr.steps_per_epoch == loop.steps_per_epoch(fit, tc) != loop.steps_per_epoch(eps, tc)
+    assert [s for s, _ in pr.val_curve] == [4, 8] and not pr.stopped_by_patience
+    best = offline_accuracies(result.params, result.model, val, max_anchors=2048)["bc_acc"]
+    assert dict(pr.val_curve)[pr.best_step] == best
+    loaded = pipeline.trained_params(cfg, eps, str(tmp_path))
+    jax.tree.map(np.testing.assert_array_equal, loaded, result.params)
