@@ -320,7 +320,7 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
             f"train.on_policy_rounds={cfg.train.on_policy_rounds}: the {cfg.suite} suite "
             "cannot roll the policy out for on-policy labels yet (set it to 0)"
         )
-    tc, progress = cfg.train, result.progress
+    tc, progress = cfg.train, getattr(result, "progress", None)  # any model + params will do
     ft = cfg.training()
     ft = ft.replace(
         train=dataclasses.replace(

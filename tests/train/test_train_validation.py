@@ -3,6 +3,7 @@ curve (the best params are returned), a killed + resumed validating run equal to
 uninterrupted one, the pipeline's validation split and train_model end to end (the tiny
 one-phase run of preempt_worker.py: its compiled programs)."""
 
+import json
 import math
 from types import SimpleNamespace
 
@@ -96,7 +97,7 @@ def test_killed_and_resumed_validating_run_equals_the_uninterrupted_one(uninterr
     jax.tree.map(np.testing.assert_array_equal, last, ref_fn.seen[3])
 
 
-# ---- the pipeline: the validation split, train_model end to end -------------------------
+# ---- the pipeline: the validation split, training end to end -------------------------
 
 
 def test_validation_split_is_by_episode_disjoint_and_seeded():
@@ -115,7 +116,7 @@ def test_validation_split_is_by_episode_disjoint_and_seeded():
 
 
 @pytest.mark.slow
-def test_train_model_validates_on_held_out_episodes_and_loads_the_best(tmp_path, monkeypatch):
+def test_prepare_model_validates_on_held_out_episodes_and_loads_the_best(tmp_path, monkeypatch):
     monkeypatch.setattr(
         pipeline.suites,
         "get",
@@ -125,8 +126,12 @@ def test_train_model_validates_on_held_out_episodes_and_loads_the_best(tmp_path,
     cfg = ExperimentConfig(model=VCFG.model, train=tc)
     eps = make_synthetic_episodes(16, SC, seed=3)
     fit, val = pipeline.validation_split(eps, tc)
-    result = pipeline.train_model(cfg, eps, str(tmp_path))
-    pr = result.progress
+    held = make_synthetic_episodes(4, SC, seed=4)
+    lines = []
+    tm = pipeline.prepare_model(cfg, "main", eps, held, None, str(tmp_path), lines.append)
+    result, pr = tm.result, tm.result.progress
+    assert any("validation flattened at step" in line for line in lines)
+    assert json.loads(json.dumps(pr.to_dict()))["val_curve"] == [list(p) for p in pr.val_curve]
     assert pr.steps_per_epoch == loop.steps_per_epoch(fit, tc) != loop.steps_per_epoch(eps, tc)
     assert [s for s, _ in pr.val_curve] == [4, 8] and not pr.stopped_by_patience
     best = offline_accuracies(result.params, result.model, val, max_anchors=2048)["bc_acc"]
