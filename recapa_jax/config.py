@@ -289,8 +289,10 @@ def babyai_memory_preset() -> ExperimentConfig:
     dropped for being long), BabyAI 1.1's encoder (bag-of-words cells, residual FiLM
     blocks on the mission, pooled at the end; 16 channels) read by every level, an LSTM
     over the whole episode feeding the action head, behaviour cloning on every step of
-    8 rows of packed episodes per step (the window losses on 16 anchors among them: 20
-    epochs of GoToSeq's 1,000 demonstrations in 660 steps), causal windows."""
+    8 rows of packed episodes per step (the window losses on 16 anchors among them), 20
+    epochs with a 10% validation split of the demonstrations, validated once an epoch
+    (GoToSeq: about 33 steps) and stopped after 4 validations without gain; causal
+    windows."""
     base = babyai_preset()
     return base.replace(
         model=dataclasses.replace(
@@ -301,7 +303,14 @@ def babyai_memory_preset() -> ExperimentConfig:
             memory="lstm",
             window_attention="causal",
         ),
-        train=dataclasses.replace(base.train, sequence_rows=8, stage2_steps=660),
+        train=dataclasses.replace(
+            base.train,
+            sequence_rows=8,
+            stage2_epochs=20.0,
+            val_fraction=0.1,
+            val_every=33,
+            patience=4,
+        ),
         env=dataclasses.replace(base.env, max_steps=0),
         preset="babyai_memory",
     )
@@ -309,11 +318,11 @@ def babyai_memory_preset() -> ExperimentConfig:
 
 def babyai_10k_preset() -> ExperimentConfig:
     """``babyai_memory`` at 10,000 demonstrations (about 12 min of bot time on 2 cores,
-    cached on disk); stage 2 at the same 20 epochs."""
+    cached on disk); the same 20 epochs, validated about once an epoch."""
     base = babyai_memory_preset()
     return base.replace(
         data=dataclasses.replace(base.data, demos=10_000, chunk=512),
-        train=dataclasses.replace(base.train, stage2_steps=6_600),
+        train=dataclasses.replace(base.train, val_every=330),
         preset="babyai_10k",
     )
 

@@ -69,9 +69,13 @@ class Phase:
         return self.start + self.steps
 
 
-def steps_per_epoch(episodes: Episodes, tc: TrainConfig) -> int:
+def steps_per_epoch(episodes: Episodes, tc: TrainConfig, model_cfg=None) -> int:
     """Train steps that see the training set once: ceil(valid steps / batch_size) (a
-    batch holds ``batch_size`` windows, each anchored at one valid step)."""
+    batch holds ``batch_size`` windows, each anchored at one valid step); with an episode
+    memory (``model_cfg.memory``) the packed rows over ``sequence_rows`` rows per step
+    (:func:`recapa_jax.data.sequences.row_schedule`'s epoch)."""
+    if model_cfg is not None and model_cfg.memory != "none":
+        return max(1, int(packing_for(episodes, tc.seed).ep.shape[0]) // tc.sequence_rows)
     return max(1, math.ceil(int(np.asarray(episodes.valid).sum()) / tc.batch_size))
 
 
@@ -83,7 +87,7 @@ def resolve_epochs(cfg: TrainingConfig, episodes: Episodes) -> TrainingConfig:
     tc = cfg.train
     if not tc.stage2_epochs:
         return cfg
-    steps = math.ceil(tc.stage2_epochs * steps_per_epoch(episodes, tc))
+    steps = math.ceil(tc.stage2_epochs * steps_per_epoch(episodes, tc, cfg.model))
     return cfg.replace(train=tc.replace(stage2_steps=steps))
 
 
@@ -392,7 +396,7 @@ def train(
                 flush=True,
             )
         raise Preempted(128 + sig)
-    spe = steps_per_epoch(episodes, tc)
+    spe = steps_per_epoch(episodes, tc, cfg.model)
     best_step = curve[_best_index(curve)][0] if curve else None
     progress = TrainProgress(
         steps=final,
