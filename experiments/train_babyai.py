@@ -21,7 +21,8 @@ from recapa_jax import cli, run_lock
 from recapa_jax.config import PRESETS
 from recapa_jax.errors import DEBUG_HELP, UsageError, run_cli
 
-BABYAI_PRESETS = ("babyai", "babyai_gpu", "babyai_tiny")
+# every preset of the BabyAI suite (babyai, babyai_memory, babyai_10k, babyai_gpu, ...)
+BABYAI_PRESETS = tuple(name for name, make in PRESETS.items() if make().suite == "babyai")
 SHORTHANDS = ("demos", "eval_episodes", "inject_prob", "resamples")
 
 
