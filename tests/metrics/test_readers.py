@@ -79,6 +79,16 @@ def test_fast_and_line_by_line_jsonl_agree(tmp_path, small_blocks, monkeypatch, 
         assert 'say "hi"' in set(fast.context["category"].tolist())
 
 
+def test_fast_and_line_by_line_csv_agree(tmp_path, small_blocks, monkeypatch):
+    rs = rows(6, strings=True)
+    plain = [dict(r, family=r["family"].replace(",", ";").replace('"', "'")) for r in rs]
+    write_csv(tmp_path / "a.csv", plain)
+    fast = read_log(tmp_path / "a.csv")
+    monkeypatch.setattr(readers, "_csv_fast", lambda *a, **k: False)
+    same_table(fast, read_log(tmp_path / "a.csv"))
+    assert fast.lengths.sum() == len(rs)
+
+
 def test_other_json_layouts_read_the_same(tmp_path, small_blocks):
     rs = rows(2)
     write_jsonl(tmp_path / "a.jsonl", rs)
