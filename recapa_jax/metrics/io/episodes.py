@@ -388,50 +388,81 @@ def steps_to_episodes(
     """
     cols = _resolve_columns(columns)
     _check_columns(rows, cols, levels, source, available)
-    rn = None if row_numbers is None else np.asarray(row_numbers)
-    label = "line" if row_numbers is not None else "row"
-
-    def rows_of(j):
-        return f"at {label} {int(j if rn is None else rn[j])}"
-
-    ep_raw = _as_column(rows[cols["episode"]])
-    if ep_raw.ndim != 1:
-        raise ValueError(f"{source}: column '{cols['episode']}' must be 1-D")
-    notes = [x for x in [_mixed_note(ep_raw, cols["episode"])] if x]
-    steps = _parse_steps(rows[cols["step"]], cols["step"], rows_of)
-    code, first_row, order = _episode_codes(ep_raw)
-    episode_ids = _text(ep_raw[first_row])
-    if episode_ids.dtype.kind in "iu":
-        episode_ids = episode_ids.astype(np.int64)
-    base = int(steps.min()) if step_base is None else int(step_base)
-    _check_steps(code, steps, order, base, episode_ids, source, rows_of)
-    lengths = np.bincount(code, minlength=episode_ids.shape[0]).astype(np.int64)
-    T = int(lengths.max())
-    pos = steps - base
-    del steps
-    cells = (code, pos.astype(np.int32) if T < (1 << 31) else pos, lengths.shape[0], T)
+    rows_of = _row_label(row_numbers)
+    notes: list[str] = []
+    layout = _layout(rows, cols, step_base, source, rows_of, notes)
 
     def flags(name):
-        return _grid(_parse_flag(rows[name], name, rows_of), *cells, fill=False)
+        return layout.grid(_parse_flag(rows[name], name, rows_of), fill=False)
 
     errors = {lvl: flags(cols[LEVEL_COLUMNS[lvl]]) for lvl in levels}
     context = {}
     for key in ("subgoal", "horizon", "category"):
         name = cols[key]
         if name is not None and name in rows:
-            context[key] = _context(
-                rows[name], name, key, first_row, cells, episode_ids, source, notes
-            )
-    name = cols["injected"]
+            context[key] = _context(rows[name], name, key, layout, source, notes)
+    injected = cols["injected"]
     return EpisodeTable(
-        episode_ids=episode_ids,
-        lengths=lengths,
+        episode_ids=layout.episode_ids,
+        lengths=layout.lengths,
         errors=errors,
         context=context,
-        injected=flags(name) if name is not None and name in rows else None,
+        injected=flags(injected) if injected is not None and injected in rows else None,
         source=source,
         notes=notes,
     )
+
+
+def _row_label(row_numbers):
+    """``rows_of(j)``: how a message names row ``j`` (``at line 12`` of a file given its
+    line numbers, else ``at row 12``)."""
+    if row_numbers is None:
+        return lambda j: f"at row {int(j)}"
+    rn = np.asarray(row_numbers)
+    return lambda j: f"at line {int(rn[j])}"
+
+
+@dataclass
+class _Layout:
+    """Where each row goes: episode ``code [N]`` and step ``pos [N]`` in an ``[E, T]`` grid."""
+
+    episode_ids: np.ndarray
+    lengths: np.ndarray
+    first_row: np.ndarray
+    code: np.ndarray
+    pos: np.ndarray
+
+    def grid(self, values: np.ndarray, fill) -> np.ndarray:
+        """Per-row values ``[N]`` placed in an ``[E, T]`` grid (``fill`` on padding)."""
+        shape = (self.lengths.shape[0], int(self.lengths.max()))
+        if values.dtype == object:
+            grid = np.full(shape, None, dtype=object)
+        elif values.dtype.kind in "SU" or fill is False:
+            grid = np.zeros(shape, dtype=values.dtype)
+        else:
+            grid = np.full(shape, fill, dtype=np.result_type(values.dtype, np.int32))
+        grid[self.code, self.pos] = values
+        return grid
+
+
+def _layout(rows: Mapping, cols: dict, step_base, source: str, rows_of, notes) -> _Layout:
+    """Episodes (in order of first appearance) and step positions of the rows, with the
+    steps of every episode checked."""
+    ep = _as_column(rows[cols["episode"]])
+    if ep.ndim != 1:
+        raise ValueError(f"{source}: column '{cols['episode']}' must be 1-D")
+    notes.extend(x for x in [_mixed_note(ep, cols["episode"])] if x)
+    steps = _parse_steps(rows[cols["step"]], cols["step"], rows_of)
+    code, first_row, order = _episode_codes(ep)
+    episode_ids = _text(ep[first_row])
+    if episode_ids.dtype.kind in "iu":
+        episode_ids = episode_ids.astype(np.int64)
+    base = int(steps.min()) if step_base is None else int(step_base)
+    _check_steps(code, steps, order, base, episode_ids, source, rows_of)
+    lengths = np.bincount(code, minlength=episode_ids.shape[0]).astype(np.int64)
+    pos = steps - base
+    pos = pos.astype(np.int32) if lengths.max() < (1 << 31) else pos
+    return _Layout(episode_ids, lengths, first_row, code, pos)
 
 
 def _check_columns(rows: Mapping, cols: dict, levels, source: str, available) -> None:
@@ -498,30 +529,16 @@ def _check_steps(code, steps, order, base: int, episode_ids, source: str, rows_o
         raise ValueError(f"{source}: episode {_py(eid)!r}: {what}")
 
 
-def _grid(values: np.ndarray, code, pos, E: int, T: int, fill) -> np.ndarray:
-    """Per-step values ``[N]`` placed at ``(episode code, step)`` in an ``[E, T]`` grid."""
-    if values.dtype == object:
-        grid = np.full((E, T), None, dtype=object)
-    elif values.dtype.kind in "SU":
-        grid = np.zeros((E, T), dtype=values.dtype)
-    elif fill is False:
-        grid = np.zeros((E, T), dtype=values.dtype)
-    else:
-        grid = np.full((E, T), fill, dtype=np.result_type(values.dtype, np.int32))
-    grid[code, pos] = values
-    return grid
-
-
-def _context(raw, name, key, first_row, cells, episode_ids, source, notes) -> np.ndarray:
+def _context(raw, name: str, key: str, layout: _Layout, source: str, notes) -> np.ndarray:
     """A context column: ``[E]`` when constant within every episode, else ``[E, T]``
     (-1 / empty / None on padding); the horizon must be constant."""
-    code = cells[0]
+    code = layout.code
     raw = _as_column(raw)
     note = _mixed_note(raw, name)
     if note:
         notes.append(note)
     vals = _maybe_numeric(raw)
-    firsts = vals[first_row]
+    firsts = vals[layout.first_row]
     if vals.dtype == object:
         fk = [_typed_key(v) for v in firsts.tolist()]
         differs = np.array(
@@ -535,9 +552,9 @@ def _context(raw, name, key, first_row, cells, episode_ids, source, notes) -> np
         i = int(code[np.flatnonzero(differs)[0]])
         raise ValueError(
             f"{source}: column '{name}' (horizon) changes within episode "
-            f"{_py(episode_ids[i])!r}; the horizon is a property of the episode"
+            f"{_py(layout.episode_ids[i])!r}; the horizon is a property of the episode"
         )
-    return _text(_grid(vals, *cells, fill=-1))
+    return _text(layout.grid(vals, fill=-1))
 
 
 def read_log(
