@@ -123,94 +123,82 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-def _flag(flag: str, help: str, **kwargs) -> tuple[str, dict]:
-    return flag, {"help": help, **kwargs}
-
-
-# MetricsOptions field -> its flag; the default and the validation are the dataclass's
-# (a flag's type only parses text the dataclass does not take as it is)
+# MetricsOptions field -> (help, argparse keywords). The flag is the field's name
+# (``--pac-min-cases``; ``--no-X`` for a field that defaults to True) unless renamed in
+# _FLAG_NAMES; the default and the validation are the dataclass's, the type follows the
+# default's (a bool is a switch, an int a count >= 0, a float a number) unless given.
 OPTION_FLAGS = {
-    "k": _flag(
-        "--k",
+    "k": (
         "lags: N (lags 1..N), A..B, or a comma list such as 1,2,5 (default 1..10)",
-        metavar="LAGS",
+        {"type": str, "metavar": "LAGS"},
     ),
-    "windows": _flag(
-        "--windows",
+    "windows": (
         "windows W of AUC-EPR_W and AUC-PAC_W, a comma list: 3,5 (the default) "
         "reports W=3 and W=5, and 5 reports W=5 only",
-        type=_windows,
-        metavar="W[,W...]",
+        {"type": _windows, "metavar": "W[,W...]"},
     ),
-    "estimator": _flag(
-        "--estimator",
+    "estimator": (
         "simple (main text) or matched case-control (Appendix E); auto = "
         "matched when the log has subgoal/horizon/family columns",
-        choices=ESTIMATORS,
+        {"choices": ESTIMATORS},
     ),
-    "match_on": _flag(
-        "--match-on",
+    "match_on": (
         "matching keys, comma list of subgoal,horizon,category,time (default: "
         "every context column present); 'none' = no matching",
-        type=_match_on,
-        metavar="KEYS",
+        {"type": _match_on, "metavar": "KEYS"},
     ),
-    "exclude_own_episode": _flag(
-        "--exclude-own-episode",
-        "matched controls from other episodes only",
-        action="store_true",
-    ),
-    "time_bin_width": _flag(
-        "--time-bin",
+    "exclude_own_episode": ("matched controls from other episodes only", {}),
+    "time_bin_width": (
         "bin width of the 'time' matching key (default 10)",
-        type=_int_at_least(1),
-        metavar="STEPS",
+        {"type": _int_at_least(1), "metavar": "STEPS"},
     ),
-    "horizon_bins": _flag(
-        "--horizon-bins",
+    "horizon_bins": (
         "bin edges for the horizon context, comma list",
-        type=_floats,
-        metavar="EDGES",
+        {"type": _floats, "metavar": "EDGES"},
     ),
-    "ipcw": _flag(
-        "--no-ipcw",
+    "ipcw": (
         "complete-case analysis instead of inverse-probability-of-censoring weighting",
-        action="store_false",
+        {},
     ),
-    "ipcw_strata": _flag(
-        "--ipcw-strata",
+    "ipcw_strata": (
         "IPCW strata, comma list of t0,subgoal,horizon,category (default: t0 "
         "plus category and horizon when present)",
-        metavar="KEYS",
+        {"metavar": "KEYS"},
     ),
-    "pac_range": _flag(
-        "--pac-range", "lags of the PAC slope fit (default 1..max k)", metavar="A..B"
-    ),
-    "pac_eps": _flag(
-        "--pac-eps", "epsilon regularising q(1) and ln q (default 1e-3; 0 = off)", type=float
-    ),
-    "pac_min_cases": _flag(
-        "--pac-min-cases",
+    "pac_range": ("lags of the PAC slope fit (default 1..max k)", {"metavar": "A..B"}),
+    "pac_eps": ("epsilon regularising q(1) and ln q (default 1e-3; 0 = off)", {}),
+    "pac_min_cases": (
         "PAC needs at least N first-error cases observed at lag 1 (default "
         "20; 0 with --pac-min-errors 0 = no rule)",
-        type=_int_at_least(0),
-        metavar="N",
+        {"metavar": "N"},
     ),
-    "pac_min_errors": _flag(
-        "--pac-min-errors",
+    "pac_min_errors": (
         "PAC needs at least N of them with an error at t0+1 (default 5)",
-        type=_int_at_least(0),
-        metavar="N",
+        {"metavar": "N"},
     ),
-    "n_resamples": _flag(
-        "--resamples",
+    "n_resamples": (
         f"bootstrap resamples (default 1000, at most {MAX_RESAMPLES:,})",
-        type=_int_at_least(0, MAX_RESAMPLES),
-        metavar="RESAMPLES",
+        {"type": _int_at_least(0, MAX_RESAMPLES), "metavar": "RESAMPLES"},
     ),
-    "seed": _flag("--seed", "bootstrap seed (default 0)", type=_int_at_least(0)),
-    "confidence": _flag("--confidence", "CI level (default 0.95)", type=float),
+    "seed": ("bootstrap seed (default 0)", {}),
+    "confidence": ("CI level (default 0.95)", {}),
 }
+_FLAG_NAMES = {"time_bin_width": "--time-bin", "n_resamples": "--resamples"}
+
+
+def _add_option_flags(p: argparse.ArgumentParser) -> None:
+    """One flag per :data:`OPTION_FLAGS` field, in the dataclass's order."""
+    for f in dataclasses.fields(MetricsOptions):
+        if f.name not in OPTION_FLAGS:
+            continue
+        help, kwargs = OPTION_FLAGS[f.name]
+        if isinstance(f.default, bool):
+            kwargs = {"action": "store_false" if f.default else "store_true", **kwargs}
+        elif isinstance(f.default, int | float):
+            kwargs = {"type": float if isinstance(f.default, float) else _int_at_least(0)} | kwargs
+        prefix = "--no-" if f.default is True else "--"
+        flag = _FLAG_NAMES.get(f.name, prefix + f.name.replace("_", "-"))
+        p.add_argument(flag, dest=f.name, default=f.default, help=help, **kwargs)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -248,10 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         help="model names, in order LOG, OTHER_LOG... (default: file names)",
     )
-    for f in dataclasses.fields(MetricsOptions):
-        if f.name in OPTION_FLAGS:
-            flag, kwargs = OPTION_FLAGS[f.name]
-            add(flag, dest=f.name, default=f.default, **kwargs)
+    _add_option_flags(p)
     add(
         "--cases",
         choices=("first_error", "injected"),
