@@ -230,56 +230,43 @@ def _episode_codes(ep: np.ndarray):
     return code, run_start[first_run[by_first]], np.argsort(code, kind="stable")
 
 
+def _flag_value(v) -> bool | None:
+    """One flag: a bool, 0 / 1 or a spelling of true / false (None: none of these)."""
+    if isinstance(v, bool):
+        return v
+    if isinstance(v, (int, float)) and v in (0, 1):
+        return bool(v)
+    s = str(v).strip().lower()
+    return True if s in _TRUE else (False if s in _FALSE else None)
+
+
 def _parse_flag(values, name: str, rows) -> np.ndarray:
     arr = _as_column(values)
     if arr.dtype == bool:
         return arr
     if np.issubdtype(arr.dtype, np.number):
-        ok = (arr == 0) | (arr == 1)
-        if not ok.all():
-            j = int(np.flatnonzero(~ok)[0])
-            raise ValueError(
-                f"column '{name}' {rows(j)} has value {_py(arr[j])!r}; expected 0/1 or true/false"
-            )
-        return arr.astype(bool)
-    if arr.dtype.kind in "SU":
+        out = arr == 1
+        rest = np.flatnonzero(~out & (arr != 0))
+    elif arr.dtype.kind in "SU":  # the usual spellings at once, any other one by one
         enc = (lambda t: t.encode()) if arr.dtype.kind == "S" else (lambda t: t)
-        true = np.zeros(arr.shape[0], dtype=bool)
+        out = np.zeros(arr.shape[0], dtype=bool)
         false = np.zeros(arr.shape[0], dtype=bool)
         for tok_true, tok_false in zip(_TRUE_TOKENS, _FALSE_TOKENS, strict=True):
-            true |= arr == enc(tok_true)
+            out |= arr == enc(tok_true)
             false |= arr == enc(tok_false)
-            if (true | false).all():
+            if (out | false).all():
                 break
-        rest = np.flatnonzero(~(true | false))
-        if rest.size:  # other spellings (spaces, mixed case): one by one
-            for j in rest.tolist():
-                s = str(_py(arr[j])).strip().lower()
-                if s in _TRUE:
-                    true[j] = True
-                elif s not in _FALSE:
-                    raise ValueError(
-                        f"column '{name}' {rows(j)} has value {_py(arr[j])!r}; "
-                        "expected 0/1 or true/false"
-                    )
-        return true
-    out = np.empty(arr.shape[0], dtype=bool)
-    for j, v in enumerate(arr.tolist()):
-        if isinstance(v, bool):
-            out[j] = v
-            continue
-        if isinstance(v, (int, float)) and v in (0, 1):
-            out[j] = bool(v)
-            continue
-        s = str(v).strip().lower()
-        if s in _TRUE:
-            out[j] = True
-        elif s in _FALSE:
-            out[j] = False
-        else:
+        rest = np.flatnonzero(~(out | false))
+    else:
+        out, rest = np.zeros(arr.shape[0], dtype=bool), range(arr.shape[0])
+    for j in rest:
+        v = arr[j] if arr.dtype == object else _py(arr[j])
+        flag = _flag_value(v)
+        if flag is None:
             raise ValueError(
                 f"column '{name}' {rows(j)} has value {v!r}; expected 0/1 or true/false"
             )
+        out[j] = flag
     return out
 
 
