@@ -243,7 +243,9 @@ def _csv_fast(block: bytes, first_line: int, n_lines: int, idx: dict, ncol: int,
         return False
     if table.num_rows != n_lines:  # a bare carriage return ends a row for pyarrow
         return False
-    fields = {n: pc.utf8_trim(table[n], _BLANK) for n in table.column_names}
+    fields = {n: table[n] for n in table.column_names}
+    if any(c in block for c in (b" ", b"\t", b"\r")):  # else nothing to strip
+        fields = {n: pc.utf8_trim(col, _BLANK) for n, col in fields.items()}
     if pc.any(pc.equal(fields[names[0]], "")).as_py():  # a blank line, maybe
         return False
     values = {}
