@@ -1,4 +1,4 @@
-"""Error-propagation metrics of the ReCAPA paper: EPR and PAC (NumPy only).
+"""Error-propagation metrics of the ReCAPA paper: EPR and PAC (NumPy; pyarrow reads the logs).
 
 Standalone: nothing here imports JAX, so the metrics run on anyone's
 step-level error logs (an LLM agent's ALFWorld logs, say).
