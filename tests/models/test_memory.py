@@ -200,6 +200,7 @@ def test_train_loop_with_memory_runs_epochs_of_packed_rows():
             "model.num_heads=2",
             "model.use_subgoal_level=false",  # one level: a smaller program to compile
             "model.use_trajectory_level=false",
+            "loss.alignment=none",  # the alignment reads the trajectory level
         ],
         allow_derived=True,
     )
