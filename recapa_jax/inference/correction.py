@@ -29,15 +29,18 @@ The tiers:
   below (an exact marker is never fought); with ``reversible``, a similarity switch that
   ran ahead of the markers is undone when the previous subgoal aligns better again by
   the margin (again for ``switch_confirm`` steps).
-- **Trajectory tier** (:func:`trajectory_tier`): each candidate (those the action tier
-  accepted at its final threshold, all K if none) is appended to the trajectory buffer
-  and scored by prompt-trajectory consistency ``score = -SinkhornDivergence(mu_traj,
-  nu_prompt)``; the best-scoring candidate is chosen (an argmax, not the first above a
-  threshold) when its score is at least ``trajectory_threshold``, beats the action
-  tier's choice by ``trajectory_margin`` and ``p_top1 < trajectory_gate``. Otherwise it
-  falls back to the action-level choice: the paper's combined score ``logit_z +
-  similarity`` (logits standardised over the K), or the action tier's own pick
-  (``trajectory_fallback="action_tier"``).
+- **Trajectory tier** (:func:`trajectory_tier`): each of the K candidates (all of them,
+  whatever the action tier's threshold left, as in the paper) is appended to the
+  trajectory buffer and scored by prompt-trajectory consistency ``score =
+  -SinkhornDivergence(mu_traj, nu_prompt)``; the best-scoring candidate is chosen (an
+  argmax, not the first above a threshold) when its score is at least
+  ``trajectory_threshold``, beats the action tier's choice by ``trajectory_margin`` and
+  ``p_top1 < trajectory_gate``. Otherwise it falls back to the action-level choice: the
+  paper's combined score ``logit_z + similarity`` (logits standardised over the K), or
+  the action tier's own pick (``trajectory_fallback="action_tier"``).
+
+:func:`correct` composes the action and trajectory tiers at one step, as the rollout
+runs them per environment.
 
 Decision codes logged per step (``TIER_*``): which rule picked the action.
 """
@@ -233,8 +236,7 @@ def action_tier(
       p_top1, gate, margin: candidates k > 0 also need ``p_top1 < gate`` and
         ``sim_k - sim_0 > margin`` (the paper's rule: gate inf, margin -inf).
     Returns:
-      (index [] int32 into K, accepted [] bool, retries_used [] int32,
-       final_pass [K] bool: candidates above the last threshold tried)
+      (index [] int32 into K, accepted [] bool, retries_used [] int32)
     """
     k = sim_k.shape[0]
     levels = threshold - relax_step * jnp.arange(retries + 1)  # [R+1]
@@ -246,8 +248,7 @@ def action_tier(
     accepted = any_pass.any()
     idx = jnp.where(accepted, jnp.argmax(passes[first_level]), 0).astype(jnp.int32)
     retries_used = jnp.where(accepted, first_level, retries).astype(jnp.int32)
-    final_pass = jnp.where(accepted, passes[first_level], jnp.zeros_like(sim_k, bool))
-    return idx, accepted, retries_used, final_pass
+    return idx, accepted, retries_used
 
 
 def subgoal_switch(
@@ -294,7 +295,6 @@ def subgoal_switch(
 
 def trajectory_tier(
     scores_k,
-    eligible_k,
     logits_k,
     sim_k,
     threshold,
@@ -304,24 +304,47 @@ def trajectory_tier(
     margin=-jnp.inf,
     fallback: str = "combined",
 ):
-    """Argmax of the Sinkhorn consistency score over eligible candidates.
+    """Argmax of the Sinkhorn consistency score over the K candidates.
 
-    Args: scores_k, logits_k, sim_k: [K]; eligible_k: [K] bool (all False = all
-      eligible); threshold: the paper's absolute fallback threshold; ref: [] int32 the
-      action tier's choice; p_top1, gate, margin: the override also needs ``p_top1 <
-      gate`` and ``score_best - score_ref > margin``; fallback (static): "combined" (the
-      paper's logit_z + similarity argmax) or "action_tier" (``ref``).
+    Args: scores_k, logits_k, sim_k: [K]; threshold: the paper's absolute fallback
+      threshold; ref: [] int32 the action tier's choice; p_top1, gate, margin: the
+      override also needs ``p_top1 < gate`` and ``score_best - score_ref > margin``;
+      fallback (static): "combined" (the paper's logit_z + similarity argmax) or
+      "action_tier" (``ref``).
     Returns (index [] int32, fell_back [] bool).
     """
-    elig = jnp.where(eligible_k.any(), eligible_k, jnp.ones_like(eligible_k))
-    masked = jnp.where(elig, scores_k, -jnp.inf)
-    best = jnp.argmax(masked).astype(jnp.int32)
-    take = (masked[best] >= threshold) & (p_top1 < gate)
+    best = jnp.argmax(scores_k).astype(jnp.int32)
+    take = (scores_k[best] >= threshold) & (p_top1 < gate)
     take = take & (scores_k[best] - scores_k[ref] > margin)
     if fallback == "combined":
         z = (logits_k - logits_k.mean()) / (logits_k.std() + 1e-6)
-        combined = jnp.where(elig, z + sim_k, -jnp.inf)
-        other = jnp.argmax(combined).astype(jnp.int32)
+        other = jnp.argmax(z + sim_k).astype(jnp.int32)
     else:
         other = jnp.asarray(ref, jnp.int32)
     return jnp.where(take, best, other), ~take
+
+
+def correct(sim_k, scores_k, logits_k, p_top1, kn: CorrectionKnobs, cc, act_on, traj_on):
+    """The action tier, then the trajectory tier against its choice, at one step.
+
+    Args: sim_k, scores_k, logits_k: [K] the candidates' scores (:func:`action_tier`,
+      :func:`trajectory_tier`); p_top1: []; kn: the numbers; cc: the static part (a
+      :class:`CorrectionConfig`: ``retries``, ``trajectory_fallback``); act_on, traj_on:
+      [] bool, the tier switches (a tier switched off passes its input's choice on).
+    Returns (index [] int32: the choice, ref [] int32: the action tier's choice, tier []
+      int32: the decision code, retries [] int32).
+    """
+    thr, gate, margin = kn.action_threshold, kn.action_gate, kn.action_margin
+    a_idx, accepted, retries = action_tier(
+        sim_k, thr, kn.relax_step, cc.retries, p_top1, gate, margin
+    )
+    ref = jnp.where(act_on, a_idx, 0).astype(jnp.int32)
+    tier = jnp.where(act_on, jnp.where(accepted, TIER_ACTION, TIER_ACTION_FALLBACK), TIER_PLAIN)
+    thr, gate, margin = kn.trajectory_threshold, kn.trajectory_gate, kn.trajectory_margin
+    t_idx, fell_back = trajectory_tier(
+        scores_k, logits_k, sim_k, thr, ref, p_top1, gate, margin, cc.trajectory_fallback
+    )
+    t_tier = jnp.where(fell_back, TIER_TRAJECTORY_FALLBACK, TIER_TRAJECTORY)
+    index = jnp.where(traj_on, t_idx, ref).astype(jnp.int32)
+    tier = jnp.where(traj_on, t_tier, tier).astype(jnp.int32)
+    return index, ref, tier, jnp.where(act_on, retries, 0).astype(jnp.int32)

@@ -203,74 +203,25 @@ def _plan_position(st: _Static, params, kn, c: PolicyCarry, view, sub_win) -> _P
     return _Plan(believed, count, by_planner, by_sim, reverted, sims[believed])
 
 
-class _Choice(NamedTuple):
-    index: jax.Array  # [] index of the chosen candidate
-    tier: jax.Array  # [] decision code (correction.TIER_*)
-    retries: jax.Array
-    final_pass: jax.Array  # [K] candidates that passed the action tier's last threshold
-    sim_k: jax.Array  # [K] predicted-subgoal similarity of each candidate
-    scores: jax.Array  # [K] the trajectory tier's scores (0 when it is off)
-
-
-def _action_tier(st: _Static, params, kn, c, win, cands, p_top1, believed) -> _Choice:
-    """The action tier: the first top-K candidate whose predicted subgoal is close enough
-    to the believed one (threshold relaxing per retry), else the top-1."""
+def _choose(st: _Static, params, kn, c, win, traj_win, cands, top_logits, p_top1, believed):
+    """The action and trajectory tiers (:func:`~recapa_jax.inference.correction.correct`,
+    the rule the calibration fits) on the candidates' scores: the similarity of each
+    one's predicted subgoal to the believed one, and -S_eps(mu(candidate), nu).
+    -> (index, ref, tier, retries, sim_k [K], scores [K] (0 when the tier is off))."""
     cc, k = st.cc, st.k
-    sim_k = jnp.zeros(k)
+    sim_k, scores = jnp.zeros(k), jnp.zeros(k)
     if st.can_predict:
         z_hat = rm.candidate_subgoal_predictions(params, st.m, win, cands)  # [K, d]
         sim_k = z_hat @ c.sub_text[believed]
-    if not st.use_action:
-        zero = jnp.int32(0)
-        plain = jnp.int32(corr.TIER_PLAIN)
-        return _Choice(zero, plain, zero, jnp.zeros(k, bool), sim_k, jnp.zeros(k))
-    a_idx, accepted, retries, final_pass = corr.action_tier(
-        sim_k,
-        kn.action_threshold,
-        kn.relax_step,
-        cc.retries,
-        p_top1,
-        kn.action_gate,
-        kn.action_margin,
-    )
-    tier = jnp.where(accepted, corr.TIER_ACTION, corr.TIER_ACTION_FALLBACK)
-    act_on = st.on(kn.use_action_tier, cc.use_action_tier)
-    return _Choice(
-        index=jnp.where(act_on, a_idx, 0).astype(jnp.int32),
-        tier=jnp.where(act_on, tier, corr.TIER_PLAIN),
-        retries=jnp.where(act_on, retries, 0),
-        final_pass=final_pass & act_on,
-        sim_k=sim_k,
-        scores=jnp.zeros(k),
-    )
-
-
-def _trajectory_tier(st: _Static, params, kn, c, traj_win, cands, top_logits, p_top1, ch):
-    """The trajectory tier re-scores the candidates by -S_eps(mu(candidate), nu)."""
-    cc = st.cc
-    tok, tok_w = rm.candidate_trajectory_tokens(params, st.m, traj_win, cands)
-    scores = candidate_trajectory_scores(
-        tok, tok_w, c.nu, c.nu_w, epsilon=cc.sinkhorn_epsilon, num_iters=cc.sinkhorn_iters
-    )
-    t_idx, fell_back = corr.trajectory_tier(
-        scores,
-        ch.final_pass,
-        top_logits,
-        ch.sim_k,
-        kn.trajectory_threshold,
-        ch.index,
-        p_top1,
-        kn.trajectory_gate,
-        kn.trajectory_margin,
-        cc.trajectory_fallback,
-    )
-    traj_on = st.on(kn.use_trajectory_tier, cc.use_trajectory_tier)
-    t_tier = jnp.where(fell_back, corr.TIER_TRAJECTORY_FALLBACK, corr.TIER_TRAJECTORY)
-    return ch._replace(
-        index=jnp.where(traj_on, t_idx, ch.index).astype(jnp.int32),
-        tier=jnp.where(traj_on, t_tier, ch.tier),
-        scores=jnp.where(traj_on, scores, 0.0),
-    )
+    act_on = st.on(kn.use_action_tier, cc.use_action_tier) & st.use_action
+    traj_on = st.on(kn.use_trajectory_tier, cc.use_trajectory_tier) & st.use_traj
+    if st.use_traj:
+        tok, tok_w = rm.candidate_trajectory_tokens(params, st.m, traj_win, cands)
+        eps, iters = cc.sinkhorn_epsilon, cc.sinkhorn_iters
+        scores = candidate_trajectory_scores(tok, tok_w, c.nu, c.nu_w, epsilon=eps, num_iters=iters)
+        scores = jnp.where(traj_on, scores, 0.0)
+    choice = corr.correct(sim_k, scores, top_logits, p_top1, kn, cc, act_on, traj_on)
+    return *choice, sim_k, scores
 
 
 def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
@@ -316,25 +267,24 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
             logits = rm.policy_logits(params, m, win, c.prompt_pooled, goal)
         top_logits, cands = jax.lax.top_k(logits, st.k)
         p_top1 = jax.nn.softmax(logits)[cands[0]]
-        ch = _action_tier(st, params, kn, c, win, cands, p_top1, plan.believed)
-        action_choice = cands[ch.index]
-        if st.use_traj:
-            ch = _trajectory_tier(st, params, kn, c, traj_win, cands, top_logits, p_top1, ch)
-        action = cands[ch.index]
+        index, ref, tier, retries, sim_k, scores = _choose(
+            st, params, kn, c, win, traj_win, cands, top_logits, p_top1, plan.believed
+        )
+        action = cands[index]
         extras = {
-            "tier": jnp.asarray(ch.tier, jnp.int32),
-            "rank": ch.index.astype(jnp.int32),
-            "retries": jnp.asarray(ch.retries, jnp.int32),
+            "tier": tier,
+            "rank": index,
+            "retries": retries,
             "switched": (plan.believed != c.believed) | plan.by_planner,
             "switch_by_planner": plan.by_planner,
             "switch_by_similarity": plan.by_sim,
             "switch_reverted": plan.reverted,
             "believed_subgoal": plan.believed,
             "p_top1": p_top1,
-            "align_action": ch.sim_k[ch.index],
+            "align_action": sim_k[index],
             "align_subgoal": plan.align_sub,
-            "align_trajectory": ch.scores[ch.index] if st.use_traj else jnp.float32(0.0),
-            "decision_actions": jnp.stack([cands[0], action_choice, action]).astype(jnp.int32),
+            "align_trajectory": scores[index],
+            "decision_actions": jnp.stack([cands[0], cands[ref], action]).astype(jnp.int32),
         }
         carry = c.replace(
             action_win=win,

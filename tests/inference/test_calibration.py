@@ -42,7 +42,6 @@ def test_numpy_trajectory_rule_matches_the_jitted_tier():
         def one(s, q, r, gate=gate, mg=mg):
             return corr.trajectory_tier(
                 s,
-                jnp.ones(k, bool),
                 jnp.zeros(k),
                 jnp.zeros(k),
                 -jnp.inf,

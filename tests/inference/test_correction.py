@@ -7,7 +7,6 @@ import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
 
 from recapa_jax.inference import correction as corr
@@ -15,25 +14,24 @@ from recapa_jax.inference import correction as corr
 
 def test_action_tier_accepts_first_passing_candidate_in_logit_order():
     sims = jnp.array([0.2, 0.7, 0.9, 0.1])
-    idx, ok, retries, final = corr.action_tier(sims, 0.6, 0.1, 3)
+    idx, ok, retries = corr.action_tier(sims, 0.6, 0.1, 3)
     assert int(idx) == 1 and bool(ok) and int(retries) == 0  # not the most similar (2)
-    np.testing.assert_array_equal(np.asarray(final), [False, True, True, False])
 
 
 def test_action_tier_relaxes_threshold_step_by_step():
     sims = jnp.array([0.1, 0.35, 0.42, 0.0])
     # levels 0.6, 0.5, 0.4: the first pass appears at retry 2 (0.42 > 0.4)
-    idx, ok, retries, _ = corr.action_tier(sims, 0.6, 0.1, 3)
+    idx, ok, retries = corr.action_tier(sims, 0.6, 0.1, 3)
     assert bool(ok) and int(retries) == 2 and int(idx) == 2
     # one more relaxation would accept 0.35 too, but the first level that passes wins
-    idx, ok, retries, final = corr.action_tier(sims, 0.6, 0.1, 5)
-    assert int(retries) == 2 and int(idx) == 2 and int(final.sum()) == 1
+    idx, ok, retries = corr.action_tier(sims, 0.6, 0.1, 5)
+    assert int(retries) == 2 and int(idx) == 2
 
 
 def test_action_tier_falls_back_to_top_logit_after_last_retry():
     sims = jnp.array([0.1, 0.2, 0.05])
-    idx, ok, retries, final = corr.action_tier(sims, 0.9, 0.1, 2)
-    assert not bool(ok) and int(idx) == 0 and int(retries) == 2 and not bool(final.any())
+    idx, ok, retries = corr.action_tier(sims, 0.9, 0.1, 2)
+    assert not bool(ok) and int(idx) == 0 and int(retries) == 2
 
 
 def test_action_tier_gate_and_margin_protect_a_confident_top1():
@@ -99,33 +97,52 @@ def test_subgoal_switch_waits_for_confirmation_and_can_be_undone():
     assert int(cur) == 1 and not bool(back)
 
 
-def test_trajectory_tier_is_an_argmax_over_eligible_candidates():
+def test_trajectory_tier_is_an_argmax_over_all_candidates():
     scores = jnp.array([-0.5, -0.2, -0.1, -0.3])
-    eligible = jnp.array([True, True, False, True])
-    idx, fb = corr.trajectory_tier(scores, eligible, jnp.zeros(4), jnp.zeros(4), -1.0)
-    assert int(idx) == 1 and not bool(fb)  # best eligible, not the first above threshold
-    idx, _ = corr.trajectory_tier(scores, jnp.zeros(4, bool), jnp.zeros(4), jnp.zeros(4), -1.0)
-    assert int(idx) == 2  # nothing eligible -> all candidates
+    idx, fb = corr.trajectory_tier(scores, jnp.zeros(4), jnp.zeros(4), -1.0)
+    assert int(idx) == 2 and not bool(fb)  # the best, not the first above the threshold
 
 
 def test_trajectory_tier_falls_back_to_combined_logit_and_similarity():
     scores = jnp.array([-3.0, -2.5, -2.8])
     logits = jnp.array([2.0, 0.0, 1.0])
     sims = jnp.array([0.0, 0.1, 0.9])
-    idx, fb = corr.trajectory_tier(scores, jnp.ones(3, bool), logits, sims, -1.0)
+    idx, fb = corr.trajectory_tier(scores, logits, sims, -1.0)
     # z-scored logits: [1.22, -1.22, 0]; + sims -> [1.22, -1.12, 0.9] -> candidate 0
     assert bool(fb) and int(idx) == 0
 
 
 def test_trajectory_tier_gate_and_margin_fall_back_to_the_action_choice():
     scores = jnp.array([-0.30, -0.10, -0.25])
-    args = (scores, jnp.ones(3, bool), jnp.zeros(3), jnp.zeros(3), -math.inf)
+    args = (scores, jnp.zeros(3), jnp.zeros(3), -math.inf)
     idx, fb = corr.trajectory_tier(*args, 2, 0.5, 0.9, 0.1, "action_tier")
     assert int(idx) == 1 and not bool(fb)  # -0.10 beats the action tier's -0.25 by 0.15
     idx, fb = corr.trajectory_tier(*args, 2, 0.5, 0.9, 0.2, "action_tier")
     assert int(idx) == 2 and bool(fb)  # margin not met: the action tier's choice
     idx, fb = corr.trajectory_tier(*args, 2, 0.95, 0.9, 0.1, "action_tier")
     assert int(idx) == 2 and bool(fb)  # confident policy: no override
+
+
+def test_correct_runs_the_action_tier_then_the_trajectory_tier_over_all_k():
+    sims = jnp.array([0.1, 0.9, 0.5, 0.2])  # the action tier accepts 1 only (> 0.6)
+    scores = jnp.array([-0.5, -0.4, -0.1, -0.3])  # the trajectory tier's best: 2
+    cc = corr.CorrectionConfig(trajectory_fallback="action_tier", trajectory_threshold=-math.inf)
+    kn = cc.knobs()
+
+    def run(act_on, traj_on, kn=kn, sims=sims):
+        out = corr.correct(sims, scores, jnp.zeros(4), 0.5, kn, cc, act_on, traj_on)
+        return tuple(int(x) for x in out)  # (index, ref, tier, retries)
+
+    assert run(True, True) == (2, 1, corr.TIER_TRAJECTORY, 0)
+    assert run(False, True) == (2, 0, corr.TIER_TRAJECTORY, 0)
+    assert run(True, False) == (1, 1, corr.TIER_ACTION, 0)
+    assert run(False, False) == (0, 0, corr.TIER_PLAIN, 0)
+    # gated shut, each tier passes its input's choice on
+    shut = kn.replace(action_gate=jnp.float32(0.0), trajectory_gate=jnp.float32(0.0))
+    assert run(True, True, shut) == (0, 0, corr.TIER_TRAJECTORY_FALLBACK, cc.retries)
+    # nothing passes any level: the top-1 after the last retry
+    low = jnp.full(4, -1.0)
+    assert run(True, False, sims=low) == (0, 0, corr.TIER_ACTION_FALLBACK, cc.retries)
 
 
 def test_config_validation_off_tiers_and_knobs():

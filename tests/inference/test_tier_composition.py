@@ -1,0 +1,101 @@
+"""The rollout's composition of the tiers, on given candidate scores: the trajectory
+tier re-scores all K candidates, whatever the action tier's threshold left.
+
+The rollout policy (:func:`recapa_jax.inference.make_policy`) is fed given candidate
+scores (the predicted-subgoal similarities of the action tier and the Sinkhorn
+consistencies of the trajectory tier) in place of the model's.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from recapa_jax.data.synthetic import SyntheticConfig, make_synthetic_episodes, model_config_for
+from recapa_jax.inference import CorrectionConfig, make_policy, policy_params
+from recapa_jax.inference import policy as pol_mod
+from recapa_jax.models import ModelConfig, init_params
+from recapa_jax.models import recapa as rm
+from recapa_jax.rollout import AgentView
+
+K = 4
+SC = SyntheticConfig()
+CFG = model_config_for(
+    SC, ModelConfig(d_model=16, num_heads=2, head_hidden=32, score_hidden=32, trajectory_window=6)
+)
+# what the calibration fits: the trajectory tier relative to the action tier's choice
+FITTED = dict(trajectory_threshold=-math.inf, trajectory_fallback="action_tier")
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    """-> ranks(cc, sims [T, K], scores [T, K]): the candidate index the policy chooses
+    at each step and its p_top1, with those similarities and trajectory scores in place
+    of the model's (the believed subgoal's text embedding is a unit vector, the
+    candidates' predicted subgoals carry ``sims`` on it). One compile for every setting
+    (the numbers and tier switches are traced)."""
+    params = jax.jit(lambda: init_params(jax.random.PRNGKey(0), CFG))()
+    eps = make_synthetic_episodes(2, SC, seed=3)
+    obs, prompt, goals = np.asarray(eps.obs[0]), eps.prompt_tokens[0], eps.subgoal_tokens[0]
+    given = {}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pol_mod, "l2_normalize", lambda x: jnp.eye(*x.shape))
+        mp.setattr(
+            rm,
+            "candidate_subgoal_predictions",
+            lambda *a: jnp.zeros((K, CFG.d_model)).at[:, 0].set(given["sim"]),
+        )
+        mp.setattr(pol_mod, "candidate_trajectory_scores", lambda *a, **kw: given["traj"])
+        pol = make_policy(CFG, CorrectionConfig(top_k=K, **FITTED))
+
+        @jax.jit
+        def act(pp, carry, view, sim, traj):
+            given["sim"], given["traj"] = sim, traj
+            action, carry, ex = pol.act(pp, carry, view, None)
+            return ex["rank"], ex["p_top1"], pol.observe(pp, carry, view, action)
+
+        def view(t):
+            return AgentView(
+                obs=jnp.asarray(obs[t % len(obs)]),
+                t=jnp.int32(t),
+                prompt_tokens=prompt,
+                subgoal_tokens=goals,
+                num_subgoals=jnp.int32(goals.shape[0]),
+                marker_subgoal=jnp.int32(0),
+            )
+
+        def ranks(cc, sims, scores):
+            pp = policy_params(params, cc)
+            carry = jax.jit(pol.init)(pp, None, view(0))
+            out = []
+            for t in range(len(sims)):
+                rank, p, carry = act(pp, carry, view(t), sims[t], scores[t])
+                out.append((int(rank), float(p)))
+            r, p = zip(*out, strict=True)
+            return np.array(r), np.array(p, np.float32)
+
+        yield ranks
+
+
+@pytest.mark.parametrize(
+    "setting, want",
+    [
+        # the action tier accepts candidate 1 only (0.9 > 0.6); the trajectory tier's
+        # best is candidate 2, which did not pass the action tier's threshold
+        (dict(), 2),
+        # the action tier calibrated off (gate 0) with a threshold every candidate passes
+        (dict(action_gate=0.0, action_threshold=-math.inf), 2),
+        # the action tier switched off
+        (dict(use_action_tier=False), 2),
+        # the trajectory tier gated shut: the action tier's choice stands
+        (dict(trajectory_gate=0.0), 1),
+    ],
+)
+def test_the_trajectory_tier_rescores_all_k_candidates(rollout, setting, want):
+    cc = CorrectionConfig(top_k=K, use_subgoal_tier=False, **FITTED, **setting)
+    sims = np.array([[0.1, 0.9, 0.5, 0.2]], np.float32)
+    scores = np.array([[-0.5, -0.4, -0.1, -0.3]], np.float32)
+    ranks, _ = rollout(cc, sims, scores)
+    assert ranks[0] == want
