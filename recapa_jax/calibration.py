@@ -10,8 +10,10 @@ exhaustive search over a grid built from the scores' own quantiles:
   is) minus broken ones (the top-1 was the expert's and the choice is not), subject to
   *broken <= target x (steps whose top-1 is the expert's)*;
 - **trajectory tier** (gate, margin; the paper's absolute threshold is kept at -inf,
-  the relative margin replaces it): the same objective and constraint, relative to the
-  top-1 (the tier's choice when it runs alone);
+  the relative margin replaces it): fitted after the action tier, as it acts at
+  evaluation: over all K candidates against the fitted action tier's choice (the top-1
+  where the configured correction runs it alone), with the same objective and constraint
+  counted relative to that choice;
 - **subgoal tier** (threshold, margin, confirmation steps): the believed subgoal is
   simulated along each calibration episode with *no* completion markers (the worst case
   the tier must handle); minimise the fraction of steps whose belief lags the true
@@ -38,8 +40,8 @@ tiers, threshold -inf for the subgoal tier), so a calibrated tier can only help 
 calibration data. The report says, per tier, what was fitted, the grid size, and the
 fixes / breaks / overrides (or lag / premature rates) on the calibration steps.
 
-The rules evaluated here are NumPy re-implementations of the jitted tiers in
-:mod:`recapa_jax.inference.correction`; the tests check that both agree.
+The rule evaluated here is the rollout's own (:func:`simulate`: the jitted
+:func:`recapa_jax.inference.correction.correct`, vmapped over steps and settings).
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from recapa_jax.data.windows import all_anchors, batch_from_anchors
+from recapa_jax.inference import correction as corr
 from recapa_jax.inference.correction import CorrectionConfig
 from recapa_jax.inference.policy import window_trajectory_scores
 from recapa_jax.models import recapa as rm
@@ -65,7 +68,8 @@ def step_scores(params, model, episodes, cc: CorrectionConfig, chunk: int = 256)
     """Every calibration step scored as the tiers score it at inference.
 
     The windows are the expert's, the subgoal the true one (exact markers). Returns NumPy
-    arrays over the M valid steps: ``cands [M, K]`` (top-K by logit), ``p_top1 [M]``,
+    arrays over the M valid steps: ``cands [M, K]`` (top-K by logit), ``logits [M, K]``
+    (theirs), ``p_top1 [M]``,
     ``sim [M, K]`` (action tier), ``traj [M, K]`` (trajectory tier; zeros without the
     level), ``expert [M]``, ``sub_sims [M, S]`` (subgoal tier, the window ending at t with
     a_t unknown in the model's ``subgoal_window_mode``), ``subgoal [M]``, ``num_subgoals
@@ -92,7 +96,7 @@ def step_scores(params, model, episodes, cc: CorrectionConfig, chunk: int = 256)
         top_l, cands = jax.lax.top_k(logits, k)
         p_top1 = jax.nn.softmax(logits, -1)[rows, cands[:, 0]]
         text = rm.subgoal_text_embeddings(params, m, b.subgoal_tokens)  # [B, S, d]
-        out = {"cands": cands, "p_top1": p_top1, "expert": b.label}
+        out = {"cands": cands, "logits": top_l, "p_top1": p_top1, "expert": b.label}
         if can_predict:
             z_hat = rm.predict_subgoal(params, m, b.action, cands, b.prompt_tokens)  # [B, K, d]
             out["sim"] = jnp.einsum("bkd,bd->bk", z_hat, text[rows, b.subgoal_index])
@@ -130,54 +134,56 @@ def step_scores(params, model, episodes, cc: CorrectionConfig, chunk: int = 256)
     return out
 
 
-# ---- the rules in NumPy (vectorised over settings) ----------------------------------------
+# ---- the rule, vectorised over steps and settings ---------------------------------------
+def simulate(s: dict, cc: CorrectionConfig, **grid) -> np.ndarray:
+    """The choice index [G, M] of :func:`recapa_jax.inference.correction.correct` (what
+    the rollout runs) at the M steps of ``s`` (:func:`step_scores`: ``sim``, ``traj``,
+    ``p_top1``; ``logits``, read by the combined fallback, zeros if absent) for G
+    settings: ``cc``'s numbers and tier switches with the fields in ``grid`` ([G] or
+    [G, 1] each) replaced."""
+    kn = cc.knobs()
+    kn = kn.replace(**{f: jnp.asarray(v, getattr(kn, f).dtype).ravel() for f, v in grid.items()})
+    g = max([1, *(np.size(v) for v in grid.values())])
+    kn = jax.tree.map(lambda x: jnp.broadcast_to(x, (g,)), kn)
+    x = [s["sim"], s["traj"], s.get("logits", np.zeros_like(s["sim"])), s["p_top1"]]
+    x = [jnp.asarray(v, jnp.float32) for v in x]
+
+    def one(kn):
+        def step(*x):
+            return corr.correct(*x, kn, cc, kn.use_action_tier, kn.use_trajectory_tier)[0]
+
+        return jax.vmap(step)(*x)
+
+    return np.asarray(jax.jit(lambda kn: jax.lax.map(one, kn, batch_size=64))(kn))
+
+
 def action_choice(sim, p_top1, threshold, relax, retries: int, gate, margin) -> np.ndarray:
-    """The action tier's choice index [G, M] for G settings over M steps.
+    """The action tier's choice index [G, M] (:func:`simulate` with that tier alone).
 
     sim [M, K], p_top1 [M]; threshold, relax, gate, margin [G, 1] each.
     """
-    sim = np.asarray(sim, float)[None]  # [1, M, K]
-    thr, rel, g, mg = (np.asarray(x, float)[..., None] for x in (threshold, relax, gate, margin))
-    allowed = (np.asarray(p_top1)[None, :, None] < g) & (sim - sim[..., :1] > mg)  # [G, M, K]
-    allowed[..., 0] = True
-    choice = np.zeros(allowed.shape[:2], int)
-    decided = np.zeros(allowed.shape[:2], bool)
-    for r in range(retries + 1):
-        passes = (sim > thr - rel * r) & allowed  # [G, M, K]
-        hit = passes.any(-1) & ~decided
-        choice = np.where(hit, passes.argmax(-1), choice)
-        decided |= hit
-    return choice
-
-
-def trajectory_choice(traj, p_top1, ref, gate, margin, threshold=-math.inf) -> np.ndarray:
-    """The trajectory tier's choice index [G, M] (fallback = ``ref``), all candidates
-    eligible. traj [M, K], p_top1 [M], ref [M] int; gate, margin [G, 1]."""
-    traj = np.asarray(traj, float)
-    ref = np.asarray(ref, int)
-    rows = np.arange(traj.shape[0])
-    best = traj.argmax(-1)  # [M]
-    s_best, s_ref = traj[rows, best], traj[rows, ref]
-    take = (
-        (s_best >= threshold)
-        & (np.asarray(p_top1)[None] < np.asarray(gate, float))
-        & (s_best - s_ref > np.asarray(margin, float))
+    s = {"sim": sim, "traj": np.zeros_like(sim), "p_top1": p_top1}
+    cc = CorrectionConfig(retries=retries).tiers("action")
+    return simulate(
+        s, cc, action_threshold=threshold, relax_step=relax, action_gate=gate, action_margin=margin
     )
-    return np.where(take, best[None], ref[None])
 
 
-def ledger(choice, cands, expert) -> dict:
-    """Counts of one rule over calibration steps: choice [..., M] indices into cands [M, K]."""
+def ledger(choice, cands, expert, ref=0) -> dict:
+    """Counts of one rule over calibration steps: choice [..., M] indices into cands [M, K],
+    its overrides, fixes and breaks relative to the choice it overrides (``ref`` [M],
+    default the top-1)."""
     cands, expert = np.asarray(cands), np.asarray(expert)
     choice = np.asarray(choice)
+    rows = np.arange(cands.shape[0])
     top_ok = cands[:, 0] == expert
-    chosen = cands[np.arange(cands.shape[0])[None], choice]  # [G, M]
-    ok = chosen == expert
-    over = choice != 0
+    ref_ok = cands[rows, ref] == expert
+    ok = cands[rows[None], choice] == expert  # [G, M]
+    over = choice != ref
     return {
         "overrides": (over).sum(-1),
-        "fixes": (over & ~top_ok & ok).sum(-1),
-        "breaks": (over & top_ok & ~ok).sum(-1),
+        "fixes": (over & ~ref_ok & ok).sum(-1),
+        "breaks": (over & ref_ok & ~ok).sum(-1),
         "correct_top1": int(top_ok.sum()),
         "steps": int(len(expert)),
     }
@@ -246,7 +252,7 @@ def _best(fixes, breaks, budget, overrides):
 
 
 def fit_action_tier(s: dict, cc: CorrectionConfig, target: float) -> tuple[dict, dict]:
-    sim, p = s["sim"], s["p_top1"]
+    sim = s["sim"]
     std = float(np.std(sim)) or 1.0
     thr = sorted(set(_quantiles(sim[:, 0], [0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5])))
     relax = [0.0, 0.25 * std, 0.5 * std, 1.0 * std]
@@ -254,9 +260,8 @@ def fit_action_tier(s: dict, cc: CorrectionConfig, target: float) -> tuple[dict,
     margins = [-math.inf, 0.0, *_quantiles(gains[gains > 0], [0.5, 0.75, 0.9])]
     gates = [0.3, 0.5, 0.7, 0.9, math.inf]
     grid = np.array(list(itertools.product(thr, relax, gates, margins)), float)  # [G, 4]
-    choice = action_choice(
-        sim, p, grid[:, :1], grid[:, 1:2], cc.retries, grid[:, 2:3], grid[:, 3:4]
-    )
+    names = ("action_threshold", "relax_step", "action_gate", "action_margin")
+    choice = simulate(s, cc.tiers("action"), **dict(zip(names, grid.T, strict=True)))
     led = ledger(choice, s["cands"], s["expert"])
     budget = target * led["correct_top1"]
     i = _best(led["fixes"], led["breaks"], budget, led["overrides"])
@@ -273,15 +278,19 @@ def fit_action_tier(s: dict, cc: CorrectionConfig, target: float) -> tuple[dict,
     return fitted, report
 
 
-def fit_trajectory_tier(s: dict, target: float) -> tuple[dict, dict]:
-    traj, p = s["traj"], s["p_top1"]
-    gains = traj.max(-1) - traj[:, 0]
+def fit_trajectory_tier(s: dict, cc: CorrectionConfig, target: float) -> tuple[dict, dict]:
+    """``cc``: the action tier it acts after (its fitted numbers; ``use_action_tier``
+    False: against the top-1)."""
+    cc = dataclasses.replace(cc, trajectory_threshold=-math.inf, trajectory_fallback="action_tier")
+    ref = simulate(s, dataclasses.replace(cc, use_trajectory_tier=False))[0]  # [M]
+    traj = s["traj"]
+    gains = traj.max(-1) - traj[np.arange(len(ref)), ref]
     margins = [0.0, *_quantiles(gains[gains > 0], [0.25, 0.5, 0.75, 0.9, 0.95, 0.99])]
     gates = [0.3, 0.5, 0.7, 0.9, math.inf]
     grid = np.array(list(itertools.product(gates, margins)), float)  # [G, 2]
-    ref = np.zeros(len(p), int)
-    choice = trajectory_choice(traj, p, ref, grid[:, :1], grid[:, 1:2])
-    led = ledger(choice, s["cands"], s["expert"])
+    cc = dataclasses.replace(cc, use_trajectory_tier=True)
+    choice = simulate(s, cc, trajectory_gate=grid[:, 0], trajectory_margin=grid[:, 1])
+    led = ledger(choice, s["cands"], s["expert"], ref)
     budget = target * led["correct_top1"]
     i = _best(led["fixes"], led["breaks"], budget, led["overrides"])
     # the relative rule: when the tier does not override, the action tier's choice stands
@@ -369,12 +378,17 @@ def calibrate(
     s = step_scores(params, model, episodes, cc)
     fitted, report = {}, {"target": target, "steps": int(len(s["expert"]))}
     cfg = rm.as_model(model).config
-    if ("action", "subgoal") in cfg.prediction_pairs:
+    can_predict = ("action", "subgoal") in cfg.prediction_pairs
+    if can_predict:
         f, r = fit_action_tier(s, cc, target)
         fitted.update(f)
         report["action"] = {**f, **r}
     if "trajectory" in cfg.hpcc_levels:
-        f, r = fit_trajectory_tier(s, target)
+        # after the action tier where the configured correction runs both, else alone
+        both = cc.use_action_tier and cc.use_trajectory_tier and can_predict
+        f, r = fit_trajectory_tier(
+            s, dataclasses.replace(cc, **fitted, use_action_tier=both), target
+        )
         fitted.update(f)
         report["trajectory"] = {**f, **r}
     if "subgoal" in cfg.hpcc_levels:

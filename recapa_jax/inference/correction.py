@@ -39,8 +39,9 @@ The tiers:
   paper's combined score ``logit_z + similarity`` (logits standardised over the K), or
   the action tier's own pick (``trajectory_fallback="action_tier"``).
 
-:func:`correct` composes the action and trajectory tiers at one step, as the rollout
-runs them per environment.
+:func:`correct` composes the action and trajectory tiers at one step; the rollout runs
+it per environment and the calibration simulates it per step and setting, so the rule
+that is fitted is the rule that runs.
 
 Decision codes logged per step (``TIER_*``): which rule picked the action.
 """

@@ -1,12 +1,16 @@
-"""Calibration of the correction's numbers: the NumPy rules used for fitting agree with
-the jitted tiers, and the fitted settings respect the target on constructed scores (a
-useful tier is used within its budget; a useless one is switched off)."""
+"""Calibration of the correction's numbers: the simulated rule is the jitted one per step
+and setting, and the fitted settings respect the target on constructed scores (a useful
+tier is used within its budget; a useless one is switched off; the trajectory tier is
+fitted after the action tier, as it acts). That the simulated rule is the rollout's:
+``test_tier_composition.py``."""
 
+import dataclasses
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from recapa_jax import calibration as cal
 from recapa_jax.inference import correction as corr
@@ -14,7 +18,7 @@ from recapa_jax.inference import correction as corr
 RNG = np.random.default_rng(0)
 
 
-def test_numpy_action_rule_matches_the_jitted_tier():
+def test_action_choice_is_the_jitted_action_tier():
     m, k = 300, 5
     sim = RNG.normal(0.3, 0.3, (m, k)).astype(np.float32)
     p = RNG.uniform(0, 1, m).astype(np.float32)
@@ -31,29 +35,34 @@ def test_numpy_action_rule_matches_the_jitted_tier():
         np.testing.assert_array_equal(got[g], np.asarray(want))
 
 
-def test_numpy_trajectory_rule_matches_the_jitted_tier():
-    m, k = 300, 5
-    traj = RNG.normal(-0.5, 0.2, (m, k)).astype(np.float32)
-    p = RNG.uniform(0, 1, m).astype(np.float32)
-    ref = RNG.integers(0, k, m)
-    for gate, mg in [(math.inf, -math.inf), (0.6, 0.05), (0.9, 0.2)]:
-        got = cal.trajectory_choice(traj, p, ref, np.array([[gate]]), np.array([[mg]]))[0]
-
-        def one(s, q, r, gate=gate, mg=mg):
-            return corr.trajectory_tier(
-                s,
-                jnp.zeros(k),
-                jnp.zeros(k),
-                -jnp.inf,
-                r,
-                q,
-                gate,
-                mg,
-                "action_tier",
-            )[0]
-
-        want = jax.vmap(one)(jnp.asarray(traj), jnp.asarray(p), jnp.asarray(ref))
-        np.testing.assert_array_equal(got, np.asarray(want))
+@pytest.mark.parametrize("fallback", ["action_tier", "combined"])
+def test_the_simulation_is_the_jitted_rule_at_every_step(fallback):
+    m, k = 200, 5
+    # few distinct values: ties within a step and at the thresholds, margins and gates
+    s = {
+        "sim": RNG.choice([-0.5, 0.0, 0.25, 0.5, 1.0], (m, k)),
+        "traj": RNG.choice([-1.0, -0.5, -0.25, 0.0], (m, k)),
+        "logits": -np.sort(RNG.choice([0.0, 1.0, 2.0], (m, k)), -1),
+        "p_top1": RNG.choice([0.25, 0.5, 1.0], m),
+    }
+    cc = corr.CorrectionConfig(top_k=k, retries=2, trajectory_fallback=fallback)
+    grid = {  # G = 6 settings: tiers off, gates 0 / 1 / inf / at p_top1, margins
+        "use_action_tier": np.array([True, False, True, True, True, False]),
+        "use_trajectory_tier": np.array([True, True, False, True, True, True]),
+        "action_threshold": np.array([0.6, 0.6, 0.25, 0.25, math.inf, 0.5]),
+        "action_gate": np.array([math.inf, math.inf, 0.0, 1.0, 0.5, 0.5]),
+        "action_margin": np.array([-math.inf, 0.0, 0.25, 0.0, -math.inf, 0.0]),
+        "trajectory_gate": np.array([math.inf, 0.0, 1.0, 1.0, 0.5, math.inf]),
+        "trajectory_margin": np.array([-math.inf, 0.0, 0.25, 0.0, 0.5, -math.inf]),
+    }
+    got = cal.simulate(s, cc, **grid)
+    step = jax.jit(corr.correct, static_argnums=5)  # one environment's step, as in a rollout
+    for g in range(6):
+        kn = cc.knobs().replace(**{f: jnp.asarray(v[g]) for f, v in grid.items()})
+        for i in range(m):
+            x = [np.float32(s[f][i]) for f in ("sim", "traj", "logits", "p_top1")]
+            idx = step(*x, kn, cc, kn.use_action_tier, kn.use_trajectory_tier)[0]
+            assert got[g, i] == int(idx), (g, i)
 
 
 def test_belief_simulation_matches_the_jitted_switch():
@@ -122,11 +131,31 @@ def test_a_useless_tier_is_switched_off():
     s = _scores(useful=False)
     fitted, rep = cal.fit_action_tier(s, corr.CorrectionConfig(), target=0.01)
     assert fitted == {"action_gate": cal.NEVER} and rep["overrides"] == 0
-    fitted, rep = cal.fit_trajectory_tier(s, target=0.01)
+    alone = corr.CorrectionConfig(use_action_tier=False)
+    fitted, rep = cal.fit_trajectory_tier(s, alone, target=0.01)
     assert fitted["trajectory_gate"] == cal.NEVER and rep["overrides"] == 0
     assert fitted["trajectory_fallback"] == "action_tier"  # no override by the fallback
-    fitted, rep = cal.fit_trajectory_tier(_scores(useful=True), target=0.01)
+    fitted, rep = cal.fit_trajectory_tier(_scores(useful=True), alone, target=0.01)
     assert rep["fixes"] > 100 and rep["breaks"] <= 0.01 * rep["correct_top1"]
+
+
+def test_the_trajectory_tier_is_fitted_after_the_action_tier():
+    """Both scores point at the expert's action: alone the trajectory tier fixes the
+    top-1's errors, after a fitted action tier it has none left to fix (its fixes and
+    breaks are counted against the action tier's choice, on every candidate)."""
+    s = _scores(useful=True)
+    cc = corr.CorrectionConfig()
+    fitted, rep = cal.fit_action_tier(s, cc, target=0.01)
+    assert rep["fixes"] > 100
+    after = dataclasses.replace(cc, **fitted)
+    _, alone = cal.fit_trajectory_tier(s, dataclasses.replace(after, use_action_tier=False), 0.01)
+    f, joint = cal.fit_trajectory_tier(s, after, target=0.01)
+    assert alone["fixes"] > 100 and joint["fixes"] < 0.2 * rep["fixes"]
+    # the report is the ledger of the composed rule against the action tier's choice
+    both = dataclasses.replace(after, **f)
+    ref = cal.simulate(s, dataclasses.replace(both, use_trajectory_tier=False))[0]
+    led = cal.ledger(cal.simulate(s, both), s["cands"], s["expert"], ref)
+    assert all(int(led[x][0]) == joint[x] for x in ("overrides", "fixes", "breaks"))
 
 
 def test_subgoal_tier_fits_a_switch_that_is_rarely_early():

@@ -1,9 +1,12 @@
-"""The rollout's composition of the tiers, on given candidate scores: the trajectory
-tier re-scores all K candidates, whatever the action tier's threshold left.
+"""The rule the calibration fits is the function the rollout runs.
 
 The rollout policy (:func:`recapa_jax.inference.make_policy`) is fed given candidate
 scores (the predicted-subgoal similarities of the action tier and the Sinkhorn
-consistencies of the trajectory tier) in place of the model's.
+consistencies of the trajectory tier) in place of the model's, and its choices are
+compared with the calibration's simulation of the same scores
+(:func:`recapa_jax.calibration.simulate`): for the settings a calibration can produce
+(a tier switched off or gated shut, gates at 1, margins at 0) and ties. And the
+trajectory tier re-scores all K candidates, whatever the action tier's threshold left.
 """
 
 import math
@@ -13,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from recapa_jax import calibration as cal
 from recapa_jax.data.synthetic import SyntheticConfig, make_synthetic_episodes, model_config_for
 from recapa_jax.inference import CorrectionConfig, make_policy, policy_params
 from recapa_jax.inference import policy as pol_mod
@@ -99,3 +103,29 @@ def test_the_trajectory_tier_rescores_all_k_candidates(rollout, setting, want):
     scores = np.array([[-0.5, -0.4, -0.1, -0.3]], np.float32)
     ranks, _ = rollout(cc, sims, scores)
     assert ranks[0] == want
+
+
+SETTINGS = [
+    dict(),  # the paper's rule: gates inf, margins -inf
+    dict(action_gate=0.0),  # the calibration's "never overrides"
+    dict(use_action_tier=False),
+    dict(use_trajectory_tier=False),
+    dict(trajectory_gate=0.0),
+    dict(action_gate=1.0, trajectory_gate=1.0, action_margin=0.0, trajectory_margin=0.0),
+    dict(action_gate=0.0, trajectory_gate=1.0, trajectory_margin=0.25),
+    dict(action_threshold=0.25, relax_step=0.25, action_margin=0.25, trajectory_margin=0.5),
+    dict(action_threshold=math.inf, trajectory_gate=0.2, trajectory_margin=0.0),
+]
+
+
+@pytest.mark.parametrize("setting", SETTINGS)
+def test_the_calibration_simulates_what_the_rollout_runs(rollout, setting):
+    rng = np.random.default_rng(len(str(setting)))
+    steps = 24
+    # few distinct values: ties within a step and at the thresholds and margins
+    sims = rng.choice([-0.5, 0.0, 0.25, 0.5, 1.0], (steps, K)).astype(np.float32)
+    scores = rng.choice([-1.0, -0.5, -0.25, 0.0], (steps, K)).astype(np.float32)
+    cc = CorrectionConfig(top_k=K, use_subgoal_tier=False, **FITTED, **setting)
+    ranks, p_top1 = rollout(cc, sims, scores)
+    s = {"sim": sims, "traj": scores, "p_top1": p_top1}
+    np.testing.assert_array_equal(cal.simulate(s, cc)[0], ranks)
