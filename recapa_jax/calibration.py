@@ -124,7 +124,7 @@ def step_scores(params, model, episodes, cc: CorrectionConfig, chunk: int = 256)
         pad = chunk - len(e_c)
         e_c, t_c = (jnp.asarray(np.pad(x, (0, pad))) for x in (e_c, t_c))
         res = run(params, eps, e_c, t_c, mem)
-        parts.append({key: np.asarray(v)[: len(e_c)] for key, v in res.items()})
+        parts.append({key: np.asarray(v)[: chunk - pad] for key, v in res.items()})
     out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     out["episode"], out["step"] = ep_all, t_all
     out["subgoal"] = np.asarray(episodes.subgoal_index)[ep_all, t_all]

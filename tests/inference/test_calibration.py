@@ -204,3 +204,18 @@ def test_the_rollout_check_keeps_a_switch_only_when_it_catches_up():
     # no switches at all (the tier never fired): nothing to keep
     keep, rep = cal.fit_switch_on_rollouts({}, steps=100, target=0.01)
     assert not keep and rep["switches"] == 0
+
+
+def test_step_scores_has_one_row_per_valid_step():
+    from recapa_jax.data.synthetic import SyntheticConfig, make_synthetic_episodes
+    from recapa_jax.data.synthetic import model_config_for as for_data
+    from recapa_jax.models import ModelConfig, init_params
+
+    sc = SyntheticConfig()
+    cfg = for_data(sc, ModelConfig(d_model=16, num_heads=2, head_hidden=32, score_hidden=32))
+    eps = make_synthetic_episodes(3, sc, seed=1)
+    params = jax.jit(lambda: init_params(jax.random.PRNGKey(0), cfg))()
+    s = cal.step_scores(params, cfg, eps, corr.CorrectionConfig(), chunk=16)
+    m = int(np.asarray(eps.lengths).sum())
+    assert m % 16  # the last chunk is padded
+    assert {key: len(v) for key, v in s.items()} == dict.fromkeys(s, m)
