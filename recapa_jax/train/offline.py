@@ -14,6 +14,8 @@ A prediction whose text equals the target's (repeated subgoals) counts as correc
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -40,27 +42,12 @@ def distinct_subgoal_texts(episodes: Episodes) -> np.ndarray:
     return np.unique(np.concatenate(rows, axis=0), axis=0)
 
 
-def offline_accuracies(
-    params,
-    model,
-    episodes: Episodes,
-    *,
-    chunk: int = 256,
-    max_anchors: int | None = None,
-    seed: int = 0,
-) -> dict:
-    """Accuracies over every valid step of ``episodes`` (or ``max_anchors`` of them)."""
-    m: Recapa = as_model(model)
+@functools.lru_cache(maxsize=16)
+def _accuracy_runner(m: Recapa):
+    """One jitted accuracy pass per model: a run's validations reuse its compile."""
     cfg = m.config
-    ep, t = all_anchors(episodes)
-    if max_anchors is not None and len(ep) > max_anchors:
-        pick = np.random.default_rng(seed).choice(len(ep), max_anchors, replace=False)
-        ep, t = ep[pick], t[pick]
-    texts = jnp.asarray(distinct_subgoal_texts(episodes))
     has_sub = "subgoal" in cfg.hpcc_levels
     has_pred = ("action", "subgoal") in cfg.prediction_pairs
-
-    mem = None if cfg.memory == "none" else episode_memory(params, m, episodes)
 
     @jax.jit
     def run(params, episodes, texts, ep_c, t_c, mem):
@@ -91,6 +78,28 @@ def offline_accuracies(
                 out["subgoal_global"] = jnp.all(g == tgt_tok, -1)
         return out
 
+    return run
+
+
+def offline_accuracies(
+    params,
+    model,
+    episodes: Episodes,
+    *,
+    chunk: int = 256,
+    max_anchors: int | None = None,
+    seed: int = 0,
+) -> dict:
+    """Accuracies over every valid step of ``episodes`` (or ``max_anchors`` of them)."""
+    m: Recapa = as_model(model)
+    cfg = m.config
+    ep, t = all_anchors(episodes)
+    if max_anchors is not None and len(ep) > max_anchors:
+        pick = np.random.default_rng(seed).choice(len(ep), max_anchors, replace=False)
+        ep, t = ep[pick], t[pick]
+    texts = jnp.asarray(distinct_subgoal_texts(episodes))
+    mem = None if cfg.memory == "none" else episode_memory(params, m, episodes)
+    run = _accuracy_runner(m)
     sums, n = {}, len(ep)
     for i in range(0, n, chunk):
         e_c, t_c = ep[i : i + chunk], t[i : i + chunk]
