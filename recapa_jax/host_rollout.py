@@ -19,7 +19,7 @@ error injection happens here. NumPy fields the runner reads:
   [N, S, Ls]``, ``num_subgoals [N]``, ``planner_subgoal [N]`` (the completion markers'
   current subgoal, shown to the agent as ``AgentView.marker_subgoal``),
   ``true_subgoal [N]``, ``done [N]``, ``success [N]``, ``acceptable [N, A]`` (actions
-  the oracle accepts), ``family [N, S]``, ``subgoal_done [N, S]``, ``flags [N, 4]``,
+  the oracle accepts), ``family [N, S]``, ``subgoal_done [N, S]``, ``flags [N, 5]``,
   ``failure_tag [N]`` (the last four final once ``done``), optionally ``template
   [N, S]`` (zeros when absent);
 - ``info`` (labels of the executed action): ``valid``, ``error_action``,

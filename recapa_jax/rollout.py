@@ -123,7 +123,7 @@ class StepLogs:
     ``marker_subgoal`` (the subgoal the planner's markers showed the agent), ``extras``
     (dict of [N, T, ...]).
     Per episode [N]: ``success``, ``length``, ``num_subgoals``, ``failure_tag``,
-    ``flags`` [N, 4], ``prompt_tokens`` [N, Lp], ``subgoal_tokens`` [N, S, Ls],
+    ``flags`` [N, 5], ``prompt_tokens`` [N, Lp], ``subgoal_tokens`` [N, S, Ls],
     ``family`` [N, S], ``subgoal_done`` [N, S], ``template`` [N, S].
     """
 

@@ -42,7 +42,7 @@ class WorldState:
     - ``t``         [] int32 steps taken
     - ``ended``     [] bool episode over (success, premature done, or time limit)
     - ``success``   [] bool
-    - ``flags``     [4] bool failure-taxonomy events seen (see taxonomy.py)
+    - ``flags``     [5] bool failure-taxonomy events seen (see taxonomy.py)
     - ``flag_step`` [4] int32 first step each flag was raised (-1 never)
     - ``last_action``, ``repeat`` [] int32 for loop detection
     """
