@@ -59,19 +59,21 @@ def pack_episodes(valid: np.ndarray, row_len: int, max_slots: int, seed: int = 0
     if (lengths > row_len).any():
         raise ValueError(f"an episode of {lengths.max()} steps does not fit rows of {row_len}")
     rows: list[list[int]] = []
-    free: list[int] = []
+    free = np.zeros(len(lengths), np.int64)  # free steps per row (at most one row per episode)
+    count = np.zeros(len(lengths), np.int64)  # episodes per row
     for e in np.random.default_rng(seed).permutation(len(lengths)):
         if lengths[e] == 0:
             continue
-        fit = next(
-            (i for i, f in enumerate(free) if f >= lengths[e] and len(rows[i]) < max_slots), None
-        )
-        if fit is None:
+        n = len(rows)  # the first row that fits (vectorised: 10k episodes pack in a second)
+        fit = np.flatnonzero((free[:n] >= lengths[e]) & (count[:n] < max_slots))
+        if fit.size:
+            fit = int(fit[0])
+        else:
             rows.append([])
-            free.append(row_len)
-            fit = len(rows) - 1
+            free[n], fit = row_len, n
         rows[fit].append(int(e))
         free[fit] -= int(lengths[e])
+        count[fit] += 1
     n = len(rows)
     ep = np.full((n, row_len), -1, np.int32)
     t = np.full((n, row_len), -1, np.int32)
