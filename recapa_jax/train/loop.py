@@ -262,9 +262,7 @@ def train(
     episodes_dev = replicate(episodes, mesh)
     packing = None if cfg.model.memory == "none" else packing_for(episodes, tc.seed)
 
-    ckpt = best_ckpt = None
-    start, state = 0, None
-    curve, best = [], None  # [(steps done, value)], the best value's params
+    ckpt, start, state, curve = None, 0, None, []  # curve: a resumed run's validations
     if workdir is not None:
         barrier("recapa_checkpointer")  # orbax's first collective: every process present
         ckpt = Checkpointer(
@@ -286,29 +284,18 @@ def train(
                 barrier(f"recapa_checkpoint_moved_{start}")
                 ckpt.manager.reload()
             curve = [(int(a), float(v)) for a, v in found.meta["extra"].get("val_curve", [])]
-        if val_fn is not None:
-            best_dir = os.path.join(workdir, BEST_DIR)
-            best_ckpt = Checkpointer(best_dir, cfg.to_dict(), 0, tc.keep + 1)
-            for s in best_ckpt.all_steps():  # from after the resumed step: redone, saved again
-                if s > start:
-                    best_ckpt.manager.delete(s)
-            if curve:
-                best = best_ckpt.restore(start, _best_state(params, 0, mesh))[0].params
+    val = None if val_fn is None else _Validation(val_fn, cfg, workdir, mesh, start, curve, params)
     # TensorBoard events from process 0 only (the others write nothing of their own)
     log_dir = os.path.join(workdir, "tb") if workdir and jax.process_index() == 0 else None
     logger = MetricLogger(log_dir, phases[-1].end, start, tc.progress)
     trace_counts, stopped, last_saved, done, preempted = {}, False, start, start, False
-    converged = _patience_ran_out(curve, tc.patience)
-    copy = jax.jit(lambda p: jax.tree.map(jnp.copy, p), out_shardings=rep)  # not donated
+    converged = val is not None and val.converged
 
     def save(step: int, phase: int) -> None:
         logger.flush()
         extra = {"phase": phase}
-        if val_fn is not None:
-            extra["val_curve"] = curve
-            if best is not None:  # committed first: a checkpoint always has its best
-                best_ckpt.save(step, _best_state(best, curve[_best_index(curve)][0], mesh))
-                best_ckpt.wait()
+        if val is not None:
+            val.save(step, extra)  # committed first: a checkpoint always has its best
         ckpt.save(step, state, extra)
 
     with warnings.catch_warnings(), _catch_stop_signals() as caught:
@@ -357,12 +344,9 @@ def train(
                         {"train/lr": float(schedule(s - ph.start)), "train/stage": ph.stage}
                     )
                 due = (done - tc.stage1_steps) % tc.val_every == 0 or done == phases[-1].end
-                if val_fn is not None and ph.stage == 2 and due:
-                    curve.append((done, float(val_fn(state.params))))
-                    logger.validation(*curve[-1])
-                    if _best_index(curve) == len(curve) - 1:
-                        best = copy(state.params)
-                    converged = _patience_ran_out(curve, tc.patience)
+                if val is not None and ph.stage == 2 and due:
+                    val.measure(done, state.params, logger)
+                    converged = val.converged
                 preempted = _stop_requested(caught, done, tc.log_every)
                 if ckpt is not None and (preempted or converged or ckpt.should_save(done)):
                     save(done, ph.index)
@@ -380,24 +364,13 @@ def train(
         if not stopped and final != last_saved:
             save(final, phases[-1].index)
         ckpt.close()
-        if best_ckpt is not None:
-            best_ckpt.close()
+        if val is not None and val.ckpt is not None:
+            val.ckpt.close()
     logger.close()
     if preempted:
-        sig = caught[0] if caught else signal.SIGTERM
-        where = "no checkpoint (no workdir): the steps are lost"
-        if ckpt is not None:
-            where = f"checkpoint in {ckpt.directory}; rerun the same command to resume"
-        if jax.process_index() == 0:
-            print(
-                f"stopped by {signal.Signals(sig).name} after step {done} of "
-                f"{phases[-1].end}: {where}",
-                file=sys.stderr,
-                flush=True,
-            )
-        raise Preempted(128 + sig)
+        _stop_for_signal(caught, done, phases[-1].end, ckpt)
     spe = steps_per_epoch(episodes, tc, cfg.model)
-    best_step = curve[_best_index(curve)][0] if curve else None
+    best_step = None if val is None else val.best_step
     progress = TrainProgress(
         steps=final,
         epochs=max(final - tc.stage1_steps, 0) / spe,
@@ -407,9 +380,65 @@ def train(
         best_epoch=None if best_step is None else (best_step - tc.stage1_steps) / spe,
         stopped_by_patience=converged,
     )
-    if best is not None:
-        state = state.replace(params=best)
+    if val is not None and val.best is not None:
+        state = state.replace(params=val.best)
     return TrainResult(state, logger.history, model, cfg, stopped, trace_counts, progress)
+
+
+def _stop_for_signal(caught: list, done: int, total: int, ckpt) -> None:
+    """One line (process 0) on where a signalled run stopped and how to resume, then
+    :class:`Preempted` (exit code 128 + the signal)."""
+    sig = caught[0] if caught else signal.SIGTERM
+    where = "no checkpoint (no workdir): the steps are lost"
+    if ckpt is not None:
+        where = f"checkpoint in {ckpt.directory}; rerun the same command to resume"
+    if jax.process_index() == 0:
+        print(
+            f"stopped by {signal.Signals(sig).name} after step {done} of {total}: {where}",
+            file=sys.stderr,
+            flush=True,
+        )
+    raise Preempted(128 + sig)
+
+
+class _Validation:
+    """Stage 2's validation (:func:`train`'s ``val_fn``): the curve [(steps done, value)]
+    (a resumed run's, continued in place), the best value's params (a copy on device and,
+    with a workdir, under ``workdir/BEST_DIR`` at every checkpoint's step), patience."""
+
+    def __init__(self, val_fn, cfg, workdir, mesh, start: int, curve: list, params):
+        self.fn, self.patience, self.mesh, self.curve = val_fn, cfg.train.patience, mesh, curve
+        self.best, self.ckpt = None, None
+        self.copy = jax.jit(lambda p: jax.tree.map(jnp.copy, p), out_shardings=replicated(mesh))
+        if workdir is not None:
+            best_dir = os.path.join(workdir, BEST_DIR)
+            self.ckpt = Checkpointer(best_dir, cfg.to_dict(), 0, cfg.train.keep + 1)
+            for s in self.ckpt.all_steps():  # from after the resumed step: redone, saved again
+                if s > start:
+                    self.ckpt.manager.delete(s)
+            if curve:
+                self.best = self.ckpt.restore(start, _best_state(params, 0, mesh))[0].params
+
+    @property
+    def converged(self) -> bool:
+        return _patience_ran_out(self.curve, self.patience)
+
+    @property
+    def best_step(self) -> int | None:
+        return self.curve[_best_index(self.curve)][0] if self.curve else None
+
+    def measure(self, done: int, params, logger) -> None:
+        self.curve.append((done, float(self.fn(params))))
+        logger.validation(*self.curve[-1])
+        if _best_index(self.curve) == len(self.curve) - 1:
+            self.best = self.copy(params)  # not donated: the next step reuses the buffers
+
+    def save(self, step: int, extra: dict) -> None:
+        """The curve into the checkpoint's ``extra``; the best params saved and committed."""
+        extra["val_curve"] = self.curve
+        if self.best is not None and self.ckpt is not None:
+            self.ckpt.save(step, _best_state(self.best, self.best_step, self.mesh))
+            self.ckpt.wait()
 
 
 def _best_index(curve) -> int:
