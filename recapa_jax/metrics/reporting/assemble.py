@@ -269,19 +269,16 @@ def _masked(reps, ests) -> np.ndarray:
     return out
 
 
-def _replicates(d: _Derived, epr, pac, q, p, auc_e, auc_p, pac_s, epr_s) -> dict:
+def _replicates(derived: _Derived, est: dict) -> dict:
     """The resampled numbers ``[R, ...]`` kept in the result, NaN where undefined."""
-    R, ki = d.resampled, d.lag_index
-    return {
-        "epr": _masked(R["epr"][:, ki], epr),
-        "pac_ratio": _masked(R["pac_ratio"][:, ki], pac),
-        "case_rate": _masked(R["q"][:, ki], q),
-        "control_rate": _masked(R["p_ctrl"][:, ki], p),
-        "auc_epr": _masked(R["auc_epr"], auc_e),
-        "auc_pac": _masked(R["auc_pac"], auc_p),
-        "pac_slope": _masked(np.reshape(R["pac_slope"], (-1, 1)), [pac_s])[:, 0],
-        "epr_slope": _masked(np.reshape(R["epr_slope"], (-1, 1)), [epr_s])[:, 0],
-    }
+    resampled, lag_index = derived.resampled, derived.lag_index
+    per_lag = {"epr": "epr", "pac_ratio": "pac_ratio", "case_rate": "q", "control_rate": "p_ctrl"}
+    out = {name: _masked(resampled[key][:, lag_index], est[key]) for name, key in per_lag.items()}
+    for key in ("auc_epr", "auc_pac"):
+        out[key] = _masked(resampled[key], est[key])
+    for key in ("pac_slope", "epr_slope"):
+        out[key] = _masked(np.reshape(resampled[key], (-1, 1)), [est[key]])[:, 0]
+    return out
 
 
 def _diagnostics(pt: dict, counts: _Counts, ks: list, K: int) -> dict:
@@ -301,86 +298,80 @@ def _diagnostics(pt: dict, counts: _Counts, ks: list, K: int) -> dict:
 def level_result(
     level: str,
     prep: PreparedLevel,
-    pt: dict,
-    rep: dict,
+    point_rates: dict,
+    resampled_rates: dict,
     settings: dict,
     censor: CensoringReport,
     options: MetricsOptions,
     pac_lags: np.ndarray,
-    L: np.ndarray,
+    lengths: np.ndarray,
     t0: np.ndarray,
 ) -> LevelResult:
     """Assemble one level's result.
 
     Args:
-      level: level name.
-      prep: the level's sufficient statistics (``prep.K`` lags computed).
-      pt: point rates, ``[1, K]`` arrays of
-        :func:`~recapa_jax.metrics.estimators.epr.estimate_rates`; rep: the same for
-        the resamples, ``[R, K]``.
-      settings: JSON-able settings stored in the result.
-      censor: the censoring guard's report.
-      options: the estimation settings.
+      point_rates: ``[1, K]`` arrays of
+        :func:`~recapa_jax.metrics.estimators.epr.estimate_rates` (``K = prep.K``);
+        resampled_rates: the same for the resamples, ``[R, K]``.
       pac_lags: ``[D]`` lags of the PAC slope fit.
-      L: ``[E]`` episode lengths; t0: ``[E]`` case times (``-1`` = no case).
+      lengths: ``[E]`` episode lengths; t0: ``[E]`` case times (``-1`` = no case).
 
     Returns:
       :class:`LevelResult`; requested lags beyond ``prep.K`` (longer than every
       episode) are undefined.
     """
-    K, ks, windows, n_cases = prep.K, list(options.lags), list(options.windows), prep.n_cases
-    ks_in = [k for k in ks if k <= K]
-    derive = (ks_in, windows, pac_lags, options.pac_eps, K)
-    point = {key: v[0] for key, v in _derived(pt, *derive).items()}
-    d = _Derived(point, _derived(rep, *derive), ks, K, options.confidence, [])
-    counts = _Counts(pt["n_case"][0], pt["n_epr"][0], pt["n_ctrl"][0])
+    K, lags, windows, n_cases = prep.K, list(options.lags), list(options.windows), prep.n_cases
+    derive = ([k for k in lags if k <= K], windows, pac_lags, options.pac_eps, K)
+    point = {key: v[0] for key, v in _derived(point_rates, *derive).items()}
+    derived = _Derived(point, _derived(resampled_rates, *derive), lags, K, options.confidence, [])
+    counts = _Counts(point_rates["n_case"][0], point_rates["n_epr"][0], point_rates["n_ctrl"][0])
     pac_rule = pac_support(
         int(counts.case[0]),
-        int(round(pt["n_case_errors"][0][0])),
+        int(round(point_rates["n_case_errors"][0][0])),
         options.pac_min_cases,
         options.pac_min_errors,
     )
-    rem = (L - 1 - t0)[t0 >= 0]
-    why = _Reasons(level, K, n_cases, point, counts, settings, pac_rule, int(rem.max(initial=-1)))
-
-    epr_est = d.per_lag("epr", counts.epr, why.epr, "EPR_{}")
-    pac_est = d.per_lag("pac_ratio", counts.case, why.pac, "PAC_{}")
-    q_est = d.per_lag("q", counts.case, why.q, "q({})")
-    p_est = d.per_lag("p_ctrl", counts.ctrl, why.p, "p_ctrl({})")
-    nW = np.full(len(windows), n_cases)
-    auc_e = d.estimates(
-        "auc_epr",
-        nW,
-        [why.window(why.epr, "EPR", w) for w in windows],
-        [f"AUC-EPR_{w}" for w in windows],
+    remaining = (lengths - 1 - t0)[t0 >= 0]
+    why = _Reasons(
+        level, K, n_cases, point, counts, settings, pac_rule, int(remaining.max(initial=-1))
     )
-    auc_p = d.estimates(
-        "auc_pac",
-        nW,
-        [why.window(why.pac, "PAC", w) for w in windows],
-        [f"AUC-PAC_{w}" for w in windows],
+    est = {
+        "epr": derived.per_lag("epr", counts.epr, why.epr, "EPR_{}"),
+        "pac_ratio": derived.per_lag("pac_ratio", counts.case, why.pac, "PAC_{}"),
+        "q": derived.per_lag("q", counts.case, why.q, "q({})"),
+        "p_ctrl": derived.per_lag("p_ctrl", counts.ctrl, why.p, "p_ctrl({})"),
+    }
+    for key, name, reason in (("auc_epr", "EPR", why.epr), ("auc_pac", "PAC", why.pac)):
+        est[key] = derived.estimates(
+            key,
+            [n_cases] * len(windows),
+            [why.window(reason, name, w) for w in windows],
+            [f"AUC-{name}_{w}" for w in windows],
+        )
+    (est["pac_slope"],) = derived.estimates(
+        "pac_slope", [n_cases], [why.pac_slope(pac_lags)], ["PAC slope"]
     )
-    (pac_s,) = d.estimates("pac_slope", [n_cases], [why.pac_slope(pac_lags)], ["PAC slope"])
-    (epr_s,) = d.estimates("epr_slope", [n_cases], [why.epr_slope(ks)], ["EPR slope"])
-    notes = _notes(d, counts, pac_rule, n_cases, options, censor, settings, pt, pac_lags)
-
-    replicates = _replicates(d, epr_est, pac_est, q_est, p_est, auc_e, auc_p, pac_s, epr_s)
-    diagnostics = _diagnostics(pt, counts, ks, K)
+    (est["epr_slope"],) = derived.estimates(
+        "epr_slope", [n_cases], [why.epr_slope(lags)], ["EPR slope"]
+    )
+    notes = _notes(
+        derived, counts, pac_rule, n_cases, options, censor, settings, point_rates, pac_lags
+    )
     return LevelResult(
         level=level,
         n_episodes=prep.n_episodes,
         n_cases=n_cases,
-        epr=dict(zip(ks, epr_est, strict=True)),
-        pac_ratio=dict(zip(ks, pac_est, strict=True)),
-        case_rate=dict(zip(ks, q_est, strict=True)),
-        control_rate=dict(zip(ks, p_est, strict=True)),
-        auc_epr=dict(zip(windows, auc_e, strict=True)),
-        auc_pac=dict(zip(windows, auc_p, strict=True)),
-        pac_slope=pac_s,
-        epr_slope=epr_s,
+        epr=dict(zip(lags, est["epr"], strict=True)),
+        pac_ratio=dict(zip(lags, est["pac_ratio"], strict=True)),
+        case_rate=dict(zip(lags, est["q"], strict=True)),
+        control_rate=dict(zip(lags, est["p_ctrl"], strict=True)),
+        auc_epr=dict(zip(windows, est["auc_epr"], strict=True)),
+        auc_pac=dict(zip(windows, est["auc_pac"], strict=True)),
+        pac_slope=est["pac_slope"],
+        epr_slope=est["epr_slope"],
         settings={**settings, **{k: v for k, v in prep.info.items() if k.startswith("n_")}},
         censoring=censor,
-        diagnostics=diagnostics,
+        diagnostics=_diagnostics(point_rates, counts, lags, K),
         notes=notes,
-        replicates=replicates,
+        replicates=_replicates(derived, est),
     )
