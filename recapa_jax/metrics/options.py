@@ -31,6 +31,16 @@ __all__ = [
 DEFAULT_WINDOWS = (3, 5)
 ESTIMATORS = ("auto", "simple", "matched")
 _ALIASES = {"family": "category", "subgoal_id": "subgoal"}
+_INT_FIELDS = {  # integer setting -> its smallest value
+    "n_neighbors": 1,
+    "time_bin_width": 1,
+    "ipcw_t0_bins": 1,
+    "max_latent_pairs": 1,
+    "n_resamples": 0,
+    "seed": 0,
+    "pac_min_cases": 0,
+    "pac_min_errors": 0,
+}
 
 
 class OptionError(ValueError):
@@ -210,17 +220,10 @@ class MetricsOptions:
                 )
         if not (isinstance(self.ipcw_strata, str) and self.ipcw_strata == "auto"):
             put("ipcw_strata", _keys(self.ipcw_strata, "IPCW stratum", STRATA_KEYS))
-        put("exclude_own_episode", _bool(self.exclude_own_episode, "exclude_own_episode"))
-        put("ipcw", _bool(self.ipcw, "ipcw"))
-        put("warn", _bool(self.warn, "warn"))
-        put("n_neighbors", _int(self.n_neighbors, "n_neighbors", 1))
-        put("time_bin_width", _int(self.time_bin_width, "time_bin_width", 1))
-        put("ipcw_t0_bins", _int(self.ipcw_t0_bins, "ipcw_t0_bins", 1))
-        put("max_latent_pairs", _int(self.max_latent_pairs, "max_latent_pairs", 1))
-        put("n_resamples", _int(self.n_resamples, "n_resamples", 0))
-        put("seed", _int(self.seed, "seed", 0))
-        put("pac_min_cases", _int(self.pac_min_cases, "pac_min_cases", 0))
-        put("pac_min_errors", _int(self.pac_min_errors, "pac_min_errors", 0))
+        for name in ("exclude_own_episode", "ipcw", "warn"):
+            put(name, _bool(getattr(self, name), name))
+        for name, lo in _INT_FIELDS.items():
+            put(name, _int(getattr(self, name), name, lo))
         if self.metric not in ("euclidean", "cosine"):
             raise OptionError(f"metric must be 'euclidean' or 'cosine'; got {self.metric!r}")
         if self.horizon_bins is not None:

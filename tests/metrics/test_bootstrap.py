@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from recapa_jax.metrics import bootstrap_weights, error_propagation, percentile_ci
-from recapa_jax.metrics.estimators.bootstrap import block_size
+from recapa_jax.metrics.estimators.bootstrap import block_size, paired_difference_ci
 from recapa_jax.metrics.estimators.epr import estimate_rates, prepare_level
 from recapa_jax.metrics.estimators.indicators import _first_error_times, encode_context
 
@@ -109,3 +109,20 @@ def test_zero_resamples_gives_no_ci():
     assert np.isfinite(r.epr[1].value)
     assert np.isnan(r.epr[1].ci[0])
     assert r.to_dict()["epr"]["1"]["ci"] == [None, None]
+
+
+def test_paired_difference_ci_resamples_tasks_with_both_outcomes():
+    rng = np.random.default_rng(3)
+    a, b = rng.random(50) < 0.4, rng.random(50) < 0.6
+    got = paired_difference_ci(a, b, 200, seed=7)
+    d = b.astype(float) - a
+    idx = [
+        np.repeat(np.arange(50), w.astype(int))
+        for blk in bootstrap_weights(50, 200, 7)
+        for w in blk
+    ]
+    boots = np.array([d[i].mean() for i in idx])
+    assert got["value"] == d.mean() and got["n"] == 50
+    np.testing.assert_allclose(got["ci"], np.percentile(boots, [2.5, 97.5]), rtol=1e-12)
+    assert got["p_above_zero"] == (boots > 0).mean()
+    assert paired_difference_ci(a[:1], b[:1], 200)["ci"] == [None, None]

@@ -17,7 +17,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-__all__ = ["bootstrap_weights", "percentile_ci", "rate_ci"]
+__all__ = ["bootstrap_weights", "paired_difference_ci", "percentile_ci", "rate_ci"]
 
 # Target size of one [r, E] float32 weight block (elements).
 _BLOCK_ELEMENTS = 4_000_000
@@ -132,3 +132,23 @@ def rate_ci(x, rng: np.random.Generator, n_resamples: int = 1000) -> dict:
     boots = x[rng.integers(0, x.size, size=(n_resamples, x.size))].mean(1)
     lo, hi = np.percentile(boots, [2.5, 97.5])
     return {"value": float(x.mean()), "ci": [float(lo), float(hi)], "n": int(x.size)}
+
+
+def paired_difference_ci(a, b, n_resamples: int, seed: int = 0) -> dict:
+    """Mean of ``b - a`` over the same tasks (``a, b [n]``, e.g. 0/1 successes of two
+    conditions) with its 95% percentile interval over the :func:`bootstrap_weights`
+    resamples of the tasks, and the fraction of resamples above 0.
+
+    Returns:
+      ``{"value", "n", "ci": [lo, hi], "p_above_zero"}`` (JSON-able); ``ci`` is
+      ``[None, None]``, without ``p_above_zero``, for no resample or fewer than two tasks.
+    """
+    d = np.asarray(b, np.float64) - np.asarray(a, np.float64)
+    out = {"value": float(d.mean()), "n": int(d.size), "ci": [None, None]}
+    if n_resamples and d.size > 1:
+        weights = bootstrap_weights(d.size, n_resamples, seed, dtype=np.float64)
+        boots = np.concatenate([w @ d for w in weights]) / d.size
+        lo, hi = np.percentile(boots, [2.5, 97.5])  # percentile_ci differs in the last bit
+        out["ci"] = [float(lo), float(hi)]
+        out["p_above_zero"] = float((boots > 0).mean())
+    return out

@@ -1,14 +1,11 @@
 """``python -m recapa_jax.metrics LOG [options]``: EPR / PAC tables, JSON and plots.
 
-Runs under :func:`recapa_jax.errors.run_cli`: errors are one line ``error: ...`` on
-stderr; the exit status is 2 for bad usage (an unknown option, a bad value, options
-that contradict each other, or an option that needs a column the log lacks) and 1 for
-a log or output path that cannot be used (unreadable, malformed, without its required
-columns, not writable). ``--debug`` (or ``RECAPA_DEBUG=1``) shows the traceback too.
+Runs under :func:`recapa_jax.errors.run_cli` (one-line errors; exit status 2 for bad
+usage, 1 for a log or output path that cannot be used, 141 for a closed stdout).
 Output files are written (atomically) before anything is printed, so ``... --json
-out.json | head`` keeps ``out.json``; a closed stdout ends the program quietly (exit
-status 141). The estimation flags are :class:`~recapa_jax.metrics.MetricsOptions`
-fields (:data:`OPTION_FLAGS`): their defaults and validation are the dataclass's.
+out.json | head`` keeps ``out.json``. The estimation flags are
+:class:`~recapa_jax.metrics.MetricsOptions` fields (:data:`OPTION_FLAGS`): their
+defaults and validation are the dataclass's.
 """
 
 from __future__ import annotations
@@ -24,6 +21,7 @@ from ...errors import RunError, UsageError, run_cli
 from ...reporting.files import check_writable, write_text
 from ..options import ESTIMATORS, MetricsOptions, OptionError
 from ..reporting.compare import compare
+from ..reporting.curves import plot_curves
 from ..reporting.groups import group_metrics
 from ..reporting.robustness import matching_robustness
 from .episodes import DEFAULT_COLUMNS, read_log
@@ -286,20 +284,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _options(args) -> MetricsOptions:
-    return MetricsOptions(**{name: getattr(args, name) for name in OPTION_FLAGS})
-
-
 def _labels(paths, given) -> list[str]:
     if given and len(given) != len(paths):
         raise OptionError(f"{len(given)} --label values for {len(paths)} logs")
     if given:
         return list(given)
     names = [os.path.splitext(os.path.basename(p))[0] for p in paths]
-    out = []
-    for i, n in enumerate(names):
-        out.append(n if names.count(n) == 1 else f"{n}#{i + 1}")
-    return out
+    return [n if names.count(n) == 1 else f"{n}#{i + 1}" for i, n in enumerate(names)]
 
 
 def _cap_lags(opts: MetricsOptions, longest: int) -> tuple[MetricsOptions, list[str]]:
@@ -417,33 +408,26 @@ def run(args) -> int:
     (exit status 1); bad options stay usage errors (2).
     """
     try:
-        return _run(args)
+        opts = MetricsOptions(**{name: getattr(args, name) for name in OPTION_FLAGS})
+        for path in (args.json, args.plot):
+            if path:
+                check_writable(path)
+        printed: list[str] = []
+        payload, results, levels, messages = _compute(args, opts, printed)
+        for m in messages:
+            print(f"warning: {m}", file=sys.stderr)
+        if args.json:
+            write_text(args.json, json.dumps(payload, indent=2, allow_nan=False) + "\n")
+            printed.append(f"wrote {args.json}")
+        if args.plot:
+            plot_curves(results, args.plot, levels=levels)
+            printed.append(f"wrote {args.plot}")
     except OptionError:
         raise
     except MemoryError as exc:
         raise RunError(f"out of memory: {exc}") from exc
     except (ValueError, ImportError) as exc:
         raise RunError(str(exc) or type(exc).__name__) from exc
-
-
-def _run(args) -> int:
-    opts = _options(args)
-    for path in (args.json, args.plot):
-        if path:
-            check_writable(path)
-    printed: list[str] = []
-    payload, results, levels, messages = _compute(args, opts, printed)
-    for m in messages:
-        print(f"warning: {m}", file=sys.stderr)
-    if args.json:
-        text = json.dumps(payload, indent=2, allow_nan=False) + "\n"
-        write_text(args.json, text)
-        printed.append(f"wrote {args.json}")
-    if args.plot:
-        from ..reporting.curves import plot_curves
-
-        plot_curves(results, args.plot, levels=levels)
-        printed.append(f"wrote {args.plot}")
     if not args.quiet:
         print("\n".join(printed))
     return 0

@@ -56,10 +56,9 @@ DEFAULT_COLUMNS = {
     "injected": "injected",
 }
 LEVEL_COLUMNS = {"action": "error_action", "subgoal": "error_subgoal"}
-_TRUE = {"1", "true", "t", "yes", "y", "1.0"}
-_FALSE = {"0", "false", "f", "no", "n", "0.0"}
 _TRUE_TOKENS = ["1", "true", "True", "TRUE", "1.0", "t", "T", "yes", "y"]
 _FALSE_TOKENS = ["0", "false", "False", "FALSE", "0.0", "f", "F", "no", "n"]
+_TRUE, _FALSE = {t.lower() for t in _TRUE_TOKENS}, {t.lower() for t in _FALSE_TOKENS}
 
 
 @dataclass
@@ -270,28 +269,18 @@ def _parse_flag(values, name: str, rows) -> np.ndarray:
     return out
 
 
-def _step_error(name, rows, j, v):
-    return ValueError(f"column '{name}' {rows(j)} has value {v!r}; expected an integer step")
-
-
 def _parse_steps(values, name: str, rows) -> np.ndarray:
-    arr = _as_column(values)
-    if np.issubdtype(arr.dtype, np.integer):
+    arr = _maybe_numeric(values)
+    if arr.dtype.kind in "iu":
         return arr.astype(np.int64)
+    bad = f"column '{name}' {{}} has value {{!r}}; expected an integer step"
     if arr.dtype.kind == "f":
         ok = np.isfinite(arr) & (arr == np.round(arr))
         if not ok.all():
             j = int(np.flatnonzero(~ok)[0])
-            raise _step_error(name, rows, j, _py(arr[j]))
+            raise ValueError(bad.format(rows(j), _py(arr[j])))
         return arr.astype(np.int64)
-    if arr.dtype.kind in "SU":
-        try:
-            f = arr.astype(np.float64)
-        except ValueError:
-            f = None
-        if f is not None:
-            return _parse_steps(f, name, rows)
-    out = np.empty(arr.shape[0], dtype=np.int64)
+    out = np.empty(arr.shape[0], dtype=np.int64)  # text or mixed values, one by one
     for j, v in enumerate(arr.tolist()):
         v = _py(v)
         try:
@@ -299,7 +288,7 @@ def _parse_steps(values, name: str, rows) -> np.ndarray:
         except (TypeError, ValueError):
             f = math.nan
         if isinstance(v, bool) or not math.isfinite(f) or f != int(f):
-            raise _step_error(name, rows, j, v)
+            raise ValueError(bad.format(rows(j), v))
         out[j] = int(f)
     return out
 
@@ -357,9 +346,7 @@ def steps_to_episodes(
       rows: column name -> ``[N]`` values (one entry per step), e.g. a dict of
         NumPy arrays from a rollout or the columns of a parsed log.
       columns: logical -> actual column names (see the module table).
-      levels: error levels to read (``"action"``, ``"subgoal"``).
       step_base: first step of every episode (default: the smallest step in the log).
-      source: name used in messages.
       row_numbers: ``[N]`` row labels used in messages (file line numbers).
       available: every column name of the source (for messages; default ``rows`` keys).
 
@@ -370,8 +357,7 @@ def steps_to_episodes(
     Raises:
       ValueError: empty table, missing column, ragged columns, non-binary flags,
         steps out of order / duplicated / with gaps, an episode not starting at
-        ``step_base`` (an id that changed mid-episode), or a per-episode column
-        (horizon) that changes within an episode.
+        ``step_base``, or a horizon that changes within an episode.
     """
     cols = _resolve_columns(columns)
     _check_columns(rows, cols, levels, source, available)
@@ -552,25 +538,14 @@ def read_log(
     format: str | None = None,
     step_base: int | None = None,
 ) -> EpisodeTable:
-    """Read a JSONL or CSV step log (see :mod:`recapa_jax.metrics.io.readers`).
-
-    Args:
-      path: ``.jsonl`` / ``.ndjson`` / ``.json`` (one JSON object per line) or
-        ``.csv`` / ``.tsv`` (header row; a UTF-8 byte-order mark is accepted).
-      columns: logical -> actual column names (see the module table).
-      levels: error levels to read.
-      format: ``"jsonl"``, ``"csv"`` or ``"tsv"`` to override the extension.
-      step_base: first step of every episode (default: smallest step in the log).
-
-    Returns:
-      :class:`EpisodeTable`.
+    """Read a JSONL or CSV step log (see :mod:`recapa_jax.metrics.io.readers`) into an
+    :class:`EpisodeTable`; the arguments are :func:`steps_to_episodes`' and
+    :func:`~recapa_jax.metrics.io.readers.read_columns`' (``format``).
 
     Raises:
-      OSError: the file cannot be read (``FileNotFoundError``, ``PermissionError``,
-        ``IsADirectoryError``, ...).
-      ValueError: empty log, malformed rows, and everything :func:`steps_to_episodes`
-        rejects (:class:`~recapa_jax.metrics.io.readers.LogFormatError` for the
-        file's syntax).
+      OSError: the file cannot be read.
+      ValueError: empty log, malformed rows (:class:`~recapa_jax.metrics.io.readers.
+        LogFormatError` for the file's syntax), and what :func:`steps_to_episodes` rejects.
     """
     path = os.fspath(path)
     cols = _resolve_columns(columns)

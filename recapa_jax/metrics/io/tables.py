@@ -17,26 +17,23 @@ CASES = ("first_error", "injected")
 
 
 def injected_case_times(table: EpisodeTable, level: str) -> tuple[np.ndarray, int]:
-    """Case times at injected errors of an :class:`EpisodeTable` (see
-    :func:`~recapa_jax.metrics.injected_case_times_from_arrays`).
-
-    Args:
-      table: an :class:`EpisodeTable` with an ``injected`` column.
-      level: error level.
-
-    Returns:
-      ``(t0 [E] int64 with -1 = no case, n_excluded)``.
-    """
+    """Case times at the injected errors of ``table``: ``(t0 [E] with -1 = no case,
+    n_excluded)`` (see :func:`~recapa_jax.metrics.injected_case_times_from_arrays`)."""
     if table.injected is None:
         raise OptionError("cases='injected' needs an 'injected' column in the log")
     return injected_case_times_from_arrays(table.errors[level], table.injected, table.lengths)
+
+
+def _check_cases(cases: str) -> None:
+    if cases not in CASES:
+        raise OptionError(f"cases must be 'first_error' or 'injected'; got {cases!r}")
 
 
 def _context_kwargs(table: EpisodeTable, use_context) -> dict:
     keys = ("subgoal", "horizon", "category")
     if use_context is True:
         use = keys
-    elif use_context is False or use_context is None:
+    elif not use_context:
         use = ()
     else:
         use = tuple(use_context)
@@ -70,32 +67,24 @@ def metrics_from_steps(
       table: an :class:`EpisodeTable` or a dict of per-step columns
         (``episode, step, error_action, error_subgoal[, subgoal_id, horizon,
         family, injected]``; names configurable through ``columns``), ``[N]`` each.
-      columns: logical -> actual column names.
-      levels: levels to compute.
       cases: ``"first_error"`` (the paper) or ``"injected"`` (cases at the first
         injected error step; episodes whose injection follows a natural error
         are excluded and counted in the notes).
       use_context: True (all of subgoal / horizon / category present), False, or
         a list of keys: the context used for matching and IPCW strata.
       label: model name (default: the source file name).
-      options: estimation settings (default :class:`MetricsOptions`).
       **option_kwargs: single :class:`MetricsOptions` fields overriding ``options``
         (``k=5``, ``n_resamples=200``, ...).
-
-    Returns:
-      :class:`MetricsResult`.
     """
     opts = MetricsOptions.from_kwargs(options, **option_kwargs)
-    if cases not in CASES:
-        raise OptionError(f"cases must be 'first_error' or 'injected'; got {cases!r}")
+    _check_cases(cases)
     if not isinstance(table, EpisodeTable):
         table = steps_to_episodes(table, columns=columns, levels=levels)
     missing = [lvl for lvl in levels if lvl not in table.errors]
     if missing:
         raise ValueError(f"levels {missing} were not read from {table.source}")
     ctx = _context_kwargs(table, use_context)
-    case_times = None
-    excluded = {}
+    case_times, excluded = None, {}
     if cases == "injected":
         case_times = {}
         for lvl in levels:
@@ -141,8 +130,7 @@ def metrics_from_log(
     The settings are validated before the file is read.
     """
     opts = MetricsOptions.from_kwargs(options, **option_kwargs)
-    if cases not in CASES:
-        raise OptionError(f"cases must be 'first_error' or 'injected'; got {cases!r}")
+    _check_cases(cases)
     table = read_log(path, columns=columns, levels=levels, format=format, step_base=step_base)
     return metrics_from_steps(
         table, levels=levels, cases=cases, use_context=use_context, label=label, options=opts
@@ -158,35 +146,22 @@ def metrics_from_episodes(
     [E, T]``, ``lengths [E]``, and when present ``subgoal_index [E, T]`` (subgoal
     context), ``horizon [E]`` and ``family [E, S]``. The category of an episode is
     the family of its first clause, ``family[:, 0]`` (the one definition of an
-    episode's task family: ``recapa_jax.envs.tasks.episode_family``, used by the
-    success summaries and by the main job's step tables).
+    episode's task family: ``recapa_jax.envs.tasks.episode_family``).
 
     Args:
-      episodes: the object.
-      levels: levels to compute.
-      options: estimation settings.
       **kwargs: context arrays overriding the object's (``subgoal``, ``horizon``,
-        ``category``, ``latent``), ``case_times``, ``label``, or single
+        ``category``, ``latent``), ``case_times``, ``label``, ``strata``, or single
         :class:`MetricsOptions` fields.
-
-    Returns:
-      :class:`MetricsResult`.
     """
     errs = {lvl: np.asarray(getattr(episodes, f"error_{lvl}")) for lvl in levels}
-    L = np.asarray(episodes.lengths)
     data = {}
-    sub = getattr(episodes, "subgoal_index", None)
-    if sub is not None:
-        data["subgoal"] = np.asarray(sub)
-    hor = getattr(episodes, "horizon", None)
-    if hor is not None:
-        data["horizon"] = np.asarray(hor)
-    fam = getattr(episodes, "family", None)
-    if fam is not None:
-        fam = np.asarray(fam)
-        data["category"] = fam[:, 0] if fam.ndim == 2 else fam
+    for key, attr in (("subgoal", "subgoal_index"), ("horizon", "horizon"), ("category", "family")):
+        if getattr(episodes, attr, None) is not None:
+            data[key] = np.asarray(getattr(episodes, attr))
+    if "category" in data and data["category"].ndim == 2:
+        data["category"] = data["category"][:, 0]
     for key in ("subgoal", "horizon", "category", "latent", "case_times", "label", "strata"):
         if key in kwargs:
             data[key] = kwargs.pop(key)
     opts = MetricsOptions.from_kwargs(options, **kwargs)
-    return metrics_from_arrays(errs, L, options=opts, **data)
+    return metrics_from_arrays(errs, np.asarray(episodes.lengths), options=opts, **data)
