@@ -67,8 +67,6 @@ def metrics_from_arrays(
 ) -> MetricsResult:
     """EPR, PAC and summaries with bootstrap CIs for several error levels at once.
 
-    Shapes: ``E`` episodes padded to ``T`` steps, ``D`` latent size.
-
     Args:
       errors: level name -> ``[E, T]`` 0/1 error indicators (e.g.
         ``{"action": ea, "subgoal": es}``); all levels share lengths and context.
@@ -77,23 +75,17 @@ def metrics_from_arrays(
         neither = every episode has ``T`` steps).
       subgoal: ``[E, T]`` (or ``[E]``) subgoal id per step (matching / strata key).
       horizon: ``[E]`` (or ``[E, T]``) task horizon; binned by ``options.horizon_bins``.
-      category: ``[E]`` (or ``[E, T]``) scene / task category, e.g. the task family
-        of the episode's first clause.
+      category: ``[E]`` (or ``[E, T]``) scene / task category.
       latent: ``[E, T, D]`` latent state per step (nearest-neighbour matching).
-      case_times: level -> ``[E]`` case times replacing the first error (e.g. from
-        :func:`injected_case_times_from_arrays`; ``-1`` = no case). Each must be an
-        error step with no earlier error at that level.
+      case_times: level -> ``[E]`` case times replacing the first error (``-1`` = no
+        case); each must be an error step with no earlier error at that level.
       strata: ``[E]`` labels; the bootstrap then resamples episodes within each
         label (e.g. the training seed of each episode when runs are pooled).
-      options: estimation settings (:class:`MetricsOptions`).
       label: model name used in tables, plots and comparisons.
 
-    Returns:
-      :class:`MetricsResult` with one :class:`LevelResult` per level.
-
     Raises:
-      ValueError: malformed arrays (non-binary values, bad shapes, ragged input),
-        context that the options need but that was not given, bad case times.
+      ValueError: malformed arrays, context that the options need but that was not
+        given, bad case times.
     """
     if not isinstance(options, MetricsOptions):
         raise ValueError(f"options must be a MetricsOptions; got {type(options).__name__}")
@@ -128,22 +120,13 @@ def metrics_from_arrays(
         for name, e in levels.items()
     }
     point, replicates = _rates({n: lv.prep for n, lv in prepared.items()}, E, options, strata)
-    lo, hi = options.slope_range
-    out = {
-        name: level_result(
-            name,
-            lv.prep,
-            point[name],
-            replicates.pop(name),
-            lv.settings,
-            lv.censor,
-            options,
-            np.arange(lo, hi + 1),
-            L,
-            lv.t0,
+    pac_lags = np.arange(options.slope_range[0], options.slope_range[1] + 1)
+    out = {}
+    for name, lv in prepared.items():
+        rates = (point[name], replicates.pop(name))
+        out[name] = level_result(
+            name, lv.prep, *rates, lv.settings, lv.censor, options, pac_lags, L, lv.t0
         )
-        for name, lv in prepared.items()
-    }
     return MetricsResult(levels=out, label=label)
 
 
@@ -300,16 +283,11 @@ def injected_case_times_from_arrays(
     error, or no error flag on any injected step) are no case and are counted.
 
     Args:
-      errors: ``[E, T]`` 0/1 error indicators of one level.
-      injected: ``[E, T]`` bool, True where an error was injected.
-      lengths: ``[E]`` valid steps per episode (or ``mask [E, T]``); padding is ignored.
+      errors, injected: ``[E, T]`` 0/1 errors of one level, and where errors were
+        injected; lengths: ``[E]`` (or ``mask [E, T]``).
 
     Returns:
-      ``(t0 [E] int64 with -1 = no case, n_excluded)`` where ``n_excluded`` counts
-      the episodes with an injection that could not be a case.
-
-    Raises:
-      ValueError: shapes that disagree or non-binary values.
+      ``(t0 [E] int64 with -1 = no case, n_excluded)``.
     """
     e, L = as_error_matrix(errors, lengths, mask, name="errors")
     inj, _ = as_error_matrix(injected, L, name="injected")
@@ -332,21 +310,10 @@ def error_propagation(
     options: MetricsOptions | None = None,
     **kwargs,
 ) -> LevelResult:
-    """EPR, PAC and summaries with bootstrap CIs for one error level.
+    """:func:`metrics_from_arrays` for one level: ``errors [E, T]``, ``case_times [E]``.
 
-    Args:
-      errors: ``[E, T]`` 0/1 error indicators.
-      lengths: ``[E]`` valid steps per episode (or ``mask [E, T]``).
-      level: name of the level in the result.
-      case_times: ``[E]`` case times replacing the first error (``-1`` = no case).
-      options: estimation settings (default :class:`MetricsOptions`).
-      **kwargs: context arrays and ``label`` as in :func:`metrics_from_arrays`
-        (``subgoal``, ``horizon``, ``category``, ``latent``, ``strata``), and any
-        :class:`MetricsOptions` field (``k=5``, ``n_resamples=200``, ...), which
-        overrides ``options``.
-
-    Returns:
-      :class:`LevelResult`.
+    ``**kwargs`` are the context arrays and ``label`` of :func:`metrics_from_arrays`
+    and any :class:`MetricsOptions` field (``k=5``, ...), which overrides ``options``.
     """
     data = {key: kwargs.pop(key) for key in _CONTEXT_ARGS if key in kwargs}
     label = kwargs.pop("label", "model")

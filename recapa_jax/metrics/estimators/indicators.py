@@ -62,15 +62,8 @@ class CensoringWarning(UserWarning):
 
 
 def pad_ragged(sequences: Sequence[Sequence], fill=0) -> tuple[np.ndarray, np.ndarray]:
-    """Pad a list of per-episode 1-D sequences to a rectangle.
-
-    Args:
-      sequences: ``E`` sequences, sequence ``i`` of length ``L_i``.
-      fill: value written into the padding.
-
-    Returns:
-      ``(padded [E, T], lengths [E] int64)`` with ``T = max L_i`` (0 if ``E == 0``).
-    """
+    """Pad ``E`` 1-D sequences (sequence ``i`` of length ``L_i``) with ``fill``:
+    ``(padded [E, T], lengths [E] int64)`` with ``T = max L_i`` (0 if ``E == 0``)."""
     rows = [np.asarray(s) for s in sequences]
     for i, r in enumerate(rows):
         if r.ndim != 1:
@@ -113,24 +106,19 @@ def _as_2d(errors, name: str) -> np.ndarray:
 def as_error_matrix(
     errors, lengths=None, mask=None, *, name: str = "errors"
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Validate step-level error indicators and return them in canonical form.
+    """Validate step-level error indicators: ``(e [E, T] bool, lengths [E] int64)``,
+    ``e`` False on padding.
 
     Args:
       errors: ``[E, T]`` array-like of 0/1 (bool, int or float). Entries at padded
         positions (``t >= lengths[i]``) are ignored and may hold anything (NaN too).
-      lengths: ``[E]`` ints in ``[0, T]``: valid steps per episode. ``None`` with
-        ``mask=None`` means every episode has ``T`` steps.
-      mask: ``[E, T]`` bool, True on valid steps; every row must be a prefix
-        (True then False). Give at most one of ``lengths`` and ``mask``.
+      lengths: ``[E]`` ints in ``[0, T]`` (None with ``mask=None``: all ``T`` steps).
+      mask: ``[E, T]`` bool, True on valid steps; every row must be a prefix.
       name: how to call the array in error messages.
-
-    Returns:
-      ``(e [E, T] bool, lengths [E] int64)``; ``e`` is False on padding.
 
     Raises:
       ValueError: ragged input, wrong shapes, lengths out of range, a mask with
-        holes, or a non-binary value at a valid step (its episode, step and value
-        are named).
+        holes, or a non-binary value at a valid step (episode, step and value named).
     """
     arr = _as_2d(errors, name)
     E, T = arr.shape
@@ -157,15 +145,11 @@ def as_error_matrix(
         L = np.asarray(lengths)
         if L.shape != (E,):
             raise ValueError(f"lengths has shape {L.shape}; expected ({E},), one per episode")
-        if not np.issubdtype(L.dtype, np.integer):
-            if (
-                np.issubdtype(L.dtype, np.floating)
-                and np.all(np.isfinite(L))
-                and np.all(L == np.round(L))
-            ):
-                L = L.astype(np.int64)
-            else:
-                raise ValueError(f"lengths must be integers; got dtype {L.dtype}")
+        integral = np.issubdtype(L.dtype, np.integer) or (
+            np.issubdtype(L.dtype, np.floating) and np.all(np.isfinite(L) & (L == np.round(L)))
+        )
+        if not integral:
+            raise ValueError(f"lengths must be integers; got dtype {L.dtype}")
         L = L.astype(np.int64)
         if L.size and (L.min() < 0 or L.max() > T):
             i = int(np.flatnonzero((L < 0) | (L > T))[0])
@@ -193,15 +177,8 @@ def as_error_matrix(
 
 
 def first_error_times(errors, lengths=None, mask=None) -> np.ndarray:
-    """First-error time per episode.
-
-    Args:
-      errors: ``[E, T]`` 0/1 (see :func:`as_error_matrix`).
-      lengths / mask: as in :func:`as_error_matrix`.
-
-    Returns:
-      ``t0 [E] int64``: earliest step with an error, ``-1`` for episodes without one.
-    """
+    """``t0 [E] int64``: each episode's earliest step with an error (``-1``: none);
+    the arguments are :func:`as_error_matrix`'s."""
     e, _ = as_error_matrix(errors, lengths, mask)
     return _first_error_times(e)
 
@@ -212,15 +189,8 @@ def _first_error_times(e: np.ndarray) -> np.ndarray:
 
 
 def remaining_horizon(t0, lengths) -> np.ndarray:
-    """Largest observable lag after the first error: ``L - 1 - t0``.
-
-    Args:
-      t0: ``[E]`` first-error times (``-1`` = no case).
-      lengths: ``[E]`` episode lengths.
-
-    Returns:
-      ``[E] int64``, ``-1`` where ``t0 == -1``.
-    """
+    """Largest observable lag after the first error ``t0 [E]``: ``L - 1 - t0``, ``[E]``
+    int64 (``-1`` where ``t0 == -1``, no case)."""
     t0 = np.asarray(t0, dtype=np.int64)
     L = np.asarray(lengths, dtype=np.int64)
     return np.where(t0 >= 0, L - 1 - t0, -1)
@@ -262,19 +232,9 @@ def censoring_guard(
     warn: bool = True,
     label: str = "",
 ) -> CensoringReport:
-    """Check requested lags / windows against the remaining-horizon quantile.
-
-    Args:
-      t0: ``[E]`` first-error times (``-1`` = no case).
-      lengths: ``[E]`` episode lengths.
-      lags: lags ``k`` and windows ``W`` to check.
-      quantile: 0.25 as in the paper.
-      warn: emit a :class:`CensoringWarning` naming the flagged lags.
-      label: prefix for the warning (e.g. the error level).
-
-    Returns:
-      a :class:`CensoringReport`.
-    """
+    """Check lags ``k`` and windows ``W`` against the ``quantile`` (0.25 in the paper)
+    of the remaining horizon of the cases ``t0 [E]`` (``-1`` = no case); ``warn``:
+    emit a :class:`CensoringWarning` naming the flagged ones, prefixed by ``label``."""
     r = remaining_horizon(t0, lengths)
     r = r[np.asarray(t0) >= 0]
     if r.size == 0:
@@ -307,19 +267,12 @@ def lag_list(lags) -> str:
 
 
 def encode_context(values, lengths, T: int, *, name: str, bins=None) -> np.ndarray:
-    """Encode a per-episode or per-step context column as integer codes.
+    """Encode a context column, ``[E]`` (per episode) or ``[E, T]`` (per step) labels,
+    as ``codes [E, T] int64`` in ``0 .. n_values - 1`` on valid steps, ``-1`` on padding.
 
-    Args:
-      values: ``[E]`` (constant over an episode) or ``[E, T]`` (per step) labels:
-        ints, strings or numbers. Padded positions are ignored.
-      lengths: ``[E]`` episode lengths.
-      T: padded length.
-      name: column name for error messages.
-      bins: optional increasing bin edges; numeric values are replaced by
-        ``np.digitize(values, bins)`` before encoding (a horizon bin, say).
-
-    Returns:
-      ``codes [E, T] int64`` in ``0 .. n_values - 1`` on valid steps, ``-1`` on padding.
+    ``bins``: optional increasing edges; numeric values are replaced by
+    ``np.digitize(values, bins)`` before encoding (a horizon bin, say). ``name`` names
+    the column in error messages.
     """
     codes = encode_context_compact(values, lengths, T, name=name, bins=bins)
     L = np.asarray(lengths, dtype=np.int64)

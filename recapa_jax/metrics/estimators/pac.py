@@ -54,15 +54,10 @@ def pac_support(
     min_cases: int = PAC_MIN_CASES,
     min_errors: int = PAC_MIN_ERRORS,
 ) -> str | None:
-    """Whether PAC can be reported, by the rule in the module docstring.
+    """None when PAC can be reported by the rule in the module docstring, else why not.
 
-    Args:
-      n_lag1: first-error cases observed at lag 1 (``t0 + 1`` inside the episode).
-      n_lag1_errors: those with an error at ``t0 + 1`` (the count behind ``q(1)``).
-      min_cases, min_errors: the thresholds.
-
-    Returns:
-      None when PAC is defined, else the reason it is not.
+    ``n_lag1`` first-error cases are observed at lag 1 (``t0 + 1`` inside the episode),
+    ``n_lag1_errors`` of them with an error at ``t0 + 1`` (the count behind ``q(1)``).
     """
     if n_lag1 < min_cases:
         return (
@@ -78,15 +73,7 @@ def pac_support(
 
 
 def pac_ratio(q: np.ndarray, eps: float = 1e-3) -> np.ndarray:
-    """``PAC_k = q(k) / max(q(1), eps)``.
-
-    Args:
-      q: ``[..., K]`` case probabilities at lags ``1..K``.
-      eps: floor of the denominator (0 = none: ``q(1) = 0`` gives NaN).
-
-    Returns:
-      ``[..., K]`` (``PAC_1 = 1`` whenever ``q(1) >= eps``).
-    """
+    """``PAC_k = q(k) / max(q(1), eps)``, ``[..., K]`` (``eps = 0``: ``q(1) = 0`` gives NaN)."""
     q = np.asarray(q, dtype=np.float64)
     q1 = q[..., :1]
     den = np.maximum(q1, eps) if eps > 0 else q1
@@ -95,15 +82,8 @@ def pac_ratio(q: np.ndarray, eps: float = 1e-3) -> np.ndarray:
 
 
 def least_squares_slope(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Slope of the least-squares line of ``y`` on ``x`` along the last axis.
-
-    Args:
-      x: ``[D]`` abscissae (at least two distinct values).
-      y: ``[..., D]``; any NaN in a row makes that row's slope NaN.
-
-    Returns:
-      ``[...]`` slopes.
-    """
+    """Slopes ``[...]`` of the least-squares lines of ``y [..., D]`` on ``x [D]`` (at least
+    two distinct values); a NaN in a row of ``y`` makes its slope NaN."""
     x = np.asarray(x, dtype=np.float64)
     if x.ndim != 1 or x.size < 2 or np.ptp(x) == 0:
         raise ValueError(f"a slope needs at least two distinct abscissae; got {x.tolist()}")
@@ -113,16 +93,8 @@ def least_squares_slope(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def pac_slope(q: np.ndarray, lags: np.ndarray, eps: float = 1e-3) -> np.ndarray:
-    """Scalar PAC of Section 3.5: ``-slope(D, ln q(D))`` over ``D`` in ``lags``.
-
-    Args:
-      q: ``[..., K]`` case probabilities at lags ``1..K``.
-      lags: ``[D]`` lags of the fit (1-based, each ``<= K``).
-      eps: ``ln max(q, eps)``; 0 = no floor (a zero gives NaN).
-
-    Returns:
-      ``[...]``.
-    """
+    """Scalar PAC of Section 3.5, ``[...]``: ``-slope(D, ln max(q(D), eps))`` over the
+    1-based ``lags [D]`` (each ``<= K``); ``eps = 0``: no floor (a zero gives NaN)."""
     q = np.asarray(q, dtype=np.float64)
     lags = np.asarray(lags, dtype=np.int64)
     qd = q[..., lags - 1]
@@ -134,26 +106,12 @@ def pac_slope(q: np.ndarray, lags: np.ndarray, eps: float = 1e-3) -> np.ndarray:
 
 
 def auc_epr(epr: np.ndarray, window: int) -> np.ndarray:
-    """``AUC-EPR_W = sum_{k=1..W} EPR_k`` (a sum, as in Appendix E).
-
-    Args:
-      epr: ``[..., K]`` with ``K >= window``.
-      window: ``W``.
-
-    Returns:
-      ``[...]`` (NaN if any ``EPR_k`` in the window is NaN).
-    """
+    """``AUC-EPR_W = sum_{k=1..W} EPR_k`` (a sum, as in Appendix E) of ``epr [..., K]``,
+    ``K >= W``: ``[...]`` (NaN if any ``EPR_k`` in the window is NaN)."""
     return np.asarray(epr, dtype=np.float64)[..., :window].sum(axis=-1)
 
 
 def auc_pac(pac: np.ndarray, window: int) -> np.ndarray:
-    """``AUC-PAC_W = (1/W) sum_{k=1..W} PAC_k`` (a mean, as in Appendix E).
-
-    Args:
-      pac: ``[..., K]`` with ``K >= window``.
-      window: ``W``.
-
-    Returns:
-      ``[...]``.
-    """
+    """``AUC-PAC_W = (1/W) sum_{k=1..W} PAC_k`` (a mean, as in Appendix E) of
+    ``pac [..., K]``, ``K >= W``: ``[...]``."""
     return np.asarray(pac, dtype=np.float64)[..., :window].mean(axis=-1)

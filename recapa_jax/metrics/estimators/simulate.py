@@ -21,26 +21,29 @@ def _check_ab(a, b):
             raise ValueError(f"{name} = {v} is not a probability")
 
 
+def _chain(a, b, lags) -> tuple[float, float, np.ndarray]:
+    """``(pi, lambda, lambda^k [K])`` of the chain."""
+    _check_ab(a, b)
+    lam = float(a) - float(b)
+    pi = float(b) / (1.0 - lam) if lam < 1 else 1.0
+    return pi, lam, lam ** np.asarray(lags, dtype=np.float64)
+
+
 def markov_epr(a: float, b: float, lags) -> np.ndarray:
     """Analytic ``EPR_k = (a - b)^k`` for lags ``[K]``."""
-    _check_ab(a, b)
-    return (float(a) - float(b)) ** np.asarray(lags, dtype=np.float64)
+    return _chain(a, b, lags)[2]
 
 
 def markov_case_rate(a: float, b: float, lags) -> np.ndarray:
     """Analytic ``q(k) = P^k(1, 1)`` for lags ``[K]``."""
-    _check_ab(a, b)
-    lam = float(a) - float(b)
-    pi = float(b) / (1.0 - lam) if lam < 1 else 1.0
-    return pi + (1.0 - pi) * lam ** np.asarray(lags, dtype=np.float64)
+    pi, _, lam_k = _chain(a, b, lags)
+    return pi + (1.0 - pi) * lam_k
 
 
 def markov_control_rate(a: float, b: float, lags) -> np.ndarray:
     """Analytic ``P^k(0, 1)`` for lags ``[K]``."""
-    _check_ab(a, b)
-    lam = float(a) - float(b)
-    pi = float(b) / (1.0 - lam) if lam < 1 else 1.0
-    return pi * (1.0 - lam ** np.asarray(lags, dtype=np.float64))
+    pi, _, lam_k = _chain(a, b, lags)
+    return pi * (1.0 - lam_k)
 
 
 def simulate_markov_errors(
@@ -53,19 +56,12 @@ def simulate_markov_errors(
     lengths=None,
     seed: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Simulate a two-state Markov error chain per episode.
+    """Simulate a two-state Markov error chain per episode: ``(errors [E, T] bool,
+    lengths [E] int64)`` for ``E = n_episodes``, ``T = length``.
 
-    Args:
-      n_episodes: ``E``.
-      length: ``T`` (padded length).
-      a: ``P(e_{t+1}=1 | e_t=1)``, a scalar or ``[E]`` (per-episode chains).
-      b: ``P(e_{t+1}=1 | e_t=0)``, a scalar or ``[E]``.
-      p0: ``P(e_0 = 1)`` (default ``b``), scalar or ``[E]``.
-      lengths: ``[E]`` episode lengths (default all ``T``); steps beyond are False.
-      seed: seed of ``numpy.random.default_rng``.
-
-    Returns:
-      ``(errors [E, T] bool, lengths [E] int64)``.
+    ``a = P(e_{t+1}=1 | e_t=1)``, ``b = P(e_{t+1}=1 | e_t=0)`` and ``p0 = P(e_0 = 1)``
+    (default ``b``) are scalars or ``[E]`` (per-episode chains); ``lengths [E]``
+    (default all ``T``) leaves the steps beyond False.
     """
     E, T = int(n_episodes), int(length)
     rng = np.random.default_rng(seed)
