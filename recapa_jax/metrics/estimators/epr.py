@@ -174,21 +174,6 @@ def _case_basic(e, L, t0_c, case_idx, K):
     return obs, y
 
 
-def _simple_controls(e, L, f, K):
-    """Per-episode control counts ``c(k)`` and control errors ``y(k)``, ``[E, 2K]``."""
-    E, T = e.shape
-    S = _prefix_sums(e)
-    cols = np.zeros((E, 2 * K), dtype=np.float64)
-    rows = np.arange(E)
-    for k in range(1, K + 1):
-        c = np.clip(np.minimum(f, L - k), 0, None)
-        hi = np.minimum(f + k, L)
-        y = np.where(c > 0, S[rows, np.clip(hi, 0, T)] - S[rows, min(k, T)], 0)
-        cols[:, k - 1] = c
-        cols[:, K + k - 1] = y
-    return cols
-
-
 def _prefix_sums(e: np.ndarray) -> np.ndarray:
     E, T = e.shape
     S = np.zeros((E, T + 1), dtype=np.int32)
@@ -196,13 +181,30 @@ def _prefix_sums(e: np.ndarray) -> np.ndarray:
     return S
 
 
-def _pooled_control_rows(e, L, f, cell, case_cell_raw, K):
-    """Control counts and errors per (episode, cell), lags 1..K.
+def _run_controls(e, L, rows, start, end, K) -> np.ndarray:
+    """Control counts ``c(k)`` and control errors ``y(k)``, ``[n, 2K]``, of the error-free
+    runs ``[start, end)`` of episodes ``rows`` (``[n]`` each), lags 1..K.
 
-    The error-free prefix of each episode is cut into runs of constant cell;
-    a run ``[s, r)`` of episode ``j`` holds ``c(k) = max(0, min(r, L_j - k) - s)``
-    eligible controls whose outcomes sum to ``S_j[min(r, L_j-k) + k] - S_j[s + k]``
+    A run of episode ``j`` holds ``c(k) = max(0, min(end, L_j - k) - start)`` eligible
+    controls whose outcomes sum to ``S_j[min(end, L_j - k) + k] - S_j[start + k]``
     (``S`` = prefix sums of ``e``), so the cost is per run, not per step.
+    """
+    T = e.shape[1]
+    S = _prefix_sums(e)
+    Lr = L[rows]
+    cols = np.zeros((rows.size, 2 * K))
+    for k in range(1, K + 1):
+        hi = np.minimum(end, Lr - k)
+        c = np.maximum(hi - start, 0)
+        y = np.where(c > 0, S[rows, np.clip(hi + k, 0, T)] - S[rows, np.minimum(start + k, T)], 0)
+        cols[:, k - 1] = c
+        cols[:, K + k - 1] = y
+    return cols
+
+
+def _pooled_control_rows(e, L, f, cell, case_cell_raw, K):
+    """Control counts and errors per (episode, cell), lags 1..K: the error-free prefix
+    of each episode cut into runs of constant cell (:func:`_run_controls`).
 
     Args:
       e, L, f: errors ``[E, T]``, lengths ``[E]``, error-free prefix lengths ``[E]``.
@@ -226,15 +228,7 @@ def _pooled_control_rows(e, L, f, cell, case_cell_raw, K):
     codes = factorize(np.r_[rc_raw, case_cell_raw])
     rc, case_cell = codes[: rc_raw.size], codes[rc_raw.size :]
     n_cells = int(codes.max()) + 1 if codes.size else 1
-    S = _prefix_sums(e)
-    Lr = L[rj]
-    run_cols = np.zeros((rj.size, 2 * K))
-    for k in range(1, K + 1):
-        hi = np.minimum(re, Lr - k)
-        c = np.maximum(hi - rs, 0)
-        y = np.where(c > 0, S[rj, np.clip(hi + k, 0, T)] - S[rj, np.minimum(rs + k, T)], 0)
-        run_cols[:, k - 1] = c
-        run_cols[:, K + k - 1] = y
+    run_cols = _run_controls(e, L, rj, rs, re, K)
     key = rj.astype(np.int64) * n_cells + rc
     if key.size and np.all(key[1:] > key[:-1]):
         uniq, inv = key, np.arange(key.size)
@@ -341,27 +335,18 @@ def prepare_level(
     first_error: np.ndarray | None = None,
     cells: np.ndarray | None = None,
 ) -> PreparedLevel:
-    """Build the sufficient statistics of one level.
+    """Build the sufficient statistics of one level (lags ``1..K``).
 
     Args:
       e: ``[E, T]`` bool errors (False on padding); L: ``[E]`` lengths;
       t0: ``[E]`` case times (``-1`` = no case; ``e[i, t0_i]`` must be 1).
-      K: largest lag computed (lags ``1..K``).
-      estimator: ``"simple"`` or ``"matched"``.
-      contexts: name -> ``[E, T]`` int codes (-1 on padding) for keys in
-        :data:`CONTEXT_KEYS` that were given.
-      latent: ``[E, T, D]`` or None.
-      match_on: keys of :data:`MATCH_KEYS` (matched estimator).
-      ipcw: IPCW on the case side; ipcw_strata: keys of :data:`STRATA_KEYS`.
-      t0_bins: quantile bins of ``t0`` for the ``"t0"`` stratum key.
-      time_bin_width: steps per bin of the ``"time"`` matching key.
-      exclude_own_episode, n_neighbors, metric, max_latent_pairs: matched estimator options.
+      contexts: name -> ``[E]`` or ``[E, T]`` int codes for the given keys of
+        :data:`CONTEXT_KEYS`; latent: ``[E, T, D]`` or None.
+      t0_bins: quantile bins of ``t0`` for the ``"t0"`` IPCW stratum key; the other
+        keywords are the :class:`~recapa_jax.metrics.MetricsOptions` fields.
       first_error: ``[E]`` first-error times defining the error-free prefixes of the
         controls (default: ``t0``; differs when cases are given, e.g. injected errors).
       cells: precomputed :func:`matching_cells` (levels share them).
-
-    Returns:
-      a :class:`PreparedLevel`.
     """
     E, T = e.shape
     case_idx = np.flatnonzero(t0 >= 0)
@@ -391,7 +376,7 @@ def prepare_level(
             )
             info["n_cells"] = ctrl.n_cells
     else:  # one row per episode, in order
-        rows = _simple_controls(e, L, f, K)
+        rows = _run_controls(e, L, np.arange(E), np.zeros(E, np.int64), f, K)
         ctrl = _Controls("simple", np.zeros(n_c, np.int64), None, None, rows, np.array([0, E]))
     groups = _case_groups(stratum, ctrl.case_cell, ctrl.mode)
     cols = [np.ones((n_c, 1)), obs, y, *(ctrl.extra or ())]
@@ -563,22 +548,17 @@ def _div(num, den):
 
 
 def estimate_rates(prep: PreparedLevel, W: np.ndarray, counts: bool = True) -> dict:
-    """Case and control rates and EPR for a block of episode-weight rows.
-
-    Args:
-      prep: sufficient statistics of a level.
-      W: ``[r, E]`` episode weights: float64 ones for the point estimate, bootstrap
-        counts otherwise (float32, or uint8 counts: summed in float32).
-      counts: compute ``n_ctrl`` exactly (the bootstrap skips it: NaN).
+    """Case and control rates and EPR for a block of episode-weight rows ``W [r, E]``:
+    float64 ones for the point estimate, bootstrap counts otherwise (float32, or uint8
+    counts summed in float32); ``counts=False`` (the bootstrap) leaves ``n_ctrl`` NaN.
 
     Returns:
       dict of ``[r, K]`` arrays: ``q`` (case probability, IPCW if on), ``p_ctrl``
       (control probability), ``epr``, ``q_matched`` (case probability over the
       cases in the EPR comparison: ``epr = q_matched - p_ctrl``), ``n_case``
       (cases observed at the lag), ``n_case_errors`` (those with an error there,
-      unweighted),
-      ``n_epr`` (cases in the EPR comparison), ``n_ctrl`` (control steps or
-      matched-control weight), ``ipcw_coverage`` (share of cases in strata that
+      unweighted), ``n_epr`` (cases in the EPR comparison), ``n_ctrl`` (control steps
+      or matched-control weight), ``ipcw_coverage`` (share of cases in strata that
       can be reweighted).
     """
     K = prep.K
