@@ -89,6 +89,58 @@ def _f(x):
     return f"{x:.3f}" if math.isfinite(x) else "nan"
 
 
+def _ci(replicates: np.ndarray, value: float, confidence: float) -> tuple[float, float]:
+    if not math.isfinite(value):
+        return (math.nan, math.nan)
+    lo, hi, _ = percentile_ci(replicates[:, None], confidence)
+    return float(lo[0]), float(hi[0])
+
+
+def _row(est_a: Estimate, rep_a, est_b: Estimate, rep_b, confidence: float) -> dict:
+    """One number of both models, their difference and the relative reduction."""
+    d = est_b.value - est_a.value
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rel = (est_a.value - est_b.value) / est_a.value if est_a.value != 0 else math.nan
+        rep_d = rep_b - rep_a
+        rep_rel = np.where(rep_a != 0, (rep_a - rep_b) / np.where(rep_a != 0, rep_a, 1), np.nan)
+    reason_d = None
+    if not math.isfinite(d):
+        reason_d = "; ".join(
+            f"{role}: {est.reason or 'undefined'}"
+            for role, est in (("reference", est_a), ("other", est_b))
+            if not est.defined
+        )
+    reason_rel = reason_d
+    if reason_rel is None and not math.isfinite(rel):
+        reason_rel = "the reference value is 0: no relative reduction"
+    n = min(est_a.n, est_b.n)
+    return {
+        "reference": est_a,
+        "other": est_b,
+        "difference": Estimate(d, _ci(rep_d, d, confidence), n, reason_d),
+        "relative_reduction": Estimate(rel, _ci(rep_rel, rel, confidence), n, reason_rel),
+    }
+
+
+def _check_pair(lvl: str, a: LevelResult, b: LevelResult, notes: list) -> None:
+    """The two bootstraps are independent and of one size; differing settings are noted."""
+    ra, rb = a.settings["n_resamples"], b.settings["n_resamples"]
+    if ra != rb:
+        raise ValueError(f"level '{lvl}': resample counts differ ({ra} vs {rb})")
+    if a.settings["seed"] == b.settings["seed"] and a.n_episodes == b.n_episodes and ra:
+        raise ValueError(
+            f"level '{lvl}': both results used seed {a.settings['seed']} on {a.n_episodes} "
+            "episodes, so their bootstrap resamples coincide and are not independent; "
+            "recompute one with another seed"
+        )
+    for key in ("estimator", "match_on", "ipcw", "pac_eps", "lags", "windows"):
+        if a.settings.get(key) != b.settings.get(key):
+            notes.append(
+                f"level '{lvl}': setting '{key}' differs ({a.settings.get(key)} vs "
+                f"{b.settings.get(key)}): use identical definitions for a fair comparison"
+            )
+
+
 def compare(
     reference: MetricsResult, other: MetricsResult, *, confidence: float | None = None
 ) -> Comparison:
@@ -100,8 +152,6 @@ def compare(
     the two models are treated as independent samples (no pairing).
 
     Args:
-      reference: the baseline model.
-      other: the model compared with it.
       confidence: CI level (default: the reference's).
 
     Returns:
@@ -113,65 +163,15 @@ def compare(
         raise ValueError(
             f"no common level: reference has {list(reference.levels)}, other {list(other.levels)}"
         )
-    rows = {}
-    notes = []
+    rows, notes = {}, []
     for lvl in common:
         a, b = reference[lvl], other[lvl]
-        ra, rb = a.settings["n_resamples"], b.settings["n_resamples"]
-        if ra != rb:
-            raise ValueError(f"level '{lvl}': resample counts differ ({ra} vs {rb})")
-        if a.settings["seed"] == b.settings["seed"] and a.n_episodes == b.n_episodes and ra:
-            raise ValueError(
-                f"level '{lvl}': both results used seed {a.settings['seed']} on {a.n_episodes} "
-                "episodes, so their bootstrap resamples coincide and are not independent; "
-                "recompute one with another seed"
-            )
-        for key in ("estimator", "match_on", "ipcw", "pac_eps", "lags", "windows"):
-            if a.settings.get(key) != b.settings.get(key):
-                notes.append(
-                    f"level '{lvl}': setting '{key}' differs ({a.settings.get(key)} vs "
-                    f"{b.settings.get(key)}): use identical definitions for a fair comparison"
-                )
+        _check_pair(lvl, a, b, notes)
         conf = confidence or a.settings["confidence"]
         ia = {name: (est, rep) for name, est, rep in _items(a)}
-        out = {}
-        for name, est_b, rep_b in _items(b):
-            if name not in ia:
-                continue
-            est_a, rep_a = ia[name]
-            d = est_b.value - est_a.value
-            with np.errstate(invalid="ignore", divide="ignore"):
-                rel = (est_a.value - est_b.value) / est_a.value if est_a.value != 0 else math.nan
-                rd = rep_b - rep_a
-                rr = np.where(rep_a != 0, (rep_a - rep_b) / np.where(rep_a != 0, rep_a, 1), np.nan)
-            lo, hi, _ = percentile_ci(rd[:, None], conf)
-            lo2, hi2, _ = percentile_ci(rr[:, None], conf)
-            reason_d = None
-            if not math.isfinite(d):
-                reason_d = "; ".join(
-                    f"{role}: {est.reason or 'undefined'}"
-                    for role, est in (("reference", est_a), ("other", est_b))
-                    if not est.defined
-                )
-            reason_r = reason_d
-            if reason_r is None and not math.isfinite(rel):
-                reason_r = "the reference value is 0: no relative reduction"
-            n = min(est_a.n, est_b.n)
-            out[name] = {
-                "reference": est_a,
-                "other": est_b,
-                "difference": Estimate(
-                    d,
-                    (float(lo[0]), float(hi[0])) if math.isfinite(d) else (math.nan,) * 2,
-                    n,
-                    reason_d,
-                ),
-                "relative_reduction": Estimate(
-                    rel,
-                    (float(lo2[0]), float(hi2[0])) if math.isfinite(rel) else (math.nan,) * 2,
-                    n,
-                    reason_r,
-                ),
-            }
-        rows[lvl] = out
+        rows[lvl] = {
+            name: _row(*ia[name], est_b, rep_b, conf)
+            for name, est_b, rep_b in _items(b)
+            if name in ia
+        }
     return Comparison(reference.label, other.label, rows, list(dict.fromkeys(notes)))

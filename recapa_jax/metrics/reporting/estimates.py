@@ -197,20 +197,12 @@ class LevelResult:
         lo, hi = s.get("pac_range", (None, None))
         lines.append(f"  PAC (-slope ln q, D={lo}..{hi}) {self.pac_slope}")
         lines.append(f"  EPR slope over k        {self.epr_slope}")
-        reasons = []
-        for name, d in (("EPR", self.epr), ("PAC", self.pac_ratio)):
-            for k, est in d.items():
-                if est.reason:
-                    reasons.append(f"{name}_{k}: {est.reason}")
-        for name, est in (("PAC slope", self.pac_slope), ("EPR slope", self.epr_slope)):
-            if est.reason:
-                reasons.append(f"{name}: {est.reason}")
-        for w, est in self.auc_epr.items():
-            if est.reason:
-                reasons.append(f"AUC-EPR_{w}: {est.reason}")
-        for w, est in self.auc_pac.items():
-            if est.reason:
-                reasons.append(f"AUC-PAC_{w}: {est.reason}")
+        named = [(f"EPR_{k}", e) for k, e in self.epr.items()]
+        named += [(f"PAC_{k}", e) for k, e in self.pac_ratio.items()]
+        named += [("PAC slope", self.pac_slope), ("EPR slope", self.epr_slope)]
+        named += [(f"AUC-EPR_{w}", e) for w, e in self.auc_epr.items()]
+        named += [(f"AUC-PAC_{w}", e) for w, e in self.auc_pac.items()]
+        reasons = [f"{name}: {e.reason}" for name, e in named if e.reason]
         if reasons:
             lines.append("  undefined:")
             lines.extend(f"    - {r}" for r in dict.fromkeys(reasons))

@@ -54,7 +54,7 @@ import numpy as np
 from ..arrays import metrics_from_arrays
 from ..estimators.bootstrap import percentile_ci
 from ..options import MetricsOptions
-from .estimates import MetricsResult
+from .estimates import MetricsResult, _num
 
 __all__ = [
     "RATE_METHODS",
@@ -121,7 +121,7 @@ class SeedAggregate:
             "n_tasks": self.n_tasks,
             "n_resamples": self.n_resamples,
             "seed_values": [_num(v) for v in self.seed_values],
-            "between_seed_sd": None if self.between_seed_sd is None else self.between_seed_sd,
+            "between_seed_sd": self.between_seed_sd,
         }
         if self.p_above_zero is not None:
             d["p_above_zero"] = self.p_above_zero
@@ -138,11 +138,6 @@ class SeedAggregate:
         if self.p_above_zero is not None:
             s += f", P(>0) = {self.p_above_zero:.3f}"
         return s
-
-
-def _num(x):
-    x = float(x)
-    return x if math.isfinite(x) else None
 
 
 def _per_seed(values, name: str, binary: bool) -> list[np.ndarray]:
@@ -293,20 +288,14 @@ def rate_over_seeds(
     seed: int = 0,
     method: str = "two_level_bootstrap",
 ) -> SeedAggregate:
-    """A success rate (or any 0/1 outcome rate) over seeds and tasks.
+    """A success rate (or any 0/1 outcome rate) over seeds and tasks: the pooled rate
+    (successes / tasks) with an interval in [0, 1].
 
     Args:
       per_seed: one 1-D 0/1 (or bool) array per seed, the outcome of each task
         that seed was evaluated on (lengths may differ).
-      confidence: nominal coverage of the interval.
-      n_resamples: bootstrap replicates (ignored by ``"wilson_pooled"``).
-      seed: seed of ``numpy.random.default_rng``.
-      method: ``"two_level_bootstrap"``, ``"task_bootstrap"`` or ``"wilson_pooled"``
-        (see the module docstring).
-
-    Returns:
-      :class:`SeedAggregate` whose value is the pooled rate (successes / tasks) and
-      whose interval lies in [0, 1].
+      n_resamples: bootstrap replicates (ignored by ``"wilson_pooled"``); seed: seed of
+        ``numpy.random.default_rng``; method: see the module docstring.
 
     Raises:
       ValueError: no seed, an empty or non-1-D array, a value other than 0/1, a bad
@@ -362,7 +351,6 @@ def paired_difference(
       a_per_seed, b_per_seed: one 1-D array per seed each (0/1 outcomes or any
         per-task numbers); ``a_per_seed[i][t]`` and ``b_per_seed[i][t]`` must be the
         same task of the same seed (e.g. correction off vs on).
-      confidence, n_resamples, seed: as in :func:`rate_over_seeds`.
       method: ``"two_level_bootstrap"`` (seeds, then tasks within seeds, on the
         per-task differences, seed level shrunk as in the module docstring) or
         ``"task_bootstrap"`` (seeds fixed). A task is always resampled with both
@@ -437,10 +425,8 @@ def metrics_over_seeds(
         ``horizon [N_i]``, ``category [N_i]``, ``latent [N_i, T_i, D]``,
         ``case_times`` (level -> ``[N_i]``). Every run must give the same levels
         and the same kinds of context; ``T_i`` may differ (padding is added).
-      options: estimation settings.
       stratify: resample episodes within each seed (True) or over all pooled
         episodes (False).
-      label: model name.
 
     Returns:
       :class:`MetricsResult` over all episodes; ``settings["seeds"]`` holds the

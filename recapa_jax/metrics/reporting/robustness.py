@@ -12,13 +12,10 @@ import numpy as np
 from ..arrays import metrics_from_arrays
 from ..estimators.epr import CONTEXT_KEYS
 from ..options import MetricsOptions
+from .compare import _f
 from .estimates import LevelResult, _num
 
 __all__ = ["RobustnessReport", "matching_robustness"]
-
-
-def _f(x):
-    return f"{x:.3f}" if math.isfinite(x) else "nan"
 
 
 @dataclass
@@ -83,6 +80,30 @@ def _choice_name(match_on, exclude_own, metric) -> str:
     return name
 
 
+def _default_choices(given: tuple, with_latent: bool) -> list[dict]:
+    choices = [{"match_on": ()}] + [{"match_on": (k,)} for k in given]
+    if len(given) > 1:
+        choices.append({"match_on": given})
+    choices.append({"match_on": given + ("time",)})
+    choices.append({"match_on": given, "exclude_own_episode": True})
+    if with_latent:
+        choices += [{"match_on": given + ("latent",), "metric": m} for m in ("euclidean", "cosine")]
+    return choices
+
+
+def _choice(choice: Mapping) -> tuple[tuple, bool, str]:
+    """``(match_on, exclude_own_episode, metric)`` of a matching choice."""
+    ch = dict(choice)
+    out = (
+        tuple(ch.pop("match_on", ())),
+        bool(ch.pop("exclude_own_episode", False)),
+        ch.pop("metric", "euclidean"),
+    )
+    if ch:
+        raise ValueError(f"unknown keys in a matching choice: {sorted(ch)}")
+    return out
+
+
 def matching_robustness(
     errors,
     lengths=None,
@@ -102,42 +123,25 @@ def matching_robustness(
       errors: ``[E, T]`` 0/1 errors; lengths: ``[E]``; context as in
         :func:`metrics_from_arrays`.
       choices: list of dicts with ``match_on`` (and optionally
-        ``exclude_own_episode``, ``metric``). Default: no matching, each key
-        alone, all keys (the reference), all keys + time, all keys from other
-        episodes only, and all keys + latent (euclidean and cosine) when latent is given.
-      level: level name in the results.
+        ``exclude_own_episode``, ``metric``); the first is the reference. Default: no
+        matching, each key alone, all keys (the reference), all keys + time, all keys
+        from other episodes only, and all keys + latent (euclidean and cosine) when
+        latent is given.
       options: estimation settings (``estimator``, ``match_on``,
-        ``exclude_own_episode`` and ``metric`` are set by each choice).
-      **kwargs: :class:`MetricsOptions` fields overriding ``options`` (``k=3``, ...).
-
-    Returns:
-      :class:`RobustnessReport`.
+        ``exclude_own_episode`` and ``metric`` are set by each choice), overridden by
+        the :class:`MetricsOptions` fields in ``**kwargs``.
     """
     ctx = {"subgoal": subgoal, "horizon": horizon, "category": category}
     given = tuple(k for k in CONTEXT_KEYS if ctx[k] is not None)
-    if choices is None:
-        choices = [{"match_on": ()}]
-        choices += [{"match_on": (k,)} for k in given]
-        if len(given) > 1:
-            choices.append({"match_on": given})
-        choices.append({"match_on": given + ("time",)})
-        choices.append({"match_on": given, "exclude_own_episode": True})
-        if latent is not None:
-            choices.append({"match_on": given + ("latent",), "metric": "euclidean"})
-            choices.append({"match_on": given + ("latent",), "metric": "cosine"})
-        ref_choice = {"match_on": given}
-    else:
-        ref_choice = dict(choices[0])
     base = MetricsOptions.from_kwargs(options, **kwargs)
+    if choices is None:
+        choices, ref_key = _default_choices(given, latent is not None), (given, False)
+    else:
+        ref_key = _choice(choices[0])[:2]
     results = {}
     ref_name = None
     for ch in choices:
-        ch = dict(ch)
-        mo = tuple(ch.pop("match_on", ()))
-        excl = bool(ch.pop("exclude_own_episode", False))
-        metric = ch.pop("metric", "euclidean")
-        if ch:
-            raise ValueError(f"unknown keys in a matching choice: {sorted(ch)}")
+        mo, excl, metric = _choice(ch)
         name = _choice_name(mo, excl, metric)
         opts = base.replace(
             estimator="matched", match_on=mo, exclude_own_episode=excl, metric=metric
@@ -150,20 +154,15 @@ def matching_robustness(
             options=opts,
         )
         results[name] = res[level]
-        if (
-            mo == tuple(ref_choice.get("match_on", ()))
-            and excl == bool(ref_choice.get("exclude_own_episode", False))
-            and ref_name is None
-        ):
+        if ref_name is None and (mo, excl) == ref_key:
             ref_name = name
     ref_name = ref_name or next(iter(results))
     ref = results[ref_name]
     nums = {name: _numbers(r) for name, r in results.items()}
-    keys = list(nums[ref_name])
     spread, stable = {}, {}
     ref_ci = {f"EPR_{k}": e.ci for k, e in ref.epr.items()}
     ref_ci.update({f"AUC-EPR_{w}": e.ci for w, e in ref.auc_epr.items()})
-    for key in keys:
+    for key in nums[ref_name]:
         vals = np.array([nums[n][key] for n in nums], dtype=np.float64)
         fin = vals[np.isfinite(vals)]
         spread[key] = float(fin.max() - fin.min()) if fin.size else math.nan
