@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .estimators.epr import CONTEXT_KEYS, MATCH_KEYS, STRATA_KEYS
+from .estimators.pac import PAC_MIN_CASES, PAC_MIN_ERRORS
 
 __all__ = [
     "CONTEXT_KEYS",
@@ -181,8 +182,8 @@ class MetricsOptions:
     ipcw_t0_bins: int = 4
     pac_range: tuple[int, int] | str | None = None
     pac_eps: float = 1e-3
-    pac_min_cases: int = 20
-    pac_min_errors: int = 5
+    pac_min_cases: int = PAC_MIN_CASES
+    pac_min_errors: int = PAC_MIN_ERRORS
     n_resamples: int = 1000
     seed: int = 0
     confidence: float = 0.95

@@ -1,13 +1,16 @@
 """The command line: bounded lags, windows, closed pipes, atomic outputs, help."""
 
+import ast
 import json
 import os
+import pathlib
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
+from recapa_jax import metrics
 from recapa_jax.metrics.io.cli import build_parser, main
 from recapa_jax.reporting.files import atomic_path, write_text
 
@@ -93,3 +96,22 @@ def test_cli_writes_files_and_leaves_no_temporaries(tmp_path, capsys):
     assert printed.rstrip().endswith(f"wrote {out}") and "level 'action'" in printed
     assert os.listdir(tmp_path / "o") == ["m.json"]
     assert json.loads(out.read_text())["action"]["settings"]["pac_min_cases"] == 20
+
+
+def test_metrics_imports_sit_at_the_module_top():
+    # matplotlib (plots only) is the one lazy import: --help and the tables need none of it
+    lazy = {}
+    for path in pathlib.Path(metrics.__file__).parent.rglob("*.py"):
+        tree = ast.parse(path.read_text())
+        for f in ast.walk(tree):
+            if isinstance(f, ast.FunctionDef):
+                names = [
+                    n.module if isinstance(n, ast.ImportFrom) else n.names[0].name
+                    for n in ast.walk(f)
+                    if isinstance(n, ast.Import | ast.ImportFrom)
+                ]
+                if names:
+                    lazy[f"{path.name}:{f.name}"] = names
+    assert lazy == {
+        "curves.py:plot_curves": ["matplotlib.backends.backend_agg", "matplotlib.figure"]
+    }

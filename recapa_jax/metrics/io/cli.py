@@ -41,11 +41,11 @@ examples:
   python -m recapa_jax.metrics log.csv --column episode=traj --column error_action=fail
 
 PAC rule: PAC_k = q(k)/q(1), AUC-PAC_W and the PAC slope are reported only when at
-least --pac-min-cases first-error cases (default 20) are observed at lag 1 and at
-least --pac-min-errors of them (default 5) have an error right after the first
-error (the count behind q(1)); otherwise they are "undefined" with the reason, as
-EPR is under censoring. A defined PAC_k's CI is the percentile interval of
-q*(k)/q*(1) over the same bootstrap resamples of episodes.
+least --pac-min-cases first-error cases are observed at lag 1 and at least
+--pac-min-errors of them have an error right after the first error (the count behind
+q(1)); otherwise they are "undefined" with the reason, as EPR is under censoring. A
+defined PAC_k's CI is the percentile interval of q*(k)/q*(1) over the same bootstrap
+resamples of episodes.
 
 Lags, windows and the PAC slope range are capped at the longest episode minus one
 step (longer lags are never observed); a warning says so.
@@ -121,13 +121,14 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-# MetricsOptions field -> (help, argparse keywords). The flag is the field's name
+# MetricsOptions field -> (help, argparse keywords; the help shows the dataclass's default
+# as %(default)s). The flag is the field's name
 # (``--pac-min-cases``; ``--no-X`` for a field that defaults to True) unless renamed in
 # _FLAG_NAMES; the default and the validation are the dataclass's, the type follows the
 # default's (a bool is a switch, an int a count >= 0, a float a number) unless given.
 OPTION_FLAGS = {
     "k": (
-        "lags: N (lags 1..N), A..B, or a comma list such as 1,2,5 (default 1..10)",
+        "lags: N (lags 1..N), A..B, or a comma list such as 1,2,5 (default 1..%(default)s)",
         {"type": str, "metavar": "LAGS"},
     ),
     "windows": (
@@ -147,7 +148,7 @@ OPTION_FLAGS = {
     ),
     "exclude_own_episode": ("matched controls from other episodes only", {}),
     "time_bin_width": (
-        "bin width of the 'time' matching key (default 10)",
+        "bin width of the 'time' matching key (default %(default)s)",
         {"type": _int_at_least(1), "metavar": "STEPS"},
     ),
     "horizon_bins": (
@@ -164,22 +165,22 @@ OPTION_FLAGS = {
         {"metavar": "KEYS"},
     ),
     "pac_range": ("lags of the PAC slope fit (default 1..max k)", {"metavar": "A..B"}),
-    "pac_eps": ("epsilon regularising q(1) and ln q (default 1e-3; 0 = off)", {}),
+    "pac_eps": ("epsilon regularising q(1) and ln q (default %(default)s; 0 = off)", {}),
     "pac_min_cases": (
         "PAC needs at least N first-error cases observed at lag 1 (default "
-        "20; 0 with --pac-min-errors 0 = no rule)",
+        "%(default)s; 0 with --pac-min-errors 0 = no rule)",
         {"metavar": "N"},
     ),
     "pac_min_errors": (
-        "PAC needs at least N of them with an error at t0+1 (default 5)",
+        "PAC needs at least N of them with an error at t0+1 (default %(default)s)",
         {"metavar": "N"},
     ),
     "n_resamples": (
-        f"bootstrap resamples (default 1000, at most {MAX_RESAMPLES:,})",
+        f"bootstrap resamples (default %(default)s, at most {MAX_RESAMPLES:,})",
         {"type": _int_at_least(0, MAX_RESAMPLES), "metavar": "RESAMPLES"},
     ),
-    "seed": ("bootstrap seed (default 0)", {}),
-    "confidence": ("CI level (default 0.95)", {}),
+    "seed": ("bootstrap seed (default %(default)s)", {}),
+    "confidence": ("CI level (default %(default)s)", {}),
 }
 _FLAG_NAMES = {"time_bin_width": "--time-bin", "n_resamples": "--resamples"}
 

@@ -186,16 +186,13 @@ def _typed_key(v):
     return ("other", v)
 
 
-def _object_codes(arr: np.ndarray) -> np.ndarray:
-    """Codes of an object array's values by typed key, numbered by first appearance."""
-    table: dict = {}
-    return np.array(
-        [table.setdefault(_typed_key(v), len(table)) for v in arr.tolist()], dtype=np.int64
-    )
-
-
 def _codes(arr: np.ndarray) -> np.ndarray:
-    return _object_codes(arr) if arr.dtype == object else factorize(arr)
+    """Codes of the values: sorted (:func:`factorize`), or for an object array by typed
+    key in order of first appearance."""
+    if arr.dtype != object:
+        return factorize(arr)
+    table: dict = {}
+    return np.array([table.setdefault(_typed_key(v), len(table)) for v in arr.tolist()], np.int64)
 
 
 def _episode_codes(ep: np.ndarray):
@@ -299,23 +296,16 @@ def _maybe_numeric(values) -> np.ndarray:
     arr = _as_column(values)
     if arr.dtype.kind in "biuf":
         return arr
-    if arr.dtype.kind in "SU":
-        try:
-            f = arr.astype(np.float64)
-        except ValueError:
-            return arr  # labels (decoded to str once reduced to episodes)
-        if np.all(np.isfinite(f)) and np.all(f == np.round(f)):
-            return f.astype(np.int64)
-        return f
     try:
-        f = np.array([float(v) for v in arr.tolist()], dtype=np.float64)
+        if arr.dtype.kind in "SU":
+            f = arr.astype(np.float64)
+        else:
+            f = np.array([float(v) for v in arr.tolist()], dtype=np.float64)
     except (TypeError, ValueError):
+        return arr  # labels (decoded to str once reduced to episodes)
+    if arr.dtype == object and any(isinstance(v, (str, bool)) or v is None for v in arr.tolist()):
         return arr
-    if any(isinstance(v, (str, bool)) or v is None for v in arr.tolist()):
-        return arr
-    if np.all(np.isfinite(f)) and np.all(f == np.round(f)):
-        return f.astype(np.int64)
-    return f
+    return f.astype(np.int64) if np.all(np.isfinite(f) & (f == np.round(f))) else f
 
 
 def _mixed_note(arr: np.ndarray, name: str) -> str | None:

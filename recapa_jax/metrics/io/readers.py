@@ -248,13 +248,16 @@ def _csv_fast(block: bytes, first_line: int, n_lines: int, idx: dict, ncol: int,
         fields = {n: pc.utf8_trim(col, _BLANK) for n, col in fields.items()}
     if pc.any(pc.equal(fields[names[0]], "")).as_py():  # a blank line, maybe
         return False
-    values = {}
-    for h, i in idx.items():
-        col = fields[names[i]]
-        ints = pc.all(pc.match_substring_regex(col, _CANONICAL_INT), min_count=0).as_py()
-        values[h] = col.cast(pa.int64()).to_numpy() if ints else _arrow_values(col)
+    values = {h: _csv_values(fields[names[i]]) for h, i in idx.items()}
     out.add(values, first_line + np.arange(table.num_rows))
     return True
+
+
+def _csv_values(col: pa.ChunkedArray) -> np.ndarray:
+    """A CSV column: int64 when every field is a canonical integer, else ``S`` text."""
+    if pc.all(pc.match_substring_regex(col, _CANONICAL_INT), min_count=0).as_py():
+        return col.cast(pa.int64()).to_numpy()
+    return _arrow_values(col)
 
 
 def _csv_records(path: str, text, first_line: int, delimiter: str):
@@ -284,15 +287,12 @@ def _csv_slow(path: str, records, idx: dict, ncol: int, out) -> None:
             batch[h].append(rec[i])
         nums.append(lineno)
         if len(nums) >= _BATCH_ROWS:
-            _flush(batch, nums, out, _text_or_ints)
-    _flush(batch, nums, out, _text_or_ints)
+            _flush(batch, nums, out, _csv_text)
+    _flush(batch, nums, out, _csv_text)
 
 
-def _text_or_ints(values: list[str]) -> np.ndarray:
-    col = pa.array(values, pa.string())
-    if pc.all(pc.match_substring_regex(col, _CANONICAL_INT), min_count=0).as_py():
-        return col.cast(pa.int64()).to_numpy()
-    return _utf8_bytes(values)
+def _csv_text(values: list[str]) -> np.ndarray:
+    return _csv_values(pa.chunked_array([pa.array(values, pa.string())]))
 
 
 def _flush(batch: dict, nums: list, out, typed) -> None:
