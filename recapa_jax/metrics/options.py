@@ -49,18 +49,9 @@ class OptionError(ValueError):
 
 
 def parse_lags(k) -> tuple[int, ...]:
-    """Normalise a lag request.
-
-    Args:
-      k: an int ``N`` (lags ``1..N``), an iterable of ints, or a string
-        ``"N"`` (``1..N``), ``"A..B"`` / ``"A-B"`` / ``"A:B"`` (``A..B``) or ``"1,2,5"``.
-
-    Returns:
-      sorted unique positive lags.
-
-    Raises:
-      OptionError: a lag below 1, an empty list, or text that is none of the forms above.
-    """
+    """Sorted unique positive lags from an int ``N`` (lags ``1..N``), an iterable of ints,
+    or a string ``"N"`` (``1..N``), ``"A..B"`` / ``"A-B"`` / ``"A:B"`` (``A..B``) or
+    ``"1,2,5"``; :class:`OptionError` for anything else or a lag below 1."""
     if isinstance(k, str):
         text = k.strip()
         try:
@@ -299,11 +290,8 @@ class MetricsOptions:
 
     @classmethod
     def from_kwargs(cls, base: MetricsOptions | None = None, **kwargs) -> MetricsOptions:
-        """``base`` (default: the defaults) with the given settings changed.
-
-        Raises:
-          TypeError: an unknown setting name (the known ones are listed).
-        """
+        """``base`` (default: the defaults) with the given settings changed (TypeError for
+        an unknown setting name, listing the known ones)."""
         base = cls() if base is None else base
         return base.replace(**kwargs) if kwargs else base
 
@@ -312,18 +300,9 @@ class MetricsOptions:
         return {name: _jsonable(getattr(self, name)) for name in _FIELDS}
 
     def resolve(self, context_given: set, latent_given: bool) -> tuple[str, tuple, tuple]:
-        """The estimator, matching keys and IPCW strata for the context that was given.
-
-        Args:
-          context_given: names in :data:`CONTEXT_KEYS` that have data.
-          latent_given: whether a latent array was given.
-
-        Returns:
-          ``(estimator, match_on, ipcw_strata)`` with ``"auto"`` and None resolved.
-
-        Raises:
-          OptionError: a matching or strata key names context that was not given.
-        """
+        """``(estimator, match_on, ipcw_strata)`` with ``"auto"`` and None resolved for
+        the context that was given (names in :data:`CONTEXT_KEYS`, and whether a latent
+        array was); :class:`OptionError` when a key names context that was not given."""
         match_on = self.match_on
         if match_on is not None:
             for m in match_on:

@@ -86,16 +86,9 @@ def bootstrap_weights(
 def percentile_ci(
     replicates: np.ndarray, confidence: float = 0.95, min_finite: float = 0.5
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Percentile bootstrap interval along axis 0.
-
-    Args:
-      replicates: ``[R, ...]`` bootstrap replicates (NaN = undefined in that resample).
-      confidence: nominal coverage, e.g. 0.95.
-      min_finite: below this fraction of finite replicates the interval is NaN.
-
-    Returns:
-      ``(lo [...], hi [...], finite_fraction [...])``.
-    """
+    """Percentile bootstrap interval along axis 0 of ``replicates [R, ...]`` (NaN =
+    undefined in that resample): ``(lo [...], hi [...], finite_fraction [...])``, NaN
+    where fewer than ``min_finite`` of the replicates are finite."""
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence must be in (0, 1); got {confidence}")
     rep = np.asarray(replicates, dtype=np.float64)

@@ -92,15 +92,10 @@ class EpisodeTable:
     def from_arrays(
         cls, errors: Mapping, lengths, *, injected=None, source: str = "table", **context
     ) -> EpisodeTable:
-        """The table of padded episode arrays as they are (no step table in between).
-
-        Args:
-          errors: level -> ``[E, T]`` flags (masked to False past each length).
-          lengths: ``[E]`` valid steps per episode.
-          injected: optional ``[E, T]`` flags.
-          source: name used in messages.
-          **context: ``subgoal [E, T]``, ``horizon [E]``, ``category [E]`` (None = absent).
-        """
+        """The table of padded episode arrays as they are (no step table in between):
+        ``errors`` level -> ``[E, T]`` and ``injected [E, T]`` flags (masked to False past
+        ``lengths [E]``), ``**context`` ``subgoal [E, T]``, ``horizon [E]``, ``category
+        [E]`` (None = absent)."""
         lengths = np.asarray(lengths, dtype=np.int64)
         first = np.asarray(next(iter(errors.values())))
         inside = np.arange(first.shape[1])[None, :] < lengths[:, None]

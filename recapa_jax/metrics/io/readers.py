@@ -391,20 +391,12 @@ FORMATS = {".jsonl": "jsonl", ".ndjson": "jsonl", ".json": "jsonl", ".csv": "csv
 
 
 def read_columns(path, wanted, fmt: str | None = None) -> LogColumns:
-    """Read the wanted columns of a step log.
-
-    Args:
-      path: ``.jsonl`` / ``.ndjson`` / ``.json`` (one JSON object per line) or
-        ``.csv`` / ``.tsv`` (header row).
-      wanted: column names to keep (others are skipped).
-      fmt: ``"jsonl"``, ``"csv"`` or ``"tsv"`` to override the extension.
-
-    Returns:
-      :class:`LogColumns`.
+    """Read the ``wanted`` columns (names) of a step log: ``.jsonl`` / ``.ndjson`` /
+    ``.json`` (one JSON object per line) or ``.csv`` / ``.tsv`` (header row); ``fmt``
+    (``"jsonl"``, ``"csv"`` or ``"tsv"``) overrides the extension.
 
     Raises:
-      FileNotFoundError, IsADirectoryError, PermissionError, OSError: the file
-        cannot be read.
+      OSError: the file cannot be read.
       LogFormatError: unknown format, malformed lines (the line is named).
     """
     path = os.fspath(path)

@@ -42,19 +42,12 @@ def plot_curves(
     title: str | None = None,
     dpi: int = 120,
 ) -> str:
-    """Draw EPR_k and PAC_k against k with CI bands, one row per level.
+    """Draw EPR_k and PAC_k against k with CI bands, one row per level, one line per
+    result (a :class:`MetricsResult` / :class:`LevelResult` or a list of them), into
+    ``path`` (``.png``, ``.pdf``, ``.svg``; written atomically), which is returned.
 
-    Args:
-      results: a :class:`MetricsResult` / :class:`LevelResult` or a list of them
-        (one line per model).
-      path: output image path (``.png``, ``.pdf``, ``.svg``).
-      labels: legend names (default: each result's label).
-      levels: levels to draw (default: every level of the first result).
-      title: figure title.
-      dpi: resolution of raster output.
-
-    Returns:
-      ``path`` (written atomically: a temporary file, then renamed).
+    ``labels``: legend names (default: each result's label); ``levels``: default every
+    level of the first result.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure

@@ -89,13 +89,11 @@ def group_metrics(
     """Metrics per task family, per horizon, or per task-length bin (Table 6).
 
     Args:
-      table: :class:`EpisodeTable` or a dict of per-step columns.
+      table: :class:`EpisodeTable` or a dict of per-step columns (names: ``columns``).
       by: ``"category"`` (task family), ``"horizon"``, or ``"length"`` (episode
         length in steps).
       bins: bin edges for ``horizon`` / ``length`` (labels ``[a,b)``); without
         bins every distinct value is its own group.
-      columns: logical -> actual column names (dict input).
-      levels: levels to compute.
       min_episodes: smaller groups are skipped (listed in the notes).
       **kwargs: everything :func:`metrics_from_steps` takes (``options=``, ``cases=``,
         ``use_context=``, or single settings such as ``k=5``); every group uses the

@@ -20,13 +20,9 @@ __all__ = ["RobustnessReport", "matching_robustness"]
 
 @dataclass
 class RobustnessReport:
-    """The matched estimator under several matching choices (Appendix E,
-    "verify results are stable to the choice of phi and distance metric").
-
-    ``results[name]`` is a :class:`LevelResult`; ``spread[number]`` the max - min
-    over choices; ``stable[number]`` whether every choice lies inside the
-    reference choice's CI.
-    """
+    """``results[name]``: a :class:`LevelResult` per matching choice; ``spread[number]``:
+    the max - min over choices; ``stable[number]``: every choice lies inside the
+    reference choice's CI."""
 
     reference: str
     results: dict
