@@ -69,9 +69,9 @@ def _per_window(fn, arr: np.ndarray, windows, K: int) -> np.ndarray:
     return np.stack(cols, axis=-1) if cols else np.zeros((r, 0))
 
 
-def _derived(d: dict, ks_in, windows, pac_lags, eps: float, K: int) -> dict:
+def _derived(rates: dict, ks_in, windows, pac_lags, eps: float, K: int) -> dict:
     """EPR / PAC summaries from rates ``[r, K]`` (lags ``1..K``)."""
-    q, epr = d["q"], d["epr"]
+    q, epr = rates["q"], rates["epr"]
     r = q.shape[0]
     pr = pac_ratio(q, eps)
     nan = np.full(r, np.nan)
@@ -79,7 +79,7 @@ def _derived(d: dict, ks_in, windows, pac_lags, eps: float, K: int) -> dict:
     fits = bool(pac_lags.size) and int(pac_lags.max()) <= K
     return {
         "q": q,
-        "p_ctrl": d["p_ctrl"],
+        "p_ctrl": rates["p_ctrl"],
         "epr": epr,
         "pac_ratio": pr,
         "auc_epr": _per_window(auc_epr, epr, windows, K),
@@ -215,18 +215,18 @@ class _Derived(NamedTuple):
         ]
 
 
-def _notes(d: _Derived, counts, pac_rule, n_cases, options, censor, settings, pt, pac_lags):
+def _notes(derived: _Derived, counts, pac_rule, n_cases, options, censor, settings, pt, pac_lags):
     """Remarks on a level's numbers: PAC's support and regularisation, IPCW positivity,
     the censoring guard, unmatched cases, then the CI remarks."""
     notes = []
-    eps, q, ks_in = options.pac_eps, d.point["q"], [i + 1 for i in d.lag_index]
+    eps, q, ks_in = options.pac_eps, derived.point["q"], [i + 1 for i in derived.lag_index]
     if pac_rule and n_cases:
         notes.append(f"PAC_k, AUC-PAC and the PAC slope are not reported: {pac_rule}")
     if not pac_rule and eps > 0 and math.isfinite(q[0]) and q[0] < eps:
         notes.append(
             f"q(1) = {q[0]:.3g} < pac_eps = {eps:g}: PAC_k = q(k) / max(q(1), eps) is regularised"
         )
-    if not pac_rule and eps > 0 and pac_lags.size and int(pac_lags.max()) <= d.K:
+    if not pac_rule and eps > 0 and pac_lags.size and int(pac_lags.max()) <= derived.K:
         qd = q[pac_lags - 1]
         clamped = [
             int(D) for D, v in zip(pac_lags, qd, strict=True) if math.isfinite(v) and v < eps
@@ -257,7 +257,7 @@ def _notes(d: _Derived, counts, pac_rule, n_cases, options, censor, settings, pt
                 f"matching: at lags {unmatched} some observed cases have no control "
                 f"(k={k}: {int(epr[k - 1])} of {int(case[k - 1])} matched)"
             )
-    return notes + list(dict.fromkeys(d.ci_notes))
+    return notes + list(dict.fromkeys(derived.ci_notes))
 
 
 def _masked(reps, ests) -> np.ndarray:
