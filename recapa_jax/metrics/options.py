@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .estimators.epr import CONTEXT_KEYS, MATCH_KEYS, STRATA_KEYS
+from .estimators.pac import PAC_MIN_CASES, PAC_MIN_ERRORS
 
 __all__ = [
     "CONTEXT_KEYS",
@@ -31,6 +32,16 @@ __all__ = [
 DEFAULT_WINDOWS = (3, 5)
 ESTIMATORS = ("auto", "simple", "matched")
 _ALIASES = {"family": "category", "subgoal_id": "subgoal"}
+_INT_FIELDS = {  # integer setting -> its smallest value
+    "n_neighbors": 1,
+    "time_bin_width": 1,
+    "ipcw_t0_bins": 1,
+    "max_latent_pairs": 1,
+    "n_resamples": 0,
+    "seed": 0,
+    "pac_min_cases": 0,
+    "pac_min_errors": 0,
+}
 
 
 class OptionError(ValueError):
@@ -38,18 +49,9 @@ class OptionError(ValueError):
 
 
 def parse_lags(k) -> tuple[int, ...]:
-    """Normalise a lag request.
-
-    Args:
-      k: an int ``N`` (lags ``1..N``), an iterable of ints, or a string
-        ``"N"`` (``1..N``), ``"A..B"`` / ``"A-B"`` / ``"A:B"`` (``A..B``) or ``"1,2,5"``.
-
-    Returns:
-      sorted unique positive lags.
-
-    Raises:
-      OptionError: a lag below 1, an empty list, or text that is none of the forms above.
-    """
+    """Sorted unique positive lags from an int ``N`` (lags ``1..N``), an iterable of ints,
+    or a string ``"N"`` (``1..N``), ``"A..B"`` / ``"A-B"`` / ``"A:B"`` (``A..B``) or
+    ``"1,2,5"``; :class:`OptionError` for anything else or a lag below 1."""
     if isinstance(k, str):
         text = k.strip()
         try:
@@ -171,8 +173,8 @@ class MetricsOptions:
     ipcw_t0_bins: int = 4
     pac_range: tuple[int, int] | str | None = None
     pac_eps: float = 1e-3
-    pac_min_cases: int = 20
-    pac_min_errors: int = 5
+    pac_min_cases: int = PAC_MIN_CASES
+    pac_min_errors: int = PAC_MIN_ERRORS
     n_resamples: int = 1000
     seed: int = 0
     confidence: float = 0.95
@@ -210,17 +212,10 @@ class MetricsOptions:
                 )
         if not (isinstance(self.ipcw_strata, str) and self.ipcw_strata == "auto"):
             put("ipcw_strata", _keys(self.ipcw_strata, "IPCW stratum", STRATA_KEYS))
-        put("exclude_own_episode", _bool(self.exclude_own_episode, "exclude_own_episode"))
-        put("ipcw", _bool(self.ipcw, "ipcw"))
-        put("warn", _bool(self.warn, "warn"))
-        put("n_neighbors", _int(self.n_neighbors, "n_neighbors", 1))
-        put("time_bin_width", _int(self.time_bin_width, "time_bin_width", 1))
-        put("ipcw_t0_bins", _int(self.ipcw_t0_bins, "ipcw_t0_bins", 1))
-        put("max_latent_pairs", _int(self.max_latent_pairs, "max_latent_pairs", 1))
-        put("n_resamples", _int(self.n_resamples, "n_resamples", 0))
-        put("seed", _int(self.seed, "seed", 0))
-        put("pac_min_cases", _int(self.pac_min_cases, "pac_min_cases", 0))
-        put("pac_min_errors", _int(self.pac_min_errors, "pac_min_errors", 0))
+        for name in ("exclude_own_episode", "ipcw", "warn"):
+            put(name, _bool(getattr(self, name), name))
+        for name, lo in _INT_FIELDS.items():
+            put(name, _int(getattr(self, name), name, lo))
         if self.metric not in ("euclidean", "cosine"):
             raise OptionError(f"metric must be 'euclidean' or 'cosine'; got {self.metric!r}")
         if self.horizon_bins is not None:
@@ -295,11 +290,8 @@ class MetricsOptions:
 
     @classmethod
     def from_kwargs(cls, base: MetricsOptions | None = None, **kwargs) -> MetricsOptions:
-        """``base`` (default: the defaults) with the given settings changed.
-
-        Raises:
-          TypeError: an unknown setting name (the known ones are listed).
-        """
+        """``base`` (default: the defaults) with the given settings changed (TypeError for
+        an unknown setting name, listing the known ones)."""
         base = cls() if base is None else base
         return base.replace(**kwargs) if kwargs else base
 
@@ -308,18 +300,9 @@ class MetricsOptions:
         return {name: _jsonable(getattr(self, name)) for name in _FIELDS}
 
     def resolve(self, context_given: set, latent_given: bool) -> tuple[str, tuple, tuple]:
-        """The estimator, matching keys and IPCW strata for the context that was given.
-
-        Args:
-          context_given: names in :data:`CONTEXT_KEYS` that have data.
-          latent_given: whether a latent array was given.
-
-        Returns:
-          ``(estimator, match_on, ipcw_strata)`` with ``"auto"`` and None resolved.
-
-        Raises:
-          OptionError: a matching or strata key names context that was not given.
-        """
+        """``(estimator, match_on, ipcw_strata)`` with ``"auto"`` and None resolved for
+        the context that was given (names in :data:`CONTEXT_KEYS`, and whether a latent
+        array was); :class:`OptionError` when a key names context that was not given."""
         match_on = self.match_on
         if match_on is not None:
             for m in match_on:

@@ -1,14 +1,11 @@
 """``python -m recapa_jax.metrics LOG [options]``: EPR / PAC tables, JSON and plots.
 
-Runs under :func:`recapa_jax.errors.run_cli`: errors are one line ``error: ...`` on
-stderr; the exit status is 2 for bad usage (an unknown option, a bad value, options
-that contradict each other, or an option that needs a column the log lacks) and 1 for
-a log or output path that cannot be used (unreadable, malformed, without its required
-columns, not writable). ``--debug`` (or ``RECAPA_DEBUG=1``) shows the traceback too.
+Runs under :func:`recapa_jax.errors.run_cli` (one-line errors; exit status 2 for bad
+usage, 1 for a log or output path that cannot be used, 141 for a closed stdout).
 Output files are written (atomically) before anything is printed, so ``... --json
-out.json | head`` keeps ``out.json``; a closed stdout ends the program quietly (exit
-status 141). The estimation flags are :class:`~recapa_jax.metrics.MetricsOptions`
-fields (:data:`OPTION_FLAGS`): their defaults and validation are the dataclass's.
+out.json | head`` keeps ``out.json``. The estimation flags are
+:class:`~recapa_jax.metrics.MetricsOptions` fields (:data:`OPTION_FLAGS`): their
+defaults and validation are the dataclass's.
 """
 
 from __future__ import annotations
@@ -24,6 +21,7 @@ from ...errors import RunError, UsageError, run_cli
 from ...reporting.files import check_writable, write_text
 from ..options import ESTIMATORS, MetricsOptions, OptionError
 from ..reporting.compare import compare
+from ..reporting.curves import plot_curves
 from ..reporting.groups import group_metrics
 from ..reporting.robustness import matching_robustness
 from .episodes import DEFAULT_COLUMNS, read_log
@@ -43,11 +41,11 @@ examples:
   python -m recapa_jax.metrics log.csv --column episode=traj --column error_action=fail
 
 PAC rule: PAC_k = q(k)/q(1), AUC-PAC_W and the PAC slope are reported only when at
-least --pac-min-cases first-error cases (default 20) are observed at lag 1 and at
-least --pac-min-errors of them (default 5) have an error right after the first
-error (the count behind q(1)); otherwise they are "undefined" with the reason, as
-EPR is under censoring. A defined PAC_k's CI is the percentile interval of
-q*(k)/q*(1) over the same bootstrap resamples of episodes.
+least --pac-min-cases first-error cases are observed at lag 1 and at least
+--pac-min-errors of them have an error right after the first error (the count behind
+q(1)); otherwise they are "undefined" with the reason, as EPR is under censoring. A
+defined PAC_k's CI is the percentile interval of q*(k)/q*(1) over the same bootstrap
+resamples of episodes.
 
 Lags, windows and the PAC slope range are capped at the longest episode minus one
 step (longer lags are never observed); a warning says so.
@@ -123,13 +121,14 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-# MetricsOptions field -> (help, argparse keywords). The flag is the field's name
+# MetricsOptions field -> (help, argparse keywords; the help shows the dataclass's default
+# as %(default)s). The flag is the field's name
 # (``--pac-min-cases``; ``--no-X`` for a field that defaults to True) unless renamed in
 # _FLAG_NAMES; the default and the validation are the dataclass's, the type follows the
 # default's (a bool is a switch, an int a count >= 0, a float a number) unless given.
 OPTION_FLAGS = {
     "k": (
-        "lags: N (lags 1..N), A..B, or a comma list such as 1,2,5 (default 1..10)",
+        "lags: N (lags 1..N), A..B, or a comma list such as 1,2,5 (default 1..%(default)s)",
         {"type": str, "metavar": "LAGS"},
     ),
     "windows": (
@@ -149,7 +148,7 @@ OPTION_FLAGS = {
     ),
     "exclude_own_episode": ("matched controls from other episodes only", {}),
     "time_bin_width": (
-        "bin width of the 'time' matching key (default 10)",
+        "bin width of the 'time' matching key (default %(default)s)",
         {"type": _int_at_least(1), "metavar": "STEPS"},
     ),
     "horizon_bins": (
@@ -166,22 +165,22 @@ OPTION_FLAGS = {
         {"metavar": "KEYS"},
     ),
     "pac_range": ("lags of the PAC slope fit (default 1..max k)", {"metavar": "A..B"}),
-    "pac_eps": ("epsilon regularising q(1) and ln q (default 1e-3; 0 = off)", {}),
+    "pac_eps": ("epsilon regularising q(1) and ln q (default %(default)s; 0 = off)", {}),
     "pac_min_cases": (
         "PAC needs at least N first-error cases observed at lag 1 (default "
-        "20; 0 with --pac-min-errors 0 = no rule)",
+        "%(default)s; 0 with --pac-min-errors 0 = no rule)",
         {"metavar": "N"},
     ),
     "pac_min_errors": (
-        "PAC needs at least N of them with an error at t0+1 (default 5)",
+        "PAC needs at least N of them with an error at t0+1 (default %(default)s)",
         {"metavar": "N"},
     ),
     "n_resamples": (
-        f"bootstrap resamples (default 1000, at most {MAX_RESAMPLES:,})",
+        f"bootstrap resamples (default %(default)s, at most {MAX_RESAMPLES:,})",
         {"type": _int_at_least(0, MAX_RESAMPLES), "metavar": "RESAMPLES"},
     ),
-    "seed": ("bootstrap seed (default 0)", {}),
-    "confidence": ("CI level (default 0.95)", {}),
+    "seed": ("bootstrap seed (default %(default)s)", {}),
+    "confidence": ("CI level (default %(default)s)", {}),
 }
 _FLAG_NAMES = {"time_bin_width": "--time-bin", "n_resamples": "--resamples"}
 
@@ -286,20 +285,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _options(args) -> MetricsOptions:
-    return MetricsOptions(**{name: getattr(args, name) for name in OPTION_FLAGS})
-
-
 def _labels(paths, given) -> list[str]:
     if given and len(given) != len(paths):
         raise OptionError(f"{len(given)} --label values for {len(paths)} logs")
     if given:
         return list(given)
     names = [os.path.splitext(os.path.basename(p))[0] for p in paths]
-    out = []
-    for i, n in enumerate(names):
-        out.append(n if names.count(n) == 1 else f"{n}#{i + 1}")
-    return out
+    return [n if names.count(n) == 1 else f"{n}#{i + 1}" for i, n in enumerate(names)]
 
 
 def _cap_lags(opts: MetricsOptions, longest: int) -> tuple[MetricsOptions, list[str]]:
@@ -417,33 +409,26 @@ def run(args) -> int:
     (exit status 1); bad options stay usage errors (2).
     """
     try:
-        return _run(args)
+        opts = MetricsOptions(**{name: getattr(args, name) for name in OPTION_FLAGS})
+        for path in (args.json, args.plot):
+            if path:
+                check_writable(path)
+        printed: list[str] = []
+        payload, results, levels, messages = _compute(args, opts, printed)
+        for m in messages:
+            print(f"warning: {m}", file=sys.stderr)
+        if args.json:
+            write_text(args.json, json.dumps(payload, indent=2, allow_nan=False) + "\n")
+            printed.append(f"wrote {args.json}")
+        if args.plot:
+            plot_curves(results, args.plot, levels=levels)
+            printed.append(f"wrote {args.plot}")
     except OptionError:
         raise
     except MemoryError as exc:
         raise RunError(f"out of memory: {exc}") from exc
     except (ValueError, ImportError) as exc:
         raise RunError(str(exc) or type(exc).__name__) from exc
-
-
-def _run(args) -> int:
-    opts = _options(args)
-    for path in (args.json, args.plot):
-        if path:
-            check_writable(path)
-    printed: list[str] = []
-    payload, results, levels, messages = _compute(args, opts, printed)
-    for m in messages:
-        print(f"warning: {m}", file=sys.stderr)
-    if args.json:
-        text = json.dumps(payload, indent=2, allow_nan=False) + "\n"
-        write_text(args.json, text)
-        printed.append(f"wrote {args.json}")
-    if args.plot:
-        from ..reporting.curves import plot_curves
-
-        plot_curves(results, args.plot, levels=levels)
-        printed.append(f"wrote {args.plot}")
     if not args.quiet:
         print("\n".join(printed))
     return 0

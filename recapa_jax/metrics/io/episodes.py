@@ -56,10 +56,9 @@ DEFAULT_COLUMNS = {
     "injected": "injected",
 }
 LEVEL_COLUMNS = {"action": "error_action", "subgoal": "error_subgoal"}
-_TRUE = {"1", "true", "t", "yes", "y", "1.0"}
-_FALSE = {"0", "false", "f", "no", "n", "0.0"}
 _TRUE_TOKENS = ["1", "true", "True", "TRUE", "1.0", "t", "T", "yes", "y"]
 _FALSE_TOKENS = ["0", "false", "False", "FALSE", "0.0", "f", "F", "no", "n"]
+_TRUE, _FALSE = {t.lower() for t in _TRUE_TOKENS}, {t.lower() for t in _FALSE_TOKENS}
 
 
 @dataclass
@@ -93,15 +92,10 @@ class EpisodeTable:
     def from_arrays(
         cls, errors: Mapping, lengths, *, injected=None, source: str = "table", **context
     ) -> EpisodeTable:
-        """The table of padded episode arrays as they are (no step table in between).
-
-        Args:
-          errors: level -> ``[E, T]`` flags (masked to False past each length).
-          lengths: ``[E]`` valid steps per episode.
-          injected: optional ``[E, T]`` flags.
-          source: name used in messages.
-          **context: ``subgoal [E, T]``, ``horizon [E]``, ``category [E]`` (None = absent).
-        """
+        """The table of padded episode arrays as they are (no step table in between):
+        ``errors`` level -> ``[E, T]`` and ``injected [E, T]`` flags (masked to False past
+        ``lengths [E]``), ``**context`` ``subgoal [E, T]``, ``horizon [E]``, ``category
+        [E]`` (None = absent)."""
         lengths = np.asarray(lengths, dtype=np.int64)
         first = np.asarray(next(iter(errors.values())))
         inside = np.arange(first.shape[1])[None, :] < lengths[:, None]
@@ -187,16 +181,13 @@ def _typed_key(v):
     return ("other", v)
 
 
-def _object_codes(arr: np.ndarray) -> np.ndarray:
-    """Codes of an object array's values by typed key, numbered by first appearance."""
-    table: dict = {}
-    return np.array(
-        [table.setdefault(_typed_key(v), len(table)) for v in arr.tolist()], dtype=np.int64
-    )
-
-
 def _codes(arr: np.ndarray) -> np.ndarray:
-    return _object_codes(arr) if arr.dtype == object else factorize(arr)
+    """Codes of the values: sorted (:func:`factorize`), or for an object array by typed
+    key in order of first appearance."""
+    if arr.dtype != object:
+        return factorize(arr)
+    table: dict = {}
+    return np.array([table.setdefault(_typed_key(v), len(table)) for v in arr.tolist()], np.int64)
 
 
 def _episode_codes(ep: np.ndarray):
@@ -270,28 +261,18 @@ def _parse_flag(values, name: str, rows) -> np.ndarray:
     return out
 
 
-def _step_error(name, rows, j, v):
-    return ValueError(f"column '{name}' {rows(j)} has value {v!r}; expected an integer step")
-
-
 def _parse_steps(values, name: str, rows) -> np.ndarray:
-    arr = _as_column(values)
-    if np.issubdtype(arr.dtype, np.integer):
+    arr = _maybe_numeric(values)
+    if arr.dtype.kind in "iu":
         return arr.astype(np.int64)
+    bad = f"column '{name}' {{}} has value {{!r}}; expected an integer step"
     if arr.dtype.kind == "f":
         ok = np.isfinite(arr) & (arr == np.round(arr))
         if not ok.all():
             j = int(np.flatnonzero(~ok)[0])
-            raise _step_error(name, rows, j, _py(arr[j]))
+            raise ValueError(bad.format(rows(j), _py(arr[j])))
         return arr.astype(np.int64)
-    if arr.dtype.kind in "SU":
-        try:
-            f = arr.astype(np.float64)
-        except ValueError:
-            f = None
-        if f is not None:
-            return _parse_steps(f, name, rows)
-    out = np.empty(arr.shape[0], dtype=np.int64)
+    out = np.empty(arr.shape[0], dtype=np.int64)  # text or mixed values, one by one
     for j, v in enumerate(arr.tolist()):
         v = _py(v)
         try:
@@ -299,7 +280,7 @@ def _parse_steps(values, name: str, rows) -> np.ndarray:
         except (TypeError, ValueError):
             f = math.nan
         if isinstance(v, bool) or not math.isfinite(f) or f != int(f):
-            raise _step_error(name, rows, j, v)
+            raise ValueError(bad.format(rows(j), v))
         out[j] = int(f)
     return out
 
@@ -310,23 +291,16 @@ def _maybe_numeric(values) -> np.ndarray:
     arr = _as_column(values)
     if arr.dtype.kind in "biuf":
         return arr
-    if arr.dtype.kind in "SU":
-        try:
-            f = arr.astype(np.float64)
-        except ValueError:
-            return arr  # labels (decoded to str once reduced to episodes)
-        if np.all(np.isfinite(f)) and np.all(f == np.round(f)):
-            return f.astype(np.int64)
-        return f
     try:
-        f = np.array([float(v) for v in arr.tolist()], dtype=np.float64)
+        if arr.dtype.kind in "SU":
+            f = arr.astype(np.float64)
+        else:
+            f = np.array([float(v) for v in arr.tolist()], dtype=np.float64)
     except (TypeError, ValueError):
+        return arr  # labels (decoded to str once reduced to episodes)
+    if arr.dtype == object and any(isinstance(v, (str, bool)) or v is None for v in arr.tolist()):
         return arr
-    if any(isinstance(v, (str, bool)) or v is None for v in arr.tolist()):
-        return arr
-    if np.all(np.isfinite(f)) and np.all(f == np.round(f)):
-        return f.astype(np.int64)
-    return f
+    return f.astype(np.int64) if np.all(np.isfinite(f) & (f == np.round(f))) else f
 
 
 def _mixed_note(arr: np.ndarray, name: str) -> str | None:
@@ -357,9 +331,7 @@ def steps_to_episodes(
       rows: column name -> ``[N]`` values (one entry per step), e.g. a dict of
         NumPy arrays from a rollout or the columns of a parsed log.
       columns: logical -> actual column names (see the module table).
-      levels: error levels to read (``"action"``, ``"subgoal"``).
       step_base: first step of every episode (default: the smallest step in the log).
-      source: name used in messages.
       row_numbers: ``[N]`` row labels used in messages (file line numbers).
       available: every column name of the source (for messages; default ``rows`` keys).
 
@@ -370,8 +342,7 @@ def steps_to_episodes(
     Raises:
       ValueError: empty table, missing column, ragged columns, non-binary flags,
         steps out of order / duplicated / with gaps, an episode not starting at
-        ``step_base`` (an id that changed mid-episode), or a per-episode column
-        (horizon) that changes within an episode.
+        ``step_base``, or a horizon that changes within an episode.
     """
     cols = _resolve_columns(columns)
     _check_columns(rows, cols, levels, source, available)
@@ -552,25 +523,14 @@ def read_log(
     format: str | None = None,
     step_base: int | None = None,
 ) -> EpisodeTable:
-    """Read a JSONL or CSV step log (see :mod:`recapa_jax.metrics.io.readers`).
-
-    Args:
-      path: ``.jsonl`` / ``.ndjson`` / ``.json`` (one JSON object per line) or
-        ``.csv`` / ``.tsv`` (header row; a UTF-8 byte-order mark is accepted).
-      columns: logical -> actual column names (see the module table).
-      levels: error levels to read.
-      format: ``"jsonl"``, ``"csv"`` or ``"tsv"`` to override the extension.
-      step_base: first step of every episode (default: smallest step in the log).
-
-    Returns:
-      :class:`EpisodeTable`.
+    """Read a JSONL or CSV step log (see :mod:`recapa_jax.metrics.io.readers`) into an
+    :class:`EpisodeTable`; the arguments are :func:`steps_to_episodes`' and
+    :func:`~recapa_jax.metrics.io.readers.read_columns`' (``format``).
 
     Raises:
-      OSError: the file cannot be read (``FileNotFoundError``, ``PermissionError``,
-        ``IsADirectoryError``, ...).
-      ValueError: empty log, malformed rows, and everything :func:`steps_to_episodes`
-        rejects (:class:`~recapa_jax.metrics.io.readers.LogFormatError` for the
-        file's syntax).
+      OSError: the file cannot be read.
+      ValueError: empty log, malformed rows (:class:`~recapa_jax.metrics.io.readers.
+        LogFormatError` for the file's syntax), and what :func:`steps_to_episodes` rejects.
     """
     path = os.fspath(path)
     cols = _resolve_columns(columns)
