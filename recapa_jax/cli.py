@@ -12,7 +12,6 @@ explicit ``--set`` wins. :func:`config_from_args` builds and validates the run's
 from __future__ import annotations
 
 import argparse
-import os
 
 from recapa_jax import compile_cache, pipeline
 from recapa_jax.config import PRESETS, ConfigError, build_config
@@ -149,8 +148,7 @@ def run_main_jobs(entry_point: str, args: argparse.Namespace, out_of, front=()) 
         print(result.markdown)
         print(f"results in {out}/ ({result.wall_seconds:.0f} s)")
     else:
-        pipeline.run_seeds(configs, out, progress=not args.quiet, echo=echo)
-        with open(os.path.join(out, "results.md")) as f:
-            print(f.read())
+        _, text = pipeline.run_seeds(configs, out, progress=not args.quiet, echo=echo)
+        print(text)
         print(f"results in {out}/")
     return 0

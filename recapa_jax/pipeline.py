@@ -55,6 +55,7 @@ from recapa_jax.train.offline import offline_accuracies
 from recapa_jax.train.sharding import barrier, make_mesh, process_rows, to_host
 
 TIERS = ("action", "subgoal", "trajectory")
+LEVELS = ("action", "subgoal")
 # correction.fixed_subgoal_interval's "HIRO's interval, from the data" (the value
 # recapa_jax.variants.HIRO_FROM_DATA sets; not imported: the pipeline needs no registry)
 HIRO_FROM_DATA = -1
@@ -245,16 +246,20 @@ SUMMARY_KEYS = (
 )
 
 
+def summarise(cfg: ExperimentConfig, logs, label: str, metrics_seed: int):
+    """One evaluation's success summary (the :data:`SUMMARY_KEYS` of the suite's, in its
+    order) and EPR / PAC (:func:`episode_metrics`). -> (dict, MetricsResult); the main
+    job and the sweep alike."""
+    summ = suites.get(cfg.suite).summarize_success(logs, seed=cfg.seed)
+    success = {k: v for k, v in summ.items() if k in SUMMARY_KEYS}
+    return success, episode_metrics(logs, label, metrics_seed, cfg.eval.resamples)
+
+
 def run_summary(cfg: ExperimentConfig, logs, label: str, metrics_seed: int) -> dict:
     """{"success": success summary, "metrics": {level: EPR/PAC dict}} of one evaluation."""
-    suite = suites.get(cfg.suite)
-    summ = suite.summarize_success(logs, seed=cfg.seed)
-    res = episode_metrics(logs, label, metrics_seed, cfg.eval.resamples)
+    success, res = summarise(cfg, logs, label, metrics_seed)
     md = res.to_dict()
-    return {
-        "success": {k: summ[k] for k in SUMMARY_KEYS if k in summ},
-        "metrics": {lv: md[lv] for lv in ("action", "subgoal") if lv in md},
-    }
+    return {"success": success, "metrics": {lv: md[lv] for lv in LEVELS if lv in md}}
 
 
 @dataclass
@@ -364,6 +369,31 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
     return dataclasses.replace(result, progress=progress)
 
 
+def _echo_trained(echo, name: str, offline: dict, progress, report: dict) -> None:
+    """The progress lines of one trained model: offline accuracies, the validation, the
+    calibration."""
+    echo(
+        f"      {name}: held-out expert steps: "
+        + ", ".join(f"{k}={v:.3f}" for k, v in offline.items())
+    )
+    if progress.best_step is not None:
+        echo(
+            f"      {name}: {progress.steps} steps, {progress.epochs:.2f} stage-2 epochs; "
+            f"validation flattened at step {progress.flattened_at} (epoch "
+            f"{progress.best_epoch:.2f}, {max(v for _, v in progress.val_curve):.3f})"
+            + (", stopped by patience" if progress.stopped_by_patience else "")
+        )
+    if report.get("calibrated"):
+        tiers = [t for t in ("action", "trajectory") if t in report]
+        echo(
+            f"      {name}: correction calibrated on {report['steps']} steps "
+            f"(target {report['target']:.3f}): "
+            + ", ".join(
+                f"{t} fixes {report[t]['fixes']} breaks {report[t]['breaks']}" for t in tiers
+            )
+        )
+
+
 def prepare_model(cfg, name, train_eps, held_eps, cal_eps, workdir, echo) -> TrainedModel:
     """Train (or resume), fine-tune on-policy if configured, measure the offline
     accuracies, fit the correction."""
@@ -372,31 +402,115 @@ def prepare_model(cfg, name, train_eps, held_eps, cal_eps, workdir, echo) -> Tra
         result.params, result.model, jax.tree.map(jax.numpy.asarray, held_eps), max_anchors=2048
     )
     offline = {k: float(v) for k, v in offline.items() if np.ndim(v) == 0}
-    echo(
-        f"      {name}: held-out expert steps: "
-        + ", ".join(f"{k}={v:.3f}" for k, v in offline.items())
-    )
-    pr = result.progress
-    if pr.best_step is not None:
-        echo(
-            f"      {name}: {pr.steps} steps, {pr.epochs:.2f} stage-2 epochs; validation "
-            f"flattened at step {pr.flattened_at} (epoch {pr.best_epoch:.2f}, "
-            f"{max(v for _, v in pr.val_curve):.3f})"
-            + (", stopped by patience" if pr.stopped_by_patience else "")
-        )
     cc, report = fit_correction(cfg, result.model, result.params, cal_eps)
-    cc = resolve_correction(cc, train_eps)
-    if report.get("calibrated"):
-        echo(
-            f"      {name}: correction calibrated on {report['steps']} steps "
-            f"(target {report['target']:.3f}): "
-            + ", ".join(
-                f"{t} fixes {report[t]['fixes']} breaks {report[t]['breaks']}"
-                for t in ("action", "trajectory")
-                if t in report
-            )
+    _echo_trained(echo, name, offline, result.progress, report)
+    return TrainedModel(name, result, resolve_correction(cc, train_eps), report, offline)
+
+
+def _demonstrations(cfg, suite, out: str, writer: bool, progress: bool, echo):
+    """Stage 1 of the main job: the demonstrations (``out/demos.npz``), their held-out
+    tenth and the calibration split. -> (all, train, held-out, calibration or None)."""
+    echo(f"[1/4] expert demonstrations: {cfg.data.demos} episodes")
+    eps = suite.demonstrations(cfg, progress=progress)
+    if writer:
+        os.makedirs(out, exist_ok=True)
+        suite.save_demonstrations(os.path.join(out, "demos.npz"), eps, cfg)
+    train_eps, held_eps = held_out_split(eps, cfg.data)
+    cal_eps = None
+    if cfg.correction.calibrate and cfg.correction.any_tier and cfg.data.calibration:
+        cal_eps = suite.calibration_demonstrations(cfg, progress=progress)
+    echo(
+        f"      oracle success {float(np.mean(eps.success)):.3f}, mean length "
+        f"{float(np.mean(eps.lengths)):.1f} steps"
+        + (f"; {cfg.data.calibration} calibration episodes" if cal_eps is not None else "")
+    )
+    return eps, train_eps, held_eps, cal_eps
+
+
+def _train_models(cfg, train_eps, held_eps, cal_eps, out: str, echo) -> dict:
+    """Stage 2: the main model and, with the ``low_data`` regime, the low-data one."""
+    stage2 = cfg.train.stage2_epochs
+    stage2 = f"{stage2:g} epochs" if stage2 else f"{cfg.train.stage2_total} steps"
+    echo(f"[2/4] training: stage 1 {cfg.train.stage1_steps} steps + stage 2 {stage2}")
+    models = {"main": prepare_model(cfg, "main", train_eps, held_eps, cal_eps, out, echo)}
+    if "low_data" in cfg.eval.regimes:
+        n_low = max(4, int(round(cfg.eval.low_data_fraction * train_eps.lengths.shape[0])))
+        low_eps = jax.tree.map(lambda x: x[:n_low], train_eps)
+        echo(f"      low_data: {n_low} training demonstrations")
+        models["low_data"] = prepare_model(
+            cfg, "low_data", low_eps, held_eps, cal_eps, os.path.join(out, "low_data"), echo
         )
-    return TrainedModel(name, result, cc, report, offline)
+    return models
+
+
+def _check_switches(cfg, model_of: dict, echo):
+    """The subgoal switch, per regime, on the policy's own calibration rollouts
+    (:func:`check_switch_on_rollouts`). -> ({regime: correction}, {regime: report})."""
+    corrections, checks = {}, {}
+    for regime, tm in model_of.items():
+        corrections[regime], chk = check_switch_on_rollouts(
+            cfg, tm.model, tm.params, tm.correction, regime
+        )
+        checks[regime] = chk
+        if chk["checked"]:
+            echo(
+                f"      {regime}: subgoal switch on {chk['tasks']} calibration rollouts: "
+                f"{chk['switches']} switches, {chk['caught_up']} caught up, "
+                f"{chk['premature']} premature -> {'kept' if chk['kept'] else 'off'}"
+            )
+    return corrections, checks
+
+
+def _evaluate_regimes(cfg, suite, model_of: dict, corrections: dict, echo):
+    """Stage 3: every regime x run on this process's block of the same evaluation tasks
+    (the logs gathered over processes). -> {regime: {run: x}} of the logs, success
+    summaries, MetricsResults and override ledgers."""
+    tasks = suite.eval_tasks(cfg)[process_rows(cfg.eval.episodes)]
+    mesh = local_mesh(len(tasks), echo)
+    echo(
+        f"[3/4] evaluation: {cfg.eval.episodes} held-out tasks x {len(evaluation_runs(cfg))} "
+        f"runs x {len(cfg.eval.regimes)} regimes ({', '.join(cfg.eval.regimes)})"
+    )
+    logs, summaries, metric_results, ledgers = {}, {}, {}, {}
+    for regime, tm in model_of.items():
+        pert = suite.perturbation_of(cfg, regime)  # low_data: the clean perturbation
+        logs[regime], summaries[regime], metric_results[regime], ledgers[regime] = {}, {}, {}, {}
+        for i, (name, cc) in enumerate(evaluation_runs(cfg, corrections[regime]).items()):
+            t0 = time.time()
+            lg = _gathered(suite.evaluator(cfg, tm.model, cc, mesh)(tm.params, tasks, pert))
+            logs[regime][name] = lg
+            summaries[regime][name], metric_results[regime][name] = summarise(
+                cfg, lg, name, cfg.seed + i
+            )
+            ledgers[regime][name] = override_ledger(lg)
+            echo(
+                f"      {regime:>9} {name}: success "
+                f"{summaries[regime][name]['overall']['value']:.3f} ({time.time() - t0:.0f} s)"
+            )
+    return logs, summaries, metric_results, ledgers
+
+
+def _paired_vs_off(cfg, logs_by_run: dict) -> dict:
+    """{run: its paired success difference to ``correction_off``} of one regime."""
+    off = logs_by_run["correction_off"]
+    return {
+        name: paired_success_difference(off, lg, cfg.seed, cfg.eval.resamples)
+        for name, lg in logs_by_run.items()
+        if name != "correction_off"
+    }
+
+
+def _pac_by_task_length(cfg, logs_by_run: dict) -> dict:
+    """{run: {horizon: {level: PAC slope dict}}} of the clean regime's runs."""
+    grouped = {}
+    for name, lg in logs_by_run.items():
+        g = M.group_metrics(
+            step_table(lg), by="horizon", n_resamples=200, seed=cfg.seed, warn=False
+        ).to_dict()
+        grouped[name] = {
+            str(h): {lv: g["groups"][h][lv]["pac_slope"] for lv in LEVELS} for h in g["groups"]
+        }
+    return grouped
 
 
 def run_main_job(
@@ -424,110 +538,19 @@ def run_main_job(
     writer = jax.process_index() == 0
     echo = echo if writer else (lambda s: None)
     barrier("recapa_main_job")  # process 0 has claimed the folder
-    rows = process_rows(cfg.eval.episodes)  # this process's evaluation tasks
     suite = suites.get(cfg.suite)
-    # 1. demonstrations (held-out tenth for the offline accuracies) and calibration split
-    echo(f"[1/4] expert demonstrations: {cfg.data.demos} episodes")
-    eps = suite.demonstrations(cfg, progress=progress)
-    if writer:
-        os.makedirs(out, exist_ok=True)
-        suite.save_demonstrations(os.path.join(out, "demos.npz"), eps, cfg)
-    train_eps, held_eps = held_out_split(eps, cfg.data)
-    cal_eps = None
-    if cfg.correction.calibrate and cfg.correction.any_tier and cfg.data.calibration:
-        cal_eps = suite.calibration_demonstrations(cfg, progress=progress)
-    echo(
-        f"      oracle success {float(np.mean(eps.success)):.3f}, mean length "
-        f"{float(np.mean(eps.lengths)):.1f} steps"
-        + (f"; {cfg.data.calibration} calibration episodes" if cal_eps is not None else "")
-    )
-    # 2. training (stage 1 + stage 2), offline accuracies, calibration
-    stage2 = cfg.train.stage2_epochs
-    stage2 = f"{stage2:g} epochs" if stage2 else f"{cfg.train.stage2_total} steps"
-    echo(f"[2/4] training: stage 1 {cfg.train.stage1_steps} steps + stage 2 {stage2}")
-    models = {"main": prepare_model(cfg, "main", train_eps, held_eps, cal_eps, out, echo)}
-    if "low_data" in cfg.eval.regimes:
-        n_low = max(4, int(round(cfg.eval.low_data_fraction * train_eps.lengths.shape[0])))
-        low_eps = jax.tree.map(lambda x: x[:n_low], train_eps)
-        echo(f"      low_data: {n_low} training demonstrations")
-        models["low_data"] = prepare_model(
-            cfg, "low_data", low_eps, held_eps, cal_eps, os.path.join(out, "low_data"), echo
-        )
-    # the subgoal switch, per regime, on the policy's own calibration rollouts
+    eps, train_eps, held_eps, cal_eps = _demonstrations(cfg, suite, out, writer, progress, echo)
+    models = _train_models(cfg, train_eps, held_eps, cal_eps, out, echo)
     model_of = {r: models["low_data" if r == "low_data" else "main"] for r in cfg.eval.regimes}
-    corrections, switch_checks = {}, {}
-    for regime, tm in model_of.items():
-        corrections[regime], switch_checks[regime] = check_switch_on_rollouts(
-            cfg, tm.model, tm.params, tm.correction, regime
-        )
-        chk = switch_checks[regime]
-        if chk["checked"]:
-            echo(
-                f"      {regime}: subgoal switch on {chk['tasks']} calibration rollouts: "
-                f"{chk['switches']} switches, {chk['caught_up']} caught up, "
-                f"{chk['premature']} premature -> {'kept' if chk['kept'] else 'off'}"
-            )
-    config_doc = {
-        **cfg.to_dict(),
-        "devices": [str(d) for d in jax.devices()],
-        "calibrated_correction": {n: dataclasses.asdict(m.correction) for n, m in models.items()},
-        "correction_by_regime": {r: dataclasses.asdict(c) for r, c in corrections.items()},
-    }
-    # 3. evaluation rollouts: every regime x run on the same tasks
-    tasks = suite.eval_tasks(cfg)[rows]
-    mesh = local_mesh(len(tasks), echo)
-    n_runs = len(evaluation_runs(cfg))
-    echo(
-        f"[3/4] evaluation: {cfg.eval.episodes} held-out tasks x {n_runs} runs x "
-        f"{len(cfg.eval.regimes)} regimes ({', '.join(cfg.eval.regimes)})"
+    corrections, switch_checks = _check_switches(cfg, model_of, echo)
+    logs, summaries, metric_results, ledgers = _evaluate_regimes(
+        cfg, suite, model_of, corrections, echo
     )
-    logs, summaries, metric_results, ledgers = {}, {}, {}, {}
-    for regime, tm in model_of.items():
-        pert = suite.perturbation_of(cfg, regime)  # low_data: the clean perturbation
-        logs[regime], summaries[regime], metric_results[regime], ledgers[regime] = {}, {}, {}, {}
-        for i, (name, cc) in enumerate(evaluation_runs(cfg, corrections[regime]).items()):
-            t0 = time.time()
-            run = suite.evaluator(cfg, tm.model, cc, mesh)
-            lg = logs[regime][name] = _gathered(run(tm.params, tasks, pert))
-            summaries[regime][name] = suite.summarize_success(lg, seed=cfg.seed)
-            metric_results[regime][name] = episode_metrics(
-                lg, name, cfg.seed + i, cfg.eval.resamples
-            )
-            ledgers[regime][name] = override_ledger(lg)
-            echo(
-                f"      {regime:>9} {name}: success "
-                f"{summaries[regime][name]['overall']['value']:.3f} ({time.time() - t0:.0f} s)"
-            )
-    # 4. reports
     echo("[4/4] writing results")
-    clean = cfg.eval.regimes[0]
     metric_dicts = {
         r: {k: v.to_dict() for k, v in by_run.items()} for r, by_run in metric_results.items()
     }
-    comparison = {
-        r: M.compare(by_run["correction_off"], by_run["correction_on"]).to_dict()
-        for r, by_run in metric_results.items()
-    }
-    paired = {
-        r: {
-            name: paired_success_difference(
-                lg_r["correction_off"], lg, cfg.seed, cfg.eval.resamples
-            )
-            for name, lg in lg_r.items()
-            if name != "correction_off"
-        }
-        for r, lg_r in logs.items()
-    }
-    grouped = {}
-    for name, lg in logs[clean].items():
-        g = M.group_metrics(
-            step_table(lg), by="horizon", n_resamples=200, seed=cfg.seed, warn=False
-        )
-        gd = g.to_dict()
-        grouped[name] = {
-            str(h): {lv: gd["groups"][h][lv]["pac_slope"] for lv in ("action", "subgoal")}
-            for h in gd["groups"]
-        }
+    paired = {r: _paired_vs_off(cfg, by_run) for r, by_run in logs.items()}
     wall = time.time() - t_start
     payload = {
         "regimes": list(cfg.eval.regimes),
@@ -535,8 +558,11 @@ def run_main_job(
         "metrics": metric_dicts,
         "paired_vs_off": paired,
         "ledger": ledgers,
-        "comparison_off_to_on": comparison,
-        "pac_by_task_length": grouped,
+        "comparison_off_to_on": {
+            r: M.compare(by_run["correction_off"], by_run["correction_on"]).to_dict()
+            for r, by_run in metric_results.items()
+        },
+        "pac_by_task_length": _pac_by_task_length(cfg, logs[cfg.eval.regimes[0]]),
         "offline": {name: m.offline for name, m in models.items()},
         "calibration": {name: m.calibration for name, m in models.items()},
         "switch_check": switch_checks,
@@ -556,17 +582,17 @@ def run_main_job(
         switch_checks=switch_checks,
     )
     result = MainJobResult(
-        config=cfg,
-        models=models,
-        summaries=summaries,
-        metrics=metric_results,
-        ledgers=ledgers,
-        logs=logs,
-        payload=payload,
-        markdown=text,
-        wall_seconds=wall,
+        cfg, models, summaries, metric_results, ledgers, logs, payload, text, wall
     )
     if writer:
+        config_doc = {
+            **cfg.to_dict(),
+            "devices": [str(d) for d in jax.devices()],
+            "calibrated_correction": {
+                n: dataclasses.asdict(m.correction) for n, m in models.items()
+            },
+            "correction_by_regime": {r: dataclasses.asdict(c) for r, c in corrections.items()},
+        }
         write_main_job(out, result, config_doc)
     return result
 
@@ -665,13 +691,14 @@ def run_seeds(
     out: str,
     progress: bool = True,
     echo: Callable[[str], None] = print,
-) -> dict:
+) -> tuple[dict, str]:
     """The main job once per seed (``out/seed<s>/``, each a complete results folder),
     then the aggregate over seeds and tasks (``out/results.md``, ``out/summary.json``,
     ``out/success_by_regime.png``): success rates by a two-level bootstrap, the paired
     difference of every run to the plain policy on the same tasks and seeds, EPR / PAC
     over the pooled episodes, and the override ledgers summed. A seed whose folder
-    already holds ``metrics.json`` is not rerun. -> the summary."""
+    already holds ``metrics.json`` is not rerun (its arrays and ledgers are read back).
+    -> (the summary, its markdown)."""
     arrays: dict = {}
     ledgers: dict = {}
     for seed, cfg in configs.items():
@@ -684,21 +711,17 @@ def run_seeds(
         else:
             echo(f"== seed {seed} -> {folder}/")
             res = run_main_job(cfg, folder, progress=progress, echo=echo)
-            flat = {}
-            for regime, by_run in res.logs.items():
-                for name, lg in by_run.items():
-                    for k, v in run_arrays(lg).items():
-                        flat[f"{regime}/{name}/{k}"] = v
+            flat, seed_ledgers = _seed_arrays(res.logs), res.ledgers
             files.write_npz(os.path.join(folder, "arrays.npz"), flat)
-        with np.load(os.path.join(folder, "arrays.npz")) as z:
-            for key in z.files:
-                regime, name, field = key.split("/")
-                arrays.setdefault(regime, {}).setdefault(name, {}).setdefault(seed, {})[field] = z[
-                    key
-                ]
-        with open(os.path.join(folder, "metrics.json")) as f:
-            m = json.load(f)
-        for regime, by_run in m["ledger"].items():
+        if done:
+            with np.load(os.path.join(folder, "arrays.npz")) as z:
+                flat = {key: z[key] for key in z.files}
+            with open(os.path.join(folder, "metrics.json")) as f:
+                seed_ledgers = json.load(f)["ledger"]
+        for key, value in flat.items():
+            regime, name, field = key.split("/")
+            arrays.setdefault(regime, {}).setdefault(name, {}).setdefault(seed, {})[field] = value
+        for regime, by_run in seed_ledgers.items():
             for name, led in by_run.items():
                 ledgers.setdefault(regime, {}).setdefault(name, {})[seed] = led
     summary, text = seeds_report(arrays, ledgers, list(configs), next(iter(configs.values())))
@@ -711,7 +734,18 @@ def run_seeds(
         },
         os.path.join(out, "success_by_regime.png"),
     )
-    return summary
+    return summary, text
+
+
+def _seed_arrays(logs: dict) -> dict:
+    """{regime: {run: StepLogs}} -> ``arrays.npz``'s {"<regime>/<run>/<field>": array}
+    (:func:`~recapa_jax.reporting.seeds.run_arrays`)."""
+    flat = {}
+    for regime, by_run in logs.items():
+        for name, lg in by_run.items():
+            for k, v in run_arrays(lg).items():
+                flat[f"{regime}/{name}/{k}"] = v
+    return flat
 
 
 def _rebuild_arrays(folder: str) -> bool:
@@ -721,17 +755,18 @@ def _rebuild_arrays(folder: str) -> bool:
     with open(os.path.join(folder, "metrics.json")) as f:
         runs = {r: list(by) for r, by in json.load(f)["ledger"].items()}
     paths = {
-        (r, n): os.path.join(folder, f"logs_{_log_name(r, n)}.npz")
+        r: {n: os.path.join(folder, f"logs_{_log_name(r, n)}.npz") for n in names}
         for r, names in runs.items()
-        for n in names
     }
-    if not paths or not all(os.path.exists(p) for p in paths.values()):
+    every = [p for by in paths.values() for p in by.values()]
+    if not every or not all(os.path.exists(p) for p in every):
         return False
-    flat = {}
-    for (regime, name), path in paths.items():
-        with np.load(path) as z:
-            logs = types.SimpleNamespace(**{k: z[k] for k in z.files})
-        for k, v in run_arrays(logs).items():
-            flat[f"{regime}/{name}/{k}"] = v
-    files.write_npz(os.path.join(folder, "arrays.npz"), flat)
+    logs = {}
+    for regime, by_run in paths.items():
+        for name, path in by_run.items():
+            with np.load(path) as z:
+                logs.setdefault(regime, {})[name] = types.SimpleNamespace(
+                    **{k: z[k] for k in z.files}
+                )
+    files.write_npz(os.path.join(folder, "arrays.npz"), _seed_arrays(logs))
     return True
