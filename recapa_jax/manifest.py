@@ -1,50 +1,33 @@
 """A results folder's identity: ``<out>/manifest.json`` holds everything that determines
 the folder's results, and a rerun into the folder resumes it or refuses, never mixes.
 
-The manifest (:func:`build_manifest`) is a JSON document of
-
-- ``manifest_version`` (this schema's version),
-- ``entry_point`` (``"experiments.train_mjx"``),
-- ``config``: the full experiment config (``ExperimentConfig.to_dict()``: every section,
-  the demonstration count, the seed, env options, evaluation settings),
-- ``packages``: the versions of the packages the results depend on (:data:`PACKAGES`;
-  ``null`` where one is not installed),
-- ``extra``: anything else the entry point declares part of the identity,
-- ``volatile_fields``: config fields that do not change a result (:data:`VOLATILE_FIELDS`:
-  logging and checkpoint cadence), kept in ``config`` but out of the identity,
-- ``identity``: the SHA-256 of the canonical JSON (sorted keys, no spaces) of the five
-  fields above (the config without its volatile fields), and
-- ``info``: provenance that is NOT part of the identity (when the manifest was written,
-  Python version, platform, git commit of the checkout, if any).
+The manifest (:func:`build_manifest`): ``manifest_version``, ``entry_point``, ``config``
+(``ExperimentConfig.to_dict()``, or {seed: config}), ``packages`` (the versions of
+:data:`PACKAGES`, ``null`` where not installed), ``extra`` (more identity the entry point
+declares), ``volatile_fields`` (config fields that change no result, :data:`VOLATILE_FIELDS`:
+logging and checkpoint cadence), ``identity`` (SHA-256 of the canonical JSON of the five
+fields before, the config without its volatile fields) and ``info`` (provenance outside
+the identity: time, Python, platform, git commit).
 
 Decisions:
 
-- **Package versions are identity.** Another jax, jaxlib, flax, optax, ott-jax, orbax,
-  mujoco/mjx, brax, numpy, minigrid, gymnasium or recapa-jax version may change the
-  numbers (other kernels, other defaults, other checkpoint formats), so an upgrade makes
-  a folder mismatch like a changed config field: resume it with the old versions, or
-  start it elsewhere / over. Python's version, the platform, the git commit and the
-  time are recorded in ``info`` only: a local code edit does not bump ``recapa-jax``'s
-  version, and making every commit a new identity would refuse every folder after any
-  change; put such a field in ``extra`` to make it identity.
-- **The device platform is not recorded** (no JAX call here: :func:`build_manifest`
-  must run before ``jax.distributed.initialize``); an entry point that wants CPU/GPU in
-  the identity passes it in ``extra``.
-- **``overwrite=True`` never deletes**: the folder's old contents move, by ``os.rename``
-  inside the folder (cheap, atomic per entry, never outside ``out``), to
-  ``<out>/.replaced-<UTC time>/``; delete that when you no longer need it. The manifest
-  moves first, so a replacement interrupted half-way leaves a folder without a
-  manifest, which the next run refuses rather than resumes. ``--overwrite`` starts
-  over even when the manifest is identical (it is the way out of a folder whose
-  checkpoints are all corrupt).
-- **A non-empty folder without a manifest is refused** (results of a run that predates
-  manifests, or files that are not ours): its results cannot be checked.
-- Nothing is written before the decision. For a run that goes ahead (fresh, resume or
-  replace) the folder is created if needed and a temp file is created and removed in
-  it to prove it is writable (this works as root too, where ``os.access`` says yes to
-  a ``chmod 555`` folder).
+- **Package versions are identity**: another jax, flax, orbax, mujoco, ... may change the
+  numbers, so an upgrade mismatches like a changed config field. Python's version, the
+  platform and the git commit are ``info`` only (a local edit does not bump recapa-jax's
+  version; making every commit an identity would refuse every folder after any change).
+- **The device platform is not recorded** (no JAX call here: :func:`build_manifest` runs
+  before ``jax.distributed.initialize``); pass it in ``extra`` to make it identity.
+- **``overwrite=True`` never deletes**: the old contents move (``os.rename`` inside the
+  folder, manifest first) to ``<out>/.replaced-<UTC time>/``, so a replacement
+  interrupted half-way leaves a folder without a manifest, which the next run refuses.
+  ``--overwrite`` starts over even when the manifest is identical (the way out of a
+  folder whose checkpoints are all corrupt).
+- **A non-empty folder without a manifest is refused**: its results cannot be checked.
+- Nothing is written before the decision; then the folder is created if needed and a temp
+  file created and removed in it proves it writable (``os.access`` says yes to a
+  ``chmod 555`` folder as root).
 
-Use (see also :func:`recapa_jax.errors.run_cli`)::
+Use (see also :func:`recapa_jax.cli.claim_folder`)::
 
     manifest = build_manifest("experiments.train_mjx", cfg.to_dict())
     folder = check_folder(args.out, manifest, overwrite=args.overwrite)
@@ -65,7 +48,6 @@ import tempfile
 from dataclasses import dataclass, field
 
 from recapa_jax.errors import (
-    _MISSING,
     WAYS_ON,
     ManifestMismatchError,
     RunFolderError,
@@ -208,34 +190,13 @@ def build_manifest(
     return doc
 
 
-# Config fields added after results folders already existed, with the value that
-# reproduces what the code did before them: a folder whose manifest lacks such a field
-# resumes when the run sets it to this value (any other value is a difference).
-ADDED_FIELDS: dict[str, object] = {
-    "env.object_view": False,
-    "correction.switch_rollout_check": False,
-}
-
-
-def _added_later(path: str, old, new) -> bool:
-    parts = path.split(".")
-    return old == _MISSING and any(
-        ".".join(parts[-len(k.split(".")) :]) == k and new == v for k, v in ADDED_FIELDS.items()
-    )
-
-
 def manifest_diffs(old: dict, new: dict) -> list[tuple[str, object, object]]:
-    """[(field, old, new)] over the identity fields (``new``'s volatile fields left out,
-    and a field of :data:`ADDED_FIELDS` that ``old`` lacks and ``new`` sets to its
-    backward-compatible value); config fields are named as in ``--set``
-    (``data.demos``), the others with their section (``packages.jax``)."""
+    """[(field, old, new)] over the identity fields (``new``'s volatile fields left out);
+    config fields are named as in ``--set`` (``data.demos``), the others with their
+    section (``packages.jax``)."""
     volatile = new.get("volatile_fields", ())
     diffs = diff_fields(_identity_fields(old, volatile), _identity_fields(new, volatile))
-    return [
-        (p[len("config.") :] if p.startswith("config.") else p, a, b)
-        for p, a, b in diffs
-        if not _added_later(p, a, b)
-    ]
+    return [(p.removeprefix("config."), a, b) for p, a, b in diffs]
 
 
 def read_manifest(out: str) -> dict | None:

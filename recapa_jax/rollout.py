@@ -17,9 +17,8 @@ policy without parameters.
 The parameters are an *argument* of the compiled runner (:func:`make_runner` returns
 ``run(keys, params)``), so one compilation serves every checkpoint, seed and variant
 of one model shape. ``extras`` is a dict of per-step arrays the policy wants logged
-(the inference correction logs its decisions there). :func:`run_episodes` runs N
-environments for ``num_steps`` steps and returns a :class:`StepLogs` with a leading
-[N, T].
+(the inference correction logs its decisions there); ``run`` returns a :class:`StepLogs`
+with a leading [N, T].
 
 Perturbations (:class:`Perturbation`, for studying recovery): controlled error injection
 (with probability ``inject_prob`` per step, and/or at step ``inject_step``, the executed
@@ -389,20 +388,6 @@ def _sharded(batched: Callable, mesh: Mesh, default_pert: Perturbation) -> Calla
     return run
 
 
-def run_episodes(
-    env,
-    policy,
-    keys,
-    params=None,
-    num_steps: int | None = None,
-    perturbation: Perturbation = Perturbation(),
-    mesh: Mesh | None = None,
-):
-    """Run ``len(keys)`` episodes (split over ``mesh`` if given). -> StepLogs, [N, T] lead."""
-    runner = make_runner(env, policy, num_steps or env.max_steps, perturbation, mesh)
-    return runner(keys, params)
-
-
 __all__ = [
     "AgentView",
     "Perturbation",
@@ -413,6 +398,5 @@ __all__ = [
     "make_runner",
     "oracle_policy",
     "random_policy",
-    "run_episodes",
     "skills",
 ]

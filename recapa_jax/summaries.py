@@ -10,8 +10,6 @@
   injected``), valid steps only: what the main job writes as ``steps_<run>.jsonl`` for
   ``python -m recapa_jax.metrics``. The main job's own metrics take the padded arrays
   (:func:`recapa_jax.pipeline.episode_metrics`).
-- :func:`episode_table`: StepLogs -> the padded arrays as a metrics ``EpisodeTable``, for
-  :func:`recapa_jax.metrics.group_metrics` (PAC by horizon / length) without a step table.
 """
 
 from __future__ import annotations
@@ -21,7 +19,6 @@ import numpy as np
 from recapa_jax.envs import tasks, taxonomy
 from recapa_jax.inference.correction import TIER_NAMES
 from recapa_jax.metrics.estimators.bootstrap import rate_ci
-from recapa_jax.metrics.io.episodes import EpisodeTable
 
 
 def step_table(logs) -> dict:
@@ -45,19 +42,6 @@ def step_table(logs) -> dict:
         "action": np.asarray(logs.executed)[valid],
     }
     return cols
-
-
-def episode_table(logs) -> EpisodeTable:
-    """StepLogs [N, T] -> the metrics package's :class:`EpisodeTable` of the padded
-    arrays (what :func:`step_table` flattens), context as :func:`step_table`'s."""
-    return EpisodeTable.from_arrays(
-        {"action": logs.error_action, "subgoal": logs.error_subgoal},
-        np.asarray(logs.valid).sum(1),
-        injected=logs.injected,
-        subgoal=np.asarray(logs.subgoal),
-        horizon=np.asarray(logs.num_subgoals),
-        category=tasks.episode_family(np.asarray(logs.family)),
-    )
 
 
 def success_summary(logs, seed: int = 0) -> dict:

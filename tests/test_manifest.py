@@ -134,19 +134,6 @@ def test_logging_and_checkpoint_cadence_are_not_identity(tmp_path):
         M.check_folder(str(out), _manifest(train__progress=False, train__learning_rate=0.1))
 
 
-def test_a_field_added_later_resumes_at_its_old_behaviour_only(tmp_path):
-    """A folder written before ``env.object_view`` existed resumes when the run leaves it
-    at False (what the code did then) and refuses when the run turns it on."""
-    out = _finished_run(tmp_path / "run", _manifest())
-    assert M.check_folder(str(out), _manifest(env__object_view=False)).resume
-    with pytest.raises(E.ManifestMismatchError, match="env.object_view"):
-        M.check_folder(str(out), _manifest(env__object_view=True))
-    # nested under a seed or variant key (multi-seed and ablation manifests) alike
-    nested = M.build_manifest("experiments.ablations", {"base": _config()})
-    new = M.build_manifest("experiments.ablations", {"base": _config(env__object_view=False)})
-    assert M.manifest_diffs(nested, new) == []
-
-
 def test_many_differing_fields_are_summarised(tmp_path):
     out = _finished_run(tmp_path / "run", _manifest())
     new = _manifest(
