@@ -22,13 +22,14 @@ import os
 import sys
 import time
 
-from recapa_jax import cli, compile_cache, run_lock
+from recapa_jax import cli, compile_cache, run_lock, sweep
+from recapa_jax import variants as V
 from recapa_jax.errors import DEBUG_HELP, run_cli
+from recapa_jax.reporting import ablations as report
+from recapa_jax.reporting import files
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    from recapa_jax import variants as V
-
     p = argparse.ArgumentParser(
         prog="python -m experiments.ablations",
         description="Train and evaluate the paper's ablation variants and baselines on the "
@@ -96,10 +97,6 @@ def _main(argv) -> int:
 def _run(args, argv, configs, base, out) -> int:
     cli.claim_folder("experiments.ablations", {"base": base}, out, args.overwrite, print)
     compile_cache.enable()
-
-    from recapa_jax import sweep
-    from recapa_jax.reporting import ablations as report
-    from recapa_jax.reporting import files
 
     t_start = time.time()
     first = configs[0][args.names[0]]

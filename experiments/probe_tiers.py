@@ -24,7 +24,15 @@ import argparse
 import dataclasses
 import json
 import os
-import sys
+
+import numpy as np
+
+from recapa_jax import suites
+from recapa_jax.errors import UsageError, run_cli
+from recapa_jax.inference import CorrectionConfig
+from recapa_jax.pipeline import load_run
+from recapa_jax.probes import family_breakdown, first_error_steps, tier_probe, trajectory_tier_probe
+from recapa_jax.reporting import files
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -51,36 +59,23 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None) -> int:
+    return run_cli(_main, argv)
+
+
+def _main(argv) -> int:
     args = parse_args(argv)
     if args.anchors < 1:
-        print(f"error: --anchors must be >= 1, got {args.anchors}", file=sys.stderr)
-        return 2
+        raise UsageError(f"--anchors must be >= 1, got {args.anchors}")
     cfg_path = os.path.join(args.run, "config.json")
     if not os.path.exists(cfg_path):
-        print(
-            f"error: {cfg_path} not found: run python -m experiments.train_mjx first",
-            file=sys.stderr,
-        )
-        return 2
-    from recapa_jax import suites
-    from recapa_jax.inference import CorrectionConfig
-    from recapa_jax.pipeline import load_run
-    from recapa_jax.probes import (
-        family_breakdown,
-        first_error_steps,
-        tier_probe,
-        trajectory_tier_probe,
-    )
-    from recapa_jax.reporting import files
-
+        raise UsageError(f"{cfg_path} not found: run python -m experiments.train_mjx first")
     run = load_run(args.run)
     cc = run.config.correction
     if args.calibrated:
         with open(cfg_path) as f:
             fitted = json.load(f).get("calibrated_correction", {}).get("main")
         if fitted is None:
-            print(f"error: {cfg_path} holds no calibrated correction", file=sys.stderr)
-            return 2
+            raise UsageError(f"{cfg_path} holds no calibrated correction")
         names = {f.name for f in dataclasses.fields(CorrectionConfig)}
         cc = CorrectionConfig(**{k: v for k, v in fitted.items() if k in names})
     out = {
@@ -113,8 +108,6 @@ def _clean_logs(run_dir: str):
     path = os.path.join(run_dir, "logs_correction_off.npz")
     if not os.path.exists(path):
         return None
-    import numpy as np
-
     with np.load(path) as z:
         fields = ("family", "success", "error_action", "valid", "subgoal", "injected")
         extras = {k[len("extras.") :]: z[k] for k in z.files if k.startswith("extras.")}

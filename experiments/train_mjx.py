@@ -30,7 +30,7 @@ import sys
 
 import jax
 
-from recapa_jax import cli, run_lock
+from recapa_jax import cli, compile_cache, pipeline, run_lock
 from recapa_jax.errors import DEBUG_HELP, UsageError, run_cli
 from recapa_jax.train.sharding import initialize_distributed
 
@@ -70,8 +70,6 @@ def _main(argv) -> int:
 def _follow(args, out) -> int:
     """Process k > 0 of a multi-process run: the same main job, writing and printing
     nothing (process 0 holds the lock, claims the folder and writes it)."""
-    from recapa_jax import compile_cache, pipeline
-
     args.set = (["eval.per_tier=true"] if args.per_tier else []) + args.set
     cfg = cli.config_from_args(args)
     compile_cache.enable()

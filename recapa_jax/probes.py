@@ -7,9 +7,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from recapa_jax.calibration import action_choice, ledger, simulate_beliefs, step_scores
 from recapa_jax.data.windows import all_anchors, batch_from_anchors
+from recapa_jax.envs import tasks
 from recapa_jax.inference.policy import window_trajectory_scores
 from recapa_jax.models import recapa as rm
+from recapa_jax.ot import sinkhorn_divergence
+from recapa_jax.train.offline import offline_accuracies
 
 
 def trajectory_tier_probe(params, model, episodes, correction, anchors: int, seed: int = 0):
@@ -91,8 +95,6 @@ def tier_probe(params, model, episodes, correction, seed: int = 0, max_prompts: 
       paper's switch rule simulated along each episode with exact markers: steps the
       belief runs ahead of the true subgoal (premature).
     """
-    from recapa_jax.calibration import action_choice, ledger, simulate_beliefs, step_scores
-
     m = rm.as_model(model)
     eps_j = jax.tree.map(jnp.asarray, episodes)
     s = step_scores(params, m, episodes, correction)
@@ -203,8 +205,6 @@ def _prompt_probe(params, m, episodes, correction, seed, max_prompts):
 
 
 def _divergence(correction):
-    from recapa_jax.ot import sinkhorn_divergence
-
     def div(x, y, a, b):
         return sinkhorn_divergence(
             x, y, a, b, epsilon=correction.sinkhorn_epsilon, num_iters=correction.sinkhorn_iters
@@ -288,9 +288,6 @@ def family_breakdown(params, model, episodes, logs=None, episode_family=None, na
 
     ``episode_family(family [E, S]) -> [E]`` ids and ``names`` (id -> name) are the
     suite's (:func:`recapa_jax.suites.household.episode_family`, the default)."""
-    from recapa_jax.envs import tasks
-    from recapa_jax.train.offline import offline_accuracies
-
     episode_family = episode_family or tasks.episode_family
     names = tasks.FAMILIES if names is None else names
     fam = episode_family(np.asarray(episodes.family))

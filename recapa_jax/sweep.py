@@ -21,15 +21,18 @@ JSON), and is evaluated on the same evaluation tasks.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from recapa_jax import pipeline, suites
 from recapa_jax import variants as V
+from recapa_jax.baselines import ppo as P
 from recapa_jax.config import ExperimentConfig
 from recapa_jax.reporting import files
 from recapa_jax.reporting.seeds import run_arrays
@@ -126,8 +129,6 @@ class SeedContext:
         return out
 
     def _ppo(self, cfg: ExperimentConfig) -> dict:
-        from recapa_jax.baselines import ppo as P
-
         suite = suites.get(cfg.suite)
         d = self.data()
         train_env, _ = suite.ppo_envs(cfg)
@@ -161,8 +162,6 @@ def run_pairs(
 ) -> list[tuple[str, int]]:
     """Run every (variant, seed) pair of ``configs`` ({seed: {variant: config}}) that has
     no finished marker under ``out/runs/``. -> every pair of the selection."""
-    from tqdm.auto import tqdm
-
     pairs = [(name, seed) for seed, by_name in configs.items() for name in by_name]
     todo = [(n, s) for n, s in pairs if not os.path.exists(run_path(out, n, s))]
     echo(
@@ -203,8 +202,6 @@ def run_pairs(
 def load_runs(out: str, pairs: Sequence[tuple[str, int]]) -> dict[str, list[dict]]:
     """The finished payloads of ``pairs``: {variant: [payload per seed]}, each with its
     per-task arrays under ``"arrays"``."""
-    import json
-
     per_variant: dict[str, list[dict]] = {}
     for name, seed in pairs:
         with open(run_path(out, name, seed)) as f:

@@ -107,7 +107,8 @@ def test_no_script_imports_another_script():
 
 
 # modules whose imports all sit at the top (none inside a function); the others still have
-# lazy imports to move (issue 28)
+# lazy imports to move (issue 28); reporting/files.py loads matplotlib (optional for the
+# metrics package, which writes through it) only when it saves a figure
 TOP_IMPORTS = (
     "config.py",
     "variants.py",
@@ -115,6 +116,21 @@ TOP_IMPORTS = (
     "manifest.py",
     "errors.py",
     "compile_cache.py",
+    "calibration.py",
+    "host_rollout.py",
+    "pipeline.py",
+    "probes.py",
+    "rollout.py",
+    "run_lock.py",
+    "summaries.py",
+    "sweep.py",
+    "reporting/ablations.py",
+    "reporting/plots.py",
+    "reporting/seeds.py",
+    "reporting/tables.py",
+    "suites/babyai.py",
+    "suites/household.py",
+    "suites/regimes.py",
     "train/checkpoint.py",
     "train/config.py",
 )

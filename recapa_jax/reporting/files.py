@@ -2,8 +2,9 @@
 so a killed or failed run never leaves a half-written ``config.json``, ``metrics.json``,
 ``results.md`` or log file behind (readers see the old file or the new one).
 
-The project's one atomic writer (the metrics CLI's JSON and plots too). A leaf module:
-NumPy only at import (errors and matplotlib load when used)."""
+The project's one atomic writer (the metrics CLI's JSON and plots too). NumPy and
+:mod:`recapa_jax.errors` only at import: matplotlib, an optional dependency of the
+metrics, loads when a figure is saved."""
 
 from __future__ import annotations
 
@@ -14,6 +15,8 @@ import os
 import tempfile
 
 import numpy as np
+
+from recapa_jax.errors import with_path
 
 
 def json_default(o):
@@ -58,8 +61,6 @@ def atomic_path(path: str):
     naming ``path`` (not the temp file) and what was done: ``no space left on device
     while writing <path>`` once :func:`recapa_jax.errors.run_cli` prints it.
     """
-    from recapa_jax.errors import with_path
-
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     tmp = None

@@ -19,6 +19,7 @@ import numpy as np
 from recapa_jax import metrics as M
 from recapa_jax import suites
 from recapa_jax.envs.tasks import episode_family
+from recapa_jax.reporting.tables import fmt
 
 EPR_KS = tuple(range(1, 11))
 PAC_WINDOW = "5"
@@ -144,8 +145,6 @@ def _sum_ledgers(per_seed: dict) -> dict:
 def seeds_report(arrays: dict, ledgers: dict, seeds: list, cfg, resamples: int = 2000):
     """The main job over seeds. arrays: {regime: {run: {seed: run_arrays}}}; ledgers:
     {regime: {run: {seed: ledger}}}. -> (summary dict, markdown)."""
-    from recapa_jax.reporting.tables import fmt
-
     summary: dict = {"seeds": list(seeds), "ci": CI_NOTE, "regimes": {}}
     lines = [
         f"# {suites.get(cfg.suite).title(cfg)}, over seeds",

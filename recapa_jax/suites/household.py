@@ -16,6 +16,7 @@ import jax
 import numpy as np
 
 from recapa_jax import envs, rollout
+from recapa_jax.baselines import ppo as P
 from recapa_jax.data import demos as demos_lib
 from recapa_jax.data.negatives import make_hard_negatives
 from recapa_jax.envs import tasks
@@ -185,8 +186,6 @@ def ppo_envs(cfg):
 
 def ppo_evaluator(cfg, make_ppo_policy, params):
     """Run a trained brax PPO policy on the evaluation tasks -> StepLogs (NumPy)."""
-    from recapa_jax.baselines import ppo as P
-
     _, eval_cfg = ppo_envs(cfg)
     env = P.resolve_env(eval_cfg)
     runner = rollout.make_runner(env, P.ppo_policy(env, make_ppo_policy, params), env.max_steps)
