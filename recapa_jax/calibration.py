@@ -1,48 +1,31 @@
 """Fitting the correction's numbers on a calibration split, to an explicit target.
 
-Nothing about the correction is hand-set: :func:`calibrate` takes a trained model and
-expert episodes disjoint from training and evaluation, scores every step the way each
-tier scores it at inference (:func:`step_scores`), and fits each tier's numbers by an
-exhaustive search over a grid built from the scores' own quantiles:
+:func:`calibrate` scores every step of expert episodes disjoint from training and
+evaluation as each tier scores it at inference (:func:`step_scores`) and fits each tier by
+an exhaustive search over a grid of the scores' own quantiles, on the rollout's own rule
+(:func:`simulate`: the jitted :func:`recapa_jax.inference.correction.correct`, vmapped over
+steps and settings):
 
-- **action tier** (threshold, relaxation step, gate, margin): maximise the net number of
-  corrected steps (the policy's top-1 is not the expert's action and the tier's choice
-  is) minus broken ones (the top-1 was the expert's and the choice is not), subject to
-  *broken <= target x (steps whose top-1 is the expert's)*;
-- **trajectory tier** (gate, margin; the paper's absolute threshold is kept at -inf,
-  the relative margin replaces it): fitted after the action tier, as it acts at
-  evaluation: over all K candidates against the fitted action tier's choice (the top-1
-  where the configured correction runs it alone), with the same objective and constraint
-  counted relative to that choice;
-- **subgoal tier** (threshold, margin, confirmation steps): the believed subgoal is
-  simulated along each calibration episode with *no* completion markers (the worst case
-  the tier must handle); minimise the fraction of steps whose belief lags the true
-  subgoal subject to *premature steps (belief ahead of the true subgoal) <= target x
-  steps*, with the steps it catches up against the premature ones as its fixes and
-  breaks in the significance rule below.
+- **action tier** (threshold, relaxation step, gate, margin): maximise corrected steps
+  (top-1 wrong, choice right) minus broken ones (top-1 right, choice wrong) subject to
+  *broken <= target x (steps whose top-1 is right)*;
+- **trajectory tier** (gate, margin; the absolute threshold stays -inf): fitted after the
+  action tier, over all K candidates against its choice, as it acts at evaluation;
+- **subgoal tier** (threshold, margin, confirmation steps): the belief simulated along each
+  episode with *no* completion markers (the worst case); minimise the steps whose belief
+  lags the true subgoal subject to *premature steps <= target x steps*.
 
-The subgoal tier gets a second pass on the policy's own behaviour
-(:func:`fit_switch_on_rollouts`): expert windows with no markers are not what the tier
-meets at inference, where the policy's states drift and the planner's markers (exact or
-degraded, per regime) already move the belief. The pipeline rolls the policy out with the
-fitted switch on the calibration tasks under each regime's perturbation and keeps it only
-if its similarity switches catch a lagging belief up significantly more often than they
-run ahead of the true subgoal, with the premature ones within the target per step; else
-the regime's switch is off. (Under exact markers every similarity switch is premature by
-construction, so there the check turns it off.)
+A setting beats leaving the policy alone only if its net gain is significant,
+``fixes - breaks >= 2 sqrt(fixes + breaks)`` (a one-sided sign test at about 2 standard
+errors), so a grid search over noise does not turn a tier on; otherwise the tier never
+overrides (gate 0, or threshold -inf for the subgoal tier). The report gives, per tier, the
+fitted numbers, the grid size and the fixes / breaks / overrides (or lag / premature).
 
-A setting counts as better than leaving the policy alone only if its net gain is
-significant on the calibration steps, ``fixes - breaks >= 2 sqrt(fixes + breaks)`` (a
-one-sided sign test at about 2 standard errors), so that a grid search over noise does
-not turn a tier on. When no setting qualifies within the target, the tier's setting is
-the one that never overrides (gate 0 for the action and trajectory
-tiers, threshold -inf for the subgoal tier), so a calibrated tier can only help on the
-calibration data. The report says, per tier, what was fitted, the grid size, and the
-fixes / breaks / overrides (or lag / premature rates) on the calibration steps.
-
-The rule evaluated here is the rollout's own (:func:`simulate`: the jitted
-:func:`recapa_jax.inference.correction.correct`, vmapped over steps and settings).
-"""
+Expert windows without markers are not what the subgoal tier meets at inference, so
+:func:`fit_switch_on_rollouts` checks the fitted switch on the policy's own rollouts of
+the calibration tasks under each regime's perturbation: it is kept only if its similarity
+switches catch a lagging belief up significantly more often than they run ahead, within
+the target (under exact markers every similarity switch is premature, so it turns off)."""
 
 from __future__ import annotations
 

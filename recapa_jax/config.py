@@ -1,39 +1,30 @@
 """The experiment configuration: one frozen tree, the presets, one override syntax.
 
 An :class:`ExperimentConfig` holds everything that determines a run, in sections:
+``model`` (:class:`~recapa_jax.models.config.ModelConfig`), ``loss``
+(:class:`~recapa_jax.losses.total.LossConfig`), ``train``
+(:class:`~recapa_jax.train.config.TrainConfig`), ``env`` (the suite's *training* tasks:
+:class:`~recapa_jax.envs.config.EnvConfig` or
+:class:`~recapa_jax.envs.babyai.config.BabyAIConfig`), ``data`` (:class:`DataConfig`),
+``correction`` (:class:`~recapa_jax.inference.correction.CorrectionConfig`), ``eval``
+(:class:`EvalConfig`), ``ppo`` (:class:`~recapa_jax.baselines.ppo.PPOConfig`); plus
+``suite``, ``preset``, ``variant`` (names, for the record) and ``seed`` (demonstrations
+and evaluation tasks; also ``train.seed``).
 
-- ``model``       :class:`~recapa_jax.models.config.ModelConfig` (architecture)
-- ``loss``        :class:`~recapa_jax.losses.total.LossConfig` (weights, switches)
-- ``train``       :class:`~recapa_jax.train.config.TrainConfig` (optimiser, steps)
-- ``env``         the task suite's config (:class:`~recapa_jax.envs.config.EnvConfig`
-                  for the MJX household suite): the *training* tasks
-- ``data``        :class:`DataConfig` (demonstrations and their held-out split)
-- ``correction``  :class:`~recapa_jax.inference.correction.CorrectionConfig`
-- ``eval``        :class:`EvalConfig` (evaluation tasks, injection, bootstrap)
-- ``ppo``         :class:`~recapa_jax.baselines.ppo.PPOConfig` (the PPO baseline)
-
-plus ``suite`` (which task suite), ``preset``, ``variant`` (names, for the record) and
-``seed`` (demonstrations and evaluation tasks; ``--seed`` also sets ``train.seed``).
-
-How a run's config is built (:func:`build_config`), in this order:
+A run's config (:func:`build_config`), in this order:
 
 1. the preset (:data:`PRESETS`: ``default`` for the CPU, ``paper`` for a GPU, ``tiny``
-   for the end-to-end test, and the BabyAI ones): each preset function here changes the
-   sections' dataclass defaults (the library's small CPU model and optimiser); the
-   ``paper`` preset takes its model and optimiser (Appendix A) from
-   :func:`~recapa_jax.models.config.paper_model_config` and
+   for the end-to-end test, the BabyAI ones); ``paper`` takes its model and optimiser
+   (Appendix A) from :func:`~recapa_jax.models.config.paper_model_config` and
    :func:`~recapa_jax.train.config.paper_train_config`;
 2. the user's ``section.field=value`` overrides (:func:`apply_overrides`, validated once
-   all are applied), so that an ablation variant sees them (Separate-* splits the user's
-   stage-2 steps);
-3. the ablation variant (:mod:`recapa_jax.variants`, a function config -> config);
+   all are applied), so that an ablation variant sees them;
+3. the ablation variant (:mod:`recapa_jax.variants`);
 4. the user's overrides again, so that a user override always wins;
-5. the suite's data-dependent sizes (``model.obs_dim``, ``num_actions``,
-   ``vocab_size``, ``max_text_len``), which are derived, never set.
+5. the suite's data-dependent sizes (``model.obs_dim``, ``num_actions``, ``vocab_size``,
+   ``max_text_len``), derived, never set.
 
-Every value is validated by its section's ``__post_init__`` before any work starts; a bad
-override is a :class:`ConfigError` naming the override and what was expected.
-"""
+A bad value is a :class:`ConfigError` naming the override, before any work starts."""
 
 from __future__ import annotations
 

@@ -3,30 +3,20 @@ every entry point runs its ``main`` under.
 
 :func:`run_cli` turns what a user can act on into ONE line on stderr and an exit code:
 
-- exit 2, ``error: <message>``: :class:`UsageError`, ``ConfigError`` and any other
-  ``ValueError`` raised in this project's code (``recapa_jax``, ``experiments``,
-  ``benchmarks``): bad arguments, values or inputs;
-- exit 1, ``error: <message>``: :class:`RunError` (:class:`RunFolderError`,
-  :class:`ManifestMismatchError`, ``CheckpointError``) and ``FloatingPointError`` (a
-  non-finite loss);
-- exit 1, ``error: <errno meaning>[ while <doing>] <path>``: ``OSError`` (disk full,
-  permission denied, read-only file system, missing file, ...), also one found in the
-  cause chain or the message of another exception (orbax and TensorStore wrap them),
-  e.g. ``error: no space left on device while writing out/metrics.json``;
-- exit 130, ``error: interrupted``: ``KeyboardInterrupt``;
-- exit 141, nothing printed: ``BrokenPipeError`` on stdout (``... | head``); stdout is
-  pointed at /dev/null so the interpreter's last flush does not fail again;
-- ``SystemExit`` (argparse): its code, after what argparse printed;
+- 2, ``error: <message>``: :class:`UsageError`, ``ConfigError`` and any other
+  ``ValueError`` raised in this project's code (bad arguments, values or inputs);
+- 1, ``error: <message>``: :class:`RunError` (folder, manifest and checkpoint faults) and
+  ``FloatingPointError`` (a non-finite loss);
+- 1, ``error: <errno meaning>[ while <doing>] <path>``: ``OSError``, also one found in the
+  cause chain or the message of another exception (orbax and TensorStore wrap them);
+- 130, ``error: interrupted``; 141, nothing printed: ``BrokenPipeError`` on stdout
+  (``... | head``); ``SystemExit`` (argparse): its code;
 - anything else is a bug and keeps its traceback, exit 1 (a ``ValueError`` raised inside
   JAX, orbax or NumPy included).
 
-``--debug`` anywhere in ``argv`` (removed before ``main`` sees it) or ``RECAPA_DEBUG=1``
-prints the traceback as well, with the same exit code. Warnings the run works around
-(:class:`RunWarning`, e.g. "checkpoint step 500 is corrupt; resuming from step 450") are
-one ``warning: <message>`` line each while :func:`run_cli` runs.
-
-This module imports nothing heavy (no JAX): every entry point imports it first.
-"""
+``--debug`` in ``argv`` or ``RECAPA_DEBUG=1`` prints the traceback too, same exit code.
+:class:`RunWarning` (a fault the run works around) prints as one ``warning:`` line.
+This module imports nothing heavy (no JAX): every entry point imports it first."""
 
 from __future__ import annotations
 

@@ -1,50 +1,36 @@
 """Rollouts of environments that step on the host (worker processes), policy in JAX.
 
-The MJX runner (:func:`recapa_jax.rollout.make_runner`) is one jitted ``lax.scan``; an
-environment that steps outside JAX (BabyAI's minigrid in worker processes) cannot be
-scanned. Here the same :class:`~recapa_jax.rollout.Policy` runs batched as one jitted
-``vmap`` per step, and a Python loop over steps alternates it with the host vector
-environment until every episode is done (or ``max_steps``)::
+An environment outside JAX (BabyAI's minigrid in worker processes) cannot be scanned like
+the MJX runner (:func:`recapa_jax.rollout.make_runner`): here the same
+:class:`~recapa_jax.rollout.Policy` runs as one jitted ``vmap`` per step, alternating in a
+Python loop with the host vector environment until every episode is done::
 
     runner = make_host_runner(make_venv, policy, max_steps)
     logs = runner(tasks, params, perturbation)      # StepLogs, NumPy leaves [N, T]
 
-``make_venv(tasks, perturbation) -> venv`` builds the host vector environment of the N
-tasks; the venv has ``reset() -> view``, ``step(actions [N]) -> (view, info)`` and
-``close()`` (:class:`recapa_jax.envs.babyai.BabyAIVecEnv` is one). The perturbation's
-degraded completion markers are the venv's business (``make_venv`` passes them on);
-error injection happens here. NumPy fields the runner reads:
+``make_venv(tasks, perturbation) -> venv`` (e.g. :class:`recapa_jax.envs.babyai.BabyAIVecEnv`,
+which handles the degraded markers) has ``reset() -> view``, ``step(actions [N]) -> (view,
+info)`` and ``close()``. The NumPy fields read:
 
 - ``view``: ``obs [N, O]``, ``t [N]``, ``prompt_tokens [N, Lp]``, ``subgoal_tokens
-  [N, S, Ls]``, ``num_subgoals [N]``, ``planner_subgoal [N]`` (the completion markers'
-  current subgoal, shown to the agent as ``AgentView.marker_subgoal``),
-  ``true_subgoal [N]``, ``done [N]``, ``success [N]``, ``acceptable [N, A]`` (actions
-  the oracle accepts), ``family [N, S]``, ``subgoal_done [N, S]``, ``flags [N, 5]``,
-  ``failure_tag [N]`` (the last four final once ``done``), optionally ``template
-  [N, S]`` (zeros when absent);
-- ``info`` (labels of the executed action): ``valid``, ``error_action``,
-  ``error_subgoal``, ``action_ok``, ``oracle_action`` (all [N]).
+  [N, S, Ls]``, ``num_subgoals [N]``, ``planner_subgoal [N]`` (the markers' subgoal, the
+  agent's ``marker_subgoal``), ``true_subgoal [N]``, ``done [N]``, ``success [N]``,
+  ``acceptable [N, A]`` (actions the oracle accepts), ``family [N, S]``, ``subgoal_done
+  [N, S]``, ``flags [N, 5]``, ``failure_tag [N]`` (the last four final once ``done``),
+  optionally ``template [N, S]``;
+- ``info`` (labels of the executed action, [N]): ``valid``, ``error_action``,
+  ``error_subgoal``, ``action_ok``, ``oracle_action``.
 
-Per step, inside the jitted function and per episode: ``act`` with key
-``split(fold_in(k_steps, t), 3)[0]``; error injection (with probability
-``perturbation.inject_prob``, and at step ``inject_step``, the executed action is
-replaced by a uniform draw among the actions the oracle does *not* accept there, marked
-``injected``; never when every action is acceptable); ``observe`` of the executed
-action; ``extras["decision_ok"] = acceptable[extras["decision_actions"]]`` when the
-policy logs ``decision_actions`` (the override ledger). Episode keys are
-``fold_in(key, task)`` for integer tasks [N] (``fold_in(key, i)`` otherwise), so an
-episode's draws do not depend on which other tasks run with it.
+Per step and episode, as in the MJX runner: ``act`` with key ``split(fold_in(k_steps, t),
+3)[0]``, error injection (a uniform draw among the actions the oracle does not accept,
+never when every action is acceptable), ``observe`` of the executed action, and
+``extras["decision_ok"]`` for a policy that logs ``decision_actions``. Episode keys are
+``fold_in(key, task)`` for integer tasks (``fold_in(key, i)`` otherwise), so an episode's
+draws do not depend on the other tasks. A privileged policy sees the view's numeric fields
+(:data:`PRIVILEGED_FIELDS`) instead of the :class:`~recapa_jax.rollout.AgentView`.
 
-A privileged policy (``Policy.privileged``: an oracle, a scripted test policy) sees the
-whole view (a dict of the numeric fields above, ``oracle_action`` included) instead of
-the :class:`~recapa_jax.rollout.AgentView`.
-
-Compilation: :func:`compile_policy` jits ``init`` and the step once per policy
-structure (count checked by :func:`recapa_jax.tracing.count_traces`); the parameters
-and the perturbation are arguments, so one compile serves every checkpoint, seed,
-correction calibration and regime of one shape and one N. Pass a :class:`HostPolicy`
-to :func:`make_host_runner` to share it between runners.
-"""
+:func:`compile_policy` jits ``init`` and the step once per policy structure (parameters
+and perturbation are arguments); pass its :class:`HostPolicy` to share it between runners."""
 
 from __future__ import annotations
 

@@ -1,25 +1,10 @@
 """What a run is: demonstrations -> held-out split -> stage 1 + stage 2 training ->
 offline accuracies -> evaluation rollouts with the correction on, off (and per tier) on
-the same tasks -> summaries, metrics, results folder.
-
-Entry points (``experiments/``) only parse arguments and call these functions; the
-suite (:mod:`recapa_jax.suites`) supplies what is benchmark-specific. The pieces:
-
-- :func:`held_out_split`          the last tenth of the demonstrations is held out
-- :func:`validation_split`        a seeded ``train.val_fraction`` of the rest validates
-                                  stage 2 (early stopping), never trained on
-- :func:`resolve_correction`      fill a correction's data-derived values (HIRO interval)
-- :func:`evaluation_runs`         the named corrections a run evaluates
-- :func:`check_switch_on_rollouts` the fitted subgoal switch kept or turned off per
-                                  regime by the policy's own calibration rollouts
-- :func:`train_model`             stage 1 + stage 2 (resumes from ``workdir``), then the
-                                  on-policy fine-tuning if configured
-- :func:`evaluate`                one compiled runner per model shape and correction,
-                                  with the parameters as an argument
-- :func:`episode_metrics`         EPR / PAC from the padded rollout arrays
-- :func:`run_summary`             success summary and metrics of one evaluation
-- :func:`run_main_job`            the main job, writing its results folder
-"""
+the same tasks -> summaries, metrics, results folder (:func:`run_main_job`; over seeds
+:func:`run_seeds`). The entry points (``experiments/``) only parse arguments and call these
+functions, and the ablation sweep (:mod:`recapa_jax.sweep`) composes the same pieces
+(:func:`train_model`, :func:`fit_correction`, :func:`evaluate`, :func:`run_summary`); the
+suite (:mod:`recapa_jax.suites`) supplies what is benchmark-specific."""
 
 from __future__ import annotations
 

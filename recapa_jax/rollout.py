@@ -7,33 +7,21 @@ A :class:`Policy` is a triple of pure functions of the policy's parameters::
     observe(params, carry, view, executed) -> carry         # optional: sees the executed
                                                             # action (after injection)
 
-where ``view`` is the :class:`AgentView` of the step: what an agent may see (the
-observation, the step index, the task's prompt and subgoal texts, and the planner's
-completion markers), never the simulator state. A privileged policy (the oracle, a
-scripted test policy) sets ``privileged=True`` and gets the environment state instead;
-a plain ``(init(key, state), act(carry, state, key)[, observe])`` tuple is such a
-policy without parameters.
+``view`` is the step's :class:`AgentView` (what an agent may see, never the simulator
+state); a privileged policy (the oracle, a scripted test policy) sets ``privileged=True``
+and gets the environment state; a plain ``(init(key, state), act(carry, state, key)[,
+observe])`` tuple is such a policy without parameters. ``extras``: per-step arrays the
+policy wants logged (the correction's decisions).
 
-The parameters are an *argument* of the compiled runner (:func:`make_runner` returns
-``run(keys, params)``), so one compilation serves every checkpoint, seed and variant
-of one model shape. ``extras`` is a dict of per-step arrays the policy wants logged
-(the inference correction logs its decisions there); ``run`` returns a :class:`StepLogs`
-with a leading [N, T].
+The parameters and the :class:`Perturbation` are arguments of the compiled runner
+(:func:`make_runner`), so one compilation serves every checkpoint, seed, variant and
+regime of one model shape. Per-step keys are ``fold_in(key, t)``: the same seeds and
+policy give the same logs.
 
-Perturbations (:class:`Perturbation`, for studying recovery): controlled error injection
-(with probability ``inject_prob`` per step, and/or at step ``inject_step``, the executed
-action is replaced by a uniformly drawn action the oracle does *not* accept there, and
-the step is marked ``injected``) and degraded completion markers (dropped or delayed).
-Per-step keys come from ``fold_in(key, t)``, so the same seeds and the same policy give
-the same logs.
-
-Data parallelism: with a 1-D device ``mesh`` (``recapa_jax.train.sharding.make_mesh``),
-:func:`make_runner` splits the env axis N of the keys and of every log leaf over the
-mesh's devices; whatever the policy closes over (its parameters) is replicated. Episodes
-are independent, so no collective runs: each device's block of logs is bitwise what the
-one-device runner gives for that block of keys. Against one unsplit batch, discrete logs
-are equal and a few floats may differ by an ulp (XLA's CPU code depends on the batch size).
-"""
+With a 1-D device ``mesh`` the env axis N of the keys and of every log leaf is split over
+its devices and the parameters replicated. Episodes are independent (no collective), so
+each device's block is bitwise the one-device runner's for those keys; against one unsplit
+batch a few floats may differ by an ulp (XLA's CPU code depends on the batch size)."""
 
 from __future__ import annotations
 

@@ -1,22 +1,16 @@
 """Variants x seeds: the paper's ablation tables as one resumable sweep.
 
-Per seed, the expert demonstrations are generated once and shared by every variant, and
-the evaluation tasks are the main job's (:func:`recapa_jax.suites.household.eval_tasks`)
-for every variant. Variants with identical training (equal
-:func:`~recapa_jax.variants.training_key`: HPCC-Full, Alignment-Full, joint, Only
-Prediction, ...) train once per seed and process; variants with identical training and
-evaluation (equal :func:`~recapa_jax.variants.evaluation_key`) evaluate once. The
-evaluation runner is compiled once per model shape and correction and takes the
-parameters as an argument, so seeds reuse it.
+Per seed, the demonstrations are generated once for every variant and the evaluation
+tasks are the main job's. Variants with equal :func:`~recapa_jax.variants.training_key`
+train once per seed; with equal :func:`~recapa_jax.variants.evaluation_key` they evaluate
+once; the compiled evaluation runner takes the parameters, so seeds reuse it.
 
-Resumable: ``<out>/runs/<variant>_seed<seed>.json`` marks a finished pair and is never
-recomputed (training checkpoints go to ``<out>/train/``).
+Resumable: ``<out>/runs/<variant>_seed<seed>.json`` marks a finished pair, never
+recomputed (training checkpoints in ``<out>/train/``).
 
-PPO (``ppo``) trains brax PPO on the same environment with the shaped reward and the task
-in the observation, with a step budget equal to the environment steps in the training
-demonstrations (brax rounds it up to whole training steps; both numbers are in the run's
-JSON), and is evaluated on the same evaluation tasks.
-"""
+PPO (``ppo``) trains brax PPO on the same environment (shaped reward, the task in the
+observation) for as many environment steps as the training demonstrations hold (brax
+rounds up to whole training steps; both numbers are in the run's JSON)."""
 
 from __future__ import annotations
 

@@ -3,21 +3,14 @@
 A :class:`Variant` names one row of one of the paper's ablation tables (Table 5: HPCC
 levels, alignment and baselines; Appendix C: layer ablation, coupling strategy,
 prediction and reflection) and is a function ``ExperimentConfig -> ExperimentConfig``
-(:meth:`Variant.apply`) that changes only what its name says: model, loss or train
-fields for the training side, correction fields for the inference side. ``kind`` says
-how the pipeline runs it: ``"recapa"`` (trained by :func:`recapa_jax.train.loop.train`,
-evaluated with the ReCAPA policy) or ``"ppo"`` (brax PPO, :mod:`recapa_jax.baselines.ppo`).
+(:meth:`Variant.apply`) that changes only what its name says. ``kind``: ``"recapa"``
+(trained and evaluated as ReCAPA) or ``"ppo"`` (brax PPO, :mod:`recapa_jax.baselines.ppo`).
 
-:func:`recapa_jax.config.build_config` applies a variant after the preset and the
-user's overrides and before the overrides again, so a user override always wins.
-
-:data:`GROUPS` lists the variants of each table in the paper's row order; :func:`resolve`
-turns a command-line selection (``all``, a group name, or a comma list of names) into
-names, failing loudly on unknown ones; :func:`config_diff` says which fields a variant
-changes. Several rows are the full model under another table's name (HPCC-Full,
-Alignment-Full, joint coupling, Full HPCC, ReCAPA): they have equal configs, so
-:func:`evaluation_key` is equal and a runner computes them once.
-"""
+:data:`GROUPS` lists each table's variants in the paper's row order; :func:`resolve` turns
+a command-line selection (``all``, a group, or a comma list) into names; :func:`config_diff`
+says which fields a variant changes. Rows that are the full model under another table's
+name (HPCC-Full, Alignment-Full, joint, Full HPCC, ReCAPA) have equal
+:func:`evaluation_key`, so a sweep computes them once."""
 
 from __future__ import annotations
 

@@ -1,14 +1,13 @@
-"""Task suites as the pipeline sees them: one adapter per benchmark.
+"""Task suites as the pipeline sees them: one adapter module per benchmark.
 
 A suite turns an :class:`~recapa_jax.config.ExperimentConfig` into what the pipeline
-needs, whatever the benchmark: the model's data-dependent sizes (:meth:`resolve`), expert
-demonstrations as :class:`~recapa_jax.episodes.Episodes`, the hard-negative
-generator, the evaluation tasks, a compiled evaluator ``(params, tasks) -> StepLogs`` for
-a model and a correction, and the success summary of its logs. The pipeline and the
-reporting are written against this interface only.
+needs: the model's data-dependent sizes (``resolve``), expert demonstrations as
+:class:`~recapa_jax.episodes.Episodes`, the hard-negative generator, the evaluation tasks,
+a compiled ``evaluator(cfg, model, correction, mesh)(params, tasks) -> StepLogs`` and the
+success summary of its logs. The pipeline and the reporting use this interface only.
 
-- ``household``: the MJX household-rearrangement suite (:mod:`.household`).
-"""
+- ``household``: the MJX household-rearrangement suite (:mod:`.household`);
+- ``babyai``: any BabyAI level through minigrid, stepped on the host (:mod:`.babyai`)."""
 
 from __future__ import annotations
 
