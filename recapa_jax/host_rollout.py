@@ -195,73 +195,70 @@ def make_host_runner(
 
     def run(tasks, params=None, perturbation=None, key=None):
         pert = default_pert if perturbation is None else perturbation.validate()
-        pert_arrays = pert.as_arrays()
         keys = episode_keys(default_key if key is None else key, tasks)
-        timing = {"policy_s": 0.0, "env_s": 0.0, "total_s": 0.0}
         start = time.perf_counter()
         with make_venv(tasks, pert) as venv:
-            view = venv.reset()
-            n = int(np.asarray(view["obs"]).shape[0])
-            if keys.shape[0] != n:
-                raise ValueError(f"{keys.shape[0]} tasks but the environment has {n} episodes")
-            carry = hp.init(params, keys, see(view))
-            steps = []
             bar = tqdm(total=int(max_steps), desc=desc, unit="step", disable=not progress)
             try:
-                for t in range(int(max_steps)):
-                    done = np.asarray(view["done"], bool)
-                    if done.all():
-                        break
-                    t0 = time.perf_counter()
-                    out = hp.step(
-                        params,
-                        pert_arrays,
-                        carry,
-                        see(view),
-                        jnp.asarray(view["acceptable"], bool),
-                        jnp.asarray(done),
-                        keys,
-                        jnp.int32(t),
-                    )
-                    action, executed, injected, carry, extras = out
-                    action, executed, injected, extras = jax.device_get(
-                        (action, executed, injected, extras)
-                    )
-                    t1 = time.perf_counter()
-                    new_view, info = venv.step(np.asarray(executed, np.int32))
-                    t2 = time.perf_counter()
-                    timing["policy_s"] += t1 - t0
-                    timing["env_s"] += t2 - t1
-                    valid = np.asarray(info["valid"], bool)
-                    steps.append(
-                        dict(
-                            obs=np.asarray(view["obs"], np.float32),
-                            action=np.asarray(action, np.int32),
-                            executed=np.asarray(executed, np.int32),
-                            injected=np.asarray(injected, bool) & valid,
-                            valid=valid,
-                            error_action=np.asarray(info["error_action"], bool) & valid,
-                            error_subgoal=np.asarray(info["error_subgoal"], bool) & valid,
-                            action_ok=np.asarray(info["action_ok"], bool) & valid,
-                            oracle_action=np.asarray(info["oracle_action"], np.int32),
-                            subgoal=np.asarray(view["true_subgoal"], np.int32),
-                            marker_subgoal=np.asarray(view["planner_subgoal"], np.int32),
-                            extras=extras,
-                        )
-                    )
-                    view = new_view
-                    bar.update(1)
-                    bar.set_postfix(running=int((~np.asarray(view["done"], bool)).sum()))
+                steps, view, timing = _steps(venv, hp, see, params, pert, keys, max_steps, bar)
             finally:
                 bar.close()
         timing["total_s"] = time.perf_counter() - start
         run.last_timing = {**timing, "steps": len(steps)}
-        return _assemble(steps, view, n)
+        return _assemble(steps, view, int(keys.shape[0]))
 
     run.trace_count = hp.trace_count
     run.last_timing = None
     run.policy = hp
     return run
+
+
+def _steps(venv, hp: HostPolicy, see, params, pert, keys, max_steps: int, bar):
+    """Step ``venv`` with the policy until every episode is done or ``max_steps``.
+    -> ([per-step log dicts], the final view, policy / environment seconds)."""
+    view = venv.reset()
+    n = int(np.asarray(view["obs"]).shape[0])
+    if keys.shape[0] != n:
+        raise ValueError(f"{keys.shape[0]} tasks but the environment has {n} episodes")
+    pert_arrays = pert.as_arrays()
+    carry = hp.init(params, keys, see(view))
+    steps, timing = [], {"policy_s": 0.0, "env_s": 0.0, "total_s": 0.0}
+    for t in range(int(max_steps)):
+        done = np.asarray(view["done"], bool)
+        if done.all():
+            break
+        t0 = time.perf_counter()
+        acceptable = jnp.asarray(view["acceptable"], bool)
+        out = hp.step(
+            params, pert_arrays, carry, see(view), acceptable, jnp.asarray(done), keys, jnp.int32(t)
+        )
+        action, executed, injected, carry, extras = out
+        action, executed, injected, extras = jax.device_get((action, executed, injected, extras))
+        t1 = time.perf_counter()
+        new_view, info = venv.step(np.asarray(executed, np.int32))
+        timing["policy_s"] += t1 - t0
+        timing["env_s"] += time.perf_counter() - t1
+        valid = np.asarray(info["valid"], bool)
+        steps.append(
+            dict(
+                obs=np.asarray(view["obs"], np.float32),
+                action=np.asarray(action, np.int32),
+                executed=np.asarray(executed, np.int32),
+                injected=np.asarray(injected, bool) & valid,
+                valid=valid,
+                error_action=np.asarray(info["error_action"], bool) & valid,
+                error_subgoal=np.asarray(info["error_subgoal"], bool) & valid,
+                action_ok=np.asarray(info["action_ok"], bool) & valid,
+                oracle_action=np.asarray(info["oracle_action"], np.int32),
+                subgoal=np.asarray(view["true_subgoal"], np.int32),
+                marker_subgoal=np.asarray(view["planner_subgoal"], np.int32),
+                extras=extras,
+            )
+        )
+        view = new_view
+        bar.update(1)
+        bar.set_postfix(running=int((~np.asarray(view["done"], bool)).sum()))
+    return steps, view, timing
 
 
 def _assemble(steps: list[dict], final: dict, n: int) -> StepLogs:

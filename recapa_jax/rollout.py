@@ -237,32 +237,10 @@ def _wrong_action(env, acceptable, key):
     return jax.random.choice(key, env.num_actions, p=p / p.sum()).astype(jnp.int32)
 
 
-def make_runner(
-    env,
-    policy,
-    num_steps: int,
-    perturbation: Perturbation = Perturbation(),
-    mesh: Mesh | None = None,
-    view_fn: Callable[..., AgentView] = household_view,
-    max_traces: int = 1,
-):
-    """A jitted ``run(keys [N, 2], params=None, perturbation=None) -> StepLogs``.
-
-    ``params`` and ``perturbation`` (default: the one given here) are arguments of the
-    compiled program: checkpoints, seeds, variants of one model shape and every
-    perturbation regime share one compilation; a runner traced more than ``max_traces``
-    times raises :class:`~recapa_jax.tracing.RetraceError` and ``run.trace_count()``
-    reports the count. ``view_fn(state, reported)`` builds the policy's
-    :class:`AgentView`. If the policy's ``extras`` hold ``decision_actions`` [P] (its
-    intermediate choices), the logs get ``extras["decision_ok"]`` [P]: whether the oracle
-    accepts each (the override ledger). With ``mesh`` (1-D, e.g. the ``data`` mesh of
-    ``make_mesh``) the keys and every leaf of the logs are split along N over its devices
-    and the parameters are replicated; N must then be a multiple of the device count
-    (``run`` raises ValueError otherwise).
-    """
-    pol = as_policy(policy)
+def _episode_fn(env, pol: Policy, num_steps: int, view_fn: Callable[..., AgentView]):
+    """``one_episode(params, perturbation, key) -> StepLogs`` (unbatched) of
+    :func:`make_runner`."""
     observe = pol.observe or (lambda p, c, v, a: c)
-    default_pert = perturbation.validate().as_arrays()
 
     def see(state, reported):
         return state if pol.privileged else view_fn(state, reported)
@@ -330,6 +308,35 @@ def make_runner(
         )
         return StepLogs(**logs, **episode)
 
+    return one_episode
+
+
+def make_runner(
+    env,
+    policy,
+    num_steps: int,
+    perturbation: Perturbation = Perturbation(),
+    mesh: Mesh | None = None,
+    view_fn: Callable[..., AgentView] = household_view,
+    max_traces: int = 1,
+):
+    """A jitted ``run(keys [N, 2], params=None, perturbation=None) -> StepLogs``.
+
+    ``params`` and ``perturbation`` (default: the one given here) are arguments of the
+    compiled program: checkpoints, seeds, variants of one model shape and every
+    perturbation regime share one compilation; a runner traced more than ``max_traces``
+    times raises :class:`~recapa_jax.tracing.RetraceError` and ``run.trace_count()``
+    reports the count. ``view_fn(state, reported)`` builds the policy's
+    :class:`AgentView`. If the policy's ``extras`` hold ``decision_actions`` [P] (its
+    intermediate choices), the logs get ``extras["decision_ok"]`` [P]: whether the oracle
+    accepts each (the override ledger). With ``mesh`` (1-D, e.g. the ``data`` mesh of
+    ``make_mesh``) the keys and every leaf of the logs are split along N over its devices
+    and the parameters are replicated; N must then be a multiple of the device count
+    (``run`` raises ValueError otherwise).
+    """
+    pol = as_policy(policy)
+    default_pert = perturbation.validate().as_arrays()
+    one_episode = _episode_fn(env, pol, num_steps, view_fn)
     batched = count_traces(jax.vmap(one_episode, in_axes=(None, None, 0)), max_traces, "rollout")
     if mesh is None:
         jitted = jax.jit(batched)

@@ -125,114 +125,111 @@ _NO_TRAJ = _both(_model(use_trajectory_level=False), _loss(alignment="none"))
 _NO_PRED = _loss(use_prediction=False)
 
 
-def _variants() -> dict[str, Variant]:
-    V = Variant
-    rows = [
-        V("full", "ReCAPA (full)", None, _keep),
-        # Table 5 (top) + Appendix C layer ablation (Table 7)
-        V(
-            "wo_hpcc",
-            "w/o-HPCC",
-            "levels",
-            _both(
-                _model(use_subgoal_level=False, use_trajectory_level=False),
-                _loss(alignment="none", use_prediction=False),
-            ),
+V = Variant
+# the registry in the paper's row order
+_ROWS = (
+    V("full", "ReCAPA (full)", None, _keep),
+    # Table 5 (top) + Appendix C layer ablation (Table 7)
+    V(
+        "wo_hpcc",
+        "w/o-HPCC",
+        "levels",
+        _both(
+            _model(use_subgoal_level=False, use_trajectory_level=False),
+            _loss(alignment="none", use_prediction=False),
         ),
-        V("hpcc_as", "HPCC-AS", "levels", _NO_TRAJ),
-        V("hpcc_at", "HPCC-AT", "levels", _NO_SUBGOAL),
-        V("hpcc_st", "HPCC-ST", "levels", _model(use_action_level=False)),
-        V("wo_subgoal_level", "w/o Subgoal-Level", "levels", _NO_SUBGOAL),
-        V("wo_trajectory_level", "w/o Trajectory-Level", "levels", _NO_TRAJ),
-        V(
-            "flat_head",
-            "FlatHead",
-            "levels",
-            _both(
-                _model(flat_head=True, use_subgoal_level=False, use_trajectory_level=False),
-                _loss(alignment="none", use_prediction=False),
-            ),
+    ),
+    V("hpcc_as", "HPCC-AS", "levels", _NO_TRAJ),
+    V("hpcc_at", "HPCC-AT", "levels", _NO_SUBGOAL),
+    V("hpcc_st", "HPCC-ST", "levels", _model(use_action_level=False)),
+    V("wo_subgoal_level", "w/o Subgoal-Level", "levels", _NO_SUBGOAL),
+    V("wo_trajectory_level", "w/o Trajectory-Level", "levels", _NO_TRAJ),
+    V(
+        "flat_head",
+        "FlatHead",
+        "levels",
+        _both(
+            _model(flat_head=True, use_subgoal_level=False, use_trajectory_level=False),
+            _loss(alignment="none", use_prediction=False),
         ),
-        V("hpcc_full", "HPCC-Full", "levels", _keep),
-        # Table 5 (bottom)
-        V("wo_alignment", "w/o-Alignment", "alignment", _loss(alignment="none", use_score=False)),
-        V("sinkhorn_only", "Sinkhorn", "alignment", _loss(use_score=False)),
-        V("score_field_only", "Score-field", "alignment", _loss(alignment="none")),
-        V("kl_score_field", "KL + score-field", "alignment", _loss(alignment="kl")),
-        V("alignment_full", "Alignment-Full", "alignment", _keep),
-        # Appendix C coupling strategy (Table 8)
-        V(
-            "separate_bottomup",
-            "Separate-BottomUp",
-            "coupling",
-            _separate(("action", "subgoal", "trajectory")),
-        ),
-        V(
-            "separate_parallel",
-            "Separate-Parallel",
-            "coupling",
-            _model(stop_gradient_between_levels=True),
-        ),
-        V(
-            "separate_topdown",
-            "Separate-TopDown",
-            "coupling",
-            _separate(("trajectory", "subgoal", "action")),
-        ),
-        V("frozen_traj_level", "Frozen Traj-Level", "coupling", _frozen_trajectory),
-        V("joint", "ReCAPA (joint)", "coupling", _keep),
-        # Appendix C prediction and reflection (Table 9)
-        V(
-            "wo_pred_and_refl",
-            "w/o pred and refl",
-            "prediction",
-            _both(_NO_PRED, _correction_off),
-        ),
-        V("only_pred", "Only Prediction (no refl)", "prediction", _correction_off),
-        V("only_refl", "Only Reflection (no pred)", "prediction", _NO_PRED),
-        V("full_hpcc", "Full HPCC (pred + refl)", "prediction", _keep),
-        # Table 5 baselines, with ReCAPA as the reference row
-        V("ppo", "PPO", "baselines", _keep, kind="ppo"),
-        V("hiro", "HIRO", "baselines", _hiro),
-        V("recapa", "ReCAPA", "baselines", _keep),
-        # the correction's fixes: each one undone, and one step beyond the paper
-        V(
-            "paper_correction",
-            "Paper correction: trainable nu, window off by one step, no ranking, hand-set",
-            "correction",
-            _PAPER_CORRECTION,
-        ),
-        V(
-            "nu_frozen",
-            "nu from a frozen text encoder (vs stop-gradient)",
-            "correction",
-            _model(prompt_tokens="frozen"),
-        ),
-        V("paper_losses", "No ranking losses (the paper's loss)", "correction", _NO_RANKING),
-        V(
-            "uncalibrated",
-            "Hand-set thresholds, no gates (the paper's numbers)",
-            "correction",
-            _correction(calibrate=False),
-        ),
-        V(
-            "on_policy_scores",
-            "Scores fine-tuned on the policy's own states (beyond paper)",
-            "correction",
-            _train(on_policy_rounds=1),
-            paper=False,
-        ),
-        V("correction_full", "ReCAPA with every fix", "correction", _keep),
-    ]
-    return {v.name: v for v in rows}
-
-
-VARIANTS: dict[str, Variant] = _variants()
+    ),
+    V("hpcc_full", "HPCC-Full", "levels", _keep),
+    # Table 5 (bottom)
+    V("wo_alignment", "w/o-Alignment", "alignment", _loss(alignment="none", use_score=False)),
+    V("sinkhorn_only", "Sinkhorn", "alignment", _loss(use_score=False)),
+    V("score_field_only", "Score-field", "alignment", _loss(alignment="none")),
+    V("kl_score_field", "KL + score-field", "alignment", _loss(alignment="kl")),
+    V("alignment_full", "Alignment-Full", "alignment", _keep),
+    # Appendix C coupling strategy (Table 8)
+    V(
+        "separate_bottomup",
+        "Separate-BottomUp",
+        "coupling",
+        _separate(("action", "subgoal", "trajectory")),
+    ),
+    V(
+        "separate_parallel",
+        "Separate-Parallel",
+        "coupling",
+        _model(stop_gradient_between_levels=True),
+    ),
+    V(
+        "separate_topdown",
+        "Separate-TopDown",
+        "coupling",
+        _separate(("trajectory", "subgoal", "action")),
+    ),
+    V("frozen_traj_level", "Frozen Traj-Level", "coupling", _frozen_trajectory),
+    V("joint", "ReCAPA (joint)", "coupling", _keep),
+    # Appendix C prediction and reflection (Table 9)
+    V(
+        "wo_pred_and_refl",
+        "w/o pred and refl",
+        "prediction",
+        _both(_NO_PRED, _correction_off),
+    ),
+    V("only_pred", "Only Prediction (no refl)", "prediction", _correction_off),
+    V("only_refl", "Only Reflection (no pred)", "prediction", _NO_PRED),
+    V("full_hpcc", "Full HPCC (pred + refl)", "prediction", _keep),
+    # Table 5 baselines, with ReCAPA as the reference row
+    V("ppo", "PPO", "baselines", _keep, kind="ppo"),
+    V("hiro", "HIRO", "baselines", _hiro),
+    V("recapa", "ReCAPA", "baselines", _keep),
+    # the correction's fixes: each one undone, and one step beyond the paper
+    V(
+        "paper_correction",
+        "Paper correction: trainable nu, window off by one step, no ranking, hand-set",
+        "correction",
+        _PAPER_CORRECTION,
+    ),
+    V(
+        "nu_frozen",
+        "nu from a frozen text encoder (vs stop-gradient)",
+        "correction",
+        _model(prompt_tokens="frozen"),
+    ),
+    V("paper_losses", "No ranking losses (the paper's loss)", "correction", _NO_RANKING),
+    V(
+        "uncalibrated",
+        "Hand-set thresholds, no gates (the paper's numbers)",
+        "correction",
+        _correction(calibrate=False),
+    ),
+    V(
+        "on_policy_scores",
+        "Scores fine-tuned on the policy's own states (beyond paper)",
+        "correction",
+        _train(on_policy_rounds=1),
+        paper=False,
+    ),
+    V("correction_full", "ReCAPA with every fix", "correction", _keep),
+)
+VARIANTS: dict[str, Variant] = {v.name: v for v in _ROWS}
 GROUPS: dict[str, list[str]] = {}
 for _v in VARIANTS.values():
     if _v.group is not None:
         GROUPS.setdefault(_v.group, []).append(_v.name)
-del _v
+del _v, V
 # the full model's row of each table: what a variant's paired difference is against
 GROUP_REFERENCE = {
     "levels": "hpcc_full",
