@@ -19,7 +19,7 @@ import numpy as np
 from recapa_jax import metrics as M
 from recapa_jax import suites
 from recapa_jax.envs.tasks import episode_family
-from recapa_jax.reporting.tables import fmt
+from recapa_jax.reporting.tables import fmt, ledger_cells, row
 
 EPR_KS = tuple(range(1, 11))
 PAC_WINDOW = "5"
@@ -165,38 +165,23 @@ def seeds_report(arrays: dict, ledgers: dict, seeds: list, cfg, resamples: int =
             reg[name]["ledger"] = _sum_ledgers(ledgers.get(regime, {}).get(name, {}))
         summary["regimes"][regime] = reg
         runs = list(reg)
-        lines += [f"## Regime: {regime}", ""]
-        lines.append("| | " + " | ".join(runs) + " |")
+        lines += [f"## Regime: {regime}", "", "| | " + " | ".join(runs) + " |"]
         lines.append("|---|" + "---|" * len(runs))
-
-        def row(label, cells, lines=lines):
-            lines.append(f"| {label} | " + " | ".join(cells) + " |")
-
-        row("success rate", [fmt(reg[r]["success_rate"]) for r in runs])
-        row(
-            "SR minus correction_off (paired)",
-            [fmt(reg[r].get("sr_minus_reference")) if r != "correction_off" else "-" for r in runs],
-        )
-        hs = sorted({h for r in runs for h in reg[r]["sr_by_horizon"]}, key=int)
-        for h in hs:
-            row(f"SR, horizon {h}", [fmt(reg[r]["sr_by_horizon"].get(h)) for r in runs])
+        lines.append(row("success rate", [fmt(reg[r]["success_rate"]) for r in runs]))
+        paired = [fmt(reg[r].get("sr_minus_reference")) for r in runs]
+        paired = ["-" if r == "correction_off" else c for r, c in zip(runs, paired, strict=True)]
+        lines.append(row("SR minus correction_off (paired)", paired))
+        for h in sorted({h for r in runs for h in reg[r]["sr_by_horizon"]}, key=int):
+            lines.append(
+                row(f"SR, horizon {h}", [fmt(reg[r]["sr_by_horizon"].get(h)) for r in runs])
+            )
         for lv, ks in (("action", ("1", "3", "10")), ("subgoal", ("1", "3"))):
             for k in ks:
-                row(f"EPR_{k} ({lv})", [fmt(reg[r][f"epr_{lv}"][k]) for r in runs])
-            row(f"AUC-PAC_5 ({lv})", [fmt(reg[r][f"auc_pac5_{lv}"]) for r in runs])
-        cells = []
-        for r in runs:
-            d = reg[r]["ledger"].get("all_tiers")
-            if not d or not d["overrides"]:
-                cells.append("-")
-            else:
-                pct = 100 * d["breaks_rate"]
-                cells.append(f"{d['overrides']} / {d['fixes']} / {d['breaks']} ({pct:.2f}%)")
-        row("overrides / fixes / breaks (harmful % of steps)", cells)
-        cells = []
-        for r in runs:
-            d = reg[r]["ledger"].get("subgoal")
-            cells.append("-" if not d else f"{d['similarity_switches']} / {d['premature']}")
-        row("similarity switches / premature", cells)
+                lines.append(row(f"EPR_{k} ({lv})", [fmt(reg[r][f"epr_{lv}"][k]) for r in runs]))
+            lines.append(row(f"AUC-PAC_5 ({lv})", [fmt(reg[r][f"auc_pac5_{lv}"]) for r in runs]))
+        summed = {r: reg[r]["ledger"] for r in runs}
+        cells = ledger_cells(summed, runs, "all_tiers", harmful_pct=True)
+        lines.append(row("overrides / fixes / breaks (harmful % of steps)", cells))
+        lines.append(row("similarity switches / premature", ledger_cells(summed, runs, "subgoal")))
         lines.append("")
     return summary, "\n".join(lines)

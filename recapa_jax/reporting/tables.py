@@ -18,57 +18,60 @@ def fmt(d, digits: int = 3) -> str:
     return f"{v:.{digits}f} [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
 
 
-def _row(label: str, cells) -> str:
+def row(label: str, cells) -> str:
     return f"| {label} | " + " | ".join(cells) + " |"
+
+
+def ledger_cells(ledgers: dict, runs, tier: str, harmful_pct: bool = False) -> list[str]:
+    """Per run, a tier's override ledger as ``overrides / fixes / breaks`` (and the breaks
+    in % of steps with ``harmful_pct``), the subgoal tier's as ``similarity switches /
+    premature``; ``-`` when it has none."""
+    cells = []
+    for r in runs:
+        d = ledgers.get(r, {}).get(tier)
+        if tier == "subgoal":
+            cells.append("-" if not d else f"{d['similarity_switches']} / {d['premature']}")
+        elif not d or not d["overrides"]:
+            cells.append("-")
+        else:
+            pct = f" ({100 * d['breaks_rate']:.2f}%)" if harmful_pct else ""
+            cells.append(f"{d['overrides']} / {d['fixes']} / {d['breaks']}{pct}")
+    return cells
 
 
 def _run_table(summ: dict, mets: dict, paired: dict, ledger: dict) -> list[str]:
     """One regime's table: runs as columns."""
     runs = list(summ)
     lines = ["| | " + " | ".join(runs) + " |", "|---|" + "---|" * len(runs)]
-    lines.append(_row("success rate", (fmt(summ[r]["overall"]) for r in runs)))
+    lines.append(row("success rate", (fmt(summ[r]["overall"]) for r in runs)))
     lines.append(
-        _row(
+        row(
             "SR minus correction_off (paired)",
             ("-" if r == "correction_off" else fmt(paired.get(r)) for r in runs),
         )
     )
     for split in ("seen", "held_out"):
         lines.append(
-            _row(f"SR, {split} templates", (fmt(summ[r]["by_template"][split]) for r in runs))
+            row(f"SR, {split} templates", (fmt(summ[r]["by_template"][split]) for r in runs))
         )
     fams = sorted({f for r in runs for f in summ[r]["by_family"]})
     for f in fams:
-        lines.append(_row(f"SR, {f}", (fmt(summ[r]["by_family"].get(f)) for r in runs)))
+        lines.append(row(f"SR, {f}", (fmt(summ[r]["by_family"].get(f)) for r in runs)))
     hs = sorted({h for r in runs for h in summ[r]["by_horizon"]}, key=int)
     for h in hs:
-        lines.append(_row(f"SR, horizon {h}", (fmt(summ[r]["by_horizon"].get(h)) for r in runs)))
+        lines.append(row(f"SR, horizon {h}", (fmt(summ[r]["by_horizon"].get(h)) for r in runs)))
     for level in ("action", "subgoal"):
         for k in ("1", "3", "5", "10"):
             cells = (fmt(mets[r][level]["epr"].get(k)) for r in runs)
-            lines.append(_row(f"EPR_{k} ({level})", cells))
-        lines.append(_row(f"PAC slope ({level})", (fmt(mets[r][level]["pac_slope"]) for r in runs)))
+            lines.append(row(f"EPR_{k} ({level})", cells))
+        lines.append(row(f"PAC slope ({level})", (fmt(mets[r][level]["pac_slope"]) for r in runs)))
         cells = (fmt(mets[r][level]["auc_pac"].get("5")) for r in runs)
-        lines.append(_row(f"AUC-PAC_5 ({level})", cells))
+        lines.append(row(f"AUC-PAC_5 ({level})", cells))
     for tier in ("all_tiers", "action", "trajectory"):
-        cells = []
-        for r in runs:
-            d = ledger.get(r, {}).get(tier)
-            cells.append(
-                "-"
-                if not d or not d["overrides"]
-                else f"{d['overrides']} / {d['fixes']} / {d['breaks']}"
-            )
-        lines.append(_row(f"overrides / fixes / breaks ({tier})", cells))
-    cells = []
-    for r in runs:
-        d = ledger.get(r, {}).get("subgoal")
-        cells.append("-" if not d else f"{d['similarity_switches']} / {d['premature']}")
-    lines.append(_row("similarity switches / premature", cells))
+        lines.append(row(f"overrides / fixes / breaks ({tier})", ledger_cells(ledger, runs, tier)))
+    lines.append(row("similarity switches / premature", ledger_cells(ledger, runs, "subgoal")))
     for tag in summ[runs[0]]["failure_taxonomy"]:
-        lines.append(
-            _row(f"failures: {tag}", (str(summ[r]["failure_taxonomy"][tag]) for r in runs))
-        )
+        lines.append(row(f"failures: {tag}", (str(summ[r]["failure_taxonomy"][tag]) for r in runs)))
     return lines
 
 
@@ -149,6 +152,6 @@ def ablation_markdown(groups: dict, summary: dict, labels: dict, titles: dict, c
         for n in names:
             a = summary[n]
             cells = [str(len(a["seeds"]))] + [fmt(fn(a)) for _, fn in columns]
-            lines.append(_row(labels[n], cells))
+            lines.append(row(labels[n], cells))
         lines.append("")
     return "\n".join(lines)

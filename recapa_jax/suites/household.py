@@ -56,17 +56,22 @@ def eval_env_config(cfg):
     return dataclasses.replace(cfg.env, templates=cfg.eval.templates)
 
 
-def demonstrations(cfg, progress: bool = True):
-    """``cfg.data.demos`` oracle episodes (seed ``cfg.seed``) -> Episodes (NumPy), cached
-    in :func:`~recapa_jax.data.demos.cache_dir`."""
+def _oracle_episodes(cfg, count: int, seed: int, progress: bool):
+    """``count`` oracle episodes of the training tasks (reset keys of ``seed``) ->
+    Episodes (NumPy), cached in :func:`~recapa_jax.data.demos.cache_dir`."""
     return demos_lib.generate_demos(
         train_env(cfg),
-        cfg.data.demos,
-        seed=cfg.seed,
+        count,
+        seed=seed,
         chunk=cfg.data.chunk,
         progress=progress,
         cache_dir=demos_lib.cache_dir(),
     )
+
+
+def demonstrations(cfg, progress: bool = True):
+    """``cfg.data.demos`` oracle episodes (seed ``cfg.seed``)."""
+    return _oracle_episodes(cfg, cfg.data.demos, cfg.seed, progress)
 
 
 def save_demonstrations(path: str, episodes, cfg) -> None:
@@ -164,13 +169,8 @@ perturbation_of = regimes.perturbation_of
 def calibration_demonstrations(cfg, progress: bool = True):
     """``cfg.data.calibration`` oracle episodes drawn apart from the training
     demonstrations and the evaluation tasks (their own reset keys)."""
-    return demos_lib.generate_demos(
-        train_env(cfg),
-        cfg.data.calibration,
-        seed=cfg.data.calibration_key_base + cfg.seed,
-        chunk=cfg.data.chunk,
-        progress=progress,
-        cache_dir=demos_lib.cache_dir(),
+    return _oracle_episodes(
+        cfg, cfg.data.calibration, cfg.data.calibration_key_base + cfg.seed, progress
     )
 
 
