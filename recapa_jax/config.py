@@ -56,6 +56,13 @@ class ConfigError(ValueError):
     """A bad preset, override, variant or field value (raised before any work starts)."""
 
 
+def _require(section: str, obj, name: str, ok: Callable, expected: str) -> None:
+    """``ValueError("<section>.<name> must be <expected>, got <value>")`` unless ``ok(value)``."""
+    value = getattr(obj, name)
+    if not ok(value):
+        raise ValueError(f"{section}.{name} must be {expected}, got {value!r}")
+
+
 @dataclass(frozen=True)
 class DataConfig:
     """Expert demonstrations: how many, generated how many at once, and the held-out
@@ -73,17 +80,14 @@ class DataConfig:
     calibration_key_base: int = 20_000
 
     def __post_init__(self):
-        if self.demos < 4:
-            raise ValueError(f"data.demos must be >= 4, got {self.demos}")
-        if self.chunk < 1:
-            raise ValueError(f"data.chunk must be >= 1, got {self.chunk}")
+        _require("data", self, "demos", lambda v: v >= 4, ">= 4")
+        _require("data", self, "chunk", lambda v: v >= 1, ">= 1")
         if self.held_out_every < 2 or self.min_held_out < 1:
             raise ValueError(
                 f"data.held_out_every must be >= 2 and data.min_held_out >= 1, got "
                 f"{self.held_out_every} and {self.min_held_out}"
             )
-        if self.calibration < 0:
-            raise ValueError(f"data.calibration must be >= 0, got {self.calibration}")
+        _require("data", self, "calibration", lambda v: v >= 0, ">= 0")
         if self.num_held_out >= self.demos:
             raise ValueError(
                 f"data.demos={self.demos} leaves no training episode after holding out "
@@ -138,30 +142,17 @@ class EvalConfig:
                 f"eval.regimes must be distinct names from {REGIMES}, got {self.regimes}"
             )
         for name in ("injection_prob", "markers_drop", "markers_delay"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"eval.{name} must be in [0, 1], got {getattr(self, name)}")
+            _require("eval", self, name, lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
         if self.markers_drop + self.markers_delay > 1.0:
             raise ValueError("eval.markers_drop + eval.markers_delay must be <= 1")
-        if not 0.0 < self.low_data_fraction < 1.0:
-            raise ValueError(
-                f"eval.low_data_fraction must be in (0, 1), got {self.low_data_fraction}"
-            )
-        if self.episodes < 2:
-            raise ValueError(f"eval.episodes must be >= 2, got {self.episodes}")
-        if self.templates not in ("train", "eval", "all"):
-            raise ValueError(
-                f"eval.templates must be 'train', 'eval' or 'all', got {self.templates!r}"
-            )
-        if not 0.0 <= self.inject_prob <= 1.0:
-            raise ValueError(f"eval.inject_prob must be in [0, 1], got {self.inject_prob}")
-        if self.inject_step < -1:
-            raise ValueError(f"eval.inject_step must be >= -1 (-1 = never), got {self.inject_step}")
-        if self.markers_delay_steps < 0:
-            raise ValueError(
-                f"eval.markers_delay_steps must be >= 0, got {self.markers_delay_steps}"
-            )
-        if self.resamples < 0:
-            raise ValueError(f"eval.resamples must be >= 0 (0 = no CIs), got {self.resamples}")
+        _require("eval", self, "low_data_fraction", lambda v: 0.0 < v < 1.0, "in (0, 1)")
+        _require("eval", self, "episodes", lambda v: v >= 2, ">= 2")
+        templates = ("train", "eval", "all")
+        _require("eval", self, "templates", lambda v: v in templates, "'train', 'eval' or 'all'")
+        _require("eval", self, "inject_prob", lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
+        _require("eval", self, "inject_step", lambda v: v >= -1, ">= -1 (-1 = never)")
+        _require("eval", self, "markers_delay_steps", lambda v: v >= 0, ">= 0")
+        _require("eval", self, "resamples", lambda v: v >= 0, ">= 0 (0 = no CIs)")
 
 
 @dataclass(frozen=True)
@@ -407,16 +398,12 @@ def _parse(text: str, typ, what: str):
         if low in _FALSE:
             return False
         raise ConfigError(f"{what}: expected a boolean (true/false), got {text!r}")
-    if typ is int:
+    if typ in (int, float):
         try:
-            return int(text)
+            return typ(text)
         except ValueError:
-            raise ConfigError(f"{what}: expected an integer, got {text!r}") from None
-    if typ is float:
-        try:
-            return float(text)
-        except ValueError:
-            raise ConfigError(f"{what}: expected a number, got {text!r}") from None
+            kind = "an integer" if typ is int else "a number"
+            raise ConfigError(f"{what}: expected {kind}, got {text!r}") from None
     if typ is str:
         return text
     raise ConfigError(f"{what}: fields of type {typ} cannot be overridden from text")
@@ -532,24 +519,3 @@ def build_config(
         raise ConfigError(str(err)) from None
     cfg = apply_overrides(cfg, overrides)
     return suites.get(cfg.suite).resolve(cfg)
-
-
-__all__ = [
-    "DERIVED_FIELDS",
-    "PRESETS",
-    "SUITES",
-    "ConfigError",
-    "DataConfig",
-    "EvalConfig",
-    "ExperimentConfig",
-    "REGIMES",
-    "apply_overrides",
-    "build_config",
-    "default_preset",
-    "paper_preset",
-    "parse_override",
-    "preset",
-    "tiny_preset",
-    "training_preset",
-    "with_seed",
-]

@@ -280,13 +280,3 @@ def _assemble(steps: list[dict], final: dict, n: int) -> StepLogs:
         subgoal_done=np.asarray(final["subgoal_done"], bool),
         template=np.zeros((n, s), np.int32) if template is None else np.asarray(template),
     )
-
-
-__all__ = [
-    "HostPolicy",
-    "agent_view",
-    "compile_policy",
-    "episode_keys",
-    "make_host_runner",
-    "privileged_view",
-]

@@ -34,7 +34,7 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from recapa_jax.envs import oracle as oracle_lib
-from recapa_jax.envs import progress, skills, taxonomy
+from recapa_jax.envs import progress, taxonomy
 from recapa_jax.tracing import count_traces
 
 
@@ -381,17 +381,3 @@ def _sharded(batched: Callable, mesh: Mesh, default_pert: Perturbation) -> Calla
 
     run.jitted = jitted  # for .lower(...) / cost analysis
     return run
-
-
-__all__ = [
-    "AgentView",
-    "Perturbation",
-    "Policy",
-    "as_policy",
-    "household_view",
-    "StepLogs",
-    "make_runner",
-    "oracle_policy",
-    "random_policy",
-    "skills",
-]

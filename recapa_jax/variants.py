@@ -331,19 +331,3 @@ def evaluation_key(cfg: ExperimentConfig, kind: str = "recapa") -> str:
     else:
         d.pop("ppo")
     return json.dumps({"kind": kind, **d}, sort_keys=True)
-
-
-__all__ = [
-    "GROUPS",
-    "GROUP_REFERENCE",
-    "GROUP_TITLES",
-    "HIRO_FROM_DATA",
-    "VARIANTS",
-    "Variant",
-    "config_diff",
-    "evaluation_key",
-    "get",
-    "register",
-    "resolve",
-    "training_key",
-]
