@@ -168,20 +168,14 @@ def make_host_runner(
     desc: str = "rollout",
     max_traces: int = 1,
 ) -> Callable:
-    """``run(tasks [N], params=None, perturbation=None, key=None) -> StepLogs``.
+    """``run(tasks [N], params=None, perturbation=None, key=None) -> StepLogs`` (NumPy,
+    per step [N, T] with T the steps run, per episode [N] from the final view).
 
-    Runs the N episodes of ``make_venv(tasks, perturbation)`` for at most ``max_steps``
-    steps (stopping when every one is done) with ``policy`` (a
-    :class:`~recapa_jax.rollout.Policy` or a :class:`HostPolicy` from
-    :func:`compile_policy`, to share its compilation). ``perturbation`` and ``key``
-    (default ``PRNGKey(0)``) are the defaults of ``run``. The logs are NumPy, per step
-    [N, T] with T the steps run, per episode [N] (see :class:`~recapa_jax.rollout.StepLogs`):
-    ``flags`` / ``subgoal_done`` / ``failure_tag`` / ``success`` / ``length`` from the
-    final view, ``subgoal`` and ``marker_subgoal`` the true and the marker subgoal of the
-    view each step was chosen in. ``run.trace_count()``: the most traces of either jitted
-    function; ``run.last_timing``: seconds of the last run in the policy (jitted step and
-    transfers), in the environment, in all (worker start included), and its steps. A
-    ``tqdm`` bar over steps with ``progress``.
+    ``policy``: a :class:`~recapa_jax.rollout.Policy` or a :class:`HostPolicy` (to share
+    its compilation); ``perturbation`` and ``key`` (default ``PRNGKey(0)``) are ``run``'s
+    defaults. ``run.trace_count()``: the most traces of either jitted function;
+    ``run.last_timing``: the last run's seconds in the policy (jitted step and transfers),
+    in the environment and in all (worker start included), and its steps.
     """
     if not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")

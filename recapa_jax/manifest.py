@@ -351,19 +351,12 @@ def _checkpoint_folders(p: str) -> dict:
 
 def check_folder(out: str, manifest: dict, overwrite: bool = False) -> FolderState:
     """Decide, before anything is written, what a run with ``manifest`` does with the
-    results folder ``out``.
-
-    - ``out`` a file, under a file, or not writable -> :class:`RunFolderError`;
-    - ``out/manifest.json`` differs from ``manifest`` -> :class:`ManifestMismatchError`
-      (one line: the differing fields with their old and new values, and the two ways
-      on: ``--out`` elsewhere or ``--overwrite``); the folder is left untouched;
-    - identical -> ``"resume"``, with the newest checkpoint step(s) already there;
-    - results (any entry) but no manifest -> :class:`RunFolderError` (same ways on);
-    - empty or missing -> ``"fresh"`` (the folder is created);
-    - ``overwrite=True``: a folder with contents is moved aside to
-      ``out/.replaced-<time>/`` -> ``"replaced"``.
-
-    Raises only RunFolderError / ManifestMismatchError (OSError of the move aside aside).
+    results folder ``out``: ``"fresh"`` (empty or missing: created), ``"resume"``
+    (identical manifest, with the checkpoint steps there) or ``"replaced"``
+    (``overwrite``: its contents moved aside). Raises :class:`RunFolderError` (a file,
+    under a file, not writable, or results without a manifest) or
+    :class:`ManifestMismatchError` (one line naming the differing fields and the two ways
+    on), leaving the folder untouched.
     """
     p = validate_out(out)
     names = _entries(p)

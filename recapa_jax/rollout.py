@@ -322,17 +322,11 @@ def make_runner(
 ):
     """A jitted ``run(keys [N, 2], params=None, perturbation=None) -> StepLogs``.
 
-    ``params`` and ``perturbation`` (default: the one given here) are arguments of the
-    compiled program: checkpoints, seeds, variants of one model shape and every
-    perturbation regime share one compilation; a runner traced more than ``max_traces``
-    times raises :class:`~recapa_jax.tracing.RetraceError` and ``run.trace_count()``
-    reports the count. ``view_fn(state, reported)`` builds the policy's
-    :class:`AgentView`. If the policy's ``extras`` hold ``decision_actions`` [P] (its
-    intermediate choices), the logs get ``extras["decision_ok"]`` [P]: whether the oracle
-    accepts each (the override ledger). With ``mesh`` (1-D, e.g. the ``data`` mesh of
-    ``make_mesh``) the keys and every leaf of the logs are split along N over its devices
-    and the parameters are replicated; N must then be a multiple of the device count
-    (``run`` raises ValueError otherwise).
+    ``perturbation`` here is ``run``'s default; more than ``max_traces`` traces raise
+    :class:`~recapa_jax.tracing.RetraceError` (``run.trace_count()``). ``view_fn(state,
+    reported)`` builds the :class:`AgentView`. A policy whose ``extras`` hold
+    ``decision_actions`` [P] gets ``extras["decision_ok"]`` [P] (the oracle accepts each:
+    the override ledger). With ``mesh``, N must be a multiple of its device count.
     """
     pol = as_policy(policy)
     default_pert = perturbation.validate().as_arrays()

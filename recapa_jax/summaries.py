@@ -1,15 +1,8 @@
-"""Summaries of rollout logs (household suite): success rates and decision counts.
-
-- :func:`success_summary`: success rate overall, by task family (the episode's family,
-  :func:`recapa_jax.envs.tasks.episode_family`), by horizon, by prompt-template split
-  (seen / held-out), with 95% bootstrap CIs over episodes
-  (:func:`recapa_jax.metrics.estimators.bootstrap.rate_ci`); failure-taxonomy counts;
-  correction decisions.
-- :func:`step_table`: StepLogs [N, T] -> flat per-step columns (the metrics package's
-  log format: ``episode, step, error_action, error_subgoal, subgoal_id, horizon, family,
-  injected``), valid steps only: what the main job writes as ``steps_<run>.jsonl`` for
-  ``python -m recapa_jax.metrics``. The main job's own metrics take the padded arrays
-  (:func:`recapa_jax.pipeline.episode_metrics`).
+"""Summaries of rollout logs (household suite): success rates with 95% bootstrap CIs
+(:func:`~recapa_jax.metrics.estimators.bootstrap.rate_ci`), decision counts, the override
+ledger, and the per-step table the main job writes as ``steps_<run>.jsonl`` for ``python
+-m recapa_jax.metrics`` (its own metrics take the padded arrays:
+:func:`recapa_jax.pipeline.episode_metrics`).
 """
 
 from __future__ import annotations

@@ -1,17 +1,8 @@
 """Result plots (matplotlib, Agg backend), one convention for all of them: a line per
 run or variant with markers, its confidence interval as a shaded band of the same
 colour (:func:`band`), a light grid, the legend inside, PNG at 120 dpi written atomically.
-
-Main job (one seed):
-
-- :func:`plot_success_vs_horizon`  success rate against horizon, one line per run
-- :func:`plot_success_by_regime`   success rate per evaluation regime and run (bars + CIs)
-- :func:`plot_pac_vs_length`       PAC (slope) against task length (paper Table 6 analogue)
-- :func:`plot_correction_trace`    one episode's three alignment scores over time with
-  the correction's decisions marked (paper Figure 8 analogue)
-
-Over seeds (ablations): :func:`plot_sr_vs_horizon_over_seeds`, :func:`plot_epr_over_seeds`.
-EPR-vs-k and PAC-vs-k curves of one seed come from :func:`recapa_jax.metrics.plot_curves`.
+The correction trace is the paper's Figure 8 analogue, PAC against task length its Table
+6; EPR-vs-k curves of one seed come from :func:`recapa_jax.metrics.plot_curves`.
 """
 
 from __future__ import annotations
