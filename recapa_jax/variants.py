@@ -123,6 +123,14 @@ _PAPER_CORRECTION = _both(
 _NO_SUBGOAL = _model(use_subgoal_level=False)
 _NO_TRAJ = _both(_model(use_trajectory_level=False), _loss(alignment="none"))
 _NO_PRED = _loss(use_prediction=False)
+_ONE_LEVEL_LOSS = _loss(alignment="none", use_prediction=False)
+_NO_HPCC = _both(_model(use_subgoal_level=False, use_trajectory_level=False), _ONE_LEVEL_LOSS)
+_FLAT_HEAD = _both(
+    _model(flat_head=True, use_subgoal_level=False, use_trajectory_level=False), _ONE_LEVEL_LOSS
+)
+_BOTTOM_UP = _separate(("action", "subgoal", "trajectory"))
+_TOP_DOWN = _separate(("trajectory", "subgoal", "action"))
+_PARALLEL = _model(stop_gradient_between_levels=True)
 
 
 V = Variant
@@ -130,29 +138,13 @@ V = Variant
 _ROWS = (
     V("full", "ReCAPA (full)", None, _keep),
     # Table 5 (top) + Appendix C layer ablation (Table 7)
-    V(
-        "wo_hpcc",
-        "w/o-HPCC",
-        "levels",
-        _both(
-            _model(use_subgoal_level=False, use_trajectory_level=False),
-            _loss(alignment="none", use_prediction=False),
-        ),
-    ),
+    V("wo_hpcc", "w/o-HPCC", "levels", _NO_HPCC),
     V("hpcc_as", "HPCC-AS", "levels", _NO_TRAJ),
     V("hpcc_at", "HPCC-AT", "levels", _NO_SUBGOAL),
     V("hpcc_st", "HPCC-ST", "levels", _model(use_action_level=False)),
     V("wo_subgoal_level", "w/o Subgoal-Level", "levels", _NO_SUBGOAL),
     V("wo_trajectory_level", "w/o Trajectory-Level", "levels", _NO_TRAJ),
-    V(
-        "flat_head",
-        "FlatHead",
-        "levels",
-        _both(
-            _model(flat_head=True, use_subgoal_level=False, use_trajectory_level=False),
-            _loss(alignment="none", use_prediction=False),
-        ),
-    ),
+    V("flat_head", "FlatHead", "levels", _FLAT_HEAD),
     V("hpcc_full", "HPCC-Full", "levels", _keep),
     # Table 5 (bottom)
     V("wo_alignment", "w/o-Alignment", "alignment", _loss(alignment="none", use_score=False)),
@@ -161,33 +153,13 @@ _ROWS = (
     V("kl_score_field", "KL + score-field", "alignment", _loss(alignment="kl")),
     V("alignment_full", "Alignment-Full", "alignment", _keep),
     # Appendix C coupling strategy (Table 8)
-    V(
-        "separate_bottomup",
-        "Separate-BottomUp",
-        "coupling",
-        _separate(("action", "subgoal", "trajectory")),
-    ),
-    V(
-        "separate_parallel",
-        "Separate-Parallel",
-        "coupling",
-        _model(stop_gradient_between_levels=True),
-    ),
-    V(
-        "separate_topdown",
-        "Separate-TopDown",
-        "coupling",
-        _separate(("trajectory", "subgoal", "action")),
-    ),
+    V("separate_bottomup", "Separate-BottomUp", "coupling", _BOTTOM_UP),
+    V("separate_parallel", "Separate-Parallel", "coupling", _PARALLEL),
+    V("separate_topdown", "Separate-TopDown", "coupling", _TOP_DOWN),
     V("frozen_traj_level", "Frozen Traj-Level", "coupling", _frozen_trajectory),
     V("joint", "ReCAPA (joint)", "coupling", _keep),
     # Appendix C prediction and reflection (Table 9)
-    V(
-        "wo_pred_and_refl",
-        "w/o pred and refl",
-        "prediction",
-        _both(_NO_PRED, _correction_off),
-    ),
+    V("wo_pred_and_refl", "w/o pred and refl", "prediction", _both(_NO_PRED, _correction_off)),
     V("only_pred", "Only Prediction (no refl)", "prediction", _correction_off),
     V("only_refl", "Only Reflection (no pred)", "prediction", _NO_PRED),
     V("full_hpcc", "Full HPCC (pred + refl)", "prediction", _keep),
