@@ -40,24 +40,29 @@ def _finish(ax, xlabel, ylabel, legend=True):
         ax.legend(fontsize=7)
 
 
-def plot_success_vs_horizon(summaries: dict, path: str) -> str:
-    """summaries: {run name: success summary}. Writes a PNG, returns its path."""
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    for name, s in summaries.items():
-        hs = sorted(s["by_horizon"], key=int)
-        cells = [s["by_horizon"][h] for h in hs]
-        band(
-            ax,
-            [int(h) for h in hs],
-            [c["value"] for c in cells],
-            [c["ci"][0] for c in cells],
-            [c["ci"][1] for c in cells],
-            label=name,
-        )
+def _sr_vs_horizon(cells: dict, path: str, figsize, title: str | None = None) -> str:
+    """cells: {line label: {horizon: {"value" or "mean", "ci"}}}: success rate against
+    horizon, one band per line."""
+    fig, ax = plt.subplots(figsize=figsize)
+    for label, by_h in cells.items():
+        hs = sorted(by_h, key=int)
+        value = [by_h[h].get("value", by_h[h].get("mean")) for h in hs]
+        lo, hi = [by_h[h]["ci"][0] for h in hs], [by_h[h]["ci"][1] for h in hs]
+        band(ax, [int(h) for h in hs], value, lo, hi, label=label)
     ax.set_ylim(-0.02, 1.02)
+    if title is not None:  # over seeds: every horizon ticked
+        ticks = sorted({int(h) for by_h in cells.values() for h in by_h})
+        if ticks:
+            ax.set_xticks(ticks)
+        ax.set_title(title, fontsize=8)
     _finish(ax, "horizon (subgoals)", "success rate")
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def plot_success_vs_horizon(summaries: dict, path: str) -> str:
+    """summaries: {run name: success summary}. Writes a PNG, returns its path."""
+    return _sr_vs_horizon({n: s["by_horizon"] for n, s in summaries.items()}, path, (5, 3.5))
 
 
 def plot_pac_vs_length(grouped: dict, path: str) -> str:
@@ -136,20 +141,8 @@ def _cells(ds):
 
 def plot_sr_vs_horizon_over_seeds(summary: dict, names, labels: dict, title: str, path: str):
     """summary: {variant: aggregate over seeds with ``sr_by_horizon``}. Writes a PNG."""
-    fig, ax = plt.subplots(figsize=(5.5, 3.8))
-    hs_all = set()
-    for n in names:
-        by_h = summary[n]["sr_by_horizon"]
-        hs = sorted(by_h, key=int)
-        hs_all |= {int(h) for h in hs}
-        band(ax, [int(h) for h in hs], *_cells([by_h[h] for h in hs]), label=labels[n])
-    if hs_all:
-        ax.set_xticks(sorted(hs_all))
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_title(title, fontsize=8)
-    _finish(ax, "horizon (subgoals)", "success rate")
-    fig.tight_layout()
-    return save_figure(fig, path)
+    cells = {labels[n]: summary[n]["sr_by_horizon"] for n in names}
+    return _sr_vs_horizon(cells, path, (5.5, 3.8), title)
 
 
 def plot_epr_over_seeds(summary: dict, names, labels: dict, ks, title: str, path: str):
