@@ -145,8 +145,7 @@ def check_switch_on_rollouts(cfg: ExperimentConfig, model, params, cc: Correctio
     suite = suites.get(cfg.suite)
     tasks = suite.calibration_tasks(cfg)
     pert = suite.perturbation_of(cfg, regime)
-    run = suite.evaluator(cfg, model, cc.tiers("subgoal"), local_mesh(len(tasks)))
-    logs = run(params, tasks, pert)
+    logs = evaluate(cfg, model, params, cc.tiers("subgoal"), tasks, local_mesh(len(tasks)), pert)
     ledger = override_ledger(logs).get("subgoal", {})
     keep, report = fit_switch_on_rollouts(
         ledger, int(np.asarray(logs.valid).sum()), cc.calibration_target
@@ -190,16 +189,24 @@ def local_mesh(num_tasks: int, echo: Callable[[str], None] | None = None):
 
 
 def evaluate(
-    cfg: ExperimentConfig, model, params, correction: CorrectionConfig, tasks=None, mesh=None
+    cfg: ExperimentConfig,
+    model,
+    params,
+    correction: CorrectionConfig,
+    tasks=None,
+    mesh=None,
+    perturbation=None,
 ):
-    """Roll the policy out on the run's evaluation tasks -> StepLogs (NumPy, [N, ...]).
+    """Roll the policy out on ``tasks`` (default: the run's evaluation tasks) under
+    ``perturbation`` (default: the clean regime's) -> StepLogs (NumPy, [N, ...]).
 
-    The compiled runner is cached per (env, model, correction, injection, mesh) and takes
-    ``params`` as an argument: evaluating N checkpoints or seeds of one model compiles once.
+    The compiled runner is cached per (env, model, correction structure, mesh, N) and
+    takes ``params`` as an argument: evaluating N checkpoints or seeds of one model
+    compiles once. Every evaluation of the main job, the sweep and the switch check.
     """
     suite = suites.get(cfg.suite)
     tasks = suite.eval_tasks(cfg) if tasks is None else tasks
-    return suite.evaluator(cfg, model, correction, mesh)(params, tasks)
+    return suite.evaluator(cfg, model, correction, mesh)(params, tasks, perturbation)
 
 
 def episode_metrics(logs, label: str, seed: int, resamples: int):
@@ -462,7 +469,7 @@ def _evaluate_regimes(cfg, suite, model_of: dict, corrections: dict, echo):
         logs[regime], summaries[regime], metric_results[regime], ledgers[regime] = {}, {}, {}, {}
         for i, (name, cc) in enumerate(evaluation_runs(cfg, corrections[regime]).items()):
             t0 = time.time()
-            lg = _gathered(suite.evaluator(cfg, tm.model, cc, mesh)(tm.params, tasks, pert))
+            lg = _gathered(evaluate(cfg, tm.model, tm.params, cc, tasks, mesh, pert))
             logs[regime][name] = lg
             summaries[regime][name], metric_results[regime][name] = summarise(
                 cfg, lg, name, cfg.seed + i
