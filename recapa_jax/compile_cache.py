@@ -1,16 +1,11 @@
 """JAX's persistent compilation cache, on by default for the entry points and the tests.
 
 Compilation dominates a small run on the CPU (the tiny main job: ~18 min cold, ~3 min
-warm on 2 cores), so every entry point and the test suite enable the cache before
-anything compiles. The folder is user-level, outside any clone, so that clones on one
-machine share it:
-
-1. ``RECAPA_COMPILE_CACHE`` if set (``off`` or ``0`` disables the cache);
-2. else ``JAX_COMPILATION_CACHE_DIR`` if set (JAX's own variable);
-3. else ``$XDG_CACHE_HOME/recapa_jax/jax`` (``~/.cache/recapa_jax/jax``).
-
-Entries are keyed by the compiled program, JAX version and backend, so a stale entry is
-never used for another program; deleting the folder is always safe.
+warm on 2 cores). The folder is user-level, so that clones on one machine share it:
+``RECAPA_COMPILE_CACHE`` if set (``off`` or ``0`` disables the cache), else
+``JAX_COMPILATION_CACHE_DIR``, else ``$XDG_CACHE_HOME/recapa_jax/jax``
+(``~/.cache/recapa_jax/jax``). Entries are keyed by the program, JAX version and backend,
+so deleting the folder is always safe.
 """
 
 from __future__ import annotations

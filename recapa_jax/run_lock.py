@@ -1,12 +1,9 @@
 """One writer per results folder: an advisory lock (``fcntl.flock``) on
-``<out>/.writer.lock.tmp``, held for a run's lifetime by every entry point that writes
-a results folder, taken before the folder's manifest is checked.
-
-The file holds the holder's process id and host. The kernel releases the lock when the
-holder's process ends, however it ends; a clean exit also empties the file, so a file
-that still names a holder when the lock is free was left by a process that died (it is
-taken over, said in one line). In a multi-process run only process 0 holds it.
-The name (a dot name ending ``.tmp``) is one the manifest check ignores.
+``<out>/.writer.lock.tmp`` (a name the manifest check ignores), held for a run's lifetime
+by every entry point that writes a results folder (process 0 of a multi-process run),
+taken before the folder's manifest is checked. The file names the holder's process id and
+host; the kernel releases the lock however the holder ends, and a clean exit empties the
+file, so a named holder of a free lock has died (taken over, said in one line).
 """
 
 from __future__ import annotations
