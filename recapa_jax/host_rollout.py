@@ -1,50 +1,36 @@
 """Rollouts of environments that step on the host (worker processes), policy in JAX.
 
-The MJX runner (:func:`recapa_jax.rollout.make_runner`) is one jitted ``lax.scan``; an
-environment that steps outside JAX (BabyAI's minigrid in worker processes) cannot be
-scanned. Here the same :class:`~recapa_jax.rollout.Policy` runs batched as one jitted
-``vmap`` per step, and a Python loop over steps alternates it with the host vector
-environment until every episode is done (or ``max_steps``)::
+An environment outside JAX (BabyAI's minigrid in worker processes) cannot be scanned like
+the MJX runner (:func:`recapa_jax.rollout.make_runner`): here the same
+:class:`~recapa_jax.rollout.Policy` runs as one jitted ``vmap`` per step, alternating in a
+Python loop with the host vector environment until every episode is done::
 
     runner = make_host_runner(make_venv, policy, max_steps)
     logs = runner(tasks, params, perturbation)      # StepLogs, NumPy leaves [N, T]
 
-``make_venv(tasks, perturbation) -> venv`` builds the host vector environment of the N
-tasks; the venv has ``reset() -> view``, ``step(actions [N]) -> (view, info)`` and
-``close()`` (:class:`recapa_jax.envs.babyai.BabyAIVecEnv` is one). The perturbation's
-degraded completion markers are the venv's business (``make_venv`` passes them on);
-error injection happens here. NumPy fields the runner reads:
+``make_venv(tasks, perturbation) -> venv`` (e.g. :class:`recapa_jax.envs.babyai.BabyAIVecEnv`,
+which handles the degraded markers) has ``reset() -> view``, ``step(actions [N]) -> (view,
+info)`` and ``close()``. The NumPy fields read:
 
 - ``view``: ``obs [N, O]``, ``t [N]``, ``prompt_tokens [N, Lp]``, ``subgoal_tokens
-  [N, S, Ls]``, ``num_subgoals [N]``, ``planner_subgoal [N]`` (the completion markers'
-  current subgoal, shown to the agent as ``AgentView.marker_subgoal``),
-  ``true_subgoal [N]``, ``done [N]``, ``success [N]``, ``acceptable [N, A]`` (actions
-  the oracle accepts), ``family [N, S]``, ``subgoal_done [N, S]``, ``flags [N, 5]``,
-  ``failure_tag [N]`` (the last four final once ``done``), optionally ``template
-  [N, S]`` (zeros when absent);
-- ``info`` (labels of the executed action): ``valid``, ``error_action``,
-  ``error_subgoal``, ``action_ok``, ``oracle_action`` (all [N]).
+  [N, S, Ls]``, ``num_subgoals [N]``, ``planner_subgoal [N]`` (the markers' subgoal, the
+  agent's ``marker_subgoal``), ``true_subgoal [N]``, ``done [N]``, ``success [N]``,
+  ``acceptable [N, A]`` (actions the oracle accepts), ``family [N, S]``, ``subgoal_done
+  [N, S]``, ``flags [N, 5]``, ``failure_tag [N]`` (the last four final once ``done``),
+  optionally ``template [N, S]``;
+- ``info`` (labels of the executed action, [N]): ``valid``, ``error_action``,
+  ``error_subgoal``, ``action_ok``, ``oracle_action``.
 
-Per step, inside the jitted function and per episode: ``act`` with key
-``split(fold_in(k_steps, t), 3)[0]``; error injection (with probability
-``perturbation.inject_prob``, and at step ``inject_step``, the executed action is
-replaced by a uniform draw among the actions the oracle does *not* accept there, marked
-``injected``; never when every action is acceptable); ``observe`` of the executed
-action; ``extras["decision_ok"] = acceptable[extras["decision_actions"]]`` when the
-policy logs ``decision_actions`` (the override ledger). Episode keys are
-``fold_in(key, task)`` for integer tasks [N] (``fold_in(key, i)`` otherwise), so an
-episode's draws do not depend on which other tasks run with it.
+Per step and episode, as in the MJX runner: ``act`` with key ``split(fold_in(k_steps, t),
+3)[0]``, error injection (a uniform draw among the actions the oracle does not accept,
+never when every action is acceptable), ``observe`` of the executed action, and
+``extras["decision_ok"]`` for a policy that logs ``decision_actions``. Episode keys are
+``fold_in(key, task)`` for integer tasks (``fold_in(key, i)`` otherwise), so an episode's
+draws do not depend on the other tasks. A privileged policy sees the view's numeric fields
+(:data:`PRIVILEGED_FIELDS`) instead of the :class:`~recapa_jax.rollout.AgentView`.
 
-A privileged policy (``Policy.privileged``: an oracle, a scripted test policy) sees the
-whole view (a dict of the numeric fields above, ``oracle_action`` included) instead of
-the :class:`~recapa_jax.rollout.AgentView`.
-
-Compilation: :func:`compile_policy` jits ``init`` and the step once per policy
-structure (count checked by :func:`recapa_jax.tracing.count_traces`); the parameters
-and the perturbation are arguments, so one compile serves every checkpoint, seed,
-correction calibration and regime of one shape and one N. Pass a :class:`HostPolicy`
-to :func:`make_host_runner` to share it between runners.
-"""
+:func:`compile_policy` jits ``init`` and the step once per policy structure (parameters
+and perturbation are arguments); pass its :class:`HostPolicy` to share it between runners."""
 
 from __future__ import annotations
 
@@ -182,20 +168,14 @@ def make_host_runner(
     desc: str = "rollout",
     max_traces: int = 1,
 ) -> Callable:
-    """``run(tasks [N], params=None, perturbation=None, key=None) -> StepLogs``.
+    """``run(tasks [N], params=None, perturbation=None, key=None) -> StepLogs`` (NumPy,
+    per step [N, T] with T the steps run, per episode [N] from the final view).
 
-    Runs the N episodes of ``make_venv(tasks, perturbation)`` for at most ``max_steps``
-    steps (stopping when every one is done) with ``policy`` (a
-    :class:`~recapa_jax.rollout.Policy` or a :class:`HostPolicy` from
-    :func:`compile_policy`, to share its compilation). ``perturbation`` and ``key``
-    (default ``PRNGKey(0)``) are the defaults of ``run``. The logs are NumPy, per step
-    [N, T] with T the steps run, per episode [N] (see :class:`~recapa_jax.rollout.StepLogs`):
-    ``flags`` / ``subgoal_done`` / ``failure_tag`` / ``success`` / ``length`` from the
-    final view, ``subgoal`` and ``marker_subgoal`` the true and the marker subgoal of the
-    view each step was chosen in. ``run.trace_count()``: the most traces of either jitted
-    function; ``run.last_timing``: seconds of the last run in the policy (jitted step and
-    transfers), in the environment, in all (worker start included), and its steps. A
-    ``tqdm`` bar over steps with ``progress``.
+    ``policy``: a :class:`~recapa_jax.rollout.Policy` or a :class:`HostPolicy` (to share
+    its compilation); ``perturbation`` and ``key`` (default ``PRNGKey(0)``) are ``run``'s
+    defaults. ``run.trace_count()``: the most traces of either jitted function;
+    ``run.last_timing``: the last run's seconds in the policy (jitted step and transfers),
+    in the environment and in all (worker start included), and its steps.
     """
     if not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
@@ -209,73 +189,70 @@ def make_host_runner(
 
     def run(tasks, params=None, perturbation=None, key=None):
         pert = default_pert if perturbation is None else perturbation.validate()
-        pert_arrays = pert.as_arrays()
         keys = episode_keys(default_key if key is None else key, tasks)
-        timing = {"policy_s": 0.0, "env_s": 0.0, "total_s": 0.0}
         start = time.perf_counter()
         with make_venv(tasks, pert) as venv:
-            view = venv.reset()
-            n = int(np.asarray(view["obs"]).shape[0])
-            if keys.shape[0] != n:
-                raise ValueError(f"{keys.shape[0]} tasks but the environment has {n} episodes")
-            carry = hp.init(params, keys, see(view))
-            steps = []
             bar = tqdm(total=int(max_steps), desc=desc, unit="step", disable=not progress)
             try:
-                for t in range(int(max_steps)):
-                    done = np.asarray(view["done"], bool)
-                    if done.all():
-                        break
-                    t0 = time.perf_counter()
-                    out = hp.step(
-                        params,
-                        pert_arrays,
-                        carry,
-                        see(view),
-                        jnp.asarray(view["acceptable"], bool),
-                        jnp.asarray(done),
-                        keys,
-                        jnp.int32(t),
-                    )
-                    action, executed, injected, carry, extras = out
-                    action, executed, injected, extras = jax.device_get(
-                        (action, executed, injected, extras)
-                    )
-                    t1 = time.perf_counter()
-                    new_view, info = venv.step(np.asarray(executed, np.int32))
-                    t2 = time.perf_counter()
-                    timing["policy_s"] += t1 - t0
-                    timing["env_s"] += t2 - t1
-                    valid = np.asarray(info["valid"], bool)
-                    steps.append(
-                        dict(
-                            obs=np.asarray(view["obs"], np.float32),
-                            action=np.asarray(action, np.int32),
-                            executed=np.asarray(executed, np.int32),
-                            injected=np.asarray(injected, bool) & valid,
-                            valid=valid,
-                            error_action=np.asarray(info["error_action"], bool) & valid,
-                            error_subgoal=np.asarray(info["error_subgoal"], bool) & valid,
-                            action_ok=np.asarray(info["action_ok"], bool) & valid,
-                            oracle_action=np.asarray(info["oracle_action"], np.int32),
-                            subgoal=np.asarray(view["true_subgoal"], np.int32),
-                            marker_subgoal=np.asarray(view["planner_subgoal"], np.int32),
-                            extras=extras,
-                        )
-                    )
-                    view = new_view
-                    bar.update(1)
-                    bar.set_postfix(running=int((~np.asarray(view["done"], bool)).sum()))
+                steps, view, timing = _steps(venv, hp, see, params, pert, keys, max_steps, bar)
             finally:
                 bar.close()
         timing["total_s"] = time.perf_counter() - start
         run.last_timing = {**timing, "steps": len(steps)}
-        return _assemble(steps, view, n)
+        return _assemble(steps, view, int(keys.shape[0]))
 
     run.trace_count = hp.trace_count
     run.last_timing = None
     run.policy = hp
     return run
+
+
+def _steps(venv, hp: HostPolicy, see, params, pert, keys, max_steps: int, bar):
+    """Step ``venv`` with the policy until every episode is done or ``max_steps``.
+    -> ([per-step log dicts], the final view, policy / environment seconds)."""
+    view = venv.reset()
+    n = int(np.asarray(view["obs"]).shape[0])
+    if keys.shape[0] != n:
+        raise ValueError(f"{keys.shape[0]} tasks but the environment has {n} episodes")
+    pert_arrays = pert.as_arrays()
+    carry = hp.init(params, keys, see(view))
+    steps, timing = [], {"policy_s": 0.0, "env_s": 0.0, "total_s": 0.0}
+    for t in range(int(max_steps)):
+        done = np.asarray(view["done"], bool)
+        if done.all():
+            break
+        t0 = time.perf_counter()
+        acceptable = jnp.asarray(view["acceptable"], bool)
+        out = hp.step(
+            params, pert_arrays, carry, see(view), acceptable, jnp.asarray(done), keys, jnp.int32(t)
+        )
+        action, executed, injected, carry, extras = out
+        action, executed, injected, extras = jax.device_get((action, executed, injected, extras))
+        t1 = time.perf_counter()
+        new_view, info = venv.step(np.asarray(executed, np.int32))
+        timing["policy_s"] += t1 - t0
+        timing["env_s"] += time.perf_counter() - t1
+        valid = np.asarray(info["valid"], bool)
+        steps.append(
+            dict(
+                obs=np.asarray(view["obs"], np.float32),
+                action=np.asarray(action, np.int32),
+                executed=np.asarray(executed, np.int32),
+                injected=np.asarray(injected, bool) & valid,
+                valid=valid,
+                error_action=np.asarray(info["error_action"], bool) & valid,
+                error_subgoal=np.asarray(info["error_subgoal"], bool) & valid,
+                action_ok=np.asarray(info["action_ok"], bool) & valid,
+                oracle_action=np.asarray(info["oracle_action"], np.int32),
+                subgoal=np.asarray(view["true_subgoal"], np.int32),
+                marker_subgoal=np.asarray(view["planner_subgoal"], np.int32),
+                extras=extras,
+            )
+        )
+        view = new_view
+        bar.update(1)
+        bar.set_postfix(running=int((~np.asarray(view["done"], bool)).sum()))
+    return steps, view, timing
 
 
 def _assemble(steps: list[dict], final: dict, n: int) -> StepLogs:
@@ -297,13 +274,3 @@ def _assemble(steps: list[dict], final: dict, n: int) -> StepLogs:
         subgoal_done=np.asarray(final["subgoal_done"], bool),
         template=np.zeros((n, s), np.int32) if template is None else np.asarray(template),
     )
-
-
-__all__ = [
-    "HostPolicy",
-    "agent_view",
-    "compile_policy",
-    "episode_keys",
-    "make_host_runner",
-    "privileged_view",
-]

@@ -7,34 +7,21 @@ A :class:`Policy` is a triple of pure functions of the policy's parameters::
     observe(params, carry, view, executed) -> carry         # optional: sees the executed
                                                             # action (after injection)
 
-where ``view`` is the :class:`AgentView` of the step: what an agent may see (the
-observation, the step index, the task's prompt and subgoal texts, and the planner's
-completion markers), never the simulator state. A privileged policy (the oracle, a
-scripted test policy) sets ``privileged=True`` and gets the environment state instead;
-a plain ``(init(key, state), act(carry, state, key)[, observe])`` tuple is such a
-policy without parameters.
+``view`` is the step's :class:`AgentView` (what an agent may see, never the simulator
+state); a privileged policy (the oracle, a scripted test policy) sets ``privileged=True``
+and gets the environment state; a plain ``(init(key, state), act(carry, state, key)[,
+observe])`` tuple is such a policy without parameters. ``extras``: per-step arrays the
+policy wants logged (the correction's decisions).
 
-The parameters are an *argument* of the compiled runner (:func:`make_runner` returns
-``run(keys, params)``), so one compilation serves every checkpoint, seed and variant
-of one model shape. ``extras`` is a dict of per-step arrays the policy wants logged
-(the inference correction logs its decisions there). :func:`run_episodes` runs N
-environments for ``num_steps`` steps and returns a :class:`StepLogs` with a leading
-[N, T].
+The parameters and the :class:`Perturbation` are arguments of the compiled runner
+(:func:`make_runner`), so one compilation serves every checkpoint, seed, variant and
+regime of one model shape. Per-step keys are ``fold_in(key, t)``: the same seeds and
+policy give the same logs.
 
-Perturbations (:class:`Perturbation`, for studying recovery): controlled error injection
-(with probability ``inject_prob`` per step, and/or at step ``inject_step``, the executed
-action is replaced by a uniformly drawn action the oracle does *not* accept there, and
-the step is marked ``injected``) and degraded completion markers (dropped or delayed).
-Per-step keys come from ``fold_in(key, t)``, so the same seeds and the same policy give
-the same logs.
-
-Data parallelism: with a 1-D device ``mesh`` (``recapa_jax.train.sharding.make_mesh``),
-:func:`make_runner` splits the env axis N of the keys and of every log leaf over the
-mesh's devices; whatever the policy closes over (its parameters) is replicated. Episodes
-are independent, so no collective runs: each device's block of logs is bitwise what the
-one-device runner gives for that block of keys. Against one unsplit batch, discrete logs
-are equal and a few floats may differ by an ulp (XLA's CPU code depends on the batch size).
-"""
+With a 1-D device ``mesh`` the env axis N of the keys and of every log leaf is split over
+its devices and the parameters replicated. Episodes are independent (no collective), so
+each device's block is bitwise the one-device runner's for those keys; against one unsplit
+batch a few floats may differ by an ulp (XLA's CPU code depends on the batch size)."""
 
 from __future__ import annotations
 
@@ -47,7 +34,7 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from recapa_jax.envs import oracle as oracle_lib
-from recapa_jax.envs import progress, skills, taxonomy
+from recapa_jax.envs import progress, taxonomy
 from recapa_jax.tracing import count_traces
 
 
@@ -250,32 +237,10 @@ def _wrong_action(env, acceptable, key):
     return jax.random.choice(key, env.num_actions, p=p / p.sum()).astype(jnp.int32)
 
 
-def make_runner(
-    env,
-    policy,
-    num_steps: int,
-    perturbation: Perturbation = Perturbation(),
-    mesh: Mesh | None = None,
-    view_fn: Callable[..., AgentView] = household_view,
-    max_traces: int = 1,
-):
-    """A jitted ``run(keys [N, 2], params=None, perturbation=None) -> StepLogs``.
-
-    ``params`` and ``perturbation`` (default: the one given here) are arguments of the
-    compiled program: checkpoints, seeds, variants of one model shape and every
-    perturbation regime share one compilation; a runner traced more than ``max_traces``
-    times raises :class:`~recapa_jax.tracing.RetraceError` and ``run.trace_count()``
-    reports the count. ``view_fn(state, reported)`` builds the policy's
-    :class:`AgentView`. If the policy's ``extras`` hold ``decision_actions`` [P] (its
-    intermediate choices), the logs get ``extras["decision_ok"]`` [P]: whether the oracle
-    accepts each (the override ledger). With ``mesh`` (1-D, e.g. the ``data`` mesh of
-    ``make_mesh``) the keys and every leaf of the logs are split along N over its devices
-    and the parameters are replicated; N must then be a multiple of the device count
-    (``run`` raises ValueError otherwise).
-    """
-    pol = as_policy(policy)
+def _episode_fn(env, pol: Policy, num_steps: int, view_fn: Callable[..., AgentView]):
+    """``one_episode(params, perturbation, key) -> StepLogs`` (unbatched) of
+    :func:`make_runner`."""
     observe = pol.observe or (lambda p, c, v, a: c)
-    default_pert = perturbation.validate().as_arrays()
 
     def see(state, reported):
         return state if pol.privileged else view_fn(state, reported)
@@ -343,6 +308,29 @@ def make_runner(
         )
         return StepLogs(**logs, **episode)
 
+    return one_episode
+
+
+def make_runner(
+    env,
+    policy,
+    num_steps: int,
+    perturbation: Perturbation = Perturbation(),
+    mesh: Mesh | None = None,
+    view_fn: Callable[..., AgentView] = household_view,
+    max_traces: int = 1,
+):
+    """A jitted ``run(keys [N, 2], params=None, perturbation=None) -> StepLogs``.
+
+    ``perturbation`` here is ``run``'s default; more than ``max_traces`` traces raise
+    :class:`~recapa_jax.tracing.RetraceError` (``run.trace_count()``). ``view_fn(state,
+    reported)`` builds the :class:`AgentView`. A policy whose ``extras`` hold
+    ``decision_actions`` [P] gets ``extras["decision_ok"]`` [P] (the oracle accepts each:
+    the override ledger). With ``mesh``, N must be a multiple of its device count.
+    """
+    pol = as_policy(policy)
+    default_pert = perturbation.validate().as_arrays()
+    one_episode = _episode_fn(env, pol, num_steps, view_fn)
     batched = count_traces(jax.vmap(one_episode, in_axes=(None, None, 0)), max_traces, "rollout")
     if mesh is None:
         jitted = jax.jit(batched)
@@ -387,32 +375,3 @@ def _sharded(batched: Callable, mesh: Mesh, default_pert: Perturbation) -> Calla
 
     run.jitted = jitted  # for .lower(...) / cost analysis
     return run
-
-
-def run_episodes(
-    env,
-    policy,
-    keys,
-    params=None,
-    num_steps: int | None = None,
-    perturbation: Perturbation = Perturbation(),
-    mesh: Mesh | None = None,
-):
-    """Run ``len(keys)`` episodes (split over ``mesh`` if given). -> StepLogs, [N, T] lead."""
-    runner = make_runner(env, policy, num_steps or env.max_steps, perturbation, mesh)
-    return runner(keys, params)
-
-
-__all__ = [
-    "AgentView",
-    "Perturbation",
-    "Policy",
-    "as_policy",
-    "household_view",
-    "StepLogs",
-    "make_runner",
-    "oracle_policy",
-    "random_policy",
-    "run_episodes",
-    "skills",
-]

@@ -1,17 +1,8 @@
-"""Summaries of rollout logs (household suite): success rates and decision counts.
-
-- :func:`success_summary`: success rate overall, by task family (the episode's family,
-  :func:`recapa_jax.envs.tasks.episode_family`), by horizon, by prompt-template split
-  (seen / held-out), with 95% bootstrap CIs over episodes
-  (:func:`recapa_jax.metrics.estimators.bootstrap.rate_ci`); failure-taxonomy counts;
-  correction decisions.
-- :func:`step_table`: StepLogs [N, T] -> flat per-step columns (the metrics package's
-  log format: ``episode, step, error_action, error_subgoal, subgoal_id, horizon, family,
-  injected``), valid steps only: what the main job writes as ``steps_<run>.jsonl`` for
-  ``python -m recapa_jax.metrics``. The main job's own metrics take the padded arrays
-  (:func:`recapa_jax.pipeline.episode_metrics`).
-- :func:`episode_table`: StepLogs -> the padded arrays as a metrics ``EpisodeTable``, for
-  :func:`recapa_jax.metrics.group_metrics` (PAC by horizon / length) without a step table.
+"""Summaries of rollout logs (household suite): success rates with 95% bootstrap CIs
+(:func:`~recapa_jax.metrics.estimators.bootstrap.rate_ci`), decision counts, the override
+ledger, and the per-step table the main job writes as ``steps_<run>.jsonl`` for ``python
+-m recapa_jax.metrics`` (its own metrics take the padded arrays:
+:func:`recapa_jax.pipeline.episode_metrics`).
 """
 
 from __future__ import annotations
@@ -21,7 +12,6 @@ import numpy as np
 from recapa_jax.envs import tasks, taxonomy
 from recapa_jax.inference.correction import TIER_NAMES
 from recapa_jax.metrics.estimators.bootstrap import rate_ci
-from recapa_jax.metrics.io.episodes import EpisodeTable
 
 
 def step_table(logs) -> dict:
@@ -45,19 +35,6 @@ def step_table(logs) -> dict:
         "action": np.asarray(logs.executed)[valid],
     }
     return cols
-
-
-def episode_table(logs) -> EpisodeTable:
-    """StepLogs [N, T] -> the metrics package's :class:`EpisodeTable` of the padded
-    arrays (what :func:`step_table` flattens), context as :func:`step_table`'s."""
-    return EpisodeTable.from_arrays(
-        {"action": logs.error_action, "subgoal": logs.error_subgoal},
-        np.asarray(logs.valid).sum(1),
-        injected=logs.injected,
-        subgoal=np.asarray(logs.subgoal),
-        horizon=np.asarray(logs.num_subgoals),
-        category=tasks.episode_family(np.asarray(logs.family)),
-    )
 
 
 def success_summary(logs, seed: int = 0) -> dict:

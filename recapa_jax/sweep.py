@@ -1,35 +1,32 @@
 """Variants x seeds: the paper's ablation tables as one resumable sweep.
 
-Per seed, the expert demonstrations are generated once and shared by every variant, and
-the evaluation tasks are the main job's (:func:`recapa_jax.suites.household.eval_tasks`)
-for every variant. Variants with identical training (equal
-:func:`~recapa_jax.variants.training_key`: HPCC-Full, Alignment-Full, joint, Only
-Prediction, ...) train once per seed and process; variants with identical training and
-evaluation (equal :func:`~recapa_jax.variants.evaluation_key`) evaluate once. The
-evaluation runner is compiled once per model shape and correction and takes the
-parameters as an argument, so seeds reuse it.
+Per seed, the demonstrations are generated once for every variant and the evaluation
+tasks are the main job's. Variants with equal :func:`~recapa_jax.variants.training_key`
+train once per seed; with equal :func:`~recapa_jax.variants.evaluation_key` they evaluate
+once; the compiled evaluation runner takes the parameters, so seeds reuse it.
 
-Resumable: ``<out>/runs/<variant>_seed<seed>.json`` marks a finished pair and is never
-recomputed (training checkpoints go to ``<out>/train/``).
+Resumable: ``<out>/runs/<variant>_seed<seed>.json`` marks a finished pair, never
+recomputed (training checkpoints in ``<out>/train/``).
 
-PPO (``ppo``) trains brax PPO on the same environment with the shaped reward and the task
-in the observation, with a step budget equal to the environment steps in the training
-demonstrations (brax rounds it up to whole training steps; both numbers are in the run's
-JSON), and is evaluated on the same evaluation tasks.
-"""
+PPO (``ppo``) trains brax PPO on the same environment (shaped reward, the task in the
+observation) for as many environment steps as the training demonstrations hold (brax
+rounds up to whole training steps; both numbers are in the run's JSON)."""
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from recapa_jax import pipeline, suites
 from recapa_jax import variants as V
+from recapa_jax.baselines import ppo as P
 from recapa_jax.config import ExperimentConfig
 from recapa_jax.reporting import files
 from recapa_jax.reporting.seeds import run_arrays
@@ -126,8 +123,6 @@ class SeedContext:
         return out
 
     def _ppo(self, cfg: ExperimentConfig) -> dict:
-        from recapa_jax.baselines import ppo as P
-
         suite = suites.get(cfg.suite)
         d = self.data()
         train_env, _ = suite.ppo_envs(cfg)
@@ -161,8 +156,6 @@ def run_pairs(
 ) -> list[tuple[str, int]]:
     """Run every (variant, seed) pair of ``configs`` ({seed: {variant: config}}) that has
     no finished marker under ``out/runs/``. -> every pair of the selection."""
-    from tqdm.auto import tqdm
-
     pairs = [(name, seed) for seed, by_name in configs.items() for name in by_name]
     todo = [(n, s) for n, s in pairs if not os.path.exists(run_path(out, n, s))]
     echo(
@@ -203,8 +196,6 @@ def run_pairs(
 def load_runs(out: str, pairs: Sequence[tuple[str, int]]) -> dict[str, list[dict]]:
     """The finished payloads of ``pairs``: {variant: [payload per seed]}, each with its
     per-task arrays under ``"arrays"``."""
-    import json
-
     per_variant: dict[str, list[dict]] = {}
     for name, seed in pairs:
         with open(run_path(out, name, seed)) as f:
