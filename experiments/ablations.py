@@ -22,11 +22,10 @@ import os
 import sys
 import time
 
-from recapa_jax import cli, compile_cache, run_lock, sweep
+from recapa_jax import cli, compile_cache, files, run_lock, sweep
 from recapa_jax import variants as V
 from recapa_jax.errors import DEBUG_HELP, run_cli
 from recapa_jax.reporting import ablations as report
-from recapa_jax.reporting import files
 
 
 def parse_args(argv=None) -> argparse.Namespace:

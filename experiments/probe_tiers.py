@@ -27,12 +27,11 @@ import os
 
 import numpy as np
 
-from recapa_jax import suites
+from recapa_jax import files, suites
 from recapa_jax.errors import UsageError, run_cli
 from recapa_jax.inference import CorrectionConfig
 from recapa_jax.pipeline import load_run
 from recapa_jax.probes import family_breakdown, first_error_steps, tier_probe, trajectory_tier_probe
-from recapa_jax.reporting import files
 
 
 def parse_args(argv=None) -> argparse.Namespace:

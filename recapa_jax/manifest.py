@@ -55,7 +55,7 @@ from recapa_jax.errors import (
     diff_fields,
     format_diffs,
 )
-from recapa_jax.reporting.files import json_default, write_json
+from recapa_jax.files import json_default, write_json
 from recapa_jax.train.checkpoint import inspect_checkpoints
 from recapa_jax.train.config import RESUME_SAFE_FIELDS
 
@@ -84,7 +84,7 @@ IDENTITY_KEYS = ("manifest_version", "entry_point", "config", "packages", "extra
 VOLATILE_FIELDS = tuple(f"train.{f}" for f in RESUME_SAFE_FIELDS)
 REPLACED_PREFIX = ".replaced-"
 # names a run leaves that are not results: earlier replacements, temp files of atomic
-# writes (recapa_jax.reporting.files) and of the writability probe
+# writes (recapa_jax.files) and of the writability probe
 _PROBE_PREFIX = ".write-test-"
 # files and folders an earlier run of an entry point may have written (to word the
 # refusal of a folder without a manifest)

@@ -21,17 +21,17 @@ import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
+from recapa_jax import files, suites
 from recapa_jax import metrics as M
-from recapa_jax import suites
 from recapa_jax.calibration import calibrate, fit_switch_on_rollouts
 from recapa_jax.config import ExperimentConfig
 from recapa_jax.data import demos as demos_lib
 from recapa_jax.envs.tasks import episode_family
 from recapa_jax.errors import UsageError
 from recapa_jax.inference.correction import CorrectionConfig
-from recapa_jax.metrics.estimators.bootstrap import bootstrap_weights
+from recapa_jax.metrics.estimators.bootstrap import paired_difference_ci
 from recapa_jax.models.recapa import Recapa
-from recapa_jax.reporting import files, plots
+from recapa_jax.reporting import plots
 from recapa_jax.reporting.seeds import run_arrays, seeds_report
 from recapa_jax.reporting.tables import main_job_markdown
 from recapa_jax.summaries import override_ledger, step_table
@@ -631,17 +631,7 @@ def write_main_job(out: str, result: MainJobResult, config_doc: dict) -> None:
 def paired_success_difference(base_logs, logs, seed: int, resamples: int) -> dict:
     """Success of ``logs`` minus ``base_logs`` on the same tasks, with a paired bootstrap
     CI over tasks. -> {"value", "ci", "n", "p_above_zero"}."""
-    a = np.asarray(base_logs.success, float)
-    b = np.asarray(logs.success, float)
-    d = b - a
-    out = {"value": float(d.mean()), "n": int(d.size), "ci": [None, None]}
-    if resamples and d.size > 1:
-        weights = bootstrap_weights(d.size, resamples, seed, dtype=np.float64)
-        boots = np.concatenate([w @ d for w in weights]) / d.size
-        lo, hi = np.percentile(boots, [2.5, 97.5])  # percentile_ci differs in the last bit
-        out["ci"] = [float(lo), float(hi)]
-        out["p_above_zero"] = float((boots > 0).mean())
-    return out
+    return paired_difference_ci(base_logs.success, logs.success, resamples, seed)
 
 
 @dataclass

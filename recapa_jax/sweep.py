@@ -24,11 +24,10 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
-from recapa_jax import pipeline, suites
+from recapa_jax import files, pipeline, suites
 from recapa_jax import variants as V
 from recapa_jax.baselines import ppo as P
 from recapa_jax.config import ExperimentConfig
-from recapa_jax.reporting import files
 from recapa_jax.reporting.seeds import run_arrays
 
 

@@ -168,7 +168,7 @@ def test_broken_stdout_pipe_exits_quietly_after_writing_results(tmp_path):
         f"""
         import sys
         from recapa_jax.errors import run_cli
-        from recapa_jax.reporting.files import write_json
+        from recapa_jax.files import write_json
 
         def main(argv):
             write_json({str(tmp_path / "metrics.json")!r}, {{"ok": 1}})
@@ -237,7 +237,7 @@ class _FullDisk:
 def test_disk_full_mid_write_keeps_the_old_file(tmp_path, monkeypatch, capsys, kind):
     import numpy as np
 
-    from recapa_jax.reporting import files
+    from recapa_jax import files
 
     path = str(tmp_path / f"out.{kind}")
     write = {
@@ -262,7 +262,7 @@ def test_disk_full_mid_write_keeps_the_old_file(tmp_path, monkeypatch, capsys, k
 
 
 def test_unwritable_temp_file_names_the_target(tmp_path, monkeypatch):
-    from recapa_jax.reporting import files
+    from recapa_jax import files
 
     path = str(tmp_path / "metrics.json")
 

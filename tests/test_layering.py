@@ -1,8 +1,9 @@
 """Imports run one way: every package of recapa_jax imports only packages ranked below it
 (or itself), so there are no cycles between packages; no script under experiments/ or
-benchmarks/ imports another script; the metrics package imports no other package (it runs
-on anyone's logs, with NumPy alone). Imports under ``if TYPE_CHECKING:`` count too (a
-type-only import of a module above is still a circle: config -> variants -> config)."""
+benchmarks/ imports another script; the metrics package imports no other package but the
+rank-0 utilities errors and files (it runs on anyone's logs, with NumPy alone). Imports
+under ``if TYPE_CHECKING:`` count too (a type-only import of a module above is still a
+circle: config -> variants -> config); relative imports are resolved."""
 
 import ast
 import os
@@ -16,9 +17,10 @@ RANK = {
     "tracing": 0,
     "compile_cache": 0,
     "errors": 0,
+    "files": 0.5,
     "episodes": -1,
     "ot": 0,
-    "metrics": 0,
+    "metrics": 0.75,
     "envs": 0,
     "models": 1,
     "rollout": 2,
@@ -51,15 +53,19 @@ def _modules(folder):
 
 
 def _imports(path):
-    """Imported module names (anywhere in the file, ``if TYPE_CHECKING:`` blocks included)."""
+    """Imported module names (anywhere in the file, ``if TYPE_CHECKING:`` blocks included;
+    relative imports resolved against the file's package)."""
     tree = ast.parse(open(path).read(), path)
+    package = os.path.relpath(os.path.dirname(path), ROOT).split(os.sep)
     out = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             out += [a.name for a in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            out.append(node.module)
-            out += [f"{node.module}.{a.name}" for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = package[: len(package) - node.level + 1] if node.level else []
+            module = ".".join(base + ([node.module] if node.module else []))
+            out.append(module)
+            out += [f"{module}.{a.name}" for a in node.names]
     return out
 
 
@@ -90,11 +96,13 @@ def test_imports_run_one_way(path):
 
 
 def test_metrics_imports_no_other_package_and_no_jax():
+    # apart from the rank-0 utilities: error lines and the atomic file writer
+    allowed = ("recapa_jax.metrics", "recapa_jax.errors", "recapa_jax.files")
     for path in _modules(os.path.join("recapa_jax", "metrics")):
         for name in _imports(path):
             assert not name.startswith("jax"), (path, name)
             if name.startswith("recapa_jax."):
-                assert name.startswith("recapa_jax.metrics"), (path, name)
+                assert name.startswith(allowed), (path, name)
 
 
 def test_no_script_imports_another_script():
@@ -107,7 +115,7 @@ def test_no_script_imports_another_script():
 
 
 # modules whose imports all sit at the top (none inside a function); the others still have
-# lazy imports to move (issue 28); reporting/files.py loads matplotlib (optional for the
+# lazy imports to move (issue 28); files.py loads matplotlib (optional for the
 # metrics package, which writes through it) only when it saves a figure
 TOP_IMPORTS = (
     "config.py",

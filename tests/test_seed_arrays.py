@@ -7,8 +7,7 @@ import types
 
 import numpy as np
 
-from recapa_jax import pipeline
-from recapa_jax.reporting import files
+from recapa_jax import files, pipeline
 from recapa_jax.reporting.seeds import run_arrays
 
 

@@ -159,9 +159,7 @@ def fused_supported(n: int, m: int, d: int, dtype) -> bool:
 def _dot(a, b, *, trans_a=False, trans_b=False, precision):
     # what pl.dot did (removed in JAX 0.12): a 2-D product with float32 accumulation
     dims = (((0 if trans_a else 1,), (1 if trans_b else 0,)), ((), ()))
-    return jax.lax.dot_general(
-        a, b, dims, precision=precision, preferred_element_type=jnp.float32
-    )
+    return jax.lax.dot_general(a, b, dims, precision=precision, preferred_element_type=jnp.float32)
 
 
 def _dot_precision(cfg: FusedConfig, dtype):

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import os
 
+from recapa_jax import files
 from recapa_jax import variants as V
-from recapa_jax.reporting import files, plots
+from recapa_jax.reporting import plots
 from recapa_jax.reporting.seeds import CI_NOTE, COLUMNS, EPR_KS, aggregate
 from recapa_jax.reporting.tables import ablation_markdown
 

@@ -13,8 +13,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from recapa_jax.files import save_figure  # noqa: E402
 from recapa_jax.inference.correction import TIER_NAMES  # noqa: E402
-from recapa_jax.reporting.files import save_figure  # noqa: E402
 
 
 def _nan(x):

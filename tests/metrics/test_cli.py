@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from recapa_jax import metrics
+from recapa_jax.files import atomic_path, write_text
 from recapa_jax.metrics.io.cli import build_parser, main
-from recapa_jax.reporting.files import atomic_path, write_text
 
 
 def write_csv(path, E=30, T=12, seed=0):

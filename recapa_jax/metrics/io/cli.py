@@ -18,7 +18,7 @@ import sys
 import warnings
 
 from ...errors import RunError, UsageError, run_cli
-from ...reporting.files import check_writable, write_text
+from ...files import check_writable, write_text
 from ..options import ESTIMATORS, MetricsOptions, OptionError
 from ..reporting.compare import compare
 from ..reporting.curves import plot_curves

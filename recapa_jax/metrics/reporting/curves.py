@@ -10,7 +10,7 @@ import math
 import os
 from collections.abc import Sequence
 
-from ...reporting.files import atomic_path
+from ...files import atomic_path
 from .estimates import LevelResult, MetricsResult
 
 __all__ = ["plot_curves"]

@@ -40,7 +40,7 @@ import json
 import math
 from dataclasses import dataclass, field
 
-from ...reporting.files import write_text
+from ...files import write_text
 from ..estimators.indicators import CensoringReport
 
 __all__ = ["FORMAT", "Estimate", "LevelResult", "MetricsResult"]
