@@ -132,7 +132,8 @@ def _identity_fields(manifest: dict, volatile=None) -> dict:
     volatile = manifest.get("volatile_fields", ()) if volatile is None else volatile
     core = {k: manifest.get(k) for k in IDENTITY_KEYS}
     config = core["config"] or {}
-    if config and all(str(k).isdigit() for k in config):  # {seed: config} of --seeds N
+    # {seed: config} of --seeds N, or the ablations' {"base": config}
+    if config and all(isinstance(c, dict) and "train" in c for c in config.values()):
         core["config"] = {k: _without(c, volatile) for k, c in config.items()}
     else:
         core["config"] = _without(config, volatile)

@@ -280,10 +280,13 @@ def test_resume_line_names_the_seed_folders_checkpoints():
 
 
 def test_volatile_fields_are_left_out_of_every_seeds_config():
-    def doc(progress):
-        return {str(s): {"train": {"progress": progress, "lr": 1e-4}} for s in (0, 1)}
+    def doc(progress, keys=("0", "1")):
+        return {k: {"train": {"progress": progress, "lr": 1e-4}} for k in keys}
 
     quiet, loud = M.build_manifest("x", doc(False)), M.build_manifest("x", doc(True))
     assert M.identity_of(quiet) == M.identity_of(loud)
+    # the ablations' manifest: {"base": config}
+    base_quiet, base_loud = (M.build_manifest("x", doc(p, ("base",))) for p in (False, True))
+    assert M.identity_of(base_quiet) == M.identity_of(base_loud)
     other = {**doc(True), "1": {"train": {"progress": True, "lr": 2e-4}}}
     assert M.identity_of(M.build_manifest("x", other)) != M.identity_of(loud)
