@@ -40,7 +40,6 @@ OBJECT_TYPES = ("apple", "milk", "cup", "pot", "plate", "egg", "lettuce", "mug")
 NUM_OBJECT_TYPES = len(OBJECT_TYPES)
 
 PUT, CLEAN, HEAT, COOL, EXAMINE = range(5)
-SUBGOAL_KINDS = ("put", "clean", "heat", "cool", "examine")
 
 FAMILIES = ("pick_place", "examine", "clean", "heat", "cool", "pick_two")
 PICK_PLACE, EXAMINE_F, CLEAN_F, HEAT_F, COOL_F, PICK_TWO = range(6)
@@ -62,64 +61,13 @@ for _f, _targets in _PUT_TARGETS.items():
 
 # ---------------------------------------------------------------- vocabulary --
 PAD, BOS, EOS, THEN, OBJ, OBJ2, REC = "<pad>", "<bos>", "<eos>", "then", "<obj>", "<obj2>", "<rec>"
-_WORDS = [
-    "put",
-    "place",
-    "move",
-    "the",
-    "a",
-    "in",
-    "into",
-    "on",
-    "onto",
-    "and",
-    "it",
-    "them",
-    "both",
-    "clean",
-    "wash",
-    "rinse",
-    "heat",
-    "warm",
-    "cook",
-    "cool",
-    "chill",
-    "examine",
-    "look",
-    "at",
-    "inspect",
-    "under",
-    "with",
-    "lamp",
-    "light",
-    "first",
-    "then",
-    "after",
-    "that",
-    "take",
-    "pick",
-    "up",
-    "some",
-    "two",
-    "cold",
-    "hot",
-    "clean_adj",
-    "to",
-    "sink",
-    "stove",
-    "fridge",
-    "drawer",
-    "table",
-    "this",
-    "of",
-    "desk",
-    "turn",
-    "off",
-    "down",
-    "things",
-]
-VOCAB = (PAD, BOS, EOS, OBJ, OBJ2, REC) + tuple(dict.fromkeys(_WORDS)) + OBJECT_TYPES
-VOCAB = tuple(dict.fromkeys(VOCAB))
+_WORDS = """
+put place move the a in into on onto and it them both clean wash rinse heat warm
+cook cool chill examine look at inspect under with lamp light first then after that
+take pick up some two cold hot clean_adj to sink stove fridge drawer table this of
+desk turn off down things
+""".split()
+VOCAB = tuple(dict.fromkeys((PAD, BOS, EOS, OBJ, OBJ2, REC, *_WORDS, *OBJECT_TYPES)))
 WORD_ID = {w: i for i, w in enumerate(VOCAB)}
 VOCAB_SIZE = len(VOCAB)
 OBJ_TOKEN = np.array([WORD_ID[o] for o in OBJECT_TYPES], dtype=np.int32)
