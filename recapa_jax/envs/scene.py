@@ -32,6 +32,7 @@ Everything here is static structure: numbers that change compiled code live in
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import numpy as np
 
@@ -69,6 +70,66 @@ HANDLE_SITE = {
     LAMP: (0.0, 0.0, 0.45),
 }
 SLAB_HALF_THICKNESS = 0.02
+IS_RECEPTACLE, IS_OPENABLE, IS_TOGGLEABLE = (
+    np.isin(np.arange(len(FIXTURES)), group) for group in (RECEPTACLES, OPENABLE, TOGGLEABLE)
+)
+SUPPORT_TOP_Z = np.array([SUPPORT_TOP.get(f, 0.0) for f in range(len(FIXTURES))], np.float32)
+
+
+class Joint(NamedTuple):
+    """A fixture's moving part: its body, its joint and the joint's position actuator."""
+
+    body: str
+    name: str
+    type: str
+    axis: str
+    range: str  # also the actuator's ctrlrange
+    damping: float
+    armature: float
+    kp: int
+
+
+_TOGGLE_RANGE = "-0.1 1.4"
+JOINTS = {
+    FRIDGE: Joint("fridge_lid", "fridge_hinge", "hinge", "1 0 0", "-1.9 0.05", 2, 0.01, 40),
+    DRAWER: Joint(
+        "drawer_cover",
+        "drawer_slide",
+        "slide",
+        "0 1 0",
+        f"-0.01 {COVER_TRAVEL + 0.02}",
+        5,
+        0.01,
+        300,
+    ),
+    SINK: Joint(
+        "sink_faucet", "sink_faucet_hinge", "hinge", "0 0 1", _TOGGLE_RANGE, 0.4, 0.005, 20
+    ),
+    STOVE: Joint("stove_knob", "stove_knob_hinge", "hinge", "0 1 0", _TOGGLE_RANGE, 0.4, 0.005, 20),
+    LAMP: Joint(
+        "lamp_switch", "lamp_switch_hinge", "hinge", "1 0 0", _TOGGLE_RANGE, 0.4, 0.005, 20
+    ),
+}
+# support slab per fixture: geom name, radius beyond SUPPORT_RADIUS, colour
+_SLABS = {
+    FRIDGE: ("fridge_floor", 0, ".9 .9 1 1"),
+    DRAWER: ("drawer_floor", 0, ".6 .4 .2 1"),
+    SINK: ("sink_basin", 0, ".7 .8 .9 1"),
+    STOVE: ("stove_burner", 0, ".2 .2 .2 1"),
+    TABLE: ("table_top", 0.03, ".55 .35 .2 1"),
+}
+_FRIDGE_H, _LEG_H = SUPPORT_TOP[FRIDGE] / 2 - 0.02, (SUPPORT_TOP[TABLE] - 0.04) / 2
+_VISUALS = {  # collision-free boxes: name, centre, half sizes, colour
+    FRIDGE: (
+        "fridge_body",
+        (0, 0, _FRIDGE_H),
+        (SUPPORT_RADIUS, SUPPORT_RADIUS, _FRIDGE_H),
+        ".8 .8 .9 .4",
+    ),
+    TABLE: ("table_leg", (0, 0, _LEG_H), (0.02, 0.02, _LEG_H), ".4 .25 .1 1"),
+    LAMP: ("lamp_post", (0, 0.08, 0.25), (0.015, 0.015, 0.25), ".3 .3 .3 1"),
+}
+_HANDLE_GEOM = 'contype="0" conaffinity="0" mass="0.05"'
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,95 +168,44 @@ def _visual_box(name: str, pos, size, rgba: str) -> str:
     )
 
 
-def _fixture_xml(fid: int, spec: SceneSpec) -> str:
-    name = FIXTURES[fid]
+def _moving_part(fid: int, spec: SceneSpec) -> tuple[str, str]:
+    """(body position in the fixture frame, geom) of a fixture's moving part."""
     r = SUPPORT_RADIUS
-    out = [f'<body name="{name}" pos="{LAYOUT_SLOTS[fid][0]} {LAYOUT_SLOTS[fid][1]} 0">']
-    if fid == FRIDGE:
-        top = SUPPORT_TOP[FRIDGE]
-        out.append(
-            _support("fridge_floor", (0, 0, top - SLAB_HALF_THICKNESS), r, spec, ".9 .9 1 1")
-        )
-        out.append(
-            _visual_box(
-                "fridge_body", (0, 0, top / 2 - 0.02), (r, r, top / 2 - 0.02), ".8 .8 .9 .4"
-            )
-        )
-        # Lid hinged on its back edge; closed at 0, open at -LID_OPEN_ANGLE (swings up).
-        out.append(f'<body name="fridge_lid" pos="0 {r + 0.01} {LID_Z}">')
-        out.append(
-            '<joint name="fridge_hinge" type="hinge" axis="1 0 0" range="-1.9 0.05" '
-            'damping="2" armature="0.01"/>'
-        )
-        out.append(
-            _support("fridge_lid_geom", (0, -(r + 0.01), 0), r + 0.01, spec, ".7 .7 .95 1").replace(
-                "/>", ' mass="0.3"/>'
-            )
-        )
-        out.append("</body>")
-    elif fid == DRAWER:
-        top = SUPPORT_TOP[DRAWER]
-        out.append(
-            _support("drawer_floor", (0, 0, top - SLAB_HALF_THICKNESS), r, spec, ".6 .4 .2 1")
-        )
-        out.append('<body name="drawer_cover" pos="0 0 0">')
-        out.append(
-            f'<joint name="drawer_slide" type="slide" axis="0 1 0" range="-0.01 {COVER_TRAVEL + 0.02}" '
-            'damping="5" armature="0.01"/>'
-        )
-        out.append(
-            _support("drawer_cover_geom", (0, 0, COVER_Z), r + 0.01, spec, ".5 .3 .15 1").replace(
-                "/>", ' mass="0.3"/>'
-            )
-        )
-        out.append("</body>")
-    elif fid == SINK:
-        top = SUPPORT_TOP[SINK]
-        out.append(_support("sink_basin", (0, 0, top - SLAB_HALF_THICKNESS), r, spec, ".7 .8 .9 1"))
-        hx, hy, hz = HANDLE_SITE[SINK]
-        out.append(f'<body name="sink_faucet" pos="{hx} {hy} {hz}">')
-        out.append(
-            '<joint name="sink_faucet_hinge" type="hinge" axis="0 0 1" range="-0.1 1.4" damping="0.4" armature="0.005"/>'
-        )
-        out.append(
-            '<geom type="capsule" size="0.01 0.04" euler="0 1.5708 0" contype="0" conaffinity="0" mass="0.05" rgba=".6 .6 .6 1"/>'
-        )
-        out.append("</body>")
-    elif fid == STOVE:
-        top = SUPPORT_TOP[STOVE]
-        out.append(
-            _support("stove_burner", (0, 0, top - SLAB_HALF_THICKNESS), r, spec, ".2 .2 .2 1")
-        )
-        hx, hy, hz = HANDLE_SITE[STOVE]
-        out.append(f'<body name="stove_knob" pos="{hx} {hy} {hz}">')
-        out.append(
-            '<joint name="stove_knob_hinge" type="hinge" axis="0 1 0" range="-0.1 1.4" damping="0.4" armature="0.005"/>'
-        )
-        out.append(
-            '<geom type="cylinder" size="0.02 0.01" contype="0" conaffinity="0" mass="0.05" rgba=".9 .1 .1 1"/>'
-        )
-        out.append("</body>")
-    elif fid == TABLE:
-        top = SUPPORT_TOP[TABLE]
-        out.append(
-            _support("table_top", (0, 0, top - SLAB_HALF_THICKNESS), r + 0.03, spec, ".55 .35 .2 1")
-        )
-        out.append(
-            _visual_box(
-                "table_leg", (0, 0, (top - 0.04) / 2), (0.02, 0.02, (top - 0.04) / 2), ".4 .25 .1 1"
-            )
-        )
-    elif fid == LAMP:
-        out.append(_visual_box("lamp_post", (0, 0.08, 0.25), (0.015, 0.015, 0.25), ".3 .3 .3 1"))
-        hx, hy, hz = HANDLE_SITE[LAMP]
-        out.append(f'<body name="lamp_switch" pos="{hx} {hy + 0.08} {hz + 0.07}">')
-        out.append(
-            '<joint name="lamp_switch_hinge" type="hinge" axis="1 0 0" range="-0.1 1.4" damping="0.4" armature="0.005"/>'
-        )
-        out.append(
-            '<geom type="box" size="0.02 0.01 0.02" contype="0" conaffinity="0" mass="0.05" rgba="1 1 .3 1"/>'
-        )
-        out.append("</body>")
+    hx, hy, hz = HANDLE_SITE.get(fid, (0, 0, 0))
+    if fid == FRIDGE:  # lid hinged on its back edge: closed at 0, open at -LID_OPEN_ANGLE (up)
+        lid = _support("fridge_lid_geom", (0, -(r + 0.01), 0), r + 0.01, spec, ".7 .7 .95 1")
+        return f"0 {r + 0.01} {LID_Z}", lid.replace("/>", ' mass="0.3"/>')
+    if fid == DRAWER:
+        cover = _support("drawer_cover_geom", (0, 0, COVER_Z), r + 0.01, spec, ".5 .3 .15 1")
+        return "0 0 0", cover.replace("/>", ' mass="0.3"/>')
+    if fid == SINK:
+        shape = 'type="capsule" size="0.01 0.04" euler="0 1.5708 0"'
+        return f"{hx} {hy} {hz}", f'<geom {shape} {_HANDLE_GEOM} rgba=".6 .6 .6 1"/>'
+    if fid == STOVE:
+        shape = 'type="cylinder" size="0.02 0.01"'
+        return f"{hx} {hy} {hz}", f'<geom {shape} {_HANDLE_GEOM} rgba=".9 .1 .1 1"/>'
+    shape = 'type="box" size="0.02 0.01 0.02"'  # the lamp's switch
+    return f"{hx} {hy + 0.08} {hz + 0.07}", f'<geom {shape} {_HANDLE_GEOM} rgba="1 1 .3 1"/>'
+
+
+def _fixture_xml(fid: int, spec: SceneSpec) -> str:
+    out = [f'<body name="{FIXTURES[fid]}" pos="{LAYOUT_SLOTS[fid][0]} {LAYOUT_SLOTS[fid][1]} 0">']
+    if fid in _SLABS:
+        name, grow, rgba = _SLABS[fid]
+        z = SUPPORT_TOP[fid] - SLAB_HALF_THICKNESS
+        out.append(_support(name, (0, 0, z), SUPPORT_RADIUS + grow, spec, rgba))
+    if fid in _VISUALS:
+        out.append(_visual_box(*_VISUALS[fid]))
+    if fid in JOINTS:
+        j = JOINTS[fid]
+        pos, geom = _moving_part(fid, spec)
+        out += [
+            f'<body name="{j.body}" pos="{pos}">',
+            f'<joint name="{j.name}" type="{j.type}" axis="{j.axis}" range="{j.range}" '
+            f'damping="{j.damping}" armature="{j.armature}"/>',
+            geom,
+            "</body>",
+        ]
     out.append("</body>")
     return "\n".join(out)
 
@@ -239,11 +249,9 @@ def build_mjcf(spec: SceneSpec) -> str:
         '<position name="act_x" joint="grip_x" kp="900" ctrlrange="-1.2 1.2"/>',
         '<position name="act_y" joint="grip_y" kp="900" ctrlrange="-1.0 1.0"/>',
         '<position name="act_z" joint="grip_z" kp="900" ctrlrange="0 1.0"/>',
-        '<position name="act_fridge" joint="fridge_hinge" kp="40" ctrlrange="-1.9 0.05"/>',
-        f'<position name="act_drawer" joint="drawer_slide" kp="300" ctrlrange="-0.01 {COVER_TRAVEL + 0.02}"/>',
-        '<position name="act_sink" joint="sink_faucet_hinge" kp="20" ctrlrange="-0.1 1.4"/>',
-        '<position name="act_stove" joint="stove_knob_hinge" kp="20" ctrlrange="-0.1 1.4"/>',
-        '<position name="act_lamp" joint="lamp_switch_hinge" kp="20" ctrlrange="-0.1 1.4"/>',
+    ] + [
+        f'<position name="act_{FIXTURES[f]}" joint="{j.name}" kp="{j.kp}" ctrlrange="{j.range}"/>'
+        for f, j in JOINTS.items()
     ]
     return f"""
 <mujoco model="recapa_household">

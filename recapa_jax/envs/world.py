@@ -19,7 +19,7 @@ from mujoco import mjx
 from recapa_jax.envs import scene
 from recapa_jax.envs.task_sampling import Task
 
-# Object properties latched by physical events (see skills.latch_properties).
+# Object properties latched by physical events (see progress.latch_properties).
 CLEAN_P, HOT_P, COLD_P, EXAMINED_P = range(4)
 NUM_PROPS = 4
 
@@ -81,24 +81,9 @@ class Layout:
         def jq(name):
             return int(m.jnt_qposadr[m.joint(name).id])
 
-        joints = {
-            scene.FRIDGE: "fridge_hinge",
-            scene.DRAWER: "drawer_slide",
-            scene.SINK: "sink_faucet_hinge",
-            scene.STOVE: "stove_knob_hinge",
-            scene.LAMP: "lamp_switch_hinge",
-        }
-        acts = {
-            scene.FRIDGE: "act_fridge",
-            scene.DRAWER: "act_drawer",
-            scene.SINK: "act_sink",
-            scene.STOVE: "act_stove",
-            scene.LAMP: "act_lamp",
-        }
-        fq = np.array([jq(joints[f]) if f in joints else -1 for f in range(6)], dtype=np.int32)
-        fc = np.array(
-            [m.actuator(acts[f]).id if f in acts else -1 for f in range(6)], dtype=np.int32
-        )
+        joints, fixtures = scene.JOINTS, range(len(scene.FIXTURES))
+        fq = np.array([jq(joints[f].name) if f in joints else -1 for f in fixtures], np.int32)
+        fc = [m.actuator(f"act_{scene.FIXTURES[f]}").id if f in joints else -1 for f in fixtures]
         oq = np.array(
             [[jq(f"obj{i}_{a}") for a in "xyz"] for i in range(num_slots)], dtype=np.int32
         )
@@ -111,7 +96,7 @@ class Layout:
             obj_body=ob,
             obj_park=park,
             gripper_body=int(m.body("gripper").id),
-            fixture_ctrl=fc,
+            fixture_ctrl=np.array(fc, np.int32),
             fixture_body=np.array([m.body(f).id for f in scene.FIXTURES], dtype=np.int32),
         )
 
@@ -165,18 +150,14 @@ def is_closed(lay: Layout, data: mjx.Data) -> jax.Array:
 def is_on(lay: Layout, data: mjx.Data) -> jax.Array:
     """[6] bool: faucet / knob / lamp switched on (False for the others)."""
     q = fixture_joint(lay, data)
-    on = q > 0.6
-    mask = np.zeros(6, bool)
-    mask[list(scene.TOGGLEABLE)] = True
-    return on & jnp.asarray(mask)
+    return (q > 0.6) & jnp.asarray(scene.IS_TOGGLEABLE)
 
 
 def support_top(data: mjx.Data) -> jax.Array:
     """[6] world height of each receptacle's resting surface (lamp: 0)."""
-    tops = np.zeros(6, np.float32)
-    for f, z in scene.SUPPORT_TOP.items():
-        tops[f] = z
-    return jnp.asarray(tops) + 0.0 * data.time
+    # + 0.0 * time: a traced value, not a constant XLA folds into the sums that use it
+    # (that would round differently: the physics must stay bit-identical)
+    return jnp.asarray(scene.SUPPORT_TOP_Z) + 0.0 * data.time
 
 
 def in_receptacle(lay: Layout, data: mjx.Data, holding) -> jax.Array:
@@ -187,10 +168,8 @@ def in_receptacle(lay: Layout, data: mjx.Data, holding) -> jax.Array:
     top = support_top(data)
     z_rel = p[:, None, 2] - top[None, :] - scene.OBJECT_RADIUS
     inside = (d < scene.SUPPORT_RADIUS + 0.01) & (z_rel > -0.03) & (z_rel < 0.04)
-    mask = np.zeros(6, bool)
-    mask[list(scene.RECEPTACLES)] = True
     held = jnp.arange(p.shape[0]) == holding
-    return inside & jnp.asarray(mask)[None, :] & ~held[:, None]
+    return inside & jnp.asarray(scene.IS_RECEPTACLE)[None, :] & ~held[:, None]
 
 
 def location(lay: Layout, data: mjx.Data, holding) -> jax.Array:
@@ -199,13 +178,16 @@ def location(lay: Layout, data: mjx.Data, holding) -> jax.Array:
     return jnp.where(inr.any(-1), jnp.argmax(inr, -1), -1).astype(jnp.int32)
 
 
+_SITE_LOCAL = np.array(  # in each fixture's frame; every fixture but the table has a handle
+    [scene.HANDLE_SITE.get(f, (0.0, 0.0, scene.SUPPORT_TOP[scene.TABLE])) for f in range(6)],
+    np.float32,
+)
+
+
 def handle_site(lay: Layout, data: mjx.Data) -> jax.Array:
     """[6, 3] world position of each fixture's interaction site (table: centre)."""
-    local = np.zeros((6, 3), np.float32)
-    for f, s in scene.HANDLE_SITE.items():
-        local[f] = s
-    local[scene.TABLE] = (0.0, 0.0, scene.SUPPORT_TOP[scene.TABLE])
-    return jnp.concatenate([fixture_xy(lay, data), jnp.zeros((6, 1))], -1) + jnp.asarray(local)
+    base = jnp.concatenate([fixture_xy(lay, data), jnp.zeros((6, 1))], -1)
+    return base + jnp.asarray(_SITE_LOCAL)
 
 
 REACH = 0.30  # m, horizontal reach of the pick / place / open / toggle skills
