@@ -11,18 +11,13 @@ fetching the object). The step labels ``error_action`` against this mask.
 from __future__ import annotations
 
 import jax.numpy as jnp
-import numpy as np
 
 from recapa_jax.envs import progress, scene, skills, tasks, world
 from recapa_jax.envs.world import CLEAN_P, EXAMINED_P, HOT_P
 
 
-def _obj_action(verb, obj_type):
-    return verb * skills.NUM_ARGS + obj_type
-
-
 def _fix_action(verb, fixture):
-    return verb * skills.NUM_ARGS + tasks.NUM_OBJECT_TYPES + fixture
+    return skills.encode(verb, skills.fixture_arg(fixture))
 
 
 def oracle(lay: world.Layout, ws: world.WorldState):
@@ -35,32 +30,30 @@ def oracle(lay: world.Layout, ws: world.WorldState):
     kind = task.kind[ic]
     x = task.obj[ic]
     r = jnp.maximum(task.rec[ic], 0)
-    x_type = ws.obj_type[x]
     held = ws.holding
     holding_x = held == x
     loc = world.location(lay, d, held)
     near_f = world.near_fixture(lay, d)
-    near_o = world.near_object(lay, d)
     opened = world.is_open(lay, d)
     closed = world.is_closed(lay, d)
-    on = world.is_on(lay, d)
     props = ws.props[x]
-    openable = jnp.zeros(6, bool).at[np.array(scene.OPENABLE)].set(True)
+    openable = jnp.asarray(scene.IS_OPENABLE)
 
-    def go_or(fixture, verb):
-        return jnp.where(
-            near_f[fixture], _fix_action(verb, fixture), _fix_action(skills.GOTO, fixture)
-        )
+    def go_or(fixture, verb):  # verb on the fixture within reach, else go there first
+        goto = _fix_action(skills.GOTO, fixture)
+        return jnp.where(near_f[fixture], _fix_action(verb, fixture), goto)
 
     # --- getting x into the gripper -------------------------------------------
     container = jnp.where((loc[x] >= 0) & openable[jnp.maximum(loc[x], 0)], loc[x], -1)
     cont_c = jnp.maximum(container, 0)
-    put_down = go_or(scene.TABLE, skills.PLACE)  # hands full of something else
-    fetch = jnp.where(
-        (container >= 0) & ~opened[cont_c],
-        go_or(cont_c, skills.OPEN),
-        jnp.where(near_o[x], _obj_action(skills.PICK, x_type), _obj_action(skills.GOTO, x_type)),
+    x_type = ws.obj_type[x]
+    pick_x = jnp.where(
+        world.near_object(lay, d)[x],
+        skills.encode(skills.PICK, x_type),
+        skills.encode(skills.GOTO, x_type),
     )
+    fetch = jnp.where((container >= 0) & ~opened[cont_c], go_or(cont_c, skills.OPEN), pick_x)
+    put_down = go_or(scene.TABLE, skills.PLACE)  # hands full of something else
     fetch = jnp.where((held >= 0) & ~holding_x, put_down, fetch)
 
     # --- bringing x (held) to a receptacle f and leaving it there ----------------
@@ -78,20 +71,10 @@ def oracle(lay: world.Layout, ws: world.WorldState):
 
     # CLEAN / HEAT: put x on the fixture, switch on, switch off
     def process(fixture, prop):
-        done_prop = props[prop]
-        x_there = loc[x] == fixture
-        return jnp.where(
-            done_prop,
-            go_or(fixture, skills.TOGGLE),  # switch it off again
-            jnp.where(
-                x_there,
-                go_or(fixture, skills.TOGGLE),  # switch on over it (or off->on)
-                jnp.where(holding_x, deliver(fixture), fetch),
-            ),
-        )
+        switch = go_or(fixture, skills.TOGGLE)  # on over x, or off once the property latched
+        there_or_done = props[prop] | (loc[x] == fixture)
+        return jnp.where(there_or_done, switch, jnp.where(holding_x, deliver(fixture), fetch))
 
-    clean = process(scene.SINK, CLEAN_P)
-    heat = process(scene.STOVE, HOT_P)
     # COOL: x in the fridge, then shut the lid (cold latches on closing)
     x_in_fridge = loc[x] == scene.FRIDGE
     cool = jnp.where(
@@ -103,29 +86,16 @@ def oracle(lay: world.Layout, ws: world.WorldState):
         ),
         jnp.where(holding_x, deliver(scene.FRIDGE), fetch),
     )
-    # EXAMINE: hold x at the lamp, switch on, then off
-    examine = jnp.where(
-        props[EXAMINED_P],
-        go_or(scene.LAMP, skills.TOGGLE),
-        jnp.where(holding_x, go_or(scene.LAMP, skills.TOGGLE), fetch),
-    )
-    # lamp already on while we arrive with x: switch it off first, then on again
+    # EXAMINE: hold x at the lamp and toggle (a lamp already on goes off, then on
+    # again); once examined, switch it off
+    lamp = go_or(scene.LAMP, skills.TOGGLE)
+    examine = jnp.where(props[EXAMINED_P] | holding_x, lamp, fetch)
     action = jnp.select(
-        [
-            kind == tasks.PUT,
-            kind == tasks.CLEAN,
-            kind == tasks.HEAT,
-            kind == tasks.COOL,
-            kind == tasks.EXAMINE,
-        ],
-        [put, clean, heat, cool, examine],
+        [kind == k for k in (tasks.PUT, tasks.CLEAN, tasks.HEAT, tasks.COOL, tasks.EXAMINE)],
+        [put, process(scene.SINK, CLEAN_P), process(scene.STOVE, HOT_P), cool, examine],
         skills.DONE,
     )
-    # If the subgoal's switch-off is the next step but the fixture is already off
-    # (the property was latched and the agent switched off itself), nothing is
-    # left but the completion check, which happens in step; guard anyway:
-    action = jnp.where(i >= S, skills.DONE, action).astype(jnp.int32)
-    del on
+    action = jnp.where(i >= S, skills.DONE, action).astype(jnp.int32)  # all complete
 
     acceptable = jnp.zeros(skills.NUM_ACTIONS, bool).at[action].set(True)
     # the reordering: open PUT's target container before fetching the object

@@ -94,8 +94,6 @@ def plan(lay: world.Layout, ws: world.WorldState, verb, arg):
     near_f = world.near_fixture(lay, d)[fix_c] & (fix >= 0)
     near_o = world.near_object(lay, d)[slot_c] & (slot >= 0)
     held = ws.holding
-    op = world.is_open(lay, d)
-    cl = world.is_closed(lay, d)
     on = world.is_on(lay, d)
     top = world.support_top(d)[fix_c]
 
@@ -111,16 +109,10 @@ def plan(lay: world.Layout, ws: world.WorldState, verb, arg):
     grasp_z = target_obj[2] + scene.GRIPPER_RADIUS + scene.OBJECT_RADIUS + 0.005
     pick_ok = is_obj_arg & near_o & (held < 0)
     # place: over the receptacle centre, come down, let go above the surface
-    recept = np.zeros(6, bool)
-    recept[list(scene.RECEPTACLES)] = True
     release_z = top + 2 * scene.OBJECT_RADIUS + scene.GRIPPER_RADIUS + 0.03
-    place_ok = (fix >= 0) & jnp.asarray(recept)[fix_c] & near_f & (held >= 0)
-    openable = np.zeros(6, bool)
-    openable[list(scene.OPENABLE)] = True
-    toggleable = np.zeros(6, bool)
-    toggleable[list(scene.TOGGLEABLE)] = True
-    open_ok = (fix >= 0) & jnp.asarray(openable)[fix_c] & near_f
-    toggle_ok = (fix >= 0) & jnp.asarray(toggleable)[fix_c] & near_f
+    place_ok = (fix >= 0) & jnp.asarray(scene.IS_RECEPTACLE)[fix_c] & near_f & (held >= 0)
+    open_ok = (fix >= 0) & jnp.asarray(scene.IS_OPENABLE)[fix_c] & near_f
+    toggle_ok = (fix >= 0) & jnp.asarray(scene.IS_TOGGLEABLE)[fix_c] & near_f
 
     safe = scene.SAFE_Z
     up = g.at[2].set(jnp.maximum(g[2], safe))
@@ -160,7 +152,6 @@ def plan(lay: world.Layout, ws: world.WorldState, verb, arg):
     )
     event = jnp.select([verb == PICK, verb == PLACE, verb >= OPEN], [1, 2, 3], 0)
     event = jnp.where(attempt, event, 0)
-    del op, cl
     return dict(
         waypoints=waypoints,
         event=event,
