@@ -64,35 +64,20 @@ def achieved_and_kept(lay: world.Layout, ws: world.WorldState):
     r = jnp.maximum(task.rec, 0)
     p = ws.props[x]  # [S, 4]
     in_r = inr[x, r]
-    put_keep = in_r
-    put_ach = in_r & closed[r]
-    clean = p[:, CLEAN_P]
-    hot = p[:, HOT_P]
-    cold = p[:, COLD_P]
-    exam = p[:, EXAMINED_P]
-    kind = task.kind
-    ach = jnp.select(
-        [
-            kind == tasks.PUT,
-            kind == tasks.CLEAN,
-            kind == tasks.HEAT,
-            kind == tasks.COOL,
-            kind == tasks.EXAMINE,
-        ],
-        [put_ach, clean & ~on[scene.SINK], hot & ~on[scene.STOVE], cold, exam & ~on[scene.LAMP]],
-        False,
-    )
-    keep = jnp.select(
-        [
-            kind == tasks.PUT,
-            kind == tasks.CLEAN,
-            kind == tasks.HEAT,
-            kind == tasks.COOL,
-            kind == tasks.EXAMINE,
-        ],
-        [put_keep, clean, hot, cold, exam],
-        False,
-    )
+    clean, hot, cold, exam = p[:, CLEAN_P], p[:, HOT_P], p[:, COLD_P], p[:, EXAMINED_P]
+    is_kind = [
+        task.kind == k for k in (tasks.PUT, tasks.CLEAN, tasks.HEAT, tasks.COOL, tasks.EXAMINE)
+    ]
+    # achieved once the fixture is closed / switched off again; kept while the fact holds
+    achieved = [
+        in_r & closed[r],
+        clean & ~on[scene.SINK],
+        hot & ~on[scene.STOVE],
+        cold,
+        exam & ~on[scene.LAMP],
+    ]
+    ach = jnp.select(is_kind, achieved, False)
+    keep = jnp.select(is_kind, [in_r, clean, hot, cold, exam], False)
     return ach, keep
 
 
