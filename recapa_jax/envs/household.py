@@ -30,6 +30,17 @@ from recapa_jax.envs import progress, scene, skills, tasks, taxonomy, world
 from recapa_jax.envs.config import EnvConfig
 from recapa_jax.envs.task_sampling import sample_task
 
+# the per-step labels in ``state.info`` and their dtypes (zero at reset)
+_LABELS = {
+    "error_action": bool,
+    "error_subgoal": bool,
+    "action_ok": bool,
+    "oracle_action": jnp.int32,
+    "subgoal": jnp.int32,
+    "invalid": bool,
+    "undone": bool,
+    "executed_action": jnp.int32,
+}
 _KIND_FIXTURE = np.array([-1, scene.SINK, scene.STOVE, scene.FRIDGE, scene.LAMP], np.int32)
 
 
@@ -38,20 +49,12 @@ class HouseholdEnv(Env):
 
     def __init__(self, config: EnvConfig | None = None):
         self.config = config or EnvConfig()
-        self._mj_model = mujoco.MjModel.from_xml_string(scene.build_mjcf(self.config.scene))
+        self.mj_model = mujoco.MjModel.from_xml_string(scene.build_mjcf(self.config.scene))
         # this process's own device: jax.devices()[0] is process 0's in a multi-process run
-        self._mjx_model = mjx.put_model(self._mj_model, device=jax.local_devices()[0])
-        self.layout = world.Layout.from_model(self._mj_model, self.config.num_slots)
+        self.mjx_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
+        self.layout = world.Layout.from_model(self.mj_model, self.config.num_slots)
 
     # ------------------------------------------------------------ properties --
-    @property
-    def mj_model(self) -> mujoco.MjModel:
-        return self._mj_model
-
-    @property
-    def mjx_model(self) -> mjx.Model:
-        return self._mjx_model
-
     @property
     def num_actions(self) -> int:
         return skills.NUM_ACTIONS
@@ -101,17 +104,17 @@ class HouseholdEnv(Env):
         )
         obj_q = jnp.where(present[:, None], pos - jnp.asarray(lay.obj_park), 0.0)
         g0 = jnp.array([0.0, 0.0, scene.SAFE_Z])
-        data = mjx.make_data(self._mjx_model)
+        data = mjx.make_data(self.mjx_model)
         qpos = (
             data.qpos.at[lay.gripper_qpos]
             .set(g0)
             .at[lay.obj_qpos.reshape(-1)]
             .set(obj_q.reshape(-1))
         )
-        ctrl = jnp.zeros(self._mj_model.nu).at[:3].set(g0)
+        ctrl = jnp.zeros(self.mj_model.nu).at[:3].set(g0)
         fixture_pos = jnp.concatenate([fix_xy, jnp.zeros((6, 1))], -1)
         data = data.replace(qpos=qpos, ctrl=ctrl)
-        data = mjx.forward(skills.episode_model(lay, self._mjx_model, fixture_pos), data)
+        data = mjx.forward(skills.episode_model(lay, self.mjx_model, fixture_pos), data)
         task = sample_task(k_task, cfg, obj_type, jnp.where(present, init_rec, -1))
         S = cfg.max_horizon
         ws = world.WorldState(
@@ -130,27 +133,14 @@ class HouseholdEnv(Env):
             last_action=jnp.int32(-1),
             repeat=jnp.int32(0),
         )
-        info = self._empty_info()
         return State(
             pipeline_state=ws,
             obs=self.observation(ws),
             reward=jnp.float32(0.0),
             done=jnp.float32(0.0),
             metrics={"success": jnp.float32(0.0), "subgoals_done": jnp.float32(0.0)},
-            info=info,
+            info={k: jnp.zeros((), dtype) for k, dtype in _LABELS.items()},
         )
-
-    def _empty_info(self):
-        return {
-            "error_action": jnp.bool_(False),
-            "error_subgoal": jnp.bool_(False),
-            "action_ok": jnp.bool_(False),
-            "oracle_action": jnp.int32(0),
-            "subgoal": jnp.int32(0),
-            "invalid": jnp.bool_(False),
-            "undone": jnp.bool_(False),
-            "executed_action": jnp.int32(0),
-        }
 
     # ------------------------------------------------------------------ step --
     def as_discrete(self, action) -> jax.Array:
@@ -195,7 +185,7 @@ class HouseholdEnv(Env):
         o_action, acceptable, cur_sg = oracle_lib.oracle(lay, ws)
         plan = skills.plan(lay, ws, verb, arg)
         cond_before = progress.conditions(lay, ws)
-        data, grasped = skills.execute(lay, self._mjx_model, ws, plan, cfg.substeps)
+        data, grasped = skills.execute(lay, self.mjx_model, ws, plan, cfg.substeps)
         released = plan["attempt"] & (plan["event"] == 2)
         holding = jnp.where(grasped, plan["slot"], jnp.where(released, -1, ws.holding)).astype(
             jnp.int32
@@ -207,99 +197,37 @@ class HouseholdEnv(Env):
         )
         ws1 = ws1.replace(props=props)
         sg_done, undone = progress.update(lay, ws1, ws.sg_done)
-        valid_sg = ws.task.kind >= 0
-        success = jnp.all(sg_done | ~valid_sg)
+        success = jnp.all(sg_done | (ws.task.kind < 0))
 
-        # ---- did the action do what it names? (read off the new state) -------
-        fix = jnp.maximum(plan["fixture"], 0)
-        g_after = world.gripper_pos(lay, data)
-        loc_after = world.location(lay, data, holding)
-        on_before = world.is_on(lay, ws.data)[fix]
-        on_after = world.is_on(lay, data)[fix]
-        outcome = jnp.select(
-            [
-                verb == skills.GOTO,
-                verb == skills.PICK,
-                verb == skills.PLACE,
-                verb == skills.OPEN,
-                verb == skills.CLOSE,
-                verb == skills.TOGGLE,
-            ],
-            [
-                jnp.linalg.norm(g_after[:2] - plan["goal"][:2]) < 0.05,
-                grasped,
-                loc_after[jnp.maximum(ws.holding, 0)] == plan["fixture"],
-                world.is_open(lay, data)[fix] & ~world.is_open(lay, ws.data)[fix],
-                world.is_closed(lay, data)[fix] & ~world.is_closed(lay, ws.data)[fix],
-                on_after != on_before,
-            ],
-            False,
-        )
-        action_ok = valid & ~is_done & plan["attempt"] & outcome
+        action_ok = valid & ~is_done & plan["attempt"] & _outcome(lay, ws, ws1, plan, verb, grasped)
         premature = is_done & ~success
-        error_action = (
-            ~valid | is_done | ~action_ok | ~acceptable[jnp.clip(action, 0, skills.NUM_ACTIONS - 1)]
-        )
-
-        # ---- subgoal-level label ---------------------------------------------
-        task = ws.task
-        todo = valid_sg & ~ws.sg_done
-        obj_slot = jnp.select(
-            [(verb == skills.GOTO) | (verb == skills.PICK), verb == skills.PLACE],
-            [plan["grounded_slot"], ws.holding],
-            -1,
-        )
-        about_obj = todo & (task.obj == obj_slot) & (obj_slot >= 0)
-        kind_fix = jnp.asarray(_KIND_FIXTURE)[jnp.maximum(task.kind, 0)]
-        about_fix = (
-            todo
-            & (plan["fixture"] >= 0)
-            & (obj_slot < 0)
-            & ((task.rec == plan["fixture"]) | (kind_fix == plan["fixture"]))
-        )
-        about = about_obj | about_fix
-        worked = jnp.where(about.any(), jnp.argmax(about), -1)
-        deps_incomplete = (task.deps[jnp.maximum(worked, 0)] & ~ws.sg_done).any()
-        acc = acceptable[jnp.clip(action, 0, skills.NUM_ACTIONS - 1)] & valid
-        out_of_order = (worked >= 0) & deps_incomplete & ~acc
+        acc = acceptable[jnp.clip(action, 0, skills.NUM_ACTIONS - 1)]
+        error_action = ~valid | is_done | ~action_ok | ~acc
+        out_of_order = _works_out_of_order(ws, plan, verb) & ~(acc & valid)
         error_subgoal = out_of_order | undone.any() | premature
 
         # ---- taxonomy ----------------------------------------------------------
-        obj_arg = (arg >= 0) & (arg < tasks.NUM_OBJECT_TYPES)
-        names_missing = obj_arg & (plan["grounded_slot"] < 0)
-        off_task = (
-            ((verb == skills.PICK) | (verb == skills.GOTO))
-            & obj_arg
-            & (plan["grounded_slot"] >= 0)
-            & ~(todo & (task.obj == plan["grounded_slot"])).any()
-        )
         t_next = ws.t + 1
-        limit = cfg.extra_steps + cfg.steps_per_subgoal * task.num_subgoals
-        progress_made = (sg_done & ~ws.sg_done).any()
-        repeat = jnp.where((action == ws.last_action) & ~progress_made, ws.repeat + 1, 0)
+        limit = cfg.extra_steps + cfg.steps_per_subgoal * ws.task.num_subgoals
+        newly = sg_done & ~ws.sg_done
+        repeat = jnp.where((action == ws.last_action) & ~newly.any(), ws.repeat + 1, 0)
         timeout = (t_next >= limit) & ~success
         looping = repeat >= taxonomy.LOOP_REPEATS - 1
-        new_flags = jnp.stack([out_of_order, names_missing | off_task, premature, looping, timeout])
-        flag_step = jnp.where(new_flags & (ws.flag_step < 0), ws.t, ws.flag_step)
-        ended = success | premature | (t_next >= limit)
-
-        new_ws = ws.replace(
-            data=data,
-            holding=holding,
-            props=props,
+        grounding = _grounding_error(ws, plan, verb, arg)
+        new_flags = jnp.stack([out_of_order, grounding, premature, looping, timeout])
+        new_ws = ws1.replace(
             sg_done=sg_done,
             t=t_next,
-            ended=ended,
+            ended=success | premature | (t_next >= limit),
             success=success,
             flags=ws.flags | new_flags,
-            flag_step=flag_step,
+            flag_step=jnp.where(new_flags & (ws.flag_step < 0), ws.t, ws.flag_step),
             last_action=action.astype(jnp.int32),
             repeat=repeat.astype(jnp.int32),
         )
-        newly = (sg_done & ~ws.sg_done).sum()
         reward = (success & ~ws.success).astype(jnp.float32)
         if cfg.shaped_reward:
-            reward = reward + 0.2 * newly - 0.2 * undone.sum() - 0.02 * error_action
+            reward = reward + 0.2 * newly.sum() - 0.2 * undone.sum() - 0.02 * error_action
         labels = {
             "error_action": error_action,
             "error_subgoal": error_subgoal,
@@ -379,3 +307,59 @@ def object_view(type_oh, loc_oh, held, present) -> jax.Array:
     (zeros for an empty slot), ``loc_oh`` [N, 6], ``held`` [N], ``present`` [N]."""
     per_slot = jnp.concatenate([present[:, None], loc_oh, held[:, None]], -1)  # [N, 8]
     return type_oh.T @ per_slot
+
+
+def _outcome(lay: world.Layout, ws: world.WorldState, new: world.WorldState, plan, verb, grasped):
+    """[] bool: the action did what it names, read off the state after it (``new``)."""
+    fix = jnp.maximum(plan["fixture"], 0)
+    before, after = ws.data, new.data
+    moved_to = world.gripper_pos(lay, after)[:2]
+    placed_in = world.location(lay, after, new.holding)[jnp.maximum(ws.holding, 0)]
+    return jnp.select(
+        [verb == v for v in range(skills.NUM_VERBS)],  # GOTO .. TOGGLE
+        [
+            jnp.linalg.norm(moved_to - plan["goal"][:2]) < 0.05,
+            grasped,
+            placed_in == plan["fixture"],
+            world.is_open(lay, after)[fix] & ~world.is_open(lay, before)[fix],
+            world.is_closed(lay, after)[fix] & ~world.is_closed(lay, before)[fix],
+            world.is_on(lay, after)[fix] != world.is_on(lay, before)[fix],
+        ],
+        False,
+    )
+
+
+def _works_out_of_order(ws: world.WorldState, plan, verb):
+    """[] bool: the action works on an incomplete subgoal whose dependencies are not all
+    complete (about its object, or about its fixture for an action on no object)."""
+    task = ws.task
+    todo = (task.kind >= 0) & ~ws.sg_done
+    obj_slot = jnp.select(
+        [(verb == skills.GOTO) | (verb == skills.PICK), verb == skills.PLACE],
+        [plan["grounded_slot"], ws.holding],
+        -1,
+    )
+    about_obj = todo & (task.obj == obj_slot) & (obj_slot >= 0)
+    kind_fix = jnp.asarray(_KIND_FIXTURE)[jnp.maximum(task.kind, 0)]
+    fixture = plan["fixture"]
+    about_fix = (
+        todo & (fixture >= 0) & (obj_slot < 0) & ((task.rec == fixture) | (kind_fix == fixture))
+    )
+    about = about_obj | about_fix
+    worked = jnp.where(about.any(), jnp.argmax(about), -1)
+    return (worked >= 0) & (task.deps[jnp.maximum(worked, 0)] & ~ws.sg_done).any()
+
+
+def _grounding_error(ws: world.WorldState, plan, verb, arg):
+    """[] bool: the action names an object not in the scene, or goes to / picks up one
+    that no incomplete subgoal is about."""
+    slot = plan["grounded_slot"]
+    obj_arg = (arg >= 0) & (arg < tasks.NUM_OBJECT_TYPES)
+    todo = (ws.task.kind >= 0) & ~ws.sg_done
+    off_task = (
+        ((verb == skills.PICK) | (verb == skills.GOTO))
+        & obj_arg
+        & (slot >= 0)
+        & ~(todo & (ws.task.obj == slot)).any()
+    )
+    return (obj_arg & (slot < 0)) | off_task
