@@ -54,6 +54,40 @@ def _compact(tokens):
     return tokens[order]
 
 
+_TEMPLATE_RANGE = {  # paraphrase indices [lo, hi) per ``EnvConfig.templates``
+    "train": (0, tasks.NUM_TRAIN_TEMPLATES),
+    "eval": (tasks.NUM_TRAIN_TEMPLATES, tasks.NUM_TEMPLATES),
+    "all": (0, tasks.NUM_TEMPLATES),
+}
+_FIRST_KIND = np.array(
+    [tasks.PUT, tasks.EXAMINE, tasks.CLEAN, tasks.HEAT, tasks.COOL, tasks.PUT], np.int32
+)
+
+
+def _draw_clause(key, remaining, config: EnvConfig, obj_type, initial_rec):
+    """One clause with ``remaining`` subgoals left to fill: (family, object slots x and y,
+    target receptacle r, template), all [] int32."""
+    kf, kx, ky, kr, kt = jax.random.split(key, 5)
+    n_fam, n_fix, n = len(tasks.FAMILIES), len(scene.FIXTURES), obj_type.shape[0]
+    allowed = np.isin(np.arange(n_fam), config.family_ids)
+    ok = jnp.asarray(allowed) & (jnp.asarray(tasks.FAMILY_SIZE) <= remaining)
+    # If only two-subgoal families are allowed and one subgoal remains, fall
+    # back to pick_place so every horizon is reachable.
+    ok = jnp.where(ok.any(), ok, jnp.arange(n_fam) == tasks.PICK_PLACE)
+    fam = jax.random.choice(kf, n_fam, p=ok / ok.sum())
+    present = obj_type >= 0
+    x = jax.random.choice(kx, n, p=present / present.sum())
+    y_p = present & (jnp.arange(n) != x)
+    y = jax.random.choice(ky, n, p=y_p / y_p.sum())
+    put_mask = jnp.asarray(tasks.PUT_TARGET_MASK)
+    r_ok = put_mask[fam] & (jnp.arange(n_fix) != initial_rec[x])
+    r_ok = r_ok & (jnp.arange(n_fix) != initial_rec[y]) | (r_ok & (fam != tasks.PICK_TWO))
+    r_ok = jnp.where(r_ok.any(), r_ok, put_mask[fam] | (fam == tasks.EXAMINE_F))
+    r = jax.random.choice(kr, n_fix, p=r_ok / r_ok.sum())
+    template = jax.random.randint(kt, (), *_TEMPLATE_RANGE[config.templates])
+    return fam, x, y, r, template
+
+
 def sample_task(key, config: EnvConfig, obj_type, initial_rec) -> Task:
     """Draw a task for a scene.
 
@@ -68,106 +102,67 @@ def sample_task(key, config: EnvConfig, obj_type, initial_rec) -> Task:
     S = config.max_horizon
     k_h, k_clauses = jax.random.split(key)
     horizon = jax.random.randint(k_h, (), config.min_horizon, config.max_horizon + 1)
-    present = obj_type >= 0
-    allowed = np.zeros(len(tasks.FAMILIES), dtype=bool)
-    allowed[list(config.family_ids)] = True
     fam_size = jnp.asarray(tasks.FAMILY_SIZE)
-    put_mask = jnp.asarray(tasks.PUT_TARGET_MASK)
-    if config.templates == "train":
-        t_lo, t_hi = 0, tasks.NUM_TRAIN_TEMPLATES
-    elif config.templates == "eval":
-        t_lo, t_hi = tasks.NUM_TRAIN_TEMPLATES, tasks.NUM_TEMPLATES
-    else:
-        t_lo, t_hi = 0, tasks.NUM_TEMPLATES
+    obj_tok, rec_tok = jnp.asarray(tasks.OBJ_TOKEN), jnp.asarray(tasks.REC_TOKEN)
 
     def clause_step(carry, key_c):
-        used, sg = carry
-        kf, kx, ky, kr, kt = jax.random.split(key_c, 5)
-        remaining = horizon - used
-        ok = jnp.asarray(allowed) & (fam_size <= remaining)
-        # If only two-subgoal families are allowed and one subgoal remains, fall
-        # back to pick_place so every horizon is reachable.
-        ok = jnp.where(ok.any(), ok, jnp.arange(len(tasks.FAMILIES)) == tasks.PICK_PLACE)
-        active = remaining > 0
-        fam = jax.random.choice(kf, len(tasks.FAMILIES), p=ok / ok.sum())
-        x = jax.random.choice(kx, obj_type.shape[0], p=present / present.sum())
-        y_p = present & (jnp.arange(obj_type.shape[0]) != x)
-        y = jax.random.choice(ky, obj_type.shape[0], p=y_p / y_p.sum())
-        r_ok = put_mask[fam] & (jnp.arange(len(scene.FIXTURES)) != initial_rec[x])
-        r_ok = r_ok & (jnp.arange(len(scene.FIXTURES)) != initial_rec[y]) | (
-            r_ok & (fam != tasks.PICK_TWO)
-        )
-        r_ok = jnp.where(r_ok.any(), r_ok, put_mask[fam] | (fam == tasks.EXAMINE_F))
-        r = jax.random.choice(kr, len(scene.FIXTURES), p=r_ok / r_ok.sum())
-        template = jax.random.randint(kt, (), t_lo, t_hi)
-        first_kind = jnp.array(
-            [tasks.PUT, tasks.EXAMINE, tasks.CLEAN, tasks.HEAT, tasks.COOL, tasks.PUT]
-        )[fam]
+        used, n_clauses, sg = carry
+        fam, x, y, r, template = _draw_clause(key_c, horizon - used, config, obj_type, initial_rec)
+        active = used < horizon
+        first_kind = jnp.asarray(_FIRST_KIND)[fam]
         two = fam_size[fam] == 2
-        kinds2 = jnp.stack([first_kind, jnp.where(two, tasks.PUT, -1)])
-        objs2 = jnp.stack([x, jnp.where(fam == tasks.PICK_TWO, y, x)])
-        recs2 = jnp.stack([jnp.where(first_kind == tasks.PUT, r, -1), jnp.where(two, r, -1)])
-        kind_arr, obj_arr, rec_arr, fam_arr, clause_arr, n_clauses = sg
-        idx = used + jnp.arange(2)
+        written = {  # the clause's one or two subgoals
+            "kind": jnp.stack([first_kind, jnp.where(two, tasks.PUT, -1)]),
+            "obj": jnp.stack([x, jnp.where(fam == tasks.PICK_TWO, y, x)]),
+            "rec": jnp.stack([jnp.where(first_kind == tasks.PUT, r, -1), jnp.where(two, r, -1)]),
+            "family": fam,
+            "clause": n_clauses,
+        }
         write = active & (jnp.arange(2) < fam_size[fam])
-        idx = jnp.where(write, idx, S)  # out of range -> dropped
-        kind_arr = kind_arr.at[idx].set(kinds2, mode="drop")
-        obj_arr = obj_arr.at[idx].set(objs2, mode="drop")
-        rec_arr = rec_arr.at[idx].set(recs2, mode="drop")
-        fam_arr = fam_arr.at[idx].set(fam, mode="drop")
-        clause_arr = clause_arr.at[idx].set(n_clauses, mode="drop")
+        idx = jnp.where(write, used + jnp.arange(2), S)  # out of range -> dropped
+        sg = {k: v.at[idx].set(written[k], mode="drop") for k, v in sg.items()}
         clause_tokens = _replace_placeholders(
             jnp.asarray(tasks.TEMPLATE_TOKENS)[fam, template],
-            jnp.asarray(tasks.OBJ_TOKEN)[obj_type[x]],
-            jnp.asarray(tasks.OBJ_TOKEN)[obj_type[y]],
-            jnp.asarray(tasks.REC_TOKEN)[r],
+            obj_tok[obj_type[x]],
+            obj_tok[obj_type[y]],
+            rec_tok[r],
         )
         sep = jnp.where(n_clauses > 0, tasks.WORD_ID[tasks.THEN], 0)
         clause_tokens = jnp.where(active, jnp.concatenate([sep[None], clause_tokens]), 0)
-        new_used = used + jnp.where(active, fam_size[fam], 0)
-        sg = (kind_arr, obj_arr, rec_arr, fam_arr, clause_arr, n_clauses + active.astype(jnp.int32))
-        return (new_used, sg), (clause_tokens, jnp.where(active, template, -1))
+        carry = (
+            used + jnp.where(active, fam_size[fam], 0),
+            n_clauses + active.astype(jnp.int32),
+            sg,
+        )
+        return carry, (clause_tokens, jnp.where(active, template, -1))
 
-    init = (
-        jnp.int32(0),
-        (
-            -jnp.ones(S, jnp.int32),
-            jnp.zeros(S, jnp.int32),
-            -jnp.ones(S, jnp.int32),
-            -jnp.ones(S, jnp.int32),
-            -jnp.ones(S, jnp.int32),
-            jnp.int32(0),
-        ),
+    none = -jnp.ones(S, jnp.int32)
+    sg = {"kind": none, "obj": jnp.zeros(S, jnp.int32), "rec": none, "family": none, "clause": none}
+    (_, _, sg), (clause_tokens, templates_used) = jax.lax.scan(
+        clause_step, (jnp.int32(0), jnp.int32(0), sg), jax.random.split(k_clauses, S)
     )
-    (_, sg), (clause_tokens, templates_used) = jax.lax.scan(
-        clause_step, init, jax.random.split(k_clauses, S)
-    )
-    kind, obj, rec, family, clause, _ = sg
+    kind, obj, rec, clause = sg["kind"], sg["obj"], sg["rec"], sg["clause"]
     valid = kind >= 0
     i = jnp.arange(S)
     same_obj = obj[:, None] == obj[None, :]
     earlier_clause = clause[None, :] < clause[:, None]
     deps = valid[:, None] & valid[None, :] & (i[None, :] < i[:, None]) & (same_obj | earlier_clause)
-    prompt = _compact(clause_tokens.reshape(-1))
-    sub_tok = jnp.asarray(tasks.SUBGOAL_TEMPLATE_TOKENS)[jnp.maximum(kind, 0)]
     sub_tok = _replace_placeholders(
-        sub_tok,
-        jnp.asarray(tasks.OBJ_TOKEN)[obj_type[obj][:, None]],
+        jnp.asarray(tasks.SUBGOAL_TEMPLATE_TOKENS)[jnp.maximum(kind, 0)],
+        obj_tok[obj_type[obj][:, None]],
         0,
-        jnp.asarray(tasks.REC_TOKEN)[jnp.maximum(rec, 0)][:, None],
+        rec_tok[jnp.maximum(rec, 0)][:, None],
     )
-    sub_tok = jnp.where(valid[:, None], sub_tok, 0)
-    # clause templates are per clause; spread to subgoals
-    template = jnp.where(valid, templates_used[jnp.maximum(clause, 0)], -1)
     return Task(
         kind=kind,
         obj=obj,
         rec=rec,
-        family=family,
+        family=sg["family"],
         clause=clause,
         deps=deps,
         num_subgoals=valid.sum().astype(jnp.int32),
-        prompt_tokens=prompt,
-        subgoal_tokens=sub_tok,
-        template=template,
+        prompt_tokens=_compact(clause_tokens.reshape(-1)),
+        subgoal_tokens=jnp.where(valid[:, None], sub_tok, 0),
+        # clause templates are per clause; spread to subgoals
+        template=jnp.where(valid, templates_used[jnp.maximum(clause, 0)], -1),
     )
