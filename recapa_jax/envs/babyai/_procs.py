@@ -126,6 +126,3 @@ def start_workers(n: int, name: str = "babyai-worker") -> list[Worker]:
             w.close()
         raise
     return workers
-
-
-__all__ = ["START_METHOD", "Worker", "WorkerError", "start_workers"]

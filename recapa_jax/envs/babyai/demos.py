@@ -402,20 +402,3 @@ def demo_stats(demos: BabyAIDemos) -> dict:
         "obs_dim": int(np.asarray(ep.obs).shape[-1]),
         "seconds": float(demos.seconds),
     }
-
-
-__all__ = [
-    "DEFAULT_CACHE_DIR",
-    "FORMAT_VERSION",
-    "SEED_STRIDE",
-    "BabyAIDemos",
-    "cache_key",
-    "cache_path",
-    "load_cached",
-    "save_cached",
-    "check_disjoint",
-    "demo_stats",
-    "episode_seeds",
-    "generate_demos",
-    "run_demo",
-]

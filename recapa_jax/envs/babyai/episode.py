@@ -478,20 +478,3 @@ def _cell_state(cell) -> tuple:
         bool(getattr(cell, "is_open", False)),
         bool(getattr(cell, "is_locked", False)),
     )
-
-
-__all__ = [
-    "ENTITY_GROUNDING",
-    "LOOPING",
-    "LOOP_REPEATS",
-    "NONE",
-    "NUM_TAGS",
-    "PREMATURE_TERMINATION",
-    "SUBGOAL_ORDERING",
-    "TAGS",
-    "TIMEOUT",
-    "EpisodeRunner",
-    "MarkerConfig",
-    "primary_tag",
-    "tag_name",
-]

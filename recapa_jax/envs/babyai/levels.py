@@ -61,6 +61,3 @@ def quiet_reset(env, seed: int):
     with contextlib.redirect_stdout(io.StringIO()):
         obs, _ = env.reset(seed=int(seed))
     return obs
-
-
-__all__ = ["PREFIX", "check_level", "list_levels", "make_env", "quiet_reset"]

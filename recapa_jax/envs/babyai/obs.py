@@ -107,29 +107,3 @@ def one_hot_obs(obs: np.ndarray, view_size: int = VIEW_SIZE) -> np.ndarray:
     return np.concatenate(
         [cells, oh(d, NUM_DIRECTIONS), oh(ct, NUM_OBJECT_IDS), oh(cc, NUM_COLOR_IDS)], axis=-1
     )
-
-
-__all__ = [
-    "ACTION_NAMES",
-    "DONE",
-    "DROP",
-    "EMPTY_ID",
-    "FORWARD",
-    "INTERACT_ACTIONS",
-    "LEFT",
-    "NAV_ACTIONS",
-    "NUM_ACTIONS",
-    "NUM_COLOR_IDS",
-    "NUM_DIRECTIONS",
-    "NUM_OBJECT_IDS",
-    "NUM_STATE_IDS",
-    "OBS_SIZE",
-    "PICKUP",
-    "RIGHT",
-    "TOGGLE",
-    "VIEW_SIZE",
-    "encode_obs",
-    "obs_size",
-    "one_hot_obs",
-    "split_obs",
-]

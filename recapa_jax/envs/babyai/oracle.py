@@ -326,6 +326,3 @@ class BotOracle:
                         acc[list(ties)] = True
             self._acceptable = acc
         return self._acceptable
-
-
-__all__ = ["MAX_REBUILDS", "REPLAN_TIMEOUT_S", "BotOracle", "make_bot", "navigation_ties"]

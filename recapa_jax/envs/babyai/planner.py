@@ -198,20 +198,3 @@ def plan_instrs(instrs) -> Plan:
     for j, i in edges:
         deps[j, i] = True
     return Plan(tuple(subgoals), deps)
-
-
-__all__ = [
-    "GOTO",
-    "KIND_NAMES",
-    "NUM_KINDS",
-    "OPEN",
-    "PICKUP",
-    "PUTNEXT",
-    "Plan",
-    "Subgoal",
-    "clause_kind",
-    "clause_text",
-    "describe",
-    "mission_text",
-    "plan_instrs",
-]

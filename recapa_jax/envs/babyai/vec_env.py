@@ -256,6 +256,3 @@ class BabyAIVecEnv:
             self.close()
         except Exception:  # noqa: BLE001 - interpreter shutdown
             pass
-
-
-__all__ = ["BabyAIVecEnv", "inject_wrong_actions"]

@@ -109,20 +109,3 @@ def detokenize(tokens) -> str:
     """[L] token ids -> text (padding dropped, ``" ,"`` rejoined)."""
     words = [WORDS[int(i)] for i in np.asarray(tokens).reshape(-1) if int(i) != PAD]
     return " ".join(words).replace(" ,", ",")
-
-
-__all__ = [
-    "MAX_DESC_LEN",
-    "MAX_PROMPT_LEN",
-    "MAX_SUBGOALS",
-    "MAX_SUBGOAL_LEN",
-    "PAD",
-    "VOCAB_SIZE",
-    "WORDS",
-    "WORD_ID",
-    "detokenize",
-    "location_phrase",
-    "split_words",
-    "tokenize",
-    "tokenize_many",
-]
