@@ -53,7 +53,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from recapa_jax.envs.babyai import _procs, levels, vocab
-from recapa_jax.envs.babyai.episode import EpisodeRunner
+from recapa_jax.envs.babyai.episode import EpisodeRunner, check_int
 
 FORMAT_VERSION = 1
 SEED_STRIDE = 10_000_000
@@ -68,8 +68,7 @@ def episode_seeds(count: int, seed: int = 0) -> np.ndarray:
     """[count] int64 level seeds ``seed * SEED_STRIDE + arange(count)``: different
     ``seed`` values give disjoint blocks (for count <= SEED_STRIDE), so training,
     calibration and evaluation episodes never share a level."""
-    if not isinstance(count, (int, np.integer)) or count < 1:
-        raise ValueError(f"count must be a positive int, got {count!r}")
+    check_int("count", count, 1)
     if count > SEED_STRIDE:
         raise ValueError(f"count={count} exceeds the seed block size {SEED_STRIDE}")
     if not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -237,9 +236,7 @@ def load_cached(path: str, key: dict) -> dict | None:
             if stored != key:
                 return None
             return {k: f[k] for k in f.files if k != "__key__"}
-    except FileNotFoundError:
-        return None
-    except Exception:  # noqa: BLE001 - BadZipFile, KeyError, ValueError, EOFError, ...
+    except Exception:  # noqa: BLE001 - missing, BadZipFile, KeyError, ValueError, EOFError...
         return None
 
 
@@ -348,16 +345,13 @@ def generate_demos(
         if np.unique(seeds_arr).size != seeds_arr.size or (seeds_arr < 0).any():
             raise ValueError("seeds must be distinct non-negative ints")
         seed_label = "seeds"
-    if max_steps is not None and (not isinstance(max_steps, (int, np.integer)) or max_steps < 1):
-        raise ValueError(f"max_steps must be a positive int or None, got {max_steps!r}")
+    check_int("max_steps", max_steps, 1, none_ok=True)
     if num_workers is None:
         num_workers = os.cpu_count() or 1
-    if not isinstance(num_workers, (int, np.integer)) or num_workers < 0:
-        raise ValueError(f"num_workers must be an int >= 0, got {num_workers!r}")
+    check_int("num_workers", num_workers, 0)
     if chunk_size is None:
         chunk_size = max(1, min(32, math.ceil(count / (4 * max(1, num_workers)))))
-    if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
-        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+    check_int("chunk_size", chunk_size, 1)
     key = cache_key(level_id, seeds_arr, max_steps, prompt_len, subgoal_len, max_subgoals)
     path = cache_path(cache_dir, key, seed_label) if cache_dir is not None else None
     if path is not None:

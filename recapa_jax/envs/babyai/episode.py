@@ -60,6 +60,7 @@ failure (the MJX suite's semantics, and the only way to premature termination).
 from __future__ import annotations
 
 from collections import Counter
+from typing import NamedTuple
 
 import numpy as np
 
@@ -85,6 +86,15 @@ NUM_TAGS = len(TAGS)
 NONE = -1
 LOOP_REPEATS = 3
 NEVER = np.iinfo(np.int64).max
+
+
+def check_int(name: str, value, low: int, none_ok: bool = False):
+    """``value`` if it is an int >= ``low`` (0 or 1; or None where ``none_ok``), else
+    ``ValueError`` naming it."""
+    if (value is None and none_ok) or (isinstance(value, (int, np.integer)) and value >= low):
+        return value
+    kind = "a positive int" if low == 1 else "an int >= 0"
+    raise ValueError(f"{name} must be {kind}{' or None' if none_ok else ''}, got {value!r}")
 
 
 def tag_name(tag: int) -> str:
@@ -115,8 +125,7 @@ class MarkerConfig:
                 f"marker_drop_prob + marker_delay_prob = {drop_prob + delay_prob} > 1 "
                 f"(each completion is dropped, delayed or reported on time)"
             )
-        if not isinstance(delay_steps, (int, np.integer)) or delay_steps < 0:
-            raise ValueError(f"marker_delay_steps must be an int >= 0, got {delay_steps!r}")
+        check_int("marker_delay_steps", delay_steps, 0)
         if delay_prob > 0 and delay_steps == 0:
             raise ValueError("marker_delay_prob > 0 needs marker_delay_steps >= 1")
         self.drop_prob, self.delay_prob = drop_prob, delay_prob
@@ -148,13 +157,9 @@ class EpisodeRunner:
         ties: bool = True,
         done_ends_episode: bool = False,
     ):
-        if max_steps is not None and (
-            not isinstance(max_steps, (int, np.integer)) or max_steps < 1
-        ):
-            raise ValueError(f"max_steps must be a positive int or None, got {max_steps!r}")
+        self.max_steps = check_int("max_steps", max_steps, 1, none_ok=True)
         self.level_id = levels.check_level(level_id)
         self.env = levels.make_env(level_id)
-        self.max_steps = max_steps
         self.prompt_len, self.subgoal_len, self.max_subgoals = prompt_len, subgoal_len, max_subgoals
         self.markers = markers or MarkerConfig()
         self.ties = ties
@@ -286,103 +291,31 @@ class EpisodeRunner:
         a = int(action)
         if not 0 <= a < NUM_ACTIONS:
             raise ValueError(f"action {action!r} out of range [0, {NUM_ACTIONS})")
-        env, plan = self.env, self.plan
+        env = self.env
         acc = self.oracle.acceptable()
         acceptable = bool(acc[a])
         oracle_action = self.oracle.action
         subgoal = self.true_subgoal()
         done_before = self.done.copy()
-        # ---- the state before ------------------------------------------------
-        pos0, dir0, carry0 = tuple(env.agent_pos), int(env.agent_dir), env.carrying
-        front_pos0 = tuple(env.front_pos)
-        front0 = env.grid.get(*front_pos0)
-        front_state0 = _cell_state(front0)
-
+        before = _Before.of(env)
         raw, reward, terminated, truncated, _ = env.step(a)
         t_pre = self.t
         self.t += 1
         mission_success = bool(terminated and reward > 0)
-        now = plan.done(mission_success) | self.done
-        newly = np.flatnonzero(now & ~self.done)
-        self.done = now
-        self.completed_at[newly] = self.t
-        m = self.markers
-        for k in newly:
-            u = self._rng.random()
-            if u < m.drop_prob:
-                self.reported_at[k] = NEVER
-            elif u < m.drop_prob + m.delay_prob:
-                self.reported_at[k] = self.t + m.delay_steps
-            else:
-                self.reported_at[k] = self.t
-
-        # ---- what the action did ---------------------------------------------
-        carry1 = env.carrying
-        front_pos1 = tuple(env.front_pos)
-        front1 = env.grid.get(*front_pos1)
-        moved = tuple(env.agent_pos) != pos0 or int(env.agent_dir) != dir0
-        front_changed = front_pos1 == front_pos0 and (
-            front1 is not front0 or _cell_state(front1) != front_state0
-        )
-        action_ok = a != DONE and (moved or carry1 is not carry0 or front_changed)
-        picked = carry1 if (a == PICKUP and carry0 is None and carry1 is not None) else None
-        dropped = carry0 if (a == DROP and carry0 is not None and carry1 is None) else None
-        door0 = front0 is not None and front0.type == "door"
-        opened = (
-            front0 if (a == TOGGLE and door0 and front0.is_open and not front_state0[1]) else None
-        )
-        closed = (
-            front0 if (a == TOGGLE and door0 and not front0.is_open and front_state0[1]) else None
-        )
-        box_opened = (
-            front0
-            if (
-                a == TOGGLE and front0 is not None and front0.type == "box" and front1 is not front0
-            )
-            else None
-        )
-        arrived = (
-            front1
-            if (front1 is not None and (front1 is not front0 or front_pos1 != front_pos0))
-            else None
-        )
+        newly = self._complete(self.plan.done(mission_success))
+        ev = _events(env, a, before)
 
         # ---- subgoal-level label and taxonomy -----------------------------------
         out_of_order = undo = grounding = False
         if not acceptable:
-            out_of_order, undo = self._subgoal_errors(
-                done_before, newly, picked, dropped, opened, closed, box_opened, arrived
-            )
-            if picked is not None and not self._relevant(picked, done_before):
-                grounding = True
-            if box_opened is not None:
-                grounding = True
+            out_of_order, undo = self._subgoal_errors(done_before, newly, ev)
+            off_task = ev.picked is not None and not self._relevant(ev.picked, done_before)
+            grounding = off_task or ev.box_opened is not None
         premature = a == DONE and self.done_ends_episode and not mission_success
-        error_subgoal = out_of_order or undo or premature
-
-        noop = not action_ok
-        self._noop_repeats = (
-            self._noop_repeats + 1
-            if (noop and a == self._last_action and self._noop_repeats > 0)
-            else int(noop)
-        )
-        self._last_action = a
-        if newly.size:  # progress: the visits before it are no loop
-            self._visits.clear()
-        config = self._configuration()
-        arrived = config != self._config or newly.size > 0
-        self._config = config
-        self._visits[config] += arrived
-        revisit = arrived and self._visits[config] >= LOOP_REPEATS
-        looping = self._noop_repeats >= LOOP_REPEATS or revisit
+        looping = self._looping(a, not ev.action_ok, newly)
         limit_hit = (self.t >= self.limit or truncated) and not mission_success
-        for tag, raised in (
-            (SUBGOAL_ORDERING, out_of_order),
-            (ENTITY_GROUNDING, grounding),
-            (PREMATURE_TERMINATION, premature),
-            (LOOPING, looping),
-            (TIMEOUT, limit_hit),
-        ):
+        # in tag order: SUBGOAL_ORDERING, ENTITY_GROUNDING, PREMATURE_TERMINATION, LOOPING, TIMEOUT
+        for tag, raised in enumerate((out_of_order, grounding, premature, looping, limit_hit)):
             if raised and self.flag_step[tag] < 0:
                 self.flag_step[tag] = t_pre
 
@@ -397,8 +330,8 @@ class EpisodeRunner:
             "valid": np.bool_(True),
             "executed_action": np.int32(a),
             "error_action": np.bool_(not acceptable),
-            "error_subgoal": np.bool_(error_subgoal),
-            "action_ok": np.bool_(action_ok),
+            "error_subgoal": np.bool_(out_of_order or undo or premature),
+            "action_ok": np.bool_(ev.action_ok),
             "oracle_action": np.int32(oracle_action),
             "acceptable": acc,
             "subgoal": np.int32(subgoal),
@@ -406,6 +339,38 @@ class EpisodeRunner:
             "success": np.bool_(self.success and self.ended),
             "failure_tag": np.int32(self.failure_tag if self.ended else NONE),
         }
+
+    def _complete(self, now: np.ndarray) -> np.ndarray:
+        """Latch the verifier's completions ``now`` [S] and draw when each new one is
+        reported (module docstring). -> indices of the newly completed clauses."""
+        now = now | self.done
+        newly = np.flatnonzero(now & ~self.done)
+        self.done = now
+        self.completed_at[newly] = self.t
+        m = self.markers
+        for k in newly:
+            u = self._rng.random()
+            if u < m.drop_prob:
+                self.reported_at[k] = NEVER
+            elif u < m.drop_prob + m.delay_prob:
+                self.reported_at[k] = self.t + m.delay_steps
+            else:
+                self.reported_at[k] = self.t
+        return newly
+
+    def _looping(self, a: int, noop: bool, newly: np.ndarray) -> bool:
+        """Count the step's no-effect repeats and configuration visits (module docstring)."""
+        repeated = noop and a == self._last_action and self._noop_repeats > 0
+        self._noop_repeats = self._noop_repeats + 1 if repeated else int(noop)
+        self._last_action = a
+        if newly.size:  # progress: the visits before it are no loop
+            self._visits.clear()
+        config = self._configuration()
+        arrived = config != self._config or newly.size > 0
+        self._config = config
+        self._visits[config] += arrived
+        revisit = arrived and self._visits[config] >= LOOP_REPEATS
+        return self._noop_repeats >= LOOP_REPEATS or revisit
 
     # ------------------------------------------------------------- helpers --
     def _configuration(self) -> int:
@@ -427,24 +392,26 @@ class EpisodeRunner:
                 return True
         return False
 
-    def _subgoal_errors(self, done_before, newly, picked, dropped, opened, closed, box, arrived):
+    def _subgoal_errors(self, done_before, newly, ev: _Events) -> tuple[bool, bool]:
+        """(out of order, undo / abandon) of a non-acceptable step (module docstring)."""
         plan = self.plan
+        picked, dropped, box = ev.picked, ev.dropped, ev.box_opened
         workable = ~(plan.deps & ~done_before[None, :]).any(-1)
         out_of_order = undo = False
         for k, sg in enumerate(plan.subgoals):
             ins = sg.instr
             if done_before[k]:
-                if sg.kind == OPEN and closed is not None and _in(closed, ins.desc):
+                if sg.kind == OPEN and ev.closed is not None and _in(ev.closed, ins.desc):
                     undo = True
                 if sg.kind == PUTNEXT and picked is not None and _in(picked, ins.desc_move):
                     undo = True
                 continue
             if sg.kind == GOTO:
-                about = arrived is not None and _in(arrived, ins.desc)
+                about = ev.arrived is not None and _in(ev.arrived, ins.desc)
             elif sg.kind == PICKUP_KIND:
                 about = picked is not None and _in(picked, ins.desc)
             elif sg.kind == OPEN:
-                about = opened is not None and _in(opened, ins.desc)
+                about = ev.opened is not None and _in(ev.opened, ins.desc)
             else:
                 about = any(o is not None and _in(o, ins.desc_move) for o in (picked, dropped))
             if about and not workable[k]:
@@ -464,6 +431,61 @@ class EpisodeRunner:
                 if any(_in(box, d) for d in descs):
                     undo = True
         return out_of_order, undo
+
+
+class _Before(NamedTuple):
+    """The agent's side of the state before a step."""
+
+    pos: tuple
+    dir: int
+    carrying: object
+    front_pos: tuple
+    front: object  # the cell in front
+    front_state: tuple
+
+    @staticmethod
+    def of(env) -> _Before:
+        front_pos = tuple(env.front_pos)
+        front = env.grid.get(*front_pos)
+        pos, carrying = tuple(env.agent_pos), env.carrying
+        return _Before(pos, int(env.agent_dir), carrying, front_pos, front, _cell_state(front))
+
+
+class _Events(NamedTuple):
+    """What a step did: ``action_ok`` (it changed something), and the objects it picked up,
+    dropped, opened (a door), closed, destroyed (a box opened) or arrived facing (None
+    where nothing of the kind happened)."""
+
+    action_ok: bool
+    picked: object
+    dropped: object
+    opened: object
+    closed: object
+    box_opened: object
+    arrived: object
+
+
+def _events(env, a: int, b: _Before) -> _Events:
+    carry1 = env.carrying
+    front_pos1 = tuple(env.front_pos)
+    front1 = env.grid.get(*front_pos1)
+    moved = tuple(env.agent_pos) != b.pos or int(env.agent_dir) != b.dir
+    front_changed = front_pos1 == b.front_pos and (
+        front1 is not b.front or _cell_state(front1) != b.front_state
+    )
+    front, was_open = b.front, b.front_state[1]
+    door = a == TOGGLE and front is not None and front.type == "door"
+    box = a == TOGGLE and front is not None and front.type == "box" and front1 is not front
+    new_front = front1 is not None and (front1 is not front or front_pos1 != b.front_pos)
+    return _Events(
+        action_ok=a != DONE and (moved or carry1 is not b.carrying or front_changed),
+        picked=carry1 if (a == PICKUP and b.carrying is None and carry1 is not None) else None,
+        dropped=b.carrying if (a == DROP and b.carrying is not None and carry1 is None) else None,
+        opened=front if (door and front.is_open and not was_open) else None,
+        closed=front if (door and not front.is_open and was_open) else None,
+        box_opened=front if box else None,
+        arrived=front1 if new_front else None,
+    )
 
 
 def _in(obj, desc) -> bool:

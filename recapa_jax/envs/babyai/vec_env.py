@@ -49,7 +49,7 @@ import numpy as np
 
 from recapa_jax.envs.babyai import _procs, levels, vocab
 from recapa_jax.envs.babyai._worker import Block
-from recapa_jax.envs.babyai.episode import MarkerConfig
+from recapa_jax.envs.babyai.episode import MarkerConfig, check_int
 from recapa_jax.envs.babyai.obs import NUM_ACTIONS
 
 
@@ -117,12 +117,8 @@ class BabyAIVecEnv:
         self.level_id = levels.check_level(level_id)
         self.seeds = self._check_seeds(seeds, None)
         self.num_envs = int(self.seeds.size)
-        if not isinstance(num_workers, (int, np.integer)) or num_workers < 0:
-            raise ValueError(f"num_workers must be an int >= 0, got {num_workers!r}")
-        if max_steps is not None and (
-            not isinstance(max_steps, (int, np.integer)) or max_steps < 1
-        ):
-            raise ValueError(f"max_steps must be a positive int or None, got {max_steps!r}")
+        check_int("num_workers", num_workers, 0)
+        check_int("max_steps", max_steps, 1, none_ok=True)
         self._runner_kwargs = {
             "max_steps": max_steps,
             "prompt_len": prompt_len,
