@@ -19,6 +19,8 @@ import signal
 import sys
 import types
 
+import recapa_jax
+
 
 def _die_with_parent(parent_pid: int) -> None:
     try:
@@ -32,8 +34,6 @@ def _die_with_parent(parent_pid: int) -> None:
 def _light_envs_package() -> None:
     if "recapa_jax.envs" in sys.modules:
         return
-    import recapa_jax
-
     stub = types.ModuleType("recapa_jax.envs")
     stub.__path__ = [os.path.join(os.path.dirname(recapa_jax.__file__), "envs")]
     stub.__package__ = "recapa_jax.envs"

@@ -13,10 +13,13 @@ Commands (``(name, payload)`` -> result):
 
 from __future__ import annotations
 
+import sys
 import traceback
 
 import numpy as np
 
+from recapa_jax.envs.babyai import oracle
+from recapa_jax.envs.babyai.demos import run_demo
 from recapa_jax.envs.babyai.episode import EpisodeRunner
 
 
@@ -76,8 +79,6 @@ class _State:
 
 def _handle(state: _State, command: str, payload):
     if command == "demos":
-        from recapa_jax.envs.babyai.demos import run_demo
-
         key = (payload["level_id"], tuple(sorted(payload["runner"].items())))
         if state.demo_key != key:
             state.demo_runner = EpisodeRunner(payload["level_id"], **payload["runner"])
@@ -87,8 +88,6 @@ def _handle(state: _State, command: str, payload):
         state.block = Block(payload["level_id"], payload["count"], payload["runner"])
         return len(state.block.runners)
     if command == "modules":
-        import sys
-
         return sorted({name.split(".")[0] for name in sys.modules})
     if command in ("reset", "step"):
         if state.block is None:
@@ -98,8 +97,6 @@ def _handle(state: _State, command: str, payload):
 
 
 def serve(conn) -> None:
-    from recapa_jax.envs.babyai import oracle
-
     oracle.DEADLINE_ENABLED = True  # this process is ours: SIGALRM may bound a re-plan
     state = _State()
     while True:
