@@ -49,11 +49,12 @@ from recapa_jax.envs.babyai.obs import (
     DONE,
     DROP,
     FORWARD,
+    INTERACT_ACTIONS,
     LEFT,
+    NAV_ACTIONS,
     NUM_ACTIONS,
     PICKUP,
     RIGHT,
-    TOGGLE,
 )
 from recapa_jax.envs.error_types import (
     ACTION_ERROR,
@@ -68,18 +69,10 @@ from recapa_jax.envs.error_types import (
 MAX_SHIFT = 3
 
 
-def _alternatives() -> np.ndarray:
-    """[NUM_ACTIONS, NUM_ACTIONS] bool: plausible wrong replacements (same class)."""
-    alt = np.zeros((NUM_ACTIONS, NUM_ACTIONS), bool)
-    nav, act = [LEFT, RIGHT, FORWARD], [PICKUP, DROP, TOGGLE]
-    for group in (nav, act):
-        for a in group:
-            for b in group:
-                alt[a, b] = a != b
-    return alt
-
-
-ALTERNATIVES = _alternatives()
+# [NUM_ACTIONS, NUM_ACTIONS] bool: plausible wrong replacements (another of the same class)
+ALTERNATIVES = np.zeros((NUM_ACTIONS, NUM_ACTIONS), bool)
+for _group in (NAV_ACTIONS, INTERACT_ACTIONS):
+    ALTERNATIVES[np.ix_(_group, _group)] = ~np.eye(len(_group), dtype=bool)
 
 
 def _masked_choice(u, mask):
