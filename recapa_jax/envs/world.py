@@ -123,28 +123,19 @@ def fixture_joint(lay: Layout, data: mjx.Data) -> jax.Array:
     return jnp.where(jnp.asarray(lay.fixture_qpos) >= 0, q, 0.0)
 
 
+_IS_FRIDGE, _IS_DRAWER = (np.arange(6) == f for f in (scene.FRIDGE, scene.DRAWER))
+
+
 def is_open(lay: Layout, data: mjx.Data) -> jax.Array:
     """[6] bool: fridge lid / drawer cover open far enough to pass an object."""
     q = fixture_joint(lay, data)
-    return (
-        jnp.zeros(6, bool)
-        .at[scene.FRIDGE]
-        .set(q[scene.FRIDGE] < -1.2)
-        .at[scene.DRAWER]
-        .set(q[scene.DRAWER] > 0.2)
-    )
+    return (_IS_FRIDGE & (q < -1.2)) | (_IS_DRAWER & (q > 0.2))
 
 
 def is_closed(lay: Layout, data: mjx.Data) -> jax.Array:
     """[6] bool: lid / cover shut (True for fixtures that do not open)."""
     q = fixture_joint(lay, data)
-    closed = jnp.ones(6, bool)
-    return (
-        closed.at[scene.FRIDGE]
-        .set(q[scene.FRIDGE] > -0.12)
-        .at[scene.DRAWER]
-        .set(q[scene.DRAWER] < 0.04)
-    )
+    return jnp.where(_IS_FRIDGE, q > -0.12, jnp.where(_IS_DRAWER, q < 0.04, True))
 
 
 def is_on(lay: Layout, data: mjx.Data) -> jax.Array:
