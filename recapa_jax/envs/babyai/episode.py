@@ -252,15 +252,10 @@ class EpisodeRunner:
             "acceptable": (
                 self.oracle.acceptable() if not self.ended else np.zeros(NUM_ACTIONS, bool)
             ),
-            "subgoal_done": self._padded_done(),
+            "subgoal_done": np.pad(self.done, (0, self.max_subgoals - self.done.size)),
             "flags": self.flag_step >= 0,
             "failure_tag": np.int32(self.failure_tag),
         }
-
-    def _padded_done(self) -> np.ndarray:
-        out = np.zeros(self.max_subgoals, bool)
-        out[: self.done.size] = self.done
-        return out
 
     def view(self) -> dict:
         """Per-episode arrays of the current state (see ``BabyAIVecEnv`` for the fields)."""
