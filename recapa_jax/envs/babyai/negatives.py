@@ -58,7 +58,7 @@ from recapa_jax.envs.babyai.obs import (
 )
 from recapa_jax.envs.error_types import (
     ACTION_ERROR,
-    KINDS,
+    KINDS,  # noqa: F401 - re-exported with the ids (the names of neg_kind)
     LOGIC_ERROR,
     NO_ERROR,
     NUM_KINDS,
@@ -233,18 +233,3 @@ def make_hard_negatives(key, actions, valid, num_neg: int):
 
 
 neg_fn = make_hard_negatives
-
-__all__ = [
-    "ACTION_ERROR",
-    "ALTERNATIVES",
-    "KINDS",
-    "LOGIC_ERROR",
-    "MAX_SHIFT",
-    "NO_ERROR",
-    "NUM_KINDS",
-    "SEQUENCE_ERROR",
-    "TIMING_ERROR",
-    "candidates",
-    "make_hard_negatives",
-    "neg_fn",
-]
