@@ -170,10 +170,14 @@ class BabyAIVecEnv:
         if self.closed:
             raise RuntimeError("BabyAIVecEnv is closed")
 
-    def _gather(self, command: str, parts: list) -> list:
-        for w, p in zip(self._workers, parts, strict=True):
-            w.send(command, p)
-        return [w.recv() for w in self._workers]
+    def _run(self, command: str, arg: np.ndarray) -> tuple[dict, dict]:
+        """``Block.reset(seeds)`` / ``Block.step(actions)`` of every block, concatenated."""
+        if self._local is not None:
+            return getattr(self._local, command)(arg)
+        for w, block in zip(self._workers, self._blocks, strict=True):
+            w.send(command, arg[block])
+        parts = [w.recv() for w in self._workers]
+        return _concat([p[0] for p in parts]), _concat([p[1] for p in parts])
 
     # --------------------------------------------------------------------- API --
     @property
@@ -187,12 +191,7 @@ class BabyAIVecEnv:
         self._check_open()
         if seeds is not None:
             self.seeds = self._check_seeds(seeds, self.num_envs)
-        if self._local is not None:
-            static, dynamic = self._local.reset(self.seeds)
-        else:
-            parts = self._gather("reset", [self.seeds[b].tolist() for b in self._blocks])
-            static = _concat([p[0] for p in parts])
-            dynamic = _concat([p[1] for p in parts])
+        static, dynamic = self._run("reset", self.seeds)
         for x in static.values():
             x.flags.writeable = False  # shared by every view of these episodes
         self._static = static
@@ -211,13 +210,7 @@ class BabyAIVecEnv:
             )
         if ((a < 0) | (a >= NUM_ACTIONS)).any():
             raise ValueError(f"actions must be in [0, {NUM_ACTIONS}), got {a.tolist()}")
-        a = a.astype(np.int32)
-        if self._local is not None:
-            dynamic, info = self._local.step(a)
-        else:
-            parts = self._gather("step", [a[b] for b in self._blocks])
-            dynamic = _concat([p[0] for p in parts])
-            info = _concat([p[1] for p in parts])
+        dynamic, info = self._run("step", a.astype(np.int32))
         self._view = {**dynamic, **self._static}
         return self._view, info
 
