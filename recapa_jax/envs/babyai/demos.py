@@ -257,11 +257,9 @@ def save_cached(path: str, arrays: dict, key: dict) -> None:
 
 
 def _generate(level_id, seeds, runner_kwargs, num_workers, chunk_size, progress) -> list[dict]:
-    n = len(seeds)
-    chunks = [seeds[i : i + chunk_size] for i in range(0, n, chunk_size)]
-    results: list[list[dict] | None] = [None] * len(chunks)
-    bar = tqdm(total=n, desc=f"{level_id} demos", unit="ep", disable=not progress)
-    try:
+    chunks = [seeds[i : i + chunk_size] for i in range(0, len(seeds), chunk_size)]
+    results: list[list[dict]] = [[] for _ in chunks]
+    with tqdm(total=len(seeds), desc=f"{level_id} demos", unit="ep", disable=not progress) as bar:
         if num_workers == 0:
             runner = EpisodeRunner(level_id, **runner_kwargs)
             for i, c in enumerate(chunks):
@@ -269,24 +267,19 @@ def _generate(level_id, seeds, runner_kwargs, num_workers, chunk_size, progress)
                 bar.update(len(c))
             return [r for chunk in results for r in chunk]
         workers = _procs.start_workers(min(num_workers, len(chunks)), name="babyai-demos")
+        todo = list(range(len(chunks)))
+        busy: dict = {}  # a worker's pipe -> (the worker, the chunk it runs)
+
+        def give(w):
+            i = todo.pop(0)
+            seeds_i = [int(s) for s in chunks[i]]
+            w.send("demos", {"level_id": level_id, "seeds": seeds_i, "runner": runner_kwargs})
+            busy[w.conn] = (w, i)
+
         try:
-            todo = list(range(len(chunks)))
-            busy: dict = {}
-
-            def give(w):
-                i = todo.pop(0)
-                payload = {
-                    "level_id": level_id,
-                    "seeds": [int(s) for s in chunks[i]],
-                    "runner": runner_kwargs,
-                }
-                w.send("demos", payload)
-                busy[w.conn] = (w, i)
-
-            for w in workers:
-                if todo:
-                    give(w)
-            while busy:
+            for w in workers:  # one chunk each: there are no more workers than chunks
+                give(w)
+            while busy:  # chunks handed out as workers free up
                 for conn in wait(list(busy)):
                     w, i = busy.pop(conn)
                     results[i] = w.recv()
@@ -296,8 +289,6 @@ def _generate(level_id, seeds, runner_kwargs, num_workers, chunk_size, progress)
         finally:
             for w in workers:
                 w.close()
-    finally:
-        bar.close()
     return [r for chunk in results for r in chunk]
 
 
