@@ -53,7 +53,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from recapa_jax.envs.babyai import _procs, levels, vocab
-from recapa_jax.envs.babyai.episode import EpisodeRunner
+from recapa_jax.envs.babyai.episode import EpisodeRunner, check_int
 
 FORMAT_VERSION = 1
 SEED_STRIDE = 10_000_000
@@ -68,8 +68,7 @@ def episode_seeds(count: int, seed: int = 0) -> np.ndarray:
     """[count] int64 level seeds ``seed * SEED_STRIDE + arange(count)``: different
     ``seed`` values give disjoint blocks (for count <= SEED_STRIDE), so training,
     calibration and evaluation episodes never share a level."""
-    if not isinstance(count, (int, np.integer)) or count < 1:
-        raise ValueError(f"count must be a positive int, got {count!r}")
+    check_int("count", count, 1)
     if count > SEED_STRIDE:
         raise ValueError(f"count={count} exceeds the seed block size {SEED_STRIDE}")
     if not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -237,9 +236,7 @@ def load_cached(path: str, key: dict) -> dict | None:
             if stored != key:
                 return None
             return {k: f[k] for k in f.files if k != "__key__"}
-    except FileNotFoundError:
-        return None
-    except Exception:  # noqa: BLE001 - BadZipFile, KeyError, ValueError, EOFError, ...
+    except Exception:  # noqa: BLE001 - missing, BadZipFile, KeyError, ValueError, EOFError...
         return None
 
 
@@ -260,11 +257,9 @@ def save_cached(path: str, arrays: dict, key: dict) -> None:
 
 
 def _generate(level_id, seeds, runner_kwargs, num_workers, chunk_size, progress) -> list[dict]:
-    n = len(seeds)
-    chunks = [seeds[i : i + chunk_size] for i in range(0, n, chunk_size)]
-    results: list[list[dict] | None] = [None] * len(chunks)
-    bar = tqdm(total=n, desc=f"{level_id} demos", unit="ep", disable=not progress)
-    try:
+    chunks = [seeds[i : i + chunk_size] for i in range(0, len(seeds), chunk_size)]
+    results: list[list[dict]] = [[] for _ in chunks]
+    with tqdm(total=len(seeds), desc=f"{level_id} demos", unit="ep", disable=not progress) as bar:
         if num_workers == 0:
             runner = EpisodeRunner(level_id, **runner_kwargs)
             for i, c in enumerate(chunks):
@@ -272,24 +267,19 @@ def _generate(level_id, seeds, runner_kwargs, num_workers, chunk_size, progress)
                 bar.update(len(c))
             return [r for chunk in results for r in chunk]
         workers = _procs.start_workers(min(num_workers, len(chunks)), name="babyai-demos")
+        todo = list(range(len(chunks)))
+        busy: dict = {}  # a worker's pipe -> (the worker, the chunk it runs)
+
+        def give(w):
+            i = todo.pop(0)
+            seeds_i = [int(s) for s in chunks[i]]
+            w.send("demos", {"level_id": level_id, "seeds": seeds_i, "runner": runner_kwargs})
+            busy[w.conn] = (w, i)
+
         try:
-            todo = list(range(len(chunks)))
-            busy: dict = {}
-
-            def give(w):
-                i = todo.pop(0)
-                payload = {
-                    "level_id": level_id,
-                    "seeds": [int(s) for s in chunks[i]],
-                    "runner": runner_kwargs,
-                }
-                w.send("demos", payload)
-                busy[w.conn] = (w, i)
-
-            for w in workers:
-                if todo:
-                    give(w)
-            while busy:
+            for w in workers:  # one chunk each: there are no more workers than chunks
+                give(w)
+            while busy:  # chunks handed out as workers free up
                 for conn in wait(list(busy)):
                     w, i = busy.pop(conn)
                     results[i] = w.recv()
@@ -299,8 +289,6 @@ def _generate(level_id, seeds, runner_kwargs, num_workers, chunk_size, progress)
         finally:
             for w in workers:
                 w.close()
-    finally:
-        bar.close()
     return [r for chunk in results for r in chunk]
 
 
@@ -348,16 +336,13 @@ def generate_demos(
         if np.unique(seeds_arr).size != seeds_arr.size or (seeds_arr < 0).any():
             raise ValueError("seeds must be distinct non-negative ints")
         seed_label = "seeds"
-    if max_steps is not None and (not isinstance(max_steps, (int, np.integer)) or max_steps < 1):
-        raise ValueError(f"max_steps must be a positive int or None, got {max_steps!r}")
+    check_int("max_steps", max_steps, 1, none_ok=True)
     if num_workers is None:
         num_workers = os.cpu_count() or 1
-    if not isinstance(num_workers, (int, np.integer)) or num_workers < 0:
-        raise ValueError(f"num_workers must be an int >= 0, got {num_workers!r}")
+    check_int("num_workers", num_workers, 0)
     if chunk_size is None:
         chunk_size = max(1, min(32, math.ceil(count / (4 * max(1, num_workers)))))
-    if not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
-        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+    check_int("chunk_size", chunk_size, 1)
     key = cache_key(level_id, seeds_arr, max_steps, prompt_len, subgoal_len, max_subgoals)
     path = cache_path(cache_dir, key, seed_label) if cache_dir is not None else None
     if path is not None:
@@ -402,20 +387,3 @@ def demo_stats(demos: BabyAIDemos) -> dict:
         "obs_dim": int(np.asarray(ep.obs).shape[-1]),
         "seconds": float(demos.seconds),
     }
-
-
-__all__ = [
-    "DEFAULT_CACHE_DIR",
-    "FORMAT_VERSION",
-    "SEED_STRIDE",
-    "BabyAIDemos",
-    "cache_key",
-    "cache_path",
-    "load_cached",
-    "save_cached",
-    "check_disjoint",
-    "demo_stats",
-    "episode_seeds",
-    "generate_demos",
-    "run_demo",
-]

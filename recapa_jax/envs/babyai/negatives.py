@@ -49,15 +49,16 @@ from recapa_jax.envs.babyai.obs import (
     DONE,
     DROP,
     FORWARD,
+    INTERACT_ACTIONS,
     LEFT,
+    NAV_ACTIONS,
     NUM_ACTIONS,
     PICKUP,
     RIGHT,
-    TOGGLE,
 )
 from recapa_jax.envs.error_types import (
     ACTION_ERROR,
-    KINDS,
+    KINDS,  # noqa: F401 - re-exported with the ids (the names of neg_kind)
     LOGIC_ERROR,
     NO_ERROR,
     NUM_KINDS,
@@ -68,18 +69,10 @@ from recapa_jax.envs.error_types import (
 MAX_SHIFT = 3
 
 
-def _alternatives() -> np.ndarray:
-    """[NUM_ACTIONS, NUM_ACTIONS] bool: plausible wrong replacements (same class)."""
-    alt = np.zeros((NUM_ACTIONS, NUM_ACTIONS), bool)
-    nav, act = [LEFT, RIGHT, FORWARD], [PICKUP, DROP, TOGGLE]
-    for group in (nav, act):
-        for a in group:
-            for b in group:
-                alt[a, b] = a != b
-    return alt
-
-
-ALTERNATIVES = _alternatives()
+# [NUM_ACTIONS, NUM_ACTIONS] bool: plausible wrong replacements (another of the same class)
+ALTERNATIVES = np.zeros((NUM_ACTIONS, NUM_ACTIONS), bool)
+for _group in (NAV_ACTIONS, INTERACT_ACTIONS):
+    ALTERNATIVES[np.ix_(_group, _group)] = ~np.eye(len(_group), dtype=bool)
 
 
 def _masked_choice(u, mask):
@@ -240,18 +233,3 @@ def make_hard_negatives(key, actions, valid, num_neg: int):
 
 
 neg_fn = make_hard_negatives
-
-__all__ = [
-    "ACTION_ERROR",
-    "ALTERNATIVES",
-    "KINDS",
-    "LOGIC_ERROR",
-    "MAX_SHIFT",
-    "NO_ERROR",
-    "NUM_KINDS",
-    "SEQUENCE_ERROR",
-    "TIMING_ERROR",
-    "candidates",
-    "make_hard_negatives",
-    "neg_fn",
-]
