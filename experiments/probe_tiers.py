@@ -86,7 +86,8 @@ def _main(argv) -> int:
     suite = suites.get(run.config.suite)
     logs = _clean_logs(args.run)
     if logs is not None and "decision_ok" in logs.extras:
-        out["rollout_first_errors"] = first_error_steps(logs)
+        gates = {"action": cc.action_gate, "trajectory": cc.trajectory_gate}
+        out["rollout_first_errors"] = first_error_steps(logs, gates)
     out["families"] = family_breakdown(
         run.params,
         run.model,

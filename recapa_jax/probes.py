@@ -259,17 +259,20 @@ def position_breakdown(scores: dict) -> dict:
     }
 
 
-def first_error_steps(logs) -> dict:
+def first_error_steps(logs, gates: dict | None = None) -> dict:
     """Rollout logs -> where the failed episodes' first wrong action is: counts of the
     first action the oracle does not accept (``extras["decision_ok"][..., 0]``, the
     policy's own top-1; an injected step is not the policy's) at step 0, 1, 2 and later,
-    and in none."""
+    and in none. With ``gates`` ({name: gate}, e.g. the correction's ``action_gate`` and
+    ``trajectory_gate``) and ``extras["p_top1"]`` logged: how many of those first errors
+    were made with the top-1's probability at or above each gate (where a gated tier may
+    not override: confident errors)."""
     ok = np.asarray(logs.extras["decision_ok"])[..., 0].astype(bool)
     own = np.asarray(logs.valid).astype(bool) & ~np.asarray(logs.injected).astype(bool)
     wrong = own & ~ok
     failed = ~np.asarray(logs.success).astype(bool)
     first = np.where(wrong.any(1), wrong.argmax(1), -1)[failed]
-    return {
+    out = {
         "failed_episodes": int(failed.sum()),
         "first_wrong_at_step": {
             "0": int((first == 0).sum()),
@@ -279,6 +282,16 @@ def first_error_steps(logs) -> dict:
             "none": int((first < 0).sum()),
         },
     }
+    if gates and "p_top1" in logs.extras:
+        has = first >= 0
+        p_first = np.asarray(logs.extras["p_top1"])[np.flatnonzero(failed)[has], first[has]]
+        out["first_wrong_top1"] = {
+            "episodes": int(has.sum()),
+            "median_p_top1": float(np.median(p_first)) if has.any() else None,
+            "gates": {name: float(g) for name, g in gates.items()},
+            "at_or_above_gate": {name: int((p_first >= g).sum()) for name, g in gates.items()},
+        }
+    return out
 
 
 def family_breakdown(params, model, episodes, logs=None, episode_family=None, names=None) -> dict:

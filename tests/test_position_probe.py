@@ -61,3 +61,20 @@ def test_first_error_steps_skip_injected_steps():
     out = first_error_steps(logs)
     assert out["failed_episodes"] == 4
     assert out["first_wrong_at_step"] == {"0": 1, "1": 0, "2": 1, "3+": 0, "none": 2}
+
+
+def test_first_error_steps_count_confident_first_errors():
+    ok = np.array([[1, 0, 1], [0, 1, 1], [1, 1, 0], [1, 1, 1]], bool)
+    p_top1 = np.array([[0.9, 0.8, 0.1], [0.3, 0.9, 0.9], [0.9, 0.9, 0.6], [0.2, 0.2, 0.2]])
+    logs = types.SimpleNamespace(
+        extras={"decision_ok": ok[..., None], "p_top1": p_top1},
+        valid=np.ones_like(ok),
+        injected=np.zeros_like(ok),
+        success=np.array([False, False, False, True]),
+    )
+    out = first_error_steps(logs, {"action": 0.5, "trajectory": float("inf")})
+    # first errors of the failed episodes: (0, 1) p 0.8, (1, 0) p 0.3, (2, 2) p 0.6
+    top = out["first_wrong_top1"]
+    assert top["episodes"] == 3 and top["median_p_top1"] == pytest.approx(0.6)
+    assert top["at_or_above_gate"] == {"action": 2, "trajectory": 0}
+    assert "first_wrong_top1" not in first_error_steps(logs)
