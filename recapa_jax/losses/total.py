@@ -132,6 +132,91 @@ def _deterministic(model: Recapa) -> bool:
     return model.config.dropout_rate == 0.0
 
 
+def _rank_levels(loss_cfg: LossConfig, cfg) -> tuple[str, ...]:
+    """The ranking levels the model can serve: the action level needs the action ->
+    subgoal predictor, the trajectory level its encoder."""
+    return tuple(
+        lv
+        for lv in loss_cfg.rank_levels
+        if (lv == "action" and ("action", "subgoal") in cfg.prediction_pairs)
+        or (lv == "trajectory" and "trajectory" in cfg.hpcc_levels)
+    )
+
+
+def _sinkhorn(loss_cfg: LossConfig, mu, nu, mu_w, nu_w, kind: str = "sinkhorn"):
+    return alignment_divergence(
+        kind,
+        mu,
+        nu,
+        mu_w.astype(jnp.float32),
+        nu_w.astype(jnp.float32),
+        epsilon=loss_cfg.sinkhorn_epsilon,
+        num_iters=loss_cfg.sinkhorn_iters,
+    )
+
+
+def _current_goal(out: dict, batch: Batch):
+    """The pooled text of each anchor's current subgoal: [B, d]."""
+    idx = batch.subgoal_index[:, None, None]
+    return jnp.take_along_axis(out["subgoal_text"], idx, axis=1)[:, 0]
+
+
+def _bc_term(out: dict, batch: Batch):
+    if "seq_logits" in out:  # every step of the sequence rows (episode memory)
+        seq, a = batch.sequence, out["seq_logits"].shape[-1]
+        return behaviour_cloning(
+            out["seq_logits"].reshape(-1, a), seq.targets.reshape(-1), seq.valid.reshape(-1)
+        )
+    return behaviour_cloning(out["logits"], batch.label)
+
+
+def _subgoal_terms(loss_cfg: LossConfig, cfg, out: dict, batch: Batch, terms, metrics):
+    reps = {"subgoal": out["z_align"]["subgoal"]}
+    if loss_cfg.align_predicted_subgoal and ("action", "subgoal") in cfg.prediction_pairs:
+        reps["subgoal_pred"] = out["z_hat"]["action"]
+    for name, z in reps.items():
+        terms[name], am = subgoal_alignment_loss(
+            z,
+            out["subgoal_text"],
+            batch.subgoal_tokens,
+            batch.num_subgoals,
+            batch.subgoal_index,
+            temperature=loss_cfg.subgoal_temperature,
+            in_batch=loss_cfg.in_batch_negatives,
+        )
+        metrics[f"{name}_acc"] = am["acc"]
+
+
+def _rank_trajectory(loss_cfg: LossConfig, out: dict, batch: Batch):
+    """-S_eps(mu(candidate), nu) ranked, the expert first; with ``rank_prompts`` also the
+    expert trajectory against other anchors' prompts (its own must win)."""
+    tok = l2_normalize(out["rank_traj_tokens"])  # [B, C, Tc, d]
+    nu_all = l2_normalize(out["prompt_tokens"])
+    nu, nu_w = nu_all[:, None], out["prompt_mask"][:, None]  # [B, 1, Lp, d], [B, 1, Lp]
+    div = _sinkhorn(
+        loss_cfg,
+        tok,
+        jnp.broadcast_to(nu, (*tok.shape[:2], *nu.shape[2:])),
+        out["rank_traj_mask"],
+        jnp.broadcast_to(nu_w.astype(jnp.float32), (*tok.shape[:2], nu_w.shape[-1])),
+    )  # [B, C]
+    scores, valid = -div, out["rank_valid_trajectory"]
+    if loss_cfg.rank_prompts > 0:
+        b = tok.shape[0]
+        shifts = jnp.arange(1, loss_cfg.rank_prompts + 1)
+        others = (jnp.arange(b)[:, None] + shifts[None, :]) % b  # [B, M]
+        shape = (b, others.shape[1])
+        mu0 = jnp.broadcast_to(tok[:, :1], (*shape, *tok.shape[2:]))
+        m0 = jnp.broadcast_to(
+            out["rank_traj_mask"][:, :1].astype(jnp.float32), (*shape, tok.shape[2])
+        )
+        div_o = _sinkhorn(loss_cfg, mu0, nu_all[others], m0, out["prompt_mask"][others])  # [B, M]
+        differs = jnp.any(batch.prompt_tokens[others] != batch.prompt_tokens[:, None], -1)
+        scores = jnp.concatenate([scores, -div_o], axis=1)
+        valid = jnp.concatenate([valid, differs], axis=1)
+    return candidate_ranking_loss(scores, valid, loss_cfg.rank_trajectory_temperature)
+
+
 def stage2_terms(
     params, model, loss_cfg: LossConfig, batch: Batch, key: jax.Array
 ) -> tuple[dict, dict]:
@@ -147,12 +232,7 @@ def stage2_terms(
     k_noise, k_drop = jax.random.split(key)
     with_score = loss_cfg.use_score and loss_cfg.lambda_score > 0
     hard = loss_cfg.use_prediction and loss_cfg.hard_negatives
-    rank_levels = tuple(
-        lv
-        for lv in loss_cfg.rank_levels
-        if (lv == "action" and ("action", "subgoal") in cfg.prediction_pairs)
-        or (lv == "trajectory" and "trajectory" in cfg.hpcc_levels)
-    )
+    rank_levels = _rank_levels(loss_cfg, cfg)
     out = m.apply(
         params,
         batch,
@@ -167,18 +247,12 @@ def stage2_terms(
     )
     terms, metrics = {}, {}
     if loss_cfg.use_bc:
-        if "seq_logits" in out:  # every step of the sequence rows (episode memory)
-            seq, a = batch.sequence, out["seq_logits"].shape[-1]
-            terms["bc"], bc_m = behaviour_cloning(
-                out["seq_logits"].reshape(-1, a), seq.targets.reshape(-1), seq.valid.reshape(-1)
-            )
-        else:
-            terms["bc"], bc_m = behaviour_cloning(out["logits"], batch.label)
+        terms["bc"], bc_m = _bc_term(out, batch)
         metrics["bc_acc"] = bc_m["acc"]
     if loss_cfg.use_prediction:
         mask = distinct_anchor_mask(batch.episode, batch.step)
         for src, dst in cfg.prediction_pairs:
-            loss, pm = info_nce(
+            terms[f"pred_{src}"], pm = info_nce(
                 out["z_hat"][src],
                 out["z"][dst],
                 out["z_neg"].get(dst),
@@ -188,7 +262,6 @@ def stage2_terms(
                 in_batch_mask=mask,
                 stop_gradient_targets=True,
             )
-            terms[f"pred_{src}"] = loss
             metrics[f"pred_{src}_acc"] = pm["acc"]
     if with_score:
         for lv, (pred, xi, sigma) in out["score"].items():
@@ -205,83 +278,20 @@ def stage2_terms(
                 f"LossConfig.alignment={loss_cfg.alignment!r} needs the trajectory level "
                 "(ModelConfig.use_trajectory_level=True); use alignment='none'"
             )
-        div = alignment_divergence(
-            loss_cfg.alignment,
-            l2_normalize(out["traj_tokens"]),
-            l2_normalize(out["prompt_tokens"]),
-            out["traj_mask"].astype(jnp.float32),
-            out["prompt_mask"].astype(jnp.float32),
-            epsilon=loss_cfg.sinkhorn_epsilon,
-            num_iters=loss_cfg.sinkhorn_iters,
-        )
+        mu, nu = l2_normalize(out["traj_tokens"]), l2_normalize(out["prompt_tokens"])
+        div = _sinkhorn(loss_cfg, mu, nu, out["traj_mask"], out["prompt_mask"], loss_cfg.alignment)
         terms["align"] = jnp.mean(div)
     if loss_cfg.use_subgoal_alignment and "subgoal" in cfg.hpcc_levels:
-        reps = {"subgoal": out["z_align"]["subgoal"]}
-        if loss_cfg.align_predicted_subgoal and ("action", "subgoal") in cfg.prediction_pairs:
-            reps["subgoal_pred"] = out["z_hat"]["action"]
-        for name, z in reps.items():
-            loss, am = subgoal_alignment_loss(
-                z,
-                out["subgoal_text"],
-                batch.subgoal_tokens,
-                batch.num_subgoals,
-                batch.subgoal_index,
-                temperature=loss_cfg.subgoal_temperature,
-                in_batch=loss_cfg.in_batch_negatives,
-            )
-            terms[name] = loss
-            metrics[f"{name}_acc"] = am["acc"]
+        _subgoal_terms(loss_cfg, cfg, out, batch, terms, metrics)
     if "rank_action_z" in out:
-        goal = jnp.take_along_axis(
-            out["subgoal_text"], batch.subgoal_index[:, None, None], axis=1
-        )  # [B, 1, d]
-        sims = jnp.einsum(
-            "bcd,bd->bc", l2_normalize(out["rank_action_z"]), l2_normalize(goal[:, 0])
-        )
-        loss, rm_ = candidate_ranking_loss(
+        z, goal = l2_normalize(out["rank_action_z"]), l2_normalize(_current_goal(out, batch))
+        sims = jnp.einsum("bcd,bd->bc", z, goal)
+        terms["rank_action"], rm_ = candidate_ranking_loss(
             sims, out["rank_valid_action"], loss_cfg.rank_temperature
         )
-        terms["rank_action"] = loss
         metrics["rank_action_acc"] = rm_["acc"]
     if "rank_traj_tokens" in out:
-        tok = l2_normalize(out["rank_traj_tokens"])  # [B, C, Tc, d]
-        nu = l2_normalize(out["prompt_tokens"])[:, None]  # [B, 1, Lp, d]
-        nu_w = out["prompt_mask"].astype(jnp.float32)[:, None]
-        div = alignment_divergence(
-            "sinkhorn",
-            tok,
-            jnp.broadcast_to(nu, (*tok.shape[:2], *nu.shape[2:])),
-            out["rank_traj_mask"].astype(jnp.float32),
-            jnp.broadcast_to(nu_w, (*tok.shape[:2], nu_w.shape[-1])),
-            epsilon=loss_cfg.sinkhorn_epsilon,
-            num_iters=loss_cfg.sinkhorn_iters,
-        )  # [B, C]
-        scores, valid = -div, out["rank_valid_trajectory"]
-        if loss_cfg.rank_prompts > 0:
-            # the expert trajectory against other anchors' prompts: its own must win
-            b = tok.shape[0]
-            shifts = jnp.arange(1, loss_cfg.rank_prompts + 1)
-            others = (jnp.arange(b)[:, None] + shifts[None, :]) % b  # [B, M]
-            nu_o = l2_normalize(out["prompt_tokens"])[others]  # [B, M, Lp, d]
-            w_o = out["prompt_mask"].astype(jnp.float32)[others]
-            mu0 = jnp.broadcast_to(tok[:, :1], (b, others.shape[1], *tok.shape[2:]))
-            m0 = jnp.broadcast_to(
-                out["rank_traj_mask"][:, :1].astype(jnp.float32), (b, others.shape[1], tok.shape[2])
-            )
-            div_o = alignment_divergence(
-                "sinkhorn",
-                mu0,
-                nu_o,
-                m0,
-                w_o,
-                epsilon=loss_cfg.sinkhorn_epsilon,
-                num_iters=loss_cfg.sinkhorn_iters,
-            )  # [B, M]
-            differs = jnp.any(batch.prompt_tokens[others] != batch.prompt_tokens[:, None], -1)
-            scores = jnp.concatenate([scores, -div_o], axis=1)
-            valid = jnp.concatenate([valid, differs], axis=1)
-        loss, rm_ = candidate_ranking_loss(scores, valid, loss_cfg.rank_trajectory_temperature)
-        terms["rank_trajectory"] = loss
+        terms["rank_trajectory"], rm_ = _rank_trajectory(loss_cfg, out, batch)
         metrics["rank_trajectory_acc"] = rm_["acc"]
     return terms, metrics
 
