@@ -11,25 +11,10 @@ Module tree (top-level names are the parameter groups that can be frozen)::
     subgoal_predictor   z^s hidden states -> z_hat^t
     score_action, score_subgoal   score fields s_psi(z^l, p)
 
-Windows are :class:`recapa_jax.models.types.Window` pytrees (right-aligned, last
-entry = the current step t); see that module for the exact alignment. Every public
-function accepts any number of leading batch dims (``...``), including none, so it can
-be vmapped over environments inside a jitted rollout.
-
-Pure functions (``model`` is a :class:`ModelConfig`, or a :class:`Recapa` instance when a
-custom text encoder is plugged in):
-
-- :func:`init_params`              key -> params
-- :func:`action_logits`            action window [..., Wa] -> logits [..., A]
-- :func:`predict_subgoal`          action window + K candidate actions for step t ->
-                                   z_hat^s [..., K, d] (unit norm)
-- :func:`subgoal_text_embeddings`  subgoal tokens [..., S, Ls] -> [..., S, d] (unit norm)
-- :func:`subgoal_representation`   subgoal window [..., Ns] -> z^s [..., d] (unit norm)
-- :func:`subgoal_similarity`       cos(z^s(window), text(subgoal_tokens)) -> [..., S]
-- :func:`candidate_subgoal_similarity`  cos(z_hat^s(candidate), text) -> [..., K, S]
-- :func:`trajectory_tokens`        trajectory window [..., Tc] -> mu tokens [..., Tc, d], weights
-- :func:`prompt_tokens`            prompt tokens [..., Lp] -> nu tokens [..., Lp, d], weights
-- :func:`prompt_embedding`         prompt tokens [..., Lp] -> p [..., d]
+Windows are :class:`recapa_jax.models.types.Window` pytrees (right-aligned, last entry =
+the current step t). The pure functions below (``model``: a :class:`ModelConfig`, or a
+:class:`Recapa` with a custom text encoder) accept any number of leading batch dims,
+none included, so they can be vmapped over environments inside a jitted rollout.
 """
 
 from __future__ import annotations
@@ -117,12 +102,8 @@ class Recapa(nn.Module):
 
     def encoder(self, level: str):
         """The window encoder of ``level`` ("action", "subgoal", "trajectory")."""
-        if level == "action":
-            return self.action_encoder
-        if level == "subgoal" and "subgoal" in self.config.hpcc_levels:
-            return self.subgoal_encoder
-        if level == "trajectory" and "trajectory" in self.config.hpcc_levels:
-            return self.trajectory_encoder
+        if level in self.config.encoder_levels:
+            return getattr(self, f"{level}_encoder")
         raise ValueError(
             f"level {level!r} has no encoder in this configuration "
             f"(enabled levels: {self.config.hpcc_levels})"
@@ -219,20 +200,16 @@ class Recapa(nn.Module):
         """Level-``src`` hidden states [..., N, d], mask [..., N] -> z_hat^{l+1} [..., d]."""
         if self.config.stop_gradient_between_levels:
             hidden = jax.lax.stop_gradient(hidden)
-        if src == "action" and src in [s for s, _ in self.config.prediction_pairs]:
-            return self.action_predictor(hidden, mask, deterministic)
-        if src == "subgoal" and src in [s for s, _ in self.config.prediction_pairs]:
-            return self.subgoal_predictor(hidden, mask, deterministic)
+        if src in [s for s, _ in self.config.prediction_pairs]:
+            return getattr(self, f"{src}_predictor")(hidden, mask, deterministic)
         raise ValueError(
             f"no predictor from level {src!r} (prediction pairs: {self.config.prediction_pairs})"
         )
 
     def score(self, level: str, z, p, sigma):
         """s_psi(z, p; sigma): z [..., d], p [..., d], sigma [...] -> [..., d]."""
-        if level == "action" and "action" in self.config.score_levels:
-            return self.score_action(z, p, sigma)
-        if level == "subgoal" and "subgoal" in self.config.score_levels:
-            return self.score_subgoal(z, p, sigma)
+        if level in self.config.score_levels:
+            return getattr(self, f"score_{level}")(z, p, sigma)
         raise ValueError(f"no score field at level {level!r} (levels {self.config.score_levels})")
 
     # ---- whole forward passes --------------------------------------------------------
@@ -319,35 +296,9 @@ class Recapa(nn.Module):
             out.update(self._rank_candidates(batch, out["logits"], rank_k, rank_levels, emb, det))
         targets = {dst for _, dst in cfg.prediction_pairs} if hard_negatives else set()
         for lv in ("subgoal", "trajectory"):
-            if lv not in cfg.hpcc_levels:
-                continue
-            window, groups = getattr(batch, lv), {}
-            n_neg = batch.negatives[lv].shape[1] if lv in targets else 0
-            if n_neg:
-                groups["neg"] = (batch.negatives[lv], self.negative_suffix(lv))
-            if lv == "subgoal" and cfg.subgoal_window_mode == "current":
-                masked = mask_last_action(window, cfg.unknown_action)
-                groups["align"] = (masked.actions[:, None], 1)
-            if lv == "trajectory" and rank and "trajectory" in rank_levels:
-                groups["rank"] = self._rank_actions(batch, lv, out["rank_actions"])
-            shared = "rank" in groups and n_neg > 0  # the ranking copies end with them
-            if shared:
-                del groups["neg"]
-            enc[lv], copies = self.encode_variants(lv, window, groups, det, emb[lv])
-            if lv in targets:
-                if shared:
-                    z_neg = copies["rank"].z[:, -n_neg:]
-                elif n_neg:
-                    z_neg = copies["neg"].z
-                else:  # no hard negatives in this batch
-                    z_neg = jnp.zeros((window.actions.shape[0], 0, cfg.d_model))
-                out["z_neg"][lv] = jax.lax.stop_gradient(z_neg)
-            if lv == "subgoal":
-                align = copies["align"].z[:, 0] if "align" in copies else enc[lv].z
-                out["z_align"]["subgoal"] = align
-            if "rank" in copies:
-                out["rank_traj_tokens"] = copies["rank"].tokens
-                out["rank_traj_mask"] = copies["rank"].mask
+            if lv in cfg.hpcc_levels:
+                rank_lv = rank and lv == "trajectory" and lv in rank_levels
+                enc[lv] = self._encode_upper(lv, batch, emb[lv], lv in targets, rank_lv, out, det)
         for lv, o in enc.items():
             out["z"][lv] = o.z
         if "trajectory" in enc:
@@ -363,6 +314,39 @@ class Recapa(nn.Module):
                 out["score"][lv] = (self.score(lv, z_noisy, p, sigma), xi, sigma)
         out.pop("rank_actions", None)
         return out
+
+    def _encode_upper(self, lv, batch: Batch, emb, target: bool, rank: bool, out, det):
+        """:meth:`train_forward`'s pass over the ``lv`` ("subgoal" / "trajectory") window
+        and its copies (hard negatives, the alignment's masked a_t, ranking candidates) in
+        one encoder call; fills ``out`` and returns the window's LevelOutput."""
+        cfg = self.config
+        window, groups = getattr(batch, lv), {}
+        n_neg = batch.negatives[lv].shape[1] if target else 0
+        if n_neg:
+            groups["neg"] = (batch.negatives[lv], self.negative_suffix(lv))
+        if lv == "subgoal" and cfg.subgoal_window_mode == "current":
+            masked = mask_last_action(window, cfg.unknown_action)
+            groups["align"] = (masked.actions[:, None], 1)
+        if rank:
+            groups["rank"] = self._rank_actions(batch, lv, out["rank_actions"])
+        shared = "rank" in groups and n_neg > 0  # the ranking copies end with them
+        if shared:
+            del groups["neg"]
+        base, copies = self.encode_variants(lv, window, groups, det, emb)
+        if target:
+            if shared:
+                z_neg = copies["rank"].z[:, -n_neg:]
+            elif n_neg:
+                z_neg = copies["neg"].z
+            else:  # no hard negatives in this batch
+                z_neg = jnp.zeros((window.actions.shape[0], 0, cfg.d_model))
+            out["z_neg"][lv] = jax.lax.stop_gradient(z_neg)
+        if lv == "subgoal":
+            out["z_align"]["subgoal"] = copies["align"].z[:, 0] if "align" in copies else base.z
+        if "rank" in copies:
+            out["rank_traj_tokens"] = copies["rank"].tokens
+            out["rank_traj_mask"] = copies["rank"].mask
+        return base
 
     def _rank_actions(self, batch: Batch, level: str, actions) -> tuple[jnp.ndarray, int]:
         """The ranking candidates of ``level`` as copies of its window: candidate a_t
