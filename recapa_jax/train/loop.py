@@ -36,22 +36,17 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 
 from recapa_jax.data.sequences import packing_for
 from recapa_jax.data.windows import NegativeFn, validate_episodes
 from recapa_jax.episodes import Episodes
 from recapa_jax.models.recapa import Recapa, init_params
-from recapa_jax.train.checkpoint import Checkpointer
+from recapa_jax.train.checkpoint import Checkpointer, CheckpointError
 from recapa_jax.train.config import TrainConfig, TrainingConfig
 from recapa_jax.train.logging import MetricLogger
 from recapa_jax.train.optim import lr_schedule, make_optimizer, stage_frozen
-from recapa_jax.train.sharding import (
-    barrier,
-    check_divisible,
-    make_mesh,
-    replicate,
-    replicated,
-)
+from recapa_jax.train.sharding import barrier, check_divisible, make_mesh, replicate, replicated
 from recapa_jax.train.state import TrainState, run_keys
 from recapa_jax.train.step import make_sample_fn, make_train_step
 
@@ -150,8 +145,6 @@ def _stop_requested(caught: list, step: int, every: int) -> bool:
         return bool(caught)
     if step % every:
         return False
-    from jax.experimental import multihost_utils
-
     return bool(np.any(multihost_utils.process_allgather(np.int32(bool(caught)))))
 
 
@@ -221,69 +214,30 @@ def train(
     initial_params: dict | None = None,
     val_fn: Callable[[dict], float] | None = None,
 ) -> TrainResult:
-    """Train ReCAPA on ``episodes``.
+    """Train ReCAPA on ``episodes`` (every process passes the same ones).
 
-    Args:
-      cfg: the training config (model, loss, train sections); an
-        :class:`~recapa_jax.config.ExperimentConfig` passes ``cfg.training()``.
-      episodes: demonstrations (every process passes the same ones).
-      neg_fn: hard-negative generator ``(key, actions [B, W], valid [B, W], N) ->
-        (neg [B, N, W], kind [B, N])``; None = no hard negatives (in-batch only).
-      workdir: checkpoints go to ``workdir/checkpoints``, TensorBoard events to
-        ``workdir/tb``; the newest intact checkpoint there is resumed (after checking its
-        config: a mismatch raises CheckpointMismatchError); corrupt newer ones are skipped
-        with a warning line and moved aside (see :mod:`recapa_jax.train.checkpoint`).
-      mesh: a 1-D ``data`` mesh (default: every device).
-      stop_after: stop (as if killed, no final checkpoint) before running this step.
-      model: a :class:`Recapa` with a custom text encoder (default ``Recapa(cfg.model)``).
-      initial_params: start from these parameters instead of a fresh initialisation
-        (fine-tuning a trained model, e.g. on its own on-policy data).
-      val_fn: ``params -> float``, higher is better: the accuracy on validation episodes
-        kept out of ``episodes`` (see the module docstring); given exactly when
-        ``train.val_fraction`` > 0, so that the checkpoint's config says the run validates.
+    ``cfg``: an :class:`~recapa_jax.config.ExperimentConfig` passes ``cfg.training()``.
+    ``neg_fn``: hard negatives ``(key, actions [B, W], valid [B, W], N) -> (neg [B, N, W],
+    kind [B, N])``; None = in-batch negatives only. ``workdir``: checkpoints (the newest
+    intact one is resumed, see :func:`_resume`) and TensorBoard events (``tb``). ``mesh``: a
+    1-D ``data`` mesh (default: every device). ``stop_after``: stop (as if killed, no final
+    checkpoint) before this step. ``model``: a :class:`Recapa` with a custom text encoder.
+    ``initial_params``: fine-tune these. ``val_fn``: ``params -> float``, higher is better
+    (module docstring), given exactly when ``train.val_fraction`` > 0.
     """
     cfg = resolve_epochs(cfg, episodes)
     tc = cfg.train
     if (val_fn is None) != (tc.val_fraction == 0):
         raise ValueError(f"train.val_fraction={tc.val_fraction} needs a val_fn exactly when > 0")
     validate_episodes(episodes, cfg.model)
-    mesh = make_mesh() if mesh is None else mesh
+    mesh, model = _mesh_and_model(cfg, mesh, model)
     check_divisible(tc.batch_size, mesh)
-    model = Recapa(cfg.model) if model is None else model
-    if model.config != cfg.model:
-        raise ValueError("the model's config differs from cfg.model")
     keys = run_keys(tc.seed)
     phases = build_phases(tc)
-    rep = replicated(mesh)
-    if initial_params is None:
-        params = jax.jit(lambda: init_params(keys["init"], model), out_shardings=rep)()
-    else:
-        params = replicate(initial_params, mesh)
+    params = _initial_params(model, keys, mesh, initial_params)
     episodes_dev = replicate(episodes, mesh)
     packing = None if cfg.model.memory == "none" else packing_for(episodes, tc.seed)
-
-    ckpt, start, state, curve = None, 0, None, []  # curve: a resumed run's validations
-    if workdir is not None:
-        barrier("recapa_checkpointer")  # orbax's first collective: every process present
-        ckpt = Checkpointer(
-            os.path.join(workdir, "checkpoints"), cfg.to_dict(), tc.checkpoint_every, tc.keep
-        )
-        # the newest intact checkpoint (a corrupt newer one is skipped with a warning and
-        # moved aside: this run saves that step again); a config mismatch raises
-        single = jax.process_count() == 1
-        found = ckpt.restore_latest(
-            lambda step: _target_state(tc, phases, params, keys, step, mesh),
-            move_aside_corrupt=single,
-        )
-        if found is not None:
-            start, state = found.step, found.state
-            if found.skipped and not single:
-                barrier(f"recapa_checkpoint_restored_{start}")
-                if jax.process_index() == 0:
-                    ckpt.move_aside(found.skipped)
-                barrier(f"recapa_checkpoint_moved_{start}")
-                ckpt.manager.reload()
-            curve = [(int(a), float(v)) for a, v in found.meta["extra"].get("val_curve", [])]
+    ckpt, start, state, curve = _resume(workdir, cfg, phases, params, keys, mesh)
     val = None if val_fn is None else _Validation(val_fn, cfg, workdir, mesh, start, curve, params)
     # TensorBoard events from process 0 only (the others write nothing of their own)
     log_dir = os.path.join(workdir, "tb") if workdir and jax.process_index() == 0 else None
@@ -291,65 +245,37 @@ def train(
     trace_counts, stopped, last_saved, done, preempted = {}, False, start, start, False
     converged = val is not None and val.converged
 
-    def save(step: int, phase: int) -> None:
-        logger.flush()
-        extra = {"phase": phase}
-        if val is not None:
-            val.save(step, extra)  # committed first: a checkpoint always has its best
-        ckpt.save(step, state, extra)
-
     with warnings.catch_warnings(), _catch_stop_signals() as caught:
         # CPU cannot always reuse donated buffers; that is harmless.
         warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
-        for ph in phases:
-            if converged:  # resumed after patience ran out
-                break
-            if ph.end <= start:
-                continue
-            frozen = stage_frozen(ph.stage, ph.frozen, params)
-            opt = make_optimizer(tc, ph.steps, frozen, params)
+        # none when resumed after patience ran out
+        for ph in [] if converged else [ph for ph in phases if ph.end > start]:
+            opt = make_optimizer(tc, ph.steps, stage_frozen(ph.stage, ph.frozen, params), params)
             if state is None or start <= ph.start:
                 base = params if state is None else state.params
                 state = _fresh_state(base, opt, keys["train"], ph.start, mesh)
             train_fn = make_train_step(model, cfg.loss, opt, ph.stage, mesh)
-            sample_fn = make_sample_fn(
-                cfg.model,
-                tc.batch_size,
-                tc.num_negatives,
-                neg_fn,
-                keys["data"],
-                ph.stage == 1,
-                mesh,
-                boundary_weight=tc.boundary_weight,
-                packing=packing if ph.stage == 2 else None,
-                sequence_rows=tc.sequence_rows,
-            )
-            schedule = lr_schedule(tc, ph.steps)
-            # Compile ahead (one trace each), then line the processes up before the first
-            # step: the first cross-process collective must not wait on a slower compile.
-            sample_low = sample_fn.lower(episodes_dev, state.step)
-            sample_c = sample_low.compile()
-            train_c = train_fn.lower(state, sample_low.out_info).compile()
+            sample_fn = _sample_fn(cfg, ph, neg_fn, keys, mesh, packing)
+            sample_c, train_c = _compile(sample_fn, train_fn, episodes_dev, state)
             barrier(f"recapa_train_phase_{ph.index}_compiled_{start}")
+            schedule = lr_schedule(tc, ph.steps)
             for s in range(max(start, ph.start), ph.end):
                 if stop_after is not None and s >= stop_after:
                     stopped = True
                     break
-                batch = sample_c(episodes_dev, state.step)
-                state, metrics = train_c(state, batch)
+                state, metrics = train_c(state, sample_c(episodes_dev, state.step))
                 logger.record(s, metrics)
                 done = s + 1
                 if done % tc.log_every == 0:
-                    logger.flush(
-                        {"train/lr": float(schedule(s - ph.start)), "train/stage": ph.stage}
-                    )
+                    lr = float(schedule(s - ph.start))
+                    logger.flush({"train/lr": lr, "train/stage": ph.stage})
                 due = (done - tc.stage1_steps) % tc.val_every == 0 or done == phases[-1].end
                 if val is not None and ph.stage == 2 and due:
                     val.measure(done, state.params, logger)
                     converged = val.converged
                 preempted = _stop_requested(caught, done, tc.log_every)
                 if ckpt is not None and (preempted or converged or ckpt.should_save(done)):
-                    save(done, ph.index)
+                    _save(ckpt, val, logger, done, state, ph.index)
                     last_saved = done
                 if preempted or converged:
                     break
@@ -359,19 +285,104 @@ def train(
                 break
     logger.flush()
     preempted = preempted or _stop_requested(caught, 0, 1)  # caught after the last step
-    final = int(np.asarray(jax.device_get(state.step.addressable_data(0))))
-    if ckpt is not None:
-        if not stopped and final != last_saved:
-            save(final, phases[-1].index)
-        ckpt.close()
-        if val is not None and val.ckpt is not None:
-            val.ckpt.close()
-    logger.close()
+    final = _host_step(state)
+    if ckpt is not None and not stopped and final != last_saved:
+        _save(ckpt, val, logger, final, state, phases[-1].index)
+    for closing in (ckpt, val, logger):
+        if closing is not None:
+            closing.close()
     if preempted:
         _stop_for_signal(caught, done, phases[-1].end, ckpt)
+    progress = _progress(final, episodes, cfg, curve, val, converged)
+    if val is not None and val.best is not None:
+        state = state.replace(params=val.best)
+    return TrainResult(state, logger.history, model, cfg, stopped, trace_counts, progress)
+
+
+def _mesh_and_model(cfg: TrainingConfig, mesh=None, model: Recapa | None = None):
+    """The given mesh and model, or every device and ``Recapa(cfg.model)``."""
+    model = Recapa(cfg.model) if model is None else model
+    if model.config != cfg.model:
+        raise ValueError("the model's config differs from cfg.model")
+    return make_mesh() if mesh is None else mesh, model
+
+
+def _save(ckpt: Checkpointer, val, logger, step: int, state: TrainState, phase: int) -> None:
+    logger.flush()
+    extra = {"phase": phase}
+    if val is not None:
+        val.save(step, extra)  # committed first: a checkpoint always has its best
+    ckpt.save(step, state, extra)
+
+
+def _initial_params(model: Recapa, keys: dict, mesh, initial_params=None):
+    """Fresh parameters from the run's init key (or ``initial_params``), replicated."""
+    if initial_params is not None:
+        return replicate(initial_params, mesh)
+    return jax.jit(lambda: init_params(keys["init"], model), out_shardings=replicated(mesh))()
+
+
+def _resume(workdir, cfg: TrainingConfig, phases, params, keys, mesh):
+    """The run's Checkpointer (None without a workdir) and what it resumes: (ckpt, steps
+    done, state or None, the validation curve so far). The newest intact checkpoint is
+    taken (a corrupt newer one is skipped with a warning and moved aside: this run saves
+    that step again); a config mismatch raises."""
+    if workdir is None:
+        return None, 0, None, []
+    tc = cfg.train
+    barrier("recapa_checkpointer")  # orbax's first collective: every process present
+    directory = os.path.join(workdir, "checkpoints")
+    ckpt = Checkpointer(directory, cfg.to_dict(), tc.checkpoint_every, tc.keep)
+    single = jax.process_count() == 1
+    found = ckpt.restore_latest(
+        lambda step: _target_state(tc, phases, params, keys, step, mesh),
+        move_aside_corrupt=single,
+    )
+    if found is None:
+        return ckpt, 0, None, []
+    if found.skipped and not single:
+        barrier(f"recapa_checkpoint_restored_{found.step}")
+        if jax.process_index() == 0:
+            ckpt.move_aside(found.skipped)
+        barrier(f"recapa_checkpoint_moved_{found.step}")
+        ckpt.manager.reload()
+    curve = [(int(a), float(v)) for a, v in found.meta["extra"].get("val_curve", [])]
+    return ckpt, found.step, found.state, curve
+
+
+def _sample_fn(cfg: TrainingConfig, ph: Phase, neg_fn, keys, mesh, packing):
+    """The phase's batch sampler (stage 2 of an episode memory samples packed rows)."""
+    tc = cfg.train
+    return make_sample_fn(
+        cfg.model,
+        tc.batch_size,
+        tc.num_negatives,
+        neg_fn,
+        keys["data"],
+        ph.stage == 1,
+        mesh,
+        boundary_weight=tc.boundary_weight,
+        packing=packing if ph.stage == 2 else None,
+        sequence_rows=tc.sequence_rows,
+    )
+
+
+def _compile(sample_fn, train_fn, episodes_dev, state):
+    """Both step functions compiled ahead (one trace each): the caller then lines the
+    processes up, so the first cross-process collective does not wait on a slower compile."""
+    sample_low = sample_fn.lower(episodes_dev, state.step)
+    return sample_low.compile(), train_fn.lower(state, sample_low.out_info).compile()
+
+
+def _host_step(state: TrainState) -> int:
+    return int(np.asarray(jax.device_get(state.step.addressable_data(0))))
+
+
+def _progress(final: int, episodes, cfg: TrainingConfig, curve, val, converged) -> TrainProgress:
+    tc = cfg.train
     spe = steps_per_epoch(episodes, tc, cfg.model)
     best_step = None if val is None else val.best_step
-    progress = TrainProgress(
+    return TrainProgress(
         steps=final,
         epochs=max(final - tc.stage1_steps, 0) / spe,
         steps_per_epoch=spe,
@@ -380,9 +391,6 @@ def train(
         best_epoch=None if best_step is None else (best_step - tc.stage1_steps) / spe,
         stopped_by_patience=converged,
     )
-    if val is not None and val.best is not None:
-        state = state.replace(params=val.best)
-    return TrainResult(state, logger.history, model, cfg, stopped, trace_counts, progress)
 
 
 def _stop_for_signal(caught: list, done: int, total: int, ckpt) -> None:
@@ -432,6 +440,10 @@ class _Validation:
         logger.validation(*self.curve[-1])
         if _best_index(self.curve) == len(self.curve) - 1:
             self.best = self.copy(params)  # not donated: the next step reuses the buffers
+
+    def close(self) -> None:
+        if self.ckpt is not None:
+            self.ckpt.close()
 
     def save(self, step: int, extra: dict) -> None:
         """The curve into the checkpoint's ``extra``; the best params saved and committed."""
@@ -494,11 +506,8 @@ def load_checkpoint(
     are the best validated ones saved with that step (what :func:`train` returned). A
     ``train.stage2_epochs`` config must come resolved (:func:`resolve_epochs`). Raises
     CheckpointError (CheckpointMismatchError / CheckpointCorruptError). Writes nothing."""
-    from recapa_jax.train.checkpoint import CheckpointError
-
     cfg = as_training_config(cfg)
-    mesh = make_mesh() if mesh is None else mesh
-    model = Recapa(cfg.model) if model is None else model
+    mesh, model = _mesh_and_model(cfg, mesh, model)
     tc = cfg.train
     directory = os.path.join(workdir, "checkpoints")
     if not os.path.isdir(directory):
@@ -508,9 +517,8 @@ def load_checkpoint(
 
     def make_target(s: int) -> TrainState:  # params built only once a config matched
         if "params" not in cache:
-            keys = run_keys(tc.seed)
-            init = jax.jit(lambda: init_params(keys["init"], model), out_shardings=replicated(mesh))
-            cache["params"], cache["keys"] = init(), keys
+            cache["keys"] = keys = run_keys(tc.seed)
+            cache["params"] = _initial_params(model, keys, mesh)
         return _target_state(tc, build_phases(tc), cache["params"], cache["keys"], s, mesh)
 
     try:
@@ -530,7 +538,7 @@ def load_checkpoint(
     finally:
         ckpt.close()
     if best:
-        step = int(np.asarray(jax.device_get(state.step.addressable_data(0))))
+        step = _host_step(state)
         best_dir = os.path.abspath(os.path.join(workdir, BEST_DIR))
         if not os.path.isdir(best_dir) or str(step) not in os.listdir(best_dir):
             raise CheckpointError(f"no best validated params of step {step} under {best_dir}")
