@@ -5,7 +5,6 @@ from recapa_jax.models.config import (
     MODULE_NAMES,
     PARAM_GROUPS,
     ModelConfig,
-    default_model_config,
     paper_model_config,
 )
 from recapa_jax.models.recapa import (
@@ -39,7 +38,6 @@ __all__ = [
     "action_logits",
     "as_model",
     "candidate_subgoal_similarity",
-    "default_model_config",
     "init_params",
     "paper_model_config",
     "predict_subgoal",

@@ -88,6 +88,19 @@ WINDOW_POOLS = ("mean", "last")
 # another last action, negatives and candidates, then reuse its earlier steps' work).
 WINDOW_ATTENTIONS = ("bidirectional", "causal")
 DTYPES = ("float32", "bfloat16")
+# the allowed values of ModelConfig's string fields, in the order they are checked
+CHOICES = {
+    "window_attention": WINDOW_ATTENTIONS,
+    "window_pool": WINDOW_POOLS,
+    "prompt_tokens": PROMPT_TOKEN_MODES,
+    "subgoal_window_mode": SUBGOAL_WINDOW_MODES,
+    "obs_encoder": OBS_ENCODERS,
+    "grid_encoder": GRID_ENCODERS,
+    "step_features": STEP_FEATURES,
+    "memory": MEMORIES,
+    "text_encoder": TEXT_ENCODERS,
+    "dtype": DTYPES,
+}
 
 
 @dataclass(frozen=True)
@@ -158,29 +171,7 @@ class ModelConfig:
     dtype: str = "float32"
 
     def __post_init__(self):
-        positive = (
-            "obs_dim",
-            "num_actions",
-            "vocab_size",
-            "max_text_len",
-            "d_model",
-            "num_heads",
-            "mlp_ratio",
-            "head_hidden",
-            "score_hidden",
-            "score_layers",
-            "text_layers",
-            "action_layers",
-            "subgoal_layers",
-            "trajectory_layers",
-            "predictor_layers",
-            "action_window",
-            "subgoal_window",
-            "subgoal_stride",
-            "trajectory_window",
-            "grid_channels",
-        )
-        for name in positive:
+        for name in (f.name for f in dataclasses.fields(self) if f.type == "int"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"ModelConfig.{name} must be a positive int, got {value!r}")
@@ -204,44 +195,11 @@ class ModelConfig:
                 f"ModelConfig.trajectory_window={self.trajectory_window} must be >= "
                 f"action_window={self.action_window}"
             )
-        if self.window_attention not in WINDOW_ATTENTIONS:
-            raise ValueError(
-                f"ModelConfig.window_attention={self.window_attention!r}; expected one of "
-                f"{WINDOW_ATTENTIONS}"
-            )
-        if self.window_pool not in WINDOW_POOLS:
-            raise ValueError(
-                f"ModelConfig.window_pool={self.window_pool!r}; expected one of {WINDOW_POOLS}"
-            )
-        if self.prompt_tokens not in PROMPT_TOKEN_MODES:
-            raise ValueError(
-                f"ModelConfig.prompt_tokens={self.prompt_tokens!r}; expected one of "
-                f"{PROMPT_TOKEN_MODES}"
-            )
-        if self.subgoal_window_mode not in SUBGOAL_WINDOW_MODES:
-            raise ValueError(
-                f"ModelConfig.subgoal_window_mode={self.subgoal_window_mode!r}; expected one of "
-                f"{SUBGOAL_WINDOW_MODES}"
-            )
-        if self.obs_encoder not in OBS_ENCODERS:
-            raise ValueError(
-                f"ModelConfig.obs_encoder={self.obs_encoder!r}; expected one of {OBS_ENCODERS}"
-            )
-        for name, allowed in (
-            ("grid_encoder", GRID_ENCODERS),
-            ("step_features", STEP_FEATURES),
-            ("memory", MEMORIES),
-        ):
+        for name, allowed in CHOICES.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(
                     f"ModelConfig.{name}={getattr(self, name)!r}; expected one of {allowed}"
                 )
-        if self.text_encoder not in TEXT_ENCODERS:
-            raise ValueError(
-                f"ModelConfig.text_encoder={self.text_encoder!r}; expected one of {TEXT_ENCODERS}"
-            )
-        if self.dtype not in DTYPES:
-            raise ValueError(f"ModelConfig.dtype={self.dtype!r}; expected one of {DTYPES}")
         if not 0.0 <= self.dropout_rate < 1.0:
             raise ValueError(f"ModelConfig.dropout_rate={self.dropout_rate} not in [0, 1)")
         if self.flat_head and (self.use_subgoal_level or self.use_trajectory_level):
@@ -313,11 +271,6 @@ class ModelConfig:
 
     def replace(self, **changes) -> ModelConfig:
         return dataclasses.replace(self, **changes)
-
-
-def default_model_config(**overrides) -> ModelConfig:
-    """Small CPU preset (d_model 64, one layer per module)."""
-    return ModelConfig(**overrides)
 
 
 def paper_model_config(**overrides) -> ModelConfig:
