@@ -58,22 +58,6 @@ TIER_PLAIN, TIER_ACTION, TIER_ACTION_FALLBACK, TIER_TRAJECTORY, TIER_TRAJECTORY_
 TIER_NAMES = ("plain", "action", "action_fallback", "trajectory", "trajectory_fallback")
 TIER_SETTINGS = ("off", "action", "subgoal", "trajectory", "all")
 FALLBACKS = ("combined", "action_tier")
-# the numeric fields that are traced (CorrectionKnobs); the rest shape the program
-KNOB_FIELDS = (
-    "use_action_tier",
-    "use_subgoal_tier",
-    "use_trajectory_tier",
-    "action_threshold",
-    "relax_step",
-    "action_gate",
-    "action_margin",
-    "switch_threshold",
-    "switch_margin",
-    "switch_confirm",
-    "trajectory_threshold",
-    "trajectory_gate",
-    "trajectory_margin",
-)
 
 
 @struct.dataclass
@@ -95,6 +79,10 @@ class CorrectionKnobs:
     trajectory_threshold: float
     trajectory_gate: float
     trajectory_margin: float
+
+
+# the numeric fields that are traced (CorrectionKnobs); the rest shape the program
+KNOB_FIELDS = tuple(f.name for f in dataclasses.fields(CorrectionKnobs))
 
 
 @dataclasses.dataclass(frozen=True)
