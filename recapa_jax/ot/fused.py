@@ -179,24 +179,17 @@ def _scaled_costs(x_ref, y_ref, *, scale, block_d, precision):
     def body(k, carry):
         kxy, kxx, kyy, nx, ny = carry
         sl = pl.ds(pl.multiple_of(k * block_d, block_d), block_d)
-        xc = x_ref[:, sl]
-        yc = y_ref[:, sl]
+        xc, yc = x_ref[:, sl], y_ref[:, sl]
         kxy = kxy + _dot(xc, yc, trans_b=True, precision=precision)
         kxx = kxx + _dot(xc, xc, trans_b=True, precision=precision)
         kyy = kyy + _dot(yc, yc, trans_b=True, precision=precision)
-        xf = xc.astype(f32)
-        yf = yc.astype(f32)
+        xf, yf = xc.astype(f32), yc.astype(f32)
         nx = nx + jnp.sum(xf * xf, axis=1)
         ny = ny + jnp.sum(yf * yf, axis=1)
         return kxy, kxx, kyy, nx, ny
 
-    init = (
-        jnp.zeros((n, m), f32),
-        jnp.zeros((n, n), f32),
-        jnp.zeros((m, m), f32),
-        jnp.zeros((n,), f32),
-        jnp.zeros((m,), f32),
-    )
+    shapes = ((n, m), (n, n), (m, m), (n,), (m,))
+    init = tuple(jnp.zeros(shape, f32) for shape in shapes)
     kxy, kxx, kyy, nx, ny = jax.lax.fori_loop(0, d // block_d, body, init)
     kxy = jnp.maximum(nx[:, None] + ny[None, :] - 2.0 * kxy, 0.0) * scale
     kxx = jnp.maximum(nx[:, None] + nx[None, :] - 2.0 * kxx, 0.0) * scale
@@ -296,16 +289,12 @@ def _fwd_kernel(
     kxy, kxx, kyy = _scaled_costs(
         x_ref, y_ref, scale=scale, block_d=cfg.block_d, precision=precision
     )
-    a = a_ref[...]
-    b = b_ref[...]
+    a, b = a_ref[...], b_ref[...]
     if cfg.variant == "log":
         f, g, px, py = _solve_log(kxy, kxx, kyy, a, b, num_iters)
     else:
         f, g, px, py = _solve_scaling(kxy, kxx, kyy, a, b, num_iters, cfg.absorb_every)
-    f_ref[...] = f
-    g_ref[...] = g
-    px_ref[...] = px
-    py_ref[...] = py
+    f_ref[...], g_ref[...], px_ref[...], py_ref[...] = f, g, px, py
 
 
 def _bwd_kernel(
@@ -329,8 +318,7 @@ def _bwd_kernel(
     kxy, kxx, kyy = _scaled_costs(
         x_ref, y_ref, scale=scale, block_d=cfg.block_d, precision=precision
     )
-    la = _log2_weights(a_ref[...])
-    lb = _log2_weights(b_ref[...])
+    la, lb = _log2_weights(a_ref[...]), _log2_weights(b_ref[...])
     f, g, px, py = f_ref[...], g_ref[...], px_ref[...], py_ref[...]
     hf, hg = la + f, lb + g
     hx, hy = la + px, lb + py
@@ -340,12 +328,8 @@ def _bwd_kernel(
     coef = 2.0 * ct_ref[...]  # [1]
     rx = (jnp.sum(p_xy, axis=1) - jnp.sum(p_xx, axis=1))[:, None] * coef[None, :]
     ry = (jnp.sum(p_xy, axis=0) - jnp.sum(p_yy, axis=1))[:, None] * coef[None, :]
-    p_xy = p_xy * coef[None, :]
-    p_xx = p_xx * coef[None, :]
-    p_yy = p_yy * coef[None, :]
-    d = x_ref.shape[1]
-    block_d = cfg.block_d
-    f32 = jnp.float32
+    p_xy, p_xx, p_yy = (p * coef[None, :] for p in (p_xy, p_xx, p_yy))
+    d, block_d, f32 = x_ref.shape[1], cfg.block_d, jnp.float32
     # The gradient products are float32 x float32 whatever the input dtype.
     bprec = _dot_precision(cfg, jnp.float32)
 
@@ -391,22 +375,12 @@ def _call_fwd(x, y, a, b, scale, num_iters, cfg):
         precision=_dot_precision(cfg, x.dtype),
     )
     vec = lambda k: pl.BlockSpec((None, k), lambda i: (i, 0))
-    out_shape = [
-        jax.ShapeDtypeStruct((bsz, n), jnp.float32),
-        jax.ShapeDtypeStruct((bsz, m), jnp.float32),
-        jax.ShapeDtypeStruct((bsz, n), jnp.float32),
-        jax.ShapeDtypeStruct((bsz, m), jnp.float32),
-    ]
+    cloud = lambda k: pl.BlockSpec((None, k, d), lambda i: (i, 0, 0))
     return pl.pallas_call(
         kernel,
-        out_shape=out_shape,
+        out_shape=[jax.ShapeDtypeStruct((bsz, k), jnp.float32) for k in (n, m, n, m)],
         grid=(bsz,),
-        in_specs=[
-            pl.BlockSpec((None, n, d), lambda i: (i, 0, 0)),
-            pl.BlockSpec((None, m, d), lambda i: (i, 0, 0)),
-            vec(n),
-            vec(m),
-        ],
+        in_specs=[cloud(n), cloud(m), vec(n), vec(m)],
         out_specs=[vec(n), vec(m), vec(n), vec(m)],
         compiler_params=_compiler_params(cfg, n, m),
         interpret=cfg.interpret,
@@ -421,6 +395,7 @@ def _call_bwd(x, y, a, b, pots, ct, scale, cfg):
         _bwd_kernel, scale=scale, cfg=cfg, precision=_dot_precision(cfg, x.dtype)
     )
     vec = lambda k: pl.BlockSpec((None, k), lambda i: (i, 0))
+    cloud = lambda k: pl.BlockSpec((None, k, d), lambda i: (i, 0, 0))
     return pl.pallas_call(
         kernel,
         out_shape=[
@@ -428,21 +403,8 @@ def _call_bwd(x, y, a, b, pots, ct, scale, cfg):
             jax.ShapeDtypeStruct((bsz, m, d), y.dtype),
         ],
         grid=(bsz,),
-        in_specs=[
-            pl.BlockSpec((None, n, d), lambda i: (i, 0, 0)),
-            pl.BlockSpec((None, m, d), lambda i: (i, 0, 0)),
-            vec(n),
-            vec(m),
-            vec(n),
-            vec(m),
-            vec(n),
-            vec(m),
-            vec(1),
-        ],
-        out_specs=[
-            pl.BlockSpec((None, n, d), lambda i: (i, 0, 0)),
-            pl.BlockSpec((None, m, d), lambda i: (i, 0, 0)),
-        ],
+        in_specs=[cloud(n), cloud(m), *[vec(n), vec(m)] * 3, vec(1)],
+        out_specs=[cloud(n), cloud(m)],
         compiler_params=_compiler_params(cfg, n, m),
         interpret=cfg.interpret,
         name="sinkhorn_fused_bwd",
@@ -510,24 +472,10 @@ def _flatten_and_pad(x, y, a, b, cfg):
 def sinkhorn_divergence_fused(
     x, y, a=None, b=None, *, epsilon, num_iters, config: FusedConfig | None = None
 ):
-    """Debiased Sinkhorn divergence through the fused Pallas kernels.
-
-    Args:
-      x: ``[..., n, d]`` first cloud; y: ``[..., m, d]`` second cloud (leading
-        dimensions broadcast), float32 or bfloat16, padded n, m <= 128.
-      a: optional ``[..., n]`` non-negative weights (0 = padded point);
-      b: optional ``[..., m]``. Normalised to sum 1 per problem.
-      epsilon: entropic regularisation (> 0, static), in units of the cost.
-      num_iters: Sinkhorn sweeps (>= 1, static).
-      config: :class:`FusedConfig` (variant, tiling, interpret mode).
-
-    Returns:
-      ``[...]`` float32 divergences, differentiable w.r.t. x, y, a, b through
-      the envelope-gradient custom VJP (see the module docstring).
-
-    Raises:
-      ValueError: bad shapes / arguments, or a shape outside the kernel's range.
-    """
+    """Debiased Sinkhorn divergence through the fused Pallas kernels: arguments as
+    :func:`recapa_jax.ot.sinkhorn.sinkhorn_divergence` (float32 or bfloat16, padded n, m
+    <= 128; epsilon and num_iters static) -> ``[...]`` float32, differentiable w.r.t. x,
+    y, a, b through the envelope-gradient custom VJP. ValueError outside the range."""
     cfg = FusedConfig() if config is None else config
     eps = check_epsilon(epsilon)
     iters = check_num_iters(num_iters)

@@ -1,43 +1,28 @@
-"""Plain log-domain JAX Sinkhorn divergence (the "straightforward" variant).
+"""Plain log-domain JAX Sinkhorn divergence, and the input checks every Sinkhorn path shares.
 
-This module holds two things used by every Sinkhorn path of the project:
-
-* ``prepare_inputs``: the argument checks, batch broadcasting and weight
-  normalisation shared by the public entry point
-  (:func:`recapa_jax.ot.sinkhorn.sinkhorn_divergence`), the OTT path and the
-  fused GPU kernel, so that all of them accept and reject the same inputs.
-* ``sinkhorn_divergence_reference``: a direct log-domain implementation of the
-  debiased Sinkhorn divergence of the paper (Section 3.3, eq. 2)::
-
-      S_eps(mu, nu) = OT_eps(mu, nu) - 1/2 OT_eps(mu, mu) - 1/2 OT_eps(nu, nu)
-
-  written the way one would write it without a kernel: cost matrices
+* :func:`prepare_inputs`: argument checks, batch broadcasting and weight normalisation
+  for the public entry point (:func:`recapa_jax.ot.sinkhorn.sinkhorn_divergence`), the
+  OTT path and the fused kernel, so that all of them accept and reject the same inputs.
+* :func:`sinkhorn_divergence_reference`: ``S_eps(mu, nu) = OT_eps(mu, nu) - 1/2
+  OT_eps(mu, mu) - 1/2 OT_eps(nu, nu)`` written without a kernel: cost matrices
   materialised, ``num_iters`` log-sum-exp sweeps in a ``lax.scan``, gradients by
-  reverse-mode differentiation through the unrolled iterations.
+  reverse mode through the unrolled iterations.
 
-The algorithm (the fused kernel computes exactly the same iterates, see
-``sinkhorn_fused``):
+The algorithm (the fused kernel computes the same iterates):
 
-* potentials are in the "standard" form, the transport plan being
-  ``P_ij = a_i b_j exp((f_i + g_j - C_ij) / eps)``;
-* (x, y) problem: alternating updates from ``f = 0``, ``g`` first, then ``f``
-  (the Gauss-Seidel order OTT-JAX uses),
+* standard-form potentials, plan ``P_ij = a_i b_j exp((f_i + g_j - C_ij) / eps)``;
+* (x, y): alternating updates from ``f = 0``, ``g`` first (OTT-JAX's Gauss-Seidel order),
   ``g_j = -eps LSE_i(log a_i + (f_i - C_ij)/eps)``,
   ``f_i = -eps LSE_j(log b_j + (g_j - C_ij)/eps)``;
-* (x, x) and (y, y) problems: the symmetric averaged update of Feydy et al.
-  (2019, eq. 25), ``p <- (p + T(p)) / 2`` with
-  ``T(p)_i = -eps LSE_j(log a_j + (p_j - C_ij)/eps)``, from ``p = 0``
-  (OTT-JAX runs the same map as parallel updates with momentum 0.5); a
-  zero-weight point, which influences nothing, takes the plain c-transform
-  ``p_i <- T(p)_i`` instead, so that its (extrapolated) potential, used only by
-  the gradient w.r.t. its weight, starts and stays next to its fixed point;
-* value ``<a, f - p_x> + <b, g - p_y>``, i.e. ``OT_eps(mu, nu) = <a,f> + <b,g>``
-  and ``OT_eps(mu, mu) = 2 <a, p_x>``.
+* (x, x) and (y, y): the averaged symmetric update of Feydy et al. (2019, eq. 25),
+  ``p <- (p + T(p)) / 2``, ``T(p)_i = -eps LSE_j(log a_j + (p_j - C_ij)/eps)``, from
+  ``p = 0``; a zero-weight point takes the plain ``p_i <- T(p)_i`` so that its
+  extrapolated potential (read only by the gradient w.r.t. its weight) stays next to its
+  fixed point;
+* value ``<a, f - p_x> + <b, g - p_y>``.
 
-Weights: ``a``/``b`` are non-negative and are normalised to sum 1 per problem;
-a zero weight marks a padded point, which then has no influence on the value
-(it is excluded exactly: its log-weight is -inf) and receives a zero gradient.
-Each problem needs at least one positive weight on each side.
+A zero weight marks a padded point: its log-weight is -inf, so it is excluded exactly
+and gets a zero gradient. Each problem needs one positive weight on each side.
 """
 
 from __future__ import annotations
@@ -66,16 +51,8 @@ _TRACER = getattr(jax.core, "Tracer", ())
 
 
 class PreparedInputs(NamedTuple):
-    """Validated, broadcast inputs of one Sinkhorn-divergence call.
-
-    Attributes:
-      x: ``[*batch, n, d]`` first cloud (input dtype kept).
-      y: ``[*batch, m, d]`` second cloud (same dtype as ``x``).
-      a: ``[*batch, n]`` weights of ``x``, float32 (float64 for float64 inputs),
-        normalised to sum 1 over ``n``.
-      b: ``[*batch, m]`` weights of ``y``, normalised likewise.
-      batch_shape: the broadcast leading shape ``batch``.
-    """
+    """x [*batch, n, d], y [*batch, m, d] (one dtype), weights a [*batch, n], b [*batch, m]
+    (float32, float64 for float64 inputs) summing to 1 per problem, the batch shape."""
 
     x: jax.Array
     y: jax.Array
@@ -133,23 +110,10 @@ def _weights(w, batch_shape: Sequence[int], size: int, name: str, dtype) -> jax.
 
 
 def prepare_inputs(x, y, a=None, b=None) -> PreparedInputs:
-    """Check and broadcast the arguments of a Sinkhorn-divergence call.
-
-    Args:
-      x: ``[..., n, d]`` first point cloud (the trajectory tokens).
-      y: ``[..., m, d]`` second point cloud (the prompt tokens); the leading
-        dimensions of ``x`` and ``y`` broadcast against each other.
-      a: optional ``[..., n]`` non-negative weights (zero = padded point).
-      b: optional ``[..., m]`` non-negative weights.
-
-    Returns:
-      :class:`PreparedInputs` with weights normalised to sum 1 per problem.
-
-    Raises:
-      ValueError: on rank < 2, mismatched feature dimension ``d``, empty clouds,
-        non-floating dtypes, weights of the wrong shape, negative weights or
-        all-zero weights (the last two only for concrete weights).
-    """
+    """Check and broadcast ``(x [..., n, d], y [..., m, d], a [..., n] | None, b [..., m] |
+    None)`` (leading dims broadcast; None = uniform) -> :class:`PreparedInputs`. ValueError
+    on rank < 2, different ``d``, empty clouds, non-float dtypes, weights of the wrong
+    shape, and (concrete weights only) negative or all-zero weights."""
     x = jnp.asarray(x)
     y = jnp.asarray(y)
     if x.ndim < 2 or y.ndim < 2:
@@ -224,66 +188,37 @@ def _potentials_single(x, y, a, b, eps: float, num_iters: int):
         py = jnp.where(b > 0, 0.5 * (py + ty), ty)
         return (f, g, px, py), None
 
-    n, m = x.shape[0], y.shape[0]
-    init = (
-        jnp.zeros(n, compute),
-        jnp.zeros(m, compute),
-        jnp.zeros(n, compute),
-        jnp.zeros(m, compute),
-    )
-    (f, g, px, py), _ = jax.lax.scan(body, init, None, length=num_iters)
+    zn, zm = jnp.zeros(x.shape[0], compute), jnp.zeros(y.shape[0], compute)
+    (f, g, px, py), _ = jax.lax.scan(body, (zn, zm, zn, zm), None, length=num_iters)
     return f, g, px, py
 
 
-def _value_from_potentials(a, b, f, g, px, py):
-    return jnp.sum(a * (f - px), -1) + jnp.sum(b * (g - py), -1)
+def _batched(single, x, y, a, b, epsilon, num_iters):
+    """``single(x, y, a, b, eps, iters)`` on one problem, vmapped over the batch."""
+    eps, iters = check_epsilon(epsilon), check_num_iters(num_iters)
+    p = prepare_inputs(x, y, a, b)
+    fn = lambda xx, yy, aa, bb: single(xx, yy, aa, bb, eps, iters)
+    for _ in p.batch_shape:
+        fn = jax.vmap(fn)
+    return fn(p.x, p.y, p.a, p.b)
 
 
 def sinkhorn_potentials_reference(x, y, a=None, b=None, *, epsilon, num_iters):
-    """Dual potentials of the three problems after ``num_iters`` log-domain sweeps.
+    """``(f [..., n], g [..., m], p_x [..., n], p_y [..., m])``: the standard-form
+    potentials of the three problems after ``num_iters`` sweeps (arguments as
+    :func:`sinkhorn_divergence_reference`)."""
+    return _batched(_potentials_single, x, y, a, b, epsilon, num_iters)
 
-    Args:
-      x: ``[..., n, d]``; y: ``[..., m, d]``; a: ``[..., n]`` or None;
-      b: ``[..., m]`` or None (see :func:`prepare_inputs`).
-      epsilon: entropic regularisation (> 0), in units of the cost.
-      num_iters: number of Sinkhorn sweeps (>= 1).
 
-    Returns:
-      ``(f, g, p_x, p_y)`` of shapes ``[..., n], [..., m], [..., n], [..., m]``
-      (standard-form potentials, see the module docstring).
-    """
-    eps = check_epsilon(epsilon)
-    iters = check_num_iters(num_iters)
-    p = prepare_inputs(x, y, a, b)
-    fn = lambda xx, yy, aa, bb: _potentials_single(xx, yy, aa, bb, eps, iters)
-    for _ in p.batch_shape:
-        fn = jax.vmap(fn)
-    return fn(p.x, p.y, p.a, p.b)
+def _divergence_single(x, y, a, b, eps: float, num_iters: int):
+    f, g, px, py = _potentials_single(x, y, a, b, eps, num_iters)
+    return jnp.sum(a * (f - px), -1) + jnp.sum(b * (g - py), -1)
 
 
 def sinkhorn_divergence_reference(x, y, a=None, b=None, *, epsilon, num_iters):
-    """Debiased Sinkhorn divergence by plain log-domain iterations.
-
-    Args:
-      x: ``[..., n, d]`` first cloud; y: ``[..., m, d]`` second cloud (leading
-        dimensions broadcast).
-      a: optional ``[..., n]`` non-negative weights; b: optional ``[..., m]``.
-      epsilon: entropic regularisation (> 0), in units of the squared-Euclidean cost.
-      num_iters: number of Sinkhorn sweeps (>= 1); a fixed count, no stopping rule.
-
-    Returns:
-      ``[...]`` divergences (float32, or float64 for float64 inputs).
-      Differentiable by autodiff through the unrolled iterations.
-    """
-    eps = check_epsilon(epsilon)
-    iters = check_num_iters(num_iters)
-    p = prepare_inputs(x, y, a, b)
-
-    def single(xx, yy, aa, bb):
-        f, g, px, py = _potentials_single(xx, yy, aa, bb, eps, iters)
-        return _value_from_potentials(aa, bb, f, g, px, py)
-
-    fn = single
-    for _ in p.batch_shape:
-        fn = jax.vmap(fn)
-    return fn(p.x, p.y, p.a, p.b)
+    """Debiased Sinkhorn divergence by ``num_iters`` plain log-domain sweeps (a fixed
+    count): x [..., n, d], y [..., m, d], a [..., n], b [..., m] (see
+    :func:`prepare_inputs`), epsilon > 0 in units of the squared-Euclidean cost ->
+    ``[...]`` (float32; float64 for float64 inputs), differentiable through the unrolled
+    iterations."""
+    return _batched(_divergence_single, x, y, a, b, epsilon, num_iters)

@@ -1,55 +1,37 @@
 """Public Sinkhorn-divergence entry point (paper Section 3.3, eq. 2).
 
-``sinkhorn_divergence(x, y, a, b, *, epsilon, num_iters)`` computes, for every
-pair of clouds in a batch, the debiased Sinkhorn divergence between the
-trajectory-token distribution ``mu = sum_i a_i delta_{x_i}`` and the prompt-token
-distribution ``nu = sum_j b_j delta_{y_j}``::
+``sinkhorn_divergence(x, y, a, b, *, epsilon, num_iters)``: for every pair of clouds in a
+batch, the debiased Sinkhorn divergence between ``mu = sum_i a_i delta_{x_i}`` (trajectory
+tokens) and ``nu = sum_j b_j delta_{y_j}`` (prompt tokens)::
 
     L_sinkhorn(mu, nu) = OT_eps(mu, nu) - 1/2 OT_eps(mu, mu) - 1/2 OT_eps(nu, nu)
 
-Choices (the same for every implementation behind the entry point):
+Choices (the same for every implementation):
 
-* **Cost**: squared Euclidean, ``C_ij = |x_i - y_j|^2``. The project's encoders
-  L2-normalise their embeddings, so ``C = 2 - 2 cos(x_i, y_j)`` lies in
-  ``[0, 4]``.
-* **epsilon** is absolute, in the units of that cost (no rescaling by the cost's
-  mean or std, unlike OTT-JAX's default relative epsilon). With costs in
-  ``[0, 4]``, ``epsilon = 0.05`` (the project default) is 1/80 of the cost range:
-  a sharp transport plan, whose entropic bias is small against the spread of
-  costs between unrelated tokens (about 2 +- 0.1 at d = 256). Smaller epsilon
-  needs more iterations; the fused kernel is tested down to 0.003.
-* **Iterations**: a fixed count ``num_iters`` (``min_iterations ==
-  max_iterations`` in OTT terms), never a threshold: under ``vmap`` a
-  threshold-stopped while-loop runs until the slowest problem of the batch
-  converges, and a fixed count compiles to a scan (or the kernel's loop).
-* **Weights**: ``a``, ``b`` default to uniform; they must be non-negative and
-  are normalised to sum 1 per problem. A zero weight marks a padded point: it is
-  excluded exactly from the value, its position gets a zero gradient, and no NaN
-  appears in value or gradients. (The derivative w.r.t. a weight that is exactly
-  zero is one-sided and not a meaningful quantity; implementations return
-  different finite numbers there.)
-* **Differentiation**: the envelope (Danskin) gradient at the computed
-  potentials: ``dS/dC`` is the transport plan of each of the three problems
-  (``-1/2`` for the symmetric ones) held fixed. The OTT path gets it from OTT's
-  default mode (implicit differentiation, whose ``use_danskin`` stops the
-  gradient through the potentials in the objective, so no linear system is
-  solved); the fused path implements it in its custom VJP. It is exact at
-  convergence and costs no memory per iteration; unrolling through the
-  iterations (what ``impl="reference"`` does) stores every iterate and returns
-  the gradient of the truncated iterate instead.
+* **Cost**: squared Euclidean; the encoders L2-normalise, so ``C = 2 - 2 cos`` in [0, 4].
+* **epsilon** is absolute, in the cost's units (not OTT-JAX's default relative one):
+  0.05 (the default) is 1/80 of the cost range, a sharp plan whose entropic bias is small
+  against the spread of costs between unrelated tokens (about 2 +- 0.1 at d = 256).
+  Smaller epsilon needs more iterations; the fused kernel is tested down to 0.003.
+* **Iterations**: a fixed count (``min_iterations == max_iterations`` in OTT terms), never
+  a threshold: under ``vmap`` a threshold-stopped loop runs until the slowest problem
+  converges, and a fixed count compiles to a scan.
+* **Weights**: uniform by default, non-negative, normalised to sum 1 per problem. A zero
+  weight marks a padded point: excluded exactly from the value, zero position gradient,
+  no NaN. (The derivative w.r.t. a weight that is exactly zero is one-sided; the
+  implementations return different finite numbers there.)
+* **Differentiation**: the envelope (Danskin) gradient at the computed potentials (each
+  problem's plan held fixed, ``-1/2`` for the symmetric ones): OTT's default implicit
+  mode with ``use_danskin`` (no linear solve), the fused kernel's custom VJP. Exact at
+  convergence, no memory per iteration; ``impl="reference"`` unrolls the iterations
+  instead (the gradient of the truncated iterate).
 
-Implementations (``impl=``):
-
-* ``"auto"`` (default): ``"fused"`` on a GPU backend when the shapes and dtype
-  are in the kernel's range (:func:`~recapa_jax.ot.fused.fused_supported`),
-  otherwise ``"ott"``.
-* ``"ott"``: OTT-JAX ``ott.tools.sinkhorn_divergence`` on a ``PointCloud``
-  geometry, ``min_iterations == max_iterations == inner_iterations == num_iters``,
-  vmapped over the batch.
-* ``"reference"``: the plain log-domain JAX implementation
-  (:mod:`recapa_jax.ot.reference`).
-* ``"fused"``: the Pallas kernel (:mod:`recapa_jax.ot.fused`); on a
-  CPU backend it runs in Pallas interpret mode (slow; for tests).
+Implementations (``impl=``): ``"auto"`` (``"fused"`` on a GPU backend when the shapes and
+dtype are in the kernel's range, :func:`~recapa_jax.ot.fused.fused_supported`, else
+``"ott"``); ``"ott"`` (OTT-JAX ``sinkhorn_divergence`` on a ``PointCloud``, ``min ==
+max == inner iterations == num_iters``, vmapped); ``"reference"``
+(:mod:`recapa_jax.ot.reference`); ``"fused"`` (the Pallas kernel,
+:mod:`recapa_jax.ot.fused`; Pallas interpret mode on CPU, for tests).
 """
 
 from __future__ import annotations
@@ -86,10 +68,8 @@ def _on_gpu() -> bool:
 
 
 def resolve_impl(impl: str, n: int, m: int, d: int, dtype) -> str:
-    """Which implementation ``impl`` means for clouds of ``n``, ``m`` points in ``d`` dims.
-
-    Returns one of ``"ott"``, ``"reference"``, ``"fused"``.
-    """
+    """``"ott"``, ``"reference"`` or ``"fused"``: what ``impl`` means for clouds of ``n``,
+    ``m`` points in ``d`` dims."""
     if impl not in IMPLS:
         raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
     if impl != "auto":
@@ -120,19 +100,9 @@ def _ott_single(x, y, a, b, eps: float, num_iters: int | None, threshold: float 
 
 
 def sinkhorn_divergence_ott(x, y, a=None, b=None, *, epsilon, num_iters=None, threshold=None):
-    """Debiased Sinkhorn divergence through OTT-JAX, vmapped over the batch.
-
-    Args:
-      x: ``[..., n, d]``; y: ``[..., m, d]``; a: ``[..., n]`` or None;
-        b: ``[..., m]`` or None (see :func:`sinkhorn_divergence`).
-      epsilon: absolute entropic regularisation (> 0).
-      num_iters: fixed iteration count (``min == max == inner iterations``); None
-        keeps OTT's defaults (threshold stopping, at most 2000 iterations).
-      threshold: OTT's stopping threshold, only with ``num_iters=None``.
-
-    Returns:
-      ``[...]`` divergences.
-    """
+    """The divergences ``[...]`` through OTT-JAX, vmapped over the batch (arguments as
+    :func:`sinkhorn_divergence`); ``num_iters=None`` keeps OTT's threshold stopping (at
+    most 2000 iterations, ``threshold`` its tolerance)."""
     eps = check_epsilon(epsilon)
     iters = None if num_iters is None else check_num_iters(num_iters)
     p = prepare_inputs(x, y, a, b)
@@ -144,10 +114,8 @@ def sinkhorn_divergence_ott(x, y, a=None, b=None, *, epsilon, num_iters=None, th
     yf = p.y.reshape(bsz, m, d).astype(compute)
     # OTT's gradient w.r.t. a zero weight is NaN (log 0 inside); the select below
     # drops that cotangent, so masked weights get 0 and everything else stays exact.
-    af = p.a.reshape(bsz, n)
-    bf = p.b.reshape(bsz, m)
-    af = jnp.where(af > 0, af, 0.0)
-    bf = jnp.where(bf > 0, bf, 0.0)
+    af, bf = p.a.reshape(bsz, n), p.b.reshape(bsz, m)
+    af, bf = jnp.where(af > 0, af, 0.0), jnp.where(bf > 0, bf, 0.0)
     out = jax.vmap(lambda *z: _ott_single(*z, eps, iters, threshold))(xf, yf, af, bf)
     return out.reshape(p.batch_shape)
 
@@ -165,31 +133,13 @@ def sinkhorn_divergence(
 ):
     """Batched debiased Sinkhorn divergence ``S_eps(mu, nu)`` (paper eq. 2).
 
-    Args:
-      x: ``[..., n, d]`` first clouds (trajectory tokens), float32, bfloat16 or
-        float64.
-      y: ``[..., m, d]`` second clouds (prompt tokens); leading dimensions of x
-        and y broadcast (e.g. ``[K, N, n, d]`` candidates against ``[N, m, d]``
-        prompts).
-      a: optional ``[..., n]`` non-negative weights of x (0 = padded point),
-        normalised to sum 1 per problem; uniform if None.
-      b: optional ``[..., m]`` weights of y, likewise.
-      epsilon: absolute entropic regularisation in units of the squared
-        Euclidean cost (> 0, a concrete number: it is compiled in).
-      num_iters: fixed number of Sinkhorn iterations (>= 1).
-      impl: ``"auto"`` | ``"ott"`` | ``"reference"`` | ``"fused"`` (module docstring).
-      fused_config: optional :class:`~recapa_jax.ot.fused.FusedConfig`
-        for the fused path.
-
-    Returns:
-      ``[...]`` divergences (the broadcast batch shape), float32 (float64 for
-      float64 inputs on the OTT / reference paths).
-
-    Raises:
-      ValueError: bad shapes (rank < 2, different ``d``, non-broadcasting batch
-        dimensions, weights of the wrong shape), ``epsilon <= 0``,
-        ``num_iters < 1``, an unknown ``impl``, or ``impl="fused"`` with a shape
-        out of the kernel's range.
+    x [..., n, d] (float32, bfloat16 or float64), y [..., m, d] (leading dims broadcast,
+    e.g. ``[K, N, n, d]`` candidates against ``[N, m, d]`` prompts); a [..., n], b [..., m]
+    non-negative weights (0 = padded point; None = uniform); epsilon > 0 (concrete: it is
+    compiled in); num_iters >= 1; impl and fused_config: module docstring. Returns
+    ``[...]`` float32 (float64 for float64 inputs on the OTT / reference paths). ValueError
+    on bad shapes or weights (:func:`~recapa_jax.ot.reference.prepare_inputs`), epsilon or
+    num_iters, an unknown impl, or ``impl="fused"`` out of the kernel's range.
     """
     eps = check_epsilon(epsilon)
     iters = check_num_iters(num_iters)
