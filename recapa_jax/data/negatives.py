@@ -222,23 +222,45 @@ def _masked_choice(key, mask):
 
 
 def _swap(x, i):
-    w = x.shape[-1]
+    """x [W, ...] with entries i and i + 1 swapped."""
+    w = x.shape[0]
     idx = jnp.arange(w)
     src = jnp.where(idx == i, i + 1, jnp.where(idx == i + 1, i, idx))
     return x[jnp.clip(src, 0, w - 1)]
 
 
 def _delete(x, i, last):
-    """Remove x[i], shift x[i+1..last] left, repeat x[last] at ``last``."""
-    idx = jnp.arange(x.shape[-1])
+    """Remove x[i] (x [W, ...]), shift x[i+1..last] left, repeat x[last] at ``last``."""
+    idx = jnp.arange(x.shape[0])
     src = jnp.where((idx >= i) & (idx < last), idx + 1, idx)
     return x[src]
+
+
+def _kind_and_position(k_fb, k_pos, k0, n, cand):
+    """Negative n's kind (the requested ``(k0 + n) % 4``, else a uniformly drawn available
+    one, NO_ERROR when none is) and where it applies: cand [4, W] -> (kind [], pos [])."""
+    avail = cand.any(-1)
+    want = (k0 + n) % NUM_KINDS
+    kind = jnp.where(avail[want], want, _masked_choice(k_fb, avail))
+    kind = jnp.where(avail.any(), kind, NO_ERROR)
+    return kind, _masked_choice(k_pos, cand[jnp.maximum(kind, 0)])
+
+
+def _by_kind(kind, replaced, swapped, deleted, unchanged):
+    """The corrupted sequence of the negative's kind."""
+    swap = (kind == TIMING_ERROR) | (kind == SEQUENCE_ERROR)
+    conditions = [kind == ACTION_ERROR, swap, kind == LOGIC_ERROR]
+    return jnp.select(conditions, [replaced, swapped, deleted], unchanged)
+
+
+def _check_num_neg(num_neg):
+    if not isinstance(num_neg, (int, np.integer)) or isinstance(num_neg, bool) or num_neg < 0:
+        raise ValueError(f"num_neg must be a non-negative int (static), got {num_neg!r}")
 
 
 def _one_window(key, actions, valid, num_neg: int):
     a, real, verb, arg = _decode(actions, valid)
     cand = candidates(actions, valid)  # [4, W]
-    avail = cand.any(-1)
     w = a.shape[-1]
     last = jnp.max(jnp.where(real, jnp.arange(w), -1))
     k0_key, key = jax.random.split(key)
@@ -246,25 +268,11 @@ def _one_window(key, actions, valid, num_neg: int):
 
     def one(k, n):
         k_fb, k_pos, k_arg = jax.random.split(k, 3)
-        want = (k0 + n) % NUM_KINDS
-        fallback = _masked_choice(k_fb, avail)
-        kind = jnp.where(avail[want], want, fallback)
-        kind = jnp.where(avail.any(), kind, NO_ERROR)
-        pos = _masked_choice(k_pos, cand[jnp.maximum(kind, 0)])
+        kind, pos = _kind_and_position(k_fb, k_pos, k0, n, cand)
         v, x = jnp.maximum(verb[pos], 0), jnp.maximum(arg[pos], 0)
         new_arg = _masked_choice(k_arg, jnp.asarray(ALTERNATIVES)[v, x])
         replaced = a.at[pos].set(v * skills.NUM_ARGS + new_arg)
-        swapped = _swap(a, pos)
-        deleted = _delete(a, pos, last)
-        out = jnp.select(
-            [
-                kind == ACTION_ERROR,
-                (kind == TIMING_ERROR) | (kind == SEQUENCE_ERROR),
-                kind == LOGIC_ERROR,
-            ],
-            [replaced, swapped, deleted],
-            a,
-        )
+        out = _by_kind(kind, replaced, _swap(a, pos), _delete(a, pos, last), a)
         return out.astype(jnp.int32), kind.astype(jnp.int32)
 
     keys = jax.random.split(key, num_neg)
@@ -272,8 +280,7 @@ def _one_window(key, actions, valid, num_neg: int):
 
 
 def _check_shapes(actions, valid, num_neg):
-    if not isinstance(num_neg, (int, np.integer)) or isinstance(num_neg, bool) or num_neg < 0:
-        raise ValueError(f"num_neg must be a non-negative int (static), got {num_neg!r}")
+    _check_num_neg(num_neg)
     if actions.ndim < 1:
         raise ValueError(f"actions must have shape [..., W], got {actions.shape}")
     if actions.shape != valid.shape:
@@ -314,6 +321,10 @@ def make_hard_negatives(key, actions, valid, num_neg: int):
 _OBJ_TOKENS = np.asarray(tasks.OBJ_TOKEN, np.int32)
 _PUT_REC_TOKENS = np.asarray(tasks.REC_TOKEN, np.int32)[list(scene.RECEPTACLES)]
 _PUT_WORD = tasks.WORD_ID["put"]
+# the words an action error may put in place of an object / receptacle word (-1: padding)
+_WIDTH = max(len(_OBJ_TOKENS), len(_PUT_REC_TOKENS))
+_OBJ_POOL = np.pad(_OBJ_TOKENS, (0, _WIDTH - len(_OBJ_TOKENS)), constant_values=-1)
+_REC_POOL = np.pad(_PUT_REC_TOKENS, (0, _WIDTH - len(_PUT_REC_TOKENS)), constant_values=-1)
 
 
 def _sub_one(key, seq, deps, valid, num_neg: int, pad_value):
@@ -341,17 +352,13 @@ def _sub_one(key, seq, deps, valid, num_neg: int, pad_value):
         tok_cand = None
         action = other.any(-1)
     cand = jnp.stack([action, timing, logic, sequence])
-    avail = cand.any(-1)
     last = jnp.max(jnp.where(valid, idx, -1))
     k0_key, key = jax.random.split(key)
     k0 = jax.random.randint(k0_key, (), 0, NUM_KINDS)
 
     def one(k, n):
         k_fb, k_pos, k_src, k_tok, k_new = jax.random.split(k, 5)
-        want = (k0 + n) % NUM_KINDS
-        kind = jnp.where(avail[want], want, _masked_choice(k_fb, avail))
-        kind = jnp.where(avail.any(), kind, NO_ERROR)
-        pos = _masked_choice(k_pos, cand[jnp.maximum(kind, 0)])
+        kind, pos = _kind_and_position(k_fb, k_pos, k0, n, cand)
         # action error: copy another subgoal, or (rows) substitute one word
         src = _masked_choice(k_src, other[pos])
         replaced = seq.at[pos].set(seq[src])
@@ -359,33 +366,15 @@ def _sub_one(key, seq, deps, valid, num_neg: int, pad_value):
             col = _masked_choice(k_tok, tok_cand[pos])
             tok = seq[pos, col]
             obj_word = (tok == jnp.asarray(_OBJ_TOKENS)).any()
-            width = max(len(_OBJ_TOKENS), len(_PUT_REC_TOKENS))
-            objs = jnp.pad(
-                jnp.asarray(_OBJ_TOKENS), (0, width - len(_OBJ_TOKENS)), constant_values=-1
-            )
-            recs = jnp.pad(
-                jnp.asarray(_PUT_REC_TOKENS), (0, width - len(_PUT_REC_TOKENS)), constant_values=-1
-            )
-            pool = jnp.where(obj_word, objs, recs)
+            pool = jnp.where(obj_word, jnp.asarray(_OBJ_POOL), jnp.asarray(_REC_POOL))
             new_tok = pool[_masked_choice(k_new, (pool >= 0) & (pool != tok))]
             by_word = seq.at[pos, col].set(new_tok)
             replaced = jnp.where(tok_cand[pos].any(), by_word, replaced)
-        order = jnp.where(idx == pos, pos + 1, jnp.where(idx == pos + 1, pos, idx))
-        swapped = seq[jnp.clip(order, 0, s - 1)]
-        src_del = jnp.where((idx >= pos) & (idx < last), idx + 1, idx)
-        deleted = seq[src_del]
         drop_last = idx == last
         pad = jnp.asarray(pad_value, seq.dtype)
+        deleted = _delete(seq, pos, last)
         deleted = jnp.where(drop_last.reshape((s,) + (1,) * (seq.ndim - 1)), pad, deleted)
-        out = jnp.select(
-            [
-                kind == ACTION_ERROR,
-                (kind == TIMING_ERROR) | (kind == SEQUENCE_ERROR),
-                kind == LOGIC_ERROR,
-            ],
-            [replaced, swapped, deleted],
-            seq,
-        )
+        out = _by_kind(kind, replaced, _swap(seq, pos), deleted, seq)
         out_valid = jnp.where(kind == LOGIC_ERROR, valid & ~drop_last, valid)
         return out, out_valid, kind.astype(jnp.int32)
 
@@ -411,8 +400,7 @@ def make_subgoal_negatives(key, subgoal_seq, deps, valid, num_neg: int, pad_valu
     seq = jnp.asarray(subgoal_seq)
     deps = jnp.asarray(deps, bool)
     valid = jnp.asarray(valid, bool)
-    if not isinstance(num_neg, (int, np.integer)) or isinstance(num_neg, bool) or num_neg < 0:
-        raise ValueError(f"num_neg must be a non-negative int (static), got {num_neg!r}")
+    _check_num_neg(num_neg)
     if valid.ndim < 1 or deps.shape != (*valid.shape, valid.shape[-1]):
         raise ValueError(f"deps {deps.shape} must be [..., S, S] for valid {valid.shape}")
     if seq.shape[: valid.ndim] != valid.shape or seq.ndim not in (valid.ndim, valid.ndim + 1):
