@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from recapa_jax.episodes import Episodes
+from recapa_jax.models.config import ModelConfig
 
 
 @dataclass(frozen=True)
@@ -71,8 +72,6 @@ class SyntheticConfig:
 
 def model_config_for(cfg: SyntheticConfig, base=None, **overrides):
     """A ModelConfig (default preset unless ``base``) with this data set's sizes."""
-    from recapa_jax.models.config import ModelConfig
-
     base = ModelConfig() if base is None else base
     return base.replace(
         obs_dim=cfg.obs_dim,

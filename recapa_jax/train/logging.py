@@ -12,6 +12,7 @@ import sys
 
 import jax
 import numpy as np
+from tqdm.auto import tqdm
 
 from recapa_jax.train.sharding import to_host
 
@@ -52,13 +53,11 @@ class MetricLogger:
         self.is_main = jax.process_index() == 0
         self.writer = None
         if log_dir is not None and self.is_main:
-            from tensorboardX import SummaryWriter
+            from tensorboardX import SummaryWriter  # heavy (protobuf): only when logging
 
             self.writer = SummaryWriter(log_dir)
         self.bar = None
         if progress and self.is_main:
-            from tqdm.auto import tqdm
-
             self.bar = tqdm(
                 total=total_steps,
                 initial=start_step,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
+import jax
 import optax
 
 from recapa_jax.models.config import ALWAYS_FROZEN, MODULE_NAMES, PARAM_GROUPS
@@ -74,8 +75,6 @@ def make_optimizer(
 
 
 def _label_tree(tree, label: str):
-    import jax
-
     return jax.tree.map(lambda _: label, tree)
 
 

@@ -17,6 +17,7 @@ import os
 
 import jax
 import numpy as np
+from jax._src import distributed  # private: barrier() says why
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 DATA_AXIS = "data"
@@ -69,8 +70,6 @@ def barrier(name: str, timeout_s: float = 1800.0) -> None:
     """
     if jax.process_count() == 1:
         return
-    from jax._src import distributed  # private: see above
-
     client = distributed.global_state.client
     if client is None:
         raise RuntimeError("barrier() needs jax.distributed to be initialised")

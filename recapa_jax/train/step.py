@@ -4,6 +4,7 @@ run, e.g. from a shape or dtype change) raises :class:`RetraceError`."""
 
 from __future__ import annotations
 
+import chex
 import jax
 import optax
 
@@ -66,8 +67,6 @@ def make_train_step(
 
     fn = counted = count_traces(fn, max_traces, f"train_step(stage {stage})")
     if chex_max_traces is not None:
-        import chex
-
         fn = chex.assert_max_traces(fn, n=chex_max_traces)
     donate_argnums = (0,) if donate else ()
     if mesh is None:
