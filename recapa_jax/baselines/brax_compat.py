@@ -42,16 +42,9 @@ _AXIS = "i"
 
 
 def device_put_replicated(x: Any, devices: Sequence[jax.Device]) -> Any:
-    """Replicate a pytree over ``devices`` (JAX's removed function, re-implemented).
-
-    Args:
-      x: a pytree of arrays or scalars, each of shape [...].
-      devices: a non-empty sequence of devices (D of them).
-    Returns:
-      the same pytree with every leaf of shape [D, ...], equal to ``x`` in every
-      slice, sharded along the leading axis (``NamedSharding`` over a 1-D mesh of
-      ``devices``, ``PartitionSpec(axis)``) with slice i on ``devices[i]``.
-    """
+    """Replicate a pytree over ``devices`` (JAX's removed function): every leaf [...] ->
+    [D, ...], equal in every slice, sharded along the leading axis with slice i on
+    ``devices[i]``."""
     devices = list(devices)
     if not devices:
         raise ValueError("device_put_replicated needs a non-empty sequence of devices, got []")
@@ -83,11 +76,8 @@ def installed() -> bool:
 
 
 def install() -> bool:
-    """Make ``jax.device_put_replicated`` available. Idempotent.
-
-    Returns True if this call installed the shim, False if something already
-    provides the function (an older JAX, or an earlier call).
-    """
+    """Make ``jax.device_put_replicated`` available (idempotent): True if this call
+    installed the shim, False if something already provides it."""
     global _installed_by_us
     if installed():
         return False

@@ -115,23 +115,17 @@ def train_ppo(
     seed: int = 0,
     **ppo_kwargs,
 ) -> tuple[Callable, Any, dict[str, float]]:
-    """Train brax PPO on the household environment.
+    """Train brax PPO on the household environment (``env_config``: see
+    :func:`resolve_env`) for ``num_timesteps`` environment steps (brax rounds up to whole
+    training steps). ``ppo_kwargs``: any argument of ``brax.training.agents.ppo.train``
+    (defaults :data:`DEFAULT_PPO`, ``episode_length`` the environment's ``max_steps``).
 
-    Args:
-      env_config: an :class:`EnvConfig`, a registered name, or None for the
-        ``household_rl`` preset (shaped reward, task in the observation).
-      num_timesteps: environment steps to train for (brax rounds up to whole
-        training steps of ``batch_size * unroll_length * num_minibatches``).
-      seed: training seed.
-      **ppo_kwargs: any argument of ``brax.training.agents.ppo.train``; missing
-        ones come from :data:`DEFAULT_PPO`, and ``episode_length`` defaults to
-        the environment's time limit ``env.max_steps``.
-    Returns:
-      ``(make_policy, params, metrics)`` as brax returns them: ``make_policy(params,
-      deterministic)`` gives ``policy(obs [..., O], key) -> (action [..., A], extras)``;
-      ``params`` = (normaliser, policy, value) parameters; ``metrics`` the last
-      evaluation's metrics (``eval/episode_reward``, ``eval/episode_success``, ...).
+    Returns brax's ``(make_policy, params, metrics)``: ``make_policy(params,
+    deterministic)`` gives ``policy(obs [..., O], key) -> (action [..., A], extras)``;
+    ``params`` the (normaliser, policy, value) parameters; ``metrics`` the last
+    evaluation's (``eval/episode_reward``, ``eval/episode_success``, ...).
     """
+    # brax (and the MuJoCo stack under it) loads only when the baseline trains
     from brax.training.agents.ppo import train as ppo_train
 
     if num_timesteps < 1:
@@ -181,19 +175,11 @@ def evaluate_ppo(
     chunk: int = 64,
     num_steps: int | None = None,
 ) -> rollout.StepLogs:
-    """Run a trained PPO policy with :func:`recapa_jax.rollout.make_runner`.
-
-    Args:
-      env_config: as in :func:`train_ppo` (use the config it was trained on).
-      make_policy, params: what :func:`train_ppo` returned.
-      num_episodes: E fresh resets (episode i uses ``fold_in(PRNGKey(seed), i)``).
-      deterministic: use the policy's mode instead of sampling.
-      chunk: environments simulated at once (one compiled runner for all chunks).
-      num_steps: steps per episode (default ``env.max_steps``, the time limit).
-    Returns:
-      :class:`~recapa_jax.rollout.StepLogs` with leading [E, T] (episode fields
-      [E]), with the same labels as the oracle's logs (``success``,
-      ``error_action``, ``failure_tag``, ...).
+    """Roll out a trained PPO policy (what :func:`train_ppo` returned, on the config it
+    was trained on) for ``num_episodes`` fresh resets (episode i: ``fold_in(PRNGKey(seed),
+    i)``), ``chunk`` environments at once through one compiled runner, ``num_steps`` each
+    (default the time limit) -> :class:`~recapa_jax.rollout.StepLogs` [E, T] (episode
+    fields [E]) with the oracle's labels (``success``, ``error_action``, ...).
     """
     if num_episodes < 1 or chunk < 1:
         raise ValueError(f"num_episodes and chunk must be >= 1, got {num_episodes} and {chunk}")
