@@ -89,6 +89,22 @@ class _LevelEncoder(nn.Module):
     ``_output(h, token_valid, tokens=None)``, ``_attend(x, token_valid, det)``, the
     window ``_length``, ``_per_step`` (tokens per step) and ``causal``."""
 
+    _what = None  # the window's name in a shape error (default: the module's name)
+
+    def embed_obs(self, obs, cond=None):
+        """obs [..., O], cond [..., d] | None -> the observation embeddings [..., d] this
+        encoder reads."""
+        return self.step.embed_obs(obs, cond)
+
+    def __call__(self, obs, actions, valid, deterministic: bool = True, obs_emb=None):
+        """``obs_emb`` [..., L, d] (from :meth:`embed_obs`) replaces ``obs`` when given."""
+        x = obs if obs_emb is None else obs_emb
+        _check_window(x, actions, valid, self._length, self._what or self.name or "window")
+        if obs_emb is None:
+            obs_emb = self.embed_obs(obs)
+        tv = self._token_valid(valid)
+        return self._output(self._attend(self._tokens(obs_emb, actions), tv, deterministic), tv)
+
     def variants(self, obs_emb, actions, valid, variant_actions, suffix: int, deterministic=True):
         """The window and V copies of it with other actions in its last ``suffix`` steps.
 
@@ -151,11 +167,6 @@ class ActionLevelEncoder(_LevelEncoder):
         )
         self.z_proj = nn.Dense(cfg.d_model, dtype=dtype)
 
-    def embed_obs(self, obs, cond=None):
-        """obs [..., O], cond [..., d] | None -> the observation embeddings [..., d] this
-        encoder reads."""
-        return self.step.embed_obs(obs, cond)
-
     def _tokens(self, obs_emb, actions):
         """obs_emb [..., n, d], actions [..., n] -> interleaved tokens [..., 2n, d]."""
         dtype = jnp.dtype(self.config.dtype)
@@ -168,16 +179,8 @@ class ActionLevelEncoder(_LevelEncoder):
         z = self.z_proj(h[..., -1, :])
         return LevelOutput(h, mask, z.astype(jnp.float32), policy=h[..., -2, :])
 
-    def __call__(self, obs, actions, valid, deterministic: bool = True, obs_emb=None):
-        """``obs_emb`` [..., W, d] (from :meth:`embed_obs`) replaces ``obs`` when given."""
-        x = obs if obs_emb is None else obs_emb
-        _check_window(x, actions, valid, self._length, "action-level")
-        if obs_emb is None:
-            obs_emb = self.embed_obs(obs)
-        tv = self._token_valid(valid)
-        return self._output(self._attend(self._tokens(obs_emb, actions), tv, deterministic), tv)
-
     _per_step = 2
+    _what = "action-level"
     causal = True
 
     @property
@@ -237,11 +240,6 @@ class WindowEncoder(_LevelEncoder):
     def _token_head(self, h):
         return self.token_proj(h).astype(jnp.float32)
 
-    def embed_obs(self, obs, cond=None):
-        """obs [..., O], cond [..., d] | None -> the observation embeddings [..., d] this
-        encoder reads."""
-        return self.step.embed_obs(obs, cond)
-
     def _tokens(self, obs_emb, actions):
         """obs_emb [..., n, d], actions [..., n] -> step tokens [..., n, d]."""
         emb = jnp.concatenate([obs_emb, self.step.embed_actions(actions)], axis=-1)
@@ -259,13 +257,3 @@ class WindowEncoder(_LevelEncoder):
     def _attend(self, x, valid, deterministic):
         mask = causal_key_mask(valid) if self.causal else key_mask(valid)
         return self.stack(self.pos(x), mask, deterministic)
-
-    def __call__(self, obs, actions, valid, deterministic: bool = True, obs_emb=None):
-        """``obs_emb`` [..., L, d] (from :meth:`embed_obs`) replaces ``obs`` when given."""
-        x = obs if obs_emb is None else obs_emb
-        _check_window(x, actions, valid, self.length, self.name or "window")
-        if obs_emb is None:
-            obs_emb = self.embed_obs(obs)
-        return self._output(
-            self._attend(self._tokens(obs_emb, actions), valid, deterministic), valid
-        )

@@ -7,7 +7,7 @@ Interface (any replacement, e.g. a frozen pretrained encoder, must follow it)::
                       mask   [..., L]     bool, token is not padding,
                       pooled [..., d]     pooled embedding (p, or a subgoal text embedding))
 
-A frozen pretrained encoder is plugged in through ``Recapa(config, text_module=...)``
+A frozen pretrained encoder is plugged in through ``Recapa(config, text_factory=...)``
 and frozen with ``TrainConfig.frozen=("text",)``.
 """
 
