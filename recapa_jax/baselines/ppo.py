@@ -62,15 +62,8 @@ class PPOConfig:
     episode_length: int = 0
 
     def __post_init__(self):
-        for name in (
-            "num_envs",
-            "batch_size",
-            "num_minibatches",
-            "unroll_length",
-            "num_updates_per_batch",
-            "num_evals",
-            "num_eval_envs",
-        ):
+        counts = [f.name for f in dataclasses.fields(self) if f.type == "int"]
+        for name in (n for n in counts if n != "episode_length"):  # checked below
             if getattr(self, name) < 1:
                 raise ValueError(f"ppo.{name} must be >= 1, got {getattr(self, name)}")
         if (self.batch_size * self.num_minibatches) % self.num_envs:

@@ -80,24 +80,11 @@ class LossConfig:
         object.__setattr__(self, "sigmas", tuple(float(s) for s in self.sigmas))
         if not self.sigmas or min(self.sigmas) <= 0:
             raise ValueError(f"LossConfig.sigmas must be positive, got {self.sigmas}")
-        for name in (
-            "temperature",
-            "subgoal_temperature",
-            "sinkhorn_epsilon",
-            "rank_temperature",
-            "rank_trajectory_temperature",
-        ):
+        names = [f.name for f in dataclasses.fields(self)]
+        for name in (n for n in names if n.endswith(("temperature", "epsilon"))):
             if getattr(self, name) <= 0:
                 raise ValueError(f"LossConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in (
-            "lambda_pred",
-            "lambda_score",
-            "lambda_sinkhorn",
-            "lambda_bc",
-            "lambda_subgoal",
-            "lambda_rank_action",
-            "lambda_rank_trajectory",
-        ):
+        for name in (n for n in names if n.startswith("lambda_")):
             if getattr(self, name) < 0:
                 raise ValueError(f"LossConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.alignment not in ALIGNMENTS:
