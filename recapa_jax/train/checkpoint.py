@@ -207,7 +207,7 @@ class Checkpointer:
             raise self._corrupt(step, why) from err
         if content_fingerprint(tree) != meta["content_fingerprint"]:
             raise self._corrupt(step, "its arrays differ from what was saved (damaged data files)")
-        return TrainState.from_dict(tree), meta
+        return TrainState(**tree), meta
 
     def restore_latest(self, make_target, *, move_aside_corrupt=False, min_step=1):
         """:class:`Restored`: the newest intact step >= ``min_step`` in ``make_target(step)``

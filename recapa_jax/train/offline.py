@@ -101,17 +101,9 @@ def offline_accuracies(
     mem = None if cfg.memory == "none" else episode_memory(params, m, episodes)
     run = _accuracy_runner(m)
     sums, n = {}, len(ep)
+    pad = lambda x: jnp.asarray(np.pad(x, (0, chunk - len(x))))  # one compiled shape
     for i in range(0, n, chunk):
         e_c, t_c = ep[i : i + chunk], t[i : i + chunk]
-        pad = chunk - len(e_c)
-        res = run(
-            params,
-            episodes,
-            texts,
-            jnp.asarray(np.pad(e_c, (0, pad))),
-            jnp.asarray(np.pad(t_c, (0, pad))),
-            mem,
-        )
-        for k, v in res.items():
+        for k, v in run(params, episodes, texts, pad(e_c), pad(t_c), mem).items():
             sums[k] = sums.get(k, 0) + int(np.asarray(v)[: len(e_c)].sum())
     return {f"{k}_acc": v / n for k, v in sums.items()} | {"num_windows": n}

@@ -27,10 +27,6 @@ class TrainState:
             "key": self.key,
         }
 
-    @classmethod
-    def from_dict(cls, d: dict) -> TrainState:
-        return cls(step=d["step"], params=d["params"], opt_state=d["opt_state"], key=d["key"])
-
 
 def run_keys(seed: int) -> dict:
     """The run's independent key streams: init, train (per-step loss noise), data."""
