@@ -93,15 +93,13 @@ class GridObsEncoder(nn.Module):
             )
             x = nn.Dense(cfg.d_model, dtype=dtype, name="grid_proj")(x.reshape(x.shape[0], -1))
         d = cfg.d_model
-        x = x + nn.Embed(NUM_DIRECTIONS, d, name="direction_embed")(
-            ids_of(ids[:, n], NUM_DIRECTIONS)
-        ).astype(dtype)
-        x = x + nn.Embed(NUM_OBJECT_IDS, d, name="carried_embed")(
-            ids_of(ids[:, n + 1], NUM_OBJECT_IDS)
-        ).astype(dtype)
-        x = x + nn.Embed(NUM_COLOR_IDS, d, name="carried_colour_embed")(
-            ids_of(ids[:, n + 2], NUM_COLOR_IDS)
-        ).astype(dtype)
+        agent_tables = (
+            ("direction_embed", NUM_DIRECTIONS),
+            ("carried_embed", NUM_OBJECT_IDS),
+            ("carried_colour_embed", NUM_COLOR_IDS),
+        )
+        for i, (name, size) in enumerate(agent_tables):  # direction, carried id and colour
+            x = x + nn.Embed(size, d, name=name)(ids_of(ids[:, n + i], size)).astype(dtype)
         x = nn.Dense(d, dtype=dtype, name="out")(nn.gelu(x))
         return x.reshape(*lead, d)
 

@@ -54,10 +54,8 @@ def make_obs_encoder(cfg: ModelConfig, name: str | None = None) -> nn.Module:
 
 
 class StepEmbedding(nn.Module):
-    """Observation and action embeddings of each step.
-
-    obs [..., L, O], actions [..., L] int32 -> (obs_emb [..., L, d], act_emb [..., L, d]).
-    """
+    """Observation and action embeddings of each step (:meth:`embed_obs`,
+    :meth:`embed_actions`)."""
 
     config: ModelConfig
 
@@ -65,9 +63,6 @@ class StepEmbedding(nn.Module):
         cfg = self.config
         self.obs_encoder = make_obs_encoder(cfg)
         self.action_embed = nn.Embed(cfg.num_actions + 1, cfg.d_model)
-
-    def __call__(self, obs, actions):
-        return self.embed_obs(obs), self.embed_actions(actions)
 
     def embed_obs(self, obs, cond=None):
         """obs [..., O], cond [..., d] | None (the pooled prompt embedding, which the FiLM
