@@ -1,99 +1,67 @@
 """Hard negatives of the paper's four error types, generated from expert trajectories.
 
-The paper asks GPT-4o-mini (Appendix "Hard Negative Generation") to corrupt a
-successful trajectory with exactly one error of a requested type. Here the same
-four types are produced by rules over the household skill semantics
-(``recapa_jax.envs.skills``), vectorised and jit-compatible, at two levels:
+The paper asks GPT-4o-mini (Appendix "Hard Negative Generation") to corrupt a successful
+trajectory with exactly one error of a requested type. Here rules over the household
+skill semantics (``recapa_jax.envs.skills``), vectorised and jit-compatible, produce the
+same four types: :func:`make_hard_negatives` on action-level windows of expert actions
+(the ``neg_fn`` of ``recapa_jax.data.windows``), :func:`make_subgoal_negatives` on
+subgoal sequences with their dependency DAG (``Task.deps``).
 
-- :func:`make_hard_negatives` corrupts action-level windows of expert actions
-  (the ``neg_fn`` of ``recapa_jax.data.windows``);
-- :func:`make_subgoal_negatives` corrupts subgoal sequences with their
-  dependency DAG (``Task.deps``).
+Action level
+------------
+An action is ``verb * NUM_ARGS + arg`` (verbs goto, pick, place, open, close, toggle;
+arguments the 8 object types then the 6 fixtures). Only *real* steps take part (``valid``
+and ``0 <= a < DONE``: padding, ``done`` and "unknown" never move); a *pair* is two
+adjacent real steps with different ids. An action needs: its target within reach (a goto
+establishes that; the expert only issues ``goto X`` when X is out of reach and acts at X
+right after), an empty hand (pick) or a held object (place), an open container (pick
+from / place into the fridge or drawer), a state to change (open: not open; close: not
+closed). So ``a`` *enables* ``b`` when ``goto L`` -> any non-goto; ``open F`` -> ``pick o``
+(the object fetched from F), ``place F``, ``close F``; ``close F`` -> ``open F``; ``pick o``
+-> ``place F``; ``place F`` -> ``pick o`` (hand empty again); and ``pick o`` -> the next
+place of the window when no other pick or place comes between (the goto in "pick, goto,
+place"). ``b`` *threatens* ``a`` when b is a goto and a is not (a must act before
+leaving), or ``a = place F``, ``b = close F``. A pair is *dependent* when the first
+enables the second or the second threatens the first: in the other order one fails.
 
-Action-level definitions
-------------------------
-An action is ``verb * NUM_ARGS + arg`` (verbs goto, pick, place, open, close,
-toggle; arguments the 8 object types then the 6 fixtures). Only *real* steps
-take part: ``valid`` and ``0 <= a < DONE`` (padding, ``done`` and the
-"unknown" id are never moved or used). A *pair* is two adjacent real steps
-``(a_i, a_{i+1})`` with different ids.
+The kinds (exactly one change per negative):
 
-In this environment an action's preconditions are: being within reach of its
-target (a goto establishes that; the expert only issues ``goto X`` when X is
-out of reach and acts at X right after), an empty hand (pick) or a held object
-(place), an open container (pick from / place into the fridge or drawer), and a
-state to change (open needs it not open, close not closed). From these:
+- ``ACTION_ERROR`` (0): a non-goto action's argument replaced by a plausible wrong one of
+  the same class, verb kept (``pick apple -> pick egg``, ``place fridge -> place drawer``,
+  ``toggle sink -> toggle stove``); a goto's target only when the window has no non-goto.
+- ``TIMING_ERROR`` (1): an adjacent *independent* pair swapped. In the expert data every
+  adjacent pair is dependent except two patterns at F in {sink, stove}, which are the
+  definition: ``place F, toggle F`` -> ``toggle F, place F`` (switch on, then put the
+  object under the running faucet / on the lit burner: the property still latches,
+  progress.py) and ``toggle F, pick o`` -> ``pick o, toggle F`` (take it out, then switch
+  off). The task still completes, in the unnatural order (water / burner left running):
+  the paper's "order subtly matters for efficiency or naturalness". This relies on expert
+  data, where sink and stove start off and every switch-on is followed by the switch-off
+  before anything else happens at F.
+- ``LOGIC_ERROR`` (2): an ``a_i`` that enables a later action of the window (the goto
+  before a pick, the open before a place, the pick before a place, ...) deleted; the
+  later actions shift one step earlier and the last real action is repeated at the end
+  (same length, still ending at the anchor). Replayed, the action that needed a_i fails.
+- ``SEQUENCE_ERROR`` (3): an adjacent *dependent* pair reversed (``goto X, pick X ->
+  pick X, goto X``; ``open F, place F -> place F, open F``): a precondition fails.
 
-``a`` *enables* ``b`` (a establishes a precondition of b) when
-  ``goto L`` -> any non-goto action (b acts where the goto went);
-  ``open F`` -> ``pick o`` (the object the expert fetches from F), ``place F``, ``close F``;
-  ``close F`` -> ``open F``; ``pick o`` -> ``place F``; ``place F`` -> ``pick o``
-  (hand empty again); and ``pick o`` -> the next place in the window when no
-  other pick or place comes between (the goto in "pick, goto, place").
-``b`` *threatens* ``a`` (b destroys a precondition of a) when
-  ``b`` is a goto and ``a`` is not (a must act before leaving), or
-  ``a = place F``, ``b = close F``.
-A pair is *dependent* when the first enables the second or the second
-threatens the first: executing them in the other order makes one of them fail.
+Negative n of a window requests kind ``(k0 + n) % 4`` (k0 drawn per window), so several
+negatives cover the kinds evenly; a requested kind with no candidate (timing is the rare
+one) falls back to a uniformly drawn available kind, and ``neg_kind`` reports what was
+*generated*. A window with no real action comes back unchanged with ``NO_ERROR`` (-1)
+(``windows.splice_negatives`` marks it invalid). The position is drawn uniformly among
+the kind's candidates.
 
-The four kinds (exactly one change per negative):
-
-- ``ACTION_ERROR`` (0): one non-goto action's argument replaced by a plausible
-  wrong one of the same class, verb kept: an object by another object type
-  (``pick apple -> pick egg``), a fixture by another fixture that accepts the
-  verb (``place fridge -> place drawer``, ``open fridge -> open drawer``,
-  ``toggle sink -> toggle stove``). Only when the window has no non-goto action,
-  a goto's target is replaced in the same way (``goto egg -> goto cup``).
-- ``TIMING_ERROR`` (1): an adjacent *independent* pair swapped. In the expert
-  data every adjacent pair is dependent except two patterns at the processing
-  fixtures F in {sink, stove}, and these are the definition:
-  (a) ``place F, toggle F`` (put the object in, then switch on) ->
-  ``toggle F, place F`` (switch on, then put the object under the running
-  faucet / on the lit burner: the property still latches, progress.py);
-  (b) ``toggle F, pick o`` (switch off, then take the processed object) ->
-  ``pick o, toggle F`` (take it out of the running sink, then switch off).
-  Neither action enables or threatens the other and the task still completes,
-  but the order is the unnatural one (water / burner left running), which is the
-  paper's "order subtly matters for efficiency or naturalness". This relies on
-  expert data, where sink and stove start off and every switch-on is followed by
-  the switch-off before anything else happens at F, so the toggle after a place
-  is the switch-on and the toggle before a pick is the switch-off.
-  (The subgoal-level generator swaps independent *subgoals*, e.g. pick_two's two PUTs.)
-- ``LOGIC_ERROR`` (2): a precondition-establishing action removed: an ``a_i``
-  that enables a later action of the window (the goto before a pick, the open
-  before a place or pick, the pick before a place, ...) is deleted; the later
-  actions shift one step earlier and the last real action is repeated at the
-  end, so the window keeps its length and still ends at the anchor step. When
-  replayed, the action that needed ``a_i`` fails (at or after position i).
-- ``SEQUENCE_ERROR`` (3): an adjacent *dependent* pair reversed
-  (``goto X, pick X -> pick X, goto X``; ``open F, place F -> place F, open F``;
-  ``pick o, goto F -> goto F, pick o``): a precondition fails when replayed.
-
-Which kind a negative gets: negative n of a window requests kind
-``(k0 + n) % 4`` (k0 drawn per window), so several negatives of one window cover
-the kinds evenly. A requested kind with no candidate in the window (timing is
-the rare one) falls back to a uniformly drawn available kind, and ``neg_kind``
-reports what was *generated*. A window with no candidate at all (no real
-action) returns the expert window unchanged with kind ``NO_ERROR`` (-1);
-``windows.splice_negatives`` marks such negatives invalid. The position of the
-change is drawn uniformly among the kind's candidates.
-
-Subgoal-level definitions (:func:`make_subgoal_negatives`)
-----------------------------------------------------------
-On a sequence of S subgoals (ids ``[S]`` or token rows ``[S, L]``) with
-``deps[j, i]`` = subgoal j needs subgoal i first:
-
-- ``ACTION_ERROR``: one subgoal replaced by a plausible wrong one. Token rows:
-  its object word replaced by another object type, or (in a "put" row) its
-  receptacle by another receptacle (``put the apple in the fridge -> put the
-  apple in the drawer``); ids, or rows without such words: replaced by another
-  (different) subgoal of the same sequence.
-- ``TIMING_ERROR``: two adjacent independent subgoals swapped
-  (``~deps[i+1, i]``): the order is still a topological order of the DAG.
-- ``LOGIC_ERROR``: a subgoal another valid subgoal depends on is dropped; the
-  rest shift left and the freed last slot becomes padding (``neg_valid`` False).
-- ``SEQUENCE_ERROR``: two adjacent dependent subgoals swapped (``deps[i+1, i]``).
-Pairs with identical content are never swapped.
+Subgoal level (:func:`make_subgoal_negatives`)
+----------------------------------------------
+On S subgoals (ids ``[S]`` or token rows ``[S, L]``), ``deps[j, i]`` = j needs i first:
+``ACTION_ERROR`` replaces one subgoal by a plausible wrong one (token rows: its object
+word by another object type, or in a "put" row its receptacle by another, ``put the apple
+in the fridge -> ... drawer``; ids, or rows without such words: another subgoal of the
+sequence); ``TIMING_ERROR`` swaps two adjacent independent subgoals (``~deps[i+1, i]``:
+still a topological order); ``LOGIC_ERROR`` drops a subgoal another one depends on (the
+rest shift left, the freed slot becomes padding, ``neg_valid`` False);
+``SEQUENCE_ERROR`` swaps two adjacent dependent ones. Identical pairs are never swapped.
 """
 
 from __future__ import annotations

@@ -7,15 +7,9 @@ longest one would waste most of the work (BabyAI GoToSeq: mean 72 steps, longest
 so episodes are packed back to back into rows of ``R`` steps, at most ``K`` per row; the
 memory resets where an episode starts.
 
-- :func:`pack_episodes` (host, NumPy): a seeded first-fit packing of every episode ->
-  :class:`Packing` (``ep`` / ``t`` [N, R]: the episode and step of each cell, -1 = empty;
-  ``slot`` [N, R]: which of the row's episodes; ``slot_ep`` [N, K]).
-- :func:`row_schedule`: the rows of train step s: an epoch is ``N // rows`` steps and
-  visits every row once (``rows`` = rows per step), in a new order each epoch.
-- :func:`sequence_batch` (jittable): -> :class:`SequenceBatch` of the chosen rows.
-- :func:`sample_row_anchors`: the B anchors of the window-level losses, drawn among the
-  chosen rows' steps, with their cell index ``seq_pos`` (so the anchor's logits are the
-  sequence pass's).
+:func:`pack_episodes` packs (first fit, seeded order), :func:`row_schedule` picks a
+train step's rows (an epoch visits every row once), :func:`sequence_batch` gathers them
+and :func:`sample_row_anchors` draws the window losses' anchors among their steps.
 """
 
 from __future__ import annotations

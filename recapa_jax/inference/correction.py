@@ -4,46 +4,34 @@ gated overrides.
 Each tier is a pure function on arrays, tested on constructed inputs;
 :func:`recapa_jax.inference.policy.make_policy` composes them for one environment at one
 step. Every rule keeps the paper's shape; its numbers (:class:`CorrectionKnobs`) are
-traced values, fitted per run on a calibration split
-(:mod:`recapa_jax.calibration`), and two safeguards the paper does not have are
-part of every rule (with defaults that switch them off, so the paper's rule is the
-special case ``gate = inf, margin = -inf, confirm = 1``):
+traced, fitted per run on a calibration split (:mod:`recapa_jax.calibration`), and two
+safeguards the paper does not have are part of every rule, off by default (the paper's
+rule is ``gate = inf, margin = -inf, confirm = 1``): a tier may replace the policy's
+top-1 only when the top-1's probability is below ``gate``, and a candidate must beat the
+top-1's own score by ``margin``, not just pass an absolute threshold.
 
-- **a gate on the policy's own uncertainty**: a tier may replace the policy's top-1
-  only when the top-1's probability is below ``gate``;
-- **scores relative to the top-1**: a candidate must beat the top-1's own score by
-  ``margin``, not just pass an absolute threshold.
-
-The tiers:
-
-- **Action tier** (:func:`action_tier`): the top-K actions by logit; candidate k is
-  accepted if the predicted subgoal representation after appending it is similar enough
-  to the current subgoal's text embedding (``sim_k > threshold``; for k > 0 also
-  ``sim_k - sim_0 > margin`` and ``p_top1 < gate``). If none passes, the threshold is
-  relaxed by ``relax_step`` and retried, up to ``retries`` times; after the last retry
-  the highest-logit action is taken. The first accepted candidate in logit order wins.
-- **Subgoal tier** (:func:`subgoal_switch`): the believed subgoal advances to the next
-  one when the window's alignment with the current subgoal is below ``switch_threshold``
-  and alignment with the next exceeds it by ``switch_margin``, for ``switch_confirm``
-  consecutive steps. The planner's completion markers are a floor the belief never goes
-  below (an exact marker is never fought); with ``reversible``, a similarity switch that
-  ran ahead of the markers is undone when the previous subgoal aligns better again by
-  the margin (again for ``switch_confirm`` steps).
-- **Trajectory tier** (:func:`trajectory_tier`): each of the K candidates (all of them,
-  whatever the action tier's threshold left, as in the paper) is appended to the
-  trajectory buffer and scored by prompt-trajectory consistency ``score =
-  -SinkhornDivergence(mu_traj, nu_prompt)``; the best-scoring candidate is chosen (an
-  argmax, not the first above a threshold) when its score is at least
+- **Action tier** (:func:`action_tier`): candidate k of the top-K (by logit) is accepted
+  if its predicted subgoal representation is similar enough to the current subgoal's
+  text (``sim_k > threshold``; for k > 0 also ``sim_k - sim_0 > margin``, ``p_top1 <
+  gate``); the first accepted in logit order wins. If none passes, the threshold is
+  relaxed by ``relax_step`` up to ``retries`` times, then the top-1 is taken.
+- **Subgoal tier** (:func:`subgoal_switch`): the believed subgoal advances when the
+  window's alignment with it is below ``switch_threshold`` and alignment with the next
+  exceeds it by ``switch_margin``, for ``switch_confirm`` consecutive steps. The
+  planner's completion markers are a floor the belief never goes below; with
+  ``reversible`` a similarity switch ahead of the markers is undone when the previous
+  subgoal aligns better again by the margin (for ``switch_confirm`` steps).
+- **Trajectory tier** (:func:`trajectory_tier`): each of the K candidates (all, as in the
+  paper) is appended to the trajectory buffer and scored ``-SinkhornDivergence(mu_traj,
+  nu_prompt)``; the best (an argmax) is chosen when its score is at least
   ``trajectory_threshold``, beats the action tier's choice by ``trajectory_margin`` and
-  ``p_top1 < trajectory_gate``. Otherwise it falls back to the action-level choice: the
-  paper's combined score ``logit_z + similarity`` (logits standardised over the K), or
-  the action tier's own pick (``trajectory_fallback="action_tier"``).
+  ``p_top1 < trajectory_gate``; otherwise the action-level choice: the paper's combined
+  ``logit_z + similarity`` (logits standardised over the K), or the action tier's pick
+  (``trajectory_fallback="action_tier"``).
 
-:func:`correct` composes the action and trajectory tiers at one step; the rollout runs
-it per environment and the calibration simulates it per step and setting, so the rule
-that is fitted is the rule that runs.
-
-Decision codes logged per step (``TIER_*``): which rule picked the action.
+:func:`correct` composes the action and trajectory tiers at one step; the rollout runs it
+per environment and the calibration simulates it per step and setting, so the rule that
+is fitted is the rule that runs. ``TIER_*``: the decision codes logged per step.
 """
 
 from __future__ import annotations

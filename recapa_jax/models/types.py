@@ -4,13 +4,6 @@ These pytrees are what every model function takes; the data pipeline
 (:mod:`recapa_jax.data.windows`) builds them from episodes and the inference
 policy builds them step by step from its buffers. They live under the model so
 that nothing in ``models/``, ``losses/`` or ``inference/`` imports ``data/``.
-
-- :class:`Window`: a right-aligned step window (the last entry is the anchor step).
-- :class:`Views`: the three level windows of one anchor.
-- :class:`Batch`: one training batch of B anchors (see :mod:`recapa_jax.data.windows`
-  for how windows align with the behaviour-cloning label).
-- :func:`zero_batch`: a zero batch with the shapes a config implies (init, shape checks).
-- :func:`append_step`, :func:`empty_window`: the rollout buffers.
 """
 
 from __future__ import annotations

@@ -1,69 +1,52 @@
 """Fused batched debiased Sinkhorn divergence: a Pallas (Triton) GPU kernel + custom VJP.
 
-Regime: many small problems (B pairs of clouds with n, m <= 128 points). A general
-solver re-reads each cost matrix from memory at every iteration and launches
-several small kernels per iteration; here one Triton program handles one pair
-(x_b, y_b) and keeps everything on-chip:
+Regime: many small problems (B pairs of clouds, n, m <= 128 points). A general solver
+re-reads each cost matrix from memory at every iteration and launches several small
+kernels per iteration; here one Triton program handles one pair and keeps everything
+on-chip:
 
-1. **Costs, once.** The three scaled cost tiles ``K = C * log2(e) / eps`` of the
-   (x, y), (x, x) and (y, y) problems (``[n, m]``, ``[n, n]``, ``[m, m]``) are
-   accumulated in registers from ``block_d``-wide slices of x and y with
-   tensor-core dots (3xTF32 for float32 inputs: float32-accurate; bf16 inputs use
-   bf16 products with float32 accumulation), ``C = |x|^2 + |y|^2 - 2 x.y``.
-2. **All iterations in one loop inside the kernel**, computing exactly the
-   iterates of :mod:`recapa_jax.ot.reference` (alternating updates
-   for (x, y), the averaged symmetric update for (x, x) and (y, y)). Two
-   variants, both base-2:
+1. **Costs, once**: the scaled tiles ``K = C * log2(e) / eps`` of the (x, y), (x, x) and
+   (y, y) problems, accumulated in registers from ``block_d``-wide slices with
+   tensor-core dots (3xTF32 for float32: float32-accurate; bf16 products with float32
+   accumulation for bf16), ``C = |x|^2 + |y|^2 - 2 x.y``.
+2. **All iterations in one in-kernel loop**, exactly the iterates of
+   :mod:`recapa_jax.ot.reference`, base 2, in one of two variants. ``"log"``: every sweep
+   a log-sum-exp over each tile (robust for any epsilon; one ``exp2`` per tile entry per
+   iteration bounds it). ``"scaling"`` (default): the first sweep in the log domain, whose
+   potentials are then *absorbed* into Gibbs kernels ``Kt_ij = 2^(alpha_i + beta_j -
+   K_ij)``; the sweeps continue as matrix-vector products on scalings (``v = 1 / (Kt^T (a
+   u))``, ``u = 1 / (Kt (b v))``, ``w = sqrt(w / (Kt_xx (a w)))``), re-absorbed into the
+   potentials every ``absorb_every`` sweeps (stabilised scaling, Schmitzer 2019): the same
+   iterates in exact arithmetic at about 1/8 of the issue slots. After a log sweep the
+   scalings are bounded by the weight ratios and re-absorption keeps them so, which makes
+   this safe for small epsilon too (tested down to 0.01 on costs in [0, 4]).
+3. **Outputs**: the potentials ``f, g, p_x, p_y`` ([B, n], [B, m], [B, n], [B, m]); the
+   divergence ``<a, f - p_x> + <b, g - p_y>`` is formed outside the kernel.
 
-   * ``"log"``: every sweep is a log-sum-exp over each tile (a max pass, an
-     ``exp2`` per entry). Robust for any epsilon; bound by the special-function
-     unit (one ``exp2`` per tile entry per iteration).
-   * ``"scaling"`` (default): the first sweep runs in the log domain; its
-     potentials are then *absorbed* into Gibbs kernels
-     ``Kt_ij = 2^(alpha_i + beta_j - K_ij)`` and the sweeps continue as
-     matrix-vector products on scalings (``v = 1 / (Kt^T (a u))``,
-     ``u = 1 / (Kt (b v))``, ``w = sqrt(w / (Kt_xx (a w)))``), re-absorbing the
-     scalings into the potentials every ``absorb_every`` sweeps
-     (stabilised scaling iterations, Schmitzer 2019). Same iterates in exact
-     arithmetic; each sweep costs fused multiply-adds instead of ``exp2``s, so
-     about 1/8 of the issue slots of the log variant. Just after a log sweep
-     the scalings are bounded by the weight ratios, and re-absorption keeps them
-     bounded, which is what makes this safe for small epsilon as well
-     (tested down to eps = 0.01 on costs in [0, 4]).
-3. **Outputs**: the four potentials ``f, g, p_x, p_y`` (``[B, n]``, ``[B, m]``,
-   ``[B, n]``, ``[B, m]``); the divergence ``<a, f - p_x> + <b, g - p_y>`` is
-   formed from them outside the kernel.
-
-Gradient (custom VJP): the envelope (Danskin) gradient at the fixed point.
-With the plans ``P = a b^T exp((f + g - C)/eps)`` (and the symmetric ``P_xx``,
-``P_yy``) held fixed, ``dS/dC_xy = P``, ``dS/dC_xx = -P_xx / 2``,
-``dS/dC_yy = -P_yy / 2``, which for the squared Euclidean cost gives::
+Gradient (custom VJP): the envelope (Danskin) gradient at the fixed point. With the plans
+``P = a b^T exp((f + g - C)/eps)``, ``P_xx``, ``P_yy`` held fixed, ``dS/dC_xy = P``,
+``dS/dC_xx = -P_xx / 2``, ``dS/dC_yy = -P_yy / 2``; for the squared Euclidean cost::
 
     dS/dx_i = 2 [ x_i (r_i - rxx_i) - (P y)_i + (P_xx x)_i ]
     dS/dy_j = 2 [ y_j (c_j - ryy_j) - (P^T x)_j + (P_yy y)_j ]
 
-(``r, c``: row / column sums of P; ``rxx, ryy``: row sums of the symmetric
-plans) and ``dS/da_i = f_i - p_x,i``, ``dS/db_j = g_j - p_y,j`` (the constants
-of the dual objective cancel between the three terms, and the normalisation of
-the weights is differentiated outside). A second kernel recomputes the cost
-tiles and the plans from the saved potentials (one ``exp2`` per entry, no
-iterations) and writes the gradients slice by slice. This is the exact gradient
-of OT_eps at convergence; at a finite ``num_iters`` it is the gradient with the
-potentials frozen, like OTT-JAX's default (``use_danskin``). It is not valid for
-second derivatives.
+(``r, c``: row / column sums of P; ``rxx, ryy``: row sums of the symmetric plans), and
+``dS/da_i = f_i - p_x,i``, ``dS/db_j = g_j - p_y,j`` (the dual objective's constants
+cancel between the three terms; the weights' normalisation is differentiated outside). A
+second kernel recomputes the tiles and plans from the saved potentials (one ``exp2`` per
+entry, no iterations) and writes the gradients slice by slice. Exact at convergence; at a
+finite ``num_iters`` the gradient with the potentials frozen, like OTT-JAX's default
+(``use_danskin``). Not valid for second derivatives.
 
-Masks: a zero weight marks a padded point; its log-weight is a large negative
-sentinel, so it has no weight in any sum (value exact), its row / column of
-every plan is exactly 0 (zero position gradient, no NaN), and its potential is
-the finite extrapolated one (finite weight gradient). The wrapper also pads n
-and m to powers of two >= 16 and d to a multiple of ``block_d`` with such
-masked zero points, which is how arbitrary sizes map onto Triton's power-of-two
-tiles.
+Masks: a zero weight marks a padded point: its log-weight is a large negative sentinel,
+so it weighs nothing in any sum (exact value), its row / column of every plan is exactly
+0 (zero position gradient, no NaN), and its potential is the finite extrapolated one
+(finite weight gradient). The wrapper pads n and m to powers of two >= 16 and d to a
+multiple of ``block_d`` with such masked zero points (Triton's power-of-two tiles).
 
-Range: padded n, m <= 128 (the three tiles live in registers), float32 or
-bfloat16 inputs. Outside that :func:`fused_supported` is False and the public
-entry point falls back to OTT-JAX. On CPU the kernels run in Pallas interpret
-mode (``interpret=True``), which the tests use.
+Range: padded n, m <= 128 (the three tiles live in registers), float32 or bfloat16.
+Outside it :func:`fused_supported` is False and the public entry point falls back to
+OTT-JAX. On CPU the kernels run in Pallas interpret mode (the tests).
 """
 
 from __future__ import annotations
