@@ -210,20 +210,15 @@ def generate_demos(
     progress: bool = True,
     cache_dir: str | None = None,
 ) -> Episodes:
-    """Oracle episodes for ``num_episodes`` fresh resets.
+    """Oracle episodes for ``num_episodes`` fresh resets of the HouseholdEnv ``env``
+    (episode i: ``fold_in(PRNGKey(seed), i)``), ``chunk`` environments at once ->
+    Episodes [E, T = env.max_steps] (NumPy), equal to the logs of
+    ``rollout.make_runner(env, rollout.oracle_policy(env), T)`` on the same keys.
 
-    Args:
-      env: a HouseholdEnv.
-      num_episodes: E.
-      seed: dataset seed (episode i uses ``fold_in(PRNGKey(seed), i)``).
-      chunk: environments simulated at once.
-      progress: print the cache-hit line.
-      cache_dir: folder of the ``.npz`` cache keyed by :func:`cache_key` (None: no
-        cache; :func:`cache_dir` is the default folder). Written atomically; an entry
-        that does not load (partial, corrupt) is regenerated with one line.
-    Returns:
-      Episodes with leading [E, T], T = env.max_steps (NumPy), equal to the logs of
-      ``rollout.make_runner(env, rollout.oracle_policy(env), T)`` on the same keys.
+    ``cache_dir``: folder of the ``.npz`` cache keyed by :func:`cache_key` (None: no cache;
+    :func:`cache_dir` is the default folder), written atomically; an entry that does not
+    load (partial, corrupt) is regenerated with one line. ``progress``: print the
+    cache-hit line.
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")

@@ -33,17 +33,14 @@ the same subgoal (t' != t when possible), ``Batch.positive`` (:class:`Views`).
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from recapa_jax.episodes import Episodes
+from recapa_jax.models.config import ModelConfig
 from recapa_jax.models.types import Batch, Views, Window
-
-if TYPE_CHECKING:
-    from recapa_jax.models.config import ModelConfig
 
 NegativeFn = Callable[[jax.Array, jnp.ndarray, jnp.ndarray, int], tuple[jnp.ndarray, jnp.ndarray]]
 

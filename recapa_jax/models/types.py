@@ -8,13 +8,10 @@ that nothing in ``models/``, ``losses/`` or ``inference/`` imports ``data/``.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import jax.numpy as jnp
 from flax import struct
 
-if TYPE_CHECKING:
-    from recapa_jax.models.config import ModelConfig
+from recapa_jax.models.config import ModelConfig
 
 
 @struct.dataclass
