@@ -1,33 +1,28 @@
 """ReCAPA as a rollout policy, with the three-tier correction inside.
 
 ``make_policy(model, correction)`` returns a :class:`recapa_jax.rollout.Policy` whose
-functions take the model parameters as their first argument, so one compiled runner
-serves every parameter set of one model shape. Per environment the carry holds the
-action-, subgoal- and trajectory-level buffers (right-aligned windows of past steps
-holding each level's observation embedding, computed once per step, and the executed
-action), the prompt tokens (nu) and the pooled prompt and subgoal text embeddings
-(computed once per episode), and the subgoal the agent believes it is on. ``act``
-appends the step with its action unknown; ``observe`` writes the executed action. The
-policy reads only the step's :class:`recapa_jax.rollout.AgentView` (observation, step
-index, prompt, subgoal texts, the planner's completion markers).
-
-The parameters are a :class:`PolicyParams` (the model's parameters and the correction's
-traced numbers, :class:`~recapa_jax.inference.correction.CorrectionKnobs`), so calibrated
-thresholds of every seed reuse one compiled rollout too.
+functions take a :class:`PolicyParams` (the model's parameters and the correction's
+traced :class:`~recapa_jax.inference.correction.CorrectionKnobs`), so one compiled runner
+serves every parameter set and every calibrated threshold of one model shape. Per
+environment the carry holds the action-, subgoal- and trajectory-level buffers
+(right-aligned windows of each level's observation embedding, computed once per step, and
+the executed action), the prompt tokens (nu) and the pooled prompt and subgoal texts
+(once per episode), and the believed subgoal. ``act`` appends the step with its action
+unknown, ``observe`` writes the executed action; the policy reads only the step's
+:class:`recapa_jax.rollout.AgentView` (observation, step, prompt, subgoal texts, the
+planner's completion markers).
 
 The subgoal tier scores the subgoal-level window in the mode it was trained in
-(``ModelConfig.subgoal_window_mode``): ``"current"`` = the window ending at step t with
-o_t and a_t unknown (what the subgoal alignment loss trains), ``"previous"`` = the window
-ending at t-1 (trained ending at t: a mismatch, kept as a variant to measure its cost).
+(``ModelConfig.subgoal_window_mode``): ``"current"`` = ending at step t, a_t unknown (what
+the alignment loss trains), ``"previous"`` = ending at t-1 (a mismatch, kept as a variant).
 
-Logged per step (``extras``): ``tier`` (decision code, see correction.TIER_*), ``rank``
-(logit rank of the executed candidate), ``retries``, ``switched``, ``switch_by_planner``,
-``switch_by_similarity``, ``switch_reverted``, ``believed_subgoal``, ``p_top1``, the three
-alignment scores: ``align_action`` (similarity of the chosen candidate's predicted
-subgoal to the believed subgoal), ``align_subgoal`` (window-subgoal similarity) and
-``align_trajectory`` (Sinkhorn consistency score of the chosen candidate), and
-``decision_actions`` [3]: the policy's top-1, the action tier's choice and the final
-choice (the rollout labels each with the oracle: the override ledger).
+Logged per step (``extras``): ``tier`` (correction.TIER_*), ``rank`` (logit rank of the
+executed candidate), ``retries``, ``switched``, ``switch_by_planner``,
+``switch_by_similarity``, ``switch_reverted``, ``believed_subgoal``, ``p_top1``, the
+alignment scores ``align_action`` (the chosen candidate's predicted subgoal against the
+believed one), ``align_subgoal`` (window-subgoal) and ``align_trajectory`` (Sinkhorn
+consistency of the chosen candidate), and ``decision_actions`` [3]: the policy's top-1,
+the action tier's choice and the final choice (the override ledger labels each).
 """
 
 from __future__ import annotations
