@@ -1,99 +1,67 @@
 """Hard negatives of the paper's four error types, generated from expert trajectories.
 
-The paper asks GPT-4o-mini (Appendix "Hard Negative Generation") to corrupt a
-successful trajectory with exactly one error of a requested type. Here the same
-four types are produced by rules over the household skill semantics
-(``recapa_jax.envs.skills``), vectorised and jit-compatible, at two levels:
+The paper asks GPT-4o-mini (Appendix "Hard Negative Generation") to corrupt a successful
+trajectory with exactly one error of a requested type. Here rules over the household
+skill semantics (``recapa_jax.envs.skills``), vectorised and jit-compatible, produce the
+same four types: :func:`make_hard_negatives` on action-level windows of expert actions
+(the ``neg_fn`` of ``recapa_jax.data.windows``), :func:`make_subgoal_negatives` on
+subgoal sequences with their dependency DAG (``Task.deps``).
 
-- :func:`make_hard_negatives` corrupts action-level windows of expert actions
-  (the ``neg_fn`` of ``recapa_jax.data.windows``);
-- :func:`make_subgoal_negatives` corrupts subgoal sequences with their
-  dependency DAG (``Task.deps``).
+Action level
+------------
+An action is ``verb * NUM_ARGS + arg`` (verbs goto, pick, place, open, close, toggle;
+arguments the 8 object types then the 6 fixtures). Only *real* steps take part (``valid``
+and ``0 <= a < DONE``: padding, ``done`` and "unknown" never move); a *pair* is two
+adjacent real steps with different ids. An action needs: its target within reach (a goto
+establishes that; the expert only issues ``goto X`` when X is out of reach and acts at X
+right after), an empty hand (pick) or a held object (place), an open container (pick
+from / place into the fridge or drawer), a state to change (open: not open; close: not
+closed). So ``a`` *enables* ``b`` when ``goto L`` -> any non-goto; ``open F`` -> ``pick o``
+(the object fetched from F), ``place F``, ``close F``; ``close F`` -> ``open F``; ``pick o``
+-> ``place F``; ``place F`` -> ``pick o`` (hand empty again); and ``pick o`` -> the next
+place of the window when no other pick or place comes between (the goto in "pick, goto,
+place"). ``b`` *threatens* ``a`` when b is a goto and a is not (a must act before
+leaving), or ``a = place F``, ``b = close F``. A pair is *dependent* when the first
+enables the second or the second threatens the first: in the other order one fails.
 
-Action-level definitions
-------------------------
-An action is ``verb * NUM_ARGS + arg`` (verbs goto, pick, place, open, close,
-toggle; arguments the 8 object types then the 6 fixtures). Only *real* steps
-take part: ``valid`` and ``0 <= a < DONE`` (padding, ``done`` and the
-"unknown" id are never moved or used). A *pair* is two adjacent real steps
-``(a_i, a_{i+1})`` with different ids.
+The kinds (exactly one change per negative):
 
-In this environment an action's preconditions are: being within reach of its
-target (a goto establishes that; the expert only issues ``goto X`` when X is
-out of reach and acts at X right after), an empty hand (pick) or a held object
-(place), an open container (pick from / place into the fridge or drawer), and a
-state to change (open needs it not open, close not closed). From these:
+- ``ACTION_ERROR`` (0): a non-goto action's argument replaced by a plausible wrong one of
+  the same class, verb kept (``pick apple -> pick egg``, ``place fridge -> place drawer``,
+  ``toggle sink -> toggle stove``); a goto's target only when the window has no non-goto.
+- ``TIMING_ERROR`` (1): an adjacent *independent* pair swapped. In the expert data every
+  adjacent pair is dependent except two patterns at F in {sink, stove}, which are the
+  definition: ``place F, toggle F`` -> ``toggle F, place F`` (switch on, then put the
+  object under the running faucet / on the lit burner: the property still latches,
+  progress.py) and ``toggle F, pick o`` -> ``pick o, toggle F`` (take it out, then switch
+  off). The task still completes, in the unnatural order (water / burner left running):
+  the paper's "order subtly matters for efficiency or naturalness". This relies on expert
+  data, where sink and stove start off and every switch-on is followed by the switch-off
+  before anything else happens at F.
+- ``LOGIC_ERROR`` (2): an ``a_i`` that enables a later action of the window (the goto
+  before a pick, the open before a place, the pick before a place, ...) deleted; the
+  later actions shift one step earlier and the last real action is repeated at the end
+  (same length, still ending at the anchor). Replayed, the action that needed a_i fails.
+- ``SEQUENCE_ERROR`` (3): an adjacent *dependent* pair reversed (``goto X, pick X ->
+  pick X, goto X``; ``open F, place F -> place F, open F``): a precondition fails.
 
-``a`` *enables* ``b`` (a establishes a precondition of b) when
-  ``goto L`` -> any non-goto action (b acts where the goto went);
-  ``open F`` -> ``pick o`` (the object the expert fetches from F), ``place F``, ``close F``;
-  ``close F`` -> ``open F``; ``pick o`` -> ``place F``; ``place F`` -> ``pick o``
-  (hand empty again); and ``pick o`` -> the next place in the window when no
-  other pick or place comes between (the goto in "pick, goto, place").
-``b`` *threatens* ``a`` (b destroys a precondition of a) when
-  ``b`` is a goto and ``a`` is not (a must act before leaving), or
-  ``a = place F``, ``b = close F``.
-A pair is *dependent* when the first enables the second or the second
-threatens the first: executing them in the other order makes one of them fail.
+Negative n of a window requests kind ``(k0 + n) % 4`` (k0 drawn per window), so several
+negatives cover the kinds evenly; a requested kind with no candidate (timing is the rare
+one) falls back to a uniformly drawn available kind, and ``neg_kind`` reports what was
+*generated*. A window with no real action comes back unchanged with ``NO_ERROR`` (-1)
+(``windows.splice_negatives`` marks it invalid). The position is drawn uniformly among
+the kind's candidates.
 
-The four kinds (exactly one change per negative):
-
-- ``ACTION_ERROR`` (0): one non-goto action's argument replaced by a plausible
-  wrong one of the same class, verb kept: an object by another object type
-  (``pick apple -> pick egg``), a fixture by another fixture that accepts the
-  verb (``place fridge -> place drawer``, ``open fridge -> open drawer``,
-  ``toggle sink -> toggle stove``). Only when the window has no non-goto action,
-  a goto's target is replaced in the same way (``goto egg -> goto cup``).
-- ``TIMING_ERROR`` (1): an adjacent *independent* pair swapped. In the expert
-  data every adjacent pair is dependent except two patterns at the processing
-  fixtures F in {sink, stove}, and these are the definition:
-  (a) ``place F, toggle F`` (put the object in, then switch on) ->
-  ``toggle F, place F`` (switch on, then put the object under the running
-  faucet / on the lit burner: the property still latches, progress.py);
-  (b) ``toggle F, pick o`` (switch off, then take the processed object) ->
-  ``pick o, toggle F`` (take it out of the running sink, then switch off).
-  Neither action enables or threatens the other and the task still completes,
-  but the order is the unnatural one (water / burner left running), which is the
-  paper's "order subtly matters for efficiency or naturalness". This relies on
-  expert data, where sink and stove start off and every switch-on is followed by
-  the switch-off before anything else happens at F, so the toggle after a place
-  is the switch-on and the toggle before a pick is the switch-off.
-  (The subgoal-level generator swaps independent *subgoals*, e.g. pick_two's two PUTs.)
-- ``LOGIC_ERROR`` (2): a precondition-establishing action removed: an ``a_i``
-  that enables a later action of the window (the goto before a pick, the open
-  before a place or pick, the pick before a place, ...) is deleted; the later
-  actions shift one step earlier and the last real action is repeated at the
-  end, so the window keeps its length and still ends at the anchor step. When
-  replayed, the action that needed ``a_i`` fails (at or after position i).
-- ``SEQUENCE_ERROR`` (3): an adjacent *dependent* pair reversed
-  (``goto X, pick X -> pick X, goto X``; ``open F, place F -> place F, open F``;
-  ``pick o, goto F -> goto F, pick o``): a precondition fails when replayed.
-
-Which kind a negative gets: negative n of a window requests kind
-``(k0 + n) % 4`` (k0 drawn per window), so several negatives of one window cover
-the kinds evenly. A requested kind with no candidate in the window (timing is
-the rare one) falls back to a uniformly drawn available kind, and ``neg_kind``
-reports what was *generated*. A window with no candidate at all (no real
-action) returns the expert window unchanged with kind ``NO_ERROR`` (-1);
-``windows.splice_negatives`` marks such negatives invalid. The position of the
-change is drawn uniformly among the kind's candidates.
-
-Subgoal-level definitions (:func:`make_subgoal_negatives`)
-----------------------------------------------------------
-On a sequence of S subgoals (ids ``[S]`` or token rows ``[S, L]``) with
-``deps[j, i]`` = subgoal j needs subgoal i first:
-
-- ``ACTION_ERROR``: one subgoal replaced by a plausible wrong one. Token rows:
-  its object word replaced by another object type, or (in a "put" row) its
-  receptacle by another receptacle (``put the apple in the fridge -> put the
-  apple in the drawer``); ids, or rows without such words: replaced by another
-  (different) subgoal of the same sequence.
-- ``TIMING_ERROR``: two adjacent independent subgoals swapped
-  (``~deps[i+1, i]``): the order is still a topological order of the DAG.
-- ``LOGIC_ERROR``: a subgoal another valid subgoal depends on is dropped; the
-  rest shift left and the freed last slot becomes padding (``neg_valid`` False).
-- ``SEQUENCE_ERROR``: two adjacent dependent subgoals swapped (``deps[i+1, i]``).
-Pairs with identical content are never swapped.
+Subgoal level (:func:`make_subgoal_negatives`)
+----------------------------------------------
+On S subgoals (ids ``[S]`` or token rows ``[S, L]``), ``deps[j, i]`` = j needs i first:
+``ACTION_ERROR`` replaces one subgoal by a plausible wrong one (token rows: its object
+word by another object type, or in a "put" row its receptacle by another, ``put the apple
+in the fridge -> ... drawer``; ids, or rows without such words: another subgoal of the
+sequence); ``TIMING_ERROR`` swaps two adjacent independent subgoals (``~deps[i+1, i]``:
+still a topological order); ``LOGIC_ERROR`` drops a subgoal another one depends on (the
+rest shift left, the freed slot becomes padding, ``neg_valid`` False);
+``SEQUENCE_ERROR`` swaps two adjacent dependent ones. Identical pairs are never swapped.
 """
 
 from __future__ import annotations
@@ -222,23 +190,45 @@ def _masked_choice(key, mask):
 
 
 def _swap(x, i):
-    w = x.shape[-1]
+    """x [W, ...] with entries i and i + 1 swapped."""
+    w = x.shape[0]
     idx = jnp.arange(w)
     src = jnp.where(idx == i, i + 1, jnp.where(idx == i + 1, i, idx))
     return x[jnp.clip(src, 0, w - 1)]
 
 
 def _delete(x, i, last):
-    """Remove x[i], shift x[i+1..last] left, repeat x[last] at ``last``."""
-    idx = jnp.arange(x.shape[-1])
+    """Remove x[i] (x [W, ...]), shift x[i+1..last] left, repeat x[last] at ``last``."""
+    idx = jnp.arange(x.shape[0])
     src = jnp.where((idx >= i) & (idx < last), idx + 1, idx)
     return x[src]
+
+
+def _kind_and_position(k_fb, k_pos, k0, n, cand):
+    """Negative n's kind (the requested ``(k0 + n) % 4``, else a uniformly drawn available
+    one, NO_ERROR when none is) and where it applies: cand [4, W] -> (kind [], pos [])."""
+    avail = cand.any(-1)
+    want = (k0 + n) % NUM_KINDS
+    kind = jnp.where(avail[want], want, _masked_choice(k_fb, avail))
+    kind = jnp.where(avail.any(), kind, NO_ERROR)
+    return kind, _masked_choice(k_pos, cand[jnp.maximum(kind, 0)])
+
+
+def _by_kind(kind, replaced, swapped, deleted, unchanged):
+    """The corrupted sequence of the negative's kind."""
+    swap = (kind == TIMING_ERROR) | (kind == SEQUENCE_ERROR)
+    conditions = [kind == ACTION_ERROR, swap, kind == LOGIC_ERROR]
+    return jnp.select(conditions, [replaced, swapped, deleted], unchanged)
+
+
+def _check_num_neg(num_neg):
+    if not isinstance(num_neg, (int, np.integer)) or isinstance(num_neg, bool) or num_neg < 0:
+        raise ValueError(f"num_neg must be a non-negative int (static), got {num_neg!r}")
 
 
 def _one_window(key, actions, valid, num_neg: int):
     a, real, verb, arg = _decode(actions, valid)
     cand = candidates(actions, valid)  # [4, W]
-    avail = cand.any(-1)
     w = a.shape[-1]
     last = jnp.max(jnp.where(real, jnp.arange(w), -1))
     k0_key, key = jax.random.split(key)
@@ -246,25 +236,11 @@ def _one_window(key, actions, valid, num_neg: int):
 
     def one(k, n):
         k_fb, k_pos, k_arg = jax.random.split(k, 3)
-        want = (k0 + n) % NUM_KINDS
-        fallback = _masked_choice(k_fb, avail)
-        kind = jnp.where(avail[want], want, fallback)
-        kind = jnp.where(avail.any(), kind, NO_ERROR)
-        pos = _masked_choice(k_pos, cand[jnp.maximum(kind, 0)])
+        kind, pos = _kind_and_position(k_fb, k_pos, k0, n, cand)
         v, x = jnp.maximum(verb[pos], 0), jnp.maximum(arg[pos], 0)
         new_arg = _masked_choice(k_arg, jnp.asarray(ALTERNATIVES)[v, x])
         replaced = a.at[pos].set(v * skills.NUM_ARGS + new_arg)
-        swapped = _swap(a, pos)
-        deleted = _delete(a, pos, last)
-        out = jnp.select(
-            [
-                kind == ACTION_ERROR,
-                (kind == TIMING_ERROR) | (kind == SEQUENCE_ERROR),
-                kind == LOGIC_ERROR,
-            ],
-            [replaced, swapped, deleted],
-            a,
-        )
+        out = _by_kind(kind, replaced, _swap(a, pos), _delete(a, pos, last), a)
         return out.astype(jnp.int32), kind.astype(jnp.int32)
 
     keys = jax.random.split(key, num_neg)
@@ -272,8 +248,7 @@ def _one_window(key, actions, valid, num_neg: int):
 
 
 def _check_shapes(actions, valid, num_neg):
-    if not isinstance(num_neg, (int, np.integer)) or isinstance(num_neg, bool) or num_neg < 0:
-        raise ValueError(f"num_neg must be a non-negative int (static), got {num_neg!r}")
+    _check_num_neg(num_neg)
     if actions.ndim < 1:
         raise ValueError(f"actions must have shape [..., W], got {actions.shape}")
     if actions.shape != valid.shape:
@@ -314,6 +289,10 @@ def make_hard_negatives(key, actions, valid, num_neg: int):
 _OBJ_TOKENS = np.asarray(tasks.OBJ_TOKEN, np.int32)
 _PUT_REC_TOKENS = np.asarray(tasks.REC_TOKEN, np.int32)[list(scene.RECEPTACLES)]
 _PUT_WORD = tasks.WORD_ID["put"]
+# the words an action error may put in place of an object / receptacle word (-1: padding)
+_WIDTH = max(len(_OBJ_TOKENS), len(_PUT_REC_TOKENS))
+_OBJ_POOL = np.pad(_OBJ_TOKENS, (0, _WIDTH - len(_OBJ_TOKENS)), constant_values=-1)
+_REC_POOL = np.pad(_PUT_REC_TOKENS, (0, _WIDTH - len(_PUT_REC_TOKENS)), constant_values=-1)
 
 
 def _sub_one(key, seq, deps, valid, num_neg: int, pad_value):
@@ -341,17 +320,13 @@ def _sub_one(key, seq, deps, valid, num_neg: int, pad_value):
         tok_cand = None
         action = other.any(-1)
     cand = jnp.stack([action, timing, logic, sequence])
-    avail = cand.any(-1)
     last = jnp.max(jnp.where(valid, idx, -1))
     k0_key, key = jax.random.split(key)
     k0 = jax.random.randint(k0_key, (), 0, NUM_KINDS)
 
     def one(k, n):
         k_fb, k_pos, k_src, k_tok, k_new = jax.random.split(k, 5)
-        want = (k0 + n) % NUM_KINDS
-        kind = jnp.where(avail[want], want, _masked_choice(k_fb, avail))
-        kind = jnp.where(avail.any(), kind, NO_ERROR)
-        pos = _masked_choice(k_pos, cand[jnp.maximum(kind, 0)])
+        kind, pos = _kind_and_position(k_fb, k_pos, k0, n, cand)
         # action error: copy another subgoal, or (rows) substitute one word
         src = _masked_choice(k_src, other[pos])
         replaced = seq.at[pos].set(seq[src])
@@ -359,33 +334,15 @@ def _sub_one(key, seq, deps, valid, num_neg: int, pad_value):
             col = _masked_choice(k_tok, tok_cand[pos])
             tok = seq[pos, col]
             obj_word = (tok == jnp.asarray(_OBJ_TOKENS)).any()
-            width = max(len(_OBJ_TOKENS), len(_PUT_REC_TOKENS))
-            objs = jnp.pad(
-                jnp.asarray(_OBJ_TOKENS), (0, width - len(_OBJ_TOKENS)), constant_values=-1
-            )
-            recs = jnp.pad(
-                jnp.asarray(_PUT_REC_TOKENS), (0, width - len(_PUT_REC_TOKENS)), constant_values=-1
-            )
-            pool = jnp.where(obj_word, objs, recs)
+            pool = jnp.where(obj_word, jnp.asarray(_OBJ_POOL), jnp.asarray(_REC_POOL))
             new_tok = pool[_masked_choice(k_new, (pool >= 0) & (pool != tok))]
             by_word = seq.at[pos, col].set(new_tok)
             replaced = jnp.where(tok_cand[pos].any(), by_word, replaced)
-        order = jnp.where(idx == pos, pos + 1, jnp.where(idx == pos + 1, pos, idx))
-        swapped = seq[jnp.clip(order, 0, s - 1)]
-        src_del = jnp.where((idx >= pos) & (idx < last), idx + 1, idx)
-        deleted = seq[src_del]
         drop_last = idx == last
         pad = jnp.asarray(pad_value, seq.dtype)
+        deleted = _delete(seq, pos, last)
         deleted = jnp.where(drop_last.reshape((s,) + (1,) * (seq.ndim - 1)), pad, deleted)
-        out = jnp.select(
-            [
-                kind == ACTION_ERROR,
-                (kind == TIMING_ERROR) | (kind == SEQUENCE_ERROR),
-                kind == LOGIC_ERROR,
-            ],
-            [replaced, swapped, deleted],
-            seq,
-        )
+        out = _by_kind(kind, replaced, _swap(seq, pos), deleted, seq)
         out_valid = jnp.where(kind == LOGIC_ERROR, valid & ~drop_last, valid)
         return out, out_valid, kind.astype(jnp.int32)
 
@@ -411,8 +368,7 @@ def make_subgoal_negatives(key, subgoal_seq, deps, valid, num_neg: int, pad_valu
     seq = jnp.asarray(subgoal_seq)
     deps = jnp.asarray(deps, bool)
     valid = jnp.asarray(valid, bool)
-    if not isinstance(num_neg, (int, np.integer)) or isinstance(num_neg, bool) or num_neg < 0:
-        raise ValueError(f"num_neg must be a non-negative int (static), got {num_neg!r}")
+    _check_num_neg(num_neg)
     if valid.ndim < 1 or deps.shape != (*valid.shape, valid.shape[-1]):
         raise ValueError(f"deps {deps.shape} must be [..., S, S] for valid {valid.shape}")
     if seq.shape[: valid.ndim] != valid.shape or seq.ndim not in (valid.ndim, valid.ndim + 1):

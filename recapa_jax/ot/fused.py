@@ -1,69 +1,52 @@
 """Fused batched debiased Sinkhorn divergence: a Pallas (Triton) GPU kernel + custom VJP.
 
-Regime: many small problems (B pairs of clouds with n, m <= 128 points). A general
-solver re-reads each cost matrix from memory at every iteration and launches
-several small kernels per iteration; here one Triton program handles one pair
-(x_b, y_b) and keeps everything on-chip:
+Regime: many small problems (B pairs of clouds, n, m <= 128 points). A general solver
+re-reads each cost matrix from memory at every iteration and launches several small
+kernels per iteration; here one Triton program handles one pair and keeps everything
+on-chip:
 
-1. **Costs, once.** The three scaled cost tiles ``K = C * log2(e) / eps`` of the
-   (x, y), (x, x) and (y, y) problems (``[n, m]``, ``[n, n]``, ``[m, m]``) are
-   accumulated in registers from ``block_d``-wide slices of x and y with
-   tensor-core dots (3xTF32 for float32 inputs: float32-accurate; bf16 inputs use
-   bf16 products with float32 accumulation), ``C = |x|^2 + |y|^2 - 2 x.y``.
-2. **All iterations in one loop inside the kernel**, computing exactly the
-   iterates of :mod:`recapa_jax.ot.reference` (alternating updates
-   for (x, y), the averaged symmetric update for (x, x) and (y, y)). Two
-   variants, both base-2:
+1. **Costs, once**: the scaled tiles ``K = C * log2(e) / eps`` of the (x, y), (x, x) and
+   (y, y) problems, accumulated in registers from ``block_d``-wide slices with
+   tensor-core dots (3xTF32 for float32: float32-accurate; bf16 products with float32
+   accumulation for bf16), ``C = |x|^2 + |y|^2 - 2 x.y``.
+2. **All iterations in one in-kernel loop**, exactly the iterates of
+   :mod:`recapa_jax.ot.reference`, base 2, in one of two variants. ``"log"``: every sweep
+   a log-sum-exp over each tile (robust for any epsilon; one ``exp2`` per tile entry per
+   iteration bounds it). ``"scaling"`` (default): the first sweep in the log domain, whose
+   potentials are then *absorbed* into Gibbs kernels ``Kt_ij = 2^(alpha_i + beta_j -
+   K_ij)``; the sweeps continue as matrix-vector products on scalings (``v = 1 / (Kt^T (a
+   u))``, ``u = 1 / (Kt (b v))``, ``w = sqrt(w / (Kt_xx (a w)))``), re-absorbed into the
+   potentials every ``absorb_every`` sweeps (stabilised scaling, Schmitzer 2019): the same
+   iterates in exact arithmetic at about 1/8 of the issue slots. After a log sweep the
+   scalings are bounded by the weight ratios and re-absorption keeps them so, which makes
+   this safe for small epsilon too (tested down to 0.01 on costs in [0, 4]).
+3. **Outputs**: the potentials ``f, g, p_x, p_y`` ([B, n], [B, m], [B, n], [B, m]); the
+   divergence ``<a, f - p_x> + <b, g - p_y>`` is formed outside the kernel.
 
-   * ``"log"``: every sweep is a log-sum-exp over each tile (a max pass, an
-     ``exp2`` per entry). Robust for any epsilon; bound by the special-function
-     unit (one ``exp2`` per tile entry per iteration).
-   * ``"scaling"`` (default): the first sweep runs in the log domain; its
-     potentials are then *absorbed* into Gibbs kernels
-     ``Kt_ij = 2^(alpha_i + beta_j - K_ij)`` and the sweeps continue as
-     matrix-vector products on scalings (``v = 1 / (Kt^T (a u))``,
-     ``u = 1 / (Kt (b v))``, ``w = sqrt(w / (Kt_xx (a w)))``), re-absorbing the
-     scalings into the potentials every ``absorb_every`` sweeps
-     (stabilised scaling iterations, Schmitzer 2019). Same iterates in exact
-     arithmetic; each sweep costs fused multiply-adds instead of ``exp2``s, so
-     about 1/8 of the issue slots of the log variant. Just after a log sweep
-     the scalings are bounded by the weight ratios, and re-absorption keeps them
-     bounded, which is what makes this safe for small epsilon as well
-     (tested down to eps = 0.01 on costs in [0, 4]).
-3. **Outputs**: the four potentials ``f, g, p_x, p_y`` (``[B, n]``, ``[B, m]``,
-   ``[B, n]``, ``[B, m]``); the divergence ``<a, f - p_x> + <b, g - p_y>`` is
-   formed from them outside the kernel.
-
-Gradient (custom VJP): the envelope (Danskin) gradient at the fixed point.
-With the plans ``P = a b^T exp((f + g - C)/eps)`` (and the symmetric ``P_xx``,
-``P_yy``) held fixed, ``dS/dC_xy = P``, ``dS/dC_xx = -P_xx / 2``,
-``dS/dC_yy = -P_yy / 2``, which for the squared Euclidean cost gives::
+Gradient (custom VJP): the envelope (Danskin) gradient at the fixed point. With the plans
+``P = a b^T exp((f + g - C)/eps)``, ``P_xx``, ``P_yy`` held fixed, ``dS/dC_xy = P``,
+``dS/dC_xx = -P_xx / 2``, ``dS/dC_yy = -P_yy / 2``; for the squared Euclidean cost::
 
     dS/dx_i = 2 [ x_i (r_i - rxx_i) - (P y)_i + (P_xx x)_i ]
     dS/dy_j = 2 [ y_j (c_j - ryy_j) - (P^T x)_j + (P_yy y)_j ]
 
-(``r, c``: row / column sums of P; ``rxx, ryy``: row sums of the symmetric
-plans) and ``dS/da_i = f_i - p_x,i``, ``dS/db_j = g_j - p_y,j`` (the constants
-of the dual objective cancel between the three terms, and the normalisation of
-the weights is differentiated outside). A second kernel recomputes the cost
-tiles and the plans from the saved potentials (one ``exp2`` per entry, no
-iterations) and writes the gradients slice by slice. This is the exact gradient
-of OT_eps at convergence; at a finite ``num_iters`` it is the gradient with the
-potentials frozen, like OTT-JAX's default (``use_danskin``). It is not valid for
-second derivatives.
+(``r, c``: row / column sums of P; ``rxx, ryy``: row sums of the symmetric plans), and
+``dS/da_i = f_i - p_x,i``, ``dS/db_j = g_j - p_y,j`` (the dual objective's constants
+cancel between the three terms; the weights' normalisation is differentiated outside). A
+second kernel recomputes the tiles and plans from the saved potentials (one ``exp2`` per
+entry, no iterations) and writes the gradients slice by slice. Exact at convergence; at a
+finite ``num_iters`` the gradient with the potentials frozen, like OTT-JAX's default
+(``use_danskin``). Not valid for second derivatives.
 
-Masks: a zero weight marks a padded point; its log-weight is a large negative
-sentinel, so it has no weight in any sum (value exact), its row / column of
-every plan is exactly 0 (zero position gradient, no NaN), and its potential is
-the finite extrapolated one (finite weight gradient). The wrapper also pads n
-and m to powers of two >= 16 and d to a multiple of ``block_d`` with such
-masked zero points, which is how arbitrary sizes map onto Triton's power-of-two
-tiles.
+Masks: a zero weight marks a padded point: its log-weight is a large negative sentinel,
+so it weighs nothing in any sum (exact value), its row / column of every plan is exactly
+0 (zero position gradient, no NaN), and its potential is the finite extrapolated one
+(finite weight gradient). The wrapper pads n and m to powers of two >= 16 and d to a
+multiple of ``block_d`` with such masked zero points (Triton's power-of-two tiles).
 
-Range: padded n, m <= 128 (the three tiles live in registers), float32 or
-bfloat16 inputs. Outside that :func:`fused_supported` is False and the public
-entry point falls back to OTT-JAX. On CPU the kernels run in Pallas interpret
-mode (``interpret=True``), which the tests use.
+Range: padded n, m <= 128 (the three tiles live in registers), float32 or bfloat16.
+Outside it :func:`fused_supported` is False and the public entry point falls back to
+OTT-JAX. On CPU the kernels run in Pallas interpret mode (the tests).
 """
 
 from __future__ import annotations
@@ -181,24 +164,17 @@ def _scaled_costs(x_ref, y_ref, *, scale, block_d, precision):
     def body(k, carry):
         kxy, kxx, kyy, nx, ny = carry
         sl = pl.ds(pl.multiple_of(k * block_d, block_d), block_d)
-        xc = x_ref[:, sl]
-        yc = y_ref[:, sl]
+        xc, yc = x_ref[:, sl], y_ref[:, sl]
         kxy = kxy + _dot(xc, yc, trans_b=True, precision=precision)
         kxx = kxx + _dot(xc, xc, trans_b=True, precision=precision)
         kyy = kyy + _dot(yc, yc, trans_b=True, precision=precision)
-        xf = xc.astype(f32)
-        yf = yc.astype(f32)
+        xf, yf = xc.astype(f32), yc.astype(f32)
         nx = nx + jnp.sum(xf * xf, axis=1)
         ny = ny + jnp.sum(yf * yf, axis=1)
         return kxy, kxx, kyy, nx, ny
 
-    init = (
-        jnp.zeros((n, m), f32),
-        jnp.zeros((n, n), f32),
-        jnp.zeros((m, m), f32),
-        jnp.zeros((n,), f32),
-        jnp.zeros((m,), f32),
-    )
+    shapes = ((n, m), (n, n), (m, m), (n,), (m,))
+    init = tuple(jnp.zeros(shape, f32) for shape in shapes)
     kxy, kxx, kyy, nx, ny = jax.lax.fori_loop(0, d // block_d, body, init)
     kxy = jnp.maximum(nx[:, None] + ny[None, :] - 2.0 * kxy, 0.0) * scale
     kxx = jnp.maximum(nx[:, None] + nx[None, :] - 2.0 * kxx, 0.0) * scale
@@ -298,16 +274,12 @@ def _fwd_kernel(
     kxy, kxx, kyy = _scaled_costs(
         x_ref, y_ref, scale=scale, block_d=cfg.block_d, precision=precision
     )
-    a = a_ref[...]
-    b = b_ref[...]
+    a, b = a_ref[...], b_ref[...]
     if cfg.variant == "log":
         f, g, px, py = _solve_log(kxy, kxx, kyy, a, b, num_iters)
     else:
         f, g, px, py = _solve_scaling(kxy, kxx, kyy, a, b, num_iters, cfg.absorb_every)
-    f_ref[...] = f
-    g_ref[...] = g
-    px_ref[...] = px
-    py_ref[...] = py
+    f_ref[...], g_ref[...], px_ref[...], py_ref[...] = f, g, px, py
 
 
 def _bwd_kernel(
@@ -331,8 +303,7 @@ def _bwd_kernel(
     kxy, kxx, kyy = _scaled_costs(
         x_ref, y_ref, scale=scale, block_d=cfg.block_d, precision=precision
     )
-    la = _log2_weights(a_ref[...])
-    lb = _log2_weights(b_ref[...])
+    la, lb = _log2_weights(a_ref[...]), _log2_weights(b_ref[...])
     f, g, px, py = f_ref[...], g_ref[...], px_ref[...], py_ref[...]
     hf, hg = la + f, lb + g
     hx, hy = la + px, lb + py
@@ -342,12 +313,8 @@ def _bwd_kernel(
     coef = 2.0 * ct_ref[...]  # [1]
     rx = (jnp.sum(p_xy, axis=1) - jnp.sum(p_xx, axis=1))[:, None] * coef[None, :]
     ry = (jnp.sum(p_xy, axis=0) - jnp.sum(p_yy, axis=1))[:, None] * coef[None, :]
-    p_xy = p_xy * coef[None, :]
-    p_xx = p_xx * coef[None, :]
-    p_yy = p_yy * coef[None, :]
-    d = x_ref.shape[1]
-    block_d = cfg.block_d
-    f32 = jnp.float32
+    p_xy, p_xx, p_yy = (p * coef[None, :] for p in (p_xy, p_xx, p_yy))
+    d, block_d, f32 = x_ref.shape[1], cfg.block_d, jnp.float32
     # The gradient products are float32 x float32 whatever the input dtype.
     bprec = _dot_precision(cfg, jnp.float32)
 
@@ -393,22 +360,12 @@ def _call_fwd(x, y, a, b, scale, num_iters, cfg):
         precision=_dot_precision(cfg, x.dtype),
     )
     vec = lambda k: pl.BlockSpec((None, k), lambda i: (i, 0))
-    out_shape = [
-        jax.ShapeDtypeStruct((bsz, n), jnp.float32),
-        jax.ShapeDtypeStruct((bsz, m), jnp.float32),
-        jax.ShapeDtypeStruct((bsz, n), jnp.float32),
-        jax.ShapeDtypeStruct((bsz, m), jnp.float32),
-    ]
+    cloud = lambda k: pl.BlockSpec((None, k, d), lambda i: (i, 0, 0))
     return pl.pallas_call(
         kernel,
-        out_shape=out_shape,
+        out_shape=[jax.ShapeDtypeStruct((bsz, k), jnp.float32) for k in (n, m, n, m)],
         grid=(bsz,),
-        in_specs=[
-            pl.BlockSpec((None, n, d), lambda i: (i, 0, 0)),
-            pl.BlockSpec((None, m, d), lambda i: (i, 0, 0)),
-            vec(n),
-            vec(m),
-        ],
+        in_specs=[cloud(n), cloud(m), vec(n), vec(m)],
         out_specs=[vec(n), vec(m), vec(n), vec(m)],
         compiler_params=_compiler_params(cfg, n, m),
         interpret=cfg.interpret,
@@ -423,6 +380,7 @@ def _call_bwd(x, y, a, b, pots, ct, scale, cfg):
         _bwd_kernel, scale=scale, cfg=cfg, precision=_dot_precision(cfg, x.dtype)
     )
     vec = lambda k: pl.BlockSpec((None, k), lambda i: (i, 0))
+    cloud = lambda k: pl.BlockSpec((None, k, d), lambda i: (i, 0, 0))
     return pl.pallas_call(
         kernel,
         out_shape=[
@@ -430,21 +388,8 @@ def _call_bwd(x, y, a, b, pots, ct, scale, cfg):
             jax.ShapeDtypeStruct((bsz, m, d), y.dtype),
         ],
         grid=(bsz,),
-        in_specs=[
-            pl.BlockSpec((None, n, d), lambda i: (i, 0, 0)),
-            pl.BlockSpec((None, m, d), lambda i: (i, 0, 0)),
-            vec(n),
-            vec(m),
-            vec(n),
-            vec(m),
-            vec(n),
-            vec(m),
-            vec(1),
-        ],
-        out_specs=[
-            pl.BlockSpec((None, n, d), lambda i: (i, 0, 0)),
-            pl.BlockSpec((None, m, d), lambda i: (i, 0, 0)),
-        ],
+        in_specs=[cloud(n), cloud(m), *[vec(n), vec(m)] * 3, vec(1)],
+        out_specs=[cloud(n), cloud(m)],
         compiler_params=_compiler_params(cfg, n, m),
         interpret=cfg.interpret,
         name="sinkhorn_fused_bwd",
@@ -512,24 +457,10 @@ def _flatten_and_pad(x, y, a, b, cfg):
 def sinkhorn_divergence_fused(
     x, y, a=None, b=None, *, epsilon, num_iters, config: FusedConfig | None = None
 ):
-    """Debiased Sinkhorn divergence through the fused Pallas kernels.
-
-    Args:
-      x: ``[..., n, d]`` first cloud; y: ``[..., m, d]`` second cloud (leading
-        dimensions broadcast), float32 or bfloat16, padded n, m <= 128.
-      a: optional ``[..., n]`` non-negative weights (0 = padded point);
-      b: optional ``[..., m]``. Normalised to sum 1 per problem.
-      epsilon: entropic regularisation (> 0, static), in units of the cost.
-      num_iters: Sinkhorn sweeps (>= 1, static).
-      config: :class:`FusedConfig` (variant, tiling, interpret mode).
-
-    Returns:
-      ``[...]`` float32 divergences, differentiable w.r.t. x, y, a, b through
-      the envelope-gradient custom VJP (see the module docstring).
-
-    Raises:
-      ValueError: bad shapes / arguments, or a shape outside the kernel's range.
-    """
+    """Debiased Sinkhorn divergence through the fused Pallas kernels: arguments as
+    :func:`recapa_jax.ot.sinkhorn.sinkhorn_divergence` (float32 or bfloat16, padded n, m
+    <= 128; epsilon and num_iters static) -> ``[...]`` float32, differentiable w.r.t. x,
+    y, a, b through the envelope-gradient custom VJP. ValueError outside the range."""
     cfg = FusedConfig() if config is None else config
     eps = check_epsilon(epsilon)
     iters = check_num_iters(num_iters)
