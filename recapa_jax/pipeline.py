@@ -28,7 +28,7 @@ from recapa_jax.config import ExperimentConfig
 from recapa_jax.data import demos as demos_lib
 from recapa_jax.envs.tasks import episode_family
 from recapa_jax.errors import UsageError
-from recapa_jax.inference.correction import CorrectionConfig
+from recapa_jax.inference.correction import HIRO_FROM_DATA, CorrectionConfig
 from recapa_jax.metrics.estimators.bootstrap import paired_difference_ci
 from recapa_jax.models.recapa import Recapa
 from recapa_jax.reporting import plots
@@ -41,9 +41,6 @@ from recapa_jax.train.sharding import barrier, make_mesh, process_rows, to_host
 
 TIERS = ("action", "subgoal", "trajectory")
 LEVELS = ("action", "subgoal")
-# correction.fixed_subgoal_interval's "HIRO's interval, from the data" (the value
-# recapa_jax.variants.HIRO_FROM_DATA sets; not imported: the pipeline needs no registry)
-HIRO_FROM_DATA = -1
 
 
 def held_out_split(episodes, data_cfg):

@@ -19,13 +19,11 @@ import json
 from collections.abc import Callable
 from typing import Any
 
+from recapa_jax.inference.correction import HIRO_FROM_DATA
+
 # recapa_jax.config.ExperimentConfig: config builds on this module, so it is not imported
 # here (not even for type checking: that would be an import circle)
 ExperimentConfig = Any
-
-# correction.fixed_subgoal_interval for HIRO: derived from the run's demonstrations (the
-# mean expert steps per subgoal), resolved by the pipeline.
-HIRO_FROM_DATA = -1
 
 
 @dataclasses.dataclass(frozen=True)

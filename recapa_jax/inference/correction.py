@@ -46,6 +46,9 @@ TIER_PLAIN, TIER_ACTION, TIER_ACTION_FALLBACK, TIER_TRAJECTORY, TIER_TRAJECTORY_
 TIER_NAMES = ("plain", "action", "action_fallback", "trajectory", "trajectory_fallback")
 TIER_SETTINGS = ("off", "action", "subgoal", "trajectory", "all")
 FALLBACKS = ("combined", "action_tier")
+# CorrectionConfig.fixed_subgoal_interval's "HIRO's interval, from the run's
+# demonstrations" (the mean expert steps per subgoal), resolved by the pipeline
+HIRO_FROM_DATA = -1
 
 
 @struct.dataclass
