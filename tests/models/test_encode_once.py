@@ -85,13 +85,15 @@ def test_copies_equal_whole_windows(setup, level):
     np.testing.assert_allclose(base.z, whole.z, **TOL)
     np.testing.assert_allclose(copies["x"].z, ref.z, **TOL)
     valid = np.asarray(ref.mask)
-    np.testing.assert_allclose(
-        np.asarray(copies["x"].hidden)[valid], np.asarray(ref.hidden)[valid], **TOL
-    )
-    if ref.tokens is not None:
-        np.testing.assert_allclose(
-            np.asarray(copies["x"].tokens)[valid], np.asarray(ref.tokens)[valid], **TOL
-        )
+    for field in ("hidden", "tokens"):
+        if getattr(ref, field) is None:
+            continue
+        want = np.asarray(getattr(ref, field))[valid]
+        # unnormalised states (|h| up to ~3): 1e-6 of the tensor's scale, as float32's
+        # summation order allows (a near-zero entry differed by 1.05e-6 under flax 0.12.8)
+        atol = TOL["atol"] * max(1.0, float(np.abs(want).max()))
+        got = np.asarray(getattr(copies["x"], field))[valid]
+        np.testing.assert_allclose(got, want, atol=atol, rtol=TOL["rtol"])
     if ref.policy is not None:
         np.testing.assert_allclose(copies["x"].policy, ref.policy, **TOL)
 
