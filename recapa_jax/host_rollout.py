@@ -43,7 +43,15 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from recapa_jax.rollout import AgentView, Perturbation, Policy, StepLogs, as_policy
+from recapa_jax.rollout import (
+    SLIP_STREAM,
+    AgentView,
+    Perturbation,
+    Policy,
+    StepLogs,
+    as_policy,
+    forced_slip,
+)
 from recapa_jax.tracing import count_traces
 
 # view fields a privileged policy gets (numeric, fixed shapes)
@@ -96,8 +104,10 @@ class HostPolicy:
     """A policy's jitted batched functions (see :func:`compile_policy`).
 
     - ``init(params, keys [N, 2], view) -> carry`` (leading [N]);
-    - ``step(params, perturbation, carry, view, acceptable [N, A], done [N], keys [N, 2],
-      t []) -> (action [N], executed [N], injected [N], carry, extras)``.
+    - ``step(params, perturbation, carry, view, acceptable [N, A], state_changing [N, A],
+      slipped [N], done [N], keys [N, 2], t []) -> (action [N], executed [N], injected
+      [N], slip [N], carry, extras)`` (the slip regime's candidates are the
+      state-changing actions that are not acceptable; ``slipped``: the episode has).
     """
 
     policy: Policy
@@ -118,7 +128,7 @@ def compile_policy(policy, max_traces: int = 1) -> HostPolicy:
     def init_one(params, key, view):
         return pol.init(params, jax.random.split(key)[0], view)
 
-    def step_one(params, pert, carry, view, acceptable, done, key, t):
+    def step_one(params, pert, carry, view, acceptable, changing, slipped, done, key, t):
         k = jax.random.fold_in(jax.random.split(key)[1], t)
         k_act, k_inj, k_wrong = jax.random.split(k, 3)
         action, carry, extras = pol.act(params, carry, view, k_act)
@@ -127,14 +137,18 @@ def compile_policy(policy, max_traces: int = 1) -> HostPolicy:
         inject = (jax.random.uniform(k_inj) < pert.inject_prob) | (t == pert.inject_step)
         inject = inject & can & ~done
         executed = jnp.where(inject, _wrong_action(acceptable, can, k_wrong), action)
+        slip, slip_action = forced_slip(
+            pert, key, t, slipped, ~done, changing & ~acceptable, jax.random.fold_in(k, SLIP_STREAM)
+        )
+        executed = jnp.where(slip, slip_action, executed)
         carry = observe(params, carry, view, executed)
         if isinstance(extras, dict) and "decision_actions" in extras:
             extras = {**extras, "decision_ok": acceptable[extras["decision_actions"]]}
-        return action, executed, inject, carry, extras
+        return action, executed, inject | slip, slip, carry, extras
 
     init_b = count_traces(jax.vmap(init_one, in_axes=(None, 0, 0)), max_traces, "host rollout init")
     step_b = count_traces(
-        jax.vmap(step_one, in_axes=(None, None, 0, 0, 0, 0, 0, None)),
+        jax.vmap(step_one, in_axes=(None, None, 0, 0, 0, 0, 0, 0, 0, None)),
         max_traces,
         "host rollout step",
     )
@@ -217,17 +231,32 @@ def _steps(venv, hp: HostPolicy, see, params, pert, keys, max_steps: int, bar):
     pert_arrays = pert.as_arrays()
     carry = hp.init(params, keys, see(view))
     steps, timing = [], {"policy_s": 0.0, "env_s": 0.0, "total_s": 0.0}
+    slipped = np.zeros(n, bool)
     for t in range(int(max_steps)):
         done = np.asarray(view["done"], bool)
         if done.all():
             break
         t0 = time.perf_counter()
         acceptable = jnp.asarray(view["acceptable"], bool)
+        # an environment without state-changing actions to force has no slip regime
+        changing = view.get("state_changing", np.zeros(acceptable.shape, bool))
         out = hp.step(
-            params, pert_arrays, carry, see(view), acceptable, jnp.asarray(done), keys, jnp.int32(t)
+            params,
+            pert_arrays,
+            carry,
+            see(view),
+            acceptable,
+            jnp.asarray(changing, bool),
+            jnp.asarray(slipped),
+            jnp.asarray(done),
+            keys,
+            jnp.int32(t),
         )
-        action, executed, injected, carry, extras = out
-        action, executed, injected, extras = jax.device_get((action, executed, injected, extras))
+        action, executed, injected, slip, carry, extras = out
+        action, executed, injected, slip, extras = jax.device_get(
+            (action, executed, injected, slip, extras)
+        )
+        slipped |= np.asarray(slip, bool)
         t1 = time.perf_counter()
         new_view, info = venv.step(np.asarray(executed, np.int32))
         timing["policy_s"] += t1 - t0

@@ -151,6 +151,12 @@ class Perturbation:
       these probabilities, never reported or reported ``marker_delay_steps`` steps late;
       otherwise at once. (The paper's premise: an imperfect LLM planner.) A subgoal that
       is undone clears its marker.
+    - ``slip_window`` >= 1: exactly one *slip* per episode, a wrong action that changes
+      the world (the environment's ``slip_candidates``: a state-changing action the
+      oracle does not accept), forced at a step drawn uniformly from 1..``slip_window``,
+      or at the first later step where such an action exists (marked ``injected``;
+      0 = never). The draw is the episode's own: every arm of a comparison slips at the
+      same step of the same task.
     """
 
     inject_prob: float = 0.0
@@ -158,6 +164,7 @@ class Perturbation:
     marker_drop: float = 0.0
     marker_delay: float = 0.0
     marker_delay_steps: int = 0
+    slip_window: int = 0
 
     def validate(self) -> Perturbation:
         """Raise ValueError on a value out of range (host-side, concrete values)."""
@@ -169,6 +176,8 @@ class Perturbation:
             raise ValueError("marker_drop + marker_delay must be <= 1")
         if int(self.inject_step) < -1 or int(self.marker_delay_steps) < 0:
             raise ValueError("inject_step must be >= -1 and marker_delay_steps >= 0")
+        if int(self.slip_window) < 0:
+            raise ValueError(f"slip_window must be >= 0 (0 = no slip), got {self.slip_window}")
         return self
 
     def as_arrays(self) -> Perturbation:
@@ -178,7 +187,29 @@ class Perturbation:
             marker_drop=jnp.float32(self.marker_drop),
             marker_delay=jnp.float32(self.marker_delay),
             marker_delay_steps=jnp.int32(self.marker_delay_steps),
+            slip_window=jnp.int32(self.slip_window),
         )
+
+
+def forced_slip(pert: Perturbation, episode_key, t, slipped, running, candidates, key):
+    """The episode's one slip (:class:`Perturbation`, ``slip_window``) at step ``t``.
+
+    ``candidates`` [A] bool are the wrong, state-changing actions of this state;
+    ``slipped`` whether the episode has slipped already. -> (slip [] bool, action []
+    int32: a uniform draw among the candidates). The slip is due from a step drawn
+    from ``episode_key`` alone (uniform in 1..slip_window), so it is the same for every
+    policy rolled out on the task."""
+    window = jnp.maximum(pert.slip_window, 1)
+    due = jax.random.randint(jax.random.fold_in(episode_key, SLIP_STREAM), (), 1, window + 1)
+    any_c = candidates.any()
+    slip = (pert.slip_window > 0) & (t >= due) & ~slipped & running & any_c
+    p = jnp.where(any_c, candidates.astype(jnp.float32), 1.0)
+    action = jax.random.choice(key, candidates.shape[-1], p=p / p.sum()).astype(jnp.int32)
+    return slip, action
+
+
+# a stream of its own: the slip's draws leave every other draw of the episode as it was
+SLIP_STREAM = 0x511
 
 
 _NO_REPORT, _DROPPED = -1, -2
@@ -253,7 +284,7 @@ def _episode_fn(env, pol: Policy, num_steps: int, view_fn: Callable[..., AgentVi
         carry = pol.init(params, k_init, see(state, reported))
 
         def body(c, t):
-            state, carry, reported, due = c
+            state, carry, reported, due, slipped = c
             k = jax.random.fold_in(k_steps, t)
             k_act, k_inj, k_wrong = jax.random.split(k, 3)
             view = see(state, reported)
@@ -261,10 +292,22 @@ def _episode_fn(env, pol: Policy, num_steps: int, view_fn: Callable[..., AgentVi
             _, acceptable, _ = oracle_lib.oracle(env.layout, state.pipeline_state)
             action, carry, extras = pol.act(params, carry, view, k_act)
             action = jnp.asarray(action, jnp.int32)
+            running = state.done < 0.5
             inject = jax.random.uniform(k_inj) < pert.inject_prob
             inject = inject | (t == pert.inject_step)
-            inject = inject & (state.done < 0.5)
+            inject = inject & running
             executed = jnp.where(inject, _wrong_action(env, acceptable, k_wrong), action)
+            # (the candidates cost a plan per action: computed only in a slip regime)
+            candidates = jax.lax.cond(
+                pert.slip_window > 0,
+                lambda: env.state_changing_actions(state) & ~acceptable,
+                lambda: jnp.zeros_like(acceptable),
+            )
+            slip, slip_action = forced_slip(
+                pert, key, t, slipped, running, candidates, jax.random.fold_in(k, SLIP_STREAM)
+            )
+            executed = jnp.where(slip, slip_action, executed)
+            inject, slipped = inject | slip, slipped | slip
             new_state = env.step(state, executed)
             carry = observe(params, carry, view, executed)
             reported, due = update_markers(
@@ -288,10 +331,10 @@ def _episode_fn(env, pol: Policy, num_steps: int, view_fn: Callable[..., AgentVi
                 marker_subgoal=marker,
                 extras=extras,
             )
-            return (new_state, carry, reported, due), log
+            return (new_state, carry, reported, due, slipped), log
 
-        init = (state, carry, reported, due)
-        (final, _, _, _), logs = jax.lax.scan(body, init, jnp.arange(num_steps))
+        init = (state, carry, reported, due, jnp.bool_(False))
+        (final, *_), logs = jax.lax.scan(body, init, jnp.arange(num_steps))
         ws = final.pipeline_state
         task = ws.task
         episode = dict(

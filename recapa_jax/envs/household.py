@@ -41,6 +41,7 @@ _LABELS = {
     "undone": bool,
     "executed_action": jnp.int32,
 }
+_SLIP_VERBS = (skills.PICK, skills.PLACE, skills.OPEN, skills.TOGGLE)
 _KIND_FIXTURE = np.array([-1, scene.SINK, scene.STOVE, scene.FRIDGE, scene.LAMP], np.int32)
 
 
@@ -141,6 +142,20 @@ class HouseholdEnv(Env):
             metrics={"success": jnp.float32(0.0), "subgoals_done": jnp.float32(0.0)},
             info={k: jnp.zeros((), dtype) for k, dtype in _LABELS.items()},
         )
+
+    def state_changing_actions(self, state: State) -> jax.Array:
+        """[NUM_ACTIONS] bool: the pick, place, open and toggle actions that would change
+        the world here (the skill's precondition holds; open only a shut container). The
+        ``slip`` regime forces one of those the oracle does not accept."""
+        ws = state.pipeline_state
+        verbs = jnp.repeat(jnp.asarray(_SLIP_VERBS), skills.NUM_ARGS)
+        args = jnp.tile(jnp.arange(skills.NUM_ARGS), len(_SLIP_VERBS))
+        attempt = jax.vmap(lambda v, a: skills.plan(self.layout, ws, v, a)["attempt"])(verbs, args)
+        fix = jnp.clip(args - tasks.NUM_OBJECT_TYPES, 0, 5)
+        shut = world.is_closed(self.layout, ws.data)[fix]
+        attempt = attempt & ((verbs != skills.OPEN) | shut)
+        ids = skills.encode(verbs, args)
+        return jnp.zeros(skills.NUM_ACTIONS, bool).at[ids].set(attempt)
 
     # ------------------------------------------------------------------ step --
     def as_discrete(self, action) -> jax.Array:

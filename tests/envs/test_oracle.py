@@ -179,3 +179,39 @@ def test_oracle_recovers_from_one_wrong_action(injected_logs):
     assert rec.sum() >= INJECT_N // 2
     assert logs.success[rec].mean() >= MIN_SUCCESS, logs.success[rec]
     assert (logs.failure_tag[rec & logs.success] == taxonomy.NONE).all()
+
+
+# -------------------------------------------------------------------- slip --
+SLIP_WINDOW = 4
+
+
+@pytest.fixture(scope="module")
+def slip_logs(pool):
+    """The oracle on the injection test's tasks, clean and in the slip regime, through
+    one compiled runner (the slip window is a traced number)."""
+    env = pool.env
+    idx = pool.where(pool.horizon == INJECT_H, INJECT_N)
+    limit = env.config.extra_steps + env.config.steps_per_subgoal * INJECT_H
+    run = rollout.make_runner(env, rollout.oracle_policy(env), limit)
+    clean = jax.tree.map(np.asarray, run(pool.keys[idx]))
+    slip = run(pool.keys[idx], perturbation=rollout.Perturbation(slip_window=SLIP_WINDOW))
+    assert run.trace_count() == 1
+    return clean, jax.tree.map(np.asarray, slip)
+
+
+def test_the_slip_is_one_wrong_state_changing_action(slip_logs):
+    clean, slip = slip_logs
+    assert not clean.injected.any()
+    n = slip.injected.sum(1)
+    assert (n <= 1).all() and n.mean() > 0.5, n  # at most one; most episodes slip
+    for i in np.flatnonzero(n):
+        t = int(slip.injected[i].argmax())
+        assert t >= 1 and slip.error_action[i, t]
+        verb, _, _, _ = skills.decode(slip.executed[i, t])
+        assert int(verb) in (skills.PICK, skills.PLACE, skills.OPEN, skills.TOGGLE)
+        assert slip.executed[i, t] != slip.oracle_action[i, t]
+        # the slip has a stream of its own: before it the episode is the clean one
+        assert (slip.executed[i, :t] == clean.executed[i, :t]).all()
+    # an episode that never slipped is the clean episode
+    same = n == 0
+    assert (slip.executed[same] == clean.executed[same]).all()

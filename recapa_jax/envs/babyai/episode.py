@@ -253,6 +253,9 @@ class EpisodeRunner:
                 self.oracle.acceptable() if not self.ended else np.zeros(NUM_ACTIONS, bool)
             ),
             "subgoal_done": np.pad(self.done, (0, self.max_subgoals - self.done.size)),
+            "state_changing": (
+                state_changing(self.env) if not self.ended else np.zeros(NUM_ACTIONS, bool)
+            ),
             "flags": self.flag_step >= 0,
             "failure_tag": np.int32(self.failure_tag),
         }
@@ -426,6 +429,23 @@ class EpisodeRunner:
                 if any(_in(box, d) for d in descs):
                     undo = True
         return out_of_order, undo
+
+
+def state_changing(env) -> np.ndarray:
+    """[NUM_ACTIONS] bool: the pickup, drop and toggle actions that would change the
+    grid now (pick up a pickable object in front with empty hands, drop into an empty
+    cell in front, toggle a door one may open or close, or a box). The ``slip`` regime
+    forces one of those the oracle does not accept."""
+    front, carrying = env.grid.get(*env.front_pos), env.carrying
+    door = front is not None and front.type == "door"
+    unlockable = carrying is not None and carrying.type == "key" and door
+    out = np.zeros(NUM_ACTIONS, bool)
+    out[PICKUP] = front is not None and front.can_pickup() and carrying is None
+    out[DROP] = front is None and carrying is not None
+    out[TOGGLE] = (front is not None and front.type == "box") or (
+        door and (not front.is_locked or (unlockable and carrying.color == front.color))
+    )
+    return out
 
 
 class _Before(NamedTuple):
