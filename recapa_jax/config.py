@@ -116,8 +116,13 @@ class EvalConfig:
     - ``markers``: degraded completion markers (the paper's premise, an imperfect
       planner): each marker dropped with probability ``markers_drop`` or delayed by
       ``markers_delay_steps`` steps with probability ``markers_delay``;
+    - ``no_markers``: no completion marker at all (the agent sees the prompt and the
+      planner's subgoal list; only the subgoal tier can tell that a subgoal is done);
     - ``low_data``: a model trained on ``low_data_fraction`` of the training
-      demonstrations (and calibrated on the same calibration split), evaluated clean.
+      demonstrations (and calibrated on the same calibration split), evaluated clean;
+    - ``slip``: exactly one wrong, state-changing action per episode, forced at a step
+      drawn from 1..``slip_window`` (or the first later step where one exists): the
+      results report recovery, success and EPR conditional on the slip.
     """
 
     episodes: int = 64
@@ -133,6 +138,7 @@ class EvalConfig:
     markers_delay: float = 0.25
     markers_delay_steps: int = 4
     low_data_fraction: float = 0.1
+    slip_window: int = 8
 
     def __post_init__(self):
         object.__setattr__(self, "regimes", tuple(self.regimes))
@@ -152,6 +158,7 @@ class EvalConfig:
         _require("eval", self, "inject_prob", lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
         _require("eval", self, "inject_step", lambda v: v >= -1, ">= -1 (-1 = never)")
         _require("eval", self, "markers_delay_steps", lambda v: v >= 0, ">= 0")
+        _require("eval", self, "slip_window", lambda v: v >= 1, ">= 1")
         _require("eval", self, "resamples", lambda v: v >= 0, ">= 0 (0 = no CIs)")
 
 

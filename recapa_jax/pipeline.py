@@ -29,7 +29,7 @@ from recapa_jax.data import demos as demos_lib
 from recapa_jax.envs.tasks import episode_family
 from recapa_jax.errors import UsageError
 from recapa_jax.inference.correction import HIRO_FROM_DATA, CorrectionConfig
-from recapa_jax.metrics.estimators.bootstrap import paired_difference_ci
+from recapa_jax.metrics.estimators.bootstrap import paired_difference_ci, rate_ci
 from recapa_jax.models.recapa import Recapa
 from recapa_jax.reporting import plots
 from recapa_jax.reporting.seeds import run_arrays, seeds_report
@@ -206,20 +206,50 @@ def evaluate(
     return suite.evaluator(cfg, model, correction, mesh)(params, tasks, perturbation)
 
 
-def episode_metrics(logs, label: str, seed: int, resamples: int):
+def episode_metrics(logs, label: str, seed: int, resamples: int, at_injected: bool = False):
     """EPR / PAC (both levels, bootstrap CIs over episodes) of a run's rollout logs,
     from the padded episode arrays: context = the step's subgoal, the task's horizon
-    and the episode's task family."""
-    valid = np.asarray(logs.valid)
+    and the episode's task family. ``at_injected``: the cases are the injected errors
+    (:func:`~recapa_jax.metrics.injected_case_times_from_arrays`: conditional on the
+    slip in the slip regime) instead of each episode's first error."""
+    lengths = np.asarray(logs.valid).sum(1)
+    errors = {"action": np.asarray(logs.error_action), "subgoal": np.asarray(logs.error_subgoal)}
+    cases = None
+    if at_injected:
+        inj = np.asarray(logs.injected)
+        cases = {
+            k: M.injected_case_times_from_arrays(e, inj, lengths)[0] for k, e in errors.items()
+        }
     return M.metrics_from_arrays(
-        {"action": np.asarray(logs.error_action), "subgoal": np.asarray(logs.error_subgoal)},
-        valid.sum(1),
+        errors,
+        lengths,
         subgoal=np.asarray(logs.subgoal),
         horizon=np.asarray(logs.num_subgoals),
         category=episode_family(np.asarray(logs.family)),
+        case_times=cases,
         options=M.MetricsOptions(n_resamples=resamples, seed=seed, warn=False),
         label=label,
     )
+
+
+def slipped(logs) -> np.ndarray:
+    """[N] bool: the episodes with an injected step (in the slip regime: those that
+    slipped; an episode may end before its slip is due)."""
+    return np.asarray(logs.injected).any(axis=1)
+
+
+def slip_report(logs, label: str, seed: int, resamples: int) -> dict:
+    """The slip regime's figures conditional on the slip: how many episodes slipped,
+    their success (recovery, bootstrap CI) and EPR / PAC with the slip as the case."""
+    s = slipped(logs)
+    rng = np.random.default_rng(seed)
+    res = episode_metrics(logs, label, seed, resamples, at_injected=True).to_dict()
+    return {
+        "slipped": int(s.sum()),
+        "episodes": int(s.size),
+        "recovery": rate_ci(np.asarray(logs.success)[s], rng, resamples),
+        "metrics": {lv: res[lv] for lv in LEVELS if lv in res},
+    }
 
 
 SUMMARY_KEYS = (
@@ -472,21 +502,42 @@ def _evaluate_regimes(cfg, suite, model_of: dict, corrections: dict, echo):
                 cfg, lg, name, cfg.seed + i
             )
             ledgers[regime][name] = override_ledger(lg)
+            if regime == "slip":
+                summaries[regime][name]["slip"] = slip_report(
+                    lg, name, cfg.seed + i, cfg.eval.resamples
+                )
+            slip = summaries[regime][name].get("slip")
+            after = (
+                ""
+                if slip is None
+                else (f", {slip['slipped']} slipped, recovery {slip['recovery']['value'] or 0:.3f}")
+            )
             echo(
                 f"      {regime:>9} {name}: success "
-                f"{summaries[regime][name]['overall']['value']:.3f} ({time.time() - t0:.0f} s)"
+                f"{summaries[regime][name]['overall']['value']:.3f}{after} "
+                f"({time.time() - t0:.0f} s)"
             )
     return logs, summaries, metric_results, ledgers
 
 
-def _paired_vs_off(cfg, logs_by_run: dict) -> dict:
-    """{run: its paired success difference to ``correction_off``} of one regime."""
+def _paired_vs_off(cfg, logs_by_run: dict, regime: str) -> dict:
+    """{run: its paired success difference to ``correction_off``} of one regime; in the
+    slip regime also ``recovery``, the difference on the tasks that slipped in both."""
     off = logs_by_run["correction_off"]
-    return {
-        name: paired_success_difference(off, lg, cfg.seed, cfg.eval.resamples)
-        for name, lg in logs_by_run.items()
-        if name != "correction_off"
-    }
+    out = {}
+    for name, lg in logs_by_run.items():
+        if name == "correction_off":
+            continue
+        out[name] = paired_success_difference(off, lg, cfg.seed, cfg.eval.resamples)
+        if regime == "slip":
+            both = slipped(off) & slipped(lg)
+            out[name]["recovery"] = paired_difference_ci(
+                np.asarray(off.success)[both],
+                np.asarray(lg.success)[both],
+                cfg.eval.resamples,
+                cfg.seed,
+            )
+    return out
 
 
 def _pac_by_task_length(cfg, logs_by_run: dict) -> dict:
@@ -539,7 +590,7 @@ def run_main_job(
     metric_dicts = {
         r: {k: v.to_dict() for k, v in by_run.items()} for r, by_run in metric_results.items()
     }
-    paired = {r: _paired_vs_off(cfg, by_run) for r, by_run in logs.items()}
+    paired = {r: _paired_vs_off(cfg, by_run, r) for r, by_run in logs.items()}
     wall = time.time() - t_start
     payload = {
         "regimes": list(cfg.eval.regimes),

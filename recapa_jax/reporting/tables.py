@@ -50,6 +50,15 @@ def _run_table(summ: dict, mets: dict, paired: dict, ledger: dict) -> list[str]:
             ("-" if r == "correction_off" else fmt(paired.get(r)) for r in runs),
         )
     )
+    if "slip" in summ[runs[0]]:  # the slip regime: figures conditional on the slip
+        slip = {r: summ[r]["slip"] for r in runs}
+        lines.append(row("episodes slipped", (f"{slip[r]['slipped']}" for r in runs)))
+        lines.append(row("SR after the slip (recovery)", (fmt(slip[r]["recovery"]) for r in runs)))
+        cells = ("-" if r == "correction_off" else fmt(paired[r]["recovery"]) for r in runs)
+        lines.append(row("recovery minus correction_off (slipped in both)", cells))
+        for k in ("1", "3", "5"):
+            cells = (fmt(slip[r]["metrics"]["action"]["epr"].get(k)) for r in runs)
+            lines.append(row(f"EPR_{k} at the slip (action)", cells))
     for split in ("seen", "held_out"):
         lines.append(
             row(f"SR, {split} templates", (fmt(summ[r]["by_template"][split]) for r in runs))

@@ -148,6 +148,12 @@ def test_perturbations_of_the_regimes(cfg, suite):
     assert suite.perturbation_of(cfg, "injection").inject_prob == pytest.approx(e.injection_prob)
     m = suite.perturbation_of(cfg, "markers")
     assert (m.marker_drop, m.marker_delay) == (e.markers_drop, e.markers_delay)
+    assert suite.perturbation_of(cfg, "slip").slip_window == e.slip_window >= 1
+    nm = suite.perturbation_of(cfg, "no_markers")
+    assert (nm.marker_drop, nm.marker_delay, nm.slip_window) == (1.0, 0.0, 0)
+    assert all(suite.perturbation_of(cfg, r).slip_window == 0 for r in ("clean", "markers"))
+    with pytest.raises(ValueError, match="slip_window"):
+        rollout.Perturbation(slip_window=-1).validate()
 
 
 def test_seed_blocks_are_disjoint(cfg, suite):
@@ -179,6 +185,7 @@ def bot_policy():
 
 # short bot episodes (26, 17, 11 and 18 steps; 4, 2, 2, 2 clauses)
 BOT_SEEDS = np.array([4, 8, 17, 38], np.int64)
+SLIP_WINDOW = 5
 
 
 def bot_runner(pert=rollout.Perturbation()):
@@ -193,8 +200,9 @@ def bot_logs():
     clean = run(BOT_SEEDS)
     inj = run(BOT_SEEDS, perturbation=rollout.Perturbation(inject_prob=0.2))
     markers = run(BOT_SEEDS, perturbation=rollout.Perturbation(marker_drop=1.0))
+    slip = run(BOT_SEEDS, perturbation=rollout.Perturbation(slip_window=SLIP_WINDOW))
     assert run.trace_count() == 1
-    return clean, inj, markers
+    return clean, inj, markers, slip
 
 
 def test_the_bot_succeeds_with_zero_error_labels(bot_logs):
@@ -225,6 +233,24 @@ def test_dropped_markers_never_advance(bot_logs):
     assert lg.success.all()
     assert (lg.marker_subgoal[lg.valid] == 0).all()
     assert (lg.subgoal[lg.valid] > 0).any()
+
+
+def test_the_slip_is_one_wrong_interaction_per_episode(bot_logs):
+    """The slip regime forces exactly one pickup / drop / toggle that changes the grid
+    and that the bot does not accept; before it the episode is the clean one."""
+    clean, slip = bot_logs[0], bot_logs[3]
+    assert (slip.injected.sum(1) == 1).all()  # every short bot episode slips, once
+    ts = slip.injected.argmax(1)
+    for i, t in enumerate(ts):
+        assert t >= 1 and slip.error_action[i, t]
+        assert slip.executed[i, t] in (babyai.obs.PICKUP, babyai.obs.DROP, babyai.obs.TOGGLE)
+        assert slip.executed[i, t] != slip.action[i, t]
+        assert (slip.executed[i, :t] == clean.executed[i, :t]).all()
+    report = pipeline.slip_report(slip, "bot", seed=0, resamples=50)
+    assert report["slipped"] == len(BOT_SEEDS) and report["episodes"] == len(BOT_SEEDS)
+    assert report["recovery"]["value"] == pytest.approx(slip.success.mean())
+    # the slip is each episode's first error, so it is the EPR case of every episode
+    assert report["metrics"]["action"]["n_cases"] == len(BOT_SEEDS)
 
 
 def test_draws_depend_on_the_task_not_on_the_batch(bot_logs):
