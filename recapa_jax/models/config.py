@@ -206,7 +206,8 @@ class ModelConfig:
             raise ValueError(
                 "ModelConfig.flat_head=True collapses the hierarchy into one decoder: it needs "
                 "use_subgoal_level=False and use_trajectory_level=False "
-                "(use recapa_jax.train.config.variant(cfg, 'flat_head'))"
+                "(the ablation variant 'flat_head' sets all three: "
+                "recapa_jax.variants.get('flat_head').apply(cfg))"
             )
 
     # ---- derived sizes -------------------------------------------------------------
