@@ -266,7 +266,8 @@ def babyai_preset() -> ExperimentConfig:
         env=BabyAIConfig(max_steps=128),
         data=DataConfig(demos=1000, chunk=64),
         correction=CorrectionConfig(top_k=3),
-        eval=EvalConfig(episodes=256),
+        # the bot's episodes are several times the household's: the slip within 32 steps
+        eval=EvalConfig(episodes=256, slip_window=32),
         suite="babyai",
         preset="babyai",
     )
