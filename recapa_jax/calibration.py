@@ -325,6 +325,28 @@ def fit_subgoal_tier(s: dict, cc: CorrectionConfig, target: float) -> tuple[dict
     return fitted, report
 
 
+def _kept_on_rollouts(fixes: int, breaks: int, steps: int, target: float) -> dict:
+    """The rollout checks' rule: keep when fixes significantly exceed breaks
+    (:func:`significant`) and breaks are at most ``target x steps``."""
+    budget = target * steps
+    keep = bool(breaks <= budget and significant(fixes, breaks))
+    return dict(steps=int(steps), budget=budget, kept=keep)
+
+
+def fit_overrides_on_rollouts(ledger: dict, steps: int, target: float) -> tuple[bool, dict]:
+    """Keep the fitted override tiers (action, trajectory) on the policy's own
+    calibration rollouts? ``ledger``: the ``"all_tiers"`` entry of
+    :func:`recapa_jax.summaries.override_ledger` of rollouts with the correction as it
+    is evaluated; ``steps``: their valid steps. The expert calibration steps fit the
+    thresholds; the policy's own states decide whether they hold: kept when the
+    overrides fix significantly more steps than they break, within the budget.
+    -> (keep, report with the counts, the budget and the verdict)."""
+    fixes, breaks = int(ledger.get("fixes", 0)), int(ledger.get("breaks", 0))
+    rule = _kept_on_rollouts(fixes, breaks, steps, target)
+    report = dict(overrides=int(ledger.get("overrides", 0)), fixes=fixes, breaks=breaks, **rule)
+    return rule["kept"], report
+
+
 def fit_switch_on_rollouts(subgoal_ledger: dict, steps: int, target: float) -> tuple[bool, dict]:
     """Keep the fitted similarity switch on the policy's own calibration rollouts?
 
@@ -337,17 +359,10 @@ def fit_switch_on_rollouts(subgoal_ledger: dict, steps: int, target: float) -> t
     """
     fixes = int(subgoal_ledger.get("caught_up", 0))
     breaks = int(subgoal_ledger.get("premature", 0))
-    budget = target * steps
-    keep = bool(breaks <= budget and significant(fixes, breaks))
-    report = dict(
-        switches=int(subgoal_ledger.get("similarity_switches", 0)),
-        caught_up=fixes,
-        premature=breaks,
-        steps=int(steps),
-        budget=budget,
-        kept=keep,
-    )
-    return keep, report
+    rule = _kept_on_rollouts(fixes, breaks, steps, target)
+    switches = int(subgoal_ledger.get("similarity_switches", 0))
+    report = dict(switches=switches, caught_up=fixes, premature=breaks, **rule)
+    return rule["kept"], report
 
 
 def calibrate(

@@ -23,7 +23,7 @@ from jax.experimental import multihost_utils
 
 from recapa_jax import files, suites
 from recapa_jax import metrics as M
-from recapa_jax.calibration import calibrate, fit_switch_on_rollouts
+from recapa_jax.calibration import calibrate, fit_overrides_on_rollouts, fit_switch_on_rollouts
 from recapa_jax.config import ExperimentConfig
 from recapa_jax.data import demos as demos_lib
 from recapa_jax.envs.tasks import episode_family
@@ -149,6 +149,46 @@ def check_switch_on_rollouts(cfg: ExperimentConfig, model, params, cc: Correctio
     )
     report = {"checked": True, "regime": regime, "tasks": int(len(tasks)), **report}
     return (cc if keep else dataclasses.replace(cc, switch_threshold=-math.inf)), report
+
+
+def check_overrides_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
+    """The override tiers kept, or turned off (gates 0: they never override), for
+    ``regime`` by the policy's own rollouts of the calibration tasks under that
+    regime's perturbation with ``cc`` as it is evaluated
+    (:func:`recapa_jax.calibration.fit_overrides_on_rollouts`). Skipped (``cc`` as
+    given) when the correction is not calibrated, the check is off, or neither override
+    tier can override. -> (CorrectionConfig, report)."""
+    can = (cc.use_action_tier and cc.action_gate > 0) or (
+        cc.use_trajectory_tier and cc.trajectory_gate > 0
+    )
+    if not (
+        cc.calibrate
+        and cc.override_rollout_check
+        and can
+        and cfg.data.calibration
+        and cc.fixed_subgoal_interval == 0
+    ):
+        return cc, {"checked": False}
+    suite = suites.get(cfg.suite)
+    tasks = suite.calibration_tasks(cfg)
+    pert = suite.perturbation_of(cfg, regime)
+    logs = evaluate(cfg, model, params, cc, tasks, local_mesh(len(tasks)), pert)
+    keep, report = fit_overrides_on_rollouts(
+        override_ledger(logs).get("all_tiers", {}),
+        int(np.asarray(logs.valid).sum()),
+        cc.calibration_target,
+    )
+    report = {"checked": True, "regime": regime, "tasks": int(len(tasks)), **report}
+    return (cc if keep else dataclasses.replace(cc, action_gate=0.0, trajectory_gate=0.0)), report
+
+
+def check_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
+    """The subgoal switch, then the override tiers, checked on the policy's own
+    calibration rollouts under ``regime``. -> (CorrectionConfig, switch report,
+    overrides report)."""
+    cc, switch = check_switch_on_rollouts(cfg, model, params, cc, regime)
+    cc, overrides = check_overrides_on_rollouts(cfg, model, params, cc, regime)
+    return cc, switch, overrides
 
 
 def train_model(
@@ -462,22 +502,29 @@ def _train_models(cfg, train_eps, held_eps, cal_eps, out: str, echo) -> dict:
     return models
 
 
-def _check_switches(cfg, model_of: dict, echo):
-    """The subgoal switch, per regime, on the policy's own calibration rollouts
-    (:func:`check_switch_on_rollouts`). -> ({regime: correction}, {regime: report})."""
-    corrections, checks = {}, {}
+def _check_on_rollouts(cfg, model_of: dict, echo):
+    """The subgoal switch and the override tiers, per regime, on the policy's own
+    calibration rollouts (:func:`check_on_rollouts`). -> ({regime: correction},
+    {regime: switch report}, {regime: overrides report})."""
+    corrections, checks, override_checks = {}, {}, {}
     for regime, tm in model_of.items():
-        corrections[regime], chk = check_switch_on_rollouts(
+        corrections[regime], chk, ochk = check_on_rollouts(
             cfg, tm.model, tm.params, tm.correction, regime
         )
-        checks[regime] = chk
+        checks[regime], override_checks[regime] = chk, ochk
         if chk["checked"]:
             echo(
                 f"      {regime}: subgoal switch on {chk['tasks']} calibration rollouts: "
                 f"{chk['switches']} switches, {chk['caught_up']} caught up, "
                 f"{chk['premature']} premature -> {'kept' if chk['kept'] else 'off'}"
             )
-    return corrections, checks
+        if ochk["checked"]:
+            echo(
+                f"      {regime}: override tiers on {ochk['tasks']} calibration rollouts: "
+                f"{ochk['overrides']} overrides, {ochk['fixes']} fixes, {ochk['breaks']} "
+                f"breaks -> {'kept' if ochk['kept'] else 'off'}"
+            )
+    return corrections, checks, override_checks
 
 
 def _evaluate_regimes(cfg, suite, model_of: dict, corrections: dict, echo):
@@ -582,7 +629,7 @@ def run_main_job(
     eps, train_eps, held_eps, cal_eps = _demonstrations(cfg, suite, out, writer, progress, echo)
     models = _train_models(cfg, train_eps, held_eps, cal_eps, out, echo)
     model_of = {r: models["low_data" if r == "low_data" else "main"] for r in cfg.eval.regimes}
-    corrections, switch_checks = _check_switches(cfg, model_of, echo)
+    corrections, switch_checks, override_checks = _check_on_rollouts(cfg, model_of, echo)
     logs, summaries, metric_results, ledgers = _evaluate_regimes(
         cfg, suite, model_of, corrections, echo
     )
@@ -606,6 +653,7 @@ def run_main_job(
         "offline": {name: m.offline for name, m in models.items()},
         "calibration": {name: m.calibration for name, m in models.items()},
         "switch_check": switch_checks,
+        "override_check": override_checks,
         "oracle_demo_success": float(np.mean(eps.success)),
         "wall_seconds": wall,
         "train_trace_counts": {name: m.result.trace_counts for name, m in models.items()},
@@ -620,6 +668,7 @@ def run_main_job(
         wall,
         title=suite.title(cfg),
         switch_checks=switch_checks,
+        override_checks=override_checks,
     )
     result = MainJobResult(
         cfg, models, summaries, metric_results, ledgers, logs, payload, text, wall

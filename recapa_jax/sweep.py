@@ -102,9 +102,12 @@ class SeedContext:
         ckey = (tkey, cfg.correction)
         if ckey not in self.fitted:
             cc, calibration = pipeline.fit_correction(cfg, model, params, d["calibration_eps"])
-            # the sweep evaluates the clean regime: the switch is checked under it
-            cc, check = pipeline.check_switch_on_rollouts(cfg, model, params, cc, "clean")
-            self.fitted[ckey] = (cc, {**calibration, "switch_check": check})
+            # the sweep evaluates the clean regime: the tiers are checked under it
+            cc, check, ocheck = pipeline.check_on_rollouts(cfg, model, params, cc, "clean")
+            self.fitted[ckey] = (
+                cc,
+                {**calibration, "switch_check": check, "override_check": ocheck},
+            )
         cc, calibration = self.fitted[ckey]
         cc = pipeline.resolve_correction(cc, d["train_eps"])
         logs = pipeline.evaluate(cfg, model, params, cc, d["tasks"])

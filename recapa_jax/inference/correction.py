@@ -120,6 +120,10 @@ class CorrectionConfig:
     # of the calibration tasks under each regime's markers (see
     # :func:`recapa_jax.calibration.fit_switch_on_rollouts`)
     switch_rollout_check: bool = True
+    # and keep the fitted override tiers only if their overrides fix significantly more
+    # than they break on those rollouts, within the budget (else their gates go to 0;
+    # :func:`recapa_jax.calibration.fit_overrides_on_rollouts`)
+    override_rollout_check: bool = True
     # > 0: open-loop subgoal schedule (the HIRO baseline): the believed subgoal
     # advances every ``fixed_subgoal_interval`` steps, ignoring completion markers;
     # -1: the same with the interval derived from the run's demonstrations (the mean

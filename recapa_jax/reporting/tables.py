@@ -93,9 +93,11 @@ def main_job_markdown(
     wall: float,
     title: str = "ReCAPA on the MJX household suite",
     switch_checks: dict | None = None,
+    override_checks: dict | None = None,
 ) -> str:
     """The main job's results: per model its offline accuracies and calibration (and
-    per regime the subgoal switch's rollout check, ``switch_checks``); per
+    per regime the rollout checks of the subgoal switch and of the override tiers,
+    ``switch_checks`` and ``override_checks``); per
     regime a table with runs as columns (success rates by template split, family and
     horizon, the paired difference to the plain policy, EPR_k, PAC, the override ledger,
     failure taxonomy)."""
@@ -131,6 +133,14 @@ def main_job_markdown(
                 f"{chk['tasks']} calibration tasks: {chk['switches']} similarity switches, "
                 f"{chk['caught_up']} caught up, {chk['premature']} premature (budget "
                 f"{chk['budget']:.1f}) -> {'kept' if chk['kept'] else 'turned off'}."
+            )
+    for regime, chk in (override_checks or {}).items():
+        if chk.get("checked"):
+            lines.append(
+                f"- Override tiers, regime `{regime}`, on the policy's own rollouts of "
+                f"{chk['tasks']} calibration tasks: {chk['overrides']} overrides, "
+                f"{chk['fixes']} fixes, {chk['breaks']} breaks (budget {chk['budget']:.1f})"
+                f" -> {'kept' if chk['kept'] else 'turned off'}."
             )
     lines.append("")
     lines.append(

@@ -305,6 +305,35 @@ def test_switch_check_turns_a_switch_off_that_only_runs_ahead_of_exact_markers(r
 
 
 @pytest.mark.slow
+def test_override_check_rolls_out_the_correction_and_applies_its_verdict(run_dir):
+    """The override tiers are rolled out as evaluated on the calibration tasks; the
+    ledger's verdict keeps them or sets both gates to 0 (they never override)."""
+    import dataclasses
+    import math
+
+    from recapa_jax import calibration, pipeline
+
+    run = pipeline.load_run(run_dir)
+    cfg = run.config.replace(data=dataclasses.replace(run.config.data, calibration=8))
+    cc = dataclasses.replace(cfg.correction, action_gate=math.inf, trajectory_gate=math.inf)
+    checked, rep = pipeline.check_overrides_on_rollouts(cfg, run.model, run.params, cc, "clean")
+    assert rep["checked"] and rep["tasks"] == 8 and rep["steps"] > 0
+    keep, _ = calibration.fit_overrides_on_rollouts(rep, rep["steps"], cc.calibration_target)
+    assert rep["kept"] == keep
+    want = cc if keep else dataclasses.replace(cc, action_gate=0.0, trajectory_gate=0.0)
+    assert checked == want
+    for off in (
+        dataclasses.replace(cc, calibrate=False),
+        dataclasses.replace(cc, override_rollout_check=False),
+        dataclasses.replace(cc, action_gate=0.0, trajectory_gate=0.0),
+    ):
+        same, rep = pipeline.check_overrides_on_rollouts(cfg, run.model, run.params, off, "clean")
+        assert same == off and rep == {"checked": False}
+    with open(os.path.join(run_dir, "metrics.json")) as f:
+        assert set(json.load(f)["override_check"]) == {"clean"}
+
+
+@pytest.mark.slow
 def test_two_processes_write_the_one_process_figures(run_dir, tmp_path):
     """The main job over two CPU processes on localhost (jax.distributed, gloo): training
     and the evaluation rollouts use both processes' devices, process 0 alone writes the

@@ -206,6 +206,22 @@ def test_the_rollout_check_keeps_a_switch_only_when_it_catches_up():
     assert not keep and rep["switches"] == 0
 
 
+def test_the_rollout_check_keeps_override_tiers_only_when_they_fix_more_than_they_break():
+    # three breaks for every fix, as the household default preset's action tier made on
+    # its own clean evaluation rollouts (seed 0: 57 fixes, 176 breaks)
+    keep, rep = cal.fit_overrides_on_rollouts(
+        {"overrides": 70, "fixes": 7, "breaks": 22}, steps=2400, target=0.01
+    )
+    assert not keep and (rep["fixes"], rep["breaks"], rep["budget"]) == (7, 22, 24.0)
+    keep, rep = cal.fit_overrides_on_rollouts(
+        {"overrides": 60, "fixes": 40, "breaks": 10}, steps=2400, target=0.01
+    )
+    assert keep and rep["kept"] and rep["overrides"] == 60
+    # significant but over the budget (10 > 0.01 x 500)
+    assert not cal.fit_overrides_on_rollouts({"fixes": 40, "breaks": 10}, 500, 0.01)[0]
+    assert not cal.fit_overrides_on_rollouts({}, 100, 0.01)[0]  # never overrode
+
+
 def test_step_scores_has_one_row_per_valid_step():
     from recapa_jax.data.synthetic import SyntheticConfig, make_synthetic_episodes
     from recapa_jax.data.synthetic import model_config_for as for_data
