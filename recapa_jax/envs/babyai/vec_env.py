@@ -21,6 +21,8 @@ episodes in this process.
   error injection replaces the agent's action by a uniform draw among the actions
   with ``acceptable`` False (:func:`inject_wrong_actions`),
 - ``seed`` [N] int64,
+- ``state_changing`` [N, 7] bool (the pickup / drop / toggle that would change the grid
+  here: the ``slip`` regime's candidates, less the acceptable ones),
 - ``subgoal_done`` [N, S] bool (the verifier's completions so far, true, not the
   markers), ``flags`` [N, 5] bool (failure-taxonomy flags raised so far),
   ``failure_tag`` [N] int32 (the primary tag once the episode ended, else -1): the

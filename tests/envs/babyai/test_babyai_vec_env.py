@@ -28,6 +28,7 @@ VIEW_KEYS = {
     "success": ((), np.bool_),
     "oracle_action": ((), np.int32),
     "acceptable": ((7,), np.bool_),
+    "state_changing": ((7,), np.bool_),
     "seed": ((), np.int64),
     "subgoal_done": ((4,), np.bool_),
     "flags": ((5,), np.bool_),
@@ -272,3 +273,33 @@ def test_loud_errors():
     with pytest.raises(ValueError, match="3 seeds for 2 environments"):
         venv.reset([1, 2, 3])
     venv.close()
+
+
+def test_state_changing_actions_by_hand():
+    """The slip regime's candidates: what a pickup, drop or toggle would change, on
+    hand-placed cells in front of the agent."""
+    from minigrid.core.world_object import Ball, Box, Door, Key
+
+    from recapa_jax.envs.babyai import levels
+    from recapa_jax.envs.babyai.episode import state_changing
+
+    env = levels.make_env("BabyAI-GoToRedBallNoDists-v0")
+    env.reset(seed=0)
+    front = tuple(env.front_pos)
+
+    def changing(cell, carrying=None):
+        env.grid.set(*front, cell)
+        env.carrying = carrying
+        out = state_changing(env)
+        assert not out[[obs.LEFT, obs.RIGHT, obs.FORWARD, obs.DONE]].any()
+        return {a for a in (obs.PICKUP, obs.DROP, obs.TOGGLE) if out[a]}
+
+    assert changing(None) == set()  # nothing in front, nothing carried
+    assert changing(None, Key("red")) == {obs.DROP}
+    assert changing(Ball("red")) == {obs.PICKUP}
+    assert changing(Ball("red"), Key("red")) == set()  # hands full, cell full
+    assert changing(Box("red")) == {obs.PICKUP, obs.TOGGLE}  # a box may be carried or opened
+    assert changing(Door("red")) == {obs.TOGGLE}
+    assert changing(Door("red", is_locked=True)) == set()
+    assert changing(Door("red", is_locked=True), Key("blue")) == set()
+    assert changing(Door("red", is_locked=True), Key("red")) == {obs.TOGGLE}
