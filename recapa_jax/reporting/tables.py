@@ -126,22 +126,26 @@ def main_job_markdown(
             )
         else:
             lines.append("  Correction as configured (not calibrated).")
-    for regime, chk in (switch_checks or {}).items():
-        if chk.get("checked"):
-            lines.append(
-                f"- Subgoal switch, regime `{regime}`, on the policy's own rollouts of "
-                f"{chk['tasks']} calibration tasks: {chk['switches']} similarity switches, "
-                f"{chk['caught_up']} caught up, {chk['premature']} premature (budget "
-                f"{chk['budget']:.1f}) -> {'kept' if chk['kept'] else 'turned off'}."
-            )
-    for regime, chk in (override_checks or {}).items():
-        if chk.get("checked"):
-            lines.append(
-                f"- Override tiers, regime `{regime}`, on the policy's own rollouts of "
-                f"{chk['tasks']} calibration tasks: {chk['overrides']} overrides, "
-                f"{chk['fixes']} fixes, {chk['breaks']} breaks (budget {chk['budget']:.1f})"
-                f" -> {'kept' if chk['kept'] else 'turned off'}."
-            )
+    rollout_checks = (
+        (
+            "Subgoal switch",
+            switch_checks,
+            "{switches} similarity switches, {caught_up} caught up, {premature} premature",
+        ),
+        (
+            "Override tiers",
+            override_checks,
+            "{overrides} overrides, {fixes} fixes, {breaks} breaks",
+        ),
+    )
+    for label, by_regime, counts in rollout_checks:
+        for regime, chk in (by_regime or {}).items():
+            if chk.get("checked"):
+                lines.append(
+                    f"- {label}, regime `{regime}`, on the policy's own rollouts of "
+                    f"{chk['tasks']} calibration tasks: {counts.format(**chk)} (budget "
+                    f"{chk['budget']:.1f}) -> {'kept' if chk['kept'] else 'turned off'}."
+                )
     lines.append("")
     lines.append(
         "Cells: estimate [95% CI]; success rates with a bootstrap over tasks, the paired "
