@@ -44,7 +44,6 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from recapa_jax.rollout import (
-    SLIP_STREAM,
     AgentView,
     Perturbation,
     Policy,
@@ -137,9 +136,7 @@ def compile_policy(policy, max_traces: int = 1) -> HostPolicy:
         inject = (jax.random.uniform(k_inj) < pert.inject_prob) | (t == pert.inject_step)
         inject = inject & can & ~done
         executed = jnp.where(inject, _wrong_action(acceptable, can, k_wrong), action)
-        slip, slip_action = forced_slip(
-            pert, key, t, slipped, ~done, changing & ~acceptable, jax.random.fold_in(k, SLIP_STREAM)
-        )
+        slip, slip_action = forced_slip(pert, key, k, t, slipped, ~done, changing & ~acceptable)
         executed = jnp.where(slip, slip_action, executed)
         carry = observe(params, carry, view, executed)
         if isinstance(extras, dict) and "decision_actions" in extras:

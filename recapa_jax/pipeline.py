@@ -33,7 +33,7 @@ from recapa_jax.metrics.estimators.bootstrap import paired_difference_ci, rate_c
 from recapa_jax.models.recapa import Recapa
 from recapa_jax.reporting import plots
 from recapa_jax.reporting.seeds import run_arrays, seeds_report
-from recapa_jax.reporting.tables import main_job_markdown
+from recapa_jax.reporting.tables import fmt, main_job_markdown
 from recapa_jax.summaries import override_ledger, step_table
 from recapa_jax.train.loop import TrainResult, load_checkpoint, resolve_epochs, train
 from recapa_jax.train.offline import offline_accuracies
@@ -123,6 +123,15 @@ def fit_correction(cfg: ExperimentConfig, model, params, calibration_episodes):
     return fitted, {"calibrated": True, **report}
 
 
+def _calibration_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
+    """The policy with ``cc`` rolled out on the calibration tasks under ``regime``'s
+    perturbation (the rollout checks' data)."""
+    suite = suites.get(cfg.suite)
+    tasks = suite.calibration_tasks(cfg)
+    pert = suite.perturbation_of(cfg, regime)
+    return evaluate(cfg, model, params, cc, tasks, local_mesh(len(tasks)), pert)
+
+
 def check_switch_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
     """The fitted subgoal switch kept or turned off for ``regime`` by the policy's own
     rollouts of the calibration tasks under that regime's perturbation (the subgoal tier
@@ -139,15 +148,12 @@ def check_switch_on_rollouts(cfg: ExperimentConfig, model, params, cc: Correctio
         and cc.fixed_subgoal_interval == 0
     ):
         return cc, {"checked": False}
-    suite = suites.get(cfg.suite)
-    tasks = suite.calibration_tasks(cfg)
-    pert = suite.perturbation_of(cfg, regime)
-    logs = evaluate(cfg, model, params, cc.tiers("subgoal"), tasks, local_mesh(len(tasks)), pert)
+    logs = _calibration_rollouts(cfg, model, params, cc.tiers("subgoal"), regime)
     ledger = override_ledger(logs).get("subgoal", {})
     keep, report = fit_switch_on_rollouts(
         ledger, int(np.asarray(logs.valid).sum()), cc.calibration_target
     )
-    report = {"checked": True, "regime": regime, "tasks": int(len(tasks)), **report}
+    report = {"checked": True, "regime": regime, "tasks": int(len(logs.success)), **report}
     return (cc if keep else dataclasses.replace(cc, switch_threshold=-math.inf)), report
 
 
@@ -169,16 +175,13 @@ def check_overrides_on_rollouts(cfg: ExperimentConfig, model, params, cc: Correc
         and cc.fixed_subgoal_interval == 0
     ):
         return cc, {"checked": False}
-    suite = suites.get(cfg.suite)
-    tasks = suite.calibration_tasks(cfg)
-    pert = suite.perturbation_of(cfg, regime)
-    logs = evaluate(cfg, model, params, cc, tasks, local_mesh(len(tasks)), pert)
+    logs = _calibration_rollouts(cfg, model, params, cc, regime)
     keep, report = fit_overrides_on_rollouts(
         override_ledger(logs).get("all_tiers", {}),
         int(np.asarray(logs.valid).sum()),
         cc.calibration_target,
     )
-    report = {"checked": True, "regime": regime, "tasks": int(len(tasks)), **report}
+    report = {"checked": True, "regime": regime, "tasks": int(len(logs.success)), **report}
     return (cc if keep else dataclasses.replace(cc, action_gate=0.0, trajectory_gate=0.0)), report
 
 
@@ -554,11 +557,7 @@ def _evaluate_regimes(cfg, suite, model_of: dict, corrections: dict, echo):
                     lg, name, cfg.seed + i, cfg.eval.resamples
                 )
             slip = summaries[regime][name].get("slip")
-            after = (
-                ""
-                if slip is None
-                else (f", {slip['slipped']} slipped, recovery {slip['recovery']['value'] or 0:.3f}")
-            )
+            after = f", {slip['slipped']} slipped, recovery {fmt(slip['recovery'])}" if slip else ""
             echo(
                 f"      {regime:>9} {name}: success "
                 f"{summaries[regime][name]['overall']['value']:.3f}{after} "

@@ -152,11 +152,11 @@ class Perturbation:
       otherwise at once. (The paper's premise: an imperfect LLM planner.) A subgoal that
       is undone clears its marker.
     - ``slip_window`` >= 1: exactly one *slip* per episode, a wrong action that changes
-      the world (the environment's ``slip_candidates``: a state-changing action the
-      oracle does not accept), forced at a step drawn uniformly from 1..``slip_window``,
-      or at the first later step where such an action exists (marked ``injected``;
-      0 = never). The draw is the episode's own: every arm of a comparison slips at the
-      same step of the same task.
+      the world (a state-changing action the oracle does not accept: the household env's
+      ``state_changing_actions``, BabyAI's ``state_changing`` view field), forced at a
+      step drawn uniformly from 1..``slip_window``, or at the first later step where such
+      an action exists (marked ``injected``; 0 = never). The draw is the episode's own:
+      every arm of a comparison slips at the same step of the same task.
     """
 
     inject_prob: float = 0.0
@@ -191,25 +191,26 @@ class Perturbation:
         )
 
 
-def forced_slip(pert: Perturbation, episode_key, t, slipped, running, candidates, key):
+# a stream of its own: the slip's draws leave every other draw of the episode as it was
+_SLIP_STREAM = 0x511
+
+
+def forced_slip(pert: Perturbation, episode_key, step_key, t, slipped, running, candidates):
     """The episode's one slip (:class:`Perturbation`, ``slip_window``) at step ``t``.
 
     ``candidates`` [A] bool are the wrong, state-changing actions of this state;
     ``slipped`` whether the episode has slipped already. -> (slip [] bool, action []
-    int32: a uniform draw among the candidates). The slip is due from a step drawn
-    from ``episode_key`` alone (uniform in 1..slip_window), so it is the same for every
-    policy rolled out on the task."""
+    int32: a uniform draw among the candidates, from ``step_key``). The slip is due from
+    a step drawn from ``episode_key`` alone (uniform in 1..slip_window), so it is the
+    same for every policy rolled out on the task."""
     window = jnp.maximum(pert.slip_window, 1)
-    due = jax.random.randint(jax.random.fold_in(episode_key, SLIP_STREAM), (), 1, window + 1)
+    due = jax.random.randint(jax.random.fold_in(episode_key, _SLIP_STREAM), (), 1, window + 1)
     any_c = candidates.any()
     slip = (pert.slip_window > 0) & (t >= due) & ~slipped & running & any_c
     p = jnp.where(any_c, candidates.astype(jnp.float32), 1.0)
-    action = jax.random.choice(key, candidates.shape[-1], p=p / p.sum()).astype(jnp.int32)
+    k = jax.random.fold_in(step_key, _SLIP_STREAM)
+    action = jax.random.choice(k, candidates.shape[-1], p=p / p.sum()).astype(jnp.int32)
     return slip, action
-
-
-# a stream of its own: the slip's draws leave every other draw of the episode as it was
-SLIP_STREAM = 0x511
 
 
 _NO_REPORT, _DROPPED = -1, -2
@@ -303,9 +304,7 @@ def _episode_fn(env, pol: Policy, num_steps: int, view_fn: Callable[..., AgentVi
                 lambda: env.state_changing_actions(state) & ~acceptable,
                 lambda: jnp.zeros_like(acceptable),
             )
-            slip, slip_action = forced_slip(
-                pert, key, t, slipped, running, candidates, jax.random.fold_in(k, SLIP_STREAM)
-            )
+            slip, slip_action = forced_slip(pert, key, k, t, slipped, running, candidates)
             executed = jnp.where(slip, slip_action, executed)
             inject, slipped = inject | slip, slipped | slip
             new_state = env.step(state, executed)
