@@ -47,16 +47,20 @@ NEVER = 0.0  # a gate that never opens (p_top1 < 0 is false)
 
 
 # ---- per-step scores on expert episodes -------------------------------------------------
-def step_scores(params, model, episodes, cc: CorrectionConfig, chunk: int = 256) -> dict:
+def step_scores(
+    params, model, episodes, cc: CorrectionConfig, chunk: int = 256, with_state: bool = False
+) -> dict:
     """Every calibration step scored as the tiers score it at inference.
 
     The windows are the expert's, the subgoal the true one (exact markers). Returns NumPy
     arrays over the M valid steps: ``cands [M, K]`` (top-K by logit), ``logits [M, K]``
-    (theirs), ``p_top1 [M]``,
-    ``sim [M, K]`` (action tier), ``traj [M, K]`` (trajectory tier; zeros without the
-    level), ``expert [M]``, ``sub_sims [M, S]`` (subgoal tier, the window ending at t with
-    a_t unknown in the model's ``subgoal_window_mode``), ``subgoal [M]``, ``num_subgoals
-    [M]``, ``episode [M]``, ``step [M]``.
+    (theirs), ``p_top1 [M]``, ``sim [M, K]`` (action tier: ``cc.action_score``'s score),
+    ``traj [M, K]`` (trajectory tier; zeros without the level), ``expert [M]`` (the
+    episodes' actions), ``sub_sims [M, S]`` (subgoal tier, the window ending at t with a_t
+    unknown in the model's ``subgoal_window_mode``), ``subgoal [M]``, ``num_subgoals
+    [M]``, ``episode [M]``, ``step [M]``; with ``with_state`` also what the action head
+    reads (:func:`recapa_jax.models.recapa.policy_state`: ``feature``, ``prompt_pooled``,
+    ``goal_pooled`` [M, d]).
     """
     m = rm.as_model(model)
     cfg = m.config
@@ -75,12 +79,17 @@ def step_scores(params, model, episodes, cc: CorrectionConfig, chunk: int = 256)
         rows = jnp.arange(ep.shape[0])
         goal = b.subgoal_tokens[rows, b.subgoal_index]
         h = None if mem is None else mem[ep, t]
-        logits = rm.action_logits(params, m, b.action, b.prompt_tokens, goal, h)
+        state = rm.policy_state(params, m, b.action, b.prompt_tokens, goal, h)
+        logits = rm.head_logits(params, m, *state)
         top_l, cands = jax.lax.top_k(logits, k)
         p_top1 = jax.nn.softmax(logits, -1)[rows, cands[:, 0]]
         text = rm.subgoal_text_embeddings(params, m, b.subgoal_tokens)  # [B, S, d]
         out = {"cands": cands, "logits": top_l, "p_top1": p_top1, "expert": b.label}
-        if can_predict:
+        if with_state:
+            out.update(zip(("feature", "prompt_pooled", "goal_pooled"), state, strict=True))
+        if cc.action_score == "forward":  # as the policy scores them (inference.policy)
+            out["sim"] = rm.forward_progress(params, m, *state, cands)
+        elif can_predict:
             z_hat = rm.predict_subgoal(params, m, b.action, cands, b.prompt_tokens)  # [B, K, d]
             out["sim"] = jnp.einsum("bkd,bd->bk", z_hat, text[rows, b.subgoal_index])
         else:
@@ -376,7 +385,7 @@ def calibrate(
     s = step_scores(params, model, episodes, cc)
     fitted, report = {}, {"target": target, "steps": int(len(s["expert"]))}
     cfg = rm.as_model(model).config
-    can_predict = ("action", "subgoal") in cfg.prediction_pairs
+    can_predict = ("action", "subgoal") in cfg.prediction_pairs or cc.action_score == "forward"
     if can_predict:
         f, r = fit_action_tier(s, cc, target)
         fitted.update(f)

@@ -187,6 +187,14 @@ class ExperimentConfig:
                 f"suite {self.suite!r} needs an env section of type "
                 f"{ENV_CONFIGS[self.suite].__name__}, got {type(self.env).__name__}"
             )
+        forward = self.correction.action_score == "forward"
+        if (forward or self.train.forward_tasks) and not (
+            self.model.forward_head and self.train.forward_tasks
+        ):
+            raise ValueError(
+                "the forward scores need model.forward_head=true and train.forward_tasks > 0 "
+                "(the variant 'forward_scores' sets them with correction.action_score=forward)"
+            )
 
     def replace(self, **changes) -> ExperimentConfig:
         return dataclasses.replace(self, **changes)

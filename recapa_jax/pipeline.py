@@ -35,6 +35,7 @@ from recapa_jax.reporting import plots
 from recapa_jax.reporting.seeds import run_arrays, seeds_report
 from recapa_jax.reporting.tables import fmt, main_job_markdown
 from recapa_jax.summaries import override_ledger, step_table
+from recapa_jax.train.forward import fit_forward_head
 from recapa_jax.train.loop import TrainResult, load_checkpoint, resolve_epochs, train
 from recapa_jax.train.offline import offline_accuracies
 from recapa_jax.train.sharding import barrier, make_mesh, process_rows, to_host
@@ -203,7 +204,8 @@ def train_model(
     """Stage 1 + stage 2 on ``train_episodes`` (less the validation episodes of
     :func:`validation_split`, when ``train.val_fraction`` > 0: stage 2 then stops early
     and returns its best parameters) with the suite's hard negatives, then the on-policy
-    fine-tuning of the scores when ``train.on_policy_rounds`` > 0 (every caller, the main
+    fine-tuning of the scores when ``train.on_policy_rounds`` > 0 and the forward head's
+    fit when ``train.forward_tasks`` > 0 (every caller, the main
     job and the ablation sweep alike, gets the same model for a config); an existing
     checkpoint under ``workdir`` is resumed (after checking its config). The result's
     ``progress`` is stage 2's (steps, epochs, validation curve)."""
@@ -213,6 +215,8 @@ def train_model(
     result = train(cfg.training(), fit_eps, neg_fn=suite.neg_fn, workdir=workdir, val_fn=val_fn)
     if cfg.train.on_policy_rounds:
         result = on_policy_finetune(cfg, result, fit_eps, workdir, echo)
+    if cfg.train.forward_tasks:
+        result = fit_forward(cfg, result, echo)
     if jax.process_count() > 1:  # sharded over every process: this process's own copy
         result.state = result.state.replace(params=to_host(result.params))
     return result
@@ -429,6 +433,45 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
             initial_params=result.params,
         )
     return dataclasses.replace(result, progress=progress)
+
+
+def _num(v) -> str:
+    return "n/a" if v is None else f"{v:.3f}"
+
+
+def fit_forward(cfg, result: TrainResult, echo) -> TrainResult:
+    """Beyond the paper: the forward head fitted on executed counterfactuals of the
+    plain policy's rollouts of ``train.forward_tasks`` fresh training tasks
+    (:func:`recapa_jax.suites.household.counterfactual_data`,
+    :func:`recapa_jax.train.forward.fit_forward_head`); the rest of the model is kept.
+    The fit's report is ``result.forward``."""
+    suite = suites.get(cfg.suite)
+    if not hasattr(suite, "counterfactual_data"):
+        raise UsageError(
+            f"train.forward_tasks={cfg.train.forward_tasks}: the {cfg.suite} suite cannot "
+            "branch candidate actions yet (set it to 0)"
+        )
+    t0 = time.time()
+    scores, labels = suite.counterfactual_data(
+        cfg, result.model, result.params, cfg.correction, progress=cfg.train.progress
+    )
+    params, report = fit_forward_head(
+        result.params, result.model, scores, labels, cfg.train.forward_steps, seed=cfg.train.seed
+    )
+    report.update(
+        tasks=cfg.train.forward_tasks,
+        top1_matches_rollout=labels["top1_matches_rollout"],
+        seconds=round(time.time() - t0, 1),
+    )
+    echo(
+        f"      forward head: {report['states']} visited states x {report['candidates']} "
+        f"candidates branched ({report['seconds']:.0f} s); held-out BCE "
+        f"{report['held_out_bce']:.3f} (base rate {report['held_out_bce_base_rate']:.3f}); "
+        f"AUROC of 'top-1 wrong': forward {_num(report['auroc_top1_wrong_forward'])}, "
+        f"logit margin {_num(report['auroc_top1_wrong_logit_margin'])}"
+    )
+    result.state = result.state.replace(params=params)
+    return dataclasses.replace(result, forward=report)
 
 
 def _echo_trained(echo, name: str, offline: dict, progress, report: dict) -> None:
@@ -650,6 +693,7 @@ def run_main_job(
         },
         "pac_by_task_length": _pac_by_task_length(cfg, logs[cfg.eval.regimes[0]]),
         "offline": {name: m.offline for name, m in models.items()},
+        "forward": {name: m.result.forward for name, m in models.items()},
         "calibration": {name: m.calibration for name, m in models.items()},
         "switch_check": switch_checks,
         "override_check": override_checks,

@@ -72,6 +72,17 @@ def _correction_off(c):
     return c.replace(correction=c.correction.off())
 
 
+def _forward_scores(c):
+    """Beyond the paper: the action tier scores its candidates by the forward head's
+    predicted progress, fitted on executed counterfactuals of the policy's own rollouts
+    (train.forward_tasks fresh training tasks)."""
+    return c.replace(
+        model=dataclasses.replace(c.model, forward_head=True),
+        train=dataclasses.replace(c.train, forward_tasks=c.train.forward_tasks or 192),
+        correction=dataclasses.replace(c.correction, action_score="forward"),
+    )
+
+
 def _hiro(c):
     """HIRO: subgoals advance every N steps, open loop; the action and trajectory tiers
     and the subgoal tier's learned switch are off, completion markers are ignored."""
@@ -190,6 +201,13 @@ _ROWS = (
         "Scores fine-tuned on the policy's own states (beyond paper)",
         "correction",
         _train(on_policy_rounds=1),
+        paper=False,
+    ),
+    V(
+        "forward_scores",
+        "Action tier scored by predicted progress, fitted on executed counterfactuals",
+        "correction",
+        _forward_scores,
         paper=False,
     ),
     V("correction_full", "ReCAPA with every fix", "correction", _keep),

@@ -12,7 +12,8 @@ top-1's own score by ``margin``, not just pass an absolute threshold.
 
 - **Action tier** (:func:`action_tier`): candidate k of the top-K (by logit) is accepted
   if its predicted subgoal representation is similar enough to the current subgoal's
-  text (``sim_k > threshold``; for k > 0 also ``sim_k - sim_0 > margin``, ``p_top1 <
+  text (or, with ``action_score="forward"``, its predicted progress is high enough:
+  ``sim_k > threshold``; for k > 0 also ``sim_k - sim_0 > margin``, ``p_top1 <
   gate``); the first accepted in logit order wins. If none passes, the threshold is
   relaxed by ``relax_step`` up to ``retries`` times, then the top-1 is taken.
 - **Subgoal tier** (:func:`subgoal_switch`): the believed subgoal advances when the
@@ -46,6 +47,10 @@ TIER_PLAIN, TIER_ACTION, TIER_ACTION_FALLBACK, TIER_TRAJECTORY, TIER_TRAJECTORY_
 TIER_NAMES = ("plain", "action", "action_fallback", "trajectory", "trajectory_fallback")
 TIER_SETTINGS = ("off", "action", "subgoal", "trajectory", "all")
 FALLBACKS = ("combined", "action_tier")
+# what the action tier scores each candidate by: the paper's similarity of its predicted
+# subgoal representation to the current subgoal's text, or (beyond the paper) the forward
+# head's predicted progress (ModelConfig.forward_head, fitted on executed counterfactuals)
+ACTION_SCORES = ("subgoal", "forward")
 # CorrectionConfig.fixed_subgoal_interval's "HIRO's interval, from the run's
 # demonstrations" (the mean expert steps per subgoal), resolved by the pipeline
 HIRO_FROM_DATA = -1
@@ -96,7 +101,8 @@ class CorrectionConfig:
     traced_tiers: bool = True
     top_k: int = 5
     retries: int = 3
-    # action tier
+    # action tier (ACTION_SCORES)
+    action_score: str = "subgoal"
     action_threshold: float = 0.6
     relax_step: float = 0.15
     action_gate: float = math.inf
@@ -145,6 +151,10 @@ class CorrectionConfig:
             raise ValueError(
                 f"action_gate and trajectory_gate must be >= 0 (inf = no gate, 0 = the tier "
                 f"never overrides), got {self.action_gate}, {self.trajectory_gate}"
+            )
+        if self.action_score not in ACTION_SCORES:
+            raise ValueError(
+                f"action_score must be one of {ACTION_SCORES}, got {self.action_score!r}"
             )
         if self.trajectory_fallback not in FALLBACKS:
             raise ValueError(

@@ -117,6 +117,7 @@ class _Static(NamedTuple):
     has_sub: bool
     has_traj: bool
     can_predict: bool
+    forward: bool  # the action tier scores by the forward head (action_score="forward")
     use_action: bool  # the tier is compiled in (traced switches: selected per call)
     use_sub: bool
     use_traj: bool
@@ -131,6 +132,12 @@ def _static(model, cc: corr.CorrectionConfig) -> _Static:
     cfg = m.config
     has_sub, has_traj = "subgoal" in cfg.hpcc_levels, "trajectory" in cfg.hpcc_levels
     can_predict = ("action", "subgoal") in cfg.prediction_pairs
+    forward = cc.action_score == "forward"
+    if forward and not cfg.forward_head:
+        raise ValueError(
+            'correction.action_score="forward" needs a model with a forward head '
+            "(model.forward_head=true, fitted by train.forward_tasks > 0)"
+        )
     traced = cc.traced_tiers
     if cc.fixed_subgoal_interval < 0:
         raise ValueError(
@@ -144,7 +151,8 @@ def _static(model, cc: corr.CorrectionConfig) -> _Static:
         has_sub=has_sub,
         has_traj=has_traj,
         can_predict=can_predict,
-        use_action=(traced or cc.use_action_tier) and can_predict,
+        forward=forward,
+        use_action=(traced or cc.use_action_tier) and (can_predict or forward),
         use_sub=(traced or cc.use_subgoal_tier) and has_sub,
         use_traj=(traced or cc.use_trajectory_tier) and has_traj,
     )
@@ -198,14 +206,20 @@ def _plan_position(st: _Static, params, kn, c: PolicyCarry, view, sub_win) -> _P
     return _Plan(believed, count, by_planner, by_sim, reverted, sims[believed])
 
 
-def _choose(st: _Static, params, kn, c, win, traj_win, cands, top_logits, p_top1, believed):
+def _choose(
+    st: _Static, params, kn, c, win, traj_win, feature, goal, cands, top_logits, p_top1, believed
+):
     """The action and trajectory tiers (:func:`~recapa_jax.inference.correction.correct`,
     the rule the calibration fits) on the candidates' scores: the similarity of each
-    one's predicted subgoal to the believed one, and -S_eps(mu(candidate), nu).
+    one's predicted subgoal to the believed one (or its forward progress from the policy
+    ``feature`` and the believed subgoal's pooled text ``goal``), and
+    -S_eps(mu(candidate), nu).
     -> (index, ref, tier, retries, sim_k [K], scores [K] (0 when the tier is off))."""
     cc, k = st.cc, st.k
     sim_k, scores = jnp.zeros(k), jnp.zeros(k)
-    if st.can_predict:
+    if st.forward:
+        sim_k = rm.forward_progress(params, st.m, feature, c.prompt_pooled, goal, cands)
+    elif st.can_predict:
         z_hat = rm.candidate_subgoal_predictions(params, st.m, win, cands)  # [K, d]
         sim_k = z_hat @ c.sub_text[believed]
     act_on = st.on(kn.use_action_tier, cc.use_action_tier) & st.use_action
@@ -256,14 +270,25 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
         goal = c.sub_pooled[plan.believed]
         memory = c.memory
         if memory is not None:  # the candidates a_t all share the memory after step t
-            memory, h = rm.memory_step(params, m, memory, emb["action"])
-            logits = rm.memory_logits(params, m, h, c.prompt_pooled, goal)
+            memory, feature = rm.memory_step(params, m, memory, emb["action"])
         else:
-            logits = rm.policy_logits(params, m, win, c.prompt_pooled, goal)
+            feature = rm.policy_feature(params, m, win)
+        logits = rm.head_logits(params, m, feature, c.prompt_pooled, goal)
         top_logits, cands = jax.lax.top_k(logits, st.k)
         p_top1 = jax.nn.softmax(logits)[cands[0]]
         index, ref, tier, retries, sim_k, scores = _choose(
-            st, params, kn, c, win, traj_win, cands, top_logits, p_top1, plan.believed
+            st,
+            params,
+            kn,
+            c,
+            win,
+            traj_win,
+            feature,
+            goal,
+            cands,
+            top_logits,
+            p_top1,
+            plan.believed,
         )
         action = cands[index]
         extras = {

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 from recapa_jax.models.config import ModelConfig
@@ -22,3 +23,25 @@ class ActionHead(nn.Module):
         if task is not None:
             h = jnp.concatenate([h, task.astype(jnp.float32)], axis=-1)
         return MLP(cfg.head_hidden, cfg.num_actions, 2, name="mlp")(h)
+
+
+class ForwardHead(nn.Module):
+    """Beyond the paper: what a candidate action leads to. h [..., d] (the action head's
+    policy feature), task [..., 2d] | None, candidates [..., K] int32 -> logits [..., K,
+    H] of "the current subgoal is complete within h + 1 steps of taking the candidate
+    (the expert acting after it)", h < H = ``forward_horizon``. It reads the policy's
+    features without training them (fitted on executed counterfactuals after stage 2)."""
+
+    config: ModelConfig
+
+    @nn.compact
+    def __call__(self, h, task, candidates):
+        cfg = self.config
+        h = nn.LayerNorm(name="norm")(jax.lax.stop_gradient(h.astype(jnp.float32)))
+        if task is not None:
+            h = jnp.concatenate([h, jax.lax.stop_gradient(task.astype(jnp.float32))], -1)
+        a = nn.Embed(cfg.num_actions + 1, cfg.d_model, name="action")(candidates)  # [..., K, d]
+        x = jnp.concatenate(
+            [jnp.broadcast_to(h[..., None, :], (*a.shape[:-1], h.shape[-1])), a], -1
+        )
+        return MLP(cfg.head_hidden, cfg.forward_horizon, 2, name="mlp")(x)

@@ -40,6 +40,7 @@ MODULE_NAMES = (
     "trajectory_encoder",
     "step_features",
     "memory",
+    "forward_head",
 )
 
 # Parameter groups by level, for "Frozen Traj-Level" and the Separate-* stage orders.
@@ -57,8 +58,9 @@ PARAM_GROUPS = {
     "trajectory": ("trajectory_encoder",),
 }
 
-# Modules never trained (stage_frozen adds them to every stage's frozen set).
-ALWAYS_FROZEN = ("prompt_token_encoder",)
+# Modules the two stages never train (stage_frozen adds them to every stage's frozen
+# set): the forward head is fitted afterwards, on executed counterfactuals
+ALWAYS_FROZEN = ("prompt_token_encoder", "forward_head")
 
 TEXT_ENCODERS = ("transformer", "bag")
 OBS_ENCODERS = ("mlp", "babyai_grid")
@@ -167,6 +169,11 @@ class ModelConfig:
     use_trajectory_level: bool = True
     flat_head: bool = False
     stop_gradient_between_levels: bool = False
+    # beyond the paper: a forward head predicting, per candidate action, whether the
+    # current subgoal completes within 1..forward_horizon steps of taking it (then the
+    # expert); fitted after training on executed counterfactuals (train/forward.py)
+    forward_head: bool = False
+    forward_horizon: int = 6
     # compute dtype of activations (params stay float32)
     dtype: str = "float32"
 
@@ -259,6 +266,8 @@ class ModelConfig:
             names.append("step_features")
         if self.memory != "none":
             names.append("memory")
+        if self.forward_head:
+            names.append("forward_head")
         if self.prompt_tokens == "frozen" and "trajectory" in self.hpcc_levels:
             names.append("prompt_token_encoder")
         for src, _ in self.prediction_pairs:

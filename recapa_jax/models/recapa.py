@@ -26,7 +26,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from recapa_jax.models.action_head import ActionHead
+from recapa_jax.models.action_head import ActionHead, ForwardHead
 from recapa_jax.models.config import ModelConfig
 from recapa_jax.models.level_encoders import ActionLevelEncoder, LevelOutput, WindowEncoder
 from recapa_jax.models.memory import EpisodeMemory
@@ -62,6 +62,8 @@ class Recapa(nn.Module):
             self.step_features = make_obs_encoder(cfg)
         if cfg.memory != "none":
             self.memory = EpisodeMemory(cfg)
+        if cfg.forward_head:
+            self.forward_head = ForwardHead(cfg)
         levels = cfg.hpcc_levels
         if "subgoal" in levels:
             self.subgoal_encoder = WindowEncoder(cfg, cfg.subgoal_window_len, cfg.subgoal_layers)
@@ -182,6 +184,15 @@ class Recapa(nn.Module):
             raise ValueError("condition_on_task=True: the action head needs the task feature")
         return self.action_head(policy_feature, task if self.config.condition_on_task else None)
 
+    def forward_logits(self, policy_feature, task, candidates):
+        """policy_feature [..., d], task [..., 2d] | None, candidates [..., K] ->
+        :class:`~recapa_jax.models.action_head.ForwardHead` logits [..., K, H]."""
+        if not self.config.forward_head:
+            raise ValueError("ModelConfig.forward_head=False: this model has no forward head")
+        return self.forward_head(
+            policy_feature, task if self.config.condition_on_task else None, candidates
+        )
+
     def sequence_logits(self, seq, deterministic: bool = True):
         """Logits at every step of packed episode rows (``ModelConfig.memory``):
         :class:`~recapa_jax.data.sequences.SequenceBatch` [Br, R] -> [Br, R, A]."""
@@ -223,7 +234,10 @@ class Recapa(nn.Module):
         if cfg.memory != "none":
             b = batch.label.shape[0]
             self.memory.sequence(jnp.zeros((b, 1, cfg.d_model)), jnp.ones((b, 1), bool))
-        _ = self.logits(out["action"].policy, self.task_feature(text.pooled, text.pooled))
+        task = self.task_feature(text.pooled, text.pooled)
+        _ = self.logits(out["action"].policy, task)
+        if cfg.forward_head:
+            self.forward_logits(out["action"].policy, task, batch.label[..., None])
         for lv in ("subgoal", "trajectory"):
             if lv in cfg.hpcc_levels:
                 out[lv] = self.encode(lv, getattr(batch, lv), cond=cond)
@@ -448,22 +462,32 @@ def action_logits(
     memory after step t (:func:`episode_memory`), required under ``ModelConfig.memory``
     (then the window is not read). Returns [..., A].
     """
+    return head_logits(
+        params, model, *policy_state(params, model, window, prompt_tokens, subgoal_tokens, memory)
+    )
+
+
+def policy_state(
+    params, model, window: Window, prompt_tokens=None, subgoal_tokens=None, memory=None
+):
+    """What the action head reads at step t (arguments: :func:`action_logits`) ->
+    (policy feature [..., d], prompt_pooled [..., d] | None, goal_pooled [..., d] | None):
+    the episode memory or the action encoder's feature, and the pooled task texts."""
     m = as_model(model)
-    if m.config.memory != "none":
-        if memory is None:
-            raise ValueError("ModelConfig.memory: action_logits needs the episode memory")
-        p, g = text_pooled(params, m, prompt_tokens), text_pooled(params, m, subgoal_tokens)
-        return memory_logits(params, m, memory, p, g)
     p = g = None
-    if m.config.condition_on_task:
+    if m.config.condition_on_task or m.config.memory != "none":
         if prompt_tokens is None or subgoal_tokens is None:
             raise ValueError(
-                "condition_on_task=True: action_logits needs prompt_tokens and "
+                "the action head reads the task: action_logits needs prompt_tokens and "
                 "subgoal_tokens (the current subgoal's text)"
             )
         p, g = text_pooled(params, m, prompt_tokens), text_pooled(params, m, subgoal_tokens)
+    if m.config.memory != "none":
+        if memory is None:
+            raise ValueError("ModelConfig.memory: action_logits needs the episode memory")
+        return memory, p, g
     emb = embed_window(params, m, "action", window, prompt_tokens)
-    return policy_logits(params, m, emb, p, g)
+    return policy_feature(params, m, emb), p, g
 
 
 def predict_subgoal(
@@ -571,18 +595,55 @@ def text_pooled(params, model, tokens: jnp.ndarray) -> jnp.ndarray:
     return _apply(params, model, lambda m, t: m.encode_text(t).pooled, tokens)
 
 
+def policy_feature(params, model, action_emb: Window) -> jnp.ndarray:
+    """The action encoder's policy feature [..., d] of a carried action-level window
+    [..., Wa] (``obs`` = that level's embeddings)."""
+    return _apply(
+        params, model, lambda m, w: m.encode("action", w, obs_emb=w.obs).policy, action_emb
+    )
+
+
 def policy_logits(
     params, model, action_emb: Window, prompt_pooled=None, goal_pooled=None
 ) -> jnp.ndarray:
     """:func:`action_logits` from carried encodings: action_emb the action-level window
     [..., Wa] whose ``obs`` are that level's embeddings [..., Wa, d]; prompt_pooled and
     goal_pooled [..., d] from :func:`text_pooled`. -> logits [..., A]."""
+    feature = policy_feature(params, model, action_emb)
+    return head_logits(params, model, feature, prompt_pooled, goal_pooled)
 
-    def f(m, w, p, g):
+
+def head_logits(params, model, feature, prompt_pooled=None, goal_pooled=None) -> jnp.ndarray:
+    """The action head on a policy feature [..., d] (the action encoder's or the episode
+    memory's) with prompt_pooled and goal_pooled [..., d] (:func:`text_pooled`) -> logits
+    [..., A]."""
+
+    def f(m, h, p, g):
+        return m.logits(h, m.task_feature(p, g) if m.config.condition_on_task else None)
+
+    return _apply(params, model, f, feature, prompt_pooled, goal_pooled)
+
+
+def forward_logits(params, model, feature, prompt_pooled, goal_pooled, candidates) -> jnp.ndarray:
+    """The forward head (``ModelConfig.forward_head``) on :func:`policy_state`'s output:
+    candidates [..., K] -> logits [..., K, H] of "the current subgoal is complete within
+    h + 1 steps of taking the candidate"."""
+
+    def f(m, h, p, g, c):
         task = m.task_feature(p, g) if m.config.condition_on_task else None
-        return m.logits(m.encode("action", w, obs_emb=w.obs).policy, task)
+        return m.forward_logits(h, task, c)
 
-    return _apply(params, model, f, action_emb, prompt_pooled, goal_pooled)
+    return _apply(
+        params, model, f, feature, prompt_pooled, goal_pooled, candidates.astype(jnp.int32)
+    )
+
+
+def forward_progress(params, model, feature, prompt_pooled, goal_pooled, candidates) -> jnp.ndarray:
+    """The action tier's forward score (``CorrectionConfig.action_score="forward"``):
+    the mean over h of the predicted completion probabilities, [..., K] in [0, 1]
+    (H + 1 minus the expected capped steps to completion, over H)."""
+    logits = forward_logits(params, model, feature, prompt_pooled, goal_pooled, candidates)
+    return jax.nn.sigmoid(logits).mean(-1)
 
 
 def candidate_subgoal_predictions(params, model, action_emb: Window, candidates) -> jnp.ndarray:
@@ -640,16 +701,6 @@ def memory_step(params, model, state, obs_emb):
     """One memory step (the rollout): state (c, h) [..., d], obs_emb [..., d] (the action
     level's step embedding) -> (new state, memory h_t [..., d])."""
     return _apply(params, model, lambda m, s, o: m.memory.step(s, o), state, obs_emb)
-
-
-def memory_logits(params, model, memory, prompt_pooled=None, goal_pooled=None) -> jnp.ndarray:
-    """The action head on the episode memory: memory [..., d], prompt_pooled and
-    goal_pooled [..., d] (:func:`text_pooled`) -> logits [..., A]."""
-
-    def f(m, h, p, g):
-        return m.logits(h, m.task_feature(p, g) if m.config.condition_on_task else None)
-
-    return _apply(params, model, f, memory, prompt_pooled, goal_pooled)
 
 
 @functools.lru_cache(maxsize=16)

@@ -17,11 +17,14 @@ import numpy as np
 
 from recapa_jax import envs, rollout
 from recapa_jax.baselines import ppo as P
+from recapa_jax.calibration import step_scores
 from recapa_jax.data import demos as demos_lib
+from recapa_jax.data.counterfactuals import counterfactual_labels
 from recapa_jax.data.negatives import make_hard_negatives
 from recapa_jax.envs import tasks
 from recapa_jax.inference import make_policy
 from recapa_jax.inference.policy import policy_params
+from recapa_jax.models import recapa as rm
 from recapa_jax.suites import regimes
 from recapa_jax.summaries import success_summary
 
@@ -203,3 +206,42 @@ def on_policy_episodes(cfg, model, params, correction, num: int, round_: int = 0
     eps = demos_lib.logs_to_episodes(logs)
     labels = np.where(logs.valid, logs.oracle_action, logs.executed).astype(np.int32)
     return eps.replace(labels=labels)
+
+
+def counterfactual_data(cfg, model, params, correction, progress: bool = True):
+    """The forward head's data (``train.forward_tasks``): the plain policy rolled out on
+    fresh training tasks (training templates, reset keys ``fold_in(PRNGKey(40_000 +
+    seed), i)``), the first half clean and the rest with errors injected at
+    ``train.forward_inject_prob`` per step (states the expert never visits), and every
+    valid step's top-K candidates branched (:mod:`recapa_jax.data.counterfactuals`).
+    -> (step scores with the policy's state, labels), row for row."""
+    n = cfg.train.forward_tasks
+    keys = np.asarray(demos_lib.reset_keys(40_000 + cfg.seed, np.arange(n)))
+    off = dataclasses.replace(correction.off(), action_score="subgoal")
+    pp = policy_params(params, off)
+    perts = [
+        rollout.Perturbation(),
+        rollout.Perturbation(inject_prob=cfg.train.forward_inject_prob),
+    ]
+    half = [keys[: n // 2], keys[n // 2 :]]
+    parts = [
+        _rollout_in_chunks(cfg.env, model, off.structure(), None, k, pp, p)
+        for k, p in zip(half, perts, strict=True)
+        if len(k)
+    ]
+    logs = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *parts)
+    scores = step_scores(params, model, demos_lib.logs_to_episodes(logs), off, with_state=True)
+    labels = counterfactual_labels(
+        cfg.env,
+        keys,
+        logs.executed,
+        logs.valid,
+        scores["cands"],
+        rm.as_model(model).config.forward_horizon,
+        progress=progress,
+    )
+    # the offline top-1 is the rollout's choice (up to float ties): a wiring check
+    labels["top1_matches_rollout"] = float(
+        np.mean(scores["cands"][:, 0] == np.asarray(logs.action)[np.asarray(logs.valid)])
+    )
+    return scores, labels

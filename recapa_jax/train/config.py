@@ -68,6 +68,13 @@ class TrainConfig:
     on_policy_rounds: int = 0
     on_policy_episodes: int = 256
     on_policy_steps: int = 300
+    # beyond the paper: after training, fit ModelConfig.forward_head on executed
+    # counterfactuals of the plain policy's rollouts of this many fresh training tasks
+    # (half of them with errors injected at forward_inject_prob per step; 0 = no forward
+    # stage), for forward_steps Adam steps
+    forward_tasks: int = 0
+    forward_inject_prob: float = 0.1
+    forward_steps: int = 2000
     checkpoint_every: int = 0  # 0 = only at the end (when a workdir is given)
     keep: int = 3
     log_every: int = 50
@@ -92,10 +99,16 @@ class TrainConfig:
             "on_policy_rounds",
             "on_policy_episodes",
             "on_policy_steps",
+            "forward_tasks",
+            "forward_steps",
             "patience",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.forward_inject_prob <= 1.0:
+            raise ValueError(
+                f"TrainConfig.forward_inject_prob must be in [0, 1], got {self.forward_inject_prob}"
+            )
         if self.boundary_weight < 0:
             raise ValueError(
                 f"TrainConfig.boundary_weight must be >= 0, got {self.boundary_weight}"

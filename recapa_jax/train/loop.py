@@ -184,6 +184,7 @@ class TrainResult:
     stopped_early: bool  # by stop_after
     trace_counts: dict  # {"phase i train/sample": traces}
     progress: TrainProgress | None = None
+    forward: dict | None = None  # the forward head's fit (train/forward.py), when fitted
 
     @property
     def params(self):

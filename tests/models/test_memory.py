@@ -152,7 +152,7 @@ def test_training_logits_equal_offline_and_rollout_logits(setup):
     for t in range(int(ep0.valid.sum())):
         _, carry, ex = act(pp, carry, view(t), None)
         carry = observe(pp, carry, view(t), ep0.actions[t])
-        logits = rm.memory_logits(params, cfg, mem[0, t], p, goals[ep0.subgoal_index[t]])
+        logits = rm.head_logits(params, cfg, mem[0, t], p, goals[ep0.subgoal_index[t]])
         np.testing.assert_allclose(ex["p_top1"], jax.nn.softmax(logits).max(), **TOL)
 
 
