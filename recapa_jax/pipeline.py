@@ -216,7 +216,8 @@ def train_model(
     if cfg.train.on_policy_rounds:
         result = on_policy_finetune(cfg, result, fit_eps, workdir, echo)
     if cfg.train.forward_tasks:
-        result = fit_forward(cfg, result, echo)
+        params, result.forward = fit_forward(cfg, result.model, result.params, echo)
+        result.state = result.state.replace(params=params)
     if jax.process_count() > 1:  # sharded over every process: this process's own copy
         result.state = result.state.replace(params=to_host(result.params))
     return result
@@ -439,12 +440,12 @@ def _num(v) -> str:
     return "n/a" if v is None else f"{v:.3f}"
 
 
-def fit_forward(cfg, result: TrainResult, echo) -> TrainResult:
+def fit_forward(cfg, model, params, echo=lambda s: None) -> tuple[dict, dict]:
     """Beyond the paper: the forward head fitted on executed counterfactuals of the
     plain policy's rollouts of ``train.forward_tasks`` fresh training tasks
     (:func:`recapa_jax.suites.household.counterfactual_data`,
     :func:`recapa_jax.train.forward.fit_forward_head`); the rest of the model is kept.
-    The fit's report is ``result.forward``."""
+    -> (params, the fit's report)."""
     suite = suites.get(cfg.suite)
     if not hasattr(suite, "counterfactual_data"):
         raise UsageError(
@@ -453,10 +454,10 @@ def fit_forward(cfg, result: TrainResult, echo) -> TrainResult:
         )
     t0 = time.time()
     scores, labels = suite.counterfactual_data(
-        cfg, result.model, result.params, cfg.correction, progress=cfg.train.progress
+        cfg, model, params, cfg.correction, progress=cfg.train.progress
     )
     params, report = fit_forward_head(
-        result.params, result.model, scores, labels, cfg.train.forward_steps, seed=cfg.train.seed
+        params, model, scores, labels, cfg.train.forward_steps, seed=cfg.train.seed
     )
     report.update(
         tasks=cfg.train.forward_tasks,
@@ -470,8 +471,7 @@ def fit_forward(cfg, result: TrainResult, echo) -> TrainResult:
         f"AUROC of 'top-1 wrong': forward {_num(report['auroc_top1_wrong_forward'])}, "
         f"logit margin {_num(report['auroc_top1_wrong_logit_margin'])}"
     )
-    result.state = result.state.replace(params=params)
-    return dataclasses.replace(result, forward=report)
+    return params, report
 
 
 def _echo_trained(echo, name: str, offline: dict, progress, report: dict) -> None:

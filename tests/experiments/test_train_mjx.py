@@ -274,6 +274,43 @@ def test_on_policy_finetune_trains_the_scores_and_freezes_the_policy(run_dir):
 
 
 @pytest.mark.slow
+def test_forward_stage_fits_the_head_alone_on_the_policys_branched_states(run_dir):
+    """The forward stage (beyond the paper) on the tiny run's policy with a fresh forward
+    head: the plain policy's rollouts of fresh training tasks are replayed and every
+    visited state's top-K branched; the offline top-1 is the rollout's own; the head
+    alone moves; the calibration then scores the action tier by the fitted head."""
+    import dataclasses
+
+    import jax
+
+    from recapa_jax import calibration, pipeline
+    from recapa_jax.models import recapa as rm
+
+    run = pipeline.load_run(run_dir)
+    model_cfg = dataclasses.replace(run.config.model, forward_head=True, forward_horizon=2)
+    cfg = run.config.replace(
+        model=model_cfg,
+        train=run.config.train.replace(forward_tasks=4, forward_steps=20, progress=False),
+        correction=dataclasses.replace(run.config.correction, action_score="forward"),
+    )
+    head = rm.init_params(jax.random.PRNGKey(0), model_cfg)["params"]["forward_head"]
+    params = {**run.params, "params": {**run.params["params"], "forward_head": head}}
+    fitted, rep = pipeline.fit_forward(cfg, model_cfg, params)
+    assert rep["tasks"] == 4 and rep["states"] > 0 and rep["horizon"] == 2
+    assert rep["candidates"] == cfg.correction.top_k and rep["top1_matches_rollout"] == 1.0
+    for name in params["params"]:
+        same = jax.tree.map(np.array_equal, params["params"][name], fitted["params"][name])
+        assert all(jax.tree.leaves(same)) == (name != "forward_head"), name
+    eps = jax.tree.map(lambda x: x[:2], run.train_episodes)
+    s = calibration.step_scores(fitted, model_cfg, eps, cfg.correction, with_state=True)
+    want = rm.forward_progress(
+        fitted, model_cfg, s["feature"], s["prompt_pooled"], s["goal_pooled"], s["cands"]
+    )
+    np.testing.assert_allclose(s["sim"], np.asarray(want), rtol=1e-6, atol=1e-6)
+    assert ((s["sim"] >= 0) & (s["sim"] <= 1)).all()
+
+
+@pytest.mark.slow
 def test_switch_check_turns_a_switch_off_that_only_runs_ahead_of_exact_markers(run_dir):
     """Under exact markers a similarity switch can only run ahead of the true subgoal: on
     the policy's own calibration rollouts the check counts every switch premature, none
