@@ -95,6 +95,11 @@ TRAIN_DIFF.update(
         "paper_losses": {"loss.lambda_rank_action", "loss.lambda_rank_trajectory"},
         "uncalibrated": {"correction.calibrate"},
         "on_policy_scores": {"train.on_policy_rounds"},
+        "forward_scores": {
+            "model.forward_head",
+            "train.forward_tasks",
+            "correction.action_score",
+        },
     }
 )
 
@@ -127,7 +132,7 @@ def test_each_variant_changes_only_what_its_name_says(name):
     cc = v.apply(cfg).correction
     if name in CORRECTION_DIFF:  # the inference side: correction off / open loop
         assert not cc.any_tier
-    assert v.paper == (name != "on_policy_scores")
+    assert v.paper == (name not in ("on_policy_scores", "forward_scores"))
     assert (cc.fixed_subgoal_interval != 0) == (name == "hiro")
     assert v.apply(cfg).variant == name
 
@@ -193,3 +198,16 @@ def test_resolve_selection_and_registration():
     with pytest.raises(ValueError, match="already registered"):
         V.register(V.Variant("full", "X", None, lambda c: c))
     assert isinstance(V.get("full").apply(ExperimentConfig()), ExperimentConfig)
+
+
+def test_the_forward_scores_need_the_head_and_its_data():
+    base = default_preset()
+    cfg = V.get("forward_scores").apply(base)
+    assert cfg.model.forward_head and cfg.train.forward_tasks > 0
+    assert cfg.correction.action_score == "forward"
+    for broken in (
+        dict(correction=cfg.correction),  # scored by a head that does not exist
+        dict(model=base.model, correction=base.correction, train=cfg.train),  # data, no head
+    ):
+        with pytest.raises(ValueError, match="forward_head"):
+            base.replace(**broken)
