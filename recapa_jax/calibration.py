@@ -161,23 +161,25 @@ def action_choice(sim, p_top1, threshold, relax, retries: int, gate, margin) -> 
     )
 
 
-def ledger(choice, cands, expert, ref=0) -> dict:
+def ledger(choice, cands, expert, ref=0, acceptable=None) -> dict:
     """Counts of one rule over calibration steps: choice [..., M] indices into cands [M, K],
     its overrides, fixes and breaks relative to the choice it overrides (``ref`` [M],
-    default the top-1)."""
+    default the top-1). A candidate is right when it is the expert's action [M], or, with
+    ``acceptable`` [M, K] (the oracle's verdict on each candidate), when it is accepted."""
     cands, expert = np.asarray(cands), np.asarray(expert)
     choice = np.asarray(choice)
     rows = np.arange(cands.shape[0])
-    top_ok = cands[:, 0] == expert
-    ref_ok = cands[rows, ref] == expert
-    ok = cands[rows[None], choice] == expert  # [G, M]
+    right = cands == expert[:, None] if acceptable is None else np.asarray(acceptable, bool)
+    top_ok = right[:, 0]
+    ref_ok = right[rows, ref]
+    ok = right[rows[None], choice]  # [G, M]
     over = choice != ref
     return {
         "overrides": (over).sum(-1),
         "fixes": (over & ~ref_ok & ok).sum(-1),
         "breaks": (over & ref_ok & ~ok).sum(-1),
         "correct_top1": int(top_ok.sum()),
-        "steps": int(len(expert)),
+        "steps": int(len(cands)),
     }
 
 
@@ -254,7 +256,7 @@ def fit_action_tier(s: dict, cc: CorrectionConfig, target: float) -> tuple[dict,
     grid = np.array(list(itertools.product(thr, relax, gates, margins)), float)  # [G, 4]
     names = ("action_threshold", "relax_step", "action_gate", "action_margin")
     choice = simulate(s, cc.tiers("action"), **dict(zip(names, grid.T, strict=True)))
-    led = ledger(choice, s["cands"], s["expert"])
+    led = ledger(choice, s["cands"], s.get("expert"), acceptable=s.get("acceptable"))
     budget = target * led["correct_top1"]
     i = _best(led["fixes"], led["breaks"], budget, led["overrides"])
     if i is None:
@@ -375,11 +377,21 @@ def fit_switch_on_rollouts(subgoal_ledger: dict, steps: int, target: float) -> t
 
 
 def calibrate(
-    params, model, episodes, cc: CorrectionConfig, target: float | None = None
+    params,
+    model,
+    episodes,
+    cc: CorrectionConfig,
+    target: float | None = None,
+    action_states: dict | None = None,
 ) -> tuple[CorrectionConfig, dict]:
     """Fit every tier's numbers on calibration ``episodes`` (see the module docstring).
 
-    Returns (``cc`` with the fitted numbers, report {tier: fitted values and counts}).
+    ``action_states``: the policy's own states with the action tier's scores and the
+    oracle's verdict per candidate (``sim``, ``cands``, ``logits``, ``p_top1``,
+    ``acceptable``; :func:`recapa_jax.train.forward.fit_forward_head`'s held-out states):
+    the action tier is then fitted there, against the oracle, instead of on the expert's
+    steps. Returns (``cc`` with the fitted numbers, report {tier: fitted values and
+    counts}).
     """
     target = cc.calibration_target if target is None else target
     s = step_scores(params, model, episodes, cc)
@@ -387,9 +399,10 @@ def calibrate(
     cfg = rm.as_model(model).config
     can_predict = ("action", "subgoal") in cfg.prediction_pairs or cc.action_score == "forward"
     if can_predict:
-        f, r = fit_action_tier(s, cc, target)
+        on_policy = action_states is not None
+        f, r = fit_action_tier(action_states if on_policy else s, cc, target)
         fitted.update(f)
-        report["action"] = {**f, **r}
+        report["action"] = {**f, **r, "on": "policy states" if on_policy else "expert steps"}
     if "trajectory" in cfg.hpcc_levels:
         # after the action tier where the configured correction runs both, else alone
         both = cc.use_action_tier and cc.use_trajectory_tier and can_predict

@@ -113,14 +113,17 @@ def evaluation_runs(cfg: ExperimentConfig, cc: CorrectionConfig | None = None):
     return runs
 
 
-def fit_correction(cfg: ExperimentConfig, model, params, calibration_episodes):
+def fit_correction(cfg: ExperimentConfig, model, params, calibration_episodes, policy_states=None):
     """The run's correction with its numbers fitted on the calibration split
-    (:func:`recapa_jax.calibration.calibrate`), or as configured when
-    ``correction.calibrate`` is off or no tier runs. -> (CorrectionConfig, report)."""
+    (:func:`recapa_jax.calibration.calibrate`; a forward-scored action tier on
+    ``policy_states``, the forward head's held-out states, against the oracle), or as
+    configured when ``correction.calibrate`` is off or no tier runs.
+    -> (CorrectionConfig, report)."""
     cc = cfg.correction
     if not cc.calibrate or not cc.any_tier or calibration_episodes is None:
         return cc, {"calibrated": False}
-    fitted, report = calibrate(params, model, calibration_episodes, cc)
+    states = policy_states if cc.action_score == "forward" else None
+    fitted, report = calibrate(params, model, calibration_episodes, cc, action_states=states)
     return fitted, {"calibrated": True, **report}
 
 
@@ -216,7 +219,9 @@ def train_model(
     if cfg.train.on_policy_rounds:
         result = on_policy_finetune(cfg, result, fit_eps, workdir, echo)
     if cfg.train.forward_tasks:
-        params, result.forward = fit_forward(cfg, result.model, result.params, echo)
+        params, result.forward, result.forward_states = fit_forward(
+            cfg, result.model, result.params, echo
+        )
         result.state = result.state.replace(params=params)
     if jax.process_count() > 1:  # sharded over every process: this process's own copy
         result.state = result.state.replace(params=to_host(result.params))
@@ -445,7 +450,7 @@ def fit_forward(cfg, model, params, echo=lambda s: None) -> tuple[dict, dict]:
     plain policy's rollouts of ``train.forward_tasks`` fresh training tasks
     (:func:`recapa_jax.suites.household.counterfactual_data`,
     :func:`recapa_jax.train.forward.fit_forward_head`); the rest of the model is kept.
-    -> (params, the fit's report)."""
+    -> (params, the fit's report, its held-out policy states scored by the fitted head)."""
     suite = suites.get(cfg.suite)
     if not hasattr(suite, "counterfactual_data"):
         raise UsageError(
@@ -456,7 +461,7 @@ def fit_forward(cfg, model, params, echo=lambda s: None) -> tuple[dict, dict]:
     scores, labels = suite.counterfactual_data(
         cfg, model, params, cfg.correction, progress=cfg.train.progress
     )
-    params, report = fit_forward_head(
+    params, report, states = fit_forward_head(
         params, model, scores, labels, cfg.train.forward_steps, seed=cfg.train.seed
     )
     report.update(
@@ -471,7 +476,7 @@ def fit_forward(cfg, model, params, echo=lambda s: None) -> tuple[dict, dict]:
         f"AUROC of 'top-1 wrong': forward {_num(report['auroc_top1_wrong_forward'])}, "
         f"logit margin {_num(report['auroc_top1_wrong_logit_margin'])}"
     )
-    return params, report
+    return params, report, states
 
 
 def _echo_trained(echo, name: str, offline: dict, progress, report: dict) -> None:
@@ -507,7 +512,7 @@ def prepare_model(cfg, name, train_eps, held_eps, cal_eps, workdir, echo) -> Tra
         result.params, result.model, jax.tree.map(jax.numpy.asarray, held_eps), max_anchors=2048
     )
     offline = {k: float(v) for k, v in offline.items() if np.ndim(v) == 0}
-    cc, report = fit_correction(cfg, result.model, result.params, cal_eps)
+    cc, report = fit_correction(cfg, result.model, result.params, cal_eps, result.forward_states)
     _echo_trained(echo, name, offline, result.progress, report)
     return TrainedModel(name, result, resolve_correction(cc, train_eps), report, offline)
 

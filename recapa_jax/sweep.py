@@ -96,12 +96,15 @@ class SeedContext:
             # train.progress is resume-safe, so this does not change the checkpoint's config
             tcfg = cfg.replace(train=cfg.train.replace(progress=self.progress))
             r = pipeline.train_model(tcfg, d["train_eps"], workdir)
-            self.trained[tkey] = (r.params, r.model, {"variant": cfg.variant, "workdir": workdir})
-        params, model, tinfo = self.trained[tkey]
+            info = {"variant": cfg.variant, "workdir": workdir}
+            self.trained[tkey] = (r.params, r.model, info, r.forward_states)
+        params, model, tinfo, policy_states = self.trained[tkey]
         t_train = time.time() - t0
         ckey = (tkey, cfg.correction)
         if ckey not in self.fitted:
-            cc, calibration = pipeline.fit_correction(cfg, model, params, d["calibration_eps"])
+            cc, calibration = pipeline.fit_correction(
+                cfg, model, params, d["calibration_eps"], policy_states
+            )
             # the sweep evaluates the clean regime: the tiers are checked under it
             cc, check, ocheck = pipeline.check_on_rollouts(cfg, model, params, cc, "clean")
             self.fitted[ckey] = (

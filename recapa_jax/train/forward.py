@@ -4,8 +4,9 @@ Beyond the paper. After stage 2 the policy is frozen; its features at the states
 visits (:func:`recapa_jax.calibration.step_scores` with ``with_state``) and the outcomes
 of its top-K candidates (:func:`recapa_jax.data.counterfactuals.counterfactual_labels`)
 train the forward head alone, by binary cross-entropy on every (candidate, horizon)
-label. A fifth of the tasks is held out; on them the report gives the head's loss against
-a per-horizon base rate and the probe the correction needs: how well each score flags
+label. The tasks split into training, validation (early stopping) and test; on the test
+tasks the report gives the head's loss against a per-horizon base rate and the probe
+the correction needs: how well each score flags
 "the policy's top-1 is wrong" (the oracle does not accept it), as an AUROC, the forward
 score's (best candidate's predicted progress minus the top-1's) against the logit
 margin's (second logit minus the first).
@@ -34,6 +35,9 @@ def auroc(scores, positive) -> float | None:
     return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
+EVAL_EVERY = 100  # Adam steps between validations (early stopping)
+
+
 def fit_forward_head(
     params,
     model,
@@ -43,21 +47,27 @@ def fit_forward_head(
     learning_rate: float = 1e-3,
     batch_size: int = 256,
     seed: int = 0,
-) -> tuple[dict, dict]:
+) -> tuple[dict, dict, dict]:
     """Train the forward head; every other parameter is kept.
 
     scores: :func:`~recapa_jax.calibration.step_scores` of the visited states with
     ``with_state=True`` (``feature``, ``prompt_pooled``, ``goal_pooled`` [M, d],
-    ``cands``, ``logits`` [M, K], ``episode`` [M]); labels: ``progress`` [M, K, H],
-    ``acceptable`` [M, K] of the same rows. -> (params, report).
+    ``cands``, ``logits`` [M, K], ``p_top1`` [M], ``episode`` [M]); labels: ``progress``
+    [M, K, H], ``acceptable`` [M, K] of the same rows. The tasks split by index into
+    training (3/5), validation (1/5: the head kept is the one with the lowest validation
+    loss, checked every :data:`EVAL_EVERY` steps) and test (1/5: the report's probe).
+    -> (params, report, the held-out (validation and test) states scored by the fitted
+    head as the action tier scores them: ``sim`` [M', K] with ``cands``, ``logits``,
+    ``p_top1``, ``acceptable``, for fitting its thresholds on the policy's own states).
     """
     m = rm.as_model(model)
     x = {k: jnp.asarray(scores[k]) for k in ("feature", "prompt_pooled", "goal_pooled", "cands")}
     y = jnp.asarray(labels["progress"], jnp.float32)
-    held = np.asarray(scores["episode"]) % 5 == 4  # a fifth of the tasks
-    train_rows = jnp.asarray(np.nonzero(~held)[0])
+    fold = np.asarray(scores["episode"]) % 5
+    rows_of = {
+        n: jnp.asarray(np.nonzero(f)[0]) for n, f in (("train", fold < 3), ("val", fold == 3))
+    }
     tx = optax.adam(learning_rate)
-    sub = params["params"]["forward_head"]
 
     def with_head(sub):
         return {**params, "params": {**params["params"], "forward_head": sub}}
@@ -72,27 +82,42 @@ def fit_forward_head(
         return optax.sigmoid_binary_cross_entropy(logits_of(sub, rows), y[rows]).mean()
 
     @jax.jit
-    def run(sub, key):
+    def segment(sub, opt, key):  # EVAL_EVERY Adam steps, then the validation loss
         def step(carry, k):
             sub, opt = carry
-            rows = train_rows[jax.random.randint(k, (batch_size,), 0, train_rows.shape[0])]
+            train = rows_of["train"]
+            rows = train[jax.random.randint(k, (batch_size,), 0, train.shape[0])]
             value, grad = jax.value_and_grad(loss)(sub, rows)
             upd, opt = tx.update(grad, opt, sub)
             return (optax.apply_updates(sub, upd), opt), value
 
-        (sub, _), curve = jax.lax.scan(step, (sub, tx.init(sub)), jax.random.split(key, steps))
-        return sub, curve
+        (sub, opt), curve = jax.lax.scan(step, (sub, opt), jax.random.split(key, EVAL_EVERY))
+        return sub, opt, curve.mean(), loss(sub, rows_of["val"])
 
-    sub, curve = run(sub, jax.random.PRNGKey(seed))
-    fitted = with_head(sub)
-    all_rows = jnp.arange(y.shape[0])
-    prob = np.asarray(jax.nn.sigmoid(jax.jit(logits_of)(sub, all_rows)))  # [M, K, H]
-    report = _report(prob, scores, labels, held, np.asarray(curve))
-    return fitted, report
+    sub = params["params"]["forward_head"]
+    opt, key = tx.init(sub), jax.random.PRNGKey(seed)
+    best, best_val, curve = sub, float(loss(sub, rows_of["val"])), []
+    for _ in range(-(-steps // EVAL_EVERY)):
+        key, k = jax.random.split(key)
+        sub, opt, train_loss, val = segment(sub, opt, k)
+        curve.append((float(train_loss), float(val)))
+        if float(val) < best_val:
+            best, best_val = sub, float(val)
+    prob = np.asarray(jax.nn.sigmoid(jax.jit(logits_of)(best, jnp.arange(y.shape[0]))))
+    report = _report(prob, scores, labels, fold == 4, curve)
+    held = fold >= 3
+    states = {
+        "sim": prob.mean(-1)[held],  # rm.forward_progress
+        "traj": np.zeros_like(prob.mean(-1)[held]),
+        **{k: np.asarray(scores[k])[held] for k in ("cands", "logits", "p_top1")},
+        "acceptable": np.asarray(labels["acceptable"], bool)[held],
+    }
+    return with_head(best), report, states
 
 
 def _report(prob, scores, labels, held, curve) -> dict:
-    """The held-out probe of a fitted head (see the module docstring)."""
+    """The probe of a fitted head on the ``held`` (test) rows (see the module docstring);
+    ``curve``: (training loss, validation loss) per validation."""
     y = np.asarray(labels["progress"], np.float64)
     ok = np.asarray(labels["acceptable"], bool)
     eps = 1e-6
@@ -101,7 +126,7 @@ def _report(prob, scores, labels, held, curve) -> dict:
         p = np.clip(p, eps, 1 - eps)
         return float(-(t * np.log(p) + (1 - t) * np.log(1 - p)).mean())
 
-    base = y[~held].mean(axis=(0, 1))  # [H] the training rows' rate per horizon
+    base = y[~held].mean(axis=(0, 1))  # [H] the other rows' rate per horizon
     fwd = prob.mean(-1)  # [M, K] the action tier's forward score
     logits = np.asarray(scores["logits"])
     wrong = ~ok[:, 0]
@@ -113,10 +138,8 @@ def _report(prob, scores, labels, held, curve) -> dict:
         "candidates": int(y.shape[1]),
         "horizon": int(y.shape[2]),
         "progress_rate": [float(v) for v in y.mean(axis=(0, 1))],
-        "loss_first_last": [
-            float(curve[: max(1, len(curve) // 20)].mean()),
-            float(curve[-50:].mean()),
-        ],
+        "validation_curve": [[round(a, 4), round(b, 4)] for a, b in curve],
+        "best_validation": int(np.argmin([b for _, b in curve])) + 1 if curve else 0,
         "held_out_bce": bce(prob[h], y[h]),
         "held_out_bce_base_rate": bce(np.broadcast_to(base, y[h].shape), y[h]),
         "held_out_top1_wrong": float(wrong[h].mean()),

@@ -185,6 +185,7 @@ class TrainResult:
     trace_counts: dict  # {"phase i train/sample": traces}
     progress: TrainProgress | None = None
     forward: dict | None = None  # the forward head's fit (train/forward.py), when fitted
+    forward_states: dict | None = None  # its held-out policy states (the action tier's fit)
 
     @property
     def params(self):

@@ -295,7 +295,7 @@ def test_forward_stage_fits_the_head_alone_on_the_policys_branched_states(run_di
     )
     head = rm.init_params(jax.random.PRNGKey(0), model_cfg)["params"]["forward_head"]
     params = {**run.params, "params": {**run.params["params"], "forward_head": head}}
-    fitted, rep = pipeline.fit_forward(cfg, model_cfg, params)
+    fitted, rep, held = pipeline.fit_forward(cfg, model_cfg, params)
     assert rep["tasks"] == 4 and rep["states"] > 0 and rep["horizon"] == 2
     assert rep["candidates"] == cfg.correction.top_k and rep["top1_matches_rollout"] == 1.0
     for name in params["params"]:
@@ -308,6 +308,11 @@ def test_forward_stage_fits_the_head_alone_on_the_policys_branched_states(run_di
     )
     np.testing.assert_allclose(s["sim"], np.asarray(want), rtol=1e-6, atol=1e-6)
     assert ((s["sim"] >= 0) & (s["sim"] <= 1)).all()
+    # a forward-scored action tier is fitted on the held-out policy states, by the oracle
+    cal = jax.tree.map(lambda x: x[:4], run.held_out_episodes)
+    _, report = pipeline.fit_correction(cfg, model_cfg, fitted, cal, held)
+    assert report["action"]["on"] == "policy states"
+    assert report["action"]["steps"] == len(held["cands"])
 
 
 @pytest.mark.slow

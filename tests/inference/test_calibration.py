@@ -235,3 +235,17 @@ def test_step_scores_has_one_row_per_valid_step():
     m = int(np.asarray(eps.lengths).sum())
     assert m % 16  # the last chunk is padded
     assert {key: len(v) for key, v in s.items()} == dict.fromkeys(s, m)
+
+
+def test_the_ledger_judges_by_the_oracles_verdict_when_given():
+    """By the expert's action a candidate is right only if it is that action; by the
+    oracle's verdict (``acceptable``) any accepted candidate is right."""
+    cands = np.array([[1, 2], [3, 4], [5, 6]])
+    expert = np.array([1, 4, 9])
+    choice = np.array([[1, 1, 1]])  # override every step with candidate 1
+    by_expert = cal.ledger(choice, cands, expert)
+    assert (by_expert["fixes"][0], by_expert["breaks"][0]) == (1, 1)
+    ok = np.array([[True, True], [False, True], [False, False]])
+    by_oracle = cal.ledger(choice, cands, expert, acceptable=ok)
+    assert (by_oracle["fixes"][0], by_oracle["breaks"][0]) == (1, 0)
+    assert by_oracle["correct_top1"] == 1 and by_oracle["overrides"][0] == 3

@@ -33,15 +33,24 @@ def test_fit_learns_the_candidates_outcome_and_moves_only_the_forward_head():
         "goal_pooled": rng.normal(size=(m, d)).astype(np.float32),
         "cands": cands,
         "logits": rng.normal(size=(m, k)),
+        "p_top1": rng.random(m),
         "episode": np.arange(m) // 4,
     }
     labels = {"progress": np.repeat(good[..., None], 3, -1), "acceptable": good}
-    fitted, rep = fit_forward_head(params, cfg, scores, labels, steps=300, learning_rate=3e-3)
+    fitted, rep, held = fit_forward_head(params, cfg, scores, labels, 500, learning_rate=3e-3)
     assert rep["held_out_states"] == m // 5 and rep["horizon"] == 3
+    assert len(rep["validation_curve"]) == 5 and 1 <= rep["best_validation"] <= 5
     assert rep["held_out_bce"] < 0.2 * rep["held_out_bce_base_rate"]
-    assert rep["auroc_top1_wrong_forward"] > 0.95  # the top-1's own outcome is learned
+    assert rep["auroc_top1_wrong_forward"] > 0.9  # the top-1's own outcome is learned
     assert 0.35 < rep["auroc_top1_wrong_logit_margin"] < 0.65  # random logits: chance
     assert rep["held_out_forward_argmax_acceptable"] == rep["held_out_any_acceptable"]
+    # the validation and test fifths, scored as the action tier scores them
+    rows = np.nonzero(scores["episode"] % 5 >= 3)[0]
+    np.testing.assert_array_equal(held["cands"], cands[rows])
+    np.testing.assert_array_equal(held["acceptable"], good[rows])
+    h = fitted, cfg, *(scores[k][rows] for k in ("feature", "prompt_pooled", "goal_pooled"))
+    want = np.asarray(rm.forward_progress(*h, cands[rows]))
+    np.testing.assert_allclose(held["sim"], want, rtol=1e-5, atol=1e-6)
     for name in params["params"]:
         same = jax.tree.map(np.array_equal, params["params"][name], fitted["params"][name])
         assert all(jax.tree.leaves(same)) == (name != "forward_head"), name
