@@ -56,9 +56,7 @@ DEFAULT_COLUMNS = {
     "injected": "injected",
 }
 LEVEL_COLUMNS = {"action": "error_action", "subgoal": "error_subgoal"}
-_TRUE_TOKENS = ["1", "true", "True", "TRUE", "1.0", "t", "T", "yes", "y"]
-_FALSE_TOKENS = ["0", "false", "False", "FALSE", "0.0", "f", "F", "no", "n"]
-_TRUE, _FALSE = {t.lower() for t in _TRUE_TOKENS}, {t.lower() for t in _FALSE_TOKENS}
+_TRUE, _FALSE = {"1", "true", "1.0", "t", "yes", "y"}, {"0", "false", "0.0", "f", "no", "n"}
 
 
 @dataclass
@@ -198,12 +196,8 @@ def _episode_codes(ep: np.ndarray):
       episode (stably) and is None when the rows already come grouped by episode.
     """
     n = ep.shape[0]
-    if ep.dtype == object:
-        change = np.ones(n, dtype=bool)
-        keys = [_typed_key(v) for v in ep.tolist()]
-        change[1:] = [a != b for a, b in zip(keys[1:], keys[:-1], strict=True)]
-    else:
-        change = np.r_[True, ep[1:] != ep[:-1]]
+    cmp = _codes(ep) if ep.dtype == object else ep  # typed keys of JSON values
+    change = np.r_[True, cmp[1:] != cmp[:-1]]
     run_start = np.flatnonzero(change)
     run_len = np.diff(np.r_[run_start, n])
     rc = _codes(ep[run_start])
@@ -236,28 +230,17 @@ def _parse_flag(values, name: str, rows) -> np.ndarray:
     if arr.dtype == bool:
         return arr
     if np.issubdtype(arr.dtype, np.number):
-        out = arr == 1
-        rest = np.flatnonzero(~out & (arr != 0))
-    elif arr.dtype.kind in "SU":  # the usual spellings at once, any other one by one
-        enc = (lambda t: t.encode()) if arr.dtype.kind == "S" else (lambda t: t)
-        out = np.zeros(arr.shape[0], dtype=bool)
-        false = np.zeros(arr.shape[0], dtype=bool)
-        for tok_true, tok_false in zip(_TRUE_TOKENS, _FALSE_TOKENS, strict=True):
-            out |= arr == enc(tok_true)
-            false |= arr == enc(tok_false)
-            if (out | false).all():
-                break
-        rest = np.flatnonzero(~(out | false))
-    else:
-        out, rest = np.zeros(arr.shape[0], dtype=bool), range(arr.shape[0])
-    for j in rest:
+        out, ok = arr == 1, (arr == 1) | (arr == 0)
+    else:  # each distinct value once (every value of a mixed JSON column)
+        obj = arr.dtype == object
+        uniq, inv = (arr, np.arange(arr.shape[0])) if obj else np.unique(arr, return_inverse=True)
+        flags = [_flag_value(v if obj else _py(v)) for v in uniq]
+        out = np.array([f is True for f in flags], dtype=bool)[inv]
+        ok = np.array([f is not None for f in flags], dtype=bool)[inv]
+    if not ok.all():
+        j = int(np.flatnonzero(~ok)[0])
         v = arr[j] if arr.dtype == object else _py(arr[j])
-        flag = _flag_value(v)
-        if flag is None:
-            raise ValueError(
-                f"column '{name}' {rows(j)} has value {v!r}; expected 0/1 or true/false"
-            )
-        out[j] = flag
+        raise ValueError(f"column '{name}' {rows(j)} has value {v!r}; expected 0/1 or true/false")
     return out
 
 
@@ -497,13 +480,8 @@ def _context(raw, name: str, key: str, layout: _Layout, source: str, notes) -> n
         notes.append(note)
     vals = _maybe_numeric(raw)
     firsts = vals[layout.first_row]
-    if vals.dtype == object:
-        fk = [_typed_key(v) for v in firsts.tolist()]
-        differs = np.array(
-            [_typed_key(v) != fk[c] for v, c in zip(vals.tolist(), code.tolist(), strict=True)]
-        )
-    else:
-        differs = vals != firsts[code]
+    cmp = _codes(vals) if vals.dtype == object else vals  # typed keys of JSON values
+    differs = cmp != cmp[layout.first_row][code]
     if not differs.any():
         return _text(firsts)
     if key == "horizon":
