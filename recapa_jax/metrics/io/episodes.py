@@ -231,14 +231,21 @@ def _parse_flag(values, name: str, rows) -> np.ndarray:
         return arr
     if np.issubdtype(arr.dtype, np.number):
         out, ok = arr == 1, (arr == 1) | (arr == 0)
-    else:  # each distinct value once (every value of a mixed JSON column)
-        obj = arr.dtype == object
-        uniq, inv = (arr, np.arange(arr.shape[0])) if obj else np.unique(arr, return_inverse=True)
-        flags = [_flag_value(v if obj else _py(v)) for v in uniq]
-        out = np.array([f is True for f in flags], dtype=bool)[inv]
-        ok = np.array([f is not None for f in flags], dtype=bool)[inv]
+    elif arr.dtype == object:  # mixed JSON values, one by one
+        flags = [_flag_value(v) for v in arr.tolist()]
+        out = np.array([f is True for f in flags], dtype=bool)
+        ok = np.array([f is not None for f in flags], dtype=bool)
+    else:  # text: each distinct spelling once, in order of first appearance
+        out, ok = np.zeros(arr.shape, dtype=bool), np.zeros(arr.shape, dtype=bool)
+        while not ok.all():
+            j = int(np.argmin(ok))  # the first row not read yet
+            flag = _flag_value(_py(arr[j]))
+            if flag is None:
+                break
+            same = arr == arr[j]
+            out, ok = out | (same & flag), ok | same
     if not ok.all():
-        j = int(np.flatnonzero(~ok)[0])
+        j = int(np.argmin(ok))
         v = arr[j] if arr.dtype == object else _py(arr[j])
         raise ValueError(f"column '{name}' {rows(j)} has value {v!r}; expected 0/1 or true/false")
     return out
