@@ -25,7 +25,7 @@ from ..reporting.curves import plot_curves
 from ..reporting.groups import group_metrics
 from ..reporting.robustness import matching_robustness
 from .episodes import DEFAULT_COLUMNS, read_log
-from .tables import metrics_from_steps
+from .tables import _context_kwargs, metrics_from_steps
 
 __all__ = ["OPTION_FLAGS", "build_parser", "main"]
 
@@ -336,8 +336,7 @@ def _span(lags) -> str:
 def _robustness(table, levels, args, opts) -> dict:
     if args.no_context or not table.context:
         raise OptionError("--robustness needs context columns (subgoal_id, horizon, family)")
-    ctx = {k: table.context[k] for k in ("subgoal", "horizon", "category") if k in table.context}
-    base = opts.replace(warn=False)
+    ctx, base = _context_kwargs(table, True), opts.replace(warn=False)
     return {
         lvl: matching_robustness(table.errors[lvl], table.lengths, level=lvl, options=base, **ctx)
         for lvl in levels

@@ -145,11 +145,9 @@ def _as_column(values) -> np.ndarray:
     if isinstance(values, np.ndarray):
         return values
     arr = np.asarray(values)
-    if arr.dtype.kind in "US" and isinstance(values, (list, tuple)):
-        if not all(isinstance(v, str) for v in values):
-            arr = np.empty(len(values), dtype=object)
-            arr[:] = list(values)
-    elif arr.ndim != 1 and isinstance(values, (list, tuple)):
+    if isinstance(values, (list, tuple)) and (
+        arr.ndim != 1 or (arr.dtype.kind in "US" and not all(isinstance(v, str) for v in values))
+    ):
         arr = np.empty(len(values), dtype=object)
         arr[:] = list(values)
     return arr
@@ -157,9 +155,7 @@ def _as_column(values) -> np.ndarray:
 
 def _text(arr: np.ndarray) -> np.ndarray:
     """``S`` (UTF-8) text as ``str``; anything else unchanged."""
-    if arr.dtype.kind == "S":
-        return np.char.decode(arr, "utf-8")
-    return arr
+    return np.char.decode(arr, "utf-8") if arr.dtype.kind == "S" else arr
 
 
 def _typed_key(v):
@@ -293,16 +289,14 @@ def _maybe_numeric(values) -> np.ndarray:
     return f.astype(np.int64) if np.all(np.isfinite(f) & (f == np.round(f))) else f
 
 
-def _mixed_note(arr: np.ndarray, name: str) -> str | None:
-    if arr.dtype != object:
-        return None
-    kinds = {_typed_key(v)[0] for v in arr.tolist()}
+def _note_mixed(arr: np.ndarray, name: str, notes: list) -> None:
+    """Note a JSON column that mixes strings and other values (distinct labels)."""
+    kinds = {_typed_key(v)[0] for v in arr.tolist()} if arr.dtype == object else set()
     if "string" in kinds and len(kinds) > 1:
-        return (
+        notes.append(
             f"column '{name}' mixes strings and other JSON values ({', '.join(sorted(kinds))}); "
             'they are distinct labels (1 and "1" are two different ids)'
         )
-    return None
 
 
 def steps_to_episodes(
@@ -399,7 +393,7 @@ def _layout(rows: Mapping, cols: dict, step_base, source: str, rows_of, notes) -
     ep = _as_column(rows[cols["episode"]])
     if ep.ndim != 1:
         raise ValueError(f"{source}: column '{cols['episode']}' must be 1-D")
-    notes.extend(x for x in [_mixed_note(ep, cols["episode"])] if x)
+    _note_mixed(ep, cols["episode"], notes)
     steps = _parse_steps(rows[cols["step"]], cols["step"], rows_of)
     code, first_row, order = _episode_codes(ep)
     episode_ids = _text(ep[first_row])
@@ -482,9 +476,7 @@ def _context(raw, name: str, key: str, layout: _Layout, source: str, notes) -> n
     (-1 / empty / None on padding); the horizon must be constant."""
     code = layout.code
     raw = _as_column(raw)
-    note = _mixed_note(raw, name)
-    if note:
-        notes.append(note)
+    _note_mixed(raw, name, notes)
     vals = _maybe_numeric(raw)
     firsts = vals[layout.first_row]
     cmp = _codes(vals) if vals.dtype == object else vals  # typed keys of JSON values
