@@ -309,24 +309,18 @@ def steps_to_episodes(
     row_numbers: np.ndarray | None = None,
     available: Sequence[str] | None = None,
 ) -> EpisodeTable:
-    """Turn per-step columns into padded episode arrays.
+    """Per-step columns (``rows``: name -> ``[N]`` values, e.g. a rollout's NumPy arrays
+    or a parsed log) as an :class:`EpisodeTable` of ``E`` episodes, in order of first
+    appearance, padded to the longest.
 
-    Args:
-      rows: column name -> ``[N]`` values (one entry per step), e.g. a dict of
-        NumPy arrays from a rollout or the columns of a parsed log.
-      columns: logical -> actual column names (see the module table).
-      step_base: first step of every episode (default: the smallest step in the log).
-      row_numbers: ``[N]`` row labels used in messages (file line numbers).
-      available: every column name of the source (for messages; default ``rows`` keys).
-
-    Returns:
-      :class:`EpisodeTable` with ``E`` episodes (in order of first appearance)
-      padded to ``T = max length``.
+    ``columns`` maps logical to actual names (see the module table); ``step_base`` is
+    the first step of every episode (default: the smallest step); ``row_numbers [N]``
+    (file lines) and ``available`` (every column of the source) are for the messages.
 
     Raises:
-      ValueError: empty table, missing column, ragged columns, non-binary flags,
-        steps out of order / duplicated / with gaps, an episode not starting at
-        ``step_base``, or a horizon that changes within an episode.
+      ValueError: empty table, missing or ragged column, non-binary flag, steps out of
+        order / duplicated / with gaps / not starting at ``step_base``, or a horizon
+        that changes within an episode.
     """
     cols = _resolve_columns(columns)
     _check_columns(rows, cols, levels, source, available)
@@ -457,18 +451,15 @@ def _check_steps(code, steps, order, base: int, episode_ids, source: str, rows_o
         viol = np.flatnonzero(same & (d != 1))
     if viol.size:
         v = int(viol[0])
-        j_prev, j = row_of(v), row_of(v + 1)
-        eid = episode_ids[int(c_s[v])]
         sp, sc = int(s_s[v]), int(s_s[v + 1])
+        at_prev, at = rows_of(row_of(v)), rows_of(row_of(v + 1))
         if sc == sp:
-            what = f"step {sc} is duplicated ({rows_of(j_prev)} and {rows_of(j)})"
+            what = f"step {sc} is duplicated ({at_prev} and {at})"
         elif sc < sp:
-            what = (
-                f"step {sc} ({rows_of(j)}) comes after step {sp} ({rows_of(j_prev)}): out of order"
-            )
+            what = f"step {sc} ({at}) comes after step {sp} ({at_prev}): out of order"
         else:
-            what = f"steps {sp} -> {sc} ({rows_of(j_prev)} -> {rows_of(j)}): missing steps"
-        raise ValueError(f"{source}: episode {_py(eid)!r}: {what}")
+            what = f"steps {sp} -> {sc} ({at_prev} -> {at}): missing steps"
+        raise ValueError(f"{source}: episode {_py(episode_ids[int(c_s[v])])!r}: {what}")
 
 
 def _context(raw, name: str, key: str, layout: _Layout, source: str, notes) -> np.ndarray:

@@ -333,13 +333,13 @@ def _jsonl_fast(block: bytes, first_line: int, n_lines: int, wanted: set, out, s
         return False
     if any(table[k].null_count or table[k].type not in _SCALARS for k in present):
         return False
-    if rows.size and not state["names"]:
-        try:
-            first = int(rows[0])
-            state["names"] = list(json.loads(block.split(b"\n", first + 1)[first]))
-        except json.JSONDecodeError:
-            return False
     if rows.size:
+        if not state["names"]:
+            try:
+                first = int(rows[0])
+                state["names"] = list(json.loads(block.split(b"\n", first + 1)[first]))
+            except json.JSONDecodeError:
+                return False
         state["present"] = present
     out.add({k: _arrow_values(table[k]) for k in present}, first_line + rows)
     return True
