@@ -121,11 +121,10 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-# MetricsOptions field -> (help, argparse keywords; the help shows the dataclass's default
-# as %(default)s). The flag is the field's name
+# MetricsOptions field -> (help, argparse keywords). The flag is the field's name
 # (``--pac-min-cases``; ``--no-X`` for a field that defaults to True) unless renamed in
-# _FLAG_NAMES; the default and the validation are the dataclass's, the type follows the
-# default's (a bool is a switch, an int a count >= 0, a float a number) unless given.
+# _FLAG_NAMES; the default (%(default)s in the help) and the validation are the
+# dataclass's; the type follows the default's (bool: a switch, int: a count >= 0) if not given.
 OPTION_FLAGS = {
     "k": (
         "lags: N (lags 1..N), A..B, or a comma list such as 1,2,5 (default 1..%(default)s)",
