@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import csv
 import io
-import itertools
 import json
 import os
 from dataclasses import dataclass
@@ -211,8 +210,7 @@ def _read_csv(path: str, wanted: set, delimiter: str) -> LogColumns:
             if b'"' in block:  # quoting: the csv module to the end (fields may span lines)
                 fh.seek(offset)
                 text = io.TextIOWrapper(fh, encoding="utf-8", newline="")
-                records = _csv_records(path, text, before + 1, delimiter)
-                _add_rows(out, _csv_rows(path, records, idx, ncol), _csv_text)
+                _csv_slow(path, _csv_records(path, text, before + 1, delimiter), idx, ncol, out)
                 break
             if not _csv_fast(block, before + 1, n_lines, idx, ncol, delimiter, out):
                 lines = block.decode("utf-8").split("\n")
@@ -220,7 +218,7 @@ def _read_csv(path: str, wanted: set, delimiter: str) -> LogColumns:
                     (before + 1 + i, [f.strip(_BLANK) for f in line.split(delimiter)])
                     for i, line in enumerate(lines)
                 )
-                _add_rows(out, _csv_rows(path, records, idx, ncol), _csv_text)
+                _csv_slow(path, records, idx, ncol, out)
     return out.finish(list(header))
 
 
@@ -274,8 +272,10 @@ def _csv_records(path: str, text, first_line: int, delimiter: str):
         raise LogFormatError(f"{path}: line {first_line + reader.line_num - 1}: {exc}") from None
 
 
-def _csv_rows(path: str, records, idx: dict, ncol: int):
-    """``(line, wanted fields)`` of the records: blank ones skipped, ragged ones named."""
+def _csv_slow(path: str, records, idx: dict, ncol: int, out) -> None:
+    """Rows ``(line, stripped fields)`` one by one: blank rows skipped, ragged ones named."""
+    batch: dict = {h: [] for h in idx}
+    nums: list[int] = []
     for lineno, rec in records:
         if not any(rec):
             continue
@@ -283,18 +283,24 @@ def _csv_rows(path: str, records, idx: dict, ncol: int):
             raise LogFormatError(
                 f"{path}: line {lineno} has {len(rec)} fields; the header has {ncol}"
             )
-        yield lineno, {h: rec[i] for h, i in idx.items()}
+        for h, i in idx.items():
+            batch[h].append(rec[i])
+        nums.append(lineno)
+        if len(nums) >= _BATCH_ROWS:
+            _flush(batch, nums, out, _csv_text)
+    _flush(batch, nums, out, _csv_text)
 
 
 def _csv_text(values: list[str]) -> np.ndarray:
     return _csv_values(pa.chunked_array([pa.array(values, pa.string())]))
 
 
-def _add_rows(out, rows, typed) -> None:
-    """``(line, {column: value})`` rows (the line-by-line paths) into ``out``, in typed
-    batches of ``_BATCH_ROWS``."""
-    while batch := list(itertools.islice(rows, _BATCH_ROWS)):
-        out.add({k: typed([r[k] for _, r in batch]) for k in batch[0][1]}, [n for n, _ in batch])
+def _flush(batch: dict, nums: list, out, typed) -> None:
+    if nums:
+        out.add({h: typed(vals) for h, vals in batch.items()}, nums)
+        for vals in batch.values():
+            vals.clear()
+        nums.clear()
 
 
 # ----------------------------------------------------------------------------- JSONL
@@ -309,7 +315,7 @@ def _read_jsonl(path: str, wanted: set) -> LogColumns:
         for block, before, n_lines, _ in _blocks(fh):
             _check_utf8(block, path, before)
             if not _jsonl_fast(block, before + 1, n_lines, wanted, out, state):
-                _add_rows(out, _jsonl_rows(path, block, before + 1, wanted, state), _typed_python)
+                _jsonl_slow(path, block, before + 1, wanted, out, state)
     return out.finish(state["names"])
 
 
@@ -345,10 +351,13 @@ def _jsonl_fast(block: bytes, first_line: int, n_lines: int, wanted: set, out, s
     return True
 
 
-def _jsonl_rows(path, block, first_line, wanted, state):
-    """``(line, wanted values)`` of each JSON object in ``block``, line by line."""
+def _jsonl_slow(path, block, first_line, wanted, out, state) -> None:
+    batch: dict = {}
+    nums: list[int] = []
+    present = state["present"]
     for i, raw in enumerate(block.split(b"\n")):
-        lineno, text = first_line + i, raw.strip()
+        lineno = first_line + i
+        text = raw.strip()
         if not text:
             continue
         try:
@@ -357,10 +366,9 @@ def _jsonl_rows(path, block, first_line, wanted, state):
             raise LogFormatError(f"{path}: line {lineno} is not valid JSON ({exc.msg})") from None
         if not isinstance(obj, dict):
             raise LogFormatError(f"{path}: line {lineno} is not a JSON object (one step per line)")
-        if state["present"] is None:
-            state["present"] = [k for k in obj if k in wanted]
+        if present is None:
+            present = state["present"] = [k for k in obj if k in wanted]
             state["names"] = state["names"] or list(obj)
-        present = state["present"]
         for key in obj:
             if key in wanted and key not in present:
                 raise LogFormatError(
@@ -369,7 +377,11 @@ def _jsonl_rows(path, block, first_line, wanted, state):
         for key in present:
             if key not in obj:
                 raise LogFormatError(f"{path}: line {lineno} lacks column '{key}'")
-        yield lineno, {k: obj[k] for k in present}
+            batch.setdefault(key, []).append(obj[key])
+        nums.append(lineno)
+        if len(nums) >= _BATCH_ROWS:
+            _flush(batch, nums, out, _typed_python)
+    _flush(batch, nums, out, _typed_python)
 
 
 # ----------------------------------------------------------------------------- entry
