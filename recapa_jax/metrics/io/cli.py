@@ -25,7 +25,7 @@ from ..reporting.curves import plot_curves
 from ..reporting.groups import group_metrics
 from ..reporting.robustness import matching_robustness
 from .episodes import DEFAULT_COLUMNS, read_log
-from .tables import metrics_from_steps
+from .tables import _context_kwargs, metrics_from_steps
 
 __all__ = ["OPTION_FLAGS", "build_parser", "main"]
 
@@ -121,11 +121,10 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-# MetricsOptions field -> (help, argparse keywords; the help shows the dataclass's default
-# as %(default)s). The flag is the field's name
+# MetricsOptions field -> (help, argparse keywords). The flag is the field's name
 # (``--pac-min-cases``; ``--no-X`` for a field that defaults to True) unless renamed in
-# _FLAG_NAMES; the default and the validation are the dataclass's, the type follows the
-# default's (a bool is a switch, an int a count >= 0, a float a number) unless given.
+# _FLAG_NAMES; the default (%(default)s in the help) and the validation are the
+# dataclass's; the type follows the default's (bool: a switch, int: a count >= 0) if not given.
 OPTION_FLAGS = {
     "k": (
         "lags: N (lags 1..N), A..B, or a comma list such as 1,2,5 (default 1..%(default)s)",
@@ -336,8 +335,7 @@ def _span(lags) -> str:
 def _robustness(table, levels, args, opts) -> dict:
     if args.no_context or not table.context:
         raise OptionError("--robustness needs context columns (subgoal_id, horizon, family)")
-    ctx = {k: table.context[k] for k in ("subgoal", "horizon", "category") if k in table.context}
-    base = opts.replace(warn=False)
+    ctx, base = _context_kwargs(table, True), opts.replace(warn=False)
     return {
         lvl: matching_robustness(table.errors[lvl], table.lengths, level=lvl, options=base, **ctx)
         for lvl in levels

@@ -56,9 +56,7 @@ DEFAULT_COLUMNS = {
     "injected": "injected",
 }
 LEVEL_COLUMNS = {"action": "error_action", "subgoal": "error_subgoal"}
-_TRUE_TOKENS = ["1", "true", "True", "TRUE", "1.0", "t", "T", "yes", "y"]
-_FALSE_TOKENS = ["0", "false", "False", "FALSE", "0.0", "f", "F", "no", "n"]
-_TRUE, _FALSE = {t.lower() for t in _TRUE_TOKENS}, {t.lower() for t in _FALSE_TOKENS}
+_TRUE, _FALSE = {"1", "true", "1.0", "t", "yes", "y"}, {"0", "false", "0.0", "f", "no", "n"}
 
 
 @dataclass
@@ -147,11 +145,9 @@ def _as_column(values) -> np.ndarray:
     if isinstance(values, np.ndarray):
         return values
     arr = np.asarray(values)
-    if arr.dtype.kind in "US" and isinstance(values, (list, tuple)):
-        if not all(isinstance(v, str) for v in values):
-            arr = np.empty(len(values), dtype=object)
-            arr[:] = list(values)
-    elif arr.ndim != 1 and isinstance(values, (list, tuple)):
+    if isinstance(values, (list, tuple)) and (
+        arr.ndim != 1 or (arr.dtype.kind in "US" and not all(isinstance(v, str) for v in values))
+    ):
         arr = np.empty(len(values), dtype=object)
         arr[:] = list(values)
     return arr
@@ -159,9 +155,7 @@ def _as_column(values) -> np.ndarray:
 
 def _text(arr: np.ndarray) -> np.ndarray:
     """``S`` (UTF-8) text as ``str``; anything else unchanged."""
-    if arr.dtype.kind == "S":
-        return np.char.decode(arr, "utf-8")
-    return arr
+    return np.char.decode(arr, "utf-8") if arr.dtype.kind == "S" else arr
 
 
 def _typed_key(v):
@@ -198,12 +192,8 @@ def _episode_codes(ep: np.ndarray):
       episode (stably) and is None when the rows already come grouped by episode.
     """
     n = ep.shape[0]
-    if ep.dtype == object:
-        change = np.ones(n, dtype=bool)
-        keys = [_typed_key(v) for v in ep.tolist()]
-        change[1:] = [a != b for a, b in zip(keys[1:], keys[:-1], strict=True)]
-    else:
-        change = np.r_[True, ep[1:] != ep[:-1]]
+    cmp = _codes(ep) if ep.dtype == object else ep  # typed keys of JSON values
+    change = np.r_[True, cmp[1:] != cmp[:-1]]
     run_start = np.flatnonzero(change)
     run_len = np.diff(np.r_[run_start, n])
     rc = _codes(ep[run_start])
@@ -236,28 +226,24 @@ def _parse_flag(values, name: str, rows) -> np.ndarray:
     if arr.dtype == bool:
         return arr
     if np.issubdtype(arr.dtype, np.number):
-        out = arr == 1
-        rest = np.flatnonzero(~out & (arr != 0))
-    elif arr.dtype.kind in "SU":  # the usual spellings at once, any other one by one
-        enc = (lambda t: t.encode()) if arr.dtype.kind == "S" else (lambda t: t)
-        out = np.zeros(arr.shape[0], dtype=bool)
-        false = np.zeros(arr.shape[0], dtype=bool)
-        for tok_true, tok_false in zip(_TRUE_TOKENS, _FALSE_TOKENS, strict=True):
-            out |= arr == enc(tok_true)
-            false |= arr == enc(tok_false)
-            if (out | false).all():
+        out, ok = arr == 1, (arr == 1) | (arr == 0)
+    elif arr.dtype == object:  # mixed JSON values, one by one
+        flags = [_flag_value(v) for v in arr.tolist()]
+        out = np.array([f is True for f in flags], dtype=bool)
+        ok = np.array([f is not None for f in flags], dtype=bool)
+    else:  # text: each distinct spelling once, in order of first appearance
+        out, ok = np.zeros(arr.shape, dtype=bool), np.zeros(arr.shape, dtype=bool)
+        while not ok.all():
+            j = int(np.argmin(ok))  # the first row not read yet
+            flag = _flag_value(_py(arr[j]))
+            if flag is None:
                 break
-        rest = np.flatnonzero(~(out | false))
-    else:
-        out, rest = np.zeros(arr.shape[0], dtype=bool), range(arr.shape[0])
-    for j in rest:
+            same = arr == arr[j]
+            out, ok = out | (same & flag), ok | same
+    if not ok.all():
+        j = int(np.argmin(ok))
         v = arr[j] if arr.dtype == object else _py(arr[j])
-        flag = _flag_value(v)
-        if flag is None:
-            raise ValueError(
-                f"column '{name}' {rows(j)} has value {v!r}; expected 0/1 or true/false"
-            )
-        out[j] = flag
+        raise ValueError(f"column '{name}' {rows(j)} has value {v!r}; expected 0/1 or true/false")
     return out
 
 
@@ -303,16 +289,14 @@ def _maybe_numeric(values) -> np.ndarray:
     return f.astype(np.int64) if np.all(np.isfinite(f) & (f == np.round(f))) else f
 
 
-def _mixed_note(arr: np.ndarray, name: str) -> str | None:
-    if arr.dtype != object:
-        return None
-    kinds = {_typed_key(v)[0] for v in arr.tolist()}
+def _note_mixed(arr: np.ndarray, name: str, notes: list) -> None:
+    """Note a JSON column that mixes strings and other values (distinct labels)."""
+    kinds = {_typed_key(v)[0] for v in arr.tolist()} if arr.dtype == object else set()
     if "string" in kinds and len(kinds) > 1:
-        return (
+        notes.append(
             f"column '{name}' mixes strings and other JSON values ({', '.join(sorted(kinds))}); "
             'they are distinct labels (1 and "1" are two different ids)'
         )
-    return None
 
 
 def steps_to_episodes(
@@ -325,24 +309,18 @@ def steps_to_episodes(
     row_numbers: np.ndarray | None = None,
     available: Sequence[str] | None = None,
 ) -> EpisodeTable:
-    """Turn per-step columns into padded episode arrays.
+    """Per-step columns (``rows``: name -> ``[N]`` values, e.g. a rollout's NumPy arrays
+    or a parsed log) as an :class:`EpisodeTable` of ``E`` episodes, in order of first
+    appearance, padded to the longest.
 
-    Args:
-      rows: column name -> ``[N]`` values (one entry per step), e.g. a dict of
-        NumPy arrays from a rollout or the columns of a parsed log.
-      columns: logical -> actual column names (see the module table).
-      step_base: first step of every episode (default: the smallest step in the log).
-      row_numbers: ``[N]`` row labels used in messages (file line numbers).
-      available: every column name of the source (for messages; default ``rows`` keys).
-
-    Returns:
-      :class:`EpisodeTable` with ``E`` episodes (in order of first appearance)
-      padded to ``T = max length``.
+    ``columns`` maps logical to actual names (see the module table); ``step_base`` is
+    the first step of every episode (default: the smallest step); ``row_numbers [N]``
+    (file lines) and ``available`` (every column of the source) are for the messages.
 
     Raises:
-      ValueError: empty table, missing column, ragged columns, non-binary flags,
-        steps out of order / duplicated / with gaps, an episode not starting at
-        ``step_base``, or a horizon that changes within an episode.
+      ValueError: empty table, missing or ragged column, non-binary flag, steps out of
+        order / duplicated / with gaps / not starting at ``step_base``, or a horizon
+        that changes within an episode.
     """
     cols = _resolve_columns(columns)
     _check_columns(rows, cols, levels, source, available)
@@ -409,7 +387,7 @@ def _layout(rows: Mapping, cols: dict, step_base, source: str, rows_of, notes) -
     ep = _as_column(rows[cols["episode"]])
     if ep.ndim != 1:
         raise ValueError(f"{source}: column '{cols['episode']}' must be 1-D")
-    notes.extend(x for x in [_mixed_note(ep, cols["episode"])] if x)
+    _note_mixed(ep, cols["episode"], notes)
     steps = _parse_steps(rows[cols["step"]], cols["step"], rows_of)
     code, first_row, order = _episode_codes(ep)
     episode_ids = _text(ep[first_row])
@@ -473,18 +451,15 @@ def _check_steps(code, steps, order, base: int, episode_ids, source: str, rows_o
         viol = np.flatnonzero(same & (d != 1))
     if viol.size:
         v = int(viol[0])
-        j_prev, j = row_of(v), row_of(v + 1)
-        eid = episode_ids[int(c_s[v])]
         sp, sc = int(s_s[v]), int(s_s[v + 1])
+        at_prev, at = rows_of(row_of(v)), rows_of(row_of(v + 1))
         if sc == sp:
-            what = f"step {sc} is duplicated ({rows_of(j_prev)} and {rows_of(j)})"
+            what = f"step {sc} is duplicated ({at_prev} and {at})"
         elif sc < sp:
-            what = (
-                f"step {sc} ({rows_of(j)}) comes after step {sp} ({rows_of(j_prev)}): out of order"
-            )
+            what = f"step {sc} ({at}) comes after step {sp} ({at_prev}): out of order"
         else:
-            what = f"steps {sp} -> {sc} ({rows_of(j_prev)} -> {rows_of(j)}): missing steps"
-        raise ValueError(f"{source}: episode {_py(eid)!r}: {what}")
+            what = f"steps {sp} -> {sc} ({at_prev} -> {at}): missing steps"
+        raise ValueError(f"{source}: episode {_py(episode_ids[int(c_s[v])])!r}: {what}")
 
 
 def _context(raw, name: str, key: str, layout: _Layout, source: str, notes) -> np.ndarray:
@@ -492,18 +467,11 @@ def _context(raw, name: str, key: str, layout: _Layout, source: str, notes) -> n
     (-1 / empty / None on padding); the horizon must be constant."""
     code = layout.code
     raw = _as_column(raw)
-    note = _mixed_note(raw, name)
-    if note:
-        notes.append(note)
+    _note_mixed(raw, name, notes)
     vals = _maybe_numeric(raw)
     firsts = vals[layout.first_row]
-    if vals.dtype == object:
-        fk = [_typed_key(v) for v in firsts.tolist()]
-        differs = np.array(
-            [_typed_key(v) != fk[c] for v, c in zip(vals.tolist(), code.tolist(), strict=True)]
-        )
-    else:
-        differs = vals != firsts[code]
+    cmp = _codes(vals) if vals.dtype == object else vals  # typed keys of JSON values
+    differs = cmp != cmp[layout.first_row][code]
     if not differs.any():
         return _text(firsts)
     if key == "horizon":

@@ -199,10 +199,10 @@ def _read_csv(path: str, wanted: set, delimiter: str) -> LogColumns:
         header = _csv_header(fh, path, delimiter)
         idx: dict = {}
         for i, h in enumerate(header):
-            if h in wanted and h in idx:
-                raise LogFormatError(f"{path}: column '{h}' appears twice in the header")
-            idx.setdefault(h, i)
-        idx = {h: i for h, i in idx.items() if h in wanted}
+            if h in wanted:
+                if h in idx:
+                    raise LogFormatError(f"{path}: column '{h}' appears twice in the header")
+                idx[h] = i
         ncol = len(header)
         out = _Columns(json_source=False, names=idx)
         for block, before, n_lines, offset in _blocks(fh, lines_before=1):
@@ -339,13 +339,13 @@ def _jsonl_fast(block: bytes, first_line: int, n_lines: int, wanted: set, out, s
         return False
     if any(table[k].null_count or table[k].type not in _SCALARS for k in present):
         return False
-    if rows.size and not state["names"]:
-        try:
-            first = int(rows[0])
-            state["names"] = list(json.loads(block.split(b"\n", first + 1)[first]))
-        except json.JSONDecodeError:
-            return False
     if rows.size:
+        if not state["names"]:
+            try:
+                first = int(rows[0])
+                state["names"] = list(json.loads(block.split(b"\n", first + 1)[first]))
+            except json.JSONDecodeError:
+                return False
         state["present"] = present
     out.add({k: _arrow_values(table[k]) for k in present}, first_line + rows)
     return True
