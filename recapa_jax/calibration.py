@@ -88,7 +88,7 @@ def step_scores(
         if with_state:
             out.update(zip(("feature", "prompt_pooled", "goal_pooled"), state, strict=True))
         if cc.action_score == "forward":  # as the policy scores them (inference.policy)
-            out["sim"] = rm.forward_progress(params, m, *state, cands)
+            out["sim"] = rm.forward_progress(params, m, *state, cands, top_l)
         elif can_predict:
             z_hat = rm.predict_subgoal(params, m, b.action, cands, b.prompt_tokens)  # [B, K, d]
             out["sim"] = jnp.einsum("bkd,bd->bk", z_hat, text[rows, b.subgoal_index])

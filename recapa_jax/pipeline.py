@@ -220,7 +220,7 @@ def train_model(
         result = on_policy_finetune(cfg, result, fit_eps, workdir, echo)
     if cfg.train.forward_tasks:
         params, result.forward, result.forward_states = fit_forward(
-            cfg, result.model, result.params, echo
+            cfg, result.model, result.params, echo, workdir
         )
         result.state = result.state.replace(params=params)
     if jax.process_count() > 1:  # sharded over every process: this process's own copy
@@ -445,11 +445,13 @@ def _num(v) -> str:
     return "n/a" if v is None else f"{v:.3f}"
 
 
-def fit_forward(cfg, model, params, echo=lambda s: None) -> tuple[dict, dict]:
+def fit_forward(cfg, model, params, echo=lambda s: None, workdir=None) -> tuple:
     """Beyond the paper: the forward head fitted on executed counterfactuals of the
     plain policy's rollouts of ``train.forward_tasks`` fresh training tasks
     (:func:`recapa_jax.suites.household.counterfactual_data`,
     :func:`recapa_jax.train.forward.fit_forward_head`); the rest of the model is kept.
+    The branched data is kept as ``workdir/forward_data.npz`` (a resumed run, whose
+    checkpoint and config are the same, reads it instead of branching again).
     -> (params, the fit's report, its held-out policy states scored by the fitted head)."""
     suite = suites.get(cfg.suite)
     if not hasattr(suite, "counterfactual_data"):
@@ -458,9 +460,23 @@ def fit_forward(cfg, model, params, echo=lambda s: None) -> tuple[dict, dict]:
             "branch candidate actions yet (set it to 0)"
         )
     t0 = time.time()
-    scores, labels = suite.counterfactual_data(
-        cfg, model, params, cfg.correction, progress=cfg.train.progress
-    )
+    path = None if workdir is None else os.path.join(workdir, "forward_data.npz")
+    if path is not None and os.path.exists(path):
+        with np.load(path) as z:
+            parts = {k: dict() for k in ("scores", "labels")}
+            for key in z.files:
+                part, name = key.split(".", 1)
+                parts[part][name] = z[key]
+        scores, labels = parts["scores"], parts["labels"]
+        labels["top1_matches_rollout"] = float(labels["top1_matches_rollout"])
+    else:
+        scores, labels = suite.counterfactual_data(
+            cfg, model, params, cfg.correction, progress=cfg.train.progress
+        )
+        if path is not None and jax.process_index() == 0:
+            flat = {f"scores.{k}": v for k, v in scores.items()}
+            flat.update({f"labels.{k}": np.asarray(v) for k, v in labels.items()})
+            files.write_npz(path, flat)
     params, report, states = fit_forward_head(
         params, model, scores, labels, cfg.train.forward_steps, seed=cfg.train.seed
     )

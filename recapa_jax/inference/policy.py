@@ -218,7 +218,7 @@ def _choose(
     cc, k = st.cc, st.k
     sim_k, scores = jnp.zeros(k), jnp.zeros(k)
     if st.forward:
-        sim_k = rm.forward_progress(params, st.m, feature, c.prompt_pooled, goal, cands)
+        sim_k = rm.forward_progress(params, st.m, feature, c.prompt_pooled, goal, cands, top_logits)
     elif st.can_predict:
         z_hat = rm.candidate_subgoal_predictions(params, st.m, win, cands)  # [K, d]
         sim_k = z_hat @ c.sub_text[believed]

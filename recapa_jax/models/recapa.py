@@ -184,13 +184,14 @@ class Recapa(nn.Module):
             raise ValueError("condition_on_task=True: the action head needs the task feature")
         return self.action_head(policy_feature, task if self.config.condition_on_task else None)
 
-    def forward_logits(self, policy_feature, task, candidates):
-        """policy_feature [..., d], task [..., 2d] | None, candidates [..., K] ->
-        :class:`~recapa_jax.models.action_head.ForwardHead` logits [..., K, H]."""
+    def forward_logits(self, policy_feature, task, candidates, cand_logits):
+        """policy_feature [..., d], task [..., 2d] | None, candidates [..., K] and their
+        policy logits [..., K] -> :class:`~recapa_jax.models.action_head.ForwardHead`
+        logits [..., K, H]."""
         if not self.config.forward_head:
             raise ValueError("ModelConfig.forward_head=False: this model has no forward head")
         return self.forward_head(
-            policy_feature, task if self.config.condition_on_task else None, candidates
+            policy_feature, task if self.config.condition_on_task else None, candidates, cand_logits
         )
 
     def sequence_logits(self, seq, deterministic: bool = True):
@@ -237,7 +238,8 @@ class Recapa(nn.Module):
         task = self.task_feature(text.pooled, text.pooled)
         _ = self.logits(out["action"].policy, task)
         if cfg.forward_head:
-            self.forward_logits(out["action"].policy, task, batch.label[..., None])
+            c = batch.label[..., None]
+            self.forward_logits(out["action"].policy, task, c, jnp.zeros(c.shape))
         for lv in ("subgoal", "trajectory"):
             if lv in cfg.hpcc_levels:
                 out[lv] = self.encode(lv, getattr(batch, lv), cond=cond)
@@ -624,25 +626,27 @@ def head_logits(params, model, feature, prompt_pooled=None, goal_pooled=None) ->
     return _apply(params, model, f, feature, prompt_pooled, goal_pooled)
 
 
-def forward_logits(params, model, feature, prompt_pooled, goal_pooled, candidates) -> jnp.ndarray:
+def forward_logits(
+    params, model, feature, prompt_pooled, goal_pooled, candidates, cand_logits
+) -> jnp.ndarray:
     """The forward head (``ModelConfig.forward_head``) on :func:`policy_state`'s output:
-    candidates [..., K] -> logits [..., K, H] of "the current subgoal is complete within
-    h + 1 steps of taking the candidate"."""
+    candidates [..., K] with their policy logits [..., K] -> logits [..., K, H] of "a
+    subgoal is complete within h + 1 steps of taking the candidate"."""
 
-    def f(m, h, p, g, c):
+    def f(m, h, p, g, c, z):
         task = m.task_feature(p, g) if m.config.condition_on_task else None
-        return m.forward_logits(h, task, c)
+        return m.forward_logits(h, task, c, z)
 
-    return _apply(
-        params, model, f, feature, prompt_pooled, goal_pooled, candidates.astype(jnp.int32)
-    )
+    c = candidates.astype(jnp.int32)
+    return _apply(params, model, f, feature, prompt_pooled, goal_pooled, c, cand_logits)
 
 
-def forward_progress(params, model, feature, prompt_pooled, goal_pooled, candidates) -> jnp.ndarray:
+def forward_progress(*args) -> jnp.ndarray:
     """The action tier's forward score (``CorrectionConfig.action_score="forward"``):
-    the mean over h of the predicted completion probabilities, [..., K] in [0, 1]
-    (H + 1 minus the expected capped steps to completion, over H)."""
-    logits = forward_logits(params, model, feature, prompt_pooled, goal_pooled, candidates)
+    the mean over h of :func:`forward_logits`' (same arguments) completion
+    probabilities, [..., K] in [0, 1] (H + 1 minus the expected capped steps to
+    completion, over H)."""
+    logits = forward_logits(*args)
     return jax.nn.sigmoid(logits).mean(-1)
 
 

@@ -61,7 +61,8 @@ def fit_forward_head(
     ``p_top1``, ``acceptable``, for fitting its thresholds on the policy's own states).
     """
     m = rm.as_model(model)
-    x = {k: jnp.asarray(scores[k]) for k in ("feature", "prompt_pooled", "goal_pooled", "cands")}
+    names = ("feature", "prompt_pooled", "goal_pooled", "cands", "logits")
+    x = {k: jnp.asarray(scores[k]) for k in names}
     y = jnp.asarray(labels["progress"], jnp.float32)
     fold = np.asarray(scores["episode"]) % 5
     rows_of = {
@@ -74,9 +75,7 @@ def fit_forward_head(
 
     def logits_of(sub, rows):
         s = {k: v[rows] for k, v in x.items()}
-        return rm.forward_logits(
-            with_head(sub), m, s["feature"], s["prompt_pooled"], s["goal_pooled"], s["cands"]
-        )
+        return rm.forward_logits(with_head(sub), m, *(s[k] for k in names))
 
     def loss(sub, rows):
         return optax.sigmoid_binary_cross_entropy(logits_of(sub, rows), y[rows]).mean()

@@ -304,7 +304,11 @@ def test_forward_stage_fits_the_head_alone_on_the_policys_branched_states(run_di
     eps = jax.tree.map(lambda x: x[:2], run.train_episodes)
     s = calibration.step_scores(fitted, model_cfg, eps, cfg.correction, with_state=True)
     want = rm.forward_progress(
-        fitted, model_cfg, s["feature"], s["prompt_pooled"], s["goal_pooled"], s["cands"]
+        fitted,
+        model_cfg,
+        *(s[k] for k in ("feature", "prompt_pooled", "goal_pooled")),
+        s["cands"],
+        s["logits"],
     )
     np.testing.assert_allclose(s["sim"], np.asarray(want), rtol=1e-6, atol=1e-6)
     assert ((s["sim"] >= 0) & (s["sim"] <= 1)).all()

@@ -49,7 +49,7 @@ def test_fit_learns_the_candidates_outcome_and_moves_only_the_forward_head():
     np.testing.assert_array_equal(held["cands"], cands[rows])
     np.testing.assert_array_equal(held["acceptable"], good[rows])
     h = fitted, cfg, *(scores[k][rows] for k in ("feature", "prompt_pooled", "goal_pooled"))
-    want = np.asarray(rm.forward_progress(*h, cands[rows]))
+    want = np.asarray(rm.forward_progress(*h, cands[rows], scores["logits"][rows]))
     np.testing.assert_allclose(held["sim"], want, rtol=1e-5, atol=1e-6)
     for name in params["params"]:
         same = jax.tree.map(np.array_equal, params["params"][name], fitted["params"][name])
