@@ -445,6 +445,27 @@ def _num(v) -> str:
     return "n/a" if v is None else f"{v:.3f}"
 
 
+def _branched_data(cfg, suite, model, params, path: str | None):
+    """The suite's counterfactual data, kept in ``path`` (``scores.*`` and ``labels.*``
+    arrays) and read back from it when it exists. -> (scores, labels)."""
+    if path is not None and os.path.exists(path):
+        data = {"scores": {}, "labels": {}}
+        with np.load(path) as z:
+            for key in z.files:
+                part, name = key.split(".", 1)
+                data[part][name] = z[key]
+        data["labels"]["top1_matches_rollout"] = float(data["labels"]["top1_matches_rollout"])
+        return data["scores"], data["labels"]
+    scores, labels = suite.counterfactual_data(
+        cfg, model, params, cfg.correction, progress=cfg.train.progress
+    )
+    if path is not None and jax.process_index() == 0:
+        flat = {f"scores.{k}": v for k, v in scores.items()}
+        flat.update({f"labels.{k}": np.asarray(v) for k, v in labels.items()})
+        files.write_npz(path, flat)
+    return scores, labels
+
+
 def fit_forward(cfg, model, params, echo=lambda s: None, workdir=None) -> tuple:
     """Beyond the paper: the forward head fitted on executed counterfactuals of the
     plain policy's rollouts of ``train.forward_tasks`` fresh training tasks
@@ -461,22 +482,7 @@ def fit_forward(cfg, model, params, echo=lambda s: None, workdir=None) -> tuple:
         )
     t0 = time.time()
     path = None if workdir is None else os.path.join(workdir, "forward_data.npz")
-    if path is not None and os.path.exists(path):
-        with np.load(path) as z:
-            parts = {k: dict() for k in ("scores", "labels")}
-            for key in z.files:
-                part, name = key.split(".", 1)
-                parts[part][name] = z[key]
-        scores, labels = parts["scores"], parts["labels"]
-        labels["top1_matches_rollout"] = float(labels["top1_matches_rollout"])
-    else:
-        scores, labels = suite.counterfactual_data(
-            cfg, model, params, cfg.correction, progress=cfg.train.progress
-        )
-        if path is not None and jax.process_index() == 0:
-            flat = {f"scores.{k}": v for k, v in scores.items()}
-            flat.update({f"labels.{k}": np.asarray(v) for k, v in labels.items()})
-            files.write_npz(path, flat)
+    scores, labels = _branched_data(cfg, suite, model, params, path)
     params, report, states = fit_forward_head(
         params, model, scores, labels, cfg.train.forward_steps, seed=cfg.train.seed
     )
