@@ -274,11 +274,12 @@ def test_on_policy_finetune_trains_the_scores_and_freezes_the_policy(run_dir):
 
 
 @pytest.mark.slow
-def test_forward_stage_fits_the_head_alone_on_the_policys_branched_states(run_dir):
+def test_forward_stage_fits_the_head_alone_on_the_policys_branched_states(run_dir, tmp_path):
     """The forward stage (beyond the paper) on the tiny run's policy with a fresh forward
     head: the plain policy's rollouts of fresh training tasks are replayed and every
-    visited state's top-K branched; the offline top-1 is the rollout's own; the head
-    alone moves; the calibration then scores the action tier by the fitted head."""
+    visited state's top-K branched (kept and read back); the offline top-1 is the
+    rollout's own; the head alone moves; the calibration then scores the action tier by
+    the fitted head, fitted on the held-out policy states."""
     import dataclasses
 
     import jax
@@ -295,7 +296,11 @@ def test_forward_stage_fits_the_head_alone_on_the_policys_branched_states(run_di
     )
     head = rm.init_params(jax.random.PRNGKey(0), model_cfg)["params"]["forward_head"]
     params = {**run.params, "params": {**run.params["params"], "forward_head": head}}
-    fitted, rep, held = pipeline.fit_forward(cfg, model_cfg, params)
+    fitted, rep, held = pipeline.fit_forward(cfg, model_cfg, params, workdir=str(tmp_path))
+    # a resumed run reads the branched data back: the same fit without branching again
+    again, rep2, _ = pipeline.fit_forward(cfg, model_cfg, params, workdir=str(tmp_path))
+    same = jax.tree.map(np.array_equal, fitted, again)
+    assert all(jax.tree.leaves(same)) and rep2["states"] == rep["states"]
     assert rep["tasks"] == 4 and rep["states"] > 0 and rep["horizon"] == 2
     assert rep["candidates"] == cfg.correction.top_k and rep["top1_matches_rollout"] == 1.0
     for name in params["params"]:
