@@ -21,6 +21,12 @@ def env():
     return HouseholdEnv(EnvConfig())
 
 
+@pytest.fixture(scope="module")
+def jitted(env):
+    """(step, branch of one state), compiled once for the module."""
+    return jax.jit(env.step), jax.jit(lambda s, c: branch_labels(env, s, c, H))
+
+
 def _expert(env, state):
     return oracle_lib.oracle(env.layout, state.pipeline_state)[0]
 
@@ -30,10 +36,10 @@ def _done(state):
 
 
 @pytest.fixture(scope="module")
-def episodes(env):
+def episodes(env, jitted):
     """Two expert episodes of T steps, stepped one at a time: (keys, executed, valid,
     the states before each step)."""
-    step = jax.jit(env.step)
+    step = jitted[0]
     keys = np.asarray(
         jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(5), i))(jnp.arange(2))
     )
@@ -48,9 +54,8 @@ def episodes(env):
     return keys, executed, valid, states
 
 
-def test_a_branch_is_the_candidate_then_the_expert(env, episodes):
-    step = jax.jit(env.step)
-    branch = jax.jit(lambda s, c: branch_labels(env, s, c, H))
+def test_a_branch_is_the_candidate_then_the_expert(env, jitted, episodes):
+    step, branch = jitted
     valid = episodes[2]
     for e, t, s in episodes[3][:T]:
         if not valid[e, t]:  # an ended episode is frozen: nothing to branch
@@ -68,14 +73,14 @@ def test_a_branch_is_the_candidate_then_the_expert(env, episodes):
             assert not prog[1].any()
 
 
-def test_the_batched_replay_gives_each_states_branches_in_row_order(env, episodes):
+def test_the_batched_replay_gives_each_states_branches_in_row_order(env, jitted, episodes):
     keys, executed, valid, states = episodes
     rows = [(e, t, s) for e, t, s in states if valid[e, t]]
     cands = np.array([[int(_expert(env, s)), (7 * t + e) % skills.NUM_ACTIONS] for e, t, s in rows])
     got = counterfactual_labels(
         env.config, keys, executed, valid, cands, H, episodes_per_replay=1, bucket=3, progress=False
     )
-    branch = jax.jit(lambda s, c: branch_labels(env, s, c, H))
+    branch = jitted[1]
     for i, (_, _, s) in enumerate(rows):
         prog, acc = branch(s, jnp.asarray(cands[i], jnp.int32))
         np.testing.assert_array_equal(got["progress"][i], np.asarray(prog))
