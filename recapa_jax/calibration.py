@@ -358,6 +358,24 @@ def fit_overrides_on_rollouts(ledger: dict, steps: int, target: float) -> tuple[
     return rule["kept"], report
 
 
+def fit_action_on_rollouts(logs, cc: CorrectionConfig, target: float) -> tuple[dict, dict]:
+    """The action tier's numbers fitted on the policy's own rollouts (``logs``, the plain
+    policy's on the calibration tasks) as on expert steps (:func:`fit_action_tier`), but
+    at the states the tier will act on and judged by the oracle's verdict on each
+    candidate (``extras``: ``candidates``, ``candidate_scores``, ``candidate_logits``,
+    ``candidates_ok``, ``p_top1``). -> (fitted numbers, report)."""
+    ex, valid = logs.extras, np.asarray(logs.valid)
+    s = {
+        "cands": np.asarray(ex["candidates"])[valid],
+        "sim": np.asarray(ex["candidate_scores"])[valid],
+        "logits": np.asarray(ex["candidate_logits"])[valid],
+        "p_top1": np.asarray(ex["p_top1"])[valid],
+        "acceptable": np.asarray(ex["candidates_ok"])[valid],
+    }
+    s["traj"] = np.zeros_like(s["sim"])
+    return fit_action_tier(s, cc, target)
+
+
 def fit_switch_on_rollouts(subgoal_ledger: dict, steps: int, target: float) -> tuple[bool, dict]:
     """Keep the fitted similarity switch on the policy's own calibration rollouts?
 

@@ -141,6 +141,8 @@ def compile_policy(policy, max_traces: int = 1) -> HostPolicy:
         carry = observe(params, carry, view, executed)
         if isinstance(extras, dict) and "decision_actions" in extras:
             extras = {**extras, "decision_ok": acceptable[extras["decision_actions"]]}
+            if "candidates" in extras:
+                extras["candidates_ok"] = acceptable[extras["candidates"]]
         return action, executed, inject | slip, slip, carry, extras
 
     init_b = count_traces(jax.vmap(init_one, in_axes=(None, 0, 0)), max_traces, "host rollout init")

@@ -23,7 +23,12 @@ from jax.experimental import multihost_utils
 
 from recapa_jax import files, suites
 from recapa_jax import metrics as M
-from recapa_jax.calibration import calibrate, fit_overrides_on_rollouts, fit_switch_on_rollouts
+from recapa_jax.calibration import (
+    calibrate,
+    fit_overrides_on_rollouts,
+    fit_switch_on_rollouts,
+)
+from recapa_jax.calibration import fit_action_on_rollouts as calibration_fit_action
 from recapa_jax.config import ExperimentConfig
 from recapa_jax.data import demos as demos_lib
 from recapa_jax.envs.tasks import episode_family
@@ -189,13 +194,26 @@ def check_overrides_on_rollouts(cfg: ExperimentConfig, model, params, cc: Correc
     return (cc if keep else dataclasses.replace(cc, action_gate=0.0, trajectory_gate=0.0)), report
 
 
+def fit_action_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
+    """``correction.action_fit_on_rollouts``: the action tier's numbers refitted on the
+    plain policy's rollouts of the calibration tasks under ``regime``
+    (:func:`recapa_jax.calibration.fit_action_on_rollouts`). -> (CorrectionConfig,
+    report or None when skipped)."""
+    if not (cc.calibrate and cc.action_fit_on_rollouts and cc.use_action_tier):
+        return cc, None
+    logs = _calibration_rollouts(cfg, model, params, cc.off(), regime)
+    fitted, report = calibration_fit_action(logs, cc, cc.calibration_target)
+    return dataclasses.replace(cc, **fitted), {**fitted, **report}
+
+
 def check_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
-    """The subgoal switch, then the override tiers, checked on the policy's own
-    calibration rollouts under ``regime``. -> (CorrectionConfig, switch report,
-    overrides report)."""
+    """The subgoal switch, then (with ``correction.action_fit_on_rollouts``) the action
+    tier refitted, then the override tiers checked, on the policy's own calibration
+    rollouts under ``regime``. -> (CorrectionConfig, switch report, overrides report)."""
     cc, switch = check_switch_on_rollouts(cfg, model, params, cc, regime)
+    cc, fit = fit_action_on_rollouts(cfg, model, params, cc, regime)
     cc, overrides = check_overrides_on_rollouts(cfg, model, params, cc, regime)
-    return cc, switch, overrides
+    return cc, switch, overrides if fit is None else {**overrides, "action_fit": fit}
 
 
 def train_model(
@@ -590,6 +608,13 @@ def _check_on_rollouts(cfg, model_of: dict, echo):
                 f"      {regime}: subgoal switch on {chk['tasks']} calibration rollouts: "
                 f"{chk['switches']} switches, {chk['caught_up']} caught up, "
                 f"{chk['premature']} premature -> {'kept' if chk['kept'] else 'off'}"
+            )
+        if "action_fit" in ochk:
+            fit = ochk["action_fit"]
+            echo(
+                f"      {regime}: action tier refitted on {fit['steps']} steps of the plain "
+                f"policy's calibration rollouts: {fit['fixes']} fixes, {fit['breaks']} breaks"
+                + (" -> never overrides" if fit.get("action_gate") == 0.0 else "")
             )
         if ochk["checked"]:
             echo(

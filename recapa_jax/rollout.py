@@ -316,6 +316,8 @@ def _episode_fn(env, pol: Policy, num_steps: int, view_fn: Callable[..., AgentVi
             info = new_state.info
             if isinstance(extras, dict) and "decision_actions" in extras:
                 extras = {**extras, "decision_ok": acceptable[extras["decision_actions"]]}
+                if "candidates" in extras:
+                    extras["candidates_ok"] = acceptable[extras["candidates"]]
             log = dict(
                 obs=state.obs,
                 action=action,

@@ -130,6 +130,10 @@ class CorrectionConfig:
     # than they break on those rollouts, within the budget (else their gates go to 0;
     # :func:`recapa_jax.calibration.fit_overrides_on_rollouts`)
     override_rollout_check: bool = True
+    # beyond the paper: before that check, refit the action tier's numbers per regime on
+    # the plain policy's own rollouts of the calibration tasks, judged by the oracle
+    # (:func:`recapa_jax.calibration.fit_action_on_rollouts`) instead of expert steps
+    action_fit_on_rollouts: bool = False
     # > 0: open-loop subgoal schedule (the HIRO baseline): the believed subgoal
     # advances every ``fixed_subgoal_interval`` steps, ignoring completion markers;
     # -1: the same with the interval derived from the run's demonstrations (the mean

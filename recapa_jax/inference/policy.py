@@ -22,7 +22,9 @@ executed candidate), ``retries``, ``switched``, ``switch_by_planner``,
 alignment scores ``align_action`` (the chosen candidate's predicted subgoal against the
 believed one), ``align_subgoal`` (window-subgoal) and ``align_trajectory`` (Sinkhorn
 consistency of the chosen candidate), and ``decision_actions`` [3]: the policy's top-1,
-the action tier's choice and the final choice (the override ledger labels each).
+the action tier's choice and the final choice (the override ledger labels each), and
+``candidates``, ``candidate_scores`` (the action tier's score), ``candidate_logits`` [K]
+(the runner labels each candidate: ``candidates_ok``).
 """
 
 from __future__ import annotations
@@ -305,6 +307,10 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
             "align_subgoal": plan.align_sub,
             "align_trajectory": scores[index],
             "decision_actions": jnp.stack([cands[0], cands[ref], action]).astype(jnp.int32),
+            # the action tier's view of every candidate (its thresholds' fit on rollouts)
+            "candidates": cands.astype(jnp.int32),
+            "candidate_scores": sim_k,
+            "candidate_logits": top_logits,
         }
         carry = c.replace(
             action_win=win,
