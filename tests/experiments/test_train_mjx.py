@@ -369,6 +369,16 @@ def test_override_check_rolls_out_the_correction_and_applies_its_verdict(run_dir
     cc = dataclasses.replace(cfg.correction, action_gate=math.inf, trajectory_gate=math.inf)
     checked, rep = pipeline.check_overrides_on_rollouts(cfg, run.model, run.params, cc, "clean")
     assert rep["checked"] and rep["tasks"] == 8 and rep["steps"] > 0
+    # the runner labels every logged candidate; the first is the policy's top-1
+    logs = pipeline._calibration_rollouts(cfg, run.model, run.params, cc, "clean")
+    ex = logs.extras
+    assert ex["candidates_ok"].shape == ex["candidates"].shape == (8, logs.valid.shape[1], 5)
+    np.testing.assert_array_equal(ex["candidates_ok"][..., 0], ex["decision_ok"][..., 0])
+    # refitted on the plain policy's rollouts: the numbers the report names replace cc's
+    refit = dataclasses.replace(cc, action_fit_on_rollouts=True)
+    got, fit = pipeline.fit_action_on_rollouts(cfg, run.model, run.params, refit, "clean")
+    assert fit["steps"] > 0 and all(getattr(got, k) == fit[k] for k in fit if hasattr(got, k))
+    assert pipeline.fit_action_on_rollouts(cfg, run.model, run.params, cc, "clean") == (cc, None)
     keep, _ = calibration.fit_overrides_on_rollouts(rep, rep["steps"], cc.calibration_target)
     assert rep["kept"] == keep
     want = cc if keep else dataclasses.replace(cc, action_gate=0.0, trajectory_gate=0.0)

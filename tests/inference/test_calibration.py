@@ -249,3 +249,32 @@ def test_the_ledger_judges_by_the_oracles_verdict_when_given():
     by_oracle = cal.ledger(choice, cands, expert, acceptable=ok)
     assert (by_oracle["fixes"][0], by_oracle["breaks"][0]) == (1, 0)
     assert by_oracle["correct_top1"] == 1 and by_oracle["overrides"][0] == 3
+
+
+def test_the_action_tier_refitted_on_rollouts_overrides_where_the_oracle_says_so():
+    """On the policy's own steps (logged candidates, scores, the oracle's verdicts) the fit
+    finds the rule that overrides exactly the steps whose top-1 the oracle rejects and
+    whose other candidate it accepts (scored high there)."""
+    import types
+
+    m = 200
+    bad = np.arange(m) < 100  # top-1 wrong, candidate 1 right and scored high
+    scores = np.where(bad[:, None], [0.1, 0.9], [0.9, 0.1])
+    ok = np.where(bad[:, None], [False, True], [True, False])
+    ex = {
+        "candidates": np.tile([3, 5], (m, 1))[None],
+        "candidate_scores": scores[None],
+        "candidate_logits": np.tile([1.0, 0.5], (m, 1))[None],
+        "candidates_ok": ok[None],
+        "p_top1": np.full((1, m), 0.5),
+    }
+    logs = types.SimpleNamespace(extras=ex, valid=np.ones((1, m), bool))
+    cc = corr.CorrectionConfig(retries=0)
+    fitted, rep = cal.fit_action_on_rollouts(logs, cc, 0.01)
+    assert (rep["fixes"], rep["breaks"], rep["overrides"]) == (100, 0, 100)
+    choice = cal.simulate(
+        {"sim": scores, "traj": np.zeros_like(scores), "p_top1": ex["p_top1"][0]},
+        cc.tiers("action"),
+        **{k: [v] for k, v in fitted.items()},
+    )[0]
+    np.testing.assert_array_equal(choice, bad.astype(int))
