@@ -512,7 +512,7 @@ def fit_forward(cfg, model, params, echo=lambda s: None, workdir=None) -> tuple:
     echo(
         f"      forward head: {report['states']} visited states x {report['candidates']} "
         f"candidates branched ({report['seconds']:.0f} s); held-out BCE "
-        f"{report['held_out_bce']:.3f} (base rate {report['held_out_bce_base_rate']:.3f}); "
+        f"{_num(report['held_out_bce'])} (base rate {_num(report['held_out_bce_base_rate'])}); "
         f"AUROC of 'top-1 wrong': forward {_num(report['auroc_top1_wrong_forward'])}, "
         f"logit margin {_num(report['auroc_top1_wrong_logit_margin'])}"
     )

@@ -128,12 +128,13 @@ def main_job_markdown(
             lines.append("  Correction as configured (not calibrated).")
         fw = getattr(m.result, "forward", None)
         if fw:
-            auc = [fw["auroc_top1_wrong_forward"], fw["auroc_top1_wrong_logit_margin"]]
-            f_, l_ = ("n/a" if v is None else f"{v:.3f}" for v in auc)
+            names = ("held_out_bce", "held_out_bce_base_rate", "auroc_top1_wrong_forward")
+            names += ("auroc_top1_wrong_logit_margin",)
+            bce, base, f_, l_ = ("n/a" if fw[k] is None else f"{fw[k]:.3f}" for k in names)
             lines.append(
                 f"  Forward head fitted on {fw['states']} visited states x {fw['candidates']} "
                 f"branched candidates ({fw['tasks']} training tasks): held-out BCE "
-                f"{fw['held_out_bce']:.3f} (base rate {fw['held_out_bce_base_rate']:.3f}); "
+                f"{bce} (base rate {base}); "
                 f"AUROC of 'the top-1 is wrong' on {fw['held_out_states']} held-out policy "
                 f"states: forward {f_}, logit margin {l_}."
             )

@@ -122,6 +122,8 @@ def _report(prob, scores, labels, held, curve) -> dict:
     eps = 1e-6
 
     def bce(p, t):
+        if not t.size:
+            return None
         p = np.clip(p, eps, 1 - eps)
         return float(-(t * np.log(p) + (1 - t) * np.log(1 - p)).mean())
 
@@ -131,6 +133,10 @@ def _report(prob, scores, labels, held, curve) -> dict:
     wrong = ~ok[:, 0]
     h = held
     pick = fwd.argmax(-1)
+
+    def rate(x):  # None on an empty test split (a tiny run)
+        return float(x.mean()) if x.size else None
+
     return {
         "states": int(len(y)),
         "held_out_states": int(h.sum()),
@@ -141,10 +147,10 @@ def _report(prob, scores, labels, held, curve) -> dict:
         "best_validation": int(np.argmin([b for _, b in curve])) + 1 if curve else 0,
         "held_out_bce": bce(prob[h], y[h]),
         "held_out_bce_base_rate": bce(np.broadcast_to(base, y[h].shape), y[h]),
-        "held_out_top1_wrong": float(wrong[h].mean()),
+        "held_out_top1_wrong": rate(wrong[h]),
         "auroc_top1_wrong_forward": auroc(fwd[h].max(-1) - fwd[h, 0], wrong[h]),
         "auroc_top1_wrong_logit_margin": auroc(logits[h, 1] - logits[h, 0], wrong[h]),
-        "held_out_top1_acceptable": float(ok[h, 0].mean()),
-        "held_out_forward_argmax_acceptable": float(ok[h][np.arange(h.sum()), pick[h]].mean()),
-        "held_out_any_acceptable": float(ok[h].any(-1).mean()),
+        "held_out_top1_acceptable": rate(ok[h, 0]),
+        "held_out_forward_argmax_acceptable": rate(ok[h][np.arange(h.sum()), pick[h]]),
+        "held_out_any_acceptable": rate(ok[h].any(-1)),
     }
