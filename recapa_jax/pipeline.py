@@ -25,10 +25,10 @@ from recapa_jax import files, suites
 from recapa_jax import metrics as M
 from recapa_jax.calibration import (
     calibrate,
+    fit_action_on_rollouts,
     fit_overrides_on_rollouts,
     fit_switch_on_rollouts,
 )
-from recapa_jax.calibration import fit_action_on_rollouts as calibration_fit_action
 from recapa_jax.config import ExperimentConfig
 from recapa_jax.data import demos as demos_lib
 from recapa_jax.envs.tasks import episode_family
@@ -194,7 +194,7 @@ def check_overrides_on_rollouts(cfg: ExperimentConfig, model, params, cc: Correc
     return (cc if keep else dataclasses.replace(cc, action_gate=0.0, trajectory_gate=0.0)), report
 
 
-def fit_action_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
+def refit_action_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
     """``correction.action_fit_on_rollouts``: the action tier's numbers refitted on the
     plain policy's rollouts of the calibration tasks under ``regime``
     (:func:`recapa_jax.calibration.fit_action_on_rollouts`). -> (CorrectionConfig,
@@ -202,7 +202,7 @@ def fit_action_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionC
     if not (cc.calibrate and cc.action_fit_on_rollouts and cc.use_action_tier):
         return cc, None
     logs = _calibration_rollouts(cfg, model, params, cc.off(), regime)
-    fitted, report = calibration_fit_action(logs, cc, cc.calibration_target)
+    fitted, report = fit_action_on_rollouts(logs, cc, cc.calibration_target)
     return dataclasses.replace(cc, **fitted), {**fitted, **report}
 
 
@@ -211,7 +211,7 @@ def check_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig
     tier refitted, then the override tiers checked, on the policy's own calibration
     rollouts under ``regime``. -> (CorrectionConfig, switch report, overrides report)."""
     cc, switch = check_switch_on_rollouts(cfg, model, params, cc, regime)
-    cc, fit = fit_action_on_rollouts(cfg, model, params, cc, regime)
+    cc, fit = refit_action_on_rollouts(cfg, model, params, cc, regime)
     cc, overrides = check_overrides_on_rollouts(cfg, model, params, cc, regime)
     return cc, switch, overrides if fit is None else {**overrides, "action_fit": fit}
 

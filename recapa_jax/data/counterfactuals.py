@@ -51,7 +51,9 @@ def branch_labels(env, state, candidates, horizon: int):
 @functools.lru_cache(maxsize=8)
 def _programs(env_config: EnvConfig, horizon: int):
     """(replay(keys [n, 2], actions [n, T]) -> the states before each step [n, T],
-    branch(states [B], candidates [B, K]) -> labels), jitted once per env and horizon."""
+    branch(states [n, T], episode [B], step [B], candidates [B, K]) -> the labels of the
+    B states picked), jitted once per env and horizon (the pick is inside the program:
+    one gather, not one eager op per state leaf)."""
     env = HouseholdEnv(env_config)
 
     def replay_one(key, actions):
@@ -62,7 +64,10 @@ def _programs(env_config: EnvConfig, horizon: int):
 
         return jax.lax.scan(step, state, actions)[1]
 
-    branch = jax.vmap(lambda s, c: branch_labels(env, s, c, horizon))
+    def branch(states, ep, t, candidates):
+        picked = jax.tree.map(lambda x: x[ep, t], states)
+        return jax.vmap(lambda s, c: branch_labels(env, s, c, horizon))(picked, candidates)
+
     return jax.jit(jax.vmap(replay_one)), jax.jit(branch)
 
 
@@ -106,9 +111,8 @@ def counterfactual_labels(
             e_b, t_b = ep[j : j + bucket], t[j : j + bucket]
             m = len(e_b)
             e_p, t_p = np.pad(e_b, (0, bucket - m)), np.pad(t_b, (0, bucket - m))
-            flat = jax.tree.map(lambda x, e=e_p, s=t_p: x[e, s], states)
             cand = np.pad(candidates[row : row + m], ((0, bucket - m), (0, 0)))
-            prog, acc = branch(flat, jnp.asarray(cand))
+            prog, acc = branch(states, e_p, t_p, jnp.asarray(cand))
             out_p.append(np.asarray(prog)[:m])
             out_a.append(np.asarray(acc)[:m])
             row += m

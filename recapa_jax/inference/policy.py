@@ -208,19 +208,33 @@ def _plan_position(st: _Static, params, kn, c: PolicyCarry, view, sub_win) -> _P
     return _Plan(believed, count, by_planner, by_sim, reverted, sims[believed])
 
 
-def _choose(
-    st: _Static, params, kn, c, win, traj_win, feature, goal, cands, top_logits, p_top1, believed
-):
+class _Head(NamedTuple):
+    """The action head at one step: what it read and its top-K."""
+
+    feature: jax.Array  # [d] the policy feature (the action encoder's or the memory's)
+    goal: jax.Array  # [d] the believed subgoal's pooled text
+    cands: jax.Array  # [K] the top-K actions by logit
+    top_logits: jax.Array  # [K] their logits
+    p_top1: jax.Array  # [] the top-1's probability
+
+
+def _action_head(st: _Static, params, c: PolicyCarry, feature, goal) -> _Head:
+    logits = rm.head_logits(params, st.m, feature, c.prompt_pooled, goal)
+    top_logits, cands = jax.lax.top_k(logits, st.k)
+    return _Head(feature, goal, cands, top_logits, jax.nn.softmax(logits)[cands[0]])
+
+
+def _choose(st: _Static, params, kn, c, win, traj_win, head: _Head, believed):
     """The action and trajectory tiers (:func:`~recapa_jax.inference.correction.correct`,
     the rule the calibration fits) on the candidates' scores: the similarity of each
-    one's predicted subgoal to the believed one (or its forward progress from the policy
-    ``feature`` and the believed subgoal's pooled text ``goal``), and
-    -S_eps(mu(candidate), nu).
+    one's predicted subgoal to the believed one (or its forward progress from the
+    ``head``'s feature and goal), and -S_eps(mu(candidate), nu).
     -> (index, ref, tier, retries, sim_k [K], scores [K] (0 when the tier is off))."""
-    cc, k = st.cc, st.k
+    cc, k, cands = st.cc, st.k, head.cands
     sim_k, scores = jnp.zeros(k), jnp.zeros(k)
     if st.forward:
-        sim_k = rm.forward_progress(params, st.m, feature, c.prompt_pooled, goal, cands, top_logits)
+        state = (head.feature, c.prompt_pooled, head.goal)
+        sim_k = rm.forward_progress(params, st.m, *state, cands, head.top_logits)
     elif st.can_predict:
         z_hat = rm.candidate_subgoal_predictions(params, st.m, win, cands)  # [K, d]
         sim_k = z_hat @ c.sub_text[believed]
@@ -231,7 +245,7 @@ def _choose(
         eps, iters = cc.sinkhorn_epsilon, cc.sinkhorn_iters
         scores = candidate_trajectory_scores(tok, tok_w, c.nu, c.nu_w, epsilon=eps, num_iters=iters)
         scores = jnp.where(traj_on, scores, 0.0)
-    choice = corr.correct(sim_k, scores, top_logits, p_top1, kn, cc, act_on, traj_on)
+    choice = corr.correct(sim_k, scores, head.top_logits, head.p_top1, kn, cc, act_on, traj_on)
     return *choice, sim_k, scores
 
 
@@ -275,23 +289,10 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
             memory, feature = rm.memory_step(params, m, memory, emb["action"])
         else:
             feature = rm.policy_feature(params, m, win)
-        logits = rm.head_logits(params, m, feature, c.prompt_pooled, goal)
-        top_logits, cands = jax.lax.top_k(logits, st.k)
-        p_top1 = jax.nn.softmax(logits)[cands[0]]
-        index, ref, tier, retries, sim_k, scores = _choose(
-            st,
-            params,
-            kn,
-            c,
-            win,
-            traj_win,
-            feature,
-            goal,
-            cands,
-            top_logits,
-            p_top1,
-            plan.believed,
-        )
+        head = _action_head(st, params, c, feature, goal)
+        choice = _choose(st, params, kn, c, win, traj_win, head, plan.believed)
+        index, ref, tier, retries, sim_k, scores = choice
+        cands = head.cands
         action = cands[index]
         extras = {
             "tier": tier,
@@ -302,7 +303,7 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
             "switch_by_similarity": plan.by_sim,
             "switch_reverted": plan.reverted,
             "believed_subgoal": plan.believed,
-            "p_top1": p_top1,
+            "p_top1": head.p_top1,
             "align_action": sim_k[index],
             "align_subgoal": plan.align_sub,
             "align_trajectory": scores[index],
@@ -310,7 +311,7 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
             # the action tier's view of every candidate (its thresholds' fit on rollouts)
             "candidates": cands.astype(jnp.int32),
             "candidate_scores": sim_k,
-            "candidate_logits": top_logits,
+            "candidate_logits": head.top_logits,
         }
         carry = c.replace(
             action_win=win,

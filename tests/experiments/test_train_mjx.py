@@ -376,9 +376,9 @@ def test_override_check_rolls_out_the_correction_and_applies_its_verdict(run_dir
     np.testing.assert_array_equal(ex["candidates_ok"][..., 0], ex["decision_ok"][..., 0])
     # refitted on the plain policy's rollouts: the numbers the report names replace cc's
     refit = dataclasses.replace(cc, action_fit_on_rollouts=True)
-    got, fit = pipeline.fit_action_on_rollouts(cfg, run.model, run.params, refit, "clean")
+    got, fit = pipeline.refit_action_on_rollouts(cfg, run.model, run.params, refit, "clean")
     assert fit["steps"] > 0 and all(getattr(got, k) == fit[k] for k in fit if hasattr(got, k))
-    assert pipeline.fit_action_on_rollouts(cfg, run.model, run.params, cc, "clean") == (cc, None)
+    assert pipeline.refit_action_on_rollouts(cfg, run.model, run.params, cc, "clean") == (cc, None)
     keep, _ = calibration.fit_overrides_on_rollouts(rep, rep["steps"], cc.calibration_target)
     assert rep["kept"] == keep
     want = cc if keep else dataclasses.replace(cc, action_gate=0.0, trajectory_gate=0.0)
