@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import os
 import tempfile
@@ -21,24 +22,17 @@ from recapa_jax.errors import with_path
 
 def json_default(o):
     """``json.dump`` hook for NumPy scalars and arrays."""
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
+    if isinstance(o, np.generic | np.ndarray):
         return o.tolist()
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-_MODE = None
-
-
+@functools.cache
 def _file_mode() -> int:
     """The mode a new file gets under the process umask (``mkstemp`` creates 0600)."""
-    global _MODE
-    if _MODE is None:
-        mask = os.umask(0o022)
-        os.umask(mask)
-        _MODE = 0o666 & ~mask
-    return _MODE
+    mask = os.umask(0o022)  # the only way to read the umask is to set it
+    os.umask(mask)
+    return 0o666 & ~mask
 
 
 def _names_temp(filename, folder: str, path: str) -> bool:
@@ -136,9 +130,8 @@ def flatten_logs(logs) -> dict:
 
 
 def write_npz(path: str, arrays: dict) -> str:
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, **arrays)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
     return path
 
 
