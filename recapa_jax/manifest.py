@@ -27,12 +27,8 @@ Decisions:
   file created and removed in it proves it writable (``os.access`` says yes to a
   ``chmod 555`` folder as root).
 
-Use (see also :func:`recapa_jax.cli.claim_folder`)::
-
-    manifest = build_manifest("experiments.train_mjx", cfg.to_dict())
-    folder = check_folder(args.out, manifest, overwrite=args.overwrite)
-    write_manifest(args.out, manifest)
-    echo(folder.describe())
+The entry points use it through :func:`recapa_jax.cli.claim_folder` (build, check, write,
+describe).
 """
 
 from __future__ import annotations
@@ -46,6 +42,7 @@ import platform
 import subprocess
 import tempfile
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from recapa_jax.errors import (
     WAYS_ON,
@@ -149,16 +146,15 @@ def identity_of(manifest: dict) -> str:
 def _git_commit() -> str | None:
     here = os.path.dirname(os.path.abspath(__file__))
     try:
-        out = subprocess.run(
+        out = subprocess.check_output(
             ["git", "-C", here, "rev-parse", "HEAD"],
-            capture_output=True,
+            stderr=subprocess.DEVNULL,
             text=True,
             timeout=5,
-            check=False,
         )
-    except (OSError, subprocess.SubprocessError):
+    except (OSError, subprocess.SubprocessError):  # no git, or not a clone
         return None
-    return (out.stdout.strip() or None) if out.returncode == 0 else None
+    return out.strip() or None
 
 
 def build_manifest(
@@ -296,14 +292,9 @@ def validate_out(out: str) -> str:
         _fail(out, "it is a broken symbolic link")
     if os.path.exists(p) and not os.path.isdir(p):
         _fail(out, "it is a file" if os.path.isfile(p) else "it is not a folder")
-    anc = p
-    while not os.path.lexists(anc):
-        parent = os.path.dirname(anc)
-        if parent == anc:
-            break
-        anc = parent
-    if anc != p and not os.path.isdir(anc):
-        _fail(out, f"{anc} is a file, so no folder can be made under it")
+    nearest = next(a for a in Path(p).parents if os.path.lexists(a))  # "/" at the latest
+    if not os.path.lexists(p) and not nearest.is_dir():
+        _fail(out, f"{nearest} is a file, so no folder can be made under it")
     return p
 
 
@@ -340,14 +331,12 @@ def _move_aside(p: str, names: list[str]) -> str:
 
 
 def _checkpoint_folders(p: str) -> dict:
-    found = {}
-    candidates = ["checkpoints"] + [
-        os.path.join(n, "checkpoints") for n in _entries(p) if os.path.isdir(os.path.join(p, n))
-    ]
-    for rel in candidates:
-        if os.path.isdir(os.path.join(p, rel)):
-            found[rel] = inspect_checkpoints(os.path.join(p, rel)).latest_step
-    return found
+    candidates = ["checkpoints"] + [os.path.join(n, "checkpoints") for n in _entries(p)]
+    return {
+        rel: inspect_checkpoints(os.path.join(p, rel)).latest_step
+        for rel in candidates
+        if os.path.isdir(os.path.join(p, rel))
+    }
 
 
 def check_folder(out: str, manifest: dict, overwrite: bool = False) -> FolderState:
