@@ -157,14 +157,9 @@ def find_os_error(exc: BaseException) -> OSError | None:
             return e
     for e in exception_chain(exc):
         text = str(e)
-        m = _ERRNO_IN_TEXT.search(text)
-        if m:
+        if m := _ERRNO_IN_TEXT.search(text):
             code = int(m.group(1))
-            return (
-                OSError(code, os.strerror(code), m.group(2))
-                if m.group(2)
-                else OSError(code, os.strerror(code))
-            )
+            return OSError(code, os.strerror(code), m.group(2))  # filename None if not quoted
         low = text.lower()
         for code, phrase in _PHRASES.items():
             if phrase in low:
@@ -208,18 +203,19 @@ def classify(exc: BaseException) -> tuple[int, str | None]:
     traceback is shown."""
     if isinstance(exc, KeyboardInterrupt):
         return EXIT_INTERRUPTED, "interrupted"
+    message = one_line(str(exc) or type(exc).__name__)
     if isinstance(exc, RunError | FloatingPointError):
-        return EXIT_FAULT, one_line(str(exc) or type(exc).__name__)
+        return EXIT_FAULT, message
     os_err = find_os_error(exc)
     if os_err is not None:
         line = describe_os_error(os_err)
-        if os_err is not exc and not isinstance(exc, OSError):
-            line = f"{line} ({one_line(str(exc), 200)})" if os_err.filename is None else line
+        if os_err is not exc and not isinstance(exc, OSError) and os_err.filename is None:
+            line = f"{line} ({one_line(str(exc), 200)})"  # no path: the wrapper gives context
         return EXIT_FAULT, one_line(line)
     if isinstance(exc, OSError):
-        return EXIT_FAULT, one_line(str(exc) or type(exc).__name__)
+        return EXIT_FAULT, message
     if isinstance(exc, UsageError) or (isinstance(exc, ValueError) and _raised_by_us(exc)):
-        return EXIT_USAGE, one_line(str(exc) or type(exc).__name__)
+        return EXIT_USAGE, message
     return EXIT_FAULT, None
 
 
@@ -229,7 +225,7 @@ OUR_MODULES = ("recapa_jax", "experiments", "benchmarks", "__main__")
 
 
 def _ours(module: str) -> bool:
-    return any(module == m or module.startswith(m + ".") for m in OUR_MODULES)
+    return module.partition(".")[0] in OUR_MODULES
 
 
 def _raised_by_us(exc: BaseException) -> bool:
@@ -237,13 +233,9 @@ def _raised_by_us(exc: BaseException) -> bool:
     whose innermost frame is this project's code."""
     if _ours(type(exc).__module__):
         return True
-    tb, module = exc.__traceback__, None
-    while tb is not None:
-        module = tb.tb_frame.f_globals.get("__name__", "")
-        tb = tb.tb_next
-    if module is None:  # never raised (constructed only): trust its class
-        return True
-    return _ours(module)
+    frames = [frame for frame, _ in traceback.walk_tb(exc.__traceback__)]
+    # never raised (constructed only): trust its class
+    return not frames or _ours(frames[-1].f_globals.get("__name__", ""))
 
 
 def _print_err(text: str) -> None:
