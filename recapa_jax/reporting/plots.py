@@ -17,16 +17,12 @@ from recapa_jax.files import save_figure  # noqa: E402
 from recapa_jax.inference.correction import TIER_NAMES  # noqa: E402
 
 
-def _nan(x):
-    return np.nan if x is None else x
-
-
 def band(ax, x, value, lo=None, hi=None, label=None):
-    """A line with markers and, where given, its CI as a shaded band of the same colour."""
-    (line,) = ax.plot(x, np.asarray([_nan(v) for v in value], float), marker="o", label=label)
+    """A line with markers and, where given, its CI as a shaded band of the same colour
+    (None, an undefined estimate, becomes NaN: a gap)."""
+    (line,) = ax.plot(x, np.asarray(value, float), marker="o", label=label)
     if lo is not None and hi is not None:
-        lo = np.asarray([_nan(v) for v in lo], float)
-        hi = np.asarray([_nan(v) for v in hi], float)
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
         if np.isfinite(lo).any():
             ax.fill_between(x, lo, hi, alpha=0.2, color=line.get_color())
     return line
@@ -118,9 +114,8 @@ def plot_success_by_regime(summaries: dict, path: str) -> str:
     x = np.arange(len(regimes))
     for j, run in enumerate(runs):
         cells = [summaries[r][run]["overall"] for r in regimes]
-        v = np.array([_nan(c["value"]) for c in cells], float)
-        lo = np.array([_nan(c["ci"][0]) for c in cells], float)
-        hi = np.array([_nan(c["ci"][1]) for c in cells], float)
+        v = np.array([c["value"] for c in cells], float)  # None -> NaN
+        lo, hi = np.array([c["ci"] for c in cells], float).T
         err = np.vstack([np.clip(v - lo, 0, None), np.clip(hi - v, 0, None)])
         ax.bar(x + (j - (len(runs) - 1) / 2) * width, v, width, yerr=err, capsize=2, label=run)
     ax.set_xticks(x)
