@@ -75,27 +75,19 @@ def aggregate(
     """Aggregates of one variant over seeds from its per-seed :func:`run_arrays`;
     ``reference`` (the same seeds' arrays of the model it is compared with, same tasks)
     adds the paired success difference ``sr_minus_reference``."""
-    agg: dict = {"seeds": list(seeds)}
-    agg["success_rate"] = _cell(
-        M.rate_over_seeds([a["success"] for a in per_seed], n_resamples=resamples, seed=seed)
-    )
-    hs = sorted({int(h) for a in per_seed for h in np.unique(a["horizon"])})
-    agg["sr_by_horizon"] = {}
-    for h in hs:
+
+    def rate(parts):
+        return _cell(M.rate_over_seeds(parts, n_resamples=resamples, seed=seed))
+
+    success = [a["success"] for a in per_seed]
+    agg: dict = {"seeds": list(seeds), "success_rate": rate(success), "sr_by_horizon": {}}
+    for h in sorted({int(h) for a in per_seed for h in np.unique(a["horizon"])}):
         parts = [a["success"][a["horizon"] == h] for a in per_seed]
-        parts = [p for p in parts if p.size]
-        agg["sr_by_horizon"][str(h)] = _cell(
-            M.rate_over_seeds(parts, n_resamples=resamples, seed=seed)
-        )
+        agg["sr_by_horizon"][str(h)] = rate([p for p in parts if p.size])
     if reference is not None:
-        agg["sr_minus_reference"] = _cell(
-            M.paired_difference(
-                [r["success"] for r in reference],
-                [a["success"] for a in per_seed],
-                n_resamples=resamples,
-                seed=seed,
-            )
-        )
+        ref = [r["success"] for r in reference]
+        diff = M.paired_difference(ref, success, n_resamples=resamples, seed=seed)
+        agg["sr_minus_reference"] = _cell(diff)
     res = M.metrics_over_seeds(
         _metric_runs(per_seed),
         options=M.MetricsOptions(n_resamples=min(resamples, 1000), seed=seed, warn=False),
