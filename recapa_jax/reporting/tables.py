@@ -40,7 +40,9 @@ def ledger_cells(ledgers: dict, runs, tier: str, harmful_pct: bool = False) -> l
 
 
 def _run_table(summ: dict, mets: dict, paired: dict, ledger: dict) -> list[str]:
-    """One regime's table: runs as columns."""
+    """One regime's table, runs as columns: success rates (overall, by template split, family
+    and horizon), the paired difference to ``correction_off``, EPR_k, PAC, the override
+    ledgers, the failure taxonomy."""
     runs = list(summ)
     lines = ["| | " + " | ".join(runs) + " |", "|---|" + "---|" * len(runs)]
     lines.append(row("success rate", (fmt(summ[r]["overall"]) for r in runs)))
@@ -84,6 +86,48 @@ def _run_table(summ: dict, mets: dict, paired: dict, ledger: dict) -> list[str]:
     return lines
 
 
+# how main_job_markdown words the rollout checks of the subgoal switch and the override tiers
+_SWITCH_COUNTS = "{switches} similarity switches, {caught_up} caught up, {premature} premature"
+_OVERRIDE_COUNTS = "{overrides} overrides, {fixes} fixes, {breaks} breaks"
+
+
+def _model_lines(name: str, m) -> list[str]:
+    """A model's offline accuracies, its calibration and (if fitted) its forward head."""
+    acc = ", ".join(f"{k} {v:.3f}" for k, v in m.offline.items() if isinstance(v, float))
+    lines = [f"- Model `{name}`: offline accuracies on held-out expert steps: {acc}."]
+    cal = m.calibration
+    if cal.get("calibrated"):
+        parts = [
+            f"{t} tier {cal[t]['fixes']} fixes / {cal[t]['breaks']} breaks of "
+            f"{cal[t]['correct_top1']} correct top-1"
+            for t in ("action", "trajectory")
+            if t in cal
+        ]
+        if "subgoal" in cal:
+            sub = cal["subgoal"]
+            parts.append(
+                f"subgoal tier lag {sub['lag']:.3f} (never switching: "
+                f"{sub['lag_without_switching']:.3f}), premature {sub['premature']:.3f}"
+            )
+        lines.append(
+            f"  Correction calibrated on {cal['steps']} calibration steps to target "
+            f"{cal['target']:.3f}: " + "; ".join(parts) + "."
+        )
+    else:
+        lines.append("  Correction as configured (not calibrated).")
+    if fw := getattr(m.result, "forward", None):
+        num = lambda k: "n/a" if fw[k] is None else f"{fw[k]:.3f}"
+        lines.append(
+            f"  Forward head fitted on {fw['states']} visited states x {fw['candidates']} "
+            f"branched candidates ({fw['tasks']} training tasks): held-out BCE "
+            f"{num('held_out_bce')} (base rate {num('held_out_bce_base_rate')}); "
+            f"AUROC of 'the top-1 is wrong' on {fw['held_out_states']} held-out policy "
+            f"states: forward {num('auroc_top1_wrong_forward')}, logit margin "
+            f"{num('auroc_top1_wrong_logit_margin')}."
+        )
+    return lines
+
+
 def main_job_markdown(
     summaries,
     metric_dicts,
@@ -95,60 +139,15 @@ def main_job_markdown(
     switch_checks: dict | None = None,
     override_checks: dict | None = None,
 ) -> str:
-    """The main job's results: per model its offline accuracies and calibration (and
-    per regime the rollout checks of the subgoal switch and of the override tiers,
-    ``switch_checks`` and ``override_checks``); per
-    regime a table with runs as columns (success rates by template split, family and
-    horizon, the paired difference to the plain policy, EPR_k, PAC, the override ledger,
-    failure taxonomy)."""
+    """The main job's results: per model :func:`_model_lines`, per regime the rollout
+    checks of the subgoal switch and of the override tiers (``switch_checks``,
+    ``override_checks``) and a table with runs as columns (:func:`_run_table`)."""
     lines = [f"# {title}", "", f"Wall time: {wall:.0f} s.", ""]
     for name, m in models.items():
-        acc = ", ".join(f"{k} {v:.3f}" for k, v in m.offline.items() if isinstance(v, float))
-        lines.append(f"- Model `{name}`: offline accuracies on held-out expert steps: {acc}.")
-        cal = m.calibration
-        if cal.get("calibrated"):
-            parts = []
-            for t in ("action", "trajectory"):
-                if t in cal:
-                    parts.append(
-                        f"{t} tier {cal[t]['fixes']} fixes / {cal[t]['breaks']} breaks of "
-                        f"{cal[t]['correct_top1']} correct top-1"
-                    )
-            if "subgoal" in cal:
-                parts.append(
-                    f"subgoal tier lag {cal['subgoal']['lag']:.3f} (never switching: "
-                    f"{cal['subgoal']['lag_without_switching']:.3f}), premature "
-                    f"{cal['subgoal']['premature']:.3f}"
-                )
-            lines.append(
-                f"  Correction calibrated on {cal['steps']} calibration steps to target "
-                f"{cal['target']:.3f}: " + "; ".join(parts) + "."
-            )
-        else:
-            lines.append("  Correction as configured (not calibrated).")
-        fw = getattr(m.result, "forward", None)
-        if fw:
-            names = ("held_out_bce", "held_out_bce_base_rate", "auroc_top1_wrong_forward")
-            names += ("auroc_top1_wrong_logit_margin",)
-            bce, base, f_, l_ = ("n/a" if fw[k] is None else f"{fw[k]:.3f}" for k in names)
-            lines.append(
-                f"  Forward head fitted on {fw['states']} visited states x {fw['candidates']} "
-                f"branched candidates ({fw['tasks']} training tasks): held-out BCE "
-                f"{bce} (base rate {base}); "
-                f"AUROC of 'the top-1 is wrong' on {fw['held_out_states']} held-out policy "
-                f"states: forward {f_}, logit margin {l_}."
-            )
+        lines += _model_lines(name, m)
     rollout_checks = (
-        (
-            "Subgoal switch",
-            switch_checks,
-            "{switches} similarity switches, {caught_up} caught up, {premature} premature",
-        ),
-        (
-            "Override tiers",
-            override_checks,
-            "{overrides} overrides, {fixes} fixes, {breaks} breaks",
-        ),
+        ("Subgoal switch", switch_checks, _SWITCH_COUNTS),
+        ("Override tiers", override_checks, _OVERRIDE_COUNTS),
     )
     for label, by_regime, counts in rollout_checks:
         for regime, chk in (by_regime or {}).items():
@@ -158,14 +157,14 @@ def main_job_markdown(
                     f"{chk['tasks']} calibration tasks: {counts.format(**chk)} (budget "
                     f"{chk['budget']:.1f}) -> {'kept' if chk['kept'] else 'turned off'}."
                 )
-    lines.append("")
-    lines.append(
+    lines += [
+        "",
         "Cells: estimate [95% CI]; success rates with a bootstrap over tasks, the paired "
         "difference with a paired bootstrap over the same tasks. Ledger cells: steps a "
         "tier changed the action, of which the oracle says it fixed a wrong one / broke "
-        "a right one."
-    )
-    lines.append("")
+        "a right one.",
+        "",
+    ]
     for regime in summaries:
         lines += [f"## Regime: {regime}", ""]
         lines += _run_table(
