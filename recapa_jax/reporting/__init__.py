@@ -1,2 +1,3 @@
-"""Reporting: results files (atomic writes), markdown tables, plots, and aggregation over
-seeds. One place for every entry point, one plotting convention (:mod:`.plots`)."""
+"""Reporting: markdown tables, plots, and aggregation over seeds (the files themselves are
+written by :mod:`recapa_jax.files`). One place for every entry point, one plotting
+convention (:mod:`.plots`)."""
