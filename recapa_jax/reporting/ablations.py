@@ -69,16 +69,10 @@ def write_report(out: str, per_variant: dict, names, first_cfg, n_seeds: int) ->
     for g, members in groups.items():
         # the full interval note is the tables' (too long for a plot title)
         title = f"{V.GROUP_TITLES.get(g, g)}: shaded, 95% bootstrap intervals (tables.md)"
-        written.append(
-            plots.plot_sr_vs_horizon_over_seeds(
-                summary, members, labels, title, os.path.join(out, f"sr_vs_horizon_{g}.png")
-            )
-        )
-        written.append(
-            plots.plot_epr_over_seeds(
-                summary, members, labels, EPR_KS, title, os.path.join(out, f"epr_vs_k_{g}.png")
-            )
-        )
+        sr = os.path.join(out, f"sr_vs_horizon_{g}.png")
+        epr = os.path.join(out, f"epr_vs_k_{g}.png")
+        written.append(plots.plot_sr_vs_horizon_over_seeds(summary, members, labels, title, sr))
+        written.append(plots.plot_epr_over_seeds(summary, members, labels, EPR_KS, title, epr))
     files.write_json(
         os.path.join(out, "summary.json"),
         {
