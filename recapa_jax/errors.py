@@ -117,13 +117,11 @@ def format_diffs(
 ) -> str:
     """``a.b (old 1 -> new 2), c.d (...), e, f and 3 more``: at most ``names`` fields,
     the first ``values`` of them with their two values (labelled ``old``/``new``)."""
-    parts = []
-    for i, (path, a, b) in enumerate(diffs[:names]):
-        if i < values:
-            la, lb = (f"{old} " if old else ""), (f"{new} " if new else "")
-            parts.append(f"{path} ({la}{_short(a)} -> {lb}{_short(b)})")
-        else:
-            parts.append(path)
+    la, lb = (f"{old} " if old else ""), (f"{new} " if new else "")
+    parts = [
+        f"{path} ({la}{_short(a)} -> {lb}{_short(b)})" if i < values else path
+        for i, (path, a, b) in enumerate(diffs[:names])
+    ]
     text = ", ".join(parts)
     if len(diffs) > names:
         text += f" and {len(diffs) - names} more"
