@@ -139,7 +139,7 @@ def run_main_jobs(entry_point: str, args: argparse.Namespace, out_of, front=()) 
     if args.quiet:
         configs = {s: c.replace(train=c.train.replace(progress=False)) for s, c in configs.items()}
     out = args.out or out_of(configs[seeds[0]])
-    echo = lambda s: print(s, flush=True)  # noqa: E731
+    echo = lambda s: print(s, flush=True)
     claim_folder(entry_point, configs, out, args.overwrite, echo)
     compile_cache.enable()
 
