@@ -22,8 +22,7 @@ def notes_for(per_variant: dict, first_cfg, n_seeds: int) -> list[str]:
         "HPCC, ReCAPA) on the same tasks and seeds. n/a: undefined (censoring, or PAC "
         "below its support rule: see summary.json for the reason).",
     ]
-    ppo_runs = per_variant.get("ppo", [])
-    if ppo_runs:
+    if ppo_runs := per_variant.get("ppo"):
         notes.append(
             "PPO step budget = env steps in the training demonstrations: "
             + ", ".join(
@@ -33,8 +32,7 @@ def notes_for(per_variant: dict, first_cfg, n_seeds: int) -> list[str]:
             )
             + "; shaped reward, task in the observation."
         )
-    hiro = per_variant.get("hiro", [])
-    if hiro:
+    if hiro := per_variant.get("hiro"):
         notes.append(
             "HIRO open-loop subgoal interval: "
             + ", ".join(

@@ -126,14 +126,6 @@ def plot_success_by_regime(summaries: dict, path: str) -> str:
     return save_figure(fig, path)
 
 
-def _cells(ds):
-    return (
-        [d["mean"] for d in ds],
-        [d["ci"][0] for d in ds],
-        [d["ci"][1] for d in ds],
-    )
-
-
 def plot_sr_vs_horizon_over_seeds(summary: dict, names, labels: dict, title: str, path: str):
     """summary: {variant: aggregate over seeds with ``sr_by_horizon``}. Writes a PNG."""
     cells = {labels[n]: summary[n]["sr_by_horizon"] for n in names}
@@ -145,8 +137,9 @@ def plot_epr_over_seeds(summary: dict, names, labels: dict, ks, title: str, path
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), sharey=True)
     for ax, lv in zip(axes, ("action", "subgoal"), strict=True):
         for n in names:
-            e = summary[n][f"epr_{lv}"]
-            band(ax, list(ks), *_cells([e[str(k)] for k in ks]), label=labels[n])
+            cells = [summary[n][f"epr_{lv}"][str(k)] for k in ks]
+            lo, hi = [c["ci"][0] for c in cells], [c["ci"][1] for c in cells]
+            band(ax, list(ks), [c["mean"] for c in cells], lo, hi, label=labels[n])
         ax.set_title(f"{lv} level", fontsize=9)
         ax.set_xticks(list(ks))
         _finish(ax, "k (steps after the first error)", "EPR_k", legend=lv == "action")
