@@ -292,9 +292,10 @@ def validate_out(out: str) -> str:
         _fail(out, "it is a broken symbolic link")
     if os.path.exists(p) and not os.path.isdir(p):
         _fail(out, "it is a file" if os.path.isfile(p) else "it is not a folder")
-    nearest = next(a for a in Path(p).parents if os.path.lexists(a))  # "/" at the latest
-    if not os.path.lexists(p) and not nearest.is_dir():
-        _fail(out, f"{nearest} is a file, so no folder can be made under it")
+    if not os.path.lexists(p):
+        nearest = next(a for a in Path(p).parents if os.path.lexists(a))  # "/" at the latest
+        if not nearest.is_dir():
+            _fail(out, f"{nearest} is a file, so no folder can be made under it")
     return p
 
 

@@ -118,9 +118,8 @@ COLUMNS = (
 
 def _sum_ledgers(per_seed: dict) -> dict:
     """Override ledgers of one run summed over seeds (rates recomputed per step)."""
-    out: dict = {}
     steps = sum(int(led.get("steps", 0)) for led in per_seed.values())
-    out["steps"] = steps
+    out: dict = {"steps": steps}
     for tier in ("action", "trajectory", "all_tiers", "subgoal"):
         parts = [led[tier] for led in per_seed.values() if tier in led]
         if not parts:
