@@ -359,8 +359,7 @@ def check_folder(out: str, manifest: dict, overwrite: bool = False) -> FolderSta
             if not overwrite:
                 raise
     if old is not None and not overwrite:
-        diffs = manifest_diffs(old, manifest)
-        if diffs:
+        if diffs := manifest_diffs(old, manifest):
             n = len(diffs)
             raise ManifestMismatchError(
                 f"{out} holds results of another configuration ({n} field"
@@ -371,7 +370,7 @@ def check_folder(out: str, manifest: dict, overwrite: bool = False) -> FolderSta
             )
         _probe_writable(out, p)
         return FolderState(p, RESUME, tuple(names), _checkpoint_folders(p))
-    if names and old is None and not overwrite:
+    if names and not overwrite:  # and no manifest: a readable one was dealt with above
         ours = [n for n in names if n in RESULT_NAMES]
         what = (
             f"holds results of an earlier run ({', '.join(ours[:4])}) but no {MANIFEST_NAME}"
