@@ -22,8 +22,7 @@ def notes_for(per_variant: dict, first_cfg, n_seeds: int) -> list[str]:
         "HPCC, ReCAPA) on the same tasks and seeds. n/a: undefined (censoring, or PAC "
         "below its support rule: see summary.json for the reason).",
     ]
-    ppo_runs = per_variant.get("ppo", [])
-    if ppo_runs:
+    if ppo_runs := per_variant.get("ppo"):
         notes.append(
             "PPO step budget = env steps in the training demonstrations: "
             + ", ".join(
@@ -33,8 +32,7 @@ def notes_for(per_variant: dict, first_cfg, n_seeds: int) -> list[str]:
             )
             + "; shaped reward, task in the observation."
         )
-    hiro = per_variant.get("hiro", [])
-    if hiro:
+    if hiro := per_variant.get("hiro"):
         notes.append(
             "HIRO open-loop subgoal interval: "
             + ", ".join(
@@ -69,16 +67,10 @@ def write_report(out: str, per_variant: dict, names, first_cfg, n_seeds: int) ->
     for g, members in groups.items():
         # the full interval note is the tables' (too long for a plot title)
         title = f"{V.GROUP_TITLES.get(g, g)}: shaded, 95% bootstrap intervals (tables.md)"
-        written.append(
-            plots.plot_sr_vs_horizon_over_seeds(
-                summary, members, labels, title, os.path.join(out, f"sr_vs_horizon_{g}.png")
-            )
-        )
-        written.append(
-            plots.plot_epr_over_seeds(
-                summary, members, labels, EPR_KS, title, os.path.join(out, f"epr_vs_k_{g}.png")
-            )
-        )
+        sr = os.path.join(out, f"sr_vs_horizon_{g}.png")
+        epr = os.path.join(out, f"epr_vs_k_{g}.png")
+        written.append(plots.plot_sr_vs_horizon_over_seeds(summary, members, labels, title, sr))
+        written.append(plots.plot_epr_over_seeds(summary, members, labels, EPR_KS, title, epr))
     files.write_json(
         os.path.join(out, "summary.json"),
         {
