@@ -174,13 +174,6 @@ def _case_basic(e, L, t0_c, case_idx, K):
     return obs, y
 
 
-def _prefix_sums(e: np.ndarray) -> np.ndarray:
-    E, T = e.shape
-    S = np.zeros((E, T + 1), dtype=np.int32)
-    np.cumsum(e, axis=1, dtype=np.int32, out=S[:, 1:])
-    return S
-
-
 def _run_controls(e, L, rows, start, end, K) -> np.ndarray:
     """Control counts ``c(k)`` and control errors ``y(k)``, ``[n, 2K]``, of the error-free
     runs ``[start, end)`` of episodes ``rows`` (``[n]`` each), lags 1..K.
@@ -189,8 +182,9 @@ def _run_controls(e, L, rows, start, end, K) -> np.ndarray:
     controls whose outcomes sum to ``S_j[min(end, L_j - k) + k] - S_j[start + k]``
     (``S`` = prefix sums of ``e``), so the cost is per run, not per step.
     """
-    T = e.shape[1]
-    S = _prefix_sums(e)
+    E, T = e.shape
+    S = np.zeros((E, T + 1), dtype=np.int32)
+    np.cumsum(e, axis=1, dtype=np.int32, out=S[:, 1:])
     Lr = L[rows]
     cols = np.zeros((rows.size, 2 * K))
     for k in range(1, K + 1):
@@ -215,12 +209,9 @@ def _pooled_control_rows(e, L, f, cell, case_cell_raw, K):
       with compact cells shared by rows and cases, rows sorted by (episode, cell),
       ``keys = row_episode * n_cells + row_cell``.
     """
-    E, T = e.shape
-    tt = np.arange(T)
-    clean = tt[None, :] < f[:, None]
-    start = clean.copy()
-    if T > 1:
-        start[:, 1:] &= cell[:, 1:] != cell[:, :-1]
+    # runs start in the error-free prefix where the cell changes (and at step 0)
+    start = np.arange(e.shape[1])[None, :] < f[:, None]
+    start[:, 1:] &= cell[:, 1:] != cell[:, :-1]
     rj, rs = np.nonzero(start)
     same_next = np.r_[rj[1:] == rj[:-1], False]
     re = np.where(same_next, np.r_[rs[1:], 0], f[rj])
@@ -245,12 +236,9 @@ def _latent_rates(
     e, L, f, cell, latent, case_idx, t0_c, case_cell, K, n_neighbors, metric, max_pairs
 ):
     """Nearest-neighbour control rates within exact cells: ``r, has [n_c, K]``."""
-    E, T = e.shape
-    tt = np.arange(T)
-    clean = tt[None, :] < f[:, None]
-    pj, pt = np.nonzero(clean)
+    T = e.shape[1]
+    pj, pt = np.nonzero(np.arange(T)[None, :] < f[:, None])  # error-free prefix steps
     pc = cell[pj, pt]
-    z = latent
     n_c = case_idx.size
     rates = np.zeros((n_c, K))
     has = np.zeros((n_c, K), dtype=bool)
@@ -268,8 +256,8 @@ def _latent_rates(
                 f"cell ({ci.size * (b - a)} pairs > max_latent_pairs={max_pairs}); add exact keys "
                 "to match_on or raise max_latent_pairs"
             )
-        zc = z[cj, ct].astype(np.float64)
-        zq = z[case_idx[ci], t0_c[ci]].astype(np.float64)
+        zc = latent[cj, ct].astype(np.float64)
+        zq = latent[case_idx[ci], t0_c[ci]].astype(np.float64)
         if metric == "cosine":
             zc = zc / np.maximum(np.linalg.norm(zc, axis=1, keepdims=True), 1e-12)
             zq = zq / np.maximum(np.linalg.norm(zq, axis=1, keepdims=True), 1e-12)
@@ -298,12 +286,12 @@ def _latent_rates(
 
 
 def _combine_case_keys(parts: list, n: int) -> np.ndarray:
+    """Compact codes of ``n >= 1`` cases' key tuples (``parts``: one ``[n]`` key each)."""
     code = np.zeros(n, dtype=np.int64)
     for p in parts:
-        _, pinv = np.unique(p, return_inverse=True)
-        code = code * (int(pinv.max()) + 1 if n else 1) + pinv.reshape(-1)
-    _, code = np.unique(code, return_inverse=True)
-    return code.reshape(-1).astype(np.int64)
+        pinv = factorize(p)
+        code = code * (int(pinv.max()) + 1) + pinv
+    return factorize(code)
 
 
 def _t0_bins(t0_c: np.ndarray, n_bins: int) -> np.ndarray:
@@ -491,18 +479,13 @@ class _CaseGroups(NamedTuple):
 def _case_groups(stratum: np.ndarray, case_cell: np.ndarray, mode: str) -> _CaseGroups:
     n_c = stratum.size
     gcell = case_cell if mode == "pooled" else np.zeros(n_c, np.int64)
-    gkey = stratum * (int(gcell.max()) + 1 if n_c else 1) + gcell
+    gkey = stratum * (int(gcell.max(initial=0)) + 1) + gcell
     order = np.lexsort((gcell, stratum))
-    gsorted = gkey[order]
-    if n_c:
-        gstart = np.r_[0, np.flatnonzero(np.diff(gsorted)) + 1]
-    else:
-        gstart = np.zeros(0, dtype=np.int64)
-    group_stratum = stratum[order][gstart] if n_c else np.zeros(0, np.int64)
+    # keys are >= 0, so prepending -1 makes the first case start a group (no case: none)
+    gstart = np.flatnonzero(np.diff(gkey[order], prepend=-1))
+    group_stratum = stratum[order][gstart]
     group_cell = case_cell[order][gstart] if mode == "pooled" else np.zeros(gstart.size, np.int64)
-    stratum_starts = (
-        np.r_[0, np.flatnonzero(np.diff(group_stratum)) + 1] if n_c else np.zeros(0, np.int64)
-    )
+    stratum_starts = np.flatnonzero(np.diff(group_stratum, prepend=-1))
     bounds = np.r_[gstart, n_c].astype(np.int64)
     return _CaseGroups(order, bounds, group_stratum, group_cell, stratum_starts)
 
@@ -592,17 +575,16 @@ def estimate_rates(prep: PreparedLevel, W: np.ndarray, counts: bool = True) -> d
     n_case = M_s.sum(1)
     n_case_errors = Y_s.sum(1)
     omega_G = omega_s[:, prep.group_stratum, :]  # [r, G, K]
+    # control rows summed per cell (simple: one cell of every episode; fixed: no rows)
+    ctrl = _grouped_sums(W, prep.ctrl_episode, prep.ctrl_bounds, prep.cols("ctrl", dtype))
     if prep.mode == "simple":
-        ctrl = _grouped_sums(W, prep.ctrl_episode, prep.ctrl_bounds, prep.cols("ctrl", dtype))
-        C = ctrl[:, 0, :K] if ctrl.shape[1] else np.zeros((r, K))
-        Yc = ctrl[:, 0, K:] if ctrl.shape[1] else np.zeros((r, K))
-        p = _div(Yc, C)
+        C = ctrl[:, 0, :K]
+        p = _div(ctrl[:, 0, K:], C)
         epr = q - p
         case_m = q
         n_epr = n_case
         n_ctrl = C
     elif prep.mode == "pooled":
-        ctrl = _grouped_sums(W, prep.ctrl_episode, prep.ctrl_bounds, prep.cols("ctrl", dtype))
         C_cell = ctrl[:, :, :K]
         R_cell = _div(ctrl[:, :, K:], C_cell)  # [r, n_cells, K]
         R_G = R_cell[:, prep.group_cell, :]
