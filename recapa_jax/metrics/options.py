@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -187,12 +187,10 @@ class MetricsOptions:
             put("k", parse_lags(self.k))
         except ValueError as exc:
             raise OptionError(f"k: {exc}") from None
-        if self.windows is None or (
-            isinstance(self.windows, (tuple, list)) and len(self.windows) == 0
-        ):
+        w = self.windows
+        if w is None or (isinstance(w, (tuple, list)) and not w):
             put("windows", ())
         else:
-            w = self.windows
             try:
                 if isinstance(w, str):
                     w = [int(x) for x in w.split(",") if x.strip()]
@@ -250,14 +248,11 @@ class MetricsOptions:
                     f"pac_range must be (lo, hi) with 1 <= lo < hi; got {self.pac_range}"
                 )
             put("pac_range", (lo, hi))
-        for name, lo_open, hi_open in (
-            ("confidence", 0.0, 1.0),
-            ("censoring_quantile", 0.0, 1.0),
-        ):
+        for name in ("confidence", "censoring_quantile"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)):
                 raise OptionError(f"{name} must be a number in (0, 1); got {v!r}")
-            if not lo_open < float(v) < hi_open:
+            if not 0.0 < float(v) < 1.0:
                 raise OptionError(f"{name} must be in (0, 1); got {v}")
             put(name, float(v))
         eps = self.pac_eps
@@ -285,7 +280,9 @@ class MetricsOptions:
 
     def replace(self, **changes) -> MetricsOptions:
         """A copy with some settings changed (validated again)."""
-        _check_names(changes)
+        bad = [k for k in changes if k not in _FIELDS]
+        if bad:
+            raise TypeError(f"unknown metrics option(s) {bad}; expected some of {list(_FIELDS)}")
         return dataclasses.replace(self, **changes)
 
     @classmethod
@@ -297,22 +294,22 @@ class MetricsOptions:
 
     def to_dict(self) -> dict:
         """JSON-able settings (as stored in each result's ``settings``)."""
-        return {name: _jsonable(getattr(self, name)) for name in _FIELDS}
+        values = {name: getattr(self, name) for name in _FIELDS}
+        return {name: list(v) if isinstance(v, tuple) else v for name, v in values.items()}
 
     def resolve(self, context_given: set, latent_given: bool) -> tuple[str, tuple, tuple]:
         """``(estimator, match_on, ipcw_strata)`` with ``"auto"`` and None resolved for
         the context that was given (names in :data:`CONTEXT_KEYS`, and whether a latent
         array was); :class:`OptionError` when a key names context that was not given."""
         match_on = self.match_on
-        if match_on is not None:
-            for m in match_on:
-                if m in CONTEXT_KEYS and m not in context_given:
-                    raise OptionError(
-                        f"match_on includes {m!r} but no '{m}' context was given "
-                        f"(given: {sorted(context_given) or 'none'})"
-                    )
-                if m == "latent" and not latent_given:
-                    raise OptionError("match_on includes 'latent' but no latent= array was given")
+        for m in match_on or ():
+            if m in CONTEXT_KEYS and m not in context_given:
+                raise OptionError(
+                    f"match_on includes {m!r} but no '{m}' context was given "
+                    f"(given: {sorted(context_given) or 'none'})"
+                )
+            if m == "latent" and not latent_given:
+                raise OptionError("match_on includes 'latent' but no latent= array was given")
         estimator = self.estimator
         if estimator == "auto":
             estimator = "matched" if (context_given or latent_given or match_on) else "simple"
@@ -335,15 +332,3 @@ class MetricsOptions:
 
 
 _FIELDS = tuple(f.name for f in dataclasses.fields(MetricsOptions))
-
-
-def _check_names(changes: Mapping) -> None:
-    bad = [k for k in changes if k not in _FIELDS]
-    if bad:
-        raise TypeError(f"unknown metrics option(s) {bad}; expected some of {list(_FIELDS)}")
-
-
-def _jsonable(v):
-    if isinstance(v, tuple):
-        return [_jsonable(x) for x in v]
-    return v
