@@ -43,18 +43,15 @@ def _estimates(point, reps, n, reasons, confidence, ci_notes, names):
         v = float(point[j]) if reason is None else math.nan
         if not math.isfinite(v):
             lo_j = hi_j = math.nan
-            if reason is None:
-                reason = "undefined"
+            reason = reason or "undefined"
         else:
             lo_j, hi_j = float(lo[j]), float(hi[j])
-            if reps.shape[0] == 0:
-                pass
-            elif not math.isfinite(lo_j):
+            if reps.shape[0] and not math.isfinite(lo_j):
                 reason = (
                     f"bootstrap CI undefined: the value is undefined in "
                     f"{100 * (1 - frac[j]):.0f}% of resamples"
                 )
-            elif frac[j] < 1:
+            elif reps.shape[0] and frac[j] < 1:
                 ci_notes.append(
                     f"{names[j]}: CI from the {100 * frac[j]:.1f}% of resamples where it is defined"
                 )
@@ -100,8 +97,9 @@ class _Counts(NamedTuple):
     ctrl: np.ndarray
 
 
-def _count(arr: np.ndarray, k: int, K: int) -> float:
-    return float(arr[k - 1]) if k <= K else 0.0
+def _count(arr: np.ndarray, k: int, K: int, missing: float = 0.0) -> float:
+    """``arr [K]`` at lag ``k`` (``missing`` for a lag beyond ``K``)."""
+    return float(arr[k - 1]) if k <= K else missing
 
 
 class _Reasons:
@@ -283,13 +281,10 @@ def _replicates(derived: _Derived, est: dict) -> dict:
 
 def _diagnostics(pt: dict, counts: _Counts, ks: list, K: int) -> dict:
     """Per requested lag: IPCW coverage, matched case rate, controls, observed cases."""
+    coverage, matched = pt["ipcw_coverage"][0], pt["q_matched"][0]
     return {
-        "ipcw_coverage": {
-            k: _count(pt["ipcw_coverage"][0], k, K) if k <= K else math.nan for k in ks
-        },
-        "matched_case_rate": {
-            k: _count(pt["q_matched"][0], k, K) if k <= K else math.nan for k in ks
-        },
+        "ipcw_coverage": {k: _count(coverage, k, K, math.nan) for k in ks},
+        "matched_case_rate": {k: _count(matched, k, K, math.nan) for k in ks},
         "n_controls": {k: _count(counts.ctrl, k, K) for k in ks},
         "n_cases_observed": {k: _count(counts.case, k, K) for k in ks},
     }
