@@ -152,9 +152,7 @@ def _per_seed(values, name: str, binary: bool) -> list[np.ndarray]:
         a = np.asarray(v)
         if a.ndim != 1 or a.size == 0:
             raise ValueError(f"{name}[{i}] has shape {a.shape}; expected a non-empty 1-D array")
-        if a.dtype == bool:
-            a = a.astype(np.float64)
-        elif not np.issubdtype(a.dtype, np.number):
+        if a.dtype != bool and not np.issubdtype(a.dtype, np.number):
             raise ValueError(f"{name}[{i}] must be numeric or boolean; got dtype {a.dtype}")
         a = a.astype(np.float64)
         if not np.all(np.isfinite(a)):
@@ -274,10 +272,23 @@ def _wilson(k: float, N: int, confidence: float) -> tuple[float, float]:
     return max(0.0, center - half), min(1.0, center + half)
 
 
-def _notes(m: int, method: str) -> tuple[str, ...]:
-    if m == 1 and method == "two_level_bootstrap":
-        return ("one seed: the seed level cannot be resampled; tasks only",)
-    return ()
+def _aggregate(values: list, ci, confidence, method, n_resamples, tau2, p_above_zero=None):
+    """The :class:`SeedAggregate` of per-task ``values`` (one array per seed)."""
+    n_tasks, tau2 = sum(v.size for v in values), float(tau2)
+    one_seed = len(values) == 1 and method == "two_level_bootstrap"
+    return SeedAggregate(
+        value=float(np.concatenate(values).sum() / n_tasks),
+        ci=(float(ci[0]), float(ci[1])),
+        confidence=float(confidence),
+        method=method,
+        n_seeds=len(values),
+        n_tasks=n_tasks,
+        n_resamples=int(n_resamples),
+        seed_values=tuple(float(v.mean()) for v in values),
+        between_seed_sd=None if math.isnan(tau2) else math.sqrt(tau2),
+        p_above_zero=p_above_zero,
+        notes=("one seed: the seed level cannot be resampled; tasks only",) if one_seed else (),
+    )
 
 
 def rate_over_seeds(
@@ -305,35 +316,17 @@ def rate_over_seeds(
     vals = _per_seed(per_seed, "per_seed", binary=True)
     n = np.array([v.size for v in vals], dtype=np.int64)
     S = np.array([v.sum() for v in vals])
-    m, N = n.size, int(n.sum())
-    value = float(S.sum() / N)
-    seed_values = tuple(float(s / k) for s, k in zip(S, n, strict=True))
     if method == "wilson_pooled":
-        lo, hi = _wilson(float(S.sum()), N, confidence)
+        ci = _wilson(float(S.sum()), int(n.sum()), confidence)
         rate = S / n
         _, tau2 = _shrink(rate[None], (rate * (1 - rate) * n)[None], n.astype(np.float64))
-        reps = 0
-    else:
-        rng = np.random.default_rng(seed)
-        rep, tau2 = _binary_replicates(
-            S[None], n, n_resamples, rng, resample_seeds=method == "two_level_bootstrap"
-        )
-        a, b, _ = percentile_ci(rep[0][:, None], confidence)
-        lo, hi = float(a[0]), float(b[0])
-        reps = int(n_resamples)
-    t2 = float(tau2[0])
-    return SeedAggregate(
-        value=value,
-        ci=(lo, hi),
-        confidence=float(confidence),
-        method=method,
-        n_seeds=m,
-        n_tasks=N,
-        n_resamples=reps,
-        seed_values=seed_values,
-        between_seed_sd=None if math.isnan(t2) else math.sqrt(t2),
-        notes=_notes(m, method),
+        return _aggregate(vals, ci, confidence, method, 0, tau2[0])
+    rng = np.random.default_rng(seed)
+    rep, tau2 = _binary_replicates(
+        S[None], n, n_resamples, rng, resample_seeds=method == "two_level_bootstrap"
     )
+    lo, hi, _ = percentile_ci(rep[0][:, None], confidence)
+    return _aggregate(vals, (lo[0], hi[0]), confidence, method, n_resamples, tau2[0])
 
 
 def paired_difference(
@@ -379,24 +372,11 @@ def paired_difference(
                 "must be aligned task by task (same tasks, same order)"
             )
     d = [y - x for x, y in zip(a, b, strict=True)]
-    n = np.array([v.size for v in d])
-    value = float(np.concatenate(d).sum() / n.sum())
     rng = np.random.default_rng(seed)
     rep, tau2 = _general_replicates(d, n_resamples, rng, method == "two_level_bootstrap")
     lo, hi, _ = percentile_ci(rep[:, None], confidence)
-    return SeedAggregate(
-        value=value,
-        ci=(float(lo[0]), float(hi[0])),
-        confidence=float(confidence),
-        method=method,
-        n_seeds=len(d),
-        n_tasks=int(n.sum()),
-        n_resamples=int(n_resamples),
-        seed_values=tuple(float(v.mean()) for v in d),
-        between_seed_sd=None if math.isnan(tau2) else math.sqrt(float(tau2)),
-        p_above_zero=float(np.mean(rep > 0)),
-        notes=_notes(len(d), method),
-    )
+    ci = (lo[0], hi[0])
+    return _aggregate(d, ci, confidence, method, n_resamples, tau2, float(np.mean(rep > 0)))
 
 
 _RUN_KEYS = ("errors", "lengths", "subgoal", "horizon", "category", "latent", "case_times")
