@@ -40,27 +40,19 @@ class GroupedResult:
             levels.extend(lvl for lvl in r.levels if lvl not in levels)
         for lvl in levels:
             out.append(f"level '{lvl}'")
-            wins = None
-            for r in self.groups.values():
-                if lvl in r.levels:
-                    wins = sorted(r[lvl].auc_epr)
-                    break
-            hdr = f"  {'group':<14} {'eps':>6} {'cases':>6}  {'PAC slope [CI]':<26}"
-            for w in wins or []:
-                hdr += f" {'AUC-PAC_' + str(w):<26}"
-            for w in wins or []:
-                hdr += f" {'AUC-EPR_' + str(w):<26}"
-            out.append(hdr)
-            for g, r in self.groups.items():
-                if lvl not in r.levels:
-                    continue
-                x = r[lvl]
-                line = f"  {str(g):<14} {x.n_episodes:>6} {x.n_cases:>6}  {x.pac_slope!s:<26}"
-                for w in wins or []:
-                    line += f" {x.auc_pac[w]!s:<26}"
-                for w in wins or []:
-                    line += f" {x.auc_epr[w]!s:<26}"
-                out.append(line)
+            rows = {g: r[lvl] for g, r in self.groups.items() if lvl in r.levels}
+            wins = sorted(next(iter(rows.values())).auc_epr)
+            names = [f"AUC-PAC_{w}" for w in wins] + [f"AUC-EPR_{w}" for w in wins]
+            out.append(
+                f"  {'group':<14} {'eps':>6} {'cases':>6}  {'PAC slope [CI]':<26}"
+                + "".join(f" {n:<26}" for n in names)
+            )
+            for g, x in rows.items():
+                ests = [x.auc_pac[w] for w in wins] + [x.auc_epr[w] for w in wins]
+                out.append(
+                    f"  {str(g):<14} {x.n_episodes:>6} {x.n_cases:>6}  {x.pac_slope!s:<26}"
+                    + "".join(f" {e!s:<26}" for e in ests)
+                )
         out.extend(f"  note: {n}" for n in self.notes)
         return "\n".join(out)
 

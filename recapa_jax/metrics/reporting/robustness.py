@@ -31,8 +31,7 @@ class RobustnessReport:
 
     def to_dict(self) -> dict:
         def pick(r: LevelResult):
-            d = {f"EPR_{k}": e.to_dict() for k, e in r.epr.items()}
-            d.update({f"AUC-EPR_{w}": e.to_dict() for w, e in r.auc_epr.items()})
+            d = {name: e.to_dict() for name, e in _named(r).items()}
             keys = ("match_on", "exclude_own_episode", "metric")
             d["settings"] = {k: r.settings[k] for k in keys}
             return d
@@ -49,8 +48,8 @@ class RobustnessReport:
         out = [f"matching robustness (reference: {self.reference})"]
         out.append(f"  {'choice':<34}" + "".join(f" {n:>9}" for n in names))
         for name, r in self.results.items():
-            vals = _numbers(r)
-            out.append(f"  {name:<34}" + "".join(f" {_f(vals[n]):>9}" for n in names))
+            ests = _named(r)
+            out.append(f"  {name:<34}" + "".join(f" {_f(ests[n].value):>9}" for n in names))
         out.append(
             f"  {'spread (max - min)':<34}" + "".join(f" {_f(self.spread[n]):>9}" for n in names)
         )
@@ -61,10 +60,11 @@ class RobustnessReport:
         return "\n".join(out)
 
 
-def _numbers(r: LevelResult) -> dict:
-    d = {f"EPR_{k}": e.value for k, e in r.epr.items()}
-    d.update({f"AUC-EPR_{w}": e.value for w, e in r.auc_epr.items()})
-    return d
+def _named(r: LevelResult) -> dict:
+    """The numbers compared across choices: ``EPR_k`` and ``AUC-EPR_W`` by name."""
+    named = {f"EPR_{k}": e for k, e in r.epr.items()}
+    named.update({f"AUC-EPR_{w}": e for w, e in r.auc_epr.items()})
+    return named
 
 
 def _choice_name(match_on, exclude_own, metric) -> str:
@@ -153,15 +153,12 @@ def matching_robustness(
         if ref_name is None and (mo, excl) == ref_key:
             ref_name = name
     ref_name = ref_name or next(iter(results))
-    ref = results[ref_name]
-    nums = {name: _numbers(r) for name, r in results.items()}
+    named = {name: _named(r) for name, r in results.items()}
     spread, stable = {}, {}
-    ref_ci = {f"EPR_{k}": e.ci for k, e in ref.epr.items()}
-    ref_ci.update({f"AUC-EPR_{w}": e.ci for w, e in ref.auc_epr.items()})
-    for key in nums[ref_name]:
-        vals = np.array([nums[n][key] for n in nums], dtype=np.float64)
+    for key, ref_estimate in named[ref_name].items():
+        vals = np.array([named[n][key].value for n in named], dtype=np.float64)
         fin = vals[np.isfinite(vals)]
         spread[key] = float(fin.max() - fin.min()) if fin.size else math.nan
-        lo, hi = ref_ci[key]
+        lo, hi = ref_estimate.ci
         stable[key] = bool(fin.size and math.isfinite(lo) and np.all((fin >= lo) & (fin <= hi)))
     return RobustnessReport(reference=ref_name, results=results, spread=spread, stable=stable)
