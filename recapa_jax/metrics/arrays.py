@@ -1,12 +1,6 @@
-"""The array entry point: EPR, PAC and their summaries with bootstrap CIs.
-
-:func:`metrics_from_arrays` computes every error level at once from padded
-episode arrays (the bootstrap resamples are shared between levels, so level
-differences are paired); :func:`error_propagation` is the one-level form.
-:func:`injected_case_times_from_arrays` turns injected errors into case times.
-The estimators are in :mod:`recapa_jax.metrics.estimators`, the settings in
-:class:`~recapa_jax.metrics.MetricsOptions`.
-"""
+"""The array entry point: EPR, PAC and their summaries with bootstrap CIs from padded
+episode arrays, every error level at once (:func:`metrics_from_arrays`; the levels share
+the resamples, so level differences are paired) or one (:func:`error_propagation`)."""
 
 from __future__ import annotations
 

@@ -1,8 +1,3 @@
-"""Input layer: step logs (JSONL / CSV readers, step tables), the metrics entry
-points on tables and logs, and the command line (``python -m recapa_jax.metrics``).
-
-Modules: :mod:`.readers` (files to NumPy columns), :mod:`.episodes` (step columns to
-padded episode arrays), :mod:`.tables` (metrics from tables, logs, episode objects),
-:mod:`.cli` (its output files through :mod:`recapa_jax.files`, the one
-atomic writer).
-"""
+"""Input layer: step logs to NumPy columns (:mod:`.readers`) and to padded episode arrays
+(:mod:`.episodes`), the metrics of tables, logs and episode objects (:mod:`.tables`), and
+the command line (:mod:`.cli`, ``python -m recapa_jax.metrics``)."""

@@ -59,14 +59,9 @@ def _fmt(x: float, width: int = 7) -> str:
 
 @dataclass(frozen=True)
 class Estimate:
-    """A number with its bootstrap confidence interval.
-
-    Attributes:
-      value: point estimate (NaN = undefined, see ``reason``).
-      ci: ``(lo, hi)`` percentile bootstrap interval (NaN if unavailable).
-      n: cases behind the number.
-      reason: why ``value`` (or the CI) is undefined, else None.
-    """
+    """A number ``value`` (NaN = undefined) with its percentile bootstrap interval ``ci =
+    (lo, hi)`` (NaN if unavailable), the ``n`` cases behind it, and ``reason``: why the
+    value (or the CI) is undefined, else None."""
 
     value: float
     ci: tuple[float, float]
@@ -101,22 +96,11 @@ def _keyed(d: dict) -> dict:
 
 @dataclass
 class LevelResult:
-    """EPR / PAC of one error level (``"action"`` or ``"subgoal"``).
-
-    Attributes:
-      level: level name.
-      n_episodes / n_cases: episodes given / episodes with a case (a first error).
-      epr, pac_ratio, case_rate, control_rate: ``{k: Estimate}`` for the requested lags.
-      auc_epr, auc_pac: ``{W: Estimate}``.
-      pac_slope, epr_slope: :class:`Estimate`.
-      settings: estimator settings used (JSON-able).
-      censoring: the censoring guard.
-      diagnostics: ``{"ipcw_coverage": {k: x}, "n_controls": {k: x}, ...}``.
-      notes: human-readable notes (regularisation, positivity, censoring, bootstrap).
-      replicates: name -> ``[R, ...]`` bootstrap replicates (for comparisons; not in the
-        JSON): per-lag arrays have one column per requested lag that some episode is
-        long enough to show (lags beyond every episode have none); the columns of
-        undefined numbers are NaN.
+    """EPR / PAC of one error level (``"action"`` or ``"subgoal"``): the fields of the
+    module's JSON layout (``{k: Estimate}`` per lag, ``{W: Estimate}`` per window), plus
+    ``replicates``: name -> ``[R, ...]`` bootstrap replicates (for comparisons; not in the
+    JSON), per-lag arrays with one column per requested lag that some episode is long
+    enough to show, NaN in the columns of undefined numbers.
     """
 
     level: str
