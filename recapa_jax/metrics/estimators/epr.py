@@ -548,21 +548,17 @@ def estimate_rates(prep: PreparedLevel, W: np.ndarray, counts: bool = True) -> d
     dtype = np.float64 if W.dtype == np.float64 else np.float32
     r = W.shape[0]
     case = _grouped_sums(W, prep.case_episode, prep.group_bounds, prep.cols("case", dtype))
-    N_G = case[:, :, 0]
     M_G = case[:, :, 1 : 1 + K]
     Y_G = case[:, :, 1 + K : 1 + 2 * K]
-    if case.shape[1]:
-        N_s = np.add.reduceat(N_G, prep.stratum_starts, axis=1)
-        M_s = np.add.reduceat(M_G, prep.stratum_starts, axis=1)
-        Y_s = np.add.reduceat(Y_G, prep.stratum_starts, axis=1)
+    if case.shape[1]:  # the groups' sums per stratum
+        per_s = np.add.reduceat(case, prep.stratum_starts, axis=1)
     else:
-        N_s = np.zeros((r, 0))
-        M_s = Y_s = np.zeros((r, 0, K))
+        per_s = np.zeros((r, 0, case.shape[2]))
+    N_s, M_s, Y_s = per_s[:, :, 0], per_s[:, :, 1 : 1 + K], per_s[:, :, 1 + K : 1 + 2 * K]
     ok_s = M_s > 0
     # collapse uncovered fine strata into their coarse stratum
     n_coarse = int(prep.stratum_coarse.max()) + 1 if prep.stratum_coarse.size else 0
-    onehot = np.zeros((prep.stratum_coarse.size, n_coarse))
-    onehot[np.arange(prep.stratum_coarse.size), prep.stratum_coarse] = 1.0
+    onehot = np.eye(n_coarse)[prep.stratum_coarse]
     N_cov = np.einsum("rsk,sc->rck", N_s[:, :, None] * ok_s, onehot)  # [r, C, K]
     N_c = N_s @ onehot  # [r, C]
     scale = _div(np.broadcast_to(N_c[:, :, None], N_cov.shape), N_cov)
