@@ -232,12 +232,11 @@ def _rates(preps: dict, E: int, options: MetricsOptions, strata) -> tuple[dict, 
             blocks[name].append(estimate_rates(p, W, counts=False))
     replicates = {}
     for name in preps:
-        if blocks[name]:
-            rep = {key: np.concatenate([b[key] for b in blocks[name]]) for key in point[name]}
-        else:
-            rep = {key: np.zeros((0,) + v.shape[1:]) for key, v in point[name].items()}
-        del blocks[name]
-        replicates[name] = rep
+        parts = blocks.pop(name)  # each level's blocks freed once concatenated
+        replicates[name] = {
+            key: np.concatenate([b[key] for b in parts]) if parts else np.zeros((0,) + v.shape[1:])
+            for key, v in point[name].items()
+        }
     return point, replicates
 
 
