@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..estimators.bootstrap import percentile_ci
-from .estimates import Estimate, LevelResult, MetricsResult
+from .estimates import Estimate, LevelResult, MetricsResult, _fmt
 
 __all__ = ["Comparison", "compare"]
 
@@ -78,15 +78,11 @@ class Comparison:
             for name, row in rows.items():
                 r, o = row["reference"].value, row["other"].value
                 out.append(
-                    f"  {name:<12} {_f(r):>8} {_f(o):>8}  {row['difference']!s:<26} "
+                    f"  {name:<12} {_fmt(r, 8)} {_fmt(o, 8)}  {row['difference']!s:<26} "
                     f"{row['relative_reduction']!s:<26}"
                 )
         out.extend(f"  note: {n}" for n in self.notes)
         return "\n".join(out)
-
-
-def _f(x):
-    return f"{x:.3f}" if math.isfinite(x) else "nan"
 
 
 def _ci(replicates: np.ndarray, value: float, confidence: float) -> tuple[float, float]:

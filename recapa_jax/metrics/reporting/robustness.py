@@ -12,8 +12,7 @@ import numpy as np
 from ..arrays import metrics_from_arrays
 from ..estimators.epr import CONTEXT_KEYS
 from ..options import MetricsOptions
-from .compare import _f
-from .estimates import LevelResult, _num
+from .estimates import LevelResult, _fmt, _num
 
 __all__ = ["RobustnessReport", "matching_robustness"]
 
@@ -49,9 +48,9 @@ class RobustnessReport:
         out.append(f"  {'choice':<34}" + "".join(f" {n:>9}" for n in names))
         for name, r in self.results.items():
             ests = _named(r)
-            out.append(f"  {name:<34}" + "".join(f" {_f(ests[n].value):>9}" for n in names))
+            out.append(f"  {name:<34}" + "".join(f" {_fmt(ests[n].value, 9)}" for n in names))
         out.append(
-            f"  {'spread (max - min)':<34}" + "".join(f" {_f(self.spread[n]):>9}" for n in names)
+            f"  {'spread (max - min)':<34}" + "".join(f" {_fmt(self.spread[n], 9)}" for n in names)
         )
         out.append(
             f"  {'inside reference CI':<34}"
