@@ -31,23 +31,15 @@ def block_size(n_episodes: int) -> int:
 def bootstrap_weights(
     n_episodes: int, n_resamples: int, seed: int = 0, dtype=np.float32, strata=None
 ) -> Iterator[np.ndarray]:
-    """Yield bootstrap weight blocks.
+    """Yield blocks ``w [r, E]`` of ``n_resamples`` resamples of ``E = n_episodes`` in all,
+    drawn by ``numpy.random.default_rng(seed)``: row ``b`` counts how often each episode
+    was drawn in that resample (rows sum to ``E``, and to ``n_s`` within each stratum).
 
-    Args:
-      n_episodes: ``E``.
-      n_resamples: ``R`` (total over all blocks).
-      seed: seed of ``numpy.random.default_rng``.
-      dtype: dtype of the blocks: float (exact up to 2**24 in float32) or an
-        unsigned integer type (uint8: a quarter of the memory traffic; a count that
-        does not fit raises, which for uint8 needs an episode drawn 256 times).
-      strata: optional ``[E]`` labels (e.g. the seed of each episode): a resample
-        then draws ``n_s`` episodes with replacement from each stratum of ``n_s``
-        episodes, so every stratum keeps its size (a stratified bootstrap).
-
-    Yields:
-      ``w [r, E]``: row ``b`` counts how often each episode was drawn in that
-      resample (rows sum to ``E``, and to ``n_s`` within each stratum); the ``r``
-      sum to ``R`` over the blocks.
+    ``dtype``: float (exact up to 2**24 in float32) or an unsigned integer type (uint8: a
+    quarter of the memory traffic; a count that does not fit raises, which for uint8 needs
+    an episode drawn 256 times). ``strata``: optional ``[E]`` labels (e.g. the seed of each
+    episode): a resample then draws ``n_s`` episodes with replacement from each stratum of
+    ``n_s`` episodes, so every stratum keeps its size (a stratified bootstrap).
     """
     if n_episodes < 0 or n_resamples < 0:
         raise ValueError(f"n_episodes={n_episodes} and n_resamples={n_resamples} must be >= 0")

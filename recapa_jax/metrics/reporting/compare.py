@@ -140,19 +140,13 @@ def _check_pair(lvl: str, a: LevelResult, b: LevelResult, notes: list) -> None:
 def compare(
     reference: MetricsResult, other: MetricsResult, *, confidence: float | None = None
 ) -> Comparison:
-    """Absolute difference and relative reduction of every number, with CIs.
+    """Absolute difference and relative reduction of every number, with CIs at
+    ``confidence`` (default: the reference's), as a :class:`Comparison`.
 
     The two results must come from independent bootstraps with the same number
     of resamples (for the same episodes or the same number of episodes, use
     different seeds, otherwise the replicates are not independent). Episodes of
     the two models are treated as independent samples (no pairing).
-
-    Args:
-      confidence: CI level (default: the reference's).
-
-    Returns:
-      :class:`Comparison` (``difference = other - reference``, ``relative_reduction
-      = (reference - other) / reference``).
     """
     common = [lvl for lvl in reference.levels if lvl in other.levels]
     if not common:

@@ -188,8 +188,7 @@ def _shrink(means: np.ndarray, within_ss: np.ndarray, n: np.ndarray) -> tuple:
     m = n.size
     N = n.sum()
     if m < 2:
-        z = np.zeros(means.shape[0])
-        return z, np.full(means.shape[0], np.nan)
+        return np.zeros(means.shape[0]), np.full(means.shape[0], np.nan)
     grand = (means * n).sum(1, keepdims=True) / N
     ssb = (n * (means - grand) ** 2).sum(1)
     msb = ssb / (m - 1)
