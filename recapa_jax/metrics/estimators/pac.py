@@ -99,9 +99,8 @@ def pac_slope(q: np.ndarray, lags: np.ndarray, eps: float = 1e-3) -> np.ndarray:
     lags = np.asarray(lags, dtype=np.int64)
     qd = q[..., lags - 1]
     qd = np.maximum(qd, eps) if eps > 0 else qd
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lq = np.where(qd > 0, np.log(np.where(qd > 0, qd, 1.0)), np.nan)
-    lq = np.where(np.isnan(qd), np.nan, lq)
+    # the log only sees positive values (NaN, 0 and below give NaN): no warning to silence
+    lq = np.where(qd > 0, np.log(np.where(qd > 0, qd, 1.0)), np.nan)
     return -least_squares_slope(lags, lq)
 
 
