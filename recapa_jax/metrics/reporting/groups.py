@@ -57,7 +57,8 @@ class GroupedResult:
         return "\n".join(out)
 
 
-def _bin_labels(values: np.ndarray, edges: Sequence[float]) -> np.ndarray:
+def _bin_labels(values: np.ndarray, edges: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """The bin of each value, ``<a``, ``[a,b)`` or ``>=z`` for edges ``a..z``, and its index."""
     edges = np.asarray(edges, dtype=np.float64)
     if edges.ndim != 1 or edges.size < 1 or np.any(np.diff(edges) <= 0):
         raise OptionError(f"bins must be strictly increasing edges; got {list(edges)}")
@@ -65,7 +66,7 @@ def _bin_labels(values: np.ndarray, edges: Sequence[float]) -> np.ndarray:
     names = [f"<{edges[0]:g}"]
     names += [f"[{edges[i]:g},{edges[i + 1]:g})" for i in range(edges.size - 1)]
     names += [f">={edges[-1]:g}"]
-    return np.array([names[i] for i in idx])
+    return np.array([names[i] for i in idx]), idx
 
 
 def group_metrics(
@@ -112,8 +113,7 @@ def group_metrics(
     if bins is not None:
         if not np.issubdtype(np.asarray(vals).dtype, np.number):
             raise OptionError(f"bins need numeric values; '{by}' holds {np.asarray(vals).dtype}")
-        labels = _bin_labels(vals, bins)
-        order_key = np.digitize(vals, np.asarray(bins, dtype=np.float64))
+        labels, order_key = _bin_labels(vals, bins)
     else:
         labels = np.asarray(vals)
         order_key = labels
