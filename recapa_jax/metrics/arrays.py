@@ -1,12 +1,6 @@
-"""The array entry point: EPR, PAC and their summaries with bootstrap CIs.
-
-:func:`metrics_from_arrays` computes every error level at once from padded
-episode arrays (the bootstrap resamples are shared between levels, so level
-differences are paired); :func:`error_propagation` is the one-level form.
-:func:`injected_case_times_from_arrays` turns injected errors into case times.
-The estimators are in :mod:`recapa_jax.metrics.estimators`, the settings in
-:class:`~recapa_jax.metrics.MetricsOptions`.
-"""
+"""The array entry point: EPR, PAC and their summaries with bootstrap CIs from padded
+episode arrays, every error level at once (:func:`metrics_from_arrays`; the levels share
+the resamples, so level differences are paired) or one (:func:`error_propagation`)."""
 
 from __future__ import annotations
 
@@ -238,12 +232,11 @@ def _rates(preps: dict, E: int, options: MetricsOptions, strata) -> tuple[dict, 
             blocks[name].append(estimate_rates(p, W, counts=False))
     replicates = {}
     for name in preps:
-        if blocks[name]:
-            rep = {key: np.concatenate([b[key] for b in blocks[name]]) for key in point[name]}
-        else:
-            rep = {key: np.zeros((0,) + v.shape[1:]) for key, v in point[name].items()}
-        del blocks[name]
-        replicates[name] = rep
+        parts = blocks.pop(name)  # each level's blocks freed once concatenated
+        replicates[name] = {
+            key: np.concatenate([b[key] for b in parts]) if parts else np.zeros((0,) + v.shape[1:])
+            for key, v in point[name].items()
+        }
     return point, replicates
 
 
