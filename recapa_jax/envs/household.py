@@ -295,8 +295,6 @@ class HouseholdEnv(Env):
             world.near_fixture(lay, d).astype(jnp.float32),
             (world.near_object(lay, d) & (ws.obj_type >= 0)).astype(jnp.float32),
         ]
-        if self.config.object_view:
-            parts.append(object_view(type_oh, loc_oh, held[1:], present).reshape(-1))
         if self.config.task_in_obs:
             task = ws.task
             cur = progress.current_subgoal(task, ws.sg_done)
@@ -313,14 +311,23 @@ class HouseholdEnv(Env):
                 -1,
             )
             parts.append(sg.reshape(-1))
+        if self.config.object_view:  # last: models.goal_readout reads it as the final rows
+            shut = jnp.asarray(scene.IS_OPENABLE) & ~world.is_open(lay, d)
+            parts.append(object_view(type_oh, loc_oh, held[1:], present, shut).reshape(-1))
         return jnp.concatenate(parts).astype(jnp.float32)
 
 
-def object_view(type_oh, loc_oh, held, present) -> jax.Array:
-    """The scene by object type: [T, 8] = per type (rows), the count of its objects
-    present, in each of the 6 receptacles, and held. Inputs per slot: ``type_oh`` [N, T]
-    (zeros for an empty slot), ``loc_oh`` [N, 6], ``held`` [N], ``present`` [N]."""
-    per_slot = jnp.concatenate([present[:, None], loc_oh, held[:, None]], -1)  # [N, 8]
+OBJECT_VIEW_SHAPE = (tasks.NUM_OBJECT_TYPES, 9)  # the rows object_view ends the observation with
+
+
+def object_view(type_oh, loc_oh, held, present, shut) -> jax.Array:
+    """The scene by object type: [T, 9] = per type (rows), the count of its objects
+    present, in each of the 6 receptacles, held, and shut in a closed container (what
+    decides whether the first move is to the object or to its container). Inputs per
+    slot: ``type_oh`` [N, T] (zeros for an empty slot), ``loc_oh`` [N, 6], ``held`` [N],
+    ``present`` [N]; per fixture ``shut`` [6] (an openable fixture not open)."""
+    enclosed = loc_oh @ shut.astype(jnp.float32)
+    per_slot = jnp.concatenate([present[:, None], loc_oh, held[:, None], enclosed[:, None]], -1)
     return type_oh.T @ per_slot
 
 

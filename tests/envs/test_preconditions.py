@@ -343,7 +343,8 @@ def test_time_limit_is_timeout(pool, script):
 
 def test_object_view_counts_each_type_where_it_is(pool):
     """``object_view``: the same observation plus, per object type, its count present,
-    in each receptacle and held, checked against the per-slot state by counting."""
+    in each receptacle, held and shut in a closed fridge or drawer, checked against the
+    per-slot state by counting."""
     from recapa_jax import envs
 
     env = envs.make("household", min_horizon=1, max_horizon=12, num_objects=6, object_view=True)
@@ -352,13 +353,15 @@ def test_object_view_counts_each_type_where_it_is(pool):
     obs = np.asarray(jax.jit(jax.vmap(env.observation))(ws))
     base = np.asarray(pool.states.obs)[idx]
     n_types = tasks.NUM_OBJECT_TYPES
-    assert obs.shape == (16, base.shape[1] + n_types * 8)
+    assert obs.shape == (16, base.shape[1] + n_types * 9)
     np.testing.assert_array_equal(obs[:, : base.shape[1]], base)
-    view = obs[:, base.shape[1] :].reshape(16, n_types, 8)
+    view = obs[:, base.shape[1] :].reshape(16, n_types, 9)
     loc = np.asarray(jax.vmap(world.location, (None, 0, 0))(env.layout, ws.data, ws.holding))
+    is_open = np.asarray(jax.vmap(world.is_open, (None, 0))(env.layout, ws.data))
     types, holding = np.asarray(ws.obj_type), np.asarray(ws.holding)
+    openable = (scene.FRIDGE, scene.DRAWER)
     for i in range(16):
-        want = np.zeros((n_types, 8))
+        want = np.zeros((n_types, 9))
         for slot, t in enumerate(types[i]):
             if t < 0:
                 continue
@@ -366,5 +369,8 @@ def test_object_view_counts_each_type_where_it_is(pool):
             if loc[i, slot] >= 0:
                 want[t, 1 + loc[i, slot]] += 1
             want[t, 7] += slot == holding[i]
+            where = loc[i, slot]
+            want[t, 8] += where in openable and not is_open[i, where]
         np.testing.assert_array_equal(view[i], want)
     assert view[..., 1:7].sum() > 0  # some objects rest in a receptacle
+    assert view[..., 8].sum() > 0  # and some are shut in one
