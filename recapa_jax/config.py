@@ -49,7 +49,13 @@ SUITES = ("household", "babyai")
 # the env section's type per suite
 ENV_CONFIGS = {"household": EnvConfig, "babyai": BabyAIConfig}
 # Fields the suite derives from its environment (step 5 above); an override is an error.
-DERIVED_FIELDS = ("model.obs_dim", "model.num_actions", "model.vocab_size", "model.max_text_len")
+DERIVED_FIELDS = (
+    "model.obs_dim",
+    "model.num_actions",
+    "model.vocab_size",
+    "model.max_text_len",
+    "model.entity_view",
+)
 
 
 class ConfigError(ValueError):

@@ -289,6 +289,7 @@ def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
             memory, feature = rm.memory_step(params, m, memory, emb["action"])
         else:
             feature = rm.policy_feature(params, m, win)
+        feature = rm.goal_readout(params, m, feature, view.obs, goal)
         head = _action_head(st, params, c, feature, goal)
         choice = _choose(st, params, kn, c, win, traj_win, head, plan.believed)
         index, ref, tier, retries, sim_k, scores = choice

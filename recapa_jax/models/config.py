@@ -152,6 +152,11 @@ class ModelConfig:
     grid_encoder: str = "conv"
     # the MLP observation encoder FiLM-conditioned on the pooled prompt embedding
     obs_film: bool = False
+    # the current subgoal's look-up in the scene (models/goal_readout.py), added to the
+    # policy feature; entity_view = (rows, width) of the entity rows that end the
+    # observation (derived by the suite: the household env's object_view), () = none
+    goal_readout: bool = False
+    entity_view: tuple[int, ...] = ()
     grid_channels: int = 32
     step_features: str = "per_level"
     memory: str = "none"
@@ -209,6 +214,8 @@ class ModelConfig:
                 )
         if not 0.0 <= self.dropout_rate < 1.0:
             raise ValueError(f"ModelConfig.dropout_rate={self.dropout_rate} not in [0, 1)")
+        if self.goal_readout and not self.condition_on_task:
+            raise ValueError("ModelConfig.goal_readout needs condition_on_task=True")
         if self.flat_head and (self.use_subgoal_level or self.use_trajectory_level):
             raise ValueError(
                 "ModelConfig.flat_head=True collapses the hierarchy into one decoder: it needs "

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 
 from recapa_jax.models.action_head import ActionHead, ForwardHead
 from recapa_jax.models.config import ModelConfig
+from recapa_jax.models.goal_readout import GoalReadout
 from recapa_jax.models.level_encoders import ActionLevelEncoder, LevelOutput, WindowEncoder
 from recapa_jax.models.memory import EpisodeMemory
 from recapa_jax.models.obs_encoder import make_obs_encoder
@@ -64,6 +65,8 @@ class Recapa(nn.Module):
             self.memory = EpisodeMemory(cfg)
         if cfg.forward_head:
             self.forward_head = ForwardHead(cfg)
+        if cfg.goal_readout:
+            self.goal_readout = GoalReadout(cfg)
         levels = cfg.hpcc_levels
         if "subgoal" in levels:
             self.subgoal_encoder = WindowEncoder(cfg, cfg.subgoal_window_len, cfg.subgoal_layers)
@@ -202,7 +205,14 @@ class Recapa(nn.Module):
         p = self.encode_text(seq.prompt_tokens, det).pooled[rows, seq.slot]  # [Br, R, d]
         g = self.encode_text(seq.subgoal_tokens, det).pooled[rows, seq.slot, seq.subgoal_index]
         h = self.memory.sequence(self.embed_obs("action", seq.obs, p), seq.start)
-        return self.logits(h, self.task_feature(p, g))
+        return self.logits(self.with_goal_readout(h, seq.obs, g), self.task_feature(p, g))
+
+    def with_goal_readout(self, feature, obs, subgoal_pooled):
+        """The policy feature [..., d] plus, under ``ModelConfig.goal_readout``, the
+        current subgoal's look-up in the observation obs [..., O] at the same step."""
+        if not self.config.goal_readout:
+            return feature
+        return feature + self.goal_readout(obs, l2_normalize(subgoal_pooled))
 
     def task_feature(self, prompt_pooled, subgoal_pooled):
         """[..., d], [..., d] -> [..., 2d]: unit-norm prompt and current-subgoal embeddings."""
@@ -236,7 +246,10 @@ class Recapa(nn.Module):
             b = batch.label.shape[0]
             self.memory.sequence(jnp.zeros((b, 1, cfg.d_model)), jnp.ones((b, 1), bool))
         task = self.task_feature(text.pooled, text.pooled)
-        _ = self.logits(out["action"].policy, task)
+        feature = self.with_goal_readout(
+            out["action"].policy, batch.action.obs[..., -1, :], text.pooled
+        )
+        _ = self.logits(feature, task)
         if cfg.forward_head:
             c = batch.label[..., None]
             self.forward_logits(out["action"].policy, task, c, jnp.zeros(c.shape))
@@ -306,7 +319,10 @@ class Recapa(nn.Module):
                 out["subgoal_text"], batch.subgoal_index[:, None, None], axis=1
             )[:, 0]
             task = self.task_feature(prompt.pooled, current)
-            out["logits"] = self.logits(enc["action"].policy, task)
+            obs_t = batch.action.obs[:, -1]
+            out["logits"] = self.logits(
+                self.with_goal_readout(enc["action"].policy, obs_t, current), task
+            )
         rank = rank_k > 0 and bool(rank_levels)
         if rank:
             out.update(self._rank_candidates(batch, out["logits"], rank_k, rank_levels, emb, det))
@@ -487,9 +503,20 @@ def policy_state(
     if m.config.memory != "none":
         if memory is None:
             raise ValueError("ModelConfig.memory: action_logits needs the episode memory")
-        return memory, p, g
-    emb = embed_window(params, m, "action", window, prompt_tokens)
-    return policy_feature(params, m, emb), p, g
+        feature = memory
+    else:
+        feature = policy_feature(
+            params, m, embed_window(params, m, "action", window, prompt_tokens)
+        )
+    return goal_readout(params, m, feature, window.obs[..., -1, :], g), p, g
+
+
+def goal_readout(params, model, feature, obs, goal_pooled) -> jnp.ndarray:
+    """The policy feature [..., d] with the current subgoal's look-up in the step's raw
+    observation obs [..., O] added (``ModelConfig.goal_readout``; else ``feature``)."""
+    if not as_model(model).config.goal_readout:
+        return feature
+    return _apply(params, model, lambda m, *a: m.with_goal_readout(*a), feature, obs, goal_pooled)
 
 
 def predict_subgoal(

@@ -52,6 +52,7 @@ def resolve(cfg):
         num_actions=babyai.NUM_ACTIONS,
         vocab_size=babyai.VOCAB_SIZE,
         max_text_len=max(cfg.env.prompt_len, cfg.env.subgoal_len),
+        entity_view=(),
     )
     return cfg.replace(model=dataclasses.replace(cfg.model, **sizes))
 

@@ -43,11 +43,16 @@ def model_sizes(env_config) -> dict:
         num_actions=probe.num_actions,
         vocab_size=tasks.VOCAB_SIZE,
         max_text_len=max(env_config.prompt_len, tasks.SUBGOAL_TEXT_LEN),
+        entity_view=envs.household.OBJECT_VIEW_SHAPE if env_config.object_view else (),
     )
 
 
 def resolve(cfg):
     """Fill the model's data-dependent sizes from the environment."""
+    if cfg.model.goal_readout and not cfg.env.object_view:
+        raise ValueError(
+            "model.goal_readout reads the scene by object type: set env.object_view=true"
+        )
     return cfg.replace(model=dataclasses.replace(cfg.model, **model_sizes(cfg.env)))
 
 

@@ -39,8 +39,8 @@ BASE = ModelConfig(
 TOL = dict(atol=1e-6, rtol=1e-5)
 
 
-def _setup(attention):
-    cfg = model_config_for(SC, BASE.replace(window_attention=attention))
+def _setup(attention, **overrides):
+    cfg = model_config_for(SC, BASE.replace(window_attention=attention, **overrides))
     episodes = make_synthetic_episodes(8, SC, seed=5)
     neg = simple_hard_negatives(SC.num_actions)
     batch = jax.jit(lambda e: make_batch(jax.random.PRNGKey(2), e, cfg, 6, 3, neg))(episodes)
@@ -195,16 +195,19 @@ def _raw_window(obs_seq, acts, t, length, stride, unknown):
     return Window(obs=jnp.asarray(obs), actions=jnp.asarray(actions), valid=jnp.asarray(valid))
 
 
-def test_policy_carry_equals_recomputed_windows():
+@pytest.mark.parametrize("readout", [False, True], ids=["plain", "goal_readout"])
+def test_policy_carry_equals_recomputed_windows(readout):
     """Twelve steps of the rollout policy (embeddings appended per step, strided subgoal
-    view, text once per episode) against every score recomputed from raw windows."""
+    view, text once per episode; with the goal readout or not) against every score
+    recomputed from raw windows."""
     import dataclasses
 
     from recapa_jax.inference import CorrectionConfig, make_policy, policy_params
     from recapa_jax.ot import sinkhorn_divergence
     from recapa_jax.rollout import AgentView
 
-    cfg, params, batch = _setup("causal")
+    extra = dict(entity_view=(2, 4), goal_readout=True) if readout else {}
+    cfg, params, batch = _setup("causal", **extra)
     cc = dataclasses.replace(
         CorrectionConfig(traced_tiers=False, top_k=3, action_gate=0.0, trajectory_gate=0.0),
         use_action_tier=True,

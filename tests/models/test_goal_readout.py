@@ -1,0 +1,68 @@
+"""The goal readout (``ModelConfig.goal_readout``): the current subgoal's look-up in the
+observation's entity rows, added to the policy feature on every path (training, offline,
+rollout)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from recapa_jax.config import build_config
+from recapa_jax.data.synthetic import (
+    SyntheticConfig,
+    make_synthetic_episodes,
+    model_config_for,
+    simple_hard_negatives,
+)
+from recapa_jax.data.windows import make_batch
+from recapa_jax.models import ModelConfig, Recapa, init_params
+from recapa_jax.models import recapa as rm
+from recapa_jax.models.goal_readout import GoalReadout
+
+TOL = dict(atol=1e-6, rtol=1e-5)
+
+
+def test_readout_reads_the_rows_and_knows_which_row_is_which():
+    cfg = ModelConfig(d_model=16, num_heads=2, obs_dim=20, entity_view=(3, 4), goal_readout=True)
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.normal(size=(5, 20)), jnp.float32)
+    goal = jnp.asarray(rng.normal(size=(5, 16)), jnp.float32)
+    mod = GoalReadout(cfg)
+    params = mod.init(jax.random.PRNGKey(1), obs, goal)
+    read = lambda o: np.asarray(mod.apply(params, o, goal))
+    base = read(obs)
+    np.testing.assert_allclose(read(obs.at[:, :8].set(3.0)), base, **TOL)  # not a row
+    assert np.abs(read(obs.at[:, -1].add(1.0)) - base).max() > 1e-3  # a row
+    rows = obs[:, 8:].reshape(5, 3, 4)
+    swapped = jnp.concatenate([obs[:, :8], rows[:, ::-1].reshape(5, 12)], -1)
+    assert np.abs(read(swapped) - base).max() > 1e-3  # rows keep their identity
+
+
+def test_training_offline_and_rollout_logits_agree():
+    """The stage-2 forward pass's logits equal the offline function's on the same
+    windows (the rollout's carried path against the offline one is
+    tests/models/test_encode_once.py's policy test, run with the readout too)."""
+    sc = SyntheticConfig()
+    base = ModelConfig(d_model=16, num_heads=2, head_hidden=32, score_hidden=32)
+    cfg = model_config_for(sc, base, entity_view=(2, 4), goal_readout=True)
+    episodes = make_synthetic_episodes(8, sc, seed=5)
+    neg = simple_hard_negatives(sc.num_actions)
+    batch = make_batch(jax.random.PRNGKey(2), episodes, cfg, 6, 3, neg)
+    params = init_params(jax.random.PRNGKey(0), cfg)
+    forward = lambda p, b: Recapa(cfg).apply(p, b, with_score=False, method=Recapa.train_forward)
+    out = jax.jit(forward)(params, batch)
+    rows = jnp.arange(batch.label.shape[0])
+    goal = batch.subgoal_tokens[rows, batch.subgoal_index]
+    ref = rm.action_logits(params, cfg, batch.action, batch.prompt_tokens, goal)
+    np.testing.assert_allclose(out["logits"], ref, **TOL)
+    plain = rm.action_logits(
+        params, cfg.replace(goal_readout=False), batch.action, batch.prompt_tokens, goal
+    )
+    assert np.abs(np.asarray(plain) - np.asarray(ref)).max() > 1e-4  # the readout is read
+
+
+def test_household_needs_the_object_view():
+    with pytest.raises(ValueError, match="object_view"):
+        build_config("tiny", ["model.goal_readout=true"])
+    cfg = build_config("tiny", ["model.goal_readout=true", "env.object_view=true"])
+    assert cfg.model.entity_view == (8, 9)
