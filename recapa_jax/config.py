@@ -228,13 +228,14 @@ class ExperimentConfig:
 
 # ---- presets ------------------------------------------------------------------------------
 def default_preset() -> ExperimentConfig:
-    """The CPU preset (about 10 minutes on 2 cores): horizons 1-3, four objects, 1,280
-    demonstrations, the library's small model with a 6-step subgoal window, 100 + 1,200
-    train steps with subgoal-start anchors drawn 4x as often, 64 evaluation tasks."""
+    """The CPU preset (about 10 minutes on 2 cores): horizons 1-3, four objects, the
+    scene by object type in the observation with the policy's subgoal look-up in it,
+    1,280 demonstrations, the library's small model with a 6-step subgoal window, 100 +
+    1,200 train steps with subgoal-start anchors drawn 4x as often, 64 evaluation tasks."""
     return ExperimentConfig(
-        model=ModelConfig(subgoal_window=6),
+        model=ModelConfig(subgoal_window=6, goal_readout=True),
         train=TrainConfig(stage2_steps=1200, boundary_weight=3.0),
-        env=EnvConfig(min_horizon=1, max_horizon=3, num_objects=4),
+        env=EnvConfig(min_horizon=1, max_horizon=3, num_objects=4, object_view=True),
         data=DataConfig(demos=1280, chunk=64),
         eval=EvalConfig(episodes=64),
         preset="default",
@@ -245,9 +246,9 @@ def paper_preset() -> ExperimentConfig:
     """The paper's optimiser and a bigger model (meant for a GPU): horizons 1-12, six
     objects, 20k demonstrations, 200k train steps, 4,096 evaluation tasks."""
     return ExperimentConfig(
-        model=paper_model_config(),
+        model=paper_model_config(goal_readout=True),
         train=paper_train_config(),
-        env=EnvConfig(min_horizon=1, max_horizon=12, num_objects=6),
+        env=EnvConfig(min_horizon=1, max_horizon=12, num_objects=6, object_view=True),
         data=DataConfig(demos=20_000, chunk=2048),
         eval=EvalConfig(episodes=4096),
         preset="paper",

@@ -101,7 +101,9 @@ def test_build_config_derives_the_model_sizes_and_seeds():
     base = preset("tiny")
     for f in DERIVED_FIELDS:
         section, name = f.split(".")
-        assert getattr(cfg.model, name) > 0
+        assert name == "entity_view" or getattr(cfg.model, name) > 0
+    assert cfg.model.entity_view == ()  # the tiny preset has no object view
+    assert build_config("default").model.entity_view == (8, 9)
     assert (
         cfg.model.obs_dim != base.model.obs_dim or cfg.model.num_actions != base.model.num_actions
     )

@@ -27,12 +27,13 @@ class EnvConfig:
         (for RL baselines).
       task_in_obs: append the planner's subgoal list and completion markers to
         the observation (flat RL baselines need it; ReCAPA reads the prompt).
-      object_view: append the scene indexed by object type, the names the prompts
-        and the actions use: per type, how many objects of it are present, in each
-        receptacle and held ([NUM_OBJECT_TYPES, 8], flattened). The per-slot block
-        holds the same facts; this view saves the policy from binding a prompt's
-        word to a slot (the default policy's first action fails on exactly that:
-        docs/correction.md, "Where the failures start").
+      object_view: append, last, the scene indexed by object type, the names the
+        prompts and the actions use: per type, how many objects of it are present, in
+        each receptacle, held and shut in a closed container ([NUM_OBJECT_TYPES, 9],
+        flattened). The per-slot block holds the same facts; this view saves the
+        policy from binding a prompt's word to a slot (the policy's first action
+        failed on exactly that: docs/correction.md, "Where the failures start"). On
+        in the default and paper presets.
     """
 
     min_horizon: int = 1
