@@ -107,8 +107,8 @@ def main(argv=None) -> int:
     from recapa_jax.inference import CorrectionConfig, make_policy, policy_params
     from recapa_jax.models import recapa as rm
 
-    env = envs.make("household", max_horizon=3)
-    mc = build_config("default", ["env.max_horizon=3"]).model
+    cfg = build_config("default", ["env.max_horizon=3"])
+    env, mc = envs.HouseholdEnv(cfg.env), cfg.model
     params = rm.init_params(jax.random.PRNGKey(0), mc)
     rows = []
     grid = [(n, v) for n in envs_n for v in variants]

@@ -305,20 +305,14 @@ def main(argv=None) -> int:
         host_params = jax.tree.map(np.asarray, init(run_keys(cfg.train.seed)["init"]))
         ctx["train"] = (host, sc, host_params)
     if "rollout" in args.benches:
-        from recapa_jax import envs
-        from recapa_jax.config import training_preset
-        from recapa_jax.envs import tasks
+        from recapa_jax.config import preset, training_preset
+        from recapa_jax.envs import HouseholdEnv
         from recapa_jax.models import recapa as rm
+        from recapa_jax.suites import household
 
-        env = envs.make("household", **args.env_overrides)
+        env = HouseholdEnv(dataclasses.replace(preset("default").env, **args.env_overrides))
         base = training_preset("default", list(args.model_overrides)).model
-        mc = dataclasses.replace(
-            base,
-            obs_dim=env.observation_size,
-            num_actions=env.num_actions,
-            vocab_size=tasks.VOCAB_SIZE,
-            max_text_len=env.config.prompt_len,
-        )
+        mc = dataclasses.replace(base, **household.model_sizes(env.config))
         params = jax.tree.map(np.asarray, rm.init_params(jax.random.PRNGKey(0), mc))
         ctx["rollout"] = (env, params, mc)
 

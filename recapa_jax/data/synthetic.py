@@ -71,15 +71,18 @@ class SyntheticConfig:
 
 
 def model_config_for(cfg: SyntheticConfig, base=None, **overrides):
-    """A ModelConfig (default preset unless ``base``) with this data set's sizes."""
+    """A ModelConfig (default preset unless ``base``) with this data set's sizes; a
+    model with a goal readout reads the observation's last entries (slots and
+    distractors) as its entity rows."""
     base = ModelConfig() if base is None else base
-    return base.replace(
+    sizes = dict(
         obs_dim=cfg.obs_dim,
+        entity_view=(cfg.num_slots + cfg.num_distractors, 1) if base.goal_readout else (),
         num_actions=cfg.num_actions,
         vocab_size=max(base.vocab_size, cfg.vocab_size),
         max_text_len=max(base.max_text_len, cfg.prompt_len),
-        **overrides,
     )
+    return base.replace(**(sizes | overrides))
 
 
 def task_structure(cfg: SyntheticConfig, seed: int = 0):
