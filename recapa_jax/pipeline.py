@@ -395,7 +395,7 @@ def _log_name(regime: str, run: str) -> str:
 
 
 # what the on-policy fine-tuning trains: the correction's scores, not the policy
-ON_POLICY_FROZEN = ("text_encoder", "action_encoder", "action_head")
+ON_POLICY_FROZEN = ("text_encoder", "action_encoder", "action_head", "goal_readout")
 
 
 def _with_labels(eps):

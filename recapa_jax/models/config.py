@@ -40,6 +40,7 @@ MODULE_NAMES = (
     "trajectory_encoder",
     "step_features",
     "memory",
+    "goal_readout",
     "forward_head",
 )
 
@@ -53,6 +54,7 @@ PARAM_GROUPS = {
         "score_action",
         "step_features",
         "memory",
+        "goal_readout",
     ),
     "subgoal": ("subgoal_encoder", "subgoal_predictor", "score_subgoal"),
     "trajectory": ("trajectory_encoder",),
@@ -273,6 +275,8 @@ class ModelConfig:
             names.append("step_features")
         if self.memory != "none":
             names.append("memory")
+        if self.goal_readout:
+            names.append("goal_readout")
         if self.forward_head:
             names.append("forward_head")
         if self.prompt_tokens == "frozen" and "trajectory" in self.hpcc_levels:

@@ -66,3 +66,18 @@ def test_household_needs_the_object_view():
         build_config("tiny", ["model.goal_readout=true"])
     cfg = build_config("tiny", ["model.goal_readout=true", "env.object_view=true"])
     assert cfg.model.entity_view == (8, 9)
+
+
+def test_the_readout_is_part_of_the_policy():
+    """Its parameters are a module of their own, frozen wherever the policy is (stage 1,
+    the "action" group, the on-policy fine-tuning of the scores)."""
+    from recapa_jax.pipeline import ON_POLICY_FROZEN
+    from recapa_jax.train.optim import resolve_frozen, stage_frozen
+
+    cfg = ModelConfig(d_model=16, num_heads=2, obs_dim=20, entity_view=(3, 4), goal_readout=True)
+    shapes = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), cfg))
+    assert set(shapes["params"]) == set(cfg.module_names()) and "goal_readout" in shapes["params"]
+    assert "goal_readout" in stage_frozen(1, (), shapes)
+    assert "goal_readout" not in stage_frozen(2, (), shapes)
+    assert "goal_readout" in resolve_frozen(["action"], shapes)
+    assert "goal_readout" in resolve_frozen(ON_POLICY_FROZEN, shapes)
