@@ -267,7 +267,9 @@ def test_on_policy_finetune_trains_the_scores_and_freezes_the_policy(run_dir):
         same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), old[name], new[name])
         return all(jax.tree.leaves(same))
 
-    for name in pipeline.ON_POLICY_FROZEN:
+    frozen = [name for name in pipeline.ON_POLICY_FROZEN if name in old]  # tiny: no look-up
+    assert frozen
+    for name in frozen:
         assert unchanged(name), name
     moved = [n for n in old if n not in pipeline.ON_POLICY_FROZEN and not unchanged(n)]
     assert moved, "no score parameter moved"
