@@ -158,6 +158,7 @@ def tier_probe(params, model, episodes, correction, seed: int = 0, max_prompts: 
         np.logical_or.at(ep_ahead, s["episode"], ahead)
         out["paper_switch_premature_episodes"] = float(ep_ahead.mean())
     out["by_position"] = position_breakdown(s)
+    out["by_expert_action"] = action_breakdown(s)
     return out
 
 
@@ -257,6 +258,22 @@ def position_breakdown(scores: dict) -> dict:
         "subgoal_first_step": rates(starts),
         "subgoal_continuing_steps": rates(~starts),
     }
+
+
+def action_breakdown(scores: dict) -> dict:
+    """Per expert action id (of :func:`recapa_jax.calibration.step_scores`): its steps,
+    the policy's recall (top-1 is it) and the action the policy picks most often instead."""
+    expert, top1 = np.asarray(scores["expert"]), np.asarray(scores["cands"])[:, 0]
+    out = {}
+    for a in np.unique(expert):
+        sel = expert == a
+        wrong = top1[sel & (top1 != a)]
+        out[str(int(a))] = {
+            "steps": int(sel.sum()),
+            "recall": float((top1[sel] == a).mean()),
+            "most_chosen_instead": int(np.bincount(wrong).argmax()) if wrong.size else None,
+        }
+    return out
 
 
 def first_error_steps(logs, gates: dict | None = None) -> dict:

@@ -5,7 +5,7 @@ import types
 import numpy as np
 import pytest
 
-from recapa_jax.probes import first_error_steps, position_breakdown
+from recapa_jax.probes import action_breakdown, first_error_steps, position_breakdown
 
 
 def test_position_breakdown_hand_computed():
@@ -35,6 +35,14 @@ def test_position_breakdown_hand_computed():
     assert out["subgoal_first_step"]["steps"] == 3
     assert out["subgoal_continuing_steps"]["steps"] == 2
     assert out["subgoal_continuing_steps"]["top1_is_expert"] == 0.5
+
+
+def test_action_breakdown_hand_computed():
+    s = {"expert": np.array([2, 2, 2, 0, 1]), "cands": np.array([[2], [0], [0], [0], [2]])}
+    out = action_breakdown(s)
+    assert out["2"] == {"steps": 3, "recall": pytest.approx(1 / 3), "most_chosen_instead": 0}
+    assert out["0"] == {"steps": 1, "recall": 1.0, "most_chosen_instead": None}
+    assert out["1"]["recall"] == 0.0 and out["1"]["most_chosen_instead"] == 2
 
 
 def test_first_error_steps_skip_injected_steps():

@@ -38,6 +38,29 @@ def test_readout_reads_the_rows_and_knows_which_row_is_which():
     assert np.abs(read(swapped) - base).max() > 1e-3  # rows keep their identity
 
 
+def test_babyai_readout_reads_the_cells_by_position():
+    """Under the BabyAI grid encoder the rows are the view's 49 cells (object, colour and
+    state ids), keyed by position; the agent's direction and carried object are not rows."""
+    cfg = ModelConfig(
+        d_model=16, num_heads=2, obs_dim=150, obs_encoder="babyai_grid", goal_readout=True
+    )
+    rng = np.random.default_rng(0)
+    cells = rng.integers(0, 3, size=(4, 49, 3))
+    obs = jnp.asarray(np.concatenate([cells.reshape(4, 147), np.ones((4, 3))], -1), jnp.float32)
+    goal = jnp.asarray(rng.normal(size=(4, 16)), jnp.float32)
+    mod = GoalReadout(cfg)
+    params = mod.init(jax.random.PRNGKey(1), obs, goal)
+    read = lambda o: np.asarray(mod.apply(params, o, goal))
+    base = read(obs)
+    np.testing.assert_allclose(read(obs.at[:, -3:].set(2.0)), base, **TOL)  # not a cell
+    np.testing.assert_allclose(read(obs + 0.2), base, **TOL)  # ids, read as integers
+    assert np.abs(read(obs.at[:, 1].add(4.0)) - base).max() > 1e-3  # a cell's colour
+    moved = jnp.concatenate(
+        [jnp.roll(obs[:, :147].reshape(4, 49, 3), 1, 1).reshape(4, 147), obs[:, 147:]], -1
+    )
+    assert np.abs(read(moved) - base).max() > 1e-3  # where the cell is
+
+
 def test_training_offline_and_rollout_logits_agree():
     """The stage-2 forward pass's logits equal the offline function's on the same
     windows (the rollout's carried path against the offline one is
