@@ -211,76 +211,39 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add = p.add_argument
     add("log", metavar="LOG", help="step log (.jsonl or .csv)")
-    add(
-        "--level",
-        choices=("action", "subgoal", "both"),
-        default="both",
-        help="error level(s) to report (default: both)",
-    )
+    levels = ("action", "subgoal", "both")
+    add("--level", choices=levels, default="both", help="error level(s) to report (default: both)")
     add("--json", metavar="OUT", help="write the results as JSON")
     add("--plot", metavar="OUT.png", help="draw EPR-vs-k and PAC-vs-k with CI bands")
-    add(
-        "--compare",
-        metavar="OTHER_LOG",
-        action="append",
-        default=[],
-        help="another model's "
-        "log (repeatable): overlaid in the plot and compared with LOG (difference and "
-        "relative reduction with CIs)",
+    compare = (
+        "another model's log (repeatable): overlaid in the plot and compared with LOG "
+        "(difference and relative reduction with CIs)"
     )
-    add(
-        "--label",
-        action="append",
-        default=[],
-        help="model names, in order LOG, OTHER_LOG... (default: file names)",
-    )
+    add("--compare", metavar="OTHER_LOG", action="append", default=[], help=compare)
+    labels = "model names, in order LOG, OTHER_LOG... (default: file names)"
+    add("--label", action="append", default=[], help=labels)
     _add_option_flags(p)
-    add(
-        "--cases",
-        choices=("first_error", "injected"),
-        default="first_error",
-        help="case times: first error (default) or first injected error",
-    )
+    cases = "case times: first error (default) or first injected error"
+    add("--cases", choices=("first_error", "injected"), default="first_error", help=cases)
     add("--no-context", action="store_true", help="ignore subgoal/horizon/family columns")
-    add(
-        "--group-by",
-        choices=("family", "category", "horizon", "length"),
-        help="report per task family, horizon or task length (Table 6)",
+    by = "report per task family, horizon or task length (Table 6)"
+    add("--group-by", choices=("family", "category", "horizon", "length"), help=by)
+    bins = "bin edges for --group-by horizon/length, comma list"
+    add("--bins", type=_floats, metavar="EDGES", help=bins)
+    cols = "column names: " + ", ".join(f"{k} (default '{v}')" for k, v in DEFAULT_COLUMNS.items())
+    add("--column", type=_column, action="append", default=[], metavar="LOGICAL=NAME", help=cols)
+    fmt = "log format (default: from the extension)"
+    add("--format", choices=("jsonl", "csv", "tsv"), help=fmt)
+    base = "first step of each episode (default: the smallest step in the log)"
+    add("--step-base", type=int, help=base)
+    robustness = (
+        "also run the matched estimator under several matching choices (none, each key, "
+        "all keys, + time, other episodes only) and report the spread"
     )
-    add(
-        "--bins",
-        type=_floats,
-        metavar="EDGES",
-        help="bin edges for --group-by horizon/length, comma list",
-    )
-    add(
-        "--column",
-        type=_column,
-        action="append",
-        default=[],
-        metavar="LOGICAL=NAME",
-        help="column names: "
-        + ", ".join(f"{k} (default '{v}')" for k, v in DEFAULT_COLUMNS.items()),
-    )
-    add(
-        "--format", choices=("jsonl", "csv", "tsv"), help="log format (default: from the extension)"
-    )
-    add(
-        "--step-base",
-        type=int,
-        help="first step of each episode (default: the smallest step in the log)",
-    )
-    add(
-        "--robustness",
-        action="store_true",
-        help="also run the matched estimator under "
-        "several matching choices (none, each key, all keys, + time, other episodes only) "
-        "and report the spread",
-    )
+    add("--robustness", action="store_true", help=robustness)
     add("--quiet", action="store_true", help="do not print the tables")
-    add(
-        "--debug", action="store_true", help="show the traceback of an error (also: RECAPA_DEBUG=1)"
-    )
+    debug = "show the traceback of an error (also: RECAPA_DEBUG=1)"
+    add("--debug", action="store_true", help=debug)
     return p
 
 
