@@ -33,14 +33,8 @@ DEFAULT_WINDOWS = (3, 5)
 ESTIMATORS = ("auto", "simple", "matched")
 _ALIASES = {"family": "category", "subgoal_id": "subgoal"}
 _INT_FIELDS = {  # integer setting -> its smallest value
-    "n_neighbors": 1,
-    "time_bin_width": 1,
-    "ipcw_t0_bins": 1,
-    "max_latent_pairs": 1,
-    "n_resamples": 0,
-    "seed": 0,
-    "pac_min_cases": 0,
-    "pac_min_errors": 0,
+    **dict.fromkeys(("n_neighbors", "time_bin_width", "ipcw_t0_bins", "max_latent_pairs"), 1),
+    **dict.fromkeys(("n_resamples", "seed", "pac_min_cases", "pac_min_errors"), 0),
 }
 
 
@@ -116,6 +110,59 @@ def _bool(value, name: str) -> bool:
     return bool(value)
 
 
+def _number(value, name: str, ok, bound: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)):
+        raise OptionError(f"{name} must be a number {bound}; got {value!r}")
+    if not ok(float(value)):
+        raise OptionError(f"{name} must be {bound}; got {value}")
+    return float(value)
+
+
+def _windows(w) -> tuple[int, ...]:
+    """Window sizes: a list or tuple, an int or a comma string (None or empty: none)."""
+    if w is None or (isinstance(w, (tuple, list)) and not w):
+        return ()
+    try:
+        if isinstance(w, str):
+            w = [int(x) for x in w.split(",") if x.strip()]
+        elif isinstance(w, (int, np.integer)) and not isinstance(w, bool):
+            w = [w]
+        return parse_lags(list(w))
+    except (TypeError, ValueError) as exc:
+        raise OptionError(f"windows: {exc}") from None
+
+
+def _horizon_bins(bins) -> tuple[float, ...]:
+    try:
+        edges = tuple(float(b) for b in bins)
+    except (TypeError, ValueError):
+        raise OptionError(f"horizon_bins must be increasing numbers; got {bins!r}") from None
+    if not edges or any(b <= a for a, b in zip(edges, edges[1:], strict=False)):
+        raise OptionError(f"horizon_bins must be strictly increasing; got {list(edges)}")
+    if not all(math.isfinite(b) for b in edges):
+        raise OptionError(f"horizon_bins must be finite; got {list(edges)}")
+    return edges
+
+
+def _pac_range(r) -> tuple[int, int]:
+    """``(lo, hi)`` lags with ``1 <= lo < hi`` from a pair or an ``"A..B"`` string."""
+    if isinstance(r, str):  # "A..B" (the command line)
+        try:
+            lags = parse_lags(r)
+        except OptionError:
+            lags = ()
+        if len(lags) < 2:
+            raise OptionError(f"pac_range must be (lo, hi) or 'A..B'; got {r!r}")
+        r = (lags[0], lags[-1])
+    try:
+        lo, hi = (int(x) for x in r)
+    except (TypeError, ValueError):
+        raise OptionError(f"pac_range must be (lo, hi) lags; got {r!r}") from None
+    if lo < 1 or hi <= lo:
+        raise OptionError(f"pac_range must be (lo, hi) with 1 <= lo < hi; got {r}")
+    return lo, hi
+
+
 @dataclass(frozen=True)
 class MetricsOptions:
     """Settings of the EPR / PAC estimation (frozen; validated on construction).
@@ -187,18 +234,7 @@ class MetricsOptions:
             put("k", parse_lags(self.k))
         except ValueError as exc:
             raise OptionError(f"k: {exc}") from None
-        w = self.windows
-        if w is None or (isinstance(w, (tuple, list)) and not w):
-            put("windows", ())
-        else:
-            try:
-                if isinstance(w, str):
-                    w = [int(x) for x in w.split(",") if x.strip()]
-                elif isinstance(w, (int, np.integer)) and not isinstance(w, bool):
-                    w = [w]
-                put("windows", parse_lags(list(w)))
-            except (TypeError, ValueError) as exc:
-                raise OptionError(f"windows: {exc}") from None
+        put("windows", _windows(self.windows))
         if self.estimator not in ESTIMATORS:
             raise OptionError(f"estimator must be one of {ESTIMATORS}; got {self.estimator!r}")
         if self.match_on is not None:
@@ -217,50 +253,15 @@ class MetricsOptions:
         if self.metric not in ("euclidean", "cosine"):
             raise OptionError(f"metric must be 'euclidean' or 'cosine'; got {self.metric!r}")
         if self.horizon_bins is not None:
-            try:
-                edges = tuple(float(b) for b in self.horizon_bins)
-            except (TypeError, ValueError):
-                raise OptionError(
-                    f"horizon_bins must be increasing numbers; got {self.horizon_bins!r}"
-                ) from None
-            if not edges or any(b <= a for a, b in zip(edges, edges[1:], strict=False)):
-                raise OptionError(f"horizon_bins must be strictly increasing; got {list(edges)}")
-            if not all(math.isfinite(b) for b in edges):
-                raise OptionError(f"horizon_bins must be finite; got {list(edges)}")
-            put("horizon_bins", edges)
-        if isinstance(self.pac_range, str):  # "A..B" (the command line)
-            try:
-                lags = parse_lags(self.pac_range)
-            except OptionError:
-                lags = ()
-            if len(lags) < 2:
-                raise OptionError(f"pac_range must be (lo, hi) or 'A..B'; got {self.pac_range!r}")
-            put("pac_range", (lags[0], lags[-1]))
+            put("horizon_bins", _horizon_bins(self.horizon_bins))
         if self.pac_range is not None:
-            try:
-                lo, hi = (int(x) for x in self.pac_range)
-            except (TypeError, ValueError):
-                raise OptionError(
-                    f"pac_range must be (lo, hi) lags; got {self.pac_range!r}"
-                ) from None
-            if lo < 1 or hi <= lo:
-                raise OptionError(
-                    f"pac_range must be (lo, hi) with 1 <= lo < hi; got {self.pac_range}"
-                )
-            put("pac_range", (lo, hi))
+            put("pac_range", _pac_range(self.pac_range))
         for name in ("confidence", "censoring_quantile"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)):
-                raise OptionError(f"{name} must be a number in (0, 1); got {v!r}")
-            if not 0.0 < float(v) < 1.0:
-                raise OptionError(f"{name} must be in (0, 1); got {v}")
-            put(name, float(v))
-        eps = self.pac_eps
-        if isinstance(eps, bool) or not isinstance(eps, (int, float, np.floating)):
-            raise OptionError(f"pac_eps must be a number >= 0; got {eps!r}")
-        if not (math.isfinite(float(eps)) and float(eps) >= 0):
-            raise OptionError(f"pac_eps must be >= 0; got {eps}")
-        put("pac_eps", float(eps))
+            put(name, _number(getattr(self, name), name, lambda v: 0.0 < v < 1.0, "in (0, 1)"))
+        put(
+            "pac_eps",
+            _number(self.pac_eps, "pac_eps", lambda v: math.isfinite(v) and v >= 0, ">= 0"),
+        )
 
     # ------------------------------------------------------------------ helpers
     @property
