@@ -267,11 +267,13 @@ def _masked(reps, ests) -> np.ndarray:
     return out
 
 
+_PER_LAG = {"epr": "epr", "pac_ratio": "pac_ratio", "case_rate": "q", "control_rate": "p_ctrl"}
+
+
 def _replicates(derived: _Derived, est: dict) -> dict:
     """The resampled numbers ``[R, ...]`` kept in the result, NaN where undefined."""
     resampled, lag_index = derived.resampled, derived.lag_index
-    per_lag = {"epr": "epr", "pac_ratio": "pac_ratio", "case_rate": "q", "control_rate": "p_ctrl"}
-    out = {name: _masked(resampled[key][:, lag_index], est[key]) for name, key in per_lag.items()}
+    out = {name: _masked(resampled[key][:, lag_index], est[key]) for name, key in _PER_LAG.items()}
     for key in ("auc_epr", "auc_pac"):
         out[key] = _masked(resampled[key], est[key])
     for key in ("pac_slope", "epr_slope"):
@@ -288,6 +290,26 @@ def _diagnostics(pt: dict, counts: _Counts, ks: list, K: int) -> dict:
         "n_controls": {k: _count(counts.ctrl, k, K) for k in ks},
         "n_cases_observed": {k: _count(counts.case, k, K) for k in ks},
     }
+
+
+def _level_estimates(derived: _Derived, counts: _Counts, why: _Reasons, windows, pac_lags) -> dict:
+    """Every estimate of a level: per lag (EPR, PAC, q, p_ctrl), per window, the slopes."""
+    n_cases = why.n_cases
+    est = {
+        "epr": derived.per_lag("epr", counts.epr, why.epr, "EPR_{}"),
+        "pac_ratio": derived.per_lag("pac_ratio", counts.case, why.pac, "PAC_{}"),
+        "q": derived.per_lag("q", counts.case, why.q, "q({})"),
+        "p_ctrl": derived.per_lag("p_ctrl", counts.ctrl, why.p, "p_ctrl({})"),
+    }
+    for key, name, reason in (("auc_epr", "EPR", why.epr), ("auc_pac", "PAC", why.pac)):
+        reasons = [why.window(reason, name, w) for w in windows]
+        names = [f"AUC-{name}_{w}" for w in windows]
+        est[key] = derived.estimates(key, [n_cases] * len(windows), reasons, names)
+    slopes = {"pac_slope": ("PAC slope", why.pac_slope(pac_lags))}
+    slopes["epr_slope"] = ("EPR slope", why.epr_slope(derived.ks))
+    for key, (name, reason) in slopes.items():
+        (est[key],) = derived.estimates(key, [n_cases], [reason], [name])
+    return est
 
 
 def level_result(
@@ -330,25 +352,7 @@ def level_result(
     why = _Reasons(
         level, K, n_cases, point, counts, settings, pac_rule, int(remaining.max(initial=-1))
     )
-    est = {
-        "epr": derived.per_lag("epr", counts.epr, why.epr, "EPR_{}"),
-        "pac_ratio": derived.per_lag("pac_ratio", counts.case, why.pac, "PAC_{}"),
-        "q": derived.per_lag("q", counts.case, why.q, "q({})"),
-        "p_ctrl": derived.per_lag("p_ctrl", counts.ctrl, why.p, "p_ctrl({})"),
-    }
-    for key, name, reason in (("auc_epr", "EPR", why.epr), ("auc_pac", "PAC", why.pac)):
-        est[key] = derived.estimates(
-            key,
-            [n_cases] * len(windows),
-            [why.window(reason, name, w) for w in windows],
-            [f"AUC-{name}_{w}" for w in windows],
-        )
-    (est["pac_slope"],) = derived.estimates(
-        "pac_slope", [n_cases], [why.pac_slope(pac_lags)], ["PAC slope"]
-    )
-    (est["epr_slope"],) = derived.estimates(
-        "epr_slope", [n_cases], [why.epr_slope(lags)], ["EPR slope"]
-    )
+    est = _level_estimates(derived, counts, why, windows, pac_lags)
     notes = _notes(
         derived, counts, pac_rule, n_cases, options, censor, settings, point_rates, pac_lags
     )
@@ -356,12 +360,8 @@ def level_result(
         level=level,
         n_episodes=prep.n_episodes,
         n_cases=n_cases,
-        epr=dict(zip(lags, est["epr"], strict=True)),
-        pac_ratio=dict(zip(lags, est["pac_ratio"], strict=True)),
-        case_rate=dict(zip(lags, est["q"], strict=True)),
-        control_rate=dict(zip(lags, est["p_ctrl"], strict=True)),
-        auc_epr=dict(zip(windows, est["auc_epr"], strict=True)),
-        auc_pac=dict(zip(windows, est["auc_pac"], strict=True)),
+        **{name: dict(zip(lags, est[key], strict=True)) for name, key in _PER_LAG.items()},
+        **{key: dict(zip(windows, est[key], strict=True)) for key in ("auc_epr", "auc_pac")},
         pac_slope=est["pac_slope"],
         epr_slope=est["epr_slope"],
         settings={**settings, **{k: v for k, v in prep.info.items() if k.startswith("n_")}},
