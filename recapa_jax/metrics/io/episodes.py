@@ -129,15 +129,12 @@ def _py(x):
 
 
 def _resolve_columns(columns: Mapping | None) -> dict:
-    cols = dict(DEFAULT_COLUMNS)
-    if columns:
-        for k, v in columns.items():
-            if k not in DEFAULT_COLUMNS:
-                raise ValueError(
-                    f"unknown logical column {k!r}; expected one of {list(DEFAULT_COLUMNS)}"
-                )
-            cols[k] = v
-    return cols
+    bad = [k for k in columns or {} if k not in DEFAULT_COLUMNS]
+    if bad:
+        raise ValueError(
+            f"unknown logical column {bad[0]!r}; expected one of {list(DEFAULT_COLUMNS)}"
+        )
+    return {**DEFAULT_COLUMNS, **(columns or {})}
 
 
 def _as_column(values) -> np.ndarray:

@@ -84,15 +84,11 @@ def metrics_from_steps(
     if missing:
         raise ValueError(f"levels {missing} were not read from {table.source}")
     ctx = _context_kwargs(table, use_context)
-    case_times, excluded = None, {}
-    if cases == "injected":
-        case_times = {}
-        for lvl in levels:
-            case_times[lvl], excluded[lvl] = injected_case_times(table, lvl)
+    inj = {lvl: injected_case_times(table, lvl) for lvl in levels} if cases == "injected" else {}
     res = metrics_from_arrays(
         {lvl: table.errors[lvl] for lvl in levels},
         table.lengths,
-        case_times=case_times,
+        case_times={lvl: t0 for lvl, (t0, _) in inj.items()} or None,
         options=opts,
         label=label or table.source,
         **ctx,
@@ -101,11 +97,11 @@ def metrics_from_steps(
         r = res[lvl]
         r.settings["context_columns"] = sorted(ctx)
         r.settings["source"] = table.source
-        if cases == "injected":
+        if lvl in inj:
             r.settings["cases"] = "injected"
-            if excluded[lvl]:
+            if inj[lvl][1]:
                 r.notes.append(
-                    f"cases='injected': {excluded[lvl]} episodes with an injection are not cases "
+                    f"cases='injected': {inj[lvl][1]} episodes with an injection are not cases "
                     "(an earlier natural error, or no error flag at this level on the injection)"
                 )
         r.notes.extend(table.notes)
