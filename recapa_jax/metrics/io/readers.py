@@ -90,7 +90,7 @@ class _Columns:
         if not self.json and kinds <= {"i", "u", "S"}:  # CSV: integers back to their text
             return np.concatenate([p if p.dtype.kind == "S" else _int_text(p) for p in parts])
         out = np.empty(sum(p.size for p in parts), dtype=object)
-        out[:] = [v for p in parts for v in _python_values(p)]
+        out[:] = [v.decode() if p.dtype.kind == "S" else v for p in parts for v in p.tolist()]
         return out
 
 
@@ -109,12 +109,6 @@ def _downcast(arr: np.ndarray) -> np.ndarray:
 def _int_text(arr: np.ndarray) -> np.ndarray:
     w = max(1, max(len(str(int(arr.min(initial=0)))), len(str(int(arr.max(initial=0))))))
     return arr.astype(f"S{w}")
-
-
-def _python_values(arr: np.ndarray) -> list:
-    if arr.dtype.kind == "S":
-        return [b.decode("utf-8") for b in arr.tolist()]
-    return arr.tolist()
 
 
 def _utf8_bytes(values: list[str]) -> np.ndarray:
