@@ -385,10 +385,6 @@ class MainJobResult:
     markdown: str  # results.md
     wall_seconds: float
 
-    @property
-    def offline(self) -> dict:
-        return self.models["main"].offline
-
 
 def _log_name(regime: str, run: str) -> str:
     return run if regime == "clean" else f"{regime}__{run}"
@@ -635,49 +631,37 @@ def _evaluate_regimes(cfg, suite, model_of: dict, corrections: dict, echo):
         f"[3/4] evaluation: {cfg.eval.episodes} held-out tasks x {len(evaluation_runs(cfg))} "
         f"runs x {len(cfg.eval.regimes)} regimes ({', '.join(cfg.eval.regimes)})"
     )
-    logs, summaries, metric_results, ledgers = {}, {}, {}, {}
+    logs, summaries, metric_results, ledgers = ({r: {} for r in model_of} for _ in range(4))
     for regime, tm in model_of.items():
         pert = suite.perturbation_of(cfg, regime)  # low_data: the clean perturbation
-        logs[regime], summaries[regime], metric_results[regime], ledgers[regime] = {}, {}, {}, {}
         for i, (name, cc) in enumerate(evaluation_runs(cfg, corrections[regime]).items()):
             t0 = time.time()
-            lg = _gathered(evaluate(cfg, tm.model, tm.params, cc, tasks, mesh, pert))
-            logs[regime][name] = lg
-            summaries[regime][name], metric_results[regime][name] = summarise(
-                cfg, lg, name, cfg.seed + i
+            lg = logs[regime][name] = _gathered(
+                evaluate(cfg, tm.model, tm.params, cc, tasks, mesh, pert)
             )
-            ledgers[regime][name] = override_ledger(lg)
+            summ, metric_results[regime][name] = summarise(cfg, lg, name, cfg.seed + i)
+            summaries[regime][name], ledgers[regime][name] = summ, override_ledger(lg)
+            after = ""
             if regime == "slip":
-                summaries[regime][name]["slip"] = slip_report(
-                    lg, name, cfg.seed + i, cfg.eval.resamples
-                )
-            slip = summaries[regime][name].get("slip")
-            after = f", {slip['slipped']} slipped, recovery {fmt(slip['recovery'])}" if slip else ""
-            echo(
-                f"      {regime:>9} {name}: success "
-                f"{summaries[regime][name]['overall']['value']:.3f}{after} "
-                f"({time.time() - t0:.0f} s)"
-            )
+                slip = summ["slip"] = slip_report(lg, name, cfg.seed + i, cfg.eval.resamples)
+                after = f", {slip['slipped']} slipped, recovery {fmt(slip['recovery'])}"
+            sr, secs = summ["overall"]["value"], time.time() - t0
+            echo(f"      {regime:>9} {name}: success {sr:.3f}{after} ({secs:.0f} s)")
     return logs, summaries, metric_results, ledgers
 
 
 def _paired_vs_off(cfg, logs_by_run: dict, regime: str) -> dict:
     """{run: its paired success difference to ``correction_off``} of one regime; in the
     slip regime also ``recovery``, the difference on the tasks that slipped in both."""
-    off = logs_by_run["correction_off"]
-    out = {}
+    off, out, n = logs_by_run["correction_off"], {}, cfg.eval.resamples
     for name, lg in logs_by_run.items():
         if name == "correction_off":
             continue
-        out[name] = paired_success_difference(off, lg, cfg.seed, cfg.eval.resamples)
+        a, b = np.asarray(off.success), np.asarray(lg.success)
+        out[name] = paired_difference_ci(a, b, n, cfg.seed)
         if regime == "slip":
             both = slipped(off) & slipped(lg)
-            out[name]["recovery"] = paired_difference_ci(
-                np.asarray(off.success)[both],
-                np.asarray(lg.success)[both],
-                cfg.eval.resamples,
-                cfg.seed,
-            )
+            out[name]["recovery"] = paired_difference_ci(a[both], b[both], n, cfg.seed)
     return out
 
 
@@ -820,12 +804,6 @@ def write_main_job(out: str, result: MainJobResult, config_doc: dict) -> None:
     files.write_text(os.path.join(out, "results.md"), result.markdown)
 
 
-def paired_success_difference(base_logs, logs, seed: int, resamples: int) -> dict:
-    """Success of ``logs`` minus ``base_logs`` on the same tasks, with a paired bootstrap
-    CI over tasks. -> {"value", "ci", "n", "p_above_zero"}."""
-    return paired_difference_ci(base_logs.success, logs.success, resamples, seed)
-
-
 @dataclass
 class LoadedRun:
     """A finished results folder: its config, demonstrations and trained parameters."""
@@ -876,26 +854,23 @@ def run_seeds(
     arrays: dict = {}
     ledgers: dict = {}
     for seed, cfg in configs.items():
-        folder = os.path.join(out, f"seed{seed}")
+        folder, res = os.path.join(out, f"seed{seed}"), None
+        arrays_file = os.path.join(folder, "arrays.npz")
         done = os.path.exists(os.path.join(folder, "metrics.json"))
-        if done and os.path.exists(os.path.join(folder, "arrays.npz")):
+        if done and os.path.exists(arrays_file):
             echo(f"== seed {seed}: finished in {folder}/, not rerun")
-        elif done and _rebuild_arrays(folder):
+            with np.load(arrays_file) as z:
+                flat = dict(z)
+        elif done and (flat := _rebuild_arrays(folder)) is not None:
             echo(f"== seed {seed}: finished in {folder}/, arrays rebuilt from its logs, not rerun")
         else:
             echo(f"== seed {seed} -> {folder}/")
             res = run_main_job(cfg, folder, progress=progress, echo=echo)
-            flat, seed_ledgers = _seed_arrays(res.logs), res.ledgers
-            files.write_npz(os.path.join(folder, "arrays.npz"), flat)
-        if done:
-            with np.load(os.path.join(folder, "arrays.npz")) as z:
-                flat = {key: z[key] for key in z.files}
-            with open(os.path.join(folder, "metrics.json")) as f:
-                seed_ledgers = json.load(f)["ledger"]
+            files.write_npz(arrays_file, flat := _seed_arrays(res.logs))
         for key, value in flat.items():
             regime, name, field = key.split("/")
             arrays.setdefault(regime, {}).setdefault(name, {}).setdefault(seed, {})[field] = value
-        for regime, by_run in seed_ledgers.items():
+        for regime, by_run in (res.ledgers if res else _saved_ledgers(folder)).items():
             for name, led in by_run.items():
                 ledgers.setdefault(regime, {}).setdefault(name, {})[seed] = led
     summary, text = seeds_report(arrays, ledgers, list(configs), next(iter(configs.values())))
@@ -922,25 +897,25 @@ def _seed_arrays(logs: dict) -> dict:
     return flat
 
 
-def _rebuild_arrays(folder: str) -> bool:
+def _saved_ledgers(folder: str) -> dict:
+    """The override ledgers of a finished seed folder's ``metrics.json``."""
+    with open(os.path.join(folder, "metrics.json")) as f:
+        return json.load(f)["ledger"]
+
+
+def _rebuild_arrays(folder: str) -> dict | None:
     """A finished seed folder without ``arrays.npz`` (a single-seed run, or one written
     before arrays were saved): rebuild it from the ``logs_<run>.npz`` of every run its
-    ``metrics.json`` lists. -> False (nothing written) when any of those logs is missing."""
-    with open(os.path.join(folder, "metrics.json")) as f:
-        runs = {r: list(by) for r, by in json.load(f)["ledger"].items()}
-    paths = {
-        r: {n: os.path.join(folder, f"logs_{_log_name(r, n)}.npz") for n in names}
-        for r, names in runs.items()
-    }
-    every = [p for by in paths.values() for p in by.values()]
-    if not every or not all(os.path.exists(p) for p in every):
-        return False
+    ``metrics.json`` lists. -> its arrays, or None (nothing written) when any of those
+    logs is missing."""
+    runs = [(r, n) for r, by in _saved_ledgers(folder).items() for n in by]
+    paths = {(r, n): os.path.join(folder, f"logs_{_log_name(r, n)}.npz") for r, n in runs}
+    if not paths or not all(os.path.exists(p) for p in paths.values()):
+        return None
     logs = {}
-    for regime, by_run in paths.items():
-        for name, path in by_run.items():
-            with np.load(path) as z:
-                logs.setdefault(regime, {})[name] = types.SimpleNamespace(
-                    **{k: z[k] for k in z.files}
-                )
-    files.write_npz(os.path.join(folder, "arrays.npz"), _seed_arrays(logs))
-    return True
+    for (regime, name), path in paths.items():
+        with np.load(path) as z:
+            logs.setdefault(regime, {})[name] = types.SimpleNamespace(**z)
+    flat = _seed_arrays(logs)
+    files.write_npz(os.path.join(folder, "arrays.npz"), flat)
+    return flat
