@@ -708,57 +708,39 @@ def run_main_job(
     models = _train_models(cfg, train_eps, held_eps, cal_eps, out, echo)
     model_of = {r: models["low_data" if r == "low_data" else "main"] for r in cfg.eval.regimes}
     corrections, switch_checks, override_checks = _check_on_rollouts(cfg, model_of, echo)
-    logs, summaries, metric_results, ledgers = _evaluate_regimes(
-        cfg, suite, model_of, corrections, echo
-    )
+    logs, summaries, metrics, ledgers = _evaluate_regimes(cfg, suite, model_of, corrections, echo)
     echo("[4/4] writing results")
-    metric_dicts = {
-        r: {k: v.to_dict() for k, v in by_run.items()} for r, by_run in metric_results.items()
-    }
+    per_model = lambda f: {name: f(m) for name, m in models.items()}
     paired = {r: _paired_vs_off(cfg, by_run, r) for r, by_run in logs.items()}
     wall = time.time() - t_start
     payload = {
         "regimes": list(cfg.eval.regimes),
         "success": summaries,
-        "metrics": metric_dicts,
+        "metrics": {r: {k: v.to_dict() for k, v in by.items()} for r, by in metrics.items()},
         "paired_vs_off": paired,
         "ledger": ledgers,
         "comparison_off_to_on": {
-            r: M.compare(by_run["correction_off"], by_run["correction_on"]).to_dict()
-            for r, by_run in metric_results.items()
+            r: M.compare(by["correction_off"], by["correction_on"]).to_dict()
+            for r, by in metrics.items()
         },
         "pac_by_task_length": _pac_by_task_length(cfg, logs[cfg.eval.regimes[0]]),
-        "offline": {name: m.offline for name, m in models.items()},
-        "forward": {name: m.result.forward for name, m in models.items()},
-        "calibration": {name: m.calibration for name, m in models.items()},
+        "offline": per_model(lambda m: m.offline),
+        "forward": per_model(lambda m: m.result.forward),
+        "calibration": per_model(lambda m: m.calibration),
         "switch_check": switch_checks,
         "override_check": override_checks,
         "oracle_demo_success": float(np.mean(eps.success)),
         "wall_seconds": wall,
-        "train_trace_counts": {name: m.result.trace_counts for name, m in models.items()},
-        "training": {name: m.result.progress.to_dict() for name, m in models.items()},
+        "train_trace_counts": per_model(lambda m: m.result.trace_counts),
+        "training": per_model(lambda m: m.result.progress.to_dict()),
     }
-    text = main_job_markdown(
-        summaries,
-        metric_dicts,
-        paired,
-        ledgers,
-        models,
-        wall,
-        title=suite.title(cfg),
-        switch_checks=switch_checks,
-        override_checks=override_checks,
-    )
-    result = MainJobResult(
-        cfg, models, summaries, metric_results, ledgers, logs, payload, text, wall
-    )
+    text = main_job_markdown(payload, suite.title(cfg))
+    result = MainJobResult(cfg, models, summaries, metrics, ledgers, logs, payload, text, wall)
     if writer:
         config_doc = {
             **cfg.to_dict(),
             "devices": [str(d) for d in jax.devices()],
-            "calibrated_correction": {
-                n: dataclasses.asdict(m.correction) for n, m in models.items()
-            },
+            "calibrated_correction": per_model(lambda m: dataclasses.asdict(m.correction)),
             "correction_by_regime": {r: dataclasses.asdict(c) for r, c in corrections.items()},
         }
         write_main_job(out, result, config_doc)

@@ -91,11 +91,10 @@ _SWITCH_COUNTS = "{switches} similarity switches, {caught_up} caught up, {premat
 _OVERRIDE_COUNTS = "{overrides} overrides, {fixes} fixes, {breaks} breaks"
 
 
-def _model_lines(name: str, m) -> list[str]:
+def _model_lines(name: str, offline: dict, cal: dict, fw: dict | None) -> list[str]:
     """A model's offline accuracies, its calibration and (if fitted) its forward head."""
-    acc = ", ".join(f"{k} {v:.3f}" for k, v in m.offline.items() if isinstance(v, float))
+    acc = ", ".join(f"{k} {v:.3f}" for k, v in offline.items() if isinstance(v, float))
     lines = [f"- Model `{name}`: offline accuracies on held-out expert steps: {acc}."]
-    cal = m.calibration
     if cal.get("calibrated"):
         parts = [
             f"{t} tier {cal[t]['fixes']} fixes / {cal[t]['breaks']} breaks of "
@@ -115,7 +114,7 @@ def _model_lines(name: str, m) -> list[str]:
         )
     else:
         lines.append("  Correction as configured (not calibrated).")
-    if fw := getattr(m.result, "forward", None):
+    if fw:
         num = lambda k: "n/a" if fw[k] is None else f"{fw[k]:.3f}"
         lines.append(
             f"  Forward head fitted on {fw['states']} visited states x {fw['candidates']} "
@@ -128,29 +127,19 @@ def _model_lines(name: str, m) -> list[str]:
     return lines
 
 
-def main_job_markdown(
-    summaries,
-    metric_dicts,
-    paired,
-    ledgers,
-    models,
-    wall: float,
-    title: str = "ReCAPA on the MJX household suite",
-    switch_checks: dict | None = None,
-    override_checks: dict | None = None,
-) -> str:
-    """The main job's results: per model :func:`_model_lines`, per regime the rollout
-    checks of the subgoal switch and of the override tiers (``switch_checks``,
-    ``override_checks``) and a table with runs as columns (:func:`_run_table`)."""
-    lines = [f"# {title}", "", f"Wall time: {wall:.0f} s.", ""]
-    for name, m in models.items():
-        lines += _model_lines(name, m)
+def main_job_markdown(payload: dict, title: str) -> str:
+    """The main job's ``results.md`` from its ``metrics.json`` ``payload``: per model
+    :func:`_model_lines`, per regime the rollout checks of the subgoal switch and of the
+    override tiers and a table with runs as columns (:func:`_run_table`)."""
+    lines = [f"# {title}", "", f"Wall time: {payload['wall_seconds']:.0f} s.", ""]
+    for name, offline in payload["offline"].items():
+        lines += _model_lines(name, offline, payload["calibration"][name], payload["forward"][name])
     rollout_checks = (
-        ("Subgoal switch", switch_checks, _SWITCH_COUNTS),
-        ("Override tiers", override_checks, _OVERRIDE_COUNTS),
+        ("Subgoal switch", payload["switch_check"], _SWITCH_COUNTS),
+        ("Override tiers", payload["override_check"], _OVERRIDE_COUNTS),
     )
     for label, by_regime, counts in rollout_checks:
-        for regime, chk in (by_regime or {}).items():
+        for regime, chk in by_regime.items():
             if chk.get("checked"):
                 lines.append(
                     f"- {label}, regime `{regime}`, on the policy's own rollouts of "
@@ -165,11 +154,10 @@ def main_job_markdown(
         "a right one.",
         "",
     ]
-    for regime in summaries:
+    for regime, summ in payload["success"].items():
         lines += [f"## Regime: {regime}", ""]
-        lines += _run_table(
-            summaries[regime], metric_dicts[regime], paired.get(regime, {}), ledgers[regime]
-        )
+        paired = payload["paired_vs_off"].get(regime, {})
+        lines += _run_table(summ, payload["metrics"][regime], paired, payload["ledger"][regime])
         lines.append("")
     return "\n".join(lines)
 
