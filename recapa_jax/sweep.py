@@ -52,7 +52,7 @@ class SeedContext:
     ):
         self.seed, self.configs, self.out, self.progress = seed, configs, out, progress
         self._data = None
-        self.trained = {}  # training_key -> (params, model, info)
+        self.trained = {}  # training_key -> (params, model, variant, forward states)
         self.fitted = {}  # (training_key, correction) -> (fitted correction, report)
         self.evaluated = {}  # evaluation_key -> result payload
 
@@ -96,9 +96,8 @@ class SeedContext:
             # train.progress is resume-safe, so this does not change the checkpoint's config
             tcfg = cfg.replace(train=cfg.train.replace(progress=self.progress))
             r = pipeline.train_model(tcfg, d["train_eps"], workdir)
-            info = {"variant": cfg.variant, "workdir": workdir}
-            self.trained[tkey] = (r.params, r.model, info, r.forward_states)
-        params, model, tinfo, policy_states = self.trained[tkey]
+            self.trained[tkey] = (r.params, r.model, cfg.variant, r.forward_states)
+        params, model, trained_as, policy_states = self.trained[tkey]
         t_train = time.time() - t0
         ckey = (tkey, cfg.correction)
         if ckey not in self.fitted:
@@ -114,18 +113,17 @@ class SeedContext:
         cc, calibration = self.fitted[ckey]
         cc = pipeline.resolve_correction(cc, d["train_eps"])
         logs = pipeline.evaluate(cfg, model, params, cc, d["tasks"])
-        out = pipeline.run_summary(cfg, logs, name, self.seed)
-        out["calibration"] = calibration
-        out["arrays"] = run_arrays(logs)
-        out.update(
-            variant=name,
-            trained_as=tinfo["variant"],
-            experiment=cfg.to_dict(),
-            correction=dataclasses.asdict(cc),
-            train_seconds=t_train,
-            eval_seconds=time.time() - t0 - t_train,
-        )
-        return out
+        return {
+            **pipeline.run_summary(cfg, logs, name, self.seed),
+            "calibration": calibration,
+            "arrays": run_arrays(logs),
+            "variant": name,
+            "trained_as": trained_as,
+            "experiment": cfg.to_dict(),
+            "correction": dataclasses.asdict(cc),
+            "train_seconds": t_train,
+            "eval_seconds": time.time() - t0 - t_train,
+        }
 
     def _ppo(self, cfg: ExperimentConfig) -> dict:
         suite = suites.get(cfg.suite)
@@ -139,18 +137,17 @@ class SeedContext:
         )
         t_train = time.time() - t0
         logs = suite.ppo_evaluator(cfg, make_pol, params)
-        out = pipeline.run_summary(cfg, logs, "ppo", self.seed)
-        out["arrays"] = run_arrays(logs)
-        out.update(
-            variant="ppo",
-            ppo_step_budget=budget,
-            ppo_env_steps_trained=int(math.ceil(budget / per_step) * per_step),
-            ppo_kwargs=cfg.ppo.kwargs(),
-            ppo_train_metrics=ppo_metrics,
-            train_seconds=t_train,
-            eval_seconds=time.time() - t0 - t_train,
-        )
-        return out
+        return {
+            **pipeline.run_summary(cfg, logs, "ppo", self.seed),
+            "arrays": run_arrays(logs),
+            "variant": "ppo",
+            "ppo_step_budget": budget,
+            "ppo_env_steps_trained": int(math.ceil(budget / per_step) * per_step),
+            "ppo_kwargs": cfg.ppo.kwargs(),
+            "ppo_train_metrics": ppo_metrics,
+            "train_seconds": t_train,
+            "eval_seconds": time.time() - t0 - t_train,
+        }
 
 
 def run_pairs(
