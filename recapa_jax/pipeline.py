@@ -595,10 +595,8 @@ def _check_on_rollouts(cfg, model_of: dict, echo):
     {regime: switch report}, {regime: overrides report})."""
     corrections, checks, override_checks = {}, {}, {}
     for regime, tm in model_of.items():
-        corrections[regime], chk, ochk = check_on_rollouts(
-            cfg, tm.model, tm.params, tm.correction, regime
-        )
-        checks[regime], override_checks[regime] = chk, ochk
+        cc, chk, ochk = check_on_rollouts(cfg, tm.model, tm.params, tm.correction, regime)
+        corrections[regime], checks[regime], override_checks[regime] = cc, chk, ochk
         if chk["checked"]:
             echo(
                 f"      {regime}: subgoal switch on {chk['tasks']} calibration rollouts: "

@@ -149,9 +149,7 @@ def seeds_report(arrays: dict, ledgers: dict, seeds: list, cfg, resamples: int =
         reg: dict = {}
         for name, per_seed in by_run.items():
             ss = [s for s in seeds if s in per_seed]
-            reference = None
-            if ref is not None and name != "correction_off":
-                reference = [ref[s] for s in ss]
+            reference = None if ref is None or name == "correction_off" else [ref[s] for s in ss]
             reg[name] = aggregate([per_seed[s] for s in ss], ss, reference, resamples)
             reg[name]["ledger"] = _sum_ledgers(ledgers.get(regime, {}).get(name, {}))
         summary["regimes"][regime] = reg
