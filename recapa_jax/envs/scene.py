@@ -50,6 +50,7 @@ LAYOUT_SLOTS = np.array(
 
 OBJECT_RADIUS = 0.035
 GRIPPER_RADIUS = 0.03
+GRASP_DROP = GRIPPER_RADIUS + OBJECT_RADIUS + 0.005  # object centre below the gripper's, held
 SAFE_Z = 0.78  # travel height, above every fixture including an open lid
 
 # Per fixture, in the fixture's base frame: height of the support surface top
@@ -210,49 +211,54 @@ def _fixture_xml(fid: int, spec: SceneSpec) -> str:
     return "\n".join(out)
 
 
+def _slides(body: str, damping) -> str:
+    """The three slide joints (x, y, z) that move a free body."""
+    return "".join(
+        f'<joint name="{body}_{a}" type="slide" axis="{ax}" damping="{damping}"/>'
+        for a, ax in (("x", "1 0 0"), ("y", "0 1 0"), ("z", "0 0 1"))
+    )
+
+
+def _object_xml(i: int) -> str:
+    return (
+        f'<body name="obj{i}" pos="{-0.9 + 0.3 * i} 1.2 {OBJECT_RADIUS}">{_slides(f"obj{i}", 0.3)}'
+        f'<geom name="obj{i}_geom" type="sphere" size="{OBJECT_RADIUS}" '
+        f'mass="0.1" contype="1" conaffinity="0" friction="1 0.01 0.001" rgba=".9 .3 .3 1"/>'
+        "</body>"
+    )
+
+
+_GRIPPER_XML = (
+    f'<body name="gripper" pos="0 0 0">{_slides("grip", 45)}'
+    f'<geom name="gripper_geom" type="sphere" size="{GRIPPER_RADIUS}" pos="0 0 0" mass="0.5" '
+    'contype="2" conaffinity="0" rgba=".2 .8 .2 1"/>'
+    "</body>"
+)
+_ACTUATORS_XML = "".join(
+    [
+        f'<position name="act_{a}" joint="grip_{a}" kp="900" ctrlrange="{r}"/>'
+        for a, r in (("x", "-1.2 1.2"), ("y", "-1.0 1.0"), ("z", "0 1.0"))
+    ]
+    + [
+        f'<position name="act_{FIXTURES[f]}" joint="{j.name}" kp="{j.kp}" ctrlrange="{j.range}"/>'
+        for f, j in JOINTS.items()
+    ]
+)
+
+
 def build_mjcf(spec: SceneSpec) -> str:
     """The scene's MJCF text for ``spec``."""
     if spec.num_slots < 1:
         raise ValueError(f"num_slots must be >= 1, got {spec.num_slots}")
     if spec.timestep <= 0:
         raise ValueError(f"timestep must be > 0, got {spec.timestep}")
-    objects = []
-    welds = []
-    for i in range(spec.num_slots):
-        px = -0.9 + 0.3 * i
-        objects.append(
-            f'<body name="obj{i}" pos="{px} 1.2 {OBJECT_RADIUS}">'
-            f'<joint name="obj{i}_x" type="slide" axis="1 0 0" damping="0.3"/>'
-            f'<joint name="obj{i}_y" type="slide" axis="0 1 0" damping="0.3"/>'
-            f'<joint name="obj{i}_z" type="slide" axis="0 0 1" damping="0.3"/>'
-            f'<geom name="obj{i}_geom" type="sphere" size="{OBJECT_RADIUS}" '
-            f'mass="0.1" contype="1" conaffinity="0" friction="1 0.01 0.001" rgba=".9 .3 .3 1"/>'
-            "</body>"
-        )
-        # relpose: object centre sits just below the gripper centre.
-        drop = GRIPPER_RADIUS + OBJECT_RADIUS + 0.005
-        welds.append(
-            f'<weld name="grasp{i}" body1="gripper" body2="obj{i}" active="false" '
-            f'relpose="0 0 {-drop} 1 0 0 0" solref="0.02 1"/>'
-        )
-    fixtures = "\n".join(_fixture_xml(f, spec) for f in range(len(FIXTURES)))
-    grip = (
-        '<body name="gripper" pos="0 0 0">'
-        '<joint name="grip_x" type="slide" axis="1 0 0" damping="45"/>'
-        '<joint name="grip_y" type="slide" axis="0 1 0" damping="45"/>'
-        '<joint name="grip_z" type="slide" axis="0 0 1" damping="45"/>'
-        f'<geom name="gripper_geom" type="sphere" size="{GRIPPER_RADIUS}" pos="0 0 0" mass="0.5" '
-        'contype="2" conaffinity="0" rgba=".2 .8 .2 1"/>'
-        "</body>"
+    objects = "".join(_object_xml(i) for i in range(spec.num_slots))
+    welds = "".join(  # the grasp: the object centre sits just below the gripper centre
+        f'<weld name="grasp{i}" body1="gripper" body2="obj{i}" active="false" '
+        f'relpose="0 0 {-GRASP_DROP} 1 0 0 0" solref="0.02 1"/>'
+        for i in range(spec.num_slots)
     )
-    actuators = [
-        '<position name="act_x" joint="grip_x" kp="900" ctrlrange="-1.2 1.2"/>',
-        '<position name="act_y" joint="grip_y" kp="900" ctrlrange="-1.0 1.0"/>',
-        '<position name="act_z" joint="grip_z" kp="900" ctrlrange="0 1.0"/>',
-    ] + [
-        f'<position name="act_{FIXTURES[f]}" joint="{j.name}" kp="{j.kp}" ctrlrange="{j.range}"/>'
-        for f, j in JOINTS.items()
-    ]
+    fixtures = "\n".join(_fixture_xml(f, spec) for f in range(len(FIXTURES)))
     return f"""
 <mujoco model="recapa_household">
   <compiler angle="radian" autolimits="true"/>
@@ -261,15 +267,15 @@ def build_mjcf(spec: SceneSpec) -> str:
   </option>
   <worldbody>
     <geom name="floor" type="plane" size="2 2 0.1" contype="0" conaffinity="3" rgba=".85 .85 .8 1"/>
-    {grip}
+    {_GRIPPER_XML}
     {fixtures}
-    {"".join(objects)}
+    {objects}
   </worldbody>
   <equality>
-    {"".join(welds)}
+    {welds}
   </equality>
   <actuator>
-    {"".join(actuators)}
+    {_ACTUATORS_XML}
   </actuator>
 </mujoco>
 """
