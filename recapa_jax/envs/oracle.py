@@ -17,25 +17,20 @@ from recapa_jax.envs.world import CLEAN_P, EXAMINED_P, HOT_P
 
 
 def _fix_action(verb, fixture):
-    return skills.encode(verb, skills.fixture_arg(fixture))
+    return skills.encode(verb, tasks.NUM_OBJECT_TYPES + fixture)
 
 
 def oracle(lay: world.Layout, ws: world.WorldState):
     """-> (action [] int32, acceptable [NUM_ACTIONS] bool, subgoal [] int32)."""
-    d = ws.data
-    task = ws.task
+    d, task, held = ws.data, ws.task, ws.holding
     i = progress.current_subgoal(task, ws.sg_done)
     S = task.kind.shape[0]
     ic = jnp.minimum(i, S - 1)
-    kind = task.kind[ic]
-    x = task.obj[ic]
-    r = jnp.maximum(task.rec[ic], 0)
-    held = ws.holding
+    kind, x, r = task.kind[ic], task.obj[ic], jnp.maximum(task.rec[ic], 0)
     holding_x = held == x
     loc = world.location(lay, d, held)
     near_f = world.near_fixture(lay, d)
-    opened = world.is_open(lay, d)
-    closed = world.is_closed(lay, d)
+    opened, closed = world.is_open(lay, d), world.is_closed(lay, d)
     props = ws.props[x]
     openable = jnp.asarray(scene.IS_OPENABLE)
 
@@ -43,53 +38,34 @@ def oracle(lay: world.Layout, ws: world.WorldState):
         goto = _fix_action(skills.GOTO, fixture)
         return jnp.where(near_f[fixture], _fix_action(verb, fixture), goto)
 
-    # --- getting x into the gripper -------------------------------------------
-    container = jnp.where((loc[x] >= 0) & openable[jnp.maximum(loc[x], 0)], loc[x], -1)
-    cont_c = jnp.maximum(container, 0)
-    x_type = ws.obj_type[x]
-    pick_x = jnp.where(
-        world.near_object(lay, d)[x],
-        skills.encode(skills.PICK, x_type),
-        skills.encode(skills.GOTO, x_type),
-    )
-    fetch = jnp.where((container >= 0) & ~opened[cont_c], go_or(cont_c, skills.OPEN), pick_x)
-    put_down = go_or(scene.TABLE, skills.PLACE)  # hands full of something else
-    fetch = jnp.where((held >= 0) & ~holding_x, put_down, fetch)
+    # getting x into the gripper: out of its closed container, after putting down
+    # whatever else the hand holds
+    cont = jnp.maximum(loc[x], 0)
+    in_shut = (loc[x] >= 0) & openable[cont] & ~opened[cont]
+    pick_x = jnp.where(world.near_object(lay, d)[x], skills.PICK, skills.GOTO)
+    fetch = jnp.where(in_shut, go_or(cont, skills.OPEN), skills.encode(pick_x, ws.obj_type[x]))
+    fetch = jnp.where((held >= 0) & ~holding_x, go_or(scene.TABLE, skills.PLACE), fetch)
 
-    # --- bringing x (held) to a receptacle f and leaving it there ----------------
-    def deliver(f):
-        need_open = openable[f] & ~opened[f]
-        return jnp.where(need_open, go_or(f, skills.OPEN), go_or(f, skills.PLACE))
+    def bring(f):  # x to receptacle f (opened first) and left there
+        deliver = go_or(f, jnp.where(openable[f] & ~opened[f], skills.OPEN, skills.PLACE))
+        return jnp.where(holding_x, deliver, fetch)
 
-    # PUT(x, r)
+    # PUT(x, r): then close r
     x_in_r = loc[x] == r
-    put = jnp.where(
-        x_in_r,
-        jnp.where(closed[r], _fix_action(skills.GOTO, r), go_or(r, skills.CLOSE)),
-        jnp.where(holding_x, deliver(r), fetch),
-    )
+    close_r = jnp.where(closed[r], _fix_action(skills.GOTO, r), go_or(r, skills.CLOSE))
+    put = jnp.where(x_in_r, close_r, bring(r))
 
-    # CLEAN / HEAT: put x on the fixture, switch on, switch off
-    def process(fixture, prop):
-        switch = go_or(fixture, skills.TOGGLE)  # on over x, or off once the property latched
+    def process(fixture, prop):  # CLEAN / HEAT: x on the fixture, switch on, switch off
         there_or_done = props[prop] | (loc[x] == fixture)
-        return jnp.where(there_or_done, switch, jnp.where(holding_x, deliver(fixture), fetch))
+        return jnp.where(there_or_done, go_or(fixture, skills.TOGGLE), bring(fixture))
 
     # COOL: x in the fridge, then shut the lid (cold latches on closing)
-    x_in_fridge = loc[x] == scene.FRIDGE
-    cool = jnp.where(
-        x_in_fridge,
-        jnp.where(
-            opened[scene.FRIDGE] | ~closed[scene.FRIDGE],
-            go_or(scene.FRIDGE, skills.CLOSE),
-            go_or(scene.FRIDGE, skills.OPEN),
-        ),
-        jnp.where(holding_x, deliver(scene.FRIDGE), fetch),
-    )
+    shut = ~opened[scene.FRIDGE] & closed[scene.FRIDGE]
+    lid = go_or(scene.FRIDGE, jnp.where(shut, skills.OPEN, skills.CLOSE))
+    cool = jnp.where(loc[x] == scene.FRIDGE, lid, bring(scene.FRIDGE))
     # EXAMINE: hold x at the lamp and toggle (a lamp already on goes off, then on
     # again); once examined, switch it off
-    lamp = go_or(scene.LAMP, skills.TOGGLE)
-    examine = jnp.where(props[EXAMINED_P] | holding_x, lamp, fetch)
+    examine = jnp.where(props[EXAMINED_P] | holding_x, go_or(scene.LAMP, skills.TOGGLE), fetch)
     action = jnp.select(
         [kind == k for k in (tasks.PUT, tasks.CLEAN, tasks.HEAT, tasks.COOL, tasks.EXAMINE)],
         [put, process(scene.SINK, CLEAN_P), process(scene.STOVE, HOT_P), cool, examine],
@@ -97,9 +73,8 @@ def oracle(lay: world.Layout, ws: world.WorldState):
     )
     action = jnp.where(i >= S, skills.DONE, action).astype(jnp.int32)  # all complete
 
-    acceptable = jnp.zeros(skills.NUM_ACTIONS, bool).at[action].set(True)
     # the reordering: open PUT's target container before fetching the object
-    alt_ok = (kind == tasks.PUT) & openable[r] & ~opened[r] & ~holding_x & ~x_in_r & (held < 0)
-    alt = go_or(r, skills.OPEN)
-    acceptable = acceptable.at[alt].set(acceptable[alt] | alt_ok)
+    alt_ok = (kind == tasks.PUT) & openable[r] & ~opened[r] & ~x_in_r & (held < 0)
+    ids = jnp.arange(skills.NUM_ACTIONS)
+    acceptable = (ids == action) | ((ids == go_or(r, skills.OPEN)) & alt_ok)
     return action, acceptable, i

@@ -42,10 +42,6 @@ def encode(verb: int, arg: int) -> int:
     return verb * NUM_ARGS + arg
 
 
-def fixture_arg(fixture: int) -> int:
-    return tasks.NUM_OBJECT_TYPES + fixture
-
-
 def action_name(a: int) -> str:
     a = int(a)
     if a == DONE:
@@ -77,90 +73,76 @@ def plan(lay: world.Layout, ws: world.WorldState, verb, arg):
     2 release, 3 fixture set-point), ``slot`` (object slot for grasp/release),
     ``fixture`` and ``setpoint`` (fixture actuator target), ``attempt`` (the
     precondition the skill can check at its start held; otherwise the gripper
-    stays put), and ``goal`` [3] (where a goto must end).
+    stays put), ``goal`` [3] (where a goto must end) and ``grounded_slot`` (the
+    slot of the object type ``arg`` names, -1 if none is in the scene).
     """
-    d = ws.data
+    d, held = ws.data, ws.holding
     g = world.gripper_pos(lay, d)
-    obj_p = world.object_pos(lay, d)
     is_obj_arg = (arg >= 0) & (arg < tasks.NUM_OBJECT_TYPES)
     fix = jnp.where(arg >= tasks.NUM_OBJECT_TYPES, arg - tasks.NUM_OBJECT_TYPES, -1)
-    # ground the object type to a slot (-1 if not in the scene)
     match = (ws.obj_type == arg) & is_obj_arg
     slot = jnp.where(match.any(), jnp.argmax(match), -1)
-    slot_c = jnp.maximum(slot, 0)
-    fix_c = jnp.maximum(fix, 0)
-    site = world.handle_site(lay, d)[fix_c]
-    fixture_base = jnp.concatenate([world.fixture_xy(lay, d)[fix_c], jnp.zeros(1)])
-    near_f = world.near_fixture(lay, d)[fix_c] & (fix >= 0)
-    near_o = world.near_object(lay, d)[slot_c] & (slot >= 0)
-    held = ws.holding
-    on = world.is_on(lay, d)
-    top = world.support_top(d)[fix_c]
+    slot_c, fix_c = jnp.maximum(slot, 0), jnp.maximum(fix, 0)
+    attempt = _precondition(lay, ws, verb, slot, fix)
 
     # goto: rise, travel at safe height, descend to hover over the target
-    target_obj = obj_p[slot_c]
-    goto_goal = jnp.where(
-        fix >= 0,
-        site + jnp.array([0.0, 0.0, 0.10]),
-        target_obj + jnp.array([0.0, 0.0, HOVER]),
+    obj = world.object_pos(lay, d)[slot_c]
+    site = world.handle_site(lay, d)[fix_c]
+    goal = jnp.where(
+        fix >= 0, site + jnp.array([0.0, 0.0, 0.10]), obj + jnp.array([0.0, 0.0, HOVER])
     )
-    goto_ok = (slot >= 0) | (fix >= 0)
+    up = g.at[2].set(jnp.maximum(g[2], scene.SAFE_Z))
+    wp_goto = jnp.stack([g, up, goal.at[2].set(scene.SAFE_Z), goal, goal])
     # pick: slide over the object at the current height, come down onto it
-    grasp_z = target_obj[2] + scene.GRIPPER_RADIUS + scene.OBJECT_RADIUS + 0.005
-    pick_ok = is_obj_arg & near_o & (held < 0)
+    at_obj = obj.at[2].set(obj[2] + scene.GRIPPER_RADIUS + scene.OBJECT_RADIUS + 0.005)
+    wp_pick = jnp.stack([g, obj.at[2].set(g[2]), at_obj, at_obj, obj.at[2].set(obj[2] + HOVER)])
     # place: over the receptacle centre, come down, let go above the surface
-    release_z = top + 2 * scene.OBJECT_RADIUS + scene.GRIPPER_RADIUS + 0.03
-    place_ok = (fix >= 0) & jnp.asarray(scene.IS_RECEPTACLE)[fix_c] & near_f & (held >= 0)
-    open_ok = (fix >= 0) & jnp.asarray(scene.IS_OPENABLE)[fix_c] & near_f
-    toggle_ok = (fix >= 0) & jnp.asarray(scene.IS_TOGGLEABLE)[fix_c] & near_f
-
-    safe = scene.SAFE_Z
-    up = g.at[2].set(jnp.maximum(g[2], safe))
-    wp_goto = jnp.stack([g, up, goto_goal.at[2].set(safe), goto_goal, goto_goal])
-    over_obj = jnp.stack([target_obj[0], target_obj[1], g[2]])
-    at_obj = jnp.stack([target_obj[0], target_obj[1], grasp_z])
-    lift = at_obj.at[2].set(target_obj[2] + HOVER)
-    wp_pick = jnp.stack([g, over_obj, at_obj, at_obj, lift])
-    over_rec = jnp.concatenate([fixture_base[:2], g[2:3]])
-    at_rec = jnp.concatenate([fixture_base[:2], release_z[None]])
-    wp_place = jnp.stack([g, over_rec, at_rec, at_rec, at_rec.at[2].add(0.1)])
+    top = world.support_top(d)[fix_c]
+    fxy = world.fixture_xy(lay, d)[fix_c]
+    at_rec = jnp.append(fxy, top + 2 * scene.OBJECT_RADIUS + scene.GRIPPER_RADIUS + 0.03)
+    wp_place = jnp.stack([g, jnp.append(fxy, g[2]), at_rec, at_rec, at_rec.at[2].add(0.1)])
     wp_handle = jnp.stack([g, site.at[2].set(g[2]), site, site, site.at[2].add(0.1)])
-    wp_stay = jnp.stack([g] * 5)
-
-    attempt = jnp.select(
-        [
-            verb == GOTO,
-            verb == PICK,
-            verb == PLACE,
-            (verb == OPEN) | (verb == CLOSE),
-            verb == TOGGLE,
-        ],
-        [goto_ok, pick_ok, place_ok, open_ok, toggle_ok],
-        False,
-    )
     waypoints = jnp.select(
-        [verb == GOTO, verb == PICK, verb == PLACE, verb >= OPEN],
-        [wp_goto, wp_pick, wp_place, wp_handle],
-        wp_stay,
+        [verb == GOTO, verb == PICK, verb == PLACE], [wp_goto, wp_pick, wp_place], wp_handle
     )
-    waypoints = jnp.where(attempt, waypoints, wp_stay)
-    lid_open = -scene.LID_OPEN_ANGLE
-    open_set = jnp.where(fix == scene.FRIDGE, lid_open, scene.COVER_TRAVEL)
-    toggle_set = jnp.where(on[fix_c], 0.0, scene.TOGGLE_ON_ANGLE)
-    setpoint = jnp.select(
-        [verb == OPEN, verb == CLOSE, verb == TOGGLE], [open_set, 0.0, toggle_set], 0.0
-    )
+
+    open_set = jnp.where(fix == scene.FRIDGE, -scene.LID_OPEN_ANGLE, scene.COVER_TRAVEL)
+    toggle_set = jnp.where(world.is_on(lay, d)[fix_c], 0.0, scene.TOGGLE_ON_ANGLE)
     event = jnp.select([verb == PICK, verb == PLACE, verb >= OPEN], [1, 2, 3], 0)
-    event = jnp.where(attempt, event, 0)
     return dict(
-        waypoints=waypoints,
-        event=event,
+        waypoints=jnp.where(attempt, waypoints, jnp.stack([g] * 5)),
+        event=jnp.where(attempt, event, 0),
         slot=jnp.where(verb == PLACE, held, slot),
         fixture=fix,
-        setpoint=setpoint,
+        setpoint=jnp.select([verb == OPEN, verb == TOGGLE], [open_set, toggle_set], 0.0),
         attempt=attempt,
-        goal=goto_goal,
+        goal=goal,
         grounded_slot=slot,
+    )
+
+
+def _precondition(lay: world.Layout, ws: world.WorldState, verb, slot, fix):
+    """[] bool: what the skill can check at its start holds: its target (object ``slot``
+    or fixture ``fix``, -1 if none) within reach and able to take the verb, the hand
+    empty for a pick and full for a place."""
+    fix_c = jnp.maximum(fix, 0)
+    near_f = world.near_fixture(lay, ws.data)[fix_c] & (fix >= 0)
+    near_o = world.near_object(lay, ws.data)[jnp.maximum(slot, 0)] & (slot >= 0)
+    receptacle, openable, toggleable = (
+        jnp.asarray(m)[fix_c] & near_f
+        for m in (scene.IS_RECEPTACLE, scene.IS_OPENABLE, scene.IS_TOGGLEABLE)
+    )
+    return jnp.select(
+        [verb == v for v in range(NUM_VERBS)],  # GOTO .. TOGGLE
+        [
+            (slot >= 0) | (fix >= 0),
+            near_o & (ws.holding < 0),
+            receptacle & (ws.holding >= 0),
+            openable,
+            openable,
+            toggleable,
+        ],
+        False,
     )
 
 
@@ -197,12 +179,7 @@ def execute(lay: world.Layout, mx: mjx.Model, ws: world.WorldState, p, substeps:
         # grasp: weld on only if the gripper has physically reached the object
         g = world.gripper_pos(lay, data)
         o = world.object_pos(lay, data)[slot]
-        reached = (
-            jnp.linalg.norm(
-                g - o - jnp.array([0.0, 0.0, scene.GRIPPER_RADIUS + scene.OBJECT_RADIUS + 0.005])
-            )
-            < 0.03
-        )
+        reached = jnp.linalg.norm(g - o - jnp.array([0.0, 0.0, scene.GRASP_DROP])) < 0.03
         do_grasp = at_event & (p["event"] == 1) & reached
         do_release = at_event & (p["event"] == 2)
         onehot = jnp.arange(n_slots) == slot

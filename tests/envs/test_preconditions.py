@@ -29,7 +29,7 @@ def obj(verb, obj_type):
 
 
 def fix(verb, fixture):
-    return skills.encode(verb, skills.fixture_arg(fixture))
+    return skills.encode(verb, tasks.NUM_OBJECT_TYPES + fixture)
 
 
 class Script:
