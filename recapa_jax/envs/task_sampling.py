@@ -6,6 +6,8 @@ index >= ``num_subgoals`` are padding (kind -1).
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -48,12 +50,6 @@ def _replace_placeholders(tokens, obj_tok, obj2_tok, rec_tok):
     return jnp.where(tokens == tasks.WORD_ID[tasks.REC], rec_tok, tokens)
 
 
-def _compact(tokens):
-    """Move non-pad tokens to the front, keeping their order. [L] -> [L]."""
-    order = jnp.argsort(tokens == 0, stable=True)
-    return tokens[order]
-
-
 _TEMPLATE_RANGE = {  # paraphrase indices [lo, hi) per ``EnvConfig.templates``
     "train": (0, tasks.NUM_TRAIN_TEMPLATES),
     "eval": (tasks.NUM_TRAIN_TEMPLATES, tasks.NUM_TEMPLATES),
@@ -88,71 +84,60 @@ def _draw_clause(key, remaining, config: EnvConfig, obj_type, initial_rec):
     return fam, x, y, r, template
 
 
-def sample_task(key, config: EnvConfig, obj_type, initial_rec) -> Task:
-    """Draw a task for a scene.
+def _clause_step(config: EnvConfig, obj_type, initial_rec, horizon, carry, key):
+    """One scan step of :func:`sample_task`: while subgoals remain to fill, draw a clause,
+    write its one or two subgoals after the ``used`` ones and emit its tokens (after a
+    "then") and template; once the horizon is filled, tokens 0 and template -1."""
+    used, n_clauses, sg = carry
+    fam, x, y, r, template = _draw_clause(key, horizon - used, config, obj_type, initial_rec)
+    active = used < horizon
+    fam_size = jnp.asarray(tasks.FAMILY_SIZE)[fam]
+    first_kind = jnp.asarray(_FIRST_KIND)[fam]
+    two = fam_size == 2
+    written = {  # the clause's one or two subgoals
+        "kind": jnp.stack([first_kind, jnp.where(two, tasks.PUT, -1)]),
+        "obj": jnp.stack([x, jnp.where(fam == tasks.PICK_TWO, y, x)]),
+        "rec": jnp.stack([jnp.where(first_kind == tasks.PUT, r, -1), jnp.where(two, r, -1)]),
+        "family": fam,
+        "clause": n_clauses,
+    }
+    write = active & (jnp.arange(2) < fam_size)
+    idx = jnp.where(write, used + jnp.arange(2), config.max_horizon)  # out of range: dropped
+    sg = {k: v.at[idx].set(written[k], mode="drop") for k, v in sg.items()}
+    obj_tok, rec_tok = jnp.asarray(tasks.OBJ_TOKEN), jnp.asarray(tasks.REC_TOKEN)
+    words = obj_tok[obj_type[x]], obj_tok[obj_type[y]], rec_tok[r]
+    tokens = _replace_placeholders(jnp.asarray(tasks.TEMPLATE_TOKENS)[fam, template], *words)
+    sep = jnp.where(n_clauses > 0, tasks.WORD_ID[tasks.THEN], 0)
+    tokens = jnp.where(active, jnp.concatenate([sep[None], tokens]), 0)
+    carry = (used + jnp.where(active, fam_size, 0), n_clauses + active.astype(jnp.int32), sg)
+    return carry, (tokens, jnp.where(active, template, -1))
 
-    Args:
-      key: PRNG key.
-      config: static environment configuration.
-      obj_type: [N] int32 object type per slot, -1 where the slot is empty.
-      initial_rec: [N] int32 receptacle each object starts in.
-    Returns:
-      a :class:`Task` with S = config.max_horizon.
-    """
+
+def sample_task(key, config: EnvConfig, obj_type, initial_rec) -> Task:
+    """Draw a task (S = ``config.max_horizon``) for a scene: ``obj_type`` [N] int32 object
+    type per slot (-1 where the slot is empty), ``initial_rec`` [N] int32 the receptacle
+    each object starts in."""
     S = config.max_horizon
     k_h, k_clauses = jax.random.split(key)
     horizon = jax.random.randint(k_h, (), config.min_horizon, config.max_horizon + 1)
-    fam_size = jnp.asarray(tasks.FAMILY_SIZE)
-    obj_tok, rec_tok = jnp.asarray(tasks.OBJ_TOKEN), jnp.asarray(tasks.REC_TOKEN)
-
-    def clause_step(carry, key_c):
-        used, n_clauses, sg = carry
-        fam, x, y, r, template = _draw_clause(key_c, horizon - used, config, obj_type, initial_rec)
-        active = used < horizon
-        first_kind = jnp.asarray(_FIRST_KIND)[fam]
-        two = fam_size[fam] == 2
-        written = {  # the clause's one or two subgoals
-            "kind": jnp.stack([first_kind, jnp.where(two, tasks.PUT, -1)]),
-            "obj": jnp.stack([x, jnp.where(fam == tasks.PICK_TWO, y, x)]),
-            "rec": jnp.stack([jnp.where(first_kind == tasks.PUT, r, -1), jnp.where(two, r, -1)]),
-            "family": fam,
-            "clause": n_clauses,
-        }
-        write = active & (jnp.arange(2) < fam_size[fam])
-        idx = jnp.where(write, used + jnp.arange(2), S)  # out of range -> dropped
-        sg = {k: v.at[idx].set(written[k], mode="drop") for k, v in sg.items()}
-        clause_tokens = _replace_placeholders(
-            jnp.asarray(tasks.TEMPLATE_TOKENS)[fam, template],
-            obj_tok[obj_type[x]],
-            obj_tok[obj_type[y]],
-            rec_tok[r],
-        )
-        sep = jnp.where(n_clauses > 0, tasks.WORD_ID[tasks.THEN], 0)
-        clause_tokens = jnp.where(active, jnp.concatenate([sep[None], clause_tokens]), 0)
-        carry = (
-            used + jnp.where(active, fam_size[fam], 0),
-            n_clauses + active.astype(jnp.int32),
-            sg,
-        )
-        return carry, (clause_tokens, jnp.where(active, template, -1))
-
+    step = functools.partial(_clause_step, config, obj_type, initial_rec, horizon)
     none = -jnp.ones(S, jnp.int32)
     sg = {"kind": none, "obj": jnp.zeros(S, jnp.int32), "rec": none, "family": none, "clause": none}
     (_, _, sg), (clause_tokens, templates_used) = jax.lax.scan(
-        clause_step, (jnp.int32(0), jnp.int32(0), sg), jax.random.split(k_clauses, S)
+        step, (jnp.int32(0), jnp.int32(0), sg), jax.random.split(k_clauses, S)
     )
     kind, obj, rec, clause = sg["kind"], sg["obj"], sg["rec"], sg["clause"]
     valid = kind >= 0
-    i = jnp.arange(S)
-    same_obj = obj[:, None] == obj[None, :]
-    earlier_clause = clause[None, :] < clause[:, None]
-    deps = valid[:, None] & valid[None, :] & (i[None, :] < i[:, None]) & (same_obj | earlier_clause)
+    # j needs an earlier i when both are about the same object or i's clause comes first
+    related = (obj[:, None] == obj) | (clause < clause[:, None])
+    deps = valid[:, None] & valid & jnp.tri(S, k=-1, dtype=bool) & related
     sub_tok = _replace_placeholders(
         jnp.asarray(tasks.SUBGOAL_TEMPLATE_TOKENS)[jnp.maximum(kind, 0)],
-        obj_tok[obj_type[obj][:, None]],
+        jnp.asarray(tasks.OBJ_TOKEN)[obj_type[obj][:, None]],
         0,
-        rec_tok[jnp.maximum(rec, 0)][:, None],
+        jnp.asarray(tasks.REC_TOKEN)[jnp.maximum(rec, 0)][:, None],
     )
+    prompt = clause_tokens.reshape(-1)
     return Task(
         kind=kind,
         obj=obj,
@@ -161,7 +146,7 @@ def sample_task(key, config: EnvConfig, obj_type, initial_rec) -> Task:
         clause=clause,
         deps=deps,
         num_subgoals=valid.sum().astype(jnp.int32),
-        prompt_tokens=_compact(clause_tokens.reshape(-1)),
+        prompt_tokens=prompt[jnp.argsort(prompt == 0, stable=True)],  # pads last, order kept
         subgoal_tokens=jnp.where(valid[:, None], sub_tok, 0),
         # clause templates are per clause; spread to subgoals
         template=jnp.where(valid, templates_used[jnp.maximum(clause, 0)], -1),
