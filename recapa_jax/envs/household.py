@@ -79,9 +79,7 @@ class HouseholdEnv(Env):
 
     # ----------------------------------------------------------------- reset --
     def reset(self, rng: jax.Array) -> State:
-        cfg = self.config
-        lay = self.layout
-        n = cfg.num_slots
+        cfg, n = self.config, self.config.num_slots
         k_lay, k_jit, k_types, k_rec, k_pos, k_task = jax.random.split(rng, 6)
         perm = jax.random.permutation(k_lay, 6)
         fix_xy = jnp.asarray(scene.LAYOUT_SLOTS)[perm] + jax.random.uniform(
@@ -92,34 +90,11 @@ class HouseholdEnv(Env):
         obj_type = jnp.where(present, types, -1).astype(jnp.int32)
         rec_choices = jnp.asarray(scene.RECEPTACLES, jnp.int32)
         init_rec = rec_choices[jax.random.randint(k_rec, (n,), 0, len(scene.RECEPTACLES))]
-        k_r, k_a = jax.random.split(k_pos)
-        radius = 0.05 * jnp.sqrt(jax.random.uniform(k_r, (n,)))
-        ang = jax.random.uniform(k_a, (n,), maxval=2 * jnp.pi)
-        tops = jnp.asarray([scene.SUPPORT_TOP.get(f, 0.0) for f in range(6)])
-        pos = jnp.concatenate(
-            [
-                fix_xy[init_rec] + jnp.stack([radius * jnp.cos(ang), radius * jnp.sin(ang)], -1),
-                (tops[init_rec] + scene.OBJECT_RADIUS + 0.003)[:, None],
-            ],
-            -1,
-        )
-        obj_q = jnp.where(present[:, None], pos - jnp.asarray(lay.obj_park), 0.0)
-        g0 = jnp.array([0.0, 0.0, scene.SAFE_Z])
-        data = mjx.make_data(self.mjx_model)
-        qpos = (
-            data.qpos.at[lay.gripper_qpos]
-            .set(g0)
-            .at[lay.obj_qpos.reshape(-1)]
-            .set(obj_q.reshape(-1))
-        )
-        ctrl = jnp.zeros(self.mj_model.nu).at[:3].set(g0)
         fixture_pos = jnp.concatenate([fix_xy, jnp.zeros((6, 1))], -1)
-        data = data.replace(qpos=qpos, ctrl=ctrl)
-        data = mjx.forward(skills.episode_model(lay, self.mjx_model, fixture_pos), data)
         task = sample_task(k_task, cfg, obj_type, jnp.where(present, init_rec, -1))
         S = cfg.max_horizon
         ws = world.WorldState(
-            data=data,
+            data=self._initial_data(k_pos, fixture_pos, init_rec, present),
             fixture_pos=fixture_pos,
             obj_type=obj_type,
             props=jnp.zeros((n, world.NUM_PROPS), bool),
@@ -142,6 +117,30 @@ class HouseholdEnv(Env):
             metrics={"success": jnp.float32(0.0), "subgoals_done": jnp.float32(0.0)},
             info={k: jnp.zeros((), dtype) for k, dtype in _LABELS.items()},
         )
+
+    def _initial_data(self, key, fixture_pos, init_rec, present) -> mjx.Data:
+        """The gripper at travel height over the origin, each present object at a random
+        spot of its receptacle (the others parked), the fixtures at ``fixture_pos``."""
+        lay, n = self.layout, present.shape[0]
+        k_r, k_a = jax.random.split(key)
+        radius = 0.05 * jnp.sqrt(jax.random.uniform(k_r, (n,)))
+        ang = jax.random.uniform(k_a, (n,), maxval=2 * jnp.pi)
+        xy = fixture_pos[init_rec, :2] + jnp.stack(
+            [radius * jnp.cos(ang), radius * jnp.sin(ang)], -1
+        )
+        z = jnp.asarray(scene.SUPPORT_TOP_Z)[init_rec] + scene.OBJECT_RADIUS + 0.003
+        pos = jnp.concatenate([xy, z[:, None]], -1)
+        obj_q = jnp.where(present[:, None], pos - jnp.asarray(lay.obj_park), 0.0)
+        g0 = jnp.array([0.0, 0.0, scene.SAFE_Z])
+        data = mjx.make_data(self.mjx_model)
+        qpos = (
+            data.qpos.at[lay.gripper_qpos]
+            .set(g0)
+            .at[lay.obj_qpos.reshape(-1)]
+            .set(obj_q.reshape(-1))
+        )
+        data = data.replace(qpos=qpos, ctrl=jnp.zeros(self.mj_model.nu).at[:3].set(g0))
+        return mjx.forward(skills.episode_model(lay, self.mjx_model, fixture_pos), data)
 
     def state_changing_actions(self, state: State) -> jax.Array:
         """[NUM_ACTIONS] bool: the pick, place, open and toggle actions that would change
@@ -169,9 +168,7 @@ class HouseholdEnv(Env):
             )
         v = jnp.argmax(action[: skills.NUM_VERBS + 1])
         a = jnp.argmax(action[skills.NUM_VERBS + 1 :])
-        return jnp.where(v == skills.NUM_VERBS, skills.DONE, v * skills.NUM_ARGS + a).astype(
-            jnp.int32
-        )
+        return jnp.where(v == skills.NUM_VERBS, skills.DONE, skills.encode(v, a)).astype(jnp.int32)
 
     def step(self, state: State, action: jax.Array) -> State:
         ws = state.pipeline_state
@@ -194,23 +191,11 @@ class HouseholdEnv(Env):
         )
 
     def _transition(self, ws: world.WorldState, action):
-        cfg = self.config
-        lay = self.layout
+        cfg, lay = self.config, self.layout
         verb, arg, is_done, valid = skills.decode(action)
         o_action, acceptable, cur_sg = oracle_lib.oracle(lay, ws)
         plan = skills.plan(lay, ws, verb, arg)
-        cond_before = progress.conditions(lay, ws)
-        data, grasped = skills.execute(lay, self.mjx_model, ws, plan, cfg.substeps)
-        released = plan["attempt"] & (plan["event"] == 2)
-        holding = jnp.where(grasped, plan["slot"], jnp.where(released, -1, ws.holding)).astype(
-            jnp.int32
-        )
-        ws1 = ws.replace(data=data, holding=holding)
-        present = ws.obj_type >= 0
-        props = progress.latch_properties(
-            ws.props, cond_before, progress.conditions(lay, ws1), present
-        )
-        ws1 = ws1.replace(props=props)
+        ws1, grasped = self._act(ws, plan)
         sg_done, undone = progress.update(lay, ws1, ws.sg_done)
         success = jnp.all(sg_done | (ws.task.kind < 0))
 
@@ -259,6 +244,18 @@ class HouseholdEnv(Env):
         labels = jax.tree.map(lambda v: jnp.where(frozen, jnp.zeros_like(v), v), labels)
         reward = jnp.where(frozen, 0.0, reward).astype(jnp.float32)
         return new_ws, labels, reward
+
+    def _act(self, ws: world.WorldState, plan):
+        """Execute ``plan``: -> (the world after it, with what the gripper holds and the
+        properties the action latched; whether it grasped)."""
+        lay = self.layout
+        data, grasped = skills.execute(lay, self.mjx_model, ws, plan, self.config.substeps)
+        released = plan["event"] == 2  # (an event only where the skill was attempted)
+        holding = jnp.where(grasped, plan["slot"], jnp.where(released, -1, ws.holding))
+        new = ws.replace(data=data, holding=holding.astype(jnp.int32))
+        before, after = progress.conditions(lay, ws), progress.conditions(lay, new)
+        props = progress.latch_properties(ws.props, before, after, ws.obj_type >= 0)
+        return new.replace(props=props), grasped
 
     # ----------------------------------------------------------- observation --
     def observation(self, ws: world.WorldState) -> jax.Array:
