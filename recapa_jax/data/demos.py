@@ -69,66 +69,65 @@ _STEP = ("obs", "actions", "subgoal_index", "error_action", "error_subgoal")
 _EPISODE = ("num_subgoals", "subgoal_tokens", "prompt_tokens", "family", "success")
 
 
+def _slot_step(env, state, action, key, fresh):
+    """One slot of the pool: where ``fresh``, restart with ``key``'s episode (reset with
+    ``split(key, 3)[0]``, as :func:`rollout.make_runner`); then take ``action``, the
+    oracle's. -> (state, the oracle's next action, done, the step's and episode's log)."""
+
+    def oracle(s):
+        return oracle_lib.oracle(env.layout, s.pipeline_state)[0]
+
+    s0 = env.reset(jax.random.split(key, 3)[0])
+    state, action = jax.tree.map(
+        lambda a, c: jnp.where(fresh, a, c), (s0, oracle(s0)), (state, action)
+    )
+    new = env.step(state, action)
+    task, info, next_action = new.pipeline_state.task, new.info, oracle(new)
+    log = dict(
+        obs=state.obs,
+        actions=action,
+        subgoal_index=info["subgoal"],
+        error_action=info["error_action"],
+        error_subgoal=info["error_subgoal"],
+        final_obs=new.obs,
+        final_action=next_action,
+        num_subgoals=task.num_subgoals,
+        subgoal_tokens=task.subgoal_tokens,
+        prompt_tokens=task.prompt_tokens,
+        family=task.family,
+        success=new.pipeline_state.success,
+    )
+    return new, next_action, new.done > 0.5, log
+
+
 @functools.lru_cache(maxsize=8)
 def _pool_runner(env_config: EnvConfig, num_slots: int, num_episodes: int):
     """-> jitted ``run(keys [E, 2]) -> dict``: the oracle's episodes of ``keys`` on a
     pool of B = ``num_slots`` vmapped environments, in one ``lax.while_loop`` (one call:
     XLA's CPU thread pool has wedged on a host loop of hundreds of small calls).
 
-    At each step the slots whose episode ended restart with the next episodes (reset
-    with ``split(key, 3)[0]``, as :func:`rollout.make_runner`), then every slot takes
-    the oracle's action; so only the episodes' own steps are simulated (plus the pool's
-    last, emptying ones), not E x T. Returns the ``_STEP`` fields [E, T, ...] (0 after
-    an episode's end), the ``_EPISODE`` fields [E, ...], ``lengths`` [E], and per
-    episode its final observation ``final_obs`` [E, O] and the oracle's action there
-    ``final_action`` [E] (what the frozen steps after its end log).
+    At each step the slots whose episode ended restart with the next episodes
+    (:func:`_slot_step`), then every slot takes the oracle's action; so only the
+    episodes' own steps are simulated (plus the pool's last, emptying ones), not E x T.
+    Returns the ``_STEP`` fields [E, T, ...] (0 after an episode's end), the ``_EPISODE``
+    fields [E, ...], ``lengths`` [E], and per episode its final observation
+    ``final_obs`` [E, O] and the oracle's action there ``final_action`` [E] (what the
+    frozen steps after its end log).
     """
     env = HouseholdEnv(env_config)
     e_total, t_max, b = num_episodes, env.max_steps, num_slots
-
-    def oracle(state):
-        return oracle_lib.oracle(env.layout, state.pipeline_state)[0]
-
-    def one(state, action, key, fresh):
-        s0 = env.reset(jax.random.split(key, 3)[0])
-        state, action = jax.tree.map(
-            lambda a, c: jnp.where(fresh, a, c), (s0, oracle(s0)), (state, action)
-        )
-        new = env.step(state, action)
-        task, info = new.pipeline_state.task, new.info
-        log = dict(
-            obs=state.obs,
-            actions=action,
-            subgoal_index=info["subgoal"],
-            error_action=info["error_action"],
-            error_subgoal=info["error_subgoal"],
-            final_obs=new.obs,
-            num_subgoals=task.num_subgoals,
-            subgoal_tokens=task.subgoal_tokens,
-            prompt_tokens=task.prompt_tokens,
-            family=task.family,
-            success=new.pipeline_state.success,
-        )
-        return new, oracle(new), new.done > 0.5, log
-
-    step = jax.vmap(one)
+    step = jax.vmap(functools.partial(_slot_step, env))
 
     def run(keys):
         state = jax.vmap(env.reset)(keys[:b])  # placeholders: every slot starts fresh
-        shapes = jax.eval_shape(step, state, jnp.zeros(b, jnp.int32), keys[:b], jnp.ones(b, bool))
-        log0 = shapes[3]
-        step_bufs = {
-            n: jnp.zeros((e_total, t_max, *log0[n].shape[1:]), log0[n].dtype) for n in _STEP
-        }
-        ep_names = (*_EPISODE, "final_obs", "final_action", "lengths")
-        ep_shapes = {
-            **log0,
-            "final_action": shapes[1],
-            "lengths": jax.ShapeDtypeStruct((b,), jnp.int32),
-        }
-        ep_bufs = {
-            n: jnp.zeros((e_total, *ep_shapes[n].shape[1:]), ep_shapes[n].dtype) for n in ep_names
-        }
+        log = jax.eval_shape(step, state, jnp.zeros(b, jnp.int32), keys[:b], jnp.ones(b, bool))[3]
+        log["lengths"] = jax.ShapeDtypeStruct((b,), jnp.int32)
+
+        def zeros(lead, names):
+            return {n: jnp.zeros((*lead, *log[n].shape[1:]), log[n].dtype) for n in names}
+
+        step_bufs = zeros((e_total, t_max), _STEP)
+        ep_bufs = zeros((e_total,), (*_EPISODE, "final_obs", "final_action", "lengths"))
         slots = (jnp.arange(b), jnp.zeros(b, jnp.int32), jnp.ones(b, bool), jnp.int32(b))
         carry = (state, jnp.zeros(b, jnp.int32), slots, step_bufs, ep_bufs)
 
@@ -139,10 +138,10 @@ def _pool_runner(env_config: EnvConfig, num_slots: int, num_episodes: int):
             e = jnp.where(live, slot_ep, e_total)  # out of range: dropped
             step_bufs = {n: v.at[e, slot_t].set(log[n], mode="drop") for n, v in step_bufs.items()}
             slot_t = slot_t + live
+            log["lengths"] = slot_t
             ended = live & (done | (slot_t >= t_max))
-            vals = {**log, "final_action": action, "lengths": slot_t}
             e_end = jnp.where(ended, slot_ep, e_total)
-            ep_bufs = {n: v.at[e_end].set(vals[n], mode="drop") for n, v in ep_bufs.items()}
+            ep_bufs = {n: v.at[e_end].set(log[n], mode="drop") for n, v in ep_bufs.items()}
             nxt = next_ep + jnp.cumsum(ended) - 1  # ended slots take episodes in slot order
             fresh = ended & (nxt < e_total)
             slot_ep = jnp.where(ended, jnp.where(fresh, nxt, -1), slot_ep)
