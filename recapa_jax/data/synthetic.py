@@ -117,38 +117,33 @@ def make_synthetic_episodes(
     e, t_max, s_max = num_episodes, cfg.max_steps, cfg.max_subgoals
     obs = np.zeros((e, t_max, cfg.obs_dim), np.float32)
     actions = np.zeros((e, t_max), np.int32)
-    valid = np.zeros((e, t_max), bool)
-    lengths = np.zeros((e,), np.int32)
     sub_idx = np.zeros((e, t_max), np.int32)
-    num_sub = np.zeros((e,), np.int32)
+    num_sub, lengths = np.zeros((e,), np.int32), np.zeros((e,), np.int32)
     sub_tok = np.zeros((e, s_max, 2), np.int32)
     prompt = np.zeros((e, cfg.prompt_len), np.int32)
+    prompt[:, 0] = 1  # BOS
     family = np.full((e, s_max), -1, np.int32)
-    p0 = cfg.kind_dim
+    p0 = cfg.kind_dim  # the observation's blocks: kind, phase (p0), slot (s0), distractors
     s0 = p0 + cfg.max_skill_len
     d0 = s0 + cfg.num_slots
     for i in range(e):
         n = int(rng.integers(cfg.min_subgoals, s_max + 1))
         kinds = rng.integers(0, cfg.num_kinds, n)
-        num_sub[i] = n
-        family[i, :n] = kinds
-        sub_tok[i, :n] = texts[kinds]
-        prompt[i, 0] = 1
+        num_sub[i], family[i, :n], sub_tok[i, :n] = n, kinds, texts[kinds]
         prompt[i, 1 : 1 + 2 * n] = texts[kinds].reshape(-1)
         t = 0
         for j, k in enumerate(kinds):
             slot = int(rng.integers(0, cfg.num_slots))
             for phase in range(skill_len[k]):
                 obs[i, t, :p0] = means[k] + cfg.kind_noise * rng.normal(size=cfg.kind_dim)
-                obs[i, t, p0 + phase] = 1.0
-                obs[i, t, s0 + slot] = 1.0
+                obs[i, t, [p0 + phase, s0 + slot]] = 1.0
                 obs[i, t, d0:] = rng.normal(size=cfg.num_distractors)
                 actions[i, t] = (pattern[k, phase] + slot) % cfg.num_actions
                 sub_idx[i, t] = j
-                valid[i, t] = True
                 t += 1
         lengths[i] = t
         sub_idx[i, t:] = n - 1
+    valid = np.arange(t_max) < lengths[:, None]
     return Episodes(
         obs=jnp.asarray(obs),
         actions=jnp.asarray(actions),

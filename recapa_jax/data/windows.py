@@ -65,9 +65,7 @@ def validate_episodes(episodes: Episodes, config: ModelConfig) -> None:
             f"Episodes.obs has {episodes.obs.shape[-1]} features; ModelConfig.obs_dim="
             f"{config.obs_dim}"
         )
-    valid = np.asarray(episodes.valid)
-    actions = np.asarray(episodes.actions)
-    obs = np.asarray(episodes.obs)
+    valid, obs = np.asarray(episodes.valid), np.asarray(episodes.obs)
     if not np.isfinite(obs[valid]).all():
         bad = np.argwhere(~np.isfinite(obs) & valid[..., None])[0]
         raise ValueError(
@@ -76,28 +74,19 @@ def validate_episodes(episodes: Episodes, config: ModelConfig) -> None:
         )
     if not valid.any():
         raise ValueError("Episodes has no valid step")
-    lengths = np.asarray(episodes.lengths)
-    if not np.array_equal(valid, np.arange(t)[None, :] < lengths[:, None]):
+    if not np.array_equal(valid, np.arange(t) < np.asarray(episodes.lengths)[:, None]):
         raise ValueError("Episodes.valid must be the prefix mask t < lengths[e]")
-    va = actions[valid]
+    va = np.asarray(episodes.actions)[valid]
     if episodes.labels is not None:
         if episodes.labels.shape != (e, t):
             raise ValueError(
                 f"Episodes.labels has shape {episodes.labels.shape}, expected {(e, t)}"
             )
         va = np.concatenate([va, np.asarray(episodes.labels)[valid]])
-    if va.min() < 0 or va.max() >= config.num_actions:
-        raise ValueError(
-            f"Episodes.actions in [{va.min()}, {va.max()}] outside [0, "
-            f"ModelConfig.num_actions={config.num_actions})"
-        )
+    _check_range("actions", va, "num_actions", config.num_actions)
     for name in ("subgoal_tokens", "prompt_tokens"):
         tok = np.asarray(getattr(episodes, name))
-        if tok.min() < 0 or tok.max() >= config.vocab_size:
-            raise ValueError(
-                f"Episodes.{name} ids in [{tok.min()}, {tok.max()}] outside [0, "
-                f"ModelConfig.vocab_size={config.vocab_size})"
-            )
+        _check_range(f"{name} ids", tok, "vocab_size", config.vocab_size)
         if tok.shape[-1] > config.max_text_len:
             raise ValueError(
                 f"Episodes.{name} length {tok.shape[-1]} > ModelConfig.max_text_len="
@@ -109,13 +98,14 @@ def validate_episodes(episodes: Episodes, config: ModelConfig) -> None:
         raise ValueError("Episodes.subgoal_index must lie in [0, num_subgoals) on valid steps")
 
 
+def _check_range(what: str, x: np.ndarray, field: str, size: int) -> None:
+    if x.min() < 0 or x.max() >= size:
+        raise ValueError(
+            f"Episodes.{what} in [{x.min()}, {x.max()}] outside [0, ModelConfig.{field}={size})"
+        )
+
+
 # ---- window gathering ----------------------------------------------------------------
-def window_steps(t: jnp.ndarray, length: int, stride: int = 1) -> jnp.ndarray:
-    """Absolute step indices of a right-aligned window: t [B] -> [B, L] (may be < 0)."""
-    offsets = stride * (length - 1 - jnp.arange(length))
-    return t[..., None] - offsets
-
-
 def gather_window(
     episodes: Episodes,
     ep: jnp.ndarray,
@@ -125,7 +115,7 @@ def gather_window(
     unknown_action: int,
 ) -> tuple[Window, jnp.ndarray]:
     """Window of ``length`` steps ending at t. ep, t [B] -> (Window [B, L], steps [B, L])."""
-    steps = window_steps(t, length, stride)
+    steps = t[..., None] - stride * (length - 1 - jnp.arange(length))  # may be < 0
     safe = jnp.clip(steps, 0, episodes.actions.shape[1] - 1)
     e = ep[:, None]
     valid = (steps >= 0) & episodes.valid[e, safe]
