@@ -80,27 +80,20 @@ from recapa_jax.envs.error_types import (
     SEQUENCE_ERROR,
     TIMING_ERROR,
 )
+from recapa_jax.envs.skills import CLOSE, GOTO, OPEN, PICK, PLACE, TOGGLE
 
-_GOTO, _PICK, _PLACE, _OPEN, _CLOSE, _TOGGLE = (
-    skills.GOTO,
-    skills.PICK,
-    skills.PLACE,
-    skills.OPEN,
-    skills.CLOSE,
-    skills.TOGGLE,
-)
 _NO = tasks.NUM_OBJECT_TYPES
 
 
 def _accepts() -> np.ndarray:
     """[NUM_VERBS, NUM_ARGS] bool: the verb can name this argument."""
     acc = np.zeros((skills.NUM_VERBS, skills.NUM_ARGS), bool)
-    acc[_GOTO, :] = True
-    acc[_PICK, :_NO] = True
-    acc[_PLACE, [_NO + f for f in scene.RECEPTACLES]] = True
-    acc[_OPEN, [_NO + f for f in scene.OPENABLE]] = True
-    acc[_CLOSE, [_NO + f for f in scene.OPENABLE]] = True
-    acc[_TOGGLE, [_NO + f for f in scene.TOGGLEABLE]] = True
+    acc[GOTO, :] = True
+    acc[PICK, :_NO] = True
+    acc[PLACE, [_NO + f for f in scene.RECEPTACLES]] = True
+    acc[OPEN, [_NO + f for f in scene.OPENABLE]] = True
+    acc[CLOSE, [_NO + f for f in scene.OPENABLE]] = True
+    acc[TOGGLE, [_NO + f for f in scene.TOGGLEABLE]] = True
     return acc
 
 
@@ -148,37 +141,35 @@ def candidates(actions, valid):
     pair = real & real_b & (a != ab)
     same = arg == xb
     enables = pair & (
-        ((verb == _GOTO) & (vb != _GOTO))
-        | ((verb == _OPEN) & ((vb == _PICK) | (((vb == _PLACE) | (vb == _CLOSE)) & same)))
-        | ((verb == _CLOSE) & (vb == _OPEN) & same)
-        | ((verb == _PICK) & (vb == _PLACE))
-        | ((verb == _PLACE) & (vb == _PICK))
+        ((verb == GOTO) & (vb != GOTO))
+        | ((verb == OPEN) & ((vb == PICK) | (((vb == PLACE) | (vb == CLOSE)) & same)))
+        | ((verb == CLOSE) & (vb == OPEN) & same)
+        | ((verb == PICK) & (vb == PLACE))
+        | ((verb == PLACE) & (vb == PICK))
     )
-    threatens = pair & (
-        ((vb == _GOTO) & (verb != _GOTO)) | ((verb == _PLACE) & (vb == _CLOSE) & same)
-    )
+    threatens = pair & (((vb == GOTO) & (verb != GOTO)) | ((verb == PLACE) & (vb == CLOSE) & same))
     dependent = enables | threatens
     at_process = (arg[..., None] == jnp.asarray(_PROCESS_ARGS)).any(-1)
     independent = (
         pair
         & ~dependent
         & at_process
-        & (((verb == _PLACE) & (vb == _TOGGLE) & same) | ((verb == _TOGGLE) & (vb == _PICK)))
+        & (((verb == PLACE) & (vb == TOGGLE) & same) | ((verb == TOGGLE) & (vb == PICK)))
     )
     # pick -> the next place of the window, when no other pick / place comes between
     w = a.shape[-1]
     idx = jnp.arange(w)
-    manip = real & ((verb == _PICK) | (verb == _PLACE))
+    manip = real & ((verb == PICK) | (verb == PLACE))
     nxt = jax.lax.cummin(jnp.where(manip, idx, w), axis=manip.ndim - 1, reverse=True)
     nxt = _shift_left(nxt, w)  # first manipulation strictly after i
     nxt_verb = jnp.take_along_axis(
         jnp.concatenate([verb, jnp.full_like(verb[..., :1], -1)], -1), nxt, axis=-1
     )
-    enables_later = real & (verb == _PICK) & (nxt_verb == _PLACE)
+    enables_later = real & (verb == PICK) & (nxt_verb == PLACE)
     logic = enables | enables_later
     has_alt = jnp.asarray(ALTERNATIVES)[jnp.maximum(verb, 0), jnp.maximum(arg, 0)].any(-1) & real
-    act_main = has_alt & (verb != _GOTO)
-    act_goto = has_alt & (verb == _GOTO)
+    act_main = has_alt & (verb != GOTO)
+    act_goto = has_alt & (verb == GOTO)
     action = jnp.where(act_main.any(-1, keepdims=True), act_main, act_goto)
     return jnp.stack([action, independent, logic, dependent & pair], axis=-2)
 
