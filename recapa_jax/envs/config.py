@@ -75,11 +75,7 @@ class EnvConfig:
             raise ValueError(
                 f"unknown task families {unknown}; expected a non-empty subset of {tasks.FAMILIES}"
             )
-        if (
-            self.min_horizon == 1
-            and not (set(self.families) & {"pick_place", "examine"})
-            and self.max_horizon == 1
-        ):
+        if self.max_horizon == 1 and not set(self.families) & {"pick_place", "examine"}:
             raise ValueError("horizon 1 needs a one-subgoal family (pick_place or examine)")
         if self.templates not in ("train", "eval", "all"):
             raise ValueError(f"templates must be 'train', 'eval' or 'all', got {self.templates!r}")

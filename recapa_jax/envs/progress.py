@@ -88,12 +88,9 @@ def update(lay: world.Layout, ws: world.WorldState, sg_done):
     # A later same-object subgoal only takes over once it is workable, i.e. all
     # of its dependencies (including this one) are complete.
     deps_done = ~(ws.task.deps & ~sg_done[None, :]).any(-1)
-    takes_over = (
-        (ws.task.obj[None, :] == ws.task.obj[:, None])
-        & (jnp.arange(valid.shape[0])[None, :] > jnp.arange(valid.shape[0])[:, None])
-        & valid[None, :]
-        & deps_done[None, :]
-    ).any(-1)
+    later = ~jnp.tri(valid.shape[0], dtype=bool)  # [i, j]: j comes after i
+    same_obj = ws.task.obj[None, :] == ws.task.obj[:, None]
+    takes_over = (same_obj & later & valid & deps_done).any(-1)
     undone = sg_done & ~keep & ~takes_over & valid
     sg_done = sg_done & ~undone
     newly = ach & deps_done & valid & ~sg_done
