@@ -184,12 +184,11 @@ def simple_hard_negatives(num_actions: int):
         a = jnp.broadcast_to(actions[..., None, :], (*shape, w))
         idx = jnp.arange(w)
         # 0: replacement by a different action
-        delta = jax.random.randint(k_val, shape, 1, num_actions)
-        cur = jnp.take_along_axis(a, pos[..., None], axis=-1)[..., 0]
-        repl = jnp.where(idx == pos[..., None], ((cur + delta) % num_actions)[..., None], a)
-        # 1: swap
         v1 = jnp.take_along_axis(a, pos[..., None], axis=-1)
         v2 = jnp.take_along_axis(a, pos2[..., None], axis=-1)
+        delta = jax.random.randint(k_val, shape, 1, num_actions)
+        repl = jnp.where(idx == pos[..., None], (v1 + delta[..., None]) % num_actions, a)
+        # 1: swap
         swap = jnp.where(idx == pos[..., None], v2, jnp.where(idx == pos2[..., None], v1, a))
         # 2: shift right by one inside the valid segment (repeat the first valid action)
         shifted = jnp.concatenate([a[..., :1], a[..., :-1]], axis=-1)

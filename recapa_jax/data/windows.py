@@ -224,13 +224,9 @@ def batch_from_anchors(
         neg = jnp.where(views.action.valid[:, None, :], neg, views.action.actions[:, None, :])
         neg = neg.astype(jnp.int32)
         kind = kind.astype(jnp.int32)
-    negatives = {}
-    neg_valid = {}
-    for level in ("action", "subgoal", "trajectory"):
-        w = getattr(views, level)
-        if w is None:
-            continue
-        negatives[level], neg_valid[level] = splice_negatives(w, steps[level], t, neg)
+    negatives, neg_valid = {}, {}
+    for level, s in steps.items():  # the levels the config uses
+        negatives[level], neg_valid[level] = splice_negatives(getattr(views, level), s, t, neg)
     positive = None
     if with_positive:
         t2 = sample_positive_steps(k_pos, episodes, ep, t)
