@@ -290,10 +290,11 @@ def babyai_preset() -> ExperimentConfig:
 
 def babyai_memory_preset() -> ExperimentConfig:
     """The BabyAI baselines' kind of agent on the CPU (exploratory, see docs/babyai.md:
-    it does not beat ``babyai`` yet): the level's own step limit (no demonstration
+    chosen on GoToSeq seed 5 only): the level's own step limit (no demonstration
     dropped for being long), BabyAI 1.1's encoder (bag-of-words cells, residual FiLM
     blocks on the mission, pooled at the end; 16 channels) read by every level, an LSTM
-    over the whole episode feeding the action head, behaviour cloning on every step of
+    over the whole episode feeding the action head, the current subgoal's look-up over
+    the view's cells (``model.goal_readout``), behaviour cloning on every step of
     8 rows of packed episodes per step (the window losses on 16 anchors among them), 20
     epochs with a 10% validation split of the demonstrations, validated once an epoch
     (GoToSeq: about 33 steps) and stopped after 4 validations without gain; causal
@@ -307,6 +308,7 @@ def babyai_memory_preset() -> ExperimentConfig:
             step_features="shared",
             memory="lstm",
             window_attention="causal",
+            goal_readout=True,
         ),
         train=dataclasses.replace(
             base.train,
