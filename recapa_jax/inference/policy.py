@@ -29,6 +29,7 @@ the action tier's choice and the final choice (the override ledger labels each),
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -95,19 +96,10 @@ def window_trajectory_scores(
     by the FiLM grid encoder) -> [B, K]."""
     emb = rm.embed_window(params, model, "trajectory", windows, prompt_tokens)
     tok, tok_w = rm.candidate_trajectory_tokens(params, model, emb, candidates)
-
-    def one(tk, tw, n, nw):
-        return candidate_trajectory_scores(
-            tk, tw, n, nw, epsilon=cc.sinkhorn_epsilon, num_iters=cc.sinkhorn_iters
-        )
-
+    one = partial(
+        candidate_trajectory_scores, epsilon=cc.sinkhorn_epsilon, num_iters=cc.sinkhorn_iters
+    )
     return jax.vmap(one)(tok, tok_w, nu, nu_w)
-
-
-def strided_view(window: Window, stride: int) -> Window:
-    """The subgoal level's window from a buffer of its last ``subgoal_window`` steps:
-    entries t - j * stride, right-aligned. [L * stride] -> [L]."""
-    return jax.tree.map(lambda x: x[stride - 1 :: stride], window) if stride > 1 else window
 
 
 class _Static(NamedTuple):
@@ -185,8 +177,10 @@ def _plan_position(st: _Static, params, kn, c: PolicyCarry, view, sub_win) -> _P
     by_sim = reverted = jnp.bool_(False)
     if not st.has_sub:
         return _Plan(believed, count, by_planner, by_sim, reverted, jnp.float32(0.0))
-    prev_mode = cfg.subgoal_window_mode == "previous"
-    sw = strided_view(c.subgoal_win if prev_mode else sub_win, cfg.subgoal_stride)
+    # the strided view of the last subgoal_window steps: entries t - j * stride
+    stride = cfg.subgoal_stride
+    sw = c.subgoal_win if cfg.subgoal_window_mode == "previous" else sub_win
+    sw = jax.tree.map(lambda x: x[stride - 1 :: stride], sw)
     sims = c.sub_text @ rm.subgoal_representation_emb(params, st.m, sw)
     sims = jnp.where(sw.valid.any(), sims, 0.0)
     if st.use_sub:
@@ -249,93 +243,90 @@ def _choose(st: _Static, params, kn, c, win, traj_win, head: _Head, believed):
     return *choice, sim_k, scores
 
 
+def _init(st: _Static, pp: PolicyParams, key, view) -> PolicyCarry:
+    del key
+    params, m, cfg = pp.model, st.m, st.m.config
+    d, unknown = cfg.d_model, cfg.unknown_action
+    nu, nu_w = rm.prompt_tokens(params, m, view.prompt_tokens)
+    sub_pooled = rm.text_pooled(params, m, view.subgoal_tokens)
+    return PolicyCarry(
+        action_win=empty_window(cfg.action_window_len, d, unknown),
+        subgoal_win=empty_window(cfg.subgoal_window, d, unknown) if st.has_sub else None,
+        traj_win=empty_window(cfg.trajectory_window, d, unknown) if st.has_traj else None,
+        nu=nu,
+        nu_w=nu_w,
+        sub_text=l2_normalize(sub_pooled),
+        prompt_pooled=rm.text_pooled(params, m, view.prompt_tokens),
+        sub_pooled=sub_pooled,
+        believed=jnp.int32(0),
+        switch_count=jnp.int32(0),
+        memory=rm.memory_initial(m) if cfg.memory != "none" else None,
+    )
+
+
+# the carry's windows and the encoder level each buffers
+_WINDOWS = (("action_win", "action"), ("subgoal_win", "subgoal"), ("traj_win", "trajectory"))
+
+
+def _act(st: _Static, pp: PolicyParams, c: PolicyCarry, view, key):
+    del key
+    params, kn, m = pp.model, pp.knobs, st.m
+    emb = rm.step_embeddings(params, m, view.obs, c.prompt_pooled)  # once per step
+
+    def append(w, level):  # the step with its action unknown (observe writes it)
+        return None if w is None else append_step(w, emb[level], m.config.unknown_action)
+
+    wins = {f: append(getattr(c, f), lv) for f, lv in _WINDOWS}
+    win = wins["action_win"]
+    plan = _plan_position(st, params, kn, c, view, wins["subgoal_win"])
+    goal = c.sub_pooled[plan.believed]
+    memory = c.memory
+    if memory is not None:  # the candidates a_t all share the memory after step t
+        memory, feature = rm.memory_step(params, m, memory, emb["action"])
+    else:
+        feature = rm.policy_feature(params, m, win)
+    feature = rm.goal_readout(params, m, feature, view.obs, goal)
+    head = _action_head(st, params, c, feature, goal)
+    choice = _choose(st, params, kn, c, win, wins["traj_win"], head, plan.believed)
+    index, ref, tier, retries, sim_k, scores = choice
+    cands = head.cands
+    action = cands[index]
+    extras = {
+        "tier": tier,
+        "rank": index,
+        "retries": retries,
+        "switched": (plan.believed != c.believed) | plan.by_planner,
+        "switch_by_planner": plan.by_planner,
+        "switch_by_similarity": plan.by_sim,
+        "switch_reverted": plan.reverted,
+        "believed_subgoal": plan.believed,
+        "p_top1": head.p_top1,
+        "align_action": sim_k[index],
+        "align_subgoal": plan.align_sub,
+        "align_trajectory": scores[index],
+        "decision_actions": jnp.stack([cands[0], cands[ref], action]).astype(jnp.int32),
+        # the action tier's view of every candidate (its thresholds' fit on rollouts)
+        "candidates": cands.astype(jnp.int32),
+        "candidate_scores": sim_k,
+        "candidate_logits": head.top_logits,
+    }
+    carry = c.replace(**wins, believed=plan.believed, switch_count=plan.count, memory=memory)
+    return action, carry, extras
+
+
+def _observe(pp: PolicyParams, c: PolicyCarry, view, executed) -> PolicyCarry:
+    """Record the executed action (after any injection) as the step's action in every
+    buffer (``act`` appended the step with its action unknown)."""
+    del pp, view
+
+    def done(w):
+        return None if w is None else w.replace(actions=w.actions.at[-1].set(executed))
+
+    return c.replace(**{f: done(getattr(c, f)) for f, _ in _WINDOWS})
+
+
 def make_policy(model, cc: corr.CorrectionConfig) -> Policy:
     """-> :class:`~recapa_jax.rollout.Policy` of functions of :class:`PolicyParams` (only
     the static part of ``cc`` is used here; its numbers come with the parameters)."""
     st = _static(model, cc)
-    m, cfg = st.m, st.m.config
-    unknown, d = cfg.unknown_action, cfg.d_model
-
-    def init(pp: PolicyParams, key, view):
-        del key
-        params = pp.model
-        nu, nu_w = rm.prompt_tokens(params, m, view.prompt_tokens)
-        sub_pooled = rm.text_pooled(params, m, view.subgoal_tokens)
-        return PolicyCarry(
-            action_win=empty_window(cfg.action_window_len, d, unknown),
-            subgoal_win=empty_window(cfg.subgoal_window, d, unknown) if st.has_sub else None,
-            traj_win=empty_window(cfg.trajectory_window, d, unknown) if st.has_traj else None,
-            nu=nu,
-            nu_w=nu_w,
-            sub_text=l2_normalize(sub_pooled),
-            prompt_pooled=rm.text_pooled(params, m, view.prompt_tokens),
-            sub_pooled=sub_pooled,
-            believed=jnp.int32(0),
-            switch_count=jnp.int32(0),
-            memory=rm.memory_initial(m) if cfg.memory != "none" else None,
-        )
-
-    def act(pp: PolicyParams, c: PolicyCarry, view, key):
-        del key
-        params, kn = pp.model, pp.knobs
-        emb = rm.step_embeddings(params, m, view.obs, c.prompt_pooled)  # once per step
-        win = append_step(c.action_win, emb["action"], unknown)
-        sub_win = append_step(c.subgoal_win, emb["subgoal"], unknown) if st.has_sub else None
-        traj_win = append_step(c.traj_win, emb["trajectory"], unknown) if st.has_traj else None
-        plan = _plan_position(st, params, kn, c, view, sub_win)
-        goal = c.sub_pooled[plan.believed]
-        memory = c.memory
-        if memory is not None:  # the candidates a_t all share the memory after step t
-            memory, feature = rm.memory_step(params, m, memory, emb["action"])
-        else:
-            feature = rm.policy_feature(params, m, win)
-        feature = rm.goal_readout(params, m, feature, view.obs, goal)
-        head = _action_head(st, params, c, feature, goal)
-        choice = _choose(st, params, kn, c, win, traj_win, head, plan.believed)
-        index, ref, tier, retries, sim_k, scores = choice
-        cands = head.cands
-        action = cands[index]
-        extras = {
-            "tier": tier,
-            "rank": index,
-            "retries": retries,
-            "switched": (plan.believed != c.believed) | plan.by_planner,
-            "switch_by_planner": plan.by_planner,
-            "switch_by_similarity": plan.by_sim,
-            "switch_reverted": plan.reverted,
-            "believed_subgoal": plan.believed,
-            "p_top1": head.p_top1,
-            "align_action": sim_k[index],
-            "align_subgoal": plan.align_sub,
-            "align_trajectory": scores[index],
-            "decision_actions": jnp.stack([cands[0], cands[ref], action]).astype(jnp.int32),
-            # the action tier's view of every candidate (its thresholds' fit on rollouts)
-            "candidates": cands.astype(jnp.int32),
-            "candidate_scores": sim_k,
-            "candidate_logits": head.top_logits,
-        }
-        carry = c.replace(
-            action_win=win,
-            subgoal_win=sub_win,
-            traj_win=traj_win,
-            believed=plan.believed,
-            switch_count=plan.count,
-            memory=memory,
-        )
-        return action, carry, extras
-
-    def observe(pp: PolicyParams, c: PolicyCarry, view, executed):
-        """Record the executed action (after any injection) as the step's action in
-        every buffer (``act`` appended the step with its action unknown)."""
-        del pp, view
-
-        def done(w):
-            return None if w is None else w.replace(actions=w.actions.at[-1].set(executed))
-
-        return c.replace(
-            action_win=done(c.action_win),
-            subgoal_win=done(c.subgoal_win),
-            traj_win=done(c.traj_win),
-        )
-
-    return Policy(init, act, observe)
+    return Policy(partial(_init, st), partial(_act, st), _observe)
