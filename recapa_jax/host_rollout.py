@@ -50,6 +50,8 @@ from recapa_jax.rollout import (
     StepLogs,
     as_policy,
     forced_slip,
+    label_decisions,
+    uniform_among,
 )
 from recapa_jax.tracing import count_traces
 
@@ -92,12 +94,6 @@ def privileged_view(view: dict) -> dict:
     return out
 
 
-def _wrong_action(acceptable, can, key):
-    """A uniform draw among the actions with ``acceptable`` False (any when none is)."""
-    p = jnp.where(can, (~acceptable).astype(jnp.float32), 1.0)
-    return jax.random.choice(key, acceptable.shape[-1], p=p / p.sum()).astype(jnp.int32)
-
-
 @dataclass(frozen=True)
 class HostPolicy:
     """A policy's jitted batched functions (see :func:`compile_policy`).
@@ -122,7 +118,6 @@ def compile_policy(policy, max_traces: int = 1) -> HostPolicy:
     if isinstance(policy, HostPolicy):
         return policy
     pol = as_policy(policy)
-    observe = pol.observe or (lambda p, c, v, a: c)
 
     def init_one(params, key, view):
         return pol.init(params, jax.random.split(key)[0], view)
@@ -135,14 +130,11 @@ def compile_policy(policy, max_traces: int = 1) -> HostPolicy:
         can = (~acceptable).any() & acceptable.any()
         inject = (jax.random.uniform(k_inj) < pert.inject_prob) | (t == pert.inject_step)
         inject = inject & can & ~done
-        executed = jnp.where(inject, _wrong_action(acceptable, can, k_wrong), action)
+        executed = jnp.where(inject, uniform_among(~acceptable, k_wrong), action)
         slip, slip_action = forced_slip(pert, key, k, t, slipped, ~done, changing & ~acceptable)
         executed = jnp.where(slip, slip_action, executed)
-        carry = observe(params, carry, view, executed)
-        if isinstance(extras, dict) and "decision_actions" in extras:
-            extras = {**extras, "decision_ok": acceptable[extras["decision_actions"]]}
-            if "candidates" in extras:
-                extras["candidates_ok"] = acceptable[extras["candidates"]]
+        carry = pol.observe(params, carry, view, executed) if pol.observe else carry
+        extras = label_decisions(extras, acceptable)
         return action, executed, inject | slip, slip, carry, extras
 
     init_b = count_traces(jax.vmap(init_one, in_axes=(None, 0, 0)), max_traces, "host rollout init")
@@ -216,7 +208,6 @@ def make_host_runner(
 
     run.trace_count = hp.trace_count
     run.last_timing = None
-    run.policy = hp
     return run
 
 
@@ -238,49 +229,39 @@ def _steps(venv, hp: HostPolicy, see, params, pert, keys, max_steps: int, bar):
         t0 = time.perf_counter()
         acceptable = jnp.asarray(view["acceptable"], bool)
         # an environment without state-changing actions to force has no slip regime
-        changing = view.get("state_changing", np.zeros(acceptable.shape, bool))
-        out = hp.step(
-            params,
-            pert_arrays,
-            carry,
-            see(view),
-            acceptable,
-            jnp.asarray(changing, bool),
-            jnp.asarray(slipped),
-            jnp.asarray(done),
-            keys,
-            jnp.int32(t),
-        )
-        action, executed, injected, slip, carry, extras = out
-        action, executed, injected, slip, extras = jax.device_get(
-            (action, executed, injected, slip, extras)
-        )
+        changing = jnp.asarray(view.get("state_changing", np.zeros(acceptable.shape, bool)), bool)
+        args = (acceptable, changing, jnp.asarray(slipped), jnp.asarray(done), keys, jnp.int32(t))
+        *out, carry, extras = hp.step(params, pert_arrays, carry, see(view), *args)
+        action, executed, injected, slip, extras = jax.device_get((*out, extras))
         slipped |= np.asarray(slip, bool)
         t1 = time.perf_counter()
         new_view, info = venv.step(np.asarray(executed, np.int32))
         timing["policy_s"] += t1 - t0
         timing["env_s"] += time.perf_counter() - t1
-        valid = np.asarray(info["valid"], bool)
-        steps.append(
-            dict(
-                obs=np.asarray(view["obs"], np.float32),
-                action=np.asarray(action, np.int32),
-                executed=np.asarray(executed, np.int32),
-                injected=np.asarray(injected, bool) & valid,
-                valid=valid,
-                error_action=np.asarray(info["error_action"], bool) & valid,
-                error_subgoal=np.asarray(info["error_subgoal"], bool) & valid,
-                action_ok=np.asarray(info["action_ok"], bool) & valid,
-                oracle_action=np.asarray(info["oracle_action"], np.int32),
-                subgoal=np.asarray(view["true_subgoal"], np.int32),
-                marker_subgoal=np.asarray(view["planner_subgoal"], np.int32),
-                extras=extras,
-            )
-        )
+        steps.append(_step_log(view, info, action, executed, injected, extras))
         view = new_view
         bar.update(1)
         bar.set_postfix(running=int((~np.asarray(view["done"], bool)).sum()))
     return steps, view, timing
+
+
+def _step_log(view, info, action, executed, injected, extras) -> dict:
+    """One step's log ([N] NumPy): the view before the step, its choice and labels."""
+    valid = np.asarray(info["valid"], bool)
+    return dict(
+        obs=np.asarray(view["obs"], np.float32),
+        action=np.asarray(action, np.int32),
+        executed=np.asarray(executed, np.int32),
+        injected=np.asarray(injected, bool) & valid,
+        valid=valid,
+        error_action=np.asarray(info["error_action"], bool) & valid,
+        error_subgoal=np.asarray(info["error_subgoal"], bool) & valid,
+        action_ok=np.asarray(info["action_ok"], bool) & valid,
+        oracle_action=np.asarray(info["oracle_action"], np.int32),
+        subgoal=np.asarray(view["true_subgoal"], np.int32),
+        marker_subgoal=np.asarray(view["planner_subgoal"], np.int32),
+        extras=extras,
+    )
 
 
 def _assemble(steps: list[dict], final: dict, n: int) -> StepLogs:

@@ -26,6 +26,7 @@ batch a few floats may differ by an ulp (XLA's CPU code depends on the batch siz
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -205,12 +206,14 @@ def forced_slip(pert: Perturbation, episode_key, step_key, t, slipped, running, 
     same for every policy rolled out on the task."""
     window = jnp.maximum(pert.slip_window, 1)
     due = jax.random.randint(jax.random.fold_in(episode_key, _SLIP_STREAM), (), 1, window + 1)
-    any_c = candidates.any()
-    slip = (pert.slip_window > 0) & (t >= due) & ~slipped & running & any_c
-    p = jnp.where(any_c, candidates.astype(jnp.float32), 1.0)
-    k = jax.random.fold_in(step_key, _SLIP_STREAM)
-    action = jax.random.choice(k, candidates.shape[-1], p=p / p.sum()).astype(jnp.int32)
-    return slip, action
+    slip = (pert.slip_window > 0) & (t >= due) & ~slipped & running & candidates.any()
+    return slip, uniform_among(candidates, jax.random.fold_in(step_key, _SLIP_STREAM))
+
+
+def uniform_among(mask, key):
+    """A uniform draw [] int32 among the True entries of ``mask`` [A] (any when none is)."""
+    p = jnp.where(mask.any(), mask.astype(jnp.float32), 1.0)
+    return jax.random.choice(key, mask.shape[-1], p=p / p.sum()).astype(jnp.int32)
 
 
 _NO_REPORT, _DROPPED = -1, -2
@@ -269,76 +272,76 @@ def _wrong_action(env, acceptable, key):
     return jax.random.choice(key, env.num_actions, p=p / p.sum()).astype(jnp.int32)
 
 
+def label_decisions(extras, acceptable):
+    """A policy's ``extras`` with the oracle's verdict (``acceptable`` [A]) on its logged
+    ``decision_actions`` and ``candidates``: ``decision_ok``, ``candidates_ok``."""
+    if isinstance(extras, dict) and "decision_actions" in extras:
+        extras = {**extras, "decision_ok": acceptable[extras["decision_actions"]]}
+        if "candidates" in extras:
+            extras["candidates_ok"] = acceptable[extras["candidates"]]
+    return extras
+
+
+def _step(env, pol: Policy, view_fn, params, pert, key, k_steps, c, t):
+    """One step of :func:`_episode_fn`'s scan (``c``: state, carry, markers shown, their
+    due steps, slipped) -> (c, the step's log)."""
+    state, carry, reported, due, slipped = c
+    k = jax.random.fold_in(k_steps, t)
+    k_act, k_inj, k_wrong = jax.random.split(k, 3)
+    agent = view_fn(state, reported)
+    view = state if pol.privileged else agent
+    _, acceptable, _ = oracle_lib.oracle(env.layout, state.pipeline_state)
+    action, carry, extras = pol.act(params, carry, view, k_act)
+    action = jnp.asarray(action, jnp.int32)
+    valid = state.done < 0.5  # the step happens: the episode has not ended
+    inject = (jax.random.uniform(k_inj) < pert.inject_prob) | (t == pert.inject_step)
+    inject = inject & valid
+    executed = jnp.where(inject, _wrong_action(env, acceptable, k_wrong), action)
+    # (the candidates cost a plan per action: computed only in a slip regime)
+    candidates = jax.lax.cond(
+        pert.slip_window > 0,
+        lambda: env.state_changing_actions(state) & ~acceptable,
+        lambda: jnp.zeros_like(acceptable),
+    )
+    slip, slip_action = forced_slip(pert, key, k, t, slipped, valid, candidates)
+    executed = jnp.where(slip, slip_action, executed)
+    new_state = env.step(state, executed)
+    carry = pol.observe(params, carry, view, executed) if pol.observe else carry
+    completed = new_state.pipeline_state.sg_done
+    reported, due = update_markers(reported, due, completed, t, jax.random.fold_in(k, 7), pert)
+    info = new_state.info
+    log = dict(
+        obs=state.obs,
+        action=action,
+        executed=executed,
+        injected=inject | slip,
+        valid=valid,
+        **{f: info[f] & valid for f in ("error_action", "error_subgoal", "action_ok")},
+        oracle_action=info["oracle_action"],
+        subgoal=info["subgoal"],
+        marker_subgoal=agent.marker_subgoal,
+        extras=label_decisions(extras, acceptable),
+    )
+    return (new_state, carry, reported, due, slipped | slip), log
+
+
 def _episode_fn(env, pol: Policy, num_steps: int, view_fn: Callable[..., AgentView]):
     """``one_episode(params, perturbation, key) -> StepLogs`` (unbatched) of
     :func:`make_runner`."""
-    observe = pol.observe or (lambda p, c, v, a: c)
-
-    def see(state, reported):
-        return state if pol.privileged else view_fn(state, reported)
 
     def one_episode(params, pert, key):
         k_reset, k_init, k_steps = jax.random.split(key, 3)
         state = env.reset(k_reset)
         reported = state.pipeline_state.sg_done
         due = jnp.full(reported.shape, _NO_REPORT, jnp.int32)
-        carry = pol.init(params, k_init, see(state, reported))
-
-        def body(c, t):
-            state, carry, reported, due, slipped = c
-            k = jax.random.fold_in(k_steps, t)
-            k_act, k_inj, k_wrong = jax.random.split(k, 3)
-            view = see(state, reported)
-            marker = view_fn(state, reported).marker_subgoal
-            _, acceptable, _ = oracle_lib.oracle(env.layout, state.pipeline_state)
-            action, carry, extras = pol.act(params, carry, view, k_act)
-            action = jnp.asarray(action, jnp.int32)
-            running = state.done < 0.5
-            inject = jax.random.uniform(k_inj) < pert.inject_prob
-            inject = inject | (t == pert.inject_step)
-            inject = inject & running
-            executed = jnp.where(inject, _wrong_action(env, acceptable, k_wrong), action)
-            # (the candidates cost a plan per action: computed only in a slip regime)
-            candidates = jax.lax.cond(
-                pert.slip_window > 0,
-                lambda: env.state_changing_actions(state) & ~acceptable,
-                lambda: jnp.zeros_like(acceptable),
-            )
-            slip, slip_action = forced_slip(pert, key, k, t, slipped, running, candidates)
-            executed = jnp.where(slip, slip_action, executed)
-            inject, slipped = inject | slip, slipped | slip
-            new_state = env.step(state, executed)
-            carry = observe(params, carry, view, executed)
-            reported, due = update_markers(
-                reported, due, new_state.pipeline_state.sg_done, t, jax.random.fold_in(k, 7), pert
-            )
-            valid = state.done < 0.5
-            info = new_state.info
-            if isinstance(extras, dict) and "decision_actions" in extras:
-                extras = {**extras, "decision_ok": acceptable[extras["decision_actions"]]}
-                if "candidates" in extras:
-                    extras["candidates_ok"] = acceptable[extras["candidates"]]
-            log = dict(
-                obs=state.obs,
-                action=action,
-                executed=executed,
-                injected=inject,
-                valid=valid,
-                error_action=info["error_action"] & valid,
-                error_subgoal=info["error_subgoal"] & valid,
-                action_ok=info["action_ok"] & valid,
-                oracle_action=info["oracle_action"],
-                subgoal=info["subgoal"],
-                marker_subgoal=marker,
-                extras=extras,
-            )
-            return (new_state, carry, reported, due, slipped), log
-
+        carry = pol.init(params, k_init, state if pol.privileged else view_fn(state, reported))
         init = (state, carry, reported, due, jnp.bool_(False))
+        body = partial(_step, env, pol, view_fn, params, pert, key, k_steps)
         (final, *_), logs = jax.lax.scan(body, init, jnp.arange(num_steps))
         ws = final.pipeline_state
         task = ws.task
-        episode = dict(
+        return StepLogs(
+            **logs,
             success=ws.success,
             length=ws.t,
             num_subgoals=task.num_subgoals,
@@ -350,7 +353,6 @@ def _episode_fn(env, pol: Policy, num_steps: int, view_fn: Callable[..., AgentVi
             subgoal_done=ws.sg_done,
             template=task.template,
         )
-        return StepLogs(**logs, **episode)
 
     return one_episode
 
@@ -383,7 +385,6 @@ def make_runner(
             pert = default_pert if perturbation is None else perturbation.validate().as_arrays()
             return jitted(params, pert, keys)
 
-        run.jitted = jitted
     else:
         run = _sharded(batched, mesh, default_pert)
     run.trace_count = batched.trace_count
@@ -417,5 +418,4 @@ def _sharded(batched: Callable, mesh: Mesh, default_pert: Perturbation) -> Calla
         pert = jax.device_put(pert, replicated)
         return jitted(params, pert, jax.device_put(keys, sharding))
 
-    run.jitted = jitted  # for .lower(...) / cost analysis
     return run
