@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -63,53 +64,10 @@ def step_scores(
     ``goal_pooled`` [M, d]).
     """
     m = rm.as_model(model)
-    cfg = m.config
-    k = min(cc.top_k, cfg.num_actions)
-    has_sub = "subgoal" in cfg.hpcc_levels
-    has_traj = "trajectory" in cfg.hpcc_levels
-    can_predict = ("action", "subgoal") in cfg.prediction_pairs
     eps = jax.tree.map(jnp.asarray, episodes)
     ep_all, t_all = all_anchors(eps)
-
-    mem = None if cfg.memory == "none" else rm.episode_memory(params, m, eps)
-
-    @jax.jit
-    def run(params, eps, ep, t, mem):
-        b = batch_from_anchors(jax.random.PRNGKey(0), eps, ep, t, cfg, 0, None)
-        rows = jnp.arange(ep.shape[0])
-        goal = b.subgoal_tokens[rows, b.subgoal_index]
-        h = None if mem is None else mem[ep, t]
-        state = rm.policy_state(params, m, b.action, b.prompt_tokens, goal, h)
-        logits = rm.head_logits(params, m, *state)
-        top_l, cands = jax.lax.top_k(logits, k)
-        p_top1 = jax.nn.softmax(logits, -1)[rows, cands[:, 0]]
-        text = rm.subgoal_text_embeddings(params, m, b.subgoal_tokens)  # [B, S, d]
-        out = {"cands": cands, "logits": top_l, "p_top1": p_top1, "expert": b.label}
-        if with_state:
-            out.update(zip(("feature", "prompt_pooled", "goal_pooled"), state, strict=True))
-        if cc.action_score == "forward":  # as the policy scores them (inference.policy)
-            out["sim"] = rm.forward_progress(params, m, *state, cands, top_l)
-        elif can_predict:
-            z_hat = rm.predict_subgoal(params, m, b.action, cands, b.prompt_tokens)  # [B, K, d]
-            out["sim"] = jnp.einsum("bkd,bd->bk", z_hat, text[rows, b.subgoal_index])
-        else:
-            out["sim"] = jnp.zeros((ep.shape[0], k))
-        if has_traj:
-            nu, nu_w = rm.prompt_tokens(params, m, b.prompt_tokens)
-
-            out["traj"] = window_trajectory_scores(
-                params, m, b.trajectory, cands, nu, nu_w, cc, b.prompt_tokens
-            )
-        else:
-            out["traj"] = jnp.zeros((ep.shape[0], k))
-        if has_sub:
-            sub = b.subgoal
-            if cfg.subgoal_window_mode == "current":
-                sub = rm.mask_last_action(sub, cfg.unknown_action)
-            z_s = rm.subgoal_representation(params, m, sub, b.prompt_tokens)
-            out["sub_sims"] = jnp.einsum("bd,bsd->bs", z_s, text)
-        return out
-
+    mem = None if m.config.memory == "none" else rm.episode_memory(params, m, eps)
+    run = jax.jit(partial(_anchor_scores, m, cc, with_state))
     parts = []
     for i in range(0, len(ep_all), chunk):
         e_c, t_c = ep_all[i : i + chunk], t_all[i : i + chunk]
@@ -123,6 +81,42 @@ def step_scores(
     out["num_subgoals"] = np.asarray(episodes.num_subgoals)[ep_all]
     if "sub_sims" not in out:
         out["sub_sims"] = np.zeros((len(ep_all), np.asarray(episodes.subgoal_tokens).shape[1]))
+    return out
+
+
+def _anchor_scores(m, cc: CorrectionConfig, with_state: bool, params, eps, ep, t, mem) -> dict:
+    """:func:`step_scores` of the steps (``ep``, ``t``) [B] of ``eps`` (jitted)."""
+    cfg = m.config
+    k = min(cc.top_k, cfg.num_actions)
+    b = batch_from_anchors(jax.random.PRNGKey(0), eps, ep, t, cfg, 0, None)
+    rows = jnp.arange(ep.shape[0])
+    goal = b.subgoal_tokens[rows, b.subgoal_index]
+    h = None if mem is None else mem[ep, t]
+    state = rm.policy_state(params, m, b.action, b.prompt_tokens, goal, h)
+    logits = rm.head_logits(params, m, *state)
+    top_l, cands = jax.lax.top_k(logits, k)
+    p_top1 = jax.nn.softmax(logits, -1)[rows, cands[:, 0]]
+    text = rm.subgoal_text_embeddings(params, m, b.subgoal_tokens)  # [B, S, d]
+    zeros = jnp.zeros((ep.shape[0], k))  # the score of a tier the model cannot run
+    out = dict(cands=cands, logits=top_l, p_top1=p_top1, expert=b.label, sim=zeros, traj=zeros)
+    if with_state:
+        out.update(zip(("feature", "prompt_pooled", "goal_pooled"), state, strict=True))
+    if cc.action_score == "forward":  # as the policy scores them (inference.policy)
+        out["sim"] = rm.forward_progress(params, m, *state, cands, top_l)
+    elif ("action", "subgoal") in cfg.prediction_pairs:
+        z_hat = rm.predict_subgoal(params, m, b.action, cands, b.prompt_tokens)  # [B, K, d]
+        out["sim"] = jnp.einsum("bkd,bd->bk", z_hat, text[rows, b.subgoal_index])
+    if "trajectory" in cfg.hpcc_levels:
+        nu, nu_w = rm.prompt_tokens(params, m, b.prompt_tokens)
+        out["traj"] = window_trajectory_scores(
+            params, m, b.trajectory, cands, nu, nu_w, cc, b.prompt_tokens
+        )
+    if "subgoal" in cfg.hpcc_levels:
+        sub = b.subgoal
+        if cfg.subgoal_window_mode == "current":
+            sub = rm.mask_last_action(sub, cfg.unknown_action)
+        z_s = rm.subgoal_representation(params, m, sub, b.prompt_tokens)
+        out["sub_sims"] = jnp.einsum("bd,bsd->bs", z_s, text)
     return out
 
 
@@ -175,7 +169,7 @@ def ledger(choice, cands, expert, ref=0, acceptable=None) -> dict:
     ok = right[rows[None], choice]  # [G, M]
     over = choice != ref
     return {
-        "overrides": (over).sum(-1),
+        "overrides": over.sum(-1),
         "fixes": (over & ~ref_ok & ok).sum(-1),
         "breaks": (over & ref_ok & ~ok).sum(-1),
         "correct_top1": int(top_ok.sum()),
@@ -245,6 +239,16 @@ def _best(fixes, breaks, budget, overrides):
     return int(np.argmax(key))
 
 
+def _fitted(grid, names, led: dict, budget, never: dict, **fixed) -> tuple[dict, dict]:
+    """The best setting of ``grid`` [G, len(names)] by :func:`_best` on the ledger ``led``
+    as {name: value, **fixed} and its counts; ``never`` and no counts when none qualifies."""
+    i = _best(led["fixes"], led["breaks"], budget, led["overrides"])
+    if i is None:
+        return never, dict(overrides=0, fixes=0, breaks=0)
+    counts = {k: int(led[k][i]) for k in ("overrides", "fixes", "breaks")}
+    return {**dict(zip(names, grid[i], strict=True)), **fixed}, counts
+
+
 def fit_action_tier(s: dict, cc: CorrectionConfig, target: float) -> tuple[dict, dict]:
     sim = s["sim"]
     std = float(np.std(sim)) or 1.0
@@ -258,14 +262,7 @@ def fit_action_tier(s: dict, cc: CorrectionConfig, target: float) -> tuple[dict,
     choice = simulate(s, cc.tiers("action"), **dict(zip(names, grid.T, strict=True)))
     led = ledger(choice, s["cands"], s.get("expert"), acceptable=s.get("acceptable"))
     budget = target * led["correct_top1"]
-    i = _best(led["fixes"], led["breaks"], budget, led["overrides"])
-    if i is None:
-        fitted = dict(action_gate=NEVER)
-        report = dict(overrides=0, fixes=0, breaks=0)
-    else:
-        t_, r_, g_, m_ = grid[i]
-        fitted = dict(action_threshold=t_, relax_step=r_, action_gate=g_, action_margin=m_)
-        report = {k: int(led[k][i]) for k in ("overrides", "fixes", "breaks")}
+    fitted, report = _fitted(grid, names, led, budget, dict(action_gate=NEVER))
     report.update(
         grid=len(grid), correct_top1=led["correct_top1"], steps=led["steps"], budget=budget
     )
@@ -282,24 +279,14 @@ def fit_trajectory_tier(s: dict, cc: CorrectionConfig, target: float) -> tuple[d
     margins = [0.0, *_quantiles(gains[gains > 0], [0.25, 0.5, 0.75, 0.9, 0.95, 0.99])]
     gates = [0.3, 0.5, 0.7, 0.9, math.inf]
     grid = np.array(list(itertools.product(gates, margins)), float)  # [G, 2]
+    names = ("trajectory_gate", "trajectory_margin")
     cc = dataclasses.replace(cc, use_trajectory_tier=True)
-    choice = simulate(s, cc, trajectory_gate=grid[:, 0], trajectory_margin=grid[:, 1])
+    choice = simulate(s, cc, **dict(zip(names, grid.T, strict=True)))
     led = ledger(choice, s["cands"], s["expert"], ref)
-    budget = target * led["correct_top1"]
-    i = _best(led["fixes"], led["breaks"], budget, led["overrides"])
     # the relative rule: when the tier does not override, the action tier's choice stands
-    if i is None:
-        fitted = dict(trajectory_gate=NEVER, trajectory_fallback="action_tier")
-        report = dict(overrides=0, fixes=0, breaks=0)
-    else:
-        g_, m_ = grid[i]
-        fitted = dict(
-            trajectory_gate=g_,
-            trajectory_margin=m_,
-            trajectory_threshold=-math.inf,
-            trajectory_fallback="action_tier",
-        )
-        report = {k: int(led[k][i]) for k in ("overrides", "fixes", "breaks")}
+    budget, fixed = target * led["correct_top1"], dict(trajectory_threshold=-math.inf)
+    fitted, report = _fitted(grid, names, led, budget, dict(trajectory_gate=NEVER), **fixed)
+    fitted["trajectory_fallback"] = "action_tier"
     report.update(grid=len(grid), correct_top1=led["correct_top1"], steps=led["steps"])
     return fitted, report
 
@@ -320,12 +307,8 @@ def fit_subgoal_tier(s: dict, cc: CorrectionConfig, target: float) -> tuple[dict
     caught_up = (never_lag - lag) * len(true)
     early = premature * len(true)
     feasible = (premature <= target) & significant(caught_up, early)
-    if feasible.any():
-        key = np.where(feasible, -lag, -np.inf)
-        i = int(np.argmax(key))
-    else:
-        i = None
-    if i is None or lag[i] >= never_lag:
+    i = int(np.argmax(np.where(feasible, -lag, -np.inf)))
+    if not feasible.any() or lag[i] >= never_lag:
         fitted = dict(switch_threshold=-math.inf)
         report = dict(lag=never_lag, premature=0.0)
     else:
