@@ -3,6 +3,8 @@ rank the candidates it is asked to rank?"""
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -96,70 +98,60 @@ def tier_probe(params, model, episodes, correction, seed: int = 0, max_prompts: 
       belief runs ahead of the true subgoal (premature).
     """
     m = rm.as_model(model)
-    eps_j = jax.tree.map(jnp.asarray, episodes)
     s = step_scores(params, m, episodes, correction)
-    out = {"steps": int(len(s["expert"]))}
-    k = s["cands"].shape[1]
-    inside = (s["cands"] == s["expert"][:, None]).any(-1)
-    e_idx = np.argmax(s["cands"] == s["expert"][:, None], -1)
-    out["top1_is_expert"] = float((s["cands"][:, 0] == s["expert"]).mean())
-    out["expert_in_top_k"] = float(inside.mean())
-    # action tier
-    sim = s["sim"]
-    out["action_sim_argmax_is_expert"] = float((sim.argmax(-1) == e_idx)[inside].mean())
-    top_ok = s["cands"][:, 0] == s["expert"]
-    out["paper_threshold_rejects_correct_top1"] = float(
-        (sim[:, 0] <= correction.action_threshold)[top_ok].mean()
-    )
-    choice = action_choice(
-        sim,
-        s["p_top1"],
-        [[correction.action_threshold]],
-        [[correction.relax_step]],
-        correction.retries,
-        [[np.inf]],
-        [[-np.inf]],
-    )
-    led = ledger(choice, s["cands"], s["expert"])
-    out["paper_action_rule"] = {
-        "overrides_rate": float(led["overrides"][0] / out["steps"]),
-        "breaks_rate": float(led["breaks"][0] / out["steps"]),
-        "fixes_rate": float(led["fixes"][0] / out["steps"]),
+    cands, expert, sim, traj = s["cands"], s["expert"], s["sim"], s["traj"]
+    top_ok = cands[:, 0] == expert
+    inside = (cands == expert[:, None]).any(-1)
+    e_idx = np.argmax(cands == expert[:, None], -1)
+    rejects = (sim[:, 0] <= correction.action_threshold)[top_ok]
+    out = {
+        "steps": int(len(expert)),
+        "top1_is_expert": float(top_ok.mean()),
+        "expert_in_top_k": float(inside.mean()),
+        "action_sim_argmax_is_expert": float((sim.argmax(-1) == e_idx)[inside].mean()),
+        "paper_threshold_rejects_correct_top1": float(rejects.mean()),
+        "paper_action_rule": _paper_action_rule(s, correction),
+        "trajectory_argmax_is_expert": float((traj.argmax(-1) == e_idx)[inside].mean()),
+        "trajectory_chance": 1.0 / cands.shape[1],
+        "trajectory_candidate_spread": float((traj.max(-1) - traj.min(-1)).mean()),
+        "trajectory_spread_across_steps": float(traj.mean(-1).std()),
     }
-    # trajectory tier
-    traj = s["traj"]
-    out["trajectory_argmax_is_expert"] = float((traj.argmax(-1) == e_idx)[inside].mean())
-    out["trajectory_chance"] = 1.0 / k
-    out["trajectory_candidate_spread"] = float((traj.max(-1) - traj.min(-1)).mean())
-    out["trajectory_spread_across_steps"] = float(traj.mean(-1).std())
-    cfg = m.config
-    if "trajectory" in cfg.hpcc_levels:
+    if "trajectory" in m.config.hpcc_levels:
+        eps_j = jax.tree.map(jnp.asarray, episodes)
         out.update(_prompt_probe(params, m, eps_j, correction, seed, max_prompts))
-    # subgoal tier
-    if "subgoal" in cfg.hpcc_levels:
-        sub = s["sub_sims"]
-        valid_s = np.arange(sub.shape[1])[None] < s["num_subgoals"][:, None]
-        pred = np.where(valid_s, sub, -np.inf).argmax(-1)
-        out["subgoal_window_acc"] = float((pred == s["subgoal"]).mean())
-        belief = simulate_beliefs(
-            sub,
-            s["episode"],
-            s["num_subgoals"],
-            [correction.switch_threshold],
-            [correction.switch_margin],
-            [1],
-            reversible=False,
-        )[0]
-        # exact markers are a floor: the belief is at least the true subgoal
-        belief = np.maximum(belief, s["subgoal"])
-        ahead = belief > s["subgoal"]
-        out["paper_switch_premature_steps"] = float(ahead.mean())
-        ep_ahead = np.zeros(int(s["episode"].max()) + 1, bool)
-        np.logical_or.at(ep_ahead, s["episode"], ahead)
-        out["paper_switch_premature_episodes"] = float(ep_ahead.mean())
+    if "subgoal" in m.config.hpcc_levels:
+        out.update(_paper_switch(s, correction))
     out["by_position"] = position_breakdown(s)
     out["by_expert_action"] = action_breakdown(s)
     return out
+
+
+def _paper_action_rule(s: dict, cc) -> dict:
+    """The rates per step of the paper's action rule (no gate, no margin) on ``s``
+    (:func:`~recapa_jax.calibration.step_scores`): overrides, breaks, fixes."""
+    thr, relax = [[cc.action_threshold]], [[cc.relax_step]]
+    choice = action_choice(s["sim"], s["p_top1"], thr, relax, cc.retries, [[np.inf]], [[-np.inf]])
+    led, n = ledger(choice, s["cands"], s["expert"]), len(s["expert"])
+    return {f"{k}_rate": float(led[k][0] / n) for k in ("overrides", "breaks", "fixes")}
+
+
+def _paper_switch(s: dict, cc) -> dict:
+    """The subgoal window's nearest-subgoal accuracy and the paper's switch rule along each
+    episode with exact markers: the steps and episodes whose belief runs ahead."""
+    sub, true, episode = s["sub_sims"], s["subgoal"], s["episode"]
+    valid_s = np.arange(sub.shape[1])[None] < s["num_subgoals"][:, None]
+    pred = np.where(valid_s, sub, -np.inf).argmax(-1)
+    thr, margin = [cc.switch_threshold], [cc.switch_margin]
+    belief = simulate_beliefs(sub, episode, s["num_subgoals"], thr, margin, [1], reversible=False)
+    # exact markers are a floor (the belief is at least the true subgoal): ahead is premature
+    ahead = belief[0] > true
+    ep_ahead = np.zeros(int(episode.max()) + 1, bool)
+    np.logical_or.at(ep_ahead, episode, ahead)
+    return {
+        "subgoal_window_acc": float((pred == true).mean()),
+        "paper_switch_premature_steps": float(ahead.mean()),
+        "paper_switch_premature_episodes": float(ep_ahead.mean()),
+    }
 
 
 def _prompt_probe(params, m, episodes, correction, seed, max_prompts):
@@ -192,7 +184,8 @@ def _prompt_probe(params, m, episodes, correction, seed, max_prompts):
     other = np.where(
         (np.asarray(prompts)[perm] != np.asarray(prompts)).any(-1), perm, np.roll(perm, 1)
     )
-    div = _divergence(correction)
+    eps, iters = correction.sinkhorn_epsilon, correction.sinkhorn_iters
+    div = jax.jit(partial(sinkhorn_divergence, epsilon=eps, num_iters=iters))
     own = -div(mu, nu, mu_w, nu_w)
     mis = -div(mu, nu[other], mu_w, nu_w[other])
     differs = (np.asarray(prompts)[other] != np.asarray(prompts)).any(-1)
@@ -203,15 +196,6 @@ def _prompt_probe(params, m, episodes, correction, seed, max_prompts):
         "own_prompt_beats_mismatched": float((np.asarray(own) > np.asarray(mis))[differs].mean()),
         "own_minus_mismatched_score": float(np.asarray(own - mis)[differs].mean()),
     }
-
-
-def _divergence(correction):
-    def div(x, y, a, b):
-        return sinkhorn_divergence(
-            x, y, a, b, epsilon=correction.sinkhorn_epsilon, num_iters=correction.sinkhorn_iters
-        )
-
-    return jax.jit(div)
 
 
 def position_breakdown(scores: dict) -> dict:
