@@ -179,9 +179,7 @@ class CorrectionConfig:
         return self.use_action_tier or self.use_subgoal_tier or self.use_trajectory_tier
 
     def off(self) -> CorrectionConfig:
-        return dataclasses.replace(
-            self, use_action_tier=False, use_subgoal_tier=False, use_trajectory_tier=False
-        )
+        return self.tiers("off")
 
     def tiers(self, which: str) -> CorrectionConfig:
         """This config with the tiers named by ``which`` on and the others off: one of

@@ -81,11 +81,8 @@ def candidate_trajectory_scores(tokens, weights, nu, nu_w, *, epsilon: float, nu
     candidate_trajectory_tokens`: the window once per candidate a_t); nu [Lp, d], nu_w
     [Lp] the prompt tokens. Returns [K]: ``-SinkhornDivergence(mu(candidate), nu)``.
     """
-
-    def one(mu, mu_w):
-        return -sinkhorn_divergence(mu, nu, mu_w, nu_w, epsilon=epsilon, num_iters=num_iters)
-
-    return jax.vmap(one)(tokens, weights)
+    div = partial(sinkhorn_divergence, epsilon=epsilon, num_iters=num_iters)
+    return -jax.vmap(div, in_axes=(0, None, 0, None))(tokens, nu, weights, nu_w)
 
 
 def window_trajectory_scores(
