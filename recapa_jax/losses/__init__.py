@@ -4,7 +4,7 @@ KL) live in :mod:`recapa_jax.ot`, which the inference correction uses too."""
 
 from recapa_jax.losses.behaviour_cloning import behaviour_cloning
 from recapa_jax.losses.infonce import distinct_anchor_mask, info_nce
-from recapa_jax.losses.score_matching import denoising_score_matching, dsm_loss, perturb
+from recapa_jax.losses.score_matching import dsm_loss, perturb
 from recapa_jax.losses.subgoal_alignment import subgoal_alignment_loss
 from recapa_jax.losses.total import (
     LossConfig,
@@ -18,7 +18,6 @@ from recapa_jax.losses.total import (
 __all__ = [
     "LossConfig",
     "behaviour_cloning",
-    "denoising_score_matching",
     "distinct_anchor_mask",
     "dsm_loss",
     "info_nce",

@@ -12,12 +12,11 @@ squared L2 norm of eq. 3, "mean" divides it by d (a constant).
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from recapa_jax.models.score_field import perturb
 
-__all__ = ["perturb", "dsm_loss", "denoising_score_matching"]
+__all__ = ["perturb", "dsm_loss"]
 
 WEIGHTINGS = ("none", "sigma2")
 REDUCTIONS = ("sum", "mean")
@@ -44,20 +43,3 @@ def dsm_loss(
     if weighting == "sigma2":
         per = per * sigma**2
     return jnp.mean(per)
-
-
-def denoising_score_matching(
-    score_fn,
-    key: jax.Array,
-    z: jnp.ndarray,
-    p: jnp.ndarray,
-    sigmas,
-    *,
-    weighting: str = "sigma2",
-    reduction: str = "mean",
-) -> jnp.ndarray:
-    """Convenience: perturb z [B, d], call ``score_fn(z_noisy, p, sigma)``, return the loss."""
-    z_noisy, xi, sigma = perturb(key, z, sigmas)
-    return dsm_loss(
-        score_fn(z_noisy, p, sigma), xi, sigma, weighting=weighting, reduction=reduction
-    )

@@ -103,12 +103,8 @@ class LossConfig:
     @property
     def rank_levels(self) -> tuple[str, ...]:
         """Levels whose correction score gets a ranking loss (lambda > 0)."""
-        out = []
-        if self.lambda_rank_action > 0:
-            out.append("action")
-        if self.lambda_rank_trajectory > 0:
-            out.append("trajectory")
-        return tuple(out)
+        lams = {"action": self.lambda_rank_action, "trajectory": self.lambda_rank_trajectory}
+        return tuple(lv for lv, lam in lams.items() if lam > 0)
 
     def replace(self, **changes) -> LossConfig:
         return dataclasses.replace(self, **changes)
@@ -142,10 +138,12 @@ def _sinkhorn(loss_cfg: LossConfig, mu, nu, mu_w, nu_w, kind: str = "sinkhorn"):
     )
 
 
-def _current_goal(out: dict, batch: Batch):
-    """The pooled text of each anchor's current subgoal: [B, d]."""
+def _rank_action(loss_cfg: LossConfig, out: dict, batch: Batch):
+    """sim(z_hat^s(candidate), the pooled text of the anchor's current subgoal) ranked."""
     idx = batch.subgoal_index[:, None, None]
-    return jnp.take_along_axis(out["subgoal_text"], idx, axis=1)[:, 0]
+    goal = jnp.take_along_axis(out["subgoal_text"], idx, axis=1)[:, 0]  # [B, d]
+    sims = jnp.einsum("bcd,bd->bc", l2_normalize(out["rank_action_z"]), l2_normalize(goal))
+    return candidate_ranking_loss(sims, out["rank_valid_action"], loss_cfg.rank_temperature)
 
 
 def _bc_term(out: dict, batch: Batch):
@@ -155,6 +153,36 @@ def _bc_term(out: dict, batch: Batch):
             out["seq_logits"].reshape(-1, a), seq.targets.reshape(-1), seq.valid.reshape(-1)
         )
     return behaviour_cloning(out["logits"], batch.label)
+
+
+def _prediction_terms(loss_cfg: LossConfig, cfg, out: dict, batch: Batch, hard, terms, metrics):
+    """``pred_<src>``: InfoNCE from each level's z_hat to the next level's detached z."""
+    mask = distinct_anchor_mask(batch.episode, batch.step)
+    for src, dst in cfg.prediction_pairs:
+        terms[f"pred_{src}"], pm = info_nce(
+            out["z_hat"][src],
+            out["z"][dst],
+            out["z_neg"].get(dst),
+            batch.neg_valid.get(dst) if hard else None,
+            temperature=loss_cfg.temperature,
+            in_batch=loss_cfg.in_batch_negatives,
+            in_batch_mask=mask,
+            stop_gradient_targets=True,
+        )
+        metrics[f"pred_{src}_acc"] = pm["acc"]
+
+
+def _align_term(loss_cfg: LossConfig, out: dict):
+    """The mean divergence between the trajectory tokens and the prompt tokens."""
+    if "traj_tokens" not in out:
+        raise ValueError(
+            f"LossConfig.alignment={loss_cfg.alignment!r} needs the trajectory level "
+            "(ModelConfig.use_trajectory_level=True); use alignment='none'"
+        )
+    mu, nu = l2_normalize(out["traj_tokens"]), l2_normalize(out["prompt_tokens"])
+    return jnp.mean(
+        _sinkhorn(loss_cfg, mu, nu, out["traj_mask"], out["prompt_mask"], loss_cfg.alignment)
+    )
 
 
 def _subgoal_terms(loss_cfg: LossConfig, cfg, out: dict, batch: Batch, terms, metrics):
@@ -237,45 +265,17 @@ def stage2_terms(
         terms["bc"], bc_m = _bc_term(out, batch)
         metrics["bc_acc"] = bc_m["acc"]
     if loss_cfg.use_prediction:
-        mask = distinct_anchor_mask(batch.episode, batch.step)
-        for src, dst in cfg.prediction_pairs:
-            terms[f"pred_{src}"], pm = info_nce(
-                out["z_hat"][src],
-                out["z"][dst],
-                out["z_neg"].get(dst),
-                batch.neg_valid.get(dst) if hard else None,
-                temperature=loss_cfg.temperature,
-                in_batch=loss_cfg.in_batch_negatives,
-                in_batch_mask=mask,
-                stop_gradient_targets=True,
-            )
-            metrics[f"pred_{src}_acc"] = pm["acc"]
+        _prediction_terms(loss_cfg, cfg, out, batch, hard, terms, metrics)
     if with_score:
+        kw = dict(weighting=loss_cfg.score_weighting, reduction=loss_cfg.score_reduction)
         for lv, (pred, xi, sigma) in out["score"].items():
-            terms[f"score_{lv}"] = dsm_loss(
-                pred,
-                xi,
-                sigma,
-                weighting=loss_cfg.score_weighting,
-                reduction=loss_cfg.score_reduction,
-            )
+            terms[f"score_{lv}"] = dsm_loss(pred, xi, sigma, **kw)
     if loss_cfg.alignment != "none" and loss_cfg.lambda_sinkhorn > 0:
-        if "traj_tokens" not in out:
-            raise ValueError(
-                f"LossConfig.alignment={loss_cfg.alignment!r} needs the trajectory level "
-                "(ModelConfig.use_trajectory_level=True); use alignment='none'"
-            )
-        mu, nu = l2_normalize(out["traj_tokens"]), l2_normalize(out["prompt_tokens"])
-        div = _sinkhorn(loss_cfg, mu, nu, out["traj_mask"], out["prompt_mask"], loss_cfg.alignment)
-        terms["align"] = jnp.mean(div)
+        terms["align"] = _align_term(loss_cfg, out)
     if loss_cfg.use_subgoal_alignment and "subgoal" in cfg.hpcc_levels:
         _subgoal_terms(loss_cfg, cfg, out, batch, terms, metrics)
     if "rank_action_z" in out:
-        z, goal = l2_normalize(out["rank_action_z"]), l2_normalize(_current_goal(out, batch))
-        sims = jnp.einsum("bcd,bd->bc", z, goal)
-        terms["rank_action"], rm_ = candidate_ranking_loss(
-            sims, out["rank_valid_action"], loss_cfg.rank_temperature
-        )
+        terms["rank_action"], rm_ = _rank_action(loss_cfg, out, batch)
         metrics["rank_action_acc"] = rm_["acc"]
     if "rank_traj_tokens" in out:
         terms["rank_trajectory"], rm_ = _rank_trajectory(loss_cfg, out, batch)
@@ -297,11 +297,8 @@ def stage2_weights(loss_cfg: LossConfig) -> dict:
 
 
 def weighted_total(terms: dict, weights: dict) -> jnp.ndarray:
-    total = jnp.zeros((), jnp.float32)
-    for name, value in terms.items():
-        w = weights[name] if name in weights else weights[name.split("_")[0]]
-        total = total + w * value
-    return total
+    weight = lambda name: weights[name] if name in weights else weights[name.split("_")[0]]
+    return sum((weight(n) * v for n, v in terms.items()), jnp.zeros((), jnp.float32))
 
 
 def stage1_terms(

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from recapa_jax.losses.score_matching import denoising_score_matching, dsm_loss, perturb
+from recapa_jax.losses.score_matching import dsm_loss, perturb
 
 
 def _np_dsm(score, xi, sigma, weighting, reduction):
@@ -68,15 +68,8 @@ def test_optimal_linear_score_of_a_gaussian():
     sig = 0.5
 
     def loss(scale):
-        return denoising_score_matching(
-            lambda x, p, s: -scale * x,
-            jax.random.PRNGKey(4),
-            z,
-            None,
-            (sig,),
-            weighting="none",
-            reduction="sum",
-        )
+        z_noisy, xi, sigma = perturb(jax.random.PRNGKey(4), z, (sig,))
+        return dsm_loss(-scale * z_noisy, xi, sigma, weighting="none", reduction="sum")
 
     best = 1.0 / (1.0 + sig**2)
     assert float(loss(best)) < float(loss(best * 1.2)) and float(loss(best)) < float(
