@@ -65,17 +65,9 @@ def make_optimizer(
     unknown = set(frozen) - set(params["params"])
     if unknown:
         raise ValueError(f"frozen modules {sorted(unknown)} are not in the parameters")
-    labels = {
-        "params": {
-            name: _label_tree(sub, "frozen" if name in frozen else "train")
-            for name, sub in params["params"].items()
-        }
-    }
+    label = lambda name, sub: jax.tree.map(lambda _: "frozen" if name in frozen else "train", sub)
+    labels = {"params": {name: label(name, sub) for name, sub in params["params"].items()}}
     return optax.multi_transform({"train": adamw, "frozen": optax.set_to_zero()}, labels)
-
-
-def _label_tree(tree, label: str):
-    return jax.tree.map(lambda _: label, tree)
 
 
 def stage_frozen(stage: int, frozen_names: tuple[str, ...], params: dict) -> tuple[str, ...]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -20,12 +21,7 @@ class TrainState:
     key: jnp.ndarray
 
     def as_dict(self) -> dict:
-        return {
-            "step": self.step,
-            "params": self.params,
-            "opt_state": self.opt_state,
-            "key": self.key,
-        }
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
 def run_keys(seed: int) -> dict:

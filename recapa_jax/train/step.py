@@ -38,9 +38,7 @@ def train_step(
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     metrics = dict(metrics, grad_norm=optax.tree.norm(grads))
-    return TrainState(
-        step=state.step + 1, params=params, opt_state=opt_state, key=state.key
-    ), metrics
+    return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
 
 def make_train_step(
@@ -68,17 +66,11 @@ def make_train_step(
     fn = counted = count_traces(fn, max_traces, f"train_step(stage {stage})")
     if chex_max_traces is not None:
         fn = chex.assert_max_traces(fn, n=chex_max_traces)
-    donate_argnums = (0,) if donate else ()
-    if mesh is None:
-        jitted = jax.jit(fn, donate_argnums=donate_argnums)
-    else:
+    shardings = {}
+    if mesh is not None:
         rep = replicated(mesh)
-        jitted = jax.jit(
-            fn,
-            in_shardings=(rep, data_sharded(mesh)),
-            out_shardings=(rep, rep),
-            donate_argnums=donate_argnums,
-        )
+        shardings = dict(in_shardings=(rep, data_sharded(mesh)), out_shardings=(rep, rep))
+    jitted = jax.jit(fn, donate_argnums=(0,) if donate else (), **shardings)
     jitted.trace_count = counted.trace_count
     return jitted
 
@@ -133,10 +125,10 @@ def make_sample_fn(
         )
 
     fn = count_traces(sample, max_traces, "sample_batch")
-    if mesh is None:
-        jitted = jax.jit(fn)
-    else:
+    shardings = {}
+    if mesh is not None:
         rep = replicated(mesh)
-        jitted = jax.jit(fn, in_shardings=(rep, rep), out_shardings=data_sharded(mesh))
+        shardings = dict(in_shardings=(rep, rep), out_shardings=data_sharded(mesh))
+    jitted = jax.jit(fn, **shardings)
     jitted.trace_count = fn.trace_count
     return jitted
