@@ -252,14 +252,9 @@ def train(
         warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
         # none when resumed after patience ran out
         for ph in [] if converged else [ph for ph in phases if ph.end > start]:
-            opt = make_optimizer(tc, ph.steps, stage_frozen(ph.stage, ph.frozen, params), params)
-            if state is None or start <= ph.start:
-                base = params if state is None else state.params
-                state = _fresh_state(base, opt, keys["train"], ph.start, mesh)
-            train_fn = make_train_step(model, cfg.loss, opt, ph.stage, mesh)
-            sample_fn = _sample_fn(cfg, ph, neg_fn, keys, mesh, packing)
-            sample_c, train_c = _compile(sample_fn, train_fn, episodes_dev, state)
-            barrier(f"recapa_train_phase_{ph.index}_compiled_{start}")
+            fns = (model, neg_fn, keys, mesh, packing, episodes_dev)
+            state, sample_c, train_c, counts = _start_phase(cfg, ph, params, state, start, *fns)
+            trace_counts.update(counts)
             schedule = lr_schedule(tc, ph.steps)
             for s in range(max(start, ph.start), ph.end):
                 if stop_after is not None and s >= stop_after:
@@ -281,8 +276,6 @@ def train(
                     last_saved = done
                 if preempted or converged:
                     break
-            trace_counts[f"phase {ph.index} train"] = train_fn.trace_count()
-            trace_counts[f"phase {ph.index} sample"] = sample_fn.trace_count()
             if stopped or preempted or converged:
                 break
     logger.flush()
@@ -290,9 +283,8 @@ def train(
     final = _host_step(state)
     if ckpt is not None and not stopped and final != last_saved:
         _save(ckpt, val, logger, final, state, phases[-1].index)
-    for closing in (ckpt, val, logger):
-        if closing is not None:
-            closing.close()
+    for closing in filter(None, (ckpt, val, logger)):
+        closing.close()
     if preempted:
         _stop_for_signal(caught, done, phases[-1].end, ckpt)
     progress = _progress(final, episodes, cfg, curve, val, converged)
@@ -352,10 +344,18 @@ def _resume(workdir, cfg: TrainingConfig, phases, params, keys, mesh):
     return ckpt, found.step, found.state, curve
 
 
-def _sample_fn(cfg: TrainingConfig, ph: Phase, neg_fn, keys, mesh, packing):
-    """The phase's batch sampler (stage 2 of an episode memory samples packed rows)."""
+def _start_phase(cfg, ph: Phase, params, state, start, model, neg_fn, keys, mesh, packing, eps):
+    """The phase's state (a fresh optimiser state at its start), its sample and train
+    functions compiled ahead (one trace each; stage 2 of an episode memory samples packed
+    rows) and their trace counts; then the processes line up, so that the first
+    cross-process collective does not wait on a slower compile."""
     tc = cfg.train
-    return make_sample_fn(
+    opt = make_optimizer(tc, ph.steps, stage_frozen(ph.stage, ph.frozen, params), params)
+    if state is None or start <= ph.start:
+        base = params if state is None else state.params
+        state = _fresh_state(base, opt, keys["train"], ph.start, mesh)
+    train_fn = make_train_step(model, cfg.loss, opt, ph.stage, mesh)
+    sample_fn = make_sample_fn(
         cfg.model,
         tc.batch_size,
         tc.num_negatives,
@@ -367,13 +367,12 @@ def _sample_fn(cfg: TrainingConfig, ph: Phase, neg_fn, keys, mesh, packing):
         packing=packing if ph.stage == 2 else None,
         sequence_rows=tc.sequence_rows,
     )
-
-
-def _compile(sample_fn, train_fn, episodes_dev, state):
-    """Both step functions compiled ahead (one trace each): the caller then lines the
-    processes up, so the first cross-process collective does not wait on a slower compile."""
-    sample_low = sample_fn.lower(episodes_dev, state.step)
-    return sample_low.compile(), train_fn.lower(state, sample_low.out_info).compile()
+    sample_low = sample_fn.lower(eps, state.step)
+    sample_c, train_c = sample_low.compile(), train_fn.lower(state, sample_low.out_info).compile()
+    name = f"phase {ph.index}"
+    counts = {f"{name} train": train_fn.trace_count(), f"{name} sample": sample_fn.trace_count()}
+    barrier(f"recapa_train_phase_{ph.index}_compiled_{start}")
+    return state, sample_c, train_c, counts
 
 
 def _host_step(state: TrainState) -> int:
@@ -431,7 +430,8 @@ class _Validation:
 
     @property
     def converged(self) -> bool:
-        return _patience_ran_out(self.curve, self.patience)
+        curve, patience = self.curve, self.patience
+        return bool(patience and curve and len(curve) - 1 - _best_index(curve) >= patience)
 
     @property
     def best_step(self) -> int | None:
@@ -458,10 +458,6 @@ class _Validation:
 def _best_index(curve) -> int:
     """The first best value's index (a tie is no improvement)."""
     return int(np.argmax([v for _, v in curve]))
-
-
-def _patience_ran_out(curve, patience: int) -> bool:
-    return bool(patience and curve and len(curve) - 1 - _best_index(curve) >= patience)
 
 
 BEST_DIR = "best_checkpoints"
