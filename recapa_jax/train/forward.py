@@ -62,76 +62,82 @@ def fit_forward_head(
     """
     m = rm.as_model(model)
     names = ("feature", "prompt_pooled", "goal_pooled", "cands", "logits")
-    x = {k: jnp.asarray(scores[k]) for k in names}
+    x = [jnp.asarray(scores[k]) for k in names]
     y = jnp.asarray(labels["progress"], jnp.float32)
     fold = np.asarray(scores["episode"]) % 5
-    rows_of = {
-        n: jnp.asarray(np.nonzero(f)[0]) for n, f in (("train", fold < 3), ("val", fold == 3))
-    }
-    tx = optax.adam(learning_rate)
+    train_rows, val_rows = (jnp.asarray(np.nonzero(f)[0]) for f in (fold < 3, fold == 3))
 
     def with_head(sub):
         return {**params, "params": {**params["params"], "forward_head": sub}}
 
     def logits_of(sub, rows):
-        s = {k: v[rows] for k, v in x.items()}
-        return rm.forward_logits(with_head(sub), m, *(s[k] for k in names))
+        return rm.forward_logits(with_head(sub), m, *(v[rows] for v in x))
 
     def loss(sub, rows):
         return optax.sigmoid_binary_cross_entropy(logits_of(sub, rows), y[rows]).mean()
+
+    head = params["params"]["forward_head"]
+    best, curve = _fit(loss, head, train_rows, val_rows, steps, learning_rate, batch_size, seed)
+    prob = np.asarray(jax.nn.sigmoid(jax.jit(logits_of)(best, jnp.arange(y.shape[0]))))
+    report = _report(prob, scores, labels, fold == 4, curve)
+    return with_head(best), report, _held_out_states(prob, scores, labels, fold >= 3)
+
+
+def _fit(loss, sub, train_rows, val_rows, steps, learning_rate, batch_size, seed):
+    """Adam on ``loss(sub, rows)`` over random batches of ``train_rows`` -> (the ``sub`` of
+    the lowest ``val_rows`` loss, checked every :data:`EVAL_EVERY` steps, the curve)."""
+    tx = optax.adam(learning_rate)
 
     @jax.jit
     def segment(sub, opt, key):  # EVAL_EVERY Adam steps, then the validation loss
         def step(carry, k):
             sub, opt = carry
-            train = rows_of["train"]
-            rows = train[jax.random.randint(k, (batch_size,), 0, train.shape[0])]
+            rows = train_rows[jax.random.randint(k, (batch_size,), 0, train_rows.shape[0])]
             value, grad = jax.value_and_grad(loss)(sub, rows)
             upd, opt = tx.update(grad, opt, sub)
             return (optax.apply_updates(sub, upd), opt), value
 
         (sub, opt), curve = jax.lax.scan(step, (sub, opt), jax.random.split(key, EVAL_EVERY))
-        return sub, opt, curve.mean(), loss(sub, rows_of["val"])
+        return sub, opt, curve.mean(), loss(sub, val_rows)
 
-    sub = params["params"]["forward_head"]
     opt, key = tx.init(sub), jax.random.PRNGKey(seed)
-    best, best_val, curve = sub, float(loss(sub, rows_of["val"])), []
+    best, best_val, curve = sub, float(loss(sub, val_rows)), []
     for _ in range(-(-steps // EVAL_EVERY)):
         key, k = jax.random.split(key)
         sub, opt, train_loss, val = segment(sub, opt, k)
         curve.append((float(train_loss), float(val)))
         if float(val) < best_val:
             best, best_val = sub, float(val)
-    prob = np.asarray(jax.nn.sigmoid(jax.jit(logits_of)(best, jnp.arange(y.shape[0]))))
-    report = _report(prob, scores, labels, fold == 4, curve)
-    held = fold >= 3
-    states = {
-        "sim": prob.mean(-1)[held],  # rm.forward_progress
-        "traj": np.zeros_like(prob.mean(-1)[held]),
+    return best, curve
+
+
+def _held_out_states(prob, scores, labels, held) -> dict:
+    """The ``held`` rows as the action tier scores them (``sim``: rm.forward_progress)."""
+    sim = prob.mean(-1)[held]
+    return {
+        "sim": sim,
+        "traj": np.zeros_like(sim),
         **{k: np.asarray(scores[k])[held] for k in ("cands", "logits", "p_top1")},
         "acceptable": np.asarray(labels["acceptable"], bool)[held],
     }
-    return with_head(best), report, states
 
 
-def _report(prob, scores, labels, held, curve) -> dict:
-    """The probe of a fitted head on the ``held`` (test) rows (see the module docstring);
+def _report(prob, scores, labels, h, curve) -> dict:
+    """The probe of a fitted head on the ``h`` (held-out test) rows (module docstring);
     ``curve``: (training loss, validation loss) per validation."""
     y = np.asarray(labels["progress"], np.float64)
     ok = np.asarray(labels["acceptable"], bool)
-    eps = 1e-6
 
     def bce(p, t):
         if not t.size:
             return None
-        p = np.clip(p, eps, 1 - eps)
+        p = np.clip(p, 1e-6, 1 - 1e-6)
         return float(-(t * np.log(p) + (1 - t) * np.log(1 - p)).mean())
 
-    base = y[~held].mean(axis=(0, 1))  # [H] the other rows' rate per horizon
+    base = y[~h].mean(axis=(0, 1))  # [H] the other rows' rate per horizon
     fwd = prob.mean(-1)  # [M, K] the action tier's forward score
     logits = np.asarray(scores["logits"])
     wrong = ~ok[:, 0]
-    h = held
     pick = fwd.argmax(-1)
 
     def rate(x):  # None on an empty test split (a tiny run)
