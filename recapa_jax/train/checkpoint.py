@@ -28,7 +28,7 @@ from recapa_jax.train.state import TrainState
 FORMAT_VERSION = 1
 ITEMS = ("state", "meta")
 CORRUPT_PREFIX, STRAY_PREFIX = ".corrupt-", ".stray-"
-FINALIZED_MARKER = "commit_success.txt"  # orbax's, in finished step folders: a step has it
+FINALIZED_MARKER = ocp.path.atomicity.COMMIT_SUCCESS_FILE  # in finished step folders
 _COMMIT_FILE = ocp.path.atomicity.CommitFileTemporaryPath
 _STEPS = ocp.step.standard_name_format(temporary_path_cls=_COMMIT_FILE)
 
@@ -61,7 +61,7 @@ def content_fingerprint(tree) -> str:
 def entry_kind(directory: str, name: str) -> str:
     """``"step"``, ``"skip"`` (unfinished save, hidden name) or why it is not a step."""
     path = os.path.join(directory, name)
-    if name.startswith(".") or ".orbax-checkpoint-tmp" in name:
+    if name.startswith(".") or ocp.path.atomicity.TMP_DIR_SUFFIX in name:
         return "skip"
     if not os.path.isdir(path):
         return "not a folder"
@@ -129,7 +129,7 @@ class Checkpointer:
 
     def __init__(self, directory, config_dict, every=0, keep=3, *, create=True):
         self.directory = os.path.abspath(directory)
-        self.config_dict, self.every = config_dict, every
+        self.config_dict = config_dict
         if stray := inspect_checkpoints(self.directory).stray:
             listed = ", ".join(f"{n} ({entry_kind(self.directory, n)})" for n in stray[:5])
             more = f" and {len(stray) - 5} more" if len(stray) > 5 else ""
@@ -141,9 +141,6 @@ class Checkpointer:
         )
         with _disk_faults(self.directory, "creating the checkpoints folder"):
             self.manager = ocp.CheckpointManager(self.directory, options=options, item_names=ITEMS)
-
-    def should_save(self, step: int) -> bool:
-        return self.manager.should_save(step)
 
     def save(self, step: int, state: TrainState, extra: dict | None = None) -> None:
         tree = state.as_dict()
@@ -163,9 +160,6 @@ class Checkpointer:
     def close(self) -> None:
         self.wait()
         self.manager.close()
-
-    def latest_step(self) -> int | None:
-        return self.manager.latest_step()
 
     def all_steps(self) -> list[int]:
         return sorted(self.manager.all_steps())

@@ -271,7 +271,7 @@ def train(
                     val.measure(done, state.params, logger)
                     converged = val.converged
                 preempted = _stop_requested(caught, done, tc.log_every)
-                if ckpt is not None and (preempted or converged or ckpt.should_save(done)):
+                if ckpt is not None and (preempted or converged or ckpt.manager.should_save(done)):
                     _save(ckpt, val, logger, done, state, ph.index)
                     last_saved = done
                 if preempted or converged:

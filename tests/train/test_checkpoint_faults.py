@@ -66,7 +66,7 @@ def test_corrupt_latest_checkpoint_falls_back_to_the_newest_intact_one(run_copy)
     cfg = default_cfg()
     _truncate_arrays(run_copy, LAST)
     ckpt = Checkpointer(os.path.join(run_copy, "checkpoints"), cfg.to_dict(), create=False)
-    assert ckpt.latest_step() == LAST  # finalised: only reading its arrays finds the fault
+    assert ckpt.manager.latest_step() == LAST  # finalised: only reading its arrays finds the fault
     ckpt.close()
     # the structure of step 500 is complete, so it is what a folder check reports
     assert inspect_checkpoints(os.path.join(run_copy, "checkpoints")).latest_step == LAST
@@ -134,7 +134,7 @@ def test_stray_entries_under_checkpoints_are_ignored(run_copy):
     assert "123 (not a folder)" in msg and "notes (not a step number)" in msg
     assert "9999 (a numeric folder without orbax's commit_success.txt)" in msg
     assert "orbax-checkpoint-tmp" not in msg
-    assert ckpt.latest_step() == LAST and ckpt.all_steps() == [OLDEST, OLDER, LAST]
+    assert ckpt.manager.latest_step() == LAST and ckpt.all_steps() == [OLDEST, OLDER, LAST]
     ckpt.close()
     assert inspect_checkpoints(ckpt_dir).stray == ("123", "9999", "notes")
     with pytest.warns(E.RunWarning, match="not checkpoints"):
@@ -153,7 +153,9 @@ def test_saving_over_a_stray_folder_and_onto_a_full_disk(run_copy, monkeypatch, 
     with pytest.warns(E.RunWarning, match="moved .*550 .not a checkpoint"):
         ckpt.save(550, state)
     ckpt.wait()
-    assert ckpt.latest_step() == 550 and ckpt.restore(550, state)[1]["step"] == 550  # intact
+    assert (
+        ckpt.manager.latest_step() == 550 and ckpt.restore(550, state)[1]["step"] == 550
+    )  # intact
     assert [n for n in os.listdir(ckpt_dir) if n.startswith(".stray-550-")]
 
     def full_disk(*a, **k):  # TensorStore's way of saying it: an errno inside a message
