@@ -25,8 +25,7 @@ class NonFiniteLossError(FloatingPointError):
 
 def check_finite(step: int, metrics: dict) -> None:
     """Raise on the first non-finite value, naming a loss term before the total."""
-    names = sorted(metrics, key=lambda k: (k == "loss", k))
-    for name in names:
+    for name in sorted(metrics, key=lambda k: (k == "loss", k)):
         value = float(metrics[name])
         if not math.isfinite(value):
             raise NonFiniteLossError(step, name, value)
