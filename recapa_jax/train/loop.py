@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import math
 import os
 import signal
@@ -511,13 +512,9 @@ def load_checkpoint(
     if not os.path.isdir(directory):
         raise CheckpointError(f"no checkpoint under {os.path.abspath(directory)}")
     ckpt = Checkpointer(directory, cfg.to_dict(), 0, tc.keep, create=False)
-    cache = {}
-
-    def make_target(s: int) -> TrainState:  # params built only once a config matched
-        if "params" not in cache:
-            cache["keys"] = keys = run_keys(tc.seed)
-            cache["params"] = _initial_params(model, keys, mesh)
-        return _target_state(tc, build_phases(tc), cache["params"], cache["keys"], s, mesh)
+    keys = run_keys(tc.seed)
+    params = functools.cache(lambda: _initial_params(model, keys, mesh))  # once a config matched
+    make_target = lambda s: _target_state(tc, build_phases(tc), params(), keys, s, mesh)
 
     try:
         if step is None:
@@ -542,7 +539,7 @@ def load_checkpoint(
             raise CheckpointError(f"no best validated params of step {step} under {best_dir}")
         best_ckpt = Checkpointer(best_dir, cfg.to_dict(), 0, create=False)
         try:
-            kept, _ = best_ckpt.restore(step, _best_state(cache["params"], 0, mesh))
+            kept, _ = best_ckpt.restore(step, _best_state(params(), 0, mesh))
         finally:
             best_ckpt.close()
         state = state.replace(params=kept.params)
