@@ -95,17 +95,14 @@ class MetricLogger:
 
     def validation(self, step: int, value: float) -> None:
         """A validation's value (``step``: steps done): TensorBoard ``val/bc_acc``, the bar."""
-        self.scalar("val/bc_acc", value, step)
+        if self.writer is not None:
+            self.writer.add_scalar("val/bc_acc", value, step)
         if self.bar is not None:
             self._show({"val": value})
 
     def _show(self, values: dict) -> None:
         self._shown.update(values)
         self.bar.set_postfix({k: f"{v:.3f}" for k, v in self._shown.items()})
-
-    def scalar(self, name: str, value: float, step: int) -> None:
-        if self.writer is not None:
-            self.writer.add_scalar(name, value, step)
 
     def close(self) -> None:
         if self.writer is not None:
