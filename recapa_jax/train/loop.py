@@ -473,8 +473,7 @@ def _best_state(params, step: int, mesh) -> TrainState:
 
 
 def _fresh_state(params, opt, train_key, step: int, mesh) -> TrainState:
-    rep = replicated(mesh)
-    opt_state = jax.jit(opt.init, out_shardings=rep)(params)
+    opt_state = jax.jit(opt.init, out_shardings=replicated(mesh))(params)
     return TrainState(
         step=replicate(np.int32(step), mesh),
         params=params,
