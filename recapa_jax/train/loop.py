@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import math
 import os
 import signal
@@ -252,14 +253,9 @@ def train(
         warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
         # none when resumed after patience ran out
         for ph in [] if converged else [ph for ph in phases if ph.end > start]:
-            opt = make_optimizer(tc, ph.steps, stage_frozen(ph.stage, ph.frozen, params), params)
-            if state is None or start <= ph.start:
-                base = params if state is None else state.params
-                state = _fresh_state(base, opt, keys["train"], ph.start, mesh)
-            train_fn = make_train_step(model, cfg.loss, opt, ph.stage, mesh)
-            sample_fn = _sample_fn(cfg, ph, neg_fn, keys, mesh, packing)
-            sample_c, train_c = _compile(sample_fn, train_fn, episodes_dev, state)
-            barrier(f"recapa_train_phase_{ph.index}_compiled_{start}")
+            fns = (model, neg_fn, keys, mesh, packing, episodes_dev)
+            state, sample_c, train_c, counts = _start_phase(cfg, ph, params, state, start, *fns)
+            trace_counts.update(counts)
             schedule = lr_schedule(tc, ph.steps)
             for s in range(max(start, ph.start), ph.end):
                 if stop_after is not None and s >= stop_after:
@@ -276,13 +272,11 @@ def train(
                     val.measure(done, state.params, logger)
                     converged = val.converged
                 preempted = _stop_requested(caught, done, tc.log_every)
-                if ckpt is not None and (preempted or converged or ckpt.should_save(done)):
+                if ckpt is not None and (preempted or converged or ckpt.manager.should_save(done)):
                     _save(ckpt, val, logger, done, state, ph.index)
                     last_saved = done
                 if preempted or converged:
                     break
-            trace_counts[f"phase {ph.index} train"] = train_fn.trace_count()
-            trace_counts[f"phase {ph.index} sample"] = sample_fn.trace_count()
             if stopped or preempted or converged:
                 break
     logger.flush()
@@ -290,9 +284,8 @@ def train(
     final = _host_step(state)
     if ckpt is not None and not stopped and final != last_saved:
         _save(ckpt, val, logger, final, state, phases[-1].index)
-    for closing in (ckpt, val, logger):
-        if closing is not None:
-            closing.close()
+    for closing in filter(None, (ckpt, val, logger)):
+        closing.close()
     if preempted:
         _stop_for_signal(caught, done, phases[-1].end, ckpt)
     progress = _progress(final, episodes, cfg, curve, val, converged)
@@ -352,10 +345,18 @@ def _resume(workdir, cfg: TrainingConfig, phases, params, keys, mesh):
     return ckpt, found.step, found.state, curve
 
 
-def _sample_fn(cfg: TrainingConfig, ph: Phase, neg_fn, keys, mesh, packing):
-    """The phase's batch sampler (stage 2 of an episode memory samples packed rows)."""
+def _start_phase(cfg, ph: Phase, params, state, start, model, neg_fn, keys, mesh, packing, eps):
+    """The phase's state (a fresh optimiser state at its start), its sample and train
+    functions compiled ahead (one trace each; stage 2 of an episode memory samples packed
+    rows) and their trace counts; then the processes line up, so that the first
+    cross-process collective does not wait on a slower compile."""
     tc = cfg.train
-    return make_sample_fn(
+    opt = make_optimizer(tc, ph.steps, stage_frozen(ph.stage, ph.frozen, params), params)
+    if state is None or start <= ph.start:
+        base = params if state is None else state.params
+        state = _fresh_state(base, opt, keys["train"], ph.start, mesh)
+    train_fn = make_train_step(model, cfg.loss, opt, ph.stage, mesh)
+    sample_fn = make_sample_fn(
         cfg.model,
         tc.batch_size,
         tc.num_negatives,
@@ -367,13 +368,12 @@ def _sample_fn(cfg: TrainingConfig, ph: Phase, neg_fn, keys, mesh, packing):
         packing=packing if ph.stage == 2 else None,
         sequence_rows=tc.sequence_rows,
     )
-
-
-def _compile(sample_fn, train_fn, episodes_dev, state):
-    """Both step functions compiled ahead (one trace each): the caller then lines the
-    processes up, so the first cross-process collective does not wait on a slower compile."""
-    sample_low = sample_fn.lower(episodes_dev, state.step)
-    return sample_low.compile(), train_fn.lower(state, sample_low.out_info).compile()
+    sample_low = sample_fn.lower(eps, state.step)
+    sample_c, train_c = sample_low.compile(), train_fn.lower(state, sample_low.out_info).compile()
+    name = f"phase {ph.index}"
+    counts = {f"{name} train": train_fn.trace_count(), f"{name} sample": sample_fn.trace_count()}
+    barrier(f"recapa_train_phase_{ph.index}_compiled_{start}")
+    return state, sample_c, train_c, counts
 
 
 def _host_step(state: TrainState) -> int:
@@ -431,7 +431,8 @@ class _Validation:
 
     @property
     def converged(self) -> bool:
-        return _patience_ran_out(self.curve, self.patience)
+        curve, patience = self.curve, self.patience
+        return bool(patience and curve and len(curve) - 1 - _best_index(curve) >= patience)
 
     @property
     def best_step(self) -> int | None:
@@ -460,10 +461,6 @@ def _best_index(curve) -> int:
     return int(np.argmax([v for _, v in curve]))
 
 
-def _patience_ran_out(curve, patience: int) -> bool:
-    return bool(patience and curve and len(curve) - 1 - _best_index(curve) >= patience)
-
-
 BEST_DIR = "best_checkpoints"
 
 
@@ -476,8 +473,7 @@ def _best_state(params, step: int, mesh) -> TrainState:
 
 
 def _fresh_state(params, opt, train_key, step: int, mesh) -> TrainState:
-    rep = replicated(mesh)
-    opt_state = jax.jit(opt.init, out_shardings=rep)(params)
+    opt_state = jax.jit(opt.init, out_shardings=replicated(mesh))(params)
     return TrainState(
         step=replicate(np.int32(step), mesh),
         params=params,
@@ -515,13 +511,9 @@ def load_checkpoint(
     if not os.path.isdir(directory):
         raise CheckpointError(f"no checkpoint under {os.path.abspath(directory)}")
     ckpt = Checkpointer(directory, cfg.to_dict(), 0, tc.keep, create=False)
-    cache = {}
-
-    def make_target(s: int) -> TrainState:  # params built only once a config matched
-        if "params" not in cache:
-            cache["keys"] = keys = run_keys(tc.seed)
-            cache["params"] = _initial_params(model, keys, mesh)
-        return _target_state(tc, build_phases(tc), cache["params"], cache["keys"], s, mesh)
+    keys = run_keys(tc.seed)
+    params = functools.cache(lambda: _initial_params(model, keys, mesh))  # once a config matched
+    make_target = lambda s: _target_state(tc, build_phases(tc), params(), keys, s, mesh)
 
     try:
         if step is None:
@@ -546,7 +538,7 @@ def load_checkpoint(
             raise CheckpointError(f"no best validated params of step {step} under {best_dir}")
         best_ckpt = Checkpointer(best_dir, cfg.to_dict(), 0, create=False)
         try:
-            kept, _ = best_ckpt.restore(step, _best_state(cache["params"], 0, mesh))
+            kept, _ = best_ckpt.restore(step, _best_state(params(), 0, mesh))
         finally:
             best_ckpt.close()
         state = state.replace(params=kept.params)
