@@ -267,11 +267,6 @@ def random_policy(env) -> Policy:
     return Policy(init, act)
 
 
-def _wrong_action(env, acceptable, key):
-    p = (~acceptable).astype(jnp.float32)
-    return jax.random.choice(key, env.num_actions, p=p / p.sum()).astype(jnp.int32)
-
-
 def label_decisions(extras, acceptable):
     """A policy's ``extras`` with the oracle's verdict (``acceptable`` [A]) on its logged
     ``decision_actions`` and ``candidates``: ``decision_ok``, ``candidates_ok``."""
@@ -296,7 +291,7 @@ def _step(env, pol: Policy, view_fn, params, pert, key, k_steps, c, t):
     valid = state.done < 0.5  # the step happens: the episode has not ended
     inject = (jax.random.uniform(k_inj) < pert.inject_prob) | (t == pert.inject_step)
     inject = inject & valid
-    executed = jnp.where(inject, _wrong_action(env, acceptable, k_wrong), action)
+    executed = jnp.where(inject, uniform_among(~acceptable, k_wrong), action)
     # (the candidates cost a plan per action: computed only in a slip regime)
     candidates = jax.lax.cond(
         pert.slip_window > 0,
