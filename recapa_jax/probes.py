@@ -3,6 +3,7 @@ rank the candidates it is asked to rank?"""
 
 from __future__ import annotations
 
+import itertools
 from functools import partial
 
 import jax
@@ -123,6 +124,7 @@ def tier_probe(params, model, episodes, correction, seed: int = 0, max_prompts: 
         out.update(_paper_switch(s, correction))
     out["by_position"] = position_breakdown(s)
     out["by_expert_action"] = action_breakdown(s)
+    out["by_step"] = step_breakdown(s)
     return out
 
 
@@ -257,6 +259,19 @@ def action_breakdown(scores: dict) -> dict:
             "recall": float((top1[sel] == a).mean()),
             "most_chosen_instead": int(np.bincount(wrong).argmax()) if wrong.size else None,
         }
+    return out
+
+
+def step_breakdown(scores: dict, edges=(0, 1, 2, 3, 5, 10, 20, 40, 80)) -> dict:
+    """The policy's recall of the expert action by the step's index in its episode, in
+    buckets ``[edges[i], edges[i+1])`` (the last one open): {"lo-hi": {steps, recall}}."""
+    t, hit = np.asarray(scores["step"]), np.asarray(scores["cands"])[:, 0] == scores["expert"]
+    bounds = [*edges, np.inf]
+    out = {}
+    for lo, hi in itertools.pairwise(bounds):
+        sel = (t >= lo) & (t < hi)
+        if sel.any():
+            out[f"{lo}-{hi - 1:g}"] = {"steps": int(sel.sum()), "recall": float(hit[sel].mean())}
     return out
 
 

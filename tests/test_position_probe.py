@@ -5,7 +5,12 @@ import types
 import numpy as np
 import pytest
 
-from recapa_jax.probes import action_breakdown, first_error_steps, position_breakdown
+from recapa_jax.probes import (
+    action_breakdown,
+    first_error_steps,
+    position_breakdown,
+    step_breakdown,
+)
 
 
 def test_position_breakdown_hand_computed():
@@ -43,6 +48,20 @@ def test_action_breakdown_hand_computed():
     assert out["2"] == {"steps": 3, "recall": pytest.approx(1 / 3), "most_chosen_instead": 0}
     assert out["0"] == {"steps": 1, "recall": 1.0, "most_chosen_instead": None}
     assert out["1"]["recall"] == 0.0 and out["1"]["most_chosen_instead"] == 2
+
+
+def test_step_breakdown_hand_computed():
+    s = {
+        "step": np.array([0, 1, 1, 4, 9]),
+        "expert": np.array([1, 2, 2, 0, 0]),
+        "cands": np.array([[1], [2], [0], [0], [3]]),
+    }
+    out = step_breakdown(s, edges=(0, 1, 3))
+    assert out == {
+        "0-0": {"steps": 1, "recall": 1.0},
+        "1-2": {"steps": 2, "recall": 0.5},
+        "3-inf": {"steps": 2, "recall": 0.5},
+    }
 
 
 def test_first_error_steps_skip_injected_steps():
