@@ -91,24 +91,17 @@ def metrics_from_arrays(
     latent, strata = _latent_and_strata(latent, strata, L, E, T)
     estimator, match_on, ipcw_strata = options.resolve(set(contexts), latent is not None)
     settings = _settings(options, estimator, match_on, ipcw_strata, strata)
-    cells = None
-    if estimator == "matched":
-        cells = matching_cells(contexts, match_on, E, T, options.time_bin_width)
     prepare = dict(
         estimator=estimator,
         contexts=contexts,
         latent=latent,
         match_on=match_on,
-        ipcw=options.ipcw,
-        ipcw_strata=ipcw_strata,
-        t0_bins=options.ipcw_t0_bins,
-        time_bin_width=options.time_bin_width,
-        exclude_own_episode=options.exclude_own_episode,
-        n_neighbors=options.n_neighbors,
-        metric=options.metric,
-        max_latent_pairs=options.max_latent_pairs,
-        cells=cells,
+        ipcw_strata=ipcw_strata if options.ipcw else None,
+        options=options,
+        cells=None,
     )
+    if estimator == "matched":  # the levels share the cells
+        prepare["cells"] = matching_cells(contexts, match_on, E, T, options.time_bin_width)
     prepared = {
         name: _prepare(name, e, L, K, case_times, settings, options, prepare)
         for name, e in levels.items()

@@ -3,7 +3,12 @@
 import numpy as np
 import pytest
 
-from recapa_jax.metrics import bootstrap_weights, error_propagation, percentile_ci
+from recapa_jax.metrics import (
+    MetricsOptions,
+    bootstrap_weights,
+    error_propagation,
+    percentile_ci,
+)
 from recapa_jax.metrics.estimators.bootstrap import block_size, paired_difference_ci
 from recapa_jax.metrics.estimators.epr import estimate_rates, prepare_level
 from recapa_jax.metrics.estimators.indicators import _first_error_times, encode_context
@@ -69,14 +74,8 @@ def test_weighted_sums_equal_explicit_resample(estimator, ipcw):
             contexts=ctx,
             latent=None,
             match_on=("subgoal", "category"),
-            ipcw=ipcw,
-            ipcw_strata=("category",),
-            t0_bins=1,
-            time_bin_width=10,
-            exclude_own_episode=False,
-            n_neighbors=1,
-            metric="euclidean",
-            max_latent_pairs=10**6,
+            ipcw_strata=("category",) if ipcw else None,
+            options=MetricsOptions(ipcw_t0_bins=1, max_latent_pairs=10**6),
         )
 
     p = prep(e, L, sub, cat)

@@ -232,10 +232,9 @@ def _pooled_control_rows(e, L, f, cell, case_cell_raw, K):
     return uniq // n_cells, uniq % n_cells, cols, case_cell, n_cells, uniq
 
 
-def _latent_rates(
-    e, L, f, cell, latent, case_idx, t0_c, case_cell, K, n_neighbors, metric, max_pairs
-):
+def _latent_rates(e, L, f, cell, latent, case_idx, t0_c, case_cell, K, options):
     """Nearest-neighbour control rates within exact cells: ``r, has [n_c, K]``."""
+    n_neighbors, metric, max_pairs = options.n_neighbors, options.metric, options.max_latent_pairs
     T = e.shape[1]
     pj, pt = np.nonzero(np.arange(T)[None, :] < f[:, None])  # error-free prefix steps
     pc = cell[pj, pt]
@@ -312,14 +311,8 @@ def prepare_level(
     contexts: dict,
     latent: np.ndarray | None,
     match_on: tuple,
-    ipcw: bool,
-    ipcw_strata: tuple,
-    t0_bins: int,
-    time_bin_width: int,
-    exclude_own_episode: bool,
-    n_neighbors: int,
-    metric: str,
-    max_latent_pairs: int,
+    ipcw_strata: tuple | None,
+    options,
     first_error: np.ndarray | None = None,
     cells: np.ndarray | None = None,
 ) -> PreparedLevel:
@@ -330,8 +323,9 @@ def prepare_level(
       t0: ``[E]`` case times (``-1`` = no case; ``e[i, t0_i]`` must be 1).
       contexts: name -> ``[E]`` or ``[E, T]`` int codes for the given keys of
         :data:`CONTEXT_KEYS`; latent: ``[E, T, D]`` or None.
-      t0_bins: quantile bins of ``t0`` for the ``"t0"`` IPCW stratum key; the other
-        keywords are the :class:`~recapa_jax.metrics.MetricsOptions` fields.
+      ipcw_strata: the resolved IPCW strata keys (None = IPCW off).
+      options: a :class:`~recapa_jax.metrics.MetricsOptions` (its matching, latent and
+        ``ipcw_t0_bins`` settings).
       first_error: ``[E]`` first-error times defining the error-free prefixes of the
         controls (default: ``t0``; differs when cases are given, e.g. injected errors).
       cells: precomputed :func:`matching_cells` (levels share them).
@@ -345,23 +339,21 @@ def prepare_level(
     obs, y = _case_basic(e, L, t0_c, case_idx, K)
     info: dict = {"n_control_steps": int(np.minimum(f, L).sum())}
     stratum, stratum_coarse = _ipcw_strata(
-        contexts, ipcw_strata if ipcw else None, case_idx, t0_c, t0_bins
+        contexts, ipcw_strata, case_idx, t0_c, options.ipcw_t0_bins
     )
     info["n_strata"] = stratum_coarse.size
     if estimator == "matched":
-        cell = (
-            cells if cells is not None else matching_cells(contexts, match_on, E, T, time_bin_width)
-        )
+        if cells is None:
+            cells = matching_cells(contexts, match_on, E, T, options.time_bin_width)
+        cell = cells
         case_cell = cell[case_idx, t0_c] if n_c else np.zeros(n_c, dtype=np.int64)
         if "latent" in match_on:
             info["n_cells"] = int(np.unique(case_cell).size)
-            latent_args = (latent, case_idx, t0_c, case_cell, K, n_neighbors, metric)
-            r, has = _latent_rates(e, L, f, cell, *latent_args, max_latent_pairs)
+            r, has = _latent_rates(e, L, f, cell, latent, case_idx, t0_c, case_cell, K, options)
             ctrl = _fixed_controls(case_cell, obs, y, has, r, K)
         else:
-            ctrl = _matched_controls(
-                e, L, f, cell, case_idx, case_cell, obs, y, K, exclude_own_episode
-            )
+            excl = options.exclude_own_episode
+            ctrl = _matched_controls(e, L, f, cell, case_idx, case_cell, obs, y, K, excl)
             info["n_cells"] = ctrl.n_cells
     else:  # one row per episode, in order
         rows = _run_controls(e, L, np.arange(E), np.zeros(E, np.int64), f, K)
