@@ -538,10 +538,44 @@ def estimate_rates(prep: PreparedLevel, W: np.ndarray, counts: bool = True) -> d
     """
     K = prep.K
     dtype = np.float64 if W.dtype == np.float64 else np.float32
-    r = W.shape[0]
     case = _grouped_sums(W, prep.case_episode, prep.group_bounds, prep.cols("case", dtype))
-    M_G = case[:, :, 1 : 1 + K]
-    Y_G = case[:, :, 1 + K : 1 + 2 * K]
+    out, omega_s = _ipcw_rates(prep, case)
+    omega_G = omega_s[:, prep.group_stratum, :]  # [r, G, K]
+    # control rows summed per cell (simple: one cell of every episode; fixed: no rows)
+    ctrl = _grouped_sums(W, prep.ctrl_episode, prep.ctrl_bounds, prep.cols("ctrl", dtype))
+    M_G, Y_G = case[:, :, 1 : 1 + K], case[:, :, 1 + K : 1 + 2 * K]
+    if prep.mode == "simple":
+        p = _div(ctrl[:, 0, K:], ctrl[:, 0, :K])
+        case_m, n_epr, n_ctrl = out["q"], out["n_case"], ctrl[:, 0, :K]
+    elif prep.mode == "pooled":
+        C_cell = ctrl[:, :, :K]
+        R_G = _div(ctrl[:, :, K:], C_cell)[:, prep.group_cell, :]  # [r, G, K]
+        defined = np.isfinite(R_G) & (omega_G > 0)
+        wM = np.where(defined, omega_G * M_G, 0.0)
+        den_m = wM.sum(1)
+        case_m = _div(np.where(defined, omega_G * Y_G, 0.0).sum(1), den_m)
+        p = _div(np.where(defined, wM * np.nan_to_num(R_G), 0.0).sum(1), den_m)
+        n_epr = np.where(defined, M_G, 0.0).sum(1)
+        if counts:  # control steps of the cells that serve at least one case, each once
+            used = np.zeros(C_cell.shape)
+            np.add.at(used, (slice(None), prep.group_cell), defined.astype(np.float64))
+            n_ctrl = (C_cell * (used > 0)).sum(1)
+        else:
+            n_ctrl = np.full(n_epr.shape, np.nan)
+    else:  # fixed control rates: case columns obs*m, y*m, obs*m*r
+        A_G, B_G, D_G = (case[:, :, 1 + j * K : 1 + (j + 1) * K] for j in (2, 3, 4))
+        den_m = (omega_G * A_G).sum(1)
+        case_m = _div((omega_G * B_G).sum(1), den_m)
+        p = _div((omega_G * D_G).sum(1), den_m)
+        n_epr = n_ctrl = A_G.sum(1)
+    out.update(p_ctrl=p, epr=case_m - p, q_matched=case_m, n_epr=n_epr, n_ctrl=n_ctrl)
+    return out
+
+
+def _ipcw_rates(prep: PreparedLevel, case: np.ndarray) -> tuple[dict, np.ndarray]:
+    """The IPCW case probability of grouped case sums ``case [r, G, C]``: ``({q,
+    n_case, n_case_errors, ipcw_coverage}: [r, K] each, stratum weights [r, S, K])``."""
+    K, r = prep.K, case.shape[0]
     if case.shape[1]:  # the groups' sums per stratum
         per_s = np.add.reduceat(case, prep.stratum_starts, axis=1)
     else:
@@ -556,57 +590,12 @@ def estimate_rates(prep: PreparedLevel, W: np.ndarray, counts: bool = True) -> d
     scale = _div(np.broadcast_to(N_c[:, :, None], N_cov.shape), N_cov)
     scale_s = np.nan_to_num(scale)[:, prep.stratum_coarse, :]
     omega_s = np.where(ok_s, N_s[:, :, None] / np.where(ok_s, M_s, 1.0), 0.0) * scale_s
-    den = (omega_s * M_s).sum(1)
-    q = _div((omega_s * Y_s).sum(1), den)
     n_tot = N_s.sum(1)[:, None]
     coverage = _div((N_c[:, :, None] * (N_cov > 0)).sum(1), np.broadcast_to(n_tot, (r, K)))
-    n_case = M_s.sum(1)
-    n_case_errors = Y_s.sum(1)
-    omega_G = omega_s[:, prep.group_stratum, :]  # [r, G, K]
-    # control rows summed per cell (simple: one cell of every episode; fixed: no rows)
-    ctrl = _grouped_sums(W, prep.ctrl_episode, prep.ctrl_bounds, prep.cols("ctrl", dtype))
-    if prep.mode == "simple":
-        C = ctrl[:, 0, :K]
-        p = _div(ctrl[:, 0, K:], C)
-        epr = q - p
-        case_m = q
-        n_epr = n_case
-        n_ctrl = C
-    elif prep.mode == "pooled":
-        C_cell = ctrl[:, :, :K]
-        R_cell = _div(ctrl[:, :, K:], C_cell)  # [r, n_cells, K]
-        R_G = R_cell[:, prep.group_cell, :]
-        defined = np.isfinite(R_G) & (omega_G > 0)
-        wM = np.where(defined, omega_G * M_G, 0.0)
-        den_m = wM.sum(1)
-        case_m = _div(np.where(defined, omega_G * Y_G, 0.0).sum(1), den_m)
-        p = _div(np.where(defined, wM * np.nan_to_num(R_G), 0.0).sum(1), den_m)
-        epr = case_m - p
-        n_epr = np.where(defined, M_G, 0.0).sum(1)
-        if counts:  # control steps of the cells that serve at least one case, each once
-            used = np.zeros(C_cell.shape)
-            np.add.at(used, (slice(None), prep.group_cell), defined.astype(np.float64))
-            n_ctrl = (C_cell * (used > 0)).sum(1)
-        else:
-            n_ctrl = np.full((r, K), np.nan)
-    else:  # fixed control rates
-        A_G = case[:, :, 1 + 2 * K : 1 + 3 * K]
-        B_G = case[:, :, 1 + 3 * K : 1 + 4 * K]
-        D_G = case[:, :, 1 + 4 * K : 1 + 5 * K]
-        den_m = (omega_G * A_G).sum(1)
-        case_m = _div((omega_G * B_G).sum(1), den_m)
-        p = _div((omega_G * D_G).sum(1), den_m)
-        epr = case_m - p
-        n_epr = A_G.sum(1)
-        n_ctrl = n_epr
-    return {
-        "q": q,
-        "p_ctrl": p,
-        "epr": epr,
-        "q_matched": case_m,
-        "n_case": n_case,
-        "n_case_errors": n_case_errors,
-        "n_epr": n_epr,
-        "n_ctrl": n_ctrl,
+    out = {
+        "q": _div((omega_s * Y_s).sum(1), (omega_s * M_s).sum(1)),
+        "n_case": M_s.sum(1),
+        "n_case_errors": Y_s.sum(1),
         "ipcw_coverage": coverage,
     }
+    return out, omega_s
