@@ -422,39 +422,36 @@ def metrics_over_seeds(
             raise ValueError(f"runs[{i}] has unknown keys {bad}; expected some of {_RUN_KEYS}")
         if "errors" not in r or "lengths" not in r:
             raise ValueError(f"runs[{i}] needs 'errors' and 'lengths'")
-    levels = list(runs[0]["errors"])
-    keys = {k for k in runs[0] if k not in ("errors", "lengths")}
+    levels, keys = list(runs[0]["errors"]), set(runs[0]) - {"errors", "lengths"}
     for i, r in enumerate(runs):
         if list(r["errors"]) != levels:
             raise ValueError(f"runs[{i}] has levels {list(r['errors'])}; runs[0] has {levels}")
-        if {k for k in r if k not in ("errors", "lengths")} != keys:
+        if set(r) - {"errors", "lengths"} != keys:
             raise ValueError(
-                f"runs[{i}] gives context {sorted(k for k in r if k not in ('errors', 'lengths'))}"
+                f"runs[{i}] gives context {sorted(set(r) - {'errors', 'lengths'})}"
                 f"; runs[0] gives {sorted(keys)}"
             )
     T = max(np.asarray(r["errors"][lvl]).shape[1] for r in runs for lvl in levels)
-    errors = {
-        lvl: np.concatenate([_pad(np.asarray(r["errors"][lvl]), T, 0) for r in runs])
-        for lvl in levels
-    }
-    lengths = np.concatenate([np.asarray(r["lengths"]) for r in runs])
+
+    def pooled(get, fill=None):
+        """The runs' arrays concatenated, per-step ones (``fill``) padded to ``T``."""
+        arrs = [np.asarray(get(r)) for r in runs]
+        if fill is not None:
+            arrs = [_pad(a, T, fill(a)) if a.ndim >= 2 else a for a in arrs]
+        return np.concatenate(arrs)
+
+    errors = {lvl: pooled(lambda r, lvl=lvl: r["errors"][lvl], lambda a: 0) for lvl in levels}
+    lengths = pooled(lambda r: r["lengths"])
     n_per = [int(np.asarray(r["lengths"]).shape[0]) for r in runs]
-    data: dict = {}
-    for key in ("horizon", "category"):
-        if key in keys:
-            data[key] = np.concatenate([np.asarray(r[key]) for r in runs])
-    if "subgoal" in keys:
-        subs = [np.asarray(r["subgoal"]) for r in runs]
-        data["subgoal"] = np.concatenate(
-            [_pad(s, T, s.min(initial=0)) if s.ndim == 2 else s for s in subs]
-        )
-    if "latent" in keys:
-        data["latent"] = np.concatenate([_pad(np.asarray(r["latent"]), T, 0.0) for r in runs])
+    fills = {"subgoal": lambda a: a.min(initial=0), "latent": lambda a: 0.0}
+    data: dict = {
+        key: pooled(lambda r, key=key: r[key], fills.get(key))
+        for key in ("horizon", "category", "subgoal", "latent")
+        if key in keys
+    }
     if "case_times" in keys:
-        ct_levels = list(runs[0]["case_times"])
         data["case_times"] = {
-            lvl: np.concatenate([np.asarray(r["case_times"][lvl]) for r in runs])
-            for lvl in ct_levels
+            lvl: pooled(lambda r, lvl=lvl: r["case_times"][lvl]) for lvl in runs[0]["case_times"]
         }
     strata = np.repeat(np.arange(len(runs)), n_per) if stratify else None
     res = metrics_from_arrays(errors, lengths, strata=strata, options=options, label=label, **data)
