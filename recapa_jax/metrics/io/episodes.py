@@ -27,6 +27,7 @@ episode starting elsewhere is reported as an id that changed mid-episode.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -109,15 +110,14 @@ class EpisodeTable:
     def subset(self, idx) -> EpisodeTable:
         """Episodes ``idx`` (indices or a boolean ``[E]`` mask), same padding."""
         idx = np.asarray(idx)
-        if idx.dtype == bool:
-            idx = np.flatnonzero(idx)
-        return EpisodeTable(
+        idx = np.flatnonzero(idx) if idx.dtype == bool else idx
+        return dataclasses.replace(
+            self,
             episode_ids=self.episode_ids[idx],
             lengths=self.lengths[idx],
             errors={k: v[idx] for k, v in self.errors.items()},
             context={k: v[idx] for k, v in self.context.items()},
             injected=None if self.injected is None else self.injected[idx],
-            source=self.source,
             notes=list(self.notes),
         )
 
@@ -157,12 +157,9 @@ def _text(arr: np.ndarray) -> np.ndarray:
 
 def _typed_key(v):
     """Hashable key that keeps a JSON value's type: ``1`` and ``"1"`` differ, ``1 == 1.0``."""
-    if isinstance(v, bool):
-        return ("bool", v)
-    if isinstance(v, (int, float)):
-        return ("number", v)
-    if isinstance(v, str):
-        return ("string", v)
+    for kind, types in (("bool", bool), ("number", (int, float)), ("string", str)):
+        if isinstance(v, types):
+            return (kind, v)
     if v is None:
         return ("null", None)
     try:

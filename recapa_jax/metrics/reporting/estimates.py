@@ -90,8 +90,9 @@ class Estimate:
         return f"{self.value:.3f} [ci n/a]"
 
 
-def _keyed(d: dict) -> dict:
-    return {str(k): v.to_dict() for k, v in d.items()}
+def _keyed(d: dict | Estimate) -> dict:
+    """An :class:`Estimate`, or ``{k: Estimate}`` keyed by ``str(k)``, as JSON."""
+    return d.to_dict() if isinstance(d, Estimate) else {str(k): v.to_dict() for k, v in d.items()}
 
 
 @dataclass
@@ -125,19 +126,14 @@ class LevelResult:
         return sorted(self.epr)
 
     def to_dict(self) -> dict:
+        numbers = ("epr", "pac_ratio", "auc_epr", "auc_pac", "pac_slope", "epr_slope")
+        numbers += ("case_rate", "control_rate")
         return {
             "format": FORMAT,
             "level": self.level,
             "n_episodes": int(self.n_episodes),
             "n_cases": int(self.n_cases),
-            "epr": _keyed(self.epr),
-            "pac_ratio": _keyed(self.pac_ratio),
-            "auc_epr": _keyed(self.auc_epr),
-            "auc_pac": _keyed(self.auc_pac),
-            "pac_slope": self.pac_slope.to_dict(),
-            "epr_slope": self.epr_slope.to_dict(),
-            "case_rate": _keyed(self.case_rate),
-            "control_rate": _keyed(self.control_rate),
+            **{name: _keyed(getattr(self, name)) for name in numbers},
             "settings": self.settings,
             "censoring": self.censoring.to_dict(),
             "diagnostics": {

@@ -115,18 +115,14 @@ def group_metrics(
             raise OptionError(f"bins need numeric values; '{by}' holds {np.asarray(vals).dtype}")
         labels, order_key = _bin_labels(vals, bins)
     else:
-        labels = np.asarray(vals)
-        order_key = labels
-    groups = {}
-    notes = []
-    seen = {}
+        labels = order_key = np.asarray(vals)
+    groups, notes, seen = {}, [], {}
     for lab, key in zip(labels.tolist(), np.asarray(order_key).tolist(), strict=True):
         seen.setdefault(lab, key)
-    for lab in sorted(seen, key=lambda x: seen[x]):
+    for lab in sorted(seen, key=seen.get):
         idx = np.flatnonzero(labels == lab)
         if idx.size < min_episodes:
             notes.append(f"group {lab!r} skipped: {idx.size} episodes < min_episodes")
             continue
-        sub = table.subset(idx)
-        groups[lab] = metrics_from_steps(sub, levels=levels, label=str(lab), **kwargs)
+        groups[lab] = metrics_from_steps(table.subset(idx), levels=levels, label=str(lab), **kwargs)
     return GroupedResult(by=by, groups=groups, notes=notes)
