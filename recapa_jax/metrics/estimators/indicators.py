@@ -122,6 +122,25 @@ def as_error_matrix(
     """
     arr = _as_2d(errors, name)
     E, T = arr.shape
+    L = _valid_lengths(lengths, mask, E, T, name)
+    valid = np.arange(T)[None, :] < L[:, None]
+    if arr.dtype == bool:
+        return arr & valid, L
+    if not np.issubdtype(arr.dtype, np.number):
+        raise ValueError(f"{name} must be numeric or boolean 0/1; got dtype {arr.dtype}")
+    vals = np.where(valid, arr, 0)
+    bad = valid & ~((vals == 0) | (vals == 1))
+    if bad.any():
+        i, t = (int(v[0]) for v in np.nonzero(bad))
+        raise ValueError(
+            f"{name}[{i}, {t}] = {arr[i, t].item()!r} is not binary; "
+            "error indicators must be 0 or 1"
+        )
+    return vals.astype(bool), L
+
+
+def _valid_lengths(lengths, mask, E: int, T: int, name: str) -> np.ndarray:
+    """``[E]`` int64 valid steps per episode from ``lengths`` or a prefix ``mask``."""
     if lengths is not None and mask is not None:
         raise ValueError("give lengths= or mask=, not both")
     if mask is not None:
@@ -133,47 +152,29 @@ def as_error_matrix(
                 raise ValueError("mask must be boolean (or 0/1)")
             m = m.astype(bool)
         L = m.sum(axis=1).astype(np.int64)
-        prefix = np.arange(T)[None, :] < L[:, None]
-        bad = np.flatnonzero((prefix != m).any(axis=1))
+        bad = np.flatnonzero(((np.arange(T)[None, :] < L[:, None]) != m).any(axis=1))
         if bad.size:
             i = int(bad[0])
             raise ValueError(
                 f"mask row {i} is not a prefix (valid steps must be 0..L-1 with no holes): "
                 f"{m[i].astype(int).tolist()[:20]}"
             )
-    elif lengths is not None:
-        L = np.asarray(lengths)
-        if L.shape != (E,):
-            raise ValueError(f"lengths has shape {L.shape}; expected ({E},), one per episode")
-        integral = np.issubdtype(L.dtype, np.integer) or (
-            np.issubdtype(L.dtype, np.floating) and np.all(np.isfinite(L) & (L == np.round(L)))
-        )
-        if not integral:
-            raise ValueError(f"lengths must be integers; got dtype {L.dtype}")
-        L = L.astype(np.int64)
-        if L.size and (L.min() < 0 or L.max() > T):
-            i = int(np.flatnonzero((L < 0) | (L > T))[0])
-            raise ValueError(
-                f"lengths[{i}] = {int(L[i])} is outside [0, {T}] (T = errors.shape[1])"
-            )
-    else:
-        L = np.full(E, T, dtype=np.int64)
-    valid = np.arange(T)[None, :] < L[:, None]
-    if arr.dtype == bool:
-        e = arr & valid
-    else:
-        if not (np.issubdtype(arr.dtype, np.number)):
-            raise ValueError(f"{name} must be numeric or boolean 0/1; got dtype {arr.dtype}")
-        vals = np.where(valid, arr, 0)
-        bad = valid & ~((vals == 0) | (vals == 1))
-        if bad.any():
-            i, t = (int(v[0]) for v in np.nonzero(bad))
-            raise ValueError(
-                f"{name}[{i}, {t}] = {arr[i, t].item()!r} is not binary; "
-                "error indicators must be 0 or 1"
-            )
-        e = vals.astype(bool)
-    return e, L
+        return L
+    if lengths is None:
+        return np.full(E, T, dtype=np.int64)
+    L = np.asarray(lengths)
+    if L.shape != (E,):
+        raise ValueError(f"lengths has shape {L.shape}; expected ({E},), one per episode")
+    integral = np.issubdtype(L.dtype, np.integer) or (
+        np.issubdtype(L.dtype, np.floating) and np.all(np.isfinite(L) & (L == np.round(L)))
+    )
+    if not integral:
+        raise ValueError(f"lengths must be integers; got dtype {L.dtype}")
+    L = L.astype(np.int64)
+    if L.size and (L.min() < 0 or L.max() > T):
+        i = int(np.flatnonzero((L < 0) | (L > T))[0])
+        raise ValueError(f"lengths[{i}] = {int(L[i])} is outside [0, {T}] (T = errors.shape[1])")
+    return L
 
 
 def first_error_times(errors, lengths=None, mask=None) -> np.ndarray:
