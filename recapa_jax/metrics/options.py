@@ -104,12 +104,6 @@ def _int(value, name: str, lo: int) -> int:
     return int(value)
 
 
-def _bool(value, name: str) -> bool:
-    if not isinstance(value, (bool, np.bool_)):
-        raise OptionError(f"{name} must be True or False; got {value!r}")
-    return bool(value)
-
-
 def _number(value, name: str, ok, bound: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)):
         raise OptionError(f"{name} must be a number {bound}; got {value!r}")
@@ -247,7 +241,9 @@ class MetricsOptions:
         if not (isinstance(self.ipcw_strata, str) and self.ipcw_strata == "auto"):
             put("ipcw_strata", _keys(self.ipcw_strata, "IPCW stratum", STRATA_KEYS))
         for name in ("exclude_own_episode", "ipcw", "warn"):
-            put(name, _bool(getattr(self, name), name))
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise OptionError(f"{name} must be True or False; got {getattr(self, name)!r}")
+            put(name, bool(getattr(self, name)))
         for name, lo in _INT_FIELDS.items():
             put(name, _int(getattr(self, name), name, lo))
         if self.metric not in ("euclidean", "cosine"):
@@ -288,15 +284,14 @@ class MetricsOptions:
 
     @classmethod
     def from_kwargs(cls, base: MetricsOptions | None = None, **kwargs) -> MetricsOptions:
-        """``base`` (default: the defaults) with the given settings changed (TypeError for
-        an unknown setting name, listing the known ones)."""
+        """``base`` (default: the defaults) with the given settings changed."""
         base = cls() if base is None else base
         return base.replace(**kwargs) if kwargs else base
 
     def to_dict(self) -> dict:
         """JSON-able settings (as stored in each result's ``settings``)."""
-        values = {name: getattr(self, name) for name in _FIELDS}
-        return {name: list(v) if isinstance(v, tuple) else v for name, v in values.items()}
+        values = ((name, getattr(self, name)) for name in _FIELDS)
+        return {name: list(v) if isinstance(v, tuple) else v for name, v in values}
 
     def resolve(self, context_given: set, latent_given: bool) -> tuple[str, tuple, tuple]:
         """``(estimator, match_on, ipcw_strata)`` with ``"auto"`` and None resolved for
@@ -316,10 +311,8 @@ class MetricsOptions:
             estimator = "matched" if (context_given or latent_given or match_on) else "simple"
         if estimator == "matched" and match_on is None:
             match_on = tuple(k for k in CONTEXT_KEYS if k in context_given)
-            if latent_given:
-                match_on += ("latent",)
-        if estimator == "simple":
-            match_on = ()
+            match_on += ("latent",) if latent_given else ()
+        match_on = () if estimator == "simple" else match_on
         if isinstance(self.ipcw_strata, str):  # "auto"
             strata = ("t0",) + tuple(k for k in ("category", "horizon") if k in context_given)
         else:
