@@ -337,24 +337,15 @@ def prepare_level(
     first = t0 if first_error is None else first_error
     f = np.where(first >= 0, first, L)  # error-free prefix length
     obs, y = _case_basic(e, L, t0_c, case_idx, K)
-    info: dict = {"n_control_steps": int(np.minimum(f, L).sum())}
     stratum, stratum_coarse = _ipcw_strata(
         contexts, ipcw_strata, case_idx, t0_c, options.ipcw_t0_bins
     )
-    info["n_strata"] = stratum_coarse.size
+    info = {"n_control_steps": int(np.minimum(f, L).sum()), "n_strata": stratum_coarse.size}
     if estimator == "matched":
         if cells is None:
             cells = matching_cells(contexts, match_on, E, T, options.time_bin_width)
-        cell = cells
-        case_cell = cell[case_idx, t0_c] if n_c else np.zeros(n_c, dtype=np.int64)
-        if "latent" in match_on:
-            info["n_cells"] = int(np.unique(case_cell).size)
-            r, has = _latent_rates(e, L, f, cell, latent, case_idx, t0_c, case_cell, K, options)
-            ctrl = _fixed_controls(case_cell, obs, y, has, r, K)
-        else:
-            excl = options.exclude_own_episode
-            ctrl = _matched_controls(e, L, f, cell, case_idx, case_cell, obs, y, K, excl)
-            info["n_cells"] = ctrl.n_cells
+        ctrl = _matched(e, L, f, cells, case_idx, t0_c, obs, y, K, latent, match_on, options)
+        info["n_cells"] = ctrl.n_cells
     else:  # one row per episode, in order
         rows = _run_controls(e, L, np.arange(E), np.zeros(E, np.int64), f, K)
         ctrl = _Controls("simple", np.zeros(n_c, np.int64), None, None, rows, np.array([0, E]))
@@ -379,6 +370,17 @@ def prepare_level(
         ctrl_bounds=ctrl.bounds,
         info=info,
     )
+
+
+def _matched(e, L, f, cell, case_idx, t0_c, obs, y, K, latent, match_on, options) -> _Controls:
+    """The matched controls of the cases: latent nearest neighbours within exact cells,
+    or every control of the case's cell (:func:`_matched_controls`)."""
+    case_cell = cell[case_idx, t0_c] if case_idx.size else np.zeros(0, dtype=np.int64)
+    if "latent" not in match_on:
+        excl = options.exclude_own_episode
+        return _matched_controls(e, L, f, cell, case_idx, case_cell, obs, y, K, excl)
+    r, has = _latent_rates(e, L, f, cell, latent, case_idx, t0_c, case_cell, K, options)
+    return _fixed_controls(case_cell, obs, y, has, r, K, int(np.unique(case_cell).size))
 
 
 def _ipcw_strata(contexts, keys, case_idx, t0_c, t0_bins) -> tuple[np.ndarray, np.ndarray]:
