@@ -1,30 +1,17 @@
 """Error-propagation metrics of the ReCAPA paper: EPR and PAC (NumPy; pyarrow reads the logs).
 
-Standalone: nothing here imports JAX, so the metrics run on anyone's
-step-level error logs (an LLM agent's ALFWorld logs, say).
+Standalone: nothing here imports JAX, so the metrics run on anyone's step-level error
+logs (an LLM agent's ALFWorld logs, say). Entry points: :func:`metrics_from_arrays`
+(padded ``errors [E, T]`` per level with ``lengths [E]`` and optional context; settings
+in a :class:`MetricsOptions`), :func:`metrics_from_log` / :func:`metrics_from_steps`
+(JSONL / CSV logs, step tables), :func:`compare`, :func:`group_metrics`,
+:func:`matching_robustness`, :func:`plot_curves` and the aggregates over training seeds
+(:func:`rate_over_seeds`, :func:`paired_difference`, :func:`metrics_over_seeds`); the
+CLI is ``python -m recapa_jax.metrics LOG`` (``--help`` lists every option).
 
-Entry points:
-
-- Arrays: :func:`metrics_from_arrays` (every level at once, shared bootstrap) and
-  :func:`error_propagation` (one level) over ``errors [E, T]`` with ``lengths [E]``
-  and optional context (``subgoal``, ``horizon``, ``category``, ``latent``); the
-  settings are a :class:`MetricsOptions`. :func:`injected_case_times_from_arrays`
-  gives case times at injected errors.
-- Step tables and logs: :func:`metrics_from_steps` (dict of per-step columns),
-  :func:`metrics_from_log` (JSONL / CSV), :func:`read_log`,
-  :func:`metrics_from_episodes` (an ``Episodes``-like object).
-- Reporting: :func:`compare` (difference and relative reduction between models),
-  :func:`group_metrics` (per family / horizon / task length),
-  :func:`matching_robustness` (across matching choices), :func:`plot_curves`, and
-  aggregation over training seeds: :func:`rate_over_seeds`,
-  :func:`paired_difference`, :func:`metrics_over_seeds`.
-- CLI: ``python -m recapa_jax.metrics LOG [--level ...] [--k 1..10] [--json OUT]
-  [--plot OUT.png] [--compare OTHER_LOG]`` (``--help`` lists every option).
-
-Layers: :mod:`.estimators` (indicators, EPR, PAC, bootstrap, simulation),
-:mod:`.io` (log readers, step tables, CLI), :mod:`.reporting` (result objects and
-JSON, comparisons, groups, robustness, seeds, plots); :mod:`.options` holds the
-settings and :mod:`.arrays` the array entry point.
+Layers: :mod:`.estimators` (indicators, EPR, PAC, bootstrap, simulation), :mod:`.io`
+(log readers, step tables, CLI), :mod:`.reporting` (result objects and JSON,
+comparisons, groups, robustness, seeds, plots); :mod:`.options` holds the settings.
 """
 
 from .arrays import error_propagation, injected_case_times_from_arrays, metrics_from_arrays

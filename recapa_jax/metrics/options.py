@@ -1,9 +1,7 @@
 """Estimation settings of the EPR / PAC metrics: :class:`MetricsOptions`.
 
-One frozen dataclass holds every setting of :func:`~recapa_jax.metrics.metrics_from_arrays`
-(lags, windows, estimator, matching, IPCW, PAC, bootstrap, censoring guard). It is
-validated when built, so a bad value fails before any data is read, with a message
-that names the option and the value.
+One frozen dataclass holds every setting of :func:`~recapa_jax.metrics.metrics_from_arrays`,
+validated when built: a bad value fails before any data is read, naming the option.
 """
 
 from __future__ import annotations
@@ -184,11 +182,9 @@ class MetricsOptions:
         a string ``"A..B"`` is read with :func:`parse_lags`.
       pac_eps: floor of ``q(1)`` in ``PAC_k = q(k) / max(q(1), eps)`` and of ``q(D)`` in
         ``ln q(D)`` (0 = none: a zero gives an undefined value).
-      pac_min_cases: PAC_k, AUC-PAC and the PAC slope are reported as undefined
-        when fewer first-error cases than this are observed at lag 1 (default 20).
-      pac_min_errors: ... or when fewer of them than this have an error at ``t0 + 1``,
-        the count behind ``q(1)`` (default 5). See :func:`~recapa_jax.metrics.pac_support`;
-        both 0 = no rule (PAC whenever ``q(1) > 0``, or ``q(1) = 0`` with ``pac_eps``).
+      pac_min_cases, pac_min_errors: PAC needs this many first-error cases observed at
+        lag 1, and this many of them with an error at ``t0 + 1``
+        (:func:`~recapa_jax.metrics.pac_support`; both 0 = no rule).
       n_resamples, seed, confidence: episode bootstrap (0 resamples = no CIs).
       censoring_quantile: quantile of the remaining horizon ``T - t0`` below which lags
         and windows should stay (0.25 in the paper).

@@ -12,19 +12,15 @@ Two PAC definitions are in the paper; both are computed:
 epsilon"): the ratio uses ``max(q(1), eps)`` as denominator and the log fit uses
 ``ln max(q(D), eps)``; with ``eps = 0`` a zero gives NaN instead.
 
-*When PAC is reported* (:func:`pac_support`): ``PAC_k = q(k) / q(1)`` divides by
-the error rate right after the first error. With few first-error cases, or few
-errors at ``t0 + 1``, ``q(1)`` is near 0 or barely estimated and the ratio explodes
-(one case more or less moves it by an order of magnitude). PAC_k, AUC-PAC_W and the
-PAC slope are therefore reported only when at least ``min_cases`` first-error cases
-are observed at lag 1 and at least ``min_errors`` of them have an error at
-``t0 + 1``; otherwise they are undefined, with the reason. Defaults 20 and 5: with
-5 events the relative standard error of ``q(1)`` is at most about
-``1 / sqrt(5) = 0.45`` (Poisson), the usual "at least 5 events" rule for a ratio's
-denominator, and a percentile bootstrap over fewer than about 20 cases has too few
-distinct resamples to give an interval. Where PAC is reported, its CI is the
-percentile interval of ``q*(k) / q*(1)`` over the same bootstrap resamples as the
-rates themselves.
+*When PAC is reported* (:func:`pac_support`): with few first-error cases, or few
+errors at ``t0 + 1``, ``q(1)`` is near 0 or barely estimated and ``q(k) / q(1)``
+explodes. PAC_k, AUC-PAC_W and the PAC slope are reported only when at least
+``min_cases`` first-error cases are observed at lag 1 and ``min_errors`` of them have
+an error at ``t0 + 1`` (defaults 20 and 5: with 5 events the relative standard error
+of ``q(1)`` is at most about ``1 / sqrt(5) = 0.45``, the usual rule for a ratio's
+denominator; a percentile bootstrap over fewer than about 20 cases has too few
+distinct resamples); otherwise they are undefined, with the reason. A defined
+value's CI is the percentile interval of ``q*(k) / q*(1)`` over the rates' resamples.
 
 All functions take ``[..., K]`` arrays whose last axis is lag ``k = 1..K``.
 """
