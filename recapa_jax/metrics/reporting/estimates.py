@@ -146,22 +146,15 @@ class LevelResult:
     def __str__(self) -> str:
         s = self.settings
         conf = int(round(100 * s.get("confidence", 0.95)))
-        head = (
+        matched = s.get("estimator") == "matched"
+        match = f" match_on={','.join(s.get('match_on') or []) or 'none'}" if matched else ""
+        lines = [
             f"level '{self.level}': {self.n_episodes} episodes, {self.n_cases} cases | "
-            f"estimator={s.get('estimator')}"
-            + (
-                f" match_on={','.join(s.get('match_on') or []) or 'none'}"
-                if s.get("estimator") == "matched"
-                else ""
-            )
-            + f" ipcw={'on' if s.get('ipcw') else 'off'} | "
-            f"{s.get('n_resamples')} resamples, {conf}% CI"
-        )
-        lines = [head]
-        lines.append(
+            f"estimator={s.get('estimator')}{match} ipcw={'on' if s.get('ipcw') else 'off'} | "
+            f"{s.get('n_resamples')} resamples, {conf}% CI",
             f"{'k':>4}  {'EPR_k':>7} {'CI':>17}  {'n':>7}  {'q(k)':>7} {'p_ctrl':>7}  "
-            f"{'PAC_k':>7} {'CI':>17}"
-        )
+            f"{'PAC_k':>7} {'CI':>17}",
+        ]
         for k in self.lags:
             e, p = self.epr[k], self.pac_ratio[k]
             flag = "  *censoring" if k in self.censoring.flagged else ""
