@@ -162,24 +162,19 @@ def _latent_and_strata(latent, strata, L: np.ndarray, E: int, T: int) -> tuple:
 
 def _settings(options: MetricsOptions, estimator, match_on, ipcw_strata, strata) -> dict:
     """The JSON-able settings stored in every level's result."""
-    settings = options.to_dict()
-    settings.update(
-        {
-            "estimator": estimator,
-            "match_on": list(match_on),
-            "ipcw_strata": list(ipcw_strata) if options.ipcw else [],
-            "lags": list(options.lags),
-            "windows": list(options.windows),
-            "pac_range": list(options.slope_range),
-            "horizon_bins": None if options.horizon_bins is None else list(options.horizon_bins),
-            "bootstrap": "episodes" if strata is None else "episodes within strata",
-            "cases": "first_error",
-            "control_definition": (
-                "error-free prefix steps (e = 0 up to and including t~) with t~+k inside "
-                "the episode"
-            ),
-        }
-    )
+    settings = {  # the options' fields, some resolved, then what was used
+        **options.to_dict(),
+        "estimator": estimator,
+        "match_on": list(match_on),
+        "ipcw_strata": list(ipcw_strata) if options.ipcw else [],
+        "pac_range": list(options.slope_range),
+        "lags": list(options.lags),
+        "bootstrap": "episodes" if strata is None else "episodes within strata",
+        "cases": "first_error",
+        "control_definition": (
+            "error-free prefix steps (e = 0 up to and including t~) with t~+k inside the episode"
+        ),
+    }
     del settings["k"]
     return settings
 
@@ -201,14 +196,8 @@ def _prepare(name, e, L, K, case_times, settings, options, prepare: dict) -> _Le
         t0 = _check_case_times(case_times[name], e, L, first, name)
         s["cases"] = "given"
     prep = prepare_level(e, L, t0, K, first_error=first, **prepare)
-    censor = censoring_guard(
-        t0,
-        L,
-        list(options.lags) + list(options.windows),
-        quantile=options.censoring_quantile,
-        warn=options.warn,
-        label=name,
-    )
+    lags, q = list(options.lags) + list(options.windows), options.censoring_quantile
+    censor = censoring_guard(t0, L, lags, quantile=q, warn=options.warn, label=name)
     return _Level(prep, t0, censor, s)
 
 
