@@ -89,23 +89,7 @@ def metrics_from_arrays(
     K = max(1, min(options.max_lag, int(L.max()) - 1))
     contexts = _contexts(dict(subgoal=subgoal, horizon=horizon, category=category), L, T, options)
     latent, strata = _latent_and_strata(latent, strata, L, E, T)
-    estimator, match_on, ipcw_strata = options.resolve(set(contexts), latent is not None)
-    settings = _settings(options, estimator, match_on, ipcw_strata, strata)
-    prepare = dict(
-        estimator=estimator,
-        contexts=contexts,
-        latent=latent,
-        match_on=match_on,
-        ipcw_strata=ipcw_strata if options.ipcw else None,
-        options=options,
-        cells=None,
-    )
-    if estimator == "matched":  # the levels share the cells
-        prepare["cells"] = matching_cells(contexts, match_on, E, T, options.time_bin_width)
-    prepared = {
-        name: _prepare(name, e, L, K, case_times, settings, options, prepare)
-        for name, e in levels.items()
-    }
+    prepared = _prepare_levels(levels, L, K, contexts, latent, strata, case_times, options)
     point, replicates = _rates({n: lv.prep for n, lv in prepared.items()}, E, options, strata)
     pac_lags = np.arange(options.slope_range[0], options.slope_range[1] + 1)
     out = {}
@@ -187,6 +171,29 @@ class _Level(NamedTuple):
     t0: np.ndarray
     censor: CensoringReport
     settings: dict
+
+
+def _prepare_levels(levels, L, K, contexts, latent, strata, case_times, options) -> dict:
+    """Every level's :class:`_Level`, with the estimator and matching resolved for the
+    context given."""
+    E, T = next(iter(levels.values())).shape
+    estimator, match_on, ipcw_strata = options.resolve(set(contexts), latent is not None)
+    settings = _settings(options, estimator, match_on, ipcw_strata, strata)
+    prepare = dict(
+        estimator=estimator,
+        contexts=contexts,
+        latent=latent,
+        match_on=match_on,
+        ipcw_strata=ipcw_strata if options.ipcw else None,
+        options=options,
+        cells=None,
+    )
+    if estimator == "matched":  # the levels share the cells
+        prepare["cells"] = matching_cells(contexts, match_on, E, T, options.time_bin_width)
+    return {
+        name: _prepare(name, e, L, K, case_times, settings, options, prepare)
+        for name, e in levels.items()
+    }
 
 
 def _prepare(name, e, L, K, case_times, settings, options, prepare: dict) -> _Level:

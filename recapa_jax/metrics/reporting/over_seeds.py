@@ -388,6 +388,28 @@ def _pad(arr: np.ndarray, T: int, fill) -> np.ndarray:
     return np.pad(arr, width, constant_values=fill)
 
 
+def _check_runs(runs: Sequence[Mapping]) -> tuple[list, set]:
+    """The levels and context keys that every run gives alike."""
+    if not runs:
+        raise ValueError("metrics_over_seeds: no run given")
+    for i, r in enumerate(runs):
+        bad = [k for k in r if k not in _RUN_KEYS]
+        if bad:
+            raise ValueError(f"runs[{i}] has unknown keys {bad}; expected some of {_RUN_KEYS}")
+        if "errors" not in r or "lengths" not in r:
+            raise ValueError(f"runs[{i}] needs 'errors' and 'lengths'")
+    levels, keys = list(runs[0]["errors"]), set(runs[0]) - {"errors", "lengths"}
+    for i, r in enumerate(runs):
+        if list(r["errors"]) != levels:
+            raise ValueError(f"runs[{i}] has levels {list(r['errors'])}; runs[0] has {levels}")
+        if set(r) - {"errors", "lengths"} != keys:
+            raise ValueError(
+                f"runs[{i}] gives context {sorted(set(r) - {'errors', 'lengths'})}"
+                f"; runs[0] gives {sorted(keys)}"
+            )
+    return levels, keys
+
+
 def metrics_over_seeds(
     runs: Sequence[Mapping],
     *,
@@ -414,23 +436,7 @@ def metrics_over_seeds(
     Raises:
       ValueError: runs that disagree on levels or context, or malformed arrays.
     """
-    if not runs:
-        raise ValueError("metrics_over_seeds: no run given")
-    for i, r in enumerate(runs):
-        bad = [k for k in r if k not in _RUN_KEYS]
-        if bad:
-            raise ValueError(f"runs[{i}] has unknown keys {bad}; expected some of {_RUN_KEYS}")
-        if "errors" not in r or "lengths" not in r:
-            raise ValueError(f"runs[{i}] needs 'errors' and 'lengths'")
-    levels, keys = list(runs[0]["errors"]), set(runs[0]) - {"errors", "lengths"}
-    for i, r in enumerate(runs):
-        if list(r["errors"]) != levels:
-            raise ValueError(f"runs[{i}] has levels {list(r['errors'])}; runs[0] has {levels}")
-        if set(r) - {"errors", "lengths"} != keys:
-            raise ValueError(
-                f"runs[{i}] gives context {sorted(set(r) - {'errors', 'lengths'})}"
-                f"; runs[0] gives {sorted(keys)}"
-            )
+    levels, keys = _check_runs(runs)
     T = max(np.asarray(r["errors"][lvl]).shape[1] for r in runs for lvl in levels)
 
     def pooled(get, fill=None):
