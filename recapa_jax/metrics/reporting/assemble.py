@@ -41,21 +41,19 @@ def _estimates(point, reps, n, reasons, confidence, ci_notes, names):
     for j in range(point.shape[0]):
         reason = reasons[j]
         v = float(point[j]) if reason is None else math.nan
+        ci = (float(lo[j]), float(hi[j])) if math.isfinite(v) else (math.nan, math.nan)
         if not math.isfinite(v):
-            lo_j = hi_j = math.nan
             reason = reason or "undefined"
-        else:
-            lo_j, hi_j = float(lo[j]), float(hi[j])
-            if reps.shape[0] and not math.isfinite(lo_j):
-                reason = (
-                    f"bootstrap CI undefined: the value is undefined in "
-                    f"{100 * (1 - frac[j]):.0f}% of resamples"
-                )
-            elif reps.shape[0] and frac[j] < 1:
-                ci_notes.append(
-                    f"{names[j]}: CI from the {100 * frac[j]:.1f}% of resamples where it is defined"
-                )
-        out.append(Estimate(v, (lo_j, hi_j), int(n[j]), reason))
+        elif reps.shape[0] and not math.isfinite(ci[0]):
+            reason = (
+                f"bootstrap CI undefined: the value is undefined in "
+                f"{100 * (1 - frac[j]):.0f}% of resamples"
+            )
+        elif reps.shape[0] and frac[j] < 1:
+            ci_notes.append(
+                f"{names[j]}: CI from the {100 * frac[j]:.1f}% of resamples where it is defined"
+            )
+        out.append(Estimate(v, ci, int(n[j]), reason))
     return out
 
 
