@@ -94,18 +94,23 @@ def metrics_from_steps(
         **ctx,
     )
     for lvl in levels:
-        r = res[lvl]
-        r.settings["context_columns"] = sorted(ctx)
-        r.settings["source"] = table.source
-        if lvl in inj:
-            r.settings["cases"] = "injected"
-            if inj[lvl][1]:
-                r.notes.append(
-                    f"cases='injected': {inj[lvl][1]} episodes with an injection are not cases "
-                    "(an earlier natural error, or no error flag at this level on the injection)"
-                )
-        r.notes.extend(table.notes)
+        _annotate(res[lvl], table, sorted(ctx), inj.get(lvl))
     return res
+
+
+def _annotate(r, table: EpisodeTable, context_columns: list, injected) -> None:
+    """Record the source, the context used and the injected cases (``(t0, n_excluded)``
+    or None) in a level's settings and notes."""
+    r.settings["context_columns"] = context_columns
+    r.settings["source"] = table.source
+    if injected is not None:
+        r.settings["cases"] = "injected"
+        if injected[1]:
+            r.notes.append(
+                f"cases='injected': {injected[1]} episodes with an injection are not cases "
+                "(an earlier natural error, or no error flag at this level on the injection)"
+            )
+    r.notes.extend(table.notes)
 
 
 def metrics_from_log(
