@@ -439,25 +439,25 @@ def metrics_over_seeds(
     levels, keys = _check_runs(runs)
     T = max(np.asarray(r["errors"][lvl]).shape[1] for r in runs for lvl in levels)
 
-    def pooled(get, fill=None):
-        """The runs' arrays concatenated, per-step ones (``fill``) padded to ``T``."""
-        arrs = [np.asarray(get(r)) for r in runs]
+    def pooled(arrays, fill=None):
+        """The runs' arrays concatenated, per-step ones padded to ``T`` with ``fill(a)``."""
+        arrs = [np.asarray(a) for a in arrays]
         if fill is not None:
             arrs = [_pad(a, T, fill(a)) if a.ndim >= 2 else a for a in arrs]
         return np.concatenate(arrs)
 
-    errors = {lvl: pooled(lambda r, lvl=lvl: r["errors"][lvl], lambda a: 0) for lvl in levels}
-    lengths = pooled(lambda r: r["lengths"])
+    errors = {lvl: pooled((r["errors"][lvl] for r in runs), lambda a: 0) for lvl in levels}
+    lengths = pooled(r["lengths"] for r in runs)
     n_per = [int(np.asarray(r["lengths"]).shape[0]) for r in runs]
     fills = {"subgoal": lambda a: a.min(initial=0), "latent": lambda a: 0.0}
     data: dict = {
-        key: pooled(lambda r, key=key: r[key], fills.get(key))
+        key: pooled((r[key] for r in runs), fills.get(key))
         for key in ("horizon", "category", "subgoal", "latent")
         if key in keys
     }
     if "case_times" in keys:
         data["case_times"] = {
-            lvl: pooled(lambda r, lvl=lvl: r["case_times"][lvl]) for lvl in runs[0]["case_times"]
+            lvl: pooled(r["case_times"][lvl] for r in runs) for lvl in runs[0]["case_times"]
         }
     strata = np.repeat(np.arange(len(runs)), n_per) if stratify else None
     res = metrics_from_arrays(errors, lengths, strata=strata, options=options, label=label, **data)
