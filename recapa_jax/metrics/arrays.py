@@ -89,30 +89,7 @@ def metrics_from_arrays(
     K = max(1, min(options.max_lag, int(L.max()) - 1))
     contexts = _contexts(dict(subgoal=subgoal, horizon=horizon, category=category), L, T, options)
     latent, strata = _latent_and_strata(latent, strata, L, E, T)
-    estimator, match_on, ipcw_strata = options.resolve(set(contexts), latent is not None)
-    settings = _settings(options, estimator, match_on, ipcw_strata, strata)
-    cells = None
-    if estimator == "matched":
-        cells = matching_cells(contexts, match_on, E, T, options.time_bin_width)
-    prepare = dict(
-        estimator=estimator,
-        contexts=contexts,
-        latent=latent,
-        match_on=match_on,
-        ipcw=options.ipcw,
-        ipcw_strata=ipcw_strata,
-        t0_bins=options.ipcw_t0_bins,
-        time_bin_width=options.time_bin_width,
-        exclude_own_episode=options.exclude_own_episode,
-        n_neighbors=options.n_neighbors,
-        metric=options.metric,
-        max_latent_pairs=options.max_latent_pairs,
-        cells=cells,
-    )
-    prepared = {
-        name: _prepare(name, e, L, K, case_times, settings, options, prepare)
-        for name, e in levels.items()
-    }
+    prepared = _prepare_levels(levels, L, K, contexts, latent, strata, case_times, options)
     point, replicates = _rates({n: lv.prep for n, lv in prepared.items()}, E, options, strata)
     pac_lags = np.arange(options.slope_range[0], options.slope_range[1] + 1)
     out = {}
@@ -169,24 +146,19 @@ def _latent_and_strata(latent, strata, L: np.ndarray, E: int, T: int) -> tuple:
 
 def _settings(options: MetricsOptions, estimator, match_on, ipcw_strata, strata) -> dict:
     """The JSON-able settings stored in every level's result."""
-    settings = options.to_dict()
-    settings.update(
-        {
-            "estimator": estimator,
-            "match_on": list(match_on),
-            "ipcw_strata": list(ipcw_strata) if options.ipcw else [],
-            "lags": list(options.lags),
-            "windows": list(options.windows),
-            "pac_range": list(options.slope_range),
-            "horizon_bins": None if options.horizon_bins is None else list(options.horizon_bins),
-            "bootstrap": "episodes" if strata is None else "episodes within strata",
-            "cases": "first_error",
-            "control_definition": (
-                "error-free prefix steps (e = 0 up to and including t~) with t~+k inside "
-                "the episode"
-            ),
-        }
-    )
+    settings = {  # the options' fields, some resolved, then what was used
+        **options.to_dict(),
+        "estimator": estimator,
+        "match_on": list(match_on),
+        "ipcw_strata": list(ipcw_strata) if options.ipcw else [],
+        "pac_range": list(options.slope_range),
+        "lags": list(options.lags),
+        "bootstrap": "episodes" if strata is None else "episodes within strata",
+        "cases": "first_error",
+        "control_definition": (
+            "error-free prefix steps (e = 0 up to and including t~) with t~+k inside the episode"
+        ),
+    }
     del settings["k"]
     return settings
 
@@ -201,6 +173,29 @@ class _Level(NamedTuple):
     settings: dict
 
 
+def _prepare_levels(levels, L, K, contexts, latent, strata, case_times, options) -> dict:
+    """Every level's :class:`_Level`, with the estimator and matching resolved for the
+    context given."""
+    E, T = next(iter(levels.values())).shape
+    estimator, match_on, ipcw_strata = options.resolve(set(contexts), latent is not None)
+    settings = _settings(options, estimator, match_on, ipcw_strata, strata)
+    prepare = dict(
+        estimator=estimator,
+        contexts=contexts,
+        latent=latent,
+        match_on=match_on,
+        ipcw_strata=ipcw_strata if options.ipcw else None,
+        options=options,
+        cells=None,
+    )
+    if estimator == "matched":  # the levels share the cells
+        prepare["cells"] = matching_cells(contexts, match_on, E, T, options.time_bin_width)
+    return {
+        name: _prepare(name, e, L, K, case_times, settings, options, prepare)
+        for name, e in levels.items()
+    }
+
+
 def _prepare(name, e, L, K, case_times, settings, options, prepare: dict) -> _Level:
     first = _first_error_times(e)
     t0, s = first, dict(settings)
@@ -208,14 +203,8 @@ def _prepare(name, e, L, K, case_times, settings, options, prepare: dict) -> _Le
         t0 = _check_case_times(case_times[name], e, L, first, name)
         s["cases"] = "given"
     prep = prepare_level(e, L, t0, K, first_error=first, **prepare)
-    censor = censoring_guard(
-        t0,
-        L,
-        list(options.lags) + list(options.windows),
-        quantile=options.censoring_quantile,
-        warn=options.warn,
-        label=name,
-    )
+    lags, q = list(options.lags) + list(options.windows), options.censoring_quantile
+    censor = censoring_guard(t0, L, lags, quantile=q, warn=options.warn, label=name)
     return _Level(prep, t0, censor, s)
 
 

@@ -232,10 +232,9 @@ def _pooled_control_rows(e, L, f, cell, case_cell_raw, K):
     return uniq // n_cells, uniq % n_cells, cols, case_cell, n_cells, uniq
 
 
-def _latent_rates(
-    e, L, f, cell, latent, case_idx, t0_c, case_cell, K, n_neighbors, metric, max_pairs
-):
+def _latent_rates(e, L, f, cell, latent, case_idx, t0_c, case_cell, K, options):
     """Nearest-neighbour control rates within exact cells: ``r, has [n_c, K]``."""
+    n_neighbors, metric, max_pairs = options.n_neighbors, options.metric, options.max_latent_pairs
     T = e.shape[1]
     pj, pt = np.nonzero(np.arange(T)[None, :] < f[:, None])  # error-free prefix steps
     pc = cell[pj, pt]
@@ -312,14 +311,8 @@ def prepare_level(
     contexts: dict,
     latent: np.ndarray | None,
     match_on: tuple,
-    ipcw: bool,
-    ipcw_strata: tuple,
-    t0_bins: int,
-    time_bin_width: int,
-    exclude_own_episode: bool,
-    n_neighbors: int,
-    metric: str,
-    max_latent_pairs: int,
+    ipcw_strata: tuple | None,
+    options,
     first_error: np.ndarray | None = None,
     cells: np.ndarray | None = None,
 ) -> PreparedLevel:
@@ -330,8 +323,9 @@ def prepare_level(
       t0: ``[E]`` case times (``-1`` = no case; ``e[i, t0_i]`` must be 1).
       contexts: name -> ``[E]`` or ``[E, T]`` int codes for the given keys of
         :data:`CONTEXT_KEYS`; latent: ``[E, T, D]`` or None.
-      t0_bins: quantile bins of ``t0`` for the ``"t0"`` IPCW stratum key; the other
-        keywords are the :class:`~recapa_jax.metrics.MetricsOptions` fields.
+      ipcw_strata: the resolved IPCW strata keys (None = IPCW off).
+      options: a :class:`~recapa_jax.metrics.MetricsOptions` (its matching, latent and
+        ``ipcw_t0_bins`` settings).
       first_error: ``[E]`` first-error times defining the error-free prefixes of the
         controls (default: ``t0``; differs when cases are given, e.g. injected errors).
       cells: precomputed :func:`matching_cells` (levels share them).
@@ -343,26 +337,15 @@ def prepare_level(
     first = t0 if first_error is None else first_error
     f = np.where(first >= 0, first, L)  # error-free prefix length
     obs, y = _case_basic(e, L, t0_c, case_idx, K)
-    info: dict = {"n_control_steps": int(np.minimum(f, L).sum())}
     stratum, stratum_coarse = _ipcw_strata(
-        contexts, ipcw_strata if ipcw else None, case_idx, t0_c, t0_bins
+        contexts, ipcw_strata, case_idx, t0_c, options.ipcw_t0_bins
     )
-    info["n_strata"] = stratum_coarse.size
+    info = {"n_control_steps": int(np.minimum(f, L).sum()), "n_strata": stratum_coarse.size}
     if estimator == "matched":
-        cell = (
-            cells if cells is not None else matching_cells(contexts, match_on, E, T, time_bin_width)
-        )
-        case_cell = cell[case_idx, t0_c] if n_c else np.zeros(n_c, dtype=np.int64)
-        if "latent" in match_on:
-            info["n_cells"] = int(np.unique(case_cell).size)
-            latent_args = (latent, case_idx, t0_c, case_cell, K, n_neighbors, metric)
-            r, has = _latent_rates(e, L, f, cell, *latent_args, max_latent_pairs)
-            ctrl = _fixed_controls(case_cell, obs, y, has, r, K)
-        else:
-            ctrl = _matched_controls(
-                e, L, f, cell, case_idx, case_cell, obs, y, K, exclude_own_episode
-            )
-            info["n_cells"] = ctrl.n_cells
+        if cells is None:
+            cells = matching_cells(contexts, match_on, E, T, options.time_bin_width)
+        ctrl = _matched(e, L, f, cells, case_idx, t0_c, obs, y, K, latent, match_on, options)
+        info["n_cells"] = ctrl.n_cells
     else:  # one row per episode, in order
         rows = _run_controls(e, L, np.arange(E), np.zeros(E, np.int64), f, K)
         ctrl = _Controls("simple", np.zeros(n_c, np.int64), None, None, rows, np.array([0, E]))
@@ -387,6 +370,17 @@ def prepare_level(
         ctrl_bounds=ctrl.bounds,
         info=info,
     )
+
+
+def _matched(e, L, f, cell, case_idx, t0_c, obs, y, K, latent, match_on, options) -> _Controls:
+    """The matched controls of the cases: latent nearest neighbours within exact cells,
+    or every control of the case's cell (:func:`_matched_controls`)."""
+    case_cell = cell[case_idx, t0_c] if case_idx.size else np.zeros(0, dtype=np.int64)
+    if "latent" not in match_on:
+        excl = options.exclude_own_episode
+        return _matched_controls(e, L, f, cell, case_idx, case_cell, obs, y, K, excl)
+    r, has = _latent_rates(e, L, f, cell, latent, case_idx, t0_c, case_cell, K, options)
+    return _fixed_controls(case_cell, obs, y, has, r, K, int(np.unique(case_cell).size))
 
 
 def _ipcw_strata(contexts, keys, case_idx, t0_c, t0_bins) -> tuple[np.ndarray, np.ndarray]:
@@ -546,10 +540,44 @@ def estimate_rates(prep: PreparedLevel, W: np.ndarray, counts: bool = True) -> d
     """
     K = prep.K
     dtype = np.float64 if W.dtype == np.float64 else np.float32
-    r = W.shape[0]
     case = _grouped_sums(W, prep.case_episode, prep.group_bounds, prep.cols("case", dtype))
-    M_G = case[:, :, 1 : 1 + K]
-    Y_G = case[:, :, 1 + K : 1 + 2 * K]
+    out, omega_s = _ipcw_rates(prep, case)
+    omega_G = omega_s[:, prep.group_stratum, :]  # [r, G, K]
+    # control rows summed per cell (simple: one cell of every episode; fixed: no rows)
+    ctrl = _grouped_sums(W, prep.ctrl_episode, prep.ctrl_bounds, prep.cols("ctrl", dtype))
+    M_G, Y_G = case[:, :, 1 : 1 + K], case[:, :, 1 + K : 1 + 2 * K]
+    if prep.mode == "simple":
+        p = _div(ctrl[:, 0, K:], ctrl[:, 0, :K])
+        case_m, n_epr, n_ctrl = out["q"], out["n_case"], ctrl[:, 0, :K]
+    elif prep.mode == "pooled":
+        C_cell = ctrl[:, :, :K]
+        R_G = _div(ctrl[:, :, K:], C_cell)[:, prep.group_cell, :]  # [r, G, K]
+        defined = np.isfinite(R_G) & (omega_G > 0)
+        wM = np.where(defined, omega_G * M_G, 0.0)
+        den_m = wM.sum(1)
+        case_m = _div(np.where(defined, omega_G * Y_G, 0.0).sum(1), den_m)
+        p = _div(np.where(defined, wM * np.nan_to_num(R_G), 0.0).sum(1), den_m)
+        n_epr = np.where(defined, M_G, 0.0).sum(1)
+        if counts:  # control steps of the cells that serve at least one case, each once
+            used = np.zeros(C_cell.shape)
+            np.add.at(used, (slice(None), prep.group_cell), defined.astype(np.float64))
+            n_ctrl = (C_cell * (used > 0)).sum(1)
+        else:
+            n_ctrl = np.full(n_epr.shape, np.nan)
+    else:  # fixed control rates: case columns obs*m, y*m, obs*m*r
+        A_G, B_G, D_G = (case[:, :, 1 + j * K : 1 + (j + 1) * K] for j in (2, 3, 4))
+        den_m = (omega_G * A_G).sum(1)
+        case_m = _div((omega_G * B_G).sum(1), den_m)
+        p = _div((omega_G * D_G).sum(1), den_m)
+        n_epr = n_ctrl = A_G.sum(1)
+    out.update(p_ctrl=p, epr=case_m - p, q_matched=case_m, n_epr=n_epr, n_ctrl=n_ctrl)
+    return out
+
+
+def _ipcw_rates(prep: PreparedLevel, case: np.ndarray) -> tuple[dict, np.ndarray]:
+    """The IPCW case probability of grouped case sums ``case [r, G, C]``: ``({q,
+    n_case, n_case_errors, ipcw_coverage}: [r, K] each, stratum weights [r, S, K])``."""
+    K, r = prep.K, case.shape[0]
     if case.shape[1]:  # the groups' sums per stratum
         per_s = np.add.reduceat(case, prep.stratum_starts, axis=1)
     else:
@@ -564,57 +592,12 @@ def estimate_rates(prep: PreparedLevel, W: np.ndarray, counts: bool = True) -> d
     scale = _div(np.broadcast_to(N_c[:, :, None], N_cov.shape), N_cov)
     scale_s = np.nan_to_num(scale)[:, prep.stratum_coarse, :]
     omega_s = np.where(ok_s, N_s[:, :, None] / np.where(ok_s, M_s, 1.0), 0.0) * scale_s
-    den = (omega_s * M_s).sum(1)
-    q = _div((omega_s * Y_s).sum(1), den)
     n_tot = N_s.sum(1)[:, None]
     coverage = _div((N_c[:, :, None] * (N_cov > 0)).sum(1), np.broadcast_to(n_tot, (r, K)))
-    n_case = M_s.sum(1)
-    n_case_errors = Y_s.sum(1)
-    omega_G = omega_s[:, prep.group_stratum, :]  # [r, G, K]
-    # control rows summed per cell (simple: one cell of every episode; fixed: no rows)
-    ctrl = _grouped_sums(W, prep.ctrl_episode, prep.ctrl_bounds, prep.cols("ctrl", dtype))
-    if prep.mode == "simple":
-        C = ctrl[:, 0, :K]
-        p = _div(ctrl[:, 0, K:], C)
-        epr = q - p
-        case_m = q
-        n_epr = n_case
-        n_ctrl = C
-    elif prep.mode == "pooled":
-        C_cell = ctrl[:, :, :K]
-        R_cell = _div(ctrl[:, :, K:], C_cell)  # [r, n_cells, K]
-        R_G = R_cell[:, prep.group_cell, :]
-        defined = np.isfinite(R_G) & (omega_G > 0)
-        wM = np.where(defined, omega_G * M_G, 0.0)
-        den_m = wM.sum(1)
-        case_m = _div(np.where(defined, omega_G * Y_G, 0.0).sum(1), den_m)
-        p = _div(np.where(defined, wM * np.nan_to_num(R_G), 0.0).sum(1), den_m)
-        epr = case_m - p
-        n_epr = np.where(defined, M_G, 0.0).sum(1)
-        if counts:  # control steps of the cells that serve at least one case, each once
-            used = np.zeros(C_cell.shape)
-            np.add.at(used, (slice(None), prep.group_cell), defined.astype(np.float64))
-            n_ctrl = (C_cell * (used > 0)).sum(1)
-        else:
-            n_ctrl = np.full((r, K), np.nan)
-    else:  # fixed control rates
-        A_G = case[:, :, 1 + 2 * K : 1 + 3 * K]
-        B_G = case[:, :, 1 + 3 * K : 1 + 4 * K]
-        D_G = case[:, :, 1 + 4 * K : 1 + 5 * K]
-        den_m = (omega_G * A_G).sum(1)
-        case_m = _div((omega_G * B_G).sum(1), den_m)
-        p = _div((omega_G * D_G).sum(1), den_m)
-        epr = case_m - p
-        n_epr = A_G.sum(1)
-        n_ctrl = n_epr
-    return {
-        "q": q,
-        "p_ctrl": p,
-        "epr": epr,
-        "q_matched": case_m,
-        "n_case": n_case,
-        "n_case_errors": n_case_errors,
-        "n_epr": n_epr,
-        "n_ctrl": n_ctrl,
+    out = {
+        "q": _div((omega_s * Y_s).sum(1), (omega_s * M_s).sum(1)),
+        "n_case": M_s.sum(1),
+        "n_case_errors": Y_s.sum(1),
         "ipcw_coverage": coverage,
     }
+    return out, omega_s
