@@ -208,16 +208,18 @@ def _log_sweep(kxy, kxx, kyy, la, lb, f, g, px, py):
     return f, g, px, py
 
 
+def _zero_potentials(n, m):
+    z_n, z_m = jnp.zeros((n,), jnp.float32), jnp.zeros((m,), jnp.float32)
+    return z_n, z_m, z_n, z_m
+
+
 def _solve_log(kxy, kxx, kyy, a, b, num_iters):
     la, lb = _log2_weights(a), _log2_weights(b)
-    n, m = kxy.shape
-    z_n = jnp.zeros((n,), jnp.float32)
-    z_m = jnp.zeros((m,), jnp.float32)
 
     def body(_, state):
         return _log_sweep(kxy, kxx, kyy, la, lb, *state)
 
-    return jax.lax.fori_loop(0, num_iters, body, (z_n, z_m, z_n, z_m))
+    return jax.lax.fori_loop(0, num_iters, body, _zero_potentials(*kxy.shape))
 
 
 def _gibbs(kxy, kxx, kyy, f, g, px, py):
@@ -241,14 +243,11 @@ def _scaling_sweep(kts, a, b, u, v, w, z):
 def _solve_scaling(kxy, kxx, kyy, a, b, num_iters, absorb_every):
     la, lb = _log2_weights(a), _log2_weights(b)
     n, m = kxy.shape
-    z_n = jnp.zeros((n,), jnp.float32)
-    z_m = jnp.zeros((m,), jnp.float32)
-    pots = _log_sweep(kxy, kxx, kyy, la, lb, z_n, z_m, z_n, z_m)  # sweep 1, exact
+    pots = _log_sweep(kxy, kxx, kyy, la, lb, *_zero_potentials(n, m))  # sweep 1, exact
     rest = num_iters - 1
     if rest == 0:
         return pots
-    one_n = jnp.ones((n,), jnp.float32)
-    one_m = jnp.ones((m,), jnp.float32)
+    one_n, one_m = jnp.ones((n,), jnp.float32), jnp.ones((m,), jnp.float32)
 
     def sweeps(count, pots):
         kts = _gibbs(kxy, kxx, kyy, *pots)
@@ -349,51 +348,38 @@ def _compiler_params(cfg: FusedConfig, n: int, m: int):
     return _pl_triton.CompilerParams(num_warps=warps, num_stages=1)
 
 
-def _call_fwd(x, y, a, b, scale, num_iters, cfg):
+def _pallas(kernel, name, x, y, vecs, outs, cfg, **static):
+    """One program per pair: inputs x [B, n, d], y [B, m, d] and the [B, k] rows ``vecs``;
+    ``outs``: the outputs' trailing shapes (a [B, k] row or a cloud) and dtypes."""
     bsz, n, d = x.shape
     m = y.shape[1]
-    kernel = functools.partial(
-        _fwd_kernel,
-        scale=scale,
-        num_iters=num_iters,
-        cfg=cfg,
-        precision=_dot_precision(cfg, x.dtype),
-    )
     vec = lambda k: pl.BlockSpec((None, k), lambda i: (i, 0))
     cloud = lambda k: pl.BlockSpec((None, k, d), lambda i: (i, 0, 0))
+    spec = lambda shape: cloud(shape[0]) if len(shape) == 2 else vec(shape[0])
     return pl.pallas_call(
-        kernel,
-        out_shape=[jax.ShapeDtypeStruct((bsz, k), jnp.float32) for k in (n, m, n, m)],
+        functools.partial(kernel, cfg=cfg, precision=_dot_precision(cfg, x.dtype), **static),
+        out_shape=[jax.ShapeDtypeStruct((bsz, *shape), dt) for shape, dt in outs],
         grid=(bsz,),
-        in_specs=[cloud(n), cloud(m), vec(n), vec(m)],
-        out_specs=[vec(n), vec(m), vec(n), vec(m)],
+        in_specs=[cloud(n), cloud(m), *(vec(v.shape[1]) for v in vecs)],
+        out_specs=[spec(shape) for shape, _ in outs],
         compiler_params=_compiler_params(cfg, n, m),
         interpret=cfg.interpret,
-        name="sinkhorn_fused_fwd",
-    )(x, y, a, b)
+        name=name,
+    )(x, y, *vecs)
+
+
+def _call_fwd(x, y, a, b, scale, num_iters, cfg):
+    n, m, f32 = x.shape[1], y.shape[1], jnp.float32
+    outs = [((n,), f32), ((m,), f32), ((n,), f32), ((m,), f32)]
+    fwd = "sinkhorn_fused_fwd"
+    return _pallas(_fwd_kernel, fwd, x, y, (a, b), outs, cfg, scale=scale, num_iters=num_iters)
 
 
 def _call_bwd(x, y, a, b, pots, ct, scale, cfg):
-    bsz, n, d = x.shape
-    m = y.shape[1]
-    kernel = functools.partial(
-        _bwd_kernel, scale=scale, cfg=cfg, precision=_dot_precision(cfg, x.dtype)
-    )
-    vec = lambda k: pl.BlockSpec((None, k), lambda i: (i, 0))
-    cloud = lambda k: pl.BlockSpec((None, k, d), lambda i: (i, 0, 0))
-    return pl.pallas_call(
-        kernel,
-        out_shape=[
-            jax.ShapeDtypeStruct((bsz, n, d), x.dtype),
-            jax.ShapeDtypeStruct((bsz, m, d), y.dtype),
-        ],
-        grid=(bsz,),
-        in_specs=[cloud(n), cloud(m), *[vec(n), vec(m)] * 3, vec(1)],
-        out_specs=[cloud(n), cloud(m)],
-        compiler_params=_compiler_params(cfg, n, m),
-        interpret=cfg.interpret,
-        name="sinkhorn_fused_bwd",
-    )(x, y, a, b, *pots, ct[:, None].astype(jnp.float32))
+    (n, d), m = x.shape[1:], y.shape[1]
+    vecs = (a, b, *pots, ct[:, None].astype(jnp.float32))
+    outs = [((n, d), x.dtype), ((m, d), y.dtype)]
+    return _pallas(_bwd_kernel, "sinkhorn_fused_bwd", x, y, vecs, outs, cfg, scale=scale)
 
 
 def _value(a, b, pots, scale):
@@ -401,15 +387,14 @@ def _value(a, b, pots, scale):
     return (jnp.sum(a * (f - px), -1) + jnp.sum(b * (g - py), -1)) / scale
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))
-def _fused_core(x, y, a, b, scale, num_iters, cfg):
-    pots = _call_fwd(x, y, a, b, scale, num_iters, cfg)
-    return _value(a, b, pots, scale)
-
-
 def _fused_core_fwd(x, y, a, b, scale, num_iters, cfg):
     pots = _call_fwd(x, y, a, b, scale, num_iters, cfg)
     return _value(a, b, pots, scale), (x, y, a, b, pots)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))
+def _fused_core(x, y, a, b, scale, num_iters, cfg):
+    return _fused_core_fwd(x, y, a, b, scale, num_iters, cfg)[0]
 
 
 def _fused_core_bwd(scale, num_iters, cfg, res, ct):
@@ -425,15 +410,6 @@ def _fused_core_bwd(scale, num_iters, cfg, res, ct):
 _fused_core.defvjp(_fused_core_fwd, _fused_core_bwd)
 
 
-def _pad_to(arr, axis, size):
-    extra = size - arr.shape[axis]
-    if extra == 0:
-        return arr
-    widths = [(0, 0)] * arr.ndim
-    widths[axis] = (0, extra)
-    return jnp.pad(arr, widths)
-
-
 def _flatten_and_pad(x, y, a, b, cfg):
     p = prepare_inputs(x, y, a, b)
     n, d = p.x.shape[-2:]
@@ -447,10 +423,10 @@ def _flatten_and_pad(x, y, a, b, cfg):
     bsz = math.prod(p.batch_shape)
     n_p, m_p = _pad_points(n), _pad_points(m)
     d_p = -(-d // cfg.block_d) * cfg.block_d
-    xf = _pad_to(_pad_to(p.x.reshape(bsz, n, d), 1, n_p), 2, d_p)
-    yf = _pad_to(_pad_to(p.y.reshape(bsz, m, d), 1, m_p), 2, d_p)
-    af = _pad_to(p.a.reshape(bsz, n).astype(jnp.float32), 1, n_p)
-    bf = _pad_to(p.b.reshape(bsz, m).astype(jnp.float32), 1, m_p)
+    xf = jnp.pad(p.x.reshape(bsz, n, d), ((0, 0), (0, n_p - n), (0, d_p - d)))
+    yf = jnp.pad(p.y.reshape(bsz, m, d), ((0, 0), (0, m_p - m), (0, d_p - d)))
+    af = jnp.pad(p.a.reshape(bsz, n).astype(jnp.float32), ((0, 0), (0, n_p - n)))
+    bf = jnp.pad(p.b.reshape(bsz, m).astype(jnp.float32), ((0, 0), (0, m_p - m)))
     return p, xf, yf, af, bf
 
 
@@ -483,11 +459,8 @@ def sinkhorn_potentials_fused(
     p, xf, yf, af, bf = _flatten_and_pad(x, y, a, b, cfg)
     n, m = p.x.shape[-2], p.y.shape[-2]
     scale = LOG2E / eps
-    f, g, px, py = _call_fwd(xf, yf, af, bf, scale, iters, cfg)
-    bs = p.batch_shape
-    return (
-        (f[:, :n] / scale).reshape(*bs, n),
-        (g[:, :m] / scale).reshape(*bs, m),
-        (px[:, :n] / scale).reshape(*bs, n),
-        (py[:, :m] / scale).reshape(*bs, m),
+    pots = _call_fwd(xf, yf, af, bf, scale, iters, cfg)
+    sizes = (n, m, n, m)
+    return tuple(
+        (q[:, :k] / scale).reshape(*p.batch_shape, k) for q, k in zip(pots, sizes, strict=True)
     )

@@ -79,9 +79,7 @@ def check_epsilon(epsilon) -> float:
 
 def check_num_iters(num_iters) -> int:
     """Return ``num_iters`` as int; ValueError unless it is an integer >= 1."""
-    if isinstance(num_iters, bool) or not isinstance(num_iters, numbers.Integral):
-        raise ValueError(f"num_iters must be an integer >= 1, got {num_iters!r}")
-    if num_iters < 1:
+    if isinstance(num_iters, bool) or not isinstance(num_iters, numbers.Integral) or num_iters < 1:
         raise ValueError(f"num_iters must be an integer >= 1, got {num_iters!r}")
     return int(num_iters)
 
