@@ -59,11 +59,7 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
-from recapa_jax.ot.reference import (
-    check_epsilon,
-    check_num_iters,
-    prepare_inputs,
-)
+from recapa_jax.ot.reference import check_epsilon, check_num_iters, prepare_inputs
 
 try:  # the Triton backend of Pallas (present in jaxlib builds for GPU and CPU)
     from jax.experimental.pallas import triton as _pl_triton
@@ -281,23 +277,8 @@ def _fwd_kernel(
     f_ref[...], g_ref[...], px_ref[...], py_ref[...] = f, g, px, py
 
 
-def _bwd_kernel(
-    x_ref,
-    y_ref,
-    a_ref,
-    b_ref,
-    f_ref,
-    g_ref,
-    px_ref,
-    py_ref,
-    ct_ref,
-    gx_ref,
-    gy_ref,
-    *,
-    scale,
-    cfg,
-    precision,
-):
+def _bwd_kernel(*refs, scale, cfg, precision):
+    x_ref, y_ref, a_ref, b_ref, f_ref, g_ref, px_ref, py_ref, ct_ref, gx_ref, gy_ref = refs
     # precision: of the cost dots (input dtype); the gradient dots are float32.
     kxy, kxx, kyy = _scaled_costs(
         x_ref, y_ref, scale=scale, block_d=cfg.block_d, precision=precision

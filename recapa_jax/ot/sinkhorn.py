@@ -44,8 +44,7 @@ import jax.numpy as jnp
 from ott.geometry import costs, pointcloud
 from ott.tools import sinkhorn_divergence as ott_sinkhorn_divergence
 
-from recapa_jax.ot import fused as sinkhorn_fused
-from recapa_jax.ot.fused import FusedConfig, fused_supported
+from recapa_jax.ot.fused import FusedConfig, fused_supported, sinkhorn_divergence_fused
 from recapa_jax.ot.reference import (
     check_epsilon,
     check_num_iters,
@@ -53,12 +52,7 @@ from recapa_jax.ot.reference import (
     sinkhorn_divergence_reference,
 )
 
-__all__ = [
-    "IMPLS",
-    "sinkhorn_divergence",
-    "sinkhorn_divergence_ott",
-    "resolve_impl",
-]
+__all__ = ["IMPLS", "sinkhorn_divergence", "sinkhorn_divergence_ott", "resolve_impl"]
 
 IMPLS = ("auto", "ott", "reference", "fused")
 
@@ -160,6 +154,4 @@ def sinkhorn_divergence(
     cfg = FusedConfig() if fused_config is None else fused_config
     if not _on_gpu() and not cfg.interpret:
         cfg = dataclasses.replace(cfg, interpret=True)
-    return sinkhorn_fused.sinkhorn_divergence_fused(
-        x, y, a, b, epsilon=eps, num_iters=iters, config=cfg
-    )
+    return sinkhorn_divergence_fused(x, y, a, b, epsilon=eps, num_iters=iters, config=cfg)
