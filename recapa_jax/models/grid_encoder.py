@@ -72,9 +72,7 @@ class GridObsEncoder(nn.Module):
         ids = jnp.round(obs).astype(jnp.int32).reshape(-1, n + 3)
         img = ids[:, :n].reshape(-1, v, v, 3)
 
-        def ids_of(x, size):
-            return jnp.clip(x, 0, size - 1)
-
+        ids_of = lambda x, size: jnp.clip(x, 0, size - 1)
         film = cfg.grid_encoder == "film"
         e = cfg.grid_channels if film else self.cell_dim
         cells = (

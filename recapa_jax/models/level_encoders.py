@@ -40,8 +40,8 @@ from recapa_jax.models.config import ModelConfig
 from recapa_jax.models.obs_encoder import StepEmbedding
 from recapa_jax.models.transformer import (
     PositionEmbedding,
-    TransformerStack,
     causal_key_mask,
+    config_stack,
     key_mask,
     masked_mean,
     packed_variant_mask,
@@ -76,10 +76,8 @@ def _check_variants(actions, variant_actions, suffix: int, length: int):
 
 def _expand(x, num: int, axis_from_end: int):
     """Insert a variant axis of size ``num`` before the last ``axis_from_end`` axes."""
-    x = jnp.expand_dims(x, x.ndim - axis_from_end)
-    shape = list(x.shape)
-    shape[x.ndim - axis_from_end - 1] = num
-    return jnp.broadcast_to(x, shape)
+    axis = x.ndim - axis_from_end
+    return jnp.repeat(jnp.expand_dims(x, axis), num, axis=axis)
 
 
 class _LevelEncoder(nn.Module):
@@ -87,7 +85,7 @@ class _LevelEncoder(nn.Module):
 
     Subclasses define ``_tokens(obs_emb, actions)``, ``_token_valid(valid)``,
     ``_output(h, token_valid, tokens=None)``, ``_attend(x, token_valid, det)``, the
-    window ``_length``, ``_per_step`` (tokens per step) and ``causal``."""
+    window ``_length`` and ``causal`` (set in ``setup``), ``_per_step`` (tokens per step)."""
 
     _what = None  # the window's name in a shape error (default: the module's name)
 
@@ -102,8 +100,11 @@ class _LevelEncoder(nn.Module):
         _check_window(x, actions, valid, self._length, self._what or self.name or "window")
         if obs_emb is None:
             obs_emb = self.embed_obs(obs)
-        tv = self._token_valid(valid)
-        return self._output(self._attend(self._tokens(obs_emb, actions), tv, deterministic), tv)
+        return self._encode(obs_emb, actions, self._token_valid(valid), deterministic)
+
+    def _encode(self, obs_emb, actions, token_valid, deterministic) -> LevelOutput:
+        x = self._attend(self._tokens(obs_emb, actions), token_valid, deterministic)
+        return self._output(x, token_valid)
 
     def variants(self, obs_emb, actions, valid, variant_actions, suffix: int, deterministic=True):
         """The window and V copies of it with other actions in its last ``suffix`` steps.
@@ -121,9 +122,8 @@ class _LevelEncoder(nn.Module):
             full = jnp.concatenate(
                 [_expand(actions[..., : length - suffix], v, 1), variant_actions[..., -suffix:]], -1
             )
-            base = self._output(self._attend(self._tokens(obs_emb, actions), tv, deterministic), tv)
-            x = self._tokens(_expand(obs_emb, v, 2), full)
-            return base, self._output(self._attend(x, tv_v, deterministic), tv_v)
+            base = self._encode(obs_emb, actions, tv, deterministic)
+            return base, self._encode(_expand(obs_emb, v, 2), full, tv_v, deterministic)
         x_base = self._tokens(obs_emb, actions)
         x_var = self._tokens(
             _expand(obs_emb[..., -suffix:, :], v, 2), variant_actions[..., -suffix:]
@@ -157,14 +157,9 @@ class ActionLevelEncoder(_LevelEncoder):
         dtype = jnp.dtype(cfg.dtype)
         self.step = StepEmbedding(cfg)
         self.type = self.param("type", nn.initializers.normal(0.02), (2, cfg.d_model), jnp.float32)
+        self._length = cfg.action_window_len
         self.pos = PositionEmbedding(2 * cfg.action_window_len)
-        self.stack = TransformerStack(
-            cfg.action_layers,
-            cfg.num_heads,
-            cfg.mlp_ratio * cfg.d_model,
-            cfg.dropout_rate,
-            dtype,
-        )
+        self.stack = config_stack(cfg, cfg.action_layers)
         self.z_proj = nn.Dense(cfg.d_model, dtype=dtype)
 
     def _tokens(self, obs_emb, actions):
@@ -182,10 +177,6 @@ class ActionLevelEncoder(_LevelEncoder):
     _per_step = 2
     _what = "action-level"
     causal = True
-
-    @property
-    def _length(self) -> int:
-        return self.config.action_window_len
 
     def _token_valid(self, valid):
         return jnp.repeat(valid, 2, axis=-1)
@@ -212,27 +203,15 @@ class WindowEncoder(_LevelEncoder):
         dtype = jnp.dtype(cfg.dtype)
         self.step = StepEmbedding(cfg)
         self.in_proj = nn.Dense(cfg.d_model, dtype=dtype)
+        self._length = self.length
+        self.causal = cfg.window_attention == "causal"
         self.pos = PositionEmbedding(self.length)
-        self.stack = TransformerStack(
-            self.num_layers,
-            cfg.num_heads,
-            cfg.mlp_ratio * cfg.d_model,
-            cfg.dropout_rate,
-            dtype,
-        )
+        self.stack = config_stack(cfg, self.num_layers)
         self.z_proj = nn.Dense(cfg.d_model, dtype=dtype)
         if self.with_tokens:
             self.token_proj = nn.Dense(cfg.d_model, dtype=dtype)
 
     _per_step = 1
-
-    @property
-    def causal(self) -> bool:
-        return self.config.window_attention == "causal"
-
-    @property
-    def _length(self) -> int:
-        return self.length
 
     def _token_valid(self, valid):
         return valid

@@ -36,11 +36,6 @@ class EpisodeMemory(nn.Module):
     def _inputs(self, obs_emb):
         return nn.gelu(self.in_proj(obs_emb))
 
-    def initial_state(self, batch_shape: tuple = ()) -> tuple[jnp.ndarray, jnp.ndarray]:
-        """The state before an episode's first step: zeros ``(c, h)`` [*batch_shape, d]."""
-        z = jnp.zeros((*batch_shape, self.config.d_model), jnp.float32)
-        return z, z
-
     def step(self, state, obs_emb):
         """state (c, h) [..., d], obs_emb [..., d] -> (new state, h [..., d])."""
         return self.cell(state, self._inputs(obs_emb))
@@ -57,7 +52,8 @@ class EpisodeMemory(nn.Module):
         scan = nn.scan(
             body, variable_broadcast="params", split_rngs={"params": False}, in_axes=1, out_axes=1
         )
-        _, h = scan(self.cell, self.initial_state(x.shape[:1]), (x, start))
+        z = jnp.zeros((x.shape[0], self.config.d_model), jnp.float32)  # the state before a row
+        _, h = scan(self.cell, (z, z), (x, start))
         return h
 
 

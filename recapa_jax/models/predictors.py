@@ -11,7 +11,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from recapa_jax.models.config import ModelConfig
-from recapa_jax.models.transformer import TransformerStack, key_mask
+from recapa_jax.models.transformer import config_stack, key_mask
 
 
 class CrossLevelPredictor(nn.Module):
@@ -28,12 +28,5 @@ class CrossLevelPredictor(nn.Module):
         query = jnp.broadcast_to(query.astype(dtype), (*x.shape[:-2], 1, cfg.d_model))
         x = jnp.concatenate([query, x], axis=-2)
         full_mask = jnp.concatenate([jnp.ones((*mask.shape[:-1], 1), bool), mask], axis=-1)
-        h = TransformerStack(
-            cfg.predictor_layers,
-            cfg.num_heads,
-            cfg.mlp_ratio * cfg.d_model,
-            cfg.dropout_rate,
-            dtype,
-            name="stack",
-        )(x, key_mask(full_mask), deterministic)
+        h = config_stack(cfg, cfg.predictor_layers, "stack")(x, key_mask(full_mask), deterministic)
         return nn.Dense(cfg.d_model, dtype=dtype, name="out_proj")(h[..., 0, :]).astype(jnp.float32)

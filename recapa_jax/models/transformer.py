@@ -11,28 +11,19 @@ import jax.numpy as jnp
 
 
 def key_mask(valid: jnp.ndarray) -> jnp.ndarray:
-    """Attention mask from key validity.
-
-    valid [..., L] bool -> [..., 1, 1, L] (broadcasts over heads and queries).
-    """
+    """Attention mask from key validity: valid [..., L] bool -> [..., 1, 1, L]."""
     return valid[..., None, None, :]
 
 
 def causal_key_mask(valid: jnp.ndarray) -> jnp.ndarray:
-    """Causal mask combined with key validity: query i attends keys j <= i that are valid.
-
-    valid [..., L] bool -> [..., 1, L, L].
-    """
+    """Query i attends the valid keys j <= i: valid [..., L] bool -> [..., 1, L, L]."""
     length = valid.shape[-1]
     causal = jnp.tril(jnp.ones((length, length), dtype=bool))
     return jnp.logical_and(causal, valid[..., None, None, :])
 
 
 def masked_mean(x: jnp.ndarray, valid: jnp.ndarray) -> jnp.ndarray:
-    """Mean over the L axis of valid positions (zeros when none are valid).
-
-    x [..., L, d], valid [..., L] -> [..., d].
-    """
+    """Mean of the valid positions (zeros if none): x [..., L, d], valid [..., L] -> [..., d]."""
     w = valid.astype(x.dtype)[..., None]
     return jnp.sum(x * w, axis=-2) / jnp.maximum(jnp.sum(w, axis=-2), 1.0)
 
@@ -97,6 +88,13 @@ class TransformerStack(nn.Module):
                 self.num_heads, self.mlp_dim, self.dropout_rate, self.dtype, name=f"block_{i}"
             )(x, mask, deterministic)
         return nn.LayerNorm(dtype=self.dtype, name="final_norm")(x)
+
+
+def config_stack(cfg, num_layers: int, name: str | None = None) -> TransformerStack:
+    """A stack of ``num_layers`` blocks at a ModelConfig's widths, dropout and dtype."""
+    mlp_dim = cfg.mlp_ratio * cfg.d_model
+    dtype = jnp.dtype(cfg.dtype)
+    return TransformerStack(num_layers, cfg.num_heads, mlp_dim, cfg.dropout_rate, dtype, name=name)
 
 
 class PositionEmbedding(nn.Module):
