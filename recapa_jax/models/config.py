@@ -64,46 +64,35 @@ PARAM_GROUPS = {
 # set): the forward head is fitted afterwards, on executed counterfactuals
 ALWAYS_FROZEN = ("prompt_token_encoder", "forward_head")
 
-TEXT_ENCODERS = ("transformer", "bag")
-OBS_ENCODERS = ("mlp", "babyai_grid")
-# BabyAI grid encoder: "conv" (one convolution, the mission unseen) or "film" (residual
-# FiLM blocks conditioned on the pooled mission embedding, pooled at the end: BabyAI 1.1)
-GRID_ENCODERS = ("conv", "film")
-# Who computes a step's observation features: every level its own encoder ("per_level")
-# or one encoder all levels read ("shared": computed once per step for the whole model)
-STEP_FEATURES = ("per_level", "shared")
-# The policy's memory: "none" (the action head reads the action-level window) or "lstm"
-# (an LSTM over the whole episode's step features and previous actions feeds the head;
-# training then clones behaviour on every step of sampled episodes, see data/sequences)
-MEMORIES = ("none", "lstm")
-# How the prompt tokens nu of the trajectory tier are produced: "trainable" (the text
-# encoder's token head, trained by every loss, the alignment included, which collapses nu
-# onto mu), "stop_gradient" (the text encoder's token head, but the alignment and
-# ranking terms do not train it), "frozen" (a separate text encoder that is never
-# trained, standing in for the paper's frozen Nomic encoder).
-PROMPT_TOKEN_MODES = ("trainable", "stop_gradient", "frozen")
-# Which subgoal-level window the subgoal tier scores at step t: "current" (ending at t,
-# o_t seen, a_t unknown: what the subgoal alignment loss trains) or "previous" (ending at
-# t-1, while training aligns windows ending at t with a_t: a mismatch kept as a variant).
-SUBGOAL_WINDOW_MODES = ("current", "previous")
-WINDOW_POOLS = ("mean", "last")
-# Attention inside the subgoal / trajectory windows: "bidirectional" (every step sees the
-# whole window) or "causal" (a step sees the steps before it: the window's copies with
-# another last action, negatives and candidates, then reuse its earlier steps' work).
-WINDOW_ATTENTIONS = ("bidirectional", "causal")
-DTYPES = ("float32", "bfloat16")
 # the allowed values of ModelConfig's string fields, in the order they are checked
 CHOICES = {
-    "window_attention": WINDOW_ATTENTIONS,
-    "window_pool": WINDOW_POOLS,
-    "prompt_tokens": PROMPT_TOKEN_MODES,
-    "subgoal_window_mode": SUBGOAL_WINDOW_MODES,
-    "obs_encoder": OBS_ENCODERS,
-    "grid_encoder": GRID_ENCODERS,
-    "step_features": STEP_FEATURES,
-    "memory": MEMORIES,
-    "text_encoder": TEXT_ENCODERS,
-    "dtype": DTYPES,
+    # attention inside the subgoal / trajectory windows: "bidirectional" (every step sees
+    # the whole window) or "causal" (a step sees the steps before it: the window's copies
+    # with another last action, negatives and candidates, then reuse its earlier steps' work)
+    "window_attention": ("bidirectional", "causal"),
+    "window_pool": ("mean", "last"),
+    # the prompt tokens nu of the trajectory tier: "trainable" (the text encoder's token
+    # head, trained by every loss, the alignment included, which collapses nu onto mu),
+    # "stop_gradient" (that head, but the alignment and ranking terms do not train it),
+    # "frozen" (a separate, never-trained text encoder: the paper's frozen Nomic encoder)
+    "prompt_tokens": ("trainable", "stop_gradient", "frozen"),
+    # the subgoal tier's window at step t: "current" (ending at t, o_t seen, a_t unknown:
+    # what the subgoal alignment loss trains) or "previous" (ending at t-1, while training
+    # aligns windows ending at t with a_t: a mismatch kept as a variant)
+    "subgoal_window_mode": ("current", "previous"),
+    "obs_encoder": ("mlp", "babyai_grid"),
+    # BabyAI grid encoder: "conv" (one convolution, the mission unseen) or "film" (residual
+    # FiLM blocks on the pooled mission embedding, pooled at the end: BabyAI 1.1)
+    "grid_encoder": ("conv", "film"),
+    # a step's observation features: every level its own encoder ("per_level") or one
+    # encoder all levels read ("shared": computed once per step for the whole model)
+    "step_features": ("per_level", "shared"),
+    # the policy's memory: "none" (the head reads the action-level window) or "lstm" (an
+    # LSTM over the episode's step features feeds the head; training then clones
+    # behaviour on every step of sampled episodes, see data/sequences)
+    "memory": ("none", "lstm"),
+    "text_encoder": ("transformer", "bag"),
+    "dtype": ("float32", "bfloat16"),
 }
 
 
@@ -162,7 +151,7 @@ class ModelConfig:
     grid_channels: int = 32
     step_features: str = "per_level"
     memory: str = "none"
-    # the prompt tokens nu (see PROMPT_TOKEN_MODES) and the subgoal tier's window
+    # the prompt tokens nu (see CHOICES) and the subgoal tier's window
     prompt_tokens: str = "stop_gradient"
     subgoal_window_mode: str = "current"
     # the action head reads the task: the pooled prompt and current-subgoal text
