@@ -47,10 +47,9 @@ class ObsEncoder(nn.Module):
         return nn.Dense(cfg.d_model, dtype=dtype, name="film_out")(h)
 
 
-def make_obs_encoder(cfg: ModelConfig, name: str | None = None) -> nn.Module:
+def make_obs_encoder(cfg: ModelConfig) -> nn.Module:
     """The observation encoder ``ModelConfig.obs_encoder`` names: obs [..., O] -> [..., d]."""
-    cls = GridObsEncoder if cfg.obs_encoder == "babyai_grid" else ObsEncoder
-    return cls(cfg, name=name)
+    return (GridObsEncoder if cfg.obs_encoder == "babyai_grid" else ObsEncoder)(cfg)
 
 
 class StepEmbedding(nn.Module):

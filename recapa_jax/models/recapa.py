@@ -51,38 +51,28 @@ class Recapa(nn.Module):
 
     def setup(self):
         cfg = self.config
-        if self.text_factory is None:
-            self.text_encoder = make_text_encoder(cfg, name=None)
-        else:
-            self.text_encoder = self.text_factory(cfg)
-        if cfg.prompt_tokens == "frozen" and "trajectory" in cfg.hpcc_levels:
-            self.prompt_token_encoder = make_text_encoder(cfg, name=None)
-        self.action_encoder = ActionLevelEncoder(cfg)
-        self.action_head = ActionHead(cfg)
-        if cfg.step_features == "shared":
-            self.step_features = make_obs_encoder(cfg)
-        if cfg.memory != "none":
-            self.memory = EpisodeMemory(cfg)
-        if cfg.forward_head:
-            self.forward_head = ForwardHead(cfg)
-        if cfg.goal_readout:
-            self.goal_readout = GoalReadout(cfg)
-        levels = cfg.hpcc_levels
-        if "subgoal" in levels:
-            self.subgoal_encoder = WindowEncoder(cfg, cfg.subgoal_window_len, cfg.subgoal_layers)
-        if "trajectory" in levels:
-            self.trajectory_encoder = WindowEncoder(
+        make = {  # every module ModelConfig.module_names() may list
+            "text_encoder": lambda: (self.text_factory or make_text_encoder)(cfg),
+            "prompt_token_encoder": lambda: make_text_encoder(cfg),
+            "action_encoder": lambda: ActionLevelEncoder(cfg),
+            "action_head": lambda: ActionHead(cfg),
+            "action_predictor": lambda: CrossLevelPredictor(cfg),
+            "score_action": lambda: ScoreField(cfg),
+            "subgoal_encoder": lambda: WindowEncoder(
+                cfg, cfg.subgoal_window_len, cfg.subgoal_layers
+            ),
+            "subgoal_predictor": lambda: CrossLevelPredictor(cfg),
+            "score_subgoal": lambda: ScoreField(cfg),
+            "trajectory_encoder": lambda: WindowEncoder(
                 cfg, cfg.trajectory_window, cfg.trajectory_layers, with_tokens=True
-            )
-        srcs = [src for src, _ in cfg.prediction_pairs]
-        if "action" in srcs:
-            self.action_predictor = CrossLevelPredictor(cfg)
-        if "subgoal" in srcs:
-            self.subgoal_predictor = CrossLevelPredictor(cfg)
-        if "action" in cfg.score_levels:
-            self.score_action = ScoreField(cfg)
-        if "subgoal" in cfg.score_levels:
-            self.score_subgoal = ScoreField(cfg)
+            ),
+            "step_features": lambda: make_obs_encoder(cfg),
+            "memory": lambda: EpisodeMemory(cfg),
+            "goal_readout": lambda: GoalReadout(cfg),
+            "forward_head": lambda: ForwardHead(cfg),
+        }
+        for name in cfg.module_names():
+            setattr(self, name, make[name]())
 
     # ---- building blocks ------------------------------------------------------------
     def encode_text(self, tokens, deterministic: bool = True) -> TextOutput:
@@ -99,11 +89,10 @@ class Recapa(nn.Module):
         mode = self.config.prompt_tokens
         if mode == "frozen" and "trajectory" in self.config.hpcc_levels:
             out = self.prompt_token_encoder(tokens, deterministic=True)
-            return jax.lax.stop_gradient(out.tokens), out.mask
-        out = self.encode_text(tokens, deterministic)
-        if mode == "trainable":
-            return out.tokens, out.mask
-        return jax.lax.stop_gradient(out.tokens), out.mask
+        else:
+            out = self.encode_text(tokens, deterministic)
+        tok = out.tokens if mode == "trainable" else jax.lax.stop_gradient(out.tokens)
+        return tok, out.mask
 
     def encoder(self, level: str):
         """The window encoder of ``level`` ("action", "subgoal", "trajectory")."""
@@ -169,6 +158,12 @@ class Recapa(nn.Module):
             start += n
         return base, out
 
+    def encode_candidates(self, level: str, emb: Window, candidates) -> LevelOutput:
+        """The carried window emb [..., L] (``obs`` = embeddings) once per candidate a_t
+        (candidates [..., K] int32) -> LevelOutput [..., K, ...]."""
+        acts = candidate_actions(emb.actions, candidates)
+        return self.encode_variants(level, emb, {"c": (acts, 1)}, obs_emb=emb.obs)[1]["c"]
+
     def negative_suffix(self, level: str) -> int:
         """Trailing steps of a ``level`` window that a hard negative may change: the
         negatives corrupt the action-level window and are spliced in at its steps."""
@@ -217,6 +212,12 @@ class Recapa(nn.Module):
     def task_feature(self, prompt_pooled, subgoal_pooled):
         """[..., d], [..., d] -> [..., 2d]: unit-norm prompt and current-subgoal embeddings."""
         return jnp.concatenate([l2_normalize(prompt_pooled), l2_normalize(subgoal_pooled)], -1)
+
+    def task_or_none(self, prompt_pooled, subgoal_pooled):
+        """:meth:`task_feature` if the head reads the task (``condition_on_task``), else None."""
+        if self.config.condition_on_task:
+            return self.task_feature(prompt_pooled, subgoal_pooled)
+        return None
 
     def predict(self, src: str, hidden, mask, deterministic: bool = True):
         """Level-``src`` hidden states [..., N, d], mask [..., N] -> z_hat^{l+1} [..., d]."""
@@ -308,21 +309,7 @@ class Recapa(nn.Module):
         cond = prompt.pooled[:, None, :]
         emb = {lv: self.embed_obs(lv, getattr(batch, lv).obs, cond) for lv in cfg.encoder_levels}
         enc = {"action": self.encode("action", batch.action, det, emb["action"])}
-        if cfg.memory != "none":  # behaviour cloning on every step of the rows
-            if batch.sequence is None:
-                raise ValueError("ModelConfig.memory needs batches with sequences (sequence rows)")
-            out["seq_logits"] = self.sequence_logits(batch.sequence, det)
-            flat = out["seq_logits"].reshape(-1, out["seq_logits"].shape[-1])
-            out["logits"] = flat[batch.seq_pos]
-        else:
-            current = jnp.take_along_axis(
-                out["subgoal_text"], batch.subgoal_index[:, None, None], axis=1
-            )[:, 0]
-            task = self.task_feature(prompt.pooled, current)
-            obs_t = batch.action.obs[:, -1]
-            out["logits"] = self.logits(
-                self.with_goal_readout(enc["action"].policy, obs_t, current), task
-            )
+        out.update(self._train_logits(batch, enc["action"].policy, out, det))
         rank = rank_k > 0 and bool(rank_levels)
         if rank:
             out.update(self._rank_candidates(batch, out["logits"], rank_k, rank_levels, emb, det))
@@ -331,11 +318,9 @@ class Recapa(nn.Module):
             if lv in cfg.hpcc_levels:
                 rank_lv = rank and lv == "trajectory" and lv in rank_levels
                 enc[lv] = self._encode_upper(lv, batch, emb[lv], lv in targets, rank_lv, out, det)
-        for lv, o in enc.items():
-            out["z"][lv] = o.z
+        out["z"].update({lv: o.z for lv, o in enc.items()})
         if "trajectory" in enc:
-            out["traj_tokens"] = enc["trajectory"].tokens
-            out["traj_mask"] = enc["trajectory"].mask
+            out.update(traj_tokens=enc["trajectory"].tokens, traj_mask=enc["trajectory"].mask)
         for src, _ in cfg.prediction_pairs:
             out["z_hat"][src] = self.predict(src, enc[src].hidden, enc[src].mask, det)
         if with_score and cfg.score_levels:
@@ -346,6 +331,19 @@ class Recapa(nn.Module):
                 out["score"][lv] = (self.score(lv, z_noisy, p, sigma), xi, sigma)
         out.pop("rank_actions", None)
         return out
+
+    def _train_logits(self, batch: Batch, policy, out, det) -> dict:
+        """:meth:`train_forward`'s ``logits`` [B, A] (and ``seq_logits`` [Br, R, A] under
+        ``ModelConfig.memory``: behaviour cloning on every step of the rows)."""
+        if self.config.memory == "none":
+            sub = out["subgoal_text"]
+            current = jnp.take_along_axis(sub, batch.subgoal_index[:, None, None], axis=1)[:, 0]
+            feature = self.with_goal_readout(policy, batch.action.obs[:, -1], current)
+            return {"logits": self.logits(feature, self.task_feature(out["p"], current))}
+        if batch.sequence is None:
+            raise ValueError("ModelConfig.memory needs batches with sequences (sequence rows)")
+        seq = self.sequence_logits(batch.sequence, det)
+        return {"seq_logits": seq, "logits": seq.reshape(-1, seq.shape[-1])[batch.seq_pos]}
 
     def _encode_upper(self, lv, batch: Batch, emb, target: bool, rank: bool, out, det):
         """:meth:`train_forward`'s pass over the ``lv`` ("subgoal" / "trajectory") window
@@ -452,8 +450,7 @@ def init_params(key: jax.Array, model: ModelConfig | Recapa) -> dict:
 
 
 def _apply(params, model, method, *args, **kwargs):
-    m = as_model(model)
-    return m.apply(params, *args, method=method, **kwargs)
+    return as_model(model).apply(params, *args, method=method, **kwargs)
 
 
 def embed_window(params, model, level: str, window: Window, prompt_tokens=None) -> Window:
@@ -514,8 +511,6 @@ def policy_state(
 def goal_readout(params, model, feature, obs, goal_pooled) -> jnp.ndarray:
     """The policy feature [..., d] with the current subgoal's look-up in the step's raw
     observation obs [..., O] added (``ModelConfig.goal_readout``; else ``feature``)."""
-    if not as_model(model).config.goal_readout:
-        return feature
     return _apply(params, model, lambda m, *a: m.with_goal_readout(*a), feature, obs, goal_pooled)
 
 
@@ -540,38 +535,13 @@ def predict_subgoal(
 
 def subgoal_text_embeddings(params, model, subgoal_tokens: jnp.ndarray) -> jnp.ndarray:
     """subgoal_tokens [..., S, Ls] int32 (0 = pad) -> unit-norm embeddings [..., S, d]."""
-    return l2_normalize(_apply(params, model, lambda m, t: m.encode_text(t).pooled, subgoal_tokens))
+    return l2_normalize(text_pooled(params, model, subgoal_tokens))
 
 
 def subgoal_representation(params, model, window: Window, prompt_tokens=None) -> jnp.ndarray:
     """Subgoal-level Window [..., Ns] (state-action pairs ending at t) -> unit-norm z^s [..., d]."""
     emb = embed_window(params, model, "subgoal", window, prompt_tokens)
     return subgoal_representation_emb(params, model, emb)
-
-
-def subgoal_similarity(
-    params, model, window: Window, subgoal_tokens: jnp.ndarray, prompt_tokens=None
-) -> jnp.ndarray:
-    """Cosine similarity of the subgoal-level window with each subgoal text.
-
-    window: subgoal-level Window [..., Ns]; subgoal_tokens [..., S, Ls]. Returns [..., S]
-    in [-1, 1] (this is what the alignment loss trains: argmax = the current subgoal).
-    """
-    z = subgoal_representation(params, model, window, prompt_tokens)
-    text = subgoal_text_embeddings(params, model, subgoal_tokens)
-    return jnp.einsum("...d,...sd->...s", z, text)
-
-
-def candidate_subgoal_similarity(
-    params, model, window: Window, candidates, subgoal_tokens, prompt_tokens=None
-) -> jnp.ndarray:
-    """cos(z_hat^s(window with candidate a_t), subgoal text).
-
-    window [..., Wa], candidates [..., K], subgoal_tokens [..., S, Ls] -> [..., K, S].
-    """
-    z_hat = predict_subgoal(params, model, window, candidates, prompt_tokens)
-    text = subgoal_text_embeddings(params, model, subgoal_tokens)
-    return jnp.einsum("...kd,...sd->...ks", z_hat, text)
 
 
 def trajectory_tokens(
@@ -583,7 +553,7 @@ def trajectory_tokens(
     Returns (unit-norm tokens [..., Tc, d], weights [..., Tc] float32, 0 = padding).
     """
     emb = embed_window(params, model, "trajectory", window, prompt_tokens)
-    tok = _apply(params, model, lambda m, w: m.encode("trajectory", w, obs_emb=w.obs).tokens, emb)
+    tok = _encode_emb(params, model, "trajectory", emb).tokens
     return l2_normalize(tok), window.valid.astype(jnp.float32)
 
 
@@ -594,11 +564,6 @@ def prompt_tokens(params, model, tokens: jnp.ndarray) -> tuple[jnp.ndarray, jnp.
     """
     tok = _apply(params, model, lambda m, t: m.prompt_nu(t)[0], tokens)
     return l2_normalize(tok), (tokens > 0).astype(jnp.float32)
-
-
-def prompt_embedding(params, model, tokens: jnp.ndarray) -> jnp.ndarray:
-    """Pooled prompt embedding p: tokens [..., Lp] -> unit-norm [..., d]."""
-    return l2_normalize(_apply(params, model, lambda m, t: m.encode_text(t).pooled, tokens))
 
 
 # ---- the rollout's per-step functions: encodings carried, windows as views -----------
@@ -624,22 +589,15 @@ def text_pooled(params, model, tokens: jnp.ndarray) -> jnp.ndarray:
     return _apply(params, model, lambda m, t: m.encode_text(t).pooled, tokens)
 
 
+def _encode_emb(params, model, level: str, emb: Window) -> LevelOutput:
+    """:meth:`Recapa.encode` of a carried window (``obs`` = that level's embeddings)."""
+    return _apply(params, model, lambda m, w: m.encode(level, w, obs_emb=w.obs), emb)
+
+
 def policy_feature(params, model, action_emb: Window) -> jnp.ndarray:
     """The action encoder's policy feature [..., d] of a carried action-level window
     [..., Wa] (``obs`` = that level's embeddings)."""
-    return _apply(
-        params, model, lambda m, w: m.encode("action", w, obs_emb=w.obs).policy, action_emb
-    )
-
-
-def policy_logits(
-    params, model, action_emb: Window, prompt_pooled=None, goal_pooled=None
-) -> jnp.ndarray:
-    """:func:`action_logits` from carried encodings: action_emb the action-level window
-    [..., Wa] whose ``obs`` are that level's embeddings [..., Wa, d]; prompt_pooled and
-    goal_pooled [..., d] from :func:`text_pooled`. -> logits [..., A]."""
-    feature = policy_feature(params, model, action_emb)
-    return head_logits(params, model, feature, prompt_pooled, goal_pooled)
+    return _encode_emb(params, model, "action", action_emb).policy
 
 
 def head_logits(params, model, feature, prompt_pooled=None, goal_pooled=None) -> jnp.ndarray:
@@ -648,7 +606,7 @@ def head_logits(params, model, feature, prompt_pooled=None, goal_pooled=None) ->
     [..., A]."""
 
     def f(m, h, p, g):
-        return m.logits(h, m.task_feature(p, g) if m.config.condition_on_task else None)
+        return m.logits(h, m.task_or_none(p, g))
 
     return _apply(params, model, f, feature, prompt_pooled, goal_pooled)
 
@@ -661,8 +619,7 @@ def forward_logits(
     subgoal is complete within h + 1 steps of taking the candidate"."""
 
     def f(m, h, p, g, c, z):
-        task = m.task_feature(p, g) if m.config.condition_on_task else None
-        return m.forward_logits(h, task, c, z)
+        return m.forward_logits(h, m.task_or_none(p, g), c, z)
 
     c = candidates.astype(jnp.int32)
     return _apply(params, model, f, feature, prompt_pooled, goal_pooled, c, cand_logits)
@@ -683,9 +640,7 @@ def candidate_subgoal_predictions(params, model, action_emb: Window, candidates)
     = embeddings), candidates [..., K] int32 -> unit-norm z_hat^s [..., K, d]."""
 
     def f(m, w, c):
-        acts = candidate_actions(w.actions, c)
-        _, copies = m.encode_variants("action", w, {"c": (acts, 1)}, obs_emb=w.obs)
-        o = copies["c"]
+        o = m.encode_candidates("action", w, c)
         return l2_normalize(m.predict("action", o.hidden, o.mask))
 
     return _apply(params, model, f, action_emb, candidates.astype(jnp.int32))
@@ -693,9 +648,7 @@ def candidate_subgoal_predictions(params, model, action_emb: Window, candidates)
 
 def subgoal_representation_emb(params, model, subgoal_emb: Window) -> jnp.ndarray:
     """:func:`subgoal_representation` from carried encodings (``obs`` = embeddings)."""
-    return l2_normalize(
-        _apply(params, model, lambda m, w: m.encode("subgoal", w, obs_emb=w.obs).z, subgoal_emb)
-    )
+    return l2_normalize(_encode_emb(params, model, "subgoal", subgoal_emb).z)
 
 
 def candidate_trajectory_tokens(params, model, traj_emb: Window, candidates):
@@ -705,9 +658,8 @@ def candidate_trajectory_tokens(params, model, traj_emb: Window, candidates):
     window attention the candidates share the window's earlier tokens exactly."""
 
     def f(m, w, c):
-        acts = candidate_actions(w.actions, c)
-        _, copies = m.encode_variants("trajectory", w, {"c": (acts, 1)}, obs_emb=w.obs)
-        return copies["c"].tokens, copies["c"].mask
+        o = m.encode_candidates("trajectory", w, c)
+        return o.tokens, o.mask
 
     tok, mask = _apply(params, model, f, traj_emb, candidates.astype(jnp.int32))
     return l2_normalize(tok), mask.astype(jnp.float32)
@@ -759,10 +711,8 @@ def episode_memory(params, model, episodes, chunk: int = 32) -> jnp.ndarray:
     run = _memory_runner(as_model(model))
     fields = (episodes.obs, episodes.valid, episodes.prompt_tokens)
     out, e = [], episodes.actions.shape[0]
-    for i in range(0, e, chunk):
+    for i in range(0, e, chunk):  # chunk by chunk; the last one padded: one compiled shape
         sl = [jnp.asarray(x[i : i + chunk]) for x in fields]
-        n = sl[0].shape[0]
-        if n < chunk:  # pad the last chunk: one compiled shape
-            sl = [jnp.concatenate([x, jnp.zeros((chunk - n, *x.shape[1:]), x.dtype)]) for x in sl]
-        out.append(run(params, *sl)[:n])
+        sl = [jnp.pad(x, [(0, chunk - x.shape[0])] + [(0, 0)] * (x.ndim - 1)) for x in sl]
+        out.append(run(params, *sl)[: e - i])
     return jnp.concatenate(out, axis=0)

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from recapa_jax.models.config import ModelConfig
 from recapa_jax.models.transformer import (
     PositionEmbedding,
-    TransformerStack,
+    config_stack,
     key_mask,
     masked_mean,
 )
@@ -45,14 +45,7 @@ class TransformerTextEncoder(nn.Module):
         mask = tokens > 0
         x = nn.Embed(cfg.vocab_size, cfg.d_model, name="embed")(tokens).astype(dtype)
         x = PositionEmbedding(cfg.max_text_len, name="pos")(x)
-        h = TransformerStack(
-            cfg.text_layers,
-            cfg.num_heads,
-            cfg.mlp_ratio * cfg.d_model,
-            cfg.dropout_rate,
-            dtype,
-            name="stack",
-        )(x, key_mask(mask), deterministic)
+        h = config_stack(cfg, cfg.text_layers, "stack")(x, key_mask(mask), deterministic)
         tok = nn.Dense(cfg.d_model, dtype=dtype, name="token_proj")(h)
         pooled = nn.Dense(cfg.d_model, dtype=dtype, name="pool_proj")(masked_mean(h, mask))
         return TextOutput(tok.astype(jnp.float32), mask, pooled.astype(jnp.float32))
@@ -74,9 +67,8 @@ class BagTextEncoder(nn.Module):
         return TextOutput(tok, mask, pooled)
 
 
-def make_text_encoder(config: ModelConfig, name: str = "text_encoder") -> nn.Module:
-    if config.text_encoder == "transformer":
-        return TransformerTextEncoder(config, name=name)
-    if config.text_encoder == "bag":
-        return BagTextEncoder(config, name=name)
-    raise ValueError(f"unknown text encoder {config.text_encoder!r}")
+def make_text_encoder(config: ModelConfig) -> nn.Module:
+    """The text encoder ``ModelConfig.text_encoder`` names (validated by the config)."""
+    return {"transformer": TransformerTextEncoder, "bag": BagTextEncoder}[config.text_encoder](
+        config
+    )

@@ -155,8 +155,12 @@ def test_carried_encodings_equal_raw_windows(setup):
     pooled_p = rm.text_pooled(params, cfg, batch.prompt_tokens)
     goal = batch.subgoal_tokens[:, 0]
     np.testing.assert_allclose(
-        rm.policy_logits(
-            params, cfg, carried("action", aw), pooled_p, rm.text_pooled(params, cfg, goal)
+        rm.head_logits(
+            params,
+            cfg,
+            rm.policy_feature(params, cfg, carried("action", aw)),
+            pooled_p,
+            rm.text_pooled(params, cfg, goal),
         ),
         rm.action_logits(params, cfg, aw, batch.prompt_tokens, goal),
         **TOL,

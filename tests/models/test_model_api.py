@@ -19,13 +19,10 @@ from recapa_jax.models import (
     ModelConfig,
     Recapa,
     action_logits,
-    candidate_subgoal_similarity,
     init_params,
     predict_subgoal,
-    prompt_embedding,
     prompt_tokens,
     subgoal_representation,
-    subgoal_similarity,
     subgoal_text_embeddings,
     trajectory_tokens,
 )
@@ -97,15 +94,12 @@ def probe(setup):
             "logits_vmap": jax.vmap(lambda w, p, g: action_logits(params, CFG, w, p, g))(a, pt, st),
             "z_hat": predict_subgoal(params, CFG, a, cand),
             "z_hat_one": predict_subgoal(params, CFG, one, cand[0]),
-            "cand_sim": candidate_subgoal_similarity(params, CFG, a, cand, batch.subgoal_tokens),
             "text": subgoal_text_embeddings(params, CFG, batch.subgoal_tokens),
             "z_s": subgoal_representation(params, CFG, s),
             "z_s_pad": subgoal_representation(params, CFG, _garbage(s, key)),
-            "sim": subgoal_similarity(params, CFG, s, batch.subgoal_tokens),
             "traj": trajectory_tokens(params, CFG, t),
             "traj_pad": trajectory_tokens(params, CFG, _garbage(t, key)),
             "prompt": prompt_tokens(params, CFG, batch.prompt_tokens),
-            "p": prompt_embedding(params, CFG, batch.prompt_tokens),
         }
 
     return jax.device_get(run(params)), batch
@@ -144,22 +138,13 @@ def test_inference_function_shapes(probe):
     assert out["z_hat"].shape == (b, 3, d)
     np.testing.assert_allclose(np.linalg.norm(out["z_hat"], axis=-1), 1.0, rtol=1e-4)
     assert np.abs(out["z_hat"][:, 0] - out["z_hat"][:, 1]).max() > 1e-5  # candidate matters
-    assert out["cand_sim"].shape == (b, 3, s)
-    np.testing.assert_allclose(
-        out["cand_sim"], np.einsum("bkd,bsd->bks", out["z_hat"], out["text"]), atol=1e-5
-    )
     assert out["text"].shape == (b, s, d) and out["z_s"].shape == (b, d)
-    assert out["sim"].shape == (b, s) and np.abs(out["sim"]).max() <= 1 + 1e-5
-    np.testing.assert_allclose(
-        out["sim"], np.einsum("bd,bsd->bs", out["z_s"], out["text"]), atol=1e-5
-    )
     tok, w = out["traj"]
     assert tok.shape == (b, CFG.trajectory_window, d) and w.shape == (b, CFG.trajectory_window)
     np.testing.assert_array_equal(w, np.asarray(batch.trajectory.valid, np.float32))
     ptok, pw = out["prompt"]
     assert ptok.shape == (*batch.prompt_tokens.shape, d)
     np.testing.assert_array_equal(pw, np.asarray(batch.prompt_tokens > 0, np.float32))
-    assert out["p"].shape == (b, d)
 
 
 @pytest.mark.parametrize(
