@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from recapa_jax.envs import scene, tasks
+from recapa_jax.envs import tasks
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,10 +87,6 @@ class EnvConfig:
             raise ValueError(f"timestep must be > 0, got {self.timestep}")
         if self.steps_per_subgoal < 1 or self.extra_steps < 0:
             raise ValueError("steps_per_subgoal must be >= 1 and extra_steps >= 0")
-
-    @property
-    def scene(self) -> scene.SceneSpec:
-        return scene.SceneSpec(num_slots=self.num_slots, timestep=self.timestep)
 
     @property
     def max_steps(self) -> int:

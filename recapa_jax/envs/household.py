@@ -50,7 +50,9 @@ class HouseholdEnv(Env):
 
     def __init__(self, config: EnvConfig | None = None):
         self.config = config or EnvConfig()
-        self.mj_model = mujoco.MjModel.from_xml_string(scene.build_mjcf(self.config.scene))
+        self.mj_model = mujoco.MjModel.from_xml_string(
+            scene.build_mjcf(self.config.num_slots, self.config.timestep)
+        )
         # this process's own device: jax.devices()[0] is process 0's in a multi-process run
         self.mjx_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
         self.layout = world.Layout.from_model(self.mj_model, self.config.num_slots)

@@ -25,13 +25,12 @@ Contact groups (bit masks), chosen so that only the contacts that matter exist:
   cover tops): contype 0, conaffinity 3 - touched by objects and by the gripper;
 - gripper: contype 2, conaffinity 0.
 
-Everything here is static structure: numbers that change compiled code live in
-:class:`SceneSpec`, which is hashable.
+Everything here is static structure; the two numbers that change it (object slots,
+timestep) come from :class:`~recapa_jax.envs.config.EnvConfig`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import numpy as np
@@ -133,32 +132,12 @@ _VISUALS = {  # collision-free boxes: name, centre, half sizes, colour
 _HANDLE_GEOM = 'contype="0" conaffinity="0" mass="0.05"'
 
 
-@dataclasses.dataclass(frozen=True)
-class SceneSpec:
-    """Static scene parameters (hashable: they change compiled code).
-
-    Attributes:
-      num_slots: object bodies in the model (the most objects a task can use).
-      timestep: physics timestep in seconds.
-      support_geom: "cylinder" or "box" for support surfaces (cost/accuracy knob).
-    """
-
-    num_slots: int = 6
-    timestep: float = 0.01
-    support_geom: str = "box"
-
-
-def _support(name: str, pos, radius: float, spec: SceneSpec, rgba: str) -> str:
+def _support(name: str, pos, radius: float, rgba: str) -> str:
+    """A square support slab (box geom) touched by objects and the gripper."""
     x, y, z = pos
-    if spec.support_geom == "cylinder":
-        shape = f'type="cylinder" size="{radius} {SLAB_HALF_THICKNESS}"'
-    elif spec.support_geom == "box":
-        shape = f'type="box" size="{radius} {radius} {SLAB_HALF_THICKNESS}"'
-    else:
-        raise ValueError(f"support_geom must be 'cylinder' or 'box', got {spec.support_geom!r}")
     return (
-        f'<geom name="{name}" {shape} pos="{x} {y} {z}" contype="0" conaffinity="3" '
-        f'rgba="{rgba}" friction="1 0.01 0.001"/>'
+        f'<geom name="{name}" type="box" size="{radius} {radius} {SLAB_HALF_THICKNESS}" '
+        f'pos="{x} {y} {z}" contype="0" conaffinity="3" rgba="{rgba}" friction="1 0.01 0.001"/>'
     )
 
 
@@ -169,15 +148,15 @@ def _visual_box(name: str, pos, size, rgba: str) -> str:
     )
 
 
-def _moving_part(fid: int, spec: SceneSpec) -> tuple[str, str]:
+def _moving_part(fid: int) -> tuple[str, str]:
     """(body position in the fixture frame, geom) of a fixture's moving part."""
     r = SUPPORT_RADIUS
     hx, hy, hz = HANDLE_SITE.get(fid, (0, 0, 0))
     if fid == FRIDGE:  # lid hinged on its back edge: closed at 0, open at -LID_OPEN_ANGLE (up)
-        lid = _support("fridge_lid_geom", (0, -(r + 0.01), 0), r + 0.01, spec, ".7 .7 .95 1")
+        lid = _support("fridge_lid_geom", (0, -(r + 0.01), 0), r + 0.01, ".7 .7 .95 1")
         return f"0 {r + 0.01} {LID_Z}", lid.replace("/>", ' mass="0.3"/>')
     if fid == DRAWER:
-        cover = _support("drawer_cover_geom", (0, 0, COVER_Z), r + 0.01, spec, ".5 .3 .15 1")
+        cover = _support("drawer_cover_geom", (0, 0, COVER_Z), r + 0.01, ".5 .3 .15 1")
         return "0 0 0", cover.replace("/>", ' mass="0.3"/>')
     if fid == SINK:
         shape = 'type="capsule" size="0.01 0.04" euler="0 1.5708 0"'
@@ -189,17 +168,17 @@ def _moving_part(fid: int, spec: SceneSpec) -> tuple[str, str]:
     return f"{hx} {hy + 0.08} {hz + 0.07}", f'<geom {shape} {_HANDLE_GEOM} rgba="1 1 .3 1"/>'
 
 
-def _fixture_xml(fid: int, spec: SceneSpec) -> str:
+def _fixture_xml(fid: int) -> str:
     out = [f'<body name="{FIXTURES[fid]}" pos="{LAYOUT_SLOTS[fid][0]} {LAYOUT_SLOTS[fid][1]} 0">']
     if fid in _SLABS:
         name, grow, rgba = _SLABS[fid]
         z = SUPPORT_TOP[fid] - SLAB_HALF_THICKNESS
-        out.append(_support(name, (0, 0, z), SUPPORT_RADIUS + grow, spec, rgba))
+        out.append(_support(name, (0, 0, z), SUPPORT_RADIUS + grow, rgba))
     if fid in _VISUALS:
         out.append(_visual_box(*_VISUALS[fid]))
     if fid in JOINTS:
         j = JOINTS[fid]
-        pos, geom = _moving_part(fid, spec)
+        pos, geom = _moving_part(fid)
         out += [
             f'<body name="{j.body}" pos="{pos}">',
             f'<joint name="{j.name}" type="{j.type}" axis="{j.axis}" range="{j.range}" '
@@ -246,23 +225,20 @@ _ACTUATORS_XML = "".join(
 )
 
 
-def build_mjcf(spec: SceneSpec) -> str:
-    """The scene's MJCF text for ``spec``."""
-    if spec.num_slots < 1:
-        raise ValueError(f"num_slots must be >= 1, got {spec.num_slots}")
-    if spec.timestep <= 0:
-        raise ValueError(f"timestep must be > 0, got {spec.timestep}")
-    objects = "".join(_object_xml(i) for i in range(spec.num_slots))
+def build_mjcf(num_slots: int, timestep: float) -> str:
+    """The scene's MJCF text: ``num_slots`` object bodies, ``timestep`` seconds (both
+    validated by ``EnvConfig``)."""
+    objects = "".join(_object_xml(i) for i in range(num_slots))
     welds = "".join(  # the grasp: the object centre sits just below the gripper centre
         f'<weld name="grasp{i}" body1="gripper" body2="obj{i}" active="false" '
         f'relpose="0 0 {-GRASP_DROP} 1 0 0 0" solref="0.02 1"/>'
-        for i in range(spec.num_slots)
+        for i in range(num_slots)
     )
-    fixtures = "\n".join(_fixture_xml(f, spec) for f in range(len(FIXTURES)))
+    fixtures = "\n".join(_fixture_xml(f) for f in range(len(FIXTURES)))
     return f"""
 <mujoco model="recapa_household">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{spec.timestep}" integrator="Euler" iterations="4" ls_iterations="6">
+  <option timestep="{timestep}" integrator="Euler" iterations="4" ls_iterations="6">
     <flag eulerdamp="enable"/>
   </option>
   <worldbody>
