@@ -89,26 +89,17 @@ class Joint(NamedTuple):
     kp: int
 
 
-_TOGGLE_RANGE = "-0.1 1.4"
+def _toggle(body: str, axis: str) -> Joint:  # a faucet / knob / switch hinge
+    return Joint(body, f"{body}_hinge", "hinge", axis, "-0.1 1.4", 0.4, 0.005, 20)
+
+
+_COVER_RANGE = f"-0.01 {COVER_TRAVEL + 0.02}"
 JOINTS = {
     FRIDGE: Joint("fridge_lid", "fridge_hinge", "hinge", "1 0 0", "-1.9 0.05", 2, 0.01, 40),
-    DRAWER: Joint(
-        "drawer_cover",
-        "drawer_slide",
-        "slide",
-        "0 1 0",
-        f"-0.01 {COVER_TRAVEL + 0.02}",
-        5,
-        0.01,
-        300,
-    ),
-    SINK: Joint(
-        "sink_faucet", "sink_faucet_hinge", "hinge", "0 0 1", _TOGGLE_RANGE, 0.4, 0.005, 20
-    ),
-    STOVE: Joint("stove_knob", "stove_knob_hinge", "hinge", "0 1 0", _TOGGLE_RANGE, 0.4, 0.005, 20),
-    LAMP: Joint(
-        "lamp_switch", "lamp_switch_hinge", "hinge", "1 0 0", _TOGGLE_RANGE, 0.4, 0.005, 20
-    ),
+    DRAWER: Joint("drawer_cover", "drawer_slide", "slide", "0 1 0", _COVER_RANGE, 5, 0.01, 300),
+    SINK: _toggle("sink_faucet", "0 0 1"),
+    STOVE: _toggle("stove_knob", "0 1 0"),
+    LAMP: _toggle("lamp_switch", "1 0 0"),
 }
 # support slab per fixture: geom name, radius beyond SUPPORT_RADIUS, colour
 _SLABS = {
@@ -120,12 +111,7 @@ _SLABS = {
 }
 _FRIDGE_H, _LEG_H = SUPPORT_TOP[FRIDGE] / 2 - 0.02, (SUPPORT_TOP[TABLE] - 0.04) / 2
 _VISUALS = {  # collision-free boxes: name, centre, half sizes, colour
-    FRIDGE: (
-        "fridge_body",
-        (0, 0, _FRIDGE_H),
-        (SUPPORT_RADIUS, SUPPORT_RADIUS, _FRIDGE_H),
-        ".8 .8 .9 .4",
-    ),
+    FRIDGE: ("fridge_body", (0, 0, _FRIDGE_H), (SUPPORT_RADIUS,) * 2 + (_FRIDGE_H,), ".8 .8 .9 .4"),
     TABLE: ("table_leg", (0, 0, _LEG_H), (0.02, 0.02, _LEG_H), ".4 .25 .1 1"),
     LAMP: ("lamp_post", (0, 0.08, 0.25), (0.015, 0.015, 0.25), ".3 .3 .3 1"),
 }

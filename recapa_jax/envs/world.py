@@ -70,7 +70,6 @@ class Layout:
     gripper_qpos: np.ndarray  # [3]
     fixture_qpos: np.ndarray  # [6] qpos index of each fixture's joint (-1: none)
     obj_qpos: np.ndarray  # [N, 3]
-    obj_body: np.ndarray  # [N]
     obj_park: np.ndarray  # [N, 3] body position at qpos 0 (parking spot)
     gripper_body: int
     fixture_ctrl: np.ndarray  # [6] actuator index per fixture (-1: none)
@@ -87,13 +86,11 @@ class Layout:
         oq = np.array(
             [[jq(f"obj{i}_{a}") for a in "xyz"] for i in range(num_slots)], dtype=np.int32
         )
-        ob = np.array([m.body(f"obj{i}").id for i in range(num_slots)], dtype=np.int32)
-        park = np.array([m.body_pos[b] for b in ob], dtype=np.float32)
+        park = np.array([m.body(f"obj{i}").pos for i in range(num_slots)], dtype=np.float32)
         return Layout(
             gripper_qpos=np.array([jq("grip_x"), jq("grip_y"), jq("grip_z")], dtype=np.int32),
             fixture_qpos=fq,
             obj_qpos=oq,
-            obj_body=ob,
             obj_park=park,
             gripper_body=int(m.body("gripper").id),
             fixture_ctrl=np.array(fc, np.int32),
