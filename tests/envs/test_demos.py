@@ -119,7 +119,7 @@ def test_corrupt_cache_entry_is_regenerated(two_runs, demo_env, tmp_path, capsys
     assert f"cache entry {path} does not load; regenerating it" in capsys.readouterr().out
     key = demos.cache_key(demo_env.config, N, 5, CHUNK)
     assert babyai_demos.load_cached(str(path), key) is not None  # rewritten whole
-    assert not list(tmp_path.glob(".tmp-*"))
+    assert not list(tmp_path.glob(".*"))  # no temp file left
 
 
 def test_episodes_differ_within_a_dataset(two_runs):

@@ -31,8 +31,8 @@ Cache: one ``.npz`` per configuration under ``cache_dir``, named by the level, t
 count, the seed and a SHA-256 of the full key (level, seeds, step cap, padded
 sizes, the pinned ``minigrid`` and ``gymnasium`` versions, the format version of
 this module); the key is stored in the file and compared on load, so a hit is the
-exact configuration or regenerated. Writes go to a temporary file in the same
-folder, then ``os.replace``: a reader never sees a partial file.
+exact configuration or regenerated. Writes are atomic (``recapa_jax.files``): a
+reader never sees a partial file.
 """
 
 from __future__ import annotations
@@ -42,7 +42,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Sequence
 from multiprocessing.connection import wait
@@ -52,6 +51,7 @@ import minigrid
 import numpy as np
 from tqdm.auto import tqdm
 
+from recapa_jax import files
 from recapa_jax.envs.babyai import _procs, levels, vocab
 from recapa_jax.envs.babyai.episode import EpisodeRunner, check_int
 
@@ -172,39 +172,36 @@ def _assemble(records: list[dict], max_steps: int | None) -> dict:
     e = len(records)
     lengths = np.array([len(r["actions"]) for r in records], np.int32)
     t = int(max_steps) if max_steps is not None else max(1, int(lengths.max()))
-    o = records[0]["obs"].shape[-1]
-    obs = np.zeros((e, t, o), np.uint8)
-    actions = np.zeros((e, t), np.int32)
-    subgoal = np.zeros((e, t), np.int32)
-    for i, r in enumerate(records):
-        n = lengths[i]
-        obs[i, :n] = r["obs"]
-        actions[i, :n] = r["actions"]
-        subgoal[i, :n] = r["subgoal"]
+    obs = np.zeros((e, t, records[0]["obs"].shape[-1]), np.uint8)
+    actions, subgoal = np.zeros((e, t), np.int32), np.zeros((e, t), np.int32)
+    for i, (r, n) in enumerate(zip(records, lengths, strict=True)):
+        obs[i, :n], actions[i, :n], subgoal[i, :n] = r["obs"], r["actions"], r["subgoal"]
         subgoal[i, n:] = r["subgoal"][-1] if n else 0
-    valid = np.arange(t)[None, :] < lengths[:, None]
-    num_subgoals = np.array([r["num_subgoals"] for r in records], np.int32)
-    arrays = {
+
+    def field(name, dtype):  # one per-episode value of every record, stacked
+        return np.stack([r[name] for r in records]).astype(dtype)
+
+    num_subgoals = field("num_subgoals", np.int32)
+    return {
         "obs": obs,
         "actions": actions,
-        "valid": valid,
+        "valid": np.arange(t)[None, :] < lengths[:, None],
         "lengths": lengths,
         "subgoal_index": subgoal,
         "num_subgoals": num_subgoals,
-        "subgoal_tokens": np.stack([r["subgoal_tokens"] for r in records]).astype(np.int32),
-        "prompt_tokens": np.stack([r["prompt_tokens"] for r in records]).astype(np.int32),
-        "family": np.stack([r["family"] for r in records]).astype(np.int32),
+        "subgoal_tokens": field("subgoal_tokens", np.int32),
+        "prompt_tokens": field("prompt_tokens", np.int32),
+        "family": field("family", np.int32),
         "horizon": num_subgoals.copy(),
         "error_action": np.zeros((e, t), bool),
         "error_subgoal": np.zeros((e, t), bool),
-        "success": np.array([r["success"] for r in records], bool),
-        "seeds": np.array([r["seed"] for r in records], np.int64),
-        "deps": np.stack([r["deps"] for r in records]).astype(bool),
-        "bot_failed": np.array([r["bot_failed"] for r in records], bool),
-        "level_max_steps": np.array([r["level_max_steps"] for r in records], np.int32),
+        "success": field("success", bool),
+        "seeds": field("seed", np.int64),
+        "deps": field("deps", bool),
+        "bot_failed": field("bot_failed", bool),
+        "level_max_steps": field("level_max_steps", np.int32),
         "missions": np.array([r["mission"] for r in records]),
     }
-    return arrays
 
 
 def _from_arrays(arrays: dict, key: dict, from_cache: bool, seconds: float) -> BabyAIDemos:
@@ -241,19 +238,8 @@ def load_cached(path: str, key: dict) -> dict | None:
 
 
 def save_cached(path: str, arrays: dict, key: dict) -> None:
-    folder = os.path.dirname(path)
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, __key__=np.array(json.dumps(key, sort_keys=True)), **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    with files.atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, __key__=np.array(json.dumps(key, sort_keys=True)), **arrays)
 
 
 def _generate(level_id, seeds, runner_kwargs, num_workers, chunk_size, progress) -> list[dict]:
@@ -262,10 +248,11 @@ def _generate(level_id, seeds, runner_kwargs, num_workers, chunk_size, progress)
     with tqdm(total=len(seeds), desc=f"{level_id} demos", unit="ep", disable=not progress) as bar:
         if num_workers == 0:
             runner = EpisodeRunner(level_id, **runner_kwargs)
-            for i, c in enumerate(chunks):
-                results[i] = [run_demo(runner, int(s)) for s in c]
-                bar.update(len(c))
-            return [r for chunk in results for r in chunk]
+            records = []
+            for s in seeds:
+                records.append(run_demo(runner, int(s)))
+                bar.update(1)
+            return records
         workers = _procs.start_workers(min(num_workers, len(chunks)), name="babyai-demos")
         todo = list(range(len(chunks)))
         busy: dict = {}  # a worker's pipe -> (the worker, the chunk it runs)
@@ -290,6 +277,31 @@ def _generate(level_id, seeds, runner_kwargs, num_workers, chunk_size, progress)
             for w in workers:
                 w.close()
     return [r for chunk in results for r in chunk]
+
+
+def _seed_list(count: int, seed: int, seeds) -> tuple[np.ndarray, str]:
+    """The level seeds [E] (``seeds`` checked, else :func:`episode_seeds`) and their label
+    in the cache file's name."""
+    if seeds is None:
+        return episode_seeds(count, seed), f"seed{int(seed)}"
+    arr = np.asarray(seeds, np.int64).reshape(-1)
+    if arr.size != count:
+        raise ValueError(f"{arr.size} seeds given for count={count}")
+    if np.unique(arr).size != arr.size or (arr < 0).any():
+        raise ValueError("seeds must be distinct non-negative ints")
+    return arr, "seeds"
+
+
+def _pool_sizes(count: int, num_workers: int | None, chunk_size: int | None) -> tuple[int, int]:
+    """Checked worker count (None: the CPUs) and episodes per work item (None: about 4
+    items per worker, at most 32)."""
+    if num_workers is None:
+        num_workers = os.cpu_count() or 1
+    check_int("num_workers", num_workers, 0)
+    if chunk_size is None:
+        chunk_size = max(1, min(32, math.ceil(count / (4 * max(1, num_workers)))))
+    check_int("chunk_size", chunk_size, 1)
+    return int(num_workers), int(chunk_size)
 
 
 def generate_demos(
@@ -326,29 +338,14 @@ def generate_demos(
       :class:`BabyAIDemos`.
     """
     levels.check_level(level_id)
-    if seeds is None:
-        seeds_arr = episode_seeds(count, seed)
-        seed_label = f"seed{int(seed)}"
-    else:
-        seeds_arr = np.asarray(seeds, np.int64).reshape(-1)
-        if seeds_arr.size != count:
-            raise ValueError(f"{seeds_arr.size} seeds given for count={count}")
-        if np.unique(seeds_arr).size != seeds_arr.size or (seeds_arr < 0).any():
-            raise ValueError("seeds must be distinct non-negative ints")
-        seed_label = "seeds"
+    seeds_arr, seed_label = _seed_list(count, seed, seeds)
     check_int("max_steps", max_steps, 1, none_ok=True)
-    if num_workers is None:
-        num_workers = os.cpu_count() or 1
-    check_int("num_workers", num_workers, 0)
-    if chunk_size is None:
-        chunk_size = max(1, min(32, math.ceil(count / (4 * max(1, num_workers)))))
-    check_int("chunk_size", chunk_size, 1)
+    num_workers, chunk_size = _pool_sizes(count, num_workers, chunk_size)
     key = cache_key(level_id, seeds_arr, max_steps, prompt_len, subgoal_len, max_subgoals)
     path = cache_path(cache_dir, key, seed_label) if cache_dir is not None else None
-    if path is not None:
-        arrays = load_cached(path, key)
-        if arrays is not None:
-            return _from_arrays(arrays, key, from_cache=True, seconds=0.0)
+    arrays = load_cached(path, key) if path is not None else None
+    if arrays is not None:
+        return _from_arrays(arrays, key, from_cache=True, seconds=0.0)
     runner_kwargs = {
         "max_steps": None if max_steps is None else int(max_steps),
         "prompt_len": int(prompt_len),
@@ -357,9 +354,7 @@ def generate_demos(
         "ties": False,
     }
     t0 = time.perf_counter()
-    records = _generate(
-        level_id, seeds_arr, runner_kwargs, int(num_workers), int(chunk_size), progress
-    )
+    records = _generate(level_id, seeds_arr, runner_kwargs, num_workers, chunk_size, progress)
     seconds = time.perf_counter() - t0
     arrays = _assemble(records, max_steps)
     if path is not None:

@@ -107,7 +107,7 @@ def test_cache_and_determinism_across_workers(tmp_path, small):
     other = generate_demos(LEVEL, 2, seed=1, num_workers=0, cache_dir=cache, progress=False)
     assert not other.from_cache and other.seeds.tolist() == episode_seeds(2, 1).tolist()
     assert len(os.listdir(cache)) == 3
-    assert not [f for f in os.listdir(cache) if f.startswith(".tmp")]
+    assert not [f for f in os.listdir(cache) if f.startswith(".")]  # no temp file left
 
 
 def test_a_foreign_key_never_hits(tmp_path):
