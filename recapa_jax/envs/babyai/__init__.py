@@ -39,7 +39,7 @@ from recapa_jax.envs.babyai.levels import check_level, list_levels, make_env
 from recapa_jax.envs.babyai.obs import NUM_ACTIONS, OBS_SIZE, encode_obs, one_hot_obs
 from recapa_jax.envs.babyai.oracle import BotOracle, navigation_ties
 from recapa_jax.envs.babyai.planner import KIND_NAMES, Plan, Subgoal, plan_instrs
-from recapa_jax.envs.babyai.vec_env import BabyAIVecEnv, inject_wrong_actions
+from recapa_jax.envs.babyai.vec_env import BabyAIVecEnv
 from recapa_jax.envs.babyai.vocab import VOCAB_SIZE, detokenize, tokenize
 
 _LAZY = {"make_hard_negatives", "candidates", "neg_fn"}
@@ -74,7 +74,6 @@ __all__ = [
     "encode_obs",
     "episode_seeds",
     "generate_demos",
-    "inject_wrong_actions",
     "list_levels",
     "make_env",
     "make_hard_negatives",

@@ -19,7 +19,7 @@ episodes in this process.
 - ``oracle_action`` [N] int32 (the bot's action here; -1 when done or no oracle),
 - ``acceptable`` [N, 7] bool (actions the oracle accepts here; all False when done):
   error injection replaces the agent's action by a uniform draw among the actions
-  with ``acceptable`` False (:func:`inject_wrong_actions`),
+  with ``acceptable`` False (``rollout.uniform_among``),
 - ``seed`` [N] int64,
 - ``state_changing`` [N, 7] bool (the pickup / drop / toggle that would change the grid
   here: the ``slip`` regime's candidates, less the acceptable ones),
@@ -53,27 +53,6 @@ from recapa_jax.envs.babyai import _procs, levels, vocab
 from recapa_jax.envs.babyai._worker import Block
 from recapa_jax.envs.babyai.episode import MarkerConfig, check_int
 from recapa_jax.envs.babyai.obs import NUM_ACTIONS
-
-
-def inject_wrong_actions(rng: np.random.Generator, actions, acceptable, prob: float):
-    """With probability ``prob`` per environment, replace the action by one drawn
-    uniformly among the actions the oracle does *not* accept.
-
-    Args:
-      rng: NumPy generator; actions: [N] int; acceptable: [N, 7] bool (``view``);
-      prob: injection probability.
-    Returns:
-      (actions [N] int32, injected [N] bool). Environments where every action is
-      acceptable (oracle unavailable) or that are done keep their action.
-    """
-    actions = np.asarray(actions, np.int32).copy()
-    acceptable = np.asarray(acceptable, bool)
-    wrong = ~acceptable
-    can = wrong.any(-1) & acceptable.any(-1)
-    injected = can & (rng.random(actions.shape[0]) < prob)
-    for i in np.flatnonzero(injected):
-        actions[i] = rng.choice(np.flatnonzero(wrong[i]))
-    return actions, injected
 
 
 def _concat(parts: list[dict]) -> dict:
@@ -115,48 +94,46 @@ class BabyAIVecEnv:
         self._workers: list[_procs.Worker] = []
         self._local: Block | None = None
         self._static: dict | None = None
+        self._view: dict | None = None
         self.closed = False
         self.level_id = levels.check_level(level_id)
         self.seeds = self._check_seeds(seeds, None)
         self.num_envs = int(self.seeds.size)
+        self.num_actions = NUM_ACTIONS
         check_int("num_workers", num_workers, 0)
         check_int("max_steps", max_steps, 1, none_ok=True)
-        self._runner_kwargs = {
-            "max_steps": max_steps,
-            "prompt_len": prompt_len,
-            "subgoal_len": subgoal_len,
-            "max_subgoals": max_subgoals,
-            "markers": MarkerConfig(
-                marker_drop_prob, marker_delay_prob, marker_delay_steps, marker_seed
-            ),
-            "ties": ties,
-            "done_ends_episode": done_ends_episode,
-        }
-        self.num_actions = NUM_ACTIONS
-        self._view: dict | None = None
+        markers = MarkerConfig(marker_drop_prob, marker_delay_prob, marker_delay_steps, marker_seed)
+        runner = dict(
+            max_steps=max_steps,
+            prompt_len=prompt_len,
+            subgoal_len=subgoal_len,
+            max_subgoals=max_subgoals,
+            markers=markers,
+            ties=ties,
+            done_ends_episode=done_ends_episode,
+        )
         n_workers = min(int(num_workers), self.num_envs)
         self._blocks = np.array_split(np.arange(self.num_envs), max(1, n_workers))
         if n_workers == 0:
-            self._local = Block(self.level_id, self.num_envs, self._runner_kwargs)
+            self._local = Block(self.level_id, self.num_envs, runner)
         else:
-            try:
-                self._workers = _procs.start_workers(n_workers, name="babyai-vec")
-                for w, block in zip(self._workers, self._blocks, strict=True):
-                    w.send(
-                        "vec_init",
-                        {
-                            "level_id": self.level_id,
-                            "count": len(block),
-                            "runner": self._runner_kwargs,
-                        },
-                    )
-                for w in self._workers:
-                    w.recv()
-            except BaseException:
-                self.close()
-                raise
+            self._start_workers(n_workers, runner)
 
     # ----------------------------------------------------------------- helpers --
+    def _start_workers(self, n: int, runner: dict) -> None:
+        """One worker per block, each building its :class:`Block` (all closed on failure)."""
+        try:
+            self._workers = _procs.start_workers(n, name="babyai-vec")
+            for w, block in zip(self._workers, self._blocks, strict=True):
+                w.send(
+                    "vec_init", {"level_id": self.level_id, "count": len(block), "runner": runner}
+                )
+            for w in self._workers:
+                w.recv()
+        except BaseException:
+            self.close()
+            raise
+
     @staticmethod
     def _check_seeds(seeds, n: int | None) -> np.ndarray:
         arr = np.asarray(seeds)
@@ -182,12 +159,6 @@ class BabyAIVecEnv:
         return _concat([p[0] for p in parts]), _concat([p[1] for p in parts])
 
     # --------------------------------------------------------------------- API --
-    @property
-    def obs_dim(self) -> int:
-        if self._view is None:
-            raise RuntimeError("call reset() first")
-        return int(self._view["obs"].shape[-1])
-
     def reset(self, seeds: Sequence[int] | None = None) -> dict:
         """Start new episodes (``seeds`` [N], default: the constructor's) -> view."""
         self._check_open()
@@ -215,12 +186,6 @@ class BabyAIVecEnv:
         dynamic, info = self._run("step", a.astype(np.int32))
         self._view = {**dynamic, **self._static}
         return self._view, info
-
-    def oracle_acceptable(self) -> np.ndarray:
-        """[N, 7] bool acceptable actions in the current state (``view["acceptable"]``)."""
-        if self._view is None:
-            raise RuntimeError("call reset() first")
-        return self._view["acceptable"].copy()
 
     @property
     def worker_pids(self) -> list[int]:

@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from recapa_jax.envs.babyai import BabyAIVecEnv, inject_wrong_actions, obs
+from recapa_jax.envs.babyai import BabyAIVecEnv, obs
 
 VIEW_KEYS = {
     "obs": ((150,), np.float32),
@@ -242,9 +242,11 @@ def test_injected_errors_are_labelled():
     with BabyAIVecEnv("BabyAI-GoToObj-v0", [0, 1, 2, 3], max_steps=20, num_workers=0) as venv:
         view = venv.reset()
         for _ in range(6):
-            acc = venv.oracle_acceptable()
-            assert (acc == view["acceptable"]).all()
-            actions, injected = inject_wrong_actions(rng, bot_actions(view), acc, prob=1.0)
+            acc = view["acceptable"]  # a wrong action wherever the oracle judges one
+            injected = (~acc).any(-1) & acc.any(-1)
+            actions = bot_actions(view)
+            for i in np.flatnonzero(injected):
+                actions[i] = rng.choice(np.flatnonzero(~acc[i]))
             view, info = venv.step(actions)
             assert (info["error_action"] == (injected & info["valid"])).all()
             assert (injected == info["valid"]).all()
