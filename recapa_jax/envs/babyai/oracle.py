@@ -140,8 +140,16 @@ def make_bot(env, fast: bool = True) -> BabyAIBot:
     return bot
 
 
-def _manhattan(a, b) -> int:
-    return abs(int(a[0]) - int(b[0])) + abs(int(a[1]) - int(b[1]))
+def _nav_target(bot: BabyAIBot, sg: GoNextToSubgoal, putnext: bool):
+    """The cell the bot's ``GoNextToSubgoal`` heads for (None: no fixed target)."""
+    if isinstance(sg.datum, ObjDesc):
+        last = getattr(bot, "_recapa_last_find", None)
+        if last is not None and last[0] is sg.datum and last[1] == putnext:
+            return last[3][1]  # what the bot's subgoal just looked up, same state
+        return type(bot)._find_obj_pos(bot, sg.datum, putnext)[1]
+    if isinstance(sg.datum, WorldObj):
+        return sg.datum.cur_pos
+    return sg.datum
 
 
 def navigation_ties(bot: BabyAIBot, env) -> set[int] | None:
@@ -150,68 +158,57 @@ def navigation_ties(bot: BabyAIBot, env) -> set[int] | None:
     navigating towards a fixed target or the target is unreachable without blockers."""
     if not bot.stack or not isinstance(bot.stack[-1], GoNextToSubgoal):
         return None
-    sg = bot.stack[-1]
-    putnext = sg.reason == "PutNext"
-    if isinstance(sg.datum, ObjDesc):
-        last = getattr(bot, "_recapa_last_find", None)
-        if last is not None and last[0] is sg.datum and last[1] == putnext:
-            target = last[3][1]  # what the bot's subgoal just looked up, same state
-        else:
-            _, target = type(bot)._find_obj_pos(bot, sg.datum, putnext)
-        if target is None:
-            return None
-    elif isinstance(sg.datum, WorldObj):
-        target = sg.datum.cur_pos
-    else:
-        target = sg.datum
+    putnext = bot.stack[-1].reason == "PutNext"
+    target = _nav_target(bot, bot.stack[-1], putnext)
     if target is None:
         return None
-    target = (int(target[0]), int(target[1]))
-    pos = (int(env.agent_pos[0]), int(env.agent_pos[1]))
-    if _manhattan(target, pos) == (1 if putnext else 0):
+    tx, ty = int(target[0]), int(target[1])
+    x, y = int(env.agent_pos[0]), int(env.agent_pos[1])
+    if abs(tx - x) + abs(ty - y) == (1 if putnext else 0):
         return None  # the bot is stepping off the target cell: no tie analysis
-    grid, vis = env.grid, bot.vis_mask
-    width, height = grid.width, grid.height
-    cells = grid.grid
-    # cell index c = y * width + x; state index s = 4 * c + d
-    seen = vis.T.reshape(-1).tolist()  # vis_mask is [x, y]
-    empty = [cell is None for cell in cells]
+    grid, width = env.grid, env.grid.width
+    # cell index c = y * width + x; vis_mask is [x, y]
+    seen = bot.vis_mask.T.reshape(-1).tolist()
     free = [
         v and (cell is None or (cell.type == "door" and cell.is_open))
-        for v, cell in zip(seen, cells, strict=True)
+        for v, cell in zip(seen, grid.grid, strict=True)
     ]
+    goal_cells = {ty * width + tx}
+    if putnext:  # facing an empty cell next to the target
+        near = [(tx + dx, ty + dy) for dx, dy in _DIR_TO_VEC]
+        goal_cells = {
+            j * width + i
+            for i, j in near
+            if 0 <= i < width and 0 <= j < grid.height and grid.grid[j * width + i] is None
+        }
+    return _first_moves(free, goal_cells, width, 4 * (y * width + x) + int(env.agent_dir))
+
+
+def _first_moves(free: list, goal_cells: set, width: int, start: int) -> set[int] | None:
+    """Breadth-first search over states s = 4 * cell + direction with unit-cost left /
+    right / forward (forward only into ``free`` cells) -> the first actions of the
+    shortest paths from ``start`` to a state facing a cell of ``goal_cells`` (None: the
+    start faces one already, or none is reachable)."""
     step = [1, width, -1, -width]  # _DIR_TO_VEC as cell-index offsets (walls bound the grid)
-    tx, ty = target
-    goal_cells = set()
-    if putnext:
-        for dx, dy in _DIR_TO_VEC:
-            x, y = tx + dx, ty + dy
-            if 0 <= x < width and 0 <= y < height and empty[y * width + x]:
-                goal_cells.add(y * width + x)
-    else:
-        goal_cells.add(ty * width + tx)
 
     def is_goal(s: int) -> bool:
         return (s >> 2) + step[s & 3] in goal_cells
 
-    start = 4 * (pos[1] * width + pos[0]) + int(env.agent_dir)
     if is_goal(start):
         return None
     bit = {LEFT: 1, RIGHT: 2, FORWARD: 4}
     first = {start: 0}  # state -> bitmask of first actions of shortest paths to it
     frontier = [start]
-    limit = 4 * width * height
-    for _ in range(limit):
+    for _ in range(4 * len(free)):
         layer: dict[int, int] = {}
         for s0 in frontier:
-            mask = first[s0]
             c, d = s0 >> 2, s0 & 3
             fc = c + step[d]
             succ = ((LEFT, 4 * c + (d - 1) % 4), (RIGHT, 4 * c + (d + 1) % 4))
-            if 0 <= fc < width * height and free[fc]:
+            if 0 <= fc < len(free) and free[fc]:
                 succ = succ + ((FORWARD, 4 * fc + d),)
             for a, s2 in succ:
-                m = bit[a] if s0 == start else mask
+                m = bit[a] if s0 == start else first[s0]
                 if s2 in layer:
                     layer[s2] |= m
                 elif s2 not in first:
@@ -311,18 +308,16 @@ class BotOracle:
     def acceptable(self) -> np.ndarray:
         """[NUM_ACTIONS] bool acceptable actions in the current state (all True when the
         oracle is unavailable)."""
-        if self._acceptable is None:
-            acc = np.zeros(NUM_ACTIONS, bool)
-            if not self.available:
-                acc[:] = True
-            else:
-                acc[self.action] = True
-                if self.ties and self.action in (LEFT, RIGHT, FORWARD):
-                    try:
-                        ties = navigation_ties(self.bot, self.env)
-                    except Exception:  # noqa: BLE001 - the bot's own search asserts
-                        ties = None
-                    if ties:
-                        acc[list(ties)] = True
-            self._acceptable = acc
-        return self._acceptable
+        if self._acceptable is not None:
+            return self._acceptable
+        acc = np.full(NUM_ACTIONS, not self.available)
+        if self.available:
+            acc[self.action] = True
+            if self.ties and self.action in (LEFT, RIGHT, FORWARD):
+                try:
+                    ties = navigation_ties(self.bot, self.env)
+                except Exception:  # noqa: BLE001 - the bot's own search asserts
+                    ties = None
+                acc[list(ties or ())] = True
+        self._acceptable = acc
+        return acc
