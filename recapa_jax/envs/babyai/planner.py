@@ -47,7 +47,6 @@ from recapa_jax.envs.babyai import vocab
 
 GOTO, PICKUP, OPEN, PUTNEXT = range(4)
 KIND_NAMES = ("goto", "pickup", "open", "putnext")
-NUM_KINDS = len(KIND_NAMES)
 _KIND_OF = ((PutNextInstr, PUTNEXT), (PickupInstr, PICKUP), (OpenInstr, OPEN), (GoToInstr, GOTO))
 
 
@@ -59,7 +58,7 @@ def describe(desc: ObjDesc) -> str:
     if desc.color:
         s = f"{desc.color} {s}"
     if desc.loc:
-        s = f"{s} {' '.join(vocab.location_phrase(desc.loc))}"
+        s = f"{s} {' '.join(vocab.LOCATION_PHRASES[desc.loc])}"
     return ("a " if len(desc.obj_set) > 1 else "the ") + s
 
 
@@ -157,15 +156,6 @@ class Plan:
         """First subgoal (in plan order) not in ``done`` [S] bool; S when all are."""
         todo = np.flatnonzero(~np.asarray(done, bool))
         return int(todo[0]) if todo.size else self.num_subgoals
-
-    def is_valid_order(self, order) -> bool:
-        """Whether the sequence of subgoal indices ``order`` respects ``deps``."""
-        seen: set[int] = set()
-        for j in order:
-            if not all(int(i) in seen for i in np.flatnonzero(self.deps[int(j)])):
-                return False
-            seen.add(int(j))
-        return True
 
 
 def plan_instrs(instrs) -> Plan:

@@ -22,6 +22,16 @@ from recapa_jax.envs.babyai.episode import EpisodeRunner
 from recapa_jax.envs.babyai.planner import GOTO, OPEN, PICKUP, PUTNEXT, plan_instrs
 
 
+def valid_order(plan, order) -> bool:
+    """Whether the sequence of subgoal indices ``order`` respects ``plan.deps``."""
+    seen: set[int] = set()
+    for j in order:
+        if not all(int(i) in seen for i in np.flatnonzero(plan.deps[int(j)])):
+            return False
+        seen.add(int(j))
+    return True
+
+
 def goto(color="red", typ="ball", loc=None):
     return GoToInstr(ObjDesc(typ, color, loc))
 
@@ -77,7 +87,7 @@ def test_before_after_and():
     p = plan_instrs(AndInstr(a, b))
     assert [s.instr for s in p.subgoals] == [a, b]
     assert not p.deps.any()
-    assert p.is_valid_order([1, 0]) and p.is_valid_order([0, 1])
+    assert valid_order(p, [1, 0]) and valid_order(p, [0, 1])
 
 
 def test_nested_seq_of_ands():
@@ -89,7 +99,7 @@ def test_nested_seq_of_ands():
     expected = np.zeros((4, 4), bool)
     expected[2:, :2] = True  # both b clauses need both a clauses
     assert (p.deps == expected).all()
-    assert p.is_valid_order([1, 0, 3, 2]) and not p.is_valid_order([0, 2, 1, 3])
+    assert valid_order(p, [1, 0, 3, 2]) and not valid_order(p, [0, 2, 1, 3])
     # every clause's flag sits on its own connective
     assert [(s.parent, s.slot) for s in p.subgoals] == [
         (tree.instr_a, "a_done"),
@@ -165,7 +175,7 @@ def test_mission_text_and_completion_on_bot_episodes(level_id, run_bot):
         assert runner.done.all()
         last = len(infos)
         assert runner.completed_at.max() == last
-        assert plan.is_valid_order(np.argsort(runner.completed_at, kind="stable"))
+        assert valid_order(plan, np.argsort(runner.completed_at, kind="stable"))
         for j, i in zip(*np.nonzero(plan.deps), strict=True):
             assert runner.completed_at[j] >= runner.completed_at[i]
         # before the last step, the mission was never complete
@@ -196,4 +206,4 @@ def test_hand_written_mission_on_a_real_level():
             break
     assert term and reward > 0
     assert (done_at >= 0).all() and done_at.max() == t
-    assert p.is_valid_order(np.argsort(done_at, kind="stable"))
+    assert valid_order(p, np.argsort(done_at, kind="stable"))
