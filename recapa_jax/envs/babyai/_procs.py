@@ -100,10 +100,8 @@ class Worker:
         if self.closed:
             return
         self.closed = True
-        try:
+        with contextlib.suppress(OSError, ValueError):  # a worker already gone
             self.conn.send(("close", None))
-        except (OSError, ValueError, BrokenPipeError):
-            pass
         self.proc.join(timeout)
         if self.proc.is_alive():
             self.proc.terminate()

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import sys
 import traceback
+import types
 
 import numpy as np
 
@@ -70,14 +71,7 @@ class Block:
         return {k: v.copy() for k, v in dyn.items()}, info
 
 
-class _State:
-    def __init__(self):
-        self.block: Block | None = None
-        self.demo_runner: EpisodeRunner | None = None
-        self.demo_key: tuple | None = None
-
-
-def _handle(state: _State, command: str, payload):
+def _handle(state: types.SimpleNamespace, command: str, payload):
     if command == "demos":
         key = (payload["level_id"], tuple(sorted(payload["runner"].items())))
         if state.demo_key != key:
@@ -98,7 +92,7 @@ def _handle(state: _State, command: str, payload):
 
 def serve(conn) -> None:
     oracle.DEADLINE_ENABLED = True  # this process is ours: SIGALRM may bound a re-plan
-    state = _State()
+    state = types.SimpleNamespace(block=None, demo_runner=None, demo_key=None)
     while True:
         try:
             command, payload = conn.recv()

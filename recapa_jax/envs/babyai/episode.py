@@ -196,10 +196,9 @@ class EpisodeRunner:
         self.subgoal_tokens = vocab.tokenize_many(
             self.plan.texts, self.max_subgoals, self.subgoal_len
         )
-        self.family = np.full(self.max_subgoals, -1, np.int32)
-        self.family[:s] = self.plan.kinds
-        self.deps = np.zeros((self.max_subgoals, self.max_subgoals), bool)
-        self.deps[:s, :s] = self.plan.deps
+        pad = self.max_subgoals - s
+        self.family = np.pad(self.plan.kinds, (0, pad), constant_values=-1)  # [S] int32
+        self.deps = np.pad(self.plan.deps, (0, pad))  # [S, S] bool
         self.limit = int(
             env.max_steps if self.max_steps is None else min(self.max_steps, env.max_steps)
         )

@@ -133,13 +133,7 @@ def candidates(actions, valid):
     nxt = jnp.concatenate([a[1:], jnp.full(1, -1, a.dtype)])
     real_next = jnp.concatenate([real[1:], jnp.zeros(1, bool)])
     sequence = real & real_next & (a != nxt)
-    return {
-        "action": real,
-        "timing": timing,
-        "logic": logic,
-        "logic_to": logic_to,
-        "sequence": sequence,
-    }
+    return dict(action=real, timing=timing, logic=logic, logic_to=logic_to, sequence=sequence)
 
 
 def _move(a, i, j):
@@ -184,16 +178,8 @@ def _one_window(key, actions, valid, num_neg: int):
         # sequence error
         ps = _masked_choice(un[1], c["sequence"])
         swapped = _swap(a, ps)
-        out = jnp.select(
-            [
-                kind == ACTION_ERROR,
-                kind == TIMING_ERROR,
-                kind == LOGIC_ERROR,
-                kind == SEQUENCE_ERROR,
-            ],
-            [replaced, moved, illogical, swapped],
-            a,
-        )
+        kinds = (ACTION_ERROR, TIMING_ERROR, LOGIC_ERROR, SEQUENCE_ERROR)
+        out = jnp.select([kind == k for k in kinds], [replaced, moved, illogical, swapped], a)
         return out.astype(jnp.int32), kind.astype(jnp.int32)
 
     return jax.vmap(one)(u[1:], jnp.arange(num_neg))

@@ -32,21 +32,21 @@ from minigrid.envs.babyai.core.verifier import LOC_NAMES, OBJ_TYPES
 PAD = 0
 PAD_WORD = "<pad>"
 
-_LOCATION_PHRASES = {
+LOCATION_PHRASES = {  # an ``ObjDesc.loc`` -> its words, as the verifier writes them
     "front": ("in", "front", "of", "you"),
     "behind": ("behind", "you"),
     "left": ("on", "your", "left"),
     "right": ("on", "your", "right"),
 }
-if set(_LOCATION_PHRASES) != set(LOC_NAMES):  # pragma: no cover - a minigrid change
-    raise ImportError(f"minigrid's LOC_NAMES {LOC_NAMES} changed; update _LOCATION_PHRASES")
+if set(LOCATION_PHRASES) != set(LOC_NAMES):  # pragma: no cover - a minigrid change
+    raise ImportError(f"minigrid's LOC_NAMES {LOC_NAMES} changed; update LOCATION_PHRASES")
 
 
 def _words() -> tuple[str, ...]:
     words = [PAD_WORD, "go", "to", "pick", "up", "open", "put", "next", "the", "a"]
     words += list(COLOR_NAMES)
     words += list(OBJ_TYPES) + ["object"]
-    for phrase in _LOCATION_PHRASES.values():
+    for phrase in LOCATION_PHRASES.values():
         words += [w for w in phrase if w not in words]
     words += [",", "then", "after", "and"]  # "you" of "after you" is already in
     if len(set(words)) != len(words):  # pragma: no cover
@@ -58,16 +58,11 @@ WORDS: tuple[str, ...] = _words()
 WORD_ID: dict[str, int] = {w: i for i, w in enumerate(WORDS)}
 VOCAB_SIZE = len(WORDS)
 
-MAX_DESC_LEN = 2 + max(len(p) for p in _LOCATION_PHRASES.values()) + 1  # article colour type loc
+MAX_DESC_LEN = 2 + max(len(p) for p in LOCATION_PHRASES.values()) + 1  # article colour type loc
 MAX_SUBGOAL_LEN = 1 + MAX_DESC_LEN + 2 + MAX_DESC_LEN  # put DESC next to DESC
 MAX_AND_LEN = 2 * MAX_SUBGOAL_LEN + 1
 MAX_PROMPT_LEN = 2 * MAX_AND_LEN + 2  # ", then" / "after you"
 MAX_SUBGOALS = 4
-
-
-def location_phrase(loc: str) -> tuple[str, ...]:
-    """Words of an ``ObjDesc.loc`` as the verifier writes them (``front`` -> in front of you)."""
-    return _LOCATION_PHRASES[loc]
 
 
 def split_words(text: str) -> list[str]:
