@@ -4,6 +4,7 @@ episodes, survive a save/load round trip and are cached by their configuration."
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 
 import jax
 import numpy as np
@@ -137,6 +138,25 @@ def test_demos_are_expert_episodes(two_runs, demo_env):
     assert (a.lengths == a.valid.sum(-1)).all() and (a.lengths < T).all()
     assert not a.error_action[a.valid].any()
     assert np.isfinite(a.obs).all()
+
+
+# The 8 demonstrations above as generated at commit 16870f8: the discrete fields exactly
+# (a change to the task sampler, the skills, the oracle or the labels shows here), the
+# observations' sum to float32 precision.
+GOLDEN_SHA256 = "79e03f0af1445d4fffb452938d8009c2c44722a4c3ba47aac19bc4eb491f5b94"
+GOLDEN_OBS_SUM = 4133.898911295768
+DISCRETE = "actions valid lengths subgoal_index num_subgoals subgoal_tokens prompt_tokens".split()
+DISCRETE += "family horizon error_action error_subgoal success".split()
+
+
+def test_demos_equal_the_golden_values(two_runs):
+    a, _ = two_runs
+    digest = hashlib.sha256()
+    for name in DISCRETE:
+        digest.update(np.ascontiguousarray(getattr(a, name)).tobytes())
+    assert digest.hexdigest() == GOLDEN_SHA256
+    assert a.lengths.tolist() == [9, 7, 12, 10, 10, 13, 13, 11]
+    np.testing.assert_allclose(np.asarray(a.obs, np.float64).sum(), GOLDEN_OBS_SUM, rtol=1e-5)
 
 
 def test_save_load_round_trip(two_runs, demo_env, tmp_path):
