@@ -42,6 +42,11 @@ _LABELS = {
     "executed_action": jnp.int32,
 }
 _SLIP_VERBS = (skills.PICK, skills.PLACE, skills.OPEN, skills.TOGGLE)
+# the fixtures with a joint, and its value fully open / on (the observation's scale)
+_JOINTED = np.array([scene.FRIDGE, scene.DRAWER, scene.SINK, scene.STOVE, scene.LAMP])
+_JOINT_FULL = np.array(
+    [-scene.LID_OPEN_ANGLE, scene.COVER_TRAVEL] + [scene.TOGGLE_ON_ANGLE] * 3, np.float32
+)
 _KIND_FIXTURE = np.array([-1, scene.SINK, scene.STOVE, scene.FRIDGE, scene.LAMP], np.int32)
 
 
@@ -94,7 +99,6 @@ class HouseholdEnv(Env):
         init_rec = rec_choices[jax.random.randint(k_rec, (n,), 0, len(scene.RECEPTACLES))]
         fixture_pos = jnp.concatenate([fix_xy, jnp.zeros((6, 1))], -1)
         task = sample_task(k_task, cfg, obj_type, jnp.where(present, init_rec, -1))
-        S = cfg.max_horizon
         ws = world.WorldState(
             data=self._initial_data(k_pos, fixture_pos, init_rec, present),
             fixture_pos=fixture_pos,
@@ -102,7 +106,7 @@ class HouseholdEnv(Env):
             props=jnp.zeros((n, world.NUM_PROPS), bool),
             holding=jnp.int32(-1),
             task=task,
-            sg_done=jnp.zeros(S, bool),
+            sg_done=jnp.zeros(cfg.max_horizon, bool),
             t=jnp.int32(0),
             ended=jnp.bool_(False),
             success=jnp.bool_(False),
@@ -135,12 +139,8 @@ class HouseholdEnv(Env):
         obj_q = jnp.where(present[:, None], pos - jnp.asarray(lay.obj_park), 0.0)
         g0 = jnp.array([0.0, 0.0, scene.SAFE_Z])
         data = mjx.make_data(self.mjx_model)
-        qpos = (
-            data.qpos.at[lay.gripper_qpos]
-            .set(g0)
-            .at[lay.obj_qpos.reshape(-1)]
-            .set(obj_q.reshape(-1))
-        )
+        qpos = data.qpos.at[lay.gripper_qpos].set(g0)
+        qpos = qpos.at[lay.obj_qpos.reshape(-1)].set(obj_q.reshape(-1))
         data = data.replace(qpos=qpos, ctrl=jnp.zeros(self.mj_model.nu).at[:3].set(g0))
         return mjx.forward(skills.episode_model(lay, self.mjx_model, fixture_pos), data)
 
@@ -175,21 +175,18 @@ class HouseholdEnv(Env):
     def step(self, state: State, action: jax.Array) -> State:
         ws = state.pipeline_state
         new_ws, labels, reward = self._transition(ws, self.as_discrete(action))
-        ended = new_ws.ended
         metrics = {
             **state.metrics,  # keep keys wrappers add (brax EvalWrapper adds "reward")
             "success": new_ws.success.astype(jnp.float32),
             "subgoals_done": new_ws.sg_done.sum().astype(jnp.float32),
         }
-        info = dict(state.info)
-        info.update(labels)
         return state.replace(
             pipeline_state=new_ws,
             obs=self.observation(new_ws),
             reward=reward,
-            done=ended.astype(jnp.float32),
+            done=new_ws.ended.astype(jnp.float32),
             metrics=metrics,
-            info=info,
+            info={**state.info, **labels},
         )
 
     def _transition(self, ws: world.WorldState, action):
@@ -275,22 +272,12 @@ class HouseholdEnv(Env):
         per_obj = jnp.concatenate(
             [present[:, None], type_oh, p, ws.props.astype(jnp.float32), held[1:, None], loc_oh], -1
         )
-        q = world.fixture_joint(lay, d)
-        fstate = jnp.stack(
-            [
-                q[scene.FRIDGE] / -scene.LID_OPEN_ANGLE,
-                q[scene.DRAWER] / scene.COVER_TRAVEL,
-                q[scene.SINK] / scene.TOGGLE_ON_ANGLE,
-                q[scene.STOVE] / scene.TOGGLE_ON_ANGLE,
-                q[scene.LAMP] / scene.TOGGLE_ON_ANGLE,
-            ]
-        )
         parts = [
             g,
             held,
             per_obj.reshape(-1),
             world.fixture_xy(lay, d).reshape(-1),
-            fstate,
+            world.fixture_joint(lay, d)[_JOINTED] / _JOINT_FULL,
             world.near_fixture(lay, d).astype(jnp.float32),
             (world.near_object(lay, d) & (ws.obj_type >= 0)).astype(jnp.float32),
         ]
