@@ -208,20 +208,10 @@ def _from_arrays(arrays: dict, key: dict, from_cache: bool, seconds: float) -> B
     from recapa_jax.episodes import Episodes  # imports JAX / Flax: the parent only
 
     # optional Episodes fields (``labels``: on-policy targets) are absent from bot data
-    names = [f.name for f in dataclasses.fields(Episodes) if f.name in arrays]
-    fields = {n: np.asarray(arrays[n]) for n in names}
-    fields["obs"] = fields["obs"].astype(np.float32)
-    return BabyAIDemos(
-        episodes=Episodes(**fields),
-        seeds=np.asarray(arrays["seeds"], np.int64),
-        deps=np.asarray(arrays["deps"], bool),
-        bot_failed=np.asarray(arrays["bot_failed"], bool),
-        level_max_steps=np.asarray(arrays["level_max_steps"], np.int32),
-        missions=np.asarray(arrays["missions"]),
-        key=key,
-        from_cache=from_cache,
-        seconds=seconds,
-    )
+    fields = {f.name: arrays[f.name] for f in dataclasses.fields(Episodes) if f.name in arrays}
+    episodes = Episodes(**{**fields, "obs": fields["obs"].astype(np.float32)})
+    book = (arrays[k] for k in ("seeds", "deps", "bot_failed", "level_max_steps", "missions"))
+    return BabyAIDemos(episodes, *book, key=key, from_cache=from_cache, seconds=seconds)
 
 
 def load_cached(path: str, key: dict) -> dict | None:
