@@ -199,10 +199,8 @@ class EpisodeRunner:
         pad = self.max_subgoals - s
         self.family = np.pad(self.plan.kinds, (0, pad), constant_values=-1)  # [S] int32
         self.deps = np.pad(self.plan.deps, (0, pad))  # [S, S] bool
-        self.limit = int(
-            env.max_steps if self.max_steps is None else min(self.max_steps, env.max_steps)
-        )
         self.level_max_steps = int(env.max_steps)
+        self.limit = int(min(self.max_steps or self.level_max_steps, self.level_max_steps))
         self.t = 0
         self.ended = False
         self.success = False
@@ -413,20 +411,14 @@ class EpisodeRunner:
                 about = any(o is not None and _in(o, ins.desc_move) for o in (picked, dropped))
             if about and not workable[k]:
                 out_of_order = True
-            if (
-                sg.kind == PUTNEXT
-                and workable[k]
-                and k not in newly
-                and dropped is not None
-                and _in(dropped, ins.desc_move)
-            ):
+            abandoned = sg.kind == PUTNEXT and workable[k] and k not in newly
+            if abandoned and dropped is not None and _in(dropped, ins.desc_move):
                 undo = True
-            if box is not None:
-                descs = [
-                    getattr(ins, n) for n in ("desc", "desc_move", "desc_fixed") if hasattr(ins, n)
-                ]
-                if any(_in(box, d) for d in descs):
-                    undo = True
+            descs = [
+                getattr(ins, n) for n in ("desc", "desc_move", "desc_fixed") if hasattr(ins, n)
+            ]
+            if box is not None and any(_in(box, d) for d in descs):
+                undo = True
         return out_of_order, undo
 
 

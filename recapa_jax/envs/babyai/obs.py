@@ -95,14 +95,8 @@ def one_hot_obs(obs: np.ndarray, view_size: int = VIEW_SIZE) -> np.ndarray:
     def oh(x, n):
         return np.eye(n, dtype=np.float32)[np.asarray(x, np.int64)]
 
-    cells = np.concatenate(
-        [
-            oh(image[..., 0], NUM_OBJECT_IDS),
-            oh(image[..., 1], NUM_COLOR_IDS),
-            oh(image[..., 2], NUM_STATE_IDS),
-        ],
-        axis=-1,
-    )
+    sizes = (NUM_OBJECT_IDS, NUM_COLOR_IDS, NUM_STATE_IDS)  # channels 0, 1, 2
+    cells = np.concatenate([oh(image[..., c], n) for c, n in enumerate(sizes)], axis=-1)
     cells = cells.reshape(*obs.shape[:-1], -1)
     return np.concatenate(
         [cells, oh(d, NUM_DIRECTIONS), oh(ct, NUM_OBJECT_IDS), oh(cc, NUM_COLOR_IDS)], axis=-1
