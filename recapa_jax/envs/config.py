@@ -99,4 +99,5 @@ class EnvConfig:
 
     @property
     def prompt_len(self) -> int:
-        return tasks.prompt_length(self.max_horizon)
+        """Static prompt length: up to ``max_horizon`` clauses, each after a "then"."""
+        return self.max_horizon * (tasks.CLAUSE_LEN + 1)

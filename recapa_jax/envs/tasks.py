@@ -141,11 +141,6 @@ TEMPLATE_TOKENS = np.stack(
 SUBGOAL_TEMPLATE_TOKENS = np.stack([_encode(_SUBGOAL_TEXT[k], SUBGOAL_TEXT_LEN) for k in range(5)])
 
 
-def prompt_length(max_subgoals: int) -> int:
-    """Static prompt length for a task of at most ``max_subgoals`` subgoals."""
-    return max_subgoals * (CLAUSE_LEN + 1)
-
-
 def episode_family(family):
     """The task family of an episode: the family of its first clause.
 
