@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from recapa_jax.envs import scene, tasks
+from recapa_jax.envs import tasks
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,10 +89,6 @@ class EnvConfig:
             raise ValueError("steps_per_subgoal must be >= 1 and extra_steps >= 0")
 
     @property
-    def scene(self) -> scene.SceneSpec:
-        return scene.SceneSpec(num_slots=self.num_slots, timestep=self.timestep)
-
-    @property
     def max_steps(self) -> int:
         """Static episode capacity (time limit at the largest horizon)."""
         return self.extra_steps + self.steps_per_subgoal * self.max_horizon
@@ -103,4 +99,5 @@ class EnvConfig:
 
     @property
     def prompt_len(self) -> int:
-        return tasks.prompt_length(self.max_horizon)
+        """Static prompt length: up to ``max_horizon`` clauses, each after a "then"."""
+        return self.max_horizon * (tasks.CLAUSE_LEN + 1)
