@@ -1,6 +1,6 @@
 """Throughput of the BabyAI adapter: bot demonstrations and the vectorised env.
 
-``python -m recapa_jax.envs.babyai.benchmark [--levels ...] [--demos 48] [--envs 64]
+``python -m benchmarks.babyai_throughput [--levels ...] [--demos 48] [--envs 64]
 [--workers 2] [--vec-steps 60] [--json OUT]`` prints, per level:
 
 - bot demonstrations in one process: episodes per second of wall time and per
