@@ -21,7 +21,7 @@ RANK = {
     "episodes": -1,
     "ot": 0,
     "metrics": 0.75,
-    "envs": 0,
+    "envs": 0.6,  # uses files (the one atomic writer)
     "models": 1,
     "rollout": 2,
     "host_rollout": 3,
