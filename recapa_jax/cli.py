@@ -146,7 +146,7 @@ def run_main_jobs(entry_point: str, args: argparse.Namespace, out_of, front=()) 
     if args.seeds == 1:
         result = pipeline.run_main_job(configs[seeds[0]], out, progress=not args.quiet, echo=echo)
         print(result.markdown)
-        print(f"results in {out}/ ({result.wall_seconds:.0f} s)")
+        print(f"results in {out}/ ({result.payload['wall_seconds']:.0f} s)")
     else:
         _, text = pipeline.run_seeds(configs, out, progress=not args.quiet, echo=echo)
         print(text)

@@ -1,10 +1,8 @@
-"""What a run is: demonstrations -> held-out split -> stage 1 + stage 2 training ->
-offline accuracies -> evaluation rollouts with the correction on, off (and per tier) on
-the same tasks -> summaries, metrics, results folder (:func:`run_main_job`; over seeds
-:func:`run_seeds`). The entry points (``experiments/``) only parse arguments and call these
-functions, and the ablation sweep (:mod:`recapa_jax.sweep`) composes the same pieces
-(:func:`train_model`, :func:`fit_correction`, :func:`evaluate`, :func:`run_summary`); the
-suite (:mod:`recapa_jax.suites`) supplies what is benchmark-specific."""
+"""What a run is: demonstrations -> held-out split -> training -> offline accuracies ->
+evaluation rollouts with the correction on, off (and per tier) on the same tasks ->
+summaries, metrics, results folder (:func:`run_main_job`; over seeds :func:`run_seeds`).
+The ablation sweep (:mod:`recapa_jax.sweep`) composes the same pieces; the suite
+(:mod:`recapa_jax.suites`) supplies what is benchmark-specific."""
 
 from __future__ import annotations
 
@@ -141,13 +139,20 @@ def _calibration_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionCo
     return evaluate(cfg, model, params, cc, tasks, local_mesh(len(tasks)), pert)
 
 
+def _rollout_check(cfg, model, params, cc, regime, rollout_cc, ledger_key, fit):
+    """``fit`` (keep or not) on the ``ledger_key`` override ledger of ``rollout_cc``'s
+    calibration rollouts under ``regime``. -> (keep, report)."""
+    logs = _calibration_rollouts(cfg, model, params, rollout_cc, regime)
+    ledger = override_ledger(logs).get(ledger_key, {})
+    keep, report = fit(ledger, int(np.asarray(logs.valid).sum()), cc.calibration_target)
+    return keep, {"checked": True, "regime": regime, "tasks": int(len(logs.success)), **report}
+
+
 def check_switch_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
-    """The fitted subgoal switch kept or turned off for ``regime`` by the policy's own
-    rollouts of the calibration tasks under that regime's perturbation (the subgoal tier
-    alone; :func:`recapa_jax.calibration.fit_switch_on_rollouts`). Skipped (``cc`` as
-    given) when the correction is not calibrated, the check is off, the tier is off or
-    already never switches, or the schedule is open-loop. -> (CorrectionConfig, report).
-    """
+    """The fitted subgoal switch kept or turned off for ``regime`` by the subgoal tier's
+    own calibration rollouts (:func:`recapa_jax.calibration.fit_switch_on_rollouts`).
+    Skipped (``cc`` as given) when the correction is not calibrated, the check is off, the
+    tier is off or never switches, or the schedule is open-loop. -> (cc, report)."""
     if not (
         cc.calibrate
         and cc.switch_rollout_check
@@ -157,22 +162,17 @@ def check_switch_on_rollouts(cfg: ExperimentConfig, model, params, cc: Correctio
         and cc.fixed_subgoal_interval == 0
     ):
         return cc, {"checked": False}
-    logs = _calibration_rollouts(cfg, model, params, cc.tiers("subgoal"), regime)
-    ledger = override_ledger(logs).get("subgoal", {})
-    keep, report = fit_switch_on_rollouts(
-        ledger, int(np.asarray(logs.valid).sum()), cc.calibration_target
+    keep, report = _rollout_check(
+        cfg, model, params, cc, regime, cc.tiers("subgoal"), "subgoal", fit_switch_on_rollouts
     )
-    report = {"checked": True, "regime": regime, "tasks": int(len(logs.success)), **report}
     return (cc if keep else dataclasses.replace(cc, switch_threshold=-math.inf)), report
 
 
 def check_overrides_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
-    """The override tiers kept, or turned off (gates 0: they never override), for
-    ``regime`` by the policy's own rollouts of the calibration tasks under that
-    regime's perturbation with ``cc`` as it is evaluated
-    (:func:`recapa_jax.calibration.fit_overrides_on_rollouts`). Skipped (``cc`` as
-    given) when the correction is not calibrated, the check is off, or neither override
-    tier can override. -> (CorrectionConfig, report)."""
+    """The override tiers kept, or turned off (gates 0), for ``regime`` by the calibration
+    rollouts of ``cc`` as it is evaluated (:func:`recapa_jax.calibration.
+    fit_overrides_on_rollouts`). Skipped (``cc`` as given) when the correction is not
+    calibrated, the check is off, or no override tier can override. -> (cc, report)."""
     can = (cc.use_action_tier and cc.action_gate > 0) or (
         cc.use_trajectory_tier and cc.trajectory_gate > 0
     )
@@ -184,13 +184,9 @@ def check_overrides_on_rollouts(cfg: ExperimentConfig, model, params, cc: Correc
         and cc.fixed_subgoal_interval == 0
     ):
         return cc, {"checked": False}
-    logs = _calibration_rollouts(cfg, model, params, cc, regime)
-    keep, report = fit_overrides_on_rollouts(
-        override_ledger(logs).get("all_tiers", {}),
-        int(np.asarray(logs.valid).sum()),
-        cc.calibration_target,
+    keep, report = _rollout_check(
+        cfg, model, params, cc, regime, cc, "all_tiers", fit_overrides_on_rollouts
     )
-    report = {"checked": True, "regime": regime, "tasks": int(len(logs.success)), **report}
     return (cc if keep else dataclasses.replace(cc, action_gate=0.0, trajectory_gate=0.0)), report
 
 
@@ -266,23 +262,18 @@ def evaluate(
     perturbation=None,
 ):
     """Roll the policy out on ``tasks`` (default: the run's evaluation tasks) under
-    ``perturbation`` (default: the clean regime's) -> StepLogs (NumPy, [N, ...]).
-
-    The compiled runner is cached per (env, model, correction structure, mesh, N) and
-    takes ``params`` as an argument: evaluating N checkpoints or seeds of one model
-    compiles once. Every evaluation of the main job, the sweep and the switch check.
-    """
+    ``perturbation`` (default: the clean regime's) -> StepLogs (NumPy, [N, ...]). The
+    runner is compiled once per (env, model, correction structure, mesh, N) and takes
+    ``params``: checkpoints and seeds of one model share it."""
     suite = suites.get(cfg.suite)
     tasks = suite.eval_tasks(cfg) if tasks is None else tasks
     return suite.evaluator(cfg, model, correction, mesh)(params, tasks, perturbation)
 
 
 def episode_metrics(logs, label: str, seed: int, resamples: int, at_injected: bool = False):
-    """EPR / PAC (both levels, bootstrap CIs over episodes) of a run's rollout logs,
-    from the padded episode arrays: context = the step's subgoal, the task's horizon
-    and the episode's task family. ``at_injected``: the cases are the injected errors
-    (:func:`~recapa_jax.metrics.injected_case_times_from_arrays`: conditional on the
-    slip in the slip regime) instead of each episode's first error."""
+    """EPR / PAC (both levels, bootstrap CIs over episodes) of rollout logs; context: the
+    step's subgoal, the task's horizon and family. ``at_injected``: the cases are the
+    injected errors (in the slip regime: conditional on the slip), not the first ones."""
     lengths = np.asarray(logs.valid).sum(1)
     errors = {"action": np.asarray(logs.error_action), "subgoal": np.asarray(logs.error_subgoal)}
     cases = None
@@ -309,17 +300,21 @@ def slipped(logs) -> np.ndarray:
     return np.asarray(logs.injected).any(axis=1)
 
 
+def _levels(res) -> dict:
+    """{level: EPR/PAC dict} of a MetricsResult."""
+    d = res.to_dict()
+    return {lv: d[lv] for lv in LEVELS if lv in d}
+
+
 def slip_report(logs, label: str, seed: int, resamples: int) -> dict:
     """The slip regime's figures conditional on the slip: how many episodes slipped,
     their success (recovery, bootstrap CI) and EPR / PAC with the slip as the case."""
-    s = slipped(logs)
-    rng = np.random.default_rng(seed)
-    res = episode_metrics(logs, label, seed, resamples, at_injected=True).to_dict()
+    s, rng = slipped(logs), np.random.default_rng(seed)
     return {
         "slipped": int(s.sum()),
         "episodes": int(s.size),
         "recovery": rate_ci(np.asarray(logs.success)[s], rng, resamples),
-        "metrics": {lv: res[lv] for lv in LEVELS if lv in res},
+        "metrics": _levels(episode_metrics(logs, label, seed, resamples, at_injected=True)),
     }
 
 
@@ -348,8 +343,7 @@ def summarise(cfg: ExperimentConfig, logs, label: str, metrics_seed: int):
 def run_summary(cfg: ExperimentConfig, logs, label: str, metrics_seed: int) -> dict:
     """{"success": success summary, "metrics": {level: EPR/PAC dict}} of one evaluation."""
     success, res = summarise(cfg, logs, label, metrics_seed)
-    md = res.to_dict()
-    return {"success": success, "metrics": {lv: md[lv] for lv in LEVELS if lv in md}}
+    return {"success": success, "metrics": _levels(res)}
 
 
 @dataclass
@@ -373,17 +367,16 @@ class TrainedModel:
 
 @dataclass
 class MainJobResult:
-    """What :func:`run_main_job` computed (and wrote under ``out``)."""
+    """What :func:`run_main_job` computed (and wrote under ``out``); the success summaries
+    and override ledgers are the payload's ``success`` and ``ledger``."""
 
     config: ExperimentConfig
     models: dict  # {"main" | "low_data": TrainedModel}
-    summaries: dict  # {regime: {run: success summary}}
+    corrections: dict  # {regime: CorrectionConfig evaluated}
     metrics: dict  # {regime: {run: MetricsResult}}
-    ledgers: dict  # {regime: {run: override ledger}}
     logs: dict  # {regime: {run: StepLogs}}
     payload: dict  # metrics.json
     markdown: str  # results.md
-    wall_seconds: float
 
 
 def _log_name(regime: str, run: str) -> str:
@@ -400,11 +393,10 @@ def _with_labels(eps):
 
 def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> TrainResult:
     """Beyond the paper: ``train.on_policy_rounds`` rounds of rolling the plain policy out
-    on fresh training tasks and fine-tuning the correction's scores (the action tier's
-    predictor, the subgoal and trajectory encoders) on those states, labelled by the
-    oracle, mixed with the expert demonstrations; the policy (text and action encoders,
-    action head) stays frozen. Losses: the ranking terms and the subgoal alignment. The
-    result keeps ``result.progress`` (stage 2's; the fine-tuning validates nothing)."""
+    on fresh training tasks and fine-tuning the correction's scores on those states
+    (labelled by the oracle, mixed with the demonstrations) by the ranking terms and the
+    subgoal alignment; the policy stays frozen (:data:`ON_POLICY_FROZEN`). The result
+    keeps ``result.progress`` (stage 2's; the fine-tuning validates nothing)."""
     suite = suites.get(cfg.suite)
     if not hasattr(suite, "on_policy_episodes"):
         raise UsageError(
@@ -412,8 +404,7 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
             "cannot roll the policy out for on-policy labels yet (set it to 0)"
         )
     tc, progress = cfg.train, getattr(result, "progress", None)  # any model + params will do
-    ft = cfg.training()
-    ft = ft.replace(
+    ft = cfg.training().replace(
         train=dataclasses.replace(
             tc,
             stage1_steps=0,
@@ -481,12 +472,10 @@ def _branched_data(cfg, suite, model, params, path: str | None):
 
 
 def fit_forward(cfg, model, params, echo=lambda s: None, workdir=None) -> tuple:
-    """Beyond the paper: the forward head fitted on executed counterfactuals of the
-    plain policy's rollouts of ``train.forward_tasks`` fresh training tasks
-    (:func:`recapa_jax.suites.household.counterfactual_data`,
-    :func:`recapa_jax.train.forward.fit_forward_head`); the rest of the model is kept.
-    The branched data is kept as ``workdir/forward_data.npz`` (a resumed run, whose
-    checkpoint and config are the same, reads it instead of branching again).
+    """Beyond the paper: the forward head fitted (:func:`~recapa_jax.train.forward.
+    fit_forward_head`) on executed counterfactuals of the plain policy's rollouts of
+    ``train.forward_tasks`` fresh training tasks; the rest of the model is kept. The
+    branched data is kept as ``workdir/forward_data.npz`` (a resumed run reads it back).
     -> (params, the fit's report, its held-out policy states scored by the fitted head)."""
     suite = suites.get(cfg.suite)
     if not hasattr(suite, "counterfactual_data"):
@@ -516,8 +505,7 @@ def fit_forward(cfg, model, params, echo=lambda s: None, workdir=None) -> tuple:
 
 
 def _echo_trained(echo, name: str, offline: dict, progress, report: dict) -> None:
-    """The progress lines of one trained model: offline accuracies, the validation, the
-    calibration."""
+    """Echo one trained model's offline accuracies, validation and calibration."""
     echo(
         f"      {name}: held-out expert steps: "
         + ", ".join(f"{k}={v:.3f}" for k, v in offline.items())
@@ -541,8 +529,7 @@ def _echo_trained(echo, name: str, offline: dict, progress, report: dict) -> Non
 
 
 def prepare_model(cfg, name, train_eps, held_eps, cal_eps, workdir, echo) -> TrainedModel:
-    """Train (or resume), fine-tune on-policy if configured, measure the offline
-    accuracies, fit the correction."""
+    """Train (or resume), measure the offline accuracies, fit the correction."""
     result = train_model(cfg, train_eps, workdir=workdir, echo=echo)
     offline = offline_accuracies(
         result.params, result.model, jax.tree.map(jax.numpy.asarray, held_eps), max_anchors=2048
@@ -733,15 +720,9 @@ def run_main_job(
         "training": per_model(lambda m: m.result.progress.to_dict()),
     }
     text = main_job_markdown(payload, suite.title(cfg))
-    result = MainJobResult(cfg, models, summaries, metrics, ledgers, logs, payload, text, wall)
+    result = MainJobResult(cfg, models, corrections, metrics, logs, payload, text)
     if writer:
-        config_doc = {
-            **cfg.to_dict(),
-            "devices": [str(d) for d in jax.devices()],
-            "calibrated_correction": per_model(lambda m: dataclasses.asdict(m.correction)),
-            "correction_by_regime": {r: dataclasses.asdict(c) for r, c in corrections.items()},
-        }
-        write_main_job(out, result, config_doc)
+        write_main_job(out, result)
     return result
 
 
@@ -755,8 +736,15 @@ def _gathered(logs):
     )
 
 
-def write_main_job(out: str, result: MainJobResult, config_doc: dict) -> None:
+def write_main_job(out: str, result: MainJobResult) -> None:
     """The main job's files (see :func:`run_main_job`) from its results."""
+    asdict = dataclasses.asdict
+    config_doc = {
+        **result.config.to_dict(),
+        "devices": [str(d) for d in jax.devices()],
+        "calibrated_correction": {n: asdict(m.correction) for n, m in result.models.items()},
+        "correction_by_regime": {r: asdict(c) for r, c in result.corrections.items()},
+    }
     files.write_json(os.path.join(out, "config.json"), config_doc)
     for regime, by_run in result.logs.items():
         for name, lg in by_run.items():
@@ -764,10 +752,8 @@ def write_main_job(out: str, result: MainJobResult, config_doc: dict) -> None:
             files.write_npz(os.path.join(out, f"logs_{stem}.npz"), files.flatten_logs(lg))
             files.write_jsonl(os.path.join(out, f"steps_{stem}.jsonl"), step_table(lg))
     files.write_json(os.path.join(out, "metrics.json"), result.payload)
-    clean = result.config.eval.regimes[0]
-    plots.plot_success_vs_horizon(
-        result.summaries[clean], os.path.join(out, "success_vs_horizon.png")
-    )
+    clean, summaries = result.config.eval.regimes[0], result.payload["success"]
+    plots.plot_success_vs_horizon(summaries[clean], os.path.join(out, "success_vs_horizon.png"))
     M.plot_curves(
         list(result.metrics[clean].values()),
         os.path.join(out, "epr_pac_vs_k.png"),
@@ -776,7 +762,7 @@ def write_main_job(out: str, result: MainJobResult, config_doc: dict) -> None:
     plots.plot_pac_vs_length(
         result.payload["pac_by_task_length"], os.path.join(out, "pac_vs_length.png")
     )
-    plots.plot_success_by_regime(result.summaries, os.path.join(out, "success_by_regime.png"))
+    plots.plot_success_by_regime(summaries, os.path.join(out, "success_by_regime.png"))
     on = result.logs[clean]["correction_on"]
     ea = np.asarray(on.error_action)
     ep = int(np.argmax(ea.sum(-1) > 0)) if ea.any() else 0
@@ -850,7 +836,7 @@ def run_seeds(
         for key, value in flat.items():
             regime, name, field = key.split("/")
             arrays.setdefault(regime, {}).setdefault(name, {}).setdefault(seed, {})[field] = value
-        for regime, by_run in (res.ledgers if res else _saved_ledgers(folder)).items():
+        for regime, by_run in (res.payload["ledger"] if res else _saved_ledgers(folder)).items():
             for name, led in by_run.items():
                 ledgers.setdefault(regime, {}).setdefault(name, {})[seed] = led
     summary, text = seeds_report(arrays, ledgers, list(configs), next(iter(configs.values())))
