@@ -215,15 +215,9 @@ class ExperimentConfig:
     @classmethod
     def from_dict(cls, d: dict) -> ExperimentConfig:
         """Inverse of :meth:`to_dict` (tuples restored from JSON lists)."""
-        kw = {}
-        types_ = _section_types()
-        types_["env"] = ENV_CONFIGS[d.get("suite", "household")]
-        for f in dataclasses.fields(cls):
-            if f.name not in d:
-                continue
-            typ = types_[f.name]
-            kw[f.name] = _from_json(typ, d[f.name]) if typ is not None else d[f.name]
-        return cls(**kw)
+        hints = typing.get_type_hints(cls) | {"env": ENV_CONFIGS[d.get("suite", "household")]}
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: _from_json(hints[k], v) for k, v in d.items() if k in names})
 
 
 # ---- presets ------------------------------------------------------------------------------
@@ -255,12 +249,16 @@ def paper_preset() -> ExperimentConfig:
     )
 
 
+# the end-to-end tests' training: seconds of compute after compilation
+_TINY_TRAIN = TrainConfig(
+    stage1_steps=4, stage2_steps=8, batch_size=8, log_every=4, num_negatives=2
+)
+
+
 def tiny_preset() -> ExperimentConfig:
     """The end-to-end test's configuration (seconds of compute after compilation)."""
     return ExperimentConfig(
-        train=TrainConfig(
-            stage1_steps=4, stage2_steps=8, batch_size=8, log_every=4, num_negatives=2
-        ),
+        train=_TINY_TRAIN,
         env=EnvConfig(min_horizon=1, max_horizon=2, num_objects=3),
         data=DataConfig(demos=16, chunk=16),
         eval=EvalConfig(episodes=8),
@@ -355,9 +353,7 @@ def babyai_tiny_preset() -> ExperimentConfig:
     after compilation)."""
     base = babyai_preset()
     return base.replace(
-        train=TrainConfig(
-            stage1_steps=4, stage2_steps=8, batch_size=8, log_every=4, num_negatives=2
-        ),
+        train=_TINY_TRAIN,
         env=BabyAIConfig(level="BabyAI-GoToSeq-v0", max_steps=64),
         data=DataConfig(demos=16, chunk=16, calibration=16),
         eval=EvalConfig(episodes=8),
@@ -386,15 +382,6 @@ def preset(name: str) -> ExperimentConfig:
 # ---- overrides ----------------------------------------------------------------------------
 _TRUE = ("1", "true", "yes", "on")
 _FALSE = ("0", "false", "no", "off")
-
-
-def _section_types() -> dict:
-    hints = typing.get_type_hints(ExperimentConfig)
-    return {
-        name: (t if dataclasses.is_dataclass(t) else None)
-        for name, t in hints.items()
-        if not name.startswith("_")
-    }
 
 
 def _parse(text: str, typ, what: str):

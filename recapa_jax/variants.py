@@ -15,6 +15,7 @@ name (HPCC-Full, Alignment-Full, joint, Full HPCC, ReCAPA) have equal
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from collections.abc import Callable
 from typing import Any
@@ -46,12 +47,13 @@ class Variant:
 
 
 # ---- building blocks: each changes one section ------------------------------------------
-def _model(**kw):
-    return lambda c: c.replace(model=dataclasses.replace(c.model, **kw))
+def _set(section: str, **kw):
+    """The change of ``kw``'s fields of one config section."""
+    return lambda c: c.replace(**{section: dataclasses.replace(getattr(c, section), **kw)})
 
 
-def _loss(**kw):
-    return lambda c: c.replace(loss=dataclasses.replace(c.loss, **kw))
+_model, _loss = functools.partial(_set, "model"), functools.partial(_set, "loss")
+_correction, _train = functools.partial(_set, "correction"), functools.partial(_set, "train")
 
 
 def _both(*fns):
@@ -92,8 +94,7 @@ def _hiro(c):
 
 
 def _frozen_trajectory(c):
-    frozen = tuple(sorted(set(c.train.frozen) | {"trajectory"}))
-    return c.replace(train=dataclasses.replace(c.train, frozen=frozen))
+    return _train(frozen=tuple(sorted(set(c.train.frozen) | {"trajectory"})))(c)
 
 
 def _thirds(n: int) -> tuple[int, int, int]:
@@ -109,17 +110,9 @@ def _separate(order: tuple[str, str, str]):
         phases = tuple(
             (n, tuple(g for g in order if g != lv)) for n, lv in zip(steps, order, strict=True)
         )
-        return c.replace(train=dataclasses.replace(c.train, stage2_phases=phases))
+        return _train(stage2_phases=phases)(c)
 
     return f
-
-
-def _correction(**kw):
-    return lambda c: c.replace(correction=dataclasses.replace(c.correction, **kw))
-
-
-def _train(**kw):
-    return lambda c: c.replace(train=dataclasses.replace(c.train, **kw))
 
 
 _NO_RANKING = _loss(lambda_rank_action=0.0, lambda_rank_trajectory=0.0)
