@@ -1,28 +1,20 @@
 """The experiment configuration: one frozen tree, the presets, one override syntax.
 
-An :class:`ExperimentConfig` holds everything that determines a run, in sections:
-``model`` (:class:`~recapa_jax.models.config.ModelConfig`), ``loss``
-(:class:`~recapa_jax.losses.total.LossConfig`), ``train``
-(:class:`~recapa_jax.train.config.TrainConfig`), ``env`` (the suite's *training* tasks:
-:class:`~recapa_jax.envs.config.EnvConfig` or
-:class:`~recapa_jax.envs.babyai.config.BabyAIConfig`), ``data`` (:class:`DataConfig`),
-``correction`` (:class:`~recapa_jax.inference.correction.CorrectionConfig`), ``eval``
-(:class:`EvalConfig`), ``ppo`` (:class:`~recapa_jax.baselines.ppo.PPOConfig`); plus
-``suite``, ``preset``, ``variant`` (names, for the record) and ``seed`` (demonstrations
-and evaluation tasks; also ``train.seed``).
+An :class:`ExperimentConfig` holds everything that determines a run, in sections
+(``model``, ``loss``, ``train``, ``env``: the suite's *training* tasks, ``data``,
+``correction``, ``eval``, ``ppo``) plus ``suite``, ``preset``, ``variant`` (names, for the
+record) and ``seed`` (demonstrations and evaluation tasks; also ``train.seed``).
 
 A run's config (:func:`build_config`), in this order:
 
-1. the preset (:data:`PRESETS`: ``default`` for the CPU, ``paper`` for a GPU, ``tiny``
-   for the end-to-end test, the BabyAI ones); ``paper`` takes its model and optimiser
-   (Appendix A) from :func:`~recapa_jax.models.config.paper_model_config` and
-   :func:`~recapa_jax.train.config.paper_train_config`;
+1. the preset (:data:`PRESETS`; ``paper`` takes its model and optimiser, Appendix A, from
+   :func:`~recapa_jax.models.config.paper_model_config` and
+   :func:`~recapa_jax.train.config.paper_train_config`);
 2. the user's ``section.field=value`` overrides (:func:`apply_overrides`, validated once
    all are applied), so that an ablation variant sees them;
 3. the ablation variant (:mod:`recapa_jax.variants`);
 4. the user's overrides again, so that a user override always wins;
-5. the suite's data-dependent sizes (``model.obs_dim``, ``num_actions``, ``vocab_size``,
-   ``max_text_len``), derived, never set.
+5. the suite's data-dependent sizes (:data:`DERIVED_FIELDS`), derived, never set.
 
 A bad value is a :class:`ConfigError` naming the override, before any work starts."""
 
@@ -72,8 +64,7 @@ def _require(section: str, obj, name: str, ok: Callable, expected: str) -> None:
 @dataclass(frozen=True)
 class DataConfig:
     """Expert demonstrations: how many, generated how many at once, and the held-out
-    split (the last ``max(min_held_out, demos // held_out_every)`` episodes are held out
-    for the offline accuracies; the rest train)."""
+    split for the offline accuracies (the last :attr:`num_held_out` episodes)."""
 
     demos: int = 1280
     chunk: int = 64
@@ -107,11 +98,9 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Evaluation rollouts: ``episodes`` tasks per run (episode i resets with
-    ``fold_in(PRNGKey(key_base + seed), i)``, the same tasks for every run and variant),
-    drawn with every prompt template (``templates``), the bootstrap resamples of the
-    metrics' CIs, and whether each correction tier is also evaluated alone
-    (``per_tier``).
+    """Evaluation rollouts: ``episodes`` tasks per run (the same for every run and
+    variant of a seed), their prompt ``templates``, the bootstrap resamples of the CIs,
+    and whether each correction tier is also evaluated alone (``per_tier``).
 
     ``regimes`` are the conditions every run is evaluated under, on the same tasks:
 
@@ -222,10 +211,9 @@ class ExperimentConfig:
 
 # ---- presets ------------------------------------------------------------------------------
 def default_preset() -> ExperimentConfig:
-    """The CPU preset (about 10 minutes on 2 cores): horizons 1-3, four objects, the
-    scene by object type in the observation with the policy's subgoal look-up in it,
-    1,280 demonstrations, the library's small model with a 6-step subgoal window, 100 +
-    1,200 train steps with subgoal-start anchors drawn 4x as often, 64 evaluation tasks."""
+    """The CPU preset (about 10 minutes on 2 cores): the library's small model with the
+    policy's subgoal look-up in the scene by object type, subgoal-start anchors drawn 4x
+    as often."""
     return ExperimentConfig(
         model=ModelConfig(subgoal_window=6, goal_readout=True),
         train=TrainConfig(stage2_steps=1200, boundary_weight=3.0),
@@ -237,8 +225,7 @@ def default_preset() -> ExperimentConfig:
 
 
 def paper_preset() -> ExperimentConfig:
-    """The paper's optimiser and a bigger model (meant for a GPU): horizons 1-12, six
-    objects, 20k demonstrations, 200k train steps, 4,096 evaluation tasks."""
+    """The paper's optimiser and a bigger model (meant for a GPU)."""
     return ExperimentConfig(
         model=paper_model_config(goal_readout=True),
         train=paper_train_config(),
@@ -268,11 +255,9 @@ def tiny_preset() -> ExperimentConfig:
 
 def babyai_preset() -> ExperimentConfig:
     """BabyAI on the CPU (``experiments.train_babyai``, <= 20 minutes on 2 cores with the
-    demonstrations): 1,000 bot demonstrations of the level within a 128-step cap (the
-    bot needs more on 15% of GoToSeq's seeds: those are dropped), the grid observation
-    encoder with an 8-step subgoal and a 16-step trajectory window and top-3 candidates,
-    batch 16, 100 + 600 train steps, 256 evaluation tasks. Sized from measurements
-    (``recapa_jax/envs/babyai/README.md``); the figures of docs/babyai.md are this."""
+    demonstrations; the bot needs more than the 128-step cap on 15% of GoToSeq's seeds:
+    those are dropped). Sized from measurements (``recapa_jax/envs/babyai/README.md``);
+    the figures of docs/babyai.md are this."""
     return ExperimentConfig(
         model=ModelConfig(obs_encoder="babyai_grid", subgoal_window=8, trajectory_window=16),
         train=TrainConfig(batch_size=16, stage1_steps=100, stage2_steps=600, boundary_weight=3.0),
@@ -288,15 +273,10 @@ def babyai_preset() -> ExperimentConfig:
 
 def babyai_memory_preset() -> ExperimentConfig:
     """The BabyAI baselines' kind of agent on the CPU (exploratory, see docs/babyai.md:
-    chosen on GoToSeq seed 5 only): the level's own step limit (no demonstration
-    dropped for being long), BabyAI 1.1's encoder (bag-of-words cells, residual FiLM
-    blocks on the mission, pooled at the end; 16 channels) read by every level, an LSTM
-    over the whole episode feeding the action head, the current subgoal's look-up over
-    the view's cells (``model.goal_readout``), behaviour cloning on every step of
-    8 rows of packed episodes per step (the window losses on 16 anchors among them), 20
-    epochs with a 10% validation split of the demonstrations, validated once an epoch
-    (GoToSeq: about 33 steps) and stopped after 4 validations without gain; causal
-    windows."""
+    chosen on GoToSeq seed 5 only): the level's own step limit, BabyAI 1.1's FiLM
+    encoder, an LSTM over the whole episode, behaviour cloning on every step of packed
+    episodes, 20 epochs validated about once an epoch (GoToSeq: 33 steps) with early
+    stopping."""
     base = babyai_preset()
     return base.replace(
         model=dataclasses.replace(
@@ -323,7 +303,7 @@ def babyai_memory_preset() -> ExperimentConfig:
 
 def babyai_10k_preset() -> ExperimentConfig:
     """``babyai_memory`` at 10,000 demonstrations (about 12 min of bot time on 2 cores,
-    cached on disk); the same 20 epochs, validated about once an epoch."""
+    cached on disk)."""
     base = babyai_memory_preset()
     return base.replace(
         data=dataclasses.replace(base.data, demos=10_000, chunk=512),
@@ -333,9 +313,8 @@ def babyai_10k_preset() -> ExperimentConfig:
 
 
 def babyai_gpu_preset() -> ExperimentConfig:
-    """BabyAI at 10x the CPU preset's demonstrations and the library's windows (12 / 32
-    steps, top-5, batch 32; meant for a GPU host, 8 environment workers), 1,024
-    evaluation tasks within a 256-step cap. Not measured yet."""
+    """BabyAI at 10x the CPU preset's demonstrations and the library's windows, meant
+    for a GPU host. Not measured yet."""
     base = babyai_preset()
     return base.replace(
         model=dataclasses.replace(base.model, subgoal_window=12, trajectory_window=32),
@@ -349,8 +328,7 @@ def babyai_gpu_preset() -> ExperimentConfig:
 
 
 def babyai_tiny_preset() -> ExperimentConfig:
-    """BabyAI's end-to-end test configuration (the CPU preset's model, seconds of compute
-    after compilation)."""
+    """BabyAI's end-to-end test configuration (the CPU preset's model)."""
     base = babyai_preset()
     return base.replace(
         train=_TINY_TRAIN,
@@ -453,12 +431,9 @@ def parse_override(item: str) -> tuple[str, str, str]:
 
 def apply_overrides(cfg, overrides: Sequence[str], *, allow_derived: bool = False):
     """Apply ``["model.d_model=128", "correction.top_k=3", ...]`` to a dataclass of
-    dataclass sections (an :class:`ExperimentConfig` or a
-    :class:`~recapa_jax.train.config.TrainingConfig`); later items win.
-
-    Raises :class:`ConfigError` naming the override for an unknown section or field, a
-    value of the wrong type, a value its section rejects, or a derived field.
-    """
+    dataclass sections (an :class:`ExperimentConfig` or a ``TrainingConfig``); later
+    items win. Raises :class:`ConfigError` naming the override (unknown section or field,
+    a value of the wrong type or rejected by its section, a derived field)."""
     sections = {
         f.name: getattr(cfg, f.name)
         for f in dataclasses.fields(cfg)
@@ -521,8 +496,7 @@ def build_config(
     variant: str = "full",
     seed: int = 0,
 ) -> ExperimentConfig:
-    """A run's config: preset, user overrides, variant, user overrides again, derived
-    sizes (see the module docstring). Raises :class:`ConfigError` before any work."""
+    """A run's config (see the module docstring). Raises :class:`ConfigError`."""
     cfg = with_seed(preset(preset_name), seed)
     cfg = apply_overrides(cfg, overrides)
     try:
