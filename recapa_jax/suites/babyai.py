@@ -101,8 +101,7 @@ def _generate(cfg, count: int, role: str, progress: bool):
 
 def demonstrations(cfg, progress: bool = True):
     """The bot's successful episodes among ``cfg.data.demos`` level seeds of the training
-    block -> Episodes (NumPy; fewer than ``data.demos`` when the bot fails or the cap
-    cuts an episode; T = the longest generated one when ``env.max_steps`` is 0)."""
+    block (T = the longest one when ``env.max_steps`` is 0)."""
     eps = _generate(cfg, cfg.data.demos, "train", progress)
     if eps.lengths.shape[0] <= cfg.data.num_held_out:
         raise ValueError(
@@ -119,8 +118,8 @@ def calibration_demonstrations(cfg, progress: bool = True):
 
 
 def save_demonstrations(path: str, episodes, cfg) -> None:
-    """``demos.npz``, readable by :func:`recapa_jax.data.demos.load_demos` (its metadata
-    says suite, level and seed block)."""
+    """``demos.npz`` (:func:`recapa_jax.data.demos.load_demos`), with suite, level and
+    seed block."""
     demos_lib.save_demos(
         path,
         episodes,
@@ -189,13 +188,9 @@ def venv_factory(env_cfg, marker_seed: int):
 
 def evaluator(cfg, model, correction, mesh=None):
     """``run(params, tasks, perturbation=None) -> StepLogs`` (NumPy, [N, T] with T the
-    steps run); the perturbation defaults to the clean regime's.
-
-    The policy's jitted functions are compiled once per (model shape, correction
-    structure) and N: the model parameters, the correction's numbers and the
-    perturbation are arguments. ``mesh`` is ignored (the environments step on the host;
-    one device runs the policy). A progress bar over steps when ``cfg.train.progress``.
-    """
+    steps run; default: the clean regime's perturbation), the policy compiled once per
+    (model shape, correction structure, N). ``mesh`` is ignored (the environments step
+    on the host). A progress bar over steps when ``cfg.train.progress``."""
     del mesh
     structure = correction.structure()
     default = perturbation_of(cfg, "clean")

@@ -65,8 +65,7 @@ def eval_env_config(cfg):
 
 
 def _oracle_episodes(cfg, count: int, seed: int, progress: bool):
-    """``count`` oracle episodes of the training tasks (reset keys of ``seed``) ->
-    Episodes (NumPy), cached in :func:`~recapa_jax.data.demos.cache_dir`."""
+    """``count`` oracle episodes of the training tasks (reset keys of ``seed``), cached."""
     return demos_lib.generate_demos(
         train_env(cfg),
         count,
@@ -133,8 +132,8 @@ def _chunks(n: int) -> list[slice]:
 
 
 def _rollout_in_chunks(env_config, model, structure, mesh, keys, *args, used=None):
-    """keys [N, 2] -> StepLogs (NumPy, [N, ...]) through the cached runner of each chunk's
-    task count (:func:`_chunks`); ``used`` collects the runners called (trace counts)."""
+    """keys [N, 2] -> StepLogs (NumPy, [N, ...]), chunk by chunk (:func:`_chunks`);
+    ``used`` collects the runners called (trace counts)."""
     parts = []
     for sl in _chunks(int(np.shape(keys)[0])):
         chunk = keys[sl]
@@ -148,14 +147,11 @@ def _rollout_in_chunks(env_config, model, structure, mesh, keys, *args, used=Non
 
 
 def evaluator(cfg, model, correction, mesh=None):
-    """A compiled ``run(params, tasks, perturbation=None) -> StepLogs`` (NumPy leaves,
-    [N, ...]); the perturbation defaults to the clean regime's.
-
-    One compilation per (environment, model shape, correction structure, mesh, number of
-    tasks per call): the model parameters, the correction's numbers (calibrated per run)
-    and the perturbation are arguments, so checkpoints, seeds, variants of one shape and
-    every regime reuse it. On the CPU, more than :data:`CPU_CHUNK` tasks run in chunks.
-    """
+    """A compiled ``run(params, tasks, perturbation=None) -> StepLogs`` (NumPy, [N, ...];
+    default: the clean regime's perturbation), compiled once per (environment, model
+    shape, correction structure, mesh, N): parameters, the correction's numbers and the
+    perturbation are arguments. On the CPU, more than :data:`CPU_CHUNK` tasks run in
+    chunks."""
     env_config, structure = eval_env_config(cfg), correction.structure()
     default = perturbation_of(cfg, "clean")
     used = []

@@ -1,10 +1,5 @@
-"""The evaluation regimes as rollout perturbations, the same for every suite (see
-:class:`recapa_jax.config.EvalConfig`): ``clean`` and ``low_data`` (the base
-``eval.inject_prob`` / ``inject_step`` only), ``injection`` (plus forced wrong actions
-with probability ``eval.injection_prob``), ``markers`` (completion markers dropped and
-delayed), ``no_markers`` (none ever reported: the agent gets the prompt and the
-subgoal list, and only the subgoal tier can track progress), ``slip`` (one forced
-wrong, state-changing action per episode)."""
+"""The evaluation regimes (:class:`recapa_jax.config.EvalConfig` says what each is) as
+rollout perturbations, the same for every suite."""
 
 from __future__ import annotations
 
@@ -14,8 +9,7 @@ REGIMES = ("clean", "injection", "markers", "low_data", "slip", "no_markers")
 
 
 def perturbation_of(cfg, regime: str) -> rollout.Perturbation:
-    """The perturbation of an evaluation regime: the base ``eval.inject_prob`` /
-    ``inject_step``, plus the regime's own."""
+    """The base ``eval.inject_prob`` / ``inject_step``, plus ``regime``'s own."""
     if regime not in REGIMES:
         raise ValueError(f"unknown regime {regime!r}; expected one of {', '.join(REGIMES)}")
     e = cfg.eval
