@@ -1,13 +1,10 @@
 """A results folder's identity: ``<out>/manifest.json`` holds everything that determines
 the folder's results, and a rerun into the folder resumes it or refuses, never mixes.
 
-The manifest (:func:`build_manifest`): ``manifest_version``, ``entry_point``, ``config``
-(``ExperimentConfig.to_dict()``, or {seed: config}), ``packages`` (the versions of
-:data:`PACKAGES`, ``null`` where not installed), ``extra`` (more identity the entry point
-declares), ``volatile_fields`` (config fields that change no result, :data:`VOLATILE_FIELDS`:
-logging and checkpoint cadence), ``identity`` (SHA-256 of the canonical JSON of the five
-fields before, the config without its volatile fields) and ``info`` (provenance outside
-the identity: time, Python, platform, git commit).
+The manifest (:func:`build_manifest`): the :data:`IDENTITY_KEYS` (the config, the
+versions of :data:`PACKAGES`, ...), ``volatile_fields`` (:data:`VOLATILE_FIELDS`, kept
+out of the identity), ``identity`` (their SHA-256) and ``info`` (provenance outside the
+identity: time, Python, platform, git commit).
 
 Decisions:
 
@@ -27,8 +24,7 @@ Decisions:
   file created and removed in it proves it writable (``os.access`` says yes to a
   ``chmod 555`` folder as root).
 
-The entry points use it through :func:`recapa_jax.cli.claim_folder` (build, check, write,
-describe).
+The entry points use it through :func:`recapa_jax.cli.claim_folder`.
 """
 
 from __future__ import annotations
@@ -102,11 +98,6 @@ def package_versions(names=PACKAGES) -> dict:
     return out
 
 
-def canonical_json(obj) -> str:
-    """Sorted keys, no whitespace, ASCII: the bytes the identity hash is taken over."""
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
-
-
 def _plain(obj):
     """JSON round trip (tuples -> lists, NumPy scalars -> numbers) of ``obj``."""
     return json.loads(json.dumps(obj, default=json_default))
@@ -138,9 +129,10 @@ def _identity_fields(manifest: dict, volatile=None) -> dict:
 
 
 def identity_of(manifest: dict) -> str:
-    """SHA-256 (hex) of the canonical JSON of the manifest's identity fields (the config
-    without its ``volatile_fields``)."""
-    return hashlib.sha256(canonical_json(_identity_fields(manifest)).encode()).hexdigest()
+    """SHA-256 (hex) of the canonical JSON (sorted keys, no whitespace, ASCII) of the
+    manifest's identity fields (the config without its ``volatile_fields``)."""
+    text = json.dumps(_identity_fields(manifest), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _git_commit() -> str | None:
@@ -163,10 +155,9 @@ def build_manifest(
     extra: dict | None = None,
     volatile: tuple[str, ...] = VOLATILE_FIELDS,
 ) -> dict:
-    """The manifest of a run of ``entry_point`` on ``config`` (``ExperimentConfig.to_dict()``);
-    ``extra``: more identity fields (JSON-serialisable); ``volatile``: dotted config fields
-    kept out of the identity (:data:`VOLATILE_FIELDS`). Pure apart from reading the
-    installed package versions and the git commit (for ``info``)."""
+    """The manifest of a run of ``entry_point`` on ``config`` (``ExperimentConfig.to_dict()``,
+    or {seed: config}); ``extra``: more identity fields; ``volatile``: dotted config
+    fields kept out of the identity."""
     if not isinstance(config, dict):
         raise TypeError(f"config must be a dict (ExperimentConfig.to_dict()), got {config!r:.80}")
     doc = {
@@ -223,14 +214,9 @@ def write_manifest(out: str, manifest: dict) -> str:
 # ---- the folder -----------------------------------------------------------------------
 @dataclass(frozen=True)
 class FolderState:
-    """What :func:`check_folder` found and decided.
-
-    ``state``: ``"fresh"`` (nothing there), ``"resume"`` (same manifest: continue what is
-    there), ``"replaced"`` (``overwrite``: the old contents moved to ``replaced_to``;
-    start like fresh). ``existing``: the entries already in the folder (resume).
-    ``checkpoints``: {checkpoints folder relative to ``path``: newest step that looks
-    complete, None if none} for ``checkpoints/`` and ``*/checkpoints/`` (resume).
-    """
+    """What :func:`check_folder` decided (``state``: fresh, resume or replaced), with on
+    resume the ``existing`` entries and ``checkpoints``: {``checkpoints`` or
+    ``*/checkpoints`` folder: newest complete step, or None}."""
 
     path: str
     state: str
@@ -300,8 +286,7 @@ def validate_out(out: str) -> str:
 
 
 def _probe_writable(out: str, p: str) -> None:
-    """Create ``p`` if needed, then a temp file in it (removed): raise RunFolderError
-    naming the cause (permission denied, read-only file system, ...) if either fails."""
+    """Create ``p`` if needed and a temp file in it (removed), or raise RunFolderError."""
     try:
         os.makedirs(p, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=_PROBE_PREFIX, dir=p)
@@ -342,13 +327,10 @@ def _checkpoint_folders(p: str) -> dict:
 
 def check_folder(out: str, manifest: dict, overwrite: bool = False) -> FolderState:
     """Decide, before anything is written, what a run with ``manifest`` does with the
-    results folder ``out``: ``"fresh"`` (empty or missing: created), ``"resume"``
-    (identical manifest, with the checkpoint steps there) or ``"replaced"``
-    (``overwrite``: its contents moved aside). Raises :class:`RunFolderError` (a file,
-    under a file, not writable, or results without a manifest) or
-    :class:`ManifestMismatchError` (one line naming the differing fields and the two ways
-    on), leaving the folder untouched.
-    """
+    results folder ``out``: fresh (empty or missing: created), resume (identical
+    manifest) or replaced (``overwrite``: its contents moved aside). Raises
+    :class:`RunFolderError` or :class:`ManifestMismatchError` (one line naming the
+    differing fields and the two ways on), leaving the folder untouched."""
     p = validate_out(out)
     names = _entries(p)
     old = None
