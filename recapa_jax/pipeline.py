@@ -58,10 +58,9 @@ def held_out_split(episodes, data_cfg):
 
 
 def validation_split(episodes, train_cfg):
-    """Training demonstrations -> (fit episodes, validation episodes or None): a
-    ``train_cfg.seed`` permutation picks ``round(val_fraction * E)`` (>= 1) episodes that
-    stage 2 validates on (:func:`validation_fn`) and never trains on; both keep the
-    demonstrations' order. ``(episodes, None)`` when ``val_fraction`` is 0."""
+    """Training demonstrations -> (fit episodes, validation episodes or None when
+    ``val_fraction`` is 0): a ``train_cfg.seed`` permutation picks ``round(val_fraction *
+    E)`` (>= 1) episodes for stage 2 to validate on; both keep the demonstrations' order."""
     if not train_cfg.val_fraction:
         return episodes, None
     n = int(np.asarray(episodes.lengths).shape[0])
@@ -77,9 +76,7 @@ def validation_split(episodes, train_cfg):
 
 
 def validation_fn(model, val_episodes, max_anchors: int = 2048):
-    """``params -> held-out expert-step accuracy`` (``bc_acc`` of
-    :func:`~recapa_jax.train.offline.offline_accuracies`) on ``val_episodes``: train()'s
-    ``val_fn``. The same anchors every call (its seed is fixed)."""
+    """train()'s ``val_fn``: ``params -> bc_acc`` on ``val_episodes`` (fixed anchors)."""
     val = jax.tree.map(jax.numpy.asarray, val_episodes)
 
     def val_fn(params) -> float:
@@ -119,9 +116,7 @@ def evaluation_runs(cfg: ExperimentConfig, cc: CorrectionConfig | None = None):
 def fit_correction(cfg: ExperimentConfig, model, params, calibration_episodes, policy_states=None):
     """The run's correction with its numbers fitted on the calibration split
     (:func:`recapa_jax.calibration.calibrate`; a forward-scored action tier on
-    ``policy_states``, the forward head's held-out states, against the oracle), or as
-    configured when ``correction.calibrate`` is off or no tier runs.
-    -> (CorrectionConfig, report)."""
+    ``policy_states``), or as configured when not calibrated. -> (cc, report)."""
     cc = cfg.correction
     if not cc.calibrate or not cc.any_tier or calibration_episodes is None:
         return cc, {"calibrated": False}
@@ -131,8 +126,7 @@ def fit_correction(cfg: ExperimentConfig, model, params, calibration_episodes, p
 
 
 def _calibration_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
-    """The policy with ``cc`` rolled out on the calibration tasks under ``regime``'s
-    perturbation (the rollout checks' data)."""
+    """``cc``'s rollouts of the calibration tasks under ``regime`` (the checks' data)."""
     suite = suites.get(cfg.suite)
     tasks = suite.calibration_tasks(cfg)
     pert = suite.perturbation_of(cfg, regime)
@@ -191,10 +185,8 @@ def check_overrides_on_rollouts(cfg: ExperimentConfig, model, params, cc: Correc
 
 
 def refit_action_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
-    """``correction.action_fit_on_rollouts``: the action tier's numbers refitted on the
-    plain policy's rollouts of the calibration tasks under ``regime``
-    (:func:`recapa_jax.calibration.fit_action_on_rollouts`). -> (CorrectionConfig,
-    report or None when skipped)."""
+    """With ``correction.action_fit_on_rollouts``: the action tier refitted on the plain
+    policy's calibration rollouts under ``regime``. -> (cc, report or None: skipped)."""
     if not (cc.calibrate and cc.action_fit_on_rollouts and cc.use_action_tier):
         return cc, None
     logs = _calibration_rollouts(cfg, model, params, cc.off(), regime)
@@ -203,9 +195,8 @@ def refit_action_on_rollouts(cfg: ExperimentConfig, model, params, cc: Correctio
 
 
 def check_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
-    """The subgoal switch, then (with ``correction.action_fit_on_rollouts``) the action
-    tier refitted, then the override tiers checked, on the policy's own calibration
-    rollouts under ``regime``. -> (CorrectionConfig, switch report, overrides report)."""
+    """The subgoal switch checked, the action tier refitted, the override tiers checked,
+    in that order. -> (cc, switch report, overrides report)."""
     cc, switch = check_switch_on_rollouts(cfg, model, params, cc, regime)
     cc, fit = refit_action_on_rollouts(cfg, model, params, cc, regime)
     cc, overrides = check_overrides_on_rollouts(cfg, model, params, cc, regime)
@@ -218,14 +209,10 @@ def train_model(
     workdir: str | None,
     echo: Callable[[str], None] = lambda s: None,
 ) -> TrainResult:
-    """Stage 1 + stage 2 on ``train_episodes`` (less the validation episodes of
-    :func:`validation_split`, when ``train.val_fraction`` > 0: stage 2 then stops early
-    and returns its best parameters) with the suite's hard negatives, then the on-policy
-    fine-tuning of the scores when ``train.on_policy_rounds`` > 0 and the forward head's
-    fit when ``train.forward_tasks`` > 0 (every caller, the main
-    job and the ablation sweep alike, gets the same model for a config); an existing
-    checkpoint under ``workdir`` is resumed (after checking its config). The result's
-    ``progress`` is stage 2's (steps, epochs, validation curve)."""
+    """Stage 1 + stage 2 on ``train_episodes`` less :func:`validation_split`'s (stage 2
+    then returns its best validated parameters), then :func:`on_policy_finetune` and
+    :func:`fit_forward` when configured: the main job and the sweep get the same model
+    for a config. A checkpoint under ``workdir`` is resumed. ``progress`` is stage 2's."""
     suite = suites.get(cfg.suite)
     fit_eps, val_eps = validation_split(train_episodes, cfg.train)
     val_fn = None if val_eps is None else validation_fn(Recapa(cfg.model), val_eps)
@@ -451,8 +438,7 @@ def _num(v) -> str:
 
 
 def _branched_data(cfg, suite, model, params, path: str | None):
-    """The suite's counterfactual data, kept in ``path`` (``scores.*`` and ``labels.*``
-    arrays) and read back from it when it exists. -> (scores, labels)."""
+    """The suite's counterfactual data, kept in (and read back from) ``path``."""
     if path is not None and os.path.exists(path):
         data = {"scores": {}, "labels": {}}
         with np.load(path) as z:
@@ -541,8 +527,8 @@ def prepare_model(cfg, name, train_eps, held_eps, cal_eps, workdir, echo) -> Tra
 
 
 def _demonstrations(cfg, suite, out: str, writer: bool, progress: bool, echo):
-    """Stage 1 of the main job: the demonstrations (``out/demos.npz``), their held-out
-    tenth and the calibration split. -> (all, train, held-out, calibration or None)."""
+    """Stage 1: the demonstrations (``out/demos.npz``), the held-out split and the
+    calibration split. -> (all, train, held-out, calibration or None)."""
     echo(f"[1/4] expert demonstrations: {cfg.data.demos} episodes")
     eps = suite.demonstrations(cfg, progress=progress)
     if writer:
@@ -577,9 +563,8 @@ def _train_models(cfg, train_eps, held_eps, cal_eps, out: str, echo) -> dict:
 
 
 def _check_on_rollouts(cfg, model_of: dict, echo):
-    """The subgoal switch and the override tiers, per regime, on the policy's own
-    calibration rollouts (:func:`check_on_rollouts`). -> ({regime: correction},
-    {regime: switch report}, {regime: overrides report})."""
+    """:func:`check_on_rollouts` per regime. -> {regime: x} of the correction, the
+    switch report and the overrides report."""
     corrections, checks, override_checks = {}, {}, {}
     for regime, tm in model_of.items():
         cc, chk, ochk = check_on_rollouts(cfg, tm.model, tm.params, tm.correction, regime)
@@ -607,9 +592,8 @@ def _check_on_rollouts(cfg, model_of: dict, echo):
 
 
 def _evaluate_regimes(cfg, suite, model_of: dict, corrections: dict, echo):
-    """Stage 3: every regime x run on this process's block of the same evaluation tasks
-    (the logs gathered over processes). -> {regime: {run: x}} of the logs, success
-    summaries, MetricsResults and override ledgers."""
+    """Stage 3: every regime x run on this process's block of the evaluation tasks.
+    -> {regime: {run: x}} of the logs, success summaries, MetricsResults, ledgers."""
     tasks = suite.eval_tasks(cfg)[process_rows(cfg.eval.episodes)]
     mesh = local_mesh(len(tasks), echo)
     echo(
@@ -669,21 +653,15 @@ def run_main_job(
     progress: bool = True,
     echo: Callable[[str], None] = print,
 ) -> MainJobResult:
-    """The main job on a resolved config, writing its results folder ``out``.
+    """The main job on a resolved config, writing its results folder ``out``:
+    ``config.json`` (with the calibrated correction), ``demos.npz``, ``checkpoints/`` and
+    ``tb/`` (``low_data/`` for the low-data model), ``logs_<run>.npz`` and
+    ``steps_<run>.jsonl`` (for ``python -m recapa_jax.metrics``) per evaluation
+    (``<regime>__<run>`` beyond clean), ``metrics.json``, ``results.md`` and the plots.
 
-    Outputs: ``config.json`` (the config, with the calibrated correction), ``demos.npz``,
-    ``checkpoints/`` and ``tb/`` (training; ``low_data/`` for the low-data model),
-    ``logs_<run>.npz`` and ``steps_<run>.jsonl`` per evaluation (``<regime>__<run>`` for
-    the regimes other than clean; the step logs are readable by ``python -m
-    recapa_jax.metrics``), ``metrics.json``, ``results.md`` and plots
-    (``success_vs_horizon.png``, ``epr_pac_vs_k.png``, ``pac_vs_length.png``,
-    ``correction_trace.png``, ``success_by_regime.png``).
-
-    With several processes (``jax.distributed``) every process runs the job: training
-    is sharded over every process's devices, each process rolls out its block of the
-    evaluation tasks on its own devices (the logs are gathered), and process 0 alone
-    echoes and writes ``out``.
-    """
+    With several processes (``jax.distributed``) training is sharded over every
+    process's devices, each process rolls out its block of the evaluation tasks (the logs
+    are gathered), and process 0 alone echoes and writes ``out``."""
     t_start = time.time()
     writer = jax.process_index() == 0
     echo = echo if writer else (lambda s: None)
@@ -797,8 +775,8 @@ def load_run(out: str) -> LoadedRun:
 
 
 def trained_params(cfg: ExperimentConfig, train_episodes, workdir: str):
-    """The parameters :func:`train_model` returned (before any on-policy fine-tuning),
-    from ``workdir``'s checkpoints: the best validated ones when the run validated."""
+    """:func:`train_model`'s stage-2 parameters (best validated, if it validated) from
+    ``workdir``'s checkpoints."""
     fit_eps, _ = validation_split(train_episodes, cfg.train)
     tc = resolve_epochs(cfg.training(), fit_eps)
     return load_checkpoint(tc, workdir, best=bool(cfg.train.val_fraction)).params
@@ -810,12 +788,10 @@ def run_seeds(
     progress: bool = True,
     echo: Callable[[str], None] = print,
 ) -> tuple[dict, str]:
-    """The main job once per seed (``out/seed<s>/``, each a complete results folder),
-    then the aggregate over seeds and tasks (``out/results.md``, ``out/summary.json``,
-    ``out/success_by_regime.png``): success rates by a two-level bootstrap, the paired
-    difference of every run to the plain policy on the same tasks and seeds, EPR / PAC
-    over the pooled episodes, and the override ledgers summed. A seed whose folder
-    already holds ``metrics.json`` is not rerun (its arrays and ledgers are read back).
+    """The main job once per seed (``out/seed<s>/``), then the aggregate over seeds and
+    tasks (:func:`~recapa_jax.reporting.seeds.seeds_report`: ``out/results.md``,
+    ``summary.json``, ``success_by_regime.png``). A seed whose folder holds
+    ``metrics.json`` is not rerun (its arrays and ledgers are read back).
     -> (the summary, its markdown)."""
     arrays: dict = {}
     ledgers: dict = {}
@@ -870,10 +846,9 @@ def _saved_ledgers(folder: str) -> dict:
 
 
 def _rebuild_arrays(folder: str) -> dict | None:
-    """A finished seed folder without ``arrays.npz`` (a single-seed run, or one written
-    before arrays were saved): rebuild it from the ``logs_<run>.npz`` of every run its
-    ``metrics.json`` lists. -> its arrays, or None (nothing written) when any of those
-    logs is missing."""
+    """A finished seed folder's ``arrays.npz`` (missing: killed before writing it, or
+    older) rebuilt from the ``logs_<run>.npz`` its ``metrics.json`` lists. -> its arrays,
+    or None (nothing written) when any of those logs is missing."""
     runs = [(r, n) for r, by in _saved_ledgers(folder).items() for n in by]
     paths = {(r, n): os.path.join(folder, f"logs_{_log_name(r, n)}.npz") for r, n in runs}
     if not paths or not all(os.path.exists(p) for p in paths.values()):
