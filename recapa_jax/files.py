@@ -48,13 +48,8 @@ def _names_temp(filename, folder: str, path: str) -> bool:
 @contextlib.contextmanager
 def atomic_path(path: str):
     """Yield a temp path beside ``path`` (its folder created if missing); on success it
-    replaces ``path``.
-
-    On any failure (the body raising, a full disk while writing, closing or syncing) the
-    temp file is removed and ``path`` keeps its old content. An ``OSError`` propagates
-    naming ``path`` (not the temp file) and what was done: ``no space left on device
-    while writing <path>`` once :func:`recapa_jax.errors.run_cli` prints it.
-    """
+    replaces ``path``. On any failure the temp file is removed, ``path`` keeps its old
+    content and an ``OSError`` names ``path``, not the temp file."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     tmp = None
@@ -81,12 +76,8 @@ def atomic_path(path: str):
 
 
 def check_writable(path) -> None:
-    """Fail early when ``path`` cannot be written (before any long computation).
-
-    Raises:
-      IsADirectoryError: ``path`` is a folder.
-      PermissionError / OSError: its folder cannot be created or written.
-    """
+    """Fail early (IsADirectoryError, PermissionError, OSError) when ``path`` cannot be
+    written, before any long computation."""
     path = os.fspath(path)
     if os.path.isdir(path):
         raise IsADirectoryError(21, "Is a directory", path)

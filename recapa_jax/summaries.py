@@ -23,7 +23,7 @@ def step_table(logs) -> dict:
     horizon = np.broadcast_to(np.asarray(logs.num_subgoals)[:, None], (n, t))
     fam0 = tasks.episode_family(np.asarray(logs.family))
     family = np.broadcast_to(fam0[:, None], (n, t))
-    cols = {
+    return {
         "episode": ep[valid],
         "step": st[valid],
         "error_action": np.asarray(logs.error_action)[valid].astype(np.int64),
@@ -34,7 +34,6 @@ def step_table(logs) -> dict:
         "injected": np.asarray(logs.injected)[valid],
         "action": np.asarray(logs.executed)[valid],
     }
-    return cols
 
 
 def success_summary(logs, seed: int = 0) -> dict:

@@ -31,21 +31,15 @@ from recapa_jax.config import ExperimentConfig
 from recapa_jax.reporting.seeds import run_arrays
 
 
-def run_path(out: str, name: str, seed: int) -> str:
-    """The finished marker and payload of a (variant, seed) pair."""
-    return os.path.join(out, "runs", f"{name}_seed{seed}.json")
-
-
-def arrays_path(out: str, name: str, seed: int) -> str:
-    """The pair's per-task arrays (:func:`recapa_jax.reporting.seeds.run_arrays`)."""
-    return os.path.join(out, "runs", f"{name}_seed{seed}.npz")
+def run_path(out: str, name: str, seed: int, ext: str = "json") -> str:
+    """A (variant, seed) pair's payload and finished marker (``json``) or per-task arrays
+    (``npz``, :func:`recapa_jax.reporting.seeds.run_arrays`)."""
+    return os.path.join(out, "runs", f"{name}_seed{seed}.{ext}")
 
 
 class SeedContext:
-    """Demonstrations, evaluation tasks and caches of one seed (built lazily).
-
-    ``configs`` maps each variant name to its resolved config for this seed.
-    """
+    """Demonstrations, evaluation tasks and caches of one seed (built lazily);
+    ``configs``: {variant: its resolved config for this seed}."""
 
     def __init__(
         self, seed: int, configs: dict[str, ExperimentConfig], out: str, progress: bool = True
@@ -168,14 +162,13 @@ def run_pairs(
     bar = tqdm(todo, desc="variant x seed", disable=not progress, dynamic_ncols=True)
     for name, seed in bar:
         bar.set_postfix_str(f"{name} seed {seed}")
-        ctx = contexts.get(seed)
-        if ctx is None:
-            ctx = contexts[seed] = SeedContext(seed, configs[seed], out, progress)
+        if seed not in contexts:
+            contexts[seed] = SeedContext(seed, configs[seed], out, progress)
+        ctx = contexts[seed]
         t0 = time.time()
         res = dict(ctx.result(name))
         arrays = res.pop("arrays")
-        d = ctx.data()
-        v = V.get(name)
+        d, v = ctx.data(), V.get(name)
         payload = {
             **res,
             "variant": name,
@@ -187,7 +180,7 @@ def run_pairs(
             "oracle_demo_success": d["oracle_success"],
             "wall_seconds": time.time() - t0,
         }
-        files.write_npz(arrays_path(out, name, seed), arrays)
+        files.write_npz(run_path(out, name, seed, "npz"), arrays)
         files.write_json(run_path(out, name, seed), payload, indent=1)  # the marker: last
         if not progress:
             echo(f"  {name} seed {seed}: success {payload['success']['overall']['value']:.3f}")
@@ -202,7 +195,7 @@ def load_runs(out: str, pairs: Sequence[tuple[str, int]]) -> dict[str, list[dict
     for name, seed in pairs:
         with open(run_path(out, name, seed)) as f:
             payload = json.load(f)
-        with np.load(arrays_path(out, name, seed)) as z:
+        with np.load(run_path(out, name, seed, "npz")) as z:
             payload["arrays"] = {k: z[k] for k in z.files}
         per_variant.setdefault(name, []).append(payload)
     return per_variant
