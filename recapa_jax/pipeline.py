@@ -87,18 +87,14 @@ def validation_fn(model, val_episodes, max_anchors: int = 2048):
     return val_fn
 
 
-def hiro_interval(train_episodes) -> int:
-    """HIRO's open-loop subgoal interval: the mean expert steps per subgoal."""
-    lengths = np.asarray(train_episodes.lengths)
-    subgoals = np.asarray(train_episodes.num_subgoals)
-    return max(1, int(round(lengths.sum() / max(subgoals.sum(), 1))))
-
-
 def resolve_correction(cc: CorrectionConfig, train_episodes) -> CorrectionConfig:
-    """A correction with its data-derived values filled in (HIRO's interval, -1)."""
-    if cc.fixed_subgoal_interval == HIRO_FROM_DATA:
-        return dataclasses.replace(cc, fixed_subgoal_interval=hiro_interval(train_episodes))
-    return cc
+    """A correction with its data-derived values filled in: HIRO's open-loop subgoal
+    interval (-1) becomes the mean expert steps per subgoal."""
+    if cc.fixed_subgoal_interval != HIRO_FROM_DATA:
+        return cc
+    steps = np.asarray(train_episodes.lengths).sum()
+    interval = int(round(steps / max(np.asarray(train_episodes.num_subgoals).sum(), 1)))
+    return dataclasses.replace(cc, fixed_subgoal_interval=max(1, interval))
 
 
 def evaluation_runs(cfg: ExperimentConfig, cc: CorrectionConfig | None = None):
@@ -343,14 +339,6 @@ class TrainedModel:
     calibration: dict
     offline: dict
 
-    @property
-    def params(self):
-        return self.result.params
-
-    @property
-    def model(self):
-        return self.result.model
-
 
 @dataclass
 class MainJobResult:
@@ -372,10 +360,6 @@ def _log_name(regime: str, run: str) -> str:
 
 # what the on-policy fine-tuning trains: the correction's scores, not the policy
 ON_POLICY_FROZEN = ("text_encoder", "action_encoder", "action_head", "goal_readout")
-
-
-def _with_labels(eps):
-    return eps if eps.labels is not None else eps.replace(labels=np.asarray(eps.actions))
 
 
 def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> TrainResult:
@@ -407,13 +391,15 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
             cfg.loss, use_bc=False, use_prediction=False, use_score=False, alignment="none"
         ),
     )
+    if train_eps.labels is None:
+        train_eps = train_eps.replace(labels=np.asarray(train_eps.actions))
     for r in range(tc.on_policy_rounds):
         visited = suite.on_policy_episodes(
             cfg, result.model, result.params, cfg.correction.off(), tc.on_policy_episodes, r
         )
         mixed = jax.tree.map(
             lambda a, b: np.concatenate([np.asarray(a), np.asarray(b)]),
-            _with_labels(train_eps),
+            train_eps,
             visited,
         )
         errors = float(np.asarray(visited.error_action)[np.asarray(visited.valid)].mean())
@@ -567,7 +553,8 @@ def _check_on_rollouts(cfg, model_of: dict, echo):
     switch report and the overrides report."""
     corrections, checks, override_checks = {}, {}, {}
     for regime, tm in model_of.items():
-        cc, chk, ochk = check_on_rollouts(cfg, tm.model, tm.params, tm.correction, regime)
+        r = tm.result
+        cc, chk, ochk = check_on_rollouts(cfg, r.model, r.params, tm.correction, regime)
         corrections[regime], checks[regime], override_checks[regime] = cc, chk, ochk
         if chk["checked"]:
             echo(
@@ -606,7 +593,7 @@ def _evaluate_regimes(cfg, suite, model_of: dict, corrections: dict, echo):
         for i, (name, cc) in enumerate(evaluation_runs(cfg, corrections[regime]).items()):
             t0 = time.time()
             lg = logs[regime][name] = _gathered(
-                evaluate(cfg, tm.model, tm.params, cc, tasks, mesh, pert)
+                evaluate(cfg, tm.result.model, tm.result.params, cc, tasks, mesh, pert)
             )
             summ, metric_results[regime][name] = summarise(cfg, lg, name, cfg.seed + i)
             summaries[regime][name], ledgers[regime][name] = summ, override_ledger(lg)
