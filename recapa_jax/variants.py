@@ -1,16 +1,12 @@
 """The paper's ablation variants and baselines: the one registry.
 
-A :class:`Variant` names one row of one of the paper's ablation tables (Table 5: HPCC
-levels, alignment and baselines; Appendix C: layer ablation, coupling strategy,
-prediction and reflection) and is a function ``ExperimentConfig -> ExperimentConfig``
-(:meth:`Variant.apply`) that changes only what its name says. ``kind``: ``"recapa"``
-(trained and evaluated as ReCAPA) or ``"ppo"`` (brax PPO, :mod:`recapa_jax.baselines.ppo`).
-
-:data:`GROUPS` lists each table's variants in the paper's row order; :func:`resolve` turns
-a command-line selection (``all``, a group, or a comma list) into names; :func:`config_diff`
-says which fields a variant changes. Rows that are the full model under another table's
-name (HPCC-Full, Alignment-Full, joint, Full HPCC, ReCAPA) have equal
-:func:`evaluation_key`, so a sweep computes them once."""
+A :class:`Variant` names one row of one of the paper's ablation tables (Table 5,
+Appendix C) and is a function ``ExperimentConfig -> ExperimentConfig``
+(:meth:`Variant.apply`) that changes only what its name says; ``kind`` ``"ppo"`` is brax
+PPO (:mod:`recapa_jax.baselines.ppo`). :data:`GROUPS` lists each table's variants in the
+paper's row order. Rows that are the full model under another table's name (HPCC-Full,
+Alignment-Full, joint, Full HPCC, ReCAPA) have equal :func:`evaluation_key`, so a sweep
+computes them once."""
 
 from __future__ import annotations
 
@@ -205,12 +201,9 @@ _ROWS = (
     ),
     V("correction_full", "ReCAPA with every fix", "correction", _keep),
 )
-VARIANTS: dict[str, Variant] = {v.name: v for v in _ROWS}
+del V
+VARIANTS: dict[str, Variant] = {}
 GROUPS: dict[str, list[str]] = {}
-for _v in VARIANTS.values():
-    if _v.group is not None:
-        GROUPS.setdefault(_v.group, []).append(_v.name)
-del _v, V
 # the full model's row of each table: what a variant's paired difference is against
 GROUP_REFERENCE = {
     "levels": "hpcc_full",
@@ -238,6 +231,10 @@ def register(variant: Variant) -> Variant:
     if variant.group is not None:
         GROUPS.setdefault(variant.group, []).append(variant.name)
     return variant
+
+
+for _row in _ROWS:
+    register(_row)
 
 
 def get(name: str) -> Variant:
