@@ -1,13 +1,7 @@
-"""Command-line arguments shared by the experiment entry points.
-
-Every experiment takes ``--preset``, ``--seed`` and repeatable ``--set
-section.field=value`` overrides of any config section (model, loss, train, env, data,
-correction, eval, ppo); the other options are shorthands for common overrides (e.g.
-``--demos 640`` = ``--set data.demos=640``) and are applied before ``--set``, so an
-explicit ``--set`` wins. :func:`config_from_args` builds and validates the run's config
-(:func:`recapa_jax.config.build_config`) before any work starts; a bad value is one
-``error:`` line and exit code 2.
-"""
+"""Command-line arguments shared by the experiment entry points: ``--preset``, ``--seed``
+and repeatable ``--set section.field=value`` overrides of any config section; the other
+options are shorthands for common overrides, applied before ``--set`` so that an explicit
+``--set`` wins. The run's config is built and validated before any work starts."""
 
 from __future__ import annotations
 
@@ -86,10 +80,9 @@ def config_from_args(args: argparse.Namespace, variant: str = "full", seed: int 
 
 
 def claim_folder(entry_point: str, configs: dict, out: str, overwrite: bool, echo=print):
-    """Check ``out`` against the run's manifest before any work and write the manifest:
-    a fresh folder starts, an identical one resumes (said so), another configuration's is
-    refused (:class:`~recapa_jax.errors.ManifestMismatchError`, one line with the two ways
-    on) unless ``overwrite``. ``configs``: {seed: ExperimentConfig}. -> the FolderState."""
+    """Check ``out`` against the run's manifest (:func:`recapa_jax.manifest.check_folder`)
+    before any work, write the manifest and say what was decided. ``configs``: {seed:
+    ExperimentConfig}. -> the FolderState."""
     doc = {str(s): c.to_dict() for s, c in configs.items()}
     manifest = build_manifest(entry_point, doc)
     state = check_folder(out, manifest, overwrite=overwrite)
@@ -129,9 +122,9 @@ def check_main_job_arguments(p: argparse.ArgumentParser, args: argparse.Namespac
 
 
 def run_main_jobs(entry_point: str, args: argparse.Namespace, out_of, front=()) -> int:
-    """Build every seed's config (``front`` overrides first, then the user's), claim the
-    results folder ``out_of(first config)`` (or ``--out``), then run the main job for one
-    seed or :func:`recapa_jax.pipeline.run_seeds` for ``--seeds N``; print the table."""
+    """Build every seed's config (``front`` overrides first), claim the results folder
+    (``--out`` or ``out_of(first config)``), run the main job for one seed or
+    :func:`recapa_jax.pipeline.run_seeds` for ``--seeds N``; print the table."""
     front = list(front) + (["eval.per_tier=true"] if args.per_tier else [])
     args.set = [*front, *args.set]
     seeds = [args.seed] if args.seeds == 1 else list(range(args.seeds))

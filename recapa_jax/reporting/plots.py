@@ -128,8 +128,9 @@ def plot_success_by_regime(summaries: dict, path: str) -> str:
 
 def plot_sr_vs_horizon_over_seeds(summary: dict, names, labels: dict, title: str, path: str):
     """summary: {variant: aggregate over seeds with ``sr_by_horizon``}. Writes a PNG."""
-    cells = {labels[n]: summary[n]["sr_by_horizon"] for n in names}
-    return _sr_vs_horizon(cells, path, (5.5, 3.8), title)
+    return _sr_vs_horizon(
+        {labels[n]: summary[n]["sr_by_horizon"] for n in names}, path, (5.5, 3.8), title
+    )
 
 
 def plot_epr_over_seeds(summary: dict, names, labels: dict, ks, title: str, path: str):

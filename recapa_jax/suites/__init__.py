@@ -1,10 +1,8 @@
-"""Task suites as the pipeline sees them: one adapter module per benchmark.
-
-A suite turns an :class:`~recapa_jax.config.ExperimentConfig` into what the pipeline
-needs: the model's data-dependent sizes (``resolve``), expert demonstrations as
-:class:`~recapa_jax.episodes.Episodes`, the hard-negative generator, the evaluation tasks,
-a compiled ``evaluator(cfg, model, correction, mesh)(params, tasks) -> StepLogs`` and the
-success summary of its logs. The pipeline and the reporting use this interface only.
+"""Task suites as the pipeline sees them: one adapter module per benchmark, turning an
+:class:`~recapa_jax.config.ExperimentConfig` into the model's data-dependent sizes
+(``resolve``), demonstrations as :class:`~recapa_jax.episodes.Episodes`, hard negatives,
+evaluation tasks, a compiled ``evaluator(cfg, model, correction, mesh)(params, tasks) ->
+StepLogs`` and the success summary of its logs.
 
 - ``household``: the MJX household-rearrangement suite (:mod:`.household`);
 - ``babyai``: any BabyAI level through minigrid, stepped on the host (:mod:`.babyai`)."""
