@@ -753,9 +753,7 @@ def load_run(out: str) -> LoadedRun:
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path} not found: run python -m experiments.train_mjx first")
     with open(path) as f:
-        saved = json.load(f)
-    saved.pop("devices", None)
-    cfg = ExperimentConfig.from_dict(saved)
+        cfg = ExperimentConfig.from_dict(json.load(f))  # devices, corrections: not fields
     eps, _ = demos_lib.load_demos(os.path.join(out, "demos.npz"))
     train_eps, held = held_out_split(eps, cfg.data)
     return LoadedRun(cfg, trained_params(cfg, train_eps, out), Recapa(cfg.model), train_eps, held)
@@ -818,12 +816,12 @@ def run_seeds(
 def _seed_arrays(logs: dict) -> dict:
     """{regime: {run: StepLogs}} -> ``arrays.npz``'s {"<regime>/<run>/<field>": array}
     (:func:`~recapa_jax.reporting.seeds.run_arrays`)."""
-    flat = {}
-    for regime, by_run in logs.items():
-        for name, lg in by_run.items():
-            for k, v in run_arrays(lg).items():
-                flat[f"{regime}/{name}/{k}"] = v
-    return flat
+    return {
+        f"{regime}/{name}/{k}": v
+        for regime, by_run in logs.items()
+        for name, lg in by_run.items()
+        for k, v in run_arrays(lg).items()
+    }
 
 
 def _saved_ledgers(folder: str) -> dict:
