@@ -30,7 +30,7 @@ from recapa_jax.envs.babyai.planner import KIND_NAMES
 from recapa_jax.inference import make_policy
 from recapa_jax.inference.policy import policy_params
 from recapa_jax.metrics.estimators.bootstrap import rate_ci
-from recapa_jax.suites import regimes
+from recapa_jax.suites.regimes import perturbation_of  # the same for every suite
 from recapa_jax.summaries import success_summary
 
 NAME = "babyai"
@@ -221,10 +221,6 @@ def evaluator(cfg, model, correction, mesh=None):
     # policy / environment seconds of the last run
     run.timing = lambda: last["runner"].last_timing if last else None
     return run
-
-
-# every suite perturbs its rollouts the same way per regime
-perturbation_of = regimes.perturbation_of
 
 
 def summarize_success(logs, seed: int = 0) -> dict:

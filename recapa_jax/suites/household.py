@@ -25,7 +25,7 @@ from recapa_jax.envs import tasks
 from recapa_jax.inference import make_policy
 from recapa_jax.inference.policy import policy_params
 from recapa_jax.models import recapa as rm
-from recapa_jax.suites import regimes
+from recapa_jax.suites.regimes import perturbation_of  # the same for every suite
 from recapa_jax.summaries import success_summary
 
 NAME = "household"
@@ -164,10 +164,6 @@ def evaluator(cfg, model, correction, mesh=None):
     # traces of the runners this evaluator has called (one per task count)
     run.trace_count = lambda: sum(r.trace_count() for r in used)
     return run
-
-
-# every suite perturbs its rollouts the same way per regime
-perturbation_of = regimes.perturbation_of
 
 
 def calibration_demonstrations(cfg, progress: bool = True):
