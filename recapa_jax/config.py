@@ -420,13 +420,29 @@ def _from_json(typ, value):
     return value
 
 
-def parse_override(item: str) -> tuple[str, str, str]:
-    """``"section.field=value"`` -> (section, field, value text). Raises ConfigError."""
+def _parse_override(item: str, sections: dict, allow_derived: bool) -> tuple[str, str, object]:
+    """``"section.field=value"`` -> (section, field, parsed value). Raises ConfigError."""
     if "=" not in item or "." not in item.split("=", 1)[0]:
         raise ConfigError(f"override {item!r} must look like section.field=value")
     key, text = item.split("=", 1)
-    section, field = key.split(".", 1)
-    return section.strip(), field.strip(), text.strip()
+    section, field = (s.strip() for s in key.split(".", 1))
+    if section not in sections:
+        raise ConfigError(
+            f"override {item!r}: unknown section {section!r}; expected one of {', '.join(sections)}"
+        )
+    obj = sections[section]
+    fields = sorted(f.name for f in dataclasses.fields(obj) if f.init)
+    if field not in fields:
+        raise ConfigError(
+            f"override {item!r}: {type(obj).__name__} has no field {field!r}; "
+            f"fields: {', '.join(fields)}"
+        )
+    if not allow_derived and f"{section}.{field}" in DERIVED_FIELDS:
+        raise ConfigError(
+            f"override {item!r}: {section}.{field} is derived from the task suite and cannot be set"
+        )
+    ftype = typing.get_type_hints(type(obj))[field]
+    return section, field, _parse(text.strip(), ftype, f"override {item!r}")
 
 
 def apply_overrides(cfg, overrides: Sequence[str], *, allow_derived: bool = False):
@@ -442,26 +458,8 @@ def apply_overrides(cfg, overrides: Sequence[str], *, allow_derived: bool = Fals
     changes: dict[str, dict] = {}  # section -> {field: value}, later items win
     items: dict[str, list[str]] = {}  # section -> its overrides (for the error)
     for item in overrides:
-        section, field, text = parse_override(item)
-        if section not in sections:
-            raise ConfigError(
-                f"override {item!r}: unknown section {section!r}; expected one of "
-                f"{', '.join(sections)}"
-            )
-        obj = sections[section]
-        fields = {f.name: f for f in dataclasses.fields(obj) if f.init}
-        if field not in fields:
-            raise ConfigError(
-                f"override {item!r}: {type(obj).__name__} has no field {field!r}; "
-                f"fields: {', '.join(sorted(fields))}"
-            )
-        if not allow_derived and f"{section}.{field}" in DERIVED_FIELDS:
-            raise ConfigError(
-                f"override {item!r}: {section}.{field} is derived from the task suite "
-                "and cannot be set"
-            )
-        ftype = typing.get_type_hints(type(obj))[field]
-        changes.setdefault(section, {})[field] = _parse(text, ftype, f"override {item!r}")
+        section, field, value = _parse_override(item, sections, allow_derived)
+        changes.setdefault(section, {})[field] = value
         items.setdefault(section, []).append(item)
     # validated once, after every override is applied (a section's checks see all of them)
     for section, change in changes.items():
