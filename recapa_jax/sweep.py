@@ -1,16 +1,11 @@
 """Variants x seeds: the paper's ablation tables as one resumable sweep.
 
 Per seed, the demonstrations are generated once for every variant and the evaluation
-tasks are the main job's. Variants with equal :func:`~recapa_jax.variants.training_key`
-train once per seed; with equal :func:`~recapa_jax.variants.evaluation_key` they evaluate
-once; the compiled evaluation runner takes the parameters, so seeds reuse it.
-
-Resumable: ``<out>/runs/<variant>_seed<seed>.json`` marks a finished pair, never
-recomputed (training checkpoints in ``<out>/train/``).
-
-PPO (``ppo``) trains brax PPO on the same environment (shaped reward, the task in the
-observation) for as many environment steps as the training demonstrations hold (brax
-rounds up to whole training steps; both numbers are in the run's JSON)."""
+tasks are the main job's; variants with equal :func:`~recapa_jax.variants.training_key`
+train once, with equal :func:`~recapa_jax.variants.evaluation_key` evaluate once.
+Resumable: ``<out>/runs/<variant>_seed<seed>.json`` marks a finished pair (training
+checkpoints in ``<out>/train/``). PPO trains brax PPO for as many environment steps as
+the training demonstrations hold (brax rounds up to whole training steps)."""
 
 from __future__ import annotations
 

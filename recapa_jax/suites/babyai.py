@@ -7,12 +7,10 @@ complete (:mod:`recapa_jax.envs.babyai`). Episodes step in worker processes, so 
 evaluator is the host runner of :mod:`recapa_jax.host_rollout`, not an MJX scan.
 
 Tasks are level seeds, in disjoint blocks of :func:`~recapa_jax.envs.babyai.episode_seeds`
-per run seed ``s`` and role: training demonstrations block ``3 s``, evaluation tasks
-``3 s + 1``, calibration demonstrations ``3 s + 2`` (:data:`ROLES`); so no level seed is
-shared between roles, nor between the run seeds of a study. Demonstrations are the bot's
-successful episodes within the step cap ``env.max_steps`` (0: each episode's own level
-limit, so only the bot's failures are dropped; a cap also drops the episodes it cuts),
-cached on disk by :func:`~recapa_jax.envs.babyai.generate_demos`.
+per run seed and role (:func:`seed_block`), so no level seed is shared between roles,
+nor between the run seeds of a study. Demonstrations are the bot's successful episodes
+within the step cap ``env.max_steps`` (0: each episode's own level limit), cached on
+disk.
 """
 
 from __future__ import annotations
@@ -77,19 +75,16 @@ def step_cap(env_cfg) -> int:
     return level_limit(env_cfg.level, env_cfg.max_subgoals)
 
 
+def _env_kwargs(e, *more: str) -> dict:
+    """The env section's fields that the demonstrations and the vector env both take."""
+    names = ("num_workers", "prompt_len", "subgoal_len", "max_subgoals", *more)
+    return {k: getattr(e, k) for k in names} | {"max_steps": e.max_steps or None}
+
+
 def _generate(cfg, count: int, role: str, progress: bool):
     e = cfg.env
-    d = babyai.generate_demos(
-        e.level,
-        count,
-        seed=seed_block(cfg, role),
-        max_steps=e.max_steps or None,
-        num_workers=e.num_workers,
-        progress=progress,
-        prompt_len=e.prompt_len,
-        subgoal_len=e.subgoal_len,
-        max_subgoals=e.max_subgoals,
-    )
+    kw = _env_kwargs(e)
+    d = babyai.generate_demos(e.level, count, seed=seed_block(cfg, role), progress=progress, **kw)
     ok = np.asarray(d.episodes.success, bool)
     if ok.sum() < 2:
         raise ValueError(
@@ -170,17 +165,11 @@ def venv_factory(env_cfg, marker_seed: int):
         return babyai.BabyAIVecEnv(
             env_cfg.level,
             np.asarray(tasks, np.int64),
-            max_steps=env_cfg.max_steps or None,
-            num_workers=env_cfg.num_workers,
             marker_drop_prob=float(pert.marker_drop),
             marker_delay_prob=float(pert.marker_delay),
             marker_delay_steps=int(pert.marker_delay_steps),
             marker_seed=marker_seed,
-            prompt_len=env_cfg.prompt_len,
-            subgoal_len=env_cfg.subgoal_len,
-            max_subgoals=env_cfg.max_subgoals,
-            done_ends_episode=env_cfg.done_ends_episode,
-            ties=env_cfg.ties,
+            **_env_kwargs(env_cfg, "done_ends_episode", "ties"),
         )
 
     return make_venv
