@@ -1,10 +1,6 @@
-"""Writing results files atomically: a temp file in the same folder, then ``os.replace``,
-so a killed or failed run never leaves a half-written ``config.json``, ``metrics.json``,
-``results.md`` or log file behind (readers see the old file or the new one).
-
-The project's one atomic writer (the metrics CLI's JSON and plots too). NumPy and
-:mod:`recapa_jax.errors` only at import: matplotlib, an optional dependency of the
-metrics, loads when a figure is saved."""
+"""The project's one atomic writer of results files: a temp file in the same folder,
+then ``os.replace``, so a killed or failed run never leaves a half-written file behind.
+matplotlib, an optional dependency, loads only when a figure is saved."""
 
 from __future__ import annotations
 

@@ -1,9 +1,6 @@
-"""Summaries of rollout logs (household suite): success rates with 95% bootstrap CIs
-(:func:`~recapa_jax.metrics.estimators.bootstrap.rate_ci`), decision counts, the override
-ledger, and the per-step table the main job writes as ``steps_<run>.jsonl`` for ``python
--m recapa_jax.metrics`` (its own metrics take the padded arrays:
-:func:`recapa_jax.pipeline.episode_metrics`).
-"""
+"""Summaries of rollout logs (household suite): success rates with 95% bootstrap CIs,
+decision counts, the override ledger, and the per-step table of ``steps_<run>.jsonl``
+(for ``python -m recapa_jax.metrics``)."""
 
 from __future__ import annotations
 

@@ -1,9 +1,7 @@
-"""Result plots (matplotlib, Agg backend), one convention for all of them: a line per
-run or variant with markers, its confidence interval as a shaded band of the same
-colour (:func:`band`), a light grid, the legend inside, PNG at 120 dpi written atomically.
-The correction trace is the paper's Figure 8 analogue, PAC against task length its Table
-6; EPR-vs-k curves of one seed come from :func:`recapa_jax.metrics.plot_curves`.
-"""
+"""Result plots (matplotlib, Agg backend), one convention: a line per run or variant,
+its CI as a shaded band of the same colour (:func:`band`), a light grid, the legend
+inside, PNG written atomically. The correction trace is the paper's Figure 8 analogue,
+PAC against task length its Table 6."""
 
 from __future__ import annotations
 

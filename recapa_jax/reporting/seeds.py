@@ -1,15 +1,9 @@
 """Aggregating runs over seeds and tasks, with intervals that respect their range.
 
-A run's per-task arrays (:func:`run_arrays`: success, horizon, and the episodes' error
-indicators) are what every aggregate is computed from, never per-seed summary numbers:
-
-- success rates (overall, by horizon): :func:`recapa_jax.metrics.rate_over_seeds`, a
-  two-level bootstrap over seeds and the tasks within them (the interval stays in [0, 1]);
-- paired differences (correction on vs off, a variant vs the full model, on the same
-  tasks and seeds): :func:`recapa_jax.metrics.paired_difference`;
-- EPR_k and AUC-PAC: :func:`recapa_jax.metrics.metrics_over_seeds`, every seed's
-  episodes pooled into one estimate with the bootstrap resampling episodes within seeds
-  (PAC undefined below its support rule, with the reason).
+Every aggregate is computed from a run's per-task arrays (:func:`run_arrays`), never
+from per-seed summary numbers: success rates by a two-level bootstrap over seeds and
+tasks (the interval stays in [0, 1]), paired differences on the same tasks and seeds,
+EPR_k and AUC-PAC over every seed's episodes pooled (:data:`CI_NOTE`).
 """
 
 from __future__ import annotations

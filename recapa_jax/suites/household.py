@@ -193,9 +193,8 @@ def ppo_evaluator(cfg, make_ppo_policy, params):
 
 
 def on_policy_episodes(cfg, model, params, correction, num: int, round_: int = 0):
-    """Episodes the policy itself produces on fresh training tasks (training templates,
-    reset keys ``fold_in(PRNGKey(30_000 + seed), round * 1_000_000 + i)``), as Episodes
-    whose ``actions`` are what it did and ``labels`` what the oracle would have done."""
+    """The policy's own episodes on fresh training tasks (reset keys of ``30_000 +
+    seed``): ``actions`` what it did, ``labels`` what the oracle would have done."""
     idx = np.arange(num) + round_ * 1_000_000
     keys = np.asarray(demos_lib.reset_keys(30_000 + cfg.seed, idx))
     pp = policy_params(params, correction)
@@ -206,12 +205,10 @@ def on_policy_episodes(cfg, model, params, correction, num: int, round_: int = 0
 
 
 def counterfactual_data(cfg, model, params, correction, progress: bool = True):
-    """The forward head's data (``train.forward_tasks``): the plain policy rolled out on
-    fresh training tasks (training templates, reset keys ``fold_in(PRNGKey(40_000 +
-    seed), i)``), the first half clean and the rest with errors injected at
-    ``train.forward_inject_prob`` per step (states the expert never visits), and every
-    valid step's top-K candidates branched (:mod:`recapa_jax.data.counterfactuals`).
-    -> (step scores with the policy's state, labels), row for row."""
+    """The forward head's data: the plain policy rolled out on ``train.forward_tasks``
+    fresh training tasks (reset keys of ``40_000 + seed``), the second half with errors
+    injected (states the expert never visits), every valid step's top-K candidates
+    branched (:mod:`recapa_jax.data.counterfactuals`). -> (step scores, labels)."""
     n = cfg.train.forward_tasks
     keys = np.asarray(demos_lib.reset_keys(40_000 + cfg.seed, np.arange(n)))
     off = dataclasses.replace(correction.off(), action_score="subgoal")
