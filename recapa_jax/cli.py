@@ -11,19 +11,18 @@ from recapa_jax import compile_cache, pipeline
 from recapa_jax.config import PRESETS, ConfigError, build_config
 from recapa_jax.manifest import build_manifest, check_folder, write_manifest
 
-# option dest -> (override key, help)
+# option dest -> (override key, help); inject_prob is a probability P, the others counts N
 SHORTHANDS = {
-    "demos": ("data.demos", "number of expert demonstrations (= --set data.demos=N)"),
-    "eval_episodes": ("eval.episodes", "evaluation tasks per run (= --set eval.episodes=N)"),
-    "min_horizon": ("env.min_horizon", "fewest subgoals per task (= --set env.min_horizon=N)"),
-    "max_horizon": ("env.max_horizon", "most subgoals per task (= --set env.max_horizon=N)"),
-    "num_objects": ("env.num_objects", "objects per scene (= --set env.num_objects=N)"),
+    "demos": ("data.demos", "number of expert demonstrations"),
+    "eval_episodes": ("eval.episodes", "evaluation tasks per run"),
+    "min_horizon": ("env.min_horizon", "fewest subgoals per task"),
+    "max_horizon": ("env.max_horizon", "most subgoals per task"),
+    "num_objects": ("env.num_objects", "objects per scene"),
     "inject_prob": (
         "eval.inject_prob",
-        "per-step probability of an injected wrong action during evaluation "
-        "(= --set eval.inject_prob=P)",
+        "per-step probability of an injected wrong action during evaluation",
     ),
-    "resamples": ("eval.resamples", "bootstrap resamples for CIs (= --set eval.resamples=N)"),
+    "resamples": ("eval.resamples", "bootstrap resamples for CIs"),
 }
 
 
@@ -35,7 +34,8 @@ def add_experiment_arguments(p: argparse.ArgumentParser, shorthands=tuple(SHORTH
     p.add_argument("--seed", type=int, default=0, help="seed of demos, training and evaluation")
     for dest in shorthands:
         key, text = SHORTHANDS[dest]
-        typ = float if dest == "inject_prob" else int
+        typ, value = (float, "P") if dest == "inject_prob" else (int, "N")
+        text = f"{text} (= --set {key}={value})"
         p.add_argument("--" + dest.replace("_", "-"), dest=dest, type=typ, default=None, help=text)
     p.add_argument(
         "--set",
