@@ -634,6 +634,24 @@ def _pac_by_task_length(cfg, logs_by_run: dict) -> dict:
     return grouped
 
 
+def _evaluation_payload(cfg, logs, summaries, metrics, ledgers) -> dict:
+    """``metrics.json``'s evaluation part: per regime and run the success summaries,
+    EPR / PAC, the paired difference to ``correction_off``, the ledgers, the comparison
+    off -> on; PAC by task length of the first regime's runs."""
+    return {
+        "regimes": list(cfg.eval.regimes),
+        "success": summaries,
+        "metrics": {r: {k: v.to_dict() for k, v in by.items()} for r, by in metrics.items()},
+        "paired_vs_off": {r: _paired_vs_off(cfg, by_run, r) for r, by_run in logs.items()},
+        "ledger": ledgers,
+        "comparison_off_to_on": {
+            r: M.compare(by["correction_off"], by["correction_on"]).to_dict()
+            for r, by in metrics.items()
+        },
+        "pac_by_task_length": _pac_by_task_length(cfg, logs[cfg.eval.regimes[0]]),
+    }
+
+
 def run_main_job(
     cfg: ExperimentConfig,
     out: str,
@@ -660,30 +678,20 @@ def run_main_job(
     corrections, switch_checks, override_checks = _check_on_rollouts(cfg, model_of, echo)
     logs, summaries, metrics, ledgers = _evaluate_regimes(cfg, suite, model_of, corrections, echo)
     echo("[4/4] writing results")
-    per_model = lambda f: {name: f(m) for name, m in models.items()}
-    paired = {r: _paired_vs_off(cfg, by_run, r) for r, by_run in logs.items()}
     wall = time.time() - t_start
-    payload = {
-        "regimes": list(cfg.eval.regimes),
-        "success": summaries,
-        "metrics": {r: {k: v.to_dict() for k, v in by.items()} for r, by in metrics.items()},
-        "paired_vs_off": paired,
-        "ledger": ledgers,
-        "comparison_off_to_on": {
-            r: M.compare(by["correction_off"], by["correction_on"]).to_dict()
-            for r, by in metrics.items()
-        },
-        "pac_by_task_length": _pac_by_task_length(cfg, logs[cfg.eval.regimes[0]]),
-        "offline": per_model(lambda m: m.offline),
-        "forward": per_model(lambda m: m.result.forward),
-        "calibration": per_model(lambda m: m.calibration),
-        "switch_check": switch_checks,
-        "override_check": override_checks,
-        "oracle_demo_success": float(np.mean(eps.success)),
-        "wall_seconds": wall,
-        "train_trace_counts": per_model(lambda m: m.result.trace_counts),
-        "training": per_model(lambda m: m.result.progress.to_dict()),
-    }
+    payload = _evaluation_payload(cfg, logs, summaries, metrics, ledgers)
+    per_model = lambda f: {name: f(m) for name, m in models.items()}
+    payload.update(
+        offline=per_model(lambda m: m.offline),
+        forward=per_model(lambda m: m.result.forward),
+        calibration=per_model(lambda m: m.calibration),
+        switch_check=switch_checks,
+        override_check=override_checks,
+        oracle_demo_success=float(np.mean(eps.success)),
+        wall_seconds=wall,
+        train_trace_counts=per_model(lambda m: m.result.trace_counts),
+        training=per_model(lambda m: m.result.progress.to_dict()),
+    )
     text = main_job_markdown(payload, suite.title(cfg))
     result = MainJobResult(cfg, models, corrections, metrics, logs, payload, text)
     if writer:
