@@ -40,9 +40,7 @@ def ledger_cells(ledgers: dict, runs, tier: str, harmful_pct: bool = False) -> l
 
 
 def _run_table(summ: dict, mets: dict, paired: dict, ledger: dict) -> list[str]:
-    """One regime's table, runs as columns: success rates (overall, by template split, family
-    and horizon), the paired difference to ``correction_off``, EPR_k, PAC, the override
-    ledgers, the failure taxonomy."""
+    """One regime's table, runs as columns."""
     runs = list(summ)
     lines = ["| | " + " | ".join(runs) + " |", "|---|" + "---|" * len(runs)]
     lines.append(row("success rate", (fmt(summ[r]["overall"]) for r in runs)))
@@ -128,9 +126,8 @@ def _model_lines(name: str, offline: dict, cal: dict, fw: dict | None) -> list[s
 
 
 def main_job_markdown(payload: dict, title: str) -> str:
-    """The main job's ``results.md`` from its ``metrics.json`` ``payload``: per model
-    :func:`_model_lines`, per regime the rollout checks of the subgoal switch and of the
-    override tiers and a table with runs as columns (:func:`_run_table`)."""
+    """The main job's ``results.md`` from its ``metrics.json`` ``payload``: the models,
+    the rollout checks and a table per regime."""
     lines = [f"# {title}", "", f"Wall time: {payload['wall_seconds']:.0f} s.", ""]
     for name, offline in payload["offline"].items():
         lines += _model_lines(name, offline, payload["calibration"][name], payload["forward"][name])

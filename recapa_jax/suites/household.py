@@ -1,10 +1,8 @@
 """The MJX household suite as the pipeline sees it (see :mod:`recapa_jax.suites`).
 
-Evaluation tasks are reset keys: task i of a run with seed s resets with
-``fold_in(PRNGKey(eval.key_base + s), i)``, the same tasks for every run, variant and
-correction of that seed. Evaluation runs with every prompt template
-(``eval.templates``), the training demonstrations with the training templates
-(``env.templates``).
+Tasks are reset keys: evaluation task i of seed s resets with ``fold_in(PRNGKey(
+eval.key_base + s), i)``, the same tasks for every run and variant of that seed, with the
+prompt templates of ``eval.templates`` (the demonstrations: ``env.templates``).
 """
 
 from __future__ import annotations
@@ -103,8 +101,7 @@ def eval_tasks(cfg) -> np.ndarray:
 
 
 def calibration_tasks(cfg) -> np.ndarray:
-    """The calibration split's tasks as reset keys [``cfg.data.calibration``, 2]: the
-    tasks of :func:`calibration_demonstrations`, for rollouts of the policy itself."""
+    """The calibration demonstrations' tasks, reset keys [``data.calibration``, 2]."""
     seed = cfg.data.calibration_key_base + cfg.seed  # as calibration_demonstrations
     return np.asarray(demos_lib.reset_keys(seed, np.arange(cfg.data.calibration)))
 
@@ -175,8 +172,8 @@ def calibration_demonstrations(cfg, progress: bool = True):
 
 
 def ppo_envs(cfg):
-    """(train env config, eval env config) of the PPO baseline: shaped reward and the
-    task in the observation (a flat policy has no prompt encoder)."""
+    """(train, eval) env configs of the PPO baseline: shaped reward and the task in the
+    observation (a flat policy has no prompt encoder)."""
     extra = dict(shaped_reward=True, task_in_obs=True)
     return (
         dataclasses.replace(cfg.env, **extra),
