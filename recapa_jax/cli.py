@@ -1,13 +1,7 @@
-"""Command-line arguments shared by the experiment entry points.
-
-Every experiment takes ``--preset``, ``--seed`` and repeatable ``--set
-section.field=value`` overrides of any config section (model, loss, train, env, data,
-correction, eval, ppo); the other options are shorthands for common overrides (e.g.
-``--demos 640`` = ``--set data.demos=640``) and are applied before ``--set``, so an
-explicit ``--set`` wins. :func:`config_from_args` builds and validates the run's config
-(:func:`recapa_jax.config.build_config`) before any work starts; a bad value is one
-``error:`` line and exit code 2.
-"""
+"""Command-line arguments shared by the experiment entry points: ``--preset``, ``--seed``
+and repeatable ``--set section.field=value`` overrides of any config section; the other
+options are shorthands for common overrides, applied before ``--set`` so that an explicit
+``--set`` wins. The run's config is built and validated before any work starts."""
 
 from __future__ import annotations
 
@@ -17,19 +11,18 @@ from recapa_jax import compile_cache, pipeline
 from recapa_jax.config import PRESETS, ConfigError, build_config
 from recapa_jax.manifest import build_manifest, check_folder, write_manifest
 
-# option dest -> (override key, help)
+# option dest -> (override key, help); inject_prob is a probability P, the others counts N
 SHORTHANDS = {
-    "demos": ("data.demos", "number of expert demonstrations (= --set data.demos=N)"),
-    "eval_episodes": ("eval.episodes", "evaluation tasks per run (= --set eval.episodes=N)"),
-    "min_horizon": ("env.min_horizon", "fewest subgoals per task (= --set env.min_horizon=N)"),
-    "max_horizon": ("env.max_horizon", "most subgoals per task (= --set env.max_horizon=N)"),
-    "num_objects": ("env.num_objects", "objects per scene (= --set env.num_objects=N)"),
+    "demos": ("data.demos", "number of expert demonstrations"),
+    "eval_episodes": ("eval.episodes", "evaluation tasks per run"),
+    "min_horizon": ("env.min_horizon", "fewest subgoals per task"),
+    "max_horizon": ("env.max_horizon", "most subgoals per task"),
+    "num_objects": ("env.num_objects", "objects per scene"),
     "inject_prob": (
         "eval.inject_prob",
-        "per-step probability of an injected wrong action during evaluation "
-        "(= --set eval.inject_prob=P)",
+        "per-step probability of an injected wrong action during evaluation",
     ),
-    "resamples": ("eval.resamples", "bootstrap resamples for CIs (= --set eval.resamples=N)"),
+    "resamples": ("eval.resamples", "bootstrap resamples for CIs"),
 }
 
 
@@ -41,7 +34,8 @@ def add_experiment_arguments(p: argparse.ArgumentParser, shorthands=tuple(SHORTH
     p.add_argument("--seed", type=int, default=0, help="seed of demos, training and evaluation")
     for dest in shorthands:
         key, text = SHORTHANDS[dest]
-        typ = float if dest == "inject_prob" else int
+        typ, value = (float, "P") if dest == "inject_prob" else (int, "N")
+        text = f"{text} (= --set {key}={value})"
         p.add_argument("--" + dest.replace("_", "-"), dest=dest, type=typ, default=None, help=text)
     p.add_argument(
         "--set",
@@ -86,10 +80,9 @@ def config_from_args(args: argparse.Namespace, variant: str = "full", seed: int 
 
 
 def claim_folder(entry_point: str, configs: dict, out: str, overwrite: bool, echo=print):
-    """Check ``out`` against the run's manifest before any work and write the manifest:
-    a fresh folder starts, an identical one resumes (said so), another configuration's is
-    refused (:class:`~recapa_jax.errors.ManifestMismatchError`, one line with the two ways
-    on) unless ``overwrite``. ``configs``: {seed: ExperimentConfig}. -> the FolderState."""
+    """Check ``out`` against the run's manifest (:func:`recapa_jax.manifest.check_folder`)
+    before any work, write the manifest and say what was decided. ``configs``: {seed:
+    ExperimentConfig}. -> the FolderState."""
     doc = {str(s): c.to_dict() for s, c in configs.items()}
     manifest = build_manifest(entry_point, doc)
     state = check_folder(out, manifest, overwrite=overwrite)
@@ -129,9 +122,9 @@ def check_main_job_arguments(p: argparse.ArgumentParser, args: argparse.Namespac
 
 
 def run_main_jobs(entry_point: str, args: argparse.Namespace, out_of, front=()) -> int:
-    """Build every seed's config (``front`` overrides first, then the user's), claim the
-    results folder ``out_of(first config)`` (or ``--out``), then run the main job for one
-    seed or :func:`recapa_jax.pipeline.run_seeds` for ``--seeds N``; print the table."""
+    """Build every seed's config (``front`` overrides first), claim the results folder
+    (``--out`` or ``out_of(first config)``), run the main job for one seed or
+    :func:`recapa_jax.pipeline.run_seeds` for ``--seeds N``; print the table."""
     front = list(front) + (["eval.per_tier=true"] if args.per_tier else [])
     args.set = [*front, *args.set]
     seeds = [args.seed] if args.seeds == 1 else list(range(args.seeds))
@@ -146,7 +139,7 @@ def run_main_jobs(entry_point: str, args: argparse.Namespace, out_of, front=()) 
     if args.seeds == 1:
         result = pipeline.run_main_job(configs[seeds[0]], out, progress=not args.quiet, echo=echo)
         print(result.markdown)
-        print(f"results in {out}/ ({result.wall_seconds:.0f} s)")
+        print(f"results in {out}/ ({result.payload['wall_seconds']:.0f} s)")
     else:
         _, text = pipeline.run_seeds(configs, out, progress=not args.quiet, echo=echo)
         print(text)

@@ -1,10 +1,8 @@
-"""What a run is: demonstrations -> held-out split -> stage 1 + stage 2 training ->
-offline accuracies -> evaluation rollouts with the correction on, off (and per tier) on
-the same tasks -> summaries, metrics, results folder (:func:`run_main_job`; over seeds
-:func:`run_seeds`). The entry points (``experiments/``) only parse arguments and call these
-functions, and the ablation sweep (:mod:`recapa_jax.sweep`) composes the same pieces
-(:func:`train_model`, :func:`fit_correction`, :func:`evaluate`, :func:`run_summary`); the
-suite (:mod:`recapa_jax.suites`) supplies what is benchmark-specific."""
+"""What a run is: demonstrations -> held-out split -> training -> offline accuracies ->
+evaluation rollouts with the correction on, off (and per tier) on the same tasks ->
+summaries, metrics, results folder (:func:`run_main_job`; over seeds :func:`run_seeds`).
+The ablation sweep (:mod:`recapa_jax.sweep`) composes the same pieces; the suite
+(:mod:`recapa_jax.suites`) supplies what is benchmark-specific."""
 
 from __future__ import annotations
 
@@ -60,10 +58,9 @@ def held_out_split(episodes, data_cfg):
 
 
 def validation_split(episodes, train_cfg):
-    """Training demonstrations -> (fit episodes, validation episodes or None): a
-    ``train_cfg.seed`` permutation picks ``round(val_fraction * E)`` (>= 1) episodes that
-    stage 2 validates on (:func:`validation_fn`) and never trains on; both keep the
-    demonstrations' order. ``(episodes, None)`` when ``val_fraction`` is 0."""
+    """Training demonstrations -> (fit episodes, validation episodes or None when
+    ``val_fraction`` is 0): a ``train_cfg.seed`` permutation picks ``round(val_fraction *
+    E)`` (>= 1) episodes for stage 2 to validate on; both keep the demonstrations' order."""
     if not train_cfg.val_fraction:
         return episodes, None
     n = int(np.asarray(episodes.lengths).shape[0])
@@ -79,9 +76,7 @@ def validation_split(episodes, train_cfg):
 
 
 def validation_fn(model, val_episodes, max_anchors: int = 2048):
-    """``params -> held-out expert-step accuracy`` (``bc_acc`` of
-    :func:`~recapa_jax.train.offline.offline_accuracies`) on ``val_episodes``: train()'s
-    ``val_fn``. The same anchors every call (its seed is fixed)."""
+    """train()'s ``val_fn``: ``params -> bc_acc`` on ``val_episodes`` (fixed anchors)."""
     val = jax.tree.map(jax.numpy.asarray, val_episodes)
 
     def val_fn(params) -> float:
@@ -92,18 +87,14 @@ def validation_fn(model, val_episodes, max_anchors: int = 2048):
     return val_fn
 
 
-def hiro_interval(train_episodes) -> int:
-    """HIRO's open-loop subgoal interval: the mean expert steps per subgoal."""
-    lengths = np.asarray(train_episodes.lengths)
-    subgoals = np.asarray(train_episodes.num_subgoals)
-    return max(1, int(round(lengths.sum() / max(subgoals.sum(), 1))))
-
-
 def resolve_correction(cc: CorrectionConfig, train_episodes) -> CorrectionConfig:
-    """A correction with its data-derived values filled in (HIRO's interval, -1)."""
-    if cc.fixed_subgoal_interval == HIRO_FROM_DATA:
-        return dataclasses.replace(cc, fixed_subgoal_interval=hiro_interval(train_episodes))
-    return cc
+    """A correction with its data-derived values filled in: HIRO's open-loop subgoal
+    interval (-1) becomes the mean expert steps per subgoal."""
+    if cc.fixed_subgoal_interval != HIRO_FROM_DATA:
+        return cc
+    steps = np.asarray(train_episodes.lengths).sum()
+    interval = int(round(steps / max(np.asarray(train_episodes.num_subgoals).sum(), 1)))
+    return dataclasses.replace(cc, fixed_subgoal_interval=max(1, interval))
 
 
 def evaluation_runs(cfg: ExperimentConfig, cc: CorrectionConfig | None = None):
@@ -121,9 +112,7 @@ def evaluation_runs(cfg: ExperimentConfig, cc: CorrectionConfig | None = None):
 def fit_correction(cfg: ExperimentConfig, model, params, calibration_episodes, policy_states=None):
     """The run's correction with its numbers fitted on the calibration split
     (:func:`recapa_jax.calibration.calibrate`; a forward-scored action tier on
-    ``policy_states``, the forward head's held-out states, against the oracle), or as
-    configured when ``correction.calibrate`` is off or no tier runs.
-    -> (CorrectionConfig, report)."""
+    ``policy_states``), or as configured when not calibrated. -> (cc, report)."""
     cc = cfg.correction
     if not cc.calibrate or not cc.any_tier or calibration_episodes is None:
         return cc, {"calibrated": False}
@@ -133,21 +122,27 @@ def fit_correction(cfg: ExperimentConfig, model, params, calibration_episodes, p
 
 
 def _calibration_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
-    """The policy with ``cc`` rolled out on the calibration tasks under ``regime``'s
-    perturbation (the rollout checks' data)."""
+    """``cc``'s rollouts of the calibration tasks under ``regime`` (the checks' data)."""
     suite = suites.get(cfg.suite)
     tasks = suite.calibration_tasks(cfg)
     pert = suite.perturbation_of(cfg, regime)
     return evaluate(cfg, model, params, cc, tasks, local_mesh(len(tasks)), pert)
 
 
+def _rollout_check(cfg, model, params, cc, regime, rollout_cc, ledger_key, fit):
+    """``fit`` (keep or not) on the ``ledger_key`` override ledger of ``rollout_cc``'s
+    calibration rollouts under ``regime``. -> (keep, report)."""
+    logs = _calibration_rollouts(cfg, model, params, rollout_cc, regime)
+    ledger = override_ledger(logs).get(ledger_key, {})
+    keep, report = fit(ledger, int(np.asarray(logs.valid).sum()), cc.calibration_target)
+    return keep, {"checked": True, "regime": regime, "tasks": int(len(logs.success)), **report}
+
+
 def check_switch_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
-    """The fitted subgoal switch kept or turned off for ``regime`` by the policy's own
-    rollouts of the calibration tasks under that regime's perturbation (the subgoal tier
-    alone; :func:`recapa_jax.calibration.fit_switch_on_rollouts`). Skipped (``cc`` as
-    given) when the correction is not calibrated, the check is off, the tier is off or
-    already never switches, or the schedule is open-loop. -> (CorrectionConfig, report).
-    """
+    """The fitted subgoal switch kept or turned off for ``regime`` by the subgoal tier's
+    own calibration rollouts (:func:`recapa_jax.calibration.fit_switch_on_rollouts`).
+    Skipped (``cc`` as given) when the correction is not calibrated, the check is off, the
+    tier is off or never switches, or the schedule is open-loop. -> (cc, report)."""
     if not (
         cc.calibrate
         and cc.switch_rollout_check
@@ -157,22 +152,17 @@ def check_switch_on_rollouts(cfg: ExperimentConfig, model, params, cc: Correctio
         and cc.fixed_subgoal_interval == 0
     ):
         return cc, {"checked": False}
-    logs = _calibration_rollouts(cfg, model, params, cc.tiers("subgoal"), regime)
-    ledger = override_ledger(logs).get("subgoal", {})
-    keep, report = fit_switch_on_rollouts(
-        ledger, int(np.asarray(logs.valid).sum()), cc.calibration_target
+    keep, report = _rollout_check(
+        cfg, model, params, cc, regime, cc.tiers("subgoal"), "subgoal", fit_switch_on_rollouts
     )
-    report = {"checked": True, "regime": regime, "tasks": int(len(logs.success)), **report}
     return (cc if keep else dataclasses.replace(cc, switch_threshold=-math.inf)), report
 
 
 def check_overrides_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
-    """The override tiers kept, or turned off (gates 0: they never override), for
-    ``regime`` by the policy's own rollouts of the calibration tasks under that
-    regime's perturbation with ``cc`` as it is evaluated
-    (:func:`recapa_jax.calibration.fit_overrides_on_rollouts`). Skipped (``cc`` as
-    given) when the correction is not calibrated, the check is off, or neither override
-    tier can override. -> (CorrectionConfig, report)."""
+    """The override tiers kept, or turned off (gates 0), for ``regime`` by the calibration
+    rollouts of ``cc`` as it is evaluated (:func:`recapa_jax.calibration.
+    fit_overrides_on_rollouts`). Skipped (``cc`` as given) when the correction is not
+    calibrated, the check is off, or no override tier can override. -> (cc, report)."""
     can = (cc.use_action_tier and cc.action_gate > 0) or (
         cc.use_trajectory_tier and cc.trajectory_gate > 0
     )
@@ -184,21 +174,15 @@ def check_overrides_on_rollouts(cfg: ExperimentConfig, model, params, cc: Correc
         and cc.fixed_subgoal_interval == 0
     ):
         return cc, {"checked": False}
-    logs = _calibration_rollouts(cfg, model, params, cc, regime)
-    keep, report = fit_overrides_on_rollouts(
-        override_ledger(logs).get("all_tiers", {}),
-        int(np.asarray(logs.valid).sum()),
-        cc.calibration_target,
+    keep, report = _rollout_check(
+        cfg, model, params, cc, regime, cc, "all_tiers", fit_overrides_on_rollouts
     )
-    report = {"checked": True, "regime": regime, "tasks": int(len(logs.success)), **report}
     return (cc if keep else dataclasses.replace(cc, action_gate=0.0, trajectory_gate=0.0)), report
 
 
 def refit_action_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
-    """``correction.action_fit_on_rollouts``: the action tier's numbers refitted on the
-    plain policy's rollouts of the calibration tasks under ``regime``
-    (:func:`recapa_jax.calibration.fit_action_on_rollouts`). -> (CorrectionConfig,
-    report or None when skipped)."""
+    """With ``correction.action_fit_on_rollouts``: the action tier refitted on the plain
+    policy's calibration rollouts under ``regime``. -> (cc, report or None: skipped)."""
     if not (cc.calibrate and cc.action_fit_on_rollouts and cc.use_action_tier):
         return cc, None
     logs = _calibration_rollouts(cfg, model, params, cc.off(), regime)
@@ -207,9 +191,8 @@ def refit_action_on_rollouts(cfg: ExperimentConfig, model, params, cc: Correctio
 
 
 def check_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig, regime):
-    """The subgoal switch, then (with ``correction.action_fit_on_rollouts``) the action
-    tier refitted, then the override tiers checked, on the policy's own calibration
-    rollouts under ``regime``. -> (CorrectionConfig, switch report, overrides report)."""
+    """The subgoal switch checked, the action tier refitted, the override tiers checked,
+    in that order. -> (cc, switch report, overrides report)."""
     cc, switch = check_switch_on_rollouts(cfg, model, params, cc, regime)
     cc, fit = refit_action_on_rollouts(cfg, model, params, cc, regime)
     cc, overrides = check_overrides_on_rollouts(cfg, model, params, cc, regime)
@@ -222,14 +205,10 @@ def train_model(
     workdir: str | None,
     echo: Callable[[str], None] = lambda s: None,
 ) -> TrainResult:
-    """Stage 1 + stage 2 on ``train_episodes`` (less the validation episodes of
-    :func:`validation_split`, when ``train.val_fraction`` > 0: stage 2 then stops early
-    and returns its best parameters) with the suite's hard negatives, then the on-policy
-    fine-tuning of the scores when ``train.on_policy_rounds`` > 0 and the forward head's
-    fit when ``train.forward_tasks`` > 0 (every caller, the main
-    job and the ablation sweep alike, gets the same model for a config); an existing
-    checkpoint under ``workdir`` is resumed (after checking its config). The result's
-    ``progress`` is stage 2's (steps, epochs, validation curve)."""
+    """Stage 1 + stage 2 on ``train_episodes`` less :func:`validation_split`'s (stage 2
+    then returns its best validated parameters), then :func:`on_policy_finetune` and
+    :func:`fit_forward` when configured: the main job and the sweep get the same model
+    for a config. A checkpoint under ``workdir`` is resumed. ``progress`` is stage 2's."""
     suite = suites.get(cfg.suite)
     fit_eps, val_eps = validation_split(train_episodes, cfg.train)
     val_fn = None if val_eps is None else validation_fn(Recapa(cfg.model), val_eps)
@@ -266,23 +245,18 @@ def evaluate(
     perturbation=None,
 ):
     """Roll the policy out on ``tasks`` (default: the run's evaluation tasks) under
-    ``perturbation`` (default: the clean regime's) -> StepLogs (NumPy, [N, ...]).
-
-    The compiled runner is cached per (env, model, correction structure, mesh, N) and
-    takes ``params`` as an argument: evaluating N checkpoints or seeds of one model
-    compiles once. Every evaluation of the main job, the sweep and the switch check.
-    """
+    ``perturbation`` (default: the clean regime's) -> StepLogs (NumPy, [N, ...]). The
+    runner is compiled once per (env, model, correction structure, mesh, N) and takes
+    ``params``: checkpoints and seeds of one model share it."""
     suite = suites.get(cfg.suite)
     tasks = suite.eval_tasks(cfg) if tasks is None else tasks
     return suite.evaluator(cfg, model, correction, mesh)(params, tasks, perturbation)
 
 
 def episode_metrics(logs, label: str, seed: int, resamples: int, at_injected: bool = False):
-    """EPR / PAC (both levels, bootstrap CIs over episodes) of a run's rollout logs,
-    from the padded episode arrays: context = the step's subgoal, the task's horizon
-    and the episode's task family. ``at_injected``: the cases are the injected errors
-    (:func:`~recapa_jax.metrics.injected_case_times_from_arrays`: conditional on the
-    slip in the slip regime) instead of each episode's first error."""
+    """EPR / PAC (both levels, bootstrap CIs over episodes) of rollout logs; context: the
+    step's subgoal, the task's horizon and family. ``at_injected``: the cases are the
+    injected errors (in the slip regime: conditional on the slip), not the first ones."""
     lengths = np.asarray(logs.valid).sum(1)
     errors = {"action": np.asarray(logs.error_action), "subgoal": np.asarray(logs.error_subgoal)}
     cases = None
@@ -309,17 +283,21 @@ def slipped(logs) -> np.ndarray:
     return np.asarray(logs.injected).any(axis=1)
 
 
+def _levels(res) -> dict:
+    """{level: EPR/PAC dict} of a MetricsResult."""
+    d = res.to_dict()
+    return {lv: d[lv] for lv in LEVELS if lv in d}
+
+
 def slip_report(logs, label: str, seed: int, resamples: int) -> dict:
     """The slip regime's figures conditional on the slip: how many episodes slipped,
     their success (recovery, bootstrap CI) and EPR / PAC with the slip as the case."""
-    s = slipped(logs)
-    rng = np.random.default_rng(seed)
-    res = episode_metrics(logs, label, seed, resamples, at_injected=True).to_dict()
+    s, rng = slipped(logs), np.random.default_rng(seed)
     return {
         "slipped": int(s.sum()),
         "episodes": int(s.size),
         "recovery": rate_ci(np.asarray(logs.success)[s], rng, resamples),
-        "metrics": {lv: res[lv] for lv in LEVELS if lv in res},
+        "metrics": _levels(episode_metrics(logs, label, seed, resamples, at_injected=True)),
     }
 
 
@@ -348,8 +326,7 @@ def summarise(cfg: ExperimentConfig, logs, label: str, metrics_seed: int):
 def run_summary(cfg: ExperimentConfig, logs, label: str, metrics_seed: int) -> dict:
     """{"success": success summary, "metrics": {level: EPR/PAC dict}} of one evaluation."""
     success, res = summarise(cfg, logs, label, metrics_seed)
-    md = res.to_dict()
-    return {"success": success, "metrics": {lv: md[lv] for lv in LEVELS if lv in md}}
+    return {"success": success, "metrics": _levels(res)}
 
 
 @dataclass
@@ -362,28 +339,19 @@ class TrainedModel:
     calibration: dict
     offline: dict
 
-    @property
-    def params(self):
-        return self.result.params
-
-    @property
-    def model(self):
-        return self.result.model
-
 
 @dataclass
 class MainJobResult:
-    """What :func:`run_main_job` computed (and wrote under ``out``)."""
+    """What :func:`run_main_job` computed (and wrote under ``out``); the success summaries
+    and override ledgers are the payload's ``success`` and ``ledger``."""
 
     config: ExperimentConfig
     models: dict  # {"main" | "low_data": TrainedModel}
-    summaries: dict  # {regime: {run: success summary}}
+    corrections: dict  # {regime: CorrectionConfig evaluated}
     metrics: dict  # {regime: {run: MetricsResult}}
-    ledgers: dict  # {regime: {run: override ledger}}
     logs: dict  # {regime: {run: StepLogs}}
     payload: dict  # metrics.json
     markdown: str  # results.md
-    wall_seconds: float
 
 
 def _log_name(regime: str, run: str) -> str:
@@ -394,17 +362,12 @@ def _log_name(regime: str, run: str) -> str:
 ON_POLICY_FROZEN = ("text_encoder", "action_encoder", "action_head", "goal_readout")
 
 
-def _with_labels(eps):
-    return eps if eps.labels is not None else eps.replace(labels=np.asarray(eps.actions))
-
-
 def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> TrainResult:
     """Beyond the paper: ``train.on_policy_rounds`` rounds of rolling the plain policy out
-    on fresh training tasks and fine-tuning the correction's scores (the action tier's
-    predictor, the subgoal and trajectory encoders) on those states, labelled by the
-    oracle, mixed with the expert demonstrations; the policy (text and action encoders,
-    action head) stays frozen. Losses: the ranking terms and the subgoal alignment. The
-    result keeps ``result.progress`` (stage 2's; the fine-tuning validates nothing)."""
+    on fresh training tasks and fine-tuning the correction's scores on those states
+    (labelled by the oracle, mixed with the demonstrations) by the ranking terms and the
+    subgoal alignment; the policy stays frozen (:data:`ON_POLICY_FROZEN`). The result
+    keeps ``result.progress`` (stage 2's; the fine-tuning validates nothing)."""
     suite = suites.get(cfg.suite)
     if not hasattr(suite, "on_policy_episodes"):
         raise UsageError(
@@ -412,8 +375,7 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
             "cannot roll the policy out for on-policy labels yet (set it to 0)"
         )
     tc, progress = cfg.train, getattr(result, "progress", None)  # any model + params will do
-    ft = cfg.training()
-    ft = ft.replace(
+    ft = cfg.training().replace(
         train=dataclasses.replace(
             tc,
             stage1_steps=0,
@@ -429,13 +391,15 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
             cfg.loss, use_bc=False, use_prediction=False, use_score=False, alignment="none"
         ),
     )
+    if train_eps.labels is None:
+        train_eps = train_eps.replace(labels=np.asarray(train_eps.actions))
     for r in range(tc.on_policy_rounds):
         visited = suite.on_policy_episodes(
             cfg, result.model, result.params, cfg.correction.off(), tc.on_policy_episodes, r
         )
         mixed = jax.tree.map(
             lambda a, b: np.concatenate([np.asarray(a), np.asarray(b)]),
-            _with_labels(train_eps),
+            train_eps,
             visited,
         )
         errors = float(np.asarray(visited.error_action)[np.asarray(visited.valid)].mean())
@@ -460,8 +424,7 @@ def _num(v) -> str:
 
 
 def _branched_data(cfg, suite, model, params, path: str | None):
-    """The suite's counterfactual data, kept in ``path`` (``scores.*`` and ``labels.*``
-    arrays) and read back from it when it exists. -> (scores, labels)."""
+    """The suite's counterfactual data, kept in (and read back from) ``path``."""
     if path is not None and os.path.exists(path):
         data = {"scores": {}, "labels": {}}
         with np.load(path) as z:
@@ -481,12 +444,10 @@ def _branched_data(cfg, suite, model, params, path: str | None):
 
 
 def fit_forward(cfg, model, params, echo=lambda s: None, workdir=None) -> tuple:
-    """Beyond the paper: the forward head fitted on executed counterfactuals of the
-    plain policy's rollouts of ``train.forward_tasks`` fresh training tasks
-    (:func:`recapa_jax.suites.household.counterfactual_data`,
-    :func:`recapa_jax.train.forward.fit_forward_head`); the rest of the model is kept.
-    The branched data is kept as ``workdir/forward_data.npz`` (a resumed run, whose
-    checkpoint and config are the same, reads it instead of branching again).
+    """Beyond the paper: the forward head fitted (:func:`~recapa_jax.train.forward.
+    fit_forward_head`) on executed counterfactuals of the plain policy's rollouts of
+    ``train.forward_tasks`` fresh training tasks; the rest of the model is kept. The
+    branched data is kept as ``workdir/forward_data.npz`` (a resumed run reads it back).
     -> (params, the fit's report, its held-out policy states scored by the fitted head)."""
     suite = suites.get(cfg.suite)
     if not hasattr(suite, "counterfactual_data"):
@@ -516,8 +477,7 @@ def fit_forward(cfg, model, params, echo=lambda s: None, workdir=None) -> tuple:
 
 
 def _echo_trained(echo, name: str, offline: dict, progress, report: dict) -> None:
-    """The progress lines of one trained model: offline accuracies, the validation, the
-    calibration."""
+    """Echo one trained model's offline accuracies, validation and calibration."""
     echo(
         f"      {name}: held-out expert steps: "
         + ", ".join(f"{k}={v:.3f}" for k, v in offline.items())
@@ -541,8 +501,7 @@ def _echo_trained(echo, name: str, offline: dict, progress, report: dict) -> Non
 
 
 def prepare_model(cfg, name, train_eps, held_eps, cal_eps, workdir, echo) -> TrainedModel:
-    """Train (or resume), fine-tune on-policy if configured, measure the offline
-    accuracies, fit the correction."""
+    """Train (or resume), measure the offline accuracies, fit the correction."""
     result = train_model(cfg, train_eps, workdir=workdir, echo=echo)
     offline = offline_accuracies(
         result.params, result.model, jax.tree.map(jax.numpy.asarray, held_eps), max_anchors=2048
@@ -554,8 +513,8 @@ def prepare_model(cfg, name, train_eps, held_eps, cal_eps, workdir, echo) -> Tra
 
 
 def _demonstrations(cfg, suite, out: str, writer: bool, progress: bool, echo):
-    """Stage 1 of the main job: the demonstrations (``out/demos.npz``), their held-out
-    tenth and the calibration split. -> (all, train, held-out, calibration or None)."""
+    """Stage 1: the demonstrations (``out/demos.npz``), the held-out split and the
+    calibration split. -> (all, train, held-out, calibration or None)."""
     echo(f"[1/4] expert demonstrations: {cfg.data.demos} episodes")
     eps = suite.demonstrations(cfg, progress=progress)
     if writer:
@@ -590,12 +549,12 @@ def _train_models(cfg, train_eps, held_eps, cal_eps, out: str, echo) -> dict:
 
 
 def _check_on_rollouts(cfg, model_of: dict, echo):
-    """The subgoal switch and the override tiers, per regime, on the policy's own
-    calibration rollouts (:func:`check_on_rollouts`). -> ({regime: correction},
-    {regime: switch report}, {regime: overrides report})."""
+    """:func:`check_on_rollouts` per regime. -> {regime: x} of the correction, the
+    switch report and the overrides report."""
     corrections, checks, override_checks = {}, {}, {}
     for regime, tm in model_of.items():
-        cc, chk, ochk = check_on_rollouts(cfg, tm.model, tm.params, tm.correction, regime)
+        r = tm.result
+        cc, chk, ochk = check_on_rollouts(cfg, r.model, r.params, tm.correction, regime)
         corrections[regime], checks[regime], override_checks[regime] = cc, chk, ochk
         if chk["checked"]:
             echo(
@@ -620,9 +579,8 @@ def _check_on_rollouts(cfg, model_of: dict, echo):
 
 
 def _evaluate_regimes(cfg, suite, model_of: dict, corrections: dict, echo):
-    """Stage 3: every regime x run on this process's block of the same evaluation tasks
-    (the logs gathered over processes). -> {regime: {run: x}} of the logs, success
-    summaries, MetricsResults and override ledgers."""
+    """Stage 3: every regime x run on this process's block of the evaluation tasks.
+    -> {regime: {run: x}} of the logs, success summaries, MetricsResults, ledgers."""
     tasks = suite.eval_tasks(cfg)[process_rows(cfg.eval.episodes)]
     mesh = local_mesh(len(tasks), echo)
     echo(
@@ -635,7 +593,7 @@ def _evaluate_regimes(cfg, suite, model_of: dict, corrections: dict, echo):
         for i, (name, cc) in enumerate(evaluation_runs(cfg, corrections[regime]).items()):
             t0 = time.time()
             lg = logs[regime][name] = _gathered(
-                evaluate(cfg, tm.model, tm.params, cc, tasks, mesh, pert)
+                evaluate(cfg, tm.result.model, tm.result.params, cc, tasks, mesh, pert)
             )
             summ, metric_results[regime][name] = summarise(cfg, lg, name, cfg.seed + i)
             summaries[regime][name], ledgers[regime][name] = summ, override_ledger(lg)
@@ -676,27 +634,39 @@ def _pac_by_task_length(cfg, logs_by_run: dict) -> dict:
     return grouped
 
 
+def _evaluation_payload(cfg, logs, summaries, metrics, ledgers) -> dict:
+    """``metrics.json``'s evaluation part: per regime and run the success summaries,
+    EPR / PAC, the paired difference to ``correction_off``, the ledgers, the comparison
+    off -> on; PAC by task length of the first regime's runs."""
+    return {
+        "regimes": list(cfg.eval.regimes),
+        "success": summaries,
+        "metrics": {r: {k: v.to_dict() for k, v in by.items()} for r, by in metrics.items()},
+        "paired_vs_off": {r: _paired_vs_off(cfg, by_run, r) for r, by_run in logs.items()},
+        "ledger": ledgers,
+        "comparison_off_to_on": {
+            r: M.compare(by["correction_off"], by["correction_on"]).to_dict()
+            for r, by in metrics.items()
+        },
+        "pac_by_task_length": _pac_by_task_length(cfg, logs[cfg.eval.regimes[0]]),
+    }
+
+
 def run_main_job(
     cfg: ExperimentConfig,
     out: str,
     progress: bool = True,
     echo: Callable[[str], None] = print,
 ) -> MainJobResult:
-    """The main job on a resolved config, writing its results folder ``out``.
+    """The main job on a resolved config, writing its results folder ``out``:
+    ``config.json`` (with the calibrated correction), ``demos.npz``, ``checkpoints/`` and
+    ``tb/`` (``low_data/`` for the low-data model), ``logs_<run>.npz`` and
+    ``steps_<run>.jsonl`` (for ``python -m recapa_jax.metrics``) per evaluation
+    (``<regime>__<run>`` beyond clean), ``metrics.json``, ``results.md`` and the plots.
 
-    Outputs: ``config.json`` (the config, with the calibrated correction), ``demos.npz``,
-    ``checkpoints/`` and ``tb/`` (training; ``low_data/`` for the low-data model),
-    ``logs_<run>.npz`` and ``steps_<run>.jsonl`` per evaluation (``<regime>__<run>`` for
-    the regimes other than clean; the step logs are readable by ``python -m
-    recapa_jax.metrics``), ``metrics.json``, ``results.md`` and plots
-    (``success_vs_horizon.png``, ``epr_pac_vs_k.png``, ``pac_vs_length.png``,
-    ``correction_trace.png``, ``success_by_regime.png``).
-
-    With several processes (``jax.distributed``) every process runs the job: training
-    is sharded over every process's devices, each process rolls out its block of the
-    evaluation tasks on its own devices (the logs are gathered), and process 0 alone
-    echoes and writes ``out``.
-    """
+    With several processes (``jax.distributed``) training is sharded over every
+    process's devices, each process rolls out its block of the evaluation tasks (the logs
+    are gathered), and process 0 alone echoes and writes ``out``."""
     t_start = time.time()
     writer = jax.process_index() == 0
     echo = echo if writer else (lambda s: None)
@@ -708,40 +678,24 @@ def run_main_job(
     corrections, switch_checks, override_checks = _check_on_rollouts(cfg, model_of, echo)
     logs, summaries, metrics, ledgers = _evaluate_regimes(cfg, suite, model_of, corrections, echo)
     echo("[4/4] writing results")
-    per_model = lambda f: {name: f(m) for name, m in models.items()}
-    paired = {r: _paired_vs_off(cfg, by_run, r) for r, by_run in logs.items()}
     wall = time.time() - t_start
-    payload = {
-        "regimes": list(cfg.eval.regimes),
-        "success": summaries,
-        "metrics": {r: {k: v.to_dict() for k, v in by.items()} for r, by in metrics.items()},
-        "paired_vs_off": paired,
-        "ledger": ledgers,
-        "comparison_off_to_on": {
-            r: M.compare(by["correction_off"], by["correction_on"]).to_dict()
-            for r, by in metrics.items()
-        },
-        "pac_by_task_length": _pac_by_task_length(cfg, logs[cfg.eval.regimes[0]]),
-        "offline": per_model(lambda m: m.offline),
-        "forward": per_model(lambda m: m.result.forward),
-        "calibration": per_model(lambda m: m.calibration),
-        "switch_check": switch_checks,
-        "override_check": override_checks,
-        "oracle_demo_success": float(np.mean(eps.success)),
-        "wall_seconds": wall,
-        "train_trace_counts": per_model(lambda m: m.result.trace_counts),
-        "training": per_model(lambda m: m.result.progress.to_dict()),
-    }
+    payload = _evaluation_payload(cfg, logs, summaries, metrics, ledgers)
+    per_model = lambda f: {name: f(m) for name, m in models.items()}
+    payload.update(
+        offline=per_model(lambda m: m.offline),
+        forward=per_model(lambda m: m.result.forward),
+        calibration=per_model(lambda m: m.calibration),
+        switch_check=switch_checks,
+        override_check=override_checks,
+        oracle_demo_success=float(np.mean(eps.success)),
+        wall_seconds=wall,
+        train_trace_counts=per_model(lambda m: m.result.trace_counts),
+        training=per_model(lambda m: m.result.progress.to_dict()),
+    )
     text = main_job_markdown(payload, suite.title(cfg))
-    result = MainJobResult(cfg, models, summaries, metrics, ledgers, logs, payload, text, wall)
+    result = MainJobResult(cfg, models, corrections, metrics, logs, payload, text)
     if writer:
-        config_doc = {
-            **cfg.to_dict(),
-            "devices": [str(d) for d in jax.devices()],
-            "calibrated_correction": per_model(lambda m: dataclasses.asdict(m.correction)),
-            "correction_by_regime": {r: dataclasses.asdict(c) for r, c in corrections.items()},
-        }
-        write_main_job(out, result, config_doc)
+        write_main_job(out, result)
     return result
 
 
@@ -755,8 +709,15 @@ def _gathered(logs):
     )
 
 
-def write_main_job(out: str, result: MainJobResult, config_doc: dict) -> None:
+def write_main_job(out: str, result: MainJobResult) -> None:
     """The main job's files (see :func:`run_main_job`) from its results."""
+    asdict = dataclasses.asdict
+    config_doc = {
+        **result.config.to_dict(),
+        "devices": [str(d) for d in jax.devices()],
+        "calibrated_correction": {n: asdict(m.correction) for n, m in result.models.items()},
+        "correction_by_regime": {r: asdict(c) for r, c in result.corrections.items()},
+    }
     files.write_json(os.path.join(out, "config.json"), config_doc)
     for regime, by_run in result.logs.items():
         for name, lg in by_run.items():
@@ -764,10 +725,8 @@ def write_main_job(out: str, result: MainJobResult, config_doc: dict) -> None:
             files.write_npz(os.path.join(out, f"logs_{stem}.npz"), files.flatten_logs(lg))
             files.write_jsonl(os.path.join(out, f"steps_{stem}.jsonl"), step_table(lg))
     files.write_json(os.path.join(out, "metrics.json"), result.payload)
-    clean = result.config.eval.regimes[0]
-    plots.plot_success_vs_horizon(
-        result.summaries[clean], os.path.join(out, "success_vs_horizon.png")
-    )
+    clean, summaries = result.config.eval.regimes[0], result.payload["success"]
+    plots.plot_success_vs_horizon(summaries[clean], os.path.join(out, "success_vs_horizon.png"))
     M.plot_curves(
         list(result.metrics[clean].values()),
         os.path.join(out, "epr_pac_vs_k.png"),
@@ -776,7 +735,7 @@ def write_main_job(out: str, result: MainJobResult, config_doc: dict) -> None:
     plots.plot_pac_vs_length(
         result.payload["pac_by_task_length"], os.path.join(out, "pac_vs_length.png")
     )
-    plots.plot_success_by_regime(result.summaries, os.path.join(out, "success_by_regime.png"))
+    plots.plot_success_by_regime(summaries, os.path.join(out, "success_by_regime.png"))
     on = result.logs[clean]["correction_on"]
     ea = np.asarray(on.error_action)
     ep = int(np.argmax(ea.sum(-1) > 0)) if ea.any() else 0
@@ -802,17 +761,15 @@ def load_run(out: str) -> LoadedRun:
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path} not found: run python -m experiments.train_mjx first")
     with open(path) as f:
-        saved = json.load(f)
-    saved.pop("devices", None)
-    cfg = ExperimentConfig.from_dict(saved)
+        cfg = ExperimentConfig.from_dict(json.load(f))  # devices, corrections: not fields
     eps, _ = demos_lib.load_demos(os.path.join(out, "demos.npz"))
     train_eps, held = held_out_split(eps, cfg.data)
     return LoadedRun(cfg, trained_params(cfg, train_eps, out), Recapa(cfg.model), train_eps, held)
 
 
 def trained_params(cfg: ExperimentConfig, train_episodes, workdir: str):
-    """The parameters :func:`train_model` returned (before any on-policy fine-tuning),
-    from ``workdir``'s checkpoints: the best validated ones when the run validated."""
+    """:func:`train_model`'s stage-2 parameters (best validated, if it validated) from
+    ``workdir``'s checkpoints."""
     fit_eps, _ = validation_split(train_episodes, cfg.train)
     tc = resolve_epochs(cfg.training(), fit_eps)
     return load_checkpoint(tc, workdir, best=bool(cfg.train.val_fraction)).params
@@ -824,12 +781,10 @@ def run_seeds(
     progress: bool = True,
     echo: Callable[[str], None] = print,
 ) -> tuple[dict, str]:
-    """The main job once per seed (``out/seed<s>/``, each a complete results folder),
-    then the aggregate over seeds and tasks (``out/results.md``, ``out/summary.json``,
-    ``out/success_by_regime.png``): success rates by a two-level bootstrap, the paired
-    difference of every run to the plain policy on the same tasks and seeds, EPR / PAC
-    over the pooled episodes, and the override ledgers summed. A seed whose folder
-    already holds ``metrics.json`` is not rerun (its arrays and ledgers are read back).
+    """The main job once per seed (``out/seed<s>/``), then the aggregate over seeds and
+    tasks (:func:`~recapa_jax.reporting.seeds.seeds_report`: ``out/results.md``,
+    ``summary.json``, ``success_by_regime.png``). A seed whose folder holds
+    ``metrics.json`` is not rerun (its arrays and ledgers are read back).
     -> (the summary, its markdown)."""
     arrays: dict = {}
     ledgers: dict = {}
@@ -850,7 +805,7 @@ def run_seeds(
         for key, value in flat.items():
             regime, name, field = key.split("/")
             arrays.setdefault(regime, {}).setdefault(name, {}).setdefault(seed, {})[field] = value
-        for regime, by_run in (res.ledgers if res else _saved_ledgers(folder)).items():
+        for regime, by_run in (res.payload["ledger"] if res else _saved_ledgers(folder)).items():
             for name, led in by_run.items():
                 ledgers.setdefault(regime, {}).setdefault(name, {})[seed] = led
     summary, text = seeds_report(arrays, ledgers, list(configs), next(iter(configs.values())))
@@ -869,12 +824,12 @@ def run_seeds(
 def _seed_arrays(logs: dict) -> dict:
     """{regime: {run: StepLogs}} -> ``arrays.npz``'s {"<regime>/<run>/<field>": array}
     (:func:`~recapa_jax.reporting.seeds.run_arrays`)."""
-    flat = {}
-    for regime, by_run in logs.items():
-        for name, lg in by_run.items():
-            for k, v in run_arrays(lg).items():
-                flat[f"{regime}/{name}/{k}"] = v
-    return flat
+    return {
+        f"{regime}/{name}/{k}": v
+        for regime, by_run in logs.items()
+        for name, lg in by_run.items()
+        for k, v in run_arrays(lg).items()
+    }
 
 
 def _saved_ledgers(folder: str) -> dict:
@@ -884,10 +839,9 @@ def _saved_ledgers(folder: str) -> dict:
 
 
 def _rebuild_arrays(folder: str) -> dict | None:
-    """A finished seed folder without ``arrays.npz`` (a single-seed run, or one written
-    before arrays were saved): rebuild it from the ``logs_<run>.npz`` of every run its
-    ``metrics.json`` lists. -> its arrays, or None (nothing written) when any of those
-    logs is missing."""
+    """A finished seed folder's ``arrays.npz`` (missing: killed before writing it, or
+    older) rebuilt from the ``logs_<run>.npz`` its ``metrics.json`` lists. -> its arrays,
+    or None (nothing written) when any of those logs is missing."""
     runs = [(r, n) for r, by in _saved_ledgers(folder).items() for n in by]
     paths = {(r, n): os.path.join(folder, f"logs_{_log_name(r, n)}.npz") for r, n in runs}
     if not paths or not all(os.path.exists(p) for p in paths.values()):

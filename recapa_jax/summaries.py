@@ -1,9 +1,6 @@
-"""Summaries of rollout logs (household suite): success rates with 95% bootstrap CIs
-(:func:`~recapa_jax.metrics.estimators.bootstrap.rate_ci`), decision counts, the override
-ledger, and the per-step table the main job writes as ``steps_<run>.jsonl`` for ``python
--m recapa_jax.metrics`` (its own metrics take the padded arrays:
-:func:`recapa_jax.pipeline.episode_metrics`).
-"""
+"""Summaries of rollout logs (household suite): success rates with 95% bootstrap CIs,
+decision counts, the override ledger, and the per-step table of ``steps_<run>.jsonl``
+(for ``python -m recapa_jax.metrics``)."""
 
 from __future__ import annotations
 
@@ -23,7 +20,7 @@ def step_table(logs) -> dict:
     horizon = np.broadcast_to(np.asarray(logs.num_subgoals)[:, None], (n, t))
     fam0 = tasks.episode_family(np.asarray(logs.family))
     family = np.broadcast_to(fam0[:, None], (n, t))
-    cols = {
+    return {
         "episode": ep[valid],
         "step": st[valid],
         "error_action": np.asarray(logs.error_action)[valid].astype(np.int64),
@@ -34,7 +31,6 @@ def step_table(logs) -> dict:
         "injected": np.asarray(logs.injected)[valid],
         "action": np.asarray(logs.executed)[valid],
     }
-    return cols
 
 
 def success_summary(logs, seed: int = 0) -> dict:

@@ -1,20 +1,17 @@
 """The paper's ablation variants and baselines: the one registry.
 
-A :class:`Variant` names one row of one of the paper's ablation tables (Table 5: HPCC
-levels, alignment and baselines; Appendix C: layer ablation, coupling strategy,
-prediction and reflection) and is a function ``ExperimentConfig -> ExperimentConfig``
-(:meth:`Variant.apply`) that changes only what its name says. ``kind``: ``"recapa"``
-(trained and evaluated as ReCAPA) or ``"ppo"`` (brax PPO, :mod:`recapa_jax.baselines.ppo`).
-
-:data:`GROUPS` lists each table's variants in the paper's row order; :func:`resolve` turns
-a command-line selection (``all``, a group, or a comma list) into names; :func:`config_diff`
-says which fields a variant changes. Rows that are the full model under another table's
-name (HPCC-Full, Alignment-Full, joint, Full HPCC, ReCAPA) have equal
-:func:`evaluation_key`, so a sweep computes them once."""
+A :class:`Variant` names one row of one of the paper's ablation tables (Table 5,
+Appendix C) and is a function ``ExperimentConfig -> ExperimentConfig``
+(:meth:`Variant.apply`) that changes only what its name says; ``kind`` ``"ppo"`` is brax
+PPO (:mod:`recapa_jax.baselines.ppo`). :data:`GROUPS` lists each table's variants in the
+paper's row order. Rows that are the full model under another table's name (HPCC-Full,
+Alignment-Full, joint, Full HPCC, ReCAPA) have equal :func:`evaluation_key`, so a sweep
+computes them once."""
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from collections.abc import Callable
 from typing import Any
@@ -46,12 +43,13 @@ class Variant:
 
 
 # ---- building blocks: each changes one section ------------------------------------------
-def _model(**kw):
-    return lambda c: c.replace(model=dataclasses.replace(c.model, **kw))
+def _set(section: str, **kw):
+    """The change of ``kw``'s fields of one config section."""
+    return lambda c: c.replace(**{section: dataclasses.replace(getattr(c, section), **kw)})
 
 
-def _loss(**kw):
-    return lambda c: c.replace(loss=dataclasses.replace(c.loss, **kw))
+_model, _loss = functools.partial(_set, "model"), functools.partial(_set, "loss")
+_correction, _train = functools.partial(_set, "correction"), functools.partial(_set, "train")
 
 
 def _both(*fns):
@@ -92,8 +90,7 @@ def _hiro(c):
 
 
 def _frozen_trajectory(c):
-    frozen = tuple(sorted(set(c.train.frozen) | {"trajectory"}))
-    return c.replace(train=dataclasses.replace(c.train, frozen=frozen))
+    return _train(frozen=tuple(sorted(set(c.train.frozen) | {"trajectory"})))(c)
 
 
 def _thirds(n: int) -> tuple[int, int, int]:
@@ -109,17 +106,9 @@ def _separate(order: tuple[str, str, str]):
         phases = tuple(
             (n, tuple(g for g in order if g != lv)) for n, lv in zip(steps, order, strict=True)
         )
-        return c.replace(train=dataclasses.replace(c.train, stage2_phases=phases))
+        return _train(stage2_phases=phases)(c)
 
     return f
-
-
-def _correction(**kw):
-    return lambda c: c.replace(correction=dataclasses.replace(c.correction, **kw))
-
-
-def _train(**kw):
-    return lambda c: c.replace(train=dataclasses.replace(c.train, **kw))
 
 
 _NO_RANKING = _loss(lambda_rank_action=0.0, lambda_rank_trajectory=0.0)
@@ -212,12 +201,9 @@ _ROWS = (
     ),
     V("correction_full", "ReCAPA with every fix", "correction", _keep),
 )
-VARIANTS: dict[str, Variant] = {v.name: v for v in _ROWS}
+del V
+VARIANTS: dict[str, Variant] = {}
 GROUPS: dict[str, list[str]] = {}
-for _v in VARIANTS.values():
-    if _v.group is not None:
-        GROUPS.setdefault(_v.group, []).append(_v.name)
-del _v, V
 # the full model's row of each table: what a variant's paired difference is against
 GROUP_REFERENCE = {
     "levels": "hpcc_full",
@@ -245,6 +231,10 @@ def register(variant: Variant) -> Variant:
     if variant.group is not None:
         GROUPS.setdefault(variant.group, []).append(variant.name)
     return variant
+
+
+for _row in _ROWS:
+    register(_row)
 
 
 def get(name: str) -> Variant:

@@ -1,9 +1,7 @@
-"""Result plots (matplotlib, Agg backend), one convention for all of them: a line per
-run or variant with markers, its confidence interval as a shaded band of the same
-colour (:func:`band`), a light grid, the legend inside, PNG at 120 dpi written atomically.
-The correction trace is the paper's Figure 8 analogue, PAC against task length its Table
-6; EPR-vs-k curves of one seed come from :func:`recapa_jax.metrics.plot_curves`.
-"""
+"""Result plots (matplotlib, Agg backend), one convention: a line per run or variant,
+its CI as a shaded band of the same colour (:func:`band`), a light grid, the legend
+inside, PNG written atomically. The correction trace is the paper's Figure 8 analogue,
+PAC against task length its Table 6."""
 
 from __future__ import annotations
 
@@ -128,8 +126,9 @@ def plot_success_by_regime(summaries: dict, path: str) -> str:
 
 def plot_sr_vs_horizon_over_seeds(summary: dict, names, labels: dict, title: str, path: str):
     """summary: {variant: aggregate over seeds with ``sr_by_horizon``}. Writes a PNG."""
-    cells = {labels[n]: summary[n]["sr_by_horizon"] for n in names}
-    return _sr_vs_horizon(cells, path, (5.5, 3.8), title)
+    return _sr_vs_horizon(
+        {labels[n]: summary[n]["sr_by_horizon"] for n in names}, path, (5.5, 3.8), title
+    )
 
 
 def plot_epr_over_seeds(summary: dict, names, labels: dict, ks, title: str, path: str):

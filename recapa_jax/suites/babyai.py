@@ -7,12 +7,10 @@ complete (:mod:`recapa_jax.envs.babyai`). Episodes step in worker processes, so 
 evaluator is the host runner of :mod:`recapa_jax.host_rollout`, not an MJX scan.
 
 Tasks are level seeds, in disjoint blocks of :func:`~recapa_jax.envs.babyai.episode_seeds`
-per run seed ``s`` and role: training demonstrations block ``3 s``, evaluation tasks
-``3 s + 1``, calibration demonstrations ``3 s + 2`` (:data:`ROLES`); so no level seed is
-shared between roles, nor between the run seeds of a study. Demonstrations are the bot's
-successful episodes within the step cap ``env.max_steps`` (0: each episode's own level
-limit, so only the bot's failures are dropped; a cap also drops the episodes it cuts),
-cached on disk by :func:`~recapa_jax.envs.babyai.generate_demos`.
+per run seed and role (:func:`seed_block`), so no level seed is shared between roles,
+nor between the run seeds of a study. Demonstrations are the bot's successful episodes
+within the step cap ``env.max_steps`` (0: each episode's own level limit), cached on
+disk.
 """
 
 from __future__ import annotations
@@ -30,7 +28,7 @@ from recapa_jax.envs.babyai.planner import KIND_NAMES
 from recapa_jax.inference import make_policy
 from recapa_jax.inference.policy import policy_params
 from recapa_jax.metrics.estimators.bootstrap import rate_ci
-from recapa_jax.suites import regimes
+from recapa_jax.suites.regimes import perturbation_of  # the same for every suite
 from recapa_jax.summaries import success_summary
 
 NAME = "babyai"
@@ -77,19 +75,16 @@ def step_cap(env_cfg) -> int:
     return level_limit(env_cfg.level, env_cfg.max_subgoals)
 
 
+def _env_kwargs(e, *more: str) -> dict:
+    """The env section's fields that the demonstrations and the vector env both take."""
+    names = ("num_workers", "prompt_len", "subgoal_len", "max_subgoals", *more)
+    return {k: getattr(e, k) for k in names} | {"max_steps": e.max_steps or None}
+
+
 def _generate(cfg, count: int, role: str, progress: bool):
     e = cfg.env
-    d = babyai.generate_demos(
-        e.level,
-        count,
-        seed=seed_block(cfg, role),
-        max_steps=e.max_steps or None,
-        num_workers=e.num_workers,
-        progress=progress,
-        prompt_len=e.prompt_len,
-        subgoal_len=e.subgoal_len,
-        max_subgoals=e.max_subgoals,
-    )
+    kw = _env_kwargs(e)
+    d = babyai.generate_demos(e.level, count, seed=seed_block(cfg, role), progress=progress, **kw)
     ok = np.asarray(d.episodes.success, bool)
     if ok.sum() < 2:
         raise ValueError(
@@ -101,8 +96,7 @@ def _generate(cfg, count: int, role: str, progress: bool):
 
 def demonstrations(cfg, progress: bool = True):
     """The bot's successful episodes among ``cfg.data.demos`` level seeds of the training
-    block -> Episodes (NumPy; fewer than ``data.demos`` when the bot fails or the cap
-    cuts an episode; T = the longest generated one when ``env.max_steps`` is 0)."""
+    block (T = the longest one when ``env.max_steps`` is 0)."""
     eps = _generate(cfg, cfg.data.demos, "train", progress)
     if eps.lengths.shape[0] <= cfg.data.num_held_out:
         raise ValueError(
@@ -119,8 +113,8 @@ def calibration_demonstrations(cfg, progress: bool = True):
 
 
 def save_demonstrations(path: str, episodes, cfg) -> None:
-    """``demos.npz``, readable by :func:`recapa_jax.data.demos.load_demos` (its metadata
-    says suite, level and seed block)."""
+    """``demos.npz`` (:func:`recapa_jax.data.demos.load_demos`), with suite, level and
+    seed block."""
     demos_lib.save_demos(
         path,
         episodes,
@@ -171,17 +165,11 @@ def venv_factory(env_cfg, marker_seed: int):
         return babyai.BabyAIVecEnv(
             env_cfg.level,
             np.asarray(tasks, np.int64),
-            max_steps=env_cfg.max_steps or None,
-            num_workers=env_cfg.num_workers,
             marker_drop_prob=float(pert.marker_drop),
             marker_delay_prob=float(pert.marker_delay),
             marker_delay_steps=int(pert.marker_delay_steps),
             marker_seed=marker_seed,
-            prompt_len=env_cfg.prompt_len,
-            subgoal_len=env_cfg.subgoal_len,
-            max_subgoals=env_cfg.max_subgoals,
-            done_ends_episode=env_cfg.done_ends_episode,
-            ties=env_cfg.ties,
+            **_env_kwargs(env_cfg, "done_ends_episode", "ties"),
         )
 
     return make_venv
@@ -189,13 +177,9 @@ def venv_factory(env_cfg, marker_seed: int):
 
 def evaluator(cfg, model, correction, mesh=None):
     """``run(params, tasks, perturbation=None) -> StepLogs`` (NumPy, [N, T] with T the
-    steps run); the perturbation defaults to the clean regime's.
-
-    The policy's jitted functions are compiled once per (model shape, correction
-    structure) and N: the model parameters, the correction's numbers and the
-    perturbation are arguments. ``mesh`` is ignored (the environments step on the host;
-    one device runs the policy). A progress bar over steps when ``cfg.train.progress``.
-    """
+    steps run; default: the clean regime's perturbation), the policy compiled once per
+    (model shape, correction structure, N). ``mesh`` is ignored (the environments step
+    on the host). A progress bar over steps when ``cfg.train.progress``."""
     del mesh
     structure = correction.structure()
     default = perturbation_of(cfg, "clean")
@@ -226,10 +210,6 @@ def evaluator(cfg, model, correction, mesh=None):
     # policy / environment seconds of the last run
     run.timing = lambda: last["runner"].last_timing if last else None
     return run
-
-
-# every suite perturbs its rollouts the same way per regime
-perturbation_of = regimes.perturbation_of
 
 
 def summarize_success(logs, seed: int = 0) -> dict:

@@ -1,10 +1,8 @@
 """The MJX household suite as the pipeline sees it (see :mod:`recapa_jax.suites`).
 
-Evaluation tasks are reset keys: task i of a run with seed s resets with
-``fold_in(PRNGKey(eval.key_base + s), i)``, the same tasks for every run, variant and
-correction of that seed. Evaluation runs with every prompt template
-(``eval.templates``), the training demonstrations with the training templates
-(``env.templates``).
+Tasks are reset keys: evaluation task i of seed s resets with ``fold_in(PRNGKey(
+eval.key_base + s), i)``, the same tasks for every run and variant of that seed, with the
+prompt templates of ``eval.templates`` (the demonstrations: ``env.templates``).
 """
 
 from __future__ import annotations
@@ -25,7 +23,7 @@ from recapa_jax.envs import tasks
 from recapa_jax.inference import make_policy
 from recapa_jax.inference.policy import policy_params
 from recapa_jax.models import recapa as rm
-from recapa_jax.suites import regimes
+from recapa_jax.suites.regimes import perturbation_of  # the same for every suite
 from recapa_jax.summaries import success_summary
 
 NAME = "household"
@@ -65,8 +63,7 @@ def eval_env_config(cfg):
 
 
 def _oracle_episodes(cfg, count: int, seed: int, progress: bool):
-    """``count`` oracle episodes of the training tasks (reset keys of ``seed``) ->
-    Episodes (NumPy), cached in :func:`~recapa_jax.data.demos.cache_dir`."""
+    """``count`` oracle episodes of the training tasks (reset keys of ``seed``), cached."""
     return demos_lib.generate_demos(
         train_env(cfg),
         count,
@@ -104,8 +101,7 @@ def eval_tasks(cfg) -> np.ndarray:
 
 
 def calibration_tasks(cfg) -> np.ndarray:
-    """The calibration split's tasks as reset keys [``cfg.data.calibration``, 2]: the
-    tasks of :func:`calibration_demonstrations`, for rollouts of the policy itself."""
+    """The calibration demonstrations' tasks, reset keys [``data.calibration``, 2]."""
     seed = cfg.data.calibration_key_base + cfg.seed  # as calibration_demonstrations
     return np.asarray(demos_lib.reset_keys(seed, np.arange(cfg.data.calibration)))
 
@@ -133,8 +129,8 @@ def _chunks(n: int) -> list[slice]:
 
 
 def _rollout_in_chunks(env_config, model, structure, mesh, keys, *args, used=None):
-    """keys [N, 2] -> StepLogs (NumPy, [N, ...]) through the cached runner of each chunk's
-    task count (:func:`_chunks`); ``used`` collects the runners called (trace counts)."""
+    """keys [N, 2] -> StepLogs (NumPy, [N, ...]), chunk by chunk (:func:`_chunks`);
+    ``used`` collects the runners called (trace counts)."""
     parts = []
     for sl in _chunks(int(np.shape(keys)[0])):
         chunk = keys[sl]
@@ -148,14 +144,11 @@ def _rollout_in_chunks(env_config, model, structure, mesh, keys, *args, used=Non
 
 
 def evaluator(cfg, model, correction, mesh=None):
-    """A compiled ``run(params, tasks, perturbation=None) -> StepLogs`` (NumPy leaves,
-    [N, ...]); the perturbation defaults to the clean regime's.
-
-    One compilation per (environment, model shape, correction structure, mesh, number of
-    tasks per call): the model parameters, the correction's numbers (calibrated per run)
-    and the perturbation are arguments, so checkpoints, seeds, variants of one shape and
-    every regime reuse it. On the CPU, more than :data:`CPU_CHUNK` tasks run in chunks.
-    """
+    """A compiled ``run(params, tasks, perturbation=None) -> StepLogs`` (NumPy, [N, ...];
+    default: the clean regime's perturbation), compiled once per (environment, model
+    shape, correction structure, mesh, N): parameters, the correction's numbers and the
+    perturbation are arguments. On the CPU, more than :data:`CPU_CHUNK` tasks run in
+    chunks."""
     env_config, structure = eval_env_config(cfg), correction.structure()
     default = perturbation_of(cfg, "clean")
     used = []
@@ -170,10 +163,6 @@ def evaluator(cfg, model, correction, mesh=None):
     return run
 
 
-# every suite perturbs its rollouts the same way per regime
-perturbation_of = regimes.perturbation_of
-
-
 def calibration_demonstrations(cfg, progress: bool = True):
     """``cfg.data.calibration`` oracle episodes drawn apart from the training
     demonstrations and the evaluation tasks (their own reset keys)."""
@@ -183,8 +172,8 @@ def calibration_demonstrations(cfg, progress: bool = True):
 
 
 def ppo_envs(cfg):
-    """(train env config, eval env config) of the PPO baseline: shaped reward and the
-    task in the observation (a flat policy has no prompt encoder)."""
+    """(train, eval) env configs of the PPO baseline: shaped reward and the task in the
+    observation (a flat policy has no prompt encoder)."""
     extra = dict(shaped_reward=True, task_in_obs=True)
     return (
         dataclasses.replace(cfg.env, **extra),
@@ -201,9 +190,8 @@ def ppo_evaluator(cfg, make_ppo_policy, params):
 
 
 def on_policy_episodes(cfg, model, params, correction, num: int, round_: int = 0):
-    """Episodes the policy itself produces on fresh training tasks (training templates,
-    reset keys ``fold_in(PRNGKey(30_000 + seed), round * 1_000_000 + i)``), as Episodes
-    whose ``actions`` are what it did and ``labels`` what the oracle would have done."""
+    """The policy's own episodes on fresh training tasks (reset keys of ``30_000 +
+    seed``): ``actions`` what it did, ``labels`` what the oracle would have done."""
     idx = np.arange(num) + round_ * 1_000_000
     keys = np.asarray(demos_lib.reset_keys(30_000 + cfg.seed, idx))
     pp = policy_params(params, correction)
@@ -214,12 +202,10 @@ def on_policy_episodes(cfg, model, params, correction, num: int, round_: int = 0
 
 
 def counterfactual_data(cfg, model, params, correction, progress: bool = True):
-    """The forward head's data (``train.forward_tasks``): the plain policy rolled out on
-    fresh training tasks (training templates, reset keys ``fold_in(PRNGKey(40_000 +
-    seed), i)``), the first half clean and the rest with errors injected at
-    ``train.forward_inject_prob`` per step (states the expert never visits), and every
-    valid step's top-K candidates branched (:mod:`recapa_jax.data.counterfactuals`).
-    -> (step scores with the policy's state, labels), row for row."""
+    """The forward head's data: the plain policy rolled out on ``train.forward_tasks``
+    fresh training tasks (reset keys of ``40_000 + seed``), the second half with errors
+    injected (states the expert never visits), every valid step's top-K candidates
+    branched (:mod:`recapa_jax.data.counterfactuals`). -> (step scores, labels)."""
     n = cfg.train.forward_tasks
     keys = np.asarray(demos_lib.reset_keys(40_000 + cfg.seed, np.arange(n)))
     off = dataclasses.replace(correction.off(), action_score="subgoal")
