@@ -275,7 +275,7 @@ def babyai_memory_preset() -> ExperimentConfig:
     """The BabyAI baselines' kind of agent on the CPU (exploratory, see docs/babyai.md:
     chosen on GoToSeq seed 5 only): the level's own step limit, BabyAI 1.1's FiLM
     encoder, an LSTM over the whole episode, behaviour cloning on every step of packed
-    episodes, 20 epochs validated about once an epoch (GoToSeq: 33 steps) with early
+    episodes, 20 epochs validated about once an epoch (GoToSeq: 107 steps) with early
     stopping."""
     base = babyai_preset()
     return base.replace(
@@ -290,10 +290,12 @@ def babyai_memory_preset() -> ExperimentConfig:
         ),
         train=dataclasses.replace(
             base.train,
-            sequence_rows=8,
+            # 2 rows a step, not 8: four times the updates for the same epochs (GoToSeq
+            # seed 0: success 0.070 -> 0.312, docs/babyai.md)
+            sequence_rows=2,
             stage2_epochs=20.0,
             val_fraction=0.1,
-            val_every=33,
+            val_every=104,
             patience=4,
         ),
         env=dataclasses.replace(base.env, max_steps=0),
@@ -307,7 +309,7 @@ def babyai_10k_preset() -> ExperimentConfig:
     base = babyai_memory_preset()
     return base.replace(
         data=dataclasses.replace(base.data, demos=10_000, chunk=512),
-        train=dataclasses.replace(base.train, val_every=330),
+        train=dataclasses.replace(base.train, val_every=1040),
         preset="babyai_10k",
     )
 

@@ -290,6 +290,8 @@ def first_error_steps(logs, gates: dict | None = None) -> dict:
     first = np.where(wrong.any(1), wrong.argmax(1), -1)[failed]
     out = {
         "failed_episodes": int(failed.sum()),
+        # the policy's own steps whose top-1 the oracle accepts (all episodes)
+        "own_steps_acceptable": float(ok[own].mean()) if own.any() else None,
         "first_wrong_at_step": {
             "0": int((first == 0).sum()),
             "1": int((first == 1).sum()),

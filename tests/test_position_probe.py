@@ -88,6 +88,8 @@ def test_first_error_steps_skip_injected_steps():
     out = first_error_steps(logs)
     assert out["failed_episodes"] == 4
     assert out["first_wrong_at_step"] == {"0": 1, "1": 0, "2": 1, "3+": 0, "none": 2}
+    # 18 own valid steps (20 - 1 injected - 1 invalid), 16 of them accepted
+    assert out["own_steps_acceptable"] == pytest.approx(16 / 18)
 
 
 def test_first_error_steps_count_confident_first_errors():
