@@ -27,8 +27,22 @@ Lp prompt length, Ls subgoal-text length):
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
+
+# the per-step fields, [E, T, ...]: what padding to a longer T extends
+STEP_FIELDS = (
+    "obs",
+    "actions",
+    "valid",
+    "subgoal_index",
+    "error_action",
+    "error_subgoal",
+    "labels",
+)
 
 
 @struct.dataclass
@@ -60,3 +74,27 @@ class Episodes:
     @property
     def max_steps(self) -> int:
         return int(self.actions.shape[1])
+
+
+def concatenate(*parts: Episodes) -> Episodes:
+    """The episodes of ``parts`` in one set (NumPy), each padded to the longest T: the
+    padding repeats the last step's ``subgoal_index`` and is zero elsewhere (``valid``
+    False). ``labels`` are kept when any part has them (``actions`` stand in for a
+    part without)."""
+    t = max(p.max_steps for p in parts)
+    labelled = any(p.labels is not None for p in parts)
+
+    def padded(p: Episodes) -> dict:
+        fields = {f.name: getattr(p, f.name) for f in dataclasses.fields(p)}
+        fields = {k: np.asarray(v) for k, v in fields.items() if v is not None}
+        if labelled:
+            fields["labels"] = np.asarray(p.targets)
+        for k in set(STEP_FIELDS) & fields.keys():
+            width = [(0, 0), (0, t - p.max_steps)] + [(0, 0)] * (fields[k].ndim - 2)
+            fields[k] = np.pad(
+                fields[k], width, mode="edge" if k == "subgoal_index" else "constant"
+            )
+        return fields
+
+    cols = [padded(p) for p in parts]
+    return Episodes(**{k: np.concatenate([c[k] for c in cols]) for k in cols[0]})

@@ -19,6 +19,7 @@ import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
+from recapa_jax import episodes as episodes_lib
 from recapa_jax import files, suites
 from recapa_jax import metrics as M
 from recapa_jax.calibration import (
@@ -338,10 +339,12 @@ ON_POLICY_FROZEN = ("text_encoder", "action_encoder", "action_head", "goal_reado
 
 def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> TrainResult:
     """Beyond the paper: ``train.on_policy_rounds`` rounds of rolling the plain policy out
-    on fresh training tasks and fine-tuning the correction's scores on those states
-    (labelled by the oracle, mixed with the demonstrations) by the ranking terms and the
-    subgoal alignment; the policy stays frozen (:data:`ON_POLICY_FROZEN`). The result
-    keeps ``result.progress`` (stage 2's; the fine-tuning validates nothing)."""
+    on fresh training tasks and fine-tuning on those states, labelled by the oracle and
+    mixed with the demonstrations. ``train.on_policy_target`` "scores": the correction's
+    scores by the ranking terms and the subgoal alignment on this round's visits, the
+    policy frozen (:data:`ON_POLICY_FROZEN`); "policy" (DAgger): the whole model by the
+    stage-2 loss on every round's visits so far. The result keeps ``result.progress``
+    (stage 2's; the fine-tuning validates nothing)."""
     suite = suites.get(cfg.suite)
     if not hasattr(suite, "on_policy_episodes"):
         raise UsageError(
@@ -349,33 +352,24 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
             "cannot roll the policy out for on-policy labels yet (set it to 0)"
         )
     tc, progress = cfg.train, getattr(result, "progress", None)  # any model + params will do
-    ft = cfg.training().replace(
-        train=dataclasses.replace(
-            tc,
-            stage1_steps=0,
-            stage2_steps=tc.on_policy_steps,
-            stage2_phases=(),
-            stage2_epochs=0.0,
-            val_fraction=0.0,  # the scores' fine-tuning has no bc_acc to validate
-            frozen=tuple(sorted(set(tc.frozen) | set(ON_POLICY_FROZEN))),
-            warmup_steps=min(tc.warmup_steps, tc.on_policy_steps // 5),
-            on_policy_rounds=0,
-        ),
-        loss=dataclasses.replace(
-            cfg.loss, use_bc=False, use_prediction=False, use_score=False, alignment="none"
-        ),
-    )
-    if train_eps.labels is None:
-        train_eps = train_eps.replace(labels=np.asarray(train_eps.actions))
+    ft, dagger = on_policy_config(cfg), tc.on_policy_target == "policy"
+    data = episodes_lib.concatenate(train_eps)  # labels = actions: the visits carry theirs
+    data = data.replace(labels=np.asarray(data.targets))
     for r in range(tc.on_policy_rounds):
         visited = suite.on_policy_episodes(
             cfg, result.model, result.params, cfg.correction.off(), tc.on_policy_episodes, r
         )
-        mixed = jax.tree.map(lambda *xs: np.concatenate(xs), train_eps, visited)
+        if tc.on_policy_max_steps:  # the suite may have stopped its rollouts there already
+            cut = np.arange(visited.max_steps) < tc.on_policy_max_steps
+            valid = np.asarray(visited.valid) & cut
+            visited = visited.replace(valid=valid, lengths=valid.sum(1).astype(np.int32))
+        mixed = episodes_lib.concatenate(data, visited)
+        data = mixed if dagger else data
         errors = float(np.asarray(visited.error_action)[np.asarray(visited.valid)].mean())
         echo(
             f"      on-policy round {r + 1}: {tc.on_policy_episodes} episodes of the policy "
-            f"(action error rate {errors:.3f}), fine-tuning the scores {tc.on_policy_steps} steps"
+            f"({int(np.asarray(visited.valid).sum())} steps, action error rate {errors:.3f}), "
+            f"fine-tuning the {'whole model' if dagger else 'scores'} {tc.on_policy_steps} steps"
         )
         rt = ft.replace(train=dataclasses.replace(ft.train, seed=tc.seed + 1000 * (r + 1)))
         result = train(
@@ -387,6 +381,30 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
             initial_params=result.params,
         )
     return dataclasses.replace(result, progress=progress)
+
+
+def on_policy_config(cfg):
+    """The training config of :func:`on_policy_finetune`'s rounds: ``on_policy_steps``
+    of stage 2 with no validation; for the "scores" target the policy frozen and only
+    the ranking terms and the alignment on, for "policy" the stage-2 loss as it is."""
+    tc = cfg.train
+    scores = tc.on_policy_target == "scores"
+    train_cfg = dataclasses.replace(
+        tc,
+        stage1_steps=0,
+        stage2_steps=tc.on_policy_steps,
+        stage2_phases=(),
+        stage2_epochs=0.0,
+        val_fraction=0.0,  # nothing to validate the scores by; DAgger's gain is on its visits
+        frozen=tuple(sorted(set(tc.frozen) | set(ON_POLICY_FROZEN))) if scores else tc.frozen,
+        warmup_steps=min(tc.warmup_steps, tc.on_policy_steps // 5),
+        on_policy_rounds=0,
+    )
+    loss = cfg.loss
+    if scores:
+        off = dict(use_bc=False, use_prediction=False, use_score=False, alignment="none")
+        loss = dataclasses.replace(cfg.loss, **off)
+    return cfg.training().replace(train=train_cfg, loss=loss)
 
 
 def _num(v) -> str:

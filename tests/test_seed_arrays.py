@@ -76,3 +76,23 @@ def test_train_model_fine_tunes_on_policy_when_configured(monkeypatch):
     assert pipeline.train_model(cfg, None, None) == "trained" and calls == []
     tuned = cfg.replace(train=cfg.train.replace(on_policy_rounds=1))
     assert pipeline.train_model(tuned, None, None) == "tuned" and calls == ["trained"]
+
+
+def test_on_policy_config_freezes_the_policy_for_the_scores_and_not_for_dagger():
+    """The two on-policy targets' fine-tuning: "scores" freezes the policy's modules and
+    keeps only the ranking terms; "policy" (DAgger) trains every module by the stage-2
+    loss as configured. Both: stage 2 only, on_policy_steps long, no validation."""
+    from recapa_jax.config import ExperimentConfig
+
+    cfg = ExperimentConfig()
+    cfg = cfg.replace(train=cfg.train.replace(on_policy_rounds=2, on_policy_steps=40))
+    scores = pipeline.on_policy_config(cfg)
+    dagger = pipeline.on_policy_config(
+        cfg.replace(train=cfg.train.replace(on_policy_target="policy"))
+    )
+    for ft in (scores, dagger):
+        t = ft.train
+        assert (t.stage1_steps, t.stage2_steps, t.val_fraction, t.on_policy_rounds) == (0, 40, 0, 0)
+    assert set(pipeline.ON_POLICY_FROZEN) <= set(scores.train.frozen)
+    assert not scores.loss.use_bc and scores.loss.alignment == "none"
+    assert dagger.train.frozen == cfg.train.frozen and dagger.loss == cfg.loss

@@ -207,6 +207,29 @@ def evaluator(cfg, model, correction, mesh=None):
     return run
 
 
+def on_policy_tasks(cfg, num: int, round_: int = 0) -> np.ndarray:
+    """The level seeds [num] of on-policy round ``round_``: the training block's seeds
+    after the demonstrations' (so never a demonstration, evaluation or calibration
+    task), a fresh stretch per round."""
+    start = int(cfg.data.demos) + round_ * num
+    return babyai.episode_seeds(start + num, seed_block(cfg, "train"))[start:]
+
+
+def on_policy_episodes(cfg, model, params, correction, num: int, round_: int = 0):
+    """The policy's own episodes on :func:`on_policy_tasks`, each stopped at
+    ``train.on_policy_max_steps`` (0: its level limit): ``actions`` what it did,
+    ``labels`` what the bot, advising from where the agent really is, would have done.
+    Steps from the one where the bot gave up (no label) on are dropped."""
+    cap = cfg.train.on_policy_max_steps
+    run_cfg = cfg.replace(env=dataclasses.replace(cfg.env, max_steps=cap)) if cap else cfg
+    logs = evaluator(run_cfg, model, correction)(params, on_policy_tasks(cfg, num, round_))
+    labelled = np.cumprod(np.asarray(logs.oracle_action) >= 0, axis=1).astype(bool)
+    valid = np.asarray(logs.valid, bool) & labelled
+    eps = demos_lib.logs_to_episodes(logs)
+    labels = np.where(valid, logs.oracle_action, 0).astype(np.int32)
+    return eps.replace(valid=valid, lengths=valid.sum(1).astype(np.int32), labels=labels)
+
+
 def summarize_success(logs, seed: int = 0) -> dict:
     """:func:`recapa_jax.summaries.success_summary` with BabyAI's families (the first
     clause's kind: goto, pickup, open, putnext) and the level as the one template split

@@ -25,7 +25,8 @@ RESUME_SAFE_FIELDS = ("log_every", "progress", "checkpoint_every", "keep")
 _POSITIVE = ("batch_size", "log_every", "keep", "val_every")
 _NON_NEGATIVE = (
     "num_negatives warmup_steps stage1_steps stage2_steps checkpoint_every on_policy_rounds "
-    "on_policy_episodes on_policy_steps forward_tasks forward_steps patience boundary_weight"
+    "on_policy_episodes on_policy_steps on_policy_max_steps forward_tasks forward_steps "
+    "patience boundary_weight"
 ).split()
 
 
@@ -69,11 +70,17 @@ class TrainConfig:
     val_fraction: float = 0.0  # 0 = no validation split, no early stopping
     val_every: int = 50
     patience: int = 5
-    # beyond the paper: fine-tune the correction's scores on states the policy itself
-    # visits, labelled by the oracle (rounds of: roll out, fine-tune on_policy_steps)
+    # beyond the paper: rounds of (roll the plain policy out on on_policy_episodes fresh
+    # training tasks, each cut at on_policy_max_steps (0: uncut); the oracle labels the
+    # states it visits; fine-tune on_policy_steps). on_policy_target "scores": the
+    # correction's scores alone, on this round's visits and the demonstrations; "policy"
+    # (DAgger): the whole model by the stage-2 loss, on every round's visits so far and
+    # the demonstrations, behaviour cloning towards the oracle's labels
     on_policy_rounds: int = 0
     on_policy_episodes: int = 256
     on_policy_steps: int = 300
+    on_policy_max_steps: int = 0
+    on_policy_target: str = "scores"
     # beyond the paper: after training, fit ModelConfig.forward_head on executed
     # counterfactuals of the plain policy's rollouts of this many fresh training tasks
     # (half of them with errors injected at forward_inject_prob per step; 0 = no forward
@@ -96,6 +103,11 @@ class TrainConfig:
                 raise ValueError(
                     f"TrainConfig.{name} must be {'>' if positive else '>='} 0, got {value}"
                 )
+        if self.on_policy_target not in ("scores", "policy"):
+            raise ValueError(
+                f"TrainConfig.on_policy_target must be 'scores' or 'policy', got "
+                f"{self.on_policy_target!r}"
+            )
         if not 0.0 <= self.forward_inject_prob <= 1.0:
             raise ValueError(
                 f"TrainConfig.forward_inject_prob must be in [0, 1], got {self.forward_inject_prob}"

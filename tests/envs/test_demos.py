@@ -179,3 +179,40 @@ def test_load_rejects_foreign_files(tmp_path):
     np.savez(path, x=np.zeros(3))
     with pytest.raises(ValueError, match="not a recapa-jax demonstrations file"):
         demos.load_demos(str(path))
+
+
+def _episodes(e: int, t: int, length: int, subgoal: int, labels=None) -> Episodes:
+    steps = np.arange(t) < length
+    return Episodes(
+        obs=np.ones((e, t, 3), np.float32) * steps[None, :, None],
+        actions=np.full((e, t), 2, np.int32) * steps,
+        valid=np.broadcast_to(steps, (e, t)).copy(),
+        lengths=np.full(e, length, np.int32),
+        subgoal_index=np.full((e, t), subgoal, np.int32),
+        num_subgoals=np.ones(e, np.int32),
+        subgoal_tokens=np.zeros((e, 2, 4), np.int32),
+        prompt_tokens=np.zeros((e, 5), np.int32),
+        family=np.zeros((e, 2), np.int32),
+        horizon=np.ones(e, np.int32),
+        error_action=np.zeros((e, t), bool),
+        error_subgoal=np.zeros((e, t), bool),
+        success=np.ones(e, bool),
+        labels=labels,
+    )
+
+
+def test_concatenate_pads_to_the_longest_and_keeps_labels():
+    """Two sets of different lengths: the shorter padded (valid False, obs and actions 0,
+    the subgoal index repeated), labels kept, the unlabelled part's actions standing in."""
+    from recapa_jax.episodes import concatenate
+
+    short = _episodes(2, 3, 2, subgoal=1)
+    long = _episodes(1, 5, 5, subgoal=0, labels=np.full((1, 5), 4, np.int32))
+    both = concatenate(short, long)
+    assert both.obs.shape == (3, 5, 3) and both.num_episodes == 3
+    np.testing.assert_array_equal(both.valid.sum(1), [2, 2, 5])
+    np.testing.assert_array_equal(both.subgoal_index[0], [1, 1, 1, 1, 1])
+    assert not both.obs[:2, 2:].any() and not both.actions[:2, 2:].any()
+    np.testing.assert_array_equal(both.labels[0], [2, 2, 0, 0, 0])
+    np.testing.assert_array_equal(both.labels[2], [4] * 5)
+    assert concatenate(short).labels is None

@@ -315,3 +315,28 @@ def test_own_limit_evaluation_runs_to_the_level_limit(suite, model_and_params):
     model, params = model_and_params
     lg = suite.evaluator(c, model, c.correction)(params, suite.eval_tasks(c))
     assert (lg.success | (lg.length == OWN_LIMIT)).all()
+
+
+def test_on_policy_episodes_are_the_policys_own_labelled_by_the_bot(cfg, suite, model_and_params):
+    """DAgger's data: fresh training-block tasks (no demonstration, evaluation or
+    calibration seed; a new stretch per round), cut at ``train.on_policy_max_steps``,
+    the executed actions as ``actions`` and the bot's advice as ``labels``."""
+    model, params = model_and_params
+    c = cfg.replace(train=cfg.train.replace(on_policy_max_steps=6))
+    tasks = [suite.on_policy_tasks(c, N, r) for r in range(2)]
+    demos = babyai.episode_seeds(c.data.demos, suite.seed_block(c, "train"))
+    for other in (demos, suite.eval_tasks(c), suite.calibration_tasks(c), tasks[1]):
+        babyai.check_disjoint(tasks[0], other)
+    eps = suite.on_policy_episodes(c, model, params, c.correction, N, 0)
+    logs = suite.evaluator(c, model, c.correction)(params, tasks[0])  # cut at CAP > 6
+    valid = np.asarray(eps.valid)
+    assert eps.max_steps <= 6 and valid[:, 0].all()
+    executed, oracle = (
+        np.asarray(x)[:, : eps.max_steps] for x in (logs.executed, logs.oracle_action)
+    )
+    np.testing.assert_array_equal(eps.lengths, valid.sum(1))
+    np.testing.assert_array_equal(np.asarray(eps.actions)[valid], executed[valid])
+    np.testing.assert_array_equal(eps.labels[valid], oracle[valid])
+    assert ((eps.labels[valid] >= 0) & (eps.labels[valid] < babyai.NUM_ACTIONS)).all()
+    # an untrained policy strays from the bot: the labels are not its own actions
+    assert (eps.labels[valid] != np.asarray(eps.actions)[valid]).any()
