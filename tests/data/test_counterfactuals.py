@@ -27,8 +27,13 @@ def jitted(env):
     return jax.jit(env.step), jax.jit(lambda s, c: branch_labels(env, s, c, H))
 
 
+_ORACLE = {}  # id(env) -> the jitted oracle: op by op, it and the reset took minutes here
+
+
 def _expert(env, state):
-    return oracle_lib.oracle(env.layout, state.pipeline_state)[0]
+    if id(env) not in _ORACLE:
+        _ORACLE[id(env)] = jax.jit(lambda ps: oracle_lib.oracle(env.layout, ps)[0])
+    return _ORACLE[id(env)](state.pipeline_state)
 
 
 def _done(state):
@@ -45,7 +50,7 @@ def episodes(env, jitted):
     )
     executed, valid, states = np.zeros((2, T), np.int32), np.zeros((2, T), bool), []
     for e, key in enumerate(keys):
-        s = env.reset(jax.random.split(jnp.asarray(key), 3)[0])
+        s = jax.jit(env.reset)(jax.random.split(jnp.asarray(key), 3)[0])
         for t in range(T):
             states.append((e, t, s))
             valid[e, t] = float(s.done) < 0.5
