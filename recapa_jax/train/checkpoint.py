@@ -1,11 +1,12 @@
 """Checkpoints over orbax's ``CheckpointManager`` (every N steps, keep K, atomic saves): a
 step folder holds the ``state`` item and a ``meta`` JSON item (the run's config and a content
 fingerprint: orbax reads flipped bytes back without an error). Every fault is one line: a
-config differing beyond ``RESUME_SAFE_FIELDS`` is refused; damaged arrays or metadata make a
-step corrupt, and :meth:`Checkpointer.restore_latest` names it in one warning line and takes
-the newest intact step (per-step keys are ``fold_in(key, step)``: only time is lost). orbax
-takes any numeric folder for a step; here only those holding orbax's ``commit_success.txt``
-are, others are ignored with a warning. A disk fault while saving is its ``OSError``."""
+config differing beyond ``RESUME_SAFE_FIELDS`` and ``LATER_STAGE_FIELDS`` is refused;
+damaged arrays or metadata make a step corrupt, and :meth:`Checkpointer.restore_latest`
+names it in one warning line and takes the newest intact step (per-step keys are
+``fold_in(key, step)``: only time is lost). orbax takes any numeric folder for a step; here
+only those holding orbax's ``commit_success.txt`` are, others are ignored with a warning. A
+disk fault while saving is its ``OSError``."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from recapa_jax import errors as E
-from recapa_jax.train.config import RESUME_SAFE_FIELDS
+from recapa_jax.train.config import LATER_STAGE_FIELDS, RESUME_SAFE_FIELDS
 from recapa_jax.train.sharding import to_host
 from recapa_jax.train.state import TrainState
 
@@ -178,7 +179,8 @@ class Checkpointer:
             raise self._corrupt(step, f"cannot read its metadata ({_reason(err)})") from err
 
     def check_config(self, meta: dict, step: int) -> None:
-        same = lambda d: dict(d, train=dict(d["train"], **dict.fromkeys(RESUME_SAFE_FIELDS)))
+        left_out = dict.fromkeys((*RESUME_SAFE_FIELDS, *LATER_STAGE_FIELDS))
+        same = lambda d: dict(d, train=dict(d["train"], **left_out))
         diffs = self.config_dict and E.diff_fields(same(meta["config"]), same(self.config_dict))
         if diffs:
             raise CheckpointMismatchError(

@@ -21,6 +21,13 @@ from recapa_jax.models.config import ModelConfig
 # checkpoint cadence: a resumed run repeats the same steps whatever they are). The
 # checkpoint's config check and the results manifest's identity both leave them out.
 RESUME_SAFE_FIELDS = ("log_every", "progress", "checkpoint_every", "keep")
+# TrainConfig fields of the stages after stage 2 (on-policy rounds, the forward head): a
+# stage-1/2 checkpoint does not depend on them, so its config check leaves them out (a
+# plain run's checkpoint resumes into a run that adds those stages)
+LATER_STAGE_FIELDS = (
+    "on_policy_rounds on_policy_episodes on_policy_steps on_policy_max_steps on_policy_target "
+    "forward_tasks forward_inject_prob forward_steps"
+).split()
 
 _POSITIVE = ("batch_size", "log_every", "keep", "val_every")
 _NON_NEGATIVE = (

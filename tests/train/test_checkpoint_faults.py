@@ -194,3 +194,10 @@ def test_mismatched_config_is_one_line_with_the_ways_on(run_copy):
     assert "--out" in msg and "--overwrite" in msg
     meta = json.load(open(os.path.join(_step_dir(run_copy, LAST), "meta", "metadata")))
     assert len(meta["content_fingerprint"]) == 64
+    # the stages after stage 2 do not change its checkpoint: a run adding them resumes it,
+    # as does one whose checkpoint predates their newest fields
+    later = cfg.replace(train=cfg.train.replace(on_policy_rounds=2, on_policy_target="policy"))
+    assert load_checkpoint(later, run_copy).step == LAST
+    meta["config"]["train"].pop("on_policy_target")
+    json.dump(meta, open(os.path.join(_step_dir(run_copy, LAST), "meta", "metadata"), "w"))
+    assert load_checkpoint(cfg, run_copy).step == LAST
