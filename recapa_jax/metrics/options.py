@@ -47,13 +47,10 @@ def parse_lags(k) -> tuple[int, ...]:
     if isinstance(k, str):
         text = k.strip()
         try:
-            for sep in ("..", ":"):
-                if sep in text:
-                    a, b = text.split(sep)
+            for sep in ("..", ":", "-"):  # a leading "-" is a sign, not a range
+                if sep in text.lstrip("-"):
+                    a, b = text.split(sep, 1)
                     return parse_lags(range(int(a), int(b) + 1))
-            if "-" in text.lstrip("-"):
-                a, b = text.split("-", 1)
-                return parse_lags(range(int(a), int(b) + 1))
             if "," in text:
                 return parse_lags([int(x) for x in text.split(",") if x.strip()])
             return parse_lags(int(text))

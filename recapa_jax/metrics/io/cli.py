@@ -19,7 +19,7 @@ import warnings
 
 from ...errors import RunError, UsageError, run_cli
 from ...files import check_writable, write_text
-from ..options import ESTIMATORS, MetricsOptions, OptionError
+from ..options import ESTIMATORS, MetricsOptions, OptionError, parse_lags
 from ..reporting.compare import compare
 from ..reporting.curves import plot_curves
 from ..reporting.groups import group_metrics
@@ -85,15 +85,12 @@ def _floats(text: str) -> list[float]:
 
 
 def _windows(text: str) -> tuple[int, ...]:
-    try:
-        vals = [int(x) for x in text.split(",") if x.strip()]
+    try:  # parse_lags: sorted unique sizes >= 1 (OptionError is a ValueError)
+        return parse_lags([int(x) for x in text.split(",") if x.strip()])
     except ValueError:
-        vals = []
-    if not vals or min(vals) < 1:
         raise argparse.ArgumentTypeError(
             f"expected a comma list of window sizes W >= 1 (e.g. 3,5), got {text!r}"
-        )
-    return tuple(sorted(set(vals)))
+        ) from None
 
 
 def _int_at_least(lo: int, hi: int | None = None):
