@@ -258,9 +258,8 @@ def _latent_rates(e, L, f, cell, latent, case_idx, t0_c, case_cell, K, options):
         zc = latent[cj, ct].astype(np.float64)
         zq = latent[case_idx[ci], t0_c[ci]].astype(np.float64)
         if metric == "cosine":
-            zc = zc / np.maximum(np.linalg.norm(zc, axis=1, keepdims=True), 1e-12)
-            zq = zq / np.maximum(np.linalg.norm(zq, axis=1, keepdims=True), 1e-12)
-            d = 1.0 - zq @ zc.T
+            unit = lambda z: z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)
+            d = 1.0 - unit(zq) @ unit(zc).T
         else:
             d = (zq**2).sum(1)[:, None] + (zc**2).sum(1)[None, :] - 2.0 * zq @ zc.T
             d = np.maximum(d, 0.0)
@@ -269,12 +268,8 @@ def _latent_rates(e, L, f, cell, latent, case_idx, t0_c, case_cell, K, options):
             elig = ct + k < L[cj]
             outc = e[cj, np.minimum(ct + k, T - 1)] & elig
             dk = np.where(elig[None, :], d, np.inf)
-            m = min(n_neighbors, dk.shape[1])
-            nn = (
-                np.argpartition(dk, m - 1, axis=1)[:, :m]
-                if m < dk.shape[1]
-                else np.broadcast_to(np.arange(dk.shape[1]), dk.shape)
-            )
+            m = min(n_neighbors, dk.shape[1])  # with m = every control: all, in some order
+            nn = np.argpartition(dk, m - 1, axis=1)[:, :m]
             dn = np.take_along_axis(dk, nn, axis=1)
             ok = np.isfinite(dn)
             cnt = ok.sum(1)
@@ -478,10 +473,9 @@ def _case_groups(stratum: np.ndarray, case_cell: np.ndarray, mode: str) -> _Case
     # keys are >= 0, so prepending -1 makes the first case start a group (no case: none)
     gstart = np.flatnonzero(np.diff(gkey[order], prepend=-1))
     group_stratum = stratum[order][gstart]
-    group_cell = case_cell[order][gstart] if mode == "pooled" else np.zeros(gstart.size, np.int64)
     stratum_starts = np.flatnonzero(np.diff(group_stratum, prepend=-1))
     bounds = np.r_[gstart, n_c].astype(np.int64)
-    return _CaseGroups(order, bounds, group_stratum, group_cell, stratum_starts)
+    return _CaseGroups(order, bounds, group_stratum, gcell[order][gstart], stratum_starts)
 
 
 # OpenBLAS runs a GEMM on one thread when m*n*k is below about 2**18; the grouped
