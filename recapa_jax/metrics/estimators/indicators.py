@@ -17,6 +17,7 @@ NumPy only (no JAX), so the metrics run on anyone's logs.
 
 from __future__ import annotations
 
+import itertools
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -251,14 +252,9 @@ def censoring_guard(
 
 def lag_list(lags) -> str:
     """``[1, 2, 3, 7, 9, 10]`` -> ``"[1-3, 7, 9-10]"`` (short messages for many lags)."""
-    lags = sorted(int(k) for k in lags)
-    runs: list[list[int]] = []
-    for k in lags:
-        if runs and k == runs[-1][1] + 1:
-            runs[-1][1] = k
-        else:
-            runs.append([k, k])
-    return "[" + ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs) + "]"
+    steps = enumerate(sorted(int(k) for k in lags))  # a run keeps k - position constant
+    runs = [[k for _, k in run] for _, run in itertools.groupby(steps, lambda p: p[1] - p[0])]
+    return "[" + ", ".join(f"{r[0]}" if len(r) == 1 else f"{r[0]}-{r[-1]}" for r in runs) + "]"
 
 
 def encode_context(values, lengths, T: int, *, name: str, bins=None) -> np.ndarray:

@@ -259,9 +259,7 @@ def _notes(derived: _Derived, counts, pac_rule, n_cases, options, censor, settin
 def _masked(reps, ests) -> np.ndarray:
     """Replicates ``[R, J]`` with the columns of undefined numbers set to NaN."""
     out = np.array(reps, dtype=np.float64, copy=True)
-    for j, est in enumerate(ests[: out.shape[1]]):
-        if not est.defined:
-            out[:, j] = np.nan
+    out[:, [j for j, est in enumerate(ests[: out.shape[1]]) if not est.defined]] = np.nan
     return out
 
 
