@@ -91,15 +91,11 @@ def percentile_ci(
     finite = np.isfinite(rep)
     frac = finite.mean(axis=0)
     alpha = (1.0 - confidence) / 2.0
-    safe = np.where(finite, rep, np.nan)
-    lo = np.full(shape, np.nan)
-    hi = np.full(shape, np.nan)
-    ok = frac >= min_finite
-    if np.any(ok):
-        flat = safe.reshape(rep.shape[0], -1)[:, ok.reshape(-1)]
-        q = np.nanquantile(flat, [alpha, 1.0 - alpha], axis=0)
-        lo.reshape(-1)[ok.reshape(-1)] = q[0]
-        hi.reshape(-1)[ok.reshape(-1)] = q[1]
+    lo, hi = np.full(shape, np.nan), np.full(shape, np.nan)
+    ok = (frac >= min_finite).reshape(-1)
+    if ok.any():
+        flat = np.where(finite, rep, np.nan).reshape(rep.shape[0], -1)[:, ok]
+        lo.reshape(-1)[ok], hi.reshape(-1)[ok] = np.nanquantile(flat, [alpha, 1 - alpha], axis=0)
     return lo, hi, frac
 
 

@@ -315,17 +315,15 @@ def rate_over_seeds(
     vals = _per_seed(per_seed, "per_seed", binary=True)
     n = np.array([v.size for v in vals], dtype=np.int64)
     S = np.array([v.sum() for v in vals])
+    n_boot = 0 if method == "wilson_pooled" else n_resamples  # Wilson: the ANOVA only
+    rng, two_level = np.random.default_rng(seed), method == "two_level_bootstrap"
+    rep, tau2 = _binary_replicates(S[None], n, n_boot, rng, resample_seeds=two_level)
     if method == "wilson_pooled":
         ci = _wilson(float(S.sum()), int(n.sum()), confidence)
-        rate = S / n
-        _, tau2 = _shrink(rate[None], (rate * (1 - rate) * n)[None], n.astype(np.float64))
-        return _aggregate(vals, ci, confidence, method, 0, tau2[0])
-    rng = np.random.default_rng(seed)
-    rep, tau2 = _binary_replicates(
-        S[None], n, n_resamples, rng, resample_seeds=method == "two_level_bootstrap"
-    )
-    lo, hi, _ = percentile_ci(rep[0][:, None], confidence)
-    return _aggregate(vals, (lo[0], hi[0]), confidence, method, n_resamples, tau2[0])
+    else:
+        lo, hi, _ = percentile_ci(rep[0][:, None], confidence)
+        ci = (lo[0], hi[0])
+    return _aggregate(vals, ci, confidence, method, n_boot, tau2[0])
 
 
 def paired_difference(
