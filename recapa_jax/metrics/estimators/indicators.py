@@ -289,8 +289,7 @@ def encode_context_compact(values, lengths, T: int, *, name: str, bins=None) -> 
         except (TypeError, ValueError) as exc:
             raise ValueError(f"context '{name}' has values that are not labels") from exc
     if v.shape == (E,):
-        vals = v
-        valid = None
+        vals, valid = v, None
     elif (
         v.shape == (E, T)
         and bins is None

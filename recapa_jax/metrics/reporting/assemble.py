@@ -223,10 +223,7 @@ def _notes(derived: _Derived, counts, pac_rule, n_cases, options, censor, settin
             f"q(1) = {q[0]:.3g} < pac_eps = {eps:g}: PAC_k = q(k) / max(q(1), eps) is regularised"
         )
     if not pac_rule and eps > 0 and pac_lags.size and int(pac_lags.max()) <= derived.K:
-        qd = q[pac_lags - 1]
-        clamped = [
-            int(D) for D, v in zip(pac_lags, qd, strict=True) if math.isfinite(v) and v < eps
-        ]
+        clamped = [int(D) for D in pac_lags if q[D - 1] < eps]  # NaN compares False
         if clamped:
             notes.append(f"PAC slope: ln q(D) floored at ln(pac_eps={eps:g}) for D={clamped}")
     if options.ipcw:
