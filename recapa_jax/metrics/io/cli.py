@@ -255,14 +255,13 @@ def _cap_lags(opts: MetricsOptions, longest: int) -> tuple[MetricsOptions, list[
     cap = max(1, longest - 1)
     if opts.max_lag <= cap:
         return opts, []
-    msgs = []
     ks = [k for k in opts.lags if k <= cap]
     if not ks:
         raise OptionError(
             f"--k {_span(opts.lags)}: no lag is shorter than the longest episode ({longest} "
             f"steps); ask for lags up to {cap}"
         )
-    changes: dict = {}
+    changes, msgs = {}, []
     if len(ks) < len(opts.lags):
         changes["k"] = tuple(ks)
         msgs.append(

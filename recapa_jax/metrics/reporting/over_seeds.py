@@ -321,8 +321,7 @@ def rate_over_seeds(
     if method == "wilson_pooled":
         ci = _wilson(float(S.sum()), int(n.sum()), confidence)
     else:
-        lo, hi, _ = percentile_ci(rep[0][:, None], confidence)
-        ci = (lo[0], hi[0])
+        ci = percentile_ci(rep[0], confidence)[:2]
     return _aggregate(vals, ci, confidence, method, n_boot, tau2[0])
 
 
@@ -371,8 +370,7 @@ def paired_difference(
     d = [y - x for x, y in zip(a, b, strict=True)]
     rng = np.random.default_rng(seed)
     rep, tau2 = _general_replicates(d, n_resamples, rng, method == "two_level_bootstrap")
-    lo, hi, _ = percentile_ci(rep[:, None], confidence)
-    ci = (lo[0], hi[0])
+    ci = percentile_ci(rep, confidence)[:2]
     return _aggregate(d, ci, confidence, method, n_resamples, tau2, float(np.mean(rep > 0)))
 
 
