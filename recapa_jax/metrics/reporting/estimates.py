@@ -213,6 +213,4 @@ class MetricsResult:
         return text
 
     def __str__(self) -> str:
-        parts = [f"== {self.label} =="]
-        parts.extend(str(lvl) for lvl in self.levels.values())
-        return "\n\n".join(parts)
+        return "\n\n".join([f"== {self.label} ==", *map(str, self.levels.values())])

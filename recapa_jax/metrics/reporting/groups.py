@@ -35,10 +35,8 @@ class GroupedResult:
 
     def __str__(self) -> str:
         out = [f"grouped by {self.by}"]
-        levels = []
-        for r in self.groups.values():
-            levels.extend(lvl for lvl in r.levels if lvl not in levels)
-        for lvl in levels:
+        levels = dict.fromkeys(lvl for r in self.groups.values() for lvl in r.levels)
+        for lvl in levels:  # every group's levels, in order of first appearance
             out.append(f"level '{lvl}'")
             rows = {g: r[lvl] for g, r in self.groups.items() if lvl in r.levels}
             wins = sorted(next(iter(rows.values())).auc_epr)

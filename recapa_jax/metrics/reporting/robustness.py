@@ -77,8 +77,7 @@ def _default_choices(given: tuple, with_latent: bool) -> list[dict]:
     choices = [{"match_on": ()}] + [{"match_on": (k,)} for k in given]
     if len(given) > 1:
         choices.append({"match_on": given})
-    choices.append({"match_on": given + ("time",)})
-    choices.append({"match_on": given, "exclude_own_episode": True})
+    choices += [{"match_on": given + ("time",)}, {"match_on": given, "exclude_own_episode": True}]
     if with_latent:
         choices += [{"match_on": given + ("latent",), "metric": m} for m in ("euclidean", "cosine")]
     return choices
@@ -131,8 +130,7 @@ def matching_robustness(
         choices, ref_key = _default_choices(given, latent is not None), (given, False)
     else:
         ref_key = _choice(choices[0])[:2]
-    results = {}
-    ref_name = None
+    results, ref_name = {}, None
     for ch in choices:
         mo, excl, metric = _choice(ch)
         name = _choice_name(mo, excl, metric)
