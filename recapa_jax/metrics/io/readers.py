@@ -112,9 +112,7 @@ def _int_text(arr: np.ndarray) -> np.ndarray:
 
 
 def _utf8_bytes(values: list[str]) -> np.ndarray:
-    """Python strings as an ``S`` array of their UTF-8 bytes."""
-    if not values:
-        return np.zeros(0, "S1")
+    """Python strings as an ``S`` array of their UTF-8 bytes (none: ``S1``)."""
     return np.char.encode(np.array(values, dtype=str), "utf-8")
 
 
