@@ -53,9 +53,8 @@ def bootstrap_weights(
         _, code = np.unique(labels, return_inverse=True)
         members = np.argsort(code.reshape(-1), kind="stable")
         counts = np.bincount(code.reshape(-1))
-        starts = np.r_[0, np.cumsum(counts)[:-1]]
-        slot_stratum = np.repeat(np.arange(counts.size), counts)
-        slot_lo, slot_n = starts[slot_stratum], counts[slot_stratum]
+        starts = np.r_[0, np.cumsum(counts)[:-1]]  # slot j draws from its stratum's members
+        slot_lo, slot_n = np.repeat(starts, counts), np.repeat(counts, counts)
     done = 0
     while done < n_resamples:
         r = min(r_max, n_resamples - done)
