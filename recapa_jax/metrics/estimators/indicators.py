@@ -231,8 +231,7 @@ def censoring_guard(
     """Check lags ``k`` and windows ``W`` against the ``quantile`` (0.25 in the paper)
     of the remaining horizon of the cases ``t0 [E]`` (``-1`` = no case); ``warn``:
     emit a :class:`CensoringWarning` naming the flagged ones, prefixed by ``label``."""
-    r = remaining_horizon(t0, lengths)
-    r = r[np.asarray(t0) >= 0]
+    r = remaining_horizon(t0, lengths)[np.asarray(t0) >= 0]
     if r.size == 0:
         return CensoringReport(quantile, float("nan"), 0, ())
     q = float(np.quantile(r, quantile))

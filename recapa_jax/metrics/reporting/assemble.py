@@ -67,9 +67,7 @@ def _per_window(fn, arr: np.ndarray, windows, K: int) -> np.ndarray:
 def _derived(rates: dict, ks_in, windows, pac_lags, eps: float, K: int) -> dict:
     """EPR / PAC summaries from rates ``[r, K]`` (lags ``1..K``)."""
     q, epr = rates["q"], rates["epr"]
-    r = q.shape[0]
-    pr = pac_ratio(q, eps)
-    nan = np.full(r, np.nan)
+    pr, nan = pac_ratio(q, eps), np.full(q.shape[0], np.nan)
     ki = np.asarray(ks_in, dtype=np.int64) - 1
     fits = bool(pac_lags.size) and int(pac_lags.max()) <= K
     return {
