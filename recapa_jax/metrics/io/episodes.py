@@ -460,8 +460,7 @@ def read_log(
         LogFormatError` for the file's syntax), and what :func:`steps_to_episodes` rejects.
     """
     path = os.fspath(path)
-    cols = _resolve_columns(columns)
-    wanted = {v for v in cols.values() if v is not None}
+    wanted = {v for v in _resolve_columns(columns).values() if v is not None}
     log = read_columns(path, wanted, format)
     if log.lines.size == 0:
         raise ValueError(f"{path}: the log has no rows (no steps)")

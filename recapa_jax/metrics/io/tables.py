@@ -101,8 +101,7 @@ def metrics_from_steps(
 def _annotate(r, table: EpisodeTable, context_columns: list, injected) -> None:
     """Record the source, the context used and the injected cases (``(t0, n_excluded)``
     or None) in a level's settings and notes."""
-    r.settings["context_columns"] = context_columns
-    r.settings["source"] = table.source
+    r.settings.update(context_columns=context_columns, source=table.source)
     if injected is not None:
         r.settings["cases"] = "injected"
         if injected[1]:
