@@ -295,12 +295,14 @@ def babyai_memory_preset() -> ExperimentConfig:
 
 
 def babyai_10k_preset() -> ExperimentConfig:
-    """``babyai_memory`` at 10,000 demonstrations (about 12 min of bot time on 2 cores,
-    cached on disk)."""
+    """``babyai_memory`` at 10,000 demonstrations (cached on disk) and 8 packed rows a
+    step, validated about once an epoch: 20 epochs in about 5,300 steps (2 rows would
+    take 21,000). GoToSeq seed 0: 0.758 in about 12 min on an H100 host (docs/babyai.md);
+    on 2 cores the bot alone takes about 12 min."""
     base = babyai_memory_preset()
     return base.replace(
         data=dataclasses.replace(base.data, demos=10_000, chunk=512),
-        train=dataclasses.replace(base.train, val_every=1040),
+        train=dataclasses.replace(base.train, sequence_rows=8, val_every=260),
         preset="babyai_10k",
     )
 
