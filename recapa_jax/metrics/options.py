@@ -30,7 +30,7 @@ __all__ = [
 DEFAULT_WINDOWS = (3, 5)
 ESTIMATORS = ("auto", "simple", "matched")
 _ALIASES = {"family": "category", "subgoal_id": "subgoal"}
-_INT_FIELDS = {  # integer setting -> its smallest value
+INT_FIELDS = {  # integer setting -> its smallest value
     **dict.fromkeys(("n_neighbors", "time_bin_width", "ipcw_t0_bins", "max_latent_pairs"), 1),
     **dict.fromkeys(("n_resamples", "seed", "pac_min_cases", "pac_min_errors"), 0),
 }
@@ -237,7 +237,7 @@ class MetricsOptions:
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise OptionError(f"{name} must be True or False; got {getattr(self, name)!r}")
             put(name, bool(getattr(self, name)))
-        for name, lo in _INT_FIELDS.items():
+        for name, lo in INT_FIELDS.items():
             put(name, _int(getattr(self, name), name, lo))
         if self.metric not in ("euclidean", "cosine"):
             raise OptionError(f"metric must be 'euclidean' or 'cosine'; got {self.metric!r}")

@@ -19,7 +19,7 @@ import warnings
 
 from ...errors import RunError, UsageError, run_cli
 from ...files import check_writable, write_text
-from ..options import ESTIMATORS, MetricsOptions, OptionError, parse_lags
+from ..options import ESTIMATORS, INT_FIELDS, MetricsOptions, OptionError, parse_lags
 from ..reporting.compare import compare
 from ..reporting.curves import plot_curves
 from ..reporting.groups import group_metrics
@@ -75,30 +75,28 @@ def _column(text: str) -> tuple[str, str]:
     return k, (None if v.lower() in ("", "none", "-") else v)
 
 
-def _floats(text: str) -> list[float]:
-    try:
-        return [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected comma-separated numbers, got {text!r}"
-        ) from None
+def _arg(parse, expected: str):
+    """An argparse type: ``parse(text)``; a ValueError reads "expected <expected>, got 'text'"."""
+
+    def typed(text: str):
+        try:
+            return parse(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+
+    return typed
 
 
-def _windows(text: str) -> tuple[int, ...]:
-    try:  # parse_lags: sorted unique sizes >= 1 (OptionError is a ValueError)
-        return parse_lags([int(x) for x in text.split(",") if x.strip()])
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected a comma list of window sizes W >= 1 (e.g. 3,5), got {text!r}"
-        ) from None
+_floats = _arg(lambda t: [float(x) for x in t.split(",") if x.strip()], "comma-separated numbers")
+_windows = _arg(  # parse_lags: sorted unique sizes >= 1 (OptionError is a ValueError)
+    lambda t: parse_lags([int(x) for x in t.split(",") if x.strip()]),
+    "a comma list of window sizes W >= 1 (e.g. 3,5)",
+)
 
 
 def _int_at_least(lo: int, hi: int | None = None):
     def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        v = _arg(int, "an integer")(text)
         if v < lo or (hi is not None and v > hi):
             bound = f">= {lo}" if v < lo else f"<= {hi}"
             raise argparse.ArgumentTypeError(f"expected an integer {bound}, got {v}")
@@ -107,75 +105,55 @@ def _int_at_least(lo: int, hi: int | None = None):
     return parse
 
 
-def _match_on(text: str):
-    return () if text.strip().lower() in ("none", "") else text
-
-
 class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (``error: ...``, exit status 2, via run_cli)."""
-
-    def error(self, message):
+    def error(self, message):  # one line, ``error: ...``, exit status 2 (via run_cli)
         raise UsageError(message)
 
 
-# MetricsOptions field -> (help, argparse keywords). The flag is the field's name
-# (``--pac-min-cases``; ``--no-X`` for a field that defaults to True) unless renamed in
-# _FLAG_NAMES; the default (%(default)s in the help) and the validation are the
-# dataclass's; the type follows the default's (bool: a switch, int: a count >= 0) if not given.
+# MetricsOptions field -> its flag's help. The flag is the field's name (``--pac-min-cases``;
+# ``--no-X`` for a field that defaults to True) unless renamed in _FLAG_NAMES; the default
+# (%(default)s in the help) and the validation are the dataclass's; the type follows the
+# default's (bool: a switch, int: an integer >= the field's minimum) unless _KWARGS gives one.
 OPTION_FLAGS = {
-    "k": (
-        "lags: N (lags 1..N), A..B, or a comma list such as 1,2,5 (default 1..%(default)s)",
-        {"type": str, "metavar": "LAGS"},
-    ),
-    "windows": (
-        "windows W of AUC-EPR_W and AUC-PAC_W, a comma list: 3,5 (the default) "
-        "reports W=3 and W=5, and 5 reports W=5 only",
-        {"type": _windows, "metavar": "W[,W...]"},
-    ),
-    "estimator": (
-        "simple (main text) or matched case-control (Appendix E); auto = "
-        "matched when the log has subgoal/horizon/family columns",
-        {"choices": ESTIMATORS},
-    ),
-    "match_on": (
-        "matching keys, comma list of subgoal,horizon,category,time (default: "
-        "every context column present); 'none' = no matching",
-        {"type": _match_on, "metavar": "KEYS"},
-    ),
-    "exclude_own_episode": ("matched controls from other episodes only", {}),
-    "time_bin_width": (
-        "bin width of the 'time' matching key (default %(default)s)",
-        {"type": _int_at_least(1), "metavar": "STEPS"},
-    ),
-    "horizon_bins": (
-        "bin edges for the horizon context, comma list",
-        {"type": _floats, "metavar": "EDGES"},
-    ),
-    "ipcw": ("complete-case analysis instead of inverse-probability-of-censoring weighting", {}),
-    "ipcw_strata": (
-        "IPCW strata, comma list of t0,subgoal,horizon,category (default: t0 "
-        "plus category and horizon when present)",
-        {"metavar": "KEYS"},
-    ),
-    "pac_range": ("lags of the PAC slope fit (default 1..max k)", {"metavar": "A..B"}),
-    "pac_eps": ("epsilon regularising q(1) and ln q (default %(default)s; 0 = off)", {}),
-    "pac_min_cases": (
-        "PAC needs at least N first-error cases observed at lag 1 (default "
-        "%(default)s; 0 with --pac-min-errors 0 = no rule)",
-        {"metavar": "N"},
-    ),
-    "pac_min_errors": (
-        "PAC needs at least N of them with an error at t0+1 (default %(default)s)",
-        {"metavar": "N"},
-    ),
-    "n_resamples": (
-        f"bootstrap resamples (default %(default)s, at most {MAX_RESAMPLES:,})",
-        {"type": _int_at_least(0, MAX_RESAMPLES), "metavar": "RESAMPLES"},
-    ),
-    "seed": ("bootstrap seed (default %(default)s)", {}),
-    "confidence": ("CI level (default %(default)s)", {}),
+    "k": "lags: N (lags 1..N), A..B, or a comma list such as 1,2,5 (default 1..%(default)s)",
+    "windows": "windows W of AUC-EPR_W and AUC-PAC_W, a comma list: 3,5 (the default) "
+    "reports W=3 and W=5, and 5 reports W=5 only",
+    "estimator": "simple (main text) or matched case-control (Appendix E); auto = "
+    "matched when the log has subgoal/horizon/family columns",
+    "match_on": "matching keys, comma list of subgoal,horizon,category,time (default: "
+    "every context column present); 'none' = no matching",
+    "exclude_own_episode": "matched controls from other episodes only",
+    "time_bin_width": "bin width of the 'time' matching key (default %(default)s)",
+    "horizon_bins": "bin edges for the horizon context, comma list",
+    "ipcw": "complete-case analysis instead of inverse-probability-of-censoring weighting",
+    "ipcw_strata": "IPCW strata, comma list of t0,subgoal,horizon,category (default: t0 "
+    "plus category and horizon when present)",
+    "pac_range": "lags of the PAC slope fit (default 1..max k)",
+    "pac_eps": "epsilon regularising q(1) and ln q (default %(default)s; 0 = off)",
+    "pac_min_cases": "PAC needs at least N first-error cases observed at lag 1 (default "
+    "%(default)s; 0 with --pac-min-errors 0 = no rule)",
+    "pac_min_errors": "PAC needs at least N of them with an error at t0+1 (default %(default)s)",
+    "n_resamples": f"bootstrap resamples (default %(default)s, at most {MAX_RESAMPLES:,})",
+    "seed": "bootstrap seed (default %(default)s)",
+    "confidence": "CI level (default %(default)s)",
 }
 _FLAG_NAMES = {"time_bin_width": "--time-bin", "n_resamples": "--resamples"}
+_KWARGS = {  # argparse keywords of the flags that need more than the default's type
+    "k": {"type": str, "metavar": "LAGS"},
+    "windows": {"type": _windows, "metavar": "W[,W...]"},
+    "estimator": {"choices": ESTIMATORS},
+    "match_on": {
+        "type": lambda t: () if t.strip().lower() in ("none", "") else t,
+        "metavar": "KEYS",
+    },
+    "time_bin_width": {"metavar": "STEPS"},
+    "horizon_bins": {"type": _floats, "metavar": "EDGES"},
+    "ipcw_strata": {"metavar": "KEYS"},
+    "pac_range": {"metavar": "A..B"},
+    "pac_min_cases": {"metavar": "N"},
+    "pac_min_errors": {"metavar": "N"},
+    "n_resamples": {"type": _int_at_least(0, MAX_RESAMPLES), "metavar": "RESAMPLES"},
+}
 
 
 def _add_option_flags(p: argparse.ArgumentParser) -> None:
@@ -183,14 +161,15 @@ def _add_option_flags(p: argparse.ArgumentParser) -> None:
     for f in dataclasses.fields(MetricsOptions):
         if f.name not in OPTION_FLAGS:
             continue
-        help, kwargs = OPTION_FLAGS[f.name]
+        kwargs = _KWARGS.get(f.name, {})
         if isinstance(f.default, bool):
             kwargs = {"action": "store_false" if f.default else "store_true", **kwargs}
-        elif isinstance(f.default, int | float):
-            kwargs = {"type": float if isinstance(f.default, float) else _int_at_least(0)} | kwargs
+        elif isinstance(f.default, int | float) and "type" not in kwargs:
+            kind = float if isinstance(f.default, float) else _int_at_least(INT_FIELDS[f.name])
+            kwargs = {"type": kind, **kwargs}
         prefix = "--no-" if f.default is True else "--"
         flag = _FLAG_NAMES.get(f.name, prefix + f.name.replace("_", "-"))
-        p.add_argument(flag, dest=f.name, default=f.default, help=help, **kwargs)
+        p.add_argument(flag, dest=f.name, default=f.default, help=OPTION_FLAGS[f.name], **kwargs)
 
 
 def build_parser() -> argparse.ArgumentParser:
