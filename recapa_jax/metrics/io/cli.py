@@ -231,27 +231,22 @@ def _labels(paths, given) -> list[str]:
 
 def _cap_lags(opts: MetricsOptions, longest: int) -> tuple[MetricsOptions, list[str]]:
     """Drop lags and windows that no episode is long enough to show."""
-    cap = max(1, longest - 1)
+    cap, episode = max(1, longest - 1), f"the longest episode ({longest} steps)"
     if opts.max_lag <= cap:
         return opts, []
-    ks = [k for k in opts.lags if k <= cap]
+    ks = tuple(k for k in opts.lags if k <= cap)
     if not ks:
         raise OptionError(
-            f"--k {_span(opts.lags)}: no lag is shorter than the longest episode ({longest} "
-            f"steps); ask for lags up to {cap}"
+            f"--k {_span(opts.lags)}: no lag is shorter than {episode}; ask for lags up to {cap}"
         )
     changes, msgs = {}, []
     if len(ks) < len(opts.lags):
-        changes["k"] = tuple(ks)
-        msgs.append(
-            f"--k {_span(opts.lags)} exceeds the longest episode ({longest} steps): "
-            f"lags capped at {cap}"
-        )
+        changes["k"] = ks
+        msgs.append(f"--k {_span(opts.lags)} exceeds {episode}: lags capped at {cap}")
     wins = tuple(w for w in opts.windows if w <= cap)
     if wins != opts.windows:
         changes["windows"] = wins
-        dropped = [w for w in opts.windows if w > cap]
-        msgs.append(f"--windows {dropped} exceed the longest episode ({longest} steps): dropped")
+        msgs.append(f"--windows {[w for w in opts.windows if w > cap]} exceed {episode}: dropped")
     if opts.pac_range is not None and opts.pac_range[1] > cap:
         lo = min(opts.pac_range[0], max(1, cap - 1))
         hi = max(lo + 1, cap)
@@ -262,9 +257,9 @@ def _cap_lags(opts: MetricsOptions, longest: int) -> tuple[MetricsOptions, list[
 
 def _span(lags) -> str:
     lags = list(lags)
-    if len(lags) > 2 and lags == list(range(lags[0], lags[-1] + 1)):
+    if len(lags) > 6 or (len(lags) > 2 and lags == list(range(lags[0], lags[-1] + 1))):
         return f"{lags[0]}..{lags[-1]}"
-    return ",".join(map(str, lags)) if len(lags) <= 6 else f"{lags[0]}..{lags[-1]}"
+    return ",".join(map(str, lags))
 
 
 def _robustness(table, levels, args, opts) -> dict:
@@ -291,24 +286,19 @@ def _compute(args, opts, out: list) -> tuple:
         raise OptionError("--group-by works on one log; drop --compare")
     if args.bins and not args.group_by:
         raise OptionError("--bins needs --group-by horizon or length")
-    steps = {"cases": args.cases, "use_context": not args.no_context}
+    steps = {"levels": levels, "cases": args.cases, "use_context": not args.no_context}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         tables = [read_log(p, levels=levels, **read) for p in paths]
         opts, messages = _cap_lags(opts, max(int(t.lengths.max()) for t in tables))
         if args.group_by:
             by = "category" if args.group_by == "family" else args.group_by
-            g = group_metrics(
-                tables[0], by=by, bins=args.bins, levels=levels, options=opts, **steps
-            )
+            g = group_metrics(tables[0], by=by, bins=args.bins, options=opts, **steps)
             out.append(str(g))
-            payload = g.to_dict()
-            results = list(g.groups.values())
+            payload, results = g.to_dict(), list(g.groups.values())
         else:
             results = [
-                metrics_from_steps(
-                    t, levels=levels, label=lab, options=opts.replace(seed=opts.seed + i), **steps
-                )
+                metrics_from_steps(t, label=lab, options=opts.replace(seed=opts.seed + i), **steps)
                 for i, (t, lab) in enumerate(zip(tables, labels, strict=True))
             ]
             comps = [compare(results[0], r) for r in results[1:]]
@@ -319,10 +309,9 @@ def _compute(args, opts, out: list) -> tuple:
             models = {r.label: r.to_dict() for r in results}
             for lvl, rep in robust.items():
                 models[results[0].label][lvl]["robustness"] = rep.to_dict()
+            payload = models[results[0].label]
             if comps:
                 payload = {"models": models, "comparisons": [c.to_dict() for c in comps]}
-            else:
-                payload = models[results[0].label]
     messages.extend(str(w.message) for w in caught)
     return payload, results, levels, messages
 
