@@ -75,6 +75,11 @@ class _Columns:
             self.parts.setdefault(name, []).append(_downcast(arr))
         self.lines.append(np.asarray(lines, dtype=np.int64))
 
+    def add_lists(self, values: dict, lines: list, typed) -> None:
+        """Values read one by one (name -> list), as one batch of ``typed`` arrays."""
+        if lines:
+            self.add({name: typed(v) for name, v in values.items()}, lines)
+
     def finish(self, names: list) -> LogColumns:
         lines = np.concatenate(self.lines) if self.lines else np.zeros(0, np.int64)
         return LogColumns({k: self._merge(p) for k, p in self.parts.items()}, lines, names)
@@ -263,9 +268,9 @@ def _csv_records(path: str, text, first_line: int, delimiter: str):
 
 
 def _csv_slow(path: str, records, idx: dict, ncol: int, out) -> None:
-    """Rows ``(line, stripped fields)`` one by one: blank rows skipped, ragged ones named."""
-    batch: dict = {h: [] for h in idx}
-    nums: list[int] = []
+    """Rows ``(line, stripped fields)`` one by one: blank rows skipped, ragged ones named;
+    typed in batches of :data:`_BATCH_ROWS`."""
+    batch, lines = {h: [] for h in idx}, []
     for lineno, rec in records:
         if not any(rec):
             continue
@@ -275,22 +280,15 @@ def _csv_slow(path: str, records, idx: dict, ncol: int, out) -> None:
             )
         for h, i in idx.items():
             batch[h].append(rec[i])
-        nums.append(lineno)
-        if len(nums) >= _BATCH_ROWS:
-            _flush(batch, nums, out, _csv_text)
-    _flush(batch, nums, out, _csv_text)
+        lines.append(lineno)
+        if len(lines) >= _BATCH_ROWS:
+            out.add_lists(batch, lines, _csv_text)
+            batch, lines = {h: [] for h in idx}, []
+    out.add_lists(batch, lines, _csv_text)
 
 
-def _csv_text(values: list[str]) -> np.ndarray:
+def _csv_text(values) -> np.ndarray:
     return _csv_values(pa.chunked_array([pa.array(values, pa.string())]))
-
-
-def _flush(batch: dict, nums: list, out, typed) -> None:
-    if nums:
-        out.add({h: typed(vals) for h, vals in batch.items()}, nums)
-        for vals in batch.values():
-            vals.clear()
-        nums.clear()
 
 
 # ----------------------------------------------------------------------------- JSONL
@@ -343,12 +341,10 @@ def _jsonl_fast(block: bytes, first_line: int, n_lines: int, wanted: set, out, s
 
 def _jsonl_slow(path, block, first_line, wanted, out, state) -> None:
     batch: dict = {}
-    nums: list[int] = []
+    lines: list[int] = []
     present = state["present"]
-    for i, raw in enumerate(block.split(b"\n")):
-        lineno = first_line + i
-        text = raw.strip()
-        if not text:
+    for lineno, raw in enumerate(block.split(b"\n"), first_line):
+        if not (text := raw.strip()):
             continue
         try:
             obj = json.loads(text)
@@ -368,10 +364,8 @@ def _jsonl_slow(path, block, first_line, wanted, out, state) -> None:
             if key not in obj:
                 raise LogFormatError(f"{path}: line {lineno} lacks column '{key}'")
             batch.setdefault(key, []).append(obj[key])
-        nums.append(lineno)
-        if len(nums) >= _BATCH_ROWS:
-            _flush(batch, nums, out, _typed_python)
-    _flush(batch, nums, out, _typed_python)
+        lines.append(lineno)
+    out.add_lists(batch, lines, _typed_python)
 
 
 # ----------------------------------------------------------------------------- entry
