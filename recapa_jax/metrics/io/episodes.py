@@ -109,8 +109,7 @@ def _py(x):
 
 
 def _resolve_columns(columns: Mapping | None) -> dict:
-    bad = [k for k in columns or {} if k not in DEFAULT_COLUMNS]
-    if bad:
+    if bad := [k for k in columns or {} if k not in DEFAULT_COLUMNS]:
         raise ValueError(
             f"unknown logical column {bad[0]!r}; expected one of {list(DEFAULT_COLUMNS)}"
         )

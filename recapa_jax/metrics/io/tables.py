@@ -31,17 +31,12 @@ def _check_cases(cases: str) -> None:
 
 def _context_kwargs(table: EpisodeTable, use_context) -> dict:
     keys = ("subgoal", "horizon", "category")
-    if use_context is True:
-        use = keys
-    elif not use_context:
-        use = ()
-    else:
-        use = tuple(use_context)
-        for k in use:
-            if k not in keys:
-                raise OptionError(f"use_context keys must be some of {keys}; got {k!r}")
-            if k not in table.context:
-                raise OptionError(f"use_context includes {k!r} but the log has no such column")
+    use = keys if use_context is True else tuple(use_context or ())
+    for k in use if use_context is not True else ():
+        if k not in keys:
+            raise OptionError(f"use_context keys must be some of {keys}; got {k!r}")
+        if k not in table.context:
+            raise OptionError(f"use_context includes {k!r} but the log has no such column")
     return {k: table.context[k] for k in use if k in table.context}
 
 
@@ -80,8 +75,7 @@ def metrics_from_steps(
     _check_cases(cases)
     if not isinstance(table, EpisodeTable):
         table = steps_to_episodes(table, columns=columns, levels=levels)
-    missing = [lvl for lvl in levels if lvl not in table.errors]
-    if missing:
+    if missing := [lvl for lvl in levels if lvl not in table.errors]:
         raise ValueError(f"levels {missing} were not read from {table.source}")
     ctx = _context_kwargs(table, use_context)
     inj = {lvl: injected_case_times(table, lvl) for lvl in levels} if cases == "injected" else {}
@@ -154,14 +148,13 @@ def metrics_from_episodes(
         :class:`MetricsOptions` fields.
     """
     errs = {lvl: np.asarray(getattr(episodes, f"error_{lvl}")) for lvl in levels}
-    data = {}
-    for key, attr in (("subgoal", "subgoal_index"), ("horizon", "horizon"), ("category", "family")):
-        if getattr(episodes, attr, None) is not None:
-            data[key] = np.asarray(getattr(episodes, attr))
+    attrs = {"subgoal": "subgoal_index", "horizon": "horizon", "category": "family"}
+    data = {
+        k: np.asarray(v) for k, a in attrs.items() if (v := getattr(episodes, a, None)) is not None
+    }
     if "category" in data and data["category"].ndim == 2:
         data["category"] = data["category"][:, 0]
-    for key in ("subgoal", "horizon", "category", "latent", "case_times", "label", "strata"):
-        if key in kwargs:
-            data[key] = kwargs.pop(key)
+    overrides = ("subgoal", "horizon", "category", "latent", "case_times", "label", "strata")
+    data.update({key: kwargs.pop(key) for key in overrides if key in kwargs})
     opts = MetricsOptions.from_kwargs(options, **kwargs)
     return metrics_from_arrays(errs, np.asarray(episodes.lengths), options=opts, **data)
