@@ -148,31 +148,26 @@ def _arrow_values(col: pa.ChunkedArray) -> np.ndarray:
     return col.to_numpy()
 
 
-def _blocks(fh, lines_before: int = 0):
-    """``(block, lines before it, lines in it, its file offset)``: blocks of whole lines
-    from ``fh``'s position to the end of the file."""
-    offset, rest = fh.tell(), b""
-    while data := fh.read(_CHUNK_BYTES):
-        data = rest + data
-        cut = data.rfind(b"\n") + 1
+def _blocks(fh, path: str, first_line: int = 1):
+    """``(block, its first line number, lines in it, its file offset)``: blocks of whole
+    lines from ``fh``'s position to the end of the file, each checked to be UTF-8 text."""
+    offset, rest, eof = fh.tell(), b"", False
+    while not eof:
+        data = fh.read(_CHUNK_BYTES)
+        data, eof = rest + data, not data
+        cut = len(data) if eof else data.rfind(b"\n") + 1  # the last line may lack its "\n"
         block, rest = data[:cut], data[cut:]
-        if block:
-            n = block.count(b"\n")
-            yield block, lines_before, n, offset
-            lines_before += n
-            offset += len(block)
-    if rest:
-        yield rest, lines_before, rest.count(b"\n") + 1, offset
-
-
-def _check_utf8(block: bytes, path: str, lines_before: int) -> None:
-    if block.isascii():
-        return
-    try:
-        block.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        line = lines_before + block.count(b"\n", 0, exc.start) + 1
-        raise LogFormatError(f"{path}: line {line} is not valid UTF-8 text") from None
+        if not block:
+            continue
+        if not block.isascii():
+            try:
+                block.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                line = first_line + block.count(b"\n", 0, exc.start)
+                raise LogFormatError(f"{path}: line {line} is not valid UTF-8 text") from None
+        n = block.count(b"\n") + eof
+        yield block, first_line, n, offset
+        first_line, offset = first_line + n, offset + len(block)
 
 
 # ----------------------------------------------------------------------------- CSV
@@ -192,27 +187,19 @@ def _csv_header(fh, path: str, delimiter: str) -> list[str]:
 def _read_csv(path: str, wanted: set, delimiter: str) -> LogColumns:
     with open(path, "rb") as fh:
         header = _csv_header(fh, path, delimiter)
-        idx: dict = {}
-        for i, h in enumerate(header):
-            if h in wanted:
-                if h in idx:
-                    raise LogFormatError(f"{path}: column '{h}' appears twice in the header")
-                idx[h] = i
-        ncol = len(header)
+        if dup := [h for i, h in enumerate(header) if h in wanted and h in header[:i]]:
+            raise LogFormatError(f"{path}: column '{dup[0]}' appears twice in the header")
+        idx, ncol = {h: i for i, h in enumerate(header) if h in wanted}, len(header)
         out = _Columns(json_source=False, names=idx)
-        for block, before, n_lines, offset in _blocks(fh, lines_before=1):
-            _check_utf8(block, path, before)
+        for block, first, n_lines, offset in _blocks(fh, path, first_line=2):
             if b'"' in block:  # quoting: the csv module to the end (fields may span lines)
                 fh.seek(offset)
                 text = io.TextIOWrapper(fh, encoding="utf-8", newline="")
-                _csv_slow(path, _csv_records(path, text, before + 1, delimiter), idx, ncol, out)
+                _csv_slow(path, _csv_records(path, text, first, delimiter), idx, ncol, out)
                 break
-            if not _csv_fast(block, before + 1, n_lines, idx, ncol, delimiter, out):
-                lines = block.decode("utf-8").split("\n")
-                records = (
-                    (before + 1 + i, [f.strip(_BLANK) for f in line.split(delimiter)])
-                    for i, line in enumerate(lines)
-                )
+            if not _csv_fast(block, first, n_lines, idx, ncol, delimiter, out):
+                lines = enumerate(block.decode("utf-8").split("\n"), first)
+                records = ((n, [f.strip(_BLANK) for f in t.split(delimiter)]) for n, t in lines)
                 _csv_slow(path, records, idx, ncol, out)
     return out.finish(list(header))
 
@@ -300,10 +287,9 @@ def _read_jsonl(path: str, wanted: set) -> LogColumns:
     with open(path, "rb") as fh:
         if fh.read(len(_BOM)) != _BOM:
             fh.seek(0)
-        for block, before, n_lines, _ in _blocks(fh):
-            _check_utf8(block, path, before)
-            if not _jsonl_fast(block, before + 1, n_lines, wanted, out, state):
-                _jsonl_slow(path, block, before + 1, wanted, out, state)
+        for block, first, n_lines, _ in _blocks(fh, path):
+            if not _jsonl_fast(block, first, n_lines, wanted, out, state):
+                _jsonl_slow(path, block, first, wanted, out, state)
     return out.finish(state["names"])
 
 
