@@ -250,14 +250,12 @@ def _maybe_numeric(values) -> np.ndarray:
     arr = _as_column(values)
     if arr.dtype.kind in "biuf":
         return arr
+    py = None if arr.dtype.kind in "SU" else arr.tolist()  # JSON values (object arrays)
     try:
-        if arr.dtype.kind in "SU":
-            f = arr.astype(np.float64)
-        else:
-            f = np.array([float(v) for v in arr.tolist()], dtype=np.float64)
+        f = arr.astype(np.float64) if py is None else np.array([float(v) for v in py])
     except (TypeError, ValueError):
         return arr  # labels (decoded to str once reduced to episodes)
-    if arr.dtype == object and any(isinstance(v, (str, bool)) or v is None for v in arr.tolist()):
+    if py is not None and any(isinstance(v, (str, bool)) or v is None for v in py):
         return arr
     return f.astype(np.int64) if np.all(np.isfinite(f) & (f == np.round(f))) else f
 
@@ -309,13 +307,12 @@ def steps_to_episodes(
         return layout.grid(_parse_flag(rows[name], name, rows_of), fill=False)
 
     errors = {lvl: flags(cols[LEVEL_COLUMNS[lvl]]) for lvl in levels}
-    context = {}
-    for key in ("subgoal", "horizon", "category"):
-        name = cols[key]
-        if name is not None and name in rows:
-            context[key] = _context(rows[name], name, key, layout, source, notes)
-    inj = cols["injected"]
-    inj = flags(inj) if inj is not None and inj in rows else None
+    context = {  # an optional column mapped to None is not in rows
+        key: _context(rows[cols[key]], cols[key], key, layout, source, notes)
+        for key in ("subgoal", "horizon", "category")
+        if cols[key] in rows
+    }
+    inj = flags(cols["injected"]) if cols["injected"] in rows else None
     return EpisodeTable(layout.episode_ids, layout.lengths, errors, context, inj, source, notes)
 
 
