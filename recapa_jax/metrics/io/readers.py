@@ -225,9 +225,8 @@ def _csv_fast(block: bytes, first_line: int, n_lines: int, idx: dict, ncol: int,
         return False
     if table.num_rows != n_lines:  # a bare carriage return ends a row for pyarrow
         return False
-    fields = {n: table[n] for n in table.column_names}
-    if any(c in block for c in (b" ", b"\t", b"\r")):  # else nothing to strip
-        fields = {n: pc.utf8_trim(col, _BLANK) for n, col in fields.items()}
+    trim = any(c in block for c in (b" ", b"\t", b"\r"))  # else nothing to strip
+    fields = {n: pc.utf8_trim(table[n], _BLANK) if trim else table[n] for n in table.column_names}
     if pc.any(pc.equal(fields[names[0]], "")).as_py():  # a blank line, maybe
         return False
     values = {h: _csv_values(fields[names[i]]) for h, i in idx.items()}
@@ -369,18 +368,14 @@ def read_columns(path, wanted, fmt: str | None = None) -> LogColumns:
       OSError: the file cannot be read.
       LogFormatError: unknown format, malformed lines (the line is named).
     """
-    path = os.fspath(path)
-    if fmt is None:
-        ext = os.path.splitext(path)[1].lower()
-        fmt = FORMATS.get(ext)
-        if fmt is None:
-            raise LogFormatError(
-                f"{path}: cannot tell the format from extension '{ext}'; use .jsonl or .csv "
-                "(or pass format=)"
-            )
-    wanted = set(wanted)
+    path, ext = os.fspath(path), os.path.splitext(path)[1].lower()
+    if (fmt := FORMATS.get(ext) if fmt is None else fmt) is None:
+        raise LogFormatError(
+            f"{path}: cannot tell the format from extension '{ext}'; use .jsonl or .csv "
+            "(or pass format=)"
+        )
     if fmt == "jsonl":
-        return _read_jsonl(path, wanted)
+        return _read_jsonl(path, set(wanted))
     if fmt in ("csv", "tsv"):
-        return _read_csv(path, wanted, "," if fmt == "csv" else "\t")
+        return _read_csv(path, set(wanted), "," if fmt == "csv" else "\t")
     raise LogFormatError(f"unknown log format {fmt!r}; expected 'jsonl', 'csv' or 'tsv'")
