@@ -354,21 +354,20 @@ def _layout(rows: Mapping, cols: dict, step_base, source: str, rows_of, notes) -
     base = int(steps.min()) if step_base is None else int(step_base)
     _check_steps(code, steps, order, base, episode_ids, source, rows_of)
     lengths = np.bincount(code, minlength=episode_ids.shape[0]).astype(np.int64)
-    pos = steps - base
-    pos = pos.astype(np.int32) if lengths.max() < (1 << 31) else pos
+    pos = (steps - base).astype(np.int32 if lengths.max() < (1 << 31) else np.int64)
     return _Layout(episode_ids, lengths, first_row, code, pos)
 
 
 def _check_columns(rows: Mapping, cols: dict, levels, source: str, available) -> None:
     """Every needed column is there, with one value per step."""
-    have = list(available) if available is not None else list(rows.keys())
+    have = list(rows if available is None else available)
     need = {"episode": cols["episode"], "step": cols["step"]}
     for lvl in levels:
         if lvl not in LEVEL_COLUMNS:
             raise ValueError(f"unknown level {lvl!r}; expected some of {list(LEVEL_COLUMNS)}")
         need[LEVEL_COLUMNS[lvl]] = cols[LEVEL_COLUMNS[lvl]]
     for logical, actual in need.items():
-        if actual is None or actual not in rows:
+        if actual not in rows:  # None (an unmapped column) included
             skip = "pass --level to skip a level or " if logical.startswith("error_") else ""
             raise ValueError(
                 f"{source}: column '{actual}' ({logical}) not found; columns are {have}; "
@@ -399,8 +398,7 @@ def _check_steps(code, steps, order, base: int, episode_ids, source: str, rows_o
             f"episode must start at step {base}. If its id changed mid-episode, the steps of one "
             "episode were split across ids; if rows were lost, steps are missing"
         )
-    same = c_s[1:] == c_s[:-1]
-    d = np.diff(s_s)
+    same, d = c_s[1:] == c_s[:-1], np.diff(s_s)
     viol = np.flatnonzero(same & (d <= 0))  # repeats and reversals first, then gaps
     if not viol.size:
         viol = np.flatnonzero(same & (d != 1))
