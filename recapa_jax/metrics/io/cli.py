@@ -25,7 +25,7 @@ from ..reporting.curves import plot_curves
 from ..reporting.groups import group_metrics
 from ..reporting.robustness import matching_robustness
 from .episodes import DEFAULT_COLUMNS, read_log
-from .tables import _context_kwargs, metrics_from_steps
+from .tables import CASES, _context_kwargs, metrics_from_steps
 
 __all__ = ["OPTION_FLAGS", "build_parser", "main"]
 
@@ -197,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     add("--label", action="append", default=[], help=labels)
     _add_option_flags(p)
     cases = "case times: first error (default) or first injected error"
-    add("--cases", choices=("first_error", "injected"), default="first_error", help=cases)
+    add("--cases", choices=CASES, default="first_error", help=cases)
     add("--no-context", action="store_true", help="ignore subgoal/horizon/family columns")
     by = "report per task family, horizon or task length (Table 6)"
     add("--group-by", choices=("family", "category", "horizon", "length"), help=by)
