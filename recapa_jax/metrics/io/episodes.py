@@ -422,11 +422,10 @@ def _context(raw, name: str, key: str, layout: _Layout, source: str, notes) -> n
     raw = _as_column(raw)
     _note_mixed(raw, name, notes)
     vals = _maybe_numeric(raw)
-    firsts = vals[layout.first_row]
     cmp = _codes(vals) if vals.dtype == object else vals  # typed keys of JSON values
     differs = cmp != cmp[layout.first_row][code]
     if not differs.any():
-        return _text(firsts)
+        return _text(vals[layout.first_row])
     if key == "horizon":
         i = int(code[np.flatnonzero(differs)[0]])
         raise ValueError(

@@ -300,9 +300,8 @@ def _jsonl_fast(block: bytes, first_line: int, n_lines: int, wanted: set, out, s
         table = pa_json.read_json(pa.py_buffer(block))
     except pa.ArrowInvalid:
         return False
-    if table.num_rows == n_lines:  # the usual case: no blank line
-        rows = np.arange(table.num_rows)
-    else:
+    rows = np.arange(table.num_rows)
+    if table.num_rows != n_lines:  # blank lines (usually none): the other lines are the rows
         lines = block.split(b"\n")
         rows = np.array([i for i, t in enumerate(lines) if t.strip(_BLANK.encode())], np.int64)
         if rows.size != table.num_rows:
