@@ -158,9 +158,7 @@ _KWARGS = {  # argparse keywords of the flags that need more than the default's 
 
 def _add_option_flags(p: argparse.ArgumentParser) -> None:
     """One flag per :data:`OPTION_FLAGS` field, in the dataclass's order."""
-    for f in dataclasses.fields(MetricsOptions):
-        if f.name not in OPTION_FLAGS:
-            continue
+    for f in (f for f in dataclasses.fields(MetricsOptions) if f.name in OPTION_FLAGS):
         kwargs = _KWARGS.get(f.name, {})
         if isinstance(f.default, bool):
             kwargs = {"action": "store_false" if f.default else "store_true", **kwargs}
