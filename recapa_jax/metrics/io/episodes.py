@@ -166,21 +166,17 @@ def _episode_codes(ep: np.ndarray):
     """
     n = ep.shape[0]
     cmp = _codes(ep) if ep.dtype == object else ep  # typed keys of JSON values
-    change = np.r_[True, cmp[1:] != cmp[:-1]]
-    run_start = np.flatnonzero(change)
+    run_start = np.flatnonzero(np.r_[True, cmp[1:] != cmp[:-1]])
     run_len = np.diff(np.r_[run_start, n])
-    rc = _codes(ep[run_start])
+    rc = _codes(ep[run_start])  # id code of each run: 0 .. n_ids - 1, every one present
     n_ids = int(rc.max()) + 1 if rc.size else 0
     itype = np.int32 if n < (1 << 31) else np.int64
     if n_ids == run_start.size:  # one contiguous run per episode
-        code = np.repeat(np.arange(n_ids, dtype=itype), run_len)
-        return code, run_start, None
-    first_run = np.full(n_ids, run_start.size, dtype=np.int64)
+        return np.repeat(np.arange(n_ids, dtype=itype), run_len), run_start, None
+    first_run = np.full(n_ids, run_start.size, dtype=np.int64)  # of each id
     np.minimum.at(first_run, rc, np.arange(run_start.size))
-    by_first = np.argsort(first_run, kind="stable")
-    rank = np.empty(n_ids, dtype=itype)
-    rank[by_first] = np.arange(n_ids, dtype=itype)
-    code = np.repeat(rank[rc], run_len)
+    by_first = np.argsort(first_run)  # ids in order of first appearance
+    code = np.repeat(np.argsort(by_first).astype(itype)[rc], run_len)  # (the inverse order)
     return code, run_start[first_run[by_first]], np.argsort(code, kind="stable")
 
 
