@@ -36,7 +36,7 @@ import pyarrow.json as pa_json
 __all__ = ["LogColumns", "LogFormatError", "read_columns"]
 
 _CHUNK_BYTES = 4 << 20
-_BATCH_ROWS = 200_000  # rows per typed batch on the line-by-line paths
+_BATCH_ROWS = 200_000  # rows per typed batch of a quoted CSV (read to the end of the file)
 _BOM = b"\xef\xbb\xbf"
 _BLANK = " \t\r"  # stripped around every CSV field
 _CANONICAL_INT = r"^(?:0|-?[1-9][0-9]{0,17})$"
