@@ -398,9 +398,12 @@ def test_override_check_rolls_out_the_correction_and_applies_its_verdict(run_dir
 
 @pytest.mark.slow
 def test_two_processes_write_the_one_process_figures(run_dir, tmp_path):
-    """The main job over two CPU processes on localhost (jax.distributed, gloo): training
-    and the evaluation rollouts use both processes' devices, process 0 alone writes the
-    folder and prints, and the figures equal the one-process run's."""
+    """The main job over two CPU processes on localhost (jax.distributed, gloo), resumed
+    from the one-process run's checkpoint (both processes restore it; sharded training
+    itself: tests/train/test_train_sharding.py): the calibration and evaluation rollouts
+    use both processes' devices, process 0 alone writes the folder and prints, and the
+    figures equal the one-process run's."""
+    import shutil
     import socket
     import subprocess
     import sys
@@ -411,6 +414,9 @@ def test_two_processes_write_the_one_process_figures(run_dir, tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     out = str(tmp_path / "two")
+    os.makedirs(out)
+    shutil.copy(os.path.join(run_dir, "manifest.json"), out)
+    shutil.copytree(os.path.join(run_dir, "checkpoints"), os.path.join(out, "checkpoints"))
     env = {
         **os.environ,
         "JAX_PLATFORMS": "cpu",
@@ -433,7 +439,7 @@ def test_two_processes_write_the_one_process_figures(run_dir, tmp_path):
     outs = [p.communicate(timeout=1800) for p in procs]
     for p, (_, err) in zip(procs, outs, strict=True):
         assert p.returncode == 0, err[-3000:]
-    assert f"results in {out}/" in outs[0][0]
+    assert f"results in {out}/" in outs[0][0] and "from checkpoint step 12" in outs[0][0]
     assert "[1/4]" not in outs[1][0] and "results in" not in outs[1][0]  # process 1: silent
     assert set(EXPECTED) <= set(os.listdir(out)) <= set(os.listdir(run_dir))
     assert len(os.listdir(os.path.join(out, "tb"))) == 1  # process 0's events only
