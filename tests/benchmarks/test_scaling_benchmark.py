@@ -38,11 +38,12 @@ def test_quick_run_on_two_devices(tmp_path):
             "-m",
             "benchmarks.scaling",
             "--quick",
-            # the cheapest programs (compile time dominates): stage 1, plain policy
+            # the cheapest programs (compile time dominates): stage 1 of the train step
+            # alone (the sharded rollout: tests/envs/test_rollout_sharding.py)
+            "--benches",
+            "train",
             "--stage",
             "1",
-            "--variant",
-            "off",
             "--json",
             str(out),
             "--plot",
@@ -59,17 +60,15 @@ def test_quick_run_on_two_devices(tmp_path):
     assert res["device"]["device_count"] == 2
     rows = res["rows"]
     got = {(x["bench"], x["scaling"], x["devices"]) for x in rows}
-    want = {(b, s, k) for b in ("train", "rollout") for s in ("weak", "strong") for k in (1, 2)}
+    want = {("train", s, k) for s in ("weak", "strong") for k in (1, 2)}
     assert got == want
     for x in rows:
         assert x["throughput"] > 0 and x["efficiency"] > 0, x
         if x["devices"] == 1:
             assert x["efficiency"] == pytest.approx(1.0)
-        if x["bench"] == "train":
-            assert x["steps_per_s"] > 0 and x["samples_per_s"] == x["throughput"]
-    for bench in ("train", "rollout"):
-        size = {(x["scaling"], x["devices"]): x["global_size"] for x in rows if x["bench"] == bench}
-        assert size["weak", 2] == 2 * size["weak", 1]
-        assert size["strong", 1] == size["strong", 2]
+        assert x["steps_per_s"] > 0 and x["samples_per_s"] == x["throughput"]
+    size = {(x["scaling"], x["devices"]): x["global_size"] for x in rows}
+    assert size["weak", 2] == 2 * size["weak", 1]
+    assert size["strong", 1] == size["strong", 2]
     assert plot.stat().st_size > 0
     assert "speedup" in r.stdout, r.stdout[-2000:]  # the table was printed
