@@ -34,7 +34,7 @@ import numpy as np
 from flax import struct
 
 # the per-step fields, [E, T, ...]: what padding to a longer T extends
-STEP_FIELDS = "obs actions valid subgoal_index error_action error_subgoal labels".split()
+STEP_FIELDS = tuple("obs actions valid subgoal_index error_action error_subgoal labels".split())
 
 
 @struct.dataclass

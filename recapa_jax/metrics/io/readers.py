@@ -368,7 +368,8 @@ def read_columns(path, wanted, fmt: str | None = None) -> LogColumns:
       LogFormatError: unknown format, malformed lines (the line is named).
     """
     path, ext = os.fspath(path), os.path.splitext(path)[1].lower()
-    if (fmt := FORMATS.get(ext) if fmt is None else fmt) is None:
+    fmt = FORMATS.get(ext) if fmt is None else fmt
+    if fmt is None:
         raise LogFormatError(
             f"{path}: cannot tell the format from extension '{ext}'; use .jsonl or .csv "
             "(or pass format=)"

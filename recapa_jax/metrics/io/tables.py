@@ -31,8 +31,10 @@ def _check_cases(cases: str) -> None:
 
 def _context_kwargs(table: EpisodeTable, use_context) -> dict:
     keys = ("subgoal", "horizon", "category")
-    use = keys if use_context is True else tuple(use_context or ())
-    for k in use if use_context is not True else ():
+    if use_context is True:  # every context column the log has, unchecked
+        return {k: table.context[k] for k in keys if k in table.context}
+    use = tuple(use_context or ())
+    for k in use:
         if k not in keys:
             raise OptionError(f"use_context keys must be some of {keys}; got {k!r}")
         if k not in table.context:
