@@ -14,7 +14,6 @@ from recapa_jax.metrics import (
     markov_epr,
     simulate_markov_errors,
 )
-from recapa_jax.metrics.estimators.simulate import _check_ab
 
 A, B = 0.6, 0.1  # lambda = a - b = 0.5
 
@@ -30,8 +29,8 @@ def test_analytic_formulas():
         Pk = np.linalg.matrix_power(P, int(k))
         assert Pk[1, 1] == pytest.approx(markov_case_rate(A, B, [k])[0])
         assert Pk[0, 1] == pytest.approx(markov_control_rate(A, B, [k])[0])
-    with pytest.raises(ValueError):
-        _check_ab(1.5, 0.1)
+    with pytest.raises(ValueError, match="a = 1.5 is not a probability"):
+        markov_epr(1.5, 0.1, lags)
 
 
 @pytest.mark.parametrize("estimator", ["simple", "matched"])

@@ -15,15 +15,11 @@ import numpy as np
 __all__ = ["markov_case_rate", "markov_control_rate", "markov_epr", "simulate_markov_errors"]
 
 
-def _check_ab(a, b):
+def _chain(a, b, lags) -> tuple[float, float, np.ndarray]:
+    """``(pi, lambda, lambda^k [K])`` of the chain."""
     for name, v in (("a", a), ("b", b)):
         if not 0.0 <= float(v) <= 1.0:
             raise ValueError(f"{name} = {v} is not a probability")
-
-
-def _chain(a, b, lags) -> tuple[float, float, np.ndarray]:
-    """``(pi, lambda, lambda^k [K])`` of the chain."""
-    _check_ab(a, b)
     lam = float(a) - float(b)
     pi = float(b) / (1.0 - lam) if lam < 1 else 1.0
     return pi, lam, lam ** np.asarray(lags, dtype=np.float64)
