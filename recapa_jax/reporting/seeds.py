@@ -94,10 +94,9 @@ def aggregate(
 
 
 def _est(d) -> dict:
-    """A metrics Estimate dict -> a table cell {"mean", "ci", ...}."""
-    if d is None:
-        return {"mean": None, "ci": [None, None]}
-    return {"mean": d.get("value"), "ci": d.get("ci", [None, None]), **d}
+    """A metrics Estimate dict (None: undefined) -> a table cell {"mean", "ci", ...}."""
+    d = d or {}
+    return {"mean": d.get("value"), "ci": [None, None], **d}
 
 
 COLUMNS = (

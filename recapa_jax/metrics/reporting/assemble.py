@@ -202,9 +202,8 @@ class _Derived(NamedTuple):
         ki = self.lag_index
         m = len(ki)
         out = self.estimates(key, n[:m], reasons[:m], names, ki)
-        nan = (math.nan, math.nan)
         return out + [
-            Estimate(math.nan, nan, int(n[j]), reasons[j] or "undefined")
+            Estimate(math.nan, (math.nan, math.nan), int(n[j]), reasons[j] or "undefined")
             for j in range(m, len(self.ks))
         ]
 

@@ -377,13 +377,6 @@ def paired_difference(
 _RUN_KEYS = ("errors", "lengths", "subgoal", "horizon", "category", "latent", "case_times")
 
 
-def _pad(arr: np.ndarray, T: int, fill) -> np.ndarray:
-    if arr.shape[1] == T:
-        return arr
-    width = [(0, 0), (0, T - arr.shape[1])] + [(0, 0)] * (arr.ndim - 2)
-    return np.pad(arr, width, constant_values=fill)
-
-
 def _check_runs(runs: Sequence[Mapping]) -> tuple[list, set]:
     """The levels and context keys that every run gives alike."""
     if not runs:
@@ -438,8 +431,9 @@ def metrics_over_seeds(
     def pooled(arrays, fill=None):
         """The runs' arrays concatenated, per-step ones padded to ``T`` with ``fill(a)``."""
         arrs = [np.asarray(a) for a in arrays]
-        if fill is not None:
-            arrs = [_pad(a, T, fill(a)) if a.ndim >= 2 else a for a in arrs]
+        if fill is not None:  # pad axis 1 of [N_i, T_i, ...]
+            pad = lambda a: [(0, 0), (0, T - a.shape[1])] + [(0, 0)] * (a.ndim - 2)
+            arrs = [np.pad(a, pad(a), constant_values=fill(a)) if a.ndim >= 2 else a for a in arrs]
         return np.concatenate(arrs)
 
     errors = {lvl: pooled((r["errors"][lvl] for r in runs), lambda a: 0) for lvl in levels}
