@@ -43,45 +43,38 @@ def _run_table(summ: dict, mets: dict, paired: dict, ledger: dict) -> list[str]:
     """One regime's table, runs as columns."""
     runs = list(summ)
     lines = ["| | " + " | ".join(runs) + " |", "|---|" + "---|" * len(runs)]
-    lines.append(row("success rate", (fmt(summ[r]["overall"]) for r in runs)))
-    lines.append(
-        row(
-            "SR minus correction_off (paired)",
-            ("-" if r == "correction_off" else fmt(paired.get(r)) for r in runs),
-        )
+    add = lambda label, cells: lines.append(row(label, cells))
+    add("success rate", (fmt(summ[r]["overall"]) for r in runs))
+    add(
+        "SR minus correction_off (paired)",
+        ("-" if r == "correction_off" else fmt(paired.get(r)) for r in runs),
     )
     if "slip" in summ[runs[0]]:  # the slip regime: figures conditional on the slip
         slip = {r: summ[r]["slip"] for r in runs}
-        lines.append(row("episodes slipped", (f"{slip[r]['slipped']}" for r in runs)))
-        lines.append(row("SR after the slip (recovery)", (fmt(slip[r]["recovery"]) for r in runs)))
+        add("episodes slipped", (f"{slip[r]['slipped']}" for r in runs))
+        add("SR after the slip (recovery)", (fmt(slip[r]["recovery"]) for r in runs))
         cells = ("-" if r == "correction_off" else fmt(paired[r]["recovery"]) for r in runs)
-        lines.append(row("recovery minus correction_off (slipped in both)", cells))
+        add("recovery minus correction_off (slipped in both)", cells)
         for k in ("1", "3", "5"):
             cells = (fmt(slip[r]["metrics"]["action"]["epr"].get(k)) for r in runs)
-            lines.append(row(f"EPR_{k} at the slip (action)", cells))
+            add(f"EPR_{k} at the slip (action)", cells)
     for split in ("seen", "held_out"):
-        lines.append(
-            row(f"SR, {split} templates", (fmt(summ[r]["by_template"][split]) for r in runs))
-        )
-    fams = sorted({f for r in runs for f in summ[r]["by_family"]})
-    for f in fams:
-        lines.append(row(f"SR, {f}", (fmt(summ[r]["by_family"].get(f)) for r in runs)))
-    hs = sorted({h for r in runs for h in summ[r]["by_horizon"]}, key=int)
-    for h in hs:
-        lines.append(row(f"SR, horizon {h}", (fmt(summ[r]["by_horizon"].get(h)) for r in runs)))
+        add(f"SR, {split} templates", (fmt(summ[r]["by_template"][split]) for r in runs))
+    for f in sorted({f for r in runs for f in summ[r]["by_family"]}):
+        add(f"SR, {f}", (fmt(summ[r]["by_family"].get(f)) for r in runs))
+    for h in sorted({h for r in runs for h in summ[r]["by_horizon"]}, key=int):
+        add(f"SR, horizon {h}", (fmt(summ[r]["by_horizon"].get(h)) for r in runs))
     for level in ("action", "subgoal"):
         for k in ("1", "3", "5", "10"):
-            cells = (fmt(mets[r][level]["epr"].get(k)) for r in runs)
-            lines.append(row(f"EPR_{k} ({level})", cells))
-        lines.append(row(f"PAC slope ({level})", (fmt(mets[r][level]["pac_slope"]) for r in runs)))
-        cells = (fmt(mets[r][level]["auc_pac"].get("5")) for r in runs)
-        lines.append(row(f"AUC-PAC_5 ({level})", cells))
+            add(f"EPR_{k} ({level})", (fmt(mets[r][level]["epr"].get(k)) for r in runs))
+        add(f"PAC slope ({level})", (fmt(mets[r][level]["pac_slope"]) for r in runs))
+        add(f"AUC-PAC_5 ({level})", (fmt(mets[r][level]["auc_pac"].get("5")) for r in runs))
     cycled = any(ledger.get(r, {}).get("cycle", {}).get("overrides") for r in runs)
     for tier in ("all_tiers", "action", "trajectory") + (("cycle",) if cycled else ()):
-        lines.append(row(f"overrides / fixes / breaks ({tier})", ledger_cells(ledger, runs, tier)))
-    lines.append(row("similarity switches / premature", ledger_cells(ledger, runs, "subgoal")))
+        add(f"overrides / fixes / breaks ({tier})", ledger_cells(ledger, runs, tier))
+    add("similarity switches / premature", ledger_cells(ledger, runs, "subgoal"))
     for tag in summ[runs[0]]["failure_taxonomy"]:
-        lines.append(row(f"failures: {tag}", (str(summ[r]["failure_taxonomy"][tag]) for r in runs)))
+        add(f"failures: {tag}", (str(summ[r]["failure_taxonomy"][tag]) for r in runs))
     return lines
 
 
