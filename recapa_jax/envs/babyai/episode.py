@@ -362,46 +362,41 @@ class EpisodeRunner:
 
     def _relevant(self, obj, done_before) -> bool:
         """Whether a remaining pickup / putnext clause is about ``obj`` (to be carried)."""
-        for k, sg in enumerate(self.plan.subgoals):
-            if done_before[k]:
-                continue
-            if sg.kind == PICKUP_KIND and _in(obj, sg.instr.desc):
-                return True
-            if sg.kind == PUTNEXT and _in(obj, sg.instr.desc_move):
-                return True
-        return False
+        return any(
+            (sg.kind == PICKUP_KIND and _in(obj, sg.instr.desc))
+            or (sg.kind == PUTNEXT and _in(obj, sg.instr.desc_move))
+            for k, sg in enumerate(self.plan.subgoals)
+            if not done_before[k]
+        )
 
     def _subgoal_errors(self, done_before, newly, ev: _Events) -> tuple[bool, bool]:
         """(out of order, undo / abandon) of a non-acceptable step (module docstring)."""
         plan = self.plan
         picked, dropped, box = ev.picked, ev.dropped, ev.box_opened
+        touched = {GOTO: ev.arrived, PICKUP_KIND: picked, OPEN: ev.opened}  # by clause kind
         workable = ~(plan.deps & ~done_before[None, :]).any(-1)
         out_of_order = undo = False
         for k, sg in enumerate(plan.subgoals):
             ins = sg.instr
             if done_before[k]:
-                if sg.kind == OPEN and ev.closed is not None and _in(ev.closed, ins.desc):
+                if sg.kind == OPEN and _in(ev.closed, ins.desc):
                     undo = True
-                if sg.kind == PUTNEXT and picked is not None and _in(picked, ins.desc_move):
+                if sg.kind == PUTNEXT and _in(picked, ins.desc_move):
                     undo = True
                 continue
-            if sg.kind == GOTO:
-                about = ev.arrived is not None and _in(ev.arrived, ins.desc)
-            elif sg.kind == PICKUP_KIND:
-                about = picked is not None and _in(picked, ins.desc)
-            elif sg.kind == OPEN:
-                about = ev.opened is not None and _in(ev.opened, ins.desc)
+            if sg.kind == PUTNEXT:
+                about = _in(picked, ins.desc_move) or _in(dropped, ins.desc_move)
             else:
-                about = any(o is not None and _in(o, ins.desc_move) for o in (picked, dropped))
+                about = _in(touched[sg.kind], ins.desc)
             if about and not workable[k]:
                 out_of_order = True
             abandoned = sg.kind == PUTNEXT and workable[k] and k not in newly
-            if abandoned and dropped is not None and _in(dropped, ins.desc_move):
+            if abandoned and _in(dropped, ins.desc_move):
                 undo = True
             descs = [
                 getattr(ins, n) for n in ("desc", "desc_move", "desc_fixed") if hasattr(ins, n)
             ]
-            if box is not None and any(_in(box, d) for d in descs):
+            if any(_in(box, d) for d in descs):
                 undo = True
         return out_of_order, undo
 
@@ -462,6 +457,7 @@ def _events(env, a: int, b: _Before) -> _Events:
 
 
 def _in(obj, desc) -> bool:
+    """Whether ``obj`` (None: nothing, never in) is one of the objects ``desc`` names."""
     return any(obj is o for o in desc.obj_set)
 
 
