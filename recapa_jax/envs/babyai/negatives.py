@@ -135,19 +135,13 @@ def candidates(actions, valid):
 
 
 def _move(a, i, j):
-    """Move a[i] to position j, shifting the actions in between by one."""
+    """Move a[i] to position j, shifting the actions in between by one (j = i + 1: a swap)."""
     idx = jnp.arange(a.shape[-1])
     later = jnp.where((idx >= i) & (idx < j), idx + 1, idx)  # j > i
     earlier = jnp.where((idx > j) & (idx <= i), idx - 1, idx)  # j < i
     src = jnp.where(j > i, later, earlier)
     src = jnp.where(idx == j, i, src)
     return a[src]
-
-
-def _swap(a, i):
-    idx = jnp.arange(a.shape[-1])
-    src = jnp.where(idx == i, i + 1, jnp.where(idx == i + 1, i, idx))
-    return a[jnp.clip(src, 0, a.shape[-1] - 1)]
 
 
 def _one_window(key, actions, valid, num_neg: int):
@@ -175,7 +169,7 @@ def _one_window(key, actions, valid, num_neg: int):
         illogical = a.at[pl].set(c["logic_to"][pl])
         # sequence error
         ps = _masked_choice(un[1], c["sequence"])
-        swapped = _swap(a, ps)
+        swapped = _move(a, ps, ps + 1)  # the pair (ps, ps + 1) swapped
         kinds = (ACTION_ERROR, TIMING_ERROR, LOGIC_ERROR, SEQUENCE_ERROR)
         out = jnp.select([kind == k for k in kinds], [replaced, moved, illogical, swapped], a)
         return out.astype(jnp.int32), kind.astype(jnp.int32)
