@@ -13,6 +13,7 @@ Two things happen before the worker loop is imported:
    worker needs.
 """
 
+import contextlib
 import ctypes
 import os
 import signal
@@ -23,10 +24,8 @@ import recapa_jax
 
 
 def _die_with_parent(parent_pid: int) -> None:
-    try:
+    with contextlib.suppress(OSError, AttributeError):  # not Linux: the broken pipe ends it
         ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):  # not Linux: the broken pipe still ends the worker
-        pass
     if os.getppid() != parent_pid:
         os._exit(1)
 

@@ -101,12 +101,10 @@ class Worker:
         with contextlib.suppress(OSError, ValueError):  # a worker already gone
             self.conn.send(("close", None))
         self.proc.join(timeout)
-        if self.proc.is_alive():
-            self.proc.terminate()
-            self.proc.join(timeout)
-        if self.proc.is_alive():  # pragma: no cover
-            self.proc.kill()
-            self.proc.join(timeout)
+        for stop in (self.proc.terminate, self.proc.kill):  # still running: SIGTERM, SIGKILL
+            if self.proc.is_alive():
+                stop()
+                self.proc.join(timeout)
         self.conn.close()
         self.proc.close()
 
