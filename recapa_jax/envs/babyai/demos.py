@@ -336,13 +336,8 @@ def generate_demos(
     arrays = load_cached(path, key) if path is not None else None
     if arrays is not None:
         return _from_arrays(arrays, key, from_cache=True, seconds=0.0)
-    runner_kwargs = {
-        "max_steps": None if max_steps is None else int(max_steps),
-        "prompt_len": int(prompt_len),
-        "subgoal_len": int(subgoal_len),
-        "max_subgoals": int(max_subgoals),
-        "ties": False,
-    }
+    sizes = ("max_steps", "prompt_len", "subgoal_len", "max_subgoals")  # as ints in the key
+    runner_kwargs = {**{k: key[k] for k in sizes}, "ties": False}
     t0 = time.perf_counter()
     records = _generate(level_id, seeds_arr, runner_kwargs, num_workers, chunk_size, progress)
     seconds = time.perf_counter() - t0
