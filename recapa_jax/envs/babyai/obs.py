@@ -67,10 +67,9 @@ def encode_obs(obs: dict, env) -> np.ndarray:
         ctype, ccol = EMPTY_ID, 0
     else:
         ctype, ccol = OBJECT_TO_IDX[carrying.type], COLOR_TO_IDX[carrying.color]
-    out = np.empty(image.size + 3, np.float32)
-    out[: image.size] = image.reshape(-1)
-    out[image.size :] = (int(obs["direction"]), ctype, ccol)
-    return out
+    return np.concatenate(
+        [image.reshape(-1), (int(obs["direction"]), ctype, ccol)], dtype=np.float32
+    )
 
 
 def split_obs(obs, view_size: int = VIEW_SIZE):
