@@ -55,10 +55,6 @@ from recapa_jax.envs.babyai.episode import MarkerConfig, check_int
 from recapa_jax.envs.babyai.obs import NUM_ACTIONS
 
 
-def _concat(parts: list[dict]) -> dict:
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-
-
 class BabyAIVecEnv:
     """See the module docstring.
 
@@ -155,8 +151,9 @@ class BabyAIVecEnv:
             return getattr(self._local, command)(arg)
         for w, block in zip(self._workers, self._blocks, strict=True):
             w.send(command, arg[block])
-        parts = [w.recv() for w in self._workers]
-        return _concat([p[0] for p in parts]), _concat([p[1] for p in parts])
+        answers = [w.recv() for w in self._workers]  # per worker: (first dict, second dict)
+        halves = zip(*answers, strict=True)
+        return tuple({k: np.concatenate([d[k] for d in ds]) for k in ds[0]} for ds in halves)
 
     # --------------------------------------------------------------------- API --
     def reset(self, seeds: Sequence[int] | None = None) -> dict:
