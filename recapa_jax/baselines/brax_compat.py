@@ -68,11 +68,7 @@ _installed_by_us = False
 
 def installed() -> bool:
     """Whether ``jax.device_put_replicated`` resolves (ours or JAX's own)."""
-    try:
-        getattr(jax, "device_put_replicated")  # noqa: B009 - jax raises from __getattr__
-    except AttributeError:
-        return False
-    return True
+    return hasattr(jax, "device_put_replicated")  # jax's __getattr__ raises AttributeError
 
 
 def install() -> bool:
@@ -89,10 +85,7 @@ def install() -> bool:
 def uninstall() -> None:
     """Remove the shim if this module installed it (JAX's own function is left alone)."""
     global _installed_by_us
-    if (
-        _installed_by_us
-        and getattr(jax, "__dict__", {}).get("device_put_replicated") is device_put_replicated
-    ):
+    if _installed_by_us and vars(jax).get("device_put_replicated") is device_put_replicated:
         del jax.device_put_replicated
     _installed_by_us = False
 
