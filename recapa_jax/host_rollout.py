@@ -56,19 +56,9 @@ from recapa_jax.rollout import (
 from recapa_jax.tracing import count_traces
 
 # view fields a privileged policy gets (numeric, fixed shapes)
-PRIVILEGED_FIELDS = (
-    "obs",
-    "t",
-    "prompt_tokens",
-    "subgoal_tokens",
-    "num_subgoals",
-    "planner_subgoal",
-    "true_subgoal",
-    "done",
-    "success",
-    "oracle_action",
-    "acceptable",
-    "family",
+PRIVILEGED_FIELDS = tuple(
+    "obs t prompt_tokens subgoal_tokens num_subgoals planner_subgoal true_subgoal "
+    "done success oracle_action acceptable family".split()
 )
 
 
