@@ -200,9 +200,7 @@ class ExperimentConfig:
     @classmethod
     def from_dict(cls, d: dict) -> ExperimentConfig:
         """Inverse of :meth:`to_dict` (tuples restored from JSON lists)."""
-        hints = typing.get_type_hints(cls) | {"env": ENV_CONFIGS[d.get("suite", "household")]}
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: _from_json(hints[k], v) for k, v in d.items() if k in names})
+        return _from_json(cls, d, env=ENV_CONFIGS[d.get("suite", "household")])
 
 
 # ---- presets ------------------------------------------------------------------------------
@@ -386,10 +384,10 @@ def _parse(text: str, typ, what: str):
     raise ConfigError(f"{what}: fields of type {typ} cannot be overridden from text")
 
 
-def _from_json(typ, value):
-    """A JSON value -> ``typ`` (dataclasses by field, tuples from lists)."""
+def _from_json(typ, value, **field_types):
+    """A JSON value -> ``typ`` (dataclasses by field, ``field_types`` first; tuples from lists)."""
     if dataclasses.is_dataclass(typ):
-        hints = typing.get_type_hints(typ)
+        hints = typing.get_type_hints(typ) | field_types
         names = {f.name for f in dataclasses.fields(typ) if f.init}
         return typ(**{k: _from_json(hints[k], v) for k, v in value.items() if k in names})
     origin = typing.get_origin(typ)
