@@ -245,11 +245,8 @@ class FolderState:
 
 
 def _ignored(name: str) -> bool:
-    return (
-        name.startswith(REPLACED_PREFIX)
-        or name.startswith(_PROBE_PREFIX)
-        or (name.startswith(".") and name.endswith(".tmp"))
-    )
+    prefixes = (REPLACED_PREFIX, _PROBE_PREFIX)
+    return name.startswith(prefixes) or (name.startswith(".") and name.endswith(".tmp"))
 
 
 def _fail(out: str, cause: str, err: BaseException | None = None):
