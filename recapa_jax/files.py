@@ -109,8 +109,7 @@ def flatten_logs(logs) -> dict:
     for f in dataclasses.fields(logs):
         v = getattr(logs, f.name)
         if isinstance(v, dict):
-            for k, x in v.items():
-                d[f"extras.{k}"] = np.asarray(x)
+            d.update({f"extras.{k}": np.asarray(x) for k, x in v.items()})
         else:
             d[f.name] = np.asarray(v)
     return d

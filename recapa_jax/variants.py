@@ -269,8 +269,7 @@ def _flat(cfg) -> dict:
     out = {}
     for section, value in cfg.to_dict().items():
         if isinstance(value, dict):
-            for k, v in value.items():
-                out[f"{section}.{k}"] = v
+            out.update({f"{section}.{k}": v for k, v in value.items()})
         elif section not in _LABELS:
             out[section] = value
     return out
