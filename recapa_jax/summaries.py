@@ -95,9 +95,7 @@ def override_ledger(logs) -> dict:
             "breaks": int((over & ok[:, a] & ~ok[:, b]).sum()),
             "neutral": int((over & ~ok[:, a] & ~ok[:, b]).sum()),
         }
-        for k in list(d):
-            d[f"{k}_rate"] = d[k] / max(steps, 1)
-        out[name] = d
+        out[name] = d | {f"{k}_rate": v / max(steps, 1) for k, v in d.items()}
     if "switch_by_similarity" in ex:
         by_sim = np.asarray(ex["switch_by_similarity"])[valid]
         believed = np.asarray(ex["believed_subgoal"])[valid]
