@@ -717,8 +717,7 @@ def write_main_job(out: str, result: MainJobResult) -> None:
     plots.plot_pac_vs_length(result.payload["pac_by_task_length"], path("pac_vs_length.png"))
     plots.plot_success_by_regime(summaries, path("success_by_regime.png"))
     on = result.logs[clean]["correction_on"]
-    ea = np.asarray(on.error_action)
-    ep = int(np.argmax(ea.sum(-1) > 0)) if ea.any() else 0
+    ep = int(np.argmax(np.asarray(on.error_action).any(-1)))  # the first with an error, or 0
     plots.plot_correction_trace(on, ep, path("correction_trace.png"))
     files.write_text(path("results.md"), result.markdown)
 
