@@ -185,10 +185,6 @@ def describe_os_error(err: OSError) -> str:
 
 
 # ---- the wrapper ----------------------------------------------------------------------
-def debug_requested(argv: Sequence[str] = ()) -> bool:
-    return DEBUG_FLAG in argv or os.environ.get(DEBUG_ENV, "") not in ("", "0")
-
-
 def classify(exc: BaseException) -> tuple[int, str | None]:
     """(exit code, error line without ``error: ``) for ``exc``; line None = a bug, whose
     traceback is shown."""
@@ -280,7 +276,7 @@ def run_cli(main: Callable[[list[str]], int | None], argv: Sequence[str] | None 
     caller's to write before printing: on a broken stdout pipe the run stops quietly.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
-    debug = debug_requested(argv)
+    debug = DEBUG_FLAG in argv or os.environ.get(DEBUG_ENV, "") not in ("", "0")
     argv = [a for a in argv if a != DEBUG_FLAG]
     try:
         with warning_lines():
