@@ -54,17 +54,13 @@ def resolve(cfg):
     return cfg.replace(model=dataclasses.replace(cfg.model, **model_sizes(cfg.env)))
 
 
-def train_env(cfg) -> envs.HouseholdEnv:
-    return envs.HouseholdEnv(cfg.env)
-
-
 def eval_env_config(cfg):
     return dataclasses.replace(cfg.env, templates=cfg.eval.templates)
 
 
 def _oracle_episodes(cfg, count: int, seed: int, progress: bool):
     """``count`` oracle episodes of the training tasks (reset keys of ``seed``), cached."""
-    env, cache = train_env(cfg), demos_lib.cache_dir()
+    env, cache = envs.HouseholdEnv(cfg.env), demos_lib.cache_dir()
     return demos_lib.generate_demos(
         env, count, seed=seed, chunk=cfg.data.chunk, progress=progress, cache_dir=cache
     )
