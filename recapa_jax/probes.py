@@ -251,9 +251,8 @@ def step_breakdown(scores: dict, edges=(0, 1, 2, 3, 5, 10, 20, 40, 80)) -> dict:
     """The policy's recall of the expert action by the step's index in its episode, in
     buckets ``[edges[i], edges[i+1])`` (the last one open): {"lo-hi": {steps, recall}}."""
     t, hit = np.asarray(scores["step"]), np.asarray(scores["cands"])[:, 0] == scores["expert"]
-    bounds = [*edges, np.inf]
     out = {}
-    for lo, hi in itertools.pairwise(bounds):
+    for lo, hi in itertools.pairwise([*edges, np.inf]):
         sel = (t >= lo) & (t < hi)
         if sel.any():
             out[f"{lo}-{hi - 1:g}"] = {"steps": int(sel.sum()), "recall": float(hit[sel].mean())}
@@ -306,9 +305,7 @@ def family_breakdown(params, model, episodes, logs=None, episode_family=None, na
     names = tasks.FAMILIES if names is None else names
     fam = episode_family(np.asarray(episodes.family))
     out = {}
-    for f in np.unique(fam):
-        if f < 0:
-            continue
+    for f in np.unique(fam[fam >= 0]):  # -1: no family
         sel = np.flatnonzero(fam == f)
         sub = jax.tree.map(lambda x, s=sel: jnp.asarray(np.asarray(x)[s]), episodes)
         acc = offline_accuracies(params, model, sub)
@@ -321,12 +318,9 @@ def family_breakdown(params, model, episodes, logs=None, episode_family=None, na
         ea = np.asarray(logs.error_action) & np.asarray(logs.valid)
         first = np.where(ea.any(1), ea.argmax(1), -1)
         sg = np.asarray(logs.subgoal)
-        for f in np.unique(lf):
-            if f < 0:
-                continue
+        for f in np.unique(lf[lf >= 0]):
             sel = lf == f
-            name = names[int(f)]
-            d = out.setdefault(name, {})
+            d = out.setdefault(names[int(f)], {})
             d["eval_tasks"] = int(sel.sum())
             d["success_rate"] = float(np.asarray(logs.success)[sel].mean())
             err = sel & (first >= 0)
