@@ -160,11 +160,9 @@ def ledger(choice, cands, expert, ref=0, acceptable=None) -> dict:
     its overrides, fixes and breaks relative to the choice it overrides (``ref`` [M],
     default the top-1). A candidate is right when it is the expert's action [M], or, with
     ``acceptable`` [M, K] (the oracle's verdict on each candidate), when it is accepted."""
-    cands, expert = np.asarray(cands), np.asarray(expert)
-    choice = np.asarray(choice)
+    cands, expert, choice = np.asarray(cands), np.asarray(expert), np.asarray(choice)
     rows = np.arange(cands.shape[0])
     right = cands == expert[:, None] if acceptable is None else np.asarray(acceptable, bool)
-    top_ok = right[:, 0]
     ref_ok = right[rows, ref]
     ok = right[rows[None], choice]  # [G, M]
     over = choice != ref
@@ -172,7 +170,7 @@ def ledger(choice, cands, expert, ref=0, acceptable=None) -> dict:
         "overrides": over.sum(-1),
         "fixes": (over & ~ref_ok & ok).sum(-1),
         "breaks": (over & ref_ok & ~ok).sum(-1),
-        "correct_top1": int(top_ok.sum()),
+        "correct_top1": int(right[:, 0].sum()),
         "steps": int(len(cands)),
     }
 
