@@ -48,8 +48,7 @@ def hold(out: str, echo: Callable[[str], None] = print, primary: bool = True) ->
                 f"{out} is in use by {_holder(fd) or 'another process'} (lock {path}): "
                 "wait for that run to end, or use --out <another folder>"
             ) from None
-        left = _holder(fd)
-        if left:
+        if left := _holder(fd):
             echo(f"taking over the lock of {out} left by {left}, which has ended")
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()} {socket.gethostname()}\n".encode(), 0)
