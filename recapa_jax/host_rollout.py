@@ -175,12 +175,9 @@ def make_host_runner(
     if not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
     hp = compile_policy(policy, max_traces)
-    privileged = hp.policy.privileged
+    see = privileged_view if hp.policy.privileged else agent_view
     default_pert = perturbation.validate()
     default_key = jax.random.PRNGKey(0) if key is None else key
-
-    def see(view):
-        return privileged_view(view) if privileged else agent_view(view)
 
     def run(tasks, params=None, perturbation=None, key=None):
         pert = default_pert if perturbation is None else perturbation.validate()
