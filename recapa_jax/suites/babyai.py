@@ -178,9 +178,10 @@ def evaluator(cfg, model, correction, mesh=None):
     del mesh
     structure = correction.structure()
     default = perturbation_of(cfg, "clean")
-    runners = {}
+    runners, last = {}, {}  # {N: its runner}; the last one run
 
-    def runner_for(n: int):
+    def run(params, tasks, perturbation=None):
+        n = int(np.shape(tasks)[0])
         if n not in runners:
             runners[n] = host_rollout.make_host_runner(
                 venv_factory(cfg.env, cfg.seed),
@@ -191,13 +192,7 @@ def evaluator(cfg, model, correction, mesh=None):
                 progress=cfg.train.progress,
                 desc=f"{cfg.env.level} eval",
             )
-        return runners[n]
-
-    last = {}
-
-    def run(params, tasks, perturbation=None):
-        r = runner_for(int(np.shape(tasks)[0]))
-        last["runner"] = r
+        r = last["runner"] = runners[n]
         return r(tasks, policy_params(params, correction), perturbation)
 
     # traces of the compiled policies this evaluator has used (one per task count)
