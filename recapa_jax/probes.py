@@ -166,16 +166,14 @@ def _prompt_probe(params, m, episodes, correction, seed, max_prompts):
     mu_pool = jnp.einsum("nl,nld->nd", mw, mu)
     mu_pool = mu_pool / (jnp.linalg.norm(mu_pool, axis=-1, keepdims=True) + 1e-9)
     cos_mu_nu = float(jnp.mean(jnp.sum(mu_pool * pooled, -1)))
-    perm = np.random.default_rng(seed).permutation(n)
+    perm, tokens = np.random.default_rng(seed).permutation(n), np.asarray(prompts)
     # another episode whose prompt differs
-    other = np.where(
-        (np.asarray(prompts)[perm] != np.asarray(prompts)).any(-1), perm, np.roll(perm, 1)
-    )
+    other = np.where((tokens[perm] != tokens).any(-1), perm, np.roll(perm, 1))
     eps, iters = correction.sinkhorn_epsilon, correction.sinkhorn_iters
     div = jax.jit(partial(sinkhorn_divergence, epsilon=eps, num_iters=iters))
     own = -div(mu, nu, mu_w, nu_w)
     mis = -div(mu, nu[other], mu_w, nu_w[other])
-    differs = (np.asarray(prompts)[other] != np.asarray(prompts)).any(-1)
+    differs = (tokens[other] != tokens).any(-1)
     return {
         "nu_cosine_within_prompt": cos_within,
         "nu_cosine_across_prompts": cos_across,
