@@ -166,16 +166,14 @@ def _prompt_probe(params, m, episodes, correction, seed, max_prompts):
     mu_pool = jnp.einsum("nl,nld->nd", mw, mu)
     mu_pool = mu_pool / (jnp.linalg.norm(mu_pool, axis=-1, keepdims=True) + 1e-9)
     cos_mu_nu = float(jnp.mean(jnp.sum(mu_pool * pooled, -1)))
-    perm = np.random.default_rng(seed).permutation(n)
+    perm, tokens = np.random.default_rng(seed).permutation(n), np.asarray(prompts)
     # another episode whose prompt differs
-    other = np.where(
-        (np.asarray(prompts)[perm] != np.asarray(prompts)).any(-1), perm, np.roll(perm, 1)
-    )
+    other = np.where((tokens[perm] != tokens).any(-1), perm, np.roll(perm, 1))
     eps, iters = correction.sinkhorn_epsilon, correction.sinkhorn_iters
     div = jax.jit(partial(sinkhorn_divergence, epsilon=eps, num_iters=iters))
     own = -div(mu, nu, mu_w, nu_w)
     mis = -div(mu, nu[other], mu_w, nu_w[other])
-    differs = (np.asarray(prompts)[other] != np.asarray(prompts)).any(-1)
+    differs = (tokens[other] != tokens).any(-1)
     return {
         "nu_cosine_within_prompt": cos_within,
         "nu_cosine_across_prompts": cos_across,
@@ -251,9 +249,8 @@ def step_breakdown(scores: dict, edges=(0, 1, 2, 3, 5, 10, 20, 40, 80)) -> dict:
     """The policy's recall of the expert action by the step's index in its episode, in
     buckets ``[edges[i], edges[i+1])`` (the last one open): {"lo-hi": {steps, recall}}."""
     t, hit = np.asarray(scores["step"]), np.asarray(scores["cands"])[:, 0] == scores["expert"]
-    bounds = [*edges, np.inf]
     out = {}
-    for lo, hi in itertools.pairwise(bounds):
+    for lo, hi in itertools.pairwise([*edges, np.inf]):
         sel = (t >= lo) & (t < hi)
         if sel.any():
             out[f"{lo}-{hi - 1:g}"] = {"steps": int(sel.sum()), "recall": float(hit[sel].mean())}
@@ -306,9 +303,7 @@ def family_breakdown(params, model, episodes, logs=None, episode_family=None, na
     names = tasks.FAMILIES if names is None else names
     fam = episode_family(np.asarray(episodes.family))
     out = {}
-    for f in np.unique(fam):
-        if f < 0:
-            continue
+    for f in np.unique(fam[fam >= 0]):  # -1: no family
         sel = np.flatnonzero(fam == f)
         sub = jax.tree.map(lambda x, s=sel: jnp.asarray(np.asarray(x)[s]), episodes)
         acc = offline_accuracies(params, model, sub)
@@ -321,12 +316,9 @@ def family_breakdown(params, model, episodes, logs=None, episode_family=None, na
         ea = np.asarray(logs.error_action) & np.asarray(logs.valid)
         first = np.where(ea.any(1), ea.argmax(1), -1)
         sg = np.asarray(logs.subgoal)
-        for f in np.unique(lf):
-            if f < 0:
-                continue
+        for f in np.unique(lf[lf >= 0]):
             sel = lf == f
-            name = names[int(f)]
-            d = out.setdefault(name, {})
+            d = out.setdefault(names[int(f)], {})
             d["eval_tasks"] = int(sel.sum())
             d["success_rate"] = float(np.asarray(logs.success)[sel].mean())
             err = sel & (first >= 0)
