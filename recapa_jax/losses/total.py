@@ -206,26 +206,13 @@ def _rank_trajectory(loss_cfg: LossConfig, out: dict, batch: Batch):
     """-S_eps(mu(candidate), nu) ranked, the expert first; with ``rank_prompts`` also the
     expert trajectory against other anchors' prompts (its own must win)."""
     tok = l2_normalize(out["rank_traj_tokens"])  # [B, C, Tc, d]
-    nu_all = l2_normalize(out["prompt_tokens"])
-    nu, nu_w = nu_all[:, None], out["prompt_mask"][:, None]  # [B, 1, Lp, d], [B, 1, Lp]
-    div = _sinkhorn(
-        loss_cfg,
-        tok,
-        jnp.broadcast_to(nu, (*tok.shape[:2], *nu.shape[2:])),
-        out["rank_traj_mask"],
-        jnp.broadcast_to(nu_w.astype(jnp.float32), (*tok.shape[:2], nu_w.shape[-1])),
-    )  # [B, C]
+    mu_w, nu, nu_w = out["rank_traj_mask"], l2_normalize(out["prompt_tokens"]), out["prompt_mask"]
+    div = _sinkhorn(loss_cfg, tok, nu[:, None], mu_w, nu_w[:, None])  # [B, C] (broadcast)
     scores, valid = -div, out["rank_valid_trajectory"]
     if loss_cfg.rank_prompts > 0:
         b = tok.shape[0]
-        shifts = jnp.arange(1, loss_cfg.rank_prompts + 1)
-        others = (jnp.arange(b)[:, None] + shifts[None, :]) % b  # [B, M]
-        shape = (b, others.shape[1])
-        mu0 = jnp.broadcast_to(tok[:, :1], (*shape, *tok.shape[2:]))
-        m0 = jnp.broadcast_to(
-            out["rank_traj_mask"][:, :1].astype(jnp.float32), (*shape, tok.shape[2])
-        )
-        div_o = _sinkhorn(loss_cfg, mu0, nu_all[others], m0, out["prompt_mask"][others])  # [B, M]
+        others = (jnp.arange(b)[:, None] + jnp.arange(1, loss_cfg.rank_prompts + 1)) % b  # [B, M]
+        div_o = _sinkhorn(loss_cfg, tok[:, :1], nu[others], mu_w[:, :1], nu_w[others])  # [B, M]
         differs = jnp.any(batch.prompt_tokens[others] != batch.prompt_tokens[:, None], -1)
         scores = jnp.concatenate([scores, -div_o], axis=1)
         valid = jnp.concatenate([valid, differs], axis=1)
