@@ -48,7 +48,6 @@ def make_train_step(
     stage: int,
     mesh=None,
     *,
-    donate: bool = True,
     max_traces: int = 1,
     chex_max_traces: int | None = None,
 ):
@@ -70,7 +69,7 @@ def make_train_step(
     if mesh is not None:
         rep = replicated(mesh)
         shardings = dict(in_shardings=(rep, data_sharded(mesh)), out_shardings=(rep, rep))
-    jitted = jax.jit(fn, donate_argnums=(0,) if donate else (), **shardings)
+    jitted = jax.jit(fn, donate_argnums=(0,), **shardings)
     jitted.trace_count = counted.trace_count
     return jitted
 
