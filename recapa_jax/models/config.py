@@ -255,24 +255,18 @@ class ModelConfig:
 
     def module_names(self) -> tuple[str, ...]:
         """Top-level modules this configuration creates."""
-        names = ["text_encoder", "action_encoder", "action_head"]
-        if self.step_features == "shared":
-            names.append("step_features")
-        if self.memory != "none":
-            names.append("memory")
-        if self.goal_readout:
-            names.append("goal_readout")
-        if self.forward_head:
-            names.append("forward_head")
-        if self.prompt_tokens == "frozen" and "trajectory" in self.hpcc_levels:
-            names.append("prompt_token_encoder")
-        for src, _ in self.prediction_pairs:
-            names.append(f"{src}_predictor")
-        for lv in self.score_levels:
-            names.append(f"score_{lv}")
-        for lv in ("subgoal", "trajectory"):
-            if lv in self.hpcc_levels:
-                names.append(f"{lv}_encoder")
+        optional = {
+            "step_features": self.step_features == "shared",
+            "memory": self.memory != "none",
+            "goal_readout": self.goal_readout,
+            "forward_head": self.forward_head,
+            "prompt_token_encoder": self.prompt_tokens == "frozen"
+            and "trajectory" in self.hpcc_levels,
+        }
+        names = {"action_head", *(n for n, on in optional.items() if on)}
+        names.update(f"{lv}_encoder" for lv in ("text", *self.encoder_levels))
+        names.update(f"{src}_predictor" for src, _ in self.prediction_pairs)
+        names.update(f"score_{lv}" for lv in self.score_levels)
         return tuple(n for n in MODULE_NAMES if n in names)
 
     def replace(self, **changes) -> ModelConfig:
