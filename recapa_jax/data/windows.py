@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from recapa_jax.episodes import Episodes
-from recapa_jax.models.config import ModelConfig
+from recapa_jax.models.config import LEVELS, ModelConfig
 from recapa_jax.models.types import Batch, Views, Window
 
 NegativeFn = Callable[[jax.Array, jnp.ndarray, jnp.ndarray, int], tuple[jnp.ndarray, jnp.ndarray]]
@@ -147,17 +147,13 @@ def splice_negatives(
 
 def views_at(episodes: Episodes, ep, t, config: ModelConfig) -> tuple[Views, dict]:
     """The level windows of anchors (ep, t) and their absolute steps {level: [B, L]}."""
-    ua = config.unknown_action
-    act, s_a = gather_window(episodes, ep, t, config.action_window_len, 1, ua)
-    steps = {"action": s_a}
-    sub = traj = None
-    if config.use_subgoal_level:
-        sub, steps["subgoal"] = gather_window(
-            episodes, ep, t, config.subgoal_window_len, config.subgoal_stride, ua
-        )
-    if config.use_trajectory_level:
-        traj, steps["trajectory"] = gather_window(episodes, ep, t, config.trajectory_window, 1, ua)
-    return Views(action=act, subgoal=sub, trajectory=traj), steps
+    ua, strides = config.unknown_action, {"subgoal": config.subgoal_stride}
+    out = {
+        lv: gather_window(episodes, ep, t, length, strides.get(lv, 1), ua)
+        for lv, length in config.window_lens.items()
+    }
+    views = Views(**{lv: out[lv][0] if lv in out else None for lv in LEVELS})
+    return views, {lv: steps for lv, (_, steps) in out.items()}
 
 
 # ---- sampling --------------------------------------------------------------------------

@@ -232,6 +232,12 @@ class ModelConfig:
         return self.subgoal_window // self.subgoal_stride
 
     @property
+    def window_lens(self) -> dict[str, int]:
+        """Steps (tokens) in the window of each encoder level."""
+        lens = (self.action_window_len, self.subgoal_window_len, self.trajectory_window)
+        return {lv: n for lv, n in zip(LEVELS, lens, strict=True) if lv in self.encoder_levels}
+
+    @property
     def hpcc_levels(self) -> tuple[str, ...]:
         """Enabled levels of the hierarchy, bottom-up."""
         on = (self.use_action_level, self.use_subgoal_level, self.use_trajectory_level)

@@ -168,13 +168,8 @@ class Recapa(nn.Module):
         """Trailing steps of a ``level`` window that a hard negative may change: the
         negatives corrupt the action-level window and are spliced in at its steps."""
         cfg = self.config
-        length = {
-            "action": cfg.action_window_len,
-            "subgoal": cfg.subgoal_window_len,
-            "trajectory": cfg.trajectory_window,
-        }[level]
         stride = cfg.subgoal_stride if level == "subgoal" else 1
-        return min(length, -(-cfg.action_window_len // stride))
+        return min(cfg.window_lens[level], -(-cfg.action_window_len // stride))
 
     def logits(self, policy_feature, task=None):
         """policy_feature [..., d], task [..., 2d] | None -> action logits [..., A]."""

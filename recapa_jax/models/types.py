@@ -94,11 +94,7 @@ def zero_batch(
             valid=jnp.ones((b, length), bool),
         )
 
-    lens = {"action": config.action_window_len}
-    if config.use_subgoal_level:
-        lens["subgoal"] = config.subgoal_window_len
-    if config.use_trajectory_level:
-        lens["trajectory"] = config.trajectory_window
+    lens = config.window_lens
     views = Views(
         *(win(lens[lv]) if lv in lens else None for lv in ("action", "subgoal", "trajectory"))
     )
