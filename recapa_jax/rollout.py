@@ -365,20 +365,17 @@ def make_runner(
     default_pert = perturbation.validate().as_arrays()
     one_episode = _episode_fn(env, pol, num_steps, view_fn)
     batched = count_traces(jax.vmap(one_episode, in_axes=(None, None, 0)), max_traces, "rollout")
-    if mesh is None:
-        jitted = jax.jit(batched)
+    jitted = jax.jit(batched) if mesh is None else _sharded(batched, mesh)
 
-        def run(keys, params=None, perturbation=None):
-            pert = default_pert if perturbation is None else perturbation.validate().as_arrays()
-            return jitted(params, pert, keys)
+    def run(keys, params=None, perturbation=None):
+        pert = default_pert if perturbation is None else perturbation.validate().as_arrays()
+        return jitted(params, pert, keys)
 
-    else:
-        run = _sharded(batched, mesh, default_pert)
     run.trace_count = batched.trace_count
     return run
 
 
-def _sharded(batched: Callable, mesh: Mesh, default_pert: Perturbation) -> Callable:
+def _sharded(batched: Callable, mesh: Mesh) -> Callable:
     """``batched(params, perturbation, keys)`` jitted with the keys and every output leaf
     split along axis 0 and the parameters and perturbation replicated."""
     if len(mesh.axis_names) != 1:
@@ -392,17 +389,15 @@ def _sharded(batched: Callable, mesh: Mesh, default_pert: Perturbation) -> Calla
     )
     n_dev = mesh.devices.size
 
-    def run(keys, params=None, perturbation=None):
+    def run(params, pert, keys):
         n = keys.shape[0]
         if n % n_dev:
             raise ValueError(
                 f"{n} environments cannot be split evenly over the {n_dev} devices of the "
                 f"'{mesh.axis_names[0]}' mesh axis (N must be a multiple of {n_dev})"
             )
-        pert = default_pert if perturbation is None else perturbation.validate().as_arrays()
         # committed arrays elsewhere (another device, other sharding) are moved, not refused
-        params = jax.device_put(params, replicated)
-        pert = jax.device_put(pert, replicated)
+        params, pert = jax.device_put((params, pert), replicated)
         return jitted(params, pert, jax.device_put(keys, sharding))
 
     return run
