@@ -238,16 +238,6 @@ def _one_window(key, actions, valid, num_neg: int):
     return jax.vmap(one)(keys, jnp.arange(num_neg))
 
 
-def _check_shapes(actions, valid, num_neg):
-    _check_num_neg(num_neg)
-    if actions.ndim < 1:
-        raise ValueError(f"actions must have shape [..., W], got {actions.shape}")
-    if actions.shape != valid.shape:
-        raise ValueError(
-            f"actions {actions.shape} and valid {valid.shape} must have the same shape"
-        )
-
-
 def _per_sequence(one, key, num_neg, lead, arrays, empty):
     """``one(key, *rows)`` vmapped over the ``lead`` dims of ``arrays`` (one key each from
     ``split(key)``) -> its outputs [*lead, N, ...]; ``empty``: (shape, dtype) per output
@@ -275,7 +265,13 @@ def make_hard_negatives(key, actions, valid, num_neg: int):
     """
     actions = jnp.asarray(actions)
     valid = jnp.asarray(valid, bool)
-    _check_shapes(actions, valid, num_neg)
+    _check_num_neg(num_neg)
+    if actions.ndim < 1:
+        raise ValueError(f"actions must have shape [..., W], got {actions.shape}")
+    if actions.shape != valid.shape:
+        raise ValueError(
+            f"actions {actions.shape} and valid {valid.shape} must have the same shape"
+        )
     lead, w = actions.shape[:-1], actions.shape[-1]
     one = lambda k, x, m: _one_window(k, x, m, num_neg)
     empty = (((w,), jnp.int32), ((), jnp.int32))
