@@ -141,9 +141,7 @@ class TrainConfig:
 
     @property
     def stage2_total(self) -> int:
-        if self.stage2_phases:
-            return sum(n for n, _ in self.stage2_phases)
-        return self.stage2_steps
+        return sum(n for n, _ in self.stage2_phases) if self.stage2_phases else self.stage2_steps
 
     @property
     def total_steps(self) -> int:
