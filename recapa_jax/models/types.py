@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from flax import struct
 
-from recapa_jax.models.config import ModelConfig
+from recapa_jax.models.config import LEVELS, ModelConfig
 
 
 @struct.dataclass
@@ -95,9 +95,7 @@ def zero_batch(
         )
 
     lens = config.window_lens
-    views = Views(
-        *(win(lens[lv]) if lv in lens else None for lv in ("action", "subgoal", "trajectory"))
-    )
+    views = Views(*(win(lens[lv]) if lv in lens else None for lv in LEVELS))
     return Batch(
         action=views.action,
         subgoal=views.subgoal,
