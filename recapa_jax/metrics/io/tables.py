@@ -7,7 +7,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from ..arrays import injected_case_times_from_arrays, metrics_from_arrays
-from ..options import MetricsOptions, OptionError
+from ..options import CONTEXT_KEYS, MetricsOptions, OptionError
 from ..reporting.estimates import MetricsResult
 from .episodes import EpisodeTable, read_log, steps_to_episodes
 
@@ -30,16 +30,15 @@ def _check_cases(cases: str) -> None:
 
 
 def _context_kwargs(table: EpisodeTable, use_context) -> dict:
-    keys = ("subgoal", "horizon", "category")
     if use_context is True:  # every context column the log has, unchecked
-        return {k: table.context[k] for k in keys if k in table.context}
+        use_context = [k for k in CONTEXT_KEYS if k in table.context]
     use = tuple(use_context or ())
     for k in use:
-        if k not in keys:
-            raise OptionError(f"use_context keys must be some of {keys}; got {k!r}")
+        if k not in CONTEXT_KEYS:
+            raise OptionError(f"use_context keys must be some of {CONTEXT_KEYS}; got {k!r}")
         if k not in table.context:
             raise OptionError(f"use_context includes {k!r} but the log has no such column")
-    return {k: table.context[k] for k in use if k in table.context}
+    return {k: table.context[k] for k in use}
 
 
 def metrics_from_steps(
@@ -89,23 +88,18 @@ def metrics_from_steps(
         label=label or table.source,
         **ctx,
     )
-    for lvl in levels:
-        _annotate(res[lvl], table, sorted(ctx), inj.get(lvl))
+    for lvl in levels:  # the source, the context used and the injected cases
+        r = res[lvl]
+        r.settings.update(context_columns=sorted(ctx), source=table.source)
+        if lvl in inj:
+            r.settings["cases"] = "injected"
+            if n_excluded := inj[lvl][1]:
+                r.notes.append(
+                    f"cases='injected': {n_excluded} episodes with an injection are not cases "
+                    "(an earlier natural error, or no error flag at this level on the injection)"
+                )
+        r.notes.extend(table.notes)
     return res
-
-
-def _annotate(r, table: EpisodeTable, context_columns: list, injected) -> None:
-    """Record the source, the context used and the injected cases (``(t0, n_excluded)``
-    or None) in a level's settings and notes."""
-    r.settings.update(context_columns=context_columns, source=table.source)
-    if injected is not None:
-        r.settings["cases"] = "injected"
-        if injected[1]:
-            r.notes.append(
-                f"cases='injected': {injected[1]} episodes with an injection are not cases "
-                "(an earlier natural error, or no error flag at this level on the injection)"
-            )
-    r.notes.extend(table.notes)
 
 
 def metrics_from_log(
