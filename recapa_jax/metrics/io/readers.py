@@ -1,13 +1,9 @@
 """JSONL and CSV step logs straight into NumPy columns, through pyarrow's readers.
 
-A log is read in blocks of whole lines (about 4 MB). Each block goes to
-``pyarrow.json`` / ``pyarrow.csv``; when pyarrow cannot read it as a plain block
-(a malformed line, a blank or ragged CSV line, a JSON column with mixed types, a
-missing value), the block is read again line by line (:func:`json.loads`; CSV lines
-split at the delimiter), which also produces the error message naming the line. A
-CSV block with a quote is read by the :mod:`csv` module from there to the end of the
-file (quoted fields may span lines). Memory stays proportional to the wanted
-columns (a few bytes per value), not to the text.
+A log is read in blocks of whole lines (about 4 MB) by ``pyarrow.json`` / ``pyarrow.csv``;
+a block pyarrow cannot read as a plain block is read again line by line, which also names
+the line of an error; from a CSV block with a quote on, the :mod:`csv` module reads to the
+end of the file. Memory stays proportional to the wanted columns, not to the text.
 
 Columns come back as ``int64`` (every value an integer written canonically: no sign
 other than ``-``, no leading zeros; stored in the smallest integer type that holds
@@ -94,9 +90,8 @@ class _Columns:
             return np.concatenate([p.astype(np.float64) for p in parts])
         if not self.json and kinds <= {"i", "u", "S"}:  # CSV: integers back to their text
             return np.concatenate([p if p.dtype.kind == "S" else _int_text(p) for p in parts])
-        out = np.empty(sum(p.size for p in parts), dtype=object)
-        out[:] = [v.decode() if p.dtype.kind == "S" else v for p in parts for v in p.tolist()]
-        return out
+        values = (v.decode() if p.dtype.kind == "S" else v for p in parts for v in p.tolist())
+        return np.fromiter(values, dtype=object)
 
 
 def _downcast(arr: np.ndarray) -> np.ndarray:
@@ -112,7 +107,7 @@ def _downcast(arr: np.ndarray) -> np.ndarray:
 
 
 def _int_text(arr: np.ndarray) -> np.ndarray:
-    w = max(1, max(len(str(int(arr.min(initial=0)))), len(str(int(arr.max(initial=0))))))
+    w = max(len(str(int(arr.min(initial=0)))), len(str(int(arr.max(initial=0)))))
     return arr.astype(f"S{w}")
 
 
@@ -135,9 +130,7 @@ def _typed_python(values: list) -> np.ndarray:
             pass
     elif types <= {int, float}:
         return np.array(values, dtype=np.float64)
-    out = np.empty(len(values), dtype=object)
-    out[:] = values
-    return out
+    return np.fromiter(values, dtype=object)
 
 
 def _arrow_values(col: pa.ChunkedArray) -> np.ndarray:
@@ -173,20 +166,16 @@ def _blocks(fh, path: str, first_line: int = 1):
 # ----------------------------------------------------------------------------- CSV
 
 
-def _csv_header(fh, path: str, delimiter: str) -> list[str]:
-    raw = fh.readline().removeprefix(_BOM)
-    if not raw.strip():
-        raise LogFormatError(f"{path}: the log is empty (no header, no rows)")
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError:
-        raise LogFormatError(f"{path}: line 1 (the header) is not valid UTF-8 text") from None
-    return [h.strip() for h in next(csv.reader([text], delimiter=delimiter))]
-
-
 def _read_csv(path: str, wanted: set, delimiter: str) -> LogColumns:
     with open(path, "rb") as fh:
-        header = _csv_header(fh, path, delimiter)
+        raw = fh.readline().removeprefix(_BOM)
+        if not raw.strip():
+            raise LogFormatError(f"{path}: the log is empty (no header, no rows)")
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise LogFormatError(f"{path}: line 1 (the header) is not valid UTF-8 text") from None
+        header = [h.strip() for h in next(csv.reader([text], delimiter=delimiter))]
         if dup := [h for i, h in enumerate(header) if h in wanted and h in header[:i]]:
             raise LogFormatError(f"{path}: column '{dup[0]}' appears twice in the header")
         idx, ncol = {h: i for i, h in enumerate(header) if h in wanted}, len(header)
@@ -201,7 +190,7 @@ def _read_csv(path: str, wanted: set, delimiter: str) -> LogColumns:
                 lines = enumerate(block.decode("utf-8").split("\n"), first)
                 records = ((n, [f.strip(_BLANK) for f in t.split(delimiter)]) for n, t in lines)
                 _csv_slow(path, records, idx, ncol, out)
-    return out.finish(list(header))
+    return out.finish(header)
 
 
 def _csv_fast(block: bytes, first_line: int, n_lines: int, idx: dict, ncol: int, delimiter, out):
@@ -273,8 +262,8 @@ def _csv_slow(path: str, records, idx: dict, ncol: int, out) -> None:
     out.add_lists(batch, lines, _csv_text)
 
 
-def _csv_text(values) -> np.ndarray:
-    return _csv_values(pa.chunked_array([pa.array(values, pa.string())]))
+def _csv_text(values: list[str]) -> np.ndarray:
+    return _csv_values(pa.chunked_array([values], pa.string()))
 
 
 # ----------------------------------------------------------------------------- JSONL
