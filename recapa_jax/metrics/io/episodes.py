@@ -90,7 +90,6 @@ class EpisodeTable:
     def subset(self, idx) -> EpisodeTable:
         """Episodes ``idx`` (indices or a boolean ``[E]`` mask), same padding."""
         idx = np.asarray(idx)
-        idx = np.flatnonzero(idx) if idx.dtype == bool else idx
         return dataclasses.replace(
             self,
             episode_ids=self.episode_ids[idx],
@@ -124,8 +123,7 @@ def _as_column(values) -> np.ndarray:
     if isinstance(values, (list, tuple)) and (
         arr.ndim != 1 or (arr.dtype.kind in "US" and not all(isinstance(v, str) for v in values))
     ):
-        arr = np.empty(len(values), dtype=object)
-        arr[:] = list(values)
+        arr = np.fromiter(values, dtype=object)
     return arr
 
 
@@ -136,11 +134,10 @@ def _text(arr: np.ndarray) -> np.ndarray:
 
 def _typed_key(v):
     """Hashable key that keeps a JSON value's type: ``1`` and ``"1"`` differ, ``1 == 1.0``."""
-    for kind, types in (("bool", bool), ("number", (int, float)), ("string", str)):
+    kinds = (("bool", bool), ("number", (int, float)), ("string", str), ("null", type(None)))
+    for kind, types in kinds:
         if isinstance(v, types):
             return (kind, v)
-    if v is None:
-        return ("null", None)
     try:
         hash(v)
     except TypeError:
@@ -414,16 +411,15 @@ def _check_steps(code, steps, order, base: int, episode_ids, source: str, rows_o
 def _context(raw, name: str, key: str, layout: _Layout, source: str, notes) -> np.ndarray:
     """A context column: ``[E]`` when constant within every episode, else ``[E, T]``
     (-1 / empty / None on padding); the horizon must be constant."""
-    code = layout.code
     raw = _as_column(raw)
     _note_mixed(raw, name, notes)
     vals = _maybe_numeric(raw)
     cmp = _codes(vals) if vals.dtype == object else vals  # typed keys of JSON values
-    differs = cmp != cmp[layout.first_row][code]
+    differs = cmp != cmp[layout.first_row][layout.code]
     if not differs.any():
         return _text(vals[layout.first_row])
     if key == "horizon":
-        i = int(code[np.flatnonzero(differs)[0]])
+        i = int(layout.code[np.flatnonzero(differs)[0]])
         raise ValueError(
             f"{source}: column '{name}' (horizon) changes within episode "
             f"{_py(layout.episode_ids[i])!r}; the horizon is a property of the episode"
@@ -439,14 +435,9 @@ def read_log(
     format: str | None = None,
     step_base: int | None = None,
 ) -> EpisodeTable:
-    """Read a JSONL or CSV step log (see :mod:`recapa_jax.metrics.io.readers`) into an
-    :class:`EpisodeTable`; the arguments are :func:`steps_to_episodes`' and
-    :func:`~recapa_jax.metrics.io.readers.read_columns`' (``format``).
-
-    Raises:
-      OSError: the file cannot be read.
-      ValueError: empty log, malformed rows (:class:`~recapa_jax.metrics.io.readers.
-        LogFormatError` for the file's syntax), and what :func:`steps_to_episodes` rejects.
+    """:func:`~recapa_jax.metrics.io.readers.read_columns` (``format``) then
+    :func:`steps_to_episodes` (the other arguments): an OSError when the file cannot be
+    read, a ValueError (:class:`~.readers.LogFormatError` for its syntax) for what they reject.
     """
     path = os.fspath(path)
     wanted = {v for v in _resolve_columns(columns).values() if v is not None}
