@@ -1,11 +1,9 @@
 """``python -m recapa_jax.metrics LOG [options]``: EPR / PAC tables, JSON and plots.
 
-Runs under :func:`recapa_jax.errors.run_cli` (one-line errors; exit status 2 for bad
-usage, 1 for a log or output path that cannot be used, 141 for a closed stdout).
-Output files are written (atomically) before anything is printed, so ``... --json
-out.json | head`` keeps ``out.json``. The estimation flags are
-:class:`~recapa_jax.metrics.MetricsOptions` fields (:data:`OPTION_FLAGS`): their
-defaults and validation are the dataclass's.
+Runs under :func:`recapa_jax.errors.run_cli` (one-line errors; the exit statuses are in
+``--help``). Output files are written (atomically) before anything is printed, so ``...
+--json out.json | head`` keeps ``out.json``. The estimation flags are
+:class:`~recapa_jax.metrics.MetricsOptions` fields (:data:`OPTION_FLAGS`).
 """
 
 from __future__ import annotations
@@ -271,11 +269,8 @@ def _robustness(table, levels, args, opts) -> dict:
 
 
 def _compute(args, opts, out: list) -> tuple:
-    """Read the logs and compute, appending the printed tables to ``out``.
-
-    Returns:
-      ``(JSON payload, results for the plot, levels, warning messages)``.
-    """
+    """Read the logs and compute, appending the printed tables to ``out``; returns ``(JSON
+    payload, results for the plot, levels, warning messages)``."""
     levels = ("action", "subgoal") if args.level == "both" else (args.level,)
     read = {"columns": dict(args.column), "format": args.format, "step_base": args.step_base}
     paths = [args.log, *args.compare]
@@ -315,12 +310,8 @@ def _compute(args, opts, out: list) -> tuple:
 
 
 def run(args) -> int:
-    """Run the CLI on parsed arguments (exceptions propagate to run_cli).
-
-    A log that cannot be used (``ValueError`` other than :class:`OptionError`), too
-    little memory or a missing plotting library is a :class:`~recapa_jax.errors.RunError`
-    (exit status 1); bad options stay usage errors (2).
-    """
+    """Run the CLI on parsed arguments (exceptions propagate to run_cli): a log that cannot
+    be used, too little memory or a missing plotting library is a RunError (exit status 1)."""
     try:
         opts = MetricsOptions(**{name: getattr(args, name) for name in OPTION_FLAGS})
         for path in filter(None, (args.json, args.plot)):
