@@ -59,12 +59,13 @@ class LogColumns:
 
 
 class _Columns:
-    """Typed batches of the wanted columns and their line numbers, merged at the end."""
+    """Typed batches of the wanted columns and their line numbers, merged at the end, with
+    the source's column ``names`` and (JSON) the wanted columns ``present`` in its rows."""
 
-    def __init__(self, json_source: bool, names=()):
-        self.parts: dict[str, list[np.ndarray]] = {name: [] for name in names}
+    def __init__(self, json_source: bool, names: list, wanted=()):
+        self.parts: dict[str, list[np.ndarray]] = {name: [] for name in wanted}
         self.lines: list[np.ndarray] = []
-        self.json = json_source
+        self.json, self.names, self.present = json_source, names, None
 
     def add(self, values: dict, lines) -> None:
         for name, arr in values.items():
@@ -76,9 +77,9 @@ class _Columns:
         if lines:
             self.add({name: typed(v) for name, v in values.items()}, lines)
 
-    def finish(self, names: list) -> LogColumns:
+    def finish(self) -> LogColumns:
         lines = np.concatenate(self.lines) if self.lines else np.zeros(0, np.int64)
-        return LogColumns({k: self._merge(p) for k, p in self.parts.items()}, lines, names)
+        return LogColumns({k: self._merge(p) for k, p in self.parts.items()}, lines, self.names)
 
     def _merge(self, parts: list[np.ndarray]) -> np.ndarray:
         if not parts:
@@ -179,7 +180,7 @@ def _read_csv(path: str, wanted: set, delimiter: str) -> LogColumns:
         if dup := [h for i, h in enumerate(header) if h in wanted and h in header[:i]]:
             raise LogFormatError(f"{path}: column '{dup[0]}' appears twice in the header")
         idx, ncol = {h: i for i, h in enumerate(header) if h in wanted}, len(header)
-        out = _Columns(json_source=False, names=idx)
+        out = _Columns(json_source=False, names=header, wanted=idx)
         for block, first, n_lines, offset in _blocks(fh, path, first_line=2):
             if b'"' in block:  # quoting: the csv module to the end (fields may span lines)
                 fh.seek(offset)
@@ -190,7 +191,7 @@ def _read_csv(path: str, wanted: set, delimiter: str) -> LogColumns:
                 lines = enumerate(block.decode("utf-8").split("\n"), first)
                 records = ((n, [f.strip(_BLANK) for f in t.split(delimiter)]) for n, t in lines)
                 _csv_slow(path, records, idx, ncol, out)
-    return out.finish(header)
+    return out.finish()
 
 
 def _csv_fast(block: bytes, first_line: int, n_lines: int, idx: dict, ncol: int, delimiter, out):
@@ -270,18 +271,17 @@ def _csv_text(values: list[str]) -> np.ndarray:
 
 
 def _read_jsonl(path: str, wanted: set) -> LogColumns:
-    out = _Columns(json_source=True)
-    state = {"names": [], "present": None}
+    out = _Columns(json_source=True, names=[])
     with open(path, "rb") as fh:
         if fh.read(len(_BOM)) != _BOM:
             fh.seek(0)
         for block, first, n_lines, _ in _blocks(fh, path):
-            if not _jsonl_fast(block, first, n_lines, wanted, out, state):
-                _jsonl_slow(path, block, first, wanted, out, state)
-    return out.finish(state["names"])
+            if not _jsonl_fast(block, first, n_lines, wanted, out):
+                _jsonl_slow(path, block, first, wanted, out)
+    return out.finish()
 
 
-def _jsonl_fast(block: bytes, first_line: int, n_lines: int, wanted: set, out, state) -> bool:
+def _jsonl_fast(block: bytes, first_line: int, n_lines: int, wanted: set, out) -> bool:
     """Read a block with pyarrow; False (nothing added) = use the json module: a line
     that is not one object, a malformed line, a missing, extra or null value, a column
     of mixed or nested values."""
@@ -296,26 +296,26 @@ def _jsonl_fast(block: bytes, first_line: int, n_lines: int, wanted: set, out, s
         if rows.size != table.num_rows:
             return False
     present = [k for k in table.column_names if k in wanted]
-    if state["present"] is not None and set(present) != set(state["present"]):
+    if out.present is not None and set(present) != set(out.present):
         return False
     if any(table[k].null_count or table[k].type not in _SCALARS for k in present):
         return False
     if rows.size:
-        if not state["names"]:
+        if not out.names:
             try:
                 first = int(rows[0])
-                state["names"] = list(json.loads(block.split(b"\n", first + 1)[first]))
+                out.names = list(json.loads(block.split(b"\n", first + 1)[first]))
             except json.JSONDecodeError:
                 return False
-        state["present"] = present
+        out.present = present
     out.add({k: _arrow_values(table[k]) for k in present}, first_line + rows)
     return True
 
 
-def _jsonl_slow(path, block, first_line, wanted, out, state) -> None:
+def _jsonl_slow(path, block, first_line, wanted, out) -> None:
     batch: dict = {}
     lines: list[int] = []
-    present = state["present"]
+    present = out.present
     for lineno, raw in enumerate(block.split(b"\n"), first_line):
         if not (text := raw.strip()):
             continue
@@ -326,8 +326,8 @@ def _jsonl_slow(path, block, first_line, wanted, out, state) -> None:
         if not isinstance(obj, dict):
             raise LogFormatError(f"{path}: line {lineno} is not a JSON object (one step per line)")
         if present is None:
-            present = state["present"] = [k for k in obj if k in wanted]
-            state["names"] = state["names"] or list(obj)
+            present = out.present = [k for k in obj if k in wanted]
+            out.names = out.names or list(obj)
         for key in obj:
             if key in wanted and key not in present:
                 raise LogFormatError(
