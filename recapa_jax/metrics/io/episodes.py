@@ -117,9 +117,7 @@ def _resolve_columns(columns: Mapping | None) -> dict:
 
 def _as_column(values) -> np.ndarray:
     """A 1-D array of one column; a list mixing strings and other values stays typed."""
-    if isinstance(values, np.ndarray):
-        return values
-    arr = np.asarray(values)
+    arr = np.asanyarray(values)  # an array as it is
     if isinstance(values, (list, tuple)) and (
         arr.ndim != 1 or (arr.dtype.kind in "US" and not all(isinstance(v, str) for v in values))
     ):

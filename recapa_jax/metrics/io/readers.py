@@ -85,10 +85,8 @@ class _Columns:
         if not parts:
             return np.zeros(0, dtype=np.int64)
         kinds = {p.dtype.kind for p in parts}
-        if kinds <= {"i", "u"} or kinds == {"b"} or kinds == {"S"}:
+        if kinds <= {"i", "u", "f"} or kinds == {"b"} or kinds == {"S"}:  # NumPy promotes
             return np.concatenate(parts)
-        if kinds <= {"i", "u", "f"}:
-            return np.concatenate([p.astype(np.float64) for p in parts])
         if not self.json and kinds <= {"i", "u", "S"}:  # CSV: integers back to their text
             return np.concatenate([p if p.dtype.kind == "S" else _int_text(p) for p in parts])
         values = (v.decode() if p.dtype.kind == "S" else v for p in parts for v in p.tolist())
