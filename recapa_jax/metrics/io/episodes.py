@@ -13,11 +13,10 @@ that changed mid-episode.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -90,7 +89,7 @@ class EpisodeTable:
     def subset(self, idx) -> EpisodeTable:
         """Episodes ``idx`` (indices or a boolean ``[E]`` mask), same padding."""
         idx = np.asarray(idx)
-        return dataclasses.replace(
+        return replace(
             self,
             episode_ids=self.episode_ids[idx],
             lengths=self.lengths[idx],
