@@ -138,6 +138,10 @@ def test_bom_jsonl_and_utf8_text(tmp_path):
     )
     with pytest.raises(LogFormatError, match="line 3 is not valid UTF-8"):
         read_log(tmp_path / "bad.csv")
+    # lines ended by a bare carriage return: the csv module's error, as one line
+    (tmp_path / "cr.csv").write_bytes(b"episode,step,error_action,error_subgoal\r0,0,0,0\r")
+    with pytest.raises(LogFormatError, match="line 1 \\(the header\\): new-line character"):
+        read_log(tmp_path / "cr.csv")
 
 
 def test_json_ids_keep_their_type(tmp_path):

@@ -174,7 +174,10 @@ def _read_csv(path: str, wanted: set, delimiter: str) -> LogColumns:
             text = raw.decode("utf-8")
         except UnicodeDecodeError:
             raise LogFormatError(f"{path}: line 1 (the header) is not valid UTF-8 text") from None
-        header = [h.strip() for h in next(csv.reader([text], delimiter=delimiter))]
+        try:
+            header = [h.strip() for h in next(csv.reader([text], delimiter=delimiter))]
+        except csv.Error as exc:  # e.g. lines ended by a bare carriage return
+            raise LogFormatError(f"{path}: line 1 (the header): {exc}") from None
         if dup := [h for i, h in enumerate(header) if h in wanted and h in header[:i]]:
             raise LogFormatError(f"{path}: column '{dup[0]}' appears twice in the header")
         idx, ncol = {h: i for i, h in enumerate(header) if h in wanted}, len(header)
