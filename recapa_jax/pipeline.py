@@ -419,7 +419,8 @@ def _branched_data(cfg, suite, model, params, path: str | None):
             for key in z.files:
                 part, name = key.split(".", 1)
                 data[part][name] = z[key]
-        data["labels"]["top1_matches_rollout"] = float(data["labels"]["top1_matches_rollout"])
+        for k in [k for k in data["labels"] if k.endswith("_matches_rollout")]:
+            data["labels"][k] = float(data["labels"][k])
         return data["scores"], data["labels"]
     scores, labels = suite.counterfactual_data(
         cfg, model, params, cfg.correction, progress=cfg.train.progress
@@ -451,7 +452,7 @@ def fit_forward(cfg, model, params, echo=lambda s: None, workdir=None) -> tuple:
     )
     report.update(
         tasks=cfg.train.forward_tasks,
-        top1_matches_rollout=labels["top1_matches_rollout"],
+        **{k: v for k, v in labels.items() if k.endswith("_matches_rollout")},  # wiring
         seconds=round(time.time() - t0, 1),
     )
     echo(

@@ -22,12 +22,15 @@ import jax
 import numpy as np
 
 from recapa_jax import host_rollout, rollout
+from recapa_jax.calibration import step_scores
 from recapa_jax.data import demos as demos_lib
 from recapa_jax.envs import babyai
+from recapa_jax.envs.babyai.counterfactuals import counterfactual_labels
 from recapa_jax.envs.babyai.planner import KIND_NAMES
 from recapa_jax.inference import make_policy
 from recapa_jax.inference.policy import policy_params
 from recapa_jax.metrics.estimators.bootstrap import rate_ci
+from recapa_jax.models import recapa as rm
 from recapa_jax.suites.regimes import perturbation_of  # the same for every suite
 from recapa_jax.summaries import success_summary
 
@@ -223,6 +226,72 @@ def on_policy_episodes(cfg, model, params, correction, num: int, round_: int = 0
     eps = demos_lib.logs_to_episodes(logs)
     labels = np.where(valid, logs.oracle_action, 0).astype(np.int32)
     return eps.replace(valid=valid, lengths=valid.sum(1).astype(np.int32), labels=labels)
+
+
+FORWARD_ROUND = 1_000  # the forward data's on-policy round: seeds no DAgger round reaches
+FORWARD_STATES_PER_EPISODE = 16  # branched states drawn per episode (a looping episode
+# runs to its level limit: thousands of near-identical states)
+
+
+def counterfactual_data(cfg, model, params, correction, progress: bool = True):
+    """The forward head's data, as the household suite's: the plain policy on
+    ``train.forward_tasks`` fresh training tasks (on-policy round :data:`FORWARD_ROUND`;
+    the second half with errors injected at ``train.forward_inject_prob``), each cut at
+    ``train.on_policy_max_steps`` (0: its level limit); of each episode's valid steps,
+    :data:`FORWARD_STATES_PER_EPISODE` drawn at random are branched in the workers
+    (:mod:`recapa_jax.envs.babyai.counterfactuals`). -> (step scores, labels)."""
+    n, cap = cfg.train.forward_tasks, cfg.train.on_policy_max_steps
+    tasks = on_policy_tasks(cfg, n, FORWARD_ROUND)
+    off = dataclasses.replace(correction.off(), action_score="subgoal")
+    run_cfg = cfg.replace(env=dataclasses.replace(cfg.env, max_steps=cap)) if cap else cfg
+    run, e = evaluator(run_cfg, model, off), run_cfg.env
+    runner_kwargs = _env_kwargs(e, "done_ends_episode", "ties")
+    del runner_kwargs["num_workers"]
+    horizon = rm.as_model(model).config.forward_horizon
+    rng = np.random.default_rng([cfg.seed, FORWARD_ROUND])
+    perts = [
+        rollout.Perturbation(),
+        rollout.Perturbation(inject_prob=cfg.train.forward_inject_prob),
+    ]
+    half = (n + 1) // 2
+    scores, labels = [], []
+    for part, (t, pert) in enumerate(zip((tasks[:half], tasks[half:]), perts, strict=True)):
+        if not len(t):
+            continue
+        logs = run(params, t, pert)
+        s = step_scores(params, model, demos_lib.logs_to_episodes(logs), off, with_state=True)
+        keep = np.zeros(len(s["episode"]), bool)
+        for ep in np.unique(s["episode"]):
+            rows = np.flatnonzero(s["episode"] == ep)
+            keep[rng.choice(rows, min(len(rows), FORWARD_STATES_PER_EPISODE), replace=False)] = True
+        s = {k: v[keep] for k, v in s.items()}  # still in (episode, step) order
+        ep, st = s["episode"], s["step"]
+        by_ep = [np.flatnonzero(ep == i) for i in range(len(t))]
+        lab = counterfactual_labels(
+            e.level,
+            runner_kwargs,
+            t,
+            np.asarray(logs.executed),
+            [st[r] for r in by_ep],
+            [s["cands"][r] for r in by_ep],
+            horizon,
+            e.num_workers,
+            progress=progress,
+        )
+        # wiring checks: the offline top-1 is the rollout's choice (up to float ties),
+        # and the replay reached the rollout's states (the bot suggests the same there)
+        lab["top1_matches_rollout"] = np.asarray(logs.action)[ep, st] == s["cands"][:, 0]
+        lab["replay_matches_rollout"] = np.asarray(logs.oracle_action)[ep, st] == lab.pop(
+            "bot_action"
+        )
+        s["episode"] = ep + part * half
+        scores.append(s)
+        labels.append(lab)
+    scores = {k: np.concatenate([x[k] for x in scores]) for k in scores[0]}
+    labels = {k: np.concatenate([x[k] for x in labels]) for k in labels[0]}
+    for k in ("top1_matches_rollout", "replay_matches_rollout"):
+        labels[k] = float(labels[k].mean())
+    return scores, labels
 
 
 def summarize_success(logs, seed: int = 0) -> dict:

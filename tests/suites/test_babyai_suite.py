@@ -340,3 +340,24 @@ def test_on_policy_episodes_are_the_policys_own_labelled_by_the_bot(cfg, suite, 
     assert ((eps.labels[valid] >= 0) & (eps.labels[valid] < babyai.NUM_ACTIONS)).all()
     # an untrained policy strays from the bot: the labels are not its own actions
     assert (eps.labels[valid] != np.asarray(eps.actions)[valid]).any()
+
+
+def test_counterfactual_data_rows_are_the_rollouts_states(cfg, suite, monkeypatch):
+    """The forward head's BabyAI data: every branched row replays to the state the
+    rollout was in (the bot suggests the same there), its top-1 is the rollout's action,
+    and each episode gives FORWARD_STATES_PER_EPISODE rows (3 here), in (episode, step)
+    order."""
+    monkeypatch.setattr(suite, "FORWARD_STATES_PER_EPISODE", 3)
+    fcfg = cfg.replace(
+        model=cfg.model.replace(forward_head=True), train=cfg.train.replace(forward_tasks=4)
+    )
+    model = Recapa(fcfg.model)
+    params = jax.jit(lambda: init_params(jax.random.PRNGKey(1), model))()
+    scores, labels = suite.counterfactual_data(fcfg, model, params, fcfg.correction, False)
+    m, k = scores["cands"].shape
+    assert labels["progress"].shape == (m, k, fcfg.model.forward_horizon)
+    assert labels["acceptable"].shape == (m, k) and labels["acceptable"].any()
+    assert labels["replay_matches_rollout"] == 1.0 and labels["top1_matches_rollout"] == 1.0
+    _, per_episode = np.unique(scores["episode"], return_counts=True)
+    assert per_episode.tolist() == [3, 3, 3, 3]  # of CAP = 10 steps each
+    assert (np.diff(scores["episode"] * 100 + scores["step"]) > 0).all()  # row-major order

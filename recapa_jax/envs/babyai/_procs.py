@@ -25,6 +25,7 @@ import runpy
 import sys
 import threading
 import types
+from multiprocessing.connection import wait
 
 START_METHOD = "spawn"
 _BOOTSTRAP = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_bootstrap.py")
@@ -120,3 +121,36 @@ def start_workers(n: int, name: str = "babyai-worker") -> list[Worker]:
             w.close()
         raise
     return workers
+
+
+def run_pool(command: str, payloads: list, num_workers: int, done=None, sizes=None) -> list:
+    """Each payload sent as ``(command, payload)`` to a free worker (at most
+    ``num_workers``, started here and closed after), handed out as workers free up.
+    -> the results in payload order. ``done(sizes[i])`` is called as payload i returns
+    (a progress bar's ``update``; ``sizes`` default 1 each)."""
+    results: list = [None] * len(payloads)
+    if not payloads:
+        return results
+    workers = start_workers(min(num_workers, len(payloads)), name=f"babyai-{command}")
+    todo, busy = list(range(len(payloads))), {}  # busy: a worker's pipe -> (worker, item)
+
+    def give(w):
+        i = todo.pop(0)
+        w.send(command, payloads[i])
+        busy[w.conn] = (w, i)
+
+    try:
+        for w in workers:  # one item each: there are no more workers than items
+            give(w)
+        while busy:
+            for conn in wait(list(busy)):
+                w, i = busy.pop(conn)
+                results[i] = w.recv()
+                if done is not None:
+                    done(1 if sizes is None else sizes[i])
+                if todo:
+                    give(w)
+    finally:
+        for w in workers:
+            w.close()
+    return results

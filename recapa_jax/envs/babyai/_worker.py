@@ -4,6 +4,8 @@ Commands (``(name, payload)`` -> result):
 
 - ``"demos"``: payload ``dict(level_id, seeds, runner=kwargs)`` -> list of demonstration
   records (:func:`recapa_jax.envs.babyai.demos.run_demo`).
+- ``"branch"``: payload ``dict(level_id, runner=kwargs, horizon, episodes)`` -> per
+  episode :func:`recapa_jax.envs.babyai.counterfactuals.branch_episode`'s arrays.
 - ``"vec_init"``: payload ``dict(level_id, count, runner=kwargs)``: a :class:`Block`.
 - ``"reset"``: payload seeds [n] -> (static view fields, dynamic view fields).
 - ``"step"``: payload actions [n] -> (dynamic view fields, step labels).
@@ -20,6 +22,7 @@ import types
 import numpy as np
 
 from recapa_jax.envs.babyai import oracle
+from recapa_jax.envs.babyai.counterfactuals import branch_episode
 from recapa_jax.envs.babyai.demos import run_demo
 from recapa_jax.envs.babyai.episode import EpisodeRunner
 
@@ -71,13 +74,22 @@ class Block:
         return {k: v.copy() for k, v in dyn.items()}, info
 
 
+def _runner(state: types.SimpleNamespace, payload) -> EpisodeRunner:
+    """The worker's episode runner for ``payload``'s level and arguments (kept between
+    commands: building one loads the level)."""
+    key = (payload["level_id"], tuple(sorted(payload["runner"].items())))
+    if state.runner_key != key:
+        state.runner = EpisodeRunner(payload["level_id"], **payload["runner"])
+        state.runner_key = key
+    return state.runner
+
+
 def _handle(state: types.SimpleNamespace, command: str, payload):
     if command == "demos":
-        key = (payload["level_id"], tuple(sorted(payload["runner"].items())))
-        if state.demo_key != key:
-            state.demo_runner = EpisodeRunner(payload["level_id"], **payload["runner"])
-            state.demo_key = key
-        return [run_demo(state.demo_runner, s) for s in payload["seeds"]]
+        return [run_demo(_runner(state, payload), s) for s in payload["seeds"]]
+    if command == "branch":
+        r, h = _runner(state, payload), payload["horizon"]
+        return [branch_episode(r, *ep, h) for ep in payload["episodes"]]
     if command == "vec_init":
         state.block = Block(payload["level_id"], payload["count"], payload["runner"])
         return len(state.block.runners)
@@ -92,7 +104,7 @@ def _handle(state: types.SimpleNamespace, command: str, payload):
 
 def serve(conn) -> None:
     oracle.DEADLINE_ENABLED = True  # this process is ours: SIGALRM may bound a re-plan
-    state = types.SimpleNamespace(block=None, demo_runner=None, demo_key=None)
+    state = types.SimpleNamespace(block=None, runner=None, runner_key=None)
     while True:
         try:
             command, payload = conn.recv()

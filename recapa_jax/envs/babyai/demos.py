@@ -44,7 +44,6 @@ import math
 import os
 import time
 from collections.abc import Sequence
-from multiprocessing.connection import wait
 
 import gymnasium
 import minigrid
@@ -234,7 +233,6 @@ def save_cached(path: str, arrays: dict, key: dict) -> None:
 
 def _generate(level_id, seeds, runner_kwargs, num_workers, chunk_size, progress) -> list[dict]:
     chunks = [seeds[i : i + chunk_size] for i in range(0, len(seeds), chunk_size)]
-    results: list[list[dict]] = [[] for _ in chunks]
     with tqdm(total=len(seeds), desc=f"{level_id} demos", unit="ep", disable=not progress) as bar:
         if num_workers == 0:
             runner = EpisodeRunner(level_id, **runner_kwargs)
@@ -243,29 +241,13 @@ def _generate(level_id, seeds, runner_kwargs, num_workers, chunk_size, progress)
                 records.append(run_demo(runner, int(s)))
                 bar.update(1)
             return records
-        workers = _procs.start_workers(min(num_workers, len(chunks)), name="babyai-demos")
-        todo = list(range(len(chunks)))
-        busy: dict = {}  # a worker's pipe -> (the worker, the chunk it runs)
-
-        def give(w):
-            i = todo.pop(0)
-            seeds_i = [int(s) for s in chunks[i]]
-            w.send("demos", {"level_id": level_id, "seeds": seeds_i, "runner": runner_kwargs})
-            busy[w.conn] = (w, i)
-
-        try:
-            for w in workers:  # one chunk each: there are no more workers than chunks
-                give(w)
-            while busy:  # chunks handed out as workers free up
-                for conn in wait(list(busy)):
-                    w, i = busy.pop(conn)
-                    results[i] = w.recv()
-                    bar.update(len(chunks[i]))
-                    if todo:
-                        give(w)
-        finally:
-            for w in workers:
-                w.close()
+        payloads = [
+            {"level_id": level_id, "seeds": [int(s) for s in c], "runner": runner_kwargs}
+            for c in chunks
+        ]
+        results = _procs.run_pool(
+            "demos", payloads, num_workers, bar.update, list(map(len, chunks))
+        )
     return [r for chunk in results for r in chunk]
 
 
