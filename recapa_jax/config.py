@@ -295,8 +295,9 @@ def babyai_memory_preset() -> ExperimentConfig:
 def babyai_10k_preset() -> ExperimentConfig:
     """``babyai_memory`` at 10,000 demonstrations (cached on disk) and 8 packed rows a
     step, validated about once an epoch: 20 epochs in about 5,300 steps (2 rows would
-    take 21,000). GoToSeq seeds 0 / 1: 0.758 / 0.773, SynthSeq seed 0: 0.461, about 12 min
-    each on an H100 host (docs/babyai.md); on 2 cores the bot alone takes about 12 min."""
+    take 21,000). GoToSeq seeds 0-2: 0.758 / 0.773 / 0.742, SynthSeq and BossLevel seed 0:
+    0.461 and 0.430, about 12 min each on an H100 host (docs/babyai.md); on 2 cores the
+    bot alone takes about 12 min."""
     base = babyai_memory_preset()
     return base.replace(
         data=dataclasses.replace(base.data, demos=10_000, chunk=512),
