@@ -206,10 +206,10 @@ class ExperimentConfig:
 # ---- presets ------------------------------------------------------------------------------
 def default_preset() -> ExperimentConfig:
     """The CPU preset (about 10 minutes on 2 cores): the library's small model with the
-    policy's subgoal look-up in the scene by object type, subgoal-start anchors drawn 4x
-    as often."""
+    policy's subgoal look-up in the scene by object type (keyed by the type alone),
+    subgoal-start anchors drawn 4x as often."""
     return ExperimentConfig(
-        model=ModelConfig(subgoal_window=6, goal_readout=True),
+        model=ModelConfig(subgoal_window=6, goal_readout=True, goal_readout_keys="identity"),
         train=TrainConfig(stage2_steps=1200, boundary_weight=3.0),
         env=EnvConfig(max_horizon=3, object_view=True),
     )
@@ -218,7 +218,7 @@ def default_preset() -> ExperimentConfig:
 def paper_preset() -> ExperimentConfig:
     """The paper's optimiser and a bigger model (meant for a GPU)."""
     return ExperimentConfig(
-        model=paper_model_config(goal_readout=True),
+        model=paper_model_config(goal_readout=True, goal_readout_keys="identity"),
         train=paper_train_config(),
         env=EnvConfig(max_horizon=12, num_objects=6, object_view=True),
         data=DataConfig(demos=20_000, chunk=2048),

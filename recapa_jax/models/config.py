@@ -81,6 +81,10 @@ CHOICES = {
     # aligns windows ending at t with a_t: a mismatch kept as a variant)
     "subgoal_window_mode": ("current", "previous"),
     "obs_encoder": ("mlp", "babyai_grid"),
+    # what the goal look-up's keys are: "content" (each row's features plus its identity)
+    # or "identity" (the identity alone: the row is found by what it is, not by what it
+    # holds; the household's rows are object types), the values being the rows either way
+    "goal_readout_keys": ("content", "identity"),
     # BabyAI grid encoder: "conv" (one convolution, the mission unseen) or "film" (residual
     # FiLM blocks on the pooled mission embedding, pooled at the end: BabyAI 1.1)
     "grid_encoder": ("conv", "film"),
@@ -152,6 +156,7 @@ class ModelConfig:
     # policy feature; entity_view = (rows, width) of the entity rows that end the
     # observation (derived by the suite: the household env's object_view), () = none
     goal_readout: bool = False
+    goal_readout_keys: str = "content"
     entity_view: tuple[int, ...] = ()
     grid_channels: int = 32
     step_features: str = "per_level"

@@ -20,8 +20,9 @@ class GoalReadout(nn.Module):
     """obs [..., O] (its last ``rows x width`` entries are the entity rows,
     ``ModelConfig.entity_view``; under ``obs_encoder="babyai_grid"`` the view's cells),
     goal [..., d] (the current subgoal's pooled text)
-    -> [..., d]: the rows read by the goal (keys: each row's features plus a learned
-    embedding of its index, the entity's identity)."""
+    -> [..., d]: the rows read by the goal (values: each row's features plus a learned
+    embedding of its index, the entity's identity; keys: the same, or the identity alone
+    under ``goal_readout_keys="identity"``)."""
 
     config: ModelConfig
 
@@ -30,9 +31,11 @@ class GoalReadout(nn.Module):
         cfg = self.config
         ent = self.entity_rows(obs)
         x = nn.Dense(cfg.d_model, name="row")(ent.astype(jnp.float32))
-        x = x + self.param("identity", nn.initializers.normal(0.02), (ent.shape[-2], cfg.d_model))
+        identity = self.param("identity", nn.initializers.normal(0.02), x.shape[-2:])
+        x = x + identity
+        keys = jnp.broadcast_to(identity, x.shape) if cfg.goal_readout_keys == "identity" else x
         attend = nn.MultiHeadDotProductAttention(cfg.num_heads, name="attend")
-        read = attend(goal[..., None, :].astype(jnp.float32), x)[..., 0, :]
+        read = attend(goal[..., None, :].astype(jnp.float32), keys, x)[..., 0, :]
         return nn.Dense(cfg.d_model, name="out")(read)
 
     def entity_rows(self, obs):

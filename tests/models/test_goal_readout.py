@@ -38,6 +38,28 @@ def test_readout_reads_the_rows_and_knows_which_row_is_which():
     assert np.abs(read(swapped) - base).max() > 1e-3  # rows keep their identity
 
 
+@pytest.mark.parametrize("keys", ["content", "identity"])
+def test_identity_keys_weigh_the_rows_by_identity_alone(keys):
+    """Under ``goal_readout_keys="identity"`` the attention weights do not depend on what
+    the rows hold, so the read is affine in the rows; with content keys it is not."""
+    cfg = ModelConfig(
+        d_model=16,
+        num_heads=2,
+        obs_dim=12,
+        entity_view=(3, 4),
+        goal_readout=True,
+        goal_readout_keys=keys,
+    )
+    rng = np.random.default_rng(2)
+    a, b = (jnp.asarray(rng.normal(size=(5, 12)) * 3, jnp.float32) for _ in range(2))
+    goal = jnp.asarray(rng.normal(size=(5, 16)), jnp.float32)
+    mod = GoalReadout(cfg)
+    params = mod.init(jax.random.PRNGKey(1), a, goal)
+    read = lambda o: np.asarray(mod.apply(params, o, goal))
+    gap = np.abs(read(0.3 * a + 0.7 * b) - (0.3 * read(a) + 0.7 * read(b))).max()
+    assert gap < 1e-5 if keys == "identity" else gap > 1e-3
+
+
 def test_babyai_readout_reads_the_cells_by_position():
     """Under the BabyAI grid encoder the rows are the view's 49 cells (object, colour and
     state ids), keyed by position; the agent's direction and carried object are not rows."""
