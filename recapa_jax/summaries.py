@@ -70,7 +70,8 @@ def override_ledger(logs) -> dict:
     (``neutral``); all as counts and ``*_rate`` per step. The subgoal tier: forward
     switches by similarity, how many ran ahead of the true subgoal (``premature``), how
     many moved a lagging belief no further than the true subgoal (``caught_up``) and
-    how many were undone (``reverted``). Empty when the policy logged no decisions.
+    the steps it went back one subgoal (``reverted``). Empty when the policy logged no
+    decisions.
     """
     ex = logs.extras
     if "decision_actions" not in ex or "decision_ok" not in ex:

@@ -4,6 +4,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from recapa_jax.reporting.tables import ledger_cells
 from recapa_jax.summaries import override_ledger
 
 
@@ -37,6 +38,14 @@ def test_subgoal_switches_are_split_into_caught_up_and_premature():
     sub = override_ledger(logs)["subgoal"]
     assert sub["similarity_switches"] == 2 and sub["caught_up"] == 2 and sub["premature"] == 0
     assert sub["steps_behind_true_subgoal"] == 1 and sub["steps_ahead_of_true_subgoal"] == 0
+    # a step back (e.g. the markers fell back after a slip undid a subgoal) is counted and
+    # shown, also when no forward switch happened (the switch check leaves it on)
+    logs.extras["switch_by_similarity"] = np.zeros_like(by_sim)
+    logs.extras["switch_reverted"] = np.array([[0, 0, 1, 0, 0, 1]], bool)
+    sub = override_ledger(logs)["subgoal"]
+    assert sub["similarity_switches"] == 0 and sub["reverted"] == 1
+    cells = ledger_cells({"on": {"subgoal": sub}, "off": {}}, ["on", "off"], "subgoal")
+    assert cells == ["0 / 0 / 1", "-"]
 
 
 def test_the_cycle_tiers_changes_are_its_own():

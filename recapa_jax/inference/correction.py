@@ -20,8 +20,10 @@ top-1's own score by ``margin``, not just pass an absolute threshold.
   window's alignment with it is below ``switch_threshold`` and alignment with the next
   exceeds it by ``switch_margin``, for ``switch_confirm`` consecutive steps. The
   planner's completion markers are a floor the belief never goes below; with
-  ``reversible`` a similarity switch ahead of the markers is undone when the previous
-  subgoal aligns better again by the margin (for ``switch_confirm`` steps).
+  ``reversible`` a belief ahead of the markers (a similarity switch, or a subgoal the
+  markers fell back from after it was undone) steps back when the previous subgoal
+  aligns better again by the margin (for ``switch_confirm`` steps). The switch check
+  turns off the forward switch only (``switch_threshold = -inf``): steps back stay on.
 - **Trajectory tier** (:func:`trajectory_tier`): each of the K candidates (all, as in the
   paper) is appended to the trajectory buffer and scored ``-SinkhornDivergence(mu_traj,
   nu_prompt)``; the best (an argmax) is chosen when its score is at least

@@ -164,6 +164,8 @@ def seeds_report(arrays: dict, ledgers: dict, seeds: list, cfg, resamples: int =
         summed = {r: reg[r]["ledger"] for r in runs}
         cells = ledger_cells(summed, runs, "all_tiers", harmful_pct=True)
         lines.append(row("overrides / fixes / breaks (harmful % of steps)", cells))
-        lines.append(row("similarity switches / premature", ledger_cells(summed, runs, "subgoal")))
+        lines.append(
+            row("similarity switches / premature / reverted", ledger_cells(summed, runs, "subgoal"))
+        )
         lines.append("")
     return summary, "\n".join(lines)

@@ -25,12 +25,14 @@ def row(label: str, cells) -> str:
 def ledger_cells(ledgers: dict, runs, tier: str, harmful_pct: bool = False) -> list[str]:
     """Per run, a tier's override ledger as ``overrides / fixes / breaks`` (and the breaks
     in % of steps with ``harmful_pct``), the subgoal tier's as ``similarity switches /
-    premature``; ``-`` when it has none."""
+    premature / reverted`` (reverted: steps the belief went back, which the switch check
+    leaves on); ``-`` when it has none."""
     cells = []
     for r in runs:
         d = ledgers.get(r, {}).get(tier)
         if tier == "subgoal":
-            cells.append("-" if not d else f"{d['similarity_switches']} / {d['premature']}")
+            counts = (d["similarity_switches"], d["premature"], d.get("reverted", 0)) if d else ()
+            cells.append(" / ".join(map(str, counts)) or "-")
         elif not d or not d["overrides"]:
             cells.append("-")
         else:
@@ -72,7 +74,7 @@ def _run_table(summ: dict, mets: dict, paired: dict, ledger: dict) -> list[str]:
     cycled = any(ledger.get(r, {}).get("cycle", {}).get("overrides") for r in runs)
     for tier in ("all_tiers", "action", "trajectory") + (("cycle",) if cycled else ()):
         add(f"overrides / fixes / breaks ({tier})", ledger_cells(ledger, runs, tier))
-    add("similarity switches / premature", ledger_cells(ledger, runs, "subgoal"))
+    add("similarity switches / premature / reverted", ledger_cells(ledger, runs, "subgoal"))
     for tag in summ[runs[0]]["failure_taxonomy"]:
         add(f"failures: {tag}", (str(summ[r]["failure_taxonomy"][tag]) for r in runs))
     return lines
