@@ -212,16 +212,9 @@ def _parse_flag(values, name: str, rows) -> np.ndarray:
 
 def _parse_steps(values, name: str, rows) -> np.ndarray:
     arr = _maybe_numeric(values)
-    if arr.dtype.kind in "iu":
+    if arr.dtype.kind in "iu" or (arr.dtype.kind == "f" and _integral(arr)):
         return arr.astype(np.int64)
-    bad = f"column '{name}' {{}} has value {{!r}}; expected an integer step"
-    if arr.dtype.kind == "f":
-        ok = np.isfinite(arr) & (arr == np.round(arr))
-        if not ok.all():
-            j = int(np.flatnonzero(~ok)[0])
-            raise ValueError(bad.format(rows(j), _py(arr[j])))
-        return arr.astype(np.int64)
-    out = np.empty(arr.shape[0], dtype=np.int64)  # text or mixed values, one by one
+    out = np.empty(arr.shape[0], dtype=np.int64)  # text, mixed or a bad number: one by one
     for j, v in enumerate(arr.tolist()):
         v = _py(v)
         try:
@@ -229,7 +222,7 @@ def _parse_steps(values, name: str, rows) -> np.ndarray:
         except (TypeError, ValueError):
             f = math.nan
         if isinstance(v, bool) or not math.isfinite(f) or f != int(f):
-            raise ValueError(bad.format(rows(j), v))
+            raise ValueError(f"column '{name}' {rows(j)} has value {v!r}; expected an integer step")
         out[j] = int(f)
     return out
 
@@ -247,7 +240,11 @@ def _maybe_numeric(values) -> np.ndarray:
         return arr  # labels (decoded to str once reduced to episodes)
     if py is not None and any(isinstance(v, (str, bool)) or v is None for v in py):
         return arr
-    return f.astype(np.int64) if np.all(np.isfinite(f) & (f == np.round(f))) else f
+    return f.astype(np.int64) if _integral(f) else f
+
+
+def _integral(f: np.ndarray) -> bool:
+    return bool(np.all(np.isfinite(f) & (f == np.round(f))))
 
 
 def _note_mixed(arr: np.ndarray, name: str, notes: list) -> None:

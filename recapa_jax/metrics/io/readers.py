@@ -67,15 +67,13 @@ class _Columns:
         self.lines: list[np.ndarray] = []
         self.json, self.names, self.present = json_source, names, None
 
-    def add(self, values: dict, lines) -> None:
+    def add(self, values: dict, lines, typed=None) -> None:
+        """One batch: name -> array, or with ``typed`` name -> list of values read one by one."""
+        if typed is not None and not len(lines):
+            return
         for name, arr in values.items():
-            self.parts.setdefault(name, []).append(_downcast(arr))
+            self.parts.setdefault(name, []).append(_downcast(arr if typed is None else typed(arr)))
         self.lines.append(np.asarray(lines, dtype=np.int64))
-
-    def add_lists(self, values: dict, lines: list, typed) -> None:
-        """Values read one by one (name -> list), as one batch of ``typed`` arrays."""
-        if lines:
-            self.add({name: typed(v) for name, v in values.items()}, lines)
 
     def finish(self) -> LogColumns:
         lines = np.concatenate(self.lines) if self.lines else np.zeros(0, np.int64)
@@ -171,11 +169,9 @@ def _read_csv(path: str, wanted: set, delimiter: str) -> LogColumns:
         if not raw.strip():
             raise LogFormatError(f"{path}: the log is empty (no header, no rows)")
         try:
-            text = raw.decode("utf-8")
+            header = [h.strip() for h in next(csv.reader([raw.decode()], delimiter=delimiter))]
         except UnicodeDecodeError:
             raise LogFormatError(f"{path}: line 1 (the header) is not valid UTF-8 text") from None
-        try:
-            header = [h.strip() for h in next(csv.reader([text], delimiter=delimiter))]
         except csv.Error as exc:  # e.g. lines ended by a bare carriage return
             raise LogFormatError(f"{path}: line 1 (the header): {exc}") from None
         if dup := [h for i, h in enumerate(header) if h in wanted and h in header[:i]]:
@@ -225,8 +221,11 @@ def _csv_fast(block: bytes, first_line: int, n_lines: int, idx: dict, ncol: int,
     return True
 
 
-def _csv_values(col: pa.ChunkedArray) -> np.ndarray:
-    """A CSV column: int64 when every field is a canonical integer, else ``S`` text."""
+def _csv_values(col: pa.ChunkedArray | list) -> np.ndarray:
+    """A CSV column (pyarrow or a list of fields): int64 when every field is a canonical
+    integer, else ``S`` text."""
+    if isinstance(col, list):
+        col = pa.chunked_array([col], pa.string())
     if pc.all(pc.match_substring_regex(col, _CANONICAL_INT), min_count=0).as_py():
         return col.cast(pa.int64()).to_numpy()
     return _arrow_values(col)
@@ -259,13 +258,9 @@ def _csv_slow(path: str, records, idx: dict, ncol: int, out) -> None:
             batch[h].append(rec[i])
         lines.append(lineno)
         if len(lines) >= _BATCH_ROWS:
-            out.add_lists(batch, lines, _csv_text)
+            out.add(batch, lines, _csv_values)
             batch, lines = {h: [] for h in idx}, []
-    out.add_lists(batch, lines, _csv_text)
-
-
-def _csv_text(values: list[str]) -> np.ndarray:
-    return _csv_values(pa.chunked_array([values], pa.string()))
+    out.add(batch, lines, _csv_values)
 
 
 # ----------------------------------------------------------------------------- JSONL
@@ -339,7 +334,7 @@ def _jsonl_slow(path, block, first_line, wanted, out) -> None:
                 raise LogFormatError(f"{path}: line {lineno} lacks column '{key}'")
             batch.setdefault(key, []).append(obj[key])
         lines.append(lineno)
-    out.add_lists(batch, lines, _typed_python)
+    out.add(batch, lines, _typed_python)
 
 
 # ----------------------------------------------------------------------------- entry
