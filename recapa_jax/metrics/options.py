@@ -107,7 +107,7 @@ def _number(value, name: str, ok, bound: str) -> float:
     return float(value)
 
 
-def _windows(w) -> tuple[int, ...]:
+def parse_windows(w) -> tuple[int, ...]:
     """Window sizes: a list or tuple, an int or a comma string (None or empty: none)."""
     if w is None or (isinstance(w, (tuple, list)) and not w):
         return ()
@@ -221,7 +221,7 @@ class MetricsOptions:
             put("k", parse_lags(self.k))
         except ValueError as exc:
             raise OptionError(f"k: {exc}") from None
-        put("windows", _windows(self.windows))
+        put("windows", parse_windows(self.windows))
         if self.estimator not in ESTIMATORS:
             raise OptionError(f"estimator must be one of {ESTIMATORS}; got {self.estimator!r}")
         if self.match_on is not None:

@@ -17,7 +17,7 @@ import warnings
 
 from ...errors import RunError, UsageError, run_cli
 from ...files import check_writable, write_text
-from ..options import ESTIMATORS, INT_FIELDS, MetricsOptions, OptionError, parse_lags
+from ..options import ESTIMATORS, INT_FIELDS, MetricsOptions, OptionError, parse_windows
 from ..reporting.compare import compare
 from ..reporting.curves import plot_curves
 from ..reporting.groups import group_metrics
@@ -86,10 +86,7 @@ def _arg(parse, expected: str):
 
 
 _floats = _arg(lambda t: [float(x) for x in t.split(",") if x.strip()], "comma-separated numbers")
-_windows = _arg(  # parse_lags: sorted unique sizes >= 1 (OptionError is a ValueError)
-    lambda t: parse_lags([int(x) for x in t.split(",") if x.strip()]),
-    "a comma list of window sizes W >= 1 (e.g. 3,5)",
-)
+_windows = _arg(parse_windows, "a comma list of window sizes W >= 1 (e.g. 3,5)")
 
 
 def _int_at_least(lo: int, hi: int | None = None):

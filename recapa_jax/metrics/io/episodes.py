@@ -132,9 +132,8 @@ def _text(arr: np.ndarray) -> np.ndarray:
 def _typed_key(v):
     """Hashable key that keeps a JSON value's type: ``1`` and ``"1"`` differ, ``1 == 1.0``."""
     kinds = (("bool", bool), ("number", (int, float)), ("string", str), ("null", type(None)))
-    for kind, types in kinds:
-        if isinstance(v, types):
-            return (kind, v)
+    if kind := next((kind for kind, types in kinds if isinstance(v, types)), None):
+        return (kind, v)
     try:
         hash(v)
     except TypeError:

@@ -96,11 +96,8 @@ def _downcast(arr: np.ndarray) -> np.ndarray:
         return arr
     if arr.size == 0:
         return arr.astype(np.int64)
-    lo, hi = int(arr.min()), int(arr.max())
-    for dt in (np.int8, np.int16, np.int32):
-        if np.iinfo(dt).min <= lo and hi <= np.iinfo(dt).max:
-            return arr.astype(dt)
-    return arr.astype(np.int64)
+    # the smallest signed type holding both the minimum and -(maximum + 1)
+    return arr.astype(np.min_scalar_type(min(int(arr.min()), -int(arr.max()) - 1)))
 
 
 def _int_text(arr: np.ndarray) -> np.ndarray:
