@@ -306,9 +306,7 @@ def _jsonl_fast(block: bytes, first_line: int, n_lines: int, wanted: set, out) -
 
 
 def _jsonl_slow(path, block, first_line, wanted, out) -> None:
-    batch: dict = {}
-    lines: list[int] = []
-    present = out.present
+    batch, lines, present = {}, [], out.present
     for lineno, raw in enumerate(block.split(b"\n"), first_line):
         if not (text := raw.strip()):
             continue

@@ -114,10 +114,9 @@ def group_metrics(
         labels, order_key = _bin_labels(vals, bins)
     else:
         labels = order_key = np.asarray(vals)
-    groups, notes, seen = {}, [], {}
-    for lab, key in zip(labels.tolist(), np.asarray(order_key).tolist(), strict=True):
-        seen.setdefault(lab, key)
-    for lab in sorted(seen, key=seen.get):
+    groups, notes = {}, []
+    key_of = dict(zip(labels.tolist(), np.asarray(order_key).tolist(), strict=True))  # label -> key
+    for lab in sorted(key_of, key=key_of.get):
         idx = np.flatnonzero(labels == lab)
         if idx.size < min_episodes:
             notes.append(f"group {lab!r} skipped: {idx.size} episodes < min_episodes")
