@@ -36,9 +36,7 @@ def _per_episode_if_constant(codes: np.ndarray, L: np.ndarray) -> np.ndarray:
     if codes.ndim != 2 or codes.shape[1] == 0:
         return codes
     valid = np.arange(codes.shape[1])[None, :] < L[:, None]
-    if np.all((codes == codes[:, :1]) | ~valid):
-        return codes[:, 0].copy()
-    return codes
+    return codes[:, 0].copy() if np.all((codes == codes[:, :1]) | ~valid) else codes
 
 
 def metrics_from_arrays(

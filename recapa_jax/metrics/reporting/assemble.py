@@ -133,9 +133,7 @@ class _Reasons:
 
     def epr(self, k: int):
         reason = self.q(k) or self.p(k)  # None only for k <= K
-        if reason or math.isfinite(self.point["epr"][k - 1]):
-            return reason
-        return "undefined"
+        return reason if reason or math.isfinite(self.point["epr"][k - 1]) else "undefined"
 
     def pac(self, k: int):
         r = self.q(k)
