@@ -79,6 +79,9 @@ from recapa_jax.envs.error_types import (
     NUM_KINDS,
     SEQUENCE_ERROR,
     TIMING_ERROR,
+    check_num_neg,
+    per_sequence,
+    window_negatives,
 )
 from recapa_jax.envs.skills import CLOSE, GOTO, OPEN, PICK, PLACE, TOGGLE
 
@@ -212,11 +215,6 @@ def _by_kind(kind, replaced, swapped, deleted, unchanged):
     return jnp.select(conditions, [replaced, swapped, deleted], unchanged)
 
 
-def _check_num_neg(num_neg):
-    if not isinstance(num_neg, (int, np.integer)) or isinstance(num_neg, bool) or num_neg < 0:
-        raise ValueError(f"num_neg must be a non-negative int (static), got {num_neg!r}")
-
-
 def _one_window(key, actions, valid, num_neg: int):
     a, real, verb, arg = _decode(actions, valid)
     cand = candidates(actions, valid)  # [4, W]
@@ -238,17 +236,6 @@ def _one_window(key, actions, valid, num_neg: int):
     return jax.vmap(one)(keys, jnp.arange(num_neg))
 
 
-def _per_sequence(one, key, num_neg, lead, arrays, empty):
-    """``one(key, *rows)`` vmapped over the ``lead`` dims of ``arrays`` (one key each from
-    ``split(key)``) -> its outputs [*lead, N, ...]; ``empty``: (shape, dtype) per output
-    after ``[*lead, N]``, of the zeros returned when N = 0 or there is no sequence."""
-    if num_neg == 0 or 0 in lead:
-        return tuple(jnp.zeros((*lead, num_neg, *shape), dtype) for shape, dtype in empty)
-    flat = [x.reshape(-1, *x.shape[len(lead) :]) for x in arrays]
-    outs = jax.vmap(one)(jax.random.split(key, flat[0].shape[0]), *flat)
-    return tuple(o.reshape(*lead, *o.shape[1:]) for o in outs)
-
-
 def make_hard_negatives(key, actions, valid, num_neg: int):
     """Hard negatives of action-level windows of expert actions (the four error kinds).
 
@@ -263,19 +250,7 @@ def make_hard_negatives(key, actions, valid, num_neg: int):
       SEQUENCE_ERROR}, or NO_ERROR (-1) for a window with no real action (unchanged).
     Jittable and vmappable; see the module docstring for the definitions.
     """
-    actions = jnp.asarray(actions)
-    valid = jnp.asarray(valid, bool)
-    _check_num_neg(num_neg)
-    if actions.ndim < 1:
-        raise ValueError(f"actions must have shape [..., W], got {actions.shape}")
-    if actions.shape != valid.shape:
-        raise ValueError(
-            f"actions {actions.shape} and valid {valid.shape} must have the same shape"
-        )
-    lead, w = actions.shape[:-1], actions.shape[-1]
-    one = lambda k, x, m: _one_window(k, x, m, num_neg)
-    empty = (((w,), jnp.int32), ((), jnp.int32))
-    return _per_sequence(one, key, num_neg, lead, (actions.astype(jnp.int32), valid), empty)
+    return window_negatives(_one_window, key, actions, valid, num_neg)
 
 
 # --------------------------------------------------------------- subgoal level --
@@ -361,7 +336,7 @@ def make_subgoal_negatives(key, subgoal_seq, deps, valid, num_neg: int, pad_valu
     seq = jnp.asarray(subgoal_seq)
     deps = jnp.asarray(deps, bool)
     valid = jnp.asarray(valid, bool)
-    _check_num_neg(num_neg)
+    check_num_neg(num_neg)
     if valid.ndim < 1 or deps.shape != (*valid.shape, valid.shape[-1]):
         raise ValueError(f"deps {deps.shape} must be [..., S, S] for valid {valid.shape}")
     if seq.shape[: valid.ndim] != valid.shape or seq.ndim not in (valid.ndim, valid.ndim + 1):
@@ -371,7 +346,7 @@ def make_subgoal_negatives(key, subgoal_seq, deps, valid, num_neg: int, pad_valu
     lead, s = valid.shape[:-1], valid.shape[-1]
     one = lambda k, x, d, m: _sub_one(k, x, d, m, num_neg, pad_value)
     empty = (((s, *seq.shape[valid.ndim :]), seq.dtype), ((s,), bool), ((), jnp.int32))
-    return _per_sequence(one, key, num_neg, lead, (seq, deps, valid), empty)
+    return per_sequence(one, key, num_neg, lead, (seq, deps, valid), empty)
 
 
 __all__ = [

@@ -64,6 +64,7 @@ from recapa_jax.envs.error_types import (
     NUM_KINDS,
     SEQUENCE_ERROR,
     TIMING_ERROR,
+    window_negatives,
 )
 
 MAX_SHIFT = 3
@@ -190,21 +191,7 @@ def make_hard_negatives(key, actions, valid, num_neg: int):
       ``recapa_jax.data.negatives``: ACTION_ERROR, TIMING_ERROR, LOGIC_ERROR,
       SEQUENCE_ERROR, or NO_ERROR for a window with no real step, left unchanged).
     """
-    actions = jnp.asarray(actions)
-    valid = jnp.asarray(valid, bool)
-    if not isinstance(num_neg, (int, np.integer)) or isinstance(num_neg, bool) or num_neg < 0:
-        raise ValueError(f"num_neg must be a non-negative int (static), got {num_neg!r}")
-    if actions.ndim < 1 or actions.shape != valid.shape:
-        raise ValueError(f"actions {actions.shape} and valid {valid.shape} must both be [..., W]")
-    lead, w = actions.shape[:-1], actions.shape[-1]
-    flat_a = actions.reshape(-1, w).astype(jnp.int32)
-    flat_v = valid.reshape(-1, w)
-    b = flat_a.shape[0]
-    if num_neg == 0 or b == 0:
-        return jnp.zeros((*lead, num_neg, w), jnp.int32), jnp.zeros((*lead, num_neg), jnp.int32)
-    keys = jax.random.split(key, b)
-    neg, kind = jax.vmap(lambda k, x, m: _one_window(k, x, m, num_neg))(keys, flat_a, flat_v)
-    return neg.reshape(*lead, num_neg, w), kind.reshape(*lead, num_neg)
+    return window_negatives(_one_window, key, actions, valid, num_neg)
 
 
 neg_fn = make_hard_negatives
