@@ -73,7 +73,7 @@ import numpy as np
 from recapa_jax.envs import scene, skills, tasks
 from recapa_jax.envs.error_types import (
     ACTION_ERROR,
-    KINDS,
+    KINDS,  # noqa: F401 - re-exported with the ids (the names of neg_kind)
     LOGIC_ERROR,
     NO_ERROR,
     NUM_KINDS,
@@ -347,18 +347,3 @@ def make_subgoal_negatives(key, subgoal_seq, deps, valid, num_neg: int, pad_valu
     one = lambda k, x, d, m: _sub_one(k, x, d, m, num_neg, pad_value)
     empty = (((s, *seq.shape[valid.ndim :]), seq.dtype), ((s,), bool), ((), jnp.int32))
     return per_sequence(one, key, num_neg, lead, (seq, deps, valid), empty)
-
-
-__all__ = [
-    "ACTION_ERROR",
-    "ALTERNATIVES",
-    "KINDS",
-    "LOGIC_ERROR",
-    "NO_ERROR",
-    "NUM_KINDS",
-    "SEQUENCE_ERROR",
-    "TIMING_ERROR",
-    "candidates",
-    "make_hard_negatives",
-    "make_subgoal_negatives",
-]

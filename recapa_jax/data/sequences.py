@@ -136,15 +136,3 @@ def packing_for(episodes: Episodes, seed: int = 0) -> Packing:
     return jax.tree.map(
         jnp.asarray, pack_episodes(valid, valid.shape[1], MAX_EPISODES_PER_ROW, seed)
     )
-
-
-__all__ = [
-    "Packing",
-    "SequenceBatch",
-    "pack_episodes",
-    "row_schedule",
-    "sequence_batch",
-    "sample_row_anchors",
-    "packing_for",
-    "MAX_EPISODES_PER_ROW",
-]
