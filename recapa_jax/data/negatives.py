@@ -80,6 +80,7 @@ from recapa_jax.envs.error_types import (
     SEQUENCE_ERROR,
     TIMING_ERROR,
     check_num_neg,
+    move,
     per_sequence,
     window_negatives,
 )
@@ -183,14 +184,6 @@ def _masked_choice(key, mask):
     return jnp.where(mask.any(), jax.random.categorical(key, jnp.where(mask.any(), logits, 0.0)), 0)
 
 
-def _swap(x, i):
-    """x [W, ...] with entries i and i + 1 swapped."""
-    w = x.shape[0]
-    idx = jnp.arange(w)
-    src = jnp.where(idx == i, i + 1, jnp.where(idx == i + 1, i, idx))
-    return x[jnp.clip(src, 0, w - 1)]
-
-
 def _delete(x, i, last):
     """Remove x[i] (x [W, ...]), shift x[i+1..last] left, repeat x[last] at ``last``."""
     idx = jnp.arange(x.shape[0])
@@ -229,7 +222,7 @@ def _one_window(key, actions, valid, num_neg: int):
         v, x = jnp.maximum(verb[pos], 0), jnp.maximum(arg[pos], 0)
         new_arg = _masked_choice(k_arg, jnp.asarray(ALTERNATIVES)[v, x])
         replaced = a.at[pos].set(v * skills.NUM_ARGS + new_arg)
-        out = _by_kind(kind, replaced, _swap(a, pos), _delete(a, pos, last), a)
+        out = _by_kind(kind, replaced, move(a, pos, pos + 1), _delete(a, pos, last), a)
         return out.astype(jnp.int32), kind.astype(jnp.int32)
 
     keys = jax.random.split(key, num_neg)
@@ -310,7 +303,7 @@ def _sub_one(key, seq, deps, valid, num_neg: int, pad_value):
         pad = jnp.asarray(pad_value, seq.dtype)
         deleted = _delete(seq, pos, last)
         deleted = jnp.where(drop_last.reshape((s,) + (1,) * (seq.ndim - 1)), pad, deleted)
-        out = _by_kind(kind, replaced, _swap(seq, pos), deleted, seq)
+        out = _by_kind(kind, replaced, move(seq, pos, pos + 1), deleted, seq)
         out_valid = jnp.where(kind == LOGIC_ERROR, valid & ~drop_last, valid)
         return out, out_valid, kind.astype(jnp.int32)
 

@@ -1,7 +1,7 @@
 """The paper's four error types of hard negatives (Appendix "Hard Negative Generation"):
 the kind ids every suite's generator returns as ``neg_kind`` (the MJX suite's in
 :mod:`recapa_jax.data.negatives`, BabyAI's in :mod:`recapa_jax.envs.babyai.negatives`),
-and the batching both generators share."""
+and what both generators share: the batching, moving one entry."""
 
 import jax
 import jax.numpy as jnp
@@ -16,6 +16,17 @@ NO_ERROR = -1  # no corruption possible (the window is returned unchanged)
 def check_num_neg(num_neg):
     if not isinstance(num_neg, (int, np.integer)) or isinstance(num_neg, bool) or num_neg < 0:
         raise ValueError(f"num_neg must be a non-negative int (static), got {num_neg!r}")
+
+
+def move(a, i, j):
+    """a [W, ...] with a[i] moved to position j, the entries in between shifted by one
+    (j = i + 1: a swap)."""
+    idx = jnp.arange(a.shape[0])
+    later = jnp.where((idx >= i) & (idx < j), idx + 1, idx)  # j > i
+    earlier = jnp.where((idx > j) & (idx <= i), idx - 1, idx)  # j < i
+    src = jnp.where(j > i, later, earlier)
+    src = jnp.where(idx == j, i, src)
+    return a[src]
 
 
 def per_sequence(one, key, num_neg, lead, arrays, empty):

@@ -64,6 +64,7 @@ from recapa_jax.envs.error_types import (
     NUM_KINDS,
     SEQUENCE_ERROR,
     TIMING_ERROR,
+    move,
     window_negatives,
 )
 
@@ -135,16 +136,6 @@ def candidates(actions, valid):
     return dict(action=real, timing=timing, logic=logic, logic_to=logic_to, sequence=sequence)
 
 
-def _move(a, i, j):
-    """Move a[i] to position j, shifting the actions in between by one (j = i + 1: a swap)."""
-    idx = jnp.arange(a.shape[-1])
-    later = jnp.where((idx >= i) & (idx < j), idx + 1, idx)  # j > i
-    earlier = jnp.where((idx > j) & (idx <= i), idx - 1, idx)  # j < i
-    src = jnp.where(j > i, later, earlier)
-    src = jnp.where(idx == j, i, src)
-    return a[src]
-
-
 def _one_window(key, actions, valid, num_neg: int):
     a = jnp.asarray(actions, jnp.int32)
     w = a.shape[-1]
@@ -164,13 +155,13 @@ def _one_window(key, actions, valid, num_neg: int):
         replaced = a.at[pa].set(new)
         # timing error
         flat = _masked_choice(un[1], c["timing"].reshape(-1))
-        moved = _move(a, flat // w, flat % w)
+        moved = move(a, flat // w, flat % w)
         # logic error
         pl = _masked_choice(un[1], c["logic"])
         illogical = a.at[pl].set(c["logic_to"][pl])
         # sequence error
         ps = _masked_choice(un[1], c["sequence"])
-        swapped = _move(a, ps, ps + 1)  # the pair (ps, ps + 1) swapped
+        swapped = move(a, ps, ps + 1)  # the pair (ps, ps + 1) swapped
         kinds = (ACTION_ERROR, TIMING_ERROR, LOGIC_ERROR, SEQUENCE_ERROR)
         out = jnp.select([kind == k for k in kinds], [replaced, moved, illogical, swapped], a)
         return out.astype(jnp.int32), kind.astype(jnp.int32)
