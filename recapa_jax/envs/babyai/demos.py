@@ -232,22 +232,17 @@ def save_cached(path: str, arrays: dict, key: dict) -> None:
 
 
 def _generate(level_id, seeds, runner_kwargs, num_workers, chunk_size, progress) -> list[dict]:
+    bar = dict(desc=f"{level_id} demos", unit="ep", disable=not progress)
+    if num_workers == 0:
+        runner = EpisodeRunner(level_id, **runner_kwargs)
+        return [run_demo(runner, int(s)) for s in tqdm(seeds, **bar)]
     chunks = [seeds[i : i + chunk_size] for i in range(0, len(seeds), chunk_size)]
-    with tqdm(total=len(seeds), desc=f"{level_id} demos", unit="ep", disable=not progress) as bar:
-        if num_workers == 0:
-            runner = EpisodeRunner(level_id, **runner_kwargs)
-            records = []
-            for s in seeds:
-                records.append(run_demo(runner, int(s)))
-                bar.update(1)
-            return records
-        payloads = [
-            {"level_id": level_id, "seeds": [int(s) for s in c], "runner": runner_kwargs}
-            for c in chunks
-        ]
-        results = _procs.run_pool(
-            "demos", payloads, num_workers, bar.update, list(map(len, chunks))
-        )
+    payloads = [
+        {"level_id": level_id, "seeds": [int(s) for s in c], "runner": runner_kwargs}
+        for c in chunks
+    ]
+    with tqdm(total=len(seeds), **bar) as b:
+        results = _procs.run_pool("demos", payloads, num_workers, b.update, list(map(len, chunks)))
     return [r for chunk in results for r in chunk]
 
 
