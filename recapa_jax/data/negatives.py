@@ -73,12 +73,16 @@ import numpy as np
 from recapa_jax.envs import scene, skills, tasks
 from recapa_jax.envs.error_types import (
     ACTION_ERROR,
-    KINDS,
+    KINDS,  # noqa: F401 - re-exported with the ids (the names of neg_kind)
     LOGIC_ERROR,
     NO_ERROR,
     NUM_KINDS,
     SEQUENCE_ERROR,
     TIMING_ERROR,
+    check_num_neg,
+    move,
+    per_sequence,
+    window_negatives,
 )
 from recapa_jax.envs.skills import CLOSE, GOTO, OPEN, PICK, PLACE, TOGGLE
 
@@ -180,14 +184,6 @@ def _masked_choice(key, mask):
     return jnp.where(mask.any(), jax.random.categorical(key, jnp.where(mask.any(), logits, 0.0)), 0)
 
 
-def _swap(x, i):
-    """x [W, ...] with entries i and i + 1 swapped."""
-    w = x.shape[0]
-    idx = jnp.arange(w)
-    src = jnp.where(idx == i, i + 1, jnp.where(idx == i + 1, i, idx))
-    return x[jnp.clip(src, 0, w - 1)]
-
-
 def _delete(x, i, last):
     """Remove x[i] (x [W, ...]), shift x[i+1..last] left, repeat x[last] at ``last``."""
     idx = jnp.arange(x.shape[0])
@@ -212,11 +208,6 @@ def _by_kind(kind, replaced, swapped, deleted, unchanged):
     return jnp.select(conditions, [replaced, swapped, deleted], unchanged)
 
 
-def _check_num_neg(num_neg):
-    if not isinstance(num_neg, (int, np.integer)) or isinstance(num_neg, bool) or num_neg < 0:
-        raise ValueError(f"num_neg must be a non-negative int (static), got {num_neg!r}")
-
-
 def _one_window(key, actions, valid, num_neg: int):
     a, real, verb, arg = _decode(actions, valid)
     cand = candidates(actions, valid)  # [4, W]
@@ -231,22 +222,11 @@ def _one_window(key, actions, valid, num_neg: int):
         v, x = jnp.maximum(verb[pos], 0), jnp.maximum(arg[pos], 0)
         new_arg = _masked_choice(k_arg, jnp.asarray(ALTERNATIVES)[v, x])
         replaced = a.at[pos].set(v * skills.NUM_ARGS + new_arg)
-        out = _by_kind(kind, replaced, _swap(a, pos), _delete(a, pos, last), a)
+        out = _by_kind(kind, replaced, move(a, pos, pos + 1), _delete(a, pos, last), a)
         return out.astype(jnp.int32), kind.astype(jnp.int32)
 
     keys = jax.random.split(key, num_neg)
     return jax.vmap(one)(keys, jnp.arange(num_neg))
-
-
-def _per_sequence(one, key, num_neg, lead, arrays, empty):
-    """``one(key, *rows)`` vmapped over the ``lead`` dims of ``arrays`` (one key each from
-    ``split(key)``) -> its outputs [*lead, N, ...]; ``empty``: (shape, dtype) per output
-    after ``[*lead, N]``, of the zeros returned when N = 0 or there is no sequence."""
-    if num_neg == 0 or 0 in lead:
-        return tuple(jnp.zeros((*lead, num_neg, *shape), dtype) for shape, dtype in empty)
-    flat = [x.reshape(-1, *x.shape[len(lead) :]) for x in arrays]
-    outs = jax.vmap(one)(jax.random.split(key, flat[0].shape[0]), *flat)
-    return tuple(o.reshape(*lead, *o.shape[1:]) for o in outs)
 
 
 def make_hard_negatives(key, actions, valid, num_neg: int):
@@ -263,19 +243,7 @@ def make_hard_negatives(key, actions, valid, num_neg: int):
       SEQUENCE_ERROR}, or NO_ERROR (-1) for a window with no real action (unchanged).
     Jittable and vmappable; see the module docstring for the definitions.
     """
-    actions = jnp.asarray(actions)
-    valid = jnp.asarray(valid, bool)
-    _check_num_neg(num_neg)
-    if actions.ndim < 1:
-        raise ValueError(f"actions must have shape [..., W], got {actions.shape}")
-    if actions.shape != valid.shape:
-        raise ValueError(
-            f"actions {actions.shape} and valid {valid.shape} must have the same shape"
-        )
-    lead, w = actions.shape[:-1], actions.shape[-1]
-    one = lambda k, x, m: _one_window(k, x, m, num_neg)
-    empty = (((w,), jnp.int32), ((), jnp.int32))
-    return _per_sequence(one, key, num_neg, lead, (actions.astype(jnp.int32), valid), empty)
+    return window_negatives(_one_window, key, actions, valid, num_neg)
 
 
 # --------------------------------------------------------------- subgoal level --
@@ -335,7 +303,7 @@ def _sub_one(key, seq, deps, valid, num_neg: int, pad_value):
         pad = jnp.asarray(pad_value, seq.dtype)
         deleted = _delete(seq, pos, last)
         deleted = jnp.where(drop_last.reshape((s,) + (1,) * (seq.ndim - 1)), pad, deleted)
-        out = _by_kind(kind, replaced, _swap(seq, pos), deleted, seq)
+        out = _by_kind(kind, replaced, move(seq, pos, pos + 1), deleted, seq)
         out_valid = jnp.where(kind == LOGIC_ERROR, valid & ~drop_last, valid)
         return out, out_valid, kind.astype(jnp.int32)
 
@@ -361,7 +329,7 @@ def make_subgoal_negatives(key, subgoal_seq, deps, valid, num_neg: int, pad_valu
     seq = jnp.asarray(subgoal_seq)
     deps = jnp.asarray(deps, bool)
     valid = jnp.asarray(valid, bool)
-    _check_num_neg(num_neg)
+    check_num_neg(num_neg)
     if valid.ndim < 1 or deps.shape != (*valid.shape, valid.shape[-1]):
         raise ValueError(f"deps {deps.shape} must be [..., S, S] for valid {valid.shape}")
     if seq.shape[: valid.ndim] != valid.shape or seq.ndim not in (valid.ndim, valid.ndim + 1):
@@ -371,19 +339,4 @@ def make_subgoal_negatives(key, subgoal_seq, deps, valid, num_neg: int, pad_valu
     lead, s = valid.shape[:-1], valid.shape[-1]
     one = lambda k, x, d, m: _sub_one(k, x, d, m, num_neg, pad_value)
     empty = (((s, *seq.shape[valid.ndim :]), seq.dtype), ((s,), bool), ((), jnp.int32))
-    return _per_sequence(one, key, num_neg, lead, (seq, deps, valid), empty)
-
-
-__all__ = [
-    "ACTION_ERROR",
-    "ALTERNATIVES",
-    "KINDS",
-    "LOGIC_ERROR",
-    "NO_ERROR",
-    "NUM_KINDS",
-    "SEQUENCE_ERROR",
-    "TIMING_ERROR",
-    "candidates",
-    "make_hard_negatives",
-    "make_subgoal_negatives",
-]
+    return per_sequence(one, key, num_neg, lead, (seq, deps, valid), empty)

@@ -64,6 +64,8 @@ from recapa_jax.envs.error_types import (
     NUM_KINDS,
     SEQUENCE_ERROR,
     TIMING_ERROR,
+    move,
+    window_negatives,
 )
 
 MAX_SHIFT = 3
@@ -134,16 +136,6 @@ def candidates(actions, valid):
     return dict(action=real, timing=timing, logic=logic, logic_to=logic_to, sequence=sequence)
 
 
-def _move(a, i, j):
-    """Move a[i] to position j, shifting the actions in between by one (j = i + 1: a swap)."""
-    idx = jnp.arange(a.shape[-1])
-    later = jnp.where((idx >= i) & (idx < j), idx + 1, idx)  # j > i
-    earlier = jnp.where((idx > j) & (idx <= i), idx - 1, idx)  # j < i
-    src = jnp.where(j > i, later, earlier)
-    src = jnp.where(idx == j, i, src)
-    return a[src]
-
-
 def _one_window(key, actions, valid, num_neg: int):
     a = jnp.asarray(actions, jnp.int32)
     w = a.shape[-1]
@@ -163,13 +155,13 @@ def _one_window(key, actions, valid, num_neg: int):
         replaced = a.at[pa].set(new)
         # timing error
         flat = _masked_choice(un[1], c["timing"].reshape(-1))
-        moved = _move(a, flat // w, flat % w)
+        moved = move(a, flat // w, flat % w)
         # logic error
         pl = _masked_choice(un[1], c["logic"])
         illogical = a.at[pl].set(c["logic_to"][pl])
         # sequence error
         ps = _masked_choice(un[1], c["sequence"])
-        swapped = _move(a, ps, ps + 1)  # the pair (ps, ps + 1) swapped
+        swapped = move(a, ps, ps + 1)  # the pair (ps, ps + 1) swapped
         kinds = (ACTION_ERROR, TIMING_ERROR, LOGIC_ERROR, SEQUENCE_ERROR)
         out = jnp.select([kind == k for k in kinds], [replaced, moved, illogical, swapped], a)
         return out.astype(jnp.int32), kind.astype(jnp.int32)
@@ -190,21 +182,7 @@ def make_hard_negatives(key, actions, valid, num_neg: int):
       ``recapa_jax.data.negatives``: ACTION_ERROR, TIMING_ERROR, LOGIC_ERROR,
       SEQUENCE_ERROR, or NO_ERROR for a window with no real step, left unchanged).
     """
-    actions = jnp.asarray(actions)
-    valid = jnp.asarray(valid, bool)
-    if not isinstance(num_neg, (int, np.integer)) or isinstance(num_neg, bool) or num_neg < 0:
-        raise ValueError(f"num_neg must be a non-negative int (static), got {num_neg!r}")
-    if actions.ndim < 1 or actions.shape != valid.shape:
-        raise ValueError(f"actions {actions.shape} and valid {valid.shape} must both be [..., W]")
-    lead, w = actions.shape[:-1], actions.shape[-1]
-    flat_a = actions.reshape(-1, w).astype(jnp.int32)
-    flat_v = valid.reshape(-1, w)
-    b = flat_a.shape[0]
-    if num_neg == 0 or b == 0:
-        return jnp.zeros((*lead, num_neg, w), jnp.int32), jnp.zeros((*lead, num_neg), jnp.int32)
-    keys = jax.random.split(key, b)
-    neg, kind = jax.vmap(lambda k, x, m: _one_window(k, x, m, num_neg))(keys, flat_a, flat_v)
-    return neg.reshape(*lead, num_neg, w), kind.reshape(*lead, num_neg)
+    return window_negatives(_one_window, key, actions, valid, num_neg)
 
 
 neg_fn = make_hard_negatives
