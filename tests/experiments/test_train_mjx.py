@@ -254,10 +254,14 @@ def test_on_policy_finetune_trains_the_scores_and_freezes_the_policy(run_dir):
     import jax
 
     from recapa_jax import pipeline
+    from recapa_jax.suites import household
 
     run = pipeline.load_run(run_dir)
     cfg = run.config.replace(
-        train=run.config.train.replace(on_policy_rounds=1, on_policy_episodes=4, on_policy_steps=3)
+        # the rollouts on the evaluation's environment (its prompt templates): the 4-task
+        # plain-policy program test_chunked_evaluation_equals_one_call compiled, not a new one
+        env=household.eval_env_config(run.config),
+        train=run.config.train.replace(on_policy_rounds=1, on_policy_episodes=4, on_policy_steps=3),
     )
     before = types.SimpleNamespace(model=run.model, params=run.params)
     after = pipeline.on_policy_finetune(cfg, before, run.train_episodes, None, lambda s: None)
