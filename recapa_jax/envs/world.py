@@ -43,7 +43,7 @@ class WorldState:
     - ``ended``     [] bool episode over (success, premature done, or time limit)
     - ``success``   [] bool
     - ``flags``     [5] bool failure-taxonomy events seen (see taxonomy.py)
-    - ``flag_step`` [4] int32 first step each flag was raised (-1 never)
+    - ``flag_step`` [5] int32 first step each flag was raised (-1 never)
     - ``last_action``, ``repeat`` [] int32 for loop detection
     """
 
