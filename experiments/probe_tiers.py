@@ -15,7 +15,9 @@ where the first action error happens (a family's blind spot). By position in the
 episode and in the subgoal (:func:`recapa_jax.probes.position_breakdown`): the policy's
 and each score's agreement with the expert at the first step vs later steps; from the
 same logs, the step of the failed episodes' first wrong action
-(:func:`recapa_jax.probes.first_error_steps`).
+(:func:`recapa_jax.probes.first_error_steps`), how confident it was and where the oracle's
+action ranked among the candidates; with the ``slip`` regime's logs, the same after the
+slip (``slip_first_errors``).
 """
 
 from __future__ import annotations
@@ -84,10 +86,13 @@ def _main(argv) -> int:
         ),
     }
     suite = suites.get(run.config.suite)
-    logs = _clean_logs(args.run)
+    gates = {"action": cc.action_gate, "trajectory": cc.trajectory_gate}
+    logs = _logs(args.run, "logs_correction_off.npz")
     if logs is not None and "decision_ok" in logs.extras:
-        gates = {"action": cc.action_gate, "trajectory": cc.trajectory_gate}
         out["rollout_first_errors"] = first_error_steps(logs, gates)
+    slip_logs = _logs(args.run, "logs_slip__correction_off.npz")
+    if slip_logs is not None and "decision_ok" in slip_logs.extras:
+        out["slip_first_errors"] = first_error_steps(slip_logs, gates, after_slip=True)
     out["families"] = family_breakdown(
         run.params,
         run.model,
@@ -102,10 +107,10 @@ def _main(argv) -> int:
     return 0
 
 
-def _clean_logs(run_dir: str):
-    """The run's clean correction-off rollout logs (the fields the family breakdown
-    reads), or None when the run has none."""
-    path = os.path.join(run_dir, "logs_correction_off.npz")
+def _logs(run_dir: str, name: str):
+    """The run's rollout logs ``name`` (the fields the probes read), or None when the run
+    has none."""
+    path = os.path.join(run_dir, name)
     if not os.path.exists(path):
         return None
     with np.load(path) as z:

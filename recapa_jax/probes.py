@@ -257,37 +257,60 @@ def step_breakdown(scores: dict, edges=(0, 1, 2, 3, 5, 10, 20, 40, 80)) -> dict:
     return out
 
 
-def first_error_steps(logs, gates: dict | None = None) -> dict:
+def first_error_steps(logs, gates: dict | None = None, after_slip: bool = False) -> dict:
     """Rollout logs -> where the failed episodes' first wrong action is: counts of the
     first action the oracle does not accept (``extras["decision_ok"][..., 0]``, the
     policy's own top-1; an injected step is not the policy's) at step 0, 1, 2 and later,
     and in none. With ``gates`` ({name: gate}, e.g. the correction's ``action_gate`` and
     ``trajectory_gate``) and ``extras["p_top1"]`` logged: how many of those first errors
     were made with the top-1's probability at or above each gate (where a gated tier may
-    not override: confident errors)."""
+    not override: confident errors). With ``extras["candidates_ok"]`` [E, T, K] logged: the
+    rank of the best candidate the oracle accepts at each first error, or "none" (no
+    re-ranking of the K candidates can fix that step).
+
+    ``after_slip``: only the episodes with an injected step (the ``slip`` regime's one
+    forced action), their first wrong action counted from the step after the first
+    injected one (step 0 = the step right after the slip)."""
     ok = np.asarray(logs.extras["decision_ok"])[..., 0].astype(bool)
-    own = np.asarray(logs.valid).astype(bool) & ~np.asarray(logs.injected).astype(bool)
-    wrong = own & ~ok
+    injected = np.asarray(logs.injected).astype(bool)
+    own = np.asarray(logs.valid).astype(bool) & ~injected
     failed = ~np.asarray(logs.success).astype(bool)
+    start = np.zeros(len(failed), np.int64)
+    if after_slip:
+        slipped = (injected & np.asarray(logs.valid).astype(bool)).any(1)
+        failed &= slipped
+        start = np.where(slipped, injected.argmax(1) + 1, 0)
+    wrong = own & ~ok & (np.arange(ok.shape[1]) >= start[:, None])
     first = np.where(wrong.any(1), wrong.argmax(1), -1)[failed]
+    lag = np.where(first >= 0, first - start[failed], -1)
     out = {
         "failed_episodes": int(failed.sum()),
         # the policy's own steps whose top-1 the oracle accepts (all episodes)
         "own_steps_acceptable": float(ok[own].mean()) if own.any() else None,
         "first_wrong_at_step": {
-            **{str(i): int((first == i).sum()) for i in range(3)},
-            "3+": int((first >= 3).sum()),
-            "none": int((first < 0).sum()),
+            **{str(i): int((lag == i).sum()) for i in range(3)},
+            "3+": int((lag >= 3).sum()),
+            "none": int((lag < 0).sum()),
         },
     }
+    if after_slip:
+        out["slipped_episodes"] = int(slipped.sum())
+    has = first >= 0
+    where = (np.flatnonzero(failed)[has], first[has])
     if gates and "p_top1" in logs.extras:
-        has = first >= 0
-        p_first = np.asarray(logs.extras["p_top1"])[np.flatnonzero(failed)[has], first[has]]
+        p_first = np.asarray(logs.extras["p_top1"])[where]
         out["first_wrong_top1"] = {
             "episodes": int(has.sum()),
             "median_p_top1": float(np.median(p_first)) if has.any() else None,
             "gates": {name: float(g) for name, g in gates.items()},
             "at_or_above_gate": {name: int((p_first >= g).sum()) for name, g in gates.items()},
+        }
+    if "candidates_ok" in logs.extras:
+        cands = np.asarray(logs.extras["candidates_ok"])[where].astype(bool)  # [n, K]
+        rank = np.where(cands.any(1), cands.argmax(1), -1)
+        out["first_wrong_oracle_rank"] = {
+            **{str(k): int((rank == k).sum()) for k in range(cands.shape[1])},
+            "none": int((rank < 0).sum()),
         }
     return out
 

@@ -107,3 +107,31 @@ def test_first_error_steps_count_confident_first_errors():
     assert top["episodes"] == 3 and top["median_p_top1"] == pytest.approx(0.6)
     assert top["at_or_above_gate"] == {"action": 2, "trajectory": 0}
     assert "first_wrong_top1" not in first_error_steps(logs)
+
+
+def test_first_error_steps_after_slip_and_oracle_rank():
+    # episode 0: slip at 1, own wrong at 0 (before the slip, ignored) and 3 -> lag 1;
+    # episode 1: slip at 0, wrong at 1 -> lag 0; episode 2: no slip (left out);
+    # episode 3: slipped and failed with no own wrong step; episode 4: slipped, succeeded
+    ok = np.array(
+        [[0, 1, 1, 0, 1], [1, 0, 1, 1, 1], [0, 1, 1, 1, 1], [1, 1, 1, 1, 1], [1, 1, 1, 1, 1]],
+        bool,
+    )
+    injected = np.zeros_like(ok)
+    injected[0, 1] = injected[1, 0] = injected[3, 2] = injected[4, 1] = True
+    cands = np.zeros((5, 5, 3), bool)
+    cands[0, 3, 2] = True  # the oracle's action is the third candidate there
+    logs = types.SimpleNamespace(
+        extras={"decision_ok": ok[..., None], "candidates_ok": cands},
+        valid=np.ones_like(ok),
+        injected=injected,
+        success=np.array([False, False, False, False, True]),
+    )
+    out = first_error_steps(logs, after_slip=True)
+    assert out["slipped_episodes"] == 4 and out["failed_episodes"] == 3
+    assert out["first_wrong_at_step"] == {"0": 1, "1": 1, "2": 0, "3+": 0, "none": 1}
+    assert out["first_wrong_oracle_rank"] == {"0": 0, "1": 0, "2": 1, "none": 1}
+    # without after_slip every failed episode counts, from step 0
+    plain = first_error_steps(logs)
+    assert plain["failed_episodes"] == 4
+    assert plain["first_wrong_at_step"] == {"0": 2, "1": 1, "2": 0, "3+": 0, "none": 1}
