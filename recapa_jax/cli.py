@@ -57,11 +57,8 @@ def add_experiment_arguments(p: argparse.ArgumentParser, shorthands=tuple(SHORTH
 
 def overrides_from_args(args: argparse.Namespace) -> list[str]:
     """The shorthands, then ``--correction``, then ``--set`` (later items win)."""
-    out = []
-    for dest, (key, _) in SHORTHANDS.items():
-        v = getattr(args, dest, None)
-        if v is not None:
-            out.append(f"{key}={v}")
+    given = {key: getattr(args, dest, None) for dest, (key, _) in SHORTHANDS.items()}
+    out = [f"{key}={v}" for key, v in given.items() if v is not None]
     for item in getattr(args, "correction", []):
         if "=" not in item:
             raise ConfigError(f"--correction expects FIELD=VALUE, got {item!r}")

@@ -133,11 +133,8 @@ class EvalConfig:
 
     def __post_init__(self):
         object.__setattr__(self, "regimes", tuple(self.regimes))
-        bad = [r for r in self.regimes if r not in REGIMES]
-        if bad or not self.regimes or len(set(self.regimes)) != len(self.regimes):
-            raise ValueError(
-                f"eval.regimes must be distinct names from {REGIMES}, got {self.regimes}"
-            )
+        distinct = lambda v: v and set(v) <= set(REGIMES) and len(set(v)) == len(v)
+        _require("eval", self, "regimes", distinct, f"distinct names from {REGIMES}")
         for name in ("injection_prob", "markers_drop", "markers_delay"):
             _require("eval", self, name, lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
         if self.markers_drop + self.markers_delay > 1.0:

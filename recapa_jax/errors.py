@@ -115,10 +115,7 @@ def format_diffs(diffs: Sequence[tuple[str, object, object]], names=6, values=3)
         f"{path} ({_short(a)} -> {_short(b)})" if i < values else path
         for i, (path, a, b) in enumerate(diffs[:names])
     ]
-    text = ", ".join(parts)
-    if len(diffs) > names:
-        text += f" and {len(diffs) - names} more"
-    return text
+    return ", ".join(parts) + (f" and {len(diffs) - names} more" if len(diffs) > names else "")
 
 
 # ---- OS faults ------------------------------------------------------------------------
@@ -234,9 +231,8 @@ def _print_err(text: str) -> None:
 def _stdout_broken() -> bool:
     """Whether stdout is a pipe whose reader has gone (poll reports POLLERR)."""
     try:
-        fd = sys.stdout.fileno()
         p = select.poll()
-        p.register(fd, select.POLLOUT)
+        p.register(sys.stdout.fileno(), select.POLLOUT)
         return any(ev & (select.POLLERR | select.POLLHUP) for _, ev in p.poll(0))
     except (AttributeError, OSError, ValueError):
         return True  # cannot tell: a BrokenPipeError without a file is stdout's

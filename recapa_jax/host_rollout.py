@@ -60,28 +60,22 @@ PRIVILEGED_FIELDS = tuple(
     "obs t prompt_tokens subgoal_tokens num_subgoals planner_subgoal true_subgoal "
     "done success oracle_action acceptable family".split()
 )
+_AGENT_INTS = ("t", "prompt_tokens", "subgoal_tokens", "num_subgoals")
 
 
 def agent_view(view: dict) -> AgentView:
     """A host view (dict of [N, ...] arrays) -> the batched :class:`AgentView`."""
-    return AgentView(
-        obs=jnp.asarray(view["obs"], jnp.float32),
-        t=jnp.asarray(view["t"], jnp.int32),
-        prompt_tokens=jnp.asarray(view["prompt_tokens"], jnp.int32),
-        subgoal_tokens=jnp.asarray(view["subgoal_tokens"], jnp.int32),
-        num_subgoals=jnp.asarray(view["num_subgoals"], jnp.int32),
-        marker_subgoal=jnp.asarray(view["planner_subgoal"], jnp.int32),
-    )
+    ints = {k: jnp.asarray(view[k], jnp.int32) for k in _AGENT_INTS}
+    marker = jnp.asarray(view["planner_subgoal"], jnp.int32)
+    return AgentView(obs=jnp.asarray(view["obs"], jnp.float32), marker_subgoal=marker, **ints)
 
 
 def privileged_view(view: dict) -> dict:
     """A host view -> the dict of [N, ...] arrays a privileged policy sees."""
-    out = {}
-    for k in PRIVILEGED_FIELDS:
-        if k in view:
-            v = np.asarray(view[k])
-            out[k] = jnp.asarray(v.astype(np.int32) if v.dtype == np.int64 else v)
-    return out
+    arrays = {k: np.asarray(view[k]) for k in PRIVILEGED_FIELDS if k in view}
+    return {
+        k: jnp.asarray(v.astype(np.int32) if v.dtype == np.int64 else v) for k, v in arrays.items()
+    }
 
 
 @dataclass(frozen=True)
@@ -108,9 +102,7 @@ def compile_policy(policy, max_traces: int = 1) -> HostPolicy:
     if isinstance(policy, HostPolicy):
         return policy
     pol = as_policy(policy)
-
-    def init_one(params, key, view):
-        return pol.init(params, jax.random.split(key)[0], view)
+    init_one = lambda params, key, view: pol.init(params, jax.random.split(key)[0], view)
 
     def step_one(params, pert, carry, view, acceptable, changing, slipped, done, key, t):
         k = jax.random.fold_in(jax.random.split(key)[1], t)
@@ -128,17 +120,10 @@ def compile_policy(policy, max_traces: int = 1) -> HostPolicy:
         return action, executed, inject | slip, slip, carry, extras
 
     init_b = count_traces(jax.vmap(init_one, in_axes=(None, 0, 0)), max_traces, "host rollout init")
-    step_b = count_traces(
-        jax.vmap(step_one, in_axes=(None, None, 0, 0, 0, 0, 0, 0, 0, None)),
-        max_traces,
-        "host rollout step",
-    )
-    return HostPolicy(
-        policy=pol,
-        init=jax.jit(init_b),
-        step=jax.jit(step_b),
-        trace_count=lambda: max(init_b.trace_count(), step_b.trace_count()),
-    )
+    step_axes = (None, None, 0, 0, 0, 0, 0, 0, 0, None)
+    step_b = count_traces(jax.vmap(step_one, in_axes=step_axes), max_traces, "host rollout step")
+    traces = lambda: max(init_b.trace_count(), step_b.trace_count())
+    return HostPolicy(pol, init=jax.jit(init_b), step=jax.jit(step_b), trace_count=traces)
 
 
 def episode_keys(key, tasks) -> jax.Array:
@@ -183,12 +168,9 @@ def make_host_runner(
         pert = default_pert if perturbation is None else perturbation.validate()
         keys = episode_keys(default_key if key is None else key, tasks)
         start = time.perf_counter()
-        with make_venv(tasks, pert) as venv:
-            bar = tqdm(total=int(max_steps), desc=desc, unit="step", disable=not progress)
-            try:
-                steps, view, timing = _steps(venv, hp, see, params, pert, keys, max_steps, bar)
-            finally:
-                bar.close()
+        new_bar = lambda: tqdm(total=int(max_steps), desc=desc, unit="step", disable=not progress)
+        with make_venv(tasks, pert) as venv, new_bar() as bar:
+            steps, view, timing = _steps(venv, hp, see, params, pert, keys, max_steps, bar)
         timing["total_s"] = time.perf_counter() - start
         run.last_timing = {**timing, "steps": len(steps)}
         return _assemble(steps, view, int(keys.shape[0]))
@@ -255,18 +237,12 @@ def _assemble(steps: list[dict], final: dict, n: int) -> StepLogs:
     if not steps:
         raise ValueError("no step ran: every episode was done at reset")
     per_step = jax.tree.map(lambda *xs: np.stack(xs, axis=1), *steps)
-    s = np.asarray(final["subgoal_tokens"]).shape[1]
-    template = final.get("template")
+    s, template = np.asarray(final["subgoal_tokens"]).shape[1], final.get("template")
+    ints = ("num_subgoals", "failure_tag", "prompt_tokens", "subgoal_tokens", "family")
     return StepLogs(
         **per_step,
-        success=np.asarray(final["success"], bool),
+        **{k: np.asarray(final[k], np.int32) for k in ints},
+        **{k: np.asarray(final[k], bool) for k in ("success", "flags", "subgoal_done")},
         length=np.asarray(final["t"], np.int32),
-        num_subgoals=np.asarray(final["num_subgoals"], np.int32),
-        failure_tag=np.asarray(final["failure_tag"], np.int32),
-        flags=np.asarray(final["flags"], bool),
-        prompt_tokens=np.asarray(final["prompt_tokens"], np.int32),
-        subgoal_tokens=np.asarray(final["subgoal_tokens"], np.int32),
-        family=np.asarray(final["family"], np.int32),
-        subgoal_done=np.asarray(final["subgoal_done"], bool),
         template=np.zeros((n, s), np.int32) if template is None else np.asarray(template),
     )

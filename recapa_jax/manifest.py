@@ -1,5 +1,6 @@
 """A results folder's identity: ``<out>/manifest.json`` holds everything that determines
-the folder's results, and a rerun into the folder resumes it or refuses, never mixes.
+the folder's results, and a rerun into the folder resumes it or refuses, never mixes (the
+entry points check it through :func:`recapa_jax.cli.claim_folder`).
 
 The manifest (:func:`build_manifest`): the :data:`IDENTITY_KEYS` (the config, the
 versions of :data:`PACKAGES`, ...), ``volatile_fields`` (:data:`VOLATILE_FIELDS`, kept
@@ -23,8 +24,6 @@ Decisions:
 - Nothing is written before the decision; then the folder is created if needed and a temp
   file created and removed in it proves it writable (``os.access`` says yes to a
   ``chmod 555`` folder as root).
-
-The entry points use it through :func:`recapa_jax.cli.claim_folder`.
 """
 
 from __future__ import annotations
@@ -125,25 +124,15 @@ def identity_of(manifest: dict) -> str:
 
 
 def _git_commit() -> str | None:
-    here = os.path.dirname(os.path.abspath(__file__))
+    cmd = ["git", "-C", os.path.dirname(os.path.abspath(__file__)), "rev-parse", "HEAD"]
     try:
-        out = subprocess.check_output(
-            ["git", "-C", here, "rev-parse", "HEAD"],
-            stderr=subprocess.DEVNULL,
-            text=True,
-            timeout=5,
-        )
+        out = subprocess.check_output(cmd, stderr=subprocess.DEVNULL, text=True, timeout=5)
     except (OSError, subprocess.SubprocessError):  # no git, or not a clone
         return None
     return out.strip() or None
 
 
-def build_manifest(
-    entry_point: str,
-    config: dict,
-    extra: dict | None = None,
-    volatile: tuple[str, ...] = VOLATILE_FIELDS,
-) -> dict:
+def build_manifest(entry_point: str, config: dict, extra=None, volatile=VOLATILE_FIELDS) -> dict:
     """The manifest of a run of ``entry_point`` on ``config`` (``ExperimentConfig.to_dict()``,
     or {seed: config}); ``extra``: more identity fields; ``volatile``: dotted config
     fields kept out of the identity."""
@@ -244,11 +233,6 @@ class FolderState:
         return f"writing a new results folder {self.path}"
 
 
-def _ignored(name: str) -> bool:
-    prefixes = (REPLACED_PREFIX, _PROBE_PREFIX)
-    return name.startswith(prefixes) or (name.startswith(".") and name.endswith(".tmp"))
-
-
 def _fail(out: str, cause: str, err: BaseException | None = None):
     raise RunFolderError(f"cannot use {out} as the results folder: {cause}") from err
 
@@ -284,9 +268,11 @@ def _probe_writable(out: str, p: str) -> None:
 
 
 def _entries(p: str) -> list[str]:
-    if not os.path.isdir(p):
-        return []
-    return sorted(n for n in os.listdir(p) if not _ignored(n))
+    """The names in folder ``p`` less those a run leaves that are not results."""
+    leftover = lambda n: (
+        n.startswith((REPLACED_PREFIX, _PROBE_PREFIX)) or (n.startswith(".") and n.endswith(".tmp"))
+    )
+    return sorted(n for n in os.listdir(p) if not leftover(n)) if os.path.isdir(p) else []
 
 
 def _move_aside(p: str, names: list[str]) -> str:
@@ -319,14 +305,8 @@ def check_folder(out: str, manifest: dict, overwrite: bool = False) -> FolderSta
     differing fields and the two ways on), leaving the folder untouched."""
     p = validate_out(out)
     names = _entries(p)
-    old = None
-    if MANIFEST_NAME in names:
-        try:
-            old = read_manifest(p)
-        except RunFolderError:
-            if not overwrite:
-                raise
-    if old is not None and not overwrite:
+    # with overwrite the old manifest does not matter, readable or not
+    if not overwrite and MANIFEST_NAME in names and (old := read_manifest(p)) is not None:
         if diffs := manifest_diffs(old, manifest):
             n = len(diffs)
             raise ManifestMismatchError(

@@ -51,11 +51,8 @@ LEVELS = ("action", "subgoal")
 def held_out_split(episodes, data_cfg):
     """The last ``data_cfg.num_held_out`` demonstrations are held out for the offline
     accuracies. -> (train episodes, held-out episodes)."""
-    n_hold = data_cfg.num_held_out
-    return (
-        jax.tree.map(lambda x: x[:-n_hold], episodes),
-        jax.tree.map(lambda x: x[-n_hold:], episodes),
-    )
+    n = data_cfg.num_held_out
+    return jax.tree.map(lambda x: x[:-n], episodes), jax.tree.map(lambda x: x[-n:], episodes)
 
 
 def validation_split(episodes, train_cfg):
@@ -79,13 +76,10 @@ def validation_split(episodes, train_cfg):
 def validation_fn(model, val_episodes, max_anchors: int = 2048):
     """train()'s ``val_fn``: ``params -> bc_acc`` on ``val_episodes`` (fixed anchors)."""
     val = jax.tree.map(jax.numpy.asarray, val_episodes)
-
-    def val_fn(params) -> float:
-        if jax.process_count() > 1:  # sharded over every process: this process's own copy
-            params = to_host(params)
-        return float(offline_accuracies(params, model, val, max_anchors=max_anchors)["bc_acc"])
-
-    return val_fn
+    own = to_host if jax.process_count() > 1 else (lambda p: p)  # sharded: this process's copy
+    return lambda p: float(
+        offline_accuracies(own(p), model, val, max_anchors=max_anchors)["bc_acc"]
+    )
 
 
 def resolve_correction(cc: CorrectionConfig, train_episodes) -> CorrectionConfig:
@@ -181,12 +175,7 @@ def check_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig
     return cc, switch, overrides if fit is None else {**overrides, "action_fit": fit}
 
 
-def train_model(
-    cfg: ExperimentConfig,
-    train_episodes,
-    workdir: str | None,
-    echo: Callable[[str], None] = lambda s: None,
-) -> TrainResult:
+def train_model(cfg: ExperimentConfig, train_episodes, workdir, echo=lambda s: None) -> TrainResult:
     """Stage 1 + stage 2 on ``train_episodes`` less :func:`validation_split`'s (stage 2
     then returns its best validated parameters), then :func:`on_policy_finetune` and
     :func:`fit_forward` when configured: the main job and the sweep get the same model
@@ -218,13 +207,7 @@ def local_mesh(num_tasks: int, echo: Callable[[str], None] | None = None):
 
 
 def evaluate(
-    cfg: ExperimentConfig,
-    model,
-    params,
-    correction: CorrectionConfig,
-    tasks=None,
-    mesh=None,
-    perturbation=None,
+    cfg: ExperimentConfig, model, params, correction, tasks=None, mesh=None, perturbation=None
 ):
     """Roll the policy out on ``tasks`` (default: the run's evaluation tasks) under
     ``perturbation`` (default: the clean regime's) -> StepLogs (NumPy, [N, ...]). The
@@ -372,14 +355,9 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
             f"fine-tuning the {'whole model' if dagger else 'scores'} {tc.on_policy_steps} steps"
         )
         rt = ft.replace(train=dataclasses.replace(ft.train, seed=tc.seed + 1000 * (r + 1)))
-        result = train(
-            rt,
-            mixed,
-            neg_fn=suite.neg_fn,
-            workdir=None if workdir is None else os.path.join(workdir, f"on_policy_{r + 1}"),
-            model=result.model,
-            initial_params=result.params,
-        )
+        wd = None if workdir is None else os.path.join(workdir, f"on_policy_{r + 1}")
+        model, init = result.model, result.params
+        result = train(rt, mixed, neg_fn=suite.neg_fn, workdir=wd, model=model, initial_params=init)
     return dataclasses.replace(result, progress=progress)
 
 
@@ -427,8 +405,7 @@ def _branched_data(cfg, suite, model, params, path: str | None):
     )
     if path is not None and jax.process_index() == 0:
         flat = {f"scores.{k}": v for k, v in scores.items()}
-        flat.update({f"labels.{k}": np.asarray(v) for k, v in labels.items()})
-        files.write_npz(path, flat)
+        files.write_npz(path, flat | {f"labels.{k}": np.asarray(v) for k, v in labels.items()})
     return scores, labels
 
 
@@ -480,12 +457,10 @@ def _echo_trained(echo, name: str, offline: dict, progress, report: dict) -> Non
         )
     if report.get("calibrated"):
         tiers = [t for t in ("action", "trajectory") if t in report]
+        fixes = [f"{t} fixes {report[t]['fixes']} breaks {report[t]['breaks']}" for t in tiers]
         echo(
             f"      {name}: correction calibrated on {report['steps']} steps "
-            f"(target {report['target']:.3f}): "
-            + ", ".join(
-                f"{t} fixes {report[t]['fixes']} breaks {report[t]['breaks']}" for t in tiers
-            )
+            f"(target {report['target']:.3f}): " + ", ".join(fixes)
         )
 
 
@@ -756,10 +731,7 @@ def trained_params(cfg: ExperimentConfig, train_episodes, workdir: str):
 
 
 def run_seeds(
-    configs: dict[int, ExperimentConfig],
-    out: str,
-    progress: bool = True,
-    echo: Callable[[str], None] = print,
+    configs: dict[int, ExperimentConfig], out: str, progress: bool = True, echo=print
 ) -> tuple[dict, str]:
     """The main job once per seed (``out/seed<s>/``), then the aggregate over seeds and
     tasks (:func:`~recapa_jax.reporting.seeds.seeds_report`: ``out/results.md``,

@@ -28,26 +28,19 @@ def trajectory_tier_probe(params, model, episodes, correction, anchors: int, see
     mean rank, how often the argmax is the policy's top-1, and the spread of the scores
     over the K candidates against their spread across steps.
     """
-    m = rm.as_model(model)
-    k = correction.top_k
+    m, k = rm.as_model(model), correction.top_k
     episodes = jax.tree.map(jnp.asarray, episodes)
     ep, t = all_anchors(episodes)
     pick = np.random.default_rng(seed).choice(len(ep), min(anchors, len(ep)), replace=False)
     ep, t = jnp.asarray(ep[pick]), jnp.asarray(t[pick])
-
     mem = None if m.config.memory == "none" else rm.episode_memory(params, m, episodes)
     run = jax.jit(partial(cal.anchor_scores, m, correction, False))  # as step_scores scores them
     res = run(params, episodes, ep, t, mem)
     sc, top, label = (np.asarray(res[key]) for key in ("traj", "cands", "expert"))
-    inside = (top == label[:, None]).any(-1)
-    expert = np.argmax(top == label[:, None], -1)
-    best = sc.argmax(-1)
+    is_expert = top == label[:, None]
+    inside, expert, best = is_expert.any(-1), np.argmax(is_expert, -1), sc.argmax(-1)
     rank = np.argsort(np.argsort(-sc, -1), -1)[np.arange(len(sc)), expert]
-    spread = sc.max(-1) - sc.min(-1)
-
-    def mean_or_none(x):  # None when the expert is never among the K
-        return float(x.mean()) if x.size else None
-
+    mean_or_none = lambda x: float(x.mean()) if x.size else None  # None: the expert never in K
     return {
         "anchors": int(len(sc)),
         "top_k": k,
@@ -60,7 +53,7 @@ def trajectory_tier_probe(params, model, episodes, correction, anchors: int, see
         "argmax_is_top1": float((best == 0).mean()),
         "mean_score": float(sc.mean()),
         "std_of_step_mean_score": float(sc.mean(-1).std()),
-        "mean_candidate_spread": float(spread.mean()),
+        "mean_candidate_spread": float((sc.max(-1) - sc.min(-1)).mean()),
     }
 
 
@@ -86,9 +79,8 @@ def tier_probe(params, model, episodes, correction, seed: int = 0, max_prompts: 
     m = rm.as_model(model)
     s = cal.step_scores(params, m, episodes, correction)
     cands, expert, sim, traj = s["cands"], s["expert"], s["sim"], s["traj"]
-    top_ok = cands[:, 0] == expert
-    inside = (cands == expert[:, None]).any(-1)
-    e_idx = np.argmax(cands == expert[:, None], -1)
+    is_exp, top_ok = cands == expert[:, None], cands[:, 0] == expert
+    inside, e_idx = is_exp.any(-1), np.argmax(is_exp, -1)
     rejects = (sim[:, 0] <= correction.action_threshold)[top_ok]
     out = {
         "steps": int(len(expert)),
@@ -147,12 +139,10 @@ def _prompt_probe(params, m, episodes, correction, seed, max_prompts):
     n = min(int(episodes.prompt_tokens.shape[0]), max_prompts)
     prompts = episodes.prompt_tokens[:n]
     nu, nu_w = rm.prompt_tokens(params, m, prompts)  # [n, Lp, d]
-    w = nu_w / nu_w.sum(-1, keepdims=True)
     within = jnp.einsum("nld,nmd->nlm", nu, nu)
     pair_w = nu_w[:, :, None] * nu_w[:, None, :] * (1 - jnp.eye(nu.shape[1]))[None]
     cos_within = float((within * pair_w).sum() / pair_w.sum())
-    pooled = jnp.einsum("nl,nld->nd", w, nu)
-    pooled = pooled / (jnp.linalg.norm(pooled, axis=-1, keepdims=True) + 1e-9)
+    pooled = _pooled(nu, nu_w)
     across = pooled @ pooled.T
     off = 1 - jnp.eye(n)
     cos_across = float((across * off).sum() / off.sum())
@@ -162,10 +152,7 @@ def _prompt_probe(params, m, episodes, correction, seed, max_prompts):
         jax.random.PRNGKey(0), episodes, jnp.arange(n), jnp.asarray(last), cfg, 0, None
     )
     mu, mu_w = rm.trajectory_tokens(params, m, b.trajectory, b.prompt_tokens)
-    mw = mu_w / mu_w.sum(-1, keepdims=True)
-    mu_pool = jnp.einsum("nl,nld->nd", mw, mu)
-    mu_pool = mu_pool / (jnp.linalg.norm(mu_pool, axis=-1, keepdims=True) + 1e-9)
-    cos_mu_nu = float(jnp.mean(jnp.sum(mu_pool * pooled, -1)))
+    cos_mu_nu = float(jnp.mean(jnp.sum(_pooled(mu, mu_w) * pooled, -1)))
     perm, tokens = np.random.default_rng(seed).permutation(n), np.asarray(prompts)
     # another episode whose prompt differs
     other = np.where((tokens[perm] != tokens).any(-1), perm, np.roll(perm, 1))
@@ -183,6 +170,12 @@ def _prompt_probe(params, m, episodes, correction, seed, max_prompts):
     }
 
 
+def _pooled(tokens, weights):
+    """Tokens [n, L, d] pooled by their weights [n, L], unit norm -> [n, d]."""
+    pooled = jnp.einsum("nl,nld->nd", weights / weights.sum(-1, keepdims=True), tokens)
+    return pooled / (jnp.linalg.norm(pooled, axis=-1, keepdims=True) + 1e-9)
+
+
 def position_breakdown(scores: dict) -> dict:
     """Where in an episode the policy and the tiers' scores rank the expert first.
 
@@ -194,15 +187,11 @@ def position_breakdown(scores: dict) -> dict:
     are the expert. A step where all three agree on the same rate is one no tier can fix:
     its score knows no more than the policy."""
     cands, expert = np.asarray(scores["cands"]), np.asarray(scores["expert"])
-    step, episode = np.asarray(scores["step"]), np.asarray(scores["episode"])
-    subgoal = np.asarray(scores["subgoal"])
+    step, episode, subgoal = (np.asarray(scores[k]) for k in ("step", "episode", "subgoal"))
     is_exp = cands == expert[:, None]
-    inside = is_exp.any(-1)
-    e_idx = np.argmax(is_exp, -1)
-    top1 = cands[:, 0] == expert
+    inside, e_idx, top1 = is_exp.any(-1), np.argmax(is_exp, -1), cands[:, 0] == expert
     same_ep = np.r_[False, episode[1:] == episode[:-1]]
     starts = ~(same_ep & np.r_[False, subgoal[1:] == subgoal[:-1]])
-
     sim_right = np.asarray(scores["sim"]).argmax(-1) == e_idx
     traj_right = np.asarray(scores["traj"]).argmax(-1) == e_idx
 
@@ -306,11 +295,8 @@ def family_breakdown(params, model, episodes, logs=None, episode_family=None, na
     for f in np.unique(fam[fam >= 0]):  # -1: no family
         sel = np.flatnonzero(fam == f)
         sub = jax.tree.map(lambda x, s=sel: jnp.asarray(np.asarray(x)[s]), episodes)
-        acc = offline_accuracies(params, model, sub)
-        out[names[int(f)]] = {
-            "held_out_episodes": int(len(sel)),
-            **{k: float(v) for k, v in acc.items()},
-        }
+        acc = {k: float(v) for k, v in offline_accuracies(params, model, sub).items()}
+        out[names[int(f)]] = {"held_out_episodes": int(len(sel)), **acc}
     if logs is not None:
         lf = episode_family(np.asarray(logs.family))
         ea = np.asarray(logs.error_action) & np.asarray(logs.valid)

@@ -31,8 +31,7 @@ def step_table(logs) -> dict:
 def success_summary(logs, seed: int = 0) -> dict:
     """Success rates with CIs, taxonomy counts and correction-decision counts."""
     rng = np.random.default_rng(seed)
-    succ = np.asarray(logs.success)
-    horizon = np.asarray(logs.num_subgoals)
+    succ, horizon = np.asarray(logs.success), np.asarray(logs.num_subgoals)
     fam0 = tasks.episode_family(np.asarray(logs.family))
     held_out = (np.asarray(logs.template) >= tasks.NUM_TRAIN_TEMPLATES).any(-1)
     out = {"overall": rate_ci(succ, rng)}

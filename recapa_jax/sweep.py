@@ -15,7 +15,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -55,11 +55,10 @@ class SeedContext:
             c.correction.calibrate and c.correction.any_tier and c.data.calibration
             for c in self.configs.values()
         )
+        cal_eps = suite.calibration_demonstrations(cfg, progress=False) if need_cal else None
         return dict(
             train_eps=train_eps,
-            calibration_eps=(
-                suite.calibration_demonstrations(cfg, progress=False) if need_cal else None
-            ),
+            calibration_eps=cal_eps,
             tasks=suite.eval_tasks(cfg),
             demo_env_steps=int(np.asarray(train_eps.lengths).sum()),
             oracle_success=float(np.mean(np.asarray(eps.success))),
@@ -75,9 +74,7 @@ class SeedContext:
         return res
 
     def _recapa(self, name: str, cfg: ExperimentConfig) -> dict:
-        d = self.data
-        tkey = V.training_key(cfg)
-        t0 = time.time()
+        d, tkey, t0 = self.data, V.training_key(cfg), time.time()
         if tkey not in self.trained:
             workdir = os.path.join(self.out, "train", f"{cfg.variant}_seed{self.seed}")
             # the training bar only when the sweep shows its own (--quiet silences both);
@@ -94,10 +91,7 @@ class SeedContext:
             )
             # the sweep evaluates the clean regime: the tiers are checked under it
             cc, check, ocheck = pipeline.check_on_rollouts(cfg, model, params, cc, "clean")
-            self.fitted[ckey] = (
-                cc,
-                {**calibration, "switch_check": check, "override_check": ocheck},
-            )
+            self.fitted[ckey] = cc, {**calibration, "switch_check": check, "override_check": ocheck}
         cc, calibration = self.fitted[ckey]
         cc = pipeline.resolve_correction(cc, d["train_eps"])
         logs = pipeline.evaluate(cfg, model, params, cc, d["tasks"])
@@ -114,12 +108,9 @@ class SeedContext:
         }
 
     def _ppo(self, cfg: ExperimentConfig) -> dict:
-        suite = suites.get(cfg.suite)
-        d = self.data
+        suite, budget = suites.get(cfg.suite), self.data["demo_env_steps"]
         train_env, _ = suite.ppo_envs(cfg)
-        budget = d["demo_env_steps"]
-        per_step = cfg.ppo.env_steps_per_training_step
-        t0 = time.time()
+        per_step, t0 = cfg.ppo.env_steps_per_training_step, time.time()
         make_pol, params, ppo_metrics = P.train_ppo(
             train_env, num_timesteps=budget, seed=self.seed, **cfg.ppo.kwargs()
         )
@@ -139,10 +130,7 @@ class SeedContext:
 
 
 def run_pairs(
-    configs: dict[int, dict[str, ExperimentConfig]],
-    out: str,
-    progress: bool = True,
-    echo: Callable[[str], None] = print,
+    configs: dict[int, dict[str, ExperimentConfig]], out: str, progress: bool = True, echo=print
 ) -> list[tuple[str, int]]:
     """Run every (variant, seed) pair of ``configs`` ({seed: {variant: config}}) that has
     no finished marker under ``out/runs/``. -> every pair of the selection."""

@@ -57,13 +57,10 @@ def _both(*fns):
     return lambda c: functools.reduce(lambda acc, fn: fn(acc), fns, c)
 
 
-def _keep(c):
-    return c
-
-
-def _correction_off(c):
-    """No inference correction: the plain greedy policy (no reflection)."""
-    return c.replace(correction=c.correction.off())
+_keep = lambda c: c  # the full model: no change
+# no inference correction: the plain greedy policy (no reflection)
+_correction_off = lambda c: c.replace(correction=c.correction.off())
+_frozen_trajectory = lambda c: _train(frozen=tuple(sorted({*c.train.frozen, "trajectory"})))(c)
 
 
 def _forward_scores(c):
@@ -85,22 +82,15 @@ def _hiro(c):
     )
 
 
-def _frozen_trajectory(c):
-    return _train(frozen=tuple(sorted(set(c.train.frozen) | {"trajectory"})))(c)
-
-
-def _thirds(n: int) -> tuple[int, int, int]:
-    a = max(n // 3, 1)
-    return a, a, max(n - 2 * a, 1)
-
-
 def _separate(order: tuple[str, str, str]):
-    """Stage 2 in three phases, each training one level (the others frozen)."""
+    """Stage 2 in three phases (thirds), each training one level (the others frozen)."""
 
     def f(c):
-        steps = _thirds(c.train.stage2_total)
+        n = c.train.stage2_total
+        a = max(n // 3, 1)
+        steps = (a, a, max(n - 2 * a, 1))
         phases = tuple(
-            (n, tuple(g for g in order if g != lv)) for n, lv in zip(steps, order, strict=True)
+            (s, tuple(g for g in order if g != lv)) for s, lv in zip(steps, order, strict=True)
         )
         return _train(stage2_phases=phases)(c)
 
