@@ -102,7 +102,9 @@ def compile_policy(policy, max_traces: int = 1) -> HostPolicy:
     if isinstance(policy, HostPolicy):
         return policy
     pol = as_policy(policy)
-    init_one = lambda params, key, view: pol.init(params, jax.random.split(key)[0], view)
+
+    def init_one(params, key, view):
+        return pol.init(params, jax.random.split(key)[0], view)
 
     def step_one(params, pert, carry, view, acceptable, changing, slipped, done, key, t):
         k = jax.random.fold_in(jax.random.split(key)[1], t)
@@ -237,7 +239,8 @@ def _assemble(steps: list[dict], final: dict, n: int) -> StepLogs:
     if not steps:
         raise ValueError("no step ran: every episode was done at reset")
     per_step = jax.tree.map(lambda *xs: np.stack(xs, axis=1), *steps)
-    s, template = np.asarray(final["subgoal_tokens"]).shape[1], final.get("template")
+    s = np.asarray(final["subgoal_tokens"]).shape[1]
+    template = final.get("template")
     ints = ("num_subgoals", "failure_tag", "prompt_tokens", "subgoal_tokens", "family")
     return StepLogs(
         **per_step,

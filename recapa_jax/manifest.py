@@ -132,7 +132,12 @@ def _git_commit() -> str | None:
     return out.strip() or None
 
 
-def build_manifest(entry_point: str, config: dict, extra=None, volatile=VOLATILE_FIELDS) -> dict:
+def build_manifest(
+    entry_point: str,
+    config: dict,
+    extra: dict | None = None,
+    volatile: tuple[str, ...] = VOLATILE_FIELDS,
+) -> dict:
     """The manifest of a run of ``entry_point`` on ``config`` (``ExperimentConfig.to_dict()``,
     or {seed: config}); ``extra``: more identity fields; ``volatile``: dotted config
     fields kept out of the identity."""
@@ -233,6 +238,11 @@ class FolderState:
         return f"writing a new results folder {self.path}"
 
 
+def _ignored(name: str) -> bool:
+    prefixes = (REPLACED_PREFIX, _PROBE_PREFIX)
+    return name.startswith(prefixes) or (name.startswith(".") and name.endswith(".tmp"))
+
+
 def _fail(out: str, cause: str, err: BaseException | None = None):
     raise RunFolderError(f"cannot use {out} as the results folder: {cause}") from err
 
@@ -269,10 +279,9 @@ def _probe_writable(out: str, p: str) -> None:
 
 def _entries(p: str) -> list[str]:
     """The names in folder ``p`` less those a run leaves that are not results."""
-    leftover = lambda n: (
-        n.startswith((REPLACED_PREFIX, _PROBE_PREFIX)) or (n.startswith(".") and n.endswith(".tmp"))
-    )
-    return sorted(n for n in os.listdir(p) if not leftover(n)) if os.path.isdir(p) else []
+    if not os.path.isdir(p):
+        return []
+    return sorted(n for n in os.listdir(p) if not _ignored(n))
 
 
 def _move_aside(p: str, names: list[str]) -> str:

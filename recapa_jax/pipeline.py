@@ -76,10 +76,13 @@ def validation_split(episodes, train_cfg):
 def validation_fn(model, val_episodes, max_anchors: int = 2048):
     """train()'s ``val_fn``: ``params -> bc_acc`` on ``val_episodes`` (fixed anchors)."""
     val = jax.tree.map(jax.numpy.asarray, val_episodes)
-    own = to_host if jax.process_count() > 1 else (lambda p: p)  # sharded: this process's copy
-    return lambda p: float(
-        offline_accuracies(own(p), model, val, max_anchors=max_anchors)["bc_acc"]
-    )
+
+    def val_fn(params) -> float:
+        if jax.process_count() > 1:  # sharded over every process: this process's own copy
+            params = to_host(params)
+        return float(offline_accuracies(params, model, val, max_anchors=max_anchors)["bc_acc"])
+
+    return val_fn
 
 
 def resolve_correction(cc: CorrectionConfig, train_episodes) -> CorrectionConfig:
@@ -175,7 +178,12 @@ def check_on_rollouts(cfg: ExperimentConfig, model, params, cc: CorrectionConfig
     return cc, switch, overrides if fit is None else {**overrides, "action_fit": fit}
 
 
-def train_model(cfg: ExperimentConfig, train_episodes, workdir, echo=lambda s: None) -> TrainResult:
+def train_model(
+    cfg: ExperimentConfig,
+    train_episodes,
+    workdir: str | None,
+    echo: Callable[[str], None] = lambda s: None,
+) -> TrainResult:
     """Stage 1 + stage 2 on ``train_episodes`` less :func:`validation_split`'s (stage 2
     then returns its best validated parameters), then :func:`on_policy_finetune` and
     :func:`fit_forward` when configured: the main job and the sweep get the same model
@@ -207,7 +215,13 @@ def local_mesh(num_tasks: int, echo: Callable[[str], None] | None = None):
 
 
 def evaluate(
-    cfg: ExperimentConfig, model, params, correction, tasks=None, mesh=None, perturbation=None
+    cfg: ExperimentConfig,
+    model,
+    params,
+    correction: CorrectionConfig,
+    tasks=None,
+    mesh=None,
+    perturbation=None,
 ):
     """Roll the policy out on ``tasks`` (default: the run's evaluation tasks) under
     ``perturbation`` (default: the clean regime's) -> StepLogs (NumPy, [N, ...]). The
@@ -731,7 +745,10 @@ def trained_params(cfg: ExperimentConfig, train_episodes, workdir: str):
 
 
 def run_seeds(
-    configs: dict[int, ExperimentConfig], out: str, progress: bool = True, echo=print
+    configs: dict[int, ExperimentConfig],
+    out: str,
+    progress: bool = True,
+    echo: Callable[[str], None] = print,
 ) -> tuple[dict, str]:
     """The main job once per seed (``out/seed<s>/``), then the aggregate over seeds and
     tasks (:func:`~recapa_jax.reporting.seeds.seeds_report`: ``out/results.md``,

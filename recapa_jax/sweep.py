@@ -15,7 +15,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -74,7 +74,9 @@ class SeedContext:
         return res
 
     def _recapa(self, name: str, cfg: ExperimentConfig) -> dict:
-        d, tkey, t0 = self.data, V.training_key(cfg), time.time()
+        d = self.data
+        tkey = V.training_key(cfg)
+        t0 = time.time()
         if tkey not in self.trained:
             workdir = os.path.join(self.out, "train", f"{cfg.variant}_seed{self.seed}")
             # the training bar only when the sweep shows its own (--quiet silences both);
@@ -108,9 +110,11 @@ class SeedContext:
         }
 
     def _ppo(self, cfg: ExperimentConfig) -> dict:
-        suite, budget = suites.get(cfg.suite), self.data["demo_env_steps"]
+        suite = suites.get(cfg.suite)
         train_env, _ = suite.ppo_envs(cfg)
-        per_step, t0 = cfg.ppo.env_steps_per_training_step, time.time()
+        budget = self.data["demo_env_steps"]
+        per_step = cfg.ppo.env_steps_per_training_step
+        t0 = time.time()
         make_pol, params, ppo_metrics = P.train_ppo(
             train_env, num_timesteps=budget, seed=self.seed, **cfg.ppo.kwargs()
         )
@@ -130,7 +134,10 @@ class SeedContext:
 
 
 def run_pairs(
-    configs: dict[int, dict[str, ExperimentConfig]], out: str, progress: bool = True, echo=print
+    configs: dict[int, dict[str, ExperimentConfig]],
+    out: str,
+    progress: bool = True,
+    echo: Callable[[str], None] = print,
 ) -> list[tuple[str, int]]:
     """Run every (variant, seed) pair of ``configs`` ({seed: {variant: config}}) that has
     no finished marker under ``out/runs/``. -> every pair of the selection."""

@@ -57,10 +57,17 @@ def _both(*fns):
     return lambda c: functools.reduce(lambda acc, fn: fn(acc), fns, c)
 
 
-_keep = lambda c: c  # the full model: no change
-# no inference correction: the plain greedy policy (no reflection)
-_correction_off = lambda c: c.replace(correction=c.correction.off())
-_frozen_trajectory = lambda c: _train(frozen=tuple(sorted({*c.train.frozen, "trajectory"})))(c)
+def _keep(c):
+    return c
+
+
+def _correction_off(c):
+    """No inference correction: the plain greedy policy (no reflection)."""
+    return c.replace(correction=c.correction.off())
+
+
+def _frozen_trajectory(c):
+    return _train(frozen=tuple(sorted({*c.train.frozen, "trajectory"})))(c)
 
 
 def _forward_scores(c):
