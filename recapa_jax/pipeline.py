@@ -51,11 +51,8 @@ LEVELS = ("action", "subgoal")
 def held_out_split(episodes, data_cfg):
     """The last ``data_cfg.num_held_out`` demonstrations are held out for the offline
     accuracies. -> (train episodes, held-out episodes)."""
-    n_hold = data_cfg.num_held_out
-    return (
-        jax.tree.map(lambda x: x[:-n_hold], episodes),
-        jax.tree.map(lambda x: x[-n_hold:], episodes),
-    )
+    n = data_cfg.num_held_out
+    return jax.tree.map(lambda x: x[:-n], episodes), jax.tree.map(lambda x: x[-n:], episodes)
 
 
 def validation_split(episodes, train_cfg):
@@ -372,14 +369,9 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
             f"fine-tuning the {'whole model' if dagger else 'scores'} {tc.on_policy_steps} steps"
         )
         rt = ft.replace(train=dataclasses.replace(ft.train, seed=tc.seed + 1000 * (r + 1)))
-        result = train(
-            rt,
-            mixed,
-            neg_fn=suite.neg_fn,
-            workdir=None if workdir is None else os.path.join(workdir, f"on_policy_{r + 1}"),
-            model=result.model,
-            initial_params=result.params,
-        )
+        wd = None if workdir is None else os.path.join(workdir, f"on_policy_{r + 1}")
+        model, init = result.model, result.params
+        result = train(rt, mixed, neg_fn=suite.neg_fn, workdir=wd, model=model, initial_params=init)
     return dataclasses.replace(result, progress=progress)
 
 
@@ -427,8 +419,7 @@ def _branched_data(cfg, suite, model, params, path: str | None):
     )
     if path is not None and jax.process_index() == 0:
         flat = {f"scores.{k}": v for k, v in scores.items()}
-        flat.update({f"labels.{k}": np.asarray(v) for k, v in labels.items()})
-        files.write_npz(path, flat)
+        files.write_npz(path, flat | {f"labels.{k}": np.asarray(v) for k, v in labels.items()})
     return scores, labels
 
 
@@ -480,12 +471,10 @@ def _echo_trained(echo, name: str, offline: dict, progress, report: dict) -> Non
         )
     if report.get("calibrated"):
         tiers = [t for t in ("action", "trajectory") if t in report]
+        fixes = [f"{t} fixes {report[t]['fixes']} breaks {report[t]['breaks']}" for t in tiers]
         echo(
             f"      {name}: correction calibrated on {report['steps']} steps "
-            f"(target {report['target']:.3f}): "
-            + ", ".join(
-                f"{t} fixes {report[t]['fixes']} breaks {report[t]['breaks']}" for t in tiers
-            )
+            f"(target {report['target']:.3f}): " + ", ".join(fixes)
         )
 
 

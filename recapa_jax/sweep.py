@@ -55,11 +55,10 @@ class SeedContext:
             c.correction.calibrate and c.correction.any_tier and c.data.calibration
             for c in self.configs.values()
         )
+        cal_eps = suite.calibration_demonstrations(cfg, progress=False) if need_cal else None
         return dict(
             train_eps=train_eps,
-            calibration_eps=(
-                suite.calibration_demonstrations(cfg, progress=False) if need_cal else None
-            ),
+            calibration_eps=cal_eps,
             tasks=suite.eval_tasks(cfg),
             demo_env_steps=int(np.asarray(train_eps.lengths).sum()),
             oracle_success=float(np.mean(np.asarray(eps.success))),
@@ -94,10 +93,7 @@ class SeedContext:
             )
             # the sweep evaluates the clean regime: the tiers are checked under it
             cc, check, ocheck = pipeline.check_on_rollouts(cfg, model, params, cc, "clean")
-            self.fitted[ckey] = (
-                cc,
-                {**calibration, "switch_check": check, "override_check": ocheck},
-            )
+            self.fitted[ckey] = cc, {**calibration, "switch_check": check, "override_check": ocheck}
         cc, calibration = self.fitted[ckey]
         cc = pipeline.resolve_correction(cc, d["train_eps"])
         logs = pipeline.evaluate(cfg, model, params, cc, d["tasks"])
@@ -115,9 +111,8 @@ class SeedContext:
 
     def _ppo(self, cfg: ExperimentConfig) -> dict:
         suite = suites.get(cfg.suite)
-        d = self.data
         train_env, _ = suite.ppo_envs(cfg)
-        budget = d["demo_env_steps"]
+        budget = self.data["demo_env_steps"]
         per_step = cfg.ppo.env_steps_per_training_step
         t0 = time.time()
         make_pol, params, ppo_metrics = P.train_ppo(
