@@ -130,11 +130,7 @@ def _combine_codes(code_list: list[np.ndarray], E: int, T: int) -> np.ndarray:
     Returns an ``[E, T]`` int64 array (a broadcast view when every part is
     per-episode); the values are *not* compact and are read on valid steps only.
     """
-    ep = np.zeros(E, dtype=np.int64)
-    for c in (c for c in code_list if c.ndim == 1):
-        ep = ep * (int(c.max(initial=0)) + 1) + c
-    if ep.size:
-        ep = factorize(ep)
+    ep = _combine_keys([c for c in code_list if c.ndim == 1], E)
     steps = [c for c in code_list if c.ndim == 2]
     if not steps:
         return np.broadcast_to(ep[:, None], (E, T))
@@ -279,8 +275,9 @@ def _latent_rates(e, L, f, cell, latent, case_idx, t0_c, case_cell, K, options):
     return rates, has
 
 
-def _combine_case_keys(parts: list, n: int) -> np.ndarray:
-    """Compact codes of ``n >= 1`` cases' key tuples (``parts``: one ``[n]`` key each)."""
+def _combine_keys(parts: list, n: int) -> np.ndarray:
+    """Compact codes, in sorted order, of ``n >= 1`` rows' key tuples (``parts``: one
+    ``[n]`` key each)."""
     code = np.zeros(n, dtype=np.int64)
     for p in parts:
         pinv = factorize(p)
@@ -344,22 +341,19 @@ def prepare_level(
     else:  # one row per episode, in order
         rows = _run_controls(e, L, np.arange(E), np.zeros(E, np.int64), f, K)
         ctrl = _Controls("simple", np.zeros(n_c, np.int64), None, None, rows, np.array([0, E]))
-    groups = _case_groups(stratum, ctrl.case_cell, ctrl.mode)
+    order, groups = _case_groups(stratum, ctrl.case_cell, ctrl.mode)
     cols = [np.ones((n_c, 1)), obs, y, *(ctrl.extra or ())]
     case_cols = np.concatenate([np.asarray(c, dtype=np.float64) for c in cols], axis=1)
-    info["n_case_groups"] = groups.stratum.size
+    info["n_case_groups"] = groups["group_stratum"].size
     return PreparedLevel(
         mode=ctrl.mode,
         K=K,
         n_episodes=E,
         n_cases=n_c,
-        case_episode=case_idx[groups.order],
-        case_cols=case_cols[groups.order],
-        group_bounds=groups.bounds,
-        group_stratum=groups.stratum,
-        stratum_starts=groups.stratum_starts,
+        case_episode=case_idx[order],
+        case_cols=case_cols[order],
         stratum_coarse=stratum_coarse,
-        group_cell=groups.cell,
+        **groups,
         ctrl_episode=ctrl.episode,
         ctrl_cols=ctrl.cols,
         ctrl_bounds=ctrl.bounds,
@@ -389,11 +383,11 @@ def _ipcw_strata(contexts, keys, case_idx, t0_c, t0_bins) -> tuple[np.ndarray, n
     """
     n_c = case_idx.size
     if keys is not None and n_c:
-        coarse = _combine_case_keys(
+        coarse = _combine_keys(
             [_at(contexts[key], case_idx, t0_c) for key in keys if key != "t0"], n_c
         )
         t0b = _t0_bins(t0_c, t0_bins) if "t0" in keys else np.zeros(n_c, np.int64)
-        stratum = _combine_case_keys([coarse, t0b], n_c)
+        stratum = _combine_keys([coarse, t0b], n_c)
     else:
         coarse = stratum = np.zeros(n_c, dtype=np.int64)
     stratum_coarse = np.zeros(int(stratum.max()) + 1 if n_c else 0, dtype=np.int64)
@@ -453,19 +447,10 @@ def _matched_controls(e, L, f, cell, case_idx, case_cell, obs, y, K, exclude_own
     return _fixed_controls(case_cell, obs, y, has, r, K, int(n_cells))
 
 
-class _CaseGroups(NamedTuple):
-    """Cases grouped by (stratum, cell), sorted by stratum then cell: ``order [n_c]``
-    sorts the cases, ``bounds [G + 1]``, ``stratum [G]``, ``cell [G]``,
-    ``stratum_starts [S]`` (first group of each stratum)."""
-
-    order: np.ndarray
-    bounds: np.ndarray
-    stratum: np.ndarray
-    cell: np.ndarray
-    stratum_starts: np.ndarray
-
-
-def _case_groups(stratum: np.ndarray, case_cell: np.ndarray, mode: str) -> _CaseGroups:
+def _case_groups(stratum: np.ndarray, case_cell: np.ndarray, mode: str) -> tuple[np.ndarray, dict]:
+    """Cases grouped by (stratum, cell), sorted by stratum then cell: ``(order [n_c]``
+    sorting the cases, the :class:`PreparedLevel` fields ``group_bounds [G + 1]``,
+    ``group_stratum [G]``, ``group_cell [G]`` and ``stratum_starts [S]``)."""
     n_c = stratum.size
     gcell = case_cell if mode == "pooled" else np.zeros(n_c, np.int64)
     gkey = stratum * (int(gcell.max(initial=0)) + 1) + gcell
@@ -473,9 +458,12 @@ def _case_groups(stratum: np.ndarray, case_cell: np.ndarray, mode: str) -> _Case
     # keys are >= 0, so prepending -1 makes the first case start a group (no case: none)
     gstart = np.flatnonzero(np.diff(gkey[order], prepend=-1))
     group_stratum = stratum[order][gstart]
-    stratum_starts = np.flatnonzero(np.diff(group_stratum, prepend=-1))
-    bounds = np.r_[gstart, n_c].astype(np.int64)
-    return _CaseGroups(order, bounds, group_stratum, gcell[order][gstart], stratum_starts)
+    return order, dict(
+        group_bounds=np.r_[gstart, n_c].astype(np.int64),
+        group_stratum=group_stratum,
+        group_cell=gcell[order][gstart],
+        stratum_starts=np.flatnonzero(np.diff(group_stratum, prepend=-1)),
+    )
 
 
 # OpenBLAS runs a GEMM on one thread when m*n*k is below about 2**18; the grouped
