@@ -336,7 +336,13 @@ def prepare_level(
     if estimator == "matched":
         if cells is None:
             cells = matching_cells(contexts, match_on, E, T, options.time_bin_width)
-        ctrl = _matched(e, L, f, cells, case_idx, t0_c, obs, y, K, latent, match_on, options)
+        case_cell = cells[case_idx, t0_c] if n_c else np.zeros(0, dtype=np.int64)
+        if "latent" in match_on:  # nearest neighbours within the exact cells
+            r, has = _latent_rates(e, L, f, cells, latent, case_idx, t0_c, case_cell, K, options)
+            ctrl = _fixed_controls(case_cell, obs, y, has, r, K, int(np.unique(case_cell).size))
+        else:  # every control of the case's cell
+            excl = options.exclude_own_episode
+            ctrl = _matched_controls(e, L, f, cells, case_idx, case_cell, obs, y, K, excl)
         info["n_cells"] = ctrl.n_cells
     else:  # one row per episode, in order
         rows = _run_controls(e, L, np.arange(E), np.zeros(E, np.int64), f, K)
@@ -359,17 +365,6 @@ def prepare_level(
         ctrl_bounds=ctrl.bounds,
         info=info,
     )
-
-
-def _matched(e, L, f, cell, case_idx, t0_c, obs, y, K, latent, match_on, options) -> _Controls:
-    """The matched controls of the cases: latent nearest neighbours within exact cells,
-    or every control of the case's cell (:func:`_matched_controls`)."""
-    case_cell = cell[case_idx, t0_c] if case_idx.size else np.zeros(0, dtype=np.int64)
-    if "latent" not in match_on:
-        excl = options.exclude_own_episode
-        return _matched_controls(e, L, f, cell, case_idx, case_cell, obs, y, K, excl)
-    r, has = _latent_rates(e, L, f, cell, latent, case_idx, t0_c, case_cell, K, options)
-    return _fixed_controls(case_cell, obs, y, has, r, K, int(np.unique(case_cell).size))
 
 
 def _ipcw_strata(contexts, keys, case_idx, t0_c, t0_bins) -> tuple[np.ndarray, np.ndarray]:

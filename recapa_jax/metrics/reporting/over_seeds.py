@@ -340,10 +340,8 @@ def paired_difference(
       a_per_seed, b_per_seed: one 1-D array per seed each (0/1 outcomes or any
         per-task numbers); ``a_per_seed[i][t]`` and ``b_per_seed[i][t]`` must be the
         same task of the same seed (e.g. correction off vs on).
-      method: ``"two_level_bootstrap"`` (seeds, then tasks within seeds, on the
-        per-task differences, seed level shrunk as in the module docstring) or
-        ``"task_bootstrap"`` (seeds fixed). A task is always resampled with both
-        of its outcomes (paired).
+      method: ``"two_level_bootstrap"`` or ``"task_bootstrap"`` (module docstring) on the
+        per-task differences: a task is always resampled with both of its outcomes.
 
     Returns:
       :class:`SeedAggregate` with ``value = mean(b - a)`` over all tasks and
@@ -451,8 +449,7 @@ def metrics_over_seeds(
         }
     strata = np.repeat(np.arange(len(runs)), n_per) if stratify else None
     res = metrics_from_arrays(errors, lengths, strata=strata, options=options, label=label, **data)
+    boot = "episodes within seeds" if stratify else "episodes"
     for lvl in res.levels.values():
-        lvl.settings["seeds"] = len(runs)
-        lvl.settings["episodes_per_seed"] = n_per
-        lvl.settings["bootstrap"] = "episodes within seeds" if stratify else "episodes"
+        lvl.settings.update(seeds=len(runs), episodes_per_seed=n_per, bootstrap=boot)
     return res
