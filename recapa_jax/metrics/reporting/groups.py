@@ -74,7 +74,6 @@ def group_metrics(
     bins: Sequence[float] | None = None,
     columns: Mapping | None = None,
     levels: Sequence[str] = ("action", "subgoal"),
-    min_episodes: int = 1,
     **kwargs,
 ) -> GroupedResult:
     """Metrics per task family, per horizon, or per task-length bin (Table 6).
@@ -85,7 +84,6 @@ def group_metrics(
         length in steps).
       bins: bin edges for ``horizon`` / ``length`` (labels ``[a,b)``); without
         bins every distinct value is its own group.
-      min_episodes: smaller groups are skipped (listed in the notes).
       **kwargs: everything :func:`metrics_from_steps` takes (``options=``, ``cases=``,
         ``use_context=``, or single settings such as ``k=5``); every group uses the
         same bootstrap seed.
@@ -114,12 +112,9 @@ def group_metrics(
         labels, order_key = _bin_labels(vals, bins)
     else:
         labels = order_key = np.asarray(vals)
-    groups, notes = {}, []
+    groups = {}
     key_of = dict(zip(labels.tolist(), np.asarray(order_key).tolist(), strict=True))  # label -> key
     for lab in sorted(key_of, key=key_of.get):
         idx = np.flatnonzero(labels == lab)
-        if idx.size < min_episodes:
-            notes.append(f"group {lab!r} skipped: {idx.size} episodes < min_episodes")
-            continue
         groups[lab] = metrics_from_steps(table.subset(idx), levels=levels, label=str(lab), **kwargs)
-    return GroupedResult(by=by, groups=groups, notes=notes)
+    return GroupedResult(by=by, groups=groups)
