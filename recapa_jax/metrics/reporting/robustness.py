@@ -126,11 +126,12 @@ def matching_robustness(
     ctx = {"subgoal": subgoal, "horizon": horizon, "category": category}
     given = tuple(k for k in CONTEXT_KEYS if ctx[k] is not None)
     base = MetricsOptions.from_kwargs(options, **kwargs)
-    if choices is None:
-        choices, ref_key = _default_choices(given, latent is not None), (given, False)
+    if choices is None:  # the reference: all keys, else the first choice
+        ref_name = _choice_name(given, False, "euclidean")
+        choices = _default_choices(given, latent is not None)
     else:
-        ref_key = _choice(choices[0])[:2]
-    results, ref_name = {}, None
+        ref_name = _choice_name(*_choice(choices[0]))
+    results = {}
     for ch in choices:
         mo, excl, metric = _choice(ch)
         name = _choice_name(mo, excl, metric)
@@ -145,9 +146,6 @@ def matching_robustness(
             options=opts,
         )
         results[name] = res[level]
-        if ref_name is None and (mo, excl) == ref_key:
-            ref_name = name
-    ref_name = ref_name or next(iter(results))
     named = {name: _named(r) for name, r in results.items()}
     spread, stable = {}, {}
     for key, ref_estimate in named[ref_name].items():
