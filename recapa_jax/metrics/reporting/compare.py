@@ -20,9 +20,9 @@ def _items(lvl: LevelResult):
     """Yield ``(key, Estimate, replicates [R])`` for every reported number."""
     for attr, disp in _QUANTITIES:
         d = getattr(lvl, attr)
-        reps = lvl.replicates.get(attr)
+        reps = lvl.replicates.get(attr, np.zeros((0, 0)))
         for j, (k, est) in enumerate(d.items()):
-            if reps is None or reps.size == 0:
+            if reps.size == 0:
                 r = np.zeros(0)
             elif j < reps.shape[1]:
                 r = reps[:, j]
@@ -30,8 +30,7 @@ def _items(lvl: LevelResult):
                 r = np.full(reps.shape[0], np.nan)
             yield f"{disp}_{k}", est, r
     for attr, disp in (("pac_slope", "PAC slope"), ("epr_slope", "EPR slope")):
-        reps = lvl.replicates.get(attr)
-        yield disp, getattr(lvl, attr), (reps if reps is not None else np.zeros(0))
+        yield disp, getattr(lvl, attr), lvl.replicates.get(attr, np.zeros(0))
 
 
 @dataclass
