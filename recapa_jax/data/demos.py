@@ -36,22 +36,20 @@ from recapa_jax.tracing import count_traces
 FORMAT_VERSION = 1
 
 
+# the Episodes fields that StepLogs holds under the same name
+_AS_LOGGED = (
+    "obs valid num_subgoals subgoal_tokens prompt_tokens family error_action error_subgoal success"
+).split()
+
+
 def logs_to_episodes(logs: rollout.StepLogs) -> Episodes:
     """StepLogs [N, T] -> Episodes (the model's dataset contract)."""
     return Episodes(
-        obs=logs.obs,
+        **{k: getattr(logs, k) for k in _AS_LOGGED},
         actions=logs.executed,
-        valid=logs.valid,
         lengths=logs.valid.sum(-1).astype(jnp.int32),
         subgoal_index=logs.subgoal,
-        num_subgoals=logs.num_subgoals,
-        subgoal_tokens=logs.subgoal_tokens,
-        prompt_tokens=logs.prompt_tokens,
-        family=logs.family,
         horizon=logs.num_subgoals,
-        error_action=logs.error_action,
-        error_subgoal=logs.error_subgoal,
-        success=logs.success,
     )
 
 
@@ -83,7 +81,8 @@ def _slot_step(env, state, action, key, fresh):
     )
     new = env.step(state, action)
     task, info, next_action = new.pipeline_state.task, new.info, oracle(new)
-    log = dict(
+    log = {n: getattr(task, n) for n in _EPISODE if n != "success"}  # the task's fields
+    log.update(
         obs=state.obs,
         actions=action,
         subgoal_index=info["subgoal"],
@@ -91,10 +90,6 @@ def _slot_step(env, state, action, key, fresh):
         error_subgoal=info["error_subgoal"],
         final_obs=new.obs,
         final_action=next_action,
-        num_subgoals=task.num_subgoals,
-        subgoal_tokens=task.subgoal_tokens,
-        prompt_tokens=task.prompt_tokens,
-        family=task.family,
         success=new.pipeline_state.success,
     )
     return new, next_action, new.done > 0.5, log
