@@ -139,11 +139,7 @@ def sample_task(key, config: EnvConfig, obj_type, initial_rec) -> Task:
     )
     prompt = clause_tokens.reshape(-1)
     return Task(
-        kind=kind,
-        obj=obj,
-        rec=rec,
-        family=sg["family"],
-        clause=clause,
+        **sg,  # kind, obj, rec, family, clause
         deps=deps,
         num_subgoals=valid.sum().astype(jnp.int32),
         prompt_tokens=prompt[jnp.argsort(prompt == 0, stable=True)],  # pads last, order kept
