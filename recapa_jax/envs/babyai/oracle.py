@@ -233,20 +233,19 @@ class BotOracle:
       env: the unwrapped BabyAI level, just reset.
       plan: its :class:`~recapa_jax.envs.babyai.planner.Plan`.
       ties: compute navigation ties for :meth:`acceptable` (off: only the bot's action).
-      fast: the bot's search with a deque (:func:`make_bot`); same decisions, faster.
     After construction and after every :meth:`advance`, ``action`` holds the bot's
     suggestion for the current state (-1 when unavailable).
     """
 
-    def __init__(self, env, plan: Plan, ties: bool = True, fast: bool = True):
-        self.env, self.plan, self.ties, self.fast = env, plan, ties, fast
+    def __init__(self, env, plan: Plan, ties: bool = True):
+        self.env, self.plan, self.ties = env, plan, ties
         self.available, self.rebuilds, self.action = True, 0, -1
         self.last_error: str | None = None
         self.bot: BabyAIBot | None = None
         self._acceptable: np.ndarray | None = None
         try:
             with _deadline(REPLAN_TIMEOUT_S):
-                self.bot = make_bot(env, self.fast)
+                self.bot = make_bot(env)
                 self.action = self._check(self.bot.replan(), np.zeros(plan.num_subgoals, bool))
         except Exception as e:  # noqa: BLE001 - any bot failure is handled the same way
             self._recover(e, np.zeros(plan.num_subgoals, bool))
@@ -266,7 +265,7 @@ class BotOracle:
             self.rebuilds += 1
             try:
                 with _deadline(REPLAN_TIMEOUT_S):
-                    bot = make_bot(self.env, self.fast)
+                    bot = make_bot(self.env)
                     if self.bot is not None:
                         bot.vis_mask = self.bot.vis_mask.copy()
                     bot.stack = []
