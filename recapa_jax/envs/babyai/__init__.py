@@ -36,7 +36,7 @@ from recapa_jax.envs.babyai.planner import KIND_NAMES, Plan, Subgoal, plan_instr
 from recapa_jax.envs.babyai.vec_env import BabyAIVecEnv
 from recapa_jax.envs.babyai.vocab import VOCAB_SIZE, detokenize, tokenize
 
-_LAZY = {"make_hard_negatives", "candidates", "neg_fn"}
+_LAZY = {"make_hard_negatives", "candidates"}
 
 
 def __getattr__(name):
