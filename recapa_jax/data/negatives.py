@@ -89,22 +89,16 @@ from recapa_jax.envs.skills import CLOSE, GOTO, OPEN, PICK, PLACE, TOGGLE
 _NO = tasks.NUM_OBJECT_TYPES
 
 
-def _accepts() -> np.ndarray:
-    """[NUM_VERBS, NUM_ARGS] bool: the verb can name this argument."""
-    acc = np.zeros((skills.NUM_VERBS, skills.NUM_ARGS), bool)
+def _alternatives() -> np.ndarray:
+    """[NUM_VERBS, NUM_ARGS, NUM_ARGS] bool: plausible wrong arguments for (verb, arg):
+    same class (object / fixture), accepted by the verb, not the argument itself."""
+    acc = np.zeros((skills.NUM_VERBS, skills.NUM_ARGS), bool)  # the verb can name the arg
     acc[GOTO, :] = True
     acc[PICK, :_NO] = True
     acc[PLACE, [_NO + f for f in scene.RECEPTACLES]] = True
     acc[OPEN, [_NO + f for f in scene.OPENABLE]] = True
     acc[CLOSE, [_NO + f for f in scene.OPENABLE]] = True
     acc[TOGGLE, [_NO + f for f in scene.TOGGLEABLE]] = True
-    return acc
-
-
-def _alternatives() -> np.ndarray:
-    """[NUM_VERBS, NUM_ARGS, NUM_ARGS] bool: plausible wrong arguments for (verb, arg):
-    same class (object / fixture), accepted by the verb, not the argument itself."""
-    acc = _accepts()
     is_obj = np.arange(skills.NUM_ARGS) < _NO
     same_class = is_obj[:, None] == is_obj[None, :]
     alt = acc[:, None, :] & same_class[None] & ~np.eye(skills.NUM_ARGS, dtype=bool)[None]
@@ -230,18 +224,14 @@ def _one_window(key, actions, valid, num_neg: int):
 
 
 def make_hard_negatives(key, actions, valid, num_neg: int):
-    """Hard negatives of action-level windows of expert actions (the four error kinds).
+    """Hard negatives of action-level windows of expert actions (the four error kinds,
+    defined in the module docstring; jittable and vmappable).
 
-    Args:
-      key: PRNG key (the same key gives the same negatives).
-      actions: [..., W] int32 expert action ids (``skills`` encoding).
-      valid: [..., W] bool real steps (padding before the episode start is invalid).
-      num_neg: N negatives per window (static).
-    Returns:
-      neg_actions [..., N, W] int32 (invalid positions keep the input's value),
-      neg_kind [..., N] int32 in {ACTION_ERROR, TIMING_ERROR, LOGIC_ERROR,
-      SEQUENCE_ERROR}, or NO_ERROR (-1) for a window with no real action (unchanged).
-    Jittable and vmappable; see the module docstring for the definitions.
+    key: PRNG key (the same key gives the same negatives); actions [..., W] int32 expert
+    action ids (``skills`` encoding); valid [..., W] bool real steps (padding before the
+    episode start is invalid); num_neg N (static) -> (neg_actions [..., N, W] int32, invalid
+    positions keeping the input's value; neg_kind [..., N] int32 in ACTION_ERROR ..
+    SEQUENCE_ERROR, or NO_ERROR (-1) for a window with no real action, left unchanged).
     """
     return window_negatives(_one_window, key, actions, valid, num_neg)
 
