@@ -244,6 +244,7 @@ def _init(st: _Static, pp: PolicyParams, key, view) -> PolicyCarry:
     d, unknown = cfg.d_model, cfg.unknown_action
     nu, nu_w = rm.prompt_tokens(params, m, view.prompt_tokens)
     sub_pooled = rm.text_pooled(params, m, view.subgoal_tokens)
+    p = st.cycle  # the cycle tier's buffers (PolicyCarry.recent): 2 x its longest period
     return PolicyCarry(
         action_win=empty_window(cfg.action_window_len, d, unknown),
         subgoal_win=empty_window(cfg.subgoal_window, d, unknown) if st.has_sub else None,
@@ -256,12 +257,8 @@ def _init(st: _Static, pp: PolicyParams, key, view) -> PolicyCarry:
         believed=jnp.int32(0),
         switch_count=jnp.int32(0),
         memory=rm.memory_initial(m) if cfg.memory != "none" else None,
-        recent=_no_steps(st.cycle) if st.cycle else None,
+        recent=(jnp.zeros(2 * p), jnp.full(2 * p, -1, jnp.int32), jnp.int32(0)) if p else None,
     )
-
-
-def _no_steps(period: int):
-    return jnp.zeros(2 * period), jnp.full(2 * period, -1, jnp.int32), jnp.int32(0)
 
 
 def _escape_cycle(st: _Static, kn, c: PolicyCarry, obs, cands, index, tier):
