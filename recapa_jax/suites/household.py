@@ -215,9 +215,8 @@ def counterfactual_data(cfg, model, params, correction, progress: bool = True):
     logs = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *parts)
     scores = step_scores(params, model, demos_lib.logs_to_episodes(logs), off, with_state=True)
     horizon = rm.as_model(model).config.forward_horizon
-    cands = scores["cands"]
     labels = counterfactual_labels(
-        cfg.env, keys, logs.executed, logs.valid, cands, horizon, progress=progress
+        cfg.env, keys, logs.executed, logs.valid, scores["cands"], horizon, progress=progress
     )
     # the offline top-1 is the rollout's choice (up to float ties): a wiring check
     labels["top1_matches_rollout"] = float(
