@@ -224,14 +224,18 @@ def _one_window(key, actions, valid, num_neg: int):
 
 
 def make_hard_negatives(key, actions, valid, num_neg: int):
-    """Hard negatives of action-level windows of expert actions (the four error kinds,
-    defined in the module docstring; jittable and vmappable).
+    """Hard negatives of action-level windows of expert actions (the four error kinds).
 
-    key: PRNG key (the same key gives the same negatives); actions [..., W] int32 expert
-    action ids (``skills`` encoding); valid [..., W] bool real steps (padding before the
-    episode start is invalid); num_neg N (static) -> (neg_actions [..., N, W] int32, invalid
-    positions keeping the input's value; neg_kind [..., N] int32 in ACTION_ERROR ..
-    SEQUENCE_ERROR, or NO_ERROR (-1) for a window with no real action, left unchanged).
+    Args:
+      key: PRNG key (the same key gives the same negatives).
+      actions: [..., W] int32 expert action ids (``skills`` encoding).
+      valid: [..., W] bool real steps (padding before the episode start is invalid).
+      num_neg: N negatives per window (static).
+    Returns:
+      neg_actions [..., N, W] int32 (invalid positions keep the input's value),
+      neg_kind [..., N] int32 in {ACTION_ERROR, TIMING_ERROR, LOGIC_ERROR,
+      SEQUENCE_ERROR}, or NO_ERROR (-1) for a window with no real action (unchanged).
+    Jittable and vmappable; see the module docstring for the definitions.
     """
     return window_negatives(_one_window, key, actions, valid, num_neg)
 

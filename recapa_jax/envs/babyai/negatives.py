@@ -170,11 +170,16 @@ def _one_window(key, actions, valid, num_neg: int):
 
 
 def make_hard_negatives(key, actions, valid, num_neg: int):
-    """Hard negatives of BabyAI action windows (the four error kinds, module docstring).
+    """Hard negatives of BabyAI action windows (the four error kinds).
 
-    key: PRNG key (the same key gives the same negatives); actions [..., W] int32 expert
-    BabyAI action ids (other ids are not real); valid [..., W] bool real steps; num_neg N
-    (static) -> (neg_actions [..., N, W] int32, neg_kind [..., N] int32: ACTION_ERROR ..
-    SEQUENCE_ERROR, or NO_ERROR for a window with no real step, left unchanged).
+    Args:
+      key: PRNG key (the same key gives the same negatives).
+      actions: [..., W] int32 expert action ids (BabyAI actions; other ids are not real).
+      valid: [..., W] bool real steps.
+      num_neg: N negatives per window (static).
+    Returns:
+      neg_actions [..., N, W] int32, neg_kind [..., N] int32 (ids of
+      ``recapa_jax.data.negatives``: ACTION_ERROR, TIMING_ERROR, LOGIC_ERROR,
+      SEQUENCE_ERROR, or NO_ERROR for a window with no real step, left unchanged).
     """
     return window_negatives(_one_window, key, actions, valid, num_neg)
