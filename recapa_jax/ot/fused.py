@@ -391,7 +391,12 @@ def _fused_core_bwd(scale, num_iters, cfg, res, ct):
 _fused_core.defvjp(_fused_core_fwd, _fused_core_bwd)
 
 
-def _flatten_and_pad(x, y, a, b, cfg):
+def _prepare(x, y, a, b, epsilon, num_iters, config):
+    """Checked, flattened to B problems, padded (module docstring) -> (PreparedInputs,
+    (x, y, a, b), scale = log2(e) / eps, num_iters, FusedConfig)."""
+    cfg = FusedConfig() if config is None else config
+    eps = check_epsilon(epsilon)
+    iters = check_num_iters(num_iters)
     p = prepare_inputs(x, y, a, b)
     n, d = p.x.shape[-2:]
     m = p.y.shape[-2]
@@ -408,7 +413,7 @@ def _flatten_and_pad(x, y, a, b, cfg):
     yf = jnp.pad(p.y.reshape(bsz, m, d), ((0, 0), (0, m_p - m), (0, d_p - d)))
     af = jnp.pad(p.a.reshape(bsz, n).astype(jnp.float32), ((0, 0), (0, n_p - n)))
     bf = jnp.pad(p.b.reshape(bsz, m).astype(jnp.float32), ((0, 0), (0, m_p - m)))
-    return p, xf, yf, af, bf
+    return p, (xf, yf, af, bf), LOG2E / eps, iters, cfg
 
 
 def sinkhorn_divergence_fused(
@@ -418,12 +423,8 @@ def sinkhorn_divergence_fused(
     :func:`recapa_jax.ot.sinkhorn.sinkhorn_divergence` (float32 or bfloat16, padded n, m
     <= 128; epsilon and num_iters static) -> ``[...]`` float32, differentiable w.r.t. x,
     y, a, b through the envelope-gradient custom VJP. ValueError outside the range."""
-    cfg = FusedConfig() if config is None else config
-    eps = check_epsilon(epsilon)
-    iters = check_num_iters(num_iters)
-    p, xf, yf, af, bf = _flatten_and_pad(x, y, a, b, cfg)
-    out = _fused_core(xf, yf, af, bf, LOG2E / eps, iters, cfg)
-    return out.reshape(p.batch_shape)
+    p, arrays, scale, iters, cfg = _prepare(x, y, a, b, epsilon, num_iters, config)
+    return _fused_core(*arrays, scale, iters, cfg).reshape(p.batch_shape)
 
 
 def sinkhorn_potentials_fused(
@@ -434,14 +435,10 @@ def sinkhorn_potentials_fused(
     Shapes ``[..., n], [..., m], [..., n], [..., m]``, in units of the cost (the
     kernel's base-2 potentials divided by ``log2(e) / eps``).
     """
-    cfg = FusedConfig() if config is None else config
-    eps = check_epsilon(epsilon)
-    iters = check_num_iters(num_iters)
-    p, xf, yf, af, bf = _flatten_and_pad(x, y, a, b, cfg)
+    p, arrays, scale, iters, cfg = _prepare(x, y, a, b, epsilon, num_iters, config)
+    pots = _call_fwd(*arrays, scale, iters, cfg)
     n, m = p.x.shape[-2], p.y.shape[-2]
-    scale = LOG2E / eps
-    pots = _call_fwd(xf, yf, af, bf, scale, iters, cfg)
-    sizes = (n, m, n, m)
     return tuple(
-        (q[:, :k] / scale).reshape(*p.batch_shape, k) for q, k in zip(pots, sizes, strict=True)
+        (q[:, :k] / scale).reshape(*p.batch_shape, k)
+        for q, k in zip(pots, (n, m, n, m), strict=True)
     )

@@ -161,12 +161,6 @@ def _safe_log(w: jax.Array) -> jax.Array:
     return jnp.where(pos, jnp.log(jnp.where(pos, w, 1.0)), -jnp.inf)
 
 
-def _lse(v: jax.Array, axis: int) -> jax.Array:
-    # Log-sum-exp with a stop-gradient shift; every row has a finite entry.
-    mx = jax.lax.stop_gradient(jnp.max(v, axis=axis, keepdims=True))
-    return jnp.squeeze(mx, axis) + jnp.log(jnp.sum(jnp.exp(v - mx), axis=axis))
-
-
 def _potentials_single(x, y, a, b, eps: float, num_iters: int):
     compute = jnp.promote_types(x.dtype, jnp.float32)
     x = x.astype(compute)
@@ -176,12 +170,12 @@ def _potentials_single(x, y, a, b, eps: float, num_iters: int):
     cyy = sqeuclidean_cost(y, y)
     la, lb = _safe_log(a.astype(compute)), _safe_log(b.astype(compute))
 
-    def body(state, _):
+    def body(state, _):  # jax.nn.logsumexp: a stop-gradient max shift
         f, g, px, py = state
-        g = -eps * _lse(la[:, None] + (f[:, None] - cxy) / eps, axis=0)
-        f = -eps * _lse(lb[None, :] + (g[None, :] - cxy) / eps, axis=1)
-        tx = -eps * _lse(la[None, :] + (px[None, :] - cxx) / eps, axis=1)
-        ty = -eps * _lse(lb[None, :] + (py[None, :] - cyy) / eps, axis=1)
+        g = -eps * jax.nn.logsumexp(la[:, None] + (f[:, None] - cxy) / eps, axis=0)
+        f = -eps * jax.nn.logsumexp(lb[None, :] + (g[None, :] - cxy) / eps, axis=1)
+        tx = -eps * jax.nn.logsumexp(la[None, :] + (px[None, :] - cxx) / eps, axis=1)
+        ty = -eps * jax.nn.logsumexp(lb[None, :] + (py[None, :] - cyy) / eps, axis=1)
         px = jnp.where(a > 0, 0.5 * (px + tx), tx)
         py = jnp.where(b > 0, 0.5 * (py + ty), ty)
         return (f, g, px, py), None
