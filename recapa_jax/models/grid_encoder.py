@@ -17,10 +17,6 @@ residual FiLM blocks (conv, GELU, conv, then a per-channel scale and shift compu
 from the mission embedding ``cond`` [..., d], GELU, plus the block's input), and a max
 pool over the view only at the end. The grid then "sees" the mission: which cells
 matter depends on the words.
-
-The call signature is that of ``recapa_jax.models.obs_encoder.ObsEncoder``:
-``GridObsEncoder(config)(obs [..., O], cond [..., d] | None) -> [..., d_model]`` with
-``config.obs_dim == O`` (``cond``, the pooled mission embedding, is required by "film").
 """
 
 from __future__ import annotations
@@ -46,7 +42,8 @@ def grid_obs_dim(view_size: int = VIEW_SIZE) -> int:
 
 
 class GridObsEncoder(nn.Module):
-    """BabyAI obs [..., O] float -> [..., d_model] (see the module docstring)."""
+    """BabyAI obs [..., O] float (``config.obs_dim == O``), cond [..., d] | None (the pooled
+    mission embedding, required by "film") -> [..., d_model], as ``ObsEncoder``."""
 
     config: ModelConfig
     view_size: int = VIEW_SIZE

@@ -83,9 +83,9 @@ def _expand(x, num: int, axis_from_end: int):
 class _LevelEncoder(nn.Module):
     """What both encoders share: a window with V copies that differ in their last steps.
 
-    Subclasses define ``_tokens(obs_emb, actions)``, ``_token_valid(valid)``,
-    ``_output(h, token_valid, tokens=None)``, ``_attend(x, token_valid, det)``, the
-    window ``_length`` and ``causal`` (set in ``setup``), ``_per_step`` (tokens per step)."""
+    Subclasses define ``_tokens(obs_emb, actions)``, ``_output(h, token_valid,
+    tokens=None)``, the window ``_length`` and ``causal`` (set in ``setup``) and
+    ``_per_step`` (tokens per step)."""
 
     _what = None  # the window's name in a shape error (default: the module's name)
 
@@ -101,6 +101,13 @@ class _LevelEncoder(nn.Module):
         if obs_emb is None:
             obs_emb = self.embed_obs(obs)
         return self._encode(obs_emb, actions, self._token_valid(valid), deterministic)
+
+    def _token_valid(self, valid):
+        return jnp.repeat(valid, self._per_step, axis=-1)
+
+    def _attend(self, x, token_valid, deterministic):
+        mask = causal_key_mask(token_valid) if self.causal else key_mask(token_valid)
+        return self.stack(self.pos(x), mask, deterministic)
 
     def _encode(self, obs_emb, actions, token_valid, deterministic) -> LevelOutput:
         x = self._attend(self._tokens(obs_emb, actions), token_valid, deterministic)
@@ -178,12 +185,6 @@ class ActionLevelEncoder(_LevelEncoder):
     _what = "action-level"
     causal = True
 
-    def _token_valid(self, valid):
-        return jnp.repeat(valid, 2, axis=-1)
-
-    def _attend(self, x, token_valid, deterministic):
-        return self.stack(self.pos(x), causal_key_mask(token_valid), deterministic)
-
 
 class WindowEncoder(_LevelEncoder):
     """Per-step tokens under bidirectional (or causal) attention, masked-mean (or
@@ -213,9 +214,6 @@ class WindowEncoder(_LevelEncoder):
 
     _per_step = 1
 
-    def _token_valid(self, valid):
-        return valid
-
     def _token_head(self, h):
         return self.token_proj(h).astype(jnp.float32)
 
@@ -232,7 +230,3 @@ class WindowEncoder(_LevelEncoder):
         if self.with_tokens and tokens is None:
             tokens = self._token_head(h)
         return LevelOutput(h, valid, z, tokens=tokens)
-
-    def _attend(self, x, valid, deterministic):
-        mask = causal_key_mask(valid) if self.causal else key_mask(valid)
-        return self.stack(self.pos(x), mask, deterministic)

@@ -15,14 +15,8 @@ running, drives into a wall forever (measured: GoToSeq, 0 of 32 calibration task
 steps t-span+1..t of its episode (a learned embedding per age on the keys), then an MLP,
 each with a residual and a LayerNorm. Its cost is linear in the steps (span keys per
 step); the rollout carries the last span keys and values in a ring buffer, so one step
-costs one token's projections and span dot products.
-
-- :meth:`EpisodeMemory.sequence`: obs_emb [B, T, d], start [B, T] bool (True where an
-  episode starts: the state resets, so several episodes can share a row) -> h [B, T, d].
-  Training and the offline evaluations use it.
-- :meth:`EpisodeMemory.step`: one step of the same function for the rollout, which
-  carries the state of :func:`initial_state` (LSTM: ``(c, h)`` [..., d]; attention: keys
-  and values [..., span, heads, d/heads] by age and their mask [..., span]).
+costs one token's projections and span dot products. :meth:`EpisodeMemory.sequence`
+serves training and the offline evaluations, :meth:`EpisodeMemory.step` the rollout.
 """
 
 from __future__ import annotations
@@ -35,7 +29,9 @@ from recapa_jax.models.config import ModelConfig
 
 
 def initial_state(cfg: ModelConfig, batch_shape: tuple = ()):
-    """The memory state before an episode's first step (zeros; no step seen)."""
+    """The memory state before an episode's first step (zeros; no step seen): LSTM ``(c,
+    h)`` [..., d]; attention: keys and values [..., span, heads, d/heads] by age and
+    their mask [..., span]."""
     if cfg.memory == "lstm":
         z = jnp.zeros((*batch_shape, cfg.d_model), jnp.float32)
         return z, z
@@ -70,7 +66,8 @@ class EpisodeMemory(nn.Module):
         return self.norm_mlp(x + self.mlp(x))
 
     def step(self, state, obs_emb):
-        """state (:func:`initial_state`), obs_emb [..., d] -> (new state, h [..., d])."""
+        """One step of :meth:`sequence`: state (:func:`initial_state`), obs_emb [..., d]
+        -> (new state, h [..., d])."""
         x = self._inputs(obs_emb)
         if self.config.memory == "lstm":
             return self.cell(state, x)
@@ -82,7 +79,8 @@ class EpisodeMemory(nn.Module):
         return (k_buf, v_buf, seen), self._block(x, q, k_buf, v_buf, seen)
 
     def sequence(self, obs_emb, start):
-        """obs_emb [B, T, d], start [B, T] bool -> h [B, T, d]."""
+        """obs_emb [B, T, d], start [B, T] bool (True where an episode starts: the state
+        resets, so several episodes can share a row) -> h [B, T, d]."""
         x = self._inputs(obs_emb)
         if self.config.memory == "attention":
             return self._attend_sequence(x, start)

@@ -80,12 +80,8 @@ class Recapa(nn.Module):
         return self.text_encoder(tokens, deterministic=deterministic)
 
     def prompt_nu(self, tokens, deterministic: bool = True):
-        """The trajectory tier's prompt tokens nu: tokens [..., Lp] -> ([..., Lp, d], mask).
-
-        By ``ModelConfig.prompt_tokens``: the text encoder's token head ("trainable"),
-        the same without gradient ("stop_gradient"), or a separate, never-trained text
-        encoder ("frozen"). Only "trainable" lets the alignment pull nu towards mu, which
-        collapses both onto one point."""
+        """The trajectory tier's prompt tokens nu: tokens [..., Lp] -> ([..., Lp, d], mask),
+        from the encoder ``ModelConfig.prompt_tokens`` names (``config.CHOICES`` says why)."""
         mode = self.config.prompt_tokens
         if mode == "frozen" and "trajectory" in self.config.hpcc_levels:
             out = self.prompt_token_encoder(tokens, deterministic=True)

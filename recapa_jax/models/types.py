@@ -75,17 +75,10 @@ class Batch:
         return int(self.label.shape[0])
 
 
-def zero_batch(
-    config: ModelConfig,
-    batch_size: int = 1,
-    num_negatives: int = 1,
-    num_subgoals: int = 2,
-    subgoal_len: int = 4,
-    prompt_len: int = 8,
-    with_positive: bool = False,
-) -> Batch:
-    """An all-zero (all-valid) :class:`Batch` with the shapes a config implies."""
-    b, n = batch_size, num_negatives
+def zero_batch(config: ModelConfig) -> Batch:
+    """An all-zero (all-valid) :class:`Batch` with the shapes a config implies: one anchor,
+    one hard negative, two subgoals of 4 tokens, an 8-token prompt (what init reads)."""
+    b, n, num_subgoals = 1, 1, 2
 
     def win(length):
         return Window(
@@ -106,11 +99,10 @@ def zero_batch(
         label=jnp.zeros((b,), jnp.int32),
         subgoal_index=jnp.zeros((b,), jnp.int32),
         num_subgoals=jnp.full((b,), num_subgoals, jnp.int32),
-        subgoal_tokens=jnp.ones((b, num_subgoals, subgoal_len), jnp.int32),
-        prompt_tokens=jnp.ones((b, prompt_len), jnp.int32),
+        subgoal_tokens=jnp.ones((b, num_subgoals, 4), jnp.int32),
+        prompt_tokens=jnp.ones((b, 8), jnp.int32),
         episode=jnp.zeros((b,), jnp.int32),
         step=jnp.zeros((b,), jnp.int32),
-        positive=views if with_positive else None,
     )
 
 
