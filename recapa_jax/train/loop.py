@@ -8,12 +8,10 @@ is killed and resumed from a checkpoint repeats exactly the losses of an uninter
 run. Each phase starts a fresh optimiser state (its own warm-up + cosine schedule); a
 checkpoint taken after step s holds the optimiser state of the phase of step s - 1.
 
-Validation (``val_fn`` given; stage 2 only): every ``val_every`` stage-2 steps and at
-the end of stage 2 the held-out accuracy ``val_fn(params)`` is measured; the best
-parameters are kept (a copy on device; with a workdir also saved, with every checkpoint,
-under ``workdir/best_checkpoints`` at the checkpoint's step, and the validation curve goes
-into the checkpoint's metadata) and returned; ``patience`` validations without a better
-value stop the run. A resumed run validates, stops and returns as an uninterrupted one.
+Validation (``val_fn`` given; stage 2 only, :class:`_Validation`): every ``val_every``
+stage-2 steps and at its end; the best parameters are returned, ``patience`` validations
+without a better value stop the run. A resumed run validates, stops and returns as an
+uninterrupted one.
 
 Preemption: a SIGTERM or SIGINT during the steps finishes the current step, saves a
 checkpoint, prints one line (where it stopped, how to resume) and raises
@@ -410,9 +408,10 @@ def _stop_for_signal(caught: list, done: int, total: int, ckpt) -> None:
 
 
 class _Validation:
-    """Stage 2's validation (:func:`train`'s ``val_fn``): the curve [(steps done, value)]
-    (a resumed run's, continued in place), the best value's params (a copy on device and,
-    with a workdir, under ``workdir/BEST_DIR`` at every checkpoint's step), patience."""
+    """Stage 2's validation (:func:`train`'s ``val_fn(params)``, the held-out accuracy):
+    the curve [(steps done, value)] (a resumed run's, continued in place; saved into every
+    checkpoint's metadata), the best value's params (a copy on device and, with a workdir,
+    under ``workdir/BEST_DIR`` at every checkpoint's step), patience."""
 
     def __init__(self, val_fn, cfg, workdir, mesh, start: int, curve: list, params):
         self.fn, self.patience, self.mesh, self.curve = val_fn, cfg.train.patience, mesh, curve

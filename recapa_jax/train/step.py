@@ -48,7 +48,6 @@ def make_train_step(
     stage: int,
     mesh=None,
     *,
-    max_traces: int = 1,
     chex_max_traces: int | None = None,
 ):
     """``jit(train_step)`` with the state donated. With a mesh: state replicated, batch
@@ -62,7 +61,7 @@ def make_train_step(
             state, batch, model=model, loss_cfg=loss_cfg, optimizer=optimizer, stage=stage
         )
 
-    fn = counted = count_traces(fn, max_traces, f"train_step(stage {stage})")
+    fn = counted = count_traces(fn, 1, f"train_step(stage {stage})")
     if chex_max_traces is not None:
         fn = chex.assert_max_traces(fn, n=chex_max_traces)
     shardings = {}
@@ -83,7 +82,6 @@ def make_sample_fn(
     with_positive: bool,
     mesh=None,
     *,
-    max_traces: int = 1,
     boundary_weight: float = 0.0,
     packing=None,
     sequence_rows: int = 0,
@@ -123,7 +121,7 @@ def make_sample_fn(
             boundary_weight,
         )
 
-    fn = count_traces(sample, max_traces, "sample_batch")
+    fn = count_traces(sample, 1, "sample_batch")
     shardings = {}
     if mesh is not None:
         rep = replicated(mesh)
