@@ -6,10 +6,9 @@ of its top-K candidates (:func:`recapa_jax.data.counterfactuals.counterfactual_l
 train the forward head alone, by binary cross-entropy on every (candidate, horizon)
 label. The tasks split into training, validation (early stopping) and test; on the test
 tasks the report gives the head's loss against a per-horizon base rate and the probe
-the correction needs: how well each score flags
-"the policy's top-1 is wrong" (the oracle does not accept it), as an AUROC, the forward
-score's (best candidate's predicted progress minus the top-1's) against the logit
-margin's (second logit minus the first).
+the correction needs: how well each score flags "the policy's top-1 is wrong" (the
+oracle does not accept it), as an AUROC, the forward score's (best candidate's predicted
+progress minus the top-1's) against the logit margin's (second logit minus the first).
 """
 
 from __future__ import annotations
