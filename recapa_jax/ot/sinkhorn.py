@@ -71,10 +71,12 @@ def resolve_impl(impl: str, n: int, m: int, d: int, dtype) -> str:
     return "fused" if _on_gpu() and fused_supported(n, m, d, dtype) else "ott"
 
 
-def _ott_single(x, y, a, b, eps: float, n: int | None):
-    # n iterations exactly (the scan runs max // inner outer steps), or OTT's stopping rule
-    it = dict(min_iterations=n, max_iterations=n, inner_iterations=n)
-    solve_kwargs = {} if n is None else it
+def _ott_single(x, y, a, b, eps: float, num_iters: int | None, threshold: float | None):
+    if num_iters is None:  # OTT's stopping rule
+        solve_kwargs = {} if threshold is None else {"threshold": threshold}
+    else:  # exactly num_iters (the scan runs max // inner outer steps)
+        n = num_iters
+        solve_kwargs = dict(min_iterations=n, max_iterations=n, inner_iterations=n)
     div, _ = ott_sinkhorn_divergence.sinkhorn_divergence(
         pointcloud.PointCloud,
         x,
@@ -88,10 +90,10 @@ def _ott_single(x, y, a, b, eps: float, n: int | None):
     return div
 
 
-def sinkhorn_divergence_ott(x, y, a=None, b=None, *, epsilon, num_iters=None):
+def sinkhorn_divergence_ott(x, y, a=None, b=None, *, epsilon, num_iters=None, threshold=None):
     """The divergences ``[...]`` through OTT-JAX, vmapped over the batch (arguments as
     :func:`sinkhorn_divergence`); ``num_iters=None`` keeps OTT's threshold stopping (at
-    most 2000 iterations, its default tolerance)."""
+    most 2000 iterations, ``threshold`` its tolerance)."""
     eps = check_epsilon(epsilon)
     iters = None if num_iters is None else check_num_iters(num_iters)
     p = prepare_inputs(x, y, a, b)
@@ -105,7 +107,7 @@ def sinkhorn_divergence_ott(x, y, a=None, b=None, *, epsilon, num_iters=None):
     # drops that cotangent, so masked weights get 0 and everything else stays exact.
     af, bf = p.a.reshape(bsz, n), p.b.reshape(bsz, m)
     af, bf = jnp.where(af > 0, af, 0.0), jnp.where(bf > 0, bf, 0.0)
-    out = jax.vmap(lambda *z: _ott_single(*z, eps, iters))(xf, yf, af, bf)
+    out = jax.vmap(lambda *z: _ott_single(*z, eps, iters, threshold))(xf, yf, af, bf)
     return out.reshape(p.batch_shape)
 
 
