@@ -133,8 +133,13 @@ class EvalConfig:
 
     def __post_init__(self):
         object.__setattr__(self, "regimes", tuple(self.regimes))
-        distinct = lambda v: v and set(v) <= set(REGIMES) and len(set(v)) == len(v)
-        _require("eval", self, "regimes", distinct, f"distinct names from {REGIMES}")
+        _require(
+            "eval",
+            self,
+            "regimes",
+            lambda v: v and set(v) <= set(REGIMES) and len(set(v)) == len(v),
+            f"distinct names from {REGIMES}",
+        )
         for name in ("injection_prob", "markers_drop", "markers_delay"):
             _require("eval", self, name, lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
         if self.markers_drop + self.markers_delay > 1.0:

@@ -124,8 +124,12 @@ def compile_policy(policy, max_traces: int = 1) -> HostPolicy:
     init_b = count_traces(jax.vmap(init_one, in_axes=(None, 0, 0)), max_traces, "host rollout init")
     step_axes = (None, None, 0, 0, 0, 0, 0, 0, 0, None)
     step_b = count_traces(jax.vmap(step_one, in_axes=step_axes), max_traces, "host rollout step")
-    traces = lambda: max(init_b.trace_count(), step_b.trace_count())
-    return HostPolicy(pol, init=jax.jit(init_b), step=jax.jit(step_b), trace_count=traces)
+    return HostPolicy(
+        pol,
+        init=jax.jit(init_b),
+        step=jax.jit(step_b),
+        trace_count=lambda: max(init_b.trace_count(), step_b.trace_count()),
+    )
 
 
 def episode_keys(key, tasks) -> jax.Array:
@@ -170,8 +174,10 @@ def make_host_runner(
         pert = default_pert if perturbation is None else perturbation.validate()
         keys = episode_keys(default_key if key is None else key, tasks)
         start = time.perf_counter()
-        new_bar = lambda: tqdm(total=int(max_steps), desc=desc, unit="step", disable=not progress)
-        with make_venv(tasks, pert) as venv, new_bar() as bar:
+        with (
+            make_venv(tasks, pert) as venv,
+            tqdm(total=int(max_steps), desc=desc, unit="step", disable=not progress) as bar,
+        ):
             steps, view, timing = _steps(venv, hp, see, params, pert, keys, max_steps, bar)
         timing["total_s"] = time.perf_counter() - start
         run.last_timing = {**timing, "steps": len(steps)}

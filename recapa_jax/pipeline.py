@@ -370,8 +370,14 @@ def on_policy_finetune(cfg, result: TrainResult, train_eps, workdir, echo) -> Tr
         )
         rt = ft.replace(train=dataclasses.replace(ft.train, seed=tc.seed + 1000 * (r + 1)))
         wd = None if workdir is None else os.path.join(workdir, f"on_policy_{r + 1}")
-        model, init = result.model, result.params
-        result = train(rt, mixed, neg_fn=suite.neg_fn, workdir=wd, model=model, initial_params=init)
+        result = train(
+            rt,
+            mixed,
+            neg_fn=suite.neg_fn,
+            workdir=wd,
+            model=result.model,
+            initial_params=result.params,
+        )
     return dataclasses.replace(result, progress=progress)
 
 

@@ -28,7 +28,8 @@ def trajectory_tier_probe(params, model, episodes, correction, anchors: int, see
     mean rank, how often the argmax is the policy's top-1, and the spread of the scores
     over the K candidates against their spread across steps.
     """
-    m, k = rm.as_model(model), correction.top_k
+    m = rm.as_model(model)
+    k = correction.top_k
     episodes = jax.tree.map(jnp.asarray, episodes)
     ep, t = all_anchors(episodes)
     pick = np.random.default_rng(seed).choice(len(ep), min(anchors, len(ep)), replace=False)
@@ -38,9 +39,14 @@ def trajectory_tier_probe(params, model, episodes, correction, anchors: int, see
     res = run(params, episodes, ep, t, mem)
     sc, top, label = (np.asarray(res[key]) for key in ("traj", "cands", "expert"))
     is_expert = top == label[:, None]
-    inside, expert, best = is_expert.any(-1), np.argmax(is_expert, -1), sc.argmax(-1)
+    inside = is_expert.any(-1)
+    expert = np.argmax(is_expert, -1)
+    best = sc.argmax(-1)
     rank = np.argsort(np.argsort(-sc, -1), -1)[np.arange(len(sc)), expert]
-    mean_or_none = lambda x: float(x.mean()) if x.size else None  # None: the expert never in K
+
+    def mean_or_none(x):  # None when the expert is never among the K
+        return float(x.mean()) if x.size else None
+
     return {
         "anchors": int(len(sc)),
         "top_k": k,
@@ -79,8 +85,10 @@ def tier_probe(params, model, episodes, correction, seed: int = 0, max_prompts: 
     m = rm.as_model(model)
     s = cal.step_scores(params, m, episodes, correction)
     cands, expert, sim, traj = s["cands"], s["expert"], s["sim"], s["traj"]
-    is_exp, top_ok = cands == expert[:, None], cands[:, 0] == expert
-    inside, e_idx = is_exp.any(-1), np.argmax(is_exp, -1)
+    is_exp = cands == expert[:, None]
+    top_ok = cands[:, 0] == expert
+    inside = is_exp.any(-1)
+    e_idx = np.argmax(is_exp, -1)
     rejects = (sim[:, 0] <= correction.action_threshold)[top_ok]
     out = {
         "steps": int(len(expert)),
@@ -189,7 +197,9 @@ def position_breakdown(scores: dict) -> dict:
     cands, expert = np.asarray(scores["cands"]), np.asarray(scores["expert"])
     step, episode, subgoal = (np.asarray(scores[k]) for k in ("step", "episode", "subgoal"))
     is_exp = cands == expert[:, None]
-    inside, e_idx, top1 = is_exp.any(-1), np.argmax(is_exp, -1), cands[:, 0] == expert
+    inside = is_exp.any(-1)
+    e_idx = np.argmax(is_exp, -1)
+    top1 = cands[:, 0] == expert
     same_ep = np.r_[False, episode[1:] == episode[:-1]]
     starts = ~(same_ep & np.r_[False, subgoal[1:] == subgoal[:-1]])
     sim_right = np.asarray(scores["sim"]).argmax(-1) == e_idx
@@ -266,9 +276,10 @@ def first_error_steps(logs, gates: dict | None = None, after_slip: bool = False)
     failed = ~np.asarray(logs.success).astype(bool)
     start = np.zeros(len(failed), np.int64)
     if after_slip:
-        slipped = (injected & np.asarray(logs.valid).astype(bool)).any(1)
+        slip = injected & np.asarray(logs.valid).astype(bool)
+        slipped = slip.any(1)
         failed &= slipped
-        start = np.where(slipped, injected.argmax(1) + 1, 0)
+        start = np.where(slipped, slip.argmax(1) + 1, 0)
     wrong = own & ~ok & (np.arange(ok.shape[1]) >= start[:, None])
     first = np.where(wrong.any(1), wrong.argmax(1), -1)[failed]
     lag = np.where(first >= 0, first - start[failed], -1)
